@@ -1,0 +1,67 @@
+"""Bloch equations with forward sensitivities: the pure right-hand side (no integrator here).
+
+Rotating frame, dM/dt = M × Ω − R2·(Mx, My, 0) − R1·(0, 0, Mz − M0) with
+Ω = (B1·ω1(t)·cos φ, B1·ω1(t)·sin φ, Δω)  [rad/s]  (thesis eq. "Bloch-Equation"; Jacobian
+J_M,f of the section "Direct Sensitivity Analysis of Bloch Equations").
+
+Forward sensitivities S_p = ∂M/∂p obey Ṡ_p = J_M,f·S_p + ∂f/∂p (thesis eq. DSA_ODE):
+
+* p = R1: ∂f/∂R1 = (0, 0, M0 − Mz)
+* p = R2: ∂f/∂R2 = (−Mx, −My, 0)
+* p = B1: ∂f/∂B1 = M × (ω1 cos φ, ω1 sin φ, 0)
+* dM/dM0 = M/M0 needs no integration (the equations are linear in M0 from equilibrium).
+
+The augmented state of one voxel is y = (M, S_R1, S_R2, S_B1) ∈ R^12, stored as an array of
+shape (4, 3, K): group (M, S_R1, S_R2, S_B1) × component (x, y, z) × K columns.  The system is
+affine, y' = L(t)·y + w·g, with g the M0 = 1 source terms; ``w`` is a per-column weight (1 for
+ordinary magnetisation, 0 to integrate the homogeneous part of a propagator column).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+#: Index of the magnetisation group and the sensitivity groups in the augmented state.
+GROUP_M, GROUP_R1, GROUP_R2, GROUP_B1 = range(4)
+N_GROUPS = 4
+STATE_SIZE = 3 * N_GROUPS  #: augmented state per voxel (12)
+
+
+def cross_field(m, r1, r2, wx, wy, wz, out):
+    """out = J_M,f · m for vectors m of shape (..., 3, K) (relaxation and rotation, no source)."""
+    x, y, z = m[..., 0, :], m[..., 1, :], m[..., 2, :]
+    out[..., 0, :] = wz * y - wy * z - r2 * x
+    out[..., 1, :] = wx * z - wz * x - r2 * y
+    out[..., 2, :] = wy * x - wx * y - r1 * z
+    return out
+
+
+def augmented_rhs(y, out, r1, r2, b1, wz, ux, uy, w):
+    """Fill ``out`` (4, 3, K) with the time derivative of the augmented state ``y``.
+
+    Parameters
+    ----------
+    y : (4, 3, K) state (M, S_R1, S_R2, S_B1).
+    r1, r2 : (K,) relaxation rates [1/s]; b1 : (K,) relative B1; wz : (K,) Δω [rad/s].
+    ux, uy : nominal RF field ω1(t)·(cos φ, sin φ) at this time [rad/s] (scalars).
+    w : scalar or (K,) weight of the M0 = 1 source terms (see module docstring).
+    """
+    wx = b1 * ux
+    wy = b1 * uy
+    cross_field(y, r1, r2, wx, wy, wz, out)
+    m = y[GROUP_M]
+    if w is not None:
+        out[GROUP_M, 2] += r1 * w
+        out[GROUP_R1, 2] += w
+    out[GROUP_R1, 2] -= m[2]
+    out[GROUP_R2, 0] -= m[0]
+    out[GROUP_R2, 1] -= m[1]
+    if ux != 0.0 or uy != 0.0:
+        out[GROUP_B1, 0] -= uy * m[2]
+        out[GROUP_B1, 1] += ux * m[2]
+        out[GROUP_B1, 2] += uy * m[0] - ux * m[1]
+    return out
+
+
+def linear_part(v, out, r1, r2, b1, wz, ux, uy):
+    """out = L(t)·v: the Jacobian-vector product of :func:`augmented_rhs` (no source term)."""
+    return augmented_rhs(v, out, r1, r2, b1, wz, ux, uy, None)
