@@ -1,0 +1,221 @@
+"""Fourier operators: centred Cartesian FFT with sampling mask, NUFFT (finufft), Toeplitz normal.
+
+Convention (fixed by the project; docs/operators.md): images are ``img[..., iy, ix]`` with pixel
+centres x = (ix − N/2)·FOV/N, y = (iy − N/2)·FOV/N. With pixel coordinates x̃ = ix − N/2 and
+k in cycles per FOV the forward model is the *unnormalised* sum
+
+    s(k) = Σ_x̃ m(x̃) · exp(−2πi (kx·x̃ / Nx + ky·ỹ / Ny)),
+
+(thesis eq. "discrete_fourier_transformation" / Liang & Lauterbur ch. 6). The Cartesian grid is
+k = j − N/2, j = 0 … N−1, i.e. k ∈ [−N/2, N/2). Both operators implement this formula exactly
+(also for odd N, where pixel centres are half-integers); adjoints are exact (no 1/N² factor).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import finufft
+import numpy as np
+
+from solver.operators import LinearOperator, _as_shape
+
+DEFAULT_TOLERANCE = 1e-9
+"""Requested relative precision of finufft."""
+
+
+def kspace_coordinates(n: int) -> np.ndarray:
+    """Cartesian k-space sample positions j − n/2 [cycles per FOV], j = 0 … n−1."""
+    return np.arange(n) - n / 2
+
+
+def _centring_phases(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Phases (p_in, p_out) with s[j] = p_out[j] · FFT(p_in · m)[j] for the centred DFT.
+
+    With c = n/2: (j−c)(i−c) = ji − ci − cj + c², hence p_in[i] = exp(2πi c i/n) and
+    p_out[j] = exp(2πi c j/n − 2πi c²/n).
+    """
+    index = np.arange(n)
+    centre = n / 2
+    phase_in = np.exp(2j * np.pi * centre * index / n)
+    phase_out = np.exp(2j * np.pi * (centre * index - centre**2) / n)
+    return phase_in, phase_out
+
+
+def _broadcasts_to(shape: tuple[int, ...], target: tuple[int, ...]) -> bool:
+    """True if an array of ``shape`` broadcasts to ``target`` without enlarging it."""
+    try:
+        return np.broadcast_shapes(shape, target) == target
+    except ValueError:
+        return False
+
+
+class CartesianFFT(LinearOperator):
+    """Masked centred 2-D DFT over the last two axes, s = P · F m (unnormalised, exact adjoint).
+
+    ``image_shape`` is the full input shape (..., ny, nx); ``mask`` (binary or weights) must
+    broadcast to it, e.g. (ny, nx) or (frames, 1, ny, nx) for frame-dependent sampling with a
+    coil axis. The output has the same shape as the input (unsampled points are zero).
+    """
+
+    def __init__(self, image_shape: Sequence[int], mask: np.ndarray | None = None):
+        image_shape = _as_shape(image_shape)
+        if len(image_shape) < 2:
+            raise ValueError(f"CartesianFFT needs an image shape (..., ny, nx), got {image_shape}.")
+        super().__init__(image_shape, image_shape)
+        if mask is not None:
+            mask = np.array(mask, copy=True)
+            if not _broadcasts_to(mask.shape, image_shape):
+                raise ValueError(
+                    f"Sampling mask of shape {mask.shape} does not broadcast to {image_shape}."
+                )
+            mask.flags.writeable = False
+        self.mask = mask
+        in_y, out_y = _centring_phases(image_shape[-2])
+        in_x, out_x = _centring_phases(image_shape[-1])
+        self._phase_in = np.outer(in_y, in_x)
+        self._phase_out = np.outer(out_y, out_x)
+        if mask is not None:
+            self._phase_out = self._phase_out * mask
+
+    def _apply(self, x):
+        return self._phase_out * np.fft.fft2(self._phase_in * x, axes=(-2, -1))
+
+    def _adjoint(self, y):
+        spectrum = np.conj(self._phase_out) * y
+        return np.conj(self._phase_in) * np.fft.ifft2(spectrum, axes=(-2, -1), norm="forward")
+
+
+class NUFFT(LinearOperator):
+    """Non-uniform DFT s(k_j) = Σ m(x̃) exp(−2πi k_j·x̃/N) via finufft (type 2; adjoint type 1).
+
+    ``trajectory`` has shape (*frame_shape, n_samples, 2) with columns (kx, ky) in cycles per FOV
+    (|k| ≤ N/2). ``image_shape`` is (*frame_shape, *batch_shape, ny, nx): the leading axes equal
+    to the trajectory's frame axes get their own trajectory each; the remaining leading axes
+    (e.g. coils) share it and are batched with finufft's n_trans. Output shape:
+    (*frame_shape, *batch_shape, n_samples). Example: image (frames, coils, ny, nx) with
+    trajectory (frames, n, 2) → data (frames, coils, n).
+    """
+
+    def __init__(
+        self,
+        trajectory: np.ndarray,
+        image_shape: Sequence[int],
+        tolerance: float = DEFAULT_TOLERANCE,
+    ):
+        trajectory = np.asarray(trajectory, dtype=float)
+        image_shape = _as_shape(image_shape)
+        self.frame_shape, self.batch_shape = _split_leading_axes(trajectory.shape, image_shape)
+        n_samples = trajectory.shape[-2]
+        super().__init__(image_shape, image_shape[:-2] + (n_samples,))
+        self.trajectory = trajectory.copy()
+        self.trajectory.flags.writeable = False
+        self.tolerance = float(tolerance)
+        self.n_modes = image_shape[-2:]
+        flat = trajectory.reshape(-1, n_samples, 2)
+        ny, nx = self.n_modes
+        # finufft's first mode axis is our y axis (img[..., iy, ix]); points in radians.
+        self._points_y = np.ascontiguousarray(2 * np.pi * flat[..., 1] / ny)
+        self._points_x = np.ascontiguousarray(2 * np.pi * flat[..., 0] / nx)
+        self._phase = _half_pixel_phase(flat, ny, nx)
+
+    def _frames(self, array: np.ndarray, tail: tuple[int, ...]) -> np.ndarray:
+        """View ``array`` as (n_frames, n_batch, *tail) complex128, C-contiguous."""
+        n_frames = self._points_x.shape[0]
+        shaped = np.reshape(array, (n_frames, int(np.prod(self.batch_shape)), *tail))
+        return np.ascontiguousarray(shaped, dtype=np.complex128)
+
+    def _apply(self, x):
+        images = self._frames(x, self.n_modes)
+        data = np.stack([
+            finufft.nufft2d2(py, px, frame, eps=self.tolerance, isign=-1)
+            for py, px, frame in zip(self._points_y, self._points_x, images)
+        ])
+        if self._phase is not None:
+            data *= self._phase[:, None, :]
+        return data.reshape(self.oshape)
+
+    def _adjoint(self, y):
+        data = self._frames(y, (self.oshape[-1],))
+        if self._phase is not None:
+            data = np.ascontiguousarray(data * np.conj(self._phase[:, None, :]))
+        images = np.stack([
+            finufft.nufft2d1(py, px, frame, n_modes=self.n_modes, eps=self.tolerance, isign=1)
+            for py, px, frame in zip(self._points_y, self._points_x, data)
+        ])
+        return images.reshape(self.ishape)
+
+    def normal(self) -> LinearOperator:
+        """Toeplitz embedding of NUFFT.H @ NUFFT (see :class:`ToeplitzNormal`)."""
+        return ToeplitzNormal(self)
+
+
+def _split_leading_axes(trajectory_shape, image_shape):
+    """(frame_shape, batch_shape) of the image's leading axes; ValueError if inconsistent."""
+    if len(trajectory_shape) < 2 or trajectory_shape[-1] != 2:
+        raise ValueError(
+            f"Trajectory must have shape (..., n_samples, 2), got {trajectory_shape}."
+        )
+    frame_shape = tuple(trajectory_shape[:-2])
+    leading = image_shape[:-2]
+    if len(image_shape) < 2 or leading[: len(frame_shape)] != frame_shape:
+        raise ValueError(
+            f"Image shape {image_shape} must start with the trajectory's frame axes "
+            f"{frame_shape} and end with (ny, nx)."
+        )
+    return frame_shape, leading[len(frame_shape):]
+
+
+def _half_pixel_phase(trajectory: np.ndarray, ny: int, nx: int) -> np.ndarray | None:
+    """Phase exp(−2πi k·δ/N) for odd N, where x̃ = (i − ⌊N/2⌋) + δ with δ = ⌊N/2⌋ − N/2.
+
+    finufft's modes are i − ⌊N/2⌋; the project's pixel centres are i − N/2. None for even N.
+    """
+    shift_y, shift_x = ny // 2 - ny / 2, nx // 2 - nx / 2
+    if shift_y == 0 and shift_x == 0:
+        return None
+    kx, ky = trajectory[..., 0], trajectory[..., 1]
+    return np.exp(-2j * np.pi * (kx * shift_x / nx + ky * shift_y / ny))
+
+
+class ToeplitzNormal(LinearOperator):
+    """A^H W A of a NUFFT as a convolution on the 2× oversampled grid (Toeplitz embedding).
+
+    (A^H W A m)(p) = Σ_q T(p − q) m(q) with the point-spread function
+    T(d) = Σ_j w_j exp(+2πi k_j·d/N), d ∈ (−N, N), evaluated once with a type-1 NUFFT on
+    2N × 2N modes (Wajer & Pruessmann 2001; Fessler et al. 2005). The circulant embedding is
+    applied with zero-padded FFTs; T is Hermitian-symmetric so its spectrum is real.
+    ``weights`` (shape (*frame_shape, n_samples), e.g. density compensation) default to 1.
+    """
+
+    def __init__(self, nufft: NUFFT, weights: np.ndarray | None = None):
+        super().__init__(nufft.ishape, nufft.ishape)
+        self.nufft = nufft
+        n_frames, n_samples = nufft._points_x.shape
+        if weights is None:
+            weights = np.ones((n_frames, n_samples))
+        weights = np.asarray(weights, dtype=np.complex128).reshape(n_frames, n_samples)
+        ny, nx = nufft.n_modes
+        psf = np.stack([
+            finufft.nufft2d1(py, px, np.ascontiguousarray(w), n_modes=(2 * ny, 2 * nx),
+                             eps=nufft.tolerance, isign=1)
+            for py, px, w in zip(nufft._points_y, nufft._points_x, weights)
+        ])
+        psf = np.fft.ifftshift(psf, axes=(-2, -1))
+        self._spectrum = np.real(np.fft.fft2(psf, axes=(-2, -1)))[:, None]
+
+    def _apply(self, x):
+        ny, nx = self.nufft.n_modes
+        images = self.nufft._frames(x, (ny, nx))
+        spectrum = np.fft.fft2(images, s=(2 * ny, 2 * nx), axes=(-2, -1))
+        result = np.fft.ifft2(spectrum * self._spectrum, axes=(-2, -1))[..., :ny, :nx]
+        return result.reshape(self.ishape)
+
+    _adjoint = _apply
+
+    def _build_adjoint(self) -> LinearOperator:
+        return self
+
+    def normal(self) -> LinearOperator:
+        return self @ self
+
