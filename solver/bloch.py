@@ -27,11 +27,23 @@ STATE_SIZE = 3 * N_GROUPS  #: augmented state per voxel (12)
 
 
 def cross_field(m, r1, r2, wx, wy, wz, out):
-    """out = J_M,f · m for vectors m of shape (..., 3, K) (relaxation and rotation, no source)."""
+    """out = J_M,f · m for vectors m of shape (..., 3, K) (relaxation and rotation, no source).
+
+    ``wx``, ``wy`` may be None when no RF is on (free precession).
+    """
     x, y, z = m[..., 0, :], m[..., 1, :], m[..., 2, :]
-    out[..., 0, :] = wz * y - wy * z - r2 * x
-    out[..., 1, :] = wx * z - wz * x - r2 * y
-    out[..., 2, :] = wy * x - wx * y - r1 * z
+    ox, oy, oz = out[..., 0, :], out[..., 1, :], out[..., 2, :]
+    np.multiply(wz, y, out=ox)
+    ox -= r2 * x
+    np.multiply(wz, x, out=oy)
+    np.subtract(-r2 * y, oy, out=oy)
+    np.multiply(r1, z, out=oz)
+    np.negative(oz, out=oz)
+    if wx is not None:
+        ox -= wy * z
+        oy += wx * z
+        oz += wy * x
+        oz -= wx * y
     return out
 
 
@@ -45,8 +57,9 @@ def augmented_rhs(y, out, r1, r2, b1, wz, ux, uy, w):
     ux, uy : nominal RF field ω1(t)·(cos φ, sin φ) at this time [rad/s] (scalars).
     w : scalar or (K,) weight of the M0 = 1 source terms (see module docstring).
     """
-    wx = b1 * ux
-    wy = b1 * uy
+    rf_on = ux != 0.0 or uy != 0.0
+    wx = b1 * ux if rf_on else None
+    wy = b1 * uy if rf_on else None
     cross_field(y, r1, r2, wx, wy, wz, out)
     m = y[GROUP_M]
     if w is not None:
@@ -55,7 +68,7 @@ def augmented_rhs(y, out, r1, r2, b1, wz, ux, uy, w):
     out[GROUP_R1, 2] -= m[2]
     out[GROUP_R2, 0] -= m[0]
     out[GROUP_R2, 1] -= m[1]
-    if ux != 0.0 or uy != 0.0:
+    if rf_on:
         out[GROUP_B1, 0] -= uy * m[2]
         out[GROUP_B1, 1] += ux * m[2]
         out[GROUP_B1, 2] += uy * m[0] - ux * m[1]

@@ -8,6 +8,7 @@ crosses a block boundary (``tstop``), because the RF envelope is discontinuous t
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -15,8 +16,8 @@ from sksundae.cvode import CVODE, CVODEJacTimes
 
 from solver import bloch
 
-DEFAULT_RTOL = 1e-9  #: relative tolerance of CVODE
-DEFAULT_ATOL = 1e-11  #: absolute tolerance (magnetisation normalised to M0 = 1)
+DEFAULT_RTOL = 1e-8  #: relative tolerance of CVODE (3e-8 from an exact propagation, see tests)
+DEFAULT_ATOL = 1e-10  #: absolute tolerance (magnetisation normalised to M0 = 1)
 MAX_STEPS = 200_000  #: internal steps allowed per block
 
 
@@ -46,8 +47,8 @@ class BlockField:
         """Nominal RF field components (ux, uy) [rad/s] at local time t."""
         if self.omega1 is None:
             return 0.0, 0.0
-        amplitude = float(self.omega1(t))
-        return amplitude * np.cos(self.phase), amplitude * np.sin(self.phase)
+        amplitude = self.omega1(t)
+        return amplitude * math.cos(self.phase), amplitude * math.sin(self.phase)
 
 
 def _rhs(t, y, yp, data: BlockField):

@@ -137,7 +137,7 @@ def shaped_pulse(tissue: Tissue, pulse, integrator: BlockIntegrator) -> np.ndarr
     data = BlockField(r1=np.tile(tissue.r1, columns), r2=np.tile(tissue.r2, columns),
                       b1=np.tile(tissue.b1, columns), wz=np.tile(tissue.off_resonance, columns),
                       weight=weight, phase=0.0,
-                      omega1=lambda t: pulse.shape.amplitude(t, pulse.flip_angle),
+                      omega1=lambda t: pulse.shape.amplitude_at(t, pulse.flip_angle),
                       shape=(bloch.N_GROUPS, 3, columns * n))
     y = integrator.integrate(data, y0.reshape(data.shape), pulse.shape.duration)
     y = y.reshape(bloch.N_GROUPS, 3, columns, n)

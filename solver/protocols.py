@@ -55,8 +55,14 @@ def pulse_train(tr: float, te: float, flip_angles, phases, pulse: PulseShape,
     return blocks
 
 
+PHASE_RESOLUTION = 1e-12  #: RF phases [rad] are snapped to this grid so equal phases hash equal
+
+
 def _alternating(n: int, increment: float = np.pi) -> np.ndarray:
-    return np.mod(np.arange(n) * increment, 2 * np.pi)
+    """Phases n·increment modulo 2π [rad], snapped so that repeated phases are identical."""
+    phases = np.mod(np.arange(n) * increment, 2 * np.pi)
+    phases = np.round(phases / PHASE_RESOLUTION) * PHASE_RESOLUTION
+    return np.where(np.isclose(phases, 2 * np.pi, rtol=0, atol=1e-9), 0.0, phases)
 
 
 def _preparation(tr: float, flip_angle: float, pulse: PulseShape) -> list:

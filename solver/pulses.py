@@ -11,6 +11,7 @@ Pulse-Shapes").  Shapes:
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -81,8 +82,21 @@ class PulseShape:
         return float(simpson(self.envelope(t), x=t))
 
     def amplitude(self, t, flip_angle: float):
-        """ω1(t) [rad/s] reaching ``flip_angle`` [rad] at B1 = 1."""
+        """ω1(t) [rad/s] reaching ``flip_angle`` [rad] at B1 = 1 (t scalar or array)."""
         return flip_angle * self.envelope(t) / self.area
+
+    def amplitude_at(self, t: float, flip_angle: float) -> float:
+        """Scalar fast path of :meth:`amplitude`, called by the integrator at every step."""
+        if t < 0.0 or t > self.duration:
+            return 0.0
+        if self.kind == "hard":
+            return flip_angle / self.area
+        t0 = self.duration / self.bwtp
+        tc = t - self.duration / 2
+        x = tc / t0
+        sinc = 1.0 if x == 0.0 else math.sin(math.pi * x) / (math.pi * x)
+        window = (1 - self.window) + self.window * math.cos(2 * math.pi * tc / self.duration)
+        return flip_angle * window * sinc / self.area
 
     def frequency_profile(self, frequency):
         """Small-tip excitation profile |∫ shape(t) e^{−2πi f t} dt| / area at offsets f [Hz].

@@ -13,6 +13,7 @@ Signals are Mx + i·My; sensitivities are derivatives of the complex signal with
 """
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
@@ -74,7 +75,7 @@ def _simulate_profile(sequence, tissue, path, profile, integrator):
     records = run(sequence, spins, integrator)  # (4 groups, spins*V, n) complex
     records = records.reshape(bloch.N_GROUPS, n_spins, n_voxels, -1)
     records[bloch.GROUP_B1] *= scales[:, None, None]
-    mean = np.einsum("s,gsvn->gvn", weights, records)
+    mean = records[:, 0] if n_spins == 1 else np.einsum("s,gsvn->gvn", weights, records)
     m0 = tissue.m0[:, None]
     sensitivity = np.empty((len(Param), n_voxels, mean.shape[-1]), complex)
     sensitivity[Param.R1] = m0 * mean[bloch.GROUP_R1]
@@ -146,12 +147,28 @@ def _segments(sequence: Sequence):
             current.append(block)
 
 
+def _is_shaped(block) -> bool:
+    return isinstance(block, RFPulse) and not block.shape.instantaneous
+
+
 def _reuse(sequence: Sequence, tissue: Tissue, integrator: BlockIntegrator) -> np.ndarray:
+    """Path b.  Segments and shaped pulses that occur once are applied to the state directly
+    (one column instead of a four-column propagator); repeated ones use cached propagators."""
     cache = _PropagatorCache(tissue, integrator)
+    segments = list(_segments(sequence))
+    segment_uses = Counter(segments)
+    pulse_uses = Counter((b.flip_angle, b.shape) for b in sequence.blocks if _is_shaped(b))
     state = _equilibrium(tissue.size)
     records = np.empty((bloch.N_GROUPS, tissue.size, sequence.n_readouts), complex)
-    for index, blocks in enumerate(_segments(sequence)):
-        state = propagators.apply(cache.segment(blocks), state)
+    for index, blocks in enumerate(segments):
+        if segment_uses[blocks] > 1:
+            state = propagators.apply(cache.segment(blocks), state)
+        else:
+            for block in blocks:
+                if _is_shaped(block) and pulse_uses[(block.flip_angle, block.shape)] == 1:
+                    state[: bloch.STATE_SIZE] = _integrate_block(block, tissue, state, integrator)
+                else:
+                    state = propagators.apply(cache.block(block), state)
         records[:, :, index] = _record(state)
     return records
 
@@ -177,7 +194,7 @@ def _integrate_block(block, tissue: Tissue, state: np.ndarray, integrator) -> np
     shape = (bloch.N_GROUPS, 3, tissue.size)
     omega1 = None
     if isinstance(block, RFPulse):
-        omega1 = lambda t: block.shape.amplitude(t, block.flip_angle)  # noqa: E731
+        omega1 = lambda t: block.shape.amplitude_at(t, block.flip_angle)  # noqa: E731
     data = BlockField(tissue.r1, tissue.r2, tissue.b1, tissue.off_resonance, weight=1.0,
                       omega1=omega1, phase=getattr(block, "phase", 0.0), shape=shape)
     y = integrator.integrate(data, state[: bloch.STATE_SIZE].reshape(shape), block.duration())
