@@ -1,0 +1,485 @@
+"""Tests of service.io: the shared ISMRMRD example, round trips, bad input and atomic writes.
+
+h5py is imported here only to forge broken files that blochmap itself never writes and to
+compare the written compound type with the official library's.
+"""
+
+import dataclasses
+import hashlib
+import os
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from service import io
+from service.errors import InputError
+
+SHARED_DATA = Path(os.environ.get("BLOCHMAP_SHARED_DATA",
+                                  Path(__file__).resolve().parents[3] / "shared" / "data"))
+EXAMPLE = SHARED_DATA / "tubes24-singleshot.ismrmrd.h5"
+TRUTH = SHARED_DATA / "tubes24-singleshot.truth.h5"
+needs_example = pytest.mark.skipif(
+    not EXAMPLE.exists(), reason=f"shared example data not found at {SHARED_DATA} (set BLOCHMAP_SHARED_DATA)")
+
+
+def digest(*arrays_or_paths) -> str:
+    """SHA-256 over files (by content) and arrays (by bytes), to prove nothing was modified."""
+    hasher = hashlib.sha256()
+    for item in arrays_or_paths:
+        hasher.update(Path(item).read_bytes() if isinstance(item, (str, Path)) else np.ascontiguousarray(item).tobytes())
+    return hasher.hexdigest()
+
+
+def assert_one_line_error(excinfo, path) -> None:
+    message = str(excinfo.value)
+    assert "\n" not in message and message.strip() == message
+    assert str(path) in message, message
+
+
+def synthetic_raw(kind="radial", n_repetitions=6, n_inversions=2, n_coils=2, n_samples=16, ny=8, nx=8) -> io.RawData:
+    """A small RawData with distinct values everywhere (radial or Cartesian)."""
+    rng = np.random.default_rng(7)
+    n = n_repetitions * n_inversions
+    kspace = (rng.standard_normal((n, n_coils, n_samples)) + 1j * rng.standard_normal((n, n_coils, n_samples)))
+    repetition = np.tile(np.arange(n_repetitions), n_inversions)
+    inversion = np.repeat(np.arange(n_inversions), n_repetitions)
+    if kind == "radial":
+        angle = np.arange(n) * 0.7
+        radius = np.linspace(-nx / 2, nx / 2, n_samples, endpoint=False)
+        trajectory = np.stack([np.cos(angle)[:, None] * radius, np.sin(angle)[:, None] * radius], axis=-1)
+        spoke = np.arange(n)
+    else:
+        trajectory, spoke = None, np.arange(n) % ny
+    protocol = io.Protocol(tr=4.5e-3, te=2.25e-3, flip_angle_deg=45, rf_duration=0.9e-3, bwtp=3.5,
+                           rf_window=0.46, n_repetitions=n_repetitions, trajectory_kind=kind)
+    return io.RawData(kspace=kspace.astype(np.complex64), trajectory=trajectory, repetition=repetition,
+                      inversion=inversion, spoke=spoke, image_shape=(ny, nx), fov=(0.2, 0.25),
+                      protocol=protocol, source="synthetic")
+
+
+def assert_same_raw(a: io.RawData, b: io.RawData) -> None:
+    assert a.protocol == b.protocol
+    assert a.image_shape == b.image_shape and np.allclose(a.fov, b.fov, rtol=1e-12)
+    np.testing.assert_array_equal(a.kspace, b.kspace)
+    for name in ("repetition", "inversion", "spoke"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    if a.trajectory is None:
+        assert b.trajectory is None
+    else:
+        np.testing.assert_array_equal(a.trajectory, b.trajectory)
+
+
+@pytest.fixture(scope="module")
+def example() -> io.RawData:
+    if not EXAMPLE.exists():
+        pytest.skip(f"shared example data not found at {SHARED_DATA} (set BLOCHMAP_SHARED_DATA)")
+    return io.read_ismrmrd(EXAMPLE)
+
+
+# --- the shared example ---------------------------------------------------------------------
+
+
+@needs_example
+def test_example_sizes_and_protocol(example):
+    assert example.kspace.shape == (400, 3, 48) and example.kspace.dtype == np.complex64
+    assert example.trajectory.shape == (400, 48, 2)
+    assert example.image_shape == (24, 24) and example.fov == (0.2, 0.2)
+    p = example.protocol
+    assert (p.tr, p.te, p.flip_angle_deg, p.rf_duration, p.bwtp) == (4.5e-3, 2.25e-3, 45.0, 0.9e-3, 3.5)
+    assert (p.rf_window, p.inversion, p.sequence_type) == (0.46, "ideal", "IR-bSSFP")
+    assert p.n_repetitions == 400 and p.trajectory_kind == "radial"
+    np.testing.assert_array_equal(example.repetition, np.arange(400))
+    assert not example.inversion.any() and not example.spoke.any()
+    assert np.abs(example.trajectory).max() == pytest.approx(12.0)
+    assert example.source == str(EXAMPLE)
+
+
+@needs_example
+def test_example_interleaving_matches_the_truth(example):
+    """The k = 0 sample of every coil and TR is the sum of coil × M0 × tube signal (coil-major,
+    real/imag interleaved); the analytic discs differ from pixels by a global scale only."""
+    truth = io.read_truth(TRUTH)
+    signal = np.zeros((400,) + truth.label.shape, complex)
+    for tube in range(1, truth.signals.shape[0] + 1):
+        signal[:, truth.label == tube] = truth.signals[tube - 1][:, None]
+    predicted = np.einsum("cyx,yx,ryx->rc", truth.coils, truth.m0, signal)
+    centre = np.flatnonzero(np.all(example.trajectory[0] == 0, axis=-1))[0]
+    measured = example.kspace[:, :, centre]
+    scale = np.vdot(predicted, measured) / np.vdot(predicted, predicted)
+    assert abs(scale - 1) < 0.05
+    assert np.linalg.norm(measured - scale * predicted) / np.linalg.norm(measured) < 0.01
+
+
+@needs_example
+def test_read_raw_detects_ismrmrd_and_leaves_the_file_alone(example):
+    before = digest(EXAMPLE)
+    assert_same_raw(io.read_raw(EXAMPLE), example)
+    assert digest(EXAMPLE) == before
+
+
+@needs_example
+def test_truth_file():
+    truth = io.read_truth(TRUTH)
+    assert truth.t1.shape == truth.t2.shape == (24, 24) and truth.coils.shape == (3, 24, 24)
+    assert truth.t1.max() == pytest.approx(1.463) and truth.t2.max() == pytest.approx(0.226)
+    assert set(np.unique(truth.label)) == set(range(10)) and truth.signals.shape == (9, 400)
+
+
+def test_raw_data_is_read_only_and_inputs_untouched():
+    kspace = np.ones((4, 1, 8), np.complex64)
+    protocol = dataclasses.replace(synthetic_raw().protocol, n_repetitions=4)
+    raw = io.RawData(kspace=kspace, trajectory=np.zeros((4, 8, 2)), repetition=np.arange(4),
+                     inversion=np.zeros(4, int), spoke=np.arange(4), image_shape=(8, 8), fov=(0.1, 0.1),
+                     protocol=protocol)
+    assert kspace.flags.writeable
+    with pytest.raises(ValueError):
+        raw.kspace[0, 0, 0] = 2
+    with pytest.raises(AttributeError):
+        raw.fov = (1.0, 1.0)
+
+
+# --- round trips ------------------------------------------------------------------------------
+
+
+@needs_example
+def test_ismrmrd_round_trip_of_the_example(example, tmp_path):
+    target = tmp_path / "copy.h5"
+    before = digest(example.kspace, example.trajectory)
+    io.write_ismrmrd(target, example)
+    assert digest(example.kspace, example.trajectory) == before
+    assert_same_raw(io.read_ismrmrd(target), example)
+    with h5py.File(EXAMPLE, "r") as original, h5py.File(target, "r") as written:
+        assert written["dataset/data"].dtype == original["dataset/data"].dtype
+        assert h5py.check_string_dtype(written["dataset/xml"].dtype) is not None
+        for field in ("number_of_samples", "active_channels", "trajectory_dimensions", "center_sample"):
+            assert written["dataset/data"][0]["head"][field] == original["dataset/data"][0]["head"][field]
+
+
+@pytest.mark.parametrize("kind", ["radial", "cartesian"])
+@pytest.mark.parametrize("writer, reader", [(io.write_ismrmrd, io.read_ismrmrd), (io.write_native, io.read_native),
+                                            (io.write_native, io.read_raw), (io.write_ismrmrd, io.read_raw)])
+def test_raw_round_trips(tmp_path, kind, writer, reader):
+    raw = synthetic_raw(kind)
+    target = tmp_path / "raw.h5"
+    writer(target, raw)
+    back = reader(target)
+    assert_same_raw(back, raw)
+    assert back.source == str(target)
+    assert not list(tmp_path.glob(".*tmp-*"))
+
+
+def test_cfl_round_trip(tmp_path):
+    array = (np.arange(24) + 1j * np.arange(24)[::-1]).reshape(2, 3, 4).astype(np.complex64)
+    io.write_cfl(tmp_path / "x", array)
+    assert (tmp_path / "x.hdr").read_text().splitlines() == ["# Dimensions", "2 3 4"]
+    np.testing.assert_array_equal(io.read_cfl(tmp_path / "x"), array)
+    np.testing.assert_array_equal(io.read_cfl(tmp_path / "x.cfl"), array)
+    assert (tmp_path / "x.cfl").read_bytes() == np.asfortranarray(array).tobytes(order="F")
+
+
+def bart_arrays(raw: io.RawData) -> tuple[np.ndarray, np.ndarray]:
+    """BART radial arrays (1, samples, spokes, coils, …, time) of a single-inversion RawData."""
+    n_time = raw.n_acquisitions
+    kspace = np.zeros((1, raw.n_samples, 1, raw.n_coils) + (1,) * 6 + (n_time,), np.complex64)
+    kspace[0, :, 0, :, 0, 0, 0, 0, 0, 0, :] = raw.kspace.transpose(2, 1, 0)
+    trajectory = np.zeros((3, raw.n_samples, 1) + (1,) * 7 + (n_time,), np.complex64)
+    trajectory[:2, :, 0, 0, 0, 0, 0, 0, 0, 0, :] = raw.trajectory.transpose(2, 1, 0)
+    return kspace, trajectory
+
+
+PROTOCOL_TOML = """tr_s = 4.5e-3
+te_s = 2.25e-3
+flip_angle_deg = 45.0
+rf_duration_s = 0.9e-3
+bwtp = 3.5
+image_size = 24
+fov_m = 0.2
+"""
+
+
+@needs_example
+def test_bart_raw_matches_ismrmrd(example, tmp_path):
+    kspace, trajectory = bart_arrays(example)
+    io.write_cfl(tmp_path / "k", kspace)
+    io.write_cfl(tmp_path / "t", trajectory)
+    (tmp_path / "protocol.toml").write_text(PROTOCOL_TOML)
+    raw = io.read_bart_raw(tmp_path / "k", tmp_path / "t", tmp_path / "protocol.toml")
+    np.testing.assert_array_equal(raw.kspace, example.kspace)
+    np.testing.assert_allclose(raw.trajectory, example.trajectory, atol=1e-6)
+    np.testing.assert_array_equal(raw.repetition, example.repetition)
+    assert raw.protocol == example.protocol and raw.image_shape == (24, 24) and raw.fov == (0.2, 0.2)
+    (tmp_path / "k.toml").write_text('trajectory = "t"\n' + PROTOCOL_TOML)
+    for path in (tmp_path / "k.toml", tmp_path / "k.cfl", tmp_path / "k"):
+        np.testing.assert_array_equal(io.read_raw(path).kspace, example.kspace)
+    dictionary = io.read_bart_raw(tmp_path / "k", tmp_path / "t", {
+        "tr_s": 4.5e-3, "te_s": 2.25e-3, "flip_angle_deg": 45, "rf_duration_s": 0.9e-3, "bwtp": 3.5,
+        "image_size": [24, 24], "fov_m": [0.2, 0.2]})
+    assert dictionary.protocol == example.protocol
+
+
+def test_bart_multi_spoke_frames_are_inversions(tmp_path):
+    kspace = np.ones((1, 8, 3, 2) + (1,) * 6 + (5,), np.complex64)
+    trajectory = np.zeros((3, 8, 3) + (1,) * 7 + (5,), np.complex64)
+    io.write_cfl(tmp_path / "k", kspace)
+    io.write_cfl(tmp_path / "t", trajectory)
+    table = {"tr_s": 4.5e-3, "te_s": 2.25e-3, "flip_angle_deg": 45, "rf_duration_s": 0.9e-3,
+             "bwtp": 3.5, "image_size": 8, "fov_m": 0.2}
+    raw = io.read_bart_raw(tmp_path / "k", tmp_path / "t", table)
+    assert raw.kspace.shape == (15, 2, 8)
+    np.testing.assert_array_equal(raw.repetition, np.repeat(np.arange(5), 3))
+    np.testing.assert_array_equal(raw.inversion, np.tile(np.arange(3), 5))
+
+
+def maps_and_attrs():
+    rng = np.random.default_rng(3)
+    maps = {"T1": rng.random((6, 5)), "T2": rng.random((6, 5)) / 10,
+            "M0": rng.random((6, 5)) + 1j, "coils": rng.random((2, 6, 5)) * 1j,
+            "B1": np.ones((6, 5)), "R1": rng.random((6, 5))}
+    attrs = {"config": {"iterations": 8, "regularisation": {"alpha": 1.0}, "path": Path("/x")},
+             "residual": [3.0, 2.0, 1.0], "time_per_step": [0.5, 0.4, 0.45], "units": {"R1": "1/s"},
+             "tr_s": 4.5e-3}
+    return maps, attrs
+
+
+def test_maps_round_trip(tmp_path):
+    maps, attrs = maps_and_attrs()
+    before = digest(*maps.values())
+    io.write_maps(tmp_path / "maps.h5", maps, attrs)
+    assert digest(*maps.values()) == before
+    back = io.read_maps(tmp_path / "maps.h5")
+    for name in maps:
+        np.testing.assert_allclose(back[name], maps[name], rtol=1e-6)
+    assert back["T1"].dtype == np.float32 and back["M0"].dtype == np.complex64 and back["coils"].dtype == np.complex64
+    assert back["attrs"]["units"] == {"T1": "s", "T2": "s", "M0": "a.u.", "coils": "a.u.", "B1": "1", "R1": "1/s"}
+    assert back["attrs"]["config"] == {"iterations": 8, "regularisation": {"alpha": 1.0}, "path": "/x"}
+    np.testing.assert_array_equal(back["attrs"]["residual"], [3.0, 2.0, 1.0])
+    assert back["attrs"]["version"] == io.MAPS_VERSION and back["attrs"]["tr_s"] == 4.5e-3
+
+
+def test_simulation_round_trip(tmp_path):
+    rng = np.random.default_rng(5)
+    signal = rng.random((3, 2, 10)) + 1j * rng.random((3, 2, 10))
+    sensitivities = {name: signal * k for k, name in enumerate(("R1", "R2", "M0", "B1"), start=1)}
+    attrs = {"tr_s": 4.5e-3, "t1_s": [0.5, 1.0, 1.5], "flip_angle_deg": 45.0, "sequence_type": "IR-bSSFP"}
+    io.write_simulation(tmp_path / "sim.h5", signal, sensitivities, attrs)
+    back = io.read_simulation(tmp_path / "sim.h5")
+    np.testing.assert_array_equal(back["signal"], signal)
+    for name, values in sensitivities.items():
+        np.testing.assert_array_equal(back["sensitivity"][name], values)
+    assert back["attrs"]["tr_s"] == 4.5e-3 and back["attrs"]["sequence_type"] == "IR-bSSFP"
+    np.testing.assert_array_equal(back["attrs"]["t1_s"], [0.5, 1.0, 1.5])
+    with pytest.raises(ValueError, match="SI"):
+        io.write_simulation(tmp_path / "bad.h5", signal, sensitivities, {"tr_ms": 4.5})
+
+
+def test_b1_maps_from_hdf5_and_cfl(tmp_path):
+    maps, attrs = maps_and_attrs()
+    maps["B1"] = np.linspace(0.5, 1.5, 30).reshape(6, 5)
+    io.write_maps(tmp_path / "maps.h5", maps, attrs)
+    np.testing.assert_allclose(io.read_b1_map(tmp_path / "maps.h5", (6, 5)), maps["B1"], rtol=1e-6)
+    io.write_cfl(tmp_path / "b1", maps["B1"].T)  # BART images are (x, y)
+    np.testing.assert_allclose(io.read_b1_map(tmp_path / "b1", (6, 5)), maps["B1"], rtol=1e-6)
+    with pytest.raises(InputError) as excinfo:
+        io.read_b1_map(tmp_path / "b1", (5, 6))
+    assert_one_line_error(excinfo, tmp_path / "b1")
+
+
+# --- atomic writes ----------------------------------------------------------------------------
+
+
+def fail_on_second_dataset(monkeypatch):
+    original, calls = h5py.Group.create_dataset, []
+
+    def create_dataset(self, *args, **kwargs):
+        calls.append(args)
+        if len(calls) == 2:
+            raise RuntimeError("simulated crash while writing")
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(h5py.Group, "create_dataset", create_dataset)
+
+
+def test_maps_writing_is_atomic(tmp_path, monkeypatch):
+    maps, attrs = maps_and_attrs()
+    fail_on_second_dataset(monkeypatch)
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        io.write_maps(tmp_path / "maps.h5", maps, attrs)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_simulation_writing_is_atomic_and_keeps_an_old_file(tmp_path, monkeypatch):
+    target = tmp_path / "sim.h5"
+    target.write_bytes(b"previous result")
+    signal = np.ones((1, 1, 4), complex)
+    fail_on_second_dataset(monkeypatch)
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        io.write_simulation(target, signal, {name: signal for name in ("R1", "R2", "M0", "B1")}, {})
+    assert list(tmp_path.iterdir()) == [target] and target.read_bytes() == b"previous result"
+
+
+def test_writing_into_a_missing_directory_is_an_input_error(tmp_path):
+    maps, attrs = maps_and_attrs()
+    with pytest.raises(InputError) as excinfo:
+        io.write_maps(tmp_path / "nowhere" / "maps.h5", maps, attrs)
+    assert_one_line_error(excinfo, tmp_path / "nowhere" / "maps.h5")
+
+
+# --- bad input --------------------------------------------------------------------------------
+
+
+def forge_ismrmrd(path: Path, raw: io.RawData, edit_xml=lambda text: text, edit_table=lambda table: table,
+                  drop: tuple[str, ...] = ()) -> Path:
+    """An ISMRMRD file of `raw` with its XML text and acquisition table edited."""
+    io.write_ismrmrd(path, raw)
+    with h5py.File(path, "r") as file:
+        text, table = file["dataset/xml"][0].decode(), file["dataset/data"][()]
+    with h5py.File(path, "w") as file:
+        if "xml" not in drop:
+            file.create_dataset("dataset/xml", data=np.array([edit_xml(text).encode()], dtype=h5py.string_dtype()))
+        if "data" not in drop:
+            file.create_dataset("dataset/data", data=edit_table(table))
+    return path
+
+
+def with_nan(table):
+    table["data"][3] = table["data"][3].copy()
+    table["data"][3][5] = np.nan
+    return table
+
+
+def with_int_data(table):
+    dtype = np.dtype([("head", table.dtype["head"]), ("traj", table.dtype["traj"]), ("data", "<i4", (2,))])
+    forged = np.zeros(table.size, dtype)
+    forged["head"] = table["head"]
+    forged["traj"] = table["traj"]
+    return forged
+
+
+def xml_edit(old: str, new: str) -> dict:
+    return {"edit_xml": lambda text: text.replace(old, new)}
+
+
+BAD_ISMRMRD = {
+    "TE > TR": xml_edit("<TE>2.25</TE>", "<TE>9.25</TE>"),
+    "TE <= 0": xml_edit("<TE>2.25</TE>", "<TE>0</TE>"),
+    "FA 0": xml_edit("<flipAngle_deg>45</flipAngle_deg>", "<flipAngle_deg>0</flipAngle_deg>"),
+    "FA 180": xml_edit("<flipAngle_deg>45</flipAngle_deg>", "<flipAngle_deg>180</flipAngle_deg>"),
+    "rf too long": xml_edit("<value>0.0009</value>", "<value>0.003</value>"),
+    "bwtp 0": xml_edit("<value>3.5</value>", "<value>0</value>"),
+    "image too small": xml_edit("<x>24</x>", "<x>3</x>"),
+    "unknown sequence": xml_edit("IR-bSSFP", "FLASH"),
+    "missing bwtp": xml_edit("<name>bwtp</name>", "<name>bandwidth</name>"),
+    "missing TR": xml_edit("<TR>4.5</TR>", ""),
+    "TR not a number": xml_edit("<TR>4.5</TR>", "<TR>fast</TR>"),
+    "malformed XML": xml_edit("</TR>", "</TX>"),
+    "not ISMRMRD XML": dict(edit_xml=lambda t: "<html><body/></html>"),
+    "trajectory too far": xml_edit("<x>24</x>", "<x>12</x>"),
+    "NaN in data": dict(edit_table=with_nan),
+    "empty data": dict(edit_table=lambda table: table[:0]),
+    "wrong data dtype": dict(edit_table=with_int_data),
+    "missing xml": dict(drop=("xml",)),
+    "missing data": dict(drop=("data",)),
+}
+
+
+@needs_example
+@pytest.mark.parametrize("case", BAD_ISMRMRD)
+def test_bad_ismrmrd_files(example, tmp_path, case):
+    path = forge_ismrmrd(tmp_path / "bad.h5", example, **BAD_ISMRMRD[case])
+    for reader in (io.read_ismrmrd, io.read_raw):
+        with pytest.raises(InputError) as excinfo:
+            reader(path)
+        assert_one_line_error(excinfo, path)
+
+
+def write_empty_hdf5(path):
+    h5py.File(path, "w").close()
+
+
+def write_truncated(path):
+    path.write_bytes(EXAMPLE.read_bytes()[: EXAMPLE.stat().st_size // 2])
+
+
+BAD_FILES = {
+    "garbage bytes": lambda path: path.write_bytes(bytes(range(256)) * 8),
+    "empty file": lambda path: path.write_bytes(b""),
+    "empty HDF5": write_empty_hdf5,
+    "truncated HDF5": write_truncated,
+    "missing file": lambda path: None,
+    "HDF5 with an unknown format": lambda path: io.write_simulation(
+        path, np.ones((1, 1, 1), complex), {name: np.ones((1, 1, 1), complex) for name in ("R1", "R2", "M0", "B1")}, {}),
+}
+
+
+@pytest.mark.parametrize("case", BAD_FILES)
+@pytest.mark.parametrize("reader", [io.read_raw, io.read_ismrmrd, io.read_native, io.read_maps, io.read_truth])
+def test_bad_files(tmp_path, case, reader):
+    if case == "truncated HDF5" and not EXAMPLE.exists():
+        pytest.skip(f"shared example data not found at {SHARED_DATA}")
+    path = tmp_path / "input.h5"
+    BAD_FILES[case](path)
+    with pytest.raises(InputError) as excinfo:
+        reader(path)
+    assert_one_line_error(excinfo, path)
+
+
+def test_bad_native_values(tmp_path):
+    raw = synthetic_raw()
+    io.write_native(tmp_path / "raw.h5", raw)
+    with h5py.File(tmp_path / "raw.h5", "a") as file:
+        file.attrs["te_s"] = 5e-3
+    with pytest.raises(InputError, match="TE") as excinfo:
+        io.read_native(tmp_path / "raw.h5")
+    assert_one_line_error(excinfo, tmp_path / "raw.h5")
+
+
+@pytest.mark.parametrize("change, words", [
+    ({"tr": 0.0}, "TR must be positive"), ({"te": 5e-3}, "longer than TR"), ({"flip_angle_deg": 0}, "flip angle"),
+    ({"rf_duration": 2.25e-3}, "TR/2"), ({"rf_duration": 0.0}, "RF pulse duration"), ({"bwtp": -1.0}, "bwtp"),
+    ({"sequence_type": "FLASH"}, "sequence_type"), ({"inversion": "adiabatic"}, "inversion"),
+    ({"trajectory_kind": "spiral"}, "trajectory"), ({"tr": float("nan")}, "finite"), ({"te": "2"}, "number"),
+])
+def test_protocol_validation(change, words):
+    values = {**vars(synthetic_raw().protocol), **change}
+    with pytest.raises(InputError, match=words) as excinfo:
+        io.Protocol(**values)
+    assert "\n" not in str(excinfo.value)
+
+
+@pytest.mark.parametrize("change, words", [
+    ({"kspace": np.full((12, 2, 16), np.nan, np.complex64)}, "NaN"),
+    ({"trajectory": np.full((12, 16, 2), 4.5)}, "beyond"),
+    ({"trajectory": np.zeros((12, 15, 2))}, "shape"),
+    ({"repetition": np.arange(11)}, "one per acquisition"),
+    ({"repetition": np.arange(12.0)}, "integers"),
+    ({"image_shape": (2000, 8)}, "image size"),
+    ({"fov": (0.2, -1.0)}, "field of view"),
+    ({"kspace": np.zeros((0, 2, 16), np.complex64), "repetition": [], "inversion": [], "spoke": []}, "non-empty"),
+])
+def test_raw_data_validation_names_the_source(change, words):
+    raw = synthetic_raw()
+    values = {**{field: getattr(raw, field) for field in raw.__dataclass_fields__}, **change}
+    with pytest.raises(InputError, match=words) as excinfo:
+        io.RawData(**values)
+    assert str(excinfo.value).startswith("synthetic: ") and "\n" not in str(excinfo.value)
+
+
+def test_bad_cfl_and_toml(tmp_path):
+    io.write_cfl(tmp_path / "k", np.ones((1, 8, 1, 2), np.complex64))
+    (tmp_path / "k.cfl").write_bytes((tmp_path / "k.cfl").read_bytes()[:-8])
+    with pytest.raises(InputError, match="truncated") as excinfo:
+        io.read_cfl(tmp_path / "k")
+    assert_one_line_error(excinfo, tmp_path / "k.cfl")
+    (tmp_path / "p.toml").write_text("tr_s = [")
+    with pytest.raises(InputError, match="TOML") as excinfo:
+        io.read_raw(tmp_path / "p.toml")
+    assert_one_line_error(excinfo, tmp_path / "p.toml")
+    (tmp_path / "q.toml").write_text('kspace = "k"\ntrajectory = "t"\n' + PROTOCOL_TOML.replace("bwtp", "bwtp_typo"))
+    with pytest.raises(InputError, match="bwtp") as excinfo:
+        io.read_raw(tmp_path / "q.toml")
+    assert_one_line_error(excinfo, tmp_path / "q.toml")
+    with pytest.raises(InputError) as excinfo:
+        io.read_raw(tmp_path / "k.cfl")
+    assert_one_line_error(excinfo, tmp_path / "k.cfl")
