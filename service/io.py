@@ -1032,14 +1032,24 @@ def _config_json(config: Any) -> str:
 
 
 def _attribute_value(name: str, value: Any) -> Any:
-    """`value` in a form HDF5 attributes hold: str, number, bool or numeric array."""
+    """`value` in a form HDF5 attributes hold: str, number, bool, numeric or string array."""
     if isinstance(value, (str, bool, int, float, np.number, np.bool_)):
         return value
     array = np.asarray(value)
+    if array.dtype.kind == "U":
+        return array.astype(h5py.string_dtype())
     if array.dtype.kind not in "biuf":
-        raise ValueError(f"attribute {name!r} must be a string, a number or a numeric array, "
+        raise ValueError(f"attribute {name!r} must be a string, a number or an array of them, "
                          f"got {type(value).__name__}")
     return array
+
+
+def _header(kind: str, version: int, attrs: Mapping[str, Any], skip: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Root attributes of an output file: format, versions, then `attrs` (None values omitted)."""
+    header = {"format": kind, "version": version, "blochmap_version": _package_version()}
+    header.update({name: _attribute_value(name, value) for name, value in attrs.items()
+                   if value is not None and name not in skip})
+    return header
 
 
 def _package_version() -> str:
@@ -1084,7 +1094,7 @@ def write_maps(path: str | os.PathLike, maps: Mapping[str, Any], attrs: Mapping[
     complex, optionally ``B1`` [1] (ny, nx) and further datasets, whose units come from
     ``attrs["units"]``. attrs: ``config`` (dict, dataclass or JSON string), ``residual`` [1] and
     ``time_per_step`` [s] (one per Gauss-Newton step), ``units`` (dict, for extra datasets) and
-    any other scalar, string or numeric-array attribute.
+    any other scalar, string or array attribute (None values are omitted).
     """
     arrays = _map_arrays(maps)
     _check_steps(attrs)
@@ -1092,10 +1102,7 @@ def write_maps(path: str | os.PathLike, maps: Mapping[str, Any], attrs: Mapping[
     without_unit = [name for name in arrays if name not in units]
     if without_unit:
         raise ValueError(f"datasets {', '.join(without_unit)} need a unit in attrs['units']")
-    header = {"format": MAPS_FORMAT, "version": MAPS_VERSION, "blochmap_version": _package_version()}
-    for name, value in attrs.items():
-        if name not in ("config", "units"):
-            header[name] = _attribute_value(name, value)
+    header = _header(MAPS_FORMAT, MAPS_VERSION, attrs, skip=("config", "units"))
     header["config"] = _config_json(attrs["config"])
     header["residual"] = np.asarray(attrs["residual"], np.float64)
     header["time_per_step"] = np.asarray(attrs["time_per_step"], np.float64)
@@ -1147,7 +1154,8 @@ def write_simulation(path: str | os.PathLike, signal: Any, sensitivities: Mappin
 
     signal: complex (n_t1, n_t2, n_repetitions) [1, M0 = 1]; sensitivities: exactly ``R1``,
     ``R2`` [s], ``M0``, ``B1`` [1] (dS/dp, same shape); attrs in SI units, named with their
-    unit (``tr_s``, ``t1_s``, …; ``flip_angle_deg`` is the one degree value).
+    unit (``tr_s``, ``t1_s``, …; ``flip_angle_deg`` is the one degree value); None values are
+    omitted.
     """
     signal = np.asarray(signal)
     if not np.iscomplexobj(signal) or signal.ndim != 3:
@@ -1161,9 +1169,7 @@ def write_simulation(path: str | os.PathLike, signal: Any, sensitivities: Mappin
     non_si = [name for name in attrs if name.endswith(("_ms", "_mm", "_us"))]
     if non_si:
         raise ValueError(f"simulation attributes are SI (e.g. tr_s), not {', '.join(non_si)}")
-    header = {"format": SIMULATION_FORMAT, "version": SIMULATION_VERSION,
-              "blochmap_version": _package_version()}
-    header.update({name: _attribute_value(name, value) for name, value in attrs.items()})
+    header = _header(SIMULATION_FORMAT, SIMULATION_VERSION, attrs)
     with _atomic(path) as temporary, h5py.File(temporary, "w") as file:
         _write_attributes(file, header)
         file.create_dataset("signal", data=signal).attrs["units"] = SIGNAL_UNITS

@@ -262,7 +262,8 @@ def test_simulation_round_trip(tmp_path):
     rng = np.random.default_rng(5)
     signal = rng.random((3, 2, 10)) + 1j * rng.random((3, 2, 10))
     sensitivities = {name: signal * k for k, name in enumerate(("R1", "R2", "M0", "B1"), start=1)}
-    attrs = {"tr_s": 4.5e-3, "t1_s": [0.5, 1.0, 1.5], "flip_angle_deg": 45.0, "sequence_type": "IR-bSSFP"}
+    attrs = {"tr_s": 4.5e-3, "t1_s": [0.5, 1.0, 1.5], "flip_angle_deg": 45.0, "sequence_type": "IR-bSSFP",
+             "slice_thickness_m": None, "blocks": ["inversion", "rf"]}
     io.write_simulation(tmp_path / "sim.h5", signal, sensitivities, attrs)
     back = io.read_simulation(tmp_path / "sim.h5")
     np.testing.assert_array_equal(back["signal"], signal)
@@ -270,6 +271,7 @@ def test_simulation_round_trip(tmp_path):
         np.testing.assert_array_equal(back["sensitivity"][name], values)
     assert back["attrs"]["tr_s"] == 4.5e-3 and back["attrs"]["sequence_type"] == "IR-bSSFP"
     np.testing.assert_array_equal(back["attrs"]["t1_s"], [0.5, 1.0, 1.5])
+    assert "slice_thickness_m" not in back["attrs"] and list(back["attrs"]["blocks"]) == ["inversion", "rf"]
     with pytest.raises(ValueError, match="SI"):
         io.write_simulation(tmp_path / "bad.h5", signal, sensitivities, {"tr_ms": 4.5})
 
