@@ -129,11 +129,12 @@ def test_truth_file():
 
 def test_raw_data_is_read_only_and_inputs_untouched():
     kspace = np.ones((4, 1, 8), np.complex64)
+    before = digest(kspace)
     protocol = dataclasses.replace(synthetic_raw().protocol, n_repetitions=4)
     raw = io.RawData(kspace=kspace, trajectory=np.zeros((4, 8, 2)), repetition=np.arange(4),
                      inversion=np.zeros(4, int), spoke=np.arange(4), image_shape=(8, 8), fov=(0.1, 0.1),
                      protocol=protocol)
-    assert kspace.flags.writeable
+    assert kspace.flags.writeable and digest(kspace) == before
     with pytest.raises(ValueError):
         raw.kspace[0, 0, 0] = 2
     with pytest.raises(AttributeError):
@@ -163,7 +164,9 @@ def test_ismrmrd_round_trip_of_the_example(example, tmp_path):
 def test_raw_round_trips(tmp_path, kind, writer, reader):
     raw = synthetic_raw(kind)
     target = tmp_path / "raw.h5"
+    before = digest(raw.kspace)
     writer(target, raw)
+    assert digest(raw.kspace) == before
     back = reader(target)
     assert_same_raw(back, raw)
     assert back.source == str(target)
@@ -264,7 +267,9 @@ def test_simulation_round_trip(tmp_path):
     sensitivities = {name: signal * k for k, name in enumerate(("R1", "R2", "M0", "B1"), start=1)}
     attrs = {"tr_s": 4.5e-3, "t1_s": [0.5, 1.0, 1.5], "flip_angle_deg": 45.0, "sequence_type": "IR-bSSFP",
              "slice_thickness_m": None, "blocks": ["inversion", "rf"]}
+    before = digest(signal, *sensitivities.values(), attrs["t1_s"])
     io.write_simulation(tmp_path / "sim.h5", signal, sensitivities, attrs)
+    assert digest(signal, *sensitivities.values(), attrs["t1_s"]) == before
     back = io.read_simulation(tmp_path / "sim.h5")
     np.testing.assert_array_equal(back["signal"], signal)
     for name, values in sensitivities.items():
