@@ -1,0 +1,499 @@
+"""A numerical tube phantom with analytic multi-coil k-space (no inverse crime).
+
+The phantom imitates the thesis's T1-T2 phantom (chapter "Creation of T1-T2 Phantom", table
+tab::t1t2phantom_relaxation_times_20181217): nine tubes on a 3×3 grid, numbered row by row from
+the top left, with the gold-standard T1/T2 values of the thesis (tubes 2…10 there, labels 1…9
+here; the same values as /work/shared/data/tubes24-singleshot.truth.h5).
+
+k-space is computed from the continuous object, not from the pixel grid. In pixel units
+x̃ = ix − N/2 and k in cycles per FOV (docs/operators.md), a disc of radius r [px] centred at c [px]
+has the Fourier transform
+
+    D(k) = ∫_disc exp(−2πi k·x̃/N) dx̃ = r·J1(2π r ρ)/ρ · exp(−2πi k·c/N),  ρ = |k|/N,
+
+(π r² at ρ = 0), and a coil given as a Fourier series c_j(x̃) = Σ_n a_jn exp(+2πi f_jn·x̃/N)
+multiplies it into Σ_n a_jn D(k − f_jn) exactly. The sample of acquisition (TR r, spoke) is
+
+    y_j(k) = Σ_tubes M0_t · s_t[r] · Σ_n a_jn D_t(k − f_jn)  +  noise,
+
+with s_t[r] = Mx + i·My of tube t at TR r (M0 = 1, not demodulated). The noise is complex
+Gaussian with E|n|² = (noise · RMS(y))², RMS over all noiseless samples. See docs/phantom.md.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+from scipy.special import j1
+
+from service import io
+from service.errors import InputError
+from solver import protocols
+from solver.parameters import Tissue
+from solver.pulses import PulseShape
+from solver.simulate import simulate
+from solver.trajectory import aligned_angles, radial_trajectory, spoke_positions, tiny_golden_angles
+
+THESIS_T1 = (0.819, 1.131, 1.428, 0.820, 1.130, 1.421, 0.849, 1.154, 1.463)
+"""Gold-standard T1 [s] of the thesis's tubes 2…10 (labels 1…9), row by row."""
+THESIS_T2 = (0.054, 0.063, 0.069, 0.108, 0.131, 0.160, 0.160, 0.196, 0.226)
+"""Gold-standard T2 [s] of the same tubes."""
+
+TRAJECTORIES = ("radial-multi-inversion", "radial-single-shot", "cartesian")
+"""Acquisition schemes: one aligned spoke per inversion experiment (every TR sees all spokes),
+one tiny-golden-angle spoke per TR after a single inversion, or one Cartesian phase-encode line
+per inversion experiment (every TR sees all lines)."""
+INTERIOR_MARGIN = 1.5
+"""Pixels of `interior` lie at least this far inside their tube's edge [px]."""
+
+SignalFunction = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+"""signal_fn(t1 [s], t2 [s], b1 [1]), each (n_tubes,) → Mx + i·My (n_tubes, n_TR), M0 = 1."""
+B1Function = Callable[[np.ndarray, np.ndarray], np.ndarray]
+"""b1(x [m], y [m]) → relative B1 [1], elementwise, positions as in docs/operators.md."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class SequenceSpec:
+    """IR-bSSFP of the thesis: ideal inversion, α/2 – TR/2 preparation, Hamming-windowed sincs."""
+
+    tr: float = 4.5e-3
+    """Repetition time [s]."""
+    te: float = 2.25e-3
+    """Echo time from the start of the TR [s]."""
+    flip_angle: float = math.radians(45.0)
+    """Nominal flip angle [rad]."""
+    rf_duration: float = 0.9e-3
+    """Duration of each sinc pulse [s]."""
+    bwtp: float = 3.5
+    """Bandwidth-time product of the sinc [1]."""
+    rf_window: float = io.HAMMING_WINDOW
+    """Window parameter of the sinc [1] (0.46 Hamming)."""
+    repetitions: int = 300
+    """Number of TRs after each inversion [1]."""
+
+    def __post_init__(self):
+        self.protocol("radial")  # io.Protocol's validation, raising InputError
+
+    def protocol(self, trajectory_kind: str) -> io.Protocol:
+        """The protocol stored with the raw data (`trajectory_kind` "radial" or "cartesian")."""
+        return io.Protocol(tr=self.tr, te=self.te, flip_angle_deg=math.degrees(self.flip_angle),
+                           rf_duration=self.rf_duration, bwtp=self.bwtp, rf_window=self.rf_window,
+                           n_repetitions=self.repetitions, trajectory_kind=trajectory_kind)
+
+    def sequence(self):
+        """The solver's sequence (protocols.ir_bssfp) for this protocol."""
+        pulse = PulseShape("sinc", self.rf_duration, self.bwtp, self.rf_window)
+        return protocols.ir_bssfp(self.tr, self.te, self.flip_angle, self.repetitions, pulse)
+
+
+@dataclass(frozen=True, eq=False)
+class CoilSeries:
+    """Coil sensitivities as low-order Fourier series c_j(x̃) = Σ_n a_jn exp(+2πi f_jn·x̃/N)."""
+
+    frequencies: np.ndarray
+    """(n_coils, n_terms, 2): (fx, fy) of each term [cycles per FOV]."""
+    coefficients: np.ndarray
+    """(n_coils, n_terms) complex: a_jn [a.u.]."""
+
+    def __post_init__(self):
+        frequencies = np.array(self.frequencies, dtype=float)
+        coefficients = np.array(self.coefficients, dtype=complex)
+        if frequencies.ndim != 3 or frequencies.shape[2] != 2 or coefficients.shape != frequencies.shape[:2]:
+            raise InputError(f"coil series need frequencies (coils, terms, 2) and coefficients (coils, terms), "
+                             f"got {frequencies.shape} and {coefficients.shape}")
+        for array in (frequencies, coefficients):
+            array.flags.writeable = False
+        object.__setattr__(self, "frequencies", frequencies)
+        object.__setattr__(self, "coefficients", coefficients)
+
+    @property
+    def n_coils(self) -> int:
+        return self.coefficients.shape[0]
+
+    @classmethod
+    def surface(cls, n_coils: int, frequency: float = 0.5, gain: float = 0.5,
+                twist: float = 0.25) -> "CoilSeries":
+        """Coils around the object: coil j looks from φ_j = 2πj/n_coils, u = (cos φ_j, sin φ_j),
+        v = u rotated by 90°, and
+
+            c_j(x̃) = exp(iψ_j) [1 + gain·sin(2π f u·x̃/N) + i·twist·sin(2π f v·x̃/N)],
+
+        ψ_j = 0.7·φ_j: magnitude 1 ± gain across the FOV towards the coil, a phase ramp across it.
+        `frequency` f [cycles per FOV]."""
+        if n_coils < 1:
+            raise InputError(f"the phantom needs at least one coil, got {n_coils}")
+        phi = 2 * np.pi * np.arange(n_coils) / n_coils
+        u = np.stack([np.cos(phi), np.sin(phi)], axis=-1)
+        v = np.stack([-np.sin(phi), np.cos(phi)], axis=-1)
+        zero = np.zeros_like(u)
+        frequencies = frequency * np.stack([zero, u, -u, v, -v], axis=1)
+        terms = np.array([1.0, gain / 2j, -gain / 2j, twist / 2, -twist / 2])
+        return cls(frequencies, np.exp(0.7j * phi)[:, None] * terms)
+
+    def images(self, image_size: int) -> np.ndarray:
+        """c_j at the pixel centres, complex (n_coils, N, N) indexed [j, iy, ix]."""
+        x, y = pixel_coordinates(image_size)
+        phase = self.frequencies[:, :, 0, None, None] * x + self.frequencies[:, :, 1, None, None] * y
+        return np.einsum("jn,jnyx->jyx", self.coefficients, np.exp(2j * np.pi * phase / image_size))
+
+
+@dataclass(frozen=True, kw_only=True)
+class Background:
+    """A centred disc of medium around the tubes (the tubes replace it where they are)."""
+
+    radius: float
+    """Radius [m]."""
+    t1: float
+    """T1 [s]."""
+    t2: float
+    """T2 [s]."""
+    m0: float = 1.0
+    """Equilibrium magnetisation [a.u.]."""
+
+    def __post_init__(self):
+        _positive_tuple((self.t1, self.t2), "background T1/T2")
+        if not (self.radius > 0 and math.isfinite(self.m0)):
+            raise InputError(f"the background needs a positive radius and a finite M0, got {self!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class PhantomSpec:
+    """Everything that defines a phantom data set; validated on construction (InputError)."""
+
+    image_size: int = 32
+    """N: the image is N × N pixels [1]."""
+    fov: float = 0.2
+    """Field of view, both axes [m]."""
+    t1: tuple[float, ...] = THESIS_T1
+    """T1 of each tube [s], row by row from the top left (label 1, 2, …)."""
+    t2: tuple[float, ...] = THESIS_T2
+    """T2 of each tube [s]."""
+    m0: float | tuple[float, ...] = 1.0
+    """Equilibrium magnetisation of each tube (or one value for all) [a.u.]."""
+    tube_radius: float = 0.0174
+    """Tube radius [m] (2.8 px at N = 32, FOV 0.2 m; label and interior rasterise exactly as in
+    the shared tubes24 truth at N = 24)."""
+    tube_spacing: float = 0.045
+    """Distance between neighbouring tube centres on the grid [m]."""
+    background: Background | None = None
+    """Medium around the tubes; None: nothing outside the tubes."""
+    n_coils: int = 4
+    """Number of receive coils [1]."""
+    coils: CoilSeries | None = None
+    """Coil model; None: CoilSeries.surface(n_coils)."""
+    noise: float = 0.01
+    """Noise standard deviation relative to the RMS of the noiseless data [1]."""
+    trajectory: str = "radial-multi-inversion"
+    """One of :data:`TRAJECTORIES`."""
+    sequence: SequenceSpec = field(default_factory=SequenceSpec)
+    """The IR-bSSFP protocol."""
+    spokes: int | None = None
+    """Inversion experiments = spokes (or Cartesian lines) per TR; None: N. Single-shot: 1."""
+    samples: int | None = None
+    """Samples per readout; None: 2N (2× oversampled) radial, N Cartesian."""
+    tiny_golden_index: int = 7
+    """N of the tiny golden angle π/(τ + N − 1) for single-shot [1]."""
+    b1: B1Function | None = None
+    """Relative B1 as a smooth function of position; None: 1 everywhere."""
+    seed: int = 0
+    """Seed of the noise generator when make_phantom gets no generator."""
+
+    def __post_init__(self):
+        t1, t2 = _positive_tuple(self.t1, "T1"), _positive_tuple(self.t2, "T2")
+        if len(t1) != len(t2) or not t1:
+            raise InputError(f"give one T2 per T1: got {len(t1)} T1 and {len(t2)} T2 values")
+        m0 = np.broadcast_to(np.asarray(self.m0, dtype=float), (len(t1),)) if np.ndim(self.m0) == 0 \
+            else np.asarray(self.m0, dtype=float)
+        if m0.shape != (len(t1),) or not np.all(np.isfinite(m0)):
+            raise InputError(f"give one finite M0 per tube ({len(t1)}) or a single value, got {self.m0!r}")
+        object.__setattr__(self, "t1", t1)
+        object.__setattr__(self, "t2", t2)
+        object.__setattr__(self, "m0", tuple(float(value) for value in m0))
+        coils = self.coils if self.coils is not None else CoilSeries.surface(self.n_coils)
+        if coils.n_coils != self.n_coils:
+            raise InputError(f"the coil model has {coils.n_coils} coils, but n_coils is {self.n_coils}")
+        object.__setattr__(self, "coils", coils)
+        _check_acquisition(self)
+        _check_geometry(self)
+
+    @property
+    def n_tubes(self) -> int:
+        return len(self.t1)
+
+    @property
+    def n_spokes(self) -> int:
+        """Spokes (radial) or phase-encode lines (Cartesian) per TR."""
+        if self.trajectory == "radial-single-shot":
+            return 1
+        return self.image_size if self.spokes is None else self.spokes
+
+    @property
+    def n_samples(self) -> int:
+        if self.samples is not None:
+            return self.samples
+        return self.image_size if self.trajectory == "cartesian" else 2 * self.image_size
+
+    def tube_centres(self) -> np.ndarray:
+        """(n_tubes, 2) tube centres (x, y) [m]: a centred grid of ⌈√n⌉ columns, row by row."""
+        columns = math.ceil(math.sqrt(self.n_tubes))
+        rows = math.ceil(self.n_tubes / columns)
+        row, column = np.divmod(np.arange(self.n_tubes), columns)
+        return np.stack([(column - (columns - 1) / 2), (row - (rows - 1) / 2)], axis=-1) * self.tube_spacing
+
+    def summary(self) -> dict:
+        """The spec as JSON-ready values (SI units), for file attributes."""
+        return {
+            "image_size": self.image_size, "fov_m": self.fov, "t1_s": list(self.t1),
+            "t2_s": list(self.t2), "m0": list(self.m0), "tube_radius_m": self.tube_radius,
+            "tube_spacing_m": self.tube_spacing, "tube_centres_m": self.tube_centres().tolist(),
+            "background": None if self.background is None else vars(self.background),
+            "n_coils": self.n_coils, "coil_frequencies_cycles_per_fov": self.coils.frequencies.tolist(),
+            "coil_coefficients_real": self.coils.coefficients.real.tolist(),
+            "coil_coefficients_imag": self.coils.coefficients.imag.tolist(),
+            "noise_relative_to_rms": self.noise, "trajectory": self.trajectory,
+            "spokes": self.n_spokes, "samples": self.n_samples,
+            "tiny_golden_index": self.tiny_golden_index, "seed": self.seed,
+            "b1": None if self.b1 is None else getattr(self.b1, "__name__", "function"),
+            **{f"sequence_{name}": value for name, value in vars(self.sequence).items()},
+        }
+
+
+def _positive_tuple(values, name: str) -> tuple[float, ...]:
+    array = np.atleast_1d(np.asarray(values, dtype=float))
+    if array.ndim != 1 or not np.all(np.isfinite(array)) or np.any(array <= 0):
+        raise InputError(f"{name} values must be positive, finite seconds, got {values!r}")
+    return tuple(float(value) for value in array)
+
+
+def _check_acquisition(spec: PhantomSpec) -> None:
+    n = spec.image_size
+    whole = isinstance(n, (int, np.integer)) and not isinstance(n, bool)
+    if not whole or not io.MIN_IMAGE_SIZE <= n <= io.MAX_IMAGE_SIZE:
+        raise InputError(f"image size must be a whole number from {io.MIN_IMAGE_SIZE} to "
+                         f"{io.MAX_IMAGE_SIZE}, got {n!r}")
+    problems = [
+        (not spec.fov > 0, f"the field of view must be positive metres, got {spec.fov!r}"),
+        (spec.trajectory not in TRAJECTORIES,
+         f"unknown trajectory {spec.trajectory!r} (known: {', '.join(TRAJECTORIES)})"),
+        (not 0 <= spec.noise < math.inf, f"noise must be a finite number >= 0, got {spec.noise!r}"),
+        (spec.trajectory == "radial-single-shot" and spec.spokes not in (None, 1),
+         f"single-shot acquires one spoke per TR, so spokes must be 1 or unset, got {spec.spokes}"),
+        (spec.spokes is not None and spec.spokes < 1, f"spokes must be at least 1, got {spec.spokes}"),
+        (spec.samples is not None and spec.samples < 2, f"samples must be at least 2, got {spec.samples}"),
+        (spec.trajectory == "cartesian" and n % 2 == 1, f"Cartesian phantoms need an even image size, got {n}"),
+        (spec.trajectory == "cartesian" and spec.n_spokes > n,
+         f"a Cartesian phantom has at most {n} phase-encode lines, got {spec.n_spokes}"),
+        (spec.tiny_golden_index < 1, f"the tiny golden angle index must be >= 1, got {spec.tiny_golden_index}"),
+    ]
+    for failed, message in problems:
+        if failed:
+            raise InputError(message)
+
+
+def _check_geometry(spec: PhantomSpec) -> None:
+    reach = np.abs(spec.tube_centres()).max() + spec.tube_radius
+    if spec.tube_radius <= 0 or spec.tube_spacing < 2 * spec.tube_radius:
+        raise InputError(f"tubes of radius {spec.tube_radius:g} m overlap at spacing {spec.tube_spacing:g} m")
+    if reach >= spec.fov / 2:
+        raise InputError(f"{spec.n_tubes} tubes reach {reach:g} m from the centre, outside the "
+                         f"field of view ±{spec.fov / 2:g} m")
+    farthest = np.hypot(*spec.tube_centres().T).max() + spec.tube_radius
+    if spec.background is not None and spec.background.radius < farthest:
+        raise InputError(f"the background disc (radius {spec.background.radius:g} m) must contain all tubes")
+    if spec.background is not None and spec.background.radius >= spec.fov / 2:
+        raise InputError(f"the background disc (radius {spec.background.radius:g} m) exceeds the field of view")
+
+
+# --- analytic Fourier transforms ---------------------------------------------------------
+
+
+def pixel_coordinates(image_size: int) -> tuple[np.ndarray, np.ndarray]:
+    """(x̃, ỹ) [px] of the pixel centres, each (N, N) indexed [iy, ix]: x̃ = ix − N/2."""
+    offsets = np.arange(image_size) - image_size / 2
+    y, x = np.meshgrid(offsets, offsets, indexing="ij")
+    return x, y
+
+
+def disc_kspace(k: np.ndarray, centre: np.ndarray, radius: float, image_size: int) -> np.ndarray:
+    """D(k) of a uniform disc (radius [px], centre (x̃, ỹ) [px]) at k (..., 2) [cycles per FOV].
+
+    r·J1(2π r ρ)/ρ · exp(−2πi k·c/N), ρ = |k|/N, and π r² at ρ = 0 (module docstring).
+    """
+    k = np.asarray(k, dtype=float)
+    rho = np.hypot(k[..., 0], k[..., 1]) / image_size
+    safe = np.where(rho > 0, rho, 1.0)
+    amplitude = np.where(rho > 0, radius * j1(2 * np.pi * radius * safe) / safe, np.pi * radius**2)
+    return amplitude * np.exp(-2j * np.pi * (k @ np.asarray(centre, dtype=float)) / image_size)
+
+
+def disc_coil_kspace(k: np.ndarray, centre: np.ndarray, radius: float, coils: CoilSeries,
+                     image_size: int) -> np.ndarray:
+    """Fourier transform of disc × c_j: Σ_n a_jn D(k − f_jn), complex (n_coils, *k.shape[:-1])."""
+    k = np.asarray(k, dtype=float)
+    n_coils, n_terms = coils.coefficients.shape
+    shifted = k[None, None] - coils.frequencies.reshape((n_coils, n_terms) + (1,) * (k.ndim - 1) + (2,))
+    return np.einsum("jn,jn...->j...", coils.coefficients, disc_kspace(shifted, centre, radius, image_size))
+
+
+# --- acquisition scheme ------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Schedule:
+    """Distinct readouts (k positions) and, per acquisition, its indices and readout."""
+
+    kspace: np.ndarray  # (n_readouts, n_samples, 2) [cycles per FOV]
+    readout: np.ndarray  # (n_acquisitions,) index into kspace
+    repetition: np.ndarray
+    inversion: np.ndarray
+    spoke: np.ndarray
+
+
+def _schedule(spec: PhantomSpec) -> _Schedule:
+    """Order: inversion experiment, then TR (single-shot: TR)."""
+    n, repetitions, spokes = spec.image_size, spec.sequence.repetitions, spec.n_spokes
+    if spec.trajectory == "radial-single-shot":
+        angles = tiny_golden_angles(repetitions, spec.tiny_golden_index)
+        zeros = np.zeros(repetitions, np.int64)
+        return _Schedule(radial_trajectory(angles, spec.n_samples, n), np.arange(repetitions),
+                         np.arange(repetitions), zeros, zeros)
+    inversion = np.repeat(np.arange(spokes), repetitions)
+    repetition = np.tile(np.arange(repetitions), spokes)
+    if spec.trajectory == "radial-multi-inversion":
+        return _Schedule(radial_trajectory(aligned_angles(spokes), spec.n_samples, n), inversion,
+                         repetition, inversion, inversion)
+    lines = np.arange(spokes) + n // 2 - spokes // 2  # centred lines, centre at N/2
+    kx = np.broadcast_to(spoke_positions(spec.n_samples, n), (spokes, spec.n_samples))
+    ky = np.broadcast_to((lines - n / 2)[:, None], (spokes, spec.n_samples))
+    return _Schedule(np.stack([kx, ky], axis=-1), inversion, repetition, inversion, lines[inversion])
+
+
+# --- signals, data, truth ----------------------------------------------------------------
+
+
+def engine_signals(sequence: SequenceSpec) -> SignalFunction:
+    """signal_fn from blochmap's own Bloch engine (solver.simulate) for `sequence`."""
+    compiled = sequence.sequence()
+
+    def signals(t1, t2, b1):
+        return simulate(compiled, Tissue.from_times(t1, t2, 1.0, b1)).signal
+
+    return signals
+
+
+def _objects(spec: PhantomSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(centres (n, 2) [px], radii (n,) [px], M0 (n,)) of the tubes, then the background disc."""
+    scale = spec.image_size / spec.fov
+    centres = spec.tube_centres() * scale
+    radii = np.full(spec.n_tubes, spec.tube_radius * scale)
+    m0 = np.asarray(spec.m0)
+    if spec.background is not None:
+        centres = np.vstack([centres, [[0.0, 0.0]]])
+        radii = np.append(radii, spec.background.radius * scale)
+        m0 = np.append(m0, spec.background.m0)
+    return centres, radii, m0
+
+
+def _relaxation(spec: PhantomSpec) -> tuple[np.ndarray, np.ndarray]:
+    """T1, T2 [s] of the tubes, then the background."""
+    t1, t2 = np.asarray(spec.t1), np.asarray(spec.t2)
+    if spec.background is not None:
+        t1, t2 = np.append(t1, spec.background.t1), np.append(t2, spec.background.t2)
+    return t1, t2
+
+
+def _b1_values(spec: PhantomSpec, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Relative B1 at positions (x, y) [m]."""
+    if spec.b1 is None:
+        return np.ones(np.shape(x))
+    return np.broadcast_to(np.asarray(spec.b1(x, y), dtype=float), np.shape(x))
+
+
+def _object_kspace(spec: PhantomSpec, readouts: np.ndarray) -> np.ndarray:
+    """Disc × coil spectra (n_objects, n_coils, n_readouts, n_samples); the background disc with
+    the tubes cut out, so that objects add up without overlap."""
+    centres, radii, _ = _objects(spec)
+    spectra = np.stack([disc_coil_kspace(readouts, centre, radius, spec.coils, spec.image_size)
+                        for centre, radius in zip(centres, radii)])
+    if spec.background is not None:
+        spectra[-1] -= spectra[:-1].sum(axis=0)
+    return spectra
+
+
+def make_phantom(spec: PhantomSpec, rng: np.random.Generator | None = None,
+                 signal_fn: SignalFunction | None = None) -> tuple[io.RawData, dict]:
+    """Raw data and truth of the phantom `spec` (module docstring for the model).
+
+    `rng` draws the noise (default: numpy's generator seeded with spec.seed); `signal_fn`
+    gives the per-tube signals (default: engine_signals(spec.sequence)). Every tube (and the
+    background) gets one B1, the B1 function's value at its centre.
+    Returns (RawData, truth) with truth as :func:`truth_maps`.
+    """
+    rng = np.random.default_rng(spec.seed) if rng is None else rng
+    signal_fn = engine_signals(spec.sequence) if signal_fn is None else signal_fn
+    centres, _, m0 = _objects(spec)
+    t1, t2 = _relaxation(spec)
+    pixel = spec.fov / spec.image_size
+    b1 = _b1_values(spec, centres[:, 0] * pixel, centres[:, 1] * pixel)
+    signals = np.asarray(signal_fn(t1, t2, b1), dtype=complex)
+    expected = (t1.size, spec.sequence.repetitions)
+    if signals.shape != expected:
+        raise ValueError(f"signal_fn returned shape {signals.shape}, expected {expected}")
+    schedule = _schedule(spec)
+    spectra = _object_kspace(spec, schedule.kspace)
+    weights = m0[:, None] * signals
+    kspace = np.empty((schedule.readout.size, spec.n_coils, spec.n_samples), complex)
+    for readout in range(schedule.kspace.shape[0]):
+        chosen = np.flatnonzero(schedule.readout == readout)
+        kspace[chosen] = np.einsum("oa,ocs->acs", weights[:, schedule.repetition[chosen]],
+                                   spectra[:, :, readout])
+    kspace += noise(kspace, spec.noise, rng)
+    radial = spec.trajectory != "cartesian"
+    raw = io.RawData(
+        kspace=kspace.astype(np.complex64),
+        trajectory=schedule.kspace[schedule.readout].astype(np.float32) if radial else None,
+        repetition=schedule.repetition, inversion=schedule.inversion, spoke=schedule.spoke,
+        image_shape=(spec.image_size, spec.image_size), fov=(spec.fov, spec.fov),
+        protocol=spec.sequence.protocol("radial" if radial else "cartesian"), source="phantom")
+    return raw, truth_maps(spec, signals, b1)
+
+
+def noise(data: np.ndarray, level: float, rng: np.random.Generator) -> np.ndarray:
+    """Complex Gaussian noise with E|n|² = (level · RMS(data))² (real and imaginary parts
+    independent, each with standard deviation level · RMS / √2)."""
+    sigma = level * np.sqrt(np.mean(np.abs(data) ** 2)) / np.sqrt(2)
+    return sigma * (rng.standard_normal(data.shape) + 1j * rng.standard_normal(data.shape))
+
+
+def truth_maps(spec: PhantomSpec, signals: np.ndarray, object_b1: np.ndarray) -> dict:
+    """Rasterised truth (a pixel belongs to a disc if its centre lies inside it).
+
+    T1, T2 [s] float32 (0 where there is nothing), M0 float32, label int16 (0 outside the
+    tubes, 1…n_tubes), interior int16 (label of pixels ≥ INTERIOR_MARGIN px inside their tube,
+    else 0), coils complex64 (n_coils, N, N) at the pixel centres, signals complex128
+    (n_objects, n_TR) Mx + i·My with M0 = 1 (tubes, then the background), B1 float32: the B1
+    function, constant within each tube (and within the background disc) at its centre value.
+    """
+    n = spec.image_size
+    x, y = pixel_coordinates(n)
+    centres, radii, m0 = _objects(spec)
+    t1, t2 = _relaxation(spec)
+    pixel = spec.fov / n
+    maps = {"T1": np.zeros((n, n)), "T2": np.zeros((n, n)), "M0": np.zeros((n, n)),
+            "B1": _b1_values(spec, x * pixel, y * pixel).copy()}
+    label, interior = np.zeros((n, n), np.int16), np.zeros((n, n), np.int16)
+    background_first = list(range(spec.n_tubes, len(radii))) + list(range(spec.n_tubes))
+    for index in background_first:  # the tubes replace the background
+        distance = np.hypot(x - centres[index, 0], y - centres[index, 1])
+        inside = distance < radii[index]
+        for name, value in (("T1", t1), ("T2", t2), ("M0", m0), ("B1", object_b1)):
+            maps[name][inside] = value[index]
+        if index < spec.n_tubes:
+            label[inside] = index + 1
+            interior[distance <= radii[index] - INTERIOR_MARGIN] = index + 1
+    truth = {name: array.astype(np.float32) for name, array in maps.items()}
+    truth.update(label=label, interior=interior, coils=spec.coils.images(n).astype(np.complex64),
+                 signals=np.asarray(signals, dtype=np.complex128))
+    return truth

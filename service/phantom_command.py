@@ -1,0 +1,120 @@
+"""Write a numerical tube phantom: raw multi-coil k-space and its truth (docs/phantom.md).
+
+Nine tubes on a 3×3 grid with the thesis's gold-standard T1/T2 (or --t1/--t2), smooth analytic
+coils, IR-bSSFP signals from blochmap's Bloch engine; k-space computed analytically from the
+discs (no inverse crime), complex Gaussian noise relative to the data RMS.
+
+Output: OUT.ismrmrd.h5 (ISMRMRD) and/or OUT.raw.h5 (blochmap native raw), and OUT.truth.h5 with
+T1, T2 [s], M0, label, interior, coils, signals, B1 (the layout of the shared tubes24 truth).
+
+Example:
+  blochmap phantom -o tubes32 --size 32 --coils 4 --noise 0.01 \\
+      --trajectory radial-multi-inversion --repetitions 300 --format both
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+
+from service import io
+from service.errors import InputError
+from service.phantom import THESIS_T1, THESIS_T2, TRAJECTORIES, PhantomSpec, SequenceSpec, make_phantom
+
+NAME = "phantom"
+HELP = "write a numerical T1/T2 tube phantom (raw k-space + truth)"
+FORMATS = ("ismrmrd", "native", "both")
+TRUTH_DESCRIPTION = ("Truth of a blochmap phantom: T1/T2 [s], M0, tube labels, interior (>=1.5 px "
+                     "from the edge) labels, coil images, per-tube signal Mx+iMy at each TR (M0=1), "
+                     "relative B1.")
+TRUTH_UNITS = {"label": "1", "interior": "1", "signals": io.SIGNAL_UNITS}
+"""Units of the truth datasets that a maps file does not have."""
+
+
+def seconds_list(text: str) -> tuple[float, ...]:
+    """'0.8,1.1,1.4' → (0.8, 1.1, 1.4) [s]."""
+    try:
+        values = tuple(float(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of seconds") from None
+    return values
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``blochmap phantom``."""
+    parser.add_argument("-o", "--output", required=True, metavar="OUT",
+                        help="output base name: writes OUT.ismrmrd.h5 / OUT.raw.h5 and OUT.truth.h5")
+    parser.add_argument("--format", choices=FORMATS, default="ismrmrd", help="raw-data format")
+    geometry = parser.add_argument_group("object and coils")
+    geometry.add_argument("--size", type=int, default=32, help="image size N (N × N pixels)")
+    geometry.add_argument("--fov", type=float, default=0.2, help="field of view [m]")
+    geometry.add_argument("--t1", type=seconds_list, default=THESIS_T1,
+                          help="tube T1 values [s], comma-separated (default: the thesis's 9 tubes)")
+    geometry.add_argument("--t2", type=seconds_list, default=THESIS_T2, help="tube T2 values [s]")
+    geometry.add_argument("--coils", type=int, default=4, help="number of receive coils")
+    geometry.add_argument("--noise", type=float, default=0.01,
+                          help="noise standard deviation relative to the data RMS")
+    geometry.add_argument("--seed", type=int, default=0, help="seed of the noise")
+    acquisition = parser.add_argument_group("acquisition (times in seconds, flip angle in degrees)")
+    acquisition.add_argument("--trajectory", choices=TRAJECTORIES, default="radial-multi-inversion")
+    acquisition.add_argument("--repetitions", type=int, default=300, help="TRs after each inversion")
+    acquisition.add_argument("--spokes", type=int, default=None,
+                             help="inversion experiments = spokes (or lines) per TR (default N)")
+    acquisition.add_argument("--samples", type=int, default=None,
+                             help="samples per readout (default 2N radial, N Cartesian)")
+    acquisition.add_argument("--tr", type=float, default=4.5e-3, help="repetition time TR [s]")
+    acquisition.add_argument("--te", type=float, default=2.25e-3, help="echo time from TR start [s]")
+    acquisition.add_argument("--fa", type=float, default=45.0, help="flip angle [deg]")
+    acquisition.add_argument("--rf-duration", type=float, default=0.9e-3, help="sinc pulse duration [s]")
+    acquisition.add_argument("--bwtp", type=float, default=3.5, help="bandwidth-time product of the sinc")
+    acquisition.add_argument("--rf-window", type=float, default=io.HAMMING_WINDOW,
+                             help="window parameter of the sinc (0.46 Hamming)")
+
+
+def spec_from_args(args) -> PhantomSpec:
+    """The PhantomSpec of the command-line options (degrees → rad here); InputError if bad."""
+    if not math.isfinite(args.fa):
+        raise InputError(f"--fa must be a finite flip angle in degrees, got {args.fa}")
+    sequence = SequenceSpec(tr=args.tr, te=args.te, flip_angle=math.radians(args.fa),
+                            rf_duration=args.rf_duration, bwtp=args.bwtp, rf_window=args.rf_window,
+                            repetitions=args.repetitions)
+    return PhantomSpec(image_size=args.size, fov=args.fov, t1=args.t1, t2=args.t2, n_coils=args.coils,
+                       noise=args.noise, trajectory=args.trajectory, sequence=sequence,
+                       spokes=args.spokes, samples=args.samples, seed=args.seed)
+
+
+def write_truth(path: str, truth: dict, spec: PhantomSpec) -> None:
+    """Write the truth through io.write_maps (io has no truth writer yet); io.read_truth reads it.
+
+    The file is a maps file (format "blochmap-maps", no Gauss-Newton steps) whose datasets are
+    those of the shared truth files, plus B1; M0 is stored complex with zero imaginary part.
+    """
+    attrs = {"config": spec.summary(), "residual": [], "time_per_step": [], "units": TRUTH_UNITS,
+             "description": TRUTH_DESCRIPTION, "content": "phantom-truth"}
+    io.write_maps(path, truth, attrs)
+
+
+def run(args) -> int:
+    """Build the phantom and write raw data and truth."""
+    if args.coils < 1:
+        raise InputError(f"--coils must be at least 1, got {args.coils}")
+    spec = spec_from_args(args)
+    start = time.perf_counter()
+    print(f"phantom: {spec.n_tubes} tubes, {spec.image_size}×{spec.image_size} px, {spec.n_coils} coils, "
+          f"{spec.trajectory}, {spec.sequence.repetitions} TRs × {spec.n_spokes} spokes/lines, "
+          f"noise {spec.noise:g} × RMS", file=sys.stderr)
+    raw, truth = make_phantom(spec)
+    print(f"phantom: {raw.n_acquisitions} acquisitions × {raw.n_coils} coils × {raw.n_samples} samples "
+          f"in {time.perf_counter() - start:.1f} s", file=sys.stderr)
+    written = []
+    if args.format in ("ismrmrd", "both"):
+        written.append(f"{args.output}.ismrmrd.h5")
+        io.write_ismrmrd(written[-1], raw)
+    if args.format in ("native", "both"):
+        written.append(f"{args.output}.raw.h5")
+        io.write_native(written[-1], raw)
+    written.append(f"{args.output}.truth.h5")
+    write_truth(written[-1], truth, spec)
+    print(f"phantom: wrote {', '.join(written)} in {time.perf_counter() - start:.1f} s", file=sys.stderr)
+    return 0

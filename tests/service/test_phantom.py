@@ -1,0 +1,241 @@
+"""Tests of service.phantom: analytic k-space, the Fourier convention, file layout, noise, truth."""
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service import io
+from service.cli import main
+from service.errors import InputError
+from service.phantom import (THESIS_T1, THESIS_T2, TRAJECTORIES, Background, CoilSeries, PhantomSpec,
+                             SequenceSpec, disc_coil_kspace, disc_kspace, engine_signals, make_phantom,
+                             pixel_coordinates)
+from solver.fourier import NUFFT
+from solver.trajectory import aligned_angles, radial_trajectory, tiny_golden_angles
+from helpers import exact
+
+SHARED_DATA = Path(os.environ.get("BLOCHMAP_SHARED_DATA",
+                                  Path(__file__).resolve().parents[3] / "shared" / "data"))
+SHARED_TRUTH = SHARED_DATA / "tubes24-singleshot.truth.h5"
+
+
+def small_spec(**changes) -> PhantomSpec:
+    values = dict(image_size=16, n_coils=2, sequence=SequenceSpec(repetitions=12), noise=0.0)
+    return PhantomSpec(**{**values, **changes})
+
+
+def constant_signals(t1, t2, b1):
+    """A stand-in for the Bloch simulation: signal t+1 at every TR for object t (12 TRs)."""
+    return np.repeat(np.arange(1.0, t1.size + 1)[:, None], 12, axis=1).astype(complex)
+
+
+def supersampled_dft(k, centre, radius, coils, image_size, factor=8):
+    """Σ over a `factor`× finer grid of disc × coil · exp(−2πi k·x̃/N), sub-pixels weighing 1/factor²."""
+    offsets = (np.arange(image_size * factor) + 0.5) / factor - 0.5 - image_size / 2
+    y, x = np.meshgrid(offsets, offsets, indexing="ij")
+    inside = np.hypot(x - centre[0], y - centre[1]) < radius
+    xs, ys = x[inside], y[inside]
+    coil = np.einsum("jn,jnp->jp", coils.coefficients, np.exp(2j * np.pi * (
+        coils.frequencies[..., 0, None] * xs + coils.frequencies[..., 1, None] * ys) / image_size))
+    kernel = np.exp(-2j * np.pi * (k[:, 0, None] * xs + k[:, 1, None] * ys) / image_size)
+    return coil @ kernel.T / factor**2
+
+
+def test_disc_area_at_the_k_space_centre_is_exact():
+    assert disc_kspace(np.zeros(2), np.array([1.3, -2.1]), 3.3, 16) == pytest.approx(np.pi * 3.3**2, rel=1e-14)
+
+
+def test_analytic_disc_times_coil_matches_a_supersampled_dft():
+    n, centre, radius = 16, np.array([1.3, -2.1]), 3.3
+    coils = CoilSeries.surface(3)
+    k = radial_trajectory(np.array([0.3, 1.4, 2.6]), 2 * n, n).reshape(-1, 2)
+    analytic = disc_coil_kspace(k, centre, radius, coils, n)
+    brute = supersampled_dft(k, centre, radius, coils, n)
+    error = np.linalg.norm(analytic - brute) / np.linalg.norm(analytic)
+    centre_error = np.abs(analytic[:, n] - brute[:, n]) / np.abs(analytic[:, n])
+    assert error < 0.01, error  # 8× supersampling: the edge sub-pixels cost 0.3 %
+    assert centre_error.max() < 0.005, centre_error
+
+
+def test_coil_images_are_the_fourier_series_at_pixel_centres():
+    coils = CoilSeries.surface(4)
+    x, y = pixel_coordinates(16)
+    images = coils.images(16)
+    position = np.array([x[3, 5], y[3, 5]])
+    direct = sum(coefficient * np.exp(2j * np.pi * (frequency @ position) / 16)
+                 for coefficient, frequency in zip(coils.coefficients[1], coils.frequencies[1]))
+    assert images.shape == (4, 16, 16)
+    assert images[1, 3, 5] == pytest.approx(direct)
+    assert 0.4 < np.abs(images).min() and np.abs(images).max() < 1.6
+
+
+def test_nufft_of_the_rasterised_truth_reproduces_the_analytic_data():
+    """Documents the convention: same sign, orientation and centring; the remaining difference is
+    the partial volume of the pixel edges (≈ 3 % in scale, ≈ 8 % residual at N = 24)."""
+    spec = PhantomSpec(image_size=24, n_coils=3, trajectory="radial-single-shot",
+                       sequence=SequenceSpec(repetitions=24), noise=0.0)
+    raw, truth = make_phantom(spec)
+    tubes = truth["label"][None] == np.arange(1, 10)[:, None, None]
+    frames = np.einsum("tr,tyx->ryx", truth["signals"], tubes)[:, None] * truth["coils"][None]
+    predicted = NUFFT(raw.trajectory, frames.shape)(frames)
+    scale = np.vdot(predicted, raw.kspace) / np.vdot(predicted, predicted)
+    residual = np.linalg.norm(raw.kspace - scale * predicted) / np.linalg.norm(raw.kspace)
+    mirrored = NUFFT(raw.trajectory, frames.shape)(frames[..., ::-1, :])
+    mirrored_residual = np.linalg.norm(raw.kspace - mirrored) / np.linalg.norm(raw.kspace)
+    assert abs(scale - 1) < 0.06 and residual < 0.12, (scale, residual)
+    assert mirrored_residual > 0.3  # an up-down flip (wrong orientation) is clearly worse
+
+
+@pytest.mark.parametrize("trajectory", TRAJECTORIES)
+def test_ismrmrd_file_reads_back_with_the_acquisition_layout(tmp_path, trajectory):
+    spec = small_spec(trajectory=trajectory, noise=0.01)
+    raw, _ = make_phantom(spec)
+    io.write_ismrmrd(tmp_path / "phantom.ismrmrd.h5", raw)
+    back = io.read_raw(tmp_path / "phantom.ismrmrd.h5")
+    n, repetitions = 16, 12
+    np.testing.assert_array_equal(back.kspace, raw.kspace)
+    assert back.image_shape == (n, n) and back.fov == (0.2, 0.2) and back.protocol.n_repetitions == repetitions
+    if trajectory == "radial-single-shot":
+        assert back.kspace.shape == (repetitions, 2, 2 * n)
+        np.testing.assert_array_equal(back.repetition, np.arange(repetitions))
+        assert not back.inversion.any() and not back.spoke.any()
+        expected = radial_trajectory(tiny_golden_angles(repetitions, 7), 2 * n, n)
+        np.testing.assert_allclose(back.trajectory, expected, atol=1e-5)
+        return
+    np.testing.assert_array_equal(back.inversion, np.repeat(np.arange(n), repetitions))
+    np.testing.assert_array_equal(back.repetition, np.tile(np.arange(repetitions), n))
+    np.testing.assert_array_equal(back.spoke, back.inversion)
+    assert sorted(back.spoke[back.repetition == 5]) == list(range(n))  # every TR sees every spoke/line
+    if trajectory == "cartesian":
+        assert back.protocol.trajectory_kind == "cartesian" and back.trajectory is None
+        assert back.kspace.shape == (n * repetitions, 2, n)
+        return
+    assert back.kspace.shape == (n * repetitions, 2, 2 * n)
+    expected = radial_trajectory(aligned_angles(n), 2 * n, n)[back.inversion]
+    np.testing.assert_allclose(back.trajectory, expected, atol=1e-5)
+
+
+def test_cartesian_lines_are_the_disc_transform_on_the_grid():
+    spec = small_spec(trajectory="cartesian", n_coils=1, t1=(1.0,), t2=(0.1,))
+    raw, _ = make_phantom(spec, signal_fn=lambda t1, t2, b1: np.ones((1, 12), complex))
+    line = 3
+    first = np.flatnonzero((raw.spoke == line) & (raw.repetition == 0))[0]
+    k = np.stack([np.arange(16) - 8.0, np.full(16, line - 8.0)], axis=-1)
+    expected = disc_coil_kspace(k, [0.0, 0.0], 0.0174 * 16 / 0.2, spec.coils, 16)
+    np.testing.assert_allclose(raw.kspace[first], expected, rtol=1e-5, atol=1e-5)
+
+
+def test_noise_has_the_requested_level_relative_to_the_data_rms():
+    clean, _ = make_phantom(small_spec(noise=0.0), signal_fn=constant_signals)
+    noisy, _ = make_phantom(small_spec(noise=0.05), np.random.default_rng(3), signal_fn=constant_signals)
+    difference = noisy.kspace.astype(complex) - clean.kspace
+    level = np.sqrt(np.mean(np.abs(difference) ** 2) / np.mean(np.abs(clean.kspace) ** 2))
+    assert level == pytest.approx(0.05, rel=0.03)
+    assert np.std(difference.real) == pytest.approx(np.std(difference.imag), rel=0.05)
+
+
+def test_truth_holds_the_nine_thesis_tubes():
+    raw, truth = make_phantom(small_spec(image_size=32), signal_fn=constant_signals)
+    label, interior = truth["label"], truth["interior"]
+    for tube in range(1, 10):
+        assert np.all(truth["T1"][label == tube] == np.float32(THESIS_T1[tube - 1]))
+        assert np.all(truth["T2"][label == tube] == np.float32(THESIS_T2[tube - 1]))
+        assert 0 < (interior == tube).sum() < (label == tube).sum()
+    assert np.all((truth["T1"] > 0) == (label > 0)) and np.all(truth["M0"][label > 0] == 1)
+    assert np.all(label[interior > 0] == interior[interior > 0])
+    assert label[8, 8] == 1 and label[16, 16] == 5 and label[24, 24] == 9  # row by row from the top left
+    assert {name: truth[name].dtype.name for name in ("T1", "label", "coils", "signals")} == \
+        {"T1": "float32", "label": "int16", "coils": "complex64", "signals": "complex128"}
+    np.testing.assert_allclose(truth["coils"], small_spec().coils.images(32), rtol=1e-6)
+    np.testing.assert_array_equal(truth["signals"], constant_signals(np.ones(9), None, None))
+    assert np.all(truth["B1"] == 1)
+
+
+@pytest.mark.skipif(not SHARED_TRUTH.exists(), reason="shared truth file not found")
+def test_rasterisation_matches_the_shared_truth_at_n24():
+    shared = io.read_truth(SHARED_TRUTH)
+    _, truth = make_phantom(PhantomSpec(image_size=24, n_coils=3, sequence=SequenceSpec(repetitions=12)),
+                            signal_fn=constant_signals)
+    pairs = {"label": shared.label, "interior": shared.interior, "T1": shared.t1, "T2": shared.t2}
+    for name, theirs in pairs.items():
+        np.testing.assert_array_equal(truth[name], theirs, err_msg=name)
+
+
+def test_default_signals_agree_with_an_independent_exact_propagator():
+    sequence = SequenceSpec(repetitions=40)
+    envelope = exact.sinc_envelope(sequence.rf_duration, sequence.bwtp, sequence.rf_window)
+
+    def exact_signals(t1, t2, b1):
+        return np.stack([exact.ir_bssfp(exact.Isochromat.from_times(a, b, b1=c), sequence.tr, sequence.te,
+                                        sequence.flip_angle, sequence.repetitions, envelope, sequence.rf_duration,
+                                        steps=400)
+                         for a, b, c in zip(t1, t2, b1)])
+
+    spec = small_spec(sequence=sequence, t1=THESIS_T1[::4], t2=THESIS_T2[::4], b1=lambda x, y: 1 + x)
+    _, truth = make_phantom(spec, signal_fn=exact_signals)
+    b1 = 1 + spec.tube_centres()[:, 0]
+    engine = engine_signals(sequence)(np.array(spec.t1), np.array(spec.t2), b1)
+    assert np.abs(truth["signals"] - engine).max() < 1e-5
+
+
+def test_b1_function_sets_one_b1_per_tube():
+    seen = {}
+
+    def record(t1, t2, b1):
+        seen["b1"] = b1
+        return constant_signals(t1, t2, b1)
+
+    _, truth = make_phantom(small_spec(image_size=32, b1=lambda x, y: 1 + 2 * x), signal_fn=record)
+    centres = small_spec().tube_centres()
+    np.testing.assert_allclose(seen["b1"], 1 + 2 * centres[:, 0])
+    for tube in range(1, 10):
+        assert np.ptp(truth["B1"][truth["label"] == tube]) == 0
+    assert truth["B1"][0, 0] == pytest.approx(1 + 2 * (-0.1))
+
+
+def test_background_disc_surrounds_the_tubes_without_overlap():
+    spec = small_spec(n_coils=1, t1=(1.0,) * 9, t2=(0.1,) * 9,
+                      background=Background(radius=0.085, t1=1.0, t2=0.1))
+    raw, truth = make_phantom(spec, signal_fn=lambda t1, t2, b1: np.ones((t1.size, 12), complex))
+    radius = 0.085 * 16 / 0.2
+    expected = disc_coil_kspace(raw.trajectory, [0.0, 0.0], radius, spec.coils, 16)[0]
+    np.testing.assert_allclose(raw.kspace[:, 0], expected, rtol=1e-4, atol=1e-4)
+    assert truth["signals"].shape == (10, 12) and truth["label"].max() == 9
+    outside_tubes = (truth["label"] == 0) & (truth["T1"] > 0)
+    assert outside_tubes.any() and np.all(truth["interior"][outside_tubes] == 0)
+
+
+@pytest.mark.parametrize("changes, words", [
+    (dict(t1=(1.0, 2.0)), "one T2 per T1"),
+    (dict(tube_spacing=0.02), "overlap"),
+    (dict(tube_spacing=0.09), "outside the field of view"),
+    (dict(trajectory="spiral"), "unknown trajectory"),
+    (dict(trajectory="radial-single-shot", spokes=3), "one spoke per TR"),
+    (dict(n_coils=3, coils=CoilSeries.surface(2)), "coil model has 2 coils"),
+])
+def test_bad_specs_raise_one_line_input_errors(changes, words):
+    with pytest.raises(InputError, match=words) as error:
+        small_spec(**changes)
+    assert "\n" not in str(error.value)
+
+
+def test_sequence_spec_is_validated_like_a_raw_protocol():
+    with pytest.raises(InputError, match="longer than TR"):
+        SequenceSpec(te=0.01)
+
+
+def test_command_writes_raw_and_truth(tmp_path, capsys):
+    base = tmp_path / "tubes"
+    assert main(["phantom", "-o", str(base), "--size", "16", "--coils", "2", "--repetitions", "10",
+                 "--format", "both", "--trajectory", "radial-single-shot"]) == 0
+    for suffix in (".ismrmrd.h5", ".raw.h5"):
+        raw = io.read_raw(f"{base}{suffix}")
+        assert raw.kspace.shape == (10, 2, 32) and raw.protocol.flip_angle_deg == pytest.approx(45)
+    truth = io.read_truth(f"{base}.truth.h5")
+    assert truth.signals.shape == (9, 10) and truth.coils.shape == (2, 16, 16)
+    assert sorted(np.unique(truth.t1[truth.label > 0])) == pytest.approx(sorted(THESIS_T1), rel=1e-6)
+    assert "wrote" in capsys.readouterr().err
+    assert main(["phantom", "-o", str(base), "--te", "0.01"]) == 2
+    assert "longer than TR" in capsys.readouterr().err
