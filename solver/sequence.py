@@ -128,6 +128,20 @@ class Sequence:
             t += block.duration()
         return np.array(times)
 
+    def receiver_phases(self) -> np.ndarray:
+        """RF phase [rad] of the last pulse before each readout (0 before any pulse).
+
+        A receiver that follows the RF phase (as scanners do for phase-cycled bSSFP) sees
+        exp(−iφ_n)·(Mx + i·My); demodulating with it removes the alternation of bSSFP signals.
+        """
+        phase, phases = 0.0, []
+        for block in self.blocks:
+            if isinstance(block, RFPulse):
+                phase = block.phase
+            elif isinstance(block, Readout):
+                phases.append(phase)
+        return np.array(phases)
+
     def with_hard_pulses(self) -> "Sequence":
         """Same timing with every pulse instantaneous at the start of its interval.
 

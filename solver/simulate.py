@@ -42,11 +42,12 @@ class SimulationResult:
 
 def simulate(sequence: Sequence, tissue: Tissue, path: str = "reuse",
              profile: SliceProfile | None = None, integrator: BlockIntegrator | None = None,
-             tile_size: int = DEFAULT_TILE) -> SimulationResult:
+             tile_size: int = DEFAULT_TILE, progress=None) -> SimulationResult:
     """Simulate ``sequence`` for every voxel of ``tissue``.
 
     ``profile`` averages isochromats with scaled flip angles (slice profile, or the constant
     k_ss); the B1 sensitivity is with respect to the voxel's B1 (chain rule through the scales).
+    ``progress(done, total)`` is called after every tile.
     """
     if path not in PATHS:
         raise ValueError(f"unknown simulation path {path!r}; choose one of {PATHS}")
@@ -60,6 +61,8 @@ def simulate(sequence: Sequence, tissue: Tissue, path: str = "reuse",
         tile = tissue.subset(part)
         signal[part], sensitivity[:, part] = _simulate_profile(sequence, tile, path, profile,
                                                                integrator)
+        if progress is not None:
+            progress(part.stop, tissue.size)
     return SimulationResult(signal, sensitivity)
 
 

@@ -1,0 +1,102 @@
+"""Reconstruction configuration: TOML file and CLI options → one frozen, validated config.
+
+Units: seconds for times, relative for B1; the TOML table is ``[reconstruct]`` with the field
+names below (e.g. ``steps = 12``, ``regularization = "wavelet"``, ``t1_init = 1.0``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from service.errors import InputError
+
+REGULARIZATIONS = ("l2", "wavelet")
+INITS = ("default", "pixelwise")
+
+
+@dataclass(frozen=True)
+class ReconConfig:
+    """Everything a reconstruction can be told (defaults work for the tube phantom)."""
+
+    steps: int = 12  #: Gauss–Newton steps
+    alpha0: float = 1.0  #: initial regularization α_0
+    reduction: float = 2.0  #: α reduction factor R per Gauss–Newton step
+    alpha_min: float = 1e-4  #: smallest α
+    first_inner: int = 10  #: FISTA iterations in the first Gauss–Newton step
+    max_inner: int = 300  #: cap of FISTA iterations, min(max_inner, first_inner·2^k)
+    power_iterations: int = 20  #: power iterations for the FISTA step size
+    regularization: str = "l2"  #: "l2" (Tikhonov) or "wavelet" (joint l1-wavelet)
+    wavelet_weight: float = 1.0  #: l1-wavelet weight relative to α_k
+    spokes_per_frame: int = 20  #: TRs binned per frame for single-shot data
+    virtual_coils: int = 8  #: SVD coil compression target when there are more coils
+    coils_file: str | None = None  #: given coil maps instead of NLINV estimation
+    b1_file: str | None = None  #: given relative B1 map (fixed)
+    estimate_b1: bool = False  #: estimate B1 as a map (smooth)
+    kss: float = 1.0  #: constant slice-profile flip-angle factor k_ss
+    slice_spins: int = 1  #: isochromats across the slice (1 = ideal profile)
+    t1_init: float = 1.0  #: initial T1 [s]
+    t2_init: float = 0.1  #: initial T2 [s]
+    init: str = "default"  #: "default" constant maps or "pixelwise" quick estimate
+    scales: dict = field(default_factory=dict)  #: manual scales {"R1": s, ...}; else automatic
+    mask_threshold: float = 0.08  #: support = gridded image above this fraction of its 99th pct
+    rtol: float = 1e-6  #: CVODE relative tolerance in the reconstruction
+    seed: int = 0  #: random generator seed (power iterations)
+
+    def __post_init__(self) -> None:
+        positive_int = ("steps", "first_inner", "max_inner", "power_iterations",
+                        "spokes_per_frame", "virtual_coils", "slice_spins")
+        for name in positive_int:
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise InputError(f"config: {name} must be a whole number >= 1, got {value!r}")
+        for name in ("alpha0", "kss", "t1_init", "t2_init", "rtol"):
+            if not _number(getattr(self, name)) or getattr(self, name) <= 0:
+                raise InputError(f"config: {name} must be a positive number, got "
+                                 f"{getattr(self, name)!r}")
+        for name in ("alpha_min", "wavelet_weight", "mask_threshold"):
+            if not _number(getattr(self, name)) or getattr(self, name) < 0:
+                raise InputError(f"config: {name} must be >= 0, got {getattr(self, name)!r}")
+        if not _number(self.reduction) or self.reduction < 1:
+            raise InputError(f"config: reduction must be >= 1, got {self.reduction!r}")
+        if self.regularization not in REGULARIZATIONS:
+            raise InputError(f"config: regularization must be one of {REGULARIZATIONS}, "
+                             f"got {self.regularization!r}")
+        if self.init not in INITS:
+            raise InputError(f"config: init must be one of {INITS}, got {self.init!r}")
+        if self.estimate_b1 and self.b1_file:
+            raise InputError("config: estimate_b1 and b1_file exclude each other")
+        for name, value in self.scales.items():
+            if name not in ("R1", "R2", "M0", "B1") or not _number(value) or value <= 0:
+                raise InputError(f"config: scales.{name} must be a positive number for one of "
+                                 "R1, R2, M0, B1")
+
+    def to_dict(self) -> dict:
+        """Plain dict (for the maps file's attributes)."""
+        return dataclasses.asdict(self)
+
+
+def _number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and value == value
+
+
+FIELDS = {f.name for f in dataclasses.fields(ReconConfig)}
+
+
+def load_config(path: str | None, overrides: dict | None = None) -> ReconConfig:
+    """Config from a TOML file (table ``[reconstruct]`` or top level) plus overrides."""
+    values = {}
+    if path:
+        try:
+            document = tomllib.loads(Path(path).read_text())
+        except OSError as error:
+            raise InputError(f"{path}: cannot read config ({error.strerror})") from None
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
+            raise InputError(f"{path}: is not valid TOML ({error})") from None
+        values = dict(document.get("reconstruct", document))
+        unknown = sorted(set(values) - FIELDS)
+        if unknown:
+            raise InputError(f"{path}: unknown option(s) {', '.join(unknown)}")
+    values.update({k: v for k, v in (overrides or {}).items() if v is not None})
+    return ReconConfig(**values)

@@ -1,0 +1,259 @@
+"""The reconstruction pipeline: raw data file → validated inputs → IRGNM-FISTA → maps file.
+
+Steps: read and validate (no heavy work before this passes), organise acquisitions into frames,
+SVD coil compression, Fourier operator and normalisation, support mask and data scaling from a
+quick gridding, the Bloch setup from the protocol, the Bloch model-based problem, IRGNM, and
+the maps (T1, T2 [s], M0, coils, B1) written atomically.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from service.config import ReconConfig
+from service.errors import InputError
+from solver import protocols
+from solver.bloch_model import BlochSetup, BlochSignalModel, binning_matrix, simulate_frames
+from solver.coils import SobolevWeighting, root_sum_of_squares, svd_coil_compression
+from solver.fourier import CartesianFFT, NUFFT
+from solver.moba import DEFAULT_INITIAL, MapLayout, MobaProblem, RegularizationSettings
+from solver.optimize import IrgnmSettings, irgnm, largest_eigenvalue
+from solver.parameters import Param
+from solver.pulses import PulseShape
+from solver.slice_profile import SliceProfile
+from solver.trajectory import ramlak_density
+
+
+@dataclass(frozen=True)
+class Frames:
+    """Acquisitions organised per frame.
+
+    data: (F, C, S) complex; trajectory: (F, S, 2) [cycles/FOV] or None (Cartesian);
+    mask: (F, 1, ny, nx) Cartesian sampling mask or None; frame_of_tr: (n_TR,) frame per TR
+    (−1 unused); spokes: spokes per frame; samples: samples per spoke.
+    """
+
+    data: np.ndarray
+    trajectory: np.ndarray | None
+    mask: np.ndarray | None
+    frame_of_tr: np.ndarray
+    spokes: int
+    samples: int
+
+
+def sequence_of(raw):
+    """The IR-bSSFP sequence described by the protocol of ``raw``."""
+    p = raw.protocol
+    pulse = PulseShape("sinc", p.rf_duration, p.bwtp, p.rf_window)
+    return protocols.ir_bssfp(p.tr, p.te, np.radians(p.flip_angle_deg), p.n_repetitions, pulse)
+
+
+def receiver_phases(raw) -> np.ndarray:
+    """RF phase of every TR (0, π, 0, … for IR-bSSFP), used to demodulate the data."""
+    return sequence_of(raw).receiver_phases()
+
+
+def organise_frames(raw, config: ReconConfig) -> Frames:
+    """Group acquisitions into frames: one TR per frame when a TR has several spokes
+    (multi-inversion), else ``spokes_per_frame`` consecutive TRs (single shot).  The data are
+    demodulated with the RF phase of their TR (receiver phase follows the RF phase)."""
+    repetition = raw.repetition
+    n_tr = raw.protocol.n_repetitions
+    per_tr = np.bincount(repetition, minlength=n_tr)
+    tr_per_frame = 1 if per_tr.max() > 1 else config.spokes_per_frame
+    n_frames = n_tr // tr_per_frame
+    if n_frames < 1:
+        raise InputError(f"{raw.source}: {n_tr} TRs cannot fill one frame of {tr_per_frame} TRs")
+    frame_of_tr = np.arange(n_tr) // tr_per_frame
+    frame_of_tr[frame_of_tr >= n_frames] = -1
+    frame = frame_of_tr[repetition]
+    kspace = raw.kspace * np.exp(-1j * receiver_phases(raw))[repetition, None, None]
+    order = np.lexsort((raw.spoke, raw.inversion, repetition, frame))
+    order = order[frame[order] >= 0]
+    counts = np.bincount(frame[order], minlength=n_frames)
+    if np.any(counts != counts[0]) or counts[0] == 0:
+        raise InputError(f"{raw.source}: frames have unequal numbers of spokes {sorted(set(counts))}")
+    spokes = int(counts[0])
+    data = kspace[order].reshape(n_frames, spokes, raw.n_coils, raw.n_samples)
+    data = np.moveaxis(data, 2, 1)  # (F, C, spokes, samples)
+    if raw.trajectory is None:
+        return _cartesian_frames(raw, order, data, frame_of_tr, n_frames, spokes)
+    trajectory = raw.trajectory[order].reshape(n_frames, spokes * raw.n_samples, 2)
+    return Frames(data.reshape(n_frames, raw.n_coils, -1), trajectory.astype(float), None,
+                  frame_of_tr, spokes, raw.n_samples)
+
+
+def _cartesian_frames(raw, order, data, frame_of_tr, n_frames, spokes) -> Frames:
+    ny, nx = raw.image_shape
+    if raw.n_samples != nx:
+        raise InputError(f"{raw.source}: Cartesian readouts have {raw.n_samples} samples, "
+                         f"expected {nx} (no oversampling)")
+    lines = raw.spoke[order].reshape(n_frames, spokes)
+    grid = np.zeros((n_frames, raw.n_coils, ny, nx), complex)
+    mask = np.zeros((n_frames, 1, ny, nx))
+    frames = np.arange(n_frames)[:, None]
+    grid[frames, :, lines] = np.moveaxis(data, 1, 2)
+    mask[frames, 0, lines] = 1.0
+    return Frames(grid, None, mask, frame_of_tr, spokes, raw.n_samples)
+
+
+def compress_coils(frames: Frames, config: ReconConfig, log) -> tuple[Frames, np.ndarray | None]:
+    """SVD coil compression to ``virtual_coils`` when there are more physical coils."""
+    n_coils = frames.data.shape[1]
+    if n_coils <= config.virtual_coils:
+        return frames, None
+    compression = svd_coil_compression(frames.data, config.virtual_coils, coil_axis=1)
+    log(f"coil compression {n_coils} → {config.virtual_coils} virtual coils, "
+        f"{100 * compression.energy_retained:.2f}% energy kept")
+    return Frames(compression.data, frames.trajectory, frames.mask, frames.frame_of_tr,
+                  frames.spokes, frames.samples), compression.matrix
+
+
+def fourier_operator(frames: Frames, image_shape):
+    """NUFFT (radial) or masked FFT (Cartesian) from (F, C, ny, nx) images to the data."""
+    n_frames, n_coils = frames.data.shape[:2]
+    shape = (n_frames, n_coils, *image_shape)
+    if frames.trajectory is None:
+        return CartesianFFT(shape, frames.mask)
+    return NUFFT(frames.trajectory, shape)
+
+
+def fourier_normalisation(frames: Frames, image_shape, rng) -> float:
+    """c_F = 1/sqrt(λ_max(FᴴF)) of the first frame (one coil)."""
+    one = (1, 1, *image_shape)
+    if frames.trajectory is None:
+        operator = CartesianFFT(one, frames.mask[:1])
+    else:
+        operator = NUFFT(frames.trajectory[:1], one)
+    normal = operator.normal()
+    return 1.0 / np.sqrt(largest_eigenvalue(normal, one, 30, rng))
+
+
+def gridded_magnitude(frames: Frames, image_shape) -> np.ndarray:
+    """Coil-combined magnitude (ny, nx) of the second half of the frames gridded together.
+
+    All spokes of those frames form one well-sampled k-space (the demodulated signal does not
+    change sign after the inversion's zero crossing), good enough for a mask and data scaling.
+    """
+    ny, nx = image_shape
+    late = slice(frames.data.shape[0] // 2, None)
+    if frames.trajectory is None:
+        images = CartesianFFT(frames.data[late].shape, frames.mask[late]).adjoint(
+            frames.data[late]) / (ny * nx)
+        return np.mean(root_sum_of_squares(images, coil_axis=1), axis=0)
+    n_coils = frames.data.shape[1]
+    data = np.moveaxis(frames.data[late], 1, 0).reshape(1, n_coils, -1)
+    trajectory = frames.trajectory[late].reshape(1, -1, frames.samples, 2)
+    density = ramlak_density(trajectory).reshape(1, 1, -1)
+    nufft = NUFFT(trajectory.reshape(1, -1, 2), (1, n_coils, *image_shape))
+    images = nufft.adjoint(data * density) / (ny * nx)
+    return root_sum_of_squares(images[0], coil_axis=0)
+
+
+def support_mask(magnitude: np.ndarray, threshold: float) -> np.ndarray:
+    """Voxels worth simulating: gridded magnitude above threshold × 99th percentile, dilated."""
+    level = np.percentile(magnitude, 99)
+    mask = magnitude > threshold * level
+    return ndimage.binary_dilation(mask, iterations=1)
+
+
+def bloch_setup(raw, frames: Frames, config: ReconConfig) -> BlochSetup:
+    """The IR-bSSFP sequence of the protocol, frame binning and the slice-profile model."""
+    sequence = sequence_of(raw)
+    pulse = next(b.shape for b in sequence.blocks if hasattr(b, "shape"))
+    n_frames = int(frames.frame_of_tr.max()) + 1
+    if config.slice_spins > 1:
+        profile = SliceProfile.from_pulse(pulse, config.slice_spins, 1.0)
+        profile = SliceProfile(tuple(np.asarray(profile.scales) * config.kss), profile.weights)
+    else:
+        profile = SliceProfile.constant(config.kss)
+    parameters = (Param.R1, Param.R2, Param.B1) if config.estimate_b1 else (Param.R1, Param.R2)
+    binning = binning_matrix(frames.frame_of_tr, n_frames, sequence.receiver_phases())
+    return BlochSetup(sequence, binning, profile,
+                      parameters, rtol=config.rtol, atol=config.rtol * 1e-2)
+
+
+@dataclass(frozen=True)
+class Reconstruction:
+    """Result maps and diagnostics."""
+
+    maps: dict
+    reports: list
+    support: np.ndarray
+    seconds: float
+
+
+def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalModel,
+                b1_map: np.ndarray | None = None) -> Reconstruction:
+    """Run the whole reconstruction on validated raw data (no I/O)."""
+    log = log or (lambda message: print(message, file=sys.stderr))
+    start = time.perf_counter()
+    rng = np.random.default_rng(config.seed)
+    image_shape = tuple(raw.image_shape)
+    frames = organise_frames(raw, config)
+    frames, _ = compress_coils(frames, config, log)
+    magnitude = gridded_magnitude(frames, image_shape)
+    support = support_mask(magnitude, config.mask_threshold)
+    data_scale = 1.0 / np.percentile(magnitude[support], 99)
+    setup = bloch_setup(raw, frames, config)
+    log(f"{raw.source}: {frames.data.shape[0]} frames × {frames.spokes} spokes, "
+        f"{frames.data.shape[1]} coils, {int(support.sum())} voxels in the support")
+    problem = _problem(setup, frames, image_shape, support, config, data_scale, rng,
+                       bloch_factory, b1_map)
+    settings = IrgnmSettings(config.steps, config.alpha0, config.reduction, config.alpha_min,
+                             config.first_inner, config.max_inner, config.power_iterations)
+    x, reports = irgnm(problem, problem.initial_guess(), settings, rng,
+                       callback=_progress(log, settings, start))
+    maps = _output_maps(problem, x, support, data_scale)
+    problem.bloch.close()
+    return Reconstruction(maps, reports, support, time.perf_counter() - start)
+
+
+def _problem(setup, frames, image_shape, support, config, data_scale, rng, bloch_factory,
+             b1_map):
+    layout = MapLayout((Param.R1, Param.R2, Param.M0, Param.B1) if config.estimate_b1
+                       else (Param.R1, Param.R2, Param.M0))
+    initial_signal, _ = simulate_frames(setup, [1 / config.t1_init], [1 / config.t2_init], [1.0])
+    initial = dict(DEFAULT_INITIAL)
+    initial[Param.R1] = 1 / config.t1_init
+    initial[Param.R2] = 1 / config.t2_init
+    initial[Param.M0] = 1.0 / np.mean(np.abs(initial_signal))
+    n_coils = frames.data.shape[1]
+    return MobaProblem(
+        bloch_factory(setup), fourier_operator(frames, image_shape), frames.data * data_scale,
+        support, SobolevWeighting((n_coils, *image_shape)), layout, initial,
+        RegularizationSettings(config.regularization, config.wavelet_weight),
+        fixed_b1=b1_map, manual_scales={Param[k]: v for k, v in config.scales.items()},
+        fourier_scale=fourier_normalisation(frames, image_shape, rng))
+
+
+def _progress(log, settings: IrgnmSettings, start: float):
+    work = [settings.inner(k) for k in range(settings.steps)]
+
+    def report(step):
+        elapsed = time.perf_counter() - start
+        done = sum(work[: step.step + 1])
+        eta = elapsed / done * (sum(work) - done)
+        log(f"Gauss-Newton step {step.step + 1}/{settings.steps}: residual {step.residual:.4g}, "
+            f"α {step.alpha:.3g}, {step.inner_iterations} FISTA iterations, "
+            f"elapsed {elapsed:.1f} s, ETA {eta:.0f} s")
+    return report
+
+
+def _output_maps(problem: MobaProblem, x, support, data_scale) -> dict:
+    maps = problem.physical_maps(x)
+    coils = problem.coils(x)
+    rss = root_sum_of_squares(coils, coil_axis=0)
+    safe = np.where(rss > 0, rss, 1.0)
+    t1 = np.where(support, 1 / np.real(maps[Param.R1]), 0.0)
+    t2 = np.where(support, 1 / np.real(maps[Param.R2]), 0.0)
+    m0 = np.where(support, maps[Param.M0] * rss / data_scale, 0.0)
+    out = {"T1": t1.astype(np.float32), "T2": t2.astype(np.float32),
+           "M0": m0.astype(np.complex64), "coils": (coils / safe).astype(np.complex64)}
+    if Param.B1 in problem.layout.maps:
+        out["B1"] = np.where(support, np.real(maps[Param.B1]), 0.0).astype(np.float32)
+    return out

@@ -1,0 +1,114 @@
+"""The voxel-wise Bloch signal model with cached sensitivities (the part MPI distributes).
+
+For voxels v with rates R1, R2 and relative B1 the model gives the frame signals
+s_f(v) = Σ_n B[f, n]·S_n(v) with S_n the signal (M0 = 1) at TR n and B a frame-binning matrix
+(each frame the mean of the TRs whose spokes it combines; thesis sec. "Undersampled Data").
+``linearize`` simulates and keeps ∂s/∂(R1, R2[, B1]); ``jvp`` and ``vjp`` are then cheap
+pointwise products (thesis sec. "Derivative Operator and Its Adjoint").
+A distributed implementation (workers/) provides the same four methods.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from solver.cvode import BlockIntegrator
+from solver.parameters import Param, Tissue
+from solver.sequence import Sequence
+from solver.simulate import simulate
+from solver.slice_profile import SliceProfile
+
+
+def binning_matrix(frame_of_tr: np.ndarray, n_frames: int,
+                   receiver_phases: np.ndarray | None = None) -> np.ndarray:
+    """(n_frames, n_TR) averaging matrix from the frame index of every TR (−1: unused).
+
+    With ``receiver_phases`` φ_n [rad] the signals are demodulated, B[f, n] = e^{−iφ_n}/count,
+    so that a frame averages the non-alternating e^{−iφ_n}·S_n; the data must then be
+    demodulated with the same phases.
+    """
+    frame_of_tr = np.asarray(frame_of_tr)
+    matrix = np.zeros((n_frames, frame_of_tr.size), complex)
+    used = frame_of_tr >= 0
+    matrix[frame_of_tr[used], np.flatnonzero(used)] = 1.0
+    counts = np.abs(matrix).sum(axis=1, keepdims=True)
+    if np.any(counts == 0):
+        raise ValueError("every frame needs at least one TR")
+    if receiver_phases is not None:
+        matrix = matrix * np.exp(-1j * np.asarray(receiver_phases))[None, :]
+    return matrix / counts
+
+
+@dataclass(frozen=True)
+class BlochSetup:
+    """What every Bloch evaluation needs besides the voxel parameters.
+
+    Attributes
+    ----------
+    sequence : the simulated sequence (n_TR readouts).
+    binning : (n_frames, n_TR) frame-averaging matrix.
+    profile : slice profile (isochromat flip scales), None = ideal.
+    parameters : the ODE parameters being estimated, e.g. (Param.R1, Param.R2[, Param.B1]).
+    rtol, atol : CVODE tolerances.
+    """
+
+    sequence: Sequence
+    binning: np.ndarray
+    profile: SliceProfile | None = None
+    parameters: tuple = (Param.R1, Param.R2)
+    rtol: float = 1e-6
+    atol: float = 1e-8
+
+    def __post_init__(self) -> None:
+        if self.binning.shape[1] != self.sequence.n_readouts:
+            raise ValueError(f"binning covers {self.binning.shape[1]} TRs but the sequence "
+                             f"has {self.sequence.n_readouts} readouts")
+
+    @property
+    def n_frames(self) -> int:
+        """Number of frames (images) the model produces per voxel."""
+        return self.binning.shape[0]
+
+
+def simulate_frames(setup: BlochSetup, r1, r2, b1):
+    """Frame signals (F, V) and sensitivities (n_params, F, V) for voxels with these values."""
+    tissue = Tissue(r1=r1, r2=r2, m0=1.0, b1=b1, off_resonance=0.0)
+    result = simulate(setup.sequence, tissue, profile=setup.profile,
+                      integrator=BlockIntegrator(setup.rtol, setup.atol))
+    signal = setup.binning @ result.signal.T
+    sensitivity = np.stack([setup.binning @ result.sensitivity[p].T for p in setup.parameters])
+    return signal, sensitivity
+
+
+class BlochSignalModel:
+    """Single-process Bloch model over all voxels of the support."""
+
+    def __init__(self, setup: BlochSetup):
+        self.setup = setup
+        self._sensitivity = None
+
+    @property
+    def n_frames(self) -> int:
+        """Frames per voxel."""
+        return self.setup.n_frames
+
+    def linearize(self, r1, r2, b1) -> np.ndarray:
+        """Simulate, keep the sensitivities, return the frame signals (F, V)."""
+        signal, self._sensitivity = simulate_frames(self.setup, r1, r2, b1)
+        return signal
+
+    def jvp(self, direction: np.ndarray) -> np.ndarray:
+        """Σ_p ∂s/∂p · d_p for d of shape (n_params, V) → (F, V)."""
+        return np.einsum("pfv,pv->fv", self._sensitivity, direction)
+
+    def vjp(self, residual: np.ndarray) -> np.ndarray:
+        """Σ_f conj(∂s_f/∂p) · r_f for r of shape (F, V) → (n_params, V)."""
+        return np.einsum("pfv,fv->pv", self._sensitivity.conj(), residual)
+
+    def column_norms(self, weights: np.ndarray) -> np.ndarray:
+        """sqrt(Σ_v w_v Σ_f |∂s_f(v)/∂p|²) per parameter (automatic scaling); w: (V,) >= 0."""
+        return np.sqrt(np.einsum("pfv,v->p", np.abs(self._sensitivity) ** 2, weights))
+
+    def close(self) -> None:
+        """Release resources (nothing to release in one process)."""

@@ -1,0 +1,253 @@
+"""Bloch model-based reconstruction problem: maps + coils → multi-coil k-space (thesis ch.
+"Model-based Quantification", sec. "Chaining NLINV into Bloch Model Reconstruction").
+
+Unknown x (complex, shape (n_maps + n_coils, ny, nx)): scaled parameter maps x̃_p = p/s_p
+(layout :class:`MapLayout`, e.g. R1, R2, M0[, B1]) followed by Sobolev-weighted coil
+coefficients ĉ_j with coils c_j = W ĉ_j (Uecker et al. 2008).  Forward model per frame f and
+coil j, on the support voxels (zero elsewhere):
+
+    y_fj = c_F · F_f( c_j · M0 · s_f(R1, R2, B1) )
+
+with s_f the Bloch frame signal and c_F a constant normalising ‖F_fᴴF_f‖ to 1.  The derivative
+and adjoint are pointwise products with the cached Bloch sensitivities plus the coil terms; the
+normal operator uses the Fourier operator's (Toeplitz) normal.
+
+Automatic scaling: before each Gauss–Newton step the columns of the Jacobian of the ODE
+parameters are balanced against the M0 column, s_p = s_M0·‖∂m/∂M0‖/‖∂m/∂p‖ (norms over frames
+and support voxels, weighted by |M0|²), so no dataset-specific ``pscale`` is needed.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from solver.operators import LinearOperator
+from solver.parameters import Param
+from solver.proximal import joint_wavelet_shrink
+
+#: Physical bounds of the real parameters (R1, R2 in 1/s; B1 relative).
+BOUNDS = {Param.R1: (1 / 20.0, 1 / 0.005), Param.R2: (1 / 20.0, 1 / 0.001),
+          Param.B1: (0.1, 3.0)}
+#: Initial values used when no better initial guess is given (T1 1 s, T2 0.1 s, B1 1).
+DEFAULT_INITIAL = {Param.R1: 1.0, Param.R2: 10.0, Param.M0: 1.0, Param.B1: 1.0}
+REGULARIZERS = ("l2", "wavelet")
+
+
+@dataclass(frozen=True)
+class MapLayout:
+    """Which parameter maps are unknowns, in which order (M0 always, B1 optionally)."""
+
+    maps: tuple = (Param.R1, Param.R2, Param.M0)
+
+    def __post_init__(self) -> None:
+        if Param.M0 not in self.maps or len(set(self.maps)) != len(self.maps):
+            raise ValueError("the map layout needs M0 and no repeated parameter")
+
+    @property
+    def ode_parameters(self) -> tuple:
+        """The parameters whose sensitivities the Bloch model integrates."""
+        return tuple(p for p in self.maps if p != Param.M0)
+
+    def row(self, param: Param) -> int:
+        """Row of ``param`` in x."""
+        return self.maps.index(param)
+
+    @property
+    def size(self) -> int:
+        """Number of maps."""
+        return len(self.maps)
+
+
+@dataclass(frozen=True)
+class RegularizationSettings:
+    """Map regularization: "l2" (Tikhonov towards the initial maps) or joint "wavelet"."""
+
+    kind: str = "l2"
+    wavelet_weight: float = 1.0  #: λ = α_k · wavelet_weight
+    wavelet: str = "db4"
+
+    def __post_init__(self) -> None:
+        if self.kind not in REGULARIZERS:
+            raise ValueError(f"unknown regularization {self.kind!r}; choose {REGULARIZERS}")
+        if not self.wavelet_weight >= 0:
+            raise ValueError("wavelet_weight must be >= 0")
+
+
+class MobaProblem:
+    """The IRGNM problem (see :mod:`solver.optimize`) of Bloch model-based reconstruction."""
+
+    def __init__(self, bloch, fourier: LinearOperator, data: np.ndarray, support: np.ndarray,
+                 coil_weighting: LinearOperator, layout: MapLayout, initial: dict,
+                 regularization: RegularizationSettings = RegularizationSettings(),
+                 fixed_b1: np.ndarray | None = None, manual_scales: dict | None = None,
+                 fourier_scale: float = 1.0):
+        self.bloch = bloch
+        self.fourier = fourier
+        self.fourier_scale = float(fourier_scale)
+        self.data = self.fourier_scale * np.asarray(data)
+        self.support = np.asarray(support, bool)
+        self.coil_weighting = coil_weighting
+        self.layout = layout
+        self.regularization = regularization
+        self.n_coils = coil_weighting.ishape[0]
+        self.image_shape = self.support.shape
+        self.fixed_b1 = np.ones(self.image_shape) if fixed_b1 is None else fixed_b1
+        self.manual_scales = dict(manual_scales or {})
+        self.scales = np.array([self.manual_scales.get(p, 1.0) for p in layout.maps])
+        self.shape = (layout.size + self.n_coils, *self.image_shape)
+        self.initial = {p: np.broadcast_to(np.asarray(initial[p], complex), self.image_shape)
+                        for p in layout.maps}
+        self._physical_reference = self._stack_maps(self.initial)
+        self.l2_mask = np.ones((self.shape[0], 1, 1))
+        if regularization.kind == "wavelet":
+            self.l2_mask[: layout.size] = 0.0
+        self._cache = None
+
+    # -- unknowns ---------------------------------------------------------------------------
+    def _stack_maps(self, maps: dict) -> np.ndarray:
+        return np.stack([maps[p] for p in self.layout.maps]).astype(complex)
+
+    def initial_guess(self) -> np.ndarray:
+        """x_0: initial maps (scaled) and zero coils."""
+        x = np.zeros(self.shape, complex)
+        x[: self.layout.size] = self._physical_reference / self.scales[:, None, None]
+        return x
+
+    @property
+    def reference(self) -> np.ndarray:
+        """x_ref of the Tikhonov term in the current scaling."""
+        x = np.zeros(self.shape, complex)
+        x[: self.layout.size] = self._physical_reference / self.scales[:, None, None]
+        return x
+
+    def physical_maps(self, x: np.ndarray) -> dict:
+        """Parameter maps in physical units (R1, R2 [1/s], M0, B1) from x."""
+        maps = {p: x[self.layout.row(p)] * self.scales[self.layout.row(p)]
+                for p in self.layout.maps}
+        if Param.B1 not in maps:
+            maps[Param.B1] = self.fixed_b1
+        return maps
+
+    def coils(self, x: np.ndarray) -> np.ndarray:
+        """Coil maps c = W ĉ, shape (coils, ny, nx)."""
+        return self.coil_weighting(x[self.layout.size:])
+
+    # -- IRGNM interface --------------------------------------------------------------------
+    def prepare(self, x: np.ndarray) -> np.ndarray:
+        """Simulate at x (cached for linearize) and rebalance the parameter scaling."""
+        maps = self.physical_maps(x)
+        voxels = self.support
+        signal = self.bloch.linearize(np.real(maps[Param.R1][voxels]),
+                                      np.real(maps[Param.R2][voxels]),
+                                      np.real(maps[Param.B1][voxels]))
+        self._cache = (maps, signal)
+        new = self._balanced_scales(maps[Param.M0][voxels], signal)
+        x = x.copy()
+        x[: self.layout.size] *= (self.scales / new)[:, None, None]
+        self.scales = new
+        return x
+
+    def _balanced_scales(self, m0: np.ndarray, signal: np.ndarray) -> np.ndarray:
+        scales = self.scales.copy()
+        m0_row = self.layout.row(Param.M0)
+        m0_norm = np.linalg.norm(signal) * scales[m0_row]
+        norms = self.bloch.column_norms(np.abs(m0) ** 2)
+        for param, norm in zip(self.layout.ode_parameters, norms):
+            if param in self.manual_scales or norm == 0:
+                continue
+            scales[self.layout.row(param)] = m0_norm / norm
+        return scales
+
+    def linearize(self, x: np.ndarray):
+        """(F(x), J) at the x passed to the last :meth:`prepare`."""
+        maps, signal = self._cache
+        m0 = maps[Param.M0][self.support]
+        image = np.zeros((self.bloch.n_frames, *self.image_shape), complex)
+        image[:, self.support] = m0 * signal
+        coils = self.coils(x)
+        derivative = _Derivative(self, signal, m0, image, coils)
+        value = self.fourier_scale * self.fourier(image[:, None] * coils[None])
+        return value, derivative
+
+    def prox(self, z: np.ndarray, step: float, alpha: float) -> np.ndarray:
+        """Wavelet shrinkage of the maps (if chosen), then bounds and realness."""
+        z = z.copy()
+        n_maps = self.layout.size
+        if self.regularization.kind == "wavelet":
+            threshold = step * alpha * self.regularization.wavelet_weight
+            z[:n_maps] = joint_wavelet_shrink(z[:n_maps], threshold, self.regularization.wavelet)
+        for param, (low, high) in BOUNDS.items():
+            if param in self.layout.maps:
+                row = self.layout.row(param)
+                z[row] = np.clip(z[row].real, low / self.scales[row], high / self.scales[row])
+        return z
+
+
+class _Derivative(LinearOperator):
+    """J = c_F·F∘D at the current point; D maps (dmaps, dĉ) to coil images."""
+
+    def __init__(self, problem: MobaProblem, signal, m0, image, coils):
+        super().__init__(problem.shape, problem.fourier.oshape)
+        self.problem = problem
+        self.signal = signal
+        self.m0 = m0
+        self.image = image
+        self.coils = coils
+        self._fourier_normal = problem.fourier.normal()
+
+    def images(self, dx: np.ndarray) -> np.ndarray:
+        """D dx: coil images (frames, coils, ny, nx)."""
+        p = self.problem
+        layout, support = p.layout, p.support
+        scaled = dx[: layout.size] * p.scales[:, None, None]
+        direction = np.stack([scaled[layout.row(q)][support] for q in layout.ode_parameters])
+        dimage_voxels = (self.signal * scaled[layout.row(Param.M0)][support]
+                         + self.m0 * p.bloch.jvp(direction))
+        dimage = np.zeros_like(self.image)
+        dimage[:, support] = dimage_voxels
+        dcoils = p.coil_weighting(dx[layout.size:])
+        return dimage[:, None] * self.coils[None] + self.image[:, None] * dcoils[None]
+
+    def images_adjoint(self, g: np.ndarray) -> np.ndarray:
+        """Dᴴ g for coil images g (frames, coils, ny, nx)."""
+        p = self.problem
+        layout, support = p.layout, p.support
+        out = np.zeros(p.shape, complex)
+        dimage = np.sum(np.conj(self.coils)[None] * g, axis=1)[:, support]
+        out[layout.size:] = p.coil_weighting.adjoint(np.sum(np.conj(self.image)[:, None] * g,
+                                                            axis=0))
+        m0_row = layout.row(Param.M0)
+        out[m0_row][support] = np.sum(np.conj(self.signal) * dimage, axis=0)
+        gradients = p.bloch.vjp(np.conj(self.m0) * dimage)
+        for param, values in zip(layout.ode_parameters, gradients):
+            out[layout.row(param)][support] = values
+        out[: layout.size] *= p.scales[:, None, None]
+        return out
+
+    def _apply(self, dx):
+        return self.problem.fourier_scale * self.problem.fourier(self.images(dx))
+
+    def _adjoint(self, y):
+        return self.images_adjoint(self.problem.fourier_scale * self.problem.fourier.adjoint(y))
+
+    def normal(self) -> LinearOperator:
+        return _Normal(self)
+
+
+class _Normal(LinearOperator):
+    """JᴴJ = Dᴴ (c_F² FᴴF) D with the Fourier operator's fast normal."""
+
+    def __init__(self, derivative: _Derivative):
+        super().__init__(derivative.ishape, derivative.ishape)
+        self.derivative = derivative
+
+    def _apply(self, dx):
+        d = self.derivative
+        images = d._fourier_normal(d.images(dx)) * d.problem.fourier_scale ** 2
+        return d.images_adjoint(images)
+
+    _adjoint = _apply
+
+    def _build_adjoint(self) -> LinearOperator:
+        return self

@@ -1,0 +1,143 @@
+"""IRGNM with FISTA for the linearized problems (thesis sec. "Solving the Inverse Problem").
+
+The algorithms never see MRI: a *problem* supplies
+
+* ``prepare(x) -> x``: called before each Gauss–Newton step (e.g. to rescale unknowns);
+* ``linearize(x) -> (F(x), J)`` with J a LinearOperator having ``normal()``;
+* ``data``: the measured y; ``reference``: x_ref of the Tikhonov term α‖Q(z − x_ref)‖²;
+* ``l2_mask``: broadcastable 0/1 weights Q of the components under Tikhonov regularization;
+* ``prox(z, step, alpha) -> z``: prox of the non-smooth part (wavelets, bounds) at step size.
+
+Each Gauss–Newton step k solves
+  min_z ½‖J(z − x_k) − (y − F(x_k))‖² + α_k/2‖Q(z − x_ref)‖² + g_k(z)
+with FISTA (Beck & Teboulle 2009), step 1/L from a power iteration on JᴴJ + α_k, and
+α_k = max(α_0/R^k, α_min), iterations min(max_inner, first_inner·2^k).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class IrgnmSettings:
+    """Outer/inner loop settings (defaults from the thesis)."""
+
+    steps: int = 12  #: Gauss–Newton steps
+    alpha0: float = 1.0  #: initial regularization α_0
+    reduction: float = 2.0  #: α_k = α_0 / reduction^k
+    alpha_min: float = 1e-4  #: lower bound of α_k
+    first_inner: int = 10  #: FISTA iterations in step 0
+    max_inner: int = 300  #: cap of FISTA iterations
+    power_iterations: int = 20  #: for the Lipschitz constant
+
+    def __post_init__(self) -> None:
+        if self.steps < 1 or self.first_inner < 1 or self.max_inner < 1:
+            raise ValueError("IRGNM steps and FISTA iterations must be >= 1")
+        if not self.alpha0 > 0 or not self.reduction >= 1 or self.alpha_min < 0:
+            raise ValueError("need alpha0 > 0, reduction >= 1, alpha_min >= 0")
+        if self.power_iterations < 1:
+            raise ValueError("power_iterations must be >= 1")
+
+    def alpha(self, step: int) -> float:
+        """α_k of Gauss–Newton step k."""
+        return max(self.alpha0 / self.reduction ** step, self.alpha_min)
+
+    def inner(self, step: int) -> int:
+        """FISTA iterations of Gauss–Newton step k."""
+        return int(min(self.max_inner, self.first_inner * 2 ** step))
+
+
+def largest_eigenvalue(normal, shape, iterations: int, rng: np.random.Generator) -> float:
+    """Power iteration for the largest eigenvalue of a Hermitian PSD operator."""
+    x = rng.standard_normal(shape) + 1j * rng.standard_normal(shape)
+    x /= np.linalg.norm(x)
+    value = 0.0
+    for _ in range(iterations):
+        y = normal(x)
+        value = float(np.linalg.norm(y))
+        if value == 0:
+            return 0.0
+        x = y / value
+    return value
+
+
+class Fista:
+    """FISTA step object for min_z ½‖A z − b‖²-type problems given by their gradient.
+
+    ``gradient(z)`` returns ∇f(z); ``prox(z, step)`` the prox of g; ``step`` = 1/L.
+    """
+
+    def __init__(self, gradient, prox, z0: np.ndarray, step: float):
+        self.gradient = gradient
+        self.prox = prox
+        self.step = step
+        self.z = z0.copy()
+        self._previous = z0.copy()
+        self._extrapolated = z0.copy()
+        self._t = 1.0
+        self.iterations = 0
+
+    def update(self) -> None:
+        """One FISTA iteration with Nesterov's momentum."""
+        y = self._extrapolated
+        z = self.prox(y - self.step * self.gradient(y), self.step)
+        t_next = (1 + np.sqrt(1 + 4 * self._t ** 2)) / 2
+        self._extrapolated = z + ((self._t - 1) / t_next) * (z - self.z)
+        self._previous, self.z, self._t = self.z, z, t_next
+        self.iterations += 1
+
+
+@dataclass(frozen=True)
+class StepReport:
+    """What happened in one Gauss–Newton step."""
+
+    step: int
+    alpha: float
+    residual: float  #: ‖y − F(x_k)‖ before the step
+    inner_iterations: int
+    seconds: float
+    timings: dict
+
+
+def solve_linearized(J, rhs_residual, x, reference, l2_mask, alpha, iterations, prox,
+                     power_iterations, rng) -> np.ndarray:
+    """FISTA on the regularized linearized problem of one Gauss–Newton step; returns z."""
+    normal = J.normal()
+    b = J.adjoint(rhs_residual)
+    lipschitz = largest_eigenvalue(normal, x.shape, power_iterations, rng) * 1.05 + alpha
+
+    def gradient(z):
+        return normal(z - x) - b + alpha * l2_mask * (z - reference)
+
+    fista = Fista(gradient, lambda z, step: prox(z, step, alpha), x, 1.0 / lipschitz)
+    for _ in range(iterations):
+        fista.update()
+    return fista.z
+
+
+def irgnm(problem, x0: np.ndarray, settings: IrgnmSettings, rng: np.random.Generator,
+          callback=None):
+    """Iteratively regularized Gauss–Newton; returns (x, [StepReport])."""
+    x = x0.copy()
+    reports = []
+    for step in range(settings.steps):
+        start = time.perf_counter()
+        x = problem.prepare(x)
+        value, J = problem.linearize(x)
+        residual = problem.data - value
+        linearized = time.perf_counter()
+        alpha = settings.alpha(step)
+        x = solve_linearized(J, residual, x, problem.reference, problem.l2_mask, alpha,
+                             settings.inner(step), problem.prox, settings.power_iterations,
+                             rng)
+        end = time.perf_counter()
+        report = StepReport(step, alpha, float(np.linalg.norm(residual)),
+                            settings.inner(step), end - start,
+                            {"linearize": linearized - start, "fista": end - linearized})
+        reports.append(report)
+        if callback is not None:
+            callback(report)
+    return problem.prepare(x), reports
