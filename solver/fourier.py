@@ -125,11 +125,27 @@ class NUFFT(LinearOperator):
         shaped = np.reshape(array, (n_frames, int(np.prod(self.batch_shape)), *tail))
         return np.ascontiguousarray(shaped, dtype=np.complex128)
 
+    def _plans(self, kind: int) -> list:
+        """finufft plans per frame (points set once), created on first use and reused."""
+        cache = self.__dict__.setdefault("_plan_cache", {})
+        if kind not in cache:
+            n_trans = int(np.prod(self.batch_shape))
+            isign = -1 if kind == 2 else 1
+            plans = []
+            for py, px in zip(self._points_y, self._points_x):
+                plan = finufft.Plan(kind, self.n_modes, n_trans=n_trans, eps=self.tolerance,
+                                    isign=isign)
+                plan.setpts(py, px)
+                plans.append(plan)
+            cache[kind] = plans
+        return cache[kind]
+
     def _apply(self, x):
         images = self._frames(x, self.n_modes)
+        n_batch = images.shape[1]
         data = np.stack([
-            finufft.nufft2d2(py, px, frame, eps=self.tolerance, isign=-1)
-            for py, px, frame in zip(self._points_y, self._points_x, images)
+            plan.execute(frame if n_batch > 1 else frame[0]).reshape(n_batch, -1)
+            for plan, frame in zip(self._plans(2), images)
         ])
         if self._phase is not None:
             data *= self._phase[:, None, :]
@@ -139,15 +155,18 @@ class NUFFT(LinearOperator):
         data = self._frames(y, (self.oshape[-1],))
         if self._phase is not None:
             data = np.ascontiguousarray(data * np.conj(self._phase[:, None, :]))
+        n_batch = data.shape[1]
         images = np.stack([
-            finufft.nufft2d1(py, px, frame, n_modes=self.n_modes, eps=self.tolerance, isign=1)
-            for py, px, frame in zip(self._points_y, self._points_x, data)
+            plan.execute(frame if n_batch > 1 else frame[0]).reshape(n_batch, *self.n_modes)
+            for plan, frame in zip(self._plans(1), data)
         ])
         return images.reshape(self.ishape)
 
     def normal(self) -> LinearOperator:
-        """Toeplitz embedding of NUFFT.H @ NUFFT (see :class:`ToeplitzNormal`)."""
-        return ToeplitzNormal(self)
+        """Toeplitz embedding of NUFFT.H @ NUFFT (see :class:`ToeplitzNormal`), built once."""
+        if "_normal" not in self.__dict__:
+            self._normal = ToeplitzNormal(self)
+        return self._normal
 
 
 def _split_leading_axes(trajectory_shape, image_shape):

@@ -1,0 +1,50 @@
+"""Reconstruction job: reconstruct, then write the maps file (and quick-looks) atomically.
+
+Shared by ``blochmap reconstruct``, ``blochmap demo`` and the watched-folder service.  Under
+MPI (more than one rank) the Bloch model is distributed (workers/); the coordinator (rank 0)
+does everything else.
+"""
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+
+from service import io
+from service.reconstruct import reconstruct
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("blochmap")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def write_result(path, result, config, raw) -> None:
+    """Maps file with the contract's attributes."""
+    attrs = {"config": config.to_dict(), "residual": [r.residual for r in result.reports],
+             "time_per_step": [r.seconds for r in result.reports],
+             "blochmap_version": _version(), "source": raw.source,
+             "seconds": result.seconds}
+    io.write_maps(path, result.maps, attrs)
+
+
+def run_reconstruction(raw, config, output, b1_map=None, png=None, log=None, bloch_factory=None):
+    """Reconstruct ``raw`` and write ``output`` (and a PNG quick-look when asked)."""
+    log = log or (lambda message: print(message, file=sys.stderr))
+    kwargs = {} if bloch_factory is None else {"bloch_factory": bloch_factory}
+    result = reconstruct(raw, config, log=log, b1_map=b1_map, **kwargs)
+    write_result(output, result, config, raw)
+    log(f"wrote {output} ({result.seconds:.1f} s)")
+    if png:
+        from service.quicklook import write_quicklook
+
+        write_quicklook(png, result.maps)
+        log(f"wrote {png}")
+    return result
+
+
+__all__ = ["run_reconstruction", "write_result", "np"]

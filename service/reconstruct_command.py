@@ -1,0 +1,98 @@
+"""Reconstruct T1, T2, M0 and coil maps from raw multi-coil k-space with the Bloch model.
+
+INPUT: ISMRMRD HDF5, blochmap native raw HDF5 (docs/formats.md) or a BART .cfl base name (with
+--traj and --protocol).  MAPS (HDF5): /T1, /T2 [s] (float32, map[iy, ix]), /M0 (complex),
+/coils, optional /B1; attributes: version, config (JSON), residual and time per Gauss–Newton
+step.  Written to a temporary name and renamed when complete.  Options override the TOML
+config (table [reconstruct], fields in docs/reconstruction.md).  Under ``mpiexec -n N`` the
+Bloch simulation is distributed over the ranks (rank 0 coordinates).
+
+Example:
+  blochmap reconstruct tubes32.ismrmrd.h5 -o maps.h5 --steps 12 --png maps.png
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from service import io
+from service.config import INITS, REGULARIZATIONS, load_config
+from service.errors import InputError
+
+NAME = "reconstruct"
+HELP = "reconstruct T1/T2/M0/coil maps from raw k-space (Bloch model-based)"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``blochmap reconstruct`` (shared with ``watch`` for the model options)."""
+    parser.add_argument("input", help="raw data: ISMRMRD .h5, native .h5, or BART .cfl base")
+    parser.add_argument("-o", "--output", required=True, help="maps file (HDF5)")
+    parser.add_argument("--traj", help="BART trajectory .cfl base (with a BART kspace input)")
+    parser.add_argument("--protocol", help="TOML protocol for BART input (docs/formats.md)")
+    parser.add_argument("--b1-map", help="HDF5 file with /B1 (relative flip angle) to fix B1")
+    parser.add_argument("--png", help="also write a PNG quick-look of T1/T2/M0")
+    add_model_arguments(parser)
+
+
+def add_model_arguments(parser: argparse.ArgumentParser) -> None:
+    """Model and solver options (each overrides the --config file)."""
+    parser.add_argument("--config", help="TOML file with a [reconstruct] table")
+    group = parser.add_argument_group("solver (override the config file)")
+    group.add_argument("--steps", type=int, help="Gauss-Newton steps (default 12)")
+    group.add_argument("--alpha0", type=float, help="initial regularization (default 1)")
+    group.add_argument("--reduction", type=float, help="α reduction per step (default 2)")
+    group.add_argument("--max-inner", type=int, help="FISTA iteration cap (default 300)")
+    group.add_argument("--regularization", choices=REGULARIZATIONS, help="map regularizer")
+    group.add_argument("--wavelet-weight", type=float, help="l1-wavelet weight relative to α")
+    group.add_argument("--spokes-per-frame", type=int, help="TRs per frame for single-shot data")
+    group.add_argument("--virtual-coils", type=int, help="SVD coil compression target")
+    group.add_argument("--estimate-b1", action="store_true", default=None,
+                       help="estimate B1 as a smooth map")
+    group.add_argument("--kss", type=float, help="constant slice-profile factor k_ss")
+    group.add_argument("--slice-spins", type=int, help="isochromats across the slice")
+    group.add_argument("--t1-init", type=float, help="initial T1 [s] (default 1)")
+    group.add_argument("--t2-init", type=float, help="initial T2 [s] (default 0.1)")
+    group.add_argument("--init", choices=INITS, help="initial maps")
+
+
+OVERRIDES = ("steps", "alpha0", "reduction", "max_inner", "regularization", "wavelet_weight",
+             "spokes_per_frame", "virtual_coils", "estimate_b1", "kss", "slice_spins",
+             "t1_init", "t2_init", "init")
+
+
+def config_from_args(args):
+    """The validated config: file, then command-line overrides."""
+    return load_config(args.config, {name: getattr(args, name, None) for name in OVERRIDES})
+
+
+def read_input(args):
+    """Raw data from any supported format (BART needs --traj and --protocol)."""
+    path = args.input
+    if path.endswith(".cfl") or Path(path + ".cfl").exists():
+        if not (args.traj and args.protocol):
+            raise InputError(f"{path}: BART input needs --traj and --protocol")
+        return io.read_bart_raw(path.removesuffix(".cfl"), args.traj.removesuffix(".cfl"),
+                                args.protocol)
+    return io.read_raw(path)
+
+
+def check_output(path: str) -> None:
+    """Fail early when the output cannot be written."""
+    directory = Path(path).resolve().parent
+    if not directory.is_dir():
+        raise InputError(f"{path}: output directory {directory} does not exist")
+
+
+def run(args) -> int:
+    """Validate everything, then reconstruct and write the maps."""
+    from service.pipeline import run_reconstruction
+
+    config = config_from_args(args)
+    check_output(args.output)
+    raw = read_input(args)
+    b1 = io.read_b1_map(args.b1_map, raw.image_shape) if args.b1_map else None
+    run_reconstruction(raw, config, args.output, b1_map=b1, png=args.png)
+    return 0
