@@ -1,0 +1,54 @@
+"""Show the queue of a watched folder (see `blochmap watch`): pending, processing, done, failed.
+
+Text lists the count and the names of each state (failed ones with their reason); --json
+prints {"inbox", "counts": {state: n}, "pending": [names], "processing": [...], "done": [...],
+"failed": [...], "reasons": {name: line}, "jobs": {name: {"attempts", "started", "output"}}}.
+Reads only; changes nothing.
+
+Example:
+  blochmap status /srv/blochmap/inbox --json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+
+from service.watch import queue_status
+
+NAME = "status"
+HELP = "show the queue of a watched folder (text or JSON)"
+STATES = ("pending", "processing", "done", "failed")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``blochmap status``."""
+    parser.add_argument("inbox", metavar="INBOX", help="the folder `blochmap watch` serves")
+    parser.add_argument("--json", action="store_true", help="machine-readable output")
+
+
+def printable(name: str) -> str:
+    """A name as is, or escaped when it holds newlines, control characters or bad UTF-8."""
+    return name if name.isprintable() else repr(name)
+
+
+def text(status: dict) -> str:
+    """The human-readable queue."""
+    lines = [f"inbox {printable(status['inbox'])}"]
+    for state in STATES:
+        lines.append(f"{state:<11} {status['counts'][state]}")
+        for name in status[state]:
+            extra = ""
+            if state == "failed" and status["reasons"].get(name):
+                extra = f"  {status['reasons'][name]}"
+            job = status["jobs"].get(name) if state == "processing" else None
+            if job:
+                extra = f"  (attempt {job['attempts']}, started {job['started']})"
+            lines.append(f"  {printable(name)}{extra}")
+    return "\n".join(lines)
+
+
+def run(args) -> int:
+    """Print the queue."""
+    status = queue_status(args.inbox)
+    print(json.dumps(status, indent=1) if args.json else text(status))
+    return 0

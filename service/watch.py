@@ -1,0 +1,881 @@
+"""Watched-folder queue: take complete files from an inbox, reconstruct each, keep a crash-safe
+record (docs/watch.md).
+
+Layout of an inbox (created on start)::
+
+    INBOX/               new raw files (and optional sidecars <stem>.toml)
+    INBOX/processing/    the job being reconstructed (claimed by an atomic rename)
+    INBOX/done/          inputs whose maps were written, byte-identical
+    INBOX/failed/        inputs that could not be reconstructed, with <stem>.reason.txt
+    INBOX/.blochmap/     lock file and one JSON record per job in processing/
+
+Outputs go to ``OUTBOX/<stem>.maps.h5`` (the contract of ``blochmap reconstruct``) and
+``OUTBOX/<stem>.log``; ``<stem>`` becomes ``<stem>-1``, ``<stem>-2``, … when either exists.
+
+Every state change is a rename or an atomic write, and a job's record is written before the
+change it announces, so a restart after SIGKILL or power loss finishes what was started:
+inputs left in processing/ run again, unless their maps are already complete (→ done/) or they
+were started :data:`MAX_ATTEMPTS` times already (→ failed/).  Jobs run in a child process
+(:class:`ChildRunner`); the queue logic takes any runner, so tests can use a fake one.
+"""
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import fcntl
+import hashlib
+import json
+import os
+import shutil
+import signal
+import stat
+import subprocess
+import sys
+import time
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from service import io
+from service.config import FIELDS, load_config
+from service.errors import InputError
+
+PROCESSING, DONE, FAILED = "processing", "done", "failed"
+STATE_DIR = ".blochmap"
+SIDECAR_SUFFIX = ".toml"
+MAPS_SUFFIX = ".maps.h5"
+LOG_SUFFIX = ".log"
+REASON_SUFFIX = ".reason.txt"
+MAX_ATTEMPTS = 2
+"""A job is started at most this often; interrupted or crashed that often, it goes to failed/."""
+STOP_GRACE = 10.0
+"""Seconds a stopped child gets between SIGTERM and SIGKILL [s]."""
+REASON_LENGTH = 400
+"""Longest reason line kept from a job's log [characters]."""
+
+Log = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class WatchSettings:
+    """How the watcher polls and runs jobs."""
+
+    settle: float = 3.0
+    """A file is taken once its size and mtime stayed unchanged this long [s]."""
+    poll: float = 1.0
+    """Pause between two looks at the inbox [s]."""
+    timeout: float = 7200.0
+    """Longest a job may run before it is stopped and failed [s]; 0: no limit."""
+    ranks: int = 1
+    """MPI ranks per job (``mpiexec -n ranks``; 1 runs without MPI)."""
+
+    def __post_init__(self) -> None:
+        for name in ("settle", "poll", "timeout"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
+                raise InputError(f"watch: {name} must be a number of seconds >= 0, got {value!r}")
+        if self.poll <= 0:
+            raise InputError(f"watch: poll must be more than 0 seconds, got {self.poll!r}")
+        if isinstance(self.ranks, bool) or not isinstance(self.ranks, int) or self.ranks < 1:
+            raise InputError(f"watch: ranks must be a whole number >= 1, got {self.ranks!r}")
+
+
+SETTING_NAMES = tuple(f.name for f in dataclasses.fields(WatchSettings))
+JOB_SETTING_NAMES = ("timeout", "ranks")
+"""Settings a sidecar's [job] table may change for its own job."""
+
+
+# --- names ---------------------------------------------------------------------------------
+
+
+def stem(name: str) -> str:
+    """``scan.h5`` → ``scan``; ``tubes.ismrmrd.h5`` → ``tubes.ismrmrd``; ``raw`` → ``raw``."""
+    base, dot, _ = name.rpartition(".")
+    return base if dot and base else name
+
+
+def sidecar_name(name: str) -> str:
+    """The per-job options file that belongs to input `name`."""
+    return stem(name) + SIDECAR_SUFFIX
+
+
+def reason_name(name: str) -> str:
+    """The one-line reason file next to a failed input `name`."""
+    return stem(name) + REASON_SUFFIX
+
+
+def numbered(name: str, number: int) -> str:
+    """``scan.h5``, 2 → ``scan-2.h5`` (the name itself for 0)."""
+    if number == 0:
+        return name
+    suffix = name[len(stem(name)):]
+    return f"{stem(name)}-{number}{suffix}"
+
+
+def free_name(directory: Path, name: str, companions: Callable[[str], list[str]]) -> str:
+    """`name`, or the first ``numbered(name, k)`` for which neither it nor its companion names
+    exist in `directory` (nothing is ever overwritten)."""
+    for number in range(100000):
+        candidate = numbered(name, number)
+        if not any(os.path.lexists(directory / n) for n in [candidate, *companions(candidate)]):
+            return candidate
+    raise InputError(f"{directory}: no free name for {shown(name)}")
+
+
+def shown(name: str) -> str:
+    """`name` quoted for logs and reasons: odd characters (newlines, bad UTF-8) escaped."""
+    return repr(name) if not name.isprintable() else f"'{name}'"
+
+
+def is_candidate(name: str) -> bool:
+    """Inbox names the watcher looks at (not dot-files: those are being written or are ours)."""
+    return not name.startswith(".")
+
+
+def is_input(name: str) -> bool:
+    """Names that are jobs (everything but dot-files and sidecars)."""
+    return is_candidate(name) and not name.endswith(SIDECAR_SUFFIX)
+
+
+# --- the inbox -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Inbox:
+    """Paths of one inbox and its outbox (absolute)."""
+
+    root: Path
+    outbox: Path
+
+    @classmethod
+    def open(cls, inbox: str, outbox: str) -> "Inbox":
+        """Check both directories exist and differ, create the state folders."""
+        root, out = Path(inbox).absolute(), Path(outbox).absolute()
+        for path, what in ((root, "INBOX"), (out, "OUTBOX")):
+            if not path.is_dir():
+                raise InputError(f"{path}: {what} is not an existing directory")
+        if root.resolve() == out.resolve():
+            raise InputError(f"{out}: OUTBOX must not be INBOX itself (maps would be taken as input)")
+        layout = cls(root, out)
+        for folder in (layout.processing, layout.done, layout.failed, root / STATE_DIR,
+                       layout.jobs):
+            if folder.is_symlink():
+                raise InputError(f"{folder}: is a symbolic link; the state folders of INBOX must "
+                                 "be real folders inside it")
+            folder.mkdir(exist_ok=True)
+        return layout
+
+    @property
+    def processing(self) -> Path:
+        return self.root / PROCESSING
+
+    @property
+    def done(self) -> Path:
+        return self.root / DONE
+
+    @property
+    def failed(self) -> Path:
+        return self.root / FAILED
+
+    @property
+    def jobs(self) -> Path:
+        """One ``<id>.json`` record (and ``<id>.toml`` options) per job in processing/."""
+        return self.root / STATE_DIR / "jobs"
+
+    @property
+    def lock(self) -> Path:
+        return self.root / STATE_DIR / "lock"
+
+
+@contextlib.contextmanager
+def locked(inbox: Inbox):
+    """Hold the inbox's lock (one watcher per inbox); released by the kernel even on SIGKILL."""
+    handle = open(inbox.lock, "a+")
+    try:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            owner = handle.read().strip() or "?"
+            raise InputError(f"{inbox.root}: another blochmap watch (pid {owner}) serves this "
+                             "inbox") from None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"{os.getpid()}\n")
+        handle.flush()
+        yield
+    finally:
+        handle.close()
+
+
+def entries(directory: Path) -> dict[str, os.stat_result]:
+    """Names in `directory` (from its listing, never from user input) with their lstat."""
+    found = {}
+    with os.scandir(directory) as listing:
+        for entry in listing:
+            with contextlib.suppress(FileNotFoundError):
+                found[entry.name] = entry.stat(follow_symlinks=False)
+    return found
+
+
+def job_names(directory: Path) -> list[str]:
+    """Inputs (not sidecars, reasons or folders) in a state folder, sorted."""
+    if not directory.is_dir():
+        return []
+    return sorted(name for name, info in entries(directory).items()
+                  if is_input(name) and not stat.S_ISDIR(info.st_mode)
+                  and not (directory.name == FAILED and name.endswith(REASON_SUFFIX)))
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write `text` to a temporary name beside `path` and rename it (never a partial file)."""
+    temporary = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    temporary.write_text(text, encoding="utf-8", errors="backslashreplace")
+    os.replace(temporary, path)
+
+
+def move(source: Path, directory: Path, name: str) -> str:
+    """Rename `source` into `directory` as `name` (or a numbered free name); the name used."""
+    if os.path.lexists(directory / name):
+        name = free_name(directory, name, lambda candidate: [])
+    os.rename(source, directory / name)
+    return name
+
+
+# --- settling ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Sighting:
+    """What the watcher last saw of a file."""
+
+    key: tuple
+    """(size [bytes], mtime [ns], inode)."""
+    since: float
+    """Monotonic time since which `key` has not changed [s]."""
+    looks: int
+    """How many looks saw `key`."""
+
+
+class SettleTracker:
+    """Decides when a file is complete: size and mtime unchanged for ``settle`` seconds, seen
+    by the watcher itself or (for files moved in, whose mtime is old) by their mtime."""
+
+    def __init__(self, settle: float, clock=time.monotonic, wall=time.time):
+        self.settle, self.clock, self.wall = settle, clock, wall
+        self.seen: dict[str, Sighting] = {}
+
+    def look(self, files: dict[str, os.stat_result]) -> list[str]:
+        """Update with the current regular files; the settled names, oldest sighting first."""
+        now = self.clock()
+        current = {}
+        for name, info in files.items():
+            key = (info.st_size, info.st_mtime_ns, info.st_ino)
+            before = self.seen.get(name)
+            current[name] = (Sighting(key, now, 1) if before is None or before.key != key
+                             else dataclasses.replace(before, looks=before.looks + 1))
+        self.seen = current
+        quiet_since = self.wall() - self.settle
+        settled = [name for name, sight in current.items()
+                   if now - sight.since >= self.settle
+                   or (sight.looks >= 2 and files[name].st_mtime <= quiet_since)]
+        return sorted(settled, key=lambda name: (current[name].since, name))
+
+
+# --- job records ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class JobRecord:
+    """The crash-safe state of one job in processing/ (``INBOX/.blochmap/jobs/<id>.json``)."""
+
+    name: str
+    """Input name in processing/."""
+    output: str
+    """Base name in OUTBOX: maps ``<output>.maps.h5``, log ``<output>.log``."""
+    sidecar: str | None = None
+    """Name of the sidecar options file that travels with the input."""
+    attempts: int = 0
+    """How often the job was started."""
+    claimed: str = ""
+    """When the input was taken (local ISO time)."""
+    started: str = ""
+    """When the last attempt started (local ISO time)."""
+    pid: int | None = None
+    """Process (group) id of the running child, for cleaning up after a crash."""
+    final: str | None = None
+    """Set before finishing: "done" or "failed" (the moves then complete even after a crash)."""
+    final_name: str = ""
+    """Name of the input in done/ or failed/ once `final` is set."""
+    reason: str = ""
+    """One-line reason of a failure."""
+
+    @property
+    def key(self) -> str:
+        """File-name-safe identity of the input name (any length, any characters)."""
+        return hashlib.sha256(self.name.encode("utf-8", "surrogateescape")).hexdigest()[:24]
+
+
+def now_text() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%S")
+
+
+class Records:
+    """Reads and writes job records in ``INBOX/.blochmap/jobs``."""
+
+    def __init__(self, folder: Path):
+        self.folder = folder
+
+    def path(self, record: JobRecord, suffix: str = ".json") -> Path:
+        return self.folder / (record.key + suffix)
+
+    def save(self, record: JobRecord) -> JobRecord:
+        write_atomic(self.path(record), json.dumps(dataclasses.asdict(record), indent=1))
+        return record
+
+    def delete(self, record: JobRecord) -> None:
+        for suffix in (".json", ".toml"):
+            self.path(record, suffix).unlink(missing_ok=True)
+
+    def load_all(self) -> dict[str, JobRecord]:
+        """Every readable record by input name (a half-written one cannot exist; one from
+        another blochmap version that does not fit is skipped)."""
+        records = {}
+        for path in sorted(self.folder.glob("*.json")) if self.folder.is_dir() else []:
+            with contextlib.suppress(OSError, ValueError, TypeError):
+                record = JobRecord(**json.loads(path.read_text()))
+                records[record.name] = record
+        return records
+
+
+# --- options -------------------------------------------------------------------------------
+
+
+def read_toml(path: Path | str, what: str) -> dict:
+    """A TOML document, with one-line errors naming `what`."""
+    try:
+        return tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except OSError as error:
+        raise InputError(f"{what}: cannot read it ({error.strerror})") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
+        raise InputError(f"{what}: is not valid TOML ({error})") from None
+
+
+def reconstruct_table(document: dict, what: str) -> dict:
+    """The [reconstruct] options of a watcher config or sidecar, unknown names refused."""
+    tables = {"reconstruct", "watch", "job"}
+    if "reconstruct" in document:
+        table, others = document["reconstruct"], set(document) - tables
+    else:  # the fields at the top level, as `blochmap reconstruct --config` allows
+        table, others = {k: v for k, v in document.items() if k not in tables}, set()
+    unknown = sorted(set(table) - FIELDS) + sorted(others)
+    if unknown:
+        raise InputError(f"{what}: unknown option(s) {', '.join(unknown)} (tables: "
+                         "[reconstruct], [watch] in the config, [job] in a sidecar)")
+    return dict(table)
+
+
+def watch_table(document: dict, what: str, allowed=SETTING_NAMES, table="watch") -> dict:
+    """The watcher settings of a config ([watch]) or sidecar ([job])."""
+    values = dict(document.get(table, {}))
+    unknown = sorted(set(values) - set(allowed))
+    if unknown:
+        raise InputError(f"{what}: unknown [{table}] option(s) {', '.join(unknown)}; "
+                         f"known: {', '.join(allowed)}")
+    return values
+
+
+def toml_text(table: str, values: dict) -> str:
+    """A one-table TOML document (values: bool, int, float, str, lists, flat dicts)."""
+    def value(item):
+        if isinstance(item, bool):
+            return "true" if item else "false"
+        if isinstance(item, (int, float)):
+            return repr(item)
+        if isinstance(item, str):
+            return json.dumps(item, ensure_ascii=False).replace("\x7f", "\\u007f")
+        if isinstance(item, (list, tuple)):
+            return "[" + ", ".join(value(element) for element in item) + "]"
+        if isinstance(item, dict):
+            return "{" + ", ".join(f"{value(str(k))} = {value(v)}" for k, v in item.items()) + "}"
+        raise TypeError(f"cannot write {item!r} as TOML")
+    lines = [f"{name} = {value(item)}" for name, item in values.items() if item is not None]
+    return f"[{table}]\n" + "\n".join(lines) + "\n"
+
+
+@dataclass(frozen=True)
+class JobOptions:
+    """The options of one job: reconstruction config text and runner settings."""
+
+    config_toml: str
+    """Complete, validated ``[reconstruct]`` table for ``blochmap reconstruct --config``."""
+    settings: WatchSettings
+
+
+def job_options(base: dict, settings: WatchSettings, sidecar: Path | None) -> JobOptions:
+    """Watcher options (config file, then command line: `base`) under the sidecar's options.
+
+    Raises InputError (one line naming the sidecar) when the merged options are invalid.
+    """
+    values, job = dict(base), {}
+    where = "options"
+    if sidecar is not None:
+        where = f"sidecar {shown(sidecar.name)}"
+        document = read_toml(sidecar, where)
+        values.update(reconstruct_table(document, where))
+        job = watch_table(document, where, JOB_SETTING_NAMES, table="job")
+    try:
+        config = load_config(None, values)
+        job_settings = dataclasses.replace(settings, **job)
+    except InputError as error:
+        raise InputError(f"{where}: {error}") from None
+    return JobOptions(toml_text("reconstruct", config.to_dict()), job_settings)
+
+
+def output_complete(path: Path) -> bool:
+    """True when `path` is a readable maps file (the contract of ``blochmap reconstruct``)."""
+    try:
+        io.read_maps(path)
+    except (InputError, OSError, ValueError, KeyError):
+        return False
+    return True
+
+
+# --- running a job -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class JobSpec:
+    """One attempt of a job as the runner sees it (absolute paths)."""
+
+    input: Path
+    output: Path
+    """Maps file to write."""
+    log: Path
+    """Log file to append the job's output to."""
+    config: Path
+    """TOML with the job's [reconstruct] options."""
+    settings: WatchSettings
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """How an attempt ended."""
+
+    status: str
+    """"ok", "error" (bad input, exit 2), "crash", "timeout" or "stopped" (watcher stopping)."""
+    detail: str = ""
+    """One line: what went wrong."""
+
+
+Runner = Callable[[JobSpec, Callable[[], bool], Callable[[int], None]], RunResult]
+"""runner(spec, should_stop, on_start(pid)) → RunResult."""
+
+
+def _die_with_parent() -> None:
+    """In the child: get SIGKILL when the watcher dies (Linux), so no job outlives it."""
+    with contextlib.suppress(Exception):
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
+
+
+def mpiexec_path() -> str:
+    """``mpiexec`` beside this Python (the virtual environment), else on PATH."""
+    beside = Path(sys.executable).parent / "mpiexec"
+    found = str(beside) if beside.exists() else shutil.which("mpiexec")
+    if not found:
+        raise InputError("--ranks > 1 needs mpiexec, found neither beside "
+                         f"{sys.executable} nor on PATH")
+    return found
+
+
+def reconstruct_command(spec: JobSpec) -> list[str]:
+    """``python -m service.cli reconstruct IN -o OUT --config C``, under mpiexec for ranks > 1."""
+    command = [sys.executable, "-m", "service.cli", "reconstruct", str(spec.input),
+               "-o", str(spec.output), "--config", str(spec.config)]
+    if spec.settings.ranks > 1:
+        command = [mpiexec_path(), "-n", str(spec.settings.ranks), *command]
+    return command
+
+
+class ChildRunner:
+    """Runs each attempt as ``blochmap reconstruct`` in its own process group."""
+
+    def __init__(self, command: Callable[[JobSpec], list[str]] = reconstruct_command,
+                 grace: float = STOP_GRACE):
+        self.command, self.grace = command, grace
+
+    def __call__(self, spec: JobSpec, should_stop, on_start) -> RunResult:
+        command = self.command(spec)
+        with open(spec.log, "ab") as log:
+            log.write(f"$ {' '.join(command)}\n".encode("utf-8", "backslashreplace"))
+            log.flush()
+            child = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=log,
+                                     stderr=subprocess.STDOUT, start_new_session=True,
+                                     preexec_fn=_die_with_parent,
+                                     env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        on_start(child.pid)
+        limit = spec.settings.timeout or float("inf")
+        started = time.monotonic()
+        while True:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                status = child.wait(timeout=0.2)
+                return self._result(status, spec.log)
+            if should_stop():
+                self._stop(child)
+                return RunResult("stopped", "the watcher is stopping")
+            if time.monotonic() - started > limit:
+                self._stop(child)
+                return RunResult("timeout", f"stopped after the job timeout of {limit:g} s")
+
+    def _stop(self, child: subprocess.Popen) -> None:
+        """SIGTERM to the job's process group, SIGKILL after the grace time."""
+        for sig, wait in ((signal.SIGTERM, self.grace), (signal.SIGKILL, None)):
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(child.pid, sig)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                child.wait(timeout=wait)
+                return
+
+    @staticmethod
+    def _result(status: int, log: Path) -> RunResult:
+        if status == 0:
+            return RunResult("ok")
+        last = last_error(log)
+        if status == 2:
+            return RunResult("error", last or "blochmap reconstruct refused the input")
+        how = (f"killed by {signal.Signals(-status).name}" if status < 0
+               else f"exit status {status}")
+        return RunResult("crash", f"crashed ({how})" + (f": {last}" if last else ""))
+
+
+def last_error(log: Path) -> str:
+    """The last ``blochmap: error:`` message of a log, else its last non-empty line."""
+    try:
+        with open(log, "rb") as handle:
+            handle.seek(max(0, handle.seek(0, os.SEEK_END) - 16384))
+            lines = handle.read().decode("utf-8", "replace").splitlines()
+    except OSError:
+        return ""
+    lines = [line.strip() for line in lines if line.strip() and not line.startswith("$ ")]
+    errors = [line.removeprefix("blochmap: error:").strip() for line in lines
+              if line.startswith("blochmap: error:")]
+    found = (errors or lines or [""])[-1]
+    return found[:REASON_LENGTH]
+
+
+def kill_leftover(pid: int | None, input_path: Path) -> bool:
+    """Kill a job's process group that survived its watcher, if that pid still runs this job."""
+    if not pid:
+        return False
+    try:
+        command = Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return False
+    if os.fsencode(str(input_path)) not in command:
+        return False
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(pid, signal.SIGKILL)
+    for _ in range(50):  # until init has reaped it (at most 5 s)
+        if not Path(f"/proc/{pid}").exists():
+            break
+        time.sleep(0.1)
+    return True
+
+
+# --- the watcher ---------------------------------------------------------------------------
+
+
+def default_log(message: str) -> None:
+    """Timestamped line on stderr."""
+    print(f"{time.strftime('%Y-%m-%d %H:%M:%S')} blochmap watch: {message}", file=sys.stderr,
+          flush=True)
+
+
+def is_regular(path: Path) -> bool:
+    """A regular file itself, not a symbolic link to one."""
+    try:
+        return stat.S_ISREG(os.lstat(path).st_mode)
+    except OSError:
+        return False
+
+
+class Watcher:
+    """The queue: claims settled inbox files one at a time, runs them, files the results."""
+
+    def __init__(self, inbox: Inbox, settings: WatchSettings, base_options: dict,
+                 runner: Runner | None = None, log: Log = default_log):
+        self.inbox, self.settings, self.base_options = inbox, settings, base_options
+        self.runner = runner or ChildRunner()
+        self.log = log
+        self.records = Records(inbox.jobs)
+        self.tracker = SettleTracker(settings.settle)
+        self.noted: set[str] = set()
+
+    def run(self, should_stop: Callable[[], bool], wait: Callable[[float], None],
+            once: bool = False) -> None:
+        """Recover, then serve until `should_stop()` (or, with `once`, until the inbox is empty).
+
+        `wait(seconds)` pauses between looks and should return early when stopping."""
+        self.recover(should_stop)
+        while not should_stop():
+            ready, waiting = self.look()
+            if ready:
+                try:
+                    self.take(ready[0], should_stop)
+                except OSError as error:  # e.g. permissions: log, keep serving
+                    self.note(ready[0], f"cannot be taken ({error})")
+                    wait(self.settings.poll)
+            elif once and not waiting:
+                return
+            else:
+                wait(self.settings.poll)
+
+    # looking and claiming
+
+    def look(self) -> tuple[list[str], bool]:
+        """Settled inputs ready to claim (oldest first), and whether any input still settles."""
+        files = {}
+        for name, info in entries(self.inbox.root).items():
+            if not is_candidate(name) or name in self.noted:
+                continue
+            if stat.S_ISREG(info.st_mode):
+                files[name] = info
+            elif stat.S_ISDIR(info.st_mode):
+                if name not in (PROCESSING, DONE, FAILED):
+                    self.note(name, "is a folder; the watcher only takes files")
+            elif is_input(name):
+                self.reject(name, "is a symbolic link or special file; copy or move the file "
+                                  "itself into the inbox")
+        settled = self.tracker.look(files)
+        ready = [name for name in settled if is_input(name)
+                 and (sidecar_name(name) not in files or sidecar_name(name) in settled)]
+        waiting = any(is_input(name) and name not in ready for name in files)
+        return ready, waiting
+
+    def note(self, name: str, message: str) -> None:
+        """Log something about an inbox entry once (and leave the entry alone from then on)."""
+        if name not in self.noted:
+            self.noted.add(name)
+            self.log(f"ignoring {shown(name)}: {message}")
+
+    def reject(self, name: str, reason: str) -> None:
+        """Move an entry the watcher cannot take straight to failed/ with its reason."""
+        final = free_name(self.inbox.failed, name, lambda n: [reason_name(n)])
+        try:
+            os.rename(self.inbox.root / name, self.inbox.failed / final)
+        except FileNotFoundError:
+            return
+        write_atomic(self.inbox.failed / reason_name(final), f"{shown(name)} {reason}\n")
+        self.log(f"failed {shown(name)} → failed/{shown(final)}: {reason}")
+
+    def take(self, name: str, should_stop) -> None:
+        """Claim `name` (record first, then the rename) and run it."""
+        base = free_name(self.inbox.outbox, stem(name),
+                         lambda n: [n + MAPS_SUFFIX, n + LOG_SUFFIX])
+        sidecar = sidecar_name(name) if is_regular(self.inbox.root / sidecar_name(name)) else None
+        record = self.records.save(JobRecord(name=name, output=base, sidecar=sidecar,
+                                             claimed=now_text()))
+        try:
+            os.rename(self.inbox.root / name, self.inbox.processing / name)
+        except FileNotFoundError:
+            self.records.delete(record)
+            return
+        self._claim_sidecar(record)
+        self.log(f"claimed {shown(name)} → {shown(str(self._maps(record)))}")
+        self.run_job(record, should_stop)
+
+    def _claim_sidecar(self, record: JobRecord) -> None:
+        if record.sidecar and is_regular(self.inbox.root / record.sidecar) \
+                and not os.path.lexists(self.inbox.processing / record.sidecar):
+            os.rename(self.inbox.root / record.sidecar, self.inbox.processing / record.sidecar)
+
+    # running
+
+    def run_job(self, record: JobRecord, should_stop) -> None:
+        """Attempts until done, failed, or stopped (then the input stays in processing/)."""
+        try:
+            options = self._options(record)
+        except InputError as error:
+            self.finish(record, FAILED, str(error))
+            return
+        spec = JobSpec(self.inbox.processing / record.name, self._maps(record),
+                       self._log_path(record), self.records.path(record, ".toml"),
+                       options.settings)
+        write_atomic(spec.config, options.config_toml)
+        while True:
+            record = self.records.save(dataclasses.replace(
+                record, attempts=record.attempts + 1, started=now_text(), pid=None))
+            result, seconds = self._attempt(spec, record, options, should_stop)
+            if result.status == "stopped":
+                self.records.save(dataclasses.replace(record, attempts=record.attempts - 1,
+                                                      pid=None))
+                self.log(f"stopped {shown(record.name)}; it stays in processing/ and runs "
+                         "again on restart")
+                return
+            if result.status == "ok":
+                if output_complete(spec.output):
+                    self.finish(record, DONE, f"in {seconds:.1f} s")
+                    return
+                result = RunResult("error", "finished without writing a valid maps file")
+            if result.status == "crash" and record.attempts < MAX_ATTEMPTS:
+                self.log(f"{shown(record.name)} {result.detail}; trying again")
+                continue
+            self.finish(record, FAILED, result.detail)
+            return
+
+    def _attempt(self, spec: JobSpec, record: JobRecord, options: JobOptions,
+                 should_stop) -> tuple[RunResult, float]:
+        """One run of the job, with a header and a footer in its log; (result, seconds)."""
+        append_log(spec.log, f"=== {now_text()} blochmap watch: {shown(record.name)}, attempt "
+                             f"{record.attempts} of {MAX_ATTEMPTS}, ranks "
+                             f"{options.settings.ranks}, timeout {options.settings.timeout:g} s\n"
+                             f"{options.config_toml}")
+        started = time.monotonic()
+        try:
+            result = self.runner(spec, should_stop, lambda pid: self.records.save(
+                dataclasses.replace(record, pid=pid)))
+        except (InputError, OSError) as error:  # e.g. no mpiexec for a sidecar's ranks
+            result = RunResult("error", f"cannot start the job ({error})")
+        seconds = time.monotonic() - started
+        append_log(spec.log, f"=== {result.status} after {seconds:.1f} s {result.detail}")
+        return result, seconds
+
+    def _options(self, record: JobRecord) -> JobOptions:
+        sidecar = self.inbox.processing / record.sidecar if record.sidecar else None
+        if sidecar is not None and not is_regular(sidecar):
+            sidecar = None
+        return job_options(self.base_options, self.settings, sidecar)
+
+    def _maps(self, record: JobRecord) -> Path:
+        return self.inbox.outbox / (record.output + MAPS_SUFFIX)
+
+    def _log_path(self, record: JobRecord) -> Path:
+        return self.inbox.outbox / (record.output + LOG_SUFFIX)
+
+    # finishing
+
+    def finish(self, record: JobRecord, state: str, reason: str) -> None:
+        """Announce the outcome in the record, then move input and sidecar out of processing/."""
+        folder = self.inbox.root / state
+        companions = (lambda n: [sidecar_name(n), reason_name(n)]) if state == FAILED \
+            else (lambda n: [sidecar_name(n)])
+        final = free_name(folder, record.name, companions)
+        if state == FAILED:
+            reason = " ".join(f"{reason} (log: {shown(str(self._log_path(record)))})".split())
+        self.complete(self.records.save(dataclasses.replace(
+            record, final=state, final_name=final, reason=reason, pid=None)))
+
+    def complete(self, record: JobRecord) -> None:
+        """The moves a finished record announces (repeatable: what is moved is skipped)."""
+        folder = self.inbox.root / record.final
+        if record.final == FAILED and not os.path.lexists(folder / reason_name(record.final_name)):
+            write_atomic(folder / reason_name(record.final_name), record.reason + "\n")
+        if record.sidecar and os.path.lexists(self.inbox.processing / record.sidecar):
+            move(self.inbox.processing / record.sidecar, folder, sidecar_name(record.final_name))
+        if os.path.lexists(self.inbox.processing / record.name):
+            move(self.inbox.processing / record.name, folder, record.final_name)
+        self.records.delete(record)
+        what = shown(str(self._maps(record))) if record.final == DONE else record.reason
+        self.log(f"{record.final} {shown(record.name)} → {record.final}/"
+                 f"{shown(record.final_name)}: {what}")
+
+    # recovery after a crash
+
+    def recover(self, should_stop) -> None:
+        """Finish or re-run what a previous watcher left in processing/."""
+        records = self.records.load_all()
+        for name in job_names(self.inbox.processing):
+            if should_stop():
+                return
+            self.resume(records.pop(name, None) or self._orphan(name), should_stop)
+        for record in records.values():  # claimed but never renamed, or finished but kept
+            if record.final is None and record.sidecar \
+                    and is_regular(self.inbox.processing / record.sidecar):
+                move(self.inbox.processing / record.sidecar, self.inbox.root, record.sidecar)
+            self.records.delete(record)
+
+    def _orphan(self, name: str) -> JobRecord:
+        """A record for an input found in processing/ without one (claimed a moment before a
+        crash, or put there by hand); its maps are the default ones if their source matches."""
+        output = stem(name)
+        if not maps_of(self.inbox.outbox / (output + MAPS_SUFFIX), name):
+            output = free_name(self.inbox.outbox, output,
+                               lambda n: [n + MAPS_SUFFIX, n + LOG_SUFFIX])
+        sidecar = sidecar_name(name) if is_regular(self.inbox.processing / sidecar_name(name)) \
+            else None
+        return self.records.save(JobRecord(name=name, output=output, sidecar=sidecar,
+                                           claimed=now_text()))
+
+    def resume(self, record: JobRecord, should_stop) -> None:
+        """One job left in processing/: finish its moves, skip it if its maps are complete,
+        fail it after MAX_ATTEMPTS starts, else run it again."""
+        if record.final is not None:
+            self.complete(record)
+            return
+        self._claim_sidecar(record)
+        if kill_leftover(record.pid, self.inbox.processing / record.name):
+            self.log(f"killed the leftover job process group {record.pid} of {shown(record.name)}")
+        remove_temporaries(self._maps(record))
+        if output_complete(self._maps(record)):
+            self.log(f"{shown(record.name)}: its maps are already complete, not run again")
+            self.finish(record, DONE, "already complete")
+        elif record.attempts >= MAX_ATTEMPTS:
+            self.finish(record, FAILED, f"the job was started {record.attempts} times and never "
+                                        "finished (it may crash the watcher or the machine)")
+        else:
+            self.log(f"resuming {shown(record.name)} (started {record.attempts} time(s) before)")
+            self.run_job(record, should_stop)
+
+
+def append_log(path: Path, text: str) -> None:
+    """Append lines to a job's log."""
+    with open(path, "a", encoding="utf-8", errors="backslashreplace") as log:
+        log.write(text.rstrip("\n") + "\n")
+
+
+def remove_temporaries(maps: Path) -> None:
+    """Remove partial maps a killed job left (``.<maps>.tmp-<pid>``, see service/io.py)."""
+    pattern = "".join(f"[{c}]" if c in "*?[" else c for c in f".{maps.name}.tmp-") + "*"
+    for path in maps.parent.glob(pattern):
+        path.unlink(missing_ok=True)
+
+
+def maps_of(path: Path, name: str) -> bool:
+    """True when `path` is complete maps reconstructed from an input called `name`."""
+    try:
+        source = io.read_maps(path)["attrs"].get("source", "")
+    except (InputError, OSError, ValueError, KeyError):
+        return False
+    return os.path.basename(str(source)) == name
+
+
+# --- status ---------------------------------------------------------------------------------
+
+
+def queue_status(root: str) -> dict:
+    """Names per state of an inbox (nothing is changed or created)."""
+    inbox = Path(root)
+    if not inbox.is_dir():
+        raise InputError(f"{inbox}: INBOX is not an existing directory")
+    found = entries(inbox)
+    pending = sorted(name for name, info in found.items()
+                     if is_input(name) and not stat.S_ISDIR(info.st_mode))
+    failed = job_names(inbox / FAILED)
+    reasons = {}
+    for name in failed:
+        with contextlib.suppress(OSError):
+            reasons[name] = (inbox / FAILED / reason_name(name)).read_text(
+                errors="replace").strip()
+    jobs = {}
+    records = Records(inbox / STATE_DIR / "jobs").load_all()
+    for name in job_names(inbox / PROCESSING):
+        record = records.get(name)
+        jobs[name] = {"attempts": record.attempts, "started": record.started,
+                      "output": record.output + MAPS_SUFFIX} if record else {}
+    states = {"pending": pending, "processing": sorted(jobs), "done": job_names(inbox / DONE),
+              "failed": failed}
+    return {"inbox": str(inbox.absolute()), "counts": {k: len(v) for k, v in states.items()},
+            **states, "reasons": reasons, "jobs": jobs}

@@ -1,0 +1,101 @@
+"""Watch a folder: reconstruct every raw file dropped into INBOX, maps into OUTBOX.
+
+Runs in the foreground until SIGTERM or SIGINT (then it stops within 30 s; a job that was
+running stays in INBOX/processing/ and runs again on the next start).  A file is taken once it
+is complete: its size and mtime unchanged for --settle seconds.  Names starting with "." are
+ignored, so write to ".name" and rename when done.  Each input is claimed by renaming it into
+INBOX/processing/, reconstructed by `blochmap reconstruct` in a child process (under
+`mpiexec -n RANKS` when --ranks > 1), and then moved, byte-identical, to INBOX/done/ (maps in
+OUTBOX/<stem>.maps.h5, log in OUTBOX/<stem>.log) or INBOX/failed/ (beside <stem>.reason.txt,
+one line).  A sidecar INBOX/<stem>.toml with a [reconstruct] table (and a [job] table with
+timeout, ranks) sets options for that input alone; it travels with its input.  Details:
+docs/watch.md.
+
+Precedence of options: sidecar > command line > --config file ([reconstruct], [watch]).
+
+Example:
+  blochmap watch /srv/blochmap/inbox --out /srv/blochmap/outbox --config watch.toml --ranks 4
+"""
+from __future__ import annotations
+
+import argparse
+import signal
+import time
+
+
+from service.reconstruct_command import OVERRIDES, add_model_arguments
+from service.watch import (Inbox, Watcher, WatchSettings, default_log, job_options, locked,
+                           mpiexec_path, read_toml, reconstruct_table, watch_table)
+
+NAME = "watch"
+HELP = "reconstruct every raw file dropped into a folder (a crash-safe service)"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``blochmap watch`` (the solver options are those of ``reconstruct``)."""
+    parser.add_argument("inbox", metavar="INBOX", help="folder that receives raw files")
+    parser.add_argument("--out", required=True, metavar="OUTBOX", help="folder for maps and logs")
+    parser.add_argument("--ranks", type=int, help="MPI ranks per job (default 1: no MPI)")
+    parser.add_argument("--settle", type=float,
+                        help="seconds a file must stay unchanged before it is taken (default 3)")
+    parser.add_argument("--poll", type=float, help="seconds between looks at INBOX (default 1)")
+    parser.add_argument("--timeout", type=float,
+                        help="seconds a job may run before it fails (default 7200; 0: no limit)")
+    parser.add_argument("--once", action="store_true",
+                        help="stop when INBOX has nothing left to take (for scripts and cron)")
+    add_model_arguments(parser)
+
+
+def settings_and_options(args) -> tuple[WatchSettings, dict]:
+    """Watcher settings and base reconstruction options from --config and the command line,
+    validated now so that a bad configuration stops the start, not every job."""
+    document = read_toml(args.config, args.config) if args.config else {}
+    where = args.config or "options"
+    given = {name: getattr(args, name) for name in ("settle", "poll", "timeout", "ranks")}
+    settings = WatchSettings(**{**watch_table(document, where),
+                                **{k: v for k, v in given.items() if v is not None}})
+    options = reconstruct_table(document, where)
+    options.update({name: getattr(args, name) for name in OVERRIDES
+                    if getattr(args, name, None) is not None})
+    job_options(options, settings, None)
+    if settings.ranks > 1:
+        mpiexec_path()
+    return settings, options
+
+
+class StopFlag:
+    """Set by SIGTERM/SIGINT; a plain attribute, safe to set from a signal handler."""
+
+    def __init__(self):
+        self.stopping = False
+
+    def __call__(self) -> bool:
+        return self.stopping
+
+    def set(self, signum=None, frame=None) -> None:
+        self.stopping = True
+
+    def wait(self, seconds: float) -> None:
+        """Sleep up to `seconds`, returning soon after a stop signal."""
+        end = time.monotonic() + seconds
+        while not self.stopping and time.monotonic() < end:
+            time.sleep(min(0.1, max(0.0, end - time.monotonic())))
+
+
+def run(args) -> int:
+    """Serve INBOX until a stop signal (or, with --once, until it is empty)."""
+    settings, options = settings_and_options(args)
+    inbox = Inbox.open(args.inbox, args.out)
+    stop = StopFlag()
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, stop.set)
+    with locked(inbox):
+        default_log(f"watching {inbox.root} → {inbox.outbox} (settle {settings.settle:g} s, "
+                    f"poll {settings.poll:g} s, timeout {settings.timeout:g} s, ranks "
+                    f"{settings.ranks})")
+        Watcher(inbox, settings, options).run(stop, stop.wait, once=args.once)
+        default_log("stopped" if stop() else "nothing left to take; stopped")
+    return 0
+
+
+
