@@ -150,11 +150,15 @@ class Inbox:
 
     @classmethod
     def open(cls, inbox: str, outbox: str) -> "Inbox":
-        """Check both directories exist and differ, create the state folders."""
+        """Check both are folders (created when missing) and differ, create the state folders."""
         root, out = Path(inbox).absolute(), Path(outbox).absolute()
         for path, what in ((root, "INBOX"), (out, "OUTBOX")):
-            if not path.is_dir():
-                raise InputError(f"{path}: {what} is not an existing directory")
+            if os.path.lexists(path) and not path.is_dir():
+                raise InputError(f"{path}: {what} exists and is not a folder")
+            try:
+                path.mkdir(parents=True, exist_ok=True)
+            except OSError as error:
+                raise InputError(f"{path}: cannot create {what} ({error.strerror})") from None
         if root.resolve() == out.resolve():
             raise InputError(f"{out}: OUTBOX must not be INBOX itself (maps would be taken as input)")
         layout = cls(root, out)

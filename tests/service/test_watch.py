@@ -413,6 +413,14 @@ def test_watch_refuses_a_bad_configuration(tmp_path, capsys):
     assert "must not be INBOX" in capsys.readouterr().err
 
 
+def test_missing_inbox_and_outbox_are_created(tmp_path):
+    inbox = Inbox.open(tmp_path / "a" / "in", tmp_path / "b" / "out")
+    assert inbox.processing.is_dir() and inbox.outbox.is_dir()
+    (tmp_path / "file").touch()
+    with pytest.raises(InputError, match="not a folder"):
+        Inbox.open(tmp_path / "file", tmp_path / "out")
+
+
 # --- end to end: the real `blochmap watch` ------------------------------------------------
 
 
@@ -564,3 +572,4 @@ def test_end_to_end_sigterm_stops_and_the_job_runs_on_restart(service_factory, r
     assert again.process.wait(timeout=90) == 0
     assert (again.inbox / "done" / "job.h5").exists()
     assert "attempt 1 of 2" in (again.outbox / "job.log").read_text().split("=== stopped")[-1]
+
