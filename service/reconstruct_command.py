@@ -87,12 +87,26 @@ def check_output(path: str) -> None:
 
 
 def run(args) -> int:
-    """Validate everything, then reconstruct and write the maps."""
-    from service.pipeline import run_reconstruction
+    """Validate everything, then reconstruct and write the maps.
 
-    config = config_from_args(args)
-    check_output(args.output)
-    raw = read_input(args)
-    b1 = io.read_b1_map(args.b1_map, raw.image_shape) if args.b1_map else None
-    run_reconstruction(raw, config, args.output, b1_map=b1, png=args.png)
+    Under ``mpiexec -n N`` rank 0 does all of this with the Bloch model spread over the ranks;
+    ranks > 0 serve as workers.  A failing or silent rank ends the job with one message.
+    """
+    from service.pipeline import run_reconstruction
+    from workers import WorkerFailure, bloch_world
+
+    with bloch_world() as world:
+        if world.is_worker:
+            return world.serve()
+        config = config_from_args(args)
+        check_output(args.output)
+        raw = read_input(args)
+        b1 = io.read_b1_map(args.b1_map, raw.image_shape) if args.b1_map else None
+        factory = world.bloch_factory if world.size > 1 else None  # None: as without MPI
+        try:
+            run_reconstruction(raw, config, args.output, b1_map=b1, png=args.png,
+                               bloch_factory=factory)
+        except WorkerFailure as failure:
+            print(f"blochmap: error: {failure}", file=sys.stderr)
+            return 1
     return 0

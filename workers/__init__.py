@@ -1,0 +1,84 @@
+"""Distributed Bloch simulation over MPI ranks (coordinator rank 0, workers ranks > 0).
+
+Use from a command::
+
+    with bloch_world() as world:
+        if world.is_worker:
+            return world.serve()          # ranks > 0: answer tasks until shutdown
+        ... reconstruct(raw, config, bloch_factory=world.bloch_factory) ...
+
+Without an MPI launcher (plain ``blochmap``) or with one rank, mpi4py is not touched and the
+factory is the single-process :class:`solver.bloch_model.BlochSignalModel`.  Leaving the block
+with an exception shuts the workers down with exit status 1.
+"""
+from __future__ import annotations
+
+from contextlib import contextmanager
+from functools import partial
+
+from solver.bloch_model import BlochSignalModel
+from workers.pool import WorkerFailure, launched_by_mpi
+
+__all__ = ["World", "WorkerFailure", "bloch_world"]
+
+
+class World:
+    """This process's role in the job and the Bloch model factory for the coordinator."""
+
+    def __init__(self, link=None, n_tiles: int | None = None):
+        from workers import pool
+
+        self.link = link
+        self.rank = 0 if link is None else link.rank
+        self.size = 1 if link is None else link.size
+        self.pool = pool.Pool(link) if link is not None and self.rank == 0 else None
+        self.n_tiles = n_tiles
+
+    @property
+    def is_worker(self) -> bool:
+        """True on ranks > 0."""
+        return self.rank != 0
+
+    @property
+    def bloch_factory(self):
+        """``factory(setup)`` → Bloch model (distributed when there are several ranks)."""
+        if self.pool is None or self.size == 1:
+            return BlochSignalModel
+        from workers.distributed import DistributedBlochModel
+
+        return partial(DistributedBlochModel, pool=self.pool, n_tiles=self.n_tiles)
+
+    def serve(self) -> int:
+        """Worker loop (ranks > 0); returns the exit status (0, or 1 when the job failed)."""
+        from workers.distributed import TileModel
+        from workers.pool import serve
+
+        return serve(self.link, TileModel)
+
+    def close(self, failed: bool) -> None:
+        """Coordinator: shut the workers down; worker: stop the heartbeat."""
+        if self.pool is not None:
+            self.pool.close(failed)
+        elif self.link is not None:
+            self.link.close()
+
+
+@contextmanager
+def bloch_world(n_tiles: int | None = None, timeout: float | None = None):
+    """Join the MPI job if launched by one (see the module docstring); yields a :class:`World`.
+
+    ``timeout`` [s]: silence after which a peer counts as dead (default: environment
+    ``BLOCHMAP_MPI_TIMEOUT`` or 30 s).
+    """
+    if not launched_by_mpi():
+        yield World(None, n_tiles)
+        return
+    from workers.pool import connect
+
+    world = World(connect(timeout), n_tiles)
+    try:
+        yield world
+    except BaseException:
+        world.close(failed=True)
+        raise
+    world.close(failed=False)

@@ -1,0 +1,115 @@
+"""Checks of the distributed Bloch model, run under ``mpiexec -n N`` by tests/workers/test_mpi.py.
+
+Rank 0 compares DistributedBlochModel with the serial BlochSignalModel (forward, J, Jᴴ, column
+norms), runs the dot-product and finite-difference tests through it, and checks that a fixed
+tile count gives bit-identical values for this rank count and for one rank.  It prints one
+line ``MPI-CHECKS OK <figures>`` on success; any failed check raises (non-zero exit).
+"""
+from __future__ import annotations
+
+import json
+import sys
+
+import numpy as np
+
+from solver import protocols
+from solver.bloch_model import BlochSetup, BlochSignalModel, binning_matrix
+from solver.parameters import Param
+from solver.pulses import PulseShape
+from workers import bloch_world
+from workers.distributed import DistributedBlochModel
+
+N_VOXELS = 23
+N_TR = 40
+
+
+class SingleRankPool:
+    """A pool without workers: DistributedBlochModel on one rank, no MPI."""
+
+    size = 1
+    workers = range(0)
+
+    def new_model_id(self) -> int:
+        return 1
+
+
+def small_setup() -> BlochSetup:
+    """IR-bSSFP, 40 TRs binned into 8 frames, R1/R2/B1 estimated."""
+    sequence = protocols.ir_bssfp(4.5e-3, 2.25e-3, np.radians(45.0), N_TR,
+                                  PulseShape("sinc", 0.9e-3, 3.5, 0.46))
+    binning = binning_matrix(np.arange(N_TR) // 5, 8, sequence.receiver_phases())
+    return BlochSetup(sequence, binning, None, (Param.R1, Param.R2, Param.B1), 1e-7, 1e-9)
+
+
+def tissue(rng):
+    r1 = 1 / rng.uniform(0.3, 2.0, N_VOXELS)
+    r2 = 1 / rng.uniform(0.04, 0.3, N_VOXELS)
+    b1 = rng.uniform(0.8, 1.2, N_VOXELS)
+    return r1, r2, b1
+
+
+def evaluate(model, r1, r2, b1, direction, residual, weights) -> dict:
+    """All four outputs of ``model`` at one point."""
+    return {"signal": model.linearize(r1, r2, b1), "jvp": model.jvp(direction),
+            "vjp": model.vjp(residual), "norms": model.column_norms(weights)}
+
+
+def relative(a, b) -> float:
+    return float(np.max(np.abs(a - b)) / np.max(np.abs(b)))
+
+
+def check(pool) -> dict:
+    """Distributed vs serial, adjoint, derivative and tile-count reproducibility."""
+    rng = np.random.default_rng(1)
+    setup = small_setup()
+    r1, r2, b1 = tissue(rng)
+    n_params, n_frames = len(setup.parameters), setup.n_frames
+    direction = rng.standard_normal((n_params, N_VOXELS)) + 1j * rng.standard_normal(
+        (n_params, N_VOXELS))
+    residual = rng.standard_normal((n_frames, N_VOXELS)) + 1j * rng.standard_normal(
+        (n_frames, N_VOXELS))
+    weights = rng.uniform(0.1, 2.0, N_VOXELS)
+    serial = evaluate(BlochSignalModel(setup), r1, r2, b1, direction, residual, weights)
+    model = DistributedBlochModel(setup, pool)
+    distributed = evaluate(model, r1, r2, b1, direction, residual, weights)
+    figures = {f"serial_{k}": relative(distributed[k], serial[k]) for k in serial}
+    assert max(figures.values()) < 1e-6, figures
+    lhs = np.vdot(residual, model.jvp(direction))
+    rhs = np.vdot(model.vjp(residual), direction)
+    figures["adjoint"] = float(abs(lhs - rhs) / abs(lhs))
+    assert figures["adjoint"] < 1e-12, figures
+    figures["derivative"] = derivative_mismatch(model, r1, r2, b1, rng)
+    assert figures["derivative"] < 1e-4, figures
+    fixed = evaluate(DistributedBlochModel(setup, pool, n_tiles=6), r1, r2, b1, direction,
+                     residual, weights)
+    alone = evaluate(DistributedBlochModel(setup, SingleRankPool(), n_tiles=6), r1, r2, b1,
+                     direction, residual, weights)
+    figures["bit_identical"] = all(np.array_equal(fixed[k], alone[k]) for k in fixed)
+    assert figures["bit_identical"], "6 tiles: values differ between 1 rank and this count"
+    model.close()
+    return figures
+
+
+def derivative_mismatch(model, r1, r2, b1, rng) -> float:
+    """Central finite difference of the signal along a real direction vs J·d."""
+    direction = rng.standard_normal((3, N_VOXELS)) * np.array([[0.05], [1.0], [0.01]])
+    step = 1e-3
+    model.linearize(r1, r2, b1)
+    jvp = model.jvp(direction)
+    plus = model.linearize(*(p + step * d for p, d in zip((r1, r2, b1), direction)))
+    minus = model.linearize(*(p - step * d for p, d in zip((r1, r2, b1), direction)))
+    model.linearize(r1, r2, b1)
+    return relative((plus - minus) / (2 * step), jvp)
+
+
+def main() -> int:
+    with bloch_world(timeout=20.0) as world:
+        if world.is_worker:
+            return world.serve()
+        figures = check(world.pool if world.pool is not None else SingleRankPool())
+        print("MPI-CHECKS OK", json.dumps({"ranks": world.size, **figures}), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

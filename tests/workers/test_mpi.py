@@ -1,0 +1,141 @@
+"""MPI tests: each starts its own ``mpiexec -n N`` (the mpich wheel's, beside sys.executable).
+
+* the distributed Bloch model equals the serial one, passes the dot-product and
+  finite-difference tests, and a fixed tile count is bit-identical across rank counts;
+* maps from 1 and 2 ranks agree to 1e-4 (shared 24×24 data, skipped when absent);
+* a worker raising, killed or stopped (silent) ends the job within a bounded time, non-zero,
+  with one message naming the rank and no maps file; a validation error is reported once.
+"""
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service import io
+
+BIN = Path(sys.executable).parent
+MPIEXEC = BIN / "mpiexec"
+CHECKS = Path(__file__).resolve().parent / "mpi_checks.py"
+SHARED = Path(os.environ.get("BLOCHMAP_SHARED_DATA",
+                             Path(__file__).resolve().parents[3] / "shared" / "data"))
+TUBES24 = SHARED / "tubes24-singleshot.ismrmrd.h5"
+LIMIT = 60  #: seconds any launched job may take before the test fails
+
+pytestmark = pytest.mark.skipif(not MPIEXEC.exists(), reason="mpiexec (mpich wheel) not found")
+
+
+def environment(**extra) -> dict:
+    """This process's environment without launcher variables (pytest may run under MPI)."""
+    env = {k: v for k, v in os.environ.items()
+           if not k.startswith(("PMI_", "PMIX_", "OMPI_", "MPI_LOCAL", "BLOCHMAP_TEST_"))}
+    env.update(OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", **extra)
+    return env
+
+
+def launch(ranks: int, arguments, **extra):
+    """Run ``python ARGUMENTS`` under ``mpiexec -n ranks`` (ranks 0: no mpiexec)."""
+    command = [sys.executable, *map(str, arguments)]
+    if ranks:
+        command = [str(MPIEXEC), "-n", str(ranks), *command]
+    start = time.monotonic()
+    done = subprocess.run(command, capture_output=True, text=True, timeout=LIMIT,
+                          env=environment(**extra))
+    return done, time.monotonic() - start
+
+
+def reconstruct(ranks: int, raw: Path, output: Path, *options, **extra):
+    return launch(ranks, ["-m", "service.cli", "reconstruct", raw, "-o", output, *options],
+                  **extra)
+
+
+@pytest.fixture(scope="module")
+def tiny_raw(tmp_path_factory) -> Path:
+    """16×16 single-shot phantom, 30 TRs, 2 coils (seconds to reconstruct)."""
+    base = tmp_path_factory.mktemp("mpi") / "tiny"
+    done, _ = launch(0, ["-m", "service.cli", "phantom", "-o", base, "--size", "16",
+                         "--repetitions", "30", "--coils", "2",
+                         "--trajectory", "radial-single-shot"])
+    assert done.returncode == 0, done.stderr
+    return Path(f"{base}.ismrmrd.h5")
+
+
+TINY = ("--steps", "1", "--spokes-per-frame", "5")
+
+
+@pytest.mark.parametrize("ranks", [2, 3])
+def test_distributed_model_matches_serial_and_passes_adjoint_and_derivative(ranks):
+    done, _ = launch(ranks, [CHECKS])
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "MPI-CHECKS OK" in done.stdout
+
+
+@pytest.mark.skipif(not TUBES24.exists(), reason=f"shared data {TUBES24} absent")
+def test_maps_from_one_and_two_ranks_agree(tmp_path):
+    serial, parallel = tmp_path / "serial.h5", tmp_path / "parallel.h5"
+    done, _ = reconstruct(0, TUBES24, serial, "--steps", "2")
+    assert done.returncode == 0, done.stderr
+    done, _ = reconstruct(2, TUBES24, parallel, "--steps", "2")
+    assert done.returncode == 0, done.stderr
+    one, two = io.read_maps(serial), io.read_maps(parallel)
+    for name in ("T1", "T2", "M0"):
+        a, b = np.asarray(one[name]), np.asarray(two[name])
+        assert np.max(np.abs(a - b)) <= 1e-4 * np.max(np.abs(a)), name
+
+
+def _assert_failed_cleanly(done, seconds, output: Path, *phrases):
+    assert done.returncode != 0
+    assert seconds < 30, f"took {seconds:.0f} s"
+    assert not output.exists()
+    assert not [p for p in output.parent.iterdir() if p.name.startswith(output.name)]
+    errors = [line for line in done.stderr.splitlines() if line.startswith("blochmap: error")]
+    assert len(errors) == 1, done.stderr
+    for phrase in phrases:
+        assert phrase in errors[0], done.stderr
+
+
+def test_worker_error_ends_the_job_with_one_message_and_no_maps(tiny_raw, tmp_path):
+    output = tmp_path / "maps.h5"
+    done, seconds = reconstruct(2, tiny_raw, output, *TINY, BLOCHMAP_TEST_FAIL_RANK="1")
+    _assert_failed_cleanly(done, seconds, output, "rank 1", "injected failure")
+
+
+def test_stopped_worker_is_detected_by_its_silence(tiny_raw, tmp_path):
+    output = tmp_path / "maps.h5"
+    done, seconds = reconstruct(2, tiny_raw, output, *TINY, BLOCHMAP_TEST_STOP_RANK="1",
+                                BLOCHMAP_MPI_TIMEOUT="3")
+    _assert_failed_cleanly(done, seconds, output, "rank 1")
+
+
+def test_killed_worker_does_not_hang_the_coordinator(tiny_raw, tmp_path):
+    output = tmp_path / "maps.h5"
+    done, seconds = reconstruct(2, tiny_raw, output, *TINY, BLOCHMAP_TEST_KILL_RANK="1",
+                                BLOCHMAP_MPI_TIMEOUT="3")
+    assert done.returncode != 0 and seconds < 30
+    assert not output.exists()
+
+
+def test_validation_error_is_reported_once_and_every_rank_exits(tmp_path):
+    output = tmp_path / "maps.h5"
+    done, seconds = reconstruct(2, tmp_path / "missing.h5", output)
+    _assert_failed_cleanly(done, seconds, output, "missing.h5")
+
+
+def test_two_ranks_reconstruct_the_tiny_phantom(tiny_raw, tmp_path):
+    output = tmp_path / "maps.h5"
+    done, _ = reconstruct(2, tiny_raw, output, *TINY)
+    assert done.returncode == 0, done.stderr
+    assert io.read_maps(output)["T1"].shape == (16, 16)
+
+
+def test_without_a_launcher_mpi_is_not_initialised():
+    code = ("import sys\nfrom workers import bloch_world\n"
+            "with bloch_world() as world:\n"
+            "    assert not world.is_worker and world.size == 1\n"
+            "    assert world.bloch_factory.__name__ == 'BlochSignalModel'\n"
+            "assert 'mpi4py.MPI' not in sys.modules\n")
+    done, _ = launch(0, ["-c", code])
+    assert done.returncode == 0, done.stderr

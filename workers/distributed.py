@@ -1,0 +1,157 @@
+"""The Bloch signal model spread over MPI ranks: a drop-in for ``BlochSignalModel``.
+
+The support voxels are split into tiles (workers/partition.py); every rank, the coordinator
+included, simulates its tiles with :func:`solver.bloch_model.simulate_frames` and keeps their
+sensitivities.  ``jvp``/``vjp`` scatter the direction/residual columns of each rank's voxels and
+gather the pointwise products; sensitivities never leave their rank (thesis sec. "Derivative
+Operator and Its Adjoint": J and Jᴴ are pointwise in the voxels).  ``column_norms`` sums the
+per-tile squared norms in tile order, so the reduction does not depend on the rank count.
+
+Per call the coordinator sends, for a worker holding V_w voxels, F frames and P parameters
+(complex128, 16 bytes): linearize 3·8·V_w and receives 16·F·V_w; jvp 16·P·V_w → 16·F·V_w;
+vjp 16·F·V_w → 16·P·V_w; column_norms 8·V_w → 8·P·(tiles).
+"""
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+
+import numpy as np
+
+from solver.bloch_model import BlochSetup, BlochSignalModel
+from workers.partition import partition
+from workers.protocol import payload_bytes
+
+
+class TileModel:
+    """One rank's share: a :class:`BlochSignalModel` per tile, so each tile is one CVODE system."""
+
+    def __init__(self, setup: BlochSetup):
+        self.setup = setup
+        self._tiles = []
+        self._bounds = np.zeros(1, int)
+
+    def linearize(self, r1, r2, b1, tile_sizes) -> np.ndarray:
+        """Simulate every tile (r1, r2 [1/s], b1 for this rank's voxels); signal (F, V_w)."""
+        self._bounds = np.concatenate([[0], np.cumsum(tile_sizes, dtype=int)])
+        self._tiles = [BlochSignalModel(self.setup) for _ in tile_sizes]
+        signals = [model.linearize(r1[a:b], r2[a:b], b1[a:b])
+                   for model, a, b in zip(self._tiles, self._bounds[:-1], self._bounds[1:])]
+        return self._columns(signals, self.setup.n_frames)
+
+    def jvp(self, direction: np.ndarray) -> np.ndarray:
+        """Σ_p ∂s/∂p·d_p per voxel of this rank, (n_params, V_w) → (F, V_w)."""
+        return self._columns([model.jvp(part) for model, part in self._split(direction)],
+                             self.setup.n_frames)
+
+    def vjp(self, residual: np.ndarray) -> np.ndarray:
+        """Σ_f conj(∂s_f/∂p)·r_f per voxel of this rank, (F, V_w) → (n_params, V_w)."""
+        return self._columns([model.vjp(part) for model, part in self._split(residual)],
+                             len(self.setup.parameters))
+
+    def column_norms(self, weights: np.ndarray) -> np.ndarray:
+        """Squared weighted column norms of every tile, (n_tiles_w, n_params)."""
+        rows = [model.column_norms(part) ** 2 for model, part in self._split(weights)]
+        return np.array(rows, float).reshape(len(rows), len(self.setup.parameters))
+
+    def _split(self, values: np.ndarray):
+        return [(model, values[..., a:b])
+                for model, a, b in zip(self._tiles, self._bounds[:-1], self._bounds[1:])]
+
+    @staticmethod
+    def _columns(parts, rows: int) -> np.ndarray:
+        return np.concatenate(parts, axis=-1) if parts else np.zeros((rows, 0), complex)
+
+
+class DistributedBlochModel:
+    """``BlochSignalModel`` semantics with the voxels spread over the ranks of ``pool``.
+
+    ``n_tiles`` None: one tile per rank (fastest); a fixed count makes the values independent
+    of the number of ranks (bit for bit).  ``stats`` counts, per method, calls, wall seconds,
+    seconds of the coordinator's own share ("local") and the array bytes sent and received.
+    """
+
+    def __init__(self, setup: BlochSetup, pool, n_tiles: int | None = None):
+        self.setup = setup
+        self.pool = pool
+        self.n_tiles = n_tiles
+        self.local = TileModel(setup)
+        self.model = pool.new_model_id()
+        self.stats = defaultdict(lambda: defaultdict(float))
+        self._partition = None
+        for rank in pool.workers:
+            pool.send(rank, "open", self.model, (setup,))
+
+    @property
+    def n_frames(self) -> int:
+        """Frames per voxel."""
+        return self.setup.n_frames
+
+    def linearize(self, r1, r2, b1) -> np.ndarray:
+        """Simulate on all ranks, keep the sensitivities there, return the signals (F, V)."""
+        r1, r2, b1 = (np.asarray(v, float) for v in np.broadcast_arrays(
+            np.atleast_1d(r1), np.atleast_1d(r2), np.atleast_1d(b1)))
+        self._partition = partition(r1.size, self.pool.size, self.n_tiles)
+        part = self._partition
+
+        def payload(rank):
+            voxels = part.voxels_of(rank)
+            return r1[voxels], r2[voxels], b1[voxels], part.tile_sizes_of(rank)
+        return self._scatter_gather("linearize", payload, self.n_frames)
+
+    def jvp(self, direction: np.ndarray) -> np.ndarray:
+        """Σ_p ∂s/∂p · d_p for d of shape (n_params, V) → (F, V)."""
+        direction = np.asarray(direction)
+        return self._scatter_gather(
+            "jvp", lambda rank: (direction[:, self._partition.voxels_of(rank)],), self.n_frames)
+
+    def vjp(self, residual: np.ndarray) -> np.ndarray:
+        """Σ_f conj(∂s_f/∂p) · r_f for r of shape (F, V) → (n_params, V)."""
+        residual = np.asarray(residual)
+        return self._scatter_gather(
+            "vjp", lambda rank: (residual[:, self._partition.voxels_of(rank)],),
+            len(self.setup.parameters))
+
+    def column_norms(self, weights: np.ndarray) -> np.ndarray:
+        """sqrt(Σ_v w_v Σ_f |∂s_f(v)/∂p|²) per parameter, summed per tile in tile order."""
+        weights = np.asarray(weights)
+        part = self._partition
+        squared = self._exchange(
+            "column_norms", lambda rank: (weights[part.voxels_of(rank)],))
+        per_tile = np.zeros((len(part.tiles), len(self.setup.parameters)))
+        for rank, rows in enumerate(squared):
+            per_tile[list(part.ranks[rank])] = rows
+        return np.sqrt(np.sum(per_tile, axis=0))
+
+    def close(self) -> None:
+        """Drop the sensitivities on every rank."""
+        for rank in self.pool.workers:
+            self.pool.send(rank, "close", self.model)
+        self.local = TileModel(self.setup)
+
+    def _scatter_gather(self, kind: str, payload, rows: int) -> np.ndarray:
+        """Run ``kind`` on every rank's voxels and place the answers in (rows, V)."""
+        answers = self._exchange(kind, payload)
+        out = np.empty((rows, self._partition.n_voxels), complex)
+        for rank, values in enumerate(answers):
+            out[:, self._partition.voxels_of(rank)] = values
+        return out
+
+    def _exchange(self, kind: str, payload) -> list:
+        """Send ``payload(rank)`` to every worker, do rank 0's share, collect in rank order."""
+        stats = self.stats[kind]
+        start = time.perf_counter()
+        sequences = {}
+        for rank in self.pool.workers:
+            message = payload(rank)
+            stats["bytes_sent"] += payload_bytes(message)
+            sequences[rank] = self.pool.send(rank, kind, self.model, message)
+        local_start = time.perf_counter()
+        answers = [getattr(self.local, kind)(*payload(0))]
+        stats["local_seconds"] += time.perf_counter() - local_start
+        for rank in self.pool.workers:
+            answers.append(self.pool.receive(rank, sequences[rank]))
+            stats["bytes_received"] += payload_bytes(answers[-1])
+        stats["calls"] += 1
+        stats["seconds"] += time.perf_counter() - start
+        return answers

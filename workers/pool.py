@@ -1,0 +1,279 @@
+"""The MPI pool: coordinator side (rank 0) and the worker loop (ranks > 0).
+
+The only module that imports mpi4py.  Messages (workers/protocol.py) travel pickled over a
+duplicate of COMM_WORLD; a second duplicate carries heartbeats: every rank's background thread
+sends one every :data:`HEARTBEAT_INTERVAL` seconds to its peers (the coordinator to every worker,
+a worker to the coordinator), so a waiting rank can tell a busy peer from a dead one.
+
+Failure semantics:
+
+* a worker that raises answers with an :class:`~workers.protocol.Error`; the coordinator raises
+  :class:`WorkerFailure` naming the rank and the cause, then shuts every worker down (exit 1);
+* a peer silent (no message, no heartbeat) for ``timeout`` seconds is taken as dead: the
+  coordinator raises :class:`WorkerFailure` and aborts the job after reporting it; a worker whose
+  coordinator fell silent reports it and aborts the job (``MPI_Abort``);
+* nothing blocks without a deadline: receives poll ``Iprobe``, sends are ``isend`` completed
+  while polling.
+
+Environment: ``BLOCHMAP_MPI_TIMEOUT`` [s] overrides the default silence limit;
+``BLOCHMAP_TEST_FAIL_RANK=r`` makes worker r raise in its first ``linearize`` and
+``BLOCHMAP_TEST_KILL_RANK=r`` makes it kill itself there, ``BLOCHMAP_TEST_STOP_RANK=r`` stop
+itself (SIGSTOP: alive for the launcher, silent for its peers) — for the failure tests.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import threading
+import time
+import traceback
+
+from workers.protocol import MODEL_TASKS, UNANSWERED, Error, Result, Task
+
+COORDINATOR = 0
+HEARTBEAT_INTERVAL = 0.5  #: seconds between heartbeats
+DEFAULT_TIMEOUT = 30.0  #: seconds of silence after which a peer counts as dead
+TIMEOUT_ENV = "BLOCHMAP_MPI_TIMEOUT"
+FAIL_ENV = "BLOCHMAP_TEST_FAIL_RANK"
+KILL_ENV = "BLOCHMAP_TEST_KILL_RANK"
+STOP_ENV = "BLOCHMAP_TEST_STOP_RANK"
+TASK_TAG, ANSWER_TAG, HEARTBEAT_TAG = 11, 12, 13
+_LAUNCHER_VARIABLES = ("PMI_RANK", "PMI_SIZE", "PMIX_RANK", "OMPI_COMM_WORLD_SIZE")
+
+
+class WorkerFailure(RuntimeError):
+    """A rank failed or fell silent; ``str(error)`` is one sentence naming rank and cause."""
+
+
+class PeerLost(WorkerFailure):
+    """A peer sent nothing (not even a heartbeat) within the timeout."""
+
+
+def launched_by_mpi(environ=None) -> bool:
+    """True when an MPI launcher (mpiexec, srun with PMI) started this process."""
+    environ = os.environ if environ is None else environ
+    return any(name in environ for name in _LAUNCHER_VARIABLES)
+
+
+def timeout_from_environment(default: float = DEFAULT_TIMEOUT) -> float:
+    """Silence limit [s] from ``BLOCHMAP_MPI_TIMEOUT`` (positive number) or the default."""
+    text = os.environ.get(TIMEOUT_ENV)
+    if not text:
+        return default
+    value = float(text)
+    if not value > 0:
+        raise ValueError(f"{TIMEOUT_ENV} must be a positive number of seconds, got {text!r}")
+    return value
+
+
+class _Heartbeat(threading.Thread):
+    """Background thread sending an empty message to every peer each ``interval`` seconds."""
+
+    def __init__(self, comm, peers, interval: float):
+        super().__init__(name="blochmap-heartbeat", daemon=True)
+        self.comm, self.peers, self.interval = comm, tuple(peers), interval
+        self._stopping = threading.Event()
+        self._requests = []
+
+    def run(self) -> None:
+        while not self._stopping.wait(self.interval):
+            self._requests = [r for r in self._requests if not r.Test()]
+            self._requests += [self.comm.isend(None, dest=peer, tag=HEARTBEAT_TAG)
+                               for peer in self.peers]
+
+    def stop(self) -> None:
+        self._stopping.set()
+        self.join()
+
+
+class Link:
+    """Point-to-point messages with deadlines between this rank and its peers."""
+
+    def __init__(self, comm, heartbeat_comm, timeout: float):
+        self.comm, self.heartbeat_comm, self.timeout = comm, heartbeat_comm, timeout
+        self.rank, self.size = comm.Get_rank(), comm.Get_size()
+        self._pending = []
+        self._last_seen = {}
+        peers = range(1, self.size) if self.rank == COORDINATOR else (COORDINATOR,)
+        self._heartbeat = _Heartbeat(heartbeat_comm, peers, HEARTBEAT_INTERVAL)
+        self._heartbeat.start()
+
+    def post(self, dest: int, message, tag: int) -> None:
+        """Send without blocking; completion is driven by later polling."""
+        self._pending.append(self.comm.isend(message, dest=dest, tag=tag))
+        self._progress()
+
+    def receive(self, source: int, tag: int):
+        """The next message from ``source``; raises :class:`PeerLost` after ``timeout`` of silence."""
+        start = time.monotonic()
+        while True:
+            if self.comm.Iprobe(source=source, tag=tag):
+                message = self.comm.recv(source=source, tag=tag)
+                self._last_seen[source] = time.monotonic()
+                return message
+            self._progress()
+            now = time.monotonic()
+            silent = now - max(start, self._last_seen.get(source, start))
+            if silent > self.timeout:
+                raise PeerLost(f"rank {source} sent nothing for {silent:.0f} s "
+                               f"(killed or hung); giving up")
+            time.sleep(0 if now - start < 0.002 else 0.0005)
+
+    def _progress(self) -> None:
+        """Complete finished sends and note heartbeats received."""
+        from mpi4py import MPI
+
+        self._pending = [r for r in self._pending if not r.Test()]
+        while self.heartbeat_comm.Iprobe(source=MPI.ANY_SOURCE, tag=HEARTBEAT_TAG):
+            status = MPI.Status()
+            self.heartbeat_comm.recv(source=MPI.ANY_SOURCE, tag=HEARTBEAT_TAG, status=status)
+            self._last_seen[status.Get_source()] = time.monotonic()
+
+    def flush(self, seconds: float) -> bool:
+        """Wait up to ``seconds`` for posted sends to complete; False if some did not."""
+        deadline = time.monotonic() + seconds
+        while self._pending and time.monotonic() < deadline:
+            self._progress()
+            time.sleep(0.0005)
+        return not self._pending
+
+    def close(self) -> None:
+        """Stop the heartbeat thread and drain what it left."""
+        self._heartbeat.stop()
+        self._progress()
+
+    def abort(self, code: int = 1) -> None:
+        """End every rank of the job (last resort when a peer is dead or hung)."""
+        sys.stderr.flush()
+        sys.stdout.flush()
+        self.comm.Abort(code)
+
+
+class Pool:
+    """Coordinator side: sends tasks to the workers and collects their answers."""
+
+    def __init__(self, link: Link):
+        self.link = link
+        self.size = link.size
+        self.failed = False
+        self.lost = False
+        self._sequence = 0
+        self._models = 0
+
+    @property
+    def workers(self) -> range:
+        """Worker ranks (1 … size−1)."""
+        return range(1, self.size)
+
+    def new_model_id(self) -> int:
+        """A fresh id for a distributed model."""
+        self._models += 1
+        return self._models
+
+    def send(self, rank: int, kind: str, model: int, payload: tuple = ()) -> int:
+        """Post a task to ``rank``; returns its sequence number."""
+        self._sequence += 1
+        self.link.post(rank, Task(kind, model, self._sequence, payload), TASK_TAG)
+        return self._sequence
+
+    def receive(self, rank: int, sequence: int):
+        """The value answered by ``rank`` for task ``sequence``; raises :class:`WorkerFailure`."""
+        try:
+            answer = self.link.receive(rank, ANSWER_TAG)
+        except PeerLost:
+            self.failed = self.lost = True
+            raise
+        if isinstance(answer, Error):
+            self.failed = True
+            raise WorkerFailure(answer.describe())
+        if not isinstance(answer, Result) or answer.sequence != sequence:
+            self.failed = True
+            raise WorkerFailure(f"rank {rank} answered out of order (protocol error)")
+        return answer.value
+
+    def close(self, failed: bool = False) -> None:
+        """Shut every worker down (exit status 1 if ``failed``); abort if one does not answer."""
+        failed = failed or self.failed
+        for rank in self.workers:
+            self.send(rank, "shutdown", 0, (failed,))
+        for rank in self.workers:
+            if not self._await_bye(rank):
+                self.lost = True
+        self.link.flush(self.link.timeout)
+        self.link.close()
+        if self.lost:
+            print("blochmap: aborting the MPI job (a rank stopped answering)", file=sys.stderr)
+            self.link.abort(1)
+
+    def _await_bye(self, rank: int) -> bool:
+        """Discard answers still in flight from ``rank`` until its ``bye``; False if silent."""
+        if self.lost:
+            return False
+        try:
+            while True:
+                answer = self.link.receive(rank, ANSWER_TAG)
+                if isinstance(answer, Result) and answer.value == "bye":
+                    return True
+        except PeerLost:
+            return False
+
+
+def serve(link: Link, factory) -> int:
+    """Worker loop: handle tasks until shutdown; exit status 0, or 1 if the job failed.
+
+    ``factory(setup)`` builds the per-rank model (methods named as in MODEL_TASKS).
+    """
+    models = {}
+    while True:
+        try:
+            task = link.receive(COORDINATOR, TASK_TAG)
+        except PeerLost as lost:
+            print(f"blochmap: error: rank {link.rank}: coordinator lost ({lost}); aborting",
+                  file=sys.stderr)
+            link.abort(1)
+        if task.kind == "shutdown":
+            link.post(COORDINATOR, Result(link.rank, task.sequence, "bye"), ANSWER_TAG)
+            link.flush(link.timeout)
+            return 1 if task.payload[0] else 0
+        try:
+            answer = Result(link.rank, task.sequence, _handle(task, models, factory, link.rank))
+        except Exception as error:  # reported to the coordinator, which tells the user
+            cause = f"{type(error).__name__}: {error}"
+            answer = Error(link.rank, task.sequence, task.kind, cause, traceback.format_exc())
+        if task.kind not in UNANSWERED or isinstance(answer, Error):
+            link.post(COORDINATOR, answer, ANSWER_TAG)
+
+
+def _handle(task: Task, models: dict, factory, rank: int):
+    """Run one task on this worker's models."""
+    if task.kind == "open":
+        models[task.model] = factory(*task.payload)
+        return None
+    if task.kind == "close":
+        models.pop(task.model, None)
+        return None
+    if task.kind == "linearize":
+        _injected_failure(rank)
+    if task.kind not in MODEL_TASKS:
+        raise ValueError(f"unexpected task {task.kind!r}")
+    return getattr(models[task.model], task.kind)(*task.payload)
+
+
+def _injected_failure(rank: int) -> None:
+    """Failure injection for the tests (see the module docstring)."""
+    if os.environ.get(KILL_ENV) == str(rank):
+        os.kill(os.getpid(), signal.SIGKILL)
+    if os.environ.get(STOP_ENV) == str(rank):
+        os.kill(os.getpid(), signal.SIGSTOP)
+    if os.environ.get(FAIL_ENV) == str(rank):
+        raise RuntimeError(f"injected failure ({FAIL_ENV}={rank})")
+
+
+def connect(timeout: float | None = None) -> Link:
+    """Join the MPI job: duplicate COMM_WORLD for tasks and heartbeats (collective)."""
+    from mpi4py import MPI
+
+    world = MPI.COMM_WORLD
+    comm, heartbeat_comm = world.Dup(), world.Dup()
+    return Link(comm, heartbeat_comm, timeout_from_environment() if timeout is None else timeout)
