@@ -1,0 +1,279 @@
+"""Pixel-wise reference and baseline maps: IR-SE T1, multi-TE SE T2, analytic IR-bSSFP.
+
+--model ir-se   INPUT: image series .npz (array "images" (n, ny, nx), real or complex, and
+                "ti" [s]) or .npy (n, ny, nx) with --times. Fits S = A - B exp(-TI/T1) (signed:
+                complex images are phase-corrected with the image at the longest TI) or its
+                magnitude. T2 is NaN (not measured).
+--model se      INPUT as above with "te" [s]: S = M0 exp(-TE/T2) (+ C with --offset), on
+                magnitudes. T1 is NaN.
+--model ir-bssfp-analytic
+                INPUT: raw IR-bSSFP data (as for reconstruct). Frames are gridded (density-
+                compensated adjoint NUFFT, --spokes-per-frame TRs per frame for single-shot
+                data), coil-combined per pixel as a rank-one frames x coils matrix (sign: the
+                first frame after the inversion is negative), and fitted pixel-wise with
+                S = S_ss - (S_ss + S0) exp(-t/T1*) averaged over each frame's TRs, then
+                T1 = T1* S0/S_ss cos(a/2), T2 = T1* sin^2(a/2) / (1 - S_ss/S0 cos(a/2)),
+                M0 = S0/sin(a/2) with Gaussian error propagation. Exact for hard pulses; biased
+                for real (sinc) pulses and slice profiles (docs/analysis.md).
+
+OUTPUT: a maps file (docs/formats.md) with /T1, /T2 [s], /M0, /coils and the uncertainties
+/T1_std, /T2_std, /M0_std (and the model's other parameters), written atomically; analyse it
+with ``blochmap analyze``.
+
+Examples:
+  blochmap fit --model ir-se ir-se.npz -o t1-reference.h5
+  blochmap fit --model se se.npy --times 0.015,0.055,0.095,0.135 --offset -o t2-reference.h5
+  blochmap fit --model ir-bssfp-analytic tubes24-singleshot.ismrmrd.h5 -o baseline.h5
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from service import fitting, io
+from service.errors import InputError
+
+NAME = "fit"
+HELP = "pixel-wise T1/T2 fits: IR-SE and SE references, analytic IR-bSSFP baseline"
+MODELS = ("ir-se", "se", "ir-bssfp-analytic")
+SIGNALS = ("auto", "magnitude", "signed")
+DEFAULT_MASK_FRACTION = 0.1
+"""Pixels are fitted where the signal reaches this fraction of its 99th percentile over the
+image [1] (the series' peak |signal|; for IR-bSSFP its RMS over the frames); elsewhere the
+maps are 0."""
+FIT_UNITS = {"T1_std": "s", "T2_std": "s", "M0_std": "a.u.", "T1_star": "s", "T1_star_std": "s",
+             "S_ss": "a.u.", "S0": "a.u.", "B": "a.u.", "C": "a.u.", "residual_rms": "a.u."}
+"""Units of the datasets a fit adds to the maps file."""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("input", help="image series (.npz/.npy) or raw data (ir-bssfp-analytic)")
+    parser.add_argument("--model", required=True, choices=MODELS, help="signal model")
+    parser.add_argument("-o", "--output", required=True, help="maps file (HDF5)")
+    parser.add_argument("--times", help="TI or TE list [s], comma-separated, or a one-column "
+                                        "text/CSV file (default: 'ti'/'te' of the .npz)")
+    parser.add_argument("--signal", choices=SIGNALS, default="auto",
+                        help="ir-se: magnitude or signed model (default: signed for complex or "
+                             "negative data)")
+    parser.add_argument("--offset", action="store_true", help="se: add a constant offset C")
+    parser.add_argument("--mask-fraction", type=float, default=DEFAULT_MASK_FRACTION,
+                        help="fit pixels whose signal (series peak; IR-bSSFP: RMS over frames) "
+                             "reaches this fraction of its 99th percentile (default %(default)s)")
+    parser.add_argument("--png", help="also write a PNG quick-look")
+    group = parser.add_argument_group("ir-bssfp-analytic")
+    group.add_argument("--spokes-per-frame", type=int, default=20,
+                       help="TRs per frame for single-shot data (default %(default)s)")
+    group.add_argument("--b1-map", help="HDF5 with /B1: flip angle B1*alpha in the conversion")
+    group.add_argument("--traj", help="BART trajectory .cfl base (with a BART kspace input)")
+    group.add_argument("--protocol", help="TOML protocol for BART input")
+
+
+# --- image series ----------------------------------------------------------------------------
+
+
+def read_series(path: str, model: str, times_option: str | None) -> tuple[np.ndarray, np.ndarray]:
+    """(images (n, ny, nx), times (n,) [s]) of an image-series file."""
+    name = "ti" if model == "ir-se" else "te"
+    if not Path(path).is_file():
+        raise InputError(f"{path}: no such file")
+    try:
+        loaded = np.load(path, allow_pickle=False)
+    except (ValueError, OSError) as error:
+        raise InputError(f"{path}: is neither a .npy nor a .npz numpy file ({error})") from None
+    if isinstance(loaded, np.ndarray):
+        images, stored = loaded, None
+    else:
+        with loaded:
+            if "images" not in loaded.files:
+                raise InputError(f"{path}: the .npz file has no array 'images' (has {', '.join(loaded.files)})")
+            images = loaded["images"]
+            stored = loaded[name] if name in loaded.files else None
+    times = parse_times(times_option) if times_option else stored
+    if times is None:
+        raise InputError(f"{path}: give the {name.upper()} values [s] with --times or as array '{name}'")
+    return _checked_series(path, images, np.asarray(times, dtype=float), name)
+
+
+def parse_times(option: str) -> np.ndarray:
+    """Times [s] from 'a,b,c' or a file with one value per line (or comma-separated)."""
+    text = Path(option).read_text() if Path(option).is_file() else option
+    fields = [field for field in text.replace("\n", ",").replace(";", ",").split(",") if field.strip()]
+    try:
+        return np.array([float(field) for field in fields])
+    except ValueError:
+        raise InputError(f"--times: expected numbers in seconds, got {option!r}") from None
+
+
+def _checked_series(path: str, images, times: np.ndarray, name: str):
+    images = np.asarray(images)
+    if images.ndim != 3 or images.dtype.kind not in "iufc":
+        raise InputError(f"{path}: images must be a numeric (n, ny, nx) array, got {images.dtype} {images.shape}")
+    if times.ndim != 1 or times.size != images.shape[0]:
+        raise InputError(f"{path}: {images.shape[0]} images but {times.size} {name.upper()} values")
+    if not np.all(np.isfinite(times)) or times.min() < 0 or not np.isfinite(images).all():
+        raise InputError(f"{path}: {name.upper()} values must be seconds >= 0 and images finite")
+    if times.max() > 100:
+        raise InputError(f"{path}: {name.upper()} values above 100 s look like milliseconds; give seconds")
+    if np.unique(times).size < 4:
+        raise InputError(f"{path}: a three-parameter fit needs at least 4 distinct {name.upper()} values")
+    return images, times
+
+
+def signal_mask(magnitude: np.ndarray, fraction: float) -> np.ndarray:
+    """Pixels whose peak magnitude over the series (axis 0) reaches `fraction` of its p99."""
+    peak = np.max(magnitude, axis=0)
+    return peak >= fraction * np.percentile(peak, 99)
+
+
+def signed_series(images: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """Real signal with the phase of the image at the longest time removed (per pixel)."""
+    if not np.iscomplexobj(images):
+        return images.astype(float)
+    reference = images[int(np.argmax(times))]
+    phase = np.exp(-1j * np.angle(reference))
+    return np.real(images * phase[None])
+
+
+def fit_series(args) -> tuple[dict, dict]:
+    """(maps, extra config) for the ir-se and se models."""
+    images, times = read_series(args.input, args.model, args.times)
+    mask = signal_mask(np.abs(images), args.mask_fraction)
+    if args.model == "ir-se":
+        signed = args.signal == "signed" or (args.signal == "auto" and (
+            np.iscomplexobj(images) or images.min() < 0))
+        series = signed_series(images, times) if signed else np.abs(images)
+        result = fitting.fit_ir_se(series[:, mask].T, times, magnitude=not signed)
+        fitted = {"T1": result.value("T1"), "T1_std": result.std("T1"), "M0": result.value("A"),
+                  "M0_std": result.std("A"), "B": result.value("B")}
+        missing, options = "T2", {"signal": "signed" if signed else "magnitude", "ti_s": times}
+    else:
+        result = fitting.fit_se(np.abs(images)[:, mask].T, times, offset=args.offset)
+        fitted = {"T2": result.value("T2"), "T2_std": result.std("T2"), "M0": result.value("M0"),
+                  "M0_std": result.std("M0")}
+        if args.offset:
+            fitted["C"] = result.value("C")
+        missing, options = "T1", {"offset": args.offset, "te_s": times}
+    fitted["residual_rms"] = result.residual_rms
+    maps = _images(fitted, mask)
+    maps[missing] = np.full(mask.shape, np.nan, np.float32)
+    return maps, options
+
+
+def _images(values: dict, mask: np.ndarray) -> dict:
+    """Scatter per-pixel values (P,) into (ny, nx) images, 0 outside `mask`."""
+    images = {}
+    for name, value in values.items():
+        image = np.zeros(mask.shape, np.result_type(value, np.float32))
+        image[mask] = value
+        images[name] = image
+    images["coils"] = np.ones((1, *mask.shape), np.complex64)
+    return images
+
+
+# --- IR-bSSFP frames -------------------------------------------------------------------------
+
+
+def frame_images(raw, spokes_per_frame: int) -> tuple[np.ndarray, np.ndarray]:
+    """(coil images (F, C, ny, nx) of the demodulated frames, frame of every TR (n_TR,))."""
+    from service.config import ReconConfig
+    from service.reconstruct import organise_frames
+    from solver.fourier import CartesianFFT
+    from solver.trajectory import grid_frames
+
+    frames = organise_frames(raw, ReconConfig(spokes_per_frame=spokes_per_frame))
+    ny, nx = raw.image_shape
+    if frames.trajectory is None:
+        images = CartesianFFT(frames.data.shape, frames.mask).adjoint(frames.data) / (ny * nx)
+    else:
+        n_frames, n_coils = frames.data.shape[:2]
+        data = frames.data.reshape(n_frames, n_coils, frames.spokes, frames.samples)
+        trajectory = frames.trajectory.reshape(n_frames, frames.spokes, frames.samples, 2)
+        if np.all(trajectory == trajectory[:1]):  # multi-inversion: one NUFFT plan for all frames
+            shared = data.reshape(1, n_frames * n_coils, frames.spokes, frames.samples)
+            images = grid_frames(shared, trajectory[:1], (ny, nx)).reshape(n_frames, n_coils, ny, nx)
+        else:
+            images = grid_frames(data, trajectory, (ny, nx))
+    return images, frames.frame_of_tr
+
+
+def combine_coils(images: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(real signal (F, ny, nx), coil maps (C, ny, nx), RMS signal over the frames (ny, nx)).
+
+    Per pixel the frames × coils matrix is taken as rank one, x_fc = s_f·c_c: the coil weights
+    are the dominant eigenvector of Σ_f x_f x_fᴴ (no steady state needed, unlike a late-frame
+    reference, which is near zero where T1 is long), the phase of s comes from Σ s_f² and the
+    sign from the inversion: the first frame is negative.
+    """
+    n_frames, n_coils, ny, nx = images.shape
+    pixels = np.moveaxis(images.reshape(n_frames, n_coils, -1), 2, 0)  # (P, F, C)
+    gram = np.einsum("pfc,pfd->pcd", np.conj(pixels), pixels)
+    coils = np.linalg.eigh(gram)[1][:, :, -1]  # (P, C), unit norm
+    signal = np.einsum("pfc,pc->pf", pixels, coils)
+    phase = np.exp(-0.5j * np.angle(np.sum(signal**2, axis=1)))
+    real = np.real(signal * phase[:, None])
+    sign = np.where(real[:, 0] > 0, -1.0, 1.0)
+    real *= sign[:, None]
+    coils = np.conj(coils) * (np.conj(phase) * sign)[:, None]
+    rms = np.sqrt(np.mean(real**2, axis=1))
+    return real.T.reshape(n_frames, ny, nx), coils.T.reshape(n_coils, ny, nx), rms.reshape(ny, nx)
+
+
+def fit_bssfp(args) -> tuple[dict, dict]:
+    """(maps, extra config) for the analytic IR-bSSFP baseline."""
+    from service.reconstruct import sequence_of
+    from service.reconstruct_command import read_input
+
+    if args.spokes_per_frame < 1:
+        raise InputError(f"--spokes-per-frame must be at least 1, got {args.spokes_per_frame}")
+    raw = read_input(args)
+    flip_angle = math.radians(raw.protocol.flip_angle_deg)
+    images, frame_of_tr = frame_images(raw, args.spokes_per_frame)
+    signal, coils, rms = combine_coils(images)
+    mask = signal_mask(rms[None], args.mask_fraction)
+    b1 = io.read_b1_map(args.b1_map, raw.image_shape)[mask] if args.b1_map else 1.0
+    average = fitting.frame_average(frame_of_tr)
+    times = sequence_of(raw).readout_times()
+    result = fitting.fit_ir_bssfp(signal[:, mask].T, times, average)
+    relaxation = fitting.ir_bssfp_relaxation(result, flip_angle * b1)
+    fitted = {**relaxation, "T1_star": result.value("T1_star"), "T1_star_std": result.std("T1_star"),
+              "S_ss": result.value("S_ss"), "S0": result.value("S0"),
+              "residual_rms": result.residual_rms}
+    maps = _images(fitted, mask)
+    maps["coils"] = coils.astype(np.complex64)
+    options = {"source": raw.source, "spokes_per_frame": args.spokes_per_frame,
+               "frames": int(signal.shape[0]), "flip_angle_deg": raw.protocol.flip_angle_deg,
+               "b1_map": args.b1_map}
+    return maps, options
+
+
+# --- the command -----------------------------------------------------------------------------
+
+
+def run(args) -> int:
+    if not 0 <= args.mask_fraction < 1:
+        raise InputError(f"--mask-fraction must lie in [0, 1), got {args.mask_fraction}")
+    directory = Path(args.output).resolve().parent
+    if not directory.is_dir():
+        raise InputError(f"{args.output}: output directory {directory} does not exist")
+    start = time.perf_counter()
+    maps, options = fit_bssfp(args) if args.model == "ir-bssfp-analytic" else fit_series(args)
+    seconds = time.perf_counter() - start
+    residual = maps["residual_rms"][maps["residual_rms"] > 0]
+    attrs = {"config": {"model": args.model, "input": args.input, **options},
+             "residual": [float(np.mean(residual)) if residual.size else 0.0],
+             "time_per_step": [seconds], "model": args.model, "source": args.input,
+             "units": {name: FIT_UNITS[name] for name in maps if name in FIT_UNITS}}
+    io.write_maps(args.output, maps, attrs)
+    fitted = int(np.count_nonzero(maps["M0"]))
+    print(f"wrote {args.output} ({args.model}, {fitted} pixels fitted, {seconds:.1f} s)", file=sys.stderr)
+    if args.png:
+        from service.quicklook import write_quicklook
+
+        write_quicklook(args.png, maps, title=f"blochmap fit --model {args.model}")
+        print(f"wrote {args.png}", file=sys.stderr)
+    return 0
