@@ -14,16 +14,18 @@ from service.errors import InputError
 
 REGULARIZATIONS = ("l2", "wavelet")
 INITS = ("default", "pixelwise")
+INNER_SOLVERS = ("fista", "cg")
 
 
 @dataclass(frozen=True)
 class ReconConfig:
     """Everything a reconstruction can be told (defaults work for the tube phantom)."""
 
-    steps: int = 12  #: Gauss–Newton steps
+    steps: int = 14  #: Gauss–Newton steps
     alpha0: float = 1.0  #: initial regularization α_0
-    reduction: float = 2.0  #: α reduction factor R per Gauss–Newton step
-    alpha_min: float = 1e-4  #: smallest α
+    reduction: float = 3.0  #: α reduction factor R per Gauss–Newton step
+    alpha_min: float = 1e-7  #: smallest α
+    inner_solver: str = "fista"  #: "fista" (thesis) or "cg" (Tikhonov only, faster)
     first_inner: int = 10  #: FISTA iterations in the first Gauss–Newton step
     max_inner: int = 300  #: cap of FISTA iterations, min(max_inner, first_inner·2^k)
     power_iterations: int = 20  #: power iterations for the FISTA step size
@@ -63,6 +65,11 @@ class ReconConfig:
         if self.regularization not in REGULARIZATIONS:
             raise InputError(f"config: regularization must be one of {REGULARIZATIONS}, "
                              f"got {self.regularization!r}")
+        if self.inner_solver not in INNER_SOLVERS:
+            raise InputError(f"config: inner_solver must be one of {INNER_SOLVERS}, "
+                             f"got {self.inner_solver!r}")
+        if self.inner_solver == "cg" and self.regularization != "l2":
+            raise InputError("config: inner_solver 'cg' needs regularization 'l2'")
         if self.init not in INITS:
             raise InputError(f"config: init must be one of {INITS}, got {self.init!r}")
         if self.estimate_b1 and self.b1_file:

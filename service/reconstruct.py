@@ -205,7 +205,8 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     problem = _problem(setup, frames, image_shape, support, config, data_scale, rng,
                        bloch_factory, b1_map)
     settings = IrgnmSettings(config.steps, config.alpha0, config.reduction, config.alpha_min,
-                             config.first_inner, config.max_inner, config.power_iterations)
+                             config.first_inner, config.max_inner, config.power_iterations,
+                             config.inner_solver)
     x, reports = irgnm(problem, problem.initial_guess(), settings, rng,
                        callback=_progress(log, settings, start))
     maps = _output_maps(problem, x, support, data_scale)

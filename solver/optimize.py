@@ -32,8 +32,11 @@ class IrgnmSettings:
     first_inner: int = 10  #: FISTA iterations in step 0
     max_inner: int = 300  #: cap of FISTA iterations
     power_iterations: int = 20  #: for the Lipschitz constant
+    inner_solver: str = "fista"  #: "fista" (thesis; constraints, wavelets) or "cg" (l2 only)
 
     def __post_init__(self) -> None:
+        if self.inner_solver not in ("fista", "cg"):
+            raise ValueError(f"unknown inner solver {self.inner_solver!r} (fista, cg)")
         if self.steps < 1 or self.first_inner < 1 or self.max_inner < 1:
             raise ValueError("IRGNM steps and FISTA iterations must be >= 1")
         if not self.alpha0 > 0 or not self.reduction >= 1 or self.alpha_min < 0:
@@ -118,6 +121,39 @@ def solve_linearized(J, rhs_residual, x, reference, l2_mask, alpha, iterations, 
     return fista.z
 
 
+def conjugate_gradient(apply, b: np.ndarray, iterations: int, tolerance: float = 1e-10):
+    """CG for a Hermitian positive definite ``apply``; starts from 0, returns the solution."""
+    x = np.zeros_like(b)
+    r = b.copy()
+    p = r.copy()
+    rr = np.vdot(r, r).real
+    stop = tolerance ** 2 * rr
+    for _ in range(iterations):
+        if rr <= stop:
+            break
+        ap = apply(p)
+        step = rr / np.vdot(p, ap).real
+        x += step * p
+        r -= step * ap
+        rr_next = np.vdot(r, r).real
+        p = r + (rr_next / rr) * p
+        rr = rr_next
+    return x
+
+
+def solve_linearized_cg(J, rhs_residual, x, reference, l2_mask, alpha, iterations, prox,
+                        power_iterations, rng) -> np.ndarray:
+    """CG on (JᴴJ + αQ)·dx = Jᴴr + αQ(x_ref − x), then the prox at step 0 (bounds only).
+
+    For purely quadratic (Tikhonov) regularization; much faster than FISTA on the
+    ill-conditioned Bloch parameter couplings.  ``power_iterations``/``rng`` are unused.
+    """
+    normal = J.normal()
+    b = J.adjoint(rhs_residual) + alpha * l2_mask * (reference - x)
+    dx = conjugate_gradient(lambda v: normal(v) + alpha * l2_mask * v, b, iterations)
+    return prox(x + dx, 0.0, alpha)
+
+
 def irgnm(problem, x0: np.ndarray, settings: IrgnmSettings, rng: np.random.Generator,
           callback=None):
     """Iteratively regularized Gauss–Newton; returns (x, [StepReport])."""
@@ -130,9 +166,9 @@ def irgnm(problem, x0: np.ndarray, settings: IrgnmSettings, rng: np.random.Gener
         residual = problem.data - value
         linearized = time.perf_counter()
         alpha = settings.alpha(step)
-        x = solve_linearized(J, residual, x, problem.reference, problem.l2_mask, alpha,
-                             settings.inner(step), problem.prox, settings.power_iterations,
-                             rng)
+        inner = INNER_SOLVERS[settings.inner_solver]
+        x = inner(J, residual, x, problem.reference, problem.l2_mask, alpha,
+                  settings.inner(step), problem.prox, settings.power_iterations, rng)
         end = time.perf_counter()
         report = StepReport(step, alpha, float(np.linalg.norm(residual)),
                             settings.inner(step), end - start,
@@ -141,3 +177,6 @@ def irgnm(problem, x0: np.ndarray, settings: IrgnmSettings, rng: np.random.Gener
         if callback is not None:
             callback(report)
     return problem.prepare(x), reports
+
+
+INNER_SOLVERS = {"fista": solve_linearized, "cg": solve_linearized_cg}

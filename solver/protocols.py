@@ -81,6 +81,7 @@ def bssfp(tr, te, flip_angle, n_repetitions, pulse=PulseShape(), phase_increment
           preparation=True, inversion=None) -> Sequence:
     """(Inversion-prepared) balanced SSFP with an α/2–TR/2 preparation and phase cycling."""
     _check_count(n_repetitions)
+    _check_tr_te(tr, te, pulse)
     blocks = [] if inversion is None else [inversion]
     if preparation:
         blocks += _preparation(tr, flip_angle, pulse)
@@ -199,6 +200,13 @@ def _pulse_from_dict(spec: dict) -> PulseShape:
 
 
 def _block_from_dict(spec: dict, position: int):
+    try:
+        return _make_block(spec, position)
+    except KeyError as missing:
+        raise SequenceError(f"block {position}: field {missing} is missing") from None
+
+
+def _make_block(spec: dict, position: int):
     kind = spec.get("type")
     if kind == "inversion":
         return Inversion()

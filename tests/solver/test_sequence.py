@@ -71,10 +71,6 @@ def test_hard_pulses_keep_the_timing(sequence):
      ["TE", "inside the RF pulse"]),
     (lambda: protocols.flash(-TR, TE, FLIP, 5, SINC), ["TR", "positive"]),
     pytest.param(lambda: protocols.ir_bssfp(-TR, TE, FLIP, 5, SINC), ["TR", "positive"],
-                 marks=pytest.mark.xfail(strict=True, reason=(
-                     "engine: bssfp checks the TR/2 preparation before TR itself, so a "
-                     "negative TR reports 'the RF pulse (0.0009 s) does not fit into the TR/2 "
-                     "preparation interval (-0.00225 s)' instead of 'TR must be positive'")),
                  id="negative-tr-ir-bssfp-message"),
     (lambda: protocols.flash(TR, -1e-3, FLIP, 5, PulseShape("hard", 0.0)), ["TE", ">= 0"]),
     (lambda: FreePrecession(-1e-3), ["time", ">= 0"]),
@@ -197,9 +193,6 @@ def test_missing_sequence_file_raises_sequence_error(tmp_path):
     assert_readable(error, "cannot read", path=tmp_path / "absent.toml")
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "engine: an explicit pulse block without flip_angle_deg raises a bare KeyError from "
-    "from_dict, and load reports only \"<file>: 'flip_angle_deg'\" (no 'missing')"))
 def test_explicit_block_without_flip_angle_is_named(tmp_path):
     path = tmp_path / "blocks.json"
     path.write_text('{"blocks": [{"type": "pulse", "duration": 0.001}, {"type": "readout"}]}')

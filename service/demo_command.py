@@ -1,0 +1,91 @@
+"""Run the main job on the built-in tube phantom: phantom → reconstruct → errors vs truth.
+
+Writes a 32×32 tube phantom (the thesis's 9 T1/T2 tubes, 4 smooth coils, 1 % noise, analytic
+k-space), reconstructs it with the defaults, prints a table of per-tube median errors on the
+tube interiors, and writes the maps (maps.h5) and PNG quick-looks to --out.
+
+Example:
+  blochmap demo --out blochmap-demo
+"""
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from service import io
+from service.config import load_config
+from service.errors import InputError
+from service.phantom import PhantomSpec, SequenceSpec, make_phantom
+
+NAME = "demo"
+HELP = "phantom → reconstruction → table of errors vs truth and PNG maps (< 3 min)"
+KINDS = ("radial-single-shot", "radial-multi-inversion", "cartesian")
+
+
+def add_arguments(parser) -> None:
+    """Options of ``blochmap demo``."""
+    parser.add_argument("--out", default="blochmap-demo", help="output directory")
+    parser.add_argument("--trajectory", choices=KINDS, default="radial-single-shot",
+                        help="phantom acquisition (default: single shot, 20 spokes per frame)")
+    parser.add_argument("--size", type=int, default=32, help="image size N")
+    parser.add_argument("--repetitions", type=int, default=600, help="TRs after the inversion")
+    parser.add_argument("--config", help="TOML reconstruction config (defaults otherwise)")
+
+
+def error_table(maps: dict, truth) -> tuple[str, np.ndarray]:
+    """Text table of per-tube median T1/T2 on interior pixels, and the relative errors."""
+    lines = ["tube  T1 true [s]  T1 median [s]  error   T2 true [s]  T2 median [s]  error"]
+    errors = []
+    for label in range(1, int(truth.label.max()) + 1):
+        inside = (truth.label == label) & (truth.interior > 0)
+        if not inside.any():
+            continue
+        t1, t2 = truth.t1[inside][0], truth.t2[inside][0]
+        m1, m2 = np.median(maps["T1"][inside]), np.median(maps["T2"][inside])
+        errors.append((m1 / t1 - 1, m2 / t2 - 1))
+        lines.append(f"{label:4d}  {t1:11.3f}  {m1:13.3f}  {100 * (m1 / t1 - 1):+5.1f}%  "
+                     f"{t2:11.3f}  {m2:13.3f}  {100 * (m2 / t2 - 1):+5.1f}%")
+    errors = np.array(errors)
+    lines.append(f"max |error|: T1 {100 * np.abs(errors[:, 0]).max():.1f}%, "
+                 f"T2 {100 * np.abs(errors[:, 1]).max():.1f}%")
+    return "\n".join(lines), errors
+
+
+def run(args) -> int:
+    """Make the phantom, reconstruct, report."""
+    from service.pipeline import run_reconstruction
+
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise InputError(f"{out}: cannot create the output directory ({error.strerror})") from None
+    config = load_config(args.config)
+    start = time.perf_counter()
+    spec = PhantomSpec(image_size=args.size, trajectory=args.trajectory,
+                       sequence=SequenceSpec(repetitions=args.repetitions))
+    raw, truth_maps = make_phantom(spec, np.random.default_rng(0))
+    raw_path = out / "phantom.ismrmrd.h5"
+    io.write_ismrmrd(raw_path, raw)
+    print(f"demo: phantom {args.size}×{args.size}, {raw.n_coils} coils, {args.trajectory}, "
+          f"{args.repetitions} TRs → {raw_path}", file=sys.stderr)
+    raw = io.read_raw(raw_path)
+    result = run_reconstruction(raw, config, out / "maps.h5", png=out / "maps.png")
+    truth = _truth(truth_maps)
+    table, _ = error_table(result.maps, truth)
+    print(table)
+    (out / "errors.txt").write_text(table + "\n")
+    print(f"demo: done in {time.perf_counter() - start:.0f} s; maps, PNG and errors in {out}/",
+          file=sys.stderr)
+    return 0
+
+
+class _truth:
+    """Truth maps with the attribute names of io.read_truth."""
+
+    def __init__(self, maps: dict):
+        self.t1, self.t2 = maps["T1"], maps["T2"]
+        self.label, self.interior = maps["label"], maps["interior"]
