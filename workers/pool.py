@@ -67,6 +67,16 @@ def timeout_from_environment(default: float = DEFAULT_TIMEOUT) -> float:
     return value
 
 
+def _poll_pause(waited: float) -> float:
+    """Pause [s] between polls after ``waited`` seconds of waiting: spin for 1 ms, then 0.2 ms,
+    1 ms after 20 ms (FISTA gaps), 5 ms after 0.5 s (idle ranks cost ~1 % of a core)."""
+    if waited < 1e-3:
+        return 0.0
+    if waited < 2e-2:
+        return 2e-4
+    return 1e-3 if waited < 0.5 else 5e-3
+
+
 class _Heartbeat(threading.Thread):
     """Background thread sending an empty message to every peer each ``interval`` seconds."""
 
@@ -118,7 +128,7 @@ class Link:
             if silent > self.timeout:
                 raise PeerLost(f"rank {source} sent nothing for {silent:.0f} s "
                                f"(killed or hung); giving up")
-            time.sleep(0 if now - start < 0.002 else 0.0005)
+            time.sleep(_poll_pause(now - start))
 
     def _progress(self) -> None:
         """Complete finished sends and note heartbeats received."""

@@ -1,0 +1,177 @@
+"""MPI benchmark: 1 vs 2 ranks on 32×32 and 64×64 tube phantoms, side by side.
+
+For every size it writes a phantom with ``blochmap phantom`` (radial multi-inversion), runs the
+reconstruction once serially (``BlochSignalModel``) and once under ``mpiexec -n 2``
+(``DistributedBlochModel``), and prints per run: wall time of the reconstruction, the Bloch
+simulation (linearize: ODE), the coordinator's own ODE share, the time the coordinator spends
+in the pointwise J/Jᴴ products (local compute vs. waiting/communication), the rest (FFT/NUFFT,
+coils, FISTA arithmetic on rank 0), and the array bytes moved per FISTA iteration (one J and
+one Jᴴ product); then the 1-rank/2-rank ratios.
+
+Usage:  python bench/mpi.py [--sizes 32 64] [--repetitions 100] [--steps 2] [--ranks 2]
+        [--repeat 2]
+(``--run RAW --json OUT`` is the internal per-run mode started under mpiexec.)
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+
+BIN = Path(sys.executable).parent
+
+
+class TimedSerialModel:
+    """BlochSignalModel with the statistics layout of DistributedBlochModel (1 rank)."""
+
+    def __init__(self, setup):
+        from solver.bloch_model import BlochSignalModel
+
+        self.inner = BlochSignalModel(setup)
+        self.n_frames = self.inner.n_frames
+        self.stats = defaultdict(lambda: defaultdict(float))
+
+    def __getattr__(self, kind):
+        method = getattr(self.inner, kind)
+
+        def timed(*args):
+            start = time.perf_counter()
+            value = method(*args)
+            seconds = time.perf_counter() - start
+            self.stats[kind]["calls"] += 1
+            self.stats[kind]["seconds"] += seconds
+            self.stats[kind]["local_seconds"] += seconds
+            return value
+        return timed
+
+    def close(self):
+        self.inner.close()
+
+
+def run_once(raw_path: str, steps: int, json_path: str) -> int:
+    """One reconstruction (under mpiexec or not); rank 0 writes the figures as JSON."""
+    from service import io
+    from service.config import ReconConfig
+    from service.reconstruct import reconstruct
+    from workers import bloch_world
+
+    with bloch_world() as world:
+        if world.is_worker:
+            return world.serve()
+        models = []
+        factory = world.bloch_factory if world.size > 1 else TimedSerialModel
+
+        def recording(setup):
+            models.append(factory(setup))
+            return models[-1]
+        raw = io.read_raw(raw_path)
+        result = reconstruct(raw, ReconConfig(steps=steps), log=lambda message: None,
+                             bloch_factory=recording)
+        stats = {kind: dict(values) for kind, values in models[0].stats.items()}
+        figures = {"ranks": world.size, "seconds": result.seconds, "stats": stats,
+                   "voxels": int(result.support.sum()), "frames": models[0].n_frames}
+        Path(json_path).write_text(json.dumps(figures))
+    return 0
+
+
+def measure(raw_path: str, ranks: int, steps: int, workdir: Path, repeat: int) -> dict:
+    """Fastest of ``repeat`` reconstructions with ``ranks`` processes (figures of that run)."""
+    runs = [measure_once(raw_path, ranks, steps, workdir) for _ in range(repeat)]
+    return min(runs, key=lambda figures: figures["seconds"])
+
+
+def measure_once(raw_path: str, ranks: int, steps: int, workdir: Path) -> dict:
+    """Run one reconstruction with ``ranks`` processes and return its figures."""
+    out = workdir / f"figures-{Path(raw_path).stem}-{ranks}.json"
+    command = [sys.executable, __file__, "--run", raw_path, "--steps", str(steps),
+               "--json", str(out)]
+    if ranks > 1:
+        command = [str(BIN / "mpiexec"), "-n", str(ranks), *command]
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    subprocess.run(command, check=True, env=env)
+    return json.loads(out.read_text())
+
+
+def summary(figures: dict) -> dict:
+    """Seconds per part and bytes per FISTA iteration from one run's figures."""
+    stats = defaultdict(lambda: defaultdict(float), figures["stats"])
+    ode = stats["linearize"]["seconds"]
+    products = sum(stats[k]["seconds"] for k in ("jvp", "vjp", "column_norms"))
+    products_local = sum(stats[k]["local_seconds"] for k in ("jvp", "vjp", "column_norms"))
+    moved = sum(stats[k].get("bytes_sent", 0) + stats[k].get("bytes_received", 0)
+                for k in ("jvp", "vjp"))
+    iterations = max(stats["jvp"]["calls"], 1)
+    return {"total": figures["seconds"], "ode": ode,
+            "ode_local": stats["linearize"]["local_seconds"],
+            "products_local": products_local, "communication": products - products_local
+            + ode - stats["linearize"]["local_seconds"],
+            "rest": figures["seconds"] - ode - products,
+            "bytes_per_iteration": moved / iterations, "iterations": int(iterations),
+            "linearize_bytes": (stats["linearize"].get("bytes_sent", 0)
+                                + stats["linearize"].get("bytes_received", 0))
+            / max(stats["linearize"]["calls"], 1)}
+
+
+def report(size: int, voxels: int, frames: int, serial: dict, parallel: dict, ranks: int) -> None:
+    """Print one size's figures side by side with the ratios."""
+    print(f"\n{size}×{size} phantom: {voxels} support voxels, {frames} frames, "
+          f"{serial['iterations']} J/Jᴴ pairs (FISTA + power iterations)")
+    print(f"{'':34}{'1 rank':>12}{f'{ranks} ranks':>12}{'ratio':>9}")
+    rows = [("reconstruction wall [s]", "total"), ("ODE (linearize) wall [s]", "ode"),
+            ("  rank-0 ODE share [s]", "ode_local"), ("J/Jᴴ products on rank 0 [s]",
+                                                   "products_local"),
+            ("communication + waiting [s]", "communication"),
+            ("FFT/NUFFT, coils, FISTA (rank 0) [s]", "rest")]
+    for label, key in rows:
+        a, b = serial[key], parallel[key]
+        ratio = f"{a / b:8.2f}×" if b > 1e-9 else "        –"
+        print(f"{label:34}{a:12.3f}{b:12.3f}{ratio}")
+    print(f"{'bytes per FISTA iteration':34}{serial['bytes_per_iteration']:12.0f}"
+          f"{parallel['bytes_per_iteration']:12.0f}")
+    print(f"{'bytes per linearize':34}{serial['linearize_bytes']:12.0f}"
+          f"{parallel['linearize_bytes']:12.0f}")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--sizes", type=int, nargs="+", default=[32, 64])
+    parser.add_argument("--repetitions", type=int, default=100, help="TRs per inversion")
+    parser.add_argument("--steps", type=int, default=2, help="Gauss-Newton steps")
+    parser.add_argument("--ranks", type=int, default=2)
+    parser.add_argument("--repeat", type=int, default=2, help="runs per case (fastest kept)")
+    parser.add_argument("--run", help=argparse.SUPPRESS)
+    parser.add_argument("--json", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.run:
+        return run_once(args.run, args.steps, args.json)
+    load = os.getloadavg()[0]
+    with tempfile.TemporaryDirectory() as directory:
+        workdir = Path(directory)
+        results = []
+        for size in args.sizes:
+            base = workdir / f"tubes{size}"
+            subprocess.run([str(BIN / "blochmap"), "phantom", "-o", str(base), "--size",
+                            str(size), "--repetitions", str(args.repetitions)],
+                           check=True, capture_output=True)
+            raw = f"{base}.ismrmrd.h5"
+            serial = measure(raw, 1, args.steps, workdir, args.repeat)
+            parallel = measure(raw, args.ranks, args.steps, workdir, args.repeat)
+            results.append((size, serial, parallel))
+        print(f"blochmap MPI benchmark: {args.steps} Gauss-Newton steps, {args.repetitions} "
+              f"TRs per inversion, {os.cpu_count()} cores, fastest of {args.repeat} runs, "
+              f"load average before {load:.1f}")
+        for size, serial, parallel in results:
+            report(size, serial["voxels"], serial["frames"], summary(serial),
+                   summary(parallel), args.ranks)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
