@@ -32,6 +32,7 @@ class ReconConfig:
     regularization: str = "l2"  #: "l2" (Tikhonov) or "wavelet" (joint l1-wavelet)
     wavelet_weight: float = 1.0  #: l1-wavelet weight relative to α_k
     spokes_per_frame: int = 20  #: TRs binned per frame for single-shot data
+    trs_per_frame: int = 5  #: TRs averaged per frame for multi-inversion data
     virtual_coils: int = 8  #: SVD coil compression target when there are more coils
     coils_file: str | None = None  #: given coil maps instead of NLINV estimation
     b1_file: str | None = None  #: given relative B1 map (fixed)
@@ -48,7 +49,7 @@ class ReconConfig:
 
     def __post_init__(self) -> None:
         positive_int = ("steps", "first_inner", "max_inner", "power_iterations",
-                        "spokes_per_frame", "virtual_coils", "slice_spins")
+                        "spokes_per_frame", "trs_per_frame", "virtual_coils", "slice_spins")
         for name in positive_int:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:

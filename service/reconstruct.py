@@ -58,13 +58,19 @@ def receiver_phases(raw) -> np.ndarray:
 
 
 def organise_frames(raw, config: ReconConfig) -> Frames:
-    """Group acquisitions into frames: one TR per frame when a TR has several spokes
-    (multi-inversion), else ``spokes_per_frame`` consecutive TRs (single shot).  The data are
-    demodulated with the RF phase of their TR (receiver phase follows the RF phase)."""
+    """Group acquisitions into frames and demodulate them with the RF phase of their TR.
+
+    Single shot (one spoke per TR): ``spokes_per_frame`` consecutive TRs form a frame and the
+    model averages their signals.  Multi-inversion (every TR sees all spokes): ``trs_per_frame``
+    consecutive TRs form a frame; the repeated acquisitions of each spoke in a frame are
+    averaged, which is exact for the frame-averaged signal model (the model is linear in the
+    signal) and divides the work per iteration by ``trs_per_frame``.
+    """
     repetition = raw.repetition
     n_tr = raw.protocol.n_repetitions
     per_tr = np.bincount(repetition, minlength=n_tr)
-    tr_per_frame = 1 if per_tr.max() > 1 else config.spokes_per_frame
+    multi = per_tr.max() > 1
+    tr_per_frame = config.trs_per_frame if multi else config.spokes_per_frame
     n_frames = n_tr // tr_per_frame
     if n_frames < 1:
         raise InputError(f"{raw.source}: {n_tr} TRs cannot fill one frame of {tr_per_frame} TRs")
@@ -72,17 +78,29 @@ def organise_frames(raw, config: ReconConfig) -> Frames:
     frame_of_tr[frame_of_tr >= n_frames] = -1
     frame = frame_of_tr[repetition]
     kspace = raw.kspace * np.exp(-1j * receiver_phases(raw))[repetition, None, None]
-    order = np.lexsort((raw.spoke, raw.inversion, repetition, frame))
-    order = order[frame[order] >= 0]
-    counts = np.bincount(frame[order], minlength=n_frames)
-    if np.any(counts != counts[0]) or counts[0] == 0:
-        raise InputError(f"{raw.source}: frames have unequal numbers of spokes {sorted(set(counts))}")
-    spokes = int(counts[0])
-    data = kspace[order].reshape(n_frames, spokes, raw.n_coils, raw.n_samples)
-    data = np.moveaxis(data, 2, 1)  # (F, C, spokes, samples)
+    used = frame >= 0
+    # one group per (frame, spoke); single shot: every acquisition is its own spoke
+    spoke_key = (raw.inversion * (raw.spoke.max() + 1) + raw.spoke) if multi else repetition
+    groups, group_of = np.unique(np.stack([frame[used], spoke_key[used]]), axis=1,
+                                 return_inverse=True)
+    counts = np.bincount(group_of)
+    if np.any(counts != counts[0]):
+        raise InputError(f"{raw.source}: spokes repeat unevenly within frames "
+                         f"({sorted(set(counts))} acquisitions per spoke and frame)")
+    averaged = np.zeros((groups.shape[1], raw.n_coils, raw.n_samples), complex)
+    np.add.at(averaged, group_of, kspace[used])
+    averaged /= counts[0]
+    first = np.zeros(groups.shape[1], int)
+    first[group_of[::-1]] = np.flatnonzero(used)[::-1]
+    per_frame = np.bincount(groups[0], minlength=n_frames)
+    if np.any(per_frame != per_frame[0]) or per_frame[0] == 0:
+        raise InputError(f"{raw.source}: frames have unequal numbers of spokes "
+                         f"{sorted(set(per_frame))}")
+    spokes = int(per_frame[0])
+    data = np.moveaxis(averaged.reshape(n_frames, spokes, raw.n_coils, raw.n_samples), 2, 1)
     if raw.trajectory is None:
-        return _cartesian_frames(raw, order, data, frame_of_tr, n_frames, spokes)
-    trajectory = raw.trajectory[order].reshape(n_frames, spokes * raw.n_samples, 2)
+        return _cartesian_frames(raw, first, data, frame_of_tr, n_frames, spokes)
+    trajectory = raw.trajectory[first].reshape(n_frames, spokes * raw.n_samples, 2)
     return Frames(data.reshape(n_frames, raw.n_coils, -1), trajectory.astype(float), None,
                   frame_of_tr, spokes, raw.n_samples)
 

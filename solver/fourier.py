@@ -17,6 +17,7 @@ from typing import Sequence
 
 import finufft
 import numpy as np
+import scipy.fft
 
 from solver.operators import LinearOperator, _as_shape
 
@@ -207,7 +208,7 @@ class ToeplitzNormal(LinearOperator):
     ``weights`` (shape (*frame_shape, n_samples), e.g. density compensation) default to 1.
     """
 
-    def __init__(self, nufft: NUFFT, weights: np.ndarray | None = None):
+    def __init__(self, nufft: NUFFT, weights: np.ndarray | None = None, workers: int = 1):
         super().__init__(nufft.ishape, nufft.ishape)
         self.nufft = nufft
         n_frames, n_samples = nufft._points_x.shape
@@ -222,13 +223,24 @@ class ToeplitzNormal(LinearOperator):
         ])
         psf = np.fft.ifftshift(psf, axes=(-2, -1))
         self._spectrum = np.real(np.fft.fft2(psf, axes=(-2, -1)))[:, None]
+        self._spectrum32 = self._spectrum.astype(np.float32)
+        self.workers = workers
 
     def _apply(self, x):
+        """Pruned zero-padded FFT convolution in single precision (≈2e-7 relative error).
+
+        Only the ny non-zero rows are transformed along x, and only the ny wanted rows are
+        transformed back, which saves a third of the work; complex64 halves the memory traffic.
+        """
         ny, nx = self.nufft.n_modes
-        images = self.nufft._frames(x, (ny, nx))
-        spectrum = np.fft.fft2(images, s=(2 * ny, 2 * nx), axes=(-2, -1))
-        result = np.fft.ifft2(spectrum * self._spectrum, axes=(-2, -1))[..., :ny, :nx]
-        return result.reshape(self.ishape)
+        images = self.nufft._frames(x, (ny, nx)).astype(np.complex64)
+        workers = self.workers
+        spectrum = scipy.fft.fft(images, n=2 * nx, axis=-1, workers=workers)
+        spectrum = scipy.fft.fft(spectrum, n=2 * ny, axis=-2, workers=workers)
+        spectrum *= self._spectrum32
+        rows = scipy.fft.ifft(spectrum, axis=-2, workers=workers)[..., :ny, :]
+        result = scipy.fft.ifft(rows, axis=-1, workers=workers)[..., :nx]
+        return result.astype(np.complex128).reshape(self.ishape)
 
     _adjoint = _apply
 

@@ -1,0 +1,161 @@
+"""Operators of the Bloch model-based reconstruction: adjoint, derivative, normal, solvers."""
+import numpy as np
+import pytest
+
+from solver.bloch_model import BlochSetup, BlochSignalModel, binning_matrix
+from solver.checks import adjoint_mismatch
+from solver.coils import SobolevWeighting
+from solver.fourier import NUFFT
+from solver.moba import MapLayout, MobaProblem, RegularizationSettings
+from solver.operators import LinearOperator
+from solver.optimize import Fista, conjugate_gradient, largest_eigenvalue
+from solver.parameters import Param
+from solver.protocols import ir_bssfp
+from solver.proximal import joint_wavelet_shrink
+from solver.pulses import PulseShape
+from solver.trajectory import radial_trajectory, tiny_golden_angles
+
+N, N_TR, SPOKES, COILS = 12, 40, 4, 2
+
+
+def _problem(rng, estimate_b1=False, kind="l2"):
+    sequence = ir_bssfp(4.5e-3, 2.25e-3, np.radians(45), N_TR, PulseShape("sinc", 0.9e-3))
+    frame_of_tr = np.arange(N_TR) // SPOKES
+    parameters = (Param.R1, Param.R2, Param.B1) if estimate_b1 else (Param.R1, Param.R2)
+    setup = BlochSetup(sequence, binning_matrix(frame_of_tr, N_TR // SPOKES,
+                                                sequence.receiver_phases()),
+                       parameters=parameters, rtol=1e-10, atol=1e-12)
+    angles = tiny_golden_angles(N_TR, 7).reshape(-1, SPOKES)
+    trajectory = radial_trajectory(angles, 2 * N, N).reshape(N_TR // SPOKES, -1, 2)
+    fourier = NUFFT(trajectory, (N_TR // SPOKES, COILS, N, N))
+    support = np.zeros((N, N), bool)
+    support[3:9, 2:10] = True
+    maps = (Param.R1, Param.R2, Param.M0) + ((Param.B1,) if estimate_b1 else ())
+    initial = {Param.R1: 1.0, Param.R2: 10.0, Param.M0: 2.0, Param.B1: 1.0}
+    data = np.zeros(fourier.oshape, complex)
+    problem = MobaProblem(BlochSignalModel(setup), fourier, data, support,
+                          SobolevWeighting((COILS, N, N)), MapLayout(maps), initial,
+                          RegularizationSettings(kind), fourier_scale=0.1)
+    x = problem.initial_guess()
+    x[: len(maps)] *= 1 + 0.2 * rng.standard_normal((len(maps), N, N))
+    x[len(maps):] = rng.standard_normal(x[len(maps):].shape) + 1j * rng.standard_normal(
+        x[len(maps):].shape)
+    return problem, problem.prepare(x)
+
+
+@pytest.mark.parametrize("estimate_b1", [False, True])
+def test_derivative_adjoint_and_normal(estimate_b1):
+    rng = np.random.default_rng(1)
+    problem, x = _problem(rng, estimate_b1)
+    _, derivative = problem.linearize(x)
+    assert adjoint_mismatch(derivative, rng) < 1e-10
+    v = rng.standard_normal(x.shape) + 1j * rng.standard_normal(x.shape)
+    normal = derivative.normal()(v)
+    explicit = derivative.adjoint(derivative(v))
+    assert np.linalg.norm(normal - explicit) / np.linalg.norm(explicit) < 1e-6
+
+
+def _forward(problem, x):
+    """F(x) without touching the scaling (simulates at x)."""
+    maps = problem.physical_maps(x)
+    support = problem.support
+    signal = problem.bloch.linearize(np.real(maps[Param.R1][support]),
+                                     np.real(maps[Param.R2][support]),
+                                     np.real(maps[Param.B1][support]))
+    problem._cache = (maps, signal)
+    return problem.linearize(x)
+
+
+@pytest.mark.parametrize("estimate_b1", [False, True])
+def test_derivative_matches_finite_differences(estimate_b1):
+    rng = np.random.default_rng(2)
+    problem, x = _problem(rng, estimate_b1)
+    n_maps = problem.layout.size
+    for row in range(problem.shape[0]):
+        direction = np.zeros(x.shape, complex)
+        direction[row] = rng.standard_normal((N, N)) * 0.01
+        if row >= n_maps or problem.layout.maps[row] == Param.M0:
+            direction[row] = direction[row] * (1 + 1j)
+        eps = 1e-4
+        plus = _forward(problem, x + eps * direction)[0]
+        minus = _forward(problem, x - eps * direction)[0]
+        _, derivative = _forward(problem, x)
+        expected = derivative(direction)
+        finite = (plus - minus) / (2 * eps)
+        assert np.linalg.norm(finite - expected) / np.linalg.norm(expected) < 1e-4, row
+
+
+def test_automatic_scaling_balances_columns():
+    rng = np.random.default_rng(3)
+    problem, x = _problem(rng)
+    maps, signal = problem._cache
+    m0 = maps[Param.M0][problem.support]
+    norms = problem.bloch.column_norms(np.abs(m0) ** 2)
+    scaled = norms * problem.scales[[problem.layout.row(p) for p in problem.layout.ode_parameters]]
+    m0_norm = np.linalg.norm(signal) * problem.scales[problem.layout.row(Param.M0)]
+    np.testing.assert_allclose(scaled, m0_norm, rtol=1e-12)
+
+
+def test_rescaling_keeps_physical_maps():
+    rng = np.random.default_rng(4)
+    problem, x = _problem(rng)
+    before = problem.physical_maps(x)
+    problem.scales = problem.scales * np.array([2.0, 0.5, 1.0])
+    x_new = problem.prepare(x * np.array([0.5, 2.0, 1.0] + [1.0] * COILS)[:, None, None])
+    after = problem.physical_maps(x_new)
+    for param in (Param.R1, Param.R2, Param.M0):
+        np.testing.assert_allclose(after[param], before[param], rtol=1e-12)
+
+
+def test_prox_projects_bounds_and_realness():
+    rng = np.random.default_rng(5)
+    problem, x = _problem(rng)
+    z = x.copy()
+    z[0] = -5 + 3j
+    out = problem.prox(z, 1.0, 0.1)
+    r1 = out[0] * problem.scales[0]
+    assert np.all(r1.imag == 0) and np.allclose(r1.real, 1 / 20.0)
+
+
+def test_joint_wavelet_shrink_is_a_prox():
+    rng = np.random.default_rng(6)
+    maps = rng.standard_normal((3, 16, 16)) + 1j * rng.standard_normal((3, 16, 16))
+    assert np.allclose(joint_wavelet_shrink(maps, 0.0), maps)
+    smooth = np.ones((2, 16, 16), complex)
+    assert np.allclose(joint_wavelet_shrink(smooth, 10.0), smooth)  # approximation untouched
+    shrunk = joint_wavelet_shrink(maps, 0.5)
+    assert np.linalg.norm(shrunk) < np.linalg.norm(maps)
+    # firm non-expansiveness of a prox: |P(a) − P(b)| ≤ |a − b|
+    other = maps + 0.1 * rng.standard_normal(maps.shape)
+    assert (np.linalg.norm(joint_wavelet_shrink(other, 0.5) - shrunk)
+            <= np.linalg.norm(other - maps) + 1e-12)
+
+
+class _Matrix(LinearOperator):
+    def __init__(self, matrix):
+        super().__init__(matrix.shape[1], matrix.shape[0])
+        self.matrix = matrix
+
+    def _apply(self, x):
+        return self.matrix @ x
+
+    def _adjoint(self, y):
+        return self.matrix.conj().T @ y
+
+
+def test_fista_and_cg_solve_a_least_squares_problem():
+    rng = np.random.default_rng(7)
+    matrix = rng.standard_normal((30, 10))
+    b = rng.standard_normal(30)
+    exact = np.linalg.lstsq(matrix, b, rcond=None)[0]
+    operator = _Matrix(matrix)
+    normal = operator.normal()
+    lipschitz = largest_eigenvalue(normal, (10,), 100, rng) * 1.01
+    assert lipschitz == pytest.approx(np.linalg.norm(matrix, 2) ** 2, rel=0.02)
+    fista = Fista(lambda z: normal(z) - operator.adjoint(b), lambda z, step: z,
+                  np.zeros(10), 1 / lipschitz)
+    for _ in range(2000):
+        fista.update()
+    assert np.allclose(fista.z.real, exact, atol=1e-6)
+    solution = conjugate_gradient(normal, operator.adjoint(b).astype(complex), 50)
+    assert np.allclose(solution.real, exact, atol=1e-8)
