@@ -44,6 +44,8 @@ class ReconConfig:
     init: str = "default"  #: "default" constant maps or "pixelwise" quick estimate
     scales: dict = field(default_factory=dict)  #: manual scales {"R1": s, ...}; else automatic
     mask_threshold: float = 0.08  #: support = gridded image above this fraction of its 99th pct
+    refine_step: int = 4  #: Gauss–Newton step at which the support is refined from |M0| (0: never)
+    refine_threshold: float = 0.15  #: refined support: coil-combined |M0| above this × 99th pct
     rtol: float = 1e-6  #: CVODE relative tolerance in the reconstruction
     seed: int = 0  #: random generator seed (power iterations)
 
@@ -58,7 +60,10 @@ class ReconConfig:
             if not _number(getattr(self, name)) or getattr(self, name) <= 0:
                 raise InputError(f"config: {name} must be a positive number, got "
                                  f"{getattr(self, name)!r}")
-        for name in ("alpha_min", "wavelet_weight", "mask_threshold"):
+        if not isinstance(self.refine_step, int) or self.refine_step < 0:
+            raise InputError(f"config: refine_step must be a whole number >= 0, got "
+                             f"{self.refine_step!r}")
+        for name in ("alpha_min", "wavelet_weight", "mask_threshold", "refine_threshold"):
             if not _number(getattr(self, name)) or getattr(self, name) < 0:
                 raise InputError(f"config: {name} must be >= 0, got {getattr(self, name)!r}")
         if not _number(self.reduction) or self.reduction < 1:

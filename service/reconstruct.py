@@ -227,6 +227,7 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
                              config.inner_solver)
     x, reports = irgnm(problem, problem.initial_guess(), settings, rng,
                        callback=_progress(log, settings, start))
+    support = problem.support
     maps = _output_maps(problem, x, support, data_scale)
     problem.bloch.close()
     return Reconstruction(maps, reports, support, time.perf_counter() - start)
@@ -247,7 +248,9 @@ def _problem(setup, frames, image_shape, support, config, data_scale, rng, bloch
         support, SobolevWeighting((n_coils, *image_shape)), layout, initial,
         RegularizationSettings(config.regularization, config.wavelet_weight),
         fixed_b1=b1_map, manual_scales={Param[k]: v for k, v in config.scales.items()},
-        fourier_scale=fourier_normalisation(frames, image_shape, rng))
+        fourier_scale=fourier_normalisation(frames, image_shape, rng),
+        support_refinement=(config.refine_step, config.refine_threshold)
+        if config.refine_step else None)
 
 
 def _progress(log, settings: IrgnmSettings, start: float):

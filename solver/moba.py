@@ -81,7 +81,7 @@ class MobaProblem:
                  coil_weighting: LinearOperator, layout: MapLayout, initial: dict,
                  regularization: RegularizationSettings = RegularizationSettings(),
                  fixed_b1: np.ndarray | None = None, manual_scales: dict | None = None,
-                 fourier_scale: float = 1.0):
+                 fourier_scale: float = 1.0, support_refinement: tuple | None = None):
         self.bloch = bloch
         self.fourier = fourier
         self.fourier_scale = float(fourier_scale)
@@ -103,6 +103,11 @@ class MobaProblem:
         if regularization.kind == "wavelet":
             self.l2_mask[: layout.size] = 0.0
         self._cache = None
+        self._prepared = 0
+        #: (Gauss–Newton step, threshold): at that step the support shrinks to the voxels whose
+        #: coil-combined |M0| exceeds threshold × its 99th percentile (streaks and noise of the
+        #: first gridded mask are dropped once coils and M0 are known).
+        self.support_refinement = support_refinement
 
     # -- unknowns ---------------------------------------------------------------------------
     def _stack_maps(self, maps: dict) -> np.ndarray:
@@ -134,8 +139,22 @@ class MobaProblem:
         return self.coil_weighting(x[self.layout.size:])
 
     # -- IRGNM interface --------------------------------------------------------------------
+    def refine_support(self, x: np.ndarray, threshold: float) -> None:
+        """Shrink the support to voxels with |M0|·rss(coils) > threshold × 99th percentile."""
+        from solver.coils import root_sum_of_squares
+        from scipy import ndimage
+
+        magnitude = np.abs(x[self.layout.row(Param.M0)]) * root_sum_of_squares(self.coils(x), 0)
+        level = np.percentile(magnitude[self.support], 99)
+        keep = ndimage.binary_dilation(magnitude > threshold * level) & self.support
+        if keep.any():
+            self.support = keep
+
     def prepare(self, x: np.ndarray) -> np.ndarray:
         """Simulate at x (cached for linearize) and rebalance the parameter scaling."""
+        if self.support_refinement and self._prepared == self.support_refinement[0]:
+            self.refine_support(x, self.support_refinement[1])
+        self._prepared += 1
         maps = self.physical_maps(x)
         voxels = self.support
         signal = self.bloch.linearize(np.real(maps[Param.R1][voxels]),

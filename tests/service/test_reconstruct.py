@@ -1,0 +1,91 @@
+"""End-to-end reconstructions against known maps, on data made another way than the model:
+analytic k-space of discs with analytic Fourier-series coils (service/phantom.py) and the shared
+dataset (exact matrix-exponential signals, written with the official ismrmrd package)."""
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service import io
+from service.config import ReconConfig
+from service.phantom import PhantomSpec, SequenceSpec, make_phantom
+from service.reconstruct import reconstruct
+
+SHARED = Path(os.environ.get("BLOCHMAP_SHARED_DATA",
+                             Path(__file__).resolve().parents[3] / "shared" / "data"))
+EXAMPLE = SHARED / "tubes24-singleshot.ismrmrd.h5"
+
+
+def tube_errors(maps, truth_t1, truth_t2, label, interior):
+    """Per-tube median relative errors of T1 and T2 on interior pixels."""
+    errors = []
+    for tube in range(1, int(label.max()) + 1):
+        inside = (label == tube) & (interior > 0)
+        errors.append((np.median(maps["T1"][inside]) / truth_t1[inside][0] - 1,
+                       np.median(maps["T2"][inside]) / truth_t2[inside][0] - 1))
+    return np.array(errors)
+
+
+def quiet(message):
+    """Discard progress messages."""
+
+
+@pytest.mark.slow
+def test_single_shot_phantom_meets_the_target():
+    """32×32, 4 coils, 1 % noise, tiny golden angle, 20 spokes per frame, defaults only:
+    per-tube median error ≤ 5 % in T1 and ≤ 10 % in T2 (issue #5)."""
+    spec = PhantomSpec(image_size=32, trajectory="radial-single-shot",
+                       sequence=SequenceSpec(repetitions=600))
+    raw, truth = make_phantom(spec, np.random.default_rng(0))
+    result = reconstruct(raw, ReconConfig(), log=quiet)
+    errors = tube_errors(result.maps, truth["T1"], truth["T2"], truth["label"],
+                         truth["interior"])
+    assert np.abs(errors[:, 0]).max() <= 0.05, errors
+    assert np.abs(errors[:, 1]).max() <= 0.10, errors
+    assert result.reports[-1].residual < 0.2 * result.reports[0].residual
+
+
+@pytest.mark.skipif(not EXAMPLE.exists(), reason=f"shared example data not found in {SHARED}")
+def test_cli_writes_the_maps_contract(tmp_path):
+    """blochmap reconstruct on the shared (independently made) data: file contract, attributes,
+    progress, and T1 in the right range after a few steps."""
+    output = tmp_path / "maps.h5"
+    done = subprocess.run([sys.executable, "-m", "service.cli", "reconstruct", str(EXAMPLE),
+                           "-o", str(output), "--steps", "6"], capture_output=True, text=True,
+                          timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert "Gauss-Newton step 6/6" in done.stderr and "ETA" in done.stderr
+    maps = io.read_maps(output)
+    assert maps["T1"].shape == (24, 24) and maps["T1"].dtype == np.float32
+    assert np.iscomplexobj(maps["M0"]) and maps["coils"].shape == (3, 24, 24)
+    attrs = maps["attrs"]
+    assert len(attrs["residual"]) == 6 and len(attrs["time_per_step"]) == 6
+    assert attrs["config"]["steps"] == 6
+    truth = io.read_truth(SHARED / "tubes24-singleshot.truth.h5")
+    errors = tube_errors(maps, truth.t1, truth.t2, truth.label, truth.interior)
+    assert np.abs(errors[:, 0]).max() < 0.25
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+@pytest.mark.parametrize("arguments, message", [
+    (["/nonexistent/raw.h5"], "no such file"),
+    (["{garbage}"], "neither HDF5"),
+    (["{example}", "--steps", "0"], "steps"),
+    (["{example}", "--t1-init", "-1"], "t1_init"),
+])
+def test_bad_input_is_one_line_and_exit_2(tmp_path, arguments, message):
+    garbage = tmp_path / "garbage.h5"
+    garbage.write_bytes(b"not hdf5 at all")
+    arguments = [a.format(garbage=garbage, example=EXAMPLE) for a in arguments]
+    if not EXAMPLE.exists() and any(str(EXAMPLE) in a for a in arguments):
+        pytest.skip("shared example data not found")
+    output = tmp_path / "maps.h5"
+    done = subprocess.run([sys.executable, "-m", "service.cli", "reconstruct", *arguments,
+                           "-o", str(output)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("blochmap: error:") and message in lines[0]
+    assert "Traceback" not in done.stderr and not output.exists()
