@@ -98,10 +98,21 @@ class MobaProblem:
         self.shape = (layout.size + self.n_coils, *self.image_shape)
         self.initial = {p: np.broadcast_to(np.asarray(initial[p], complex), self.image_shape)
                         for p in layout.maps}
+        #: maps represented through a linear transform: map = offset + s·T(x_row).  B1 is a
+        #: smooth map, B1 = B1_fixed + s·W b̂ with the coils' Sobolev weighting W.
+        self.transforms = {}
+        self.offsets = {}
+        if Param.B1 in layout.maps:
+            from solver.coils import SobolevWeighting
+
+            self.transforms[Param.B1] = SobolevWeighting(self.image_shape)
+            self.offsets[Param.B1] = self.fixed_b1
+            self.initial[Param.B1] = np.zeros(self.image_shape, complex)
         self._physical_reference = self._stack_maps(self.initial)
         self.l2_mask = np.ones((self.shape[0], 1, 1))
+        self._wavelet_rows = [self.layout.row(p) for p in layout.maps if p not in self.transforms]
         if regularization.kind == "wavelet":
-            self.l2_mask[: layout.size] = 0.0
+            self.l2_mask[self._wavelet_rows] = 0.0
         self._cache = None
         self._prepared = 0
         #: (Gauss–Newton step, threshold): at that step the support shrinks to the voxels whose
@@ -130,6 +141,8 @@ class MobaProblem:
         """Parameter maps in physical units (R1, R2 [1/s], M0, B1) from x."""
         maps = {p: x[self.layout.row(p)] * self.scales[self.layout.row(p)]
                 for p in self.layout.maps}
+        for param, transform in self.transforms.items():
+            maps[param] = self.offsets[param] + transform(maps[param])
         if Param.B1 not in maps:
             maps[Param.B1] = self.fixed_b1
         return maps
@@ -192,15 +205,26 @@ class MobaProblem:
     def prox(self, z: np.ndarray, step: float, alpha: float) -> np.ndarray:
         """Wavelet shrinkage of the maps (if chosen), then bounds and realness."""
         z = z.copy()
-        n_maps = self.layout.size
         if self.regularization.kind == "wavelet":
             threshold = step * alpha * self.regularization.wavelet_weight
-            z[:n_maps] = joint_wavelet_shrink(z[:n_maps], threshold, self.regularization.wavelet)
+            rows = self._wavelet_rows
+            z[rows] = joint_wavelet_shrink(z[rows], threshold, self.regularization.wavelet)
+        for param in self.transforms:
+            z[self.layout.row(param)] = hermitian_part(z[self.layout.row(param)])
         for param, (low, high) in BOUNDS.items():
-            if param in self.layout.maps:
+            if param in self.layout.maps and param not in self.transforms:
                 row = self.layout.row(param)
                 z[row] = np.clip(z[row].real, low / self.scales[row], high / self.scales[row])
         return z
+
+
+def hermitian_part(coefficients: np.ndarray) -> np.ndarray:
+    """Projection of centred k-space coefficients onto those of real images: (ĉ + conj ĉ(−k))/2."""
+    flipped = np.flip(coefficients, axis=(-2, -1))
+    for axis, n in ((-2, coefficients.shape[-2]), (-1, coefficients.shape[-1])):
+        if n % 2 == 0:
+            flipped = np.roll(flipped, 1, axis=axis)
+    return (coefficients + np.conj(flipped)) / 2
 
 
 class _Derivative(LinearOperator):
@@ -220,6 +244,8 @@ class _Derivative(LinearOperator):
         p = self.problem
         layout, support = p.layout, p.support
         scaled = dx[: layout.size] * p.scales[:, None, None]
+        for param, transform in p.transforms.items():
+            scaled[layout.row(param)] = transform(scaled[layout.row(param)])
         direction = np.stack([scaled[layout.row(q)][support] for q in layout.ode_parameters])
         dimage_voxels = (self.signal * scaled[layout.row(Param.M0)][support]
                          + self.m0 * p.bloch.jvp(direction))
@@ -241,6 +267,8 @@ class _Derivative(LinearOperator):
         gradients = p.bloch.vjp(np.conj(self.m0) * dimage)
         for param, values in zip(layout.ode_parameters, gradients):
             out[layout.row(param)][support] = values
+        for param, transform in p.transforms.items():
+            out[layout.row(param)] = transform.adjoint(out[layout.row(param)])
         out[: layout.size] *= p.scales[:, None, None]
         return out
 

@@ -6,7 +6,7 @@ from solver.bloch_model import BlochSetup, BlochSignalModel, binning_matrix
 from solver.checks import adjoint_mismatch
 from solver.coils import SobolevWeighting
 from solver.fourier import NUFFT
-from solver.moba import MapLayout, MobaProblem, RegularizationSettings
+from solver.moba import MapLayout, MobaProblem, RegularizationSettings, hermitian_part
 from solver.operators import LinearOperator
 from solver.optimize import Fista, conjugate_gradient, largest_eigenvalue
 from solver.parameters import Param
@@ -38,6 +38,8 @@ def _problem(rng, estimate_b1=False, kind="l2"):
                           RegularizationSettings(kind), fourier_scale=0.1)
     x = problem.initial_guess()
     x[: len(maps)] *= 1 + 0.2 * rng.standard_normal((len(maps), N, N))
+    if estimate_b1:  # a smooth, real B1 perturbation (Sobolev coefficients)
+        x[3] = hermitian_part(0.05 * (rng.standard_normal((N, N)) + 1j * rng.standard_normal((N, N))))
     x[len(maps):] = rng.standard_normal(x[len(maps):].shape) + 1j * rng.standard_normal(
         x[len(maps):].shape)
     return problem, problem.prepare(x)
@@ -76,6 +78,8 @@ def test_derivative_matches_finite_differences(estimate_b1):
         direction[row] = rng.standard_normal((N, N)) * 0.01
         if row >= n_maps or problem.layout.maps[row] == Param.M0:
             direction[row] = direction[row] * (1 + 1j)
+        elif problem.layout.maps[row] == Param.B1:  # smooth B1: coefficients of a real map
+            direction[row] = hermitian_part(direction[row] * (1 + 1j))
         eps = 1e-4
         plus = _forward(problem, x + eps * direction)[0]
         minus = _forward(problem, x - eps * direction)[0]
@@ -159,3 +163,16 @@ def test_fista_and_cg_solve_a_least_squares_problem():
     assert np.allclose(fista.z.real, exact, atol=1e-6)
     solution = conjugate_gradient(normal, operator.adjoint(b).astype(complex), 50)
     assert np.allclose(solution.real, exact, atol=1e-8)
+
+
+def test_smooth_b1_is_real_and_smooth():
+    rng = np.random.default_rng(8)
+    problem, x = _problem(rng, estimate_b1=True)
+    z = problem.prox(x + 0.3 * (rng.standard_normal(x.shape) + 1j * rng.standard_normal(x.shape)),
+                     1.0, 0.0)
+    b1 = problem.physical_maps(z)[Param.B1]
+    assert np.abs(b1.imag).max() < 1e-12
+    # Sobolev weighting: high spatial frequencies of B1 are strongly damped
+    spectrum = np.abs(np.fft.fftshift(np.fft.fft2(b1.real - b1.real.mean())))
+    centre = N // 2
+    assert spectrum[centre, 0] < 0.05 * spectrum[centre - 1:centre + 2, centre - 1:centre + 2].max()
