@@ -47,6 +47,7 @@ class ReconConfig:
     refine_step: int = 4  #: Gauss–Newton step at which the support is refined from |M0| (0: never)
     refine_threshold: float = 0.15  #: refined support: coil-combined |M0| above this × 99th pct
     rtol: float = 1e-6  #: CVODE relative tolerance in the reconstruction
+    kspace_taper: float = 1.0  #: radial data weight rolls off from this fraction of k_max (1: off)
     seed: int = 0  #: random generator seed (power iterations)
 
     def __post_init__(self) -> None:
@@ -66,6 +67,8 @@ class ReconConfig:
         for name in ("alpha_min", "wavelet_weight", "mask_threshold", "refine_threshold"):
             if not _number(getattr(self, name)) or getattr(self, name) < 0:
                 raise InputError(f"config: {name} must be >= 0, got {getattr(self, name)!r}")
+        if not _number(self.kspace_taper) or not 0 <= self.kspace_taper <= 1:
+            raise InputError(f"config: kspace_taper must be in [0, 1], got {self.kspace_taper!r}")
         if not _number(self.reduction) or self.reduction < 1:
             raise InputError(f"config: reduction must be >= 1, got {self.reduction!r}")
         if self.regularization not in REGULARIZATIONS:

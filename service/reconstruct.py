@@ -19,7 +19,8 @@ from service.errors import InputError
 from solver import protocols
 from solver.bloch_model import BlochSetup, BlochSignalModel, binning_matrix, simulate_frames
 from solver.coils import SobolevWeighting, root_sum_of_squares, svd_coil_compression
-from solver.fourier import CartesianFFT, NUFFT
+from solver.fourier import NUFFT, CartesianFFT, ToeplitzNormal
+from solver.operators import LinearOperator
 from solver.moba import DEFAULT_INITIAL, MapLayout, MobaProblem, RegularizationSettings
 from solver.optimize import IrgnmSettings, irgnm, largest_eigenvalue
 from solver.parameters import Param
@@ -131,13 +132,29 @@ def compress_coils(frames: Frames, config: ReconConfig, log) -> tuple[Frames, np
                   frames.spokes, frames.samples), compression.matrix
 
 
-def fourier_operator(frames: Frames, image_shape):
-    """NUFFT (radial) or masked FFT (Cartesian) from (F, C, ny, nx) images to the data."""
+def fourier_operator(frames: Frames, image_shape, taper: float = 1.0):
+    """NUFFT (radial) or masked FFT (Cartesian) from (F, C, ny, nx) images to the data.
+
+    ``taper`` < 1 weights the radial data term with a Hann roll-off from taper·k_max to k_max
+    (k-space edge filter): the outermost k-space, where a pixel model cannot follow sub-pixel
+    edges, counts less.
+    """
     n_frames, n_coils = frames.data.shape[:2]
     shape = (n_frames, n_coils, *image_shape)
     if frames.trajectory is None:
         return CartesianFFT(shape, frames.mask)
-    return NUFFT(frames.trajectory, shape)
+    nufft = NUFFT(frames.trajectory, shape)
+    if taper >= 1.0:
+        return nufft
+    return WeightedNUFFT(nufft, edge_weights(frames.trajectory, image_shape, taper))
+
+
+def edge_weights(trajectory: np.ndarray, image_shape, taper: float) -> np.ndarray:
+    """w(k) = 1 inside taper·k_max, Hann roll-off to 0 at k_max = N/2 (cycles/FOV)."""
+    k_max = min(image_shape) / 2
+    radius = np.linalg.norm(trajectory, axis=-1) / k_max
+    ramp = np.clip((radius - taper) / (1 - taper), 0, 1)
+    return np.cos(np.pi / 2 * ramp) ** 2
 
 
 def fourier_normalisation(frames: Frames, image_shape, rng) -> float:
@@ -195,6 +212,29 @@ def bloch_setup(raw, frames: Frames, config: ReconConfig) -> BlochSetup:
                       parameters, rtol=config.rtol, atol=config.rtol * 1e-2)
 
 
+class WeightedNUFFT(LinearOperator):
+    """√w·F: a NUFFT with per-sample data weights, normal FᴴwF by the Toeplitz embedding."""
+
+    def __init__(self, nufft: NUFFT, weights: np.ndarray):
+        super().__init__(nufft.ishape, nufft.oshape)
+        self.nufft = nufft
+        self.root = np.sqrt(weights)[:, None, :]
+        self._normal = ToeplitzNormal(nufft, weights)
+
+    def _apply(self, x):
+        return self.root * self.nufft(x)
+
+    def _adjoint(self, y):
+        return self.nufft.adjoint(self.root * y)
+
+    def normal(self) -> LinearOperator:
+        return self._normal
+
+    def weight_data(self, data: np.ndarray) -> np.ndarray:
+        """√w·y."""
+        return self.root * data
+
+
 @dataclass(frozen=True)
 class Reconstruction:
     """Result maps and diagnostics."""
@@ -221,7 +261,7 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     log(f"{raw.source}: {frames.data.shape[0]} frames × {frames.spokes} spokes, "
         f"{frames.data.shape[1]} coils, {int(support.sum())} voxels in the support")
     problem = _problem(setup, frames, image_shape, support, config, data_scale, rng,
-                       bloch_factory, b1_map)
+                       bloch_factory, b1_map, raw)
     settings = IrgnmSettings(config.steps, config.alpha0, config.reduction, config.alpha_min,
                              config.first_inner, config.max_inner, config.power_iterations,
                              config.inner_solver)
@@ -233,18 +273,51 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     return Reconstruction(maps, reports, support, time.perf_counter() - start)
 
 
+#: Range [s] the pixel-wise initial T1 and T2 are clipped to; failed fits fall back to defaults.
+INITIAL_T1_RANGE = (0.05, 5.0)
+INITIAL_T2_RANGE = (0.005, 2.0)
+
+
+def pixelwise_initial(raw, config: ReconConfig, support: np.ndarray) -> tuple:
+    """Quick T1, T2 maps [s] from gridded frames and the analytic IR-bSSFP three-parameter fit
+    (Schmitt et al. 2004; service/fitting.py), clipped to plausible ranges."""
+    from service import fitting
+    from service.fit_command import combine_coils, frame_images
+
+    images, frame_of_tr = frame_images(raw, config.spokes_per_frame)
+    signal, _, _ = combine_coils(images)
+    times = sequence_of(raw).readout_times()
+    result = fitting.fit_ir_bssfp(signal[:, support].T, times, fitting.frame_average(frame_of_tr))
+    relaxation = fitting.ir_bssfp_relaxation(result, np.radians(raw.protocol.flip_angle_deg))
+    maps = []
+    for name, default, (low, high) in (("T1", config.t1_init, INITIAL_T1_RANGE),
+                                       ("T2", config.t2_init, INITIAL_T2_RANGE)):
+        values = np.asarray(relaxation[name], float)
+        image = np.full(support.shape, default)
+        image[support] = np.where(np.isfinite(values), np.clip(values, low, high), default)
+        maps.append(image)
+    return tuple(maps)
+
+
 def _problem(setup, frames, image_shape, support, config, data_scale, rng, bloch_factory,
-             b1_map):
+             b1_map, raw=None):
     layout = MapLayout((Param.R1, Param.R2, Param.M0, Param.B1) if config.estimate_b1
                        else (Param.R1, Param.R2, Param.M0))
     initial_signal, _ = simulate_frames(setup, [1 / config.t1_init], [1 / config.t2_init], [1.0])
     initial = dict(DEFAULT_INITIAL)
     initial[Param.R1] = 1 / config.t1_init
     initial[Param.R2] = 1 / config.t2_init
+    if config.init == "pixelwise":
+        t1, t2 = pixelwise_initial(raw, config, support)
+        initial[Param.R1], initial[Param.R2] = 1 / t1, 1 / t2
     initial[Param.M0] = 1.0 / np.mean(np.abs(initial_signal))
     n_coils = frames.data.shape[1]
+    fourier = fourier_operator(frames, image_shape, config.kspace_taper)
+    data = frames.data * data_scale
+    if isinstance(fourier, WeightedNUFFT):
+        data = fourier.weight_data(data)
     return MobaProblem(
-        bloch_factory(setup), fourier_operator(frames, image_shape), frames.data * data_scale,
+        bloch_factory(setup), fourier, data,
         support, SobolevWeighting((n_coils, *image_shape)), layout, initial,
         RegularizationSettings(config.regularization, config.wavelet_weight),
         fixed_b1=b1_map, manual_scales={Param[k]: v for k, v in config.scales.items()},
