@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import sys
 
-import numpy as np
-
 from service import io
 from service.reconstruct import reconstruct
 
@@ -46,5 +44,3 @@ def run_reconstruction(raw, config, output, b1_map=None, png=None, log=None, blo
         log(f"wrote {png}")
     return result
 
-
-__all__ = ["run_reconstruction", "write_result", "np"]

@@ -178,6 +178,7 @@ def _reuse(sequence: Sequence, tissue: Tissue, integrator: BlockIntegrator) -> n
 
 def _direct(sequence: Sequence, tissue: Tissue, integrator: BlockIntegrator) -> np.ndarray:
     n = tissue.size
+    instantaneous = _PropagatorCache(tissue, integrator)
     state = _equilibrium(n)
     records = np.empty((bloch.N_GROUPS, n, sequence.n_readouts), complex)
     readout = 0
@@ -187,7 +188,7 @@ def _direct(sequence: Sequence, tissue: Tissue, integrator: BlockIntegrator) -> 
             readout += 1
         elif isinstance(block, (Inversion, Spoiler)) or (
                 isinstance(block, RFPulse) and block.shape.instantaneous):
-            state = propagators.apply(_PropagatorCache(tissue, integrator).block(block), state)
+            state = propagators.apply(instantaneous.block(block), state)
         elif block.duration() > 0:
             state[: bloch.STATE_SIZE] = _integrate_block(block, tissue, state, integrator)
     return records

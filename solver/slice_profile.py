@@ -54,7 +54,7 @@ class SliceProfile:
         if not thickness > 0:
             raise ValueError(f"slice thickness must be positive, got {thickness} m")
         if pulse.instantaneous or n_spins == 1:
-            return cls.constant(1.0) if n_spins == 1 or pulse.instantaneous else None
+            return cls.constant(1.0)
         positions = (np.arange(n_spins) + 0.5) / n_spins * 2 * thickness - thickness
         frequencies = positions / thickness * pulse.bandwidth
         scales = pulse.frequency_profile(frequencies)
