@@ -163,18 +163,23 @@ class MobaProblem:
         if keep.any():
             self.support = keep
 
-    def prepare(self, x: np.ndarray) -> np.ndarray:
-        """Simulate at x (cached for linearize) and rebalance the parameter scaling."""
-        if self.support_refinement and self._prepared == self.support_refinement[0]:
-            self.refine_support(x, self.support_refinement[1])
-        self._prepared += 1
+    def simulate(self, x: np.ndarray):
+        """Run the Bloch model at x on the support; cached for :meth:`linearize`."""
         maps = self.physical_maps(x)
         voxels = self.support
         signal = self.bloch.linearize(np.real(maps[Param.R1][voxels]),
                                       np.real(maps[Param.R2][voxels]),
                                       np.real(maps[Param.B1][voxels]))
         self._cache = (maps, signal)
-        new = self._balanced_scales(maps[Param.M0][voxels], signal)
+        return self._cache
+
+    def prepare(self, x: np.ndarray) -> np.ndarray:
+        """Simulate at x (cached for linearize) and rebalance the parameter scaling."""
+        if self.support_refinement and self._prepared == self.support_refinement[0]:
+            self.refine_support(x, self.support_refinement[1])
+        self._prepared += 1
+        maps, signal = self.simulate(x)
+        new = self._balanced_scales(maps[Param.M0][self.support], signal)
         x = x.copy()
         x[: self.layout.size] *= (self.scales / new)[:, None, None]
         self.scales = new

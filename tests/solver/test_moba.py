@@ -58,13 +58,8 @@ def test_derivative_adjoint_and_normal(estimate_b1):
 
 
 def _forward(problem, x):
-    """F(x) without touching the scaling (simulates at x)."""
-    maps = problem.physical_maps(x)
-    support = problem.support
-    signal = problem.bloch.linearize(np.real(maps[Param.R1][support]),
-                                     np.real(maps[Param.R2][support]),
-                                     np.real(maps[Param.B1][support]))
-    problem._cache = (maps, signal)
+    """F(x) and J without touching the scaling (simulates at x)."""
+    problem.simulate(x)
     return problem.linearize(x)
 
 
