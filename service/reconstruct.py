@@ -246,8 +246,13 @@ class Reconstruction:
 
 
 def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalModel,
-                b1_map: np.ndarray | None = None) -> Reconstruction:
-    """Run the whole reconstruction on validated raw data (no I/O)."""
+                b1_map: np.ndarray | None = None, normal_factory=None) -> Reconstruction:
+    """Run the whole reconstruction on validated raw data (no I/O).
+
+    ``bloch_factory(setup)`` builds the Bloch model (serial or distributed);
+    ``normal_factory(fourier)``, if given, builds the FᴴF used in the FISTA iterations
+    (e.g. split over MPI ranks by frames); default: the Fourier operator's own normal.
+    """
     log = log or (lambda message: print(message, file=sys.stderr))
     start = time.perf_counter()
     rng = np.random.default_rng(config.seed)
@@ -261,7 +266,7 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     log(f"{raw.source}: {frames.data.shape[0]} frames × {frames.spokes} spokes, "
         f"{frames.data.shape[1]} coils, {int(support.sum())} voxels in the support")
     problem = _problem(setup, frames, image_shape, support, config, data_scale, rng,
-                       bloch_factory, b1_map, raw)
+                       bloch_factory, b1_map, raw, normal_factory)
     settings = IrgnmSettings(config.steps, config.alpha0, config.reduction, config.alpha_min,
                              config.first_inner, config.max_inner, config.power_iterations,
                              config.inner_solver)
@@ -300,7 +305,7 @@ def pixelwise_initial(raw, config: ReconConfig, support: np.ndarray) -> tuple:
 
 
 def _problem(setup, frames, image_shape, support, config, data_scale, rng, bloch_factory,
-             b1_map, raw=None):
+             b1_map, raw=None, normal_factory=None):
     layout = MapLayout((Param.R1, Param.R2, Param.M0, Param.B1) if config.estimate_b1
                        else (Param.R1, Param.R2, Param.M0))
     initial_signal, _ = simulate_frames(setup, [1 / config.t1_init], [1 / config.t2_init], [1.0])
@@ -323,7 +328,8 @@ def _problem(setup, frames, image_shape, support, config, data_scale, rng, bloch
         fixed_b1=b1_map, manual_scales={Param[k]: v for k, v in config.scales.items()},
         fourier_scale=fourier_normalisation(frames, image_shape, rng),
         support_refinement=(config.refine_step, config.refine_threshold)
-        if config.refine_step else None)
+        if config.refine_step else None,
+        fourier_normal=None if normal_factory is None else normal_factory(fourier))
 
 
 def _progress(log, settings: IrgnmSettings, start: float):

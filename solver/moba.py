@@ -81,10 +81,14 @@ class MobaProblem:
                  coil_weighting: LinearOperator, layout: MapLayout, initial: dict,
                  regularization: RegularizationSettings = RegularizationSettings(),
                  fixed_b1: np.ndarray | None = None, manual_scales: dict | None = None,
-                 fourier_scale: float = 1.0, support_refinement: tuple | None = None):
+                 fourier_scale: float = 1.0, support_refinement: tuple | None = None,
+                 fourier_normal: LinearOperator | None = None):
         self.bloch = bloch
         self.fourier = fourier
         self.fourier_scale = float(fourier_scale)
+        #: FᴴF used in every FISTA iteration; a distributed version (frames split over MPI
+        #: ranks) may replace the Fourier operator's own (Toeplitz) normal.
+        self.fourier_normal = fourier.normal() if fourier_normal is None else fourier_normal
         self.data = self.fourier_scale * np.asarray(data)
         self.support = np.asarray(support, bool)
         self.coil_weighting = coil_weighting
@@ -242,7 +246,7 @@ class _Derivative(LinearOperator):
         self.m0 = m0
         self.image = image
         self.coils = coils
-        self._fourier_normal = problem.fourier.normal()
+        self._fourier_normal = problem.fourier_normal
 
     def images(self, dx: np.ndarray) -> np.ndarray:
         """D dx: coil images (frames, coils, ny, nx)."""
