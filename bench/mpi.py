@@ -1,15 +1,20 @@
 """MPI benchmark: 1 vs 2 ranks on 32×32 and 64×64 tube phantoms, side by side.
 
-For every size it writes a phantom with ``blochmap phantom`` (radial multi-inversion), runs the
-reconstruction once serially (``BlochSignalModel``) and once under ``mpiexec -n 2``
-(``DistributedBlochModel``), and prints per run: wall time of the reconstruction, the Bloch
-simulation (linearize: ODE), the coordinator's own ODE share, the time the coordinator spends
-in the pointwise J/Jᴴ products (local compute vs. waiting/communication), the rest (FFT/NUFFT,
-coils, FISTA arithmetic on rank 0), and the array bytes moved per FISTA iteration (one J and
-one Jᴴ product); then the 1-rank/2-rank ratios.
+For every size it writes a phantom with ``blochmap phantom`` (radial multi-inversion, or
+``--trajectory radial-single-shot``), runs the reconstruction once serially
+(``BlochSignalModel``, ``ToeplitzNormal``) and once under ``mpiexec -n 2``
+(``DistributedBlochModel``, ``DistributedToeplitzNormal``), and prints per run: wall time of
+the reconstruction, the Bloch simulation (linearize: ODE), the coordinator's own ODE share, the
+coordinator's time in the pointwise J/Jᴴ products and in its frames of the Toeplitz FᴴF (local
+compute), communication and waiting (the rest of those calls), the rest (NUFFT, coils, FISTA
+arithmetic on rank 0), and the array bytes moved per FISTA iteration (one J, one Jᴴ and one
+FᴴF); then the 1-rank/2-rank ratios.
 
 Usage:  python bench/mpi.py [--sizes 32 64] [--repetitions 100] [--steps 2] [--ranks 2]
-        [--repeat 2]
+        [--repeat 2] [--trajectory radial-single-shot]
+        (``--steps 0``: the configuration's default step count.)  The 32×32 single-shot
+        figures of docs/scaling.md: ``--sizes 32 --trajectory radial-single-shot
+        --repetitions 600 --steps 0 --repeat 1``.
 (``--run RAW --json OUT`` is the internal per-run mode started under mpiexec.)
 """
 from __future__ import annotations
@@ -54,6 +59,31 @@ class TimedSerialModel:
         self.inner.close()
 
 
+def timed_serial_normal(fourier):
+    """The serial Toeplitz FᴴF with the statistics layout of DistributedToeplitzNormal."""
+    from solver.operators import LinearOperator
+
+    class TimedNormal(LinearOperator):
+        def __init__(self, inner):
+            super().__init__(inner.ishape, inner.oshape)
+            self.inner = inner
+            self.stats = defaultdict(lambda: defaultdict(float))
+
+        def _apply(self, x):
+            start = time.perf_counter()
+            value = self.inner(x)
+            seconds = time.perf_counter() - start
+            for key, amount in (("calls", 1), ("seconds", seconds), ("local_seconds", seconds)):
+                self.stats["toeplitz"][key] += amount
+            return value
+
+        _adjoint = _apply
+
+        def _build_adjoint(self):
+            return self
+    return TimedNormal(fourier.normal())
+
+
 def run_once(raw_path: str, steps: int, json_path: str) -> int:
     """One reconstruction (under mpiexec or not); rank 0 writes the figures as JSON."""
     from service import io
@@ -64,16 +94,23 @@ def run_once(raw_path: str, steps: int, json_path: str) -> int:
     with bloch_world() as world:
         if world.is_worker:
             return world.serve()
-        models = []
+        models, normals = [], []
         factory = world.bloch_factory if world.size > 1 else TimedSerialModel
+        normal_factory = world.normal_factory or timed_serial_normal
 
         def recording(setup):
             models.append(factory(setup))
             return models[-1]
+
+        def recording_normal(fourier):
+            normals.append(normal_factory(fourier))
+            return normals[-1]
         raw = io.read_raw(raw_path)
-        result = reconstruct(raw, ReconConfig(steps=steps), log=lambda message: None,
-                             bloch_factory=recording)
+        config = ReconConfig(steps=steps) if steps else ReconConfig()
+        result = reconstruct(raw, config, log=lambda message: None, bloch_factory=recording,
+                             normal_factory=recording_normal)
         stats = {kind: dict(values) for kind, values in models[0].stats.items()}
+        stats.update({kind: dict(values) for kind, values in normals[0].stats.items()})
         figures = {"ranks": world.size, "seconds": result.seconds, "stats": stats,
                    "voxels": int(result.support.sum()), "frames": models[0].n_frames}
         Path(json_path).write_text(json.dumps(figures))
@@ -104,14 +141,17 @@ def summary(figures: dict) -> dict:
     ode = stats["linearize"]["seconds"]
     products = sum(stats[k]["seconds"] for k in ("jvp", "vjp", "column_norms"))
     products_local = sum(stats[k]["local_seconds"] for k in ("jvp", "vjp", "column_norms"))
+    fourier, fourier_local = stats["toeplitz"]["seconds"], stats["toeplitz"]["local_seconds"]
     moved = sum(stats[k].get("bytes_sent", 0) + stats[k].get("bytes_received", 0)
-                for k in ("jvp", "vjp"))
+                for k in ("jvp", "vjp", "toeplitz"))
     iterations = max(stats["jvp"]["calls"], 1)
     return {"total": figures["seconds"], "ode": ode,
             "ode_local": stats["linearize"]["local_seconds"],
-            "products_local": products_local, "communication": products - products_local
+            "products_local": products_local, "fourier": fourier,
+            "fourier_local": fourier_local,
+            "communication": products - products_local + fourier - fourier_local
             + ode - stats["linearize"]["local_seconds"],
-            "rest": figures["seconds"] - ode - products,
+            "rest": figures["seconds"] - ode - products - fourier,
             "bytes_per_iteration": moved / iterations, "iterations": int(iterations),
             "linearize_bytes": (stats["linearize"].get("bytes_sent", 0)
                                 + stats["linearize"].get("bytes_received", 0))
@@ -121,13 +161,14 @@ def summary(figures: dict) -> dict:
 def report(size: int, voxels: int, frames: int, serial: dict, parallel: dict, ranks: int) -> None:
     """Print one size's figures side by side with the ratios."""
     print(f"\n{size}×{size} phantom: {voxels} support voxels, {frames} frames, "
-          f"{serial['iterations']} J/Jᴴ pairs (FISTA + power iterations)")
+          f"{serial['iterations']} J/FᴴF/Jᴴ (FISTA + power iterations)")
     print(f"{'':34}{'1 rank':>12}{f'{ranks} ranks':>12}{'ratio':>9}")
     rows = [("reconstruction wall [s]", "total"), ("ODE (linearize) wall [s]", "ode"),
             ("  rank-0 ODE share [s]", "ode_local"), ("J/Jᴴ products on rank 0 [s]",
                                                    "products_local"),
+            ("Toeplitz FᴴF wall [s]", "fourier"), ("  rank-0 FᴴF share [s]", "fourier_local"),
             ("communication + waiting [s]", "communication"),
-            ("FFT/NUFFT, coils, FISTA (rank 0) [s]", "rest")]
+            ("NUFFT, coils, FISTA (rank 0) [s]", "rest")]
     for label, key in rows:
         a, b = serial[key], parallel[key]
         ratio = f"{a / b:8.2f}×" if b > 1e-9 else "        –"
@@ -143,7 +184,9 @@ def main(argv=None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", type=int, nargs="+", default=[32, 64])
     parser.add_argument("--repetitions", type=int, default=100, help="TRs per inversion")
-    parser.add_argument("--steps", type=int, default=2, help="Gauss-Newton steps")
+    parser.add_argument("--steps", type=int, default=2, help="Gauss-Newton steps (0: default)")
+    parser.add_argument("--trajectory", default="radial-multi-inversion",
+                        help="phantom trajectory (blochmap phantom --trajectory)")
     parser.add_argument("--ranks", type=int, default=2)
     parser.add_argument("--repeat", type=int, default=2, help="runs per case (fastest kept)")
     parser.add_argument("--run", help=argparse.SUPPRESS)
@@ -158,13 +201,16 @@ def main(argv=None) -> int:
         for size in args.sizes:
             base = workdir / f"tubes{size}"
             subprocess.run([str(BIN / "blochmap"), "phantom", "-o", str(base), "--size",
-                            str(size), "--repetitions", str(args.repetitions)],
+                            str(size), "--repetitions", str(args.repetitions),
+                            "--trajectory", args.trajectory],
                            check=True, capture_output=True)
             raw = f"{base}.ismrmrd.h5"
             serial = measure(raw, 1, args.steps, workdir, args.repeat)
             parallel = measure(raw, args.ranks, args.steps, workdir, args.repeat)
             results.append((size, serial, parallel))
-        print(f"blochmap MPI benchmark: {args.steps} Gauss-Newton steps, {args.repetitions} "
+        steps = args.steps or "default"
+        print(f"blochmap MPI benchmark: {args.trajectory}, {steps} Gauss-Newton steps, "
+              f"{args.repetitions} "
               f"TRs per inversion, {os.cpu_count()} cores, fastest of {args.repeat} runs, "
               f"load average before {load:.1f}")
         for size, serial, parallel in results:

@@ -5,7 +5,7 @@ INPUT: ISMRMRD HDF5, blochmap native raw HDF5 (docs/formats.md) or a BART .cfl b
 /coils, optional /B1; attributes: version, config (JSON), residual and time per Gauss–Newton
 step.  Written to a temporary name and renamed when complete.  Options override the TOML
 config (table [reconstruct], fields in docs/reconstruction.md).  Under ``mpiexec -n N`` the
-Bloch simulation is distributed over the ranks (rank 0 coordinates).
+Bloch simulation and the Fourier normal are distributed over the ranks (rank 0 coordinates).
 
 Example:
   blochmap reconstruct tubes32.ismrmrd.h5 -o maps.h5 --steps 12 --png maps.png
@@ -89,7 +89,8 @@ def check_output(path: str) -> None:
 def run(args) -> int:
     """Validate everything, then reconstruct and write the maps.
 
-    Under ``mpiexec -n N`` rank 0 does all of this with the Bloch model spread over the ranks;
+    Under ``mpiexec -n N`` rank 0 does all of this with the Bloch model and the frames of FᴴF
+    spread over the ranks;
     ranks > 0 serve as workers.  A failing or silent rank ends the job with one message.
     """
     from service.pipeline import run_reconstruction
@@ -105,7 +106,7 @@ def run(args) -> int:
         factory = world.bloch_factory if world.size > 1 else None  # None: as without MPI
         try:
             run_reconstruction(raw, config, args.output, b1_map=b1, png=args.png,
-                               bloch_factory=factory)
+                               bloch_factory=factory, normal_factory=world.normal_factory)
         except WorkerFailure as failure:
             print(f"blochmap: error: {failure}", file=sys.stderr)
             return 1

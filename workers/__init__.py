@@ -1,14 +1,16 @@
-"""Distributed Bloch simulation over MPI ranks (coordinator rank 0, workers ranks > 0).
+"""Bloch simulation and Fourier normal FᴴF over MPI ranks (coordinator rank 0, workers ranks > 0).
 
 Use from a command::
 
     with bloch_world() as world:
         if world.is_worker:
             return world.serve()          # ranks > 0: answer tasks until shutdown
-        ... reconstruct(raw, config, bloch_factory=world.bloch_factory) ...
+        ... reconstruct(raw, config, bloch_factory=world.bloch_factory,
+                        normal_factory=world.normal_factory) ...
 
-Without an MPI launcher (plain ``blochmap``) or with one rank, mpi4py is not touched and the
-factory is the single-process :class:`solver.bloch_model.BlochSignalModel`.  Leaving the block
+Without an MPI launcher (plain ``blochmap``) or with one rank, mpi4py is not touched, the Bloch
+factory is the single-process :class:`solver.bloch_model.BlochSignalModel` and the normal
+factory None (the Fourier operator's own Toeplitz normal).  Leaving the block
 with an exception shuts the workers down with exit status 1.
 """
 from __future__ import annotations
@@ -23,7 +25,7 @@ __all__ = ["World", "WorkerFailure", "bloch_world"]
 
 
 class World:
-    """This process's role in the job and the Bloch model factory for the coordinator."""
+    """This process's role in the job and the Bloch model and FᴴF factories for rank 0."""
 
     def __init__(self, link=None, n_tiles: int | None = None):
         from workers import pool
@@ -48,12 +50,22 @@ class World:
 
         return partial(DistributedBlochModel, pool=self.pool, n_tiles=self.n_tiles)
 
+    @property
+    def normal_factory(self):
+        """``factory(fourier)`` → FᴴF with the frames spread over the ranks; None on one rank."""
+        if self.pool is None or self.size == 1:
+            return None
+        from workers.fourier import distributed_normal
+
+        return partial(distributed_normal, pool=self.pool)
+
     def serve(self) -> int:
         """Worker loop (ranks > 0); returns the exit status (0, or 1 when the job failed)."""
         from workers.distributed import TileModel
+        from workers.fourier import ToeplitzBlock
         from workers.pool import serve
 
-        return serve(self.link, TileModel)
+        return serve(self.link, {"open": TileModel, "open_normal": ToeplitzBlock})
 
     def close(self, failed: bool) -> None:
         """Coordinator: shut the workers down; worker: stop the heartbeat."""

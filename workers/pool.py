@@ -1,9 +1,11 @@
 """The MPI pool: coordinator side (rank 0) and the worker loop (ranks > 0).
 
 The only module that imports mpi4py.  Messages (workers/protocol.py) travel pickled over a
-duplicate of COMM_WORLD; a second duplicate carries heartbeats: every rank's background thread
-sends one every :data:`HEARTBEAT_INTERVAL` seconds to its peers (the coordinator to every worker,
-a worker to the coordinator), so a waiting rank can tell a busy peer from a dead one.
+duplicate of COMM_WORLD, their large arrays (≥ ``protocol.BUFFER_BYTES``) right after them as
+raw MPI buffers (no pickling copies); a second duplicate carries heartbeats: every rank's
+background thread sends one every :data:`HEARTBEAT_INTERVAL` seconds to its peers (the
+coordinator to every worker, a worker to the coordinator), so a waiting rank can tell a busy
+peer from a dead one.  Waits shorter than :data:`SPIN_SECONDS` poll without sleeping.
 
 Failure semantics:
 
@@ -12,13 +14,14 @@ Failure semantics:
 * a peer silent (no message, no heartbeat) for ``timeout`` seconds is taken as dead: the
   coordinator raises :class:`WorkerFailure` and aborts the job after reporting it; a worker whose
   coordinator fell silent reports it and aborts the job (``MPI_Abort``);
-* nothing blocks without a deadline: receives poll ``Iprobe``, sends are ``isend`` completed
-  while polling.
+* nothing blocks without a deadline: receives poll ``Iprobe``/``Test``, sends are ``isend``
+  completed while polling (``Link.deliver`` waits for them, with the same silence limit).
 
 Environment: ``BLOCHMAP_MPI_TIMEOUT`` [s] overrides the default silence limit;
 ``BLOCHMAP_TEST_FAIL_RANK=r`` makes worker r raise in its first ``linearize`` and
 ``BLOCHMAP_TEST_KILL_RANK=r`` makes it kill itself there, ``BLOCHMAP_TEST_STOP_RANK=r`` stop
-itself (SIGSTOP: alive for the launcher, silent for its peers) — for the failure tests.
+itself (SIGSTOP: alive for the launcher, silent for its peers) — for the failure tests;
+``BLOCHMAP_TEST_FAIL_TASK=kind`` moves the injection from ``linearize`` to that task kind.
 """
 from __future__ import annotations
 
@@ -29,7 +32,10 @@ import threading
 import time
 import traceback
 
-from workers.protocol import MODEL_TASKS, UNANSWERED, Error, Result, Task
+import numpy as np
+
+from workers.protocol import (MODEL_TASKS, OPEN_TASKS, UNANSWERED, Error, Result, Task, attach,
+                              buffers_of, detach)
 
 COORDINATOR = 0
 HEARTBEAT_INTERVAL = 0.5  #: seconds between heartbeats
@@ -38,7 +44,8 @@ TIMEOUT_ENV = "BLOCHMAP_MPI_TIMEOUT"
 FAIL_ENV = "BLOCHMAP_TEST_FAIL_RANK"
 KILL_ENV = "BLOCHMAP_TEST_KILL_RANK"
 STOP_ENV = "BLOCHMAP_TEST_STOP_RANK"
-TASK_TAG, ANSWER_TAG, HEARTBEAT_TAG = 11, 12, 13
+FAIL_TASK_ENV = "BLOCHMAP_TEST_FAIL_TASK"
+TASK_TAG, ANSWER_TAG, HEARTBEAT_TAG, DATA_TAG = 11, 12, 13, 14
 _LAUNCHER_VARIABLES = ("PMI_RANK", "PMI_SIZE", "PMIX_RANK", "OMPI_COMM_WORLD_SIZE")
 
 
@@ -67,14 +74,16 @@ def timeout_from_environment(default: float = DEFAULT_TIMEOUT) -> float:
     return value
 
 
-def _poll_pause(waited: float) -> float:
-    """Pause [s] between polls after ``waited`` seconds of waiting: spin for 1 ms, then 0.2 ms,
-    1 ms after 20 ms (FISTA gaps), 5 ms after 0.5 s (idle ranks cost ~1 % of a core)."""
-    if waited < 1e-3:
-        return 0.0
-    if waited < 2e-2:
-        return 2e-4
-    return 1e-3 if waited < 0.5 else 5e-3
+SPIN_SECONDS = 0.03
+"""Waits shorter than this poll without sleeping (a sleep costs ≥ 0.1 ms, a FISTA iteration has
+six message hops of a few ms)."""
+
+
+def _pause(waited: float) -> None:
+    """Pause between polls after ``waited`` seconds of waiting: none for :data:`SPIN_SECONDS`
+    (FISTA gaps), then 1 ms, 5 ms after 0.5 s (idle ranks cost ~1 % of a core)."""
+    if waited >= SPIN_SECONDS:
+        time.sleep(1e-3 if waited < 0.5 else 5e-3)
 
 
 class _Heartbeat(threading.Thread):
@@ -110,31 +119,56 @@ class Link:
         self._heartbeat.start()
 
     def post(self, dest: int, message, tag: int) -> None:
-        """Send without blocking; completion is driven by later polling."""
-        self._pending.append(self.comm.isend(message, dest=dest, tag=tag))
+        """Send without blocking; completion is driven by later polling.
+
+        Large arrays of the message follow it as raw buffers (protocol ``detach``).
+        """
+        message, arrays = detach(message)
+        self._pending.append((self.comm.isend(message, dest=dest, tag=tag), dest, None))
+        self._pending += [(self.comm.Isend(array, dest=dest, tag=DATA_TAG), dest, array)
+                          for array in arrays]
         self._progress()
 
+    def deliver(self) -> None:
+        """Wait until every posted send has completed; :class:`PeerLost` if a peer fell silent.
+
+        MPI moves a large message only while both sides call into MPI, so a rank about to
+        compute for a while delivers first.
+        """
+        for dest in sorted({sent[1] for sent in self._pending}):
+            self._wait_for(lambda: all(sent[1] != dest for sent in self._pending), dest)
+
     def receive(self, source: int, tag: int):
-        """The next message from ``source``; raises :class:`PeerLost` after ``timeout`` of silence."""
+        """The next message from ``source`` (arrays attached); :class:`PeerLost` after silence."""
+        self._wait_for(lambda: self.comm.Iprobe(source=source, tag=tag), source)
+        message = self.comm.recv(source=source, tag=tag)
+        arrays = []
+        for buffer in buffers_of(message):
+            arrays.append(np.empty(buffer.shape, np.dtype(buffer.dtype)))
+            request = self.comm.Irecv(arrays[-1], source=source, tag=DATA_TAG)
+            self._wait_for(request.Test, source)
+        return attach(message, arrays)
+
+    def _wait_for(self, ready, source: int) -> None:
+        """Poll ``ready()`` until True; :class:`PeerLost` after ``timeout`` of silence."""
         start = time.monotonic()
         while True:
-            if self.comm.Iprobe(source=source, tag=tag):
-                message = self.comm.recv(source=source, tag=tag)
+            if ready():
                 self._last_seen[source] = time.monotonic()
-                return message
+                return
             self._progress()
             now = time.monotonic()
             silent = now - max(start, self._last_seen.get(source, start))
             if silent > self.timeout:
                 raise PeerLost(f"rank {source} sent nothing for {silent:.0f} s "
                                f"(killed or hung); giving up")
-            time.sleep(_poll_pause(now - start))
+            _pause(now - start)
 
     def _progress(self) -> None:
         """Complete finished sends and note heartbeats received."""
         from mpi4py import MPI
 
-        self._pending = [r for r in self._pending if not r.Test()]
+        self._pending = [sent for sent in self._pending if not sent[0].Test()]
         while self.heartbeat_comm.Iprobe(source=MPI.ANY_SOURCE, tag=HEARTBEAT_TAG):
             status = MPI.Status()
             self.heartbeat_comm.recv(source=MPI.ANY_SOURCE, tag=HEARTBEAT_TAG, status=status)
@@ -142,10 +176,10 @@ class Link:
 
     def flush(self, seconds: float) -> bool:
         """Wait up to ``seconds`` for posted sends to complete; False if some did not."""
-        deadline = time.monotonic() + seconds
-        while self._pending and time.monotonic() < deadline:
+        start = time.monotonic()
+        while self._pending and time.monotonic() < start + seconds:
             self._progress()
-            time.sleep(0.0005)
+            _pause(time.monotonic() - start)
         return not self._pending
 
     def close(self) -> None:
@@ -186,6 +220,14 @@ class Pool:
         self._sequence += 1
         self.link.post(rank, Task(kind, model, self._sequence, payload), TASK_TAG)
         return self._sequence
+
+    def deliver(self) -> None:
+        """Wait until the posted tasks have reached their workers (see :meth:`Link.deliver`)."""
+        try:
+            self.link.deliver()
+        except PeerLost:
+            self.failed = self.lost = True
+            raise
 
     def receive(self, rank: int, sequence: int):
         """The value answered by ``rank`` for task ``sequence``; raises :class:`WorkerFailure`."""
@@ -229,10 +271,11 @@ class Pool:
             return False
 
 
-def serve(link: Link, factory) -> int:
+def serve(link: Link, factories: dict) -> int:
     """Worker loop: handle tasks until shutdown; exit status 0, or 1 if the job failed.
 
-    ``factory(setup)`` builds the per-rank model (methods named as in MODEL_TASKS).
+    ``factories[kind](*payload)`` builds the per-rank model of an ``open`` or ``open_normal``
+    task (methods named as in MODEL_TASKS).
     """
     models = {}
     while True:
@@ -247,7 +290,7 @@ def serve(link: Link, factory) -> int:
             link.flush(link.timeout)
             return 1 if task.payload[0] else 0
         try:
-            answer = Result(link.rank, task.sequence, _handle(task, models, factory, link.rank))
+            answer = Result(link.rank, task.sequence, _handle(task, models, factories, link.rank))
         except Exception as error:  # reported to the coordinator, which tells the user
             cause = f"{type(error).__name__}: {error}"
             answer = Error(link.rank, task.sequence, task.kind, cause, traceback.format_exc())
@@ -255,15 +298,15 @@ def serve(link: Link, factory) -> int:
             link.post(COORDINATOR, answer, ANSWER_TAG)
 
 
-def _handle(task: Task, models: dict, factory, rank: int):
+def _handle(task: Task, models: dict, factories: dict, rank: int):
     """Run one task on this worker's models."""
-    if task.kind == "open":
-        models[task.model] = factory(*task.payload)
+    if task.kind in OPEN_TASKS:
+        models[task.model] = factories[task.kind](*task.payload)
         return None
     if task.kind == "close":
         models.pop(task.model, None)
         return None
-    if task.kind == "linearize":
+    if task.kind == os.environ.get(FAIL_TASK_ENV, "linearize"):
         _injected_failure(rank)
     if task.kind not in MODEL_TASKS:
         raise ValueError(f"unexpected task {task.kind!r}")

@@ -11,19 +11,26 @@ Task kinds and payloads (arrays cover the worker's voxels, in the order of its t
 * ``jvp``: direction (n_params, V_w) → (F, V_w).
 * ``vjp``: residual (F, V_w) → (n_params, V_w).
 * ``column_norms``: weights (V_w,) → squared column norms per tile (n_tiles_w, n_params).
-* ``close``: () → no answer; drops the model and its sensitivities.
+* ``open_normal``: (trajectory block (F_w, n, 2), image block shape (F_w, C, ny, nx), weights
+  (F_w, n) or None, spectrum (F_w, 1, 2ny, 2nx) float32 or None) → no answer; creates the
+  frame block ``model`` of the distributed FᴴF (workers/fourier.py) on the worker.
+* ``toeplitz``: coil images of the worker's frames (F_w, C, ny, nx) complex64 → FᴴF of them,
+  same shape and type.
+* ``close``: () → no answer; drops the model (sensitivities or Toeplitz block).
 * ``shutdown``: (failed: bool) → answered with ``bye``; the worker loop ends.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-MODEL_TASKS = ("linearize", "jvp", "vjp", "column_norms")
+MODEL_TASKS = ("linearize", "jvp", "vjp", "column_norms", "toeplitz")
 """Tasks answered by a model method of the same name."""
-TASKS = ("open", "close", "shutdown", *MODEL_TASKS)
-UNANSWERED = ("open", "close")
+OPEN_TASKS = ("open", "open_normal")
+"""Tasks creating a model on the worker (from the factory of the same name, workers/pool.serve)."""
+TASKS = (*OPEN_TASKS, "close", "shutdown", *MODEL_TASKS)
+UNANSWERED = (*OPEN_TASKS, "close")
 """Tasks the coordinator does not wait for."""
 
 
@@ -66,6 +73,59 @@ class Error:
     def describe(self) -> str:
         """One sentence for the user naming the rank and the cause."""
         return f"rank {self.rank} failed during {self.kind}: {self.cause}"
+
+
+BUFFER_BYTES = 16384
+"""Arrays of at least this many bytes travel as raw MPI buffers after their (pickled) message."""
+
+
+@dataclass(frozen=True)
+class Buffer:
+    """Placeholder in a message for an array sent right after it as a raw MPI buffer."""
+
+    shape: tuple
+    dtype: str
+
+
+def _is_large_array(value) -> bool:
+    return (isinstance(value, np.ndarray) and not value.dtype.hasobject
+            and value.nbytes >= BUFFER_BYTES)
+
+
+def detach(message):
+    """(message with its large arrays replaced by :class:`Buffer`, those arrays in order).
+
+    Large arrays are the items of a :class:`Task` payload and the value of a :class:`Result`;
+    pickling them would copy them twice more than a raw MPI buffer does.
+    """
+    def placeholder(value):
+        return Buffer(value.shape, value.dtype.str) if _is_large_array(value) else value
+    if isinstance(message, Task):
+        arrays = [np.ascontiguousarray(v) for v in message.payload if _is_large_array(v)]
+        return replace(message, payload=tuple(map(placeholder, message.payload))), arrays
+    if isinstance(message, Result) and _is_large_array(message.value):
+        return replace(message, value=placeholder(message.value)), [
+            np.ascontiguousarray(message.value)]
+    return message, []
+
+
+def buffers_of(message) -> list:
+    """The :class:`Buffer` placeholders of a received message, in order."""
+    if isinstance(message, Task):
+        return [v for v in message.payload if isinstance(v, Buffer)]
+    return [message.value] if isinstance(message, Result) and isinstance(message.value,
+                                                                         Buffer) else []
+
+
+def attach(message, arrays: list):
+    """Put the received ``arrays`` back in place of the placeholders of ``message``."""
+    if not arrays:
+        return message
+    if isinstance(message, Task):
+        remaining = iter(arrays)
+        return replace(message, payload=tuple(next(remaining) if isinstance(v, Buffer) else v
+                                              for v in message.payload))
+    return replace(message, value=arrays[0])
 
 
 def payload_bytes(value) -> int:

@@ -2,7 +2,9 @@
 
 Rank 0 compares DistributedBlochModel with the serial BlochSignalModel (forward, J, Jᴴ, column
 norms), runs the dot-product and finite-difference tests through it, and checks that a fixed
-tile count gives bit-identical values for this rank count and for one rank.  It prints one
+tile count gives bit-identical values for this rank count and for one rank.  It also compares
+the frame-split FᴴF (workers/fourier.py) with the serial Toeplitz normal of a NUFFT and of a
+weighted NUFFT (values, Hermitian dot-product test, same values on one rank).  It prints one
 line ``MPI-CHECKS OK <figures>`` on success; any failed check raises (non-zero exit).
 """
 from __future__ import annotations
@@ -14,10 +16,12 @@ import numpy as np
 
 from solver import protocols
 from solver.bloch_model import BlochSetup, BlochSignalModel, binning_matrix
+from solver.fourier import NUFFT
 from solver.parameters import Param
 from solver.pulses import PulseShape
 from workers import bloch_world
 from workers.distributed import DistributedBlochModel
+from workers.fourier import distributed_normal
 
 N_VOXELS = 23
 N_TR = 40
@@ -31,6 +35,9 @@ class SingleRankPool:
 
     def new_model_id(self) -> int:
         return 1
+
+    def deliver(self) -> None:
+        pass
 
 
 def small_setup() -> BlochSetup:
@@ -90,6 +97,42 @@ def check(pool) -> dict:
     return figures
 
 
+def radial_trajectory(n_frames: int, spokes: int, samples: int, size: int) -> np.ndarray:
+    """Golden-angle radial spokes (n_frames, spokes·samples, 2) [cycles per FOV]."""
+    angles = np.arange(n_frames * spokes) * np.pi * (np.sqrt(5) - 1) / 2
+    radius = (np.arange(samples) - samples / 2) * size / samples
+    points = radius[None, :, None] * np.stack([np.cos(angles), np.sin(angles)], -1)[:, None]
+    return points.reshape(n_frames, spokes * samples, 2)
+
+
+def check_normal(pool) -> dict:
+    """Frame-split FᴴF vs the serial Toeplitz normal, Hermitian test, one rank vs this count."""
+    from service.reconstruct import WeightedNUFFT
+
+    rng = np.random.default_rng(2)
+    n_frames, n_coils, size = 7, 3, 16
+    trajectory = radial_trajectory(n_frames, 3, 2 * size, size)
+    nufft = NUFFT(trajectory, (n_frames, n_coils, size, size))
+    weights = rng.uniform(0.2, 1.0, trajectory.shape[:2])
+    figures = {}
+    for name, fourier in (("nufft", nufft), ("weighted", WeightedNUFFT(nufft, weights))):
+        x, y = (rng.standard_normal(nufft.ishape) + 1j * rng.standard_normal(nufft.ishape)
+                for _ in range(2))
+        serial = fourier.normal()(x)
+        normal = distributed_normal(fourier, pool)
+        distributed = normal(x)
+        figures[f"normal_{name}"] = relative(distributed, serial)
+        figures[f"normal_{name}_identical"] = bool(np.array_equal(distributed, serial))
+        assert figures[f"normal_{name}"] <= 1e-6, figures
+        lhs, rhs = np.vdot(y, normal(x)), np.vdot(normal(y), x)
+        figures[f"normal_{name}_hermitian"] = float(abs(lhs - rhs) / abs(lhs))
+        assert figures[f"normal_{name}_hermitian"] < 1e-5, figures
+        alone = distributed_normal(fourier, SingleRankPool())(x)
+        assert np.array_equal(alone, distributed), f"{name}: FᴴF differs from one rank"
+        normal.close()
+    return figures
+
+
 def derivative_mismatch(model, r1, r2, b1, rng) -> float:
     """Central finite difference of the signal along a real direction vs J·d."""
     direction = rng.standard_normal((3, N_VOXELS)) * np.array([[0.05], [1.0], [0.01]])
@@ -106,7 +149,8 @@ def main() -> int:
     with bloch_world(timeout=20.0) as world:
         if world.is_worker:
             return world.serve()
-        figures = check(world.pool if world.pool is not None else SingleRankPool())
+        pool = world.pool if world.pool is not None else SingleRankPool()
+        figures = {**check(pool), **check_normal(pool)}
         print("MPI-CHECKS OK", json.dumps({"ranks": world.size, **figures}), flush=True)
     return 0
 

@@ -2,9 +2,11 @@
 
 * the distributed Bloch model equals the serial one, passes the dot-product and
   finite-difference tests, and a fixed tile count is bit-identical across rank counts;
+* the frame-split FᴴF equals the serial Toeplitz normal (bit for bit) and is Hermitian;
 * maps from 1 and 2 ranks agree to 1e-4 (shared 24×24 data, skipped when absent);
-* a worker raising, killed or stopped (silent) ends the job within a bounded time, non-zero,
-  with one message naming the rank and no maps file; a validation error is reported once.
+* a worker raising (in the ODE or in its Toeplitz block), killed or stopped (silent) ends the
+  job within a bounded time, non-zero, with one message naming the rank and no maps file; a
+  validation error is reported once.
 """
 import os
 import subprocess
@@ -71,6 +73,8 @@ def test_distributed_model_matches_serial_and_passes_adjoint_and_derivative(rank
     done, _ = launch(ranks, [CHECKS])
     assert done.returncode == 0, done.stdout + done.stderr
     assert "MPI-CHECKS OK" in done.stdout
+    assert '"normal_nufft_identical": true' in done.stdout
+    assert '"normal_weighted_identical": true' in done.stdout
 
 
 @pytest.mark.skipif(not TUBES24.exists(), reason=f"shared data {TUBES24} absent")
@@ -101,6 +105,13 @@ def test_worker_error_ends_the_job_with_one_message_and_no_maps(tiny_raw, tmp_pa
     output = tmp_path / "maps.h5"
     done, seconds = reconstruct(2, tiny_raw, output, *TINY, BLOCHMAP_TEST_FAIL_RANK="1")
     _assert_failed_cleanly(done, seconds, output, "rank 1", "injected failure")
+
+
+def test_worker_error_in_the_fourier_normal_ends_the_job(tiny_raw, tmp_path):
+    output = tmp_path / "maps.h5"
+    done, seconds = reconstruct(2, tiny_raw, output, *TINY, BLOCHMAP_TEST_FAIL_RANK="1",
+                                BLOCHMAP_TEST_FAIL_TASK="toeplitz")
+    _assert_failed_cleanly(done, seconds, output, "rank 1", "toeplitz", "injected failure")
 
 
 def test_stopped_worker_is_detected_by_its_silence(tiny_raw, tmp_path):
@@ -136,6 +147,7 @@ def test_without_a_launcher_mpi_is_not_initialised():
             "with bloch_world() as world:\n"
             "    assert not world.is_worker and world.size == 1\n"
             "    assert world.bloch_factory.__name__ == 'BlochSignalModel'\n"
+            "    assert world.normal_factory is None\n"
             "assert 'mpi4py.MPI' not in sys.modules\n")
     done, _ = launch(0, ["-c", code])
     assert done.returncode == 0, done.stderr

@@ -1,0 +1,135 @@
+"""The Fourier normal operator FᴴF split by frames over MPI ranks: a drop-in for ToeplitzNormal.
+
+FᴴF of a radial NUFFT acts on every frame on its own (one point-spread function per frame,
+solver/fourier.py :class:`~solver.fourier.ToeplitzNormal`), so the frames are cut into
+contiguous blocks, one per rank (workers/partition.py ``balanced_shares``).  At set-up every
+worker receives the trajectory of its block and builds its own Toeplitz embedding (for a
+weighted NUFFT it receives the block of the already computed float32 spectrum instead, so the
+weights need not be recovered from √w).  Per application the coordinator sends every worker its
+frames of the coil images in complex64 (the Toeplitz convolution is single precision anyway),
+convolves its own block meanwhile and places the answers in frame order: one round trip per
+FISTA iteration, and the values do not depend on the rank count (every frame goes through the
+same single-precision operations, :func:`~solver.fourier.toeplitz_convolve`).
+
+Bytes per application for a worker holding F_w frames of C coil images of ny × nx pixels:
+8·F_w·C·ny·nx sent and the same received.
+"""
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+
+import numpy as np
+
+from solver.fourier import NUFFT, ToeplitzNormal, toeplitz_convolve
+from solver.operators import LinearOperator
+from workers.partition import balanced_shares
+from workers.protocol import payload_bytes
+
+
+class ToeplitzBlock:
+    """One rank's frames of FᴴF: the float32 Toeplitz spectrum (F_w, 1, 2ny, 2nx) of its block."""
+
+    def __init__(self, trajectory, image_shape, weights=None, spectrum=None):
+        ny, nx = image_shape[-2:]
+        if spectrum is None and len(trajectory) == 0:
+            spectrum = np.zeros((0, 1, 2 * ny, 2 * nx), np.float32)
+        if spectrum is None:
+            spectrum = ToeplitzNormal(NUFFT(trajectory, image_shape), weights)._spectrum32
+        self.spectrum = np.asarray(spectrum, np.float32)
+
+    def toeplitz(self, images: np.ndarray) -> np.ndarray:
+        """FᴴF of this block's coil images (F_w, C, ny, nx), complex64 in and out."""
+        if images.shape[0] == 0:
+            return np.asarray(images, np.complex64)
+        return toeplitz_convolve(np.asarray(images, np.complex64), self.spectrum)
+
+
+def frame_blocks(n_frames: int, n_ranks: int) -> list[slice]:
+    """Contiguous frame slices, one per rank (sizes differ by at most one)."""
+    shares = balanced_shares(n_frames, n_ranks)
+    starts = np.cumsum([0] + [len(share) for share in shares])
+    return [slice(int(a), int(b)) for a, b in zip(starts[:-1], starts[1:])]
+
+
+def distributed_normal(fourier, pool) -> LinearOperator:
+    """FᴴF of ``fourier`` with its frames spread over ``pool``'s ranks (Cartesian: serial).
+
+    ``fourier`` is a :class:`~solver.fourier.NUFFT` or a weighted NUFFT (attribute ``nufft``,
+    its normal a ToeplitzNormal built with the weights); anything else keeps its own normal.
+    """
+    if isinstance(fourier, NUFFT):
+        return DistributedToeplitzNormal(fourier, pool)
+    inner = getattr(fourier, "nufft", None)
+    normal = fourier.normal()
+    if isinstance(inner, NUFFT) and isinstance(normal, ToeplitzNormal):
+        return DistributedToeplitzNormal(inner, pool, spectrum=normal._spectrum32)
+    return normal
+
+
+class DistributedToeplitzNormal(LinearOperator):
+    """:class:`~solver.fourier.ToeplitzNormal` values with the frames spread over the ranks.
+
+    ``spectrum`` (F, 1, 2ny, 2nx) float32, if given, replaces the per-rank point-spread
+    functions (weighted NUFFT).  ``stats`` counts calls, wall seconds, seconds of the
+    coordinator's own block ("local"), of converting, posting and delivering the blocks
+    ("send"), of waiting for and placing the answers ("receive") and the array bytes sent and
+    received.
+    """
+
+    def __init__(self, nufft: NUFFT, pool, spectrum: np.ndarray | None = None):
+        super().__init__(nufft.ishape, nufft.ishape)
+        self.pool = pool
+        self.model = pool.new_model_id()
+        self.stats = defaultdict(lambda: defaultdict(float))
+        frames = nufft.trajectory.reshape(-1, *nufft.trajectory.shape[-2:])
+        self._image_block = (int(np.prod(nufft.batch_shape)), *nufft.n_modes)
+        self._blocks = frame_blocks(frames.shape[0], pool.size)
+        start = time.perf_counter()
+        for rank in pool.workers:
+            block = self._blocks[rank]
+            shape = (block.stop - block.start, *self._image_block)
+            part = None if spectrum is None else spectrum[block]
+            pool.send(rank, "open_normal", self.model, (frames[block], shape, None, part))
+        mine = self._blocks[0]
+        self.local = ToeplitzBlock(frames[mine], (mine.stop - mine.start, *self._image_block),
+                                   spectrum=None if spectrum is None else spectrum[mine])
+        self.stats["open"]["seconds"] += time.perf_counter() - start
+
+    def _apply(self, x):
+        stats = self.stats["toeplitz"]
+        start = time.perf_counter()
+        images = np.reshape(x, (-1, *self._image_block)).astype(np.complex64)
+        sequences = {}
+        for rank in self.pool.workers:
+            block = images[self._blocks[rank]]
+            stats["bytes_sent"] += payload_bytes(block)
+            sequences[rank] = self.pool.send(rank, "toeplitz", self.model, (block,))
+        self.pool.deliver()
+        local_start = time.perf_counter()
+        stats["send_seconds"] += local_start - start
+        out = np.empty(images.shape, np.complex128)
+        out[self._blocks[0]] = self.local.toeplitz(images[self._blocks[0]])
+        stats["local_seconds"] += time.perf_counter() - local_start
+        receive_start = time.perf_counter()
+        for rank in self.pool.workers:
+            answer = self.pool.receive(rank, sequences[rank])
+            stats["bytes_received"] += payload_bytes(answer)
+            out[self._blocks[rank]] = answer
+        stats["receive_seconds"] += time.perf_counter() - receive_start
+        stats["calls"] += 1
+        stats["seconds"] += time.perf_counter() - start
+        return out.reshape(self.ishape)
+
+    _adjoint = _apply
+
+    def _build_adjoint(self) -> LinearOperator:
+        return self
+
+    def normal(self) -> LinearOperator:
+        return self @ self
+
+    def close(self) -> None:
+        """Drop the Toeplitz blocks on the workers."""
+        for rank in self.pool.workers:
+            self.pool.send(rank, "close", self.model)
