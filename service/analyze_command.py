@@ -87,12 +87,7 @@ def read_map_images(path: str) -> dict:
 def read_roi(path: str, shape: tuple[int, int]) -> np.ndarray:
     """Manual ROIs: an integer label image (0 background) of the maps' shape."""
     if Path(path).suffix == ".npy":
-        if not Path(path).is_file():
-            raise InputError(f"{path}: no such file")
-        try:
-            labels = np.load(path, allow_pickle=False)
-        except (ValueError, OSError) as error:
-            raise InputError(f"{path}: is not a readable .npy array ({error})") from None
+        labels = io.read_numpy(path, "a readable .npy array")
     else:
         labels = _hdf5_labels(path)
     labels = np.asarray(labels)

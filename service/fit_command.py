@@ -79,12 +79,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def read_series(path: str, model: str, times_option: str | None) -> tuple[np.ndarray, np.ndarray]:
     """(images (n, ny, nx), times (n,) [s]) of an image-series file."""
     name = "ti" if model == "ir-se" else "te"
-    if not Path(path).is_file():
-        raise InputError(f"{path}: no such file")
-    try:
-        loaded = np.load(path, allow_pickle=False)
-    except (ValueError, OSError) as error:
-        raise InputError(f"{path}: is neither a .npy nor a .npz numpy file ({error})") from None
+    loaded = io.read_numpy(path, "a .npy or .npz numpy file")
     if isinstance(loaded, np.ndarray):
         images, stored = loaded, None
     else:

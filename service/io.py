@@ -1202,6 +1202,16 @@ def _bart_image(array: np.ndarray, source: str) -> np.ndarray:
     return array.reshape(array.shape[:2], order="F").T
 
 
+def read_numpy(path: str | os.PathLike, expected: str = "a .npy or .npz numpy file"):
+    """np.load of a user's .npy/.npz file (no pickles); failures as one-line InputErrors."""
+    if not Path(path).is_file():
+        raise InputError(f"{path}: no such file")
+    try:
+        return np.load(path, allow_pickle=False)
+    except (ValueError, OSError) as error:
+        raise InputError(f"{path}: is not {expected} ({_first_line(error)})") from None
+
+
 def read_b1_map(path: str | os.PathLike, image_shape: tuple[int, int]) -> np.ndarray:
     """Relative B1 map [1] (1 = nominal flip angle), float64 (ny, nx) indexed [iy, ix].
 

@@ -16,7 +16,6 @@ import argparse
 import sys
 from pathlib import Path
 
-import numpy as np
 
 from service import io
 from service.config import INITS, REGULARIZATIONS, load_config
