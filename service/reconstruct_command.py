@@ -16,7 +16,6 @@ import argparse
 import sys
 from pathlib import Path
 
-
 from service import io
 from service.config import INITS, REGULARIZATIONS, load_config
 from service.errors import InputError
