@@ -3,12 +3,13 @@
 For every size it writes a phantom with ``blochmap phantom`` (radial multi-inversion, or
 ``--trajectory radial-single-shot``), runs the reconstruction once serially
 (``BlochSignalModel``, ``ToeplitzNormal``) and once under ``mpiexec -n 2``
-(``DistributedBlochModel``, ``DistributedToeplitzNormal``), and prints per run: wall time of
-the reconstruction, the Bloch simulation (linearize: ODE), the coordinator's own ODE share, the
-coordinator's time in the pointwise J/Jᴴ products and in its frames of the Toeplitz FᴴF (local
-compute), communication and waiting (the rest of those calls), the rest (NUFFT, coils, FISTA
-arithmetic on rank 0), and the array bytes moved per FISTA iteration (one J, one Jᴴ and one
-FᴴF); then the 1-rank/2-rank ratios.
+(``DistributedBlochModel``, the frame-split JᴴJ of workers/frames.py), and prints per run: wall
+time of the reconstruction, the Bloch simulation (linearize: ODE), the coordinator's own ODE
+share, the normal operator JᴴJ = Dᴴ(c_F²FᴴF)D of the FISTA and power iterations and the
+coordinator's own frames of it (local compute), communication and waiting (the rest of those
+calls and of the per-step set-up), the rest (NUFFT, J and Jᴴ of each Gauss–Newton step, coils,
+FISTA arithmetic on rank 0), and the array bytes moved per JᴴJ application and per set-up;
+then the 1-rank/2-rank ratios.
 
 Usage:  python bench/mpi.py [--sizes 32 64] [--repetitions 100] [--steps 2] [--ranks 2]
         [--repeat 2] [--trajectory radial-single-shot]
@@ -84,6 +85,22 @@ def timed_serial_normal(fourier):
     return TimedNormal(fourier.normal())
 
 
+def time_serial_normal(stats: dict) -> None:
+    """Time the serial JᴴJ (solver/moba.py ``_Normal``) into ``stats`` (this process only)."""
+    from solver import moba
+
+    apply = moba._Normal._apply
+
+    def timed(self, dx):
+        start = time.perf_counter()
+        value = apply(self, dx)
+        seconds = time.perf_counter() - start
+        for key, amount in (("calls", 1), ("seconds", seconds), ("local_seconds", seconds)):
+            stats[key] += amount
+        return value
+    moba._Normal._apply = timed
+
+
 def run_once(raw_path: str, steps: int, json_path: str) -> int:
     """One reconstruction (under mpiexec or not); rank 0 writes the figures as JSON."""
     from service import io
@@ -105,12 +122,17 @@ def run_once(raw_path: str, steps: int, json_path: str) -> int:
         def recording_normal(fourier):
             normals.append(normal_factory(fourier))
             return normals[-1]
+        normal_stats = defaultdict(float)
+        if world.size == 1:
+            time_serial_normal(normal_stats)
         raw = io.read_raw(raw_path)
         config = ReconConfig(steps=steps) if steps else ReconConfig()
         result = reconstruct(raw, config, log=lambda message: None, bloch_factory=recording,
                              normal_factory=recording_normal)
         stats = {kind: dict(values) for kind, values in models[0].stats.items()}
         stats.update({kind: dict(values) for kind, values in normals[0].stats.items()})
+        if world.size == 1:
+            stats["normal"] = dict(normal_stats)
         figures = {"ranks": world.size, "seconds": result.seconds, "stats": stats,
                    "voxels": int(result.support.sum()), "frames": models[0].n_frames}
         Path(json_path).write_text(json.dumps(figures))
@@ -139,23 +161,28 @@ def summary(figures: dict) -> dict:
     """Seconds per part and bytes per FISTA iteration from one run's figures."""
     stats = defaultdict(lambda: defaultdict(float), figures["stats"])
     ode = stats["linearize"]["seconds"]
-    products = sum(stats[k]["seconds"] for k in ("jvp", "vjp", "column_norms"))
-    products_local = sum(stats[k]["local_seconds"] for k in ("jvp", "vjp", "column_norms"))
-    fourier, fourier_local = stats["toeplitz"]["seconds"], stats["toeplitz"]["local_seconds"]
-    moved = sum(stats[k].get("bytes_sent", 0) + stats[k].get("bytes_received", 0)
-                for k in ("jvp", "vjp", "toeplitz"))
-    iterations = max(stats["jvp"]["calls"], 1)
+    normal, normal_local = stats["normal"]["seconds"], stats["normal"]["local_seconds"]
+    normal_serial = stats["normal"].get("serial_seconds", 0.0)
+    setup = stats["sensitivities"]["seconds"] + stats["load"]["seconds"]
+    setup_local = stats["sensitivities"]["local_seconds"] + stats["load"]["seconds"]
+    moved = sum(stats["normal"].get(k, 0) for k in ("bytes_sent", "bytes_received"))
+    iterations = max(stats["normal"]["calls"], 1)
+    load_bytes = sum(stats[kind].get(k, 0) for kind in ("sensitivities", "load")
+                     for k in ("bytes_sent", "bytes_received"))
     return {"total": figures["seconds"], "ode": ode,
             "ode_local": stats["linearize"]["local_seconds"],
-            "products_local": products_local, "fourier": fourier,
-            "fourier_local": fourier_local,
-            "communication": products - products_local + fourier - fourier_local
-            + ode - stats["linearize"]["local_seconds"],
-            "rest": figures["seconds"] - ode - products - fourier,
+            "normal": normal, "normal_local": normal_local,
+            "fourier_local": stats["toeplitz"]["local_seconds"],
+            "normal_serial": normal_serial,
+            "communication": normal - normal_local - normal_serial
+            + ode - stats["linearize"]["local_seconds"]
+            + setup - setup_local,
+            "rest": figures["seconds"] - ode - normal - setup,
             "bytes_per_iteration": moved / iterations, "iterations": int(iterations),
             "linearize_bytes": (stats["linearize"].get("bytes_sent", 0)
                                 + stats["linearize"].get("bytes_received", 0))
-            / max(stats["linearize"]["calls"], 1)}
+            / max(stats["linearize"]["calls"], 1),
+            "load_bytes": load_bytes / max(stats["load"]["calls"], 1)}
 
 
 def report(size: int, voxels: int, frames: int, serial: dict, parallel: dict, ranks: int) -> None:
@@ -164,11 +191,12 @@ def report(size: int, voxels: int, frames: int, serial: dict, parallel: dict, ra
           f"{serial['iterations']} J/FᴴF/Jᴴ (FISTA + power iterations)")
     print(f"{'':34}{'1 rank':>12}{f'{ranks} ranks':>12}{'ratio':>9}")
     rows = [("reconstruction wall [s]", "total"), ("ODE (linearize) wall [s]", "ode"),
-            ("  rank-0 ODE share [s]", "ode_local"), ("J/Jᴴ products on rank 0 [s]",
-                                                   "products_local"),
-            ("Toeplitz FᴴF wall [s]", "fourier"), ("  rank-0 FᴴF share [s]", "fourier_local"),
+            ("  rank-0 ODE share [s]", "ode_local"),
+            ("JᴴJ = DᴴFᴴFD wall [s]", "normal"), ("  rank-0 JᴴJ share [s]", "normal_local"),
+            ("    of which its FᴴF (1 rank) [s]", "fourier_local"),
+            ("  rank-0 W, Wᴴ, scaling (2 ranks) [s]", "normal_serial"),
             ("communication + waiting [s]", "communication"),
-            ("NUFFT, coils, FISTA (rank 0) [s]", "rest")]
+            ("NUFFT, J, Jᴴ, FISTA (rank 0) [s]", "rest")]
     for label, key in rows:
         a, b = serial[key], parallel[key]
         ratio = f"{a / b:8.2f}×" if b > 1e-9 else "        –"
@@ -177,6 +205,8 @@ def report(size: int, voxels: int, frames: int, serial: dict, parallel: dict, ra
           f"{parallel['bytes_per_iteration']:12.0f}")
     print(f"{'bytes per linearize':34}{serial['linearize_bytes']:12.0f}"
           f"{parallel['linearize_bytes']:12.0f}")
+    print(f"{'bytes per JᴴJ set-up (GN step)':34}{serial['load_bytes']:12.0f}"
+          f"{parallel['load_bytes']:12.0f}")
 
 
 def main(argv=None) -> int:

@@ -10,7 +10,8 @@ coil j, on the support voxels (zero elsewhere):
 
 with s_f the Bloch frame signal and c_F a constant normalising ‖F_fᴴF_f‖ to 1.  The derivative
 and adjoint are pointwise products with the cached Bloch sensitivities plus the coil terms; the
-normal operator uses the Fourier operator's (Toeplitz) normal.
+normal operator uses the Fourier operator's (Toeplitz) normal, or, over MPI ranks, is split by
+frames as a whole (workers/frames.py).
 
 Automatic scaling: before each Gauss–Newton step the columns of the Jacobian of the ODE
 parameters are balanced against the M0 column, s_p = s_M0·‖∂m/∂M0‖/‖∂m/∂p‖ (norms over frames
@@ -248,32 +249,42 @@ class _Derivative(LinearOperator):
         self.coils = coils
         self._fourier_normal = problem.fourier_normal
 
-    def images(self, dx: np.ndarray) -> np.ndarray:
-        """D dx: coil images (frames, coils, ny, nx)."""
+    def directions(self, dx: np.ndarray):
+        """The pointwise parts of dx: ODE directions (P, V), dM0 (V) and coils W dĉ."""
         p = self.problem
         layout, support = p.layout, p.support
         scaled = dx[: layout.size] * p.scales[:, None, None]
         for param, transform in p.transforms.items():
             scaled[layout.row(param)] = transform(scaled[layout.row(param)])
         direction = np.stack([scaled[layout.row(q)][support] for q in layout.ode_parameters])
-        dimage_voxels = (self.signal * scaled[layout.row(Param.M0)][support]
-                         + self.m0 * p.bloch.jvp(direction))
+        dm0 = scaled[layout.row(Param.M0)][support]
+        return direction, dm0, p.coil_weighting(dx[layout.size:])
+
+    def images(self, dx: np.ndarray) -> np.ndarray:
+        """D dx: coil images (frames, coils, ny, nx)."""
+        direction, dm0, dcoils = self.directions(dx)
+        dimage_voxels = self.signal * dm0 + self.m0 * self.problem.bloch.jvp(direction)
         dimage = np.zeros_like(self.image)
-        dimage[:, support] = dimage_voxels
-        dcoils = p.coil_weighting(dx[layout.size:])
+        dimage[:, self.problem.support] = dimage_voxels
         return dimage[:, None] * self.coils[None] + self.image[:, None] * dcoils[None]
 
     def images_adjoint(self, g: np.ndarray) -> np.ndarray:
         """Dᴴ g for coil images g (frames, coils, ny, nx)."""
+        support = self.problem.support
+        dimage = np.sum(np.conj(self.coils)[None] * g, axis=1)[:, support]
+        coil_gradient = np.sum(np.conj(self.image)[:, None] * g, axis=0)
+        m0_gradient = np.sum(np.conj(self.signal) * dimage, axis=0)
+        gradients = self.problem.bloch.vjp(np.conj(self.m0) * dimage)
+        return self.gather(gradients, m0_gradient, coil_gradient)
+
+    def gather(self, gradients, m0_gradient, coil_gradient) -> np.ndarray:
+        """Dᴴ from its pointwise parts (adjoint of :meth:`directions`): ODE gradients (P, V),
+        M0 gradient (V) and coil-image gradient (C, ny, nx) → (n_maps + n_coils, ny, nx)."""
         p = self.problem
         layout, support = p.layout, p.support
         out = np.zeros(p.shape, complex)
-        dimage = np.sum(np.conj(self.coils)[None] * g, axis=1)[:, support]
-        out[layout.size:] = p.coil_weighting.adjoint(np.sum(np.conj(self.image)[:, None] * g,
-                                                            axis=0))
-        m0_row = layout.row(Param.M0)
-        out[m0_row][support] = np.sum(np.conj(self.signal) * dimage, axis=0)
-        gradients = p.bloch.vjp(np.conj(self.m0) * dimage)
+        out[layout.size:] = p.coil_weighting.adjoint(coil_gradient)
+        out[layout.row(Param.M0)][support] = m0_gradient
         for param, values in zip(layout.ode_parameters, gradients):
             out[layout.row(param)][support] = values
         for param, transform in p.transforms.items():
@@ -288,7 +299,14 @@ class _Derivative(LinearOperator):
         return self.images_adjoint(self.problem.fourier_scale * self.problem.fourier.adjoint(y))
 
     def normal(self) -> LinearOperator:
-        return _Normal(self)
+        """JᴴJ: split by frames over the ranks if the FᴴF in use offers it
+        (``jacobian_normal(derivative)`` → operator or None, workers/frames.py), else
+        :class:`_Normal`."""
+        split = getattr(self._fourier_normal, "jacobian_normal", None)
+        normal = None
+        if split is not None and hasattr(self.problem.bloch, "frame_sensitivities"):
+            normal = split(self)
+        return _Normal(self) if normal is None else normal
 
 
 class _Normal(LinearOperator):

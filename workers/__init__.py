@@ -1,4 +1,4 @@
-"""Bloch simulation and Fourier normal FᴴF over MPI ranks (coordinator rank 0, workers ranks > 0).
+"""Bloch simulation and the normal operator JᴴJ over MPI ranks (coordinator rank 0, workers > 0).
 
 Use from a command::
 
@@ -52,7 +52,7 @@ class World:
 
     @property
     def normal_factory(self):
-        """``factory(fourier)`` → FᴴF with the frames spread over the ranks; None on one rank."""
+        """``factory(fourier)`` → FᴴF (and JᴴJ) split by frames over the ranks; None on one rank."""
         if self.pool is None or self.size == 1:
             return None
         from workers.fourier import distributed_normal

@@ -49,6 +49,13 @@ class TileModel:
         return self._columns([model.vjp(part) for model, part in self._split(residual)],
                              len(self.setup.parameters))
 
+    def sensitivities(self) -> np.ndarray:
+        """∂s_f/∂p of this rank's voxels, (n_params, F, V_w)."""
+        parts = [model._sensitivity for model in self._tiles]
+        if not parts:
+            return np.zeros((len(self.setup.parameters), self.setup.n_frames, 0), complex)
+        return np.concatenate(parts, axis=-1)
+
     def column_norms(self, weights: np.ndarray) -> np.ndarray:
         """Squared weighted column norms of every tile, (n_tiles_w, n_params)."""
         rows = [model.column_norms(part) ** 2 for model, part in self._split(weights)]
@@ -122,6 +129,16 @@ class DistributedBlochModel:
         for rank, rows in enumerate(squared):
             per_tile[list(part.ranks[rank])] = rows
         return np.sqrt(np.sum(per_tile, axis=0))
+
+    def frame_sensitivities(self) -> np.ndarray:
+        """All sensitivities ∂s_f/∂p (n_params, F, V), gathered from the ranks (once per
+        Gauss–Newton step, to be redistributed by frames: workers/frames.py)."""
+        answers = self._exchange("sensitivities", lambda rank: ())
+        out = np.empty((len(self.setup.parameters), self.n_frames, self._partition.n_voxels),
+                       complex)
+        for rank, values in enumerate(answers):
+            out[..., self._partition.voxels_of(rank)] = values
+        return out
 
     def close(self) -> None:
         """Drop the sensitivities on every rank."""

@@ -44,6 +44,16 @@ class ToeplitzBlock:
             return np.asarray(images, np.complex64)
         return toeplitz_convolve(np.asarray(images, np.complex64), self.spectrum)
 
+    def load_frames(self, signal, sensitivity, m0, support, coils, scale) -> None:
+        """Keep this block's frames of JᴴJ at the Gauss–Newton point (workers/frames.py)."""
+        from workers.frames import FrameBlock
+
+        self.frames = FrameBlock(self.toeplitz, signal, sensitivity, m0, support, coils, scale)
+
+    def frame_normal(self, direction, dm0, dcoils) -> np.ndarray:
+        """This block's partial JᴴJ (workers/frames.py ``FrameBlock.apply``)."""
+        return self.frames.apply(direction, dm0, dcoils)
+
 
 def frame_blocks(n_frames: int, n_ranks: int) -> list[slice]:
     """Contiguous frame slices, one per rank (sizes differ by at most one)."""
@@ -84,14 +94,14 @@ class DistributedToeplitzNormal(LinearOperator):
         self.stats = defaultdict(lambda: defaultdict(float))
         frames = nufft.trajectory.reshape(-1, *nufft.trajectory.shape[-2:])
         self._image_block = (int(np.prod(nufft.batch_shape)), *nufft.n_modes)
-        self._blocks = frame_blocks(frames.shape[0], pool.size)
+        self.blocks = frame_blocks(frames.shape[0], pool.size)
         start = time.perf_counter()
         for rank in pool.workers:
-            block = self._blocks[rank]
+            block = self.blocks[rank]
             shape = (block.stop - block.start, *self._image_block)
             part = None if spectrum is None else spectrum[block]
             pool.send(rank, "open_normal", self.model, (frames[block], shape, None, part))
-        mine = self._blocks[0]
+        mine = self.blocks[0]
         self.local = ToeplitzBlock(frames[mine], (mine.stop - mine.start, *self._image_block),
                                    spectrum=None if spectrum is None else spectrum[mine])
         self.stats["open"]["seconds"] += time.perf_counter() - start
@@ -102,20 +112,20 @@ class DistributedToeplitzNormal(LinearOperator):
         images = np.reshape(x, (-1, *self._image_block)).astype(np.complex64)
         sequences = {}
         for rank in self.pool.workers:
-            block = images[self._blocks[rank]]
+            block = images[self.blocks[rank]]
             stats["bytes_sent"] += payload_bytes(block)
             sequences[rank] = self.pool.send(rank, "toeplitz", self.model, (block,))
         self.pool.deliver()
         local_start = time.perf_counter()
         stats["send_seconds"] += local_start - start
         out = np.empty(images.shape, np.complex128)
-        out[self._blocks[0]] = self.local.toeplitz(images[self._blocks[0]])
+        out[self.blocks[0]] = self.local.toeplitz(images[self.blocks[0]])
         stats["local_seconds"] += time.perf_counter() - local_start
         receive_start = time.perf_counter()
         for rank in self.pool.workers:
             answer = self.pool.receive(rank, sequences[rank])
             stats["bytes_received"] += payload_bytes(answer)
-            out[self._blocks[rank]] = answer
+            out[self.blocks[rank]] = answer
         stats["receive_seconds"] += time.perf_counter() - receive_start
         stats["calls"] += 1
         stats["seconds"] += time.perf_counter() - start
@@ -128,6 +138,15 @@ class DistributedToeplitzNormal(LinearOperator):
 
     def normal(self) -> LinearOperator:
         return self @ self
+
+    def jacobian_normal(self, derivative) -> LinearOperator:
+        """The whole JᴴJ of ``derivative`` split over these frame blocks (workers/frames.py);
+        None when the Toeplitz frames are not the Bloch frames (then D stays on rank 0)."""
+        from workers.frames import DistributedJacobianNormal
+
+        if self.blocks[-1].stop != derivative.signal.shape[0]:
+            return None
+        return DistributedJacobianNormal(derivative, self)
 
     def close(self) -> None:
         """Drop the Toeplitz blocks on the workers."""

@@ -11,11 +11,17 @@ Task kinds and payloads (arrays cover the worker's voxels, in the order of its t
 * ``jvp``: direction (n_params, V_w) → (F, V_w).
 * ``vjp``: residual (F, V_w) → (n_params, V_w).
 * ``column_norms``: weights (V_w,) → squared column norms per tile (n_tiles_w, n_params).
+* ``sensitivities``: () → ∂s/∂p of the worker's voxels (n_params, F, V_w).
 * ``open_normal``: (trajectory block (F_w, n, 2), image block shape (F_w, C, ny, nx), weights
   (F_w, n) or None, spectrum (F_w, 1, 2ny, 2nx) float32 or None) → no answer; creates the
   frame block ``model`` of the distributed FᴴF (workers/fourier.py) on the worker.
 * ``toeplitz``: coil images of the worker's frames (F_w, C, ny, nx) complex64 → FᴴF of them,
   same shape and type.
+* ``load_frames``: (signal (F_w, V), sensitivities (n_params, F_w, V), M0 (V), support
+  (ny, nx), coils (C, ny, nx), c_F²) → no answer; the worker's frames of JᴴJ at the current
+  Gauss–Newton point (workers/frames.py), kept by its Toeplitz block.
+* ``frame_normal``: (ODE directions (n_params, V), dM0 (V), coil images W dĉ (C, ny, nx)) →
+  the worker's partial JᴴJ, packed in one vector (workers/frames.py ``unpack``).
 * ``close``: () → no answer; drops the model (sensitivities or Toeplitz block).
 * ``shutdown``: (failed: bool) → answered with ``bye``; the worker loop ends.
 """
@@ -25,12 +31,13 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-MODEL_TASKS = ("linearize", "jvp", "vjp", "column_norms", "toeplitz")
+MODEL_TASKS = ("linearize", "jvp", "vjp", "column_norms", "sensitivities", "toeplitz",
+               "load_frames", "frame_normal")
 """Tasks answered by a model method of the same name."""
 OPEN_TASKS = ("open", "open_normal")
 """Tasks creating a model on the worker (from the factory of the same name, workers/pool.serve)."""
 TASKS = (*OPEN_TASKS, "close", "shutdown", *MODEL_TASKS)
-UNANSWERED = (*OPEN_TASKS, "close")
+UNANSWERED = (*OPEN_TASKS, "close", "load_frames")
 """Tasks the coordinator does not wait for."""
 
 

@@ -4,7 +4,8 @@ Rank 0 compares DistributedBlochModel with the serial BlochSignalModel (forward,
 norms), runs the dot-product and finite-difference tests through it, and checks that a fixed
 tile count gives bit-identical values for this rank count and for one rank.  It also compares
 the frame-split FᴴF (workers/fourier.py) with the serial Toeplitz normal of a NUFFT and of a
-weighted NUFFT (values, Hermitian dot-product test, same values on one rank).  It prints one
+weighted NUFFT (values, Hermitian dot-product test, same values on one rank), and the whole
+frame-split JᴴJ (workers/frames.py) with the serial normal of a small MobaProblem.  It prints one
 line ``MPI-CHECKS OK <figures>`` on success; any failed check raises (non-zero exit).
 """
 from __future__ import annotations
@@ -133,6 +134,51 @@ def check_normal(pool) -> dict:
     return figures
 
 
+def jacobian_problem(bloch, nufft, fourier_normal=None):
+    """A small MobaProblem (R1, R2, M0, B1) on 23 support voxels of an 8×8 image."""
+    from solver.coils import SobolevWeighting
+    from solver.moba import DEFAULT_INITIAL, MapLayout, MobaProblem
+
+    support = np.zeros((8, 8), bool)
+    support.flat[np.arange(N_VOXELS) * 2 + 5] = True
+    layout = MapLayout((Param.R1, Param.R2, Param.M0, Param.B1))
+    return MobaProblem(bloch, nufft, np.zeros(nufft.oshape, complex), support,
+                       SobolevWeighting((2, 8, 8)), layout, DEFAULT_INITIAL,
+                       fourier_scale=0.7, fourier_normal=fourier_normal)
+
+
+def check_jacobian_normal(pool) -> dict:
+    """Frame-split JᴴJ (workers/frames.py) vs the serial _Normal, Hermitian, one rank."""
+    from workers.frames import DistributedJacobianNormal
+
+    rng = np.random.default_rng(3)
+    setup = small_setup()
+    nufft = NUFFT(radial_trajectory(setup.n_frames, 3, 16, 8), (setup.n_frames, 2, 8, 8))
+    serial = jacobian_problem(BlochSignalModel(setup), nufft)
+    x = serial.initial_guess()
+    x[serial.layout.size:] = 0.1 * (rng.standard_normal(x[serial.layout.size:].shape) + 1j)
+    x[: serial.layout.size] *= rng.uniform(0.8, 1.2, x[: serial.layout.size].shape)
+    dx, dy = (rng.standard_normal(x.shape) + 1j * rng.standard_normal(x.shape)
+              for _ in range(2))
+    figures, values = {}, {}
+    reference = serial.linearize(serial.prepare(x))[1].normal()(dx)
+    for name, ranks in (("split", pool), ("split_alone", SingleRankPool())):
+        problem = jacobian_problem(DistributedBlochModel(setup, ranks), nufft,
+                                   distributed_normal(nufft, ranks))
+        normal = problem.linearize(problem.prepare(x))[1].normal()
+        assert isinstance(normal, DistributedJacobianNormal), type(normal)
+        values[name] = normal(dx)
+        figures[f"jacobian_{name}"] = relative(values[name], reference)
+        assert figures[f"jacobian_{name}"] <= 1e-6, figures
+        lhs, rhs = np.vdot(dy, normal(dx)), np.vdot(normal(dy), dx)
+        figures[f"jacobian_{name}_hermitian"] = float(abs(lhs - rhs) / abs(lhs))
+        assert figures[f"jacobian_{name}_hermitian"] < 1e-5, figures
+        problem.bloch.close()
+        problem.fourier_normal.close()
+    figures["jacobian_ranks"] = relative(values["split"], values["split_alone"])
+    return figures
+
+
 def derivative_mismatch(model, r1, r2, b1, rng) -> float:
     """Central finite difference of the signal along a real direction vs J·d."""
     direction = rng.standard_normal((3, N_VOXELS)) * np.array([[0.05], [1.0], [0.01]])
@@ -150,7 +196,7 @@ def main() -> int:
         if world.is_worker:
             return world.serve()
         pool = world.pool if world.pool is not None else SingleRankPool()
-        figures = {**check(pool), **check_normal(pool)}
+        figures = {**check(pool), **check_normal(pool), **check_jacobian_normal(pool)}
         print("MPI-CHECKS OK", json.dumps({"ranks": world.size, **figures}), flush=True)
     return 0
 

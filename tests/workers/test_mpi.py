@@ -4,9 +4,10 @@
   finite-difference tests, and a fixed tile count is bit-identical across rank counts;
 * the frame-split FᴴF equals the serial Toeplitz normal (bit for bit) and is Hermitian;
 * maps from 1 and 2 ranks agree to 1e-4 (shared 24×24 data, skipped when absent);
-* a worker raising (in the ODE or in its Toeplitz block), killed or stopped (silent) ends the
-  job within a bounded time, non-zero, with one message naming the rank and no maps file; a
-  validation error is reported once.
+* the frame-split JᴴJ equals the serial normal of a small MobaProblem;
+* a worker raising (in the ODE or in its frames of JᴴJ: sensitivities, load, apply), killed
+  or stopped (silent) ends the job within a bounded time, non-zero, with one message naming
+  the rank and no maps file; a validation error is reported once.
 """
 import os
 import subprocess
@@ -75,6 +76,7 @@ def test_distributed_model_matches_serial_and_passes_adjoint_and_derivative(rank
     assert "MPI-CHECKS OK" in done.stdout
     assert '"normal_nufft_identical": true' in done.stdout
     assert '"normal_weighted_identical": true' in done.stdout
+    assert '"jacobian_split_alone": 0.0' in done.stdout
 
 
 @pytest.mark.skipif(not TUBES24.exists(), reason=f"shared data {TUBES24} absent")
@@ -107,11 +109,12 @@ def test_worker_error_ends_the_job_with_one_message_and_no_maps(tiny_raw, tmp_pa
     _assert_failed_cleanly(done, seconds, output, "rank 1", "injected failure")
 
 
-def test_worker_error_in_the_fourier_normal_ends_the_job(tiny_raw, tmp_path):
+@pytest.mark.parametrize("task", ["sensitivities", "load_frames", "frame_normal"])
+def test_worker_error_in_the_frame_split_normal_ends_the_job(tiny_raw, tmp_path, task):
     output = tmp_path / "maps.h5"
     done, seconds = reconstruct(2, tiny_raw, output, *TINY, BLOCHMAP_TEST_FAIL_RANK="1",
-                                BLOCHMAP_TEST_FAIL_TASK="toeplitz")
-    _assert_failed_cleanly(done, seconds, output, "rank 1", "toeplitz", "injected failure")
+                                BLOCHMAP_TEST_FAIL_TASK=task)
+    _assert_failed_cleanly(done, seconds, output, "rank 1", task, "injected failure")
 
 
 def test_stopped_worker_is_detected_by_its_silence(tiny_raw, tmp_path):

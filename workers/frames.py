@@ -1,0 +1,121 @@
+"""The whole Gauss–Newton normal operator JᴴJ split by frames over MPI ranks.
+
+JᴴJ = Σ_f D_fᴴ (c_F² F_fᴴF_f) D_f (solver/moba.py, thesis sec. "Derivative Operator and Its
+Adjoint"): the pointwise derivative D, the Toeplitz FᴴF and Dᴴ all act frame by frame, only the
+final sums over frames (M0 row, coil gradient, the Jᴴ residual per voxel) couple them.  So every
+rank takes the contiguous frame block of its Toeplitz block (workers/fourier.py) and computes
+its partial D_rᴴ T_r D_r; the coordinator keeps the parts that are not per frame — parameter
+scaling, the B1 and coil Sobolev weightings W and their adjoints — and sums the partials in rank
+order (deterministic; equal to the serial operator up to the order of the frame sums).
+
+Once per Gauss–Newton step (:meth:`DistributedJacobianNormal.__init__`) every worker receives
+its frames of the signals s_f (F_w, V) and sensitivities ∂s_f/∂p (P, F_w, V), the M0 of the
+support voxels (V), the coil maps (C, ny, nx), the support and c_F².  The sensitivities come
+from the voxel tiles of the distributed Bloch model through the coordinator: 16·P·F·V_w bytes up
+and 16·P·F_w·V bytes down per worker.  Per application the coordinator sends the pointwise
+direction — ODE directions (P, V), dM0 (V), coil images W dĉ (C, ny, nx) — and receives the
+partial gradients of the same shapes: 16·((P+1)·V + C·ny·nx) bytes each way per worker.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from solver.operators import LinearOperator
+from workers.protocol import payload_bytes
+
+
+class FrameBlock:
+    """One rank's frames of JᴴJ at the current Gauss–Newton point (pure numpy, no MPI).
+
+    ``toeplitz``: FᴴF of this block's coil images (complex64 in and out,
+    :meth:`workers.fourier.ToeplitzBlock.toeplitz`); ``signal`` (F_w, V), ``sensitivity``
+    (P, F_w, V), ``m0`` (V,), ``support`` (ny, nx) bool, ``coils`` (C, ny, nx), ``scale`` c_F².
+    """
+
+    def __init__(self, toeplitz, signal, sensitivity, m0, support, coils, scale: float):
+        self.toeplitz = toeplitz
+        self.signal, self.sensitivity, self.m0 = signal, sensitivity, m0
+        self.support, self.coils, self.scale = np.asarray(support, bool), coils, float(scale)
+        self.image = np.zeros((signal.shape[0], *self.support.shape), complex)
+        self.image[:, self.support] = m0 * signal
+
+    def apply(self, direction, dm0, dcoils):
+        """Partial D_rᴴ (c_F² F_rᴴF_r) D_r of the pointwise direction (solver/moba.py
+        ``_Derivative.directions``) → (ODE gradients (P, V), M0 gradient (V), coil gradient
+        (C, ny, nx)), the frame sums over this block only, packed in one vector (:func:`unpack`)."""
+        dimage = np.zeros_like(self.image)
+        dimage[:, self.support] = (self.signal * dm0 + self.m0 * np.einsum(
+            "pfv,pv->fv", self.sensitivity, direction))
+        images = dimage[:, None] * self.coils[None] + self.image[:, None] * dcoils[None]
+        g = np.asarray(self.toeplitz(images), np.complex128) * self.scale
+        residual = np.sum(np.conj(self.coils)[None] * g, axis=1)[:, self.support]
+        coil_gradient = np.sum(np.conj(self.image)[:, None] * g, axis=0)
+        m0_gradient = np.sum(np.conj(self.signal) * residual, axis=0)
+        gradients = np.einsum("pfv,fv->pv", self.sensitivity.conj(), np.conj(self.m0) * residual)
+        return np.concatenate([gradients.ravel(), m0_gradient, coil_gradient.ravel()])
+
+
+def unpack(values: np.ndarray, n_params: int, n_voxels: int, coil_shape) -> tuple:
+    """(ODE gradients (P, V), M0 gradient (V), coil gradient) from :meth:`FrameBlock.apply`."""
+    gradients = values[: n_params * n_voxels].reshape(n_params, n_voxels)
+    m0_gradient = values[n_params * n_voxels: (n_params + 1) * n_voxels]
+    return gradients, m0_gradient, values[(n_params + 1) * n_voxels:].reshape(coil_shape)
+
+
+class DistributedJacobianNormal(LinearOperator):
+    """JᴴJ of ``derivative`` (solver/moba.py ``_Derivative``) with the frames spread over the
+    ranks of ``normal`` (a :class:`~workers.fourier.DistributedToeplitzNormal`), whose frame
+    blocks and Toeplitz blocks it reuses.  ``stats["normal"]`` counts calls, wall seconds, the
+    coordinator's own block ("local"), its pointwise direction and gathering ("serial": W,
+    Wᴴ, scaling) and the bytes moved; ``stats["load"]`` the per-step set-up."""
+
+    def __init__(self, derivative, normal):
+        super().__init__(derivative.ishape, derivative.ishape)
+        self.derivative, self.pool, self.blocks = derivative, normal.pool, normal.blocks
+        self.model, self.stats = normal.model, normal.stats
+        start = time.perf_counter()
+        problem = derivative.problem
+        sensitivities = problem.bloch.frame_sensitivities()
+        shared = (derivative.m0, problem.support, derivative.coils, problem.fourier_scale ** 2)
+        for rank in self.pool.workers:
+            block = self.blocks[rank]
+            payload = (derivative.signal[block], sensitivities[:, block], *shared)
+            self.stats["load"]["bytes_sent"] += payload_bytes(payload)
+            self.pool.send(rank, "load_frames", self.model, payload)
+        mine = self.blocks[0]
+        self.local = FrameBlock(normal.local.toeplitz, derivative.signal[mine],
+                                sensitivities[:, mine], *shared)
+        self.stats["load"]["calls"] += 1
+        self.stats["load"]["seconds"] += time.perf_counter() - start
+
+    def _apply(self, dx):
+        stats = self.stats["normal"]
+        start = time.perf_counter()
+        direction = self.derivative.directions(dx)
+        stats["serial_seconds"] += time.perf_counter() - start
+        sequences = {}
+        for rank in self.pool.workers:
+            stats["bytes_sent"] += payload_bytes(direction)
+            sequences[rank] = self.pool.send(rank, "frame_normal", self.model, direction)
+        self.pool.deliver()
+        local_start = time.perf_counter()
+        total = self.local.apply(*direction)
+        stats["local_seconds"] += time.perf_counter() - local_start
+        for rank in self.pool.workers:
+            answer = self.pool.receive(rank, sequences[rank])
+            stats["bytes_received"] += payload_bytes(answer)
+            total += answer
+        gather_start = time.perf_counter()
+        out = self.derivative.gather(*unpack(total, len(direction[0]), direction[1].size,
+                                             direction[2].shape))
+        stats["serial_seconds"] += time.perf_counter() - gather_start
+        stats["calls"] += 1
+        stats["seconds"] += time.perf_counter() - start
+        return out
+
+    _adjoint = _apply
+
+    def _build_adjoint(self) -> LinearOperator:
+        return self
