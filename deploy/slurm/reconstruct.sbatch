@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# blochmap reconstruction on a Slurm cluster: rank 0 coordinates (I/O, FFT/NUFFT, IRGNM-FISTA),
-# every rank simulates the Bloch + sensitivity ODEs of its share of the support voxels.
+# blochmap reconstruction on a Slurm cluster: rank 0 coordinates (I/O, IRGNM-FISTA); every rank
+# simulates the Bloch + sensitivity ODEs of its share of the support voxels and applies the
+# Gauss-Newton normal operator JᴴJ (D, Toeplitz FᴴF, Dᴴ) to its block of frames.
 #
 #   sbatch deploy/slurm/reconstruct.sbatch RAW.h5 MAPS.h5 [blochmap reconstruct options...]
 #   bash   deploy/slurm/reconstruct.sbatch RAW.h5 MAPS.h5 --steps 2     # locally: mpiexec -n 2
@@ -13,9 +14,10 @@
 #   pip install --no-binary=mpi4py --force-reinstall mpi4py && pip uninstall -y mpich
 # and launch with srun (PMI from Slurm) — set BLOCHMAP_LAUNCHER="srun --mpi=pmi2" or pmix.
 #
-# Picking the rank count (docs/scaling.md): only the ODE part is distributed; beyond
-# ~support voxels / 200 ranks the per-rank CVODE set-up cost dominates, and the coordinator's
-# FFT/NUFFT work does not shrink with more ranks. One node with 2-16 ranks is the usual choice.
+# Picking the rank count (docs/scaling.md): the ODE part splits by voxels and JᴴJ by frames, so
+# useful ranks ≤ min(support voxels / 200, frames); rank 0's serial share (coil weighting, FISTA
+# vector updates, NUFFT once per Gauss-Newton step) bounds the speed-up. One node with 2-16
+# ranks is the usual choice.
 # Environment knobs: BLOCHMAP_VENV (venv to activate), BLOCHMAP_RANKS (local rank count),
 # BLOCHMAP_MPI_TIMEOUT (seconds of silence before a rank counts as dead; default 30).
 #
