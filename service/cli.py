@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from service import io
 from service.errors import InputError
 from solver.sequence import SequenceError
 
@@ -36,7 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Quantitative MRI maps (T1, T2, M0, B1, coils) from raw multi-coil k-space "
                     "with the full Bloch equations as signal model. Units: seconds, rad/s, "
                     "metres; flip angles in degrees.")
-    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {io.package_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for module in _commands():
         command = sub.add_parser(module.NAME, help=module.HELP, description=module.__doc__,
@@ -44,15 +45,6 @@ def build_parser() -> argparse.ArgumentParser:
         module.add_arguments(command)
         command.set_defaults(run=module.run)
     return parser
-
-
-def _version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("blochmap")
-    except PackageNotFoundError:
-        return "unknown"
 
 
 def main(argv=None) -> int:

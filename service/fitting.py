@@ -25,6 +25,8 @@ from typing import Callable
 
 import numpy as np
 
+from solver.bloch_model import binning_matrix
+
 IR_SE_PARAMETERS = ("A", "B", "T1")
 """Parameters of the IR-SE model [a.u., a.u., s]; B/A = 2 for an ideal inversion."""
 SE_PARAMETERS = ("M0", "T2")
@@ -232,9 +234,7 @@ def fit_se(data, te, offset: bool = False) -> FitResult:
 def frame_average(frame_of_tr: np.ndarray) -> np.ndarray:
     """(n_frames, n_TR) matrix averaging the TRs of each frame (−1 marks unused TRs)."""
     frame_of_tr = np.asarray(frame_of_tr)
-    n_frames = int(frame_of_tr.max()) + 1
-    matrix = (frame_of_tr[None, :] == np.arange(n_frames)[:, None]).astype(float)
-    return matrix / matrix.sum(axis=1, keepdims=True)
+    return np.real(binning_matrix(frame_of_tr, int(frame_of_tr.max()) + 1))
 
 
 def _ir_bssfp_model(times: np.ndarray, average: np.ndarray | None) -> Model:

@@ -1046,13 +1046,14 @@ def _attribute_value(name: str, value: Any) -> Any:
 
 def _header(kind: str, version: int, attrs: Mapping[str, Any], skip: tuple[str, ...] = ()) -> dict[str, Any]:
     """Root attributes of an output file: format, versions, then `attrs` (None values omitted)."""
-    header = {"format": kind, "version": version, "blochmap_version": _package_version()}
+    header = {"format": kind, "version": version, "blochmap_version": package_version()}
     header.update({name: _attribute_value(name, value) for name, value in attrs.items()
                    if value is not None and name not in skip})
     return header
 
 
-def _package_version() -> str:
+def package_version() -> str:
+    """The installed blochmap version ("unknown" when running from an uninstalled tree)."""
     try:
         return metadata.version("blochmap")
     except metadata.PackageNotFoundError:

@@ -12,20 +12,11 @@ from service import io
 from service.reconstruct import reconstruct
 
 
-def _version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("blochmap")
-    except PackageNotFoundError:
-        return "unknown"
-
-
 def write_result(path, result, config, raw) -> None:
     """Maps file with the contract's attributes."""
     attrs = {"config": config.to_dict(), "residual": [r.residual for r in result.reports],
              "time_per_step": [r.seconds for r in result.reports],
-             "blochmap_version": _version(), "source": raw.source,
+             "source": raw.source,
              "seconds": result.seconds}
     io.write_maps(path, result.maps, attrs)
 

@@ -26,7 +26,7 @@ from solver.optimize import IrgnmSettings, irgnm, largest_eigenvalue
 from solver.parameters import Param
 from solver.pulses import PulseShape
 from solver.slice_profile import SliceProfile
-from solver.trajectory import ramlak_density
+from solver.trajectory import grid_frames
 
 
 @dataclass(frozen=True)
@@ -120,16 +120,16 @@ def _cartesian_frames(raw, order, data, frame_of_tr, n_frames, spokes) -> Frames
     return Frames(grid, None, mask, frame_of_tr, spokes, raw.n_samples)
 
 
-def compress_coils(frames: Frames, config: ReconConfig, log) -> tuple[Frames, np.ndarray | None]:
+def compress_coils(frames: Frames, config: ReconConfig, log) -> Frames:
     """SVD coil compression to ``virtual_coils`` when there are more physical coils."""
     n_coils = frames.data.shape[1]
     if n_coils <= config.virtual_coils:
-        return frames, None
+        return frames
     compression = svd_coil_compression(frames.data, config.virtual_coils, coil_axis=1)
     log(f"coil compression {n_coils} → {config.virtual_coils} virtual coils, "
         f"{100 * compression.energy_retained:.2f}% energy kept")
     return Frames(compression.data, frames.trajectory, frames.mask, frames.frame_of_tr,
-                  frames.spokes, frames.samples), compression.matrix
+                  frames.spokes, frames.samples)
 
 
 def fourier_operator(frames: Frames, image_shape, taper: float = 1.0):
@@ -181,12 +181,9 @@ def gridded_magnitude(frames: Frames, image_shape) -> np.ndarray:
             frames.data[late]) / (ny * nx)
         return np.mean(root_sum_of_squares(images, coil_axis=1), axis=0)
     n_coils = frames.data.shape[1]
-    data = np.moveaxis(frames.data[late], 1, 0).reshape(1, n_coils, -1)
+    data = np.moveaxis(frames.data[late], 1, 0).reshape(1, n_coils, -1, frames.samples)
     trajectory = frames.trajectory[late].reshape(1, -1, frames.samples, 2)
-    density = ramlak_density(trajectory).reshape(1, 1, -1)
-    nufft = NUFFT(trajectory.reshape(1, -1, 2), (1, n_coils, *image_shape))
-    images = nufft.adjoint(data * density) / (ny * nx)
-    return root_sum_of_squares(images[0], coil_axis=0)
+    return grid_frames(data, trajectory, image_shape, combine_coils=True)[0]
 
 
 def support_mask(magnitude: np.ndarray, threshold: float) -> np.ndarray:
@@ -258,7 +255,7 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     rng = np.random.default_rng(config.seed)
     image_shape = tuple(raw.image_shape)
     frames = organise_frames(raw, config)
-    frames, _ = compress_coils(frames, config, log)
+    frames = compress_coils(frames, config, log)
     magnitude = gridded_magnitude(frames, image_shape)
     support = support_mask(magnitude, config.mask_threshold)
     data_scale = 1.0 / np.percentile(magnitude[support], 99)

@@ -235,8 +235,12 @@ def job_names(directory: Path) -> list[str]:
 def write_atomic(path: Path, text: str) -> None:
     """Write `text` to a temporary name beside `path` and rename it (never a partial file)."""
     temporary = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    temporary.write_text(text, encoding="utf-8", errors="backslashreplace")
-    os.replace(temporary, path)
+    try:
+        temporary.write_text(text, encoding="utf-8", errors="backslashreplace")
+        os.replace(temporary, path)
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise
 
 
 def move(source: Path, directory: Path, name: str) -> str:

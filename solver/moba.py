@@ -22,7 +22,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import ndimage
 
+from solver.coils import SobolevWeighting, root_sum_of_squares
 from solver.operators import LinearOperator
 from solver.parameters import Param
 from solver.proximal import joint_wavelet_shrink
@@ -108,8 +110,6 @@ class MobaProblem:
         self.transforms = {}
         self.offsets = {}
         if Param.B1 in layout.maps:
-            from solver.coils import SobolevWeighting
-
             self.transforms[Param.B1] = SobolevWeighting(self.image_shape)
             self.offsets[Param.B1] = self.fixed_b1
             self.initial[Param.B1] = np.zeros(self.image_shape, complex)
@@ -159,9 +159,6 @@ class MobaProblem:
     # -- IRGNM interface --------------------------------------------------------------------
     def refine_support(self, x: np.ndarray, threshold: float) -> None:
         """Shrink the support to voxels with |M0|·rss(coils) > threshold × 99th percentile."""
-        from solver.coils import root_sum_of_squares
-        from scipy import ndimage
-
         magnitude = np.abs(x[self.layout.row(Param.M0)]) * root_sum_of_squares(self.coils(x), 0)
         level = np.percentile(magnitude[self.support], 99)
         keep = ndimage.binary_dilation(magnitude > threshold * level) & self.support

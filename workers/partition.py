@@ -12,6 +12,7 @@ divides the work, and the reductions (column norms) are summed per tile in tile 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -44,12 +45,14 @@ class Partition:
         """Number of ranks the tiles are spread over."""
         return len(self.ranks)
 
+    @cached_property
+    def _rank_voxels(self) -> tuple:
+        return tuple(np.concatenate([self.tiles[t] for t in share]) if share
+                     else np.zeros(0, int) for share in self.ranks)
+
     def voxels_of(self, rank: int) -> np.ndarray:
-        """Voxel indices of ``rank``: its tiles concatenated in tile order."""
-        share = self.ranks[rank]
-        if not share:
-            return np.zeros(0, int)
-        return np.concatenate([self.tiles[t] for t in share])
+        """Voxel indices of ``rank``: its tiles concatenated in tile order (computed once)."""
+        return self._rank_voxels[rank]
 
     def tile_sizes_of(self, rank: int) -> tuple:
         """Sizes of the tiles of ``rank`` (how its voxel vector splits into tiles)."""

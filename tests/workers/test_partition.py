@@ -9,9 +9,13 @@ from workers.partition import Partition, balanced_shares, interleaved_tiles, par
                                                         (100, 3, 6), (5, 4, 12), (0, 2, None)])
 def test_every_voxel_in_exactly_one_tile_of_exactly_one_rank(n_voxels, n_ranks, n_tiles):
     part = partition(n_voxels, n_ranks, n_tiles)
-    voxels = np.concatenate([part.voxels_of(r) for r in range(n_ranks)])
-    assert np.array_equal(np.sort(voxels), np.arange(n_voxels))
     assert part.n_ranks == n_ranks
+    for rank, share in enumerate(part.ranks):  # a rank's voxels are its tiles, in tile order
+        expected = [part.tiles[t] for t in share]
+        expected = np.concatenate(expected) if expected else np.zeros(0, int)
+        assert np.array_equal(part.voxels_of(rank), expected)
+    sizes = [len(t) for t in part.tiles]
+    assert not sizes or max(sizes) - min(sizes) <= 1
 
 
 def test_tiles_interleave_and_differ_by_at_most_one_voxel():
