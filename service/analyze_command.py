@@ -21,18 +21,15 @@ Example:
 from __future__ import annotations
 
 import argparse
-import contextlib
 import csv
 import json
 import math
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from service import analysis, io
+from service import analysis, atomic, io
 from service.errors import InputError
 
 NAME = "analyze"
@@ -69,11 +66,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 # --- inputs ----------------------------------------------------------------------------------
 
 
-def read_map_images(path: str) -> dict:
-    """T1, T2 [s] and M0 of a maps file, or of a truth file as a fallback."""
+def read_maps_or_truth(path: str) -> dict:
+    """The datasets of a maps file, or of a truth file as a fallback (T1, T2 [s], M0, label),
+    and "kind": "maps" or "truth". A file that is neither raises the maps reader's error."""
     try:
-        maps = io.read_maps(path)
-        return {"T1": maps["T1"], "T2": maps["T2"], "M0": maps["M0"], "kind": "maps"}
+        return {**io.read_maps(path), "kind": "maps"}
     except InputError as maps_error:
         if "is not a blochmap-maps file" not in str(maps_error):
             raise
@@ -81,7 +78,7 @@ def read_map_images(path: str) -> dict:
             truth = io.read_truth(path)
         except InputError:
             raise maps_error from None
-        return {"T1": truth.t1, "T2": truth.t2, "M0": truth.m0, "kind": "truth"}
+        return {"T1": truth.t1, "T2": truth.t2, "M0": truth.m0, "label": truth.label, "kind": "truth"}
 
 
 def read_roi(path: str, shape: tuple[int, int]) -> np.ndarray:
@@ -100,15 +97,10 @@ def read_roi(path: str, shape: tuple[int, int]) -> np.ndarray:
 
 
 def _hdf5_labels(path: str) -> np.ndarray:
-    try:
-        maps = io.read_maps(path)
-    except InputError as error:
-        if "is not a blochmap-maps file" not in str(error):
-            raise
-        return io.read_truth(path).label
+    datasets = read_maps_or_truth(path)
     for name in ("label", "roi"):
-        if name in maps:
-            return maps[name]
+        if name in datasets:
+            return datasets[name]
     raise InputError(f"{path}: the maps file has no /label dataset with ROIs")
 
 
@@ -159,20 +151,6 @@ def settings_from_args(args) -> analysis.SegmentationSettings:
 # --- outputs ---------------------------------------------------------------------------------
 
 
-@contextlib.contextmanager
-def atomic_output(target: Path):
-    """A temporary path beside `target`, renamed to `target` when the block succeeds."""
-    handle, temporary = tempfile.mkstemp(prefix=f".{target.name}.", suffix=target.suffix,
-                                         dir=target.parent)
-    os.close(handle)
-    try:
-        yield temporary
-        os.replace(temporary, target)
-    finally:
-        if os.path.exists(temporary):
-            os.remove(temporary)
-
-
 def _cell(value) -> str:
     if isinstance(value, (int, np.integer)):
         return str(int(value))
@@ -181,7 +159,7 @@ def _cell(value) -> str:
 
 def write_table(path: Path, rows: list[dict], with_reference: bool) -> None:
     columns = analysis.TABLE_COLUMNS + (analysis.REFERENCE_COLUMNS if with_reference else ())
-    with atomic_output(path) as temporary, open(temporary, "w", newline="") as file:
+    with atomic.replacing(path) as temporary, open(temporary, "w", newline="") as file:
         writer = csv.writer(file, lineterminator="\n")
         writer.writerow(columns)
         for row in rows:
@@ -201,7 +179,7 @@ def _save(figure, path: Path) -> None:
     pyplot = _pyplot()
     try:
         figure.tight_layout()
-        with atomic_output(path) as temporary:
+        with atomic.replacing(path, keep_suffix=True) as temporary:
             figure.savefig(temporary, dpi=110, format="png")
     finally:
         pyplot.close(figure)
@@ -285,7 +263,7 @@ def find_tubes(args, images: dict, settings) -> np.ndarray:
 def run(args) -> int:
     settings = settings_from_args(args)
     references = read_reference(args.reference) if args.reference else None
-    images = read_map_images(args.maps)
+    images = read_maps_or_truth(args.maps)
     labels = find_tubes(args, images, settings)
     tubes = analysis.measure_tubes(labels, images["T1"], images["T2"])
     matches = analysis.match_references(tubes, references, args.match) if references else None
@@ -300,7 +278,7 @@ def run(args) -> int:
     if references is not None:
         write_comparison_figure(report / "comparison.png", rows)
     summary = _summary(args, settings, tubes, matches, images["kind"])
-    with atomic_output(report / "analysis.json") as temporary, open(temporary, "w") as file:
+    with atomic.replacing(report / "analysis.json") as temporary, open(temporary, "w") as file:
         json.dump(summary, file, indent=2)
     _log(rows, references is not None)
     print(f"wrote {report / 'tubes.csv'} ({len(tubes)} tubes)", file=sys.stderr)

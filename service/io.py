@@ -36,6 +36,7 @@ from typing import Any, Iterator, Mapping
 import h5py
 import numpy as np
 
+from service import atomic
 from service.errors import InputError
 
 # --- vocabulary and limits ----------------------------------------------------------------
@@ -389,23 +390,16 @@ def _open_hdf5(path: str | os.PathLike) -> Iterator[h5py.File]:
 
 @contextlib.contextmanager
 def _atomic(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary path beside `path`; on success rename it to `path`, else remove it.
-
-    A crash therefore never leaves a partial file under the final name.
-    """
+    """Yield a temporary path beside `path`, renamed to `path` on success (service/atomic.py);
+    a missing directory or a failed write is an InputError."""
     final = Path(path)
     if not final.parent.is_dir():
         raise InputError(f"{final}: the directory {final.parent} does not exist")
-    temporary = final.with_name(f".{final.name}.tmp-{os.getpid()}")
     try:
-        yield temporary
-        os.replace(temporary, final)
+        with atomic.replacing(final) as temporary:
+            yield temporary
     except OSError as error:
-        temporary.unlink(missing_ok=True)
         raise InputError(f"{final}: cannot write the file ({_first_line(error)})") from None
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
 
 
 def _dataset(file: h5py.File, name: str, kinds: str, expected: str) -> np.ndarray:
@@ -1113,19 +1107,39 @@ def write_maps(path: str | os.PathLike, maps: Mapping[str, Any], attrs: Mapping[
             file.create_dataset(name, data=array).attrs["units"] = units[name]
 
 
-def _read_group(group: h5py.Group) -> tuple[dict[str, np.ndarray], dict[str, str]]:
-    """(datasets, units) of the datasets directly in `group`."""
-    arrays, units = {}, {}
+def _units(group: h5py.Group) -> dict[str, str]:
+    """The ``units`` attribute of every dataset directly in `group` ("" if none)."""
+    units = {}
     for name, node in group.items():
         if isinstance(node, h5py.Dataset):
-            arrays[name] = node[()]
             unit = node.attrs.get("units", "")
             units[name] = unit.decode() if isinstance(unit, bytes) else str(unit)
-    return arrays, units
+    return units
+
+
+def _read_group(group: h5py.Group) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    """(datasets, units) of the datasets directly in `group`."""
+    units = _units(group)
+    return {name: group[name][()] for name in units}, units
 
 
 def _root_attributes(file: h5py.File) -> dict[str, Any]:
     return {name: _attribute(file, name) for name in file.attrs}
+
+
+def _maps_attributes(path: str | os.PathLike, file: h5py.File, units: dict[str, str]) -> dict[str, Any]:
+    """The checked root attributes of an open maps file whose datasets have `units`:
+    the required datasets are present, ``config`` is parsed back from JSON, ``units`` added."""
+    attrs = _root_attributes(file)
+    missing = [name for name in ("T1", "T2", "M0", "coils") if name not in units]
+    if missing:
+        raise InputError(f"{path}: the maps file lacks {', '.join('/' + name for name in missing)}")
+    try:
+        attrs["config"] = json.loads(attrs.get("config", "{}"))
+    except (TypeError, json.JSONDecodeError):
+        raise InputError(f"{path}: the config attribute is not JSON") from None
+    attrs["units"] = units
+    return attrs
 
 
 def read_maps(path: str | os.PathLike) -> dict[str, Any]:
@@ -1134,16 +1148,15 @@ def read_maps(path: str | os.PathLike) -> dict[str, Any]:
     with _open_hdf5(path) as file:
         _check_format(file, MAPS_FORMAT, MAPS_VERSION)
         arrays, units = _read_group(file)
-        attrs = _root_attributes(file)
-    missing = [name for name in ("T1", "T2", "M0", "coils") if name not in arrays]
-    if missing:
-        raise InputError(f"{path}: the maps file lacks {', '.join('/' + name for name in missing)}")
-    try:
-        attrs["config"] = json.loads(attrs.get("config", "{}"))
-    except (TypeError, json.JSONDecodeError):
-        raise InputError(f"{path}: the config attribute is not JSON") from None
-    attrs["units"] = units
+        attrs = _maps_attributes(path, file, units)
     return {**arrays, "attrs": attrs}
+
+
+def read_maps_attributes(path: str | os.PathLike) -> dict[str, Any]:
+    """``read_maps(path)["attrs"]`` with the same checks, without reading the datasets' values."""
+    with _open_hdf5(path) as file:
+        _check_format(file, MAPS_FORMAT, MAPS_VERSION)
+        return _maps_attributes(path, file, _units(file))
 
 
 # --- simulations --------------------------------------------------------------------------

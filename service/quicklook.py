@@ -1,11 +1,9 @@
 """PNG quick-looks of T1/T2/M0 maps with colour bars in seconds (matplotlib, headless)."""
 from __future__ import annotations
 
-import os
-import tempfile
-from pathlib import Path
-
 import numpy as np
+
+from service import atomic
 
 
 def write_quicklook(path, maps: dict, title: str = "") -> None:
@@ -26,14 +24,8 @@ def write_quicklook(path, maps: dict, title: str = "") -> None:
     if title:
         figure.suptitle(title)
     figure.tight_layout()
-    target = Path(path)
-    handle, temporary = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".png",
-                                         dir=target.resolve().parent)
-    os.close(handle)
     try:
-        figure.savefig(temporary, dpi=100)
-        os.replace(temporary, target)
+        with atomic.replacing(path, keep_suffix=True) as temporary:
+            figure.savefig(temporary, dpi=100, format="png")
     finally:
         pyplot.close(figure)
-        if os.path.exists(temporary):
-            os.remove(temporary)

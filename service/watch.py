@@ -37,7 +37,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from service import io
+from service import atomic, io
 from service.config import FIELDS, load_config
 from service.errors import InputError
 
@@ -232,17 +232,6 @@ def job_names(directory: Path) -> list[str]:
                   and not (directory.name == FAILED and name.endswith(REASON_SUFFIX)))
 
 
-def write_atomic(path: Path, text: str) -> None:
-    """Write `text` to a temporary name beside `path` and rename it (never a partial file)."""
-    temporary = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        temporary.write_text(text, encoding="utf-8", errors="backslashreplace")
-        os.replace(temporary, path)
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
-
-
 def move(source: Path, directory: Path, name: str) -> str:
     """Rename `source` into `directory` as `name` (or a numbered free name); the name used."""
     if os.path.lexists(directory / name):
@@ -339,7 +328,7 @@ class Records:
         return self.folder / (record.key + suffix)
 
     def save(self, record: JobRecord) -> JobRecord:
-        write_atomic(self.path(record), json.dumps(dataclasses.asdict(record), indent=1))
+        atomic.write_text(self.path(record), json.dumps(dataclasses.asdict(record), indent=1))
         return record
 
     def delete(self, record: JobRecord) -> None:
@@ -444,7 +433,7 @@ def job_options(base: dict, settings: WatchSettings, sidecar: Path | None) -> Jo
 def output_complete(path: Path) -> bool:
     """True when `path` is a readable maps file (the contract of ``blochmap reconstruct``)."""
     try:
-        io.read_maps(path)
+        io.read_maps_attributes(path)
     except (InputError, OSError, ValueError, KeyError):
         return False
     return True
@@ -676,7 +665,7 @@ class Watcher:
             os.rename(self.inbox.root / name, self.inbox.failed / final)
         except FileNotFoundError:
             return
-        write_atomic(self.inbox.failed / reason_name(final), f"{shown(name)} {reason}\n")
+        atomic.write_text(self.inbox.failed / reason_name(final), f"{shown(name)} {reason}\n")
         self.log(f"failed {shown(name)} → failed/{shown(final)}: {reason}")
 
     def take(self, name: str, should_stop) -> None:
@@ -712,7 +701,7 @@ class Watcher:
         spec = JobSpec(self.inbox.processing / record.name, self._maps(record),
                        self._log_path(record), self.records.path(record, ".toml"),
                        options.settings)
-        write_atomic(spec.config, options.config_toml)
+        atomic.write_text(spec.config, options.config_toml)
         while True:
             record = self.records.save(dataclasses.replace(
                 record, attempts=record.attempts + 1, started=now_text(), pid=None))
@@ -780,7 +769,7 @@ class Watcher:
         """The moves a finished record announces (repeatable: what is moved is skipped)."""
         folder = self.inbox.root / record.final
         if record.final == FAILED and not os.path.lexists(folder / reason_name(record.final_name)):
-            write_atomic(folder / reason_name(record.final_name), record.reason + "\n")
+            atomic.write_text(folder / reason_name(record.final_name), record.reason + "\n")
         if record.sidecar and os.path.lexists(self.inbox.processing / record.sidecar):
             move(self.inbox.processing / record.sidecar, folder, sidecar_name(record.final_name))
         if os.path.lexists(self.inbox.processing / record.name):
@@ -845,7 +834,7 @@ def append_log(path: Path, text: str) -> None:
 
 
 def remove_temporaries(maps: Path) -> None:
-    """Remove partial maps a killed job left (``.<maps>.tmp-<pid>``, see service/io.py)."""
+    """Remove partial maps a killed job left (``.<maps>.tmp-…``, see service/atomic.py)."""
     pattern = "".join(f"[{c}]" if c in "*?[" else c for c in f".{maps.name}.tmp-") + "*"
     for path in maps.parent.glob(pattern):
         path.unlink(missing_ok=True)
@@ -854,7 +843,7 @@ def remove_temporaries(maps: Path) -> None:
 def maps_of(path: Path, name: str) -> bool:
     """True when `path` is complete maps reconstructed from an input called `name`."""
     try:
-        source = io.read_maps(path)["attrs"].get("source", "")
+        source = io.read_maps_attributes(path).get("source", "")
     except (InputError, OSError, ValueError, KeyError):
         return False
     return os.path.basename(str(source)) == name

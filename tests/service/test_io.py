@@ -293,6 +293,20 @@ def test_b1_maps_from_hdf5_and_cfl(tmp_path):
     assert_one_line_error(excinfo, tmp_path / "b1")
 
 
+
+def test_maps_attributes_without_the_datasets(tmp_path):
+    maps, attrs = maps_and_attrs()
+    io.write_maps(tmp_path / "maps.h5", maps, attrs)
+    full, header = io.read_maps(tmp_path / "maps.h5")["attrs"], io.read_maps_attributes(tmp_path / "maps.h5")
+    assert header.keys() == full.keys()
+    for name, value in full.items():
+        np.testing.assert_equal(header[name], value)
+    with h5py.File(tmp_path / "maps.h5", "a") as file:
+        del file["coils"]
+    for reader in (io.read_maps, io.read_maps_attributes):
+        with pytest.raises(InputError, match="lacks /coils"):
+            reader(tmp_path / "maps.h5")
+
 # --- atomic writes ----------------------------------------------------------------------------
 
 

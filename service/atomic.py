@@ -1,0 +1,57 @@
+"""Atomic file writes: write to a temporary name beside the target, then rename it into place.
+
+A crash or an exception therefore never leaves a partial file under the final name, and an
+older file of that name stays intact until the new one is complete. The temporary,
+``.<name>.tmp-<pid>-<random>``, is a dot-file in the target's directory (so the rename is one
+``os.replace`` on one file system). Figure writers ask to keep the suffix,
+``.<name>.tmp-<pid>-<random><suffix>``, because matplotlib picks the format from it; other
+writers do not, so that no temporary matches a pattern such as ``*.json`` or ``*.maps.h5`` that
+looks for finished files. Errors are the plain ``OSError`` of the failing call; service/io.py
+turns them into an :class:`~service.errors.InputError` for its users.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import secrets
+from pathlib import Path
+from typing import Iterator
+
+
+def _reserve_temporary(target: Path, suffix: str) -> Path:
+    """Create an empty, new file ``.<name>.tmp-<pid>-<random><suffix>`` beside `target`.
+
+    Created with the usual permissions (0o666 less the umask), as the final file would be.
+    """
+    while True:
+        temporary = target.with_name(
+            f".{target.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}{suffix}")
+        try:
+            os.close(os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+        except FileExistsError:
+            continue
+        return temporary
+
+
+@contextlib.contextmanager
+def replacing(target: str | os.PathLike, keep_suffix: bool = False) -> Iterator[Path]:
+    """Yield a temporary path beside `target`; on success rename it onto `target`, else remove it.
+
+    The block writes the temporary (it exists, empty, and may be overwritten or truncated); with
+    `keep_suffix` its name ends with the target's suffix (for matplotlib's ``savefig``).
+    """
+    final = Path(target)
+    temporary = _reserve_temporary(final, final.suffix if keep_suffix else "")
+    try:
+        yield temporary
+        os.replace(temporary, final)
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise
+
+
+def write_text(target: str | os.PathLike, text: str) -> None:
+    """Write `text` atomically to `target` as UTF-8 (what it cannot encode, such as the surrogate
+    escapes of undecodable file names, backslash-escaped)."""
+    with replacing(target) as temporary:
+        temporary.write_text(text, encoding="utf-8", errors="backslashreplace")
