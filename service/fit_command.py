@@ -170,54 +170,6 @@ def _images(values: dict, mask: np.ndarray) -> dict:
     return images
 
 
-# --- IR-bSSFP frames -------------------------------------------------------------------------
-
-
-def frame_images(raw, spokes_per_frame: int) -> tuple[np.ndarray, np.ndarray]:
-    """(coil images (F, C, ny, nx) of the demodulated frames, frame of every TR (n_TR,))."""
-    from service.config import ReconConfig
-    from service.reconstruct import organise_frames
-    from solver.fourier import CartesianFFT
-    from solver.trajectory import grid_frames
-
-    frames = organise_frames(raw, ReconConfig(spokes_per_frame=spokes_per_frame))
-    ny, nx = raw.image_shape
-    if frames.trajectory is None:
-        images = CartesianFFT(frames.data.shape, frames.mask).adjoint(frames.data) / (ny * nx)
-    else:
-        n_frames, n_coils = frames.data.shape[:2]
-        data = frames.data.reshape(n_frames, n_coils, frames.spokes, frames.samples)
-        trajectory = frames.trajectory.reshape(n_frames, frames.spokes, frames.samples, 2)
-        if np.all(trajectory == trajectory[:1]):  # multi-inversion: one NUFFT plan for all frames
-            shared = data.reshape(1, n_frames * n_coils, frames.spokes, frames.samples)
-            images = grid_frames(shared, trajectory[:1], (ny, nx)).reshape(n_frames, n_coils, ny, nx)
-        else:
-            images = grid_frames(data, trajectory, (ny, nx))
-    return images, frames.frame_of_tr
-
-
-def combine_coils(images: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(real signal (F, ny, nx), coil maps (C, ny, nx), RMS signal over the frames (ny, nx)).
-
-    Per pixel the frames × coils matrix is taken as rank one, x_fc = s_f·c_c: the coil weights
-    are the dominant eigenvector of Σ_f x_f x_fᴴ (no steady state needed, unlike a late-frame
-    reference, which is near zero where T1 is long), the phase of s comes from Σ s_f² and the
-    sign from the inversion: the first frame is negative.
-    """
-    n_frames, n_coils, ny, nx = images.shape
-    pixels = np.moveaxis(images.reshape(n_frames, n_coils, -1), 2, 0)  # (P, F, C)
-    gram = np.einsum("pfc,pfd->pcd", np.conj(pixels), pixels)
-    coils = np.linalg.eigh(gram)[1][:, :, -1]  # (P, C), unit norm
-    signal = np.einsum("pfc,pc->pf", pixels, coils)
-    phase = np.exp(-0.5j * np.angle(np.sum(signal**2, axis=1)))
-    real = np.real(signal * phase[:, None])
-    sign = np.where(real[:, 0] > 0, -1.0, 1.0)
-    real *= sign[:, None]
-    coils = np.conj(coils) * (np.conj(phase) * sign)[:, None]
-    rms = np.sqrt(np.mean(real**2, axis=1))
-    return real.T.reshape(n_frames, ny, nx), coils.T.reshape(n_coils, ny, nx), rms.reshape(ny, nx)
-
-
 def fit_bssfp(args) -> tuple[dict, dict]:
     """(maps, extra config) for the analytic IR-bSSFP baseline."""
     from service.reconstruct import sequence_of
@@ -227,8 +179,8 @@ def fit_bssfp(args) -> tuple[dict, dict]:
         raise InputError(f"--spokes-per-frame must be at least 1, got {args.spokes_per_frame}")
     raw = read_input(args)
     flip_angle = math.radians(raw.protocol.flip_angle_deg)
-    images, frame_of_tr = frame_images(raw, args.spokes_per_frame)
-    signal, coils, rms = combine_coils(images)
+    images, frame_of_tr = fitting.frame_images(raw, args.spokes_per_frame)
+    signal, coils, rms = fitting.combine_coils(images)
     mask = signal_mask(rms[None], args.mask_fraction)
     b1 = io.read_b1_map(args.b1_map, raw.image_shape)[mask] if args.b1_map else 1.0
     average = fitting.frame_average(frame_of_tr)

@@ -13,7 +13,9 @@ constant (for each candidate the linear amplitudes follow by least squares):
 * IR-bSSFP three-parameter model (thesis sec. "Verification of the Sequence Simulation", eq.
   ibSSFP_signal_model; Schmitt et al., MRM 2004): S(t) = S_ss − (S_ss + S0)·exp(−t/T1*), t the
   time since the inversion, averaged over the TRs binned into each frame, and the conversion to
-  T1, T2, M0 with Gaussian error propagation (:func:`ir_bssfp_relaxation`).
+  T1, T2, M0 with Gaussian error propagation (:func:`ir_bssfp_relaxation`). Raw IR-bSSFP data
+  become the fitted series with :func:`frame_images` (gridded frames) and :func:`combine_coils`
+  (one real signal per pixel).
 
 Uncertainties are the covariance σ²·(JᵀJ)⁻¹ at the solution with σ² = RSS/(n − k), the usual
 least-squares estimate. Times in seconds, angles in radians.
@@ -229,6 +231,51 @@ def fit_se(data, te, offset: bool = False) -> FitResult:
 
 
 # --- IR-bSSFP three-parameter model -----------------------------------------------------------
+
+
+def frame_images(raw, spokes_per_frame: int) -> tuple[np.ndarray, np.ndarray]:
+    """(coil images (F, C, ny, nx) of the demodulated frames, frame of every TR (n_TR,))."""
+    from service.config import ReconConfig
+    from service.reconstruct import organise_frames
+    from solver.fourier import CartesianFFT
+    from solver.trajectory import grid_frames
+
+    frames = organise_frames(raw, ReconConfig(spokes_per_frame=spokes_per_frame))
+    ny, nx = raw.image_shape
+    if frames.trajectory is None:
+        images = CartesianFFT(frames.data.shape, frames.mask).adjoint(frames.data) / (ny * nx)
+    else:
+        n_frames, n_coils = frames.data.shape[:2]
+        data = frames.data.reshape(n_frames, n_coils, frames.spokes, frames.samples)
+        trajectory = frames.trajectory.reshape(n_frames, frames.spokes, frames.samples, 2)
+        if np.all(trajectory == trajectory[:1]):  # multi-inversion: one NUFFT plan for all frames
+            shared = data.reshape(1, n_frames * n_coils, frames.spokes, frames.samples)
+            images = grid_frames(shared, trajectory[:1], (ny, nx)).reshape(n_frames, n_coils, ny, nx)
+        else:
+            images = grid_frames(data, trajectory, (ny, nx))
+    return images, frames.frame_of_tr
+
+
+def combine_coils(images: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(real signal (F, ny, nx), coil maps (C, ny, nx), RMS signal over the frames (ny, nx)).
+
+    Per pixel the frames × coils matrix is taken as rank one, x_fc = s_f·c_c: the coil weights
+    are the dominant eigenvector of Σ_f x_f x_fᴴ (no steady state needed, unlike a late-frame
+    reference, which is near zero where T1 is long), the phase of s comes from Σ s_f² and the
+    sign from the inversion: the first frame is negative.
+    """
+    n_frames, n_coils, ny, nx = images.shape
+    pixels = np.moveaxis(images.reshape(n_frames, n_coils, -1), 2, 0)  # (P, F, C)
+    gram = np.einsum("pfc,pfd->pcd", np.conj(pixels), pixels)
+    coils = np.linalg.eigh(gram)[1][:, :, -1]  # (P, C), unit norm
+    signal = np.einsum("pfc,pc->pf", pixels, coils)
+    phase = np.exp(-0.5j * np.angle(np.sum(signal**2, axis=1)))
+    real = np.real(signal * phase[:, None])
+    sign = np.where(real[:, 0] > 0, -1.0, 1.0)
+    real *= sign[:, None]
+    coils = np.conj(coils) * (np.conj(phase) * sign)[:, None]
+    rms = np.sqrt(np.mean(real**2, axis=1))
+    return real.T.reshape(n_frames, ny, nx), coils.T.reshape(n_coils, ny, nx), rms.reshape(ny, nx)
 
 
 def frame_average(frame_of_tr: np.ndarray) -> np.ndarray:

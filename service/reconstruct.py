@@ -284,7 +284,7 @@ def pixelwise_initial(raw, config: ReconConfig, support: np.ndarray) -> tuple:
     """Quick T1, T2 maps [s] from gridded frames and the analytic IR-bSSFP three-parameter fit
     (Schmitt et al. 2004; service/fitting.py), clipped to plausible ranges."""
     from service import fitting
-    from service.fit_command import combine_coils, frame_images
+    from service.fitting import combine_coils, frame_images
 
     images, frame_of_tr = frame_images(raw, config.spokes_per_frame)
     signal, _, _ = combine_coils(images)
