@@ -8,7 +8,7 @@ config (table [reconstruct], fields in docs/reconstruction.md).  Under ``mpiexec
 Bloch simulation and the Fourier normal are distributed over the ranks (rank 0 coordinates).
 
 Example:
-  blochmap reconstruct tubes32.ismrmrd.h5 -o maps.h5 --steps 12 --png maps.png
+  blochmap reconstruct tubes32.ismrmrd.h5 -o maps.h5 --png maps.png
 """
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 
 from service import io
-from service.config import INITS, REGULARIZATIONS, load_config
+from service.config import INITS, REGULARIZATIONS, ReconConfig, load_config
 from service.errors import InputError
 
 NAME = "reconstruct"
@@ -38,27 +38,39 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     """Model and solver options (each overrides the --config file)."""
     parser.add_argument("--config", help="TOML file with a [reconstruct] table")
-    group = parser.add_argument_group("solver (override the config file)")
-    group.add_argument("--steps", type=int, help="Gauss-Newton steps (default 12)")
-    group.add_argument("--alpha0", type=float, help="initial regularization (default 1)")
-    group.add_argument("--reduction", type=float, help="α reduction per step (default 2)")
-    group.add_argument("--max-inner", type=int, help="FISTA iteration cap (default 300)")
-    group.add_argument("--regularization", choices=REGULARIZATIONS, help="map regularizer")
-    group.add_argument("--wavelet-weight", type=float, help="l1-wavelet weight relative to α")
-    group.add_argument("--spokes-per-frame", type=int, help="TRs per frame for single-shot data")
-    group.add_argument("--virtual-coils", type=int, help="SVD coil compression target")
+    group = parser.add_argument_group("solver (override the config file; defaults in brackets)")
+    d = ReconConfig()
+    group.add_argument("--steps", type=int, help=f"Gauss-Newton steps [{d.steps}]")
+    group.add_argument("--alpha0", type=float, help=f"initial regularization α_0 [{d.alpha0}]")
+    group.add_argument("--reduction", type=float, help=f"α reduction per step [{d.reduction}]")
+    group.add_argument("--max-inner", type=int, help=f"inner iteration cap [{d.max_inner}]")
+    group.add_argument("--inner-solver", choices=("fista", "cg"),
+                       help=f"solver of the linearized problems [{d.inner_solver}]")
+    group.add_argument("--regularization", choices=REGULARIZATIONS,
+                       help=f"map regularizer [{d.regularization}]")
+    group.add_argument("--wavelet-weight", type=float,
+                       help=f"l1-wavelet weight relative to α [{d.wavelet_weight}]")
+    group.add_argument("--smoothing", type=float,
+                       help=f"high-frequency penalty μ on the R1/R2 maps, 0: off [{d.smoothing}]")
+    group.add_argument("--spokes-per-frame", type=int,
+                       help=f"TRs per frame for single-shot data [{d.spokes_per_frame}]")
+    group.add_argument("--trs-per-frame", type=int,
+                       help=f"TRs per frame for multi-inversion data [{d.trs_per_frame}]")
+    group.add_argument("--virtual-coils", type=int,
+                       help=f"SVD coil compression target [{d.virtual_coils}]")
     group.add_argument("--estimate-b1", action="store_true", default=None,
                        help="estimate B1 as a smooth map")
-    group.add_argument("--kss", type=float, help="constant slice-profile factor k_ss")
-    group.add_argument("--slice-spins", type=int, help="isochromats across the slice")
-    group.add_argument("--t1-init", type=float, help="initial T1 [s] (default 1)")
-    group.add_argument("--t2-init", type=float, help="initial T2 [s] (default 0.1)")
-    group.add_argument("--init", choices=INITS, help="initial maps")
+    group.add_argument("--kss", type=float, help=f"constant slice-profile factor k_ss [{d.kss}]")
+    group.add_argument("--slice-spins", type=int,
+                       help=f"isochromats across the slice [{d.slice_spins}]")
+    group.add_argument("--t1-init", type=float, help=f"initial T1 [s] [{d.t1_init}]")
+    group.add_argument("--t2-init", type=float, help=f"initial T2 [s] [{d.t2_init}]")
+    group.add_argument("--init", choices=INITS, help=f"initial maps [{d.init}]")
 
 
-OVERRIDES = ("steps", "alpha0", "reduction", "max_inner", "regularization", "wavelet_weight",
-             "spokes_per_frame", "virtual_coils", "estimate_b1", "kss", "slice_spins",
-             "t1_init", "t2_init", "init")
+OVERRIDES = ("steps", "alpha0", "reduction", "max_inner", "inner_solver", "regularization",
+             "wavelet_weight", "smoothing", "spokes_per_frame", "trs_per_frame", "virtual_coils",
+             "estimate_b1", "kss", "slice_spins", "t1_init", "t2_init", "init")
 
 
 def config_from_args(args):

@@ -69,12 +69,31 @@ class RegularizationSettings:
     kind: str = "l2"
     wavelet_weight: float = 1.0  #: λ = α_k · wavelet_weight
     wavelet: str = "db4"
+    #: μ of the fixed high-frequency penalty μ/2 Σ_p ‖H x̃_p‖² on the pointwise maps (see
+    #: :func:`high_frequency_weights`); 0 switches it off.
+    smoothing: float = 0.0
 
     def __post_init__(self) -> None:
         if self.kind not in REGULARIZERS:
             raise ValueError(f"unknown regularization {self.kind!r}; choose {REGULARIZERS}")
         if not self.wavelet_weight >= 0:
             raise ValueError("wavelet_weight must be >= 0")
+        if not self.smoothing >= 0:
+            raise ValueError("smoothing must be >= 0")
+
+
+def high_frequency_weights(shape) -> np.ndarray:
+    """|H(k)|² = (|k|/k_max)^8 on the unshifted FFT grid, k_max = 1/2 cycle per pixel.
+
+    Radial data sample the disc |k| ≤ k_max only, and sparsely towards its edge; the k-space
+    corners (up to |k|²/k_max² = 2, weight 16), where a map's pixel-to-pixel checkerboard lives,
+    are not measured at all.  The penalty leaves the well-sampled low frequencies free (weight
+    < 0.004 below k_max/2) and damps what the data cannot determine, without pulling uniform
+    regions towards any reference value.
+    """
+    ky = np.fft.fftfreq(shape[0])[:, None]
+    kx = np.fft.fftfreq(shape[1])[None, :]
+    return ((kx ** 2 + ky ** 2) / 0.25) ** 4
 
 
 class MobaProblem:
@@ -120,6 +139,9 @@ class MobaProblem:
             self.l2_mask[self._wavelet_rows] = 0.0
         self._cache = None
         self._prepared = 0
+        self._penalty_rows = [self.layout.row(p) for p in layout.ode_parameters
+                              if p not in self.transforms]
+        self._penalty_weights = regularization.smoothing * high_frequency_weights(self.image_shape)
         #: (Gauss–Newton step, threshold): at that step the support shrinks to the voxels whose
         #: coil-combined |M0| exceeds threshold × its 99th percentile (streaks and noise of the
         #: first gridded mask are dropped once coils and M0 are known).
@@ -157,6 +179,24 @@ class MobaProblem:
         return self.coil_weighting(x[self.layout.size:])
 
     # -- IRGNM interface --------------------------------------------------------------------
+    @property
+    def penalty_norm(self) -> float:
+        """‖μ HᴴH‖ (added to the Lipschitz constant of FISTA)."""
+        return float(self._penalty_weights.max())
+
+    @property
+    def penalty(self):
+        """x ↦ μ HᴴH x on the R1/R2 rows (zero elsewhere), the gradient of the fixed
+        high-frequency penalty; None when it is switched off (μ = 0)."""
+        return self._penalty_gradient if self.regularization.smoothing else None
+
+    def _penalty_gradient(self, x: np.ndarray) -> np.ndarray:
+        out = np.zeros_like(x)
+        rows = self._penalty_rows
+        spectrum = np.fft.fft2(x[rows], norm="ortho") * self._penalty_weights
+        out[rows] = np.fft.ifft2(spectrum, norm="ortho")
+        return out
+
     def refine_support(self, x: np.ndarray, threshold: float) -> None:
         """Shrink the support to voxels with |M0|·rss(coils) > threshold × 99th percentile."""
         magnitude = np.abs(x[self.layout.row(Param.M0)]) * root_sum_of_squares(self.coils(x), 0)

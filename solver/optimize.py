@@ -105,15 +105,24 @@ class StepReport:
     timings: dict
 
 
+def _no_penalty(z):
+    return 0.0
+
+
 def solve_linearized(J, rhs_residual, x, reference, l2_mask, alpha, iterations, prox,
-                     power_iterations, rng) -> np.ndarray:
-    """FISTA on the regularized linearized problem of one Gauss–Newton step; returns z."""
+                     power_iterations, rng, penalty=None, penalty_norm=0.0) -> np.ndarray:
+    """FISTA on the regularized linearized problem of one Gauss–Newton step; returns z.
+
+    ``penalty(z)`` is the gradient of a fixed quadratic penalty (part of the objective, not
+    reduced with α) and ``penalty_norm`` its operator norm."""
     normal = J.normal()
     b = J.adjoint(rhs_residual)
-    lipschitz = largest_eigenvalue(normal, x.shape, power_iterations, rng) * 1.05 + alpha
+    penalty = penalty or _no_penalty
+    lipschitz = (largest_eigenvalue(normal, x.shape, power_iterations, rng) * 1.05 + alpha
+                 + penalty_norm)
 
     def gradient(z):
-        return normal(z - x) - b + alpha * l2_mask * (z - reference)
+        return normal(z - x) - b + alpha * l2_mask * (z - reference) + penalty(z)
 
     fista = Fista(gradient, lambda z, step: prox(z, step, alpha), x, 1.0 / lipschitz)
     for _ in range(iterations):
@@ -142,15 +151,18 @@ def conjugate_gradient(apply, b: np.ndarray, iterations: int, tolerance: float =
 
 
 def solve_linearized_cg(J, rhs_residual, x, reference, l2_mask, alpha, iterations, prox,
-                        power_iterations, rng) -> np.ndarray:
-    """CG on (JᴴJ + αQ)·dx = Jᴴr + αQ(x_ref − x), then the prox at step 0 (bounds only).
+                        power_iterations, rng, penalty=None, penalty_norm=0.0) -> np.ndarray:
+    """CG on (JᴴJ + αQ + P)·dx = Jᴴr + αQ(x_ref − x) − P x, then the prox at step 0 (bounds).
 
     For purely quadratic (Tikhonov) regularization; much faster than FISTA on the
-    ill-conditioned Bloch parameter couplings.  ``power_iterations``/``rng`` are unused.
+    ill-conditioned Bloch parameter couplings.  P is the fixed penalty (``penalty(v)`` = P v).
+    ``power_iterations``/``rng``/``penalty_norm`` are unused.
     """
     normal = J.normal()
-    b = J.adjoint(rhs_residual) + alpha * l2_mask * (reference - x)
-    dx = conjugate_gradient(lambda v: normal(v) + alpha * l2_mask * v, b, iterations)
+    penalty = penalty or _no_penalty
+    b = J.adjoint(rhs_residual) + alpha * l2_mask * (reference - x) - penalty(x)
+    dx = conjugate_gradient(lambda v: normal(v) + alpha * l2_mask * v + penalty(v), b,
+                            iterations)
     return prox(x + dx, 0.0, alpha)
 
 
@@ -168,7 +180,8 @@ def irgnm(problem, x0: np.ndarray, settings: IrgnmSettings, rng: np.random.Gener
         alpha = settings.alpha(step)
         inner = INNER_SOLVERS[settings.inner_solver]
         x = inner(J, residual, x, problem.reference, problem.l2_mask, alpha,
-                  settings.inner(step), problem.prox, settings.power_iterations, rng)
+                  settings.inner(step), problem.prox, settings.power_iterations, rng,
+                  getattr(problem, "penalty", None), getattr(problem, "penalty_norm", 0.0))
         end = time.perf_counter()
         report = StepReport(step, alpha, float(np.linalg.norm(residual)),
                             settings.inner(step), end - start,

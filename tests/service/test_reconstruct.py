@@ -34,18 +34,36 @@ def quiet(message):
 
 
 @pytest.mark.slow
-def test_single_shot_phantom_meets_the_target():
-    """32×32, 4 coils, 1 % noise, tiny golden angle, 20 spokes per frame, defaults only:
-    per-tube median error ≤ 5 % in T1 and ≤ 10 % in T2 (issue #5)."""
-    spec = PhantomSpec(image_size=32, trajectory="radial-single-shot",
-                       sequence=SequenceSpec(repetitions=600))
+@pytest.mark.parametrize("trajectory, repetitions, t1_limit, t2_limit", [
+    # issue #5: ≤ 5 % / 10 %; measured 0.7 % / 1.4 %, asserted tighter to catch regressions
+    ("radial-single-shot", 600, 0.02, 0.04),
+    # issue #5: all 32 aligned spokes per TR: ≤ 2 % / 4 %; measured 0.3 % / 0.7 %
+    ("radial-multi-inversion", 300, 0.02, 0.04),
+])
+def test_phantom_meets_the_target(trajectory, repetitions, t1_limit, t2_limit):
+    """32×32, 4 coils, 1 % noise, defaults only (single shot: tiny golden angle, 20 spokes per
+    frame; multi-inversion: 32 aligned spokes in every TR): per-tube median errors."""
+    spec = PhantomSpec(image_size=32, trajectory=trajectory,
+                       sequence=SequenceSpec(repetitions=repetitions))
     raw, truth = make_phantom(spec, np.random.default_rng(0))
     result = reconstruct(raw, ReconConfig(), log=quiet)
     errors = tube_errors(result.maps, truth["T1"], truth["T2"], truth["label"],
                          truth["interior"])
-    assert np.abs(errors[:, 0]).max() <= 0.05, errors
-    assert np.abs(errors[:, 1]).max() <= 0.10, errors
+    assert np.abs(errors[:, 0]).max() <= t1_limit, errors
+    assert np.abs(errors[:, 1]).max() <= t2_limit, errors
     assert result.reports[-1].residual < 0.2 * result.reports[0].residual
+
+
+@pytest.mark.skipif(not EXAMPLE.exists(), reason=f"shared example data not found in {SHARED}")
+def test_shared_single_shot_data_with_defaults():
+    """The shared tubes24 data (signals from exact matrix exponentials, written by the official
+    ismrmrd package), defaults only: per-tube median errors ≤ 3 % (T1) and ≤ 8 % (T2);
+    measured 2.2 % / 6.0 %."""
+    truth = io.read_truth(SHARED / "tubes24-singleshot.truth.h5")
+    result = reconstruct(io.read_raw(EXAMPLE), ReconConfig(), log=quiet)
+    errors = tube_errors(result.maps, truth.t1, truth.t2, truth.label, truth.interior)
+    assert np.abs(errors[:, 0]).max() <= 0.03, errors
+    assert np.abs(errors[:, 1]).max() <= 0.08, errors
 
 
 @pytest.mark.skipif(not EXAMPLE.exists(), reason=f"shared example data not found in {SHARED}")

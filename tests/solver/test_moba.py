@@ -171,3 +171,39 @@ def test_smooth_b1_is_real_and_smooth():
     spectrum = np.abs(np.fft.fftshift(np.fft.fft2(b1.real - b1.real.mean())))
     centre = N // 2
     assert spectrum[centre, 0] < 0.05 * spectrum[centre - 1:centre + 2, centre - 1:centre + 2].max()
+
+
+def test_high_frequency_penalty_is_the_gradient_of_a_psd_quadratic():
+    """μ HᴴH acts on the R1/R2 rows only, is Hermitian and positive semidefinite, is the
+    gradient of μ/2 Σ‖H x̃_p‖² (finite differences), leaves constants free and damps the
+    checkerboard (the k-space corner, weight 16) most."""
+    from solver.moba import high_frequency_weights
+
+    rng = np.random.default_rng(7)
+    problem, x = _problem(rng)
+    assert problem.penalty is None  # switched off by default in the solver API
+    problem = MobaProblem(problem.bloch, problem.fourier, problem.data, problem.support,
+                          problem.coil_weighting, problem.layout,
+                          {p: problem.initial[p] for p in problem.layout.maps},
+                          RegularizationSettings(smoothing=0.3), fourier_scale=0.1)
+    u, v = (rng.standard_normal(x.shape) + 1j * rng.standard_normal(x.shape) for _ in range(2))
+    pu, pv = problem.penalty(u), problem.penalty(v)
+    assert not np.any(pu[problem.layout.row(Param.M0)]) and not np.any(pu[3:])
+    assert abs(np.vdot(v, pu) - np.vdot(pv, u)) < 1e-12 * abs(np.vdot(v, pu))
+    assert np.vdot(u, pu).real > 0
+
+    def energy(z):
+        rows = z[:2]
+        return 0.5 * 0.3 * np.sum(high_frequency_weights((N, N))
+                                  * np.abs(np.fft.fft2(rows, norm="ortho")) ** 2)
+
+    eps = 1e-6
+    numeric = (energy(x + eps * v) - energy(x - eps * v)) / (2 * eps)
+    assert abs(numeric - np.vdot(v, problem.penalty(x)).real) < 1e-6 * abs(numeric)
+    constant = np.zeros(x.shape, complex)
+    constant[:2] = 1.0
+    assert np.linalg.norm(problem.penalty(constant)) < 1e-12
+    checkerboard = np.zeros(x.shape, complex)
+    checkerboard[0] = (-1.0) ** np.add.outer(np.arange(N), np.arange(N))
+    assert np.allclose(problem.penalty(checkerboard)[0], 0.3 * 16 * checkerboard[0])
+    assert problem.penalty_norm == pytest.approx(0.3 * 16)
