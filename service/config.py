@@ -14,7 +14,7 @@ from service.errors import InputError
 
 REGULARIZATIONS = ("l2", "wavelet")
 INITS = ("default", "pixelwise")
-INNER_SOLVERS = ("fista", "cg")
+INNER_SOLVERS = ("auto", "cg", "fista")
 
 
 @dataclass(frozen=True)
@@ -25,7 +25,9 @@ class ReconConfig:
     alpha0: float = 1.0  #: initial regularization α_0
     reduction: float = 3.0  #: α reduction factor R per Gauss–Newton step
     alpha_min: float = 1e-7  #: smallest α
-    inner_solver: str = "fista"  #: "fista" (thesis) or "cg" (Tikhonov only, faster)
+    #: "auto": conjugate gradients with l2 regularization, FISTA with wavelets; "cg" (l2 only)
+    #: or "fista" (the thesis's solver) explicitly (docs/reconstruction.md, measured accuracy)
+    inner_solver: str = "auto"
     first_inner: int = 10  #: FISTA iterations in the first Gauss–Newton step
     max_inner: int = 300  #: cap of FISTA iterations, min(max_inner, first_inner·2^k)
     power_iterations: int = 20  #: power iterations for the FISTA step size
@@ -81,6 +83,13 @@ class ReconConfig:
                              f"got {self.inner_solver!r}")
         if self.inner_solver == "cg" and self.regularization != "l2":
             raise InputError("config: inner_solver 'cg' needs regularization 'l2'")
+
+    @property
+    def solver(self) -> str:
+        """The inner solver actually used ("auto" resolved)."""
+        if self.inner_solver != "auto":
+            return self.inner_solver
+        return "cg" if self.regularization == "l2" else "fista"
         if self.init not in INITS:
             raise InputError(f"config: init must be one of {INITS}, got {self.init!r}")
         if self.estimate_b1 and self.b1_file:

@@ -247,7 +247,7 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     """Run the whole reconstruction on validated raw data (no I/O).
 
     ``bloch_factory(setup)`` builds the Bloch model (serial or distributed);
-    ``normal_factory(fourier)``, if given, builds the FᴴF used in the FISTA iterations
+    ``normal_factory(fourier)``, if given, builds the FᴴF used in the inner iterations
     (e.g. split over MPI ranks by frames); default: the Fourier operator's own normal.
     """
     log = log or (lambda message: print(message, file=sys.stderr))
@@ -266,7 +266,7 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
                        bloch_factory, b1_map, raw, normal_factory)
     settings = IrgnmSettings(config.steps, config.alpha0, config.reduction, config.alpha_min,
                              config.first_inner, config.max_inner, config.power_iterations,
-                             config.inner_solver)
+                             config.solver)
     x, reports = irgnm(problem, problem.initial_guess(), settings, rng,
                        callback=_progress(log, settings, start))
     support = problem.support
@@ -332,13 +332,14 @@ def _problem(setup, frames, image_shape, support, config, data_scale, rng, bloch
 
 def _progress(log, settings: IrgnmSettings, start: float):
     work = [settings.inner(k) for k in range(settings.steps)]
+    solver = {"cg": "CG (at most)", "fista": "FISTA"}[settings.inner_solver]
 
     def report(step):
         elapsed = time.perf_counter() - start
         done = sum(work[: step.step + 1])
         eta = elapsed / done * (sum(work) - done)
         log(f"Gauss-Newton step {step.step + 1}/{settings.steps}: residual {step.residual:.4g}, "
-            f"α {step.alpha:.3g}, {step.inner_iterations} FISTA iterations, "
+            f"α {step.alpha:.3g}, {step.inner_iterations} {solver} iterations, "
             f"elapsed {elapsed:.1f} s, ETA {eta:.0f} s")
     return report
 

@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 
 from service import io
-from service.config import INITS, REGULARIZATIONS, ReconConfig, load_config
+from service.config import INITS, INNER_SOLVERS, REGULARIZATIONS, ReconConfig, load_config
 from service.errors import InputError
 
 NAME = "reconstruct"
@@ -44,8 +44,9 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--alpha0", type=float, help=f"initial regularization α_0 [{d.alpha0}]")
     group.add_argument("--reduction", type=float, help=f"α reduction per step [{d.reduction}]")
     group.add_argument("--max-inner", type=int, help=f"inner iteration cap [{d.max_inner}]")
-    group.add_argument("--inner-solver", choices=("fista", "cg"),
-                       help=f"solver of the linearized problems [{d.inner_solver}]")
+    group.add_argument("--inner-solver", choices=INNER_SOLVERS,
+                       help="solver of the linearized problems; auto: CG with l2, FISTA with "
+                       f"wavelets [{d.inner_solver}]")
     group.add_argument("--regularization", choices=REGULARIZATIONS,
                        help=f"map regularizer [{d.regularization}]")
     group.add_argument("--wavelet-weight", type=float,

@@ -35,9 +35,9 @@ def quiet(message):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("trajectory, repetitions, t1_limit, t2_limit", [
-    # issue #5: ≤ 5 % / 10 %; measured 0.7 % / 1.4 %, asserted tighter to catch regressions
+    # issue #5: ≤ 5 % / 10 %; measured 0.4 % / 0.9 %, asserted tighter to catch regressions
     ("radial-single-shot", 600, 0.02, 0.04),
-    # issue #5: all 32 aligned spokes per TR: ≤ 2 % / 4 %; measured 0.3 % / 0.7 %
+    # issue #5: all 32 aligned spokes per TR: ≤ 2 % / 4 %; measured 0.1 % / 0.4 %
     ("radial-multi-inversion", 300, 0.02, 0.04),
 ])
 def test_phantom_meets_the_target(trajectory, repetitions, t1_limit, t2_limit):
@@ -57,13 +57,13 @@ def test_phantom_meets_the_target(trajectory, repetitions, t1_limit, t2_limit):
 @pytest.mark.skipif(not EXAMPLE.exists(), reason=f"shared example data not found in {SHARED}")
 def test_shared_single_shot_data_with_defaults():
     """The shared tubes24 data (signals from exact matrix exponentials, written by the official
-    ismrmrd package), defaults only: per-tube median errors ≤ 3 % (T1) and ≤ 8 % (T2);
-    measured 2.2 % / 6.0 %."""
+    ismrmrd package), defaults only: per-tube median errors ≤ 2.5 % (T1) and ≤ 5 % (T2);
+    measured 1.5 % / 3.4 %."""
     truth = io.read_truth(SHARED / "tubes24-singleshot.truth.h5")
     result = reconstruct(io.read_raw(EXAMPLE), ReconConfig(), log=quiet)
     errors = tube_errors(result.maps, truth.t1, truth.t2, truth.label, truth.interior)
-    assert np.abs(errors[:, 0]).max() <= 0.03, errors
-    assert np.abs(errors[:, 1]).max() <= 0.08, errors
+    assert np.abs(errors[:, 0]).max() <= 0.025, errors
+    assert np.abs(errors[:, 1]).max() <= 0.05, errors
 
 
 @pytest.mark.skipif(not EXAMPLE.exists(), reason=f"shared example data not found in {SHARED}")
@@ -93,6 +93,8 @@ def test_cli_writes_the_maps_contract(tmp_path):
     (["{garbage}"], "neither HDF5"),
     (["{example}", "--steps", "0"], "steps"),
     (["{example}", "--t1-init", "-1"], "t1_init"),
+    (["{example}", "--smoothing", "-0.1"], "smoothing"),
+    (["{example}", "--inner-solver", "cg", "--regularization", "wavelet"], "needs regularization"),
 ])
 def test_bad_input_is_one_line_and_exit_2(tmp_path, arguments, message):
     garbage = tmp_path / "garbage.h5"
@@ -107,3 +109,10 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, arguments, message):
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("blochmap: error:") and message in lines[0]
     assert "Traceback" not in done.stderr and not output.exists()
+
+
+def test_inner_solver_auto_picks_cg_for_l2_and_fista_for_wavelets():
+    assert ReconConfig().solver == "cg"
+    assert ReconConfig(regularization="wavelet").solver == "fista"
+    assert ReconConfig(inner_solver="fista").solver == "fista"
+
