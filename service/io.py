@@ -137,12 +137,31 @@ class Protocol:
     """Inversion pulse model, one of :data:`INVERSION_KINDS`."""
     sequence_type: str = "IR-bSSFP"
     """Sequence, one of :data:`SEQUENCE_TYPES`."""
+    flip_angles_deg: tuple | None = None
+    """Per-TR flip angles [deg] of a variable flip-angle train (one per TR, each in (0, 180));
+    None: every TR uses :attr:`flip_angle_deg`.  When given, :attr:`flip_angle_deg` is the
+    first TR's value (the α/2 preparation uses half of it)."""
 
     def __post_init__(self):
         for name in ("tr", "te", "flip_angle_deg", "rf_duration", "bwtp", "rf_window"):
             object.__setattr__(self, name, _finite_number(getattr(self, name), name))
         object.__setattr__(self, "n_repetitions", _whole_number(self.n_repetitions, "n_repetitions"))
+        if self.flip_angles_deg is not None:
+            angles = tuple(_finite_number(value, "flip_angles_deg") for value in
+                           np.atleast_1d(np.asarray(self.flip_angles_deg, dtype=object)))
+            object.__setattr__(self, "flip_angles_deg", angles)
         _check_protocol_values(self)
+
+    @property
+    def variable_flip_angles(self) -> bool:
+        """True for a variable flip-angle train (per-TR angles that are not all equal)."""
+        return self.flip_angles_deg is not None and len(set(self.flip_angles_deg)) > 1
+
+    def flip_angles(self) -> np.ndarray:
+        """Flip angle of every TR [deg], shape (n_repetitions,)."""
+        if self.flip_angles_deg is None:
+            return np.full(self.n_repetitions, self.flip_angle_deg)
+        return np.asarray(self.flip_angles_deg, dtype=float)
 
 
 def _check_protocol_values(protocol: Protocol) -> None:
@@ -154,6 +173,13 @@ def _check_protocol_values(protocol: Protocol) -> None:
         (p.te > p.tr, f"TE ({p.te:g} s) is longer than TR ({p.tr:g} s)"),
         (not 0 < p.flip_angle_deg < 180,
          f"flip angle must lie between 0 and 180 degrees (exclusive), got {p.flip_angle_deg:g}"),
+        (p.flip_angles_deg is not None and len(p.flip_angles_deg) != p.n_repetitions,
+         f"{len(p.flip_angles_deg or ())} per-TR flip angles for {p.n_repetitions} TRs"),
+        (p.flip_angles_deg is not None and not all(0 < a < 180 for a in p.flip_angles_deg or ()),
+         "every per-TR flip angle must lie between 0 and 180 degrees (exclusive)"),
+        (p.flip_angles_deg is not None and bool(p.flip_angles_deg)
+         and p.flip_angles_deg[0] != p.flip_angle_deg,
+         f"flip_angle_deg ({p.flip_angle_deg:g}) must equal the first per-TR flip angle"),
         (p.rf_duration <= 0, f"RF pulse duration must be positive, got {p.rf_duration:g} s"),
         (p.rf_duration >= p.tr / 2,
          f"RF pulse duration ({p.rf_duration:g} s) must be shorter than TR/2 ({p.tr / 2:g} s) "

@@ -50,7 +50,8 @@ def sequence_of(raw):
     """The IR-bSSFP sequence described by the protocol of ``raw``."""
     p = raw.protocol
     pulse = PulseShape("sinc", p.rf_duration, p.bwtp, p.rf_window)
-    return protocols.ir_bssfp(p.tr, p.te, np.radians(p.flip_angle_deg), p.n_repetitions, pulse)
+    angles = np.radians(p.flip_angles()) if p.variable_flip_angles else np.radians(p.flip_angle_deg)
+    return protocols.ir_bssfp(p.tr, p.te, angles, p.n_repetitions, pulse)
 
 
 def receiver_phases(raw) -> np.ndarray:

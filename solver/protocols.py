@@ -79,17 +79,25 @@ def _meta(**values) -> tuple:
 
 def bssfp(tr, te, flip_angle, n_repetitions, pulse=PulseShape(), phase_increment=np.pi,
           preparation=True, inversion=None) -> Sequence:
-    """(Inversion-prepared) balanced SSFP with an α/2–TR/2 preparation and phase cycling."""
+    """(Inversion-prepared) balanced SSFP with an α/2–TR/2 preparation and phase cycling.
+
+    ``flip_angle`` [rad] is one value or one per TR (a variable flip-angle train, which makes
+    B1 identifiable); the preparation pulse is half the first TR's flip angle.
+    """
     _check_count(n_repetitions)
     _check_tr_te(tr, te, pulse)
+    flip_angles = np.broadcast_to(np.asarray(flip_angle, dtype=float), (n_repetitions,))
+    if np.ndim(flip_angle) and np.shape(flip_angle) != (n_repetitions,):
+        raise SequenceError(f"{np.size(flip_angle)} flip angles for {n_repetitions} TRs")
     blocks = [] if inversion is None else [inversion]
     if preparation:
-        blocks += _preparation(tr, flip_angle, pulse)
-    blocks += pulse_train(tr, te, np.full(n_repetitions, flip_angle),
-                          _alternating(n_repetitions, phase_increment), pulse)
+        blocks += _preparation(tr, float(flip_angles[0]), pulse)
+    blocks += pulse_train(tr, te, flip_angles, _alternating(n_repetitions, phase_increment), pulse)
     name = "ir-bssfp" if inversion is not None else "bssfp"
-    return Sequence(tuple(blocks), name, _meta(tr_s=tr, te_s=te, flip_angle_deg=np.degrees(
-        flip_angle), rf_duration_s=pulse.duration, bwtp=pulse.bwtp, rf_window=pulse.window,
+    angle = (float(np.degrees(flip_angles[0])) if np.ndim(flip_angle) == 0
+             else tuple(np.degrees(flip_angles).tolist()))
+    return Sequence(tuple(blocks), name, _meta(tr_s=tr, te_s=te, flip_angle_deg=angle,
+        rf_duration_s=pulse.duration, bwtp=pulse.bwtp, rf_window=pulse.window,
         rf_shape=pulse.kind, repetitions=n_repetitions, phase_increment_rad=phase_increment))
 
 
