@@ -527,7 +527,16 @@ class _XmlHeader:
         return found[0].text.strip()
 
     def number(self, path: str, kind: type = float, within: ElementTree.Element | None = None):
-        text = self.text(path, within)
+        return self._parsed(self.text(path, within), path, kind)
+
+    def numbers(self, path: str, kind: type = float, within: ElementTree.Element | None = None) -> list:
+        """Every occurrence of a repeatable field (schema maxOccurs unbounded), in file order."""
+        found = self.all(path, within)
+        if not found or not all((element.text or "").strip() for element in found):
+            raise InputError(f"{self.source}: the XML header has no {path}")
+        return [self._parsed(element.text.strip(), path, kind) for element in found]
+
+    def _parsed(self, text: str, path: str, kind: type):
         try:
             return kind(text)
         except ValueError:
@@ -577,10 +586,12 @@ def _ismrmrd_protocol_fields(header: _XmlHeader) -> dict[str, Any]:
 
     if "inversion" not in strings:
         raise InputError(f"{header.source}: the XML header has no userParameterString 'inversion'")
+    flip_angles = header.numbers("sequenceParameters/flipAngle_deg")
     return {
         "tr": _seconds_from_ms(header.number("sequenceParameters/TR")),
         "te": _seconds_from_ms(header.number("sequenceParameters/TE")),
-        "flip_angle_deg": header.number("sequenceParameters/flipAngle_deg"),
+        "flip_angle_deg": flip_angles[0],
+        "flip_angles_deg": tuple(flip_angles) if len(flip_angles) > 1 else None,
         "sequence_type": header.text("sequenceParameters/sequence_type"),
         "rf_duration": user_double("rf_duration_s"),
         "bwtp": user_double("bwtp"),
@@ -695,8 +706,22 @@ def read_ismrmrd(path: str | os.PathLike) -> RawData:
         protocol_fields = _ismrmrd_protocol_fields(header)
         table = _ismrmrd_table(file)
     arrays = _ismrmrd_arrays(table, geometry["trajectory_kind"], source)
+    _check_flip_angle_count(protocol_fields["flip_angles_deg"], int(arrays["repetition"].max()) + 1, source)
     protocol_fields["trajectory_kind"] = geometry.pop("trajectory_kind")
     return _assemble_raw(source, protocol_fields, **arrays, **geometry)
+
+
+def _check_flip_angle_count(flip_angles: tuple | None, n_repetitions: int, source: str) -> None:
+    """InputError unless an ISMRMRD header repeats flipAngle_deg once or once per TR."""
+    if flip_angles is not None and len(flip_angles) != n_repetitions:
+        raise InputError(f"{source}: sequenceParameters has {len(flip_angles)} flipAngle_deg values "
+                         f"but the data have {n_repetitions} TRs (give one flip angle, or one per TR)")
+
+
+def _exact_text(value: float) -> str:
+    """`value` in at most 12 digits when that reads back exactly, else in full (repr)."""
+    short = f"{value:.12g}"
+    return short if float(short) == value else repr(float(value))
 
 
 def _xml_element(parent: ElementTree.Element, tag: str, text: Any = None) -> ElementTree.Element:
@@ -731,15 +756,26 @@ def _ismrmrd_header_xml(raw: RawData) -> str:
                                  ("repetition", raw.repetition, 0), ("set", raw.inversion, 0)):
         _xml_fields(limits, name, {"minimum": 0, "maximum": int(values.max()), "center": center})
     _xml_element(encoding, "trajectory", p.trajectory_kind)
-    _xml_fields(root, "sequenceParameters", {
-        "TR": _ms_from_seconds(p.tr), "TE": _ms_from_seconds(p.te), "TI": 0.0,
-        "flipAngle_deg": p.flip_angle_deg, "sequence_type": p.sequence_type})
+    _ismrmrd_sequence_parameters(root, p)
     user = _xml_element(root, "userParameters")
     for kind, name, value in (("Double", "rf_duration_s", p.rf_duration), ("Double", "bwtp", p.bwtp),
                               ("Double", "rf_window", p.rf_window), ("String", "inversion", p.inversion)):
         _xml_fields(user, f"userParameter{kind}", {"name": name, "value": value})
     ElementTree.indent(root, space=" ")
     return '<?xml version="1.0" encoding="utf-8"?>\n' + ElementTree.tostring(root, encoding="unicode") + "\n"
+
+
+def _ismrmrd_sequence_parameters(root: ElementTree.Element, protocol: Protocol) -> None:
+    """sequenceParameters in the schema's order; a variable flip-angle train repeats
+    flipAngle_deg once per TR (the schema allows any number), written so it reads back exactly."""
+    p = protocol
+    element = _xml_element(root, "sequenceParameters")
+    for name, value in (("TR", _ms_from_seconds(p.tr)), ("TE", _ms_from_seconds(p.te)), ("TI", 0.0)):
+        _xml_element(element, name, value)
+    angles = (p.flip_angle_deg,) if p.flip_angles_deg is None else p.flip_angles_deg
+    for angle in angles:
+        _xml_element(element, "flipAngle_deg", _exact_text(angle))
+    _xml_element(element, "sequence_type", p.sequence_type)
 
 
 def _ismrmrd_acquisition_table(raw: RawData) -> np.ndarray:
@@ -800,13 +836,26 @@ def read_native(path: str | os.PathLike) -> RawData:
         arrays["kspace"] = _dataset(file, "kspace", "c", "complex64")
         arrays["trajectory"] = (_dataset(file, "trajectory", "f", "float32")
                                 if attribute["trajectory_kind"] == "radial" else None)
+        flip_angles = _native_flip_angles(file)
     protocol_fields = {
         "tr": attribute["tr_s"], "te": attribute["te_s"], "flip_angle_deg": attribute["flip_angle_deg"],
+        "flip_angles_deg": flip_angles,
         "rf_duration": attribute["rf_duration_s"], "bwtp": attribute["bwtp"],
         "rf_window": attribute["rf_window"], "inversion": attribute["inversion"],
         "sequence_type": attribute["sequence_type"], "trajectory_kind": attribute["trajectory_kind"]}
     return _assemble_raw(source, protocol_fields, image_shape=attribute["image_shape"],
                          fov=attribute["fov_m"], **arrays)
+
+
+def _native_flip_angles(file: h5py.File) -> tuple[float, ...] | None:
+    """The optional per-TR flip angles [deg] (dataset /flip_angles_deg), or None."""
+    if "flip_angles_deg" not in file:
+        return None
+    values = _dataset(file, "flip_angles_deg", "iuf", "float64")
+    if values.ndim != 1:
+        raise InputError(f"{file.filename}: /flip_angles_deg has shape {values.shape}, "
+                         "expected one flip angle per TR")
+    return tuple(values.astype(np.float64).tolist())
 
 
 def write_native(path: str | os.PathLike, raw: RawData) -> None:
@@ -825,6 +874,8 @@ def write_native(path: str | os.PathLike, raw: RawData) -> None:
             file.create_dataset("trajectory", data=raw.trajectory).attrs["units"] = "cycles/FOV"
         for name in ("repetition", "inversion", "spoke"):
             file.create_dataset(name, data=getattr(raw, name))
+        if p.flip_angles_deg is not None:
+            file.create_dataset("flip_angles_deg", data=p.flip_angles()).attrs["units"] = "deg"
 
 
 # --- BART cfl/hdr ---------------------------------------------------------------------------
@@ -893,7 +944,7 @@ def _bart_check_dims(array: np.ndarray, allowed: tuple[int, ...], source: str, w
 
 
 _BART_PROTOCOL_KEYS = {"tr_s", "te_s", "flip_angle_deg", "rf_duration_s", "bwtp", "image_size", "fov_m"}
-_BART_OPTIONAL_KEYS = {"rf_window", "inversion", "sequence_type"}
+_BART_OPTIONAL_KEYS = {"rf_window", "inversion", "sequence_type", "flip_angles_deg"}
 
 
 def _bart_protocol(protocol: str | os.PathLike | Mapping[str, Any]) -> tuple[dict[str, Any], str]:
@@ -910,14 +961,20 @@ def _bart_protocol(protocol: str | os.PathLike | Mapping[str, Any]) -> tuple[dic
 
 def _bart_protocol_fields(table: Mapping[str, Any], where: str) -> tuple[dict[str, Any], dict[str, Any]]:
     """(Protocol keyword values, geometry) from a BART protocol table; unknown keys are errors."""
-    missing = sorted(_BART_PROTOCOL_KEYS - set(table))
+    angles = table.get("flip_angles_deg")
+    if angles is not None and (not isinstance(angles, (list, tuple)) or not angles):
+        raise InputError(f"{where}: flip_angles_deg must be a list of numbers [deg], one per TR")
+    # flip_angle_deg may be left out when flip_angles_deg gives the train: it is the first angle
+    missing = sorted(_BART_PROTOCOL_KEYS - set(table) - ({"flip_angle_deg"} if angles else set()))
     unknown = sorted(set(table) - _BART_PROTOCOL_KEYS - _BART_OPTIONAL_KEYS)
     if missing:
         raise InputError(f"{where}: is missing {', '.join(missing)}")
     if unknown:
         raise InputError(f"{where}: has unknown keys {', '.join(unknown)}")
     size, fov = np.atleast_1d(table["image_size"]).tolist(), np.atleast_1d(table["fov_m"]).tolist()
-    fields = {"tr": table["tr_s"], "te": table["te_s"], "flip_angle_deg": table["flip_angle_deg"],
+    fields = {"tr": table["tr_s"], "te": table["te_s"],
+              "flip_angle_deg": table.get("flip_angle_deg", angles[0] if angles else None),
+              "flip_angles_deg": None if angles is None else tuple(angles),
               "rf_duration": table["rf_duration_s"], "bwtp": table["bwtp"],
               "rf_window": table.get("rf_window", HAMMING_WINDOW), "trajectory_kind": "radial",
               "inversion": table.get("inversion", "ideal"),

@@ -173,6 +173,94 @@ def test_raw_round_trips(tmp_path, kind, writer, reader):
     assert not list(tmp_path.glob(".*tmp-*"))
 
 
+VARIABLE_ANGLES = (45.0, 50.123456789012345, 30.0, 20.0, 10.5, 179.0)
+"""Per-TR flip angles [deg] of synthetic_raw's 6 TRs; the second needs all 17 digits."""
+
+
+def variable_raw(kind="radial", angles=VARIABLE_ANGLES) -> io.RawData:
+    raw = synthetic_raw(kind)
+    protocol = dataclasses.replace(raw.protocol, flip_angle_deg=angles[0], flip_angles_deg=angles)
+    return dataclasses.replace(raw, protocol=protocol)
+
+
+def flip_angle_elements(path) -> list[str]:
+    with h5py.File(path, "r") as file:
+        text = file["dataset/xml"][0].decode()
+    return [line.strip() for line in text.splitlines() if "flipAngle_deg" in line]
+
+
+@pytest.mark.parametrize("kind", ["radial", "cartesian"])
+@pytest.mark.parametrize("writer, reader", [(io.write_ismrmrd, io.read_ismrmrd), (io.write_native, io.read_native),
+                                            (io.write_native, io.read_raw), (io.write_ismrmrd, io.read_raw)])
+def test_variable_flip_angle_round_trips(tmp_path, kind, writer, reader):
+    raw = variable_raw(kind)
+    writer(tmp_path / "raw.h5", raw)
+    back = reader(tmp_path / "raw.h5")
+    assert_same_raw(back, raw)
+    assert back.protocol.flip_angles_deg == VARIABLE_ANGLES and back.protocol.variable_flip_angles
+    np.testing.assert_array_equal(back.protocol.flip_angles(), VARIABLE_ANGLES)
+
+
+def test_flip_angles_in_the_written_files(tmp_path):
+    """Constant: one flipAngle_deg element and no /flip_angles_deg; variable: one element per TR
+    in order and a float64 dataset in degrees."""
+    io.write_ismrmrd(tmp_path / "constant.h5", synthetic_raw())
+    io.write_native(tmp_path / "constant.raw.h5", synthetic_raw())
+    assert flip_angle_elements(tmp_path / "constant.h5") == ["<flipAngle_deg>45</flipAngle_deg>"]
+    assert io.read_ismrmrd(tmp_path / "constant.h5").protocol.flip_angles_deg is None
+    with h5py.File(tmp_path / "constant.raw.h5", "r") as file:
+        assert "flip_angles_deg" not in file
+    io.write_ismrmrd(tmp_path / "variable.h5", variable_raw())
+    io.write_native(tmp_path / "variable.raw.h5", variable_raw())
+    assert [float(line.split(">")[1].split("<")[0]) for line in flip_angle_elements(tmp_path / "variable.h5")] \
+        == list(VARIABLE_ANGLES)
+    with h5py.File(tmp_path / "variable.raw.h5", "r") as file:
+        dataset = file["flip_angles_deg"]
+        assert dataset.dtype == np.float64 and dataset.attrs["units"] == "deg"
+        np.testing.assert_array_equal(dataset[()], VARIABLE_ANGLES)
+
+
+def drop_flip_angle(text: str) -> str:
+    """The XML with its last flipAngle_deg element removed (5 angles for 6 TRs)."""
+    start = text.rindex("<flipAngle_deg>")
+    return text[:start] + text[text.index("</flipAngle_deg>", start) + len("</flipAngle_deg>"):]
+
+
+@pytest.mark.parametrize("edit, words", [
+    (drop_flip_angle, "5 flipAngle_deg values but the data have 6 TRs"),
+    (lambda text: text.replace("<flipAngle_deg>20</flipAngle_deg>", "<flipAngle_deg>0</flipAngle_deg>"),
+     "between 0 and 180"),
+    (lambda text: text.replace("<flipAngle_deg>179</flipAngle_deg>", "<flipAngle_deg>180</flipAngle_deg>"),
+     "between 0 and 180"),
+    (lambda text: text.replace("<flipAngle_deg>30</flipAngle_deg>", "<flipAngle_deg>wide</flipAngle_deg>"),
+     "not a number"),
+])
+def test_bad_per_tr_flip_angles_in_ismrmrd(tmp_path, edit, words):
+    path = forge_ismrmrd(tmp_path / "bad.h5", variable_raw(), edit_xml=edit)
+    for reader in (io.read_ismrmrd, io.read_raw):
+        with pytest.raises(InputError, match=words) as excinfo:
+            reader(path)
+        assert_one_line_error(excinfo, path)
+
+
+@pytest.mark.parametrize("angles, words", [
+    (VARIABLE_ANGLES[:5], "5 per-TR flip angles for 6 TRs"),
+    (VARIABLE_ANGLES + (45.0,), "7 per-TR flip angles for 6 TRs"),
+    ((45.0, 30.0, -1.0, 20.0, 10.0, 60.0), "between 0 and 180"),
+    ((45.0, 30.0, 180.0, 20.0, 10.0, 60.0), "between 0 and 180"),
+    ([[45.0, 30.0, 20.0], [10.0, 60.0, 45.0]], "one flip angle per TR"),
+])
+def test_bad_per_tr_flip_angles_in_native_files(tmp_path, angles, words):
+    path = tmp_path / "raw.h5"
+    io.write_native(path, variable_raw())
+    with h5py.File(path, "a") as file:
+        del file["flip_angles_deg"]
+        file.create_dataset("flip_angles_deg", data=np.asarray(angles, np.float64))
+    with pytest.raises(InputError, match=words) as excinfo:
+        io.read_raw(path)
+    assert_one_line_error(excinfo, path)
+
+
 def test_cfl_round_trip(tmp_path):
     array = (np.arange(24) + 1j * np.arange(24)[::-1]).reshape(2, 3, 4).astype(np.complex64)
     io.write_cfl(tmp_path / "x", array)
@@ -233,6 +321,26 @@ def test_bart_multi_spoke_frames_are_inversions(tmp_path):
     assert raw.kspace.shape == (15, 2, 8)
     np.testing.assert_array_equal(raw.repetition, np.repeat(np.arange(5), 3))
     np.testing.assert_array_equal(raw.inversion, np.tile(np.arange(3), 5))
+
+
+def test_bart_protocol_with_per_tr_flip_angles(tmp_path):
+    kspace = np.ones((1, 8, 1, 2) + (1,) * 6 + (4,), np.complex64)
+    trajectory = np.zeros((3, 8, 1) + (1,) * 7 + (4,), np.complex64)
+    io.write_cfl(tmp_path / "k", kspace)
+    io.write_cfl(tmp_path / "t", trajectory)
+    toml = PROTOCOL_TOML.replace("image_size = 24", "image_size = 8")
+    (tmp_path / "k.toml").write_text('trajectory = "t"\n' + toml + "flip_angles_deg = [45, 50.5, 55, 60]\n")
+    protocol = io.read_raw(tmp_path / "k.cfl").protocol
+    assert protocol.flip_angles_deg == (45.0, 50.5, 55.0, 60.0) and protocol.flip_angle_deg == 45.0
+    without_constant = toml.replace("flip_angle_deg = 45.0\n", "")
+    (tmp_path / "k.toml").write_text('trajectory = "t"\n' + without_constant + "flip_angles_deg = [30, 40, 50, 60]\n")
+    assert io.read_raw(tmp_path / "k.toml").protocol.flip_angle_deg == 30.0
+    for angles, words in (("[45, 50, 55]", "3 per-TR flip angles for 4 TRs"), ("[45, 50, 0, 60]", "between 0 and 180"),
+                          ("45", "list of numbers"), ('["45", 50, 55, 60]', "number")):
+        (tmp_path / "k.toml").write_text('trajectory = "t"\n' + toml + f"flip_angles_deg = {angles}\n")
+        with pytest.raises(InputError, match=words) as excinfo:
+            io.read_raw(tmp_path / "k.toml")
+        assert "\n" not in str(excinfo.value)
 
 
 def maps_and_attrs():
