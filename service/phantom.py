@@ -72,20 +72,42 @@ class SequenceSpec:
     """Window parameter of the sinc [1] (0.46 Hamming)."""
     repetitions: int = 300
     """Number of TRs after each inversion [1]."""
+    flip_angles: tuple[float, ...] | None = None
+    """Per-TR flip angles [rad] of a variable flip-angle train (one per TR, each in (0, π), the
+    first equal to :attr:`flip_angle`, whose half is the α/2 preparation); None: every TR uses
+    :attr:`flip_angle`. See :func:`sine_flip_angles`."""
 
     def __post_init__(self):
+        if self.flip_angles is not None:
+            angles = np.atleast_1d(np.asarray(self.flip_angles, dtype=float))
+            object.__setattr__(self, "flip_angles", tuple(float(angle) for angle in angles))
         self.protocol("radial")  # io.Protocol's validation, raising InputError
 
     def protocol(self, trajectory_kind: str) -> io.Protocol:
-        """The protocol stored with the raw data (`trajectory_kind` "radial" or "cartesian")."""
+        """The protocol stored with the raw data (`trajectory_kind` "radial" or "cartesian"),
+        with the per-TR flip angles [deg] of a variable train."""
+        angles = None if self.flip_angles is None else tuple(math.degrees(a) for a in self.flip_angles)
         return io.Protocol(tr=self.tr, te=self.te, flip_angle_deg=math.degrees(self.flip_angle),
-                           rf_duration=self.rf_duration, bwtp=self.bwtp, rf_window=self.rf_window,
-                           n_repetitions=self.repetitions, trajectory_kind=trajectory_kind)
+                           flip_angles_deg=angles, rf_duration=self.rf_duration, bwtp=self.bwtp,
+                           rf_window=self.rf_window, n_repetitions=self.repetitions,
+                           trajectory_kind=trajectory_kind)
 
     def sequence(self):
-        """The solver's sequence (protocols.ir_bssfp) for this protocol."""
+        """The solver's sequence (protocols.ir_bssfp) for this protocol, with the per-TR flip
+        angles of a variable train."""
         pulse = PulseShape("sinc", self.rf_duration, self.bwtp, self.rf_window)
-        return protocols.ir_bssfp(self.tr, self.te, self.flip_angle, self.repetitions, pulse)
+        angles = self.flip_angle if self.flip_angles is None else np.asarray(self.flip_angles)
+        return protocols.ir_bssfp(self.tr, self.te, angles, self.repetitions, pulse)
+
+
+def sine_flip_angles(flip_angle: float, amplitude: float, period: float, repetitions: int) -> tuple[float, ...]:
+    """α_n = flip_angle + amplitude·sin(2π n / period) for n = 0 … repetitions − 1, in the unit of
+    `flip_angle` and `amplitude`; `period` [TRs] must be positive. α_0 = flip_angle exactly."""
+    if not (math.isfinite(amplitude) and math.isfinite(period) and period > 0):
+        raise InputError(f"a sine flip-angle schedule needs a finite amplitude and a positive period "
+                         f"in TRs, got amplitude {amplitude:g}, period {period:g}")
+    n = np.arange(repetitions)
+    return tuple((flip_angle + amplitude * np.sin(2 * np.pi * n / period)).tolist())
 
 
 @dataclass(frozen=True, eq=False)

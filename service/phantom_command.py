@@ -7,20 +7,27 @@ discs (no inverse crime), complex Gaussian noise relative to the data RMS.
 Output: OUT.ismrmrd.h5 (ISMRMRD) and/or OUT.raw.h5 (blochmap native raw), and OUT.truth.h5 with
 T1, T2 [s], M0, label, interior, coils, signals, B1 (the layout of the shared tubes24 truth).
 
+With --fa-sine AMPLITUDE,PERIOD the flip angle varies from TR to TR,
+alpha_n = fa + AMPLITUDE * sin(2 pi n / PERIOD) [deg], n = 0 ... repetitions-1 (variable flip
+angles make B1 identifiable); the raw data carry the per-TR angles in their protocol.
+
 Example:
   blochmap phantom -o tubes32 --size 32 --coils 4 --noise 0.01 \\
       --trajectory radial-multi-inversion --repetitions 300 --format both
+  blochmap phantom -o vfa32 --fa 45 --fa-sine 20,150
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 import time
 
 from service import io
 from service.errors import InputError
-from service.phantom import THESIS_T1, THESIS_T2, TRAJECTORIES, PhantomSpec, SequenceSpec, make_phantom
+from service.phantom import (THESIS_T1, THESIS_T2, TRAJECTORIES, PhantomSpec, SequenceSpec, make_phantom,
+                             sine_flip_angles)
 
 NAME = "phantom"
 HELP = "write a numerical T1/T2 tube phantom (raw k-space + truth)"
@@ -66,6 +73,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     acquisition.add_argument("--tr", type=float, default=4.5e-3, help="repetition time TR [s]")
     acquisition.add_argument("--te", type=float, default=2.25e-3, help="echo time from TR start [s]")
     acquisition.add_argument("--fa", type=float, default=45.0, help="flip angle [deg]")
+    acquisition.add_argument("--fa-sine", metavar="AMPLITUDE,PERIOD", default=None,
+                             help="variable flip angles: fa + AMPLITUDE*sin(2 pi n/PERIOD) in TR n "
+                                  "(AMPLITUDE [deg], PERIOD [TRs]); default: constant fa")
     acquisition.add_argument("--rf-duration", type=float, default=0.9e-3, help="sinc pulse duration [s]")
     acquisition.add_argument("--bwtp", type=float, default=3.5, help="bandwidth-time product of the sinc")
     acquisition.add_argument("--rf-window", type=float, default=io.HAMMING_WINDOW,
@@ -79,9 +89,28 @@ def spec_from_args(args) -> PhantomSpec:
     sequence = SequenceSpec(tr=args.tr, te=args.te, flip_angle=math.radians(args.fa),
                             rf_duration=args.rf_duration, bwtp=args.bwtp, rf_window=args.rf_window,
                             repetitions=args.repetitions)
+    if args.fa_sine is not None:
+        angles = fa_sine_angles(args.fa_sine, args.fa, args.repetitions)
+        sequence = dataclasses.replace(sequence, flip_angles=tuple(math.radians(a) for a in angles))
     return PhantomSpec(image_size=args.size, fov=args.fov, t1=args.t1, t2=args.t2, n_coils=args.coils,
                        noise=args.noise, trajectory=args.trajectory, sequence=sequence,
                        spokes=args.spokes, samples=args.samples, seed=args.seed)
+
+
+def fa_sine_angles(option: str, fa: float, repetitions: int) -> tuple[float, ...]:
+    """Per-TR flip angles [deg] of ``--fa-sine AMPLITUDE,PERIOD``; InputError unless all lie in
+    (0, 180) and PERIOD [TRs] is positive."""
+    try:
+        amplitude, period = (float(part) for part in option.split(","))
+    except ValueError:
+        raise InputError(f"--fa-sine takes AMPLITUDE,PERIOD (degrees, TRs), e.g. 20,150, got {option!r}") from None
+    if not period > 0:
+        raise InputError(f"--fa-sine: the period must be a positive number of TRs, got {period:g}")
+    angles = sine_flip_angles(fa, amplitude, period, repetitions)
+    if not all(0 < angle < 180 for angle in angles):
+        raise InputError(f"--fa-sine {option} with --fa {fa:g} gives flip angles from {min(angles):g} to "
+                         f"{max(angles):g} degrees; every one must lie between 0 and 180 (exclusive)")
+    return angles
 
 
 def write_truth(path: str, truth: dict, spec: PhantomSpec) -> None:

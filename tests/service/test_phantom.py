@@ -11,8 +11,12 @@ from service.cli import main
 from service.errors import InputError
 from service.phantom import (THESIS_T1, THESIS_T2, TRAJECTORIES, Background, CoilSeries, PhantomSpec,
                              SequenceSpec, disc_coil_kspace, disc_kspace, engine_signals, make_phantom,
-                             pixel_coordinates)
+                             pixel_coordinates, sine_flip_angles)
+from solver import protocols
 from solver.fourier import NUFFT
+from solver.parameters import Tissue
+from solver.pulses import PulseShape
+from solver.simulate import simulate
 from solver.trajectory import aligned_angles, radial_trajectory, tiny_golden_angles
 from helpers import exact
 
@@ -239,3 +243,54 @@ def test_command_writes_raw_and_truth(tmp_path, capsys):
     assert "wrote" in capsys.readouterr().err
     assert main(["phantom", "-o", str(base), "--te", "0.01"]) == 2
     assert "longer than TR" in capsys.readouterr().err
+
+
+def test_variable_flip_angles_reach_the_file_and_the_signals(tmp_path):
+    """A sine flip-angle train: the ISMRMRD file carries the per-TR angles [deg], and the truth
+    signals are the engine's for protocols.ir_bssfp with that array (not the constant angle)."""
+    angles = sine_flip_angles(np.radians(45), np.radians(20), 5, 12)
+    sequence = SequenceSpec(repetitions=12, flip_angles=angles)
+    spec = small_spec(sequence=sequence, t1=(0.8, 1.4), t2=(0.05, 0.2), b1=lambda x, y: 1 + x)
+    raw, truth = make_phantom(spec)
+    io.write_ismrmrd(tmp_path / "vfa.ismrmrd.h5", raw)
+    protocol = io.read_raw(tmp_path / "vfa.ismrmrd.h5").protocol
+    assert protocol.variable_flip_angles and protocol.flip_angle_deg == 45
+    np.testing.assert_allclose(protocol.flip_angles(), np.degrees(angles), rtol=1e-15)
+    assert protocol == raw.protocol
+    pulse = PulseShape("sinc", sequence.rf_duration, sequence.bwtp, sequence.rf_window)
+    train = protocols.ir_bssfp(sequence.tr, sequence.te, np.asarray(angles), 12, pulse)
+    b1 = 1 + spec.tube_centres()[1, 0]
+    expected = simulate(train, Tissue.from_times([1.4], [0.2], 1.0, [b1])).signal[0]
+    np.testing.assert_allclose(truth["signals"][1], expected, rtol=0, atol=1e-6)  # CVODE tolerance
+    constant = simulate(SequenceSpec(repetitions=12).sequence(), Tissue.from_times([1.4], [0.2], 1.0, [b1]))
+    assert np.abs(truth["signals"][1] - constant.signal[0]).max() > 0.01
+
+
+def test_sine_schedule_and_its_validation():
+    angles = sine_flip_angles(45.0, 10.0, 4, 5)
+    np.testing.assert_allclose(angles, [45, 55, 45, 35, 45], atol=1e-12)
+    assert angles[0] == 45.0
+    with pytest.raises(InputError, match="positive period"):
+        sine_flip_angles(45.0, 10.0, 0, 5)
+    with pytest.raises(InputError, match="first per-TR flip angle"):
+        SequenceSpec(repetitions=3, flip_angles=np.radians([40, 45, 50]))
+    with pytest.raises(InputError, match="3 per-TR flip angles for 4 TRs"):
+        SequenceSpec(repetitions=4, flip_angles=np.radians([45, 45, 50]))
+
+
+def test_command_fa_sine(tmp_path, capsys):
+    base = tmp_path / "vfa"
+    assert main(["phantom", "-o", str(base), "--size", "16", "--coils", "2", "--repetitions", "10",
+                 "--format", "both", "--trajectory", "radial-single-shot", "--fa", "40",
+                 "--fa-sine", "15,4"]) == 0
+    expected = 40 + 15 * np.sin(2 * np.pi * np.arange(10) / 4)
+    for suffix in (".ismrmrd.h5", ".raw.h5"):
+        np.testing.assert_allclose(io.read_raw(f"{base}{suffix}").protocol.flip_angles(), expected, rtol=1e-12)
+    config = io.read_maps_attributes(f"{base}.truth.h5")["config"]
+    np.testing.assert_allclose(np.degrees(config["sequence_flip_angles"]), expected, rtol=1e-12)
+    capsys.readouterr()
+    for option, words in (("50,4", "from -5 to 95 degrees"), ("15,0", "positive number of TRs"),
+                          ("15", "AMPLITUDE,PERIOD"), ("-145,4", "between 0 and 180")):
+        assert main(["phantom", "-o", str(base), "--repetitions", "10", f"--fa-sine={option}"]) == 2
+        errors = capsys.readouterr().err.strip().splitlines()
+        assert len(errors) == 1 and errors[0].startswith("blochmap: error: --fa-sine") and words in errors[0]
