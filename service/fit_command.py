@@ -28,7 +28,6 @@ Examples:
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 from pathlib import Path
@@ -178,7 +177,7 @@ def fit_bssfp(args) -> tuple[dict, dict]:
     if args.spokes_per_frame < 1:
         raise InputError(f"--spokes-per-frame must be at least 1, got {args.spokes_per_frame}")
     raw = read_input(args)
-    flip_angle = math.radians(raw.protocol.flip_angle_deg)
+    flip_angle = fitting.constant_flip_angle(raw)
     images, frame_of_tr = fitting.frame_images(raw, args.spokes_per_frame)
     signal, coils, rms = fitting.combine_coils(images)
     mask = signal_mask(rms[None], args.mask_fraction)

@@ -27,6 +27,7 @@ from typing import Callable
 
 import numpy as np
 
+from service.errors import InputError
 from solver.bloch_model import binning_matrix
 
 IR_SE_PARAMETERS = ("A", "B", "T1")
@@ -276,6 +277,18 @@ def combine_coils(images: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarra
     coils = np.conj(coils) * (np.conj(phase) * sign)[:, None]
     rms = np.sqrt(np.mean(real**2, axis=1))
     return real.T.reshape(n_frames, ny, nx), coils.T.reshape(n_coils, ny, nx), rms.reshape(ny, nx)
+
+
+def constant_flip_angle(raw) -> float:
+    """The flip angle [rad] of raw IR-bSSFP data with the same flip angle in every TR, as the
+    three-parameter model and its T1/T2 conversion assume; InputError for a variable train."""
+    protocol = raw.protocol
+    if protocol.variable_flip_angles:
+        angles = protocol.flip_angles()
+        raise InputError(f"{raw.source}: the analytic IR-bSSFP model needs a constant flip angle; "
+                         f"these data have per-TR flip angles from {angles.min():g} to "
+                         f"{angles.max():g} degrees (blochmap reconstruct models such a train)")
+    return float(np.radians(protocol.flip_angle_deg))
 
 
 def frame_average(frame_of_tr: np.ndarray) -> np.ndarray:

@@ -283,10 +283,16 @@ INITIAL_T2_RANGE = (0.005, 2.0)
 
 def pixelwise_initial(raw, config: ReconConfig, support: np.ndarray) -> tuple:
     """Quick T1, T2 maps [s] from gridded frames and the analytic IR-bSSFP three-parameter fit
-    (Schmitt et al. 2004; service/fitting.py), clipped to plausible ranges."""
+    (Schmitt et al. 2004; service/fitting.py), clipped to plausible ranges.
+
+    The analytic model needs a constant flip angle: for variable flip-angle data (per-TR angles
+    that differ) it returns the default initial maps, ``config.t1_init`` and ``config.t2_init``
+    everywhere, as ``init = "default"`` would."""
     from service import fitting
     from service.fitting import combine_coils, frame_images
 
+    if raw.protocol.variable_flip_angles:
+        return np.full(support.shape, config.t1_init), np.full(support.shape, config.t2_init)
     images, frame_of_tr = frame_images(raw, config.spokes_per_frame)
     signal, _, _ = combine_coils(images)
     times = sequence_of(raw).readout_times()

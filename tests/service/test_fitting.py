@@ -154,3 +154,35 @@ def test_fit_command_ir_bssfp_on_hard_pulse_phantom(tmp_path):
     inside = truth["interior"] > 0
     assert np.allclose(maps["T1"][inside], truth["T1"][inside], rtol=0.01)
     assert np.allclose(maps["T2"][inside], truth["T2"][inside], rtol=0.02)
+
+
+def variable_flip_angle_phantom() -> io.RawData:
+    """Small single-shot raw data with a sine flip-angle train (signals stand in, no Bloch run)."""
+    angles = phantom.sine_flip_angles(math.radians(45), math.radians(15), 8, 40)
+    spec = phantom.PhantomSpec(image_size=16, n_coils=2, noise=0.0, trajectory="radial-single-shot",
+                               sequence=phantom.SequenceSpec(repetitions=40, flip_angles=angles))
+    raw, _ = phantom.make_phantom(spec, signal_fn=lambda t1, t2, b1: np.ones((t1.size, 40), complex))
+    return raw
+
+
+def test_fit_command_rejects_variable_flip_angles(tmp_path, capsys):
+    io.write_native(tmp_path / "vfa.h5", variable_flip_angle_phantom())
+    assert main(["fit", "--model", "ir-bssfp-analytic", str(tmp_path / "vfa.h5"),
+                 "-o", str(tmp_path / "maps.h5")]) == 2
+    errors = capsys.readouterr().err.strip().splitlines()
+    assert len(errors) == 1 and str(tmp_path / "vfa.h5") in errors[0]
+    assert "the analytic IR-bSSFP model needs a constant flip angle; " in errors[0]
+    assert "from 30 to 60 degrees" in errors[0]
+    assert not (tmp_path / "maps.h5").exists()
+
+
+def test_pixelwise_initial_falls_back_to_the_defaults_for_variable_flip_angles():
+    from service.config import ReconConfig
+    from service.reconstruct import pixelwise_initial
+
+    config = ReconConfig(init="pixelwise", t1_init=1.2, t2_init=0.08)
+    support = np.zeros((16, 16), bool)
+    support[4:12, 4:12] = True
+    t1, t2 = pixelwise_initial(variable_flip_angle_phantom(), config, support)
+    assert t1.shape == t2.shape == (16, 16)
+    assert np.all(t1 == 1.2) and np.all(t2 == 0.08)
