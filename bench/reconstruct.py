@@ -5,7 +5,7 @@ One 32×32 tube phantom (thesis tube values, 4 coils, 1% noise), single-shot rad
 
 * ``blochmap`` with the defaults (``ReconConfig()``): wall time of every Gauss–Newton step and
   its split into Bloch/ODE (``simulate_frames``), Fourier (NUFFT, its Toeplitz normal and
-  PSF), the pointwise Bloch J/Jᴴ products and the rest (coils, FISTA arithmetic).  The timers
+  PSF), the pointwise Bloch J/Jᴴ products and the rest (coils, CG/FISTA arithmetic).  The timers
   are wrappers installed by this script only and removed afterwards.
 * ``bart moba --bloch`` on the same data exported to ``.cfl``: wall time of every Gauss–Newton
   step (from the arrival times of its ``-d4`` progress lines) and its Bloch forward
@@ -348,7 +348,7 @@ def tube_errors(maps: dict, truth: dict) -> dict:
 def print_steps(name: str, run: Run, split: tuple) -> None:
     print(f"\n{name}: {run.note}")
     header = "  step   wall [s]" + "".join(f"{label:>13}" for _, label in split)
-    print(header + "      rest   FISTA   residual")
+    print(header + "      rest   inner   residual")
     for k, step in enumerate(run.steps):
         parts = [step.get(key, 0.0) for key, _ in split]
         rest = step["seconds"] - sum(parts)

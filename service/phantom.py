@@ -100,14 +100,37 @@ class SequenceSpec:
         return protocols.ir_bssfp(self.tr, self.te, angles, self.repetitions, pulse)
 
 
-def sine_flip_angles(flip_angle: float, amplitude: float, period: float, repetitions: int) -> tuple[float, ...]:
-    """α_n = flip_angle + amplitude·sin(2π n / period) for n = 0 … repetitions − 1, in the unit of
-    `flip_angle` and `amplitude`; `period` [TRs] must be positive. α_0 = flip_angle exactly."""
+@dataclass(frozen=True)
+class LinearB1:
+    """Relative B1 = 1 + gradient·x (x [m], gradient [1/m]): a transmit-field tilt across x."""
+
+    gradient: float
+
+    @property
+    def __name__(self) -> str:  # recorded in the truth file's config (PhantomSpec.summary)
+        return f"1 + {self.gradient:g}/m * x"
+
+    def __call__(self, x, y):
+        return 1.0 + self.gradient * np.asarray(x, dtype=float) + 0.0 * np.asarray(y, dtype=float)
+
+
+def sine_flip_angles(flip_angle: float, amplitude: float, period: float, repetitions: int,
+                     hold: int = 1) -> tuple[float, ...]:
+    """α_n = flip_angle + amplitude·sin(2π m / period), m = hold·⌊n/hold⌋, for n = 0 … repetitions − 1,
+    in the unit of `flip_angle` and `amplitude`; `period` [TRs] must be positive. α_0 = flip_angle
+    exactly; the sine term is rounded to 1e-12 so that mathematically equal angles are equal.
+    `hold` [TRs] keeps each angle for that many TRs: every distinct flip angle is one more pulse
+    the Bloch engine integrates per evaluation (block reuse), so a smooth sine (hold 1, one
+    angle per TR) costs ~90× a constant train and plateaus of 50 TRs ~4× (docs/reconstruction.md)."""
     if not (math.isfinite(amplitude) and math.isfinite(period) and period > 0):
         raise InputError(f"a sine flip-angle schedule needs a finite amplitude and a positive period "
                          f"in TRs, got amplitude {amplitude:g}, period {period:g}")
-    n = np.arange(repetitions)
-    return tuple((flip_angle + amplitude * np.sin(2 * np.pi * n / period)).tolist())
+    if not (isinstance(hold, (int, np.integer)) and hold >= 1):
+        raise InputError(f"a sine flip-angle schedule holds each angle for a whole number >= 1 of TRs, "
+                         f"got {hold!r}")
+    starts = np.arange(0, repetitions, hold)  # one angle per plateau, computed once so that
+    plateau = [flip_angle + round(amplitude * math.sin(2 * math.pi * m / period), 12) for m in starts]
+    return tuple(np.repeat(plateau, hold)[:repetitions].tolist())  # equal angles stay equal
 
 
 @dataclass(frozen=True, eq=False)

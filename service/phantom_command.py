@@ -7,14 +7,17 @@ discs (no inverse crime), complex Gaussian noise relative to the data RMS.
 Output: OUT.ismrmrd.h5 (ISMRMRD) and/or OUT.raw.h5 (blochmap native raw), and OUT.truth.h5 with
 T1, T2 [s], M0, label, interior, coils, signals, B1 (the layout of the shared tubes24 truth).
 
-With --fa-sine AMPLITUDE,PERIOD the flip angle varies from TR to TR,
-alpha_n = fa + AMPLITUDE * sin(2 pi n / PERIOD) [deg], n = 0 ... repetitions-1 (variable flip
-angles make B1 identifiable); the raw data carry the per-TR angles in their protocol.
+With --fa-sine AMPLITUDE,PERIOD[,HOLD] the flip angle varies along the train,
+alpha_n = fa + AMPLITUDE * sin(2 pi m / PERIOD) [deg], m = HOLD*floor(n/HOLD), n = 0 ...
+repetitions-1: plateaus of HOLD TRs (default 50; each distinct angle costs one more pulse
+integration in the reconstruction). Variable flip angles make B1 identifiable
+(reconstruct --estimate-b1); the raw data carry the per-TR angles in their protocol.
 
 Example:
   blochmap phantom -o tubes32 --size 32 --coils 4 --noise 0.01 \\
       --trajectory radial-multi-inversion --repetitions 300 --format both
-  blochmap phantom -o vfa32 --fa 45 --fa-sine 20,150
+  blochmap phantom -o vfa32 --trajectory radial-single-shot --repetitions 600 \\
+      --fa 45 --fa-sine 25,300 --b1-gradient 2
 """
 from __future__ import annotations
 
@@ -26,8 +29,8 @@ import time
 
 from service import io
 from service.errors import InputError
-from service.phantom import (THESIS_T1, THESIS_T2, TRAJECTORIES, PhantomSpec, SequenceSpec, make_phantom,
-                             sine_flip_angles)
+from service.phantom import (THESIS_T1, THESIS_T2, TRAJECTORIES, LinearB1, PhantomSpec, SequenceSpec,
+                             make_phantom, sine_flip_angles)
 
 NAME = "phantom"
 HELP = "write a numerical T1/T2 tube phantom (raw k-space + truth)"
@@ -60,6 +63,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                           help="tube T1 values [s], comma-separated (default: the thesis's 9 tubes)")
     geometry.add_argument("--t2", type=seconds_list, default=THESIS_T2, help="tube T2 values [s]")
     geometry.add_argument("--coils", type=int, default=4, help="number of receive coils")
+    geometry.add_argument("--b1-gradient", type=float, default=None, metavar="G",
+                          help="relative B1 = 1 + G*x (x [m], G [1/m]); default: B1 = 1")
     geometry.add_argument("--noise", type=float, default=0.01,
                           help="noise standard deviation relative to the data RMS")
     geometry.add_argument("--seed", type=int, default=0, help="seed of the noise")
@@ -73,9 +78,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     acquisition.add_argument("--tr", type=float, default=4.5e-3, help="repetition time TR [s]")
     acquisition.add_argument("--te", type=float, default=2.25e-3, help="echo time from TR start [s]")
     acquisition.add_argument("--fa", type=float, default=45.0, help="flip angle [deg]")
-    acquisition.add_argument("--fa-sine", metavar="AMPLITUDE,PERIOD", default=None,
-                             help="variable flip angles: fa + AMPLITUDE*sin(2 pi n/PERIOD) in TR n "
-                                  "(AMPLITUDE [deg], PERIOD [TRs]); default: constant fa")
+    acquisition.add_argument("--fa-sine", metavar="AMPLITUDE,PERIOD[,HOLD]", default=None,
+                             help="variable flip angles: fa + AMPLITUDE*sin(2 pi n/PERIOD), held "
+                                  "for HOLD TRs (AMPLITUDE [deg], PERIOD and HOLD [TRs], HOLD "
+                                  f"default {DEFAULT_HOLD}); default: constant fa")
     acquisition.add_argument("--rf-duration", type=float, default=0.9e-3, help="sinc pulse duration [s]")
     acquisition.add_argument("--bwtp", type=float, default=3.5, help="bandwidth-time product of the sinc")
     acquisition.add_argument("--rf-window", type=float, default=io.HAMMING_WINDOW,
@@ -92,21 +98,39 @@ def spec_from_args(args) -> PhantomSpec:
     if args.fa_sine is not None:
         angles = fa_sine_angles(args.fa_sine, args.fa, args.repetitions)
         sequence = dataclasses.replace(sequence, flip_angles=tuple(math.radians(a) for a in angles))
+    b1 = None
+    if args.b1_gradient is not None:
+        edge = abs(args.b1_gradient) * args.fov / 2
+        if not (math.isfinite(args.b1_gradient) and 1 - edge >= 0.1 and 1 + edge <= 3):
+            raise InputError(f"--b1-gradient {args.b1_gradient:g} /m gives B1 from {1 - edge:g} to "
+                             f"{1 + edge:g} over the {args.fov:g} m FOV; it must stay within [0.1, 3]")
+        b1 = LinearB1(args.b1_gradient)
     return PhantomSpec(image_size=args.size, fov=args.fov, t1=args.t1, t2=args.t2, n_coils=args.coils,
                        noise=args.noise, trajectory=args.trajectory, sequence=sequence,
-                       spokes=args.spokes, samples=args.samples, seed=args.seed)
+                       spokes=args.spokes, samples=args.samples, seed=args.seed, b1=b1)
+
+
+#: TRs each flip angle of ``--fa-sine`` is held (few distinct pulses keep block reuse cheap).
+DEFAULT_HOLD = 50
 
 
 def fa_sine_angles(option: str, fa: float, repetitions: int) -> tuple[float, ...]:
-    """Per-TR flip angles [deg] of ``--fa-sine AMPLITUDE,PERIOD``; InputError unless all lie in
-    (0, 180) and PERIOD [TRs] is positive."""
+    """Per-TR flip angles [deg] of ``--fa-sine AMPLITUDE,PERIOD[,HOLD]``; InputError unless all lie
+    in (0, 180), PERIOD [TRs] is positive and HOLD (TRs per angle, default 50) a whole number >= 1."""
+    parts = option.split(",")
     try:
-        amplitude, period = (float(part) for part in option.split(","))
+        if len(parts) not in (2, 3):
+            raise ValueError
+        amplitude, period = float(parts[0]), float(parts[1])
+        hold = int(parts[2]) if len(parts) == 3 else DEFAULT_HOLD
     except ValueError:
-        raise InputError(f"--fa-sine takes AMPLITUDE,PERIOD (degrees, TRs), e.g. 20,150, got {option!r}") from None
+        raise InputError(f"--fa-sine takes AMPLITUDE,PERIOD[,HOLD] (degrees, TRs, TRs), e.g. 25,300,50, "
+                         f"got {option!r}") from None
     if not period > 0:
         raise InputError(f"--fa-sine: the period must be a positive number of TRs, got {period:g}")
-    angles = sine_flip_angles(fa, amplitude, period, repetitions)
+    if hold < 1:
+        raise InputError(f"--fa-sine: HOLD must be a whole number of TRs >= 1, got {hold}")
+    angles = sine_flip_angles(fa, amplitude, period, repetitions, hold)
     if not all(0 < angle < 180 for angle in angles):
         raise InputError(f"--fa-sine {option} with --fa {fa:g} gives flip angles from {min(angles):g} to "
                          f"{max(angles):g} degrees; every one must lie between 0 and 180 (exclusive)")

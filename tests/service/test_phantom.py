@@ -278,19 +278,46 @@ def test_sine_schedule_and_its_validation():
         SequenceSpec(repetitions=4, flip_angles=np.radians([45, 45, 50]))
 
 
+def test_sine_schedule_holds_each_angle():
+    """HOLD TRs per angle: few distinct pulses (block reuse stays cheap)."""
+    angles = sine_flip_angles(45.0, 10.0, 8, 8, hold=2)
+    np.testing.assert_allclose(angles, [45, 45, 55, 55, 45, 45, 35, 35], atol=1e-12)
+    assert len(set(sine_flip_angles(45.0, 25.0, 300, 600, hold=50))) == 3  # 45, 45 ± 25·sin 60°
+    with pytest.raises(InputError, match="whole number"):
+        sine_flip_angles(45.0, 10.0, 8, 8, hold=0)
+
+
+def test_command_b1_gradient_and_fa_sine_hold(tmp_path, capsys):
+    base = tmp_path / "b1"
+    assert main(["phantom", "-o", str(base), "--size", "16", "--coils", "2", "--repetitions", "100",
+                 "--trajectory", "radial-single-shot", "--fa-sine", "20,200", "--b1-gradient", "2"]) == 0
+    truth = io.read_maps(f"{base}.truth.h5")
+    x = (np.arange(16) - 8) * 0.2 / 16  # pixel centres [m]
+    background = truth["label"] == 0
+    np.testing.assert_allclose(truth["B1"][background], np.broadcast_to(1 + 2 * x, (16, 16))[background],
+                               rtol=1e-6)
+    assert "1 + 2/m * x" in str(truth["attrs"]["config"])
+    assert len(set(io.read_raw(f"{base}.ismrmrd.h5").protocol.flip_angles())) == 2  # hold 50
+    capsys.readouterr()
+    assert main(["phantom", "-o", str(base), "--b1-gradient", "30"]) == 2
+    assert "must stay within [0.1, 3]" in capsys.readouterr().err
+    assert main(["phantom", "-o", str(base), "--fa-sine", "20,100,0"]) == 2
+    assert "HOLD" in capsys.readouterr().err
+
+
 def test_command_fa_sine(tmp_path, capsys):
     base = tmp_path / "vfa"
     assert main(["phantom", "-o", str(base), "--size", "16", "--coils", "2", "--repetitions", "10",
                  "--format", "both", "--trajectory", "radial-single-shot", "--fa", "40",
-                 "--fa-sine", "15,4"]) == 0
+                 "--fa-sine", "15,4,1", "--b1-gradient", "2"]) == 0
     expected = 40 + 15 * np.sin(2 * np.pi * np.arange(10) / 4)
     for suffix in (".ismrmrd.h5", ".raw.h5"):
         np.testing.assert_allclose(io.read_raw(f"{base}{suffix}").protocol.flip_angles(), expected, rtol=1e-12)
     config = io.read_maps_attributes(f"{base}.truth.h5")["config"]
     np.testing.assert_allclose(np.degrees(config["sequence_flip_angles"]), expected, rtol=1e-12)
     capsys.readouterr()
-    for option, words in (("50,4", "from -5 to 95 degrees"), ("15,0", "positive number of TRs"),
-                          ("15", "AMPLITUDE,PERIOD"), ("-145,4", "between 0 and 180")):
+    for option, words in (("50,4,1", "from -5 to 95 degrees"), ("15,0", "positive number of TRs"),
+                          ("15", "AMPLITUDE,PERIOD"), ("-145,4,1", "between 0 and 180")):
         assert main(["phantom", "-o", str(base), "--repetitions", "10", f"--fa-sine={option}"]) == 2
         errors = capsys.readouterr().err.strip().splitlines()
         assert len(errors) == 1 and errors[0].startswith("blochmap: error: --fa-sine") and words in errors[0]
