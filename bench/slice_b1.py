@@ -6,7 +6,12 @@ a B1 gradient 1 + 2·x (x in metres: 0.91…1.09 over the tubes).  It is reconst
 the plain model, with the true B1 map given, with the slice profile modelled, and with both,
 printing per-tube median errors (interior pixels) and the wall time of each.
 
-Run: python bench/slice_b1.py [--spins 7]
+With ``--vfa`` a second phantom uses a variable flip-angle train (50-TR plateaus of
+45° + 25°·sin(2π n/300)), with the same slice profile and B1 gradient, and is reconstructed with
+the plain model, with the slice profile and B1 fixed at 1, and with the slice profile and B1
+estimated as a smooth map (constant-FA IR-bSSFP cannot identify B1; see docs/reconstruction.md).
+
+Run: python bench/slice_b1.py [--spins 7] [--vfa]
 """
 from __future__ import annotations
 
@@ -16,7 +21,7 @@ import time
 import numpy as np
 
 from service.config import ReconConfig
-from service.phantom import PhantomSpec, SequenceSpec, make_phantom
+from service.phantom import PhantomSpec, SequenceSpec, make_phantom, sine_flip_angles
 from service.reconstruct import reconstruct, sequence_of
 from solver.parameters import Tissue
 from solver.simulate import simulate
@@ -28,9 +33,10 @@ def b1_gradient(x, y):
     return 1.0 + 2.0 * x
 
 
-def phantom(spins: int):
+def phantom(spins: int, vfa: bool = False):
     """Raw data and truth simulated with the slice profile and the B1 gradient."""
-    sequence = SequenceSpec(repetitions=600)
+    angles = sine_flip_angles(np.radians(45), np.radians(25), 300, 600, hold=50) if vfa else None
+    sequence = SequenceSpec(repetitions=600, flip_angles=angles)
     plain, _ = make_phantom(PhantomSpec(image_size=32, trajectory="radial-single-shot",
                                         sequence=sequence), np.random.default_rng(0))
     compiled = sequence_of(plain)
@@ -45,34 +51,52 @@ def phantom(spins: int):
     return make_phantom(spec, np.random.default_rng(0), signal_fn=signals)
 
 
-def errors(maps, truth):
-    """Per-tube median relative errors (T1, T2) on interior pixels."""
+def errors(maps, truth, names=("T1", "T2")):
+    """Per-tube median relative errors of the maps ``names`` on interior pixels (tubes × names)."""
     rows = []
     for label in range(1, int(truth["label"].max()) + 1):
         inside = (truth["label"] == label) & (truth["interior"] > 0)
-        rows.append((np.median(maps["T1"][inside]) / truth["T1"][inside][0] - 1,
-                     np.median(maps["T2"][inside]) / truth["T2"][inside][0] - 1))
+        rows.append([np.median(maps[name][inside]) / truth[name][inside][0] - 1 for name in names])
     return np.array(rows)
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--spins", type=int, default=7, help="isochromats in data and model")
+    parser.add_argument("--vfa", action="store_true",
+                        help="also the variable flip-angle phantom with B1 estimation")
     args = parser.parse_args()
     raw, truth = phantom(args.spins)
     b1_map = truth["B1"].astype(float)
+    profile = {"slice_spins": args.spins}
     cases = [("plain model", {}, None), ("B1 map given", {}, b1_map),
-             ("slice profile", {"slice_spins": args.spins}, None),
-             ("B1 map + slice profile", {"slice_spins": args.spins}, b1_map)]
-    print(f"phantom: slice profile ({args.spins} isochromats) + B1 0.91–1.09")
-    print(f"{'model':24s} {'time':>6s}  {'max|T1 err|':>11s} {'max|T2 err|':>11s}  per-tube T2 err [%]")
+             ("slice profile", profile, None), ("B1 map + slice profile", profile, b1_map)]
+    print(f"phantom: slice profile ({args.spins} isochromats) + B1 0.91–1.09, constant 45°")
+    run_cases(raw, truth, cases)
+    if args.vfa:
+        raw, truth = phantom(args.spins, vfa=True)
+        print(f"\nphantom: slice profile ({args.spins} isochromats) + B1 0.91–1.09, "
+              "45° + 25°·sin(2πn/300) in 50-TR plateaus")
+        run_cases(raw, truth, [("plain model", {}, None), ("slice profile, B1 = 1", profile, None),
+                               ("slice profile + B1 estimated", {**profile, "estimate_b1": True},
+                                None)])
+
+
+def run_cases(raw, truth, cases):
+    """Reconstruct with each (name, config options, B1 map) and print the errors."""
+    print(f"{'model':28s} {'time':>6s}  {'max|T1 err|':>11s} {'max|T2 err|':>11s} "
+          f"{'max|B1 err|':>11s}  per-tube T2 err [%]")
     for name, options, b1 in cases:
         start = time.perf_counter()
         result = reconstruct(raw, ReconConfig(**options), log=lambda message: None, b1_map=b1)
         seconds = time.perf_counter() - start
         table = errors(result.maps, truth)
-        print(f"{name:24s} {seconds:5.0f}s  {100 * np.abs(table[:, 0]).max():10.1f}% "
-              f"{100 * np.abs(table[:, 1]).max():10.1f}%  {np.round(100 * table[:, 1], 1)}")
+        b1_error = "-"
+        if "B1" in result.maps:
+            b1_error = f"{100 * np.abs(errors(result.maps, truth, ('B1',))).max():.1f}%"
+        print(f"{name:28s} {seconds:5.0f}s  {100 * np.abs(table[:, 0]).max():10.1f}% "
+              f"{100 * np.abs(table[:, 1]).max():10.1f}% {b1_error:>11s}  "
+              f"{np.round(100 * table[:, 1], 1)}")
 
 
 if __name__ == "__main__":

@@ -116,3 +116,26 @@ def test_inner_solver_auto_picks_cg_for_l2_and_fista_for_wavelets():
     assert ReconConfig(regularization="wavelet").solver == "fista"
     assert ReconConfig(inner_solver="fista").solver == "fista"
 
+
+
+@pytest.mark.slow
+def test_b1_map_is_estimated_from_a_variable_flip_angle_train():
+    """Issue #6: B1 as a smooth map inside the reconstruction.  With a constant flip angle
+    IR-bSSFP cannot tell B1 from T2 (docs/reconstruction.md); a train of 50-TR plateaus
+    45° + 25°·sin(2π n/300) encodes it.  Phantom with B1 = 1 + 2/m·x (0.91 … 1.09 over the
+    tubes), single shot, 600 TRs: the estimated B1 is within 5 % in every tube and T1/T2 within
+    5 %/10 % (measured 3.4 %, 3.1 %, 8.2 %), where B1 fixed at 1 leaves T2 errors of 21 %."""
+    from service.phantom import LinearB1, sine_flip_angles
+
+    angles = sine_flip_angles(np.radians(45), np.radians(25), 300, 600, hold=50)
+    spec = PhantomSpec(image_size=32, trajectory="radial-single-shot", b1=LinearB1(2.0),
+                       sequence=SequenceSpec(repetitions=600, flip_angles=angles))
+    raw, truth = make_phantom(spec, np.random.default_rng(0))
+    result = reconstruct(raw, ReconConfig(estimate_b1=True), log=quiet)
+    errors = tube_errors(result.maps, truth["T1"], truth["T2"], truth["label"],
+                         truth["interior"])
+    b1 = [np.median(result.maps["B1"][(truth["label"] == k) & (truth["interior"] > 0)])
+          / truth["B1"][truth["label"] == k][0] - 1 for k in range(1, 10)]
+    assert np.abs(b1).max() <= 0.05, b1
+    assert np.abs(errors[:, 0]).max() <= 0.05, errors
+    assert np.abs(errors[:, 1]).max() <= 0.10, errors
