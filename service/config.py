@@ -83,13 +83,6 @@ class ReconConfig:
                              f"got {self.inner_solver!r}")
         if self.inner_solver == "cg" and self.regularization != "l2":
             raise InputError("config: inner_solver 'cg' needs regularization 'l2'")
-
-    @property
-    def solver(self) -> str:
-        """The inner solver actually used ("auto" resolved)."""
-        if self.inner_solver != "auto":
-            return self.inner_solver
-        return "cg" if self.regularization == "l2" else "fista"
         if self.init not in INITS:
             raise InputError(f"config: init must be one of {INITS}, got {self.init!r}")
         if self.estimate_b1 and self.b1_file:
@@ -98,6 +91,13 @@ class ReconConfig:
             if name not in ("R1", "R2", "M0", "B1") or not _number(value) or value <= 0:
                 raise InputError(f"config: scales.{name} must be a positive number for one of "
                                  "R1, R2, M0, B1")
+
+    @property
+    def solver(self) -> str:
+        """The inner solver actually used ("auto" resolved)."""
+        if self.inner_solver != "auto":
+            return self.inner_solver
+        return "cg" if self.regularization == "l2" else "fista"
 
     def to_dict(self) -> dict:
         """Plain dict (for the maps file's attributes)."""

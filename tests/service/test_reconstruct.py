@@ -117,6 +117,20 @@ def test_inner_solver_auto_picks_cg_for_l2_and_fista_for_wavelets():
     assert ReconConfig(inner_solver="fista").solver == "fista"
 
 
+@pytest.mark.parametrize("values, message", [
+    ({"init": "guess"}, "init must be one of"),
+    ({"estimate_b1": True, "b1_file": "b1.h5"}, "exclude each other"),
+    ({"scales": {"T1": 1.0}}, "scales.T1"),
+    ({"smoothing": -1.0}, "smoothing must be >= 0"),
+    ({"inner_solver": "newton"}, "inner_solver must be one of"),
+])
+def test_config_rejects_bad_values(values, message):
+    from service.errors import InputError
+
+    with pytest.raises(InputError, match=message):
+        ReconConfig(**values)
+
+
 
 @pytest.mark.slow
 def test_b1_map_is_estimated_from_a_variable_flip_angle_train():
