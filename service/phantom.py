@@ -111,7 +111,8 @@ class LinearB1:
         return f"1 + {self.gradient:g}/m * x"
 
     def __call__(self, x, y):
-        return 1.0 + self.gradient * np.asarray(x, dtype=float) + 0.0 * np.asarray(y, dtype=float)
+        x, _ = np.broadcast_arrays(np.asarray(x, dtype=float), np.asarray(y, dtype=float))
+        return 1.0 + self.gradient * x
 
 
 def sine_flip_angles(flip_angle: float, amplitude: float, period: float, repetitions: int,

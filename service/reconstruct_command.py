@@ -35,43 +35,40 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_model_arguments(parser)
 
 
+#: Config fields with a command-line option: (field, argparse keywords, help); the option is
+#: ``--field-name`` and the help ends with the field's default from ReconConfig.
+MODEL_OPTIONS = (
+    ("steps", {"type": int}, "Gauss-Newton steps"),
+    ("alpha0", {"type": float}, "initial regularization α_0"),
+    ("reduction", {"type": float}, "α reduction per step"),
+    ("max_inner", {"type": int}, "inner iteration cap"),
+    ("inner_solver", {"choices": INNER_SOLVERS},
+     "solver of the linearized problems; auto: CG with l2, FISTA with wavelets"),
+    ("regularization", {"choices": REGULARIZATIONS}, "map regularizer"),
+    ("wavelet_weight", {"type": float}, "l1-wavelet weight relative to α"),
+    ("smoothing", {"type": float}, "high-frequency penalty μ on the R1/R2 maps, 0: off"),
+    ("spokes_per_frame", {"type": int}, "TRs per frame for single-shot data"),
+    ("trs_per_frame", {"type": int}, "TRs per frame for multi-inversion data"),
+    ("virtual_coils", {"type": int}, "SVD coil compression target"),
+    ("estimate_b1", {"action": "store_true", "default": None},
+     "estimate B1 as a smooth map (needs variable flip angles)"),
+    ("kss", {"type": float}, "constant slice-profile factor k_ss"),
+    ("slice_spins", {"type": int}, "isochromats across the slice"),
+    ("t1_init", {"type": float}, "initial T1 [s]"),
+    ("t2_init", {"type": float}, "initial T2 [s]"),
+    ("init", {"choices": INITS}, "initial maps"),
+)
+OVERRIDES = tuple(field for field, _, _ in MODEL_OPTIONS)
+
+
 def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     """Model and solver options (each overrides the --config file)."""
     parser.add_argument("--config", help="TOML file with a [reconstruct] table")
     group = parser.add_argument_group("solver (override the config file; defaults in brackets)")
-    d = ReconConfig()
-    group.add_argument("--steps", type=int, help=f"Gauss-Newton steps [{d.steps}]")
-    group.add_argument("--alpha0", type=float, help=f"initial regularization α_0 [{d.alpha0}]")
-    group.add_argument("--reduction", type=float, help=f"α reduction per step [{d.reduction}]")
-    group.add_argument("--max-inner", type=int, help=f"inner iteration cap [{d.max_inner}]")
-    group.add_argument("--inner-solver", choices=INNER_SOLVERS,
-                       help="solver of the linearized problems; auto: CG with l2, FISTA with "
-                       f"wavelets [{d.inner_solver}]")
-    group.add_argument("--regularization", choices=REGULARIZATIONS,
-                       help=f"map regularizer [{d.regularization}]")
-    group.add_argument("--wavelet-weight", type=float,
-                       help=f"l1-wavelet weight relative to α [{d.wavelet_weight}]")
-    group.add_argument("--smoothing", type=float,
-                       help=f"high-frequency penalty μ on the R1/R2 maps, 0: off [{d.smoothing}]")
-    group.add_argument("--spokes-per-frame", type=int,
-                       help=f"TRs per frame for single-shot data [{d.spokes_per_frame}]")
-    group.add_argument("--trs-per-frame", type=int,
-                       help=f"TRs per frame for multi-inversion data [{d.trs_per_frame}]")
-    group.add_argument("--virtual-coils", type=int,
-                       help=f"SVD coil compression target [{d.virtual_coils}]")
-    group.add_argument("--estimate-b1", action="store_true", default=None,
-                       help="estimate B1 as a smooth map")
-    group.add_argument("--kss", type=float, help=f"constant slice-profile factor k_ss [{d.kss}]")
-    group.add_argument("--slice-spins", type=int,
-                       help=f"isochromats across the slice [{d.slice_spins}]")
-    group.add_argument("--t1-init", type=float, help=f"initial T1 [s] [{d.t1_init}]")
-    group.add_argument("--t2-init", type=float, help=f"initial T2 [s] [{d.t2_init}]")
-    group.add_argument("--init", choices=INITS, help=f"initial maps [{d.init}]")
-
-
-OVERRIDES = ("steps", "alpha0", "reduction", "max_inner", "inner_solver", "regularization",
-             "wavelet_weight", "smoothing", "spokes_per_frame", "trs_per_frame", "virtual_coils",
-             "estimate_b1", "kss", "slice_spins", "t1_init", "t2_init", "init")
+    defaults = ReconConfig()
+    for field, keywords, text in MODEL_OPTIONS:
+        group.add_argument("--" + field.replace("_", "-"), **keywords,
+                           help=f"{text} [{getattr(defaults, field)}]")
 
 
 def config_from_args(args):
