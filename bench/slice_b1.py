@@ -21,25 +21,18 @@ import time
 import numpy as np
 
 from service.config import ReconConfig
-from service.phantom import PhantomSpec, SequenceSpec, make_phantom, sine_flip_angles
-from service.reconstruct import reconstruct, sequence_of
+from service.phantom import LinearB1, PhantomSpec, SequenceSpec, make_phantom, sine_flip_angles
+from service.reconstruct import reconstruct
 from solver.parameters import Tissue
 from solver.simulate import simulate
 from solver.slice_profile import SliceProfile
 
 
-def b1_gradient(x, y):
-    """Relative B1 along x [m]."""
-    return 1.0 + 2.0 * x
-
-
 def phantom(spins: int, vfa: bool = False):
-    """Raw data and truth simulated with the slice profile and the B1 gradient."""
+    """Raw data and truth simulated with the slice profile and B1 = 1 + 2/m·x."""
     angles = sine_flip_angles(np.radians(45), np.radians(25), 300, 600, hold=50) if vfa else None
     sequence = SequenceSpec(repetitions=600, flip_angles=angles)
-    plain, _ = make_phantom(PhantomSpec(image_size=32, trajectory="radial-single-shot",
-                                        sequence=sequence), np.random.default_rng(0))
-    compiled = sequence_of(plain)
+    compiled = sequence.sequence()
     pulse = next(block.shape for block in compiled.blocks if hasattr(block, "shape"))
     profile = SliceProfile.from_pulse(pulse, spins, 1.0)
 
@@ -47,7 +40,7 @@ def phantom(spins: int, vfa: bool = False):
         return simulate(compiled, Tissue.from_times(t1, t2, 1.0, b1), profile=profile).signal
 
     spec = PhantomSpec(image_size=32, trajectory="radial-single-shot", sequence=sequence,
-                       b1=b1_gradient)
+                       b1=LinearB1(2.0))
     return make_phantom(spec, np.random.default_rng(0), signal_fn=signals)
 
 

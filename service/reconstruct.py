@@ -297,7 +297,7 @@ def pixelwise_initial(raw, config: ReconConfig, support: np.ndarray) -> tuple:
     signal, _, _ = combine_coils(images)
     times = sequence_of(raw).readout_times()
     result = fitting.fit_ir_bssfp(signal[:, support].T, times, fitting.frame_average(frame_of_tr))
-    relaxation = fitting.ir_bssfp_relaxation(result, np.radians(raw.protocol.flip_angle_deg))
+    relaxation = fitting.ir_bssfp_relaxation(result, fitting.constant_flip_angle(raw))
     maps = []
     for name, default, (low, high) in (("T1", config.t1_init, INITIAL_T1_RANGE),
                                        ("T2", config.t2_init, INITIAL_T2_RANGE)):
