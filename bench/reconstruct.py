@@ -16,9 +16,10 @@ Residuals are ‖y − F(x_k)‖ before each step in each tool's own data scalin
 ‖y‖ to 5000), so only their course is comparable.  Then the ratios and the per-tube median
 relative errors of T1 and T2 on interior pixels (label == k and interior > 0) for both.
 
-Conventions of the export (docs/physics.md): blochmap's raw data alternate sign from TR to
-TR with the bSSFP RF phase (0, π, …) and are not demodulated; BART's simulation is
-demodulated, so every spoke of TR n is multiplied by (−1)^n.  BART dims (misc/mri.h): k-space
+Conventions of the export (docs/physics.md): blochmap's phantom writes data as a scanner
+does (receiver phase "rf": demodulated, no alternation from TR to TR), like BART's simulation;
+data of receiver phase "fixed" (alternating with the bSSFP RF phase 0, π, …) would have every
+spoke of TR n multiplied by (−1)^n.  BART dims (misc/mri.h): k-space
 (1, samples, spokes per frame, coils, 1, frames), trajectory (3, samples, spokes per frame,
 1, 1, frames) in cycles per FOV (ours unchanged, third row 0), a dummy TI file
 (1, 1, 1, 1, 1, frames): moba's Bloch model takes its timing from ``--seq``, and moba asserts
@@ -200,7 +201,8 @@ def export_bart(raw, spokes_per_frame: int, folder: Path) -> int:
     order = np.argsort(raw.repetition)
     frames = raw.protocol.n_repetitions // spokes_per_frame
     used = order[: frames * spokes_per_frame]
-    demodulated = raw.kspace[used] * ((-1.0) ** raw.repetition[used])[:, None, None]
+    fixed = raw.protocol.receiver_phase == "fixed"  # blochmap phantoms write "rf", like BART
+    demodulated = raw.kspace[used] * (((-1.0) ** raw.repetition[used]) if fixed else 1.0)[..., None, None]
     n_coils, n_samples = raw.kspace.shape[1:]
     # (frame, spoke, coil, sample) → (1, sample, spoke, coil, 1, frame)
     kspace = demodulated.reshape(frames, spokes_per_frame, n_coils, n_samples)

@@ -3,7 +3,7 @@
 The phantom imitates the thesis's T1-T2 phantom (chapter "Creation of T1-T2 Phantom", table
 tab::t1t2phantom_relaxation_times_20181217): nine tubes on a 3×3 grid, numbered row by row from
 the top left, with the gold-standard T1/T2 values of the thesis (tubes 2…10 there, labels 1…9
-here; the same values as /work/shared/data/tubes24-singleshot.truth.h5).
+here; the same values as ../shared/data/tubes24-singleshot.truth.h5).
 
 k-space is computed from the continuous object, not from the pixel grid. In pixel units
 x̃ = ix − N/2 and k in cycles per FOV (docs/operators.md), a disc of radius r [px] centred at c [px]
@@ -14,9 +14,10 @@ has the Fourier transform
 (π r² at ρ = 0), and a coil given as a Fourier series c_j(x̃) = Σ_n a_jn exp(+2πi f_jn·x̃/N)
 multiplies it into Σ_n a_jn D(k − f_jn) exactly. The sample of acquisition (TR r, spoke) is
 
-    y_j(k) = Σ_tubes M0_t · s_t[r] · Σ_n a_jn D_t(k − f_jn)  +  noise,
+    y_j(k) = e^{−iφ_r} · Σ_tubes M0_t · s_t[r] · Σ_n a_jn D_t(k − f_jn)  +  noise,
 
-with s_t[r] = Mx + i·My of tube t at TR r (M0 = 1, not demodulated). The noise is complex
+with s_t[r] = Mx + i·My of tube t at TR r (M0 = 1) and φ_r the RF phase of TR r: the receiver
+follows the RF phase as a scanner's does (receiver_phase "rf", recorded in the protocol). The noise is complex
 Gaussian with E|n|² = (noise · RMS(y))², RMS over all noiseless samples. See docs/phantom.md.
 """
 from __future__ import annotations
@@ -90,7 +91,7 @@ class SequenceSpec:
         return io.Protocol(tr=self.tr, te=self.te, flip_angle_deg=math.degrees(self.flip_angle),
                            flip_angles_deg=angles, rf_duration=self.rf_duration, bwtp=self.bwtp,
                            rf_window=self.rf_window, n_repetitions=self.repetitions,
-                           trajectory_kind=trajectory_kind)
+                           trajectory_kind=trajectory_kind, receiver_phase="rf")
 
     def sequence(self):
         """The solver's sequence (protocols.ir_bssfp) for this protocol, with the per-TR flip
@@ -495,6 +496,8 @@ def make_phantom(spec: PhantomSpec, rng: np.random.Generator | None = None,
         chosen = np.flatnonzero(schedule.readout == readout)
         kspace[chosen] = np.einsum("oa,ocs->acs", weights[:, schedule.repetition[chosen]],
                                    spectra[:, :, readout])
+    # the receiver follows the RF phase, as on a scanner (receiver_phase "rf")
+    kspace *= np.exp(-1j * spec.sequence.sequence().receiver_phases())[schedule.repetition, None, None]
     kspace += noise(kspace, spec.noise, rng)
     radial = spec.trajectory != "cartesian"
     raw = io.RawData(
@@ -504,6 +507,32 @@ def make_phantom(spec: PhantomSpec, rng: np.random.Generator | None = None,
         image_shape=(spec.image_size, spec.image_size), fov=(spec.fov, spec.fov),
         protocol=spec.sequence.protocol("radial" if radial else "cartesian"), source="phantom")
     return raw, truth_maps(spec, signals, b1)
+
+
+SLICE_THICKNESS = 5e-3
+"""Slice thickness and spacing [m] of a multi-slice phantom (also recorded in its geometry)."""
+
+
+def make_slices(spec: PhantomSpec, n_slices: int) -> tuple[io.RawData, dict]:
+    """A multi-slice phantom: `n_slices` copies of the object (ISMRMRD ``idx.slice`` 0 … n−1),
+    each with its own noise (seed spec.seed + slice), slice centres :data:`SLICE_THICKNESS`
+    apart along z (axial slices, read along x, phase along y). The truth is the one slice's."""
+    if not isinstance(n_slices, int) or n_slices < 1:
+        raise InputError(f"the number of slices must be a whole number >= 1, got {n_slices!r}")
+    parts = [make_phantom(spec, np.random.default_rng(spec.seed + index)) for index in range(n_slices)]
+    raws = [raw for raw, _ in parts]
+    geometry = tuple(io.SliceGeometry(position=(0.0, 0.0, (index - (n_slices - 1) / 2) * SLICE_THICKNESS),
+                                      read_dir=(1.0, 0.0, 0.0), phase_dir=(0.0, 1.0, 0.0),
+                                      slice_dir=(0.0, 0.0, 1.0), thickness=SLICE_THICKNESS)
+                     for index in range(n_slices))
+    arrays = {name: np.concatenate([getattr(raw, name) for raw in raws])
+              for name in ("kspace", "repetition", "inversion", "spoke")}
+    first = raws[0]
+    arrays["trajectory"] = None if first.trajectory is None else np.concatenate([raw.trajectory for raw in raws])
+    arrays["slice"] = np.repeat(np.arange(n_slices), first.n_acquisitions)
+    raw = io.RawData(**arrays, image_shape=first.image_shape, fov=first.fov, protocol=first.protocol,
+                     source="phantom", geometry=geometry)
+    return raw, parts[0][1]
 
 
 def noise(data: np.ndarray, level: float, rng: np.random.Generator) -> np.ndarray:

@@ -30,7 +30,7 @@ import time
 from service import io
 from service.errors import InputError
 from service.phantom import (THESIS_T1, THESIS_T2, TRAJECTORIES, LinearB1, PhantomSpec, SequenceSpec,
-                             make_phantom, sine_flip_angles)
+                             make_phantom, make_slices, sine_flip_angles)
 
 NAME = "phantom"
 HELP = "write a numerical T1/T2 tube phantom (raw k-space + truth)"
@@ -56,6 +56,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-o", "--output", required=True, metavar="OUT",
                         help="output base name: writes OUT.ismrmrd.h5 / OUT.raw.h5 and OUT.truth.h5")
     parser.add_argument("--format", choices=FORMATS, default="ismrmrd", help="raw-data format")
+    parser.add_argument("--slices", type=int, default=1,
+                        help="number of slices (idx.slice 0 … N-1, 5 mm apart, each with its own "
+                             "noise; the truth is the same for every slice) [1]")
     geometry = parser.add_argument_group("object and coils")
     geometry.add_argument("--size", type=int, default=32, help="image size N (N × N pixels)")
     geometry.add_argument("--fov", type=float, default=0.2, help="field of view [m]")
@@ -157,7 +160,7 @@ def run(args) -> int:
     print(f"phantom: {spec.n_tubes} tubes, {spec.image_size}×{spec.image_size} px, {spec.n_coils} coils, "
           f"{spec.trajectory}, {spec.sequence.repetitions} TRs × {spec.n_spokes} spokes/lines, "
           f"noise {spec.noise:g} × RMS", file=sys.stderr)
-    raw, truth = make_phantom(spec)
+    raw, truth = make_slices(spec, args.slices) if args.slices > 1 else make_phantom(spec)
     print(f"phantom: {raw.n_acquisitions} acquisitions × {raw.n_coils} coils × {raw.n_samples} samples "
           f"in {time.perf_counter() - start:.1f} s", file=sys.stderr)
     written = []

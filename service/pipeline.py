@@ -1,43 +1,109 @@
-"""Reconstruction job: reconstruct, then write the maps file (and quick-looks) atomically.
+"""Reconstruction job: reconstruct every slice, then write the maps file (and quick-looks).
 
-Shared by ``blochmap reconstruct``, ``blochmap demo`` and the watched-folder service.  Under
-MPI (more than one rank) the Bloch model and the Fourier normal FᴴF are distributed (workers/);
-the coordinator (rank 0) does everything else.
+Shared by ``blochmap reconstruct``, ``blochmap demo`` and the watched-folder service.  Every
+``idx.slice`` is its own 2D problem; several slices give (n_slices, ny, nx) maps in slice
+order.  Under MPI with one slice the Bloch model and the Fourier normal FᴴF are distributed
+(workers/); with several slices, whole slices are spread over the ranks (``slice_runner``).
 """
 from __future__ import annotations
 
+import json
 import sys
 
+import numpy as np
+
 from service import io
-from service.reconstruct import reconstruct
+from service.errors import InputError
+from service.reconstruct import NOT_CONVERGED_HINT, Reconstruction, reconstruct
 
 
-def write_result(path, result, config, raw) -> None:
-    """Maps file with the contract's attributes."""
-    attrs = {"config": config.to_dict(), "residual": [r.residual for r in result.reports],
-             "time_per_step": [r.seconds for r in result.reports],
-             "source": raw.source,
-             "seconds": result.seconds}
-    io.write_maps(path, result.maps, attrs)
+def stacked_maps(results: list[Reconstruction]) -> dict:
+    """One slice: its maps; several: every map stacked along a new first (slice) axis."""
+    if len(results) == 1:
+        return results[0].maps
+    return {name: np.stack([result.maps[name] for result in results]) for name in results[0].maps}
+
+
+def result_attributes(results: list[Reconstruction], config, raw, protocol_file=None) -> dict:
+    """The maps file's attributes: config, protocol used, residuals and timings per
+    Gauss-Newton step ((n_slices, n_steps) for several slices), receiver phase, prewhitening
+    and convergence."""
+    def per_step(name):
+        values = [[getattr(report, name) for report in result.reports] for result in results]
+        return values[0] if len(results) == 1 else values
+
+    conventions = sorted({result.receiver_phase for result in results})
+    return {"config": config.to_dict(), "residual": per_step("residual"),
+            "time_per_step": per_step("seconds"), "source": raw.source,
+            "seconds": float(sum(result.seconds for result in results)),
+            "protocol": json.dumps(raw.protocol.table(), sort_keys=True),
+            "protocol_file": None if protocol_file is None else str(protocol_file),
+            "receiver_phase": conventions[0] if len(conventions) == 1 else ",".join(conventions),
+            "prewhitened": bool(all(result.prewhitened for result in results)),
+            "converged": bool(all(result.converged for result in results)),
+            "n_slices": len(results), "slice_indices": np.asarray(raw.slice_indices, np.int64)}
+
+
+def slice_b1(b1_map, position: int):
+    """The B1 map of the slice at `position`: a 2D map serves every slice."""
+    if b1_map is None or np.ndim(b1_map) == 2:
+        return b1_map
+    return b1_map[position]
+
+
+def reconstruct_one_slice(raw, config, b1_map=None) -> Reconstruction:
+    """The serial reconstruction of one slice (the job every MPI rank runs for multi-slice
+    data, workers/slices.py)."""
+    return reconstruct(raw, config, b1_map=b1_map)
+
+
+def reconstruct_slices(raw, config, log, b1_map=None, bloch_factory=None, normal_factory=None,
+                       slice_runner=None) -> list[Reconstruction]:
+    """A Reconstruction per slice (ascending idx.slice).
+
+    ``slice_runner(slices, config, b1_maps)``, if given and there are several slices, runs them
+    (e.g. spread over MPI ranks); default: one after the other in this process.
+    """
+    indices = raw.slice_indices
+    kwargs = {} if bloch_factory is None else {"bloch_factory": bloch_factory}
+    if len(indices) == 1:
+        return [reconstruct(raw, config, log=log, b1_map=slice_b1(b1_map, 0),
+                            normal_factory=normal_factory, **kwargs)]
+    if b1_map is not None and np.ndim(b1_map) == 3 and len(b1_map) != len(indices):
+        raise InputError(f"the B1 map has {len(b1_map)} slices, the data {len(indices)}")
+    slices = [raw.slice_data(index) for index in indices]
+    b1_maps = [slice_b1(b1_map, position) for position in range(len(indices))]
+    log(f"{raw.source}: {len(indices)} slices ({', '.join(map(str, indices))}), each its own 2D problem")
+    if slice_runner is not None:
+        return slice_runner(slices, config, b1_maps)
+    return [reconstruct(data, config, log=log, b1_map=b1) for data, b1 in zip(slices, b1_maps)]
 
 
 def run_reconstruction(raw, config, output, b1_map=None, png=None, log=None, bloch_factory=None,
-                       normal_factory=None):
-    """Reconstruct ``raw`` and write ``output`` (and a PNG quick-look when asked).
+                       normal_factory=None, slice_runner=None, nifti=None, protocol_file=None):
+    """Reconstruct ``raw`` and write ``output`` (and a PNG quick-look and NIfTI maps when asked).
 
     ``bloch_factory`` / ``normal_factory``: see :func:`service.reconstruct.reconstruct`
-    (None: the single-process defaults).
+    (None: the single-process defaults); ``slice_runner``: see :func:`reconstruct_slices`.
+    Returns the list of per-slice Reconstructions.
     """
     log = log or (lambda message: print(message, file=sys.stderr))
-    kwargs = {} if bloch_factory is None else {"bloch_factory": bloch_factory}
-    result = reconstruct(raw, config, log=log, b1_map=b1_map, normal_factory=normal_factory,
-                         **kwargs)
-    write_result(output, result, config, raw)
-    log(f"wrote {output} ({result.seconds:.1f} s)")
+    results = reconstruct_slices(raw, config, log, b1_map, bloch_factory, normal_factory, slice_runner)
+    maps = stacked_maps(results)
+    attrs = result_attributes(results, config, raw, protocol_file)
+    io.write_maps(output, maps, attrs)
+    log(f"wrote {output} ({attrs['seconds']:.1f} s)")
+    if not attrs["converged"]:
+        log(f"blochmap: warning: {output}: not converged (converged = false in the maps file): "
+            f"{NOT_CONVERGED_HINT}")
     if png:
         from service.quicklook import write_quicklook
 
-        write_quicklook(png, result.maps)
+        write_quicklook(png, maps)
         log(f"wrote {png}")
-    return result
+    if nifti:
+        from service.io import nifti as nifti_io
 
+        for path in nifti_io.write_maps_nifti(nifti, maps, raw):
+            log(f"wrote {path}")
+    return results

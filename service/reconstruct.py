@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+from service.conditioning import decide_receiver_phase, prewhiten, with_receiver_phase
 from service.config import ReconConfig
 from service.errors import InputError
 from solver import protocols
@@ -60,7 +61,9 @@ def receiver_phases(raw) -> np.ndarray:
 
 
 def organise_frames(raw, config: ReconConfig) -> Frames:
-    """Group acquisitions into frames and demodulate them with the RF phase of their TR.
+    """Group acquisitions into frames; data of receiver phase "fixed" are demodulated with the
+    RF phase of their TR ("rf" data arrive demodulated; "auto" is decided from the data,
+    service/conditioning.py).
 
     Single shot (one spoke per TR): ``spokes_per_frame`` consecutive TRs form a frame and the
     model averages their signals.  Multi-inversion (every TR sees all spokes): ``trs_per_frame``
@@ -79,7 +82,10 @@ def organise_frames(raw, config: ReconConfig) -> Frames:
     frame_of_tr = np.arange(n_tr) // tr_per_frame
     frame_of_tr[frame_of_tr >= n_frames] = -1
     frame = frame_of_tr[repetition]
-    kspace = raw.kspace * np.exp(-1j * receiver_phases(raw))[repetition, None, None]
+    phases = receiver_phases(raw)
+    kspace = raw.kspace
+    if decide_receiver_phase(raw, phases).convention == "fixed":
+        kspace = raw.kspace * np.exp(-1j * phases)[repetition, None, None]
     used = frame >= 0
     # one group per (frame, spoke); single shot: every acquisition is its own spoke
     spoke_key = (raw.inversion * (raw.spoke.max() + 1) + raw.spoke) if multi else repetition
@@ -235,12 +241,29 @@ class WeightedNUFFT(LinearOperator):
 
 @dataclass(frozen=True)
 class Reconstruction:
-    """Result maps and diagnostics."""
+    """Result maps and diagnostics of one slice."""
 
     maps: dict
     reports: list
     support: np.ndarray
     seconds: float
+    receiver_phase: str = "fixed"
+    """The receiver phase convention used ("rf" or "fixed")."""
+    prewhitened: bool = False
+    """True when the data were prewhitened with a noise-scan covariance."""
+
+    @property
+    def converged(self) -> bool:
+        """False when the last Gauss-Newton step's residual is above :data:`CONVERGED_FRACTION`
+        of the first's: the model does not explain the data."""
+        return not self.reports or self.reports[-1].residual <= CONVERGED_FRACTION * self.reports[0].residual
+
+
+CONVERGED_FRACTION = 0.5
+"""A reconstruction whose final residual stays above this fraction of the first has failed."""
+NOT_CONVERGED_HINT = ("the model does not explain the data; likely causes: the receiver phase "
+                      "(--protocol receiver_phase = 'rf' or 'fixed'), the protocol (TR, TE, flip "
+                      "angle, RF pulse), or trajectory units (cycles per FOV)")
 
 
 def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalModel,
@@ -253,6 +276,12 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     """
     log = log or (lambda message: print(message, file=sys.stderr))
     start = time.perf_counter()
+    decision = decide_receiver_phase(raw, receiver_phases(raw))
+    log(f"{raw.source}: {decision.describe()}")
+    raw = with_receiver_phase(raw, decision)
+    raw, whitening = prewhiten(raw)
+    if whitening:
+        log(f"{raw.source}: {whitening}")
     rng = np.random.default_rng(config.seed)
     image_shape = tuple(raw.image_shape)
     frames = organise_frames(raw, config)
@@ -273,7 +302,12 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     support = problem.support
     maps = _output_maps(problem, x, support, data_scale)
     problem.bloch.close()
-    return Reconstruction(maps, reports, support, time.perf_counter() - start)
+    result = Reconstruction(maps, reports, support, time.perf_counter() - start,
+                            decision.convention, whitening is not None)
+    if not result.converged:
+        log(f"{raw.source}: warning: the residual fell only from {reports[0].residual:.4g} to "
+            f"{reports[-1].residual:.4g}: {NOT_CONVERGED_HINT}")
+    return result
 
 
 #: Range [s] the pixel-wise initial T1 and T2 are clipped to; failed fits fall back to defaults.

@@ -29,9 +29,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("input", help="raw data: ISMRMRD .h5, native .h5, or BART .cfl base")
     parser.add_argument("-o", "--output", required=True, help="maps file (HDF5)")
     parser.add_argument("--traj", help="BART trajectory .cfl base (with a BART kspace input)")
-    parser.add_argument("--protocol", help="TOML protocol for BART input (docs/formats.md)")
+    parser.add_argument("--protocol", metavar="FILE.toml",
+                        help="protocol values (tr_s, te_s, flip_angle_deg, rf_duration_s, bwtp, "
+                             "rf_window, inversion, sequence_type, receiver_phase, …) that the "
+                             "input lacks or that override its header; required for BART input "
+                             "(docs/formats.md, \"Protocol files\")")
     parser.add_argument("--b1-map", help="HDF5 file with /B1 (relative flip angle) to fix B1")
-    parser.add_argument("--png", help="also write a PNG quick-look of T1/T2/M0")
+    parser.add_argument("--png", help="also write a PNG quick-look of T1/T2/M0 (a row per slice)")
+    parser.add_argument("--nifti", metavar="DIR",
+                        help="also write T1/T2/M0(/B1).nii.gz into DIR (float32, x-y-slice, "
+                             "affine from the ISMRMRD geometry)")
     add_model_arguments(parser)
 
 
@@ -77,21 +84,24 @@ def config_from_args(args):
 
 
 def read_input(args):
-    """Raw data from any supported format (BART needs --traj and --protocol)."""
+    """Raw data from any supported format, completed or overridden by ``--protocol``
+    (BART .cfl input needs --traj and --protocol)."""
     path = args.input
     if path.endswith(".cfl") or Path(path + ".cfl").exists():
         if not (args.traj and args.protocol):
             raise InputError(f"{path}: BART input needs --traj and --protocol")
         return io.read_bart_raw(path.removesuffix(".cfl"), args.traj.removesuffix(".cfl"),
                                 args.protocol)
-    return io.read_raw(path)
+    return io.read_raw(path, args.protocol)
 
 
-def check_output(path: str) -> None:
-    """Fail early when the output cannot be written."""
+def check_output(path: str, nifti: str | None = None) -> None:
+    """Fail early when the outputs cannot be written."""
     directory = Path(path).resolve().parent
     if not directory.is_dir():
         raise InputError(f"{path}: output directory {directory} does not exist")
+    if nifti is not None and Path(nifti).exists() and not Path(nifti).is_dir():
+        raise InputError(f"{nifti}: --nifti needs a directory, this is a file")
 
 
 def run(args) -> int:
@@ -101,20 +111,22 @@ def run(args) -> int:
     spread over the ranks;
     ranks > 0 serve as workers.  A failing or silent rank ends the job with one message.
     """
-    from service.pipeline import run_reconstruction
+    from service.pipeline import reconstruct_one_slice, run_reconstruction
     from workers import WorkerFailure, bloch_world
 
-    with bloch_world() as world:
+    with bloch_world(slice_job=reconstruct_one_slice) as world:
         if world.is_worker:
             return world.serve()
         config = config_from_args(args)
-        check_output(args.output)
+        check_output(args.output, args.nifti)
         raw = read_input(args)
         b1 = io.read_b1_map(args.b1_map, raw.image_shape) if args.b1_map else None
         factory = world.bloch_factory if world.size > 1 else None  # None: as without MPI
         try:
             run_reconstruction(raw, config, args.output, b1_map=b1, png=args.png,
-                               bloch_factory=factory, normal_factory=world.normal_factory)
+                               bloch_factory=factory, normal_factory=world.normal_factory,
+                               slice_runner=world.slice_runner, nifti=args.nifti,
+                               protocol_file=args.protocol)
         except WorkerFailure as failure:
             print(f"blochmap: error: {failure}", file=sys.stderr)
             return 1

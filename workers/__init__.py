@@ -27,9 +27,10 @@ __all__ = ["World", "WorkerFailure", "bloch_world"]
 class World:
     """This process's role in the job and the Bloch model and FᴴF factories for rank 0."""
 
-    def __init__(self, link=None, n_tiles: int | None = None):
+    def __init__(self, link=None, n_tiles: int | None = None, slice_job=None):
         from workers import pool
 
+        self.slice_job = slice_job
         self.link = link
         self.rank = 0 if link is None else link.rank
         self.size = 1 if link is None else link.size
@@ -59,13 +60,24 @@ class World:
 
         return partial(distributed_normal, pool=self.pool)
 
+    @property
+    def slice_runner(self):
+        """``runner(slices, config, b1_maps)`` → one result per slice, whole slices spread over
+        the ranks (workers/slices.py); None on one rank or without a slice job."""
+        from workers.slices import slice_runner
+
+        return slice_runner(self.pool, self.slice_job)
+
     def serve(self) -> int:
         """Worker loop (ranks > 0); returns the exit status (0, or 1 when the job failed)."""
         from workers.distributed import TileModel
         from workers.fourier import ToeplitzBlock
         from workers.pool import serve
 
-        return serve(self.link, {"open": TileModel, "open_normal": ToeplitzBlock})
+        factories = {"open": TileModel, "open_normal": ToeplitzBlock}
+        if self.slice_job is not None:
+            factories["run_slice"] = self.slice_job
+        return serve(self.link, factories)
 
     def close(self, failed: bool) -> None:
         """Coordinator: shut the workers down; worker: stop the heartbeat."""
@@ -76,18 +88,19 @@ class World:
 
 
 @contextmanager
-def bloch_world(n_tiles: int | None = None, timeout: float | None = None):
+def bloch_world(n_tiles: int | None = None, timeout: float | None = None, slice_job=None):
     """Join the MPI job if launched by one (see the module docstring); yields a :class:`World`.
 
     ``timeout`` [s]: silence after which a peer counts as dead (default: environment
-    ``BLOCHMAP_MPI_TIMEOUT`` or 30 s).
+    ``BLOCHMAP_MPI_TIMEOUT`` or 30 s).  ``slice_job(raw, config, b1_map)``: the serial
+    reconstruction of one slice, run on every rank for multi-slice data (workers/slices.py).
     """
     if not launched_by_mpi():
-        yield World(None, n_tiles)
+        yield World(None, n_tiles, slice_job)
         return
     from workers.pool import connect
 
-    world = World(connect(timeout), n_tiles)
+    world = World(connect(timeout), n_tiles, slice_job)
     try:
         yield world
     except BaseException:

@@ -34,8 +34,8 @@ import traceback
 
 import numpy as np
 
-from workers.protocol import (MODEL_TASKS, OPEN_TASKS, UNANSWERED, Error, Result, Task, attach,
-                              buffers_of, detach)
+from workers.protocol import (JOB_TASKS, MODEL_TASKS, OPEN_TASKS, UNANSWERED, Error, Result, Task,
+                              attach, buffers_of, detach)
 
 COORDINATOR = 0
 HEARTBEAT_INTERVAL = 0.5  #: seconds between heartbeats
@@ -275,7 +275,7 @@ def serve(link: Link, factories: dict) -> int:
     """Worker loop: handle tasks until shutdown; exit status 0, or 1 if the job failed.
 
     ``factories[kind](*payload)`` builds the per-rank model of an ``open`` or ``open_normal``
-    task (methods named as in MODEL_TASKS).
+    task (methods named as in MODEL_TASKS), or computes the answer of a JOB_TASKS task.
     """
     models = {}
     while True:
@@ -303,6 +303,10 @@ def _handle(task: Task, models: dict, factories: dict, rank: int):
     if task.kind in OPEN_TASKS:
         models[task.model] = factories[task.kind](*task.payload)
         return None
+    if task.kind in JOB_TASKS:
+        if task.kind not in factories:
+            raise ValueError(f"this worker was started without a {task.kind!r} job")
+        return factories[task.kind](*task.payload)
     if task.kind == "close":
         models.pop(task.model, None)
         return None

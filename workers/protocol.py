@@ -22,6 +22,8 @@ Task kinds and payloads (arrays cover the worker's voxels, in the order of its t
   Gauss–Newton point (workers/frames.py), kept by its Toeplitz block.
 * ``frame_normal``: (ODE directions (n_params, V), dM0 (V), coil images W dĉ (C, ny, nx)) →
   the worker's partial JᴴJ, packed in one vector (workers/frames.py ``unpack``).
+* ``run_slice``: (slice raw data, config, B1 map or None) → the whole serial reconstruction of
+  one slice on the worker (the job function the service injects, workers/slices.py).
 * ``close``: () → no answer; drops the model (sensitivities or Toeplitz block).
 * ``shutdown``: (failed: bool) → answered with ``bye``; the worker loop ends.
 """
@@ -36,7 +38,9 @@ MODEL_TASKS = ("linearize", "jvp", "vjp", "column_norms", "sensitivities", "toep
 """Tasks answered by a model method of the same name."""
 OPEN_TASKS = ("open", "open_normal")
 """Tasks creating a model on the worker (from the factory of the same name, workers/pool.serve)."""
-TASKS = (*OPEN_TASKS, "close", "shutdown", *MODEL_TASKS)
+JOB_TASKS = ("run_slice",)
+"""Tasks answered by the job function of the same name (workers/pool.serve)."""
+TASKS = (*OPEN_TASKS, "close", "shutdown", *MODEL_TASKS, *JOB_TASKS)
 UNANSWERED = (*OPEN_TASKS, "close", "load_frames")
 """Tasks the coordinator does not wait for."""
 

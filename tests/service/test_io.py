@@ -206,7 +206,8 @@ def test_flip_angles_in_the_written_files(tmp_path):
     in order and a float64 dataset in degrees."""
     io.write_ismrmrd(tmp_path / "constant.h5", synthetic_raw())
     io.write_native(tmp_path / "constant.raw.h5", synthetic_raw())
-    assert flip_angle_elements(tmp_path / "constant.h5") == ["<flipAngle_deg>45</flipAngle_deg>"]
+    assert [float(line.split(">")[1].split("<")[0]) for line in flip_angle_elements(tmp_path / "constant.h5")] \
+        == [45.0]
     assert io.read_ismrmrd(tmp_path / "constant.h5").protocol.flip_angles_deg is None
     with h5py.File(tmp_path / "constant.raw.h5", "r") as file:
         assert "flip_angles_deg" not in file
@@ -227,13 +228,13 @@ def drop_flip_angle(text: str) -> str:
 
 
 @pytest.mark.parametrize("edit, words", [
-    (drop_flip_angle, "5 flipAngle_deg values but the data have 6 TRs"),
-    (lambda text: text.replace("<flipAngle_deg>20</flipAngle_deg>", "<flipAngle_deg>0</flipAngle_deg>"),
+    (drop_flip_angle, "5 per-TR flip angles but the data have 6 TRs"),
+    (lambda text: text.replace("<flipAngle_deg>20.0</flipAngle_deg>", "<flipAngle_deg>0</flipAngle_deg>"),
      "between 0 and 180"),
-    (lambda text: text.replace("<flipAngle_deg>179</flipAngle_deg>", "<flipAngle_deg>180</flipAngle_deg>"),
+    (lambda text: text.replace("<flipAngle_deg>179.0</flipAngle_deg>", "<flipAngle_deg>180</flipAngle_deg>"),
      "between 0 and 180"),
-    (lambda text: text.replace("<flipAngle_deg>30</flipAngle_deg>", "<flipAngle_deg>wide</flipAngle_deg>"),
-     "not a number"),
+    (lambda text: text.replace("<flipAngle_deg>30.0</flipAngle_deg>", "<flipAngle_deg>wide</flipAngle_deg>"),
+     "not a valid"),
 ])
 def test_bad_per_tr_flip_angles_in_ismrmrd(tmp_path, edit, words):
     path = forge_ismrmrd(tmp_path / "bad.h5", variable_raw(), edit_xml=edit)
@@ -493,8 +494,8 @@ def xml_edit(old: str, new: str) -> dict:
 BAD_ISMRMRD = {
     "TE > TR": xml_edit("<TE>2.25</TE>", "<TE>9.25</TE>"),
     "TE <= 0": xml_edit("<TE>2.25</TE>", "<TE>0</TE>"),
-    "FA 0": xml_edit("<flipAngle_deg>45</flipAngle_deg>", "<flipAngle_deg>0</flipAngle_deg>"),
-    "FA 180": xml_edit("<flipAngle_deg>45</flipAngle_deg>", "<flipAngle_deg>180</flipAngle_deg>"),
+    "FA 0": xml_edit("<flipAngle_deg>45.0</flipAngle_deg>", "<flipAngle_deg>0</flipAngle_deg>"),
+    "FA 180": xml_edit("<flipAngle_deg>45.0</flipAngle_deg>", "<flipAngle_deg>180</flipAngle_deg>"),
     "rf too long": xml_edit("<value>0.0009</value>", "<value>0.003</value>"),
     "bwtp 0": xml_edit("<value>3.5</value>", "<value>0</value>"),
     "image too small": xml_edit("<x>24</x>", "<x>3</x>"),

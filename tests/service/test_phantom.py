@@ -77,12 +77,16 @@ def test_coil_images_are_the_fourier_series_at_pixel_centres():
 
 def test_nufft_of_the_rasterised_truth_reproduces_the_analytic_data():
     """Documents the convention: same sign, orientation and centring; the remaining difference is
-    the partial volume of the pixel edges (≈ 3 % in scale, ≈ 8 % residual at N = 24)."""
+    the partial volume of the pixel edges (≈ 3 % in scale, ≈ 8 % residual at N = 24). The
+    receiver follows the RF phase (receiver_phase "rf"): the data are the magnetisation times
+    e^{−iφ_r}, which does not alternate from TR to TR."""
     spec = PhantomSpec(image_size=24, n_coils=3, trajectory="radial-single-shot",
                        sequence=SequenceSpec(repetitions=24), noise=0.0)
     raw, truth = make_phantom(spec)
+    assert raw.protocol.receiver_phase == "rf"
+    demodulated = truth["signals"] * np.exp(-1j * spec.sequence.sequence().receiver_phases())
     tubes = truth["label"][None] == np.arange(1, 10)[:, None, None]
-    frames = np.einsum("tr,tyx->ryx", truth["signals"], tubes)[:, None] * truth["coils"][None]
+    frames = np.einsum("tr,tyx->ryx", demodulated, tubes)[:, None] * truth["coils"][None]
     predicted = NUFFT(raw.trajectory, frames.shape)(frames)
     scale = np.vdot(predicted, raw.kspace) / np.vdot(predicted, predicted)
     residual = np.linalg.norm(raw.kspace - scale * predicted) / np.linalg.norm(raw.kspace)
@@ -205,7 +209,8 @@ def test_background_disc_surrounds_the_tubes_without_overlap():
     raw, truth = make_phantom(spec, signal_fn=lambda t1, t2, b1: np.ones((t1.size, 12), complex))
     radius = 0.085 * 16 / 0.2
     expected = disc_coil_kspace(raw.trajectory, [0.0, 0.0], radius, spec.coils, 16)[0]
-    np.testing.assert_allclose(raw.kspace[:, 0], expected, rtol=1e-4, atol=1e-4)
+    receiver = np.exp(-1j * spec.sequence.sequence().receiver_phases())[raw.repetition, None]
+    np.testing.assert_allclose(raw.kspace[:, 0], receiver * expected, rtol=1e-4, atol=1e-4)
     assert truth["signals"].shape == (10, 12) and truth["label"].max() == 9
     outside_tubes = (truth["label"] == 0) & (truth["T1"] > 0)
     assert outside_tubes.any() and np.all(truth["interior"][outside_tubes] == 0)

@@ -1,0 +1,119 @@
+"""What raw data need before the model sees them: the receiver phase and noise prewhitening.
+
+**Receiver phase** (docs/physics.md, "Receiver phase"). A bSSFP train has RF phases
+φ_n = 0, π, 0, …; the magnetisation alternates with them. A scanner's receiver (and BART's
+simulation, and converted ISMRMRD files) follows the RF phase, so its data are already
+demodulated, s_n ∝ e^{−iφ_n}·(Mx + iMy)_n (convention ``"rf"``); data written like the
+magnetisation of ``blochmap simulate`` alternate (``"fixed"``) and are demodulated here. The
+model always compares against the demodulated signal. ``"auto"`` decides from the data: the
+k-space centre of consecutive TRs of one inversion is nearly the same complex number for the
+convention that is right, and alternates in sign for the other, so the normalised lag-one
+correlation
+
+    C(x) = Re Σ_n ⟨x_n, x_{n+1}⟩ / Σ_n ‖x_n‖²       (x_n: centre samples of TR n, all coils)
+
+is compared for x = s (``"rf"``) and x = e^{−iφ}·s (``"fixed"``); the larger wins.
+
+**Prewhitening.** With the coil noise covariance Ψ = L Lᴴ of the noise scans (Cholesky), the
+data become L⁻¹ s: uncorrelated noise of equal variance in every (virtual) coil, so the SVD
+coil compression and the least-squares data term weight every coil by its real quality.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from service.errors import InputError
+
+AMBIGUOUS_MARGIN = 0.05
+"""|C_rf − C_fixed| below this leaves the decision to the scanner convention ``"rf"``."""
+
+
+@dataclass(frozen=True)
+class ReceiverDecision:
+    """The receiver phase convention used, and why."""
+
+    convention: str
+    """``"rf"`` or ``"fixed"``."""
+    how: str
+    """``"given"`` (protocol) or ``"detected"`` (from the data)."""
+    correlation_rf: float = float("nan")
+    """C(s) [1] of the centre samples as they are."""
+    correlation_fixed: float = float("nan")
+    """C(e^{−iφ}·s) [1] after demodulation with the RF phase."""
+
+    def describe(self) -> str:
+        if self.how == "given":
+            return f"receiver phase '{self.convention}' (from the protocol)"
+        return (f"receiver phase '{self.convention}' detected from the data (lag-one correlation "
+                f"of the k-space centre {self.correlation_rf:+.2f} as read, "
+                f"{self.correlation_fixed:+.2f} demodulated)")
+
+
+def centre_samples(raw) -> np.ndarray:
+    """The sample nearest k = 0 of every acquisition, (n_acquisitions, n_coils) complex."""
+    if raw.trajectory is None:
+        index = np.full(raw.n_acquisitions, raw.n_samples // 2)
+    else:
+        index = np.argmin(np.linalg.norm(raw.trajectory, axis=-1), axis=1)
+    return raw.kspace[np.arange(raw.n_acquisitions), :, index]
+
+
+def lag_one_correlation(samples: np.ndarray, repetition: np.ndarray, group: np.ndarray) -> float:
+    """C = Re Σ⟨x_r, x_{r+1}⟩ / Σ‖x_r‖² over consecutive TRs r of each group (inversion)."""
+    n_tr = int(repetition.max()) + 1
+    per_tr = np.zeros((int(group.max()) + 1, n_tr, samples.shape[1]), complex)
+    np.add.at(per_tr, (group, repetition), samples)
+    lagged = np.sum(np.real(per_tr[:, 1:] * per_tr[:, :-1].conj()))
+    energy = np.sum(np.abs(per_tr) ** 2)
+    return float(lagged / energy) if energy > 0 else 0.0
+
+
+def decide_receiver_phase(raw, phases: np.ndarray) -> ReceiverDecision:
+    """The convention of `raw` given the RF phase φ_n [rad] of every TR (module docstring)."""
+    if raw.protocol.receiver_phase != "auto":
+        return ReceiverDecision(raw.protocol.receiver_phase, "given")
+    samples = centre_samples(raw)
+    group = raw.inversion * (int(raw.slice.max()) + 1) + raw.slice
+    as_read = lag_one_correlation(samples, raw.repetition, group)
+    demodulated = lag_one_correlation(samples * np.exp(-1j * phases)[raw.repetition, None],
+                                      raw.repetition, group)
+    if abs(as_read - demodulated) < AMBIGUOUS_MARGIN:
+        return ReceiverDecision("rf", "detected", as_read, demodulated)
+    return ReceiverDecision("rf" if as_read > demodulated else "fixed", "detected", as_read, demodulated)
+
+
+def with_receiver_phase(raw, decision: ReceiverDecision):
+    """`raw` with the decided convention in its protocol (no array is copied)."""
+    protocol = dataclasses.replace(raw.protocol, receiver_phase=decision.convention)
+    return dataclasses.replace(raw, protocol=protocol)
+
+
+def whitening_matrix(covariance: np.ndarray) -> np.ndarray:
+    """W = L⁻¹ with Ψ = L Lᴴ, scaled so that the mean noise variance is kept (W Ψ Wᴴ = σ̄² I)."""
+    try:
+        lower = np.linalg.cholesky(covariance)
+    except np.linalg.LinAlgError:
+        raise InputError("the noise covariance of the noise scans is singular "
+                         "(a coil without noise?); cannot prewhiten") from None
+    mean_variance = float(np.mean(np.real(np.diag(covariance))))
+    return np.linalg.inv(lower) * np.sqrt(mean_variance)
+
+
+def prewhiten(raw):
+    """(`raw` with prewhitened k-space and no covariance, log message) — or (`raw`, None)
+    when there is no noise covariance."""
+    if raw.noise_covariance is None:
+        return raw, None
+    covariance = raw.noise_covariance
+    matrix = whitening_matrix(covariance)
+    kspace = np.einsum("dc,acs->ads", matrix, raw.kspace).astype(np.complex64)
+    std = np.sqrt(np.real(np.diag(covariance)))
+    correlation = np.abs(covariance / np.outer(std, std))
+    off_diagonal = correlation[~np.eye(len(std), dtype=bool)]
+    message = (f"prewhitened {raw.n_coils} coils with the noise-scan covariance before coil "
+               f"compression (noise std ratio {std.max() / std.min():.1f}, largest coil "
+               f"correlation {off_diagonal.max() if off_diagonal.size else 0.0:.2f})")
+    return dataclasses.replace(raw, kspace=kspace, noise_covariance=None), message

@@ -1,0 +1,78 @@
+"""File input and output of blochmap: raw k-space, maps, simulations, B1 maps and truths.
+
+One module per file format, around one raw-data model (:mod:`service.io.raw`, no file format
+in it); h5py is imported only inside this package, nibabel only in :mod:`service.io.nifti`.
+
+* :mod:`~service.io.ismrmrd` — ISMRMRD HDF5 raw data (official ``ismrmrd`` package for the
+  XML header and the flags; vectorised read of the acquisition table);
+* :mod:`~service.io.native` — blochmap's native HDF5 raw layout;
+* :mod:`~service.io.bart` — BART ``.cfl/.hdr`` arrays and radial raw data with a TOML protocol;
+* :mod:`~service.io.maps`, :mod:`~service.io.simulation` — the output files;
+* :mod:`~service.io.reference` — B1 maps, phantom truths, users' numpy files;
+* :mod:`~service.io.files` — HDF5 helpers shared by the above.
+
+Every problem with a user's file raises :class:`service.errors.InputError` with one line that
+names the file and the field. Every file layout is documented in ``docs/formats.md``.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Mapping
+
+import h5py
+
+from service.errors import InputError
+from service.io import files
+from service.io.bart import cfl_paths, read_bart_description, read_bart_raw, read_cfl, write_cfl
+from service.io.files import package_version
+from service.io.ismrmrd import read_ismrmrd, write_ismrmrd
+from service.io.maps import MAP_UNITS, MAPS_FORMAT, MAPS_VERSION, read_maps, read_maps_attributes, write_maps
+from service.io.native import NATIVE_FORMAT, read_native, write_native
+from service.io.raw import (HAMMING_WINDOW, MAX_IMAGE_SIZE, MIN_IMAGE_SIZE, PROTOCOL_KEYS,
+                            RECEIVER_PHASES, Protocol, ProtocolTable, RawData, SliceGeometry,
+                            read_protocol, read_toml)
+from service.io.reference import Truth, read_b1_map, read_numpy, read_truth
+from service.io.simulation import SENSITIVITY_UNITS, SIGNAL_UNITS, read_simulation, write_simulation
+
+__all__ = [
+    "HAMMING_WINDOW", "MAP_UNITS", "MAPS_FORMAT", "MAPS_VERSION", "MAX_IMAGE_SIZE", "MIN_IMAGE_SIZE",
+    "NATIVE_FORMAT", "PROTOCOL_KEYS", "RECEIVER_PHASES", "SENSITIVITY_UNITS", "SIGNAL_UNITS",
+    "Protocol", "ProtocolTable", "RawData", "SliceGeometry", "Truth", "package_version",
+    "read_b1_map", "read_bart_raw", "read_cfl", "read_ismrmrd", "read_maps", "read_maps_attributes",
+    "read_native", "read_numpy", "read_protocol", "read_raw", "read_simulation", "read_toml",
+    "read_truth", "write_cfl", "write_ismrmrd", "write_maps", "write_native", "write_simulation",
+]
+
+
+def read_raw(path: str | os.PathLike,
+             protocol: str | os.PathLike | Mapping[str, Any] | ProtocolTable | None = None) -> RawData:
+    """Read raw data of any supported kind, chosen by content: ISMRMRD HDF5, blochmap native
+    HDF5, a BART .cfl/.hdr pair with a protocol ``<base>.toml`` beside it, or such a TOML file
+    (docs/formats.md). `protocol` (a TOML file, a dict or a ProtocolTable) supplies what the
+    file lacks and overrides what it has. Anything else raises InputError."""
+    given = read_protocol(protocol)
+    path = Path(path)
+    if path.suffix == ".toml":
+        return read_bart_description(path, given=given)
+    header, _ = cfl_paths(path)
+    if path.suffix in (".cfl", ".hdr") or (not path.exists() and header.exists()):
+        description = header.with_suffix(".toml")
+        if not description.exists():
+            raise InputError(f"{path}: BART data needs a protocol file {description} with "
+                             "trajectory = \"<base>\" and tr_s, te_s, flip_angle_deg, rf_duration_s, "
+                             "bwtp, image_size, fov_m")
+        return read_bart_description(description, kspace=header.with_suffix("").name, given=given)
+    files.existing_file(path)
+    if not h5py.is_hdf5(path):
+        raise InputError(f"{path}: is neither HDF5 (ISMRMRD or blochmap-raw) nor BART .cfl/.hdr data")
+    with files.open_hdf5(path) as file:
+        is_ismrmrd = "dataset" in file
+        found = files.format_of(file)
+    if is_ismrmrd:
+        return read_ismrmrd(path, given)
+    if found == NATIVE_FORMAT:
+        return read_native(path, given)
+    raise InputError(f"{path}: is an HDF5 file but neither ISMRMRD (no /dataset group) nor "
+                     f"{NATIVE_FORMAT} ({files.format_note(found)})")

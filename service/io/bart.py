@@ -1,0 +1,185 @@
+"""BART ``.cfl/.hdr`` arrays and BART radial raw data with a TOML protocol (docs/formats.md)."""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from service.errors import InputError
+from service.io import files
+from service.io.raw import ProtocolTable, RawData, assemble_raw, protocol_fields, read_toml
+
+# BART dimension positions (misc/mri.h) used by the radial layout.
+_BART_N_DIMS = 16
+_BART_READ, _BART_SPOKE, _BART_COIL, _BART_TIME = 1, 2, 3, 10
+
+
+
+def cfl_paths(base: str | os.PathLike) -> tuple[Path, Path]:
+    """(header, data) paths of a BART array; `base` may end in .cfl or .hdr."""
+    text = os.fspath(base)
+    for suffix in (".cfl", ".hdr"):
+        if text.endswith(suffix):
+            text = text[: -len(suffix)]
+    return Path(text + ".hdr"), Path(text + ".cfl")
+
+
+def _cfl_dims(header: Path) -> tuple[int, ...]:
+    try:
+        lines = files.existing_file(header).read_text(encoding="ascii").splitlines()
+    except UnicodeDecodeError:
+        raise InputError(f"{header}: is not a BART header (not text)") from None
+    values = [line for line in lines if line.strip() and not line.startswith("#")]
+    try:
+        dims = tuple(int(word) for word in values[0].split()) if values else ()
+    except ValueError:
+        dims = ()
+    if not dims or min(dims) < 1:
+        raise InputError(f"{header}: has no valid '# Dimensions' line of positive whole numbers")
+    return dims
+
+
+def read_cfl(base: str | os.PathLike) -> np.ndarray:
+    """Read a BART array ``base.hdr`` + ``base.cfl``: complex64, Fortran order, shape from .hdr."""
+    header, data = cfl_paths(base)
+    dims = _cfl_dims(header)
+    count = math.prod(dims)
+    size = files.existing_file(data).stat().st_size
+    if size != 8 * count:
+        raise InputError(f"{data}: holds {size} bytes, but {header.name} announces dimensions "
+                         f"{' '.join(map(str, dims))} = {8 * count} bytes; is it truncated?")
+    values = np.fromfile(data, dtype="<c8", count=count).astype(np.complex64, copy=False)
+    return values.reshape(dims, order="F")
+
+
+def write_cfl(base: str | os.PathLike, array: np.ndarray) -> None:
+    """Write `array` as BART ``base.hdr`` + ``base.cfl`` (complex64, Fortran order), atomically."""
+    values = np.asarray(array)
+    if values.ndim == 0 or values.size == 0:
+        raise ValueError(f"write_cfl needs a non-empty array, got shape {values.shape}")
+    header, data = cfl_paths(base)
+    with files.atomic_output(data) as temporary:
+        values.astype("<c8").ravel(order="F").tofile(temporary)
+    with files.atomic_output(header) as temporary:
+        temporary.write_text("# Dimensions\n" + " ".join(str(n) for n in values.shape) + "\n")
+
+
+def _bart_padded(array: np.ndarray, source: str, what: str) -> np.ndarray:
+    if array.ndim > _BART_N_DIMS:
+        raise InputError(f"{source}: {what} has {array.ndim} dimensions, BART has at most {_BART_N_DIMS}")
+    return array.reshape(array.shape + (1,) * (_BART_N_DIMS - array.ndim), order="F")
+
+
+def _bart_check_dims(array: np.ndarray, allowed: tuple[int, ...], source: str, what: str) -> None:
+    extra = [dim for dim, size in enumerate(array.shape) if size != 1 and dim not in allowed]
+    if extra:
+        raise InputError(f"{source}: {what} has size {array.shape[extra[0]]} in BART dimension "
+                         f"{extra[0]}; the radial layout uses only dimensions {allowed}")
+
+
+BART_GEOMETRY_KEYS = ("image_size", "fov_m")
+"""Keys a BART protocol table has besides the protocol keys (BART files carry no geometry)."""
+
+
+def _bart_protocol_fields(table: Mapping[str, Any], where: str,
+                          given: ProtocolTable | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(Protocol keyword values, geometry) from a BART protocol table (and a ``--protocol``
+    table on top); unknown keys are errors."""
+    table = dict(table)
+    missing = [key for key in BART_GEOMETRY_KEYS if key not in table]
+    if missing:
+        raise InputError(f"{where}: is missing {', '.join(missing)} (BART files carry no geometry)")
+    size, fov = (np.atleast_1d(table.pop(key)).tolist() for key in BART_GEOMETRY_KEYS)
+    fields = protocol_fields(ProtocolTable(table, where).values, given, where)
+    fields["trajectory_kind"] = "radial"
+    geometry = {"image_shape": tuple(size * 2 if len(size) == 1 else size),
+                "fov": tuple(fov * 2 if len(fov) == 1 else fov)}
+    return fields, geometry
+
+
+def _bart_kept(array: np.ndarray, kept: tuple[int, ...]) -> np.ndarray:
+    """`array` at index 0 of every dimension not in `kept` (kept dimensions in ascending order)."""
+    return array[tuple(slice(None) if dim in kept else 0 for dim in range(array.ndim))]
+
+
+def _bart_acquisitions(kspace: np.ndarray, trajectory: np.ndarray, source: str) -> dict[str, Any]:
+    """Acquisition arrays from BART radial k-space (1, samples, spokes, coils, …, time@10) and
+    trajectory (3, samples, spokes, …, time@10 or 1)."""
+    kspace, trajectory = _bart_padded(kspace, source, "k-space"), _bart_padded(trajectory, source, "trajectory")
+    _bart_check_dims(kspace, (_BART_READ, _BART_SPOKE, _BART_COIL, _BART_TIME), source, "k-space")
+    _bart_check_dims(trajectory, (0, _BART_READ, _BART_SPOKE, _BART_TIME), source, "trajectory")
+    n_samples, n_spokes, n_time = (kspace.shape[d] for d in (_BART_READ, _BART_SPOKE, _BART_TIME))
+    if trajectory.shape[0] != 3 or trajectory.shape[1:3] != (n_samples, n_spokes) \
+            or trajectory.shape[_BART_TIME] not in (1, n_time):
+        raise InputError(f"{source}: trajectory dimensions {trajectory.shape[:3]} (time "
+                         f"{trajectory.shape[_BART_TIME]}) do not match k-space (3, {n_samples}, "
+                         f"{n_spokes}) (time {n_time})")
+    scale = max(1.0, float(np.abs(trajectory.real).max()))
+    if np.abs(trajectory.imag).max() > 1e-6 * scale or np.abs(trajectory[2].real).max() > 1e-6 * scale:
+        raise InputError(f"{source}: the trajectory must be real with a zero third (kz) row")
+    # (samples, spokes, coils, time) → (time, spokes, coils, samples): acquisition = (TR, spoke).
+    samples = _bart_kept(kspace, (_BART_READ, _BART_SPOKE, _BART_COIL, _BART_TIME)).transpose(3, 1, 2, 0)
+    points = np.broadcast_to(_bart_kept(trajectory, (0, _BART_READ, _BART_SPOKE, _BART_TIME))[:2].real,
+                             (2, n_samples, n_spokes, n_time)).transpose(3, 2, 1, 0)
+    n_acquisitions = n_time * n_spokes
+    return {"kspace": samples.reshape(n_acquisitions, kspace.shape[_BART_COIL], n_samples),
+            "trajectory": points.reshape(n_acquisitions, n_samples, 2),
+            "repetition": np.repeat(np.arange(n_time), n_spokes),
+            "inversion": np.tile(np.arange(n_spokes), n_time),
+            "spoke": np.tile(np.arange(n_spokes), n_time)}
+
+
+def read_bart_raw(kspace_base: str | os.PathLike, traj_base: str | os.PathLike,
+                  protocol: str | os.PathLike | Mapping[str, Any]) -> RawData:
+    """Read BART radial k-space and trajectory (.cfl/.hdr) with a protocol TOML file or dict.
+
+    Layout and mapping: docs/formats.md, "BART". Spoke j of time frame t is read as acquired
+    in TR t of inversion experiment j (one spoke per TR and inversion).
+    """
+    table, where = _bart_table(protocol)
+    return _bart_raw(kspace_base, traj_base, table, where)
+
+
+def _bart_table(protocol: str | os.PathLike | Mapping[str, Any]) -> tuple[dict[str, Any], str]:
+    """(protocol table, its name for messages) from a TOML file or a dict."""
+    if isinstance(protocol, Mapping):
+        return dict(protocol), "protocol"
+    return read_toml(protocol, "protocol file"), str(protocol)
+
+
+def _bart_raw(kspace_base: str | os.PathLike, traj_base: str | os.PathLike,
+              table: Mapping[str, Any], where: str, given: ProtocolTable | None = None) -> RawData:
+    fields, geometry = _bart_protocol_fields(table, where, given)
+    source = os.fspath(kspace_base)
+    arrays = _bart_acquisitions(read_cfl(kspace_base), read_cfl(traj_base), source)
+    return assemble_raw(source, fields, **arrays, **geometry)
+
+
+def read_bart_description(path: Path, kspace: str | None = None,
+                          given: ProtocolTable | None = None) -> RawData:
+    """BART raw data described by a TOML file with keys kspace, trajectory (BART file bases
+    relative to the TOML file), image_size, fov_m and the protocol keys; kspace defaults to the
+    TOML file's own base name when ``<base>.hdr`` lies beside it. `given` (a ``--protocol``
+    table) overrides the file's protocol values."""
+    table, where = _bart_table(path)
+    if kspace is None and path.with_suffix(".hdr").exists():
+        kspace = path.stem
+    bases = {}
+    for key, default in (("kspace", kspace), ("trajectory", None)):
+        value = table.pop(key, default)
+        if not isinstance(value, str):
+            raise InputError(f"{where}: needs an entry {key} = \"<BART file base>\"")
+        bases[key] = path.parent / value
+    return _bart_raw(bases["kspace"], bases["trajectory"], table, where, given)
+
+
+def bart_image(array: np.ndarray, source: str) -> np.ndarray:
+    """A BART image (x, y, 1, …) as our (ny, nx) array indexed [iy, ix]."""
+    if array.ndim < 2 or any(size != 1 for size in array.shape[2:]):
+        raise InputError(f"{source}: a BART image must have dimensions (x, y, 1, ...), got {array.shape}")
+    return array.reshape(array.shape[:2], order="F").T
+

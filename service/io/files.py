@@ -1,0 +1,184 @@
+"""HDF5 and file helpers shared by the format modules of service.io (h5py lives in this package).
+
+Opening, atomic writing, typed dataset and attribute reads, format/version checks, and the
+common header of every output file. Every failure with a user's file is one InputError line
+that names the file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import os
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Iterator, Mapping
+
+import h5py
+import numpy as np
+
+from service import atomic
+from service.errors import InputError
+
+def first_line(error: BaseException) -> str:
+    text = str(error).strip() or type(error).__name__
+    return text.splitlines()[0]
+
+
+def existing_file(path: str | os.PathLike) -> Path:
+    """`path` as a Path, or InputError if it is no readable, non-empty file."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: no such file")
+    if not path.is_file():
+        raise InputError(f"{path}: is not a file")
+    if path.stat().st_size == 0:
+        raise InputError(f"{path}: the file is empty")
+    return path
+
+
+@contextlib.contextmanager
+def open_hdf5(path: str | os.PathLike) -> Iterator[h5py.File]:
+    """Open an HDF5 file for reading; failures, also while reading, become one-line InputErrors."""
+    path = existing_file(path)
+    if not h5py.is_hdf5(path):
+        raise InputError(f"{path}: is not an HDF5 file")
+    try:
+        with h5py.File(path, "r") as file:
+            yield file
+    except (OSError, RuntimeError) as error:
+        raise InputError(f"{path}: cannot read the HDF5 file, is it truncated or damaged? "
+                         f"({first_line(error)})") from None
+
+
+@contextlib.contextmanager
+def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path beside `path`, renamed to `path` on success (service/atomic.py);
+    a missing directory or a failed write is an InputError."""
+    final = Path(path)
+    if not final.parent.is_dir():
+        raise InputError(f"{final}: the directory {final.parent} does not exist")
+    try:
+        with atomic.replacing(final) as temporary:
+            yield temporary
+    except OSError as error:
+        raise InputError(f"{final}: cannot write the file ({first_line(error)})") from None
+
+
+def dataset(file: h5py.File, name: str, kinds: str, expected: str) -> np.ndarray:
+    """Read dataset `name`, requiring a numpy dtype kind among `kinds` (e.g. "c", "iu")."""
+    node = file.get(name)
+    if not isinstance(node, h5py.Dataset):
+        raise InputError(f"{file.filename}: has no dataset /{name.lstrip('/')}")
+    if node.dtype.kind not in kinds:
+        raise InputError(f"{file.filename}: /{name.lstrip('/')} has data type {node.dtype}, expected {expected}")
+    return node[()]
+
+
+def attribute(file: h5py.File, name: str) -> Any:
+    """Attribute `name` of the root group, strings decoded; InputError if missing."""
+    if name not in file.attrs:
+        raise InputError(f"{file.filename}: has no attribute {name!r}")
+    value = file.attrs[name]
+    if isinstance(value, bytes):
+        return value.decode("utf-8", errors="replace")
+    return value.item() if isinstance(value, np.generic) else value
+
+
+def format_of(file: h5py.File) -> str | None:
+    """The root ``format`` attribute, or None."""
+    found = file.attrs.get("format")
+    return found.decode(errors="replace") if isinstance(found, bytes) else found
+
+
+def format_note(found: str | None) -> str:
+    return f"format attribute {found!r}" if found is not None else "no format attribute"
+
+
+def check_format(file: h5py.File, expected: str, version: int) -> None:
+    found = format_of(file)
+    if found != expected:
+        raise InputError(f"{file.filename}: is not a {expected} file ({format_note(found)})")
+    found_version = attribute(file, "version")
+    if not isinstance(found_version, int) or not 1 <= found_version <= version:
+        raise InputError(f"{file.filename}: {expected} version {found_version!r} is not supported "
+                         f"(this blochmap reads up to {version})")
+
+
+def write_attributes(node: h5py.HLObject, attrs: Mapping[str, Any]) -> None:
+    for name, value in attrs.items():
+        node.attrs[name] = value
+
+
+def json_default(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, os.PathLike):
+        return os.fspath(value)
+    raise TypeError(f"cannot store {type(value).__name__} {value!r} in the JSON config attribute")
+
+
+def config_json(config: Any) -> str:
+    """The configuration as a JSON string (from a dict, a dataclass or a JSON string)."""
+    if isinstance(config, str):
+        json.loads(config)
+        return config
+    if dataclasses.is_dataclass(config) and not isinstance(config, type):
+        config = dataclasses.asdict(config)
+    if not isinstance(config, Mapping):
+        raise ValueError(f"config must be a mapping, a dataclass or a JSON string, got {type(config).__name__}")
+    return json.dumps(config, sort_keys=True, default=json_default)
+
+
+def attribute_value(name: str, value: Any) -> Any:
+    """`value` in a form HDF5 attributes hold: str, number, bool, numeric or string array."""
+    if isinstance(value, (str, bool, int, float, np.number, np.bool_)):
+        return value
+    array = np.asarray(value)
+    if array.dtype.kind == "U":
+        return array.astype(h5py.string_dtype())
+    if array.dtype.kind not in "biuf":
+        raise ValueError(f"attribute {name!r} must be a string, a number or an array of them, "
+                         f"got {type(value).__name__}")
+    return array
+
+
+def output_header(kind: str, version: int, attrs: Mapping[str, Any], skip: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Root attributes of an output file: format, versions, then `attrs` (None values omitted)."""
+    values = {"format": kind, "version": version, "blochmap_version": package_version()}
+    values.update({name: attribute_value(name, value) for name, value in attrs.items()
+                   if value is not None and name not in skip})
+    return values
+
+
+def package_version() -> str:
+    """The installed blochmap version ("unknown" when running from an uninstalled tree)."""
+    try:
+        return metadata.version("blochmap")
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def dataset_units(group: h5py.Group) -> dict[str, str]:
+    """The ``units`` attribute of every dataset directly in `group` ("" if none)."""
+    found = {}
+    for name, node in group.items():
+        if isinstance(node, h5py.Dataset):
+            unit = node.attrs.get("units", "")
+            found[name] = unit.decode() if isinstance(unit, bytes) else str(unit)
+    return found
+
+
+def read_group(group: h5py.Group) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    """(datasets, units) of the datasets directly in `group`."""
+    units = dataset_units(group)
+    return {name: group[name][()] for name in units}, units
+
+
+def root_attributes(file: h5py.File) -> dict[str, Any]:
+    return {name: attribute(file, name) for name in file.attrs}
+
+

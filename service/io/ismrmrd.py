@@ -1,0 +1,460 @@
+"""ISMRMRD HDF5 raw data (docs/formats.md, "ISMRMRD"), as scanners' converters write it.
+
+The XML header is parsed and written with the official ``ismrmrd`` package (schema-typed
+classes), and the acquisition flags are its constants. The acquisition table
+``/dataset/data`` is read in one vectorised h5py read (the official per-acquisition reader is
+two orders of magnitude slower on a single-shot scan of 10⁵ readouts).
+
+What is read, per acquisition (docs/formats.md lists the fields with their source):
+
+* noise scans (ACQ_IS_NOISE_MEASUREMENT) → the coil noise covariance Ψ;
+* other non-imaging scans (calibration, navigator, phase correction, dummy, feedback …) are
+  skipped;
+* imaging readouts: ``discard_pre``/``discard_post`` samples are trimmed (data and
+  trajectory), ACQ_IS_REVERSE readouts are reversed, ``center_sample`` is checked against the
+  trajectory, ``idx.slice`` gives the slice (each its own 2D problem), ``idx.average`` is
+  averaged; ``contrast``, ``phase``, ``kspace_encode_step_2`` and ``segment`` must not vary.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+import xml.etree.ElementTree as ElementTree
+from typing import Any
+
+import h5py
+import ismrmrd
+import ismrmrd.xsd as schema
+import numpy as np
+from xsdata.exceptions import ConverterWarning
+
+from service.errors import InputError
+from service.io import files
+from service.io.raw import (PROTOCOL_KEYS, ProtocolTable, RawData, SliceGeometry, assemble_raw,
+                            metres_from_mm, mm_from_metres, ms_from_seconds, protocol_fields,
+                            seconds_from_ms)
+
+ISMRMRD_NAMESPACE = "http://www.ismrm.org/ISMRMRD"
+
+NON_IMAGING_FLAGS = (
+    ismrmrd.ACQ_IS_NOISE_MEASUREMENT, ismrmrd.ACQ_IS_PARALLEL_CALIBRATION,
+    ismrmrd.ACQ_IS_NAVIGATION_DATA, ismrmrd.ACQ_IS_PHASECORR_DATA, ismrmrd.ACQ_IS_HPFEEDBACK_DATA,
+    ismrmrd.ACQ_IS_DUMMYSCAN_DATA, ismrmrd.ACQ_IS_RTFEEDBACK_DATA,
+    ismrmrd.ACQ_IS_SURFACECOILCORRECTIONSCAN_DATA, ismrmrd.ACQ_IS_PHASE_STABILIZATION_REFERENCE,
+    ismrmrd.ACQ_IS_PHASE_STABILIZATION,
+)
+"""Flags of acquisitions that are not image data (ACQ_IS_PARALLEL_CALIBRATION_AND_IMAGING is)."""
+
+REFUSED_COUNTERS = ("contrast", "phase", "kspace_encode_step_2", "segment")
+"""idx counters that must not vary: blochmap has no meaning for them in a 2D IR-bSSFP scan."""
+
+_STRING_KEYS = ("inversion", "sequence_type", "receiver_phase")
+_TRAJECTORY_KINDS = {"radial": "radial", "goldenangle": "radial", "cartesian": "cartesian"}
+
+# Placeholders the ISMRMRD schema requires but the on-resonance 2D model does not use.
+_H1_FREQUENCY_HZ = 123_200_000
+_SLICE_THICKNESS_MM = 5.0
+
+_IDX = np.dtype([
+    ("kspace_encode_step_1", "<u2"), ("kspace_encode_step_2", "<u2"), ("average", "<u2"),
+    ("slice", "<u2"), ("contrast", "<u2"), ("phase", "<u2"), ("repetition", "<u2"),
+    ("set", "<u2"), ("segment", "<u2"), ("user", "<u2", (8,)),
+])
+_HEAD = np.dtype([
+    ("version", "<u2"), ("flags", "<u8"), ("measurement_uid", "<u4"), ("scan_counter", "<u4"),
+    ("acquisition_time_stamp", "<u4"), ("physiology_time_stamp", "<u4", (3,)),
+    ("number_of_samples", "<u2"), ("available_channels", "<u2"), ("active_channels", "<u2"),
+    ("channel_mask", "<u8", (16,)), ("discard_pre", "<u2"), ("discard_post", "<u2"),
+    ("center_sample", "<u2"), ("encoding_space_ref", "<u2"), ("trajectory_dimensions", "<u2"),
+    ("sample_time_us", "<f4"), ("position", "<f4", (3,)), ("read_dir", "<f4", (3,)),
+    ("phase_dir", "<f4", (3,)), ("slice_dir", "<f4", (3,)), ("patient_table_position", "<f4", (3,)),
+    ("idx", _IDX), ("user_int", "<i4", (8,)), ("user_float", "<f4", (8,)),
+])
+ACQUISITION_DTYPE = np.dtype([
+    ("head", _HEAD),
+    ("traj", h5py.vlen_dtype(np.dtype("<f4"))),
+    ("data", h5py.vlen_dtype(np.dtype("<f4"))),
+])
+"""The compound type of ``/dataset/data`` as the official ISMRMRD library writes it (v1)."""
+
+
+def _flag_mask(*bits: int) -> np.uint64:
+    """Bit mask of ISMRMRD flags (flag n has the value 1 << (n − 1))."""
+    return np.uint64(sum(1 << (bit - 1) for bit in bits))
+
+
+# --- the XML header -------------------------------------------------------------------------
+
+
+def _header(text: str, source: str) -> schema.ismrmrdHeader:
+    """The schema-typed header; anything else is one InputError line."""
+    try:
+        root = ElementTree.fromstring(text)
+    except ElementTree.ParseError as error:
+        raise InputError(f"{source}: /dataset/xml is not well-formed XML ({error})") from None
+    if root.tag not in ("ismrmrdHeader", f"{{{ISMRMRD_NAMESPACE}}}ismrmrdHeader"):
+        raise InputError(f"{source}: /dataset/xml is not an ISMRMRD header (root element {root.tag!r})")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", ConverterWarning)  # a value of the wrong type
+            return schema.CreateFromDocument(text)
+    except (ValueError, TypeError, ConverterWarning) as error:
+        raise InputError(f"{source}: /dataset/xml does not follow the ISMRMRD schema "
+                         f"({' '.join(str(error).split())})") from None
+
+
+def _geometry(header: schema.ismrmrdHeader, source: str) -> dict[str, Any]:
+    """Trajectory kind, image shape (ny, nx), FOV [m] and slice thickness [m]."""
+    if len(header.encoding) != 1:
+        raise InputError(f"{source}: the XML header has {len(header.encoding)} encodings; "
+                         "blochmap reads files with exactly one")
+    encoding = header.encoding[0]
+    kind = getattr(encoding.trajectory, "value", str(encoding.trajectory))
+    if kind not in _TRAJECTORY_KINDS:
+        raise InputError(f"{source}: encoding/trajectory {kind!r} is not supported (radial or cartesian)")
+    matrix, fov = encoding.reconSpace.matrixSize, encoding.reconSpace.fieldOfView_mm
+    if matrix.z not in (None, 1):
+        raise InputError(f"{source}: encoding/reconSpace/matrixSize/z is {matrix.z}; "
+                         "blochmap reconstructs 2D slices")
+    encoded_fov = encoding.encodedSpace.fieldOfView_mm
+    return {"trajectory_kind": _TRAJECTORY_KINDS[kind], "image_shape": (matrix.y, matrix.x),
+            "fov": (metres_from_mm(fov.y), metres_from_mm(fov.x)),
+            "thickness": metres_from_mm(encoded_fov.z or fov.z or _SLICE_THICKNESS_MM)}
+
+
+def _one(values: list, name: str, source: str) -> float | None:
+    """The value of a repeatable sequence parameter that blochmap needs once (None if absent)."""
+    if not values:
+        return None
+    if len(set(values)) > 1:
+        raise InputError(f"{source}: sequenceParameters has {len(values)} different {name} values "
+                         f"({', '.join(f'{v:g}' for v in values[:4])}); blochmap needs one")
+    return float(values[0])
+
+
+def _found_protocol(header: schema.ismrmrdHeader, source: str) -> dict[str, Any]:
+    """Protocol-table values (TOML keys and units) that the header holds.
+
+    sequenceParameters gives TR, TE [ms], the flip angle (repeated once per TR for a variable
+    train) and sequence_type; userParameterDouble/String entries named like a protocol key
+    (rf_duration_s, bwtp, rf_window, inversion, receiver_phase, …) add to or override them.
+    """
+    found: dict[str, Any] = {}
+    sequence = header.sequenceParameters
+    if sequence is not None:
+        tr, te = _one(sequence.TR, "TR", source), _one(sequence.TE, "TE", source)
+        found["tr_s"] = None if tr is None else seconds_from_ms(tr)
+        found["te_s"] = None if te is None else seconds_from_ms(te)
+        angles = [float(angle) for angle in sequence.flipAngle_deg]
+        if angles:
+            found["flip_angle_deg"] = angles[0]
+            found["flip_angles_deg"] = tuple(angles) if len(angles) > 1 else None
+        if sequence.sequence_type:
+            found["sequence_type"] = sequence.sequence_type
+    user = header.userParameters
+    if user is not None:
+        for entry in user.userParameterDouble + user.userParameterLong:
+            if entry.name in PROTOCOL_KEYS and entry.name not in _STRING_KEYS:
+                found[entry.name] = float(entry.value)
+        for entry in user.userParameterString:
+            if entry.name in _STRING_KEYS:
+                found[entry.name] = entry.value
+    return {key: value for key, value in found.items() if value is not None}
+
+
+def _xml_text(file: h5py.File) -> str:
+    node = file.get("dataset/xml")
+    if not isinstance(node, h5py.Dataset):
+        raise InputError(f"{file.filename}: has no /dataset/xml header; is it an ISMRMRD file?")
+    value = node[()]
+    if isinstance(value, np.ndarray):
+        if value.size != 1:
+            raise InputError(f"{file.filename}: /dataset/xml holds {value.size} entries, expected one header")
+        value = value.reshape(-1)[0]
+    if isinstance(value, bytes):
+        try:
+            value = value.decode("utf-8")
+        except UnicodeDecodeError:
+            raise InputError(f"{file.filename}: /dataset/xml is not UTF-8 text") from None
+    if not isinstance(value, str):
+        raise InputError(f"{file.filename}: /dataset/xml is not text (data type {node.dtype})")
+    return value
+
+
+# --- the acquisition table -----------------------------------------------------------------
+
+
+def _table(file: h5py.File) -> np.ndarray:
+    """The acquisition table /dataset/data, after checking its compound type."""
+    node = file.get("dataset/data")
+    if not isinstance(node, h5py.Dataset):
+        raise InputError(f"{file.filename}: has no /dataset/data acquisitions")
+    names = node.dtype.names or ()
+    if not {"head", "traj", "data"} <= set(names):
+        raise InputError(f"{file.filename}: /dataset/data is not an ISMRMRD acquisition table "
+                         f"(fields {list(names)}, expected head, traj, data)")
+    for field in ("traj", "data"):
+        base = h5py.check_vlen_dtype(node.dtype.fields[field][0])
+        if base is None or base.kind != "f":
+            raise InputError(f"{file.filename}: /dataset/data field {field} has the wrong data type "
+                             "(expected variable-length float32)")
+    head = node.dtype.fields["head"][0]
+    missing = [name for name in _HEAD.names if name not in (head.names or ())]
+    if "idx" in (head.names or ()):
+        missing += [f"idx.{name}" for name in _IDX.names if name not in (head.fields["idx"][0].names or ())]
+    if missing:
+        raise InputError(f"{file.filename}: /dataset/data head lacks {', '.join(missing)}")
+    if node.ndim != 1 or node.shape[0] == 0:
+        raise InputError(f"{file.filename}: /dataset/data holds no acquisitions")
+    return node[()]
+
+
+def _constant(values: np.ndarray, name: str, source: str) -> int:
+    distinct = np.unique(values)
+    if distinct.size != 1:
+        raise InputError(f"{source}: head.{name} varies between imaging acquisitions "
+                         f"({distinct[:4].tolist()} ...); blochmap needs it constant")
+    return int(distinct[0])
+
+
+def _stacked(column: np.ndarray, length: int, name: str, source: str) -> np.ndarray:
+    """Stack a column of variable-length float arrays into (n, length) float32."""
+    lengths = np.fromiter((entry.size for entry in column), dtype=np.int64, count=column.size)
+    wrong = np.flatnonzero(lengths != length)
+    if wrong.size:
+        raise InputError(f"{source}: acquisition {wrong[0]} has {lengths[wrong[0]]} {name} values, "
+                         f"expected {length}")
+    if length == 0:
+        return np.zeros((column.size, 0), np.float32)
+    return np.concatenate(list(column)).astype(np.float32, copy=False).reshape(column.size, length)
+
+
+def noise_covariance(noise: np.ndarray, n_coils: int, source: str) -> np.ndarray | None:
+    """Ψ = X Xᴴ / n over all samples X (n_coils, n) of the noise-scan rows, or None if none."""
+    if noise.size == 0:
+        return None
+    channels = noise["head"]["active_channels"]
+    if np.any(channels != n_coils):
+        raise InputError(f"{source}: noise scans have {int(channels[channels != n_coils][0])} coils, "
+                         f"the imaging data {n_coils}")
+    samples = np.concatenate([np.asarray(row, np.float32).view(np.complex64).reshape(n_coils, -1)
+                              for row in noise["data"]], axis=1).astype(np.complex128)
+    if samples.shape[1] < n_coils:
+        raise InputError(f"{source}: the noise scans hold {samples.shape[1]} samples per coil, "
+                         f"too few for a {n_coils}-coil noise covariance")
+    return samples @ samples.conj().T / samples.shape[1]
+
+
+def _readouts(table: np.ndarray, trajectory_kind: str, source: str) -> dict[str, Any]:
+    """k-space (n, coils, samples) and trajectory (n, samples, 2) of imaging rows, trimmed by
+    discard_pre/post, reversed where flagged ACQ_IS_REVERSE, centre sample checked."""
+    head = table["head"]
+    n_samples, n_coils, n_dims, pre, post = (_constant(head[name], name, source) for name in (
+        "number_of_samples", "active_channels", "trajectory_dimensions", "discard_pre", "discard_post"))
+    kept = slice(pre, n_samples - post)
+    if pre + post >= n_samples:
+        raise InputError(f"{source}: discard_pre {pre} + discard_post {post} leave none of the "
+                         f"{n_samples} samples")
+    data = _stacked(table["data"], 2 * n_coils * n_samples, "data", source)
+    kspace = data.view(np.complex64).reshape(table.size, n_coils, n_samples)[:, :, kept]
+    reverse = (head["flags"].astype(np.uint64) & _flag_mask(ismrmrd.ACQ_IS_REVERSE)) != 0
+    kspace[reverse] = kspace[reverse, :, ::-1]
+    centre = int(head["center_sample"][0]) - pre
+    if trajectory_kind == "cartesian":
+        if head["center_sample"].any() and centre != kspace.shape[2] // 2:
+            raise InputError(f"{source}: center_sample {centre + pre} is not the middle of the "
+                             f"{kspace.shape[2]} kept samples; blochmap needs full echoes")
+        return {"kspace": kspace, "trajectory": None}
+    if n_dims not in (2, 3):
+        raise InputError(f"{source}: head.trajectory_dimensions is {n_dims}; radial data needs 2")
+    points = _stacked(table["traj"], n_dims * n_samples, "traj", source).reshape(
+        table.size, n_samples, n_dims)[:, kept]
+    if n_dims == 3 and np.abs(points[..., 2]).max() > 0:
+        raise InputError(f"{source}: the trajectory has a kz component; blochmap reconstructs 2D slices")
+    trajectory = points[..., :2]
+    if head["center_sample"].any():  # in the order acquired (ISMRMRD: 0 when not set)
+        nearest = np.argmin(np.linalg.norm(trajectory, axis=-1), axis=1)
+        if np.abs(nearest - centre).max() > 1:
+            raise InputError(f"{source}: center_sample {centre + pre} disagrees with the trajectory, "
+                             f"whose k = 0 lies at sample {int(np.median(nearest)) + pre}")
+    trajectory[reverse] = trajectory[reverse, ::-1]
+    return {"kspace": kspace, "trajectory": trajectory}
+
+
+def _check_counters(idx: np.ndarray, source: str) -> None:
+    for name in REFUSED_COUNTERS:
+        distinct = np.unique(idx[name])
+        if distinct.size > 1:
+            raise InputError(f"{source}: idx.{name} varies ({distinct[:4].tolist()} ...); blochmap "
+                             f"reconstructs one {name.replace('_', ' ')} per file (split the file)")
+
+
+def _averaged(arrays: dict[str, Any], average: np.ndarray, source: str) -> dict[str, Any]:
+    """Average the acquisitions that differ only in idx.average (all other indices equal)."""
+    if np.unique(average).size == 1:
+        return arrays
+    keys = np.stack([arrays[name] for name in ("slice", "inversion", "repetition", "spoke")])
+    groups, group_of, counts = np.unique(keys, axis=1, return_inverse=True, return_counts=True)
+    if np.any(counts != counts[0]):
+        raise InputError(f"{source}: readouts repeat unevenly over idx.average "
+                         f"({sorted(set(counts.tolist()))} averages per readout)")
+    group_of = group_of.reshape(-1)
+    first = np.zeros(groups.shape[1], np.int64)
+    first[group_of[::-1]] = np.arange(group_of.size)[::-1]
+    kspace = np.zeros((groups.shape[1],) + arrays["kspace"].shape[1:], np.complex128)
+    np.add.at(kspace, group_of, arrays["kspace"])
+    result = {name: arrays[name][first] for name in ("slice", "inversion", "repetition", "spoke")}
+    result["kspace"] = (kspace / counts[0]).astype(np.complex64)
+    trajectory = arrays["trajectory"]
+    if trajectory is not None and not np.allclose(trajectory, trajectory[first][group_of], atol=1e-4):
+        raise InputError(f"{source}: averaged readouts (idx.average) have different trajectories")
+    result["trajectory"] = None if trajectory is None else trajectory[first]
+    return result
+
+
+def _slice_geometries(head: np.ndarray, slices: np.ndarray, thickness: float) -> tuple[SliceGeometry, ...]:
+    """Geometry of every slice (ascending index) from its first imaging readout's header."""
+    geometries = []
+    for index in np.unique(slices):
+        row = head[np.flatnonzero(slices == index)[0]]
+        geometries.append(SliceGeometry(
+            position=tuple(metres_from_mm(float(v)) for v in row["position"]),
+            read_dir=tuple(row["read_dir"]), phase_dir=tuple(row["phase_dir"]),
+            slice_dir=tuple(row["slice_dir"]), thickness=thickness))
+    return tuple(geometries)
+
+
+def _imaging_arrays(table: np.ndarray, trajectory_kind: str, thickness: float, source: str) -> dict[str, Any]:
+    """RawData arrays (k-space, trajectory, indices, noise covariance, geometry) of a table."""
+    flags = table["head"]["flags"].astype(np.uint64)
+    imaging = (flags & _flag_mask(*NON_IMAGING_FLAGS)) == 0
+    if not imaging.any():
+        raise InputError(f"{source}: /dataset/data holds no imaging acquisitions "
+                         "(all are noise, calibration or other non-image scans)")
+    noise = table[(flags & _flag_mask(ismrmrd.ACQ_IS_NOISE_MEASUREMENT)) != 0]
+    table = table[imaging]
+    head, idx = table["head"], table["head"]["idx"]
+    _check_counters(idx, source)
+    arrays = _readouts(table, trajectory_kind, source)
+    arrays.update(repetition=idx["repetition"].astype(np.int64), inversion=idx["set"].astype(np.int64),
+                  spoke=idx["kspace_encode_step_1"].astype(np.int64), slice=idx["slice"].astype(np.int64))
+    geometry = _slice_geometries(head, arrays["slice"], thickness)
+    arrays = _averaged(arrays, idx["average"], source)
+    arrays["noise_covariance"] = noise_covariance(noise, arrays["kspace"].shape[1], source)
+    has_geometry = any(np.any(np.asarray(g.read_dir)) for g in geometry)
+    arrays["geometry"] = geometry if has_geometry else None
+    return arrays
+
+
+def read_ismrmrd(path: str | os.PathLike, protocol: ProtocolTable | None = None) -> RawData:
+    """Read an ISMRMRD HDF5 raw-data file (layout: docs/formats.md, "ISMRMRD").
+
+    `protocol` (a ``--protocol`` table) supplies what the header lacks and overrides what it
+    has. Raises InputError with one line naming the file for anything that cannot be used.
+    """
+    source = str(path)
+    with files.open_hdf5(path) as file:
+        header = _header(_xml_text(file), source)
+        geometry = _geometry(header, source)
+        found = _found_protocol(header, source)
+        table = _table(file)
+    fields = protocol_fields(found, protocol, source)
+    fields["trajectory_kind"] = geometry["trajectory_kind"]
+    arrays = _imaging_arrays(table, geometry["trajectory_kind"], geometry["thickness"], source)
+    _check_flip_angle_count(fields.get("flip_angles_deg"), int(arrays["repetition"].max()) + 1, source)
+    return assemble_raw(source, fields, image_shape=geometry["image_shape"], fov=geometry["fov"], **arrays)
+
+
+def _check_flip_angle_count(flip_angles: tuple | None, n_repetitions: int, source: str) -> None:
+    """InputError unless the per-TR flip angles number one per TR."""
+    if flip_angles is not None and len(flip_angles) != n_repetitions:
+        raise InputError(f"{source}: the protocol has {len(flip_angles)} per-TR flip angles "
+                         f"but the data have {n_repetitions} TRs (give one flip angle, or one per TR)")
+
+
+# --- writing ----------------------------------------------------------------------------------
+
+
+def _limit(values: np.ndarray, center: int = 0) -> schema.limitType:
+    return schema.limitType(minimum=0, maximum=int(values.max()), center=center)
+
+
+def header_xml(raw: RawData) -> str:
+    """The ISMRMRD XML header of `raw` (schema-typed, from the official package)."""
+    p, (ny, nx), (fov_y, fov_x) = raw.protocol, raw.image_shape, raw.fov
+    thickness = mm_from_metres(raw.geometry[0].thickness) if raw.geometry else _SLICE_THICKNESS_MM
+    encoded_fov_x = mm_from_metres(fov_x) * raw.n_samples / nx
+    space = {name: schema.encodingSpaceType(
+        matrixSize=schema.matrixSizeType(x=size[0], y=size[1], z=1),
+        fieldOfView_mm=schema.fieldOfViewMm(x=fov[0], y=fov[1], z=thickness))
+        for name, size, fov in (("encodedSpace", (raw.n_samples, ny), (encoded_fov_x, mm_from_metres(fov_y))),
+                                ("reconSpace", (nx, ny), (mm_from_metres(fov_x), mm_from_metres(fov_y))))}
+    centre = ny // 2 if p.trajectory_kind == "cartesian" else 0
+    limits = schema.encodingLimitsType(
+        kspace_encoding_step_1=_limit(raw.spoke, centre), slice=_limit(raw.slice),
+        repetition=_limit(raw.repetition), set=_limit(raw.inversion))
+    encoding = schema.encodingType(**space, encodingLimits=limits,
+                                   trajectory=schema.trajectoryType(p.trajectory_kind))
+    angles = [p.flip_angle_deg] if p.flip_angles_deg is None else list(p.flip_angles_deg)
+    sequence = schema.sequenceParametersType(
+        TR=[ms_from_seconds(p.tr)], TE=[ms_from_seconds(p.te)], TI=[0.0], flipAngle_deg=angles,
+        sequence_type=p.sequence_type)
+    user = schema.userParametersType(
+        userParameterDouble=[schema.userParameterDoubleType(name=name, value=value) for name, value in
+                             (("rf_duration_s", p.rf_duration), ("bwtp", p.bwtp), ("rf_window", p.rf_window))],
+        userParameterString=[schema.userParameterStringType(name=name, value=value) for name, value in
+                             (("inversion", p.inversion), ("receiver_phase", p.receiver_phase))])
+    header = schema.ismrmrdHeader(
+        acquisitionSystemInformation=schema.acquisitionSystemInformationType(receiverChannels=raw.n_coils),
+        experimentalConditions=schema.experimentalConditionsType(H1resonanceFrequency_Hz=_H1_FREQUENCY_HZ),
+        encoding=[encoding], sequenceParameters=sequence, userParameters=user)
+    return schema.ToXML(header)
+
+
+def acquisition_table(raw: RawData) -> np.ndarray:
+    """The /dataset/data compound rows for `raw`; head fields blochmap does not use are zero."""
+    largest = max(raw.n_samples, raw.n_coils, int(raw.spoke.max()), int(raw.repetition.max()),
+                  int(raw.inversion.max()), int(raw.slice.max()))
+    if largest > np.iinfo(np.uint16).max:
+        raise InputError(f"{raw.source or 'raw data'}: a size or index ({largest}) exceeds the "
+                         "16-bit fields of the ISMRMRD acquisition header")
+    table = np.zeros(raw.n_acquisitions, ACQUISITION_DTYPE)
+    head = table["head"]
+    head["version"] = 1
+    head["scan_counter"] = np.arange(raw.n_acquisitions)
+    head["number_of_samples"] = raw.n_samples
+    head["available_channels"] = head["active_channels"] = raw.n_coils
+    head["center_sample"] = raw.n_samples // 2
+    for name, values in (("kspace_encode_step_1", raw.spoke), ("repetition", raw.repetition),
+                         ("set", raw.inversion), ("slice", raw.slice)):
+        head["idx"][name] = values
+    if raw.geometry is not None:
+        position = {index: geometry for index, geometry in zip(raw.slice_indices, raw.geometry)}
+        for name in ("position", "read_dir", "phase_dir", "slice_dir"):
+            scale = mm_from_metres(1.0) if name == "position" else 1.0
+            head[name] = np.array([getattr(position[s], name) for s in raw.slice]) * scale
+    samples = np.ascontiguousarray(raw.kspace).view(np.float32).reshape(raw.n_acquisitions, -1)
+    if raw.trajectory is None:
+        points = np.zeros((raw.n_acquisitions, 0), np.float32)
+    else:
+        head["trajectory_dimensions"] = 2
+        points = np.ascontiguousarray(raw.trajectory).reshape(raw.n_acquisitions, -1)
+    table["head"] = head
+    for row in range(raw.n_acquisitions):
+        table["data"][row] = samples[row]
+        table["traj"][row] = points[row]
+    return table
+
+
+def write_ismrmrd(path: str | os.PathLike, raw: RawData) -> None:
+    """Write `raw` as an ISMRMRD HDF5 file (the layout :func:`read_ismrmrd` and the official
+    ISMRMRD tools read), atomically. The noise covariance is not written (ISMRMRD stores noise
+    scans, not their covariance; the native layout keeps it)."""
+    header = header_xml(raw)
+    table = acquisition_table(raw)
+    with files.atomic_output(path) as temporary, h5py.File(temporary, "w") as file:
+        group = file.create_group("dataset")
+        xml = group.create_dataset("xml", shape=(1,), dtype=h5py.string_dtype("ascii"))
+        xml[0] = header.encode("ascii")
+        group.create_dataset("data", data=table, maxshape=(None,), chunks=(min(table.size, 1024),))

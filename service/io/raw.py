@@ -1,0 +1,518 @@
+"""The raw-data model shared by every reader and writer: protocol, acquisitions, slices, noise.
+
+No file format lives here (and no h5py): the format modules of this package read their files
+into one frozen, validated :class:`RawData` and write it back. A protocol can be completed or
+overridden by a protocol table (``--protocol FILE.toml``, a watch ``[protocol]`` table or
+sidecar) whose keys are :data:`PROTOCOL_KEYS`; :func:`protocol_fields` merges such a table with
+what a file's header holds and names every missing value at once.
+
+Units: SI inside (s, m); the flip angle stays in degrees as the user gave it
+(:attr:`Protocol.flip_angle_deg`); the ms/mm of file formats are converted with the helpers
+below and nowhere else.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator, Mapping
+
+import numpy as np
+
+from service.errors import InputError
+
+# --- vocabulary and limits ----------------------------------------------------------------
+
+SEQUENCE_TYPES = ("IR-bSSFP",)
+"""Sequence types the signal model knows."""
+INVERSION_KINDS = ("ideal",)
+"""Inversion pulse models: ``"ideal"`` is an instantaneous 180° rotation."""
+TRAJECTORY_KINDS = ("radial", "cartesian")
+MIN_IMAGE_SIZE = 4
+"""Smallest image edge [pixels]."""
+MAX_IMAGE_SIZE = 1024
+"""Largest image edge [pixels]."""
+TRAJECTORY_MARGIN = 1.01
+"""Trajectory samples may reach ±N/2 times this factor [cycles per FOV]."""
+HAMMING_WINDOW = 0.46
+"""Window parameter of a Hamming-windowed sinc pulse [1]; the default for ``rf_window``."""
+RECEIVER_PHASES = ("auto", "rf", "fixed")
+"""``"rf"``: the receiver (ADC) phase follows the RF phase, so bSSFP data do not alternate from
+TR to TR (scanners, BART, converted ISMRMRD files); ``"fixed"``: the data alternate with the RF
+phase like the magnetisation of ``blochmap simulate``; ``"auto"``: decided from the data."""
+NORMALISED_TRAJECTORY_REACH = 0.5 * TRAJECTORY_MARGIN
+"""A radial trajectory reaching no further than this [cycles per FOV] is in normalised units."""
+
+PROTOCOL_KEYS = {
+    "tr_s": "tr", "te_s": "te", "flip_angle_deg": "flip_angle_deg",
+    "flip_angles_deg": "flip_angles_deg", "rf_duration_s": "rf_duration", "bwtp": "bwtp",
+    "rf_window": "rf_window", "inversion": "inversion", "sequence_type": "sequence_type",
+    "receiver_phase": "receiver_phase",
+}
+"""Protocol table key (TOML, unit in the name) → :class:`Protocol` field."""
+REQUIRED_PROTOCOL_KEYS = ("tr_s", "te_s", "flip_angle_deg", "rf_duration_s", "bwtp")
+"""Keys without a default: a file's header or a protocol table must give them."""
+PROTOCOL_DEFAULTS = {"rf_window": HAMMING_WINDOW, "inversion": "ideal",
+                     "sequence_type": "IR-bSSFP", "receiver_phase": "auto"}
+"""Values used when neither the header nor a protocol table gives them."""
+
+def seconds_from_ms(value: float) -> float:
+    return value / 1000.0
+
+
+def ms_from_seconds(value: float) -> float:
+    return value * 1000.0
+
+
+def metres_from_mm(value: float) -> float:
+    return value / 1000.0
+
+
+def mm_from_metres(value: float) -> float:
+    return value * 1000.0
+
+
+# --- the raw data model -------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class Protocol:
+    """The sequence as the signal model needs it: IR-bSSFP with α/2 – TR/2 preparation.
+
+    Validated on construction; a bad value raises :class:`InputError`.
+    """
+
+    tr: float
+    """Repetition time [s]."""
+    te: float
+    """Echo time, counted from the start of the TR [s]."""
+    flip_angle_deg: float
+    """Nominal flip angle [deg]; the user-interface unit, kept as given."""
+    rf_duration: float
+    """Duration of each sinc RF pulse [s]; must be shorter than TR/2 (α/2 preparation)."""
+    bwtp: float
+    """Bandwidth-time product of the sinc pulse [1]."""
+    rf_window: float
+    """Window parameter α of the sinc pulse [1]: 0 none, 0.46 Hamming, 0.5 Hann."""
+    n_repetitions: int
+    """Number of TRs after each inversion [1] (largest repetition index + 1)."""
+    trajectory_kind: str
+    """``"radial"`` or ``"cartesian"``."""
+    inversion: str = "ideal"
+    """Inversion pulse model, one of :data:`INVERSION_KINDS`."""
+    sequence_type: str = "IR-bSSFP"
+    """Sequence, one of :data:`SEQUENCE_TYPES`."""
+    flip_angles_deg: tuple | None = None
+    """Per-TR flip angles [deg] of a variable flip-angle train (one per TR, each in (0, 180));
+    None: every TR uses :attr:`flip_angle_deg`.  When given, :attr:`flip_angle_deg` is the
+    first TR's value (the α/2 preparation uses half of it)."""
+    receiver_phase: str = "auto"
+    """Receiver phase convention of the data, one of :data:`RECEIVER_PHASES`."""
+
+    def __post_init__(self):
+        for name in ("tr", "te", "flip_angle_deg", "rf_duration", "bwtp", "rf_window"):
+            object.__setattr__(self, name, finite_number(getattr(self, name), name))
+        object.__setattr__(self, "n_repetitions", whole_number(self.n_repetitions, "n_repetitions"))
+        if self.flip_angles_deg is not None:
+            angles = tuple(finite_number(value, "flip_angles_deg") for value in
+                           np.atleast_1d(np.asarray(self.flip_angles_deg, dtype=object)))
+            object.__setattr__(self, "flip_angles_deg", angles)
+        _check_protocol_values(self)
+
+    @property
+    def variable_flip_angles(self) -> bool:
+        """True for a variable flip-angle train (per-TR angles that are not all equal)."""
+        return self.flip_angles_deg is not None and len(set(self.flip_angles_deg)) > 1
+
+    def flip_angles(self) -> np.ndarray:
+        """Flip angle of every TR [deg], shape (n_repetitions,)."""
+        if self.flip_angles_deg is None:
+            return np.full(self.n_repetitions, self.flip_angle_deg)
+        return np.asarray(self.flip_angles_deg, dtype=float)
+
+    def table(self) -> dict[str, Any]:
+        """The protocol as a protocol table (keys of :data:`PROTOCOL_KEYS`, TOML units), as
+        recorded in the maps file."""
+        table = {key: getattr(self, name) for key, name in PROTOCOL_KEYS.items()}
+        if table["flip_angles_deg"] is None:
+            del table["flip_angles_deg"]
+        else:
+            table["flip_angles_deg"] = list(table["flip_angles_deg"])
+        return table
+
+
+def _check_protocol_values(protocol: Protocol) -> None:
+    """Raise InputError for the first physically impossible or unsupported protocol value."""
+    p = protocol
+    problems = [
+        (p.tr <= 0, f"TR must be positive, got {p.tr:g} s"),
+        (p.te <= 0, f"TE must be positive, got {p.te:g} s"),
+        (p.te > p.tr, f"TE ({p.te:g} s) is longer than TR ({p.tr:g} s)"),
+        (not 0 < p.flip_angle_deg < 180,
+         f"flip angle must lie between 0 and 180 degrees (exclusive), got {p.flip_angle_deg:g}"),
+        (p.flip_angles_deg is not None and len(p.flip_angles_deg) != p.n_repetitions,
+         f"{len(p.flip_angles_deg or ())} per-TR flip angles for {p.n_repetitions} TRs"),
+        (p.flip_angles_deg is not None and not all(0 < a < 180 for a in p.flip_angles_deg or ()),
+         "every per-TR flip angle must lie between 0 and 180 degrees (exclusive)"),
+        (p.flip_angles_deg is not None and bool(p.flip_angles_deg)
+         and p.flip_angles_deg[0] != p.flip_angle_deg,
+         f"flip_angle_deg ({p.flip_angle_deg:g}) must equal the first per-TR flip angle"),
+        (p.rf_duration <= 0, f"RF pulse duration must be positive, got {p.rf_duration:g} s"),
+        (p.rf_duration >= p.tr / 2,
+         f"RF pulse duration ({p.rf_duration:g} s) must be shorter than TR/2 ({p.tr / 2:g} s) "
+         "for the alpha/2 - TR/2 preparation"),
+        (p.bwtp <= 0, f"bandwidth-time product bwtp must be positive, got {p.bwtp:g}"),
+        (not 0 <= p.rf_window <= 1, f"rf_window must lie in [0, 1], got {p.rf_window:g}"),
+        (p.n_repetitions < 1, f"there must be at least one repetition, got {p.n_repetitions}"),
+        (p.trajectory_kind not in TRAJECTORY_KINDS,
+         f"unknown trajectory {p.trajectory_kind!r} (known: {', '.join(TRAJECTORY_KINDS)})"),
+        (p.inversion not in INVERSION_KINDS,
+         f"unknown inversion {p.inversion!r} (known: {', '.join(INVERSION_KINDS)})"),
+        (p.sequence_type not in SEQUENCE_TYPES,
+         f"unknown sequence_type {p.sequence_type!r} (known: {', '.join(SEQUENCE_TYPES)}; "
+         "a --protocol file can set it)"),
+        (p.receiver_phase not in RECEIVER_PHASES,
+         f"unknown receiver_phase {p.receiver_phase!r} (known: {', '.join(RECEIVER_PHASES)})"),
+    ]
+    for failed, message in problems:
+        if failed:
+            raise InputError(message)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SliceGeometry:
+    """Where one slice lies (ISMRMRD acquisition header of its first imaging readout)."""
+
+    position: tuple[float, float, float]
+    """Centre of the slice [m] in the scanner's patient coordinates (ISMRMRD ``position``)."""
+    read_dir: tuple[float, float, float]
+    """Unit vector of the readout direction, image axis 1 (x, columns)."""
+    phase_dir: tuple[float, float, float]
+    """Unit vector of the phase-encode direction, image axis 0 (y, rows)."""
+    slice_dir: tuple[float, float, float]
+    """Unit vector normal to the slice."""
+    thickness: float
+    """Slice thickness [m] (ISMRMRD ``encodedSpace/fieldOfView_mm/z``)."""
+
+    def __post_init__(self):
+        for name in ("position", "read_dir", "phase_dir", "slice_dir"):
+            values = tuple(finite_number(float(v), name) for v in np.ravel(getattr(self, name)))
+            if len(values) != 3:
+                raise InputError(f"slice {name} must have three components, got {len(values)}")
+            object.__setattr__(self, name, values)
+        object.__setattr__(self, "thickness", finite_number(self.thickness, "slice thickness"))
+
+
+@dataclass(frozen=True, kw_only=True)
+class RawData:
+    """Multi-coil k-space of 2D IR-bSSFP experiments (one or more slices), with the protocol.
+
+    Arrays are stored as read-only views; the caller's arrays are never modified. Validated on
+    construction; a bad value raises :class:`InputError` naming :attr:`source`.
+    """
+
+    kspace: np.ndarray
+    """complex64 (n_acquisitions, n_coils, n_samples) [a.u.]."""
+    trajectory: np.ndarray | None
+    """float32 (n_acquisitions, n_samples, 2): (kx, ky) [cycles per FOV], kx along image axis 1
+    (columns, x) and ky along image axis 0 (rows, y); None for Cartesian data, whose
+    phase-encode line indices are :attr:`spoke`."""
+    repetition: np.ndarray
+    """int64 (n_acquisitions,): index of the TR after the inversion, 0-based."""
+    inversion: np.ndarray
+    """int64 (n_acquisitions,): index of the inversion experiment (ISMRMRD ``idx.set``)."""
+    spoke: np.ndarray
+    """int64 (n_acquisitions,): ISMRMRD ``idx.kspace_encode_step_1`` - the spoke index (radial)
+    or the phase-encode line 0 … ny-1 with the k-space centre at ny // 2 (Cartesian)."""
+    image_shape: tuple[int, int]
+    """(ny, nx) [pixels], ISMRMRD ``reconSpace/matrixSize`` (y, x)."""
+    fov: tuple[float, float]
+    """(fov_y, fov_x) field of view [m]."""
+    protocol: Protocol
+    source: str = ""
+    """Where the data came from (a path), used in error messages."""
+    slice: np.ndarray | None = None
+    """int64 (n_acquisitions,): slice index (ISMRMRD ``idx.slice``); None: all in slice 0."""
+    noise_covariance: np.ndarray | None = None
+    """complex128 (n_coils, n_coils): coil noise covariance Ψ from noise-scan acquisitions
+    (per sample, data units squared); None when the file had no noise scan."""
+    geometry: tuple[SliceGeometry, ...] | None = None
+    """Position and orientation of every slice, in the order of :attr:`slice_indices`; None
+    when the file does not say."""
+
+    def __post_init__(self):
+        where = self.source or "raw data"
+        with naming(where):
+            _normalise_raw(self)
+
+    @property
+    def n_acquisitions(self) -> int:
+        return self.kspace.shape[0]
+
+    @property
+    def n_coils(self) -> int:
+        return self.kspace.shape[1]
+
+    @property
+    def n_samples(self) -> int:
+        return self.kspace.shape[2]
+
+    @property
+    def slice_indices(self) -> tuple[int, ...]:
+        """The slice indices present, ascending (the order of multi-slice maps)."""
+        return tuple(int(value) for value in np.unique(self.slice))
+
+    def slice_data(self, index: int) -> "RawData":
+        """The acquisitions of slice `index` as single-slice RawData (slice index 0)."""
+        chosen = np.flatnonzero(self.slice == index)
+        if chosen.size == 0:
+            raise ValueError(f"there is no slice {index}")
+        position = self.slice_indices.index(index)
+        arrays = {name: getattr(self, name)[chosen] for name in ("kspace", "repetition", "inversion", "spoke")}
+        arrays["trajectory"] = None if self.trajectory is None else self.trajectory[chosen]
+        geometry = None if self.geometry is None else (self.geometry[position],)
+        source = self.source if len(self.slice_indices) == 1 else f"{self.source} (slice {index})"
+        return RawData(**arrays, image_shape=self.image_shape, fov=self.fov, protocol=self.protocol,
+                       source=source, noise_covariance=self.noise_covariance, geometry=geometry)
+
+    @property
+    def phase_encode_lines(self) -> np.ndarray:
+        """Cartesian phase-encode line per acquisition (0 … ny-1, centre ny // 2)."""
+        if self.protocol.trajectory_kind != "cartesian":
+            raise ValueError("phase-encode lines exist only for Cartesian data")
+        return self.spoke
+
+
+def _normalise_raw(raw: RawData) -> None:
+    """Validate `raw` and store read-only, correctly typed arrays in it."""
+    if not isinstance(raw.protocol, Protocol):
+        raise InputError("protocol is missing")
+    kspace = readonly(finite_array(raw.kspace, np.complex64, "k-space data"))
+    if kspace.ndim != 3 or 0 in kspace.shape:
+        raise InputError(
+            f"k-space must be a non-empty (acquisitions, coils, samples) array, got shape {kspace.shape}")
+    object.__setattr__(raw, "kspace", kspace)
+    object.__setattr__(raw, "image_shape", checked_image_shape(raw.image_shape))
+    object.__setattr__(raw, "fov", checked_fov(raw.fov))
+    for name in ("repetition", "inversion", "spoke"):
+        object.__setattr__(raw, name, index_array(getattr(raw, name), name, kspace.shape[0]))
+    if raw.repetition.max() + 1 != raw.protocol.n_repetitions:
+        raise InputError(f"the largest repetition index is {raw.repetition.max()}, but the protocol "
+                         f"announces {raw.protocol.n_repetitions} repetitions")
+    slices = np.zeros(kspace.shape[0], np.int64) if raw.slice is None else raw.slice
+    object.__setattr__(raw, "slice", index_array(slices, "slice", kspace.shape[0]))
+    object.__setattr__(raw, "trajectory", _checked_trajectory(raw))
+    object.__setattr__(raw, "noise_covariance", _checked_covariance(raw.noise_covariance, raw.n_coils))
+    if raw.geometry is not None:
+        geometry = tuple(raw.geometry)
+        if len(geometry) != len(raw.slice_indices) or not all(isinstance(g, SliceGeometry) for g in geometry):
+            raise InputError(f"{len(geometry)} slice geometries for {len(raw.slice_indices)} slices")
+        object.__setattr__(raw, "geometry", geometry)
+
+
+def _checked_covariance(covariance: Any, n_coils: int) -> np.ndarray | None:
+    """A validated Hermitian noise covariance with a positive diagonal, or None."""
+    if covariance is None:
+        return None
+    values = readonly(finite_array(covariance, np.complex128, "noise covariance"))
+    if values.shape != (n_coils, n_coils):
+        raise InputError(f"the noise covariance has shape {values.shape}, expected ({n_coils}, {n_coils}) "
+                         "for the coils of the data")
+    if not np.allclose(values, values.conj().T, rtol=1e-6, atol=0) or np.min(values.diagonal().real) <= 0:
+        raise InputError("the noise covariance must be Hermitian with a positive diagonal")
+    return values
+
+
+def _checked_trajectory(raw: RawData) -> np.ndarray | None:
+    """The validated trajectory of `raw` (None for Cartesian data)."""
+    ny, nx = raw.image_shape
+    if raw.protocol.trajectory_kind == "cartesian":
+        if raw.trajectory is not None:
+            raise InputError("Cartesian data must not carry a trajectory")
+        if raw.spoke.max() >= ny:
+            raise InputError(f"phase-encode line {raw.spoke.max()} lies outside the {ny} image rows")
+        return None
+    if raw.trajectory is None:
+        raise InputError("radial data needs a trajectory")
+    trajectory = readonly(finite_array(raw.trajectory, np.float32, "trajectory"))
+    expected = (raw.kspace.shape[0], raw.kspace.shape[2], 2)
+    if trajectory.shape != expected:
+        raise InputError(f"trajectory has shape {trajectory.shape}, expected {expected} "
+                         "(acquisitions, samples, kx/ky)")
+    reach = float(np.abs(trajectory).max())
+    if 0 < reach <= NORMALISED_TRAJECTORY_REACH and min(ny, nx) >= 4:
+        raise InputError(f"the trajectory reaches only |k| = {reach:g}: it looks normalised to "
+                         f"[-0.5, 0.5]; blochmap needs cycles per FOV (multiply by the matrix size, "
+                         f"{nx} x {ny})")
+    for axis, (name, size) in enumerate((("kx", nx), ("ky", ny))):
+        reach = float(np.abs(trajectory[..., axis]).max())
+        if reach > size / 2 * TRAJECTORY_MARGIN:
+            raise InputError(f"trajectory {name} reaches {reach:g} cycles/FOV, beyond +/-{size / 2:g} "
+                             f"for an image {size} pixels wide (is it in cycles per FOV?)")
+    return trajectory
+
+
+# --- small validation helpers -------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def naming(where: str) -> Iterator[None]:
+    """Prefix InputErrors raised inside with `where` (a file name), unless they name it."""
+    try:
+        yield
+    except InputError as error:
+        if str(error).startswith(f"{where}:"):
+            raise
+        raise InputError(f"{where}: {error}") from None
+
+
+def finite_number(value: Any, name: str) -> float:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.number)):
+        raise InputError(f"{name} must be a number, got {value!r}")
+    if not math.isfinite(float(value)):
+        raise InputError(f"{name} must be finite, got {value!r}")
+    return float(value)
+
+
+def whole_number(value: Any, name: str) -> int:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise InputError(f"{name} must be a whole number, got {value!r}")
+    return int(value)
+
+
+def readonly(array: np.ndarray) -> np.ndarray:
+    """A read-only view of `array` (the array itself keeps its flags)."""
+    view = array.view()
+    view.flags.writeable = False
+    return view
+
+
+def finite_array(values: Any, dtype: type, name: str) -> np.ndarray:
+    array = np.asarray(values)
+    if array.dtype.kind not in "biufc" or (array.dtype.kind == "c" and np.dtype(dtype).kind != "c"):
+        raise InputError(f"{name} has data type {array.dtype}, expected {np.dtype(dtype)}")
+    array = array.astype(dtype, copy=False)
+    if not np.isfinite(array).all():
+        first = np.argwhere(~np.isfinite(array))[0]
+        raise InputError(f"{name} contains NaN or infinite values (first at index {tuple(first.tolist())})")
+    return array
+
+
+def index_array(values: Any, name: str, length: int) -> np.ndarray:
+    array = np.asarray(values)
+    if array.dtype.kind not in "iu":
+        raise InputError(f"{name} indices must be integers, got data type {array.dtype}")
+    if array.shape != (length,):
+        raise InputError(f"{name} has shape {array.shape}, expected ({length},), one per acquisition")
+    if array.min() < 0:
+        raise InputError(f"{name} indices must not be negative, got {array.min()}")
+    return readonly(array.astype(np.int64, copy=False))
+
+
+def checked_image_shape(shape: Any) -> tuple[int, int]:
+    values = tuple(np.atleast_1d(np.asarray(shape)).tolist())
+    if len(values) != 2 or not all(isinstance(v, int) for v in values):
+        raise InputError(f"image size must be two whole numbers (ny, nx), got {shape!r}")
+    if not all(MIN_IMAGE_SIZE <= v <= MAX_IMAGE_SIZE for v in values):
+        raise InputError(f"image size ny={values[0]}, nx={values[1]} is outside "
+                         f"{MIN_IMAGE_SIZE} to {MAX_IMAGE_SIZE} pixels per edge")
+    return values
+
+
+def checked_fov(fov: Any) -> tuple[float, float]:
+    values = tuple(float(v) for v in np.atleast_1d(np.asarray(fov, dtype=float)).tolist())
+    if len(values) != 2 or not all(math.isfinite(v) and v > 0 for v in values):
+        raise InputError(f"field of view must be two positive lengths (fov_y, fov_x) in m, got {fov!r}")
+    return values
+
+
+def assemble_raw(source: str, protocol_values: Mapping[str, Any], **arrays: Any) -> RawData:
+    """RawData from a reader's arrays and Protocol keyword values; errors name `source`."""
+    with naming(source):
+        repetition = np.asarray(arrays["repetition"])
+        if repetition.size == 0:
+            raise InputError("there are no acquisitions")
+        protocol = Protocol(n_repetitions=int(repetition.max()) + 1, **protocol_values)
+        return RawData(protocol=protocol, source=source, **arrays)
+
+
+# --- protocol tables ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ProtocolTable:
+    """Protocol values given by the user (keys of :data:`PROTOCOL_KEYS`) and where from."""
+
+    values: Mapping[str, Any] = field(default_factory=dict)
+    where: str = "protocol"
+    """Named in error messages: the TOML file, or the watch table."""
+
+    def __post_init__(self):
+        unknown = sorted(set(self.values) - set(PROTOCOL_KEYS))
+        if unknown:
+            raise InputError(f"{self.where}: unknown protocol key(s) {', '.join(unknown)} "
+                             f"(known: {', '.join(PROTOCOL_KEYS)})")
+        angles = self.values.get("flip_angles_deg")
+        if angles is not None and (not isinstance(angles, (list, tuple)) or not angles):
+            raise InputError(f"{self.where}: flip_angles_deg must be a list of numbers [deg], one per TR")
+
+
+def read_toml(path: str | os.PathLike, what: str = "TOML file") -> dict[str, Any]:
+    """A TOML document; an unreadable or invalid file is one InputError line naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such {what}")
+    try:
+        with path.open("rb") as stream:
+            return tomllib.load(stream)
+    except OSError as error:
+        raise InputError(f"{path}: cannot read the {what} ({error.strerror})") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
+        raise InputError(f"{path}: is not valid TOML ({str(error).splitlines()[0]})") from None
+
+
+def read_protocol(source: str | os.PathLike | Mapping[str, Any] | ProtocolTable | None) -> ProtocolTable | None:
+    """A :class:`ProtocolTable` from a TOML file (top level or a ``[protocol]`` table), a dict
+    or a ProtocolTable; None stays None."""
+    if source is None or isinstance(source, ProtocolTable):
+        return source
+    if isinstance(source, Mapping):
+        return ProtocolTable(dict(source))
+    document = read_toml(source, "protocol file")
+    table = document.get("protocol", document)
+    if not isinstance(table, Mapping):
+        raise InputError(f"{source}: [protocol] must be a table")
+    return ProtocolTable(dict(table), str(source))
+
+
+def protocol_fields(found: Mapping[str, Any], given: ProtocolTable | None, source: str) -> dict[str, Any]:
+    """Protocol keyword values (SI) from what a file holds (`found`, protocol-table keys) with
+    the user's table `given` on top; one InputError names every required value still missing.
+
+    A flip angle given in the table replaces a per-TR train from the header, and a train given
+    in the table defines the flip angle.
+    """
+    values = dict(found)
+    if given is not None:
+        if "flip_angle_deg" in given.values and "flip_angles_deg" not in given.values:
+            values.pop("flip_angles_deg", None)
+        if "flip_angles_deg" in given.values and "flip_angle_deg" not in given.values:
+            values["flip_angle_deg"] = given.values["flip_angles_deg"][0]
+        values.update(given.values)
+    elif values.get("flip_angles_deg") and "flip_angle_deg" not in values:
+        values["flip_angle_deg"] = values["flip_angles_deg"][0]
+    missing = [key for key in REQUIRED_PROTOCOL_KEYS if values.get(key) is None]
+    if missing:
+        where = f" (with {given.where})" if given is not None else ""
+        raise InputError(f"{source}{where}: the protocol lacks {', '.join(missing)}; give "
+                         f"{'them' if len(missing) > 1 else 'it'} in a --protocol TOML file "
+                         "(keys: docs/formats.md, \"Protocol files\")")
+    merged = {**PROTOCOL_DEFAULTS, **{key: value for key, value in values.items() if value is not None}}
+    fields = {PROTOCOL_KEYS[key]: value for key, value in merged.items() if key in PROTOCOL_KEYS}
+    if fields.get("flip_angles_deg") is not None:
+        fields["flip_angles_deg"] = tuple(fields["flip_angles_deg"])
+    return fields

@@ -1,0 +1,89 @@
+"""Reference inputs: relative B1 maps, phantom truths and users' numpy files."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from service.errors import InputError
+from service.io import files
+from service.io.bart import bart_image, cfl_paths, read_cfl
+from service.io.raw import finite_array, naming, readonly
+
+
+def read_numpy(path: str | os.PathLike, expected: str = "a .npy or .npz numpy file"):
+    """np.load of a user's .npy/.npz file (no pickles); failures as one-line InputErrors."""
+    if not Path(path).is_file():
+        raise InputError(f"{path}: no such file")
+    try:
+        return np.load(path, allow_pickle=False)
+    except (ValueError, OSError) as error:
+        raise InputError(f"{path}: is not {expected} ({files.first_line(error)})") from None
+
+
+def read_b1_map(path: str | os.PathLike, image_shape: tuple[int, int]) -> np.ndarray:
+    """Relative B1 map [1] (1 = nominal flip angle), float64 (ny, nx) indexed [iy, ix].
+
+    From an HDF5 file with dataset ``/B1`` (a maps file qualifies) or a BART .cfl/.hdr image
+    (dims x, y). Raises InputError if the shape differs from `image_shape` or values are not
+    finite, real and non-negative.
+    """
+    source = str(path)
+    header, _ = cfl_paths(path)
+    if Path(path).suffix in (".cfl", ".hdr") or (not Path(path).exists() and header.exists()):
+        values = bart_image(read_cfl(path), source)
+    else:
+        with files.open_hdf5(path) as file:
+            values = files.dataset(file, "B1", "fc", "float32")
+    expected = tuple(int(n) for n in image_shape)
+    if values.shape != expected:
+        raise InputError(f"{source}: the B1 map has shape {values.shape}, but the image is {expected}")
+    if np.iscomplexobj(values):
+        if np.abs(values.imag).max() > 1e-6 * max(1.0, float(np.abs(values.real).max())):
+            raise InputError(f"{source}: the B1 map must be real (a relative flip-angle scale)")
+        values = values.real
+    with naming(source):
+        values = finite_array(values, np.float64, "B1 map")
+    if values.min() < 0:
+        raise InputError(f"{source}: the B1 map has negative values (min {values.min():g})")
+    return values
+
+
+@dataclass(frozen=True, kw_only=True)
+class Truth:
+    """Ground truth of a phantom (layout of ../shared/data/*.truth.h5, relative to the repository)."""
+
+    t1: np.ndarray
+    """T1 [s], float (ny, nx); 0 outside the object."""
+    t2: np.ndarray
+    """T2 [s], float (ny, nx); 0 outside the object."""
+    m0: np.ndarray
+    """Equilibrium magnetisation [a.u.], (ny, nx)."""
+    label: np.ndarray
+    """Tube index per pixel, int (ny, nx); 0 is background."""
+    interior: np.ndarray
+    """Tube index of pixels at least 1.5 px inside their tube, else 0; int (ny, nx)."""
+    coils: np.ndarray
+    """Coil sensitivities [a.u.], complex (n_coils, ny, nx)."""
+    signals: np.ndarray | None = None
+    """Per tube, Mx + iMy at each TR (M0 = 1), complex (n_tubes, n_repetitions), if stored."""
+
+
+def read_truth(path: str | os.PathLike) -> Truth:
+    """Read a truth file (``T1``, ``T2`` [s], ``M0``, ``label``, ``interior``, ``coils``,
+    optional ``signals``) into a :class:`Truth`."""
+    with files.open_hdf5(path) as file:
+        images = {name: files.dataset(file, name, "biufc", "numbers") for name in ("T1", "T2", "M0", "label", "interior")}
+        coils = files.dataset(file, "coils", "c", "complex")
+        signals = files.dataset(file, "signals", "c", "complex") if "signals" in file else None
+    shape = images["T1"].shape
+    wrong = [name for name, image in images.items() if image.shape != shape] + \
+        (["coils"] if coils.ndim != 3 or coils.shape[1:] != shape else [])
+    if len(shape) != 2 or wrong:
+        raise InputError(f"{path}: truth images {', '.join(wrong) or 'T1'} do not share the (ny, nx) shape {shape}")
+    return Truth(t1=readonly(images["T1"]), t2=readonly(images["T2"]), m0=readonly(images["M0"]),
+                 label=readonly(images["label"]), interior=readonly(images["interior"]),
+                 coils=readonly(coils), signals=None if signals is None else readonly(signals))

@@ -1,0 +1,317 @@
+"""Data as scanners write it (issue #10): files from the official ismrmrd writer with noise,
+calibration and navigator scans, trimmed/reversed readouts, averages and slices; the receiver
+phase convention; protocol tables; noise prewhitening; convergence reporting.
+
+Files are written here with the official ``ismrmrd`` package (not blochmap's writer) from the
+shared tubes24 data, whose signals come from exact matrix exponentials (independent code).
+"""
+import dataclasses
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import ismrmrd
+import numpy as np
+import pytest
+
+from service import io
+from service.conditioning import decide_receiver_phase, prewhiten, whitening_matrix
+from service.config import ReconConfig
+from service.errors import InputError
+from service.phantom import PhantomSpec, SequenceSpec, make_phantom, make_slices
+from service.pipeline import run_reconstruction
+from service.reconstruct import organise_frames, receiver_phases, reconstruct
+
+SHARED = Path(os.environ.get("BLOCHMAP_SHARED_DATA",
+                             Path(__file__).resolve().parents[3] / "shared" / "data"))
+TUBES = SHARED / "tubes24-singleshot.ismrmrd.h5"
+SCANNER = SHARED / "scanner24-singleslice.ismrmrd.h5"
+SCANNER_PROTOCOL = SHARED / "scanner24-singleslice.protocol.toml"
+SCANNER_TRUTH = SHARED / "scanner24-singleslice.truth.h5"
+needs_shared = pytest.mark.skipif(not SCANNER.exists() or not TUBES.exists(),
+                                  reason=f"shared data not found in {SHARED}")
+
+
+def quiet(message):
+    """Discard progress messages."""
+
+
+def one_line(excinfo, *words):
+    message = str(excinfo.value)
+    assert "\n" not in message, message
+    for word in words:
+        assert word in message, message
+
+
+def tube_errors(maps, truth):
+    """Per-tube median relative errors (T1, T2) on the truth's interior pixels."""
+    errors = []
+    for tube in np.unique(truth.interior[truth.interior > 0]):
+        inside = truth.interior == tube
+        errors.append((np.median(maps["T1"][inside]) / np.median(truth.t1[inside]) - 1,
+                       np.median(maps["T2"][inside]) / np.median(truth.t2[inside]) - 1))
+    return np.abs(np.array(errors))
+
+
+# --- files from the official writer ------------------------------------------------------------
+
+
+def official_file(path: Path, raw: io.RawData, *, pad=(0, 0), reverse_every=0, averages=1,
+                  extras=True, slices=1, xml=None) -> Path:
+    """`raw` written by the official ismrmrd package, as a converter would: noise scans first,
+    a calibration and a navigator readout between the imaging readouts (junk data that must be
+    skipped), readouts padded by `pad` = (discard_pre, discard_post) samples, every
+    `reverse_every`-th readout stored reversed, each readout repeated `averages` times
+    (idx.average), and `slices` copies (idx.slice, the k-th scaled by k + 1)."""
+    rng = np.random.default_rng(1)
+    dataset = ismrmrd.Dataset(str(path), "/dataset", create_if_needed=True)
+    dataset.write_xml_header(xml or io.ismrmrd.header_xml(raw))
+    if extras:
+        for _ in range(2):
+            noise = (rng.standard_normal((raw.n_coils, 128)) + 1j * rng.standard_normal((raw.n_coils, 128)))
+            acquisition = ismrmrd.Acquisition.from_array(noise.astype(np.complex64))
+            acquisition.set_flag(ismrmrd.ACQ_IS_NOISE_MEASUREMENT)
+            dataset.append_acquisition(acquisition)
+    pre, post = pad
+    for copy in range(slices):
+        for row in range(raw.n_acquisitions):
+            data, trajectory = raw.kspace[row] * (copy + 1), raw.trajectory[row]
+            reverse = reverse_every and row % reverse_every == 0
+            if reverse:  # stored in the order acquired: last sample first
+                data, trajectory = data[:, ::-1], trajectory[::-1]
+            data = np.pad(data, ((0, 0), (pre, post)), constant_values=1e3)
+            trajectory = np.pad(trajectory, ((pre, post), (0, 0)), constant_values=99.0)
+            for average in range(averages):
+                noisy = data + (0.001 * average * (-1) ** average if averages > 1 else 0)
+                acquisition = ismrmrd.Acquisition.from_array(
+                    np.ascontiguousarray(noisy, np.complex64), np.ascontiguousarray(trajectory, np.float32))
+                acquisition.discard_pre, acquisition.discard_post = pre, post
+                acquisition.center_sample = pre + raw.n_samples // 2
+                acquisition.idx.repetition = int(raw.repetition[row])
+                acquisition.idx.set = int(raw.inversion[row])
+                acquisition.idx.kspace_encode_step_1 = int(raw.spoke[row])
+                acquisition.idx.average = average
+                acquisition.idx.slice = copy
+                acquisition.position[:] = (0.0, 0.0, 5.0 * copy)
+                acquisition.read_dir[:], acquisition.phase_dir[:], acquisition.slice_dir[:] = \
+                    (1, 0, 0), (0, 1, 0), (0, 0, 1)
+                if reverse:
+                    acquisition.set_flag(ismrmrd.ACQ_IS_REVERSE)
+                dataset.append_acquisition(acquisition)
+            if extras and row in (3, 7):
+                junk = ismrmrd.Acquisition.from_array(
+                    np.full((raw.n_coils, 10), 1e6, np.complex64), np.zeros((10, 2), np.float32))
+                junk.set_flag(ismrmrd.ACQ_IS_PARALLEL_CALIBRATION if row == 3 else ismrmrd.ACQ_IS_NAVIGATION_DATA)
+                dataset.append_acquisition(junk)
+    dataset.close()
+    return path
+
+
+@pytest.fixture(scope="module")
+def tubes():
+    if not TUBES.exists():
+        pytest.skip(f"shared data not found in {SHARED}")
+    return io.read_raw(TUBES)
+
+
+@needs_shared
+def test_official_writer_file_with_noise_calibration_navigator_trim_reverse_average(tubes, tmp_path):
+    path = official_file(tmp_path / "scan.h5", tubes, pad=(3, 2), reverse_every=5, averages=2)
+    back = io.read_raw(path)
+    np.testing.assert_allclose(back.kspace, tubes.kspace, atol=2e-3 * np.abs(tubes.kspace).max())
+    np.testing.assert_allclose(back.trajectory, tubes.trajectory, atol=1e-6)
+    for name in ("repetition", "inversion", "spoke"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(tubes, name))
+    assert back.noise_covariance.shape == (3, 3)
+    np.testing.assert_allclose(np.diag(back.noise_covariance).real, 2.0, rtol=0.25)  # E|n|² = 2
+    assert back.geometry[0].slice_dir == (0.0, 0.0, 1.0)
+
+
+@needs_shared
+def test_two_slices_are_two_problems_in_slice_order(tubes, tmp_path):
+    back = io.read_raw(official_file(tmp_path / "two.h5", tubes, slices=2))
+    assert back.slice_indices == (0, 1)
+    second = back.slice_data(1)
+    np.testing.assert_allclose(second.kspace, 2 * tubes.kspace, rtol=1e-5, atol=1e-6)
+    assert second.geometry[0].position == pytest.approx((0.0, 0.0, 0.005))
+    assert "slice 1" in second.source
+
+
+@needs_shared
+@pytest.mark.parametrize("counter", ["contrast", "phase", "kspace_encode_step_2", "segment"])
+def test_counters_without_a_meaning_are_refused(tubes, tmp_path, counter):
+    path = official_file(tmp_path / "scan.h5", tubes, extras=False)
+    with h5py.File(path, "a") as file:
+        table = file["dataset/data"][()]
+        table["head"]["idx"][counter][::2] = 1
+        file["dataset/data"][...] = table
+    with pytest.raises(InputError) as excinfo:
+        io.read_raw(path)
+    one_line(excinfo, str(path), f"idx.{counter} varies")
+
+
+@needs_shared
+@pytest.mark.parametrize("edit, words", [
+    (lambda table: table["head"].__setitem__("center_sample", 5), ["center_sample 5", "trajectory"]),
+    (lambda table: [row.__imul__(1 / 24) for row in table["traj"]], ["normalised", "cycles per FOV"]),
+])
+def test_acquisition_header_checks(tubes, tmp_path, edit, words):
+    path = official_file(tmp_path / "scan.h5", tubes, extras=False)
+    with h5py.File(path, "a") as file:
+        table = file["dataset/data"][()]
+        edit(table)
+        file["dataset/data"][...] = table
+    with pytest.raises(InputError) as excinfo:
+        io.read_raw(path)
+    one_line(excinfo, str(path), *words)
+
+
+# --- protocol tables -----------------------------------------------------------------------------
+
+
+@needs_shared
+def test_a_scanner_file_needs_the_protocol_and_names_every_missing_value():
+    with pytest.raises(InputError) as excinfo:
+        io.read_raw(SCANNER)
+    one_line(excinfo, str(SCANNER), "rf_duration_s, bwtp", "--protocol")
+    raw = io.read_raw(SCANNER, SCANNER_PROTOCOL)
+    assert (raw.protocol.rf_duration, raw.protocol.bwtp, raw.protocol.sequence_type) == (0.0009, 3.5, "IR-bSSFP")
+    assert raw.protocol.tr == pytest.approx(4.5e-3) and raw.protocol.receiver_phase == "auto"
+
+
+@needs_shared
+def test_protocol_values_override_the_header_for_every_format(tubes, tmp_path):
+    given = {"flip_angle_deg": 30.0, "receiver_phase": "fixed"}
+    io.write_native(tmp_path / "raw.h5", tubes)
+    for path in (TUBES, tmp_path / "raw.h5"):
+        protocol = io.read_raw(path, given).protocol
+        assert (protocol.flip_angle_deg, protocol.receiver_phase, protocol.bwtp) == (30.0, "fixed", 3.5)
+    with pytest.raises(InputError) as excinfo:
+        io.read_raw(TUBES, {"flip_angle": 30})
+    one_line(excinfo, "unknown protocol key", "flip_angle")
+
+
+# --- receiver phase ------------------------------------------------------------------------------
+
+
+def small_phantom(**changes):
+    spec = PhantomSpec(image_size=16, n_coils=2, trajectory="radial-single-shot",
+                       sequence=SequenceSpec(repetitions=120), noise=0.01, **changes)
+    return make_phantom(spec, np.random.default_rng(0))
+
+
+def as_fixed(raw):
+    """The same acquisition as the magnetisation alternates (receiver phase fixed)."""
+    phases = receiver_phases(raw)
+    kspace = raw.kspace * np.exp(1j * phases)[raw.repetition, None, None]
+    return dataclasses.replace(raw, kspace=kspace, protocol=dataclasses.replace(raw.protocol, receiver_phase="auto"))
+
+
+@needs_shared
+def test_the_receiver_phase_is_detected_on_files_of_either_convention(tubes):
+    assert decide_receiver_phase(tubes, receiver_phases(tubes)).convention == "fixed"
+    scanner = io.read_raw(SCANNER, SCANNER_PROTOCOL)
+    decision = decide_receiver_phase(scanner, receiver_phases(scanner))
+    assert (decision.convention, decision.how) == ("rf", "detected") and decision.correlation_rf > 0.5
+    raw, _ = small_phantom()
+    assert raw.protocol.receiver_phase == "rf"
+    automatic = dataclasses.replace(raw, protocol=dataclasses.replace(raw.protocol, receiver_phase="auto"))
+    assert decide_receiver_phase(automatic, receiver_phases(raw)).convention == "rf"
+    assert decide_receiver_phase(as_fixed(raw), receiver_phases(raw)).convention == "fixed"
+
+
+def test_data_of_either_convention_give_the_same_frames_and_maps():
+    raw, _ = small_phantom()
+    config = ReconConfig(spokes_per_frame=10)
+    rf, fixed = organise_frames(raw, config), organise_frames(as_fixed(raw), config)
+    np.testing.assert_allclose(fixed.data, rf.data, rtol=1e-6, atol=1e-7 * np.abs(rf.data).max())
+    short = ReconConfig(steps=3, spokes_per_frame=10)
+    maps_rf = reconstruct(raw, short, log=quiet).maps
+    result = reconstruct(as_fixed(raw), short, log=quiet)
+    assert result.receiver_phase == "fixed"
+    for name in ("T1", "T2"):
+        np.testing.assert_allclose(result.maps[name], maps_rf[name], rtol=1e-4)
+
+
+def test_a_wrong_receiver_phase_does_not_converge_and_says_so(tmp_path):
+    raw, _ = small_phantom()
+    wrong = dataclasses.replace(raw, protocol=dataclasses.replace(raw.protocol, receiver_phase="fixed"))
+    messages = []
+    results = run_reconstruction(wrong, ReconConfig(steps=4, spokes_per_frame=10), tmp_path / "maps.h5",
+                                 log=messages.append)
+    assert not results[0].converged
+    assert any("not converged" in message and "receiver phase" in message for message in messages)
+    attrs = io.read_maps_attributes(tmp_path / "maps.h5")
+    assert attrs["converged"] is False or attrs["converged"] == np.False_
+    assert attrs["receiver_phase"] == "fixed"
+
+
+# --- noise prewhitening --------------------------------------------------------------------------
+
+
+def test_whitening_decorrelates_the_noise():
+    rng = np.random.default_rng(4)
+    mixing = np.array([[6.0, 0, 0], [1.5, 1.0, 0], [0.3 + 0.4j, 0.2, 0.8]])
+    noise = mixing @ (rng.standard_normal((3, 20000)) + 1j * rng.standard_normal((3, 20000)))
+    covariance = noise @ noise.conj().T / noise.shape[1]
+    white = whitening_matrix(covariance) @ noise
+    empirical = white @ white.conj().T / noise.shape[1]
+    np.testing.assert_allclose(empirical, np.eye(3) * np.mean(np.diag(covariance).real), atol=1e-9)
+
+
+@needs_shared
+@pytest.mark.slow
+def test_scanner_file_end_to_end_with_prewhitening():
+    """The shared converted scanner file (receiver following the RF phase, correlated coil
+    noise with one much noisier coil, noise scans, no blochmap user parameters) with its
+    protocol file, defaults: within 3 % T1 / 6 % T2 per tube (issue #10)."""
+    raw = io.read_raw(SCANNER, SCANNER_PROTOCOL)
+    messages = []
+    result = reconstruct(raw, ReconConfig(), log=messages.append)
+    assert result.receiver_phase == "rf" and result.prewhitened and result.converged
+    assert any("prewhitened 3 coils" in message for message in messages)
+    errors = tube_errors(result.maps, _scanner_truth())
+    assert errors[:, 0].max() <= 0.03 and errors[:, 1].max() <= 0.06, errors
+
+
+def _scanner_truth():
+    """The scanner truth (T1, T2, label, interior; no coils in that file)."""
+    with h5py.File(SCANNER_TRUTH, "r") as file:
+        return io.Truth(t1=file["T1"][()], t2=file["T2"][()], m0=file["M0"][()], label=file["label"][()],
+                        interior=file["interior"][()], coils=np.zeros((0,) + file["T1"].shape, complex))
+
+
+def test_prewhiten_without_noise_scans_changes_nothing():
+    raw, _ = small_phantom()
+    same, message = prewhiten(raw)
+    assert same is raw and message is None
+
+
+# --- slices and the command line -----------------------------------------------------------------
+
+
+def test_two_slice_phantom_gives_stacked_maps(tmp_path):
+    spec = PhantomSpec(image_size=16, n_coils=2, trajectory="radial-single-shot",
+                       sequence=SequenceSpec(repetitions=120), noise=0.01)
+    raw, _ = make_slices(spec, 2)
+    io.write_ismrmrd(tmp_path / "two.h5", raw)
+    back = io.read_raw(tmp_path / "two.h5")
+    assert back.slice_indices == (0, 1) and back.geometry[1].position[2] == pytest.approx(0.0025)
+    run_reconstruction(back, ReconConfig(steps=2, spokes_per_frame=10), tmp_path / "maps.h5", log=quiet)
+    maps = io.read_maps(tmp_path / "maps.h5")
+    assert maps["T1"].shape == (2, 16, 16) and maps["coils"].shape == (2, 2, 16, 16)
+    assert maps["attrs"]["residual"].shape == (2, 2) and maps["attrs"]["n_slices"] == 2
+    single = reconstruct(back.slice_data(1), ReconConfig(steps=2, spokes_per_frame=10), log=quiet)
+    np.testing.assert_allclose(maps["T1"][1], single.maps["T1"], rtol=1e-5)
+
+
+@needs_shared
+def test_cli_scanner_file_without_protocol_is_one_line_exit_2(tmp_path):
+    command = [sys.executable, "-m", "service.cli", "reconstruct", str(SCANNER), "-o", str(tmp_path / "m.h5")]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--protocol" in lines[0] and "Traceback" not in done.stderr
+    assert not (tmp_path / "m.h5").exists()
