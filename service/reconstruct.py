@@ -1,7 +1,8 @@
 """The reconstruction pipeline: raw data file → validated inputs → IRGNM-FISTA → maps file.
 
-Steps: read and validate (no heavy work before this passes), organise acquisitions into frames,
-SVD coil compression, Fourier operator and normalisation, support mask and data scaling from a
+Steps: read and validate (no heavy work before this passes), the receiver phase convention and
+noise prewhitening (service/conditioning.py), organise acquisitions into frames, SVD coil
+compression, Fourier operator and normalisation, support mask and data scaling from a
 quick gridding, the Bloch setup from the protocol, the Bloch model-based problem, IRGNM, and
 the maps (T1, T2 [s], M0, coils, B1) written atomically.
 """
@@ -247,9 +248,9 @@ class Reconstruction:
     reports: list
     support: np.ndarray
     seconds: float
-    receiver_phase: str = "fixed"
+    receiver_phase: str
     """The receiver phase convention used ("rf" or "fixed")."""
-    prewhitened: bool = False
+    prewhitened: bool
     """True when the data were prewhitened with a noise-scan covariance."""
 
     @property

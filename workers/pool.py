@@ -303,15 +303,15 @@ def _handle(task: Task, models: dict, factories: dict, rank: int):
     if task.kind in OPEN_TASKS:
         models[task.model] = factories[task.kind](*task.payload)
         return None
-    if task.kind in JOB_TASKS:
-        if task.kind not in factories:
-            raise ValueError(f"this worker was started without a {task.kind!r} job")
-        return factories[task.kind](*task.payload)
     if task.kind == "close":
         models.pop(task.model, None)
         return None
     if task.kind == os.environ.get(FAIL_TASK_ENV, "linearize"):
         _injected_failure(rank)
+    if task.kind in JOB_TASKS:
+        if task.kind not in factories:
+            raise ValueError(f"this worker was started without a {task.kind!r} job")
+        return factories[task.kind](*task.payload)
     if task.kind not in MODEL_TASKS:
         raise ValueError(f"unexpected task {task.kind!r}")
     return getattr(models[task.model], task.kind)(*task.payload)

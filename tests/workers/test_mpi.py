@@ -69,6 +69,37 @@ def tiny_raw(tmp_path_factory) -> Path:
 TINY = ("--steps", "1", "--spokes-per-frame", "5")
 
 
+@pytest.fixture(scope="module")
+def two_slices(tmp_path_factory) -> Path:
+    """The tiny phantom as two slices (idx.slice 0 and 1, each with its own noise)."""
+    base = tmp_path_factory.mktemp("mpi") / "two"
+    done, _ = launch(0, ["-m", "service.cli", "phantom", "-o", base, "--size", "16",
+                         "--repetitions", "30", "--coils", "2", "--slices", "2",
+                         "--trajectory", "radial-single-shot"])
+    assert done.returncode == 0, done.stderr
+    return Path(f"{base}.ismrmrd.h5")
+
+
+def test_two_slices_on_two_ranks_give_the_serial_maps(two_slices, tmp_path):
+    """Whole slices go to the ranks (workers/slices.py): the maps equal the serial ones."""
+    serial, parallel = tmp_path / "serial.h5", tmp_path / "parallel.h5"
+    done, _ = reconstruct(0, two_slices, serial, *TINY)
+    assert done.returncode == 0, done.stderr
+    done, _ = reconstruct(2, two_slices, parallel, *TINY)
+    assert done.returncode == 0, done.stderr
+    one, two = io.read_maps(serial), io.read_maps(parallel)
+    assert two["T1"].shape == (2, 16, 16) and two["coils"].shape == (2, 2, 16, 16)
+    for name in ("T1", "T2", "M0", "coils"):
+        np.testing.assert_array_equal(one[name], two[name])
+
+
+def test_worker_error_in_a_slice_ends_the_job(two_slices, tmp_path):
+    output = tmp_path / "maps.h5"
+    done, seconds = reconstruct(2, two_slices, output, *TINY, BLOCHMAP_TEST_FAIL_RANK="1",
+                                BLOCHMAP_TEST_FAIL_TASK="run_slice")
+    _assert_failed_cleanly(done, seconds, output, "rank 1", "run_slice", "injected failure")
+
+
 @pytest.mark.parametrize("ranks", [2, 3])
 def test_distributed_model_matches_serial_and_passes_adjoint_and_derivative(ranks):
     done, _ = launch(ranks, [CHECKS])
