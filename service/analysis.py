@@ -21,6 +21,11 @@ Measurement": closing 2×2, erosion 3×3):
 Manual ROIs (an integer label image) replace steps 1–4. Tubes are matched to reference values
 by position (k-th tube ↔ k-th reference) or by value (assignment minimising the squared log
 ratios of T1 and T2). Pure computation; file handling lives in ``service.analyze_command``.
+
+Multi-slice maps (n_slices, ny, nx): every slice is segmented alone, then the tubes are numbered
+consistently through the stack (a tube is a connected region of the union of all slices' ROIs,
+numbered in reading order), measured per slice and pooled over all slices (the thesis reports
+values averaged over all slices).
 """
 from __future__ import annotations
 
@@ -54,6 +59,8 @@ EROSION_SHAPES = ("cross", "square")
 """Erosion kernels: ``cross`` (4-neighbours) removes the pixels touching the background across
 an edge; ``square`` (the thesis's full 3×3) also those touching it at a corner, which leaves a
 single pixel of a 5-px-wide tube."""
+ALL_SLICES = "all"
+"""The ``slice`` entry of a tube's statistics pooled over all slices."""
 MATCHING = ("auto", "position", "value")
 """Reference matching: by position, by value, or ``auto`` (position if the counts agree)."""
 
@@ -206,6 +213,32 @@ def reading_order(labels: np.ndarray) -> np.ndarray:
     return lookup[labels]
 
 
+def link_slices(labels: np.ndarray) -> np.ndarray:
+    """Number the tubes of per-slice label images (n_slices, ny, nx) consistently through the
+    stack: a tube is a 4-connected region of the union of all slices' ROIs, numbered in reading
+    order, and every ROI takes its region's number (a tube missing in a slice leaves a gap).
+    InputError if one region holds two ROIs of the same slice (tubes that shift into a
+    neighbour's place from slice to slice)."""
+    labels = np.asarray(labels)
+    regions = reading_order(ndimage.label(labels.any(axis=0))[0])
+    linked = np.where(labels > 0, regions[None], 0).astype(np.int32)
+    for index, (own, common) in enumerate(zip(labels, linked)):  # a loop over slices
+        pairs = np.unique(np.stack([own[own > 0], common[own > 0]]), axis=1)
+        if np.unique(pairs[1]).size != pairs.shape[1]:
+            raise InputError(f"tubes of slice {index} overlap each other's place in other slices, "
+                             "so they cannot be numbered through the stack; give --roi")
+    return linked
+
+
+def segment_slices(t1: np.ndarray, t2: np.ndarray, m0: np.ndarray | None = None,
+                   settings: SegmentationSettings = SegmentationSettings()) -> np.ndarray:
+    """Tube labels (n_slices, ny, nx) of a stack of maps: :func:`segment_tubes` per slice,
+    numbered through the stack by :func:`link_slices`."""
+    per_slice = [segment_tubes(t1[k], t2[k], None if m0 is None else m0[k], settings)
+                 for k in range(np.shape(t1)[0])]
+    return link_slices(np.stack(per_slice))
+
+
 # --- statistics ------------------------------------------------------------------------------
 
 
@@ -225,7 +258,8 @@ def _mean_and_std(image: np.ndarray, labels: np.ndarray, present: np.ndarray):
 
 def measure_tubes(labels: np.ndarray, t1: np.ndarray, t2: np.ndarray) -> list[Tube]:
     """Per ROI of `labels` (0 background): pixels, mean and std of T1 and T2 [s] (thesis sec.
-    "Quantification of the Tubes")."""
+    "Quantification of the Tubes"). Stacks (n_slices, ny, nx) pool each label's pixels of all
+    slices; the centroid is then the (row, column) mean over them."""
     labels = np.asarray(labels)
     present = np.unique(labels[labels > 0])
     if present.size == 0:
@@ -234,9 +268,10 @@ def measure_tubes(labels: np.ndarray, t1: np.ndarray, t2: np.ndarray) -> list[Tu
     t2_mean, t2_std = _mean_and_std(np.asarray(t2), labels, present)
     pixels = ndimage.sum_labels(np.ones(labels.shape), labels, present)
     centroids = ndimage.center_of_mass(np.ones(labels.shape), labels, present)
-    return [Tube(int(label), int(n), float(a), float(b), float(c), float(d), (float(y), float(x)))
-            for label, n, a, b, c, d, (y, x) in zip(present, pixels, t1_mean, t1_std, t2_mean,
-                                                     t2_std, centroids)]
+    return [Tube(int(label), int(n), float(a), float(b), float(c), float(d),
+                 (float(centroid[-2]), float(centroid[-1])))
+            for label, n, a, b, c, d, centroid in zip(present, pixels, t1_mean, t1_std, t2_mean,
+                                                      t2_std, centroids)]
 
 
 # --- references ------------------------------------------------------------------------------
@@ -266,6 +301,8 @@ def match_references(tubes: list[Tube], references: list[Reference],
 
 TABLE_COLUMNS = ("label", "pixels", "T1_mean", "T1_std", "T2_mean", "T2_std")
 """Columns of tubes.csv (the contract)."""
+SLICE_COLUMN = "slice"
+"""First column of tubes.csv for multi-slice maps: the slice, or :data:`ALL_SLICES`."""
 REFERENCE_COLUMNS = ("T1_ref", "T2_ref", "T1_rel_error", "T2_rel_error")
 """Columns added when references are given."""
 
@@ -291,3 +328,14 @@ def relative_error(value: float, reference: float) -> float:
     if not (math.isfinite(reference) and reference != 0):
         return math.nan
     return (value - reference) / reference
+
+
+def slice_table(per_slice: list[list[Tube]], pooled: list[Tube], slice_names: list,
+                matches: dict[int, Reference] | None = None) -> list[dict]:
+    """Rows of a multi-slice tubes.csv: the tubes of every slice (``slice`` = its name), then
+    those pooled over all slices (``slice`` = :data:`ALL_SLICES`); each row as in
+    :func:`tube_table`, with ``slice`` first."""
+    rows = []
+    for name, tubes in [*zip(slice_names, per_slice), (ALL_SLICES, pooled)]:
+        rows += [{SLICE_COLUMN: name, **row} for row in tube_table(tubes, matches)]
+    return rows

@@ -1,14 +1,22 @@
-"""Tube analysis of a maps file: per-tube T1/T2 statistics, optionally against references.
+"""Tube analysis of T1/T2 maps: per-tube T1/T2 statistics, optionally against references.
 
-MAPS: a blochmap maps file (reconstruct or fit output) or a truth file (/T1, /T2, /M0, /label).
+MAPS: a blochmap maps file (reconstruct or fit output), any HDF5 file with /T1 and /T2 [s]
+(optional /M0; a truth file with /label qualifies), NIfTI maps (T1.nii.gz or <stem>_T1.nii.gz,
+with T2 and M0 beside it named by replacing T1) or BART maps (T1.cfl/.hdr or <stem>_T1.cfl/.hdr,
+likewise); one slice (ny, nx) or a stack (n_slices, ny, nx) (docs/formats.md).
 Tubes are found automatically (threshold T1/T2 and |M0|, particle size range, per-tube closing
 2x2 and erosion 3x3, numbered row by row from the top left; docs/analysis.md) or given as manual
 ROIs (--roi: an integer label image, .npy or HDF5 with /label). Times in seconds.
 
+Multi-slice maps: every slice is segmented alone, tubes are numbered through the stack, and
+tubes.csv starts with a slice column: one row per tube and slice, then per tube the statistics
+of its pixels pooled over all slices (slice = all), which are matched to the references.
+
 REPORT_DIR (created if needed; every file written to a temporary name and renamed):
-  tubes.csv       label,pixels,T1_mean,T1_std,T2_mean,T2_std  [+ T1_ref,T2_ref,T1_rel_error,
-                  T2_rel_error with --reference]; std with N - 1, NaN for a one-pixel tube
-  tubes.png       T1 and T2 maps with the labelled ROIs
+  tubes.csv       [slice,]label,pixels,T1_mean,T1_std,T2_mean,T2_std  [+ T1_ref,T2_ref,
+                  T1_rel_error,T2_rel_error with --reference]; std with N - 1, NaN for a
+                  one-pixel tube
+  tubes.png       T1 and T2 maps with the labelled ROIs (one row per slice)
   comparison.png  measured (mean +- std) against reference (with --reference)
   analysis.json   settings, matching, ROI centroids
 
@@ -25,19 +33,22 @@ import csv
 import json
 import math
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from service import analysis, atomic, io
 from service.errors import InputError
+from service.io.foreign_maps import read_any_maps, read_hdf5_labels
 
 NAME = "analyze"
 HELP = "per-tube T1/T2 statistics of a maps file, optionally against reference values"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("maps", help="maps file (HDF5: reconstruct/fit output, or a truth file)")
+    parser.add_argument("maps", help="maps: HDF5 with /T1, /T2 (reconstruct/fit output, a truth "
+                                     "file, other tools), T1.nii.gz or T1.cfl with T2 beside it")
     parser.add_argument("-o", "--output", required=True, metavar="REPORT_DIR",
                         help="report directory (created if needed)")
     parser.add_argument("--reference", help="CSV with columns label,T1,T2 [s]")
@@ -66,42 +77,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 # --- inputs ----------------------------------------------------------------------------------
 
 
-def read_maps_or_truth(path: str) -> dict:
-    """The datasets of a maps file, or of a truth file as a fallback (T1, T2 [s], M0, label),
-    and "kind": "maps" or "truth". A file that is neither raises the maps reader's error."""
-    try:
-        return {**io.read_maps(path), "kind": "maps"}
-    except InputError as maps_error:
-        if "is not a blochmap-maps file" not in str(maps_error):
-            raise
-        try:
-            truth = io.read_truth(path)
-        except InputError:
-            raise maps_error from None
-        return {"T1": truth.t1, "T2": truth.t2, "M0": truth.m0, "label": truth.label, "kind": "truth"}
-
-
-def read_roi(path: str, shape: tuple[int, int]) -> np.ndarray:
-    """Manual ROIs: an integer label image (0 background) of the maps' shape."""
+def read_roi(path: str, shape: tuple[int, ...]) -> np.ndarray:
+    """Manual ROIs: an integer label image (0 background) of the maps' shape; for a stack of
+    slices also one (ny, nx) image used in every slice."""
     if Path(path).suffix == ".npy":
         labels = io.read_numpy(path, "a readable .npy array")
     else:
-        labels = _hdf5_labels(path)
+        labels = read_hdf5_labels(path)
     labels = np.asarray(labels)
-    if labels.dtype.kind not in "biu" or labels.shape != tuple(shape):
-        raise InputError(f"{path}: ROIs must be a non-negative integer image of shape {tuple(shape)}, "
+    shapes = {tuple(shape), tuple(shape[-2:])}
+    if labels.dtype.kind not in "biu" or labels.shape not in shapes:
+        expected = " or ".join(str(item) for item in sorted(shapes, key=len, reverse=True))
+        raise InputError(f"{path}: ROIs must be a non-negative integer image of shape {expected}, "
                          f"got {labels.dtype} {labels.shape}")
     if labels.min() < 0 or not labels.any():
         raise InputError(f"{path}: the ROI image has no positive labels")
-    return labels.astype(np.int64)
-
-
-def _hdf5_labels(path: str) -> np.ndarray:
-    datasets = read_maps_or_truth(path)
-    for name in ("label", "roi"):
-        if name in datasets:
-            return datasets[name]
-    raise InputError(f"{path}: the maps file has no /label dataset with ROIs")
+    return np.broadcast_to(labels, tuple(shape)).astype(np.int64)
 
 
 def read_reference(path: str) -> list[analysis.Reference]:
@@ -152,13 +143,17 @@ def settings_from_args(args) -> analysis.SegmentationSettings:
 
 
 def _cell(value) -> str:
+    if isinstance(value, str):
+        return value
     if isinstance(value, (int, np.integer)):
         return str(int(value))
     return "nan" if not math.isfinite(value) else f"{value:.6g}"
 
 
-def write_table(path: Path, rows: list[dict], with_reference: bool) -> None:
-    columns = analysis.TABLE_COLUMNS + (analysis.REFERENCE_COLUMNS if with_reference else ())
+def write_table(path: Path, rows: list[dict], with_reference: bool, by_slice: bool = False) -> None:
+    """tubes.csv: the contract's columns (with ``slice`` first for multi-slice maps)."""
+    columns = ((analysis.SLICE_COLUMN,) if by_slice else ()) + analysis.TABLE_COLUMNS + \
+        (analysis.REFERENCE_COLUMNS if with_reference else ())
     with atomic.replacing(path) as temporary, open(temporary, "w", newline="") as file:
         writer = csv.writer(file, lineterminator="\n")
         writer.writerow(columns)
@@ -185,22 +180,37 @@ def _save(figure, path: Path) -> None:
         pyplot.close(figure)
 
 
-def write_roi_figure(path: Path, images: dict, labels: np.ndarray, tubes: list) -> None:
-    """T1 and T2 maps [s] with the ROI outlines and tube numbers."""
+ROW_HEIGHT, MAX_FIGURE_HEIGHT = 4.4, 60.0
+"""Height of one slice's row in tubes.png, and of the whole figure (rows shrink) [inch]."""
+
+
+def _stack(image: np.ndarray) -> np.ndarray:
+    return image[None] if np.ndim(image) == 2 else np.asarray(image)
+
+
+def write_roi_figure(path: Path, images: dict, labels: np.ndarray, tubes_per_slice: list[list],
+                     slice_names: list | None = None) -> None:
+    """T1 and T2 maps [s] with the ROI outlines and tube numbers, one row per slice."""
     pyplot = _pyplot()
-    panels = [(name, images[name]) for name in ("T1", "T2") if np.isfinite(images[name]).any()]
-    figure, axes = pyplot.subplots(1, len(panels), figsize=(5.2 * len(panels), 4.4), squeeze=False)
-    for axis, (name, image) in zip(axes[0], panels):
-        inside = image[labels > 0]
-        high = np.nanpercentile(inside, 99) * 1.3 if inside.size else np.nanmax(image)
-        shown = axis.imshow(image, cmap="viridis", vmin=0, vmax=high, origin="upper")
-        for tube in tubes:
-            axis.contour(labels == tube.label, levels=[0.5], colors="white", linewidths=0.8)
-            axis.text(tube.centroid[1], tube.centroid[0], str(tube.label), color="red",
-                      ha="center", va="center", fontsize=9, fontweight="bold")
-        axis.set_title(f"{name} [s] and ROIs")
-        axis.set_axis_off()
-        figure.colorbar(shown, ax=axis, fraction=0.046)
+    names = [name for name in ("T1", "T2") if np.isfinite(images[name]).any()] or ["T1"]
+    stacks = {name: _stack(images[name]) for name in names}
+    labels = _stack(labels)
+    height = min(ROW_HEIGHT, MAX_FIGURE_HEIGHT / len(labels))
+    figure, axes = pyplot.subplots(len(labels), len(names), figsize=(5.2 * len(names), height * len(labels)),
+                                   squeeze=False)
+    for column, name in enumerate(names):
+        inside = stacks[name][labels > 0]
+        high = np.nanpercentile(inside, 99) * 1.3 if inside.size else np.nanmax(stacks[name])
+        for k, axis in enumerate(axes[:, column]):
+            shown = axis.imshow(stacks[name][k], cmap="viridis", vmin=0, vmax=high, origin="upper")
+            for tube in tubes_per_slice[k]:
+                axis.contour(labels[k] == tube.label, levels=[0.5], colors="white", linewidths=0.8)
+                axis.text(tube.centroid[1], tube.centroid[0], str(tube.label), color="red",
+                          ha="center", va="center", fontsize=9, fontweight="bold")
+            where = f"slice {slice_names[k]}: " if slice_names is not None else ""
+            axis.set_title(f"{where}{name} [s] and ROIs")
+            axis.set_axis_off()
+            figure.colorbar(shown, ax=axis, fraction=0.046)
     _save(figure, path)
 
 
@@ -225,7 +235,40 @@ def write_comparison_figure(path: Path, rows: list[dict]) -> None:
     _save(figure, path)
 
 
-def _summary(args, settings, tubes, matches, kind) -> dict:
+@dataclass(frozen=True)
+class Measurement:
+    """The tubes of one image, or of a stack of slices."""
+
+    tubes: list
+    """The tubes of a 2D map; for a stack, each tube's pixels pooled over all slices."""
+    per_slice: list[list] | None = None
+    """The tubes of every slice of a stack (None for a 2D map)."""
+    slice_names: list | None = None
+    """The slices' names in tubes.csv: the acquisitions' slice indices, else 0 … n − 1."""
+
+
+def measure(labels: np.ndarray, images: dict) -> Measurement:
+    """Tube statistics of 2D maps, or of a stack per slice and pooled over all slices."""
+    t1, t2 = images["T1"], images["T2"]
+    if np.ndim(t1) == 2:
+        return Measurement(analysis.measure_tubes(labels, t1, t2))
+    names = list(images.get("slice_indices") or range(np.shape(t1)[0]))
+    per_slice = [analysis.measure_tubes(labels[k], t1[k], t2[k]) for k in range(len(names))]
+    return Measurement(analysis.measure_tubes(labels, t1, t2), per_slice, names)
+
+
+def _summary(args, settings, measurement, matches, kind) -> dict:
+    def entry(tube, name=None):
+        found = {} if name is None else {"slice": name}
+        return {**found, "label": tube.label, "pixels": tube.pixels, "centroid_row_col_px": tube.centroid,
+                "reference_label": matches[tube.label].label if matches and tube.label in matches
+                else None}
+
+    if measurement.per_slice is None:
+        tubes = [entry(tube) for tube in measurement.tubes]
+    else:
+        tubes = [entry(tube, name) for name, slice_tubes in zip(measurement.slice_names, measurement.per_slice)
+                 for tube in slice_tubes] + [entry(tube, analysis.ALL_SLICES) for tube in measurement.tubes]
     return {
         "maps": str(args.maps), "maps_kind": kind, "roi": args.roi, "reference": args.reference,
         "match": args.match, "settings": None if args.roi else {
@@ -233,29 +276,41 @@ def _summary(args, settings, tubes, matches, kind) -> dict:
             "m0_fraction": settings.m0_fraction, "size_fractions": settings.size_fractions,
             "closing_px": settings.closing, "erosion_px": settings.erosion,
             "erosion_shape": settings.erosion_shape},
-        "tubes": [{"label": tube.label, "pixels": tube.pixels,
-                   "centroid_row_col_px": tube.centroid,
-                   "reference_label": matches[tube.label].label if matches and tube.label in matches
-                   else None} for tube in tubes],
+        "slices": measurement.slice_names,
+        "tubes": tubes,
     }
 
 
 # --- the command -----------------------------------------------------------------------------
 
 
+def _passing_pixels(images: dict, settings) -> int:
+    """Pixels passing the threshold step, summed over the slices."""
+    t1, t2 = _stack(images["T1"]), _stack(images["T2"])
+    m0 = None if images["M0"] is None else _stack(images["M0"])
+    return sum(int(analysis.threshold_mask(t1[k], t2[k], settings, None if m0 is None else m0[k]).sum())
+               for k in range(len(t1)))
+
+
 def find_tubes(args, images: dict, settings) -> np.ndarray:
-    """Label image of the tubes: manual ROIs or the automatic segmentation."""
+    """Label image of the tubes (a stack for multi-slice maps): manual ROIs or the automatic
+    segmentation."""
     if args.roi:
         return read_roi(args.roi, images["T1"].shape)
-    labels = analysis.segment_tubes(images["T1"], images["T2"], images["M0"], settings)
+    try:
+        if images["T1"].ndim == 2:
+            labels = analysis.segment_tubes(images["T1"], images["T2"], images["M0"], settings)
+        else:
+            labels = analysis.segment_slices(images["T1"], images["T2"], images["M0"], settings)
+    except InputError as error:
+        raise InputError(f"{args.maps}: {error}") from None
     if not labels.any():
-        passed = int(analysis.threshold_mask(images["T1"], images["T2"], settings, images["M0"]).sum())
+        smallest, largest = analysis.size_range(images["T1"].shape[-2:], settings)
         raise InputError(
-            f"{args.maps}: no tubes found ({passed} pixels pass T1 {settings.t1_limits[0]:g}-"
-            f"{settings.t1_limits[1]:g} s, T2 {settings.t2_limits[0]:g}-{settings.t2_limits[1]:g} s, "
-            f"|M0| >= {settings.m0_fraction:g} x p99; particles of "
-            f"{analysis.size_range(images['T1'].shape, settings)[0]:.0f}-"
-            f"{analysis.size_range(images['T1'].shape, settings)[1]:.0f} px); adjust --t1-limits, "
+            f"{args.maps}: no tubes found ({_passing_pixels(images, settings)} pixels pass T1 "
+            f"{settings.t1_limits[0]:g}-{settings.t1_limits[1]:g} s, T2 {settings.t2_limits[0]:g}-"
+            f"{settings.t2_limits[1]:g} s, |M0| >= {settings.m0_fraction:g} x p99; particles of "
+            f"{smallest:.0f}-{largest:.0f} px); adjust --t1-limits, "
             "--t2-limits, --m0-fraction or --size-fractions, or give --roi")
     return labels
 
@@ -263,31 +318,37 @@ def find_tubes(args, images: dict, settings) -> np.ndarray:
 def run(args) -> int:
     settings = settings_from_args(args)
     references = read_reference(args.reference) if args.reference else None
-    images = read_maps_or_truth(args.maps)
+    images = read_any_maps(args.maps)
     labels = find_tubes(args, images, settings)
-    tubes = analysis.measure_tubes(labels, images["T1"], images["T2"])
+    measurement = measure(labels, images)
+    tubes = measurement.tubes
     matches = analysis.match_references(tubes, references, args.match) if references else None
-    rows = analysis.tube_table(tubes, matches)
+    by_slice = measurement.per_slice is not None
+    rows = (analysis.slice_table(measurement.per_slice, tubes, measurement.slice_names, matches)
+            if by_slice else analysis.tube_table(tubes, matches))
     report = Path(args.output)
     try:
         report.mkdir(parents=True, exist_ok=True)
     except OSError as error:
         raise InputError(f"{report}: cannot create the report directory ({error.strerror})") from None
-    write_table(report / "tubes.csv", rows, references is not None)
-    write_roi_figure(report / "tubes.png", images, labels, tubes)
+    write_table(report / "tubes.csv", rows, references is not None, by_slice)
+    write_roi_figure(report / "tubes.png", images, labels, measurement.per_slice or [tubes],
+                     measurement.slice_names)
     if references is not None:
-        write_comparison_figure(report / "comparison.png", rows)
-    summary = _summary(args, settings, tubes, matches, images["kind"])
+        write_comparison_figure(report / "comparison.png", analysis.tube_table(tubes, matches))
+    summary = _summary(args, settings, measurement, matches, images["kind"])
     with atomic.replacing(report / "analysis.json") as temporary, open(temporary, "w") as file:
         json.dump(summary, file, indent=2)
     _log(rows, references is not None)
-    print(f"wrote {report / 'tubes.csv'} ({len(tubes)} tubes)", file=sys.stderr)
+    slices = f" in {len(measurement.slice_names)} slices" if by_slice else ""
+    print(f"wrote {report / 'tubes.csv'} ({len(tubes)} tubes{slices})", file=sys.stderr)
     return 0
 
 
 def _log(rows: list[dict], with_reference: bool) -> None:
     for row in rows:
-        line = (f"tube {row['label']}: {row['pixels']} px, T1 {row['T1_mean']:.4g}({row['T1_std']:.2g}) s, "
+        where = f"slice {row[analysis.SLICE_COLUMN]}, " if analysis.SLICE_COLUMN in row else ""
+        line = (f"{where}tube {row['label']}: {row['pixels']} px, T1 {row['T1_mean']:.4g}({row['T1_std']:.2g}) s, "
                 f"T2 {row['T2_mean']:.4g}({row['T2_std']:.2g}) s")
         if with_reference:
             line += f"; vs ref {100 * row['T1_rel_error']:+.1f}% / {100 * row['T2_rel_error']:+.1f}%"

@@ -9,6 +9,8 @@ in it); h5py is imported only inside this package, nibabel only in :mod:`service
 * :mod:`~service.io.bart` — BART ``.cfl/.hdr`` arrays and radial raw data with a TOML protocol;
 * :mod:`~service.io.maps`, :mod:`~service.io.simulation` — the output files;
 * :mod:`~service.io.reference` — B1 maps, phantom truths, users' numpy files;
+* :mod:`~service.io.nifti` — NIfTI maps out and in (nibabel); :mod:`~service.io.foreign_maps` —
+  maps written by other tools (HDF5 /T1 /T2, NIfTI, BART cfl) for `blochmap analyze`;
 * :mod:`~service.io.files` — HDF5 helpers shared by the above.
 
 Every problem with a user's file raises :class:`service.errors.InputError` with one line that

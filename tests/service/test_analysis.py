@@ -11,6 +11,7 @@ from service import analysis, io
 from service.analyze_command import read_reference
 from service.cli import main
 from service.errors import InputError
+from service.io.foreign_maps import read_any_maps
 from service.phantom import THESIS_T1, THESIS_T2
 
 SHARED = Path(os.environ.get("BLOCHMAP_SHARED_DATA",
@@ -216,3 +217,154 @@ def test_bad_input_is_one_line(tmp_path, capsys):
     errors = capsys.readouterr().err.strip().splitlines()
     assert len(errors) == len(calls) and all(line.startswith("blochmap: error:") for line in errors)
     assert "no such file" in errors[0] and "no tubes found" in errors[2]
+
+
+# --- maps of other tools and stacks of slices ---------------------------------------------------
+
+BY_SLICE = ["slice"] + CONTRACT
+
+
+def _assert_thesis_tubes(rows, rtol=0.035):
+    """Rows of the nine synthetic tubes: labels 1…9 with the thesis's values."""
+    assert [int(row["label"]) for row in rows] == list(range(1, 10))
+    for row in rows:
+        label = int(row["label"])
+        assert float(row["T1_mean"]) == pytest.approx(THESIS_T1[label - 1], rel=rtol)
+        assert float(row["T2_mean"]) == pytest.approx(THESIS_T2[label - 1], rel=rtol)
+
+
+def test_foreign_hdf5_maps(tmp_path):
+    import h5py
+
+    maps, _ = synthetic_maps()
+    with h5py.File(tmp_path / "other.h5", "w") as file:  # another tool: no blochmap attributes
+        file["T1"] = (1000 * maps["T1"]).astype(np.float32)
+        file["T1"].attrs["units"] = "ms"
+        file["T2"] = maps["T2"]
+        file["M0"] = maps["M0"]
+    assert main(["analyze", str(tmp_path / "other.h5"), "-o", str(tmp_path / "report")]) == 0
+    columns, rows = _read_csv(tmp_path / "report" / "tubes.csv")
+    assert columns == CONTRACT
+    _assert_thesis_tubes(rows)
+    with h5py.File(tmp_path / "no-m0.h5", "w") as file:
+        file["T1"], file["T2"] = maps["T1"], maps["T2"]
+    images = read_any_maps(tmp_path / "no-m0.h5")
+    assert images["kind"] == "hdf5" and images["M0"] is None
+    np.testing.assert_array_equal(images["T1"], maps["T1"])
+
+
+def _two_slices():
+    """Two slices of the synthetic phantom (different noise); tube 5 is missing in slice 1."""
+    first, truth_label = synthetic_maps(seed=1)
+    second, _ = synthetic_maps(seed=2)
+    for name in ("T1", "T2", "M0"):
+        second[name] = np.where(truth_label == 5, 0.0, second[name])
+    return {name: np.stack([first[name], second[name]]) for name in first}, truth_label
+
+
+def test_two_slice_maps_give_rows_per_slice_and_all(tmp_path):
+    maps, truth_label = _two_slices()
+    io.write_maps(tmp_path / "stack.h5", {**maps, "coils": np.ones((2, 1, 64, 64))},
+                  {"config": {}, "residual": [[1.0], [1.0]], "time_per_step": [[1.0], [1.0]],
+                   "slice_indices": [3, 4]})
+    _write_reference(tmp_path / "ref.csv")
+    assert main(["analyze", str(tmp_path / "stack.h5"), "--reference", str(tmp_path / "ref.csv"),
+                 "-o", str(tmp_path / "report")]) == 0
+    columns, rows = _read_csv(tmp_path / "report" / "tubes.csv")
+    assert columns == ["slice"] + WITH_REFERENCE
+    by_slice = {name: [row for row in rows if row["slice"] == name] for name in ("3", "4", "all")}
+    assert sum(len(group) for group in by_slice.values()) == len(rows)  # slice = acquisition index
+    _assert_thesis_tubes(by_slice["3"])
+    assert [int(row["label"]) for row in by_slice["4"]] == [1, 2, 3, 4, 6, 7, 8, 9]  # numbered through
+    _assert_thesis_tubes(by_slice["all"])
+    labels = analysis.segment_slices(maps["T1"], maps["T2"], maps["M0"])
+    for row in by_slice["all"]:  # pooled over the slices' pixels, matched to the references
+        label, inside = int(row["label"]), labels == int(row["label"])
+        assert np.all(truth_label[inside.any(axis=0)] == label)
+        assert int(row["pixels"]) == inside.sum() == sum(
+            int(other["pixels"]) for other in rows if other["label"] == row["label"] and other["slice"] != "all")
+        assert float(row["T1_mean"]) == pytest.approx(maps["T1"][inside].mean(), rel=1e-5)
+        assert float(row["T1_ref"]) == THESIS_T1[label - 1] and abs(float(row["T1_rel_error"])) < 0.035
+    roi = np.where(truth_label == 5, 5, 0)  # one 2D ROI image for every slice
+    np.save(tmp_path / "roi.npy", roi)
+    assert main(["analyze", str(tmp_path / "stack.h5"), "--roi", str(tmp_path / "roi.npy"),
+                 "-o", str(tmp_path / "roi")]) == 0
+    columns, rows = _read_csv(tmp_path / "roi" / "tubes.csv")
+    assert columns == BY_SLICE and [row["slice"] for row in rows] == ["3", "4", "all"]
+    assert float(rows[0]["T1_mean"]) == pytest.approx(maps["T1"][0][truth_label == 5].mean(), rel=1e-5)
+    assert float(rows[1]["T1_mean"]) == 0.0  # the missing tube, as the ROI says
+
+
+def test_linking_refuses_tubes_that_swap_places():
+    labels = np.zeros((2, 12, 12), np.int32)
+    labels[0, 2:5, 2:5], labels[0, 2:5, 7:10] = 1, 2  # two tubes in slice 0
+    labels[1, 2:5, 4:8] = 1  # one tube in slice 1 overlapping both
+    with pytest.raises(InputError, match="slice 0"):
+        analysis.link_slices(labels)
+    labels[1] = 0
+    labels[1, 3:6, 7:10] = 1  # only the second tube, shifted by a pixel
+    linked = analysis.link_slices(labels)
+    assert set(np.unique(linked[1])) == {0, 2} and set(np.unique(linked[0])) == {0, 1, 2}
+
+
+def test_nifti_maps(tmp_path):
+    import nibabel
+
+    maps, _ = _two_slices()
+    for name in ("T1", "T2", "M0"):  # another tool's files, (x, y, slice) volumes
+        volume = np.transpose(maps[name], (2, 1, 0)).astype(np.float32)
+        nibabel.save(nibabel.Nifti1Image(volume, np.diag([2.0, 2.0, 5.0, 1.0])), tmp_path / f"sub01_{name}.nii.gz")
+    images = read_any_maps(tmp_path / "sub01_T1.nii.gz")
+    assert images["kind"] == "nifti" and images["T1"].shape == (2, 64, 64)
+    np.testing.assert_allclose(images["T1"], maps["T1"], rtol=1e-6)  # map[k, iy, ix] = data[ix, iy, k]
+    assert main(["analyze", str(tmp_path / "sub01_T1.nii.gz"), "-o", str(tmp_path / "report")]) == 0
+    columns, rows = _read_csv(tmp_path / "report" / "tubes.csv")
+    assert columns == BY_SLICE
+    _assert_thesis_tubes([row for row in rows if row["slice"] == "0"])
+    _assert_thesis_tubes([row for row in rows if row["slice"] == "all"])
+
+
+def test_bart_cfl_maps(tmp_path):
+    maps, _ = synthetic_maps()
+    for name in ("T1", "T2", "M0"):  # BART images: dims (x, y), so the transpose of map[iy, ix]
+        io.write_cfl(tmp_path / f"moba_{name}", maps[name].T)
+    for given in ("moba_T1", "moba_T1.cfl", "moba_T1.hdr"):
+        images = read_any_maps(tmp_path / given)
+        assert images["kind"] == "cfl" and np.isrealobj(images["T1"])
+        np.testing.assert_allclose(images["T1"], maps["T1"], rtol=1e-6)
+    assert main(["analyze", str(tmp_path / "moba_T1.cfl"), "-o", str(tmp_path / "report")]) == 0
+    columns, rows = _read_csv(tmp_path / "report" / "tubes.csv")
+    assert columns == CONTRACT
+    _assert_thesis_tubes(rows)
+    stack, _ = _two_slices()  # slices in BART's SLICE_DIM 13
+    for name in ("T1", "T2"):
+        io.write_cfl(tmp_path / name, np.transpose(stack[name], (2, 1, 0)).reshape((64, 64) + (1,) * 11 + (2,)))
+    images = read_any_maps(tmp_path / "T1.cfl")
+    assert images["T1"].shape == (2, 64, 64) and images["M0"] is None
+    np.testing.assert_allclose(images["T2"], stack["T2"], rtol=1e-6)
+
+
+def test_bad_map_files_are_one_line_errors_naming_them(tmp_path, capsys):
+    import h5py
+
+    maps, _ = synthetic_maps()
+    with h5py.File(tmp_path / "images.h5", "w") as file:
+        file["images"] = maps["T1"]
+    with h5py.File(tmp_path / "ms.h5", "w") as file:
+        file["T1"], file["T2"] = 1000 * maps["T1"], maps["T2"]
+    with h5py.File(tmp_path / "shapes.h5", "w") as file:
+        file["T1"], file["T2"] = maps["T1"], maps["T2"][:32]
+    io.write_cfl(tmp_path / "lone_T1", maps["T1"].T)
+    io.write_cfl(tmp_path / "coil_T1", np.ones((64, 64, 1, 4)))
+    io.write_cfl(tmp_path / "coil_T2", np.ones((64, 64, 1, 4)))
+    (tmp_path / "T2.nii.gz").write_bytes(b"garbage")
+    (tmp_path / "T1.nii.gz").write_bytes(b"garbage")
+    bad = {"images.h5": "no /T1 and /T2", "ms.h5": "milliseconds", "shapes.h5": "shape",
+           "lone_T1.cfl": "lone_T2.cfl beside it does not exist", "coil_T1.cfl": "dimension 3",
+           "T2.nii.gz": "name the T1 map", "T1.nii.gz": "not a readable NIfTI"}
+    for name in bad:
+        assert main(["analyze", str(tmp_path / name), "-o", str(tmp_path / "report")]) == 2
+    errors = capsys.readouterr().err.strip().splitlines()
+    assert len(errors) == len(bad)
+    for line, (name, reason) in zip(errors, bad.items()):
+        assert line.startswith(f"blochmap: error: {tmp_path / name}") and reason in line, line

@@ -1,0 +1,173 @@
+"""NIfTI-1 maps: T1, T2 [s], |M0| and B1 as ``.nii.gz`` volumes placed in the scanner's space.
+
+The only module of blochmap that imports nibabel. Layout (docs/formats.md, "NIfTI maps"):
+float32 volumes (x, y, slice), ``data[ix, iy, k] = map[k, iy, ix]``; the affine maps voxel
+(i, j, k) to the scanner position [mm, RAS]
+
+    p_LPS = c_0 + (i − nx/2)·Δx·read_dir + (j − ny/2)·Δy·phase_dir + k·s·slice_dir   [m]
+    p_RAS = diag(−1, −1, 1) · 1000 · p_LPS                                          [mm]
+
+with Δx = fov_x/nx, Δy = fov_y/ny, c_0 the centre of the first slice and s the slice spacing
+(the distance between consecutive slice centres along slice_dir; one slice: its thickness).
+ISMRMRD (as DICOM) gives positions in the patient's LPS frame, NIfTI wants RAS: x and y flip.
+Pixel centres are x = (ix − nx/2)·Δx, y = (iy − ny/2)·Δy, as everywhere in blochmap.
+"""
+
+from __future__ import annotations
+
+import gzip
+import os
+import zlib
+from pathlib import Path
+from typing import Mapping
+
+import nibabel
+import numpy as np
+
+from service.errors import InputError
+from service.io import files
+from service.io.raw import RawData, SliceGeometry
+
+NIFTI_MAPS = {"T1": "T1 [s]", "T2": "T2 [s]", "M0": "|M0| [a.u.]", "B1": "B1 [1]"}
+"""Maps written as NIfTI (file ``<name>.nii.gz``) and their description (header ``descrip``)."""
+DEFAULT_THICKNESS = 5e-3
+"""Slice thickness and spacing [m] assumed when the raw data say nothing about the geometry."""
+DEFAULT_GEOMETRY = SliceGeometry(position=(0.0, 0.0, 0.0), read_dir=(1.0, 0.0, 0.0),
+                                 phase_dir=(0.0, 1.0, 0.0), slice_dir=(0.0, 0.0, 1.0),
+                                 thickness=DEFAULT_THICKNESS)
+"""Geometry of slice 0 without one in the raw data: axial, read along x, phase along y, at 0."""
+LPS_TO_RAS_MM = np.diag([-1000.0, -1000.0, 1000.0, 1.0])
+"""From metres in the patient's LPS frame (ISMRMRD, DICOM) to NIfTI's millimetres RAS."""
+SCANNER_CODE = 1
+"""NIfTI ``sform_code``/``qform_code`` 1: scanner-based anatomical coordinates."""
+SPACING_TOLERANCE = 0.01
+"""Slice centres may deviate from a regular stack by this fraction of the smallest voxel edge."""
+
+
+def slice_spacing(geometry: tuple[SliceGeometry, ...], voxel_edge: float, source: str) -> float:
+    """Signed spacing [m] of the slice centres along the first slice's ``slice_dir``; the
+    thickness for one slice. InputError if the slices do not form one regular, parallel stack
+    (an affine cannot place them)."""
+    first = geometry[0]
+    if len(geometry) == 1:
+        return first.thickness
+    normal = np.asarray(first.slice_dir)
+    offsets = np.array([g.position for g in geometry]) - np.asarray(first.position)
+    along = offsets @ normal
+    spacing = float(along[-1] / (len(geometry) - 1))
+    tolerance = SPACING_TOLERANCE * min(voxel_edge, abs(spacing) or voxel_edge)
+    regular = np.abs(along - spacing * np.arange(len(geometry))).max() <= tolerance
+    stacked = np.abs(offsets - along[:, None] * normal).max() <= tolerance
+    parallel = all(np.allclose([g.read_dir, g.phase_dir, g.slice_dir],
+                               [first.read_dir, first.phase_dir, first.slice_dir], atol=1e-4)
+                   for g in geometry)
+    if spacing == 0 or not (regular and stacked and parallel):
+        raise InputError(f"{source}: the {len(geometry)} slices are not one stack of parallel, "
+                         "equally spaced slices; NIfTI cannot place them (spacings "
+                         f"{', '.join(f'{1e3 * d:.3g}' for d in np.diff(along))} mm)")
+    return spacing
+
+
+def nifti_affine(geometry: tuple[SliceGeometry, ...] | None, image_shape: tuple[int, int],
+                 fov: tuple[float, float], n_slices: int, source: str = "raw data") -> np.ndarray:
+    """The 4 × 4 voxel (i = ix, j = iy, k = slice) → scanner [mm, RAS] affine (module docstring)."""
+    ny, nx = image_shape
+    step_y, step_x = fov[0] / ny, fov[1] / nx
+    if geometry is None:
+        geometry = tuple(SliceGeometry(position=(0.0, 0.0, k * DEFAULT_THICKNESS),
+                                       read_dir=DEFAULT_GEOMETRY.read_dir,
+                                       phase_dir=DEFAULT_GEOMETRY.phase_dir,
+                                       slice_dir=DEFAULT_GEOMETRY.slice_dir,
+                                       thickness=DEFAULT_THICKNESS) for k in range(n_slices))
+    if len(geometry) != n_slices:
+        raise ValueError(f"{len(geometry)} slice geometries for {n_slices} slices")
+    first = geometry[0]
+    spacing = slice_spacing(geometry, min(step_x, step_y), source)
+    read, phase, normal = (np.asarray(v, float) for v in (first.read_dir, first.phase_dir, first.slice_dir))
+    lps = np.eye(4)
+    lps[:3, 0] = step_x * read
+    lps[:3, 1] = step_y * phase
+    lps[:3, 2] = spacing * normal
+    lps[:3, 3] = np.asarray(first.position) - nx / 2 * step_x * read - ny / 2 * step_y * phase
+    return LPS_TO_RAS_MM @ lps
+
+
+def nifti_volume(image: np.ndarray) -> np.ndarray:
+    """Our (ny, nx) or (n_slices, ny, nx) map as a float32 NIfTI volume (x, y, slice)."""
+    stack = np.asarray(image)
+    stack = stack[None] if stack.ndim == 2 else stack
+    return np.ascontiguousarray(np.transpose(stack, (2, 1, 0)), dtype=np.float32)
+
+
+def nifti_image(volume: np.ndarray, affine: np.ndarray, description: str) -> nibabel.Nifti1Image:
+    """A NIfTI-1 image of a float32 volume with sform and qform (scanner), units mm and s."""
+    image = nibabel.Nifti1Image(volume, affine)
+    header = image.header
+    header.set_data_dtype(np.float32)
+    header.set_xyzt_units("mm", "sec")
+    header["descrip"] = description.encode("ascii")
+    image.set_sform(affine, code=SCANNER_CODE)
+    image.set_qform(affine, code=SCANNER_CODE)
+    return image
+
+
+def write_maps_nifti(directory: str | os.PathLike, maps: Mapping[str, np.ndarray],
+                     raw: RawData) -> list[Path]:
+    """Write ``T1.nii.gz``, ``T2.nii.gz`` [s], ``M0.nii.gz`` (|M0|) and, if present,
+    ``B1.nii.gz`` [1] into `directory` (created; its parent must exist), each atomically;
+    placed with the geometry of `raw` (default axial geometry without one). Returns the paths."""
+    directory = Path(directory)
+    shape = np.shape(maps["T1"])
+    if len(shape) not in (2, 3) or tuple(shape[-2:]) != tuple(raw.image_shape):
+        raise ValueError(f"T1 map of shape {shape} for images of shape {raw.image_shape}")
+    n_slices = 1 if len(shape) == 2 else shape[0]
+    affine = nifti_affine(raw.geometry, raw.image_shape, raw.fov, n_slices, raw.source or "raw data")
+    _make_directory(directory)
+    written = []
+    for name, description in NIFTI_MAPS.items():
+        if name not in maps:
+            continue
+        values = np.abs(maps[name]) if name == "M0" else np.real(maps[name])
+        image = nifti_image(nifti_volume(values), affine, description)
+        path = directory / f"{name}.nii.gz"
+        with files.atomic_output(path) as temporary:
+            temporary.write_bytes(gzip.compress(image.to_bytes(), compresslevel=6, mtime=0))
+        written.append(path)
+    return written
+
+
+def _make_directory(directory: Path) -> None:
+    if not directory.parent.is_dir():
+        raise InputError(f"{directory}: cannot create the NIfTI directory, {directory.parent} "
+                         "does not exist")
+    try:
+        directory.mkdir(exist_ok=True)
+    except OSError as error:
+        raise InputError(f"{directory}: cannot create the NIfTI directory "
+                         f"({files.first_line(error)})") from None
+    if not directory.is_dir():
+        raise InputError(f"{directory}: is not a directory")
+
+
+def read_nifti_map(path: str | os.PathLike) -> np.ndarray:
+    """One NIfTI map in our layout: (n_slices, ny, nx), or (ny, nx) for a single slice
+    (``map[k, iy, ix] = data[ix, iy, k]``; scaling slope and intercept applied). The voxel
+    order is taken as stored; the affine is not used."""
+    path = files.existing_file(path)
+    try:
+        image = nibabel.load(path)
+        if not isinstance(image, (nibabel.Nifti1Image, nibabel.Nifti2Image)):
+            raise InputError(f"{path}: is not a NIfTI image ({type(image).__name__})")
+        complex_data = np.dtype(image.get_data_dtype()).kind == "c"
+        volume = np.asarray(image.dataobj) if complex_data else image.get_fdata(dtype=np.float64)
+    except (nibabel.filebasedimages.ImageFileError, OSError, EOFError, ValueError, zlib.error) as error:
+        raise InputError(f"{path}: is not a readable NIfTI image ({files.first_line(error)})") from None
+    while volume.ndim > 3 and volume.shape[-1] == 1:
+        volume = volume[..., 0]
+    if volume.ndim == 2:
+        volume = volume[:, :, None]
+    if volume.ndim != 3:
+        raise InputError(f"{path}: a NIfTI map must be a 2D or 3D volume (x, y, slice), "
+                         f"got shape {volume.shape}")
+    stack = np.transpose(volume, (2, 1, 0))
+    return stack[0] if stack.shape[0] == 1 else stack

@@ -1,0 +1,131 @@
+"""NIfTI maps: layout (x, y, slice), float32, units, and an affine that puts every voxel centre
+at its scanner position (metres LPS → millimetres RAS), checked by hand on an oblique stack."""
+import math
+
+import nibabel
+import numpy as np
+import pytest
+
+from service import io
+from service.errors import InputError
+from service.io import nifti
+
+NY, NX = 6, 8
+FOV = (0.09, 0.16)  # (fov_y, fov_x) [m]: pixels 15 mm (y) × 20 mm (x)
+COS, SIN = math.cos(math.radians(30)), math.sin(math.radians(30))
+OBLIQUE = dict(read_dir=(COS, SIN, 0.0), phase_dir=(-SIN, COS, 0.0), slice_dir=(0.0, 0.0, 1.0))
+"""Read direction rotated by 30° about z (phase direction with it), axial slices."""
+
+
+def _raw(n_slices=2, geometry=None) -> io.RawData:
+    """Small Cartesian RawData with `n_slices` slices (only its geometry matters here)."""
+    n = 2 * n_slices
+    protocol = io.Protocol(tr=4.5e-3, te=2.25e-3, flip_angle_deg=45, rf_duration=0.9e-3, bwtp=3.5,
+                           rf_window=0.46, n_repetitions=2, trajectory_kind="cartesian")
+    return io.RawData(kspace=np.ones((n, 1, NX), np.complex64), trajectory=None,
+                      repetition=np.tile([0, 1], n_slices), inversion=np.zeros(n, int),
+                      spoke=np.zeros(n, int), image_shape=(NY, NX), fov=FOV, protocol=protocol,
+                      source="synthetic.h5", slice=np.repeat(np.arange(n_slices), 2),
+                      geometry=geometry)
+
+
+def _oblique_geometry(positions_mm) -> tuple:
+    return tuple(io.SliceGeometry(position=tuple(v / 1000 for v in position), thickness=5e-3, **OBLIQUE)
+                 for position in positions_mm)
+
+
+def _maps(n_slices=2, seed=0) -> dict:
+    rng = np.random.default_rng(seed)
+    shape = (n_slices, NY, NX) if n_slices > 1 else (NY, NX)
+    return {"T1": rng.uniform(0.3, 2.0, shape), "T2": rng.uniform(0.02, 0.3, shape),
+            "M0": rng.standard_normal(shape) + 1j * rng.standard_normal(shape),
+            "coils": np.ones((n_slices, 2, NY, NX) if n_slices > 1 else (2, NY, NX), complex),
+            "B1": rng.uniform(0.8, 1.2, shape)}
+
+
+def _position(image: nibabel.Nifti1Image, i, j, k) -> np.ndarray:
+    return (image.affine @ [i, j, k, 1])[:3]
+
+
+def test_two_slice_maps_round_trip(tmp_path):
+    maps = _maps()
+    written = nifti.write_maps_nifti(tmp_path / "nifti", maps, _raw(2, _oblique_geometry([(10, -20, 30), (10, -20, 36)])))
+    assert [path.name for path in written] == ["T1.nii.gz", "T2.nii.gz", "M0.nii.gz", "B1.nii.gz"]
+    for name in ("T1", "T2", "B1"):
+        back = nifti.read_nifti_map(tmp_path / "nifti" / f"{name}.nii.gz")
+        assert back.shape == (2, NY, NX)
+        np.testing.assert_array_equal(back, maps[name].astype(np.float32))
+    np.testing.assert_allclose(nifti.read_nifti_map(tmp_path / "nifti" / "M0.nii.gz"),
+                               np.abs(maps["M0"]), rtol=1e-6)
+    image = nibabel.load(tmp_path / "nifti" / "T1.nii.gz")  # nibabel's own reading: (x, y, slice)
+    data = np.asarray(image.dataobj)
+    assert data.shape == (NX, NY, 2) and data.dtype == np.float32
+    assert data[5, 2, 1] == np.float32(maps["T1"][1, 2, 5])  # data[ix, iy, k] = map[k, iy, ix]
+    assert not [path for path in (tmp_path / "nifti").iterdir() if path.name.startswith(".")]
+
+
+def test_affine_puts_voxel_centres_at_their_scanner_positions(tmp_path):
+    # Slice centres at (10, -20, 30) and (10, -20, 36) mm LPS: 6 mm spacing, 5 mm thick.
+    raw = _raw(2, _oblique_geometry([(10, -20, 30), (10, -20, 36)]))
+    nifti.write_maps_nifti(tmp_path, _maps(), raw)
+    image = nibabel.load(tmp_path / "T2.nii.gz")
+    # The centre voxel (nx/2, ny/2) of slice 0 is the slice centre; RAS = (−L, −P, S).
+    np.testing.assert_allclose(_position(image, 4, 3, 0), [-10, 20, 30], atol=1e-4)
+    # One pixel along x in slice 1: + 20 mm · read_dir = (+17.32, +10, 0) mm LPS.
+    np.testing.assert_allclose(_position(image, 5, 3, 1), [-(10 + 20 * COS), -(-20 + 20 * SIN), 36], atol=1e-4)
+    # One pixel along y: + 15 mm · phase_dir = (−7.5, +12.99, 0) mm LPS.
+    np.testing.assert_allclose(_position(image, 4, 4, 0), [-(10 - 15 * SIN), -(-20 + 15 * COS), 30], atol=1e-4)
+    # The first voxel: − nx/2 pixels along read, − ny/2 along phase.
+    corner_lps = np.array([10, -20, 30]) - 4 * 20 * np.array([COS, SIN, 0]) - 3 * 15 * np.array([-SIN, COS, 0])
+    np.testing.assert_allclose(_position(image, 0, 0, 0), corner_lps * [-1, -1, 1], atol=1e-4)
+    assert image.header.get_zooms() == pytest.approx((20, 15, 6))  # mm: Δx, Δy, spacing (not 5 mm)
+    assert image.header.get_xyzt_units() == ("mm", "sec")
+    assert int(image.header["sform_code"]) == 1 and int(image.header["qform_code"]) == 1
+    np.testing.assert_allclose(image.get_qform(), image.get_sform(), atol=1e-4)
+
+
+def test_descending_slices_get_a_negative_slice_column(tmp_path):
+    raw = _raw(3, _oblique_geometry([(0, 0, 12), (0, 0, 8), (0, 0, 4)]))
+    nifti.write_maps_nifti(tmp_path, _maps(3), raw)
+    image = nibabel.load(tmp_path / "T1.nii.gz")
+    for k, z in enumerate((12, 8, 4)):
+        np.testing.assert_allclose(_position(image, 4, 3, k), [0, 0, z], atol=1e-4)
+    np.testing.assert_allclose(image.get_qform(), image.get_sform(), atol=1e-4)
+
+
+def test_single_slice_map_is_a_3d_file_with_the_default_geometry(tmp_path):
+    maps = _maps(1)
+    del maps["B1"]
+    written = nifti.write_maps_nifti(tmp_path / "out", maps, _raw(1))
+    assert [path.name for path in written] == ["T1.nii.gz", "T2.nii.gz", "M0.nii.gz"]
+    image = nibabel.load(tmp_path / "out" / "M0.nii.gz")
+    assert image.shape == (NX, NY, 1) and image.get_data_dtype() == np.float32
+    # geometry None: read along x, phase along y, 5 mm axial slice at the origin (LPS → RAS).
+    np.testing.assert_allclose(image.affine, [[-20, 0, 0, 80], [0, -15, 0, 45], [0, 0, 5, 0], [0, 0, 0, 1]])
+    np.testing.assert_allclose(_position(image, 4, 3, 0), [0, 0, 0])
+    back = nifti.read_nifti_map(tmp_path / "out" / "T1.nii.gz")
+    assert back.shape == (NY, NX) and back.dtype == np.float64
+    np.testing.assert_array_equal(back, maps["T1"].astype(np.float32))
+
+
+def test_single_slice_thickness_is_the_slice_column(tmp_path):
+    geometry = (io.SliceGeometry(position=(0.0, 0.0, 0.0), read_dir=(0, 1, 0), phase_dir=(0, 0, 1),
+                                 slice_dir=(1, 0, 0), thickness=3e-3),)  # a sagittal slice
+    nifti.write_maps_nifti(tmp_path, _maps(1), _raw(1, geometry))
+    affine = nibabel.load(tmp_path / "T1.nii.gz").affine
+    np.testing.assert_allclose(affine[:3, :3], [[0, 0, -3], [-20, 0, 0], [0, 15, 0]])
+
+
+def test_bad_outputs_and_inputs_are_one_line_errors(tmp_path):
+    with pytest.raises(InputError, match="does not exist") as error:
+        nifti.write_maps_nifti(tmp_path / "missing" / "nifti", _maps(), _raw(2))
+    assert "\n" not in str(error.value)
+    uneven = _raw(3, _oblique_geometry([(0, 0, 0), (0, 0, 5), (0, 0, 12)]))
+    with pytest.raises(InputError, match="synthetic.h5: .*equally spaced"):
+        nifti.write_maps_nifti(tmp_path / "uneven", _maps(3), uneven)
+    (tmp_path / "bad.nii.gz").write_bytes(b"not a nifti file at all")
+    with pytest.raises(InputError, match="bad.nii.gz") as error:
+        nifti.read_nifti_map(tmp_path / "bad.nii.gz")
+    assert "\n" not in str(error.value)
+    with pytest.raises(InputError, match="no such file"):
+        nifti.read_nifti_map(tmp_path / "absent.nii.gz")
