@@ -1,8 +1,11 @@
 """Show the queue of a watched folder (see `blochmap watch`): pending, processing, done, failed.
 
-Text lists the count and the names of each state (failed ones with their reason); --json
-prints {"inbox", "counts": {state: n}, "pending": [names], "processing": [...], "done": [...],
-"failed": [...], "reasons": {name: line}, "jobs": {name: {"attempts", "started", "output"}}}.
+Text lists the count and the names of each state: processing ones with their attempt, done
+ones marked "converged" or "NOT CONVERGED" (the model does not explain the data; nothing when
+unknown, e.g. maps written by an older blochmap), failed ones with their reason.  --json prints
+{"inbox", "counts": {state: n}, "pending": [names], "processing": [...], "done": [...],
+"failed": [...], "reasons": {name: line}, "jobs": {name: {"attempts", "started", "output"}},
+"results": {done name: {"output": maps file or null, "converged": true, false or null}}}.
 Reads only; changes nothing.
 
 Example:
@@ -18,6 +21,8 @@ from service.watch import queue_status
 NAME = "status"
 HELP = "show the queue of a watched folder (text or JSON)"
 STATES = ("pending", "processing", "done", "failed")
+CONVERGENCE = {True: "converged", False: "NOT CONVERGED", None: ""}
+"""Marker of a done job by the ``converged`` attribute of its maps (None: unknown)."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -43,6 +48,9 @@ def text(status: dict) -> str:
             job = status["jobs"].get(name) if state == "processing" else None
             if job:
                 extra = f"  (attempt {job['attempts']}, started {job['started']})"
+            if state == "done":
+                marker = CONVERGENCE[status["results"].get(name, {}).get("converged")]
+                extra = f"  {marker}" if marker else ""
             lines.append(f"  {printable(name)}{extra}")
     return "\n".join(lines)
 

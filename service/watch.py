@@ -9,8 +9,9 @@ Layout of an inbox (created on start)::
     INBOX/failed/        inputs that could not be reconstructed, with <stem>.reason.txt
     INBOX/.blochmap/     lock file and one JSON record per job in processing/
 
-Outputs go to ``OUTBOX/<stem>.maps.h5`` (the contract of ``blochmap reconstruct``) and
-``OUTBOX/<stem>.log``; ``<stem>`` becomes ``<stem>-1``, ``<stem>-2``, … when either exists.
+Outputs go to ``OUTBOX/<stem>.maps.h5`` (the contract of ``blochmap reconstruct``),
+``OUTBOX/<stem>.log`` and, with ``nifti``, ``OUTBOX/<stem>.nifti/``; ``<stem>`` becomes
+``<stem>-1``, ``<stem>-2``, … when any of them exists.
 
 Every state change is a rename or an atomic write, and a job's record is written before the
 change it announces, so a restart after SIGKILL or power loss finishes what was started:
@@ -21,10 +22,12 @@ were started :data:`MAX_ATTEMPTS` times already (→ failed/).  Jobs run in a ch
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import dataclasses
 import fcntl
 import hashlib
 import json
+import math
 import os
 import shutil
 import signal
@@ -32,7 +35,6 @@ import stat
 import subprocess
 import sys
 import time
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -40,13 +42,20 @@ from typing import Callable
 from service import atomic, io
 from service.config import FIELDS, load_config
 from service.errors import InputError
+from service.io.raw import INVERSION_KINDS, RECEIVER_PHASES, SEQUENCE_TYPES
 
 PROCESSING, DONE, FAILED = "processing", "done", "failed"
 STATE_DIR = ".blochmap"
 SIDECAR_SUFFIX = ".toml"
 MAPS_SUFFIX = ".maps.h5"
 LOG_SUFFIX = ".log"
+NIFTI_SUFFIX = ".nifti"
+"""``OUTBOX/<stem>.nifti/``: the job's NIfTI maps (``nifti`` setting)."""
+PROTOCOL_SUFFIX = ".protocol.toml"
+"""``INBOX/.blochmap/jobs/<id>.protocol.toml``: the job's merged [protocol] table."""
 REASON_SUFFIX = ".reason.txt"
+FINISHED = "finished"
+"""``INBOX/.blochmap/finished/``: one small JSON per input in done/ naming its maps file."""
 MAX_ATTEMPTS = 2
 """A job is started at most this often; interrupted or crashed that often, it goes to failed/."""
 STOP_GRACE = 10.0
@@ -69,6 +78,8 @@ class WatchSettings:
     """Longest a job may run before it is stopped and failed [s]; 0: no limit."""
     ranks: int = 1
     """MPI ranks per job (``mpiexec -n ranks``; 1 runs without MPI)."""
+    nifti: bool = False
+    """Also write each job's T1/T2/M0(/B1) NIfTI maps into ``OUTBOX/<stem>.nifti/``."""
 
     def __post_init__(self) -> None:
         for name in ("settle", "poll", "timeout"):
@@ -79,10 +90,12 @@ class WatchSettings:
             raise InputError(f"watch: poll must be more than 0 seconds, got {self.poll!r}")
         if isinstance(self.ranks, bool) or not isinstance(self.ranks, int) or self.ranks < 1:
             raise InputError(f"watch: ranks must be a whole number >= 1, got {self.ranks!r}")
+        if not isinstance(self.nifti, bool):
+            raise InputError(f"watch: nifti must be true or false, got {self.nifti!r}")
 
 
 SETTING_NAMES = tuple(f.name for f in dataclasses.fields(WatchSettings))
-JOB_SETTING_NAMES = ("timeout", "ranks")
+JOB_SETTING_NAMES = ("timeout", "ranks", "nifti")
 """Settings a sidecar's [job] table may change for its own job."""
 
 
@@ -103,6 +116,16 @@ def sidecar_name(name: str) -> str:
 def reason_name(name: str) -> str:
     """The one-line reason file next to a failed input `name`."""
     return stem(name) + REASON_SUFFIX
+
+
+def output_names(base: str) -> list[str]:
+    """What a job writes into OUTBOX under base name `base` (none may exist before)."""
+    return [base + MAPS_SUFFIX, base + LOG_SUFFIX, base + NIFTI_SUFFIX]
+
+
+def name_key(name: str) -> str:
+    """File-name-safe identity of a file name (any length, any characters)."""
+    return hashlib.sha256(name.encode("utf-8", "surrogateescape")).hexdigest()[:24]
 
 
 def numbered(name: str, number: int) -> str:
@@ -163,7 +186,7 @@ class Inbox:
             raise InputError(f"{out}: OUTBOX must not be INBOX itself (maps would be taken as input)")
         layout = cls(root, out)
         for folder in (layout.processing, layout.done, layout.failed, root / STATE_DIR,
-                       layout.jobs):
+                       layout.jobs, layout.finished):
             if folder.is_symlink():
                 raise InputError(f"{folder}: is a symbolic link; the state folders of INBOX must "
                                  "be real folders inside it")
@@ -186,6 +209,11 @@ class Inbox:
     def jobs(self) -> Path:
         """One ``<id>.json`` record (and ``<id>.toml`` options) per job in processing/."""
         return self.root / STATE_DIR / "jobs"
+
+    @property
+    def finished(self) -> Path:
+        """One ``<key>.json`` per input in done/: its name there and its maps file."""
+        return self.root / STATE_DIR / FINISHED
 
     @property
     def lock(self) -> Path:
@@ -311,7 +339,7 @@ class JobRecord:
     @property
     def key(self) -> str:
         """File-name-safe identity of the input name (any length, any characters)."""
-        return hashlib.sha256(self.name.encode("utf-8", "surrogateescape")).hexdigest()[:24]
+        return name_key(self.name)
 
 
 def now_text() -> str:
@@ -332,7 +360,7 @@ class Records:
         return record
 
     def delete(self, record: JobRecord) -> None:
-        for suffix in (".json", ".toml"):
+        for suffix in (".json", ".toml", PROTOCOL_SUFFIX):
             self.path(record, suffix).unlink(missing_ok=True)
 
     def load_all(self) -> dict[str, JobRecord]:
@@ -349,19 +377,23 @@ class Records:
 # --- options -------------------------------------------------------------------------------
 
 
-def read_toml(path: Path | str, what: str) -> dict:
-    """A TOML document, with one-line errors naming `what`."""
-    try:
-        return tomllib.loads(Path(path).read_text(encoding="utf-8"))
-    except OSError as error:
-        raise InputError(f"{what}: cannot read it ({error.strerror})") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
-        raise InputError(f"{what}: is not valid TOML ({error})") from None
+CONFIG_TABLES = ("reconstruct", "watch", "protocol")
+"""Tables of a watcher config (``--config``)."""
+SIDECAR_TABLES = ("reconstruct", "job", "protocol")
+"""Tables of a sidecar ``INBOX/<stem>.toml``."""
+UNSUPPORTED_OPTIONS = {"coils_file": "blochmap reconstruct does not read it yet"}
+"""[reconstruct] fields the watcher refuses rather than pass on to be ignored."""
+FLIP_ANGLE_KEYS = ("flip_angle_deg", "flip_angles_deg")
+"""One setting (constant or per-TR flip angle): a sidecar giving either replaces both."""
+B1_KEYS = ("b1_file", "estimate_b1")
+"""One setting (B1 given or estimated): a sidecar giving either replaces both."""
+PROTOCOL_CHOICES = {"inversion": INVERSION_KINDS, "sequence_type": SEQUENCE_TYPES,
+                    "receiver_phase": RECEIVER_PHASES}
 
 
 def reconstruct_table(document: dict, what: str) -> dict:
     """The [reconstruct] options of a watcher config or sidecar, unknown names refused."""
-    tables = {"reconstruct", "watch", "job"}
+    tables = {*CONFIG_TABLES, *SIDECAR_TABLES}
     if "reconstruct" in document:
         table, others = document["reconstruct"], set(document) - tables
     else:  # the fields at the top level, as `blochmap reconstruct --config` allows
@@ -369,7 +401,12 @@ def reconstruct_table(document: dict, what: str) -> dict:
     unknown = sorted(set(table) - FIELDS) + sorted(others)
     if unknown:
         raise InputError(f"{what}: unknown option(s) {', '.join(unknown)} (tables: "
-                         "[reconstruct], [watch] in the config, [job] in a sidecar)")
+                         f"{', '.join(f'[{t}]' for t in CONFIG_TABLES)} in the config, "
+                         f"{', '.join(f'[{t}]' for t in SIDECAR_TABLES)} in a sidecar)")
+    unsupported = sorted(set(table) & set(UNSUPPORTED_OPTIONS))
+    if unsupported:
+        name = unsupported[0]
+        raise InputError(f"{what}: {name} is not supported ({UNSUPPORTED_OPTIONS[name]})")
     return dict(table)
 
 
@@ -381,6 +418,66 @@ def watch_table(document: dict, what: str, allowed=SETTING_NAMES, table="watch")
         raise InputError(f"{what}: unknown [{table}] option(s) {', '.join(unknown)}; "
                          f"known: {', '.join(allowed)}")
     return values
+
+
+def protocol_table(document: dict, what: str) -> dict:
+    """The [protocol] table of a watcher config or sidecar (keys of ``service.io.PROTOCOL_KEYS``,
+    TOML units), each value checked on its own; {} without one.  What needs the whole protocol
+    (TE < TR, one flip angle per TR, …) is checked by the reconstruction, with the header."""
+    table = document.get("protocol", {})
+    if not isinstance(table, dict):
+        raise InputError(f"{what}: [protocol] must be a table")
+    io.ProtocolTable(dict(table), what)  # unknown keys, flip_angles_deg not a list
+    for key, value in table.items():
+        problem = protocol_value_problem(key, value)
+        if problem:
+            raise InputError(f"{what}: [protocol] {key} {problem}, got {value!r}")
+    return dict(table)
+
+
+def protocol_value_problem(key: str, value) -> str:
+    """Why one [protocol] value cannot be right ("" when it can be)."""
+    if key in PROTOCOL_CHOICES:
+        choices = PROTOCOL_CHOICES[key]
+        return "" if value in choices else f"must be one of {', '.join(map(repr, choices))}"
+    numbers = value if key == "flip_angles_deg" else [value]
+    if not all(isinstance(number, (int, float)) and not isinstance(number, bool)
+               and math.isfinite(number) for number in numbers):
+        return "must be a list of numbers" if key == "flip_angles_deg" else "must be a number"
+    if key in FLIP_ANGLE_KEYS:
+        return "" if all(0 < angle < 180 for angle in numbers) else \
+            "must lie between 0 and 180 degrees (exclusive)"
+    if key == "rf_window":
+        return "" if 0 <= value <= 1 else "must lie in [0, 1]"
+    return "" if value > 0 else "must be positive"
+
+
+def layered(base: dict, top: dict, linked: tuple[str, ...] = ()) -> dict:
+    """`base` under `top`, key by key; when `top` sets one of the `linked` keys (one setting
+    spread over several keys, e.g. :data:`FLIP_ANGLE_KEYS`), none of them is kept from `base`."""
+    merged = dict(base)
+    if any(top.get(key) for key in linked):
+        for key in linked:
+            merged.pop(key, None)
+    merged.update(top)
+    return merged
+
+
+def b1_file_option(options: dict, folder: Path, what: str, inside: Path | None = None) -> dict:
+    """`options` with ``b1_file`` (if set) made absolute against `folder` and checked to be an
+    existing file, inside `inside` when given (a sidecar may only name a B1 map in INBOX)."""
+    value = options.get("b1_file")
+    if value is None:
+        return options
+    if not isinstance(value, str) or not value:
+        raise InputError(f"{what}: b1_file must be a file name, got {value!r}")
+    path = Path(folder, value).absolute()
+    if inside is not None and not path.resolve().is_relative_to(inside.resolve()):
+        raise InputError(f"{what}: b1_file {shown(value)} is outside INBOX; a sidecar names a B1 "
+                         "map inside INBOX, relative to it (e.g. b1/scan_b1.h5)")
+    if not path.is_file():
+        raise InputError(f"{what}: b1_file {shown(str(path))} is not an existing file")
+    return {**options, "b1_file": str(path)}
 
 
 def toml_text(table: str, values: dict) -> str:
@@ -403,40 +500,83 @@ def toml_text(table: str, values: dict) -> str:
 
 @dataclass(frozen=True)
 class JobOptions:
-    """The options of one job: reconstruction config text and runner settings."""
+    """The options of one job: reconstruction config and protocol text, runner settings."""
 
     config_toml: str
     """Complete, validated ``[reconstruct]`` table for ``blochmap reconstruct --config``."""
     settings: WatchSettings
+    protocol_toml: str | None = None
+    """``[protocol]`` table for ``blochmap reconstruct --protocol``; None: nothing given, the
+    input's own header is used."""
+    b1_map: str | None = None
+    """Absolute path of the fixed B1 map (``b1_file``) for ``--b1-map``."""
 
 
-def job_options(base: dict, settings: WatchSettings, sidecar: Path | None) -> JobOptions:
-    """Watcher options (config file, then command line: `base`) under the sidecar's options.
+def job_options(base: dict, settings: WatchSettings, sidecar: Path | None,
+                protocol: dict | None = None, inbox: Path | None = None) -> JobOptions:
+    """Watcher options (config file, then command line: `base`; the config's [protocol]:
+    `protocol`) under the sidecar's options, key by key.  A sidecar's ``b1_file`` is relative
+    to `inbox` and must lie inside it.
 
     Raises InputError (one line naming the sidecar) when the merged options are invalid.
     """
-    values, job = dict(base), {}
+    values, job, table = dict(base), {}, dict(protocol or {})
     where = "options"
     if sidecar is not None:
         where = f"sidecar {shown(sidecar.name)}"
-        document = read_toml(sidecar, where)
-        values.update(reconstruct_table(document, where))
+        document = io.read_toml(sidecar, "sidecar")
+        own = reconstruct_table(document, where)
+        if inbox is not None:
+            own = b1_file_option(own, inbox, where, inside=inbox)
+        values = layered(values, own, B1_KEYS)
         job = watch_table(document, where, JOB_SETTING_NAMES, table="job")
+        table = layered(table, protocol_table(document, where), FLIP_ANGLE_KEYS)
     try:
         config = load_config(None, values)
         job_settings = dataclasses.replace(settings, **job)
     except InputError as error:
         raise InputError(f"{where}: {error}") from None
-    return JobOptions(toml_text("reconstruct", config.to_dict()), job_settings)
+    return JobOptions(toml_text("reconstruct", config.to_dict()), job_settings,
+                      toml_text("protocol", table) if table else None, config.b1_file)
 
 
 def output_complete(path: Path) -> bool:
     """True when `path` is a readable maps file (the contract of ``blochmap reconstruct``)."""
+    return maps_attributes(path) is not None
+
+
+def maps_attributes(path: Path) -> dict | None:
+    """The attributes of a readable maps file (``service.io.read_maps_attributes``), else None."""
     try:
-        io.read_maps_attributes(path)
+        return io.read_maps_attributes(path)
     except (InputError, OSError, ValueError, KeyError):
-        return False
-    return True
+        return None
+
+
+def nifti_complete(folder: Path, maps: Path) -> bool:
+    """True when `folder` holds the NIfTI file of every map in the maps file `maps`
+    (T1, T2, M0 and, if there is one, B1; each written atomically by the reconstruction)."""
+    from service.io.nifti import NIFTI_MAPS  # nibabel only where NIfTI maps are asked for
+
+    attributes = maps_attributes(maps)
+    return attributes is not None and all(
+        (folder / f"{name}.nii.gz").is_file() for name in NIFTI_MAPS if name in attributes["units"])
+
+
+def converged(maps: Path) -> bool | None:
+    """The ``converged`` attribute of a maps file (False: the final Gauss–Newton residual stayed
+    above half the first step's, the model does not explain the data); None when unknown (no
+    readable file, or one written before blochmap recorded it)."""
+    attributes = maps_attributes(maps)
+    value = None if attributes is None else attributes.get("converged")
+    return None if value is None else bool(value)
+
+
+def convergence_note(maps: Path) -> str:
+    """`` (converged)``, `` NOT CONVERGED (…)`` or "" (unknown), for the watcher's log."""
+    return {True: " (converged)", None: "",
+            False: " NOT CONVERGED (converged = false in the maps file: the model does not "
+                   "explain the data; see the job's log)"}[converged(maps)]
 
 
 # --- running a job -------------------------------------------------------------------------
@@ -454,6 +594,12 @@ class JobSpec:
     config: Path
     """TOML with the job's [reconstruct] options."""
     settings: WatchSettings
+    protocol: Path | None = None
+    """TOML with the job's [protocol] table (``--protocol``); None: the input's header alone."""
+    nifti: Path | None = None
+    """Folder for the NIfTI maps (``--nifti``); None: none asked for."""
+    b1_map: Path | None = None
+    """Fixed B1 map (``--b1-map``); None: none given."""
 
 
 @dataclass(frozen=True)
@@ -470,12 +616,23 @@ Runner = Callable[[JobSpec, Callable[[], bool], Callable[[int], None]], RunResul
 """runner(spec, should_stop, on_start(pid)) → RunResult."""
 
 
-def _die_with_parent() -> None:
-    """In the child: get SIGKILL when the watcher dies (Linux), so no job outlives it."""
-    with contextlib.suppress(Exception):
-        import ctypes
+PR_SET_PDEATHSIG = 1
+try:  # looked up here, in the watcher: the child between fork and exec only calls it
+    _PRCTL = ctypes.CDLL(None, use_errno=True).prctl
+except (OSError, AttributeError):  # not Linux
+    _PRCTL = None
 
-        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
+
+def die_with_parent(parent: int) -> Callable[[], None]:
+    """``preexec_fn`` for a job: in the child, ask for SIGKILL when the watcher dies (Linux), so
+    no job outlives it.  A watcher that died before the request (between fork and prctl) sends
+    nothing, so the child then checks that `parent` is still its parent and else kills itself."""
+    def request() -> None:
+        if _PRCTL is not None:
+            _PRCTL(PR_SET_PDEATHSIG, int(signal.SIGKILL))
+        if os.getppid() != parent:
+            os.kill(os.getpid(), signal.SIGKILL)
+    return request
 
 
 def mpiexec_path() -> str:
@@ -489,9 +646,14 @@ def mpiexec_path() -> str:
 
 
 def reconstruct_command(spec: JobSpec) -> list[str]:
-    """``python -m service.cli reconstruct IN -o OUT --config C``, under mpiexec for ranks > 1."""
+    """``python -m service.cli reconstruct IN -o OUT --config C [--protocol P] [--nifti DIR]
+    [--b1-map B1]``, under mpiexec for ranks > 1."""
     command = [sys.executable, "-m", "service.cli", "reconstruct", str(spec.input),
                "-o", str(spec.output), "--config", str(spec.config)]
+    for option, path in (("--protocol", spec.protocol), ("--nifti", spec.nifti),
+                         ("--b1-map", spec.b1_map)):
+        if path is not None:
+            command += [option, str(path)]
     if spec.settings.ranks > 1:
         command = [mpiexec_path(), "-n", str(spec.settings.ranks), *command]
     return command
@@ -511,7 +673,7 @@ class ChildRunner:
             log.flush()
             child = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=log,
                                      stderr=subprocess.STDOUT, start_new_session=True,
-                                     preexec_fn=_die_with_parent,
+                                     preexec_fn=die_with_parent(os.getpid()),
                                      env={**os.environ, "PYTHONUNBUFFERED": "1"})
         on_start(child.pid)
         limit = spec.settings.timeout or float("inf")
@@ -575,11 +737,21 @@ def kill_leftover(pid: int | None, input_path: Path) -> bool:
         return False
     with contextlib.suppress(ProcessLookupError, PermissionError):
         os.killpg(pid, signal.SIGKILL)
-    for _ in range(50):  # until init has reaped it (at most 5 s)
-        if not Path(f"/proc/{pid}").exists():
+    for _ in range(50):  # until it is dead (at most 5 s)
+        if process_gone(pid):
             break
         time.sleep(0.1)
     return True
+
+
+def process_gone(pid: int) -> bool:
+    """True when `pid` runs no more: no such process, or a zombie (dead, not yet reaped by
+    whoever adopted it; init may take a while)."""
+    try:
+        status = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return True
+    return status.rpartition(")")[2].split()[:1] == ["Z"]
 
 
 # --- the watcher ---------------------------------------------------------------------------
@@ -603,8 +775,12 @@ class Watcher:
     """The queue: claims settled inbox files one at a time, runs them, files the results."""
 
     def __init__(self, inbox: Inbox, settings: WatchSettings, base_options: dict,
-                 runner: Runner | None = None, log: Log = default_log):
+                 runner: Runner | None = None, log: Log = default_log,
+                 protocol: dict | None = None):
+        """`base_options`: [reconstruct] options of every job; `protocol`: the config's
+        [protocol] table (both under each sidecar's)."""
         self.inbox, self.settings, self.base_options = inbox, settings, base_options
+        self.protocol = dict(protocol or {})
         self.runner = runner or ChildRunner()
         self.log = log
         self.records = Records(inbox.jobs)
@@ -670,8 +846,7 @@ class Watcher:
 
     def take(self, name: str, should_stop) -> None:
         """Claim `name` (record first, then the rename) and run it."""
-        base = free_name(self.inbox.outbox, stem(name),
-                         lambda n: [n + MAPS_SUFFIX, n + LOG_SUFFIX])
+        base = free_name(self.inbox.outbox, stem(name), output_names)
         sidecar = sidecar_name(name) if is_regular(self.inbox.root / sidecar_name(name)) else None
         record = self.records.save(JobRecord(name=name, output=base, sidecar=sidecar,
                                              claimed=now_text()))
@@ -692,16 +867,16 @@ class Watcher:
     # running
 
     def run_job(self, record: JobRecord, should_stop) -> None:
-        """Attempts until done, failed, or stopped (then the input stays in processing/)."""
+        """The job's options (an invalid sidecar fails it), then its attempts."""
         try:
             options = self._options(record)
         except InputError as error:
             self.finish(record, FAILED, str(error))
             return
-        spec = JobSpec(self.inbox.processing / record.name, self._maps(record),
-                       self._log_path(record), self.records.path(record, ".toml"),
-                       options.settings)
-        atomic.write_text(spec.config, options.config_toml)
+        self._run(record, self._spec(record, options), options, should_stop)
+
+    def _run(self, record: JobRecord, spec: JobSpec, options: JobOptions, should_stop) -> None:
+        """Attempts until done, failed, or stopped (then the input stays in processing/)."""
         while True:
             record = self.records.save(dataclasses.replace(
                 record, attempts=record.attempts + 1, started=now_text(), pid=None))
@@ -713,23 +888,48 @@ class Watcher:
                          "again on restart")
                 return
             if result.status == "ok":
-                if output_complete(spec.output):
+                missing = self._missing_output(spec)
+                if not missing:
                     self.finish(record, DONE, f"in {seconds:.1f} s")
                     return
-                result = RunResult("error", "finished without writing a valid maps file")
+                result = RunResult("error", f"finished without writing {missing}")
             if result.status == "crash" and record.attempts < MAX_ATTEMPTS:
                 self.log(f"{shown(record.name)} {result.detail}; trying again")
                 continue
             self.finish(record, FAILED, result.detail)
             return
 
+    def _spec(self, record: JobRecord, options: JobOptions) -> JobSpec:
+        """The job's files in its working area ``INBOX/.blochmap/jobs/`` (config, protocol;
+        written atomically, never beside the input) and its JobSpec."""
+        config = self.records.path(record, ".toml")
+        atomic.write_text(config, options.config_toml)
+        protocol = None
+        if options.protocol_toml is not None:
+            protocol = self.records.path(record, PROTOCOL_SUFFIX)
+            atomic.write_text(protocol, options.protocol_toml)
+        return JobSpec(self.inbox.processing / record.name, self._maps(record),
+                       self._log_path(record), config, options.settings, protocol=protocol,
+                       nifti=self._nifti(record) if options.settings.nifti else None,
+                       b1_map=Path(options.b1_map) if options.b1_map else None)
+
+    @staticmethod
+    def _missing_output(spec: JobSpec) -> str:
+        """What of the job's outputs is missing or incomplete ("" when nothing is)."""
+        if not output_complete(spec.output):
+            return "a valid maps file"
+        if spec.nifti is not None and not nifti_complete(spec.nifti, spec.output):
+            return f"the NIfTI maps into {shown(str(spec.nifti))}"
+        return ""
+
     def _attempt(self, spec: JobSpec, record: JobRecord, options: JobOptions,
                  should_stop) -> tuple[RunResult, float]:
         """One run of the job, with a header and a footer in its log; (result, seconds)."""
         append_log(spec.log, f"=== {now_text()} blochmap watch: {shown(record.name)}, attempt "
                              f"{record.attempts} of {MAX_ATTEMPTS}, ranks "
-                             f"{options.settings.ranks}, timeout {options.settings.timeout:g} s\n"
-                             f"{options.config_toml}")
+                             f"{options.settings.ranks}, timeout {options.settings.timeout:g} s"
+                             f"{', NIfTI maps' if options.settings.nifti else ''}\n"
+                             f"{options.config_toml}{options.protocol_toml or ''}")
         started = time.monotonic()
         try:
             result = self.runner(spec, should_stop, lambda pid: self.records.save(
@@ -744,13 +944,17 @@ class Watcher:
         sidecar = self.inbox.processing / record.sidecar if record.sidecar else None
         if sidecar is not None and not is_regular(sidecar):
             sidecar = None
-        return job_options(self.base_options, self.settings, sidecar)
+        return job_options(self.base_options, self.settings, sidecar, self.protocol,
+                           self.inbox.root)
 
     def _maps(self, record: JobRecord) -> Path:
         return self.inbox.outbox / (record.output + MAPS_SUFFIX)
 
     def _log_path(self, record: JobRecord) -> Path:
         return self.inbox.outbox / (record.output + LOG_SUFFIX)
+
+    def _nifti(self, record: JobRecord) -> Path:
+        return self.inbox.outbox / (record.output + NIFTI_SUFFIX)
 
     # finishing
 
@@ -774,8 +978,13 @@ class Watcher:
             move(self.inbox.processing / record.sidecar, folder, sidecar_name(record.final_name))
         if os.path.lexists(self.inbox.processing / record.name):
             move(self.inbox.processing / record.name, folder, record.final_name)
+        what = record.reason
+        if record.final == DONE:
+            atomic.write_text(self.inbox.finished / (name_key(record.final_name) + ".json"),
+                              json.dumps({"name": record.final_name, "input": record.name,
+                                          "output": str(self._maps(record))}))
+            what = shown(str(self._maps(record))) + convergence_note(self._maps(record))
         self.records.delete(record)
-        what = shown(str(self._maps(record))) if record.final == DONE else record.reason
         self.log(f"{record.final} {shown(record.name)} → {record.final}/"
                  f"{shown(record.final_name)}: {what}")
 
@@ -799,8 +1008,7 @@ class Watcher:
         crash, or put there by hand); its maps are the default ones if their source matches."""
         output = stem(name)
         if not maps_of(self.inbox.outbox / (output + MAPS_SUFFIX), name):
-            output = free_name(self.inbox.outbox, output,
-                               lambda n: [n + MAPS_SUFFIX, n + LOG_SUFFIX])
+            output = free_name(self.inbox.outbox, output, output_names)
         sidecar = sidecar_name(name) if is_regular(self.inbox.processing / sidecar_name(name)) \
             else None
         return self.records.save(JobRecord(name=name, output=output, sidecar=sidecar,
@@ -815,8 +1023,14 @@ class Watcher:
         self._claim_sidecar(record)
         if kill_leftover(record.pid, self.inbox.processing / record.name):
             self.log(f"killed the leftover job process group {record.pid} of {shown(record.name)}")
-        remove_temporaries(self._maps(record))
-        if output_complete(self._maps(record)):
+        remove_temporaries(self._maps(record), self._nifti(record))
+        try:
+            options = self._options(record)
+        except InputError as error:
+            self.finish(record, FAILED, str(error))
+            return
+        spec = self._spec(record, options)
+        if not self._missing_output(spec):
             self.log(f"{shown(record.name)}: its maps are already complete, not run again")
             self.finish(record, DONE, "already complete")
         elif record.attempts >= MAX_ATTEMPTS:
@@ -824,7 +1038,7 @@ class Watcher:
                                         "finished (it may crash the watcher or the machine)")
         else:
             self.log(f"resuming {shown(record.name)} (started {record.attempts} time(s) before)")
-            self.run_job(record, should_stop)
+            self._run(record, spec, options, should_stop)
 
 
 def append_log(path: Path, text: str) -> None:
@@ -833,11 +1047,15 @@ def append_log(path: Path, text: str) -> None:
         log.write(text.rstrip("\n") + "\n")
 
 
-def remove_temporaries(maps: Path) -> None:
-    """Remove partial maps a killed job left (``.<maps>.tmp-…``, see service/atomic.py)."""
+def remove_temporaries(maps: Path, nifti: Path | None = None) -> None:
+    """Remove partial maps a killed job left (``.<maps>.tmp-…``, see service/atomic.py), and
+    partial NIfTI files (``.<name>.nii.gz.tmp-…``) in its own folder `nifti`."""
     pattern = "".join(f"[{c}]" if c in "*?[" else c for c in f".{maps.name}.tmp-") + "*"
     for path in maps.parent.glob(pattern):
         path.unlink(missing_ok=True)
+    if nifti is not None and nifti.is_dir() and not nifti.is_symlink():
+        for path in nifti.glob(".*.nii.gz.tmp-*"):
+            path.unlink(missing_ok=True)
 
 
 def maps_of(path: Path, name: str) -> bool:
@@ -852,8 +1070,19 @@ def maps_of(path: Path, name: str) -> bool:
 # --- status ---------------------------------------------------------------------------------
 
 
+def finished_outputs(folder: Path) -> dict[str, str]:
+    """Maps file of each input in done/ by its name there (``INBOX/.blochmap/finished``)."""
+    found = {}
+    for path in sorted(folder.glob("*.json")) if folder.is_dir() else []:
+        with contextlib.suppress(OSError, ValueError, TypeError, KeyError):
+            entry = json.loads(path.read_text())
+            found[str(entry["name"])] = str(entry["output"])
+    return found
+
+
 def queue_status(root: str) -> dict:
-    """Names per state of an inbox (nothing is changed or created)."""
+    """Names per state of an inbox, with each done input's maps file and whether they converged
+    (nothing is changed or created)."""
     inbox = Path(root)
     if not inbox.is_dir():
         raise InputError(f"{inbox}: INBOX is not an existing directory")
@@ -874,5 +1103,9 @@ def queue_status(root: str) -> dict:
                       "output": record.output + MAPS_SUFFIX} if record else {}
     states = {"pending": pending, "processing": sorted(jobs), "done": job_names(inbox / DONE),
               "failed": failed}
+    outputs = finished_outputs(inbox / STATE_DIR / FINISHED)
+    results = {name: {"output": outputs.get(name),
+                      "converged": converged(Path(outputs[name])) if name in outputs else None}
+               for name in states["done"]}
     return {"inbox": str(inbox.absolute()), "counts": {k: len(v) for k, v in states.items()},
-            **states, "reasons": reasons, "jobs": jobs}
+            **states, "reasons": reasons, "jobs": jobs, "results": results}

@@ -7,11 +7,14 @@ ignored, so write to ".name" and rename when done.  Each input is claimed by ren
 INBOX/processing/, reconstructed by `blochmap reconstruct` in a child process (under
 `mpiexec -n RANKS` when --ranks > 1), and then moved, byte-identical, to INBOX/done/ (maps in
 OUTBOX/<stem>.maps.h5, log in OUTBOX/<stem>.log) or INBOX/failed/ (beside <stem>.reason.txt,
-one line).  A sidecar INBOX/<stem>.toml with a [reconstruct] table (and a [job] table with
-timeout, ranks) sets options for that input alone; it travels with its input.  Details:
-docs/watch.md.
+one line).  With --nifti each job also gets its NIfTI maps in OUTBOX/<stem>.nifti/.  The
+--config file's [protocol] table (tr_s, te_s, flip_angle_deg, … as in `blochmap reconstruct
+--protocol`) completes or overrides every input's header.  A sidecar INBOX/<stem>.toml with
+[reconstruct], [protocol] and [job] (timeout, ranks, nifti) tables sets options for that input
+alone, key by key over the inbox's; it travels with its input.  Details: docs/watch.md.
 
-Precedence of options: sidecar > command line > --config file ([reconstruct], [watch]).
+Precedence of options: sidecar > command line > --config file ([reconstruct], [protocol],
+[watch]).
 
 Example:
   blochmap watch /srv/blochmap/inbox --out /srv/blochmap/outbox --config watch.toml --ranks 4
@@ -21,11 +24,14 @@ from __future__ import annotations
 import argparse
 import signal
 import time
+from pathlib import Path
 
-
+from service import io
+from service.errors import InputError
 from service.reconstruct_command import OVERRIDES, add_model_arguments
-from service.watch import (Inbox, Watcher, WatchSettings, default_log, job_options, locked,
-                           mpiexec_path, read_toml, reconstruct_table, watch_table)
+from service.watch import (B1_KEYS, NIFTI_SUFFIX, Inbox, Watcher, WatchSettings, b1_file_option,
+                           default_log, job_options, layered, locked, mpiexec_path,
+                           protocol_table, reconstruct_table, watch_table)
 
 NAME = "watch"
 HELP = "reconstruct every raw file dropped into a folder (a crash-safe service)"
@@ -41,26 +47,35 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--poll", type=float, help="seconds between looks at INBOX (default 1)")
     parser.add_argument("--timeout", type=float,
                         help="seconds a job may run before it fails (default 7200; 0: no limit)")
+    parser.add_argument("--nifti", action="store_true", default=None,
+                        help="also write each job's T1/T2/M0(/B1).nii.gz into "
+                             f"OUTBOX/<stem>{NIFTI_SUFFIX}/")
     parser.add_argument("--once", action="store_true",
                         help="stop when INBOX has nothing left to take (for scripts and cron)")
     add_model_arguments(parser)
 
 
-def settings_and_options(args) -> tuple[WatchSettings, dict]:
-    """Watcher settings and base reconstruction options from --config and the command line,
-    validated now so that a bad configuration stops the start, not every job."""
-    document = read_toml(args.config, args.config) if args.config else {}
+def settings_and_options(args) -> tuple[WatchSettings, dict, dict]:
+    """Watcher settings, base reconstruction options and the [protocol] table from --config and
+    the command line, validated now so that a bad configuration stops the start, not every job.
+    A ``b1_file`` of the config is relative to the config file's folder."""
+    document = io.read_toml(args.config, "watch config") if args.config else {}
     where = args.config or "options"
-    given = {name: getattr(args, name) for name in ("settle", "poll", "timeout", "ranks")}
-    settings = WatchSettings(**{**watch_table(document, where),
-                                **{k: v for k, v in given.items() if v is not None}})
-    options = reconstruct_table(document, where)
-    options.update({name: getattr(args, name) for name in OVERRIDES
-                    if getattr(args, name, None) is not None})
-    job_options(options, settings, None)
+    given = {name: getattr(args, name) for name in ("settle", "poll", "timeout", "ranks", "nifti")}
+    values = {**watch_table(document, where), **{k: v for k, v in given.items() if v is not None}}
+    try:
+        settings = WatchSettings(**values)
+    except InputError as error:
+        raise InputError(f"{where}: {error}") from None
+    folder = Path(args.config).absolute().parent if args.config else Path.cwd()
+    options = b1_file_option(reconstruct_table(document, where), folder, where)
+    options = layered(options, {name: getattr(args, name) for name in OVERRIDES
+                                if getattr(args, name, None) is not None}, B1_KEYS)
+    protocol = protocol_table(document, where)
+    job_options(options, settings, None, protocol)
     if settings.ranks > 1:
         mpiexec_path()
-    return settings, options
+    return settings, options, protocol
 
 
 class StopFlag:
@@ -84,7 +99,7 @@ class StopFlag:
 
 def run(args) -> int:
     """Serve INBOX until a stop signal (or, with --once, until it is empty)."""
-    settings, options = settings_and_options(args)
+    settings, options, protocol = settings_and_options(args)
     inbox = Inbox.open(args.inbox, args.out)
     stop = StopFlag()
     for signum in (signal.SIGTERM, signal.SIGINT):
@@ -92,10 +107,8 @@ def run(args) -> int:
     with locked(inbox):
         default_log(f"watching {inbox.root} → {inbox.outbox} (settle {settings.settle:g} s, "
                     f"poll {settings.poll:g} s, timeout {settings.timeout:g} s, ranks "
-                    f"{settings.ranks})")
-        Watcher(inbox, settings, options).run(stop, stop.wait, once=args.once)
+                    f"{settings.ranks}{', NIfTI maps' if settings.nifti else ''}"
+                    f"{', protocol ' + ', '.join(protocol) if protocol else ''})")
+        Watcher(inbox, settings, options, protocol=protocol).run(stop, stop.wait, once=args.once)
         default_log("stopped" if stop() else "nothing left to take; stopped")
     return 0
-
-
-

@@ -1,15 +1,17 @@
 """The watched-folder service (service/watch.py, docs/watch.md).
 
 Two tiers: the queue's state machine in-process with a fake, instant job runner (settling,
-claiming, outcomes, crash recovery, names, status), and end-to-end runs of the real
-``blochmap watch`` on a 16×16 phantom with a one-step reconstruction (good, slowly written,
-garbage and empty HDF5 files; SIGKILL and SIGTERM during a job).  Every wait is bounded.
+claiming, outcomes, crash recovery, names, [protocol] tables, NIfTI maps, B1 maps, status), and
+end-to-end runs of the real ``blochmap watch`` on a 16×16 phantom with a one-step
+reconstruction (good, slowly written, garbage and empty HDF5 files; protocol, NIfTI and B1 maps
+reaching the child; SIGKILL and SIGTERM during a job).  Every wait is bounded.
 """
 from __future__ import annotations
 
 import hashlib
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -22,13 +24,15 @@ import numpy as np
 import pytest
 
 from service import io
-from service.cli import main
+from service.cli import build_parser, main
 from service.config import load_config
 from service.errors import InputError
 from service.phantom import PhantomSpec, SequenceSpec, make_phantom
-from service.watch import (MAX_ATTEMPTS, ChildRunner, Inbox, JobSpec, RunResult, SettleTracker,
-                           Watcher, WatchSettings, free_name, locked, numbered, queue_status,
-                           reason_name, reconstruct_command, sidecar_name, stem, toml_text)
+from service.watch import (MAX_ATTEMPTS, PROTOCOL_SUFFIX, ChildRunner, Inbox, JobSpec, RunResult,
+                           SettleTracker, Watcher, WatchSettings, die_with_parent, free_name,
+                           locked, numbered, process_gone, queue_status, reason_name,
+                           reconstruct_command, sidecar_name, stem, toml_text)
+from service.watch_command import settings_and_options
 
 FAST = {"steps": 1, "max_inner": 5, "spokes_per_frame": 10}
 """A reconstruction that takes about a second on the 16×16 phantom."""
@@ -41,28 +45,39 @@ class Crash(BaseException):
 
 
 class FakeRunner:
-    """Instant jobs: writes tiny valid maps, or fails as `outcome(name)` says."""
+    """Instant jobs: writes tiny valid maps (with ``converged = converged(name)``, None: no such
+    attribute, as older maps) and the NIfTI maps when asked, or fails as `outcome(name)` says
+    ("ok-without-nifti": exits 0 after the maps only)."""
 
-    def __init__(self, outcome=lambda name: "ok"):
-        self.outcome, self.calls, self.configs = outcome, [], []
+    def __init__(self, outcome=lambda name: "ok", converged=lambda name: None):
+        self.outcome, self.converged = outcome, converged
+        self.calls, self.configs, self.protocols = [], [], []
 
     def __call__(self, spec: JobSpec, should_stop, on_start) -> RunResult:
         on_start(os.getpid() + 10**7)  # a pid that does not exist
         self.calls.append(spec)
         self.configs.append(tomllib.loads(spec.config.read_text())["reconstruct"])
+        self.protocols.append(tomllib.loads(spec.protocol.read_text())["protocol"]
+                              if spec.protocol else None)
         outcome = self.outcome(spec.input.name)
-        if outcome in ("ok", "crash-after-maps"):
-            write_maps(spec.output, spec.input)
+        if outcome in ("ok", "ok-without-nifti", "crash-after-maps"):
+            write_maps(spec.output, spec.input, self.converged(spec.input.name))
+        if outcome == "ok" and spec.nifti is not None:
+            spec.nifti.mkdir(exist_ok=True)
+            for name in ("T1", "T2", "M0"):
+                (spec.nifti / f"{name}.nii.gz").write_bytes(b"fake NIfTI")
         if outcome.startswith("crash-"):
             raise Crash
-        return RunResult(outcome, "" if outcome == "ok" else f"fake {outcome}")
+        if outcome.startswith("ok"):
+            return RunResult("ok")
+        return RunResult(outcome, f"fake {outcome}")
 
 
-def write_maps(path: Path, source: Path) -> None:
+def write_maps(path: Path, source: Path, converged: bool | None = None) -> None:
     zeros = np.zeros((2, 2), np.float32)
     io.write_maps(path, {"T1": zeros, "T2": zeros, "M0": zeros.astype(np.complex64),
                          "coils": zeros[None].astype(np.complex64)},
-                  {"config": {}, "residual": [1.0], "time_per_step": [0.1],
+                  {"config": {}, "residual": [1.0], "time_per_step": [0.1], "converged": converged,
                    "source": str(source).encode("utf-8", "backslashreplace").decode()})
 
 
@@ -77,10 +92,12 @@ def inbox(tmp_path) -> Inbox:
     return Inbox.open(tmp_path / "in", tmp_path / "out")
 
 
-def serve(inbox: Inbox, runner, options=None, settle=0.0) -> Watcher:
+def serve(inbox: Inbox, runner, options=None, settle=0.0, protocol=None, log=None,
+          **settings) -> Watcher:
     """Run a watcher with `runner` until the inbox is empty."""
-    watcher = Watcher(inbox, WatchSettings(settle=settle, poll=0.01), options or dict(FAST),
-                      runner=runner, log=lambda message: None)
+    watcher = Watcher(inbox, WatchSettings(settle=settle, poll=0.01, **settings),
+                      options or dict(FAST), runner=runner, log=log or (lambda message: None),
+                      protocol=protocol)
     watcher.run(lambda: False, lambda seconds: None, once=True)
     return watcher
 
@@ -351,6 +368,201 @@ def test_a_stopped_job_stays_in_processing_and_does_not_count(inbox):
     assert (inbox.done / "a.h5").exists()
 
 
+# --- [protocol] tables, NIfTI maps, B1 maps ------------------------------------------------
+
+
+PROTOCOL = {"tr_s": 0.0045, "te_s": 0.00225, "flip_angles_deg": [30.0, 40.0],
+            "receiver_phase": "rf"}
+
+
+def option_value(command: list[str], option: str) -> str:
+    return command[command.index(option) + 1]
+
+
+def test_the_inbox_protocol_reaches_the_child_and_a_sidecar_overrides_it_key_by_key(inbox):
+    drop(inbox, "a.h5")
+    drop(inbox, "a.toml", b"[protocol]\nte_s = 0.002\nflip_angle_deg = 45.0\n")
+    drop(inbox, "b.h5")
+    runner = FakeRunner()
+    serve(inbox, runner, protocol=PROTOCOL)
+    # a sidecar's flip angle replaces the inbox's train (both keys are one setting)
+    assert runner.protocols == [{"tr_s": 0.0045, "te_s": 0.002, "receiver_phase": "rf",
+                                 "flip_angle_deg": 45.0}, PROTOCOL]
+    a = runner.calls[0]
+    assert a.protocol.parent == inbox.jobs and a.protocol.name.endswith(PROTOCOL_SUFFIX)
+    assert option_value(reconstruct_command(a), "--protocol") == str(a.protocol)
+    assert "te_s = 0.002" in (inbox.outbox / "a.log").read_text()  # the log shows the table
+    assert not list(inbox.jobs.iterdir())  # the job's working files went with it
+    assert sorted(p.name for p in inbox.done.iterdir()) == ["a.h5", "a.toml", "b.h5"]
+
+
+def test_without_protocol_keys_the_child_gets_no_protocol_file(inbox):
+    drop(inbox, "a.h5")
+    runner = FakeRunner()
+    serve(inbox, runner)
+    assert runner.calls[0].protocol is None
+    command = reconstruct_command(runner.calls[0])
+    assert not {"--protocol", "--nifti", "--b1-map"} & set(command)
+
+
+@pytest.mark.parametrize("sidecar, message", [
+    (b"[protocol]\ntr = 0.005\n", "unknown protocol key(s) tr"),
+    (b"[protocol]\nreceiver_phase = 'maybe'\n", "receiver_phase must be one of"),
+    (b"[protocol]\nflip_angles_deg = [30, 200]\n", "between 0 and 180"),
+    (b"[protocol]\ntr_s = '4.5 ms'\n", "tr_s must be a number"),
+    (b"protocol = 3\n", "[protocol] must be a table"),
+    (b"[reconstruct]\ncoils_file = 'c.h5'\n", "coils_file is not supported"),
+])
+def test_a_bad_protocol_in_a_sidecar_fails_its_job_only(inbox, sidecar, message):
+    drop(inbox, "a.h5", b"scan a")
+    drop(inbox, "a.toml", sidecar)
+    drop(inbox, "b.h5")
+    runner = FakeRunner()
+    serve(inbox, runner, protocol=PROTOCOL)
+    reason = (inbox.failed / "a.reason.txt").read_text()
+    assert reason.count("\n") == 1 and "sidecar 'a.toml'" in reason and message in reason
+    assert (inbox.failed / "a.h5").read_bytes() == b"scan a"
+    assert (inbox.failed / "a.toml").read_bytes() == sidecar
+    assert [spec.input.name for spec in runner.calls] == ["b.h5"]
+
+
+@pytest.mark.parametrize("config, message", [
+    ("[protocol]\ntr = 0.005\n", "unknown protocol key(s) tr"),
+    ("[protocol]\nte_s = -1\n", "te_s must be positive"),
+    ("tr_s = 0.005\n", "unknown option(s) tr_s"),
+    ("[reconstruct]\ncoils_file = 'c.h5'\n", "coils_file is not supported"),
+    ("[reconstruct]\nb1_file = 'missing.h5'\n", "is not an existing file"),
+    ("[watch]\nnifti = 'yes'\n", "nifti must be true or false"),
+])
+def test_watch_refuses_to_start_with_a_bad_protocol_or_b1_file(tmp_path, capsys, config, message):
+    (tmp_path / "c.toml").write_text(config)
+    assert main(["watch", str(tmp_path / "in"), "--out", str(tmp_path / "out"),
+                 "--config", str(tmp_path / "c.toml")]) == 2
+    error = capsys.readouterr().err
+    assert error.count("\n") == 1 and message in error and "c.toml" in error
+    assert not (tmp_path / "in").exists()  # refused before anything was created
+
+
+def watch_args(*argv: str):
+    return build_parser().parse_args(["watch", "in", "--out", "out", *argv])
+
+
+def test_config_b1_file_is_relative_to_the_config_and_nifti_comes_from_option_or_config(tmp_path):
+    (tmp_path / "etc").mkdir()
+    (tmp_path / "etc" / "b1.h5").write_bytes(b"b1")
+    config = tmp_path / "etc" / "watch.toml"
+    config.write_text('[reconstruct]\nb1_file = "b1.h5"\n[protocol]\ntr_s = 0.005\n')
+    settings, options, protocol = settings_and_options(watch_args("--config", str(config)))
+    assert not settings.nifti and protocol == {"tr_s": 0.005}
+    assert options["b1_file"] == str(tmp_path / "etc" / "b1.h5")
+    settings, options, _ = settings_and_options(watch_args("--config", str(config), "--nifti",
+                                                           "--estimate-b1"))
+    assert settings.nifti and options["estimate_b1"] and "b1_file" not in options
+    config.write_text("[watch]\nnifti = true\n")
+    assert settings_and_options(watch_args("--config", str(config)))[0].nifti
+
+
+EXAMPLE = Path(__file__).parents[2] / "deploy" / "systemd" / "watch.example.toml"
+
+
+def test_the_example_config_is_valid_also_with_its_protocol_table_uncommented(tmp_path):
+    settings, options, protocol = settings_and_options(watch_args("--config", str(EXAMPLE)))
+    assert (settings.nifti, options["steps"], protocol) == (False, 12, {})
+    head, _, table = EXAMPLE.read_text().partition("# [protocol]\n")
+    config = tmp_path / "watch.toml"
+    config.write_text(head + "[protocol]\n" + re.sub(r"^# ", "", table, flags=re.M))
+    protocol = settings_and_options(watch_args("--config", str(config)))[2]
+    assert set(protocol) == set(io.PROTOCOL_KEYS) - {"flip_angles_deg"}
+
+
+def test_a_sidecar_b1_file_reaches_the_child_as_b1_map(inbox):
+    (inbox.root / "b1").mkdir()
+    (inbox.root / "b1" / "a_b1.h5").write_bytes(b"b1")
+    drop(inbox, "a.h5")
+    drop(inbox, "a.toml", b'[reconstruct]\nb1_file = "b1/a_b1.h5"\n')
+    runner = FakeRunner()
+    serve(inbox, runner, options={**FAST, "estimate_b1": True})  # the sidecar's B1 wins
+    spec, config = runner.calls[0], runner.configs[0]
+    assert spec.b1_map == inbox.root / "b1" / "a_b1.h5"
+    assert option_value(reconstruct_command(spec), "--b1-map") == str(spec.b1_map)
+    assert config["b1_file"] == str(spec.b1_map) and config["estimate_b1"] is False
+    assert (inbox.done / "a.h5").exists() and (inbox.root / "b1" / "a_b1.h5").exists()
+
+
+@pytest.mark.parametrize("b1_file, message", [
+    ("../outside.h5", "outside INBOX"), ("b1/link.h5", "outside INBOX"),
+    ("b1/missing.h5", "is not an existing file"), ("", "must be a file name"),
+])
+def test_a_sidecar_b1_file_must_be_a_file_inside_the_inbox(inbox, b1_file, message):
+    (inbox.root.parent / "outside.h5").write_bytes(b"secret")
+    (inbox.root / "b1").mkdir()
+    (inbox.root / "b1" / "link.h5").symlink_to(inbox.root.parent / "outside.h5")
+    drop(inbox, "a.h5")
+    drop(inbox, "a.toml", f'[reconstruct]\nb1_file = "{b1_file}"\n'.encode())
+    runner = FakeRunner()
+    serve(inbox, runner)
+    reason = (inbox.failed / "a.reason.txt").read_text()
+    assert runner.calls == [] and message in reason and reason.count("\n") == 1
+
+
+def test_nifti_maps_go_into_a_folder_of_their_own_per_job(inbox):
+    (inbox.outbox / "a.nifti").mkdir()  # of an earlier job: never written into
+    drop(inbox, "a.h5")
+    drop(inbox, "b.h5")
+    drop(inbox, "b.toml", b"[job]\nnifti = false\n")
+    runner = FakeRunner()
+    serve(inbox, runner, nifti=True)
+    a, b = runner.calls
+    assert (a.output, a.nifti) == (inbox.outbox / "a-1.maps.h5", inbox.outbox / "a-1.nifti")
+    assert option_value(reconstruct_command(a), "--nifti") == str(a.nifti)
+    assert b.nifti is None and "--nifti" not in reconstruct_command(b)
+    assert (inbox.done / "a.h5").exists() and not list((inbox.outbox / "a.nifti").iterdir())
+    assert "NIfTI maps" in (inbox.outbox / "a-1.log").read_text()
+
+
+def test_a_job_that_exits_without_its_nifti_maps_fails(inbox):
+    drop(inbox, "a.h5")
+    serve(inbox, FakeRunner(lambda name: "ok-without-nifti"), nifti=True)
+    assert "without writing the NIfTI maps" in (inbox.failed / "a.reason.txt").read_text()
+
+
+def test_after_a_crash_between_maps_and_nifti_the_job_runs_again(inbox):
+    drop(inbox, "a.h5")
+    with pytest.raises(Crash):
+        serve(inbox, FakeRunner(lambda name: "crash-after-maps"), nifti=True)
+    (inbox.outbox / "a.nifti").mkdir()
+    (inbox.outbox / "a.nifti" / ".T1.nii.gz.tmp-1-abcd").write_bytes(b"partial")
+    runner = FakeRunner()
+    serve(inbox, runner, nifti=True)
+    assert len(runner.calls) == 1 and (inbox.done / "a.h5").exists()
+    assert sorted(p.name for p in (inbox.outbox / "a.nifti").iterdir()) == [
+        "M0.nii.gz", "T1.nii.gz", "T2.nii.gz"]
+
+
+def test_status_and_the_log_say_whether_the_maps_converged(inbox, capsys):
+    for name in ("good.h5", "bad.h5", "old.h5"):
+        drop(inbox, name)
+    messages = []
+    runner = FakeRunner(converged=lambda name: {"good.h5": True, "bad.h5": False}.get(name))
+    serve(inbox, runner, log=messages.append)
+    drop(inbox, "good.h5")  # again: done/good-1.h5 with OUTBOX/good-1.maps.h5
+    serve(inbox, runner, log=messages.append)
+    (inbox.done / "by hand.h5").write_bytes(b"x")  # no record of its maps
+    done = {message.split("'")[1]: message for message in messages if message.startswith("done ")}
+    assert done["good.h5"].endswith("(converged)") and "NOT CONVERGED" in done["bad.h5"]
+    assert "converged" not in done["old.h5"].lower()
+    assert main(["status", str(inbox.root), "--json"]) == 0
+    results = json.loads(capsys.readouterr().out)["results"]
+    assert {name: result["converged"] for name, result in results.items()} == {
+        "bad.h5": False, "by hand.h5": None, "good.h5": True, "good-1.h5": True, "old.h5": None}
+    assert results["good-1.h5"]["output"] == str(inbox.outbox / "good-1.maps.h5")
+    assert results["by hand.h5"]["output"] is None
+    assert main(["status", str(inbox.root)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert {"  bad.h5  NOT CONVERGED", "  good.h5  converged", "  old.h5", "  by hand.h5"} \
+        <= set(lines)
+
+
 # --- the child runner and the status command -----------------------------------------------
 
 
@@ -382,6 +594,25 @@ def test_child_runner_stops_on_timeout_and_on_request(tmp_path):
     assert sleeper(spec_for(tmp_path), lambda: time.monotonic() > stop_at,
                    lambda pid: None).status == "stopped"
     assert time.monotonic() - started < 10
+
+
+def test_a_job_whose_watcher_died_before_it_asked_for_sigkill_kills_itself():
+    """The window between fork and prctl(PR_SET_PDEATHSIG): a job whose parent is no longer the
+    watcher that started it must not run on unseen."""
+    orphan = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"],
+                              preexec_fn=die_with_parent(os.getpid() + 10**7))
+    assert orphan.wait(timeout=10) == -signal.SIGKILL
+    child = subprocess.Popen([sys.executable, "-c", "pass"],
+                             preexec_fn=die_with_parent(os.getpid()))
+    assert child.wait(timeout=30) == 0
+
+
+def test_a_zombie_counts_as_gone():
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    wait_for(lambda: process_gone(child.pid), 30, "the child to exit")
+    assert Path(f"/proc/{child.pid}").exists()  # dead, not yet reaped
+    child.wait()
+    assert process_gone(child.pid)
 
 
 def test_ranks_above_one_run_under_mpiexec_beside_python(tmp_path):
@@ -436,22 +667,41 @@ def raw_bytes(tmp_path_factory) -> bytes:
 
 
 class Service:
-    """A `blochmap watch` child process of the test."""
+    """A `blochmap watch` child process of the test (its output: ``tmp_path/watch.log``,
+    shared by the watchers a test starts one after the other)."""
 
-    def __init__(self, tmp_path: Path, *extra: str):
+    def __init__(self, tmp_path: Path, *extra: str, config: str = ""):
         self.inbox, self.outbox = tmp_path / "in", tmp_path / "out"
         self.inbox.mkdir(exist_ok=True)
         self.outbox.mkdir(exist_ok=True)
-        config = tmp_path / "watch.toml"
-        config.write_text(toml_text("reconstruct", FAST))
-        self.log = open(tmp_path / "watch.log", "ab")
+        config_file = tmp_path / "watch.toml"
+        config_file.write_text(toml_text("reconstruct", FAST) + config)
+        self.output = tmp_path / "watch.log"
+        self.output.touch()
+        self.start = self.output.stat().st_size  # this watcher's output begins here
+        self.log = open(self.output, "ab")
         self.process = subprocess.Popen(
             [sys.executable, "-m", "service.cli", "watch", str(self.inbox), "--out",
-             str(self.outbox), "--config", str(config), "--poll", "0.2", *extra],
+             str(self.outbox), "--config", str(config_file), "--poll", "0.2", *extra],
             stdout=self.log, stderr=subprocess.STDOUT)
-        output = tmp_path / "watch.log"
-        wait_for(lambda: "watching" in output.read_text(errors="replace")
-                 or self.process.poll() is not None, 60, "the watcher to start")
+        self.wait_for(lambda: "watching" in self.text(), 60, "the watcher to start")
+
+    def text(self) -> str:
+        """What this watcher wrote so far."""
+        with open(self.output, "rb") as output:
+            output.seek(self.start)
+            return output.read().decode(errors="replace")
+
+    def wait_for(self, condition, timeout: float, message: str) -> None:
+        """`wait_for`, failing at once (with the watcher's output) when the watcher exits."""
+        def done():
+            if condition():
+                return True
+            status = self.process.poll()
+            assert status is None, (f"the watcher exited with status {status} while waiting "
+                                    f"for {message}:\n{self.text()[-3000:]}")
+            return False
+        wait_for(done, timeout, message)
 
     def stop(self, sig=signal.SIGTERM, within=30.0) -> int:
         self.process.send_signal(sig)
@@ -473,8 +723,8 @@ def wait_for(condition, timeout: float, message: str) -> None:
 def service_factory(tmp_path):
     started = []
 
-    def start(*extra):
-        started.append(Service(tmp_path, *extra))
+    def start(*extra, config=""):
+        started.append(Service(tmp_path, *extra, config=config))
         return started[-1]
 
     yield start
@@ -494,8 +744,9 @@ def test_end_to_end_good_garbage_and_empty_hdf5(service_factory, raw_bytes, tmp_
     for name, content in inputs.items():
         (tmp_path / f".{name}").write_bytes(content)
         os.rename(tmp_path / f".{name}", service.inbox / name)
-    wait_for(lambda: (service.inbox / "done" / "good.h5").exists()
-             and len(list((service.inbox / "failed").glob("*.reason.txt"))) == 2, 90, "jobs")
+    service.wait_for(lambda: (service.inbox / "done" / "good.h5").exists()
+                     and len(list((service.inbox / "failed").glob("*.reason.txt"))) == 2, 90,
+                     "jobs")
     assert service.process.poll() is None  # bad files do not stop the service
     assert (service.inbox / "done" / "good.h5").read_bytes() == raw_bytes
     maps = io.read_maps(service.outbox / "good.maps.h5")
@@ -524,33 +775,80 @@ def test_end_to_end_a_slowly_written_file_is_not_taken_early(service_factory, ra
             handle.flush()
             time.sleep(0.5)
             assert target.exists() and not list((service.inbox / "processing").iterdir())
-    wait_for(lambda: (service.inbox / "done" / "slow.h5").exists(), 90, "the slow file")
+    service.wait_for(lambda: (service.inbox / "done" / "slow.h5").exists(), 90, "the slow file")
     assert (service.inbox / "done" / "slow.h5").read_bytes() == raw_bytes
     assert io.read_maps(service.outbox / "slow.maps.h5")["T1"].shape == (16, 16)
     assert service.stop() == 0
 
 
-def start_slow_job(service: Service, raw_bytes: bytes) -> None:
-    """Drop a job with a slower sidecar and wait until its reconstruction process runs."""
+def b1_file(path: Path, shape: tuple[int, int]) -> None:
+    """A B1 map of ones (h5py only to forge it: blochmap reads such maps, never writes them)."""
+    path.parent.mkdir(exist_ok=True)
+    with h5py.File(path, "w") as file:
+        file["B1"] = np.ones(shape, np.float32)
+
+
+@pytest.mark.slow
+def test_end_to_end_protocol_nifti_b1_map_and_convergence(service_factory, raw_bytes, tmp_path):
+    """The [protocol] tables, --nifti and a sidecar's b1_file reach `blochmap reconstruct`: the
+    maps record the protocol, the NIfTI maps are written, a B1 map of the wrong size fails the
+    job with the child's reason; status and the watcher's log report convergence."""
+    service = service_factory("--settle", "0.3", "--nifti",
+                              config="[protocol]\ntr_s = 0.0045\nrf_window = 0.46\n")
+    b1_file(service.inbox / "b1" / "ones.h5", (16, 16))
+    b1_file(service.inbox / "b1" / "small.h5", (8, 8))
+    for name, b1 in (("good", "ones"), ("small", "small")):
+        (service.inbox / f"{name}.toml").write_text(
+            f'[reconstruct]\nb1_file = "b1/{b1}.h5"\n[protocol]\nte_s = 0.00225\n')
+        (tmp_path / f".{name}.h5").write_bytes(raw_bytes)
+        os.rename(tmp_path / f".{name}.h5", service.inbox / f"{name}.h5")
+    service.wait_for(lambda: (service.inbox / "done" / "good.h5").exists()
+                     and (service.inbox / "failed" / "small.reason.txt").exists(), 90, "jobs")
+    attributes = io.read_maps_attributes(service.outbox / "good.maps.h5")
+    protocol = json.loads(attributes["protocol"])
+    assert (protocol["tr_s"], protocol["te_s"], protocol["rf_window"]) == (0.0045, 0.00225, 0.46)
+    assert str(attributes["protocol_file"]).endswith(PROTOCOL_SUFFIX)
+    assert attributes["config"]["b1_file"] == str(service.inbox / "b1" / "ones.h5")
+    assert sorted(p.name for p in (service.outbox / "good.nifti").iterdir()) == [
+        "M0.nii.gz", "T1.nii.gz", "T2.nii.gz"]
+    command = next(line for line in (service.outbox / "good.log").read_text().splitlines()
+                   if line.startswith("$ "))
+    assert {"--protocol", "--nifti", "--b1-map"} <= set(command.split())
+    reason = (service.inbox / "failed" / "small.reason.txt").read_text()
+    assert "the B1 map has shape (8, 8)" in reason and reason.count("\n") == 1
+    status = subprocess.run([sys.executable, "-m", "service.cli", "status", str(service.inbox),
+                             "--json"], capture_output=True, text=True, timeout=60, check=True)
+    assert json.loads(status.stdout)["results"]["good.h5"]["converged"] \
+        is bool(attributes["converged"])
+    marker = "(converged)" if attributes["converged"] else "NOT CONVERGED"
+    assert any(line.startswith("done 'good.h5'") and marker in line
+               for line in service.text().replace("blochmap watch: ", "\n").splitlines())
+    assert service.stop() == 0
+
+
+def start_slow_job(service: Service, raw_bytes: bytes) -> int:
+    """Drop a job with a slower sidecar, wait until its reconstruction process runs; its pid."""
     (service.inbox / "job.toml").write_text(toml_text("reconstruct", SLOW))
     (service.inbox.parent / ".job.h5").write_bytes(raw_bytes)
     os.rename(service.inbox.parent / ".job.h5", service.inbox / "job.h5")
-    log = service.outbox / "job.log"
-    wait_for(lambda: log.exists() and "$ " in log.read_text(), 60, "the job to start")
+    jobs = service.inbox / ".blochmap" / "jobs"
+
+    def pid():  # recorded right after the child was started (a record is replaced atomically)
+        return next((json.loads(path.read_text())["pid"] for path in jobs.glob("*.json")), None)
+    service.wait_for(pid, 60, "the job to start")
+    return pid()
 
 
 @pytest.mark.slow
 def test_end_to_end_sigkill_during_a_job_then_restart(service_factory, raw_bytes):
     service = service_factory("--settle", "0.3")
-    start_slow_job(service, raw_bytes)
-    pid = json.loads(next((service.inbox / ".blochmap" / "jobs").glob("*.json")).read_text())
+    pid = start_slow_job(service, raw_bytes)
     service.stop(signal.SIGKILL)
     assert (service.inbox / "processing" / "job.h5").exists()
-    if pid["pid"]:  # the job dies with its watcher
-        wait_for(lambda: not Path(f"/proc/{pid['pid']}").exists(), 10, "the job to die")
+    wait_for(lambda: process_gone(pid), 10, "the job to die with its watcher")
     assert not (service.outbox / "job.maps.h5").exists()
     again = service_factory("--settle", "0.3")
-    wait_for(lambda: (again.inbox / "done" / "job.h5").exists(), 90, "the resumed job")
+    again.wait_for(lambda: (again.inbox / "done" / "job.h5").exists(), 90, "the resumed job")
     log = (again.outbox / "job.log").read_text()
     assert "attempt 2 of 2" in log and log.count("=== ok") == 1
     assert (again.inbox / "done" / "job.h5").read_bytes() == raw_bytes
