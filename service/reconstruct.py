@@ -256,8 +256,10 @@ class Reconstruction:
     @property
     def converged(self) -> bool:
         """False when the last Gauss-Newton step's residual is above :data:`CONVERGED_FRACTION`
-        of the first's: the model does not explain the data."""
-        return not self.reports or self.reports[-1].residual <= CONVERGED_FRACTION * self.reports[0].residual
+        of the first's: the model does not explain the data (one step cannot tell: True)."""
+        if len(self.reports) < 2:
+            return True
+        return self.reports[-1].residual <= CONVERGED_FRACTION * self.reports[0].residual
 
 
 CONVERGED_FRACTION = 0.5

@@ -83,6 +83,13 @@ def config_from_args(args):
     return load_config(args.config, {name: getattr(args, name, None) for name in OVERRIDES})
 
 
+def config_path(config_file: str | None, value: str | None) -> str | None:
+    """A path given in the config file, relative to that file's folder (absolute stays)."""
+    if not value or config_file is None:
+        return value
+    return str(Path(config_file).parent / value)
+
+
 def read_input(args):
     """Raw data from any supported format, completed or overridden by ``--protocol``
     (BART .cfl input needs --traj and --protocol)."""
@@ -120,7 +127,8 @@ def run(args) -> int:
         config = config_from_args(args)
         check_output(args.output, args.nifti)
         raw = read_input(args)
-        b1 = io.read_b1_map(args.b1_map, raw.image_shape) if args.b1_map else None
+        b1_path = args.b1_map or config_path(args.config, config.b1_file)  # the option wins
+        b1 = io.read_b1_map(b1_path, raw.image_shape) if b1_path else None
         factory = world.bloch_factory if world.size > 1 else None  # None: as without MPI
         try:
             run_reconstruction(raw, config, args.output, b1_map=b1, png=args.png,

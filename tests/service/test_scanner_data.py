@@ -315,3 +315,17 @@ def test_cli_scanner_file_without_protocol_is_one_line_exit_2(tmp_path):
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and "--protocol" in lines[0] and "Traceback" not in done.stderr
     assert not (tmp_path / "m.h5").exists()
+
+
+def test_cli_reads_the_b1_file_of_the_config_relative_to_it(tmp_path):
+    """b1_file in the [reconstruct] table is used (here: a wrong-shape map is refused naming it)."""
+    raw, _ = small_phantom()
+    io.write_native(tmp_path / "raw.h5", raw)
+    with h5py.File(tmp_path / "b1.h5", "w") as file:
+        file["B1"] = np.ones((8, 8))
+    (tmp_path / "recon.toml").write_text('[reconstruct]\nb1_file = "b1.h5"\nsteps = 1\n')
+    command = [sys.executable, "-m", "service.cli", "reconstruct", str(tmp_path / "raw.h5"),
+               "-o", str(tmp_path / "m.h5"), "--config", str(tmp_path / "recon.toml")]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=120, cwd="/")
+    assert done.returncode == 2, done.stderr
+    assert "b1.h5" in done.stderr and "shape (8, 8)" in done.stderr, done.stderr
