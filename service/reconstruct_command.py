@@ -1,14 +1,21 @@
 """Reconstruct T1, T2, M0 and coil maps from raw multi-coil k-space with the Bloch model.
 
 INPUT: ISMRMRD HDF5, blochmap native raw HDF5 (docs/formats.md) or a BART .cfl base name (with
---traj and --protocol).  MAPS (HDF5): /T1, /T2 [s] (float32, map[iy, ix]), /M0 (complex),
-/coils, optional /B1; attributes: version, config (JSON), residual and time per Gauss–Newton
-step.  Written to a temporary name and renamed when complete.  Options override the TOML
-config (table [reconstruct], fields in docs/reconstruction.md).  Under ``mpiexec -n N`` the
-Bloch simulation and the Fourier normal are distributed over the ranks (rank 0 coordinates).
+--traj and --protocol).  --protocol FILE.toml supplies what the file's header lacks (a scanner
+file has no RF pulse description) and overrides what it has; receiver_phase "rf" (scanners,
+BART: data do not alternate from TR to TR), "fixed" (data alternate with the RF phase) or
+"auto" (default: detected and logged).  Noise scans prewhiten the coils; every idx.slice is its
+own 2D problem.  MAPS (HDF5): /T1, /T2 [s] (float32, map[iy, ix]; several slices
+(n_slices, ny, nx)), /M0 (complex), /coils, optional /B1; attributes: config and protocol
+(JSON), receiver_phase, prewhitened, converged (false: the model did not explain the data),
+residual and time per Gauss–Newton step.  Written to a temporary name and renamed when
+complete.  Options override the TOML config (table [reconstruct], fields in
+docs/reconstruction.md).  Under ``mpiexec -n N`` one slice's Bloch simulation and Fourier
+normal are distributed over the ranks, several slices go to the ranks whole.
 
-Example:
+Examples:
   blochmap reconstruct tubes32.ismrmrd.h5 -o maps.h5 --png maps.png
+  blochmap reconstruct scan.ismrmrd.h5 --protocol scan.protocol.toml -o maps.h5 --nifti nii/
 """
 from __future__ import annotations
 
