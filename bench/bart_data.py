@@ -49,15 +49,23 @@ signal alternates and is demodulated by (−1)^n); BART's analytic k-space again
 NUFFT of BART's image taken as map[iy, ix] = img[ix, iy] and three wrong ways; max |k| against
 N/2; pixels and eroded pixels per tube; the noise level; after the runs |M0| against the
 phantom (both orientations), blochmap's coil maps against BART's, and the support.
-Table: per tube the true T1/T2 and the median relative error of T1 / T2 on the eroded pixels
-per method, the worst and mean over tubes 1…10 (the background row apart), the worst of the
-thesis tubes, and the wall times.  Exit status 0 (a failed method is reported in the table).
+Table: per tube the true T1/T2 and the error of the tube's median T1 / T2 on the eroded
+pixels per method (|median estimate / true − 1|, the metric of docs/reconstruction.md), the
+worst tube's median |pixel error| (scatter included), the worst and mean over tubes 1…10 (the
+background row apart), the worst of the thesis tubes, and the wall times.  Exit status 0 (a failed method is reported in the table).
 
 Measured (seed 0, 2 cores, 1 thread each; worst tube T1 / T2, mean over tubes):
 
 * blochmap defaults 17.2 / 24.1 % (tube 10; thesis tubes 10.8 / 18.6 %), mean 7.3 / 13.4 %,
   48 s; every tube low in both (signed mean −7.3 / −13.4 %); with --flip-alternate the same
-  (maps within 3e-3).  moba 4 coils 85.4 / 34.5 %, 182 s; moba 1 coil 40.4 / 6.5 %, 85 s.
+  (maps within 3e-3).  moba 4 coils 85.4 / 34.5 %, 182 s; moba 1 coil 40.4 / 6.5 %, 85 s
+  (moba's columns: median |pixel error|, 85.4 / 34.5 % and 40.4 / 6.5 % as measured before the
+  table switched to the error of the tube median).
+* "blochmap wav" (``--regularization wavelet --smoothing 0``: the thesis's joint l1-wavelet
+  regularization with FISTA, without the fixed high-frequency penalty) 7.2 / 11.1 %, mean
+  3.7 / 4.8 %, 69 s: the target met, but with pixel scatter (median |pixel error| of the worst
+  tube 10.3 / 30.5 %), and the same options on the shared tubes24 data give T2 19.5 % (defaults
+  3.4 %): no one setting is best for both, so the defaults stay.
   The whole run takes 5.5 minutes on an idle machine (9 under load; --no-bart-moba: 1.5).
 * Not the cause (diagnosis options below and blochmap options): the signals (bart sim vs
   blochmap simulate ≤ 4e-5 of 0.38); noise (``--noise 0``: the same to 0.1 %); sub-pixel edges
@@ -120,6 +128,9 @@ MOBA_OPTIONS = ("--other", "pinit=3:1:1:1,pscale=1:1:3:0", "--scale_data=5000.",
 MOBA_STEPS = 14
 MOBA_ALPHA_MIN = 0.0005
 MOBA_TRS_PER_FRAME = 5
+#: blochmap's second run: joint l1-wavelet regularization (FISTA, the thesis's) without the
+#: fixed high-frequency R1/R2 penalty, which on these small tubes biases both maps low.
+THESIS_REGULARIZATION = ("--regularization", "wavelet", "--smoothing", "0")
 
 
 # -- BART files and commands -------------------------------------------------------------------
@@ -294,7 +305,7 @@ def run_blochmap(protocol: Path, options: list, threads: str, name: str = "bloch
     """``blochmap reconstruct protocol -o maps.h5`` timed end to end; /T1 /T2 /M0 via h5py."""
     import h5py
 
-    output = protocol.parent / "maps.h5"
+    output = protocol.parent / f"maps-{name.replace(' ', '-')}.h5"
     command = [*blochmap_command(), "reconstruct", str(protocol), "-o", str(output), *options]
     env = dict(os.environ, OMP_NUM_THREADS=threads, OPENBLAS_NUM_THREADS=threads,
                MKL_NUM_THREADS=threads)
@@ -442,9 +453,10 @@ def orientation(result: Result, data: DataSet) -> str:
 
 
 # -- report ---------------------------------------------------------------------------------------
-def tube_errors(maps: dict, truth: dict) -> dict:
-    """Per label (tubes 1…10 and the background): median |estimate/true − 1| of T1 and T2 on
-    the eroded pixels."""
+def tube_errors(maps: dict, truth: dict, pixelwise: bool = False) -> dict:
+    """Per label (tubes 1…10 and the background), T1 and T2 on the eroded pixels: |median
+    estimate / true − 1| (the per-tube median error of every table in docs/reconstruction.md),
+    or with `pixelwise` the median of the pixels' |estimate / true − 1| (also counts scatter)."""
     errors = {}
     for label in range(1, N_BASIS + 1):
         pixels = truth["eroded"] == label
@@ -452,9 +464,9 @@ def tube_errors(maps: dict, truth: dict) -> dict:
             errors[label] = (float("nan"), float("nan"))
             continue
         with np.errstate(divide="ignore", invalid="ignore"):
-            errors[label] = tuple(
-                float(np.median(np.abs(maps[name][pixels] / truth[name][pixels] - 1)))
-                for name in ("T1", "T2"))
+            ratios = [maps[name][pixels] / truth[name][pixels] for name in ("T1", "T2")]
+        errors[label] = tuple(float(np.median(np.abs(r - 1)) if pixelwise else abs(np.median(r) - 1))
+                              for r in ratios)
     return errors
 
 
@@ -462,7 +474,8 @@ def print_table(data: DataSet, results: list) -> None:
     truth = data.truth
     done = [r for r in results if r.maps]
     errors = {r.name: tube_errors(r.maps, truth) for r in done}
-    print("\nper-tube median relative error on eroded pixels [%] (T1 / T2)")
+    scatter = {r.name: tube_errors(r.maps, truth, pixelwise=True) for r in done}
+    print("\nper-tube median relative error on eroded pixels [%] (T1 / T2): |median/true − 1|")
     header = "  tube  px  er  true T1  true T2" + "".join(f" {r.name:>16}" for r in done)
     print(header)
     for label in range(1, N_BASIS + 1):
@@ -488,6 +501,11 @@ def print_table(data: DataSet, results: list) -> None:
             t1, t2 = (reduce([v[i] for v in values]) for i in (0, 1))
             line += f"  {100 * t1:6.1f} / {100 * t2:5.1f}"
         print(line)
+    line = f"  {'worst tube, median |pixel error|':>32}"
+    for r in done:
+        values = [scatter[r.name][label] for label in tubes]
+        line += f"  {100 * np.nanmax([v[0] for v in values]):6.1f} / {100 * np.nanmax([v[1] for v in values]):5.1f}"
+    print(line)
     line = f"  {'which worst tube (T1, T2)':>32}"
     for r in done:
         values = {label: errors[r.name][label] for label in range(1, BACKGROUND)}
@@ -502,12 +520,11 @@ def print_table(data: DataSet, results: list) -> None:
     for r in results:
         if r.failure:
             print(f"  {r.name}: FAILED ({r.failure}), {r.seconds:.1f} s")
-    target = next((r for r in done if r.name == "blochmap"), None)
-    if target:
-        values = [errors["blochmap"][label] for label in range(1, BACKGROUND)]
+    for target in (r for r in done if r.name.startswith("blochmap")):
+        values = [errors[target.name][label] for label in range(1, BACKGROUND)]
         t1, t2 = (max(v[i] for v in values) for i in (0, 1))
         verdict = "met" if t1 <= 0.10 and t2 <= 0.15 else "NOT met"
-        print(f"  target blochmap worst tube ≤ 10 % T1 / ≤ 15 % T2: {verdict} "
+        print(f"  target ({target.name}) worst tube ≤ 10 % T1 / ≤ 15 % T2: {verdict} "
               f"({100 * t1:.1f} % / {100 * t2:.1f} %)")
 
 
@@ -579,6 +596,9 @@ def main(argv=None) -> int:
     if args.steps:
         options += ["--steps", str(args.steps)]
     results = [run_blochmap(protocol, options, args.threads)]
+    if not args.blochmap_option:  # the thesis's regularization, without the high-frequency penalty
+        results.append(run_blochmap(protocol, options + list(THESIS_REGULARIZATION), args.threads,
+                                    "blochmap wav"))
     if not args.no_bart_moba:
         for coils in (COILS, 1):
             results.append(run_moba(data, bart, coils, args.bart_steps, args.bart_timeout))
