@@ -1,6 +1,6 @@
 """Radial trajectories in cycles per FOV, spoke angles, Ram-Lak density, quick gridding.
 
-Convention (matches the ISMRMRD test data /work/shared/data, see docs/operators.md): a spoke of
+Convention (matches the ISMRMRD test data ../shared/data, see docs/operators.md): a spoke of
 ``n_samples`` samples for an N-pixel image has radial positions
 
     r_j = (j − n_samples/2) · N / n_samples,   j = 0 … n_samples − 1   [cycles per FOV],
