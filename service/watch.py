@@ -27,7 +27,6 @@ import dataclasses
 import fcntl
 import hashlib
 import json
-import math
 import os
 import shutil
 import signal
@@ -42,7 +41,6 @@ from typing import Callable
 from service import atomic, io
 from service.config import FIELDS, load_config
 from service.errors import InputError
-from service.io.raw import INVERSION_KINDS, RECEIVER_PHASES, SEQUENCE_TYPES
 
 PROCESSING, DONE, FAILED = "processing", "done", "failed"
 STATE_DIR = ".blochmap"
@@ -387,8 +385,6 @@ FLIP_ANGLE_KEYS = ("flip_angle_deg", "flip_angles_deg")
 """One setting (constant or per-TR flip angle): a sidecar giving either replaces both."""
 B1_KEYS = ("b1_file", "estimate_b1")
 """One setting (B1 given or estimated): a sidecar giving either replaces both."""
-PROTOCOL_CHOICES = {"inversion": INVERSION_KINDS, "sequence_type": SEQUENCE_TYPES,
-                    "receiver_phase": RECEIVER_PHASES}
 
 
 def reconstruct_table(document: dict, what: str) -> dict:
@@ -427,29 +423,8 @@ def protocol_table(document: dict, what: str) -> dict:
     table = document.get("protocol", {})
     if not isinstance(table, dict):
         raise InputError(f"{what}: [protocol] must be a table")
-    io.ProtocolTable(dict(table), what)  # unknown keys, flip_angles_deg not a list
-    for key, value in table.items():
-        problem = protocol_value_problem(key, value)
-        if problem:
-            raise InputError(f"{what}: [protocol] {key} {problem}, got {value!r}")
+    io.ProtocolTable(dict(table), what)  # unknown keys and bad values: one line
     return dict(table)
-
-
-def protocol_value_problem(key: str, value) -> str:
-    """Why one [protocol] value cannot be right ("" when it can be)."""
-    if key in PROTOCOL_CHOICES:
-        choices = PROTOCOL_CHOICES[key]
-        return "" if value in choices else f"must be one of {', '.join(map(repr, choices))}"
-    numbers = value if key == "flip_angles_deg" else [value]
-    if not all(isinstance(number, (int, float)) and not isinstance(number, bool)
-               and math.isfinite(number) for number in numbers):
-        return "must be a list of numbers" if key == "flip_angles_deg" else "must be a number"
-    if key in FLIP_ANGLE_KEYS:
-        return "" if all(0 < angle < 180 for angle in numbers) else \
-            "must lie between 0 and 180 degrees (exclusive)"
-    if key == "rf_window":
-        return "" if 0 <= value <= 1 else "must lie in [0, 1]"
-    return "" if value > 0 else "must be positive"
 
 
 def layered(base: dict, top: dict, linked: tuple[str, ...] = ()) -> dict:

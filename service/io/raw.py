@@ -459,6 +459,33 @@ class ProtocolTable:
         angles = self.values.get("flip_angles_deg")
         if angles is not None and (not isinstance(angles, (list, tuple)) or not angles):
             raise InputError(f"{self.where}: flip_angles_deg must be a list of numbers [deg], one per TR")
+        for key, value in self.values.items():
+            problem = protocol_value_problem(key, value)
+            if problem:
+                raise InputError(f"{self.where}: protocol {key} {problem}, got {value!r}")
+
+
+PROTOCOL_CHOICES = {"inversion": INVERSION_KINDS, "sequence_type": SEQUENCE_TYPES,
+                    "receiver_phase": RECEIVER_PHASES}
+"""Protocol keys whose value is a name, and the names allowed."""
+
+
+def protocol_value_problem(key: str, value: Any) -> str:
+    """Why one protocol-table value cannot be right on its own ("" when it can be); what needs
+    the whole protocol (TE < TR, one flip angle per TR, …) is checked by :class:`Protocol`."""
+    if key in PROTOCOL_CHOICES:
+        choices = PROTOCOL_CHOICES[key]
+        return "" if value in choices else f"must be one of {', '.join(map(repr, choices))}"
+    numbers = value if key == "flip_angles_deg" else [value]
+    if not all(isinstance(number, (int, float)) and not isinstance(number, bool)
+               and math.isfinite(number) for number in numbers):
+        return "must be a list of numbers" if key == "flip_angles_deg" else "must be a number"
+    if key in ("flip_angle_deg", "flip_angles_deg"):
+        return "" if all(0 < angle < 180 for angle in numbers) else \
+            "must lie between 0 and 180 degrees (exclusive)"
+    if key == "rf_window":
+        return "" if 0 <= value <= 1 else "must lie in [0, 1]"
+    return "" if value > 0 else "must be positive"
 
 
 def read_toml(path: str | os.PathLike, what: str = "TOML file") -> dict[str, Any]:

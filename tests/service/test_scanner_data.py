@@ -191,6 +191,11 @@ def test_protocol_values_override_the_header_for_every_format(tubes, tmp_path):
     with pytest.raises(InputError) as excinfo:
         io.read_raw(TUBES, {"flip_angle": 30})
     one_line(excinfo, "unknown protocol key", "flip_angle")
+    for bad, words in (({"bwtp": -1}, "bwtp must be positive"), ({"receiver_phase": "scanner"}, "one of"),
+                       ({"tr_s": "fast"}, "must be a number")):
+        with pytest.raises(InputError) as excinfo:
+            io.read_raw(TUBES, bad)
+        one_line(excinfo, words)
 
 
 # --- receiver phase ------------------------------------------------------------------------------
