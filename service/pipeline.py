@@ -36,7 +36,8 @@ def result_attributes(results: list[Reconstruction], config, raw, protocol_file=
     return {"config": config.to_dict(), "residual": per_step("residual"),
             "time_per_step": per_step("seconds"), "source": raw.source,
             "seconds": float(sum(result.seconds for result in results)),
-            "protocol": json.dumps(raw.protocol.table(), sort_keys=True),
+            "protocol": json.dumps({**raw.protocol.table(), "receiver_phase": ",".join(conventions)},
+                                   sort_keys=True),
             "protocol_file": None if protocol_file is None else str(protocol_file),
             "receiver_phase": conventions[0] if len(conventions) == 1 else ",".join(conventions),
             "prewhitened": bool(all(result.prewhitened for result in results)),
@@ -51,10 +52,14 @@ def slice_b1(b1_map, position: int):
     return b1_map[position]
 
 
-def reconstruct_one_slice(raw, config, b1_map=None) -> Reconstruction:
+def reconstruct_one_slice(raw, config, b1_map=None) -> Reconstruction | InputError:
     """The serial reconstruction of one slice (the job every MPI rank runs for multi-slice
-    data, workers/slices.py)."""
-    return reconstruct(raw, config, b1_map=b1_map)
+    data, workers/slices.py). A problem with the user's input is returned, not raised, so that
+    rank 0 reports it as one line with exit status 2, as without MPI."""
+    try:
+        return reconstruct(raw, config, b1_map=b1_map)
+    except InputError as error:
+        return error
 
 
 def reconstruct_slices(raw, config, log, b1_map=None, bloch_factory=None, normal_factory=None,
@@ -75,8 +80,13 @@ def reconstruct_slices(raw, config, log, b1_map=None, bloch_factory=None, normal
     b1_maps = [slice_b1(b1_map, position) for position in range(len(indices))]
     log(f"{raw.source}: {len(indices)} slices ({', '.join(map(str, indices))}), each its own 2D problem")
     if slice_runner is not None:
-        return slice_runner(slices, config, b1_maps)
-    return [reconstruct(data, config, log=log, b1_map=b1) for data, b1 in zip(slices, b1_maps)]
+        results = slice_runner(slices, config, b1_maps)
+        for result in results:
+            if isinstance(result, InputError):
+                raise result
+        return results
+    return [reconstruct(data, config, log=log, b1_map=b1, normal_factory=normal_factory, **kwargs)
+            for data, b1 in zip(slices, b1_maps)]
 
 
 def run_reconstruction(raw, config, output, b1_map=None, png=None, log=None, bloch_factory=None,

@@ -109,13 +109,11 @@ def read_input(args):
     return io.read_raw(path, args.protocol)
 
 
-def check_output(path: str, nifti: str | None = None) -> None:
-    """Fail early when the outputs cannot be written."""
+def check_output(path: str) -> None:
+    """Fail early when the maps file cannot be written."""
     directory = Path(path).resolve().parent
     if not directory.is_dir():
         raise InputError(f"{path}: output directory {directory} does not exist")
-    if nifti is not None and Path(nifti).exists() and not Path(nifti).is_dir():
-        raise InputError(f"{nifti}: --nifti needs a directory, this is a file")
 
 
 def run(args) -> int:
@@ -132,10 +130,14 @@ def run(args) -> int:
         if world.is_worker:
             return world.serve()
         config = config_from_args(args)
-        check_output(args.output, args.nifti)
+        check_output(args.output)
         raw = read_input(args)
+        if args.nifti:  # the directory and the slice geometry, before the long work
+            from service.io import nifti
+
+            nifti.check_output(args.nifti, raw)
         b1_path = args.b1_map or config_path(args.config, config.b1_file)  # the option wins
-        b1 = io.read_b1_map(b1_path, raw.image_shape) if b1_path else None
+        b1 = io.read_b1_map(b1_path, raw.image_shape, len(raw.slice_indices)) if b1_path else None
         factory = world.bloch_factory if world.size > 1 else None  # None: as without MPI
         try:
             run_reconstruction(raw, config, args.output, b1_map=b1, png=args.png,

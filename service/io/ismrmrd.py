@@ -238,6 +238,12 @@ def noise_covariance(noise: np.ndarray, n_coils: int, source: str) -> np.ndarray
     if np.any(channels != n_coils):
         raise InputError(f"{source}: noise scans have {int(channels[channels != n_coils][0])} coils, "
                          f"the imaging data {n_coils}")
+    lengths = np.fromiter((row.size for row in noise["data"]), np.int64, count=noise.size)
+    expected = 2 * n_coils * noise["head"]["number_of_samples"].astype(np.int64)
+    wrong = np.flatnonzero(lengths != expected)
+    if wrong.size:
+        raise InputError(f"{source}: noise scan {wrong[0]} has {lengths[wrong[0]]} data values, expected "
+                         f"{expected[wrong[0]]} ({n_coils} coils x number_of_samples, real and imaginary)")
     samples = np.concatenate([np.asarray(row, np.float32).view(np.complex64).reshape(n_coils, -1)
                               for row in noise["data"]], axis=1).astype(np.complex128)
     if samples.shape[1] < n_coils:
@@ -250,8 +256,9 @@ def _readouts(table: np.ndarray, trajectory_kind: str, source: str) -> dict[str,
     """k-space (n, coils, samples) and trajectory (n, samples, 2) of imaging rows, trimmed by
     discard_pre/post, reversed where flagged ACQ_IS_REVERSE, centre sample checked."""
     head = table["head"]
-    n_samples, n_coils, n_dims, pre, post = (_constant(head[name], name, source) for name in (
-        "number_of_samples", "active_channels", "trajectory_dimensions", "discard_pre", "discard_post"))
+    n_samples, n_coils, n_dims, pre, post, centre_sample = (_constant(head[name], name, source) for name in (
+        "number_of_samples", "active_channels", "trajectory_dimensions", "discard_pre", "discard_post",
+        "center_sample"))
     kept = slice(pre, n_samples - post)
     if pre + post >= n_samples:
         raise InputError(f"{source}: discard_pre {pre} + discard_post {post} leave none of the "
@@ -260,9 +267,9 @@ def _readouts(table: np.ndarray, trajectory_kind: str, source: str) -> dict[str,
     kspace = data.view(np.complex64).reshape(table.size, n_coils, n_samples)[:, :, kept]
     reverse = (head["flags"].astype(np.uint64) & _flag_mask(ismrmrd.ACQ_IS_REVERSE)) != 0
     kspace[reverse] = kspace[reverse, :, ::-1]
-    centre = int(head["center_sample"][0]) - pre
+    centre = centre_sample - pre
     if trajectory_kind == "cartesian":
-        if head["center_sample"].any() and centre != kspace.shape[2] // 2:
+        if centre_sample and centre != kspace.shape[2] // 2:
             raise InputError(f"{source}: center_sample {centre + pre} is not the middle of the "
                              f"{kspace.shape[2]} kept samples; blochmap needs full echoes")
         return {"kspace": kspace, "trajectory": None}
@@ -273,7 +280,7 @@ def _readouts(table: np.ndarray, trajectory_kind: str, source: str) -> dict[str,
     if n_dims == 3 and np.abs(points[..., 2]).max() > 0:
         raise InputError(f"{source}: the trajectory has a kz component; blochmap reconstructs 2D slices")
     trajectory = points[..., :2]
-    if head["center_sample"].any():  # in the order acquired (ISMRMRD: 0 when not set)
+    if centre_sample:  # in the order acquired (ISMRMRD: 0 when not set)
         nearest = np.argmin(np.linalg.norm(trajectory, axis=-1), axis=1)
         if np.abs(nearest - centre).max() > 1:
             raise InputError(f"{source}: center_sample {centre + pre} disagrees with the trajectory, "
@@ -362,15 +369,7 @@ def read_ismrmrd(path: str | os.PathLike, protocol: ProtocolTable | None = None)
     fields = protocol_fields(found, protocol, source)
     fields["trajectory_kind"] = geometry["trajectory_kind"]
     arrays = _imaging_arrays(table, geometry["trajectory_kind"], geometry["thickness"], source)
-    _check_flip_angle_count(fields.get("flip_angles_deg"), int(arrays["repetition"].max()) + 1, source)
     return assemble_raw(source, fields, image_shape=geometry["image_shape"], fov=geometry["fov"], **arrays)
-
-
-def _check_flip_angle_count(flip_angles: tuple | None, n_repetitions: int, source: str) -> None:
-    """InputError unless the per-TR flip angles number one per TR."""
-    if flip_angles is not None and len(flip_angles) != n_repetitions:
-        raise InputError(f"{source}: the protocol has {len(flip_angles)} per-TR flip angles "
-                         f"but the data have {n_repetitions} TRs (give one flip angle, or one per TR)")
 
 
 # --- writing ----------------------------------------------------------------------------------

@@ -136,6 +136,18 @@ def write_maps_nifti(directory: str | os.PathLike, maps: Mapping[str, np.ndarray
     return written
 
 
+def check_output(directory: str | os.PathLike, raw: RawData) -> None:
+    """Before any work: InputError unless `directory` can be made and the slices of `raw` can
+    be placed by one affine (what :func:`write_maps_nifti` needs)."""
+    directory = Path(directory)
+    if directory.exists() and not directory.is_dir():
+        raise InputError(f"{directory}: --nifti needs a directory, this is a file")
+    if not directory.parent.is_dir():
+        raise InputError(f"{directory}: cannot create the NIfTI directory, {directory.parent} "
+                         "does not exist")
+    nifti_affine(raw.geometry, raw.image_shape, raw.fov, len(raw.slice_indices), raw.source or "raw data")
+
+
 def _make_directory(directory: Path) -> None:
     if not directory.parent.is_dir():
         raise InputError(f"{directory}: cannot create the NIfTI directory, {directory.parent} "

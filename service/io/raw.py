@@ -14,6 +14,7 @@ below and nowhere else.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import os
 import tomllib
@@ -276,7 +277,11 @@ class RawData:
         arrays["trajectory"] = None if self.trajectory is None else self.trajectory[chosen]
         geometry = None if self.geometry is None else (self.geometry[position],)
         source = self.source if len(self.slice_indices) == 1 else f"{self.source} (slice {index})"
-        return RawData(**arrays, image_shape=self.image_shape, fov=self.fov, protocol=self.protocol,
+        n_repetitions = int(arrays["repetition"].max()) + 1  # a slice may have fewer TRs
+        angles = self.protocol.flip_angles_deg
+        protocol = dataclasses.replace(self.protocol, n_repetitions=n_repetitions,
+                                       flip_angles_deg=None if angles is None else angles[:n_repetitions])
+        return RawData(**arrays, image_shape=self.image_shape, fov=self.fov, protocol=protocol,
                        source=source, noise_covariance=self.noise_covariance, geometry=geometry)
 
     @property

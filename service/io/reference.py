@@ -24,8 +24,10 @@ def read_numpy(path: str | os.PathLike, expected: str = "a .npy or .npz numpy fi
         raise InputError(f"{path}: is not {expected} ({files.first_line(error)})") from None
 
 
-def read_b1_map(path: str | os.PathLike, image_shape: tuple[int, int]) -> np.ndarray:
-    """Relative B1 map [1] (1 = nominal flip angle), float64 (ny, nx) indexed [iy, ix].
+def read_b1_map(path: str | os.PathLike, image_shape: tuple[int, int], n_slices: int = 1) -> np.ndarray:
+    """Relative B1 map [1] (1 = nominal flip angle), float64 (ny, nx) indexed [iy, ix], or
+    (n_slices, ny, nx) for data of `n_slices` slices (a multi-slice maps file qualifies; a 2D
+    map serves every slice).
 
     From an HDF5 file with dataset ``/B1`` (a maps file qualifies) or a BART .cfl/.hdr image
     (dims x, y). Raises InputError if the shape differs from `image_shape` or values are not
@@ -39,8 +41,10 @@ def read_b1_map(path: str | os.PathLike, image_shape: tuple[int, int]) -> np.nda
         with files.open_hdf5(path) as file:
             values = files.dataset(file, "B1", "fc", "float32")
     expected = tuple(int(n) for n in image_shape)
-    if values.shape != expected:
-        raise InputError(f"{source}: the B1 map has shape {values.shape}, but the image is {expected}")
+    if values.shape != expected and not (n_slices > 1 and values.shape == (n_slices, *expected)):
+        stack = f" (or {(n_slices, *expected)} for the {n_slices} slices)" if n_slices > 1 else ""
+        raise InputError(f"{source}: the B1 map has shape {values.shape}, but the image is "
+                         f"{expected}{stack}")
     if np.iscomplexobj(values):
         if np.abs(values.imag).max() > 1e-6 * max(1.0, float(np.abs(values.real).max())):
             raise InputError(f"{source}: the B1 map must be real (a relative flip-angle scale)")

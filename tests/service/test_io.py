@@ -228,7 +228,7 @@ def drop_flip_angle(text: str) -> str:
 
 
 @pytest.mark.parametrize("edit, words", [
-    (drop_flip_angle, "5 per-TR flip angles but the data have 6 TRs"),
+    (drop_flip_angle, "5 per-TR flip angles for 6 TRs"),
     (lambda text: text.replace("<flipAngle_deg>20.0</flipAngle_deg>", "<flipAngle_deg>0</flipAngle_deg>"),
      "between 0 and 180"),
     (lambda text: text.replace("<flipAngle_deg>179.0</flipAngle_deg>", "<flipAngle_deg>180</flipAngle_deg>"),

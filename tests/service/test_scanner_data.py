@@ -334,3 +334,33 @@ def test_cli_reads_the_b1_file_of_the_config_relative_to_it(tmp_path):
     done = subprocess.run(command, capture_output=True, text=True, timeout=120, cwd="/")
     assert done.returncode == 2, done.stderr
     assert "b1.h5" in done.stderr and "shape (8, 8)" in done.stderr, done.stderr
+
+
+def test_slices_with_fewer_trs_and_a_b1_map_per_slice(tmp_path):
+    spec = PhantomSpec(image_size=16, n_coils=2, trajectory="radial-single-shot",
+                       sequence=SequenceSpec(repetitions=120), noise=0.01)
+    raw, _ = make_slices(spec, 2)
+    keep = (raw.slice == 0) | (raw.repetition < 100)  # slice 1 stopped after 100 TRs
+    arrays = {name: getattr(raw, name)[keep] for name in ("kspace", "trajectory", "repetition", "inversion", "spoke", "slice")}
+    short = dataclasses.replace(raw, **arrays)
+    assert short.slice_data(1).protocol.n_repetitions == 100
+    with h5py.File(tmp_path / "b1.h5", "w") as file:
+        file["B1"] = np.stack([np.ones((16, 16)), np.full((16, 16), 1.1)])
+    b1 = io.read_b1_map(tmp_path / "b1.h5", (16, 16), n_slices=2)
+    with pytest.raises(InputError) as excinfo:
+        io.read_b1_map(tmp_path / "b1.h5", (16, 16))
+    one_line(excinfo, "b1.h5", "(2, 16, 16)")
+    run_reconstruction(short, ReconConfig(steps=1, spokes_per_frame=10), tmp_path / "maps.h5", b1_map=b1, log=quiet)
+    assert io.read_maps(tmp_path / "maps.h5")["T1"].shape == (2, 16, 16)
+
+
+@needs_shared
+def test_a_noise_scan_of_the_wrong_length_is_one_line(tubes, tmp_path):
+    path = official_file(tmp_path / "scan.h5", tubes)
+    with h5py.File(path, "a") as file:
+        table = file["dataset/data"][()]
+        table["data"][0] = table["data"][0][:-2]
+        file["dataset/data"][...] = table
+    with pytest.raises(InputError) as excinfo:
+        io.read_raw(path)
+    one_line(excinfo, str(path), "noise scan 0")
