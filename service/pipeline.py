@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import json
 import sys
+import time
 
 import numpy as np
 
 from service import io
 from service.errors import InputError
-from service.reconstruct import NOT_CONVERGED_HINT, Reconstruction, reconstruct
+from service.reconstruct import Reconstruction, reconstruct
 
 
 def stacked_maps(results: list[Reconstruction]) -> dict:
@@ -24,10 +25,11 @@ def stacked_maps(results: list[Reconstruction]) -> dict:
     return {name: np.stack([result.maps[name] for result in results]) for name in results[0].maps}
 
 
-def result_attributes(results: list[Reconstruction], config, raw, protocol_file=None) -> dict:
+def result_attributes(results: list[Reconstruction], config, raw, seconds: float,
+                      protocol_file=None) -> dict:
     """The maps file's attributes: config, protocol used, residuals and timings per
-    Gauss-Newton step ((n_slices, n_steps) for several slices), receiver phase, prewhitening
-    and convergence."""
+    Gauss-Newton step ((n_slices, n_steps) for several slices), receiver phase, prewhitening,
+    convergence and the wall time `seconds` of all slices (under MPI less than their sum)."""
     def per_step(name):
         values = [[getattr(report, name) for report in result.reports] for result in results]
         return values[0] if len(results) == 1 else values
@@ -35,7 +37,7 @@ def result_attributes(results: list[Reconstruction], config, raw, protocol_file=
     conventions = sorted({result.receiver_phase for result in results})
     return {"config": config.to_dict(), "residual": per_step("residual"),
             "time_per_step": per_step("seconds"), "source": raw.source,
-            "seconds": float(sum(result.seconds for result in results)),
+            "seconds": float(seconds),
             "protocol": json.dumps({**raw.protocol.table(), "receiver_phase": ",".join(conventions)},
                                    sort_keys=True),
             "protocol_file": None if protocol_file is None else str(protocol_file),
@@ -98,14 +100,14 @@ def run_reconstruction(raw, config, output, b1_map=None, png=None, log=None, blo
     Returns the list of per-slice Reconstructions.
     """
     log = log or (lambda message: print(message, file=sys.stderr))
+    start = time.perf_counter()
     results = reconstruct_slices(raw, config, log, b1_map, bloch_factory, normal_factory, slice_runner)
     maps = stacked_maps(results)
-    attrs = result_attributes(results, config, raw, protocol_file)
+    attrs = result_attributes(results, config, raw, time.perf_counter() - start, protocol_file)
     io.write_maps(output, maps, attrs)
     log(f"wrote {output} ({attrs['seconds']:.1f} s)")
-    if not attrs["converged"]:
-        log(f"blochmap: warning: {output}: not converged (converged = false in the maps file): "
-            f"{NOT_CONVERGED_HINT}")
+    if not attrs["converged"]:  # the cause was logged per slice (service/reconstruct.py)
+        log(f"blochmap: warning: {output}: not converged (stored as converged = false)")
     if png:
         from service.quicklook import write_quicklook
 

@@ -247,7 +247,9 @@ def test_a_wrong_receiver_phase_does_not_converge_and_says_so(tmp_path):
     results = run_reconstruction(wrong, ReconConfig(steps=4, spokes_per_frame=10), tmp_path / "maps.h5",
                                  log=messages.append)
     assert not results[0].converged
-    assert any("not converged" in message and "receiver phase" in message for message in messages)
+    assert any("not converged" in message for message in messages)
+    assert any("warning" in message and "receiver phase" in message and "--protocol" in message
+               for message in messages)
     attrs = io.read_maps_attributes(tmp_path / "maps.h5")
     assert attrs["converged"] is False or attrs["converged"] == np.False_
     assert attrs["receiver_phase"] == "fixed"
