@@ -33,7 +33,9 @@ class ReconConfig:
     power_iterations: int = 20  #: power iterations for the FISTA step size
     regularization: str = "l2"  #: "l2" (Tikhonov) or "wavelet" (joint l1-wavelet)
     wavelet_weight: float = 1.0  #: l1-wavelet weight relative to α_k
-    smoothing: float = 0.1  #: μ of the fixed high-frequency R1/R2 penalty (docs/reconstruction.md)
+    smoothing: float = 0.1  #: μ of the high-frequency R1/R2 penalty (docs/reconstruction.md)
+    #: δ of its edge-preserving form, relative to the median map value (0: quadratic)
+    edge_threshold: float = 0.0007
     spokes_per_frame: int = 20  #: TRs binned per frame for single-shot data
     trs_per_frame: int = 5  #: TRs averaged per frame for multi-inversion data
     virtual_coils: int = 8  #: SVD coil compression target when there are more coils
@@ -67,7 +69,8 @@ class ReconConfig:
         if not isinstance(self.refine_step, int) or self.refine_step < 0:
             raise InputError(f"config: refine_step must be a whole number >= 0, got "
                              f"{self.refine_step!r}")
-        for name in ("alpha_min", "wavelet_weight", "smoothing", "mask_threshold",
+        for name in ("alpha_min", "wavelet_weight", "smoothing", "edge_threshold",
+                     "mask_threshold",
                      "refine_threshold"):
             if not _number(getattr(self, name)) or getattr(self, name) < 0:
                 raise InputError(f"config: {name} must be >= 0, got {getattr(self, name)!r}")

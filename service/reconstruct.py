@@ -366,7 +366,8 @@ def _problem(setup, frames, image_shape, support, config, data_scale, rng, bloch
         bloch_factory(setup), fourier, data,
         support, SobolevWeighting((n_coils, *image_shape)), layout, initial,
         RegularizationSettings(config.regularization, config.wavelet_weight,
-                               smoothing=config.smoothing),
+                               smoothing=config.smoothing,
+                               edge_threshold=config.edge_threshold),
         fixed_b1=b1_map, manual_scales={Param[k]: v for k, v in config.scales.items()},
         fourier_scale=fourier_normalisation(frames, image_shape, rng),
         support_refinement=(config.refine_step, config.refine_threshold)

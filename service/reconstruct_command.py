@@ -61,6 +61,8 @@ MODEL_OPTIONS = (
     ("regularization", {"choices": REGULARIZATIONS}, "map regularizer"),
     ("wavelet_weight", {"type": float}, "l1-wavelet weight relative to α"),
     ("smoothing", {"type": float}, "high-frequency penalty μ on the R1/R2 maps, 0: off"),
+    ("edge_threshold", {"type": float}, "edge-preserving form of that penalty: δ relative to "
+     "the median map value, 0: quadratic"),
     ("spokes_per_frame", {"type": int}, "TRs per frame for single-shot data"),
     ("trs_per_frame", {"type": int}, "TRs per frame for multi-inversion data"),
     ("virtual_coils", {"type": int}, "SVD coil compression target"),

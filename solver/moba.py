@@ -72,6 +72,10 @@ class RegularizationSettings:
     #: μ of the fixed high-frequency penalty μ/2 Σ_p ‖H x̃_p‖² on the pointwise maps (see
     #: :func:`high_frequency_weights`); 0 switches it off.
     smoothing: float = 0.0
+    #: Edge-preserving form μ/2 Σ_p ‖W_p^½ H x̃_p‖²: at every Gauss–Newton step the pixel
+    #: weights become W_p = 1/√(1 + |H g_p|²/δ_p²), g_p the 3×3 median of x̃_p and δ_p =
+    #: edge_threshold × the median |x̃_p| on the support; 0 keeps W = 1 (quadratic).
+    edge_threshold: float = 0.0
 
     def __post_init__(self) -> None:
         if self.kind not in REGULARIZERS:
@@ -80,6 +84,8 @@ class RegularizationSettings:
             raise ValueError("wavelet_weight must be >= 0")
         if not self.smoothing >= 0:
             raise ValueError("smoothing must be >= 0")
+        if not self.edge_threshold >= 0:
+            raise ValueError("edge_threshold must be >= 0")
 
 
 def high_frequency_weights(shape) -> np.ndarray:
@@ -141,7 +147,9 @@ class MobaProblem:
         self._prepared = 0
         self._penalty_rows = [self.layout.row(p) for p in layout.ode_parameters
                               if p not in self.transforms]
-        self._penalty_weights = regularization.smoothing * high_frequency_weights(self.image_shape)
+        self._penalty_filter = np.sqrt(high_frequency_weights(self.image_shape))
+        #: pixel weights of the edge-preserving penalty per penalised row (1: quadratic)
+        self._penalty_pixels = np.ones((len(self._penalty_rows), *self.image_shape))
         #: (Gauss–Newton step, threshold): at that step the support shrinks to the voxels whose
         #: coil-combined |M0| exceeds threshold × its 99th percentile (streaks and noise of the
         #: first gridded mask are dropped once coils and M0 are known).
@@ -181,21 +189,41 @@ class MobaProblem:
     # -- IRGNM interface --------------------------------------------------------------------
     @property
     def penalty_norm(self) -> float:
-        """‖μ HᴴH‖ (added to the Lipschitz constant of FISTA)."""
-        return float(self._penalty_weights.max())
+        """A bound of ‖μ Hᴴ W H‖ (added to the Lipschitz constant of FISTA)."""
+        return float(self.regularization.smoothing * self._penalty_filter.max() ** 2
+                     * self._penalty_pixels.max(initial=1.0))
 
     @property
     def penalty(self):
-        """x ↦ μ HᴴH x on the R1/R2 rows (zero elsewhere), the gradient of the fixed
-        high-frequency penalty; None when it is switched off (μ = 0)."""
+        """x ↦ μ Hᴴ W H x on the R1/R2 rows (zero elsewhere), the gradient of the
+        high-frequency penalty (W of the current Gauss–Newton step); None when it is switched
+        off (μ = 0)."""
         return self._penalty_gradient if self.regularization.smoothing else None
+
+    def _high_pass(self, maps: np.ndarray) -> np.ndarray:
+        """H applied to each map (the filter is real and even, so H = Hᴴ)."""
+        return np.fft.ifft2(np.fft.fft2(maps, norm="ortho") * self._penalty_filter, norm="ortho")
 
     def _penalty_gradient(self, x: np.ndarray) -> np.ndarray:
         out = np.zeros_like(x)
         rows = self._penalty_rows
-        spectrum = np.fft.fft2(x[rows], norm="ortho") * self._penalty_weights
-        out[rows] = np.fft.ifft2(spectrum, norm="ortho")
+        weighted = self._penalty_pixels * self._high_pass(x[rows])
+        out[rows] = self.regularization.smoothing * self._high_pass(weighted)
         return out
+
+    def _reweight_penalty(self, x: np.ndarray) -> None:
+        """Pixel weights w = 1/√(1 + |H g_p|²/δ_p²) of the edge-preserving penalty at x, with g_p
+        the 3×3 median of the map x̃_p (an isolated outlier is no edge and keeps w ≈ 1; a tube's
+        rim is) and δ_p = edge_threshold × the median |x̃_p| on the support."""
+        threshold = self.regularization.edge_threshold
+        if not threshold or not self._penalty_rows:
+            return
+        rows = self._penalty_rows
+        guide = np.stack([ndimage.median_filter(x[row].real, size=3) for row in rows])
+        high = np.abs(self._high_pass(guide))
+        levels = np.array([np.median(np.abs(x[row][self.support])) for row in rows])
+        delta = threshold * np.maximum(levels, np.finfo(float).tiny)[:, None, None]
+        self._penalty_pixels = 1.0 / np.sqrt(1.0 + (high / delta) ** 2)
 
     def refine_support(self, x: np.ndarray, threshold: float) -> None:
         """Shrink the support to voxels with |M0|·rss(coils) > threshold × 99th percentile."""
@@ -225,6 +253,7 @@ class MobaProblem:
         x = x.copy()
         x[: self.layout.size] *= (self.scales / new)[:, None, None]
         self.scales = new
+        self._reweight_penalty(x)
         return x
 
     def _balanced_scales(self, m0: np.ndarray, signal: np.ndarray) -> np.ndarray:

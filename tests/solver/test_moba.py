@@ -1,6 +1,7 @@
 """Operators of the Bloch model-based reconstruction: adjoint, derivative, normal, solvers."""
 import numpy as np
 import pytest
+from scipy import ndimage
 
 from solver.bloch_model import BlochSetup, BlochSignalModel, binning_matrix
 from solver.checks import adjoint_mismatch
@@ -207,3 +208,41 @@ def test_high_frequency_penalty_is_the_gradient_of_a_psd_quadratic():
     checkerboard[0] = (-1.0) ** np.add.outer(np.arange(N), np.arange(N))
     assert np.allclose(problem.penalty(checkerboard)[0], 0.3 * 16 * checkerboard[0])
     assert problem.penalty_norm == pytest.approx(0.3 * 16)
+
+
+def _penalised_problem(problem, **settings):
+    return MobaProblem(problem.bloch, problem.fourier, problem.data, problem.support,
+                       problem.coil_weighting, problem.layout,
+                       {p: problem.initial[p] for p in problem.layout.maps},
+                       RegularizationSettings(**settings), fourier_scale=0.1)
+
+
+def test_edge_preserving_penalty_frees_edges_not_outliers():
+    """edge_threshold δ > 0: at each Gauss–Newton step the pixel weights of the penalty become
+    1/√(1 + |H g|²/δ²), g the 3×3 median of the map.  A disc's rim (a true edge) loses most
+    of its weight, a flat region and an isolated outlier pixel (no edge in the median) keep
+    weight ≈ 1; the weighted penalty Hᴴ W H stays Hermitian and positive semidefinite, its
+    norm bounded by μ·16, and δ = 0 is the plain quadratic penalty."""
+    rng = np.random.default_rng(3)
+    problem, x = _problem(rng)
+    problem = _penalised_problem(problem, smoothing=0.3, edge_threshold=0.01)
+    yy, xx = np.mgrid[:N, :N]
+    disc = (yy - 6) ** 2 + (xx - 6) ** 2 <= 6.3
+    x = problem.initial_guess()
+    x[0] = np.where(disc, 2.0, 1.0) * x[0]  # an R1 disc in a flat R1 map
+    x[0, 1, 1] *= 1.5  # an isolated outlier, far from the disc
+    problem.support = np.ones((N, N), bool)
+    problem._reweight_penalty(x)
+    weights = problem._penalty_pixels[0]
+    rim = disc & ~ndimage.binary_erosion(disc)
+    assert weights[rim].max() < 0.5
+    assert weights[1, 1] > 0.9 and weights[0, 0] > 0.95
+    assert np.allclose(problem._penalty_pixels[1], 1.0)  # R2 is flat
+    u, v = (rng.standard_normal(x.shape) + 1j * rng.standard_normal(x.shape) for _ in range(2))
+    pu, pv = problem.penalty(u), problem.penalty(v)
+    assert abs(np.vdot(v, pu) - np.vdot(pv, u)) < 1e-12 * abs(np.vdot(v, pu))
+    assert np.vdot(u, pu).real > 0
+    assert problem.penalty_norm <= 0.3 * 16 + 1e-12
+    plain = _penalised_problem(problem, smoothing=0.3)
+    plain._reweight_penalty(x)
+    assert np.array_equal(plain._penalty_pixels, np.ones_like(plain._penalty_pixels))
