@@ -56,31 +56,24 @@ background row apart), the worst of the thesis tubes, and the wall times.  Exit 
 
 Measured (seed 0, 2 cores, 1 thread each; worst tube T1 / T2, mean over tubes):
 
-* blochmap defaults 17.2 / 24.1 % (tube 10; thesis tubes 10.8 / 18.6 %), mean 7.3 / 13.4 %,
-  48 s; every tube low in both (signed mean −7.3 / −13.4 %); with --flip-alternate the same
-  (maps within 3e-3).  moba 4 coils 85.4 / 34.5 %, 182 s; moba 1 coil 40.4 / 6.5 %, 85 s
-  (moba's columns: median |pixel error|, 85.4 / 34.5 % and 40.4 / 6.5 % as measured before the
-  table switched to the error of the tube median).
+* blochmap defaults 5.2 / 7.6 % (tubes 8 / 1), mean 2.7 / 3.3 %, median |pixel error| of the
+  worst tube 7.2 / 9.3 %, 47 s: the target met (seed 1: 4.4 / 9.8 %).  It took the
+  edge-preserving weights of the high-frequency R1/R2 penalty (``edge_threshold``,
+  docs/reconstruction.md); with the quadratic penalty of before (``--edge-threshold 0``)
+  17.2 / 24.1 %, every tube low in both maps (signed mean −7.3 / −13.4 %): the penalty took the
+  high frequencies of the jump at each tube edge, 1 px from the contrasting background.
+  With --flip-alternate the same maps.
 * "blochmap wav" (``--regularization wavelet --smoothing 0``: the thesis's joint l1-wavelet
-  regularization with FISTA, without the fixed high-frequency penalty) 7.2 / 11.1 %, mean
-  3.7 / 4.8 %, 69 s: the target met, but with pixel scatter (median |pixel error| of the worst
-  tube 10.3 / 30.5 %), and the same options on the shared tubes24 data give T2 19.5 % (defaults
-  3.4 %): no one setting is best for both, so the defaults stay.
-  The whole run takes 5.5 minutes on an idle machine (9 under load; --no-bart-moba: 1.5).
-* Not the cause (diagnosis options below and blochmap options): the signals (bart sim vs
-  blochmap simulate ≤ 4e-5 of 0.38); noise (``--noise 0``: the same to 0.1 %); sub-pixel edges
-  (``--raster``: 21.8 / 28.9 %); the coil model (blochmap's coils correlate 1.000 with BART's,
-  ``--virtual-coils 1`` 20.3 / 27.3 %); orientation and trajectory scaling (checks above);
-  time binning (``--trs-per-frame 1`` 24.7 / 31.2 %); convergence (``--steps 20`` 15.7 /
-  22.7 %); ``kspace_taper = 0.8`` 14.2 / 21.8 %; ``--regularization wavelet`` 13.1 / 22.7 %.
-* The cause: the geometry against the fixed high-frequency penalty on R1/R2 (solver/moba.py,
-  high_frequency_weights and MobaProblem._penalty_gradient; μ = ReconConfig.smoothing).  The
-  relaxation maps must jump at every tube edge, 1 px from the contrasting background; the
-  quadratic penalty removes the jump's unmeasured high frequencies, so the small tubes ring.
-  Without the background's signal (``--no-background``) 8.1 / 6.0 %, mean 1.4 / 2.1 %; the
-  same phantom at 64² (``--size 64``, tubes of ≈50 px) 7.6 / 11.3 %, mean 2.3 / 4.4 %;
-  ``--smoothing 0`` removes the bias (signed +7.5 / −2.0 %) but leaves the checkerboard the
-  penalty is there for (worst 36.5 / 19.1 %); no μ from 0.01 to 10 meets 10 / 15 % at 32².
+  regularization with FISTA) 7.2 / 11.1 %, mean 3.7 / 4.8 %, but with pixel scatter (median
+  |pixel error| of the worst tube 10.3 / 30.5 %), 69 s.
+* moba 4 coils 85.4 / 34.5 %, 273 s; moba 1 coil 40.4 / 4.5 %, 61 s.
+  The whole run takes 7–9 minutes on a shared machine (--no-bart-moba: 2).
+* Diagnosis options, with the defaults: ``--no-background`` 1.0 / 0.6 %; ``--size 64`` 1.1 /
+  1.1 % (δ 0.001).  With the quadratic penalty (measured before the weights): not the cause
+  were the signals (bart sim vs blochmap simulate ≤ 4e-5 of 0.38), noise (``--noise 0``: the
+  same to 0.1 %), sub-pixel edges (``--raster``: 21.8 / 28.9 %), the coil model (blochmap's coils
+  correlate 1.000 with BART's), orientation and trajectory scaling (checks above), time binning
+  and convergence (``--steps 20`` 15.7 / 22.7 %).
 
 Run: python bench/bart_data.py [--out DIR] [--seed 0] [--steps N] [--flip-alternate]
      [--no-bart-moba] [--blochmap-option=--smoothing=0 …] [--threads 1]

@@ -35,9 +35,9 @@ def quiet(message):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("trajectory, repetitions, t1_limit, t2_limit", [
-    # issue #5: ≤ 5 % / 10 %; measured 0.4 % / 0.9 %, asserted tighter to catch regressions
+    # issue #5: ≤ 5 % / 10 %; measured 0.4 % / 1.2 %, asserted tighter to catch regressions
     ("radial-single-shot", 600, 0.02, 0.04),
-    # issue #5: all 32 aligned spokes per TR: ≤ 2 % / 4 %; measured 0.1 % / 0.4 %
+    # issue #5: all 32 aligned spokes per TR: ≤ 2 % / 4 %; measured 0.2 % / 0.7 %
     ("radial-multi-inversion", 300, 0.02, 0.04),
 ])
 def test_phantom_meets_the_target(trajectory, repetitions, t1_limit, t2_limit):
@@ -58,7 +58,7 @@ def test_phantom_meets_the_target(trajectory, repetitions, t1_limit, t2_limit):
 def test_shared_single_shot_data_with_defaults():
     """The shared tubes24 data (signals from exact matrix exponentials, written by the official
     ismrmrd package), defaults only: per-tube median errors ≤ 2.5 % (T1) and ≤ 5 % (T2);
-    measured 1.5 % / 3.4 %."""
+    measured 0.6 % / 2.5 % (1.5 % / 3.4 % with the quadratic penalty, edge_threshold = 0)."""
     truth = io.read_truth(SHARED / "tubes24-singleshot.truth.h5")
     result = reconstruct(io.read_raw(EXAMPLE), ReconConfig(), log=quiet)
     errors = tube_errors(result.maps, truth.t1, truth.t2, truth.label, truth.interior)
