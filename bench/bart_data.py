@@ -101,8 +101,8 @@ from pathlib import Path
 
 import numpy as np
 
-from service.io import read_cfl, write_cfl
-from service.phantom import THESIS_T1, THESIS_T2
+from blochmap.service.io import read_cfl, write_cfl
+from blochmap.service.phantom import THESIS_T1, THESIS_T2
 
 IMAGE_SIZE = 32
 COILS = 4
@@ -403,7 +403,7 @@ def kspace_orientation(data: DataSet) -> str:
     against blochmap's NUFFT (solver.fourier, docs/operators.md) of BART's rasterised image
     taken as map[iy, ix] = img[ix, iy] and as the three wrong alternatives (best complex scale
     each; the residual left at the right orientation is the rasterisation's partial volume)."""
-    from solver.fourier import NUFFT
+    from blochmap.solver.fourier import NUFFT
 
     n = data.size
     trajectory = read_cfl(data.folder / "traj").real.reshape(3, 2 * n, n)

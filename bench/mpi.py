@@ -37,7 +37,7 @@ class TimedSerialModel:
     """BlochSignalModel with the statistics layout of DistributedBlochModel (1 rank)."""
 
     def __init__(self, setup):
-        from solver.bloch_model import BlochSignalModel
+        from blochmap.solver.bloch_model import BlochSignalModel
 
         self.inner = BlochSignalModel(setup)
         self.n_frames = self.inner.n_frames
@@ -62,7 +62,7 @@ class TimedSerialModel:
 
 def timed_serial_normal(fourier):
     """The serial Toeplitz FᴴF with the statistics layout of DistributedToeplitzNormal."""
-    from solver.operators import LinearOperator
+    from blochmap.solver.operators import LinearOperator
 
     class TimedNormal(LinearOperator):
         def __init__(self, inner):
@@ -87,7 +87,7 @@ def timed_serial_normal(fourier):
 
 def time_serial_normal(stats: dict) -> None:
     """Time the serial JᴴJ (solver/moba.py ``_Normal``) into ``stats`` (this process only)."""
-    from solver import moba
+    from blochmap.solver import moba
 
     apply = moba._Normal._apply
 
@@ -103,10 +103,10 @@ def time_serial_normal(stats: dict) -> None:
 
 def run_once(raw_path: str, steps: int, json_path: str) -> int:
     """One reconstruction (under mpiexec or not); rank 0 writes the figures as JSON."""
-    from service import io
-    from service.config import ReconConfig
-    from service.reconstruct import reconstruct
-    from workers import bloch_world
+    from blochmap.service import io
+    from blochmap.service.config import ReconConfig
+    from blochmap.service.reconstruct import reconstruct
+    from blochmap.workers import bloch_world
 
     with bloch_world() as world:
         if world.is_worker:

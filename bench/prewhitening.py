@@ -18,9 +18,9 @@ import sys
 
 import numpy as np
 
-from service.config import ReconConfig
-from service.phantom import PhantomSpec, SequenceSpec, make_phantom
-from service.reconstruct import reconstruct
+from blochmap.service.config import ReconConfig
+from blochmap.service.phantom import PhantomSpec, SequenceSpec, make_phantom
+from blochmap.service.reconstruct import reconstruct
 
 
 def coloured(mixing: np.ndarray, shape: tuple, rng: np.random.Generator) -> np.ndarray:

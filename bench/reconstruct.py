@@ -70,12 +70,12 @@ for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import numpy as np  # noqa: E402
 
-import service.reconstruct as pipeline  # noqa: E402
-import solver.bloch_model as bloch_model  # noqa: E402
-from service.config import ReconConfig  # noqa: E402
-from service.io import read_cfl, write_cfl  # noqa: E402
-from service.phantom import PhantomSpec, SequenceSpec, make_phantom  # noqa: E402
-from solver.fourier import NUFFT, CartesianFFT, ToeplitzNormal  # noqa: E402
+import blochmap.service.reconstruct as pipeline  # noqa: E402
+import blochmap.solver.bloch_model as bloch_model  # noqa: E402
+from blochmap.service.config import ReconConfig  # noqa: E402
+from blochmap.service.io import read_cfl, write_cfl  # noqa: E402
+from blochmap.service.phantom import PhantomSpec, SequenceSpec, make_phantom  # noqa: E402
+from blochmap.solver.fourier import NUFFT, CartesianFFT, ToeplitzNormal  # noqa: E402
 
 IMAGE_SIZE = 32
 REPETITIONS = 600

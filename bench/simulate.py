@@ -21,10 +21,10 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from solver.parameters import Tissue  # noqa: E402
-from solver.protocols import ir_bssfp  # noqa: E402
-from solver.pulses import PulseShape  # noqa: E402
-from solver.simulate import simulate  # noqa: E402
+from blochmap.solver.parameters import Tissue  # noqa: E402
+from blochmap.solver.protocols import ir_bssfp  # noqa: E402
+from blochmap.solver.pulses import PulseShape  # noqa: E402
+from blochmap.solver.simulate import simulate  # noqa: E402
 
 TR, TE, FA_DEG, N_TR, TRF, BWTP = 0.0045, 0.00225, 45.0, 1000, 0.001, 3.5
 
@@ -56,7 +56,7 @@ def bart(n_side, method):
         start = time.perf_counter()
         subprocess.run(command, check=True, capture_output=True)
         elapsed = time.perf_counter() - start
-        from service.io import read_cfl
+        from blochmap.service.io import read_cfl
 
         signal = read_cfl(f"{folder}/sig").reshape(N_TR, n_side, n_side)
     return elapsed / n_side ** 2 * 1e3, np.moveaxis(signal, 0, -1).reshape(n_side ** 2, N_TR)

@@ -20,12 +20,12 @@ import time
 
 import numpy as np
 
-from service.config import ReconConfig
-from service.phantom import LinearB1, PhantomSpec, SequenceSpec, make_phantom, sine_flip_angles
-from service.reconstruct import reconstruct
-from solver.parameters import Tissue
-from solver.simulate import simulate
-from solver.slice_profile import SliceProfile
+from blochmap.service.config import ReconConfig
+from blochmap.service.phantom import LinearB1, PhantomSpec, SequenceSpec, make_phantom, sine_flip_angles
+from blochmap.service.reconstruct import reconstruct
+from blochmap.solver.parameters import Tissue
+from blochmap.solver.simulate import simulate
+from blochmap.solver.slice_profile import SliceProfile
 
 
 def phantom(spins: int, vfa: bool = False):

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service import io
+from blochmap.service import io
 
 BIN = Path(sys.executable).parent
 ENVIRONMENT = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}

@@ -36,7 +36,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.optimize import linear_sum_assignment
 
-from service.errors import InputError
+from blochmap.service.errors import InputError
 
 DEFAULT_T1_LIMITS = (0.5, 2.0)
 """T1 window [s] of the thesis's tube analysis of reconstructed maps (table

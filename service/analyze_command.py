@@ -38,9 +38,9 @@ from pathlib import Path
 
 import numpy as np
 
-from service import analysis, atomic, io
-from service.errors import InputError
-from service.io.foreign_maps import read_any_maps, read_hdf5_labels
+from blochmap.service import analysis, atomic, io
+from blochmap.service.errors import InputError
+from blochmap.service.io.foreign_maps import read_any_maps, read_hdf5_labels
 
 NAME = "analyze"
 HELP = "per-tube T1/T2 statistics of a maps file, optionally against reference values"

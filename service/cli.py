@@ -8,24 +8,24 @@ from __future__ import annotations
 import argparse
 import sys
 
-from service import io
-from service.errors import InputError
-from solver.sequence import SequenceError
+from blochmap.service import io
+from blochmap.service.errors import InputError
+from blochmap.solver.sequence import SequenceError
 
 EXIT_USAGE = 2
 
 
 def _commands():
     """Sub-command modules; each has ``NAME``, ``HELP``, ``add_arguments(parser)``, ``run(args)``."""
-    from service import simulate_command
+    from blochmap.service import simulate_command
 
     modules = [simulate_command]
     for optional in ("reconstruct_command", "phantom_command", "demo_command",
                      "watch_command", "status_command", "analyze_command", "fit_command"):
         try:
-            modules.append(__import__(f"service.{optional}", fromlist=["run"]))
+            modules.append(__import__(f"blochmap.service.{optional}", fromlist=["run"]))
         except ModuleNotFoundError as missing:
-            if missing.name != f"service.{optional}":
+            if missing.name != f"blochmap.service.{optional}":
                 raise
     return modules
 

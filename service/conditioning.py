@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.errors import InputError
+from blochmap.service.errors import InputError
 
 AMBIGUOUS_MARGIN = 0.05
 """|C_rf − C_fixed| below this leaves the decision to the scanner convention ``"rf"``."""

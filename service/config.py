@@ -10,7 +10,7 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from service.errors import InputError
+from blochmap.service.errors import InputError
 
 REGULARIZATIONS = ("l2", "wavelet")
 INITS = ("default", "pixelwise")

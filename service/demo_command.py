@@ -15,10 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from service import io
-from service.config import load_config
-from service.errors import InputError
-from service.phantom import PhantomSpec, SequenceSpec, make_phantom
+from blochmap.service import io
+from blochmap.service.config import load_config
+from blochmap.service.errors import InputError
+from blochmap.service.phantom import PhantomSpec, SequenceSpec, make_phantom
 
 NAME = "demo"
 HELP = "phantom → reconstruction → table of errors vs truth and PNG maps (< 3 min)"
@@ -56,7 +56,7 @@ def error_table(maps: dict, truth) -> tuple[str, np.ndarray]:
 
 def run(args) -> int:
     """Make the phantom, reconstruct, report."""
-    from service.pipeline import run_reconstruction
+    from blochmap.service.pipeline import run_reconstruction
 
     out = Path(args.out)
     try:

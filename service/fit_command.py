@@ -34,8 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-from service import fitting, io
-from service.errors import InputError
+from blochmap.service import fitting, io
+from blochmap.service.errors import InputError
 
 NAME = "fit"
 HELP = "pixel-wise T1/T2 fits: IR-SE and SE references, analytic IR-bSSFP baseline"
@@ -171,8 +171,8 @@ def _images(values: dict, mask: np.ndarray) -> dict:
 
 def fit_bssfp(args) -> tuple[dict, dict]:
     """(maps, extra config) for the analytic IR-bSSFP baseline."""
-    from service.reconstruct import sequence_of
-    from service.reconstruct_command import read_input
+    from blochmap.service.reconstruct import sequence_of
+    from blochmap.service.reconstruct_command import read_input
 
     if args.spokes_per_frame < 1:
         raise InputError(f"--spokes-per-frame must be at least 1, got {args.spokes_per_frame}")
@@ -218,7 +218,7 @@ def run(args) -> int:
     fitted = int(np.count_nonzero(maps["M0"]))
     print(f"wrote {args.output} ({args.model}, {fitted} pixels fitted, {seconds:.1f} s)", file=sys.stderr)
     if args.png:
-        from service.quicklook import write_quicklook
+        from blochmap.service.quicklook import write_quicklook
 
         write_quicklook(args.png, maps, title=f"blochmap fit --model {args.model}")
         print(f"wrote {args.png}", file=sys.stderr)

@@ -27,8 +27,8 @@ from typing import Callable
 
 import numpy as np
 
-from service.errors import InputError
-from solver.bloch_model import binning_matrix
+from blochmap.service.errors import InputError
+from blochmap.solver.bloch_model import binning_matrix
 
 IR_SE_PARAMETERS = ("A", "B", "T1")
 """Parameters of the IR-SE model [a.u., a.u., s]; B/A = 2 for an ideal inversion."""
@@ -236,10 +236,10 @@ def fit_se(data, te, offset: bool = False) -> FitResult:
 
 def frame_images(raw, spokes_per_frame: int) -> tuple[np.ndarray, np.ndarray]:
     """(coil images (F, C, ny, nx) of the demodulated frames, frame of every TR (n_TR,))."""
-    from service.config import ReconConfig
-    from service.reconstruct import organise_frames
-    from solver.fourier import CartesianFFT
-    from solver.trajectory import grid_frames
+    from blochmap.service.config import ReconConfig
+    from blochmap.service.reconstruct import organise_frames
+    from blochmap.solver.fourier import CartesianFFT
+    from blochmap.solver.trajectory import grid_frames
 
     frames = organise_frames(raw, ReconConfig(spokes_per_frame=spokes_per_frame))
     ny, nx = raw.image_shape

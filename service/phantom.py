@@ -29,13 +29,13 @@ from typing import Callable
 import numpy as np
 from scipy.special import j1
 
-from service import io
-from service.errors import InputError
-from solver import protocols
-from solver.parameters import Tissue
-from solver.pulses import PulseShape
-from solver.simulate import simulate
-from solver.trajectory import aligned_angles, radial_trajectory, spoke_positions, tiny_golden_angles
+from blochmap.service import io
+from blochmap.service.errors import InputError
+from blochmap.solver import protocols
+from blochmap.solver.parameters import Tissue
+from blochmap.solver.pulses import PulseShape
+from blochmap.solver.simulate import simulate
+from blochmap.solver.trajectory import aligned_angles, radial_trajectory, spoke_positions, tiny_golden_angles
 
 THESIS_T1 = (0.819, 1.131, 1.428, 0.820, 1.130, 1.421, 0.849, 1.154, 1.463)
 """Gold-standard T1 [s] of the thesis's tubes 2…10 (labels 1…9), row by row."""

@@ -27,9 +27,9 @@ import math
 import sys
 import time
 
-from service import io
-from service.errors import InputError
-from service.phantom import (THESIS_T1, THESIS_T2, TRAJECTORIES, LinearB1, PhantomSpec, SequenceSpec,
+from blochmap.service import io
+from blochmap.service.errors import InputError
+from blochmap.service.phantom import (THESIS_T1, THESIS_T2, TRAJECTORIES, LinearB1, PhantomSpec, SequenceSpec,
                              make_phantom, make_slices, sine_flip_angles)
 
 NAME = "phantom"

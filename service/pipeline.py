@@ -13,9 +13,9 @@ import time
 
 import numpy as np
 
-from service import io
-from service.errors import InputError
-from service.reconstruct import Reconstruction, reconstruct
+from blochmap.service import io
+from blochmap.service.errors import InputError
+from blochmap.service.reconstruct import Reconstruction, reconstruct
 
 
 def stacked_maps(results: list[Reconstruction]) -> dict:
@@ -109,12 +109,12 @@ def run_reconstruction(raw, config, output, b1_map=None, png=None, log=None, blo
     if not attrs["converged"]:  # the cause was logged per slice (service/reconstruct.py)
         log(f"blochmap: warning: {output}: not converged (stored as converged = false)")
     if png:
-        from service.quicklook import write_quicklook
+        from blochmap.service.quicklook import write_quicklook
 
         write_quicklook(png, maps)
         log(f"wrote {png}")
     if nifti:
-        from service.io import nifti as nifti_io
+        from blochmap.service.io import nifti as nifti_io
 
         for path in nifti_io.write_maps_nifti(nifti, maps, raw):
             log(f"wrote {path}")

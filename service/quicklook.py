@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from service import atomic
+from blochmap.service import atomic
 
 SIGNAL_FRACTION = 0.1
 """T1/T2 pixels are drawn where |M0| exceeds this fraction of its per-slice 99th percentile [1]."""

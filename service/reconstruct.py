@@ -15,20 +15,20 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from service.conditioning import decide_receiver_phase, prewhiten, with_receiver_phase
-from service.config import ReconConfig
-from service.errors import InputError
-from solver import protocols
-from solver.bloch_model import BlochSetup, BlochSignalModel, binning_matrix, simulate_frames
-from solver.coils import SobolevWeighting, root_sum_of_squares, svd_coil_compression
-from solver.fourier import NUFFT, CartesianFFT, ToeplitzNormal
-from solver.operators import LinearOperator
-from solver.moba import DEFAULT_INITIAL, MapLayout, MobaProblem, RegularizationSettings
-from solver.optimize import IrgnmSettings, irgnm, largest_eigenvalue
-from solver.parameters import Param
-from solver.pulses import PulseShape
-from solver.slice_profile import SliceProfile
-from solver.trajectory import grid_frames
+from blochmap.service.conditioning import decide_receiver_phase, prewhiten, with_receiver_phase
+from blochmap.service.config import ReconConfig
+from blochmap.service.errors import InputError
+from blochmap.solver import protocols
+from blochmap.solver.bloch_model import BlochSetup, BlochSignalModel, binning_matrix, simulate_frames
+from blochmap.solver.coils import SobolevWeighting, root_sum_of_squares, svd_coil_compression
+from blochmap.solver.fourier import NUFFT, CartesianFFT, ToeplitzNormal
+from blochmap.solver.operators import LinearOperator
+from blochmap.solver.moba import DEFAULT_INITIAL, MapLayout, MobaProblem, RegularizationSettings
+from blochmap.solver.optimize import IrgnmSettings, irgnm, largest_eigenvalue
+from blochmap.solver.parameters import Param
+from blochmap.solver.pulses import PulseShape
+from blochmap.solver.slice_profile import SliceProfile
+from blochmap.solver.trajectory import grid_frames
 
 
 @dataclass(frozen=True)
@@ -325,8 +325,8 @@ def pixelwise_initial(raw, config: ReconConfig, support: np.ndarray) -> tuple:
     The analytic model needs a constant flip angle: for variable flip-angle data (per-TR angles
     that differ) it returns the default initial maps, ``config.t1_init`` and ``config.t2_init``
     everywhere, as ``init = "default"`` would."""
-    from service import fitting
-    from service.fitting import combine_coils, frame_images
+    from blochmap.service import fitting
+    from blochmap.service.fitting import combine_coils, frame_images
 
     if raw.protocol.variable_flip_angles:
         return np.full(support.shape, config.t1_init), np.full(support.shape, config.t2_init)

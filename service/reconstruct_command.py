@@ -23,9 +23,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from service import io
-from service.config import INITS, INNER_SOLVERS, REGULARIZATIONS, ReconConfig, load_config
-from service.errors import InputError
+from blochmap.service import io
+from blochmap.service.config import INITS, INNER_SOLVERS, REGULARIZATIONS, ReconConfig, load_config
+from blochmap.service.errors import InputError
 
 NAME = "reconstruct"
 HELP = "reconstruct T1/T2/M0/coil maps from raw k-space (Bloch model-based)"
@@ -125,8 +125,8 @@ def run(args) -> int:
     spread over the ranks;
     ranks > 0 serve as workers.  A failing or silent rank ends the job with one message.
     """
-    from service.pipeline import reconstruct_one_slice, run_reconstruction
-    from workers import WorkerFailure, bloch_world
+    from blochmap.service.pipeline import reconstruct_one_slice, run_reconstruction
+    from blochmap.workers import WorkerFailure, bloch_world
 
     with bloch_world(slice_job=reconstruct_one_slice) as world:
         if world.is_worker:
@@ -135,7 +135,7 @@ def run(args) -> int:
         check_output(args.output)
         raw = read_input(args)
         if args.nifti:  # the directory and the slice geometry, before the long work
-            from service.io import nifti
+            from blochmap.service.io import nifti
 
             nifti.check_output(args.nifti, raw)
         b1_path = args.b1_map or config_path(args.config, config.b1_file)  # the option wins

@@ -17,12 +17,12 @@ import time
 
 import numpy as np
 
-from service.errors import InputError
-from solver import protocols
-from solver.parameters import Tissue
-from solver.pulses import PulseShape
-from solver.simulate import PATHS, simulate
-from solver.slice_profile import SliceProfile
+from blochmap.service.errors import InputError
+from blochmap.solver import protocols
+from blochmap.solver.parameters import Tissue
+from blochmap.solver.pulses import PulseShape
+from blochmap.solver.simulate import PATHS, simulate
+from blochmap.solver.slice_profile import SliceProfile
 
 NAME = "simulate"
 HELP = "simulate a sequence (signals + sensitivities) for a T1 × T2 grid"
@@ -136,7 +136,7 @@ def run(args) -> int:
                  b1=args.b1, off_resonance_rad_per_s=args.off_resonance,
                  hard_pulses=bool(args.hard_pulses), spins=profile.size if profile else 1,
                  slice_thickness_m=args.slice_thickness, kss=args.kss or 1.0, path=args.path)
-    from service import io
+    from blochmap.service import io
 
     io.write_simulation(args.output, result.signal.reshape(shape), sensitivities, attrs)
     print(f"simulate: wrote {args.output} ({shape[0]}×{shape[1]} tissues × {shape[2]} readouts)"

@@ -16,7 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from service.watch import queue_status
+from blochmap.service.watch import queue_status
 
 NAME = "status"
 HELP = "show the queue of a watched folder (text or JSON)"

@@ -38,9 +38,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from service import atomic, io
-from service.config import FIELDS, load_config
-from service.errors import InputError
+from blochmap.service import atomic, io
+from blochmap.service.config import FIELDS, load_config
+from blochmap.service.errors import InputError
 
 PROCESSING, DONE, FAILED = "processing", "done", "failed"
 STATE_DIR = ".blochmap"
@@ -531,7 +531,7 @@ def maps_attributes(path: Path) -> dict | None:
 def nifti_complete(folder: Path, maps: Path) -> bool:
     """True when `folder` holds the NIfTI file of every map in the maps file `maps`
     (T1, T2, M0 and, if there is one, B1; each written atomically by the reconstruction)."""
-    from service.io.nifti import NIFTI_MAPS  # nibabel only where NIfTI maps are asked for
+    from blochmap.service.io.nifti import NIFTI_MAPS  # nibabel only where NIfTI maps are asked for
 
     attributes = maps_attributes(maps)
     return attributes is not None and all(
@@ -621,9 +621,9 @@ def mpiexec_path() -> str:
 
 
 def reconstruct_command(spec: JobSpec) -> list[str]:
-    """``python -m service.cli reconstruct IN -o OUT --config C [--protocol P] [--nifti DIR]
+    """``python -m blochmap.service.cli reconstruct IN -o OUT --config C [--protocol P] [--nifti DIR]
     [--b1-map B1]``, under mpiexec for ranks > 1."""
-    command = [sys.executable, "-m", "service.cli", "reconstruct", str(spec.input),
+    command = [sys.executable, "-m", "blochmap.service.cli", "reconstruct", str(spec.input),
                "-o", str(spec.output), "--config", str(spec.config)]
     for option, path in (("--protocol", spec.protocol), ("--nifti", spec.nifti),
                          ("--b1-map", spec.b1_map)):

@@ -26,10 +26,10 @@ import signal
 import time
 from pathlib import Path
 
-from service import io
-from service.errors import InputError
-from service.reconstruct_command import OVERRIDES, add_model_arguments
-from service.watch import (B1_KEYS, NIFTI_SUFFIX, Inbox, Watcher, WatchSettings, b1_file_option,
+from blochmap.service import io
+from blochmap.service.errors import InputError
+from blochmap.service.reconstruct_command import OVERRIDES, add_model_arguments
+from blochmap.service.watch import (B1_KEYS, NIFTI_SUFFIX, Inbox, Watcher, WatchSettings, b1_file_option,
                            default_log, job_options, layered, locked, mpiexec_path,
                            protocol_table, reconstruct_table, watch_table)
 

@@ -13,11 +13,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from solver.cvode import BlockIntegrator
-from solver.parameters import Param, Tissue
-from solver.sequence import Sequence
-from solver.simulate import simulate
-from solver.slice_profile import SliceProfile
+from blochmap.solver.cvode import BlockIntegrator
+from blochmap.solver.parameters import Param, Tissue
+from blochmap.solver.sequence import Sequence
+from blochmap.solver.simulate import simulate
+from blochmap.solver.slice_profile import SliceProfile
 
 
 def binning_matrix(frame_of_tr: np.ndarray, n_frames: int,

@@ -10,7 +10,7 @@ from typing import Sequence
 
 import numpy as np
 
-from solver.operators import LinearOperator, NonlinearOperator
+from blochmap.solver.operators import LinearOperator, NonlinearOperator
 
 
 def random_complex(rng: np.random.Generator, shape: Sequence[int]) -> np.ndarray:

@@ -11,7 +11,7 @@ from typing import Sequence
 
 import numpy as np
 
-from solver.operators import LinearOperator, _as_shape
+from blochmap.solver.operators import LinearOperator, _as_shape
 
 SOBOLEV_SCALE = 220.0
 """Default s of the Sobolev weight (1 + s‖k‖²)^(−l/2), k in cycles per pixel (BART's value)."""

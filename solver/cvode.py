@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from sksundae.cvode import CVODE, CVODEJacTimes
 
-from solver import bloch
+from blochmap.solver import bloch
 
 DEFAULT_RTOL = 1e-8  #: relative tolerance of CVODE (3e-8 from an exact propagation, see tests)
 DEFAULT_ATOL = 1e-10  #: absolute tolerance (magnetisation normalised to M0 = 1)

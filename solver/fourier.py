@@ -19,7 +19,7 @@ import finufft
 import numpy as np
 import scipy.fft
 
-from solver.operators import LinearOperator, _as_shape
+from blochmap.solver.operators import LinearOperator, _as_shape
 
 DEFAULT_TOLERANCE = 1e-9
 """Requested relative precision of finufft."""

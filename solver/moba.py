@@ -24,10 +24,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from solver.coils import SobolevWeighting, root_sum_of_squares
-from solver.operators import LinearOperator
-from solver.parameters import Param
-from solver.proximal import joint_wavelet_shrink
+from blochmap.solver.coils import SobolevWeighting, root_sum_of_squares
+from blochmap.solver.operators import LinearOperator
+from blochmap.solver.parameters import Param
+from blochmap.solver.proximal import joint_wavelet_shrink
 
 #: Physical bounds of the real parameters (R1, R2 in 1/s; B1 relative).
 BOUNDS = {Param.R1: (1 / 20.0, 1 / 0.005), Param.R2: (1 / 20.0, 1 / 0.001),

@@ -20,9 +20,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from solver import bloch
-from solver.cvode import BlockField, BlockIntegrator
-from solver.parameters import Tissue
+from blochmap.solver import bloch
+from blochmap.solver.cvode import BlockField, BlockIntegrator
+from blochmap.solver.parameters import Tissue
 
 SIZE = bloch.STATE_SIZE + 1  #: homogeneous state size (13)
 ONE = bloch.STATE_SIZE  #: index of the homogeneous constant 1

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from solver.pulses import PulseShape
-from solver.sequence import (FreePrecession, Inversion, Readout, RFPulse, Sequence,
+from blochmap.solver.pulses import PulseShape
+from blochmap.solver.sequence import (FreePrecession, Inversion, Readout, RFPulse, Sequence,
                              SequenceError, Spoiler)
 
 

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from solver.pulses import PulseShape
+from blochmap.solver.pulses import PulseShape
 
 
 class SequenceError(ValueError):

@@ -18,11 +18,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from solver import bloch, propagators
-from solver.cvode import BlockField, BlockIntegrator
-from solver.parameters import Param, Tissue
-from solver.sequence import FreePrecession, Inversion, Readout, RFPulse, Sequence, Spoiler
-from solver.slice_profile import SliceProfile
+from blochmap.solver import bloch, propagators
+from blochmap.solver.cvode import BlockField, BlockIntegrator
+from blochmap.solver.parameters import Param, Tissue
+from blochmap.solver.sequence import FreePrecession, Inversion, Readout, RFPulse, Sequence, Spoiler
+from blochmap.solver.slice_profile import SliceProfile
 
 PATHS = ("reuse", "direct")
 DEFAULT_TILE = 4096  #: voxels per CVODE system

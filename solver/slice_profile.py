@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from solver.pulses import PulseShape
+from blochmap.solver.pulses import PulseShape
 
 
 @dataclass(frozen=True)

@@ -17,8 +17,8 @@ from typing import Sequence
 
 import numpy as np
 
-from solver.fourier import NUFFT
-from solver.coils import root_sum_of_squares
+from blochmap.solver.fourier import NUFFT
+from blochmap.solver.coils import root_sum_of_squares
 
 GOLDEN_RATIO = (1.0 + np.sqrt(5.0)) / 2.0
 """τ = (1 + √5)/2."""

@@ -18,8 +18,8 @@ from __future__ import annotations
 from contextlib import contextmanager
 from functools import partial
 
-from solver.bloch_model import BlochSignalModel
-from workers.pool import WorkerFailure, launched_by_mpi
+from blochmap.solver.bloch_model import BlochSignalModel
+from blochmap.workers.pool import WorkerFailure, launched_by_mpi
 
 __all__ = ["World", "WorkerFailure", "bloch_world"]
 
@@ -28,7 +28,7 @@ class World:
     """This process's role in the job and the Bloch model and FᴴF factories for rank 0."""
 
     def __init__(self, link=None, n_tiles: int | None = None, slice_job=None):
-        from workers import pool
+        from blochmap.workers import pool
 
         self.slice_job = slice_job
         self.link = link
@@ -47,7 +47,7 @@ class World:
         """``factory(setup)`` → Bloch model (distributed when there are several ranks)."""
         if self.pool is None or self.size == 1:
             return BlochSignalModel
-        from workers.distributed import DistributedBlochModel
+        from blochmap.workers.distributed import DistributedBlochModel
 
         return partial(DistributedBlochModel, pool=self.pool, n_tiles=self.n_tiles)
 
@@ -56,7 +56,7 @@ class World:
         """``factory(fourier)`` → FᴴF (and JᴴJ) split by frames over the ranks; None on one rank."""
         if self.pool is None or self.size == 1:
             return None
-        from workers.fourier import distributed_normal
+        from blochmap.workers.fourier import distributed_normal
 
         return partial(distributed_normal, pool=self.pool)
 
@@ -64,15 +64,15 @@ class World:
     def slice_runner(self):
         """``runner(slices, config, b1_maps)`` → one result per slice, whole slices spread over
         the ranks (workers/slices.py); None on one rank or without a slice job."""
-        from workers.slices import slice_runner
+        from blochmap.workers.slices import slice_runner
 
         return slice_runner(self.pool, self.slice_job)
 
     def serve(self) -> int:
         """Worker loop (ranks > 0); returns the exit status (0, or 1 when the job failed)."""
-        from workers.distributed import TileModel
-        from workers.fourier import ToeplitzBlock
-        from workers.pool import serve
+        from blochmap.workers.distributed import TileModel
+        from blochmap.workers.fourier import ToeplitzBlock
+        from blochmap.workers.pool import serve
 
         factories = {"open": TileModel, "open_normal": ToeplitzBlock}
         if self.slice_job is not None:
@@ -98,7 +98,7 @@ def bloch_world(n_tiles: int | None = None, timeout: float | None = None, slice_
     if not launched_by_mpi():
         yield World(None, n_tiles, slice_job)
         return
-    from workers.pool import connect
+    from blochmap.workers.pool import connect
 
     world = World(connect(timeout), n_tiles, slice_job)
     try:

@@ -18,9 +18,9 @@ from collections import defaultdict
 
 import numpy as np
 
-from solver.bloch_model import BlochSetup, BlochSignalModel
-from workers.partition import partition
-from workers.protocol import payload_bytes
+from blochmap.solver.bloch_model import BlochSetup, BlochSignalModel
+from blochmap.workers.partition import partition
+from blochmap.workers.protocol import payload_bytes
 
 
 class TileModel:

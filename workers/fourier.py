@@ -21,10 +21,10 @@ from collections import defaultdict
 
 import numpy as np
 
-from solver.fourier import NUFFT, ToeplitzNormal, toeplitz_convolve
-from solver.operators import LinearOperator
-from workers.partition import balanced_shares
-from workers.protocol import payload_bytes
+from blochmap.solver.fourier import NUFFT, ToeplitzNormal, toeplitz_convolve
+from blochmap.solver.operators import LinearOperator
+from blochmap.workers.partition import balanced_shares
+from blochmap.workers.protocol import payload_bytes
 
 
 class ToeplitzBlock:
@@ -46,7 +46,7 @@ class ToeplitzBlock:
 
     def load_frames(self, signal, sensitivity, m0, support, coils, scale) -> None:
         """Keep this block's frames of JᴴJ at the Gauss–Newton point (workers/frames.py)."""
-        from workers.frames import FrameBlock
+        from blochmap.workers.frames import FrameBlock
 
         self.frames = FrameBlock(self.toeplitz, signal, sensitivity, m0, support, coils, scale)
 
@@ -142,7 +142,7 @@ class DistributedToeplitzNormal(LinearOperator):
     def jacobian_normal(self, derivative) -> LinearOperator:
         """The whole JᴴJ of ``derivative`` split over these frame blocks (workers/frames.py);
         None when the Toeplitz frames are not the Bloch frames (then D stays on rank 0)."""
-        from workers.frames import DistributedJacobianNormal
+        from blochmap.workers.frames import DistributedJacobianNormal
 
         if self.blocks[-1].stop != derivative.signal.shape[0]:
             return None

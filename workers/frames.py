@@ -22,8 +22,8 @@ import time
 
 import numpy as np
 
-from solver.operators import LinearOperator
-from workers.protocol import payload_bytes
+from blochmap.solver.operators import LinearOperator
+from blochmap.workers.protocol import payload_bytes
 
 
 class FrameBlock:

@@ -34,7 +34,7 @@ import traceback
 
 import numpy as np
 
-from workers.protocol import (JOB_TASKS, MODEL_TASKS, OPEN_TASKS, UNANSWERED, Error, Result, Task,
+from blochmap.workers.protocol import (JOB_TASKS, MODEL_TASKS, OPEN_TASKS, UNANSWERED, Error, Result, Task,
                               attach, buffers_of, detach)
 
 COORDINATOR = 0

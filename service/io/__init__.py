@@ -25,18 +25,18 @@ from typing import Any, Mapping
 
 import h5py
 
-from service.errors import InputError
-from service.io import files
-from service.io.bart import cfl_paths, read_bart_description, read_bart_raw, read_cfl, write_cfl
-from service.io.files import package_version
-from service.io.ismrmrd import read_ismrmrd, write_ismrmrd
-from service.io.maps import MAP_UNITS, MAPS_FORMAT, MAPS_VERSION, read_maps, read_maps_attributes, write_maps
-from service.io.native import NATIVE_FORMAT, read_native, write_native
-from service.io.raw import (HAMMING_WINDOW, MAX_IMAGE_SIZE, MIN_IMAGE_SIZE, PROTOCOL_KEYS,
+from blochmap.service.errors import InputError
+from blochmap.service.io import files
+from blochmap.service.io.bart import cfl_paths, read_bart_description, read_bart_raw, read_cfl, write_cfl
+from blochmap.service.io.files import package_version
+from blochmap.service.io.ismrmrd import read_ismrmrd, write_ismrmrd
+from blochmap.service.io.maps import MAP_UNITS, MAPS_FORMAT, MAPS_VERSION, read_maps, read_maps_attributes, write_maps
+from blochmap.service.io.native import NATIVE_FORMAT, read_native, write_native
+from blochmap.service.io.raw import (HAMMING_WINDOW, MAX_IMAGE_SIZE, MIN_IMAGE_SIZE, PROTOCOL_KEYS,
                             RECEIVER_PHASES, Protocol, ProtocolTable, RawData, SliceGeometry,
                             read_protocol, read_toml)
-from service.io.reference import Truth, read_b1_map, read_numpy, read_truth
-from service.io.simulation import SENSITIVITY_UNITS, SIGNAL_UNITS, read_simulation, write_simulation
+from blochmap.service.io.reference import Truth, read_b1_map, read_numpy, read_truth
+from blochmap.service.io.simulation import SENSITIVITY_UNITS, SIGNAL_UNITS, read_simulation, write_simulation
 
 __all__ = [
     "HAMMING_WINDOW", "MAP_UNITS", "MAPS_FORMAT", "MAPS_VERSION", "MAX_IMAGE_SIZE", "MIN_IMAGE_SIZE",

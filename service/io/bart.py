@@ -9,9 +9,9 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from service.errors import InputError
-from service.io import files
-from service.io.raw import ProtocolTable, RawData, assemble_raw, protocol_fields, read_toml
+from blochmap.service.errors import InputError
+from blochmap.service.io import files
+from blochmap.service.io.raw import ProtocolTable, RawData, assemble_raw, protocol_fields, read_toml
 
 # BART dimension positions (misc/mri.h) used by the radial layout.
 _BART_N_DIMS = 16

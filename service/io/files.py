@@ -18,8 +18,8 @@ from typing import Any, Iterator, Mapping
 import h5py
 import numpy as np
 
-from service import atomic
-from service.errors import InputError
+from blochmap.service import atomic
+from blochmap.service.errors import InputError
 
 def first_line(error: BaseException) -> str:
     text = str(error).strip() or type(error).__name__

@@ -27,10 +27,10 @@ from typing import Any
 import h5py
 import numpy as np
 
-from service.errors import InputError
-from service.io import files, nifti
-from service.io.bart import read_cfl
-from service.io.maps import MAPS_FORMAT, read_maps
+from blochmap.service.errors import InputError
+from blochmap.service.io import files, nifti
+from blochmap.service.io.bart import read_cfl
+from blochmap.service.io.maps import MAPS_FORMAT, read_maps
 
 MAP_NAMES = ("T1", "T2", "M0")
 """The maps analyze reads; T1 and T2 are required, M0 optional."""

@@ -29,9 +29,9 @@ import ismrmrd.xsd as schema
 import numpy as np
 from xsdata.exceptions import ConverterWarning
 
-from service.errors import InputError
-from service.io import files
-from service.io.raw import (PROTOCOL_KEYS, ProtocolTable, RawData, SliceGeometry, assemble_raw,
+from blochmap.service.errors import InputError
+from blochmap.service.io import files
+from blochmap.service.io.raw import (PROTOCOL_KEYS, ProtocolTable, RawData, SliceGeometry, assemble_raw,
                             metres_from_mm, mm_from_metres, ms_from_seconds, protocol_fields,
                             seconds_from_ms)
 

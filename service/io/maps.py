@@ -13,8 +13,8 @@ from typing import Any, Mapping
 import h5py
 import numpy as np
 
-from service.errors import InputError
-from service.io import files
+from blochmap.service.errors import InputError
+from blochmap.service.io import files
 
 MAPS_FORMAT, MAPS_VERSION = "blochmap-maps", 1
 MAP_UNITS = {"T1": "s", "T2": "s", "M0": "a.u.", "coils": "a.u.", "B1": "1"}

@@ -7,9 +7,9 @@ import os
 import h5py
 import numpy as np
 
-from service.errors import InputError
-from service.io import files
-from service.io.raw import PROTOCOL_KEYS, ProtocolTable, RawData, assemble_raw, protocol_fields
+from blochmap.service.errors import InputError
+from blochmap.service.io import files
+from blochmap.service.io.raw import PROTOCOL_KEYS, ProtocolTable, RawData, assemble_raw, protocol_fields
 
 NATIVE_FORMAT, NATIVE_VERSION = "blochmap-raw", 1
 

@@ -24,9 +24,9 @@ from typing import Mapping
 import nibabel
 import numpy as np
 
-from service.errors import InputError
-from service.io import files
-from service.io.raw import RawData, SliceGeometry
+from blochmap.service.errors import InputError
+from blochmap.service.io import files
+from blochmap.service.io.raw import RawData, SliceGeometry
 
 NIFTI_MAPS = {"T1": "T1 [s]", "T2": "T2 [s]", "M0": "|M0| [a.u.]", "B1": "B1 [1]"}
 """Maps written as NIfTI (file ``<name>.nii.gz``) and their description (header ``descrip``)."""

@@ -24,7 +24,7 @@ from typing import Any, Iterator, Mapping
 
 import numpy as np
 
-from service.errors import InputError
+from blochmap.service.errors import InputError
 
 # --- vocabulary and limits ----------------------------------------------------------------
 

@@ -8,10 +8,10 @@ from pathlib import Path
 
 import numpy as np
 
-from service.errors import InputError
-from service.io import files
-from service.io.bart import bart_image, cfl_paths, read_cfl
-from service.io.raw import finite_array, naming, readonly
+from blochmap.service.errors import InputError
+from blochmap.service.io import files
+from blochmap.service.io.bart import bart_image, cfl_paths, read_cfl
+from blochmap.service.io.raw import finite_array, naming, readonly
 
 
 def read_numpy(path: str | os.PathLike, expected: str = "a .npy or .npz numpy file"):

@@ -8,8 +8,8 @@ from typing import Any, Mapping
 import h5py
 import numpy as np
 
-from service.errors import InputError
-from service.io import files
+from blochmap.service.errors import InputError
+from blochmap.service.io import files
 
 SIMULATION_FORMAT, SIMULATION_VERSION = "blochmap-simulation", 1
 SENSITIVITY_UNITS = {"R1": "s", "R2": "s", "M0": "1", "B1": "1"}

@@ -7,12 +7,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service import analysis, io
-from service.analyze_command import read_reference
-from service.cli import main
-from service.errors import InputError
-from service.io.foreign_maps import read_any_maps
-from service.phantom import THESIS_T1, THESIS_T2
+from blochmap.service import analysis, io
+from blochmap.service.analyze_command import read_reference
+from blochmap.service.cli import main
+from blochmap.service.errors import InputError
+from blochmap.service.io.foreign_maps import read_any_maps
+from blochmap.service.phantom import THESIS_T1, THESIS_T2
 
 SHARED = Path(os.environ.get("BLOCHMAP_SHARED_DATA",
                              Path(__file__).resolve().parents[3] / "shared" / "data"))

@@ -5,7 +5,7 @@ import stat
 
 import pytest
 
-from service import atomic
+from blochmap.service import atomic
 
 
 def test_the_temporary_is_beside_the_target_and_renamed_onto_it(tmp_path):

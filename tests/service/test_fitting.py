@@ -6,12 +6,12 @@ import math
 import numpy as np
 import pytest
 
-from service import fitting, io, phantom
-from service.cli import main
-from solver import protocols
-from solver.parameters import Tissue
-from solver.pulses import PulseShape
-from solver.simulate import simulate
+from blochmap.service import fitting, io, phantom
+from blochmap.service.cli import main
+from blochmap.solver import protocols
+from blochmap.solver.parameters import Tissue
+from blochmap.solver.pulses import PulseShape
+from blochmap.solver.simulate import simulate
 
 TI = np.arange(0.03, 2.6, 0.25)  # the thesis's IR-SE protocol: 30 ms … 2530 ms in 250 ms steps
 TE = np.arange(0.015, 0.46, 0.04)  # the thesis's SE protocol: 15 ms … 455 ms in 40 ms steps
@@ -177,8 +177,8 @@ def test_fit_command_rejects_variable_flip_angles(tmp_path, capsys):
 
 
 def test_pixelwise_initial_falls_back_to_the_defaults_for_variable_flip_angles():
-    from service.config import ReconConfig
-    from service.reconstruct import pixelwise_initial
+    from blochmap.service.config import ReconConfig
+    from blochmap.service.reconstruct import pixelwise_initial
 
     config = ReconConfig(init="pixelwise", t1_init=1.2, t2_init=0.08)
     support = np.zeros((16, 16), bool)

@@ -13,8 +13,8 @@ import h5py
 import numpy as np
 import pytest
 
-from service import io
-from service.errors import InputError
+from blochmap.service import io
+from blochmap.service.errors import InputError
 
 SHARED_DATA = Path(os.environ.get("BLOCHMAP_SHARED_DATA",
                                   Path(__file__).resolve().parents[3] / "shared" / "data"))

@@ -6,9 +6,9 @@ import nibabel
 import numpy as np
 import pytest
 
-from service import io
-from service.errors import InputError
-from service.io import nifti
+from blochmap.service import io
+from blochmap.service.errors import InputError
+from blochmap.service.io import nifti
 
 NY, NX = 6, 8
 FOV = (0.09, 0.16)  # (fov_y, fov_x) [m]: pixels 15 mm (y) × 20 mm (x)

@@ -6,18 +6,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service import io
-from service.cli import main
-from service.errors import InputError
-from service.phantom import (THESIS_T1, THESIS_T2, TRAJECTORIES, Background, CoilSeries, PhantomSpec,
+from blochmap.service import io
+from blochmap.service.cli import main
+from blochmap.service.errors import InputError
+from blochmap.service.phantom import (THESIS_T1, THESIS_T2, TRAJECTORIES, Background, CoilSeries, PhantomSpec,
                              SequenceSpec, disc_coil_kspace, disc_kspace, engine_signals, make_phantom,
                              pixel_coordinates, sine_flip_angles)
-from solver import protocols
-from solver.fourier import NUFFT
-from solver.parameters import Tissue
-from solver.pulses import PulseShape
-from solver.simulate import simulate
-from solver.trajectory import aligned_angles, radial_trajectory, tiny_golden_angles
+from blochmap.solver import protocols
+from blochmap.solver.fourier import NUFFT
+from blochmap.solver.parameters import Tissue
+from blochmap.solver.pulses import PulseShape
+from blochmap.solver.simulate import simulate
+from blochmap.solver.trajectory import aligned_angles, radial_trajectory, tiny_golden_angles
 from helpers import exact
 
 SHARED_DATA = Path(os.environ.get("BLOCHMAP_SHARED_DATA",

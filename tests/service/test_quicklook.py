@@ -4,7 +4,7 @@ import pytest
 from matplotlib import image as mpimage
 from matplotlib import pyplot
 
-from service import quicklook
+from blochmap.service import quicklook
 
 SIZE = 32
 

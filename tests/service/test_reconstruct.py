@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service import io
-from service.config import ReconConfig
-from service.phantom import PhantomSpec, SequenceSpec, make_phantom
-from service.reconstruct import reconstruct
+from blochmap.service import io
+from blochmap.service.config import ReconConfig
+from blochmap.service.phantom import PhantomSpec, SequenceSpec, make_phantom
+from blochmap.service.reconstruct import reconstruct
 
 SHARED = Path(os.environ.get("BLOCHMAP_SHARED_DATA",
                              Path(__file__).resolve().parents[3] / "shared" / "data"))
@@ -71,7 +71,7 @@ def test_cli_writes_the_maps_contract(tmp_path):
     """blochmap reconstruct on the shared (independently made) data: file contract, attributes,
     progress, and T1 in the right range after a few steps."""
     output = tmp_path / "maps.h5"
-    done = subprocess.run([sys.executable, "-m", "service.cli", "reconstruct", str(EXAMPLE),
+    done = subprocess.run([sys.executable, "-m", "blochmap.service.cli", "reconstruct", str(EXAMPLE),
                            "-o", str(output), "--steps", "6"], capture_output=True, text=True,
                           timeout=600)
     assert done.returncode == 0, done.stderr
@@ -103,7 +103,7 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, arguments, message):
     if not EXAMPLE.exists() and any(str(EXAMPLE) in a for a in arguments):
         pytest.skip("shared example data not found")
     output = tmp_path / "maps.h5"
-    done = subprocess.run([sys.executable, "-m", "service.cli", "reconstruct", *arguments,
+    done = subprocess.run([sys.executable, "-m", "blochmap.service.cli", "reconstruct", *arguments,
                            "-o", str(output)], capture_output=True, text=True, timeout=120)
     assert done.returncode == 2
     lines = done.stderr.strip().splitlines()
@@ -125,7 +125,7 @@ def test_inner_solver_auto_picks_cg_for_l2_and_fista_for_wavelets():
     ({"inner_solver": "newton"}, "inner_solver must be one of"),
 ])
 def test_config_rejects_bad_values(values, message):
-    from service.errors import InputError
+    from blochmap.service.errors import InputError
 
     with pytest.raises(InputError, match=message):
         ReconConfig(**values)
@@ -139,7 +139,7 @@ def test_b1_map_is_estimated_from_a_variable_flip_angle_train():
     45° + 25°·sin(2π n/300) encodes it.  Phantom with B1 = 1 + 2/m·x (0.91 … 1.09 over the
     tubes), single shot, 600 TRs: the estimated B1 is within 5 % in every tube and T1/T2 within
     5 %/10 % (measured 3.4 %, 3.1 %, 8.2 %), where B1 fixed at 1 leaves T2 errors of 21 %."""
-    from service.phantom import LinearB1, sine_flip_angles
+    from blochmap.service.phantom import LinearB1, sine_flip_angles
 
     angles = sine_flip_angles(np.radians(45), np.radians(25), 300, 600, hold=50)
     spec = PhantomSpec(image_size=32, trajectory="radial-single-shot", b1=LinearB1(2.0),

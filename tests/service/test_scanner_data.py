@@ -16,13 +16,13 @@ import ismrmrd
 import numpy as np
 import pytest
 
-from service import io
-from service.conditioning import decide_receiver_phase, prewhiten, whitening_matrix
-from service.config import ReconConfig
-from service.errors import InputError
-from service.phantom import PhantomSpec, SequenceSpec, make_phantom, make_slices
-from service.pipeline import run_reconstruction
-from service.reconstruct import organise_frames, receiver_phases, reconstruct
+from blochmap.service import io
+from blochmap.service.conditioning import decide_receiver_phase, prewhiten, whitening_matrix
+from blochmap.service.config import ReconConfig
+from blochmap.service.errors import InputError
+from blochmap.service.phantom import PhantomSpec, SequenceSpec, make_phantom, make_slices
+from blochmap.service.pipeline import run_reconstruction
+from blochmap.service.reconstruct import organise_frames, receiver_phases, reconstruct
 
 SHARED = Path(os.environ.get("BLOCHMAP_SHARED_DATA",
                              Path(__file__).resolve().parents[3] / "shared" / "data"))
@@ -316,7 +316,7 @@ def test_two_slice_phantom_gives_stacked_maps(tmp_path):
 
 @needs_shared
 def test_cli_scanner_file_without_protocol_is_one_line_exit_2(tmp_path):
-    command = [sys.executable, "-m", "service.cli", "reconstruct", str(SCANNER), "-o", str(tmp_path / "m.h5")]
+    command = [sys.executable, "-m", "blochmap.service.cli", "reconstruct", str(SCANNER), "-o", str(tmp_path / "m.h5")]
     done = subprocess.run(command, capture_output=True, text=True, timeout=120)
     assert done.returncode == 2, done.stderr
     lines = done.stderr.strip().splitlines()
@@ -331,7 +331,7 @@ def test_cli_reads_the_b1_file_of_the_config_relative_to_it(tmp_path):
     with h5py.File(tmp_path / "b1.h5", "w") as file:
         file["B1"] = np.ones((8, 8))
     (tmp_path / "recon.toml").write_text('[reconstruct]\nb1_file = "b1.h5"\nsteps = 1\n')
-    command = [sys.executable, "-m", "service.cli", "reconstruct", str(tmp_path / "raw.h5"),
+    command = [sys.executable, "-m", "blochmap.service.cli", "reconstruct", str(tmp_path / "raw.h5"),
                "-o", str(tmp_path / "m.h5"), "--config", str(tmp_path / "recon.toml")]
     done = subprocess.run(command, capture_output=True, text=True, timeout=120, cwd="/")
     assert done.returncode == 2, done.stderr

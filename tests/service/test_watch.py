@@ -23,16 +23,16 @@ import h5py
 import numpy as np
 import pytest
 
-from service import io
-from service.cli import build_parser, main
-from service.config import load_config
-from service.errors import InputError
-from service.phantom import PhantomSpec, SequenceSpec, make_phantom
-from service.watch import (MAX_ATTEMPTS, PROTOCOL_SUFFIX, ChildRunner, Inbox, JobSpec, RunResult,
+from blochmap.service import io
+from blochmap.service.cli import build_parser, main
+from blochmap.service.config import load_config
+from blochmap.service.errors import InputError
+from blochmap.service.phantom import PhantomSpec, SequenceSpec, make_phantom
+from blochmap.service.watch import (MAX_ATTEMPTS, PROTOCOL_SUFFIX, ChildRunner, Inbox, JobSpec, RunResult,
                            SettleTracker, Watcher, WatchSettings, die_with_parent, free_name,
                            locked, numbered, process_gone, queue_status, reason_name,
                            reconstruct_command, sidecar_name, stem, toml_text)
-from service.watch_command import settings_and_options
+from blochmap.service.watch_command import settings_and_options
 
 FAST = {"steps": 1, "max_inner": 5, "spokes_per_frame": 10}
 """A reconstruction that takes about a second on the 16×16 phantom."""
@@ -618,7 +618,7 @@ def test_a_zombie_counts_as_gone():
 def test_ranks_above_one_run_under_mpiexec_beside_python(tmp_path):
     command = reconstruct_command(spec_for(tmp_path, ranks=3))
     assert Path(command[0]).name == "mpiexec" and command[1:3] == ["-n", "3"]
-    assert command[3:7] == [sys.executable, "-m", "service.cli", "reconstruct"]
+    assert command[3:7] == [sys.executable, "-m", "blochmap.service.cli", "reconstruct"]
 
 
 def test_status_prints_text_and_json(inbox, capsys):
@@ -681,7 +681,7 @@ class Service:
         self.start = self.output.stat().st_size  # this watcher's output begins here
         self.log = open(self.output, "ab")
         self.process = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "watch", str(self.inbox), "--out",
+            [sys.executable, "-m", "blochmap.service.cli", "watch", str(self.inbox), "--out",
              str(self.outbox), "--config", str(config_file), "--poll", "0.2", *extra],
             stdout=self.log, stderr=subprocess.STDOUT)
         self.wait_for(lambda: "watching" in self.text(), 60, "the watcher to start")
@@ -756,7 +756,7 @@ def test_end_to_end_good_garbage_and_empty_hdf5(service_factory, raw_bytes, tmp_
         reason = (service.inbox / "failed" / f"{name}.reason.txt").read_text()
         assert reason.count("\n") == 1 and f"{name}.log" in reason
     assert "HDF5" in (service.inbox / "failed" / "garbage.reason.txt").read_text()
-    status = subprocess.run([sys.executable, "-m", "service.cli", "status", str(service.inbox),
+    status = subprocess.run([sys.executable, "-m", "blochmap.service.cli", "status", str(service.inbox),
                              "--json"], capture_output=True, text=True, timeout=60, check=True)
     assert json.loads(status.stdout)["counts"] == {"pending": 0, "processing": 0, "done": 1,
                                                    "failed": 2}
@@ -816,7 +816,7 @@ def test_end_to_end_protocol_nifti_b1_map_and_convergence(service_factory, raw_b
     assert {"--protocol", "--nifti", "--b1-map"} <= set(command.split())
     reason = (service.inbox / "failed" / "small.reason.txt").read_text()
     assert "the B1 map has shape (8, 8)" in reason and reason.count("\n") == 1
-    status = subprocess.run([sys.executable, "-m", "service.cli", "status", str(service.inbox),
+    status = subprocess.run([sys.executable, "-m", "blochmap.service.cli", "status", str(service.inbox),
                              "--json"], capture_output=True, text=True, timeout=60, check=True)
     assert json.loads(status.stdout)["results"]["good.h5"]["converged"] \
         is bool(attributes["converged"])

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from solver.checks import adjoint_mismatch, power_iteration, random_complex
-from solver.coils import (
+from blochmap.solver.checks import adjoint_mismatch, power_iteration, random_complex
+from blochmap.solver.coils import (
     SobolevWeighting,
     apply_coil_matrix,
     normalize_coils,

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from solver.checks import adjoint_mismatch, random_complex
-from solver.fourier import NUFFT, CartesianFFT, ToeplitzNormal, kspace_coordinates
-from solver.operators import Diagonal
+from blochmap.solver.checks import adjoint_mismatch, random_complex
+from blochmap.solver.fourier import NUFFT, CartesianFFT, ToeplitzNormal, kspace_coordinates
+from blochmap.solver.operators import Diagonal
 
 SHAPES = [(8, 8), (6, 10), (7, 9)]
 

@@ -3,18 +3,18 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from solver.bloch_model import BlochSetup, BlochSignalModel, binning_matrix
-from solver.checks import adjoint_mismatch
-from solver.coils import SobolevWeighting
-from solver.fourier import NUFFT
-from solver.moba import MapLayout, MobaProblem, RegularizationSettings, hermitian_part
-from solver.operators import LinearOperator
-from solver.optimize import Fista, conjugate_gradient, largest_eigenvalue
-from solver.parameters import Param
-from solver.protocols import ir_bssfp
-from solver.proximal import joint_wavelet_shrink
-from solver.pulses import PulseShape
-from solver.trajectory import radial_trajectory, tiny_golden_angles
+from blochmap.solver.bloch_model import BlochSetup, BlochSignalModel, binning_matrix
+from blochmap.solver.checks import adjoint_mismatch
+from blochmap.solver.coils import SobolevWeighting
+from blochmap.solver.fourier import NUFFT
+from blochmap.solver.moba import MapLayout, MobaProblem, RegularizationSettings, hermitian_part
+from blochmap.solver.operators import LinearOperator
+from blochmap.solver.optimize import Fista, conjugate_gradient, largest_eigenvalue
+from blochmap.solver.parameters import Param
+from blochmap.solver.protocols import ir_bssfp
+from blochmap.solver.proximal import joint_wavelet_shrink
+from blochmap.solver.pulses import PulseShape
+from blochmap.solver.trajectory import radial_trajectory, tiny_golden_angles
 
 N, N_TR, SPOKES, COILS = 12, 40, 4, 2
 
@@ -178,7 +178,7 @@ def test_high_frequency_penalty_is_the_gradient_of_a_psd_quadratic():
     """μ HᴴH acts on the R1/R2 rows only, is Hermitian and positive semidefinite, is the
     gradient of μ/2 Σ‖H x̃_p‖² (finite differences), leaves constants free and damps the
     checkerboard (the k-space corner, weight 16) most."""
-    from solver.moba import high_frequency_weights
+    from blochmap.solver.moba import high_frequency_weights
 
     rng = np.random.default_rng(7)
     problem, x = _problem(rng)

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from solver.checks import adjoint_mismatch, derivative_mismatch, power_iteration, random_complex
-from solver.operators import (
+from blochmap.solver.checks import adjoint_mismatch, derivative_mismatch, power_iteration, random_complex
+from blochmap.solver.operators import (
     Adjoint,
     BlockDiagonal,
     Chain,

@@ -4,14 +4,14 @@ a pixel-wise fit in image space, on signals from an independent exact propagator
 import numpy as np
 
 from helpers import exact
-from solver.bloch_model import BlochSetup, BlochSignalModel, binning_matrix
-from solver.coils import SobolevWeighting
-from solver.moba import MapLayout, MobaProblem
-from solver.operators import Identity
-from solver.optimize import IrgnmSettings, irgnm
-from solver.parameters import Param
-from solver.protocols import ir_bssfp
-from solver.pulses import PulseShape
+from blochmap.solver.bloch_model import BlochSetup, BlochSignalModel, binning_matrix
+from blochmap.solver.coils import SobolevWeighting
+from blochmap.solver.moba import MapLayout, MobaProblem
+from blochmap.solver.operators import Identity
+from blochmap.solver.optimize import IrgnmSettings, irgnm
+from blochmap.solver.parameters import Param
+from blochmap.solver.protocols import ir_bssfp
+from blochmap.solver.pulses import PulseShape
 
 TR, TE, FLIP, N_TR, TRF = 4.5e-3, 2.25e-3, np.radians(45), 300, 0.9e-3
 TISSUES = [(0.82, 0.054), (1.13, 0.131), (1.46, 0.226), (0.85, 0.16)]

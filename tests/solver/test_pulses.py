@@ -6,10 +6,10 @@ import pytest
 from helpers import exact
 from scipy.integrate import quad
 
-from solver.parameters import Tissue
-from solver.pulses import PulseShape
-from solver.sequence import Readout, RFPulse, Sequence, Spoiler
-from solver.simulate import simulate
+from blochmap.solver.parameters import Tissue
+from blochmap.solver.pulses import PulseShape
+from blochmap.solver.sequence import Readout, RFPulse, Sequence, Spoiler
+from blochmap.solver.simulate import simulate
 
 FLIPS_DEG = [5.0, 30.0, 60.0, 89.0, 90.0, 91.0, 120.0, 150.0, 175.0]
 DURATIONS = [0.2e-3, 0.5e-3, 1e-3, 2e-3, 4e-3]

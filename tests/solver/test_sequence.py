@@ -4,12 +4,12 @@ import json
 import numpy as np
 import pytest
 
-from solver import protocols
-from solver.parameters import Tissue
-from solver.pulses import PulseShape
-from solver.sequence import (FreePrecession, Inversion, Readout, RFPulse, Sequence,
+from blochmap.solver import protocols
+from blochmap.solver.parameters import Tissue
+from blochmap.solver.pulses import PulseShape
+from blochmap.solver.sequence import (FreePrecession, Inversion, Readout, RFPulse, Sequence,
                              SequenceError, Spoiler)
-from solver.simulate import simulate
+from blochmap.solver.simulate import simulate
 
 TR, TE, FLIP = 4.5e-3, 2.25e-3, np.radians(45.0)
 SINC = PulseShape("sinc", 0.9e-3, 3.5, 0.46)

@@ -13,13 +13,13 @@ import numpy as np
 import pytest
 from helpers import exact
 
-from solver import protocols
-from solver.cvode import BlockIntegrator
-from solver.parameters import Param, Tissue
-from solver.pulses import PulseShape
-from solver.sequence import FreePrecession, Readout, RFPulse, Sequence, Spoiler
-from solver.simulate import simulate
-from solver.slice_profile import SliceProfile
+from blochmap.solver import protocols
+from blochmap.solver.cvode import BlockIntegrator
+from blochmap.solver.parameters import Param, Tissue
+from blochmap.solver.pulses import PulseShape
+from blochmap.solver.sequence import FreePrecession, Readout, RFPulse, Sequence, Spoiler
+from blochmap.solver.simulate import simulate
+from blochmap.solver.slice_profile import SliceProfile
 
 TR, TE, FLIP = 4.5e-3, 2.25e-3, np.radians(45.0)
 SINC = PulseShape("sinc", 0.9e-3, 3.5, 0.46)

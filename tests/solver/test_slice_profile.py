@@ -2,12 +2,12 @@
 import numpy as np
 import pytest
 
-from solver import protocols
-from solver.cvode import BlockIntegrator
-from solver.parameters import Param, Tissue
-from solver.pulses import PulseShape
-from solver.simulate import simulate
-from solver.slice_profile import SliceProfile
+from blochmap.solver import protocols
+from blochmap.solver.cvode import BlockIntegrator
+from blochmap.solver.parameters import Param, Tissue
+from blochmap.solver.pulses import PulseShape
+from blochmap.solver.simulate import simulate
+from blochmap.solver.slice_profile import SliceProfile
 
 SINC = PulseShape("sinc", 1e-3, 3.5)
 THICKNESS = 5e-3  #: nominal slice thickness [m]

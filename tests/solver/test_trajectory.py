@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from solver.fourier import NUFFT
-from solver.trajectory import (
+from blochmap.solver.fourier import NUFFT
+from blochmap.solver.trajectory import (
     GOLDEN_RATIO,
     aligned_angles,
     golden_angles,

@@ -15,14 +15,14 @@ import sys
 
 import numpy as np
 
-from solver import protocols
-from solver.bloch_model import BlochSetup, BlochSignalModel, binning_matrix
-from solver.fourier import NUFFT
-from solver.parameters import Param
-from solver.pulses import PulseShape
-from workers import bloch_world
-from workers.distributed import DistributedBlochModel
-from workers.fourier import distributed_normal
+from blochmap.solver import protocols
+from blochmap.solver.bloch_model import BlochSetup, BlochSignalModel, binning_matrix
+from blochmap.solver.fourier import NUFFT
+from blochmap.solver.parameters import Param
+from blochmap.solver.pulses import PulseShape
+from blochmap.workers import bloch_world
+from blochmap.workers.distributed import DistributedBlochModel
+from blochmap.workers.fourier import distributed_normal
 
 N_VOXELS = 23
 N_TR = 40
@@ -108,7 +108,7 @@ def radial_trajectory(n_frames: int, spokes: int, samples: int, size: int) -> np
 
 def check_normal(pool) -> dict:
     """Frame-split FᴴF vs the serial Toeplitz normal, Hermitian test, one rank vs this count."""
-    from service.reconstruct import WeightedNUFFT
+    from blochmap.service.reconstruct import WeightedNUFFT
 
     rng = np.random.default_rng(2)
     n_frames, n_coils, size = 7, 3, 16
@@ -136,8 +136,8 @@ def check_normal(pool) -> dict:
 
 def jacobian_problem(bloch, nufft, fourier_normal=None):
     """A small MobaProblem (R1, R2, M0, B1) on 23 support voxels of an 8×8 image."""
-    from solver.coils import SobolevWeighting
-    from solver.moba import DEFAULT_INITIAL, MapLayout, MobaProblem
+    from blochmap.solver.coils import SobolevWeighting
+    from blochmap.solver.moba import DEFAULT_INITIAL, MapLayout, MobaProblem
 
     support = np.zeros((8, 8), bool)
     support.flat[np.arange(N_VOXELS) * 2 + 5] = True
@@ -149,7 +149,7 @@ def jacobian_problem(bloch, nufft, fourier_normal=None):
 
 def check_jacobian_normal(pool) -> dict:
     """Frame-split JᴴJ (workers/frames.py) vs the serial _Normal, Hermitian, one rank."""
-    from workers.frames import DistributedJacobianNormal
+    from blochmap.workers.frames import DistributedJacobianNormal
 
     rng = np.random.default_rng(3)
     setup = small_setup()

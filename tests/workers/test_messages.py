@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from workers.fourier import frame_blocks
-from workers.protocol import BUFFER_BYTES, Buffer, Result, Task, attach, buffers_of, detach
+from blochmap.workers.fourier import frame_blocks
+from blochmap.workers.protocol import BUFFER_BYTES, Buffer, Result, Task, attach, buffers_of, detach
 
 
 @pytest.mark.parametrize("n_frames, n_ranks", [(30, 2), (7, 3), (2, 3), (1, 1)])

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service import io
+from blochmap.service import io
 
 BIN = Path(sys.executable).parent
 MPIEXEC = BIN / "mpiexec"
@@ -51,7 +51,7 @@ def launch(ranks: int, arguments, **extra):
 
 
 def reconstruct(ranks: int, raw: Path, output: Path, *options, **extra):
-    return launch(ranks, ["-m", "service.cli", "reconstruct", raw, "-o", output, *options],
+    return launch(ranks, ["-m", "blochmap.service.cli", "reconstruct", raw, "-o", output, *options],
                   **extra)
 
 
@@ -59,7 +59,7 @@ def reconstruct(ranks: int, raw: Path, output: Path, *options, **extra):
 def tiny_raw(tmp_path_factory) -> Path:
     """16×16 single-shot phantom, 30 TRs, 2 coils (seconds to reconstruct)."""
     base = tmp_path_factory.mktemp("mpi") / "tiny"
-    done, _ = launch(0, ["-m", "service.cli", "phantom", "-o", base, "--size", "16",
+    done, _ = launch(0, ["-m", "blochmap.service.cli", "phantom", "-o", base, "--size", "16",
                          "--repetitions", "30", "--coils", "2",
                          "--trajectory", "radial-single-shot"])
     assert done.returncode == 0, done.stderr
@@ -73,7 +73,7 @@ TINY = ("--steps", "1", "--spokes-per-frame", "5")
 def two_slices(tmp_path_factory) -> Path:
     """The tiny phantom as two slices (idx.slice 0 and 1, each with its own noise)."""
     base = tmp_path_factory.mktemp("mpi") / "two"
-    done, _ = launch(0, ["-m", "service.cli", "phantom", "-o", base, "--size", "16",
+    done, _ = launch(0, ["-m", "blochmap.service.cli", "phantom", "-o", base, "--size", "16",
                          "--repetitions", "30", "--coils", "2", "--slices", "2",
                          "--trajectory", "radial-single-shot"])
     assert done.returncode == 0, done.stderr

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from workers.partition import Partition, balanced_shares, interleaved_tiles, partition
+from blochmap.workers.partition import Partition, balanced_shares, interleaved_tiles, partition
 
 
 @pytest.mark.parametrize("n_voxels, n_ranks, n_tiles", [(1, 1, None), (10, 3, None), (953, 2, None),
