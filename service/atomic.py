@@ -7,7 +7,7 @@ older file of that name stays intact until the new one is complete. The temporar
 ``.<name>.tmp-<pid>-<random><suffix>``, because matplotlib picks the format from it; other
 writers do not, so that no temporary matches a pattern such as ``*.json`` or ``*.maps.h5`` that
 looks for finished files. Errors are the plain ``OSError`` of the failing call; service/io/
-turns them into an :class:`~service.errors.InputError` for its users.
+turns them into an :class:`~blochmap.service.errors.InputError` for its users.
 """
 from __future__ import annotations
 

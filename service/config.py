@@ -6,11 +6,10 @@ names below (e.g. ``steps = 12``, ``regularization = "wavelet"``, ``t1_init = 1.
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from dataclasses import dataclass, field
-from pathlib import Path
 
 from blochmap.service.errors import InputError
+from blochmap.service.io.raw import read_toml
 
 REGULARIZATIONS = ("l2", "wavelet")
 INITS = ("default", "pixelwise")
@@ -28,9 +27,9 @@ class ReconConfig:
     #: "auto": conjugate gradients with l2 regularization, FISTA with wavelets; "cg" (l2 only)
     #: or "fista" (the thesis's solver) explicitly (docs/reconstruction.md, measured accuracy)
     inner_solver: str = "auto"
-    first_inner: int = 10  #: FISTA iterations in the first Gauss–Newton step
-    max_inner: int = 300  #: cap of FISTA iterations, min(max_inner, first_inner·2^k)
-    power_iterations: int = 20  #: power iterations for the FISTA step size
+    first_inner: int = 10  #: inner (CG or FISTA) iterations in the first Gauss–Newton step
+    max_inner: int = 300  #: cap of inner iterations, min(max_inner, first_inner·2^k)
+    power_iterations: int = 20  #: power iterations for the FISTA step size (unused by CG)
     regularization: str = "l2"  #: "l2" (Tikhonov) or "wavelet" (joint l1-wavelet)
     wavelet_weight: float = 1.0  #: l1-wavelet weight relative to α_k
     smoothing: float = 0.1  #: μ of the high-frequency R1/R2 penalty (docs/reconstruction.md)
@@ -39,7 +38,6 @@ class ReconConfig:
     spokes_per_frame: int = 20  #: TRs binned per frame for single-shot data
     trs_per_frame: int = 5  #: TRs averaged per frame for multi-inversion data
     virtual_coils: int = 8  #: SVD coil compression target when there are more coils
-    coils_file: str | None = None  #: given coil maps instead of NLINV estimation
     b1_file: str | None = None  #: given relative B1 map (fixed)
     estimate_b1: bool = False  #: estimate B1 as a map (smooth)
     kss: float = 1.0  #: constant slice-profile flip-angle factor k_ss
@@ -118,12 +116,7 @@ def load_config(path: str | None, overrides: dict | None = None) -> ReconConfig:
     """Config from a TOML file (table ``[reconstruct]`` or top level) plus overrides."""
     values = {}
     if path:
-        try:
-            document = tomllib.loads(Path(path).read_text())
-        except OSError as error:
-            raise InputError(f"{path}: cannot read config ({error.strerror})") from None
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
-            raise InputError(f"{path}: is not valid TOML ({error})") from None
+        document = read_toml(path, "config file")
         values = dict(document.get("reconstruct", document))
         unknown = sorted(set(values) - FIELDS)
         if unknown:

@@ -171,14 +171,14 @@ def _images(values: dict, mask: np.ndarray) -> dict:
 
 def fit_bssfp(args) -> tuple[dict, dict]:
     """(maps, extra config) for the analytic IR-bSSFP baseline."""
-    from blochmap.service.reconstruct import sequence_of
+    from blochmap.service.frames import frame_images, sequence_of
     from blochmap.service.reconstruct_command import read_input
 
     if args.spokes_per_frame < 1:
         raise InputError(f"--spokes-per-frame must be at least 1, got {args.spokes_per_frame}")
     raw = read_input(args)
     flip_angle = fitting.constant_flip_angle(raw)
-    images, frame_of_tr = fitting.frame_images(raw, args.spokes_per_frame)
+    images, frame_of_tr = frame_images(raw, args.spokes_per_frame)
     signal, coils, rms = fitting.combine_coils(images)
     mask = signal_mask(rms[None], args.mask_fraction)
     b1 = io.read_b1_map(args.b1_map, raw.image_shape)[mask] if args.b1_map else 1.0

@@ -14,7 +14,7 @@ constant (for each candidate the linear amplitudes follow by least squares):
   ibSSFP_signal_model; Schmitt et al., MRM 2004): S(t) = S_ss − (S_ss + S0)·exp(−t/T1*), t the
   time since the inversion, averaged over the TRs binned into each frame, and the conversion to
   T1, T2, M0 with Gaussian error propagation (:func:`ir_bssfp_relaxation`). Raw IR-bSSFP data
-  become the fitted series with :func:`frame_images` (gridded frames) and :func:`combine_coils`
+  become the fitted series with :func:`blochmap.service.frames.frame_images` (gridded frames) and :func:`combine_coils`
   (one real signal per pixel).
 
 Uncertainties are the covariance σ²·(JᵀJ)⁻¹ at the solution with σ² = RSS/(n − k), the usual
@@ -232,29 +232,6 @@ def fit_se(data, te, offset: bool = False) -> FitResult:
 
 
 # --- IR-bSSFP three-parameter model -----------------------------------------------------------
-
-
-def frame_images(raw, spokes_per_frame: int) -> tuple[np.ndarray, np.ndarray]:
-    """(coil images (F, C, ny, nx) of the demodulated frames, frame of every TR (n_TR,))."""
-    from blochmap.service.config import ReconConfig
-    from blochmap.service.reconstruct import organise_frames
-    from blochmap.solver.fourier import CartesianFFT
-    from blochmap.solver.trajectory import grid_frames
-
-    frames = organise_frames(raw, ReconConfig(spokes_per_frame=spokes_per_frame))
-    ny, nx = raw.image_shape
-    if frames.trajectory is None:
-        images = CartesianFFT(frames.data.shape, frames.mask).adjoint(frames.data) / (ny * nx)
-    else:
-        n_frames, n_coils = frames.data.shape[:2]
-        data = frames.data.reshape(n_frames, n_coils, frames.spokes, frames.samples)
-        trajectory = frames.trajectory.reshape(n_frames, frames.spokes, frames.samples, 2)
-        if np.all(trajectory == trajectory[:1]):  # multi-inversion: one NUFFT plan for all frames
-            shared = data.reshape(1, n_frames * n_coils, frames.spokes, frames.samples)
-            images = grid_frames(shared, trajectory[:1], (ny, nx)).reshape(n_frames, n_coils, ny, nx)
-        else:
-            images = grid_frames(data, trajectory, (ny, nx))
-    return images, frames.frame_of_tr
 
 
 def combine_coils(images: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

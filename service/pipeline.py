@@ -95,7 +95,7 @@ def run_reconstruction(raw, config, output, b1_map=None, png=None, log=None, blo
                        normal_factory=None, slice_runner=None, nifti=None, protocol_file=None):
     """Reconstruct ``raw`` and write ``output`` (and a PNG quick-look and NIfTI maps when asked).
 
-    ``bloch_factory`` / ``normal_factory``: see :func:`service.reconstruct.reconstruct`
+    ``bloch_factory`` / ``normal_factory``: see :func:`blochmap.service.reconstruct.reconstruct`
     (None: the single-process defaults); ``slice_runner``: see :func:`reconstruct_slices`.
     Returns the list of per-slice Reconstructions.
     """

@@ -79,7 +79,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _sequence(args):
     if args.seq_file:
-        sequence = protocols.load(args.seq_file)
+        from blochmap.service import io
+
+        sequence = io.read_sequence_file(args.seq_file)
     else:
         pulse = PulseShape("sinc", args.rf_duration, args.bwtp, args.rf_window)
         builder = protocols.BUILDERS[args.seq]

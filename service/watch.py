@@ -379,8 +379,6 @@ CONFIG_TABLES = ("reconstruct", "watch", "protocol")
 """Tables of a watcher config (``--config``)."""
 SIDECAR_TABLES = ("reconstruct", "job", "protocol")
 """Tables of a sidecar ``INBOX/<stem>.toml``."""
-UNSUPPORTED_OPTIONS = {"coils_file": "blochmap reconstruct does not read it yet"}
-"""[reconstruct] fields the watcher refuses rather than pass on to be ignored."""
 FLIP_ANGLE_KEYS = ("flip_angle_deg", "flip_angles_deg")
 """One setting (constant or per-TR flip angle): a sidecar giving either replaces both."""
 B1_KEYS = ("b1_file", "estimate_b1")
@@ -399,10 +397,6 @@ def reconstruct_table(document: dict, what: str) -> dict:
         raise InputError(f"{what}: unknown option(s) {', '.join(unknown)} (tables: "
                          f"{', '.join(f'[{t}]' for t in CONFIG_TABLES)} in the config, "
                          f"{', '.join(f'[{t}]' for t in SIDECAR_TABLES)} in a sidecar)")
-    unsupported = sorted(set(table) & set(UNSUPPORTED_OPTIONS))
-    if unsupported:
-        name = unsupported[0]
-        raise InputError(f"{what}: {name} is not supported ({UNSUPPORTED_OPTIONS[name]})")
     return dict(table)
 
 

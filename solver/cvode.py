@@ -3,7 +3,7 @@
 One CVODE system holds a whole tile of voxels (and propagator columns), never one solve per
 voxel.  The system is non-stiff and oscillatory during RF, so Adams–Moulton is used with a
 matrix-free GMRES linear solver fed by the analytic Jacobian-vector product (the Jacobian of a
-linear ODE is its system matrix: see :func:`solver.bloch.linear_part`).  Integration never
+linear ODE is its system matrix: see :func:`blochmap.solver.bloch.linear_part`).  Integration never
 crosses a block boundary (``tstop``), because the RF envelope is discontinuous there.
 """
 from __future__ import annotations

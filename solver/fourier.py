@@ -269,3 +269,34 @@ def toeplitz_convolve(images: np.ndarray, spectrum: np.ndarray, workers: int = 1
         rows = scipy.fft.ifft(transformed, axis=-2, workers=workers)[..., :ny, :]
         result[frames] = scipy.fft.ifft(rows, axis=-1, workers=workers)[..., :nx]
     return result
+
+
+def edge_weights(trajectory: np.ndarray, image_shape, taper: float) -> np.ndarray:
+    """w(k) = 1 inside taper·k_max, Hann roll-off to 0 at k_max = N/2 (cycles/FOV)."""
+    k_max = min(image_shape) / 2
+    radius = np.linalg.norm(trajectory, axis=-1) / k_max
+    ramp = np.clip((radius - taper) / (1 - taper), 0, 1)
+    return np.cos(np.pi / 2 * ramp) ** 2
+
+
+class WeightedNUFFT(LinearOperator):
+    """√w·F: a NUFFT with per-sample data weights, normal FᴴwF by the Toeplitz embedding."""
+
+    def __init__(self, nufft: NUFFT, weights: np.ndarray):
+        super().__init__(nufft.ishape, nufft.oshape)
+        self.nufft = nufft
+        self.root = np.sqrt(weights)[:, None, :]
+        self._normal = ToeplitzNormal(nufft, weights)
+
+    def _apply(self, x):
+        return self.root * self.nufft(x)
+
+    def _adjoint(self, y):
+        return self.nufft.adjoint(self.root * y)
+
+    def normal(self) -> LinearOperator:
+        return self._normal
+
+    def weight_data(self, data: np.ndarray) -> np.ndarray:
+        """√w·y."""
+        return self.root * data

@@ -103,7 +103,7 @@ def high_frequency_weights(shape) -> np.ndarray:
 
 
 class MobaProblem:
-    """The IRGNM problem (see :mod:`solver.optimize`) of Bloch model-based reconstruction."""
+    """The IRGNM problem (see :mod:`blochmap.solver.optimize`) of Bloch model-based reconstruction."""
 
     def __init__(self, bloch, fourier: LinearOperator, data: np.ndarray, support: np.ndarray,
                  coil_weighting: LinearOperator, layout: MapLayout, initial: dict,
@@ -114,7 +114,7 @@ class MobaProblem:
         self.bloch = bloch
         self.fourier = fourier
         self.fourier_scale = float(fourier_scale)
-        #: FᴴF used in every FISTA iteration; a distributed version (frames split over MPI
+        #: FᴴF used in every inner (CG or FISTA) iteration; a distributed version (frames split over MPI
         #: ranks) may replace the Fourier operator's own (Toeplitz) normal.
         self.fourier_normal = fourier.normal() if fourier_normal is None else fourier_normal
         self.data = self.fourier_scale * np.asarray(data)

@@ -1,4 +1,4 @@
-"""IRGNM with FISTA for the linearized problems (thesis sec. "Solving the Inverse Problem").
+"""IRGNM with CG or FISTA for the linearized problems (thesis sec. "Solving the Inverse Problem").
 
 The algorithms never see MRI: a *problem* supplies
 
@@ -10,8 +10,9 @@ The algorithms never see MRI: a *problem* supplies
 
 Each Gauss–Newton step k solves
   min_z ½‖J(z − x_k) − (y − F(x_k))‖² + α_k/2‖Q(z − x_ref)‖² + g_k(z)
-with FISTA (Beck & Teboulle 2009), step 1/L from a power iteration on JᴴJ + α_k, and
-α_k = max(α_0/R^k, α_min), iterations min(max_inner, first_inner·2^k).
+by conjugate gradients on the normal equations (quadratic g: Tikhonov and the fixed
+penalty) or by FISTA (Beck & Teboulle 2009; any g with a prox), step 1/L from a power iteration
+on JᴴJ + α_k; α_k = max(α_0/R^k, α_min), inner iterations min(max_inner, first_inner·2^k).
 """
 from __future__ import annotations
 
@@ -29,8 +30,8 @@ class IrgnmSettings:
     alpha0: float = 1.0  #: initial regularization α_0
     reduction: float = 2.0  #: α_k = α_0 / reduction^k
     alpha_min: float = 1e-4  #: lower bound of α_k
-    first_inner: int = 10  #: FISTA iterations in step 0
-    max_inner: int = 300  #: cap of FISTA iterations
+    first_inner: int = 10  #: inner (CG or FISTA) iterations in step 0
+    max_inner: int = 300  #: cap of inner iterations
     power_iterations: int = 20  #: for the Lipschitz constant
     inner_solver: str = "fista"  #: "fista" (thesis; constraints, wavelets) or "cg" (l2 only)
 
@@ -38,7 +39,7 @@ class IrgnmSettings:
         if self.inner_solver not in ("fista", "cg"):
             raise ValueError(f"unknown inner solver {self.inner_solver!r} (fista, cg)")
         if self.steps < 1 or self.first_inner < 1 or self.max_inner < 1:
-            raise ValueError("IRGNM steps and FISTA iterations must be >= 1")
+            raise ValueError("IRGNM steps and inner iterations must be >= 1")
         if not self.alpha0 > 0 or not self.reduction >= 1 or self.alpha_min < 0:
             raise ValueError("need alpha0 > 0, reduction >= 1, alpha_min >= 0")
         if self.power_iterations < 1:
@@ -49,7 +50,7 @@ class IrgnmSettings:
         return max(self.alpha0 / self.reduction ** step, self.alpha_min)
 
     def inner(self, step: int) -> int:
-        """FISTA iterations of Gauss–Newton step k."""
+        """Inner (CG or FISTA) iterations of Gauss–Newton step k."""
         return int(min(self.max_inner, self.first_inner * 2 ** step))
 
 
@@ -185,7 +186,7 @@ def irgnm(problem, x0: np.ndarray, settings: IrgnmSettings, rng: np.random.Gener
         end = time.perf_counter()
         report = StepReport(step, alpha, float(np.linalg.norm(residual)),
                             settings.inner(step), end - start,
-                            {"linearize": linearized - start, "fista": end - linearized})
+                            {"linearize": linearized - start, "inner": end - linearized})
         reports.append(report)
         if callback is not None:
             callback(report)

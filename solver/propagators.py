@@ -126,7 +126,7 @@ def shaped_pulse(tissue: Tissue, pulse, integrator: BlockIntegrator) -> np.ndarr
     """Propagator of an RF pulse with relaxation during RF, phase 0, from one CVODE solve.
 
     The tile's V voxels × 4 columns (unit Mx, My, Mz inputs and the source column) form one
-    CVODE system of 48·V states.  ``pulse`` is a :class:`solver.sequence.RFPulse`.
+    CVODE system of 48·V states.  ``pulse`` is a :class:`blochmap.solver.sequence.RFPulse`.
     """
     n = tissue.size
     columns = 4

@@ -6,9 +6,6 @@ pulse (phase π) occupies [0, Trf]; the first TR starts at TR/2; every TR starts
 """
 from __future__ import annotations
 
-import json
-import tomllib
-from pathlib import Path
 
 import numpy as np
 
@@ -233,16 +230,11 @@ def _make_block(spec: dict, position: int):
                         "(inversion, pulse, free, readout, spoiler)")
 
 
-def load(path) -> Sequence:
-    """Read a sequence from a .toml or .json file (see :func:`from_dict`)."""
-    path = Path(path)
-    try:
-        text = path.read_bytes()
-        spec = tomllib.loads(text.decode()) if path.suffix == ".toml" else json.loads(text)
-    except (OSError, ValueError) as error:
-        raise SequenceError(f"{path}: cannot read sequence file ({error})") from None
-    spec = spec.get("sequence", spec)
+def from_document(document: dict) -> Sequence:
+    """A sequence from a parsed sequence file (TOML or JSON; blochmap.service.io reads it): its
+    ``sequence`` table or the top level, see :func:`from_dict`. Every error is a SequenceError."""
+    spec = document.get("sequence", document)
     try:
         return from_dict(spec)
-    except (KeyError, TypeError, ValueError) as error:
-        raise SequenceError(f"{path}: {error}") from None
+    except (KeyError, TypeError, ValueError, AttributeError) as error:
+        raise SequenceError(str(error)) from None

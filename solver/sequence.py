@@ -2,7 +2,7 @@
 
 All times in seconds, angles in radians (degrees are converted at the user interface only).
 A block starts where the previous one ended; a :class:`Readout` records Mx + i·My at that
-instant.  Builders for the sequences of the thesis are in :mod:`solver.protocols`.
+instant.  Builders for the sequences of the thesis are in :mod:`blochmap.solver.protocols`.
 """
 from __future__ import annotations
 

@@ -9,7 +9,7 @@ Two paths that agree to integration accuracy:
 * ``"direct"`` (path a): the augmented state is integrated with CVODE through every block.
 
 Signals are Mx + i·My; sensitivities are derivatives of the complex signal with respect to R1
-[s], R2 [s], M0 and B1, stacked in :class:`solver.parameters.Param` order.
+[s], R2 [s], M0 and B1, stacked in :class:`blochmap.solver.parameters.Param` order.
 """
 from __future__ import annotations
 

@@ -9,7 +9,7 @@ Use from a command::
                         normal_factory=world.normal_factory) ...
 
 Without an MPI launcher (plain ``blochmap``) or with one rank, mpi4py is not touched, the Bloch
-factory is the single-process :class:`solver.bloch_model.BlochSignalModel` and the normal
+factory is the single-process :class:`blochmap.solver.bloch_model.BlochSignalModel` and the normal
 factory None (the Fourier operator's own Toeplitz normal).  Leaving the block
 with an exception shuts the workers down with exit status 1.
 """

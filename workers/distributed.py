@@ -1,7 +1,7 @@
 """The Bloch signal model spread over MPI ranks: a drop-in for ``BlochSignalModel``.
 
 The support voxels are split into tiles (workers/partition.py); every rank, the coordinator
-included, simulates its tiles with :func:`solver.bloch_model.simulate_frames` and keeps their
+included, simulates its tiles with :func:`blochmap.solver.bloch_model.simulate_frames` and keeps their
 sensitivities.  ``jvp``/``vjp`` scatter the direction/residual columns of each rank's voxels and
 gather the pointwise products; sensitivities never leave their rank (thesis sec. "Derivative
 Operator and Its Adjoint": J and Jᴴ are pointwise in the voxels).  ``column_norms`` sums the

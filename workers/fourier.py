@@ -1,15 +1,15 @@
 """The Fourier normal operator FᴴF split by frames over MPI ranks: a drop-in for ToeplitzNormal.
 
 FᴴF of a radial NUFFT acts on every frame on its own (one point-spread function per frame,
-solver/fourier.py :class:`~solver.fourier.ToeplitzNormal`), so the frames are cut into
+solver/fourier.py :class:`~blochmap.solver.fourier.ToeplitzNormal`), so the frames are cut into
 contiguous blocks, one per rank (workers/partition.py ``balanced_shares``).  At set-up every
 worker receives the trajectory of its block and builds its own Toeplitz embedding (for a
 weighted NUFFT it receives the block of the already computed float32 spectrum instead, so the
 weights need not be recovered from √w).  Per application the coordinator sends every worker its
 frames of the coil images in complex64 (the Toeplitz convolution is single precision anyway),
 convolves its own block meanwhile and places the answers in frame order: one round trip per
-FISTA iteration, and the values do not depend on the rank count (every frame goes through the
-same single-precision operations, :func:`~solver.fourier.toeplitz_convolve`).
+inner (CG or FISTA) iteration, and the values do not depend on the rank count (every frame goes through the
+same single-precision operations, :func:`~blochmap.solver.fourier.toeplitz_convolve`).
 
 Bytes per application for a worker holding F_w frames of C coil images of ny × nx pixels:
 8·F_w·C·ny·nx sent and the same received.
@@ -65,7 +65,7 @@ def frame_blocks(n_frames: int, n_ranks: int) -> list[slice]:
 def distributed_normal(fourier, pool) -> LinearOperator:
     """FᴴF of ``fourier`` with its frames spread over ``pool``'s ranks (Cartesian: serial).
 
-    ``fourier`` is a :class:`~solver.fourier.NUFFT` or a weighted NUFFT (attribute ``nufft``,
+    ``fourier`` is a :class:`~blochmap.solver.fourier.NUFFT` or a weighted NUFFT (attribute ``nufft``,
     its normal a ToeplitzNormal built with the weights); anything else keeps its own normal.
     """
     if isinstance(fourier, NUFFT):
@@ -78,7 +78,7 @@ def distributed_normal(fourier, pool) -> LinearOperator:
 
 
 class DistributedToeplitzNormal(LinearOperator):
-    """:class:`~solver.fourier.ToeplitzNormal` values with the frames spread over the ranks.
+    """:class:`~blochmap.solver.fourier.ToeplitzNormal` values with the frames spread over the ranks.
 
     ``spectrum`` (F, 1, 2ny, 2nx) float32, if given, replaces the per-rank point-spread
     functions (weighted NUFFT).  ``stats`` counts calls, wall seconds, seconds of the

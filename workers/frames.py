@@ -30,7 +30,7 @@ class FrameBlock:
     """One rank's frames of JᴴJ at the current Gauss–Newton point (pure numpy, no MPI).
 
     ``toeplitz``: FᴴF of this block's coil images (complex64 in and out,
-    :meth:`workers.fourier.ToeplitzBlock.toeplitz`); ``signal`` (F_w, V), ``sensitivity``
+    :meth:`blochmap.workers.fourier.ToeplitzBlock.toeplitz`); ``signal`` (F_w, V), ``sensitivity``
     (P, F_w, V), ``m0`` (V,), ``support`` (ny, nx) bool, ``coils`` (C, ny, nx), ``scale`` c_F².
     """
 
@@ -66,7 +66,7 @@ def unpack(values: np.ndarray, n_params: int, n_voxels: int, coil_shape) -> tupl
 
 class DistributedJacobianNormal(LinearOperator):
     """JᴴJ of ``derivative`` (solver/moba.py ``_Derivative``) with the frames spread over the
-    ranks of ``normal`` (a :class:`~workers.fourier.DistributedToeplitzNormal`), whose frame
+    ranks of ``normal`` (a :class:`~blochmap.workers.fourier.DistributedToeplitzNormal`), whose frame
     blocks and Toeplitz blocks it reuses.  ``stats["normal"]`` counts calls, wall seconds, the
     coordinator's own block ("local"), its pointwise direction and gathering ("serial": W,
     Wᴴ, scaling) and the bytes moved; ``stats["load"]`` the per-step set-up."""

@@ -9,7 +9,7 @@ peer from a dead one.  Waits shorter than :data:`SPIN_SECONDS` poll without slee
 
 Failure semantics:
 
-* a worker that raises answers with an :class:`~workers.protocol.Error`; the coordinator raises
+* a worker that raises answers with an :class:`~blochmap.workers.protocol.Error`; the coordinator raises
   :class:`WorkerFailure` naming the rank and the cause, then shuts every worker down (exit 1);
 * a peer silent (no message, no heartbeat) for ``timeout`` seconds is taken as dead: the
   coordinator raises :class:`WorkerFailure` and aborts the job after reporting it; a worker whose
@@ -75,13 +75,13 @@ def timeout_from_environment(default: float = DEFAULT_TIMEOUT) -> float:
 
 
 SPIN_SECONDS = 0.03
-"""Waits shorter than this poll without sleeping (a sleep costs ≥ 0.1 ms, a FISTA iteration has
+"""Waits shorter than this poll without sleeping (a sleep costs ≥ 0.1 ms, a CG or FISTA iteration has
 six message hops of a few ms)."""
 
 
 def _pause(waited: float) -> None:
     """Pause between polls after ``waited`` seconds of waiting: none for :data:`SPIN_SECONDS`
-    (FISTA gaps), then 1 ms, 5 ms after 0.5 s (idle ranks cost ~1 % of a core)."""
+    (gaps between inner iterations), then 1 ms, 5 ms after 0.5 s (idle ranks cost ~1 % of a core)."""
     if waited >= SPIN_SECONDS:
         time.sleep(1e-3 if waited < 0.5 else 5e-3)
 

@@ -29,7 +29,7 @@ def assignment(n_slices: int, size: int) -> list[int]:
 def run_slices(slices: Sequence, config, b1_maps: Sequence, *, pool, job: SliceJob) -> list:
     """One result per slice, in order: workers get theirs first, then rank 0 runs its own.
 
-    A failing or silent worker raises :class:`workers.pool.WorkerFailure` (pool semantics).
+    A failing or silent worker raises :class:`blochmap.workers.pool.WorkerFailure` (pool semantics).
     """
     ranks = assignment(len(slices), pool.size)
     pending = {index: pool.send(rank, "run_slice", 0, (slices[index], config, b1_maps[index]))
@@ -43,7 +43,7 @@ def run_slices(slices: Sequence, config, b1_maps: Sequence, *, pool, job: SliceJ
 
 
 def slice_runner(pool, job: SliceJob | None) -> Callable | None:
-    """The runner for :func:`service.pipeline.reconstruct_slices`, or None without a job."""
+    """The runner for :func:`blochmap.service.pipeline.reconstruct_slices`, or None without a job."""
     if job is None or pool is None or pool.size == 1:
         return None
     return lambda slices, config, b1_maps: run_slices(slices, config, b1_maps, pool=pool, job=job)

@@ -1,19 +1,19 @@
 """File input and output of blochmap: raw k-space, maps, simulations, B1 maps and truths.
 
-One module per file format, around one raw-data model (:mod:`service.io.raw`, no file format
-in it); h5py is imported only inside this package, nibabel only in :mod:`service.io.nifti`.
+One module per file format, around one raw-data model (:mod:`blochmap.service.io.raw`, no file format
+in it); h5py is imported only inside this package, nibabel only in :mod:`blochmap.service.io.nifti`.
 
-* :mod:`~service.io.ismrmrd` — ISMRMRD HDF5 raw data (official ``ismrmrd`` package for the
+* :mod:`~blochmap.service.io.ismrmrd` — ISMRMRD HDF5 raw data (official ``ismrmrd`` package for the
   XML header and the flags; vectorised read of the acquisition table);
-* :mod:`~service.io.native` — blochmap's native HDF5 raw layout;
-* :mod:`~service.io.bart` — BART ``.cfl/.hdr`` arrays and radial raw data with a TOML protocol;
-* :mod:`~service.io.maps`, :mod:`~service.io.simulation` — the output files;
-* :mod:`~service.io.reference` — B1 maps, phantom truths, users' numpy files;
-* :mod:`~service.io.nifti` — NIfTI maps out and in (nibabel); :mod:`~service.io.foreign_maps` —
+* :mod:`~blochmap.service.io.native` — blochmap's native HDF5 raw layout;
+* :mod:`~blochmap.service.io.bart` — BART ``.cfl/.hdr`` arrays and radial raw data with a TOML protocol;
+* :mod:`~blochmap.service.io.maps`, :mod:`~blochmap.service.io.simulation` — the output files;
+* :mod:`~blochmap.service.io.reference` — B1 maps, phantom truths, users' numpy files;
+* :mod:`~blochmap.service.io.nifti` — NIfTI maps out and in (nibabel); :mod:`~blochmap.service.io.foreign_maps` —
   maps written by other tools (HDF5 /T1 /T2, NIfTI, BART cfl) for `blochmap analyze`;
-* :mod:`~service.io.files` — HDF5 helpers shared by the above.
+* :mod:`~blochmap.service.io.files` — HDF5 helpers shared by the above.
 
-Every problem with a user's file raises :class:`service.errors.InputError` with one line that
+Every problem with a user's file raises :class:`blochmap.service.errors.InputError` with one line that
 names the file and the field. Every file layout is documented in ``docs/formats.md``.
 """
 
@@ -34,7 +34,7 @@ from blochmap.service.io.maps import MAP_UNITS, MAPS_FORMAT, MAPS_VERSION, read_
 from blochmap.service.io.native import NATIVE_FORMAT, read_native, write_native
 from blochmap.service.io.raw import (HAMMING_WINDOW, MAX_IMAGE_SIZE, MIN_IMAGE_SIZE, PROTOCOL_KEYS,
                             RECEIVER_PHASES, Protocol, ProtocolTable, RawData, SliceGeometry,
-                            read_protocol, read_toml)
+                            read_protocol, read_sequence_file, read_toml)
 from blochmap.service.io.reference import Truth, read_b1_map, read_numpy, read_truth
 from blochmap.service.io.simulation import SENSITIVITY_UNITS, SIGNAL_UNITS, read_simulation, write_simulation
 
@@ -43,7 +43,7 @@ __all__ = [
     "NATIVE_FORMAT", "PROTOCOL_KEYS", "RECEIVER_PHASES", "SENSITIVITY_UNITS", "SIGNAL_UNITS",
     "Protocol", "ProtocolTable", "RawData", "SliceGeometry", "Truth", "package_version",
     "read_b1_map", "read_bart_raw", "read_cfl", "read_ismrmrd", "read_maps", "read_maps_attributes",
-    "read_native", "read_numpy", "read_protocol", "read_raw", "read_simulation", "read_toml",
+    "read_native", "read_numpy", "read_protocol", "read_raw", "read_sequence_file", "read_simulation", "read_toml",
     "read_truth", "write_cfl", "write_ismrmrd", "write_maps", "write_native", "write_simulation",
 ]
 

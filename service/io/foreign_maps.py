@@ -3,13 +3,13 @@
 :func:`read_any_maps` picks the reader by the file name and content (docs/formats.md, "Maps
 that analyze reads"):
 
-* ``*.nii``, ``*.nii.gz``: NIfTI maps (:mod:`service.io.nifti`); the path names the T1 map,
+* ``*.nii``, ``*.nii.gz``: NIfTI maps (:mod:`blochmap.service.io.nifti`); the path names the T1 map,
   ``T1.nii.gz`` or ``<stem>_T1.nii.gz``, and T2 (required) and M0 (optional) lie beside it,
   named by replacing that ``T1`` with ``T2`` / ``M0`` (``t1`` with ``t2`` / ``m0``);
 * ``*.cfl``, ``*.hdr`` (or a base with ``<base>.hdr`` beside it): BART arrays, named as the NIfTI
   files (``T1.cfl/.hdr``, ``<stem>_T1.cfl/.hdr`` …), dimensions (x, y, 1, …) with optional slices
   in BART's SLICE_DIM 13; T1 and T2 must be real (imaginary part ≤ 1e-6 of the largest value);
-* HDF5 with ``format = "blochmap-maps"``: :func:`service.io.maps.read_maps`;
+* HDF5 with ``format = "blochmap-maps"``: :func:`blochmap.service.io.maps.read_maps`;
 * any other HDF5 file with ``/T1`` and ``/T2`` datasets (and optional ``/M0``, ``/label``), such as
   the phantom truths or another tool's maps; a dataset attribute ``units`` of ``s`` or ``ms``
   is honoured, without one the values are seconds.

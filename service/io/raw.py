@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 import math
 import os
 import tomllib
@@ -25,6 +26,8 @@ from typing import Any, Iterator, Mapping
 import numpy as np
 
 from blochmap.service.errors import InputError
+from blochmap.solver import protocols
+from blochmap.solver.sequence import SequenceError
 
 # --- vocabulary and limits ----------------------------------------------------------------
 
@@ -505,6 +508,28 @@ def read_toml(path: str | os.PathLike, what: str = "TOML file") -> dict[str, Any
         raise InputError(f"{path}: cannot read the {what} ({error.strerror})") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
         raise InputError(f"{path}: is not valid TOML ({str(error).splitlines()[0]})") from None
+
+
+def read_sequence_file(path: str | os.PathLike):
+    """The sequence of a TOML or JSON sequence file (``blochmap simulate --seq-file``; format:
+    blochmap.solver.protocols.from_dict); any problem is one InputError line naming the file."""
+    path = Path(path)
+    if path.suffix == ".json":
+        try:
+            document = json.loads(path.read_bytes())
+        except OSError as error:
+            raise InputError(f"{path}: cannot read the sequence file ({error.strerror})") from None
+        except ValueError as error:
+            raise InputError(f"{path}: cannot read the sequence file: not valid JSON "
+                             f"({error})") from None
+    else:
+        document = read_toml(path, "sequence file")
+    if not isinstance(document, dict):
+        raise InputError(f"{path}: a sequence file holds a table, not {type(document).__name__}")
+    try:
+        return protocols.from_document(document)
+    except SequenceError as error:
+        raise InputError(f"{path}: {error}") from None
 
 
 def read_protocol(source: str | os.PathLike | Mapping[str, Any] | ProtocolTable | None) -> ProtocolTable | None:

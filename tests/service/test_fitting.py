@@ -178,7 +178,7 @@ def test_fit_command_rejects_variable_flip_angles(tmp_path, capsys):
 
 def test_pixelwise_initial_falls_back_to_the_defaults_for_variable_flip_angles():
     from blochmap.service.config import ReconConfig
-    from blochmap.service.reconstruct import pixelwise_initial
+    from blochmap.service.initial import pixelwise_initial
 
     config = ReconConfig(init="pixelwise", t1_init=1.2, t2_init=0.08)
     support = np.zeros((16, 16), bool)

@@ -22,7 +22,8 @@ from blochmap.service.config import ReconConfig
 from blochmap.service.errors import InputError
 from blochmap.service.phantom import PhantomSpec, SequenceSpec, make_phantom, make_slices
 from blochmap.service.pipeline import run_reconstruction
-from blochmap.service.reconstruct import organise_frames, receiver_phases, reconstruct
+from blochmap.service.frames import organise_frames, receiver_phases
+from blochmap.service.reconstruct import reconstruct
 
 SHARED = Path(os.environ.get("BLOCHMAP_SHARED_DATA",
                              Path(__file__).resolve().parents[3] / "shared" / "data"))

@@ -125,7 +125,7 @@ def test_names_of_outputs_sidecars_and_reasons(tmp_path):
 
 def test_toml_text_round_trips_a_config(tmp_path):
     config = load_config(None, {"steps": 3, "scales": {"R1": 2.0}, "regularization": "wavelet",
-                                "coils_file": "a \"quoted\"\nname ü.h5"})
+                                "b1_file": "a \"quoted\"\nname ü.h5"})
     path = tmp_path / "c.toml"
     path.write_text(toml_text("reconstruct", config.to_dict()), encoding="utf-8")
     assert load_config(str(path)) == config
@@ -411,7 +411,7 @@ def test_without_protocol_keys_the_child_gets_no_protocol_file(inbox):
     (b"[protocol]\nflip_angles_deg = [30, 200]\n", "between 0 and 180"),
     (b"[protocol]\ntr_s = '4.5 ms'\n", "tr_s must be a number"),
     (b"protocol = 3\n", "[protocol] must be a table"),
-    (b"[reconstruct]\ncoils_file = 'c.h5'\n", "coils_file is not supported"),
+    (b"[reconstruct]\ncoils_file = 'c.h5'\n", "unknown option(s) coils_file"),
 ])
 def test_a_bad_protocol_in_a_sidecar_fails_its_job_only(inbox, sidecar, message):
     drop(inbox, "a.h5", b"scan a")
@@ -430,7 +430,7 @@ def test_a_bad_protocol_in_a_sidecar_fails_its_job_only(inbox, sidecar, message)
     ("[protocol]\ntr = 0.005\n", "unknown protocol key(s) tr"),
     ("[protocol]\nte_s = -1\n", "te_s must be positive"),
     ("tr_s = 0.005\n", "unknown option(s) tr_s"),
-    ("[reconstruct]\ncoils_file = 'c.h5'\n", "coils_file is not supported"),
+    ("[reconstruct]\ncoils_file = 'c.h5'\n", "unknown option(s) coils_file"),
     ("[reconstruct]\nb1_file = 'missing.h5'\n", "is not an existing file"),
     ("[watch]\nnifti = 'yes'\n", "nifti must be true or false"),
 ])

@@ -1,15 +1,11 @@
 """Sequence blocks, builders and sequence files: timing, validation and readable errors."""
-import json
-
 import numpy as np
 import pytest
 
 from blochmap.solver import protocols
-from blochmap.solver.parameters import Tissue
 from blochmap.solver.pulses import PulseShape
 from blochmap.solver.sequence import (FreePrecession, Inversion, Readout, RFPulse, Sequence,
-                             SequenceError, Spoiler)
-from blochmap.solver.simulate import simulate
+                                      SequenceError)
 
 TR, TE, FLIP = 4.5e-3, 2.25e-3, np.radians(45.0)
 SINC = PulseShape("sinc", 0.9e-3, 3.5, 0.46)
@@ -94,68 +90,7 @@ def test_negative_tr_in_ir_bssfp_is_rejected():
         protocols.ir_bssfp(-TR, TE, FLIP, 5, SINC)
 
 
-# --- sequence files -------------------------------------------------------------------------
-
-NAMED_TOML = """
-[sequence]
-type = "ir-bssfp"
-tr = 0.0045
-te = 0.00225
-flip_angle_deg = 45
-repetitions = 12
-rf_duration = 0.0009
-bwtp = 3.5
-shape = "sinc"
-"""
-
-EXPLICIT_TOML = """
-[sequence]
-name = "two-tr-ir-bssfp"
-blocks = [
-  { type = "inversion" },
-  { type = "pulse", flip_angle_deg = 22.5, phase_deg = 180, duration = 0.0009 },
-  { type = "free", time = 0.00135 },
-  { type = "pulse", flip_angle_deg = 45, duration = 0.0009 },
-  { type = "free", time = 0.00135 },
-  { type = "readout" },
-  { type = "free", time = 0.00225 },
-  { type = "pulse", flip_angle_deg = 45, phase_deg = 180, duration = 0.0009, bwtp = 3.5 },
-  { type = "free", time = 0.00135 },
-  { type = "readout" },
-  { type = "spoiler" },
-]
-"""
-
-
-def test_load_named_protocol_from_toml_and_json(tmp_path):
-    expected = protocols.ir_bssfp(TR, TE, FLIP, 12, SINC)
-    toml_file = tmp_path / "ir-bssfp.toml"
-    toml_file.write_text(NAMED_TOML)
-    json_file = tmp_path / "ir-bssfp.json"
-    json_file.write_text(json.dumps({"type": "ir-bssfp", "tr": TR, "te": TE,
-                                     "flip_angle_deg": 45, "repetitions": 12,
-                                     "rf_duration": 0.0009, "bwtp": 3.5, "shape": "sinc"}))
-    assert protocols.load(toml_file) == expected
-    assert protocols.load(json_file) == expected
-
-
-def test_load_explicit_blocks_from_toml_and_json(tmp_path):
-    """Explicit blocks of two IR-bSSFP TRs simulate like the builder's sequence."""
-    toml_file = tmp_path / "blocks.toml"
-    toml_file.write_text(EXPLICIT_TOML)
-    import tomllib
-
-    json_file = tmp_path / "blocks.json"
-    json_file.write_text(json.dumps(tomllib.loads(EXPLICIT_TOML)))
-    from_toml, from_json = protocols.load(toml_file), protocols.load(json_file)
-    assert from_toml == from_json
-    assert from_toml.name == "two-tr-ir-bssfp" and from_toml.n_readouts == 2
-    assert isinstance(from_toml.blocks[-1], Spoiler)
-    tissue = Tissue.from_times([1.0, 0.5], [0.1, 0.04], off_resonance=[0.0, 60.0])
-    built = simulate(protocols.ir_bssfp(TR, TE, FLIP, 2, SINC), tissue)
-    loaded = simulate(from_toml, tissue)
-    assert np.max(np.abs(loaded.signal - built.signal)) < 1e-10
-    assert np.max(np.abs(loaded.sensitivity - built.sensitivity)) < 1e-9
+# --- sequence documents (files are read by blochmap.service.io: tests/service/test_sequence_files.py)
 
 
 @pytest.mark.parametrize("spec, expected", [
@@ -169,33 +104,21 @@ def test_from_dict_builds_named_protocols(spec, expected):
     assert protocols.from_dict(spec) == expected
 
 
-@pytest.mark.parametrize("text, suffix, words", [
-    ('[sequence]\ntype = "ir-bssfp"\nte = 0.002\nflip_angle_deg = 45\nrepetitions = 5\n',
-     ".toml", ["'tr'", "missing"]),
-    ('{"type": "spiral", "tr": 0.005}', ".json", ["unknown sequence type", "spiral"]),
-    ('{"blocks": [{"type": "gradient"}, {"type": "readout"}]}', ".json",
-     ["block 0", "gradient"]),
-    ('[sequence\ntype = ', ".toml", ["cannot read"]),
-    ('{"type": "ir-bssfp", "tr": 0.003, "te": 0.004, "flip_angle_deg": 45, "repetitions": 5}',
-     ".json", ["TE", "longer than TR"]),
+def test_from_document_takes_the_sequence_table_or_the_top_level():
+    spec = {"type": "ir-bssfp", "tr": TR, "te": TE, "flip_angle_deg": 45, "repetitions": 12,
+            "rf_duration": 0.0009, "bwtp": 3.5, "shape": "sinc"}
+    expected = protocols.ir_bssfp(TR, TE, FLIP, 12, SINC)
+    assert protocols.from_document({"sequence": spec}) == expected
+    assert protocols.from_document(spec) == expected
+
+
+@pytest.mark.parametrize("spec, words", [
+    ({"type": "ir-bssfp", "te": 0.002, "flip_angle_deg": 45, "repetitions": 5}, ["'tr'"]),
+    ({"type": "spiral", "tr": 0.005}, ["unknown sequence type", "spiral"]),
+    ({"blocks": [{"type": "pulse", "duration": 0.001}, {"type": "readout"}]},
+     ["flip_angle_deg", "missing"]),
 ])
-def test_bad_sequence_files_raise_readable_errors(tmp_path, text, suffix, words):
-    path = tmp_path / f"sequence{suffix}"
-    path.write_text(text)
+def test_from_document_errors_are_sequence_errors(spec, words):
     with pytest.raises(SequenceError) as error:
-        protocols.load(path)
-    assert_readable(error, *words, path=path)
-
-
-def test_missing_sequence_file_raises_sequence_error(tmp_path):
-    with pytest.raises(SequenceError) as error:
-        protocols.load(tmp_path / "absent.toml")
-    assert_readable(error, "cannot read", path=tmp_path / "absent.toml")
-
-
-def test_explicit_block_without_flip_angle_is_named(tmp_path):
-    path = tmp_path / "blocks.json"
-    path.write_text('{"blocks": [{"type": "pulse", "duration": 0.001}, {"type": "readout"}]}')
-    with pytest.raises(SequenceError) as error:
-        protocols.load(path)
-    assert_readable(error, "flip_angle_deg", "missing", path=path)
+        protocols.from_document({"sequence": spec})
+    assert_readable(error, *words)

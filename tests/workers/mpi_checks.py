@@ -108,7 +108,7 @@ def radial_trajectory(n_frames: int, spokes: int, samples: int, size: int) -> np
 
 def check_normal(pool) -> dict:
     """Frame-split FᴴF vs the serial Toeplitz normal, Hermitian test, one rank vs this count."""
-    from blochmap.service.reconstruct import WeightedNUFFT
+    from blochmap.solver.fourier import WeightedNUFFT
 
     rng = np.random.default_rng(2)
     n_frames, n_coils, size = 7, 3, 16

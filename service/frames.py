@@ -1,0 +1,203 @@
+"""Raw acquisitions → frames: binning of TRs, receiver-phase demodulation, spoke averaging,
+SVD coil compression, the Fourier operator of the frames, its normalisation, and the quick
+gridding that gives the first support and the data scale.
+
+Used by the reconstruction (service/reconstruct.py), the pixel-wise initialisation
+(service/initial.py) and the pixel-wise fits (service/fitting.py); it imports none of them.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from blochmap.service.conditioning import decide_receiver_phase
+from blochmap.service.config import ReconConfig
+from blochmap.service.errors import InputError
+from blochmap.solver import protocols
+from blochmap.solver.coils import root_sum_of_squares, svd_coil_compression
+from blochmap.solver.fourier import NUFFT, CartesianFFT, WeightedNUFFT, edge_weights
+from blochmap.solver.optimize import largest_eigenvalue
+from blochmap.solver.pulses import PulseShape
+from blochmap.solver.trajectory import grid_frames
+
+
+@dataclass(frozen=True)
+class Frames:
+    """Acquisitions organised per frame.
+
+    data: (F, C, S) complex; trajectory: (F, S, 2) [cycles/FOV] or None (Cartesian);
+    mask: (F, 1, ny, nx) Cartesian sampling mask or None; frame_of_tr: (n_TR,) frame per TR
+    (−1 unused); spokes: spokes per frame; samples: samples per spoke.
+    """
+
+    data: np.ndarray
+    trajectory: np.ndarray | None
+    mask: np.ndarray | None
+    frame_of_tr: np.ndarray
+    spokes: int
+    samples: int
+
+
+def sequence_of(raw):
+    """The IR-bSSFP sequence described by the protocol of ``raw``."""
+    p = raw.protocol
+    pulse = PulseShape("sinc", p.rf_duration, p.bwtp, p.rf_window)
+    angles = np.radians(p.flip_angles()) if p.variable_flip_angles else np.radians(p.flip_angle_deg)
+    return protocols.ir_bssfp(p.tr, p.te, angles, p.n_repetitions, pulse)
+
+
+def receiver_phases(raw) -> np.ndarray:
+    """RF phase of every TR (0, π, 0, … for IR-bSSFP), used to demodulate the data."""
+    return sequence_of(raw).receiver_phases()
+
+
+def organise_frames(raw, config: ReconConfig) -> Frames:
+    """Group acquisitions into frames; data of receiver phase "fixed" are demodulated with the
+    RF phase of their TR ("rf" data arrive demodulated; "auto" is decided from the data,
+    service/conditioning.py).
+
+    Single shot (one spoke per TR): ``spokes_per_frame`` consecutive TRs form a frame and the
+    model averages their signals.  Multi-inversion (every TR sees all spokes): ``trs_per_frame``
+    consecutive TRs form a frame; the repeated acquisitions of each spoke in a frame are
+    averaged, which is exact for the frame-averaged signal model (the model is linear in the
+    signal) and divides the work per iteration by ``trs_per_frame``.
+    """
+    repetition = raw.repetition
+    n_tr = raw.protocol.n_repetitions
+    per_tr = np.bincount(repetition, minlength=n_tr)
+    multi = per_tr.max() > 1
+    tr_per_frame = config.trs_per_frame if multi else config.spokes_per_frame
+    n_frames = n_tr // tr_per_frame
+    if n_frames < 1:
+        raise InputError(f"{raw.source}: {n_tr} TRs cannot fill one frame of {tr_per_frame} TRs")
+    frame_of_tr = np.arange(n_tr) // tr_per_frame
+    frame_of_tr[frame_of_tr >= n_frames] = -1
+    frame = frame_of_tr[repetition]
+    phases = receiver_phases(raw)
+    kspace = raw.kspace
+    if decide_receiver_phase(raw, phases).convention == "fixed":
+        kspace = raw.kspace * np.exp(-1j * phases)[repetition, None, None]
+    used = frame >= 0
+    # one group per (frame, spoke); single shot: every acquisition is its own spoke
+    spoke_key = (raw.inversion * (raw.spoke.max() + 1) + raw.spoke) if multi else repetition
+    groups, group_of = np.unique(np.stack([frame[used], spoke_key[used]]), axis=1,
+                                 return_inverse=True)
+    counts = np.bincount(group_of)
+    if np.any(counts != counts[0]):
+        raise InputError(f"{raw.source}: spokes repeat unevenly within frames "
+                         f"({sorted(set(counts))} acquisitions per spoke and frame)")
+    averaged = np.zeros((groups.shape[1], raw.n_coils, raw.n_samples), complex)
+    np.add.at(averaged, group_of, kspace[used])
+    averaged /= counts[0]
+    first = np.zeros(groups.shape[1], int)
+    first[group_of[::-1]] = np.flatnonzero(used)[::-1]
+    per_frame = np.bincount(groups[0], minlength=n_frames)
+    if np.any(per_frame != per_frame[0]) or per_frame[0] == 0:
+        raise InputError(f"{raw.source}: frames have unequal numbers of spokes "
+                         f"{sorted(set(per_frame))}")
+    spokes = int(per_frame[0])
+    data = np.moveaxis(averaged.reshape(n_frames, spokes, raw.n_coils, raw.n_samples), 2, 1)
+    if raw.trajectory is None:
+        return _cartesian_frames(raw, first, data, frame_of_tr, n_frames, spokes)
+    trajectory = raw.trajectory[first].reshape(n_frames, spokes * raw.n_samples, 2)
+    return Frames(data.reshape(n_frames, raw.n_coils, -1), trajectory.astype(float), None,
+                  frame_of_tr, spokes, raw.n_samples)
+
+
+def _cartesian_frames(raw, order, data, frame_of_tr, n_frames, spokes) -> Frames:
+    ny, nx = raw.image_shape
+    if raw.n_samples != nx:
+        raise InputError(f"{raw.source}: Cartesian readouts have {raw.n_samples} samples, "
+                         f"expected {nx} (no oversampling)")
+    lines = raw.spoke[order].reshape(n_frames, spokes)
+    grid = np.zeros((n_frames, raw.n_coils, ny, nx), complex)
+    mask = np.zeros((n_frames, 1, ny, nx))
+    frames = np.arange(n_frames)[:, None]
+    grid[frames, :, lines] = np.moveaxis(data, 1, 2)
+    mask[frames, 0, lines] = 1.0
+    return Frames(grid, None, mask, frame_of_tr, spokes, raw.n_samples)
+
+
+def compress_coils(frames: Frames, config: ReconConfig, log) -> Frames:
+    """SVD coil compression to ``virtual_coils`` when there are more physical coils."""
+    n_coils = frames.data.shape[1]
+    if n_coils <= config.virtual_coils:
+        return frames
+    compression = svd_coil_compression(frames.data, config.virtual_coils, coil_axis=1)
+    log(f"coil compression {n_coils} → {config.virtual_coils} virtual coils, "
+        f"{100 * compression.energy_retained:.2f}% energy kept")
+    return Frames(compression.data, frames.trajectory, frames.mask, frames.frame_of_tr,
+                  frames.spokes, frames.samples)
+
+
+def fourier_operator(frames: Frames, image_shape, taper: float = 1.0):
+    """NUFFT (radial) or masked FFT (Cartesian) from (F, C, ny, nx) images to the data.
+
+    ``taper`` < 1 weights the radial data term with a Hann roll-off from taper·k_max to k_max
+    (k-space edge filter): the outermost k-space, where a pixel model cannot follow sub-pixel
+    edges, counts less.
+    """
+    n_frames, n_coils = frames.data.shape[:2]
+    shape = (n_frames, n_coils, *image_shape)
+    if frames.trajectory is None:
+        return CartesianFFT(shape, frames.mask)
+    nufft = NUFFT(frames.trajectory, shape)
+    if taper >= 1.0:
+        return nufft
+    return WeightedNUFFT(nufft, edge_weights(frames.trajectory, image_shape, taper))
+
+
+def fourier_normalisation(frames: Frames, image_shape, rng) -> float:
+    """c_F = 1/sqrt(λ_max(FᴴF)) of the first frame (one coil)."""
+    one = (1, 1, *image_shape)
+    if frames.trajectory is None:
+        operator = CartesianFFT(one, frames.mask[:1])
+    else:
+        operator = NUFFT(frames.trajectory[:1], one)
+    normal = operator.normal()
+    return 1.0 / np.sqrt(largest_eigenvalue(normal, one, 30, rng))
+
+
+def gridded_magnitude(frames: Frames, image_shape) -> np.ndarray:
+    """Coil-combined magnitude (ny, nx) of the second half of the frames gridded together.
+
+    All spokes of those frames form one well-sampled k-space (the demodulated signal does not
+    change sign after the inversion's zero crossing), good enough for a mask and data scaling.
+    """
+    ny, nx = image_shape
+    late = slice(frames.data.shape[0] // 2, None)
+    if frames.trajectory is None:
+        images = CartesianFFT(frames.data[late].shape, frames.mask[late]).adjoint(
+            frames.data[late]) / (ny * nx)
+        return np.mean(root_sum_of_squares(images, coil_axis=1), axis=0)
+    n_coils = frames.data.shape[1]
+    data = np.moveaxis(frames.data[late], 1, 0).reshape(1, n_coils, -1, frames.samples)
+    trajectory = frames.trajectory[late].reshape(1, -1, frames.samples, 2)
+    return grid_frames(data, trajectory, image_shape, combine_coils=True)[0]
+
+
+def support_mask(magnitude: np.ndarray, threshold: float) -> np.ndarray:
+    """Voxels worth simulating: gridded magnitude above threshold × 99th percentile, dilated."""
+    level = np.percentile(magnitude, 99)
+    mask = magnitude > threshold * level
+    return ndimage.binary_dilation(mask, iterations=1)
+
+
+def frame_images(raw, spokes_per_frame: int) -> tuple[np.ndarray, np.ndarray]:
+    """(coil images (F, C, ny, nx) of the demodulated frames, frame of every TR (n_TR,))."""
+    frames = organise_frames(raw, ReconConfig(spokes_per_frame=spokes_per_frame))
+    ny, nx = raw.image_shape
+    if frames.trajectory is None:
+        images = CartesianFFT(frames.data.shape, frames.mask).adjoint(frames.data) / (ny * nx)
+    else:
+        n_frames, n_coils = frames.data.shape[:2]
+        data = frames.data.reshape(n_frames, n_coils, frames.spokes, frames.samples)
+        trajectory = frames.trajectory.reshape(n_frames, frames.spokes, frames.samples, 2)
+        if np.all(trajectory == trajectory[:1]):  # multi-inversion: one NUFFT plan for all frames
+            shared = data.reshape(1, n_frames * n_coils, frames.spokes, frames.samples)
+            images = grid_frames(shared, trajectory[:1], (ny, nx)).reshape(n_frames, n_coils, ny, nx)
+        else:
+            images = grid_frames(data, trajectory, (ny, nx))
+    return images, frames.frame_of_tr

@@ -1,0 +1,126 @@
+"""Sequence files (TOML/JSON, ``blochmap simulate --seq-file``) read by blochmap.service.io:
+the sequences they describe and one readable error line for every bad file."""
+import json
+
+import numpy as np
+import pytest
+
+from blochmap.service import io
+from blochmap.service.errors import InputError
+from blochmap.solver import protocols
+from blochmap.solver.parameters import Tissue
+from blochmap.solver.pulses import PulseShape
+from blochmap.solver.sequence import Spoiler
+from blochmap.solver.simulate import simulate
+
+TR, TE, FLIP = 4.5e-3, 2.25e-3, np.radians(45.0)
+SINC = PulseShape("sinc", 0.9e-3, 3.5, 0.46)
+
+
+def assert_readable(error: pytest.ExceptionInfo, *words, path=None) -> None:
+    """One line naming what is wrong and the file (words looked for outside the path)."""
+    message = str(error.value)
+    assert message and "\n" not in message and "Traceback" not in message
+    if path is not None:
+        assert str(path) in message, message
+        message = message.replace(str(path), "")
+    for word in words:
+        assert word in message, message
+
+
+# --- sequence files (blochmap simulate --seq-file) -------------------------------------------------------------------------
+
+NAMED_TOML = """
+[sequence]
+type = "ir-bssfp"
+tr = 0.0045
+te = 0.00225
+flip_angle_deg = 45
+repetitions = 12
+rf_duration = 0.0009
+bwtp = 3.5
+shape = "sinc"
+"""
+
+EXPLICIT_TOML = """
+[sequence]
+name = "two-tr-ir-bssfp"
+blocks = [
+  { type = "inversion" },
+  { type = "pulse", flip_angle_deg = 22.5, phase_deg = 180, duration = 0.0009 },
+  { type = "free", time = 0.00135 },
+  { type = "pulse", flip_angle_deg = 45, duration = 0.0009 },
+  { type = "free", time = 0.00135 },
+  { type = "readout" },
+  { type = "free", time = 0.00225 },
+  { type = "pulse", flip_angle_deg = 45, phase_deg = 180, duration = 0.0009, bwtp = 3.5 },
+  { type = "free", time = 0.00135 },
+  { type = "readout" },
+  { type = "spoiler" },
+]
+"""
+
+
+def test_load_named_protocol_from_toml_and_json(tmp_path):
+    expected = protocols.ir_bssfp(TR, TE, FLIP, 12, SINC)
+    toml_file = tmp_path / "ir-bssfp.toml"
+    toml_file.write_text(NAMED_TOML)
+    json_file = tmp_path / "ir-bssfp.json"
+    json_file.write_text(json.dumps({"type": "ir-bssfp", "tr": TR, "te": TE,
+                                     "flip_angle_deg": 45, "repetitions": 12,
+                                     "rf_duration": 0.0009, "bwtp": 3.5, "shape": "sinc"}))
+    assert io.read_sequence_file(toml_file) == expected
+    assert io.read_sequence_file(json_file) == expected
+
+
+def test_load_explicit_blocks_from_toml_and_json(tmp_path):
+    """Explicit blocks of two IR-bSSFP TRs simulate like the builder's sequence."""
+    toml_file = tmp_path / "blocks.toml"
+    toml_file.write_text(EXPLICIT_TOML)
+    import tomllib
+
+    json_file = tmp_path / "blocks.json"
+    json_file.write_text(json.dumps(tomllib.loads(EXPLICIT_TOML)))
+    from_toml, from_json = io.read_sequence_file(toml_file), io.read_sequence_file(json_file)
+    assert from_toml == from_json
+    assert from_toml.name == "two-tr-ir-bssfp" and from_toml.n_readouts == 2
+    assert isinstance(from_toml.blocks[-1], Spoiler)
+    tissue = Tissue.from_times([1.0, 0.5], [0.1, 0.04], off_resonance=[0.0, 60.0])
+    built = simulate(protocols.ir_bssfp(TR, TE, FLIP, 2, SINC), tissue)
+    loaded = simulate(from_toml, tissue)
+    assert np.max(np.abs(loaded.signal - built.signal)) < 1e-10
+    assert np.max(np.abs(loaded.sensitivity - built.sensitivity)) < 1e-9
+
+
+@pytest.mark.parametrize("text, suffix, words", [
+    ('[sequence]\ntype = "ir-bssfp"\nte = 0.002\nflip_angle_deg = 45\nrepetitions = 5\n',
+     ".toml", ["'tr'", "missing"]),
+    ('{"type": "spiral", "tr": 0.005}', ".json", ["unknown sequence type", "spiral"]),
+    ('{"blocks": [{"type": "gradient"}, {"type": "readout"}]}', ".json",
+     ["block 0", "gradient"]),
+    ('[sequence\ntype = ', ".toml", ["not valid TOML"]),
+    ('{"type": ', ".json", ["not valid JSON"]),
+    ('[1, 2]', ".json", ["holds a table", "list"]),
+    ('{"type": "ir-bssfp", "tr": 0.003, "te": 0.004, "flip_angle_deg": 45, "repetitions": 5}',
+     ".json", ["TE", "longer than TR"]),
+])
+def test_bad_sequence_files_raise_readable_errors(tmp_path, text, suffix, words):
+    path = tmp_path / f"sequence{suffix}"
+    path.write_text(text)
+    with pytest.raises(InputError) as error:
+        io.read_sequence_file(path)
+    assert_readable(error, *words, path=path)
+
+
+def test_missing_sequence_file_is_one_line(tmp_path):
+    with pytest.raises(InputError) as error:
+        io.read_sequence_file(tmp_path / "absent.toml")
+    assert_readable(error, "no such sequence file", path=tmp_path / "absent.toml")
+
+
+def test_explicit_block_without_flip_angle_is_named(tmp_path):
+    path = tmp_path / "blocks.json"
+    path.write_text('{"blocks": [{"type": "pulse", "duration": 0.001}, {"type": "readout"}]}')
+    with pytest.raises(InputError) as error:
+        io.read_sequence_file(path)
+    assert_readable(error, "flip_angle_deg", "missing", path=path)
