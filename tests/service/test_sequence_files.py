@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+from helpers.messages import assert_readable
 
 from blochmap.service import io
 from blochmap.service.errors import InputError
@@ -15,17 +16,6 @@ from blochmap.solver.simulate import simulate
 
 TR, TE, FLIP = 4.5e-3, 2.25e-3, np.radians(45.0)
 SINC = PulseShape("sinc", 0.9e-3, 3.5, 0.46)
-
-
-def assert_readable(error: pytest.ExceptionInfo, *words, path=None) -> None:
-    """One line naming what is wrong and the file (words looked for outside the path)."""
-    message = str(error.value)
-    assert message and "\n" not in message and "Traceback" not in message
-    if path is not None:
-        assert str(path) in message, message
-        message = message.replace(str(path), "")
-    for word in words:
-        assert word in message, message
 
 
 # --- sequence files (blochmap simulate --seq-file) -------------------------------------------------------------------------

@@ -1,6 +1,7 @@
 """Sequence blocks, builders and sequence files: timing, validation and readable errors."""
 import numpy as np
 import pytest
+from helpers.messages import assert_readable
 
 from blochmap.solver import protocols
 from blochmap.solver.pulses import PulseShape
@@ -9,18 +10,6 @@ from blochmap.solver.sequence import (FreePrecession, Inversion, Readout, RFPuls
 
 TR, TE, FLIP = 4.5e-3, 2.25e-3, np.radians(45.0)
 SINC = PulseShape("sinc", 0.9e-3, 3.5, 0.46)
-
-
-def assert_readable(error: pytest.ExceptionInfo, *words, path=None) -> None:
-    """One line of text naming what is wrong (and the file, if ``path``; words are looked for
-    outside the file's path, which contains the test's name)."""
-    message = str(error.value)
-    assert message and "\n" not in message and "Traceback" not in message
-    if path is not None:
-        assert str(path) in message, message
-        message = message.replace(str(path), "")
-    for word in words:
-        assert word in message, message
 
 
 # --- timing ---------------------------------------------------------------------------------
