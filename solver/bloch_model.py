@@ -5,11 +5,13 @@ s_f(v) = Σ_n B[f, n]·S_n(v) with S_n the signal (M0 = 1) at TR n and B a frame
 (each frame the mean of the TRs whose spokes it combines; thesis sec. "Undersampled Data").
 ``linearize`` simulates and keeps ∂s/∂(R1, R2[, B1]); ``jvp`` and ``vjp`` are then cheap
 pointwise products (thesis sec. "Derivative Operator and Its Adjoint").
-A distributed implementation (workers/) provides the same four methods.
+:class:`BlochModel` is what a model must provide; the distributed one (workers/distributed.py)
+spreads the voxels over MPI ranks.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -81,12 +83,58 @@ def simulate_frames(setup: BlochSetup, r1, r2, b1):
     return signal, sensitivity
 
 
+class FrameSensitivities:
+    """∂s_f/∂p (P, F, V) of voxels at one point and the pointwise products J and Jᴴ need."""
+
+    def __init__(self, sensitivity: np.ndarray):
+        self.sensitivity = sensitivity
+
+    def jvp(self, direction: np.ndarray) -> np.ndarray:
+        """Σ_p ∂s/∂p · d_p for d of shape (n_params, V) → (F, V)."""
+        return np.einsum("pfv,pv->fv", self.sensitivity, direction)
+
+    def vjp(self, residual: np.ndarray) -> np.ndarray:
+        """Σ_f conj(∂s_f/∂p) · r_f for r of shape (F, V) → (n_params, V)."""
+        return np.einsum("pfv,fv->pv", self.sensitivity.conj(), residual)
+
+    def column_norms(self, weights: np.ndarray) -> np.ndarray:
+        """sqrt(Σ_v w_v Σ_f |∂s_f(v)/∂p|²) per parameter (automatic scaling); w: (V,) >= 0."""
+        return np.sqrt(np.einsum("pfv,v->p", np.abs(self.sensitivity) ** 2, weights))
+
+
+class BlochModel(Protocol):
+    """What the model-based reconstruction needs of a Bloch model (serial or distributed)."""
+
+    setup: BlochSetup
+
+    @property
+    def n_frames(self) -> int: ...
+
+    def linearize(self, r1, r2, b1) -> np.ndarray:
+        """Simulate the voxels, keep their sensitivities, return the frame signals (F, V)."""
+
+    def jvp(self, direction: np.ndarray) -> np.ndarray:
+        """(n_params, V) → (F, V) at the last linearization."""
+
+    def vjp(self, residual: np.ndarray) -> np.ndarray:
+        """(F, V) → (n_params, V) at the last linearization."""
+
+    def column_norms(self, weights: np.ndarray) -> np.ndarray:
+        """Weighted sensitivity column norms (n_params,)."""
+
+    def frame_sensitivities(self) -> np.ndarray:
+        """All ∂s_f/∂p (n_params, F, V) of the last linearization."""
+
+    def close(self) -> None:
+        """Release what the model holds."""
+
+
 class BlochSignalModel:
     """Single-process Bloch model over all voxels of the support."""
 
     def __init__(self, setup: BlochSetup):
         self.setup = setup
-        self._sensitivity = None
+        self._products = None
 
     @property
     def n_frames(self) -> int:
@@ -95,20 +143,25 @@ class BlochSignalModel:
 
     def linearize(self, r1, r2, b1) -> np.ndarray:
         """Simulate, keep the sensitivities, return the frame signals (F, V)."""
-        signal, self._sensitivity = simulate_frames(self.setup, r1, r2, b1)
+        signal, sensitivity = simulate_frames(self.setup, r1, r2, b1)
+        self._products = FrameSensitivities(sensitivity)
         return signal
 
     def jvp(self, direction: np.ndarray) -> np.ndarray:
         """Σ_p ∂s/∂p · d_p for d of shape (n_params, V) → (F, V)."""
-        return np.einsum("pfv,pv->fv", self._sensitivity, direction)
+        return self._products.jvp(direction)
 
     def vjp(self, residual: np.ndarray) -> np.ndarray:
         """Σ_f conj(∂s_f/∂p) · r_f for r of shape (F, V) → (n_params, V)."""
-        return np.einsum("pfv,fv->pv", self._sensitivity.conj(), residual)
+        return self._products.vjp(residual)
 
     def column_norms(self, weights: np.ndarray) -> np.ndarray:
         """sqrt(Σ_v w_v Σ_f |∂s_f(v)/∂p|²) per parameter (automatic scaling); w: (V,) >= 0."""
-        return np.sqrt(np.einsum("pfv,v->p", np.abs(self._sensitivity) ** 2, weights))
+        return self._products.column_norms(weights)
+
+    def frame_sensitivities(self) -> np.ndarray:
+        """∂s_f/∂p (n_params, F, V) of the last linearization."""
+        return self._products.sensitivity
 
     def close(self) -> None:
         """Release resources (nothing to release in one process)."""

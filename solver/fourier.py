@@ -223,13 +223,14 @@ class ToeplitzNormal(LinearOperator):
         ])
         psf = np.fft.ifftshift(psf, axes=(-2, -1))
         self._spectrum = np.real(np.fft.fft2(psf, axes=(-2, -1)))[:, None]
-        self._spectrum32 = self._spectrum.astype(np.float32)
+        #: the real spectrum (F, 1, 2ny, 2nx) in single precision, as the convolution uses it
+        self.spectrum32 = self._spectrum.astype(np.float32)
         self.workers = workers
 
     def _apply(self, x):
         """The convolution of :func:`toeplitz_convolve` in single precision, (..., ny, nx)."""
         images = self.nufft._frames(x, self.nufft.n_modes).astype(np.complex64)
-        result = toeplitz_convolve(images, self._spectrum32, self.workers)
+        result = toeplitz_convolve(images, self.spectrum32, self.workers)
         return result.astype(np.complex128).reshape(self.ishape)
 
     _adjoint = _apply

@@ -8,10 +8,11 @@ coil j, on the support voxels (zero elsewhere):
 
     y_fj = c_F · F_f( c_j · M0 · s_f(R1, R2, B1) )
 
-with s_f the Bloch frame signal and c_F a constant normalising ‖F_fᴴF_f‖ to 1.  The derivative
-and adjoint are pointwise products with the cached Bloch sensitivities plus the coil terms; the
-normal operator uses the Fourier operator's (Toeplitz) normal, or, over MPI ranks, is split by
-frames as a whole (workers/frames.py).
+with s_f the Bloch frame signal and c_F a constant normalising ‖F_fᴴF_f‖ to 1.  J = c_F·F∘D with
+D the pointwise derivative (:class:`PointwiseDerivative`: the Bloch sensitivities plus the coil
+terms, frame by frame); JᴴJ = Dᴴ(c_F²FᴴF)D with the Fourier operator's (Toeplitz) normal, or,
+when that normal is split by frames over MPI ranks (a :class:`FrameSplitNormal`), the same
+D, FᴴF, Dᴴ over each rank's frames (workers/frames.py).
 
 Automatic scaling: before each Gauss–Newton step the columns of the Jacobian of the ODE
 parameters are balanced against the M0 column, s_p = s_M0·‖∂m/∂M0‖/‖∂m/∂p‖ (norms over frames
@@ -19,11 +20,13 @@ and support voxels, weighted by |M0|²), so no dataset-specific ``pscale`` is ne
 """
 from __future__ import annotations
 
+from abc import abstractmethod
 from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
 
+from blochmap.solver.bloch_model import BlochModel
 from blochmap.solver.coils import SobolevWeighting, root_sum_of_squares
 from blochmap.solver.operators import LinearOperator
 from blochmap.solver.parameters import Param
@@ -102,10 +105,57 @@ def high_frequency_weights(shape) -> np.ndarray:
     return ((kx ** 2 + ky ** 2) / 0.25) ** 4
 
 
+class PointwiseDerivative:
+    """D and Dᴴ at one Gauss–Newton point over a range of frames (pure numpy, no MPI).
+
+    ``signal`` (F, V) frame signals s_f of the support voxels, ``m0`` (V,), ``support`` (ny, nx)
+    bool, ``coils`` (C, ny, nx) and ``products`` the Bloch sensitivities' pointwise products
+    (``jvp`` (P, V) → (F, V), ``vjp`` (F, V) → (P, V): a :class:`BlochModel` for all frames or a
+    :class:`~blochmap.solver.bloch_model.FrameSensitivities` for a block of them).  With the
+    image m_f = M0·s_f on the support:
+
+        D(d, dM0, dc)_fj = (s_f·dM0 + M0·Σ_p ∂s_f/∂p·d_p)·c_j + m_f·dc_j
+        Dᴴ(g) = (Σ_f conj(∂s_f/∂p)·conj(M0)·r_f,  Σ_f conj(s_f)·r_f,  Σ_f conj(m_f)·g_f),
+        r_f = Σ_j conj(c_j)·g_fj on the support,
+
+    the frame sums running over this object's frames only (a block's partial sums add up).
+    """
+
+    def __init__(self, signal, m0, support, coils, products):
+        self.signal, self.m0, self.products = signal, m0, products
+        self.support, self.coils = np.asarray(support, bool), coils
+        self.image = np.zeros((signal.shape[0], *self.support.shape), complex)
+        self.image[:, self.support] = m0 * signal
+
+    def images(self, direction, dm0, dcoils) -> np.ndarray:
+        """D: ODE directions (P, V), dM0 (V) and coil images (C, ny, nx) → (F, C, ny, nx)."""
+        dimage = np.zeros_like(self.image)
+        dimage[:, self.support] = self.signal * dm0 + self.m0 * self.products.jvp(direction)
+        return dimage[:, None] * self.coils[None] + self.image[:, None] * dcoils[None]
+
+    def adjoint(self, g: np.ndarray) -> tuple:
+        """Dᴴ: coil images (F, C, ny, nx) → (ODE gradients (P, V), M0 gradient (V), coil
+        gradient (C, ny, nx))."""
+        residual = np.sum(np.conj(self.coils)[None] * g, axis=1)[:, self.support]
+        coil_gradient = np.sum(np.conj(self.image)[:, None] * g, axis=0)
+        m0_gradient = np.sum(np.conj(self.signal) * residual, axis=0)
+        return self.products.vjp(np.conj(self.m0) * residual), m0_gradient, coil_gradient
+
+
+class FrameSplitNormal(LinearOperator):
+    """An FᴴF whose frames are spread over MPI ranks (what workers/fourier.py provides): it
+    can build the whole Gauss–Newton normal JᴴJ over the same split of the frames."""
+
+    @abstractmethod
+    def jacobian_normal(self, derivative: "_Derivative") -> LinearOperator | None:
+        """JᴴJ of ``derivative`` split by frames, or None when the split frames are not the
+        Bloch frames (then JᴴJ is the serial :class:`_Normal` around this FᴴF)."""
+
+
 class MobaProblem:
     """The IRGNM problem (see :mod:`blochmap.solver.optimize`) of Bloch model-based reconstruction."""
 
-    def __init__(self, bloch, fourier: LinearOperator, data: np.ndarray, support: np.ndarray,
+    def __init__(self, bloch: BlochModel, fourier: LinearOperator, data: np.ndarray, support: np.ndarray,
                  coil_weighting: LinearOperator, layout: MapLayout, initial: dict,
                  regularization: RegularizationSettings = RegularizationSettings(),
                  fixed_b1: np.ndarray | None = None, manual_scales: dict | None = None,
@@ -114,8 +164,8 @@ class MobaProblem:
         self.bloch = bloch
         self.fourier = fourier
         self.fourier_scale = float(fourier_scale)
-        #: FᴴF used in every inner (CG or FISTA) iteration; a distributed version (frames split over MPI
-        #: ranks) may replace the Fourier operator's own (Toeplitz) normal.
+        #: FᴴF used in every inner (CG or FISTA) iteration; a distributed version (a
+        #: :class:`FrameSplitNormal`) may replace the Fourier operator's own (Toeplitz) normal.
         self.fourier_normal = fourier.normal() if fourier_normal is None else fourier_normal
         self.data = self.fourier_scale * np.asarray(data)
         self.support = np.asarray(support, bool)
@@ -270,13 +320,10 @@ class MobaProblem:
     def linearize(self, x: np.ndarray):
         """(F(x), J) at the x passed to the last :meth:`prepare`."""
         maps, signal = self._cache
-        m0 = maps[Param.M0][self.support]
-        image = np.zeros((self.bloch.n_frames, *self.image_shape), complex)
-        image[:, self.support] = m0 * signal
-        coils = self.coils(x)
-        derivative = _Derivative(self, signal, m0, image, coils)
-        value = self.fourier_scale * self.fourier(image[:, None] * coils[None])
-        return value, derivative
+        pointwise = PointwiseDerivative(signal, maps[Param.M0][self.support], self.support,
+                                        self.coils(x), self.bloch)
+        value = self.fourier_scale * self.fourier(pointwise.image[:, None] * pointwise.coils[None])
+        return value, _Derivative(self, pointwise)
 
     def prox(self, z: np.ndarray, step: float, alpha: float) -> np.ndarray:
         """Wavelet shrinkage of the maps (if chosen), then bounds and realness."""
@@ -304,16 +351,19 @@ def hermitian_part(coefficients: np.ndarray) -> np.ndarray:
 
 
 class _Derivative(LinearOperator):
-    """J = c_F·F∘D at the current point; D maps (dmaps, dĉ) to coil images."""
+    """J = c_F·F∘D at the current point; D (:class:`PointwiseDerivative`) maps the pointwise
+    parts of (dmaps, dĉ) to coil images."""
 
-    def __init__(self, problem: MobaProblem, signal, m0, image, coils):
+    def __init__(self, problem: MobaProblem, pointwise: PointwiseDerivative):
         super().__init__(problem.shape, problem.fourier.oshape)
         self.problem = problem
-        self.signal = signal
-        self.m0 = m0
-        self.image = image
-        self.coils = coils
+        self.pointwise = pointwise
         self._fourier_normal = problem.fourier_normal
+
+    @property
+    def signal(self) -> np.ndarray:
+        """Frame signals s_f (F, V) of the support voxels at this point."""
+        return self.pointwise.signal
 
     def directions(self, dx: np.ndarray):
         """The pointwise parts of dx: ODE directions (P, V), dM0 (V) and coils W dĉ."""
@@ -328,20 +378,11 @@ class _Derivative(LinearOperator):
 
     def images(self, dx: np.ndarray) -> np.ndarray:
         """D dx: coil images (frames, coils, ny, nx)."""
-        direction, dm0, dcoils = self.directions(dx)
-        dimage_voxels = self.signal * dm0 + self.m0 * self.problem.bloch.jvp(direction)
-        dimage = np.zeros_like(self.image)
-        dimage[:, self.problem.support] = dimage_voxels
-        return dimage[:, None] * self.coils[None] + self.image[:, None] * dcoils[None]
+        return self.pointwise.images(*self.directions(dx))
 
     def images_adjoint(self, g: np.ndarray) -> np.ndarray:
         """Dᴴ g for coil images g (frames, coils, ny, nx)."""
-        support = self.problem.support
-        dimage = np.sum(np.conj(self.coils)[None] * g, axis=1)[:, support]
-        coil_gradient = np.sum(np.conj(self.image)[:, None] * g, axis=0)
-        m0_gradient = np.sum(np.conj(self.signal) * dimage, axis=0)
-        gradients = self.problem.bloch.vjp(np.conj(self.m0) * dimage)
-        return self.gather(gradients, m0_gradient, coil_gradient)
+        return self.gather(*self.pointwise.adjoint(g))
 
     def gather(self, gradients, m0_gradient, coil_gradient) -> np.ndarray:
         """Dᴴ from its pointwise parts (adjoint of :meth:`directions`): ODE gradients (P, V),
@@ -365,13 +406,11 @@ class _Derivative(LinearOperator):
         return self.images_adjoint(self.problem.fourier_scale * self.problem.fourier.adjoint(y))
 
     def normal(self) -> LinearOperator:
-        """JᴴJ: split by frames over the ranks if the FᴴF in use offers it
-        (``jacobian_normal(derivative)`` → operator or None, workers/frames.py), else
-        :class:`_Normal`."""
-        split = getattr(self._fourier_normal, "jacobian_normal", None)
+        """JᴴJ: split by frames over the ranks when the FᴴF in use is a
+        :class:`FrameSplitNormal` that can split it, else :class:`_Normal`."""
         normal = None
-        if split is not None and hasattr(self.problem.bloch, "frame_sensitivities"):
-            normal = split(self)
+        if isinstance(self._fourier_normal, FrameSplitNormal):
+            normal = self._fourier_normal.jacobian_normal(self)
         return _Normal(self) if normal is None else normal
 
 

@@ -13,14 +13,13 @@ vjp 16·F·V_w → 16·P·V_w; column_norms 8·V_w → 8·P·(tiles).
 """
 from __future__ import annotations
 
-import time
 from collections import defaultdict
 
 import numpy as np
 
 from blochmap.solver.bloch_model import BlochSetup, BlochSignalModel
 from blochmap.workers.partition import partition
-from blochmap.workers.protocol import payload_bytes
+from blochmap.workers.protocol import round_trip
 
 
 class TileModel:
@@ -51,7 +50,7 @@ class TileModel:
 
     def sensitivities(self) -> np.ndarray:
         """∂s_f/∂p of this rank's voxels, (n_params, F, V_w)."""
-        parts = [model._sensitivity for model in self._tiles]
+        parts = [model.frame_sensitivities() for model in self._tiles]
         if not parts:
             return np.zeros((len(self.setup.parameters), self.setup.n_frames, 0), complex)
         return np.concatenate(parts, axis=-1)
@@ -155,20 +154,8 @@ class DistributedBlochModel:
         return out
 
     def _exchange(self, kind: str, payload) -> list:
-        """Send ``payload(rank)`` to every worker, do rank 0's share, collect in rank order."""
-        stats = self.stats[kind]
-        start = time.perf_counter()
-        sequences = {}
-        for rank in self.pool.workers:
-            message = payload(rank)
-            stats["bytes_sent"] += payload_bytes(message)
-            sequences[rank] = self.pool.send(rank, kind, self.model, message)
-        local_start = time.perf_counter()
-        answers = [getattr(self.local, kind)(*payload(0))]
-        stats["local_seconds"] += time.perf_counter() - local_start
-        for rank in self.pool.workers:
-            answers.append(self.pool.receive(rank, sequences[rank]))
-            stats["bytes_received"] += payload_bytes(answers[-1])
-        stats["calls"] += 1
-        stats["seconds"] += time.perf_counter() - start
-        return answers
+        """Run ``kind`` with ``payload(rank)`` on every rank (rank 0: :class:`TileModel`
+        ``self.local``); the answers in rank order."""
+        local = getattr(self.local, kind)
+        return round_trip(self.pool, kind, self.model, payload, lambda: local(*payload(0)),
+                          self.stats[kind], deliver=False)

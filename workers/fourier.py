@@ -22,9 +22,10 @@ from collections import defaultdict
 import numpy as np
 
 from blochmap.solver.fourier import NUFFT, ToeplitzNormal, toeplitz_convolve
+from blochmap.solver.moba import FrameSplitNormal
 from blochmap.solver.operators import LinearOperator
 from blochmap.workers.partition import balanced_shares
-from blochmap.workers.protocol import payload_bytes
+from blochmap.workers.protocol import round_trip
 
 
 class ToeplitzBlock:
@@ -35,7 +36,7 @@ class ToeplitzBlock:
         if spectrum is None and len(trajectory) == 0:
             spectrum = np.zeros((0, 1, 2 * ny, 2 * nx), np.float32)
         if spectrum is None:
-            spectrum = ToeplitzNormal(NUFFT(trajectory, image_shape), weights)._spectrum32
+            spectrum = ToeplitzNormal(NUFFT(trajectory, image_shape), weights).spectrum32
         self.spectrum = np.asarray(spectrum, np.float32)
 
     def toeplitz(self, images: np.ndarray) -> np.ndarray:
@@ -48,7 +49,7 @@ class ToeplitzBlock:
         """Keep this block's frames of JᴴJ at the Gauss–Newton point (workers/frames.py)."""
         from blochmap.workers.frames import FrameBlock
 
-        self.frames = FrameBlock(self.toeplitz, signal, sensitivity, m0, support, coils, scale)
+        self.frames = FrameBlock.at(self.toeplitz, signal, sensitivity, m0, support, coils, scale)
 
     def frame_normal(self, direction, dm0, dcoils) -> np.ndarray:
         """This block's partial JᴴJ (workers/frames.py ``FrameBlock.apply``)."""
@@ -73,11 +74,11 @@ def distributed_normal(fourier, pool) -> LinearOperator:
     inner = getattr(fourier, "nufft", None)
     normal = fourier.normal()
     if isinstance(inner, NUFFT) and isinstance(normal, ToeplitzNormal):
-        return DistributedToeplitzNormal(inner, pool, spectrum=normal._spectrum32)
+        return DistributedToeplitzNormal(inner, pool, spectrum=normal.spectrum32)
     return normal
 
 
-class DistributedToeplitzNormal(LinearOperator):
+class DistributedToeplitzNormal(FrameSplitNormal):
     """:class:`~blochmap.solver.fourier.ToeplitzNormal` values with the frames spread over the ranks.
 
     ``spectrum`` (F, 1, 2ny, 2nx) float32, if given, replaces the per-rank point-spread
@@ -107,28 +108,14 @@ class DistributedToeplitzNormal(LinearOperator):
         self.stats["open"]["seconds"] += time.perf_counter() - start
 
     def _apply(self, x):
-        stats = self.stats["toeplitz"]
-        start = time.perf_counter()
         images = np.reshape(x, (-1, *self._image_block)).astype(np.complex64)
-        sequences = {}
-        for rank in self.pool.workers:
-            block = images[self.blocks[rank]]
-            stats["bytes_sent"] += payload_bytes(block)
-            sequences[rank] = self.pool.send(rank, "toeplitz", self.model, (block,))
-        self.pool.deliver()
-        local_start = time.perf_counter()
-        stats["send_seconds"] += local_start - start
+        answers = round_trip(self.pool, "toeplitz", self.model,
+                             lambda rank: (images[self.blocks[rank]],),
+                             lambda: self.local.toeplitz(images[self.blocks[0]]),
+                             self.stats["toeplitz"])
         out = np.empty(images.shape, np.complex128)
-        out[self.blocks[0]] = self.local.toeplitz(images[self.blocks[0]])
-        stats["local_seconds"] += time.perf_counter() - local_start
-        receive_start = time.perf_counter()
-        for rank in self.pool.workers:
-            answer = self.pool.receive(rank, sequences[rank])
-            stats["bytes_received"] += payload_bytes(answer)
-            out[self.blocks[rank]] = answer
-        stats["receive_seconds"] += time.perf_counter() - receive_start
-        stats["calls"] += 1
-        stats["seconds"] += time.perf_counter() - start
+        for block, answer in zip(self.blocks, answers):
+            out[block] = answer
         return out.reshape(self.ishape)
 
     _adjoint = _apply

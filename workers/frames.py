@@ -22,38 +22,39 @@ import time
 
 import numpy as np
 
+from blochmap.solver.bloch_model import FrameSensitivities
+from blochmap.solver.moba import PointwiseDerivative
 from blochmap.solver.operators import LinearOperator
-from blochmap.workers.protocol import payload_bytes
+from blochmap.workers.protocol import payload_bytes, round_trip
 
 
 class FrameBlock:
-    """One rank's frames of JᴴJ at the current Gauss–Newton point (pure numpy, no MPI).
+    """One rank's frames of JᴴJ at the current Gauss–Newton point (pure numpy, no MPI): the
+    serial algebra of solver/moba.py over a block of frames, Dᴴ (c_F² F_rᴴF_r) D with D the
+    :class:`~blochmap.solver.moba.PointwiseDerivative` of these frames.
 
     ``toeplitz``: FᴴF of this block's coil images (complex64 in and out,
-    :meth:`blochmap.workers.fourier.ToeplitzBlock.toeplitz`); ``signal`` (F_w, V), ``sensitivity``
-    (P, F_w, V), ``m0`` (V,), ``support`` (ny, nx) bool, ``coils`` (C, ny, nx), ``scale`` c_F².
+    :meth:`blochmap.workers.fourier.ToeplitzBlock.toeplitz`); ``scale`` c_F².
     """
 
-    def __init__(self, toeplitz, signal, sensitivity, m0, support, coils, scale: float):
-        self.toeplitz = toeplitz
-        self.signal, self.sensitivity, self.m0 = signal, sensitivity, m0
-        self.support, self.coils, self.scale = np.asarray(support, bool), coils, float(scale)
-        self.image = np.zeros((signal.shape[0], *self.support.shape), complex)
-        self.image[:, self.support] = m0 * signal
+    def __init__(self, toeplitz, pointwise: PointwiseDerivative, scale: float):
+        self.toeplitz, self.pointwise, self.scale = toeplitz, pointwise, float(scale)
+
+    @classmethod
+    def at(cls, toeplitz, signal, sensitivity, m0, support, coils, scale: float) -> "FrameBlock":
+        """The block of frame signals ``signal`` (F_w, V) and sensitivities ``sensitivity``
+        (P, F_w, V) of the support voxels, with their ``m0`` (V,), ``support`` (ny, nx) and
+        ``coils`` (C, ny, nx)."""
+        pointwise = PointwiseDerivative(signal, m0, support, coils, FrameSensitivities(sensitivity))
+        return cls(toeplitz, pointwise, scale)
 
     def apply(self, direction, dm0, dcoils):
-        """Partial D_rᴴ (c_F² F_rᴴF_r) D_r of the pointwise direction (solver/moba.py
+        """Partial Dᴴ (c_F² F_rᴴF_r) D of the pointwise direction (solver/moba.py
         ``_Derivative.directions``) → (ODE gradients (P, V), M0 gradient (V), coil gradient
         (C, ny, nx)), the frame sums over this block only, packed in one vector (:func:`unpack`)."""
-        dimage = np.zeros_like(self.image)
-        dimage[:, self.support] = (self.signal * dm0 + self.m0 * np.einsum(
-            "pfv,pv->fv", self.sensitivity, direction))
-        images = dimage[:, None] * self.coils[None] + self.image[:, None] * dcoils[None]
+        images = self.pointwise.images(direction, dm0, dcoils)
         g = np.asarray(self.toeplitz(images), np.complex128) * self.scale
-        residual = np.sum(np.conj(self.coils)[None] * g, axis=1)[:, self.support]
-        coil_gradient = np.sum(np.conj(self.image)[:, None] * g, axis=0)
-        m0_gradient = np.sum(np.conj(self.signal) * residual, axis=0)
-        gradients = np.einsum("pfv,fv->pv", self.sensitivity.conj(), np.conj(self.m0) * residual)
+        gradients, m0_gradient, coil_gradient = self.pointwise.adjoint(g)
         return np.concatenate([gradients.ravel(), m0_gradient, coil_gradient.ravel()])
 
 
@@ -78,41 +79,35 @@ class DistributedJacobianNormal(LinearOperator):
         start = time.perf_counter()
         problem = derivative.problem
         sensitivities = problem.bloch.frame_sensitivities()
-        shared = (derivative.m0, problem.support, derivative.coils, problem.fourier_scale ** 2)
+        pointwise = derivative.pointwise
+        shared = (pointwise.m0, problem.support, pointwise.coils, problem.fourier_scale ** 2)
         for rank in self.pool.workers:
             block = self.blocks[rank]
-            payload = (derivative.signal[block], sensitivities[:, block], *shared)
+            payload = (pointwise.signal[block], sensitivities[:, block], *shared)
             self.stats["load"]["bytes_sent"] += payload_bytes(payload)
             self.pool.send(rank, "load_frames", self.model, payload)
         mine = self.blocks[0]
-        self.local = FrameBlock(normal.local.toeplitz, derivative.signal[mine],
-                                sensitivities[:, mine], *shared)
+        self.local = FrameBlock.at(normal.local.toeplitz, pointwise.signal[mine],
+                                   sensitivities[:, mine], *shared)
         self.stats["load"]["calls"] += 1
         self.stats["load"]["seconds"] += time.perf_counter() - start
 
     def _apply(self, dx):
-        stats = self.stats["normal"]
+        stats = self.stats["normal"]  # the round trip counts calls and its seconds
         start = time.perf_counter()
         direction = self.derivative.directions(dx)
-        stats["serial_seconds"] += time.perf_counter() - start
-        sequences = {}
-        for rank in self.pool.workers:
-            stats["bytes_sent"] += payload_bytes(direction)
-            sequences[rank] = self.pool.send(rank, "frame_normal", self.model, direction)
-        self.pool.deliver()
-        local_start = time.perf_counter()
-        total = self.local.apply(*direction)
-        stats["local_seconds"] += time.perf_counter() - local_start
-        for rank in self.pool.workers:
-            answer = self.pool.receive(rank, sequences[rank])
-            stats["bytes_received"] += payload_bytes(answer)
+        serial = time.perf_counter() - start
+        answers = round_trip(self.pool, "frame_normal", self.model, lambda rank: direction,
+                             lambda: self.local.apply(*direction), stats)
+        total = answers[0]
+        for answer in answers[1:]:
             total += answer
         gather_start = time.perf_counter()
         out = self.derivative.gather(*unpack(total, len(direction[0]), direction[1].size,
                                              direction[2].shape))
-        stats["serial_seconds"] += time.perf_counter() - gather_start
-        stats["calls"] += 1
-        stats["seconds"] += time.perf_counter() - start
+        serial += time.perf_counter() - gather_start
+        stats["serial_seconds"] += serial
+        stats["seconds"] += serial
         return out
 
     _adjoint = _apply

@@ -29,6 +29,7 @@ Task kinds and payloads (arrays cover the worker's voxels, in the order of its t
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -146,3 +147,34 @@ def payload_bytes(value) -> int:
     if isinstance(value, (tuple, list)):
         return sum(payload_bytes(item) for item in value)
     return 0
+
+
+def round_trip(pool, kind: str, model: int, payload, local, stats, deliver: bool = True) -> list:
+    """One coordinator round, the only send–compute–receive loop: task ``kind`` of ``model``
+    goes to every worker with ``payload(rank)`` (a tuple), ``local()`` computes rank 0's own
+    share meanwhile, and the answers come back in rank order: [local, rank 1, …].
+
+    ``deliver`` completes the sends before the local share (large blocks reach the workers
+    first); without it they complete while the answers are awaited.  ``stats`` (a mapping of
+    floats, e.g. ``defaultdict(float)``) gains calls, seconds, send_seconds, local_seconds,
+    receive_seconds, bytes_sent and bytes_received."""
+    start = time.perf_counter()
+    sequences = {}
+    for rank in pool.workers:
+        message = payload(rank)
+        stats["bytes_sent"] += payload_bytes(message)
+        sequences[rank] = pool.send(rank, kind, model, message)
+    if deliver:
+        pool.deliver()
+    local_start = time.perf_counter()
+    stats["send_seconds"] += local_start - start
+    answers = [local()]
+    receive_start = time.perf_counter()
+    stats["local_seconds"] += receive_start - local_start
+    for rank in pool.workers:
+        answers.append(pool.receive(rank, sequences[rank]))
+        stats["bytes_received"] += payload_bytes(answers[-1])
+    stats["receive_seconds"] += time.perf_counter() - receive_start
+    stats["calls"] += 1
+    stats["seconds"] += time.perf_counter() - start
+    return answers
