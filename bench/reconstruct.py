@@ -141,7 +141,7 @@ def instrumented():
         for name in ("_apply", "_adjoint", "__init__"):
             watch.wrap(operator, name, "fourier")
     for name in ("jvp", "vjp", "column_norms"):
-        watch.wrap(bloch_model.BlochSignalModel, name, "bloch_products")
+        watch.wrap(bloch_model.FrameSensitivities, name, "bloch_products")
     marks = []
     original_irgnm = pipeline.irgnm
 

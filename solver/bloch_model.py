@@ -3,8 +3,8 @@
 For voxels v with rates R1, R2 and relative B1 the model gives the frame signals
 s_f(v) = Σ_n B[f, n]·S_n(v) with S_n the signal (M0 = 1) at TR n and B a frame-binning matrix
 (each frame the mean of the TRs whose spokes it combines; thesis sec. "Undersampled Data").
-``linearize`` simulates and keeps ∂s/∂(R1, R2[, B1]); ``jvp`` and ``vjp`` are then cheap
-pointwise products (thesis sec. "Derivative Operator and Its Adjoint").
+``linearize`` simulates and returns the signals with ∂s/∂(R1, R2[, B1]), whose ``jvp`` and
+``vjp`` are cheap pointwise products (thesis sec. "Derivative Operator and Its Adjoint").
 :class:`BlochModel` is what a model must provide; the distributed one (workers/distributed.py)
 spreads the voxels over MPI ranks.
 """
@@ -101,6 +101,26 @@ class FrameSensitivities:
         """sqrt(Σ_v w_v Σ_f |∂s_f(v)/∂p|²) per parameter (automatic scaling); w: (V,) >= 0."""
         return np.sqrt(np.einsum("pfv,v->p", np.abs(self.sensitivity) ** 2, weights))
 
+    def frame_sensitivities(self) -> np.ndarray:
+        """∂s_f/∂p (P, F, V)."""
+        return self.sensitivity
+
+
+class SensitivityProducts(Protocol):
+    """The sensitivities of one linearization, as J, Jᴴ and the scaling use them."""
+
+    def jvp(self, direction: np.ndarray) -> np.ndarray:
+        """(n_params, V) → (F, V)."""
+
+    def vjp(self, residual: np.ndarray) -> np.ndarray:
+        """(F, V) → (n_params, V)."""
+
+    def column_norms(self, weights: np.ndarray) -> np.ndarray:
+        """Weighted sensitivity column norms (n_params,)."""
+
+    def frame_sensitivities(self) -> np.ndarray:
+        """All ∂s_f/∂p (n_params, F, V)."""
+
 
 class BlochModel(Protocol):
     """What the model-based reconstruction needs of a Bloch model (serial or distributed)."""
@@ -110,20 +130,8 @@ class BlochModel(Protocol):
     @property
     def n_frames(self) -> int: ...
 
-    def linearize(self, r1, r2, b1) -> np.ndarray:
-        """Simulate the voxels, keep their sensitivities, return the frame signals (F, V)."""
-
-    def jvp(self, direction: np.ndarray) -> np.ndarray:
-        """(n_params, V) → (F, V) at the last linearization."""
-
-    def vjp(self, residual: np.ndarray) -> np.ndarray:
-        """(F, V) → (n_params, V) at the last linearization."""
-
-    def column_norms(self, weights: np.ndarray) -> np.ndarray:
-        """Weighted sensitivity column norms (n_params,)."""
-
-    def frame_sensitivities(self) -> np.ndarray:
-        """All ∂s_f/∂p (n_params, F, V) of the last linearization."""
+    def linearize(self, r1, r2, b1) -> tuple[np.ndarray, SensitivityProducts]:
+        """Simulate the voxels: (frame signals (F, V), their sensitivities)."""
 
     def close(self) -> None:
         """Release what the model holds."""
@@ -134,34 +142,16 @@ class BlochSignalModel:
 
     def __init__(self, setup: BlochSetup):
         self.setup = setup
-        self._products = None
 
     @property
     def n_frames(self) -> int:
         """Frames per voxel."""
         return self.setup.n_frames
 
-    def linearize(self, r1, r2, b1) -> np.ndarray:
-        """Simulate, keep the sensitivities, return the frame signals (F, V)."""
+    def linearize(self, r1, r2, b1) -> tuple[np.ndarray, FrameSensitivities]:
+        """Simulate: (frame signals (F, V), their sensitivities); nothing is kept here."""
         signal, sensitivity = simulate_frames(self.setup, r1, r2, b1)
-        self._products = FrameSensitivities(sensitivity)
-        return signal
-
-    def jvp(self, direction: np.ndarray) -> np.ndarray:
-        """Σ_p ∂s/∂p · d_p for d of shape (n_params, V) → (F, V)."""
-        return self._products.jvp(direction)
-
-    def vjp(self, residual: np.ndarray) -> np.ndarray:
-        """Σ_f conj(∂s_f/∂p) · r_f for r of shape (F, V) → (n_params, V)."""
-        return self._products.vjp(residual)
-
-    def column_norms(self, weights: np.ndarray) -> np.ndarray:
-        """sqrt(Σ_v w_v Σ_f |∂s_f(v)/∂p|²) per parameter (automatic scaling); w: (V,) >= 0."""
-        return self._products.column_norms(weights)
-
-    def frame_sensitivities(self) -> np.ndarray:
-        """∂s_f/∂p (n_params, F, V) of the last linearization."""
-        return self._products.sensitivity
+        return signal, FrameSensitivities(sensitivity)
 
     def close(self) -> None:
         """Release resources (nothing to release in one process)."""

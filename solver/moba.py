@@ -28,7 +28,7 @@ from scipy import ndimage
 
 from blochmap.solver.bloch_model import BlochModel
 from blochmap.solver.coils import SobolevWeighting, root_sum_of_squares
-from blochmap.solver.operators import LinearOperator
+from blochmap.solver.operators import LinearOperator, NonlinearOperator
 from blochmap.solver.parameters import Param
 from blochmap.solver.proximal import joint_wavelet_shrink
 
@@ -193,8 +193,6 @@ class MobaProblem:
         self._wavelet_rows = [self.layout.row(p) for p in layout.maps if p not in self.transforms]
         if regularization.kind == "wavelet":
             self.l2_mask[self._wavelet_rows] = 0.0
-        self._cache = None
-        self._prepared = 0
         self._penalty_rows = [self.layout.row(p) for p in layout.ode_parameters
                               if p not in self.transforms]
         self._penalty_filter = np.sqrt(high_frequency_weights(self.image_shape))
@@ -223,18 +221,16 @@ class MobaProblem:
         return x
 
     def physical_maps(self, x: np.ndarray) -> dict:
-        """Parameter maps in physical units (R1, R2 [1/s], M0, B1) from x."""
-        maps = {p: x[self.layout.row(p)] * self.scales[self.layout.row(p)]
-                for p in self.layout.maps}
-        for param, transform in self.transforms.items():
-            maps[param] = self.offsets[param] + transform(maps[param])
-        if Param.B1 not in maps:
-            maps[Param.B1] = self.fixed_b1
-        return maps
+        """Parameter maps in physical units (R1, R2 [1/s], M0, B1) from x (current scaling)."""
+        return self.operator().physical_maps(x)
 
     def coils(self, x: np.ndarray) -> np.ndarray:
         """Coil maps c = W ĉ, shape (coils, ny, nx)."""
         return self.coil_weighting(x[self.layout.size:])
+
+    def operator(self) -> "MobaOperator":
+        """The forward map at the current scaling and support (a snapshot, pure)."""
+        return MobaOperator(self, self.scales, self.support)
 
     # -- IRGNM interface --------------------------------------------------------------------
     @property
@@ -283,47 +279,35 @@ class MobaProblem:
         if keep.any():
             self.support = keep
 
-    def simulate(self, x: np.ndarray):
-        """Run the Bloch model at x on the support; cached for :meth:`linearize`."""
-        maps = self.physical_maps(x)
-        voxels = self.support
-        signal = self.bloch.linearize(np.real(maps[Param.R1][voxels]),
-                                      np.real(maps[Param.R2][voxels]),
-                                      np.real(maps[Param.B1][voxels]))
-        self._cache = (maps, signal)
-        return self._cache
-
-    def prepare(self, x: np.ndarray) -> np.ndarray:
-        """Simulate at x (cached for linearize) and rebalance the parameter scaling."""
-        if self.support_refinement and self._prepared == self.support_refinement[0]:
+    def refine(self, x: np.ndarray, step: int) -> np.ndarray:
+        """IRGNM step ``step`` begins: at the step of ``support_refinement`` the support shrinks
+        (:meth:`refine_support`); x is returned unchanged."""
+        if self.support_refinement and step == self.support_refinement[0]:
             self.refine_support(x, self.support_refinement[1])
-        self._prepared += 1
-        maps, signal = self.simulate(x)
-        new = self._balanced_scales(maps[Param.M0][self.support], signal)
+        return x
+
+    def rescale(self, x: np.ndarray, derivative: "_Derivative") -> tuple:
+        """Balance the Jacobian columns at the linearization ``derivative`` of x (module
+        docstring): new scales s_p, x in the new scaling (the same physical maps) and the same
+        Jacobian expressed in it (no new simulation); then the penalty weights at that x."""
+        pointwise = derivative.pointwise
+        new = self._balanced_scales(pointwise.m0, pointwise.signal, pointwise.products)
         x = x.copy()
         x[: self.layout.size] *= (self.scales / new)[:, None, None]
         self.scales = new
         self._reweight_penalty(x)
-        return x
+        return x, _Derivative(self.operator(), pointwise)
 
-    def _balanced_scales(self, m0: np.ndarray, signal: np.ndarray) -> np.ndarray:
+    def _balanced_scales(self, m0: np.ndarray, signal: np.ndarray, products) -> np.ndarray:
         scales = self.scales.copy()
         m0_row = self.layout.row(Param.M0)
         m0_norm = np.linalg.norm(signal) * scales[m0_row]
-        norms = self.bloch.column_norms(np.abs(m0) ** 2)
+        norms = products.column_norms(np.abs(m0) ** 2)
         for param, norm in zip(self.layout.ode_parameters, norms):
             if param in self.manual_scales or norm == 0:
                 continue
             scales[self.layout.row(param)] = m0_norm / norm
         return scales
-
-    def linearize(self, x: np.ndarray):
-        """(F(x), J) at the x passed to the last :meth:`prepare`."""
-        maps, signal = self._cache
-        pointwise = PointwiseDerivative(signal, maps[Param.M0][self.support], self.support,
-                                        self.coils(x), self.bloch)
-        value = self.fourier_scale * self.fourier(pointwise.image[:, None] * pointwise.coils[None])
-        return value, _Derivative(self, pointwise)
 
     def prox(self, z: np.ndarray, step: float, alpha: float) -> np.ndarray:
         """Wavelet shrinkage of the maps (if chosen), then bounds and realness."""
@@ -341,6 +325,54 @@ class MobaProblem:
         return z
 
 
+class MobaOperator(NonlinearOperator):
+    """x ↦ c_F·F(c·M0·s(R1, R2, B1)) on the support (module docstring) for the scaling
+    ``scales`` and ``support`` it was made with (copies: later changes of the problem do not
+    reach it).  ``forward``, ``derivative`` and ``linearize`` are pure: each simulates at its x
+    and keeps nothing, so :func:`blochmap.solver.checks.derivative_mismatch` tests the model
+    itself.  ``problem`` supplies the fixed parts (layout, transforms, Bloch model, Fourier
+    operator and its normal, coil weighting)."""
+
+    def __init__(self, problem: MobaProblem, scales: np.ndarray, support: np.ndarray):
+        super().__init__(problem.shape, problem.fourier.oshape)
+        self.problem = problem
+        self.scales = np.array(scales, float)
+        self.support = np.array(support, bool)
+        self.layout, self.transforms = problem.layout, problem.transforms
+        self.bloch, self.fourier, self.fourier_scale = (problem.bloch, problem.fourier,
+                                                        problem.fourier_scale)
+        self.fourier_normal, self.coil_weighting = problem.fourier_normal, problem.coil_weighting
+
+    def physical_maps(self, x: np.ndarray) -> dict:
+        """Parameter maps in physical units (R1, R2 [1/s], M0, B1) from x."""
+        p = self.problem
+        maps = {q: x[self.layout.row(q)] * self.scales[self.layout.row(q)]
+                for q in self.layout.maps}
+        for param, transform in self.transforms.items():
+            maps[param] = p.offsets[param] + transform(maps[param])
+        if Param.B1 not in maps:
+            maps[Param.B1] = p.fixed_b1
+        return maps
+
+    def linearize(self, x: np.ndarray) -> tuple:
+        """(F(x), J(x)) from one Bloch simulation of the support voxels at x."""
+        maps = self.physical_maps(x)
+        voxels = self.support
+        signal, products = self.bloch.linearize(np.real(maps[Param.R1][voxels]),
+                                                np.real(maps[Param.R2][voxels]),
+                                                np.real(maps[Param.B1][voxels]))
+        pointwise = PointwiseDerivative(signal, maps[Param.M0][voxels], voxels,
+                                        self.coil_weighting(x[self.layout.size:]), products)
+        value = self.fourier_scale * self.fourier(pointwise.image[:, None] * pointwise.coils[None])
+        return value, _Derivative(self, pointwise)
+
+    def forward(self, x: np.ndarray) -> np.ndarray:
+        return self.linearize(x)[0]
+
+    def derivative(self, x0: np.ndarray) -> LinearOperator:
+        return self.linearize(x0)[1]
+
+
 def hermitian_part(coefficients: np.ndarray) -> np.ndarray:
     """Projection of centred k-space coefficients onto those of real images: (ĉ + conj ĉ(−k))/2."""
     flipped = np.flip(coefficients, axis=(-2, -1))
@@ -351,14 +383,15 @@ def hermitian_part(coefficients: np.ndarray) -> np.ndarray:
 
 
 class _Derivative(LinearOperator):
-    """J = c_F·F∘D at the current point; D (:class:`PointwiseDerivative`) maps the pointwise
-    parts of (dmaps, dĉ) to coil images."""
+    """J = c_F·F∘D of ``operator`` (a :class:`MobaOperator`: its scaling and support) at one
+    point; D (:class:`PointwiseDerivative`) maps the pointwise parts of (dmaps, dĉ) to coil
+    images."""
 
-    def __init__(self, problem: MobaProblem, pointwise: PointwiseDerivative):
-        super().__init__(problem.shape, problem.fourier.oshape)
-        self.problem = problem
+    def __init__(self, operator: MobaOperator, pointwise: PointwiseDerivative):
+        super().__init__(operator.ishape, operator.oshape)
+        self.operator = operator
         self.pointwise = pointwise
-        self._fourier_normal = problem.fourier_normal
+        self._fourier_normal = operator.fourier_normal
 
     @property
     def signal(self) -> np.ndarray:
@@ -367,7 +400,7 @@ class _Derivative(LinearOperator):
 
     def directions(self, dx: np.ndarray):
         """The pointwise parts of dx: ODE directions (P, V), dM0 (V) and coils W dĉ."""
-        p = self.problem
+        p = self.operator
         layout, support = p.layout, p.support
         scaled = dx[: layout.size] * p.scales[:, None, None]
         for param, transform in p.transforms.items():
@@ -387,9 +420,9 @@ class _Derivative(LinearOperator):
     def gather(self, gradients, m0_gradient, coil_gradient) -> np.ndarray:
         """Dᴴ from its pointwise parts (adjoint of :meth:`directions`): ODE gradients (P, V),
         M0 gradient (V) and coil-image gradient (C, ny, nx) → (n_maps + n_coils, ny, nx)."""
-        p = self.problem
+        p = self.operator
         layout, support = p.layout, p.support
-        out = np.zeros(p.shape, complex)
+        out = np.zeros(p.ishape, complex)
         out[layout.size:] = p.coil_weighting.adjoint(coil_gradient)
         out[layout.row(Param.M0)][support] = m0_gradient
         for param, values in zip(layout.ode_parameters, gradients):
@@ -400,10 +433,10 @@ class _Derivative(LinearOperator):
         return out
 
     def _apply(self, dx):
-        return self.problem.fourier_scale * self.problem.fourier(self.images(dx))
+        return self.operator.fourier_scale * self.operator.fourier(self.images(dx))
 
     def _adjoint(self, y):
-        return self.images_adjoint(self.problem.fourier_scale * self.problem.fourier.adjoint(y))
+        return self.images_adjoint(self.operator.fourier_scale * self.operator.fourier.adjoint(y))
 
     def normal(self) -> LinearOperator:
         """JᴴJ: split by frames over the ranks when the FᴴF in use is a
@@ -423,7 +456,7 @@ class _Normal(LinearOperator):
 
     def _apply(self, dx):
         d = self.derivative
-        images = d._fourier_normal(d.images(dx)) * d.problem.fourier_scale ** 2
+        images = d._fourier_normal(d.images(dx)) * d.operator.fourier_scale ** 2
         return d.images_adjoint(images)
 
     _adjoint = _apply

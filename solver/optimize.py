@@ -2,8 +2,12 @@
 
 The algorithms never see MRI: a *problem* supplies
 
-* ``prepare(x) -> x``: called before each Gauss–Newton step (e.g. to rescale unknowns);
-* ``linearize(x) -> (F(x), J)`` with J a LinearOperator having ``normal()``;
+* ``operator()``: the forward map F as a NonlinearOperator at the problem's current state;
+  its ``linearize(x) -> (F(x), J)`` is pure, J a LinearOperator having ``normal()``;
+* ``refine(x, step) -> x``: the problem's own update when step ``step`` begins (e.g. a
+  support refinement), before the linearization;
+* ``rescale(x, J) -> (x, J)``: after it (e.g. balancing the Jacobian's columns: x and J in the
+  new scaling, the same point);
 * ``data``: the measured y; ``reference``: x_ref of the Tikhonov term α‖Q(z − x_ref)‖²;
 * ``l2_mask``: broadcastable 0/1 weights Q of the components under Tikhonov regularization;
 * ``prox(z, step, alpha) -> z``: prox of the non-smooth part (wavelets, bounds) at step size.
@@ -174,8 +178,9 @@ def irgnm(problem, x0: np.ndarray, settings: IrgnmSettings, rng: np.random.Gener
     reports = []
     for step in range(settings.steps):
         start = time.perf_counter()
-        x = problem.prepare(x)
-        value, J = problem.linearize(x)
+        x = problem.refine(x, step)
+        value, J = problem.operator().linearize(x)
+        x, J = problem.rescale(x, J)
         residual = problem.data - value
         linearized = time.perf_counter()
         alpha = settings.alpha(step)
@@ -190,7 +195,7 @@ def irgnm(problem, x0: np.ndarray, settings: IrgnmSettings, rng: np.random.Gener
         reports.append(report)
         if callback is not None:
             callback(report)
-    return problem.prepare(x), reports
+    return x, reports
 
 
 INNER_SOLVERS = {"fista": solve_linearized, "cg": solve_linearized_cg}

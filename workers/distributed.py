@@ -23,7 +23,8 @@ from blochmap.workers.protocol import round_trip
 
 
 class TileModel:
-    """One rank's share: a :class:`BlochSignalModel` per tile, so each tile is one CVODE system."""
+    """One rank's share: the tiles are simulated one by one (each one CVODE system) and their
+    :class:`~blochmap.solver.bloch_model.FrameSensitivities` kept for jvp/vjp."""
 
     def __init__(self, setup: BlochSetup):
         self.setup = setup
@@ -33,40 +34,71 @@ class TileModel:
     def linearize(self, r1, r2, b1, tile_sizes) -> np.ndarray:
         """Simulate every tile (r1, r2 [1/s], b1 for this rank's voxels); signal (F, V_w)."""
         self._bounds = np.concatenate([[0], np.cumsum(tile_sizes, dtype=int)])
-        self._tiles = [BlochSignalModel(self.setup) for _ in tile_sizes]
-        signals = [model.linearize(r1[a:b], r2[a:b], b1[a:b])
-                   for model, a, b in zip(self._tiles, self._bounds[:-1], self._bounds[1:])]
-        return self._columns(signals, self.setup.n_frames)
+        model = BlochSignalModel(self.setup)
+        results = [model.linearize(r1[a:b], r2[a:b], b1[a:b])
+                   for a, b in zip(self._bounds[:-1], self._bounds[1:])]
+        self._tiles = [products for _, products in results]
+        return self._columns([signal for signal, _ in results], self.setup.n_frames)
 
     def jvp(self, direction: np.ndarray) -> np.ndarray:
         """Σ_p ∂s/∂p·d_p per voxel of this rank, (n_params, V_w) → (F, V_w)."""
-        return self._columns([model.jvp(part) for model, part in self._split(direction)],
+        return self._columns([tile.jvp(part) for tile, part in self._split(direction)],
                              self.setup.n_frames)
 
     def vjp(self, residual: np.ndarray) -> np.ndarray:
         """Σ_f conj(∂s_f/∂p)·r_f per voxel of this rank, (F, V_w) → (n_params, V_w)."""
-        return self._columns([model.vjp(part) for model, part in self._split(residual)],
+        return self._columns([tile.vjp(part) for tile, part in self._split(residual)],
                              len(self.setup.parameters))
 
     def sensitivities(self) -> np.ndarray:
         """∂s_f/∂p of this rank's voxels, (n_params, F, V_w)."""
-        parts = [model.frame_sensitivities() for model in self._tiles]
+        parts = [products.frame_sensitivities() for products in self._tiles]
         if not parts:
             return np.zeros((len(self.setup.parameters), self.setup.n_frames, 0), complex)
         return np.concatenate(parts, axis=-1)
 
     def column_norms(self, weights: np.ndarray) -> np.ndarray:
         """Squared weighted column norms of every tile, (n_tiles_w, n_params)."""
-        rows = [model.column_norms(part) ** 2 for model, part in self._split(weights)]
+        rows = [tile.column_norms(part) ** 2 for tile, part in self._split(weights)]
         return np.array(rows, float).reshape(len(rows), len(self.setup.parameters))
 
     def _split(self, values: np.ndarray):
-        return [(model, values[..., a:b])
-                for model, a, b in zip(self._tiles, self._bounds[:-1], self._bounds[1:])]
+        return [(tile, values[..., a:b])
+                for tile, a, b in zip(self._tiles, self._bounds[:-1], self._bounds[1:])]
 
     @staticmethod
     def _columns(parts, rows: int) -> np.ndarray:
         return np.concatenate(parts, axis=-1) if parts else np.zeros((rows, 0), complex)
+
+
+class DistributedSensitivities:
+    """The sensitivities of one :meth:`DistributedBlochModel.linearize`, held on the ranks: valid
+    until the model is linearized again (then using them raises, never answers stale)."""
+
+    def __init__(self, model: "DistributedBlochModel", generation: int):
+        self.model, self.generation = model, generation
+
+    def _current(self) -> "DistributedBlochModel":
+        if self.model.generation != self.generation:
+            raise RuntimeError("these sensitivities were replaced by a later linearize() of "
+                               "the distributed Bloch model")
+        return self.model
+
+    def jvp(self, direction: np.ndarray) -> np.ndarray:
+        """Σ_p ∂s/∂p · d_p for d of shape (n_params, V) → (F, V)."""
+        return self._current().jvp(direction)
+
+    def vjp(self, residual: np.ndarray) -> np.ndarray:
+        """Σ_f conj(∂s_f/∂p) · r_f for r of shape (F, V) → (n_params, V)."""
+        return self._current().vjp(residual)
+
+    def column_norms(self, weights: np.ndarray) -> np.ndarray:
+        """Weighted column norms, summed per tile in tile order."""
+        return self._current().column_norms(weights)
+
+    def frame_sensitivities(self) -> np.ndarray:
+        """All ∂s_f/∂p (n_params, F, V), gathered from the ranks."""
+        return self._current().frame_sensitivities()
 
 
 class DistributedBlochModel:
@@ -85,6 +117,8 @@ class DistributedBlochModel:
         self.model = pool.new_model_id()
         self.stats = defaultdict(lambda: defaultdict(float))
         self._partition = None
+        #: counts the linearizations; :class:`DistributedSensitivities` of an older one raise
+        self.generation = 0
         for rank in pool.workers:
             pool.send(rank, "open", self.model, (setup,))
 
@@ -93,8 +127,9 @@ class DistributedBlochModel:
         """Frames per voxel."""
         return self.setup.n_frames
 
-    def linearize(self, r1, r2, b1) -> np.ndarray:
-        """Simulate on all ranks, keep the sensitivities there, return the signals (F, V)."""
+    def linearize(self, r1, r2, b1) -> tuple[np.ndarray, DistributedSensitivities]:
+        """Simulate on all ranks, keep the sensitivities there: (signals (F, V), a handle to
+        the sensitivities)."""
         r1, r2, b1 = (np.asarray(v, float) for v in np.broadcast_arrays(
             np.atleast_1d(r1), np.atleast_1d(r2), np.atleast_1d(b1)))
         self._partition = partition(r1.size, self.pool.size, self.n_tiles)
@@ -103,7 +138,9 @@ class DistributedBlochModel:
         def payload(rank):
             voxels = part.voxels_of(rank)
             return r1[voxels], r2[voxels], b1[voxels], part.tile_sizes_of(rank)
-        return self._scatter_gather("linearize", payload, self.n_frames)
+        signal = self._scatter_gather("linearize", payload, self.n_frames)
+        self.generation += 1
+        return signal, DistributedSensitivities(self, self.generation)
 
     def jvp(self, direction: np.ndarray) -> np.ndarray:
         """Σ_p ∂s/∂p · d_p for d of shape (n_params, V) → (F, V)."""

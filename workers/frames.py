@@ -77,10 +77,9 @@ class DistributedJacobianNormal(LinearOperator):
         self.derivative, self.pool, self.blocks = derivative, normal.pool, normal.blocks
         self.model, self.stats = normal.model, normal.stats
         start = time.perf_counter()
-        problem = derivative.problem
-        sensitivities = problem.bloch.frame_sensitivities()
-        pointwise = derivative.pointwise
-        shared = (pointwise.m0, problem.support, pointwise.coils, problem.fourier_scale ** 2)
+        operator, pointwise = derivative.operator, derivative.pointwise
+        sensitivities = pointwise.products.frame_sensitivities()
+        shared = (pointwise.m0, operator.support, pointwise.coils, operator.fourier_scale ** 2)
         for rank in self.pool.workers:
             block = self.blocks[rank]
             payload = (pointwise.signal[block], sensitivities[:, block], *shared)

@@ -4,7 +4,7 @@ import pytest
 from scipy import ndimage
 
 from blochmap.solver.bloch_model import BlochSetup, BlochSignalModel, binning_matrix
-from blochmap.solver.checks import adjoint_mismatch
+from blochmap.solver.checks import adjoint_mismatch, derivative_mismatch
 from blochmap.solver.coils import SobolevWeighting
 from blochmap.solver.fourier import NUFFT
 from blochmap.solver.moba import MapLayout, MobaProblem, RegularizationSettings, hermitian_part
@@ -43,14 +43,20 @@ def _problem(rng, estimate_b1=False, kind="l2"):
         x[3] = hermitian_part(0.05 * (rng.standard_normal((N, N)) + 1j * rng.standard_normal((N, N))))
     x[len(maps):] = rng.standard_normal(x[len(maps):].shape) + 1j * rng.standard_normal(
         x[len(maps):].shape)
-    return problem, problem.prepare(x)
+    return problem, rescaled(problem, x)
+
+
+def rescaled(problem, x):
+    """x after the scaling step of a Gauss–Newton step (linearize at x, balance the columns)."""
+    _, derivative = problem.operator().linearize(x)
+    return problem.rescale(x, derivative)[0]
 
 
 @pytest.mark.parametrize("estimate_b1", [False, True])
 def test_derivative_adjoint_and_normal(estimate_b1):
     rng = np.random.default_rng(1)
     problem, x = _problem(rng, estimate_b1)
-    _, derivative = problem.linearize(x)
+    _, derivative = problem.operator().linearize(x)
     assert adjoint_mismatch(derivative, rng) < 1e-10
     v = rng.standard_normal(x.shape) + 1j * rng.standard_normal(x.shape)
     normal = derivative.normal()(v)
@@ -58,16 +64,13 @@ def test_derivative_adjoint_and_normal(estimate_b1):
     assert np.linalg.norm(normal - explicit) / np.linalg.norm(explicit) < 1e-6
 
 
-def _forward(problem, x):
-    """F(x) and J without touching the scaling (simulates at x)."""
-    problem.simulate(x)
-    return problem.linearize(x)
-
-
 @pytest.mark.parametrize("estimate_b1", [False, True])
 def test_derivative_matches_finite_differences(estimate_b1):
+    """The real model (MobaOperator: Bloch simulation, M0, coils, Fourier) against central
+    differences, one unknown row at a time, with the generic check of solver/checks.py."""
     rng = np.random.default_rng(2)
     problem, x = _problem(rng, estimate_b1)
+    operator = problem.operator()
     n_maps = problem.layout.size
     for row in range(problem.shape[0]):
         direction = np.zeros(x.shape, complex)
@@ -76,23 +79,32 @@ def test_derivative_matches_finite_differences(estimate_b1):
             direction[row] = direction[row] * (1 + 1j)
         elif problem.layout.maps[row] == Param.B1:  # smooth B1: coefficients of a real map
             direction[row] = hermitian_part(direction[row] * (1 + 1j))
-        eps = 1e-4
-        plus = _forward(problem, x + eps * direction)[0]
-        minus = _forward(problem, x - eps * direction)[0]
-        _, derivative = _forward(problem, x)
-        expected = derivative(direction)
-        finite = (plus - minus) / (2 * eps)
-        assert np.linalg.norm(finite - expected) / np.linalg.norm(expected) < 1e-4, row
+        assert derivative_mismatch(operator, x, direction, eps=1e-4) < 1e-4, row
+
+
+def test_the_operator_is_pure():
+    """forward/linearize keep nothing: a Jacobian taken before another linearization still
+    gives its own values, and a later change of the problem's scaling does not reach an
+    operator made before it."""
+    rng = np.random.default_rng(5)
+    problem, x = _problem(rng)
+    operator = problem.operator()
+    value, derivative = operator.linearize(x)
+    v = rng.standard_normal(x.shape) + 1j * rng.standard_normal(x.shape)
+    before = derivative(v)
+    operator.linearize(1.1 * x)
+    problem.scales = problem.scales * 2
+    assert np.array_equal(derivative(v), before)
+    assert np.array_equal(operator.forward(x), value)
 
 
 def test_automatic_scaling_balances_columns():
     rng = np.random.default_rng(3)
     problem, x = _problem(rng)
-    maps, signal = problem._cache
-    m0 = maps[Param.M0][problem.support]
-    norms = problem.bloch.column_norms(np.abs(m0) ** 2)
+    pointwise = problem.operator().linearize(x)[1].pointwise
+    norms = pointwise.products.column_norms(np.abs(pointwise.m0) ** 2)
     scaled = norms * problem.scales[[problem.layout.row(p) for p in problem.layout.ode_parameters]]
-    m0_norm = np.linalg.norm(signal) * problem.scales[problem.layout.row(Param.M0)]
+    m0_norm = np.linalg.norm(pointwise.signal) * problem.scales[problem.layout.row(Param.M0)]
     np.testing.assert_allclose(scaled, m0_norm, rtol=1e-12)
 
 
@@ -101,7 +113,7 @@ def test_rescaling_keeps_physical_maps():
     problem, x = _problem(rng)
     before = problem.physical_maps(x)
     problem.scales = problem.scales * np.array([2.0, 0.5, 1.0])
-    x_new = problem.prepare(x * np.array([0.5, 2.0, 1.0] + [1.0] * COILS)[:, None, None])
+    x_new = rescaled(problem, x * np.array([0.5, 2.0, 1.0] + [1.0] * COILS)[:, None, None])
     after = problem.physical_maps(x_new)
     for param in (Param.R1, Param.R2, Param.M0):
         np.testing.assert_allclose(after[param], before[param], rtol=1e-12)

@@ -57,9 +57,10 @@ def tissue(rng):
 
 
 def evaluate(model, r1, r2, b1, direction, residual, weights) -> dict:
-    """All four outputs of ``model`` at one point."""
-    return {"signal": model.linearize(r1, r2, b1), "jvp": model.jvp(direction),
-            "vjp": model.vjp(residual), "norms": model.column_norms(weights)}
+    """All four outputs of ``model`` at one point (plus the sensitivities' handle)."""
+    signal, products = model.linearize(r1, r2, b1)
+    return {"signal": signal, "jvp": products.jvp(direction), "vjp": products.vjp(residual),
+            "norms": products.column_norms(weights)}, products
 
 
 def relative(a, b) -> float:
@@ -77,21 +78,21 @@ def check(pool) -> dict:
     residual = rng.standard_normal((n_frames, N_VOXELS)) + 1j * rng.standard_normal(
         (n_frames, N_VOXELS))
     weights = rng.uniform(0.1, 2.0, N_VOXELS)
-    serial = evaluate(BlochSignalModel(setup), r1, r2, b1, direction, residual, weights)
+    serial, _ = evaluate(BlochSignalModel(setup), r1, r2, b1, direction, residual, weights)
     model = DistributedBlochModel(setup, pool)
-    distributed = evaluate(model, r1, r2, b1, direction, residual, weights)
+    distributed, products = evaluate(model, r1, r2, b1, direction, residual, weights)
     figures = {f"serial_{k}": relative(distributed[k], serial[k]) for k in serial}
     assert max(figures.values()) < 1e-6, figures
-    lhs = np.vdot(residual, model.jvp(direction))
-    rhs = np.vdot(model.vjp(residual), direction)
+    lhs = np.vdot(residual, products.jvp(direction))
+    rhs = np.vdot(products.vjp(residual), direction)
     figures["adjoint"] = float(abs(lhs - rhs) / abs(lhs))
     assert figures["adjoint"] < 1e-12, figures
     figures["derivative"] = derivative_mismatch(model, r1, r2, b1, rng)
     assert figures["derivative"] < 1e-4, figures
-    fixed = evaluate(DistributedBlochModel(setup, pool, n_tiles=6), r1, r2, b1, direction,
-                     residual, weights)
-    alone = evaluate(DistributedBlochModel(setup, SingleRankPool(), n_tiles=6), r1, r2, b1,
-                     direction, residual, weights)
+    fixed, _ = evaluate(DistributedBlochModel(setup, pool, n_tiles=6), r1, r2, b1, direction,
+                        residual, weights)
+    alone, _ = evaluate(DistributedBlochModel(setup, SingleRankPool(), n_tiles=6), r1, r2, b1,
+                        direction, residual, weights)
     figures["bit_identical"] = all(np.array_equal(fixed[k], alone[k]) for k in fixed)
     assert figures["bit_identical"], "6 tiles: values differ between 1 rank and this count"
     model.close()
@@ -147,6 +148,12 @@ def jacobian_problem(bloch, nufft, fourier_normal=None):
                        fourier_scale=0.7, fourier_normal=fourier_normal)
 
 
+def jacobian_at(problem, x):
+    """J of a Gauss–Newton step at x: linearized, then in the balanced scaling."""
+    _, derivative = problem.operator().linearize(x)
+    return problem.rescale(x, derivative)[1]
+
+
 def check_jacobian_normal(pool) -> dict:
     """Frame-split JᴴJ (workers/frames.py) vs the serial _Normal, Hermitian, one rank."""
     from blochmap.workers.frames import DistributedJacobianNormal
@@ -161,11 +168,11 @@ def check_jacobian_normal(pool) -> dict:
     dx, dy = (rng.standard_normal(x.shape) + 1j * rng.standard_normal(x.shape)
               for _ in range(2))
     figures, values = {}, {}
-    reference = serial.linearize(serial.prepare(x))[1].normal()(dx)
+    reference = jacobian_at(serial, x).normal()(dx)
     for name, ranks in (("split", pool), ("split_alone", SingleRankPool())):
         problem = jacobian_problem(DistributedBlochModel(setup, ranks), nufft,
                                    distributed_normal(nufft, ranks))
-        normal = problem.linearize(problem.prepare(x))[1].normal()
+        normal = jacobian_at(problem, x).normal()
         assert isinstance(normal, DistributedJacobianNormal), type(normal)
         values[name] = normal(dx)
         figures[f"jacobian_{name}"] = relative(values[name], reference)
@@ -183,11 +190,9 @@ def derivative_mismatch(model, r1, r2, b1, rng) -> float:
     """Central finite difference of the signal along a real direction vs J·d."""
     direction = rng.standard_normal((3, N_VOXELS)) * np.array([[0.05], [1.0], [0.01]])
     step = 1e-3
-    model.linearize(r1, r2, b1)
-    jvp = model.jvp(direction)
-    plus = model.linearize(*(p + step * d for p, d in zip((r1, r2, b1), direction)))
-    minus = model.linearize(*(p - step * d for p, d in zip((r1, r2, b1), direction)))
-    model.linearize(r1, r2, b1)
+    jvp = model.linearize(r1, r2, b1)[1].jvp(direction)
+    plus = model.linearize(*(p + step * d for p, d in zip((r1, r2, b1), direction)))[0]
+    minus = model.linearize(*(p - step * d for p, d in zip((r1, r2, b1), direction)))[0]
     return relative((plus - minus) / (2 * step), jvp)
 
 
