@@ -64,9 +64,18 @@ class ReconConfig:
             if not _number(getattr(self, name)) or getattr(self, name) <= 0:
                 raise InputError(f"config: {name} must be a positive number, got "
                                  f"{getattr(self, name)!r}")
-        if not isinstance(self.refine_step, int) or self.refine_step < 0:
-            raise InputError(f"config: refine_step must be a whole number >= 0, got "
-                             f"{self.refine_step!r}")
+        for name in ("refine_step", "seed"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                raise InputError(f"config: {name} must be a whole number >= 0, got {value!r}")
+        if not isinstance(self.estimate_b1, bool):
+            raise InputError(f"config: estimate_b1 must be true or false, got "
+                             f"{self.estimate_b1!r}")
+        if self.b1_file is not None and not isinstance(self.b1_file, str):
+            raise InputError(f"config: b1_file must be a file name, got {self.b1_file!r}")
+        if not isinstance(self.scales, dict):
+            raise InputError(f"config: scales must be a table such as {{R1 = 1.0}}, got "
+                             f"{self.scales!r}")
         for name in ("alpha_min", "wavelet_weight", "smoothing", "edge_threshold",
                      "mask_threshold",
                      "refine_threshold"):

@@ -75,7 +75,7 @@ class BlockIntegrator:
         self.rtol = rtol
         self.atol = atol
         self.max_step = max_step
-        self.steps = 0  #: internal steps taken so far (for benchmarks)
+        self.rhs_evaluations = 0  #: right-hand-side evaluations so far (for benchmarks)
 
     def integrate(self, data: BlockField, y0: np.ndarray, duration: float) -> np.ndarray:
         """State after ``duration`` [s] starting from ``y0`` (shape data.shape), as a new array."""
@@ -89,5 +89,5 @@ class BlockIntegrator:
         result = solver.step(duration, tstop=duration)
         if not result.success:
             raise IntegrationError(f"CVODE failed in a block of {duration:g} s: {result.message}")
-        self.steps += int(getattr(result, "nfev", 0) or 0)
+        self.rhs_evaluations += int(getattr(result, "nfev", 0) or 0)
         return np.array(result.y, dtype=float).reshape(data.shape)

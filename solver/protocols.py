@@ -83,9 +83,9 @@ def bssfp(tr, te, flip_angle, n_repetitions, pulse=PulseShape(), phase_increment
     """
     _check_count(n_repetitions)
     _check_tr_te(tr, te, pulse)
-    flip_angles = np.broadcast_to(np.asarray(flip_angle, dtype=float), (n_repetitions,))
     if np.ndim(flip_angle) and np.shape(flip_angle) != (n_repetitions,):
         raise SequenceError(f"{np.size(flip_angle)} flip angles for {n_repetitions} TRs")
+    flip_angles = np.broadcast_to(np.asarray(flip_angle, dtype=float), (n_repetitions,))
     blocks = [] if inversion is None else [inversion]
     if preparation:
         blocks += _preparation(tr, float(flip_angles[0]), pulse)
@@ -123,6 +123,8 @@ def flash(tr, te, flip_angle, n_repetitions, pulse=PulseShape(), inversion=None,
           inversion_time=0.0) -> Sequence:
     """FLASH with ideal spoiling after every TR; optionally inversion-prepared (IR-FLASH)."""
     _check_count(n_repetitions)
+    if not inversion_time >= 0:
+        raise SequenceError(f"the inversion time must be >= 0 s, got {inversion_time!r}")
     blocks = []
     if inversion is not None:
         blocks += [inversion, Spoiler(), *_interval(inversion_time)]

@@ -68,7 +68,11 @@ def timeout_from_environment(default: float = DEFAULT_TIMEOUT) -> float:
     text = os.environ.get(TIMEOUT_ENV)
     if not text:
         return default
-    value = float(text)
+    try:
+        value = float(text)
+    except ValueError:
+        raise ValueError(f"{TIMEOUT_ENV} must be a positive number of seconds, "
+                         f"got {text!r}") from None
     if not value > 0:
         raise ValueError(f"{TIMEOUT_ENV} must be a positive number of seconds, got {text!r}")
     return value
