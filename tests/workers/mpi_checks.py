@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -24,21 +25,11 @@ from blochmap.workers import bloch_world
 from blochmap.workers.distributed import DistributedBlochModel
 from blochmap.workers.fourier import distributed_normal
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/: run as a script
+from helpers.pools import SingleRankPool  # noqa: E402
+
 N_VOXELS = 23
 N_TR = 40
-
-
-class SingleRankPool:
-    """A pool without workers: DistributedBlochModel on one rank, no MPI."""
-
-    size = 1
-    workers = range(0)
-
-    def new_model_id(self) -> int:
-        return 1
-
-    def deliver(self) -> None:
-        pass
 
 
 def small_setup() -> BlochSetup:

@@ -17,22 +17,10 @@ from blochmap.solver.parameters import Param
 from blochmap.solver.pulses import PulseShape
 from blochmap.workers.distributed import DistributedBlochModel, TileModel
 from blochmap.workers.partition import partition
+from helpers.pools import SingleRankPool
 
 N_VOXELS, N_TR, N_FRAMES = 23, 40, 8
 OUTPUTS = ("signal", "jvp", "vjp", "norms", "sensitivities")
-
-
-class SingleRankPool:
-    """A pool without workers: DistributedBlochModel on one rank, no MPI."""
-
-    size = 1
-    workers = range(0)
-
-    def new_model_id(self) -> int:
-        return 1
-
-    def deliver(self) -> None:
-        pass
 
 
 class InProcessPool:
