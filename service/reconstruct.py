@@ -150,17 +150,41 @@ def _problem(setup, frames, image_shape, support, config, data_scale, rng, bloch
 
 
 def _progress(log, settings: IrgnmSettings, start: float):
-    work = [settings.inner(k) for k in range(settings.steps)]
-    solver = {"cg": "CG (at most)", "fista": "FISTA"}[settings.inner_solver]
+    done = []
 
     def report(step):
+        done.append(step)
         elapsed = time.perf_counter() - start
-        done = sum(work[: step.step + 1])
-        eta = elapsed / done * (sum(work) - done)
+        inner = f"{step.inner_iterations} FISTA iterations"
+        if settings.inner_solver == "cg":
+            inner = f"{step.inner_iterations} CG iterations (at most {settings.inner(step.step)})"
+        eta = remaining_seconds(done, settings)
+        eta_text = f"{eta:.0f}" if eta >= 10 else f"{eta:.1f}"
         log(f"Gauss-Newton step {step.step + 1}/{settings.steps}: residual {step.residual:.4g}, "
-            f"α {step.alpha:.3g}, {step.inner_iterations} {solver} iterations, "
-            f"elapsed {elapsed:.1f} s, ETA {eta:.0f} s")
+            f"α {step.alpha:.3g}, {inner}, elapsed {elapsed:.1f} s, ETA {eta_text} s")
     return report
+
+
+def remaining_seconds(done: list, settings: IrgnmSettings) -> float:
+    """Estimated seconds of the Gauss–Newton steps still to come, from the finished ones
+    (``done``, their StepReports).  A step costs its linearization (the Bloch simulation, about
+    the same every step: the mean so far) and its inner solve, modelled as c + b·n: c (the
+    gradient, the normal operator's set-up) and b (one iteration) fitted by least squares to
+    the finished steps with the iterations they did (one step: b alone), n for the steps to
+    come the planned min(max_inner, first_inner·2^k) (CG may stop earlier).  Before, the
+    planned counts of all steps with one cost per iteration put the first ETA of a 25 s run at
+    126 s and, where CG had stopped early, the later ones 20–40 % low."""
+    linearize = float(np.mean([report.timings.get("linearize", 0.0) for report in done]))
+    counts = np.array([report.inner_iterations for report in done], float)
+    seconds = np.array([report.seconds - report.timings.get("linearize", 0.0)
+                        for report in done])
+    if len(set(counts)) > 1:
+        per_iteration, fixed = np.polyfit(counts, seconds, 1)
+        per_iteration, fixed = max(per_iteration, 0.0), max(fixed, 0.0)
+    else:
+        per_iteration, fixed = seconds.sum() / max(counts.sum(), 1.0), 0.0
+    to_come = range(done[-1].step + 1, settings.steps)
+    return float(sum(linearize + fixed + per_iteration * settings.inner(k) for k in to_come))
 
 
 def _output_maps(problem: MobaProblem, x, support, data_scale) -> dict:

@@ -1,4 +1,4 @@
-"""The voxel-wise Bloch signal model with cached sensitivities (the part MPI distributes).
+"""The voxel-wise Bloch signal model and its sensitivities (the part MPI distributes).
 
 For voxels v with rates R1, R2 and relative B1 the model gives the frame signals
 s_f(v) = Σ_n B[f, n]·S_n(v) with S_n the signal (M0 = 1) at TR n and B a frame-binning matrix

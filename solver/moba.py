@@ -110,8 +110,9 @@ class PointwiseDerivative:
 
     ``signal`` (F, V) frame signals s_f of the support voxels, ``m0`` (V,), ``support`` (ny, nx)
     bool, ``coils`` (C, ny, nx) and ``products`` the Bloch sensitivities' pointwise products
-    (``jvp`` (P, V) → (F, V), ``vjp`` (F, V) → (P, V): a :class:`BlochModel` for all frames or a
-    :class:`~blochmap.solver.bloch_model.FrameSensitivities` for a block of them).  With the
+    (``jvp`` (P, V) → (F, V), ``vjp`` (F, V) → (P, V): the
+    :class:`~blochmap.solver.bloch_model.SensitivityProducts` of a Bloch model's linearization
+    for all frames, or :class:`~blochmap.solver.bloch_model.FrameSensitivities` of a block).  With the
     image m_f = M0·s_f on the support:
 
         D(d, dM0, dc)_fj = (s_f·dM0 + M0·Σ_p ∂s_f/∂p·d_p)·c_j + m_f·dc_j

@@ -105,7 +105,7 @@ class StepReport:
     step: int
     alpha: float
     residual: float  #: ‖y − F(x_k)‖ before the step
-    inner_iterations: int
+    inner_iterations: int  #: inner iterations done (CG may stop early at its tolerance)
     seconds: float
     timings: dict
 
@@ -115,8 +115,9 @@ def _no_penalty(z):
 
 
 def solve_linearized(J, rhs_residual, x, reference, l2_mask, alpha, iterations, prox,
-                     power_iterations, rng, penalty=None, penalty_norm=0.0) -> np.ndarray:
-    """FISTA on the regularized linearized problem of one Gauss–Newton step; returns z.
+                     power_iterations, rng, penalty=None, penalty_norm=0.0) -> tuple:
+    """FISTA on the regularized linearized problem of one Gauss–Newton step; returns
+    (z, iterations done = ``iterations``).
 
     ``penalty(z)`` is the gradient of a fixed quadratic penalty (part of the objective, not
     reduced with α) and ``penalty_norm`` its operator norm."""
@@ -132,18 +133,26 @@ def solve_linearized(J, rhs_residual, x, reference, l2_mask, alpha, iterations, 
     fista = Fista(gradient, lambda z, step: prox(z, step, alpha), x, 1.0 / lipschitz)
     for _ in range(iterations):
         fista.update()
-    return fista.z
+    return fista.z, iterations
 
 
 def conjugate_gradient(apply, b: np.ndarray, iterations: int, tolerance: float = 1e-10):
     """CG for a Hermitian positive definite ``apply``; starts from 0, returns the solution."""
+    return conjugate_gradient_counted(apply, b, iterations, tolerance)[0]
+
+
+def conjugate_gradient_counted(apply, b: np.ndarray, iterations: int,
+                               tolerance: float = 1e-10) -> tuple:
+    """:func:`conjugate_gradient` that also returns how many iterations it did (at most
+    ``iterations``; fewer when ‖r‖ ≤ tolerance·‖b‖ earlier)."""
     x = np.zeros_like(b)
     r = b.copy()
     p = r.copy()
     rr = np.vdot(r, r).real
     stop = tolerance ** 2 * rr
-    for _ in range(iterations):
-        if rr <= stop:
+    done = 0
+    for done in range(iterations + 1):
+        if rr <= stop or done == iterations:
             break
         ap = apply(p)
         step = rr / np.vdot(p, ap).real
@@ -152,12 +161,13 @@ def conjugate_gradient(apply, b: np.ndarray, iterations: int, tolerance: float =
         rr_next = np.vdot(r, r).real
         p = r + (rr_next / rr) * p
         rr = rr_next
-    return x
+    return x, done
 
 
 def solve_linearized_cg(J, rhs_residual, x, reference, l2_mask, alpha, iterations, prox,
-                        power_iterations, rng, penalty=None, penalty_norm=0.0) -> np.ndarray:
-    """CG on (JᴴJ + αQ + P)·dx = Jᴴr + αQ(x_ref − x) − P x, then the prox at step 0 (bounds).
+                        power_iterations, rng, penalty=None, penalty_norm=0.0) -> tuple:
+    """CG on (JᴴJ + αQ + P)·dx = Jᴴr + αQ(x_ref − x) − P x, then the prox at step 0 (bounds);
+    returns (z, CG iterations done).
 
     For purely quadratic (Tikhonov) regularization; much faster than FISTA on the
     ill-conditioned Bloch parameter couplings.  P is the fixed penalty (``penalty(v)`` = P v).
@@ -166,9 +176,9 @@ def solve_linearized_cg(J, rhs_residual, x, reference, l2_mask, alpha, iteration
     normal = J.normal()
     penalty = penalty or _no_penalty
     b = J.adjoint(rhs_residual) + alpha * l2_mask * (reference - x) - penalty(x)
-    dx = conjugate_gradient(lambda v: normal(v) + alpha * l2_mask * v + penalty(v), b,
-                            iterations)
-    return prox(x + dx, 0.0, alpha)
+    dx, done = conjugate_gradient_counted(
+        lambda v: normal(v) + alpha * l2_mask * v + penalty(v), b, iterations)
+    return prox(x + dx, 0.0, alpha), done
 
 
 def irgnm(problem, x0: np.ndarray, settings: IrgnmSettings, rng: np.random.Generator,
@@ -185,17 +195,19 @@ def irgnm(problem, x0: np.ndarray, settings: IrgnmSettings, rng: np.random.Gener
         linearized = time.perf_counter()
         alpha = settings.alpha(step)
         inner = INNER_SOLVERS[settings.inner_solver]
-        x = inner(J, residual, x, problem.reference, problem.l2_mask, alpha,
-                  settings.inner(step), problem.prox, settings.power_iterations, rng,
-                  getattr(problem, "penalty", None), getattr(problem, "penalty_norm", 0.0))
+        x, done = inner(J, residual, x, problem.reference, problem.l2_mask, alpha,
+                        settings.inner(step), problem.prox, settings.power_iterations, rng,
+                        getattr(problem, "penalty", None), getattr(problem, "penalty_norm", 0.0))
         end = time.perf_counter()
         report = StepReport(step, alpha, float(np.linalg.norm(residual)),
-                            settings.inner(step), end - start,
+                            done, end - start,
                             {"linearize": linearized - start, "inner": end - linearized})
         reports.append(report)
         if callback is not None:
             callback(report)
-    return x, reports
+    # the problem's own update of a step that does not come (e.g. a support refinement
+    # scheduled for the step after the last), before x is handed out
+    return problem.refine(x, settings.steps), reports
 
 
 INNER_SOLVERS = {"fista": solve_linearized, "cg": solve_linearized_cg}

@@ -1,4 +1,6 @@
-"""The Bloch signal model spread over MPI ranks: a drop-in for ``BlochSignalModel``.
+"""The Bloch signal model spread over MPI ranks: a :class:`~blochmap.solver.bloch_model.BlochModel`
+like ``BlochSignalModel``, except that the sensitivities of a linearization stay on the ranks
+and are valid only until the next one (:class:`DistributedSensitivities`).
 
 The support voxels are split into tiles (workers/partition.py); every rank, the coordinator
 included, simulates its tiles with :func:`blochmap.solver.bloch_model.simulate_frames` and keeps their
@@ -138,8 +140,8 @@ class DistributedBlochModel:
         def payload(rank):
             voxels = part.voxels_of(rank)
             return r1[voxels], r2[voxels], b1[voxels], part.tile_sizes_of(rank)
+        self.generation += 1  # first: if the exchange fails, older handles are stale too
         signal = self._scatter_gather("linearize", payload, self.n_frames)
-        self.generation += 1
         return signal, DistributedSensitivities(self, self.generation)
 
     def jvp(self, direction: np.ndarray) -> np.ndarray:

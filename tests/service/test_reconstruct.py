@@ -153,3 +153,22 @@ def test_b1_map_is_estimated_from_a_variable_flip_angle_train():
     assert np.abs(b1).max() <= 0.05, b1
     assert np.abs(errors[:, 0]).max() <= 0.05, errors
     assert np.abs(errors[:, 1]).max() <= 0.10, errors
+
+
+def test_the_eta_follows_the_inner_iterations_and_a_fixed_cost_per_step():
+    """remaining_seconds: with steps costing 0.2 s of linearization + 0.05 s + 0.01 s per inner
+    iteration, two finished steps (one of them stopped early, as CG may) predict the rest
+    exactly: the planned iterations of every step to come at the fitted costs."""
+    from blochmap.service.reconstruct import remaining_seconds
+    from blochmap.solver.optimize import IrgnmSettings, StepReport
+
+    settings = IrgnmSettings(steps=8, first_inner=10, max_inner=100)
+
+    def finished(step, done):
+        inner = 0.05 + 0.01 * done
+        return StepReport(step, 1.0, 1.0, done, 0.2 + inner, {"linearize": 0.2, "inner": inner})
+    reports = [finished(0, 10), finished(1, 15)]
+    expected = sum(0.2 + 0.05 + 0.01 * settings.inner(k) for k in range(2, 8))
+    assert remaining_seconds(reports, settings) == pytest.approx(expected, rel=1e-9)
+    assert remaining_seconds(reports + [finished(k, settings.inner(k)) for k in range(2, 8)],
+                             settings) == 0.0

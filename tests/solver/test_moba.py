@@ -9,7 +9,7 @@ from blochmap.solver.coils import SobolevWeighting
 from blochmap.solver.fourier import NUFFT
 from blochmap.solver.moba import MapLayout, MobaProblem, RegularizationSettings, hermitian_part
 from blochmap.solver.operators import LinearOperator
-from blochmap.solver.optimize import Fista, conjugate_gradient, largest_eigenvalue
+from blochmap.solver.optimize import Fista, IrgnmSettings, conjugate_gradient, irgnm, largest_eigenvalue
 from blochmap.solver.parameters import Param
 from blochmap.solver.protocols import ir_bssfp
 from blochmap.solver.proximal import joint_wavelet_shrink
@@ -258,3 +258,19 @@ def test_edge_preserving_penalty_frees_edges_not_outliers():
     plain = _penalised_problem(problem, smoothing=0.3)
     plain._reweight_penalty(x)
     assert np.array_equal(plain._penalty_pixels, np.ones_like(plain._penalty_pixels))
+
+
+@pytest.mark.parametrize("refine_step, steps, refined", [(1, 2, True), (2, 2, True),
+                                                          (3, 2, False)])
+def test_support_refinement_at_its_step_even_after_the_last(refine_step, steps, refined):
+    """The support is refined at Gauss–Newton step refine_step, also when that is the step
+    after the last (refine_step = steps: the maps handed out use the refined support, as
+    before the operator redesign), once, and never later."""
+    rng = np.random.default_rng(8)
+    problem, x = _problem(rng)
+    problem.support_refinement = (refine_step, 0.3)
+    calls = []
+    original = problem.refine_support
+    problem.refine_support = lambda x, threshold: calls.append(threshold) or original(x, threshold)
+    irgnm(problem, x, IrgnmSettings(steps=steps, first_inner=2, inner_solver="cg"), rng)
+    assert calls == ([0.3] if refined else [])

@@ -232,10 +232,12 @@ def test_inner_solvers_minimise_the_stated_quadratic(solver, iterations):
     rng = np.random.default_rng(7)
     problem, penalty_matrix = _linearized_problem(rng)
     x = problem["x"].copy()
-    z = solver(iterations=iterations, prox=_identity_prox, power_iterations=30, rng=rng,
-               **problem)
+    z, done = solver(iterations=iterations, prox=_identity_prox, power_iterations=30, rng=rng,
+                     **problem)
     np.testing.assert_allclose(z, _closed_form(problem, penalty_matrix), rtol=0, atol=1e-8)
     assert np.array_equal(problem["x"], x)
+    # FISTA does every iteration; CG stops once converged (6 unknowns: within ~6 + a few)
+    assert done == iterations if solver is solve_linearized else 0 < done < iterations
 
 
 @pytest.mark.parametrize("solver, iterations", [(solve_linearized, 3000),
@@ -245,8 +247,8 @@ def test_without_penalty_the_minimiser_is_regularised_least_squares(solver, iter
     rng = np.random.default_rng(8)
     problem, _ = _linearized_problem(rng)
     del problem["penalty"], problem["penalty_norm"]
-    z = solver(iterations=iterations, prox=_identity_prox, power_iterations=30, rng=rng,
-               **problem)
+    z, _ = solver(iterations=iterations, prox=_identity_prox, power_iterations=30, rng=rng,
+                  **problem)
     np.testing.assert_allclose(z, _closed_form(problem, np.zeros((6, 6))), rtol=0, atol=1e-8)
 
 
@@ -260,7 +262,7 @@ def test_fista_inner_solver_reaches_the_fixed_point_of_its_prox():
     def prox(z, step, alpha):
         steps.append((step, alpha))
         return soft_threshold(z, step * weight)
-    z = solve_linearized(iterations=3000, prox=prox, power_iterations=30, rng=rng, **problem)
+    z, _ = solve_linearized(iterations=3000, prox=prox, power_iterations=30, rng=rng, **problem)
     assert all(alpha == problem["alpha"] for _, alpha in steps)
     step = steps[0][0]
     assert step <= 1 / (np.linalg.norm(problem["J"].matrix, 2) ** 2 + problem["alpha"])
@@ -283,7 +285,8 @@ def test_cg_inner_solver_applies_the_prox_once_at_step_zero():
     def prox(z, step, alpha):
         calls.append((step, alpha))
         return z.real.astype(complex)
-    z = solve_linearized_cg(iterations=50, prox=prox, power_iterations=0, rng=None, **problem)
+    z, _ = solve_linearized_cg(iterations=50, prox=prox, power_iterations=0, rng=None,
+                               **problem)
     assert calls == [(0.0, problem["alpha"])]
     np.testing.assert_allclose(z, _closed_form(problem, penalty_matrix).real, rtol=0, atol=1e-8)
 
@@ -369,8 +372,10 @@ def test_irgnm_fits_an_exponential_and_reports_every_step(inner_solver):
     assert all(isinstance(report, StepReport) for report in reports)
     assert [r.step for r in reports] == list(range(settings.steps))
     assert [r.alpha for r in reports] == [settings.alpha(k) for k in range(settings.steps)]
-    assert [r.inner_iterations for r in reports] == [settings.inner(k)
-                                                     for k in range(settings.steps)]
+    done = [r.inner_iterations for r in reports]  # CG may stop early, FISTA never
+    planned = [settings.inner(k) for k in range(settings.steps)]
+    assert all(0 <= d <= p for d, p in zip(done, planned))
+    assert done == planned if inner_solver == "fista" else done != planned
     # the reported residual is ‖y − F(x_k)‖ before step k: from x0, then falling to ~0
     assert reports[0].residual == pytest.approx(np.linalg.norm(problem.data - 1.0))
     assert reports[-1].residual < 1e-5 < reports[0].residual
@@ -378,12 +383,15 @@ def test_irgnm_fits_an_exponential_and_reports_every_step(inner_solver):
 
 
 def test_irgnm_refines_linearizes_then_rescales_at_every_step():
+    """refine(k), linearize, rescale in every step, then refine(steps) once more: an update
+    scheduled for the step after the last (a support refinement at refine_step = steps) still
+    reaches the x handed out."""
     problem = ExponentialFit(np.linspace(0.0, 2.0, 10), TRUTH)
     irgnm(problem, np.zeros(3, complex), IrgnmSettings(steps=3, inner_solver="cg"),
           np.random.default_rng(12))
     kinds = [entry[0] if entry[0] != "refine" else entry for entry in problem.log]
     assert kinds == [("refine", 0), "linearize", "rescale", ("refine", 1), "linearize",
-                     "rescale", ("refine", 2), "linearize", "rescale"]
+                     "rescale", ("refine", 2), "linearize", "rescale", ("refine", 3)]
 
 
 def test_irgnm_continues_from_the_rescaled_point_and_jacobian():
