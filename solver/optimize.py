@@ -10,7 +10,9 @@ The algorithms never see MRI: a *problem* supplies
   new scaling, the same point);
 * ``data``: the measured y; ``reference``: x_ref of the Tikhonov term α‖Q(z − x_ref)‖²;
 * ``l2_mask``: broadcastable 0/1 weights Q of the components under Tikhonov regularization;
-* ``prox(z, step, alpha) -> z``: prox of the non-smooth part (wavelets, bounds) at step size.
+* ``prox(z, step, alpha) -> z``: prox of the non-smooth part (wavelets, bounds) at step size;
+* ``penalty``: the gradient z ↦ P z of a fixed quadratic penalty ½ zᴴPz (not reduced with
+  α), or None; ``penalty_norm``: ‖P‖ (0 without one).
 
 Each Gauss–Newton step k solves
   min_z ½‖J(z − x_k) − (y − F(x_k))‖² + α_k/2‖Q(z − x_ref)‖² + g_k(z)
@@ -197,7 +199,7 @@ def irgnm(problem, x0: np.ndarray, settings: IrgnmSettings, rng: np.random.Gener
         inner = INNER_SOLVERS[settings.inner_solver]
         x, done = inner(J, residual, x, problem.reference, problem.l2_mask, alpha,
                         settings.inner(step), problem.prox, settings.power_iterations, rng,
-                        getattr(problem, "penalty", None), getattr(problem, "penalty_norm", 0.0))
+                        problem.penalty, problem.penalty_norm)
         end = time.perf_counter()
         report = StepReport(step, alpha, float(np.linalg.norm(residual)),
                             done, end - start,

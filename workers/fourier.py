@@ -21,7 +21,7 @@ from collections import defaultdict
 
 import numpy as np
 
-from blochmap.solver.fourier import NUFFT, ToeplitzNormal, toeplitz_convolve
+from blochmap.solver.fourier import NUFFT, ToeplitzNormal, WeightedNUFFT, toeplitz_convolve
 from blochmap.solver.moba import FrameSplitNormal
 from blochmap.solver.operators import LinearOperator
 from blochmap.workers.partition import balanced_shares
@@ -66,16 +66,16 @@ def frame_blocks(n_frames: int, n_ranks: int) -> list[slice]:
 def distributed_normal(fourier, pool) -> LinearOperator:
     """FᴴF of ``fourier`` with its frames spread over ``pool``'s ranks (Cartesian: serial).
 
-    ``fourier`` is a :class:`~blochmap.solver.fourier.NUFFT` or a weighted NUFFT (attribute ``nufft``,
-    its normal a ToeplitzNormal built with the weights); anything else keeps its own normal.
+    ``fourier`` is a :class:`~blochmap.solver.fourier.NUFFT` or a
+    :class:`~blochmap.solver.fourier.WeightedNUFFT` (its normal a ToeplitzNormal built with the
+    weights); anything else (Cartesian) keeps its own normal.
     """
     if isinstance(fourier, NUFFT):
         return DistributedToeplitzNormal(fourier, pool)
-    inner = getattr(fourier, "nufft", None)
-    normal = fourier.normal()
-    if isinstance(inner, NUFFT) and isinstance(normal, ToeplitzNormal):
-        return DistributedToeplitzNormal(inner, pool, spectrum=normal.spectrum32)
-    return normal
+    if isinstance(fourier, WeightedNUFFT):
+        return DistributedToeplitzNormal(fourier.nufft, pool,
+                                         spectrum=fourier.normal().spectrum32)
+    return fourier.normal()
 
 
 class DistributedToeplitzNormal(FrameSplitNormal):

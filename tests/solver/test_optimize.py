@@ -331,6 +331,7 @@ class ExponentialFit:
         self.scale = 1.0
         self.rebalance = rebalance
         self.log = []
+        self.penalty, self.penalty_norm = None, 0.0  # no fixed penalty
 
     def operator(self):
         return Exponential(self.times, self.reference.size, self.scale, self.log)

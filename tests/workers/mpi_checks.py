@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from blochmap.solver import protocols
+from blochmap.solver import checks, protocols
 from blochmap.solver.bloch_model import BlochSetup, BlochSignalModel, binning_matrix
 from blochmap.solver.fourier import NUFFT
 from blochmap.solver.parameters import Param
@@ -145,8 +145,24 @@ def jacobian_at(problem, x):
     return problem.rescale(x, derivative)[1]
 
 
+def model_direction(problem, rng) -> np.ndarray:
+    """A direction the model is differentiable along: real R1/R2 rows (the model takes their
+    real part), real-map coefficients for B1, complex M0 and coils."""
+    from blochmap.solver.moba import hermitian_part
+
+    direction = 0.01 * (rng.standard_normal(problem.shape) + 1j * rng.standard_normal(
+        problem.shape))
+    for param in (Param.R1, Param.R2):
+        direction[problem.layout.row(param)] = direction[problem.layout.row(param)].real
+    b1 = problem.layout.row(Param.B1)
+    direction[b1] = hermitian_part(direction[b1])
+    return direction
+
+
 def check_jacobian_normal(pool) -> dict:
-    """Frame-split JᴴJ (workers/frames.py) vs the serial _Normal, Hermitian, one rank."""
+    """Frame-split JᴴJ (workers/frames.py) vs the serial _Normal, Hermitian, one rank; the
+    model (MobaOperator with the distributed Bloch model) against finite differences and its
+    Jacobian against the dot-product test."""
     from blochmap.workers.frames import DistributedJacobianNormal
 
     rng = np.random.default_rng(3)
@@ -171,6 +187,13 @@ def check_jacobian_normal(pool) -> dict:
         lhs, rhs = np.vdot(dy, normal(dx)), np.vdot(normal(dy), dx)
         figures[f"jacobian_{name}_hermitian"] = float(abs(lhs - rhs) / abs(lhs))
         assert figures[f"jacobian_{name}_hermitian"] < 1e-5, figures
+        # the real model over the ranks: J against central differences, J against Jᴴ
+        operator = problem.operator()
+        figures[f"model_{name}_derivative"] = checks.derivative_mismatch(
+            operator, x, model_direction(problem, rng), eps=1e-4)
+        assert figures[f"model_{name}_derivative"] < 1e-4, figures
+        figures[f"model_{name}_adjoint"] = checks.adjoint_mismatch(operator.derivative(x), rng)
+        assert figures[f"model_{name}_adjoint"] < 1e-10, figures
         problem.bloch.close()
         problem.fourier_normal.close()
     figures["jacobian_ranks"] = relative(values["split"], values["split_alone"])
