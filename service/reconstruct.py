@@ -105,7 +105,7 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
                        bloch_factory, b1_map, raw, normal_factory)
     settings = IrgnmSettings(config.steps, config.alpha0, config.reduction, config.alpha_min,
                              config.first_inner, config.max_inner, config.power_iterations,
-                             config.solver)
+                             config.solver, config.cg_tolerance)
     x, reports = irgnm(problem, problem.initial_guess(), settings, rng,
                        callback=_progress(log, settings, start))
     support = problem.support

@@ -56,6 +56,7 @@ MODEL_OPTIONS = (
     ("alpha0", {"type": float}, "initial regularization α_0"),
     ("reduction", {"type": float}, "α reduction per step"),
     ("max_inner", {"type": int}, "inner iteration cap"),
+    ("cg_tolerance", {"type": float}, "CG stops at this relative residual (0 < t < 1)"),
     ("inner_solver", {"choices": INNER_SOLVERS},
      "solver of the linearized problems; auto: CG with l2, FISTA with wavelets"),
     ("regularization", {"choices": REGULARIZATIONS}, "map regularizer"),

@@ -40,6 +40,8 @@ class IrgnmSettings:
     max_inner: int = 300  #: cap of inner iterations
     power_iterations: int = 20  #: for the Lipschitz constant
     inner_solver: str = "fista"  #: "fista" (thesis; constraints, wavelets) or "cg" (l2 only)
+    #: CG stops when its residual is below this fraction of the right-hand side's
+    cg_tolerance: float = 1e-10
 
     def __post_init__(self) -> None:
         if self.inner_solver not in ("fista", "cg"):
@@ -50,6 +52,8 @@ class IrgnmSettings:
             raise ValueError("need alpha0 > 0, reduction >= 1, alpha_min >= 0")
         if self.power_iterations < 1:
             raise ValueError("power_iterations must be >= 1")
+        if not 0 < self.cg_tolerance < 1:
+            raise ValueError("cg_tolerance must lie in (0, 1)")
 
     def alpha(self, step: int) -> float:
         """α_k of Gauss–Newton step k."""
@@ -117,12 +121,14 @@ def _no_penalty(z):
 
 
 def solve_linearized(J, rhs_residual, x, reference, l2_mask, alpha, iterations, prox,
-                     power_iterations, rng, penalty=None, penalty_norm=0.0) -> tuple:
+                     power_iterations, rng, penalty=None, penalty_norm=0.0,
+                     tolerance=None) -> tuple:
     """FISTA on the regularized linearized problem of one Gauss–Newton step; returns
     (z, iterations done = ``iterations``).
 
     ``penalty(z)`` is the gradient of a fixed quadratic penalty (part of the objective, not
-    reduced with α) and ``penalty_norm`` its operator norm."""
+    reduced with α) and ``penalty_norm`` its operator norm; ``tolerance`` is unused (FISTA
+    does every iteration)."""
     normal = J.normal()
     b = J.adjoint(rhs_residual)
     penalty = penalty or _no_penalty
@@ -167,19 +173,21 @@ def conjugate_gradient_counted(apply, b: np.ndarray, iterations: int,
 
 
 def solve_linearized_cg(J, rhs_residual, x, reference, l2_mask, alpha, iterations, prox,
-                        power_iterations, rng, penalty=None, penalty_norm=0.0) -> tuple:
+                        power_iterations, rng, penalty=None, penalty_norm=0.0,
+                        tolerance: float = 1e-10) -> tuple:
     """CG on (JᴴJ + αQ + P)·dx = Jᴴr + αQ(x_ref − x) − P x, then the prox at step 0 (bounds);
     returns (z, CG iterations done).
 
     For purely quadratic (Tikhonov) regularization; much faster than FISTA on the
     ill-conditioned Bloch parameter couplings.  P is the fixed penalty (``penalty(v)`` = P v).
+    CG stops early when its residual falls below ``tolerance`` × the right-hand side's.
     ``power_iterations``/``rng``/``penalty_norm`` are unused.
     """
     normal = J.normal()
     penalty = penalty or _no_penalty
     b = J.adjoint(rhs_residual) + alpha * l2_mask * (reference - x) - penalty(x)
     dx, done = conjugate_gradient_counted(
-        lambda v: normal(v) + alpha * l2_mask * v + penalty(v), b, iterations)
+        lambda v: normal(v) + alpha * l2_mask * v + penalty(v), b, iterations, tolerance)
     return prox(x + dx, 0.0, alpha), done
 
 
@@ -199,7 +207,7 @@ def irgnm(problem, x0: np.ndarray, settings: IrgnmSettings, rng: np.random.Gener
         inner = INNER_SOLVERS[settings.inner_solver]
         x, done = inner(J, residual, x, problem.reference, problem.l2_mask, alpha,
                         settings.inner(step), problem.prox, settings.power_iterations, rng,
-                        problem.penalty, problem.penalty_norm)
+                        problem.penalty, problem.penalty_norm, settings.cg_tolerance)
         end = time.perf_counter()
         report = StepReport(step, alpha, float(np.linalg.norm(residual)),
                             done, end - start,

@@ -188,3 +188,10 @@ def test_an_override_can_fix_a_conflict_only_it_resolves(tmp_path):
         load_config(path, {"regularization": "wavelet"})
     assert load_config(path, {"inner_solver": "auto", "regularization": "wavelet"}).solver \
         == "fista"
+
+
+@pytest.mark.parametrize("value", [0, 1, 1.5, -1e-3, "1e-3"])
+def test_cg_tolerance_lies_strictly_between_zero_and_one(value):
+    with pytest.raises(InputError) as error:
+        ReconConfig(cg_tolerance=value)
+    assert_readable(error, "config: cg_tolerance", "(0, 1)")

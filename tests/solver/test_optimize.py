@@ -467,3 +467,14 @@ def test_irgnm_on_a_linear_problem_ends_at_the_last_steps_regularised_minimiser(
     unpenalised = PenalisedLinearProblem(np.random.default_rng(14))
     unpenalised.penalty_matrix = np.zeros((4, 4))
     assert np.linalg.norm(expected - unpenalised.minimiser(settings.alpha(3))) > 1e-3
+
+
+def test_cg_tolerance_reaches_the_inner_solver_through_the_settings():
+    """IrgnmSettings.cg_tolerance is CG's relative stopping residual: a loose one stops earlier
+    (fewer iterations reported), the default solves to the iteration cap or convergence."""
+    loose, tight = (irgnm(ExponentialFit(np.linspace(0.0, 2.0, 10), TRUTH), np.zeros(3, complex),
+                          IrgnmSettings(steps=4, inner_solver="cg", cg_tolerance=tolerance),
+                          np.random.default_rng(13))[1] for tolerance in (0.5, 1e-10))
+    assert sum(r.inner_iterations for r in loose) < sum(r.inner_iterations for r in tight)
+    with pytest.raises(ValueError):
+        IrgnmSettings(cg_tolerance=0.0)
