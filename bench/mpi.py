@@ -133,8 +133,13 @@ def run_once(raw_path: str, steps: int, json_path: str) -> int:
         stats.update({kind: dict(values) for kind, values in normals[0].stats.items()})
         if world.size == 1:
             stats["normal"] = dict(normal_stats)
+        import resource
+
         figures = {"ranks": world.size, "seconds": result.seconds, "stats": stats,
-                   "voxels": int(result.support.sum()), "frames": models[0].n_frames}
+                   "voxels": int(result.support.sum()), "frames": models[0].n_frames,
+                   "inner_iterations": int(sum(r.inner_iterations for r in result.reports)),
+                   # kB on Linux: the coordinator's peak resident memory
+                   "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
         Path(json_path).write_text(json.dumps(figures))
     return 0
 
