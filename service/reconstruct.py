@@ -171,9 +171,10 @@ def remaining_seconds(done: list, settings: IrgnmSettings) -> float:
     the same every step: the mean so far) and its inner solve, modelled as c + b·n: c (the
     gradient, the normal operator's set-up) and b (one iteration) fitted by least squares to
     the finished steps with the iterations they did (one step: b alone), n for the steps to
-    come the planned min(max_inner, first_inner·2^k) (CG may stop earlier).  Before, the
-    planned counts of all steps with one cost per iteration put the first ETA of a 25 s run at
-    126 s and, where CG had stopped early, the later ones 20–40 % low."""
+    come the planned min(max_inner, first_inner·2^k) (CG may stop earlier).  Elapsed time
+    shared over the planned counts alone said 77 s at step 2 of a run with 23 s to go (the
+    fixed cost per step counted as iterations); planned instead of done counts in the fit made
+    steps 5–6 20–38 % low where CG had stopped early (docs/reconstruction.md)."""
     linearize = float(np.mean([report.timings.get("linearize", 0.0) for report in done]))
     counts = np.array([report.inner_iterations for report in done], float)
     seconds = np.array([report.seconds - report.timings.get("linearize", 0.0)
