@@ -21,7 +21,8 @@ def _commands():
 
     modules = [simulate_command]
     for optional in ("reconstruct_command", "phantom_command", "demo_command",
-                     "watch_command", "status_command", "analyze_command", "fit_command"):
+                     "watch_command", "status_command", "analyze_command", "fit_command",
+                     "crb_command"):
         try:
             modules.append(__import__(f"blochmap.service.{optional}", fromlist=["run"]))
         except ModuleNotFoundError as missing:

@@ -18,6 +18,7 @@ import time
 import numpy as np
 
 from blochmap.service.errors import InputError
+from blochmap.service.phantom_command import DEFAULT_HOLD, fa_sine_angles
 from blochmap.solver import protocols
 from blochmap.solver.parameters import Tissue
 from blochmap.solver.pulses import PulseShape
@@ -47,24 +48,43 @@ def value_range(text: str) -> np.ndarray:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``blochmap simulate``."""
-    seq = parser.add_argument_group("sequence (times in seconds, flip angle in degrees)")
-    seq.add_argument("--seq", choices=SEQUENCES, default="ir-bssfp", help="sequence type")
-    seq.add_argument("--seq-file", help="TOML/JSON sequence file instead of --seq (docs/sequences.md)")
-    seq.add_argument("--tr", type=float, default=0.0045, help="repetition time TR [s]")
-    seq.add_argument("--te", type=float, default=0.00225, help="echo time TE from TR start [s]")
-    seq.add_argument("--fa", type=float, default=45.0, help="flip angle [deg]")
-    seq.add_argument("--rf-duration", type=float, default=0.0009, help="RF pulse duration [s]")
-    seq.add_argument("--bwtp", type=float, default=3.5, help="time-bandwidth product of the sinc")
-    seq.add_argument("--rf-window", type=float, default=0.46, help="Hamming window parameter a")
-    seq.add_argument("--repetitions", type=int, default=500, help="number of TRs")
-    seq.add_argument("--hard-pulses", action="store_true",
-                     help="make every pulse instantaneous (same TR/TE timing)")
+    add_sequence_arguments(parser, seq_file_option=True)
     tissue = parser.add_argument_group("tissue (one value or min:max:N)")
     tissue.add_argument("--t1", type=value_range, default=value_range("1.0"), help="T1 [s]")
     tissue.add_argument("--t2", type=value_range, default=value_range("0.1"), help="T2 [s]")
     tissue.add_argument("--b1", type=float, default=1.0, help="relative B1 (flip-angle scale)")
     tissue.add_argument("--off-resonance", type=float, default=0.0, metavar="RAD_PER_S",
                         help="off-resonance Δω [rad/s]")
+    add_profile_arguments(parser)
+    parser.add_argument("--path", choices=PATHS, default="reuse",
+                        help="reuse: block propagators (fast); direct: integrate every block")
+    parser.add_argument("-o", "--output", required=True, help="output HDF5 file")
+
+
+def add_sequence_arguments(parser: argparse.ArgumentParser, seq_file_option: bool) -> None:
+    """The sequence options (shared with ``blochmap crb``); ``--seq-file`` if `seq_file_option`."""
+    seq = parser.add_argument_group("sequence (times in seconds, flip angle in degrees)")
+    seq.add_argument("--seq", choices=SEQUENCES, default="ir-bssfp", help="sequence type")
+    if seq_file_option:
+        seq.add_argument("--seq-file",
+                         help="TOML/JSON sequence file instead of --seq (docs/physics.md)")
+    seq.add_argument("--tr", type=float, default=0.0045, help="repetition time TR [s]")
+    seq.add_argument("--te", type=float, default=0.00225, help="echo time TE from TR start [s]")
+    seq.add_argument("--fa", type=float, default=45.0, help="flip angle [deg]")
+    seq.add_argument("--fa-sine", metavar="AMPLITUDE,PERIOD[,HOLD]", default=None,
+                     help="variable flip angles of --seq ir-bssfp/bssfp as in blochmap phantom: "
+                          "fa + AMPLITUDE*sin(2 pi n/PERIOD) [deg], each held for HOLD TRs "
+                          f"(default {DEFAULT_HOLD}); default: constant fa")
+    seq.add_argument("--rf-duration", type=float, default=0.0009, help="RF pulse duration [s]")
+    seq.add_argument("--bwtp", type=float, default=3.5, help="time-bandwidth product of the sinc")
+    seq.add_argument("--rf-window", type=float, default=0.46, help="Hamming window parameter a")
+    seq.add_argument("--repetitions", type=int, default=500, help="number of TRs")
+    seq.add_argument("--hard-pulses", action="store_true",
+                     help="make every pulse instantaneous (same TR/TE timing)")
+
+
+def add_profile_arguments(parser: argparse.ArgumentParser) -> None:
+    """The slice-profile options (shared with ``blochmap crb``)."""
     profile = parser.add_argument_group("slice profile")
     profile.add_argument("--spins", type=int, default=1,
                          help="isochromats across the slice (flip angle from the pulse profile)")
@@ -72,24 +92,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                          help="nominal slice thickness [m] (isochromats span ±thickness)")
     profile.add_argument("--kss", type=float, default=None,
                          help="constant slice-profile flip-angle factor k_ss instead of --spins")
-    parser.add_argument("--path", choices=PATHS, default="reuse",
-                        help="reuse: block propagators (fast); direct: integrate every block")
-    parser.add_argument("-o", "--output", required=True, help="output HDF5 file")
 
 
-def _sequence(args):
+def sequence_from_args(args):
+    """The sequence of ``args.seq_file`` or of the built-in ``--seq`` options (degrees → rad)."""
     if args.seq_file:
+        if args.fa_sine is not None:
+            raise InputError("--fa-sine applies to a built-in --seq, not to a sequence file")
         from blochmap.service import io
 
         sequence = io.read_sequence_file(args.seq_file)
     else:
         pulse = PulseShape("sinc", args.rf_duration, args.bwtp, args.rf_window)
         builder = protocols.BUILDERS[args.seq]
-        sequence = builder(args.tr, args.te, np.radians(args.fa), args.repetitions, pulse)
+        sequence = builder(args.tr, args.te, _flip_angles(args), args.repetitions, pulse)
     return sequence.with_hard_pulses() if args.hard_pulses else sequence
 
 
-def _profile(args, sequence):
+def _flip_angles(args):
+    """The flip angle [rad] of ``--fa``, or the per-TR train of ``--fa-sine``."""
+    if args.fa_sine is None:
+        return np.radians(args.fa)
+    if args.seq not in ("ir-bssfp", "bssfp"):
+        raise InputError(f"--fa-sine needs --seq ir-bssfp or bssfp, not {args.seq}")
+    return np.radians(fa_sine_angles(args.fa_sine, args.fa, args.repetitions))
+
+
+def profile_from_args(args, sequence):
+    """The slice profile of ``--kss`` or ``--spins`` (None: one isochromat at the nominal angle)."""
     if args.kss is not None:
         if args.spins != 1:
             raise InputError("--kss and --spins are alternatives; give only one")
@@ -107,10 +137,15 @@ def _check(args) -> None:
         values = getattr(args, name)
         if np.any(values <= 0):
             raise InputError(f"--{name} must be positive seconds, got {values.min()}")
-    if not np.isfinite(args.fa) or not 0 < args.fa < 360:
-        raise InputError(f"--fa must be a flip angle in degrees in (0, 360), got {args.fa}")
+    check_sequence_args(args)
     if args.b1 <= 0:
         raise InputError(f"--b1 must be positive, got {args.b1}")
+
+
+def check_sequence_args(args) -> None:
+    """InputError for a flip angle outside (0, 360) degrees or fewer than one repetition."""
+    if not np.isfinite(args.fa) or not 0 < args.fa < 360:
+        raise InputError(f"--fa must be a flip angle in degrees in (0, 360), got {args.fa}")
     if args.repetitions < 1:
         raise InputError(f"--repetitions must be >= 1, got {args.repetitions}")
 
@@ -119,8 +154,8 @@ def run(args) -> int:
     """Run the simulation and write the output file."""
     _check(args)
     try:
-        sequence = _sequence(args)
-        profile = _profile(args, sequence)
+        sequence = sequence_from_args(args)
+        profile = profile_from_args(args, sequence)
     except ValueError as error:
         raise InputError(str(error)) from None
     t1, t2 = np.meshgrid(args.t1, args.t2, indexing="ij")

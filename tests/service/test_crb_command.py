@@ -1,0 +1,142 @@
+"""``blochmap crb`` end to end: a sequence file or the built-in --seq options → table and CSV of
+Cramér–Rao bounds; bad input is one line and exit status 2."""
+import csv
+
+import h5py
+import numpy as np
+import pytest
+
+from blochmap.service.cli import main
+from blochmap.solver import crb, protocols
+from blochmap.solver.parameters import Tissue
+from blochmap.solver.pulses import PulseShape
+from blochmap.solver.simulate import simulate
+
+SEQUENCE_TOML = """
+[sequence]
+type = "ir-bssfp"
+tr = 0.0045
+te = 0.00225
+flip_angle_deg = 45
+repetitions = 200
+rf_duration = 0.0009
+bwtp = 3.5
+shape = "sinc"
+"""
+TUBES = ["--t1", "0.8,1.4", "--t2", "0.05,0.2"]
+BUILT_IN = ["--seq", "ir-bssfp", "--hard-pulses", "--repetitions", "300", "--fa", "45"]
+
+
+@pytest.fixture
+def sequence_file(tmp_path):
+    path = tmp_path / "ir-bssfp.toml"
+    path.write_text(SEQUENCE_TOML)
+    return path
+
+
+def _rows(path):
+    with open(path, newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+def test_sequence_file_table_and_csv_hold_the_bounds_of_the_solver(sequence_file, tmp_path,
+                                                                   capsys):
+    """The CSV is the solver's bound for σ = 0.02 per real/imaginary part of each readout."""
+    out = tmp_path / "crb.csv"
+    assert main(["crb", str(sequence_file), *TUBES, "--noise", "0.02", "--m0", "2",
+                 "--csv", str(out)]) == 0
+    table = capsys.readouterr().out.splitlines()
+    assert "B1 = 1 known" in table[0] and "200 readouts" in table[0]
+    assert "CRB T1 [s]" in table[2] and "CRB B1" not in table[2]
+    assert len(table) == 5 and table[3].split()[:2] == ["0.8", "0.05"]
+    rows = _rows(out)
+    assert [float(row["t1_s"]) for row in rows] == [0.8, 1.4]
+    sequence = protocols.ir_bssfp(0.0045, 0.00225, np.radians(45), 200,
+                                  PulseShape("sinc", 0.0009, 3.5))
+    tissue = Tissue.from_times([0.8, 1.4], [0.05, 0.2], 2.0)
+    parameters = crb.parameters_for(False)
+    jacobian = crb.time_jacobian(simulate(sequence, tissue).sensitivity, tissue, parameters)
+    expected = crb.cramer_rao(jacobian, crb.parameter_values(tissue, parameters), 0.02,
+                              parameters)
+    for column, name in enumerate(["crb_t1_s", "crb_t2_s", "crb_m0"]):
+        np.testing.assert_allclose([float(row[name]) for row in rows],
+                                   expected.bounds[:, column], rtol=1e-12)
+    np.testing.assert_allclose([float(row["relative_crb_t2"]) for row in rows],
+                               expected.bounds[:, 1] / [0.05, 0.2], rtol=1e-12)
+    assert all(float(row["smallest_singular_value"]) > 0.1 for row in rows)  # B1 fixed
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary left
+
+
+def test_constant_flip_angle_with_b1_names_the_null_direction(tmp_path, capsys):
+    out = tmp_path / "crb.csv"
+    assert main(["crb", *BUILT_IN, *TUBES, "--b1", "--csv", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "B1 = 1 estimated" in text and "CRB B1" in text
+    notes = [line for line in text.splitlines() if line.startswith("voxel")]
+    assert len(notes) == 2 and all("+1 % T2" in line and "B1" in line for line in notes)
+    rows = _rows(out)
+    assert all(float(row["smallest_singular_value"]) < 1e-3 for row in rows)
+    assert all(float(row["relative_crb_b1"]) > 1 for row in rows)  # B1 unknown to > 100 %
+
+
+def test_sine_train_encodes_b1_and_frames_reproduce_the_documented_null(tmp_path, capsys):
+    sine, frames = tmp_path / "sine.csv", tmp_path / "frames.csv"
+    assert main(["crb", *BUILT_IN, "--fa-sine", "25,300,1", *TUBES, "--b1",
+                 "--csv", str(sine)]) == 0
+    assert main(["crb", *BUILT_IN, *TUBES, "--b1", "--frame", "20", "--csv", str(frames)]) == 0
+    assert "15 frames of 20 readouts" in capsys.readouterr().out
+    assert all(float(row["smallest_singular_value"]) > 1e-2 for row in _rows(sine))
+    assert all(float(row["smallest_singular_value"]) < 3e-5 for row in _rows(frames))
+
+
+def test_grid_gives_every_combination(tmp_path, capsys):
+    out = tmp_path / "grid.csv"
+    assert main(["crb", *BUILT_IN, "--repetitions", "50", "--t1", "0.8,1.4", "--t2",
+                 "0.05,0.1,0.2", "--grid", "--csv", str(out)]) == 0
+    pairs = [(float(row["t1_s"]), float(row["t2_s"])) for row in _rows(out)]
+    assert pairs == [(t1, t2) for t1 in (0.8, 1.4) for t2 in (0.05, 0.1, 0.2)]
+
+
+def test_simulate_shares_the_fa_sine_option(tmp_path):
+    """``blochmap simulate --fa-sine`` builds the same per-TR train (one sequence-option code)."""
+    out = tmp_path / "sim.h5"
+    assert main(["simulate", *BUILT_IN, "--repetitions", "40", "--fa-sine", "20,40,1",
+                 "--t1", "1.0", "--t2", "0.1", "-o", str(out)]) == 0
+    angles = np.radians(45 + 20 * np.sin(2 * np.pi * np.arange(40) / 40))
+    expected = simulate(protocols.ir_bssfp(0.0045, 0.00225, angles, 40, PulseShape("hard", 0.0)),
+                        Tissue.from_times([1.0], [0.1])).signal
+    with h5py.File(out) as file:
+        np.testing.assert_allclose(file["signal"][0, 0], expected[0], atol=1e-12)
+
+
+BAD_INPUT = [
+    (["MISSING", *TUBES], "missing.toml"),
+    ([*TUBES[:1], "0.8,0", *TUBES[2:]], "--t1 must be positive"),
+    (["--t1", "-1", "--t2", "0.05"], "--t1 must be positive"),
+    (["--t1", "0.8,abc", "--t2", "0.05"], "--t1 takes comma-separated seconds"),
+    (["--t1", "0.8,1.1,1.4", "--t2", "0.05,0.2"], "3 values and --t2 2"),
+    ([*TUBES, "--noise", "0"], "--noise must be a positive number"),
+    ([*TUBES, "--noise", "-0.01"], "--noise must be a positive number"),
+    ([*TUBES, "--m0", "0"], "--m0 must be a positive number"),
+    ([*TUBES, "--frame", "0"], "--frame must be"),
+    ([*TUBES, "--frame", "1000"], "--frame 1000 is more than"),
+    (["SEQUENCE", *TUBES, "--fa-sine", "25,300"], "--fa-sine applies to a built-in --seq"),
+    ([*TUBES, "--seq", "flash", "--fa-sine", "25,300"], "--fa-sine needs --seq ir-bssfp"),
+    ([*TUBES, "--fa", "400"], "--fa must be a flip angle"),
+    ([*TUBES, "--csv", "NO-DIRECTORY/crb.csv"], "cannot write the CSV file"),
+]
+
+
+@pytest.mark.parametrize("arguments, words", BAD_INPUT)
+def test_bad_input_is_one_line_and_exit_2(arguments, words, sequence_file, tmp_path, capsys):
+    replace = {"MISSING": str(tmp_path / "missing.toml"), "SEQUENCE": str(sequence_file)}
+    arguments = [replace.get(a, a).replace("NO-DIRECTORY", str(tmp_path / "none"))
+                 for a in arguments]
+    if not any(a.endswith(".toml") for a in arguments):
+        arguments = [*BUILT_IN[:4], "20", *arguments]  # built-in, 20 TRs
+    assert main(["crb", *arguments]) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("blochmap: error: "), captured.err
+    assert words in lines[0] and "Traceback" not in captured.err
+    assert not (tmp_path / "none").exists()
