@@ -32,6 +32,8 @@ class ReconConfig:
     power_iterations: int = 20  #: power iterations for the FISTA step size (unused by CG)
     #: CG stops when its residual falls below this fraction of the right-hand side's
     cg_tolerance: float = 1e-10
+    #: ε of the temporal subspace of the inner solver's JᴴJ (docs/reconstruction.md); 0: exact
+    subspace_tolerance: float = 1e-3
     regularization: str = "l2"  #: "l2" (Tikhonov) or "wavelet" (joint l1-wavelet)
     wavelet_weight: float = 1.0  #: l1-wavelet weight relative to α_k
     smoothing: float = 0.1  #: μ of the high-frequency R1/R2 penalty (docs/reconstruction.md)
@@ -86,6 +88,9 @@ class ReconConfig:
         if not _number(self.cg_tolerance) or not 0 < self.cg_tolerance < 1:
             raise InputError(f"config: cg_tolerance must lie in (0, 1), got "
                              f"{self.cg_tolerance!r}")
+        if not _number(self.subspace_tolerance) or not 0 <= self.subspace_tolerance < 1:
+            raise InputError(f"config: subspace_tolerance must lie in [0, 1), got "
+                             f"{self.subspace_tolerance!r}")
         if not _number(self.kspace_taper) or not 0 <= self.kspace_taper <= 1:
             raise InputError(f"config: kspace_taper must be in [0, 1], got {self.kspace_taper!r}")
         if not _number(self.reduction) or self.reduction < 1:

@@ -107,7 +107,7 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
                              config.first_inner, config.max_inner, config.power_iterations,
                              config.solver, config.cg_tolerance)
     x, reports = irgnm(problem, problem.initial_guess(), settings, rng,
-                       callback=_progress(log, settings, start))
+                       callback=_progress(log, settings, start, problem))
     support = problem.support
     maps = _output_maps(problem, x, support, data_scale)
     problem.bloch.close()
@@ -146,10 +146,11 @@ def _problem(setup, frames, image_shape, support, config, data_scale, rng, bloch
         fourier_scale=fourier_normalisation(frames, image_shape, rng),
         support_refinement=(config.refine_step, config.refine_threshold)
         if config.refine_step else None,
-        fourier_normal=None if normal_factory is None else normal_factory(fourier))
+        fourier_normal=None if normal_factory is None else normal_factory(fourier),
+        subspace_tolerance=config.subspace_tolerance)
 
 
-def _progress(log, settings: IrgnmSettings, start: float):
+def _progress(log, settings: IrgnmSettings, start: float, problem: MobaProblem):
     done = []
 
     def report(step):
@@ -158,6 +159,9 @@ def _progress(log, settings: IrgnmSettings, start: float):
         inner = f"{step.inner_iterations} FISTA iterations"
         if settings.inner_solver == "cg":
             inner = f"{step.inner_iterations} CG iterations (at most {settings.inner(step.step)})"
+        rank = problem.derivative.subspace_rank if problem.derivative else None
+        if rank:
+            inner += f" in a {rank}-curve subspace"
         eta = remaining_seconds(done, settings)
         eta_text = f"{eta:.0f}" if eta >= 10 else f"{eta:.1f}"
         log(f"Gauss-Newton step {step.step + 1}/{settings.steps}: residual {step.residual:.4g}, "

@@ -57,6 +57,8 @@ MODEL_OPTIONS = (
     ("reduction", {"type": float}, "α reduction per step"),
     ("max_inner", {"type": int}, "inner iteration cap"),
     ("cg_tolerance", {"type": float}, "CG stops at this relative residual (0 < t < 1)"),
+    ("subspace_tolerance", {"type": float}, "temporal subspace of the inner solver's normal "
+     "operator: worst relative residual of a voxel's frame curve, 0: exact"),
     ("inner_solver", {"choices": INNER_SOLVERS},
      "solver of the linearized problems; auto: CG with l2, FISTA with wavelets"),
     ("regularization", {"choices": REGULARIZATIONS}, "map regularizer"),

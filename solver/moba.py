@@ -28,9 +28,11 @@ from scipy import ndimage
 
 from blochmap.solver.bloch_model import BlochModel
 from blochmap.solver.coils import SobolevWeighting, root_sum_of_squares
+from blochmap.solver.fourier import ToeplitzNormal
 from blochmap.solver.operators import LinearOperator, NonlinearOperator
 from blochmap.solver.parameters import Param
 from blochmap.solver.proximal import joint_wavelet_shrink
+from blochmap.solver.subspace import SubspaceOperator, subspace_normal
 
 #: Physical bounds of the real parameters (R1, R2 in 1/s; B1 relative).
 BOUNDS = {Param.R1: (1 / 20.0, 1 / 0.005), Param.R2: (1 / 20.0, 1 / 0.001),
@@ -161,8 +163,10 @@ class MobaProblem:
                  regularization: RegularizationSettings = RegularizationSettings(),
                  fixed_b1: np.ndarray | None = None, manual_scales: dict | None = None,
                  fourier_scale: float = 1.0, support_refinement: tuple | None = None,
-                 fourier_normal: LinearOperator | None = None):
+                 fourier_normal: LinearOperator | None = None, subspace_tolerance: float = 0.0):
         self.bloch = bloch
+        #: ε of the temporal-subspace JᴴJ of the inner solver (solver/subspace.py); 0: exact
+        self.subspace_tolerance = float(subspace_tolerance)
         self.fourier = fourier
         self.fourier_scale = float(fourier_scale)
         #: FᴴF used in every inner (CG or FISTA) iteration; a distributed version (a
@@ -203,6 +207,7 @@ class MobaProblem:
         #: coil-combined |M0| exceeds threshold × its 99th percentile (streaks and noise of the
         #: first gridded mask are dropped once coils and M0 are known).
         self.support_refinement = support_refinement
+        self.derivative = None
 
     # -- unknowns ---------------------------------------------------------------------------
     def _stack_maps(self, maps: dict) -> np.ndarray:
@@ -297,7 +302,9 @@ class MobaProblem:
         x[: self.layout.size] *= (self.scales / new)[:, None, None]
         self.scales = new
         self._reweight_penalty(x)
-        return x, _Derivative(self.operator(), pointwise)
+        #: the Jacobian of the current step (its normal tells the subspace rank for the log)
+        self.derivative = _Derivative(self.operator(), pointwise)
+        return x, self.derivative
 
     def _balanced_scales(self, m0: np.ndarray, signal: np.ndarray, products) -> np.ndarray:
         scales = self.scales.copy()
@@ -343,6 +350,7 @@ class MobaOperator(NonlinearOperator):
         self.bloch, self.fourier, self.fourier_scale = (problem.bloch, problem.fourier,
                                                         problem.fourier_scale)
         self.fourier_normal, self.coil_weighting = problem.fourier_normal, problem.coil_weighting
+        self.subspace_tolerance = problem.subspace_tolerance
 
     def physical_maps(self, x: np.ndarray) -> dict:
         """Parameter maps in physical units (R1, R2 [1/s], M0, B1) from x."""
@@ -393,6 +401,7 @@ class _Derivative(LinearOperator):
         self.operator = operator
         self.pointwise = pointwise
         self._fourier_normal = operator.fourier_normal
+        self._normal = None
 
     @property
     def signal(self) -> np.ndarray:
@@ -440,12 +449,26 @@ class _Derivative(LinearOperator):
         return self.images_adjoint(self.operator.fourier_scale * self.operator.fourier.adjoint(y))
 
     def normal(self) -> LinearOperator:
-        """JᴴJ: split by frames over the ranks when the FᴴF in use is a
-        :class:`FrameSplitNormal` that can split it, else :class:`_Normal`."""
-        normal = None
-        if isinstance(self._fourier_normal, FrameSplitNormal):
-            normal = self._fourier_normal.jacobian_normal(self)
-        return _Normal(self) if normal is None else normal
+        """JᴴJ: split over the ranks when the FᴴF in use is a :class:`FrameSplitNormal` that
+        can split it; in a temporal subspace (solver/subspace.py) when the operator's
+        ``subspace_tolerance`` is set, FᴴF is a Toeplitz normal of the Bloch frames and the
+        subspace is small enough; else the exact :class:`_Normal`."""
+        if self._normal is not None:
+            return self._normal
+        normal, fourier_normal = None, self._fourier_normal
+        tolerance = self.operator.subspace_tolerance
+        if isinstance(fourier_normal, FrameSplitNormal):
+            normal = fourier_normal.jacobian_normal(self)
+        elif (tolerance and isinstance(fourier_normal, ToeplitzNormal)
+              and len(fourier_normal.spectrum32) == self.signal.shape[0]):
+            normal = subspace_normal(self, fourier_normal.spectrum32, tolerance)
+        self._normal = _Normal(self) if normal is None else normal
+        return self._normal
+
+    @property
+    def subspace_rank(self) -> int | None:
+        """K of the temporal-subspace JᴴJ once :meth:`normal` built one, else None."""
+        return self._normal.rank if isinstance(self._normal, SubspaceOperator) else None
 
 
 class _Normal(LinearOperator):

@@ -21,8 +21,10 @@ from collections import defaultdict
 
 import numpy as np
 
+from blochmap.solver.bloch_model import FrameSensitivities
 from blochmap.solver.fourier import NUFFT, ToeplitzNormal, WeightedNUFFT, toeplitz_convolve
-from blochmap.solver.moba import FrameSplitNormal
+from blochmap.solver.moba import FrameSplitNormal, PointwiseDerivative
+from blochmap.solver.subspace import SubspaceBlock, subspace_basis, subspace_kernels
 from blochmap.solver.operators import LinearOperator
 from blochmap.workers.partition import balanced_shares
 from blochmap.workers.protocol import round_trip
@@ -54,6 +56,25 @@ class ToeplitzBlock:
     def frame_normal(self, direction, dm0, dcoils) -> np.ndarray:
         """This block's partial JᴴJ (workers/frames.py ``FrameBlock.apply``)."""
         return self.frames.apply(direction, dm0, dcoils)
+
+    def subspace_kernels(self, basis) -> np.ndarray:
+        """This block's share Σ_f conj(U_fk) U_fl S_f of the subspace kernels (K, K, 4·ny·nx);
+        ``basis`` holds the rows of U of this block's frames (solver/subspace.py)."""
+        return subspace_kernels(basis, self.spectrum)
+
+    def load_subspace(self, signal, sensitivity, m0, support, coils, kernels, scale) -> None:
+        """Keep this rank's coils of the subspace JᴴJ at the Gauss–Newton point: projected
+        signals σ (K, V), sensitivities δ (P, K, V), M0 (V), support, its coil maps
+        (C_r, ny, nx), the whole kernels T̃ and c_F² (workers/frames.py)."""
+        pointwise = PointwiseDerivative(signal, m0, support, coils,
+                                        FrameSensitivities(sensitivity))
+        self.subspace = SubspaceBlock(pointwise, kernels, scale)
+
+    def subspace_normal(self, direction, dm0, dcoils) -> np.ndarray:
+        """This rank's coils of the subspace JᴴJ, packed (workers/frames.py ``pack``)."""
+        from blochmap.workers.frames import pack
+
+        return pack(*self.subspace.apply(direction, dm0, dcoils))
 
 
 def frame_blocks(n_frames: int, n_ranks: int) -> list[slice]:
@@ -127,12 +148,18 @@ class DistributedToeplitzNormal(FrameSplitNormal):
         return self @ self
 
     def jacobian_normal(self, derivative) -> LinearOperator:
-        """The whole JᴴJ of ``derivative`` split over these frame blocks (workers/frames.py);
-        None when the Toeplitz frames are not the Bloch frames (then D stays on rank 0)."""
-        from blochmap.workers.frames import DistributedJacobianNormal
+        """The whole JᴴJ of ``derivative`` split over the ranks (workers/frames.py): in its
+        temporal subspace by coils when the operator's ``subspace_tolerance`` asks for one and
+        it is small enough, else exactly over these frame blocks; None when the Toeplitz
+        frames are not the Bloch frames (then D stays on rank 0)."""
+        from blochmap.workers.frames import DistributedJacobianNormal, DistributedSubspaceNormal
 
         if self.blocks[-1].stop != derivative.signal.shape[0]:
             return None
+        tolerance = derivative.operator.subspace_tolerance
+        basis = subspace_basis(derivative, tolerance) if tolerance else None
+        if basis is not None:
+            return DistributedSubspaceNormal(derivative, self, basis)
         return DistributedJacobianNormal(derivative, self)
 
     def close(self) -> None:

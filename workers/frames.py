@@ -25,6 +25,8 @@ import numpy as np
 from blochmap.solver.bloch_model import FrameSensitivities
 from blochmap.solver.moba import PointwiseDerivative
 from blochmap.solver.operators import LinearOperator
+from blochmap.solver.subspace import SubspaceBlock, SubspaceOperator, projected_derivative
+from blochmap.workers.partition import balanced_shares
 from blochmap.workers.protocol import payload_bytes, round_trip
 
 
@@ -54,8 +56,7 @@ class FrameBlock:
         (C, ny, nx)), the frame sums over this block only, packed in one vector (:func:`unpack`)."""
         images = self.pointwise.images(direction, dm0, dcoils)
         g = np.asarray(self.toeplitz(images), np.complex128) * self.scale
-        gradients, m0_gradient, coil_gradient = self.pointwise.adjoint(g)
-        return np.concatenate([gradients.ravel(), m0_gradient, coil_gradient.ravel()])
+        return pack(*self.pointwise.adjoint(g))
 
 
 def unpack(values: np.ndarray, n_params: int, n_voxels: int, coil_shape) -> tuple:
@@ -113,3 +114,84 @@ class DistributedJacobianNormal(LinearOperator):
 
     def _build_adjoint(self) -> LinearOperator:
         return self
+
+
+def coil_blocks(n_coils: int, n_ranks: int) -> list[slice]:
+    """Contiguous coil slices, one per rank (sizes differ by at most one; empty if C < N)."""
+    shares = balanced_shares(n_coils, n_ranks)
+    starts = np.cumsum([0] + [len(share) for share in shares])
+    return [slice(int(a), int(b)) for a, b in zip(starts[:-1], starts[1:])]
+
+
+def pack(gradients, m0_gradient, coil_gradient) -> np.ndarray:
+    """One vector of a block's partial JᴴJ (:func:`unpack` reverses it)."""
+    return np.concatenate([gradients.ravel(), m0_gradient, coil_gradient.ravel()])
+
+
+class DistributedSubspaceNormal(SubspaceOperator):
+    """JᴴJ ≈ D̃ᴴ (c_F² T̃) D̃ in the temporal subspace ``basis`` (solver/subspace.py) with the
+    coils spread over the ranks of ``normal`` (a
+    :class:`~blochmap.workers.fourier.DistributedToeplitzNormal`).
+
+    Per Gauss–Newton step every rank sums the K × K kernels of its frames (task
+    ``subspace_kernels``: it holds their point-spread functions; 8·K²·4·ny·nx bytes back),
+    the coordinator adds them in rank order and sends every worker the whole T̃, the projected
+    signals σ (K, V) and sensitivities δ (P, K, V), M0, the support and its block of the coil
+    maps (``load_subspace``).  Per application every rank convolves its coils' coefficient
+    images (2·K·C_r FFTs) and returns the ODE and M0 gradients summed over its coils and the
+    gradient of its coils: 16·((P+1)·V + C_r·ny·nx) bytes each way per worker, as for the
+    frame split.  ``stats`` as for :class:`DistributedJacobianNormal`."""
+
+    def __init__(self, derivative, normal, basis: np.ndarray):
+        super().__init__(derivative.ishape, derivative.ishape)
+        self.derivative, self.basis, self.pool = derivative, basis, normal.pool
+        self.model, self.stats = normal.model, normal.stats
+        start = time.perf_counter()
+        load = self.stats["load"]
+        partials = round_trip(self.pool, "subspace_kernels", self.model,
+                              lambda rank: (basis[normal.blocks[rank]],),
+                              lambda: normal.local.subspace_kernels(basis[normal.blocks[0]]),
+                              self.stats["kernels"])
+        kernels = partials[0]
+        for partial in partials[1:]:
+            kernels += partial
+        pointwise = projected_derivative(derivative.pointwise, basis)
+        coils = pointwise.coils
+        self.coils = coil_blocks(len(coils), self.pool.size)
+        shared = (pointwise.signal, pointwise.products.frame_sensitivities(), pointwise.m0,
+                  pointwise.support)
+        scale = derivative.operator.fourier_scale ** 2
+        for rank in self.pool.workers:
+            payload = (*shared, coils[self.coils[rank]], kernels, scale)
+            load["bytes_sent"] += payload_bytes(payload)
+            self.pool.send(rank, "load_subspace", self.model, payload)
+        mine = PointwiseDerivative(pointwise.signal, pointwise.m0, pointwise.support,
+                                   coils[self.coils[0]], pointwise.products)
+        self.local = SubspaceBlock(mine, kernels, scale)
+        load["calls"] += 1
+        load["seconds"] += time.perf_counter() - start
+
+    def _apply(self, dx):
+        stats = self.stats["normal"]
+        start = time.perf_counter()
+        direction, dm0, dcoils = self.derivative.directions(dx)
+        serial = time.perf_counter() - start
+        answers = round_trip(self.pool, "subspace_normal", self.model,
+                             lambda rank: (direction, dm0, dcoils[self.coils[rank]]),
+                             lambda: pack(*self.local.apply(direction, dm0,
+                                                            dcoils[self.coils[0]])), stats)
+        gather_start = time.perf_counter()
+        gradients, m0_gradient = np.zeros(direction.shape, complex), np.zeros(dm0.shape, complex)
+        coil_gradient = np.empty(dcoils.shape, complex)
+        for block, answer in zip(self.coils, answers):
+            part = unpack(answer, len(direction), dm0.size, dcoils[block].shape)
+            gradients += part[0]
+            m0_gradient += part[1]
+            coil_gradient[block] = part[2]
+        out = self.derivative.gather(gradients, m0_gradient, coil_gradient)
+        serial += time.perf_counter() - gather_start
+        stats["serial_seconds"] += serial
+        stats["seconds"] += serial
+        return out
+
+    _adjoint = _apply

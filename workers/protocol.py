@@ -22,6 +22,14 @@ Task kinds and payloads (arrays cover the worker's voxels, in the order of its t
   Gauss–Newton point (workers/frames.py), kept by its Toeplitz block.
 * ``frame_normal``: (ODE directions (n_params, V), dM0 (V), coil images W dĉ (C, ny, nx)) →
   the worker's partial JᴴJ, packed in one vector (workers/frames.py ``unpack``).
+* ``subspace_kernels``: (rows of the temporal basis U of the worker's frames (F_w, K)) → its
+  share of the subspace kernels Σ_f conj(U_fk) U_fl S_f, (K, K, 4·ny·nx) complex64
+  (solver/subspace.py).
+* ``load_subspace``: (σ (K, V), δ (n_params, K, V), M0 (V), support (ny, nx), the worker's
+  coil maps (C_w, ny, nx), kernels (K, K, 4·ny·nx), c_F²) → no answer; the worker's coils of
+  the subspace JᴴJ at the current Gauss–Newton point (workers/frames.py).
+* ``subspace_normal``: (ODE directions (n_params, V), dM0 (V), the worker's coil images W dĉ
+  (C_w, ny, nx)) → its partial subspace JᴴJ, packed in one vector (workers/frames.py ``pack``).
 * ``run_slice``: (slice raw data, config, B1 map or None) → the whole serial reconstruction of
   one slice on the worker (the job function the service injects, workers/slices.py).
 * ``close``: () → no answer; drops the model (sensitivities or Toeplitz block).
@@ -35,14 +43,15 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 MODEL_TASKS = ("linearize", "jvp", "vjp", "column_norms", "sensitivities", "toeplitz",
-               "load_frames", "frame_normal")
+               "load_frames", "frame_normal", "subspace_kernels", "load_subspace",
+               "subspace_normal")
 """Tasks answered by a model method of the same name."""
 OPEN_TASKS = ("open", "open_normal")
 """Tasks creating a model on the worker (from the factory of the same name, workers/pool.serve)."""
 JOB_TASKS = ("run_slice",)
 """Tasks answered by the job function of the same name (workers/pool.serve)."""
 TASKS = (*OPEN_TASKS, "close", "shutdown", *MODEL_TASKS, *JOB_TASKS)
-UNANSWERED = (*OPEN_TASKS, "close", "load_frames")
+UNANSWERED = (*OPEN_TASKS, "close", "load_frames", "load_subspace")
 """Tasks the coordinator does not wait for."""
 
 

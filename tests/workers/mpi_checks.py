@@ -126,7 +126,7 @@ def check_normal(pool) -> dict:
     return figures
 
 
-def jacobian_problem(bloch, nufft, fourier_normal=None):
+def jacobian_problem(bloch, nufft, fourier_normal=None, subspace_tolerance=0.0):
     """A small MobaProblem (R1, R2, M0, B1) on 23 support voxels of an 8×8 image."""
     from blochmap.solver.coils import SobolevWeighting
     from blochmap.solver.moba import DEFAULT_INITIAL, MapLayout, MobaProblem
@@ -136,7 +136,8 @@ def jacobian_problem(bloch, nufft, fourier_normal=None):
     layout = MapLayout((Param.R1, Param.R2, Param.M0, Param.B1))
     return MobaProblem(bloch, nufft, np.zeros(nufft.oshape, complex), support,
                        SobolevWeighting((2, 8, 8)), layout, DEFAULT_INITIAL,
-                       fourier_scale=0.7, fourier_normal=fourier_normal)
+                       fourier_scale=0.7, fourier_normal=fourier_normal,
+                       subspace_tolerance=subspace_tolerance)
 
 
 def jacobian_at(problem, x):
@@ -200,6 +201,40 @@ def check_jacobian_normal(pool) -> dict:
     return figures
 
 
+def check_subspace_normal(pool) -> dict:
+    """The temporal-subspace JᴴJ split by coils (workers/frames.py) vs the serial
+    SubspaceNormal (same basis; kernels summed per frame block) and Hermitian, on the ranks
+    of ``pool`` and on one rank."""
+    from blochmap.solver.subspace import SubspaceNormal
+    from blochmap.workers.frames import DistributedSubspaceNormal
+
+    rng = np.random.default_rng(4)
+    setup = small_setup()
+    nufft = NUFFT(radial_trajectory(setup.n_frames, 3, 16, 8), (setup.n_frames, 2, 8, 8))
+    serial = jacobian_problem(BlochSignalModel(setup), nufft, subspace_tolerance=0.05)
+    x = serial.initial_guess()
+    x[serial.layout.size:] = 0.1 * (rng.standard_normal(x[serial.layout.size:].shape) + 1j)
+    dx, dy = (rng.standard_normal(x.shape) + 1j * rng.standard_normal(x.shape)
+              for _ in range(2))
+    reference_normal = jacobian_at(serial, x).normal()
+    assert isinstance(reference_normal, SubspaceNormal), type(reference_normal)
+    reference = reference_normal(dx)
+    figures = {"subspace_rank": reference_normal.rank}
+    for name, ranks in (("coils", pool), ("coils_alone", SingleRankPool())):
+        problem = jacobian_problem(DistributedBlochModel(setup, ranks), nufft,
+                                   distributed_normal(nufft, ranks), subspace_tolerance=0.05)
+        normal = jacobian_at(problem, x).normal()
+        assert isinstance(normal, DistributedSubspaceNormal), type(normal)
+        figures[f"subspace_{name}"] = relative(normal(dx), reference)
+        assert figures[f"subspace_{name}"] <= 1e-5, figures
+        lhs, rhs = np.vdot(dy, normal(dx)), np.vdot(normal(dy), dx)
+        figures[f"subspace_{name}_hermitian"] = float(abs(lhs - rhs) / abs(lhs))
+        assert figures[f"subspace_{name}_hermitian"] < 1e-5, figures
+        problem.bloch.close()
+        problem.fourier_normal.close()
+    return figures
+
+
 def derivative_mismatch(model, r1, r2, b1, rng) -> float:
     """Central finite difference of the signal along a real direction vs J·d."""
     direction = rng.standard_normal((3, N_VOXELS)) * np.array([[0.05], [1.0], [0.01]])
@@ -215,7 +250,8 @@ def main() -> int:
         if world.is_worker:
             return world.serve()
         pool = world.pool if world.pool is not None else SingleRankPool()
-        figures = {**check(pool), **check_normal(pool), **check_jacobian_normal(pool)}
+        figures = {**check(pool), **check_normal(pool), **check_jacobian_normal(pool),
+                   **check_subspace_normal(pool)}
         print("MPI-CHECKS OK", json.dumps({"ranks": world.size, **figures}), flush=True)
     return 0
 

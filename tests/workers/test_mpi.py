@@ -140,11 +140,14 @@ def test_worker_error_ends_the_job_with_one_message_and_no_maps(tiny_raw, tmp_pa
     _assert_failed_cleanly(done, seconds, output, "rank 1", "injected failure")
 
 
-@pytest.mark.parametrize("task", ["sensitivities", "load_frames", "frame_normal"])
-def test_worker_error_in_the_frame_split_normal_ends_the_job(tiny_raw, tmp_path, task):
+@pytest.mark.parametrize("task, subspace", [
+    ("sensitivities", "0"), ("load_frames", "0"), ("frame_normal", "0"),
+    ("subspace_kernels", "0.001"), ("load_subspace", "0.001"), ("subspace_normal", "0.001")])
+def test_worker_error_in_the_split_normal_ends_the_job(tiny_raw, tmp_path, task, subspace):
+    """Exact JᴴJ split by frames and temporal-subspace JᴴJ split by coils alike."""
     output = tmp_path / "maps.h5"
-    done, seconds = reconstruct(2, tiny_raw, output, *TINY, BLOCHMAP_TEST_FAIL_RANK="1",
-                                BLOCHMAP_TEST_FAIL_TASK=task)
+    done, seconds = reconstruct(2, tiny_raw, output, *TINY, "--subspace-tolerance", subspace,
+                                BLOCHMAP_TEST_FAIL_RANK="1", BLOCHMAP_TEST_FAIL_TASK=task)
     _assert_failed_cleanly(done, seconds, output, "rank 1", task, "injected failure")
 
 

@@ -1,0 +1,140 @@
+"""The Gauss–Newton normal operator JᴴJ in a temporal subspace: K × K Toeplitz kernels instead
+of one per frame (issue #12).
+
+JᴴJ = Σ_f D_fᴴ T_f D_f (solver/moba.py) applies the pointwise derivative D_f, the frame's
+Toeplitz normal T_f (point-spread function S_f on the 2× grid) and D_fᴴ to every frame: 2·F·C
+zero-padded FFTs per application.  Every frame dependence of D_f goes through the per-voxel
+curves s_f(v) and ∂s_f(v)/∂p (the Bloch frame signals and sensitivities), and these curves are
+smooth functions of the frame index: they lie, to a tolerance ε, in the span of K ≪ F basis
+curves U (F × K, orthonormal columns).  With s ≈ U σ and ∂s/∂p ≈ U δ_p,
+
+    D_f ≈ Σ_k U_fk D̃_k,   JᴴJ ≈ D̃ᴴ T̃ D̃,   T̃_kl = Σ_f conj(U_fk) U_fl T_f,
+
+D̃ the pointwise derivative of the coefficients (σ, δ) and T̃ a K × K block of convolutions
+with kernels Σ_f conj(U_fk) U_fl S_f: 2·K·C FFTs and K²·C pointwise products per application
+(the temporal-subspace normal of low-rank model-based reconstruction, e.g. Tamir et al. 2017
+"T2 shuffling"; here applied to the Gauss–Newton normal only).
+
+Only the normal operator of the inner solver is approximated: the right-hand side Jᴴ(y − F(x))
+and the residual use the exact J, so a Gauss–Newton fixed point is unchanged and ε only changes
+the step, not where the iteration ends up.  U comes from the eigenvectors of the Gram matrix of
+all curves (each voxel's curve per parameter normalised to one, so a weak voxel counts as much
+as a bright one) and K is the smallest rank whose worst curve keeps a relative residual ≤ ε.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from blochmap.solver.bloch_model import FrameSensitivities
+from blochmap.solver.fourier import subspace_convolve
+from blochmap.solver.operators import LinearOperator
+
+DEFAULT_TOLERANCE = 1e-3
+"""ε: worst relative residual ‖(I − UUᴴ) a‖/‖a‖ of a voxel's frame curve a in the subspace."""
+MAX_RANK_FRACTION = 0.5
+"""A subspace of more than this fraction of the frames saves too little; the exact normal is used."""
+
+
+def temporal_basis(signal: np.ndarray, sensitivity: np.ndarray, tolerance: float) -> np.ndarray:
+    """U (F, K): orthonormal basis of the frame curves s(v) (F, V) and ∂s(v)/∂p (P, F, V) in
+    which every curve has a relative residual ≤ ``tolerance`` (K ≤ F)."""
+    curves = np.concatenate([signal[None], sensitivity]).transpose(1, 0, 2).reshape(
+        signal.shape[0], -1)
+    norms = np.linalg.norm(curves, axis=0)
+    curves = curves[:, norms > 0] / norms[norms > 0]
+    eigenvalues, vectors = np.linalg.eigh(curves @ curves.conj().T)
+    vectors = vectors[:, ::-1]
+    captured = np.cumsum(np.abs(vectors.conj().T @ curves) ** 2, axis=0)
+    worst = 1.0 - captured.min(axis=1) if curves.size else np.zeros(len(vectors))
+    rank = int(np.argmax(worst <= tolerance ** 2)) + 1 if np.any(worst <= tolerance ** 2) \
+        else len(vectors)
+    return vectors[:, :rank]
+
+
+def subspace_kernels(basis: np.ndarray, spectrum: np.ndarray) -> np.ndarray:
+    """T̃ as (K, K, 2ny·2nx) complex64: Σ_f conj(U_fk) U_fl S_f for the real per-frame spectra
+    ``spectrum`` (F, 1, 2ny, 2nx) of a :class:`~blochmap.solver.fourier.ToeplitzNormal`."""
+    n_frames, rank = basis.shape
+    spectra = np.asarray(spectrum, float).reshape(n_frames, -1)
+    pairs = (np.conj(basis)[:, :, None] * basis[:, None, :]).reshape(n_frames, rank * rank)
+    kernels = (pairs.real.T @ spectra) + 1j * (pairs.imag.T @ spectra)
+    return np.ascontiguousarray(kernels.reshape(rank, rank, -1), np.complex64)
+
+
+def subspace_basis(derivative, tolerance: float) -> np.ndarray | None:
+    """U of :func:`temporal_basis` for the curves of ``derivative`` (solver/moba.py
+    ``_Derivative``), or None when it would hold more than :data:`MAX_RANK_FRACTION` of the
+    frames (then the exact normal pays)."""
+    pointwise = derivative.pointwise
+    basis = temporal_basis(pointwise.signal, pointwise.products.frame_sensitivities(), tolerance)
+    return None if basis.shape[1] > MAX_RANK_FRACTION * basis.shape[0] else basis
+
+
+def projected_derivative(pointwise, basis: np.ndarray, coils=None):
+    """D̃: the pointwise derivative ``pointwise`` (solver/moba.py ``PointwiseDerivative``) of
+    the coefficients σ = Uᴴs and δ_p = Uᴴ∂s/∂p, optionally for a block of ``coils`` only."""
+    coefficients = np.conj(basis).T
+    sensitivity = np.einsum("kf,pfv->pkv", coefficients,
+                            pointwise.products.frame_sensitivities())
+    return type(pointwise)(coefficients @ pointwise.signal, pointwise.m0, pointwise.support,
+                           pointwise.coils if coils is None else coils,
+                           FrameSensitivities(sensitivity))
+
+
+class SubspaceBlock:
+    """D̃ᴴ (c_F² T̃) D̃ over the coils of ``pointwise`` (a projected derivative, all coils or one
+    rank's block): pure numpy, no MPI."""
+
+    def __init__(self, pointwise, kernels: np.ndarray, scale: float):
+        self.pointwise, self.kernels, self.scale = pointwise, kernels, float(scale)
+
+    def apply(self, direction, dm0, dcoils) -> tuple:
+        """The pointwise direction (ODE directions (P, V), dM0 (V), coil images (C_b, ny, nx))
+        → (ODE gradients (P, V), M0 gradient (V), coil gradient (C_b, ny, nx)); the first two
+        sum over this block's coils only (blocks' partials add up)."""
+        if len(dcoils) == 0:  # more ranks than coils: nothing to add here
+            return (np.zeros(direction.shape, complex), np.zeros(dm0.shape, complex),
+                    np.zeros(dcoils.shape, complex))
+        images = self.pointwise.images(direction, dm0, dcoils).astype(np.complex64)
+        convolved = subspace_convolve(images, self.kernels).astype(np.complex128) * self.scale
+        return self.pointwise.adjoint(convolved)
+
+
+class SubspaceOperator(LinearOperator):
+    """A JᴴJ in a temporal subspace (serial :class:`SubspaceNormal` or split over MPI ranks):
+    its basis U (F, K)."""
+
+    basis: np.ndarray
+
+    @property
+    def rank(self) -> int:
+        """K, the number of basis curves."""
+        return self.basis.shape[1]
+
+    def _build_adjoint(self) -> LinearOperator:
+        return self
+
+
+class SubspaceNormal(SubspaceOperator):
+    """JᴴJ ≈ D̃ᴴ (c_F² T̃) D̃ of ``derivative`` (solver/moba.py ``_Derivative``) in the basis
+    ``basis`` (F, K) of :func:`temporal_basis`; ``spectrum`` the per-frame Toeplitz spectra."""
+
+    def __init__(self, derivative, basis: np.ndarray, spectrum: np.ndarray):
+        super().__init__(derivative.ishape, derivative.ishape)
+        self.derivative, self.basis = derivative, basis
+        self.block = SubspaceBlock(projected_derivative(derivative.pointwise, basis),
+                                   subspace_kernels(basis, spectrum),
+                                   derivative.operator.fourier_scale ** 2)
+
+    def _apply(self, dx):
+        d = self.derivative
+        return d.gather(*self.block.apply(*d.directions(dx)))
+
+    _adjoint = _apply
+
+
+def subspace_normal(derivative, spectrum: np.ndarray, tolerance: float):
+    """A :class:`SubspaceNormal` of ``derivative`` at ``tolerance``, or None when the subspace
+    would be too large (:func:`subspace_basis`)."""
+    basis = subspace_basis(derivative, tolerance)
+    return None if basis is None else SubspaceNormal(derivative, basis, spectrum)

@@ -1,0 +1,88 @@
+"""The temporal-subspace normal operator (solver/subspace.py): basis, kernels, JᴴJ."""
+import numpy as np
+import pytest
+from helpers.moba_problem import small_problem
+
+from blochmap.solver.fourier import subspace_convolve, toeplitz_convolve
+from blochmap.solver.moba import _Normal
+from blochmap.solver.subspace import (SubspaceNormal, subspace_kernels, subspace_normal,
+                                      temporal_basis)
+
+
+def _complex(rng, *shape):
+    return rng.standard_normal(shape) + 1j * rng.standard_normal(shape)
+
+
+def test_basis_has_the_rank_of_the_curves_and_meets_the_tolerance():
+    rng = np.random.default_rng(0)
+    frames, voxels = 30, 50
+    generators = _complex(rng, frames, 3)
+    signal = generators @ _complex(rng, 3, voxels)
+    sensitivity = np.stack([generators @ _complex(rng, 3, voxels) for _ in range(2)])
+    basis = temporal_basis(signal, sensitivity, 1e-6)
+    assert basis.shape == (frames, 3)
+    np.testing.assert_allclose(basis.conj().T @ basis, np.eye(3), atol=1e-12)
+    noisy = signal + 1e-2 * _complex(rng, frames, voxels) * np.abs(signal).mean()
+    for tolerance in (0.3, 0.05):
+        basis = temporal_basis(noisy, sensitivity, tolerance)
+        curves = np.concatenate([noisy, *sensitivity], axis=1)
+        residual = curves - basis @ (basis.conj().T @ curves)
+        worst = np.max(np.linalg.norm(residual, axis=0) / np.linalg.norm(curves, axis=0))
+        assert worst <= tolerance
+        smaller = basis[:, :-1]
+        residual = curves - smaller @ (smaller.conj().T @ curves)
+        assert np.max(np.linalg.norm(residual, axis=0) / np.linalg.norm(curves, axis=0)) \
+            > tolerance  # the smallest rank that meets it
+    assert temporal_basis(_complex(rng, 8, 40), _complex(rng, 2, 8, 40), 1e-9).shape == (8, 8)
+
+
+def test_subspace_convolution_with_a_complete_basis_is_the_frame_convolution():
+    """With U = I (K = F) the K × K kernels are diagonal: Σ_f conj(U_fk) U_fl S_f = δ_kl S_k."""
+    rng = np.random.default_rng(1)
+    frames, coils, ny, nx = 4, 2, 6, 5
+    spectrum = rng.uniform(0, 1, (frames, 1, 2 * ny, 2 * nx))
+    images = _complex(rng, frames, coils, ny, nx).astype(np.complex64)
+    unitary = np.linalg.qr(_complex(rng, frames, frames))[0]
+    kernels = subspace_kernels(np.eye(frames), spectrum)
+    expected = toeplitz_convolve(images, spectrum.astype(np.float32))
+    np.testing.assert_allclose(subspace_convolve(images, kernels), expected, atol=1e-5)
+    # any complete basis: convolving the coefficients Uᴴz and mapping back with U is the same
+    kernels = subspace_kernels(unitary, spectrum)
+    coefficients = np.einsum("fk,fcyx->kcyx", unitary.conj(), images).astype(np.complex64)
+    mapped = np.einsum("fk,kcyx->fcyx", unitary, subspace_convolve(coefficients, kernels))
+    np.testing.assert_allclose(mapped, expected, atol=1e-5)
+
+
+@pytest.mark.parametrize("estimate_b1", [False, True])
+def test_subspace_normal_is_self_adjoint_and_close_to_the_exact_normal(estimate_b1):
+    rng = np.random.default_rng(2)
+    problem, x = small_problem(rng, estimate_b1)
+    _, derivative = problem.operator().linearize(x)
+    spectrum = problem.fourier_normal.spectrum32
+    exact = _Normal(derivative)
+    u, v = _complex(rng, *x.shape), _complex(rng, *x.shape)
+    for tolerance, accuracy in ((1e-9, 1e-5), (1e-3, 1e-2)):
+        normal = subspace_normal(derivative, spectrum, tolerance) or SubspaceNormal(
+            derivative, temporal_basis(derivative.signal,
+                                       derivative.pointwise.products.frame_sensitivities(),
+                                       tolerance), spectrum)
+        left, right = np.vdot(u, normal(v)), np.vdot(normal(u), v)
+        assert abs(left - right) <= 1e-5 * abs(left)
+        assert np.vdot(v, normal(v)).real > 0
+        error = np.linalg.norm(normal(v) - exact(v)) / np.linalg.norm(exact(v))
+        assert error < accuracy, (tolerance, normal.rank, error)
+
+
+def test_the_jacobian_uses_the_subspace_only_when_asked_and_small_enough():
+    rng = np.random.default_rng(3)
+    problem, x = small_problem(rng)
+    _, derivative = problem.operator().linearize(x)
+    assert isinstance(derivative.normal(), _Normal) and derivative.subspace_rank is None
+    problem.subspace_tolerance = 1e-2
+    _, derivative = problem.operator().linearize(x)
+    assert isinstance(derivative.normal(), SubspaceNormal)
+    assert derivative.normal() is derivative.normal()
+    assert 1 <= derivative.subspace_rank <= derivative.signal.shape[0] // 2
+    problem.subspace_tolerance = 1e-12  # needs (nearly) every frame: the exact normal pays
+    _, derivative = problem.operator().linearize(x)
+    assert isinstance(derivative.normal(), _Normal)
