@@ -195,3 +195,15 @@ def test_cg_tolerance_lies_strictly_between_zero_and_one(value):
     with pytest.raises(InputError) as error:
         ReconConfig(cg_tolerance=value)
     assert_readable(error, "config: cg_tolerance", "(0, 1)")
+
+
+@pytest.mark.parametrize("value", [1, 1.5, -1e-3, "1e-3", True])
+def test_subspace_tolerance_lies_in_zero_to_one(value):
+    with pytest.raises(InputError) as error:
+        ReconConfig(subspace_tolerance=value)
+    assert_readable(error, "config: subspace_tolerance", "[0, 1)")
+
+
+def test_subspace_tolerance_zero_means_the_exact_normal():
+    assert ReconConfig(subspace_tolerance=0).subspace_tolerance == 0
+    assert ReconConfig().subspace_tolerance == 1e-3
