@@ -12,7 +12,9 @@ correlation
 
     C(x) = Re Σ_n ⟨x_n, x_{n+1}⟩ / Σ_n ‖x_n‖²       (x_n: centre samples of TR n, all coils)
 
-is compared for x = s (``"rf"``) and x = e^{−iφ}·s (``"fixed"``); the larger wins.
+is compared for x = s (``"rf"``) and x = e^{−iφ}·s (``"fixed"``); the larger wins.  With one
+RF phase in every TR (FLASH: phase 0) the two conventions are the same data: ``"rf"``, without
+looking at them.
 
 **Prewhitening.** With the coil noise covariance Ψ = L Lᴴ of the noise scans (Cholesky), the
 data become L⁻¹ s: uncorrelated noise of equal variance in every (virtual) coil, so the SVD
@@ -38,13 +40,17 @@ class ReceiverDecision:
     convention: str
     """``"rf"`` or ``"fixed"``."""
     how: str
-    """``"given"`` (protocol) or ``"detected"`` (from the data)."""
+    """``"given"`` (protocol), ``"detected"`` (from the data) or ``"constant"`` (one RF phase in
+    every TR, e.g. FLASH: both conventions are the same)."""
     correlation_rf: float = float("nan")
     """C(s) [1] of the centre samples as they are."""
     correlation_fixed: float = float("nan")
     """C(e^{−iφ}·s) [1] after demodulation with the RF phase."""
 
     def describe(self) -> str:
+        if self.how == "constant":
+            return (f"receiver phase '{self.convention}' (the RF phase is the same in every TR, "
+                    "so 'rf' and 'fixed' coincide)")
         if self.how == "given":
             return f"receiver phase '{self.convention}' (from the protocol)"
         return (f"receiver phase '{self.convention}' detected from the data (lag-one correlation "
@@ -75,6 +81,8 @@ def decide_receiver_phase(raw, phases: np.ndarray) -> ReceiverDecision:
     """The convention of `raw` given the RF phase φ_n [rad] of every TR (module docstring)."""
     if raw.protocol.receiver_phase != "auto":
         return ReceiverDecision(raw.protocol.receiver_phase, "given")
+    if np.all(np.exp(1j * np.asarray(phases)) == np.exp(1j * phases[0])):
+        return ReceiverDecision("rf", "constant")
     samples = centre_samples(raw)
     group = raw.inversion * (int(raw.slice.max()) + 1) + raw.slice
     as_read = lag_one_correlation(samples, raw.repetition, group)

@@ -4,8 +4,13 @@ Writes a 32×32 tube phantom (the thesis's 9 T1/T2 tubes, 4 smooth coils, 1 % no
 k-space), reconstructs it with the defaults, prints a table of per-tube median errors on the
 tube interiors, and writes the maps (maps.h5) and PNG quick-looks to --out.
 
+With --sequence ir-flash (or bssfp, flash) the phantom is of that sequence with its default
+timing (service/phantom.py SEQUENCE_DEFAULTS; IR-FLASH: TR 3 ms, TE 1.5 ms, 6°, 1000 TRs);
+FLASH encodes no T2, so the table then shows T1 only.
+
 Example:
   blochmap demo --out blochmap-demo
+  blochmap demo --sequence ir-flash
 """
 from __future__ import annotations
 
@@ -19,6 +24,7 @@ from blochmap.service import io
 from blochmap.service.config import load_config
 from blochmap.service.errors import InputError
 from blochmap.service.phantom import PhantomSpec, SequenceSpec, make_phantom
+from blochmap.service.phantom_command import SEQUENCES
 
 NAME = "demo"
 HELP = "phantom → reconstruction → table of errors vs truth and PNG maps (< 3 min)"
@@ -31,26 +37,37 @@ def add_arguments(parser) -> None:
     parser.add_argument("--trajectory", choices=KINDS, default="radial-single-shot",
                         help="phantom acquisition (default: single shot, 20 spokes per frame)")
     parser.add_argument("--size", type=int, default=32, help="image size N")
-    parser.add_argument("--repetitions", type=int, default=600, help="TRs after the inversion")
+    parser.add_argument("--sequence", choices=SEQUENCES, default="ir-bssfp",
+                        help="phantom sequence (default %(default)s)")
+    parser.add_argument("--repetitions", type=int, default=None,
+                        help="TRs after the inversion (default 600; FLASH family 1000)")
     parser.add_argument("--config", help="TOML reconstruction config (defaults otherwise)")
 
 
 def error_table(maps: dict, truth) -> tuple[str, np.ndarray]:
-    """Text table of per-tube median T1/T2 on interior pixels, and the relative errors."""
-    lines = ["tube  T1 true [s]  T1 median [s]  error   T2 true [s]  T2 median [s]  error"]
+    """Text table of per-tube median T1/T2 on interior pixels, and the relative errors (T2
+    columns only when the maps have T2: FLASH does not estimate it)."""
+    has_t2 = "T2" in maps
+    lines = ["tube  T1 true [s]  T1 median [s]  error" +
+             ("   T2 true [s]  T2 median [s]  error" if has_t2 else "")]
     errors = []
     for label in range(1, int(truth.label.max()) + 1):
         inside = (truth.label == label) & (truth.interior > 0)
         if not inside.any():
             continue
         t1, t2 = truth.t1[inside][0], truth.t2[inside][0]
-        m1, m2 = np.median(maps["T1"][inside]), np.median(maps["T2"][inside])
+        m1 = np.median(maps["T1"][inside])
+        m2 = np.median(maps["T2"][inside]) if has_t2 else np.nan
         errors.append((m1 / t1 - 1, m2 / t2 - 1))
-        lines.append(f"{label:4d}  {t1:11.3f}  {m1:13.3f}  {100 * (m1 / t1 - 1):+5.1f}%  "
-                     f"{t2:11.3f}  {m2:13.3f}  {100 * (m2 / t2 - 1):+5.1f}%")
+        line = f"{label:4d}  {t1:11.3f}  {m1:13.3f}  {100 * (m1 / t1 - 1):+5.1f}%"
+        if has_t2:
+            line += f"  {t2:11.3f}  {m2:13.3f}  {100 * (m2 / t2 - 1):+5.1f}%"
+        lines.append(line)
     errors = np.array(errors)
-    lines.append(f"max |error|: T1 {100 * np.abs(errors[:, 0]).max():.1f}%, "
-                 f"T2 {100 * np.abs(errors[:, 1]).max():.1f}%")
+    summary = f"max |error|: T1 {100 * np.abs(errors[:, 0]).max():.1f}%"
+    if has_t2:
+        summary += f", T2 {100 * np.abs(errors[:, 1]).max():.1f}%"
+    lines.append(summary)
     return "\n".join(lines), errors
 
 
@@ -65,13 +82,15 @@ def run(args) -> int:
         raise InputError(f"{out}: cannot create the output directory ({error.strerror})") from None
     config = load_config(args.config)
     start = time.perf_counter()
+    sequence_type = SEQUENCES[args.sequence]
+    repetitions = args.repetitions or (1000 if sequence_type.endswith("FLASH") else 600)
     spec = PhantomSpec(image_size=args.size, trajectory=args.trajectory,
-                       sequence=SequenceSpec(repetitions=args.repetitions))
+                       sequence=SequenceSpec.for_type(sequence_type, repetitions=repetitions))
     raw, truth_maps = make_phantom(spec, np.random.default_rng(0))
     raw_path = out / "phantom.ismrmrd.h5"
     io.write_ismrmrd(raw_path, raw)
-    print(f"demo: phantom {args.size}×{args.size}, {raw.n_coils} coils, {args.trajectory}, "
-          f"{args.repetitions} TRs → {raw_path}", file=sys.stderr)
+    print(f"demo: phantom {args.size}×{args.size}, {raw.n_coils} coils, {sequence_type}, "
+          f"{args.trajectory}, {repetitions} TRs → {raw_path}", file=sys.stderr)
     raw = io.read_raw(raw_path)
     result, = run_reconstruction(raw, config, out / "maps.h5", png=out / "maps.png")
     truth = _truth(truth_maps)

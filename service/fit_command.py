@@ -1,4 +1,4 @@
-"""Pixel-wise reference and baseline maps: IR-SE T1, multi-TE SE T2, analytic IR-bSSFP.
+"""Pixel-wise reference and baseline maps: IR-SE T1, multi-TE SE T2, analytic IR-bSSFP, Look-Locker.
 
 --model ir-se   INPUT: image series .npz (array "images" (n, ny, nx), real or complex, and
                 "ti" [s]) or .npy (n, ny, nx) with --times. Fits S = A - B exp(-TI/T1) (signed:
@@ -15,6 +15,11 @@
                 T1 = T1* S0/S_ss cos(a/2), T2 = T1* sin^2(a/2) / (1 - S_ss/S0 cos(a/2)),
                 M0 = S0/sin(a/2) with Gaussian error propagation. Exact for hard pulses; biased
                 for real (sinc) pulses and slice profiles (docs/analysis.md).
+--model look-locker
+                INPUT: raw IR-FLASH data. Frames gridded and coil-combined as for
+                ir-bssfp-analytic, fitted with S = A - B exp(-t/T1*) (t: start of each TR after
+                the inversion, averaged over each frame's TRs), then T1 = T1* (B/A - 1)
+                (Deichmann & Haase 1992), M0 = (B - A)/sin(a). T2 is NaN (not measured).
 
 OUTPUT: a maps file (docs/formats.md) with /T1, /T2 [s], /M0, /coils and the uncertainties
 /T1_std, /T2_std, /M0_std (and the model's other parameters), written atomically; analyse it
@@ -24,6 +29,7 @@ Examples:
   blochmap fit --model ir-se ir-se.npz -o t1-reference.h5
   blochmap fit --model se se.npy --times 0.015,0.055,0.095,0.135 --offset -o t2-reference.h5
   blochmap fit --model ir-bssfp-analytic tubes24-singleshot.ismrmrd.h5 -o baseline.h5
+  blochmap fit --model look-locker flash32.ismrmrd.h5 -o look-locker.h5
 """
 from __future__ import annotations
 
@@ -38,20 +44,24 @@ from blochmap.service import fitting, io
 from blochmap.service.errors import InputError
 
 NAME = "fit"
-HELP = "pixel-wise T1/T2 fits: IR-SE and SE references, analytic IR-bSSFP baseline"
-MODELS = ("ir-se", "se", "ir-bssfp-analytic")
+HELP = "pixel-wise T1/T2 fits: IR-SE and SE references, analytic IR-bSSFP and Look-Locker baselines"
+MODELS = ("ir-se", "se", "ir-bssfp-analytic", "look-locker")
+RAW_MODELS = {"ir-bssfp-analytic": "IR-bSSFP", "look-locker": "IR-FLASH"}
+"""Models fitted to gridded frames of raw data, and the sequence_type each needs."""
 SIGNALS = ("auto", "magnitude", "signed")
 DEFAULT_MASK_FRACTION = 0.1
 """Pixels are fitted where the signal reaches this fraction of its 99th percentile over the
 image [1] (the series' peak |signal|; for IR-bSSFP its RMS over the frames); elsewhere the
 maps are 0."""
 FIT_UNITS = {"T1_std": "s", "T2_std": "s", "M0_std": "a.u.", "T1_star": "s", "T1_star_std": "s",
-             "S_ss": "a.u.", "S0": "a.u.", "B": "a.u.", "C": "a.u.", "residual_rms": "a.u."}
+             "S_ss": "a.u.", "S0": "a.u.", "A": "a.u.", "B": "a.u.", "C": "a.u.",
+             "residual_rms": "a.u."}
 """Units of the datasets a fit adds to the maps file."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("input", help="image series (.npz/.npy) or raw data (ir-bssfp-analytic)")
+    parser.add_argument("input", help="image series (.npz/.npy) or raw data (ir-bssfp-analytic, "
+                                      "look-locker)")
     parser.add_argument("--model", required=True, choices=MODELS, help="signal model")
     parser.add_argument("-o", "--output", required=True, help="maps file (HDF5)")
     parser.add_argument("--times", help="TI or TE list [s], comma-separated, or a one-column "
@@ -64,7 +74,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="fit pixels whose signal (series peak; IR-bSSFP: RMS over frames) "
                              "reaches this fraction of its 99th percentile (default %(default)s)")
     parser.add_argument("--png", help="also write a PNG quick-look")
-    group = parser.add_argument_group("ir-bssfp-analytic")
+    group = parser.add_argument_group("ir-bssfp-analytic and look-locker")
     group.add_argument("--spokes-per-frame", type=int, default=20,
                        help="TRs per frame for single-shot data (default %(default)s)")
     group.add_argument("--b1-map", help="HDF5 with /B1: flip angle B1*alpha in the conversion")
@@ -169,14 +179,19 @@ def _images(values: dict, mask: np.ndarray) -> dict:
     return images
 
 
-def fit_bssfp(args) -> tuple[dict, dict]:
-    """(maps, extra config) for the analytic IR-bSSFP baseline."""
+def fit_raw(args) -> tuple[dict, dict]:
+    """(maps, extra config) for the analytic IR-bSSFP and the Look-Locker (IR-FLASH) baselines:
+    gridded frames, coil combination, the three-parameter fit, its conversion."""
     from blochmap.service.frames import frame_images, sequence_of
     from blochmap.service.reconstruct_command import read_input
 
     if args.spokes_per_frame < 1:
         raise InputError(f"--spokes-per-frame must be at least 1, got {args.spokes_per_frame}")
     raw = read_input(args)
+    needed = RAW_MODELS[args.model]
+    if raw.protocol.sequence_type != needed:
+        raise InputError(f"{raw.source}: --model {args.model} needs {needed} data, these are "
+                         f"{raw.protocol.sequence_type}")
     flip_angle = fitting.constant_flip_angle(raw)
     images, frame_of_tr = frame_images(raw, args.spokes_per_frame)
     signal, coils, rms = fitting.combine_coils(images)
@@ -184,13 +199,18 @@ def fit_bssfp(args) -> tuple[dict, dict]:
     b1 = io.read_b1_map(args.b1_map, raw.image_shape)[mask] if args.b1_map else 1.0
     average = fitting.frame_average(frame_of_tr)
     times = sequence_of(raw).readout_times()
+    if args.model == "look-locker":  # the recursion samples Mz at the pulses: the TR starts
+        times = times - raw.protocol.te
     result = fitting.fit_ir_bssfp(signal[:, mask].T, times, average)
-    relaxation = fitting.ir_bssfp_relaxation(result, flip_angle * b1)
+    convert = fitting.look_locker_relaxation if args.model == "look-locker" else fitting.ir_bssfp_relaxation
+    relaxation = convert(result, flip_angle * b1)
     fitted = {**relaxation, "T1_star": result.value("T1_star"), "T1_star_std": result.std("T1_star"),
               "S_ss": result.value("S_ss"), "S0": result.value("S0"),
               "residual_rms": result.residual_rms}
     maps = _images(fitted, mask)
     maps["coils"] = coils.astype(np.complex64)
+    if args.model == "look-locker":  # FLASH does not encode T2
+        maps["T2"] = np.full(mask.shape, np.nan, np.float32)
     options = {"source": raw.source, "spokes_per_frame": args.spokes_per_frame,
                "frames": int(signal.shape[0]), "flip_angle_deg": raw.protocol.flip_angle_deg,
                "b1_map": args.b1_map}
@@ -207,7 +227,7 @@ def run(args) -> int:
     if not directory.is_dir():
         raise InputError(f"{args.output}: output directory {directory} does not exist")
     start = time.perf_counter()
-    maps, options = fit_bssfp(args) if args.model == "ir-bssfp-analytic" else fit_series(args)
+    maps, options = fit_raw(args) if args.model in RAW_MODELS else fit_series(args)
     seconds = time.perf_counter() - start
     residual = maps["residual_rms"][maps["residual_rms"] > 0]
     attrs = {"config": {"model": args.model, "input": args.input, **options},

@@ -16,6 +16,9 @@ constant (for each candidate the linear amplitudes follow by least squares):
   T1, T2, M0 with Gaussian error propagation (:func:`ir_bssfp_relaxation`). Raw IR-bSSFP data
   become the fitted series with :func:`blochmap.service.frames.frame_images` (gridded frames) and :func:`combine_coils`
   (one real signal per pixel).
+* IR-FLASH Look–Locker model (Deichmann & Haase, J Magn Reson 1992): the same three-parameter
+  curve S(t) = A − B·exp(−t/T1*) (A = S_ss, B = S_ss + S0 of the IR-bSSFP fit), with the T1*
+  correction T1 = T1*·(B/A − 1) and M0 = (B − A)/sin α (:func:`look_locker_relaxation`).
 
 Uncertainties are the covariance σ²·(JᵀJ)⁻¹ at the solution with σ² = RSS/(n − k), the usual
 least-squares estimate. Times in seconds, angles in radians.
@@ -322,6 +325,31 @@ def fit_ir_bssfp(data, times, average: np.ndarray | None = None) -> FitResult:
     return _result(model, IR_BSSFP_PARAMETERS, params, data)
 
 
+def look_locker_relaxation(fit: FitResult, flip_angle, correlated: bool = True) -> dict[str, np.ndarray]:
+    """T1 [s], M0 and their uncertainties from the three-parameter fit of IR-FLASH frames,
+    S(t) = A − B·exp(−t/T1*) (Look–Locker; Deichmann & Haase 1992):
+
+        T1 = T1*·(B/A − 1),   M0 = A·(T1/T1*)/sin α = (B − A)/sin α,
+
+    with A = S_ss and B = S_ss + S0 of :func:`fit_ir_bssfp` (the same curve), so T1 = T1*·S0/S_ss
+    and M0 = S0/sin α.  For hard pulses and TI = 0, with t the start of each TR after the
+    inversion, the discrete recursion Mz_{n+1} = Mz_n·cos α·E1 + M0(1 − E1) is exactly such a
+    curve with exp(−TR/T1*) = cos α·E1; the correction itself is the continuous (small TR/T1)
+    limit (−0.3 % at TR 3 ms, 6°, T1 1 s).  Gradients and σ as in :func:`ir_bssfp_relaxation`;
+    also returns A, B [signal units]."""
+    s_ss, s0, t1_star = (fit.value(name) for name in IR_BSSFP_PARAMETERS)
+    sin = np.sin(np.asarray(flip_angle, dtype=float))
+    zero = np.zeros_like(s0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        quantities = {
+            "T1": (t1_star * s0 / s_ss, [-t1_star * s0 / s_ss**2, t1_star / s_ss, s0 / s_ss]),
+            "M0": (s0 / sin, [zero, 1 / sin + zero, zero]),
+        }
+    out = _propagated(quantities, fit, correlated)
+    out["A"], out["B"] = s_ss, s_ss + s0
+    return out
+
+
 def ir_bssfp_relaxation(fit: FitResult, flip_angle, correlated: bool = True) -> dict[str, np.ndarray]:
     """T1, T2 [s], M0 and their uncertainties from an IR-bSSFP fit (Schmitt et al. 2004; thesis
     sec. "Verification of the Sequence Simulation"):
@@ -347,7 +375,13 @@ def ir_bssfp_relaxation(fit: FitResult, flip_angle, correlated: bool = True) -> 
                     -t1_star * sin2 * s_ss * cos / (s0**2 * denominator**2), sin2 / denominator]),
             "M0": (s0 / np.sqrt(sin2), [np.zeros_like(s0), 1 / np.sqrt(sin2), np.zeros_like(s0)]),
         }
-    covariance = fit.covariance if correlated else fit.covariance * np.eye(3)
+    return _propagated(quantities, fit, correlated)
+
+
+def _propagated(quantities: dict, fit: FitResult, correlated: bool) -> dict[str, np.ndarray]:
+    """{name: value, name_std: σ} for quantities {name: (value, gradient w.r.t. the fit's
+    parameters)}: σ² = g·Σ·gᵀ (only the variances of Σ unless `correlated`)."""
+    covariance = fit.covariance if correlated else fit.covariance * np.eye(fit.covariance.shape[-1])
     out = {}
     for name, (value, gradient) in quantities.items():
         gradient = np.stack(np.broadcast_arrays(*gradient), axis=-1)

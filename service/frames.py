@@ -20,6 +20,7 @@ from blochmap.solver.coils import root_sum_of_squares, svd_coil_compression
 from blochmap.solver.fourier import NUFFT, CartesianFFT, WeightedNUFFT, edge_weights
 from blochmap.solver.optimize import largest_eigenvalue
 from blochmap.solver.pulses import PulseShape
+from blochmap.solver.sequence import SequenceError
 from blochmap.solver.trajectory import grid_frames
 
 
@@ -41,15 +42,19 @@ class Frames:
 
 
 def sequence_of(raw):
-    """The IR-bSSFP sequence described by the protocol of ``raw``."""
+    """The sequence (IR-bSSFP, bSSFP, IR-FLASH or FLASH) described by the protocol of ``raw``."""
     p = raw.protocol
     pulse = PulseShape("sinc", p.rf_duration, p.bwtp, p.rf_window)
     angles = np.radians(p.flip_angles()) if p.variable_flip_angles else np.radians(p.flip_angle_deg)
-    return protocols.ir_bssfp(p.tr, p.te, angles, p.n_repetitions, pulse)
+    try:
+        return protocols.named_sequence(p.sequence_type, p.tr, p.te, angles, p.n_repetitions,
+                                        pulse, p.ti)
+    except SequenceError as error:
+        raise InputError(f"{raw.source}: {error}") from None
 
 
 def receiver_phases(raw) -> np.ndarray:
-    """RF phase of every TR (0, π, 0, … for IR-bSSFP), used to demodulate the data."""
+    """RF phase of every TR (0, π, 0, … for bSSFP; 0 for FLASH), used to demodulate the data."""
     return sequence_of(raw).receiver_phases()
 
 

@@ -57,7 +57,10 @@ B1Function = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 @dataclass(frozen=True, kw_only=True)
 class SequenceSpec:
-    """IR-bSSFP of the thesis: ideal inversion, α/2 – TR/2 preparation, Hamming-windowed sincs."""
+    """The protocol of the phantom: by default IR-bSSFP of the thesis (ideal inversion, α/2 –
+    TR/2 preparation, Hamming-windowed sincs); also bSSFP, IR-FLASH (inversion time :attr:`ti`)
+    and FLASH (:attr:`sequence_type`; timing: solver/protocols.py).  :meth:`for_type` gives
+    each type's default timing."""
 
     tr: float = 4.5e-3
     """Repetition time [s]."""
@@ -77,6 +80,17 @@ class SequenceSpec:
     """Per-TR flip angles [rad] of a variable flip-angle train (one per TR, each in (0, π), the
     first equal to :attr:`flip_angle`, whose half is the α/2 preparation); None: every TR uses
     :attr:`flip_angle`. See :func:`sine_flip_angles`."""
+    sequence_type: str = "IR-bSSFP"
+    """One of ``io.SEQUENCE_TYPES``: IR-bSSFP, bSSFP, IR-FLASH, FLASH."""
+    ti: float = 0.0
+    """Inversion time of IR-FLASH [s]: from the inversion to the start of the first TR."""
+
+    @classmethod
+    def for_type(cls, sequence_type: str, **values) -> "SequenceSpec":
+        """The spec of `sequence_type` with its default timing (:data:`SEQUENCE_DEFAULTS`: the
+        thesis's IR-bSSFP, BART's radial IR-FLASH), overridden by `values`."""
+        family = "FLASH" if sequence_type.endswith("FLASH") else "bSSFP"
+        return cls(sequence_type=sequence_type, **{**SEQUENCE_DEFAULTS[family], **values})
 
     def __post_init__(self):
         if self.flip_angles is not None:
@@ -91,14 +105,26 @@ class SequenceSpec:
         return io.Protocol(tr=self.tr, te=self.te, flip_angle_deg=math.degrees(self.flip_angle),
                            flip_angles_deg=angles, rf_duration=self.rf_duration, bwtp=self.bwtp,
                            rf_window=self.rf_window, n_repetitions=self.repetitions,
-                           trajectory_kind=trajectory_kind, receiver_phase="rf")
+                           trajectory_kind=trajectory_kind, receiver_phase="rf",
+                           sequence_type=self.sequence_type, ti=self.ti)
 
     def sequence(self):
-        """The solver's sequence (protocols.ir_bssfp) for this protocol, with the per-TR flip
-        angles of a variable train."""
+        """The solver's sequence (protocols.named_sequence) for this protocol, with the per-TR
+        flip angles of a variable train."""
         pulse = PulseShape("sinc", self.rf_duration, self.bwtp, self.rf_window)
         angles = self.flip_angle if self.flip_angles is None else np.asarray(self.flip_angles)
-        return protocols.ir_bssfp(self.tr, self.te, angles, self.repetitions, pulse)
+        return protocols.named_sequence(self.sequence_type, self.tr, self.te, angles,
+                                        self.repetitions, pulse, self.ti)
+
+
+SEQUENCE_DEFAULTS = {
+    "bSSFP": {"tr": 4.5e-3, "te": 2.25e-3, "flip_angle": math.radians(45.0), "rf_duration": 0.9e-3,
+              "bwtp": 3.5},
+    "FLASH": {"tr": 3e-3, "te": 1.5e-3, "flip_angle": math.radians(6.0), "rf_duration": 0.6e-3,
+              "bwtp": 2.0},
+}
+"""Default timing of the two families [s, rad]: the thesis's IR-bSSFP and the radial IR-FLASH
+of BART's ``moba`` examples (TR 3 ms, TE 1.5 ms, 6°, 0.6 ms sinc of bwtp 2)."""
 
 
 @dataclass(frozen=True)
@@ -430,6 +456,85 @@ def engine_signals(sequence: SequenceSpec) -> SignalFunction:
     return signals
 
 
+def exact_signals(sequence: SequenceSpec, steps: int = 1000) -> SignalFunction:
+    """signal_fn by exact matrix exponentials, independent of the engine (CVODE, propagator
+    reuse): in homogeneous form x = (Mx, My, Mz, 1), dx/dt = A·x, every free precession is
+    expm(A·τ), every sinc pulse the product of `steps` piecewise-constant expm's (midpoint
+    samples of the envelope, normalised by its quadrature integral), inversion and spoiling the
+    ideal diagonal maps (docs/physics.md).  Only the block timing comes from the solver's
+    sequence builder.  Cost: one distinct pulse per flip angle and phase, then 4×4 products."""
+    compiled = sequence.sequence()
+
+    def signals(t1, t2, b1):
+        return np.stack([_exact_tube(compiled, 1 / a, 1 / b, c, steps)
+                         for a, b, c in zip(np.atleast_1d(t1), np.atleast_1d(t2), np.atleast_1d(b1))])
+
+    return signals
+
+
+def _bloch_generator(r1: float, r2: float, wx=0.0, wy=0.0) -> np.ndarray:
+    """A of dx/dt = A·x on resonance, (..., 4, 4) for RF field components wx, wy [rad/s]."""
+    wx, wy = np.broadcast_arrays(np.atleast_1d(np.asarray(wx, float)), np.atleast_1d(np.asarray(wy, float)))
+    a = np.zeros(wx.shape + (4, 4))
+    a[..., 0, 0] = a[..., 1, 1] = -r2
+    a[..., 0, 2], a[..., 2, 0] = -wy, wy
+    a[..., 1, 2], a[..., 2, 1] = wx, -wx
+    a[..., 2, 2], a[..., 2, 3] = -r1, r1
+    return a
+
+
+def _exact_pulse(block, r1, r2, b1, steps) -> np.ndarray:
+    from scipy.integrate import quad
+    from scipy.linalg import expm
+
+    shape, phase = block.shape, block.phase
+    if shape.duration == 0:
+        a = _bloch_generator(0.0, 0.0, b1 * block.flip_angle * np.cos(phase), b1 * block.flip_angle * np.sin(phase))
+        return expm(a[0])
+    t0, lobes = shape.duration / shape.bwtp, shape.bwtp / 2
+
+    def envelope(t):
+        if shape.kind == "hard":
+            return np.ones_like(np.asarray(t, float))
+        tc = np.asarray(t, float) - shape.duration / 2
+        return ((1 - shape.window) + shape.window * np.cos(np.pi * tc / (lobes * t0))) * np.sinc(tc / t0)
+
+    area = quad(envelope, 0.0, shape.duration, limit=500, epsabs=0.0, epsrel=1e-13)[0]
+    dt = shape.duration / steps
+    omega = b1 * block.flip_angle * envelope((np.arange(steps) + 0.5) * dt) / area
+    total = np.eye(4)
+    for factor in expm(_bloch_generator(r1, r2, omega * np.cos(phase), omega * np.sin(phase)) * dt):
+        total = factor @ total
+    return total
+
+
+def _exact_tube(compiled, r1: float, r2: float, b1: float, steps: int) -> np.ndarray:
+    """Mx + i·My at every readout of one tube (M0 = 1) by exact propagation (exact_signals)."""
+    from scipy.linalg import expm
+
+    from blochmap.solver.sequence import Inversion, Readout, RFPulse, Spoiler
+
+    fixed = {Inversion: np.diag([1.0, -1.0, -1.0, 1.0]), Spoiler: np.diag([0.0, 0.0, 1.0, 1.0])}
+    cache, out, state = {}, [], np.array([0.0, 0.0, 1.0, 1.0])
+    for block in compiled.blocks:
+        if isinstance(block, Readout):
+            out.append(state[0] + 1j * state[1])
+            continue
+        if type(block) in fixed:
+            state = fixed[type(block)] @ state
+            continue
+        if block not in cache:
+            cache[block] = (_exact_pulse(block, r1, r2, b1, steps) if isinstance(block, RFPulse)
+                            else expm(_bloch_generator(r1, r2)[0] * block.time))
+        state = cache[block] @ state
+    return np.array(out)
+
+
+SIGNAL_PATHS = {"engine": engine_signals, "exact": exact_signals}
+"""How ``blochmap phantom --signals`` computes the tube signals: blochmap's Bloch engine or
+exact matrix exponentials (an independent path, no inverse crime with the reconstruction)."""
+
+
 def _objects(spec: PhantomSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(centres (n, 2) [px], radii (n,) [px], M0 (n,)) of the tubes, then the background disc."""
     scale = spec.image_size / spec.fov
@@ -513,13 +618,15 @@ SLICE_THICKNESS = 5e-3
 """Slice thickness and spacing [m] of a multi-slice phantom (also recorded in its geometry)."""
 
 
-def make_slices(spec: PhantomSpec, n_slices: int) -> tuple[io.RawData, dict]:
+def make_slices(spec: PhantomSpec, n_slices: int,
+                signal_fn: SignalFunction | None = None) -> tuple[io.RawData, dict]:
     """A multi-slice phantom: `n_slices` copies of the object (ISMRMRD ``idx.slice`` 0 … n−1),
     each with its own noise (seed spec.seed + slice), slice centres :data:`SLICE_THICKNESS`
     apart along z (axial slices, read along x, phase along y). The truth is the one slice's."""
     if not isinstance(n_slices, int) or n_slices < 1:
         raise InputError(f"the number of slices must be a whole number >= 1, got {n_slices!r}")
-    parts = [make_phantom(spec, np.random.default_rng(spec.seed + index)) for index in range(n_slices)]
+    parts = [make_phantom(spec, np.random.default_rng(spec.seed + index), signal_fn)
+             for index in range(n_slices)]
     raws = [raw for raw, _ in parts]
     geometry = tuple(io.SliceGeometry(position=(0.0, 0.0, (index - (n_slices - 1) / 2) * SLICE_THICKNESS),
                                       read_dir=(1.0, 0.0, 0.0), phase_dir=(0.0, 1.0, 0.0),

@@ -1,8 +1,12 @@
 """Write a numerical tube phantom: raw multi-coil k-space and its truth (docs/phantom.md).
 
 Nine tubes on a 3×3 grid with the thesis's gold-standard T1/T2 (or --t1/--t2), smooth analytic
-coils, IR-bSSFP signals from blochmap's Bloch engine; k-space computed analytically from the
-discs (no inverse crime), complex Gaussian noise relative to the data RMS.
+coils, IR-bSSFP (or --sequence bssfp, ir-flash, flash) signals from blochmap's Bloch engine (or
+--signals exact: matrix exponentials, independent of the engine); k-space computed analytically
+from the discs (no inverse crime), complex Gaussian noise relative to the data RMS. The header
+carries the protocol: sequence_type, TI, TR, TE, flip angle, RF pulse. Timing defaults per
+family: bSSFP TR 4.5 ms, TE 2.25 ms, 45°, 0.9 ms sinc bwtp 3.5; FLASH TR 3 ms, TE 1.5 ms, 6°,
+0.6 ms sinc bwtp 2.
 
 Output: OUT.ismrmrd.h5 (ISMRMRD) and/or OUT.raw.h5 (blochmap native raw), and OUT.truth.h5 with
 T1, T2 [s], M0, label, interior, coils, signals, B1 (the layout of the shared tubes24 truth).
@@ -18,6 +22,8 @@ Example:
       --trajectory radial-multi-inversion --repetitions 300 --format both
   blochmap phantom -o vfa32 --trajectory radial-single-shot --repetitions 600 \\
       --fa 45 --fa-sine 25,300 --b1-gradient 2
+  blochmap phantom -o flash32 --sequence ir-flash --trajectory radial-single-shot \\
+      --repetitions 1000 --signals exact
 """
 from __future__ import annotations
 
@@ -29,12 +35,15 @@ import time
 
 from blochmap.service import io
 from blochmap.service.errors import InputError
-from blochmap.service.phantom import (THESIS_T1, THESIS_T2, TRAJECTORIES, LinearB1, PhantomSpec, SequenceSpec,
-                             make_phantom, make_slices, sine_flip_angles)
+from blochmap.service.phantom import (SIGNAL_PATHS, THESIS_T1, THESIS_T2, TRAJECTORIES, LinearB1,
+                                      PhantomSpec, SequenceSpec, make_phantom, make_slices,
+                                      sine_flip_angles)
 
 NAME = "phantom"
 HELP = "write a numerical T1/T2 tube phantom (raw k-space + truth)"
 FORMATS = ("ismrmrd", "native", "both")
+SEQUENCES = {"ir-bssfp": "IR-bSSFP", "bssfp": "bSSFP", "ir-flash": "IR-FLASH", "flash": "FLASH"}
+"""--sequence choices → the protocol's sequence_type."""
 TRUTH_DESCRIPTION = ("Truth of a blochmap phantom: T1/T2 [s], M0, tube labels, interior (>=1.5 px "
                      "from the edge) labels, coil images, per-tube signal Mx+iMy at each TR (M0=1), "
                      "relative B1.")
@@ -72,34 +81,49 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                           help="noise standard deviation relative to the data RMS")
     geometry.add_argument("--seed", type=int, default=0, help="seed of the noise")
     acquisition = parser.add_argument_group("acquisition (times in seconds, flip angle in degrees)")
+    acquisition.add_argument("--sequence", choices=SEQUENCES, default="ir-bssfp",
+                             help="sequence (default %(default)s); sets the timing defaults below")
+    acquisition.add_argument("--ti", type=float, default=0.0,
+                             help="ir-flash: inversion time, inversion to the first TR [s]")
+    acquisition.add_argument("--signals", choices=SIGNAL_PATHS, default="engine",
+                             help="tube signals from blochmap's Bloch engine or from exact matrix "
+                                  "exponentials (independent of the engine)")
     acquisition.add_argument("--trajectory", choices=TRAJECTORIES, default="radial-multi-inversion")
     acquisition.add_argument("--repetitions", type=int, default=300, help="TRs after each inversion")
     acquisition.add_argument("--spokes", type=int, default=None,
                              help="inversion experiments = spokes (or lines) per TR (default N)")
     acquisition.add_argument("--samples", type=int, default=None,
                              help="samples per readout (default 2N radial, N Cartesian)")
-    acquisition.add_argument("--tr", type=float, default=4.5e-3, help="repetition time TR [s]")
-    acquisition.add_argument("--te", type=float, default=2.25e-3, help="echo time from TR start [s]")
-    acquisition.add_argument("--fa", type=float, default=45.0, help="flip angle [deg]")
+    acquisition.add_argument("--tr", type=float, help="repetition time TR [s] (bSSFP 4.5e-3, FLASH 3e-3)")
+    acquisition.add_argument("--te", type=float,
+                             help="echo time from TR start [s] (bSSFP 2.25e-3, FLASH 1.5e-3)")
+    acquisition.add_argument("--fa", type=float, help="flip angle [deg] (bSSFP 45, FLASH 6)")
     acquisition.add_argument("--fa-sine", metavar="AMPLITUDE,PERIOD[,HOLD]", default=None,
                              help="variable flip angles: fa + AMPLITUDE*sin(2 pi n/PERIOD), held "
                                   "for HOLD TRs (AMPLITUDE [deg], PERIOD and HOLD [TRs], HOLD "
                                   f"default {DEFAULT_HOLD}); default: constant fa")
-    acquisition.add_argument("--rf-duration", type=float, default=0.9e-3, help="sinc pulse duration [s]")
-    acquisition.add_argument("--bwtp", type=float, default=3.5, help="bandwidth-time product of the sinc")
+    acquisition.add_argument("--rf-duration", type=float,
+                             help="sinc pulse duration [s] (bSSFP 0.9e-3, FLASH 0.6e-3)")
+    acquisition.add_argument("--bwtp", type=float,
+                             help="bandwidth-time product of the sinc (bSSFP 3.5, FLASH 2)")
     acquisition.add_argument("--rf-window", type=float, default=io.HAMMING_WINDOW,
                              help="window parameter of the sinc (0.46 Hamming)")
 
 
 def spec_from_args(args) -> PhantomSpec:
     """The PhantomSpec of the command-line options (degrees → rad here); InputError if bad."""
-    if not math.isfinite(args.fa):
+    if args.fa is not None and not math.isfinite(args.fa):
         raise InputError(f"--fa must be a finite flip angle in degrees, got {args.fa}")
-    sequence = SequenceSpec(tr=args.tr, te=args.te, flip_angle=math.radians(args.fa),
-                            rf_duration=args.rf_duration, bwtp=args.bwtp, rf_window=args.rf_window,
-                            repetitions=args.repetitions)
+    given = {"tr": args.tr, "te": args.te, "rf_duration": args.rf_duration, "bwtp": args.bwtp,
+             "flip_angle": None if args.fa is None else math.radians(args.fa)}
+    if args.ti and args.sequence != "ir-flash":
+        raise InputError(f"--ti is the inversion time of ir-flash; --sequence {args.sequence} has none")
+    sequence = SequenceSpec.for_type(
+        SEQUENCES[args.sequence], rf_window=args.rf_window, repetitions=args.repetitions, ti=args.ti,
+        **{name: value for name, value in given.items() if value is not None})
     if args.fa_sine is not None:
-        angles = fa_sine_angles(args.fa_sine, args.fa, args.repetitions)
+        fa = math.degrees(sequence.flip_angle) if args.fa is None else args.fa
+        angles = fa_sine_angles(args.fa_sine, fa, args.repetitions)
         sequence = dataclasses.replace(sequence, flip_angles=tuple(math.radians(a) for a in angles))
     b1 = None
     if args.b1_gradient is not None:
@@ -158,9 +182,12 @@ def run(args) -> int:
     spec = spec_from_args(args)
     start = time.perf_counter()
     print(f"phantom: {spec.n_tubes} tubes, {spec.image_size}×{spec.image_size} px, {spec.n_coils} coils, "
-          f"{spec.trajectory}, {spec.sequence.repetitions} TRs × {spec.n_spokes} spokes/lines, "
+          f"{spec.sequence.sequence_type} ({args.signals} signals), {spec.trajectory}, "
+          f"{spec.sequence.repetitions} TRs × {spec.n_spokes} spokes/lines, "
           f"noise {spec.noise:g} × RMS", file=sys.stderr)
-    raw, truth = make_slices(spec, args.slices) if args.slices > 1 else make_phantom(spec)
+    signal_fn = SIGNAL_PATHS[args.signals](spec.sequence)
+    raw, truth = (make_slices(spec, args.slices, signal_fn) if args.slices > 1
+                  else make_phantom(spec, signal_fn=signal_fn))
     print(f"phantom: {raw.n_acquisitions} acquisitions × {raw.n_coils} coils × {raw.n_samples} samples "
           f"in {time.perf_counter() - start:.1f} s", file=sys.stderr)
     written = []

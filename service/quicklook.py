@@ -41,7 +41,8 @@ def shown_slices(maps: dict) -> list[dict[str, np.ndarray]]:
     and ``M0`` (|M0|), each (ny, nx)."""
     magnitude = _stack(np.abs(np.asarray(maps["M0"]))).astype(float)
     mask = signal_mask(magnitude)
-    t1, t2 = (_stack(np.real(maps[name])).astype(float) for name in ("T1", "T2"))
+    not_estimated = np.full(np.shape(maps["T1"]), np.nan)  # no /T2: T2 fixed (IR-FLASH)
+    t1, t2 = (_stack(np.real(maps.get(name, not_estimated))).astype(float) for name in ("T1", "T2"))
     return [{"T1": np.where(mask[k], t1[k], np.nan), "T2": np.where(mask[k], t2[k], np.nan),
              "M0": magnitude[k]} for k in range(magnitude.shape[0])]
 
@@ -59,7 +60,8 @@ def quicklook_figure(maps: dict, title: str = ""):
     figure, axes = pyplot.subplots(len(rows), 3, figsize=(11, height * len(rows) + 0.4 * bool(title)),
                                    squeeze=False)
     for k, (row, row_axes) in enumerate(zip(rows, axes)):
-        panels = [("T1 [s]", row["T1"], LIMITS["T1"]), ("T2 [s]", row["T2"], LIMITS["T2"]),
+        t2_label = "T2 [s]" if "T2" in maps else "T2: not estimated"
+        panels = [("T1 [s]", row["T1"], LIMITS["T1"]), (t2_label, row["T2"], LIMITS["T2"]),
                   ("|M0| [a.u.]", row["M0"], (0, m0_high))]
         for axis, (label, image, (low, high)) in zip(row_axes, panels):
             shown = axis.imshow(image, cmap="viridis", vmin=low, vmax=high, origin="upper")

@@ -27,11 +27,13 @@ from blochmap.solver.fourier import WeightedNUFFT
 from blochmap.solver.moba import DEFAULT_INITIAL, MapLayout, MobaProblem, RegularizationSettings
 from blochmap.solver.optimize import IrgnmSettings, irgnm
 from blochmap.solver.parameters import Param
+from blochmap.solver.protocols import ENCODED_RATES
 from blochmap.solver.slice_profile import SliceProfile
 
 
 def bloch_setup(raw, frames: Frames, config: ReconConfig) -> BlochSetup:
-    """The IR-bSSFP sequence of the protocol, frame binning and the slice-profile model."""
+    """The sequence of the protocol, frame binning and the slice-profile model; the ODE
+    parameters are the rates the sequence encodes (:func:`estimated_rates`)[, B1]."""
     sequence = sequence_of(raw)
     pulse = next(b.shape for b in sequence.blocks if hasattr(b, "shape"))
     n_frames = int(frames.frame_of_tr.max()) + 1
@@ -40,10 +42,27 @@ def bloch_setup(raw, frames: Frames, config: ReconConfig) -> BlochSetup:
         profile = SliceProfile(tuple(np.asarray(profile.scales) * config.kss), profile.weights)
     else:
         profile = SliceProfile.constant(config.kss)
-    parameters = (Param.R1, Param.R2, Param.B1) if config.estimate_b1 else (Param.R1, Param.R2)
+    parameters = estimated_rates(raw.protocol) + ((Param.B1,) if config.estimate_b1 else ())
     binning = binning_matrix(frames.frame_of_tr, n_frames, sequence.receiver_phases())
     return BlochSetup(sequence, binning, profile,
                       parameters, rtol=config.rtol, atol=config.rtol * 1e-2)
+
+
+def estimated_rates(protocol) -> tuple:
+    """The relaxation rates the sequence of ``protocol`` encodes, estimated as maps: R1, R2 for
+    the bSSFP family, R1 alone for FLASH (solver/protocols.py ``ENCODED_RATES``)."""
+    return ENCODED_RATES[protocol.sequence_type]
+
+
+def fixed_parameters_note(protocol, config: ReconConfig) -> str | None:
+    """The log line naming the parameters held fixed because the sequence does not encode them
+    (None when every relaxation rate is estimated)."""
+    rates = estimated_rates(protocol)
+    if Param.R2 in rates:
+        return None
+    estimated = ["T1", "M0"] + (["B1"] if config.estimate_b1 else [])
+    return (f"{protocol.sequence_type}: T2 fixed at {config.t2_init:g} s (spoiled gradient echo "
+            f"does not encode T2); estimating {', '.join(estimated)}")
 
 
 @dataclass(frozen=True)
@@ -99,6 +118,9 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     support = support_mask(magnitude, config.mask_threshold)
     data_scale = 1.0 / np.percentile(magnitude[support], 99)
     setup = bloch_setup(raw, frames, config)
+    note = fixed_parameters_note(raw.protocol, config)
+    if note:
+        log(f"{raw.source}: {note}")
     log(f"{raw.source}: {frames.data.shape[0]} frames × {frames.spokes} spokes, "
         f"{frames.data.shape[1]} coils, {int(support.sum())} voxels in the support")
     problem = _problem(setup, frames, image_shape, support, config, data_scale, rng,
@@ -121,13 +143,13 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
 
 def _problem(setup, frames, image_shape, support, config, data_scale, rng, bloch_factory,
              b1_map, raw=None, normal_factory=None):
-    layout = MapLayout((Param.R1, Param.R2, Param.M0, Param.B1) if config.estimate_b1
-                       else (Param.R1, Param.R2, Param.M0))
+    rates = tuple(p for p in setup.parameters if p != Param.B1)
+    layout = MapLayout((*rates, Param.M0) + ((Param.B1,) if config.estimate_b1 else ()))
     initial_signal, _ = simulate_frames(setup, [1 / config.t1_init], [1 / config.t2_init], [1.0])
     initial = dict(DEFAULT_INITIAL)
     initial[Param.R1] = 1 / config.t1_init
     initial[Param.R2] = 1 / config.t2_init
-    if config.init == "pixelwise":
+    if config.init == "pixelwise" and Param.R2 in layout.maps:
         t1, t2 = pixelwise_initial(raw, config, support)
         initial[Param.R1], initial[Param.R2] = 1 / t1, 1 / t2
     initial[Param.M0] = 1.0 / np.mean(np.abs(initial_signal))
@@ -147,7 +169,8 @@ def _problem(setup, frames, image_shape, support, config, data_scale, rng, bloch
         support_refinement=(config.refine_step, config.refine_threshold)
         if config.refine_step else None,
         fourier_normal=None if normal_factory is None else normal_factory(fourier),
-        subspace_tolerance=config.subspace_tolerance)
+        subspace_tolerance=config.subspace_tolerance,
+        fixed_r2=None if Param.R2 in layout.maps else 1 / config.t2_init)
 
 
 def _progress(log, settings: IrgnmSettings, start: float, problem: MobaProblem):
@@ -198,10 +221,11 @@ def _output_maps(problem: MobaProblem, x, support, data_scale) -> dict:
     rss = root_sum_of_squares(coils, coil_axis=0)
     safe = np.where(rss > 0, rss, 1.0)
     t1 = np.where(support, 1 / np.real(maps[Param.R1]), 0.0)
-    t2 = np.where(support, 1 / np.real(maps[Param.R2]), 0.0)
     m0 = np.where(support, maps[Param.M0] * rss / data_scale, 0.0)
-    out = {"T1": t1.astype(np.float32), "T2": t2.astype(np.float32),
-           "M0": m0.astype(np.complex64), "coils": (coils / safe).astype(np.complex64)}
+    out = {"T1": t1.astype(np.float32)}
+    if Param.R2 in problem.layout.maps:  # a fixed T2 (FLASH) is not written as if measured
+        out["T2"] = np.where(support, 1 / np.real(maps[Param.R2]), 0.0).astype(np.float32)
+    out.update(M0=m0.astype(np.complex64), coils=(coils / safe).astype(np.complex64))
     if Param.B1 in problem.layout.maps:
         out["B1"] = np.where(support, np.real(maps[Param.B1]), 0.0).astype(np.float32)
     return out

@@ -38,7 +38,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--traj", help="BART trajectory .cfl base (with a BART kspace input)")
     parser.add_argument("--protocol", metavar="FILE.toml",
                         help="protocol values (tr_s, te_s, flip_angle_deg, rf_duration_s, bwtp, "
-                             "rf_window, inversion, sequence_type, receiver_phase, …) that the "
+                             "rf_window, inversion, sequence_type (IR-bSSFP, bSSFP, IR-FLASH, "
+                             "FLASH), ti_s, receiver_phase, …) that the "
                              "input lacks or that override its header; required for BART input "
                              "(docs/formats.md, \"Protocol files\")")
     parser.add_argument("--b1-map", help="HDF5 file with /B1 (relative flip angle) to fix B1")

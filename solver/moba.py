@@ -44,7 +44,8 @@ REGULARIZERS = ("l2", "wavelet")
 
 @dataclass(frozen=True)
 class MapLayout:
-    """Which parameter maps are unknowns, in which order (M0 always, B1 optionally)."""
+    """Which parameter maps are unknowns, in which order (M0 always, B1 optionally; R2 not for a
+    sequence that does not encode it, e.g. FLASH, whose R2 stays fixed)."""
 
     maps: tuple = (Param.R1, Param.R2, Param.M0)
 
@@ -163,7 +164,8 @@ class MobaProblem:
                  regularization: RegularizationSettings = RegularizationSettings(),
                  fixed_b1: np.ndarray | None = None, manual_scales: dict | None = None,
                  fourier_scale: float = 1.0, support_refinement: tuple | None = None,
-                 fourier_normal: LinearOperator | None = None, subspace_tolerance: float = 0.0):
+                 fourier_normal: LinearOperator | None = None, subspace_tolerance: float = 0.0,
+                 fixed_r2: np.ndarray | None = None):
         self.bloch = bloch
         #: ε of the temporal-subspace JᴴJ of the inner solver (solver/subspace.py); 0: exact
         self.subspace_tolerance = float(subspace_tolerance)
@@ -180,6 +182,9 @@ class MobaProblem:
         self.n_coils = coil_weighting.ishape[0]
         self.image_shape = self.support.shape
         self.fixed_b1 = np.ones(self.image_shape) if fixed_b1 is None else fixed_b1
+        #: R2 [1/s] used when R2 is not an unknown of the layout (FLASH family)
+        self.fixed_r2 = np.broadcast_to(DEFAULT_INITIAL[Param.R2] if fixed_r2 is None
+                                        else np.asarray(fixed_r2, float), self.image_shape)
         self.manual_scales = dict(manual_scales or {})
         self.scales = np.array([self.manual_scales.get(p, 1.0) for p in layout.maps])
         self.shape = (layout.size + self.n_coils, *self.image_shape)
@@ -361,6 +366,8 @@ class MobaOperator(NonlinearOperator):
             maps[param] = p.offsets[param] + transform(maps[param])
         if Param.B1 not in maps:
             maps[Param.B1] = p.fixed_b1
+        if Param.R2 not in maps:
+            maps[Param.R2] = p.fixed_r2
         return maps
 
     def linearize(self, x: np.ndarray) -> tuple:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from blochmap.solver.parameters import Param
 from blochmap.solver.pulses import PulseShape
 from blochmap.solver.sequence import (FreePrecession, Inversion, Readout, RFPulse, Sequence,
                              SequenceError, Spoiler)
@@ -121,22 +122,61 @@ def phase_cycled_bssfp(tr, te, flip_angle, n_repetitions, pulse=PulseShape(),
 
 def flash(tr, te, flip_angle, n_repetitions, pulse=PulseShape(), inversion=None,
           inversion_time=0.0) -> Sequence:
-    """FLASH with ideal spoiling after every TR; optionally inversion-prepared (IR-FLASH)."""
+    """FLASH with ideal spoiling after every TR; optionally inversion-prepared (IR-FLASH).
+
+    Timing: (ideal inversion at t = 0, the first TR starts at the inversion time TI [s]); every
+    TR starts with its pulse (RF phase 0) on [0, Trf], the readout is at TE from the TR start,
+    the transverse magnetisation is destroyed at the end of every TR.  ``flip_angle`` [rad] is
+    one value or one per TR.
+    """
     _check_count(n_repetitions)
     if not inversion_time >= 0:
         raise SequenceError(f"the inversion time must be >= 0 s, got {inversion_time!r}")
+    if np.ndim(flip_angle) and np.shape(flip_angle) != (n_repetitions,):
+        raise SequenceError(f"{np.size(flip_angle)} flip angles for {n_repetitions} TRs")
+    flip_angles = np.broadcast_to(np.asarray(flip_angle, dtype=float), (n_repetitions,))
     blocks = []
     if inversion is not None:
         blocks += [inversion, Spoiler(), *_interval(inversion_time)]
-    blocks += pulse_train(tr, te, np.full(n_repetitions, flip_angle), 0.0, pulse, spoil=True)
+    blocks += pulse_train(tr, te, flip_angles, 0.0, pulse, spoil=True)
+    angle = (float(np.degrees(flip_angle)) if np.ndim(flip_angle) == 0
+             else tuple(np.degrees(flip_angles).tolist()))
     return Sequence(tuple(blocks), "ir-flash" if inversion is not None else "flash", _meta(
-        tr_s=tr, te_s=te, flip_angle_deg=np.degrees(flip_angle), repetitions=n_repetitions,
+        tr_s=tr, te_s=te, flip_angle_deg=angle, repetitions=n_repetitions,
         rf_duration_s=pulse.duration, inversion_time_s=inversion_time))
 
 
 def ir_flash(tr, te, flip_angle, n_repetitions, pulse=PulseShape(), inversion_time=0.0):
     """Inversion-recovery FLASH (ideal inversion, spoiling, TI delay, spoiled train)."""
     return flash(tr, te, flip_angle, n_repetitions, pulse, Inversion(), inversion_time)
+
+
+SEQUENCE_TYPES = ("IR-bSSFP", "bSSFP", "IR-FLASH", "FLASH")
+"""The ``sequence_type`` values of raw-data protocols (ISMRMRD, native, ``--protocol``)."""
+ENCODED_RATES = {"IR-bSSFP": (Param.R1, Param.R2), "bSSFP": (Param.R1, Param.R2),
+                 "IR-FLASH": (Param.R1,), "FLASH": (Param.R1,)}
+"""The relaxation rates each sequence type encodes (besides M0, and B1 where the flip angles
+vary): a spoiled gradient echo (FLASH) destroys the transverse magnetisation every TR, so T2
+enters its signal only as the constant factor exp(−TE/T2), which M0 absorbs."""
+
+
+def named_sequence(sequence_type: str, tr, te, flip_angle, n_repetitions, pulse: PulseShape,
+                   inversion_time: float = 0.0) -> Sequence:
+    """The sequence of a raw-data protocol's ``sequence_type`` (:data:`SEQUENCE_TYPES`).
+
+    IR-bSSFP and bSSFP: :func:`ir_bssfp` / :func:`bssfp` (α/2 – TR/2 preparation); IR-FLASH:
+    :func:`ir_flash` with ``inversion_time`` TI [s]; FLASH: :func:`flash` from equilibrium.
+    """
+    if sequence_type == "IR-bSSFP":
+        return ir_bssfp(tr, te, flip_angle, n_repetitions, pulse)
+    if sequence_type == "bSSFP":
+        return bssfp(tr, te, flip_angle, n_repetitions, pulse)
+    if sequence_type == "IR-FLASH":
+        return ir_flash(tr, te, flip_angle, n_repetitions, pulse, inversion_time)
+    if sequence_type == "FLASH":
+        return flash(tr, te, flip_angle, n_repetitions, pulse)
+    raise SequenceError(f"unknown sequence type {sequence_type!r}; choose one of "
+                        f"{', '.join(SEQUENCE_TYPES)}")
 
 
 def multi_echo_spin_echo(echo_spacing, n_echoes, excitation=PulseShape("hard", 0.0),

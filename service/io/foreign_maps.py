@@ -79,7 +79,8 @@ def _hdf5_maps(path: Path) -> tuple[dict[str, Any], str]:
             return _plain_hdf5_maps(path, file, found)
     maps = read_maps(path)
     indices = maps["attrs"].get("slice_indices")
-    return {"T1": maps["T1"], "T2": maps["T2"], "M0": maps["M0"], "label": _first_label(maps),
+    t2 = maps.get("T2", np.full(np.shape(maps["T1"]), np.nan))  # not estimated (IR-FLASH): NaN
+    return {"T1": maps["T1"], "T2": t2, "M0": maps["M0"], "label": _first_label(maps),
             "slice_indices": None if indices is None else tuple(int(i) for i in np.ravel(indices))}, "maps"
 
 

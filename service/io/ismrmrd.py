@@ -137,7 +137,7 @@ def _found_protocol(header: schema.ismrmrdHeader, source: str) -> dict[str, Any]
     """Protocol-table values (TOML keys and units) that the header holds.
 
     sequenceParameters gives TR, TE [ms], the flip angle (repeated once per TR for a variable
-    train) and sequence_type; userParameterDouble/String entries named like a protocol key
+    train), TI [ms] and sequence_type; userParameterDouble/String entries named like a protocol key
     (rf_duration_s, bwtp, rf_window, inversion, receiver_phase, …) add to or override them.
     """
     found: dict[str, Any] = {}
@@ -152,6 +152,8 @@ def _found_protocol(header: schema.ismrmrdHeader, source: str) -> dict[str, Any]
             found["flip_angles_deg"] = tuple(angles) if len(angles) > 1 else None
         if sequence.sequence_type:
             found["sequence_type"] = sequence.sequence_type
+        ti = _one(sequence.TI, "TI", source)
+        found["ti_s"] = None if ti is None else seconds_from_ms(ti)
     user = header.userParameters
     if user is not None:
         for entry in user.userParameterDouble + user.userParameterLong:
@@ -397,7 +399,7 @@ def header_xml(raw: RawData) -> str:
                                    trajectory=schema.trajectoryType(p.trajectory_kind))
     angles = [p.flip_angle_deg] if p.flip_angles_deg is None else list(p.flip_angles_deg)
     sequence = schema.sequenceParametersType(
-        TR=[ms_from_seconds(p.tr)], TE=[ms_from_seconds(p.te)], TI=[0.0], flipAngle_deg=angles,
+        TR=[ms_from_seconds(p.tr)], TE=[ms_from_seconds(p.te)], TI=[ms_from_seconds(p.ti)], flipAngle_deg=angles,
         sequence_type=p.sequence_type)
     user = schema.userParametersType(
         userParameterDouble=[schema.userParameterDoubleType(name=name, value=value) for name, value in

@@ -1,5 +1,8 @@
 """The maps file: /T1, /T2 [s], /M0, /coils (and /B1), one 2D map or a stack of slices.
 
+/T2 is absent when the sequence does not encode T2 (IR-FLASH, FLASH: T2 was held fixed, and a
+fixed value is not written as if it were measured); readers that show T2 treat it as NaN.
+
 Layout: docs/formats.md, "Maps". Several slices give (n_slices, ny, nx) maps in slice order and
 (n_slices, n_coils, ny, nx) coils; one slice (ny, nx) and (n_coils, ny, nx).
 """
@@ -19,11 +22,13 @@ from blochmap.service.io import files
 MAPS_FORMAT, MAPS_VERSION = "blochmap-maps", 1
 MAP_UNITS = {"T1": "s", "T2": "s", "M0": "a.u.", "coils": "a.u.", "B1": "1"}
 """Units attribute of each standard dataset of a maps file."""
+REQUIRED_MAPS = ("T1", "M0", "coils")
+"""Datasets every maps file has (/T2 only when T2 was estimated)."""
 
 
 def _map_arrays(maps: Mapping[str, Any]) -> dict[str, np.ndarray]:
     """The maps with the contract's types, after checking names and shapes."""
-    missing = [name for name in ("T1", "T2", "M0", "coils") if name not in maps]
+    missing = [name for name in REQUIRED_MAPS if name not in maps]
     if missing:
         raise ValueError(f"maps lack {', '.join(missing)}")
     shape = np.shape(maps["T1"])
@@ -54,7 +59,7 @@ def _check_steps(attrs: Mapping[str, Any]) -> None:
 def write_maps(path: str | os.PathLike, maps: Mapping[str, Any], attrs: Mapping[str, Any]) -> None:
     """Write a maps file (layout: docs/formats.md, "Maps"), atomically.
 
-    maps: ``T1``, ``T2`` [s] (ny, nx), ``M0`` (ny, nx) complex, ``coils`` (n_coils, ny, nx)
+    maps: ``T1``, ``T2`` [s] (ny, nx; T2 may be absent: not estimated), ``M0`` (ny, nx) complex, ``coils`` (n_coils, ny, nx)
     complex, optionally ``B1`` [1] (ny, nx) and further datasets, whose units come from
     ``attrs["units"]``. attrs: ``config`` (dict, dataclass or JSON string), ``residual`` [1] and
     ``time_per_step`` [s] (one per Gauss-Newton step), ``units`` (dict, for extra datasets) and
@@ -80,7 +85,7 @@ def _maps_attributes(path: str | os.PathLike, file: h5py.File, units: dict[str, 
     """The checked root attributes of an open maps file whose datasets have `units`:
     the required datasets are present, ``config`` is parsed back from JSON, ``units`` added."""
     attrs = files.root_attributes(file)
-    missing = [name for name in ("T1", "T2", "M0", "coils") if name not in units]
+    missing = [name for name in REQUIRED_MAPS if name not in units]
     if missing:
         raise InputError(f"{path}: the maps file lacks {', '.join('/' + name for name in missing)}")
     try:
@@ -92,7 +97,8 @@ def _maps_attributes(path: str | os.PathLike, file: h5py.File, units: dict[str, 
 
 
 def read_maps(path: str | os.PathLike) -> dict[str, Any]:
-    """Read a maps file: ``{"T1": …, "T2": …, "M0": …, "coils": …, [others], "attrs": {…}}``
+    """Read a maps file: ``{"T1": …, ["T2": …,] "M0": …, "coils": …, [others], "attrs": {…}}``
+    (no ``T2`` when the reconstruction did not estimate it, e.g. IR-FLASH)
     with ``attrs["config"]`` parsed back from JSON and ``attrs["units"]`` the datasets' units."""
     with files.open_hdf5(path) as file:
         files.check_format(file, MAPS_FORMAT, MAPS_VERSION)

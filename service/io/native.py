@@ -58,6 +58,8 @@ def write_native(path: str | os.PathLike, raw: RawData) -> None:
         "rf_window": p.rf_window, "inversion": p.inversion, "sequence_type": p.sequence_type,
         "receiver_phase": p.receiver_phase, "trajectory_kind": p.trajectory_kind, "image_shape": np.asarray(raw.image_shape, np.int64),
         "fov_m": np.asarray(raw.fov, np.float64)}
+    if p.sequence_type == "IR-FLASH":
+        attrs["ti_s"] = p.ti
     with files.atomic_output(path) as temporary, h5py.File(temporary, "w") as file:
         files.write_attributes(file, attrs)
         file.create_dataset("kspace", data=raw.kspace)

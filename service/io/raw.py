@@ -31,8 +31,10 @@ from blochmap.solver.sequence import SequenceError
 
 # --- vocabulary and limits ----------------------------------------------------------------
 
-SEQUENCE_TYPES = ("IR-bSSFP",)
-"""Sequence types the signal model knows."""
+SEQUENCE_TYPES = protocols.SEQUENCE_TYPES
+"""Sequence types the signal model knows: IR-bSSFP, bSSFP, IR-FLASH, FLASH."""
+BSSFP_TYPES = ("IR-bSSFP", "bSSFP")
+"""Sequence types with the α/2 – TR/2 preparation (the pulse must fit into TR/2)."""
 INVERSION_KINDS = ("ideal",)
 """Inversion pulse models: ``"ideal"`` is an instantaneous 180° rotation."""
 TRAJECTORY_KINDS = ("radial", "cartesian")
@@ -55,13 +57,13 @@ PROTOCOL_KEYS = {
     "tr_s": "tr", "te_s": "te", "flip_angle_deg": "flip_angle_deg",
     "flip_angles_deg": "flip_angles_deg", "rf_duration_s": "rf_duration", "bwtp": "bwtp",
     "rf_window": "rf_window", "inversion": "inversion", "sequence_type": "sequence_type",
-    "receiver_phase": "receiver_phase",
+    "receiver_phase": "receiver_phase", "ti_s": "ti",
 }
 """Protocol table key (TOML, unit in the name) → :class:`Protocol` field."""
 REQUIRED_PROTOCOL_KEYS = ("tr_s", "te_s", "flip_angle_deg", "rf_duration_s", "bwtp")
 """Keys without a default: a file's header or a protocol table must give them."""
 PROTOCOL_DEFAULTS = {"rf_window": HAMMING_WINDOW, "inversion": "ideal",
-                     "sequence_type": "IR-bSSFP", "receiver_phase": "auto"}
+                     "sequence_type": "IR-bSSFP", "receiver_phase": "auto", "ti_s": 0.0}
 """Values used when neither the header nor a protocol table gives them."""
 
 def seconds_from_ms(value: float) -> float:
@@ -85,7 +87,8 @@ def mm_from_metres(value: float) -> float:
 
 @dataclass(frozen=True, kw_only=True)
 class Protocol:
-    """The sequence as the signal model needs it: IR-bSSFP with α/2 – TR/2 preparation.
+    """The sequence as the signal model needs it: IR-bSSFP or bSSFP with α/2 – TR/2
+    preparation, IR-FLASH (inversion time :attr:`ti`) or FLASH (solver/protocols.py).
 
     Validated on construction; a bad value raises :class:`InputError`.
     """
@@ -97,7 +100,8 @@ class Protocol:
     flip_angle_deg: float
     """Nominal flip angle [deg]; the user-interface unit, kept as given."""
     rf_duration: float
-    """Duration of each sinc RF pulse [s]; must be shorter than TR/2 (α/2 preparation)."""
+    """Duration of each sinc RF pulse [s]; bSSFP: shorter than TR/2 (α/2 preparation);
+    FLASH: at most TE."""
     bwtp: float
     """Bandwidth-time product of the sinc pulse [1]."""
     rf_window: float
@@ -116,9 +120,12 @@ class Protocol:
     first TR's value (the α/2 preparation uses half of it)."""
     receiver_phase: str = "auto"
     """Receiver phase convention of the data, one of :data:`RECEIVER_PHASES`."""
+    ti: float = 0.0
+    """Inversion time [s] of IR-FLASH: from the ideal inversion to the start of the first TR
+    (ISMRMRD ``sequenceParameters/TI`` [ms], protocol key ``ti_s``); unused by the others."""
 
     def __post_init__(self):
-        for name in ("tr", "te", "flip_angle_deg", "rf_duration", "bwtp", "rf_window"):
+        for name in ("tr", "te", "flip_angle_deg", "rf_duration", "bwtp", "rf_window", "ti"):
             object.__setattr__(self, name, finite_number(getattr(self, name), name))
         object.__setattr__(self, "n_repetitions", whole_number(self.n_repetitions, "n_repetitions"))
         if self.flip_angles_deg is not None:
@@ -146,6 +153,8 @@ class Protocol:
             del table["flip_angles_deg"]
         else:
             table["flip_angles_deg"] = list(table["flip_angles_deg"])
+        if self.sequence_type != "IR-FLASH":  # TI is IR-FLASH's alone
+            del table["ti_s"]
         return table
 
 
@@ -166,9 +175,13 @@ def _check_protocol_values(protocol: Protocol) -> None:
          and p.flip_angles_deg[0] != p.flip_angle_deg,
          f"flip_angle_deg ({p.flip_angle_deg:g}) must equal the first per-TR flip angle"),
         (p.rf_duration <= 0, f"RF pulse duration must be positive, got {p.rf_duration:g} s"),
-        (p.rf_duration >= p.tr / 2,
+        (p.sequence_type in BSSFP_TYPES and p.rf_duration >= p.tr / 2,
          f"RF pulse duration ({p.rf_duration:g} s) must be shorter than TR/2 ({p.tr / 2:g} s) "
          "for the alpha/2 - TR/2 preparation"),
+        (p.sequence_type not in BSSFP_TYPES and p.rf_duration > p.te,
+         f"TE ({p.te:g} s) falls inside the RF pulse ({p.rf_duration:g} s); TE is counted from "
+         "the start of the TR"),
+        (p.ti < 0, f"the inversion time TI must be >= 0 s, got {p.ti:g} s"),
         (p.bwtp <= 0, f"bandwidth-time product bwtp must be positive, got {p.bwtp:g}"),
         (not 0 <= p.rf_window <= 1, f"rf_window must lie in [0, 1], got {p.rf_window:g}"),
         (p.n_repetitions < 1, f"there must be at least one repetition, got {p.n_repetitions}"),
@@ -493,6 +506,8 @@ def protocol_value_problem(key: str, value: Any) -> str:
             "must lie between 0 and 180 degrees (exclusive)"
     if key == "rf_window":
         return "" if 0 <= value <= 1 else "must lie in [0, 1]"
+    if key == "ti_s":
+        return "" if value >= 0 else "must be >= 0"
     return "" if value > 0 else "must be positive"
 
 

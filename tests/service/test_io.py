@@ -499,7 +499,7 @@ BAD_ISMRMRD = {
     "rf too long": xml_edit("<value>0.0009</value>", "<value>0.003</value>"),
     "bwtp 0": xml_edit("<value>3.5</value>", "<value>0</value>"),
     "image too small": xml_edit("<x>24</x>", "<x>3</x>"),
-    "unknown sequence": xml_edit("IR-bSSFP", "FLASH"),
+    "unknown sequence": xml_edit("IR-bSSFP", "GRE"),
     "missing bwtp": xml_edit("<name>bwtp</name>", "<name>bandwidth</name>"),
     "missing TR": xml_edit("<TR>4.5</TR>", ""),
     "TR not a number": xml_edit("<TR>4.5</TR>", "<TR>fast</TR>"),
@@ -568,7 +568,7 @@ def test_bad_native_values(tmp_path):
 @pytest.mark.parametrize("change, words", [
     ({"tr": 0.0}, "TR must be positive"), ({"te": 5e-3}, "longer than TR"), ({"flip_angle_deg": 0}, "flip angle"),
     ({"rf_duration": 2.25e-3}, "TR/2"), ({"rf_duration": 0.0}, "RF pulse duration"), ({"bwtp": -1.0}, "bwtp"),
-    ({"sequence_type": "FLASH"}, "sequence_type"), ({"inversion": "adiabatic"}, "inversion"),
+    ({"sequence_type": "GRE"}, "sequence_type"), ({"inversion": "adiabatic"}, "inversion"),
     ({"trajectory_kind": "spiral"}, "trajectory"), ({"tr": float("nan")}, "finite"), ({"te": "2"}, "number"),
 ])
 def test_protocol_validation(change, words):
