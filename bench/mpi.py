@@ -61,36 +61,24 @@ class TimedSerialModel:
 
 
 def timed_serial_normal(fourier):
-    """The serial Toeplitz FᴴF with the statistics layout of DistributedToeplitzNormal."""
-    from blochmap.solver.operators import LinearOperator
-
-    class TimedNormal(LinearOperator):
-        def __init__(self, inner):
-            super().__init__(inner.ishape, inner.oshape)
-            self.inner = inner
-            self.stats = defaultdict(lambda: defaultdict(float))
-
-        def _apply(self, x):
-            start = time.perf_counter()
-            value = self.inner(x)
-            seconds = time.perf_counter() - start
-            for key, amount in (("calls", 1), ("seconds", seconds), ("local_seconds", seconds)):
-                self.stats["toeplitz"][key] += amount
-            return value
-
-        _adjoint = _apply
-
-        def _build_adjoint(self):
-            return self
-    return TimedNormal(fourier.normal())
+    """The serial Toeplitz FᴴF itself (so the temporal subspace recognises it), with an empty
+    statistics table of DistributedToeplitzNormal's layout (JᴴJ is timed by
+    :func:`time_serial_normal`)."""
+    normal = fourier.normal()
+    normal.stats = defaultdict(lambda: defaultdict(float))
+    return normal
 
 
 def time_serial_normal(stats: dict) -> None:
-    """Time the serial JᴴJ (solver/moba.py ``_Normal``) into ``stats`` (this process only)."""
-    from blochmap.solver import moba
+    """Time the serial JᴴJ (solver/moba.py ``_Normal``, solver/subspace.py ``SubspaceNormal``)
+    into ``stats`` (this process only)."""
+    from blochmap.solver import moba, subspace
 
-    apply = moba._Normal._apply
+    for kind in (moba._Normal, subspace.SubspaceNormal):
+        kind._apply = kind._adjoint = _timed(kind._apply, stats)
 
+
+def _timed(apply, stats: dict):
     def timed(self, dx):
         start = time.perf_counter()
         value = apply(self, dx)
@@ -98,7 +86,7 @@ def time_serial_normal(stats: dict) -> None:
         for key, amount in (("calls", 1), ("seconds", seconds), ("local_seconds", seconds)):
             stats[key] += amount
         return value
-    moba._Normal._apply = timed
+    return timed
 
 
 def run_once(raw_path: str, steps: int, json_path: str) -> int:

@@ -137,8 +137,15 @@ def compress_coils(frames: Frames, config: ReconConfig, log) -> Frames:
                   frames.spokes, frames.samples)
 
 
-def fourier_operator(frames: Frames, image_shape, taper: float = 1.0):
-    """NUFFT (radial) or masked FFT (Cartesian) from (F, C, ny, nx) images to the data.
+NUFFT_TOLERANCE = 1e-7
+"""finufft's relative precision in the reconstruction: 6e-8 measured, four orders below 1 %
+noise, and half the time of 1e-9 (thesis protocol, 192²)."""
+
+
+def fourier_operator(frames: Frames, image_shape, taper: float = 1.0,
+                     threads: int | None = None):
+    """NUFFT (radial) or masked FFT (Cartesian) from (F, C, ny, nx) images to the data;
+    ``threads`` for finufft (None: all cores; 1 when MPI ranks share them).
 
     ``taper`` < 1 weights the radial data term with a Hann roll-off from taper·k_max to k_max
     (k-space edge filter): the outermost k-space, where a pixel model cannot follow sub-pixel
@@ -148,7 +155,7 @@ def fourier_operator(frames: Frames, image_shape, taper: float = 1.0):
     shape = (n_frames, n_coils, *image_shape)
     if frames.trajectory is None:
         return CartesianFFT(shape, frames.mask)
-    nufft = NUFFT(frames.trajectory, shape)
+    nufft = NUFFT(frames.trajectory, shape, NUFFT_TOLERANCE, threads)
     if taper >= 1.0:
         return nufft
     return WeightedNUFFT(nufft, edge_weights(frames.trajectory, image_shape, taper))

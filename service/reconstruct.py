@@ -154,7 +154,9 @@ def _problem(setup, frames, image_shape, support, config, data_scale, rng, bloch
         initial[Param.R1], initial[Param.R2] = 1 / t1, 1 / t2
     initial[Param.M0] = 1.0 / np.mean(np.abs(initial_signal))
     n_coils = frames.data.shape[1]
-    fourier = fourier_operator(frames, image_shape, config.kspace_taper)
+    # under MPI (a normal factory) the ranks share the cores: one finufft thread each
+    fourier = fourier_operator(frames, image_shape, config.kspace_taper,
+                               threads=None if normal_factory is None else 1)
     data = frames.data * data_scale
     if isinstance(fourier, WeightedNUFFT):
         data = fourier.weight_data(data)

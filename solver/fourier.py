@@ -103,6 +103,7 @@ class NUFFT(LinearOperator):
         trajectory: np.ndarray,
         image_shape: Sequence[int],
         tolerance: float = DEFAULT_TOLERANCE,
+        threads: int | None = None,
     ):
         trajectory = np.asarray(trajectory, dtype=float)
         image_shape = _as_shape(image_shape)
@@ -112,6 +113,8 @@ class NUFFT(LinearOperator):
         self.trajectory = trajectory.copy()
         self.trajectory.flags.writeable = False
         self.tolerance = float(tolerance)
+        #: finufft threads (None: its default, all cores); 1 where MPI ranks share the cores
+        self.threads = threads
         self.n_modes = image_shape[-2:]
         flat = trajectory.reshape(-1, n_samples, 2)
         ny, nx = self.n_modes
@@ -135,11 +138,16 @@ class NUFFT(LinearOperator):
             plans = []
             for py, px in zip(self._points_y, self._points_x):
                 plan = finufft.Plan(kind, self.n_modes, n_trans=n_trans, eps=self.tolerance,
-                                    isign=isign)
+                                    isign=isign, **self._options)
                 plan.setpts(py, px)
                 plans.append(plan)
             cache[kind] = plans
         return cache[kind]
+
+    @property
+    def _options(self) -> dict:
+        """finufft options: the thread count when one is set."""
+        return {} if self.threads is None else {"nthreads": int(self.threads)}
 
     def _apply(self, x):
         images = self._frames(x, self.n_modes)
@@ -218,7 +226,7 @@ class ToeplitzNormal(LinearOperator):
         ny, nx = nufft.n_modes
         psf = np.stack([
             finufft.nufft2d1(py, px, np.ascontiguousarray(w), n_modes=(2 * ny, 2 * nx),
-                             eps=nufft.tolerance, isign=1)
+                             eps=nufft.tolerance, isign=1, **nufft._options)
             for py, px, w in zip(nufft._points_y, nufft._points_x, weights)
         ])
         psf = np.fft.ifftshift(psf, axes=(-2, -1))

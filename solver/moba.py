@@ -128,7 +128,8 @@ class PointwiseDerivative:
     def __init__(self, signal, m0, support, coils, products):
         self.signal, self.m0, self.products = signal, m0, products
         self.support, self.coils = np.asarray(support, bool), coils
-        self.image = np.zeros((signal.shape[0], *self.support.shape), complex)
+        dtype = np.result_type(signal, m0, np.complex64)  # complex64 stays single
+        self.image = np.zeros((signal.shape[0], *self.support.shape), dtype)
         self.image[:, self.support] = m0 * signal
 
     def images(self, direction, dm0, dcoils) -> np.ndarray:

@@ -33,11 +33,18 @@ DEFAULT_TOLERANCE = 1e-3
 """ε: worst relative residual ‖(I − UUᴴ) a‖/‖a‖ of a voxel's frame curve a in the subspace."""
 MAX_RANK_FRACTION = 0.5
 """A subspace of more than this fraction of the frames saves too little; the exact normal is used."""
+MIN_RANK = 6
+"""Fewest basis curves (at most half the frames).  At the uniform initial maps three curves
+suffice and K grows to 6–7 as the maps differentiate; the cheap early steps keep six, so an
+inner iteration costs about the same in every step and the ETA fitted to the first steps holds
+(docs/reconstruction.md)."""
 
 
-def temporal_basis(signal: np.ndarray, sensitivity: np.ndarray, tolerance: float) -> np.ndarray:
+def temporal_basis(signal: np.ndarray, sensitivity: np.ndarray, tolerance: float,
+                   minimum: int = 1) -> np.ndarray:
     """U (F, K): orthonormal basis of the frame curves s(v) (F, V) and ∂s(v)/∂p (P, F, V) in
-    which every curve has a relative residual ≤ ``tolerance`` (K ≤ F)."""
+    which every curve has a relative residual ≤ ``tolerance``, with at least ``minimum``
+    curves (K ≤ F)."""
     curves = np.concatenate([signal[None], sensitivity]).transpose(1, 0, 2).reshape(
         signal.shape[0], -1)
     norms = np.linalg.norm(curves, axis=0)
@@ -48,7 +55,7 @@ def temporal_basis(signal: np.ndarray, sensitivity: np.ndarray, tolerance: float
     worst = 1.0 - captured.min(axis=1) if curves.size else np.zeros(len(vectors))
     rank = int(np.argmax(worst <= tolerance ** 2)) + 1 if np.any(worst <= tolerance ** 2) \
         else len(vectors)
-    return vectors[:, :rank]
+    return vectors[:, :max(rank, min(minimum, len(vectors)))]
 
 
 def subspace_kernels(basis: np.ndarray, spectrum: np.ndarray) -> np.ndarray:
@@ -61,43 +68,91 @@ def subspace_kernels(basis: np.ndarray, spectrum: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(kernels.reshape(rank, rank, -1), np.complex64)
 
 
+def support_box(support: np.ndarray) -> tuple[slice, slice]:
+    """The bounding box (rows, columns) of the support (the whole image if it is empty)."""
+    rows, columns = np.flatnonzero(support.any(axis=1)), np.flatnonzero(support.any(axis=0))
+    if rows.size == 0:
+        return slice(0, support.shape[0]), slice(0, support.shape[1])
+    return slice(int(rows[0]), int(rows[-1]) + 1), slice(int(columns[0]), int(columns[-1]) + 1)
+
+
+def _lags(n: int, box: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of the lags d ∈ (−box, box) on the circular grids of 2n and of 2·box points."""
+    source = np.concatenate([np.arange(box), np.arange(2 * n - box + 1, 2 * n)])
+    target = np.concatenate([np.arange(box), np.arange(box + 1, 2 * box)])
+    return source, target
+
+
+def crop_kernels(kernels: np.ndarray, image_shape, box_shape) -> np.ndarray:
+    """The kernels (K, K, 2ny·2nx) of an image of ``image_shape`` re-embedded for images that
+    are zero outside a box of ``box_shape`` (by, bx) and wanted only inside it: a convolution
+    of such images needs the point-spread function at the lags |d| < box only, so the circulant
+    embedding shrinks from 2ny × 2nx to 2by × 2bx (exact, not an approximation)."""
+    rank = kernels.shape[0]
+    (ny, nx), (by, bx) = image_shape, box_shape
+    spread = np.fft.ifft2(kernels.reshape(rank, rank, 2 * ny, 2 * nx))
+    (source_y, target_y), (source_x, target_x) = _lags(ny, by), _lags(nx, bx)
+    cropped = np.zeros((rank, rank, 2 * by, 2 * bx), complex)
+    cropped[..., target_y[:, None], target_x[None, :]] = spread[..., source_y[:, None],
+                                                                source_x[None, :]]
+    return np.ascontiguousarray(np.fft.fft2(cropped).reshape(rank, rank, -1), np.complex64)
+
+
 def subspace_basis(derivative, tolerance: float) -> np.ndarray | None:
     """U of :func:`temporal_basis` for the curves of ``derivative`` (solver/moba.py
     ``_Derivative``), or None when it would hold more than :data:`MAX_RANK_FRACTION` of the
     frames (then the exact normal pays)."""
     pointwise = derivative.pointwise
-    basis = temporal_basis(pointwise.signal, pointwise.products.frame_sensitivities(), tolerance)
-    return None if basis.shape[1] > MAX_RANK_FRACTION * basis.shape[0] else basis
+    n_frames = pointwise.signal.shape[0]
+    basis = temporal_basis(pointwise.signal, pointwise.products.frame_sensitivities(), tolerance,
+                           min(MIN_RANK, int(MAX_RANK_FRACTION * n_frames)))
+    return None if basis.shape[1] > MAX_RANK_FRACTION * n_frames else basis
 
 
-def projected_derivative(pointwise, basis: np.ndarray, coils=None):
+def projected_derivative(pointwise, basis: np.ndarray, box: tuple, coils=None):
     """D̃: the pointwise derivative ``pointwise`` (solver/moba.py ``PointwiseDerivative``) of
-    the coefficients σ = Uᴴs and δ_p = Uᴴ∂s/∂p, optionally for a block of ``coils`` only."""
+    the coefficients σ = Uᴴs and δ_p = Uᴴ∂s/∂p on the support's ``box`` (:func:`support_box`),
+    optionally for a block of ``coils`` only (full-image maps, cropped here); in single
+    precision, like the convolution it feeds."""
     coefficients = np.conj(basis).T
     sensitivity = np.einsum("kf,pfv->pkv", coefficients,
                             pointwise.products.frame_sensitivities())
-    return type(pointwise)(coefficients @ pointwise.signal, pointwise.m0, pointwise.support,
-                           pointwise.coils if coils is None else coils,
-                           FrameSensitivities(sensitivity))
+    coils = (pointwise.coils if coils is None else coils)[(slice(None), *box)]
+    single = np.complex64  # the convolution is single precision anyway: halve the traffic
+    return type(pointwise)((coefficients @ pointwise.signal).astype(single),
+                           np.asarray(pointwise.m0, single), pointwise.support[box],
+                           np.ascontiguousarray(coils, single),
+                           FrameSensitivities(sensitivity.astype(single)))
 
 
 class SubspaceBlock:
-    """D̃ᴴ (c_F² T̃) D̃ over the coils of ``pointwise`` (a projected derivative, all coils or one
-    rank's block): pure numpy, no MPI."""
+    """D̃ᴴ (c_F² T̃) D̃ over the coils of ``pointwise`` (a projected derivative on the support's
+    box, all coils or one rank's block) with the box's ``kernels`` (:func:`crop_kernels`):
+    pure numpy, no MPI."""
 
     def __init__(self, pointwise, kernels: np.ndarray, scale: float):
         self.pointwise, self.kernels, self.scale = pointwise, kernels, float(scale)
 
     def apply(self, direction, dm0, dcoils) -> tuple:
-        """The pointwise direction (ODE directions (P, V), dM0 (V), coil images (C_b, ny, nx))
-        → (ODE gradients (P, V), M0 gradient (V), coil gradient (C_b, ny, nx)); the first two
-        sum over this block's coils only (blocks' partials add up)."""
+        """The pointwise direction (ODE directions (P, V), dM0 (V), coil images (C_b, by, bx)
+        on the box) → (ODE gradients (P, V), M0 gradient (V), coil gradient (C_b, by, bx));
+        the first two sum over this block's coils only (blocks' partials add up)."""
         if len(dcoils) == 0:  # more ranks than coils: nothing to add here
             return (np.zeros(direction.shape, complex), np.zeros(dm0.shape, complex),
                     np.zeros(dcoils.shape, complex))
-        images = self.pointwise.images(direction, dm0, dcoils).astype(np.complex64)
-        convolved = subspace_convolve(images, self.kernels).astype(np.complex128) * self.scale
+        single = np.complex64
+        images = self.pointwise.images(direction.astype(single), dm0.astype(single),
+                                       dcoils.astype(single))
+        convolved = subspace_convolve(images, self.kernels)
+        convolved *= np.float32(self.scale)
         return self.pointwise.adjoint(convolved)
+
+
+def embed(values: np.ndarray, box: tuple, shape) -> np.ndarray:
+    """Coil images on the box → zero-filled full images (C, ny, nx)."""
+    out = np.zeros((len(values), *shape), complex)
+    out[(slice(None), *box)] = values
+    return out
 
 
 class SubspaceOperator(LinearOperator):
@@ -117,18 +172,26 @@ class SubspaceOperator(LinearOperator):
 
 class SubspaceNormal(SubspaceOperator):
     """JᴴJ ≈ D̃ᴴ (c_F² T̃) D̃ of ``derivative`` (solver/moba.py ``_Derivative``) in the basis
-    ``basis`` (F, K) of :func:`temporal_basis`; ``spectrum`` the per-frame Toeplitz spectra."""
+    ``basis`` (F, K) of :func:`temporal_basis`; ``spectrum`` the per-frame Toeplitz spectra.
+    Works on the bounding box of the support (:func:`crop_kernels`)."""
 
     def __init__(self, derivative, basis: np.ndarray, spectrum: np.ndarray):
         super().__init__(derivative.ishape, derivative.ishape)
         self.derivative, self.basis = derivative, basis
-        self.block = SubspaceBlock(projected_derivative(derivative.pointwise, basis),
-                                   subspace_kernels(basis, spectrum),
-                                   derivative.operator.fourier_scale ** 2)
+        support = derivative.pointwise.support
+        self.box = support_box(support)
+        pointwise = projected_derivative(derivative.pointwise, basis, self.box)
+        kernels = crop_kernels(subspace_kernels(basis, spectrum), support.shape,
+                               pointwise.support.shape)
+        self.block = SubspaceBlock(pointwise, kernels, derivative.operator.fourier_scale ** 2)
 
     def _apply(self, dx):
         d = self.derivative
-        return d.gather(*self.block.apply(*d.directions(dx)))
+        direction, dm0, dcoils = d.directions(dx)
+        gradients, m0_gradient, coil_gradient = self.block.apply(
+            direction, dm0, dcoils[(slice(None), *self.box)])
+        return d.gather(gradients, m0_gradient,
+                        embed(coil_gradient, self.box, dcoils.shape[1:]))
 
     _adjoint = _apply
 

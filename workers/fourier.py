@@ -38,7 +38,8 @@ class ToeplitzBlock:
         if spectrum is None and len(trajectory) == 0:
             spectrum = np.zeros((0, 1, 2 * ny, 2 * nx), np.float32)
         if spectrum is None:
-            spectrum = ToeplitzNormal(NUFFT(trajectory, image_shape), weights).spectrum32
+            spectrum = ToeplitzNormal(NUFFT(trajectory, image_shape, threads=1),
+                                      weights).spectrum32
         self.spectrum = np.asarray(spectrum, np.float32)
 
     def toeplitz(self, images: np.ndarray) -> np.ndarray:

@@ -25,8 +25,8 @@ import numpy as np
 from blochmap.solver.bloch_model import FrameSensitivities
 from blochmap.solver.moba import PointwiseDerivative
 from blochmap.solver.operators import LinearOperator
-from blochmap.solver.subspace import SubspaceBlock, SubspaceOperator, projected_derivative
-from blochmap.workers.partition import balanced_shares
+from blochmap.solver.subspace import (SubspaceBlock, SubspaceOperator, crop_kernels, embed,
+                                      projected_derivative, support_box)
 from blochmap.workers.protocol import payload_bytes, round_trip
 
 
@@ -116,10 +116,24 @@ class DistributedJacobianNormal(LinearOperator):
         return self
 
 
+COORDINATOR_COILS = 1.0
+"""The coordinator's own serial work per application of the subspace JᴴJ (W, Wᴴ, scaling,
+the CG arithmetic), in coils' worth of convolution: measured ≈ 1.4 at 192² with 6 coils
+(33 ms against 23 ms per coil and application), so the coordinator takes fewer coils."""
+
+
 def coil_blocks(n_coils: int, n_ranks: int) -> list[slice]:
-    """Contiguous coil slices, one per rank (sizes differ by at most one; empty if C < N)."""
-    shares = balanced_shares(n_coils, n_ranks)
-    starts = np.cumsum([0] + [len(share) for share in shares])
+    """Contiguous coil slices, one per rank, balancing the convolution work with the
+    coordinator's :data:`COORDINATOR_COILS` (each coil goes to the least loaded rank, ties to
+    the higher rank); e.g. 6 coils on 2 ranks: 2 and 4; some ranks get none if C < N."""
+    loads = np.zeros(n_ranks)
+    loads[0] = COORDINATOR_COILS
+    counts = np.zeros(n_ranks, int)
+    for _ in range(n_coils):
+        rank = n_ranks - 1 - int(np.argmin(loads[::-1]))
+        loads[rank] += 1
+        counts[rank] += 1
+    starts = np.cumsum([0, *counts])
     return [slice(int(a), int(b)) for a, b in zip(starts[:-1], starts[1:])]
 
 
@@ -135,12 +149,13 @@ class DistributedSubspaceNormal(SubspaceOperator):
 
     Per Gauss–Newton step every rank sums the K × K kernels of its frames (task
     ``subspace_kernels``: it holds their point-spread functions; 8·K²·4·ny·nx bytes back),
-    the coordinator adds them in rank order and sends every worker the whole T̃, the projected
-    signals σ (K, V) and sensitivities δ (P, K, V), M0, the support and its block of the coil
-    maps (``load_subspace``).  Per application every rank convolves its coils' coefficient
-    images (2·K·C_r FFTs) and returns the ODE and M0 gradients summed over its coils and the
-    gradient of its coils: 16·((P+1)·V + C_r·ny·nx) bytes each way per worker, as for the
-    frame split.  ``stats`` as for :class:`DistributedJacobianNormal`."""
+    the coordinator adds them in rank order, crops them to the support's box (by × bx,
+    solver/subspace.py ``crop_kernels``) and sends every worker the box's T̃, the projected
+    signals σ (K, V) and sensitivities δ (P, K, V), M0, the box's support and its block of
+    the coil maps (``load_subspace``).  Per application every rank convolves its coils'
+    coefficient images (2·K·C_r FFTs of 2by × 2bx) and returns the ODE and M0 gradients
+    summed over its coils and the gradient of its coils on the box: 16·((P+1)·V + C_r·by·bx)
+    bytes each way per worker.  ``stats`` as for :class:`DistributedJacobianNormal`."""
 
     def __init__(self, derivative, normal, basis: np.ndarray):
         super().__init__(derivative.ishape, derivative.ishape)
@@ -155,7 +170,10 @@ class DistributedSubspaceNormal(SubspaceOperator):
         kernels = partials[0]
         for partial in partials[1:]:
             kernels += partial
-        pointwise = projected_derivative(derivative.pointwise, basis)
+        support = derivative.pointwise.support
+        self.box = support_box(support)
+        pointwise = projected_derivative(derivative.pointwise, basis, self.box)
+        kernels = crop_kernels(kernels, support.shape, pointwise.support.shape)
         coils = pointwise.coils
         self.coils = coil_blocks(len(coils), self.pool.size)
         shared = (pointwise.signal, pointwise.products.frame_sensitivities(), pointwise.m0,
@@ -174,7 +192,8 @@ class DistributedSubspaceNormal(SubspaceOperator):
     def _apply(self, dx):
         stats = self.stats["normal"]
         start = time.perf_counter()
-        direction, dm0, dcoils = self.derivative.directions(dx)
+        direction, dm0, full_coils = self.derivative.directions(dx)
+        dcoils = full_coils[(slice(None), *self.box)]
         serial = time.perf_counter() - start
         answers = round_trip(self.pool, "subspace_normal", self.model,
                              lambda rank: (direction, dm0, dcoils[self.coils[rank]]),
@@ -188,7 +207,8 @@ class DistributedSubspaceNormal(SubspaceOperator):
             gradients += part[0]
             m0_gradient += part[1]
             coil_gradient[block] = part[2]
-        out = self.derivative.gather(gradients, m0_gradient, coil_gradient)
+        out = self.derivative.gather(gradients, m0_gradient,
+                                     embed(coil_gradient, self.box, full_coils.shape[1:]))
         serial += time.perf_counter() - gather_start
         stats["serial_seconds"] += serial
         stats["seconds"] += serial

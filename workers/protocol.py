@@ -25,11 +25,13 @@ Task kinds and payloads (arrays cover the worker's voxels, in the order of its t
 * ``subspace_kernels``: (rows of the temporal basis U of the worker's frames (F_w, K)) → its
   share of the subspace kernels Σ_f conj(U_fk) U_fl S_f, (K, K, 4·ny·nx) complex64
   (solver/subspace.py).
-* ``load_subspace``: (σ (K, V), δ (n_params, K, V), M0 (V), support (ny, nx), the worker's
-  coil maps (C_w, ny, nx), kernels (K, K, 4·ny·nx), c_F²) → no answer; the worker's coils of
-  the subspace JᴴJ at the current Gauss–Newton point (workers/frames.py).
+* ``load_subspace``: (σ (K, V), δ (n_params, K, V), M0 (V), the support on its bounding box
+  (by, bx), the worker's coil maps on the box (C_w, by, bx), the box's kernels
+  (K, K, 4·by·bx), c_F²) → no answer; the worker's coils of the subspace JᴴJ at the current
+  Gauss–Newton point (workers/frames.py).
 * ``subspace_normal``: (ODE directions (n_params, V), dM0 (V), the worker's coil images W dĉ
-  (C_w, ny, nx)) → its partial subspace JᴴJ, packed in one vector (workers/frames.py ``pack``).
+  on the box (C_w, by, bx)) → its partial subspace JᴴJ, packed in one vector
+  (workers/frames.py ``pack``).
 * ``run_slice``: (slice raw data, config, B1 map or None) → the whole serial reconstruction of
   one slice on the worker (the job function the service injects, workers/slices.py).
 * ``close``: () → no answer; drops the model (sensitivities or Toeplitz block).

@@ -5,8 +5,8 @@ from helpers.moba_problem import small_problem
 
 from blochmap.solver.fourier import subspace_convolve, toeplitz_convolve
 from blochmap.solver.moba import _Normal
-from blochmap.solver.subspace import (SubspaceNormal, subspace_kernels, subspace_normal,
-                                      temporal_basis)
+from blochmap.solver.subspace import (SubspaceNormal, crop_kernels, subspace_kernels,
+                                      subspace_normal, support_box, temporal_basis)
 
 
 def _complex(rng, *shape):
@@ -34,6 +34,8 @@ def test_basis_has_the_rank_of_the_curves_and_meets_the_tolerance():
         assert np.max(np.linalg.norm(residual, axis=0) / np.linalg.norm(curves, axis=0)) \
             > tolerance  # the smallest rank that meets it
     assert temporal_basis(_complex(rng, 8, 40), _complex(rng, 2, 8, 40), 1e-9).shape == (8, 8)
+    assert temporal_basis(signal, sensitivity, 1e-6, minimum=5).shape == (frames, 5)
+    assert temporal_basis(signal[:4], sensitivity[:, :4], 1e-6, minimum=5).shape == (4, 4)
 
 
 def test_subspace_convolution_with_a_complete_basis_is_the_frame_convolution():
@@ -51,6 +53,27 @@ def test_subspace_convolution_with_a_complete_basis_is_the_frame_convolution():
     coefficients = np.einsum("fk,fcyx->kcyx", unitary.conj(), images).astype(np.complex64)
     mapped = np.einsum("fk,kcyx->fcyx", unitary, subspace_convolve(coefficients, kernels))
     np.testing.assert_allclose(mapped, expected, atol=1e-5)
+
+
+def test_cropped_kernels_convolve_box_images_exactly():
+    """Images zero outside the support's box, wanted inside it: the 2·box embedding gives the
+    values of the 2·N one (odd and even box sizes)."""
+    rng = np.random.default_rng(5)
+    ny, nx, rank, coils = 11, 10, 3, 2
+    support = np.zeros((ny, nx), bool)
+    support[2:7, 3:9] = rng.random((5, 6)) < 0.7
+    support[2, 3] = support[6, 8] = True
+    box = support_box(support)
+    assert box == (slice(2, 7), slice(3, 9))
+    spectrum = rng.uniform(0, 1, (6, 1, 2 * ny, 2 * nx))
+    kernels = subspace_kernels(np.linalg.qr(_complex(rng, 6, rank))[0], spectrum)
+    images = np.zeros((rank, coils, ny, nx), np.complex64)
+    images[..., support] = _complex(rng, rank, coils, support.sum())
+    full = subspace_convolve(images, kernels)[(Ellipsis, *box)]
+    cropped = subspace_convolve(np.ascontiguousarray(images[(Ellipsis, *box)]),
+                                crop_kernels(kernels, (ny, nx), (5, 6)))
+    np.testing.assert_allclose(cropped, full, atol=2e-5 * np.abs(full).max())
+    assert support_box(np.zeros((4, 5), bool)) == (slice(0, 4), slice(0, 5))
 
 
 @pytest.mark.parametrize("estimate_b1", [False, True])
