@@ -56,12 +56,23 @@ class SobolevWeighting(LinearOperator):
         self.l = float(l)
         self.weights = sobolev_weights(image_shape, s, l)
         self.weights.flags.writeable = False
+        ny, nx = image_shape[-2:]
+        #: for even sizes the centring shifts are the checkerboard (−1)^(iy+ix) on both sides
+        #: of the DFT (no copies by np.roll); None for odd sizes
+        self._checker = None
+        if ny % 2 == 0 and nx % 2 == 0:
+            self._checker = (-1.0) ** np.add.outer(np.arange(ny), np.arange(nx))
+            self._weighted_checker = self._checker * self.weights
 
     def _apply(self, x):
+        if self._checker is not None:
+            return self._checker * np.fft.ifft2(self._weighted_checker * x, norm="ortho")
         spectrum = np.fft.ifftshift(self.weights * x, axes=(-2, -1))
         return np.fft.fftshift(np.fft.ifft2(spectrum, norm="ortho"), axes=(-2, -1))
 
     def _adjoint(self, y):
+        if self._checker is not None:
+            return self._weighted_checker * np.fft.fft2(self._checker * y, norm="ortho")
         image = np.fft.ifftshift(y, axes=(-2, -1))
         return self.weights * np.fft.fftshift(np.fft.fft2(image, norm="ortho"), axes=(-2, -1))
 
