@@ -42,8 +42,11 @@ class Frames:
 
 
 def sequence_of(raw):
-    """The sequence (IR-bSSFP, bSSFP, IR-FLASH or FLASH) described by the protocol of ``raw``."""
+    """The sequence of the protocol of ``raw``: its sequence file's, else the IR-bSSFP, bSSFP,
+    IR-FLASH or FLASH that its sequence_type and timing describe."""
     p = raw.protocol
+    if p.sequence is not None:
+        return p.sequence
     pulse = PulseShape("sinc", p.rf_duration, p.bwtp, p.rf_window)
     angles = np.radians(p.flip_angles()) if p.variable_flip_angles else np.radians(p.flip_angle_deg)
     try:

@@ -17,6 +17,7 @@ import numpy as np
 
 from blochmap.service.conditioning import decide_receiver_phase, prewhiten, with_receiver_phase
 from blochmap.service.config import ReconConfig
+from blochmap.service.errors import InputError
 from blochmap.service.frames import (Frames, compress_coils, fourier_normalisation,
                                      fourier_operator, gridded_magnitude, organise_frames,
                                      receiver_phases, sequence_of, support_mask)
@@ -27,7 +28,8 @@ from blochmap.solver.fourier import WeightedNUFFT
 from blochmap.solver.moba import DEFAULT_INITIAL, MapLayout, MobaProblem, RegularizationSettings
 from blochmap.solver.optimize import IrgnmSettings, irgnm
 from blochmap.solver.parameters import Param
-from blochmap.solver.protocols import ENCODED_RATES
+from blochmap.solver.protocols import ENCODED_RATES, encoded_rates
+from blochmap.solver.sequence import RFPulse
 from blochmap.solver.slice_profile import SliceProfile
 
 
@@ -35,10 +37,12 @@ def bloch_setup(raw, frames: Frames, config: ReconConfig) -> BlochSetup:
     """The sequence of the protocol, frame binning and the slice-profile model; the ODE
     parameters are the rates the sequence encodes (:func:`estimated_rates`)[, B1]."""
     sequence = sequence_of(raw)
-    pulse = next(b.shape for b in sequence.blocks if hasattr(b, "shape"))
     n_frames = int(frames.frame_of_tr.max()) + 1
     if config.slice_spins > 1:
-        profile = SliceProfile.from_pulse(pulse, config.slice_spins, 1.0)
+        pulses = [block.shape for block in sequence.blocks if isinstance(block, RFPulse)]
+        if not pulses:
+            raise InputError(f"{raw.source}: slice_spins needs a sequence with RF pulses")
+        profile = SliceProfile.from_pulse(pulses[0], config.slice_spins, 1.0)
         profile = SliceProfile(tuple(np.asarray(profile.scales) * config.kss), profile.weights)
     else:
         profile = SliceProfile.constant(config.kss)
@@ -50,17 +54,28 @@ def bloch_setup(raw, frames: Frames, config: ReconConfig) -> BlochSetup:
 
 def estimated_rates(protocol) -> tuple:
     """The relaxation rates the sequence of ``protocol`` encodes, estimated as maps: R1, R2 for
-    the bSSFP family, R1 alone for FLASH (solver/protocols.py ``ENCODED_RATES``)."""
+    the bSSFP family, R1 alone for FLASH (solver/protocols.py ``ENCODED_RATES``); for a
+    sequence file, what the rule of ``protocols.encoded_rates`` finds in its blocks."""
+    if protocol.sequence is not None:
+        return encoded_rates(protocol.sequence)
     return ENCODED_RATES[protocol.sequence_type]
 
 
 def fixed_parameters_note(protocol, config: ReconConfig) -> str | None:
     """The log line naming the parameters held fixed because the sequence does not encode them
-    (None when every relaxation rate is estimated)."""
+    (None when every relaxation rate of a named sequence type is estimated; a sequence file
+    always gets its line)."""
     rates = estimated_rates(protocol)
+    estimated = ["T1"] + (["T2"] if Param.R2 in rates else []) + ["M0"] + \
+        (["B1"] if config.estimate_b1 else [])
+    if protocol.sequence is not None:
+        why = (f"T2 fixed at {config.t2_init:g} s (spoiled: every readout follows one RF pulse "
+               "after a spoiler at the same delay, so T2 only scales the signal)"
+               if Param.R2 not in rates else
+               "T2 estimated (not a spoiled train with one readout delay)")
+        return f"sequence file {protocol.seq_file}: {why}; estimating {', '.join(estimated)}"
     if Param.R2 in rates:
         return None
-    estimated = ["T1", "M0"] + (["B1"] if config.estimate_b1 else [])
     return (f"{protocol.sequence_type}: T2 fixed at {config.t2_init:g} s (spoiled gradient echo "
             f"does not encode T2); estimating {', '.join(estimated)}")
 
@@ -149,7 +164,7 @@ def _problem(setup, frames, image_shape, support, config, data_scale, rng, bloch
     initial = dict(DEFAULT_INITIAL)
     initial[Param.R1] = 1 / config.t1_init
     initial[Param.R2] = 1 / config.t2_init
-    if config.init == "pixelwise" and Param.R2 in layout.maps:
+    if config.init == "pixelwise" and Param.R2 in layout.maps and raw.protocol.sequence is None:
         t1, t2 = pixelwise_initial(raw, config, support)
         initial[Param.R1], initial[Param.R2] = 1 / t1, 1 / t2
     initial[Param.M0] = 1.0 / np.mean(np.abs(initial_signal))

@@ -39,9 +39,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--protocol", metavar="FILE.toml",
                         help="protocol values (tr_s, te_s, flip_angle_deg, rf_duration_s, bwtp, "
                              "rf_window, inversion, sequence_type (IR-bSSFP, bSSFP, IR-FLASH, "
-                             "FLASH), ti_s, receiver_phase, …) that the "
+                             "FLASH), ti_s, receiver_phase, seq_file, …) that the "
                              "input lacks or that override its header; required for BART input "
                              "(docs/formats.md, \"Protocol files\")")
+    parser.add_argument("--seq-file", metavar="FILE",
+                        help="the sequence as a TOML/JSON file of blochmap simulate --seq-file "
+                             "(docs/physics.md), one readout per repetition of the data; "
+                             "replaces the sequence of the header or --protocol (protocol key "
+                             "seq_file)")
     parser.add_argument("--b1-map", help="HDF5 file with /B1 (relative flip angle) to fix B1")
     parser.add_argument("--png", help="also write a PNG quick-look of T1/T2/M0 (a row per slice)")
     parser.add_argument("--nifti", metavar="DIR",
@@ -103,16 +108,33 @@ def config_path(config_file: str | None, value: str | None) -> str | None:
     return str(Path(config_file).parent / value)
 
 
+def given_protocol(args):
+    """The ``--protocol`` table with ``--seq-file`` (which wins over its ``seq_file``) on top;
+    None when neither is given."""
+    seq_file = getattr(args, "seq_file", None)
+    protocol_file = None if _bart_input(args.input) else args.protocol
+    table = io.read_protocol(protocol_file)
+    if seq_file is None:
+        return table
+    values = {} if table is None else dict(table.values)
+    return io.ProtocolTable({**values, "seq_file": seq_file},
+                            "--seq-file" if table is None else table.where)
+
+
+def _bart_input(path: str) -> bool:
+    return path.endswith(".cfl") or Path(path + ".cfl").exists()
+
+
 def read_input(args):
-    """Raw data from any supported format, completed or overridden by ``--protocol``
-    (BART .cfl input needs --traj and --protocol)."""
+    """Raw data from any supported format, completed or overridden by ``--protocol`` and
+    ``--seq-file`` (BART .cfl input needs --traj and --protocol)."""
     path = args.input
-    if path.endswith(".cfl") or Path(path + ".cfl").exists():
+    if _bart_input(path):
         if not (args.traj and args.protocol):
             raise InputError(f"{path}: BART input needs --traj and --protocol")
         return io.read_bart_raw(path.removesuffix(".cfl"), args.traj.removesuffix(".cfl"),
-                                args.protocol)
-    return io.read_raw(path, args.protocol)
+                                args.protocol, given_protocol(args))
+    return io.read_raw(path, given_protocol(args))
 
 
 def check_output(path: str) -> None:

@@ -41,6 +41,7 @@ from typing import Callable
 from blochmap.service import atomic, io
 from blochmap.service.config import FIELDS, load_config
 from blochmap.service.errors import InputError
+from blochmap.service.io.raw import SEQUENCE_FILE_DEFINES
 
 PROCESSING, DONE, FAILED = "processing", "done", "failed"
 STATE_DIR = ".blochmap"
@@ -432,21 +433,45 @@ def layered(base: dict, top: dict, linked: tuple[str, ...] = ()) -> dict:
     return merged
 
 
-def b1_file_option(options: dict, folder: Path, what: str, inside: Path | None = None) -> dict:
-    """`options` with ``b1_file`` (if set) made absolute against `folder` and checked to be an
-    existing file, inside `inside` when given (a sidecar may only name a B1 map in INBOX)."""
-    value = options.get("b1_file")
+FILE_OPTIONS = {"b1_file": ("a B1 map", "b1/scan_b1.h5"),
+                "seq_file": ("a sequence file", "sequences/scan_seq.toml")}
+"""Options naming a file (what it is, an example path inside INBOX): see :func:`file_option`."""
+
+
+def file_option(options: dict, key: str, folder: Path, what: str, inside: Path | None = None) -> dict:
+    """`options` with the file named by `key` (``b1_file`` of [reconstruct], ``seq_file`` of
+    [protocol]; if set) made absolute against `folder` and checked to be an existing file,
+    inside `inside` when given (a sidecar may only name a file in INBOX)."""
+    value = options.get(key)
     if value is None:
         return options
     if not isinstance(value, str) or not value:
-        raise InputError(f"{what}: b1_file must be a file name, got {value!r}")
+        raise InputError(f"{what}: {key} must be a file name, got {value!r}")
+    noun, example = FILE_OPTIONS[key]
     path = Path(folder, value).absolute()
     if inside is not None and not path.resolve().is_relative_to(inside.resolve()):
-        raise InputError(f"{what}: b1_file {shown(value)} is outside INBOX; a sidecar names a B1 "
-                         "map inside INBOX, relative to it (e.g. b1/scan_b1.h5)")
+        raise InputError(f"{what}: {key} {shown(value)} is outside INBOX; a sidecar names "
+                         f"{noun} inside INBOX, relative to it (e.g. {example})")
     if not path.is_file():
-        raise InputError(f"{what}: b1_file {shown(str(path))} is not an existing file")
-    return {**options, "b1_file": str(path)}
+        raise InputError(f"{what}: {key} {shown(str(path))} is not an existing file")
+    return {**options, key: str(path)}
+
+
+def sequence_layer(base: dict, top: dict) -> dict:
+    """The inbox's [protocol] `base` without what a sidecar's `top` replaces as one setting:
+    a sidecar's ``seq_file`` replaces the inbox's sequence keys (tr_s, te_s, flip angles, RF
+    pulse, sequence_type, ti_s: ``io.raw.SEQUENCE_FILE_DEFINES``), and a sidecar's sequence
+    keys replace the inbox's ``seq_file``."""
+    if "seq_file" in top:
+        return {key: value for key, value in base.items() if key not in SEQUENCE_FILE_DEFINES}
+    if any(key in top for key in SEQUENCE_FILE_DEFINES):
+        return {key: value for key, value in base.items() if key != "seq_file"}
+    return base
+
+
+def b1_file_option(options: dict, folder: Path, what: str, inside: Path | None = None) -> dict:
+    """`options` with ``b1_file`` checked and made absolute (:func:`file_option`)."""
+    return file_option(options, "b1_file", folder, what, inside)
 
 
 def toml_text(table: str, values: dict) -> str:
@@ -499,7 +524,10 @@ def job_options(base: dict, settings: WatchSettings, sidecar: Path | None,
             own = b1_file_option(own, inbox, where, inside=inbox)
         values = layered(values, own, B1_KEYS)
         job = watch_table(document, where, JOB_SETTING_NAMES, table="job")
-        table = layered(table, protocol_table(document, where), FLIP_ANGLE_KEYS)
+        own_protocol = protocol_table(document, where)
+        if inbox is not None:
+            own_protocol = file_option(own_protocol, "seq_file", inbox, where, inside=inbox)
+        table = layered(sequence_layer(table, own_protocol), own_protocol, FLIP_ANGLE_KEYS)
     try:
         config = load_config(None, values)
         job_settings = dataclasses.replace(settings, **job)

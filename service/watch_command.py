@@ -29,7 +29,7 @@ from pathlib import Path
 from blochmap.service import io
 from blochmap.service.errors import InputError
 from blochmap.service.reconstruct_command import OVERRIDES, add_model_arguments
-from blochmap.service.watch import (B1_KEYS, NIFTI_SUFFIX, Inbox, Watcher, WatchSettings, b1_file_option,
+from blochmap.service.watch import (B1_KEYS, NIFTI_SUFFIX, Inbox, Watcher, WatchSettings, b1_file_option, file_option,
                            default_log, job_options, layered, locked, mpiexec_path,
                            protocol_table, reconstruct_table, watch_table)
 
@@ -71,7 +71,7 @@ def settings_and_options(args) -> tuple[WatchSettings, dict, dict]:
     options = b1_file_option(reconstruct_table(document, where), folder, where)
     options = layered(options, {name: getattr(args, name) for name in OVERRIDES
                                 if getattr(args, name, None) is not None}, B1_KEYS)
-    protocol = protocol_table(document, where)
+    protocol = file_option(protocol_table(document, where), "seq_file", folder, where)
     job_options(options, settings, None, protocol)
     if settings.ranks > 1:
         mpiexec_path()

@@ -160,6 +160,42 @@ vary): a spoiled gradient echo (FLASH) destroys the transverse magnetisation eve
 enters its signal only as the constant factor exp(−TE/T2), which M0 absorbs."""
 
 
+def encoded_rates(sequence: Sequence) -> tuple:
+    """The relaxation rates the readouts of ``sequence`` encode (besides M0, and B1 where the
+    flip angles vary): (R1,) when the sequence is spoiled with one readout delay, else (R1, R2).
+
+    Spoiled with one readout delay: every readout follows exactly one RF pulse since the last
+    spoiler (or the start; an inversion counts as a pulse only when a pulse came before it since
+    that spoiler, i.e. when it could refocus transverse magnetisation), no pulse follows a
+    readout before a spoiler, and the time from that pulse's start to the readout is the same
+    for every readout.  Then the transverse magnetisation never outlives its TR, Mz is a
+    function of R1 alone (up to relaxation during the pulses), and T2 scales every readout by
+    the same factor exp(−TE/T2), which M0 absorbs.  IR-FLASH and FLASH are spoiled; IR-bSSFP,
+    bSSFP, multi-echo spin echo and multi-echo spoiled trains are not (:data:`ENCODED_RATES`).
+    """
+    since_spoiler, pulse_start, readout_pending, delays, t = 0, 0.0, False, [], 0.0
+    for block in sequence.blocks:
+        if isinstance(block, RFPulse) or (isinstance(block, Inversion) and since_spoiler):
+            if readout_pending:
+                return (Param.R1, Param.R2)
+            since_spoiler, pulse_start = since_spoiler + 1, t
+        elif isinstance(block, Readout):
+            if since_spoiler != 1:
+                return (Param.R1, Param.R2)
+            delays.append(t - pulse_start)
+            readout_pending = True
+        elif isinstance(block, Spoiler):
+            since_spoiler, readout_pending = 0, False
+        t += block.duration()
+    if np.ptp(delays) > DELAY_TOLERANCE:
+        return (Param.R1, Param.R2)
+    return (Param.R1,)
+
+
+DELAY_TOLERANCE = 1e-9
+"""Readout delays [s] closer than this count as one (:func:`encoded_rates`)."""
+
+
 def named_sequence(sequence_type: str, tr, te, flip_angle, n_repetitions, pulse: PulseShape,
                    inversion_time: float = 0.0) -> Sequence:
     """The sequence of a raw-data protocol's ``sequence_type`` (:data:`SEQUENCE_TYPES`).

@@ -134,14 +134,16 @@ def _bart_acquisitions(kspace: np.ndarray, trajectory: np.ndarray, source: str) 
 
 
 def read_bart_raw(kspace_base: str | os.PathLike, traj_base: str | os.PathLike,
-                  protocol: str | os.PathLike | Mapping[str, Any]) -> RawData:
-    """Read BART radial k-space and trajectory (.cfl/.hdr) with a protocol TOML file or dict.
+                  protocol: str | os.PathLike | Mapping[str, Any],
+                  given: ProtocolTable | None = None) -> RawData:
+    """Read BART radial k-space and trajectory (.cfl/.hdr) with a protocol TOML file or dict
+    (`given`, e.g. a ``seq_file``, overrides its protocol values).
 
     Layout and mapping: docs/formats.md, "BART". Spoke j of time frame t is read as acquired
     in TR t of inversion experiment j (one spoke per TR and inversion).
     """
     table, where = _bart_table(protocol)
-    return _bart_raw(kspace_base, traj_base, table, where)
+    return _bart_raw(kspace_base, traj_base, table, where, given)
 
 
 def _bart_table(protocol: str | os.PathLike | Mapping[str, Any]) -> tuple[dict[str, Any], str]:

@@ -27,7 +27,7 @@ import numpy as np
 
 from blochmap.service.errors import InputError
 from blochmap.solver import protocols
-from blochmap.solver.sequence import SequenceError
+from blochmap.solver.sequence import Readout, RFPulse, Sequence, SequenceError
 
 # --- vocabulary and limits ----------------------------------------------------------------
 
@@ -57,7 +57,7 @@ PROTOCOL_KEYS = {
     "tr_s": "tr", "te_s": "te", "flip_angle_deg": "flip_angle_deg",
     "flip_angles_deg": "flip_angles_deg", "rf_duration_s": "rf_duration", "bwtp": "bwtp",
     "rf_window": "rf_window", "inversion": "inversion", "sequence_type": "sequence_type",
-    "receiver_phase": "receiver_phase", "ti_s": "ti",
+    "receiver_phase": "receiver_phase", "ti_s": "ti", "seq_file": "seq_file",
 }
 """Protocol table key (TOML, unit in the name) → :class:`Protocol` field."""
 REQUIRED_PROTOCOL_KEYS = ("tr_s", "te_s", "flip_angle_deg", "rf_duration_s", "bwtp")
@@ -65,6 +65,12 @@ REQUIRED_PROTOCOL_KEYS = ("tr_s", "te_s", "flip_angle_deg", "rf_duration_s", "bw
 PROTOCOL_DEFAULTS = {"rf_window": HAMMING_WINDOW, "inversion": "ideal",
                      "sequence_type": "IR-bSSFP", "receiver_phase": "auto", "ti_s": 0.0}
 """Values used when neither the header nor a protocol table gives them."""
+SEQUENCE_FILE_TYPE = "file"
+"""``sequence_type`` of a protocol whose sequence is a sequence file (``seq_file``)."""
+SEQUENCE_FILE_DEFINES = ("tr_s", "te_s", "flip_angle_deg", "flip_angles_deg", "rf_duration_s",
+                         "bwtp", "rf_window", "sequence_type", "ti_s")
+"""Protocol keys a sequence file defines: a protocol table giving them with ``seq_file`` is
+refused; the header's values are replaced by the sequence's (:func:`sequence_summary`)."""
 
 def seconds_from_ms(value: float) -> float:
     return value / 1000.0
@@ -123,6 +129,13 @@ class Protocol:
     ti: float = 0.0
     """Inversion time [s] of IR-FLASH: from the ideal inversion to the start of the first TR
     (ISMRMRD ``sequenceParameters/TI`` [ms], protocol key ``ti_s``); unused by the others."""
+    seq_file: str | None = None
+    """Path of the sequence file (protocol key ``seq_file``) whose :attr:`sequence` is the
+    model; None: the sequence of :attr:`sequence_type`."""
+    sequence: Sequence | None = None
+    """The sequence read from :attr:`seq_file` (one readout per repetition); with it,
+    :attr:`sequence_type` is ``"file"`` and the timing fields only summarise it
+    (:func:`sequence_summary`)."""
 
     def __post_init__(self):
         for name in ("tr", "te", "flip_angle_deg", "rf_duration", "bwtp", "rf_window", "ti"):
@@ -155,12 +168,19 @@ class Protocol:
             table["flip_angles_deg"] = list(table["flip_angles_deg"])
         if self.sequence_type != "IR-FLASH":  # TI is IR-FLASH's alone
             del table["ti_s"]
+        if self.seq_file is None:
+            del table["seq_file"]
+        else:  # the sequence file defines the rest
+            table = {key: value for key, value in table.items() if key not in SEQUENCE_FILE_DEFINES}
         return table
 
 
 def _check_protocol_values(protocol: Protocol) -> None:
     """Raise InputError for the first physically impossible or unsupported protocol value."""
     p = protocol
+    if p.sequence is not None:
+        _check_sequence_file_protocol(p)
+        return
     problems = [
         (p.tr <= 0, f"TR must be positive, got {p.tr:g} s"),
         (p.te <= 0, f"TE must be positive, got {p.te:g} s"),
@@ -198,6 +218,46 @@ def _check_protocol_values(protocol: Protocol) -> None:
     for failed, message in problems:
         if failed:
             raise InputError(message)
+
+
+def _check_sequence_file_protocol(p: Protocol) -> None:
+    """Raise InputError when the sequence of a sequence file does not fit the data."""
+    problems = [
+        (p.sequence.n_readouts != p.n_repetitions,
+         f"the sequence file {p.seq_file} has {p.sequence.n_readouts} readouts but the data "
+         f"have {p.n_repetitions} repetitions (one readout per repetition)"),
+        (p.trajectory_kind not in TRAJECTORY_KINDS,
+         f"unknown trajectory {p.trajectory_kind!r} (known: {', '.join(TRAJECTORY_KINDS)})"),
+        (p.inversion not in INVERSION_KINDS,
+         f"unknown inversion {p.inversion!r} (known: {', '.join(INVERSION_KINDS)})"),
+        (p.receiver_phase not in RECEIVER_PHASES,
+         f"unknown receiver_phase {p.receiver_phase!r} (known: {', '.join(RECEIVER_PHASES)})"),
+    ]
+    for failed, message in problems:
+        if failed:
+            raise InputError(message)
+
+
+def sequence_summary(sequence: Sequence) -> dict[str, Any]:
+    """Protocol fields that describe a sequence file's `sequence` for the record (the model
+    uses the sequence itself): TR the median spacing of the readouts (the duration for one),
+    TE the time from the start of the pulse before the first readout to it, the flip angle
+    [deg], duration, bwtp and window of the first RF pulse (1°, 0 s, 1, 0 without one)."""
+    pulses = [block for block in sequence.blocks if isinstance(block, RFPulse)]
+    times = sequence.readout_times()
+    t, pulse_start = 0.0, 0.0
+    for block in sequence.blocks:
+        if isinstance(block, RFPulse):
+            pulse_start = t
+        if isinstance(block, Readout):
+            break
+        t += block.duration()
+    first = pulses[0] if pulses else None
+    return {"tr": float(np.median(np.diff(times))) if len(times) > 1 else sequence.duration,
+            "te": t - pulse_start, "flip_angle_deg": math.degrees(first.flip_angle) if first else 1.0,
+            "rf_duration": first.shape.duration if first else 0.0,
+            "bwtp": first.shape.bwtp if first else 1.0, "rf_window": first.shape.window if first else 0.0,
+            "sequence_type": SEQUENCE_FILE_TYPE, "ti": 0.0, "flip_angles_deg": None}
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -494,6 +554,8 @@ PROTOCOL_CHOICES = {"inversion": INVERSION_KINDS, "sequence_type": SEQUENCE_TYPE
 def protocol_value_problem(key: str, value: Any) -> str:
     """Why one protocol-table value cannot be right on its own ("" when it can be); what needs
     the whole protocol (TE < TR, one flip angle per TR, …) is checked by :class:`Protocol`."""
+    if key == "seq_file":
+        return "" if isinstance(value, str) and value else "must be the name of a sequence file"
     if key in PROTOCOL_CHOICES:
         choices = PROTOCOL_CHOICES[key]
         return "" if value in choices else f"must be one of {', '.join(map(repr, choices))}"
@@ -558,7 +620,11 @@ def read_protocol(source: str | os.PathLike | Mapping[str, Any] | ProtocolTable 
     table = document.get("protocol", document)
     if not isinstance(table, Mapping):
         raise InputError(f"{source}: [protocol] must be a table")
-    return ProtocolTable(dict(table), str(source))
+    table = ProtocolTable(dict(table), str(source))
+    if table.values.get("seq_file"):  # relative to the protocol file
+        path = Path(source).parent / table.values["seq_file"]
+        table = ProtocolTable({**table.values, "seq_file": str(path)}, str(source))
+    return table
 
 
 def protocol_fields(found: Mapping[str, Any], given: ProtocolTable | None, source: str) -> dict[str, Any]:
@@ -568,6 +634,8 @@ def protocol_fields(found: Mapping[str, Any], given: ProtocolTable | None, sourc
     A flip angle given in the table replaces a per-TR train from the header, and a train given
     in the table defines the flip angle.
     """
+    if given is not None and given.values.get("seq_file"):
+        return sequence_file_fields(found, given)
     values = dict(found)
     if given is not None:
         if "flip_angle_deg" in given.values and "flip_angles_deg" not in given.values:
@@ -588,3 +656,20 @@ def protocol_fields(found: Mapping[str, Any], given: ProtocolTable | None, sourc
     if fields.get("flip_angles_deg") is not None:
         fields["flip_angles_deg"] = tuple(fields["flip_angles_deg"])
     return fields
+
+
+def sequence_file_fields(found: Mapping[str, Any], given: ProtocolTable) -> dict[str, Any]:
+    """Protocol keyword values for the sequence file ``seq_file`` of `given`: the sequence and
+    its summary (:func:`sequence_summary`) replace what the header says about the sequence;
+    ``inversion`` and ``receiver_phase`` come from the table, else the header, else the
+    defaults.  A table that also sets a key the sequence defines is refused in one line."""
+    clashing = [key for key in SEQUENCE_FILE_DEFINES if key in given.values]
+    if clashing:
+        raise InputError(f"{given.where}: seq_file defines the sequence; remove "
+                         f"{', '.join(clashing)} from the protocol")
+    sequence = read_sequence_file(given.values["seq_file"])
+    values = {**PROTOCOL_DEFAULTS, **{k: v for k, v in found.items() if v is not None},
+              **given.values}
+    fields = {PROTOCOL_KEYS[key]: values[key] for key in ("inversion", "receiver_phase")}
+    return {**fields, **sequence_summary(sequence), "seq_file": str(given.values["seq_file"]),
+            "sequence": sequence}

@@ -472,7 +472,7 @@ def test_the_example_config_is_valid_also_with_its_protocol_table_uncommented(tm
     config = tmp_path / "watch.toml"
     config.write_text(head + "[protocol]\n" + re.sub(r"^# ", "", table, flags=re.M))
     protocol = settings_and_options(watch_args("--config", str(config)))[2]
-    assert set(protocol) == set(io.PROTOCOL_KEYS) - {"flip_angles_deg"}
+    assert set(protocol) == set(io.PROTOCOL_KEYS) - {"flip_angles_deg", "seq_file"}
 
 
 def test_a_sidecar_b1_file_reaches_the_child_as_b1_map(inbox):
