@@ -418,14 +418,21 @@ class _Derivative(LinearOperator):
 
     def directions(self, dx: np.ndarray):
         """The pointwise parts of dx: ODE directions (P, V), dM0 (V) and coils W dĉ."""
+        return (*self.map_directions(dx), self.operator.coil_weighting(self.coil_rows(dx)))
+
+    def map_directions(self, dx: np.ndarray):
+        """The maps' pointwise parts of dx: ODE directions (P, V) and dM0 (V)."""
         p = self.operator
         layout, support = p.layout, p.support
         scaled = dx[: layout.size] * p.scales[:, None, None]
         for param, transform in p.transforms.items():
             scaled[layout.row(param)] = transform(scaled[layout.row(param)])
         direction = np.stack([scaled[layout.row(q)][support] for q in layout.ode_parameters])
-        dm0 = scaled[layout.row(Param.M0)][support]
-        return direction, dm0, p.coil_weighting(dx[layout.size:])
+        return direction, scaled[layout.row(Param.M0)][support]
+
+    def coil_rows(self, x: np.ndarray) -> np.ndarray:
+        """The coil coefficients ĉ (C, ny, nx) of an unknown-shaped array."""
+        return x[self.operator.layout.size:]
 
     def images(self, dx: np.ndarray) -> np.ndarray:
         """D dx: coil images (frames, coils, ny, nx)."""
@@ -438,10 +445,15 @@ class _Derivative(LinearOperator):
     def gather(self, gradients, m0_gradient, coil_gradient) -> np.ndarray:
         """Dᴴ from its pointwise parts (adjoint of :meth:`directions`): ODE gradients (P, V),
         M0 gradient (V) and coil-image gradient (C, ny, nx) → (n_maps + n_coils, ny, nx)."""
+        return self.gather_maps(gradients, m0_gradient,
+                                self.operator.coil_weighting.adjoint(coil_gradient))
+
+    def gather_maps(self, gradients, m0_gradient, coil_rows) -> np.ndarray:
+        """:meth:`gather` with the coil rows already in coefficients (Wᴴ applied)."""
         p = self.operator
         layout, support = p.layout, p.support
         out = np.zeros(p.ishape, complex)
-        out[layout.size:] = p.coil_weighting.adjoint(coil_gradient)
+        out[layout.size:] = coil_rows
         out[layout.row(Param.M0)][support] = m0_gradient
         for param, values in zip(layout.ode_parameters, gradients):
             out[layout.row(param)][support] = values

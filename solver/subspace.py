@@ -147,6 +147,15 @@ class SubspaceBlock:
         convolved *= np.float32(self.scale)
         return self.pointwise.adjoint(convolved)
 
+    def apply_coefficients(self, direction, dm0, coefficients, weighting, box) -> tuple:
+        """:meth:`apply` from the coil coefficients ĉ (C_b, ny, nx) of this block's coils: the
+        coil images W ĉ on ``box`` in, Wᴴ of the coil gradient out (``weighting`` W of these
+        coils, solver/coils.py), so a rank applies the Sobolev weighting of its own coils."""
+        gradients, m0_gradient, coil_gradient = self.apply(
+            direction, dm0, weighting(coefficients)[(slice(None), *box)])
+        return (gradients, m0_gradient,
+                weighting.adjoint(embed(coil_gradient, box, coefficients.shape[1:])))
+
 
 def embed(values: np.ndarray, box: tuple, shape) -> np.ndarray:
     """Coil images on the box → zero-filled full images (C, ny, nx)."""
@@ -187,11 +196,9 @@ class SubspaceNormal(SubspaceOperator):
 
     def _apply(self, dx):
         d = self.derivative
-        direction, dm0, dcoils = d.directions(dx)
-        gradients, m0_gradient, coil_gradient = self.block.apply(
-            direction, dm0, dcoils[(slice(None), *self.box)])
-        return d.gather(gradients, m0_gradient,
-                        embed(coil_gradient, self.box, dcoils.shape[1:]))
+        parts = self.block.apply_coefficients(*d.map_directions(dx), d.coil_rows(dx),
+                                              d.operator.coil_weighting, self.box)
+        return d.gather_maps(*parts)
 
     _adjoint = _apply
 

@@ -63,19 +63,29 @@ class ToeplitzBlock:
         ``basis`` holds the rows of U of this block's frames (solver/subspace.py)."""
         return subspace_kernels(basis, self.spectrum)
 
-    def load_subspace(self, signal, sensitivity, m0, support, coils, kernels, scale) -> None:
+    def load_subspace(self, signal, sensitivity, m0, support, coils, kernels, scale, box,
+                      image_shape, sobolev) -> None:
         """Keep this rank's coils of the subspace JᴴJ at the Gauss–Newton point: projected
-        signals σ (K, V), sensitivities δ (P, K, V), M0 (V), support, its coil maps
-        (C_r, ny, nx), the whole kernels T̃ and c_F² (workers/frames.py)."""
+        signals σ (K, V), sensitivities δ (P, K, V), M0 (V), the support and its coil maps
+        (C_r, by, bx) on the support's ``box`` of an image of ``image_shape``, the box's
+        kernels T̃, c_F² and the (s, l) of the coil weighting (workers/frames.py)."""
+        from blochmap.workers.frames import coil_block_weighting
+
         pointwise = PointwiseDerivative(signal, m0, support, coils,
                                         FrameSensitivities(sensitivity))
         self.subspace = SubspaceBlock(pointwise, kernels, scale)
+        self.subspace_box = box
+        self.subspace_weighting = coil_block_weighting(slice(0, len(coils)), image_shape,
+                                                       sobolev)
 
-    def subspace_normal(self, direction, dm0, dcoils) -> np.ndarray:
-        """This rank's coils of the subspace JᴴJ, packed (workers/frames.py ``pack``)."""
+    def subspace_normal(self, direction, dm0, coefficients) -> np.ndarray:
+        """This rank's coils of the subspace JᴴJ from their coefficients ĉ, packed
+        (workers/frames.py ``pack``)."""
         from blochmap.workers.frames import pack
 
-        return pack(*self.subspace.apply(direction, dm0, dcoils))
+        return pack(*self.subspace.apply_coefficients(direction, dm0, coefficients,
+                                                      self.subspace_weighting,
+                                                      self.subspace_box))
 
 
 def frame_blocks(n_frames: int, n_ranks: int) -> list[slice]:

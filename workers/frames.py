@@ -23,10 +23,12 @@ import time
 import numpy as np
 
 from blochmap.solver.bloch_model import FrameSensitivities
+from blochmap.solver.coils import SobolevWeighting
 from blochmap.solver.moba import PointwiseDerivative
 from blochmap.solver.operators import LinearOperator
-from blochmap.solver.subspace import (SubspaceBlock, SubspaceOperator, crop_kernels, embed,
+from blochmap.solver.subspace import (SubspaceBlock, SubspaceOperator, crop_kernels,
                                       projected_derivative, support_box)
+from blochmap.workers.partition import balanced_shares
 from blochmap.workers.protocol import payload_bytes, round_trip
 
 
@@ -116,25 +118,19 @@ class DistributedJacobianNormal(LinearOperator):
         return self
 
 
-COORDINATOR_COILS = 1.0
-"""The coordinator's own serial work per application of the subspace JᴴJ (W, Wᴴ, scaling,
-the CG arithmetic), in coils' worth of convolution: measured ≈ 1.4 at 192² with 6 coils
-(33 ms against 23 ms per coil and application), so the coordinator takes fewer coils."""
-
-
 def coil_blocks(n_coils: int, n_ranks: int) -> list[slice]:
-    """Contiguous coil slices, one per rank, balancing the convolution work with the
-    coordinator's :data:`COORDINATOR_COILS` (each coil goes to the least loaded rank, ties to
-    the higher rank); e.g. 6 coils on 2 ranks: 2 and 4; some ranks get none if C < N."""
-    loads = np.zeros(n_ranks)
-    loads[0] = COORDINATOR_COILS
-    counts = np.zeros(n_ranks, int)
-    for _ in range(n_coils):
-        rank = n_ranks - 1 - int(np.argmin(loads[::-1]))
-        loads[rank] += 1
-        counts[rank] += 1
-    starts = np.cumsum([0, *counts])
+    """Contiguous coil slices, one per rank, sizes differing by at most one (some empty if
+    C < N).  Even, not lighter on the coordinator: its serial work (CG arithmetic, the
+    penalty) happens between the rounds, while the workers wait anyway."""
+    shares = balanced_shares(n_coils, n_ranks)
+    starts = np.cumsum([0] + [len(share) for share in shares])
     return [slice(int(a), int(b)) for a, b in zip(starts[:-1], starts[1:])]
+
+
+def coil_block_weighting(block: slice, image_shape, sobolev: tuple):
+    """The Sobolev coil weighting W (solver/coils.py) of the coils ``block`` of an image of
+    ``image_shape`` with the coordinator's (s, l)."""
+    return SobolevWeighting((block.stop - block.start, *image_shape), *sobolev)
 
 
 def pack(gradients, m0_gradient, coil_gradient) -> np.ndarray:
@@ -152,10 +148,10 @@ class DistributedSubspaceNormal(SubspaceOperator):
     the coordinator adds them in rank order, crops them to the support's box (by × bx,
     solver/subspace.py ``crop_kernels``) and sends every worker the box's T̃, the projected
     signals σ (K, V) and sensitivities δ (P, K, V), M0, the box's support and its block of
-    the coil maps (``load_subspace``).  Per application every rank convolves its coils'
-    coefficient images (2·K·C_r FFTs of 2by × 2bx) and returns the ODE and M0 gradients
-    summed over its coils and the gradient of its coils on the box: 16·((P+1)·V + C_r·by·bx)
-    bytes each way per worker.  ``stats`` as for :class:`DistributedJacobianNormal`."""
+    the coil maps (``load_subspace``).  Per application every rank gets its coils'
+    coefficients ĉ, applies their Sobolev weighting W, convolves their coefficient images
+    (2·K·C_r FFTs of 2by × 2bx) and returns the ODE and M0 gradients summed over its coils and
+    Wᴴ of its coils' gradient: 16·((P+1)·V + C_r·ny·nx) bytes each way per worker.  ``stats`` as for :class:`DistributedJacobianNormal`."""
 
     def __init__(self, derivative, normal, basis: np.ndarray):
         super().__init__(derivative.ishape, derivative.ishape)
@@ -176,39 +172,44 @@ class DistributedSubspaceNormal(SubspaceOperator):
         kernels = crop_kernels(kernels, support.shape, pointwise.support.shape)
         coils = pointwise.coils
         self.coils = coil_blocks(len(coils), self.pool.size)
+        weighting = derivative.operator.coil_weighting
         shared = (pointwise.signal, pointwise.products.frame_sensitivities(), pointwise.m0,
                   pointwise.support)
         scale = derivative.operator.fourier_scale ** 2
+        sobolev = (weighting.s, weighting.l)
         for rank in self.pool.workers:
-            payload = (*shared, coils[self.coils[rank]], kernels, scale)
+            payload = (*shared, coils[self.coils[rank]], kernels, scale, self.box,
+                       support.shape, sobolev)
             load["bytes_sent"] += payload_bytes(payload)
             self.pool.send(rank, "load_subspace", self.model, payload)
         mine = PointwiseDerivative(pointwise.signal, pointwise.m0, pointwise.support,
                                    coils[self.coils[0]], pointwise.products)
         self.local = SubspaceBlock(mine, kernels, scale)
+        self.weighting = coil_block_weighting(self.coils[0], support.shape, sobolev)
         load["calls"] += 1
         load["seconds"] += time.perf_counter() - start
 
     def _apply(self, dx):
         stats = self.stats["normal"]
         start = time.perf_counter()
-        direction, dm0, full_coils = self.derivative.directions(dx)
-        dcoils = full_coils[(slice(None), *self.box)]
+        direction, dm0 = self.derivative.map_directions(dx)
+        coefficients = self.derivative.coil_rows(dx)
         serial = time.perf_counter() - start
-        answers = round_trip(self.pool, "subspace_normal", self.model,
-                             lambda rank: (direction, dm0, dcoils[self.coils[rank]]),
-                             lambda: pack(*self.local.apply(direction, dm0,
-                                                            dcoils[self.coils[0]])), stats)
+        answers = round_trip(
+            self.pool, "subspace_normal", self.model,
+            lambda rank: (direction, dm0, coefficients[self.coils[rank]]),
+            lambda: pack(*self.local.apply_coefficients(direction, dm0,
+                                                        coefficients[self.coils[0]],
+                                                        self.weighting, self.box)), stats)
         gather_start = time.perf_counter()
         gradients, m0_gradient = np.zeros(direction.shape, complex), np.zeros(dm0.shape, complex)
-        coil_gradient = np.empty(dcoils.shape, complex)
+        coil_rows = np.empty(coefficients.shape, complex)
         for block, answer in zip(self.coils, answers):
-            part = unpack(answer, len(direction), dm0.size, dcoils[block].shape)
+            part = unpack(answer, len(direction), dm0.size, coefficients[block].shape)
             gradients += part[0]
             m0_gradient += part[1]
-            coil_gradient[block] = part[2]
-        out = self.derivative.gather(gradients, m0_gradient,
-                                     embed(coil_gradient, self.box, full_coils.shape[1:]))
+            coil_rows[block] = part[2]
+        out = self.derivative.gather_maps(gradients, m0_gradient, coil_rows)
         serial += time.perf_counter() - gather_start
         stats["serial_seconds"] += serial
         stats["seconds"] += serial

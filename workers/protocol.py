@@ -27,11 +27,12 @@ Task kinds and payloads (arrays cover the worker's voxels, in the order of its t
   (solver/subspace.py).
 * ``load_subspace``: (σ (K, V), δ (n_params, K, V), M0 (V), the support on its bounding box
   (by, bx), the worker's coil maps on the box (C_w, by, bx), the box's kernels
-  (K, K, 4·by·bx), c_F²) → no answer; the worker's coils of the subspace JᴴJ at the current
+  (K, K, 4·by·bx), c_F², the box (two slices), the image shape (ny, nx), the coil
+  weighting's (s, l)) → no answer; the worker's coils of the subspace JᴴJ at the current
   Gauss–Newton point (workers/frames.py).
-* ``subspace_normal``: (ODE directions (n_params, V), dM0 (V), the worker's coil images W dĉ
-  on the box (C_w, by, bx)) → its partial subspace JᴴJ, packed in one vector
-  (workers/frames.py ``pack``).
+* ``subspace_normal``: (ODE directions (n_params, V), dM0 (V), the worker's coil coefficients
+  dĉ (C_w, ny, nx)) → its partial subspace JᴴJ (ODE and M0 gradients, Wᴴ of its coil
+  gradient), packed in one vector (workers/frames.py ``pack``).
 * ``run_slice``: (slice raw data, config, B1 map or None) → the whole serial reconstruction of
   one slice on the worker (the job function the service injects, workers/slices.py).
 * ``close``: () → no answer; drops the model (sensitivities or Toeplitz block).

@@ -58,11 +58,11 @@ def test_invalid_partitions_are_rejected():
 
 
 @pytest.mark.parametrize("coils, ranks, counts", [
-    (6, 2, [2, 4]), (4, 2, [1, 3]), (2, 2, [0, 2]), (1, 3, [0, 0, 1]), (8, 3, [2, 3, 3]),
+    (6, 2, [3, 3]), (5, 2, [3, 2]), (2, 2, [1, 1]), (1, 3, [1, 0, 0]), (8, 3, [3, 3, 2]),
     (6, 1, [6])])
-def test_coil_blocks_cover_the_coils_and_spare_the_coordinator(coils, ranks, counts):
+def test_coil_blocks_cover_the_coils_evenly(coils, ranks, counts):
     """The subspace JᴴJ's coil split (workers/frames.py): contiguous, in order, every coil
-    once, the coordinator one coil's worth lighter."""
+    once, sizes within one."""
     blocks = coil_blocks(coils, ranks)
     assert [b.stop - b.start for b in blocks] == counts
     assert blocks[0].start == 0 and blocks[-1].stop == coils
