@@ -8,7 +8,11 @@ from __future__ import annotations
 import argparse
 import sys
 
-from blochmap.service import io
+from blochmap.service import threads
+
+threads.share_cores()  # before numpy loads OpenBLAS: MPI ranks share the node's cores
+
+from blochmap.service import io  # noqa: E402
 from blochmap.service.errors import InputError
 from blochmap.solver.sequence import SequenceError
 

@@ -1,0 +1,26 @@
+"""Threads per MPI rank (service/threads.py)."""
+from blochmap.service.threads import THREADS, local_ranks, share_cores
+
+
+def test_two_local_ranks_on_two_cores_get_one_thread_each():
+    environ = {"MPI_LOCALNRANKS": "2", "PMI_RANK": "0"}
+    assert share_cores(environ, cores=2) == 1
+    assert all(environ[name] == "1" for name in THREADS)
+
+
+def test_a_thread_count_the_user_chose_is_kept():
+    environ = {"OMPI_COMM_WORLD_LOCAL_SIZE": "4", "OMP_NUM_THREADS": "3"}
+    assert share_cores(environ, cores=16) == 4
+    assert environ["OMP_NUM_THREADS"] == "3" and environ["OPENBLAS_NUM_THREADS"] == "4"
+
+
+def test_without_a_launcher_nothing_is_set():
+    environ = {}
+    assert share_cores(environ, cores=8) == 8
+    assert environ == {}
+
+
+def test_slurm_task_counts_and_garbage():
+    assert local_ranks({"SLURM_NTASKS_PER_NODE": "2(x3)"}) == 2
+    assert local_ranks({"MPI_LOCALNRANKS": "two"}) == 1
+    assert local_ranks({"MPI_LOCALNRANKS": "0"}) == 1
