@@ -13,7 +13,8 @@ squares) and a log-log plot of wall time against pixels written next to the tabl
 
 Usage: python bench/scale.py [--sizes 64 128 192] [--ranks 1 2] [--repetitions 1122]
        [--coils 6] [--steps 0] [--plot scale.png]
-A 192² run takes about 45 minutes on 2 ranks (issue #12); ``--sizes 64 96`` is a quick check.
+A 192² run takes about 5 minutes on 2 ranks and 8 on 1 (issue #12; 46 minutes before the
+temporal-subspace JᴴJ); ``--sizes 64 96`` is a quick check.
 """
 from __future__ import annotations
 
