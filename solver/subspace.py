@@ -29,8 +29,6 @@ from blochmap.solver.bloch_model import FrameSensitivities
 from blochmap.solver.fourier import subspace_convolve
 from blochmap.solver.operators import LinearOperator
 
-DEFAULT_TOLERANCE = 1e-3
-"""ε: worst relative residual ‖(I − UUᴴ) a‖/‖a‖ of a voxel's frame curve a in the subspace."""
 MAX_RANK_FRACTION = 0.5
 """A subspace of more than this fraction of the frames saves too little; the exact normal is used."""
 MIN_RANK = 6
@@ -109,20 +107,28 @@ def subspace_basis(derivative, tolerance: float) -> np.ndarray | None:
     return None if basis.shape[1] > MAX_RANK_FRACTION * n_frames else basis
 
 
-def projected_derivative(pointwise, basis: np.ndarray, box: tuple, coils=None):
+def projected_derivative(pointwise, basis: np.ndarray, box: tuple):
     """D̃: the pointwise derivative ``pointwise`` (solver/moba.py ``PointwiseDerivative``) of
-    the coefficients σ = Uᴴs and δ_p = Uᴴ∂s/∂p on the support's ``box`` (:func:`support_box`),
-    optionally for a block of ``coils`` only (full-image maps, cropped here); in single
-    precision, like the convolution it feeds."""
+    the coefficients σ = Uᴴs and δ_p = Uᴴ∂s/∂p on the support's ``box`` (:func:`support_box`);
+    in single precision, like the convolution it feeds."""
     coefficients = np.conj(basis).T
     sensitivity = np.einsum("kf,pfv->pkv", coefficients,
                             pointwise.products.frame_sensitivities())
-    coils = (pointwise.coils if coils is None else coils)[(slice(None), *box)]
     single = np.complex64  # the convolution is single precision anyway: halve the traffic
     return type(pointwise)((coefficients @ pointwise.signal).astype(single),
                            np.asarray(pointwise.m0, single), pointwise.support[box],
-                           np.ascontiguousarray(coils, single),
+                           np.ascontiguousarray(pointwise.coils[(slice(None), *box)], single),
                            FrameSensitivities(sensitivity.astype(single)))
+
+
+def box_parts(derivative, basis: np.ndarray, kernels: np.ndarray) -> tuple:
+    """(box, D̃ on the box, the box's kernels) of ``derivative`` in ``basis`` from the whole
+    image's ``kernels`` (:func:`subspace_kernels`): the set-up the serial and the MPI subspace
+    normals share."""
+    support = derivative.pointwise.support
+    box = support_box(support)
+    pointwise = projected_derivative(derivative.pointwise, basis, box)
+    return box, pointwise, crop_kernels(kernels, support.shape, pointwise.support.shape)
 
 
 class SubspaceBlock:
@@ -187,11 +193,8 @@ class SubspaceNormal(SubspaceOperator):
     def __init__(self, derivative, basis: np.ndarray, spectrum: np.ndarray):
         super().__init__(derivative.ishape, derivative.ishape)
         self.derivative, self.basis = derivative, basis
-        support = derivative.pointwise.support
-        self.box = support_box(support)
-        pointwise = projected_derivative(derivative.pointwise, basis, self.box)
-        kernels = crop_kernels(subspace_kernels(basis, spectrum), support.shape,
-                               pointwise.support.shape)
+        self.box, pointwise, kernels = box_parts(derivative, basis,
+                                                 subspace_kernels(basis, spectrum))
         self.block = SubspaceBlock(pointwise, kernels, derivative.operator.fourier_scale ** 2)
 
     def _apply(self, dx):

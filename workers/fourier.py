@@ -2,7 +2,7 @@
 
 FᴴF of a radial NUFFT acts on every frame on its own (one point-spread function per frame,
 solver/fourier.py :class:`~blochmap.solver.fourier.ToeplitzNormal`), so the frames are cut into
-contiguous blocks, one per rank (workers/partition.py ``balanced_shares``).  At set-up every
+contiguous blocks, one per rank (workers/partition.py ``contiguous_blocks``).  At set-up every
 worker receives the trajectory of its block and builds its own Toeplitz embedding (for a
 weighted NUFFT it receives the block of the already computed float32 spectrum instead, so the
 weights need not be recovered from √w).  Per application the coordinator sends every worker its
@@ -26,7 +26,7 @@ from blochmap.solver.fourier import NUFFT, ToeplitzNormal, WeightedNUFFT, toepli
 from blochmap.solver.moba import FrameSplitNormal, PointwiseDerivative
 from blochmap.solver.subspace import SubspaceBlock, subspace_basis, subspace_kernels
 from blochmap.solver.operators import LinearOperator
-from blochmap.workers.partition import balanced_shares
+from blochmap.workers.partition import contiguous_blocks
 from blochmap.workers.protocol import round_trip
 
 
@@ -88,13 +88,6 @@ class ToeplitzBlock:
                                                       self.subspace_box))
 
 
-def frame_blocks(n_frames: int, n_ranks: int) -> list[slice]:
-    """Contiguous frame slices, one per rank (sizes differ by at most one)."""
-    shares = balanced_shares(n_frames, n_ranks)
-    starts = np.cumsum([0] + [len(share) for share in shares])
-    return [slice(int(a), int(b)) for a, b in zip(starts[:-1], starts[1:])]
-
-
 def distributed_normal(fourier, pool) -> LinearOperator:
     """FᴴF of ``fourier`` with its frames spread over ``pool``'s ranks (Cartesian: serial).
 
@@ -127,7 +120,7 @@ class DistributedToeplitzNormal(FrameSplitNormal):
         self.stats = defaultdict(lambda: defaultdict(float))
         frames = nufft.trajectory.reshape(-1, *nufft.trajectory.shape[-2:])
         self._image_block = (int(np.prod(nufft.batch_shape)), *nufft.n_modes)
-        self.blocks = frame_blocks(frames.shape[0], pool.size)
+        self.blocks = contiguous_blocks(frames.shape[0], pool.size)
         start = time.perf_counter()
         for rank in pool.workers:
             block = self.blocks[rank]

@@ -26,9 +26,8 @@ from blochmap.solver.bloch_model import FrameSensitivities
 from blochmap.solver.coils import SobolevWeighting
 from blochmap.solver.moba import PointwiseDerivative
 from blochmap.solver.operators import LinearOperator
-from blochmap.solver.subspace import (SubspaceBlock, SubspaceOperator, crop_kernels,
-                                      projected_derivative, support_box)
-from blochmap.workers.partition import balanced_shares
+from blochmap.solver.subspace import SubspaceBlock, SubspaceOperator, box_parts
+from blochmap.workers.partition import contiguous_blocks
 from blochmap.workers.protocol import payload_bytes, round_trip
 
 
@@ -118,15 +117,6 @@ class DistributedJacobianNormal(LinearOperator):
         return self
 
 
-def coil_blocks(n_coils: int, n_ranks: int) -> list[slice]:
-    """Contiguous coil slices, one per rank, sizes differing by at most one (some empty if
-    C < N).  Even, not lighter on the coordinator: its serial work (CG arithmetic, the
-    penalty) happens between the rounds, while the workers wait anyway."""
-    shares = balanced_shares(n_coils, n_ranks)
-    starts = np.cumsum([0] + [len(share) for share in shares])
-    return [slice(int(a), int(b)) for a, b in zip(starts[:-1], starts[1:])]
-
-
 def coil_block_weighting(block: slice, image_shape, sobolev: tuple):
     """The Sobolev coil weighting W (solver/coils.py) of the coils ``block`` of an image of
     ``image_shape`` with the coordinator's (s, l)."""
@@ -167,12 +157,11 @@ class DistributedSubspaceNormal(SubspaceOperator):
         kernels = partials[0]
         for partial in partials[1:]:
             kernels += partial
+        self.box, pointwise, kernels = box_parts(derivative, basis, kernels)
         support = derivative.pointwise.support
-        self.box = support_box(support)
-        pointwise = projected_derivative(derivative.pointwise, basis, self.box)
-        kernels = crop_kernels(kernels, support.shape, pointwise.support.shape)
         coils = pointwise.coils
-        self.coils = coil_blocks(len(coils), self.pool.size)
+        # even: rank 0's serial work lies between the rounds, when the workers wait anyway
+        self.coils = contiguous_blocks(len(coils), self.pool.size)
         weighting = derivative.operator.coil_weighting
         shared = (pointwise.signal, pointwise.products.frame_sensitivities(), pointwise.m0,
                   pointwise.support)

@@ -88,3 +88,11 @@ def partition(n_voxels: int, n_ranks: int, n_tiles: int | None = None) -> Partit
     """
     tiles = interleaved_tiles(n_voxels, n_ranks if n_tiles is None else n_tiles)
     return Partition(n_voxels, tiles, balanced_shares(len(tiles), n_ranks))
+
+
+def contiguous_blocks(n_items: int, n_ranks: int) -> list[slice]:
+    """Contiguous slices of ``n_items`` (frames of FᴴF, coils of the subspace JᴴJ), one per
+    rank in rank order, sizes differing by at most one (some empty if n_items < n_ranks)."""
+    shares = balanced_shares(n_items, n_ranks)
+    starts = np.cumsum([0] + [len(share) for share in shares])
+    return [slice(int(a), int(b)) for a, b in zip(starts[:-1], starts[1:])]

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from blochmap.workers.fourier import frame_blocks
+from blochmap.workers.partition import contiguous_blocks as frame_blocks
 from blochmap.workers.protocol import BUFFER_BYTES, Buffer, Result, Task, attach, buffers_of, detach
 
 

@@ -3,7 +3,6 @@ import numpy as np
 import pytest
 
 from blochmap.workers.partition import Partition, balanced_shares, interleaved_tiles, partition
-from blochmap.workers.frames import coil_blocks
 
 
 @pytest.mark.parametrize("n_voxels, n_ranks, n_tiles", [(1, 1, None), (10, 3, None), (953, 2, None),
@@ -56,14 +55,3 @@ def test_invalid_partitions_are_rejected():
     with pytest.raises(ValueError):
         interleaved_tiles(5, 0)
 
-
-@pytest.mark.parametrize("coils, ranks, counts", [
-    (6, 2, [3, 3]), (5, 2, [3, 2]), (2, 2, [1, 1]), (1, 3, [1, 0, 0]), (8, 3, [3, 3, 2]),
-    (6, 1, [6])])
-def test_coil_blocks_cover_the_coils_evenly(coils, ranks, counts):
-    """The subspace JᴴJ's coil split (workers/frames.py): contiguous, in order, every coil
-    once, sizes within one."""
-    blocks = coil_blocks(coils, ranks)
-    assert [b.stop - b.start for b in blocks] == counts
-    assert blocks[0].start == 0 and blocks[-1].stop == coils
-    assert all(a.stop == b.start for a, b in zip(blocks, blocks[1:]))
