@@ -42,8 +42,6 @@ from blochmap.service import analysis, atomic, io
 from blochmap.service.errors import InputError
 from blochmap.service.io.foreign_maps import read_any_maps, read_hdf5_labels
 
-NAME = "analyze"
-HELP = "per-tube T1/T2 statistics of a maps file, optionally against reference values"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -6,56 +6,101 @@ exit status 2; anything else escaping is a bug and keeps its traceback.
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 
 from blochmap.service import threads
 
 threads.share_cores()  # before numpy loads OpenBLAS: MPI ranks share the node's cores
 
-from blochmap.service import io  # noqa: E402
-from blochmap.service.errors import InputError
-from blochmap.solver.sequence import SequenceError
+from blochmap.service.errors import InputError  # noqa: E402
+from blochmap.solver.sequence import SequenceError  # noqa: E402
 
 EXIT_USAGE = 2
 
+#: Sub-commands: name → (module under blochmap.service, one-line help).  Each module has
+#: ``add_arguments(parser)`` and ``run(args)``; only the chosen command's module is imported,
+#: so that start-up pays for what the job uses (``blochmap simulate`` never loads the NUFFT).
+COMMANDS = {
+    "simulate": ("simulate_command",
+                 "simulate a sequence (signals + sensitivities) for a T1 × T2 grid"),
+    "reconstruct": ("reconstruct_command",
+                    "reconstruct T1/T2/M0/coil maps from raw k-space (Bloch model-based)"),
+    "phantom": ("phantom_command", "write a numerical T1/T2 tube phantom (raw k-space + truth)"),
+    "demo": ("demo_command",
+             "phantom → reconstruction → table of errors vs truth and PNG maps (< 3 min)"),
+    "watch": ("watch_command",
+              "reconstruct every raw file dropped into a folder (a crash-safe service)"),
+    "status": ("status_command", "show the queue of a watched folder (text or JSON)"),
+    "analyze": ("analyze_command",
+                "per-tube T1/T2 statistics of a maps file, optionally against reference values"),
+    "fit": ("fit_command", "pixel-wise T1/T2 fits: IR-SE and SE references, analytic IR-bSSFP "
+                           "and Look-Locker baselines"),
+    "crb": ("crb_command",
+            "Cramér–Rao bounds of T1/T2/M0[/B1]: which parameters does a sequence encode?"),
+}
 
-def _commands():
-    """Sub-command modules; each has ``NAME``, ``HELP``, ``add_arguments(parser)``, ``run(args)``."""
-    from blochmap.service import simulate_command
 
-    modules = [simulate_command]
-    for optional in ("reconstruct_command", "phantom_command", "demo_command",
-                     "watch_command", "status_command", "analyze_command", "fit_command",
-                     "crb_command"):
-        try:
-            modules.append(__import__(f"blochmap.service.{optional}", fromlist=["run"]))
-        except ModuleNotFoundError as missing:
-            if missing.name != f"blochmap.service.{optional}":
-                raise
-    return modules
+def command_module(name: str):
+    """The module implementing sub-command ``name``."""
+    return importlib.import_module(f"blochmap.service.{COMMANDS[name][0]}")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The top-level parser with all sub-commands."""
+class _Version(argparse.Action):
+    """``--version``, resolved only when asked for (it needs the installed metadata)."""
+
+    def __init__(self, option_strings, dest, **kwargs):
+        super().__init__(option_strings, dest, nargs=0, help="show the version and exit")
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from blochmap.service.io.files import package_version
+
+        parser.exit(message=f"{parser.prog} {package_version()}\n")
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The top-level parser.
+
+    ``command`` names the sub-command whose options are added (its module is imported);
+    ``None`` adds all of them.  The other sub-commands appear in ``--help`` with their one line.
+    """
     parser = argparse.ArgumentParser(
         prog="blochmap",
         description="Quantitative MRI maps (T1, T2, M0, B1, coils) from raw multi-coil k-space "
                     "with the full Bloch equations as signal model. Units: seconds, rad/s, "
                     "metres; flip angles in degrees.")
-    parser.add_argument("--version", action="version", version=f"%(prog)s {io.package_version()}")
+    parser.add_argument("--version", action=_Version)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for module in _commands():
-        command = sub.add_parser(module.NAME, help=module.HELP, description=module.__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-        module.add_arguments(command)
-        command.set_defaults(run=module.run)
+    for name, (_, help_line) in COMMANDS.items():
+        if command is not None and name != command:
+            sub.add_parser(name, help=help_line, add_help=False)
+            continue
+        module = command_module(name)
+        parser_of_command = sub.add_parser(name, help=help_line, description=module.__doc__,
+                                           formatter_class=argparse.RawDescriptionHelpFormatter)
+        module.add_arguments(parser_of_command)
+        parser_of_command.set_defaults(run=module.run)
     return parser
+
+
+def _chosen_command(argv) -> str | None:
+    """The sub-command named on the command line (the first argument that is one), if any."""
+    for argument in argv:
+        if argument in COMMANDS:
+            return argument
+        if not argument.startswith("-"):
+            return None
+    return None
 
 
 def main(argv=None) -> int:
     """Entry point of the ``blochmap`` console script."""
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    command = _chosen_command(argv)
+    parser = build_parser(command or "")
     args = parser.parse_args(argv)
+    if "run" not in args:  # only possible when no command's options were added
+        parser.error(f"unknown command; choose one of {', '.join(COMMANDS)}")
     try:
         return int(args.run(args) or 0)
     except (InputError, SequenceError) as error:

@@ -40,8 +40,6 @@ from blochmap.solver.bloch_model import binning_matrix
 from blochmap.solver.parameters import Tissue
 from blochmap.solver.simulate import simulate
 
-NAME = "crb"
-HELP = "Cramér–Rao bounds of T1/T2/M0[/B1]: which parameters does a sequence encode?"
 UNITS = {crb.Estimated.T1: " [s]", crb.Estimated.T2: " [s]", crb.Estimated.M0: "",
          crb.Estimated.B1: ""}
 CSV_UNITS = {crb.Estimated.T1: "_s", crb.Estimated.T2: "_s", crb.Estimated.M0: "",

@@ -26,8 +26,6 @@ from blochmap.service.errors import InputError
 from blochmap.service.phantom import PhantomSpec, SequenceSpec, make_phantom
 from blochmap.service.phantom_command import SEQUENCES
 
-NAME = "demo"
-HELP = "phantom → reconstruction → table of errors vs truth and PNG maps (< 3 min)"
 KINDS = ("radial-single-shot", "radial-multi-inversion", "cartesian")
 
 

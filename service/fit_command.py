@@ -43,8 +43,6 @@ import numpy as np
 from blochmap.service import fitting, io
 from blochmap.service.errors import InputError
 
-NAME = "fit"
-HELP = "pixel-wise T1/T2 fits: IR-SE and SE references, analytic IR-bSSFP and Look-Locker baselines"
 MODELS = ("ir-se", "se", "ir-bssfp-analytic", "look-locker")
 RAW_MODELS = {"ir-bssfp-analytic": "IR-bSSFP", "look-locker": "IR-FLASH"}
 """Models fitted to gridded frames of raw data, and the sequence_type each needs."""

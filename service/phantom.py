@@ -79,7 +79,7 @@ class SequenceSpec:
     flip_angles: tuple[float, ...] | None = None
     """Per-TR flip angles [rad] of a variable flip-angle train (one per TR, each in (0, π), the
     first equal to :attr:`flip_angle`, whose half is the α/2 preparation); None: every TR uses
-    :attr:`flip_angle`. See :func:`sine_flip_angles`."""
+    :attr:`flip_angle`. See :func:`blochmap.service.flip_angles.sine_flip_angles`."""
     sequence_type: str = "IR-bSSFP"
     """One of ``io.SEQUENCE_TYPES``: IR-bSSFP, bSSFP, IR-FLASH, FLASH."""
     ti: float = 0.0
@@ -140,25 +140,6 @@ class LinearB1:
     def __call__(self, x, y):
         x, _ = np.broadcast_arrays(np.asarray(x, dtype=float), np.asarray(y, dtype=float))
         return 1.0 + self.gradient * x
-
-
-def sine_flip_angles(flip_angle: float, amplitude: float, period: float, repetitions: int,
-                     hold: int = 1) -> tuple[float, ...]:
-    """α_n = flip_angle + amplitude·sin(2π m / period), m = hold·⌊n/hold⌋, for n = 0 … repetitions − 1,
-    in the unit of `flip_angle` and `amplitude`; `period` [TRs] must be positive. α_0 = flip_angle
-    exactly; the sine term is rounded to 1e-12 so that mathematically equal angles are equal.
-    `hold` [TRs] keeps each angle for that many TRs: every distinct flip angle is one more pulse
-    the Bloch engine integrates per evaluation (block reuse), so a smooth sine (hold 1, one
-    angle per TR) costs ~90× a constant train and plateaus of 50 TRs ~4× (docs/reconstruction.md)."""
-    if not (math.isfinite(amplitude) and math.isfinite(period) and period > 0):
-        raise InputError(f"a sine flip-angle schedule needs a finite amplitude and a positive period "
-                         f"in TRs, got amplitude {amplitude:g}, period {period:g}")
-    if not (isinstance(hold, (int, np.integer)) and hold >= 1):
-        raise InputError(f"a sine flip-angle schedule holds each angle for a whole number >= 1 of TRs, "
-                         f"got {hold!r}")
-    starts = np.arange(0, repetitions, hold)  # one angle per plateau, computed once so that
-    plateau = [flip_angle + round(amplitude * math.sin(2 * math.pi * m / period), 12) for m in starts]
-    return tuple(np.repeat(plateau, hold)[:repetitions].tolist())  # equal angles stay equal
 
 
 @dataclass(frozen=True, eq=False)

@@ -35,12 +35,10 @@ import time
 
 from blochmap.service import io
 from blochmap.service.errors import InputError
+from blochmap.service.flip_angles import DEFAULT_HOLD, fa_sine_angles
 from blochmap.service.phantom import (SIGNAL_PATHS, THESIS_T1, THESIS_T2, TRAJECTORIES, LinearB1,
-                                      PhantomSpec, SequenceSpec, make_phantom, make_slices,
-                                      sine_flip_angles)
+                                      PhantomSpec, SequenceSpec, make_phantom, make_slices)
 
-NAME = "phantom"
-HELP = "write a numerical T1/T2 tube phantom (raw k-space + truth)"
 FORMATS = ("ismrmrd", "native", "both")
 SEQUENCES = {"ir-bssfp": "IR-bSSFP", "bssfp": "bSSFP", "ir-flash": "IR-FLASH", "flash": "FLASH"}
 """--sequence choices → the protocol's sequence_type."""
@@ -138,30 +136,6 @@ def spec_from_args(args) -> PhantomSpec:
 
 
 #: TRs each flip angle of ``--fa-sine`` is held (few distinct pulses keep block reuse cheap).
-DEFAULT_HOLD = 50
-
-
-def fa_sine_angles(option: str, fa: float, repetitions: int) -> tuple[float, ...]:
-    """Per-TR flip angles [deg] of ``--fa-sine AMPLITUDE,PERIOD[,HOLD]``; InputError unless all lie
-    in (0, 180), PERIOD [TRs] is positive and HOLD (TRs per angle, default 50) a whole number >= 1."""
-    parts = option.split(",")
-    try:
-        if len(parts) not in (2, 3):
-            raise ValueError
-        amplitude, period = float(parts[0]), float(parts[1])
-        hold = int(parts[2]) if len(parts) == 3 else DEFAULT_HOLD
-    except ValueError:
-        raise InputError(f"--fa-sine takes AMPLITUDE,PERIOD[,HOLD] (degrees, TRs, TRs), e.g. 25,300,50, "
-                         f"got {option!r}") from None
-    if not period > 0:
-        raise InputError(f"--fa-sine: the period must be a positive number of TRs, got {period:g}")
-    if hold < 1:
-        raise InputError(f"--fa-sine: HOLD must be a whole number of TRs >= 1, got {hold}")
-    angles = sine_flip_angles(fa, amplitude, period, repetitions, hold)
-    if not all(0 < angle < 180 for angle in angles):
-        raise InputError(f"--fa-sine {option} with --fa {fa:g} gives flip angles from {min(angles):g} to "
-                         f"{max(angles):g} degrees; every one must lie between 0 and 180 (exclusive)")
-    return angles
 
 
 def write_truth(path: str, truth: dict, spec: PhantomSpec) -> None:

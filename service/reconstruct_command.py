@@ -27,8 +27,6 @@ from blochmap.service import io
 from blochmap.service.config import INITS, INNER_SOLVERS, REGULARIZATIONS, ReconConfig, load_config
 from blochmap.service.errors import InputError
 
-NAME = "reconstruct"
-HELP = "reconstruct T1/T2/M0/coil maps from raw k-space (Bloch model-based)"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -18,15 +18,13 @@ import time
 import numpy as np
 
 from blochmap.service.errors import InputError
-from blochmap.service.phantom_command import DEFAULT_HOLD, fa_sine_angles
+from blochmap.service.flip_angles import DEFAULT_HOLD, fa_sine_angles
 from blochmap.solver import protocols
 from blochmap.solver.parameters import Tissue
 from blochmap.solver.pulses import PulseShape
-from blochmap.solver.simulate import PATHS, simulate
+from blochmap.solver.simulate import PATHS, simulate_tiles
 from blochmap.solver.slice_profile import SliceProfile
 
-NAME = "simulate"
-HELP = "simulate a sequence (signals + sensitivities) for a T1 × T2 grid"
 SEQUENCES = ("ir-bssfp", "bssfp", "flash", "ir-flash", "phase-cycled-bssfp")
 
 
@@ -150,6 +148,14 @@ def check_sequence_args(args) -> None:
         raise InputError(f"--repetitions must be >= 1, got {args.repetitions}")
 
 
+TILE_BYTES = 64 * 2 ** 20  #: one tile's signals and sensitivities in memory (written, then reused)
+
+
+def _tile_size(n_readouts: int) -> int:
+    """Voxels per tile: bounded memory for any grid, and large enough CVODE systems."""
+    return max(64, TILE_BYTES // (4 * 16 * n_readouts))
+
+
 def run(args) -> int:
     """Run the simulation and write the output file."""
     _check(args)
@@ -160,22 +166,21 @@ def run(args) -> int:
         raise InputError(str(error)) from None
     t1, t2 = np.meshgrid(args.t1, args.t2, indexing="ij")
     tissue = Tissue.from_times(t1.ravel(), t2.ravel(), 1.0, args.b1, args.off_resonance)
-    start = time.perf_counter()
-
-    def progress(done, total):
-        print(f"simulate: {done}/{total} voxels, {time.perf_counter() - start:.1f} s",
-              file=sys.stderr)
-
-    result = simulate(sequence, tissue, path=args.path, profile=profile, progress=progress)
     shape = (args.t1.size, args.t2.size, sequence.n_readouts)
-    sensitivities = {name: value.reshape(shape) for name, value in result.sensitivities().items()}
     attrs = dict(sequence.meta(), sequence=sequence.name, t1_s=args.t1, t2_s=args.t2,
                  b1=args.b1, off_resonance_rad_per_s=args.off_resonance,
                  hard_pulses=bool(args.hard_pulses), spins=profile.size if profile else 1,
                  slice_thickness_m=args.slice_thickness, kss=args.kss or 1.0, path=args.path)
-    from blochmap.service import io
+    from blochmap.service.io.simulation import simulation_writer
 
-    io.write_simulation(args.output, result.signal.reshape(shape), sensitivities, attrs)
+    start = time.perf_counter()
+    tiles = simulate_tiles(sequence, tissue, path=args.path, profile=profile,
+                           tile_size=_tile_size(sequence.n_readouts))
+    with simulation_writer(args.output, shape, attrs) as writer:
+        for part, result in tiles:
+            writer.write(part, result.signal, result.sensitivities())
+            print(f"simulate: {part.stop}/{tissue.size} voxels, "
+                  f"{time.perf_counter() - start:.1f} s", file=sys.stderr)
     print(f"simulate: wrote {args.output} ({shape[0]}×{shape[1]} tissues × {shape[2]} readouts)"
           f" in {time.perf_counter() - start:.1f} s", file=sys.stderr)
     return 0

@@ -18,8 +18,6 @@ import json
 
 from blochmap.service.watch import queue_status
 
-NAME = "status"
-HELP = "show the queue of a watched folder (text or JSON)"
 STATES = ("pending", "processing", "done", "failed")
 CONVERGENCE = {True: "converged", False: "NOT CONVERGED", None: ""}
 """Marker of a done job by the ``converged`` attribute of its maps (None: unknown)."""

@@ -33,8 +33,6 @@ from blochmap.service.watch import (B1_KEYS, NIFTI_SUFFIX, Inbox, Watcher, Watch
                            default_log, job_options, layered, locked, mpiexec_path,
                            protocol_table, reconstruct_table, watch_table)
 
-NAME = "watch"
-HELP = "reconstruct every raw file dropped into a folder (a crash-safe service)"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

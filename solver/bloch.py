@@ -78,3 +78,40 @@ def augmented_rhs(y, out, r1, r2, b1, wz, ux, uy, w):
 def linear_part(v, out, r1, r2, b1, wz, ux, uy):
     """out = L(t)·v: the Jacobian-vector product of :func:`augmented_rhs` (no source term)."""
     return augmented_rhs(v, out, r1, r2, b1, wz, ux, uy, None)
+
+
+#: Components kept by the plane form: (y, z).  With Δω = 0 and the RF field along ±x the
+#: Bloch-sensitivity system leaves the (y, z) plane of every group invariant, and a state that
+#: starts in it (equilibrium does) never leaves it.
+PLANE_COMPONENTS = (1, 2)
+
+
+def plane_rhs(y, out, r1, r2, b1, ux, w):
+    """:func:`augmented_rhs` restricted to the (y, z) plane: states (4, 2, K), Δω = 0, uy = 0.
+
+    ``ux`` is the nominal RF field along x [rad/s] (negative for phase π).  The x components
+    it drops obey ẋ = −R2·x with no coupling, so they stay zero when they start at zero.
+    """
+    my, mz = y[:, 0], y[:, 1]
+    oy, oz = out[:, 0], out[:, 1]
+    wx = b1 * ux
+    np.multiply(wx, mz, out=oy)
+    oy -= r2 * my
+    np.multiply(wx, my, out=oz)
+    np.negative(oz, out=oz)
+    oz -= r1 * mz
+    m = y[GROUP_M]
+    if w is not None:
+        out[GROUP_M, 1] += r1 * w
+        out[GROUP_R1, 1] += w
+    out[GROUP_R1, 1] -= m[1]
+    out[GROUP_R2, 0] -= m[0]
+    if ux != 0.0:
+        out[GROUP_B1, 0] += ux * m[1]
+        out[GROUP_B1, 1] -= ux * m[0]
+    return out
+
+
+def plane_linear_part(v, out, r1, r2, b1, ux):
+    """out = L(t)·v in the plane form (the Jacobian-vector product of :func:`plane_rhs`)."""
+    return plane_rhs(v, out, r1, r2, b1, ux, None)

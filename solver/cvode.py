@@ -31,7 +31,9 @@ class BlockField:
 
     ``omega1(t)`` is the nominal RF amplitude [rad/s] at local block time t [s] (None: free
     precession), ``phase`` its phase [rad]; r1, r2, b1, wz are (K,) arrays; ``weight`` the
-    source weight per column (scalar or (K,)).
+    source weight per column (scalar or (K,)).  ``plane`` selects the (y, z) plane form of the
+    state, shape (4, 2, K) (valid when Δω = 0 and the phase is 0 or π; see
+    :func:`blochmap.solver.bloch.plane_rhs`).
     """
 
     r1: np.ndarray
@@ -42,6 +44,7 @@ class BlockField:
     omega1: object = None
     phase: float = 0.0
     shape: tuple = field(default=(4, 3, 1))
+    plane: bool = False
 
     def rf(self, t):
         """Nominal RF field components (ux, uy) [rad/s] at local time t."""
@@ -53,12 +56,20 @@ class BlockField:
 
 def _rhs(t, y, yp, data: BlockField):
     ux, uy = data.rf(t)
+    if data.plane:
+        bloch.plane_rhs(y.reshape(data.shape), yp.reshape(data.shape), data.r1, data.r2,
+                        data.b1, ux, data.weight)
+        return
     bloch.augmented_rhs(y.reshape(data.shape), yp.reshape(data.shape), data.r1, data.r2,
                         data.b1, data.wz, ux, uy, data.weight)
 
 
 def _jtimes(t, y, yp, v, jv, data: BlockField):
     ux, uy = data.rf(t)
+    if data.plane:
+        bloch.plane_linear_part(v.reshape(data.shape), jv.reshape(data.shape), data.r1,
+                                data.r2, data.b1, ux)
+        return
     bloch.linear_part(v.reshape(data.shape), jv.reshape(data.shape), data.r1, data.r2,
                       data.b1, data.wz, ux, uy)
 

@@ -126,24 +126,69 @@ def shaped_pulse(tissue: Tissue, pulse, integrator: BlockIntegrator) -> np.ndarr
     """Propagator of an RF pulse with relaxation during RF, phase 0, from one CVODE solve.
 
     The tile's V voxels × 4 columns (unit Mx, My, Mz inputs and the source column) form one
-    CVODE system of 48·V states.  ``pulse`` is a :class:`blochmap.solver.sequence.RFPulse`.
+    CVODE system of 48·V states.  When the tile has no off-resonance the x column decouples
+    (Mx decays with exp(−R2·t) and nothing else feeds it), so only the My, Mz and source
+    columns are integrated in the (y, z) plane form: 24·V states.  ``pulse`` is a
+    :class:`blochmap.solver.sequence.RFPulse`.
     """
+    if not np.any(tissue.off_resonance):
+        return _plane_shaped_pulse(tissue, pulse, integrator)
     n = tissue.size
     columns = 4
     y0 = np.zeros((bloch.N_GROUPS, 3, columns, n))
     for k in range(3):
         y0[bloch.GROUP_M, k, k] = 1.0
-    weight = np.repeat(np.array([0.0, 0.0, 0.0, 1.0]), n)
-    data = BlockField(r1=np.tile(tissue.r1, columns), r2=np.tile(tissue.r2, columns),
-                      b1=np.tile(tissue.b1, columns), wz=np.tile(tissue.off_resonance, columns),
-                      weight=weight, phase=0.0,
-                      omega1=lambda t: pulse.shape.amplitude_at(t, pulse.flip_angle),
-                      shape=(bloch.N_GROUPS, 3, columns * n))
-    y = integrator.integrate(data, y0.reshape(data.shape), pulse.shape.duration)
-    y = y.reshape(bloch.N_GROUPS, 3, columns, n)
+    y = _integrate_columns(tissue, pulse, integrator, y0, columns)
     p_blocks = [y[group, :, 0:3] for group in range(bloch.N_GROUPS)]
     q_blocks = [y[group, :, 3] for group in range(bloch.N_GROUPS)]
     return from_structure(p_blocks[0], q_blocks[0], p_blocks[1:], q_blocks[1:])
+
+
+def _integrate_columns(tissue: Tissue, pulse, integrator, y0, columns) -> np.ndarray:
+    """Integrate propagator columns y0 (groups, components, columns, V); the last is the source."""
+    n = tissue.size
+    weight = np.zeros((columns, n))
+    weight[-1] = 1.0
+    data = BlockField(r1=np.tile(tissue.r1, columns), r2=np.tile(tissue.r2, columns),
+                      b1=np.tile(tissue.b1, columns), wz=np.tile(tissue.off_resonance, columns),
+                      weight=weight.reshape(-1), phase=0.0,
+                      omega1=lambda t: pulse.shape.amplitude_at(t, pulse.flip_angle),
+                      shape=(bloch.N_GROUPS, y0.shape[1], columns * n), plane=y0.shape[1] == 2)
+    y = integrator.integrate(data, y0.reshape(data.shape), pulse.shape.duration)
+    return y.reshape(y0.shape)
+
+
+def _plane_shaped_pulse(tissue: Tissue, pulse, integrator: BlockIntegrator) -> np.ndarray:
+    """:func:`shaped_pulse` for Δω = 0: the (y, z) columns by CVODE, the x column exactly."""
+    n = tissue.size
+    y0 = np.zeros((bloch.N_GROUPS, 2, 3, n))
+    y0[bloch.GROUP_M, 0, 0] = 1.0
+    y0[bloch.GROUP_M, 1, 1] = 1.0
+    y = _integrate_columns(tissue, pulse, integrator, y0, 3)
+    duration = pulse.shape.duration
+    e2 = np.exp(-tissue.r2 * duration)
+    p = np.zeros((bloch.N_GROUPS, 3, 3, n))
+    q = np.zeros((bloch.N_GROUPS, 3, n))
+    p[:, 1:, 1:] = y[:, :, 0:2]
+    q[:, 1:] = y[:, :, 2]
+    p[bloch.GROUP_M, 0, 0] = e2
+    p[bloch.GROUP_R2, 0, 0] = -duration * e2
+    return from_structure(p[0], q[0], list(p[1:]), list(q[1:]))
+
+
+#: Rows/columns of the homogeneous state kept in the (y, z) plane form (9 of 13).
+PLANE = np.array([3 * group + component for group in range(bloch.N_GROUPS)
+                  for component in bloch.PLANE_COMPONENTS] + [ONE])
+
+
+def restrict_to_plane(propagator: np.ndarray) -> np.ndarray:
+    """The (9, 9, V) plane form of a propagator that leaves the (y, z) plane invariant."""
+    return np.ascontiguousarray(propagator[PLANE][:, PLANE])
+
+
+def along_x(phase: float) -> bool:
+    """True when an RF phase [rad] puts the field along ±x (phases 0 and π)."""
+    return abs(np.sin(phase)) < 1e-12
 
 
 def compose(later: np.ndarray, earlier: np.ndarray) -> np.ndarray:
@@ -152,5 +197,5 @@ def compose(later: np.ndarray, earlier: np.ndarray) -> np.ndarray:
 
 
 def apply(propagator: np.ndarray, state: np.ndarray) -> np.ndarray:
-    """Homogeneous state (13, V) after the block."""
+    """Homogeneous state (13, V), or (9, V) in the plane form, after the block."""
     return np.einsum("ijv,jv->iv", propagator, state)

@@ -47,27 +47,65 @@ def simulate(sequence: Sequence, tissue: Tissue, path: str = "reuse",
 
     ``profile`` averages isochromats with scaled flip angles (slice profile, or the constant
     k_ss); the B1 sensitivity is with respect to the voxel's B1 (chain rule through the scales).
-    ``progress(done, total)`` is called after every tile.
+    ``progress(done, total)`` is called after every tile.  Where every M0 is 1 the signal is
+    the same array as the M0 sensitivity (dS/dM0 = S/M0).
     """
-    if path not in PATHS:
-        raise ValueError(f"unknown simulation path {path!r}; choose one of {PATHS}")
-    integrator = integrator or BlockIntegrator()
-    profile = profile or SliceProfile.constant(1.0)
-    signal = np.empty((tissue.size, sequence.n_readouts), complex)
-    sensitivity = np.empty((len(Param), tissue.size, sequence.n_readouts), complex)
-    per_tile = max(1, tile_size // profile.size)
+    integrator, profile, per_tile = _prepare(path, integrator, profile, tile_size)
+    plan = _Plan.of(sequence) if path == "reuse" else None
+    # zeros, not empty: the pages are mapped lazily and the plane form never writes Mx
+    sensitivity = np.zeros((len(Param), tissue.size, sequence.n_readouts), complex)
+    for start in range(0, tissue.size, per_tile):
+        part = slice(start, min(start + per_tile, tissue.size))
+        _simulate_profile(sequence, tissue.subset(part), path, profile, integrator,
+                          sensitivity[:, part], plan)
+        if progress is not None:
+            progress(part.stop, tissue.size)
+    return SimulationResult(_scale_by_m0(tissue.m0, sensitivity), sensitivity)
+
+
+def simulate_tiles(sequence: Sequence, tissue: Tissue, path: str = "reuse",
+                   profile: SliceProfile | None = None,
+                   integrator: BlockIntegrator | None = None, tile_size: int = DEFAULT_TILE):
+    """:func:`simulate` one tile at a time, in bounded memory: yields ``(part, result)`` with
+    ``part`` the voxel slice and ``result`` a :class:`SimulationResult` of its voxels.  The
+    result's arrays are one buffer reused for every tile: use them before taking the next."""
+    integrator, profile, per_tile = _prepare(path, integrator, profile, tile_size)
+    plan = _Plan.of(sequence) if path == "reuse" else None
+    buffer = np.zeros((len(Param), min(per_tile, tissue.size), sequence.n_readouts), complex)
     for start in range(0, tissue.size, per_tile):
         part = slice(start, min(start + per_tile, tissue.size))
         tile = tissue.subset(part)
-        signal[part], sensitivity[:, part] = _simulate_profile(sequence, tile, path, profile,
-                                                               integrator)
-        if progress is not None:
-            progress(part.stop, tissue.size)
-    return SimulationResult(signal, sensitivity)
+        sensitivity = buffer[:, : tile.size]
+        if start:
+            sensitivity[...] = 0.0
+        _simulate_profile(sequence, tile, path, profile, integrator, sensitivity, plan)
+        yield part, SimulationResult(_scale_by_m0(tile.m0, sensitivity), sensitivity)
 
 
-def _simulate_profile(sequence, tissue, path, profile, integrator):
-    """Average the isochromats of ``profile``; scale by M0 (simulation runs with M0 = 1)."""
+def _prepare(path, integrator, profile, tile_size):
+    if path not in PATHS:
+        raise ValueError(f"unknown simulation path {path!r}; choose one of {PATHS}")
+    profile = profile or SliceProfile.constant(1.0)
+    return integrator or BlockIntegrator(), profile, max(1, tile_size // profile.size)
+
+
+def _scale_by_m0(m0: np.ndarray, sensitivity: np.ndarray) -> np.ndarray:
+    """Scale the M0 = 1 sensitivities (4, V, n) in place by M0; return the signal."""
+    signal = sensitivity[Param.M0]
+    if np.any(m0 != 1.0):
+        signal = m0[:, None] * signal
+        sensitivity[[Param.R1, Param.R2, Param.B1]] *= m0[:, None]
+    return signal
+
+
+#: Where each group of the augmented state goes among the sensitivities (Param order).
+_PARAM_OF_GROUP = {bloch.GROUP_M: Param.M0, bloch.GROUP_R1: Param.R1,
+                   bloch.GROUP_R2: Param.R2, bloch.GROUP_B1: Param.B1}
+
+
+def _simulate_profile(sequence, tissue, path, profile, integrator, out, plan=None):
+    """Fill ``out`` (4 Param, V, n) with the M0 = 1 sensitivities (∂S/∂M0 = S), averaging the
+    isochromats of ``profile``."""
     scales = np.asarray(profile.scales)
     weights = np.asarray(profile.weights)
     n_spins, n_voxels = scales.size, tissue.size
@@ -75,23 +113,30 @@ def _simulate_profile(sequence, tissue, path, profile, integrator):
                    np.repeat(scales, n_voxels) * np.tile(tissue.b1, n_spins),
                    np.tile(tissue.off_resonance, n_spins))
     run = _reuse if path == "reuse" else _direct
-    records = run(sequence, spins, integrator)  # (4 groups, spins*V, n) complex
+    if n_spins == 1:
+        run(sequence, spins, integrator, [out[_PARAM_OF_GROUP[g]] for g in range(bloch.N_GROUPS)],
+            plan)
+        if scales[0] != 1.0:
+            out[Param.B1] *= scales[0]
+        return
+    records = np.zeros((bloch.N_GROUPS, n_spins * n_voxels, sequence.n_readouts), complex)
+    run(sequence, spins, integrator, list(records), plan)
     records = records.reshape(bloch.N_GROUPS, n_spins, n_voxels, -1)
     records[bloch.GROUP_B1] *= scales[:, None, None]
-    mean = records[:, 0] if n_spins == 1 else np.einsum("s,gsvn->gvn", weights, records)
-    m0 = tissue.m0[:, None]
-    sensitivity = np.empty((len(Param), n_voxels, mean.shape[-1]), complex)
-    sensitivity[Param.R1] = m0 * mean[bloch.GROUP_R1]
-    sensitivity[Param.R2] = m0 * mean[bloch.GROUP_R2]
-    sensitivity[Param.B1] = m0 * mean[bloch.GROUP_B1]
-    sensitivity[Param.M0] = mean[bloch.GROUP_M]
-    return m0 * mean[bloch.GROUP_M], sensitivity
+    for group, param in _PARAM_OF_GROUP.items():
+        out[param] = np.einsum("s,svn->vn", weights, records[group])
 
 
-def _record(state: np.ndarray) -> np.ndarray:
-    """Mx + i·My of every group from a (12 or 13, V) state → (4, V) complex."""
-    groups = state[: bloch.STATE_SIZE].reshape(bloch.N_GROUPS, 3, -1)
-    return groups[:, 0] + 1j * groups[:, 1]
+def _record(state: np.ndarray, targets, index: int, plane: bool = False) -> None:
+    """Mx + i·My of every group of a (13, V) state, or of a (9, V) plane-form state (Mx = 0:
+    the real parts are left as they are, zero), into readout ``index`` of ``targets`` (one
+    (V, n) complex array per group)."""
+    for group, target in enumerate(targets):
+        if plane:
+            target[:, index].imag = state[2 * group]
+        else:
+            target[:, index].real = state[3 * group]
+            target[:, index].imag = state[3 * group + 1]
 
 
 def _equilibrium(n_voxels: int) -> np.ndarray:
@@ -101,19 +146,36 @@ def _equilibrium(n_voxels: int) -> np.ndarray:
     return state
 
 
+def _stays_in_plane(sequence: Sequence, tissue: Tissue) -> bool:
+    """True when every block keeps the (y, z) plane invariant: no off-resonance and every RF
+    pulse along ±x (ideal inversion about x and spoiling keep it too)."""
+    return not np.any(tissue.off_resonance) and all(
+        propagators.along_x(block.phase) for block in sequence.blocks
+        if isinstance(block, RFPulse))
+
+
 class _PropagatorCache:
     """Distinct block propagators of one tile, computed once (path b)."""
 
-    def __init__(self, tissue: Tissue, integrator: BlockIntegrator):
+    def __init__(self, tissue: Tissue, integrator: BlockIntegrator, plane: bool = False):
         self.tissue = tissue
         self.integrator = integrator
+        self.plane = plane  #: hand out plane-form (9, 9, V) block and segment propagators
         self.blocks: dict = {}
+        self.full_blocks: dict = {}
         self.segments: dict = {}
 
     def block(self, block) -> np.ndarray:
         if block not in self.blocks:
-            self.blocks[block] = self._compute(block)
+            full = self.full_block(block)
+            self.blocks[block] = propagators.restrict_to_plane(full) if self.plane else full
         return self.blocks[block]
+
+    def full_block(self, block) -> np.ndarray:
+        """The (13, 13, V) propagator of ``block``."""
+        if block not in self.full_blocks:
+            self.full_blocks[block] = self._compute(block)
+        return self.full_blocks[block]
 
     def _compute(self, block) -> np.ndarray:
         tissue = self.tissue
@@ -127,16 +189,19 @@ class _PropagatorCache:
             return propagators.rotation(tissue, block.flip_angle, block.phase)
         at_zero = RFPulse(block.flip_angle, 0.0, block.shape)
         if block.phase != 0.0:
-            return propagators.z_rotation_conjugate(self.block(at_zero), block.phase)
+            return propagators.z_rotation_conjugate(self.full_block(at_zero), block.phase)
         return propagators.shaped_pulse(tissue, at_zero, self.integrator)
 
-    def segment(self, blocks: tuple) -> np.ndarray:
-        if blocks not in self.segments:
+    def segment(self, key, blocks: tuple) -> np.ndarray:
+        """The composed propagator of ``blocks``, cached under ``key``."""
+        if key not in self.segments:
             total = propagators.identity(self.tissue.size)
+            if self.plane:
+                total = propagators.restrict_to_plane(total)
             for block in blocks:
                 total = propagators.compose(self.block(block), total)
-            self.segments[blocks] = total
-        return self.segments[blocks]
+            self.segments[key] = np.ascontiguousarray(total)
+        return self.segments[key]
 
 
 def _segments(sequence: Sequence):
@@ -154,52 +219,81 @@ def _is_shaped(block) -> bool:
     return isinstance(block, RFPulse) and not block.shape.instantaneous
 
 
-def _reuse(sequence: Sequence, tissue: Tissue, integrator: BlockIntegrator) -> np.ndarray:
+@dataclass(frozen=True)
+class _Plan:
+    """What block reuse needs to know about a sequence, worked out once for all tiles."""
+
+    segments: tuple  #: the distinct block tuples between readouts
+    order: tuple  #: index into ``segments`` of the blocks before each readout
+    repeated: tuple  #: per distinct segment: does it occur more than once?
+    single_pulses: frozenset  #: (flip angle, shape) of shaped pulses that occur once
+
+    @classmethod
+    def of(cls, sequence: Sequence) -> "_Plan":
+        index: dict = {}
+        order = tuple(index.setdefault(blocks, len(index)) for blocks in _segments(sequence))
+        uses = Counter(order)
+        pulses = Counter((b.flip_angle, b.shape) for b in sequence.blocks if _is_shaped(b))
+        return cls(tuple(index), order, tuple(uses[k] > 1 for k in range(len(index))),
+                   frozenset(key for key, count in pulses.items() if count == 1))
+
+
+def _reuse(sequence: Sequence, tissue: Tissue, integrator: BlockIntegrator, targets,
+           plan: _Plan | None = None) -> None:
     """Path b.  Segments and shaped pulses that occur once are applied to the state directly
-    (one column instead of a four-column propagator); repeated ones use cached propagators."""
-    cache = _PropagatorCache(tissue, integrator)
-    segments = list(_segments(sequence))
-    segment_uses = Counter(segments)
-    pulse_uses = Counter((b.flip_angle, b.shape) for b in sequence.blocks if _is_shaped(b))
+    (one column instead of a four-column propagator); repeated ones use cached propagators.
+    When the sequence keeps the (y, z) plane invariant the state and the propagators are kept
+    in the 9-row plane form.  Writes Mx + i·My of each group into ``targets`` (4 zeroed (V, n)
+    complex arrays, group order)."""
+    plan = plan or _Plan.of(sequence)
+    plane = _stays_in_plane(sequence, tissue)
+    cache = _PropagatorCache(tissue, integrator, plane)
     state = _equilibrium(tissue.size)
-    records = np.empty((bloch.N_GROUPS, tissue.size, sequence.n_readouts), complex)
-    for index, blocks in enumerate(segments):
-        if segment_uses[blocks] > 1:
-            state = propagators.apply(cache.segment(blocks), state)
+    if plane:
+        state = state[propagators.PLANE]
+    for index, segment in enumerate(plan.order):
+        if plan.repeated[segment]:
+            state = propagators.apply(cache.segment(segment, plan.segments[segment]), state)
         else:
-            for block in blocks:
-                if _is_shaped(block) and pulse_uses[(block.flip_angle, block.shape)] == 1:
-                    state[: bloch.STATE_SIZE] = _integrate_block(block, tissue, state, integrator)
+            for block in plan.segments[segment]:
+                if _is_shaped(block) and (block.flip_angle, block.shape) in plan.single_pulses:
+                    state = _integrate_block(block, tissue, state, integrator, plane)
                 else:
                     state = propagators.apply(cache.block(block), state)
-        records[:, :, index] = _record(state)
-    return records
+        _record(state, targets, index, plane)
 
 
-def _direct(sequence: Sequence, tissue: Tissue, integrator: BlockIntegrator) -> np.ndarray:
+def _direct(sequence: Sequence, tissue: Tissue, integrator: BlockIntegrator, targets,
+            plan=None) -> None:
+    """Path a: CVODE through every block; records into ``targets`` as :func:`_reuse`."""
     n = tissue.size
     instantaneous = _PropagatorCache(tissue, integrator)
     state = _equilibrium(n)
-    records = np.empty((bloch.N_GROUPS, n, sequence.n_readouts), complex)
     readout = 0
     for block in sequence.blocks:
         if isinstance(block, Readout):
-            records[:, :, readout] = _record(state)
+            _record(state, targets, readout)
             readout += 1
         elif isinstance(block, (Inversion, Spoiler)) or (
                 isinstance(block, RFPulse) and block.shape.instantaneous):
             state = propagators.apply(instantaneous.block(block), state)
         elif block.duration() > 0:
-            state[: bloch.STATE_SIZE] = _integrate_block(block, tissue, state, integrator)
-    return records
+            state = _integrate_block(block, tissue, state, integrator)
 
 
-def _integrate_block(block, tissue: Tissue, state: np.ndarray, integrator) -> np.ndarray:
-    shape = (bloch.N_GROUPS, 3, tissue.size)
+def _integrate_block(block, tissue: Tissue, state: np.ndarray, integrator,
+                     plane: bool = False) -> np.ndarray:
+    """The homogeneous state (13, V), or (9, V) in the plane form, after one block by CVODE."""
+    components = len(bloch.PLANE_COMPONENTS) if plane else 3
+    shape = (bloch.N_GROUPS, components, tissue.size)
     omega1 = None
     if isinstance(block, RFPulse):
         omega1 = lambda t: block.shape.amplitude_at(t, block.flip_angle)  # noqa: E731
     data = BlockField(tissue.r1, tissue.r2, tissue.b1, tissue.off_resonance, weight=1.0,
-                      omega1=omega1, phase=getattr(block, "phase", 0.0), shape=shape)
-    y = integrator.integrate(data, state[: bloch.STATE_SIZE].reshape(shape), block.duration())
-    return y.reshape(bloch.STATE_SIZE, tissue.size)
+                      omega1=omega1, phase=getattr(block, "phase", 0.0), shape=shape,
+                      plane=plane)
+    size = bloch.N_GROUPS * components
+    out = state.copy()
+    out[:size] = integrator.integrate(data, state[:size].reshape(shape),
+                                      block.duration()).reshape(size, tissue.size)
+    return out

@@ -29,14 +29,14 @@ from blochmap.service.errors import InputError
 from blochmap.service.io import files
 from blochmap.service.io.bart import cfl_paths, read_bart_description, read_bart_raw, read_cfl, write_cfl
 from blochmap.service.io.files import package_version
-from blochmap.service.io.ismrmrd import read_ismrmrd, write_ismrmrd
 from blochmap.service.io.maps import MAP_UNITS, MAPS_FORMAT, MAPS_VERSION, read_maps, read_maps_attributes, write_maps
 from blochmap.service.io.native import NATIVE_FORMAT, read_native, write_native
 from blochmap.service.io.raw import (HAMMING_WINDOW, MAX_IMAGE_SIZE, MIN_IMAGE_SIZE, PROTOCOL_KEYS,
                             RECEIVER_PHASES, Protocol, ProtocolTable, RawData, SliceGeometry,
                             read_protocol, read_sequence_file, read_toml)
 from blochmap.service.io.reference import Truth, read_b1_map, read_numpy, read_truth
-from blochmap.service.io.simulation import SENSITIVITY_UNITS, SIGNAL_UNITS, read_simulation, write_simulation
+from blochmap.service.io.simulation import (SENSITIVITY_UNITS, SIGNAL_UNITS, read_simulation, simulation_writer,
+                                          write_simulation)
 
 __all__ = [
     "HAMMING_WINDOW", "MAP_UNITS", "MAPS_FORMAT", "MAPS_VERSION", "MAX_IMAGE_SIZE", "MIN_IMAGE_SIZE",
@@ -44,7 +44,8 @@ __all__ = [
     "Protocol", "ProtocolTable", "RawData", "SliceGeometry", "Truth", "package_version",
     "read_b1_map", "read_bart_raw", "read_cfl", "read_ismrmrd", "read_maps", "read_maps_attributes",
     "read_native", "read_numpy", "read_protocol", "read_raw", "read_sequence_file", "read_simulation", "read_toml",
-    "read_truth", "write_cfl", "write_ismrmrd", "write_maps", "write_native", "write_simulation",
+    "read_truth", "simulation_writer", "write_cfl", "write_ismrmrd", "write_maps", "write_native",
+    "write_simulation",
 ]
 
 
@@ -73,8 +74,20 @@ def read_raw(path: str | os.PathLike,
         is_ismrmrd = "dataset" in file
         found = files.format_of(file)
     if is_ismrmrd:
+        from blochmap.service.io.ismrmrd import read_ismrmrd
+
         return read_ismrmrd(path, given)
     if found == NATIVE_FORMAT:
         return read_native(path, given)
     raise InputError(f"{path}: is an HDF5 file but neither ISMRMRD (no /dataset group) nor "
                      f"{NATIVE_FORMAT} ({files.format_note(found)})")
+
+
+def __getattr__(name: str):
+    """The ISMRMRD reader and writer, imported on first use: the official ``ismrmrd`` package
+    costs start-up time that commands without ISMRMRD files (``blochmap simulate``) skip."""
+    if name in ("read_ismrmrd", "write_ismrmrd"):
+        from blochmap.service.io import ismrmrd
+
+        return getattr(ismrmrd, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import os
-from typing import Any, Mapping
+from contextlib import contextmanager
+from typing import Any, Iterator, Mapping
 
 import h5py
 import numpy as np
@@ -29,22 +30,58 @@ def write_simulation(path: str | os.PathLike, signal: Any, sensitivities: Mappin
     signal = np.asarray(signal)
     if not np.iscomplexobj(signal) or signal.ndim != 3:
         raise ValueError(f"signal must be complex (n_t1, n_t2, n_repetitions), got {signal.dtype} {signal.shape}")
-    if set(sensitivities) != set(SENSITIVITY_UNITS):
-        raise ValueError(f"sensitivities must be exactly {sorted(SENSITIVITY_UNITS)}, got {sorted(sensitivities)}")
-    arrays = {name: np.asarray(values) for name, values in sensitivities.items()}
-    wrong = [name for name, array in arrays.items() if array.shape != signal.shape]
-    if wrong:
-        raise ValueError(f"sensitivities {', '.join(wrong)} do not have the signal's shape {signal.shape}")
+    flat = signal.shape[0] * signal.shape[1]
+    with simulation_writer(path, signal.shape, attrs) as writer:
+        writer.write(slice(0, flat), signal.reshape(flat, -1),
+                     {name: np.asarray(values).reshape(flat, -1) if np.shape(values) == signal.shape
+                      else np.asarray(values) for name, values in sensitivities.items()})
+
+
+class SimulationWriter:
+    """Writes a simulation file's datasets in runs of voxels (T1-major flat voxel index)."""
+
+    def __init__(self, file: h5py.File, shape: tuple):
+        self.shape = tuple(shape)
+        self.signal = file.create_dataset("signal", shape=self.shape, dtype=complex)
+        self.signal.attrs["units"] = SIGNAL_UNITS
+        group = file.create_group("sensitivity")
+        self.sensitivity = {}
+        for name, units in SENSITIVITY_UNITS.items():
+            self.sensitivity[name] = group.create_dataset(name, shape=self.shape, dtype=complex)
+            self.sensitivity[name].attrs["units"] = units
+
+    def write(self, part: slice, signal: np.ndarray, sensitivities: Mapping[str, np.ndarray]) -> None:
+        """Store voxels ``part`` (flat indices): signal (v, n) and each sensitivity (v, n)."""
+        if set(sensitivities) != set(SENSITIVITY_UNITS):
+            raise ValueError(f"sensitivities must be exactly {sorted(SENSITIVITY_UNITS)}, got {sorted(sensitivities)}")
+        rows = part.stop - part.start
+        wrong = [name for name, array in sensitivities.items() if np.shape(array) != np.shape(signal)]
+        if wrong or np.shape(signal) != (rows, self.shape[2]):
+            raise ValueError(f"signal and sensitivities {', '.join(wrong)} must be ({rows}, {self.shape[2]})")
+        targets = [(self.signal, signal)] + [(self.sensitivity[name], array)
+                                             for name, array in sensitivities.items()]
+        n_t2 = self.shape[1]
+        start = part.start
+        while start < part.stop:  # one run per T1 row the voxels touch
+            row, first = divmod(start, n_t2)
+            stop = min(part.stop, (row + 1) * n_t2)
+            pieces = slice(start - part.start, stop - part.start)
+            for dataset, array in targets:
+                dataset[row, first: first + stop - start] = array[pieces]
+            start = stop
+
+
+@contextmanager
+def simulation_writer(path: str | os.PathLike, shape: tuple, attrs: Mapping[str, Any]) -> Iterator[SimulationWriter]:
+    """Open a simulation file of ``shape`` (n_t1, n_t2, n_repetitions) for tile-wise writing;
+    written under a temporary name and renamed when the block ends without error."""
     non_si = [name for name in attrs if name.endswith(("_ms", "_mm", "_us"))]
     if non_si:
         raise ValueError(f"simulation attributes are SI (e.g. tr_s), not {', '.join(non_si)}")
     header = files.output_header(SIMULATION_FORMAT, SIMULATION_VERSION, attrs)
     with files.atomic_output(path) as temporary, h5py.File(temporary, "w") as file:
         files.write_attributes(file, header)
-        file.create_dataset("signal", data=signal).attrs["units"] = SIGNAL_UNITS
-        group = file.create_group("sensitivity")
-        for name, array in arrays.items():
-            group.create_dataset(name, data=array).attrs["units"] = SENSITIVITY_UNITS[name]
+        yield SimulationWriter(file, shape)
 
 
 def read_simulation(path: str | os.PathLike) -> dict[str, Any]:

@@ -8,6 +8,7 @@ import pytest
 
 from blochmap.service import fitting, io, phantom
 from blochmap.service.cli import main
+from blochmap.service.flip_angles import sine_flip_angles
 from blochmap.solver import protocols
 from blochmap.solver.parameters import Tissue
 from blochmap.solver.pulses import PulseShape
@@ -158,7 +159,7 @@ def test_fit_command_ir_bssfp_on_hard_pulse_phantom(tmp_path):
 
 def variable_flip_angle_phantom() -> io.RawData:
     """Small single-shot raw data with a sine flip-angle train (signals stand in, no Bloch run)."""
-    angles = phantom.sine_flip_angles(math.radians(45), math.radians(15), 8, 40)
+    angles = sine_flip_angles(math.radians(45), math.radians(15), 8, 40)
     spec = phantom.PhantomSpec(image_size=16, n_coils=2, noise=0.0, trajectory="radial-single-shot",
                                sequence=phantom.SequenceSpec(repetitions=40, flip_angles=angles))
     raw, _ = phantom.make_phantom(spec, signal_fn=lambda t1, t2, b1: np.ones((t1.size, 40), complex))

@@ -9,9 +9,10 @@ import pytest
 from blochmap.service import io
 from blochmap.service.cli import main
 from blochmap.service.errors import InputError
+from blochmap.service.flip_angles import sine_flip_angles
 from blochmap.service.phantom import (THESIS_T1, THESIS_T2, TRAJECTORIES, Background, CoilSeries, PhantomSpec,
                              SequenceSpec, disc_coil_kspace, disc_kspace, engine_signals, make_phantom,
-                             pixel_coordinates, sine_flip_angles)
+                             pixel_coordinates)
 from blochmap.solver import protocols
 from blochmap.solver.fourier import NUFFT
 from blochmap.solver.parameters import Tissue
@@ -281,15 +282,6 @@ def test_sine_schedule_and_its_validation():
         SequenceSpec(repetitions=3, flip_angles=np.radians([40, 45, 50]))
     with pytest.raises(InputError, match="3 per-TR flip angles for 4 TRs"):
         SequenceSpec(repetitions=4, flip_angles=np.radians([45, 45, 50]))
-
-
-def test_sine_schedule_holds_each_angle():
-    """HOLD TRs per angle: few distinct pulses (block reuse stays cheap)."""
-    angles = sine_flip_angles(45.0, 10.0, 8, 8, hold=2)
-    np.testing.assert_allclose(angles, [45, 45, 55, 55, 45, 45, 35, 35], atol=1e-12)
-    assert len(set(sine_flip_angles(45.0, 25.0, 300, 600, hold=50))) == 3  # 45, 45 ± 25·sin 60°
-    with pytest.raises(InputError, match="whole number"):
-        sine_flip_angles(45.0, 10.0, 8, 8, hold=0)
 
 
 def test_command_b1_gradient_and_fa_sine_hold(tmp_path, capsys):

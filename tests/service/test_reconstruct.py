@@ -139,7 +139,8 @@ def test_b1_map_is_estimated_from_a_variable_flip_angle_train():
     45° + 25°·sin(2π n/300) encodes it.  Phantom with B1 = 1 + 2/m·x (0.91 … 1.09 over the
     tubes), single shot, 600 TRs: the estimated B1 is within 5 % in every tube and T1/T2 within
     5 %/10 % (measured 3.4 %, 3.1 %, 8.2 %), where B1 fixed at 1 leaves T2 errors of 21 %."""
-    from blochmap.service.phantom import LinearB1, sine_flip_angles
+    from blochmap.service.flip_angles import sine_flip_angles
+    from blochmap.service.phantom import LinearB1
 
     angles = sine_flip_angles(np.radians(45), np.radians(25), 300, 600, hold=50)
     spec = PhantomSpec(image_size=32, trajectory="radial-single-shot", b1=LinearB1(2.0),

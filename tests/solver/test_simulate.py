@@ -293,10 +293,11 @@ def test_unknown_path_is_rejected():
 @pytest.mark.parametrize("profile", [None, SliceProfile.from_pulse(SINC, 3, 5e-3)],
                          ids=["no-profile", "slice-profile"])
 def test_tiling_does_not_change_results(profile):
-    """Voxels split into tiles of 2 (closed-form propagators: identical up to rounding)."""
+    """Voxels split into tiles of 2 (closed-form propagators: identical up to rounding; a tile
+    without off-resonance runs in the (y, z) plane form, the whole in the full form)."""
     sequence = protocols.ir_bssfp(TR, TE, FLIP, 50, SINC).with_hard_pulses()
     tissue = tissue_of(VOXELS + VOXELS[:2])
     whole = simulate(sequence, tissue, profile=profile)
     tiled = simulate(sequence, tissue, profile=profile, tile_size=2)
-    assert np.max(np.abs(whole.signal - tiled.signal)) < 1e-13
-    assert np.max(np.abs(whole.sensitivity - tiled.sensitivity)) < 1e-12
+    assert np.max(np.abs(whole.signal - tiled.signal)) < 1e-12
+    assert np.max(np.abs(whole.sensitivity - tiled.sensitivity)) < 1e-11
