@@ -127,16 +127,40 @@ def _simulate_profile(sequence, tissue, path, profile, integrator, out, plan=Non
         out[param] = np.einsum("s,svn->vn", weights, records[group])
 
 
-def _record(state: np.ndarray, targets, index: int, plane: bool = False) -> None:
-    """Mx + i·My of every group of a (13, V) state, or of a (9, V) plane-form state (Mx = 0:
-    the real parts are left as they are, zero), into readout ``index`` of ``targets`` (one
-    (V, n) complex array per group)."""
-    for group, target in enumerate(targets):
-        if plane:
-            target[:, index].imag = state[2 * group]
-        else:
-            target[:, index].real = state[3 * group]
-            target[:, index].imag = state[3 * group + 1]
+class _Recorder:
+    """Mx + i·My of every group at each readout, into ``targets`` (one zeroed (V, n) complex
+    array per group).  Readouts are gathered in a small contiguous buffer and written a block
+    of readouts at a time (writing one readout column of (V, n) arrays is strided)."""
+
+    BLOCK = 64  #: readouts per write
+
+    def __init__(self, targets, plane: bool = False):
+        self.targets = targets
+        self.plane = plane  #: plane-form states (9, V): Mx = 0, the real parts stay zero
+        self.rows = [2 * group for group in range(len(targets))] if plane else \
+            [3 * group + c for group in range(len(targets)) for c in (0, 1)]
+        self.buffer = np.empty((self.BLOCK, len(self.rows), targets[0].shape[0]))
+        self.first = 0  #: readout index of buffer[0]
+        self.count = 0
+
+    def record(self, state: np.ndarray) -> None:
+        """Add the readout of a (13, V) state, or (9, V) in the plane form."""
+        self.buffer[self.count] = state[self.rows]
+        self.count += 1
+        if self.count == self.BLOCK:
+            self.flush()
+
+    def flush(self) -> None:
+        block = slice(self.first, self.first + self.count)
+        values = self.buffer[: self.count]
+        for group, target in enumerate(self.targets):
+            if self.plane:
+                target[:, block].imag = values[:, group].T
+            else:
+                target[:, block].real = values[:, 2 * group].T
+                target[:, block].imag = values[:, 2 * group + 1].T
+        self.first += self.count
+        self.count = 0
 
 
 def _equilibrium(n_voxels: int) -> np.ndarray:
@@ -251,7 +275,8 @@ def _reuse(sequence: Sequence, tissue: Tissue, integrator: BlockIntegrator, targ
     state = _equilibrium(tissue.size)
     if plane:
         state = state[propagators.PLANE]
-    for index, segment in enumerate(plan.order):
+    recorder = _Recorder(targets, plane)
+    for segment in plan.order:
         if plan.repeated[segment]:
             state = propagators.apply(cache.segment(segment, plan.segments[segment]), state)
         else:
@@ -260,7 +285,8 @@ def _reuse(sequence: Sequence, tissue: Tissue, integrator: BlockIntegrator, targ
                     state = _integrate_block(block, tissue, state, integrator, plane)
                 else:
                     state = propagators.apply(cache.block(block), state)
-        _record(state, targets, index, plane)
+        recorder.record(state)
+    recorder.flush()
 
 
 def _direct(sequence: Sequence, tissue: Tissue, integrator: BlockIntegrator, targets,
@@ -269,16 +295,16 @@ def _direct(sequence: Sequence, tissue: Tissue, integrator: BlockIntegrator, tar
     n = tissue.size
     instantaneous = _PropagatorCache(tissue, integrator)
     state = _equilibrium(n)
-    readout = 0
+    recorder = _Recorder(targets)
     for block in sequence.blocks:
         if isinstance(block, Readout):
-            _record(state, targets, readout)
-            readout += 1
+            recorder.record(state)
         elif isinstance(block, (Inversion, Spoiler)) or (
                 isinstance(block, RFPulse) and block.shape.instantaneous):
             state = propagators.apply(instantaneous.block(block), state)
         elif block.duration() > 0:
             state = _integrate_block(block, tissue, state, integrator)
+    recorder.flush()
 
 
 def _integrate_block(block, tissue: Tissue, state: np.ndarray, integrator,
