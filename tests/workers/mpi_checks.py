@@ -33,11 +33,13 @@ N_TR = 40
 
 
 def small_setup() -> BlochSetup:
-    """IR-bSSFP, 40 TRs binned into 8 frames, R1/R2/B1 estimated."""
+    """IR-bSSFP, 40 TRs binned into 8 frames, R1/R2/B1 estimated.  CVODE at rtol 1e-9: the
+    distributed tiles take other steps than the serial one, so the two agree to the
+    integration tolerance (≈ 5e-6 at rtol 1e-7), which the 1e-6 checks below must exceed."""
     sequence = protocols.ir_bssfp(4.5e-3, 2.25e-3, np.radians(45.0), N_TR,
                                   PulseShape("sinc", 0.9e-3, 3.5, 0.46))
     binning = binning_matrix(np.arange(N_TR) // 5, 8, sequence.receiver_phases())
-    return BlochSetup(sequence, binning, None, (Param.R1, Param.R2, Param.B1), 1e-7, 1e-9)
+    return BlochSetup(sequence, binning, None, (Param.R1, Param.R2, Param.B1), 1e-9, 1e-11)
 
 
 def tissue(rng):
