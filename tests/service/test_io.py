@@ -390,6 +390,25 @@ def test_simulation_round_trip(tmp_path):
         io.write_simulation(tmp_path / "bad.h5", signal, sensitivities, {"tr_ms": 4.5})
 
 
+def test_simulation_written_in_tiles_across_rows(tmp_path):
+    """simulation_writer: tiles of 4 flat voxels cross the T2 rows of a 3 × 5 grid (7 runs of
+    (row, columns) each); the file equals the one written whole."""
+    rng = np.random.default_rng(8)
+    signal = rng.random((3, 5, 6)) + 1j * rng.random((3, 5, 6))
+    sensitivities = {name: signal * k for k, name in enumerate(("R1", "R2", "M0", "B1"), start=1)}
+    with io.simulation_writer(tmp_path / "tiles.h5", signal.shape, {"tr_s": 4.5e-3}) as writer:
+        for start in range(0, 15, 4):
+            part = slice(start, min(start + 4, 15))
+            writer.write(part, signal.reshape(15, 6)[part],
+                         {name: values.reshape(15, 6)[part] for name, values in sensitivities.items()})
+        with pytest.raises(ValueError, match="must be"):
+            writer.write(slice(0, 2), signal.reshape(15, 6)[:3], sensitivities)
+    back = io.read_simulation(tmp_path / "tiles.h5")
+    np.testing.assert_array_equal(back["signal"], signal)
+    for name, values in sensitivities.items():
+        np.testing.assert_array_equal(back["sensitivity"][name], values)
+
+
 def test_b1_maps_from_hdf5_and_cfl(tmp_path):
     maps, attrs = maps_and_attrs()
     maps["B1"] = np.linspace(0.5, 1.5, 30).reshape(6, 5)

@@ -211,3 +211,25 @@ def test_inputs_are_not_modified():
     bloch.linear_part(y, np.empty_like(y), *parameters, 70.0, 20.0)
     for original, copy in zip((y, *parameters), copies):
         assert np.array_equal(original, copy)
+
+
+@pytest.mark.parametrize("ux", [300 * HZ, -120 * HZ, 0.0])
+@pytest.mark.parametrize("w", [1.0, None])
+def test_plane_rhs_is_the_augmented_rhs_on_the_plane(ux, w):
+    """With Δω = 0 and the RF along ±x, the (y, z) components of augmented_rhs for a state with
+    every Mx = 0 are plane_rhs, and the x components stay zero (the plane is invariant)."""
+    rng = np.random.default_rng(11)
+    r1, r2, b1, _ = random_columns(rng)
+    plane = rng.standard_normal((bloch.N_GROUPS, 2, K))
+    y = np.zeros((bloch.N_GROUPS, 3, K))
+    y[:, 1:] = plane
+    full = np.full_like(y, np.nan)
+    bloch.augmented_rhs(y, full, r1, r2, b1, np.zeros(K), ux, 0.0, w)
+    out = np.full_like(plane, np.nan)
+    assert bloch.plane_rhs(plane, out, r1, r2, b1, ux, w) is out
+    np.testing.assert_allclose(out, full[:, 1:], rtol=1e-13, atol=1e-12)
+    assert np.all(full[:, 0] == 0.0)
+    linear = np.full_like(plane, np.nan)
+    bloch.plane_linear_part(plane, linear, r1, r2, b1, ux)
+    bloch.augmented_rhs(y, full, r1, r2, b1, np.zeros(K), ux, 0.0, None)
+    np.testing.assert_allclose(linear, full[:, 1:], rtol=1e-13, atol=1e-12)

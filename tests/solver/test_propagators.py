@@ -286,3 +286,58 @@ def test_composed_block_sensitivities_match_finite_differences():
     t = segment(tissue_of(VOXELS))
     assert_documented_structure(t)
     assert_sensitivity_blocks_match_finite_differences(segment, tissue_of(VOXELS), 1e-7)
+
+
+# --- the (y, z) plane form (no off-resonance) ----------------------------------------------
+
+ON_RESONANCE = [(t1, t2, 0.0, b1) for t1, t2, _, b1 in VOXELS]
+
+
+def test_plane_shaped_pulse_matches_rastered_exact_pulse():
+    """Without off-resonance only the My, Mz and source columns are integrated (in the plane
+    form); the Mx column is exp(−R2·T) exactly.  Against the independent expm raster."""
+    flip = np.radians(90.0)
+    propagator = propagators.shaped_pulse(tissue_of(ON_RESONANCE), RFPulse(flip, 0.0, SINC), TIGHT)
+    assert_documented_structure(propagator)
+    envelope = exact.sinc_envelope(SINC.duration, SINC.bwtp, SINC.window)
+    for v, spin in enumerate(spins_of(ON_RESONANCE)):
+        reference = exact.shaped_pulse(spin, envelope, SINC.duration, flip, 0.0)
+        assert np.allclose(affine_part(propagator, v), reference, rtol=0, atol=1e-6)
+
+
+def test_plane_shaped_pulse_reproduces_full_integration_of_any_state():
+    """The plane-form propagator, x column and all sensitivity blocks included, against CVODE
+    through the full 12-component state from random starts (x components non-zero)."""
+    rng = np.random.default_rng(5)
+    tissue = tissue_of(ON_RESONANCE)
+    n, flip = tissue.size, np.radians(70.0)
+    propagator = propagators.shaped_pulse(tissue, RFPulse(flip, 0.0, SINC), TIGHT)
+    start = rng.standard_normal((bloch.STATE_SIZE, n))
+    data = BlockField(tissue.r1, tissue.r2, tissue.b1, tissue.off_resonance, weight=1.0,
+                      omega1=lambda t: SINC.amplitude_at(t, flip), phase=0.0,
+                      shape=(bloch.N_GROUPS, 3, n))
+    direct = TIGHT.integrate(data, start.reshape(data.shape), SINC.duration)
+    through = propagators.apply(propagator, np.vstack([start, np.ones((1, n))]))
+    assert np.max(np.abs(through[:12] - direct.reshape(12, n))) < 1e-9
+
+
+@pytest.mark.parametrize("phase", [0.0, np.pi])
+def test_restricted_propagators_keep_the_plane_and_act_as_the_full_ones(phase):
+    """A pulse along ±x without off-resonance maps Mx = 0 states to Mx = 0 states, so the
+    9 × 9 plane form applied to the plane coordinates is the 13 × 13 map restricted."""
+    rng = np.random.default_rng(6)
+    tissue = tissue_of(ON_RESONANCE)
+    full = propagators.z_rotation_conjugate(
+        propagators.shaped_pulse(tissue, RFPulse(np.radians(50.0), 0.0, SINC), TIGHT), phase)
+    full = propagators.compose(propagators.free_precession(tissue, 3e-3), full)
+    state = np.zeros((SIZE, tissue.size))
+    state[propagators.PLANE] = rng.standard_normal((len(propagators.PLANE), tissue.size))
+    state[ONE] = 1.0
+    after = propagators.apply(full, state)
+    x_rows = [3 * group for group in range(bloch.N_GROUPS)]
+    assert np.max(np.abs(after[x_rows])) < 1e-15
+    plane = propagators.restrict_to_plane(full)
+    assert plane.shape == (9, 9, tissue.size)
+    np.testing.assert_allclose(propagators.apply(plane, state[propagators.PLANE]),
+                               after[propagators.PLANE], rtol=0, atol=1e-14)
+    assert propagators.along_x(phase) and not propagators.along_x(np.pi / 2)

@@ -14,11 +14,12 @@ import pytest
 from helpers import exact
 
 from blochmap.solver import protocols
+from blochmap.solver import simulate as simulate_module
 from blochmap.solver.cvode import BlockIntegrator
 from blochmap.solver.parameters import Param, Tissue
 from blochmap.solver.pulses import PulseShape
 from blochmap.solver.sequence import FreePrecession, Readout, RFPulse, Sequence, Spoiler
-from blochmap.solver.simulate import simulate
+from blochmap.solver.simulate import simulate, simulate_tiles
 from blochmap.solver.slice_profile import SliceProfile
 
 TR, TE, FLIP = 4.5e-3, 2.25e-3, np.radians(45.0)
@@ -215,9 +216,14 @@ def path_sequences():
     }
 
 
-def assert_paths_agree(sequence, integrator, signal_tolerance, sensitivity_tolerance):
+#: VOXELS[:2] on resonance: the reuse path runs in the (y, z) plane form where the phases allow
+ON_RESONANCE = [(t1, t2, 0.0, b1) for t1, t2, _, b1 in VOXELS[:2]]
+
+
+def assert_paths_agree(sequence, integrator, signal_tolerance, sensitivity_tolerance,
+                       voxels=VOXELS[:2]):
     """Signals: max abs difference; sensitivities: relative to each parameter's peak."""
-    tissue = tissue_of(VOXELS[:2])
+    tissue = tissue_of(voxels)
     reuse = simulate(sequence, tissue, "reuse", integrator=integrator)
     direct = simulate(sequence, tissue, "direct", integrator=integrator)
     assert np.max(np.abs(reuse.signal - direct.signal)) < signal_tolerance
@@ -226,10 +232,36 @@ def assert_paths_agree(sequence, integrator, signal_tolerance, sensitivity_toler
         assert error < sensitivity_tolerance, f"{param.name}: {error:.2e}"
 
 
+@pytest.mark.parametrize("voxels", [VOXELS[:2], ON_RESONANCE], ids=["off-resonance", "plane"])
 @pytest.mark.parametrize("name", list(path_sequences()))
-def test_direct_and_reuse_paths_agree(name):
-    """Same physics on both paths: compared where CVODE's own error is far below 1e-6."""
-    assert_paths_agree(path_sequences()[name], TIGHT, 1e-6, 1e-6)
+def test_direct_and_reuse_paths_agree(name, voxels):
+    """Same physics on both paths: compared where CVODE's own error is far below 1e-6.  On
+    resonance the reuse path keeps (My, Mz) only wherever every pulse is along ±x (all these
+    sequences but the phase-cycled one); the direct path always integrates the full state."""
+    assert_paths_agree(path_sequences()[name], TIGHT, 1e-6, 1e-6, voxels)
+
+
+def test_plane_form_is_used_exactly_where_the_plane_is_invariant():
+    sequences = path_sequences()
+    on, off = tissue_of(ON_RESONANCE), tissue_of(VOXELS[:2])
+    assert simulate_module._stays_in_plane(sequences["ir-bssfp-sinc"], on)
+    assert simulate_module._stays_in_plane(sequences["variable-flip-train"], on)
+    assert not simulate_module._stays_in_plane(sequences["ir-bssfp-sinc"], off)
+    assert not simulate_module._stays_in_plane(sequences["phase-cycled-bssfp"], on)
+
+
+def test_tiles_stream_the_same_result_as_simulate():
+    """simulate_tiles: the tiles of simulate(tile_size=2), M0 scaling included, in one reused
+    buffer (each tile used before the next is taken)."""
+    sequence = protocols.ir_bssfp(TR, TE, FLIP, 30, SINC)
+    tissue = tissue_of(VOXELS + ON_RESONANCE, m0=np.array([1.0, 2.0, 0.5, 1.5, 3.0]))
+    whole = simulate(sequence, tissue, tile_size=2)
+    seen = []
+    for part, result in simulate_tiles(sequence, tissue, tile_size=2):
+        np.testing.assert_array_equal(result.signal, whole.signal[part])
+        np.testing.assert_array_equal(result.sensitivity, whole.sensitivity[:, part])
+        seen.append((part.start, part.stop))
+    assert seen == [(0, 2), (2, 4), (4, 5)]
 
 
 def test_direct_and_reuse_paths_agree_at_default_tolerance():

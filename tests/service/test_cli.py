@@ -1,0 +1,36 @@
+"""The command line's table of sub-commands and its start-up (service/cli.py)."""
+import subprocess
+import sys
+
+import pytest
+
+from blochmap.service.cli import COMMANDS, build_parser, command_module, main
+
+
+def test_every_command_has_its_module_and_one_line_help(capsys):
+    build_parser()  # every command's options: each module imports and registers
+    for name in COMMANDS:
+        module = command_module(name)
+        assert callable(module.add_arguments) and callable(module.run), name
+    with pytest.raises(SystemExit) as done:
+        main(["--help"])
+    assert done.value.code == 0
+    listing = capsys.readouterr().out
+    assert all(name in listing for name in COMMANDS)
+
+
+def test_an_unknown_command_is_one_line_and_exit_2(capsys):
+    with pytest.raises(SystemExit) as done:
+        main(["simulat", "-o", "x.h5"])
+    assert done.value.code == 2
+    assert "invalid choice: 'simulat'" in capsys.readouterr().err
+
+
+def test_a_command_imports_only_what_it_uses():
+    """``blochmap simulate`` builds its parser without the phantom, the NUFFT or the ismrmrd
+    package (start-up time is part of what users wait for)."""
+    probe = ("import sys; from blochmap.service.cli import build_parser; build_parser('simulate');"
+             "print(sorted(m for m in ('blochmap.service.phantom', 'finufft', 'ismrmrd', "
+             "'blochmap.service.reconstruct_command') if m in sys.modules))")
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    assert done.stdout.strip() == "[]"
