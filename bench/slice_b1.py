@@ -21,7 +21,8 @@ import time
 import numpy as np
 
 from blochmap.service.config import ReconConfig
-from blochmap.service.phantom import LinearB1, PhantomSpec, SequenceSpec, make_phantom, sine_flip_angles
+from blochmap.service.flip_angles import sine_flip_angles
+from blochmap.service.phantom import LinearB1, PhantomSpec, SequenceSpec, make_phantom
 from blochmap.service.reconstruct import reconstruct
 from blochmap.solver.parameters import Tissue
 from blochmap.solver.simulate import simulate
