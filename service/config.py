@@ -14,13 +14,17 @@ from blochmap.service.io.raw import read_toml
 REGULARIZATIONS = ("l2", "wavelet")
 INITS = ("default", "pixelwise")
 INNER_SOLVERS = ("auto", "cg", "fista")
+PRECONDITIONERS = ("auto", "none", "pixel")  #: of the inner CG (solver/preconditioner.py)
+DEFAULT_STEPS, B1_STEPS = 14, 20  #: Gauss–Newton steps without and with B1 estimated
 
 
 @dataclass(frozen=True)
 class ReconConfig:
     """Everything a reconstruction can be told (defaults work for the tube phantom)."""
 
-    steps: int = 14  #: Gauss–Newton steps
+    #: Gauss–Newton steps; None: 14, or 20 when B1 is estimated (its weak direction needs more
+    #: outer steps, docs/reconstruction.md "Preconditioner")
+    steps: int | None = None
     alpha0: float = 1.0  #: initial regularization α_0
     reduction: float = 3.0  #: α reduction factor R per Gauss–Newton step
     alpha_min: float = 1e-7  #: smallest α
@@ -34,6 +38,9 @@ class ReconConfig:
     cg_tolerance: float = 1e-10
     #: ε of the temporal subspace of the inner solver's JᴴJ (docs/reconstruction.md); 0: exact
     subspace_tolerance: float = 1e-3
+    #: preconditioner of the inner CG: "none", "pixel" (per-pixel block Jacobi of the maps) or
+    #: "auto" (pixel when B1 is estimated, none otherwise)
+    preconditioner: str = "auto"
     regularization: str = "l2"  #: "l2" (Tikhonov) or "wavelet" (joint l1-wavelet)
     wavelet_weight: float = 1.0  #: l1-wavelet weight relative to α_k
     smoothing: float = 0.1  #: μ of the high-frequency R1/R2 penalty (docs/reconstruction.md)
@@ -62,6 +69,8 @@ class ReconConfig:
                         "spokes_per_frame", "trs_per_frame", "virtual_coils", "slice_spins")
         for name in positive_int:
             value = getattr(self, name)
+            if name == "steps" and value is None:
+                continue
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise InputError(f"config: {name} must be a whole number >= 1, got {value!r}")
         for name in ("alpha0", "kss", "t1_init", "t2_init", "rtol"):
@@ -103,6 +112,9 @@ class ReconConfig:
                              f"got {self.inner_solver!r}")
         if self.inner_solver == "cg" and self.regularization != "l2":
             raise InputError("config: inner_solver 'cg' needs regularization 'l2'")
+        if self.preconditioner not in PRECONDITIONERS:
+            raise InputError(f"config: preconditioner must be one of {PRECONDITIONERS}, "
+                             f"got {self.preconditioner!r}")
         if self.init not in INITS:
             raise InputError(f"config: init must be one of {INITS}, got {self.init!r}")
         if self.estimate_b1 and self.b1_file:
@@ -111,6 +123,20 @@ class ReconConfig:
             if name not in ("R1", "R2", "M0", "B1") or not _number(value) or value <= 0:
                 raise InputError(f"config: scales.{name} must be a positive number for one of "
                                  "R1, R2, M0, B1")
+
+    @property
+    def gauss_newton_steps(self) -> int:
+        """The Gauss–Newton steps actually run (None resolved)."""
+        if self.steps is not None:
+            return self.steps
+        return B1_STEPS if self.estimate_b1 else DEFAULT_STEPS
+
+    @property
+    def inner_preconditioner(self) -> str:
+        """The CG preconditioner actually used ("auto" resolved)."""
+        if self.preconditioner != "auto":
+            return self.preconditioner
+        return "pixel" if self.estimate_b1 else "none"
 
     @property
     def solver(self) -> str:

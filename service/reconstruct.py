@@ -140,7 +140,7 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
         f"{frames.data.shape[1]} coils, {int(support.sum())} voxels in the support")
     problem = _problem(setup, frames, image_shape, support, config, data_scale, rng,
                        bloch_factory, b1_map, raw, normal_factory)
-    settings = IrgnmSettings(config.steps, config.alpha0, config.reduction, config.alpha_min,
+    settings = IrgnmSettings(config.gauss_newton_steps, config.alpha0, config.reduction, config.alpha_min,
                              config.first_inner, config.max_inner, config.power_iterations,
                              config.solver, config.cg_tolerance)
     x, reports = irgnm(problem, problem.initial_guess(), settings, rng,
@@ -187,7 +187,8 @@ def _problem(setup, frames, image_shape, support, config, data_scale, rng, bloch
         if config.refine_step else None,
         fourier_normal=None if normal_factory is None else normal_factory(fourier),
         subspace_tolerance=config.subspace_tolerance,
-        fixed_r2=None if Param.R2 in layout.maps else 1 / config.t2_init)
+        fixed_r2=None if Param.R2 in layout.maps else 1 / config.t2_init,
+        preconditioning=config.inner_preconditioner)
 
 
 def _progress(log, settings: IrgnmSettings, start: float, problem: MobaProblem):

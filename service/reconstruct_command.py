@@ -24,7 +24,8 @@ import sys
 from pathlib import Path
 
 from blochmap.service import io
-from blochmap.service.config import INITS, INNER_SOLVERS, REGULARIZATIONS, ReconConfig, load_config
+from blochmap.service.config import (INITS, INNER_SOLVERS, PRECONDITIONERS, REGULARIZATIONS, ReconConfig,
+                                     load_config)
 from blochmap.service.errors import InputError
 
 
@@ -56,13 +57,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 #: Config fields with a command-line option: (field, argparse keywords, help); the option is
 #: ``--field-name`` and the help ends with the field's default from ReconConfig.
 MODEL_OPTIONS = (
-    ("steps", {"type": int}, "Gauss-Newton steps"),
+    ("steps", {"type": int}, "Gauss-Newton steps; none given: 14, or 20 with --estimate-b1"),
     ("alpha0", {"type": float}, "initial regularization α_0"),
     ("reduction", {"type": float}, "α reduction per step"),
     ("max_inner", {"type": int}, "inner iteration cap"),
     ("cg_tolerance", {"type": float}, "CG stops at this relative residual (0 < t < 1)"),
     ("subspace_tolerance", {"type": float}, "temporal subspace of the inner solver's normal "
      "operator: worst relative residual of a voxel's frame curve, 0: exact"),
+    ("preconditioner", {"choices": PRECONDITIONERS}, "preconditioner of the inner CG; pixel: "
+     "per-pixel block Jacobi of the maps, auto: pixel with --estimate-b1, else none"),
     ("inner_solver", {"choices": INNER_SOLVERS},
      "solver of the linearized problems; auto: CG with l2, FISTA with wavelets"),
     ("regularization", {"choices": REGULARIZATIONS}, "map regularizer"),
@@ -90,8 +93,9 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("solver (override the config file; defaults in brackets)")
     defaults = ReconConfig()
     for field, keywords, text in MODEL_OPTIONS:
+        default = getattr(defaults, field)
         group.add_argument("--" + field.replace("_", "-"), **keywords,
-                           help=f"{text} [{getattr(defaults, field)}]")
+                           help=f"{text} [{'auto' if default is None else default}]")
 
 
 def config_from_args(args):

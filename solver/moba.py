@@ -31,6 +31,7 @@ from blochmap.solver.coils import SobolevWeighting, root_sum_of_squares
 from blochmap.solver.fourier import ToeplitzNormal
 from blochmap.solver.operators import LinearOperator, NonlinearOperator
 from blochmap.solver.parameters import Param
+from blochmap.solver.preconditioner import PixelPreconditioner, point_energy
 from blochmap.solver.proximal import joint_wavelet_shrink
 from blochmap.solver.subspace import SubspaceOperator, subspace_normal
 
@@ -40,6 +41,7 @@ BOUNDS = {Param.R1: (1 / 20.0, 1 / 0.005), Param.R2: (1 / 20.0, 1 / 0.001),
 #: Initial values used when no better initial guess is given (T1 1 s, T2 0.1 s, B1 1).
 DEFAULT_INITIAL = {Param.R1: 1.0, Param.R2: 10.0, Param.M0: 1.0, Param.B1: 1.0}
 REGULARIZERS = ("l2", "wavelet")
+PRECONDITIONERS = ("none", "pixel")
 
 
 @dataclass(frozen=True)
@@ -166,8 +168,14 @@ class MobaProblem:
                  fixed_b1: np.ndarray | None = None, manual_scales: dict | None = None,
                  fourier_scale: float = 1.0, support_refinement: tuple | None = None,
                  fourier_normal: LinearOperator | None = None, subspace_tolerance: float = 0.0,
-                 fixed_r2: np.ndarray | None = None):
+                 fixed_r2: np.ndarray | None = None, preconditioning: str = "none"):
         self.bloch = bloch
+        if preconditioning not in PRECONDITIONERS:
+            raise ValueError(f"unknown preconditioner {preconditioning!r}; choose one of "
+                             f"{PRECONDITIONERS}")
+        #: CG preconditioner: "none" or "pixel" (solver/preconditioner.py)
+        self.preconditioning = preconditioning
+        self._point_energy = None
         #: ε of the temporal-subspace JᴴJ of the inner solver (solver/subspace.py); 0: exact
         self.subspace_tolerance = float(subspace_tolerance)
         self.fourier = fourier
@@ -245,6 +253,14 @@ class MobaProblem:
         return MobaOperator(self, self.scales, self.support)
 
     # -- IRGNM interface --------------------------------------------------------------------
+    def preconditioner(self, derivative: "_Derivative", alpha: float):
+        """M⁻¹ of the pixel block-Jacobi preconditioner at this step, or None ("none")."""
+        if self.preconditioning == "none":
+            return None
+        if self._point_energy is None:
+            self._point_energy = point_energy(self.fourier, self.fourier_scale)
+        return PixelPreconditioner(self, derivative, alpha, self._point_energy)
+
     @property
     def penalty_norm(self) -> float:
         """A bound of ‖μ Hᴴ W H‖ (added to the Lipschitz constant of FISTA)."""

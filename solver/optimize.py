@@ -12,7 +12,8 @@ The algorithms never see MRI: a *problem* supplies
 * ``l2_mask``: broadcastable 0/1 weights Q of the components under Tikhonov regularization;
 * ``prox(z, step, alpha) -> z``: prox of the non-smooth part (wavelets, bounds) at step size;
 * ``penalty``: the gradient z ↦ P z of a fixed quadratic penalty ½ zᴴPz (not reduced with
-  α), or None; ``penalty_norm``: ‖P‖ (0 without one).
+  α), or None; ``penalty_norm``: ‖P‖ (0 without one);
+* optionally ``preconditioner(J, alpha)``: z ↦ M⁻¹z for CG at this step, or None.
 
 Each Gauss–Newton step k solves
   min_z ½‖J(z − x_k) − (y − F(x_k))‖² + α_k/2‖Q(z − x_ref)‖² + g_k(z)
@@ -122,13 +123,13 @@ def _no_penalty(z):
 
 def solve_linearized(J, rhs_residual, x, reference, l2_mask, alpha, iterations, prox,
                      power_iterations, rng, penalty=None, penalty_norm=0.0,
-                     tolerance=None) -> tuple:
+                     tolerance=None, preconditioner=None) -> tuple:
     """FISTA on the regularized linearized problem of one Gauss–Newton step; returns
     (z, iterations done = ``iterations``).
 
     ``penalty(z)`` is the gradient of a fixed quadratic penalty (part of the objective, not
-    reduced with α) and ``penalty_norm`` its operator norm; ``tolerance`` is unused (FISTA
-    does every iteration)."""
+    reduced with α) and ``penalty_norm`` its operator norm; ``tolerance`` and
+    ``preconditioner`` are unused (FISTA does every iteration)."""
     normal = J.normal()
     b = J.adjoint(rhs_residual)
     penalty = penalty or _no_penalty
@@ -150,12 +151,16 @@ def conjugate_gradient(apply, b: np.ndarray, iterations: int, tolerance: float =
 
 
 def conjugate_gradient_counted(apply, b: np.ndarray, iterations: int,
-                               tolerance: float = 1e-10) -> tuple:
+                               tolerance: float = 1e-10, preconditioner=None) -> tuple:
     """:func:`conjugate_gradient` that also returns how many iterations it did (at most
-    ``iterations``; fewer when ‖r‖ ≤ tolerance·‖b‖ earlier)."""
+    ``iterations``; fewer when ‖r‖ ≤ tolerance·‖b‖ earlier).  ``preconditioner(r)`` = M⁻¹r
+    for a Hermitian positive definite M makes it preconditioned CG (the same solution)."""
+    precondition = preconditioner or (lambda v: v)
     x = np.zeros_like(b)
     r = b.copy()
-    p = r.copy()
+    z = precondition(r)
+    p = z.copy()
+    rz = np.vdot(r, z).real
     rr = np.vdot(r, r).real
     stop = tolerance ** 2 * rr
     done = 0
@@ -163,31 +168,35 @@ def conjugate_gradient_counted(apply, b: np.ndarray, iterations: int,
         if rr <= stop or done == iterations:
             break
         ap = apply(p)
-        step = rr / np.vdot(p, ap).real
+        step = rz / np.vdot(p, ap).real
         x += step * p
         r -= step * ap
-        rr_next = np.vdot(r, r).real
-        p = r + (rr_next / rr) * p
-        rr = rr_next
+        rr = np.vdot(r, r).real
+        z = precondition(r) if preconditioner else r
+        rz_next = np.vdot(r, z).real
+        p = z + (rz_next / rz) * p
+        rz = rz_next
     return x, done
 
 
 def solve_linearized_cg(J, rhs_residual, x, reference, l2_mask, alpha, iterations, prox,
                         power_iterations, rng, penalty=None, penalty_norm=0.0,
-                        tolerance: float = 1e-10) -> tuple:
+                        tolerance: float = 1e-10, preconditioner=None) -> tuple:
     """CG on (JᴴJ + αQ + P)·dx = Jᴴr + αQ(x_ref − x) − P x, then the prox at step 0 (bounds);
     returns (z, CG iterations done).
 
     For purely quadratic (Tikhonov) regularization; much faster than FISTA on the
     ill-conditioned Bloch parameter couplings.  P is the fixed penalty (``penalty(v)`` = P v).
-    CG stops early when its residual falls below ``tolerance`` × the right-hand side's.
+    CG stops early when its residual falls below ``tolerance`` × the right-hand side's;
+    ``preconditioner`` (z ↦ M⁻¹z or None) makes it preconditioned CG.
     ``power_iterations``/``rng``/``penalty_norm`` are unused.
     """
     normal = J.normal()
     penalty = penalty or _no_penalty
     b = J.adjoint(rhs_residual) + alpha * l2_mask * (reference - x) - penalty(x)
     dx, done = conjugate_gradient_counted(
-        lambda v: normal(v) + alpha * l2_mask * v + penalty(v), b, iterations, tolerance)
+        lambda v: normal(v) + alpha * l2_mask * v + penalty(v), b, iterations, tolerance,
+        preconditioner)
     return prox(x + dx, 0.0, alpha), done
 
 
@@ -205,9 +214,13 @@ def irgnm(problem, x0: np.ndarray, settings: IrgnmSettings, rng: np.random.Gener
         linearized = time.perf_counter()
         alpha = settings.alpha(step)
         inner = INNER_SOLVERS[settings.inner_solver]
+        preconditioner = None
+        if settings.inner_solver == "cg" and hasattr(problem, "preconditioner"):
+            preconditioner = problem.preconditioner(J, alpha)
         x, done = inner(J, residual, x, problem.reference, problem.l2_mask, alpha,
                         settings.inner(step), problem.prox, settings.power_iterations, rng,
-                        problem.penalty, problem.penalty_norm, settings.cg_tolerance)
+                        problem.penalty, problem.penalty_norm, settings.cg_tolerance,
+                        preconditioner)
         end = time.perf_counter()
         report = StepReport(step, alpha, float(np.linalg.norm(residual)),
                             done, end - start,

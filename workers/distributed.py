@@ -79,6 +79,7 @@ class DistributedSensitivities:
 
     def __init__(self, model: "DistributedBlochModel", generation: int):
         self.model, self.generation = model, generation
+        self._gathered = None
 
     def _current(self) -> "DistributedBlochModel":
         if self.model.generation != self.generation:
@@ -99,8 +100,12 @@ class DistributedSensitivities:
         return self._current().column_norms(weights)
 
     def frame_sensitivities(self) -> np.ndarray:
-        """All ∂s_f/∂p (n_params, F, V), gathered from the ranks."""
-        return self._current().frame_sensitivities()
+        """All ∂s_f/∂p (n_params, F, V), gathered from the ranks once (the subspace and the
+        preconditioner of a Gauss–Newton step both use them)."""
+        model = self._current()
+        if self._gathered is None:
+            self._gathered = model.frame_sensitivities()
+        return self._gathered
 
 
 class DistributedBlochModel:

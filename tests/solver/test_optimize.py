@@ -13,7 +13,8 @@ from helpers.messages import assert_readable
 
 from blochmap.solver.operators import LinearOperator, NonlinearOperator
 from blochmap.solver.optimize import (INNER_SOLVERS, Fista, IrgnmSettings, StepReport,
-                                      conjugate_gradient, irgnm, largest_eigenvalue,
+                                      conjugate_gradient, conjugate_gradient_counted, irgnm,
+                                      largest_eigenvalue,
                                       solve_linearized, solve_linearized_cg)
 
 
@@ -126,6 +127,29 @@ def test_conjugate_gradient_stops_at_its_tolerance_and_starts_from_zero():
     def refuse(v):
         raise AssertionError("no product is needed for b = 0")
     assert np.array_equal(conjugate_gradient(refuse, np.zeros(5, complex), 10), np.zeros(5))
+
+
+def test_preconditioned_cg_reaches_the_same_solution_in_fewer_iterations():
+    """PCG with M = the block diagonal of an ill-conditioned Hermitian matrix (2 × 2 blocks of
+    eigenvalues 1e-3 … 1e3, weakly coupled): the same solution, far fewer products."""
+    rng = np.random.default_rng(4)
+    n = 40
+    blocks = [hermitian_positive(rng, 2, np.array([1.0, 1e-3]) * 10.0 ** rng.uniform(0, 3))
+              for _ in range(n // 2)]
+    diagonal = np.zeros((n, n), complex)
+    for i, block in enumerate(blocks):
+        diagonal[2 * i: 2 * i + 2, 2 * i: 2 * i + 2] = block
+    coupling = hermitian_positive(rng, n, np.geomspace(1e-4, 1e-2, n))
+    matrix = diagonal + coupling
+    inverse = np.linalg.inv(diagonal)
+    b = complex_normal(rng, n)
+    plain, plain_done = conjugate_gradient_counted(lambda v: matrix @ v, b, 2000, 1e-10)
+    pcg, pcg_done = conjugate_gradient_counted(lambda v: matrix @ v, b, 2000, 1e-10,
+                                               lambda r: inverse @ r)
+    exact = np.linalg.solve(matrix, b)
+    for x in (plain, pcg):
+        np.testing.assert_allclose(x, exact, rtol=0, atol=1e-6 * np.abs(exact).max())
+    assert pcg_done < plain_done / 3, (pcg_done, plain_done)
 
 
 def test_power_iteration_finds_the_largest_eigenvalue():
