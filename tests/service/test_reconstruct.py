@@ -138,7 +138,9 @@ def test_b1_map_is_estimated_from_a_variable_flip_angle_train():
     IR-bSSFP cannot tell B1 from T2 (docs/reconstruction.md); a train of 50-TR plateaus
     45° + 25°·sin(2π n/300) encodes it.  Phantom with B1 = 1 + 2/m·x (0.91 … 1.09 over the
     tubes), single shot, 600 TRs: the estimated B1 is within 5 % in every tube and T1/T2 within
-    5 %/10 % (measured 3.4 %, 3.1 %, 8.2 %), where B1 fixed at 1 leaves T2 errors of 21 %."""
+    5 %/10 % (measured 3.3 %, 3.6 %, 5.9 % with the preconditioned CG and 20 steps B1
+    estimation gets by default; 3.4 %, 3.1 %, 8.2 % before), where B1 fixed at 1 leaves T2
+    errors of 21 %."""
     from blochmap.service.flip_angles import sine_flip_angles
     from blochmap.service.phantom import LinearB1
 
