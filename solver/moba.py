@@ -31,7 +31,7 @@ from blochmap.solver.coils import SobolevWeighting, root_sum_of_squares
 from blochmap.solver.fourier import ToeplitzNormal
 from blochmap.solver.operators import LinearOperator, NonlinearOperator
 from blochmap.solver.parameters import Param
-from blochmap.solver.preconditioner import PixelPreconditioner, point_energy
+from blochmap.solver.preconditioner import PixelPreconditioner, penalty_diagonal, point_energy
 from blochmap.solver.proximal import joint_wavelet_shrink
 from blochmap.solver.subspace import SubspaceOperator, subspace_normal
 
@@ -273,6 +273,14 @@ class MobaProblem:
         high-frequency penalty (W of the current Gauss–Newton step); None when it is switched
         off (μ = 0)."""
         return self._penalty_gradient if self.regularization.smoothing else None
+
+    def penalty_diagonal(self) -> dict:
+        """{row: diagonal image} of the penalty operator (μ Hᴴ W H on its rows; {} when off)."""
+        if self.penalty is None:
+            return {}
+        diagonal = self.regularization.smoothing * penalty_diagonal(self._penalty_filter,
+                                                                    self._penalty_pixels)
+        return dict(zip(self._penalty_rows, diagonal))
 
     def _high_pass(self, maps: np.ndarray) -> np.ndarray:
         """H applied to each map (the filter is real and even, so H = Hᴴ)."""

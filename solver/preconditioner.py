@@ -69,13 +69,10 @@ class PixelPreconditioner:
         mask = problem.l2_mask.reshape(-1)
         for i, row in enumerate(self.rows):
             blocks[:, i, i] += alpha * mask[row]
-        if problem.penalty is not None:
-            diagonal = problem.regularization.smoothing * penalty_diagonal(
-                problem._penalty_filter, problem._penalty_pixels)
-            for weights, row in zip(diagonal, problem._penalty_rows):
-                if row in self.rows:
-                    i = self.rows.index(row)
-                    blocks[:, i, i] += weights.reshape(-1)
+        for row, weights in problem.penalty_diagonal().items():
+            if row in self.rows:
+                i = self.rows.index(row)
+                blocks[:, i, i] += weights.reshape(-1)
         self.inverse = np.linalg.inv(blocks)  # (pixels, P', P')
         mean_diagonal = np.einsum("vii->v", blocks_support).real / n
         self.gamma = float(np.median(mean_diagonal)) + alpha if mean_diagonal.size else 1.0

@@ -8,6 +8,10 @@ Two paths that agree to integration accuracy:
   per-voxel matrix products for every TR.
 * ``"direct"`` (path a): the augmented state is integrated with CVODE through every block.
 
+Without off-resonance and with every pulse along ±x the reuse path keeps only the (y, z) plane
+of every group (docs/physics.md, "The (y, z) plane form").  :func:`simulate` returns the whole
+result; :func:`simulate_tiles` yields it tile by tile in one reused buffer (bounded memory).
+
 Signals are Mx + i·My; sensitivities are derivatives of the complex signal with respect to R1
 [s], R2 [s], M0 and B1, stacked in :class:`blochmap.solver.parameters.Param` order.
 """
