@@ -174,10 +174,9 @@ def run(args) -> int:
     from blochmap.service.io.simulation import simulation_writer
 
     start = time.perf_counter()
-    tiles = simulate_tiles(sequence, tissue, path=args.path, profile=profile,
-                           tile_size=_tile_size(sequence.n_readouts))
-    with simulation_writer(args.output, shape, attrs) as writer:
-        for part, result in tiles:
+    with simulation_writer(args.output, shape, attrs) as writer:  # a bad path fails first
+        for part, result in simulate_tiles(sequence, tissue, path=args.path, profile=profile,
+                                           tile_size=_tile_size(sequence.n_readouts)):
             writer.write(part, result.signal, result.sensitivities())
             print(f"simulate: {part.stop}/{tissue.size} voxels, "
                   f"{time.perf_counter() - start:.1f} s", file=sys.stderr)
