@@ -44,6 +44,8 @@ def result_attributes(results: list[Reconstruction], config, raw, seconds: float
             "receiver_phase": conventions[0] if len(conventions) == 1 else ",".join(conventions),
             "prewhitened": bool(all(result.prewhitened for result in results)),
             "converged": bool(all(result.converged for result in results)),
+            "gauss_newton_steps": int(config.gauss_newton_steps),
+            "preconditioner": config.inner_preconditioner,
             "n_slices": len(results), "slice_indices": np.asarray(raw.slice_indices, np.int64)}
 
 

@@ -254,6 +254,7 @@ def test_a_wrong_receiver_phase_does_not_converge_and_says_so(tmp_path):
     attrs = io.read_maps_attributes(tmp_path / "maps.h5")
     assert attrs["converged"] is False or attrs["converged"] == np.False_
     assert attrs["receiver_phase"] == "fixed"
+    assert attrs["gauss_newton_steps"] == 4 and attrs["preconditioner"] == "none"
 
 
 # --- noise prewhitening --------------------------------------------------------------------------
