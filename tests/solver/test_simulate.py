@@ -250,14 +250,17 @@ def test_plane_form_is_used_exactly_where_the_plane_is_invariant():
     assert not simulate_module._stays_in_plane(sequences["phase-cycled-bssfp"], on)
 
 
-def test_tiles_stream_the_same_result_as_simulate():
-    """simulate_tiles: the tiles of simulate(tile_size=2), M0 scaling included, in one reused
-    buffer (each tile used before the next is taken)."""
+@pytest.mark.parametrize("profile", [None, SliceProfile.from_pulse(SINC, 3, 5e-3)],
+                         ids=["no-profile", "slice-profile"])
+def test_tiles_stream_the_same_result_as_simulate(profile):
+    """simulate_tiles: the tiles of simulate(tile_size=2 voxels' spins), M0 scaling included, in
+    one reused buffer (each tile used before the next is taken)."""
     sequence = protocols.ir_bssfp(TR, TE, FLIP, 30, SINC)
     tissue = tissue_of(VOXELS + ON_RESONANCE, m0=np.array([1.0, 2.0, 0.5, 1.5, 3.0]))
-    whole = simulate(sequence, tissue, tile_size=2)
+    spins = 2 * (profile.size if profile else 1)
+    whole = simulate(sequence, tissue, profile=profile, tile_size=spins)
     seen = []
-    for part, result in simulate_tiles(sequence, tissue, tile_size=2):
+    for part, result in simulate_tiles(sequence, tissue, profile=profile, tile_size=spins):
         np.testing.assert_array_equal(result.signal, whole.signal[part])
         np.testing.assert_array_equal(result.sensitivity, whole.sensitivity[:, part])
         seen.append((part.start, part.stop))
