@@ -30,11 +30,16 @@ def write_simulation(path: str | os.PathLike, signal: Any, sensitivities: Mappin
     signal = np.asarray(signal)
     if not np.iscomplexobj(signal) or signal.ndim != 3:
         raise ValueError(f"signal must be complex (n_t1, n_t2, n_repetitions), got {signal.dtype} {signal.shape}")
+    if set(sensitivities) != set(SENSITIVITY_UNITS):
+        raise ValueError(f"sensitivities must be exactly {sorted(SENSITIVITY_UNITS)}, got {sorted(sensitivities)}")
+    arrays = {name: np.asarray(values) for name, values in sensitivities.items()}
+    wrong = [name for name, array in arrays.items() if array.shape != signal.shape]
+    if wrong:
+        raise ValueError(f"sensitivities {', '.join(wrong)} do not have the signal's shape {signal.shape}")
     flat = signal.shape[0] * signal.shape[1]
     with simulation_writer(path, signal.shape, attrs) as writer:
         writer.write(slice(0, flat), signal.reshape(flat, -1),
-                     {name: np.asarray(values).reshape(flat, -1) if np.shape(values) == signal.shape
-                      else np.asarray(values) for name, values in sensitivities.items()})
+                     {name: array.reshape(flat, -1) for name, array in arrays.items()})
 
 
 class SimulationWriter:
