@@ -204,21 +204,25 @@ def test_shaped_pulse_matches_rastered_exact_pulse(sinc_propagator):
         assert np.allclose(affine_part(sinc_propagator, v), reference, rtol=0, atol=1e-6)
 
 
-def test_shaped_pulse_propagator_equals_direct_integration(sinc_propagator):
-    """T·ŷ equals integrating the whole augmented state (M and arbitrary S_p) through the
-    pulse with source weight 1: the four-column propagator reproduces any initial state."""
-    rng = np.random.default_rng(2)
-    n = len(VOXELS)
-    tissue = tissue_of(VOXELS)
+def assert_reproduces_direct_integration(propagator, voxels, flip, seed):
+    """T·ŷ equals integrating the whole augmented state (M and arbitrary S_p, x components
+    included) through the pulse with source weight 1: the propagator reproduces any state."""
+    rng = np.random.default_rng(seed)
+    tissue = tissue_of(voxels)
+    n = tissue.size
     start = rng.standard_normal((bloch.STATE_SIZE, n))
-    flip = np.radians(90.0)
     data = BlockField(tissue.r1, tissue.r2, tissue.b1, tissue.off_resonance, weight=1.0,
                       omega1=lambda t: SINC.amplitude_at(t, flip), phase=0.0,
                       shape=(bloch.N_GROUPS, 3, n))
     direct = TIGHT.integrate(data, start.reshape(data.shape), SINC.duration)
-    through = propagators.apply(sinc_propagator, np.vstack([start, np.ones((1, n))]))
+    through = propagators.apply(propagator, np.vstack([start, np.ones((1, n))]))
     assert np.max(np.abs(through[:12] - direct.reshape(12, n))) < 1e-9
     assert np.allclose(through[ONE], 1.0)
+
+
+def test_shaped_pulse_propagator_equals_direct_integration(sinc_propagator):
+    """Four integrated columns (VOXELS have off-resonance)."""
+    assert_reproduces_direct_integration(sinc_propagator, VOXELS, np.radians(90.0), 2)
 
 
 def test_shaped_pulse_sensitivities_match_finite_differences():
@@ -306,19 +310,11 @@ def test_plane_shaped_pulse_matches_rastered_exact_pulse():
 
 
 def test_plane_shaped_pulse_reproduces_full_integration_of_any_state():
-    """The plane-form propagator, x column and all sensitivity blocks included, against CVODE
-    through the full 12-component state from random starts (x components non-zero)."""
-    rng = np.random.default_rng(5)
-    tissue = tissue_of(ON_RESONANCE)
-    n, flip = tissue.size, np.radians(70.0)
-    propagator = propagators.shaped_pulse(tissue, RFPulse(flip, 0.0, SINC), TIGHT)
-    start = rng.standard_normal((bloch.STATE_SIZE, n))
-    data = BlockField(tissue.r1, tissue.r2, tissue.b1, tissue.off_resonance, weight=1.0,
-                      omega1=lambda t: SINC.amplitude_at(t, flip), phase=0.0,
-                      shape=(bloch.N_GROUPS, 3, n))
-    direct = TIGHT.integrate(data, start.reshape(data.shape), SINC.duration)
-    through = propagators.apply(propagator, np.vstack([start, np.ones((1, n))]))
-    assert np.max(np.abs(through[:12] - direct.reshape(12, n))) < 1e-9
+    """The plane-form propagator (three columns in the (y, z) plane, the x column exact) against
+    CVODE through the full 12-component state."""
+    flip = np.radians(70.0)
+    propagator = propagators.shaped_pulse(tissue_of(ON_RESONANCE), RFPulse(flip, 0.0, SINC), TIGHT)
+    assert_reproduces_direct_integration(propagator, ON_RESONANCE, flip, 5)
 
 
 @pytest.mark.parametrize("phase", [0.0, np.pi])
