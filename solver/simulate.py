@@ -174,12 +174,10 @@ def _equilibrium(n_voxels: int) -> np.ndarray:
     return state
 
 
-def _stays_in_plane(sequence: Sequence, tissue: Tissue) -> bool:
+def _stays_in_plane(plan: "_Plan", tissue: Tissue) -> bool:
     """True when every block keeps the (y, z) plane invariant: no off-resonance and every RF
     pulse along ±x (ideal inversion about x and spoiling keep it too)."""
-    return not np.any(tissue.off_resonance) and all(
-        propagators.along_x(block.phase) for block in sequence.blocks
-        if isinstance(block, RFPulse))
+    return plan.pulses_along_x and not np.any(tissue.off_resonance)
 
 
 class _PropagatorCache:
@@ -255,6 +253,7 @@ class _Plan:
     order: tuple  #: index into ``segments`` of the blocks before each readout
     repeated: tuple  #: per distinct segment: does it occur more than once?
     single_pulses: frozenset  #: (flip angle, shape) of shaped pulses that occur once
+    pulses_along_x: bool  #: every RF pulse at phase 0 or π (the plane form may apply)
 
     @classmethod
     def of(cls, sequence: Sequence) -> "_Plan":
@@ -263,7 +262,9 @@ class _Plan:
         uses = Counter(order)
         pulses = Counter((b.flip_angle, b.shape) for b in sequence.blocks if _is_shaped(b))
         return cls(tuple(index), order, tuple(uses[k] > 1 for k in range(len(index))),
-                   frozenset(key for key, count in pulses.items() if count == 1))
+                   frozenset(key for key, count in pulses.items() if count == 1),
+                   all(propagators.along_x(b.phase) for b in sequence.blocks
+                       if isinstance(b, RFPulse)))
 
 
 def _reuse(sequence: Sequence, tissue: Tissue, integrator: BlockIntegrator, targets,
@@ -274,7 +275,7 @@ def _reuse(sequence: Sequence, tissue: Tissue, integrator: BlockIntegrator, targ
     in the 9-row plane form.  Writes Mx + i·My of each group into ``targets`` (4 zeroed (V, n)
     complex arrays, group order)."""
     plan = plan or _Plan.of(sequence)
-    plane = _stays_in_plane(sequence, tissue)
+    plane = _stays_in_plane(plan, tissue)
     cache = _PropagatorCache(tissue, integrator, plane)
     state = _equilibrium(tissue.size)
     if plane:

@@ -243,11 +243,14 @@ def test_direct_and_reuse_paths_agree(name, voxels):
 
 def test_plane_form_is_used_exactly_where_the_plane_is_invariant():
     sequences = path_sequences()
+
+    def plan_of(name):
+        return simulate_module._Plan.of(sequences[name])
     on, off = tissue_of(ON_RESONANCE), tissue_of(VOXELS[:2])
-    assert simulate_module._stays_in_plane(sequences["ir-bssfp-sinc"], on)
-    assert simulate_module._stays_in_plane(sequences["variable-flip-train"], on)
-    assert not simulate_module._stays_in_plane(sequences["ir-bssfp-sinc"], off)
-    assert not simulate_module._stays_in_plane(sequences["phase-cycled-bssfp"], on)
+    assert simulate_module._stays_in_plane(plan_of("ir-bssfp-sinc"), on)
+    assert simulate_module._stays_in_plane(plan_of("variable-flip-train"), on)
+    assert not simulate_module._stays_in_plane(plan_of("ir-bssfp-sinc"), off)
+    assert not simulate_module._stays_in_plane(plan_of("phase-cycled-bssfp"), on)
 
 
 @pytest.mark.parametrize("profile", [None, SliceProfile.from_pulse(SINC, 3, 5e-3)],
