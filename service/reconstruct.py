@@ -148,6 +148,8 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     support = problem.support
     maps = _output_maps(problem, x, support, data_scale)
     problem.bloch.close()
+    for part in (problem.fourier, problem.fourier_normal):  # MPI blocks on the workers
+        getattr(part, "close", lambda: None)()
     result = Reconstruction(maps, reports, support, time.perf_counter() - start,
                             decision.convention, whitening is not None)
     if not result.converged:
@@ -175,6 +177,9 @@ def _problem(setup, frames, image_shape, support, config, data_scale, rng, bloch
     data = frames.data * data_scale
     if isinstance(fourier, WeightedNUFFT):
         data = fourier.weight_data(data)
+    fourier_normal = None if normal_factory is None else normal_factory(fourier)
+    if hasattr(fourier_normal, "split_fourier"):  # the per-step NUFFTs by frames, like FᴴF
+        fourier = fourier_normal.split_fourier(fourier)
     return MobaProblem(
         bloch_factory(setup), fourier, data,
         support, SobolevWeighting((n_coils, *image_shape)), layout, initial,
@@ -185,7 +190,7 @@ def _problem(setup, frames, image_shape, support, config, data_scale, rng, bloch
         fourier_scale=fourier_normalisation(frames, image_shape, rng),
         support_refinement=(config.refine_step, config.refine_threshold)
         if config.refine_step else None,
-        fourier_normal=None if normal_factory is None else normal_factory(fourier),
+        fourier_normal=fourier_normal,
         subspace_tolerance=config.subspace_tolerance,
         fixed_r2=None if Param.R2 in layout.maps else 1 / config.t2_init,
         preconditioning=config.inner_preconditioner)

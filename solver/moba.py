@@ -24,6 +24,7 @@ from abc import abstractmethod
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.fft
 from scipy import ndimage
 
 from blochmap.solver.bloch_model import BlochModel
@@ -108,6 +109,38 @@ def high_frequency_weights(shape) -> np.ndarray:
     ky = np.fft.fftfreq(shape[0])[:, None]
     kx = np.fft.fftfreq(shape[1])[None, :]
     return ((kx ** 2 + ky ** 2) / 0.25) ** 4
+
+
+def high_pass(maps: np.ndarray, filter_: np.ndarray) -> np.ndarray:
+    """H applied to each map (..., ny, nx) for the real, even filter ``filter_`` on the FFT grid
+    (so H = Hᴴ)."""
+    spectrum = scipy.fft.fft2(maps, norm="ortho")
+    spectrum *= filter_
+    return scipy.fft.ifft2(spectrum, norm="ortho", overwrite_x=True)
+
+
+@dataclass(frozen=True)
+class HighFrequencyPenalty:
+    """P: x ↦ μ Hᴴ W H x on the rows ``rows`` of x (zero elsewhere), the gradient of the
+    high-frequency penalty μ/2 Σ_p ‖W_p^½ H x̃_p‖² (:func:`high_frequency_weights`; ``pixels``
+    W per row, ``filter_`` √|H|²).  Plain data, so an MPI rank can apply its share of the rows
+    (:meth:`rows_gradient`)."""
+
+    rows: tuple
+    filter_: np.ndarray
+    pixels: np.ndarray
+    smoothing: float
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        out = np.zeros_like(x)
+        out[list(self.rows)] = self.rows_gradient(x, range(len(self.rows)))
+        return out
+
+    def rows_gradient(self, x: np.ndarray, which) -> np.ndarray:
+        """(P x)[rows[i]] for i in ``which`` from x (at least the map rows), (len(which), ny, nx)."""
+        which = list(which)
+        weighted = self.pixels[which] * high_pass(x[[self.rows[i] for i in which]], self.filter_)
+        return self.smoothing * high_pass(weighted, self.filter_)
 
 
 class PointwiseDerivative:
@@ -212,8 +245,8 @@ class MobaProblem:
         self._wavelet_rows = [self.layout.row(p) for p in layout.maps if p not in self.transforms]
         if regularization.kind == "wavelet":
             self.l2_mask[self._wavelet_rows] = 0.0
-        self._penalty_rows = [self.layout.row(p) for p in layout.ode_parameters
-                              if p not in self.transforms]
+        self._penalty_rows = tuple(self.layout.row(p) for p in layout.ode_parameters
+                                   if p not in self.transforms)
         self._penalty_filter = np.sqrt(high_frequency_weights(self.image_shape))
         #: pixel weights of the edge-preserving penalty per penalised row (1: quadratic)
         self._penalty_pixels = np.ones((len(self._penalty_rows), *self.image_shape))
@@ -268,11 +301,14 @@ class MobaProblem:
                      * self._penalty_pixels.max(initial=1.0))
 
     @property
-    def penalty(self):
+    def penalty(self) -> "HighFrequencyPenalty | None":
         """x ↦ μ Hᴴ W H x on the R1/R2 rows (zero elsewhere), the gradient of the
         high-frequency penalty (W of the current Gauss–Newton step); None when it is switched
         off (μ = 0)."""
-        return self._penalty_gradient if self.regularization.smoothing else None
+        if not self.regularization.smoothing:
+            return None
+        return HighFrequencyPenalty(self._penalty_rows, self._penalty_filter,
+                                    self._penalty_pixels, self.regularization.smoothing)
 
     def penalty_diagonal(self) -> dict:
         """{row: diagonal image} of the penalty operator (μ Hᴴ W H on its rows; {} when off)."""
@@ -284,14 +320,7 @@ class MobaProblem:
 
     def _high_pass(self, maps: np.ndarray) -> np.ndarray:
         """H applied to each map (the filter is real and even, so H = Hᴴ)."""
-        return np.fft.ifft2(np.fft.fft2(maps, norm="ortho") * self._penalty_filter, norm="ortho")
-
-    def _penalty_gradient(self, x: np.ndarray) -> np.ndarray:
-        out = np.zeros_like(x)
-        rows = self._penalty_rows
-        weighted = self._penalty_pixels * self._high_pass(x[rows])
-        out[rows] = self.regularization.smoothing * self._high_pass(weighted)
-        return out
+        return high_pass(maps, self._penalty_filter)
 
     def _reweight_penalty(self, x: np.ndarray) -> None:
         """Pixel weights w = 1/√(1 + |H g_p|²/δ_p²) of the edge-preserving penalty at x, with g_p
@@ -423,6 +452,40 @@ def hermitian_part(coefficients: np.ndarray) -> np.ndarray:
     return (coefficients + np.conj(flipped)) / 2
 
 
+@dataclass(frozen=True)
+class MapRows:
+    """The map rows of an unknown at one scaling and support: their pointwise directions (the
+    scales s_p and the transforms, e.g. B1's smooth basis, applied; restricted to the support)
+    and the adjoint, from pointwise gradients back to rows.  Plain data, so MPI ranks holding a
+    share of the coils can form the directions of the replicated map rows themselves."""
+
+    layout: MapLayout
+    scales: np.ndarray
+    support: np.ndarray
+    transforms: dict
+
+    def directions(self, maps: np.ndarray) -> tuple:
+        """Map rows (n_maps, ny, nx) → (ODE directions (P, V), dM0 (V))."""
+        layout, support = self.layout, self.support
+        scaled = maps * self.scales[:, None, None]
+        for param, transform in self.transforms.items():
+            scaled[layout.row(param)] = transform(scaled[layout.row(param)])
+        direction = np.stack([scaled[layout.row(q)][support] for q in layout.ode_parameters])
+        return direction, scaled[layout.row(Param.M0)][support]
+
+    def gather(self, gradients, m0_gradient) -> np.ndarray:
+        """Adjoint of :meth:`directions`: (ODE gradients (P, V), M0 gradient (V)) → map rows."""
+        layout, support = self.layout, self.support
+        out = np.zeros((layout.size, *support.shape), complex)
+        out[layout.row(Param.M0)][support] = m0_gradient
+        for param, values in zip(layout.ode_parameters, gradients):
+            out[layout.row(param)][support] = values
+        for param, transform in self.transforms.items():
+            out[layout.row(param)] = transform.adjoint(out[layout.row(param)])
+        out *= self.scales[:, None, None]
+        return out
+
+
 class _Derivative(LinearOperator):
     """J = c_F·F∘D of ``operator`` (a :class:`MobaOperator`: its scaling and support) at one
     point; D (:class:`PointwiseDerivative`) maps the pointwise parts of (dmaps, dĉ) to coil
@@ -432,6 +495,9 @@ class _Derivative(LinearOperator):
         super().__init__(operator.ishape, operator.oshape)
         self.operator = operator
         self.pointwise = pointwise
+        #: the map rows' part of D and Dᴴ (plain data: MPI ranks get a copy)
+        self.map_rows = MapRows(operator.layout, operator.scales, operator.support,
+                                dict(operator.transforms))
         self._fourier_normal = operator.fourier_normal
         self._normal = None
 
@@ -446,13 +512,7 @@ class _Derivative(LinearOperator):
 
     def map_directions(self, dx: np.ndarray):
         """The maps' pointwise parts of dx: ODE directions (P, V) and dM0 (V)."""
-        p = self.operator
-        layout, support = p.layout, p.support
-        scaled = dx[: layout.size] * p.scales[:, None, None]
-        for param, transform in p.transforms.items():
-            scaled[layout.row(param)] = transform(scaled[layout.row(param)])
-        direction = np.stack([scaled[layout.row(q)][support] for q in layout.ode_parameters])
-        return direction, scaled[layout.row(Param.M0)][support]
+        return self.map_rows.directions(dx[: self.operator.layout.size])
 
     def coil_rows(self, x: np.ndarray) -> np.ndarray:
         """The coil coefficients ĉ (C, ny, nx) of an unknown-shaped array."""
@@ -474,16 +534,9 @@ class _Derivative(LinearOperator):
 
     def gather_maps(self, gradients, m0_gradient, coil_rows) -> np.ndarray:
         """:meth:`gather` with the coil rows already in coefficients (Wᴴ applied)."""
-        p = self.operator
-        layout, support = p.layout, p.support
-        out = np.zeros(p.ishape, complex)
-        out[layout.size:] = coil_rows
-        out[layout.row(Param.M0)][support] = m0_gradient
-        for param, values in zip(layout.ode_parameters, gradients):
-            out[layout.row(param)][support] = values
-        for param, transform in p.transforms.items():
-            out[layout.row(param)] = transform.adjoint(out[layout.row(param)])
-        out[: layout.size] *= p.scales[:, None, None]
+        out = np.empty(self.operator.ishape, complex)
+        out[: self.operator.layout.size] = self.map_rows.gather(gradients, m0_gradient)
+        out[self.operator.layout.size:] = coil_rows
         return out
 
     def _apply(self, dx):

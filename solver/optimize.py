@@ -151,32 +151,40 @@ def conjugate_gradient(apply, b: np.ndarray, iterations: int, tolerance: float =
 
 
 def conjugate_gradient_counted(apply, b: np.ndarray, iterations: int,
-                               tolerance: float = 1e-10, preconditioner=None) -> tuple:
+                               tolerance: float = 1e-10, preconditioner=None,
+                               dots=None) -> tuple:
     """:func:`conjugate_gradient` that also returns how many iterations it did (at most
     ``iterations``; fewer when ‖r‖ ≤ tolerance·‖b‖ earlier).  ``preconditioner(r)`` = M⁻¹r
-    for a Hermitian positive definite M makes it preconditioned CG (the same solution)."""
+    for a Hermitian positive definite M makes it preconditioned CG (the same solution).
+
+    ``dots(pairs)`` → [Re⟨a, b⟩ for (a, b) in pairs] is the inner product (default
+    ``np.vdot``); an MPI rank holding a share of the unknowns passes one that sums the ranks'
+    shares (workers/solve.py), so every rank runs this same loop on its own share."""
     precondition = preconditioner or (lambda v: v)
+    dots = dots or _local_dots
     x = np.zeros_like(b)
     r = b.copy()
     z = precondition(r)
     p = z.copy()
-    rz = np.vdot(r, z).real
-    rr = np.vdot(r, r).real
+    rz, rr = dots([(r, z), (r, r)])
     stop = tolerance ** 2 * rr
     done = 0
     for done in range(iterations + 1):
         if rr <= stop or done == iterations:
             break
         ap = apply(p)
-        step = rz / np.vdot(p, ap).real
+        step = rz / dots([(p, ap)])[0]
         x += step * p
         r -= step * ap
-        rr = np.vdot(r, r).real
         z = precondition(r) if preconditioner else r
-        rz_next = np.vdot(r, z).real
+        rz_next, rr = dots([(r, z), (r, r)])
         p = z + (rz_next / rz) * p
         rz = rz_next
     return x, done
+
+
+def _local_dots(pairs) -> list:
+    return [np.vdot(a, b).real for a, b in pairs]
 
 
 def solve_linearized_cg(J, rhs_residual, x, reference, l2_mask, alpha, iterations, prox,
@@ -192,11 +200,16 @@ def solve_linearized_cg(J, rhs_residual, x, reference, l2_mask, alpha, iteration
     ``power_iterations``/``rng``/``penalty_norm`` are unused.
     """
     normal = J.normal()
+    shared_penalty = penalty
     penalty = penalty or _no_penalty
     b = J.adjoint(rhs_residual) + alpha * l2_mask * (reference - x) - penalty(x)
-    dx, done = conjugate_gradient_counted(
-        lambda v: normal(v) + alpha * l2_mask * v + penalty(v), b, iterations, tolerance,
-        preconditioner)
+    if hasattr(normal, "solve"):  # the ranks run CG together on their shares (workers/solve.py)
+        dx, done = normal.solve(b, alpha, l2_mask, shared_penalty, iterations, tolerance,
+                                preconditioner)
+    else:
+        dx, done = conjugate_gradient_counted(
+            lambda v: normal(v) + alpha * l2_mask * v + penalty(v), b, iterations, tolerance,
+            preconditioner)
     return prox(x + dx, 0.0, alpha), done
 
 

@@ -71,10 +71,12 @@ class World:
     def serve(self) -> int:
         """Worker loop (ranks > 0); returns the exit status (0, or 1 when the job failed)."""
         from blochmap.workers.distributed import TileModel
-        from blochmap.workers.fourier import ToeplitzBlock
-        from blochmap.workers.pool import serve
+        from blochmap.workers.fourier import NUFFTBlock, ToeplitzBlock
+        from blochmap.workers.pool import WorkerSum, serve
 
-        factories = {"open": TileModel, "open_normal": ToeplitzBlock}
+        factories = {"open": TileModel,
+                     "open_normal": partial(ToeplitzBlock, summer=WorkerSum(self.link)),
+                     "open_nufft": NUFFTBlock}
         if self.slice_job is not None:
             factories["run_slice"] = self.slice_job
         return serve(self.link, factories)

@@ -33,7 +33,9 @@ from blochmap.workers.protocol import round_trip
 class ToeplitzBlock:
     """One rank's frames of FᴴF: the float32 Toeplitz spectrum (F_w, 1, 2ny, 2nx) of its block."""
 
-    def __init__(self, trajectory, image_shape, weights=None, spectrum=None):
+    def __init__(self, trajectory, image_shape, weights=None, spectrum=None, summer=None):
+        #: the collective sum of this worker (workers/pool.py ``WorkerSum``) for the shared CG
+        self.summer = summer
         ny, nx = image_shape[-2:]
         if spectrum is None and len(trajectory) == 0:
             spectrum = np.zeros((0, 1, 2 * ny, 2 * nx), np.float32)
@@ -78,6 +80,18 @@ class ToeplitzBlock:
         self.subspace_weighting = coil_block_weighting(slice(0, len(coils)), image_shape,
                                                        sobolev)
 
+    def subspace_solve(self, b, alpha, l2_mask, penalty, iterations, tolerance, preconditioner,
+                       map_rows, rank: int, size: int) -> np.ndarray:
+        """Rank ``rank``'s part (of ``size``) of the shared inner CG (workers/solve.py): its
+        share ``b`` of the right-hand side and ``l2_mask`` of Q in, its coils' rows of the
+        solution out."""
+        from blochmap.workers.solve import CoilShare
+
+        share = CoilShare(self.subspace, self.subspace_weighting, self.subspace_box, map_rows,
+                          penalty, alpha, l2_mask, self.summer, rank, size)
+        solution, _ = share.solve(b, iterations, tolerance, preconditioner)
+        return solution[map_rows.layout.size:]
+
     def subspace_normal(self, direction, dm0, coefficients) -> np.ndarray:
         """This rank's coils of the subspace JᴴJ from their coefficients ĉ, packed
         (workers/frames.py ``pack``)."""
@@ -86,6 +100,82 @@ class ToeplitzBlock:
         return pack(*self.subspace.apply_coefficients(direction, dm0, coefficients,
                                                       self.subspace_weighting,
                                                       self.subspace_box))
+
+
+class NUFFTBlock:
+    """One rank's frames of the NUFFT itself (the per-step forward model and Jᴴ of the data
+    residual): a :class:`~blochmap.solver.fourier.NUFFT` of its trajectory block, one thread."""
+
+    def __init__(self, trajectory, image_shape, tolerance: float):
+        self.nufft = NUFFT(trajectory, image_shape, tolerance, threads=1) if len(trajectory) \
+            else None
+        self.oshape = (*image_shape[:-2], trajectory.shape[-2])
+        self.ishape = tuple(image_shape)
+
+    def nufft_forward(self, images: np.ndarray) -> np.ndarray:
+        """F of this block's coil images (F_w, C, ny, nx) → (F_w, C, n) complex128."""
+        return self.nufft(images) if self.nufft is not None else np.zeros(self.oshape, complex)
+
+    def nufft_adjoint(self, data: np.ndarray) -> np.ndarray:
+        """Fᴴ of this block's data (F_w, C, n) → (F_w, C, ny, nx) complex128."""
+        return (self.nufft.adjoint(data) if self.nufft is not None
+                else np.zeros(self.ishape, complex))
+
+
+class FrameSplitNUFFT(LinearOperator):
+    """A :class:`~blochmap.solver.fourier.NUFFT` with its frames spread over the ranks of
+    ``pool`` in the contiguous blocks ``blocks``: every rank plans and transforms its own
+    frames (the same per-frame finufft plans as the serial operator, so the same values),
+    the coordinator sends the images or data of each block and places the answers.  Its normal
+    is ``normal`` (the distributed Toeplitz FᴴF).  ``stats`` counts calls, seconds and bytes
+    per direction ("nufft_forward", "nufft_adjoint").
+
+    Bytes per call for a worker holding F_w frames of C coils, n samples: 16·F_w·C·ny·nx one
+    way and 16·F_w·C·n the other.
+    """
+
+    def __init__(self, nufft: NUFFT, pool, blocks, normal, stats):
+        super().__init__(nufft.ishape, nufft.oshape)
+        self.nufft, self.pool, self.blocks, self._normal = nufft, pool, blocks, normal
+        self.trajectory, self.stats = nufft.trajectory, stats
+        self.model = pool.new_model_id()
+        frames = nufft.trajectory.reshape(-1, *nufft.trajectory.shape[-2:])
+        tail = (int(np.prod(nufft.batch_shape)), *nufft.n_modes)
+        for rank in pool.workers:
+            block = self.blocks[rank]
+            pool.send(rank, "open_nufft", self.model,
+                      (frames[block], (block.stop - block.start, *tail), nufft.tolerance))
+        mine = self.blocks[0]
+        self.local = NUFFTBlock(frames[mine], (mine.stop - mine.start, *tail), nufft.tolerance)
+        self._frames_in = (frames.shape[0], *tail)
+        self._frames_out = (frames.shape[0], tail[0], nufft.oshape[-1])
+
+    def _split(self, kind: str, values: np.ndarray, shape, out_shape) -> np.ndarray:
+        values = np.reshape(values, shape)
+        answers = round_trip(self.pool, kind, self.model,
+                             lambda rank: (values[self.blocks[rank]],),
+                             lambda: getattr(self.local, kind)(values[self.blocks[0]]),
+                             self.stats[kind])
+        out = np.empty(out_shape, complex)
+        for block, answer in zip(self.blocks, answers):
+            out[block] = answer
+        return out
+
+    def _apply(self, x):
+        return self._split("nufft_forward", x, self._frames_in,
+                           self._frames_out).reshape(self.oshape)
+
+    def _adjoint(self, y):
+        return self._split("nufft_adjoint", y, self._frames_out,
+                           self._frames_in).reshape(self.ishape)
+
+    def normal(self) -> LinearOperator:
+        return self._normal
+
+    def close(self) -> None:
+        """Drop the NUFFT blocks on the workers."""
+        for rank in self.pool.workers:
+            self.pool.send(rank, "close", self.model)
 
 
 def distributed_normal(fourier, pool) -> LinearOperator:
@@ -165,6 +255,13 @@ class DistributedToeplitzNormal(FrameSplitNormal):
         if basis is not None:
             return DistributedSubspaceNormal(derivative, self, basis)
         return DistributedJacobianNormal(derivative, self)
+
+    def split_fourier(self, fourier):
+        """``fourier`` (the NUFFT this normal was built from) with its frames spread over the
+        ranks like this normal's (:class:`FrameSplitNUFFT`); anything else unchanged."""
+        if type(fourier) is not NUFFT:
+            return fourier
+        return FrameSplitNUFFT(fourier, self.pool, self.blocks, self, self.stats)
 
     def close(self) -> None:
         """Drop the Toeplitz blocks on the workers."""

@@ -29,6 +29,7 @@ from blochmap.solver.operators import LinearOperator
 from blochmap.solver.subspace import SubspaceBlock, SubspaceOperator, box_parts
 from blochmap.workers.partition import contiguous_blocks
 from blochmap.workers.protocol import payload_bytes, round_trip
+from blochmap.workers.solve import CoilShare, share_rows
 
 
 class FrameBlock:
@@ -206,3 +207,36 @@ class DistributedSubspaceNormal(SubspaceOperator):
         return out
 
     _adjoint = _apply
+
+    def solve(self, b, alpha, l2_mask, penalty, iterations, tolerance, preconditioner=None):
+        """CG on (JᴴJ + αQ + P)·dx = b run by all ranks, each on its coils' rows of the
+        unknowns (workers/solve.py): (dx, iterations done), as
+        :func:`blochmap.solver.optimize.conjugate_gradient_counted` gives for the serial
+        operator up to the order of the sums."""
+        start = time.perf_counter()
+        stats = self.stats["solve"]
+        map_rows = self.derivative.map_rows
+        n_maps = map_rows.layout.size
+        sequences = {}
+        size = self.pool.size
+        for rank in self.pool.workers:
+            block = self.coils[rank]
+            payload = (share_rows(b, n_maps, block), alpha, share_rows(l2_mask, n_maps, block),
+                       penalty, iterations, tolerance, preconditioner, map_rows, rank, size)
+            stats["bytes_sent"] += payload_bytes(payload)
+            sequences[rank] = self.pool.send(rank, "subspace_solve", self.model, payload)
+        mine = CoilShare(self.local, self.weighting, self.box, map_rows, penalty, alpha,
+                         share_rows(l2_mask, n_maps, self.coils[0]), self.pool, 0, size)
+        share, done = mine.solve(share_rows(b, n_maps, self.coils[0]), iterations, tolerance,
+                                 preconditioner)
+        dx = np.empty(b.shape, complex)
+        dx[:n_maps] = share[:n_maps]
+        dx[n_maps + self.coils[0].start: n_maps + self.coils[0].stop] = share[n_maps:]
+        for rank in self.pool.workers:
+            block = self.coils[rank]
+            dx[n_maps + block.start: n_maps + block.stop] = self.pool.receive(rank,
+                                                                             sequences[rank])
+        stats["calls"] += 1
+        stats["iterations"] += done
+        stats["seconds"] += time.perf_counter() - start
+        return dx, done

@@ -45,7 +45,7 @@ FAIL_ENV = "BLOCHMAP_TEST_FAIL_RANK"
 KILL_ENV = "BLOCHMAP_TEST_KILL_RANK"
 STOP_ENV = "BLOCHMAP_TEST_STOP_RANK"
 FAIL_TASK_ENV = "BLOCHMAP_TEST_FAIL_TASK"
-TASK_TAG, ANSWER_TAG, HEARTBEAT_TAG, DATA_TAG = 11, 12, 13, 14
+TASK_TAG, ANSWER_TAG, HEARTBEAT_TAG, DATA_TAG, SUM_TAG = 11, 12, 13, 14, 15
 _LAUNCHER_VARIABLES = ("PMI_RANK", "PMI_SIZE", "PMIX_RANK", "OMPI_COMM_WORLD_SIZE")
 
 
@@ -55,6 +55,11 @@ class WorkerFailure(RuntimeError):
 
 class PeerLost(WorkerFailure):
     """A peer sent nothing (not even a heartbeat) within the timeout."""
+
+
+class Abandoned(RuntimeError):
+    """A worker waiting inside a collective sum got a new task instead: the coordinator left
+    the collective computation (it failed); the worker drops it and handles the task."""
 
 
 def launched_by_mpi(environ=None) -> bool:
@@ -114,6 +119,9 @@ class Link:
     """Point-to-point messages with deadlines between this rank and its peers."""
 
     def __init__(self, comm, heartbeat_comm, timeout: float):
+        from mpi4py import MPI
+
+        self._mpi = MPI  # looked up once: _progress runs on every poll
         self.comm, self.heartbeat_comm, self.timeout = comm, heartbeat_comm, timeout
         self.rank, self.size = comm.Get_rank(), comm.Get_size()
         self._pending = []
@@ -153,6 +161,27 @@ class Link:
             self._wait_for(request.Test, source)
         return attach(message, arrays)
 
+    def post_array(self, dest: int, array: np.ndarray, tag: int) -> None:
+        """Send a complex128 vector as one raw buffer (no pickling), without blocking."""
+        array = np.ascontiguousarray(array, np.complex128)
+        self._pending.append((self.comm.Isend(array, dest=dest, tag=tag), dest, array))
+
+    def receive_array(self, source: int, tag: int, other_tag: int):
+        """The next complex128 vector (:meth:`post_array`) with ``tag`` from ``source``, or None
+        when a message with ``other_tag`` from it comes first (that one stays queued)."""
+        status = self._mpi.Status()
+
+        def arrived():
+            return (self.comm.Iprobe(source=source, tag=tag, status=status)
+                    or self.comm.Iprobe(source=source, tag=other_tag))
+        self._wait_for(arrived, source)
+        if status.Get_tag() != tag or not self.comm.Iprobe(source=source, tag=tag,
+                                                           status=status):
+            return None
+        out = np.empty(status.Get_count(self._mpi.BYTE) // 16, np.complex128)
+        self.comm.Recv(out, source=source, tag=tag)
+        return out
+
     def _wait_for(self, ready, source: int) -> None:
         """Poll ``ready()`` until True; :class:`PeerLost` after ``timeout`` of silence."""
         start = time.monotonic()
@@ -170,12 +199,12 @@ class Link:
 
     def _progress(self) -> None:
         """Complete finished sends and note heartbeats received."""
-        from mpi4py import MPI
-
-        self._pending = [sent for sent in self._pending if not sent[0].Test()]
-        while self.heartbeat_comm.Iprobe(source=MPI.ANY_SOURCE, tag=HEARTBEAT_TAG):
-            status = MPI.Status()
-            self.heartbeat_comm.recv(source=MPI.ANY_SOURCE, tag=HEARTBEAT_TAG, status=status)
+        if self._pending:
+            self._pending = [sent for sent in self._pending if not sent[0].Test()]
+        any_source = self._mpi.ANY_SOURCE
+        while self.heartbeat_comm.Iprobe(source=any_source, tag=HEARTBEAT_TAG):
+            status = self._mpi.Status()
+            self.heartbeat_comm.recv(source=any_source, tag=HEARTBEAT_TAG, status=status)
             self._last_seen[status.Get_source()] = time.monotonic()
 
     def flush(self, seconds: float) -> bool:
@@ -248,6 +277,26 @@ class Pool:
             raise WorkerFailure(f"rank {rank} answered out of order (protocol error)")
         return answer.value
 
+    def sum(self, values: np.ndarray) -> np.ndarray:
+        """The coordinator's side of a collective sum (:class:`WorkerSum`): ``values`` of
+        every rank added in rank order, the total sent back to every worker, so all ranks
+        hold the same bits.  A worker that fails meanwhile raises :class:`WorkerFailure`."""
+        total = np.array(values, np.complex128)
+        for rank in self.workers:
+            try:
+                part = self.link.receive_array(rank, SUM_TAG, ANSWER_TAG)
+            except PeerLost:
+                self.failed = self.lost = True
+                raise
+            if part is None:  # an answer instead: the worker's solve failed
+                self.receive(rank, -1)  # raises WorkerFailure for an Error
+                self.failed = True
+                raise WorkerFailure(f"rank {rank} left a collective sum (protocol error)")
+            total += part
+        for rank in self.workers:
+            self.link.post_array(rank, total, SUM_TAG)
+        return total
+
     def close(self, failed: bool = False) -> None:
         """Shut every worker down (exit status 1 if ``failed``); abort if one does not answer."""
         failed = failed or self.failed
@@ -273,6 +322,27 @@ class Pool:
                     return True
         except PeerLost:
             return False
+
+
+class WorkerSum:
+    """A worker's side of :meth:`Pool.sum`: ``sum(values)`` posts this rank's values to the
+    coordinator and returns the total of all ranks (the same bits on every rank).  A task
+    arriving instead of the total means the coordinator left: :class:`Abandoned`."""
+
+    def __init__(self, link: Link):
+        self.link = link
+
+    def sum(self, values: np.ndarray) -> np.ndarray:
+        self.link.post_array(COORDINATOR, values, SUM_TAG)
+        try:
+            total = self.link.receive_array(COORDINATOR, SUM_TAG, TASK_TAG)
+        except PeerLost as lost:
+            print(f"blochmap: error: rank {self.link.rank}: coordinator lost ({lost}); "
+                  f"aborting", file=sys.stderr)
+            self.link.abort(1)
+        if total is None:
+            raise Abandoned("the coordinator left the collective sum")
+        return total
 
 
 def serve(link: Link, factories: dict) -> int:

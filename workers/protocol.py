@@ -15,6 +15,12 @@ Task kinds and payloads (arrays cover the worker's voxels, in the order of its t
 * ``open_normal``: (trajectory block (F_w, n, 2), image block shape (F_w, C, ny, nx), weights
   (F_w, n) or None, spectrum (F_w, 1, 2ny, 2nx) float32 or None) → no answer; creates the
   frame block ``model`` of the distributed FᴴF (workers/fourier.py) on the worker.
+* ``open_nufft``: (trajectory block (F_w, n, 2), image block shape (F_w, C, ny, nx), finufft
+  tolerance) → no answer; creates the worker's frames of the NUFFT itself (workers/fourier.py
+  ``NUFFTBlock``).
+* ``nufft_forward``: coil images of the worker's frames (F_w, C, ny, nx) complex128 → their
+  data (F_w, C, n).
+* ``nufft_adjoint``: data of the worker's frames (F_w, C, n) → Fᴴ of them (F_w, C, ny, nx).
 * ``toeplitz``: coil images of the worker's frames (F_w, C, ny, nx) complex64 → FᴴF of them,
   same shape and type.
 * ``load_frames``: (signal (F_w, V), sensitivities (n_params, F_w, V), M0 (V), support
@@ -33,6 +39,12 @@ Task kinds and payloads (arrays cover the worker's voxels, in the order of its t
 * ``subspace_normal``: (ODE directions (n_params, V), dM0 (V), the worker's coil coefficients
   dĉ (C_w, ny, nx)) → its partial subspace JᴴJ (ODE and M0 gradients, Wᴴ of its coil
   gradient), packed in one vector (workers/frames.py ``pack``).
+* ``subspace_solve``: (the worker's share of the right-hand side b (n_maps + C_w, ny, nx): map
+  rows and its coils' rows, α, its share of Q, the penalty (solver/moba.py
+  ``HighFrequencyPenalty``) or None, the CG iteration cap and tolerance, the preconditioner or
+  None, the step's ``MapRows``, its rank and the rank count) → its coils' rows of the solution
+  (C_w, ny, nx); meanwhile every CG iteration exchanges collective sums with the coordinator
+  (workers/pool.py ``Pool.sum``, tag SUM; workers/solve.py).
 * ``run_slice``: (slice raw data, config, B1 map or None) → the whole serial reconstruction of
   one slice on the worker (the job function the service injects, workers/slices.py).
 * ``close``: () → no answer; drops the model (sensitivities or Toeplitz block).
@@ -47,9 +59,9 @@ import numpy as np
 
 MODEL_TASKS = ("linearize", "jvp", "vjp", "column_norms", "sensitivities", "toeplitz",
                "load_frames", "frame_normal", "subspace_kernels", "load_subspace",
-               "subspace_normal")
+               "subspace_normal", "subspace_solve", "nufft_forward", "nufft_adjoint")
 """Tasks answered by a model method of the same name."""
-OPEN_TASKS = ("open", "open_normal")
+OPEN_TASKS = ("open", "open_normal", "open_nufft")
 """Tasks creating a model on the worker (from the factory of the same name, workers/pool.serve)."""
 JOB_TASKS = ("run_slice",)
 """Tasks answered by the job function of the same name (workers/pool.serve)."""

@@ -12,3 +12,7 @@ class SingleRankPool:
 
     def deliver(self) -> None:
         pass
+
+    def sum(self, values):
+        """The collective sum over the one rank: the values themselves."""
+        return values.copy()

@@ -232,8 +232,36 @@ def check_subspace_normal(pool) -> dict:
         lhs, rhs = np.vdot(dy, normal(dx)), np.vdot(normal(dy), dx)
         figures[f"subspace_{name}_hermitian"] = float(abs(lhs - rhs) / abs(lhs))
         assert figures[f"subspace_{name}_hermitian"] < 1e-5, figures
+        figures.update(check_shared_solve(problem, normal, reference_normal, dx, name))
         problem.bloch.close()
         problem.fourier_normal.close()
+    return figures
+
+
+def check_shared_solve(problem, normal, reference_normal, b, name) -> dict:
+    """The inner CG run by all ranks on their shares (workers/solve.py) against the serial CG
+    loop around the same distributed operator (equal but for the order of the sums) and
+    around the serial subspace normal, with the high-frequency penalty and the pixel
+    preconditioner in play."""
+    from blochmap.solver.moba import HighFrequencyPenalty, high_frequency_weights
+    from blochmap.solver.optimize import conjugate_gradient_counted
+
+    rng = np.random.default_rng(5)
+    shape = problem.image_shape
+    penalty = HighFrequencyPenalty((0, 1), np.sqrt(high_frequency_weights(shape)),
+                                   rng.uniform(0.5, 1.0, (2, *shape)), 0.3)
+    alpha, l2_mask = 0.02, problem.l2_mask
+    problem.preconditioning = "pixel"
+    preconditioner = problem.preconditioner(normal.derivative, alpha)
+    figures = {}
+    for label, operator in (("own", normal), ("serial", reference_normal)):
+        reference, done = conjugate_gradient_counted(
+            lambda v: operator(v) + alpha * l2_mask * v + penalty(v), b, 12, 1e-12,
+            preconditioner)
+        shared, shared_done = normal.solve(b, alpha, l2_mask, penalty, 12, 1e-12, preconditioner)
+        assert shared_done == done == 12, (shared_done, done)
+        figures[f"solve_{name}_{label}"] = relative(shared, reference)
+        assert figures[f"solve_{name}_{label}"] <= (1e-9 if label == "own" else 1e-4), figures
     return figures
 
 
