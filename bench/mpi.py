@@ -78,6 +78,23 @@ def time_serial_normal(stats: dict) -> None:
         kind._apply = kind._adjoint = _timed(kind._apply, stats)
 
 
+def time_inner_solver() -> dict:
+    """Time every inner solve of the Gauss–Newton steps (JᴴJ and the solver's own arithmetic;
+    on several ranks the CG they run together, workers/solve.py); its statistics table."""
+    from blochmap.solver import optimize
+
+    stats = defaultdict(float)
+    for name, solver in list(optimize.INNER_SOLVERS.items()):
+        def timed(*args, _solver=solver, **kwargs):
+            start = time.perf_counter()
+            value = _solver(*args, **kwargs)
+            stats["calls"] += 1
+            stats["seconds"] += time.perf_counter() - start
+            return value
+        optimize.INNER_SOLVERS[name] = timed
+    return stats
+
+
 def _timed(apply, stats: dict):
     def timed(self, dx):
         start = time.perf_counter()
@@ -113,6 +130,7 @@ def run_once(raw_path: str, steps: int, json_path: str) -> int:
         normal_stats = defaultdict(float)
         if world.size == 1:
             time_serial_normal(normal_stats)
+        inner_stats = time_inner_solver()
         raw = io.read_raw(raw_path)
         config = ReconConfig(steps=steps) if steps else ReconConfig()
         result = reconstruct(raw, config, log=lambda message: None, bloch_factory=recording,
@@ -121,6 +139,7 @@ def run_once(raw_path: str, steps: int, json_path: str) -> int:
         stats.update({kind: dict(values) for kind, values in normals[0].stats.items()})
         if world.size == 1:
             stats["normal"] = dict(normal_stats)
+        stats["inner"] = dict(inner_stats)
         import resource
 
         figures = {"ranks": world.size, "seconds": result.seconds, "stats": stats,
@@ -170,7 +189,9 @@ def summary(figures: dict) -> dict:
             "communication": normal - normal_local - normal_serial
             + ode - stats["linearize"]["local_seconds"]
             + setup - setup_local,
-            "rest": figures["seconds"] - ode - normal - setup,
+            "inner": stats["inner"]["seconds"],
+            # the inner solves include JᴴJ and its per-step set-up
+            "rest": figures["seconds"] - ode - stats["inner"]["seconds"],
             "bytes_per_iteration": moved / iterations, "iterations": int(iterations),
             "linearize_bytes": (stats["linearize"].get("bytes_sent", 0)
                                 + stats["linearize"].get("bytes_received", 0))
@@ -185,11 +206,12 @@ def report(size: int, voxels: int, frames: int, serial: dict, parallel: dict, ra
     print(f"{'':34}{'1 rank':>12}{f'{ranks} ranks':>12}{'ratio':>9}")
     rows = [("reconstruction wall [s]", "total"), ("ODE (linearize) wall [s]", "ode"),
             ("  rank-0 ODE share [s]", "ode_local"),
+            ("inner solves (JᴴJ, set-up, arithmetic) [s]", "inner"),
             ("JᴴJ = DᴴFᴴFD wall [s]", "normal"), ("  rank-0 JᴴJ share [s]", "normal_local"),
             ("    of which its FᴴF (1 rank) [s]", "fourier_local"),
             ("  rank-0 W, Wᴴ, scaling (2 ranks) [s]", "normal_serial"),
             ("communication + waiting [s]", "communication"),
-            ("NUFFT, J, Jᴴ, FISTA (rank 0) [s]", "rest")]
+            ("NUFFT, J, Jᴴ, rest (rank 0) [s]", "rest")]
     for label, key in rows:
         a, b = serial[key], parallel[key]
         ratio = f"{a / b:8.2f}×" if b > 1e-9 else "        –"

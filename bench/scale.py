@@ -5,8 +5,9 @@ For every size a tube phantom of the thesis protocol is written with ``blochmap 
 (radial single shot, tiny golden angle, 2× oversampled readout, 1122 TRs binned to frames of
 20 spokes, 6 coils, 1 % noise, analytic k-space) and reconstructed with the defaults, serially
 and under ``mpiexec -n 2`` (the per-run mode of bench/mpi.py, which times the parts).  Printed
-per run: wall time of the reconstruction, the Bloch simulation (linearize), the normal operator
-JᴴJ (all inner iterations), the rest, the inner iterations done and the coordinator's peak
+per run: wall time of the reconstruction, the Bloch simulation (linearize), the inner solves
+(all CG iterations: JᴴJ and the CG arithmetic; on 2 ranks the CG both ranks run together), the
+rest, the inner iterations done and the coordinator's peak
 resident memory; then the exponent p of wall ∝ pixels^p fitted over the sizes (log-log least
 squares) and a log-log plot of wall time against pixels written next to the table
 (``--plot``, default scale.png).
@@ -41,12 +42,13 @@ def phantom(folder: Path, size: int, repetitions: int, coils: int) -> str:
 
 
 def parts(figures: dict) -> dict:
-    """Wall, Bloch, JᴴJ, the rest [s], inner iterations and peak memory [MB] of one run."""
+    """Wall, Bloch, the inner solves (JᴴJ and CG arithmetic), the rest [s], inner iterations
+    and peak memory [MB] of one run."""
     stats = figures["stats"]
     bloch = stats["linearize"]["seconds"]
-    normal = stats["normal"]["seconds"]
-    return {"wall": figures["seconds"], "bloch": bloch, "normal": normal,
-            "rest": figures["seconds"] - bloch - normal,
+    inner = stats["inner"]["seconds"]
+    return {"wall": figures["seconds"], "bloch": bloch, "inner": inner,
+            "rest": figures["seconds"] - bloch - inner,
             "iterations": figures["inner_iterations"], "memory": figures["peak_rss_mb"]}
 
 
@@ -101,10 +103,10 @@ def main(argv=None) -> int:
                 print(f"  {size}² on {count} rank(s): {run['wall']:.1f} s", flush=True)
     print(f"\nthesis single shot ({args.repetitions} TRs, {args.coils} coils), defaults, "
           f"{os.cpu_count()} cores, one thread per rank")
-    print(f"{'size':>6} {'ranks':>5} {'wall [s]':>9} {'Bloch':>7} {'JᴴJ':>8} {'rest':>7} "
+    print(f"{'size':>6} {'ranks':>5} {'wall [s]':>9} {'Bloch':>7} {'inner CG':>8} {'rest':>7} "
           f"{'inner it.':>9} {'peak MB':>8}")
     for size, count, run in rows:
-        print(f"{size:>5}² {count:>5} {run['wall']:9.1f} {run['bloch']:7.1f} {run['normal']:8.1f} "
+        print(f"{size:>5}² {count:>5} {run['wall']:9.1f} {run['bloch']:7.1f} {run['inner']:8.1f} "
               f"{run['rest']:7.1f} {run['iterations']:9d} {run['memory']:8.0f}")
     for count in args.ranks:
         mine = [(size ** 2, run["wall"]) for size, n, run in rows if n == count]
