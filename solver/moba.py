@@ -24,7 +24,6 @@ from abc import abstractmethod
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.fft
 from scipy import ndimage
 
 from blochmap.solver.bloch_model import BlochModel
@@ -114,9 +113,7 @@ def high_frequency_weights(shape) -> np.ndarray:
 def high_pass(maps: np.ndarray, filter_: np.ndarray) -> np.ndarray:
     """H applied to each map (..., ny, nx) for the real, even filter ``filter_`` on the FFT grid
     (so H = Hᴴ)."""
-    spectrum = scipy.fft.fft2(maps, norm="ortho")
-    spectrum *= filter_
-    return scipy.fft.ifft2(spectrum, norm="ortho", overwrite_x=True)
+    return np.fft.ifft2(np.fft.fft2(maps, norm="ortho") * filter_, norm="ortho")
 
 
 @dataclass(frozen=True)

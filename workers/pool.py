@@ -7,6 +7,10 @@ background thread sends one every :data:`HEARTBEAT_INTERVAL` seconds to its peer
 coordinator to every worker, a worker to the coordinator), so a waiting rank can tell a busy
 peer from a dead one.  Waits shorter than :data:`SPIN_SECONDS` poll without sleeping.
 
+Collective sums (:meth:`Pool.sum` on rank 0, :class:`WorkerSum` on the workers; the inner CG
+that all ranks run together, workers/solve.py) travel as raw complex128 buffers with their own
+tag through rank 0, which adds the parts in rank order and sends every worker the total.
+
 Failure semantics:
 
 * a worker that raises answers with an :class:`~blochmap.workers.protocol.Error`; the coordinator raises
@@ -14,6 +18,10 @@ Failure semantics:
 * a peer silent (no message, no heartbeat) for ``timeout`` seconds is taken as dead: the
   coordinator raises :class:`WorkerFailure` and aborts the job after reporting it; a worker whose
   coordinator fell silent reports it and aborts the job (``MPI_Abort``);
+* inside a collective sum, a worker's error answer reaches the coordinator in place of the
+  worker's part (:class:`WorkerFailure`), and a task reaching a worker in place of the total
+  (the coordinator gave up and shuts down) makes the worker drop the computation
+  (:class:`Abandoned`, answered as an error the coordinator discards);
 * nothing blocks without a deadline: receives poll ``Iprobe``/``Test``, sends are ``isend``
   completed while polling (``Link.deliver`` waits for them, with the same silence limit).
 
@@ -175,8 +183,7 @@ class Link:
             return (self.comm.Iprobe(source=source, tag=tag, status=status)
                     or self.comm.Iprobe(source=source, tag=other_tag))
         self._wait_for(arrived, source)
-        if status.Get_tag() != tag or not self.comm.Iprobe(source=source, tag=tag,
-                                                           status=status):
+        if not self.comm.Iprobe(source=source, tag=tag, status=status):
             return None
         out = np.empty(status.Get_count(self._mpi.BYTE) // 16, np.complex128)
         self.comm.Recv(out, source=source, tag=tag)
