@@ -137,7 +137,7 @@ class FrameSplitNUFFT(LinearOperator):
     def __init__(self, nufft: NUFFT, pool, blocks, normal, stats):
         super().__init__(nufft.ishape, nufft.oshape)
         self.nufft, self.pool, self.blocks, self._normal = nufft, pool, blocks, normal
-        self.trajectory, self.stats = nufft.trajectory, stats
+        self.stats = stats
         self.model = pool.new_model_id()
         frames = nufft.trajectory.reshape(-1, *nufft.trajectory.shape[-2:])
         tail = (int(np.prod(nufft.batch_shape)), *nufft.n_modes)

@@ -124,6 +124,18 @@ def check_normal(pool) -> dict:
         assert figures[f"normal_{name}_hermitian"] < 1e-5, figures
         alone = distributed_normal(fourier, SingleRankPool())(x)
         assert np.array_equal(alone, distributed), f"{name}: FᴴF differs from one rank"
+        split = normal.split_fourier(fourier)
+        if name == "nufft":  # the per-step NUFFT by frames: the serial values, adjoint test
+            data = rng.standard_normal(nufft.oshape) + 1j * rng.standard_normal(nufft.oshape)
+            figures["split_nufft_forward"] = relative(split(x), nufft(x))
+            figures["split_nufft_adjoint"] = relative(split.adjoint(data), nufft.adjoint(data))
+            assert max(figures["split_nufft_forward"], figures["split_nufft_adjoint"]) < 1e-12
+            figures["split_nufft_dot"] = checks.adjoint_mismatch(split, rng)
+            assert figures["split_nufft_dot"] < 1e-10, figures
+            assert split.normal() is normal
+            split.close()
+        else:
+            assert split is fourier  # a weighted NUFFT keeps its own forward model
         normal.close()
     return figures
 
