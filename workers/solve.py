@@ -42,8 +42,9 @@ class CoilShare:
     ``weighting`` their Sobolev weighting W, ``box`` the support's box, ``map_rows`` the
     :class:`~blochmap.solver.moba.MapRows` of the step, ``penalty`` the
     :class:`~blochmap.solver.moba.HighFrequencyPenalty` or None, ``l2_mask`` this share's
-    rows of Q (:func:`share_rows` of the unknown's (n_maps + C, 1, 1)), ``summer`` the collective (``sum(values)`` → the total over
-    all ranks) and ``rank``/``size`` this rank's place among the ``size`` ranks.
+    rows of Q (:func:`share_rows` of the unknown's (n_maps + C, 1, 1)), ``summer`` the
+    collective (``sum(values)`` → the total over all ranks) and ``rank``/``size`` this rank's
+    place among the ``size`` ranks.
     """
 
     def __init__(self, block, weighting, box, map_rows, penalty, alpha: float, l2_mask,
