@@ -273,7 +273,12 @@ def check_shared_solve(problem, normal, reference_normal, b, name) -> dict:
         shared, shared_done = normal.solve(b, alpha, l2_mask, penalty, 12, 1e-12, preconditioner)
         assert shared_done == done == 12, (shared_done, done)
         figures[f"solve_{name}_{label}"] = relative(shared, reference)
-        assert figures[f"solve_{name}_{label}"] <= (1e-9 if label == "own" else 1e-4), figures
+        # "own": the same operator, sums in another order.  "serial": the two normals differ
+        # by ~3e-8 (float32 kernels summed per coil share), which 12 CG iterations on this
+        # ill-conditioned system amplify ~1e4 (a random relative 1e-8 perturbation of the
+        # serial normal moves its CG result by 1e-5 to 1.5e-4; 2.6e-4 and 5e-5 seen on two
+        # machines); every rank applying every penalty row is off by 7e-2 (checked).
+        assert figures[f"solve_{name}_{label}"] <= (1e-9 if label == "own" else 2e-3), figures
     return figures
 
 
