@@ -189,20 +189,24 @@ def _local_dots(pairs) -> list:
 
 def solve_linearized_cg(J, rhs_residual, x, reference, l2_mask, alpha, iterations, prox,
                         power_iterations, rng, penalty=None, penalty_norm=0.0,
-                        tolerance: float = 1e-10, preconditioner=None) -> tuple:
+                        tolerance: float = 1e-10, preconditioner=None,
+                        timings: dict | None = None) -> tuple:
     """CG on (JᴴJ + αQ + P)·dx = Jᴴr + αQ(x_ref − x) − P x, then the prox at step 0 (bounds);
     returns (z, CG iterations done).
 
     For purely quadratic (Tikhonov) regularization; much faster than FISTA on the
     ill-conditioned Bloch parameter couplings.  P is the fixed penalty (``penalty(v)`` = P v).
     CG stops early when its residual falls below ``tolerance`` × the right-hand side's;
-    ``preconditioner`` (z ↦ M⁻¹z or None) makes it preconditioned CG.
+    ``preconditioner`` (z ↦ M⁻¹z or None) makes it preconditioned CG.  ``timings`` (a dict
+    or None) gets ``"iterations"``: the seconds of the CG iterations alone, without the normal
+    operator's set-up and the right-hand side (what the ETA needs per iteration).
     ``power_iterations``/``rng``/``penalty_norm`` are unused.
     """
     normal = J.normal()
     shared_penalty = penalty
     penalty = penalty or _no_penalty
     b = J.adjoint(rhs_residual) + alpha * l2_mask * (reference - x) - penalty(x)
+    start = time.perf_counter()
     if hasattr(normal, "solve"):  # the ranks run CG together on their shares (workers/solve.py)
         dx, done = normal.solve(b, alpha, l2_mask, shared_penalty, iterations, tolerance,
                                 preconditioner)
@@ -210,6 +214,8 @@ def solve_linearized_cg(J, rhs_residual, x, reference, l2_mask, alpha, iteration
         dx, done = conjugate_gradient_counted(
             lambda v: normal(v) + alpha * l2_mask * v + penalty(v), b, iterations, tolerance,
             preconditioner)
+    if timings is not None:
+        timings["iterations"] = time.perf_counter() - start
     return prox(x + dx, 0.0, alpha), done
 
 
@@ -227,17 +233,20 @@ def irgnm(problem, x0: np.ndarray, settings: IrgnmSettings, rng: np.random.Gener
         linearized = time.perf_counter()
         alpha = settings.alpha(step)
         inner = INNER_SOLVERS[settings.inner_solver]
-        preconditioner = None
-        if settings.inner_solver == "cg" and hasattr(problem, "preconditioner"):
-            preconditioner = problem.preconditioner(J, alpha)
+        preconditioner, extra, timings = None, {}, {}
+        if settings.inner_solver == "cg":
+            if hasattr(problem, "preconditioner"):
+                preconditioner = problem.preconditioner(J, alpha)
+            extra = {"timings": timings}
         x, done = inner(J, residual, x, problem.reference, problem.l2_mask, alpha,
                         settings.inner(step), problem.prox, settings.power_iterations, rng,
                         problem.penalty, problem.penalty_norm, settings.cg_tolerance,
-                        preconditioner)
+                        preconditioner, **extra)
         end = time.perf_counter()
         report = StepReport(step, alpha, float(np.linalg.norm(residual)),
                             done, end - start,
-                            {"linearize": linearized - start, "inner": end - linearized})
+                            {"linearize": linearized - start, "inner": end - linearized,
+                             **timings})
         reports.append(report)
         if callback is not None:
             callback(report)

@@ -175,3 +175,24 @@ def test_the_eta_follows_the_inner_iterations_and_a_fixed_cost_per_step():
     assert remaining_seconds(reports, settings) == pytest.approx(expected, rel=1e-9)
     assert remaining_seconds(reports + [finished(k, settings.inner(k)) for k in range(2, 8)],
                              settings) == 0.0
+
+
+def test_the_eta_takes_the_timed_cg_iterations_over_a_fit_of_jittery_steps():
+    """Where CG timed its iterations, b is their pooled seconds per iteration and c the mean
+    of the rest: a set-up that jitters by ±0.04 s between steps of 10 and 20 iterations (which
+    halves the fitted slope) does not move the estimate."""
+    from blochmap.service.reconstruct import remaining_seconds
+    from blochmap.solver.optimize import IrgnmSettings, StepReport
+
+    settings = IrgnmSettings(steps=8, first_inner=10, max_inner=100)
+
+    def finished(step, done, setup):
+        looping = 0.01 * done
+        return StepReport(step, 1.0, 1.0, done, 0.2 + setup + looping,
+                          {"linearize": 0.2, "inner": setup + looping, "iterations": looping})
+    reports = [finished(0, 10, 0.29), finished(1, 20, 0.21)]
+    expected = sum(0.2 + 0.25 + 0.01 * settings.inner(k) for k in range(2, 8))
+    assert remaining_seconds(reports, settings) == pytest.approx(expected, rel=1e-9)
+    fitted = [StepReport(r.step, 1.0, 1.0, r.inner_iterations, r.seconds,
+                         {"linearize": 0.2, "inner": r.timings["inner"]}) for r in reports]
+    assert remaining_seconds(fitted, settings) < 0.7 * expected  # what the fit alone says
