@@ -220,10 +220,10 @@ def remaining_seconds(done: list, settings: IrgnmSettings) -> float:
     (``done``, their StepReports).  A step costs its linearization (the Bloch simulation, about
     the same every step: the mean so far) and its inner solve, modelled as c + b·n for n
     inner iterations; n for the steps to come is the planned min(max_inner, first_inner·2^k)
-    (CG may stop earlier).  Where the inner solver timed its iterations (CG: the step's
-    ``timings["iterations"]``), b is their seconds over their count, pooled over the finished
-    steps, and c the mean of the rest (normal operator set-up, right-hand side); otherwise c
-    and b are fitted by least squares to the finished steps (one step: b alone).  The fit
+    (CG may stop earlier).  Where the inner solver timed its iterations (CG and FISTA: the
+    step's ``timings["iterations"]``), b is their seconds over their count, pooled over the
+    finished steps, and c the mean of the rest (normal operator set-up, right-hand side);
+    otherwise c and b are fitted by least squares to the finished steps (one step: b alone).  The fit
     over steps 1–2 (10 and 20 iterations) put b 20–40 % low at 64² and 192² on one process:
     the set-up's jitter over a 10-iteration difference; planned instead of done counts made
     steps 5–6 20–38 % low where CG had stopped early; elapsed time shared over the planned

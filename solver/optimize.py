@@ -123,13 +123,15 @@ def _no_penalty(z):
 
 def solve_linearized(J, rhs_residual, x, reference, l2_mask, alpha, iterations, prox,
                      power_iterations, rng, penalty=None, penalty_norm=0.0,
-                     tolerance=None, preconditioner=None) -> tuple:
+                     tolerance=None, preconditioner=None, timings: dict | None = None) -> tuple:
     """FISTA on the regularized linearized problem of one Gauss–Newton step; returns
     (z, iterations done = ``iterations``).
 
     ``penalty(z)`` is the gradient of a fixed quadratic penalty (part of the objective, not
     reduced with α) and ``penalty_norm`` its operator norm; ``tolerance`` and
-    ``preconditioner`` are unused (FISTA does every iteration)."""
+    ``preconditioner`` are unused (FISTA does every iteration).  ``timings`` (a dict or None)
+    gets ``"iterations"``: the seconds of the FISTA iterations alone, without the power
+    iterations and the right-hand side."""
     normal = J.normal()
     b = J.adjoint(rhs_residual)
     penalty = penalty or _no_penalty
@@ -140,8 +142,11 @@ def solve_linearized(J, rhs_residual, x, reference, l2_mask, alpha, iterations, 
         return normal(z - x) - b + alpha * l2_mask * (z - reference) + penalty(z)
 
     fista = Fista(gradient, lambda z, step: prox(z, step, alpha), x, 1.0 / lipschitz)
+    start = time.perf_counter()
     for _ in range(iterations):
         fista.update()
+    if timings is not None:
+        timings["iterations"] = time.perf_counter() - start
     return fista.z, iterations
 
 
@@ -233,15 +238,13 @@ def irgnm(problem, x0: np.ndarray, settings: IrgnmSettings, rng: np.random.Gener
         linearized = time.perf_counter()
         alpha = settings.alpha(step)
         inner = INNER_SOLVERS[settings.inner_solver]
-        preconditioner, extra, timings = None, {}, {}
-        if settings.inner_solver == "cg":
-            if hasattr(problem, "preconditioner"):
-                preconditioner = problem.preconditioner(J, alpha)
-            extra = {"timings": timings}
+        preconditioner, timings = None, {}
+        if settings.inner_solver == "cg" and hasattr(problem, "preconditioner"):
+            preconditioner = problem.preconditioner(J, alpha)
         x, done = inner(J, residual, x, problem.reference, problem.l2_mask, alpha,
                         settings.inner(step), problem.prox, settings.power_iterations, rng,
                         problem.penalty, problem.penalty_norm, settings.cg_tolerance,
-                        preconditioner, **extra)
+                        preconditioner, timings)
         end = time.perf_counter()
         report = StepReport(step, alpha, float(np.linalg.norm(residual)),
                             done, end - start,

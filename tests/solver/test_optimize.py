@@ -404,9 +404,8 @@ def test_irgnm_fits_an_exponential_and_reports_every_step(inner_solver):
     # the reported residual is ‖y − F(x_k)‖ before step k: from x0, then falling to ~0
     assert reports[0].residual == pytest.approx(np.linalg.norm(problem.data - 1.0))
     assert reports[-1].residual < 1e-5 < reports[0].residual
-    keys = {"linearize", "inner"} | ({"iterations"} if inner_solver == "cg" else set())
-    assert all(set(r.timings) == keys for r in reports)
-    assert all(0 <= r.timings.get("iterations", 0) <= r.timings["inner"] for r in reports)
+    assert all(set(r.timings) == {"linearize", "inner", "iterations"} for r in reports)
+    assert all(0 < r.timings["iterations"] <= r.timings["inner"] for r in reports)
 
 
 def test_irgnm_refines_linearizes_then_rescales_at_every_step():
