@@ -28,13 +28,14 @@ Failure semantics:
 Environment: ``BLOCHMAP_MPI_TIMEOUT`` [s] overrides the default silence limit;
 ``BLOCHMAP_TEST_FAIL_RANK=r`` makes worker r raise in its first ``linearize`` and
 ``BLOCHMAP_TEST_KILL_RANK=r`` makes it kill itself there, ``BLOCHMAP_TEST_STOP_RANK=r`` stop
-itself (SIGSTOP: alive for the launcher, silent for its peers) — for the failure tests;
+itself (SIGSTOP, continued 10 s later: alive for the launcher, silent for its peers) — for the failure tests;
 ``BLOCHMAP_TEST_FAIL_TASK=kind`` moves the injection from ``linearize`` to that task kind.
 """
 from __future__ import annotations
 
 import os
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -403,6 +404,10 @@ def _injected_failure(rank: int) -> None:
     if os.environ.get(KILL_ENV) == str(rank):
         os.kill(os.getpid(), signal.SIGKILL)
     if os.environ.get(STOP_ENV) == str(rank):
+        # continued 10 s later, long after the coordinator has noticed the silence: a stopped
+        # process ignores the launcher's SIGTERM after MPI_Abort, which hung mpiexec at times
+        subprocess.Popen(["sh", "-c", f"sleep 10; kill -CONT {os.getpid()}"],
+                         start_new_session=True)
         os.kill(os.getpid(), signal.SIGSTOP)
     if os.environ.get(FAIL_ENV) == str(rank):
         raise RuntimeError(f"injected failure ({FAIL_ENV}={rank})")
