@@ -50,7 +50,7 @@ def errors(maps, truth, names=("T1", "T2")):
     rows = []
     for label in range(1, int(truth["label"].max()) + 1):
         inside = (truth["label"] == label) & (truth["interior"] > 0)
-        rows.append([np.median(maps[name][inside]) / truth[name][inside][0] - 1 for name in names])
+        rows.append([np.median(maps[name][inside] / truth[name][inside]) - 1 for name in names])
     return np.array(rows)
 
 

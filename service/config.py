@@ -15,6 +15,7 @@ REGULARIZATIONS = ("l2", "wavelet")
 INITS = ("default", "pixelwise")
 INNER_SOLVERS = ("auto", "cg", "fista")
 PRECONDITIONERS = ("auto", "none", "pixel")  #: of the inner CG (solver/preconditioner.py)
+FRAME_BINNINGS = ("auto", "mean", "parity")  #: how single-shot TRs form frames
 DEFAULT_STEPS, B1_STEPS = 14, 20  #: Gauss–Newton steps without and with B1 estimated
 
 
@@ -46,7 +47,11 @@ class ReconConfig:
     smoothing: float = 0.1  #: μ of the high-frequency R1/R2 penalty (docs/reconstruction.md)
     #: δ of its edge-preserving form, relative to the median map value (0: quadratic)
     edge_threshold: float = 0.0007
-    spokes_per_frame: int = 20  #: TRs binned per frame for single-shot data
+    spokes_per_frame: int = 20  #: TRs binned per frame for single-shot data (at most, with auto)
+    #: single-shot frames: "mean" of spokes_per_frame TRs, "parity" (their even and odd TRs as
+    #: two frames), or "auto": parity when the signal alternates from TR to TR, and fewer TRs
+    #: when it bends within a frame (service/frames.py, docs/reconstruction.md)
+    frame_binning: str = "auto"
     trs_per_frame: int = 5  #: TRs averaged per frame for multi-inversion data
     virtual_coils: int = 8  #: SVD coil compression target when there are more coils
     b1_file: str | None = None  #: given relative B1 map (fixed)
@@ -115,6 +120,9 @@ class ReconConfig:
         if self.preconditioner not in PRECONDITIONERS:
             raise InputError(f"config: preconditioner must be one of {PRECONDITIONERS}, "
                              f"got {self.preconditioner!r}")
+        if self.frame_binning not in FRAME_BINNINGS:
+            raise InputError(f"config: frame_binning must be one of {FRAME_BINNINGS}, "
+                             f"got {self.frame_binning!r}")
         if self.init not in INITS:
             raise InputError(f"config: init must be one of {INITS}, got {self.init!r}")
         if self.estimate_b1 and self.b1_file:

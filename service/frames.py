@@ -7,7 +7,7 @@ Used by the reconstruction (service/reconstruct.py), the pixel-wise initialisati
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy import ndimage
@@ -19,8 +19,10 @@ from blochmap.solver import protocols
 from blochmap.solver.coils import root_sum_of_squares, svd_coil_compression
 from blochmap.solver.fourier import NUFFT, CartesianFFT, WeightedNUFFT, edge_weights
 from blochmap.solver.optimize import largest_eigenvalue
+from blochmap.solver.parameters import Tissue
 from blochmap.solver.pulses import PulseShape
 from blochmap.solver.sequence import SequenceError
+from blochmap.solver.simulate import simulate
 from blochmap.solver.trajectory import grid_frames
 
 
@@ -39,6 +41,8 @@ class Frames:
     frame_of_tr: np.ndarray
     spokes: int
     samples: int
+    binning: str = ""
+    """How single-shot TRs were binned when it is not spokes_per_frame TRs per frame (log)."""
 
 
 def sequence_of(raw):
@@ -80,8 +84,13 @@ def organise_frames(raw, config: ReconConfig) -> Frames:
     n_frames = n_tr // tr_per_frame
     if n_frames < 1:
         raise InputError(f"{raw.source}: {n_tr} TRs cannot fill one frame of {tr_per_frame} TRs")
-    frame_of_tr = np.arange(n_tr) // tr_per_frame
-    frame_of_tr[frame_of_tr >= n_frames] = -1
+    binning = ""
+    if multi:
+        frame_of_tr = np.arange(n_tr) // tr_per_frame
+        frame_of_tr[frame_of_tr >= n_frames] = -1
+    else:
+        frame_of_tr, binning = _single_shot_binning(raw, config)
+        n_frames = int(frame_of_tr.max()) + 1
     frame = frame_of_tr[repetition]
     phases = receiver_phases(raw)
     kspace = raw.kspace
@@ -108,10 +117,116 @@ def organise_frames(raw, config: ReconConfig) -> Frames:
     spokes = int(per_frame[0])
     data = np.moveaxis(averaged.reshape(n_frames, spokes, raw.n_coils, raw.n_samples), 2, 1)
     if raw.trajectory is None:
-        return _cartesian_frames(raw, first, data, frame_of_tr, n_frames, spokes)
+        return replace(_cartesian_frames(raw, first, data, frame_of_tr, n_frames, spokes),
+                       binning=binning)
     trajectory = raw.trajectory[first].reshape(n_frames, spokes * raw.n_samples, 2)
     return Frames(data.reshape(n_frames, raw.n_coils, -1), trajectory.astype(float), None,
-                  frame_of_tr, spokes, raw.n_samples)
+                  frame_of_tr, spokes, raw.n_samples, binning)
+
+
+PARITY_THRESHOLD = 0.05
+"""frame_binning "auto" splits single-shot frames into even and odd TRs when the frame means of
+the even and odd TRs' signals differ by more than this (relative RMS over the frames, worst of
+BINNING_TISSUES)."""
+BINNING_TOLERANCE = 0.01
+"""When frame_binning "auto" splits the frames, it bins the most TRs (≤ spokes_per_frame) whose
+signal, per parity, departs from a straight line in time by at most this within the frames
+(relative RMS, worst of BINNING_TISSUES), so that a frame's mean stands for each of its spokes
+(a train of flip-angle plateaus also jumps within frames that straddle a plateau's end).
+Constant trains keep spokes_per_frame: the thesis's IR-bSSFP bends by 0.9 % (600 TRs,
+T1 0.3 s) in frames of 20, and its accuracy there is measured (docs/reconstruction.md)."""
+BINNING_TISSUES = ((0.3, 0.03), (0.8, 0.06), (1.4, 0.2), (2.5, 1.0))
+"""(T1, T2) [s] at which the binning is judged (B1 = 1, ideal slice profile)."""
+
+
+def single_shot_frames(n_tr: int, spokes: int, split: bool) -> np.ndarray:
+    """Frame of every TR (−1: left over): `spokes` consecutive TRs per frame, or, `split`, the
+    even and odd TRs of each such group as two frames (2g and 2g + 1) of spokes/2 each."""
+    frame_of_tr = np.arange(n_tr) // spokes
+    frame_of_tr[frame_of_tr >= n_tr // spokes] = -1
+    if split:
+        frame_of_tr = np.where(frame_of_tr >= 0, 2 * frame_of_tr + np.arange(n_tr) % 2, -1)
+    return frame_of_tr
+
+
+def binning_signals(sequence) -> np.ndarray:
+    """Demodulated signals e^{−iφ_n}·S_n (tissues, n_TR) of BINNING_TISSUES."""
+    t1, t2 = (np.array(values) for values in zip(*BINNING_TISSUES))
+    signal = simulate(sequence, Tissue.from_times(t1, t2, 1.0, 1.0)).signal
+    return signal * np.exp(-1j * sequence.receiver_phases())[None, :]
+
+
+def _members(frame_of_tr: np.ndarray) -> np.ndarray:
+    """(n_frames, TRs per frame) TR indices of each frame (equal counts, in time order)."""
+    used = np.flatnonzero(frame_of_tr >= 0)
+    order = used[np.argsort(frame_of_tr[used], kind="stable")]
+    return order.reshape(int(frame_of_tr.max()) + 1, -1)
+
+
+def parity_alternation(signal: np.ndarray, spokes: int) -> float:
+    """Relative RMS difference of the even and odd TRs' frame means of `signal` (tissues,
+    n_TR) in frames of `spokes` TRs, sqrt(Σ_f |e_f − o_f|² / Σ_f |(e_f + o_f)/2|²), worst
+    tissue (0 for frames of one TR).
+
+    bSSFP whose flip angle jumps (e.g. a train of plateaus) splits into two states that
+    alternate from TR to TR for about T2; a frame's mean then misrepresents every spoke by half
+    the difference (frames of 20 TRs: 0.53 for 50-TR plateaus of 45° + 25°·sin(2πn/300),
+    0.019 for the same sine changing every TR, 0.018 and 0.013 for the thesis's constant 45°
+    with 600 and 1122 TRs after its α/2 preparation)."""
+    if spokes < 2:
+        return 0.0
+    members = _members(single_shot_frames(signal.shape[1], spokes - spokes % 2, True))
+    even, odd = signal[:, members[0::2]].mean(axis=2), signal[:, members[1::2]].mean(axis=2)
+    difference = np.linalg.norm(even - odd, axis=1)
+    level = np.linalg.norm((even + odd) / 2, axis=1)
+    return float(np.max(difference / np.maximum(level, 1e-30)))
+
+
+def binning_bend(signal: np.ndarray, frame_of_tr: np.ndarray) -> float:
+    """Relative RMS departure of `signal` (tissues, n_TR) from a straight line in time within
+    each frame, worst tissue: ‖S − (a_f + b_f·n)‖ / ‖S‖ over the binned TRs."""
+    members = _members(frame_of_tr)
+    if members.shape[1] < 3:
+        return 0.0
+    values = signal[:, members]  # (tissues, frames, TRs)
+    time = members - members.mean(axis=1, keepdims=True)
+    slope = (np.sum(values * time, axis=2, keepdims=True)
+             / np.sum(time**2, axis=1, keepdims=True)[None])
+    residual = values - values.mean(axis=2, keepdims=True) - slope * time[None]
+    return float(np.max(np.linalg.norm(residual, axis=(1, 2))
+                        / np.maximum(np.linalg.norm(values, axis=(1, 2)), 1e-30)))
+
+
+def _single_shot_binning(raw, config: ReconConfig) -> tuple[np.ndarray, str]:
+    """(frame of every TR, log text) for single-shot data (config.frame_binning): "auto" splits
+    by parity when the signal alternates (PARITY_THRESHOLD) and then bins at most
+    spokes_per_frame TRs that bend by at most BINNING_TOLERANCE."""
+    n_tr, spokes = raw.protocol.n_repetitions, config.spokes_per_frame
+    if config.frame_binning == "mean":
+        return single_shot_frames(n_tr, spokes, False), ""
+    if config.frame_binning == "parity":
+        if spokes % 2:
+            raise InputError(f"config: frame_binning parity needs an even spokes_per_frame, "
+                             f"got {spokes}")
+        return single_shot_frames(n_tr, spokes, True), "frames split into even and odd TRs"
+    signal = binning_signals(sequence_of(raw))
+    alternation = parity_alternation(signal, spokes)
+    if alternation <= PARITY_THRESHOLD:
+        return single_shot_frames(n_tr, spokes, False), ""
+    bend = 0.0
+    for size in range(spokes - spokes % 2, 1, -2):
+        frame_of_tr = single_shot_frames(n_tr, size, True)
+        if frame_of_tr.max() < 0:
+            continue
+        bend = binning_bend(signal, frame_of_tr)
+        if bend <= BINNING_TOLERANCE:
+            break
+    parts = [f"the signal alternates by {100 * alternation:.0f} % between even and odd TRs: "
+             f"frames split into even and odd TRs"]
+    if size != spokes:
+        parts.append(f"{size} instead of {spokes} TRs per frame (the signal bends by "
+                     f"{100 * bend:.1f} % within them)")
+    return frame_of_tr, "; ".join(parts)
 
 
 def _cartesian_frames(raw, order, data, frame_of_tr, n_frames, spokes) -> Frames:
@@ -136,8 +251,7 @@ def compress_coils(frames: Frames, config: ReconConfig, log) -> Frames:
     compression = svd_coil_compression(frames.data, config.virtual_coils, coil_axis=1)
     log(f"coil compression {n_coils} → {config.virtual_coils} virtual coils, "
         f"{100 * compression.energy_retained:.2f}% energy kept")
-    return Frames(compression.data, frames.trajectory, frames.mask, frames.frame_of_tr,
-                  frames.spokes, frames.samples)
+    return replace(frames, data=compression.data)
 
 
 NUFFT_TOLERANCE = 1e-7
@@ -202,7 +316,7 @@ def support_mask(magnitude: np.ndarray, threshold: float) -> np.ndarray:
 
 def frame_images(raw, spokes_per_frame: int) -> tuple[np.ndarray, np.ndarray]:
     """(coil images (F, C, ny, nx) of the demodulated frames, frame of every TR (n_TR,))."""
-    frames = organise_frames(raw, ReconConfig(spokes_per_frame=spokes_per_frame))
+    frames = organise_frames(raw, ReconConfig(spokes_per_frame=spokes_per_frame, frame_binning="mean"))
     ny, nx = raw.image_shape
     if frames.trajectory is None:
         images = CartesianFFT(frames.data.shape, frames.mask).adjoint(frames.data) / (ny * nx)

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
-from scipy.special import j1
+from scipy.special import j1, jv
 
 from blochmap.service import io
 from blochmap.service.errors import InputError
@@ -391,6 +391,119 @@ def disc_coil_kspace(k: np.ndarray, centre: np.ndarray, radius: float, coils: Co
     return np.einsum("jn,jn...->j...", coils.coefficients, disc_kspace(shifted, centre, radius, image_size))
 
 
+def _bessel_quotient(n: int, rho: np.ndarray) -> np.ndarray:
+    """F_n(ρ) = (−1)^n J_{n+1}(ρ)/ρ^{n+1} = ((1/ρ) d/dρ)^n [J1(ρ)/ρ], its limit at ρ = 0."""
+    nu = n + 1
+    small = rho < 1e-6
+    safe = np.where(small, 1.0, rho)
+    limit = 1.0 / (2.0**nu * math.factorial(nu))
+    series = limit * (1.0 - rho**2 / (4.0 * (nu + 1)))
+    return (-1.0) ** n * np.where(small, series, jv(nu, safe) / safe**nu)
+
+
+def _derivative_terms(a: int, b: int) -> dict:
+    """∂_x^a ∂_y^b of f(|s|) as {(p, q, n): c}: Σ c·s_x^p·s_y^q·(Dⁿf)(|s|), D = (1/ρ) d/dρ
+    (∂_x g(|s|) = s_x·(Dg)(|s|))."""
+    terms = {(0, 0, 0): 1.0}
+    for axis, count in ((0, a), (1, b)):
+        for _ in range(count):
+            new = {}
+            for (p, q, n), c in terms.items():
+                power = (p, q)[axis]
+                if power:
+                    key = (p - 1, q, n) if axis == 0 else (p, q - 1, n)
+                    new[key] = new.get(key, 0.0) + c * power
+                key = (p + 1, q, n + 1) if axis == 0 else (p, q + 1, n + 1)
+                new[key] = new.get(key, 0.0) + c
+            terms = new
+    return terms
+
+
+def _centred_moments(s: np.ndarray, radius: float, powers) -> np.ndarray:
+    """r²·i^{a+b}·∂_x^a ∂_y^b H(s) for each (a, b), s = 2π r k/N (..., 2): the transforms of
+    u^a·v^b × a disc centred at 0 (real-valued up to the factor i^{a+b})."""
+    rho = np.hypot(s[..., 0], s[..., 1])
+    quotients, out = {}, []
+    for a, b in powers:
+        total = np.zeros(s.shape[:-1])
+        for (p, q, n), c in _derivative_terms(a, b).items():
+            if n not in quotients:
+                quotients[n] = _bessel_quotient(n, rho)
+            total = total + c * s[..., 0] ** p * s[..., 1] ** q * quotients[n]
+        out.append((1j) ** (a + b) * 2 * np.pi * radius**2 * total)
+    return np.stack(out)
+
+
+def disc_moment_kspace(k: np.ndarray, centre: np.ndarray, radius: float, image_size: int,
+                       powers) -> np.ndarray:
+    """Fourier transforms of u^a·v^b × disc for each (a, b) of `powers`, u = (x̃ − c_x)/r and
+    v = (ỹ − c_y)/r, at k (..., 2) [cycles per FOV]: (len(powers), *k.shape[:-1]) complex.
+
+    With s = 2π r k/N: r²·e^{−2πi k·c/N}·i^{a+b}·∂_x^a ∂_y^b H(s), H(s) = 2π J1(|s|)/|s| the
+    unit disc's transform, the derivatives exact through the Bessel recurrence; (0, 0) is
+    :func:`disc_kspace`.
+    """
+    k = np.asarray(k, dtype=float)
+    phase = np.exp(-2j * np.pi * (k @ np.asarray(centre, dtype=float)) / image_size)
+    return _centred_moments(2 * np.pi * radius * k / image_size, radius, powers) * phase
+
+
+class DiscMoments:
+    """Transforms of u^a·v^b × disc × c_j at fixed k for many discs: the centred part depends
+    only on the radius and is computed once per radius (the Bessel functions are the cost)."""
+
+    def __init__(self, k: np.ndarray, coils: CoilSeries, image_size: int):
+        k = np.asarray(k, dtype=float)
+        n_coils, n_terms = coils.coefficients.shape
+        self.coils, self.image_size = coils, image_size
+        #: k − f_jn per coil term, (n_coils, n_terms, *k.shape[:-1], 2)
+        self.shifted = k[None, None] - coils.frequencies.reshape(
+            (n_coils, n_terms) + (1,) * (k.ndim - 1) + (2,))
+        self._centred = {}
+
+    def _own(self, centre, radius: float, powers) -> dict:
+        missing = [power for power in powers if (radius, power) not in self._centred]
+        if missing:
+            values = _centred_moments(2 * np.pi * radius * self.shifted / self.image_size,
+                                      radius, missing)
+            self._centred.update({(radius, power): value for power, value in zip(missing, values)})
+        phase = np.exp(-2j * np.pi * (self.shifted @ np.asarray(centre, dtype=float)) / self.image_size)
+        weighted = self.coils.coefficients.reshape(phase.shape[:2] + (1,) * (phase.ndim - 2)) * phase
+        return {power: np.sum(weighted * self._centred[radius, power], axis=1) for power in powers}
+
+    def spectra(self, centre, radius: float, powers, frame: tuple | None = None) -> np.ndarray:
+        """(len(powers), n_coils, *k.shape[:-1]); u, v = (x̃ − C)/R with (C, R) = `frame`
+        (centre [px], radius [px]), the disc's own centre and radius by default.  A foreign
+        frame expands binomially, u_F = (c − C)/R + (r/R)·u."""
+        powers = [tuple(power) for power in powers]
+        radius = float(radius)
+        if frame is None:
+            own = self._own(centre, radius, powers)
+            return np.stack([own[power] for power in powers])
+        needed = sorted({(i, j) for a, b in powers for i in range(a + 1) for j in range(b + 1)})
+        own = self._own(centre, radius, needed)
+        offset = (np.asarray(centre, dtype=float) - np.asarray(frame[0], dtype=float)) / frame[1]
+        ratio = radius / frame[1]
+        out = []
+        for a, b in powers:
+            total = 0
+            for i in range(a + 1):
+                for j in range(b + 1):
+                    factor = (math.comb(a, i) * math.comb(b, j) * offset[0] ** (a - i)
+                              * offset[1] ** (b - j) * ratio ** (i + j))
+                    total = total + factor * own[i, j]
+            out.append(total)
+        return np.stack(out)
+
+
+def disc_moment_coil_kspace(k: np.ndarray, centre: np.ndarray, radius: float, coils: CoilSeries,
+                            image_size: int, powers, frame: tuple | None = None) -> np.ndarray:
+    """Fourier transforms of u^a·v^b × disc × c_j for each (a, b) of `powers`, complex
+    (len(powers), n_coils, *k.shape[:-1]), in the disc's own u, v or those of `frame`
+    (:meth:`DiscMoments.spectra`)."""
+    return DiscMoments(k, coils, image_size).spectra(centre, radius, powers, frame)
+
+
 # --- acquisition scheme ------------------------------------------------------------------
 
 
@@ -544,14 +657,69 @@ def _b1_values(spec: PhantomSpec, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return np.broadcast_to(np.asarray(spec.b1(x, y), dtype=float), np.shape(x))
 
 
-def _object_kspace(spec: PhantomSpec, readouts: np.ndarray) -> np.ndarray:
-    """Disc × coil spectra (n_objects, n_coils, n_readouts, n_samples); the background disc with
-    the tubes cut out, so that objects add up without overlap."""
+B1_NODES = 5
+"""Chebyshev nodes per axis across a disc at which its signal is simulated when B1 varies within
+it; the signal is then a polynomial of degree B1_NODES − 1 in x and y across the disc."""
+
+
+@dataclass(frozen=True)
+class _ObjectSignals:
+    """Signals of every object (tubes, then the background) as polynomials across its disc:
+    s(x̃, ỹ, TR) = Σ_m coefficients[·, m, TR]·u^a_m·v^b_m, u, v = (x̃ − c)/r."""
+
+    powers: list  # [(a, b), ...]; [(0, 0)] when every object is uniform
+    coefficients: np.ndarray  # (n_objects, n_powers, n_TR) complex
+    centre: np.ndarray  # (n_objects, n_TR): the signal at each disc's centre
+
+
+def _object_signals(spec: PhantomSpec, signal_fn: SignalFunction) -> _ObjectSignals:
+    """Simulate the objects: one signal per object when B1 is uniform across it, else the signals
+    at B1_NODES² Chebyshev nodes of its bounding square (each distinct B1 once), interpolated."""
     centres, radii, _ = _objects(spec)
-    spectra = np.stack([disc_coil_kspace(readouts, centre, radius, spec.coils, spec.image_size)
+    t1, t2 = _relaxation(spec)
+    pixel = spec.fov / spec.image_size
+    nodes = np.cos((2 * np.arange(B1_NODES) + 1) * np.pi / (2 * B1_NODES))
+    nodes[B1_NODES // 2] = 0.0  # the centre (odd B1_NODES)
+    x = (centres[:, 0, None, None] + radii[:, None, None] * nodes[None, :, None]) * pixel
+    y = (centres[:, 1, None, None] + radii[:, None, None] * nodes[None, None, :]) * pixel
+    b1 = _b1_values(spec, *np.broadcast_arrays(x, y))  # (objects, node u, node v)
+    if spec.b1 is None or np.all(np.ptp(b1.reshape(len(radii), -1), axis=1) == 0):
+        signals = _checked(signal_fn(t1, t2, b1[:, 0, 0]), spec, t1.size)
+        return _ObjectSignals([(0, 0)], signals[:, None], signals)
+    objects = np.broadcast_to(np.arange(len(radii))[:, None, None], b1.shape)
+    pairs, inverse = np.unique(np.stack([objects.ravel(), b1.ravel()]), axis=1, return_inverse=True)
+    index = pairs[0].astype(int)
+    unique = _checked(signal_fn(t1[index], t2[index], pairs[1]), spec, index.size)
+    at_nodes = unique[inverse.reshape(b1.shape)]  # (objects, P, P, TR)
+    solve = np.linalg.inv(nodes[:, None] ** np.arange(B1_NODES)[None, :])  # monomials from values
+    coefficients = np.einsum("ai,bj,oijt->oabt", solve, solve, at_nodes)
+    size = np.abs(coefficients).max(axis=(0, 3))
+    keep = np.argwhere(size > 1e-10 * size.max())  # e.g. B1 varying along x only: no v terms
+    return _ObjectSignals([tuple(int(v) for v in pair) for pair in keep],
+                          coefficients[:, keep[:, 0], keep[:, 1]],
+                          at_nodes[:, B1_NODES // 2, B1_NODES // 2])
+
+
+def _checked(signals, spec: PhantomSpec, count: int) -> np.ndarray:
+    signals = np.asarray(signals, dtype=complex)
+    expected = (count, spec.sequence.repetitions)
+    if signals.shape != expected:
+        raise ValueError(f"signal_fn returned shape {signals.shape}, expected {expected}")
+    return signals
+
+
+def _object_kspace(spec: PhantomSpec, readouts: np.ndarray, powers) -> np.ndarray:
+    """Disc × coil × u^a v^b spectra (n_objects, n_powers, n_coils, n_readouts, n_samples); the
+    background disc with the tubes cut out (in its own u, v), so that objects add up without
+    overlap."""
+    centres, radii, _ = _objects(spec)
+    moments = DiscMoments(readouts, spec.coils, spec.image_size)
+    spectra = np.stack([moments.spectra(centre, radius, powers)
                         for centre, radius in zip(centres, radii)])
     if spec.background is not None:
-        spectra[-1] -= spectra[:-1].sum(axis=0)
+        frame = (centres[-1], radii[-1])
+        for centre, radius in zip(centres[:-1], radii[:-1]):
+            spectra[-1] -= moments.spectra(centre, radius, powers, frame)
     return spectra
 
 
@@ -560,28 +728,30 @@ def make_phantom(spec: PhantomSpec, rng: np.random.Generator | None = None,
     """Raw data and truth of the phantom `spec` (module docstring for the model).
 
     `rng` draws the noise (default: numpy's generator seeded with spec.seed); `signal_fn`
-    gives the per-tube signals (default: engine_signals(spec.sequence)). Every tube (and the
-    background) gets one B1, the B1 function's value at its centre.
+    gives the signals (default: engine_signals(spec.sequence)). B1 follows the B1 function
+    within every tube (and the background): where it varies across a disc, the disc's signal
+    is simulated at B1_NODES² points and enters k-space as a polynomial in x and y, whose
+    moments over the disc have exact transforms (:func:`disc_moment_kspace`).
     Returns (RawData, truth) with truth as :func:`truth_maps`.
     """
     rng = np.random.default_rng(spec.seed) if rng is None else rng
     signal_fn = engine_signals(spec.sequence) if signal_fn is None else signal_fn
-    centres, _, m0 = _objects(spec)
-    t1, t2 = _relaxation(spec)
-    pixel = spec.fov / spec.image_size
-    b1 = _b1_values(spec, centres[:, 0] * pixel, centres[:, 1] * pixel)
-    signals = np.asarray(signal_fn(t1, t2, b1), dtype=complex)
-    expected = (t1.size, spec.sequence.repetitions)
-    if signals.shape != expected:
-        raise ValueError(f"signal_fn returned shape {signals.shape}, expected {expected}")
+    _, _, m0 = _objects(spec)
+    objects = _object_signals(spec, signal_fn)
     schedule = _schedule(spec)
-    spectra = _object_kspace(spec, schedule.kspace)
-    weights = m0[:, None] * signals
+    weights = m0[:, None, None] * objects.coefficients  # (objects, powers, TR)
     kspace = np.empty((schedule.readout.size, spec.n_coils, spec.n_samples), complex)
-    for readout in range(schedule.kspace.shape[0]):
-        chosen = np.flatnonzero(schedule.readout == readout)
-        kspace[chosen] = np.einsum("oa,ocs->acs", weights[:, schedule.repetition[chosen]],
-                                   spectra[:, :, readout])
+    n_readouts = schedule.kspace.shape[0]
+    per_readout = weights.shape[0] * weights.shape[1] * spec.n_coils * spec.n_samples * 16
+    chunk = max(1, int(64e6 // per_readout))  # spectra of ≤ 64 MB at a time
+    order = np.argsort(schedule.readout, kind="stable")
+    bounds = np.searchsorted(schedule.readout[order], np.arange(n_readouts + 1))
+    for start in range(0, n_readouts, chunk):
+        spectra = _object_kspace(spec, schedule.kspace[start:start + chunk], objects.powers)
+        for readout in range(start, min(start + chunk, n_readouts)):
+            chosen = order[bounds[readout]:bounds[readout + 1]]
+            kspace[chosen] = np.einsum("opa,opcs->acs", weights[:, :, schedule.repetition[chosen]],
+                                       spectra[:, :, :, readout - start])
     # the receiver follows the RF phase, as on a scanner (receiver_phase "rf")
     kspace *= np.exp(-1j * spec.sequence.sequence().receiver_phases())[schedule.repetition, None, None]
     kspace += noise(kspace, spec.noise, rng)
@@ -592,7 +762,7 @@ def make_phantom(spec: PhantomSpec, rng: np.random.Generator | None = None,
         repetition=schedule.repetition, inversion=schedule.inversion, spoke=schedule.spoke,
         image_shape=(spec.image_size, spec.image_size), fov=(spec.fov, spec.fov),
         protocol=spec.sequence.protocol("radial" if radial else "cartesian"), source="phantom")
-    return raw, truth_maps(spec, signals, b1)
+    return raw, truth_maps(spec, objects.centre)
 
 
 SLICE_THICKNESS = 5e-3
@@ -630,14 +800,14 @@ def noise(data: np.ndarray, level: float, rng: np.random.Generator) -> np.ndarra
     return sigma * (rng.standard_normal(data.shape) + 1j * rng.standard_normal(data.shape))
 
 
-def truth_maps(spec: PhantomSpec, signals: np.ndarray, object_b1: np.ndarray) -> dict:
+def truth_maps(spec: PhantomSpec, signals: np.ndarray) -> dict:
     """Rasterised truth (a pixel belongs to a disc if its centre lies inside it).
 
     T1, T2 [s] float32 (0 where there is nothing), M0 float32, label int16 (0 outside the
     tubes, 1…n_tubes), interior int16 (label of pixels ≥ INTERIOR_MARGIN px inside their tube,
     else 0), coils complex64 (n_coils, N, N) at the pixel centres, signals complex128
-    (n_objects, n_TR) Mx + i·My with M0 = 1 (tubes, then the background), B1 float32: the B1
-    function, constant within each tube (and within the background disc) at its centre value.
+    (n_objects, n_TR) Mx + i·My with M0 = 1 at each disc's centre (tubes, then the background),
+    B1 float32: the B1 function at the pixel centres (1 without one).
     """
     n = spec.image_size
     x, y = pixel_coordinates(n)
@@ -651,7 +821,7 @@ def truth_maps(spec: PhantomSpec, signals: np.ndarray, object_b1: np.ndarray) ->
     for index in background_first:  # the tubes replace the background
         distance = np.hypot(x - centres[index, 0], y - centres[index, 1])
         inside = distance < radii[index]
-        for name, value in (("T1", t1), ("T2", t2), ("M0", m0), ("B1", object_b1)):
+        for name, value in (("T1", t1), ("T2", t2), ("M0", m0)):
             maps[name][inside] = value[index]
         if index < spec.n_tubes:
             label[inside] = index + 1

@@ -128,6 +128,8 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     rng = np.random.default_rng(config.seed)
     image_shape = tuple(raw.image_shape)
     frames = organise_frames(raw, config)
+    if frames.binning:
+        log(f"{raw.source}: {frames.binning}")
     frames = compress_coils(frames, config, log)
     magnitude = gridded_magnitude(frames, image_shape)
     support = support_mask(magnitude, config.mask_threshold)

@@ -24,8 +24,8 @@ import sys
 from pathlib import Path
 
 from blochmap.service import io
-from blochmap.service.config import (INITS, INNER_SOLVERS, PRECONDITIONERS, REGULARIZATIONS, ReconConfig,
-                                     load_config)
+from blochmap.service.config import (FRAME_BINNINGS, INITS, INNER_SOLVERS, PRECONDITIONERS,
+                                     REGULARIZATIONS, ReconConfig, load_config)
 from blochmap.service.errors import InputError
 
 
@@ -74,6 +74,9 @@ MODEL_OPTIONS = (
     ("edge_threshold", {"type": float}, "edge-preserving form of that penalty: δ relative to "
      "the median map value, 0: quadratic"),
     ("spokes_per_frame", {"type": int}, "TRs per frame for single-shot data"),
+    ("frame_binning", {"choices": FRAME_BINNINGS}, "single-shot frames: mean of spokes_per_frame "
+     "TRs, parity (even and odd TRs apart), or auto (parity when the signal alternates, fewer "
+     "TRs when it bends within a frame)"),
     ("trs_per_frame", {"type": int}, "TRs per frame for multi-inversion data"),
     ("virtual_coils", {"type": int}, "SVD coil compression target"),
     ("estimate_b1", {"action": "store_true", "default": None},

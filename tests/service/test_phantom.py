@@ -189,19 +189,90 @@ def test_default_signals_agree_with_an_independent_exact_propagator():
     assert np.abs(truth["signals"] - engine).max() < 1e-5
 
 
-def test_b1_function_sets_one_b1_per_tube():
+def polar_quadrature(centre, radius, rings=120, angles=240):
+    """Midpoint points (x̃, ỹ) [px] and area weights of a disc in polar coordinates."""
+    r = (np.arange(rings) + 0.5) / rings * radius
+    phi = (np.arange(angles) + 0.5) / angles * 2 * np.pi
+    r, phi = np.meshgrid(r, phi)
+    weights = r * (radius / rings) * (2 * np.pi / angles)
+    return (centre[0] + r * np.cos(phi)).ravel(), (centre[1] + r * np.sin(phi)).ravel(), weights.ravel()
+
+
+def b1_dependent_signals(t1, t2, b1):
+    """A smooth, strongly B1-dependent stand-in for the Bloch simulation (12 TRs)."""
+    n = np.arange(12)
+    return (np.sin(b1[:, None] * (0.5 + 0.3 * n)) * np.exp(-n / (10 * t1[:, None]))
+            * np.exp(1j * b1[:, None] * n)).astype(complex)
+
+
+def test_disc_moments_equal_quadrature():
+    """u^a v^b × disc × coil transforms (exact Bessel recurrence) against polar quadrature, in the
+    disc's own frame and in a foreign one (the background's cut-outs)."""
+    from blochmap.service.phantom import disc_moment_coil_kspace
+
+    coils, centre, radius = CoilSeries.surface(2), np.array([3.3, -2.1]), 2.8
+    x, y, w = polar_quadrature(centre, radius, 200, 300)
+    k = np.array([[0.0, 0.0], [1.3, -0.7], [5.2, 3.1], [-12.0, 7.5]])
+    coil = np.einsum("jn,jnp->jp", coils.coefficients, np.exp(2j * np.pi * (
+        coils.frequencies[..., 0, None] * x + coils.frequencies[..., 1, None] * y) / 16))
+    kernel = np.exp(-2j * np.pi * (k[:, 0, None] * x + k[:, 1, None] * y) / 16)
+    powers = [(0, 0), (1, 0), (0, 1), (2, 1), (4, 4)]
+    for frame in (None, (np.array([0.5, 1.0]), 9.0)):
+        c, r = (centre, radius) if frame is None else frame
+        moments = disc_moment_coil_kspace(k, centre, radius, coils, 16, powers, frame)
+        for (a, b), analytic in zip(powers, moments):
+            quadrature = (coil * ((x - c[0]) / r) ** a * ((y - c[1]) / r) ** b * w) @ kernel.T
+            assert np.abs(analytic - quadrature).max() <= 1e-4 * np.abs(quadrature).max(), (a, b)
+    np.testing.assert_allclose(disc_moment_coil_kspace(k, centre, radius, coils, 16, [(0, 0)])[0],
+                               disc_coil_kspace(k, centre, radius, coils, 16), rtol=1e-13, atol=1e-13)
+
+
+@pytest.mark.parametrize("background", [None, Background(radius=0.085, t1=1.2, t2=0.2)])
+def test_b1_varies_within_each_disc_as_the_function_says(background):
+    """A transmit field does not stop at a tube wall: with B1 = 1 + 2/m·x (+ a y term) the data
+    equal Σ over every disc of M0·s(B1(x, y))·c(x)·exp(−2πi k·x) by polar quadrature, with s
+    evaluated at each quadrature point (not one B1 per tube), and the truth B1 is the function
+    at every pixel centre."""
+    spec = small_spec(image_size=16, b1=lambda x, y: 1 + 2 * x - 1.5 * y ** 2, background=background,
+                      t1=(0.8, 1.4), t2=(0.05, 0.2), tube_spacing=0.06)
+    raw, truth = make_phantom(spec, signal_fn=b1_dependent_signals)
+    pixel, coils = spec.fov / 16, spec.coils
+    centres = list(spec.tube_centres() / pixel) + ([np.zeros(2)] if background else [])
+    radii = [spec.tube_radius / pixel] * 2 + ([background.radius / pixel] if background else [])
+    t1s = [0.8, 1.4] + ([1.2] if background else [])
+    k = raw.trajectory[:3].reshape(-1, 2).astype(float)
+    expected = 0
+    for index, (centre, radius, t1) in enumerate(zip(centres, radii, t1s)):
+        x, y, w = polar_quadrature(centre, radius)
+        if index == 2:  # the background without the tubes
+            w = w * np.all([np.hypot(x - c[0], y - c[1]) >= radii[0] for c in centres[:2]], axis=0)
+        b1 = 1 + 2 * x * pixel - 1.5 * (y * pixel) ** 2
+        s = b1_dependent_signals(np.full(b1.size, t1), None, b1)[:, :3]  # (points, TR 0…2)
+        coil = np.einsum("jn,jnp->jp", coils.coefficients, np.exp(2j * np.pi * (
+            coils.frequencies[..., 0, None] * x + coils.frequencies[..., 1, None] * y) / 16))
+        kernel = np.exp(-2j * np.pi * (k[:, 0, None] * x + k[:, 1, None] * y) / 16).reshape(3, -1, x.size)
+        expected = expected + np.einsum("jp,pr,rsp->rjs", coil * w, s, kernel)
+    receiver = np.exp(-1j * spec.sequence.sequence().receiver_phases())[:3, None, None]
+    data = raw.kspace[:3]  # radial-multi-inversion: TRs 0…2 of the first spoke
+    assert np.all(raw.repetition[:3] == [0, 1, 2])
+    # polar quadrature of the discs' edges limits the agreement (background: a ragged cut-out)
+    tolerance = 1e-4 if background is None else 1e-3  # measured 1e-5, 2e-4; one B1 per disc 2.5e-2, 0.12
+    assert np.abs(data - receiver * expected).max() <= tolerance * np.abs(expected).max()
+    x, y = pixel_coordinates(16)
+    np.testing.assert_allclose(truth["B1"], 1 + 2 * x * pixel - 1.5 * (y * pixel) ** 2, rtol=1e-6)
+    centre_b1 = 1 + 2 * spec.tube_centres()[:, 0] - 1.5 * spec.tube_centres()[:, 1] ** 2
+    np.testing.assert_allclose(truth["signals"][:2], b1_dependent_signals(np.array([0.8, 1.4]), None, centre_b1))
+
+
+def test_a_uniform_b1_keeps_one_signal_per_tube():
     seen = {}
 
     def record(t1, t2, b1):
         seen["b1"] = b1
         return constant_signals(t1, t2, b1)
 
-    _, truth = make_phantom(small_spec(image_size=32, b1=lambda x, y: 1 + 2 * x), signal_fn=record)
-    centres = small_spec().tube_centres()
-    np.testing.assert_allclose(seen["b1"], 1 + 2 * centres[:, 0])
-    for tube in range(1, 10):
-        assert np.ptp(truth["B1"][truth["label"] == tube]) == 0
-    assert truth["B1"][0, 0] == pytest.approx(1 + 2 * (-0.1))
+    make_phantom(small_spec(b1=lambda x, y: np.full(np.shape(x), 0.9)), signal_fn=record)
+    np.testing.assert_array_equal(seen["b1"], np.full(9, 0.9))
 
 
 def test_background_disc_surrounds_the_tubes_without_overlap():

@@ -137,10 +137,11 @@ def test_b1_map_is_estimated_from_a_variable_flip_angle_train():
     """Issue #6: B1 as a smooth map inside the reconstruction.  With a constant flip angle
     IR-bSSFP cannot tell B1 from T2 (docs/reconstruction.md); a train of 50-TR plateaus
     45° + 25°·sin(2π n/300) encodes it.  Phantom with B1 = 1 + 2/m·x (0.91 … 1.09 over the
-    tubes), single shot, 600 TRs: the estimated B1 is within 5 % in every tube and T1/T2 within
-    5 %/10 % (measured 3.3 %, 3.6 %, 5.9 % with the preconditioned CG and 20 steps B1
-    estimation gets by default; 3.4 %, 3.1 %, 8.2 % before), where B1 fixed at 1 leaves T2
-    errors of 21 %."""
+    tubes, varying within each tube), single shot, 600 TRs: the estimated B1 within 2 % of the
+    truth at every interior pixel's median ratio, T1/T2 within 2 %/3 % (measured 0.5 %, 0.5 %,
+    0.9 %).  The plateaus make bSSFP alternate from TR to TR, so the frames are split into even
+    and odd TRs of 5 spokes each (service/frames.py); the mean of 20 TRs per frame
+    (frame_binning "mean") gave 3.5 %, 3.7 %, 6.3 %."""
     from blochmap.service.flip_angles import sine_flip_angles
     from blochmap.service.phantom import LinearB1
 
@@ -148,14 +149,18 @@ def test_b1_map_is_estimated_from_a_variable_flip_angle_train():
     spec = PhantomSpec(image_size=32, trajectory="radial-single-shot", b1=LinearB1(2.0),
                        sequence=SequenceSpec(repetitions=600, flip_angles=angles))
     raw, truth = make_phantom(spec, np.random.default_rng(0))
-    result = reconstruct(raw, ReconConfig(estimate_b1=True), log=quiet)
+    messages = []
+    result = reconstruct(raw, ReconConfig(estimate_b1=True), log=messages.append)
+    assert any("frames split into even and odd TRs" in message for message in messages)
     errors = tube_errors(result.maps, truth["T1"], truth["T2"], truth["label"],
                          truth["interior"])
-    b1 = [np.median(result.maps["B1"][(truth["label"] == k) & (truth["interior"] > 0)])
-          / truth["B1"][truth["label"] == k][0] - 1 for k in range(1, 10)]
-    assert np.abs(b1).max() <= 0.05, b1
-    assert np.abs(errors[:, 0]).max() <= 0.05, errors
-    assert np.abs(errors[:, 1]).max() <= 0.10, errors
+    b1 = []
+    for k in range(1, 10):
+        inside = (truth["label"] == k) & (truth["interior"] > 0)
+        b1.append(np.median(result.maps["B1"][inside] / truth["B1"][inside]) - 1)
+    assert np.abs(b1).max() <= 0.02, b1
+    assert np.abs(errors[:, 0]).max() <= 0.02, errors
+    assert np.abs(errors[:, 1]).max() <= 0.03, errors
 
 
 def test_the_eta_follows_the_inner_iterations_and_a_fixed_cost_per_step():

@@ -1,0 +1,84 @@
+"""Tests of service.frames' single-shot binning: parity split of alternating bSSFP, frame size."""
+
+import numpy as np
+import pytest
+
+from blochmap.service.config import ReconConfig
+from blochmap.service.errors import InputError
+from blochmap.service.flip_angles import sine_flip_angles
+from blochmap.service.frames import (BINNING_TOLERANCE, PARITY_THRESHOLD, binning_bend,
+                                     binning_signals, organise_frames, parity_alternation,
+                                     single_shot_frames)
+from blochmap.service.phantom import SEQUENCE_DEFAULTS, PhantomSpec, SequenceSpec, make_phantom
+from blochmap.solver import protocols
+from blochmap.solver.parameters import Tissue
+from blochmap.solver.pulses import PulseShape
+from blochmap.solver.simulate import simulate
+
+PLATEAUS = sine_flip_angles(np.radians(45), np.radians(25), 300, 600, hold=50)
+
+
+def single_shot(sequence: SequenceSpec):
+    spec = PhantomSpec(image_size=16, n_coils=1, trajectory="radial-single-shot", sequence=sequence)
+    raw, _ = make_phantom(spec, signal_fn=lambda t1, t2, b1: np.ones((t1.size, sequence.repetitions),
+                                                                        complex))
+    return raw
+
+
+def test_a_flip_angle_jump_splits_bssfp_into_two_alternating_states():
+    """Without relaxation and with hard pulses, the catalysed state of α1 (±α1/2 about z in the
+    alternating frame) meets a jump to α2: the magnetisation then alternates between the tilts
+    α2 − α1/2 and α1/2, so the demodulated |signal| alternates between |sin(α2 − α1/2)| and
+    sin(α1/2) for ever; the frame mean of both stands for neither."""
+    a1, a2, jump = np.radians(30.0), np.radians(70.0), 40
+    angles = np.where(np.arange(80) < jump, a1, a2)
+    sequence = protocols.ir_bssfp(4e-3, 2e-3, angles, 80, PulseShape("hard", 0.0))
+    signal = simulate(sequence, Tissue.from_times([1e6], [1e6], 1.0, 1.0)).signal[0]
+    demodulated = np.abs(signal * np.exp(-1j * sequence.receiver_phases()))
+    np.testing.assert_allclose(demodulated[:jump], np.sin(a1 / 2), atol=1e-6)
+    np.testing.assert_allclose(demodulated[jump::2], abs(np.sin(a2 - a1 / 2)), atol=1e-6)
+    np.testing.assert_allclose(demodulated[jump + 1::2], np.sin(a1 / 2), atol=1e-6)
+    # frames of 20 TRs: frames 0–1 before the jump do not alternate, frames 2–3 by the two tilts
+    first, second = abs(np.sin(a2 - a1 / 2)), np.sin(a1 / 2)
+    expected = np.sqrt(2 * (first - second) ** 2 / (2 * second**2 + 2 * ((first + second) / 2) ** 2))
+    assert parity_alternation(demodulated[None], 20) == pytest.approx(expected, rel=1e-5)
+
+
+def test_plateau_trains_bin_even_and_odd_trs_apart():
+    """The 45° + 25°·sin plateaus alternate by ~50 %: "auto" splits each frame into its even and
+    odd TRs and bins 10 instead of 20 TRs, since frames of 20 straddle the 50-TR plateaus."""
+    raw = single_shot(SequenceSpec(repetitions=600, flip_angles=PLATEAUS))
+    signal = binning_signals(SequenceSpec(repetitions=600, flip_angles=PLATEAUS).sequence())
+    assert parity_alternation(signal, 20) > 0.4
+    assert binning_bend(signal, single_shot_frames(600, 20, True)) > 3 * BINNING_TOLERANCE
+    assert binning_bend(signal, single_shot_frames(600, 10, True)) <= BINNING_TOLERANCE
+    frames = organise_frames(raw, ReconConfig())
+    assert frames.data.shape[0] == 120 and frames.spokes == 5
+    members = [np.flatnonzero(frames.frame_of_tr == f) for f in range(120)]
+    assert all(np.all(np.diff(trs) == 2) and trs[0] // 10 == f // 2 and trs[0] % 2 == f % 2
+               for f, trs in enumerate(members))
+    assert "alternates by 5" in frames.binning and "10 instead of 20" in frames.binning
+    fixed = organise_frames(raw, ReconConfig(frame_binning="mean"))
+    assert fixed.data.shape[0] == 30 and fixed.spokes == 20 and fixed.binning == ""
+    parity = organise_frames(raw, ReconConfig(frame_binning="parity"))
+    assert parity.data.shape[0] == 60 and parity.spokes == 10
+
+
+@pytest.mark.parametrize("sequence", [SequenceSpec(repetitions=600), SequenceSpec(repetitions=1122),
+                                      SequenceSpec(repetitions=400, sequence_type="IR-FLASH",
+                                                   **SEQUENCE_DEFAULTS["FLASH"])],
+                         ids=["ir-bssfp-600", "thesis-1122", "ir-flash"])
+def test_constant_trains_keep_spokes_per_frame(sequence):
+    raw = single_shot(sequence)
+    assert parity_alternation(binning_signals(sequence.sequence()), 20) < PARITY_THRESHOLD / 2
+    frames = organise_frames(raw, ReconConfig())
+    assert frames.spokes == 20 and frames.binning == ""
+    np.testing.assert_array_equal(frames.frame_of_tr, single_shot_frames(sequence.repetitions, 20, False))
+
+
+def test_parity_binning_needs_an_even_frame():
+    raw = single_shot(SequenceSpec(repetitions=60))
+    with pytest.raises(InputError, match="even spokes_per_frame"):
+        organise_frames(raw, ReconConfig(frame_binning="parity", spokes_per_frame=5))
+    with pytest.raises(InputError, match="frame_binning must be one of"):
+        ReconConfig(frame_binning="odd")
