@@ -123,6 +123,9 @@ class ReconConfig:
         if self.frame_binning not in FRAME_BINNINGS:
             raise InputError(f"config: frame_binning must be one of {FRAME_BINNINGS}, "
                              f"got {self.frame_binning!r}")
+        if self.frame_binning == "parity" and self.spokes_per_frame % 2:
+            raise InputError(f"config: frame_binning parity needs an even spokes_per_frame, "
+                             f"got {self.spokes_per_frame}")
         if self.init not in INITS:
             raise InputError(f"config: init must be one of {INITS}, got {self.init!r}")
         if self.estimate_b1 and self.b1_file:

@@ -101,6 +101,7 @@ def organise_frames(raw, config: ReconConfig) -> Frames:
     spoke_key = (raw.inversion * (raw.spoke.max() + 1) + raw.spoke) if multi else repetition
     groups, group_of = np.unique(np.stack([frame[used], spoke_key[used]]), axis=1,
                                  return_inverse=True)
+    group_of = group_of.ravel()  # numpy 2.0.0 returned it 2-D for axis=1
     counts = np.bincount(group_of)
     if np.any(counts != counts[0]):
         raise InputError(f"{raw.source}: spokes repeat unevenly within frames "
@@ -131,10 +132,10 @@ BINNING_TISSUES)."""
 BINNING_TOLERANCE = 0.01
 """When frame_binning "auto" splits the frames, it bins the most TRs (≤ spokes_per_frame) whose
 signal, per parity, departs from a straight line in time by at most this within the frames
-(relative RMS, worst of BINNING_TISSUES), so that a frame's mean stands for each of its spokes
-(a train of flip-angle plateaus also jumps within frames that straddle a plateau's end).
-Constant trains keep spokes_per_frame: the thesis's IR-bSSFP bends by 0.9 % (600 TRs,
-T1 0.3 s) in frames of 20, and its accuracy there is measured (docs/reconstruction.md)."""
+(relative RMS over all frames, worst of BINNING_TISSUES; single frames may depart more), so
+that a frame's mean stands for each of its spokes (a train of flip-angle plateaus also jumps
+within frames that straddle a plateau's end).  For comparison, the thesis's constant IR-bSSFP
+departs by 0.9 % (600 TRs, T1 0.3 s) in frames of 20."""
 BINNING_TISSUES = ((0.3, 0.03), (0.8, 0.06), (1.4, 0.2), (2.5, 1.0))
 """(T1, T2) [s] at which the binning is judged (B1 = 1, ideal slice profile)."""
 
@@ -199,17 +200,20 @@ def binning_bend(signal: np.ndarray, frame_of_tr: np.ndarray) -> float:
 
 def _single_shot_binning(raw, config: ReconConfig) -> tuple[np.ndarray, str]:
     """(frame of every TR, log text) for single-shot data (config.frame_binning): "auto" splits
-    by parity when the signal alternates (PARITY_THRESHOLD) and then bins at most
-    spokes_per_frame TRs that bend by at most BINNING_TOLERANCE."""
+    a variable flip-angle train by parity when its signal alternates (PARITY_THRESHOLD) and
+    then bins at most spokes_per_frame TRs that bend by at most BINNING_TOLERANCE (at least 4
+    TRs, 2 per parity).  Constant trains keep spokes_per_frame TRs per frame: their alternation
+    (1.3–1.8 % for the thesis's 45°, but 5–7 % for 100-TR or 70–90° trains, mostly near the
+    inversion's zero crossing) is what their measured accuracy was made with."""
     n_tr, spokes = raw.protocol.n_repetitions, config.spokes_per_frame
     if config.frame_binning == "mean":
         return single_shot_frames(n_tr, spokes, False), ""
-    if config.frame_binning == "parity":
-        if spokes % 2:
-            raise InputError(f"config: frame_binning parity needs an even spokes_per_frame, "
-                             f"got {spokes}")
+    if config.frame_binning == "parity":  # spokes_per_frame is even (ReconConfig)
         return single_shot_frames(n_tr, spokes, True), "frames split into even and odd TRs"
-    signal = binning_signals(sequence_of(raw))
+    sequence = sequence_of(raw)
+    if np.ptp(sequence.excitation_angles()) == 0:  # a constant train: measured as it is
+        return single_shot_frames(n_tr, spokes, False), ""
+    signal = binning_signals(sequence)
     alternation = parity_alternation(signal, spokes)
     if alternation <= PARITY_THRESHOLD:
         return single_shot_frames(n_tr, spokes, False), ""
@@ -221,11 +225,12 @@ def _single_shot_binning(raw, config: ReconConfig) -> tuple[np.ndarray, str]:
         bend = binning_bend(signal, frame_of_tr)
         if bend <= BINNING_TOLERANCE:
             break
-    parts = [f"the signal alternates by {100 * alternation:.0f} % between even and odd TRs: "
+    parts = [f"the signal alternates by {100 * alternation:.1f} % between even and odd TRs: "
              f"frames split into even and odd TRs"]
     if size != spokes:
-        parts.append(f"{size} instead of {spokes} TRs per frame (the signal bends by "
-                     f"{100 * bend:.1f} % within them)")
+        parts.append(f"{size} instead of {spokes} TRs per frame (" + (
+            f"the signal departs from a line by {100 * bend:.1f} % RMS within them)"
+            if size > 4 else "2 per parity, a line through each pair)"))
     return frame_of_tr, "; ".join(parts)
 
 

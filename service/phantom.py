@@ -50,7 +50,8 @@ INTERIOR_MARGIN = 1.5
 """Pixels of `interior` lie at least this far inside their tube's edge [px]."""
 
 SignalFunction = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
-"""signal_fn(t1 [s], t2 [s], b1 [1]), each (n_tubes,) → Mx + i·My (n_tubes, n_TR), M0 = 1."""
+"""signal_fn(t1 [s], t2 [s], b1 [1]), each (n,) → Mx + i·My (n, n_TR), M0 = 1: one point per
+object, or several per object where B1 varies across its disc (:func:`make_phantom`)."""
 B1Function = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """b1(x [m], y [m]) → relative B1 [1], elementwise, positions as in docs/operators.md."""
 
@@ -743,7 +744,9 @@ def make_phantom(spec: PhantomSpec, rng: np.random.Generator | None = None,
     kspace = np.empty((schedule.readout.size, spec.n_coils, spec.n_samples), complex)
     n_readouts = schedule.kspace.shape[0]
     per_readout = weights.shape[0] * weights.shape[1] * spec.n_coils * spec.n_samples * 16
-    chunk = max(1, int(64e6 // per_readout))  # spectra of ≤ 64 MB at a time
+    # spectra of ≤ 64 MB at a time (the centred moments per radius and the Bessel terms of the
+    # chunk come on top: ≈ 200 MB peak at 32² with a B1 gradient and a background)
+    chunk = max(1, int(64e6 // per_readout))
     order = np.argsort(schedule.readout, kind="stable")
     bounds = np.searchsorted(schedule.readout[order], np.arange(n_readouts + 1))
     for start in range(0, n_readouts, chunk):

@@ -73,7 +73,8 @@ MODEL_OPTIONS = (
     ("smoothing", {"type": float}, "high-frequency penalty μ on the R1/R2 maps, 0: off"),
     ("edge_threshold", {"type": float}, "edge-preserving form of that penalty: δ relative to "
      "the median map value, 0: quadratic"),
-    ("spokes_per_frame", {"type": int}, "TRs per frame for single-shot data"),
+    ("spokes_per_frame", {"type": int}, "TRs per frame for single-shot data (at most, with "
+     "frame_binning auto)"),
     ("frame_binning", {"choices": FRAME_BINNINGS}, "single-shot frames: mean of spokes_per_frame "
      "TRs, parity (even and odd TRs apart), or auto (parity when the signal alternates, fewer "
      "TRs when it bends within a frame)"),

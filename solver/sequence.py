@@ -134,13 +134,21 @@ class Sequence:
         A receiver that follows the RF phase (as scanners do for phase-cycled bSSFP) sees
         exp(−iφ_n)·(Mx + i·My); demodulating with it removes the alternation of bSSFP signals.
         """
-        phase, phases = 0.0, []
+        return self._last_pulse_before_readouts("phase", 0.0)
+
+    def excitation_angles(self) -> np.ndarray:
+        """Nominal flip angle [rad] of the last pulse before each readout (0 before any pulse):
+        constant for a constant train (after its preparation), varying for a variable one."""
+        return self._last_pulse_before_readouts("flip_angle", 0.0)
+
+    def _last_pulse_before_readouts(self, attribute: str, default: float) -> np.ndarray:
+        value, values = default, []
         for block in self.blocks:
             if isinstance(block, RFPulse):
-                phase = block.phase
+                value = getattr(block, attribute)
             elif isinstance(block, Readout):
-                phases.append(phase)
-        return np.array(phases)
+                values.append(value)
+        return np.array(values)
 
     def with_hard_pulses(self) -> "Sequence":
         """Same timing with every pulse instantaneous at the start of its interval.

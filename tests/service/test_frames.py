@@ -57,28 +57,58 @@ def test_plateau_trains_bin_even_and_odd_trs_apart():
     members = [np.flatnonzero(frames.frame_of_tr == f) for f in range(120)]
     assert all(np.all(np.diff(trs) == 2) and trs[0] // 10 == f // 2 and trs[0] % 2 == f % 2
                for f, trs in enumerate(members))
-    assert "alternates by 5" in frames.binning and "10 instead of 20" in frames.binning
+    assert "alternates by 52.9 %" in frames.binning and "10 instead of 20" in frames.binning
     fixed = organise_frames(raw, ReconConfig(frame_binning="mean"))
     assert fixed.data.shape[0] == 30 and fixed.spokes == 20 and fixed.binning == ""
     parity = organise_frames(raw, ReconConfig(frame_binning="parity"))
     assert parity.data.shape[0] == 60 and parity.spokes == 10
 
 
-@pytest.mark.parametrize("sequence", [SequenceSpec(repetitions=600), SequenceSpec(repetitions=1122),
-                                      SequenceSpec(repetitions=400, sequence_type="IR-FLASH",
-                                                   **SEQUENCE_DEFAULTS["FLASH"])],
-                         ids=["ir-bssfp-600", "thesis-1122", "ir-flash"])
+def test_short_plateaus_split_just_above_the_threshold():
+    """7-TR plateaus alternate by 6.2 %, just above PARITY_THRESHOLD: split, and since every
+    frame of more than 4 TRs straddles a jump, frames of 4 TRs (2 per parity)."""
+    sequence = SequenceSpec(repetitions=600, flip_angles=sine_flip_angles(
+        np.radians(45), np.radians(25), 300, 600, hold=7))
+    alternation = parity_alternation(binning_signals(sequence.sequence()), 20)
+    assert PARITY_THRESHOLD < alternation < 1.5 * PARITY_THRESHOLD
+    frames = organise_frames(single_shot(sequence), ReconConfig())
+    assert frames.spokes == 2 and frames.data.shape[0] == 300
+    assert "2 per parity" in frames.binning
+
+
+@pytest.mark.parametrize("sequence", [
+    SequenceSpec(repetitions=600), SequenceSpec(repetitions=1122), SequenceSpec(repetitions=100),
+    SequenceSpec(repetitions=100, flip_angle=np.radians(70)),
+    SequenceSpec(repetitions=600, flip_angle=np.radians(90)),
+    SequenceSpec(repetitions=400, sequence_type="IR-FLASH", **SEQUENCE_DEFAULTS["FLASH"])],
+    ids=["ir-bssfp-600", "thesis-1122", "ir-bssfp-100", "70-degrees", "90-degrees", "ir-flash"])
 def test_constant_trains_keep_spokes_per_frame(sequence):
+    """Whatever their alternation (5–7 % for short or high-angle trains, mostly at the
+    inversion's zero crossing), constant trains keep the frames their accuracy was measured
+    with: 20 consecutive TRs each, the TRs after the last full frame unused."""
     raw = single_shot(sequence)
-    assert parity_alternation(binning_signals(sequence.sequence()), 20) < PARITY_THRESHOLD / 2
     frames = organise_frames(raw, ReconConfig())
     assert frames.spokes == 20 and frames.binning == ""
-    np.testing.assert_array_equal(frames.frame_of_tr, single_shot_frames(sequence.repetitions, 20, False))
+    n = sequence.repetitions
+    expected = np.arange(n) // 20
+    expected[expected >= n // 20] = -1
+    np.testing.assert_array_equal(frames.frame_of_tr, expected)
+
+
+def test_auto_with_an_odd_frame_and_leftover_trs():
+    """spokes_per_frame 21 on 605 plateau TRs: split frames of at most 20 TRs, all equal, the
+    leftover TRs unused."""
+    sequence = SequenceSpec(repetitions=605, flip_angles=sine_flip_angles(
+        np.radians(45), np.radians(25), 300, 605, hold=50))
+    frames = organise_frames(single_shot(sequence), ReconConfig(spokes_per_frame=21))
+    size = 2 * frames.spokes
+    assert size <= 20 and frames.data.shape[0] == 2 * (605 // size)
+    assert np.all(frames.frame_of_tr[(605 // size) * size:] == -1)
+    assert np.all(np.bincount(frames.frame_of_tr[frames.frame_of_tr >= 0]) == frames.spokes)
 
 
 def test_parity_binning_needs_an_even_frame():
-    raw = single_shot(SequenceSpec(repetitions=60))
     with pytest.raises(InputError, match="even spokes_per_frame"):
-        organise_frames(raw, ReconConfig(frame_binning="parity", spokes_per_frame=5))
+        ReconConfig(frame_binning="parity", spokes_per_frame=5)
     with pytest.raises(InputError, match="frame_binning must be one of"):
         ReconConfig(frame_binning="odd")
