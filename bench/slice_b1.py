@@ -9,7 +9,9 @@ printing per-tube median errors (interior pixels) and the wall time of each.
 With ``--vfa`` a second phantom uses a variable flip-angle train (50-TR plateaus of
 45° + 25°·sin(2π n/300)), with the same slice profile and B1 gradient, and is reconstructed with
 the plain model, with the slice profile and B1 fixed at 1, and with the slice profile and B1
-estimated as a smooth map (constant-FA IR-bSSFP cannot identify B1; see docs/reconstruction.md).
+estimated as a smooth map (constant-FA IR-bSSFP cannot identify B1; see docs/reconstruction.md);
+a third, without slice profile, has a dome-shaped B1 instead of the tilt, with B1 fixed at 1
+and estimated.
 
 Run: python bench/slice_b1.py [--spins 7] [--vfa]
 """
@@ -29,8 +31,14 @@ from blochmap.solver.simulate import simulate
 from blochmap.solver.slice_profile import SliceProfile
 
 
-def phantom(spins: int, vfa: bool = False):
-    """Raw data and truth simulated with the slice profile and B1 = 1 + 2/m·x."""
+def dome_b1(x, y):
+    """A transmit field brighter in the centre: B1 = 1.15 − 20/m²·(x² + y²) (1.02 … 1.15 over
+    the tubes)."""
+    return 1.15 - 20.0 * (np.asarray(x, float) ** 2 + np.asarray(y, float) ** 2)
+
+
+def phantom(spins: int, vfa: bool = False, b1=LinearB1(2.0)):
+    """Raw data and truth simulated with the slice profile and B1 (default 1 + 2/m·x)."""
     angles = sine_flip_angles(np.radians(45), np.radians(25), 300, 600, hold=50) if vfa else None
     sequence = SequenceSpec(repetitions=600, flip_angles=angles)
     compiled = sequence.sequence()
@@ -40,8 +48,7 @@ def phantom(spins: int, vfa: bool = False):
     def signals(t1, t2, b1):
         return simulate(compiled, Tissue.from_times(t1, t2, 1.0, b1), profile=profile).signal
 
-    spec = PhantomSpec(image_size=32, trajectory="radial-single-shot", sequence=sequence,
-                       b1=LinearB1(2.0))
+    spec = PhantomSpec(image_size=32, trajectory="radial-single-shot", sequence=sequence, b1=b1)
     return make_phantom(spec, np.random.default_rng(0), signal_fn=signals)
 
 
@@ -74,6 +81,10 @@ def main():
         run_cases(raw, truth, [("plain model", {}, None), ("slice profile, B1 = 1", profile, None),
                                ("slice profile + B1 estimated", {**profile, "estimate_b1": True},
                                 None)])
+        raw, truth = phantom(1, vfa=True, b1=dome_b1)
+        print("\nphantom: no slice profile, B1 dome 1.15 − 20/m²·r² (1.02–1.15 over the tubes), "
+              "the same plateaus")
+        run_cases(raw, truth, [("B1 = 1", {}, None), ("B1 estimated", {"estimate_b1": True}, None)])
 
 
 def run_cases(raw, truth, cases):
