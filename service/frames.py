@@ -210,8 +210,10 @@ def _single_shot_binning(raw, config: ReconConfig) -> tuple[np.ndarray, str]:
         return single_shot_frames(n_tr, spokes, False), ""
     if config.frame_binning == "parity":  # spokes_per_frame is even (ReconConfig)
         return single_shot_frames(n_tr, spokes, True), "frames split into even and odd TRs"
+    if raw.protocol.sequence is None and not raw.protocol.variable_flip_angles:
+        return single_shot_frames(n_tr, spokes, False), ""  # a constant train, as measured
     sequence = sequence_of(raw)
-    if np.ptp(sequence.excitation_angles()) == 0:  # a constant train: measured as it is
+    if np.ptp(sequence.excitation_angles()) == 0:  # a sequence file's constant train
         return single_shot_frames(n_tr, spokes, False), ""
     signal = binning_signals(sequence)
     alternation = parity_alternation(signal, spokes)
