@@ -232,7 +232,7 @@ def _single_shot_binning(raw, config: ReconConfig) -> tuple[np.ndarray, str]:
     if size != spokes:
         parts.append(f"{size} instead of {spokes} TRs per frame (" + (
             f"the signal departs from a line by {100 * bend:.1f} % RMS within them)"
-            if size > 4 else "2 per parity, a line through each pair)"))
+            if size > 4 else f"{size // 2} per parity, as few as the check allows)"))
     return frame_of_tr, "; ".join(parts)
 
 
