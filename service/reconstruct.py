@@ -220,29 +220,21 @@ def _progress(log, settings: IrgnmSettings, start: float, problem: MobaProblem):
 def remaining_seconds(done: list, settings: IrgnmSettings) -> float:
     """Estimated seconds of the Gauss–Newton steps still to come, from the finished ones
     (``done``, their StepReports).  A step costs its linearization (the Bloch simulation, about
-    the same every step: the mean so far) and its inner solve, modelled as c + b·n for n
-    inner iterations; n for the steps to come is the planned min(max_inner, first_inner·2^k)
-    (CG may stop earlier).  Where the inner solver timed its iterations (CG and FISTA: the
-    step's ``timings["iterations"]``), b is their seconds over their count, pooled over the
-    finished steps, and c the mean of the rest (normal operator set-up, right-hand side);
-    otherwise c and b are fitted by least squares to the finished steps (one step: b alone).  The fit
-    over steps 1–2 (10 and 20 iterations) put b 20–40 % low at 64² and 192² on one process:
-    the set-up's jitter over a 10-iteration difference; planned instead of done counts made
-    steps 5–6 20–38 % low where CG had stopped early; elapsed time shared over the planned
-    counts alone said 77 s at step 2 of a run with 23 s to go (docs/reconstruction.md)."""
+    the same every step: the mean so far) and its inner solve, c + b·n for n inner iterations:
+    b the inner solver's timed iterations (``timings["iterations"]``, CG and FISTA) over their
+    count, pooled over the finished steps, c the mean of the rest (normal operator set-up,
+    right-hand side); n for the steps to come the planned min(max_inner, first_inner·2^k) (CG
+    may stop earlier).  A least-squares fit of c and b to the steps' totals, the rule before,
+    put b 20–40 % low over steps 1–2 (the set-up's jitter over a 10-iteration difference);
+    elapsed time shared over the planned counts said 77 s at step 2 of a run with 23 s to go
+    (docs/reconstruction.md)."""
     linearize = float(np.mean([report.timings.get("linearize", 0.0) for report in done]))
     counts = np.array([report.inner_iterations for report in done], float)
-    seconds = np.array([report.seconds - report.timings.get("linearize", 0.0)
-                        for report in done])
-    if all("iterations" in report.timings for report in done):
-        looping = np.array([report.timings["iterations"] for report in done])
-        per_iteration = looping.sum() / max(counts.sum(), 1.0)
-        fixed = max(float(np.mean(seconds - looping)), 0.0)
-    elif len(set(counts)) > 1:
-        per_iteration, fixed = np.polyfit(counts, seconds, 1)
-        per_iteration, fixed = max(per_iteration, 0.0), max(fixed, 0.0)
-    else:
-        per_iteration, fixed = seconds.sum() / max(counts.sum(), 1.0), 0.0
+    inner = np.array([report.seconds - report.timings.get("linearize", 0.0) for report in done])
+    looping = np.array([report.timings.get("iterations", total)  # untimed: all of it
+                        for report, total in zip(done, inner)])
+    per_iteration = looping.sum() / max(counts.sum(), 1.0)
+    fixed = max(float(np.mean(inner - looping)), 0.0)
     to_come = range(done[-1].step + 1, settings.steps)
     return float(sum(linearize + fixed + per_iteration * settings.inner(k) for k in to_come))
 

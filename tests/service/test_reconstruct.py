@@ -164,40 +164,22 @@ def test_b1_map_is_estimated_from_a_variable_flip_angle_train():
 
 
 def test_the_eta_follows_the_inner_iterations_and_a_fixed_cost_per_step():
-    """remaining_seconds: with steps costing 0.2 s of linearization + 0.05 s + 0.01 s per inner
-    iteration, two finished steps (one of them stopped early, as CG may) predict the rest
-    exactly: the planned iterations of every step to come at the fitted costs."""
+    """remaining_seconds: with steps costing 0.2 s of linearization + a set-up that jitters
+    by ±0.04 s + 0.01 s per timed inner iteration, two finished steps (one stopped early, as
+    CG may) predict the rest exactly: the planned iterations of every step to come at the
+    pooled cost per iteration plus the mean set-up.  (A fit of c + b·n to the steps' totals
+    would halve b here.)"""
     from blochmap.service.reconstruct import remaining_seconds
     from blochmap.solver.optimize import IrgnmSettings, StepReport
 
     settings = IrgnmSettings(steps=8, first_inner=10, max_inner=100)
 
-    def finished(step, done):
-        inner = 0.05 + 0.01 * done
-        return StepReport(step, 1.0, 1.0, done, 0.2 + inner, {"linearize": 0.2, "inner": inner})
-    reports = [finished(0, 10), finished(1, 15)]
-    expected = sum(0.2 + 0.05 + 0.01 * settings.inner(k) for k in range(2, 8))
-    assert remaining_seconds(reports, settings) == pytest.approx(expected, rel=1e-9)
-    assert remaining_seconds(reports + [finished(k, settings.inner(k)) for k in range(2, 8)],
-                             settings) == 0.0
-
-
-def test_the_eta_takes_the_timed_cg_iterations_over_a_fit_of_jittery_steps():
-    """Where CG timed its iterations, b is their pooled seconds per iteration and c the mean
-    of the rest: a set-up that jitters by ±0.04 s between steps of 10 and 20 iterations (which
-    halves the fitted slope) does not move the estimate."""
-    from blochmap.service.reconstruct import remaining_seconds
-    from blochmap.solver.optimize import IrgnmSettings, StepReport
-
-    settings = IrgnmSettings(steps=8, first_inner=10, max_inner=100)
-
-    def finished(step, done, setup):
+    def finished(step, done, setup=0.25):
         looping = 0.01 * done
         return StepReport(step, 1.0, 1.0, done, 0.2 + setup + looping,
                           {"linearize": 0.2, "inner": setup + looping, "iterations": looping})
-    reports = [finished(0, 10, 0.29), finished(1, 20, 0.21)]
+    reports = [finished(0, 10, 0.29), finished(1, 15, 0.21)]
     expected = sum(0.2 + 0.25 + 0.01 * settings.inner(k) for k in range(2, 8))
     assert remaining_seconds(reports, settings) == pytest.approx(expected, rel=1e-9)
-    fitted = [StepReport(r.step, 1.0, 1.0, r.inner_iterations, r.seconds,
-                         {"linearize": 0.2, "inner": r.timings["inner"]}) for r in reports]
-    assert remaining_seconds(fitted, settings) < 0.7 * expected  # what the fit alone says
+    assert remaining_seconds(reports + [finished(k, settings.inner(k)) for k in range(2, 8)],
+                             settings) == 0.0
