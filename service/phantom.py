@@ -435,23 +435,13 @@ def _centred_moments(s: np.ndarray, radius: float, powers) -> np.ndarray:
     return np.stack(out)
 
 
-def disc_moment_kspace(k: np.ndarray, centre: np.ndarray, radius: float, image_size: int,
-                       powers) -> np.ndarray:
-    """Fourier transforms of u^a·v^b × disc for each (a, b) of `powers`, u = (x̃ − c_x)/r and
-    v = (ỹ − c_y)/r, at k (..., 2) [cycles per FOV]: (len(powers), *k.shape[:-1]) complex.
-
-    With s = 2π r k/N: r²·e^{−2πi k·c/N}·i^{a+b}·∂_x^a ∂_y^b H(s), H(s) = 2π J1(|s|)/|s| the
-    unit disc's transform, the derivatives exact through the Bessel recurrence; (0, 0) is
-    :func:`disc_kspace`.
-    """
-    k = np.asarray(k, dtype=float)
-    phase = np.exp(-2j * np.pi * (k @ np.asarray(centre, dtype=float)) / image_size)
-    return _centred_moments(2 * np.pi * radius * k / image_size, radius, powers) * phase
-
-
 class DiscMoments:
-    """Transforms of u^a·v^b × disc × c_j at fixed k for many discs: the centred part depends
-    only on the radius and is computed once per radius (the Bessel functions are the cost)."""
+    """Transforms of u^a·v^b × disc × c_j at fixed k (..., 2) [cycles per FOV] for many discs,
+    u = (x̃ − c_x)/r, v = (ỹ − c_y)/r: with s = 2π r k/N, r²·e^{−2πi k·c/N}·i^{a+b}·∂_x^a ∂_y^b
+    H(s), H(s) = 2π J1(|s|)/|s| the unit disc's transform, the derivatives exact through the
+    Bessel recurrence ((0, 0) is :func:`disc_kspace`); coil terms shift k as in
+    :func:`disc_coil_kspace`.  The centred part depends only on the radius and is computed
+    once per radius (the Bessel functions are the cost)."""
 
     def __init__(self, k: np.ndarray, coils: CoilSeries, image_size: int):
         k = np.asarray(k, dtype=float)
@@ -495,14 +485,6 @@ class DiscMoments:
                     total = total + factor * own[i, j]
             out.append(total)
         return np.stack(out)
-
-
-def disc_moment_coil_kspace(k: np.ndarray, centre: np.ndarray, radius: float, coils: CoilSeries,
-                            image_size: int, powers, frame: tuple | None = None) -> np.ndarray:
-    """Fourier transforms of u^a·v^b × disc × c_j for each (a, b) of `powers`, complex
-    (len(powers), n_coils, *k.shape[:-1]), in the disc's own u, v or those of `frame`
-    (:meth:`DiscMoments.spectra`)."""
-    return DiscMoments(k, coils, image_size).spectra(centre, radius, powers, frame)
 
 
 # --- acquisition scheme ------------------------------------------------------------------
@@ -732,7 +714,7 @@ def make_phantom(spec: PhantomSpec, rng: np.random.Generator | None = None,
     gives the signals (default: engine_signals(spec.sequence)). B1 follows the B1 function
     within every tube (and the background): where it varies across a disc, the disc's signal
     is simulated at B1_NODES² points and enters k-space as a polynomial in x and y, whose
-    moments over the disc have exact transforms (:func:`disc_moment_kspace`).
+    moments over the disc have exact transforms (:class:`DiscMoments`).
     Returns (RawData, truth) with truth as :func:`truth_maps`.
     """
     rng = np.random.default_rng(spec.seed) if rng is None else rng

@@ -208,7 +208,7 @@ def b1_dependent_signals(t1, t2, b1):
 def test_disc_moments_equal_quadrature():
     """u^a v^b × disc × coil transforms (exact Bessel recurrence) against polar quadrature, in the
     disc's own frame and in a foreign one (the background's cut-outs)."""
-    from blochmap.service.phantom import disc_moment_coil_kspace
+    from blochmap.service.phantom import DiscMoments
 
     coils, centre, radius = CoilSeries.surface(2), np.array([3.3, -2.1]), 2.8
     x, y, w = polar_quadrature(centre, radius, 200, 300)
@@ -219,11 +219,11 @@ def test_disc_moments_equal_quadrature():
     powers = [(0, 0), (1, 0), (0, 1), (2, 1), (4, 4)]
     for frame in (None, (np.array([0.5, 1.0]), 9.0)):
         c, r = (centre, radius) if frame is None else frame
-        moments = disc_moment_coil_kspace(k, centre, radius, coils, 16, powers, frame)
+        moments = DiscMoments(k, coils, 16).spectra(centre, radius, powers, frame)
         for (a, b), analytic in zip(powers, moments):
             quadrature = (coil * ((x - c[0]) / r) ** a * ((y - c[1]) / r) ** b * w) @ kernel.T
             assert np.abs(analytic - quadrature).max() <= 1e-4 * np.abs(quadrature).max(), (a, b)
-    np.testing.assert_allclose(disc_moment_coil_kspace(k, centre, radius, coils, 16, [(0, 0)])[0],
+    np.testing.assert_allclose(DiscMoments(k, coils, 16).spectra(centre, radius, [(0, 0)])[0],
                                disc_coil_kspace(k, centre, radius, coils, 16), rtol=1e-13, atol=1e-13)
 
 
