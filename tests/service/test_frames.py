@@ -112,3 +112,16 @@ def test_parity_binning_needs_an_even_frame():
         ReconConfig(frame_binning="parity", spokes_per_frame=5)
     with pytest.raises(InputError, match="frame_binning must be one of"):
         ReconConfig(frame_binning="odd")
+
+
+def test_a_sequence_files_plateaus_are_split_and_its_constant_train_is_not():
+    """A sequence file (protocol.sequence) is judged by its pulses, not by the header's angle."""
+    import dataclasses
+
+    for angles, split in ((PLATEAUS, True), (None, False)):
+        sequence = SequenceSpec(repetitions=600, flip_angles=angles)
+        raw = single_shot(SequenceSpec(repetitions=600))
+        raw = dataclasses.replace(raw, protocol=dataclasses.replace(
+            raw.protocol, sequence=sequence.sequence()))
+        frames = organise_frames(raw, ReconConfig())
+        assert (frames.spokes == 5) is split and (frames.spokes == 20) is not split

@@ -66,9 +66,11 @@ def official_file(path: Path, raw: io.RawData, *, pad=(0, 0), reverse_every=0, a
     skipped), readouts padded by `pad` = (discard_pre, discard_post) samples, every
     `reverse_every`-th readout stored reversed, each readout repeated `averages` times
     (idx.average), and `slices` copies (idx.slice, the k-th scaled by k + 1)."""
+    from blochmap.service.io.ismrmrd import header_xml  # io imports it lazily
+
     rng = np.random.default_rng(1)
     dataset = ismrmrd.Dataset(str(path), "/dataset", create_if_needed=True)
-    dataset.write_xml_header(xml or io.ismrmrd.header_xml(raw))
+    dataset.write_xml_header(xml or header_xml(raw))
     if extras:
         for _ in range(2):
             noise = (rng.standard_normal((raw.n_coils, 128)) + 1j * rng.standard_normal((raw.n_coils, 128)))
@@ -203,8 +205,9 @@ def test_protocol_values_override_the_header_for_every_format(tubes, tmp_path):
 
 
 def small_phantom(**changes):
-    spec = PhantomSpec(image_size=16, n_coils=2, trajectory="radial-single-shot",
-                       sequence=SequenceSpec(repetitions=120), noise=0.01, **changes)
+    values = dict(image_size=16, n_coils=2, trajectory="radial-single-shot",
+                  sequence=SequenceSpec(repetitions=120), noise=0.01)
+    spec = PhantomSpec(**{**values, **changes})
     return make_phantom(spec, np.random.default_rng(0))
 
 
@@ -239,6 +242,23 @@ def test_data_of_either_convention_give_the_same_frames_and_maps():
     assert result.receiver_phase == "fixed"
     for name in ("T1", "T2"):
         np.testing.assert_allclose(result.maps[name], maps_rf[name], rtol=1e-4)
+
+
+def test_a_scanner_file_of_flip_angle_plateaus_gets_the_split_frames(tmp_path):
+    """A variable flip-angle train as a converter writes it — the official writer, the per-TR
+    angles only in the header's flipAngle_deg, the data not demodulated (receiver fixed) —
+    gets the even/odd frames of the in-memory data (service/frames.py), the same values."""
+    from blochmap.service.flip_angles import sine_flip_angles
+
+    angles = sine_flip_angles(np.radians(45), np.radians(25), 60, 120, hold=10)
+    raw, _ = small_phantom(sequence=SequenceSpec(repetitions=120, flip_angles=angles))
+    path = official_file(tmp_path / "vfa.h5", as_fixed(raw), extras=False)
+    read = io.read_raw(path)
+    np.testing.assert_allclose(read.protocol.flip_angles(), np.degrees(angles), rtol=1e-6)
+    expected, frames = organise_frames(raw, ReconConfig()), organise_frames(read, ReconConfig())
+    assert "split into even and odd TRs" in frames.binning and frames.binning == expected.binning
+    np.testing.assert_array_equal(frames.frame_of_tr, expected.frame_of_tr)
+    np.testing.assert_allclose(frames.data, expected.data, rtol=1e-5, atol=1e-6 * np.abs(expected.data).max())
 
 
 def test_a_wrong_receiver_phase_does_not_converge_and_says_so(tmp_path):
