@@ -200,8 +200,9 @@ def binning_bend(signal: np.ndarray, frame_of_tr: np.ndarray) -> float:
 
 def _variable_train(protocol) -> bool:
     """Whether the excitation angle changes from TR to TR: per-TR flip angles, or a sequence
-    file's pulses (checked without building a named protocol's sequence, which raised the
-    2-rank coordinator's peak memory by 35 MB at 64² and 170 MB at 192², cause unknown)."""
+    file's pulses (checked without building a named protocol's sequence: that extra build
+    raised the 2-rank coordinator's peak at 192² from 1.59 GB to 1.76–1.79 GB in four runs,
+    cause unknown; at 64² it hides in the ±20 MB spread between runs)."""
     if protocol.sequence is None:
         return protocol.variable_flip_angles
     return bool(np.ptp(protocol.sequence.excitation_angles()) > 0)
