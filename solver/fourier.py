@@ -293,28 +293,55 @@ def _cropped_ifft(transformed: np.ndarray, ny: int, nx: int, workers: int = 1) -
 
 
 MIX_CHUNK = 8192
-"""Spatial frequencies per pass of the K × K mixing in :func:`subspace_convolve` (the pieces
+"""Spatial frequencies per pass of the K × K mixing in :class:`SubspaceMixing` (the pieces
 stay in cache: 2.5× faster than whole-array passes at 192², K = 6, 6 coils)."""
+MATMUL_RANK = 12
+"""From this K on the mixing multiplies a K × K matrix per spatial frequency (``np.matmul``,
+BLAS) instead of K vectorised passes: 1.4–3.2× faster at K = 12–24 on boxes of 26–119 pixels,
+0.5–0.65× at K = 6–8 (``python bench/subspace_mix.py``)."""
 
 
-def subspace_convolve(images: np.ndarray, kernels: np.ndarray, workers: int = 1) -> np.ndarray:
+class SubspaceMixing:
+    """out_k(ω) = Σ_l T̃_kl(ω) z_l(ω) for the spectra ``kernels`` (K, K, W) complex64 at the W
+    frequencies of the padded grid: per output k one product over (K, B, chunk) summed over l,
+    or, from :data:`MATMUL_RANK` on, a K × K matrix product per frequency (the kernels are
+    then kept as (W, K, K), one copy either way)."""
+
+    def __init__(self, kernels: np.ndarray):
+        self.rank = kernels.shape[0]
+        self.kernels, self.by_frequency = kernels, None
+        if self.rank >= MATMUL_RANK:
+            self.kernels, self.by_frequency = None, np.ascontiguousarray(
+                kernels.transpose(2, 0, 1))
+
+    def __call__(self, transformed: np.ndarray) -> np.ndarray:
+        """The mixed spectra (K, B, W) of the coefficient spectra ``transformed`` (K, B, W)."""
+        if self.by_frequency is not None:
+            columns = np.ascontiguousarray(transformed.transpose(2, 0, 1))
+            return np.matmul(self.by_frequency, columns).transpose(1, 2, 0)
+        rank, n_batch, n_frequencies = transformed.shape
+        mixed = np.empty_like(transformed)
+        product = np.empty((rank, n_batch, min(MIX_CHUNK, n_frequencies)), np.complex64)
+        for first in range(0, n_frequencies, MIX_CHUNK):
+            part = slice(first, first + MIX_CHUNK)
+            columns = transformed[:, :, part]
+            scratch = product[:, :, : columns.shape[-1]]
+            for k in range(rank):  # Σ_l in index order
+                np.multiply(self.kernels[k, :, None, part], columns, out=scratch)
+                scratch.sum(axis=0, out=mixed[k, :, part])
+        return mixed
+
+
+def subspace_convolve(images: np.ndarray, kernels, workers: int = 1) -> np.ndarray:
     """The K × K block convolution out_k = Σ_l T̃_kl * z_l of complex64 coefficient images
     ``images`` (K, B, ny, nx) with the spectra ``kernels`` (K, K, 2ny·2nx) complex64
-    (solver/subspace.py), by the same pruned zero-padded FFTs as :func:`toeplitz_convolve`.
-    The coils (B) are independent, so any block of them gives the same values."""
+    (solver/subspace.py; or their :class:`SubspaceMixing`), by the same pruned zero-padded
+    FFTs as :func:`toeplitz_convolve`.  The coils (B) are independent, so any block of them
+    gives the same values."""
+    mixing = kernels if isinstance(kernels, SubspaceMixing) else SubspaceMixing(kernels)
     rank, n_batch, ny, nx = images.shape
     transformed = _padded_fft(images, workers).reshape(rank, n_batch, -1)
-    mixed = np.empty_like(transformed)
-    product = np.empty((n_batch, MIX_CHUNK), np.complex64)
-    for first in range(0, transformed.shape[-1], MIX_CHUNK):
-        part = slice(first, first + MIX_CHUNK)
-        columns = transformed[:, :, part]
-        scratch = product[:, : columns.shape[-1]]
-        for k in range(rank):
-            total = mixed[k, :, part]
-            np.multiply(kernels[k, 0, part], columns[0], out=total)
-            for l in range(1, rank):
-                total += np.multiply(kernels[k, l, part], columns[l], out=scratch)
+    mixed = mixing(transformed)
     return _cropped_ifft(mixed.reshape(rank, n_batch, 2 * ny, 2 * nx), ny, nx, workers)
 
 

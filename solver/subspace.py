@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 
 from blochmap.solver.bloch_model import FrameSensitivities
-from blochmap.solver.fourier import subspace_convolve
+from blochmap.solver.fourier import SubspaceMixing, subspace_convolve
 from blochmap.solver.operators import LinearOperator
 
 MAX_RANK_FRACTION = 0.5
@@ -138,6 +138,7 @@ class SubspaceBlock:
 
     def __init__(self, pointwise, kernels: np.ndarray, scale: float):
         self.pointwise, self.kernels, self.scale = pointwise, kernels, float(scale)
+        self.mixing = SubspaceMixing(kernels)
 
     def apply(self, direction, dm0, dcoils) -> tuple:
         """The pointwise direction (ODE directions (P, V), dM0 (V), coil images (C_b, by, bx)
@@ -149,7 +150,7 @@ class SubspaceBlock:
         single = np.complex64
         images = self.pointwise.images(direction.astype(single), dm0.astype(single),
                                        dcoils.astype(single))
-        convolved = subspace_convolve(images, self.kernels)
+        convolved = subspace_convolve(images, self.mixing)
         convolved *= np.float32(self.scale)
         return self.pointwise.adjoint(convolved)
 

@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 from helpers.moba_problem import small_problem
 
-from blochmap.solver.fourier import subspace_convolve, toeplitz_convolve
+from blochmap.solver.fourier import (MATMUL_RANK, MIX_CHUNK, SubspaceMixing, subspace_convolve,
+                                     toeplitz_convolve)
 from blochmap.solver.moba import _Normal
 from blochmap.solver.subspace import (SubspaceNormal, crop_kernels, subspace_kernels,
                                       subspace_normal, support_box, temporal_basis)
@@ -53,6 +54,21 @@ def test_subspace_convolution_with_a_complete_basis_is_the_frame_convolution():
     coefficients = np.einsum("fk,fcyx->kcyx", unitary.conj(), images).astype(np.complex64)
     mapped = np.einsum("fk,kcyx->fcyx", unitary, subspace_convolve(coefficients, kernels))
     np.testing.assert_allclose(mapped, expected, atol=1e-5)
+
+
+@pytest.mark.parametrize("rank", [5, MATMUL_RANK - 1, MATMUL_RANK, 20])
+def test_subspace_mixing_is_the_sum_over_the_kernels(rank):
+    """Both ways of mixing (K vectorised passes below MATMUL_RANK, a K × K matrix product per
+    frequency from it on) give Σ_l T̃_kl z_l, also across MIX_CHUNK pieces."""
+    rng = np.random.default_rng(rank)
+    coils, n = 3, MIX_CHUNK + 37
+    kernels = _complex(rng, rank, rank, n).astype(np.complex64)
+    spectra = _complex(rng, rank, coils, n).astype(np.complex64)
+    mixing = SubspaceMixing(kernels)
+    assert (mixing.by_frequency is not None) == (rank >= MATMUL_RANK)
+    expected = np.einsum("klw,lbw->kbw", kernels.astype(complex), spectra.astype(complex))
+    np.testing.assert_allclose(mixing(spectra), expected, rtol=0,
+                               atol=2e-6 * rank * np.abs(expected).max())
 
 
 def test_cropped_kernels_convolve_box_images_exactly():
