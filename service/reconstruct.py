@@ -198,8 +198,14 @@ def _problem(setup, frames, image_shape, support, config, data_scale, rng, bloch
         preconditioning=config.inner_preconditioner)
 
 
+GROWING_RANK = 1.2
+"""A step whose temporal subspace has this many times the curves of the step before says that
+its ETA is likely low: an inner iteration costs more with more curves, and the ETA assumes the
+cost per iteration measured so far (docs/reconstruction.md, "Where the ETA is not within 25 %")."""
+
+
 def _progress(log, settings: IrgnmSettings, start: float, problem: MobaProblem):
-    done = []
+    done, ranks = [], []
 
     def report(step):
         done.append(step)
@@ -212,8 +218,14 @@ def _progress(log, settings: IrgnmSettings, start: float, problem: MobaProblem):
             inner += f" in a {rank}-curve subspace"
         eta = remaining_seconds(done, settings)
         eta_text = f"{eta:.0f}" if eta >= 10 else f"{eta:.1f}"
+        caveat = ""
+        if rank and ranks and ranks[-1] and rank >= GROWING_RANK * ranks[-1] \
+                and step.step + 1 < settings.steps:
+            caveat = (f" (likely low: the subspace grew from {ranks[-1]} to {rank} curves in "
+                      "this step, and an iteration costs more with more curves)")
+        ranks.append(rank)
         log(f"Gauss-Newton step {step.step + 1}/{settings.steps}: residual {step.residual:.4g}, "
-            f"α {step.alpha:.3g}, {inner}, elapsed {elapsed:.1f} s, ETA {eta_text} s")
+            f"α {step.alpha:.3g}, {inner}, elapsed {elapsed:.1f} s, ETA {eta_text} s{caveat}")
     return report
 
 

@@ -183,3 +183,26 @@ def test_the_eta_follows_the_inner_iterations_and_a_fixed_cost_per_step():
     assert remaining_seconds(reports, settings) == pytest.approx(expected, rel=1e-9)
     assert remaining_seconds(reports + [finished(k, settings.inner(k)) for k in range(2, 8)],
                              settings) == 0.0
+
+
+def test_the_eta_says_it_is_likely_low_when_the_subspace_grows():
+    """A step whose temporal subspace grew by GROWING_RANK or more says that its ETA is likely
+    low (the ETA assumes the cost per iteration so far); steps that keep or shrink it, the
+    first and the last step say nothing of it."""
+    from types import SimpleNamespace
+
+    from blochmap.service.reconstruct import GROWING_RANK, _progress
+    from blochmap.solver.optimize import IrgnmSettings, StepReport
+
+    settings = IrgnmSettings(steps=6, first_inner=10, max_inner=100, inner_solver="cg")
+    problem = SimpleNamespace(derivative=SimpleNamespace(subspace_rank=6))
+    lines = []
+    report = _progress(lines.append, settings, 0.0, problem)
+    ranks = [6, 6, 13, 14, 10, 30]
+    assert 14 < GROWING_RANK * 13 and 13 >= GROWING_RANK * 6
+    for step, rank in enumerate(ranks):
+        problem.derivative.subspace_rank = rank
+        report(StepReport(step, 1.0, 1.0, 10, 0.5, {"linearize": 0.1, "iterations": 0.3}))
+    flagged = ["likely low" in line for line in lines]
+    assert flagged == [False, False, True, False, False, False], lines
+    assert "grew from 6 to 13 curves" in lines[2]
