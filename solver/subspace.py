@@ -137,8 +137,8 @@ class SubspaceBlock:
     pure numpy, no MPI."""
 
     def __init__(self, pointwise, kernels: np.ndarray, scale: float):
-        self.pointwise, self.kernels, self.scale = pointwise, kernels, float(scale)
-        self.mixing = SubspaceMixing(kernels)
+        self.pointwise, self.scale = pointwise, float(scale)
+        self.mixing = SubspaceMixing(kernels)  # holds the kernels (one layout, not two)
 
     def apply(self, direction, dm0, dcoils) -> tuple:
         """The pointwise direction (ODE directions (P, V), dM0 (V), coil images (C_b, by, bx)
