@@ -278,12 +278,21 @@ def toeplitz_convolve(images: np.ndarray, spectrum: np.ndarray, workers: int = 1
     return result
 
 
-def _padded_fft(images: np.ndarray, workers: int = 1) -> np.ndarray:
-    """FFT of (..., ny, nx) images zero-padded to (..., 2ny, 2nx), the x pass on the ny rows
-    only (pruned)."""
+def _padded_fft(images: np.ndarray, workers: int = 1, grid=None) -> np.ndarray:
+    """FFT of (..., ny, nx) images zero-padded to (..., 2ny, 2nx) (or to ``grid``), the x pass
+    on the ny rows only (pruned)."""
     ny, nx = images.shape[-2:]
-    transformed = scipy.fft.fft(images, n=2 * nx, axis=-1, workers=workers)
-    return scipy.fft.fft(transformed, n=2 * ny, axis=-2, workers=workers)
+    grid_y, grid_x = grid or (2 * ny, 2 * nx)
+    transformed = scipy.fft.fft(images, n=grid_x, axis=-1, workers=workers)
+    return scipy.fft.fft(transformed, n=grid_y, axis=-2, workers=workers)
+
+
+def convolution_grid(shape) -> tuple:
+    """The smallest grid, of lengths the FFT handles fast (``scipy.fft.next_fast_len``), on
+    which the circular convolution of images of ``shape`` (ny, nx), wanted on the same
+    ny × nx pixels, is the linear one: 2n − 1 points hold the lags (−n, n).  A 238-point
+    axis (2·119, 17 a factor) takes 1.4× longer to transform than 240."""
+    return tuple(scipy.fft.next_fast_len(2 * n - 1) for n in shape)
 
 
 def _cropped_ifft(transformed: np.ndarray, ny: int, nx: int, workers: int = 1) -> np.ndarray:
@@ -307,8 +316,8 @@ class SubspaceMixing:
     or, from :data:`MATMUL_RANK` on, a K × K matrix product per frequency (the kernels are
     then kept as (W, K, K), one copy either way)."""
 
-    def __init__(self, kernels: np.ndarray):
-        self.rank = kernels.shape[0]
+    def __init__(self, kernels: np.ndarray, grid=None):
+        self.rank, self.grid = kernels.shape[0], grid
         self.kernels, self.by_frequency = kernels, None
         if self.rank >= MATMUL_RANK:
             self.kernels, self.by_frequency = None, np.ascontiguousarray(
@@ -335,14 +344,16 @@ class SubspaceMixing:
 def subspace_convolve(images: np.ndarray, kernels, workers: int = 1) -> np.ndarray:
     """The K × K block convolution out_k = Σ_l T̃_kl * z_l of complex64 coefficient images
     ``images`` (K, B, ny, nx) with the spectra ``kernels`` (K, K, 2ny·2nx) complex64
-    (solver/subspace.py; or their :class:`SubspaceMixing`), by the same pruned zero-padded
-    FFTs as :func:`toeplitz_convolve`.  The coils (B) are independent, so any block of them
-    gives the same values."""
+    (solver/subspace.py; or their :class:`SubspaceMixing`, whose ``grid`` may be another
+    embedding, e.g. :func:`convolution_grid`), by the same pruned zero-padded FFTs as
+    :func:`toeplitz_convolve`.  The coils (B) are independent, so any block of them gives the
+    same values."""
     mixing = kernels if isinstance(kernels, SubspaceMixing) else SubspaceMixing(kernels)
     rank, n_batch, ny, nx = images.shape
-    transformed = _padded_fft(images, workers).reshape(rank, n_batch, -1)
+    grid = mixing.grid or (2 * ny, 2 * nx)
+    transformed = _padded_fft(images, workers, grid).reshape(rank, n_batch, -1)
     mixed = mixing(transformed)
-    return _cropped_ifft(mixed.reshape(rank, n_batch, 2 * ny, 2 * nx), ny, nx, workers)
+    return _cropped_ifft(mixed.reshape(rank, n_batch, *grid), ny, nx, workers)
 
 
 def edge_weights(trajectory: np.ndarray, image_shape, taper: float) -> np.ndarray:

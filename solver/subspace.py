@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 
 from blochmap.solver.bloch_model import FrameSensitivities
-from blochmap.solver.fourier import SubspaceMixing, subspace_convolve
+from blochmap.solver.fourier import SubspaceMixing, convolution_grid, subspace_convolve
 from blochmap.solver.operators import LinearOperator
 
 MAX_RANK_FRACTION = 0.5
@@ -74,10 +74,11 @@ def support_box(support: np.ndarray) -> tuple[slice, slice]:
     return slice(int(rows[0]), int(rows[-1]) + 1), slice(int(columns[0]), int(columns[-1]) + 1)
 
 
-def _lags(n: int, box: int) -> tuple[np.ndarray, np.ndarray]:
-    """Indices of the lags d ∈ (−box, box) on the circular grids of 2n and of 2·box points."""
+def _lags(n: int, box: int, length: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of the lags d ∈ (−box, box) on the circular grids of 2n and of ``length``
+    (≥ 2·box − 1) points."""
     source = np.concatenate([np.arange(box), np.arange(2 * n - box + 1, 2 * n)])
-    target = np.concatenate([np.arange(box), np.arange(box + 1, 2 * box)])
+    target = np.concatenate([np.arange(box), np.arange(length - box + 1, length)])
     return source, target
 
 
@@ -85,12 +86,14 @@ def crop_kernels(kernels: np.ndarray, image_shape, box_shape) -> np.ndarray:
     """The kernels (K, K, 2ny·2nx) of an image of ``image_shape`` re-embedded for images that
     are zero outside a box of ``box_shape`` (by, bx) and wanted only inside it: a convolution
     of such images needs the point-spread function at the lags |d| < box only, so the circulant
-    embedding shrinks from 2ny × 2nx to 2by × 2bx (exact, not an approximation)."""
+    embedding shrinks from 2ny × 2nx to the :func:`~blochmap.solver.fourier.convolution_grid`
+    of the box (≥ 2by − 1 × 2bx − 1, of fast FFT lengths; exact, not an approximation)."""
     rank = kernels.shape[0]
     (ny, nx), (by, bx) = image_shape, box_shape
+    grid_y, grid_x = convolution_grid(box_shape)
     spread = np.fft.ifft2(kernels.reshape(rank, rank, 2 * ny, 2 * nx))
-    (source_y, target_y), (source_x, target_x) = _lags(ny, by), _lags(nx, bx)
-    cropped = np.zeros((rank, rank, 2 * by, 2 * bx), complex)
+    (source_y, target_y), (source_x, target_x) = _lags(ny, by, grid_y), _lags(nx, bx, grid_x)
+    cropped = np.zeros((rank, rank, grid_y, grid_x), complex)
     cropped[..., target_y[:, None], target_x[None, :]] = spread[..., source_y[:, None],
                                                                 source_x[None, :]]
     return np.ascontiguousarray(np.fft.fft2(cropped).reshape(rank, rank, -1), np.complex64)
@@ -138,7 +141,8 @@ class SubspaceBlock:
 
     def __init__(self, pointwise, kernels: np.ndarray, scale: float):
         self.pointwise, self.scale = pointwise, float(scale)
-        self.mixing = SubspaceMixing(kernels)  # holds the kernels (one layout, not two)
+        # the mixing holds the kernels (one layout, not two) and their grid (crop_kernels)
+        self.mixing = SubspaceMixing(kernels, convolution_grid(pointwise.support.shape))
 
     def apply(self, direction, dm0, dcoils) -> tuple:
         """The pointwise direction (ODE directions (P, V), dM0 (V), coil images (C_b, by, bx)

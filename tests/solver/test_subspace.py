@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 from helpers.moba_problem import small_problem
 
-from blochmap.solver.fourier import (MATMUL_RANK, MIX_CHUNK, SubspaceMixing, subspace_convolve,
-                                     toeplitz_convolve)
+from blochmap.solver.fourier import (MATMUL_RANK, MIX_CHUNK, SubspaceMixing, convolution_grid,
+                                     subspace_convolve, toeplitz_convolve)
 from blochmap.solver.moba import _Normal
 from blochmap.solver.subspace import (SubspaceNormal, crop_kernels, subspace_kernels,
                                       subspace_normal, support_box, temporal_basis)
@@ -72,8 +72,9 @@ def test_subspace_mixing_is_the_sum_over_the_kernels(rank):
 
 
 def test_cropped_kernels_convolve_box_images_exactly():
-    """Images zero outside the support's box, wanted inside it: the 2·box embedding gives the
-    values of the 2·N one (odd and even box sizes)."""
+    """Images zero outside the support's box, wanted inside it: the embedding on the box's
+    convolution grid (2·box − 1 or more points) gives the values of the 2·N one (odd and even
+    box sizes)."""
     rng = np.random.default_rng(5)
     ny, nx, rank, coils = 11, 10, 3, 2
     support = np.zeros((ny, nx), bool)
@@ -86,8 +87,10 @@ def test_cropped_kernels_convolve_box_images_exactly():
     images = np.zeros((rank, coils, ny, nx), np.complex64)
     images[..., support] = _complex(rng, rank, coils, support.sum())
     full = subspace_convolve(images, kernels)[(Ellipsis, *box)]
+    assert convolution_grid((5, 6)) == (9, 11)  # not 10 × 12: 2·box − 1 points suffice
     cropped = subspace_convolve(np.ascontiguousarray(images[(Ellipsis, *box)]),
-                                crop_kernels(kernels, (ny, nx), (5, 6)))
+                                SubspaceMixing(crop_kernels(kernels, (ny, nx), (5, 6)),
+                                               convolution_grid((5, 6))))
     np.testing.assert_allclose(cropped, full, atol=2e-5 * np.abs(full).max())
     assert support_box(np.zeros((4, 5), bool)) == (slice(0, 4), slice(0, 5))
 
