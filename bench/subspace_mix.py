@@ -22,7 +22,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from blochmap.solver.fourier import SubspaceMixing  # noqa: E402
+from blochmap.solver.fourier import SubspaceMixing, convolution_grid  # noqa: E402
 
 SHAPES = [(26, 4, 6), (26, 2, 6), (26, 4, 10), (26, 4, 12), (26, 4, 13), (26, 4, 18), (26, 4, 24), (26, 2, 24),
           (52, 3, 8), (52, 3, 10), (52, 3, 12), (52, 3, 16), (119, 3, 7), (119, 3, 10), (119, 3, 12), (119, 3, 20)]
@@ -48,7 +48,8 @@ def main(argv=None) -> int:
     print(f"{'box':>4} {'coils':>5} {'K':>3} {'passes [ms]':>12} {'matmul [ms]':>12} "
           f"{'passes/matmul':>14}  picked")
     for box, coils, rank in SHAPES:
-        n = (2 * box) ** 2
+        grid = convolution_grid((box, box))  # the box's embedding (solver/subspace.py)
+        n = grid[0] * grid[1]
         kernels = (rng.standard_normal((rank, rank, n))
                    + 1j * rng.standard_normal((rank, rank, n))).astype(np.complex64)
         spectra = (rng.standard_normal((rank, coils, n))

@@ -199,13 +199,34 @@ def _problem(setup, frames, image_shape, support, config, data_scale, rng, bloch
 
 
 GROWING_RANK = 1.2
-"""A step whose temporal subspace has this many times the curves of the step before says that
-its ETA is likely low: an inner iteration costs more with more curves, and the ETA assumes the
-cost per iteration measured so far (docs/reconstruction.md, "Where the ETA is not within 25 %")."""
+"""A step whose temporal subspace has this many times the curves of the finished steps'
+inner iterations on average (the cost per iteration the ETA pools) says that its ETA is likely
+low: an inner iteration costs more with more curves (docs/reconstruction.md, "Where the ETA is
+not within 25 %")."""
+
+
+def eta_caveat(history: list) -> str:
+    """'' or why the ETA after the last of ``history`` ((subspace rank or None for the exact
+    normal, inner iterations) per finished step) is likely low: its subspace holds
+    :data:`GROWING_RANK` times the iteration-weighted mean rank of all finished steps, or it
+    left the subspace for the exact normal."""
+    rank, _ = history[-1]
+    ranked = [(r, n) for r, n in history if r]
+    if rank is None:
+        if len(history) > 1 and history[-2][0]:
+            return (" (likely low: the inner solver left the temporal subspace for the exact "
+                    "normal in this step, which costs more per iteration)")
+        return ""
+    iterations = sum(n for _, n in ranked)
+    mean = sum(r * n for r, n in ranked) / iterations if iterations else rank
+    if len(ranked) > 1 and rank >= GROWING_RANK * mean:
+        return (f" (likely low: the subspace has {rank} curves in this step against {mean:.0f} "
+                "on average so far, and an iteration costs more with more curves)")
+    return ""
 
 
 def _progress(log, settings: IrgnmSettings, start: float, problem: MobaProblem):
-    done, ranks = [], []
+    done, history = [], []
 
     def report(step):
         done.append(step)
@@ -218,12 +239,8 @@ def _progress(log, settings: IrgnmSettings, start: float, problem: MobaProblem):
             inner += f" in a {rank}-curve subspace"
         eta = remaining_seconds(done, settings)
         eta_text = f"{eta:.0f}" if eta >= 10 else f"{eta:.1f}"
-        caveat = ""
-        if rank and ranks and ranks[-1] and rank >= GROWING_RANK * ranks[-1] \
-                and step.step + 1 < settings.steps:
-            caveat = (f" (likely low: the subspace grew from {ranks[-1]} to {rank} curves in "
-                      "this step, and an iteration costs more with more curves)")
-        ranks.append(rank)
+        history.append((rank, step.inner_iterations))
+        caveat = eta_caveat(history) if step.step + 1 < settings.steps else ""
         log(f"Gauss-Newton step {step.step + 1}/{settings.steps}: residual {step.residual:.4g}, "
             f"α {step.alpha:.3g}, {inner}, elapsed {elapsed:.1f} s, ETA {eta_text} s{caveat}")
     return report

@@ -312,24 +312,31 @@ BLAS) instead of K vectorised passes: 1.4–3.2× faster at K = 12–24 on boxes
 
 class SubspaceMixing:
     """out_k(ω) = Σ_l T̃_kl(ω) z_l(ω) for the spectra ``kernels`` (K, K, W) complex64 at the W
-    frequencies of the padded grid: per output k one product over (K, B, chunk) summed over l,
-    or, from :data:`MATMUL_RANK` on, a K × K matrix product per frequency (the kernels are
-    then kept as (W, K, K), one copy either way)."""
+    frequencies of the padded grid (``grid`` (L_y, L_x) with L_y·L_x = W, or None: twice the
+    images' size): per output k one product over (K, B, chunk) summed over l, or, from
+    :data:`MATMUL_RANK` on, a K × K matrix product per frequency (the kernels are then kept
+    as (W, K, K), one copy either way)."""
 
     def __init__(self, kernels: np.ndarray, grid=None):
-        self.rank, self.grid = kernels.shape[0], grid
+        kernels = np.asarray(kernels, np.complex64)
+        self.rank, self.grid = kernels.shape[0], None if grid is None else tuple(grid)
+        if self.grid is not None and kernels.shape[-1] != self.grid[0] * self.grid[1]:
+            raise ValueError(f"kernels of {kernels.shape[-1]} frequencies on a {self.grid} grid")
         self.kernels, self.by_frequency = kernels, None
         if self.rank >= MATMUL_RANK:
             self.kernels, self.by_frequency = None, np.ascontiguousarray(
                 kernels.transpose(2, 0, 1))
 
     def __call__(self, transformed: np.ndarray) -> np.ndarray:
-        """The mixed spectra (K, B, W) of the coefficient spectra ``transformed`` (K, B, W)."""
+        """The mixed spectra (K, B, W) of the coefficient spectra ``transformed`` (K, B, W)
+        (complex64; a transposed view in the matrix case: copying it back in chunks to a
+        contiguous array measured no faster with the inverse FFT that follows, 26- and
+        119-pixel boxes at K = 13–24)."""
         if self.by_frequency is not None:
-            columns = np.ascontiguousarray(transformed.transpose(2, 0, 1))
+            columns = np.ascontiguousarray(transformed.transpose(2, 0, 1), np.complex64)
             return np.matmul(self.by_frequency, columns).transpose(1, 2, 0)
         rank, n_batch, n_frequencies = transformed.shape
-        mixed = np.empty_like(transformed)
+        mixed = np.empty(transformed.shape, np.complex64)
         product = np.empty((rank, n_batch, min(MIX_CHUNK, n_frequencies)), np.complex64)
         for first in range(0, n_frequencies, MIX_CHUNK):
             part = slice(first, first + MIX_CHUNK)

@@ -141,8 +141,9 @@ class DistributedSubspaceNormal(SubspaceOperator):
     signals σ (K, V) and sensitivities δ (P, K, V), M0, the box's support and its block of
     the coil maps (``load_subspace``).  Per application every rank gets its coils'
     coefficients ĉ, applies their Sobolev weighting W, convolves their coefficient images
-    (2·K·C_r FFTs on the box's convolution grid, ≈ 2by × 2bx) and returns the ODE and M0 gradients summed over its coils and
-    Wᴴ of its coils' gradient: 16·((P+1)·V + C_r·ny·nx) bytes each way per worker.
+    (2·K·C_r FFTs on the box's convolution grid, ≈ 2by × 2bx) and returns the ODE and M0
+    gradients summed over its coils and Wᴴ of its coils' gradient: 16·((P+1)·V + C_r·ny·nx)
+    bytes each way per worker.
     ``stats`` as for :class:`DistributedJacobianNormal` (plus "kernels": the kernel round)."""
 
     def __init__(self, derivative, normal, basis: np.ndarray):

@@ -186,23 +186,29 @@ def test_the_eta_follows_the_inner_iterations_and_a_fixed_cost_per_step():
 
 
 def test_the_eta_says_it_is_likely_low_when_the_subspace_grows():
-    """A step whose temporal subspace grew by GROWING_RANK or more says that its ETA is likely
-    low (the ETA assumes the cost per iteration so far); steps that keep or shrink it, the
-    first and the last step say nothing of it."""
+    """A step whose temporal subspace holds GROWING_RANK times the iteration-weighted mean rank
+    of the finished steps (what the pooled cost per iteration reflects), or that left the
+    subspace for the exact normal, says that its ETA is likely low; the first and the last
+    step, and steps that keep or shrink the subspace, say nothing of it."""
     from types import SimpleNamespace
 
-    from blochmap.service.reconstruct import GROWING_RANK, _progress
+    from blochmap.service.reconstruct import _progress, eta_caveat
     from blochmap.solver.optimize import IrgnmSettings, StepReport
 
-    settings = IrgnmSettings(steps=6, first_inner=10, max_inner=100, inner_solver="cg")
+    settings = IrgnmSettings(steps=7, first_inner=10, max_inner=40, inner_solver="cg")
     problem = SimpleNamespace(derivative=SimpleNamespace(subspace_rank=6))
     lines = []
     report = _progress(lines.append, settings, 0.0, problem)
-    ranks = [6, 6, 13, 14, 10, 30]
-    assert 14 < GROWING_RANK * 13 and 13 >= GROWING_RANK * 6
-    for step, rank in enumerate(ranks):
+    # iterations 10, 20, 40, 40, 40: mean ranks 6, 6, 10, 11.1 (13 < 1.2 × 11.1), 10.7
+    for step, rank in enumerate([6, 6, 13, 13, 10, None, 30]):
         problem.derivative.subspace_rank = rank
-        report(StepReport(step, 1.0, 1.0, 10, 0.5, {"linearize": 0.1, "iterations": 0.3}))
+        report(StepReport(step, 1.0, 1.0, settings.inner(step), 0.5,
+                          {"linearize": 0.1, "iterations": 0.3}))
     flagged = ["likely low" in line for line in lines]
-    assert flagged == [False, False, True, False, False, False], lines
-    assert "grew from 6 to 13 curves" in lines[2]
+    assert flagged == [False, False, True, False, False, True, False], lines
+    assert "13 curves in this step against 10 on average" in lines[2]
+    assert "exact normal" in lines[5]
+    # gradual growth, each step under 1.2 × the one before, is flagged once the mean lags
+    assert eta_caveat([(6, 10), (7, 20), (8, 40), (9, 80), (10, 160)]) == ""
+    assert "11 curves" in eta_caveat([(6, 100), (7, 20), (8, 40), (9, 80), (11, 160)])
+    assert eta_caveat([(None, 10), (None, 20)]) == ""  # never a subspace (Cartesian data)

@@ -71,28 +71,36 @@ def test_subspace_mixing_is_the_sum_over_the_kernels(rank):
                                atol=2e-6 * rank * np.abs(expected).max())
 
 
-def test_cropped_kernels_convolve_box_images_exactly():
+@pytest.mark.parametrize("rank", [3, MATMUL_RANK])
+@pytest.mark.parametrize("rows, columns", [((2, 7), (3, 9)), ((0, 11), (0, 10)),
+                                           ((4, 5), (6, 7))])
+def test_cropped_kernels_convolve_box_images_exactly(rank, rows, columns):
     """Images zero outside the support's box, wanted inside it: the embedding on the box's
-    convolution grid (2·box − 1 or more points) gives the values of the 2·N one (odd and even
-    box sizes)."""
+    convolution grid (2·box − 1 or more points, here 9 × 11 for a 5 × 6 box, 21 × 20 for the
+    whole 11 × 10 image — 21 rows, fewer than 2·N — and 1 × 1 for one pixel) gives the values of the
+    2·N one, with both ways of mixing."""
     rng = np.random.default_rng(5)
-    ny, nx, rank, coils = 11, 10, 3, 2
+    ny, nx, coils = 11, 10, 2
     support = np.zeros((ny, nx), bool)
-    support[2:7, 3:9] = rng.random((5, 6)) < 0.7
-    support[2, 3] = support[6, 8] = True
+    (y0, y1), (x0, x1) = rows, columns
+    support[y0:y1, x0:x1] = rng.random((y1 - y0, x1 - x0)) < 0.7
+    support[y0, x0] = support[y1 - 1, x1 - 1] = True
     box = support_box(support)
-    assert box == (slice(2, 7), slice(3, 9))
-    spectrum = rng.uniform(0, 1, (6, 1, 2 * ny, 2 * nx))
-    kernels = subspace_kernels(np.linalg.qr(_complex(rng, 6, rank))[0], spectrum)
+    assert box == (slice(*rows), slice(*columns))
+    box_shape = (y1 - y0, x1 - x0)
+    spectrum = rng.uniform(0, 1, (2 * rank, 1, 2 * ny, 2 * nx))
+    kernels = subspace_kernels(np.linalg.qr(_complex(rng, 2 * rank, rank))[0], spectrum)
     images = np.zeros((rank, coils, ny, nx), np.complex64)
     images[..., support] = _complex(rng, rank, coils, support.sum())
     full = subspace_convolve(images, kernels)[(Ellipsis, *box)]
-    assert convolution_grid((5, 6)) == (9, 11)  # not 10 × 12: 2·box − 1 points suffice
+    grid = convolution_grid(box_shape)
+    assert grid == {(5, 6): (9, 11), (11, 10): (21, 20), (1, 1): (1, 1)}[box_shape]
     cropped = subspace_convolve(np.ascontiguousarray(images[(Ellipsis, *box)]),
-                                SubspaceMixing(crop_kernels(kernels, (ny, nx), (5, 6)),
-                                               convolution_grid((5, 6))))
+                                SubspaceMixing(crop_kernels(kernels, (ny, nx), box_shape), grid))
     np.testing.assert_allclose(cropped, full, atol=2e-5 * np.abs(full).max())
     assert support_box(np.zeros((4, 5), bool)) == (slice(0, 4), slice(0, 5))
+    with pytest.raises(ValueError, match="frequencies"):  # kernels of another grid
+        SubspaceMixing(crop_kernels(kernels, (ny, nx), box_shape), (2 * (y1 - y0) + 2, 1))
 
 
 @pytest.mark.parametrize("estimate_b1", [False, True])
