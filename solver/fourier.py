@@ -307,7 +307,7 @@ stay in cache: 2.5× faster than whole-array passes at 192², K = 6, 6 coils).""
 MATMUL_RANK = 12
 """From this K on the mixing multiplies a K × K matrix per spatial frequency (``np.matmul``,
 BLAS) instead of K vectorised passes: 1.4–3.2× faster at K = 12–24 on boxes of 26–119 pixels,
-0.5–0.65× at K = 6–8 (``python bench/subspace_mix.py``)."""
+0.44–0.86× at K = 6–8 and either way at K = 10 (``python bench/subspace_mix.py``)."""
 
 
 class SubspaceMixing:

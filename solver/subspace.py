@@ -87,7 +87,8 @@ def crop_kernels(kernels: np.ndarray, image_shape, box_shape) -> np.ndarray:
     are zero outside a box of ``box_shape`` (by, bx) and wanted only inside it: a convolution
     of such images needs the point-spread function at the lags |d| < box only, so the circulant
     embedding shrinks from 2ny × 2nx to the :func:`~blochmap.solver.fourier.convolution_grid`
-    of the box (≥ 2by − 1 × 2bx − 1, of fast FFT lengths; exact, not an approximation)."""
+    of the box ((2by − 1) × (2bx − 1) points or more, of fast FFT lengths; exact, not an
+    approximation)."""
     rank = kernels.shape[0]
     (ny, nx), (by, bx) = image_shape, box_shape
     grid_y, grid_x = convolution_grid(box_shape)
