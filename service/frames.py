@@ -7,6 +7,7 @@ Used by the reconstruction (service/reconstruct.py), the pixel-wise initialisati
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -47,17 +48,27 @@ class Frames:
 
 def sequence_of(raw):
     """The sequence of the protocol of ``raw``: its sequence file's, else the IR-bSSFP, bSSFP,
-    IR-FLASH or FLASH that its sequence_type and timing describe."""
+    IR-FLASH or FLASH that its sequence_type and timing describe (built once per protocol:
+    the receiver phases, the frame binning and the Bloch set-up of one reconstruction share
+    it)."""
     p = raw.protocol
     if p.sequence is not None:
         return p.sequence
-    pulse = PulseShape("sinc", p.rf_duration, p.bwtp, p.rf_window)
-    angles = np.radians(p.flip_angles()) if p.variable_flip_angles else np.radians(p.flip_angle_deg)
     try:
-        return protocols.named_sequence(p.sequence_type, p.tr, p.te, angles, p.n_repetitions,
-                                        pulse, p.ti)
+        return _named_sequence(p.sequence_type, p.tr, p.te, p.flip_angle_deg,
+                               tuple(p.flip_angles_deg) if p.variable_flip_angles else None,
+                               p.n_repetitions, p.rf_duration, p.bwtp, p.rf_window, p.ti)
     except SequenceError as error:
         raise InputError(f"{raw.source}: {error}") from None
+
+
+@functools.lru_cache(maxsize=4)
+def _named_sequence(sequence_type, tr, te, flip_angle_deg, flip_angles_deg, n_repetitions,
+                    rf_duration, bwtp, rf_window, ti):
+    pulse = PulseShape("sinc", rf_duration, bwtp, rf_window)
+    angles = np.radians(np.asarray(flip_angles_deg if flip_angles_deg is not None
+                                   else flip_angle_deg, dtype=float))
+    return protocols.named_sequence(sequence_type, tr, te, angles, n_repetitions, pulse, ti)
 
 
 def receiver_phases(raw) -> np.ndarray:
@@ -200,9 +211,7 @@ def binning_bend(signal: np.ndarray, frame_of_tr: np.ndarray) -> float:
 
 def _variable_train(protocol) -> bool:
     """Whether the excitation angle changes from TR to TR: per-TR flip angles, or a sequence
-    file's pulses (checked without building a named protocol's sequence: that extra build
-    raised the 2-rank coordinator's peak at 192² from 1.59 GB to 1.76–1.79 GB in four runs,
-    cause unknown; at 64² it hides in the ±20 MB spread between runs)."""
+    file's pulses."""
     if protocol.sequence is None:
         return protocol.variable_flip_angles
     return bool(np.ptp(protocol.sequence.excitation_angles()) > 0)
@@ -331,7 +340,8 @@ def support_mask(magnitude: np.ndarray, threshold: float) -> np.ndarray:
 
 def frame_images(raw, spokes_per_frame: int) -> tuple[np.ndarray, np.ndarray]:
     """(coil images (F, C, ny, nx) of the demodulated frames, frame of every TR (n_TR,))."""
-    frames = organise_frames(raw, ReconConfig(spokes_per_frame=spokes_per_frame, frame_binning="mean"))
+    frames = organise_frames(raw, ReconConfig(spokes_per_frame=spokes_per_frame,
+                                              frame_binning="mean"))
     ny, nx = raw.image_shape
     if frames.trajectory is None:
         images = CartesianFFT(frames.data.shape, frames.mask).adjoint(frames.data) / (ny * nx)

@@ -8,7 +8,7 @@ from blochmap.service.errors import InputError
 from blochmap.service.flip_angles import sine_flip_angles
 from blochmap.service.frames import (BINNING_TOLERANCE, PARITY_THRESHOLD, binning_bend,
                                      binning_signals, organise_frames, parity_alternation,
-                                     single_shot_frames)
+                                     sequence_of, single_shot_frames)
 from blochmap.service.phantom import SEQUENCE_DEFAULTS, PhantomSpec, SequenceSpec, make_phantom
 from blochmap.solver import protocols
 from blochmap.solver.parameters import Tissue
@@ -125,3 +125,24 @@ def test_a_sequence_files_plateaus_are_split_and_its_constant_train_is_not():
             raw.protocol, sequence=sequence.sequence()))
         frames = organise_frames(raw, ReconConfig())
         assert (frames.spokes == 5) is split and (frames.spokes == 20) is not split
+
+
+def test_a_named_protocol_builds_its_sequence_once(monkeypatch):
+    """The receiver phases, the frame binning and the Bloch set-up of a reconstruction share one
+    sequence per protocol (service/frames.py sequence_of): a variable flip-angle train is built
+    once, not once per caller."""
+    from blochmap.service import frames as frames_module
+    from blochmap.service.reconstruct import bloch_setup
+    from blochmap.solver import protocols
+
+    raw = single_shot(SequenceSpec(repetitions=600, flip_angles=tuple(PLATEAUS)))
+    frames_module._named_sequence.cache_clear()
+    built = []
+    original = protocols.named_sequence
+    monkeypatch.setattr(protocols, "named_sequence",
+                        lambda *args: built.append(args) or original(*args))
+    config = ReconConfig()
+    frames = organise_frames(raw, config)
+    setup = bloch_setup(raw, frames, config)
+    assert len(built) == 1
+    assert setup.sequence is sequence_of(raw) and "split" in frames.binning
