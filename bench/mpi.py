@@ -108,11 +108,12 @@ def _timed(apply, stats: dict):
 
 def run_once(raw_path: str, steps: int, json_path: str) -> int:
     """One reconstruction (under mpiexec or not); rank 0 writes the figures as JSON."""
-    from blochmap.service import io
+    from blochmap.service import allocator, io
     from blochmap.service.config import ReconConfig
     from blochmap.service.reconstruct import reconstruct
     from blochmap.workers import bloch_world
 
+    allocator.keep_freed_memory()  # as the command line does (service/allocator.py)
     with bloch_world() as world:
         if world.is_worker:
             return world.serve()

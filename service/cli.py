@@ -9,9 +9,10 @@ import argparse
 import importlib
 import sys
 
-from blochmap.service import threads
+from blochmap.service import allocator, threads
 
 threads.share_cores()  # before numpy loads OpenBLAS: MPI ranks share the node's cores
+allocator.keep_freed_memory()  # large temporaries reuse their pages (service/allocator.py)
 
 from blochmap.service.errors import InputError  # noqa: E402
 from blochmap.solver.sequence import SequenceError  # noqa: E402

@@ -1,0 +1,60 @@
+"""Keep freed memory in the process: the C allocator's thresholds for large arrays.
+
+glibc's malloc gives arrays above its mmap threshold (128 kB, raised on the fly up to a few MB
+as large blocks are freed) their own pages and returns them to the kernel when they are freed,
+and it trims the heap's free top above twice that threshold.  The reconstruction allocates
+temporaries of 5–20 MB at 192² in every inner iteration (coil images of the subspace
+convolution, FFT buffers), so every one of them is mapped, zero-filled page by page on first
+touch and unmapped again: measured on the thesis protocol at 192², 6 Gauss–Newton steps, one
+rank, 1.87 million page faults and 17 s of kernel time in a 79 s run; with the thresholds below
+0.17 million and 2 s (docs/scaling.md, ``python bench/allocator.py``).
+
+:func:`keep_freed_memory` raises the mmap threshold to :data:`MMAP_THRESHOLD` and the trim
+threshold to :data:`TRIM_THRESHOLD`, so such arrays come from the heap and their pages are
+reused.  The peak resident memory stays what the arrays need (it is reached anyway); what
+changes is that up to :data:`TRIM_THRESHOLD` of freed memory stays with the process until it
+ends (every reconstruction is a process of its own, the watched-folder service's included).
+
+Nothing is changed when the C library is not glibc, when the user tuned malloc through its
+environment variables, or with ``BLOCHMAP_ALLOCATOR=system``.
+"""
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import os
+
+#: the environment variable that keeps the C library's own thresholds (value ``system``)
+ALLOCATOR_ENV = "BLOCHMAP_ALLOCATOR"
+#: arrays up to this size [bytes] come from the heap instead of pages of their own
+MMAP_THRESHOLD = 256 << 20
+#: free memory at the heap's top is returned to the kernel above this size [bytes]
+TRIM_THRESHOLD = 512 << 20
+#: the user's own malloc settings, which we leave alone
+USER_SETTINGS = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "MALLOC_TOP_PAD_",
+                 "MALLOC_MMAP_MAX_")
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # mallopt parameters (malloc.h)
+
+
+def _glibc():
+    """The C library if it is glibc (it has mallopt), else None."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        libc.mallopt  # noqa: B018  (AttributeError outside glibc)
+    except (OSError, AttributeError):
+        return None
+    return libc
+
+
+def keep_freed_memory(environ=os.environ) -> bool:
+    """Raise glibc's mmap and trim thresholds (module docstring); True if they were set."""
+    if environ.get(ALLOCATOR_ENV, "").strip().lower() == "system":
+        return False
+    if any(name in environ for name in USER_SETTINGS) or "glibc.malloc" in environ.get(
+            "GLIBC_TUNABLES", ""):
+        return False
+    libc = _glibc()
+    if libc is None:
+        return False
+    return bool(libc.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)
+                and libc.mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD))

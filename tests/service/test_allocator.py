@@ -1,0 +1,49 @@
+"""The C allocator's thresholds (service/allocator.py): large temporaries reuse their pages."""
+import os
+import subprocess
+import sys
+
+import pytest
+
+from blochmap.service import allocator
+
+# 20 allocations of a 20 MB array and its double, freed again; prints the minor page faults
+FAULTS = """
+import resource, numpy as np
+{setup}
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(20):
+    a = np.ones(20 * 2**20 // 16, complex); b = 2 * a; del a, b
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+def page_faults(setup: str, **environ) -> int:
+    """Minor page faults of the allocation loop in a fresh interpreter."""
+    env = {key: value for key, value in os.environ.items()
+           if key not in allocator.USER_SETTINGS and key != allocator.ALLOCATOR_ENV}
+    done = subprocess.run([sys.executable, "-c", FAULTS.format(setup=setup)], check=True,
+                          capture_output=True, text=True, env={**env, **environ})
+    return int(done.stdout.split()[-1])
+
+
+def test_the_users_settings_and_the_switch_are_respected():
+    assert not allocator.keep_freed_memory({allocator.ALLOCATOR_ENV: "system"})
+    assert not allocator.keep_freed_memory({"MALLOC_TRIM_THRESHOLD_": "1000000"})
+    assert not allocator.keep_freed_memory({"GLIBC_TUNABLES": "glibc.malloc.mmap_threshold=1"})
+
+
+@pytest.mark.skipif(allocator._glibc() is None, reason="the C library is not glibc")
+def test_the_command_line_makes_large_temporaries_reuse_their_pages():
+    """Importing the CLI (as every blochmap process does) sets the thresholds: the loop's
+    800 MB of temporaries then fault once (the first arrays) instead of on every array."""
+    cli = "import blochmap.service.cli"
+    system = page_faults(cli, **{allocator.ALLOCATOR_ENV: "system"})
+    ours = page_faults(cli)
+    assert system > 10_000  # 40 arrays of 20 MB mapped afresh (≈ 20 000 measured)
+    assert ours < system / 5  # ≈ 1000 measured
+
+
+def test_without_glibc_nothing_is_set(monkeypatch):
+    monkeypatch.setattr(allocator, "_glibc", lambda: None)
+    assert not allocator.keep_freed_memory({})
