@@ -7,9 +7,12 @@ import pytest
 
 from blochmap.service import allocator
 
-# 20 allocations of a 20 MB array and its double, freed again; prints the minor page faults
+# 20 allocations of a 20 MB array and its double, freed again; prints the minor page faults.
+# numpy's transparent huge pages are off, so that a page fault is 4 kB whatever the kernel's
+# huge pages at the time (with them, glibc's count varied 5 000–20 000 between runs).
 FAULTS = """
 import resource, numpy as np
+(getattr(np, '_core', None) or np.core).multiarray._set_madvise_hugepage(False)
 {setup}
 before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 for _ in range(20):
@@ -40,8 +43,8 @@ def test_the_command_line_makes_large_temporaries_reuse_their_pages():
     cli = "import blochmap.service.cli"
     system = page_faults(cli, **{allocator.ALLOCATOR_ENV: "system"})
     ours = page_faults(cli)
-    assert system > 10_000  # 40 arrays of 20 MB mapped afresh (≈ 20 000 measured)
-    assert ours < system / 5  # ≈ 1000 measured
+    assert system > 100_000  # 40 arrays of 20 MB mapped afresh (≈ 204 000 measured)
+    assert ours < system / 5  # the first two arrays only (≈ 10 000 measured)
 
 
 def test_without_glibc_nothing_is_set(monkeypatch):
