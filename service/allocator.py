@@ -11,9 +11,10 @@ rank, 1.87 million page faults and 17 s of kernel time in a 79 s run; with the t
 
 :func:`keep_freed_memory` raises the mmap threshold to :data:`MMAP_THRESHOLD` and the trim
 threshold to :data:`TRIM_THRESHOLD`, so such arrays come from the heap and their pages are
-reused.  The peak resident memory stays what the arrays need (it is reached anyway); what
-changes is that up to :data:`TRIM_THRESHOLD` of freed memory stays with the process until it
-ends (every reconstruction is a process of its own, the watched-folder service's included).
+reused.  The price: up to :data:`TRIM_THRESHOLD` of freed memory stays with the process until
+it ends (every reconstruction is a process of its own, the watched-folder service's included),
+so the peak resident memory can grow (192² defaults: 1 rank 2.25 → 2.70 GB, 2 ranks 1.56–1.61
+→ 1.60–1.78 GB per rank).
 
 Nothing is changed when the C library is not glibc, when the user tuned malloc through its
 environment variables, or with ``BLOCHMAP_ALLOCATOR=system``.
@@ -21,7 +22,6 @@ environment variables, or with ``BLOCHMAP_ALLOCATOR=system``.
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import os
 
 #: the environment variable that keeps the C library's own thresholds (value ``system``)
@@ -37,10 +37,12 @@ _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # mallopt parameters (malloc.h)
 
 
 def _glibc():
-    """The C library if it is glibc (it has mallopt), else None."""
+    """The process's C library if it has mallopt (glibc; musl's always refuses), else None.
+    (``CDLL(None)``: the symbols already loaded; ``ctypes.util.find_library`` would cost 19 ms
+    of start-up for running ldconfig.)"""
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        libc.mallopt  # noqa: B018  (AttributeError outside glibc)
+        libc = ctypes.CDLL(None)
+        libc.mallopt  # noqa: B018  (AttributeError without it, e.g. macOS)
     except (OSError, AttributeError):
         return None
     return libc
