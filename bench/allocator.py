@@ -4,8 +4,8 @@ glibc's own (``BLOCHMAP_ALLOCATOR=system``), side by side.
 Writes a tube phantom of the thesis's single-shot protocol (1122 TRs, 6 coils, 1 % noise, as
 bench/scale.py) and times the whole command line per rank count, the two allocator settings
 interleaved, ``--repeat`` runs each.  Printed per run: wall time, the CPU time in user and in
-kernel mode and the minor page faults of all processes of the command (``getrusage`` of the
-children, the MPI ranks included), and the largest resident memory of any of them; then, per
+kernel mode and the minor page faults of all processes of the command (``os.wait4``, the MPI
+ranks included), and the largest resident memory of any of them; then, per
 rank count, the fastest wall time of each setting and their ratio.
 
 Run: python bench/allocator.py [--size 192] [--steps 6] [--ranks 1 2] [--repeat 2]
@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -27,17 +26,17 @@ SETTINGS = {"blochmap": {}, "system": {"BLOCHMAP_ALLOCATOR": "system"}}
 
 
 def run(command: list[str], environment: dict) -> dict:
-    """Wall time and the children's rusage differences of one command."""
-    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    """Wall time and the rusage of one command (``os.wait4``: the process and the descendants
+    it waited for, e.g. mpiexec's ranks; ``ru_maxrss`` the largest of them)."""
     start = time.perf_counter()
-    done = subprocess.run(command, capture_output=True, text=True, env=environment)
+    child = subprocess.Popen(command, env=environment, stdout=subprocess.DEVNULL,
+                             stderr=subprocess.PIPE)
+    _, status, usage = os.wait4(child.pid, 0)
     wall = time.perf_counter() - start
-    if done.returncode != 0:
-        raise SystemExit(f"failed: {' '.join(command)}\n{done.stderr}")
-    after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return {"wall": wall, "user": after.ru_utime - before.ru_utime,
-            "sys": after.ru_stime - before.ru_stime, "faults": after.ru_minflt - before.ru_minflt,
-            "rss": after.ru_maxrss / 1024}  # the largest of all children so far [MB]
+    if os.waitstatus_to_exitcode(status) != 0:
+        raise SystemExit(f"failed: {' '.join(command)}\n{child.stderr.read().decode()}")
+    return {"wall": wall, "user": usage.ru_utime, "sys": usage.ru_stime,
+            "faults": usage.ru_minflt, "rss": usage.ru_maxrss / 1024}  # [MB]
 
 
 def main() -> int:
@@ -59,8 +58,7 @@ def main() -> int:
         if args.steps:
             command += ["--steps", str(args.steps)]
         print(f"{args.size}², thesis protocol, {args.steps or 'default'} steps, one thread per "
-              f"rank; blochmap reconstruct end to end (note: the peak memory column is the "
-              f"largest of all runs so far, getrusage keeps the maximum)")
+              f"rank; blochmap reconstruct end to end (peak: the largest process of the run)")
         print(f"{'ranks':>5} {'allocator':>9} {'wall [s]':>9} {'user [s]':>9} {'sys [s]':>8} "
               f"{'faults':>9} {'peak [MB]':>10}")
         best = {}
