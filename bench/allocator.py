@@ -21,6 +21,9 @@ import tempfile
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from scale import phantom  # noqa: E402  (bench/scale.py: the thesis protocol's phantom)
+
 BIN = Path(sys.executable).parent
 SETTINGS = {"blochmap": {}, "system": {"BLOCHMAP_ALLOCATOR": "system"}}
 
@@ -48,13 +51,8 @@ def main() -> int:
     args = parser.parse_args()
     environment = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
     with tempfile.TemporaryDirectory() as folder:
-        base = Path(folder) / f"thesis{args.size}"
-        subprocess.run([str(BIN / "blochmap"), "phantom", "-o", str(base), "--size",
-                        str(args.size), "--coils", "6", "--noise", "0.01", "--repetitions",
-                        "1122", "--trajectory", "radial-single-shot"], check=True,
-                       capture_output=True)
-        command = [str(BIN / "blochmap"), "reconstruct", f"{base}.ismrmrd.h5", "-o",
-                   str(Path(folder) / "maps.h5")]
+        raw = phantom(Path(folder), args.size, 1122, 6)
+        command = [str(BIN / "blochmap"), "reconstruct", raw, "-o", str(Path(folder) / "maps.h5")]
         if args.steps:
             command += ["--steps", str(args.steps)]
         print(f"{args.size}², thesis protocol, {args.steps or 'default'} steps, one thread per "
