@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from blochmap.service.errors import InputError
+from blochmap.service.io.raw import naming
 
 AMBIGUOUS_MARGIN = 0.05
 """|C_rf − C_fixed| below this leaves the decision to the scanner convention ``"rf"``."""
@@ -104,8 +105,9 @@ def whitening_matrix(covariance: np.ndarray) -> np.ndarray:
     try:
         lower = np.linalg.cholesky(covariance)
     except np.linalg.LinAlgError:
-        raise InputError("the noise covariance of the noise scans is singular "
-                         "(a coil without noise?); cannot prewhiten") from None
+        raise InputError("the noise covariance of the noise scans is singular (two coils "
+                         "with the same noise, e.g. a duplicated channel?); cannot prewhiten"
+                         ) from None
     mean_variance = float(np.mean(np.real(np.diag(covariance))))
     return np.linalg.inv(lower) * np.sqrt(mean_variance)
 
@@ -116,7 +118,8 @@ def prewhiten(raw):
     if raw.noise_covariance is None:
         return raw, None
     covariance = raw.noise_covariance
-    matrix = whitening_matrix(covariance)
+    with naming(raw.source or "raw data"):
+        matrix = whitening_matrix(covariance)
     kspace = np.einsum("dc,acs->ads", matrix, raw.kspace).astype(np.complex64)
     std = np.sqrt(np.real(np.diag(covariance)))
     correlation = np.abs(covariance / np.outer(std, std))

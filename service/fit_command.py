@@ -221,9 +221,12 @@ def fit_raw(args) -> tuple[dict, dict]:
 def run(args) -> int:
     if not 0 <= args.mask_fraction < 1:
         raise InputError(f"--mask-fraction must lie in [0, 1), got {args.mask_fraction}")
-    directory = Path(args.output).resolve().parent
-    if not directory.is_dir():
-        raise InputError(f"{args.output}: output directory {directory} does not exist")
+    inputs = [args.input, args.b1_map, args.protocol, *io.cfl_paths(args.input)]
+    if args.traj:
+        inputs += io.cfl_paths(args.traj)
+    if args.times and Path(args.times).exists():
+        inputs.append(args.times)
+    io.files.check_outputs({"-o": args.output, "--png": args.png}, inputs)
     start = time.perf_counter()
     maps, options = fit_raw(args) if args.model in RAW_MODELS else fit_series(args)
     seconds = time.perf_counter() - start

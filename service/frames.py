@@ -116,7 +116,7 @@ def organise_frames(raw, config: ReconConfig) -> Frames:
     counts = np.bincount(group_of)
     if np.any(counts != counts[0]):
         raise InputError(f"{raw.source}: spokes repeat unevenly within frames "
-                         f"({sorted(set(counts))} acquisitions per spoke and frame)")
+                         f"({sorted(set(counts.tolist()))} acquisitions per spoke and frame)")
     averaged = np.zeros((groups.shape[1], raw.n_coils, raw.n_samples), complex)
     np.add.at(averaged, group_of, kspace[used])
     averaged /= counts[0]
@@ -125,7 +125,7 @@ def organise_frames(raw, config: ReconConfig) -> Frames:
     per_frame = np.bincount(groups[0], minlength=n_frames)
     if np.any(per_frame != per_frame[0]) or per_frame[0] == 0:
         raise InputError(f"{raw.source}: frames have unequal numbers of spokes "
-                         f"{sorted(set(per_frame))}")
+                         f"{sorted(set(per_frame.tolist()))}")
     spokes = int(per_frame[0])
     data = np.moveaxis(averaged.reshape(n_frames, spokes, raw.n_coils, raw.n_samples), 2, 1)
     if raw.trajectory is None:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from blochmap.service import atomic
+from blochmap.service.io import files
 
 SIGNAL_FRACTION = 0.1
 """T1/T2 pixels are drawn where |M0| exceeds this fraction of its per-slice 99th percentile [1]."""
@@ -81,7 +81,7 @@ def write_quicklook(path, maps: dict, title: str = "") -> None:
     from matplotlib import pyplot
 
     try:
-        with atomic.replacing(path, keep_suffix=True) as temporary:
+        with files.atomic_output(path, keep_suffix=True) as temporary:
             figure.savefig(temporary, dpi=100, format="png")
     finally:
         pyplot.close(figure)

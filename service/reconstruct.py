@@ -80,6 +80,27 @@ def fixed_parameters_note(protocol, config: ReconConfig) -> str | None:
             f"does not encode T2); estimating {', '.join(estimated)}")
 
 
+PLAUSIBLE_TR = {"IR-bSSFP": 0.05, "bSSFP": 0.05}
+"""Longest TR [s] taken without a warning, per sequence type (balanced SSFP needs TRs of a few ms)."""
+PLAUSIBLE_FLIP_ANGLE = 1.0
+"""Smallest nominal flip angle [deg] taken without a warning (radians given as degrees)."""
+
+
+def plausibility_warnings(protocol) -> list:
+    """Log lines for protocol values that are valid but look like a unit mistake (TR in
+    milliseconds under tr_s, a flip angle in radians): the reconstruction goes on with them."""
+    warnings = []
+    longest = PLAUSIBLE_TR.get(protocol.sequence_type)
+    if protocol.sequence is None and longest is not None and protocol.tr > longest:
+        warnings.append(f"warning: TR {protocol.tr:g} s is long for {protocol.sequence_type} "
+                        f"(TRs of a few ms); tr_s and te_s are in seconds, not milliseconds")
+    angles = protocol.flip_angles_deg or (protocol.flip_angle_deg,)
+    if protocol.sequence is None and max(angles) < PLAUSIBLE_FLIP_ANGLE:
+        warnings.append(f"warning: flip angle {max(angles):g}° is tiny; flip angles are in "
+                        "degrees, not radians")
+    return warnings
+
+
 @dataclass(frozen=True)
 class Reconstruction:
     """Result maps and diagnostics of one slice."""
@@ -133,11 +154,16 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     frames = compress_coils(frames, config, log)
     magnitude = gridded_magnitude(frames, image_shape)
     support = support_mask(magnitude, config.mask_threshold)
+    if not support.any():
+        raise InputError(f"{raw.source}: the gridded image holds no signal (zero everywhere): "
+                         "there is nothing to reconstruct")
     data_scale = 1.0 / np.percentile(magnitude[support], 99)
     setup = bloch_setup(raw, frames, config)
     note = fixed_parameters_note(raw.protocol, config)
     if note:
         log(f"{raw.source}: {note}")
+    for warning in plausibility_warnings(raw.protocol):
+        log(f"{raw.source}: {warning}")
     log(f"{raw.source}: {frames.data.shape[0]} frames × {frames.spokes} spokes, "
         f"{frames.data.shape[1]} coils, {int(support.sum())} voxels in the support")
     problem = _problem(setup, frames, image_shape, support, config, data_scale, rng,
@@ -145,8 +171,12 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     settings = IrgnmSettings(config.gauss_newton_steps, config.alpha0, config.reduction, config.alpha_min,
                              config.first_inner, config.max_inner, config.power_iterations,
                              config.solver, config.cg_tolerance)
-    x, reports = irgnm(problem, problem.initial_guess(), settings, rng,
-                       callback=_progress(log, settings, start, problem))
+    progress = Progress(log, settings, start, problem)
+    try:
+        x, reports = irgnm(problem, problem.initial_guess(), settings, rng,
+                           callback=progress.finished, on_linearized=progress.linearized)
+    finally:
+        progress.flush()
     support = problem.support
     maps = _output_maps(problem, x, support, data_scale)
     problem.bloch.close()
@@ -199,51 +229,92 @@ def _problem(setup, frames, image_shape, support, config, data_scale, rng, bloch
 
 
 GROWING_RANK = 1.2
-"""A step whose temporal subspace has this many times the curves of the finished steps'
-inner iterations on average (the cost per iteration the ETA pools) says that its ETA is likely
-low: an inner iteration costs more with more curves (docs/reconstruction.md, "Where the ETA is
-not within 25 %")."""
+"""A step whose temporal subspace holds this many times the curves of the finished steps'
+inner iterations on average (what the ETA's pooled cost per iteration reflects) makes the ETA
+a lower bound: an inner iteration costs more with more curves (docs/reconstruction.md, "Where the
+ETA is not within 25 %")."""
 
 
-def eta_caveat(history: list) -> str:
+def eta_caveat(history: list, next_rank: int | None = None) -> str:
     """'' or why the ETA after the last of ``history`` ((subspace rank or None for the exact
-    normal, inner iterations) per finished step) is likely low: its subspace holds
-    :data:`GROWING_RANK` times the iteration-weighted mean rank of all finished steps, or it
-    left the subspace for the exact normal."""
+    normal, inner iterations) per finished step) is a lower bound, given ``next_rank``, the
+    subspace rank of the step to come (None: the exact normal): this or the next step's
+    subspace holds :data:`GROWING_RANK` times the iteration-weighted mean rank of all finished
+    steps, or the inner solver left the subspace for the exact normal in this step or leaves
+    it in the next."""
     rank, _ = history[-1]
     ranked = [(r, n) for r, n in history if r]
     if rank is None:
         if len(history) > 1 and history[-2][0]:
-            return (" (likely low: the inner solver left the temporal subspace for the exact "
+            return (" (a lower bound: the inner solver left the temporal subspace for the exact "
                     "normal in this step, which costs more per iteration)")
         return ""
+    if next_rank is None:
+        return (" (a lower bound: the inner solver leaves the temporal subspace for the exact "
+                "normal in the next step, which costs more per iteration)")
     iterations = sum(n for _, n in ranked)
     mean = sum(r * n for r, n in ranked) / iterations if iterations else rank
-    if len(ranked) > 1 and rank >= GROWING_RANK * mean:
-        return (f" (likely low: the subspace has {rank} curves in this step against {mean:.0f} "
-                "on average so far, and an iteration costs more with more curves)")
+    grown, which = max((rank, "this"), (next_rank, "the next"))
+    if grown >= GROWING_RANK * mean:
+        return (f" (a lower bound: the subspace has {grown} curves in {which} step against "
+                f"{mean:.0f} on average so far, and an iteration costs more with more curves)")
     return ""
 
 
-def _progress(log, settings: IrgnmSettings, start: float, problem: MobaProblem):
-    done, history = [], []
+class Progress:
+    """The log line of every Gauss–Newton step (irgnm's ``callback`` :meth:`finished` and
+    ``on_linearized`` :meth:`linearized`): residual, α, inner iterations, elapsed, ETA.
 
-    def report(step):
-        done.append(step)
-        elapsed = time.perf_counter() - start
+    With CG in a temporal subspace a step's line waits for the next step's linearization,
+    whose normal operator tells the next step's subspace: when this or the next step's subspace
+    has grown past what the finished steps cost per iteration reflects, the line gives the ETA
+    as a lower bound and says why (:func:`eta_caveat`).  Elapsed and ETA stay those at the
+    end of the step; :meth:`flush` writes a line still waiting (a run that stopped)."""
+
+    def __init__(self, log, settings: IrgnmSettings, start: float, problem: MobaProblem):
+        self.log, self.settings, self.start, self.problem = log, settings, start, problem
+        self.done, self.history = [], []
+        self._waiting = None  # (line up to the ETA, ETA [s]) of the last finished step
+
+    def finished(self, step) -> None:
+        self.done.append(step)
+        elapsed = time.perf_counter() - self.start
+        settings = self.settings
         inner = f"{step.inner_iterations} FISTA iterations"
         if settings.inner_solver == "cg":
             inner = f"{step.inner_iterations} CG iterations (at most {settings.inner(step.step)})"
-        rank = problem.derivative.subspace_rank if problem.derivative else None
+        derivative = getattr(self.problem, "derivative", None)
+        rank = derivative.subspace_rank if derivative is not None else None
         if rank:
             inner += f" in a {rank}-curve subspace"
-        eta = remaining_seconds(done, settings)
+        self.history.append((rank, step.inner_iterations))
+        head = (f"Gauss-Newton step {step.step + 1}/{settings.steps}: residual "
+                f"{step.residual:.4g}, α {step.alpha:.3g}, {inner}, elapsed {elapsed:.1f} s")
+        eta = remaining_seconds(self.done, settings)
+        if step.step + 1 >= settings.steps:
+            self._write(head, eta, "")
+        elif settings.inner_solver == "cg" and rank:
+            self._waiting = (head, eta)  # until the next step's subspace is known
+        else:
+            self._write(head, eta, eta_caveat(self.history, rank))
+
+    def linearized(self, step: int, derivative) -> None:
+        if self._waiting is None:
+            return
+        derivative.normal()  # the inner CG's next call returns this one (cached)
+        head, eta = self._waiting
+        self._waiting = None
+        self._write(head, eta, eta_caveat(self.history, derivative.subspace_rank))
+
+    def flush(self) -> None:
+        if self._waiting is not None:
+            head, eta = self._waiting
+            self._waiting = None
+            self._write(head, eta, eta_caveat(self.history, self.history[-1][0]))
+
+    def _write(self, head: str, eta: float, caveat: str) -> None:
         eta_text = f"{eta:.0f}" if eta >= 10 else f"{eta:.1f}"
-        history.append((rank, step.inner_iterations))
-        caveat = eta_caveat(history) if step.step + 1 < settings.steps else ""
-        log(f"Gauss-Newton step {step.step + 1}/{settings.steps}: residual {step.residual:.4g}, "
-            f"α {step.alpha:.3g}, {inner}, elapsed {elapsed:.1f} s, ETA {eta_text} s{caveat}")
-    return report
+        self.log(f"{head}, ETA {'> ' if caveat else ''}{eta_text} s{caveat}")
 
 
 def remaining_seconds(done: list, settings: IrgnmSettings) -> float:

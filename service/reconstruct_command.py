@@ -140,14 +140,26 @@ def read_input(args):
             raise InputError(f"{path}: BART input needs --traj and --protocol")
         return io.read_bart_raw(path.removesuffix(".cfl"), args.traj.removesuffix(".cfl"),
                                 args.protocol, given_protocol(args))
+    if getattr(args, "traj", None):
+        raise InputError(f"{path}: --traj is for BART .cfl input; this file carries its own "
+                         "trajectory")
     return io.read_raw(path, given_protocol(args))
 
 
-def check_output(path: str) -> None:
-    """Fail early when the maps file cannot be written."""
-    directory = Path(path).resolve().parent
-    if not directory.is_dir():
-        raise InputError(f"{path}: output directory {directory} does not exist")
+def input_paths(args) -> list:
+    """Every file the command reads (a BART base as its .cfl and .hdr): no output may be one."""
+    paths = [args.input, args.protocol, args.config, getattr(args, "b1_map", None),
+             getattr(args, "seq_file", None)]
+    for base in (args.input, getattr(args, "traj", None)):
+        if base is not None:
+            paths += io.cfl_paths(base)
+    return paths
+
+
+def check_outputs(args) -> None:
+    """Fail early when the maps file or the PNG cannot be written where asked, or would
+    replace an input or each other."""
+    io.files.check_outputs({"-o": args.output, "--png": args.png}, input_paths(args))
 
 
 def run(args) -> int:
@@ -160,11 +172,14 @@ def run(args) -> int:
     from blochmap.service.pipeline import reconstruct_one_slice, run_reconstruction
     from blochmap.workers import WorkerFailure, bloch_world
 
-    with bloch_world(slice_job=reconstruct_one_slice) as world:
+    from blochmap.solver.sequence import SequenceError
+
+    with bloch_world(slice_job=reconstruct_one_slice,
+                     usage_errors=(InputError, SequenceError)) as world:
         if world.is_worker:
             return world.serve()
         config = config_from_args(args)
-        check_output(args.output)
+        check_outputs(args)
         raw = read_input(args)
         if args.nifti:  # the directory and the slice geometry, before the long work
             from blochmap.service.io import nifti

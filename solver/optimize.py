@@ -225,8 +225,12 @@ def solve_linearized_cg(J, rhs_residual, x, reference, l2_mask, alpha, iteration
 
 
 def irgnm(problem, x0: np.ndarray, settings: IrgnmSettings, rng: np.random.Generator,
-          callback=None):
-    """Iteratively regularized Gauss–Newton; returns (x, [StepReport])."""
+          callback=None, on_linearized=None):
+    """Iteratively regularized Gauss–Newton; returns (x, [StepReport]).
+
+    ``callback(report)`` after each step; ``on_linearized(step, J)`` after each step's
+    linearization, before its inner solve (the progress log learns the step's temporal
+    subspace there, service/reconstruct.py)."""
     x = x0.copy()
     reports = []
     for step in range(settings.steps):
@@ -241,6 +245,8 @@ def irgnm(problem, x0: np.ndarray, settings: IrgnmSettings, rng: np.random.Gener
         preconditioner, timings = None, {}
         if settings.inner_solver == "cg" and hasattr(problem, "preconditioner"):
             preconditioner = problem.preconditioner(J, alpha)
+        if on_linearized is not None:
+            on_linearized(step, J)
         x, done = inner(J, residual, x, problem.reference, problem.l2_mask, alpha,
                         settings.inner(step), problem.prox, settings.power_iterations, rng,
                         problem.penalty, problem.penalty_norm, settings.cg_tolerance,

@@ -11,12 +11,16 @@ Use from a command::
 Without an MPI launcher (plain ``blochmap``) or with one rank, mpi4py is not touched, the Bloch
 factory is the single-process :class:`blochmap.solver.bloch_model.BlochSignalModel` and the normal
 factory None (the Fourier operator's own Toeplitz normal).  Leaving the block
-with an exception shuts the workers down with exit status 1.
+with an exception shuts the workers down with exit status 1, or 2 for one of
+``usage_errors`` (bad input: the status the command itself exits with).
 """
 from __future__ import annotations
 
 from contextlib import contextmanager
 from functools import partial
+
+USAGE_STATUS = 2
+"""Exit status of every rank when the coordinator stops on bad input (``usage_errors``)."""
 
 from blochmap.solver.bloch_model import BlochSignalModel
 from blochmap.workers.pool import WorkerFailure, launched_by_mpi
@@ -81,17 +85,22 @@ class World:
             factories["run_slice"] = self.slice_job
         return serve(self.link, factories)
 
-    def close(self, failed: bool) -> None:
-        """Coordinator: shut the workers down; worker: stop the heartbeat."""
+    def close(self, failed: bool, status: int = 1) -> None:
+        """Coordinator: shut the workers down (exit ``status`` if ``failed``, else 0); worker:
+        stop the heartbeat."""
         if self.pool is not None:
-            self.pool.close(failed)
+            self.pool.close(failed, status)
         elif self.link is not None:
             self.link.close()
 
 
 @contextmanager
-def bloch_world(n_tiles: int | None = None, timeout: float | None = None, slice_job=None):
+def bloch_world(n_tiles: int | None = None, timeout: float | None = None, slice_job=None,
+                usage_errors: tuple = ()):
     """Join the MPI job if launched by one (see the module docstring); yields a :class:`World`.
+
+    ``usage_errors``: exception types of bad input, for which every rank exits with status 2
+    (the coordinator's own status for them) instead of 1, so the launcher reports 2.
 
     ``timeout`` [s]: silence after which a peer counts as dead (default: environment
     ``BLOCHMAP_MPI_TIMEOUT`` or 30 s).  ``slice_job(raw, config, b1_map)``: the serial
@@ -105,7 +114,7 @@ def bloch_world(n_tiles: int | None = None, timeout: float | None = None, slice_
     world = World(connect(timeout), n_tiles, slice_job)
     try:
         yield world
-    except BaseException:
-        world.close(failed=True)
+    except BaseException as error:
+        world.close(failed=True, status=USAGE_STATUS if isinstance(error, usage_errors) else 1)
         raise
     world.close(failed=False)

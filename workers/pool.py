@@ -305,11 +305,12 @@ class Pool:
             self.link.post_array(rank, total, SUM_TAG)
         return total
 
-    def close(self, failed: bool = False) -> None:
-        """Shut every worker down (exit status 1 if ``failed``); abort if one does not answer."""
-        failed = failed or self.failed
+    def close(self, failed: bool = False, status: int = 1) -> None:
+        """Shut every worker down (exit ``status`` if ``failed``, 1 after a worker failed, else
+        0); abort if one does not answer."""
+        code = 1 if self.failed else (status if failed else 0)
         for rank in self.workers:
-            self.send(rank, "shutdown", 0, (failed,))
+            self.send(rank, "shutdown", 0, (code,))
         for rank in self.workers:
             if not self._await_bye(rank):
                 self.lost = True
@@ -354,7 +355,8 @@ class WorkerSum:
 
 
 def serve(link: Link, factories: dict) -> int:
-    """Worker loop: handle tasks until shutdown; exit status 0, or 1 if the job failed.
+    """Worker loop: handle tasks until shutdown; the exit status the coordinator sends (0, 1
+    if the job failed, 2 when it stopped on bad input).
 
     ``factories[kind](*payload)`` builds the per-rank model of an ``open`` or ``open_normal``
     task (methods named as in MODEL_TASKS), or computes the answer of a JOB_TASKS task.
@@ -370,7 +372,7 @@ def serve(link: Link, factories: dict) -> int:
         if task.kind == "shutdown":
             link.post(COORDINATOR, Result(link.rank, task.sequence, "bye"), ANSWER_TAG)
             link.flush(link.timeout)
-            return 1 if task.payload[0] else 0
+            return int(task.payload[0])  # the coordinator's exit status
         try:
             answer = Result(link.rank, task.sequence, _handle(task, models, factories, link.rank))
         except Exception as error:  # reported to the coordinator, which tells the user

@@ -13,7 +13,7 @@ import json
 import os
 from importlib import metadata
 from pathlib import Path
-from typing import Any, Iterator, Mapping
+from typing import Any, Iterable, Iterator, Mapping
 
 import h5py
 import numpy as np
@@ -52,15 +52,45 @@ def open_hdf5(path: str | os.PathLike) -> Iterator[h5py.File]:
                          f"({first_line(error)})") from None
 
 
+def check_outputs(outputs: Mapping[str, Any], inputs: Iterable[Any] = ()) -> None:
+    """Before any work: InputError unless every output (option → path, None for absent) can
+    be written where it is asked for — its directory exists, it is no directory itself — and
+    none is one of ``inputs`` (paths, None skipped) or another output: writing it would replace
+    that file (the inputs are never modified)."""
+    given = {option: Path(path) for option, path in outputs.items() if path is not None}
+    for option, path in given.items():
+        if path.is_dir():
+            raise InputError(f"{path}: {option} names a directory, not a file")
+        if not path.resolve().parent.is_dir():
+            raise InputError(f"{path}: the directory of {option}, {path.resolve().parent}, "
+                             "does not exist")
+    sources = [Path(path) for path in inputs if path is not None]
+    for index, (option, path) in enumerate(given.items()):
+        for source in sources:
+            if _same_file(path, source):
+                raise InputError(f"{path}: {option} is the input {source}; writing it would "
+                                 "replace the input")
+        for other, other_path in list(given.items())[:index]:
+            if _same_file(path, other_path):
+                raise InputError(f"{path}: {option} and {other} name the same file")
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    if a.exists() and b.exists():
+        return os.path.samefile(a, b)
+    return a.resolve() == b.resolve()
+
+
 @contextlib.contextmanager
-def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary path beside `path`, renamed to `path` on success (service/atomic.py);
-    a missing directory or a failed write is an InputError."""
+def atomic_output(path: str | os.PathLike, keep_suffix: bool = False) -> Iterator[Path]:
+    """Yield a temporary path beside `path`, renamed to `path` on success (service/atomic.py;
+    ``keep_suffix``: the temporary name ends with the path's suffix); a missing directory or a
+    failed write is an InputError."""
     final = Path(path)
     if not final.parent.is_dir():
         raise InputError(f"{final}: the directory {final.parent} does not exist")
     try:
-        with atomic.replacing(final) as temporary:
+        with atomic.replacing(final, keep_suffix) as temporary:
             yield temporary
     except OSError as error:
         raise InputError(f"{final}: cannot write the file ({first_line(error)})") from None

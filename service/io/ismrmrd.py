@@ -156,11 +156,19 @@ def _found_protocol(header: schema.ismrmrdHeader, source: str) -> dict[str, Any]
         found["ti_s"] = None if ti is None else seconds_from_ms(ti)
     user = header.userParameters
     if user is not None:
+        angles = []
         for entry in user.userParameterDouble + user.userParameterLong:
-            if entry.name in PROTOCOL_KEYS and entry.name not in _STRING_KEYS:
+            if entry.name == "flip_angles_deg":  # one entry per TR, in order
+                angles.append(float(entry.value))
+            elif entry.name in _STRING_KEYS or entry.name == "seq_file":
+                raise InputError(f"{source}: the user parameter {entry.name!r} is a number "
+                                 "here; it must be a userParameterString")
+            elif entry.name in PROTOCOL_KEYS:
                 found[entry.name] = float(entry.value)
+        if angles:
+            found["flip_angles_deg"] = tuple(angles)
         for entry in user.userParameterString:
-            if entry.name in _STRING_KEYS:
+            if entry.name in _STRING_KEYS or entry.name == "seq_file":
                 found[entry.name] = entry.value
     return {key: value for key, value in found.items() if value is not None}
 
@@ -220,16 +228,23 @@ def _constant(values: np.ndarray, name: str, source: str) -> int:
     return int(distinct[0])
 
 
-def _stacked(column: np.ndarray, length: int, name: str, source: str) -> np.ndarray:
-    """Stack a column of variable-length float arrays into (n, length) float32."""
+def _stacked(column: np.ndarray, length: int, name: str, source: str,
+             rows: np.ndarray) -> np.ndarray:
+    """Stack a column of variable-length float arrays into (n, length) float32, all finite;
+    ``rows`` are the entries' rows of /dataset/data (for the messages)."""
     lengths = np.fromiter((entry.size for entry in column), dtype=np.int64, count=column.size)
     wrong = np.flatnonzero(lengths != length)
     if wrong.size:
-        raise InputError(f"{source}: acquisition {wrong[0]} has {lengths[wrong[0]]} {name} values, "
-                         f"expected {length}")
+        raise InputError(f"{source}: acquisition {rows[wrong[0]]} (row of /dataset/data) has "
+                         f"{lengths[wrong[0]]} {name} values, expected {length}")
     if length == 0:
         return np.zeros((column.size, 0), np.float32)
-    return np.concatenate(list(column)).astype(np.float32, copy=False).reshape(column.size, length)
+    values = np.concatenate(list(column)).astype(np.float32, copy=False).reshape(column.size, length)
+    bad = np.flatnonzero(~np.isfinite(values).all(axis=1))
+    if bad.size:
+        raise InputError(f"{source}: acquisition {rows[bad[0]]} (row of /dataset/data) has NaN or "
+                         f"infinite {name} values ({bad.size} of the imaging acquisitions in all)")
+    return values
 
 
 def noise_covariance(noise: np.ndarray, n_coils: int, source: str) -> np.ndarray | None:
@@ -254,9 +269,11 @@ def noise_covariance(noise: np.ndarray, n_coils: int, source: str) -> np.ndarray
     return samples @ samples.conj().T / samples.shape[1]
 
 
-def _readouts(table: np.ndarray, trajectory_kind: str, source: str) -> dict[str, Any]:
-    """k-space (n, coils, samples) and trajectory (n, samples, 2) of imaging rows, trimmed by
-    discard_pre/post, reversed where flagged ACQ_IS_REVERSE, centre sample checked."""
+def _readouts(table: np.ndarray, trajectory_kind: str, source: str,
+              rows: np.ndarray) -> dict[str, Any]:
+    """k-space (n, coils, samples) and trajectory (n, samples, 2) of imaging rows (``rows`` of
+    /dataset/data), trimmed by discard_pre/post, reversed where flagged ACQ_IS_REVERSE, centre
+    sample checked."""
     head = table["head"]
     n_samples, n_coils, n_dims, pre, post, centre_sample = (_constant(head[name], name, source) for name in (
         "number_of_samples", "active_channels", "trajectory_dimensions", "discard_pre", "discard_post",
@@ -265,7 +282,7 @@ def _readouts(table: np.ndarray, trajectory_kind: str, source: str) -> dict[str,
     if pre + post >= n_samples:
         raise InputError(f"{source}: discard_pre {pre} + discard_post {post} leave none of the "
                          f"{n_samples} samples")
-    data = _stacked(table["data"], 2 * n_coils * n_samples, "data", source)
+    data = _stacked(table["data"], 2 * n_coils * n_samples, "data", source, rows)
     kspace = data.view(np.complex64).reshape(table.size, n_coils, n_samples)[:, :, kept]
     reverse = (head["flags"].astype(np.uint64) & _flag_mask(ismrmrd.ACQ_IS_REVERSE)) != 0
     kspace[reverse] = kspace[reverse, :, ::-1]
@@ -277,7 +294,7 @@ def _readouts(table: np.ndarray, trajectory_kind: str, source: str) -> dict[str,
         return {"kspace": kspace, "trajectory": None}
     if n_dims not in (2, 3):
         raise InputError(f"{source}: head.trajectory_dimensions is {n_dims}; radial data needs 2")
-    points = _stacked(table["traj"], n_dims * n_samples, "traj", source).reshape(
+    points = _stacked(table["traj"], n_dims * n_samples, "trajectory", source, rows).reshape(
         table.size, n_samples, n_dims)[:, kept]
     if n_dims == 3 and np.abs(points[..., 2]).max() > 0:
         raise InputError(f"{source}: the trajectory has a kz component; blochmap reconstructs 2D slices")
@@ -342,10 +359,11 @@ def _imaging_arrays(table: np.ndarray, trajectory_kind: str, thickness: float, s
         raise InputError(f"{source}: /dataset/data holds no imaging acquisitions "
                          "(all are noise, calibration or other non-image scans)")
     noise = table[(flags & _flag_mask(ismrmrd.ACQ_IS_NOISE_MEASUREMENT)) != 0]
+    rows = np.flatnonzero(imaging)
     table = table[imaging]
     head, idx = table["head"], table["head"]["idx"]
     _check_counters(idx, source)
-    arrays = _readouts(table, trajectory_kind, source)
+    arrays = _readouts(table, trajectory_kind, source, rows)
     arrays.update(repetition=idx["repetition"].astype(np.int64), inversion=idx["set"].astype(np.int64),
                   spoke=idx["kspace_encode_step_1"].astype(np.int64), slice=idx["slice"].astype(np.int64))
     geometry = _slice_geometries(head, arrays["slice"], thickness)

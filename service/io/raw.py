@@ -386,6 +386,11 @@ def _normalise_raw(raw: RawData) -> None:
                          f"announces {raw.protocol.n_repetitions} repetitions")
     slices = np.zeros(kspace.shape[0], np.int64) if raw.slice is None else raw.slice
     object.__setattr__(raw, "slice", index_array(slices, "slice", kspace.shape[0]))
+    empty = [int(index) for index in np.unique(raw.slice) if not np.any(kspace[raw.slice == index])]
+    if empty:
+        where = "" if len(np.unique(raw.slice)) == 1 else f" of slice {', '.join(map(str, empty))}"
+        raise InputError(f"the k-space data{where} are zero everywhere: there is no signal to "
+                         "reconstruct")
     object.__setattr__(raw, "trajectory", _checked_trajectory(raw))
     object.__setattr__(raw, "noise_covariance", _checked_covariance(raw.noise_covariance, raw.n_coils))
     if raw.geometry is not None:
@@ -403,8 +408,13 @@ def _checked_covariance(covariance: Any, n_coils: int) -> np.ndarray | None:
     if values.shape != (n_coils, n_coils):
         raise InputError(f"the noise covariance has shape {values.shape}, expected ({n_coils}, {n_coils}) "
                          "for the coils of the data")
-    if not np.allclose(values, values.conj().T, rtol=1e-6, atol=0) or np.min(values.diagonal().real) <= 0:
-        raise InputError("the noise covariance must be Hermitian with a positive diagonal")
+    silent = np.flatnonzero(values.diagonal().real <= 0)
+    if silent.size:
+        raise InputError(f"the noise scans of coil {', '.join(map(str, silent.tolist()))} "
+                         f"(counted from 0) hold no noise (a dead or disconnected channel?); "
+                         "the noise covariance needs a positive variance for every coil")
+    if not np.allclose(values, values.conj().T, rtol=1e-6, atol=0):
+        raise InputError("the noise covariance must be Hermitian")
     return values
 
 

@@ -185,30 +185,72 @@ def test_the_eta_follows_the_inner_iterations_and_a_fixed_cost_per_step():
                              settings) == 0.0
 
 
-def test_the_eta_says_it_is_likely_low_when_the_subspace_grows():
-    """A step whose temporal subspace holds GROWING_RANK times the iteration-weighted mean rank
-    of the finished steps (what the pooled cost per iteration reflects), or that left the
-    subspace for the exact normal, says that its ETA is likely low; the first and the last
-    step, and steps that keep or shrink the subspace, say nothing of it."""
+def test_the_eta_is_a_lower_bound_while_the_subspace_grows():
+    """With CG in a temporal subspace, a step's line waits for the next step's linearization
+    (whose normal tells its subspace) and gives the ETA as a lower bound when this or the next
+    step's subspace holds GROWING_RANK times the iteration-weighted mean rank of the finished
+    steps (what the pooled cost per iteration reflects), or when the inner solver leaves the
+    subspace for the exact normal; steps that keep or shrink it, and the last, print a plain
+    ETA; elapsed is that of the step's end."""
     from types import SimpleNamespace
 
-    from blochmap.service.reconstruct import _progress, eta_caveat
+    from blochmap.service.reconstruct import Progress, eta_caveat
     from blochmap.solver.optimize import IrgnmSettings, StepReport
 
-    settings = IrgnmSettings(steps=7, first_inner=10, max_inner=40, inner_solver="cg")
-    problem = SimpleNamespace(derivative=SimpleNamespace(subspace_rank=6))
+    settings = IrgnmSettings(steps=8, first_inner=10, max_inner=40, inner_solver="cg")
+    built = []
+
+    class Derivative:
+        def __init__(self, rank):
+            self.subspace_rank = None
+            self._rank = rank
+
+        def normal(self):
+            built.append(self._rank)
+            self.subspace_rank = self._rank
+
+    problem = SimpleNamespace(derivative=None)
     lines = []
-    report = _progress(lines.append, settings, 0.0, problem)
-    # iterations 10, 20, 40, 40, 40: mean ranks 6, 6, 10, 11.1 (13 < 1.2 × 11.1), 10.7
-    for step, rank in enumerate([6, 6, 13, 13, 10, None, 30]):
-        problem.derivative.subspace_rank = rank
-        report(StepReport(step, 1.0, 1.0, settings.inner(step), 0.5,
-                          {"linearize": 0.1, "iterations": 0.3}))
-    flagged = ["likely low" in line for line in lines]
-    assert flagged == [False, False, True, False, False, True, False], lines
+    progress = Progress(lines.append, settings, 0.0, problem)
+    # iterations 10, 20, 40, 40, 40, 40, 40: mean ranks 6, 6, 10, 11.1, 10.7, 10.6
+    ranks = [6, 6, 13, 13, 10, 10, None, 30]
+    for step, rank in enumerate(ranks):
+        problem.derivative = Derivative(rank)
+        progress.linearized(step, problem.derivative)
+        problem.derivative.normal()  # the inner solve
+        assert len(lines) == step  # the line of the step before, now that its next is known
+        progress.finished(StepReport(step, 1.0, 1.0, settings.inner(step), 0.5,
+                                     {"linearize": 0.1, "iterations": 0.3}))
+    assert len(lines) == len(ranks)
+    bounds = ["ETA > " in line for line in lines]
+    # step 2 (next: 13 against 6), step 3 (13 ≥ 1.2 × 10), step 6 (next: the exact normal),
+    # step 7 (this step left the subspace); not step 4 (13 < 1.2 × 11.1)
+    assert bounds == [False, True, True, False, False, True, True, False], lines
+    assert "13 curves in the next step against 6 on average" in lines[1]
     assert "13 curves in this step against 10 on average" in lines[2]
-    assert "exact normal" in lines[5]
+    assert "leaves the temporal subspace" in lines[5] and "left the temporal" in lines[6]
+    assert all("elapsed" in line for line in lines)
     # gradual growth, each step under 1.2 × the one before, is flagged once the mean lags
-    assert eta_caveat([(6, 10), (7, 20), (8, 40), (9, 80), (10, 160)]) == ""
-    assert "11 curves" in eta_caveat([(6, 100), (7, 20), (8, 40), (9, 80), (11, 160)])
-    assert eta_caveat([(None, 10), (None, 20)]) == ""  # never a subspace (Cartesian data)
+    assert eta_caveat([(6, 10), (7, 20), (8, 40), (9, 80), (10, 160)], 10) == ""
+    assert "11 curves" in eta_caveat([(6, 100), (7, 20), (8, 40), (9, 80), (11, 160)], 11)
+    assert "12 curves in the next" in eta_caveat([(6, 100), (7, 20)], 12)
+    assert eta_caveat([(None, 10), (None, 20)], None) == ""  # never a subspace (Cartesian data)
+
+
+def test_a_waiting_progress_line_is_written_when_the_run_stops():
+    """A step's line that waits for the next step's subspace is written by flush (the
+    reconstruction's finally) when no next step comes."""
+    from types import SimpleNamespace
+
+    from blochmap.service.reconstruct import Progress
+    from blochmap.solver.optimize import IrgnmSettings, StepReport
+
+    settings = IrgnmSettings(steps=5, first_inner=10, max_inner=40, inner_solver="cg")
+    lines = []
+    progress = Progress(lines.append, settings, 0.0,
+                        SimpleNamespace(derivative=SimpleNamespace(subspace_rank=6)))
+    progress.finished(StepReport(0, 1.0, 1.0, 10, 0.5, {"linearize": 0.1, "iterations": 0.3}))
+    assert lines == []
+    progress.flush()
+    progress.flush()
+    assert len(lines) == 1 and "step 1/5" in lines[0] and "ETA " in lines[0]

@@ -1,0 +1,230 @@
+"""Bad files and bad output paths found by a campaign with files blochmap did not write
+(December 2026): every one is one line naming the file and what is wrong, exit status 2 (also
+under ``mpiexec -n 2``), before the long work, and the inputs are left as they were.
+
+Files are written with the official ``ismrmrd`` package from the shared tubes24 data
+(tests/service/test_scanner_data.py ``official_file``) and edited with h5py.
+"""
+import hashlib
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from blochmap.service import io
+from blochmap.service.errors import InputError
+from blochmap.service.reconstruct import plausibility_warnings
+
+from helpers.scanner_files import SCANNER, SCANNER_PROTOCOL, TUBES, needs_shared, official_file, one_line
+
+BIN = Path(sys.executable).parent
+
+
+@pytest.fixture(scope="module")
+def tubes():
+    if not TUBES.exists():
+        pytest.skip(f"shared data not found in {TUBES.parent}")
+    return io.read_raw(TUBES)
+
+
+def blochmap(*arguments, ranks=1, timeout=120):
+    command = [str(BIN / "blochmap"), *map(str, arguments)]
+    if ranks > 1:
+        command = [str(BIN / "mpiexec"), "-n", str(ranks), *command]
+    return subprocess.run(command, capture_output=True, text=True, timeout=timeout)
+
+
+def refused(done, *words):
+    """Exit status 2 and one line with ``words``, no traceback."""
+    assert done.returncode == 2, (done.returncode, done.stderr)
+    assert "Traceback" not in done.stderr, done.stderr
+    lines = [line for line in done.stderr.strip().splitlines() if line.startswith("blochmap:")]
+    assert len(lines) == 1, done.stderr
+    for word in words:
+        assert word in lines[0], lines[0]
+
+
+def digest(path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def edited(path, edit) -> Path:
+    with h5py.File(path, "a") as file:
+        table = file["dataset/data"][()]
+        edit(table)
+        file["dataset/data"][...] = table
+    return path
+
+
+# --- output paths ----------------------------------------------------------------------------
+
+
+@needs_shared
+def test_an_output_that_is_an_input_is_refused_and_the_input_kept(tmp_path):
+    raw = tmp_path / "scan.h5"
+    raw.write_bytes(TUBES.read_bytes())
+    before = digest(raw)
+    refused(blochmap("reconstruct", raw, "-o", raw), "-o is the input", "replace the input")
+    refused(blochmap("reconstruct", raw, "-o", tmp_path / "maps.h5", "--png", raw),
+            "--png is the input")
+    refused(blochmap("reconstruct", raw, "-o", tmp_path / "m.h5", "--png", tmp_path / "m.h5"),
+            "--png and -o name the same file")
+    assert digest(raw) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["scan.h5"]
+
+
+@needs_shared
+def test_output_paths_are_checked_before_the_work(tmp_path):
+    refused(blochmap("reconstruct", TUBES, "-o", tmp_path), "-o names a directory")
+    refused(blochmap("reconstruct", TUBES, "-o", tmp_path / "m.h5", "--png",
+                     tmp_path / "missing" / "m.png"), "--png", "does not exist")
+    refused(blochmap("reconstruct", TUBES, "-o", tmp_path / "m.h5", "--traj", tmp_path / "t"),
+            "--traj is for BART")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_check_outputs_compares_resolved_paths(tmp_path):
+    source = tmp_path / "in.h5"
+    source.write_bytes(b"x")
+    io.files.check_outputs({"-o": tmp_path / "out.h5", "--png": None}, [source, None])
+    with pytest.raises(InputError, match="is the input"):
+        io.files.check_outputs({"-o": tmp_path / "sub" / ".." / "in.h5"}, [source])
+    (tmp_path / "sub").mkdir()
+    with pytest.raises(InputError, match="is the input"):
+        io.files.check_outputs({"-o": tmp_path / "sub" / ".." / "in.h5"}, [source])
+
+
+# --- files -------------------------------------------------------------------------------------
+
+
+@needs_shared
+@pytest.mark.parametrize("ranks", [1, 2])
+def test_all_zero_kspace_is_one_line_exit_2(tubes, tmp_path, ranks):
+    path = edited(official_file(tmp_path / "zero.h5", tubes),
+                  lambda table: [row.__imul__(0) for row, flags in
+                                 zip(table["data"], table["head"]["flags"]) if not flags & (1 << 18)])
+    refused(blochmap("reconstruct", path, "-o", tmp_path / "m.h5", ranks=ranks),
+            str(path), "zero everywhere")
+    assert not (tmp_path / "m.h5").exists()
+
+
+@needs_shared
+def test_non_finite_values_name_the_row_of_the_file(tubes, tmp_path):
+    """The two noise scans come first: imaging acquisition 10 is row 12 of /dataset/data."""
+    path = official_file(tmp_path / "scan.h5", tubes, extras=True)
+    with h5py.File(path) as file:
+        flags = file["dataset/data"]["head"]["flags"][()]
+    row = np.flatnonzero((flags & ((1 << 18) | (1 << 21) | (1 << 22))) == 0)[10]
+    for column, words in (("traj", ["trajectory"]), ("data", ["data values"])):
+        copy = tmp_path / f"{column}.h5"
+        copy.write_bytes(path.read_bytes())
+
+        def poison(table, column=column):
+            table[column][row][3] = np.nan
+        edited(copy, poison)
+        with pytest.raises(InputError) as excinfo:
+            io.read_raw(copy)
+        one_line(excinfo, str(copy), f"acquisition {row} (row of /dataset/data)", "NaN", *words)
+
+
+def _header_with_user_parameters(tubes, tmp_path, entries: str) -> Path:
+    from blochmap.service.io.ismrmrd import header_xml
+
+    xml = header_xml(tubes)  # its userParameters start with the pulse's doubles
+    assert "<userParameters>\n  <userParameterDouble>" in xml
+    xml = xml.replace("<userParameters>", f"<userParameters>{entries}", 1)
+    return official_file(tmp_path / "scan.h5", tubes, extras=False, xml=xml)
+
+
+def _double(name, value):
+    return f"<userParameterDouble><name>{name}</name><value>{value}</value></userParameterDouble>"
+
+
+@needs_shared
+def test_per_tr_flip_angles_as_user_parameters_are_a_list(tubes, tmp_path):
+    n = tubes.protocol.n_repetitions
+    path = _header_with_user_parameters(tubes, tmp_path, "".join(
+        _double("flip_angles_deg", 40.0 if k % 2 else 45.0) for k in range(n)))
+    raw = io.read_raw(path)
+    assert raw.protocol.flip_angles_deg == tuple(40.0 if k % 2 else 45.0 for k in range(n))
+    (tmp_path / "scan.h5").unlink()
+    path = _header_with_user_parameters(tubes, tmp_path, _double("flip_angles_deg", 45.0))
+    with pytest.raises(InputError) as excinfo:
+        io.read_raw(path)
+    one_line(excinfo, str(path), f"1 per-TR flip angles for {n} TRs")
+    (tmp_path / "scan.h5").unlink()
+    path = _header_with_user_parameters(tubes, tmp_path, _double("seq_file", 1.0))
+    with pytest.raises(InputError) as excinfo:
+        io.read_raw(path)
+    one_line(excinfo, str(path), "'seq_file'", "userParameterString")
+
+
+@needs_shared
+def test_a_dead_or_duplicated_coil_names_the_file_and_the_coil(tmp_path):
+    """A coil without noise in the noise scans is named; two coils with the same noise make
+    the covariance singular, said with the file's name at the prewhitening."""
+    from blochmap.service.conditioning import prewhiten
+
+    with h5py.File(SCANNER) as file:
+        table = file["dataset/data"][()]
+        xml = file["dataset/xml"][0]
+
+    def write(name, edit):
+        copy = table.copy()
+        for k in range(len(copy)):
+            copy["data"][k] = np.asarray(copy["data"][k]).copy()
+        edit(copy)
+        path = tmp_path / name
+        with h5py.File(path, "w") as file:
+            group = file.create_group("dataset")
+            group.create_dataset("xml", (1,), dtype=h5py.string_dtype("ascii"))[0] = xml
+            group.create_dataset("data", data=copy)
+        return path
+
+    def silence(copy, coil=1):
+        for k in range(len(copy)):
+            values = copy["data"][k].view(np.complex64).reshape(copy["head"]["active_channels"][k], -1)
+            values[coil] = 0
+    protocol = io.read_protocol(SCANNER_PROTOCOL)
+    with pytest.raises(InputError) as excinfo:
+        io.read_raw(write("dead.h5", silence), protocol)
+    one_line(excinfo, "dead.h5", "coil 1", "no noise")
+
+    def duplicate(copy):
+        for k in range(len(copy)):
+            values = copy["data"][k].view(np.complex64).reshape(copy["head"]["active_channels"][k], -1)
+            values[2] = values[0]
+    raw = io.read_raw(write("twin.h5", duplicate), protocol)
+    with pytest.raises(InputError) as excinfo:
+        prewhiten(raw)
+    one_line(excinfo, "twin.h5", "singular", "duplicated")
+
+
+def test_frame_messages_show_plain_numbers(tubes):
+    import dataclasses
+
+    from blochmap.service.config import ReconConfig
+    from blochmap.service.frames import organise_frames
+
+    keep = np.ones(tubes.n_acquisitions, bool)
+    keep[10:15] = False  # five TRs missing inside the train
+    raw = dataclasses.replace(tubes, kspace=tubes.kspace[keep], trajectory=tubes.trajectory[keep],
+                              repetition=tubes.repetition[keep], inversion=tubes.inversion[keep],
+                              spoke=tubes.spoke[keep], slice=tubes.slice[keep])
+    with pytest.raises(InputError) as excinfo:
+        organise_frames(raw, ReconConfig(spokes_per_frame=10))
+    assert "np." not in str(excinfo.value) and "[5, 10]" in str(excinfo.value)
+
+
+@needs_shared
+def test_values_that_look_like_unit_mistakes_are_warned_of(tmp_path):
+    table = tmp_path / "p.toml"
+    table.write_text(SCANNER_PROTOCOL.read_text() + "tr_s = 4.5\nte_s = 2.25\n"
+                     "flip_angle_deg = 0.785\n")
+    raw = io.read_raw(SCANNER, io.read_protocol(table))
+    warnings = plausibility_warnings(raw.protocol)
+    assert len(warnings) == 2 and "milliseconds" in warnings[0] and "radians" in warnings[1]
+    assert plausibility_warnings(io.read_raw(SCANNER, io.read_protocol(SCANNER_PROTOCOL)).protocol) == []
