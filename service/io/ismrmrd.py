@@ -95,6 +95,8 @@ def _header(text: str, source: str) -> schema.ismrmrdHeader:
         raise InputError(f"{source}: /dataset/xml is not well-formed XML ({error})") from None
     if root.tag not in ("ismrmrdHeader", f"{{{ISMRMRD_NAMESPACE}}}ismrmrdHeader"):
         raise InputError(f"{source}: /dataset/xml is not an ISMRMRD header (root element {root.tag!r})")
+    if root.tag == "ismrmrdHeader":  # written without the ISMRMRD namespace
+        text = text.replace("<ismrmrdHeader", f'<ismrmrdHeader xmlns="{ISMRMRD_NAMESPACE}"', 1)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("error", ConverterWarning)  # a value of the wrong type

@@ -52,6 +52,10 @@ TR to TR (scanners, BART, converted ISMRMRD files); ``"fixed"``: the data altern
 phase like the magnetisation of ``blochmap simulate``; ``"auto"``: decided from the data."""
 NORMALISED_TRAJECTORY_REACH = 0.5 * TRAJECTORY_MARGIN
 """A radial trajectory reaching no further than this [cycles per FOV] is in normalised units."""
+SHORT_TRAJECTORY_FRACTION = 0.25
+"""A radial trajectory reaching less than this fraction of the image size [cycles per FOV] on
+both axes (half the ±N/2 a spoke spans) is taken to be in other units: the image would hold
+twice the resolution the data have."""
 
 PROTOCOL_KEYS = {
     "tr_s": "tr", "te_s": "te", "flip_angle_deg": "flip_angle_deg",
@@ -439,8 +443,15 @@ def _checked_trajectory(raw: RawData) -> np.ndarray | None:
         raise InputError(f"the trajectory reaches only |k| = {reach:g}: it looks normalised to "
                          f"[-0.5, 0.5]; blochmap needs cycles per FOV (multiply by the matrix size, "
                          f"{nx} x {ny})")
+    reaches = [float(np.abs(trajectory[..., axis]).max()) for axis in (0, 1)]
+    short = all(r < size * SHORT_TRAJECTORY_FRACTION for r, size in zip(reaches, (nx, ny)))
+    if min(ny, nx) >= 8 and max(reaches) > 0 and short:
+        raise InputError(f"the trajectory reaches only |k| = {max(reaches):g} cycles/FOV for an "
+                         f"image of {nx} x {ny} pixels (a radial spoke reaches +/-{nx / 2:g}): is it "
+                         "in other units (normalised to [-1, 1], radians)? blochmap needs cycles "
+                         "per FOV")
     for axis, (name, size) in enumerate((("kx", nx), ("ky", ny))):
-        reach = float(np.abs(trajectory[..., axis]).max())
+        reach = reaches[axis]
         if reach > size / 2 * TRAJECTORY_MARGIN:
             raise InputError(f"trajectory {name} reaches {reach:g} cycles/FOV, beyond +/-{size / 2:g} "
                              f"for an image {size} pixels wide (is it in cycles per FOV?)")
@@ -656,6 +667,10 @@ def protocol_fields(found: Mapping[str, Any], given: ProtocolTable | None, sourc
     elif values.get("flip_angles_deg") and "flip_angle_deg" not in values:
         values["flip_angle_deg"] = values["flip_angles_deg"][0]
     missing = [key for key in REQUIRED_PROTOCOL_KEYS if values.get(key) is None]
+    kind = values.get("sequence_type")
+    if missing and kind is not None and kind not in SEQUENCE_TYPES:  # a vendor's name
+        missing.append(f"sequence_type (the header's {kind!r} is none of "
+                       f"{', '.join(SEQUENCE_TYPES)})")
     if missing:
         where = f" (with {given.where})" if given is not None else ""
         raise InputError(f"{source}{where}: the protocol lacks {', '.join(missing)}; give "

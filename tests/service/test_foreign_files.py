@@ -228,3 +228,25 @@ def test_values_that_look_like_unit_mistakes_are_warned_of(tmp_path):
     warnings = plausibility_warnings(raw.protocol)
     assert len(warnings) == 2 and "milliseconds" in warnings[0] and "radians" in warnings[1]
     assert plausibility_warnings(io.read_raw(SCANNER, io.read_protocol(SCANNER_PROTOCOL)).protocol) == []
+
+
+@needs_shared
+@pytest.mark.parametrize("scale, reach", [(1 / 12, "1"), (np.pi / 12, "3.14159")])
+def test_a_trajectory_in_other_units_is_refused(tubes, tmp_path, scale, reach):
+    """Normalised to [-1, 1] or in radians per sample (±π): a spoke spans far less than the
+    ±N/2 cycles per FOV of the image."""
+    path = edited(official_file(tmp_path / "scan.h5", tubes, extras=False),
+                  lambda table: [row.__imul__(scale) for row in table["traj"]])
+    with pytest.raises(InputError) as excinfo:
+        io.read_raw(path)
+    one_line(excinfo, str(path), f"reaches only |k| = {reach}", "cycles per FOV")
+
+
+@needs_shared
+def test_a_header_without_the_ismrmrd_namespace_is_read(tubes, tmp_path):
+    from blochmap.service.io.ismrmrd import ISMRMRD_NAMESPACE, header_xml
+
+    xml = header_xml(tubes).replace(f' xmlns="{ISMRMRD_NAMESPACE}"', "")
+    assert "xmlns" not in xml.split("?>", 1)[1][:200]
+    path = official_file(tmp_path / "scan.h5", tubes, extras=False, xml=xml)
+    assert io.read_raw(path).protocol == tubes.protocol
