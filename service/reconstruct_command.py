@@ -1,7 +1,7 @@
 """Reconstruct T1, T2, M0 and coil maps from raw multi-coil k-space with the Bloch model.
 
 INPUT: ISMRMRD HDF5, blochmap native raw HDF5 (docs/formats.md) or a BART .cfl base name (with
---traj and --protocol).  --protocol FILE.toml supplies what the file's header lacks (a scanner
+--traj and --protocol, or with a description <base>.toml beside it).  --protocol FILE.toml supplies what the file's header lacks (a scanner
 file has no RF pulse description) and overrides what it has; receiver_phase "rf" (scanners,
 BART: data do not alternate from TR to TR), "fixed" (data alternate with the RF phase) or
 "auto" (default: detected and logged).  Noise scans prewhiten the coils; every idx.slice is its
@@ -118,7 +118,7 @@ def given_protocol(args):
     """The ``--protocol`` table with ``--seq-file`` (which wins over its ``seq_file``) on top;
     None when neither is given."""
     seq_file = getattr(args, "seq_file", None)
-    protocol_file = None if _bart_input(args.input) else args.protocol
+    protocol_file = None if _bart_input(args.input) and args.traj else args.protocol
     table = io.read_protocol(protocol_file)
     if seq_file is None:
         return table
@@ -136,8 +136,12 @@ def read_input(args):
     ``--seq-file`` (BART .cfl input needs --traj and --protocol)."""
     path = args.input
     if _bart_input(path):
+        description = Path(path.removesuffix(".cfl") + ".toml")
+        if not args.traj and description.exists():  # read_raw takes the description beside it
+            return io.read_raw(path, given_protocol(args))
         if not (args.traj and args.protocol):
-            raise InputError(f"{path}: BART input needs --traj and --protocol")
+            raise InputError(f"{path}: BART input needs --traj and --protocol, or a description "
+                             f"{description.name} beside it (docs/formats.md)")
         return io.read_bart_raw(path.removesuffix(".cfl"), args.traj.removesuffix(".cfl"),
                                 args.protocol, given_protocol(args))
     if getattr(args, "traj", None):

@@ -94,3 +94,13 @@ def official_file(path: Path, raw: io.RawData, *, pad=(0, 0), reverse_every=0, a
                 dataset.append_acquisition(junk)
     dataset.close()
     return path
+
+
+def bart_arrays(raw: io.RawData) -> tuple[np.ndarray, np.ndarray]:
+    """BART radial arrays (1, samples, spokes, coils, …, time) of a single-inversion RawData."""
+    n_time = raw.n_acquisitions
+    kspace = np.zeros((1, raw.n_samples, 1, raw.n_coils) + (1,) * 6 + (n_time,), np.complex64)
+    kspace[0, :, 0, :, 0, 0, 0, 0, 0, 0, :] = raw.kspace.transpose(2, 1, 0)
+    trajectory = np.zeros((3, raw.n_samples, 1) + (1,) * 7 + (n_time,), np.complex64)
+    trajectory[:2, :, 0, 0, 0, 0, 0, 0, 0, 0, :] = raw.trajectory.transpose(2, 1, 0)
+    return kspace, trajectory

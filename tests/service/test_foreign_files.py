@@ -250,3 +250,22 @@ def test_a_header_without_the_ismrmrd_namespace_is_read(tubes, tmp_path):
     assert "xmlns" not in xml.split("?>", 1)[1][:200]
     path = official_file(tmp_path / "scan.h5", tubes, extras=False, xml=xml)
     assert io.read_raw(path).protocol == tubes.protocol
+
+
+@needs_shared
+def test_bart_data_with_a_description_beside_it_need_no_options(tubes, tmp_path):
+    """`blochmap reconstruct k` reads k.cfl/k.hdr with k.toml beside it (docs/formats.md), as
+    read_raw does; without the description it asks for --traj and --protocol or one."""
+    from helpers.scanner_files import bart_arrays
+
+    kspace, trajectory = bart_arrays(tubes)
+    io.write_cfl(tmp_path / "k", kspace)
+    io.write_cfl(tmp_path / "t", trajectory)
+    refused(blochmap("reconstruct", tmp_path / "k", "-o", tmp_path / "m.h5"),
+            "--traj and --protocol", "k.toml")
+    (tmp_path / "k.toml").write_text(
+        'trajectory = "t"\ntr_s = 4.5e-3\nte_s = 2.25e-3\nflip_angle_deg = 45.0\n'
+        "rf_duration_s = 0.9e-3\nbwtp = 3.5\nimage_size = 24\nfov_m = 0.2\n")
+    done = blochmap("reconstruct", tmp_path / "k", "-o", tmp_path / "m.h5", "--steps", "1")
+    assert done.returncode == 0, done.stderr
+    assert io.read_maps(tmp_path / "m.h5")["T1"].shape == (24, 24)

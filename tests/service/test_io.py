@@ -16,6 +16,8 @@ import pytest
 from blochmap.service import io
 from blochmap.service.errors import InputError
 
+from helpers.scanner_files import bart_arrays
+
 SHARED_DATA = Path(os.environ.get("BLOCHMAP_SHARED_DATA",
                                   Path(__file__).resolve().parents[3] / "shared" / "data"))
 EXAMPLE = SHARED_DATA / "tubes24-singleshot.ismrmrd.h5"
@@ -269,16 +271,6 @@ def test_cfl_round_trip(tmp_path):
     np.testing.assert_array_equal(io.read_cfl(tmp_path / "x"), array)
     np.testing.assert_array_equal(io.read_cfl(tmp_path / "x.cfl"), array)
     assert (tmp_path / "x.cfl").read_bytes() == np.asfortranarray(array).tobytes(order="F")
-
-
-def bart_arrays(raw: io.RawData) -> tuple[np.ndarray, np.ndarray]:
-    """BART radial arrays (1, samples, spokes, coils, …, time) of a single-inversion RawData."""
-    n_time = raw.n_acquisitions
-    kspace = np.zeros((1, raw.n_samples, 1, raw.n_coils) + (1,) * 6 + (n_time,), np.complex64)
-    kspace[0, :, 0, :, 0, 0, 0, 0, 0, 0, :] = raw.kspace.transpose(2, 1, 0)
-    trajectory = np.zeros((3, raw.n_samples, 1) + (1,) * 7 + (n_time,), np.complex64)
-    trajectory[:2, :, 0, 0, 0, 0, 0, 0, 0, 0, :] = raw.trajectory.transpose(2, 1, 0)
-    return kspace, trajectory
 
 
 PROTOCOL_TOML = """tr_s = 4.5e-3
