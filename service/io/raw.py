@@ -380,8 +380,12 @@ def _normalise_raw(raw: RawData) -> None:
     if kspace.ndim != 3 or 0 in kspace.shape:
         raise InputError(
             f"k-space must be a non-empty (acquisitions, coils, samples) array, got shape {kspace.shape}")
-    object.__setattr__(raw, "kspace", kspace)
     object.__setattr__(raw, "image_shape", checked_image_shape(raw.image_shape))
+    nx = raw.image_shape[1]
+    if raw.protocol.trajectory_kind == "cartesian" and kspace.shape[2] != nx \
+            and kspace.shape[2] % nx == 0 and (kspace.shape[2] // nx) % 2 == 0:
+        kspace = readonly(without_readout_oversampling(kspace, nx))
+    object.__setattr__(raw, "kspace", kspace)
     object.__setattr__(raw, "fov", checked_fov(raw.fov))
     for name in ("repetition", "inversion", "spoke"):
         object.__setattr__(raw, name, index_array(getattr(raw, name), name, kspace.shape[0]))
@@ -402,6 +406,20 @@ def _normalise_raw(raw: RawData) -> None:
         if len(geometry) != len(raw.slice_indices) or not all(isinstance(g, SliceGeometry) for g in geometry):
             raise InputError(f"{len(geometry)} slice geometries for {len(raw.slice_indices)} slices")
         object.__setattr__(raw, "geometry", geometry)
+
+
+def without_readout_oversampling(kspace: np.ndarray, nx: int) -> np.ndarray:
+    """Cartesian readouts of L = k·nx samples (k even: a scanner's 2× oversampled readout) at
+    nx samples: the samples at k_x = (s − L/2)/(k·FOV) are the centred DFT of the image on k
+    times the FOV, whose central nx pixels are the image (pixel centres (i − nx/2)·FOV/nx), and
+    their centred DFT gives the samples at k_x = (s − nx/2)/FOV (the image outside the FOV is
+    dropped, as a scanner's reconstruction does)."""
+    length = kspace.shape[-1]
+    image = np.fft.fftshift(np.fft.ifft(np.fft.ifftshift(kspace, -1), axis=-1), -1)
+    start = length // 2 - nx // 2
+    cropped = image[..., start:start + nx]
+    return np.fft.fftshift(np.fft.fft(np.fft.ifftshift(cropped, -1), axis=-1),
+                           -1).astype(np.complex64)
 
 
 def _checked_covariance(covariance: Any, n_coils: int) -> np.ndarray | None:

@@ -269,3 +269,32 @@ def test_bart_data_with_a_description_beside_it_need_no_options(tubes, tmp_path)
     done = blochmap("reconstruct", tmp_path / "k", "-o", tmp_path / "m.h5", "--steps", "1")
     assert done.returncode == 0, done.stderr
     assert io.read_maps(tmp_path / "m.h5")["T1"].shape == (24, 24)
+
+
+def test_a_twice_oversampled_cartesian_readout_gives_the_samples_of_the_fov():
+    """A scanner's 2× oversampled readout: L = 2·nx samples at k_x = (s − nx)/(2·FOV) of an
+    image inside the FOV, summed directly as s(k) = Σ m(x) exp(−2πi k x) with pixel centres
+    x = (i − nx/2)·FOV/nx (the brief's convention, no FFT), become the samples at
+    k_x = (s − nx/2)/FOV; a RawData of such Cartesian readouts holds nx samples."""
+    from blochmap.service.io.raw import without_readout_oversampling
+
+    rng = np.random.default_rng(3)
+    nx = 16
+    image = rng.standard_normal((2, nx)) + 1j * rng.standard_normal((2, nx))
+    x = (np.arange(nx) - nx / 2) / nx  # [FOV]
+
+    def samples(k):
+        return image @ np.exp(-2j * np.pi * np.outer(x, k))
+    oversampled = samples((np.arange(2 * nx) - nx) / 2)
+    expected = samples(np.arange(nx) - nx / 2)
+    got = without_readout_oversampling(oversampled[None], nx)[0]
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-5 * np.abs(expected).max())
+
+    protocol = io.Protocol(tr=5e-3, te=2.5e-3, flip_angle_deg=10.0, rf_duration=1e-3, bwtp=4.0,
+                           rf_window=0.46, n_repetitions=2, trajectory_kind="cartesian",
+                           sequence_type="FLASH")
+    raw = io.RawData(kspace=np.repeat(oversampled[:, None, :], 1, axis=1), trajectory=None,
+                     repetition=np.arange(2), inversion=np.zeros(2, int), spoke=np.array([0, 1]),
+                     image_shape=(4, nx), fov=(0.2, 0.2), protocol=protocol)
+    assert raw.kspace.shape == (2, 1, nx)
+    np.testing.assert_allclose(raw.kspace[:, 0], expected, atol=1e-5 * np.abs(expected).max())
