@@ -88,12 +88,16 @@ PLAUSIBLE_FLIP_ANGLE = 1.0
 
 def plausibility_warnings(protocol) -> list:
     """Log lines for protocol values that are valid but look like a unit mistake (TR in
-    milliseconds under tr_s, a flip angle in radians): the reconstruction goes on with them."""
+    milliseconds under tr_s, a flip angle in radians) or a missing value (an IR-FLASH TI of 0,
+    the default): the reconstruction goes on with them."""
     warnings = []
     longest = PLAUSIBLE_TR.get(protocol.sequence_type)
     if protocol.sequence is None and longest is not None and protocol.tr > longest:
         warnings.append(f"warning: TR {protocol.tr:g} s is long for {protocol.sequence_type} "
                         f"(TRs of a few ms); tr_s and te_s are in seconds, not milliseconds")
+    if protocol.sequence is None and protocol.sequence_type == "IR-FLASH" and protocol.ti == 0:
+        warnings.append("note: IR-FLASH with TI 0 s (the first TR starts at the inversion); "
+                        "if the scan had an inversion time, give ti_s (header TI or --protocol)")
     angles = protocol.flip_angles_deg or (protocol.flip_angle_deg,)
     if protocol.sequence is None and max(angles) < PLAUSIBLE_FLIP_ANGLE:
         warnings.append(f"warning: flip angle {max(angles):g}° is tiny; flip angles are in "

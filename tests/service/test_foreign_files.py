@@ -298,3 +298,12 @@ def test_a_twice_oversampled_cartesian_readout_gives_the_samples_of_the_fov():
                      image_shape=(4, nx), fov=(0.2, 0.2), protocol=protocol)
     assert raw.kspace.shape == (2, 1, nx)
     np.testing.assert_allclose(raw.kspace[:, 0], expected, atol=1e-5 * np.abs(expected).max())
+
+
+def test_an_ir_flash_without_inversion_time_is_noted():
+    base = dict(tr=5e-3, te=2.5e-3, flip_angle_deg=8.0, rf_duration=1e-3, bwtp=4.0,
+                rf_window=0.46, n_repetitions=10, trajectory_kind="radial",
+                sequence_type="IR-FLASH")
+    notes = plausibility_warnings(io.Protocol(**base))
+    assert len(notes) == 1 and "TI 0 s" in notes[0] and "ti_s" in notes[0]
+    assert plausibility_warnings(io.Protocol(**base, ti=0.1)) == []
