@@ -867,7 +867,9 @@ class Watcher:
         """The job's options (an invalid sidecar fails it), then its attempts."""
         try:
             options = self._options(record)
-        except InputError as error:
+        except InputError as error:  # the reason names the log: it gets the reason too
+            append_log(self._log_path(record), f"=== {now_text()} blochmap watch: "
+                       f"{shown(record.name)} not started: {error}")
             self.finish(record, FAILED, str(error))
             return
         self._run(record, self._spec(record, options), options, should_stop)
@@ -1023,7 +1025,9 @@ class Watcher:
         remove_temporaries(self._maps(record), self._nifti(record))
         try:
             options = self._options(record)
-        except InputError as error:
+        except InputError as error:  # the reason names the log: it gets the reason too
+            append_log(self._log_path(record), f"=== {now_text()} blochmap watch: "
+                       f"{shown(record.name)} not started: {error}")
             self.finish(record, FAILED, str(error))
             return
         spec = self._spec(record, options)

@@ -307,3 +307,20 @@ def test_an_ir_flash_without_inversion_time_is_noted():
     notes = plausibility_warnings(io.Protocol(**base))
     assert len(notes) == 1 and "TI 0 s" in notes[0] and "ti_s" in notes[0]
     assert plausibility_warnings(io.Protocol(**base, ti=0.1)) == []
+
+
+@needs_shared
+def test_a_repeated_repetition_index_is_refused(tubes):
+    """One single-shot readout labelled with the TR before it: taken for multi-inversion data
+    before, five different spokes of each frame were averaged as one (T1 26 % off, 'converged')."""
+    import dataclasses
+
+    from blochmap.service.config import ReconConfig
+    from blochmap.service.frames import organise_frames
+
+    repetition = tubes.repetition.copy()
+    repetition[repetition == 8] = 7
+    raw = dataclasses.replace(tubes, repetition=repetition)
+    with pytest.raises(InputError) as excinfo:
+        organise_frames(raw, ReconConfig())
+    one_line(excinfo, "TR 7 (idx.repetition) has 2 readouts", "idx.average")

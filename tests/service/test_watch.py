@@ -421,6 +421,7 @@ def test_a_bad_protocol_in_a_sidecar_fails_its_job_only(inbox, sidecar, message)
     serve(inbox, runner, protocol=PROTOCOL)
     reason = (inbox.failed / "a.reason.txt").read_text()
     assert reason.count("\n") == 1 and "sidecar 'a.toml'" in reason and message in reason
+    assert message in (inbox.outbox / "a.log").read_text()  # the log the reason names
     assert (inbox.failed / "a.h5").read_bytes() == b"scan a"
     assert (inbox.failed / "a.toml").read_bytes() == sidecar
     assert [spec.input.name for spec in runner.calls] == ["b.h5"]
