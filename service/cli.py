@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
+import signal
 import sys
 
 from blochmap.service import allocator, threads
@@ -18,6 +20,26 @@ from blochmap.service.errors import InputError  # noqa: E402
 from blochmap.solver.sequence import SequenceError  # noqa: E402
 
 EXIT_USAGE = 2
+EXIT_TERMINATED = 128 + signal.SIGTERM
+
+
+class Terminated(BaseException):
+    """SIGTERM, raised in the main thread: the partial outputs (temporary names) are removed on
+    the way out, as for Ctrl-C (service/atomic.py)."""
+
+
+def _terminate(signum, frame) -> None:
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a second SIGTERM ends the process at once
+    raise Terminated()
+
+
+def catch_terminate(environ=os.environ) -> bool:
+    """Turn SIGTERM into :class:`Terminated` unless several MPI ranks run on this node (there
+    the launcher ends every rank; a rank unwinding alone would wait for its peers)."""
+    if threads.local_ranks(environ) > 1:
+        return False
+    signal.signal(signal.SIGTERM, _terminate)
+    return True
 
 #: Sub-commands: name → (module under blochmap.service, one-line help).  Each module has
 #: ``add_arguments(parser)`` and ``run(args)``; only the chosen command's module is imported,
@@ -102,6 +124,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if "run" not in args:  # only possible when no command's options were added
         parser.error(f"unknown command; choose one of {', '.join(COMMANDS)}")
+    catch_terminate()
     try:
         return int(args.run(args) or 0)
     except (InputError, SequenceError) as error:
@@ -110,6 +133,9 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("blochmap: interrupted", file=sys.stderr)
         return 130
+    except Terminated:
+        print("blochmap: terminated", file=sys.stderr)
+        return EXIT_TERMINATED
 
 
 if __name__ == "__main__":

@@ -324,3 +324,39 @@ def test_a_repeated_repetition_index_is_refused(tubes):
     with pytest.raises(InputError) as excinfo:
         organise_frames(raw, ReconConfig())
     one_line(excinfo, "TR 7 (idx.repetition) has 2 readouts", "idx.average")
+
+
+@needs_shared
+def test_sigterm_ends_a_reconstruction_with_one_line_and_no_output(tmp_path):
+    """SIGTERM (what a batch system or the watch service sends) unwinds like Ctrl-C: exit
+    143, one line, no maps and no temporary file; the input unchanged."""
+    import signal
+
+    before = digest(SCANNER)
+    process = subprocess.Popen([str(BIN / "blochmap"), "reconstruct", str(SCANNER), "--protocol",
+                                str(SCANNER_PROTOCOL), "-o", str(tmp_path / "m.h5")],
+                               stderr=subprocess.PIPE, text=True)
+    lines = []
+    for line in process.stderr:  # until the iterations run
+        lines.append(line)
+        if "Gauss-Newton step 2/" in line:
+            break
+    process.send_signal(signal.SIGTERM)
+    rest = process.communicate(timeout=60)[1]
+    assert process.returncode == 143, (process.returncode, "".join(lines) + rest)
+    assert rest.strip().splitlines()[-1] == "blochmap: terminated" and "Traceback" not in rest
+    assert list(tmp_path.iterdir()) == [] and digest(SCANNER) == before
+
+
+def test_sigterm_is_left_to_the_launcher_under_several_ranks():
+    import signal
+
+    from blochmap.service.cli import catch_terminate
+
+    previous = signal.getsignal(signal.SIGTERM)
+    try:
+        assert not catch_terminate({"MPI_LOCALNRANKS": "2"})
+        assert signal.getsignal(signal.SIGTERM) == previous
+        assert catch_terminate({})
+    finally:
+        signal.signal(signal.SIGTERM, previous)
