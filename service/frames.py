@@ -110,7 +110,8 @@ def organise_frames(raw, config: ReconConfig) -> Frames:
     tr_per_frame = config.trs_per_frame if multi else config.spokes_per_frame
     n_frames = n_tr // tr_per_frame
     if n_frames < 1:
-        raise InputError(f"{raw.source}: {n_tr} TRs cannot fill one frame of {tr_per_frame} TRs")
+        raise InputError(f"{raw.source}: {n_tr} TRs cannot fill one frame of {tr_per_frame} TRs "
+                         "(idx.repetition counts the TRs)")
     binning = ""
     if multi:
         frame_of_tr = np.arange(n_tr) // tr_per_frame
