@@ -52,10 +52,11 @@ TR to TR (scanners, BART, converted ISMRMRD files); ``"fixed"``: the data altern
 phase like the magnetisation of ``blochmap simulate``; ``"auto"``: decided from the data."""
 NORMALISED_TRAJECTORY_REACH = 0.5 * TRAJECTORY_MARGIN
 """A radial trajectory reaching no further than this [cycles per FOV] is in normalised units."""
-SHORT_TRAJECTORY_FRACTION = 0.25
+SHORT_TRAJECTORY_FRACTION = 0.2
 """A radial trajectory reaching less than this fraction of the image size [cycles per FOV] on
-both axes (half the ±N/2 a spoke spans) is taken to be in other units: the image would hold
-twice the resolution the data have."""
+both axes (0.4 of the ±N/2 a spoke spans) is taken to be in other units: the image would hold
+2.5 times the resolution the data have (a reconstruction matrix twice the acquired one, as
+scanners interpolate, reaches 0.25 and is read)."""
 
 PROTOCOL_KEYS = {
     "tr_s": "tr", "te_s": "te", "flip_angle_deg": "flip_angle_deg",
