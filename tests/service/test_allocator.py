@@ -7,7 +7,10 @@ import pytest
 
 from blochmap.service import allocator
 
-# 20 allocations of a 20 MB array and its double, freed again; prints the minor page faults.
+# 20 allocations of a 40 MB array and its double, freed again; prints the minor page faults.
+# 40 MB lies above glibc's largest dynamic mmap threshold (32 MB): with glibc's defaults every
+# array is mapped afresh (at 20 MB the dynamic threshold and the heap trim made the count
+# 56 000 or 204 000 from one environment to the next).
 # numpy's transparent huge pages are off, so that a page fault is 4 kB whatever the kernel's
 # huge pages at the time (with them, glibc's count varied 5 000–20 000 between runs).
 FAULTS = """
@@ -16,7 +19,7 @@ import resource, numpy as np
 {setup}
 before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 for _ in range(20):
-    a = np.ones(20 * 2**20 // 16, complex); b = 2 * a; del a, b
+    a = np.ones(40 * 2**20 // 16, complex); b = 2 * a; del a, b
 print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 """
 
@@ -39,12 +42,12 @@ def test_the_users_settings_and_the_switch_are_respected():
 @pytest.mark.skipif(allocator._glibc() is None, reason="the C library is not glibc")
 def test_the_command_line_makes_large_temporaries_reuse_their_pages():
     """Importing the CLI (as every blochmap process does) sets the thresholds: the loop's
-    800 MB of temporaries then fault once (the first arrays) instead of on every array."""
+    1.6 GB of temporaries then fault once (the first arrays) instead of on every array."""
     cli = "import blochmap.service.cli"
     system = page_faults(cli, **{allocator.ALLOCATOR_ENV: "system"})
     ours = page_faults(cli)
-    assert system > 100_000  # 40 arrays of 20 MB mapped afresh (≈ 204 000 measured)
-    assert ours < system / 5  # the first two arrays only (≈ 10 000 measured)
+    assert system > 300_000  # 40 arrays of 40 MB mapped afresh (≈ 409 600 pages)
+    assert ours < system / 5  # the first two arrays only (≈ 20 000 pages)
 
 
 def test_without_glibc_nothing_is_set(monkeypatch):
