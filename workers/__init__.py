@@ -19,11 +19,11 @@ from __future__ import annotations
 from contextlib import contextmanager
 from functools import partial
 
-USAGE_STATUS = 2
-"""Exit status of every rank when the coordinator stops on bad input (``usage_errors``)."""
-
 from blochmap.solver.bloch_model import BlochSignalModel
 from blochmap.workers.pool import WorkerFailure, launched_by_mpi
+
+USAGE_STATUS = 2
+"""Exit status of every rank when the coordinator stops on bad input (``usage_errors``)."""
 
 __all__ = ["World", "WorkerFailure", "bloch_world"]
 
