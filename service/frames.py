@@ -76,21 +76,6 @@ def receiver_phases(raw) -> np.ndarray:
     return sequence_of(raw).receiver_phases()
 
 
-def _refuse_repeated_readouts(raw) -> None:
-    """InputError when two readouts share (inversion, repetition, spoke) in a slice: a
-    mislabelled TR would otherwise pass for multi-inversion data (readouts of different TRs
-    averaged as one spoke); repeated readouts belong in idx.average (averaged on reading)."""
-    keys = np.stack([raw.slice, raw.inversion, raw.repetition, raw.spoke])
-    unique, counts = np.unique(keys, axis=1, return_counts=True)
-    if np.any(counts > 1):
-        first = int(np.argmax(counts > 1))
-        slice_, inversion, tr, spoke = (int(v) for v in unique[:, first])
-        raise InputError(f"{raw.source}: TR {tr} (idx.repetition) has {counts[first]} readouts of "
-                         f"spoke {spoke} (idx.kspace_encode_step_1) in inversion {inversion} "
-                         f"(idx.set){f' of slice {slice_}' if len(set(raw.slice.tolist())) > 1 else ''}; "
-                         "each readout needs its own indices (repeats belong in idx.average)")
-
-
 def organise_frames(raw, config: ReconConfig) -> Frames:
     """Group acquisitions into frames; data of receiver phase "fixed" are demodulated with the
     RF phase of their TR ("rf" data arrive demodulated; "auto" is decided from the data,
@@ -104,7 +89,6 @@ def organise_frames(raw, config: ReconConfig) -> Frames:
     """
     repetition = raw.repetition
     n_tr = raw.protocol.n_repetitions
-    _refuse_repeated_readouts(raw)
     per_tr = np.bincount(repetition, minlength=n_tr)
     multi = per_tr.max() > 1
     tr_per_frame = config.trs_per_frame if multi else config.spokes_per_frame

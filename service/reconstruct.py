@@ -90,16 +90,18 @@ def plausibility_warnings(protocol) -> list:
     """Log lines for protocol values that are valid but look like a unit mistake (TR in
     milliseconds under tr_s, a flip angle in radians) or a missing value (an IR-FLASH TI of 0,
     the default): the reconstruction goes on with them."""
+    if protocol.sequence is not None:  # a sequence file: its own times and angles
+        return []
     warnings = []
     longest = PLAUSIBLE_TR.get(protocol.sequence_type)
-    if protocol.sequence is None and longest is not None and protocol.tr > longest:
+    if longest is not None and protocol.tr > longest:
         warnings.append(f"warning: TR {protocol.tr:g} s is long for {protocol.sequence_type} "
                         f"(TRs of a few ms); tr_s and te_s are in seconds, not milliseconds")
-    if protocol.sequence is None and protocol.sequence_type == "IR-FLASH" and protocol.ti == 0:
+    if protocol.sequence_type == "IR-FLASH" and protocol.ti == 0:
         warnings.append("note: IR-FLASH with TI 0 s (the first TR starts at the inversion); "
                         "if the scan had an inversion time, give ti_s (header TI or --protocol)")
     angles = protocol.flip_angles_deg or (protocol.flip_angle_deg,)
-    if protocol.sequence is None and max(angles) < PLAUSIBLE_FLIP_ANGLE:
+    if max(angles) < PLAUSIBLE_FLIP_ANGLE:
         warnings.append(f"warning: flip angle {max(angles):g}° is tiny; flip angles are in "
                         "degrees, not radians")
     return warnings
@@ -158,9 +160,6 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     frames = compress_coils(frames, config, log)
     magnitude = gridded_magnitude(frames, image_shape)
     support = support_mask(magnitude, config.mask_threshold)
-    if not support.any():
-        raise InputError(f"{raw.source}: the gridded image holds no signal (zero everywhere): "
-                         "there is nothing to reconstruct")
     data_scale = 1.0 / np.percentile(magnitude[support], 99)
     setup = bloch_setup(raw, frames, config)
     note = fixed_parameters_note(raw.protocol, config)
@@ -303,18 +302,17 @@ class Progress:
             self._write(head, eta, eta_caveat(self.history, rank))
 
     def linearized(self, step: int, derivative) -> None:
-        if self._waiting is None:
-            return
-        derivative.normal()  # the inner CG's next call returns this one (cached)
-        head, eta = self._waiting
-        self._waiting = None
-        self._write(head, eta, eta_caveat(self.history, derivative.subspace_rank))
+        if self._waiting is not None:
+            derivative.normal()  # the inner CG's next call returns this one (cached)
+            self._release(derivative.subspace_rank)
 
     def flush(self) -> None:
         if self._waiting is not None:
-            head, eta = self._waiting
-            self._waiting = None
-            self._write(head, eta, eta_caveat(self.history, self.history[-1][0]))
+            self._release(self.history[-1][0])  # no next step: as if it kept the subspace
+
+    def _release(self, next_rank) -> None:
+        (head, eta), self._waiting = self._waiting, None
+        self._write(head, eta, eta_caveat(self.history, next_rank))
 
     def _write(self, head: str, eta: float, caveat: str) -> None:
         eta_text = f"{eta:.0f}" if eta >= 10 else f"{eta:.1f}"

@@ -1,8 +1,9 @@
 """Reconstruct T1, T2, M0 and coil maps from raw multi-coil k-space with the Bloch model.
 
 INPUT: ISMRMRD HDF5, blochmap native raw HDF5 (docs/formats.md) or a BART .cfl base name (with
---traj and --protocol, or with a description <base>.toml beside it).  --protocol FILE.toml supplies what the file's header lacks (a scanner
-file has no RF pulse description) and overrides what it has; receiver_phase "rf" (scanners,
+--traj and --protocol, or with a description <base>.toml beside it).  --protocol FILE.toml
+supplies what the file's header lacks (a scanner file has no RF pulse description) and
+overrides what it has; receiver_phase "rf" (scanners,
 BART: data do not alternate from TR to TR), "fixed" (data alternate with the RF phase) or
 "auto" (default: detected and logged).  Noise scans prewhiten the coils; every idx.slice is its
 own 2D problem.  MAPS (HDF5): /T1, /T2 [s] (float32, map[iy, ix]; several slices

@@ -867,9 +867,7 @@ class Watcher:
         """The job's options (an invalid sidecar fails it), then its attempts."""
         try:
             options = self._options(record)
-        except InputError as error:  # the reason names the log: it gets the reason too
-            append_log(self._log_path(record), f"=== {now_text()} blochmap watch: "
-                       f"{shown(record.name)} not started: {error}")
+        except InputError as error:
             self.finish(record, FAILED, str(error))
             return
         self._run(record, self._spec(record, options), options, should_stop)
@@ -963,7 +961,9 @@ class Watcher:
         companions = (lambda n: [sidecar_name(n), reason_name(n)]) if state == FAILED \
             else (lambda n: [sidecar_name(n)])
         final = free_name(folder, record.name, companions)
-        if state == FAILED:
+        if state == FAILED:  # the reason names the log, which gets the reason too
+            append_log(self._log_path(record), f"=== {now_text()} blochmap watch: "
+                       f"{shown(record.name)} failed: {reason}")
             reason = " ".join(f"{reason} (log: {shown(str(self._log_path(record)))})".split())
         self.complete(self.records.save(dataclasses.replace(
             record, final=state, final_name=final, reason=reason, pid=None)))
@@ -1025,9 +1025,7 @@ class Watcher:
         remove_temporaries(self._maps(record), self._nifti(record))
         try:
             options = self._options(record)
-        except InputError as error:  # the reason names the log: it gets the reason too
-            append_log(self._log_path(record), f"=== {now_text()} blochmap watch: "
-                       f"{shown(record.name)} not started: {error}")
+        except InputError as error:
             self.finish(record, FAILED, str(error))
             return
         spec = self._spec(record, options)

@@ -85,11 +85,11 @@ class World:
             factories["run_slice"] = self.slice_job
         return serve(self.link, factories)
 
-    def close(self, failed: bool, status: int = 1) -> None:
-        """Coordinator: shut the workers down (exit ``status`` if ``failed``, else 0); worker:
-        stop the heartbeat."""
+    def close(self, status: int) -> None:
+        """Coordinator: shut the workers down (their exit ``status``: 0 when the job went
+        well); worker: stop the heartbeat."""
         if self.pool is not None:
-            self.pool.close(failed, status)
+            self.pool.close(status)
         elif self.link is not None:
             self.link.close()
 
@@ -115,6 +115,6 @@ def bloch_world(n_tiles: int | None = None, timeout: float | None = None, slice_
     try:
         yield world
     except BaseException as error:
-        world.close(failed=True, status=USAGE_STATUS if isinstance(error, usage_errors) else 1)
+        world.close(USAGE_STATUS if isinstance(error, usage_errors) else 1)
         raise
-    world.close(failed=False)
+    world.close(0)

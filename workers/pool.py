@@ -305,10 +305,10 @@ class Pool:
             self.link.post_array(rank, total, SUM_TAG)
         return total
 
-    def close(self, failed: bool = False, status: int = 1) -> None:
-        """Shut every worker down (exit ``status`` if ``failed``, 1 after a worker failed, else
-        0); abort if one does not answer."""
-        code = 1 if self.failed else (status if failed else 0)
+    def close(self, status: int = 0) -> None:
+        """Shut every worker down with exit ``status`` (1 after a worker failed); abort if one
+        does not answer."""
+        code = 1 if self.failed else status
         for rank in self.workers:
             self.send(rank, "shutdown", 0, (code,))
         for rank in self.workers:

@@ -49,7 +49,7 @@ NON_IMAGING_FLAGS = (
 REFUSED_COUNTERS = ("contrast", "phase", "kspace_encode_step_2", "segment")
 """idx counters that must not vary: blochmap has no meaning for them in a 2D IR-bSSFP scan."""
 
-_STRING_KEYS = ("inversion", "sequence_type", "receiver_phase")
+_STRING_KEYS = ("inversion", "sequence_type", "receiver_phase", "seq_file")
 _TRAJECTORY_KINDS = {"radial": "radial", "goldenangle": "radial", "cartesian": "cartesian"}
 
 # Placeholders the ISMRMRD schema requires but the on-resonance 2D model does not use.
@@ -162,7 +162,7 @@ def _found_protocol(header: schema.ismrmrdHeader, source: str) -> dict[str, Any]
         for entry in user.userParameterDouble + user.userParameterLong:
             if entry.name == "flip_angles_deg":  # one entry per TR, in order
                 angles.append(float(entry.value))
-            elif entry.name in _STRING_KEYS or entry.name == "seq_file":
+            elif entry.name in _STRING_KEYS:
                 raise InputError(f"{source}: the user parameter {entry.name!r} is a number "
                                  "here; it must be a userParameterString")
             elif entry.name in PROTOCOL_KEYS:
@@ -170,7 +170,7 @@ def _found_protocol(header: schema.ismrmrdHeader, source: str) -> dict[str, Any]
         if angles:
             found["flip_angles_deg"] = tuple(angles)
         for entry in user.userParameterString:
-            if entry.name in _STRING_KEYS or entry.name == "seq_file":
+            if entry.name in _STRING_KEYS:
                 found[entry.name] = entry.value
     return {key: value for key, value in found.items() if value is not None}
 

@@ -395,11 +395,7 @@ def _normalise_raw(raw: RawData) -> None:
                          f"announces {raw.protocol.n_repetitions} repetitions")
     slices = np.zeros(kspace.shape[0], np.int64) if raw.slice is None else raw.slice
     object.__setattr__(raw, "slice", index_array(slices, "slice", kspace.shape[0]))
-    empty = [int(index) for index in np.unique(raw.slice) if not np.any(kspace[raw.slice == index])]
-    if empty:
-        where = "" if len(np.unique(raw.slice)) == 1 else f" of slice {', '.join(map(str, empty))}"
-        raise InputError(f"the k-space data{where} are zero everywhere: there is no signal to "
-                         "reconstruct")
+    _check_readouts(raw, kspace)
     object.__setattr__(raw, "trajectory", _checked_trajectory(raw))
     object.__setattr__(raw, "noise_covariance", _checked_covariance(raw.noise_covariance, raw.n_coils))
     if raw.geometry is not None:
@@ -407,6 +403,28 @@ def _normalise_raw(raw: RawData) -> None:
         if len(geometry) != len(raw.slice_indices) or not all(isinstance(g, SliceGeometry) for g in geometry):
             raise InputError(f"{len(geometry)} slice geometries for {len(raw.slice_indices)} slices")
         object.__setattr__(raw, "geometry", geometry)
+
+
+def _check_readouts(raw: RawData, kspace: np.ndarray) -> None:
+    """InputError for a slice whose k-space is zero everywhere, and for two readouts with the
+    same (slice, inversion, repetition, spoke): a mislabelled single-shot TR would pass for
+    multi-inversion data (readouts of different TRs averaged as one spoke); repeats of a
+    readout belong in idx.average (averaged on reading)."""
+    indices = np.unique(raw.slice)
+    several = f" of slice {{}}" if len(indices) > 1 else ""
+    empty = [int(index) for index in indices if not np.any(kspace[raw.slice == index])]
+    if empty:
+        raise InputError(f"the k-space data{several.format(', '.join(map(str, empty)))} are zero "
+                         "everywhere: there is no signal to reconstruct")
+    keys = np.stack([raw.slice, raw.inversion, raw.repetition, raw.spoke])
+    unique, counts = np.unique(keys, axis=1, return_counts=True)
+    if np.any(counts > 1):
+        first = int(np.argmax(counts > 1))
+        slice_, inversion, tr, spoke = (int(v) for v in unique[:, first])
+        raise InputError(f"TR {tr} (idx.repetition) has {counts[first]} readouts of spoke {spoke} "
+                         f"(idx.kspace_encode_step_1) in inversion {inversion} (idx.set)"
+                         f"{several.format(slice_)}; each readout needs its own indices "
+                         "(repeats belong in idx.average)")
 
 
 def without_readout_oversampling(kspace: np.ndarray, nx: int) -> np.ndarray:

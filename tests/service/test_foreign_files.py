@@ -315,14 +315,10 @@ def test_a_repeated_repetition_index_is_refused(tubes):
     before, five different spokes of each frame were averaged as one (T1 26 % off, 'converged')."""
     import dataclasses
 
-    from blochmap.service.config import ReconConfig
-    from blochmap.service.frames import organise_frames
-
     repetition = tubes.repetition.copy()
     repetition[repetition == 8] = 7
-    raw = dataclasses.replace(tubes, repetition=repetition)
     with pytest.raises(InputError) as excinfo:
-        organise_frames(raw, ReconConfig())
+        dataclasses.replace(tubes, repetition=repetition)
     one_line(excinfo, "TR 7 (idx.repetition) has 2 readouts", "idx.average")
 
 

@@ -198,15 +198,12 @@ def test_the_eta_is_a_lower_bound_while_the_subspace_grows():
     from blochmap.solver.optimize import IrgnmSettings, StepReport
 
     settings = IrgnmSettings(steps=8, first_inner=10, max_inner=40, inner_solver="cg")
-    built = []
-
     class Derivative:
         def __init__(self, rank):
             self.subspace_rank = None
             self._rank = rank
 
         def normal(self):
-            built.append(self._rank)
             self.subspace_rank = self._rank
 
     problem = SimpleNamespace(derivative=None)

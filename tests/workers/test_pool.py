@@ -373,7 +373,7 @@ def test_a_failed_open_is_reported_with_the_next_answer():
     with pytest.raises(WorkerFailure) as error:
         coordinator.receive(1, later)
     assert_readable(error, "rank 1 failed during open", "RuntimeError: cannot open")
-    coordinator.close(failed=True)
+    coordinator.close(1)
     assert worker.join() == 1
 
 
