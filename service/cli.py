@@ -28,8 +28,14 @@ class Terminated(BaseException):
     the way out, as for Ctrl-C (service/atomic.py)."""
 
 
+_TERMINATING = []
+"""Set by :func:`_terminate`: a Terminated that a library swallowed (h5py's weakref callbacks
+print "Exception ignored" and go on) still ends the command with exit 143."""
+
+
 def _terminate(signum, frame) -> None:
     signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a second SIGTERM ends the process at once
+    _TERMINATING.append(signum)
     raise Terminated()
 
 
@@ -126,7 +132,10 @@ def main(argv=None) -> int:
         parser.error(f"unknown command; choose one of {', '.join(COMMANDS)}")
     catch_terminate()
     try:
-        return int(args.run(args) or 0)
+        status = int(args.run(args) or 0)
+        if _TERMINATING:  # swallowed inside a library: the command finished its outputs
+            raise Terminated()
+        return status
     except (InputError, SequenceError) as error:
         print(f"blochmap: error: {error}", file=sys.stderr)
         return EXIT_USAGE

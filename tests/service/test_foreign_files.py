@@ -356,3 +356,21 @@ def test_sigterm_is_left_to_the_launcher_under_several_ranks():
         assert catch_terminate({})
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+def test_a_sigterm_a_library_swallowed_still_ends_with_143(monkeypatch, capsys):
+    """h5py's weakref callbacks swallow an exception raised in them ("Exception ignored"):
+    the command then finishes its outputs, and still exits 143."""
+    import argparse
+
+    from blochmap.service import cli
+
+    def run(args):
+        cli._TERMINATING.append(15)  # as _terminate does before its exception is swallowed
+        return 0
+    monkeypatch.setattr(cli, "_TERMINATING", [])
+    monkeypatch.setattr(cli, "catch_terminate", lambda: True)
+    monkeypatch.setattr(argparse.ArgumentParser, "parse_args",
+                        lambda self, argv=None: argparse.Namespace(run=run))
+    assert cli.main(["status"]) == 143
+    assert capsys.readouterr().err.strip() == "blochmap: terminated"
