@@ -186,6 +186,8 @@ def fit_raw(args) -> tuple[dict, dict]:
     if args.spokes_per_frame < 1:
         raise InputError(f"--spokes-per-frame must be at least 1, got {args.spokes_per_frame}")
     raw = read_input(args)
+    for note in raw.notes:
+        print(f"{raw.source}: note: {note}", file=sys.stderr)
     needed = RAW_MODELS[args.model]
     if raw.protocol.sequence_type != needed:
         raise InputError(f"{raw.source}: --model {args.model} needs {needed} data, these are "

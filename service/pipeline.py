@@ -73,6 +73,8 @@ def reconstruct_slices(raw, config, log, b1_map=None, bloch_factory=None, normal
     ``slice_runner(slices, config, b1_maps)``, if given and there are several slices, runs them
     (e.g. spread over MPI ranks); default: one after the other in this process.
     """
+    for note in raw.notes:
+        log(f"{raw.source}: note: {note}")
     indices = raw.slice_indices
     kwargs = {} if bloch_factory is None else {"bloch_factory": bloch_factory}
     if len(indices) == 1:

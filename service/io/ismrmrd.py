@@ -341,6 +341,47 @@ def _averaged(arrays: dict[str, Any], average: np.ndarray, source: str) -> dict[
     return result
 
 
+def _tr_counter_notes(arrays: dict[str, Any], trajectory_kind: str) -> tuple[str, ...]:
+    """Notes on TR counters written in another convention than docs/formats.md's (idx.repetition
+    the TR after the inversion, idx.set the inversion), per slice:
+
+    * a radial scan with one inversion, idx.repetition the same in every readout and the readouts
+      numbered by idx.kspace_encode_step_1 (a line counter): one TR cannot be reconstructed, so
+      the line counter is read as the TR (a single shot), and ``arrays`` are changed so;
+    * several inversions whose idx.repetition ranges follow one another (set 1 starting after
+      set 0's last): read as docs/formats.md says (each set's TRs counted from that inversion,
+      so set 1 starts late in the recovery), with a note saying so and what to change if the
+      counter ran over the whole scan instead: both designs write the same counters."""
+    notes = []
+    repetition, inversion, spoke, slices = (arrays[name].copy() for name in ("repetition", "inversion",
+                                                                          "spoke", "slice"))
+    for index in np.unique(slices):
+        chosen = slices == index
+        sets = np.unique(inversion[chosen])
+        where = f" (slice {int(index)})" if np.unique(slices).size > 1 else ""
+        if sets.size > 1:
+            ranges = [(int(repetition[chosen & (inversion == s)].min()),
+                       int(repetition[chosen & (inversion == s)].max())) for s in sets]
+            if all(end < start for (_, end), (start, _) in zip(ranges, ranges[1:])):
+                notes.append(
+                    f"idx.repetition{where} does not restart at the inversions (idx.set {int(sets[1])} "
+                    f"starts at repetition {ranges[1][0]}, after set {int(sets[0])}'s last, {ranges[0][1]}): "
+                    "read as the TR after each inversion, so each set samples a later part of "
+                    "the recovery; if the counter ran over the whole scan instead, count "
+                    "idx.repetition from 0 after every inversion (docs/formats.md)")
+        elif (trajectory_kind != "cartesian" and chosen.sum() > 1
+              and np.unique(repetition[chosen]).size == 1
+              and np.unique(spoke[chosen]).size == chosen.sum()):
+            lines = spoke[chosen]
+            repetition[chosen], spoke[chosen] = lines, 0
+            notes.append(f"idx.repetition{where} is {int(arrays['repetition'][chosen][0])} in every "
+                         f"readout and idx.kspace_encode_step_1 numbers them {int(lines.min())}…"
+                         f"{int(lines.max())}: read as a single shot with the TR in "
+                         "kspace_encode_step_1 (docs/formats.md counts it in idx.repetition)")
+    arrays["repetition"], arrays["spoke"] = repetition, spoke
+    return tuple(dict.fromkeys(notes))
+
+
 def _slice_geometries(head: np.ndarray, slices: np.ndarray, thickness: float) -> tuple[SliceGeometry, ...]:
     """Geometry of every slice (ascending index) from its first imaging readout's header."""
     geometries = []
@@ -370,6 +411,7 @@ def _imaging_arrays(table: np.ndarray, trajectory_kind: str, thickness: float, s
                   spoke=idx["kspace_encode_step_1"].astype(np.int64), slice=idx["slice"].astype(np.int64))
     geometry = _slice_geometries(head, arrays["slice"], thickness)
     arrays = _averaged(arrays, idx["average"], source)
+    arrays["notes"] = _tr_counter_notes(arrays, trajectory_kind)
     arrays["noise_covariance"] = noise_covariance(noise, arrays["kspace"].shape[1], source)
     has_geometry = any(np.any(np.asarray(g.read_dir)) for g in geometry)
     arrays["geometry"] = geometry if has_geometry else None

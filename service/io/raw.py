@@ -325,6 +325,9 @@ class RawData:
     geometry: tuple[SliceGeometry, ...] | None = None
     """Position and orientation of every slice, in the order of :attr:`slice_indices`; None
     when the file does not say."""
+    notes: tuple[str, ...] = ()
+    """How the reader interpreted something the file says in another convention than
+    docs/formats.md's (logged by the reconstruction, e.g. how the TR was counted)."""
 
     def __post_init__(self):
         where = self.source or "raw data"
@@ -363,7 +366,8 @@ class RawData:
         protocol = dataclasses.replace(self.protocol, n_repetitions=n_repetitions,
                                        flip_angles_deg=None if angles is None else angles[:n_repetitions])
         return RawData(**arrays, image_shape=self.image_shape, fov=self.fov, protocol=protocol,
-                       source=source, noise_covariance=self.noise_covariance, geometry=geometry)
+                       source=source, noise_covariance=self.noise_covariance, geometry=geometry,
+                       notes=self.notes)
 
     @property
     def phase_encode_lines(self) -> np.ndarray:
@@ -403,6 +407,7 @@ def _normalise_raw(raw: RawData) -> None:
         if len(geometry) != len(raw.slice_indices) or not all(isinstance(g, SliceGeometry) for g in geometry):
             raise InputError(f"{len(geometry)} slice geometries for {len(raw.slice_indices)} slices")
         object.__setattr__(raw, "geometry", geometry)
+    object.__setattr__(raw, "notes", tuple(str(note) for note in raw.notes))
 
 
 def _check_readouts(raw: RawData, kspace: np.ndarray) -> None:

@@ -322,6 +322,58 @@ def test_a_repeated_repetition_index_is_refused(tubes):
     one_line(excinfo, "TR 7 (idx.repetition) has 2 readouts", "idx.average")
 
 
+def _imaging_rows(table):
+    return (table["head"]["flags"] & np.uint64(1 << 18)) == 0  # not ACQ_IS_NOISE_MEASUREMENT
+
+
+def _tr_in_line_counter(table):
+    rows, idx = _imaging_rows(table), table["head"]["idx"]
+    idx["kspace_encode_step_1"][rows] = idx["repetition"][rows]
+    idx["repetition"][rows] = 0
+    table["head"]["idx"] = idx
+
+
+@needs_shared
+def test_a_single_shot_counted_in_the_line_counter_is_read_with_a_note(tmp_path):
+    """A converter that numbers the readouts of a single shot in kspace_encode_step_1 and leaves
+    idx.repetition 0 (a radial line counter): refused before ('1 TRs cannot fill one frame');
+    one TR is no relaxometry, so the line counter is the TR."""
+    import shutil
+
+    protocol = io.read_protocol(SCANNER_PROTOCOL)
+    path = edited(Path(shutil.copy(SCANNER, tmp_path / "line.h5")), _tr_in_line_counter)
+    raw, original = io.read_raw(path, protocol), io.read_raw(SCANNER, protocol)
+    np.testing.assert_array_equal(raw.repetition, original.repetition)
+    np.testing.assert_array_equal(raw.spoke, original.spoke)
+    np.testing.assert_array_equal(raw.kspace, original.kspace)
+    assert original.notes == ()
+    (note,) = raw.notes
+    assert "idx.repetition is 0 in every readout" in note and "0…399" in note
+    done = blochmap("reconstruct", path, "--protocol", SCANNER_PROTOCOL, "--steps", "1",
+                    "-o", tmp_path / "m.h5")
+    assert done.returncode == 0, done.stderr
+    assert f"{path}: note: idx.repetition is 0" in done.stderr
+
+
+@needs_shared
+def test_a_repetition_counter_that_does_not_restart_at_the_inversions_is_noted(tubes, tmp_path):
+    """Inversion sets whose TR counters follow one another are read as docs/formats.md says
+    (set 1 sampling later in the recovery), but the log says so: a converter counting TRs over
+    the whole scan writes the same counters and gave maps 1000 % off with only 'not converged'."""
+    import dataclasses
+
+    windowed = dataclasses.replace(tubes, inversion=tubes.repetition // 100)
+    raw = io.read_raw(official_file(tmp_path / "sets.h5", windowed, extras=False))
+    np.testing.assert_array_equal(raw.repetition, tubes.repetition)
+    (note,) = raw.notes
+    assert "does not restart at the inversions (idx.set 1 starts at repetition 100" in note
+    assert "count idx.repetition from 0 after every inversion" in note
+    restarting = dataclasses.replace(tubes, inversion=tubes.repetition // 100,
+                                     repetition=tubes.repetition % 100,
+                                     protocol=dataclasses.replace(tubes.protocol, n_repetitions=100))
+    assert io.read_raw(official_file(tmp_path / "restart.h5", restarting, extras=False)).notes == ()
+
+
 @needs_shared
 def test_sigterm_ends_a_reconstruction_with_one_line_and_no_output(tmp_path):
     """SIGTERM (what a batch system or the watch service sends) unwinds like Ctrl-C: exit
