@@ -76,6 +76,22 @@ def receiver_phases(raw) -> np.ndarray:
     return sequence_of(raw).receiver_phases()
 
 
+def _missing_trs(raw) -> str:
+    """'; no readout of TR …' for the TRs (idx.repetition) some inversion lacks, or ''."""
+    missing = np.setdiff1d(np.arange(raw.protocol.n_repetitions), raw.repetition)
+    for inversion in np.unique(raw.inversion):
+        missing = np.union1d(missing, np.setdiff1d(
+            np.arange(raw.protocol.n_repetitions), raw.repetition[raw.inversion == inversion]))
+    if missing.size == 0:
+        return ""
+    runs = np.split(missing, np.flatnonzero(np.diff(missing) > 1) + 1)
+    text = ", ".join(f"{run[0]}" if run.size == 1 else f"{run[0]}–{run[-1]}" for run in runs[:4])
+    more = " …" if len(runs) > 4 else ""
+    if missing.tolist() == [0]:
+        return "; no readout of TR 0: idx.repetition starts at 1, but ISMRMRD counters count from 0"
+    return f"; no readout of TR {text}{more} (idx.repetition, counted from 0)"
+
+
 def organise_frames(raw, config: ReconConfig) -> Frames:
     """Group acquisitions into frames; data of receiver phase "fixed" are demodulated with the
     RF phase of their TR ("rf" data arrive demodulated; "auto" is decided from the data,
@@ -126,7 +142,7 @@ def organise_frames(raw, config: ReconConfig) -> Frames:
     per_frame = np.bincount(groups[0], minlength=n_frames)
     if np.any(per_frame != per_frame[0]) or per_frame[0] == 0:
         raise InputError(f"{raw.source}: frames have unequal numbers of spokes "
-                         f"{sorted(set(per_frame.tolist()))}")
+                         f"{sorted(set(per_frame.tolist()))}{_missing_trs(raw)}")
     spokes = int(per_frame[0])
     data = np.moveaxis(averaged.reshape(n_frames, spokes, raw.n_coils, raw.n_samples), 2, 1)
     if raw.trajectory is None:

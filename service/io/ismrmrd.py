@@ -277,9 +277,9 @@ def _readouts(table: np.ndarray, trajectory_kind: str, source: str,
     /dataset/data), trimmed by discard_pre/post, reversed where flagged ACQ_IS_REVERSE, centre
     sample checked."""
     head = table["head"]
-    n_samples, n_coils, n_dims, pre, post, centre_sample = (_constant(head[name], name, source) for name in (
-        "number_of_samples", "active_channels", "trajectory_dimensions", "discard_pre", "discard_post",
-        "center_sample"))
+    n_samples, n_coils, n_dims, pre, post = (_constant(head[name], name, source) for name in (
+        "number_of_samples", "active_channels", "trajectory_dimensions", "discard_pre", "discard_post"))
+    centre_sample = head["center_sample"].astype(np.int64)  # per readout: 0 when not set
     kept = slice(pre, n_samples - post)
     if pre + post >= n_samples:
         raise InputError(f"{source}: discard_pre {pre} + discard_post {post} leave none of the "
@@ -288,10 +288,13 @@ def _readouts(table: np.ndarray, trajectory_kind: str, source: str,
     kspace = data.view(np.complex64).reshape(table.size, n_coils, n_samples)[:, :, kept]
     reverse = (head["flags"].astype(np.uint64) & _flag_mask(ismrmrd.ACQ_IS_REVERSE)) != 0
     kspace[reverse] = kspace[reverse, :, ::-1]
-    centre = centre_sample - pre
+    centre, given = centre_sample - pre, centre_sample != 0
     if trajectory_kind == "cartesian":
-        if centre_sample and centre != kspace.shape[2] // 2:
-            raise InputError(f"{source}: center_sample {centre + pre} is not the middle of the "
+        # the middle in the order stored (n/2 − 1 for a reversed readout of even n: ±1)
+        wrong = np.flatnonzero(given & (np.abs(centre - kspace.shape[2] // 2) > 1))
+        if wrong.size:
+            raise InputError(f"{source}: acquisition {rows[wrong[0]]} (row of /dataset/data): "
+                             f"center_sample {centre_sample[wrong[0]]} is not the middle of the "
                              f"{kspace.shape[2]} kept samples; blochmap needs full echoes")
         return {"kspace": kspace, "trajectory": None}
     if n_dims not in (2, 3):
@@ -301,11 +304,13 @@ def _readouts(table: np.ndarray, trajectory_kind: str, source: str,
     if n_dims == 3 and np.abs(points[..., 2]).max() > 0:
         raise InputError(f"{source}: the trajectory has a kz component; blochmap reconstructs 2D slices")
     trajectory = points[..., :2]
-    if centre_sample:  # in the order acquired (ISMRMRD: 0 when not set)
+    if given.any():  # per readout, in the order stored (reversed readouts: either order, ±1)
         nearest = np.argmin(np.linalg.norm(trajectory, axis=-1), axis=1)
-        if np.abs(nearest - centre).max() > 1:
-            raise InputError(f"{source}: center_sample {centre + pre} disagrees with the trajectory, "
-                             f"whose k = 0 lies at sample {int(np.median(nearest)) + pre}")
+        wrong = np.flatnonzero(given & (np.abs(nearest - centre) > 1))
+        if wrong.size:
+            raise InputError(f"{source}: acquisition {rows[wrong[0]]} (row of /dataset/data): "
+                             f"center_sample {centre_sample[wrong[0]]} disagrees with the "
+                             f"trajectory, whose k = 0 lies at sample {nearest[wrong[0]] + pre}")
     trajectory[reverse] = trajectory[reverse, ::-1]
     return {"kspace": kspace, "trajectory": trajectory}
 

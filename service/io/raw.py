@@ -596,6 +596,7 @@ class ProtocolTable:
     """Named in error messages: the TOML file, or the watch table."""
 
     def __post_init__(self):
+        object.__setattr__(self, "values", canonical_choices(self.values))
         unknown = sorted(set(self.values) - set(PROTOCOL_KEYS))
         if unknown:
             raise InputError(f"{self.where}: unknown protocol key(s) {', '.join(unknown)} "
@@ -612,6 +613,18 @@ class ProtocolTable:
 PROTOCOL_CHOICES = {"inversion": INVERSION_KINDS, "sequence_type": SEQUENCE_TYPES,
                     "receiver_phase": RECEIVER_PHASES}
 """Protocol keys whose value is a name, and the names allowed."""
+
+
+def canonical_choices(values: Mapping[str, Any]) -> dict[str, Any]:
+    """``values`` with every name of :data:`PROTOCOL_CHOICES` in its documented spelling when it
+    differs only in case ('RF' → 'rf', 'ir-bssfp' → 'IR-bSSFP'); other values unchanged."""
+    spelled = dict(values)
+    for key, choices in PROTOCOL_CHOICES.items():
+        value = spelled.get(key)
+        if isinstance(value, str):
+            spelled[key] = next((choice for choice in choices
+                                 if choice.casefold() == value.strip().casefold()), value)
+    return spelled
 
 
 def protocol_value_problem(key: str, value: Any) -> str:
@@ -699,7 +712,7 @@ def protocol_fields(found: Mapping[str, Any], given: ProtocolTable | None, sourc
     """
     if given is not None and given.values.get("seq_file"):
         return sequence_file_fields(found, given)
-    values = dict(found)
+    values = canonical_choices(found)
     if given is not None:
         if "flip_angle_deg" in given.values and "flip_angles_deg" not in given.values:
             values.pop("flip_angles_deg", None)

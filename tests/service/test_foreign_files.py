@@ -163,6 +163,21 @@ def test_per_tr_flip_angles_as_user_parameters_are_a_list(tubes, tmp_path):
 
 
 @needs_shared
+def test_names_that_differ_in_case_are_read_in_their_spelling(tubes, tmp_path):
+    """A header's receiver_phase 'FIXED' and a table's 'Fixed' / 'ir-bssfp' were refused."""
+    from blochmap.service.io.ismrmrd import header_xml
+
+    xml = header_xml(tubes)
+    spelled = f"<value>{tubes.protocol.receiver_phase}</value>"
+    assert spelled in xml
+    xml = xml.replace(spelled, spelled.upper().replace("VALUE", "value"))
+    raw = io.read_raw(official_file(tmp_path / "scan.h5", tubes, extras=False, xml=xml))
+    assert raw.protocol.receiver_phase == tubes.protocol.receiver_phase
+    table = io.ProtocolTable({"receiver_phase": " Fixed", "sequence_type": "ir-bssfp"})
+    assert table.values == {"receiver_phase": "fixed", "sequence_type": "IR-bSSFP"}
+
+
+@needs_shared
 def test_a_dead_or_duplicated_coil_names_the_file_and_the_coil(tmp_path):
     """A coil without noise in the noise scans is named; two coils with the same noise make
     the covariance singular, said with the file's name at the prewhitening."""
@@ -320,6 +335,47 @@ def test_a_repeated_repetition_index_is_refused(tubes):
     with pytest.raises(InputError) as excinfo:
         dataclasses.replace(tubes, repetition=repetition)
     one_line(excinfo, "TR 7 (idx.repetition) has 2 readouts", "idx.average")
+
+
+@needs_shared
+def test_reversed_readouts_may_give_their_centre_in_the_order_stored(tubes, tmp_path):
+    """center_sample of an ACQ_IS_REVERSE readout counted in the order stored (n − 1 − n/2):
+    'head.center_sample varies' before; now every readout's centre is checked on its own."""
+    def stored_order_centres(table):
+        reverse = (table["head"]["flags"] & np.uint64(1 << 21)) != 0  # ACQ_IS_REVERSE
+        table["head"]["center_sample"][reverse] = tubes.n_samples - 1 - tubes.n_samples // 2
+
+    path = edited(official_file(tmp_path / "rev.h5", tubes, reverse_every=2), stored_order_centres)
+    raw = io.read_raw(path)
+    np.testing.assert_array_equal(raw.kspace, tubes.kspace)
+    np.testing.assert_array_equal(raw.trajectory, tubes.trajectory)
+
+    def one_wrong(table):
+        table["head"]["center_sample"][7] = 5  # rows 0–1 noise scans, 6 a calibration
+
+    with pytest.raises(InputError) as excinfo:
+        io.read_raw(edited(path, one_wrong))
+    one_line(excinfo, "acquisition 7 (row", "center_sample 5 disagrees with the trajectory")
+
+
+@needs_shared
+def test_missing_trs_are_named(tubes):
+    import dataclasses
+
+    from blochmap.service.config import ReconConfig
+    from blochmap.service.frames import organise_frames
+
+    kept = (tubes.repetition < 150) | (tubes.repetition >= 160)
+    fewer = dataclasses.replace(tubes, **{name: getattr(tubes, name)[kept] for name in (
+        "kspace", "trajectory", "repetition", "inversion", "spoke", "slice")})
+    with pytest.raises(InputError) as excinfo:
+        organise_frames(fewer, ReconConfig())
+    one_line(excinfo, "no readout of TR 150–159 (idx.repetition, counted from 0)")
+    one_based = dataclasses.replace(tubes, repetition=tubes.repetition + 1, protocol=dataclasses.replace(
+        tubes.protocol, n_repetitions=401))
+    with pytest.raises(InputError) as excinfo:
+        organise_frames(one_based, ReconConfig())
+    one_line(excinfo, "no readout of TR 0: idx.repetition starts at 1")
 
 
 def _imaging_rows(table):
