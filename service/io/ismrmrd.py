@@ -13,7 +13,8 @@ What is read, per acquisition (docs/formats.md lists the fields with their sourc
 * imaging readouts: ``discard_pre``/``discard_post`` samples are trimmed (data and
   trajectory), ACQ_IS_REVERSE readouts are reversed, ``center_sample`` is checked against the
   trajectory, ``idx.slice`` gives the slice (each its own 2D problem), ``idx.average`` is
-  averaged; ``contrast``, ``phase``, ``kspace_encode_step_2`` and ``segment`` must not vary.
+  averaged; ``contrast``, ``phase``, ``kspace_encode_step_2`` and ``segment`` must not vary;
+  TR counters in two other conventions are read with a note (:func:`_read_tr_counters`).
 """
 
 from __future__ import annotations
@@ -346,9 +347,10 @@ def _averaged(arrays: dict[str, Any], average: np.ndarray, source: str) -> dict[
     return result
 
 
-def _tr_counter_notes(arrays: dict[str, Any], trajectory_kind: str) -> tuple[str, ...]:
-    """Notes on TR counters written in another convention than docs/formats.md's (idx.repetition
-    the TR after the inversion, idx.set the inversion), per slice:
+def _read_tr_counters(arrays: dict[str, Any], trajectory_kind: str) -> tuple[str, ...]:
+    """TR counters written in another convention than docs/formats.md's (idx.repetition the TR
+    after the inversion, idx.set the inversion): ``arrays`` read so, and the notes the log
+    gives (RawData.notes), per slice:
 
     * a radial scan with one inversion, idx.repetition the same in every readout and the readouts
       numbered by idx.kspace_encode_step_1 (a line counter): one TR cannot be reconstructed, so
@@ -416,7 +418,7 @@ def _imaging_arrays(table: np.ndarray, trajectory_kind: str, thickness: float, s
                   spoke=idx["kspace_encode_step_1"].astype(np.int64), slice=idx["slice"].astype(np.int64))
     geometry = _slice_geometries(head, arrays["slice"], thickness)
     arrays = _averaged(arrays, idx["average"], source)
-    arrays["notes"] = _tr_counter_notes(arrays, trajectory_kind)
+    arrays["notes"] = _read_tr_counters(arrays, trajectory_kind)
     arrays["noise_covariance"] = noise_covariance(noise, arrays["kspace"].shape[1], source)
     has_geometry = any(np.any(np.asarray(g.read_dir)) for g in geometry)
     arrays["geometry"] = geometry if has_geometry else None
