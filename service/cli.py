@@ -39,9 +39,21 @@ def _terminate(signum, frame) -> None:
     raise Terminated()
 
 
+_INTERRUPTED = []
+"""Set by :func:`_interrupt`: a Ctrl-C whose KeyboardInterrupt a library swallowed still ends
+the command with exit 130 (as :data:`_TERMINATING` for SIGTERM)."""
+
+
+def _interrupt(signum, frame) -> None:
+    _INTERRUPTED.append(signum)
+    raise KeyboardInterrupt()
+
+
 def catch_terminate(environ=os.environ) -> bool:
     """Turn SIGTERM into :class:`Terminated` unless several MPI ranks run on this node (there
     the launcher ends every rank; a rank unwinding alone would wait for its peers)."""
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        signal.signal(signal.SIGINT, _interrupt)  # what Python does, and remembered
     if threads.local_ranks(environ) > 1:
         return False
     signal.signal(signal.SIGTERM, _terminate)
@@ -75,6 +87,16 @@ def command_module(name: str):
     return importlib.import_module(f"blochmap.service.{COMMANDS[name][0]}")
 
 
+class _Parser(argparse.ArgumentParser):
+    """A usage error is one line, ``blochmap: error: <command>: <what>`` (exit 2), like every
+    other bad input, with the pointer to ``--help`` instead of the whole usage text."""
+
+    def error(self, message):
+        command = self.prog.removeprefix("blochmap").strip()
+        self.exit(EXIT_USAGE, f"blochmap: error: {command + ': ' if command else ''}{message} "
+                              f"(see '{self.prog} --help')\n")
+
+
 class _Version(argparse.Action):
     """``--version``, resolved only when asked for (it needs the installed metadata)."""
 
@@ -93,7 +115,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     ``command`` names the sub-command whose options are added (its module is imported);
     ``None`` adds all of them.  The other sub-commands appear in ``--help`` with their one line.
     """
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="blochmap",
         description="Quantitative MRI maps (T1, T2, M0, B1, coils) from raw multi-coil k-space "
                     "with the full Bloch equations as signal model. Units: seconds, rad/s, "
@@ -135,6 +157,8 @@ def main(argv=None) -> int:
         status = int(args.run(args) or 0)
         if _TERMINATING:  # swallowed inside a library: the command finished its outputs
             raise Terminated()
+        if _INTERRUPTED:
+            raise KeyboardInterrupt()
         return status
     except (InputError, SequenceError) as error:
         print(f"blochmap: error: {error}", file=sys.stderr)

@@ -120,6 +120,6 @@ def run_reconstruction(raw, config, output, b1_map=None, png=None, log=None, blo
     if nifti:
         from blochmap.service.io import nifti as nifti_io
 
-        for path in nifti_io.write_maps_nifti(nifti, maps, raw):
+        for path in nifti_io.write_maps_nifti(nifti, maps, raw, log):
             log(f"wrote {path}")
     return results

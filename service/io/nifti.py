@@ -15,6 +15,7 @@ Pixel centres are x = (ix − nx/2)·Δx, y = (iy − ny/2)·Δy, as everywhere 
 
 from __future__ import annotations
 
+import dataclasses
 import gzip
 import os
 import zlib
@@ -68,6 +69,30 @@ def slice_spacing(geometry: tuple[SliceGeometry, ...], voxel_edge: float, source
     return spacing
 
 
+DIRECTION_TOLERANCE = 1e-3
+"""read_dir, phase_dir and slice_dir must be unit vectors and orthogonal to this accuracy."""
+
+
+def orthonormal_directions(geometry: SliceGeometry, source: str) -> tuple[np.ndarray, ...]:
+    """(read, phase, slice) directions of a slice; a zero slice_dir is read × phase (DICOM's
+    slice normal).  InputError if they are not orthonormal: the voxels of an affine built
+    from them would not be the FOV's (a read_dir of length 2 halves the pixel size, and
+    readers that use the qform and those that use the sform place skewed voxels apart)."""
+    read, phase, normal = (np.asarray(v, float) for v in (geometry.read_dir, geometry.phase_dir,
+                                                          geometry.slice_dir))
+    if not np.any(normal):
+        normal = np.cross(read, phase)
+    axes = np.stack([read, phase, normal])
+    error = np.abs(axes @ axes.T - np.eye(3)).max()
+    if error > DIRECTION_TOLERANCE:
+        lengths = ", ".join(f"{np.linalg.norm(v):.4g}" for v in axes)
+        raise InputError(f"{source}: read_dir, phase_dir and slice_dir are not orthonormal "
+                         f"(lengths {lengths}; read·phase {read @ phase:.3g}, read·slice "
+                         f"{read @ normal:.3g}, phase·slice {phase @ normal:.3g}); NIfTI cannot "
+                         "place the maps")
+    return read, phase, normal
+
+
 def nifti_affine(geometry: tuple[SliceGeometry, ...] | None, image_shape: tuple[int, int],
                  fov: tuple[float, float], n_slices: int, source: str = "raw data") -> np.ndarray:
     """The 4 × 4 voxel (i = ix, j = iy, k = slice) → scanner [mm, RAS] affine (module docstring)."""
@@ -82,8 +107,10 @@ def nifti_affine(geometry: tuple[SliceGeometry, ...] | None, image_shape: tuple[
     if len(geometry) != n_slices:
         raise ValueError(f"{len(geometry)} slice geometries for {n_slices} slices")
     first = geometry[0]
+    read, phase, normal = orthonormal_directions(first, source)
+    geometry = tuple(dataclasses.replace(g, slice_dir=tuple(normal)) for g in geometry) \
+        if not np.any(first.slice_dir) else geometry
     spacing = slice_spacing(geometry, min(step_x, step_y), source)
-    read, phase, normal = (np.asarray(v, float) for v in (first.read_dir, first.phase_dir, first.slice_dir))
     lps = np.eye(4)
     lps[:3, 0] = step_x * read
     lps[:3, 1] = step_y * phase
@@ -112,10 +139,12 @@ def nifti_image(volume: np.ndarray, affine: np.ndarray, description: str) -> nib
 
 
 def write_maps_nifti(directory: str | os.PathLike, maps: Mapping[str, np.ndarray],
-                     raw: RawData) -> list[Path]:
+                     raw: RawData, log=None) -> list[Path]:
     """Write ``T1.nii.gz``, ``T2.nii.gz`` [s], ``M0.nii.gz`` (|M0|) and, if present,
     ``B1.nii.gz`` [1] into `directory` (created; its parent must exist), each atomically;
-    placed with the geometry of `raw` (default axial geometry without one). Returns the paths."""
+    placed with the geometry of `raw` (default axial geometry without one). A map of
+    :data:`NIFTI_MAPS` left in the directory by an earlier run that this one does not write
+    (a T2 beside an IR-FLASH T1) is removed, and ``log`` told. Returns the paths written."""
     directory = Path(directory)
     shape = np.shape(maps["T1"])
     if len(shape) not in (2, 3) or tuple(shape[-2:]) != tuple(raw.image_shape):
@@ -133,6 +162,12 @@ def write_maps_nifti(directory: str | os.PathLike, maps: Mapping[str, np.ndarray
         with files.atomic_output(path) as temporary:
             temporary.write_bytes(gzip.compress(image.to_bytes(), compresslevel=6, mtime=0))
         written.append(path)
+    for name in NIFTI_MAPS:
+        stale = directory / f"{name}.nii.gz"
+        if name not in maps and stale.is_file():
+            stale.unlink()
+            if log is not None:
+                log(f"removed {stale}: a map of an earlier run, not of these data")
     return written
 
 

@@ -34,3 +34,38 @@ def test_a_command_imports_only_what_it_uses():
              "'blochmap.service.reconstruct_command') if m in sys.modules))")
     done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
     assert done.stdout.strip() == "[]"
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["simulate", "--t1", "x"], "blochmap: error: simulate: argument --t1: 'x'"),
+    (["reconstruct"], "blochmap: error: reconstruct: the following arguments are required"),
+    ([], "blochmap: error: the following arguments are required: COMMAND"),
+])
+def test_a_usage_error_is_one_line_and_exit_2(capsys, argv, words):
+    """argparse printed its whole usage text before (11 lines for simulate)."""
+    with pytest.raises(SystemExit) as done:
+        main(argv)
+    assert done.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(words) and "--help')" in err, err
+
+
+def test_a_ctrl_c_a_library_swallowed_still_ends_with_130(monkeypatch, capsys):
+    """A KeyboardInterrupt raised inside h5py's weakref callback is printed as "Exception
+    ignored" and lost: the command then finished and exited 0 (1 of 12 SIGINTs of simulate)."""
+    import argparse
+    import signal
+
+    from blochmap.service import cli
+
+    def run(args):
+        with pytest.raises(KeyboardInterrupt):  # what the handler raises, here swallowed
+            signal.getsignal(signal.SIGINT)(signal.SIGINT, None)
+        return 0
+    monkeypatch.setattr(cli, "_INTERRUPTED", [])
+    monkeypatch.setattr(signal, "signal", lambda *a: None)
+    monkeypatch.setattr(signal, "getsignal", lambda signum: cli._interrupt)
+    monkeypatch.setattr(argparse.ArgumentParser, "parse_args",
+                        lambda self, argv=None: argparse.Namespace(run=run))
+    assert cli.main(["status"]) == 130
+    assert capsys.readouterr().err.strip() == "blochmap: interrupted"

@@ -1,6 +1,7 @@
 """NIfTI maps: layout (x, y, slice), float32, units, and an affine that puts every voxel centre
 at its scanner position (metres LPS → millimetres RAS), checked by hand on an oblique stack."""
 import math
+from pathlib import Path
 
 import nibabel
 import numpy as np
@@ -129,3 +130,38 @@ def test_bad_outputs_and_inputs_are_one_line_errors(tmp_path):
     assert "\n" not in str(error.value)
     with pytest.raises(InputError, match="no such file"):
         nifti.read_nifti_map(tmp_path / "absent.nii.gz")
+
+
+def test_a_map_an_earlier_run_left_is_removed(tmp_path):
+    """A reused --nifti folder kept the T2.nii.gz of the scan before an IR-FLASH one, and
+    `blochmap analyze` then read that T2 as this scan's."""
+    nifti.write_maps_nifti(tmp_path, _maps(1), _raw(1))
+    messages = []
+    maps = {name: value for name, value in _maps(1).items() if name not in ("T2", "B1")}
+    written = nifti.write_maps_nifti(tmp_path, maps, _raw(1), messages.append)
+    assert sorted(path.name for path in tmp_path.iterdir()) == ["M0.nii.gz", "T1.nii.gz"]
+    assert sorted(path.name for path in written) == ["M0.nii.gz", "T1.nii.gz"]
+    assert len(messages) == 2 and all("an earlier run" in line for line in messages)
+
+
+@pytest.mark.parametrize("directions, words", [
+    (dict(read_dir=(2.0, 0.0, 0.0), phase_dir=(0.0, 1.0, 0.0), slice_dir=(0.0, 0.0, 1.0)),
+     "lengths 2, 1, 1"),
+    (dict(read_dir=(1.0, 0.0, 0.0), phase_dir=(math.sin(0.17), math.cos(0.17), 0.0),
+          slice_dir=(0.0, 0.0, 1.0)), "read·phase 0.169"),
+])
+def test_directions_that_are_not_orthonormal_are_refused(directions, words):
+    """A non-unit read_dir gave 16.7 mm voxels for a 200 mm / 24 px FOV, and skewed
+    directions an sform and a qform that place voxels apart; now refused before the work."""
+    geometry = (io.SliceGeometry(position=(0.0, 0.0, 0.0), thickness=5e-3, **directions),)
+    with pytest.raises(InputError) as excinfo:
+        nifti.check_output(Path("maps.nifti"), _raw(1, geometry))
+    assert "not orthonormal" in str(excinfo.value) and words in str(excinfo.value)
+
+
+def test_a_zero_slice_direction_is_read_times_phase():
+    geometry = (io.SliceGeometry(position=(0.0, 0.0, 0.0), thickness=5e-3,
+                                 read_dir=(0.0, 1.0, 0.0), phase_dir=(1.0, 0.0, 0.0),
+                                 slice_dir=(0.0, 0.0, 0.0)),)
+    affine = nifti.nifti_affine(geometry, (NY, NX), FOV, 1)
+    np.testing.assert_allclose(affine[:3, 2], [0.0, 0.0, -5.0])  # LPS (0, 0, −1) · 5 mm
