@@ -102,13 +102,22 @@ def read_series(path: str, model: str, times_option: str | None) -> tuple[np.nda
 
 
 def parse_times(option: str) -> np.ndarray:
-    """Times [s] from 'a,b,c' or a file with one value per line (or comma-separated)."""
-    text = Path(option).read_text() if Path(option).is_file() else option
-    fields = [field for field in text.replace("\n", ",").replace(";", ",").split(",") if field.strip()]
-    try:
-        return np.array([float(field) for field in fields])
-    except ValueError:
-        raise InputError(f"--times: expected numbers in seconds, got {option!r}") from None
+    """Times [s] from 'a,b,c' or a text file with one value per line (or comma-separated;
+    lines starting with '#' and anything after a '#' are comments)."""
+    is_file = Path(option).is_file()
+    text = Path(option).read_text(errors="replace") if is_file else option
+    values = []
+    for number, line in enumerate(text.splitlines(), 1):
+        for field in line.split("#")[0].replace(";", ",").split(","):
+            if not field.strip():
+                continue
+            try:
+                values.append(float(field))
+            except ValueError:
+                where = f"--times {option}, line {number}" if is_file else "--times"
+                raise InputError(f"{where}: {field.strip()!r} is not a number (times in "
+                                 "seconds)") from None
+    return np.array(values)
 
 
 def _checked_series(path: str, images, times: np.ndarray, name: str):
@@ -143,7 +152,11 @@ def signed_series(images: np.ndarray, times: np.ndarray) -> np.ndarray:
 
 def fit_series(args) -> tuple[dict, dict]:
     """(maps, extra config) for the ir-se and se models."""
+    if args.offset and args.model != "se":
+        raise InputError(f"--offset is for --model se, not {args.model}")
     images, times = read_series(args.input, args.model, args.times)
+    if not np.any(images):
+        raise InputError(f"{args.input}: the images are zero everywhere: nothing to fit")
     mask = signal_mask(np.abs(images), args.mask_fraction)
     if args.model == "ir-se":
         signed = args.signal == "signed" or (args.signal == "auto" and (
@@ -177,6 +190,22 @@ def _images(values: dict, mask: np.ndarray) -> dict:
     return images
 
 
+LONGEST_RELAXATION = 10.0
+"""T1 or T2 [s] above this (or not positive) is a failed fit, not a tissue (the longest T1 of
+fluids at 7 T is ≈ 4–5 s): stored as NaN."""
+
+
+def failed_as_nan(relaxation: dict) -> dict:
+    """The converted maps with the pixels whose T1 or T2 is not a positive time up to
+    :data:`LONGEST_RELAXATION` set to NaN in every map (a background pixel's fit gave T1 from
+    −2751 s to +1562 s before)."""
+    times = [relaxation[name] for name in ("T1", "T2") if name in relaxation]
+    with np.errstate(invalid="ignore"):
+        failed = np.any([~((t > 0) & (t <= LONGEST_RELAXATION)) for t in times], axis=0)
+    return {name: np.where(failed, np.nan, value) if np.shape(value) == np.shape(failed) else value
+            for name, value in relaxation.items()}
+
+
 def fit_raw(args) -> tuple[dict, dict]:
     """(maps, extra config) for the analytic IR-bSSFP and the Look-Locker (IR-FLASH) baselines:
     gridded frames, coil combination, the three-parameter fit, its conversion."""
@@ -203,7 +232,7 @@ def fit_raw(args) -> tuple[dict, dict]:
         times = times - raw.protocol.te
     result = fitting.fit_ir_bssfp(signal[:, mask].T, times, average)
     convert = fitting.look_locker_relaxation if args.model == "look-locker" else fitting.ir_bssfp_relaxation
-    relaxation = convert(result, flip_angle * b1)
+    relaxation = failed_as_nan(convert(result, flip_angle * b1))
     fitted = {**relaxation, "T1_star": result.value("T1_star"), "T1_star_std": result.std("T1_star"),
               "S_ss": result.value("S_ss"), "S0": result.value("S0"),
               "residual_rms": result.residual_rms}
@@ -239,7 +268,11 @@ def run(args) -> int:
              "units": {name: FIT_UNITS[name] for name in maps if name in FIT_UNITS}}
     io.write_maps(args.output, maps, attrs)
     fitted = int(np.count_nonzero(maps["M0"]))
-    print(f"wrote {args.output} ({args.model}, {fitted} pixels fitted, {seconds:.1f} s)", file=sys.stderr)
+    failed = int(np.count_nonzero(np.isnan(maps["T1"]) & (maps["M0"] != 0))) \
+        if args.model in RAW_MODELS else 0
+    failures = f", {failed} of them failed (NaN)" if failed else ""
+    print(f"wrote {args.output} ({args.model}, {fitted} pixels fitted{failures}, {seconds:.1f} s)",
+          file=sys.stderr)
     if args.png:
         from blochmap.service.quicklook import write_quicklook
 

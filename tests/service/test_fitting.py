@@ -140,6 +140,37 @@ def test_fit_command_bad_input_is_one_line(tmp_path, capsys):
     assert "--times" in errors[0] and "no such file" in errors[1]
 
 
+def test_fit_command_times_files_and_option_checks(tmp_path, capsys):
+    """A times file with comments was refused ('expected numbers … got times.txt'); --offset
+    with ir-se and all-zero images passed ('0 pixels fitted', exit 0)."""
+    from blochmap.service.fit_command import parse_times
+
+    (tmp_path / "te.txt").write_text("# TE [s]\n0.01\n0.02  # second echo\n\n0.04,0.08\n")
+    np.testing.assert_array_equal(parse_times(str(tmp_path / "te.txt")), [0.01, 0.02, 0.04, 0.08])
+    (tmp_path / "bad.txt").write_text("0.01\n20 ms\n")
+    np.save(tmp_path / "zero.npy", np.zeros((5, 8, 8)))
+    np.save(tmp_path / "series.npy", np.ones((5, 8, 8)))
+    for arguments in (["--model", "se", "series.npy", "--times", "bad.txt"],
+                      ["--model", "ir-se", "series.npy", "--times", "0.1,0.2,0.4,0.8,1.6", "--offset"],
+                      ["--model", "se", "zero.npy", "--times", "0.01,0.02,0.04,0.08,0.16"]):
+        assert main(["fit", *[str(tmp_path / a) if a.endswith((".npy", ".txt")) else a
+                              for a in arguments], "-o", str(tmp_path / "x.h5")]) == 2
+    errors = capsys.readouterr().err.strip().splitlines()
+    assert len(errors) == 3 and all(line.startswith("blochmap: error:") for line in errors)
+    assert "bad.txt, line 2: '20 ms' is not a number" in errors[0]
+    assert "--offset is for --model se" in errors[1] and "zero everywhere" in errors[2]
+
+
+def test_failed_analytic_fits_are_nan():
+    """The background pixels of tubes24 that passed the mask got T1 from −2751 s to +1562 s."""
+    from blochmap.service.fit_command import failed_as_nan
+
+    maps = failed_as_nan({"T1": np.array([1.0, -3.0, 1e3, 2.0]), "T2": np.array([0.1, 0.1, 0.1, -1.0]),
+                          "M0": np.array([1.0, 2.0, 3.0, 4.0])})
+    np.testing.assert_array_equal(np.isnan(maps["T1"]), [False, True, True, True])
+    np.testing.assert_array_equal(np.isnan(maps["M0"]), [False, True, True, True])
+
+
 def test_fit_command_ir_bssfp_on_hard_pulse_phantom(tmp_path):
     """Raw multi-inversion data with hard-pulse signals (60 spokes per TR: streak-free frames)
     → gridding → analytic fit: tube interiors within 1 % of the truth."""
