@@ -29,16 +29,26 @@ from blochmap.service.phantom_command import SEQUENCES
 KINDS = ("radial-single-shot", "radial-multi-inversion", "cartesian")
 
 
+MIN_REPETITIONS = 100
+"""Fewest TRs the demo runs (five frames of 20 spokes)."""
+MIN_SIZE, MAX_SIZE = 16, 512
+"""Image sizes the demo's phantom takes (its tubes need 16 pixels; 512² is minutes)."""
+
+
 def add_arguments(parser) -> None:
     """Options of ``blochmap demo``."""
-    parser.add_argument("--out", default="blochmap-demo", help="output directory")
+    parser.add_argument("--out", default="blochmap-demo",
+                        help="output directory (created; its parent must exist; default "
+                             "%(default)s)")
     parser.add_argument("--trajectory", choices=KINDS, default="radial-single-shot",
                         help="phantom acquisition (default: single shot, 20 spokes per frame)")
-    parser.add_argument("--size", type=int, default=32, help="image size N")
+    parser.add_argument("--size", type=int, default=32, help="image size N (16–512, default "
+                                                                  "%(default)s)")
     parser.add_argument("--sequence", choices=SEQUENCES, default="ir-bssfp",
                         help="phantom sequence (default %(default)s)")
     parser.add_argument("--repetitions", type=int, default=None,
-                        help="TRs after the inversion (default 600; FLASH family 1000)")
+                        help="TRs after the inversion (at least 100; default 600, FLASH family "
+                             "1000)")
     parser.add_argument("--config", help="TOML reconstruction config (defaults otherwise)")
 
 
@@ -74,14 +84,25 @@ def run(args) -> int:
     from blochmap.service.pipeline import run_reconstruction
 
     out = Path(args.out)
+    sequence_type = SEQUENCES[args.sequence]
+    repetitions = args.repetitions if args.repetitions is not None else (
+        1000 if sequence_type.endswith("FLASH") else 600)
+    if repetitions < MIN_REPETITIONS:
+        raise InputError(f"--repetitions: the demo needs at least {MIN_REPETITIONS} TRs, "
+                         f"got {repetitions}")
+    if not MIN_SIZE <= args.size <= MAX_SIZE:
+        raise InputError(f"--size: the demo's images are {MIN_SIZE} to {MAX_SIZE} pixels wide, "
+                         f"got {args.size}")
+    if not out.parent.is_dir():
+        raise InputError(f"{out}: cannot create the output directory, {out.parent} does not exist")
     try:
-        out.mkdir(parents=True, exist_ok=True)
+        out.mkdir(exist_ok=True)
     except OSError as error:
         raise InputError(f"{out}: cannot create the output directory ({error.strerror})") from None
+    if not out.is_dir():
+        raise InputError(f"{out}: --out needs a directory, this is a file")
     config = load_config(args.config)
     start = time.perf_counter()
-    sequence_type = SEQUENCES[args.sequence]
-    repetitions = args.repetitions or (1000 if sequence_type.endswith("FLASH") else 600)
     spec = PhantomSpec(image_size=args.size, trajectory=args.trajectory,
                        sequence=SequenceSpec.for_type(sequence_type, repetitions=repetitions))
     raw, truth_maps = make_phantom(spec, np.random.default_rng(0))

@@ -69,3 +69,25 @@ def test_a_ctrl_c_a_library_swallowed_still_ends_with_130(monkeypatch, capsys):
                         lambda self, argv=None: argparse.Namespace(run=run))
     assert cli.main(["status"]) == 130
     assert capsys.readouterr().err.strip() == "blochmap: interrupted"
+
+
+def test_demo_runs_end_to_end(tmp_path, capsys):
+    """`blochmap demo`, the README's first command: phantom, reconstruction, error table."""
+    assert main(["demo", "--out", str(tmp_path / "demo")]) == 0
+    table = (tmp_path / "demo" / "errors.txt").read_text()
+    t1, t2 = (float(v) for v in table.splitlines()[-1].replace("%", "").split("T1 ")[1].split(", T2 "))
+    assert t1 < 1.0 and t2 < 2.0, table
+    assert {"maps.h5", "maps.png", "phantom.ismrmrd.h5"} <= {p.name for p in (tmp_path / "demo").iterdir()}
+
+
+@pytest.mark.parametrize("options, words", [
+    (["--repetitions", "0"], "--repetitions: the demo needs at least 100 TRs, got 0"),
+    (["--size", "4"], "--size: the demo's images are 16 to 512"),
+    (["--out", "missing/demo"], "missing does not exist"),
+])
+def test_demo_options_are_checked_first(tmp_path, monkeypatch, capsys, options, words):
+    monkeypatch.chdir(tmp_path)
+    assert main(["demo", *options]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and words in err, err
+    assert list(tmp_path.iterdir()) == []
