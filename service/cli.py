@@ -82,6 +82,11 @@ COMMANDS = {
 }
 
 
+MPI_COMMANDS = ("reconstruct",)
+"""Sub-commands that share their work over the ranks of an MPI launch; under ``mpiexec -n N``
+the others run on rank 0 only (every rank wrote the same file before)."""
+
+
 def command_module(name: str):
     """The module implementing sub-command ``name``."""
     return importlib.import_module(f"blochmap.service.{COMMANDS[name][0]}")
@@ -152,6 +157,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if "run" not in args:  # only possible when no command's options were added
         parser.error(f"unknown command; choose one of {', '.join(COMMANDS)}")
+    if args.command not in MPI_COMMANDS and threads.job_rank(os.environ) > 0:
+        return 0  # one process does the job; the launcher's other ranks would repeat it
     catch_terminate()
     try:
         status = int(args.run(args) or 0)

@@ -28,6 +28,20 @@ def local_ranks(environ) -> int:
     return 1
 
 
+RANKS = ("PMI_RANK", "OMPI_COMM_WORLD_RANK", "PMIX_RANK", "SLURM_PROCID")
+"""Launcher variables that hold this process's rank in the job (MPICH/Hydra, Open MPI, PMIx,
+Slurm)."""
+
+
+def job_rank(environ) -> int:
+    """This process's rank in the launcher's job (0 when not launched by one)."""
+    for name in RANKS:
+        value = environ.get(name, "").strip()
+        if value.isdigit():
+            return int(value)
+    return 0
+
+
 def share_cores(environ=os.environ, cores: int | None = None) -> int:
     """Set each library's thread count to cores / local ranks where the user did not; returns
     the threads per rank (the cores when not launched by MPI: nothing is set then)."""
