@@ -8,8 +8,11 @@ order.  Under MPI with one slice the Bloch model and the Fourier normal FᴴF ar
 from __future__ import annotations
 
 import json
+import os
+import shlex
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -46,7 +49,9 @@ def result_attributes(results: list[Reconstruction], config, raw, seconds: float
             "converged": bool(all(result.converged for result in results)),
             "gauss_newton_steps": int(config.gauss_newton_steps),
             "preconditioner": config.inner_preconditioner,
-            "n_slices": len(results), "slice_indices": np.asarray(raw.slice_indices, np.int64)}
+            "n_slices": len(results), "slice_indices": np.asarray(raw.slice_indices, np.int64),
+            "command": shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+            "working_directory": os.getcwd(), "notes": json.dumps(list(raw.notes))}
 
 
 def slice_b1(b1_map, position: int):

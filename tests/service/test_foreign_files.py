@@ -409,6 +409,10 @@ def test_a_single_shot_counted_in_the_line_counter_is_read_with_a_note(tmp_path)
                     "-o", tmp_path / "m.h5")
     assert done.returncode == 0, done.stderr
     assert f"{path}: note: idx.repetition is 0" in done.stderr
+    import json
+    attrs = io.read_maps(tmp_path / "m.h5")["attrs"]
+    assert json.loads(attrs["notes"]) == [note]
+    assert attrs["command"].startswith("blochmap reconstruct ") and "--steps 1" in attrs["command"]
 
 
 @needs_shared
