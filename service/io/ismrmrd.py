@@ -19,6 +19,7 @@ What is read, per acquisition (docs/formats.md lists the fields with their sourc
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import warnings
 import xml.etree.ElementTree as ElementTree
@@ -421,7 +422,13 @@ def _imaging_arrays(table: np.ndarray, trajectory_kind: str, thickness: float, s
     arrays["notes"] = _read_tr_counters(arrays, trajectory_kind)
     arrays["noise_covariance"] = noise_covariance(noise, arrays["kspace"].shape[1], source)
     has_geometry = any(np.any(np.asarray(g.read_dir)) for g in geometry)
-    arrays["geometry"] = geometry if has_geometry else None
+    placed = any(np.any(np.asarray(g.position)) for g in geometry)
+    if not has_geometry and placed:  # a position without directions: keep it, axially
+        geometry = tuple(dataclasses.replace(g, read_dir=(1.0, 0.0, 0.0), phase_dir=(0.0, 1.0, 0.0),
+                                             slice_dir=(0.0, 0.0, 1.0)) for g in geometry)
+        arrays["notes"] += ("the readouts give a position but no read/phase/slice directions: "
+                            "NIfTI maps are placed there axially (read along x, phase along y)",)
+    arrays["geometry"] = geometry if has_geometry or placed else None
     return arrays
 
 

@@ -378,6 +378,21 @@ def test_missing_trs_are_named(tubes):
     one_line(excinfo, "no readout of TR 0: idx.repetition starts at 1")
 
 
+@needs_shared
+def test_a_position_without_directions_is_kept_with_a_note(tubes, tmp_path):
+    """Zero read/phase/slice directions dropped a non-zero position (NIfTI maps at 0)."""
+    def positioned(table):
+        for name in ("read_dir", "phase_dir", "slice_dir"):
+            table["head"][name] = 0.0
+        table["head"]["position"] = (10.0, 20.0, 30.0)
+
+    raw = io.read_raw(edited(official_file(tmp_path / "p.h5", tubes, extras=False), positioned))
+    (geometry,) = raw.geometry
+    np.testing.assert_allclose(geometry.position, (0.01, 0.02, 0.03))
+    assert geometry.read_dir == (1.0, 0.0, 0.0) and geometry.slice_dir == (0.0, 0.0, 1.0)
+    assert any("a position but no read/phase/slice directions" in note for note in raw.notes)
+
+
 def _imaging_rows(table):
     return (table["head"]["flags"] & np.uint64(1 << 18)) == 0  # not ACQ_IS_NOISE_MEASUREMENT
 
