@@ -13,6 +13,10 @@ Outputs go to ``OUTBOX/<stem>.maps.h5`` (the contract of ``blochmap reconstruct`
 ``OUTBOX/<stem>.log`` and, with ``nifti``, ``OUTBOX/<stem>.nifti/``; ``<stem>`` becomes
 ``<stem>-1``, ``<stem>-2``, … when any of them exists.
 
+The start is refused when INBOX, OUTBOX or a state folder cannot be written (:func:`check_writable`,
+before anything is claimed); a claimed job whose files cannot be written later goes to failed/
+with that reason (:meth:`Watcher.failing_on_os_error`).
+
 Every state change is a rename or an atomic write, and a job's record is written before the
 change it announces, so a restart after SIGKILL or power loss finishes what was started:
 inputs left in processing/ run again, unless their maps are already complete (→ done/) or they
@@ -28,11 +32,13 @@ import fcntl
 import hashlib
 import json
 import os
+import shlex
 import shutil
 import signal
 import stat
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -61,6 +67,8 @@ STOP_GRACE = 10.0
 """Seconds a stopped child gets between SIGTERM and SIGKILL [s]."""
 REASON_LENGTH = 400
 """Longest reason line kept from a job's log [characters]."""
+PROBE_PREFIX = ".blochmap-probe-"
+"""Prefix of the empty file made and removed in each folder to check that it can be written."""
 
 Log = Callable[[str], None]
 
@@ -172,25 +180,30 @@ class Inbox:
 
     @classmethod
     def open(cls, inbox: str, outbox: str) -> "Inbox":
-        """Check both are folders (created when missing) and differ, create the state folders."""
+        """Check both are folders (created when missing) and differ, create the state folders,
+        and check that all of them can be written (before anything is claimed)."""
         root, out = Path(inbox).absolute(), Path(outbox).absolute()
         for path, what in ((root, "INBOX"), (out, "OUTBOX")):
-            if os.path.lexists(path) and not path.is_dir():
-                raise InputError(f"{path}: {what} exists and is not a folder")
-            try:
-                path.mkdir(parents=True, exist_ok=True)
-            except OSError as error:
-                raise InputError(f"{path}: cannot create {what} ({error.strerror})") from None
+            make_folder(path, what, parents=True)
         if root.resolve() == out.resolve():
             raise InputError(f"{out}: OUTBOX must not be INBOX itself (maps would be taken as input)")
         layout = cls(root, out)
-        for folder in (layout.processing, layout.done, layout.failed, root / STATE_DIR,
-                       layout.jobs, layout.finished):
+        for folder in layout.state_folders:
             if folder.is_symlink():
                 raise InputError(f"{folder}: is a symbolic link; the state folders of INBOX must "
                                  "be real folders inside it")
-            folder.mkdir(exist_ok=True)
+            make_folder(folder, "a state folder of INBOX")
+        check_writable(root, "INBOX")
+        check_writable(out, "OUTBOX")
+        for folder in layout.state_folders:
+            check_writable(folder, "a state folder of INBOX")
         return layout
+
+    @property
+    def state_folders(self) -> tuple[Path, ...]:
+        """The watcher's own folders inside INBOX, parents first."""
+        return (self.processing, self.done, self.failed, self.root / STATE_DIR, self.jobs,
+                self.finished)
 
     @property
     def processing(self) -> Path:
@@ -217,6 +230,36 @@ class Inbox:
     @property
     def lock(self) -> Path:
         return self.root / STATE_DIR / "lock"
+
+
+def make_folder(path: Path, what: str, parents: bool = False) -> None:
+    """Create the folder `path` unless it exists; one line when it is something else or cannot
+    be created."""
+    if os.path.lexists(path) and not path.is_dir():
+        raise InputError(f"{path}: {what} exists and is not a folder")
+    try:
+        path.mkdir(parents=parents, exist_ok=True)
+    except OSError as error:
+        raise InputError(f"{path}: cannot create {what} ({error.strerror})") from None
+
+
+def check_writable(folder: Path, what: str) -> None:
+    """Refuse a folder in which this user cannot create (and so not rename or write) files: an
+    empty probe file ``.blochmap-probe-…`` (a dot-file, never taken) is made and removed."""
+    try:
+        handle, probe = tempfile.mkstemp(prefix=PROBE_PREFIX, dir=folder)
+        os.close(handle)
+        os.unlink(probe)
+    except OSError as error:
+        raise InputError(f"{folder}: {what} is not writable by this user ({error.strerror}); "
+                         "the watcher creates and renames files there") from None
+
+
+def describe(error: OSError) -> str:
+    """``'<file>': <what went wrong>`` of an OSError, for reasons and error lines."""
+    where = f"{shown(os.fsdecode(error.filename))}: " if isinstance(error.filename, (str, bytes)) \
+        else ""
+    return f"{where}{error.strerror or error}"
 
 
 @contextlib.contextmanager
@@ -362,15 +405,26 @@ class Records:
         for suffix in (".json", ".toml", PROTOCOL_SUFFIX):
             self.path(record, suffix).unlink(missing_ok=True)
 
+    def load(self, name: str) -> JobRecord | None:
+        """The record of the input `name`, None when there is none (or it cannot be read)."""
+        record = self._read(self.folder / (name_key(name) + ".json"))
+        return record if record is not None and record.name == name else None
+
     def load_all(self) -> dict[str, JobRecord]:
         """Every readable record by input name (a half-written one cannot exist; one from
         another blochmap version that does not fit is skipped)."""
         records = {}
         for path in sorted(self.folder.glob("*.json")) if self.folder.is_dir() else []:
-            with contextlib.suppress(OSError, ValueError, TypeError):
-                record = JobRecord(**json.loads(path.read_text()))
+            record = self._read(path)
+            if record is not None:
                 records[record.name] = record
         return records
+
+    @staticmethod
+    def _read(path: Path) -> JobRecord | None:
+        with contextlib.suppress(OSError, ValueError, TypeError):
+            return JobRecord(**json.loads(path.read_text()))
+        return None
 
 
 # --- options -------------------------------------------------------------------------------
@@ -384,13 +438,30 @@ FLIP_ANGLE_KEYS = ("flip_angle_deg", "flip_angles_deg")
 """One setting (constant or per-TR flip angle): a sidecar giving either replaces both."""
 B1_KEYS = ("b1_file", "estimate_b1")
 """One setting (B1 given or estimated): a sidecar giving either replaces both."""
+MISPLACED_TABLES = {
+    "job": "[job] is the table of a sidecar INBOX/<stem>.toml; in the watcher config, timeout, "
+           "ranks and nifti go into [watch]",
+    "watch": "[watch] is the table of the watcher config (--config); a sidecar sets its job's "
+             "timeout, ranks and nifti in [job]"}
+"""Why a table of the sidecar is refused in the config, and the other way round."""
 
 
-def reconstruct_table(document: dict, what: str) -> dict:
-    """The [reconstruct] options of a watcher config or sidecar, unknown names refused."""
-    tables = {*CONFIG_TABLES, *SIDECAR_TABLES}
+def table_of(document: dict, name: str, what: str) -> dict:
+    """The table `name` of a TOML document ({} when absent); one line when it is not a table."""
+    table = document.get(name, {})
+    if not isinstance(table, dict):
+        raise InputError(f"{what}: [{name}] must be a table")
+    return dict(table)
+
+
+def reconstruct_table(document: dict, what: str, tables: tuple[str, ...] = CONFIG_TABLES) -> dict:
+    """The [reconstruct] options of a watcher config (`tables`: :data:`CONFIG_TABLES`) or sidecar
+    (:data:`SIDECAR_TABLES`), unknown names and the other file's tables refused."""
+    misplaced = sorted(set(document) & set(MISPLACED_TABLES) - set(tables))
+    if misplaced:
+        raise InputError(f"{what}: {MISPLACED_TABLES[misplaced[0]]}")
     if "reconstruct" in document:
-        table, others = document["reconstruct"], set(document) - tables
+        table, others = table_of(document, "reconstruct", what), set(document) - set(tables)
     else:  # the fields at the top level, as `blochmap reconstruct --config` allows
         table, others = {k: v for k, v in document.items() if k not in tables}, set()
     unknown = sorted(set(table) - FIELDS) + sorted(others)
@@ -403,7 +474,7 @@ def reconstruct_table(document: dict, what: str) -> dict:
 
 def watch_table(document: dict, what: str, allowed=SETTING_NAMES, table="watch") -> dict:
     """The watcher settings of a config ([watch]) or sidecar ([job])."""
-    values = dict(document.get(table, {}))
+    values = table_of(document, table, what)
     unknown = sorted(set(values) - set(allowed))
     if unknown:
         raise InputError(f"{what}: unknown [{table}] option(s) {', '.join(unknown)}; "
@@ -415,11 +486,9 @@ def protocol_table(document: dict, what: str) -> dict:
     """The [protocol] table of a watcher config or sidecar (keys of ``service.io.PROTOCOL_KEYS``,
     TOML units), each value checked on its own; {} without one.  What needs the whole protocol
     (TE < TR, one flip angle per TR, …) is checked by the reconstruction, with the header."""
-    table = document.get("protocol", {})
-    if not isinstance(table, dict):
-        raise InputError(f"{what}: [protocol] must be a table")
+    table = table_of(document, "protocol", what)
     io.ProtocolTable(dict(table), what)  # unknown keys and bad values: one line
-    return dict(table)
+    return table
 
 
 def layered(base: dict, top: dict, linked: tuple[str, ...] = ()) -> dict:
@@ -519,7 +588,7 @@ def job_options(base: dict, settings: WatchSettings, sidecar: Path | None,
     if sidecar is not None:
         where = f"sidecar {shown(sidecar.name)}"
         document = io.read_toml(sidecar, "sidecar")
-        own = reconstruct_table(document, where)
+        own = reconstruct_table(document, where, SIDECAR_TABLES)
         if inbox is not None:
             own = b1_file_option(own, inbox, where, inside=inbox)
         values = layered(values, own, B1_KEYS)
@@ -666,13 +735,17 @@ class ChildRunner:
     def __call__(self, spec: JobSpec, should_stop, on_start) -> RunResult:
         command = self.command(spec)
         with open(spec.log, "ab") as log:
-            log.write(f"$ {' '.join(command)}\n".encode("utf-8", "backslashreplace"))
+            log.write(f"$ {shlex.join(command)}\n".encode("utf-8", "backslashreplace"))
             log.flush()
             child = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=log,
                                      stderr=subprocess.STDOUT, start_new_session=True,
                                      preexec_fn=die_with_parent(os.getpid()),
                                      env={**os.environ, "PYTHONUNBUFFERED": "1"})
-        on_start(child.pid)
+        try:
+            on_start(child.pid)
+        except BaseException:  # e.g. its record cannot be written: no job runs unrecorded
+            self._stop(child)
+            raise
         limit = spec.settings.timeout or float("inf")
         started = time.monotonic()
         while True:
@@ -849,12 +922,15 @@ class Watcher:
                                              claimed=now_text()))
         try:
             os.rename(self.inbox.root / name, self.inbox.processing / name)
-        except FileNotFoundError:
+        except OSError as error:  # gone (nothing to do) or cannot be moved (stays in INBOX)
             self.records.delete(record)
-            return
-        self._claim_sidecar(record)
-        self.log(f"claimed {shown(name)} → {shown(str(self._maps(record)))}")
-        self.run_job(record, should_stop)
+            if isinstance(error, FileNotFoundError):
+                return
+            raise
+        with self.failing_on_os_error(name, record):
+            self._claim_sidecar(record)
+            self.log(f"claimed {shown(name)} → {shown(str(self._maps(record)))}")
+            self.run_job(record, should_stop)
 
     def _claim_sidecar(self, record: JobRecord) -> None:
         if record.sidecar and is_regular(self.inbox.root / record.sidecar) \
@@ -921,12 +997,17 @@ class Watcher:
 
     def _attempt(self, spec: JobSpec, record: JobRecord, options: JobOptions,
                  should_stop) -> tuple[RunResult, float]:
-        """One run of the job, with a header and a footer in its log; (result, seconds)."""
-        append_log(spec.log, f"=== {now_text()} blochmap watch: {shown(record.name)}, attempt "
-                             f"{record.attempts} of {MAX_ATTEMPTS}, ranks "
-                             f"{options.settings.ranks}, timeout {options.settings.timeout:g} s"
-                             f"{', NIfTI maps' if options.settings.nifti else ''}\n"
-                             f"{options.config_toml}{options.protocol_toml or ''}")
+        """One run of the job, with a header and a footer in its log; (result, seconds).  A log
+        that cannot be written fails the attempt: the job's output would be lost."""
+        try:
+            append_log(spec.log, f"=== {now_text()} blochmap watch: {shown(record.name)}, "
+                                 f"attempt {record.attempts} of {MAX_ATTEMPTS}, ranks "
+                                 f"{options.settings.ranks}, timeout "
+                                 f"{options.settings.timeout:g} s"
+                                 f"{', NIfTI maps' if options.settings.nifti else ''}\n"
+                                 f"{options.config_toml}{options.protocol_toml or ''}")
+        except OSError as error:
+            return RunResult("error", f"cannot write the job's log ({describe(error)})"), 0.0
         started = time.monotonic()
         try:
             result = self.runner(spec, should_stop, lambda pid: self.records.save(
@@ -934,7 +1015,8 @@ class Watcher:
         except (InputError, OSError) as error:  # e.g. no mpiexec for a sidecar's ranks
             result = RunResult("error", f"cannot start the job ({error})")
         seconds = time.monotonic() - started
-        append_log(spec.log, f"=== {result.status} after {seconds:.1f} s {result.detail}")
+        with contextlib.suppress(OSError):  # the outcome is filed all the same
+            append_log(spec.log, f"=== {result.status} after {seconds:.1f} s {result.detail}")
         return result, seconds
 
     def _options(self, record: JobRecord) -> JobOptions:
@@ -961,10 +1043,13 @@ class Watcher:
         companions = (lambda n: [sidecar_name(n), reason_name(n)]) if state == FAILED \
             else (lambda n: [sidecar_name(n)])
         final = free_name(folder, record.name, companions)
-        if state == FAILED:  # the reason names the log, which gets the reason too
-            append_log(self._log_path(record), f"=== {now_text()} blochmap watch: "
-                       f"{shown(record.name)} failed: {reason}")
-            reason = " ".join(f"{reason} (log: {shown(str(self._log_path(record)))})".split())
+        if state == FAILED:  # the input's path where it ends up; the log gets the reason too
+            reason = reason.replace(str(self.inbox.processing / record.name), str(folder / final))
+            with contextlib.suppress(OSError):  # then the reason does not name the log
+                append_log(self._log_path(record), f"=== {now_text()} blochmap watch: "
+                           f"{shown(record.name)} failed: {reason}")
+                reason = f"{reason} (log: {shown(str(self._log_path(record)))})"
+            reason = " ".join(reason.split())
         self.complete(self.records.save(dataclasses.replace(
             record, final=state, final_name=final, reason=reason, pid=None)))
 
@@ -987,6 +1072,34 @@ class Watcher:
         self.log(f"{record.final} {shown(record.name)} → {record.final}/"
                  f"{shown(record.final_name)}: {what}")
 
+    @contextlib.contextmanager
+    def failing_on_os_error(self, name: str, record: JobRecord | None):
+        """Run steps of the claimed job `name`: an OSError (a file or folder the watcher cannot
+        write, a full disk) fails the job with that reason instead of leaving it in
+        processing/; when not even that works, the watcher stops with one line (InputError) and
+        the job's record stays, so that the next start finishes it."""
+        try:
+            yield
+        except OSError as error:
+            problem = describe(error)
+            try:
+                self._file_after_error(name, self.records.load(name) or record, problem)
+            except OSError as second:
+                raise InputError(f"{self.inbox.processing / name}: cannot be filed after "
+                                 f"{problem} ({describe(second)}); it stays in processing/ "
+                                 "until the next start") from None
+
+    def _file_after_error(self, name: str, record: JobRecord | None, problem: str) -> None:
+        """Finish what `record` announces, else fail the job `name` with `problem`."""
+        if record is not None and record.final is not None:
+            self.complete(record)
+        elif os.path.lexists(self.inbox.processing / name):
+            if record is None:
+                record = self._orphan(name)
+            self.finish(record, FAILED, f"the watcher could not go on with the job: {problem}")
+        else:  # not claimed, or filed already
+            self.log(f"{shown(name)}: {problem}")
+
     # recovery after a crash
 
     def recover(self, should_stop) -> None:
@@ -995,7 +1108,8 @@ class Watcher:
         for name in job_names(self.inbox.processing):
             if should_stop():
                 return
-            self.resume(records.pop(name, None) or self._orphan(name), should_stop)
+            with self.failing_on_os_error(name, records.get(name)):
+                self.resume(records.pop(name, None) or self._orphan(name), should_stop)
         for record in records.values():  # claimed but never renamed, or finished but kept
             if record.final is None and record.sidecar \
                     and is_regular(self.inbox.processing / record.sidecar):

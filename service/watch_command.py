@@ -11,10 +11,11 @@ one line).  With --nifti each job also gets its NIfTI maps in OUTBOX/<stem>.nift
 --config file's [protocol] table (tr_s, te_s, flip_angle_deg, … as in `blochmap reconstruct
 --protocol`) completes or overrides every input's header.  A sidecar INBOX/<stem>.toml with
 [reconstruct], [protocol] and [job] (timeout, ranks, nifti) tables sets options for that input
-alone, key by key over the inbox's; it travels with its input.  Details: docs/watch.md.
+alone, key by key over the inbox's; it travels with its input.  The start is refused when
+INBOX, OUTBOX or the state folders in INBOX cannot be written.  Details: docs/watch.md.
 
 Precedence of options: sidecar > command line > --config file ([reconstruct], [protocol],
-[watch]).
+[watch]; no other tables: a sidecar's [job] there stops the start).
 
 Example:
   blochmap watch /srv/blochmap/inbox --out /srv/blochmap/outbox --config watch.toml --ranks 4

@@ -12,6 +12,7 @@ import hashlib
 import json
 import os
 import re
+import shlex
 import signal
 import subprocess
 import sys
@@ -23,7 +24,7 @@ import h5py
 import numpy as np
 import pytest
 
-from blochmap.service import io
+from blochmap.service import io, watch
 from blochmap.service.cli import build_parser, main
 from blochmap.service.config import load_config
 from blochmap.service.errors import InputError
@@ -190,6 +191,16 @@ def test_a_bad_file_fails_with_a_one_line_reason_and_the_next_one_still_runs(inb
     assert reason.count("\n") == 1 and "fake error" in reason and "bad.log" in reason
     assert (inbox.failed / "bad.h5").read_bytes() == b"raw data"
     assert (inbox.done / "good.h5").exists()
+
+
+def test_a_failed_job_s_reason_names_the_input_where_it_ends_up(inbox):
+    (inbox.failed / "bad.h5").write_bytes(b"earlier")  # so it becomes failed/bad-1.h5
+    drop(inbox, "bad.h5")
+    serve(inbox, lambda spec, should_stop, on_start: RunResult(
+        "error", f"{spec.input}: is neither HDF5 nor BART cfl"))
+    reason = (inbox.failed / "bad-1.reason.txt").read_text()
+    assert reason.startswith(f"{inbox.failed / 'bad-1.h5'}: is neither HDF5")
+    assert "processing" not in reason and (inbox.failed / "bad-1.h5").read_bytes() == b"raw data"
 
 
 def test_a_crashing_job_is_started_twice_then_failed(inbox):
@@ -368,6 +379,132 @@ def test_a_stopped_job_stays_in_processing_and_does_not_count(inbox):
     assert (inbox.done / "a.h5").exists()
 
 
+# --- folders and files the watcher cannot write ----------------------------------------
+
+
+def watch_main(tmp_path, *argv: str) -> int:
+    return main(["watch", str(tmp_path / "in"), "--out", str(tmp_path / "out"), "--once",
+                 "--settle", "0", *argv])
+
+
+def assert_nothing_claimed(inbox: Inbox, name: str, content: bytes) -> None:
+    assert (inbox.root / name).read_bytes() == content
+    assert not list(inbox.processing.iterdir()) and not list(inbox.jobs.iterdir())
+    assert not list(inbox.root.glob(".blochmap-probe-*"))
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root may write into a read-only folder")
+@pytest.mark.parametrize("folder", ["out", "in/failed", "in/.blochmap/jobs", "in"])
+def test_the_start_is_refused_when_a_folder_is_read_only(inbox, tmp_path, capsys, folder):
+    drop(inbox, "ro.h5")
+    (tmp_path / folder).chmod(0o555)
+    try:
+        assert watch_main(tmp_path) == 2
+    finally:
+        (tmp_path / folder).chmod(0o755)
+    error = capsys.readouterr().err
+    assert error.count("\n") == 1 and "is not writable by this user (Permission denied)" in error
+    assert error.startswith(f"blochmap: error: {tmp_path / folder}: ")
+    assert_nothing_claimed(inbox, "ro.h5", b"raw data")
+
+
+def test_the_start_is_refused_when_outbox_cannot_be_written(inbox, tmp_path, capsys,
+                                                            monkeypatch):
+    """As the read-only test, for root (who writes anywhere): the probe itself fails."""
+    real = watch.tempfile.mkstemp
+
+    def probe(**where):
+        if Path(where["dir"]) == inbox.outbox:
+            raise PermissionError(13, "Permission denied", str(inbox.outbox / "probe"))
+        return real(**where)
+    monkeypatch.setattr(watch.tempfile, "mkstemp", probe)
+    drop(inbox, "ro.h5")
+    assert watch_main(tmp_path) == 2
+    error = capsys.readouterr().err
+    assert error == (f"blochmap: error: {inbox.outbox}: OUTBOX is not writable by this user "
+                     "(Permission denied); the watcher creates and renames files there\n")
+    assert_nothing_claimed(inbox, "ro.h5", b"raw data")
+
+
+@pytest.mark.parametrize("place, message", [
+    ("in/failed", "a state folder of INBOX exists and is not a folder"),
+    ("in/.blochmap/jobs", "a state folder of INBOX exists and is not a folder"),
+    ("out", "OUTBOX exists and is not a folder"),
+    ("parent/out", "cannot create OUTBOX (Not a directory)"),
+])
+def test_state_folders_or_outbox_that_cannot_be_folders_are_refused(tmp_path, capsys, place,
+                                                                    message):
+    (tmp_path / "in" / ".blochmap").mkdir(parents=True)
+    (tmp_path / ("parent" if place == "parent/out" else place)).write_bytes(b"a file")
+    out = tmp_path / (place if place.endswith("out") else "out")
+    assert main(["watch", str(tmp_path / "in"), "--out", str(out), "--once"]) == 2
+    error = capsys.readouterr().err
+    assert error.count("\n") == 1 and message in error and "Traceback" not in error
+
+
+def test_a_job_whose_log_cannot_be_written_goes_to_failed_with_the_reason(inbox):
+    """OUTBOX gone bad after the start (here: replaced by a file, which root cannot write
+    into either): the job is filed in failed/ with the reason, never left in processing/."""
+    inbox.outbox.rmdir()
+    inbox.outbox.write_bytes(b"not a folder")
+    drop(inbox, "a.h5")
+    runner = FakeRunner()
+    serve(inbox, runner)
+    reason = (inbox.failed / "a.reason.txt").read_text()
+    assert runner.calls == [] and (inbox.failed / "a.h5").read_bytes() == b"raw data"
+    assert reason == (f"cannot write the job's log ('{inbox.outbox / 'a.log'}': "
+                      "Not a directory)\n")  # and names no log that does not exist
+    assert not list(inbox.processing.iterdir()) and not list(inbox.jobs.iterdir())
+    assert queue_status(str(inbox.root))["counts"]["processing"] == 0
+
+
+def test_recovery_fails_a_stranded_job_whose_log_cannot_be_written(inbox):
+    """What a watcher before the fix left: the input in processing/ with attempt 1 and an
+    OUTBOX it cannot write.  The restart files it in failed/ instead of a traceback."""
+    drop(inbox, "a.h5")
+    crash_during_job(inbox)
+    inbox.outbox.rename(inbox.root.parent / "old outbox")
+    inbox.outbox.write_bytes(b"not a folder")
+    serve(inbox, FakeRunner())
+    assert "cannot write the job's log" in (inbox.failed / "a.reason.txt").read_text()
+    assert not list(inbox.processing.iterdir()) and not list(inbox.jobs.iterdir())
+
+
+def test_a_job_that_cannot_be_filed_stops_the_watcher_with_one_line_then_is_filed(inbox):
+    """failed/ unusable (a file) after the start: the watcher stops with one line, the
+    job's record keeps its outcome, and the next start files it."""
+    drop(inbox, "a.h5")
+    inbox.failed.rmdir()
+    inbox.failed.write_bytes(b"not a folder")
+    with pytest.raises(InputError, match=r"processing/a\.h5: cannot be filed after .*"
+                                         r"it stays in processing/ until the next start"):
+        serve(inbox, FakeRunner(lambda name: "error"))
+    assert (inbox.processing / "a.h5").exists()
+    assert queue_status(str(inbox.root))["processing"] == ["a.h5"]
+    inbox.failed.unlink()
+    inbox.failed.mkdir()
+    runner = FakeRunner()
+    serve(inbox, runner)
+    assert runner.calls == [] and "fake error" in (inbox.failed / "a.reason.txt").read_text()
+    assert not list(inbox.processing.iterdir()) and not list(inbox.jobs.iterdir())
+
+
+def test_a_job_whose_record_cannot_be_written_while_it_runs_is_stopped_and_failed(inbox):
+    """The child is stopped when its pid cannot be recorded (no job runs unrecorded)."""
+    drop(inbox, "a.h5")
+    started = []
+    sleeper = ChildRunner(python_command("import time; time.sleep(60)"), grace=2)
+
+    def runner(spec, should_stop, on_start):
+        def refuse(pid):
+            started.append(pid)
+            raise PermissionError(13, "Permission denied", str(inbox.jobs / "x.json"))
+        return sleeper(spec, should_stop, refuse)
+    serve(inbox, runner)
+    assert started and process_gone(started[0])
+    assert "cannot start the job" in (inbox.failed / "a.reason.txt").read_text()
+
+
 # --- [protocol] tables, NIfTI maps, B1 maps ------------------------------------------------
 
 
@@ -412,6 +549,9 @@ def test_without_protocol_keys_the_child_gets_no_protocol_file(inbox):
     (b"[protocol]\ntr_s = '4.5 ms'\n", "tr_s must be a number"),
     (b"protocol = 3\n", "[protocol] must be a table"),
     (b"[reconstruct]\ncoils_file = 'c.h5'\n", "unknown option(s) coils_file"),
+    (b"[job]\ntimeout = 'abc'\n", "timeout must be a number"),
+    (b"job = 3\n", "[job] must be a table"),
+    (b"[watch]\ntimeout = 5\n", "[watch] is the table of the watcher config"),
 ])
 def test_a_bad_protocol_in_a_sidecar_fails_its_job_only(inbox, sidecar, message):
     drop(inbox, "a.h5", b"scan a")
@@ -442,6 +582,27 @@ def test_watch_refuses_to_start_with_a_bad_protocol_or_b1_file(tmp_path, capsys,
     error = capsys.readouterr().err
     assert error.count("\n") == 1 and message in error and "c.toml" in error
     assert not (tmp_path / "in").exists()  # refused before anything was created
+
+
+@pytest.mark.parametrize("config", [
+    "[job]\ntimeout = 'abc'\nfoo = 1\n", "[job]\ntimeout = 5\n", "[watch]\n[job]\nranks = 2\n"])
+def test_a_job_table_in_the_watch_config_stops_the_start(tmp_path, capsys, config):
+    """[job] is a sidecar's table; in --config it would be ignored, so it is refused."""
+    (tmp_path / "c.toml").write_text(config)
+    assert main(["watch", str(tmp_path / "in"), "--out", str(tmp_path / "out"),
+                 "--config", str(tmp_path / "c.toml")]) == 2
+    error = capsys.readouterr().err
+    assert error.count("\n") == 1 and "c.toml: [job] is the table of a sidecar" in error
+    assert "go into [watch]" in error and not (tmp_path / "in").exists()
+
+
+@pytest.mark.parametrize("config", ["watch = 3\n", "reconstruct = 3\n"])
+def test_a_config_table_that_is_not_a_table_stops_the_start(tmp_path, capsys, config):
+    (tmp_path / "c.toml").write_text(config)
+    assert main(["watch", str(tmp_path / "in"), "--out", str(tmp_path / "out"),
+                 "--config", str(tmp_path / "c.toml")]) == 2
+    error = capsys.readouterr().err
+    assert error.count("\n") == 1 and "must be a table" in error
 
 
 def watch_args(*argv: str):
@@ -584,6 +745,15 @@ def test_child_runner_reports_exit_status_and_last_error(tmp_path):
     crash = ChildRunner(python_command("import os; os.kill(os.getpid(), 9)"))(
         spec, lambda: False, lambda pid: None)
     assert crash.status == "crash" and "SIGKILL" in crash.detail
+
+
+def test_the_logged_command_line_can_be_pasted_back_into_a_shell(tmp_path):
+    spec = spec_for(tmp_path / "my scans")
+    (tmp_path / "my scans").mkdir()
+    command = [sys.executable, "-c", "import sys; sys.exit(0)", str(spec.input), "--o'dd"]
+    assert ChildRunner(lambda spec: command)(spec, lambda: False, lambda pid: None).status == "ok"
+    logged = [line for line in spec.log.read_text().splitlines() if line.startswith("$ ")]
+    assert [shlex.split(line[2:]) for line in logged] == [command]
 
 
 def test_child_runner_stops_on_timeout_and_on_request(tmp_path):
