@@ -157,7 +157,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if "run" not in args:  # only possible when no command's options were added
         parser.error(f"unknown command; choose one of {', '.join(COMMANDS)}")
-    if args.command not in MPI_COMMANDS and threads.job_rank(os.environ) > 0:
+    if getattr(args, "command", None) not in MPI_COMMANDS and threads.job_rank(os.environ) > 0:
         return 0  # one process does the job; the launcher's other ranks would repeat it
     catch_terminate()
     try:

@@ -15,7 +15,9 @@ Without --b1, B1 is known (--b1-value) and not estimated. --frame N bins N conse
 readouts into one frame (their mean after RF-phase demodulation, noise σ/√N), as the
 reconstruction's frame model does; docs/reconstruction.md's identifiability table is on frames
 of 20. Sequence: SEQ-FILE (TOML/JSON, the format of blochmap simulate --seq-file) or the
-built-in --seq options. Units: seconds; flip angles in degrees.
+built-in --seq options (the file defines the sequence: --seq, --tr, … are refused with it).
+Before the work --csv is checked (not the sequence file, not a directory) and the memory the
+bounds need is compared with what the machine has. Units: seconds; flip angles in degrees.
 
 Example:
   blochmap crb --seq ir-bssfp --repetitions 600 --hard-pulses --fa 45 --fa-sine 25,300,1 \\
@@ -32,13 +34,16 @@ import numpy as np
 
 from blochmap.service import atomic
 from blochmap.service.errors import InputError
-from blochmap.service.simulate_command import (add_profile_arguments, add_sequence_arguments,
-                                               check_sequence_args, profile_from_args,
-                                               sequence_from_args)
+from blochmap.service.simulate_command import (COMPLEX_BYTES, SENSITIVITY_BYTES, Workload,
+                                               add_profile_arguments, add_sequence_arguments,
+                                               builtin_workload, check_memory,
+                                               check_profile_args, check_sequence_args,
+                                               out_of_memory, profile_from_args,
+                                               sequence_arguments, sequence_from_args)
 from blochmap.solver import crb
 from blochmap.solver.bloch_model import binning_matrix
 from blochmap.solver.parameters import Tissue
-from blochmap.solver.simulate import simulate
+from blochmap.solver.simulate import DEFAULT_TILE, simulate
 
 UNITS = {crb.Estimated.T1: " [s]", crb.Estimated.T2: " [s]", crb.Estimated.M0: "",
          crb.Estimated.B1: ""}
@@ -55,7 +60,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     tissue.add_argument("--t2", required=True, metavar="T2[,T2...]", help="T2 values [s]")
     tissue.add_argument("--grid", action="store_true",
                         help="every T1 with every T2 (default: pairs; one value goes with all)")
-    tissue.add_argument("--m0", type=float, default=1.0, help="M0 [a.u., the unit of --noise]")
+    tissue.add_argument("--m0", type=float, default=1.0,
+                        help="M0 [a.u., the unit of --noise] [1]")
     tissue.add_argument("--b1-value", type=float, default=1.0, metavar="B1",
                         help="relative B1 of the voxels (flip-angle scale) [1]")
     tissue.add_argument("--b1", action="store_true",
@@ -82,16 +88,23 @@ def times_list(text: str, option: str) -> np.ndarray:
     return values
 
 
-def voxel_times(args) -> tuple[np.ndarray, np.ndarray]:
-    """(T1, T2) [s] of every voxel: pairs (a single value goes with all) or, with --grid, all
-    combinations (T1 slowest)."""
+def voxel_lists(args) -> tuple[np.ndarray, np.ndarray, int]:
+    """(--t1 values, --t2 values [s], number of voxels); InputError unless they pair up."""
     t1, t2 = times_list(args.t1, "--t1"), times_list(args.t2, "--t2")
     if args.grid:
-        t1, t2 = np.meshgrid(t1, t2, indexing="ij")
-        return t1.ravel(), t2.ravel()
+        return t1, t2, t1.size * t2.size
     if t1.size != t2.size and 1 not in (t1.size, t2.size):
         raise InputError(f"--t1 has {t1.size} values and --t2 {t2.size}; give lists of equal "
                          "length (pairs), one value for all, or --grid for every combination")
+    return t1, t2, max(t1.size, t2.size)
+
+
+def voxel_times(t1: np.ndarray, t2: np.ndarray, grid: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(T1, T2) [s] of every voxel: pairs (a single value goes with all) or, with ``grid``, all
+    combinations (T1 slowest)."""
+    if grid:
+        t1, t2 = np.meshgrid(t1, t2, indexing="ij")
+        return t1.ravel(), t2.ravel()
     return np.broadcast_arrays(t1, t2)
 
 
@@ -104,6 +117,26 @@ def _check(args) -> None:
         raise InputError(f"--frame must be a whole number of readouts >= 1, got {args.frame}")
     if args.seq_file is None:
         check_sequence_args(args)
+    check_profile_args(args)
+
+
+ADVICE = "give fewer voxels, repetitions or --spins, or a larger --frame"
+
+
+def memory(workload: Workload, n_parameters: int, frame: int) -> int:
+    """Bytes of the bounds: the simulation (its whole (4, V, n) sensitivities and a tile of
+    DEFAULT_TILE isochromats), the Jacobian (V, n, P) complex with its T1/T2 columns; with
+    frames F, the binning (F, n) twice and the frame Jacobian (V, F, P); the stacked real
+    Jacobian (V, 2·samples, P), its normalised copy and the SVD's factor."""
+    voxels, readouts = workload.voxels, workload.readouts
+    frames = math.ceil(readouts / frame) if frame > 1 else 0
+    binned = (2 * COMPLEX_BYTES * frames * readouts
+              + COMPLEX_BYTES * voxels * frames * n_parameters)
+    samples = frames or readouts
+    return (workload.memory(max(1, DEFAULT_TILE // workload.spins))
+            + SENSITIVITY_BYTES * voxels * readouts
+            + COMPLEX_BYTES * voxels * readouts * (n_parameters + 2) + binned
+            + 3 * 8 * voxels * 2 * samples * n_parameters)
 
 
 def _binning(sequence, frame: int) -> np.ndarray | None:
@@ -119,17 +152,32 @@ def _binning(sequence, frame: int) -> np.ndarray | None:
 
 
 def compute(args):
-    """(sequence, CramerRao) of the command-line options; InputError for bad input."""
+    """(sequence, CramerRao) of the command-line options; InputError for bad input, for sizes
+    beyond the available memory (checked before the work) and for running out of it."""
+    args = sequence_arguments(args, args.seq_file)
     _check(args)
-    t1, t2 = voxel_times(args)
+    t1, t2, voxels = voxel_lists(args)
+    parameters = crb.parameters_for(args.b1)
+    what = f"the bounds of {voxels} voxel{'s' if voxels > 1 else ''}"
+    if args.seq_file is None:
+        check_memory(memory(builtin_workload(args, voxels), len(parameters), args.frame),
+                     f"{what} × {args.repetitions} TRs", ADVICE)
     try:
-        sequence = sequence_from_args(args)
+        return _compute(args, *voxel_times(t1, t2, args.grid), parameters, what)
+    except MemoryError:
+        raise out_of_memory(what, ADVICE) from None
+
+
+def _compute(args, t1, t2, parameters, what):
+    try:
+        sequence = sequence_from_args(args, args.seq_file)
         profile = profile_from_args(args, sequence)
     except ValueError as error:
         raise InputError(str(error)) from None
+    check_memory(memory(Workload.of(sequence, t1.size, profile), len(parameters), args.frame),
+                 f"{what} × {sequence.n_readouts} readouts", ADVICE)
     binning = _binning(sequence, args.frame)
     tissue = Tissue.from_times(t1, t2, args.m0, args.b1_value)
-    parameters = crb.parameters_for(args.b1)
     result = simulate(sequence, tissue, profile=profile)
     jacobian = crb.time_jacobian(result.sensitivity, tissue, parameters)
     if binning is not None:
@@ -203,7 +251,10 @@ def csv_text(sequence, bounds: crb.CramerRao, args) -> str:
 
 
 def run(args) -> int:
-    """Compute the bounds, print the table, write the CSV if asked."""
+    """Check the CSV path, compute the bounds, print the table, write the CSV if asked."""
+    from blochmap.service.io import files
+
+    files.check_outputs({"--csv": args.csv}, [args.seq_file])
     sequence, bounds = compute(args)
     print(table(sequence, bounds, args), end="")
     if args.csv:

@@ -6,11 +6,13 @@ pulse (phase π) occupies [0, Trf]; the first TR starts at TR/2; every TR starts
 """
 from __future__ import annotations
 
+import difflib
+import math
 
 import numpy as np
 
 from blochmap.solver.parameters import Param
-from blochmap.solver.pulses import PulseShape
+from blochmap.solver.pulses import DEFAULT_BWTP, DEFAULT_WINDOW, SHAPES, PulseShape
 from blochmap.solver.sequence import (FreePrecession, Inversion, Readout, RFPulse, Sequence,
                              SequenceError, Spoiler)
 
@@ -75,6 +77,17 @@ def _meta(**values) -> tuple:
     return tuple(sorted(values.items()))
 
 
+DEGREE_DIGITS = 12
+"""Significant digits of the flip angles [deg] a sequence's metadata records: the value the
+user gave in degrees survives the round trip through radians (6°, not 6.000000000000001°)."""
+
+
+def _degrees(flip_angles):
+    """Flip angle(s) [rad] → degrees for the metadata: a float, or a tuple for a train."""
+    values = [float(f"{angle:.{DEGREE_DIGITS}g}") for angle in np.degrees(np.ravel(flip_angles))]
+    return values[0] if np.ndim(flip_angles) == 0 else tuple(values)
+
+
 def bssfp(tr, te, flip_angle, n_repetitions, pulse=PulseShape(), phase_increment=np.pi,
           preparation=True, inversion=None) -> Sequence:
     """(Inversion-prepared) balanced SSFP with an α/2–TR/2 preparation and phase cycling.
@@ -92,8 +105,7 @@ def bssfp(tr, te, flip_angle, n_repetitions, pulse=PulseShape(), phase_increment
         blocks += _preparation(tr, float(flip_angles[0]), pulse)
     blocks += pulse_train(tr, te, flip_angles, _alternating(n_repetitions, phase_increment), pulse)
     name = "ir-bssfp" if inversion is not None else "bssfp"
-    angle = (float(np.degrees(flip_angles[0])) if np.ndim(flip_angle) == 0
-             else tuple(np.degrees(flip_angles).tolist()))
+    angle = _degrees(flip_angles[0] if np.ndim(flip_angle) == 0 else flip_angles)
     return Sequence(tuple(blocks), name, _meta(tr_s=tr, te_s=te, flip_angle_deg=angle,
         rf_duration_s=pulse.duration, bwtp=pulse.bwtp, rf_window=pulse.window,
         rf_shape=pulse.kind, repetitions=n_repetitions, phase_increment_rad=phase_increment))
@@ -116,7 +128,7 @@ def phase_cycled_bssfp(tr, te, flip_angle, n_repetitions, pulse=PulseShape(),
             blocks += _interval(recovery)
         blocks += list(bssfp(tr, te, flip_angle, n_repetitions, pulse, increment).blocks)
     return Sequence(tuple(blocks), "phase-cycled-bssfp", _meta(
-        tr_s=tr, te_s=te, flip_angle_deg=np.degrees(flip_angle), repetitions=n_repetitions,
+        tr_s=tr, te_s=te, flip_angle_deg=_degrees(flip_angle), repetitions=n_repetitions,
         rf_duration_s=pulse.duration, increments_rad=tuple(increments), recovery_s=recovery))
 
 
@@ -139,8 +151,7 @@ def flash(tr, te, flip_angle, n_repetitions, pulse=PulseShape(), inversion=None,
     if inversion is not None:
         blocks += [inversion, Spoiler(), *_interval(inversion_time)]
     blocks += pulse_train(tr, te, flip_angles, 0.0, pulse, spoil=True)
-    angle = (float(np.degrees(flip_angle)) if np.ndim(flip_angle) == 0
-             else tuple(np.degrees(flip_angles).tolist()))
+    angle = _degrees(flip_angle if np.ndim(flip_angle) == 0 else flip_angles)
     return Sequence(tuple(blocks), "ir-flash" if inversion is not None else "flash", _meta(
         tr_s=tr, te_s=te, flip_angle_deg=angle, repetitions=n_repetitions,
         rf_duration_s=pulse.duration, inversion_time_s=inversion_time))
@@ -249,70 +260,200 @@ BUILDERS = {"ir-bssfp": ir_bssfp, "bssfp": bssfp, "flash": flash, "ir-flash": ir
             "phase-cycled-bssfp": phase_cycled_bssfp}
 
 
+# --- sequence files (TOML/JSON; docs/physics.md, "Sequence files") --------------------------
+
+PULSE_FIELDS = ("rf_duration", "bwtp", "rf_window", "shape")
+"""The RF pulse of a named sequence: ``rf_duration`` [s] is required; ``bwtp`` [1] defaults to
+3.5 (the thesis's pulse; the sequence files of the docs before December 2026 relied on it),
+``rf_window`` [1] to 0.46 (Hamming), ``shape`` to "sinc"."""
+NAMED_FIELDS = ("type", "tr", "te", "flip_angle_deg", "repetitions", *PULSE_FIELDS)
+"""A named sequence (BUILDERS): tr, te [s], flip_angle_deg [deg], repetitions and the pulse."""
+ECHO_TRAIN_FIELDS = ("type", "echo_spacing", "echoes", *PULSE_FIELDS)
+"""``type = "multi-echo-se"``: echo_spacing [s], echoes and the pulse (all pulses alike)."""
+EXPLICIT_FIELDS = ("blocks", "name")
+"""Explicit blocks (a non-empty list) and an optional name (default "custom")."""
+BLOCK_FIELDS = {"inversion": ("type",),
+                "pulse": ("type", "flip_angle_deg", "phase_deg", "duration", "bwtp", "window",
+                          "shape"),
+                "free": ("type", "time"), "readout": ("type",), "spoiler": ("type",)}
+"""Fields of each block type: a pulse needs flip_angle_deg [deg] and duration [s]; bwtp [1]
+defaults to 3.5, phase_deg [deg] to 0, window [1] to 0.46, shape to "sinc"; free needs
+time [s]."""
+PULSE_FIELD_HINTS = {
+    "sequence": {"duration": " (a named sequence's name is 'rf_duration')",
+                 "window": " (a named sequence's name is 'rf_window')"},
+    "pulse block": {"rf_duration": " (a pulse block's name is 'duration')",
+                    "rf_window": " (a pulse block's name is 'window')"}}
+"""Named sequences spell the pulse fields rf_duration/rf_window, pulse blocks duration/window."""
+SEQUENCE_KINDS = (*BUILDERS, "multi-echo-se")
+DEFAULT_SHAPE = "sinc"
+_REQUIRED = object()
+
+
 def from_dict(spec: dict) -> Sequence:
     """A sequence from a mapping (TOML/JSON): either a named protocol or explicit blocks.
 
     Named: ``{"type": "ir-bssfp", "tr": 0.0045, "te": 0.00225, "flip_angle_deg": 45,
     "repetitions": 500, "rf_duration": 0.0009, "bwtp": 3.5, "shape": "sinc"}``.
     Explicit: ``{"blocks": [{"type": "inversion"}, {"type": "pulse", "flip_angle_deg": 22.5,
-    "phase_deg": 180, "duration": 0.0009}, {"type": "free", "time": 0.00135},
-    {"type": "readout"}, {"type": "spoiler"}]}``.
+    "phase_deg": 180, "duration": 0.0009, "bwtp": 3.5}, {"type": "free", "time": 0.00135},
+    {"type": "readout"}, {"type": "spoiler"}]}``.  Fields and defaults: :data:`NAMED_FIELDS`,
+    :data:`ECHO_TRAIN_FIELDS`, :data:`BLOCK_FIELDS`; an unknown field, a missing required one,
+    a value of the wrong kind (a boolean for a number, 400.7 for a count) and blocks together
+    with named-sequence fields are SequenceErrors.
     """
+    if not isinstance(spec, dict):
+        raise SequenceError(f"the sequence must be a table, got {type(spec).__name__}")
     if "blocks" in spec:
-        return Sequence(tuple(_block_from_dict(b, i) for i, b in enumerate(spec["blocks"])),
-                        str(spec.get("name", "custom")))
-    kind = spec.get("type")
+        return _explicit_sequence(spec)
+    kind = _sequence_kind(spec)
     if kind == "multi-echo-se":
-        return multi_echo_spin_echo(float(spec["echo_spacing"]), int(spec["echoes"]),
-                                    _pulse_from_dict(spec))
-    if kind not in BUILDERS:
-        raise SequenceError(f"unknown sequence type {kind!r}; choose one of "
-                            f"{sorted([*BUILDERS, 'multi-echo-se'])} or give 'blocks'")
-    try:
-        tr, te = float(spec["tr"]), float(spec["te"])
-        flip = np.radians(float(spec["flip_angle_deg"]))
-        count = int(spec["repetitions"])
-    except KeyError as missing:
-        raise SequenceError(f"sequence field {missing} is missing") from None
-    return BUILDERS[kind](tr, te, flip, count, _pulse_from_dict(spec))
+        _check_fields(spec, ECHO_TRAIN_FIELDS, "sequence")
+        return multi_echo_spin_echo(_number(spec, "echo_spacing"), _count(spec, "echoes"),
+                                    _pulse(spec, "sequence field", "rf_duration", "rf_window"))
+    _check_fields(spec, NAMED_FIELDS, "sequence")
+    return BUILDERS[kind](_number(spec, "tr"), _number(spec, "te"),
+                          np.radians(_number(spec, "flip_angle_deg")), _count(spec, "repetitions"),
+                          _pulse(spec, "sequence field", "rf_duration", "rf_window"))
 
 
-def _pulse_from_dict(spec: dict) -> PulseShape:
-    return PulseShape(str(spec.get("shape", "sinc")), float(spec.get("rf_duration", 1e-3)),
-                      float(spec.get("bwtp", 3.5)), float(spec.get("rf_window", 0.46)))
-
-
-def _block_from_dict(spec: dict, position: int):
-    try:
-        return _make_block(spec, position)
-    except KeyError as missing:
-        raise SequenceError(f"block {position}: field {missing} is missing") from None
-
-
-def _make_block(spec: dict, position: int):
+def _sequence_kind(spec: dict) -> str:
+    """The ``type`` of a named sequence (any case: "IR-bSSFP" is "ir-bssfp")."""
     kind = spec.get("type")
-    if kind == "inversion":
-        return Inversion()
+    if kind is None:
+        raise SequenceError(f"the sequence has neither 'type' ({', '.join(SEQUENCE_KINDS)}) "
+                            "nor 'blocks'")
+    found = kind.strip().casefold() if isinstance(kind, str) else kind
+    if found not in SEQUENCE_KINDS:
+        raise SequenceError(f"unknown sequence type {kind!r}; choose one of "
+                            f"{sorted(SEQUENCE_KINDS)} or give 'blocks'")
+    return found
+
+
+def _explicit_sequence(spec: dict) -> Sequence:
+    named = [key for key in spec if key in NAMED_FIELDS or key in ECHO_TRAIN_FIELDS]
+    if named:
+        raise SequenceError(f"the sequence has explicit blocks and the named-sequence field(s) "
+                            f"{', '.join(named)}; give either blocks or a named sequence")
+    _check_fields(spec, EXPLICIT_FIELDS, "sequence")
+    blocks, name = spec["blocks"], spec.get("name", "custom")
+    if not isinstance(blocks, list) or not blocks:
+        raise SequenceError(f"blocks must be a non-empty list of tables such as "
+                            f"{{type = \"readout\"}}, got {blocks!r}")
+    if not isinstance(name, str) or not name:
+        raise SequenceError(f"the sequence's name must be a non-empty string, got {name!r}")
+    return Sequence(tuple(_block_from_dict(b, i) for i, b in enumerate(blocks)), name)
+
+
+def _check_fields(spec: dict, known: tuple, what: str) -> None:
+    """SequenceError naming every key of ``spec`` not in ``known`` (with a hint) and the known."""
+    unknown = [key for key in spec if key not in known]
+    if unknown:
+        hints = PULSE_FIELD_HINTS.get(what, {})
+        names = ", ".join(f"{key!r}{hints.get(key) or _did_you_mean(key, known)}"
+                          for key in unknown)
+        raise SequenceError(f"unknown field(s) {names} in the {what}; known: {', '.join(known)}")
+
+
+def _did_you_mean(key, known: tuple) -> str:
+    close = difflib.get_close_matches(str(key), known, n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def _value(spec: dict, key: str, where: str, default=_REQUIRED):
+    if key in spec:
+        return spec[key]
+    if default is _REQUIRED:
+        raise SequenceError(f"{where} {key!r} is missing")
+    return default
+
+
+def _number(spec: dict, key: str, where: str = "sequence field", default=_REQUIRED) -> float:
+    """A finite number (no boolean, no string) [the unit of the field]."""
+    value = _value(spec, key, where, default)
+    if isinstance(value, bool):
+        raise SequenceError(f"{where} {key!r} must be a number, not a boolean "
+                            f"({str(value).lower()})")
+    if not isinstance(value, (int, float)):
+        raise SequenceError(f"{where} {key!r} must be a number, got {value!r}")
+    if not math.isfinite(value):
+        raise SequenceError(f"{where} {key!r} must be finite, got {value!r}")
+    return float(value)
+
+
+def _count(spec: dict, key: str, where: str = "sequence field") -> int:
+    """A whole number (400 or 4e2, not 400.7)."""
+    value = _number(spec, key, where)
+    if not value.is_integer():
+        raise SequenceError(f"{where} {key!r} must be a whole number, got {spec[key]!r}")
+    return int(value)
+
+
+def _pulse(spec: dict, where: str, duration: str, window: str) -> PulseShape:
+    """The pulse of a named sequence (rf_duration, rf_window) or of a block (duration, window)."""
+    shape = _value(spec, "shape", where, DEFAULT_SHAPE)
+    if shape not in SHAPES:
+        raise SequenceError(f"{where} 'shape' must be one of {', '.join(SHAPES)}, got {shape!r}")
+    length = _number(spec, duration, where)
+    bwtp = _number(spec, "bwtp", where, DEFAULT_BWTP)  # documented: 3.5, the thesis's pulse
+    try:
+        return PulseShape(shape, length, bwtp, _number(spec, window, where, DEFAULT_WINDOW))
+    except SequenceError:
+        raise
+    except ValueError as error:
+        raise SequenceError(str(error)) from None
+
+
+_SIMPLE_BLOCKS = {"inversion": Inversion, "readout": Readout, "spoiler": Spoiler}
+
+
+def _block_from_dict(spec, position: int):
+    """Block ``position`` of an explicit sequence; every error names the block."""
+    try:
+        if not isinstance(spec, dict):
+            raise SequenceError(f"must be a table such as {{type = \"readout\"}}, got {spec!r}")
+        return _make_block(spec)
+    except ValueError as error:  # SequenceError and the blocks' own checks
+        message = str(error)
+        if message.startswith(f"block {position}"):
+            raise
+        raise SequenceError(f"block {position}: {message}") from None
+
+
+def _make_block(spec: dict):
+    kind = _value(spec, "type", "field")
+    if kind not in BLOCK_FIELDS:
+        raise SequenceError(f"unknown type {kind!r} ({', '.join(BLOCK_FIELDS)})")
+    _check_fields(spec, BLOCK_FIELDS[kind], f"{kind} block")
     if kind == "pulse":
-        shape = PulseShape(str(spec.get("shape", "sinc")), float(spec.get("duration", 1e-3)),
-                           float(spec.get("bwtp", 3.5)), float(spec.get("window", 0.46)))
-        return RFPulse(np.radians(float(spec["flip_angle_deg"])),
-                       np.radians(float(spec.get("phase_deg", 0.0))), shape)
+        return RFPulse(np.radians(_number(spec, "flip_angle_deg", "field")),
+                       np.radians(_number(spec, "phase_deg", "field", 0.0)),
+                       _pulse(spec, "field", "duration", "window"))
     if kind == "free":
-        return FreePrecession(float(spec["time"]))
-    if kind == "readout":
-        return Readout()
-    if kind == "spoiler":
-        return Spoiler()
-    raise SequenceError(f"block {position}: unknown type {kind!r} "
-                        "(inversion, pulse, free, readout, spoiler)")
+        return FreePrecession(_number(spec, "time", "field"))
+    return _SIMPLE_BLOCKS[kind]()
 
 
 def from_document(document: dict) -> Sequence:
     """A sequence from a parsed sequence file (TOML or JSON; blochmap.service.io reads it): its
-    ``sequence`` table or the top level, see :func:`from_dict`. Every error is a SequenceError."""
-    spec = document.get("sequence", document)
+    ``sequence`` table, which must then be the only top-level key, or the top level, see
+    :func:`from_dict`. Every error is a SequenceError."""
     try:
-        return from_dict(spec)
+        return from_dict(_sequence_table(document))
     except (KeyError, TypeError, ValueError, AttributeError) as error:
         raise SequenceError(str(error)) from None
+
+
+def _sequence_table(document) -> dict:
+    if not isinstance(document, dict):
+        raise SequenceError(f"a sequence file holds a table, not {type(document).__name__}")
+    if "sequence" not in document:
+        if not document:
+            raise SequenceError("the file holds no sequence; give a [sequence] table "
+                                "(docs/physics.md)")
+        return document
+    others = [key for key in document if key != "sequence"]
+    if others:
+        raise SequenceError(f"besides the [sequence] table the file holds {', '.join(others)}; "
+                            "a sequence file holds only its sequence")
+    return document["sequence"]

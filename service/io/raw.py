@@ -665,20 +665,36 @@ def read_toml(path: str | os.PathLike, what: str = "TOML file") -> dict[str, Any
 
 def read_sequence_file(path: str | os.PathLike):
     """The sequence of a TOML or JSON sequence file (``blochmap simulate --seq-file``; format:
-    blochmap.solver.protocols.from_dict); any problem is one InputError line naming the file."""
+    blochmap.solver.protocols.from_dict, docs/physics.md); any problem is one InputError line
+    naming the file.  The suffix (.toml or .json, any case) names the format; UTF-8 text, a
+    byte-order mark allowed; a key given twice is refused (TOML and JSON alike)."""
     path = Path(path)
-    if path.suffix == ".json":
-        try:
-            document = json.loads(path.read_bytes())
-        except OSError as error:
-            raise InputError(f"{path}: cannot read the sequence file ({error.strerror})") from None
-        except ValueError as error:
-            raise InputError(f"{path}: cannot read the sequence file: not valid JSON "
-                             f"({error})") from None
-    else:
-        document = read_toml(path, "sequence file")
-    if not isinstance(document, dict):
-        raise InputError(f"{path}: a sequence file holds a table, not {type(document).__name__}")
+    if not path.is_file():
+        raise InputError(f"{path}: no such sequence file")
+    kind = {".toml": "TOML", ".json": "JSON"}.get(path.suffix.lower())
+    if kind is None:
+        raise InputError(f"{path}: a sequence file is TOML (.toml) or JSON (.json), not "
+                         f"{path.suffix or 'a name without suffix'}")
+    try:
+        text = path.read_bytes().decode("utf-8-sig")
+    except OSError as error:
+        raise InputError(f"{path}: cannot read the sequence file ({error.strerror})") from None
+    except UnicodeDecodeError as error:
+        raise InputError(f"{path}: the sequence file is not UTF-8 text (byte "
+                         f"{error.object[error.start]:#04x} at offset {error.start})") from None
+
+    def unique_keys(pairs):
+        keys = [key for key, _ in pairs]
+        twice = sorted({key for key in keys if keys.count(key) > 1})
+        if twice:
+            raise ValueError(f"key {', '.join(map(repr, twice))} given twice")
+        return dict(pairs)
+
+    try:
+        document = (tomllib.loads(text) if kind == "TOML"
+                    else json.loads(text, object_pairs_hook=unique_keys))
+    except ValueError as error:  # TOMLDecodeError and JSONDecodeError are ValueErrors
+        raise InputError(f"{path}: is not valid {kind} ({str(error).splitlines()[0]})") from None
     try:
         return protocols.from_document(document)
     except SequenceError as error:

@@ -6,6 +6,7 @@ import h5py
 import numpy as np
 import pytest
 
+from blochmap.service import crb_command, simulate_command
 from blochmap.service.cli import main
 from blochmap.solver import crb, protocols
 from blochmap.solver.parameters import Tissue
@@ -121,9 +122,15 @@ BAD_INPUT = [
     ([*TUBES, "--frame", "0"], "--frame must be"),
     ([*TUBES, "--frame", "1000"], "--frame 1000 is more than"),
     (["SEQUENCE", *TUBES, "--fa-sine", "25,300"], "--fa-sine applies to a built-in --seq"),
+    (["SEQUENCE", *TUBES, "--tr", "0.01", "--repetitions", "5"],
+     "defines the sequence; --tr, --repetitions apply to a built-in --seq only, remove them"),
+    ([*TUBES, "--b1-value", "nan"], "--b1-value must be a positive number"),
+    ([*TUBES, "--tr", "nan"], "--tr must be positive seconds"),
+    ([*TUBES, "--spins", "0"], "--spins must be a whole number >= 1"),
+    ([*TUBES, "--kss", "inf"], "--kss must be a positive factor"),
     ([*TUBES, "--seq", "flash", "--fa-sine", "25,300"], "--fa-sine needs --seq ir-bssfp"),
     ([*TUBES, "--fa", "400"], "--fa must be a flip angle"),
-    ([*TUBES, "--csv", "NO-DIRECTORY/crb.csv"], "cannot write the CSV file"),
+    ([*TUBES, "--csv", "NO-DIRECTORY/crb.csv"], "the directory of --csv"),
 ]
 
 
@@ -140,3 +147,49 @@ def test_bad_input_is_one_line_and_exit_2(arguments, words, sequence_file, tmp_p
     assert len(lines) == 1 and lines[0].startswith("blochmap: error: "), captured.err
     assert words in lines[0] and "Traceback" not in captured.err
     assert not (tmp_path / "none").exists()
+
+
+def test_the_csv_may_not_name_the_sequence_file_or_a_directory(sequence_file, tmp_path, capsys,
+                                                               monkeypatch):
+    """``crb SEQ.json --csv SEQ.json`` replaced the sequence file with the CSV (exit 0)."""
+    monkeypatch.setattr(crb_command, "simulate", None)  # refused before any simulation
+    for csv_path, words in ((sequence_file, "--csv is the input"),
+                            (tmp_path, "--csv names a directory")):
+        assert main(["crb", str(sequence_file), *TUBES, "--csv", str(csv_path)]) == 2
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and words in lines[0], lines
+    assert sequence_file.read_text() == SEQUENCE_TOML
+    assert sorted(tmp_path.iterdir()) == [sequence_file]
+
+
+@pytest.mark.parametrize("arguments, words", [
+    ([*BUILT_IN[:2], "--repetitions", "1000000000", *TUBES],
+     "the bounds of 2 voxels × 1000000000 TRs needs about"),
+    ([*BUILT_IN[:2], "--repetitions", "100000", "--frame", "2", *TUBES],
+     "the bounds of 2 voxels × 100000 TRs needs about"),
+    (["--t1", ",".join(["1"] * 100000), "--t2", ",".join(["0.1"] * 1000), "--grid"],
+     "the bounds of 100000000 voxels"),
+], ids=["repetitions", "frame-binning", "grid"])
+def test_sizes_beyond_the_memory_are_refused_before_allocating(arguments, words, capsys,
+                                                               monkeypatch):
+    """crb --repetitions 1000000000 grew without bound; the frame binning is (F, n) complex."""
+    monkeypatch.setattr(crb_command, "simulate", None)
+    monkeypatch.setattr(simulate_command, "available_memory", lambda: 4 * 2 ** 30)
+    assert main(["crb", *arguments]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and words in lines[0] and "but 4 GiB are available" in lines[0], lines
+
+
+def test_a_sequence_file_is_sized_after_reading_and_memory_errors_are_one_line(
+        sequence_file, capsys, monkeypatch):
+    monkeypatch.setattr(simulate_command, "available_memory", lambda: 1000)
+    assert main(["crb", str(sequence_file), *TUBES]) == 2
+    assert "the bounds of 2 voxels × 200 readouts needs about" in capsys.readouterr().err
+    monkeypatch.undo()
+
+    def exhausted(*args, **kwargs):
+        raise MemoryError()
+    monkeypatch.setattr(crb_command, "simulate", exhausted)
+    assert main(["crb", str(sequence_file), *TUBES]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines == [lines[0]] and "the bounds of 2 voxels: out of memory" in lines[0]

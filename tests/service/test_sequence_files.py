@@ -37,9 +37,9 @@ EXPLICIT_TOML = """
 name = "two-tr-ir-bssfp"
 blocks = [
   { type = "inversion" },
-  { type = "pulse", flip_angle_deg = 22.5, phase_deg = 180, duration = 0.0009 },
+  { type = "pulse", flip_angle_deg = 22.5, phase_deg = 180, duration = 0.0009, bwtp = 3.5 },
   { type = "free", time = 0.00135 },
-  { type = "pulse", flip_angle_deg = 45, duration = 0.0009 },
+  { type = "pulse", flip_angle_deg = 45, duration = 0.0009, bwtp = 3.5 },
   { type = "free", time = 0.00135 },
   { type = "readout" },
   { type = "free", time = 0.00225 },
@@ -91,8 +91,8 @@ def test_load_explicit_blocks_from_toml_and_json(tmp_path):
     ('[sequence\ntype = ', ".toml", ["not valid TOML"]),
     ('{"type": ', ".json", ["not valid JSON"]),
     ('[1, 2]', ".json", ["holds a table", "list"]),
-    ('{"type": "ir-bssfp", "tr": 0.003, "te": 0.004, "flip_angle_deg": 45, "repetitions": 5}',
-     ".json", ["TE", "longer than TR"]),
+    ('{"type": "ir-bssfp", "tr": 0.003, "te": 0.004, "flip_angle_deg": 45, "repetitions": 5, '
+     '"rf_duration": 0.0009, "bwtp": 3.5}', ".json", ["TE", "longer than TR"]),
 ])
 def test_bad_sequence_files_raise_readable_errors(tmp_path, text, suffix, words):
     path = tmp_path / f"sequence{suffix}"
@@ -114,3 +114,62 @@ def test_explicit_block_without_flip_angle_is_named(tmp_path):
     with pytest.raises(InputError) as error:
         io.read_sequence_file(path)
     assert_readable(error, "flip_angle_deg", "missing", path=path)
+
+
+# --- what a campaign found accepted silently (December 2026) --------------------------------
+
+
+@pytest.mark.parametrize("edit, words", [
+    (lambda text: text.replace("rf_duration", "rf_duraton"),
+     ["unknown field(s) 'rf_duraton'", "did you mean 'rf_duration'?", "known: type"]),
+    (lambda text: text.replace("rf_duration = 0.0009\n", ""), ["'rf_duration' is missing"]),
+    (lambda text: text.replace("flip_angle_deg = 45", "flip_angle_deg = true"),
+     ["'flip_angle_deg'", "not a boolean (true)"]),
+    (lambda text: text.replace("repetitions = 12", "repetitions = 400.7"),
+     ["'repetitions'", "whole number", "400.7"]),
+    (lambda text: text + '\n[[sequence.blocks]]\ntype = "readout"\n',
+     ["explicit blocks and the named-sequence field(s)", "either blocks or a named sequence"]),
+    (lambda text: text + "\n[reconstruct]\nsteps = 3\n", ["besides the [sequence] table"]),
+    (lambda text: text + "tr = 0.005\n", ["not valid TOML"]),
+], ids=["misspelled", "missing-rf-duration", "boolean", "fractional-count", "named-and-blocks",
+        "other-table", "key-twice"])
+def test_toml_sequence_files_refuse_what_was_ignored_or_defaulted(tmp_path, edit, words):
+    """A misspelled field made the pulse 1 ms without a word, a missing bwtp became 3.5, true
+    became 1°, 400.7 repetitions 400, and [[sequence.blocks]] after a named sequence replaced
+    it: now each is one line naming the file and the field."""
+    path = tmp_path / "sequence.toml"
+    path.write_text(edit(NAMED_TOML))
+    with pytest.raises(InputError) as error:
+        io.read_sequence_file(path)
+    assert_readable(error, *words, path=path)
+
+
+def test_a_byte_order_mark_and_upper_case_suffixes_are_read(tmp_path):
+    """A UTF-8 BOM was "Invalid statement" in TOML (and accepted in JSON); .JSON was parsed
+    as TOML."""
+    expected = protocols.ir_bssfp(TR, TE, FLIP, 12, SINC)
+    bom = tmp_path / "bom.toml"
+    bom.write_bytes(b"\xef\xbb\xbf" + NAMED_TOML.encode())
+    upper = tmp_path / "named.TOML"
+    upper.write_text(NAMED_TOML)
+    import tomllib
+
+    upper_json = tmp_path / "named.JSON"
+    upper_json.write_bytes(b"\xef\xbb\xbf" + json.dumps(tomllib.loads(NAMED_TOML)).encode())
+    assert [io.read_sequence_file(p) for p in (bom, upper, upper_json)] == [expected] * 3
+
+
+@pytest.mark.parametrize("name, content, words", [
+    ("sequence.txt", NAMED_TOML.encode(), ["TOML (.toml) or JSON (.json), not .txt"]),
+    ("sequence", NAMED_TOML.encode(), ["not a name without suffix"]),
+    ("sequence.json", b'{"type": "flash", "type": "bssfp"}', ["not valid JSON",
+                                                               "'type' given twice"]),
+    ("sequence.toml", NAMED_TOML.replace("# ", "").encode() + "# für\n".encode("latin-1"),
+     ["not UTF-8 text", "0xfc"]),
+])
+def test_unknown_suffixes_and_content_are_one_line(tmp_path, name, content, words):
+    path = tmp_path / name
+    path.write_bytes(content)
+    with pytest.raises(InputError) as error:
+        io.read_sequence_file(path)
+    assert_readable(error, *words, path=path)

@@ -241,21 +241,43 @@ def test_from_dict_builds_every_named_protocol(kind, builder):
     assert sequence == builder(TR, TE, FLIP, 6, SINC)
 
 
-def test_from_dict_pulse_defaults():
-    """Without pulse fields: a 1 ms sinc, time-bandwidth 3.5, Hamming window 0.46."""
-    spec = {"type": "flash", "tr": 5e-3, "te": 2e-3, "flip_angle_deg": 8, "repetitions": 2}
+def test_from_dict_pulse_defaults_are_only_the_documented_ones():
+    """docs/physics.md: shape defaults to sinc, bwtp to 3.5 and rf_window to 0.46 (Hamming);
+    rf_duration is required (it was 1 ms silently); a hard pulse needs no bwtp."""
+    spec = {"type": "flash", "tr": 5e-3, "te": 2e-3, "flip_angle_deg": 8, "repetitions": 2,
+            "rf_duration": 6e-4, "bwtp": 2.0}
     assert protocols.from_dict(spec) == protocols.flash(5e-3, 2e-3, np.radians(8.0), 2,
-                                                        PulseShape("sinc", 1e-3, 3.5, 0.46))
+                                                        PulseShape("sinc", 6e-4, 2.0, 0.46))
+    default = {key: value for key, value in spec.items() if key != "bwtp"}
+    assert protocols.from_dict(default) == protocols.flash(5e-3, 2e-3, np.radians(8.0), 2,
+                                                           PulseShape("sinc", 6e-4, 3.5, 0.46))
+    with pytest.raises(SequenceError) as error:
+        protocols.from_dict({key: value for key, value in spec.items() if key != "rf_duration"})
+    assert_readable(error, "'rf_duration'", "missing")
+    hard = {**spec, "shape": "hard", "rf_duration": 0.0}
+    del hard["bwtp"]
+    assert protocols.from_dict(hard) == protocols.flash(5e-3, 2e-3, np.radians(8.0), 2, HARD)
+
+
+def test_metadata_keeps_the_flip_angle_in_degrees_as_given():
+    """6° through radians is 6.000000000000001°; the metadata (simulation attribute
+    flip_angle_deg) records 6.0, also for a train and from a sequence file."""
+    assert protocols.flash(5e-3, 2e-3, np.radians(6.0), 2, HARD).meta()["flip_angle_deg"] == 6.0
+    train = protocols.bssfp(TR, TE, np.radians([6.0, 7.1, 8.3]), 3, SINC).meta()
+    assert train["flip_angle_deg"] == (6.0, 7.1, 8.3)
+    spec = {"type": "ir-bssfp", **NAMED, "flip_angle_deg": 6}
+    assert protocols.from_dict(spec).meta()["flip_angle_deg"] == 6.0
 
 
 def test_from_dict_explicit_blocks_as_documented():
     spec = {"name": "mine", "blocks": [
         {"type": "inversion"},
-        {"type": "pulse", "flip_angle_deg": 22.5, "phase_deg": 180, "duration": 0.0009},
+        {"type": "pulse", "flip_angle_deg": 22.5, "phase_deg": 180, "duration": 0.0009,
+         "bwtp": 3.5},
         {"type": "free", "time": 0.00135}, {"type": "readout"}, {"type": "spoiler"}]}
     sequence = protocols.from_dict(spec)
     assert sequence == Sequence((Inversion(), RFPulse(np.radians(22.5), np.pi,
-                                                      PulseShape("sinc", 0.0009)),
+                                                      PulseShape("sinc", 0.0009, 3.5, 0.46)),
                                  FreePrecession(0.00135), Readout(), Spoiler()), "mine")
     del spec["name"]
     assert protocols.from_dict(spec).name == "custom"
@@ -290,6 +312,64 @@ def test_from_document_turns_every_malformed_field_into_a_sequence_error(documen
     with pytest.raises(SequenceError) as error:
         protocols.from_document(document)
     assert_readable(error)
+
+
+PULSE = {"type": "pulse", "flip_angle_deg": 30, "duration": 1e-3, "bwtp": 4}
+
+
+@pytest.mark.parametrize("document, words", [
+    ({"sequence": {"type": "ir-bssfp", **NAMED, "rf_duraton": 0.0009}},
+     ["unknown field(s) 'rf_duraton'", "did you mean 'rf_duration'?", "known: type, tr"]),
+    ({"type": "flash", **NAMED, "colour": "blue"}, ["'colour'", "known:"]),
+    ({"type": "flash", **NAMED, "window": 0.5},
+     ["'window'", "named sequence's name is 'rf_window'"]),
+    ({"type": "flash", **NAMED, "flip_angle_deg": True}, ["'flip_angle_deg'", "not a boolean"]),
+    ({"type": "flash", **NAMED, "bwtp": False}, ["'bwtp'", "not a boolean"]),
+    ({"type": "flash", **NAMED, "repetitions": 400.7}, ["'repetitions'", "whole number", "400.7"]),
+    ({"type": "flash", **NAMED, "repetitions": True}, ["'repetitions'", "not a boolean"]),
+    ({"type": "flash", **NAMED, "tr": float("nan")}, ["'tr'", "finite"]),
+    ({"type": "flash", **NAMED, "shape": "Sinc"}, ["'shape'", "hard, sinc", "'Sinc'"]),
+    ({"type": "multi-echo-se", "echo_spacing": 0.01, "echoes": 4.5, "rf_duration": 0.001,
+      "bwtp": 3.5}, ["'echoes'", "whole number"]),
+    ({"sequence": {"type": "ir-bssfp", **NAMED, "blocks": [{"type": "readout"}]}},
+     ["explicit blocks and the named-sequence field(s) type, tr", "either blocks or"]),
+    ({"sequence": {"blocks": [PULSE, {"type": "readout"}]}, "reconstruct": {"steps": 3}},
+     ["besides the [sequence] table", "reconstruct"]),
+    ({"blocks": [{**PULSE, "rf_window": 0.5}, {"type": "readout"}]},
+     ["block 0", "'rf_window'", "pulse block's name is 'window'"]),
+    ({"blocks": [{**PULSE, "rf_duration": 1e-3}, {"type": "readout"}]},
+     ["block 0", "'rf_duration'", "pulse block's name is 'duration'"]),
+    ({"blocks": [{k: v for k, v in PULSE.items() if k != "duration"}, {"type": "readout"}]},
+     ["block 0", "'duration' is missing"]),
+    ({"blocks": [PULSE, {"type": "readout", "time": 0.001}]}, ["block 1", "'time'", "readout"]),
+    ({"blocks": [PULSE, {"type": "free", "time": -1e-3}, {"type": "readout"}]},
+     ["block 1", "-0.001"]),
+    ({"blocks": [{**PULSE, "flip_angle_deg": "30"}, {"type": "readout"}]},
+     ["block 0", "'flip_angle_deg' must be a number"]),
+    ({"blocks": []}, ["non-empty list"]),
+    ({"blocks": [PULSE, {"type": "readout"}], "name": 3}, ["name", "string"]),
+    ({}, ["no sequence"]),
+], ids=["misspelled", "unknown", "block-spelling-of-window", "boolean-angle", "boolean-bwtp",
+        "fractional-count", "boolean-count", "nan", "shape-case", "fractional-echoes",
+        "blocks-and-named", "other-table", "rf_window-in-block", "rf_duration-in-block",
+        "block-without-duration", "field-of-another-block",
+        "negative-time", "text-angle", "no-blocks", "numeric-name", "empty"])
+def test_sequence_documents_with_unknown_missing_or_mistyped_fields_are_refused(document,
+                                                                                words):
+    """Every field is checked (docs/physics.md, "Sequence files"): nothing is ignored or
+    replaced by a default, and the message names the field (and the block)."""
+    with pytest.raises(SequenceError) as error:
+        protocols.from_document(document)
+    assert_readable(error, *words)
+
+
+def test_sequence_documents_accept_whole_floats_any_case_type_and_the_defaults():
+    """4e2 repetitions (a TOML float) are 400; 'IR-bSSFP' is 'ir-bssfp'; a pulse block's phase
+    defaults to 0, its window to 0.46 and its shape to sinc."""
+    spec = {"type": "IR-bSSFP", **NAMED, "repetitions": 6.0}
+    assert protocols.from_document(spec) == protocols.ir_bssfp(TR, TE, FLIP, 6, SINC)
+    blocks = protocols.from_document({"sequence": {"blocks": [PULSE, {"type": "readout"}]}})
+    assert blocks.blocks[0] == RFPulse(np.radians(30), 0.0, PulseShape("sinc", 1e-3, 4, 0.46))
 
 
 def test_from_document_keeps_the_builders_message():
