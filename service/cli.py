@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import shlex
 import signal
 import sys
 
@@ -51,7 +52,8 @@ def _interrupt(signum, frame) -> None:
 
 def catch_terminate(environ=os.environ) -> bool:
     """Turn SIGTERM into :class:`Terminated` unless several MPI ranks run on this node (there
-    the launcher ends every rank; a rank unwinding alone would wait for its peers)."""
+    the launcher ends every rank; a rank unwinding alone would wait for its peers), and let
+    Ctrl-C raise KeyboardInterrupt as Python does, remembered (:data:`_INTERRUPTED`)."""
     if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
         signal.signal(signal.SIGINT, _interrupt)  # what Python does, and remembered
     if threads.local_ranks(environ) > 1:
@@ -155,9 +157,12 @@ def main(argv=None) -> int:
     command = _chosen_command(argv)
     parser = build_parser(command or "")
     args = parser.parse_args(argv)
+    args.command_line = shlex.join(["blochmap", *argv])  # as typed, for the maps file
     if "run" not in args:  # only possible when no command's options were added
         parser.error(f"unknown command; choose one of {', '.join(COMMANDS)}")
-    if getattr(args, "command", None) not in MPI_COMMANDS and threads.job_rank(os.environ) > 0:
+    rank = threads.job_rank(os.environ)
+    if getattr(args, "command", None) not in MPI_COMMANDS and rank > 0:
+        print(f"blochmap: rank {rank}: {args.command} runs on rank 0 only", file=sys.stderr)
         return 0  # one process does the job; the launcher's other ranks would repeat it
     catch_terminate()
     try:

@@ -95,12 +95,12 @@ def run(args) -> int:
                          f"got {args.size}")
     if not out.parent.is_dir():
         raise InputError(f"{out}: cannot create the output directory, {out.parent} does not exist")
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: --out needs a directory, this is a file")
     try:
         out.mkdir(exist_ok=True)
     except OSError as error:
         raise InputError(f"{out}: cannot create the output directory ({error.strerror})") from None
-    if not out.is_dir():
-        raise InputError(f"{out}: --out needs a directory, this is a file")
     config = load_config(args.config)
     start = time.perf_counter()
     spec = PhantomSpec(image_size=args.size, trajectory=args.trajectory,

@@ -196,9 +196,9 @@ fluids at 7 T is ≈ 4–5 s): stored as NaN."""
 
 
 def failed_as_nan(relaxation: dict) -> dict:
-    """The converted maps with the pixels whose T1 or T2 is not a positive time up to
-    :data:`LONGEST_RELAXATION` set to NaN in every map (a background pixel's fit gave T1 from
-    −2751 s to +1562 s before)."""
+    """The converted maps (T1, T2, M0 and their _std) with the pixels whose T1 or T2 is not a
+    positive time up to :data:`LONGEST_RELAXATION` set to NaN (a background pixel's fit gave T1
+    from −2751 s to +1562 s before); the fit's own parameters are not touched here."""
     times = [relaxation[name] for name in ("T1", "T2") if name in relaxation]
     with np.errstate(invalid="ignore"):
         failed = np.any([~((t > 0) & (t <= LONGEST_RELAXATION)) for t in times], axis=0)

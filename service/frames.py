@@ -88,7 +88,8 @@ def _missing_trs(raw) -> str:
     text = ", ".join(f"{run[0]}" if run.size == 1 else f"{run[0]}–{run[-1]}" for run in runs[:4])
     more = " …" if len(runs) > 4 else ""
     if missing.tolist() == [0]:
-        return "; no readout of TR 0: idx.repetition starts at 1, but ISMRMRD counters count from 0"
+        return ("; no readout of TR 0: idx.repetition starts at 1 (ISMRMRD counters count from 0), "
+                "or the first TR was left out (e.g. flagged as a dummy scan)")
     return f"; no readout of TR {text}{more} (idx.repetition, counted from 0)"
 
 

@@ -9,10 +9,8 @@ from __future__ import annotations
 
 import json
 import os
-import shlex
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -29,7 +27,7 @@ def stacked_maps(results: list[Reconstruction]) -> dict:
 
 
 def result_attributes(results: list[Reconstruction], config, raw, seconds: float,
-                      protocol_file=None) -> dict:
+                      protocol_file=None, command: str | None = None) -> dict:
     """The maps file's attributes: config, protocol used, residuals and timings per
     Gauss-Newton step ((n_slices, n_steps) for several slices), receiver phase, prewhitening,
     convergence and the wall time `seconds` of all slices (under MPI less than their sum)."""
@@ -50,8 +48,8 @@ def result_attributes(results: list[Reconstruction], config, raw, seconds: float
             "gauss_newton_steps": int(config.gauss_newton_steps),
             "preconditioner": config.inner_preconditioner,
             "n_slices": len(results), "slice_indices": np.asarray(raw.slice_indices, np.int64),
-            "command": shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]]),
-            "working_directory": os.getcwd(), "notes": json.dumps(list(raw.notes))}
+            "command": command, "working_directory": os.getcwd(),
+            "notes": json.dumps(list(raw.notes))}
 
 
 def slice_b1(b1_map, position: int):
@@ -101,7 +99,8 @@ def reconstruct_slices(raw, config, log, b1_map=None, bloch_factory=None, normal
 
 
 def run_reconstruction(raw, config, output, b1_map=None, png=None, log=None, bloch_factory=None,
-                       normal_factory=None, slice_runner=None, nifti=None, protocol_file=None):
+                       normal_factory=None, slice_runner=None, nifti=None, protocol_file=None,
+                       command=None):
     """Reconstruct ``raw`` and write ``output`` (and a PNG quick-look and NIfTI maps when asked).
 
     ``bloch_factory`` / ``normal_factory``: see :func:`blochmap.service.reconstruct.reconstruct`
@@ -112,7 +111,8 @@ def run_reconstruction(raw, config, output, b1_map=None, png=None, log=None, blo
     start = time.perf_counter()
     results = reconstruct_slices(raw, config, log, b1_map, bloch_factory, normal_factory, slice_runner)
     maps = stacked_maps(results)
-    attrs = result_attributes(results, config, raw, time.perf_counter() - start, protocol_file)
+    attrs = result_attributes(results, config, raw, time.perf_counter() - start, protocol_file,
+                              command)
     io.write_maps(output, maps, attrs)
     log(f"wrote {output} ({attrs['seconds']:.1f} s)")
     if not attrs["converged"]:  # the cause was logged per slice (service/reconstruct.py)

@@ -197,7 +197,8 @@ def run(args) -> int:
             run_reconstruction(raw, config, args.output, b1_map=b1, png=args.png,
                                bloch_factory=factory, normal_factory=world.normal_factory,
                                slice_runner=world.slice_runner, nifti=args.nifti,
-                               protocol_file=args.protocol)
+                               protocol_file=args.protocol,
+                               command=getattr(args, "command_line", None))
         except WorkerFailure as failure:
             print(f"blochmap: error: {failure}", file=sys.stderr)
             return 1

@@ -28,9 +28,10 @@ def local_ranks(environ) -> int:
     return 1
 
 
-RANKS = ("PMI_RANK", "OMPI_COMM_WORLD_RANK", "PMIX_RANK", "SLURM_PROCID")
-"""Launcher variables that hold this process's rank in the job (MPICH/Hydra, Open MPI, PMIx,
-Slurm)."""
+RANKS = ("PMI_RANK", "OMPI_COMM_WORLD_RANK", "PMIX_RANK")
+"""Launcher variables that hold this process's rank in an MPI job (MPICH/Hydra and Slurm's
+--mpi=pmi2, Open MPI, PMIx).  Slurm's own SLURM_PROCID is not one: ``srun -n 4 blochmap
+simulate … -o out_$SLURM_PROCID.h5`` runs four independent jobs."""
 
 
 def job_rank(environ) -> int:

@@ -422,7 +422,7 @@ def _block_from_dict(spec, position: int):
 
 def _make_block(spec: dict):
     kind = _value(spec, "type", "field")
-    if kind not in BLOCK_FIELDS:
+    if not isinstance(kind, str) or kind not in BLOCK_FIELDS:
         raise SequenceError(f"unknown type {kind!r} ({', '.join(BLOCK_FIELDS)})")
     _check_fields(spec, BLOCK_FIELDS[kind], f"{kind} block")
     if kind == "pulse":

@@ -292,8 +292,12 @@ def _readouts(table: np.ndarray, trajectory_kind: str, source: str,
     kspace[reverse] = kspace[reverse, :, ::-1]
     centre, given = centre_sample - pre, centre_sample != 0
     if trajectory_kind == "cartesian":
-        # the middle in the order stored (n/2 − 1 for a reversed readout of even n: ±1)
-        wrong = np.flatnonzero(given & (np.abs(centre - kspace.shape[2] // 2) > 1))
+        # the middle in the order stored (n/2 − 1 for a reversed readout of even n)
+        n_kept = kspace.shape[2]
+        middle = centre == n_kept // 2
+        if n_kept % 2 == 0:
+            middle |= reverse & (centre == n_kept // 2 - 1)
+        wrong = np.flatnonzero(given & ~middle)
         if wrong.size:
             raise InputError(f"{source}: acquisition {rows[wrong[0]]} (row of /dataset/data): "
                              f"center_sample {centre_sample[wrong[0]]} is not the middle of the "
@@ -390,6 +394,17 @@ def _read_tr_counters(arrays: dict[str, Any], trajectory_kind: str) -> tuple[str
     return tuple(dict.fromkeys(notes))
 
 
+def _axial_stack(geometry: tuple[SliceGeometry, ...]) -> bool:
+    """True when the slice centres form one regular stack along z (or there is one slice):
+    only then can a position without directions be placed axially."""
+    if len(geometry) == 1:
+        return True
+    centres = np.array([g.position for g in geometry])
+    steps = np.diff(centres[:, 2])
+    return bool(np.allclose(centres[:, :2], centres[0, :2]) and np.all(steps != 0)
+                and np.allclose(steps, steps[0]))
+
+
 def _slice_geometries(head: np.ndarray, slices: np.ndarray, thickness: float) -> tuple[SliceGeometry, ...]:
     """Geometry of every slice (ascending index) from its first imaging readout's header."""
     geometries = []
@@ -422,7 +437,7 @@ def _imaging_arrays(table: np.ndarray, trajectory_kind: str, thickness: float, s
     arrays["notes"] = _read_tr_counters(arrays, trajectory_kind)
     arrays["noise_covariance"] = noise_covariance(noise, arrays["kspace"].shape[1], source)
     has_geometry = any(np.any(np.asarray(g.read_dir)) for g in geometry)
-    placed = any(np.any(np.asarray(g.position)) for g in geometry)
+    placed = any(np.any(np.asarray(g.position)) for g in geometry) and _axial_stack(geometry)
     if not has_geometry and placed:  # a position without directions: keep it, axially
         geometry = tuple(dataclasses.replace(g, read_dir=(1.0, 0.0, 0.0), phase_dir=(0.0, 1.0, 0.0),
                                              slice_dir=(0.0, 0.0, 1.0)) for g in geometry)

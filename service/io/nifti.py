@@ -164,22 +164,40 @@ def write_maps_nifti(directory: str | os.PathLike, maps: Mapping[str, np.ndarray
         written.append(path)
     for name in NIFTI_MAPS:
         stale = directory / f"{name}.nii.gz"
-        if name not in maps and stale.is_file():
+        if name not in maps and written_by_blochmap(stale, name):
             stale.unlink()
             if log is not None:
                 log(f"removed {stale}: a map of an earlier run, not of these data")
     return written
 
 
+def written_by_blochmap(path: Path, name: str) -> bool:
+    """True when ``path`` is a NIfTI map this module wrote as ``name`` (its ``descrip``)."""
+    if not path.is_file():
+        return False
+    try:
+        description = nibabel.load(path).header["descrip"].item()
+    except Exception:  # not readable as NIfTI at all: not ours
+        return False
+    return description.decode("ascii", "replace").strip("\x00 ") == NIFTI_MAPS[name]
+
+
 def check_output(directory: str | os.PathLike, raw: RawData) -> None:
-    """Before any work: InputError unless `directory` can be made and the slices of `raw` can
-    be placed by one affine (what :func:`write_maps_nifti` needs)."""
+    """Before any work: InputError unless `directory` can be made, holds no map file that
+    blochmap did not write, and the slices of `raw` can be placed by one affine (what
+    :func:`write_maps_nifti` needs)."""
     directory = Path(directory)
     if directory.exists() and not directory.is_dir():
         raise InputError(f"{directory}: --nifti needs a directory, this is a file")
     if not directory.parent.is_dir():
         raise InputError(f"{directory}: cannot create the NIfTI directory, {directory.parent} "
                          "does not exist")
+    foreign = [f"{name}.nii.gz" for name in NIFTI_MAPS if (directory / f"{name}.nii.gz").exists()
+               and not written_by_blochmap(directory / f"{name}.nii.gz", name)]
+    if foreign:
+        raise InputError(f"{directory}: holds {', '.join(foreign)}, which blochmap did not write; "
+                         "choose another --nifti directory (its maps would replace or sit beside "
+                         "them)")
     nifti_affine(raw.geometry, raw.image_shape, raw.fov, len(raw.slice_indices), raw.source or "raw data")
 
 

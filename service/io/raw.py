@@ -726,9 +726,10 @@ def protocol_fields(found: Mapping[str, Any], given: ProtocolTable | None, sourc
     A flip angle given in the table replaces a per-TR train from the header, and a train given
     in the table defines the flip angle.
     """
+    found = canonical_choices(found)
     if given is not None and given.values.get("seq_file"):
         return sequence_file_fields(found, given)
-    values = canonical_choices(found)
+    values = dict(found)
     if given is not None:
         if "flip_angle_deg" in given.values and "flip_angles_deg" not in given.values:
             values.pop("flip_angles_deg", None)

@@ -96,9 +96,12 @@ def test_demo_options_are_checked_first(tmp_path, monkeypatch, capsys, options, 
 def test_commands_without_mpi_run_on_rank_0_only(tmp_path, monkeypatch, capsys):
     """Under `mpiexec -n 2`, simulate and fit ran the whole job on both ranks, both writing the
     same file."""
-    monkeypatch.setenv("PMI_RANK", "1")
-    assert main(["simulate", "--t1", "1", "--t2", "0.1", "-o", str(tmp_path / "s.h5")]) == 0
-    assert list(tmp_path.iterdir()) == [] and capsys.readouterr().err == ""
-    monkeypatch.setenv("PMI_RANK", "0")
+    for name in ("PMI_RANK", "OMPI_COMM_WORLD_RANK", "PMIX_RANK"):
+        monkeypatch.setenv(name, "1")
+        assert main(["simulate", "--t1", "1", "--t2", "0.1", "-o", str(tmp_path / "s.h5")]) == 0
+        assert list(tmp_path.iterdir()) == []
+        assert capsys.readouterr().err == "blochmap: rank 1: simulate runs on rank 0 only\n"
+        monkeypatch.delenv(name)
+    monkeypatch.setenv("SLURM_PROCID", "3")  # srun without MPI: independent jobs, each runs
     assert main(["simulate", "--t1", "1", "--t2", "0.1", "-o", str(tmp_path / "s.h5")]) == 0
     assert (tmp_path / "s.h5").exists()

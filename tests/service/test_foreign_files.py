@@ -393,6 +393,34 @@ def test_a_position_without_directions_is_kept_with_a_note(tubes, tmp_path):
     assert any("a position but no read/phase/slice directions" in note for note in raw.notes)
 
 
+@needs_shared
+def test_names_in_another_case_are_read_beside_a_sequence_file_too(tubes, tmp_path):
+    from blochmap.service.io.ismrmrd import header_xml
+
+    xml = header_xml(tubes)
+    spelled = f"<value>{tubes.protocol.receiver_phase}</value>"
+    xml = xml.replace(spelled, spelled.upper().replace("VALUE", "value"))
+    path = official_file(tmp_path / "scan.h5", tubes, extras=False, xml=xml)
+    sequence = tmp_path / "seq.toml"
+    sequence.write_text('[sequence]\ntype = "ir-bssfp"\ntr = 0.0045\nte = 0.00225\n'
+                        f'flip_angle_deg = 45\nrepetitions = {tubes.protocol.n_repetitions}\n'
+                        'rf_duration = 0.0009\nbwtp = 3.5\n')
+    raw = io.read_raw(path, {"seq_file": str(sequence)})
+    assert raw.protocol.receiver_phase == tubes.protocol.receiver_phase
+
+
+def test_positions_without_directions_are_kept_only_for_an_axial_stack():
+    from blochmap.service.io.ismrmrd import _axial_stack
+
+    def stack(*positions):
+        return tuple(io.SliceGeometry(position=p, read_dir=(0, 0, 0), phase_dir=(0, 0, 0),
+                                      slice_dir=(0, 0, 0), thickness=5e-3) for p in positions)
+    assert _axial_stack(stack((0.01, 0.02, 0.03)))
+    assert _axial_stack(stack((0.01, 0.02, 0.03), (0.01, 0.02, 0.035), (0.01, 0.02, 0.04)))
+    assert not _axial_stack(stack((0.01, 0.02, 0.03), (0.01, 0.02, 0.03)))  # one place
+    assert not _axial_stack(stack((0.01, 0.02, 0.03), (0.02, 0.02, 0.03)))  # along x
+
+
 def _imaging_rows(table):
     return (table["head"]["flags"] & np.uint64(1 << 18)) == 0  # not ACQ_IS_NOISE_MEASUREMENT
 

@@ -165,3 +165,16 @@ def test_a_zero_slice_direction_is_read_times_phase():
                                  slice_dir=(0.0, 0.0, 0.0)),)
     affine = nifti.nifti_affine(geometry, (NY, NX), FOV, 1)
     np.testing.assert_allclose(affine[:3, 2], [0.0, 0.0, -5.0])  # LPS (0, 0, −1) · 5 mm
+
+
+def test_a_map_file_blochmap_did_not_write_is_kept_and_refused_first(tmp_path):
+    """The stale-map removal deleted any T2.nii.gz, a user's own spin-echo T2 too."""
+    (tmp_path / "T2.nii.gz").write_bytes(b"the user's own T2")
+    with pytest.raises(InputError) as excinfo:
+        nifti.check_output(tmp_path, _raw(1))
+    assert "T2.nii.gz, which blochmap did not write" in str(excinfo.value)
+    maps = {name: value for name, value in _maps(1).items() if name != "T2"}
+    nifti.write_maps_nifti(tmp_path, maps, _raw(1))  # the API alone: removes only its own maps
+    assert (tmp_path / "T2.nii.gz").read_bytes() == b"the user's own T2"
+    nifti.write_maps_nifti(tmp_path / "ours", _maps(1), _raw(1))
+    nifti.check_output(tmp_path / "ours", _raw(1))  # its own maps: fine to replace

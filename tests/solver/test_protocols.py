@@ -377,3 +377,10 @@ def test_from_document_keeps_the_builders_message():
     with pytest.raises(SequenceError) as error:
         protocols.from_document(document)
     assert_readable(error, "TE", "longer than TR")
+
+
+def test_a_block_type_that_is_not_a_name_is_a_sequence_error():
+    """{type = ["pulse"]} ended in "unhashable type: 'list'", naming neither block nor field."""
+    with pytest.raises(SequenceError) as error:
+        protocols.from_document({"blocks": [{"type": ["pulse"]}, {"type": "readout"}]})
+    assert_readable(error, "block 0", "unknown type ['pulse']")
