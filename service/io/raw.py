@@ -649,17 +649,27 @@ def protocol_value_problem(key: str, value: Any) -> str:
     return "" if value > 0 else "must be positive"
 
 
-def read_toml(path: str | os.PathLike, what: str = "TOML file") -> dict[str, Any]:
-    """A TOML document; an unreadable or invalid file is one InputError line naming it."""
+def read_text(path: str | os.PathLike, what: str) -> str:
+    """The UTF-8 text of a file (a byte-order mark, as editors on Windows write, dropped); a
+    missing, unreadable or non-UTF-8 file is one InputError line naming it."""
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: no such {what}")
     try:
-        with path.open("rb") as stream:
-            return tomllib.load(stream)
+        return path.read_bytes().decode("utf-8-sig")
     except OSError as error:
         raise InputError(f"{path}: cannot read the {what} ({error.strerror})") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
+    except UnicodeDecodeError as error:
+        raise InputError(f"{path}: the {what} is not UTF-8 text (byte "
+                         f"{error.object[error.start]:#04x} at offset {error.start})") from None
+
+
+def read_toml(path: str | os.PathLike, what: str = "TOML file") -> dict[str, Any]:
+    """A TOML document; an unreadable or invalid file is one InputError line naming it."""
+    text = read_text(path, what)
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as error:
         raise InputError(f"{path}: is not valid TOML ({str(error).splitlines()[0]})") from None
 
 
@@ -669,19 +679,11 @@ def read_sequence_file(path: str | os.PathLike):
     naming the file.  The suffix (.toml or .json, any case) names the format; UTF-8 text, a
     byte-order mark allowed; a key given twice is refused (TOML and JSON alike)."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: no such sequence file")
     kind = {".toml": "TOML", ".json": "JSON"}.get(path.suffix.lower())
-    if kind is None:
+    if kind is None and path.is_file():
         raise InputError(f"{path}: a sequence file is TOML (.toml) or JSON (.json), not "
                          f"{path.suffix or 'a name without suffix'}")
-    try:
-        text = path.read_bytes().decode("utf-8-sig")
-    except OSError as error:
-        raise InputError(f"{path}: cannot read the sequence file ({error.strerror})") from None
-    except UnicodeDecodeError as error:
-        raise InputError(f"{path}: the sequence file is not UTF-8 text (byte "
-                         f"{error.object[error.start]:#04x} at offset {error.start})") from None
+    text = read_text(path, "sequence file")
 
     def unique_keys(pairs):
         keys = [key for key, _ in pairs]

@@ -624,3 +624,14 @@ def test_bad_cfl_and_toml(tmp_path):
     with pytest.raises(InputError) as excinfo:
         io.read_raw(tmp_path / "k.cfl")
     assert_one_line_error(excinfo, tmp_path / "k.cfl")
+
+
+def test_protocol_and_config_files_may_start_with_a_byte_order_mark(tmp_path):
+    """Sequence files took a UTF-8 BOM (Windows editors write one), protocol TOML did not."""
+    path = tmp_path / "protocol.toml"
+    path.write_bytes(b"\xef\xbb\xbftr_s = 0.0045\nbwtp = 3.5\n")
+    assert io.read_protocol(path).values == {"tr_s": 0.0045, "bwtp": 3.5}
+    path.write_bytes(b"tr_s = 0.0045\n# \xfc\n")
+    with pytest.raises(InputError) as excinfo:
+        io.read_protocol(path)
+    assert "not UTF-8 text" in str(excinfo.value) and "\n" not in str(excinfo.value)
