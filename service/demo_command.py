@@ -93,14 +93,7 @@ def run(args) -> int:
     if not MIN_SIZE <= args.size <= MAX_SIZE:
         raise InputError(f"--size: the demo's images are {MIN_SIZE} to {MAX_SIZE} pixels wide, "
                          f"got {args.size}")
-    if not out.parent.is_dir():
-        raise InputError(f"{out}: cannot create the output directory, {out.parent} does not exist")
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{out}: --out needs a directory, this is a file")
-    try:
-        out.mkdir(exist_ok=True)
-    except OSError as error:
-        raise InputError(f"{out}: cannot create the output directory ({error.strerror})") from None
+    io.files.make_directory(out, "the output directory (--out)")
     config = load_config(args.config)
     start = time.perf_counter()
     spec = PhantomSpec(image_size=args.size, trajectory=args.trajectory,

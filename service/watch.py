@@ -184,7 +184,7 @@ class Inbox:
         and check that all of them can be written (before anything is claimed)."""
         root, out = Path(inbox).absolute(), Path(outbox).absolute()
         for path, what in ((root, "INBOX"), (out, "OUTBOX")):
-            make_folder(path, what, parents=True)
+            io.files.make_directory(path, what, parents=True)
         if root.resolve() == out.resolve():
             raise InputError(f"{out}: OUTBOX must not be INBOX itself (maps would be taken as input)")
         layout = cls(root, out)
@@ -192,7 +192,7 @@ class Inbox:
             if folder.is_symlink():
                 raise InputError(f"{folder}: is a symbolic link; the state folders of INBOX must "
                                  "be real folders inside it")
-            make_folder(folder, "a state folder of INBOX")
+            io.files.make_directory(folder, "a state folder of INBOX", parents=True)
         check_writable(root, "INBOX")
         check_writable(out, "OUTBOX")
         for folder in layout.state_folders:
@@ -230,17 +230,6 @@ class Inbox:
     @property
     def lock(self) -> Path:
         return self.root / STATE_DIR / "lock"
-
-
-def make_folder(path: Path, what: str, parents: bool = False) -> None:
-    """Create the folder `path` unless it exists; one line when it is something else or cannot
-    be created."""
-    if os.path.lexists(path) and not path.is_dir():
-        raise InputError(f"{path}: {what} exists and is not a folder")
-    try:
-        path.mkdir(parents=parents, exist_ok=True)
-    except OSError as error:
-        raise InputError(f"{path}: cannot create {what} ({error.strerror})") from None
 
 
 def check_writable(folder: Path, what: str) -> None:

@@ -26,6 +26,22 @@ def first_line(error: BaseException) -> str:
     return text.splitlines()[0]
 
 
+def make_directory(path: str | os.PathLike, what: str, parents: bool = False) -> Path:
+    """Create the directory ``path`` (``what`` names it in messages) unless it is one; one
+    InputError line when it is something else, when its parent is missing (unless
+    ``parents``) or when it cannot be made."""
+    path = Path(path)
+    if os.path.lexists(path) and not path.is_dir():
+        raise InputError(f"{path}: {what} exists and is not a folder")
+    if not parents and not path.parent.is_dir():
+        raise InputError(f"{path}: cannot create {what}, {path.parent} does not exist")
+    try:
+        path.mkdir(parents=parents, exist_ok=True)
+    except OSError as error:
+        raise InputError(f"{path}: cannot create {what} ({error.strerror})") from None
+    return path
+
+
 def existing_file(path: str | os.PathLike) -> Path:
     """`path` as a Path, or InputError if it is no readable, non-empty file."""
     path = Path(path)

@@ -151,7 +151,7 @@ def write_maps_nifti(directory: str | os.PathLike, maps: Mapping[str, np.ndarray
         raise ValueError(f"T1 map of shape {shape} for images of shape {raw.image_shape}")
     n_slices = 1 if len(shape) == 2 else shape[0]
     affine = nifti_affine(raw.geometry, raw.image_shape, raw.fov, n_slices, raw.source or "raw data")
-    _make_directory(directory)
+    files.make_directory(directory, "the NIfTI directory")
     written = []
     for name, description in NIFTI_MAPS.items():
         if name not in maps:
@@ -199,19 +199,6 @@ def check_output(directory: str | os.PathLike, raw: RawData) -> None:
                          "choose another --nifti directory (its maps would replace or sit beside "
                          "them)")
     nifti_affine(raw.geometry, raw.image_shape, raw.fov, len(raw.slice_indices), raw.source or "raw data")
-
-
-def _make_directory(directory: Path) -> None:
-    if not directory.parent.is_dir():
-        raise InputError(f"{directory}: cannot create the NIfTI directory, {directory.parent} "
-                         "does not exist")
-    try:
-        directory.mkdir(exist_ok=True)
-    except OSError as error:
-        raise InputError(f"{directory}: cannot create the NIfTI directory "
-                         f"({files.first_line(error)})") from None
-    if not directory.is_dir():
-        raise InputError(f"{directory}: is not a directory")
 
 
 def read_nifti_map(path: str | os.PathLike) -> np.ndarray:
