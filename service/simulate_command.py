@@ -23,6 +23,7 @@ import resource
 import shutil
 import sys
 import time
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -258,12 +259,16 @@ class Workload:
     voxels: int
     readouts: int
     blocks: int
-    distinct_blocks: int = 0  #: 0 before the sequence is built (unknown)
+    distinct_blocks: int = 0
+    """Distinct blocks that occur more than once (their propagators are cached; a block used
+    once, e.g. each pulse of a variable flip-angle train, is integrated directly); 0 before
+    the sequence is built (unknown)."""
     spins: int = 1  #: isochromats per voxel
 
     @classmethod
     def of(cls, sequence, voxels: int, profile: SliceProfile | None) -> "Workload":
-        return cls(voxels, sequence.n_readouts, len(sequence.blocks), len(set(sequence.blocks)),
+        repeated = sum(1 for count in Counter(sequence.blocks).values() if count > 1)
+        return cls(voxels, sequence.n_readouts, len(sequence.blocks), repeated,
                    profile.size if profile is not None else 1)
 
     def memory(self, tile_voxels: int) -> int:
