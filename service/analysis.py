@@ -19,8 +19,9 @@ Measurement": closing 2×2, erosion 3×3):
 5. per tube: pixels, mean and standard deviation (N − 1) of T1 and T2 [s].
 
 Manual ROIs (an integer label image) replace steps 1–4. Tubes are matched to reference values
-by position (k-th tube ↔ k-th reference) or by value (assignment minimising the squared log
-ratios of T1 and T2). Pure computation; file handling lives in ``service.analyze_command``.
+by label (tube n ↔ the reference labelled n), by position (k-th tube ↔ k-th reference) or by
+value (assignment minimising the squared log ratios of T1 and T2). Pure computation; file
+handling lives in ``service.analyze_command``.
 
 Multi-slice maps (n_slices, ny, nx): every slice is segmented alone, then the tubes are numbered
 consistently through the stack (a tube is a connected region of the union of all slices' ROIs,
@@ -61,8 +62,8 @@ an edge; ``square`` (the thesis's full 3×3) also those touching it at a corner,
 single pixel of a 5-px-wide tube."""
 ALL_SLICES = "all"
 """The ``slice`` entry of a tube's statistics pooled over all slices."""
-MATCHING = ("auto", "position", "value")
-"""Reference matching: by position, by value, or ``auto`` (position if the counts agree)."""
+MATCHING = ("auto", "label", "position", "value")
+"""Reference matching: by label, by position, by value, or ``auto`` (:func:`matching_method`)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -277,15 +278,36 @@ def measure_tubes(labels: np.ndarray, t1: np.ndarray, t2: np.ndarray) -> list[Tu
 # --- references ------------------------------------------------------------------------------
 
 
-def match_references(tubes: list[Tube], references: list[Reference],
-                     method: str = "auto") -> dict[int, Reference]:
-    """Tube label → its reference. ``position``: k-th tube (by label) ↔ k-th reference;
-    ``value``: the assignment minimising Σ ln²(T1/T1_ref) + ln²(T2/T2_ref) over the measured
-    maps; ``auto``: position if there are as many tubes as references, else value."""
+def matching_method(tubes: list[Tube], references: list[Reference], method: str = "auto",
+                    manual: bool = False) -> str:
+    """The matching `method` resolves to: ``auto`` is ``label`` when the references' labels are
+    the tubes' labels (with `manual` ROIs, whose labels the user chose: when they contain every
+    tube's label), else ``position`` when there are as many tubes as references, else ``value``."""
     if method not in MATCHING:
         raise InputError(f"unknown matching {method!r} (known: {', '.join(MATCHING)})")
-    if method == "auto":
-        method = "position" if len(tubes) == len(references) else "value"
+    if method != "auto":
+        return method
+    tube_labels = {tube.label for tube in tubes}
+    reference_labels = {reference.label for reference in references}
+    if tube_labels == reference_labels or (manual and tube_labels <= reference_labels):
+        return "label"
+    return "position" if len(tubes) == len(references) else "value"
+
+
+def match_references(tubes: list[Tube], references: list[Reference],
+                     method: str = "auto", manual: bool = False) -> dict[int, Reference]:
+    """Tube label → its reference. ``label``: the reference of the same label (a tube without
+    one is unmatched); ``position``: k-th tube (by label) ↔ k-th reference; ``value``: the
+    assignment minimising Σ ln²(T1/T1_ref) + ln²(T2/T2_ref) over the measured maps; ``auto``:
+    :func:`matching_method`. Reference labels must be unique (InputError)."""
+    method = matching_method(tubes, references, method, manual)
+    labels = [reference.label for reference in references]
+    if len(set(labels)) != len(labels):
+        repeated = sorted({label for label in labels if labels.count(label) > 1})
+        raise InputError(f"reference label {repeated[0]} is given more than once")
+    if method == "label":
+        by_label = {reference.label: reference for reference in references}
+        return {tube.label: by_label[tube.label] for tube in tubes if tube.label in by_label}
     if method == "position":
         return {tube.label: reference for tube, reference in zip(tubes, references)}
     cost = np.zeros((len(tubes), len(references)))

@@ -20,8 +20,13 @@ REPORT_DIR (created if needed; every file written to a temporary name and rename
   comparison.png  measured (mean +- std) against reference (with --reference)
   analysis.json   settings, matching, ROI centroids
 
---reference: CSV with a header row and columns label,T1,T2 [s]; tubes are matched by position
-(k-th tube <-> k-th row), by value, or (auto) by position when the counts agree.
+--reference: CSV (UTF-8, comma, semicolon or tab) with a header row and columns label,T1,T2
+[s] ("T1 [ms]" converts); tubes are matched by label, by position (k-th tube <-> k-th row), by
+value, or (auto) by label when the CSV's labels are the tubes' (with --roi: hold the ROI
+labels), else by position when the counts agree, else by value.
+
+Before the work: no report file may be a directory or an input (maps, --roi, --reference); a
+report file of an earlier run that this run does not write (comparison.png) is removed.
 
 Example:
   blochmap analyze maps.h5 --reference phantom-ref.csv -o report/
@@ -30,8 +35,10 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import math
+import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,8 +46,10 @@ from pathlib import Path
 import numpy as np
 
 from blochmap.service import analysis, atomic, io
+from blochmap.service.io import files
 from blochmap.service.errors import InputError
-from blochmap.service.io.foreign_maps import read_any_maps, read_hdf5_labels
+from blochmap.service.io.foreign_maps import (SECONDS_LIMITS, check_seconds, read_any_maps,
+                                              read_hdf5_labels)
 
 
 
@@ -51,7 +60,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="report directory (created if needed)")
     parser.add_argument("--reference", help="CSV with columns label,T1,T2 [s]")
     parser.add_argument("--match", choices=analysis.MATCHING, default="auto",
-                        help="match tubes to references by position or value (default auto)")
+                        help="match tubes to references by label, position or value (default "
+                             "auto: label when the CSV's labels are the tubes', docs/analysis.md)")
     parser.add_argument("--roi", help="manual ROIs: integer label image (.npy, or HDF5 with /label)")
     group = parser.add_argument_group("automatic segmentation (docs/analysis.md)")
     group.add_argument("--t1-limits", nargs=2, type=float, metavar=("LOW", "HIGH"),
@@ -78,7 +88,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def read_roi(path: str, shape: tuple[int, ...]) -> np.ndarray:
     """Manual ROIs: an integer label image (0 background) of the maps' shape; for a stack of
     slices also one (ny, nx) image used in every slice."""
-    if Path(path).suffix == ".npy":
+    if Path(path).suffix.lower() == ".npy":
         labels = io.read_numpy(path, "a readable .npy array")
     else:
         labels = read_hdf5_labels(path)
@@ -93,35 +103,96 @@ def read_roi(path: str, shape: tuple[int, ...]) -> np.ndarray:
     return np.broadcast_to(labels, tuple(shape)).astype(np.int64)
 
 
-def read_reference(path: str) -> list[analysis.Reference]:
-    """References from a CSV with a header and columns label, T1, T2 [s] (any order/case)."""
+REFERENCE_UNITS = {"s": 1.0, "ms": 1e-3}
+"""Units a reference column may name in its header (``T1 [s]``, ``T2 (ms)``) → seconds."""
+DELIMITERS = (",", ";", "\t")
+"""Column separators of a reference CSV, told apart by the header line."""
+
+
+def _reference_text(path: str) -> str:
+    """The reference file as text: UTF-8 (a BOM, as Excel writes it, is dropped) or UTF-16
+    with a BOM; anything else is one InputError line."""
     try:
-        with open(path, newline="") as file:
-            lines = [line for line in file if line.strip() and not line.lstrip().startswith("#")]
+        data = Path(path).read_bytes()
     except OSError as error:
         raise InputError(f"{path}: cannot read the reference file ({error.strerror})") from None
-    reader = csv.reader(lines)
-    header = [name.strip().lower() for name in next(reader, [])]
+    try:
+        if data.startswith((b"\xff\xfe", b"\xfe\xff")):
+            return data.decode("utf-16")
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as error:
+        raise InputError(f"{path}: the reference file is not UTF-8 text (byte "
+                         f"0x{data[error.start]:02x} at position {error.start}); save it as "
+                         "CSV UTF-8") from None
+    if "\x00" in text:
+        raise InputError(f"{path}: the reference file is not a text CSV file (it holds NUL bytes)")
+    return text
+
+
+def _header_column(name: str, where: str) -> tuple[str, float]:
+    """(column name, scale to seconds) of a header cell: ``T1``, ``T1 [s]``, ``t2 (ms)`` …"""
+    name = name.strip().lower()
+    unit = 1.0
+    found = re.fullmatch(r"(.*?)\s*[\[(]\s*([^\])]*?)\s*[\])]", name)
+    if found and found.group(1) in ("t1", "t2"):
+        name = found.group(1)
+        if found.group(2) not in REFERENCE_UNITS:
+            raise InputError(f"{where}: the {name.upper()} column has unit {found.group(2)!r}; "
+                             "give s or ms")
+        unit = REFERENCE_UNITS[found.group(2)]
+    return name, unit
+
+
+def read_reference(path: str) -> list[analysis.Reference]:
+    """References from a CSV with a header and columns label, T1, T2 [s] (any order/case; a
+    unit ``[s]`` or ``[ms]`` after T1/T2 is honoured), separated by commas, semicolons or tabs
+    (the header line decides; with semicolons or tabs a decimal comma is accepted)."""
+    lines = [line for line in _reference_text(path).splitlines()
+             if line.strip() and not line.lstrip().startswith("#")]
+    if not lines:
+        raise InputError(f"{path}: the reference file is empty; it needs a header label,T1,T2 "
+                         "and one row per tube")
+    first = lines[0]
+    delimiter = next((mark for mark in DELIMITERS if mark in first), ",")
+    reader = csv.reader(lines, delimiter=delimiter)
+    columns = [_header_column(name, path) for name in next(reader, [])]
+    header = [name for name, _ in columns]
     missing = [name for name in ("label", "t1", "t2") if name not in header]
     if missing:
         raise InputError(f"{path}: the header must name the columns label,T1,T2 (missing "
-                         f"{', '.join(missing)})")
+                         f"{', '.join(missing)}; header {first.strip()!r}, separated by "
+                         "commas, semicolons or tabs)")
     positions = {name: header.index(name) for name in ("label", "t1", "t2")}
-    references = [_reference_row(row, positions, f"{path}: row {number}")
+    scales = {name: columns[positions[name]][1] for name in ("t1", "t2")}
+    references = [_reference_row(row, positions, scales, delimiter != ",", f"{path}: row {number}")
                   for number, row in enumerate(reader, start=2)]
     if not references:
         raise InputError(f"{path}: has no reference rows")
-    if max(reference.t1 for reference in references) > 100:
-        raise InputError(f"{path}: T1 values above 100 s look like milliseconds; give seconds")
+    labels = [reference.label for reference in references]
+    repeated = sorted({label for label in labels if labels.count(label) > 1})
+    if repeated:
+        raise InputError(f"{path}: label {repeated[0]} is given in more than one row; each "
+                         "reference tube needs its own label")
+    for name in ("T1", "T2"):
+        largest = max(getattr(reference, name.lower()) for reference in references)
+        if largest > SECONDS_LIMITS[name]:
+            raise InputError(f"{path}: a reference {name} of {largest:g} s looks like milliseconds "
+                             f"(above {SECONDS_LIMITS[name]:g} s); give seconds")
     return references
 
 
-def _reference_row(row: list[str], positions: dict, where: str) -> analysis.Reference:
+def _reference_row(row: list[str], positions: dict, scales: dict, decimal_comma: bool,
+                   where: str) -> analysis.Reference:
     if len(row) < len(positions) or len(row) <= max(positions.values()):
         raise InputError(f"{where}: expected columns label,T1,T2, got {','.join(row)!r}")
+
+    def number(text: str) -> float:
+        return float(text.replace(",", ".") if decimal_comma else text)
+
     try:
         label = int(row[positions["label"]])
-        t1, t2 = float(row[positions["t1"]]), float(row[positions["t2"]])
+        t1 = number(row[positions["t1"]]) * scales["t1"]
+        t2 = number(row[positions["t2"]]) * scales["t2"]
     except ValueError:
         raise InputError(f"{where}: label must be a whole number and T1, T2 numbers [s], got "
                          f"{','.join(row)!r}") from None
@@ -290,19 +361,44 @@ def _passing_pixels(images: dict, settings) -> int:
                for k in range(len(t1)))
 
 
+def _segment(images: dict, settings) -> np.ndarray:
+    segment = analysis.segment_tubes if images["T1"].ndim == 2 else analysis.segment_slices
+    return segment(images["T1"], images["T2"], images["M0"], settings)
+
+
+def _milliseconds_found(images: dict, settings) -> tuple[str, ...]:
+    """The maps ("T1", "T2" or both) with which the segmentation finds tubes once their
+    window is taken in milliseconds (empty if none): those maps are in milliseconds."""
+    if images["kind"] == "maps":  # blochmap's own maps are seconds
+        return ()
+    for names in (("T1",), ("T2",), ("T1", "T2")):
+        scaled = {f"{name.lower()}_limits": tuple(1000 * limit for limit in
+                                                  getattr(settings, f"{name.lower()}_limits"))
+                  for name in names}
+        try:
+            if _segment(images, dataclasses.replace(settings, **scaled)).any():
+                return names
+        except InputError:
+            continue
+    return ()
+
+
 def find_tubes(args, images: dict, settings) -> np.ndarray:
     """Label image of the tubes (a stack for multi-slice maps): manual ROIs or the automatic
     segmentation."""
     if args.roi:
         return read_roi(args.roi, images["T1"].shape)
     try:
-        if images["T1"].ndim == 2:
-            labels = analysis.segment_tubes(images["T1"], images["T2"], images["M0"], settings)
-        else:
-            labels = analysis.segment_slices(images["T1"], images["T2"], images["M0"], settings)
+        labels = _segment(images, settings)
     except InputError as error:
         raise InputError(f"{args.maps}: {error}") from None
     if not labels.any():
+        in_milliseconds = _milliseconds_found(images, settings)
+        if in_milliseconds:
+            names = " and ".join(in_milliseconds)
+            raise InputError(f"{args.maps}: the {names} values look like milliseconds: no tubes "
+                             f"lie within the {names} window in seconds, but tubes are found when "
+                             "it is taken in milliseconds; give seconds")
         smallest, largest = analysis.size_range(images["T1"].shape[-2:], settings)
         raise InputError(
             f"{args.maps}: no tubes found ({_passing_pixels(images, settings)} pixels pass T1 "
@@ -313,30 +409,85 @@ def find_tubes(args, images: dict, settings) -> np.ndarray:
     return labels
 
 
+def check_tube_seconds(images: dict, labels: np.ndarray, source: str, where: str) -> None:
+    """InputError when the tubes' T1 or T2 of maps of another tool look like milliseconds
+    (their median over all tube pixels exceeds :data:`SECONDS_LIMITS`), whatever the
+    background holds."""
+    if images["kind"] == "maps":
+        return
+    inside = np.asarray(labels) > 0
+    for name in ("T1", "T2"):
+        check_seconds(np.asarray(images[name])[inside], name,
+                      f"{source}: the {name} values {where}")
+
+
+REPORT_FILES = ("tubes.csv", "tubes.png", "comparison.png", "analysis.json")
+"""Every file analyze writes into REPORT_DIR (comparison.png only with --reference)."""
+
+
+def report_names(with_reference: bool) -> tuple[str, ...]:
+    """The report files this run writes."""
+    return tuple(name for name in REPORT_FILES if with_reference or name != "comparison.png")
+
+
+def check_report(report: Path, names: tuple[str, ...], inputs: list) -> None:
+    """Before the work: InputError unless REPORT_DIR is (or can become) a directory in which
+    none of the report files `names` is a directory or one of the `inputs` (maps and their
+    companions, --roi, --reference), which writing the report would replace."""
+    if report.exists() and not report.is_dir():
+        raise InputError(f"{report}: the report directory (-o) is a file")
+    if report.is_dir():
+        files.check_outputs({f"the report file {name}": report / name for name in names}, inputs)
+
+
+def stale_report_files(report: Path, names: tuple[str, ...]) -> list[Path]:
+    """Report files that an earlier analyze run left in `report` (its analysis.json is there)
+    and this run, writing `names`, does not write: they would describe other data."""
+    try:
+        earlier = json.loads((report / "analysis.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return []
+    if not (isinstance(earlier, dict) and "maps_kind" in earlier and "tubes" in earlier):
+        return []  # not written by analyze: leave the directory's files alone
+    return [report / name for name in REPORT_FILES
+            if name not in names and (report / name).is_file()]
+
+
 def run(args) -> int:
     settings = settings_from_args(args)
     references = read_reference(args.reference) if args.reference else None
     images = read_any_maps(args.maps)
+    report, names = Path(args.output), report_names(references is not None)
+    check_report(report, names, [args.maps, *images["sources"], args.roi, args.reference])
     labels = find_tubes(args, images, settings)
+    check_tube_seconds(images, labels, args.maps,
+                       f"in the ROIs of {args.roi}" if args.roi else "of the tubes")
     measurement = measure(labels, images)
     tubes = measurement.tubes
-    matches = analysis.match_references(tubes, references, args.match) if references else None
+    method = analysis.matching_method(tubes, references, args.match, bool(args.roi)) \
+        if references else None
+    matches = analysis.match_references(tubes, references, method) if references else None
     by_slice = measurement.per_slice is not None
     rows = (analysis.slice_table(measurement.per_slice, tubes, measurement.slice_names, matches)
             if by_slice else analysis.tube_table(tubes, matches))
-    report = Path(args.output)
     try:
         report.mkdir(parents=True, exist_ok=True)
     except OSError as error:
         raise InputError(f"{report}: cannot create the report directory ({error.strerror})") from None
+    for stale in stale_report_files(report, names):
+        stale.unlink()
+        print(f"removed {stale}: a report file of an earlier run, not of this one", file=sys.stderr)
     write_table(report / "tubes.csv", rows, references is not None, by_slice)
     write_roi_figure(report / "tubes.png", images, labels, measurement.per_slice or [tubes],
                      measurement.slice_names)
     if references is not None:
         write_comparison_figure(report / "comparison.png", analysis.tube_table(tubes, matches))
     summary = _summary(args, settings, measurement, matches, images["kind"])
+    summary.update(matched_by=method, files=list(names))
     with atomic.replacing(report / "analysis.json") as temporary, open(temporary, "w") as file:
         json.dump(summary, file, indent=2)
+    if method is not None:
+        print(f"references matched by {method}", file=sys.stderr)
     _log(rows, references is not None)
     slices = f" in {len(measurement.slice_names)} slices" if by_slice else ""
     print(f"wrote {report / 'tubes.csv'} ({len(tubes)} tubes{slices})", file=sys.stderr)

@@ -36,6 +36,7 @@ import time
 from blochmap.service import io
 from blochmap.service.errors import InputError
 from blochmap.service.flip_angles import DEFAULT_HOLD, fa_sine_angles
+from blochmap.service.io.foreign_maps import SECONDS_LIMITS
 from blochmap.service.phantom import (SIGNAL_PATHS, THESIS_T1, THESIS_T2, TRAJECTORIES, LinearB1,
                                       PhantomSpec, SequenceSpec, make_phantom, make_slices)
 
@@ -108,8 +109,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              help="window parameter of the sinc (0.46 Hamming)")
 
 
+def check_command_options(args) -> None:
+    """InputError for options that PhantomSpec does not see: --slices, --seed, and --t1/--t2
+    that look like milliseconds (above :data:`SECONDS_LIMITS`, as analyze refuses them)."""
+    if args.slices < 1:
+        raise InputError(f"--slices must be at least 1, got {args.slices}")
+    if args.seed < 0:
+        raise InputError(f"--seed must be a whole number >= 0, got {args.seed}")
+    for option, name in (("--t1", "T1"), ("--t2", "T2")):
+        values = getattr(args, name.lower())
+        if values and max(values) > SECONDS_LIMITS[name]:
+            raise InputError(f"{option} {max(values):g} looks like milliseconds (a {name} above "
+                             f"{SECONDS_LIMITS[name]:g} s is not physical); give seconds")
+
+
 def spec_from_args(args) -> PhantomSpec:
     """The PhantomSpec of the command-line options (degrees → rad here); InputError if bad."""
+    check_command_options(args)
     if args.fa is not None and not math.isfinite(args.fa):
         raise InputError(f"--fa must be a finite flip angle in degrees, got {args.fa}")
     given = {"tr": args.tr, "te": args.te, "rf_duration": args.rf_duration, "bwtp": args.bwtp,

@@ -6,7 +6,8 @@ unknown, e.g. maps written by an older blochmap), failed ones with their reason.
 {"inbox", "counts": {state: n}, "pending": [names], "processing": [...], "done": [...],
 "failed": [...], "reasons": {name: line}, "jobs": {name: {"attempts", "started", "output"}},
 "results": {done name: {"output": maps file or null, "converged": true, false or null}}}.
-Reads only; changes nothing.
+Reads only; changes nothing. A folder without the watcher's state folder INBOX/.blochmap (never
+served by `blochmap watch`) is refused in one line, with --json too.
 
 Example:
   blochmap status /srv/blochmap/inbox --json
@@ -15,8 +16,10 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
-from blochmap.service.watch import queue_status
+from blochmap.service.errors import InputError
+from blochmap.service.watch import STATE_DIR, queue_status
 
 STATES = ("pending", "processing", "done", "failed")
 CONVERGENCE = {True: "converged", False: "NOT CONVERGED", None: ""}
@@ -53,8 +56,19 @@ def text(status: dict) -> str:
     return "\n".join(lines)
 
 
+def check_inbox(inbox: str) -> None:
+    """InputError unless `inbox` is a folder that `blochmap watch` has served: the watcher
+    creates its state folder INBOX/.blochmap when it starts, so without one every file would be
+    listed as pending of a queue that does not exist."""
+    folder = Path(inbox)
+    if folder.is_dir() and not (folder / STATE_DIR).is_dir():
+        raise InputError(f"{folder}: is not a watched inbox (no state folder {STATE_DIR}/; "
+                         "`blochmap watch` creates it when it starts serving the folder)")
+
+
 def run(args) -> int:
-    """Print the queue."""
+    """Print the queue (InputError for a folder that is no watched inbox)."""
+    check_inbox(args.inbox)
     status = queue_status(args.inbox)
     print(json.dumps(status, indent=1) if args.json else text(status))
     return 0

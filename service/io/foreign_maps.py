@@ -38,8 +38,13 @@ NIFTI_SUFFIXES = (".nii.gz", ".nii")
 CFL_SUFFIXES = (".cfl", ".hdr")
 TIME_UNITS = {"s": 1.0, "ms": 1e-3, "": 1.0}
 """Scale to seconds of a foreign HDF5 dataset's ``units`` attribute ("" = none: seconds)."""
-MILLISECONDS_T1 = 100.0
-"""A foreign T1 map whose median positive value exceeds this [s] is refused as milliseconds."""
+SECONDS_LIMITS = {"T1": 100.0, "T2": 10.0}
+"""Largest T1 and T2 [s] taken as seconds: no tissue or phantom tube comes near them (free
+water: T1 ≈ 3–4 s, T2 ≈ 2–3 s), while a map in milliseconds exceeds them in every tube. A
+foreign T1 map whose median positive value exceeds its limit is refused as milliseconds, as
+are tubes (analyze: median over their pixels) and references whose values do."""
+AFFINE_TOLERANCE = 1e-3
+"""NIfTI companions must share T1's affine to this fraction of T1's smallest voxel edge."""
 BART_DIMS, BART_SLICE_DIM = 16, 13
 """BART's number of dimensions and SLICE_DIM (``misc/mri.h``)."""
 LABEL_NAMES = ("label", "roi")
@@ -51,19 +56,21 @@ ACCEPTED = ("HDF5 maps (/T1, /T2 [s], optional /M0), NIfTI maps (T1.nii.gz or <s
 def read_any_maps(path: str | os.PathLike) -> dict[str, Any]:
     """Maps for the tube analysis: ``{"T1", "T2": [s], "M0": array or None, "label": int array
     or None, "kind": "maps" | "truth" | "hdf5" | "nifti" | "cfl", "slice_indices": tuple or
-    None}``; all images share one shape, (ny, nx) or (n_slices, ny, nx). ``slice_indices``
-    are the acquisitions' slice numbers when a blochmap maps file records them."""
+    None, "sources": paths}``; all images share one shape, (ny, nx) or (n_slices, ny, nx).
+    ``slice_indices`` are the acquisitions' slice numbers when a blochmap maps file records
+    them; ``sources`` are the files read (the T1 path and its companions)."""
     path = Path(path)
     if _suffix(path, NIFTI_SUFFIXES):
-        images, kind = _companion_maps(path, NIFTI_SUFFIXES, nifti.read_nifti_map), "nifti"
+        images, kind = _companion_maps(path, NIFTI_SUFFIXES, _read_nifti_map), "nifti"
     elif _is_cfl(path):
         images, kind = _companion_maps(path, CFL_SUFFIXES, _read_bart_map), "cfl"
     else:
         images, kind = _hdf5_maps(path)
+    sources = images.pop("sources", (path,))
     images = _checked(images, path)
-    if kind != "maps":
-        _check_seconds(images["T1"], path)
-    return {**images, "kind": kind}
+    if kind != "maps":  # T2 only over the tubes (analyze): a noisy background may pass 10 s
+        check_seconds(images["T1"], "T1", f"{path}: T1 values")
+    return {**images, "kind": kind, "sources": sources}
 
 
 # --- HDF5 --------------------------------------------------------------------------------------
@@ -132,27 +139,58 @@ def _is_cfl(path: Path) -> bool:
 
 
 def _companion_maps(path: Path, suffixes: tuple[str, ...], reader) -> dict[str, Any]:
-    """T1 at `path`, T2 (required) and M0 (optional) beside it: ``…T1`` → ``…T2``, ``…M0``."""
+    """T1 at `path`, T2 (required) and M0 (optional) beside it: ``…T1`` → ``…T2``, ``…M0``
+    (suffix as written, then each of `suffixes` in lower and upper case). `reader` gives
+    (map, grid): companions whose grid differs from T1's are refused (:func:`_same_grid`)."""
     suffix = _suffix(path, suffixes) or ""
+    written = path.name[len(path.name) - len(suffix):]
     stem = path.name[: len(path.name) - len(suffix)]
     prefix, marker = stem[:-2], stem[-2:]
     if marker.upper() != "T1" or (prefix and not prefix.endswith("_")):
         raise InputError(f"{path}: name the T1 map T1{suffix} or <stem>_T1{suffix}; T2 (and M0) "
                          "are found beside it by replacing T1 with T2 (M0)")
-    images = {"T1": reader(path)}
+    t1, grid = reader(path)
+    images, sources = {"T1": t1}, [path]
+    endings = list(dict.fromkeys([written, *suffixes, *(ending.upper() for ending in suffixes)]))
     for name in ("T2", "M0"):
         wanted = prefix + (name if marker == "T1" else name.lower())
-        candidates = [path.with_name(wanted + ending) for ending in (suffix, *suffixes)]
+        candidates = [path.with_name(wanted + ending) for ending in endings]
         found = next((candidate for candidate in candidates if candidate.exists()), None)
         if found is None and name == "T2":
-            raise InputError(f"{path}: the T2 map {path.with_name(wanted + suffix)} beside it "
+            raise InputError(f"{path}: the T2 map {path.with_name(wanted + written)} beside it "
                              "does not exist")
-        images[name] = None if found is None else reader(found)
-    return {**images, "label": None}
+        if found is None:
+            images[name] = None
+            continue
+        images[name], found_grid = reader(found)
+        _same_grid(found, found_grid, path, grid)
+        sources.append(found)
+    return {**images, "label": None, "sources": tuple(sources)}
 
 
-def _read_bart_map(path: Path) -> np.ndarray:
-    """A BART map (x, y, 1, …, [slices in dim 13], …) in our layout (n_slices, ny, nx)."""
+def _read_nifti_map(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    return nifti.read_nifti_map(path, with_affine=True)
+
+
+def _same_grid(path: Path, affine: np.ndarray | None, t1_path: Path,
+               t1_affine: np.ndarray | None) -> None:
+    """InputError unless the companion at `path` lies on T1's voxel grid: their affines (voxel →
+    scanner [mm]; None for BART, which has none) agree to :data:`AFFINE_TOLERANCE` of T1's
+    smallest voxel edge. Maps stored in another orientation (a flipped axis, swapped axes) or
+    shifted are refused, not resampled: analyze pairs the maps voxel by voxel."""
+    if affine is None or t1_affine is None:
+        return
+    edge = float(np.min(np.linalg.norm(t1_affine[:3, :3], axis=0)))
+    difference = float(np.abs(np.asarray(affine) - np.asarray(t1_affine)).max())
+    if not difference <= AFFINE_TOLERANCE * max(edge, 1e-9):
+        raise InputError(f"{path}: its affine differs from that of {t1_path} (by up to "
+                         f"{difference:.3g} mm: another orientation, voxel size or position), so "
+                         "its voxels are not T1's; resample it onto the T1 map's grid first")
+
+
+def _read_bart_map(path: Path) -> tuple[np.ndarray, None]:
+    """A BART map (x, y, 1, …, [slices in dim 13], …) in our layout (n_slices, ny, nx); BART
+    files carry no geometry (grid None)."""
     array = read_cfl(path)
     if array.ndim > BART_DIMS:
         raise InputError(f"{path}: has {array.ndim} dimensions, BART has at most {BART_DIMS}")
@@ -162,7 +200,7 @@ def _read_bart_map(path: Path) -> np.ndarray:
         raise InputError(f"{path}: a BART map has dimensions (x, y, 1, ...) with slices in "
                          f"dimension {BART_SLICE_DIM}; size {shape[extra[0]]} in dimension {extra[0]}")
     volume = array.reshape((shape[0], shape[1], shape[BART_SLICE_DIM]), order="F")
-    return np.transpose(volume, (2, 1, 0))
+    return np.transpose(volume, (2, 1, 0)), None
 
 
 # --- checks ----------------------------------------------------------------------------------
@@ -201,8 +239,12 @@ def _checked(images: dict[str, Any], path: Path) -> dict[str, Any]:
     return checked
 
 
-def _check_seconds(t1: np.ndarray, path: Path) -> None:
-    positive = t1[np.isfinite(t1) & (t1 > 0)]
-    if positive.size and np.median(positive) > MILLISECONDS_T1:
-        raise InputError(f"{path}: T1 values (median {np.median(positive):.4g}) look like "
-                         "milliseconds; give seconds")
+def check_seconds(values: np.ndarray, name: str, what: str) -> None:
+    """InputError when the median of the finite positive `values` of map `name` ("T1", "T2")
+    exceeds :data:`SECONDS_LIMITS`: milliseconds; `what` names them in the message."""
+    values = np.asarray(values)
+    positive = values[np.isfinite(values) & (values > 0)]
+    if positive.size and np.median(positive) > SECONDS_LIMITS[name]:
+        raise InputError(f"{what} (median {np.median(positive):.4g}) look like milliseconds "
+                         f"(a {name} above {SECONDS_LIMITS[name]:g} s is not physical); "
+                         "give seconds")

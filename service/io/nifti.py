@@ -201,18 +201,27 @@ def check_output(directory: str | os.PathLike, raw: RawData) -> None:
     nifti_affine(raw.geometry, raw.image_shape, raw.fov, len(raw.slice_indices), raw.source or "raw data")
 
 
-def read_nifti_map(path: str | os.PathLike) -> np.ndarray:
+def read_nifti_map(path: str | os.PathLike, with_affine: bool = False):
     """One NIfTI map in our layout: (n_slices, ny, nx), or (ny, nx) for a single slice
     (``map[k, iy, ix] = data[ix, iy, k]``; scaling slope and intercept applied). The voxel
-    order is taken as stored; the affine is not used."""
+    order is taken as stored; with ``with_affine`` also the image's affine (voxel → scanner
+    [mm], nibabel's choice of sform or qform) as ``(map, affine)``, so that callers can check
+    that maps share one grid. Voxels must be numbers (not RGB or other records)."""
     path = files.existing_file(path)
     try:
         image = nibabel.load(path)
         if not isinstance(image, (nibabel.Nifti1Image, nibabel.Nifti2Image)):
             raise InputError(f"{path}: is not a NIfTI image ({type(image).__name__})")
-        complex_data = np.dtype(image.get_data_dtype()).kind == "c"
+        dtype = np.dtype(image.get_data_dtype())
+        if dtype.fields is not None or dtype.kind not in "biufc":
+            found = "RGB" if dtype.names and set(dtype.names) <= set("RGBA") else str(dtype)
+            raise InputError(f"{path}: holds {found} voxels; a map must hold one real number "
+                             "per voxel")
+        complex_data = dtype.kind == "c"
         volume = np.asarray(image.dataobj) if complex_data else image.get_fdata(dtype=np.float64)
-    except (nibabel.filebasedimages.ImageFileError, OSError, EOFError, ValueError, zlib.error) as error:
+        affine = np.array(image.affine, dtype=float)
+    except (nibabel.filebasedimages.ImageFileError, OSError, EOFError, ValueError, TypeError,
+            zlib.error) as error:
         raise InputError(f"{path}: is not a readable NIfTI image ({files.first_line(error)})") from None
     while volume.ndim > 3 and volume.shape[-1] == 1:
         volume = volume[..., 0]
@@ -222,4 +231,6 @@ def read_nifti_map(path: str | os.PathLike) -> np.ndarray:
         raise InputError(f"{path}: a NIfTI map must be a 2D or 3D volume (x, y, slice), "
                          f"got shape {volume.shape}")
     stack = np.transpose(volume, (2, 1, 0))
-    return stack[0] if stack.shape[0] == 1 else stack
+    stack = stack[0] if stack.shape[0] == 1 else stack
+    return (stack, affine) if with_affine else stack
+

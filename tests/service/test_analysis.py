@@ -368,3 +368,184 @@ def test_bad_map_files_are_one_line_errors_naming_them(tmp_path, capsys):
     assert len(errors) == len(bad)
     for line, (name, reason) in zip(errors, bad.items()):
         assert line.startswith(f"blochmap: error: {tmp_path / name}") and reason in line, line
+
+
+# --- units, grids, reference pairing, the report directory ---------------------------------------
+
+
+def _write_plain(path, **datasets):
+    import h5py
+
+    with h5py.File(path, "w") as file:
+        for name, (values, unit) in datasets.items():
+            file[name] = values
+            if unit:
+                file[name].attrs["units"] = unit
+
+
+def _one_error(capsys) -> str:
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("blochmap: error:"), lines
+    return lines[0]
+
+
+def test_milliseconds_are_refused_whatever_the_background(tmp_path, capsys):
+    """T1 in ms beside a small positive background (median over all pixels far below 100), and
+    T2 in ms beside a T1 in seconds (units="ms" on /T1 only): refused, with --roi and without."""
+    maps, label = synthetic_maps()
+    np.save(tmp_path / "roi.npy", label)
+    background = np.random.default_rng(0).uniform(1, 50, label.shape)
+    t1_ms = np.where(label == 0, background, 1000 * maps["T1"])
+    assert np.median(t1_ms[t1_ms > 0]) < 100
+    _write_plain(tmp_path / "t1ms.h5", T1=(t1_ms, ""), T2=(maps["T2"], ""), M0=(maps["M0"], ""))
+    _write_plain(tmp_path / "t2ms.h5", T1=(1000 * maps["T1"], "ms"), T2=(1000 * maps["T2"], ""))
+    for name, map_name in (("t1ms.h5", "T1"), ("t2ms.h5", "T2")):
+        for roi in ([], ["--roi", str(tmp_path / "roi.npy")]):
+            assert main(["analyze", str(tmp_path / name), *roi, "-o", str(tmp_path / "r")]) == 2
+            line = _one_error(capsys)
+            assert map_name in line and "milliseconds" in line, line
+    assert not (tmp_path / "r").exists()
+    _write_reference(tmp_path / "ref.csv")
+    text = (tmp_path / "ref.csv").read_text().splitlines()
+    (tmp_path / "ref-t2ms.csv").write_text("\n".join(
+        [text[0]] + [f"{a},{b},{1000 * float(c):g}" for a, b, c in (row.split(",") for row in text[1:])]))
+    with pytest.raises(InputError, match="T2 of 226 s looks like milliseconds"):
+        read_reference(str(tmp_path / "ref-t2ms.csv"))
+
+
+def _nifti(path, stack, affine):
+    import nibabel
+
+    nibabel.save(nibabel.Nifti1Image(np.transpose(stack, (2, 1, 0)).astype(np.float32), affine), path)
+
+
+def test_nifti_companions_on_another_grid_are_refused(tmp_path, capsys):
+    """A T2 stored x-flipped with an affine that says so holds the same anatomy, but not voxel
+    by voxel: refused, naming both files; the same affine (or upper-case names) is accepted."""
+    maps, _ = _two_slices()
+    affine = np.diag([2.0, 2.0, 5.0, 1.0])
+    flipped = affine.copy()
+    flipped[0, 0], flipped[0, 3] = -2.0, 63 * 2.0
+    _nifti(tmp_path / "T1.nii.gz", maps["T1"], affine)
+    _nifti(tmp_path / "T2.nii.gz", maps["T2"][:, :, ::-1], flipped)
+    assert main(["analyze", str(tmp_path / "T1.nii.gz"), "-o", str(tmp_path / "r")]) == 2
+    line = _one_error(capsys)
+    assert f"{tmp_path / 'T2.nii.gz'}: its affine differs from that of {tmp_path / 'T1.nii.gz'}" in line
+    _nifti(tmp_path / "A_T1.NII.GZ", maps["T1"], affine)
+    _nifti(tmp_path / "A_T2.NII.GZ", maps["T2"], affine)
+    images = read_any_maps(tmp_path / "A_T1.NII.GZ")
+    np.testing.assert_allclose(images["T2"], maps["T2"], rtol=1e-6)
+
+
+def test_rgb_nifti_is_one_line(tmp_path, capsys):
+    import nibabel
+
+    rgb = np.zeros((8, 8, 1), dtype=[("R", "u1"), ("G", "u1"), ("B", "u1")])
+    nibabel.save(nibabel.Nifti1Image(rgb, np.eye(4)), tmp_path / "T1.nii.gz")
+    _nifti(tmp_path / "T2.nii.gz", np.ones((1, 8, 8)), np.eye(4))
+    assert main(["analyze", str(tmp_path / "T1.nii.gz"), "-o", str(tmp_path / "r")]) == 2
+    assert "holds RGB voxels" in _one_error(capsys)
+
+
+@pytest.mark.skipif(not TRUTH.exists(), reason="shared example data not available")
+def test_references_are_paired_by_label(tmp_path, capsys):
+    """Rows in another order, or ROI labels that are not 1…n: paired by the label column; a
+    duplicate label is refused; labels that are not the tubes' fall back to position."""
+    truth = io.read_truth(TRUTH)
+    _write_reference(tmp_path / "reversed.csv", order=range(8, -1, -1))
+    assert main(["analyze", str(TRUTH), "-o", str(tmp_path / "a"), "--reference",
+                 str(tmp_path / "reversed.csv")]) == 0
+    assert "matched by label" in capsys.readouterr().err
+    _, rows = _read_csv(tmp_path / "a" / "tubes.csv")
+    assert all(abs(float(row["T1_rel_error"])) < 1e-6 for row in rows)
+    names = {1: 3, 2: 10, 3: 200, 4: 7, 5: 8, 6: 9, 7: 50, 8: 51, 9: 52}
+    np.save(tmp_path / "gaps.npy", np.vectorize(lambda k: names.get(k, 0))(truth.label))
+    (tmp_path / "gaps.csv").write_text("label,T1,T2\n" + "".join(
+        f"{names[k]},{THESIS_T1[k - 1]},{THESIS_T2[k - 1]}\n" for k in range(1, 10)))
+    assert main(["analyze", str(TRUTH), "--roi", str(tmp_path / "gaps.npy"), "-o", str(tmp_path / "b"),
+                 "--reference", str(tmp_path / "gaps.csv")]) == 0
+    _, rows = _read_csv(tmp_path / "b" / "tubes.csv")
+    assert len(rows) == 9 and all(abs(float(row["T2_rel_error"])) < 1e-6 for row in rows)
+    (tmp_path / "other.csv").write_text("label,T1,T2\n" + "".join(
+        f"{10 + k},{THESIS_T1[k]},{THESIS_T2[k]}\n" for k in range(9)))
+    assert main(["analyze", str(TRUTH), "-o", str(tmp_path / "c"), "--reference",
+                 str(tmp_path / "other.csv")]) == 0
+    assert "matched by position" in capsys.readouterr().err
+    (tmp_path / "dup.csv").write_text("label,T1,T2\n1,0.8,0.05\n1,1.1,0.06\n")
+    assert main(["analyze", str(TRUTH), "-o", str(tmp_path / "d"), "--reference",
+                 str(tmp_path / "dup.csv")]) == 2
+    assert "label 1 is given in more than one row" in _one_error(capsys)
+
+
+def test_reference_files_of_excel_and_friends(tmp_path):
+    """UTF-8 with BOM, UTF-16, semicolons with decimal commas, tabs, units in the header are
+    read; latin-1 and binary files are one-line errors."""
+    expected = [analysis.Reference(1, 0.819, 0.054), analysis.Reference(2, 1.131, 0.063)]
+    path = tmp_path / "ref.csv"
+    readable = {"utf-8-sig": "label,T1,T2\n1,0.819,0.054\n2,1.131,0.063\n",
+                "utf-16": "label,T1,T2\r\n1,0.819,0.054\r\n2,1.131,0.063\r\n",
+                "utf-8": "label;T1;T2\n1;0,819;0,054\n2;1,131;0,063\n"}
+    for encoding, text in readable.items():
+        path.write_text(text, encoding=encoding)
+        assert read_reference(str(path)) == expected, encoding
+    for text in ("label\tT1\tT2\n1\t0.819\t0.054\n2\t1.131\t0.063\n",
+                 "label,T1 [s],T2 (ms)\n1,0.819,54\n2,1.131,63\n"):
+        path.write_text(text)
+        assert read_reference(str(path)) == pytest.approx(expected), text
+    path.write_text("# Röhrchen\nlabel,T1,T2\n1,0.8,0.05\n", encoding="latin-1")
+    with pytest.raises(InputError, match="not UTF-8 text .*save it as CSV UTF-8"):
+        read_reference(str(path))
+    path.write_bytes(b"label,T1,T2\n\x00\x01\x02")
+    with pytest.raises(InputError, match="not a text CSV"):
+        read_reference(str(path))
+    path.write_text("label,T1 [min],T2\n1,0.8,0.05\n")
+    with pytest.raises(InputError, match="unit 'min'"):
+        read_reference(str(path))
+
+
+def test_report_never_replaces_an_input_and_is_checked_first(tmp_path, capsys):
+    """--reference REPORT/tubes.csv, or a directory where tubes.png goes: refused before
+    anything is written."""
+    maps, label = synthetic_maps()
+    _write_maps(tmp_path / "maps.h5", maps["T1"], maps["T2"], maps["M0"])
+    (tmp_path / "report").mkdir()
+    _write_reference(tmp_path / "report" / "tubes.csv")
+    before = (tmp_path / "report" / "tubes.csv").read_bytes()
+    assert main(["analyze", str(tmp_path / "maps.h5"), "-o", str(tmp_path / "report"),
+                 "--reference", str(tmp_path / "report" / "tubes.csv")]) == 2
+    assert "would replace the input" in _one_error(capsys)
+    assert (tmp_path / "report" / "tubes.csv").read_bytes() == before
+    np.save(tmp_path / "report" / "analysis.json", label)  # an ROI image of an odd name
+    (tmp_path / "report" / "analysis.json.npy").rename(tmp_path / "report" / "analysis.json")
+    (tmp_path / "report" / "tubes.csv").unlink()
+    assert main(["analyze", str(tmp_path / "maps.h5"), "-o", str(tmp_path / "report"),
+                 "--roi", str(tmp_path / "report" / "analysis.json")]) == 2
+    assert "would replace the input" in _one_error(capsys)
+    (tmp_path / "busy" / "tubes.png").mkdir(parents=True)
+    assert main(["analyze", str(tmp_path / "maps.h5"), "-o", str(tmp_path / "busy")]) == 2
+    assert "tubes.png names a directory" in _one_error(capsys)
+    assert os.listdir(tmp_path / "busy") == ["tubes.png"]
+
+
+def test_a_rerun_removes_the_earlier_runs_comparison(tmp_path, capsys):
+    maps, _ = synthetic_maps()
+    _write_maps(tmp_path / "maps.h5", maps["T1"], maps["T2"], maps["M0"])
+    _write_reference(tmp_path / "ref.csv")
+    report = tmp_path / "report"
+    assert main(["analyze", str(tmp_path / "maps.h5"), "-o", str(report), "--reference",
+                 str(tmp_path / "ref.csv")]) == 0
+    (report / "notes.png").write_bytes(b"mine")
+    assert main(["analyze", str(tmp_path / "maps.h5"), "-o", str(report)]) == 0
+    assert f"removed {report / 'comparison.png'}" in capsys.readouterr().err
+    assert sorted(os.listdir(report)) == ["analysis.json", "notes.png", "tubes.csv", "tubes.png"]
+
+
+def test_upper_case_roi_suffix(tmp_path):
+    maps, label = synthetic_maps()
+    _write_maps(tmp_path / "maps.h5", maps["T1"], maps["T2"], maps["M0"])
+    np.save(tmp_path / "lab.npy", label)
+    (tmp_path / "lab.npy").rename(tmp_path / "LAB.NPY")
+    assert main(["analyze", str(tmp_path / "maps.h5"), "--roi", str(tmp_path / "LAB.NPY"),
+                 "-o", str(tmp_path / "r")]) == 0
+    _, rows = _read_csv(tmp_path / "r" / "tubes.csv")
+    assert [int(row["pixels"]) for row in rows] == [int((label == k).sum()) for k in range(1, 10)]

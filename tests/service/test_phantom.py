@@ -389,3 +389,16 @@ def test_command_fa_sine(tmp_path, capsys):
         assert main(["phantom", "-o", str(base), "--repetitions", "10", f"--fa-sine={option}"]) == 2
         errors = capsys.readouterr().err.strip().splitlines()
         assert len(errors) == 1 and errors[0].startswith("blochmap: error: --fa-sine") and words in errors[0]
+
+
+@pytest.mark.parametrize("options, words", [
+    (["--slices", "0"], "--slices must be at least 1"), (["--slices", "-1"], "--slices must be at least 1"),
+    (["--seed", "-1"], "--seed must be a whole number >= 0"),
+    (["--t1", "800,1200", "--t2", "0.05,0.1"], "--t1 1200 looks like milliseconds"),
+    (["--t1", "0.8,1.2", "--t2", "50,100"], "--t2 100 looks like milliseconds")])
+def test_command_refuses_bad_counts_seeds_and_milliseconds(tmp_path, capsys, options, words):
+    base = tmp_path / "tubes"
+    assert main(["phantom", "-o", str(base), "--size", "16", "--repetitions", "10", *options]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("blochmap: error:") and words in lines[0]
+    assert not list(tmp_path.iterdir())
