@@ -136,7 +136,9 @@ def add_profile_arguments(parser: argparse.ArgumentParser) -> None:
                          help="isochromats across the slice (flip angle from the pulse profile) "
                               "(default %(default)s)")
     profile.add_argument("--slice-thickness", type=float, default=0.005, metavar="M",
-                         help="nominal slice thickness [m] (isochromats span ±thickness) "
+                         help="nominal slice thickness [m] (isochromats span ±thickness; "
+                              "the profile depends on z/thickness only, so this labels the "
+                              "positions recorded and does not change the signals) "
                               "(default %(default)s)")
     profile.add_argument("--kss", type=float, default=None,
                          help="constant slice-profile flip-angle factor k_ss instead of --spins "
