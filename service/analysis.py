@@ -289,8 +289,15 @@ def matching_method(tubes: list[Tube], references: list[Reference], method: str 
         return method
     tube_labels = {tube.label for tube in tubes}
     reference_labels = {reference.label for reference in references}
-    if tube_labels == reference_labels or (manual and tube_labels <= reference_labels):
+    if manual and tube_labels <= reference_labels:
         return "label"
+    if tube_labels == reference_labels:
+        in_order = [reference.label for reference in references] == sorted(tube_labels)
+        if in_order or len(tubes) != len(references):
+            return "label"
+        raise InputError("the reference labels are the tubes' labels, but the rows are in "
+                         "another order: give --match label (pair by label) or --match "
+                         "position (the k-th row with the k-th tube)")
     return "position" if len(tubes) == len(references) else "value"
 
 
@@ -307,7 +314,11 @@ def match_references(tubes: list[Tube], references: list[Reference],
         raise InputError(f"reference label {repeated[0]} is given more than once")
     if method == "label":
         by_label = {reference.label: reference for reference in references}
-        return {tube.label: by_label[tube.label] for tube in tubes if tube.label in by_label}
+        matched = {tube.label: by_label[tube.label] for tube in tubes if tube.label in by_label}
+        if not matched:
+            raise InputError(f"--match label: no reference label ({', '.join(map(str, sorted(by_label)))}) "
+                             f"is a tube's label ({', '.join(str(tube.label) for tube in tubes)})")
+        return matched
     if method == "position":
         return {tube.label: reference for tube, reference in zip(tubes, references)}
     cost = np.zeros((len(tubes), len(references)))

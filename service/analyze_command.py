@@ -63,6 +63,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="match tubes to references by label, position or value (default "
                              "auto: label when the CSV's labels are the tubes', docs/analysis.md)")
     parser.add_argument("--roi", help="manual ROIs: integer label image (.npy, or HDF5 with /label)")
+    parser.add_argument("--units", choices=UNITS, default="auto",
+                        help="T1/T2 of maps blochmap did not write: auto (seconds; refused when "
+                             "they look like milliseconds), s (taken as seconds unchecked) or ms "
+                             "(converted) (default auto)")
     group = parser.add_argument_group("automatic segmentation (docs/analysis.md)")
     group.add_argument("--t1-limits", nargs=2, type=float, metavar=("LOW", "HIGH"),
                        default=analysis.DEFAULT_T1_LIMITS, help="T1 window [s] (default %(default)s)")
@@ -393,12 +397,12 @@ def find_tubes(args, images: dict, settings) -> np.ndarray:
     except InputError as error:
         raise InputError(f"{args.maps}: {error}") from None
     if not labels.any():
-        in_milliseconds = _milliseconds_found(images, settings)
+        in_milliseconds = _milliseconds_found(images, settings) if args.units == "auto" else ()
         if in_milliseconds:
             names = " and ".join(in_milliseconds)
             raise InputError(f"{args.maps}: the {names} values look like milliseconds: no tubes "
                              f"lie within the {names} window in seconds, but tubes are found when "
-                             "it is taken in milliseconds; give seconds")
+                             "it is taken in milliseconds; give seconds or --units ms")
         smallest, largest = analysis.size_range(images["T1"].shape[-2:], settings)
         raise InputError(
             f"{args.maps}: no tubes found ({_passing_pixels(images, settings)} pixels pass T1 "
@@ -421,6 +425,8 @@ def check_tube_seconds(images: dict, labels: np.ndarray, source: str, where: str
                       f"{source}: the {name} values {where}")
 
 
+UNITS = ("auto", "s", "ms")
+"""--units: how the T1/T2 of another tool's maps are taken (blochmap's own are seconds)."""
 REPORT_FILES = ("tubes.csv", "tubes.png", "comparison.png", "analysis.json")
 """Every file analyze writes into REPORT_DIR (comparison.png only with --reference)."""
 
@@ -449,19 +455,21 @@ def stale_report_files(report: Path, names: tuple[str, ...]) -> list[Path]:
         return []
     if not (isinstance(earlier, dict) and "maps_kind" in earlier and "tubes" in earlier):
         return []  # not written by analyze: leave the directory's files alone
+    written = earlier.get("files", REPORT_FILES)  # the files it lists (older reports: all)
     return [report / name for name in REPORT_FILES
-            if name not in names and (report / name).is_file()]
+            if name in written and name not in names and (report / name).is_file()]
 
 
 def run(args) -> int:
     settings = settings_from_args(args)
     references = read_reference(args.reference) if args.reference else None
-    images = read_any_maps(args.maps)
+    images = read_any_maps(args.maps, args.units)
     report, names = Path(args.output), report_names(references is not None)
     check_report(report, names, [args.maps, *images["sources"], args.roi, args.reference])
     labels = find_tubes(args, images, settings)
-    check_tube_seconds(images, labels, args.maps,
-                       f"in the ROIs of {args.roi}" if args.roi else "of the tubes")
+    if args.units == "auto":
+        check_tube_seconds(images, labels, args.maps,
+                           f"in the ROIs of {args.roi}" if args.roi else "of the tubes")
     measurement = measure(labels, images)
     tubes = measurement.tubes
     method = analysis.matching_method(tubes, references, args.match, bool(args.roi)) \
@@ -474,9 +482,7 @@ def run(args) -> int:
         report.mkdir(parents=True, exist_ok=True)
     except OSError as error:
         raise InputError(f"{report}: cannot create the report directory ({error.strerror})") from None
-    for stale in stale_report_files(report, names):
-        stale.unlink()
-        print(f"removed {stale}: a report file of an earlier run, not of this one", file=sys.stderr)
+    stale = stale_report_files(report, names)  # read before this run's analysis.json replaces it
     write_table(report / "tubes.csv", rows, references is not None, by_slice)
     write_roi_figure(report / "tubes.png", images, labels, measurement.per_slice or [tubes],
                      measurement.slice_names)
@@ -486,6 +492,9 @@ def run(args) -> int:
     summary.update(matched_by=method, files=list(names))
     with atomic.replacing(report / "analysis.json") as temporary, open(temporary, "w") as file:
         json.dump(summary, file, indent=2)
+    for path in stale:  # once the new report is complete: a failed run leaves the old one whole
+        path.unlink(missing_ok=True)
+        print(f"removed {path}: a report file of an earlier run, not of this one", file=sys.stderr)
     if method is not None:
         print(f"references matched by {method}", file=sys.stderr)
     _log(rows, references is not None)

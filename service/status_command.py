@@ -58,10 +58,11 @@ def text(status: dict) -> str:
 
 def check_inbox(inbox: str) -> None:
     """InputError unless `inbox` is a folder that `blochmap watch` has served: the watcher
-    creates its state folder INBOX/.blochmap when it starts, so without one every file would be
-    listed as pending of a queue that does not exist."""
+    creates its state folders (.blochmap, processing, done, failed) when it starts, so without
+    any of them every file would be listed as pending of a queue that does not exist."""
     folder = Path(inbox)
-    if folder.is_dir() and not (folder / STATE_DIR).is_dir():
+    served = any((folder / name).is_dir() for name in (STATE_DIR, "processing", "done", "failed"))
+    if folder.is_dir() and not served:
         raise InputError(f"{folder}: is not a watched inbox (no state folder {STATE_DIR}/; "
                          "`blochmap watch` creates it when it starts serving the folder)")
 

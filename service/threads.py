@@ -28,9 +28,9 @@ def local_ranks(environ) -> int:
     return 1
 
 
-RANKS = ("PMI_RANK", "OMPI_COMM_WORLD_RANK", "PMIX_RANK")
+RANKS = ("PMI_RANK", "OMPI_COMM_WORLD_RANK", "PMIX_RANK", "MV2_COMM_WORLD_RANK")
 """Launcher variables that hold this process's rank in an MPI job (MPICH/Hydra and Slurm's
---mpi=pmi2, Open MPI, PMIx).  Slurm's own SLURM_PROCID is not one: ``srun -n 4 blochmap
+--mpi=pmi2, Open MPI, PMIx, MVAPICH2).  Slurm's own SLURM_PROCID is not one: ``srun -n 4 blochmap
 simulate … -o out_$SLURM_PROCID.h5`` runs four independent jobs."""
 
 

@@ -53,12 +53,14 @@ ACCEPTED = ("HDF5 maps (/T1, /T2 [s], optional /M0), NIfTI maps (T1.nii.gz or <s
             "with T2 beside it) or BART maps (T1.cfl/.hdr or <stem>_T1.cfl/.hdr with T2 beside it)")
 
 
-def read_any_maps(path: str | os.PathLike) -> dict[str, Any]:
+def read_any_maps(path: str | os.PathLike, units: str = "auto") -> dict[str, Any]:
     """Maps for the tube analysis: ``{"T1", "T2": [s], "M0": array or None, "label": int array
     or None, "kind": "maps" | "truth" | "hdf5" | "nifti" | "cfl", "slice_indices": tuple or
     None, "sources": paths}``; all images share one shape, (ny, nx) or (n_slices, ny, nx).
     ``slice_indices`` are the acquisitions' slice numbers when a blochmap maps file records
-    them; ``sources`` are the files read (the T1 path and its companions)."""
+    them; ``sources`` are the files read (the T1 path and its companions).  ``units``: "auto"
+    refuses another tool's T1 map whose median looks like milliseconds, "s" takes the values as
+    seconds unchecked, "ms" converts another tool's T1 and T2 from milliseconds."""
     path = Path(path)
     if _suffix(path, NIFTI_SUFFIXES):
         images, kind = _companion_maps(path, NIFTI_SUFFIXES, _read_nifti_map), "nifti"
@@ -68,7 +70,9 @@ def read_any_maps(path: str | os.PathLike) -> dict[str, Any]:
         images, kind = _hdf5_maps(path)
     sources = images.pop("sources", (path,))
     images = _checked(images, path)
-    if kind != "maps":  # T2 only over the tubes (analyze): a noisy background may pass 10 s
+    if kind != "maps" and units == "ms":
+        images = {**images, "T1": images["T1"] / 1000.0, "T2": images["T2"] / 1000.0}
+    elif kind != "maps" and units == "auto":  # T2 only over the tubes: a background may pass 10 s
         check_seconds(images["T1"], "T1", f"{path}: T1 values")
     return {**images, "kind": kind, "sources": sources}
 
@@ -247,4 +251,4 @@ def check_seconds(values: np.ndarray, name: str, what: str) -> None:
     if positive.size and np.median(positive) > SECONDS_LIMITS[name]:
         raise InputError(f"{what} (median {np.median(positive):.4g}) look like milliseconds "
                          f"(a {name} above {SECONDS_LIMITS[name]:g} s is not physical); "
-                         "give seconds")
+                         "give seconds, or --units ms to convert (--units s to keep them)")

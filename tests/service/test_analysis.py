@@ -449,12 +449,16 @@ def test_rgb_nifti_is_one_line(tmp_path, capsys):
 
 @pytest.mark.skipif(not TRUTH.exists(), reason="shared example data not available")
 def test_references_are_paired_by_label(tmp_path, capsys):
-    """Rows in another order, or ROI labels that are not 1…n: paired by the label column; a
-    duplicate label is refused; labels that are not the tubes' fall back to position."""
+    """Rows in another order: auto refuses (label and position disagree), --match label pairs by
+    the label column; ROI labels that are not 1…n: paired by label; a duplicate label is
+    refused; labels that are not the tubes' fall back to position."""
     truth = io.read_truth(TRUTH)
     _write_reference(tmp_path / "reversed.csv", order=range(8, -1, -1))
     assert main(["analyze", str(TRUTH), "-o", str(tmp_path / "a"), "--reference",
-                 str(tmp_path / "reversed.csv")]) == 0
+                 str(tmp_path / "reversed.csv")]) == 2
+    assert "give --match label (pair by label) or --match position" in _one_error(capsys)
+    assert main(["analyze", str(TRUTH), "-o", str(tmp_path / "a"), "--reference",
+                 str(tmp_path / "reversed.csv"), "--match", "label"]) == 0
     assert "matched by label" in capsys.readouterr().err
     _, rows = _read_csv(tmp_path / "a" / "tubes.csv")
     assert all(abs(float(row["T1_rel_error"])) < 1e-6 for row in rows)
@@ -549,3 +553,43 @@ def test_upper_case_roi_suffix(tmp_path):
                  "-o", str(tmp_path / "r")]) == 0
     _, rows = _read_csv(tmp_path / "r" / "tubes.csv")
     assert [int(row["pixels"]) for row in rows] == [int((label == k).sum()) for k in range(1, 10)]
+
+
+def test_auto_matching_refuses_rows_out_of_label_order_and_label_needs_a_common_label():
+    """A CSV written to the earlier rule (row k for tube k) with other numbers was paired by
+    label silently (−44 %, −76 %); --match label without a common label gave all-NaN errors."""
+    tubes = [analysis.Tube(k, 10, 1.0 + k, 0.0, 0.1 * k, 0.0, (0.0, 0.0)) for k in (1, 2, 3)]
+    in_order = [analysis.Reference(k, 1.0 + k, 0.1 * k) for k in (1, 2, 3)]
+    reversed_rows = in_order[::-1]
+    assert analysis.matching_method(tubes, in_order) == "label"
+    with pytest.raises(InputError) as excinfo:
+        analysis.matching_method(tubes, reversed_rows)
+    assert "--match label" in str(excinfo.value) and "--match position" in str(excinfo.value)
+    assert analysis.match_references(tubes, reversed_rows, "label")[1] == in_order[0]
+    with pytest.raises(InputError) as excinfo:
+        analysis.match_references(tubes, [analysis.Reference(10 + k, 1.0, 0.1) for k in (1, 2, 3)],
+                                  "label")
+    assert "no reference label" in str(excinfo.value)
+
+
+def test_units_option_keeps_or_converts_another_tools_times(tmp_path):
+    """A seconds map whose tubes sit at a fit's 20 s T2 cap was refused as milliseconds with
+    no way round; --units s keeps it, --units ms converts."""
+    import h5py
+
+    t1 = np.full((16, 16), 1.2)
+    t2 = np.full((16, 16), 20.0)
+    with h5py.File(tmp_path / "maps.h5", "w") as file:
+        file["T1"], file["T2"] = t1, t2
+    assert read_any_maps(tmp_path / "maps.h5", "s")["T2"].max() == 20.0
+    converted = read_any_maps(tmp_path / "maps.h5", "ms")
+    np.testing.assert_allclose(converted["T1"], 1.2e-3)
+    np.testing.assert_allclose(converted["T2"], 2e-2)
+
+
+def test_status_takes_an_inbox_whose_state_folder_was_removed(tmp_path, capsys):
+    """An inbox with done/ and failed/ but no .blochmap (a clean-up of dot-folders) was refused
+    as never served."""
+    (tmp_path / "done").mkdir()
+    (tmp_path / "done" / "scan.h5").write_bytes(b"x")
+    assert main(["status", str(tmp_path)]) == 0
