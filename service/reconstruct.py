@@ -233,18 +233,36 @@ def _problem(setup, frames, image_shape, support, config, data_scale, rng, bloch
 
 GROWING_RANK = 1.2
 """A step whose temporal subspace holds this many times the curves of the finished steps'
-inner iterations on average (what the ETA's pooled cost per iteration reflects) makes the ETA
-a lower bound: an inner iteration costs more with more curves (docs/reconstruction.md, "Where the
-ETA is not within 25 %")."""
+inner iterations on average marks the ETA "may be low": it costs the steps to come at the next
+step's subspace (:func:`rank_scale`), and a growing subspace may grow further
+(docs/reconstruction.md, "Where the ETA is not within 25 %")."""
+
+
+RANK_COST_EXPONENT = 1.3
+"""An inner iteration in a K-curve subspace costs about K^1.3 (the subspace convolution, its
+dominant part, measured December 21: K 6 → 7 → 13 → 24 took ×1.22, ×2.78, ×6.3 on a 150-pixel
+box with 6 coils, ×1.19, ×3.2, ×5.3 on a 26-pixel box with 4)."""
+
+
+def rank_scale(history: list, next_rank: int | None) -> float:
+    """Cost of an inner iteration in the next step's subspace (``next_rank`` curves) over the
+    pooled cost of the finished steps of ``history`` ((rank, iterations) per step), by
+    :data:`RANK_COST_EXPONENT`; 1 without a subspace on either side."""
+    ranked = [(r, n) for r, n in history if r]
+    iterations = sum(n for _, n in ranked)
+    if not next_rank or not iterations or len(ranked) != len(history):
+        return 1.0
+    pooled = sum(n * r ** RANK_COST_EXPONENT for r, n in ranked) / iterations
+    return next_rank ** RANK_COST_EXPONENT / pooled
 
 
 def eta_caveat(history: list, next_rank: int | None = None) -> str:
     """'' or why the ETA after the last of ``history`` ((subspace rank or None for the exact
-    normal, inner iterations) per finished step) is a lower bound, given ``next_rank``, the
-    subspace rank of the step to come (None: the exact normal): this or the next step's
-    subspace holds :data:`GROWING_RANK` times the iteration-weighted mean rank of all finished
-    steps, or the inner solver left the subspace for the exact normal in this step or leaves
-    it in the next."""
+    normal, inner iterations) per finished step) may be off, given ``next_rank``, the subspace
+    rank of the step to come (None: the exact normal): a lower bound when the inner solver left
+    the subspace for the exact normal in this step or leaves it in the next; "may be low" when
+    this or the next step's subspace holds :data:`GROWING_RANK` times the iteration-weighted
+    mean rank of all finished steps (it may grow further)."""
     rank, _ = history[-1]
     ranked = [(r, n) for r, n in history if r]
     if rank is None:
@@ -259,8 +277,8 @@ def eta_caveat(history: list, next_rank: int | None = None) -> str:
     mean = sum(r * n for r, n in ranked) / iterations if iterations else rank
     grown, which = max((rank, "this"), (next_rank, "the next"))
     if grown >= GROWING_RANK * mean:
-        return (f" (a lower bound: the subspace has {grown} curves in {which} step against "
-                f"{mean:.0f} on average so far, and an iteration costs more with more curves)")
+        return (f" (may be low: the subspace has {grown} curves in {which} step against "
+                f"{mean:.0f} on average so far, and may grow further)")
     return ""
 
 
@@ -268,10 +286,13 @@ class Progress:
     """The log line of every Gauss–Newton step (irgnm's ``callback`` :meth:`finished` and
     ``on_linearized`` :meth:`linearized`): residual, α, inner iterations, elapsed, ETA.
 
+    The ETA's cost per inner iteration is that of the next step's subspace
+    (:func:`rank_scale`: K^1.3 against the finished steps').
+
     With CG in a temporal subspace a step's line waits for the next step's linearization,
-    whose normal operator tells the next step's subspace: when this or the next step's subspace
-    has grown past what the finished steps cost per iteration reflects, the line gives the ETA
-    as a lower bound and says why (:func:`eta_caveat`).  Elapsed and ETA stay those at the
+    whose normal operator tells the next step's subspace, whose cost the ETA then uses; when
+    the subspace is still growing, or the solver leaves it, the line says why the ETA may be low
+    (:func:`eta_caveat`).  Elapsed and ETA stay those at the
     end of the step; :meth:`flush` writes a line still waiting (a run that stopped)."""
 
     def __init__(self, log, settings: IrgnmSettings, start: float, problem: MobaProblem):
@@ -297,7 +318,7 @@ class Progress:
         if step.step + 1 >= settings.steps:
             self._write(head, eta, "")
         elif settings.inner_solver == "cg" and rank:
-            self._waiting = (head, eta)  # until the next step's subspace is known
+            self._waiting = head  # until the next step's subspace is known
         else:
             self._write(head, eta, eta_caveat(self.history, rank))
 
@@ -311,15 +332,16 @@ class Progress:
             self._release(self.history[-1][0])  # no next step: as if it kept the subspace
 
     def _release(self, next_rank) -> None:
-        (head, eta), self._waiting = self._waiting, None
+        head, self._waiting = self._waiting, None
+        eta = remaining_seconds(self.done, self.settings, rank_scale(self.history, next_rank))
         self._write(head, eta, eta_caveat(self.history, next_rank))
 
     def _write(self, head: str, eta: float, caveat: str) -> None:
         eta_text = f"{eta:.0f}" if eta >= 10 else f"{eta:.1f}"
-        self.log(f"{head}, ETA {'> ' if caveat else ''}{eta_text} s{caveat}")
+        self.log(f"{head}, ETA {'> ' if 'lower bound' in caveat else ''}{eta_text} s{caveat}")
 
 
-def remaining_seconds(done: list, settings: IrgnmSettings) -> float:
+def remaining_seconds(done: list, settings: IrgnmSettings, scale: float = 1.0) -> float:
     """Estimated seconds of the Gauss–Newton steps still to come, from the finished ones
     (``done``, their StepReports).  A step costs its linearization (the Bloch simulation, about
     the same every step: the mean so far) and its inner solve, c + b·n for n inner iterations:
@@ -329,13 +351,14 @@ def remaining_seconds(done: list, settings: IrgnmSettings) -> float:
     may stop earlier).  A least-squares fit of c and b to the steps' totals, the rule before,
     put b 20–40 % low over steps 1–2 (the set-up's jitter over a 10-iteration difference);
     elapsed time shared over the planned counts said 77 s at step 2 of a run with 23 s to go
-    (docs/reconstruction.md)."""
+    (docs/reconstruction.md).  ``scale`` multiplies b for the steps to come: the next step's
+    subspace against the finished ones' (:func:`rank_scale`)."""
     linearize = float(np.mean([report.timings.get("linearize", 0.0) for report in done]))
     counts = np.array([report.inner_iterations for report in done], float)
     inner = np.array([report.seconds - report.timings.get("linearize", 0.0) for report in done])
     looping = np.array([report.timings.get("iterations", total)  # untimed: all of it
                         for report, total in zip(done, inner)])
-    per_iteration = looping.sum() / max(counts.sum(), 1.0)
+    per_iteration = scale * looping.sum() / max(counts.sum(), 1.0)
     fixed = max(float(np.mean(inner - looping)), 0.0)
     to_come = range(done[-1].step + 1, settings.steps)
     return float(sum(linearize + fixed + per_iteration * settings.inner(k) for k in to_come))

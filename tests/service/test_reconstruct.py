@@ -220,9 +220,11 @@ def test_the_eta_is_a_lower_bound_while_the_subspace_grows():
                                      {"linearize": 0.1, "iterations": 0.3}))
     assert len(lines) == len(ranks)
     bounds = ["ETA > " in line for line in lines]
-    # step 2 (next: 13 against 6), step 3 (13 ≥ 1.2 × 10), step 6 (next: the exact normal),
-    # step 7 (this step left the subspace); not step 4 (13 < 1.2 × 11.1)
-    assert bounds == [False, True, True, False, False, True, True, False], lines
+    low = ["may be low" in line for line in lines]
+    # lower bounds: step 6 (next: the exact normal), step 7 (this step left the subspace);
+    # may be low: step 2 (next: 13 against 6), step 3 (13 ≥ 1.2 × 10); not step 4 (13 < 1.2 × 11.1)
+    assert bounds == [False, False, False, False, False, True, True, False], lines
+    assert low == [False, True, True, False, False, False, False, False], lines
     assert "13 curves in the next step against 6 on average" in lines[1]
     assert "13 curves in this step against 10 on average" in lines[2]
     assert "leaves the temporal subspace" in lines[5] and "left the temporal" in lines[6]
@@ -251,3 +253,17 @@ def test_a_waiting_progress_line_is_written_when_the_run_stops():
     progress.flush()
     progress.flush()
     assert len(lines) == 1 and "step 1/5" in lines[0] and "ETA " in lines[0]
+
+
+def test_the_eta_costs_the_next_steps_iterations_at_its_subspace():
+    """rank_scale: the pooled cost per inner iteration of the finished steps, taken to the next
+    step's subspace by K^1.3 (the thesis protocol at 192² went 6 → 7 curves after step 2, and
+    its step-2 ETA was 24–35 % low)."""
+    from blochmap.service.reconstruct import RANK_COST_EXPONENT, rank_scale
+
+    assert rank_scale([(6, 10), (6, 20)], 7) == pytest.approx((7 / 6) ** RANK_COST_EXPONENT)
+    mixed = rank_scale([(6, 10), (12, 30)], 12)
+    assert mixed == pytest.approx(12 ** 1.3 / ((10 * 6 ** 1.3 + 30 * 12 ** 1.3) / 40))
+    assert rank_scale([(6, 10), (6, 20)], None) == 1.0  # the exact normal next: a caveat
+    assert rank_scale([(None, 10), (6, 20)], 6) == 1.0  # an exact-normal step in the pool
+    assert rank_scale([(6, 10)], 6) == pytest.approx(1.0)
