@@ -235,12 +235,12 @@ GROWING_RANK = 1.2
 """A step whose temporal subspace holds this many times the curves of the finished steps'
 inner iterations on average marks the ETA "may be low": it costs the steps to come at the next
 step's subspace (:func:`rank_scale`), and a growing subspace may grow further
-(docs/reconstruction.md, "Where the ETA is not within 25 %")."""
+(docs/reconstruction.md, "The next step's subspace in the cost per iteration")."""
 
 
 RANK_COST_EXPONENT = 1.3
 """An inner iteration in a K-curve subspace costs about K^1.3 (the subspace convolution, its
-dominant part, measured December 21: K 6 → 7 → 13 → 24 took ×1.22, ×2.78, ×6.3 on a 150-pixel
+dominant part, measured December 22: K 6 → 7 → 13 → 24 took ×1.22, ×2.78, ×6.3 on a 150-pixel
 box with 6 coils, ×1.19, ×3.2, ×5.3 on a 26-pixel box with 4)."""
 
 
