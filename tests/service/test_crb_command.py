@@ -13,17 +13,9 @@ from blochmap.solver.parameters import Tissue
 from blochmap.solver.pulses import PulseShape
 from blochmap.solver.simulate import simulate
 
-SEQUENCE_TOML = """
-[sequence]
-type = "ir-bssfp"
-tr = 0.0045
-te = 0.00225
-flip_angle_deg = 45
-repetitions = 200
-rf_duration = 0.0009
-bwtp = 3.5
-shape = "sinc"
-"""
+from helpers.sequence_files import ir_bssfp_toml
+
+SEQUENCE_TOML = ir_bssfp_toml(200)
 TUBES = ["--t1", "0.8,1.4", "--t2", "0.05,0.2"]
 BUILT_IN = ["--seq", "ir-bssfp", "--hard-pulses", "--repetitions", "300", "--fa", "45"]
 

@@ -10,6 +10,8 @@ from blochmap.solver.protocols import ir_bssfp
 from blochmap.solver.pulses import PulseShape
 from blochmap.solver.simulate import simulate
 
+from helpers.sequence_files import ir_bssfp_toml
+
 OPTIONS = ["--seq", "ir-bssfp", "--tr", "0.0045", "--te", "0.00225", "--fa", "45",
            "--rf-duration", "0.001", "--bwtp", "4", "--repetitions", "20"]
 
@@ -58,16 +60,7 @@ def test_bad_values_are_one_line(tmp_path, capsys, option, words):
 
 # --- what a campaign found (December 2026): outputs, sizes, values, sequence files, help -----
 
-SEQUENCE_TOML = """
-[sequence]
-type = "ir-bssfp"
-tr = 0.0045
-te = 0.00225
-flip_angle_deg = 45
-repetitions = 10
-rf_duration = 0.0009
-bwtp = 3.5
-"""
+SEQUENCE_TOML = ir_bssfp_toml(10)
 
 
 def _one_line(capsys) -> str:

@@ -574,6 +574,12 @@ def test_a_bad_protocol_in_a_sidecar_fails_its_job_only(inbox, sidecar, message)
     ("[reconstruct]\ncoils_file = 'c.h5'\n", "unknown option(s) coils_file"),
     ("[reconstruct]\nb1_file = 'missing.h5'\n", "is not an existing file"),
     ("[watch]\nnifti = 'yes'\n", "nifti must be true or false"),
+    # [job] is a sidecar's table: in --config it was ignored silently
+    ("[job]\ntimeout = 'abc'\nfoo = 1\n", "[job] is the table of a sidecar"),
+    ("[job]\ntimeout = 5\n", "ranks and nifti go into [watch]"),
+    ("[watch]\n[job]\nranks = 2\n", "[job] is the table of a sidecar"),
+    ("watch = 3\n", "[watch] must be a table"),  # a TypeError traceback before
+    ("reconstruct = 3\n", "[reconstruct] must be a table"),
 ])
 def test_watch_refuses_to_start_with_a_bad_protocol_or_b1_file(tmp_path, capsys, config, message):
     (tmp_path / "c.toml").write_text(config)
@@ -582,27 +588,6 @@ def test_watch_refuses_to_start_with_a_bad_protocol_or_b1_file(tmp_path, capsys,
     error = capsys.readouterr().err
     assert error.count("\n") == 1 and message in error and "c.toml" in error
     assert not (tmp_path / "in").exists()  # refused before anything was created
-
-
-@pytest.mark.parametrize("config", [
-    "[job]\ntimeout = 'abc'\nfoo = 1\n", "[job]\ntimeout = 5\n", "[watch]\n[job]\nranks = 2\n"])
-def test_a_job_table_in_the_watch_config_stops_the_start(tmp_path, capsys, config):
-    """[job] is a sidecar's table; in --config it would be ignored, so it is refused."""
-    (tmp_path / "c.toml").write_text(config)
-    assert main(["watch", str(tmp_path / "in"), "--out", str(tmp_path / "out"),
-                 "--config", str(tmp_path / "c.toml")]) == 2
-    error = capsys.readouterr().err
-    assert error.count("\n") == 1 and "c.toml: [job] is the table of a sidecar" in error
-    assert "go into [watch]" in error and not (tmp_path / "in").exists()
-
-
-@pytest.mark.parametrize("config", ["watch = 3\n", "reconstruct = 3\n"])
-def test_a_config_table_that_is_not_a_table_stops_the_start(tmp_path, capsys, config):
-    (tmp_path / "c.toml").write_text(config)
-    assert main(["watch", str(tmp_path / "in"), "--out", str(tmp_path / "out"),
-                 "--config", str(tmp_path / "c.toml")]) == 2
-    error = capsys.readouterr().err
-    assert error.count("\n") == 1 and "must be a table" in error
 
 
 def watch_args(*argv: str):
