@@ -6,6 +6,14 @@ OpenBLAS's idle threads spin: measured on 2 cores, 2 ranks, thesis protocol at 1
 iteration took as long on 2 ranks as on 1 (0.13 s).  :func:`share_cores` gives each rank
 cores / (ranks on this node) threads, unless the user set a thread count.  It must run before
 numpy (OpenBLAS) is first imported, hence at the top of :mod:`blochmap.service.cli`.
+
+Without a launcher the libraries keep one thread per core, but OpenBLAS's idle threads go to
+sleep at once instead of spinning for 2^28 clock cycles (≈ 0.1 s) after every threaded BLAS
+call (:data:`IDLE_TIMEOUT`): the spinning took the core that finufft's OpenMP threads wanted.
+Measured on 2 cores, `blochmap reconstruct` of the 32² multi-inversion phantom (300 TRs,
+4 coils), three interleaved runs each: 11.8–12.4 s (17–18 s of CPU) with the spinning,
+10.4–10.7 s (11.8–12.2 s of CPU) without; at 192² (thesis protocol) 220 s either way, but 411
+against 230 s of CPU — a core freed for whatever else the machine runs.
 """
 from __future__ import annotations
 
@@ -17,6 +25,10 @@ LOCAL_RANKS = ("MPI_LOCALNRANKS", "OMPI_COMM_WORLD_LOCAL_SIZE", "MV2_COMM_WORLD_
                "SLURM_NTASKS_PER_NODE")
 #: thread counts of the numerical libraries (OpenMP: finufft; OpenBLAS/MKL: numpy, scipy)
 THREADS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+IDLE_TIMEOUT = ("OPENBLAS_THREAD_TIMEOUT", "4")
+"""OpenBLAS's idle threads spin 2^N clock cycles before they sleep (N clamped to 4…30, 28 by
+default, OpenBLAS's blas_server.c); 4 sends them to sleep at once.  A value the user set is
+kept."""
 
 
 def local_ranks(environ) -> int:
@@ -44,8 +56,10 @@ def job_rank(environ) -> int:
 
 
 def share_cores(environ=os.environ, cores: int | None = None) -> int:
-    """Set each library's thread count to cores / local ranks where the user did not; returns
-    the threads per rank (the cores when not launched by MPI: nothing is set then)."""
+    """Set each library's thread count to cores / local ranks where the user did not, and
+    OpenBLAS's idle threads to sleep at once (:data:`IDLE_TIMEOUT`); returns the threads per
+    rank (the cores when not launched by MPI: no thread count is set then)."""
+    environ.setdefault(*IDLE_TIMEOUT)
     cores = cores or os.cpu_count() or 1
     ranks = local_ranks(environ)
     threads = max(1, cores // ranks)

@@ -1,5 +1,5 @@
 """Threads per MPI rank (service/threads.py)."""
-from blochmap.service.threads import THREADS, local_ranks, share_cores
+from blochmap.service.threads import IDLE_TIMEOUT, THREADS, local_ranks, share_cores
 
 
 def test_two_local_ranks_on_two_cores_get_one_thread_each():
@@ -14,10 +14,16 @@ def test_a_thread_count_the_user_chose_is_kept():
     assert environ["OMP_NUM_THREADS"] == "3" and environ["OPENBLAS_NUM_THREADS"] == "4"
 
 
-def test_without_a_launcher_nothing_is_set():
+def test_without_a_launcher_only_the_idle_spinning_is_stopped():
     environ = {}
     assert share_cores(environ, cores=8) == 8
-    assert environ == {}
+    assert environ == {"OPENBLAS_THREAD_TIMEOUT": "4"}
+
+
+def test_an_idle_timeout_the_user_chose_is_kept():
+    environ = {IDLE_TIMEOUT[0]: "20"}
+    share_cores(environ, cores=2)
+    assert environ[IDLE_TIMEOUT[0]] == "20"
 
 
 def test_slurm_task_counts_and_garbage():
