@@ -94,8 +94,9 @@ class FrameSensitivities:
         return np.einsum("pfv,pv->fv", self.sensitivity, direction)
 
     def vjp(self, residual: np.ndarray) -> np.ndarray:
-        """Σ_f conj(∂s_f/∂p) · r_f for r of shape (F, V) → (n_params, V)."""
-        return np.einsum("pfv,fv->pv", self.sensitivity.conj(), residual)
+        """Σ_f conj(∂s_f/∂p) · r_f for r of shape (F, V) → (n_params, V), as conj(Σ_f ∂s_f/∂p ·
+        conj(r_f)): the same bits without a conjugated copy of all P sensitivities."""
+        return np.einsum("pfv,fv->pv", self.sensitivity, np.conj(residual)).conj()
 
     def column_norms(self, weights: np.ndarray) -> np.ndarray:
         """sqrt(Σ_v w_v Σ_f |∂s_f(v)/∂p|²) per parameter (automatic scaling); w: (V,) >= 0."""
