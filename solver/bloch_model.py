@@ -77,9 +77,9 @@ def simulate_frames(setup: BlochSetup, r1, r2, b1):
     """Frame signals (F, V) and sensitivities (n_params, F, V) for voxels with these values."""
     tissue = Tissue(r1=r1, r2=r2, m0=1.0, b1=b1, off_resonance=0.0)
     result = simulate(setup.sequence, tissue, profile=setup.profile,
-                      integrator=BlockIntegrator(setup.rtol, setup.atol))
-    signal = setup.binning @ result.signal.T
-    sensitivity = np.stack([setup.binning @ result.sensitivity[p].T for p in setup.parameters])
+                      integrator=BlockIntegrator(setup.rtol, setup.atol), binning=setup.binning)
+    signal = np.ascontiguousarray(result.signal.T)
+    sensitivity = np.stack([result.sensitivity[p].T for p in setup.parameters])
     return signal, sensitivity
 
 

@@ -168,7 +168,7 @@ class PointwiseDerivative:
         dtype = np.result_type(signal, m0, np.complex64)  # complex64 stays single
         self.image = np.zeros((signal.shape[0], *self.support.shape), dtype)
         self.image[:, self.support] = m0 * signal
-        self._conjugates = None  # conj of coils, image, signal, M0: on the first Dᴴ
+        self._conjugates = None  # conj of coils, signal, M0: on the first Dᴴ
 
     def images(self, direction, dm0, dcoils) -> np.ndarray:
         """D: ODE directions (P, V), dM0 (V) and coil images (C, ny, nx) → (F, C, ny, nx)."""
@@ -182,15 +182,16 @@ class PointwiseDerivative:
 
     def adjoint(self, g: np.ndarray) -> tuple:
         """Dᴴ: coil images (F, C, ny, nx) → (ODE gradients (P, V), M0 gradient (V), coil
-        gradient (C, ny, nx)).  One product buffer serves both coil sums; the conjugates are
-        formed once (20–27 % faster at 32² and 192² boxes, the same values)."""
+        gradient (C, ny, nx)).  One product buffer serves both coil sums, and the conjugates of
+        the coils, signals and M0 are formed once; the image's is not kept (F × ny × nx of the
+        whole image where D spans all frames: +350 MB per rank at 192²).  20–27 % faster on
+        the subspace boxes of 32² and 192² images, the same values."""
         if self._conjugates is None:
-            self._conjugates = tuple(np.conj(a) for a in (self.coils, self.image, self.signal,
-                                                          self.m0))
-        coils, image, signal, m0 = self._conjugates
+            self._conjugates = tuple(np.conj(a) for a in (self.coils, self.signal, self.m0))
+        coils, signal, m0 = self._conjugates
         product = coils[None] * g
         residual = product.sum(axis=1).reshape(len(g), -1)[:, self.pixels]
-        np.multiply(image[:, None], g, out=product)
+        np.multiply(np.conj(self.image)[:, None], g, out=product)
         coil_gradient = product.sum(axis=0)
         m0_gradient = np.sum(signal * residual, axis=0)
         return self.products.vjp(m0 * residual), m0_gradient, coil_gradient

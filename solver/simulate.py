@@ -11,6 +11,10 @@ Two paths that agree to integration accuracy:
 Without off-resonance and with every pulse along ±x the reuse path keeps only the (y, z) plane
 of every group (docs/physics.md, "The (y, z) plane form").  :func:`simulate` returns the whole
 result; :func:`simulate_tiles` yields it tile by tile in one reused buffer (bounded memory).
+With a ``binning`` matrix B (F, n_readouts) :func:`simulate` returns the frames Σ_n B[f, n]·S_n
+instead of the readouts, summed while the readouts are recorded: the reconstruction's Bloch
+model never holds all readouts of all voxels (4·V·n complex values: 663 MB for the thesis
+protocol's 9239 voxels × 1122 TRs, against 33 MB of frames).
 
 Signals are Mx + i·My; sensitivities are derivatives of the complex signal with respect to R1
 [s], R2 [s], M0 and B1, stacked in :class:`blochmap.solver.parameters.Param` order.
@@ -46,22 +50,29 @@ class SimulationResult:
 
 def simulate(sequence: Sequence, tissue: Tissue, path: str = "reuse",
              profile: SliceProfile | None = None, integrator: BlockIntegrator | None = None,
-             tile_size: int = DEFAULT_TILE, progress=None) -> SimulationResult:
+             tile_size: int = DEFAULT_TILE, progress=None,
+             binning: np.ndarray | None = None) -> SimulationResult:
     """Simulate ``sequence`` for every voxel of ``tissue``.
 
     ``profile`` averages isochromats with scaled flip angles (slice profile, or the constant
     k_ss); the B1 sensitivity is with respect to the voxel's B1 (chain rule through the scales).
     ``progress(done, total)`` is called after every tile.  Where every M0 is 1 the signal is
-    the same array as the M0 sensitivity (dS/dM0 = S/M0).
+    the same array as the M0 sensitivity (dS/dM0 = S/M0).  With ``binning`` (F, n_readouts)
+    the result holds the F frames Σ_n B[f, n]·S_n (signal (V, F), sensitivities (4, V, F))
+    instead of the readouts, summed as they are recorded.
     """
     integrator, profile, per_tile = _prepare(path, integrator, profile, tile_size)
     plan = _Plan.of(sequence) if path == "reuse" else None
+    if binning is not None and np.shape(binning)[1:] != (sequence.n_readouts,):
+        raise ValueError(f"binning of shape {np.shape(binning)} for "
+                         f"{sequence.n_readouts} readouts")
+    columns = sequence.n_readouts if binning is None else len(binning)
     # zeros, not empty: the pages are mapped lazily and the plane form never writes Mx
-    sensitivity = np.zeros((len(Param), tissue.size, sequence.n_readouts), complex)
+    sensitivity = np.zeros((len(Param), tissue.size, columns), complex)
     for start in range(0, tissue.size, per_tile):
         part = slice(start, min(start + per_tile, tissue.size))
         _simulate_profile(sequence, tissue.subset(part), path, profile, integrator,
-                          sensitivity[:, part], plan)
+                          sensitivity[:, part], plan, binning)
         if progress is not None:
             progress(part.stop, tissue.size)
     return SimulationResult(_scale_by_m0(tissue.m0, sensitivity), sensitivity)
@@ -107,9 +118,10 @@ _PARAM_OF_GROUP = {bloch.GROUP_M: Param.M0, bloch.GROUP_R1: Param.R1,
                    bloch.GROUP_R2: Param.R2, bloch.GROUP_B1: Param.B1}
 
 
-def _simulate_profile(sequence, tissue, path, profile, integrator, out, plan=None):
+def _simulate_profile(sequence, tissue, path, profile, integrator, out, plan=None,
+                      binning=None):
     """Fill ``out`` (4 Param, V, n) with the M0 = 1 sensitivities (∂S/∂M0 = S), averaging the
-    isochromats of ``profile``."""
+    isochromats of ``profile``; with ``binning`` (F, n) ``out`` is (4, V, F), the frames."""
     scales = np.asarray(profile.scales)
     weights = np.asarray(profile.weights)
     n_spins, n_voxels = scales.size, tissue.size
@@ -119,12 +131,12 @@ def _simulate_profile(sequence, tissue, path, profile, integrator, out, plan=Non
     run = _reuse if path == "reuse" else _direct
     if n_spins == 1:
         run(sequence, spins, integrator, [out[_PARAM_OF_GROUP[g]] for g in range(bloch.N_GROUPS)],
-            plan)
+            plan, binning)
         if scales[0] != 1.0:
             out[Param.B1] *= scales[0]
         return
-    records = np.zeros((bloch.N_GROUPS, n_spins * n_voxels, sequence.n_readouts), complex)
-    run(sequence, spins, integrator, list(records), plan)
+    records = np.zeros((bloch.N_GROUPS, n_spins * n_voxels, out.shape[-1]), complex)
+    run(sequence, spins, integrator, list(records), plan, binning)
     records = records.reshape(bloch.N_GROUPS, n_spins, n_voxels, -1)
     records[bloch.GROUP_B1] *= scales[:, None, None]
     for group, param in _PARAM_OF_GROUP.items():
@@ -134,12 +146,15 @@ def _simulate_profile(sequence, tissue, path, profile, integrator, out, plan=Non
 class _Recorder:
     """Mx + i·My of every group at each readout, into ``targets`` (one zeroed (V, n) complex
     array per group).  Readouts are gathered in a small contiguous buffer and written a block
-    of readouts at a time (writing one readout column of (V, n) arrays is strided)."""
+    of readouts at a time (writing one readout column of (V, n) arrays is strided).  With
+    ``binning`` B (F, n) the targets are (V, F) and a block of readouts adds its part of the
+    frames, Σ_n S_n·B[f, n] over the frames it touches."""
 
     BLOCK = 64  #: readouts per write
 
-    def __init__(self, targets, plane: bool = False):
+    def __init__(self, targets, plane: bool = False, binning=None):
         self.targets = targets
+        self.binning = None if binning is None else np.asarray(binning)
         self.plane = plane  #: plane-form states (9, V): Mx = 0, the real parts stay zero
         self.rows = [2 * group for group in range(len(targets))] if plane else \
             [3 * group + c for group in range(len(targets)) for c in (0, 1)]
@@ -157,12 +172,30 @@ class _Recorder:
     def flush(self) -> None:
         block = slice(self.first, self.first + self.count)
         values = self.buffer[: self.count]
+        if self.binning is not None:
+            self._add_frames(block, values)
+            return
         for group, target in enumerate(self.targets):
             if self.plane:
                 target[:, block].imag = values[:, group].T
             else:
                 target[:, block].real = values[:, 2 * group].T
                 target[:, block].imag = values[:, 2 * group + 1].T
+        self.first += self.count
+        self.count = 0
+
+    def _add_frames(self, block: slice, values: np.ndarray) -> None:
+        """targets[:, f] += Σ_{n in block} S_n·B[f, n] for the frames f the block touches."""
+        weights = self.binning[:, block]
+        frames = np.flatnonzero(np.any(weights != 0, axis=1))
+        weights = weights[frames].T  # (readouts, frames touched)
+        for group, target in enumerate(self.targets):
+            if self.plane:  # S = i·My
+                part = 1j * (values[:, group].T @ weights)
+            else:
+                part = values[:, 2 * group].T @ weights + 1j * (values[:, 2 * group + 1].T
+                                                                @ weights)
+            target[:, frames] += part
         self.first += self.count
         self.count = 0
 
@@ -268,19 +301,19 @@ class _Plan:
 
 
 def _reuse(sequence: Sequence, tissue: Tissue, integrator: BlockIntegrator, targets,
-           plan: _Plan | None = None) -> None:
+           plan: _Plan | None = None, binning=None) -> None:
     """Path b.  Segments and shaped pulses that occur once are applied to the state directly
     (one column instead of a four-column propagator); repeated ones use cached propagators.
     When the sequence keeps the (y, z) plane invariant the state and the propagators are kept
     in the 9-row plane form.  Writes Mx + i·My of each group into ``targets`` (4 zeroed (V, n)
-    complex arrays, group order)."""
+    complex arrays, group order; (V, F) frames with ``binning``, :class:`_Recorder`)."""
     plan = plan or _Plan.of(sequence)
     plane = _stays_in_plane(plan, tissue)
     cache = _PropagatorCache(tissue, integrator, plane)
     state = _equilibrium(tissue.size)
     if plane:
         state = state[propagators.PLANE]
-    recorder = _Recorder(targets, plane)
+    recorder = _Recorder(targets, plane, binning)
     for segment in plan.order:
         if plan.repeated[segment]:
             state = propagators.apply(cache.segment(segment, plan.segments[segment]), state)
@@ -295,12 +328,12 @@ def _reuse(sequence: Sequence, tissue: Tissue, integrator: BlockIntegrator, targ
 
 
 def _direct(sequence: Sequence, tissue: Tissue, integrator: BlockIntegrator, targets,
-            plan=None) -> None:
+            plan=None, binning=None) -> None:
     """Path a: CVODE through every block; records into ``targets`` as :func:`_reuse`."""
     n = tissue.size
     instantaneous = _PropagatorCache(tissue, integrator)
     state = _equilibrium(n)
-    recorder = _Recorder(targets)
+    recorder = _Recorder(targets, binning=binning)
     for block in sequence.blocks:
         if isinstance(block, Readout):
             recorder.record(state)

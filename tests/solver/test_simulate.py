@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from helpers import exact
 
-from blochmap.solver import protocols
+from blochmap.solver import bloch_model, protocols
 from blochmap.solver import simulate as simulate_module
 from blochmap.solver.cvode import BlockIntegrator
 from blochmap.solver.parameters import Param, Tissue
@@ -339,3 +339,32 @@ def test_tiling_does_not_change_results(profile):
     tiled = simulate(sequence, tissue, profile=profile, tile_size=2)
     assert np.max(np.abs(whole.signal - tiled.signal)) < 1e-12
     assert np.max(np.abs(whole.sensitivity - tiled.sensitivity)) < 1e-11
+
+
+@pytest.mark.parametrize("path", ["reuse", "direct"])
+@pytest.mark.parametrize("profile", [None, SliceProfile.from_pulse(SINC, 3, 5e-3)],
+                         ids=["no-profile", "slice-profile"])
+@pytest.mark.parametrize("voxels", [VOXELS, ON_RESONANCE], ids=["off-resonance", "plane"])
+def test_frames_summed_while_recording_equal_the_binned_readouts(path, profile, voxels):
+    """simulate(binning=B) gives B·S of the readouts (frames of uneven sizes, an unused TR,
+    demodulating phases, a frame that straddles the recorder's 64-readout blocks), M0 scaling
+    and the slice-profile average included, in the plane form and the full one."""
+    n = 150
+    sequence = protocols.ir_bssfp(TR, TE, FLIP, n, SINC)
+    frame_of_tr = np.minimum(np.arange(n) // 23, 5)
+    frame_of_tr[7] = -1
+    phases = np.pi * (np.arange(n) % 2)
+    binning = bloch_model.binning_matrix(frame_of_tr, 6, phases)
+    tissue = tissue_of(voxels, m0=np.linspace(0.5, 2.0, len(voxels)))
+    readouts = simulate(sequence, tissue, path, profile=profile)
+    frames = simulate(sequence, tissue, path, profile=profile, binning=binning)
+    assert frames.signal.shape == (len(voxels), 6)
+    np.testing.assert_allclose(frames.signal, readouts.signal @ binning.T, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(frames.sensitivity, readouts.sensitivity @ binning.T, rtol=0,
+                               atol=1e-13)
+
+
+def test_a_binning_of_the_wrong_length_is_refused():
+    sequence = protocols.flash(5e-3, 2e-3, 0.1, 4)
+    with pytest.raises(ValueError, match="binning"):
+        simulate(sequence, Tissue.from_times(1.0, 0.1), binning=np.ones((2, 3)))
