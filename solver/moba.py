@@ -174,10 +174,13 @@ class PointwiseDerivative:
         """D: ODE directions (P, V), dM0 (V) and coil images (C, ny, nx) → (F, C, ny, nx)."""
         n_frames = self.image.shape[0]
         dimage = np.zeros_like(self.image)
-        dimage.reshape(n_frames, -1)[:, self.pixels] = (self.signal * dm0
-                                                        + self.m0 * self.products.jvp(direction))
+        dimage.reshape(n_frames, self.support.size)[:, self.pixels] = (
+            self.signal * dm0 + self.m0 * self.products.jvp(direction))
         out = dimage[:, None] * self.coils[None]
-        out += self.image[:, None] * dcoils[None]
+        second = self.image[:, None] * dcoils[None]
+        if np.result_type(out, second) != out.dtype:  # complex64 maps, complex128 dcoils
+            return out + second
+        out += second
         return out
 
     def adjoint(self, g: np.ndarray) -> tuple:
@@ -190,8 +193,11 @@ class PointwiseDerivative:
             self._conjugates = tuple(np.conj(a) for a in (self.coils, self.signal, self.m0))
         coils, signal, m0 = self._conjugates
         product = coils[None] * g
-        residual = product.sum(axis=1).reshape(len(g), -1)[:, self.pixels]
-        np.multiply(np.conj(self.image)[:, None], g, out=product)
+        residual = product.sum(axis=1).reshape(len(g), self.support.size)[:, self.pixels]
+        if np.result_type(self.image, g) == product.dtype:
+            np.multiply(np.conj(self.image)[:, None], g, out=product)
+        else:  # mixed precision: the promotion of the plain product
+            product = np.conj(self.image)[:, None] * g
         coil_gradient = product.sum(axis=0)
         m0_gradient = np.sum(signal * residual, axis=0)
         return self.products.vjp(m0 * residual), m0_gradient, coil_gradient

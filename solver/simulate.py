@@ -38,7 +38,8 @@ DEFAULT_TILE = 4096  #: voxels per CVODE system
 
 @dataclass(frozen=True)
 class SimulationResult:
-    """Signals (V, n_readouts) complex and sensitivities (4, V, n_readouts) in Param order."""
+    """Signals (V, n_readouts) complex and sensitivities (4, V, n_readouts) in Param order; (V, F)
+    and (4, V, F) for the F frames of a ``binning`` (:func:`simulate`)."""
 
     signal: np.ndarray
     sensitivity: np.ndarray

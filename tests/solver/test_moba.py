@@ -237,3 +237,58 @@ def test_support_refinement_at_its_step_even_after_the_last(refine_step, steps, 
     problem.refine_support = lambda x, threshold: calls.append(threshold) or original(x, threshold)
     irgnm(problem, x, IrgnmSettings(steps=steps, first_inner=2, inner_solver="cg"), rng)
     assert calls == ([0.3] if refined else [])
+
+
+@pytest.mark.parametrize("dtypes", [
+    (complex, complex, complex, complex), (np.complex64,) * 4,
+    (np.complex64, np.complex64, complex, complex), (complex, np.complex64, complex, np.complex64)],
+    ids=["double", "single", "single maps, double directions", "double maps, single coils"])
+def test_pointwise_derivative_matches_its_formulas_bit_for_bit(dtypes):
+    """D and Dᴴ (flat support indices, cached conjugates, one product buffer) give the plain
+    formulas' values and dtypes exactly, mixed precision included."""
+    from blochmap.solver.bloch_model import FrameSensitivities
+    from blochmap.solver.moba import PointwiseDerivative
+    maps, coils_dtype, directions, residual = dtypes
+    rng = np.random.default_rng(3)
+
+    def values(*shape, dtype=complex):
+        return (rng.standard_normal(shape) + 1j * rng.standard_normal(shape)).astype(dtype)
+    frames, n_coils, ny, nx, n_params = 5, 3, 6, 7, 2
+    support = rng.random((ny, nx)) > 0.4
+    v = int(support.sum())
+    signal, m0 = values(frames, v, dtype=maps), values(v, dtype=maps)
+    coils, sensitivity = values(n_coils, ny, nx, dtype=coils_dtype), values(n_params, frames, v,
+                                                                             dtype=maps)
+    pointwise = PointwiseDerivative(signal, m0, support, coils, FrameSensitivities(sensitivity))
+    direction, dm0 = values(n_params, v, dtype=maps), values(v, dtype=maps)
+    dcoils, g = values(n_coils, ny, nx, dtype=directions), values(frames, n_coils, ny, nx,
+                                                                  dtype=residual)
+    image = pointwise.image
+    dimage = np.zeros_like(image)
+    dimage[:, support] = signal * dm0 + m0 * np.einsum("pfv,pv->fv", sensitivity, direction)
+    expected = dimage[:, None] * coils[None] + image[:, None] * dcoils[None]
+    got = pointwise.images(direction, dm0, dcoils)
+    assert got.dtype == expected.dtype
+    np.testing.assert_array_equal(got, expected)
+    coil_sum = np.sum(np.conj(coils)[None] * g, axis=1)[:, support]
+    expected = (np.einsum("pfv,fv->pv", np.conj(sensitivity), np.conj(m0) * coil_sum),
+                np.sum(np.conj(signal) * coil_sum, axis=0),
+                np.sum(np.conj(image)[:, None] * g, axis=0))
+    for got_part, want in zip(pointwise.adjoint(g), expected):
+        assert got_part.dtype == want.dtype
+        np.testing.assert_array_equal(got_part, want)
+
+
+def test_pointwise_derivative_of_no_frames_is_empty():
+    """A rank's block without frames (more ranks than frames) answers empty images and zero
+    gradients."""
+    from blochmap.solver.bloch_model import FrameSensitivities
+    from blochmap.solver.moba import PointwiseDerivative
+    support = np.ones((4, 5), bool)
+    pointwise = PointwiseDerivative(np.zeros((0, 20), complex), np.ones(20, complex), support,
+                                    np.ones((2, 4, 5), complex),
+                                    FrameSensitivities(np.zeros((2, 0, 20), complex)))
+    assert pointwise.images(np.ones((2, 20)), np.ones(20), np.ones((2, 4, 5))).shape == (0, 2, 4, 5)
+    gradients, m0_gradient, coil_gradient = pointwise.adjoint(np.zeros((0, 2, 4, 5), complex))
+    assert not (np.any(gradients) or np.any(m0_gradient) or np.any(coil_gradient))
+    assert coil_gradient.shape == (2, 4, 5)
