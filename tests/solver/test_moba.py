@@ -6,7 +6,8 @@ from scipy import ndimage
 from helpers.moba_problem import COILS, N, rescaled, small_problem
 
 from blochmap.solver.checks import adjoint_mismatch, derivative_mismatch
-from blochmap.solver.moba import MobaProblem, RegularizationSettings, hermitian_part
+from blochmap.solver.bloch_model import FrameSensitivities
+from blochmap.solver.moba import MobaProblem, PointwiseDerivative, RegularizationSettings, hermitian_part
 from blochmap.solver.operators import LinearOperator
 from blochmap.solver.optimize import Fista, IrgnmSettings, conjugate_gradient, irgnm, largest_eigenvalue
 from blochmap.solver.parameters import Param
@@ -245,9 +246,8 @@ def test_support_refinement_at_its_step_even_after_the_last(refine_step, steps, 
     ids=["double", "single", "single maps, double directions", "double maps, single coils"])
 def test_pointwise_derivative_matches_its_formulas_bit_for_bit(dtypes):
     """D and Dᴴ (flat support indices, cached conjugates, one product buffer) give the plain
-    formulas' values and dtypes exactly, mixed precision included."""
-    from blochmap.solver.bloch_model import FrameSensitivities
-    from blochmap.solver.moba import PointwiseDerivative
+    formulas' values and dtypes exactly, mixed precision included (a block without frames:
+    tests/workers/test_empty_frame_block.py)."""
     maps, coils_dtype, directions, residual = dtypes
     rng = np.random.default_rng(3)
 
@@ -278,17 +278,3 @@ def test_pointwise_derivative_matches_its_formulas_bit_for_bit(dtypes):
         assert got_part.dtype == want.dtype
         np.testing.assert_array_equal(got_part, want)
 
-
-def test_pointwise_derivative_of_no_frames_is_empty():
-    """A rank's block without frames (more ranks than frames) answers empty images and zero
-    gradients."""
-    from blochmap.solver.bloch_model import FrameSensitivities
-    from blochmap.solver.moba import PointwiseDerivative
-    support = np.ones((4, 5), bool)
-    pointwise = PointwiseDerivative(np.zeros((0, 20), complex), np.ones(20, complex), support,
-                                    np.ones((2, 4, 5), complex),
-                                    FrameSensitivities(np.zeros((2, 0, 20), complex)))
-    assert pointwise.images(np.ones((2, 20)), np.ones(20), np.ones((2, 4, 5))).shape == (0, 2, 4, 5)
-    gradients, m0_gradient, coil_gradient = pointwise.adjoint(np.zeros((0, 2, 4, 5), complex))
-    assert not (np.any(gradients) or np.any(m0_gradient) or np.any(coil_gradient))
-    assert coil_gradient.shape == (2, 4, 5)
