@@ -10,8 +10,8 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
-import scipy.fft
 
+from blochmap.solver import fft
 from blochmap.solver.operators import LinearOperator, _as_shape
 
 SOBOLEV_SCALE = 220.0
@@ -66,16 +66,14 @@ class SobolevWeighting(LinearOperator):
             self._weighted_checker = self._checker * self.weights
 
     def _apply(self, x):
-        if self._checker is not None:  # scipy.fft: half numpy's call overhead on small grids
-            return self._checker * scipy.fft.ifft2(self._weighted_checker * x, norm="ortho",
-                                                   overwrite_x=True)
+        if self._checker is not None:  # solver/fft.py: ducc0, faster than numpy's pocketfft
+            return self._checker * fft.ifft2(self._weighted_checker * x, norm="ortho")
         spectrum = np.fft.ifftshift(self.weights * x, axes=(-2, -1))
         return np.fft.fftshift(np.fft.ifft2(spectrum, norm="ortho"), axes=(-2, -1))
 
     def _adjoint(self, y):
         if self._checker is not None:
-            return self._weighted_checker * scipy.fft.fft2(self._checker * y, norm="ortho",
-                                                           overwrite_x=True)
+            return self._weighted_checker * fft.fft2(self._checker * y, norm="ortho")
         image = np.fft.ifftshift(y, axes=(-2, -1))
         return self.weights * np.fft.fftshift(np.fft.fft2(image, norm="ortho"), axes=(-2, -1))
 

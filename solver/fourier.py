@@ -19,6 +19,7 @@ import finufft
 import numpy as np
 import scipy.fft
 
+from blochmap.solver import fft
 from blochmap.solver.operators import LinearOperator, _as_shape
 
 DEFAULT_TOLERANCE = 1e-9
@@ -280,11 +281,9 @@ def toeplitz_convolve(images: np.ndarray, spectrum: np.ndarray, workers: int = 1
 
 def _padded_fft(images: np.ndarray, workers: int = 1, grid=None) -> np.ndarray:
     """FFT of (..., ny, nx) images zero-padded to (..., 2ny, 2nx) (or to ``grid``), the x pass
-    on the ny rows only (pruned)."""
+    on the ny rows only (pruned; solver/fft.py)."""
     ny, nx = images.shape[-2:]
-    grid_y, grid_x = grid or (2 * ny, 2 * nx)
-    transformed = scipy.fft.fft(images, n=grid_x, axis=-1, workers=workers)
-    return scipy.fft.fft(transformed, n=grid_y, axis=-2, workers=workers)
+    return fft.padded_fft(images, grid or (2 * ny, 2 * nx), workers)
 
 
 def convolution_grid(shape) -> tuple:
@@ -296,9 +295,9 @@ def convolution_grid(shape) -> tuple:
 
 
 def _cropped_ifft(transformed: np.ndarray, ny: int, nx: int, workers: int = 1) -> np.ndarray:
-    """Inverse of :func:`_padded_fft` cropped to (..., ny, nx), the x pass on ny rows only."""
-    rows = scipy.fft.ifft(transformed, axis=-2, workers=workers)[..., :ny, :]
-    return scipy.fft.ifft(rows, axis=-1, workers=workers)[..., :nx]
+    """Inverse of :func:`_padded_fft` cropped to (..., ny, nx), the x pass on ny rows only;
+    ``transformed`` (the caller's temporary) is overwritten."""
+    return fft.cropped_ifft(transformed, ny, nx, workers, overwrite=True)
 
 
 MIX_CHUNK = 8192

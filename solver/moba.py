@@ -24,9 +24,9 @@ from abc import abstractmethod
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.fft
 from scipy import ndimage
 
+from blochmap.solver import fft
 from blochmap.solver.bloch_model import BlochModel
 from blochmap.solver.coils import SobolevWeighting, root_sum_of_squares
 from blochmap.solver.fourier import ToeplitzNormal
@@ -113,9 +113,10 @@ def high_frequency_weights(shape) -> np.ndarray:
 
 def high_pass(maps: np.ndarray, filter_: np.ndarray) -> np.ndarray:
     """H applied to each map (..., ny, nx) for the real, even filter ``filter_`` on the FFT grid
-    (so H = Hᴴ).  scipy.fft: 0.6× numpy's time on 32² maps, 0.75× on 192² (call overhead)."""
-    return scipy.fft.ifft2(scipy.fft.fft2(maps, norm="ortho") * filter_, norm="ortho",
-                           overwrite_x=True)
+    (so H = Hᴴ), by the FFTs of solver/fft.py."""
+    spectrum = fft.fft2(maps, norm="ortho")
+    spectrum *= filter_
+    return fft.ifft2(spectrum, norm="ortho")
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,69 @@
+"""The FFTs of the inner iterations, by ducc0 (the library whose older FFT code numpy.fft and
+scipy.fft carry as pocketfft).
+
+The temporal-subspace convolution, the coils' Sobolev weighting and the high-frequency penalty
+run their FFTs in every CG iteration (solver/subspace.py, solver/coils.py, solver/moba.py).
+ducc0 does them 1.4–2.6× faster than scipy.fft (``python bench/fft.py``: the convolution's
+pruned pair of 6–7 × 3 complex64 images on the 240² grid of a 119-pixel box 8.1–10.5 ms
+against 11.5–14.6 ms; the 2-D pairs of 3 × 192² images 1.4 against 2.2 ms), so these go
+through here; one-off transforms (the Toeplitz spectra, the kernels' crop) keep numpy.
+float32 and complex64 stay single precision; anything else is computed in double.
+"""
+from __future__ import annotations
+
+import ducc0
+import numpy as np
+
+#: ducc0's ``inorm`` (0: none, 1: 1/√N, 2: 1/N) of (norm, inverse), numpy's names and meanings
+_INORM = {("backward", False): 0, ("backward", True): 2, ("ortho", False): 1,
+          ("ortho", True): 1, ("forward", False): 2, ("forward", True): 0}
+
+
+def transform(x: np.ndarray, axes, inverse: bool = False, norm: str = "backward",
+              out: np.ndarray | None = None, workers: int = 1) -> np.ndarray:
+    """The DFT of ``x`` over ``axes`` (``inverse``: the inverse DFT), normalised as numpy's
+    ``norm`` ("backward", "ortho" or "forward"); ``out`` may be ``x`` itself (in place) or an
+    array of the same shape and complex type that does not overlap it."""
+    if (norm, inverse) not in _INORM:
+        raise ValueError(f"unknown FFT normalisation {norm!r}; choose backward, ortho or forward")
+    x = np.asarray(x)
+    if x.dtype != np.complex64 and x.dtype != np.complex128:
+        x = x.astype(np.complex64 if x.dtype == np.float32 else np.complex128)
+    if x.size == 0:  # ducc0 refuses empty arrays (e.g. a rank without coils)
+        return x.copy() if out is None else out
+    return ducc0.fft.c2c(x, axes=tuple(axes), forward=not inverse, inorm=_INORM[norm, inverse],
+                         out=out, nthreads=int(workers))
+
+
+def fft2(x: np.ndarray, norm: str = "backward", workers: int = 1) -> np.ndarray:
+    """numpy.fft.fft2 of the last two axes."""
+    return transform(x, (-2, -1), False, norm, workers=workers)
+
+
+def ifft2(x: np.ndarray, norm: str = "backward", workers: int = 1) -> np.ndarray:
+    """numpy.fft.ifft2 of the last two axes."""
+    return transform(x, (-2, -1), True, norm, workers=workers)
+
+
+def padded_fft(images: np.ndarray, grid, workers: int = 1) -> np.ndarray:
+    """FFT of (..., ny, nx) images zero-padded to (..., L_y, L_x) = ``grid``; the x pass runs
+    on the ny non-zero rows only (pruned)."""
+    ny, nx = images.shape[-2:]
+    grid_y, grid_x = grid
+    dtype = np.complex64 if np.result_type(images, np.complex64) == np.complex64 \
+        else np.complex128
+    out = np.zeros((*images.shape[:-2], grid_y, grid_x), dtype)
+    rows = out[..., :ny, :]
+    rows[..., :nx] = images
+    transform(rows, (-1,), out=rows, workers=workers)
+    return transform(out, (-2,), out=out, workers=workers)
+
+
+def cropped_ifft(transformed: np.ndarray, ny: int, nx: int, workers: int = 1,
+                 overwrite: bool = False) -> np.ndarray:
+    """Inverse of :func:`padded_fft` cropped to (..., ny, nx); the x pass runs on the ny wanted
+    rows only.  ``overwrite``: the column pass runs in place, in ``transformed`` (a temporary
+    of the caller's), saving an allocation as large as the padded stack."""
+    columns = transform(transformed, (-2,), inverse=True,
+                        out=transformed if overwrite else None, workers=workers)
+    return transform(columns[..., :ny, :], (-1,), inverse=True, workers=workers)[..., :nx]
