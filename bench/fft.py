@@ -17,7 +17,8 @@ from __future__ import annotations
 
 import argparse
 import os
-import time
+import sys
+from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -29,19 +30,11 @@ from blochmap.service.allocator import keep_freed_memory  # noqa: E402
 from blochmap.solver import fft  # noqa: E402
 from blochmap.solver.fourier import convolution_grid  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from subspace_mix import seconds  # noqa: E402  (fastest of repeated calls)
+
 CONVOLUTIONS = [(26, 2, 6), (26, 4, 6), (119, 3, 6), (119, 3, 7), (119, 6, 7)]
 IMAGES = [(4, 32), (2, 32), (6, 192), (3, 192)]
-
-
-def seconds(function, repeat: int) -> float:
-    """Fastest of ``repeat`` calls (after one warm-up)."""
-    function()
-    best = np.inf
-    for _ in range(repeat):
-        start = time.perf_counter()
-        function()
-        best = min(best, time.perf_counter() - start)
-    return best
 
 
 def scipy_convolution_pair(images, grid):
