@@ -455,7 +455,11 @@ class MobaOperator(NonlinearOperator):
                                                 np.real(maps[Param.B1][voxels]))
         pointwise = PointwiseDerivative(signal, maps[Param.M0][voxels], voxels,
                                         self.coil_weighting(x[self.layout.size:]), products)
-        value = self.fourier_scale * self.fourier(pointwise.image[:, None] * pointwise.coils[None])
+        if _splits_frames(self.fourier, pointwise):  # the ranks form their frames' images
+            value = self.fourier_scale * self.fourier.forward_pointwise(pointwise)
+        else:
+            value = self.fourier_scale * self.fourier(pointwise.image[:, None]
+                                                      * pointwise.coils[None])
         return value, _Derivative(self, pointwise)
 
     def forward(self, x: np.ndarray) -> np.ndarray:
@@ -463,6 +467,13 @@ class MobaOperator(NonlinearOperator):
 
     def derivative(self, x0: np.ndarray) -> LinearOperator:
         return self.linearize(x0)[1]
+
+
+def _splits_frames(fourier, pointwise: PointwiseDerivative) -> bool:
+    """Whether ``fourier`` runs the model's forward and Jᴴ by frames itself (a NUFFT spread
+    over MPI ranks, workers/fourier.py ``FrameSplitNUFFT``, whose frames are the Bloch
+    frames): then the coil images of all frames are never formed in one place."""
+    return hasattr(fourier, "splits_frames_of") and fourier.splits_frames_of(pointwise)
 
 
 def hermitian_part(coefficients: np.ndarray) -> np.ndarray:
@@ -565,7 +576,10 @@ class _Derivative(LinearOperator):
         return self.operator.fourier_scale * self.operator.fourier(self.images(dx))
 
     def _adjoint(self, y):
-        return self.images_adjoint(self.operator.fourier_scale * self.operator.fourier.adjoint(y))
+        fourier, scale = self.operator.fourier, self.operator.fourier_scale
+        if _splits_frames(fourier, self.pointwise):  # each rank's frames, partial sums back
+            return self.gather(*fourier.adjoint_pointwise(y, self.pointwise, scale))
+        return self.images_adjoint(scale * fourier.adjoint(y))
 
     def normal(self) -> LinearOperator:
         """JᴴJ: split over the ranks when the FᴴF in use is a :class:`FrameSplitNormal` that

@@ -121,6 +121,25 @@ class NUFFTBlock:
         return (self.nufft.adjoint(data) if self.nufft is not None
                 else np.zeros(self.ishape, complex))
 
+    def model_forward(self, signal, m0, support, coils) -> np.ndarray:
+        """F of this block's coil images M0·s_f·c_j (the forward model of solver/moba.py) from
+        its frame signals ``signal`` (F_w, V), ``m0`` (V), ``support`` and ``coils``
+        (C, ny, nx) → (F_w, C, n): the images are formed here, not sent."""
+        image = np.zeros((len(signal), *support.shape), complex)
+        image[:, support] = m0 * signal
+        return self.nufft_forward(image[:, None] * coils[None])
+
+    def model_adjoint(self, data, signal, sensitivity, m0, support, coils,
+                      scale: float) -> np.ndarray:
+        """Dᴴ(scale·Fᴴ data) over this block's frames (solver/moba.py ``PointwiseDerivative``
+        of its signals (F_w, V) and sensitivities (P, F_w, V)): the partial Jᴴ of the data
+        residual, packed (workers/frames.py ``pack``); the blocks' partials add up."""
+        from blochmap.workers.frames import pack
+
+        pointwise = PointwiseDerivative(signal, m0, support, coils,
+                                        FrameSensitivities(sensitivity))
+        return pack(*pointwise.adjoint(scale * self.nufft_adjoint(data)))
+
 
 class FrameSplitNUFFT(LinearOperator):
     """A :class:`~blochmap.solver.fourier.NUFFT` with its frames spread over the ranks of
@@ -164,6 +183,54 @@ class FrameSplitNUFFT(LinearOperator):
     def _apply(self, x):
         return self._split("nufft_forward", x, self._frames_in,
                            self._frames_out).reshape(self.oshape)
+
+    def splits_frames_of(self, pointwise) -> bool:
+        """Whether this NUFFT's frames are those of ``pointwise`` (solver/moba.py
+        ``PointwiseDerivative``): then the model's forward and Jᴴ run by frames on the ranks
+        (:meth:`forward_pointwise`, :meth:`adjoint_pointwise`)."""
+        return (self._frames_in[0] == pointwise.signal.shape[0]
+                and self._frames_in[1:] == pointwise.coils.shape)
+
+    def forward_pointwise(self, pointwise) -> np.ndarray:
+        """F of the coil images M0·s_f·c_j of ``pointwise``: every rank forms and transforms
+        its own frames from their signals, M0 and the coil maps (16·(F_w·V + C·ny·nx) bytes
+        to a worker instead of its 16·F_w·C·ny·nx of images); the same values as F of the
+        images."""
+        signal, m0, support, coils = (pointwise.signal, pointwise.m0, pointwise.support,
+                                      pointwise.coils)
+        answers = round_trip(self.pool, "model_forward", self.model,
+                             lambda rank: (signal[self.blocks[rank]], m0, support, coils),
+                             lambda: self.local.model_forward(signal[self.blocks[0]], m0,
+                                                              support, coils),
+                             self.stats["model_forward"])
+        out = np.empty(self._frames_out, complex)
+        for block, answer in zip(self.blocks, answers):
+            out[block] = answer
+        return out.reshape(self.oshape)
+
+    def adjoint_pointwise(self, data, pointwise, scale: float) -> tuple:
+        """Dᴴ(scale·Fᴴ data) of ``pointwise`` (all frames) → (ODE gradients (P, V), M0
+        gradient (V), coil gradient (C, ny, nx)): every rank takes its frames of the data,
+        signals and sensitivities and returns its partial sums (16·((P+1)·V + C·ny·nx) bytes
+        instead of 16·F_w·C·ny·nx of images), added in rank order."""
+        from blochmap.workers.frames import unpack
+
+        data = np.reshape(data, self._frames_out)
+        signal, m0, support, coils = (pointwise.signal, pointwise.m0, pointwise.support,
+                                      pointwise.coils)
+        sensitivity = pointwise.products.frame_sensitivities()
+
+        def payload(rank):
+            block = self.blocks[rank]
+            return (data[block], signal[block], sensitivity[:, block], m0, support, coils,
+                    scale)
+        answers = round_trip(self.pool, "model_adjoint", self.model, payload,
+                             lambda: self.local.model_adjoint(*payload(0)),
+                             self.stats["model_adjoint"])
+        total = answers[0]
+        for answer in answers[1:]:
+            total = total + answer
+        return unpack(total, len(sensitivity), m0.size, coils.shape)
 
     def _adjoint(self, y):
         return self._split("nufft_adjoint", y, self._frames_out,

@@ -21,6 +21,12 @@ Task kinds and payloads (arrays cover the worker's voxels, in the order of its t
 * ``nufft_forward``: coil images of the worker's frames (F_w, C, ny, nx) complex128 → their
   data (F_w, C, n).
 * ``nufft_adjoint``: data of the worker's frames (F_w, C, n) → Fᴴ of them (F_w, C, ny, nx).
+* ``model_forward``: (signals of the worker's frames (F_w, V), M0 (V), support (ny, nx),
+  coil maps (C, ny, nx)) → F of its coil images M0·s_f·c_j, (F_w, C, n).
+* ``model_adjoint``: (data of the worker's frames (F_w, C, n), their signals (F_w, V) and
+  sensitivities (n_params, F_w, V), M0 (V), support, coil maps, c_F) → Dᴴ(c_F·Fᴴ data) summed
+  over its frames (ODE gradients, M0 gradient, coil gradient), packed in one vector
+  (workers/frames.py ``unpack``).
 * ``toeplitz``: coil images of the worker's frames (F_w, C, ny, nx) complex64 → FᴴF of them,
   same shape and type.
 * ``load_frames``: (signal (F_w, V), sensitivities (n_params, F_w, V), M0 (V), support
@@ -59,7 +65,8 @@ import numpy as np
 
 MODEL_TASKS = ("linearize", "jvp", "vjp", "column_norms", "sensitivities", "toeplitz",
                "load_frames", "frame_normal", "subspace_kernels", "load_subspace",
-               "subspace_normal", "subspace_solve", "nufft_forward", "nufft_adjoint")
+               "subspace_normal", "subspace_solve", "nufft_forward", "nufft_adjoint",
+               "model_forward", "model_adjoint")
 """Tasks answered by a model method of the same name."""
 OPEN_TASKS = ("open", "open_normal", "open_nufft")
 """Tasks creating a model on the worker (from the factory of the same name, workers/pool.serve)."""

@@ -209,9 +209,34 @@ def check_jacobian_normal(pool) -> dict:
         assert figures[f"model_{name}_derivative"] < 1e-4, figures
         figures[f"model_{name}_adjoint"] = checks.adjoint_mismatch(operator.derivative(x), rng)
         assert figures[f"model_{name}_adjoint"] < 1e-10, figures
+        figures.update(check_split_model(problem, nufft, x, rng, name))
         problem.bloch.close()
         problem.fourier_normal.close()
     figures["jacobian_ranks"] = relative(values["split"], values["split_alone"])
+    return figures
+
+
+def check_split_model(problem, nufft, x, rng, name) -> dict:
+    """The model's forward and Jᴴ run by frames on the ranks (workers/fourier.py
+    ``FrameSplitNUFFT.forward_pointwise``/``adjoint_pointwise``) against ``problem``'s, which
+    forms all coil images on rank 0 (the same Bloch model, x and scaling), and the split
+    Jacobian against the dot-product test."""
+    split_nufft = problem.fourier_normal.split_fourier(nufft)
+    split = jacobian_problem(problem.bloch, split_nufft, problem.fourier_normal)
+    split.scales = problem.scales.copy()
+    y = rng.standard_normal(nufft.oshape) + 1j * rng.standard_normal(nufft.oshape)
+    value, derivative = split.operator().linearize(x)
+    assert split_nufft.splits_frames_of(derivative.pointwise)
+    adjoint = derivative.adjoint(y)
+    figures = {f"model_{name}_split_dot": checks.adjoint_mismatch(derivative, rng)}
+    # the sensitivities of one linearization at a time: the whole-image model's after
+    whole_value, whole_derivative = problem.operator().linearize(x)
+    figures[f"model_{name}_split_forward"] = relative(value, whole_value)
+    figures[f"model_{name}_split_adjoint"] = relative(adjoint, whole_derivative.adjoint(y))
+    assert figures[f"model_{name}_split_forward"] < 1e-14, figures
+    assert figures[f"model_{name}_split_adjoint"] < 1e-13, figures
+    assert figures[f"model_{name}_split_dot"] < 1e-10, figures
+    split_nufft.close()
     return figures
 
 
