@@ -125,14 +125,22 @@ def projected_derivative(pointwise, basis: np.ndarray, box: tuple):
                            FrameSensitivities(sensitivity.astype(single)))
 
 
-def box_parts(derivative, basis: np.ndarray, kernels: np.ndarray) -> tuple:
+def box_parts(derivative, basis: np.ndarray, kernels: np.ndarray, cropped: bool = False) -> tuple:
     """(box, D̃ on the box, the box's kernels) of ``derivative`` in ``basis`` from the whole
-    image's ``kernels`` (:func:`subspace_kernels`): the set-up the serial and the MPI subspace
-    normals share."""
+    image's ``kernels`` (:func:`subspace_kernels`), or, ``cropped``, from kernels already
+    cropped to the support's box (:func:`crop_kernels`; MPI ranks crop their own shares): the
+    set-up the serial and the MPI subspace normals share."""
     support = derivative.pointwise.support
     box = support_box(support)
     pointwise = projected_derivative(derivative.pointwise, basis, box)
-    return box, pointwise, crop_kernels(kernels, support.shape, pointwise.support.shape)
+    if not cropped:
+        kernels = crop_kernels(kernels, support.shape, pointwise.support.shape)
+    return box, pointwise, kernels
+
+
+def box_shape(box: tuple) -> tuple:
+    """(by, bx) of a box (two slices, :func:`support_box`)."""
+    return tuple(part.stop - part.start for part in box)
 
 
 class SubspaceBlock:

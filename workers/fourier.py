@@ -24,7 +24,8 @@ import numpy as np
 from blochmap.solver.bloch_model import FrameSensitivities
 from blochmap.solver.fourier import NUFFT, ToeplitzNormal, WeightedNUFFT, toeplitz_convolve
 from blochmap.solver.moba import FrameSplitNormal, PointwiseDerivative
-from blochmap.solver.subspace import SubspaceBlock, subspace_basis, subspace_kernels
+from blochmap.solver.subspace import (SubspaceBlock, crop_kernels, subspace_basis,
+                                      subspace_kernels)
 from blochmap.solver.operators import LinearOperator
 from blochmap.workers.partition import contiguous_blocks
 from blochmap.workers.protocol import round_trip
@@ -60,10 +61,16 @@ class ToeplitzBlock:
         """This block's partial JᴴJ (workers/frames.py ``FrameBlock.apply``)."""
         return self.frames.apply(direction, dm0, dcoils)
 
-    def subspace_kernels(self, basis) -> np.ndarray:
+    def subspace_kernels(self, basis, box_shape=None) -> np.ndarray:
         """This block's share Σ_f conj(U_fk) U_fl S_f of the subspace kernels (K, K, 4·ny·nx);
-        ``basis`` holds the rows of U of this block's frames (solver/subspace.py)."""
-        return subspace_kernels(basis, self.spectrum)
+        ``basis`` holds the rows of U of this block's frames (solver/subspace.py).  With
+        ``box_shape`` (by, bx) the share comes cropped to the support's box
+        (``crop_kernels``: linear, so the ranks' cropped shares add up to the cropped sum)."""
+        kernels = subspace_kernels(basis, self.spectrum)
+        if box_shape is None:
+            return kernels
+        image_shape = tuple(n // 2 for n in self.spectrum.shape[-2:])
+        return crop_kernels(kernels, image_shape, tuple(box_shape))
 
     def load_subspace(self, signal, sensitivity, m0, support, coils, kernels, scale, box,
                       image_shape, sobolev) -> None:

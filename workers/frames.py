@@ -26,7 +26,8 @@ from blochmap.solver.bloch_model import FrameSensitivities
 from blochmap.solver.coils import SobolevWeighting
 from blochmap.solver.moba import PointwiseDerivative
 from blochmap.solver.operators import LinearOperator
-from blochmap.solver.subspace import SubspaceBlock, SubspaceOperator, box_parts
+from blochmap.solver.subspace import (SubspaceBlock, SubspaceOperator, box_parts, box_shape,
+                                      support_box)
 from blochmap.workers.partition import contiguous_blocks
 from blochmap.workers.protocol import payload_bytes, round_trip
 from blochmap.workers.solve import CoilShare, share_rows
@@ -134,12 +135,12 @@ class DistributedSubspaceNormal(SubspaceOperator):
     coils spread over the ranks of ``normal`` (a
     :class:`~blochmap.workers.fourier.DistributedToeplitzNormal`).
 
-    Per Gauss–Newton step every rank sums the K × K kernels of its frames (task
-    ``subspace_kernels``: it holds their point-spread functions; 8·K²·4·ny·nx bytes back),
-    the coordinator adds them in rank order, crops them to the support's box (by × bx,
-    solver/subspace.py ``crop_kernels``) and sends every worker the box's T̃, the projected
-    signals σ (K, V) and sensitivities δ (P, K, V), M0, the box's support and its block of
-    the coil maps (``load_subspace``).  Per application every rank gets its coils'
+    Per Gauss–Newton step every rank sums the K × K kernels of its frames and crops them to
+    the support's box (task ``subspace_kernels``: it holds their point-spread functions;
+    solver/subspace.py ``crop_kernels``; 8·K²·L_y·L_x bytes back for the box's convolution
+    grid), the coordinator adds them in rank order and sends every worker the box's T̃, the
+    projected signals σ (K, V) and sensitivities δ (P, K, V), M0, the box's support and its
+    block of the coil maps (``load_subspace``).  Per application every rank gets its coils'
     coefficients ĉ, applies their Sobolev weighting W, convolves their coefficient images
     (2·K·C_r FFTs on the box's convolution grid, ≈ 2by × 2bx) and returns the ODE and M0
     gradients summed over its coils and Wᴴ of its coils' gradient: 16·((P+1)·V + C_r·ny·nx)
@@ -152,14 +153,18 @@ class DistributedSubspaceNormal(SubspaceOperator):
         self.model, self.stats = normal.model, normal.stats
         start = time.perf_counter()
         load = self.stats["load"]
+        # every rank crops its own share to the support's box: the crop's FFTs split, and the
+        # shares sent back are the box's size (K²·L_y·L_x, not K²·4·ny·nx)
+        shape = box_shape(support_box(derivative.pointwise.support))
         partials = round_trip(self.pool, "subspace_kernels", self.model,
-                              lambda rank: (basis[normal.blocks[rank]],),
-                              lambda: normal.local.subspace_kernels(basis[normal.blocks[0]]),
+                              lambda rank: (basis[normal.blocks[rank]], shape),
+                              lambda: normal.local.subspace_kernels(basis[normal.blocks[0]],
+                                                                    shape),
                               self.stats["kernels"])
         kernels = partials[0]
         for partial in partials[1:]:
             kernels += partial
-        self.box, pointwise, kernels = box_parts(derivative, basis, kernels)
+        self.box, pointwise, kernels = box_parts(derivative, basis, kernels, cropped=True)
         support = derivative.pointwise.support
         coils = pointwise.coils
         # even: rank 0's serial work lies between the rounds, when the workers wait anyway
