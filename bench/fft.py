@@ -7,9 +7,13 @@ allocator's thresholds of the CLI (service/allocator.py).
   convolution grid of the support's box: 32² phantoms (box 26, 2 or 4 coils), 192² (box
   119, 3 coils per rank or 6 on one);
 * ortho2: the centred 2-D FFT pair of the coils' Sobolev weighting and the penalty
-  (solver/coils.py, solver/moba.py) on whole images.
+  (solver/coils.py, solver/moba.py) on whole images;
+* nufft: finufft's type 2 and type 1 of one frame of the thesis protocol at 192² (20 spokes ×
+  384 samples, 6 coils, the reconstruction's tolerance 1e-7) with its default fine grid
+  σ = 2 and with σ = 1.25 (solver/fourier.py ``UPSAMPLING``), and their largest difference
+  relative to the largest value.
 
-Prints the fastest of ``--repeat`` calls of each and the ratio scipy/ducc0.
+Prints the fastest of ``--repeat`` calls of each and the ratio old/new.
 
 Run: python bench/fft.py [--repeat 20]
 """
@@ -23,10 +27,12 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+import finufft  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy.fft  # noqa: E402
 
 from blochmap.service.allocator import keep_freed_memory  # noqa: E402
+from blochmap.service.frames import NUFFT_TOLERANCE  # noqa: E402
 from blochmap.solver import fft  # noqa: E402
 from blochmap.solver.fourier import convolution_grid  # noqa: E402
 
@@ -76,7 +82,34 @@ def main(argv=None) -> int:
         new = seconds(lambda: fft.ifft2(fft.fft2(images, "ortho"), "ortho"), args.repeat)
         shape = f"{coils} × {n}²"
         print(f"{'ortho2':>6} {shape:>22} {1e3 * old:11.2f} {1e3 * new:11.2f} {old / new:12.2f}")
+    nufft_rows(rng, args.repeat)
     return 0
+
+
+def nufft_rows(rng, repeat: int) -> None:
+    """finufft at σ = 2 against σ = 1.25 on one 192² frame of the thesis protocol."""
+    n, spokes, samples, coils = 192, 20, 384, 6
+    angles = np.arange(spokes) * np.pi * (np.sqrt(5) - 1) / 2
+    radius = np.arange(samples) / samples * n - n / 2  # cycles per FOV
+    points = [2 * np.pi / n * (radius[None] * f(angles)[:, None]).ravel()
+              for f in (np.sin, np.cos)]
+    inputs = {2: rng.standard_normal((coils, n, n)) + 1j * rng.standard_normal((coils, n, n)),
+              1: (rng.standard_normal((coils, points[0].size))
+                  + 1j * rng.standard_normal((coils, points[0].size)))}
+    print(f"{'kind':>6} {'shape':>22} {'σ 2 [ms]':>11} {'σ 1.25 [ms]':>11} {'σ2/σ1.25':>12}"
+          f"  difference")
+    for kind in (2, 1):
+        results, times = [], []
+        for factor in (2.0, 1.25):
+            plan = finufft.Plan(kind, (n, n), n_trans=coils, eps=NUFFT_TOLERANCE,
+                                isign=-1 if kind == 2 else 1, nthreads=1, upsampfac=factor)
+            plan.setpts(*points)
+            results.append(plan.execute(inputs[kind]))
+            times.append(seconds(lambda: plan.execute(inputs[kind]), repeat))
+        difference = np.abs(results[1] - results[0]).max() / np.abs(results[0]).max()
+        shape = f"type {kind}, {coils} × {n}²"
+        print(f"{'nufft':>6} {shape:>22} {1e3 * times[0]:11.2f} {1e3 * times[1]:11.2f} "
+              f"{times[0] / times[1]:12.2f}  {difference:.1e}")
 
 
 if __name__ == "__main__":

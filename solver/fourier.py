@@ -24,6 +24,13 @@ from blochmap.solver.operators import LinearOperator, _as_shape
 
 DEFAULT_TOLERANCE = 1e-9
 """Requested relative precision of finufft."""
+UPSAMPLING = 1.25
+"""finufft's fine-grid factor σ (its ``upsampfac``; its default is 2).  The transforms of the
+reconstruction are FFT-bound on the (σ·N)² grid: at 192² (one frame, 6 coils, tolerance 1e-7,
+one thread) σ = 1.25 is 1.56–1.60× faster than σ = 2 (``python bench/fft.py``).  Against the
+exact DFT (64², 2560 radial samples) the relative l2 error is 7.7e-8 (type 2) and 8.7e-8
+(type 1) at 1e-7, against 7.0e-8 and 7.1e-8 with σ = 2; at 1e-9 it is 2.2–2.4e-9 (σ = 2:
+0.8e-9)."""
 
 
 def kspace_coordinates(n: int) -> np.ndarray:
@@ -147,8 +154,11 @@ class NUFFT(LinearOperator):
 
     @property
     def _options(self) -> dict:
-        """finufft options: the thread count when one is set."""
-        return {} if self.threads is None else {"nthreads": int(self.threads)}
+        """finufft options: :data:`UPSAMPLING` and the thread count when one is set."""
+        options = {"upsampfac": UPSAMPLING}
+        if self.threads is not None:
+            options["nthreads"] = int(self.threads)
+        return options
 
     def _apply(self, x):
         images = self._frames(x, self.n_modes)
