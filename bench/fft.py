@@ -11,7 +11,9 @@ allocator's thresholds of the CLI (service/allocator.py).
 * nufft: finufft's type 2 and type 1 of one frame of the thesis protocol at 192² (20 spokes ×
   384 samples, 6 coils, the reconstruction's tolerance 1e-7) with its default fine grid
   σ = 2 and with σ = 1.25 (solver/fourier.py ``UPSAMPLING``), and their largest difference
-  relative to the largest value.
+  relative to the largest value;
+* dft: the relative l2 error of both grids against the exact DFT (64², 20 spokes × 128
+  samples) at the tolerances 1e-7 (the reconstruction's) and 1e-9.
 
 Prints the fastest of ``--repeat`` calls of each and the ratio old/new.
 
@@ -83,16 +85,48 @@ def main(argv=None) -> int:
         shape = f"{coils} × {n}²"
         print(f"{'ortho2':>6} {shape:>22} {1e3 * old:11.2f} {1e3 * new:11.2f} {old / new:12.2f}")
     nufft_rows(rng, args.repeat)
+    dft_rows(rng)
     return 0
+
+
+def radial_points(n: int, spokes: int, samples: int) -> list:
+    """finufft's (y, x) points [rad] of golden-angle spokes on an n² image."""
+    angles = np.arange(spokes) * np.pi * (np.sqrt(5) - 1) / 2
+    radius = np.arange(samples) / samples * n - n / 2  # cycles per FOV
+    return [2 * np.pi / n * (radius[None] * f(angles)[:, None]).ravel()
+            for f in (np.sin, np.cos)]
+
+
+def dft_rows(rng) -> None:
+    """finufft's error against the exact DFT on a 64² image, σ = 2 and 1.25."""
+    n = 64
+    py, px = radial_points(n, 20, 2 * n)
+    modes = np.arange(n) - n // 2  # finufft's mode indices
+    matrix = np.exp(-1j * (py[:, None, None] * modes[None, :, None]
+                           + px[:, None, None] * modes[None, None, :])).reshape(py.size, -1)
+    image = rng.standard_normal((n, n)) + 1j * rng.standard_normal((n, n))
+    data = rng.standard_normal(py.size) + 1j * rng.standard_normal(py.size)
+    exact = {2: matrix @ image.ravel(), 1: (matrix.conj().T @ data).reshape(n, n)}
+    print(f"{'kind':>6} {'tolerance':>22} {'σ 2 error':>11} {'σ 1.25 error':>12}")
+    for tolerance in (NUFFT_TOLERANCE, 1e-9):
+        for kind in (2, 1):
+            errors = []
+            for factor in (2.0, 1.25):
+                if kind == 2:
+                    value = finufft.nufft2d2(py, px, image, eps=tolerance, isign=-1,
+                                             upsampfac=factor)
+                else:
+                    value = finufft.nufft2d1(py, px, data, n_modes=(n, n), eps=tolerance,
+                                             isign=1, upsampfac=factor)
+                errors.append(np.linalg.norm(value - exact[kind]) / np.linalg.norm(exact[kind]))
+            print(f"{'dft':>6} {f'type {kind}, {tolerance:.0e}':>22} {errors[0]:11.1e} "
+                  f"{errors[1]:12.1e}")
 
 
 def nufft_rows(rng, repeat: int) -> None:
     """finufft at σ = 2 against σ = 1.25 on one 192² frame of the thesis protocol."""
     n, spokes, samples, coils = 192, 20, 384, 6
-    angles = np.arange(spokes) * np.pi * (np.sqrt(5) - 1) / 2
-    radius = np.arange(samples) / samples * n - n / 2  # cycles per FOV
-    points = [2 * np.pi / n * (radius[None] * f(angles)[:, None]).ravel()
-              for f in (np.sin, np.cos)]
+    points = radial_points(n, spokes, samples)
     inputs = {2: rng.standard_normal((coils, n, n)) + 1j * rng.standard_normal((coils, n, n)),
               1: (rng.standard_normal((coils, points[0].size))
                   + 1j * rng.standard_normal((coils, points[0].size)))}

@@ -297,8 +297,10 @@ def compress_coils(frames: Frames, config: ReconConfig, log) -> Frames:
 
 
 NUFFT_TOLERANCE = 1e-7
-"""finufft's relative precision in the reconstruction: 6e-8 measured, four orders below 1 %
-noise, and half the time of 1e-9 (thesis protocol, 192²)."""
+"""finufft's relative precision in the reconstruction: 6e-8 measured with finufft's default
+fine grid, 8e-8 with the 1.25 grid used since (solver/fourier.py ``UPSAMPLING``; 64² against
+the exact DFT), four orders below 1 % noise, and half the time of 1e-9 (thesis protocol,
+192²)."""
 
 
 def fourier_operator(frames: Frames, image_shape, taper: float = 1.0,

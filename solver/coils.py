@@ -67,13 +67,15 @@ class SobolevWeighting(LinearOperator):
 
     def _apply(self, x):
         if self._checker is not None:  # solver/fft.py: ducc0, faster than numpy's pocketfft
-            return self._checker * fft.ifft2(self._weighted_checker * x, norm="ortho")
+            weighted = self._weighted_checker * x
+            return self._checker * fft.ifft2(weighted, "ortho", out=weighted)
         spectrum = np.fft.ifftshift(self.weights * x, axes=(-2, -1))
         return np.fft.fftshift(np.fft.ifft2(spectrum, norm="ortho"), axes=(-2, -1))
 
     def _adjoint(self, y):
         if self._checker is not None:
-            return self._weighted_checker * fft.fft2(self._checker * y, norm="ortho")
+            checked = self._checker * y
+            return self._weighted_checker * fft.fft2(checked, "ortho", out=checked)
         image = np.fft.ifftshift(y, axes=(-2, -1))
         return self.weights * np.fft.fftshift(np.fft.fft2(image, norm="ortho"), axes=(-2, -1))
 

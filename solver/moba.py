@@ -116,7 +116,7 @@ def high_pass(maps: np.ndarray, filter_: np.ndarray) -> np.ndarray:
     (so H = Hᴴ), by the FFTs of solver/fft.py."""
     spectrum = fft.fft2(maps, norm="ortho")
     spectrum *= filter_
-    return fft.ifft2(spectrum, norm="ortho")
+    return fft.ifft2(spectrum, "ortho", out=spectrum)
 
 
 @dataclass(frozen=True)
@@ -170,6 +170,10 @@ class PointwiseDerivative:
         self.image = np.zeros((signal.shape[0], *self.support.shape), dtype)
         self.image[:, self.support] = m0 * signal
         self._conjugates = None  # conj of coils, signal, M0: on the first Dᴴ
+
+    def coil_images(self) -> np.ndarray:
+        """The forward model's coil images M0·s_f·c_j (F, C, ny, nx) at this point."""
+        return self.image[:, None] * self.coils[None]
 
     def images(self, direction, dm0, dcoils) -> np.ndarray:
         """D: ODE directions (P, V), dM0 (V) and coil images (C, ny, nx) → (F, C, ny, nx)."""
@@ -458,8 +462,7 @@ class MobaOperator(NonlinearOperator):
         if _splits_frames(self.fourier, pointwise):  # the ranks form their frames' images
             value = self.fourier_scale * self.fourier.forward_pointwise(pointwise)
         else:
-            value = self.fourier_scale * self.fourier(pointwise.image[:, None]
-                                                      * pointwise.coils[None])
+            value = self.fourier_scale * self.fourier(pointwise.coil_images())
         return value, _Derivative(self, pointwise)
 
     def forward(self, x: np.ndarray) -> np.ndarray:

@@ -60,7 +60,7 @@ def subspace_kernels(basis: np.ndarray, spectrum: np.ndarray) -> np.ndarray:
     """T̃ as (K, K, 2ny·2nx) complex64: Σ_f conj(U_fk) U_fl S_f for the real per-frame spectra
     ``spectrum`` (F, 1, 2ny, 2nx) of a :class:`~blochmap.solver.fourier.ToeplitzNormal`."""
     n_frames, rank = basis.shape
-    spectra = np.asarray(spectrum, float).reshape(n_frames, -1)
+    spectra = np.asarray(spectrum, float).reshape(n_frames, np.prod(spectrum.shape[1:], dtype=int))
     pairs = (np.conj(basis)[:, :, None] * basis[:, None, :]).reshape(n_frames, rank * rank)
     kernels = (pairs.real.T @ spectra) + 1j * (pairs.imag.T @ spectra)
     return np.ascontiguousarray(kernels.reshape(rank, rank, -1), np.complex64)

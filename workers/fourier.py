@@ -22,7 +22,8 @@ from collections import defaultdict
 import numpy as np
 
 from blochmap.solver.bloch_model import FrameSensitivities
-from blochmap.solver.fourier import NUFFT, ToeplitzNormal, WeightedNUFFT, toeplitz_convolve
+from blochmap.solver.fourier import (NUFFT, ToeplitzNormal, WeightedNUFFT, convolution_grid,
+                                     toeplitz_convolve)
 from blochmap.solver.moba import FrameSplitNormal, PointwiseDerivative
 from blochmap.solver.subspace import (SubspaceBlock, crop_kernels, subspace_basis,
                                       subspace_kernels)
@@ -66,6 +67,9 @@ class ToeplitzBlock:
         ``basis`` holds the rows of U of this block's frames (solver/subspace.py).  With
         ``box_shape`` (by, bx) the share comes cropped to the support's box
         (``crop_kernels``: linear, so the ranks' cropped shares add up to the cropped sum)."""
+        if box_shape is not None and len(basis) == 0:  # no frames here: nothing to crop
+            grid_y, grid_x = convolution_grid(tuple(box_shape))
+            return np.zeros((basis.shape[1], basis.shape[1], grid_y * grid_x), np.complex64)
         kernels = subspace_kernels(basis, self.spectrum)
         if box_shape is None:
             return kernels
@@ -132,9 +136,8 @@ class NUFFTBlock:
         """F of this block's coil images M0·s_f·c_j (the forward model of solver/moba.py) from
         its frame signals ``signal`` (F_w, V), ``m0`` (V), ``support`` and ``coils``
         (C, ny, nx) → (F_w, C, n): the images are formed here, not sent."""
-        image = np.zeros((len(signal), *support.shape), complex)
-        image[:, support] = m0 * signal
-        return self.nufft_forward(image[:, None] * coils[None])
+        return self.nufft_forward(PointwiseDerivative(signal, m0, support, coils,
+                                                      None).coil_images())
 
     def model_adjoint(self, data, signal, sensitivity, m0, support, coils,
                       scale: float) -> np.ndarray:
@@ -152,12 +155,15 @@ class FrameSplitNUFFT(LinearOperator):
     """A :class:`~blochmap.solver.fourier.NUFFT` with its frames spread over the ranks of
     ``pool`` in the contiguous blocks ``blocks``: every rank plans and transforms its own
     frames (the same per-frame finufft plans as the serial operator, so the same values),
-    the coordinator sends the images or data of each block and places the answers.  Its normal
-    is ``normal`` (the distributed Toeplitz FᴴF).  ``stats`` counts calls, seconds and bytes
-    per direction ("nufft_forward", "nufft_adjoint").
+    the coordinator sends the images or data of each block and places the answers.  Where its
+    frames are the Bloch frames the model's forward and Jᴴ of the residual run by frames too
+    (:meth:`forward_pointwise`, :meth:`adjoint_pointwise`: the ranks form their own coil
+    images and Dᴴ sums).  Its normal is ``normal`` (the distributed Toeplitz FᴴF).  ``stats``
+    counts calls, seconds and bytes per task ("nufft_forward", "nufft_adjoint",
+    "model_forward", "model_adjoint").
 
-    Bytes per call for a worker holding F_w frames of C coils, n samples: 16·F_w·C·ny·nx one
-    way and 16·F_w·C·n the other.
+    Bytes per plain call for a worker holding F_w frames of C coils, n samples: 16·F_w·C·ny·nx
+    one way and 16·F_w·C·n the other (the model's calls: their docstrings).
     """
 
     def __init__(self, nufft: NUFFT, pool, blocks, normal, stats):
@@ -182,6 +188,10 @@ class FrameSplitNUFFT(LinearOperator):
                              lambda rank: (values[self.blocks[rank]],),
                              lambda: getattr(self.local, kind)(values[self.blocks[0]]),
                              self.stats[kind])
+        return self._placed(answers, out_shape)
+
+    def _placed(self, answers, out_shape) -> np.ndarray:
+        """The ranks' answers for their frame blocks, in frame order."""
         out = np.empty(out_shape, complex)
         for block, answer in zip(self.blocks, answers):
             out[block] = answer
@@ -200,9 +210,9 @@ class FrameSplitNUFFT(LinearOperator):
 
     def forward_pointwise(self, pointwise) -> np.ndarray:
         """F of the coil images M0·s_f·c_j of ``pointwise``: every rank forms and transforms
-        its own frames from their signals, M0 and the coil maps (16·(F_w·V + C·ny·nx) bytes
-        to a worker instead of its 16·F_w·C·ny·nx of images); the same values as F of the
-        images."""
+        its own frames from their signals, M0 and the coil maps (16·(F_w·V + V + C·ny·nx)
+        bytes to a worker instead of its 16·F_w·C·ny·nx of images); the same values as F of
+        the images (the same operations)."""
         signal, m0, support, coils = (pointwise.signal, pointwise.m0, pointwise.support,
                                       pointwise.coils)
         answers = round_trip(self.pool, "model_forward", self.model,
@@ -210,16 +220,15 @@ class FrameSplitNUFFT(LinearOperator):
                              lambda: self.local.model_forward(signal[self.blocks[0]], m0,
                                                               support, coils),
                              self.stats["model_forward"])
-        out = np.empty(self._frames_out, complex)
-        for block, answer in zip(self.blocks, answers):
-            out[block] = answer
-        return out.reshape(self.oshape)
+        return self._placed(answers, self._frames_out).reshape(self.oshape)
 
     def adjoint_pointwise(self, data, pointwise, scale: float) -> tuple:
         """Dᴴ(scale·Fᴴ data) of ``pointwise`` (all frames) → (ODE gradients (P, V), M0
         gradient (V), coil gradient (C, ny, nx)): every rank takes its frames of the data,
-        signals and sensitivities and returns its partial sums (16·((P+1)·V + C·ny·nx) bytes
-        instead of 16·F_w·C·ny·nx of images), added in rank order."""
+        signals and sensitivities and returns its partial sums, added in rank order.  A
+        worker gets 16·(F_w·C·n + (P+1)·F_w·V + V + C·ny·nx) bytes (its data, signals,
+        sensitivities, M0, the coil maps) and sends 16·((P+1)·V + C·ny·nx) back, instead of
+        its 16·F_w·C·ny·nx of Fᴴ images."""
         from blochmap.workers.frames import unpack
 
         data = np.reshape(data, self._frames_out)
@@ -234,9 +243,9 @@ class FrameSplitNUFFT(LinearOperator):
         answers = round_trip(self.pool, "model_adjoint", self.model, payload,
                              lambda: self.local.model_adjoint(*payload(0)),
                              self.stats["model_adjoint"])
-        total = answers[0]
+        total = answers[0]  # rank 0's own pack: a new array
         for answer in answers[1:]:
-            total = total + answer
+            total += answer
         return unpack(total, len(sensitivity), m0.size, coils.shape)
 
     def _adjoint(self, y):

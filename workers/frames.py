@@ -153,8 +153,9 @@ class DistributedSubspaceNormal(SubspaceOperator):
         self.model, self.stats = normal.model, normal.stats
         start = time.perf_counter()
         load = self.stats["load"]
-        # every rank crops its own share to the support's box: the crop's FFTs split, and the
-        # shares sent back are the box's size (K²·L_y·L_x, not K²·4·ny·nx)
+        # every rank crops its own share to the support's box (each does the K² FFTs of its
+        # share, at the same time): the shares sent back and summed here are the box's size
+        # (K²·L_y·L_x, not K²·4·ny·nx)
         shape = box_shape(support_box(derivative.pointwise.support))
         partials = round_trip(self.pool, "subspace_kernels", self.model,
                               lambda rank: (basis[normal.blocks[rank]], shape),

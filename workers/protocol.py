@@ -39,8 +39,8 @@ Task kinds and payloads (arrays cover the worker's voxels, in the order of its t
   Σ_f conj(U_fk) U_fl S_f, (K, K, 4·ny·nx) complex64, or cropped to the box (K, K, L_y·L_x)
   (solver/subspace.py).
 * ``load_subspace``: (σ (K, V), δ (n_params, K, V), M0 (V), the support on its bounding box
-  (by, bx), the worker's coil maps on the box (C_w, by, bx), the box's kernels
-  (K, K, 4·by·bx), c_F², the box (two slices), the image shape (ny, nx), the coil
+  (by, bx), the worker's coil maps on the box (C_w, by, bx), the box's kernels on its
+  convolution grid (K, K, L_y·L_x), c_F², the box (two slices), the image shape (ny, nx), the coil
   weighting's (s, l)) → no answer; the worker's coils of the subspace JᴴJ at the current
   Gauss–Newton point (workers/frames.py).
 * ``subspace_normal``: (ODE directions (n_params, V), dM0 (V), the worker's coil coefficients

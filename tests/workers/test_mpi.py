@@ -142,7 +142,8 @@ def test_worker_error_ends_the_job_with_one_message_and_no_maps(tiny_raw, tmp_pa
 
 @pytest.mark.parametrize("task, subspace", [
     ("sensitivities", "0"), ("load_frames", "0"), ("frame_normal", "0"),
-    ("subspace_kernels", "0.001"), ("load_subspace", "0.001"), ("subspace_solve", "0.001")])
+    ("subspace_kernels", "0.001"), ("load_subspace", "0.001"), ("subspace_solve", "0.001"),
+    ("model_forward", "0"), ("model_adjoint", "0.001")])
 def test_worker_error_in_the_split_normal_ends_the_job(tiny_raw, tmp_path, task, subspace):
     """Exact JᴴJ split by frames and temporal-subspace JᴴJ split by coils alike."""
     output = tmp_path / "maps.h5"
