@@ -28,7 +28,7 @@ the reconstruction asks for 1e-7, service/frames.py ``NUFFT_TOLERANCE``)."""
 UPSAMPLING = 1.25
 """finufft's fine-grid factor σ (its ``upsampfac``; its default is 2).  The transforms of the
 reconstruction are FFT-bound on the (σ·N)² grid: at 192² (one frame, 6 coils, tolerance 1e-7,
-one thread) σ = 1.25 is 1.56–1.60× faster than σ = 2 (``python bench/fft.py``).  Against the
+one thread) σ = 1.25 is 1.56–1.71× faster than σ = 2 (``python bench/fft.py``).  Against the
 exact DFT (64², 2560 radial samples, also in ``bench/fft.py``) the relative l2 error at 1e-7
 is 7.7–8.7e-8 against 7.0–7.4e-8 with σ = 2; at 1e-9 it is 2.2–2.5e-9 (σ = 2: 0.8e-9)."""
 
