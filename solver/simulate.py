@@ -175,13 +175,13 @@ class _Recorder:
         values = self.buffer[: self.count]
         if self.binning is not None:
             self._add_frames(block, values)
-            return
-        for group, target in enumerate(self.targets):
-            if self.plane:
-                target[:, block].imag = values[:, group].T
-            else:
-                target[:, block].real = values[:, 2 * group].T
-                target[:, block].imag = values[:, 2 * group + 1].T
+        else:
+            for group, target in enumerate(self.targets):
+                if self.plane:
+                    target[:, block].imag = values[:, group].T
+                else:
+                    target[:, block].real = values[:, 2 * group].T
+                    target[:, block].imag = values[:, 2 * group + 1].T
         self.first += self.count
         self.count = 0
 
@@ -197,8 +197,6 @@ class _Recorder:
                 part = values[:, 2 * group].T @ weights + 1j * (values[:, 2 * group + 1].T
                                                                 @ weights)
             target[:, frames] += part
-        self.first += self.count
-        self.count = 0
 
 
 def _equilibrium(n_voxels: int) -> np.ndarray:
