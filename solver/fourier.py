@@ -244,6 +244,8 @@ class ToeplitzNormal(LinearOperator):
         self._spectrum = np.real(np.fft.fft2(psf, axes=(-2, -1)))[:, None]
         #: the real spectrum (F, 1, 2ny, 2nx) in single precision, as the convolution uses it
         self.spectrum32 = self._spectrum.astype(np.float32)
+        #: the single-precision spectra re-embedded for a support box (subspace kernels)
+        self.box_spectra = BoxSpectra(self.spectrum32)
         self.workers = workers
 
     def _apply(self, x):
@@ -302,6 +304,66 @@ def convolution_grid(shape) -> tuple:
     ny × nx pixels, is the linear one: 2n − 1 points hold the lags (−n, n).  A 238-point
     axis (2·119, 17 a factor) takes 1.4× longer to transform than 240."""
     return tuple(scipy.fft.next_fast_len(2 * n - 1) for n in shape)
+
+
+def _lags(n: int, box: int, length: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of the lags d ∈ (−box, box) on the circular grids of 2n and of ``length``
+    (≥ 2·box − 1) points."""
+    source = np.concatenate([np.arange(box), np.arange(2 * n - box + 1, 2 * n)])
+    target = np.concatenate([np.arange(box), np.arange(length - box + 1, length)])
+    return source, target
+
+
+def crop_spectra(spectra: np.ndarray, image_shape, box_shape) -> np.ndarray:
+    """Spectra (..., 2ny·2nx or 2ny, 2nx) of convolutions on the 2× grid of an image of
+    ``image_shape`` re-embedded, (..., L_y·L_x) complex, for images that are zero outside a box
+    of ``box_shape`` (by, bx) and wanted only inside it: such a convolution needs the kernel at
+    the lags |d| < box only, so the circulant embedding shrinks from 2ny × 2nx to the
+    :func:`convolution_grid` of the box (exact, not an approximation; linear in ``spectra``)."""
+    (ny, nx), (by, bx) = image_shape, box_shape
+    lead = spectra.shape[:-2] if spectra.shape[-2:] == (2 * ny, 2 * nx) else spectra.shape[:-1]
+    grid_y, grid_x = convolution_grid(box_shape)
+    spread = fft.ifft2(np.asarray(spectra, complex).reshape(*lead, 2 * ny, 2 * nx))
+    (source_y, target_y), (source_x, target_x) = _lags(ny, by, grid_y), _lags(nx, bx, grid_x)
+    cropped = np.zeros((*lead, grid_y, grid_x), complex)
+    cropped[..., target_y[:, None], target_x[None, :]] = spread[..., source_y[:, None],
+                                                                source_x[None, :]]
+    return fft.fft2(cropped, out=cropped).reshape(*lead, -1)
+
+
+BOX_SPECTRA_CHUNK = 8
+"""Frames re-embedded at once by :class:`BoxSpectra` (two complex (8, 1, 2ny, 2nx) temporaries:
+38 MB at 192²)."""
+
+
+class BoxSpectra:
+    """The real per-frame Toeplitz spectra (F, 1, 2ny, 2nx) of a :class:`ToeplitzNormal` (or
+    of one rank's frames of it) re-embedded for a support box by :func:`crop_spectra`, once
+    per box shape (the last one is kept): (F, 1, L_y·L_x) float64, real as the whole grid's
+    spectra are (the point-spread functions are Hermitian and the lags kept are symmetric).
+    Any combination Σ_f w_f S_f of the frames — the subspace kernels of every Gauss–Newton
+    step (solver/subspace.py) — then comes cropped without K² FFT pairs per step, and on
+    fewer frequencies (240² instead of 384² at 192²)."""
+
+    def __init__(self, spectrum: np.ndarray):
+        self.spectrum = spectrum
+        self._box, self._values = None, None
+
+    @property
+    def image_shape(self) -> tuple:
+        return tuple(n // 2 for n in self.spectrum.shape[-2:])
+
+    def __call__(self, box_shape) -> np.ndarray:
+        box_shape = tuple(int(n) for n in box_shape)
+        if box_shape != self._box:
+            grid = convolution_grid(box_shape)
+            values = np.empty((len(self.spectrum), 1, grid[0] * grid[1]))
+            for first in range(0, len(values), BOX_SPECTRA_CHUNK):  # bounded temporaries
+                part = slice(first, first + BOX_SPECTRA_CHUNK)
+                values[part] = crop_spectra(self.spectrum[part], self.image_shape,
+                                            box_shape).real
+            self._box, self._values = box_shape, values
+        return self._values
 
 
 def _cropped_ifft(transformed: np.ndarray, ny: int, nx: int, workers: int = 1) -> np.ndarray:

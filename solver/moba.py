@@ -597,7 +597,7 @@ class _Derivative(LinearOperator):
             normal = fourier_normal.jacobian_normal(self)
         elif (tolerance and isinstance(fourier_normal, ToeplitzNormal)
               and len(fourier_normal.spectrum32) == self.signal.shape[0]):
-            normal = subspace_normal(self, fourier_normal.spectrum32, tolerance)
+            normal = subspace_normal(self, fourier_normal.box_spectra, tolerance)
         self._normal = _Normal(self) if normal is None else normal
         return self._normal
 

@@ -26,7 +26,8 @@ from __future__ import annotations
 import numpy as np
 
 from blochmap.solver.bloch_model import FrameSensitivities
-from blochmap.solver.fourier import SubspaceMixing, convolution_grid, subspace_convolve
+from blochmap.solver.fourier import (BoxSpectra, SubspaceMixing, convolution_grid, crop_spectra,
+                                     subspace_convolve)
 from blochmap.solver.operators import LinearOperator
 
 MAX_RANK_FRACTION = 0.5
@@ -57,8 +58,10 @@ def temporal_basis(signal: np.ndarray, sensitivity: np.ndarray, tolerance: float
 
 
 def subspace_kernels(basis: np.ndarray, spectrum: np.ndarray) -> np.ndarray:
-    """T̃ as (K, K, 2ny·2nx) complex64: Σ_f conj(U_fk) U_fl S_f for the real per-frame spectra
-    ``spectrum`` (F, 1, 2ny, 2nx) of a :class:`~blochmap.solver.fourier.ToeplitzNormal`."""
+    """T̃ as (K, K, W) complex64: Σ_f conj(U_fk) U_fl S_f for the real per-frame spectra
+    ``spectrum`` (F, 1, 2ny, 2nx) of a :class:`~blochmap.solver.fourier.ToeplitzNormal`
+    (W = 4·ny·nx) or those re-embedded for a support box (F, 1, L_y·L_x) by its
+    :class:`~blochmap.solver.fourier.BoxSpectra` (W = L_y·L_x)."""
     n_frames, rank = basis.shape
     spectra = np.asarray(spectrum, float).reshape(n_frames, np.prod(spectrum.shape[1:], dtype=int))
     pairs = (np.conj(basis)[:, :, None] * basis[:, None, :]).reshape(n_frames, rank * rank)
@@ -74,30 +77,14 @@ def support_box(support: np.ndarray) -> tuple[slice, slice]:
     return slice(int(rows[0]), int(rows[-1]) + 1), slice(int(columns[0]), int(columns[-1]) + 1)
 
 
-def _lags(n: int, box: int, length: int) -> tuple[np.ndarray, np.ndarray]:
-    """Indices of the lags d ∈ (−box, box) on the circular grids of 2n and of ``length``
-    (≥ 2·box − 1) points."""
-    source = np.concatenate([np.arange(box), np.arange(2 * n - box + 1, 2 * n)])
-    target = np.concatenate([np.arange(box), np.arange(length - box + 1, length)])
-    return source, target
-
-
 def crop_kernels(kernels: np.ndarray, image_shape, box_shape) -> np.ndarray:
     """The kernels (K, K, 2ny·2nx) of an image of ``image_shape`` re-embedded for images that
-    are zero outside a box of ``box_shape`` (by, bx) and wanted only inside it: a convolution
-    of such images needs the point-spread function at the lags |d| < box only, so the circulant
-    embedding shrinks from 2ny × 2nx to the :func:`~blochmap.solver.fourier.convolution_grid`
-    of the box ((2by − 1) × (2bx − 1) points or more, of fast FFT lengths; exact, not an
-    approximation)."""
-    rank = kernels.shape[0]
-    (ny, nx), (by, bx) = image_shape, box_shape
-    grid_y, grid_x = convolution_grid(box_shape)
-    spread = np.fft.ifft2(kernels.reshape(rank, rank, 2 * ny, 2 * nx))
-    (source_y, target_y), (source_x, target_x) = _lags(ny, by, grid_y), _lags(nx, bx, grid_x)
-    cropped = np.zeros((rank, rank, grid_y, grid_x), complex)
-    cropped[..., target_y[:, None], target_x[None, :]] = spread[..., source_y[:, None],
-                                                                source_x[None, :]]
-    return np.ascontiguousarray(np.fft.fft2(cropped).reshape(rank, rank, -1), np.complex64)
+    are zero outside a box of ``box_shape`` (by, bx) and wanted only inside it
+    (:func:`~blochmap.solver.fourier.crop_spectra`: from 2ny × 2nx to the
+    :func:`~blochmap.solver.fourier.convolution_grid` of the box; exact, not an
+    approximation).  The normals build the box's kernels from the frames' spectra cropped
+    once (:class:`~blochmap.solver.fourier.BoxSpectra`) instead; the two agree (linear)."""
+    return np.ascontiguousarray(crop_spectra(kernels, image_shape, box_shape), np.complex64)
 
 
 def subspace_basis(derivative, tolerance: float) -> np.ndarray | None:
@@ -201,14 +188,18 @@ class SubspaceOperator(LinearOperator):
 
 class SubspaceNormal(SubspaceOperator):
     """JᴴJ ≈ D̃ᴴ (c_F² T̃) D̃ of ``derivative`` (solver/moba.py ``_Derivative``) in the basis
-    ``basis`` (F, K) of :func:`temporal_basis`; ``spectrum`` the per-frame Toeplitz spectra.
-    Works on the bounding box of the support (:func:`crop_kernels`)."""
+    ``basis`` (F, K) of :func:`temporal_basis`; ``spectrum`` the per-frame Toeplitz spectra
+    (F, 1, 2ny, 2nx), or their :class:`~blochmap.solver.fourier.BoxSpectra` (cropped once per
+    support box, as the normals keep them).  Works on the bounding box of the support."""
 
-    def __init__(self, derivative, basis: np.ndarray, spectrum: np.ndarray):
+    def __init__(self, derivative, basis: np.ndarray, spectrum):
         super().__init__(derivative.ishape, derivative.ishape)
         self.derivative, self.basis = derivative, basis
+        spectra = spectrum if isinstance(spectrum, BoxSpectra) else BoxSpectra(spectrum)
+        shape = box_shape(support_box(derivative.pointwise.support))
         self.box, pointwise, kernels = box_parts(derivative, basis,
-                                                 subspace_kernels(basis, spectrum))
+                                                 subspace_kernels(basis, spectra(shape)),
+                                                 cropped=True)
         self.block = SubspaceBlock(pointwise, kernels, derivative.operator.fourier_scale ** 2)
 
     def _apply(self, dx):
@@ -220,7 +211,7 @@ class SubspaceNormal(SubspaceOperator):
     _adjoint = _apply
 
 
-def subspace_normal(derivative, spectrum: np.ndarray, tolerance: float):
+def subspace_normal(derivative, spectrum, tolerance: float):
     """A :class:`SubspaceNormal` of ``derivative`` at ``tolerance``, or None when the subspace
     would be too large (:func:`subspace_basis`)."""
     basis = subspace_basis(derivative, tolerance)

@@ -22,11 +22,10 @@ from collections import defaultdict
 import numpy as np
 
 from blochmap.solver.bloch_model import FrameSensitivities
-from blochmap.solver.fourier import (NUFFT, ToeplitzNormal, WeightedNUFFT, convolution_grid,
-                                     toeplitz_convolve)
+from blochmap.solver.fourier import (NUFFT, BoxSpectra, ToeplitzNormal, WeightedNUFFT,
+                                     convolution_grid, toeplitz_convolve)
 from blochmap.solver.moba import FrameSplitNormal, PointwiseDerivative
-from blochmap.solver.subspace import (SubspaceBlock, crop_kernels, subspace_basis,
-                                      subspace_kernels)
+from blochmap.solver.subspace import SubspaceBlock, subspace_basis, subspace_kernels
 from blochmap.solver.operators import LinearOperator
 from blochmap.workers.partition import contiguous_blocks
 from blochmap.workers.protocol import round_trip
@@ -45,6 +44,8 @@ class ToeplitzBlock:
             spectrum = ToeplitzNormal(NUFFT(trajectory, image_shape, threads=1),
                                       weights).spectrum32
         self.spectrum = np.asarray(spectrum, np.float32)
+        #: this block's spectra re-embedded for the support's box (the subspace kernels)
+        self.box_spectra = BoxSpectra(self.spectrum)
 
     def toeplitz(self, images: np.ndarray) -> np.ndarray:
         """FᴴF of this block's coil images (F_w, C, ny, nx), complex64 in and out."""
@@ -65,16 +66,15 @@ class ToeplitzBlock:
     def subspace_kernels(self, basis, box_shape=None) -> np.ndarray:
         """This block's share Σ_f conj(U_fk) U_fl S_f of the subspace kernels (K, K, 4·ny·nx);
         ``basis`` holds the rows of U of this block's frames (solver/subspace.py).  With
-        ``box_shape`` (by, bx) the share comes cropped to the support's box
-        (``crop_kernels``: linear, so the ranks' cropped shares add up to the cropped sum)."""
-        if box_shape is not None and len(basis) == 0:  # no frames here: nothing to crop
+        ``box_shape`` (by, bx) the share comes re-embedded for the support's box, from this
+        block's spectra cropped once per box (solver/fourier.py ``BoxSpectra``: the crop is
+        linear, so the ranks' shares add up to the cropped sum)."""
+        if box_shape is not None and len(basis) == 0:  # no frames here: nothing to add
             grid_y, grid_x = convolution_grid(tuple(box_shape))
             return np.zeros((basis.shape[1], basis.shape[1], grid_y * grid_x), np.complex64)
-        kernels = subspace_kernels(basis, self.spectrum)
         if box_shape is None:
-            return kernels
-        image_shape = tuple(n // 2 for n in self.spectrum.shape[-2:])
-        return crop_kernels(kernels, image_shape, tuple(box_shape))
+            return subspace_kernels(basis, self.spectrum)
+        return subspace_kernels(basis, self.box_spectra(box_shape))
 
     def load_subspace(self, signal, sensitivity, m0, support, coils, kernels, scale, box,
                       image_shape, sobolev) -> None:

@@ -135,10 +135,10 @@ class DistributedSubspaceNormal(SubspaceOperator):
     coils spread over the ranks of ``normal`` (a
     :class:`~blochmap.workers.fourier.DistributedToeplitzNormal`).
 
-    Per Gauss–Newton step every rank sums the K × K kernels of its frames and crops them to
-    the support's box (task ``subspace_kernels``: it holds their point-spread functions;
-    solver/subspace.py ``crop_kernels``; 8·K²·L_y·L_x bytes back for the box's convolution
-    grid), the coordinator adds them in rank order and sends every worker the box's T̃, the
+    Per Gauss–Newton step every rank sums the K × K kernels of its frames on the support's box
+    (task ``subspace_kernels``: it holds their point-spread functions, whose spectra it
+    re-embeds for the box once, solver/fourier.py ``BoxSpectra``; 8·K²·L_y·L_x bytes back for
+    the box's convolution grid), the coordinator adds them in rank order and sends every worker the box's T̃, the
     projected signals σ (K, V) and sensitivities δ (P, K, V), M0, the box's support and its
     block of the coil maps (``load_subspace``).  Per application every rank gets its coils'
     coefficients ĉ, applies their Sobolev weighting W, convolves their coefficient images
@@ -153,9 +153,9 @@ class DistributedSubspaceNormal(SubspaceOperator):
         self.model, self.stats = normal.model, normal.stats
         start = time.perf_counter()
         load = self.stats["load"]
-        # every rank crops its own share to the support's box (each does the K² FFTs of its
-        # share, at the same time): the shares sent back and summed here are the box's size
-        # (K²·L_y·L_x, not K²·4·ny·nx)
+        # every rank forms its own share on the support's box, from its frames' spectra
+        # cropped once per box (solver/fourier.py BoxSpectra): the shares sent back and summed
+        # here are the box's size (K²·L_y·L_x, not K²·4·ny·nx), and no rank does K² FFTs
         shape = box_shape(support_box(derivative.pointwise.support))
         partials = round_trip(self.pool, "subspace_kernels", self.model,
                               lambda rank: (basis[normal.blocks[rank]], shape),

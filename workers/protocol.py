@@ -36,8 +36,9 @@ Task kinds and payloads (arrays cover the worker's voxels, in the order of its t
   the worker's partial JᴴJ, packed in one vector (workers/frames.py ``unpack``).
 * ``subspace_kernels``: (rows of the temporal basis U of the worker's frames (F_w, K), the
   support box's shape (by, bx) or None) → its share of the subspace kernels
-  Σ_f conj(U_fk) U_fl S_f, (K, K, 4·ny·nx) complex64, or cropped to the box (K, K, L_y·L_x)
-  (solver/subspace.py).
+  Σ_f conj(U_fk) U_fl S_f, (K, K, 4·ny·nx) complex64, or on the box's grid (K, K, L_y·L_x)
+  from the spectra re-embedded for the box once (solver/subspace.py, solver/fourier.py
+  ``BoxSpectra``).
 * ``load_subspace``: (σ (K, V), δ (n_params, K, V), M0 (V), the support on its bounding box
   (by, bx), the worker's coil maps on the box (C_w, by, bx), the box's kernels on its
   convolution grid (K, K, L_y·L_x), c_F², the box (two slices), the image shape (ny, nx), the coil

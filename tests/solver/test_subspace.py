@@ -3,8 +3,9 @@ import numpy as np
 import pytest
 from helpers.moba_problem import small_problem
 
-from blochmap.solver.fourier import (MATMUL_RANK, MIX_CHUNK, SubspaceMixing, convolution_grid,
-                                     subspace_convolve, toeplitz_convolve)
+from blochmap.solver.fourier import (BOX_SPECTRA_CHUNK, MATMUL_RANK, MIX_CHUNK, NUFFT,
+                                     BoxSpectra, SubspaceMixing, ToeplitzNormal,
+                                     convolution_grid, subspace_convolve, toeplitz_convolve)
 from blochmap.solver.moba import _Normal
 from blochmap.solver.subspace import (SubspaceNormal, crop_kernels, subspace_kernels,
                                       subspace_normal, support_box, temporal_basis)
@@ -101,6 +102,30 @@ def test_cropped_kernels_convolve_box_images_exactly(rank, rows, columns):
     assert support_box(np.zeros((4, 5), bool)) == (slice(0, 4), slice(0, 5))
     with pytest.raises(ValueError, match="frequencies"):  # kernels of another grid
         SubspaceMixing(crop_kernels(kernels, (ny, nx), box_shape), (2 * (y1 - y0) + 2, 1))
+
+
+def test_box_spectra_give_the_cropped_kernels_of_any_basis():
+    """Σ_f w_f crop(S_f) = crop(Σ_f w_f S_f): the frames' spectra cropped once per box give
+    every step's box kernels; cropped, a Toeplitz spectrum stays real (Hermitian PSF, the
+    symmetric lags kept); a new box shape re-crops, the same one reuses."""
+    rng = np.random.default_rng(7)
+    frames, n = BOX_SPECTRA_CHUNK + 3, 12  # more frames than one chunk of the crop
+    trajectory = (rng.random((frames, 40, 2)) - 0.5) * n
+    spectrum = ToeplitzNormal(NUFFT(trajectory, (frames, 1, n, n))).spectrum32
+    spectra = BoxSpectra(spectrum)
+    basis = np.linalg.qr(_complex(rng, frames, 4))[0]
+    for box_shape in ((7, 5), (12, 12), (1, 3)):
+        cropped = spectra(box_shape)
+        grid = convolution_grid(box_shape)
+        assert cropped.shape == (frames, 1, grid[0] * grid[1]) and cropped.dtype == float
+        assert spectra(box_shape) is cropped
+        expected = crop_kernels(subspace_kernels(basis, spectrum), (n, n), box_shape)
+        np.testing.assert_allclose(subspace_kernels(basis, cropped), expected,
+                                   atol=1e-6 * np.abs(expected).max())
+    full = crop_kernels(spectrum.reshape(frames, 1, -1).astype(complex), (n, n), (7, 5))
+    assert np.abs(full.imag).max() <= 1e-6 * np.abs(full.real).max()  # real up to float32
+    np.testing.assert_allclose(BoxSpectra(spectrum)((7, 5))[:, 0], full[:, 0].real,
+                               atol=1e-6 * np.abs(full).max())
 
 
 @pytest.mark.parametrize("estimate_b1", [False, True])
