@@ -138,9 +138,9 @@ class DistributedSubspaceNormal(SubspaceOperator):
     Per Gauss–Newton step every rank sums the K × K kernels of its frames on the support's box
     (task ``subspace_kernels``: it holds their point-spread functions, whose spectra it
     re-embeds for the box once, solver/fourier.py ``BoxSpectra``; 8·K²·L_y·L_x bytes back for
-    the box's convolution grid), the coordinator adds them in rank order and sends every worker the box's T̃, the
-    projected signals σ (K, V) and sensitivities δ (P, K, V), M0, the box's support and its
-    block of the coil maps (``load_subspace``).  Per application every rank gets its coils'
+    the box's convolution grid), the coordinator adds them in rank order and sends every
+    worker the box's T̃, the projected signals σ (K, V) and sensitivities δ (P, K, V), M0, the
+    box's support and its block of the coil maps (``load_subspace``).  Per application every rank gets its coils'
     coefficients ĉ, applies their Sobolev weighting W, convolves their coefficient images
     (2·K·C_r FFTs on the box's convolution grid, ≈ 2by × 2bx) and returns the ODE and M0
     gradients summed over its coils and Wᴴ of its coils' gradient: 16·((P+1)·V + C_r·ny·nx)
