@@ -7,7 +7,8 @@ in every inner iteration (solver/subspace.py, solver/coils.py, solver/moba.py).
 ducc0 does them 1.4–2.6× faster than scipy.fft (``python bench/fft.py``: the convolution's
 pruned pair of 6–7 × 3 complex64 images on the 240² grid of a 119-pixel box 8.1–10.5 ms
 against 11.5–14.6 ms; the 2-D pairs of 3 × 192² images 1.4 against 2.2 ms), so these go
-through here; one-off transforms (the Toeplitz spectra, the kernels' crop) keep numpy.
+through here, and so does the one-off crop of the Toeplitz spectra to the support's box
+(solver/fourier.py ``BoxSpectra``); the spectra themselves keep numpy.
 float32 and complex64 stay single precision; anything else is computed in double.
 """
 from __future__ import annotations
