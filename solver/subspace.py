@@ -26,8 +26,7 @@ from __future__ import annotations
 import numpy as np
 
 from blochmap.solver.bloch_model import FrameSensitivities
-from blochmap.solver.fourier import (BoxSpectra, SubspaceMixing, convolution_grid, crop_spectra,
-                                     subspace_convolve)
+from blochmap.solver.fourier import BoxSpectra, SubspaceMixing, convolution_grid, subspace_convolve
 from blochmap.solver.operators import LinearOperator
 
 MAX_RANK_FRACTION = 0.5
@@ -77,16 +76,6 @@ def support_box(support: np.ndarray) -> tuple[slice, slice]:
     return slice(int(rows[0]), int(rows[-1]) + 1), slice(int(columns[0]), int(columns[-1]) + 1)
 
 
-def crop_kernels(kernels: np.ndarray, image_shape, box_shape) -> np.ndarray:
-    """The kernels (K, K, 2ny·2nx) of an image of ``image_shape`` re-embedded for images that
-    are zero outside a box of ``box_shape`` (by, bx) and wanted only inside it
-    (:func:`~blochmap.solver.fourier.crop_spectra`: from 2ny × 2nx to the
-    :func:`~blochmap.solver.fourier.convolution_grid` of the box; exact, not an
-    approximation).  The normals build the box's kernels from the frames' spectra cropped
-    once (:class:`~blochmap.solver.fourier.BoxSpectra`) instead; the two agree (linear)."""
-    return np.ascontiguousarray(crop_spectra(kernels, image_shape, box_shape), np.complex64)
-
-
 def subspace_basis(derivative, tolerance: float) -> np.ndarray | None:
     """U of :func:`temporal_basis` for the curves of ``derivative`` (solver/moba.py
     ``_Derivative``), or None when it would hold more than :data:`MAX_RANK_FRACTION` of the
@@ -112,17 +101,13 @@ def projected_derivative(pointwise, basis: np.ndarray, box: tuple):
                            FrameSensitivities(sensitivity.astype(single)))
 
 
-def box_parts(derivative, basis: np.ndarray, kernels: np.ndarray, cropped: bool = False) -> tuple:
-    """(box, D̃ on the box, the box's kernels) of ``derivative`` in ``basis`` from the whole
-    image's ``kernels`` (:func:`subspace_kernels`), or, ``cropped``, from kernels already
-    cropped to the support's box (:func:`crop_kernels`; MPI ranks crop their own shares): the
+def box_parts(derivative, basis: np.ndarray, kernels: np.ndarray) -> tuple:
+    """(box, D̃ on the box, ``kernels``) of ``derivative`` in ``basis``, ``kernels`` being the
+    subspace kernels on the support box's convolution grid (:func:`subspace_kernels` of the
+    frames' :class:`~blochmap.solver.fourier.BoxSpectra`; MPI ranks sum their shares): the
     set-up the serial and the MPI subspace normals share."""
-    support = derivative.pointwise.support
-    box = support_box(support)
-    pointwise = projected_derivative(derivative.pointwise, basis, box)
-    if not cropped:
-        kernels = crop_kernels(kernels, support.shape, pointwise.support.shape)
-    return box, pointwise, kernels
+    box = support_box(derivative.pointwise.support)
+    return box, projected_derivative(derivative.pointwise, basis, box), kernels
 
 
 def box_shape(box: tuple) -> tuple:
@@ -132,12 +117,12 @@ def box_shape(box: tuple) -> tuple:
 
 class SubspaceBlock:
     """D̃ᴴ (c_F² T̃) D̃ over the coils of ``pointwise`` (a projected derivative on the support's
-    box, all coils or one rank's block) with the box's ``kernels`` (:func:`crop_kernels`):
+    box, all coils or one rank's block) with the box's ``kernels`` (:func:`box_parts`):
     pure numpy, no MPI."""
 
     def __init__(self, pointwise, kernels: np.ndarray, scale: float):
         self.pointwise, self.scale = pointwise, float(scale)
-        # the mixing holds the kernels (one layout, not two) and their grid (crop_kernels)
+        # the mixing holds the kernels (one layout, not two) and their grid (the box's)
         self.mixing = SubspaceMixing(kernels, convolution_grid(pointwise.support.shape))
 
     def apply(self, direction, dm0, dcoils) -> tuple:
@@ -198,8 +183,7 @@ class SubspaceNormal(SubspaceOperator):
         spectra = spectrum if isinstance(spectrum, BoxSpectra) else BoxSpectra(spectrum)
         shape = box_shape(support_box(derivative.pointwise.support))
         self.box, pointwise, kernels = box_parts(derivative, basis,
-                                                 subspace_kernels(basis, spectra(shape)),
-                                                 cropped=True)
+                                                 subspace_kernels(basis, spectra(shape)))
         self.block = SubspaceBlock(pointwise, kernels, derivative.operator.fourier_scale ** 2)
 
     def _apply(self, dx):

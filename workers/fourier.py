@@ -28,7 +28,7 @@ from blochmap.solver.moba import FrameSplitNormal, PointwiseDerivative
 from blochmap.solver.subspace import SubspaceBlock, subspace_basis, subspace_kernels
 from blochmap.solver.operators import LinearOperator
 from blochmap.workers.partition import contiguous_blocks
-from blochmap.workers.protocol import round_trip
+from blochmap.workers.protocol import round_trip, summed
 
 
 class ToeplitzBlock:
@@ -63,17 +63,15 @@ class ToeplitzBlock:
         """This block's partial JᴴJ (workers/frames.py ``FrameBlock.apply``)."""
         return self.frames.apply(direction, dm0, dcoils)
 
-    def subspace_kernels(self, basis, box_shape=None) -> np.ndarray:
-        """This block's share Σ_f conj(U_fk) U_fl S_f of the subspace kernels (K, K, 4·ny·nx);
-        ``basis`` holds the rows of U of this block's frames (solver/subspace.py).  With
-        ``box_shape`` (by, bx) the share comes re-embedded for the support's box, from this
+    def subspace_kernels(self, basis, box_shape) -> np.ndarray:
+        """This block's share Σ_f conj(U_fk) U_fl S_f of the subspace kernels on the
+        convolution grid of a support box of ``box_shape`` (by, bx), (K, K, L_y·L_x);
+        ``basis`` holds the rows of U of this block's frames (solver/subspace.py).  From this
         block's spectra cropped once per box (solver/fourier.py ``BoxSpectra``: the crop is
         linear, so the ranks' shares add up to the cropped sum)."""
-        if box_shape is not None and len(basis) == 0:  # no frames here: nothing to add
+        if len(basis) == 0:  # no frames here: nothing to add
             grid_y, grid_x = convolution_grid(tuple(box_shape))
             return np.zeros((basis.shape[1], basis.shape[1], grid_y * grid_x), np.complex64)
-        if box_shape is None:
-            return subspace_kernels(basis, self.spectrum)
         return subspace_kernels(basis, self.box_spectra(box_shape))
 
     def load_subspace(self, signal, sensitivity, m0, support, coils, kernels, scale, box,
@@ -243,10 +241,7 @@ class FrameSplitNUFFT(LinearOperator):
         answers = round_trip(self.pool, "model_adjoint", self.model, payload,
                              lambda: self.local.model_adjoint(*payload(0)),
                              self.stats["model_adjoint"])
-        total = answers[0]  # rank 0's own pack: a new array
-        for answer in answers[1:]:
-            total += answer
-        return unpack(total, len(sensitivity), m0.size, coils.shape)
+        return unpack(summed(answers), len(sensitivity), m0.size, coils.shape)
 
     def _adjoint(self, y):
         return self._split("nufft_adjoint", y, self._frames_out,

@@ -29,7 +29,7 @@ from blochmap.solver.operators import LinearOperator
 from blochmap.solver.subspace import (SubspaceBlock, SubspaceOperator, box_parts, box_shape,
                                       support_box)
 from blochmap.workers.partition import contiguous_blocks
-from blochmap.workers.protocol import payload_bytes, round_trip
+from blochmap.workers.protocol import payload_bytes, round_trip, summed
 from blochmap.workers.solve import CoilShare, share_rows
 
 
@@ -102,9 +102,7 @@ class DistributedJacobianNormal(LinearOperator):
         serial = time.perf_counter() - start
         answers = round_trip(self.pool, "frame_normal", self.model, lambda rank: direction,
                              lambda: self.local.apply(*direction), stats)
-        total = answers[0]
-        for answer in answers[1:]:
-            total += answer
+        total = summed(answers)
         gather_start = time.perf_counter()
         out = self.derivative.gather(*unpack(total, len(direction[0]), direction[1].size,
                                              direction[2].shape))
@@ -162,10 +160,7 @@ class DistributedSubspaceNormal(SubspaceOperator):
                               lambda: normal.local.subspace_kernels(basis[normal.blocks[0]],
                                                                     shape),
                               self.stats["kernels"])
-        kernels = partials[0]
-        for partial in partials[1:]:
-            kernels += partial
-        self.box, pointwise, kernels = box_parts(derivative, basis, kernels, cropped=True)
+        self.box, pointwise, kernels = box_parts(derivative, basis, summed(partials))
         support = derivative.pointwise.support
         coils = pointwise.coils
         # even: rank 0's serial work lies between the rounds, when the workers wait anyway

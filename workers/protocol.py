@@ -35,10 +35,9 @@ Task kinds and payloads (arrays cover the worker's voxels, in the order of its t
 * ``frame_normal``: (ODE directions (n_params, V), dM0 (V), coil images W dĉ (C, ny, nx)) →
   the worker's partial JᴴJ, packed in one vector (workers/frames.py ``unpack``).
 * ``subspace_kernels``: (rows of the temporal basis U of the worker's frames (F_w, K), the
-  support box's shape (by, bx) or None) → its share of the subspace kernels
-  Σ_f conj(U_fk) U_fl S_f, (K, K, 4·ny·nx) complex64, or on the box's grid (K, K, L_y·L_x)
-  from the spectra re-embedded for the box once (solver/subspace.py, solver/fourier.py
-  ``BoxSpectra``).
+  support box's shape (by, bx)) → its share of the subspace kernels Σ_f conj(U_fk) U_fl S_f
+  on the box's convolution grid, (K, K, L_y·L_x) complex64, from its spectra re-embedded for
+  the box once (solver/subspace.py, solver/fourier.py ``BoxSpectra``).
 * ``load_subspace``: (σ (K, V), δ (n_params, K, V), M0 (V), the support on its bounding box
   (by, bx), the worker's coil maps on the box (C_w, by, bx), the box's kernels on its
   convolution grid (K, K, L_y·L_x), c_F², the box (two slices), the image shape (ny, nx), the coil
@@ -211,3 +210,12 @@ def round_trip(pool, kind: str, model: int, payload, local, stats, deliver: bool
     stats["calls"] += 1
     stats["seconds"] += time.perf_counter() - start
     return answers
+
+
+def summed(answers: list) -> np.ndarray:
+    """The arrays of a :func:`round_trip` added in rank order (the same bits for any timing),
+    into the first: rank 0's own answer, an array its ``local()`` made for the round."""
+    total = answers[0]
+    for answer in answers[1:]:
+        total += answer
+    return total

@@ -5,9 +5,10 @@ from helpers.moba_problem import small_problem
 
 from blochmap.solver.fourier import (BOX_SPECTRA_CHUNK, MATMUL_RANK, MIX_CHUNK, NUFFT,
                                      BoxSpectra, SubspaceMixing, ToeplitzNormal,
-                                     convolution_grid, subspace_convolve, toeplitz_convolve)
+                                     convolution_grid, crop_spectra, subspace_convolve,
+                                     toeplitz_convolve)
 from blochmap.solver.moba import _Normal
-from blochmap.solver.subspace import (SubspaceNormal, crop_kernels, subspace_kernels,
+from blochmap.solver.subspace import (SubspaceNormal, subspace_kernels,
                                       subspace_normal, support_box, temporal_basis)
 
 
@@ -79,7 +80,8 @@ def test_cropped_kernels_convolve_box_images_exactly(rank, rows, columns):
     """Images zero outside the support's box, wanted inside it: the embedding on the box's
     convolution grid (2·box − 1 or more points, here 9 × 11 for a 5 × 6 box, 21 × 20 for the
     whole 11 × 10 image — 21 rows, fewer than 2·N — and 1 × 1 for one pixel) gives the values of the
-    2·N one, with both ways of mixing."""
+    2·N one, with both ways of mixing; the box's kernels summed from the frames' spectra cropped
+    once (BoxSpectra, as the normals build them)."""
     rng = np.random.default_rng(5)
     ny, nx, coils = 11, 10, 2
     support = np.zeros((ny, nx), bool)
@@ -90,18 +92,20 @@ def test_cropped_kernels_convolve_box_images_exactly(rank, rows, columns):
     assert box == (slice(*rows), slice(*columns))
     box_shape = (y1 - y0, x1 - x0)
     spectrum = rng.uniform(0, 1, (2 * rank, 1, 2 * ny, 2 * nx))
-    kernels = subspace_kernels(np.linalg.qr(_complex(rng, 2 * rank, rank))[0], spectrum)
+    basis = np.linalg.qr(_complex(rng, 2 * rank, rank))[0]
+    kernels = subspace_kernels(basis, spectrum)
+    box_kernels = subspace_kernels(basis, BoxSpectra(spectrum)(box_shape))
     images = np.zeros((rank, coils, ny, nx), np.complex64)
     images[..., support] = _complex(rng, rank, coils, support.sum())
     full = subspace_convolve(images, kernels)[(Ellipsis, *box)]
     grid = convolution_grid(box_shape)
     assert grid == {(5, 6): (9, 11), (11, 10): (21, 20), (1, 1): (1, 1)}[box_shape]
     cropped = subspace_convolve(np.ascontiguousarray(images[(Ellipsis, *box)]),
-                                SubspaceMixing(crop_kernels(kernels, (ny, nx), box_shape), grid))
+                                SubspaceMixing(box_kernels, grid))
     np.testing.assert_allclose(cropped, full, atol=2e-5 * np.abs(full).max())
     assert support_box(np.zeros((4, 5), bool)) == (slice(0, 4), slice(0, 5))
     with pytest.raises(ValueError, match="frequencies"):  # kernels of another grid
-        SubspaceMixing(crop_kernels(kernels, (ny, nx), box_shape), (2 * (y1 - y0) + 2, 1))
+        SubspaceMixing(box_kernels, (2 * (y1 - y0) + 2, 1))
 
 
 def test_box_spectra_give_the_cropped_kernels_of_any_basis():
@@ -119,10 +123,10 @@ def test_box_spectra_give_the_cropped_kernels_of_any_basis():
         grid = convolution_grid(box_shape)
         assert cropped.shape == (frames, 1, grid[0] * grid[1]) and cropped.dtype == float
         assert spectra(box_shape) is cropped
-        expected = crop_kernels(subspace_kernels(basis, spectrum), (n, n), box_shape)
+        expected = crop_spectra(subspace_kernels(basis, spectrum), (n, n), box_shape)
         np.testing.assert_allclose(subspace_kernels(basis, cropped), expected,
                                    atol=1e-6 * np.abs(expected).max())
-    full = crop_kernels(spectrum.reshape(frames, 1, -1).astype(complex), (n, n), (7, 5))
+    full = crop_spectra(spectrum, (n, n), (7, 5))  # all frames at once, complex
     assert np.abs(full.imag).max() <= 1e-6 * np.abs(full.real).max()  # real up to float32
     np.testing.assert_allclose(BoxSpectra(spectrum)((7, 5))[:, 0], full[:, 0].real,
                                atol=1e-6 * np.abs(full).max())

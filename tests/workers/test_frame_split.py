@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 
 from blochmap.solver.bloch_model import FrameSensitivities
-from blochmap.solver.fourier import NUFFT, convolution_grid
+from blochmap.solver.fourier import NUFFT, convolution_grid, crop_spectra
 from blochmap.solver.moba import PointwiseDerivative, _splits_frames
-from blochmap.solver.subspace import crop_kernels, subspace_kernels
+from blochmap.solver.subspace import subspace_kernels
 from blochmap.workers.fourier import FrameSplitNUFFT, NUFFTBlock, ToeplitzBlock
 from blochmap.workers.frames import unpack
 from blochmap.workers.partition import contiguous_blocks
@@ -88,7 +88,7 @@ def test_cropped_kernel_shares_add_up_to_the_cropped_sum():
     box = (5, 4)
     blocks = contiguous_blocks(FRAMES, 2) + [slice(FRAMES, FRAMES)]
     whole = ToeplitzBlock(trajectory, (FRAMES, COILS, N, N))
-    expected = crop_kernels(subspace_kernels(basis, whole.spectrum), (N, N), box)
+    expected = crop_spectra(subspace_kernels(basis, whole.spectrum), (N, N), box)
     shares = [ToeplitzBlock(trajectory[block], (block.stop - block.start, COILS, N, N))
               .subspace_kernels(basis[block], box) for block in blocks]
     grid = convolution_grid(box)
