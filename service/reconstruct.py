@@ -24,7 +24,7 @@ from blochmap.service.frames import (Frames, compress_coils, fourier_normalisati
 from blochmap.service.initial import pixelwise_initial
 from blochmap.solver.bloch_model import BlochSetup, BlochSignalModel, binning_matrix, simulate_frames
 from blochmap.solver.coils import SobolevWeighting, root_sum_of_squares
-from blochmap.solver.fourier import WeightedNUFFT
+from blochmap.solver.fourier import WeightedNUFFT, convolution_grid
 from blochmap.solver.moba import DEFAULT_INITIAL, MapLayout, MobaProblem, RegularizationSettings
 from blochmap.solver.optimize import IrgnmSettings, irgnm
 from blochmap.solver.parameters import Param
@@ -282,12 +282,55 @@ def eta_caveat(history: list, next_rank: int | None = None) -> str:
     return ""
 
 
+LINEARIZE_FIXED = 0.4
+"""Share of a Gauss–Newton step's linearization that does not shrink with the support's voxels
+(the NUFFT of the model, Jᴴ of the residual, the set-up of each CVODE tile): a support refined
+to 54 % of its voxels made the linearization 0.74× as long (32² multi-inversion, December 23, late;
+0.4 + 0.6·0.54 = 0.72), 95 % made it 0.97× (BART's tubes at 32²)."""
+
+
+ITERATION_FIXED = 0.3
+"""Share of an inner iteration in a temporal subspace that does not shrink with the points of the
+convolution grid of the support's box (the coils' weighting W, Wᴴ and the penalty on the whole
+image, Python's own time per call): boxes of 0.66× the grid points made the iterations 0.78×
+as long (32² multi-inversion) and 0.74× (BART's tubes at 32²); 0.3 + 0.7·0.66 = 0.76."""
+
+
+@dataclass(frozen=True)
+class SupportSize:
+    """What a Gauss–Newton step's cost scales with: the support's voxels and the points of the
+    temporal-subspace convolution grid of its bounding box (solver/fourier.py
+    ``convolution_grid``)."""
+    voxels: int
+    cells: int
+
+    @classmethod
+    def of(cls, support: np.ndarray) -> "SupportSize":
+        rows, columns = np.nonzero(support)
+        if not len(rows):
+            return cls(0, 0)
+        grid = convolution_grid((int(np.ptp(rows)) + 1, int(np.ptp(columns)) + 1))
+        return cls(len(rows), grid[0] * grid[1])
+
+    def scales(self, reference: "SupportSize") -> tuple[float, float]:
+        """(linearization, inner iteration) cost of a step on this support over one on
+        ``reference`` (:data:`LINEARIZE_FIXED`, :data:`ITERATION_FIXED`)."""
+        if self == reference or not reference.voxels or not reference.cells:
+            return 1.0, 1.0
+        return (LINEARIZE_FIXED + (1 - LINEARIZE_FIXED) * self.voxels / reference.voxels,
+                ITERATION_FIXED + (1 - ITERATION_FIXED) * self.cells / reference.cells)
+
+
 class Progress:
     """The log line of every Gauss–Newton step (irgnm's ``callback`` :meth:`finished` and
     ``on_linearized`` :meth:`linearized`): residual, α, inner iterations, elapsed, ETA.
 
     The ETA's cost per inner iteration is that of the next step's subspace
-    (:func:`rank_scale`: K^1.3 against the finished steps').
+    (:func:`rank_scale`: K^1.3 against the finished steps').  It pools only the finished steps
+    on the support of the last one; the steps to come are costed on theirs
+    (:class:`SupportSize`): after the support refinement on the refined one, and before it, from
+    the refinement's step on, on the support the refinement would keep at the latest x (the
+    problem's ``support_forecast``).
 
     With CG in a temporal subspace a step's line waits for the next step's linearization,
     whose normal operator tells the next step's subspace, whose cost the ETA then uses; when
@@ -297,11 +340,13 @@ class Progress:
 
     def __init__(self, log, settings: IrgnmSettings, start: float, problem: MobaProblem):
         self.log, self.settings, self.start, self.problem = log, settings, start, problem
-        self.done, self.history = [], []
-        self._waiting = None  # (line up to the ETA, ETA [s]) of the last finished step
+        self.done, self.history, self.sizes = [], [], []
+        self._waiting = None  # the line up to the ETA of the last finished step
+        self._forecast = None  # (step, SupportSize) of the support refinement to come
 
     def finished(self, step) -> None:
         self.done.append(step)
+        self.sizes.append(self._size())
         elapsed = time.perf_counter() - self.start
         settings = self.settings
         inner = f"{step.inner_iterations} FISTA iterations"
@@ -314,15 +359,20 @@ class Progress:
         self.history.append((rank, step.inner_iterations))
         head = (f"Gauss-Newton step {step.step + 1}/{settings.steps}: residual "
                 f"{step.residual:.4g}, α {step.alpha:.3g}, {inner}, elapsed {elapsed:.1f} s")
-        eta = remaining_seconds(self.done, settings)
         if step.step + 1 >= settings.steps:
-            self._write(head, eta, "")
+            self._write(head, self._eta(rank), "")
         elif settings.inner_solver == "cg" and rank:
             self._waiting = head  # until the next step's subspace is known
         else:
-            self._write(head, eta, eta_caveat(self.history, rank))
+            self._write(head, self._eta(rank), eta_caveat(self.history, rank))
 
-    def linearized(self, step: int, derivative) -> None:
+    def linearized(self, step: int, derivative, x=None) -> None:
+        forecast = getattr(self.problem, "support_forecast", None)
+        if forecast is not None and x is not None:
+            coming = forecast(x)
+            self._forecast = None if coming is None else (coming[0], SupportSize.of(coming[1]))
+        else:
+            self._forecast = None
         if self._waiting is not None:
             derivative.normal()  # the inner CG's next call returns this one (cached)
             self._release(derivative.subspace_rank)
@@ -333,35 +383,68 @@ class Progress:
 
     def _release(self, next_rank) -> None:
         head, self._waiting = self._waiting, None
-        eta = remaining_seconds(self.done, self.settings, rank_scale(self.history, next_rank))
-        self._write(head, eta, eta_caveat(self.history, next_rank))
+        self._write(head, self._eta(next_rank), eta_caveat(self.history, next_rank))
+
+    def _size(self) -> SupportSize | None:
+        support = getattr(self.problem, "support", None)
+        return None if support is None else SupportSize.of(support)
+
+    def _eta(self, next_rank) -> float:
+        """Seconds of the steps to come: the finished steps on the last one's support pooled
+        (:func:`remaining_seconds`), at the next step's subspace (:func:`rank_scale`) and on
+        each step's support (:class:`SupportSize`)."""
+        last = self.sizes[-1]
+        pooled = [k for k, size in enumerate(self.sizes) if size == last]
+        done = [self.done[k] for k in pooled]
+        scale = rank_scale([self.history[k] for k in pooled], next_rank)
+        current, forecast = self._size(), self._forecast
+        factors = {}
+        if last is not None:
+            for k in range(self.done[-1].step + 1, self.settings.steps):
+                size = forecast[1] if forecast is not None and k >= forecast[0] else current
+                linearize, iteration = size.scales(last)
+                factors[k] = (linearize, iteration if next_rank else 1.0)
+        return remaining_seconds(done, self.settings, scale, factors)
 
     def _write(self, head: str, eta: float, caveat: str) -> None:
         eta_text = f"{eta:.0f}" if eta >= 10 else f"{eta:.1f}"
         self.log(f"{head}, ETA {'> ' if 'lower bound' in caveat else ''}{eta_text} s{caveat}")
 
 
-def remaining_seconds(done: list, settings: IrgnmSettings, scale: float = 1.0) -> float:
+def remaining_seconds(done: list, settings: IrgnmSettings, scale: float = 1.0,
+                      factors: dict | None = None) -> float:
     """Estimated seconds of the Gauss–Newton steps still to come, from the finished ones
     (``done``, their StepReports).  A step costs its linearization (the Bloch simulation, about
     the same every step: the mean so far) and its inner solve, c + b·n for n inner iterations:
     b the inner solver's timed iterations (``timings["iterations"]``, CG and FISTA) over their
     count, pooled over the finished steps, c the mean of the rest (normal operator set-up,
     right-hand side); n for the steps to come the planned min(max_inner, first_inner·2^k) (CG
-    may stop earlier).  A least-squares fit of c and b to the steps' totals, the rule before,
+    may stop earlier).  The first step's linearization and set-up count only while it is the
+    only step: they carry one-off set-ups (14–40 % above the second step's at 24²–192²,
+    December 23).  A least-squares fit of c and b to the steps' totals, the rule before,
     put b 20–40 % low over steps 1–2 (the set-up's jitter over a 10-iteration difference);
     elapsed time shared over the planned counts said 77 s at step 2 of a run with 23 s to go
     (docs/reconstruction.md).  ``scale`` multiplies b for the steps to come: the next step's
-    subspace against the finished ones' (:func:`rank_scale`)."""
-    linearize = float(np.mean([report.timings.get("linearize", 0.0) for report in done]))
+    subspace against the finished ones' (:func:`rank_scale`); ``factors`` maps a step to come
+    to the (linearization, iteration) factors of its support (:class:`SupportSize`), c going
+    with b."""
+    factors = factors or {}
+    linearized_s = np.array([report.timings.get("linearize", 0.0) for report in done])
     counts = np.array([report.inner_iterations for report in done], float)
-    inner = np.array([report.seconds - report.timings.get("linearize", 0.0) for report in done])
+    inner = np.array([report.seconds for report in done]) - linearized_s
     looping = np.array([report.timings.get("iterations", total)  # untimed: all of it
                         for report, total in zip(done, inner)])
     per_iteration = scale * looping.sum() / max(counts.sum(), 1.0)
-    fixed = max(float(np.mean(inner - looping)), 0.0)
-    to_come = range(done[-1].step + 1, settings.steps)
-    return float(sum(linearize + fixed + per_iteration * settings.inner(k) for k in to_come))
+    settled = np.array([report.step > 0 for report in done])
+    if not settled.any():
+        settled[:] = True
+    linearize = float(np.mean(linearized_s[settled]))
+    fixed = max(float(np.mean((inner - looping)[settled])), 0.0)
+    total = 0.0
+    for k in range(done[-1].step + 1, settings.steps):
+        on_linearize, on_inner = factors.get(k, (1.0, 1.0))
+        total += on_linearize * linearize + on_inner * (fixed + per_iteration * settings.inner(k))
+    return float(total)
 
 
 def _output_maps(problem: MobaProblem, x, support, data_scale) -> dict:

@@ -280,6 +280,7 @@ class MobaProblem:
         #: coil-combined |M0| exceeds threshold × its 99th percentile (streaks and noise of the
         #: first gridded mask are dropped once coils and M0 are known).
         self.support_refinement = support_refinement
+        self._refined = False
         self.derivative = None
 
     # -- unknowns ---------------------------------------------------------------------------
@@ -362,20 +363,34 @@ class MobaProblem:
         delta = threshold * np.maximum(levels, np.finfo(float).tiny)[:, None, None]
         self._penalty_pixels = 1.0 / np.sqrt(1.0 + (high / delta) ** 2)
 
-    def refine_support(self, x: np.ndarray, threshold: float) -> None:
-        """Shrink the support to voxels with |M0|·rss(coils) > threshold × 99th percentile."""
+    def refined_support(self, x: np.ndarray, threshold: float) -> np.ndarray:
+        """The support that :meth:`refine_support` would keep at x (the current one if the rule
+        keeps no voxel)."""
         magnitude = np.abs(x[self.layout.row(Param.M0)]) * root_sum_of_squares(self.coils(x), 0)
         level = np.percentile(magnitude[self.support], 99)
         keep = ndimage.binary_dilation(magnitude > threshold * level) & self.support
-        if keep.any():
-            self.support = keep
+        return keep if keep.any() else self.support
+
+    def refine_support(self, x: np.ndarray, threshold: float) -> None:
+        """Shrink the support to voxels with |M0|·rss(coils) > threshold × 99th percentile."""
+        self.support = self.refined_support(x, threshold)
 
     def refine(self, x: np.ndarray, step: int) -> np.ndarray:
         """IRGNM step ``step`` begins: at the step of ``support_refinement`` the support shrinks
         (:meth:`refine_support`); x is returned unchanged."""
         if self.support_refinement and step == self.support_refinement[0]:
             self.refine_support(x, self.support_refinement[1])
+            self._refined = True
         return x
+
+    def support_forecast(self, x: np.ndarray) -> tuple | None:
+        """(step, support) of the refinement still to come — its Gauss–Newton step and the
+        support it would keep if it came at x — or None (none configured, or done): what the
+        ETA needs to cost the steps after it (service/reconstruct.py)."""
+        if not self.support_refinement or self._refined:
+            return None
+        step, threshold = self.support_refinement
+        return step, self.refined_support(x, threshold)
 
     def rescale(self, x: np.ndarray, derivative: "_Derivative") -> tuple:
         """Balance the Jacobian columns at the linearization ``derivative`` of x (module

@@ -228,9 +228,9 @@ def irgnm(problem, x0: np.ndarray, settings: IrgnmSettings, rng: np.random.Gener
           callback=None, on_linearized=None):
     """Iteratively regularized Gauss–Newton; returns (x, [StepReport]).
 
-    ``callback(report)`` after each step; ``on_linearized(step, J)`` after each step's
-    linearization, before its inner solve (the progress log learns the step's temporal
-    subspace there, service/reconstruct.py)."""
+    ``callback(report)`` after each step; ``on_linearized(step, J, x)`` after each step's
+    linearization (x in the scaling of J), before its inner solve (the progress log learns
+    the step's temporal subspace there, and forecasts the support, service/reconstruct.py)."""
     x = x0.copy()
     reports = []
     for step in range(settings.steps):
@@ -246,7 +246,7 @@ def irgnm(problem, x0: np.ndarray, settings: IrgnmSettings, rng: np.random.Gener
         if settings.inner_solver == "cg" and hasattr(problem, "preconditioner"):
             preconditioner = problem.preconditioner(J, alpha)
         if on_linearized is not None:
-            on_linearized(step, J)
+            on_linearized(step, J, x)
         x, done = inner(J, residual, x, problem.reference, problem.l2_mask, alpha,
                         settings.inner(step), problem.prox, settings.power_iterations, rng,
                         problem.penalty, problem.penalty_norm, settings.cg_tolerance,

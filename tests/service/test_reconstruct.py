@@ -165,24 +165,87 @@ def test_b1_map_is_estimated_from_a_variable_flip_angle_train():
 
 def test_the_eta_follows_the_inner_iterations_and_a_fixed_cost_per_step():
     """remaining_seconds: with steps costing 0.2 s of linearization + a set-up that jitters
-    by ±0.04 s + 0.01 s per timed inner iteration, two finished steps (one stopped early, as
-    CG may) predict the rest exactly: the planned iterations of every step to come at the
-    pooled cost per iteration plus the mean set-up.  (A fit of c + b·n to the steps' totals
-    would halve b here.)"""
+    by ±0.04 s + 0.01 s per timed inner iteration, finished steps (one stopped early, as CG
+    may) predict the rest exactly: the planned iterations of every step to come at the pooled
+    cost per iteration plus the mean set-up, the first step's linearization and set-up (its
+    one-off costs) left out once a second step is done.  (A fit of c + b·n to the steps'
+    totals would halve b here.)  ``factors`` cost a step to come on another support."""
     from blochmap.service.reconstruct import remaining_seconds
     from blochmap.solver.optimize import IrgnmSettings, StepReport
 
     settings = IrgnmSettings(steps=8, first_inner=10, max_inner=100)
 
-    def finished(step, done, setup=0.25):
+    def finished(step, done, setup=0.25, linearize=0.2):
         looping = 0.01 * done
-        return StepReport(step, 1.0, 1.0, done, 0.2 + setup + looping,
-                          {"linearize": 0.2, "inner": setup + looping, "iterations": looping})
-    reports = [finished(0, 10, 0.29), finished(1, 15, 0.21)]
-    expected = sum(0.2 + 0.25 + 0.01 * settings.inner(k) for k in range(2, 8))
+        return StepReport(step, 1.0, 1.0, done, linearize + setup + looping,
+                          {"linearize": linearize, "inner": setup + looping,
+                           "iterations": looping})
+    first = finished(0, 10, 0.5, linearize=0.3)
+    assert remaining_seconds([first], settings) == pytest.approx(
+        sum(0.3 + 0.5 + 0.01 * settings.inner(k) for k in range(1, 8)), rel=1e-9)
+    reports = [first, finished(1, 15, 0.29), finished(2, 40, 0.21)]
+    expected = sum(0.2 + 0.25 + 0.01 * settings.inner(k) for k in range(3, 8))
     assert remaining_seconds(reports, settings) == pytest.approx(expected, rel=1e-9)
-    assert remaining_seconds(reports + [finished(k, settings.inner(k)) for k in range(2, 8)],
+    halved = remaining_seconds(reports, settings, factors={k: (0.5, 0.25) for k in (6, 7)})
+    assert halved == pytest.approx(expected - sum(0.1 + 0.75 * (0.25 + 0.01 * settings.inner(k))
+                                                  for k in (6, 7)), rel=1e-9)
+    assert remaining_seconds(reports + [finished(k, settings.inner(k)) for k in range(3, 8)],
                              settings) == 0.0
+
+
+def test_the_eta_costs_the_steps_after_the_support_refinement_on_its_support():
+    """Progress: before the refinement the steps from its step on are costed on the support
+    it would keep at the latest x (the problem's support_forecast), after it only the steps
+    on the refined support are pooled; SupportSize: a step's linearization and iterations
+    scale with voxels and convolution-grid points above their fixed shares."""
+    from types import SimpleNamespace
+
+    from blochmap.service.reconstruct import (ITERATION_FIXED, LINEARIZE_FIXED, Progress,
+                                              SupportSize, remaining_seconds)
+    from blochmap.solver.fourier import convolution_grid
+    from blochmap.solver.optimize import IrgnmSettings, StepReport
+
+    whole = np.ones((32, 32), bool)
+    part = np.zeros((32, 32), bool)
+    part[4:20, 6:30] = True
+    big, small = SupportSize.of(whole), SupportSize.of(part)
+    grid = convolution_grid((16, 24))
+    assert small == SupportSize(16 * 24, grid[0] * grid[1])
+    assert small.scales(big) == pytest.approx(
+        (LINEARIZE_FIXED + (1 - LINEARIZE_FIXED) * 16 * 24 / 1024,
+         ITERATION_FIXED + (1 - ITERATION_FIXED) * grid[0] * grid[1] / 63 ** 2))
+    assert big.scales(big) == (1.0, 1.0)
+
+    settings = IrgnmSettings(steps=6, first_inner=10, max_inner=40, inner_solver="cg")
+    problem = SimpleNamespace(support=whole, derivative=None,
+                              support_forecast=lambda x: (3, part))
+    lines = []
+    progress = Progress(lines.append, settings, 0.0, problem)
+
+    def step(k, cost):
+        n = settings.inner(k)
+        problem.derivative = SimpleNamespace(subspace_rank=6, normal=lambda: None)
+        progress.linearized(k, problem.derivative, np.zeros(1))
+        progress.finished(StepReport(k, 1.0, 1.0, n, cost * (0.1 + 0.02 + 0.001 * n),
+                                     {"linearize": cost * 0.1, "iterations": cost * 0.001 * n}))
+    step(0, 1.0)
+    step(1, 1.0)
+    problem.derivative = SimpleNamespace(subspace_rank=6, normal=lambda: None)
+    progress.linearized(2, problem.derivative, np.zeros(1))  # step 2's line: steps 3-6 to come
+    lin, it = small.scales(big)
+    expected = 0.1 + 0.02 + 0.001 * 40 + sum(lin * 0.1 + it * (0.02 + 0.001 * 40)
+                                             for _ in range(3, 6))
+    assert lines[-1].endswith(f"ETA {expected:.1f} s"), lines[-1]
+    assert progress._eta(6) == pytest.approx(expected)
+    # refined at step 3 (index): only the steps on the new support are pooled
+    progress.finished(StepReport(2, 1.0, 1.0, 40, 0.1 + 0.02 + 0.04,
+                                 {"linearize": 0.1, "iterations": 0.04}))
+    problem.support, problem.support_forecast = part, lambda x: None
+    step(3, 0.5)
+    problem.derivative = SimpleNamespace(subspace_rank=6, normal=lambda: None)
+    progress.linearized(4, problem.derivative, np.zeros(1))
+    assert progress._eta(6) == pytest.approx(remaining_seconds(progress.done[3:], settings))
+    assert progress._eta(6) == pytest.approx(2 * 0.5 * (0.1 + 0.02 + 0.04))
 
 
 def test_the_eta_is_a_lower_bound_while_the_subspace_grows():

@@ -240,6 +240,27 @@ def test_support_refinement_at_its_step_even_after_the_last(refine_step, steps, 
     assert calls == ([0.3] if refined else [])
 
 
+def test_the_support_forecast_is_what_the_refinement_then_keeps():
+    """support_forecast(x): the refinement's step and the support it would keep at x while it
+    is still to come (what the ETA costs the later steps on), the same mask refine_support
+    then keeps at that x; None once it is done, and without a refinement."""
+    rng = np.random.default_rng(8)
+    problem, x = _problem(rng)
+    assert problem.support_forecast(x) is None
+    problem.support_refinement = (2, 0.3)
+    x = x.copy()
+    x[problem.layout.row(Param.M0)] *= np.linspace(0.05, 1, x.shape[-1])  # a weak edge to drop
+    step, forecast = problem.support_forecast(x)
+    before = problem.support.copy()
+    assert step == 2 and forecast.sum() < before.sum() and not (forecast & ~before).any()
+    assert problem.support_forecast(x)[1] is not problem.support
+    problem.refine(x, 1)
+    assert np.array_equal(problem.support, before)
+    problem.refine(x, 2)
+    assert np.array_equal(problem.support, forecast)
+    assert problem.support_forecast(x) is None
+
+
 @pytest.mark.parametrize("dtypes", [
     (complex, complex, complex, complex), (np.complex64,) * 4,
     (np.complex64, np.complex64, complex, complex), (complex, np.complex64, complex, np.complex64)],
