@@ -429,16 +429,16 @@ def remaining_seconds(done: list, settings: IrgnmSettings, scale: float = 1.0,
     to the (linearization, iteration) factors of its support (:class:`SupportSize`), c going
     with b."""
     factors = factors or {}
-    linearized_s = np.array([report.timings.get("linearize", 0.0) for report in done])
+    linearizations = np.array([report.timings.get("linearize", 0.0) for report in done])
     counts = np.array([report.inner_iterations for report in done], float)
-    inner = np.array([report.seconds for report in done]) - linearized_s
+    inner = np.array([report.seconds for report in done]) - linearizations
     looping = np.array([report.timings.get("iterations", total)  # untimed: all of it
                         for report, total in zip(done, inner)])
     per_iteration = scale * looping.sum() / max(counts.sum(), 1.0)
     settled = np.array([report.step > 0 for report in done])
     if not settled.any():
         settled[:] = True
-    linearize = float(np.mean(linearized_s[settled]))
+    linearize = float(np.mean(linearizations[settled]))
     fixed = max(float(np.mean((inner - looping)[settled])), 0.0)
     total = 0.0
     for k in range(done[-1].step + 1, settings.steps):
