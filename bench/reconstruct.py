@@ -145,14 +145,15 @@ def instrumented():
     marks = []
     original_irgnm = pipeline.irgnm
 
-    def irgnm(problem, x0, settings, rng, callback=None):
+    def irgnm(problem, x0, settings, rng, callback=None, on_linearized=None):
         marks.append(watch.snapshot())
 
         def after_step(report):
             marks.append(watch.snapshot())
             if callback is not None:
                 callback(report)
-        return original_irgnm(problem, x0, settings, rng, callback=after_step)
+        return original_irgnm(problem, x0, settings, rng, callback=after_step,
+                              on_linearized=on_linearized)
     pipeline.irgnm = irgnm
     try:
         yield marks

@@ -12,6 +12,7 @@ from __future__ import annotations
 import sys
 import time
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -31,6 +32,7 @@ from blochmap.solver.parameters import Param
 from blochmap.solver.protocols import ENCODED_RATES, encoded_rates
 from blochmap.solver.sequence import RFPulse
 from blochmap.solver.slice_profile import SliceProfile
+from blochmap.solver.subspace import box_shape, support_box
 
 
 def bloch_setup(raw, frames: Frames, config: ReconConfig) -> BlochSetup:
@@ -284,7 +286,7 @@ def eta_caveat(history: list, next_rank: int | None = None) -> str:
 
 LINEARIZE_FIXED = 0.4
 """Share of a Gauss–Newton step's linearization that does not shrink with the support's voxels
-(the NUFFT of the model, Jᴴ of the residual, the set-up of each CVODE tile): a support refined
+(the NUFFT of the model, the rescaling, the set-up of each CVODE tile): a support refined
 to 54 % of its voxels made the linearization 0.74× as long (32² multi-inversion, December 23, late;
 0.4 + 0.6·0.54 = 0.72), 95 % made it 0.97× (BART's tubes at 32²)."""
 
@@ -299,26 +301,38 @@ as long (32² multi-inversion) and 0.74× (BART's tubes at 32²); 0.3 + 0.7·0.6
 @dataclass(frozen=True)
 class SupportSize:
     """What a Gauss–Newton step's cost scales with: the support's voxels and the points of the
-    temporal-subspace convolution grid of its bounding box (solver/fourier.py
-    ``convolution_grid``)."""
+    temporal-subspace convolution grid of its bounding box (solver/subspace.py
+    ``support_box``, solver/fourier.py ``convolution_grid``)."""
     voxels: int
-    cells: int
+    grid_points: int
 
     @classmethod
     def of(cls, support: np.ndarray) -> "SupportSize":
-        rows, columns = np.nonzero(support)
-        if not len(rows):
-            return cls(0, 0)
-        grid = convolution_grid((int(np.ptp(rows)) + 1, int(np.ptp(columns)) + 1))
-        return cls(len(rows), grid[0] * grid[1])
+        grid = convolution_grid(box_shape(support_box(support)))
+        return cls(int(np.count_nonzero(support)), grid[0] * grid[1])
 
     def scales(self, reference: "SupportSize") -> tuple[float, float]:
         """(linearization, inner iteration) cost of a step on this support over one on
         ``reference`` (:data:`LINEARIZE_FIXED`, :data:`ITERATION_FIXED`)."""
-        if self == reference or not reference.voxels or not reference.cells:
+        if self == reference or not reference.voxels:
             return 1.0, 1.0
         return (LINEARIZE_FIXED + (1 - LINEARIZE_FIXED) * self.voxels / reference.voxels,
-                ITERATION_FIXED + (1 - ITERATION_FIXED) * self.cells / reference.cells)
+                ITERATION_FIXED
+                + (1 - ITERATION_FIXED) * self.grid_points / reference.grid_points)
+
+
+class ProgressProblem(Protocol):
+    """What :class:`Progress` reads of the problem (solver/moba.py ``MobaProblem``)."""
+
+    #: the last linearization (its ``subspace_rank``: curves of the inner solver's temporal
+    #: subspace, or None for the exact normal), None before the first
+    derivative: object | None
+    #: the support (ny, nx) bool of the step being solved
+    support: np.ndarray
+
+    def support_forecast(self, x: np.ndarray, step: int) -> tuple | None:
+        """(refinement step, support it would keep at x) while a support refinement is still
+        to come after ``step`` began, else None."""
 
 
 class Progress:
@@ -330,7 +344,8 @@ class Progress:
     on the support of the last one; the steps to come are costed on theirs
     (:class:`SupportSize`): after the support refinement on the refined one, and before it, from
     the refinement's step on, on the support the refinement would keep at the latest x (the
-    problem's ``support_forecast``).
+    problem's ``support_forecast``).  Without a temporal subspace only the linearization is
+    scaled (the exact normal's FFTs cover the whole image).
 
     With CG in a temporal subspace a step's line waits for the next step's linearization,
     whose normal operator tells the next step's subspace, whose cost the ETA then uses; when
@@ -338,7 +353,7 @@ class Progress:
     (:func:`eta_caveat`).  Elapsed and ETA stay those at the
     end of the step; :meth:`flush` writes a line still waiting (a run that stopped)."""
 
-    def __init__(self, log, settings: IrgnmSettings, start: float, problem: MobaProblem):
+    def __init__(self, log, settings: IrgnmSettings, start: float, problem: ProgressProblem):
         self.log, self.settings, self.start, self.problem = log, settings, start, problem
         self.done, self.history, self.sizes = [], [], []
         self._waiting = None  # the line up to the ETA of the last finished step
@@ -346,13 +361,13 @@ class Progress:
 
     def finished(self, step) -> None:
         self.done.append(step)
-        self.sizes.append(self._size())
+        self.sizes.append(SupportSize.of(self.problem.support))
         elapsed = time.perf_counter() - self.start
         settings = self.settings
         inner = f"{step.inner_iterations} FISTA iterations"
         if settings.inner_solver == "cg":
             inner = f"{step.inner_iterations} CG iterations (at most {settings.inner(step.step)})"
-        derivative = getattr(self.problem, "derivative", None)
+        derivative = self.problem.derivative
         rank = derivative.subspace_rank if derivative is not None else None
         if rank:
             inner += f" in a {rank}-curve subspace"
@@ -366,13 +381,9 @@ class Progress:
         else:
             self._write(head, self._eta(rank), eta_caveat(self.history, rank))
 
-    def linearized(self, step: int, derivative, x=None) -> None:
-        forecast = getattr(self.problem, "support_forecast", None)
-        if forecast is not None and x is not None:
-            coming = forecast(x)
-            self._forecast = None if coming is None else (coming[0], SupportSize.of(coming[1]))
-        else:
-            self._forecast = None
+    def linearized(self, step: int, derivative, x: np.ndarray) -> None:
+        coming = self.problem.support_forecast(x, step)
+        self._forecast = None if coming is None else (coming[0], SupportSize.of(coming[1]))
         if self._waiting is not None:
             derivative.normal()  # the inner CG's next call returns this one (cached)
             self._release(derivative.subspace_rank)
@@ -385,10 +396,6 @@ class Progress:
         head, self._waiting = self._waiting, None
         self._write(head, self._eta(next_rank), eta_caveat(self.history, next_rank))
 
-    def _size(self) -> SupportSize | None:
-        support = getattr(self.problem, "support", None)
-        return None if support is None else SupportSize.of(support)
-
     def _eta(self, next_rank) -> float:
         """Seconds of the steps to come: the finished steps on the last one's support pooled
         (:func:`remaining_seconds`), at the next step's subspace (:func:`rank_scale`) and on
@@ -397,13 +404,12 @@ class Progress:
         pooled = [k for k, size in enumerate(self.sizes) if size == last]
         done = [self.done[k] for k in pooled]
         scale = rank_scale([self.history[k] for k in pooled], next_rank)
-        current, forecast = self._size(), self._forecast
+        current, forecast = SupportSize.of(self.problem.support), self._forecast
         factors = {}
-        if last is not None:
-            for k in range(self.done[-1].step + 1, self.settings.steps):
-                size = forecast[1] if forecast is not None and k >= forecast[0] else current
-                linearize, iteration = size.scales(last)
-                factors[k] = (linearize, iteration if next_rank else 1.0)
+        for k in range(self.done[-1].step + 1, self.settings.steps):
+            size = forecast[1] if forecast is not None and k >= forecast[0] else current
+            linearize, iteration = size.scales(last)
+            factors[k] = (linearize, iteration if next_rank else 1.0)  # exact normal: unscaled
         return remaining_seconds(done, self.settings, scale, factors)
 
     def _write(self, head: str, eta: float, caveat: str) -> None:

@@ -280,7 +280,6 @@ class MobaProblem:
         #: coil-combined |M0| exceeds threshold × its 99th percentile (streaks and noise of the
         #: first gridded mask are dropped once coils and M0 are known).
         self.support_refinement = support_refinement
-        self._refined = False
         self.derivative = None
 
     # -- unknowns ---------------------------------------------------------------------------
@@ -380,17 +379,17 @@ class MobaProblem:
         (:meth:`refine_support`); x is returned unchanged."""
         if self.support_refinement and step == self.support_refinement[0]:
             self.refine_support(x, self.support_refinement[1])
-            self._refined = True
         return x
 
-    def support_forecast(self, x: np.ndarray) -> tuple | None:
-        """(step, support) of the refinement still to come — its Gauss–Newton step and the
-        support it would keep if it came at x — or None (none configured, or done): what the
-        ETA needs to cost the steps after it (service/reconstruct.py)."""
-        if not self.support_refinement or self._refined:
+    def support_forecast(self, x: np.ndarray, step: int) -> tuple | None:
+        """(step, support) of the refinement still to come after Gauss–Newton step ``step``
+        began — the refinement's step and the support it would keep if it came at x — or None
+        (none configured, or already done at the start of ``step`` or before): what the ETA
+        needs to cost the steps after it (service/reconstruct.py)."""
+        if not self.support_refinement or step >= self.support_refinement[0]:
             return None
-        step, threshold = self.support_refinement
-        return step, self.refined_support(x, threshold)
+        refine_step, threshold = self.support_refinement
+        return refine_step, self.refined_support(x, threshold)
 
     def rescale(self, x: np.ndarray, derivative: "_Derivative") -> tuple:
         """Balance the Jacobian columns at the linearization ``derivative`` of x (module

@@ -195,13 +195,15 @@ def test_the_eta_follows_the_inner_iterations_and_a_fixed_cost_per_step():
 
 def test_the_eta_costs_the_steps_after_the_support_refinement_on_its_support():
     """Progress: before the refinement the steps from its step on are costed on the support
-    it would keep at the latest x (the problem's support_forecast), after it only the steps
-    on the refined support are pooled; SupportSize: a step's linearization and iterations
-    scale with voxels and convolution-grid points above their fixed shares."""
+    it would keep at the latest x (the problem's support_forecast), the step's line written
+    right after the refinement costs the steps to come on the refined support, and later lines
+    pool only the steps on it; without a temporal subspace only the linearization scales.
+    SupportSize: a step's linearization and iterations scale with voxels and convolution-grid
+    points above their fixed shares."""
     from types import SimpleNamespace
 
     from blochmap.service.reconstruct import (ITERATION_FIXED, LINEARIZE_FIXED, Progress,
-                                              SupportSize, remaining_seconds)
+                                              SupportSize)
     from blochmap.solver.fourier import convolution_grid
     from blochmap.solver.optimize import IrgnmSettings, StepReport
 
@@ -211,41 +213,45 @@ def test_the_eta_costs_the_steps_after_the_support_refinement_on_its_support():
     big, small = SupportSize.of(whole), SupportSize.of(part)
     grid = convolution_grid((16, 24))
     assert small == SupportSize(16 * 24, grid[0] * grid[1])
-    assert small.scales(big) == pytest.approx(
+    lin, it = small.scales(big)
+    assert (lin, it) == pytest.approx(
         (LINEARIZE_FIXED + (1 - LINEARIZE_FIXED) * 16 * 24 / 1024,
          ITERATION_FIXED + (1 - ITERATION_FIXED) * grid[0] * grid[1] / 63 ** 2))
     assert big.scales(big) == (1.0, 1.0)
 
-    settings = IrgnmSettings(steps=6, first_inner=10, max_inner=40, inner_solver="cg")
-    problem = SimpleNamespace(support=whole, derivative=None,
-                              support_forecast=lambda x: (3, part))
-    lines = []
-    progress = Progress(lines.append, settings, 0.0, problem)
+    def eta(line):
+        return float(line.rsplit("ETA ", 1)[1].split(" s")[0])
 
-    def step(k, cost):
-        n = settings.inner(k)
-        problem.derivative = SimpleNamespace(subspace_rank=6, normal=lambda: None)
-        progress.linearized(k, problem.derivative, np.zeros(1))
-        progress.finished(StepReport(k, 1.0, 1.0, n, cost * (0.1 + 0.02 + 0.001 * n),
-                                     {"linearize": cost * 0.1, "iterations": cost * 0.001 * n}))
-    step(0, 1.0)
-    step(1, 1.0)
-    problem.derivative = SimpleNamespace(subspace_rank=6, normal=lambda: None)
-    progress.linearized(2, problem.derivative, np.zeros(1))  # step 2's line: steps 3-6 to come
-    lin, it = small.scales(big)
-    expected = 0.1 + 0.02 + 0.001 * 40 + sum(lin * 0.1 + it * (0.02 + 0.001 * 40)
-                                             for _ in range(3, 6))
-    assert lines[-1].endswith(f"ETA {expected:.1f} s"), lines[-1]
-    assert progress._eta(6) == pytest.approx(expected)
-    # refined at step 3 (index): only the steps on the new support are pooled
-    progress.finished(StepReport(2, 1.0, 1.0, 40, 0.1 + 0.02 + 0.04,
-                                 {"linearize": 0.1, "iterations": 0.04}))
-    problem.support, problem.support_forecast = part, lambda x: None
-    step(3, 0.5)
-    problem.derivative = SimpleNamespace(subspace_rank=6, normal=lambda: None)
-    progress.linearized(4, problem.derivative, np.zeros(1))
-    assert progress._eta(6) == pytest.approx(remaining_seconds(progress.done[3:], settings))
-    assert progress._eta(6) == pytest.approx(2 * 0.5 * (0.1 + 0.02 + 0.04))
+    def run(inner_solver, rank):
+        """Six steps, the support refined at step 3 (index), the steps on it costing half;
+        a step: 10 s linearization, 2 s set-up, 0.1 s per inner iteration (ETAs of whole
+        seconds in the lines)."""
+        settings = IrgnmSettings(steps=6, first_inner=10, max_inner=40, inner_solver=inner_solver)
+        problem = SimpleNamespace(
+            support=whole, derivative=None,
+            support_forecast=lambda x, step: (3, part) if step < 3 else None)
+        lines = []
+        progress = Progress(lines.append, settings, 0.0, problem)
+        for k in range(6):
+            if k == 3:
+                problem.support = part
+            cost = 0.5 if k >= 3 else 1.0
+            n = settings.inner(k)
+            problem.derivative = SimpleNamespace(subspace_rank=rank, normal=lambda: None)
+            progress.linearized(k, problem.derivative, np.zeros(1))
+            progress.finished(StepReport(k, 1.0, 1.0, n, cost * (10 + 2 + 0.1 * n),
+                                         {"linearize": cost * 10, "iterations": cost * 0.1 * n}))
+        return lines
+    lines = run("cg", 6)
+    # step 2's line (index 1): step 2 on the first support, steps 3-5 on the forecast
+    assert eta(lines[1]) == pytest.approx(16 + 3 * (lin * 10 + it * 6), abs=0.5), lines[1]
+    # step 3's line (index 2), written after the refinement: steps 3-5 on the refined support
+    assert eta(lines[2]) == pytest.approx(3 * (lin * 10 + it * 6), abs=0.5), lines[2]
+    # step 4's line: only step 3 (on the refined support) pooled, no scaling
+    assert eta(lines[3]) == pytest.approx(2 * 0.5 * 16, abs=0.5), lines[3]
+    # FISTA without a subspace: lines at once; only the linearization scales
+    lines = run("fista", None)
+    assert eta(lines[1]) == pytest.approx(16 + 3 * (lin * 10 + 6), abs=0.5), lines[1]
 
 
 def test_the_eta_is_a_lower_bound_while_the_subspace_grows():
@@ -269,14 +275,15 @@ def test_the_eta_is_a_lower_bound_while_the_subspace_grows():
         def normal(self):
             self.subspace_rank = self._rank
 
-    problem = SimpleNamespace(derivative=None)
+    problem = SimpleNamespace(derivative=None, support=np.ones((4, 4), bool),
+                              support_forecast=lambda x, step: None)
     lines = []
     progress = Progress(lines.append, settings, 0.0, problem)
     # iterations 10, 20, 40, 40, 40, 40, 40: mean ranks 6, 6, 10, 11.1, 10.7, 10.6
     ranks = [6, 6, 13, 13, 10, 10, None, 30]
     for step, rank in enumerate(ranks):
         problem.derivative = Derivative(rank)
-        progress.linearized(step, problem.derivative)
+        progress.linearized(step, problem.derivative, np.zeros(1))
         problem.derivative.normal()  # the inner solve
         assert len(lines) == step  # the line of the step before, now that its next is known
         progress.finished(StepReport(step, 1.0, 1.0, settings.inner(step), 0.5,
@@ -310,7 +317,8 @@ def test_a_waiting_progress_line_is_written_when_the_run_stops():
     settings = IrgnmSettings(steps=5, first_inner=10, max_inner=40, inner_solver="cg")
     lines = []
     progress = Progress(lines.append, settings, 0.0,
-                        SimpleNamespace(derivative=SimpleNamespace(subspace_rank=6)))
+                        SimpleNamespace(derivative=SimpleNamespace(subspace_rank=6),
+                                        support=np.ones((4, 4), bool)))
     progress.finished(StepReport(0, 1.0, 1.0, 10, 0.5, {"linearize": 0.1, "iterations": 0.3}))
     assert lines == []
     progress.flush()

@@ -241,24 +241,30 @@ def test_support_refinement_at_its_step_even_after_the_last(refine_step, steps, 
 
 
 def test_the_support_forecast_is_what_the_refinement_then_keeps():
-    """support_forecast(x): the refinement's step and the support it would keep at x while it
-    is still to come (what the ETA costs the later steps on), the same mask refine_support
-    then keeps at that x; None once it is done, and without a refinement."""
+    """support_forecast(x, step): the refinement's step and the support it would keep at x
+    while it is still to come after ``step`` began (what the ETA costs the later steps on),
+    the same mask refine_support then keeps at that x; None from the refinement's step on,
+    and without a refinement; irgnm hands on_linearized the x of each step."""
     rng = np.random.default_rng(8)
     problem, x = _problem(rng)
-    assert problem.support_forecast(x) is None
+    assert problem.support_forecast(x, 0) is None
     problem.support_refinement = (2, 0.3)
     x = x.copy()
     x[problem.layout.row(Param.M0)] *= np.linspace(0.05, 1, x.shape[-1])  # a weak edge to drop
-    step, forecast = problem.support_forecast(x)
+    step, forecast = problem.support_forecast(x, 1)
     before = problem.support.copy()
     assert step == 2 and forecast.sum() < before.sum() and not (forecast & ~before).any()
-    assert problem.support_forecast(x)[1] is not problem.support
     problem.refine(x, 1)
     assert np.array_equal(problem.support, before)
     problem.refine(x, 2)
     assert np.array_equal(problem.support, forecast)
-    assert problem.support_forecast(x) is None
+    assert problem.support_forecast(x, 2) is None and problem.support_forecast(x, 3) is None
+
+    seen = []
+    problem, x = _problem(rng)
+    irgnm(problem, x, IrgnmSettings(steps=2, first_inner=2, inner_solver="cg"), rng,
+          on_linearized=lambda step, J, x: seen.append((step, x.shape)))
+    assert seen == [(0, x.shape), (1, x.shape)]
 
 
 @pytest.mark.parametrize("dtypes", [
