@@ -414,7 +414,22 @@ class Progress:
 
     def _write(self, head: str, eta: float, caveat: str) -> None:
         eta_text = f"{eta:.0f}" if eta >= 10 else f"{eta:.1f}"
+        caveat += self._refinement_caveat() if caveat == "" else ""
         self.log(f"{head}, ETA {'> ' if 'lower bound' in caveat else ''}{eta_text} s{caveat}")
+
+    def _refinement_caveat(self) -> str:
+        """'' or why the ETA may be high: the support refinement still to come would drop
+        voxels at the latest x, and the support it keeps shrinks further over the steps before
+        it (32² multi-inversion: 862, 721, 614 voxels forecast after steps 1–3 of 953, 517
+        kept at step 5; docs/reconstruction.md)."""
+        if self._forecast is None or self.done[-1].step + 1 >= self.settings.steps:
+            return ""
+        step, size = self._forecast
+        voxels = int(np.count_nonzero(self.problem.support))
+        if size.voxels >= voxels:
+            return ""
+        return (f" (may be high: the support refinement at step {step + 1} would keep "
+                f"{size.voxels} of {voxels} voxels now, and may keep fewer)")
 
 
 def remaining_seconds(done: list, settings: IrgnmSettings, scale: float = 1.0,

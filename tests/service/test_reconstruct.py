@@ -195,9 +195,11 @@ def test_the_eta_follows_the_inner_iterations_and_a_fixed_cost_per_step():
 
 def test_the_eta_costs_the_steps_after_the_support_refinement_on_its_support():
     """Progress: before the refinement the steps from its step on are costed on the support
-    it would keep at the latest x (the problem's support_forecast), the step's line written
-    right after the refinement costs the steps to come on the refined support, and later lines
-    pool only the steps on it; without a temporal subspace only the linearization scales.
+    it would keep at the latest x (the problem's support_forecast), and the line says the ETA
+    may be high (that support shrinks further over the steps before it); the step's line
+    written right after the refinement costs the steps to come on the refined support, and
+    later lines pool only the steps on it; without a temporal subspace only the linearization
+    scales.
     SupportSize: a step's linearization and iterations scale with voxels and convolution-grid
     points above their fixed shares."""
     from types import SimpleNamespace
@@ -249,6 +251,9 @@ def test_the_eta_costs_the_steps_after_the_support_refinement_on_its_support():
     assert eta(lines[2]) == pytest.approx(3 * (lin * 10 + it * 6), abs=0.5), lines[2]
     # step 4's line: only step 3 (on the refined support) pooled, no scaling
     assert eta(lines[3]) == pytest.approx(2 * 0.5 * 16, abs=0.5), lines[3]
+    # while the refinement is to come and would drop voxels, the lines say the ETA may be high
+    caveat = "(may be high: the support refinement at step 4 would keep 384 of 1024 voxels now"
+    assert [caveat in line for line in lines] == [True, True, False, False, False, False]
     # FISTA without a subspace: lines at once; only the linearization scales
     lines = run("fista", None)
     assert eta(lines[1]) == pytest.approx(16 + 3 * (lin * 10 + 6), abs=0.5), lines[1]
