@@ -414,7 +414,7 @@ class Progress:
 
     def _write(self, head: str, eta: float, caveat: str) -> None:
         eta_text = f"{eta:.0f}" if eta >= 10 else f"{eta:.1f}"
-        caveat += self._refinement_caveat() if caveat == "" else ""
+        caveat = caveat or self._refinement_caveat()  # one caveat per line
         self.log(f"{head}, ETA {'> ' if 'lower bound' in caveat else ''}{eta_text} s{caveat}")
 
     def _refinement_caveat(self) -> str:
