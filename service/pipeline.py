@@ -59,12 +59,24 @@ def slice_b1(b1_map, position: int):
     return b1_map[position]
 
 
+def labelled(log, source: str):
+    """``log`` with every line that does not begin with ``source`` (a slice's "FILE (slice k)")
+    prefixed by it: the progress lines of several slices, which interleave under MPI, say
+    whose they are."""
+    return lambda line: log(line if line.startswith(source) else f"{source}: {line}")
+
+
+def _stderr(line: str) -> None:
+    print(line, file=sys.stderr)
+
+
 def reconstruct_one_slice(raw, config, b1_map=None) -> Reconstruction | InputError:
     """The serial reconstruction of one slice (the job every MPI rank runs for multi-slice
-    data, workers/slices.py). A problem with the user's input is returned, not raised, so that
-    rank 0 reports it as one line with exit status 2, as without MPI."""
+    data, workers/slices.py), its lines labelled with the slice (:func:`labelled`). A problem
+    with the user's input is returned, not raised, so that rank 0 reports it as one line with
+    exit status 2, as without MPI."""
     try:
-        return reconstruct(raw, config, b1_map=b1_map)
+        return reconstruct(raw, config, log=labelled(_stderr, raw.source), b1_map=b1_map)
     except InputError as error:
         return error
 
@@ -94,7 +106,8 @@ def reconstruct_slices(raw, config, log, b1_map=None, bloch_factory=None, normal
             if isinstance(result, InputError):
                 raise result
         return results
-    return [reconstruct(data, config, log=log, b1_map=b1, normal_factory=normal_factory, **kwargs)
+    return [reconstruct(data, config, log=labelled(log, data.source), b1_map=b1,
+                        normal_factory=normal_factory, **kwargs)
             for data, b1 in zip(slices, b1_maps)]
 
 

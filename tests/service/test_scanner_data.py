@@ -245,7 +245,12 @@ def test_two_slice_phantom_gives_stacked_maps(tmp_path):
     io.write_ismrmrd(tmp_path / "two.h5", raw)
     back = io.read_raw(tmp_path / "two.h5")
     assert back.slice_indices == (0, 1) and back.geometry[1].position[2] == pytest.approx(0.0025)
-    run_reconstruction(back, ReconConfig(steps=2, spokes_per_frame=10), tmp_path / "maps.h5", log=quiet)
+    messages = []
+    run_reconstruction(back, ReconConfig(steps=2, spokes_per_frame=10), tmp_path / "maps.h5",
+                       log=messages.append)
+    steps = [line for line in messages if "Gauss-Newton step" in line]
+    assert len(steps) == 4 and all(line.startswith(f"{back.source} (slice {k}): Gauss-Newton")
+                                   for line, k in zip(steps, (0, 0, 1, 1))), steps
     maps = io.read_maps(tmp_path / "maps.h5")
     assert maps["T1"].shape == (2, 16, 16) and maps["coils"].shape == (2, 2, 16, 16)
     assert maps["attrs"]["residual"].shape == (2, 2) and maps["attrs"]["n_slices"] == 2

@@ -81,12 +81,18 @@ def two_slices(tmp_path_factory) -> Path:
 
 
 def test_two_slices_on_two_ranks_give_the_serial_maps(two_slices, tmp_path):
-    """Whole slices go to the ranks (workers/slices.py): the maps equal the serial ones."""
+    """Whole slices go to the ranks (workers/slices.py): the maps equal the serial ones, and
+    every progress line says whose slice it is (the two ranks' lines interleave)."""
     serial, parallel = tmp_path / "serial.h5", tmp_path / "parallel.h5"
     done, _ = reconstruct(0, two_slices, serial, *TINY)
     assert done.returncode == 0, done.stderr
     done, _ = reconstruct(2, two_slices, parallel, *TINY)
     assert done.returncode == 0, done.stderr
+    steps = [line for line in done.stderr.splitlines() if "Gauss-Newton step" in line]
+    for index in (0, 1):
+        assert any(line.startswith(f"{two_slices} (slice {index}): Gauss-Newton step 1/")
+                   for line in steps), done.stderr
+    assert all("(slice " in line for line in steps), done.stderr
     one, two = io.read_maps(serial), io.read_maps(parallel)
     assert two["T1"].shape == (2, 16, 16) and two["coils"].shape == (2, 2, 16, 16)
     for name in ("T1", "T2", "M0", "coils"):
