@@ -315,15 +315,15 @@ def _lags(n: int, box: int, length: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def crop_spectra(spectra: np.ndarray, image_shape, box_shape) -> np.ndarray:
-    """Spectra (..., 2ny·2nx or 2ny, 2nx) of convolutions on the 2× grid of an image of
-    ``image_shape`` re-embedded, (..., L_y·L_x) complex, for images that are zero outside a box
-    of ``box_shape`` (by, bx) and wanted only inside it: such a convolution needs the kernel at
+    """Spectra (..., 2ny, 2nx) of convolutions on the 2× grid of an image of ``image_shape``
+    re-embedded, (..., L_y·L_x) complex, for images that are zero outside a box of
+    ``box_shape`` (by, bx) and wanted only inside it: such a convolution needs the kernel at
     the lags |d| < box only, so the circulant embedding shrinks from 2ny × 2nx to the
     :func:`convolution_grid` of the box (exact, not an approximation; linear in ``spectra``)."""
     (ny, nx), (by, bx) = image_shape, box_shape
-    lead = spectra.shape[:-2] if spectra.shape[-2:] == (2 * ny, 2 * nx) else spectra.shape[:-1]
+    lead = spectra.shape[:-2]
     grid_y, grid_x = convolution_grid(box_shape)
-    spread = fft.ifft2(np.asarray(spectra, complex).reshape(*lead, 2 * ny, 2 * nx))
+    spread = fft.ifft2(np.asarray(spectra, complex))
     (source_y, target_y), (source_x, target_x) = _lags(ny, by, grid_y), _lags(nx, bx, grid_x)
     cropped = np.zeros((*lead, grid_y, grid_x), complex)
     cropped[..., target_y[:, None], target_x[None, :]] = spread[..., source_y[:, None],

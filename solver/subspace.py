@@ -101,15 +101,6 @@ def projected_derivative(pointwise, basis: np.ndarray, box: tuple):
                            FrameSensitivities(sensitivity.astype(single)))
 
 
-def box_parts(derivative, basis: np.ndarray, kernels: np.ndarray) -> tuple:
-    """(box, D̃ on the box, ``kernels``) of ``derivative`` in ``basis``, ``kernels`` being the
-    subspace kernels on the support box's convolution grid (:func:`subspace_kernels` of the
-    frames' :class:`~blochmap.solver.fourier.BoxSpectra`; MPI ranks sum their shares): the
-    set-up the serial and the MPI subspace normals share."""
-    box = support_box(derivative.pointwise.support)
-    return box, projected_derivative(derivative.pointwise, basis, box), kernels
-
-
 def box_shape(box: tuple) -> tuple:
     """(by, bx) of a box (two slices, :func:`support_box`)."""
     return tuple(part.stop - part.start for part in box)
@@ -117,8 +108,9 @@ def box_shape(box: tuple) -> tuple:
 
 class SubspaceBlock:
     """D̃ᴴ (c_F² T̃) D̃ over the coils of ``pointwise`` (a projected derivative on the support's
-    box, all coils or one rank's block) with the box's ``kernels`` (:func:`box_parts`):
-    pure numpy, no MPI."""
+    box, all coils or one rank's block) with the kernels on the box's convolution grid
+    (:func:`subspace_kernels` of the frames' :class:`~blochmap.solver.fourier.BoxSpectra`; MPI
+    ranks sum their shares): pure numpy, no MPI."""
 
     def __init__(self, pointwise, kernels: np.ndarray, scale: float):
         self.pointwise, self.scale = pointwise, float(scale)
@@ -173,18 +165,17 @@ class SubspaceOperator(LinearOperator):
 
 class SubspaceNormal(SubspaceOperator):
     """JᴴJ ≈ D̃ᴴ (c_F² T̃) D̃ of ``derivative`` (solver/moba.py ``_Derivative``) in the basis
-    ``basis`` (F, K) of :func:`temporal_basis`; ``spectrum`` the per-frame Toeplitz spectra
-    (F, 1, 2ny, 2nx), or their :class:`~blochmap.solver.fourier.BoxSpectra` (cropped once per
-    support box, as the normals keep them).  Works on the bounding box of the support."""
+    ``basis`` (F, K) of :func:`temporal_basis`; ``spectra`` the per-frame Toeplitz spectra
+    re-embedded per support box (a :class:`~blochmap.solver.fourier.BoxSpectra`, as the
+    Toeplitz normal keeps it).  Works on the bounding box of the support."""
 
-    def __init__(self, derivative, basis: np.ndarray, spectrum):
+    def __init__(self, derivative, basis: np.ndarray, spectra: BoxSpectra):
         super().__init__(derivative.ishape, derivative.ishape)
         self.derivative, self.basis = derivative, basis
-        spectra = spectrum if isinstance(spectrum, BoxSpectra) else BoxSpectra(spectrum)
-        shape = box_shape(support_box(derivative.pointwise.support))
-        self.box, pointwise, kernels = box_parts(derivative, basis,
-                                                 subspace_kernels(basis, spectra(shape)))
-        self.block = SubspaceBlock(pointwise, kernels, derivative.operator.fourier_scale ** 2)
+        self.box = support_box(derivative.pointwise.support)
+        kernels = subspace_kernels(basis, spectra(box_shape(self.box)))
+        self.block = SubspaceBlock(projected_derivative(derivative.pointwise, basis, self.box),
+                                   kernels, derivative.operator.fourier_scale ** 2)
 
     def _apply(self, dx):
         d = self.derivative
@@ -195,8 +186,8 @@ class SubspaceNormal(SubspaceOperator):
     _adjoint = _apply
 
 
-def subspace_normal(derivative, spectrum, tolerance: float):
+def subspace_normal(derivative, spectra: BoxSpectra, tolerance: float):
     """A :class:`SubspaceNormal` of ``derivative`` at ``tolerance``, or None when the subspace
     would be too large (:func:`subspace_basis`)."""
     basis = subspace_basis(derivative, tolerance)
-    return None if basis is None else SubspaceNormal(derivative, basis, spectrum)
+    return None if basis is None else SubspaceNormal(derivative, basis, spectra)

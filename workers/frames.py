@@ -26,8 +26,8 @@ from blochmap.solver.bloch_model import FrameSensitivities
 from blochmap.solver.coils import SobolevWeighting
 from blochmap.solver.moba import PointwiseDerivative
 from blochmap.solver.operators import LinearOperator
-from blochmap.solver.subspace import (SubspaceBlock, SubspaceOperator, box_parts, box_shape,
-                                      support_box)
+from blochmap.solver.subspace import (SubspaceBlock, SubspaceOperator, box_shape,
+                                      projected_derivative, support_box)
 from blochmap.workers.partition import contiguous_blocks
 from blochmap.workers.protocol import payload_bytes, round_trip, summed
 from blochmap.workers.solve import CoilShare, share_rows
@@ -154,13 +154,15 @@ class DistributedSubspaceNormal(SubspaceOperator):
         # every rank forms its own share on the support's box, from its frames' spectra
         # cropped once per box (solver/fourier.py BoxSpectra): the shares sent back and summed
         # here are the box's size (K²·L_y·L_x, not K²·4·ny·nx), and no rank does K² FFTs
-        shape = box_shape(support_box(derivative.pointwise.support))
+        self.box = support_box(derivative.pointwise.support)
+        shape = box_shape(self.box)
         partials = round_trip(self.pool, "subspace_kernels", self.model,
                               lambda rank: (basis[normal.blocks[rank]], shape),
                               lambda: normal.local.subspace_kernels(basis[normal.blocks[0]],
                                                                     shape),
                               self.stats["kernels"])
-        self.box, pointwise, kernels = box_parts(derivative, basis, summed(partials))
+        kernels = summed(partials)
+        pointwise = projected_derivative(derivative.pointwise, basis, self.box)
         support = derivative.pointwise.support
         coils = pointwise.coils
         # even: rank 0's serial work lies between the rounds, when the workers wait anyway

@@ -123,7 +123,8 @@ def test_box_spectra_give_the_cropped_kernels_of_any_basis():
         grid = convolution_grid(box_shape)
         assert cropped.shape == (frames, 1, grid[0] * grid[1]) and cropped.dtype == float
         assert spectra(box_shape) is cropped
-        expected = crop_spectra(subspace_kernels(basis, spectrum), (n, n), box_shape)
+        expected = crop_spectra(subspace_kernels(basis, spectrum).reshape(4, 4, 2 * n, 2 * n),
+                                (n, n), box_shape)
         np.testing.assert_allclose(subspace_kernels(basis, cropped), expected,
                                    atol=1e-6 * np.abs(expected).max())
     full = crop_spectra(spectrum, (n, n), (7, 5))  # all frames at once, complex
@@ -137,14 +138,14 @@ def test_subspace_normal_is_self_adjoint_and_close_to_the_exact_normal(estimate_
     rng = np.random.default_rng(2)
     problem, x = small_problem(rng, estimate_b1)
     _, derivative = problem.operator().linearize(x)
-    spectrum = problem.fourier_normal.spectrum32
+    spectra = problem.fourier_normal.box_spectra
     exact = _Normal(derivative)
     u, v = _complex(rng, *x.shape), _complex(rng, *x.shape)
     for tolerance, accuracy in ((1e-9, 1e-5), (1e-3, 1e-2)):
-        normal = subspace_normal(derivative, spectrum, tolerance) or SubspaceNormal(
+        normal = subspace_normal(derivative, spectra, tolerance) or SubspaceNormal(
             derivative, temporal_basis(derivative.signal,
                                        derivative.pointwise.products.frame_sensitivities(),
-                                       tolerance), spectrum)
+                                       tolerance), spectra)
         left, right = np.vdot(u, normal(v)), np.vdot(normal(u), v)
         assert abs(left - right) <= 1e-5 * abs(left)
         assert np.vdot(v, normal(v)).real > 0

@@ -88,7 +88,8 @@ def test_cropped_kernel_shares_add_up_to_the_cropped_sum():
     box = (5, 4)
     blocks = contiguous_blocks(FRAMES, 2) + [slice(FRAMES, FRAMES)]
     whole = ToeplitzBlock(trajectory, (FRAMES, COILS, N, N))
-    expected = crop_spectra(subspace_kernels(basis, whole.spectrum), (N, N), box)
+    expected = crop_spectra(subspace_kernels(basis, whole.spectrum).reshape(2, 2, 2 * N, 2 * N),
+                            (N, N), box)
     shares = [ToeplitzBlock(trajectory[block], (block.stop - block.start, COILS, N, N))
               .subspace_kernels(basis[block], box) for block in blocks]
     grid = convolution_grid(box)

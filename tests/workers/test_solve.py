@@ -9,8 +9,9 @@ from helpers.moba_problem import small_problem
 
 from blochmap.solver.moba import HighFrequencyPenalty, PointwiseDerivative, high_frequency_weights
 from blochmap.solver.optimize import conjugate_gradient_counted
-from blochmap.solver.subspace import (SubspaceBlock, SubspaceNormal, box_parts, box_shape,
-                                      subspace_kernels, support_box, temporal_basis)
+from blochmap.solver.subspace import (SubspaceBlock, SubspaceNormal, box_shape,
+                                      projected_derivative, subspace_kernels, support_box,
+                                      temporal_basis)
 from blochmap.workers.frames import coil_block_weighting
 from blochmap.workers.partition import contiguous_blocks
 from blochmap.workers.solve import CoilShare, share_rows
@@ -55,13 +56,13 @@ def test_shared_cg_equals_the_serial_cg(size, estimate_b1):
     problem, x = small_problem(rng, estimate_b1)
     _, derivative = problem.operator().linearize(x)
     x, derivative = problem.rescale(x, derivative)
-    spectrum = problem.fourier_normal.spectrum32
+    spectra = problem.fourier_normal.box_spectra
     basis = temporal_basis(derivative.signal, derivative.pointwise.products.frame_sensitivities(),
                            1e-3)
-    serial = SubspaceNormal(derivative, basis, spectrum)
-    shape = box_shape(support_box(derivative.pointwise.support))
-    box, pointwise, kernels = box_parts(
-        derivative, basis, subspace_kernels(basis, problem.fourier_normal.box_spectra(shape)))
+    serial = SubspaceNormal(derivative, basis, spectra)
+    box = support_box(derivative.pointwise.support)
+    pointwise = projected_derivative(derivative.pointwise, basis, box)
+    kernels = subspace_kernels(basis, spectra(box_shape(box)))
     penalty = HighFrequencyPenalty((0, 1), np.sqrt(high_frequency_weights(problem.image_shape)),
                                    rng.uniform(0.5, 1.0, (2, *problem.image_shape)), 0.2)
     alpha, l2_mask = 0.05, problem.l2_mask
