@@ -9,14 +9,13 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 import time
 
 import numpy as np
 
 from blochmap.service import io
 from blochmap.service.errors import InputError
-from blochmap.service.reconstruct import Reconstruction, reconstruct
+from blochmap.service.reconstruct import Reconstruction, reconstruct, stderr_log
 
 
 def stacked_maps(results: list[Reconstruction]) -> dict:
@@ -66,17 +65,13 @@ def labelled(log, source: str):
     return lambda line: log(line if line.startswith(source) else f"{source}: {line}")
 
 
-def _stderr(line: str) -> None:
-    print(line, file=sys.stderr)
-
-
 def reconstruct_one_slice(raw, config, b1_map=None) -> Reconstruction | InputError:
     """The serial reconstruction of one slice (the job every MPI rank runs for multi-slice
     data, workers/slices.py), its lines labelled with the slice (:func:`labelled`). A problem
     with the user's input is returned, not raised, so that rank 0 reports it as one line with
     exit status 2, as without MPI."""
     try:
-        return reconstruct(raw, config, log=labelled(_stderr, raw.source), b1_map=b1_map)
+        return reconstruct(raw, config, log=labelled(stderr_log, raw.source), b1_map=b1_map)
     except InputError as error:
         return error
 
@@ -120,7 +115,7 @@ def run_reconstruction(raw, config, output, b1_map=None, png=None, log=None, blo
     (None: the single-process defaults); ``slice_runner``: see :func:`reconstruct_slices`.
     Returns the list of per-slice Reconstructions.
     """
-    log = log or (lambda message: print(message, file=sys.stderr))
+    log = log or stderr_log
     start = time.perf_counter()
     results = reconstruct_slices(raw, config, log, b1_map, bloch_factory, normal_factory, slice_runner)
     maps = stacked_maps(results)

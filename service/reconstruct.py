@@ -138,6 +138,11 @@ NOT_CONVERGED_HINT = ("the model does not explain the data; likely causes: the r
                       "angle, RF pulse), or trajectory units (cycles per FOV)")
 
 
+def stderr_log(message: str) -> None:
+    """The default ``log`` of a reconstruction: one line on standard error."""
+    print(message, file=sys.stderr)
+
+
 def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalModel,
                 b1_map: np.ndarray | None = None, normal_factory=None) -> Reconstruction:
     """Run the whole reconstruction on validated raw data (no I/O).
@@ -146,7 +151,7 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     ``normal_factory(fourier)``, if given, builds the FᴴF used in the inner iterations
     (e.g. split over MPI ranks by frames); default: the Fourier operator's own normal.
     """
-    log = log or (lambda message: print(message, file=sys.stderr))
+    log = log or stderr_log
     start = time.perf_counter()
     decision = decide_receiver_phase(raw, receiver_phases(raw))
     log(f"{raw.source}: {decision.describe()}")
@@ -422,11 +427,11 @@ class Progress:
         voxels at the latest x, and the support it keeps shrinks further over the steps before
         it (32² multi-inversion: 862, 721, 614 voxels forecast after steps 1–3 of 953, 517
         kept at step 5; docs/reconstruction.md)."""
-        if self._forecast is None or self.done[-1].step + 1 >= self.settings.steps:
+        if self._forecast is None:
             return ""
         step, size = self._forecast
         voxels = int(np.count_nonzero(self.problem.support))
-        if size.voxels >= voxels:
+        if step >= self.settings.steps or size.voxels >= voxels:  # no step to come on it
             return ""
         return (f" (may be high: the support refinement at step {step + 1} would keep "
                 f"{size.voxels} of {voxels} voxels now, and may keep fewer)")

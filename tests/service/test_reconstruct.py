@@ -224,18 +224,18 @@ def test_the_eta_costs_the_steps_after_the_support_refinement_on_its_support():
     def eta(line):
         return float(line.rsplit("ETA ", 1)[1].split(" s")[0])
 
-    def run(inner_solver, rank):
+    def run(inner_solver, rank, refine_step=3):
         """Six steps, the support refined at step 3 (index), the steps on it costing half;
         a step: 10 s linearization, 2 s set-up, 0.1 s per inner iteration (ETAs of whole
         seconds in the lines)."""
         settings = IrgnmSettings(steps=6, first_inner=10, max_inner=40, inner_solver=inner_solver)
         problem = SimpleNamespace(
             support=whole, derivative=None,
-            support_forecast=lambda x, step: (3, part) if step < 3 else None)
+            support_forecast=lambda x, step: (refine_step, part) if step < refine_step else None)
         lines = []
         progress = Progress(lines.append, settings, 0.0, problem)
         for k in range(6):
-            if k == 3:
+            if k == refine_step:
                 problem.support = part
             cost = 0.5 if k >= 3 else 1.0
             n = settings.inner(k)
@@ -257,6 +257,9 @@ def test_the_eta_costs_the_steps_after_the_support_refinement_on_its_support():
     # FISTA without a subspace: lines at once; only the linearization scales
     lines = run("fista", None)
     assert eta(lines[1]) == pytest.approx(16 + 3 * (lin * 10 + 6), abs=0.5), lines[1]
+    # a refinement after the last step (refine_step ≥ steps) costs nothing to come: no caveat
+    lines = run("cg", 6, refine_step=6)
+    assert not any("may be high" in line for line in lines), lines
 
 
 def test_the_eta_is_a_lower_bound_while_the_subspace_grows():
