@@ -335,9 +335,22 @@ class ProgressProblem(Protocol):
     #: the support (ny, nx) bool of the step being solved
     support: np.ndarray
 
-    def support_forecast(self, x: np.ndarray, step: int) -> tuple | None:
-        """(refinement step, support it would keep at x) while a support refinement is still
-        to come after ``step`` began, else None."""
+    def support_forecast(self, x: np.ndarray, step: int,
+                         voxels: int | None = None) -> tuple | None:
+        """(refinement step, support it would keep at x — with ``voxels``, the level set of the
+        same image that keeps at most that many) while a support refinement is still to come
+        after ``step`` began, else None."""
+
+
+SHRINK_FROM_STEP = 1
+"""The first step whose forecast a shrinking one is extrapolated from (:class:`Progress`): the
+forecast at step 0 is that of the initial guess, whose coils do not yet hold the image."""
+
+SHRINK_FLOOR = 0.5
+"""The extrapolated count keeps at least this share of the latest forecast (:class:`Progress`):
+the support kept at the refinement was 0.72, 0.90 and 0.95 of the forecast after step 2 (32² and
+64² multi-inversion, BART's tubes; December 24), and two steps of a steep early drop must not
+cost the rest of the run on a sliver."""
 
 
 class Progress:
@@ -349,7 +362,12 @@ class Progress:
     on the support of the last one; the steps to come are costed on theirs
     (:class:`SupportSize`): after the support refinement on the refined one, and before it, from
     the refinement's step on, on the support the refinement would keep at the latest x (the
-    problem's ``support_forecast``).  Without a temporal subspace only the linearization is
+    problem's ``support_forecast``).  That support shrinks over the steps before the
+    refinement as the images sharpen (32² multi-inversion: 862, 721, 614 of 953 voxels after
+    steps 1–3, 517 kept at step 5), so once two forecasts after finished steps have shrunk,
+    the count is extrapolated geometrically to the refinement's step (721 · (721/862)² ≈ 504)
+    and the steps are costed on the level set of the latest image that keeps that many
+    (docs/reconstruction.md, "The support refinement in the ETA").  Without a temporal subspace only the linearization is
     scaled (the exact normal's FFTs cover the whole image).
 
     With CG in a temporal subspace a step's line waits for the next step's linearization,
@@ -363,6 +381,9 @@ class Progress:
         self.done, self.history, self.sizes = [], [], []
         self._waiting = None  # the line up to the ETA of the last finished step
         self._forecast = None  # (step, SupportSize) of the support refinement to come
+        #: (voxels forecast after steps k − 1 and k, k) when extrapolated from them, else None
+        self._shrinking = None
+        self._forecasts = {}  # step → voxels the refinement would keep at its x
 
     def finished(self, step) -> None:
         self.done.append(step)
@@ -388,7 +409,18 @@ class Progress:
 
     def linearized(self, step: int, derivative, x: np.ndarray) -> None:
         coming = self.problem.support_forecast(x, step)
-        self._forecast = None if coming is None else (coming[0], SupportSize.of(coming[1]))
+        self._forecast, self._shrinking = None, None
+        if coming is not None:
+            refine_step, support = coming
+            voxels = int(np.count_nonzero(support))
+            self._forecasts[step] = voxels
+            before = self._forecasts.get(step - 1) if step - 1 >= SHRINK_FROM_STEP else None
+            if before and voxels < before:
+                target = round(max(voxels * (voxels / before) ** (refine_step - step),
+                                   SHRINK_FLOOR * voxels))
+                support = self.problem.support_forecast(x, step, max(target, 1))[1]
+                self._shrinking = (before, voxels, step)
+            self._forecast = (refine_step, SupportSize.of(support))
         if self._waiting is not None:
             derivative.normal()  # the inner CG's next call returns this one (cached)
             self._release(derivative.subspace_rank)
@@ -423,16 +455,22 @@ class Progress:
         self.log(f"{head}, ETA {'> ' if 'lower bound' in caveat else ''}{eta_text} s{caveat}")
 
     def _refinement_caveat(self) -> str:
-        """'' or why the ETA may be high: the support refinement still to come would drop
-        voxels at the latest x, and the support it keeps shrinks further over the steps before
-        it (32² multi-inversion: 862, 721, 614 voxels forecast after steps 1–3 of 953, 517
-        kept at step 5; docs/reconstruction.md)."""
+        """'' or why the ETA may be high or off: the support refinement still to come would
+        drop voxels at the latest x, and the support it keeps shrinks further over the steps
+        before it (32² multi-inversion: 862, 721, 614 voxels forecast after steps 1–3 of 953,
+        517 kept at step 5; docs/reconstruction.md) — "may be high" on the plain forecast,
+        "may be off" on an extrapolated one (:meth:`linearized`)."""
         if self._forecast is None:
             return ""
         step, size = self._forecast
         voxels = int(np.count_nonzero(self.problem.support))
         if step >= self.settings.steps or size.voxels >= voxels:  # no step to come on it
             return ""
+        if self._shrinking is not None:
+            first, last, after = self._shrinking
+            return (f" (may be off: the support refinement at step {step + 1} is costed on "
+                    f"{size.voxels} of {voxels} voxels, extrapolated from {first} and {last} "
+                    f"after steps {after - 1}–{after})")
         return (f" (may be high: the support refinement at step {step + 1} would keep "
                 f"{size.voxels} of {voxels} voxels now, and may keep fewer)")
 

@@ -362,12 +362,30 @@ class MobaProblem:
         delta = threshold * np.maximum(levels, np.finfo(float).tiny)[:, None, None]
         self._penalty_pixels = 1.0 / np.sqrt(1.0 + (high / delta) ** 2)
 
-    def refined_support(self, x: np.ndarray, threshold: float) -> np.ndarray:
+    def refined_support(self, x: np.ndarray, threshold: float,
+                        voxels: int | None = None) -> np.ndarray:
         """The support that :meth:`refine_support` would keep at x (the current one if the rule
-        keeps no voxel)."""
+        keeps no voxel).  With ``voxels``, the rule's threshold is raised (bisection: the kept
+        voxels fall as it rises) until at most that many are kept: a level set of the same
+        image, what the ETA costs a refinement on when the images are still sharpening."""
         magnitude = np.abs(x[self.layout.row(Param.M0)]) * root_sum_of_squares(self.coils(x), 0)
         level = np.percentile(magnitude[self.support], 99)
-        keep = ndimage.binary_dilation(magnitude > threshold * level) & self.support
+
+        def kept(fraction: float) -> np.ndarray:
+            return ndimage.binary_dilation(magnitude > fraction * level) & self.support
+
+        keep = kept(threshold)
+        if voxels is not None and np.count_nonzero(keep) > voxels and level > 0:
+            low, high = threshold, float(magnitude[self.support].max() / level)
+            for _ in range(24):
+                middle = (low + high) / 2
+                if np.count_nonzero(kept(middle)) > voxels:
+                    low = middle
+                else:
+                    high = middle
+            keep = kept(high)
+            if not keep.any():  # nothing above the top: the last level that kept some
+                keep = kept(low)
         return keep if keep.any() else self.support
 
     def refine_support(self, x: np.ndarray, threshold: float) -> None:
@@ -381,15 +399,18 @@ class MobaProblem:
             self.refine_support(x, self.support_refinement[1])
         return x
 
-    def support_forecast(self, x: np.ndarray, step: int) -> tuple | None:
+    def support_forecast(self, x: np.ndarray, step: int,
+                         voxels: int | None = None) -> tuple | None:
         """(step, support) of the refinement still to come after Gauss–Newton step ``step``
-        began — the refinement's step and the support it would keep if it came at x — or None
-        (none configured, or already done at the start of ``step`` or before): what the ETA
-        needs to cost the steps after it (service/reconstruct.py)."""
+        began — the refinement's step and the support it would keep if it came at x (with
+        ``voxels``: the level set of the same image that keeps at most that many,
+        :meth:`refined_support`) — or None (none configured, or already done at the start of
+        ``step`` or before): what the ETA needs to cost the steps after it
+        (service/reconstruct.py)."""
         if not self.support_refinement or step >= self.support_refinement[0]:
             return None
         refine_step, threshold = self.support_refinement
-        return refine_step, self.refined_support(x, threshold)
+        return refine_step, self.refined_support(x, threshold, voxels)
 
     def rescale(self, x: np.ndarray, derivative: "_Derivative") -> tuple:
         """Balance the Jacobian columns at the linearization ``derivative`` of x (module

@@ -231,7 +231,8 @@ def test_the_eta_costs_the_steps_after_the_support_refinement_on_its_support():
         settings = IrgnmSettings(steps=6, first_inner=10, max_inner=40, inner_solver=inner_solver)
         problem = SimpleNamespace(
             support=whole, derivative=None,
-            support_forecast=lambda x, step: (refine_step, part) if step < refine_step else None)
+            support_forecast=lambda x, step, voxels=None:
+            (refine_step, part) if step < refine_step else None)
         lines = []
         progress = Progress(lines.append, settings, 0.0, problem)
         for k in range(6):
@@ -262,6 +263,60 @@ def test_the_eta_costs_the_steps_after_the_support_refinement_on_its_support():
     assert not any("may be high" in line for line in lines), lines
 
 
+def test_the_eta_extrapolates_a_shrinking_support_forecast():
+    """Progress: once the support the refinement would keep has shrunk between the forecasts
+    after two finished steps, the steps from the refinement's step on are costed on the level
+    set that keeps the count extrapolated geometrically to that step (the problem's
+    support_forecast with ``voxels``), never below SHRINK_FLOOR of the latest forecast, and the
+    line says so; the forecast at the initial guess (step 0) is not extrapolated from."""
+    from types import SimpleNamespace
+
+    from blochmap.service.reconstruct import SHRINK_FLOOR, Progress, SupportSize
+    from blochmap.solver.optimize import IrgnmSettings, StepReport
+
+    def square(voxels):
+        """A square support of about ``voxels`` voxels in the corner of a 32 × 32 image."""
+        side = int(round(np.sqrt(voxels)))
+        support = np.zeros((32, 32), bool)
+        support[:side, :side] = True
+        return support
+
+    whole = np.ones((32, 32), bool)
+    forecasts = {0: 1024, 1: 900, 2: 784, 3: 400, 4: 400}  # kept at the x after each step
+    asked = []
+
+    def support_forecast(x, step, voxels=None):
+        if step >= 5:
+            return None
+        asked.append((step, voxels))
+        return 5, square(forecasts[step] if voxels is None else voxels)
+
+    settings = IrgnmSettings(steps=8, first_inner=10, max_inner=10, inner_solver="fista")
+    problem = SimpleNamespace(support=whole, derivative=None, support_forecast=support_forecast)
+    lines = []
+    progress = Progress(lines.append, settings, 0.0, problem)
+    for k in range(5):
+        progress.linearized(k, None, np.zeros(1))
+        progress.finished(StepReport(k, 1.0, 1.0, 10, 12.0, {"linearize": 10.0,
+                                                             "iterations": 1.0}))
+    # step 0's 1024 is the initial guess's: step 1 (900) is not extrapolated from it; step 2
+    # shrank 900 → 784: 784 · (784/900)³ = 518 for the refinement at step 5 (index); step 3
+    # 784 → 400: 400 · (400/784)² = 104, below SHRINK_FLOOR × 400 = 200
+    assert SHRINK_FLOOR == 0.5
+    assert asked == [(0, None), (1, None), (2, None), (2, 518), (3, None), (3, 200),
+                     (4, None)]  # 400 → 400: used as it is
+    # the lines (FISTA: written before the next step's linearization) of steps 2, 3, 4
+    assert "may be high: the support refinement at step 6 would keep 900 of 1024" in lines[1]
+    assert ("may be off: the support refinement at step 6 is costed on 529 of 1024 voxels, "
+            "extrapolated from 900 and 784 after steps 1–2)") in lines[2], lines[2]
+    assert ("is costed on 196 of 1024 voxels, extrapolated from 784 and 400 after steps "
+            "2–3)") in lines[3], lines[3]
+    assert "may be high: the support refinement at step 6 would keep 400 of 1024" in lines[4]
+    lin, _ = SupportSize.of(square(518)).scales(SupportSize.of(whole))
+    eta = float(lines[2].rsplit("ETA ", 1)[1].split(" s")[0])
+    assert eta == pytest.approx(2 * 12 + 3 * (lin * 10 + 2), abs=0.5), lines[2]
+
+
 def test_the_eta_is_a_lower_bound_while_the_subspace_grows():
     """With CG in a temporal subspace, a step's line waits for the next step's linearization
     (whose normal tells its subspace) and gives the ETA as a lower bound when this or the next
@@ -284,7 +339,7 @@ def test_the_eta_is_a_lower_bound_while_the_subspace_grows():
             self.subspace_rank = self._rank
 
     problem = SimpleNamespace(derivative=None, support=np.ones((4, 4), bool),
-                              support_forecast=lambda x, step: None)
+                              support_forecast=lambda x, step, voxels=None: None)
     lines = []
     progress = Progress(lines.append, settings, 0.0, problem)
     # iterations 10, 20, 40, 40, 40, 40, 40: mean ranks 6, 6, 10, 11.1, 10.7, 10.6

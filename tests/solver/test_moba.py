@@ -267,6 +267,25 @@ def test_the_support_forecast_is_what_the_refinement_then_keeps():
     assert seen == [(0, x.shape), (1, x.shape)]
 
 
+def test_the_support_forecast_with_a_voxel_count_is_a_level_set_of_the_same_image():
+    """support_forecast(x, step, voxels): the same rule with its threshold raised until at most
+    ``voxels`` are kept: nested in the plain forecast, within the count and close to it, the
+    brightest voxels kept; a count above the plain forecast's changes nothing."""
+    rng = np.random.default_rng(8)
+    problem, x = _problem(rng)
+    problem.support_refinement = (3, 0.3)
+    x = x.copy()
+    x[problem.layout.row(Param.M0)] *= np.linspace(0.05, 1, x.shape[-1])  # dimmer to the left
+    _, plain = problem.support_forecast(x, 1)
+    assert problem.support_forecast(x, 1, int(plain.sum()) + 10)[1].tolist() == plain.tolist()
+    target = int(plain.sum()) // 2
+    step, fewer = problem.support_forecast(x, 1, target)
+    assert step == 3 and not (fewer & ~plain).any()
+    assert 0.7 * target <= fewer.sum() <= target
+    columns = np.flatnonzero(fewer.any(axis=0))
+    assert columns.min() > np.flatnonzero(plain.any(axis=0)).min()  # the dim side went first
+
+
 @pytest.mark.parametrize("dtypes", [
     (complex, complex, complex, complex), (np.complex64,) * 4,
     (np.complex64, np.complex64, complex, complex), (complex, np.complex64, complex, np.complex64)],
