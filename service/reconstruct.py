@@ -367,8 +367,8 @@ class Progress:
     steps 1–3, 517 kept at step 5), so once two forecasts after finished steps have shrunk,
     the count is extrapolated geometrically to the refinement's step (721 · (721/862)² ≈ 504)
     and the steps are costed on the level set of the latest image that keeps that many
-    (docs/reconstruction.md, "The support refinement in the ETA").  Without a temporal subspace only the linearization is
-    scaled (the exact normal's FFTs cover the whole image).
+    (docs/reconstruction.md, "A shrinking forecast, extrapolated").  Without a temporal
+    subspace only the linearization is scaled (the exact normal's FFTs cover the whole image).
 
     With CG in a temporal subspace a step's line waits for the next step's linearization,
     whose normal operator tells the next step's subspace, whose cost the ETA then uses; when
@@ -383,7 +383,7 @@ class Progress:
         self._forecast = None  # (step, SupportSize) of the support refinement to come
         #: (voxels forecast after steps k − 1 and k, k) when extrapolated from them, else None
         self._shrinking = None
-        self._forecasts = {}  # step → voxels the refinement would keep at its x
+        self._previous = None  # (step, voxels the refinement would keep at its x)
 
     def finished(self, step) -> None:
         self.done.append(step)
@@ -413,13 +413,14 @@ class Progress:
         if coming is not None:
             refine_step, support = coming
             voxels = int(np.count_nonzero(support))
-            self._forecasts[step] = voxels
-            before = self._forecasts.get(step - 1) if step - 1 >= SHRINK_FROM_STEP else None
-            if before and voxels < before:
-                target = round(max(voxels * (voxels / before) ** (refine_step - step),
+            previous, self._previous = self._previous, (step, voxels)
+            if previous is not None and previous[0] == step - 1 >= SHRINK_FROM_STEP \
+                    and voxels < previous[1]:
+                target = round(max(voxels * (voxels / previous[1]) ** (refine_step - step),
                                    SHRINK_FLOOR * voxels))
-                support = self.problem.support_forecast(x, step, max(target, 1))[1]
-                self._shrinking = (before, voxels, step)
+                fewer = self.problem.support_forecast(x, step, max(target, 1))[1]
+                if np.count_nonzero(fewer) < voxels:
+                    support, self._shrinking = fewer, (previous[1], voxels, step)
             self._forecast = (refine_step, SupportSize.of(support))
         if self._waiting is not None:
             derivative.normal()  # the inner CG's next call returns this one (cached)

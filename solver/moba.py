@@ -365,27 +365,19 @@ class MobaProblem:
     def refined_support(self, x: np.ndarray, threshold: float,
                         voxels: int | None = None) -> np.ndarray:
         """The support that :meth:`refine_support` would keep at x (the current one if the rule
-        keeps no voxel).  With ``voxels``, the rule's threshold is raised (bisection: the kept
-        voxels fall as it rises) until at most that many are kept: a level set of the same
-        image, what the ETA costs a refinement on when the images are still sharpening."""
+        keeps no voxel).  With ``voxels``, at most that many of them: those whose dilated image
+        is brightest, i.e. the same rule at a higher threshold (a voxel survives the dilation
+        of ``image > t`` exactly when the maximum of the image over its cross-shaped
+        neighbourhood exceeds t), what the ETA costs a refinement on while the images are still
+        sharpening (service/reconstruct.py ``Progress``)."""
         magnitude = np.abs(x[self.layout.row(Param.M0)]) * root_sum_of_squares(self.coils(x), 0)
         level = np.percentile(magnitude[self.support], 99)
-
-        def kept(fraction: float) -> np.ndarray:
-            return ndimage.binary_dilation(magnitude > fraction * level) & self.support
-
-        keep = kept(threshold)
-        if voxels is not None and np.count_nonzero(keep) > voxels and level > 0:
-            low, high = threshold, float(magnitude[self.support].max() / level)
-            for _ in range(24):
-                middle = (low + high) / 2
-                if np.count_nonzero(kept(middle)) > voxels:
-                    low = middle
-                else:
-                    high = middle
-            keep = kept(high)
-            if not keep.any():  # nothing above the top: the last level that kept some
-                keep = kept(low)
+        keep = ndimage.binary_dilation(magnitude > threshold * level) & self.support
+        if voxels is not None and 0 < voxels < np.count_nonzero(keep):
+            cross = ndimage.generate_binary_structure(2, 1)  # binary_dilation's default
+            spread = ndimage.maximum_filter(magnitude, footprint=cross, mode="nearest")
+            brightest = keep & (spread > np.sort(spread[keep])[::-1][voxels])
+            keep = brightest if brightest.any() else keep  # all tied: the rule's own
         return keep if keep.any() else self.support
 
     def refine_support(self, x: np.ndarray, threshold: float) -> None:

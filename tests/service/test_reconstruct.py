@@ -263,58 +263,66 @@ def test_the_eta_costs_the_steps_after_the_support_refinement_on_its_support():
     assert not any("may be high" in line for line in lines), lines
 
 
-def test_the_eta_extrapolates_a_shrinking_support_forecast():
+@pytest.mark.parametrize("inner_solver", ["cg", "fista"])
+def test_the_eta_extrapolates_a_shrinking_support_forecast(inner_solver):
     """Progress: once the support the refinement would keep has shrunk between the forecasts
-    after two finished steps, the steps from the refinement's step on are costed on the level
-    set that keeps the count extrapolated geometrically to that step (the problem's
-    support_forecast with ``voxels``), never below SHRINK_FLOOR of the latest forecast, and the
-    line says so; the forecast at the initial guess (step 0) is not extrapolated from."""
+    after two finished steps, the steps from the refinement's step on are costed on the
+    support that keeps the count extrapolated geometrically to that step (the problem's
+    support_forecast with ``voxels``), never below SHRINK_FLOOR of the latest forecast, and
+    the line says so; the forecast at the initial guess (step 0) is not extrapolated from.
+    With CG in a temporal subspace a step's line comes after the next step's linearization
+    (the forecast from that step's x), without one at once (the forecast a step older)."""
     from types import SimpleNamespace
 
     from blochmap.service.reconstruct import SHRINK_FLOOR, Progress, SupportSize
     from blochmap.solver.optimize import IrgnmSettings, StepReport
 
-    def square(voxels):
-        """A square support of about ``voxels`` voxels in the corner of a 32 × 32 image."""
-        side = int(round(np.sqrt(voxels)))
-        support = np.zeros((32, 32), bool)
-        support[:side, :side] = True
-        return support
+    def first(voxels):
+        """The first ``voxels`` voxels of a 32 × 32 image in raster order."""
+        support = np.zeros(32 * 32, bool)
+        support[:voxels] = True
+        return support.reshape(32, 32)
 
     whole = np.ones((32, 32), bool)
     forecasts = {0: 1024, 1: 900, 2: 784, 3: 400, 4: 400}  # kept at the x after each step
-    asked = []
 
     def support_forecast(x, step, voxels=None):
         if step >= 5:
             return None
-        asked.append((step, voxels))
-        return 5, square(forecasts[step] if voxels is None else voxels)
+        return 5, first(forecasts[step] if voxels is None else voxels)
 
-    settings = IrgnmSettings(steps=8, first_inner=10, max_inner=10, inner_solver="fista")
+    settings = IrgnmSettings(steps=8, first_inner=10, max_inner=10, inner_solver=inner_solver)
     problem = SimpleNamespace(support=whole, derivative=None, support_forecast=support_forecast)
     lines = []
     progress = Progress(lines.append, settings, 0.0, problem)
-    for k in range(5):
-        progress.linearized(k, None, np.zeros(1))
+    rank = 6 if inner_solver == "cg" else None
+    for k in range(6):
+        problem.derivative = SimpleNamespace(subspace_rank=rank, normal=lambda: None)
+        progress.linearized(k, problem.derivative, np.zeros(1))
         progress.finished(StepReport(k, 1.0, 1.0, 10, 12.0, {"linearize": 10.0,
                                                              "iterations": 1.0}))
+    progress.flush()
     # step 0's 1024 is the initial guess's: step 1 (900) is not extrapolated from it; step 2
-    # shrank 900 → 784: 784 · (784/900)³ = 518 for the refinement at step 5 (index); step 3
-    # 784 → 400: 400 · (400/784)² = 104, below SHRINK_FLOOR × 400 = 200
+    # shrank 900 → 784: 784 · (784/900)³ = 518 for the refinement after 5 steps; step 3
+    # 784 → 400: 400 · (400/784)² = 104, below SHRINK_FLOOR × 400 = 200; step 4 kept 400
     assert SHRINK_FLOOR == 0.5
-    assert asked == [(0, None), (1, None), (2, None), (2, 518), (3, None), (3, 200),
-                     (4, None)]  # 400 → 400: used as it is
-    # the lines (FISTA: written before the next step's linearization) of steps 2, 3, 4
-    assert "may be high: the support refinement at step 6 would keep 900 of 1024" in lines[1]
-    assert ("may be off: the support refinement at step 6 is costed on 529 of 1024 voxels, "
-            "extrapolated from 900 and 784 after steps 1–2)") in lines[2], lines[2]
-    assert ("is costed on 196 of 1024 voxels, extrapolated from 784 and 400 after steps "
-            "2–3)") in lines[3], lines[3]
-    assert "may be high: the support refinement at step 6 would keep 400 of 1024" in lines[4]
-    lin, _ = SupportSize.of(square(518)).scales(SupportSize.of(whole))
-    eta = float(lines[2].rsplit("ETA ", 1)[1].split(" s")[0])
-    assert eta == pytest.approx(2 * 12 + 3 * (lin * 10 + 2), abs=0.5), lines[2]
+    cg = inner_solver == "cg"
+    by_step = {1: lines[0 if cg else 1], 2: lines[1 if cg else 2], 3: lines[2 if cg else 3],
+               4: lines[3 if cg else 4]}  # the line that carries the forecast after k steps
+    assert "may be high: the support refinement at step 6 would keep 900 of 1024" in by_step[1]
+    assert ("may be off: the support refinement at step 6 is costed on 518 of 1024 voxels, "
+            "extrapolated from 900 and 784 after steps 1–2)") in by_step[2], by_step[2]
+    assert ("is costed on 200 of 1024 voxels, extrapolated from 784 and 400 after steps "
+            "2–3)") in by_step[3], by_step[3]
+    assert "may be high: the support refinement at step 6 would keep 400 of 1024" in by_step[4]
+    # the ETA of the line with step 2's forecast: the steps left before the refinement on the
+    # whole support, those from it on the extrapolated one (FISTA: only the linearization)
+    lin, it = SupportSize.of(first(518)).scales(SupportSize.of(whole))
+    left = 8 - (2 if cg else 3)  # steps after the line's
+    eta = float(by_step[2].rsplit("ETA ", 1)[1].split(" s")[0])
+    on_whole = left - 3
+    assert eta == pytest.approx(on_whole * 12 + 3 * (lin * 10 + (it if cg else 1.0) * 2),
+                                abs=0.5), by_step[2]
 
 
 def test_the_eta_is_a_lower_bound_while_the_subspace_grows():

@@ -278,7 +278,7 @@ def test_the_support_forecast_with_a_voxel_count_is_a_level_set_of_the_same_imag
     x[problem.layout.row(Param.M0)] *= np.linspace(0.05, 1, x.shape[-1])  # dimmer to the left
     _, plain = problem.support_forecast(x, 1)
     assert problem.support_forecast(x, 1, int(plain.sum()) + 10)[1].tolist() == plain.tolist()
-    target = int(plain.sum()) // 2
+    target = int(plain.sum()) // 3
     step, fewer = problem.support_forecast(x, 1, target)
     assert step == 3 and not (fewer & ~plain).any()
     assert 0.7 * target <= fewer.sum() <= target
