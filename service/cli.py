@@ -162,7 +162,8 @@ def main(argv=None) -> int:
         parser.error(f"unknown command; choose one of {', '.join(COMMANDS)}")
     rank = threads.job_rank(os.environ)
     if getattr(args, "command", None) not in MPI_COMMANDS and rank > 0:
-        print(f"blochmap: rank {rank}: {args.command} runs on rank 0 only", file=sys.stderr)
+        # one write with its newline: every rank above 0 says this at the same moment
+        sys.stderr.write(f"blochmap: rank {rank}: {args.command} runs on rank 0 only\n")
         return 0  # one process does the job; the launcher's other ranks would repeat it
     catch_terminate()
     try:

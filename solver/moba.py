@@ -365,19 +365,22 @@ class MobaProblem:
     def refined_support(self, x: np.ndarray, threshold: float,
                         voxels: int | None = None) -> np.ndarray:
         """The support that :meth:`refine_support` would keep at x (the current one if the rule
-        keeps no voxel).  With ``voxels``, at most that many of them: those whose dilated image
-        is brightest, i.e. the same rule at a higher threshold (a voxel survives the dilation
-        of ``image > t`` exactly when the maximum of the image over its cross-shaped
-        neighbourhood exceeds t), what the ETA costs a refinement on while the images are still
-        sharpening (service/reconstruct.py ``Progress``)."""
+        keeps no voxel).  With ``voxels``, at most that many of them (more only when the
+        brightest values are tied beyond that count): those whose dilated image is brightest,
+        i.e. the same rule at a higher threshold (a voxel survives the dilation of
+        ``image > t`` exactly when the maximum of the image over its cross-shaped neighbourhood
+        exceeds t; NaN counts as below every t), what the ETA costs a refinement on while the
+        images are still sharpening (service/reconstruct.py ``Progress``)."""
         magnitude = np.abs(x[self.layout.row(Param.M0)]) * root_sum_of_squares(self.coils(x), 0)
         level = np.percentile(magnitude[self.support], 99)
         keep = ndimage.binary_dilation(magnitude > threshold * level) & self.support
         if voxels is not None and 0 < voxels < np.count_nonzero(keep):
             cross = ndimage.generate_binary_structure(2, 1)  # binary_dilation's default
-            spread = ndimage.maximum_filter(magnitude, footprint=cross, mode="nearest")
-            brightest = keep & (spread > np.sort(spread[keep])[::-1][voxels])
-            keep = brightest if brightest.any() else keep  # all tied: the rule's own
+            spread = ndimage.maximum_filter(np.where(np.isnan(magnitude), -np.inf, magnitude),
+                                            footprint=cross, mode="nearest")
+            cut = np.sort(spread[keep])[::-1][voxels]
+            brightest = keep & (spread > cut)
+            keep = brightest if brightest.any() else keep & (spread >= cut)  # the top tied
         return keep if keep.any() else self.support
 
     def refine_support(self, x: np.ndarray, threshold: float) -> None:
