@@ -151,8 +151,20 @@ def _chosen_command(argv) -> str | None:
     return None
 
 
+def whole_lines(stream) -> None:
+    """Make ``stream`` (standard error) write each line in one system call: under
+    ``PYTHONUNBUFFERED`` Python writes through, and ``print`` writes a line's text and its
+    newline apart, so the lines of MPI ranks printing at the same moment ran into each other
+    (two ranks × 3000 lines in lock step: 134–338 of 6000 malformed, none line-buffered;
+    docs/scaling.md "Several slices").  Line buffering still flushes at every newline."""
+    reconfigure = getattr(stream, "reconfigure", None)  # a test's or a caller's replacement
+    if reconfigure is not None:
+        reconfigure(line_buffering=True, write_through=False)
+
+
 def main(argv=None) -> int:
     """Entry point of the ``blochmap`` console script."""
+    whole_lines(sys.stderr)
     argv = sys.argv[1:] if argv is None else list(argv)
     command = _chosen_command(argv)
     parser = build_parser(command or "")
@@ -162,8 +174,7 @@ def main(argv=None) -> int:
         parser.error(f"unknown command; choose one of {', '.join(COMMANDS)}")
     rank = threads.job_rank(os.environ)
     if getattr(args, "command", None) not in MPI_COMMANDS and rank > 0:
-        # one write with its newline: every rank above 0 says this at the same moment
-        sys.stderr.write(f"blochmap: rank {rank}: {args.command} runs on rank 0 only\n")
+        print(f"blochmap: rank {rank}: {args.command} runs on rank 0 only", file=sys.stderr)
         return 0  # one process does the job; the launcher's other ranks would repeat it
     catch_terminate()
     try:

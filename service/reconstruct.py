@@ -139,11 +139,9 @@ NOT_CONVERGED_HINT = ("the model does not explain the data; likely causes: the r
 
 
 def stderr_log(message: str) -> None:
-    """The default ``log`` of a reconstruction: one line on standard error, in one write (print
-    writes the text and its newline apart; with PYTHONUNBUFFERED those are two system calls,
-    and the lines of MPI ranks reconstructing slices side by side ran into each other)."""
-    sys.stderr.write(f"{message}\n")
-    sys.stderr.flush()
+    """The default ``log`` of a reconstruction: one line on standard error (in one write from
+    the command line, service/cli.py ``whole_lines``)."""
+    print(message, file=sys.stderr)
 
 
 def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalModel,

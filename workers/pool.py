@@ -346,10 +346,8 @@ class WorkerSum:
         try:
             total = self.link.receive_array(COORDINATOR, SUM_TAG, TASK_TAG)
         except PeerLost as lost:
-            # one write with its newline: the workers may all say this at once
-            sys.stderr.write(f"blochmap: error: rank {self.link.rank}: coordinator lost "
-                             f"({lost}); aborting\n")
-            sys.stderr.flush()
+            print(f"blochmap: error: rank {self.link.rank}: coordinator lost ({lost}); "
+                  f"aborting", file=sys.stderr)
             self.link.abort(1)
         if total is None:
             raise Abandoned("the coordinator left the collective sum")
@@ -368,9 +366,8 @@ def serve(link: Link, factories: dict) -> int:
         try:
             task = link.receive(COORDINATOR, TASK_TAG)
         except PeerLost as lost:
-            sys.stderr.write(f"blochmap: error: rank {link.rank}: coordinator lost ({lost}); "
-                             "aborting\n")  # one write: the workers may all say this at once
-            sys.stderr.flush()
+            print(f"blochmap: error: rank {link.rank}: coordinator lost ({lost}); aborting",
+                  file=sys.stderr)
             link.abort(1)
         if task.kind == "shutdown":
             link.post(COORDINATOR, Result(link.rank, task.sequence, "bye"), ANSWER_TAG)

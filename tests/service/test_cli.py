@@ -105,3 +105,36 @@ def test_commands_without_mpi_run_on_rank_0_only(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("SLURM_PROCID", "3")  # srun without MPI: independent jobs, each runs
     assert main(["simulate", "--t1", "1", "--t2", "0.1", "-o", str(tmp_path / "s.h5")]) == 0
     assert (tmp_path / "s.h5").exists()
+
+
+def test_standard_error_writes_whole_lines():
+    """whole_lines (what the command line does to stderr first): print's text and newline
+    reach the file in one write even when Python writes through (PYTHONUNBUFFERED), so the
+    lines of MPI ranks printing at once cannot run into each other; without it, two writes."""
+    import io
+
+    from blochmap.service.cli import whole_lines
+
+    class Raw(io.RawIOBase):
+        def __init__(self):
+            self.writes = []
+
+        def writable(self):
+            return True
+
+        def write(self, data):
+            self.writes.append(bytes(data))
+            return len(data)
+
+    def writes(prepare):
+        raw = Raw()
+        stream = io.TextIOWrapper(raw, encoding="utf-8", write_through=True)  # as under -u
+        prepare(stream)
+        print("a.h5 (slice 1): Gauss-Newton step 1/14: …", file=stream)
+        print("a.h5 (slice 1): Gauss-Newton step 2/14: …", file=stream)
+        return raw.writes
+
+    assert writes(whole_lines) == ["a.h5 (slice 1): Gauss-Newton step 1/14: …\n".encode(),
+                                   "a.h5 (slice 1): Gauss-Newton step 2/14: …\n".encode()]
+    assert len(writes(lambda stream: None)) == 4  # text and newline apart
+    whole_lines(object())  # a replaced stderr without reconfigure is left alone

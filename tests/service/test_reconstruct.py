@@ -111,28 +111,6 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, arguments, message):
     assert "Traceback" not in done.stderr and not output.exists()
 
 
-def test_a_log_line_is_one_write(monkeypatch):
-    """stderr_log writes each line with its newline in one call: lines of MPI ranks that
-    reconstruct slices side by side cannot run into each other (print writes the newline
-    apart, two system calls under PYTHONUNBUFFERED)."""
-    from blochmap.service.reconstruct import stderr_log
-
-    class Recorder:
-        def __init__(self):
-            self.writes = []
-
-        def write(self, text):
-            self.writes.append(text)
-
-        def flush(self):
-            self.writes.append(None)
-
-    recorder = Recorder()
-    monkeypatch.setattr(sys, "stderr", recorder)
-    stderr_log("a.h5 (slice 1): Gauss-Newton step 1/14: …")
-    assert recorder.writes == ["a.h5 (slice 1): Gauss-Newton step 1/14: …\n", None]
-
-
 def test_inner_solver_auto_picks_cg_for_l2_and_fista_for_wavelets():
     assert ReconConfig().solver == "cg"
     assert ReconConfig(regularization="wavelet").solver == "fista"
