@@ -510,12 +510,16 @@ def print_table(data: DataSet, results: list) -> None:
     for r in done:
         line += f"  {r.seconds:14.1f}"
     print(line)
+    empty = [label for label in tubes if not (truth["eroded"] == label).any()]
+    if empty:
+        print(f"  tubes without an eroded pixel (nan above; left out of the worst and the "
+              f"mean): {', '.join(map(str, empty))}")
     for r in results:
         if r.failure:
             print(f"  {r.name}: FAILED ({r.failure}), {r.seconds:.1f} s")
     for target in (r for r in done if r.name.startswith("blochmap")):
         values = [errors[target.name][label] for label in range(1, BACKGROUND)]
-        t1, t2 = (max(v[i] for v in values) for i in (0, 1))
+        t1, t2 = (np.nanmax([v[i] for v in values]) for i in (0, 1))
         verdict = "met" if t1 <= 0.10 and t2 <= 0.15 else "NOT met"
         print(f"  target ({target.name}) worst tube ≤ 10 % T1 / ≤ 15 % T2: {verdict} "
               f"({100 * t1:.1f} % / {100 * t2:.1f} %)")
