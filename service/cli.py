@@ -21,6 +21,7 @@ from blochmap.service.errors import InputError  # noqa: E402
 from blochmap.solver.sequence import SequenceError  # noqa: E402
 
 EXIT_USAGE = 2
+EXIT_FAILURE = 1  #: the command could not finish (memory, a failed simulation)
 EXIT_TERMINATED = 128 + signal.SIGTERM
 
 
@@ -162,6 +163,13 @@ def whole_lines(stream) -> None:
         reconfigure(line_buffering=True, write_through=False)
 
 
+def _integration_error(error: BaseException) -> bool:
+    """Whether ``error`` is CVODE's failure (solver/cvode.py ``IntegrationError``; looked up
+    only once that module is loaded, so that the command line does not import CVODE)."""
+    cvode = sys.modules.get("blochmap.solver.cvode")
+    return cvode is not None and isinstance(error, cvode.IntegrationError)
+
+
 def main(argv=None) -> int:
     """Entry point of the ``blochmap`` console script."""
     whole_lines(sys.stderr)
@@ -187,6 +195,17 @@ def main(argv=None) -> int:
     except (InputError, SequenceError) as error:
         print(f"blochmap: error: {error}", file=sys.stderr)
         return EXIT_USAGE
+    except MemoryError as error:  # e.g. a header's sizes far beyond the data's
+        detail = f" ({error})" if str(error) else ""
+        print(f"blochmap: error: not enough memory{detail}; are the input's sizes (repetitions, "
+              f"image size, slice_spins) what was meant?", file=sys.stderr)
+        return EXIT_FAILURE
+    except RuntimeError as error:
+        if not _integration_error(error):
+            raise
+        print(f"blochmap: error: the Bloch simulation failed ({error}); check the protocol's "
+              f"timing and the tissue values", file=sys.stderr)
+        return EXIT_FAILURE
     except KeyboardInterrupt:
         print("blochmap: interrupted", file=sys.stderr)
         return 130

@@ -6,6 +6,7 @@ names below (e.g. ``steps = 12``, ``regularization = "wavelet"``, ``t1_init = 1.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 from blochmap.service.errors import InputError
@@ -17,6 +18,10 @@ INNER_SOLVERS = ("auto", "cg", "fista")
 PRECONDITIONERS = ("auto", "none", "pixel")  #: of the inner CG (solver/preconditioner.py)
 FRAME_BINNINGS = ("auto", "mean", "parity")  #: how single-shot TRs form frames
 DEFAULT_STEPS, B1_STEPS = 14, 20  #: Gauss–Newton steps without and with B1 estimated
+#: initial T1/T2 [s] accepted: the reconstruction's bounds (solver/moba.py ``BOUNDS``: T1 5 ms …
+#: 20 s, T2 1 ms … 20 s); outside them the first Bloch simulation starts off the physics
+INITIAL_RANGE_S = (0.001, 20.0)
+MAX_SLICE_SPINS = 1001  #: isochromats across the slice (each multiplies the Bloch work)
 
 
 @dataclass(frozen=True)
@@ -99,6 +104,18 @@ class ReconConfig:
                      "refine_threshold"):
             if not _number(getattr(self, name)) or getattr(self, name) < 0:
                 raise InputError(f"config: {name} must be >= 0, got {getattr(self, name)!r}")
+        for name in ("mask_threshold", "refine_threshold"):
+            if getattr(self, name) >= 1:
+                raise InputError(f"config: {name} is a fraction of the image's 99th percentile "
+                                 f"and must lie in [0, 1), got {getattr(self, name)!r}")
+        for name in ("t1_init", "t2_init"):
+            low, high = INITIAL_RANGE_S
+            if not low <= getattr(self, name) <= high:
+                raise InputError(f"config: {name} is in seconds and must lie in "
+                                 f"[{low:g}, {high:g}], got {getattr(self, name)!r}")
+        if self.slice_spins > MAX_SLICE_SPINS:
+            raise InputError(f"config: slice_spins must be at most {MAX_SLICE_SPINS} "
+                             f"(isochromats across the slice), got {self.slice_spins!r}")
         if not _number(self.cg_tolerance) or not 0 < self.cg_tolerance < 1:
             raise InputError(f"config: cg_tolerance must lie in (0, 1), got "
                              f"{self.cg_tolerance!r}")
@@ -162,7 +179,9 @@ class ReconConfig:
 
 
 def _number(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and value == value
+    """A finite int or float (not a bool, NaN or ±inf)."""
+    return (isinstance(value, (int, float)) and not isinstance(value, bool)
+            and math.isfinite(value))
 
 
 FIELDS = {f.name for f in dataclasses.fields(ReconConfig)}
@@ -173,7 +192,17 @@ def load_config(path: str | None, overrides: dict | None = None) -> ReconConfig:
     values = {}
     if path:
         document = read_toml(path, "config file")
-        values = dict(document.get("reconstruct", document))
+        values = document.get("reconstruct", document)
+        if not isinstance(values, dict):
+            raise InputError(f"{path}: [reconstruct] must be a table of options "
+                             f"(e.g. [reconstruct] steps = 12), got {values!r}")
+        if "reconstruct" in document and len(document) > 1:
+            others = sorted(set(document) - {"reconstruct"})
+            raise InputError(f"{path}: a config file is read for its [reconstruct] table only, "
+                             f"so {', '.join(f'[{name}]' for name in others)} would be ignored "
+                             f"(a [protocol] table goes in --protocol FILE, a [watch] table in "
+                             f"blochmap watch --config)")
+        values = dict(values)
         unknown = sorted(set(values) - FIELDS)
         if unknown:
             raise InputError(f"{path}: unknown option(s) {', '.join(unknown)}")

@@ -71,7 +71,11 @@ def error_table(maps: dict, truth) -> tuple[str, np.ndarray]:
         if has_t2:
             line += f"  {t2:11.3f}  {m2:13.3f}  {100 * (m2 / t2 - 1):+5.1f}%"
         lines.append(line)
-    errors = np.array(errors)
+    errors = np.array(errors).reshape(-1, 2)
+    if not len(errors):  # e.g. --size 16: the tubes are too small to have interior pixels
+        lines.append("no tube has interior pixels (1.5 px inside its edge) at this image size: "
+                     "no errors to show (--size 22 or more has them for every tube)")
+        return "\n".join(lines), errors
     summary = f"max |error|: T1 {100 * np.abs(errors[:, 0]).max():.1f}%"
     if has_t2:
         summary += f", T2 {100 * np.abs(errors[:, 1]).max():.1f}%"

@@ -255,6 +255,8 @@ def run(args) -> int:
     inputs = [args.input, args.b1_map, args.protocol, *io.cfl_paths(args.input)]
     if args.traj:
         inputs += io.cfl_paths(args.traj)
+    else:  # a BART description's own files are inputs too
+        inputs += io.described_files(args.input)
     if args.times and Path(args.times).exists():
         inputs.append(args.times)
     io.files.check_outputs({"-o": args.output, "--png": args.png}, inputs)

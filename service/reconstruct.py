@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
+from scipy import ndimage
 
 from blochmap.service.conditioning import decide_receiver_phase, prewhiten, with_receiver_phase
 from blochmap.service.config import ReconConfig
@@ -26,7 +27,7 @@ from blochmap.service.initial import pixelwise_initial
 from blochmap.solver.bloch_model import BlochSetup, BlochSignalModel, binning_matrix, simulate_frames
 from blochmap.solver.coils import SobolevWeighting, root_sum_of_squares
 from blochmap.solver.fourier import WeightedNUFFT, convolution_grid
-from blochmap.solver.moba import DEFAULT_INITIAL, MapLayout, MobaProblem, RegularizationSettings
+from blochmap.solver.moba import BOUNDS, DEFAULT_INITIAL, MapLayout, MobaProblem, RegularizationSettings
 from blochmap.solver.optimize import IrgnmSettings, irgnm
 from blochmap.solver.parameters import Param
 from blochmap.solver.protocols import ENCODED_RATES, encoded_rates
@@ -52,6 +53,35 @@ def bloch_setup(raw, frames: Frames, config: ReconConfig) -> BlochSetup:
     binning = binning_matrix(frames.frame_of_tr, n_frames, sequence.receiver_phases())
     return BlochSetup(sequence, binning, profile,
                       parameters, rtol=config.rtol, atol=config.rtol * 1e-2)
+
+
+B1_RANGE = BOUNDS[Param.B1]  #: relative B1 the reconstruction accepts in a given map
+
+
+def measured_b1(b1_map: np.ndarray, support: np.ndarray, source: str) -> tuple:
+    """(B1 map to simulate with, note or None): a measured relative B1 map checked on the
+    support.  Its voxels without a value (0, e.g. outside a masked map, where the dilated
+    support reaches beyond the object) take the nearest measured value, and the note says how
+    many; no measured voxel in the support, or values outside :data:`B1_RANGE` there (a map in
+    percent or in degrees), is an InputError."""
+    measured = b1_map > 0
+    inside = b1_map[support & measured]
+    if inside.size == 0:
+        raise InputError(f"{source}: the B1 map has no value above 0 inside the support "
+                         f"({int(support.sum())} voxels)")
+    low, high = B1_RANGE
+    if inside.min() < low or inside.max() > high:
+        raise InputError(f"{source}: the B1 map ranges {inside.min():.3g} … {inside.max():.3g} "
+                         f"inside the support; relative B1 (1 = the nominal flip angle) must "
+                         f"lie in [{low:g}, {high:g}] (is the map in percent or in degrees?)")
+    missing = support & ~measured
+    if not missing.any():
+        return b1_map, None
+    nearest = ndimage.distance_transform_edt(~measured, return_distances=False,
+                                             return_indices=True)
+    filled = b1_map[tuple(nearest)]
+    return filled, (f"the B1 map has no value (0) in {int(missing.sum())} of the "
+                    f"{int(support.sum())} support voxels; the nearest measured B1 is used there")
 
 
 def estimated_rates(protocol) -> tuple:
@@ -168,7 +198,14 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     frames = compress_coils(frames, config, log)
     magnitude = gridded_magnitude(frames, image_shape)
     support = support_mask(magnitude, config.mask_threshold)
+    if not support.any():
+        raise InputError(f"{raw.source}: no voxel of the gridded image lies above mask_threshold "
+                         f"{config.mask_threshold:g} × its 99th percentile: nothing to reconstruct")
     data_scale = 1.0 / np.percentile(magnitude[support], 99)
+    if b1_map is not None:
+        b1_map, note = measured_b1(b1_map, support, raw.source)
+        if note:
+            log(f"{raw.source}: {note}")
     setup = bloch_setup(raw, frames, config)
     note = fixed_parameters_note(raw.protocol, config)
     if note:

@@ -158,6 +158,8 @@ def input_paths(args) -> list:
     for base in (args.input, getattr(args, "traj", None)):
         if base is not None:
             paths += io.cfl_paths(base)
+    if not getattr(args, "traj", None):  # a BART description's own files are inputs too
+        paths += io.described_files(args.input)
     return paths
 
 
@@ -165,6 +167,11 @@ def check_outputs(args) -> None:
     """Fail early when the maps file or the PNG cannot be written where asked, or would
     replace an input or each other."""
     io.files.check_outputs({"-o": args.output, "--png": args.png}, input_paths(args))
+    nifti = getattr(args, "nifti", None)
+    for option, path in (("-o", args.output), ("--png", args.png)):
+        if nifti and path and Path(nifti).resolve() == Path(path).resolve():
+            raise InputError(f"{path}: --nifti and {option} name the same path (--nifti is a "
+                             "directory of NIfTI maps)")
 
 
 def run(args) -> int:
@@ -190,6 +197,9 @@ def run(args) -> int:
             from blochmap.service.io import nifti
 
             nifti.check_output(args.nifti, raw)
+        if args.b1_map and config.estimate_b1:
+            raise InputError("--b1-map and --estimate-b1 exclude each other: a measured B1 map "
+                             "fixes B1, --estimate-b1 estimates it")
         b1_path = args.b1_map or config_path(args.config, config.b1_file)  # the option wins
         b1 = io.read_b1_map(b1_path, raw.image_shape, len(raw.slice_indices)) if b1_path else None
         factory = world.bloch_factory if world.size > 1 else None  # None: as without MPI

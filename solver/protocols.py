@@ -246,9 +246,17 @@ def multi_echo_spin_echo(echo_spacing, n_echoes, excitation=PulseShape("hard", 0
                                                           echoes=n_echoes))
 
 
+MAX_COUNT = 10 ** 6
+"""Most repetitions (or echoes) of one sequence: 75 min of 4.5-ms TRs; the blocks of a
+sequence are Python objects, so far more would fill the memory before any check of it."""
+
+
 def _check_count(n) -> None:
     if int(n) != n or n < 1:
         raise SequenceError(f"the number of repetitions/echoes must be a positive integer, got {n}")
+    if n > MAX_COUNT:
+        raise SequenceError(f"the number of repetitions/echoes must be at most {MAX_COUNT}, "
+                            f"got {n}")
 
 
 def _check_time_positive(name, value) -> None:

@@ -161,6 +161,30 @@ def _bart_raw(kspace_base: str | os.PathLike, traj_base: str | os.PathLike,
     return assemble_raw(source, fields, **arrays, **geometry)
 
 
+def described_files(path: str | os.PathLike) -> list[Path]:
+    """Every file an input read through a BART description may read: the description
+    ``<base>.toml`` (``path`` itself, or beside a ``<base>.cfl``/``.hdr``) and the .cfl/.hdr pairs
+    of the k-space and trajectory it names; [] when there is none.  Best effort (an unreadable
+    description names nothing more): the output checks use it so that no output replaces one
+    of these inputs."""
+    text = os.fspath(path)
+    for suffix in (".cfl", ".hdr"):
+        text = text.removesuffix(suffix)
+    description = Path(text if text.endswith(".toml") else text + ".toml")
+    if not description.is_file():
+        return []
+    files = [description]
+    try:
+        table = read_toml(description, "BART description")
+    except InputError:
+        return files
+    kspace = table.get("kspace", description.stem)
+    for base in (kspace, table.get("trajectory")):
+        if isinstance(base, str):
+            files += cfl_paths(description.parent / base)
+    return files
+
+
 def read_bart_description(path: Path, kspace: str | None = None,
                           given: ProtocolTable | None = None) -> RawData:
     """BART raw data described by a TOML file with keys kspace, trajectory (BART file bases

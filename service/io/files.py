@@ -11,6 +11,7 @@ import contextlib
 import dataclasses
 import json
 import os
+import tempfile
 from importlib import metadata
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping
@@ -80,6 +81,10 @@ def check_outputs(outputs: Mapping[str, Any], inputs: Iterable[Any] = ()) -> Non
         if not path.resolve().parent.is_dir():
             raise InputError(f"{path}: the directory of {option}, {path.resolve().parent}, "
                              "does not exist")
+        if path.exists() and not path.stat().st_mode & 0o222:
+            raise InputError(f"{path}: {option} names an existing read-only file; it is not "
+                             "replaced (remove it or choose another name)")
+        _check_writable(path.resolve().parent, option)
     sources = [Path(path) for path in inputs if path is not None]
     for index, (option, path) in enumerate(given.items()):
         for source in sources:
@@ -89,6 +94,17 @@ def check_outputs(outputs: Mapping[str, Any], inputs: Iterable[Any] = ()) -> Non
         for other, other_path in list(given.items())[:index]:
             if _same_file(path, other_path):
                 raise InputError(f"{path}: {option} and {other} name the same file")
+
+
+def _check_writable(directory: Path, option: str) -> None:
+    """InputError unless a file can be created in ``directory`` (tried with a hidden temporary
+    file, removed at once), so that an output there fails before the work, not after it."""
+    try:
+        with tempfile.NamedTemporaryFile(dir=directory, prefix=".blochmap-check-"):
+            pass
+    except OSError as error:
+        raise InputError(f"{directory}: cannot write the output of {option} there "
+                         f"({error.strerror or first_line(error)})") from None
 
 
 def _same_file(a: Path, b: Path) -> bool:

@@ -377,6 +377,10 @@ class RawData:
         return self.spoke
 
 
+#: largest |k-space sample| accepted: single precision (≤ 3.4e38) must hold sums over all samples
+MAX_SAMPLE = 1e30
+
+
 def _normalise_raw(raw: RawData) -> None:
     """Validate `raw` and store read-only, correctly typed arrays in it."""
     if not isinstance(raw.protocol, Protocol):
@@ -385,6 +389,12 @@ def _normalise_raw(raw: RawData) -> None:
     if kspace.ndim != 3 or 0 in kspace.shape:
         raise InputError(
             f"k-space must be a non-empty (acquisitions, coils, samples) array, got shape {kspace.shape}")
+    largest = np.abs(kspace).max()
+    if largest > MAX_SAMPLE:
+        first = np.unravel_index(int(np.abs(kspace).argmax()), kspace.shape)
+        raise InputError(f"k-space data have a sample of magnitude {largest:.3g} (at index "
+                         f"{tuple(int(i) for i in first)}): above {MAX_SAMPLE:g}, the "
+                         f"reconstruction's single-precision sums would overflow")
     object.__setattr__(raw, "image_shape", checked_image_shape(raw.image_shape))
     nx = raw.image_shape[1]
     if raw.protocol.trajectory_kind == "cartesian" and kspace.shape[2] != nx \

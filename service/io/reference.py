@@ -20,8 +20,13 @@ def read_numpy(path: str | os.PathLike, expected: str = "a .npy or .npz numpy fi
         raise InputError(f"{path}: no such file")
     try:
         return np.load(path, allow_pickle=False)
+    except EOFError:  # an empty file
+        raise InputError(f"{path}: is empty, not {expected}") from None
     except (ValueError, OSError) as error:
-        raise InputError(f"{path}: is not {expected} ({files.first_line(error)})") from None
+        reason = files.first_line(error)
+        if "allow_pickle" in reason:  # numpy's advice to load it unsafely is not ours to give
+            reason = "it holds pickled Python objects, which are not read"
+        raise InputError(f"{path}: is not {expected} ({reason})") from None
 
 
 def read_b1_map(path: str | os.PathLike, image_shape: tuple[int, int], n_slices: int = 1) -> np.ndarray:

@@ -207,3 +207,46 @@ def test_subspace_tolerance_lies_in_zero_to_one(value):
 def test_subspace_tolerance_zero_means_the_exact_normal():
     assert ReconConfig(subspace_tolerance=0).subspace_tolerance == 0
     assert ReconConfig().subspace_tolerance == 1e-3
+
+
+# --- values a user mistypes (issue #12's bad-input campaign, December 24) ------------------
+
+INF = float("inf")
+
+
+@pytest.mark.parametrize("values, words", [
+    ({"alpha0": INF}, ["config: alpha0", "positive number"]),
+    ({"smoothing": INF}, ["config: smoothing", ">= 0"]),
+    ({"t1_init": -INF}, ["config: t1_init"]),
+    ({"scales": {"R1": INF}}, ["scales.R1", "positive"]),
+    ({"mask_threshold": 5.0}, ["config: mask_threshold", "fraction", "[0, 1)"]),
+    ({"refine_threshold": 1.0}, ["config: refine_threshold", "[0, 1)"]),
+    ({"t1_init": 1e-9}, ["config: t1_init", "seconds", "[0.001, 20]"]),
+    ({"t2_init": 100.0}, ["config: t2_init", "seconds"]),
+    ({"slice_spins": 100_000_000}, ["config: slice_spins", "at most 1001"]),
+])
+def test_infinite_and_implausible_values_are_one_line_each(values, words):
+    """inf passed as a number and ran to all-NaN maps marked converged; mask_threshold 5 was an
+    IndexError, t1_init 1e-9 a CVODE failure after 25 s, slice_spins 1e8 a 2.9 TiB MemoryError."""
+    with pytest.raises(InputError) as error:
+        ReconConfig(**values)
+    assert_readable(error, *words)
+
+
+def test_the_limits_of_the_new_ranges_are_accepted():
+    config = ReconConfig(t1_init=0.001, t2_init=20.0, slice_spins=1001, mask_threshold=0.99)
+    assert config.slice_spins == 1001
+
+
+@pytest.mark.parametrize("text, words", [
+    ("reconstruct = 5\n", ["[reconstruct] must be a table", "5"]),
+    ("[reconstruct]\nsteps = 2\n[protocol]\ntr_s = 0.0045\n", ["[protocol]", "ignored",
+                                                               "--protocol"]),
+    ("[reconstruct]\nsteps = 2\n[reconstrct]\nsteps = 3\n", ["[reconstrct]", "ignored"]),
+])
+def test_a_config_file_of_other_shapes_is_refused_naming_it(tmp_path, text, words):
+    """`reconstruct = 5` was a TypeError; other tables beside [reconstruct] were ignored."""
+    path = _write(tmp_path, text)
+    with pytest.raises(InputError) as error:
+        load_config(str(path))
+    assert_readable(error, *words, path=path)

@@ -1,0 +1,254 @@
+"""Bad values found by a bad-input campaign (issue #12's session of December 24): each is one
+line ``blochmap: error: …`` naming what is wrong, before the long work where it can be, and the
+inputs stay as they were.
+
+Inputs: a 16² phantom of blochmap's (``blochmap phantom``, 2 coils, 200 TRs) and, for the BART
+description, the shared tubes24 data written as BART files (tests/helpers/scanner_files.py).
+"""
+import hashlib
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from blochmap.service import io
+from blochmap.service.errors import InputError
+from blochmap.service.reconstruct import measured_b1
+
+from helpers.messages import assert_readable
+from helpers.scanner_files import TUBES, needs_shared
+
+BIN = Path(sys.executable).parent
+
+
+def blochmap(*arguments, timeout=180):
+    return subprocess.run([str(BIN / "blochmap"), *map(str, arguments)], capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def refused(done, *words, status=2):
+    """Exit ``status`` and one line with ``words``, no traceback."""
+    assert done.returncode == status, (done.returncode, done.stderr)
+    assert "Traceback" not in done.stderr, done.stderr
+    lines = [line for line in done.stderr.strip().splitlines() if line.startswith("blochmap:")]
+    assert len(lines) == 1, done.stderr
+    for word in words:
+        assert word in lines[0], lines[0]
+
+
+def digest(path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+@pytest.fixture(scope="module")
+def phantom(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("phantom")
+    done = blochmap("phantom", "-o", folder / "p", "--size", 16, "--coils", 2,
+                    "--repetitions", 200)
+    assert done.returncode == 0, done.stderr
+    with h5py.File(folder / "p.truth.h5") as truth:
+        label = truth["label"][()]
+    return folder / "p.ismrmrd.h5", label
+
+
+def b1_file(path, values) -> Path:
+    with h5py.File(path, "w") as file:
+        file["B1"] = np.asarray(values, np.float32)
+    return path
+
+
+# --- B1 maps ----------------------------------------------------------------------------------
+
+
+def test_a_measured_b1_map_masked_to_the_object_is_filled_from_its_nearest_value():
+    """A scanner's B1 map is 0 outside the object, where the dilated support reaches: such a
+    voxel takes the nearest measured B1 (it was a 'b1 must be positive' traceback)."""
+    b1 = np.zeros((6, 6))
+    b1[2:4, 2:4] = [[0.8, 0.9], [1.0, 1.1]]
+    support = np.zeros((6, 6), bool)
+    support[1:5, 1:5] = True
+    filled, note = measured_b1(b1, support, "scan.h5")
+    assert filled[1, 1] == 0.8 and filled[4, 4] == 1.1 and filled[1, 4] == 0.9
+    np.testing.assert_array_equal(filled[2:4, 2:4], b1[2:4, 2:4])
+    assert "12 of the 16 support voxels" in note
+    same, none = measured_b1(np.where(b1 > 0, b1, 1.0), support, "scan.h5")
+    assert none is None
+
+
+@pytest.mark.parametrize("values, words", [
+    (np.zeros((4, 4)), ["no value above 0", "support"]),
+    (np.full((4, 4), 95.0), ["95", "[0.1, 3]", "percent or in degrees"]),
+    (np.full((4, 4), 1e6), ["1e+06", "[0.1, 3]"]),
+])
+def test_a_b1_map_without_values_or_in_other_units_is_one_line(values, words):
+    with pytest.raises(InputError) as error:
+        measured_b1(values, np.ones((4, 4), bool), "scan.h5")
+    assert_readable(error, "scan.h5: the B1 map", *words)
+
+
+def test_a_masked_b1_map_reconstructs_and_says_so(phantom, tmp_path):
+    raw, label = phantom
+    b1 = b1_file(tmp_path / "b1.h5", np.where(label > 0, 1.0, 0.0))
+    done = blochmap("reconstruct", raw, "--b1-map", b1, "--steps", 1, "-o", tmp_path / "m.h5")
+    assert done.returncode == 0, done.stderr
+    assert "the nearest measured B1 is used there" in done.stderr
+    assert "Traceback" not in done.stderr
+
+
+def test_a_b1_map_in_percent_and_a_b1_map_with_estimate_b1_are_refused(phantom, tmp_path):
+    raw, _ = phantom
+    percent = b1_file(tmp_path / "b1.h5", np.full((16, 16), 95.0))
+    refused(blochmap("reconstruct", raw, "--b1-map", percent, "-o", tmp_path / "m.h5"),
+            "percent or in degrees")
+    fine = b1_file(tmp_path / "b1ok.h5", np.ones((16, 16)))
+    refused(blochmap("reconstruct", raw, "--b1-map", fine, "--estimate-b1",
+                     "-o", tmp_path / "m.h5"), "--b1-map and --estimate-b1 exclude each other")
+    assert not (tmp_path / "m.h5").exists()
+
+
+# --- outputs ----------------------------------------------------------------------------------
+
+
+def test_an_existing_read_only_output_is_not_replaced(phantom, tmp_path):
+    raw, _ = phantom
+    kept = tmp_path / "m.h5"
+    kept.write_bytes(b"keep me")
+    kept.chmod(0o444)
+    refused(blochmap("reconstruct", raw, "-o", kept), "read-only", "not replaced")
+    assert kept.read_bytes() == b"keep me"
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs /proc")
+def test_an_output_where_nothing_can_be_written_fails_before_the_work(phantom, tmp_path):
+    """-o /proc/… failed only after the whole reconstruction; --png there left the maps."""
+    raw, _ = phantom
+    refused(blochmap("reconstruct", raw, "-o", "/proc/blochmap-test.h5"), "cannot write")
+    refused(blochmap("reconstruct", raw, "-o", tmp_path / "m.h5", "--png",
+                     "/proc/blochmap-test.png"), "cannot write", "--png")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_nifti_and_the_maps_file_on_one_path_are_refused_first(phantom, tmp_path):
+    raw, _ = phantom
+    refused(blochmap("reconstruct", raw, "-o", tmp_path / "m.h5", "--nifti", tmp_path / "m.h5"),
+            "--nifti and -o name the same path")
+    assert list(tmp_path.iterdir()) == []
+
+
+@needs_shared
+def test_no_output_replaces_a_file_that_a_bart_description_names(tmp_path):
+    """`reconstruct k.cfl -o t.cfl` (k.toml beside it naming trajectory t) replaced the
+    trajectory, exit 0; so did -o k.toml."""
+    from helpers.scanner_files import bart_arrays
+
+    kspace, trajectory = bart_arrays(io.read_raw(TUBES))
+    io.write_cfl(tmp_path / "k", kspace)
+    io.write_cfl(tmp_path / "t", trajectory)
+    (tmp_path / "k.toml").write_text(
+        'trajectory = "t"\ntr_s = 4.5e-3\nte_s = 2.25e-3\nflip_angle_deg = 45.0\n'
+        "rf_duration_s = 0.9e-3\nbwtp = 3.5\nimage_size = 24\nfov_m = 0.2\n")
+    before = {path.name: digest(path) for path in tmp_path.iterdir()}
+    for given, output in (("k.cfl", "t.cfl"), ("k.cfl", "t.hdr"), ("k.cfl", "k.toml"),
+                          ("k.toml", "t.cfl"), ("k", "k.hdr")):
+        refused(blochmap("reconstruct", tmp_path / given, "-o", tmp_path / output),
+                "is the input", "replace the input")
+    refused(blochmap("fit", "--model", "ir-bssfp-analytic", tmp_path / "k.cfl",
+                     "-o", tmp_path / "k.toml"), "is the input")
+    assert {path.name: digest(path) for path in tmp_path.iterdir()} == before
+
+
+def test_described_files_name_the_description_and_its_arrays(tmp_path):
+    (tmp_path / "k.toml").write_text('kspace = "data"\ntrajectory = "sub/t"\n')
+    names = {str(path.relative_to(tmp_path)) for path in io.described_files(tmp_path / "k.cfl")}
+    assert names == {"k.toml", "data.cfl", "data.hdr", "sub/t.cfl", "sub/t.hdr"}
+    assert io.described_files(tmp_path / "k.toml") == io.described_files(tmp_path / "k.hdr")
+    assert io.described_files(tmp_path / "other.cfl") == []
+    (tmp_path / "bad.toml").write_text("not = [toml")
+    assert io.described_files(tmp_path / "bad") == [tmp_path / "bad.toml"]
+
+
+# --- data and sizes ---------------------------------------------------------------------------
+
+
+def test_a_sample_beyond_single_precision_sums_is_refused_naming_it(phantom, tmp_path):
+    """One sample of 3e38 (finite in float32) was a ValueError at step 2, and all-NaN maps
+    marked converged with --steps 1."""
+    raw, _ = phantom
+    path = tmp_path / "big.h5"
+    path.write_bytes(Path(raw).read_bytes())
+    with h5py.File(path, "a") as file:
+        table = file["dataset/data"][()]
+        table["data"][3][5] = 3e38
+        file["dataset/data"][...] = table
+    refused(blochmap("reconstruct", path, "--steps", 1, "-o", tmp_path / "m.h5"),
+            "magnitude 3e+38", "overflow")
+    assert not (tmp_path / "m.h5").exists()
+
+
+def test_a_sequence_of_a_million_times_too_many_repetitions_is_refused():
+    from blochmap.solver.protocols import MAX_COUNT, ir_bssfp
+    from blochmap.solver.sequence import SequenceError
+
+    with pytest.raises(SequenceError, match=f"at most {MAX_COUNT}"):
+        ir_bssfp(4.5e-3, 2.25e-3, np.radians(45), 10 ** 12)
+
+
+@pytest.mark.parametrize("error, words", [
+    (MemoryError("Unable to allocate 7.28 TiB for an array"), ["not enough memory", "7.28 TiB",
+                                                               "repetitions"]),
+    ("integration", ["the Bloch simulation failed", "max_num_steps"]),
+])
+def test_running_out_of_memory_or_a_failed_integration_is_one_line(monkeypatch, capsys, error,
+                                                                   words):
+    from blochmap.service import cli, phantom_command
+    from blochmap.solver.cvode import IntegrationError
+
+    if error == "integration":
+        error = IntegrationError("CVODE failed in a block of 0.0009 s: max_num_steps")
+
+    def fail(args):
+        raise error
+
+    monkeypatch.setattr(phantom_command, "run", fail)
+    assert cli.main(["phantom", "-o", "unused"]) == 1
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("blochmap: error: "), lines
+    for word in words:
+        assert word in lines[0]
+
+
+def test_other_errors_still_show_their_traceback(monkeypatch):
+    """Only the two resource failures become one line: a bug keeps its traceback."""
+    from blochmap.service import cli, phantom_command
+
+    def fail(args):
+        raise RuntimeError("a bug")
+
+    monkeypatch.setattr(phantom_command, "run", fail)
+    with pytest.raises(RuntimeError, match="a bug"):
+        cli.main(["phantom", "-o", "unused"])
+
+
+def test_empty_and_pickled_numpy_files_are_one_line(tmp_path):
+    empty = tmp_path / "e.npz"
+    empty.write_bytes(b"")
+    with pytest.raises(InputError) as error:
+        io.read_numpy(empty)
+    assert_readable(error, "is empty")
+    pickled = tmp_path / "p.npy"
+    np.save(pickled, np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    with pytest.raises(InputError) as error:
+        io.read_numpy(pickled)
+    assert_readable(error, "pickled Python objects")
+    assert "allow_pickle" not in str(error.value)
+
+
+def test_the_demo_at_its_smallest_size_has_no_interior_pixels_and_says_so(tmp_path):
+    """`blochmap demo --size 16` wrote its maps, then an IndexError."""
+    done = blochmap("demo", "--size", 16, "--out", tmp_path / "d", timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert "no tube has interior pixels" in done.stdout + done.stderr
