@@ -61,27 +61,35 @@ B1_RANGE = BOUNDS[Param.B1]  #: relative B1 the reconstruction accepts in a give
 def measured_b1(b1_map: np.ndarray, support: np.ndarray, source: str) -> tuple:
     """(B1 map to simulate with, note or None): a measured relative B1 map checked on the
     support.  Its voxels without a value (0, e.g. outside a masked map, where the dilated
-    support reaches beyond the object) take the nearest measured value, and the note says how
-    many; no measured voxel in the support, or values outside :data:`B1_RANGE` there (a map in
-    percent or in degrees), is an InputError."""
+    support reaches beyond the object) take the nearest measured value; measured values outside
+    :data:`B1_RANGE` (noise at the object's edge) are clipped to it; the note says how many of
+    either.  No measured voxel in the support, or a median there outside :data:`B1_RANGE` (a
+    map in percent or in degrees), is an InputError."""
     measured = b1_map > 0
     inside = b1_map[support & measured]
     if inside.size == 0:
         raise InputError(f"{source}: the B1 map has no value above 0 inside the support "
                          f"({int(support.sum())} voxels)")
     low, high = B1_RANGE
-    if inside.min() < low or inside.max() > high:
-        raise InputError(f"{source}: the B1 map ranges {inside.min():.3g} … {inside.max():.3g} "
-                         f"inside the support; relative B1 (1 = the nominal flip angle) must "
-                         f"lie in [{low:g}, {high:g}] (is the map in percent or in degrees?)")
+    median = float(np.median(inside))
+    if not low <= median <= high:
+        raise InputError(f"{source}: the B1 map's median inside the support is {median:.3g}; "
+                         f"relative B1 (1 = the nominal flip angle) must lie in [{low:g}, "
+                         f"{high:g}] (is the map in percent or in degrees?)")
+    notes = []
     missing = support & ~measured
-    if not missing.any():
-        return b1_map, None
-    nearest = ndimage.distance_transform_edt(~measured, return_distances=False,
-                                             return_indices=True)
-    filled = b1_map[tuple(nearest)]
-    return filled, (f"the B1 map has no value (0) in {int(missing.sum())} of the "
-                    f"{int(support.sum())} support voxels; the nearest measured B1 is used there")
+    if missing.any():
+        nearest = ndimage.distance_transform_edt(~measured, return_distances=False,
+                                                 return_indices=True)
+        b1_map = b1_map[tuple(nearest)]
+        notes.append(f"no value (0) in {int(missing.sum())} of the {int(support.sum())} "
+                     f"support voxels: the nearest measured B1 is used there")
+    beyond = support & measured & ((b1_map < low) | (b1_map > high))
+    if beyond.any():
+        b1_map = np.clip(b1_map, low, high)
+        notes.append(f"{int(beyond.sum())} support voxels outside {low:g}–{high:g}: clipped "
+                     f"to it")
+    return b1_map, ("the B1 map has " + "; ".join(notes)) if notes else None
 
 
 def estimated_rates(protocol) -> tuple:

@@ -79,9 +79,18 @@ def test_a_measured_b1_map_masked_to_the_object_is_filled_from_its_nearest_value
     assert none is None
 
 
+def test_a_few_measured_b1_values_beyond_the_bounds_are_clipped_not_refused():
+    """Noise at an object's edge (0.02, 5) must not stop a run whose map is relative B1."""
+    b1 = np.full((4, 4), 1.0)
+    b1[0, 0], b1[3, 3] = 0.02, 5.0
+    filled, note = measured_b1(b1, np.ones((4, 4), bool), "scan.h5")
+    assert filled[0, 0] == 0.1 and filled[3, 3] == 3.0 and filled[1, 1] == 1.0
+    assert "2 support voxels outside 0.1–3: clipped" in note
+
+
 @pytest.mark.parametrize("values, words", [
     (np.zeros((4, 4)), ["no value above 0", "support"]),
-    (np.full((4, 4), 95.0), ["95", "[0.1, 3]", "percent or in degrees"]),
+    (np.full((4, 4), 95.0), ["median", "95", "[0.1, 3]", "percent or in degrees"]),
     (np.full((4, 4), 1e6), ["1e+06", "[0.1, 3]"]),
 ])
 def test_a_b1_map_without_values_or_in_other_units_is_one_line(values, words):
