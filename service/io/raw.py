@@ -663,6 +663,8 @@ def read_text(path: str | os.PathLike, what: str) -> str:
     """The UTF-8 text of a file (a byte-order mark, as editors on Windows write, dropped); a
     missing, unreadable or non-UTF-8 file is one InputError line naming it."""
     path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{path}: is a directory, not a {what}")
     if not path.is_file():
         raise InputError(f"{path}: no such {what}")
     try:

@@ -250,3 +250,10 @@ def test_a_config_file_of_other_shapes_is_refused_naming_it(tmp_path, text, word
     with pytest.raises(InputError) as error:
         load_config(str(path))
     assert_readable(error, *words, path=path)
+
+
+def test_a_directory_given_as_the_config_file_is_named_as_one(tmp_path):
+    """It was reported as 'no such config file'."""
+    with pytest.raises(InputError) as error:
+        load_config(str(tmp_path))
+    assert_readable(error, "is a directory, not a config file", path=tmp_path)
