@@ -771,7 +771,8 @@ def test_a_zombie_counts_as_gone():
     assert process_gone(child.pid)
 
 
-def test_ranks_above_one_run_under_mpiexec_beside_python(tmp_path):
+def test_ranks_above_one_run_under_mpiexec_beside_python(tmp_path, monkeypatch):
+    monkeypatch.setattr(watch, "available_cores", lambda: 8)
     command = reconstruct_command(spec_for(tmp_path, ranks=3))
     assert Path(command[0]).name == "mpiexec" and command[1:3] == ["-n", "3"]
     assert command[3:7] == [sys.executable, "-m", "blochmap.service.cli", "reconstruct"]
@@ -1027,3 +1028,12 @@ def test_end_to_end_sigterm_stops_and_the_job_runs_on_restart(service_factory, r
     assert (again.inbox / "done" / "job.h5").exists()
     assert "attempt 1 of 2" in (again.outbox / "job.log").read_text().split("=== stopped")[-1]
 
+
+
+def test_more_ranks_than_cores_are_refused(monkeypatch):
+    """`watch --ranks 1000` on 2 cores started mpiexec -n 1000: load 640, the machine hung."""
+    monkeypatch.setattr(watch, "available_cores", lambda: 2)
+    assert WatchSettings(ranks=2).ranks == 2
+    with pytest.raises(InputError) as error:
+        WatchSettings(ranks=3)
+    assert "ranks 3 is more than the 2 cores" in str(error.value)
