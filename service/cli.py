@@ -197,8 +197,8 @@ def main(argv=None) -> int:
         return EXIT_USAGE
     except MemoryError as error:  # e.g. a header's sizes far beyond the data's
         detail = f" ({error})" if str(error) else ""
-        print(f"blochmap: error: not enough memory{detail}; are the input's sizes (repetitions, "
-              f"image size, slice_spins) what was meant?", file=sys.stderr)
+        print(f"blochmap: error: not enough memory{detail}; are the input's sizes and the "
+              f"options what was meant?", file=sys.stderr)
         return EXIT_FAILURE
     except RuntimeError as error:
         if not _integration_error(error):

@@ -71,9 +71,10 @@ def open_hdf5(path: str | os.PathLike) -> Iterator[h5py.File]:
 
 def check_outputs(outputs: Mapping[str, Any], inputs: Iterable[Any] = ()) -> None:
     """Before any work: InputError unless every output (option → path, None for absent) can
-    be written where it is asked for — its directory exists, it is no directory itself — and
-    none is one of ``inputs`` (paths, None skipped) or another output: writing it would replace
-    that file (the inputs are never modified)."""
+    be written where it is asked for — its directory exists and takes a new file, it is no
+    directory itself, it is not an existing read-only file — and none is one of ``inputs``
+    (paths, None skipped) or another output: writing it would replace that file (the inputs
+    are never modified)."""
     given = {option: Path(path) for option, path in outputs.items() if path is not None}
     for option, path in given.items():
         if path.is_dir():
@@ -81,10 +82,6 @@ def check_outputs(outputs: Mapping[str, Any], inputs: Iterable[Any] = ()) -> Non
         if not path.resolve().parent.is_dir():
             raise InputError(f"{path}: the directory of {option}, {path.resolve().parent}, "
                              "does not exist")
-        if path.exists() and not path.stat().st_mode & 0o222:
-            raise InputError(f"{path}: {option} names an existing read-only file; it is not "
-                             "replaced (remove it or choose another name)")
-        _check_writable(path.resolve().parent, option)
     sources = [Path(path) for path in inputs if path is not None]
     for index, (option, path) in enumerate(given.items()):
         for source in sources:
@@ -94,6 +91,11 @@ def check_outputs(outputs: Mapping[str, Any], inputs: Iterable[Any] = ()) -> Non
         for other, other_path in list(given.items())[:index]:
             if _same_file(path, other_path):
                 raise InputError(f"{path}: {option} and {other} name the same file")
+    for option, path in given.items():
+        if path.exists() and not path.stat().st_mode & 0o222:
+            raise InputError(f"{path}: {option} names an existing read-only file; it is not "
+                             "replaced (remove it or choose another name)")
+        _check_writable(path.resolve().parent, option)
 
 
 def _check_writable(directory: Path, option: str) -> None:

@@ -208,7 +208,7 @@ def test_a_sequence_of_a_million_times_too_many_repetitions_is_refused():
 
 @pytest.mark.parametrize("error, words", [
     (MemoryError("Unable to allocate 7.28 TiB for an array"), ["not enough memory", "7.28 TiB",
-                                                               "repetitions"]),
+                                                               "sizes"]),
     ("integration", ["the Bloch simulation failed", "max_num_steps"]),
 ])
 def test_running_out_of_memory_or_a_failed_integration_is_one_line(monkeypatch, capsys, error,
