@@ -30,8 +30,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import os
 import sys
 import time
+from pathlib import Path
 
 from blochmap.service import io
 from blochmap.service.errors import InputError
@@ -169,6 +171,14 @@ def run(args) -> int:
     """Build the phantom and write raw data and truth."""
     if args.coils < 1:
         raise InputError(f"--coils must be at least 1, got {args.coils}")
+    if args.output.endswith(("/", os.sep)) or Path(args.output).is_dir():
+        raise InputError(f"{args.output}: -o is a base name (OUT.ismrmrd.h5, OUT.truth.h5 are "
+                         f"written), not a directory: e.g. -o "
+                         f"{Path(args.output) / 'phantom'}")
+    outputs = [f"{args.output}.{suffix}" for suffix, formats in
+               (("ismrmrd.h5", ("ismrmrd", "both")), ("raw.h5", ("native", "both")),
+                ("truth.h5", (args.format,))) if args.format in formats]
+    io.files.check_outputs({f"-o ({Path(path).name})": path for path in outputs})
     spec = spec_from_args(args)
     start = time.perf_counter()
     print(f"phantom: {spec.n_tubes} tubes, {spec.image_size}×{spec.image_size} px, {spec.n_coils} coils, "

@@ -261,3 +261,13 @@ def test_the_demo_at_its_smallest_size_has_no_interior_pixels_and_says_so(tmp_pa
     done = blochmap("demo", "--size", 16, "--out", tmp_path / "d", timeout=300)
     assert done.returncode == 0, done.stderr
     assert "no tube has interior pixels" in done.stdout + done.stderr
+
+
+def test_phantom_refuses_a_directory_as_its_base_name(tmp_path):
+    """`phantom -o sub/` wrote the hidden files sub/.ismrmrd.h5 and sub/.truth.h5."""
+    for given in (f"{tmp_path}/", str(tmp_path)):
+        refused(blochmap("phantom", "-o", given, "--size", 16), "is a base name",
+                "not a directory")
+    refused(blochmap("phantom", "-o", tmp_path / "missing" / "p", "--size", 16),
+            "does not exist")
+    assert list(tmp_path.iterdir()) == []
