@@ -160,21 +160,32 @@ def _found_protocol(header: schema.ismrmrdHeader, source: str) -> dict[str, Any]
         found["ti_s"] = None if ti is None else seconds_from_ms(ti)
     user = header.userParameters
     if user is not None:
-        angles = []
+        angles, named = [], set()
         for entry in user.userParameterDouble + user.userParameterLong:
             if entry.name == "flip_angles_deg":  # one entry per TR, in order
                 angles.append(float(entry.value))
-            elif entry.name in _STRING_KEYS:
+                continue
+            if entry.name in _STRING_KEYS:
                 raise InputError(f"{source}: the user parameter {entry.name!r} is a number "
                                  "here; it must be a userParameterString")
-            elif entry.name in PROTOCOL_KEYS:
+            if entry.name in PROTOCOL_KEYS:
+                _once(entry.name, named, source)
                 found[entry.name] = float(entry.value)
         if angles:
             found["flip_angles_deg"] = tuple(angles)
         for entry in user.userParameterString:
             if entry.name in _STRING_KEYS:
+                _once(entry.name, named, source)
                 found[entry.name] = entry.value
     return {key: value for key, value in found.items() if value is not None}
+
+
+def _once(name: str, named: set, source: str) -> None:
+    """InputError when the user parameter ``name`` came before (two values, which one?)."""
+    if name in named:
+        raise InputError(f"{source}: the user parameter {name!r} is given twice in the header; "
+                         "give it once")
+    named.add(name)
 
 
 def _xml_text(file: h5py.File) -> str:

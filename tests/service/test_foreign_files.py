@@ -163,6 +163,18 @@ def test_per_tr_flip_angles_as_user_parameters_are_a_list(tubes, tmp_path):
 
 
 @needs_shared
+def test_a_user_parameter_given_twice_is_refused(tubes, tmp_path):
+    """Two bwtp entries (the header's 3.5 and another 2): the last had won without a word."""
+    from blochmap.service.io.ismrmrd import header_xml
+
+    assert "<name>bwtp</name>" in header_xml(tubes)
+    path = _header_with_user_parameters(tubes, tmp_path, _double("bwtp", 2.0))
+    with pytest.raises(InputError) as excinfo:
+        io.read_raw(path)
+    one_line(excinfo, str(path), "'bwtp'", "given twice")
+
+
+@needs_shared
 def test_names_that_differ_in_case_are_read_in_their_spelling(tubes, tmp_path):
     """A header's receiver_phase 'FIXED' and a table's 'Fixed' / 'ir-bssfp' were refused."""
     from blochmap.service.io.ismrmrd import header_xml
