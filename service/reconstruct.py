@@ -163,7 +163,10 @@ class Reconstruction:
     @property
     def converged(self) -> bool:
         """False when the last Gauss-Newton step's residual is above :data:`CONVERGED_FRACTION`
-        of the first's: the model does not explain the data (one step cannot tell: True)."""
+        of the first's: the model does not explain the data (one step cannot tell: True), and
+        whenever a residual is not finite (NaN maps)."""
+        if not all(np.isfinite(report.residual) for report in self.reports):
+            return False
         if len(self.reports) < 2:
             return True
         return self.reports[-1].residual <= CONVERGED_FRACTION * self.reports[0].residual

@@ -271,3 +271,17 @@ def test_phantom_refuses_a_directory_as_its_base_name(tmp_path):
     refused(blochmap("phantom", "-o", tmp_path / "missing" / "p", "--size", 16),
             "does not exist")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_non_finite_residual_is_never_converged():
+    """With --steps 1 all-NaN maps had been stored as converged = true."""
+    from blochmap.service.reconstruct import Reconstruction
+    from blochmap.solver.optimize import StepReport
+
+    def result(*residuals):
+        reports = [StepReport(k, 1.0, r, 10, 0.1, {}) for k, r in enumerate(residuals)]
+        return Reconstruction({}, reports, np.ones((2, 2), bool), 1.0, "rf", False)
+
+    assert result(3.0).converged and result(3.0, 1.0).converged
+    assert not result(float("nan")).converged and not result(3.0, float("inf")).converged
+    assert not result(3.0, 2.0).converged
