@@ -70,6 +70,9 @@ def read_any_maps(path: str | os.PathLike, units: str = "auto") -> dict[str, Any
         images, kind = _hdf5_maps(path)
     sources = images.pop("sources", (path,))
     images = _checked(images, path)
+    if kind == "maps" and units == "ms":  # it had been ignored without a word
+        raise InputError(f"{path}: --units ms is for maps blochmap did not write; a blochmap "
+                         f"maps file stores T1 and T2 in seconds")
     if kind != "maps" and units == "ms":
         images = {**images, "T1": images["T1"] / 1000.0, "T2": images["T2"] / 1000.0}
     elif kind != "maps" and units == "auto":  # T2 only over the tubes: a background may pass 10 s

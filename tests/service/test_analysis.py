@@ -587,6 +587,16 @@ def test_units_option_keeps_or_converts_another_tools_times(tmp_path):
     np.testing.assert_allclose(converted["T2"], 2e-2)
 
 
+def test_units_ms_for_a_blochmap_maps_file_is_refused(tmp_path):
+    """It was ignored without a word: blochmap's own maps are seconds."""
+    t1 = np.full((16, 16), 1.2)
+    _write_maps(tmp_path / "maps.h5", t1, t1 / 10, np.ones((16, 16)))
+    assert read_any_maps(tmp_path / "maps.h5", "s")["T1"].max() == pytest.approx(1.2)
+    with pytest.raises(InputError) as error:
+        read_any_maps(tmp_path / "maps.h5", "ms")
+    assert "--units ms is for maps blochmap did not write" in str(error.value)
+
+
 def test_status_takes_an_inbox_whose_state_folder_was_removed(tmp_path, capsys):
     """An inbox with done/ and failed/ but no .blochmap (a clean-up of dot-folders) was refused
     as never served."""
