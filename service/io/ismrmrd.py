@@ -313,6 +313,7 @@ def _readouts(table: np.ndarray, trajectory_kind: str, source: str,
             raise InputError(f"{source}: acquisition {rows[wrong[0]]} (row of /dataset/data): "
                              f"center_sample {centre_sample[wrong[0]]} is not the middle of the "
                              f"{kspace.shape[2]} kept samples; blochmap needs full echoes")
+        _check_cartesian_lines(table, n_dims, n_samples, source, rows)
         return {"kspace": kspace, "trajectory": None}
     if n_dims not in (2, 3):
         raise InputError(f"{source}: head.trajectory_dimensions is {n_dims}; radial data needs 2")
@@ -330,6 +331,26 @@ def _readouts(table: np.ndarray, trajectory_kind: str, source: str,
                              f"trajectory, whose k = 0 lies at sample {nearest[wrong[0]] + pre}")
     trajectory[reverse] = trajectory[reverse, ::-1]
     return {"kspace": kspace, "trajectory": trajectory}
+
+
+def _check_cartesian_lines(table: np.ndarray, n_dims: int, n_samples: int, source: str,
+                           rows: np.ndarray) -> None:
+    """InputError when a header says Cartesian but the readouts carry a trajectory that is
+    not a line along k_x (radial spokes read as Cartesian went, every one, onto line 0, and
+    the run ended only in a 'not converged' warning).  Readouts without trajectory points, or
+    with Cartesian lines written into them, pass."""
+    if n_dims not in (2, 3):
+        return
+    points = _stacked(table["traj"], n_dims * n_samples, "trajectory", source, rows).reshape(
+        table.size, n_samples, n_dims)[..., :2]
+    span = points[:, -1] - points[:, 0]
+    length = np.linalg.norm(span, axis=-1)
+    tilted = np.flatnonzero(np.abs(span[:, 1]) > 1e-3 * np.maximum(length, 1e-12))
+    if tilted.size:
+        raise InputError(f"{source}: the header's encoding trajectory is 'cartesian', but "
+                         f"acquisition {rows[tilted[0]]} (row of /dataset/data) carries a "
+                         f"trajectory that is no line along k_x; radial data need "
+                         f"<trajectory>radial</trajectory>")
 
 
 def _check_counters(idx: np.ndarray, source: str) -> None:

@@ -28,8 +28,10 @@ def read_native(path: str | os.PathLike, protocol: ProtocolTable | None = None) 
         found["flip_angles_deg"] = _native_flip_angles(file)
         arrays = {name: files.dataset(file, name, "iu", "integers") for name in ("repetition", "inversion", "spoke")}
         arrays["kspace"] = files.dataset(file, "kspace", "c", "complex64")
+        # a Cartesian file's trajectory is read too, so that it is refused, not ignored
         arrays["trajectory"] = (files.dataset(file, "trajectory", "f", "float32")
-                                if layout["trajectory_kind"] == "radial" else None)
+                                if layout["trajectory_kind"] == "radial" or "trajectory" in file
+                                else None)
         arrays["slice"] = files.dataset(file, "slice", "iu", "integers") if "slice" in file else None
         arrays["noise_covariance"] = (files.dataset(file, "noise_covariance", "c", "complex")
                                       if "noise_covariance" in file else None)

@@ -479,7 +479,8 @@ def _checked_trajectory(raw: RawData) -> np.ndarray | None:
     ny, nx = raw.image_shape
     if raw.protocol.trajectory_kind == "cartesian":
         if raw.trajectory is not None:
-            raise InputError("Cartesian data must not carry a trajectory")
+            raise InputError("Cartesian data must not carry a trajectory (radial data need the "
+                             "trajectory kind 'radial')")
         if raw.spoke.max() >= ny:
             raise InputError(f"phase-encode line {raw.spoke.max()} lies outside the {ny} image rows")
         return None

@@ -285,3 +285,29 @@ def test_a_non_finite_residual_is_never_converged():
     assert result(3.0).converged and result(3.0, 1.0).converged
     assert not result(float("nan")).converged and not result(3.0, float("inf")).converged
     assert not result(3.0, 2.0).converged
+
+
+def test_radial_data_under_a_cartesian_header_are_refused(phantom, tmp_path):
+    """Header trajectory 'cartesian' (ISMRMRD) or trajectory_kind 'cartesian' (native) on radial
+    readouts with their trajectory: every readout had gone onto line 0, exit 0."""
+    raw, _ = phantom
+    path = tmp_path / "cartesian.h5"
+    path.write_bytes(Path(raw).read_bytes())
+    with h5py.File(path, "a") as file:
+        xml = file["dataset/xml"][()]
+        xml = (xml[0] if isinstance(xml, np.ndarray) else xml)
+        xml = xml.decode() if isinstance(xml, bytes) else xml
+        assert "<trajectory>radial</trajectory>" in xml
+        del file["dataset/xml"]
+        file["dataset/xml"] = xml.replace("<trajectory>radial</trajectory>",
+                                          "<trajectory>cartesian</trajectory>")
+    refused(blochmap("reconstruct", path, "--steps", 1, "-o", tmp_path / "m.h5"),
+            "'cartesian'", "no line along k_x", "radial")
+    done = blochmap("phantom", "-o", tmp_path / "n", "--size", 16, "--coils", 1,
+                    "--repetitions", 200, "--format", "native")
+    assert done.returncode == 0, done.stderr
+    with h5py.File(tmp_path / "n.raw.h5", "a") as file:
+        file.attrs["trajectory_kind"] = "cartesian"
+    refused(blochmap("reconstruct", tmp_path / "n.raw.h5", "--steps", 1, "-o", tmp_path / "m.h5"),
+            "Cartesian data must not carry a trajectory")
+    assert not (tmp_path / "m.h5").exists()
