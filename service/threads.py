@@ -4,7 +4,8 @@ Started by an MPI launcher (``mpiexec -n N``, ``srun``), every rank would otherw
 OpenBLAS and OpenMP (finufft) with one thread per core, N × cores threads on the node, and
 OpenBLAS's idle threads spin: measured on 2 cores, 2 ranks, thesis protocol at 192², an inner
 iteration took as long on 2 ranks as on 1 (0.13 s).  :func:`share_cores` gives each rank
-cores / (ranks on this node) threads, unless the user set a thread count.  It must run before
+cores / (ranks on this node) threads (the cores of its CPU affinity: what a batch system leaves
+it), unless the user set a thread count.  It must run before
 numpy (OpenBLAS) is first imported, hence at the top of :mod:`blochmap.service.cli`.
 
 Without a launcher the libraries keep one thread per core, but OpenBLAS's idle threads go to
@@ -55,12 +56,21 @@ def job_rank(environ) -> int:
     return 0
 
 
+def available_cores() -> int:
+    """Cores this process may run on: its CPU affinity (what a batch system's cgroup or
+    ``taskset`` leaves it), else the machine's count."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # no affinity on this platform
+        return os.cpu_count() or 1
+
+
 def share_cores(environ=os.environ, cores: int | None = None) -> int:
     """Set each library's thread count to cores / local ranks where the user did not, and
     OpenBLAS's idle threads to sleep at once (:data:`IDLE_TIMEOUT`); returns the threads per
     rank (the cores when not launched by MPI: no thread count is set then)."""
     environ.setdefault(*IDLE_TIMEOUT)
-    cores = cores or os.cpu_count() or 1
+    cores = cores or available_cores()
     ranks = local_ranks(environ)
     threads = max(1, cores // ranks)
     if ranks > 1:

@@ -44,7 +44,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from blochmap.service import atomic, io
+from blochmap.service import atomic, io, threads
 from blochmap.service.config import FIELDS, load_config
 from blochmap.service.errors import InputError
 from blochmap.service.io.raw import SEQUENCE_FILE_DEFINES
@@ -97,21 +97,13 @@ class WatchSettings:
             raise InputError(f"watch: poll must be more than 0 seconds, got {self.poll!r}")
         if isinstance(self.ranks, bool) or not isinstance(self.ranks, int) or self.ranks < 1:
             raise InputError(f"watch: ranks must be a whole number >= 1, got {self.ranks!r}")
-        cores = available_cores()
+        cores = threads.available_cores()
         if self.ranks > cores:
             raise InputError(f"watch: ranks {self.ranks} is more than the {cores} cores this "
                              f"service may use: its jobs run on this machine, and each rank "
                              f"keeps a core busy while it waits (docs/scaling.md)")
         if not isinstance(self.nifti, bool):
             raise InputError(f"watch: nifti must be true or false, got {self.nifti!r}")
-
-
-def available_cores() -> int:
-    """Cores this process may run on (its CPU affinity, else the machine's count)."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
 
 
 SETTING_NAMES = tuple(f.name for f in dataclasses.fields(WatchSettings))

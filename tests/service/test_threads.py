@@ -30,3 +30,19 @@ def test_slurm_task_counts_and_garbage():
     assert local_ranks({"SLURM_NTASKS_PER_NODE": "2(x3)"}) == 2
     assert local_ranks({"MPI_LOCALNRANKS": "two"}) == 1
     assert local_ranks({"MPI_LOCALNRANKS": "0"}) == 1
+
+
+def test_the_cores_are_those_of_the_cpu_affinity(monkeypatch):
+    """A batch job's cgroup (or taskset) leaves a rank 4 of a node's 64 cores: 2 ranks get 2
+    threads each, not 32."""
+    import os
+
+    from blochmap.service import threads
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2, 3}, raising=False)
+    monkeypatch.setattr(os, "cpu_count", lambda: 64)
+    assert threads.available_cores() == 4
+    environ = {"MPI_LOCALNRANKS": "2"}
+    assert share_cores(environ) == 2 and environ["OMP_NUM_THREADS"] == "2"
+    monkeypatch.delattr(os, "sched_getaffinity")
+    assert threads.available_cores() == 64

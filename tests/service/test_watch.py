@@ -24,7 +24,7 @@ import h5py
 import numpy as np
 import pytest
 
-from blochmap.service import io, watch
+from blochmap.service import io, threads, watch
 from blochmap.service.cli import build_parser, main
 from blochmap.service.config import load_config
 from blochmap.service.errors import InputError
@@ -772,7 +772,7 @@ def test_a_zombie_counts_as_gone():
 
 
 def test_ranks_above_one_run_under_mpiexec_beside_python(tmp_path, monkeypatch):
-    monkeypatch.setattr(watch, "available_cores", lambda: 8)
+    monkeypatch.setattr(threads, "available_cores", lambda: 8)
     command = reconstruct_command(spec_for(tmp_path, ranks=3))
     assert Path(command[0]).name == "mpiexec" and command[1:3] == ["-n", "3"]
     assert command[3:7] == [sys.executable, "-m", "blochmap.service.cli", "reconstruct"]
@@ -1032,7 +1032,7 @@ def test_end_to_end_sigterm_stops_and_the_job_runs_on_restart(service_factory, r
 
 def test_more_ranks_than_cores_are_refused(monkeypatch):
     """`watch --ranks 1000` on 2 cores started mpiexec -n 1000: load 640, the machine hung."""
-    monkeypatch.setattr(watch, "available_cores", lambda: 2)
+    monkeypatch.setattr(threads, "available_cores", lambda: 2)
     assert WatchSettings(ranks=2).ranks == 2
     with pytest.raises(InputError) as error:
         WatchSettings(ranks=3)
