@@ -5,10 +5,7 @@ inputs stay as they were.
 Inputs: a 16² phantom of blochmap's (``blochmap phantom``, 2 coils, 200 TRs) and, for the BART
 description, the shared tubes24 data written as BART files (tests/helpers/scanner_files.py).
 """
-import hashlib
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import h5py
@@ -19,30 +16,9 @@ from blochmap.service import io
 from blochmap.service.errors import InputError
 from blochmap.service.reconstruct import measured_b1
 
+from helpers.commands import blochmap, digest, refused
 from helpers.messages import assert_readable
 from helpers.scanner_files import TUBES, needs_shared
-
-BIN = Path(sys.executable).parent
-
-
-def blochmap(*arguments, timeout=180):
-    return subprocess.run([str(BIN / "blochmap"), *map(str, arguments)], capture_output=True,
-                          text=True, timeout=timeout)
-
-
-def refused(done, *words, status=2):
-    """Exit ``status`` and one line with ``words``, no traceback."""
-    assert done.returncode == status, (done.returncode, done.stderr)
-    assert "Traceback" not in done.stderr, done.stderr
-    lines = [line for line in done.stderr.strip().splitlines() if line.startswith("blochmap:")]
-    assert len(lines) == 1, done.stderr
-    for word in words:
-        assert word in lines[0], lines[0]
-
-
-def digest(path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
 
 @pytest.fixture(scope="module")
 def phantom(tmp_path_factory):

@@ -5,9 +5,7 @@ under ``mpiexec -n 2``), before the long work, and the inputs are left as they w
 Files are written with the official ``ismrmrd`` package from the shared tubes24 data
 (tests/service/test_scanner_data.py ``official_file``) and edited with h5py.
 """
-import hashlib
 import subprocess
-import sys
 from pathlib import Path
 
 import h5py
@@ -18,37 +16,14 @@ from blochmap.service import io
 from blochmap.service.errors import InputError
 from blochmap.service.reconstruct import plausibility_warnings
 
+from helpers.commands import BIN, blochmap, digest, refused
 from helpers.scanner_files import SCANNER, SCANNER_PROTOCOL, TUBES, needs_shared, official_file, one_line
-
-BIN = Path(sys.executable).parent
-
 
 @pytest.fixture(scope="module")
 def tubes():
     if not TUBES.exists():
         pytest.skip(f"shared data not found in {TUBES.parent}")
     return io.read_raw(TUBES)
-
-
-def blochmap(*arguments, ranks=1, timeout=120):
-    command = [str(BIN / "blochmap"), *map(str, arguments)]
-    if ranks > 1:
-        command = [str(BIN / "mpiexec"), "-n", str(ranks), *command]
-    return subprocess.run(command, capture_output=True, text=True, timeout=timeout)
-
-
-def refused(done, *words):
-    """Exit status 2 and one line with ``words``, no traceback."""
-    assert done.returncode == 2, (done.returncode, done.stderr)
-    assert "Traceback" not in done.stderr, done.stderr
-    lines = [line for line in done.stderr.strip().splitlines() if line.startswith("blochmap:")]
-    assert len(lines) == 1, done.stderr
-    for word in words:
-        assert word in lines[0], lines[0]
-
-
-def digest(path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def edited(path, edit) -> Path:
