@@ -178,11 +178,20 @@ def described_files(path: str | os.PathLike) -> list[Path]:
         table = read_toml(description, "BART description")
     except InputError:
         return files
-    kspace = table.get("kspace", description.stem)
-    for base in (kspace, table.get("trajectory")):
+    for base in _described_bases(description, table).values():
         if isinstance(base, str):
             files += cfl_paths(description.parent / base)
     return files
+
+
+def _described_bases(description: Path, table: dict, kspace: str | None = None) -> dict:
+    """The ``kspace`` and ``trajectory`` entries of a BART description's ``table`` (taken out
+    of it), as given (BART file bases relative to the description, or whatever else is there);
+    kspace defaults to ``kspace`` or, with ``<base>.hdr`` beside the description, its base."""
+    if kspace is None and description.with_suffix(".hdr").exists():
+        kspace = description.stem
+    return {key: table.pop(key, default) for key, default in (("kspace", kspace),
+                                                                ("trajectory", None))}
 
 
 def read_bart_description(path: Path, kspace: str | None = None,
@@ -192,11 +201,8 @@ def read_bart_description(path: Path, kspace: str | None = None,
     TOML file's own base name when ``<base>.hdr`` lies beside it. `given` (a ``--protocol``
     table) overrides the file's protocol values."""
     table, where = _bart_table(path)
-    if kspace is None and path.with_suffix(".hdr").exists():
-        kspace = path.stem
     bases = {}
-    for key, default in (("kspace", kspace), ("trajectory", None)):
-        value = table.pop(key, default)
+    for key, value in _described_bases(path, table, kspace).items():
         if not isinstance(value, str):
             raise InputError(f"{where}: needs an entry {key} = \"<BART file base>\"")
         bases[key] = path.parent / value
