@@ -150,6 +150,25 @@ def test_a_user_parameter_given_twice_is_refused(tubes, tmp_path):
 
 
 @needs_shared
+def test_radial_readouts_of_the_official_writer_under_a_cartesian_header_are_refused(tubes,
+                                                                                    tmp_path):
+    """The official ismrmrd writer's radial tubes24 with <trajectory>cartesian</trajectory>:
+    read as Cartesian lines, all on line 0, exit 0 before; the true header still reads."""
+    from blochmap.service.io.ismrmrd import header_xml
+
+    xml = header_xml(tubes)
+    assert "<trajectory>radial</trajectory>" in xml
+    path = official_file(tmp_path / "scan.h5", tubes, extras=False, xml=xml.replace(
+        "<trajectory>radial</trajectory>", "<trajectory>cartesian</trajectory>"))
+    with pytest.raises(InputError) as excinfo:
+        io.read_raw(path)
+    one_line(excinfo, str(path), "'cartesian'", "no line along k_x")
+    path.unlink()
+    assert io.read_raw(official_file(path, tubes, extras=False, xml=xml)).protocol == \
+        tubes.protocol
+
+
+@needs_shared
 def test_names_that_differ_in_case_are_read_in_their_spelling(tubes, tmp_path):
     """A header's receiver_phase 'FIXED' and a table's 'Fixed' / 'ir-bssfp' were refused."""
     from blochmap.service.io.ismrmrd import header_xml
