@@ -330,6 +330,8 @@ def _check_acquisition(spec: PhantomSpec) -> None:
                          f"{io.MAX_IMAGE_SIZE}, got {n!r}")
     problems = [
         (not spec.fov > 0, f"the field of view must be positive metres, got {spec.fov!r}"),
+        (spec.fov > io.MAX_FOV_M, f"the field of view {spec.fov:g} m exceeds {io.MAX_FOV_M:g} m; "
+                                  f"is it in millimetres ({spec.fov / 1000:g} m)?"),
         (spec.trajectory not in TRAJECTORIES,
          f"unknown trajectory {spec.trajectory!r} (known: {', '.join(TRAJECTORIES)})"),
         (not 0 <= spec.noise < math.inf, f"noise must be a finite number >= 0, got {spec.noise!r}"),

@@ -31,7 +31,7 @@ from blochmap.service.io.bart import cfl_paths, described_files, read_bart_descr
 from blochmap.service.io.files import package_version
 from blochmap.service.io.maps import MAP_UNITS, MAPS_FORMAT, MAPS_VERSION, read_maps, read_maps_attributes, write_maps
 from blochmap.service.io.native import NATIVE_FORMAT, read_native, write_native
-from blochmap.service.io.raw import (HAMMING_WINDOW, MAX_IMAGE_SIZE, MIN_IMAGE_SIZE, PROTOCOL_KEYS,
+from blochmap.service.io.raw import (HAMMING_WINDOW, MAX_FOV_M, MAX_IMAGE_SIZE, MIN_IMAGE_SIZE, PROTOCOL_KEYS,
                             RECEIVER_PHASES, Protocol, ProtocolTable, RawData, SliceGeometry,
                             read_protocol, read_sequence_file, read_toml)
 from blochmap.service.io.reference import Truth, read_b1_map, read_numpy, read_truth
@@ -40,7 +40,7 @@ from blochmap.service.io.simulation import (SENSITIVITY_UNITS, SIGNAL_UNITS, rea
 
 __all__ = [
     "described_files",
-    "HAMMING_WINDOW", "MAP_UNITS", "MAPS_FORMAT", "MAPS_VERSION", "MAX_IMAGE_SIZE", "MIN_IMAGE_SIZE",
+    "HAMMING_WINDOW", "MAP_UNITS", "MAPS_FORMAT", "MAPS_VERSION", "MAX_FOV_M", "MAX_IMAGE_SIZE", "MIN_IMAGE_SIZE",
     "NATIVE_FORMAT", "PROTOCOL_KEYS", "RECEIVER_PHASES", "SENSITIVITY_UNITS", "SIGNAL_UNITS",
     "Protocol", "ProtocolTable", "RawData", "SliceGeometry", "Truth", "package_version",
     "read_b1_map", "read_bart_raw", "read_cfl", "read_ismrmrd", "read_maps", "read_maps_attributes",

@@ -50,8 +50,9 @@ def read_cfl(base: str | os.PathLike) -> np.ndarray:
     count = math.prod(dims)
     size = files.existing_file(data).stat().st_size
     if size != 8 * count:
+        question = "is it truncated?" if size < 8 * count else f"does {header.name} belong to it?"
         raise InputError(f"{data}: holds {size} bytes, but {header.name} announces dimensions "
-                         f"{' '.join(map(str, dims))} = {8 * count} bytes; is it truncated?")
+                         f"{' '.join(map(str, dims))} = {8 * count} bytes; {question}")
     values = np.fromfile(data, dtype="<c8", count=count).astype(np.complex64, copy=False)
     return values.reshape(dims, order="F")
 

@@ -34,7 +34,7 @@ from xsdata.exceptions import ConverterWarning
 from blochmap.service.errors import InputError
 from blochmap.service.io import files
 from blochmap.service.io.raw import (PROTOCOL_KEYS, ProtocolTable, RawData, SliceGeometry, assemble_raw,
-                            metres_from_mm, mm_from_metres, ms_from_seconds, protocol_fields,
+                            metres_from_mm, mm_from_metres, ms_from_seconds, naming, protocol_fields,
                             seconds_from_ms)
 
 ISMRMRD_NAMESPACE = "http://www.ismrm.org/ISMRMRD"
@@ -437,15 +437,19 @@ def _axial_stack(geometry: tuple[SliceGeometry, ...]) -> bool:
                 and np.allclose(steps, steps[0]))
 
 
-def _slice_geometries(head: np.ndarray, slices: np.ndarray, thickness: float) -> tuple[SliceGeometry, ...]:
-    """Geometry of every slice (ascending index) from its first imaging readout's header."""
+def _slice_geometries(head: np.ndarray, slices: np.ndarray, thickness: float,
+                      rows: np.ndarray) -> tuple[SliceGeometry, ...]:
+    """Geometry of every slice (ascending index) from its first imaging readout's header;
+    ``rows`` are the readouts' rows in /dataset/data (for the messages)."""
     geometries = []
     for index in np.unique(slices):
-        row = head[np.flatnonzero(slices == index)[0]]
-        geometries.append(SliceGeometry(
-            position=tuple(metres_from_mm(float(v)) for v in row["position"]),
-            read_dir=tuple(row["read_dir"]), phase_dir=tuple(row["phase_dir"]),
-            slice_dir=tuple(row["slice_dir"]), thickness=thickness))
+        first = np.flatnonzero(slices == index)[0]
+        row = head[first]
+        with naming(f"acquisition {rows[first]} (slice {index})"):
+            geometries.append(SliceGeometry(
+                position=tuple(metres_from_mm(float(v)) for v in row["position"]),
+                read_dir=tuple(row["read_dir"]), phase_dir=tuple(row["phase_dir"]),
+                slice_dir=tuple(row["slice_dir"]), thickness=thickness))
     return tuple(geometries)
 
 
@@ -464,7 +468,8 @@ def _imaging_arrays(table: np.ndarray, trajectory_kind: str, thickness: float, s
     arrays = _readouts(table, trajectory_kind, source, rows)
     arrays.update(repetition=idx["repetition"].astype(np.int64), inversion=idx["set"].astype(np.int64),
                   spoke=idx["kspace_encode_step_1"].astype(np.int64), slice=idx["slice"].astype(np.int64))
-    geometry = _slice_geometries(head, arrays["slice"], thickness)
+    with naming(source):
+        geometry = _slice_geometries(head, arrays["slice"], thickness, rows)
     arrays = _averaged(arrays, idx["average"], source)
     arrays["notes"] = _read_tr_counters(arrays, trajectory_kind)
     arrays["noise_covariance"] = noise_covariance(noise, arrays["kspace"].shape[1], source)

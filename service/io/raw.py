@@ -578,10 +578,17 @@ def checked_image_shape(shape: Any) -> tuple[int, int]:
     return values
 
 
+#: the largest field of view accepted [m]: larger ones are lengths in other units (mm)
+MAX_FOV_M = 2.0
+
+
 def checked_fov(fov: Any) -> tuple[float, float]:
     values = tuple(float(v) for v in np.atleast_1d(np.asarray(fov, dtype=float)).tolist())
     if len(values) != 2 or not all(math.isfinite(v) and v > 0 for v in values):
         raise InputError(f"field of view must be two positive lengths (fov_y, fov_x) in m, got {fov!r}")
+    if max(values) > MAX_FOV_M:
+        raise InputError(f"field of view ({values[0]:g}, {values[1]:g}) m exceeds {MAX_FOV_M:g} m; "
+                         f"is it in millimetres ({values[0] / 1000:g}, {values[1] / 1000:g} m)?")
     return values
 
 
@@ -618,7 +625,22 @@ class ProtocolTable:
         for key, value in self.values.items():
             problem = protocol_value_problem(key, value)
             if problem:
-                raise InputError(f"{self.where}: protocol {key} {problem}, got {value!r}")
+                raise InputError(f"{self.where}: protocol {key} {problem}, got {_brief(value)}")
+
+
+def _brief(value: Any) -> str:
+    """``repr(value)``, a long list shortened to its first offending-looking entries: the
+    message stays one readable line (a per-TR flip-angle list has hundreds of values)."""
+    if not isinstance(value, (list, tuple)) or len(value) <= BRIEF_ENTRIES:
+        return repr(value)
+    bad = [i for i, number in enumerate(value) if protocol_value_problem("flip_angle_deg", number)]
+    first = bad[0] if bad else 0
+    return (f"{len(value)} values, {len(bad)} of them wrong, the first "
+            f"{value[first]!r} at index {first}" if bad else f"{len(value)} values")
+
+
+#: list entries shown in full in an error message (:func:`_brief`)
+BRIEF_ENTRIES = 8
 
 
 PROTOCOL_CHOICES = {"inversion": INVERSION_KINDS, "sequence_type": SEQUENCE_TYPES,

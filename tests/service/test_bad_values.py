@@ -287,3 +287,53 @@ def test_radial_data_under_a_cartesian_header_are_refused(phantom, tmp_path):
     refused(blochmap("reconstruct", tmp_path / "n.raw.h5", "--steps", 1, "-o", tmp_path / "m.h5"),
             "Cartesian data must not carry a trajectory")
     assert not (tmp_path / "m.h5").exists()
+
+
+# --- messages that said too little or too much (the campaign's smaller items) ------------------
+
+
+def test_a_non_finite_direction_names_the_file_and_the_readout(phantom, tmp_path):
+    raw, _ = phantom
+    path = tmp_path / "nan-dir.h5"
+    path.write_bytes(Path(raw).read_bytes())
+    with h5py.File(path, "a") as file:
+        table = file["dataset/data"][()]
+        table["head"]["read_dir"][:] = np.nan
+        file["dataset/data"][...] = table
+    refused(blochmap("reconstruct", path, "--steps", 1, "-o", tmp_path / "m.h5"),
+            f"{path}: acquisition 0 (slice 0): read_dir must be finite")
+
+
+def test_a_cfl_longer_than_its_header_is_not_called_truncated(tmp_path):
+    io.write_cfl(tmp_path / "k", np.ones((4, 3), np.complex64))
+    with open(tmp_path / "k.cfl", "ab") as file:
+        file.write(bytes(8))
+    with pytest.raises(InputError) as error:
+        io.read_cfl(tmp_path / "k")
+    assert_readable(error, "k.cfl: holds 104 bytes", "= 96 bytes", "does k.hdr belong to it?")
+    assert "truncated" not in str(error.value)
+
+
+def test_a_field_of_view_in_millimetres_is_refused_with_the_metres_it_meant(tmp_path):
+    from blochmap.service.io.raw import checked_fov
+
+    assert checked_fov((0.2, 0.25)) == (0.2, 0.25)
+    with pytest.raises(InputError) as error:
+        checked_fov((200, 200))
+    assert_readable(error, "(200, 200) m exceeds 2 m", "millimetres (0.2, 0.2 m)")
+    refused(blochmap("phantom", "-o", tmp_path / "p", "--fov", 220),
+            "220 m exceeds 2 m", "(0.22 m)")
+    assert not list(tmp_path.iterdir())
+
+
+def test_a_long_flip_angle_list_is_named_by_its_wrong_entry_not_printed_whole():
+    angles = [45.0] * 300
+    angles[57] = 190.0
+    with pytest.raises(InputError) as error:
+        io.ProtocolTable({"flip_angles_deg": angles}, where="p.toml")
+    assert_readable(error, "p.toml: protocol flip_angles_deg", "300 values, 1 of them wrong",
+                    "190.0 at index 57")
+    assert len(str(error.value)) < 200
+    with pytest.raises(InputError) as error:
+        io.ProtocolTable({"flip_angles_deg": [45.0, 200.0]}, where="p.toml")
+    assert "got [45.0, 200.0]" in str(error.value)
