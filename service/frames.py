@@ -136,8 +136,8 @@ def organise_frames(raw, config: ReconConfig) -> Frames:
         raise InputError(f"{raw.source}: spokes repeat unevenly within frames "
                          f"({sorted(set(counts.tolist()))} acquisitions per spoke and frame)")
     # equal counts: the acquisitions sorted by group (stably: in file order within one) sum
-    # along one axis, in the order np.add.at would add them, ≈ 40× faster (0.23 s → 5 ms
-    # on 32² multi-inversion data, 9600 readouts)
+    # along one axis, in the order np.add.at adds them (the same bits); this function took
+    # 0.19–0.24 s with np.add.at on 32² multi-inversion data (9600 readouts), 0.02 s so
     order = np.flatnonzero(used)[np.argsort(group_of, kind="stable")]
     averaged = kspace[order].reshape(groups.shape[1], counts[0], raw.n_coils,
                                      raw.n_samples).sum(axis=1, dtype=complex)

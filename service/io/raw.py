@@ -625,22 +625,27 @@ class ProtocolTable:
         for key, value in self.values.items():
             problem = protocol_value_problem(key, value)
             if problem:
-                raise InputError(f"{self.where}: protocol {key} {problem}, got {_brief(value)}")
-
-
-def _brief(value: Any) -> str:
-    """``repr(value)``, a long list shortened to its first offending-looking entries: the
-    message stays one readable line (a per-TR flip-angle list has hundreds of values)."""
-    if not isinstance(value, (list, tuple)) or len(value) <= BRIEF_ENTRIES:
-        return repr(value)
-    bad = [i for i, number in enumerate(value) if protocol_value_problem("flip_angle_deg", number)]
-    first = bad[0] if bad else 0
-    return (f"{len(value)} values, {len(bad)} of them wrong, the first "
-            f"{value[first]!r} at index {first}" if bad else f"{len(value)} values")
+                raise InputError(f"{self.where}: protocol {key} {problem}, got {_brief(key, value)}")
 
 
 #: list entries shown in full in an error message (:func:`_brief`)
 BRIEF_ENTRIES = 8
+
+
+def _brief(key: str, value: Any) -> str:
+    """``repr(value)`` for a message, a list longer than :data:`BRIEF_ENTRIES` cut short so
+    the message stays one readable line (a per-TR flip-angle list has hundreds of values):
+    for ``flip_angles_deg`` its length, how many entries are wrong and the first of them;
+    for another key its first entries and its length."""
+    if not isinstance(value, (list, tuple)) or len(value) <= BRIEF_ENTRIES:
+        return repr(value)
+    if key != "flip_angles_deg":
+        return f"[{', '.join(map(repr, value[:3]))}, …] ({len(value)} values)"
+    bad = [i for i, number in enumerate(value) if protocol_value_problem("flip_angle_deg", number)]
+    if not bad:
+        return f"{len(value)} values"
+    return (f"{len(value)} values, {len(bad)} of them wrong, the first {value[bad[0]]!r} at "
+            f"index {bad[0]}")
 
 
 PROTOCOL_CHOICES = {"inversion": INVERSION_KINDS, "sequence_type": SEQUENCE_TYPES,

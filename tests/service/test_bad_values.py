@@ -337,3 +337,6 @@ def test_a_long_flip_angle_list_is_named_by_its_wrong_entry_not_printed_whole():
     with pytest.raises(InputError) as error:
         io.ProtocolTable({"flip_angles_deg": [45.0, 200.0]}, where="p.toml")
     assert "got [45.0, 200.0]" in str(error.value)
+    with pytest.raises(InputError) as error:
+        io.ProtocolTable({"tr_s": [0.005] * 20}, where="p.toml")
+    assert_readable(error, "protocol tr_s must be a number", "[0.005, 0.005, 0.005, …] (20 values)")
