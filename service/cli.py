@@ -6,6 +6,7 @@ exit status 2; anything else escaping is a bug and keeps its traceback.
 from __future__ import annotations
 
 import argparse
+import difflib
 import importlib
 import os
 import shlex
@@ -104,6 +105,12 @@ class _Parser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"blochmap: error: {command + ': ' if command else ''}{message} "
                               f"(see '{self.prog} --help')\n")
 
+    def _print_message(self, message, file=None):
+        """Under an MPI launch only rank 0 prints (a usage error, ``--help``): every rank
+        parses the same command line, and N copies of one line are not "one line"."""
+        if threads.job_rank(os.environ) == 0:
+            super()._print_message(message, file)
+
 
 class _Version(argparse.Action):
     """``--version``, resolved only when asked for (it needs the installed metadata)."""
@@ -124,7 +131,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     ``None`` adds all of them.  The other sub-commands appear in ``--help`` with their one line.
     """
     parser = _Parser(
-        prog="blochmap",
+        prog="blochmap", allow_abbrev=False,
         description="Quantitative MRI maps (T1, T2, M0, B1, coils) from raw multi-coil k-space "
                     "with the full Bloch equations as signal model. Units: seconds, rad/s, "
                     "metres; flip angles in degrees.")
@@ -132,14 +139,56 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, (_, help_line) in COMMANDS.items():
         if command is not None and name != command:
-            sub.add_parser(name, help=help_line, add_help=False)
+            sub.add_parser(name, help=help_line, add_help=False, allow_abbrev=False)
             continue
         module = command_module(name)
         parser_of_command = sub.add_parser(name, help=help_line, description=module.__doc__,
-                                           formatter_class=argparse.RawDescriptionHelpFormatter)
+                                           formatter_class=argparse.RawDescriptionHelpFormatter,
+                                           allow_abbrev=False)
         module.add_arguments(parser_of_command)
         parser_of_command.set_defaults(run=module.run)
     return parser
+
+
+REPEATABLE = (argparse._AppendAction, argparse._AppendConstAction, argparse._CountAction,
+              argparse._ExtendAction)
+"""Options that may be given several times (none of blochmap's own so far)."""
+
+
+def check_repeated_options(parser: argparse.ArgumentParser, argv) -> None:
+    """A usage error when an option is given twice (``--steps 2 --steps 3``; argparse would
+    take the last one silently, and a command pasted together from two runs would change the
+    reconstruction without a word), naming it as typed both times.  ``parser`` is the
+    sub-command's; options after ``--`` do not count."""
+    actions = parser._option_string_actions
+    seen = {}
+    for argument in argv:
+        if argument == "--":
+            break
+        name = argument.split("=", 1)[0]
+        action = actions.get(name)
+        if action is None or isinstance(action, REPEATABLE) or not argument.startswith("-"):
+            continue
+        if action.dest in seen:
+            first = seen[action.dest]
+            parser.error(f"{name} is given twice; give it once" if first == name else
+                         f"{first} and {name} are one option, given twice; give it once")
+        seen[action.dest] = name
+
+
+def unknown_arguments(parser: argparse.ArgumentParser, unknown) -> str:
+    """The usage error for arguments a sub-command does not know, with the nearest option
+    for a misspelt one (``--step``: did you mean --steps?)."""
+    options = [name for name in parser._option_string_actions if name.startswith("--")]
+    hints = []
+    for argument in unknown:
+        name = argument.split("=", 1)[0]
+        if name.startswith("--"):  # what it abbreviates (not taken: say it in full), or close
+            close = [option for option in options if option.startswith(name)] or \
+                difflib.get_close_matches(name, options, n=1, cutoff=0.6)
+            if close:
+                hints.append(f"{name}: did you mean {' or '.join(close[:3])}?")
+    return f"unrecognized arguments: {' '.join(unknown)}" + (f" ({'; '.join(hints)})" if hints else "")
 
 
 def _chosen_command(argv) -> str | None:
@@ -176,7 +225,14 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     command = _chosen_command(argv)
     parser = build_parser(command or "")
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if command:
+        chosen = parser._subparsers._group_actions[0].choices[command]
+        if unknown:
+            chosen.error(unknown_arguments(chosen, unknown))
+        check_repeated_options(chosen, argv[argv.index(command) + 1:])
+    elif unknown:
+        parser.error(f"unrecognized arguments: {' '.join(unknown)}")
     args.command_line = shlex.join(["blochmap", *argv])  # as typed, for the maps file
     if "run" not in args:  # only possible when no command's options were added
         parser.error(f"unknown command; choose one of {', '.join(COMMANDS)}")

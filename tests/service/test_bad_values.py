@@ -340,3 +340,39 @@ def test_a_long_flip_angle_list_is_named_by_its_wrong_entry_not_printed_whole():
     with pytest.raises(InputError) as error:
         io.ProtocolTable({"tr_s": [0.005] * 20}, where="p.toml")
     assert_readable(error, "protocol tr_s must be a number", "[0.005, 0.005, 0.005, …] (20 values)")
+
+
+# --- the command line (a new user's walkthrough, December 24) ----------------------------------
+
+
+def test_an_option_given_twice_is_refused_not_the_last_one_taken(capsys):
+    from blochmap.service.cli import main
+
+    for arguments, words in ((["--steps", "2", "--steps", "3"], "--steps is given twice"),
+                             (["--steps=2", "--steps", "3"], "--steps is given twice"),
+                             (["-o", "b.h5"], "--output and -o are one option, given twice")):
+        with pytest.raises(SystemExit) as stop:
+            main(["reconstruct", "raw.h5", "--output", "a.h5", *arguments]
+                 if arguments[0] == "-o" else ["reconstruct", "raw.h5", "-o", "a.h5", *arguments])
+        assert stop.value.code == 2
+        line = capsys.readouterr().err.strip()
+        assert line.startswith("blochmap: error: reconstruct: ") and words in line, line
+
+
+def test_an_abbreviated_option_is_refused_with_the_option_it_abbreviates(capsys):
+    """argparse took --step for --steps and --spokes for --spokes-per-frame (in phantom
+    --spokes means spokes per TR) without a word."""
+    from blochmap.service.cli import main
+
+    for option, meant in (("--step", "--steps"), ("--spokes", "--spokes-per-frame")):
+        with pytest.raises(SystemExit) as stop:
+            main(["reconstruct", "raw.h5", "-o", "a.h5", option, "10"])
+        assert stop.value.code == 2
+        line = capsys.readouterr().err.strip()
+        assert f"unrecognized arguments: {option} 10 ({option}: did you mean {meant}?)" in line
+        assert "see 'blochmap reconstruct --help'" in line
+
+
+def test_a_usage_error_under_mpiexec_is_one_line_not_one_per_rank(tmp_path):
+    done = blochmap("simulate", "--t1", "abc", "-o", tmp_path / "s.h5", ranks=2)
+    refused(done, "--t1", "'abc' is neither a number nor min:max:N")

@@ -65,8 +65,8 @@ def test_a_ctrl_c_a_library_swallowed_still_ends_with_130(monkeypatch, capsys):
     monkeypatch.setattr(cli, "_INTERRUPTED", [])
     monkeypatch.setattr(signal, "signal", lambda *a: None)
     monkeypatch.setattr(signal, "getsignal", lambda signum: cli._interrupt)
-    monkeypatch.setattr(argparse.ArgumentParser, "parse_args",
-                        lambda self, argv=None: argparse.Namespace(run=run))
+    monkeypatch.setattr(argparse.ArgumentParser, "parse_known_args",
+                        lambda self, argv=None: (argparse.Namespace(run=run), []))
     assert cli.main(["status"]) == 130
     assert capsys.readouterr().err.strip() == "blochmap: interrupted"
 

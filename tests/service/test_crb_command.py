@@ -84,7 +84,7 @@ def test_sine_train_encodes_b1_and_frames_reproduce_the_documented_null(tmp_path
 
 def test_grid_gives_every_combination(tmp_path, capsys):
     out = tmp_path / "grid.csv"
-    assert main(["crb", *BUILT_IN, "--repetitions", "50", "--t1", "0.8,1.4", "--t2",
+    assert main(["crb", *BUILT_IN[:4], "50", *BUILT_IN[5:], "--t1", "0.8,1.4", "--t2",
                  "0.05,0.1,0.2", "--grid", "--csv", str(out)]) == 0
     pairs = [(float(row["t1_s"]), float(row["t2_s"])) for row in _rows(out)]
     assert pairs == [(t1, t2) for t1 in (0.8, 1.4) for t2 in (0.05, 0.1, 0.2)]
@@ -93,7 +93,7 @@ def test_grid_gives_every_combination(tmp_path, capsys):
 def test_simulate_shares_the_fa_sine_option(tmp_path):
     """``blochmap simulate --fa-sine`` builds the same per-TR train (one sequence-option code)."""
     out = tmp_path / "sim.h5"
-    assert main(["simulate", *BUILT_IN, "--repetitions", "40", "--fa-sine", "20,40,1",
+    assert main(["simulate", *BUILT_IN[:4], "40", *BUILT_IN[5:], "--fa-sine", "20,40,1",
                  "--t1", "1.0", "--t2", "0.1", "-o", str(out)]) == 0
     angles = np.radians(45 + 20 * np.sin(2 * np.pi * np.arange(40) / 40))
     expected = simulate(protocols.ir_bssfp(0.0045, 0.00225, angles, 40, PulseShape("hard", 0.0)),
@@ -131,8 +131,8 @@ def test_bad_input_is_one_line_and_exit_2(arguments, words, sequence_file, tmp_p
     replace = {"MISSING": str(tmp_path / "missing.toml"), "SEQUENCE": str(sequence_file)}
     arguments = [replace.get(a, a).replace("NO-DIRECTORY", str(tmp_path / "none"))
                  for a in arguments]
-    if not any(a.endswith(".toml") for a in arguments):
-        arguments = [*BUILT_IN[:4], "20", *arguments]  # built-in, 20 TRs
+    if not any(a.endswith(".toml") for a in arguments):  # built-in, 20 TRs (its own --seq)
+        arguments = [*BUILT_IN[2 if "--seq" in arguments else 0:4], "20", *arguments]
     assert main(["crb", *arguments]) == 2
     captured = capsys.readouterr()
     lines = captured.err.strip().splitlines()

@@ -159,8 +159,17 @@ def test_running_out_of_memory_during_the_work_is_one_line(tmp_path, capsys, mon
 def test_every_numeric_option_is_checked_in_one_line(option, value, words, tmp_path, capsys,
                                                      no_simulation):
     """--off-resonance nan was a ValueError traceback from the tissue parameters."""
-    assert main(["simulate", *OPTIONS, option, value, "-o", str(tmp_path / "s.h5")]) == 2
+    assert main(["simulate", *_with(option, value), "-o", str(tmp_path / "s.h5")]) == 2
     assert words in _one_line(capsys)
+
+
+def _with(option: str, value: str) -> list:
+    """OPTIONS with ``option`` set to ``value`` (an option may be given only once)."""
+    options = list(OPTIONS)
+    if option in options:
+        options[options.index(option) + 1] = value
+        return options
+    return [*options, option, value]
 
 
 def test_options_the_sequence_file_defines_are_refused_with_it(tmp_path, capsys, no_simulation):
