@@ -504,10 +504,16 @@ def run(args) -> int:
 
 
 def _log(rows: list[dict], with_reference: bool) -> None:
+    """One line per tube; a time without a value (T2 of IR-FLASH maps, which hold none) is
+    'NaN' and its error '—' (tubes.csv keeps NaN)."""
     for row in rows:
         where = f"slice {row[analysis.SLICE_COLUMN]}, " if analysis.SLICE_COLUMN in row else ""
-        line = (f"{where}tube {row['label']}: {row['pixels']} px, T1 {row['T1_mean']:.4g}({row['T1_std']:.2g}) s, "
-                f"T2 {row['T2_mean']:.4g}({row['T2_std']:.2g}) s")
+        times = [f"{name} {row[name + '_mean']:.4g}({row[name + '_std']:.2g}) s"
+                 if math.isfinite(row[name + "_mean"]) or row["pixels"] == 0 else
+                 f"{name} NaN" for name in ("T1", "T2")]
+        line = f"{where}tube {row['label']}: {row['pixels']} px, {', '.join(times)}"
         if with_reference:
-            line += f"; vs ref {100 * row['T1_rel_error']:+.1f}% / {100 * row['T2_rel_error']:+.1f}%"
+            errors = [f"{100 * row[name + '_rel_error']:+.1f}%"
+                      if math.isfinite(row[name + "_rel_error"]) else "—" for name in ("T1", "T2")]
+            line += f"; vs ref {' / '.join(errors)}"
         print(line, file=sys.stderr)

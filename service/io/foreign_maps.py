@@ -4,8 +4,9 @@
 that analyze reads"):
 
 * ``*.nii``, ``*.nii.gz``: NIfTI maps (:mod:`blochmap.service.io.nifti`); the path names the T1 map,
-  ``T1.nii.gz`` or ``<stem>_T1.nii.gz``, and T2 (required) and M0 (optional) lie beside it,
-  named by replacing that ``T1`` with ``T2`` / ``M0`` (``t1`` with ``t2`` / ``m0``);
+  ``T1.nii.gz`` or ``<stem>_T1.nii.gz``, and T2 and M0 (both optional: a missing T2 is NaN, as
+  blochmap's own IR-FLASH maps have none) lie beside it, named by replacing that ``T1`` with
+  ``T2`` / ``M0`` (``t1`` with ``t2`` / ``m0``);
 * ``*.cfl``, ``*.hdr`` (or a base with ``<base>.hdr`` beside it): BART arrays, named as the NIfTI
   files (``T1.cfl/.hdr``, ``<stem>_T1.cfl/.hdr`` …), dimensions (x, y, 1, …) with optional slices
   in BART's SLICE_DIM 13; T1 and T2 must be real (imaginary part ≤ 1e-6 of the largest value);
@@ -146,7 +147,7 @@ def _is_cfl(path: Path) -> bool:
 
 
 def _companion_maps(path: Path, suffixes: tuple[str, ...], reader) -> dict[str, Any]:
-    """T1 at `path`, T2 (required) and M0 (optional) beside it: ``…T1`` → ``…T2``, ``…M0``
+    """T1 at `path`, T2 and M0 (optional; no T2: NaN) beside it: ``…T1`` → ``…T2``, ``…M0``
     (suffix as written, then each of `suffixes` in lower and upper case). `reader` gives
     (map, grid): companions whose grid differs from T1's are refused (:func:`_same_grid`)."""
     suffix = _suffix(path, suffixes) or ""
@@ -163,9 +164,9 @@ def _companion_maps(path: Path, suffixes: tuple[str, ...], reader) -> dict[str, 
         wanted = prefix + (name if marker == "T1" else name.lower())
         candidates = [path.with_name(wanted + ending) for ending in endings]
         found = next((candidate for candidate in candidates if candidate.exists()), None)
-        if found is None and name == "T2":
-            raise InputError(f"{path}: the T2 map {path.with_name(wanted + written)} beside it "
-                             "does not exist")
+        if found is None and name == "T2":  # T1 alone (blochmap's IR-FLASH NIfTI maps): NaN
+            images[name] = np.full(np.shape(t1), np.nan)
+            continue
         if found is None:
             images[name] = None
             continue

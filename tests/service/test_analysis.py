@@ -354,13 +354,12 @@ def test_bad_map_files_are_one_line_errors_naming_them(tmp_path, capsys):
         file["T1"], file["T2"] = 1000 * maps["T1"], maps["T2"]
     with h5py.File(tmp_path / "shapes.h5", "w") as file:
         file["T1"], file["T2"] = maps["T1"], maps["T2"][:32]
-    io.write_cfl(tmp_path / "lone_T1", maps["T1"].T)
     io.write_cfl(tmp_path / "coil_T1", np.ones((64, 64, 1, 4)))
     io.write_cfl(tmp_path / "coil_T2", np.ones((64, 64, 1, 4)))
     (tmp_path / "T2.nii.gz").write_bytes(b"garbage")
     (tmp_path / "T1.nii.gz").write_bytes(b"garbage")
     bad = {"images.h5": "no /T1 and /T2", "ms.h5": "milliseconds", "shapes.h5": "shape",
-           "lone_T1.cfl": "lone_T2.cfl beside it does not exist", "coil_T1.cfl": "dimension 3",
+           "coil_T1.cfl": "dimension 3",
            "T2.nii.gz": "name the T1 map", "T1.nii.gz": "not a readable NIfTI"}
     for name in bad:
         assert main(["analyze", str(tmp_path / name), "-o", str(tmp_path / "report")]) == 2

@@ -178,3 +178,19 @@ def test_a_map_file_blochmap_did_not_write_is_kept_and_refused_first(tmp_path):
     assert (tmp_path / "T2.nii.gz").read_bytes() == b"the user's own T2"
     nifti.write_maps_nifti(tmp_path / "ours", _maps(1), _raw(1))
     nifti.check_output(tmp_path / "ours", _raw(1))  # its own maps: fine to replace
+
+
+def test_t1_maps_without_t2_beside_them_are_read_with_t2_nan(tmp_path):
+    """reconstruct --nifti writes T1 and M0 alone for IR-FLASH: analyze refused them ('the T2
+    map beside it does not exist') while it read the maps file of the same run."""
+    from blochmap.service.io.foreign_maps import read_any_maps
+
+    maps = _maps(1)
+    del maps["T2"]
+    nifti.write_maps_nifti(tmp_path / "flash", maps, _raw(1))
+    assert not (tmp_path / "flash" / "T2.nii.gz").exists()
+    read = read_any_maps(tmp_path / "flash" / "T1.nii.gz")
+    np.testing.assert_allclose(read["T1"], maps["T1"], rtol=1e-6)
+    assert read["T2"].shape == maps["T1"].shape and np.isnan(read["T2"]).all()
+    io.write_cfl(tmp_path / "lone_T1", maps["T1"].T)  # BART maps likewise
+    assert np.isnan(read_any_maps(tmp_path / "lone_T1.cfl")["T2"]).all()
