@@ -25,8 +25,23 @@ def read_numpy(path: str | os.PathLike, expected: str = "a .npy or .npz numpy fi
     except (ValueError, OSError) as error:
         reason = files.first_line(error)
         if "allow_pickle" in reason:  # numpy's advice to load it unsafely is not ours to give
-            reason = "it holds pickled Python objects, which are not read"
+            reason = _what_it_is(path)
         raise InputError(f"{path}: is not {expected} ({reason})") from None
+
+
+#: the first bytes of files a user may give instead of a numpy one, and what they are
+_PICKLED = "it holds pickled Python objects, which are not read"
+_SIGNATURES = ((b"\x93NUMPY", _PICKLED), (b"PK", _PICKLED), (b"\x80", _PICKLED),  # .npy, .npz
+               (b"\x89HDF\r\n\x1a\n", "it is an HDF5 file"),
+               (b"\x1f\x8b", "it is gzip-compressed, e.g. NIfTI"))
+
+
+def _what_it_is(path) -> str:
+    """Why numpy took ``path`` for a pickle: any file that is neither .npy nor .npz."""
+    with open(path, "rb") as file:
+        head = file.read(8)
+    return next((what for signature, what in _SIGNATURES if head.startswith(signature)),
+                "its first bytes are neither .npy's nor .npz's")
 
 
 def read_b1_map(path: str | os.PathLike, image_shape: tuple[int, int], n_slices: int = 1) -> np.ndarray:

@@ -230,6 +230,16 @@ def test_empty_and_pickled_numpy_files_are_one_line(tmp_path):
         io.read_numpy(pickled)
     assert_readable(error, "pickled Python objects")
     assert "allow_pickle" not in str(error.value)
+    other = tmp_path / "raw.h5"  # an HDF5 file, e.g. raw data given to fit --model ir-se
+    with h5py.File(other, "w") as file:
+        file["x"] = 1
+    with pytest.raises(InputError) as error:
+        io.read_numpy(other)
+    assert_readable(error, "raw.h5: is not a .npy or .npz numpy file (it is an HDF5 file)")
+    (tmp_path / "text.npy").write_text("1, 2, 3")
+    with pytest.raises(InputError) as error:
+        io.read_numpy(tmp_path / "text.npy")
+    assert_readable(error, "its first bytes are neither .npy's nor .npz's")
 
 
 def test_the_demo_at_its_smallest_size_has_no_interior_pixels_and_says_so(tmp_path):
