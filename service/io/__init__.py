@@ -80,8 +80,24 @@ def read_raw(path: str | os.PathLike,
         return read_ismrmrd(path, given)
     if found == NATIVE_FORMAT:
         return read_native(path, given)
+    what = _TRUTH if _looks_like_truth(path) else _NOT_RAW.get(found)
+    if what:
+        raise InputError(f"{path}: is {what}, not raw k-space; give the raw data (ISMRMRD, "
+                         f"{NATIVE_FORMAT} or BART)")
     raise InputError(f"{path}: is an HDF5 file but neither ISMRMRD (no /dataset group) nor "
                      f"{NATIVE_FORMAT} ({files.format_note(found)})")
+
+
+#: blochmap's own output files, which users give as input by mistake
+_NOT_RAW = {MAPS_FORMAT: "a blochmap maps file (the output of reconstruct or fit)",
+            "blochmap-simulation": "a blochmap simulation (the output of simulate)"}
+_TRUTH = "a phantom's truth (T1, T2, M0 and the tube labels)"
+
+
+def _looks_like_truth(path) -> bool:
+    """A phantom truth (blochmap phantom's, or the shared data's): /T1, /T2 and /label."""
+    with files.open_hdf5(path) as file:
+        return all(name in file for name in ("T1", "T2", "label"))
 
 
 def __getattr__(name: str):

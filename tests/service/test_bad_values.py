@@ -386,3 +386,16 @@ def test_an_abbreviated_option_is_refused_with_the_option_it_abbreviates(capsys)
 def test_a_usage_error_under_mpiexec_is_one_line_not_one_per_rank(tmp_path):
     done = blochmap("simulate", "--t1", "abc", "-o", tmp_path / "s.h5", ranks=2)
     refused(done, "--t1", "'abc' is neither a number nor min:max:N")
+
+
+def test_an_output_given_as_raw_data_is_named_for_what_it_is(phantom, tmp_path):
+    """A maps file, a phantom truth or a simulation given to reconstruct: the message said
+    'neither ISMRMRD nor blochmap-raw (format attribute 'blochmap-maps')'."""
+    raw, _ = phantom
+    truth = Path(str(raw).replace(".ismrmrd.h5", ".truth.h5"))
+    refused(blochmap("reconstruct", truth, "-o", tmp_path / "m.h5"),
+            "is a phantom's truth", "not raw k-space")
+    maps = tmp_path / "maps.h5"
+    assert blochmap("reconstruct", raw, "--steps", 1, "-o", maps).returncode == 0
+    refused(blochmap("reconstruct", maps, "-o", tmp_path / "m2.h5"),
+            "is a blochmap maps file (the output of reconstruct or fit), not raw k-space")
