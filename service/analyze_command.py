@@ -49,7 +49,7 @@ from blochmap.service import analysis, atomic, io
 from blochmap.service.io import files
 from blochmap.service.errors import InputError
 from blochmap.service.io.foreign_maps import (SECONDS_LIMITS, check_seconds, read_any_maps,
-                                              read_hdf5_labels)
+                                              read_hdf5_labels, read_truth_references)
 
 
 
@@ -58,11 +58,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                      "file, other tools), T1.nii.gz or T1.cfl with T2 beside it")
     parser.add_argument("-o", "--output", required=True, metavar="REPORT_DIR",
                         help="report directory (created if needed)")
-    parser.add_argument("--reference", help="CSV with columns label,T1,T2 [s]")
+    parser.add_argument("--reference", help="CSV with columns label,T1,T2 [s], or a phantom's "
+                                            "truth HDF5 (/T1, /T2, /label: each tube's values)")
     parser.add_argument("--match", choices=analysis.MATCHING, default="auto",
                         help="match tubes to references by label, position or value (default "
                              "auto: label when the CSV's labels are the tubes', docs/analysis.md)")
     parser.add_argument("--roi", help="manual ROIs: integer label image (.npy, or HDF5 with /label)")
+    parser.add_argument("--interior", action="store_true",
+                        help="with --roi a truth file: its /interior tubes (pixels >= 1.5 px "
+                             "from the tube's edge, as blochmap's accuracy figures use)")
     parser.add_argument("--units", choices=UNITS, default="auto",
                         help="T1/T2 of maps blochmap did not write: auto (seconds; refused when "
                              "they look like milliseconds), s (taken as seconds unchecked) or ms "
@@ -89,13 +93,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 # --- inputs ----------------------------------------------------------------------------------
 
 
-def read_roi(path: str, shape: tuple[int, ...]) -> np.ndarray:
+def read_roi(path: str, shape: tuple[int, ...], interior: bool = False) -> np.ndarray:
     """Manual ROIs: an integer label image (0 background) of the maps' shape; for a stack of
-    slices also one (ny, nx) image used in every slice."""
+    slices also one (ny, nx) image used in every slice.  ``interior``: a truth file's
+    ``/interior`` labels instead of ``/label``."""
     if Path(path).suffix.lower() == ".npy":
+        if interior:
+            raise InputError(f"{path}: --interior takes a truth file's /interior; a .npy ROI "
+                             "image is used as it is")
         labels = io.read_numpy(path, "a readable .npy array")
     else:
-        labels = read_hdf5_labels(path)
+        labels = read_hdf5_labels(path, interior)
     labels = np.asarray(labels)
     shapes = {tuple(shape), tuple(shape[-2:])}
     if labels.dtype.kind not in "biu" or labels.shape not in shapes:
@@ -150,7 +158,10 @@ def _header_column(name: str, where: str) -> tuple[str, float]:
 def read_reference(path: str) -> list[analysis.Reference]:
     """References from a CSV with a header and columns label, T1, T2 [s] (any order/case; a
     unit ``[s]`` or ``[ms]`` after T1/T2 is honoured), separated by commas, semicolons or tabs
-    (the header line decides; with semicolons or tabs a decimal comma is accepted)."""
+    (the header line decides; with semicolons or tabs a decimal comma is accepted); or from a
+    phantom's truth HDF5 file (each tube's T1 and T2, ``read_truth_references``)."""
+    if Path(path).is_file() and files.is_hdf5(path):
+        return [analysis.Reference(label, t1, t2) for label, t1, t2 in read_truth_references(path)]
     lines = [line for line in _reference_text(path).splitlines()
              if line.strip() and not line.lstrip().startswith("#")]
     if not lines:
@@ -391,7 +402,7 @@ def find_tubes(args, images: dict, settings) -> np.ndarray:
     """Label image of the tubes (a stack for multi-slice maps): manual ROIs or the automatic
     segmentation."""
     if args.roi:
-        return read_roi(args.roi, images["T1"].shape)
+        return read_roi(args.roi, images["T1"].shape, args.interior)
     try:
         labels = _segment(images, settings)
     except InputError as error:

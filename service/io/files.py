@@ -55,6 +55,14 @@ def existing_file(path: str | os.PathLike) -> Path:
     return path
 
 
+def is_hdf5(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is an HDF5 file (by its signature; False for anything unreadable)."""
+    try:
+        return bool(h5py.is_hdf5(path))
+    except OSError:
+        return False
+
+
 @contextlib.contextmanager
 def open_hdf5(path: str | os.PathLike) -> Iterator[h5py.File]:
     """Open an HDF5 file for reading; failures, also while reading, become one-line InputErrors."""

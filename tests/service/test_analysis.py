@@ -14,6 +14,8 @@ from blochmap.service.errors import InputError
 from blochmap.service.io.foreign_maps import read_any_maps
 from blochmap.service.phantom import THESIS_T1, THESIS_T2
 
+from helpers.scanner_files import SHARED, needs_shared
+
 SHARED = Path(os.environ.get("BLOCHMAP_SHARED_DATA",
                              Path(__file__).resolve().parents[3] / "shared" / "data"))
 TRUTH = SHARED / "tubes24-singleshot.truth.h5"
@@ -602,3 +604,45 @@ def test_status_takes_an_inbox_whose_state_folder_was_removed(tmp_path, capsys):
     (tmp_path / "done").mkdir()
     (tmp_path / "done" / "scan.h5").write_bytes(b"x")
     assert main(["status", str(tmp_path)]) == 0
+
+
+# --- a phantom's truth as the reference and its interior ROIs ----------------------------------
+
+
+@needs_shared
+def test_a_truth_file_serves_as_reference_and_its_interior_as_rois(tmp_path, capsys):
+    """The truths hold every tube's T1/T2 and the interior ROIs the documented accuracy figures
+    use; --reference took only a hand-made CSV ('not UTF-8 text' for the truth)."""
+    truth = SHARED / "tubes24-singleshot.truth.h5"
+    t = io.read_truth(truth)
+    references = read_reference(str(truth))
+    assert [r.label for r in references] == sorted(set(t.label[t.label > 0].tolist()))
+    for reference in references:
+        assert reference.t1 == pytest.approx(np.median(t.t1[t.label == reference.label]))
+        assert reference.t2 == pytest.approx(np.median(t.t2[t.label == reference.label]))
+    maps = tmp_path / "maps.h5"  # the truth itself, 1 % off in T1: every error is +1.0 %
+    _write_maps(maps, 1.01 * t.t1, t.t2, np.abs(t.m0) + 0.1)
+    assert main(["analyze", str(maps), "--roi", str(truth), "--interior", "--reference",
+                 str(truth), "-o", str(tmp_path / "report")]) == 0
+    with open(tmp_path / "report" / "tubes.csv") as file:
+        rows = list(csv.DictReader(file))
+    assert len(rows) == len(references)
+    for row in rows:
+        assert int(row["pixels"]) == np.count_nonzero(t.interior == int(row["label"]))
+        assert float(row["T1_rel_error"]) == pytest.approx(0.01, abs=1e-6)
+        assert abs(float(row["T2_rel_error"])) < 1e-6
+    capsys.readouterr()
+
+
+def test_a_reference_hdf5_without_a_truth_and_interior_without_a_truth_are_one_line(tmp_path, capsys):
+    maps, _ = synthetic_maps()
+    plain = tmp_path / "plain.h5"
+    _write_plain(plain, T1=(maps["T1"], None), T2=(maps["T2"], None))
+    roi = tmp_path / "roi.npy"
+    np.save(roi, np.ones((64, 64), int))
+    for arguments, words in ((["--reference", str(plain)], "/T1, /T2 and /label; it has no /label"),
+                             (["--roi", str(plain), "--interior"], "has no /interior dataset"),
+                             (["--roi", str(roi), "--interior"], "a .npy ROI image is used as it is")):
+        assert main(["analyze", str(plain), *arguments, "-o", str(tmp_path / "r")]) == 2
+        line = capsys.readouterr().err.strip()
+        assert line.startswith("blochmap: error: ") and words in line, line
