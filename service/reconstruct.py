@@ -147,6 +147,18 @@ def plausibility_warnings(protocol) -> list:
     return warnings
 
 
+def b1_warnings(protocol, config: ReconConfig) -> list:
+    """The log line for estimate_b1 on a constant flip angle (not a sequence file, whose
+    angles it does not inspect): B1 only scales that angle, which T2 (and M0) mimic, so the
+    run goes on but its B1 and T2 are not measurements (docs/reconstruction.md: B1 18 % off,
+    T2 37 %, on the 32² phantom with a slice profile)."""
+    if not config.estimate_b1 or protocol.sequence is not None or protocol.variable_flip_angles:
+        return []
+    return [f"warning: estimating B1 with a constant flip angle ({protocol.flip_angle_deg:g}°): "
+            "B1 cannot be told apart from T2 there, so the B1 and T2 maps are not measurements; "
+            "a variable flip-angle train encodes B1 (docs/reconstruction.md)"]
+
+
 @dataclass(frozen=True)
 class Reconstruction:
     """Result maps and diagnostics of one slice."""
@@ -221,7 +233,7 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     note = fixed_parameters_note(raw.protocol, config)
     if note:
         log(f"{raw.source}: {note}")
-    for warning in plausibility_warnings(raw.protocol):
+    for warning in plausibility_warnings(raw.protocol) + b1_warnings(raw.protocol, config):
         log(f"{raw.source}: {warning}")
     log(f"{raw.source}: {frames.data.shape[0]} frames × {frames.spokes} spokes, "
         f"{frames.data.shape[1]} coils, {int(support.sum())} voxels in the support")

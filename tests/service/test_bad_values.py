@@ -399,3 +399,18 @@ def test_an_output_given_as_raw_data_is_named_for_what_it_is(phantom, tmp_path):
     assert blochmap("reconstruct", raw, "--steps", 1, "-o", maps).returncode == 0
     refused(blochmap("reconstruct", maps, "-o", tmp_path / "m2.h5"),
             "is a blochmap maps file (the output of reconstruct or fit), not raw k-space")
+
+
+def test_estimating_b1_with_a_constant_flip_angle_warns():
+    from blochmap.service.config import ReconConfig
+    from blochmap.service.reconstruct import b1_warnings
+
+    constant = io.Protocol(tr=4.5e-3, te=2.25e-3, flip_angle_deg=45, rf_duration=1e-3, bwtp=4,
+                           rf_window=0.46, n_repetitions=4, trajectory_kind="radial")
+    varying = io.Protocol(tr=4.5e-3, te=2.25e-3, flip_angle_deg=45, rf_duration=1e-3, bwtp=4,
+                          rf_window=0.46, n_repetitions=4, trajectory_kind="radial",
+                          flip_angles_deg=(45, 30, 20, 60))
+    warning, = b1_warnings(constant, ReconConfig(estimate_b1=True))
+    assert "constant flip angle (45°)" in warning and "not measurements" in warning
+    assert b1_warnings(varying, ReconConfig(estimate_b1=True)) == []
+    assert b1_warnings(constant, ReconConfig()) == []
