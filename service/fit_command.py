@@ -77,7 +77,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="TRs per frame for single-shot data (default %(default)s)")
     group.add_argument("--b1-map", help="HDF5 with /B1: flip angle B1*alpha in the conversion")
     group.add_argument("--traj", help="BART trajectory .cfl base (with a BART kspace input)")
-    group.add_argument("--protocol", help="TOML protocol for BART input")
+    group.add_argument("--protocol", metavar="FILE.toml",
+                       help="protocol values the raw data lack or get wrong (as reconstruct's --protocol): needed for BART input and for scanner files without blochmap's RF values")
 
 
 # --- image series ----------------------------------------------------------------------------

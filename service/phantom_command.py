@@ -65,32 +65,37 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``blochmap phantom``."""
     parser.add_argument("-o", "--output", required=True, metavar="OUT",
                         help="output base name: writes OUT.ismrmrd.h5 / OUT.raw.h5 and OUT.truth.h5")
-    parser.add_argument("--format", choices=FORMATS, default="ismrmrd", help="raw-data format")
+    parser.add_argument("--format", choices=FORMATS, default="ismrmrd", help="raw-data format (default %(default)s)")
     parser.add_argument("--slices", type=int, default=1,
                         help="number of slices (idx.slice 0 … N-1, 5 mm apart, each with its own "
-                             "noise; the truth is the same for every slice) [1]")
+                             "noise; the truth is the same for every slice) (default %(default)s)")
     geometry = parser.add_argument_group("object and coils")
-    geometry.add_argument("--size", type=int, default=32, help="image size N (N × N pixels)")
-    geometry.add_argument("--fov", type=float, default=0.2, help="field of view [m]")
+    geometry.add_argument("--size", type=int, default=32, help="image size N (N × N pixels) (default %(default)s)")
+    geometry.add_argument("--fov", type=float, default=0.2,
+                          help="field of view [m] (default %(default)s)")
     geometry.add_argument("--t1", type=seconds_list, default=THESIS_T1,
                           help="tube T1 values [s], comma-separated (default: the thesis's 9 tubes)")
-    geometry.add_argument("--t2", type=seconds_list, default=THESIS_T2, help="tube T2 values [s]")
-    geometry.add_argument("--coils", type=int, default=4, help="number of receive coils")
+    geometry.add_argument("--t2", type=seconds_list, default=THESIS_T2, help="tube T2 values [s], comma-separated (default: the thesis's 9 tubes)")
+    geometry.add_argument("--coils", type=int, default=4, help="number of receive coils (default %(default)s)")
     geometry.add_argument("--b1-gradient", type=float, default=None, metavar="G",
                           help="relative B1 = 1 + G*x (x [m], G [1/m]); default: B1 = 1")
     geometry.add_argument("--noise", type=float, default=0.01,
-                          help="noise standard deviation relative to the data RMS")
-    geometry.add_argument("--seed", type=int, default=0, help="seed of the noise")
+                          help="noise standard deviation relative to the data RMS (default %(default)s)")
+    geometry.add_argument("--seed", type=int, default=0, help="seed of the noise (default %(default)s)")
     acquisition = parser.add_argument_group("acquisition (times in seconds, flip angle in degrees)")
     acquisition.add_argument("--sequence", choices=SEQUENCES, default="ir-bssfp",
                              help="sequence (default %(default)s); sets the timing defaults below")
     acquisition.add_argument("--ti", type=float, default=0.0,
-                             help="ir-flash: inversion time, inversion to the first TR [s]")
+                             help="ir-flash: inversion time, inversion to the first TR [s] (default %(default)s)")
     acquisition.add_argument("--signals", choices=SIGNAL_PATHS, default="engine",
                              help="tube signals from blochmap's Bloch engine or from exact matrix "
-                                  "exponentials (independent of the engine)")
-    acquisition.add_argument("--trajectory", choices=TRAJECTORIES, default="radial-multi-inversion")
-    acquisition.add_argument("--repetitions", type=int, default=300, help="TRs after each inversion")
+                                  "exponentials (independent of the engine) (default %(default)s)")
+    acquisition.add_argument("--trajectory", choices=TRAJECTORIES, default="radial-multi-inversion",
+                             help="radial-multi-inversion: --spokes inversion experiments, each "
+                                  "acquiring its own spoke in every TR; radial-single-shot: one "
+                                  "inversion, a new spoke every TR; cartesian: as multi-inversion "
+                                  "with phase-encode lines (default %(default)s)")
+    acquisition.add_argument("--repetitions", type=int, default=300, help="TRs after each inversion (default %(default)s)")
     acquisition.add_argument("--spokes", type=int, default=None,
                              help="inversion experiments = spokes (or lines) per TR (default N)")
     acquisition.add_argument("--samples", type=int, default=None,
@@ -108,7 +113,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     acquisition.add_argument("--bwtp", type=float,
                              help="bandwidth-time product of the sinc (bSSFP 3.5, FLASH 2)")
     acquisition.add_argument("--rf-window", type=float, default=io.HAMMING_WINDOW,
-                             help="window parameter of the sinc (0.46 Hamming)")
+                             help="window parameter of the sinc (default %(default)s: Hamming)")
 
 
 def check_command_options(args) -> None:

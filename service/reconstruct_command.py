@@ -92,9 +92,11 @@ MODEL_OPTIONS = (
 OVERRIDES = tuple(field for field, _, _ in MODEL_OPTIONS)
 
 
-def add_model_arguments(parser: argparse.ArgumentParser) -> None:
-    """Model and solver options (each overrides the --config file)."""
-    parser.add_argument("--config", help="TOML file with a [reconstruct] table")
+def add_model_arguments(parser: argparse.ArgumentParser,
+                        config_help: str = "TOML file with a [reconstruct] table") -> None:
+    """Model and solver options (each overrides the --config file, described by
+    ``config_help``)."""
+    parser.add_argument("--config", help=config_help)
     group = parser.add_argument_group("solver (override the config file; defaults in brackets)")
     defaults = ReconConfig()
     for field, keywords, text in MODEL_OPTIONS:

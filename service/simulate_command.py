@@ -142,7 +142,7 @@ def add_profile_arguments(parser: argparse.ArgumentParser) -> None:
                               "(default %(default)s)")
     profile.add_argument("--kss", type=float, default=None,
                          help="constant slice-profile flip-angle factor k_ss instead of --spins "
-                              "(default: none)")
+                              "(default: none, i.e. 1 with one spin; the file records 1)")
 
 
 def sequence_arguments(args, seq_file) -> argparse.Namespace:

@@ -51,7 +51,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              f"OUTBOX/<stem>{NIFTI_SUFFIX}/")
     parser.add_argument("--once", action="store_true",
                         help="stop when INBOX has nothing left to take (for scripts and cron)")
-    add_model_arguments(parser)
+    add_model_arguments(parser, "TOML file with [reconstruct], [protocol] and [watch] tables "
+                                "(the description above)")
 
 
 def settings_and_options(args) -> tuple[WatchSettings, dict, dict]:
