@@ -206,5 +206,21 @@ def load_config(path: str | None, overrides: dict | None = None) -> ReconConfig:
         unknown = sorted(set(values) - FIELDS)
         if unknown:
             raise InputError(f"{path}: unknown option(s) {', '.join(unknown)}")
-    values.update({k: v for k, v in (overrides or {}).items() if v is not None})
-    return ReconConfig(**values)
+    given = {k: v for k, v in (overrides or {}).items() if v is not None}
+    values.update(given)
+    try:
+        return ReconConfig(**values)
+    except InputError as error:
+        raise InputError(_named_source(str(error), given, path)) from None
+
+
+def _named_source(message: str, given: dict, path: str | None) -> str:
+    """A config value's message ("config: steps must be …") naming where the value came from:
+    the command line's option (``--steps must be …``) or the config file (``c.toml: steps …``)."""
+    if not message.startswith("config: "):
+        return message
+    text = message[len("config: "):]
+    field = text.split(" ", 1)[0]
+    if field in given:
+        return f"--{field.replace('_', '-')}{text[len(field):]}"
+    return f"{path}: {text}" if path else message

@@ -172,6 +172,12 @@ def write_truth(path: str, truth: dict, spec: PhantomSpec) -> None:
     io.write_maps(path, truth, attrs)
 
 
+def _spokes(spec) -> str:
+    """'1 spoke', '32 spokes', '16 lines' per TR, for the log line."""
+    kind = "line" if spec.trajectory == "cartesian" else "spoke"
+    return f"{spec.n_spokes} {kind}{'' if spec.n_spokes == 1 else 's'}"
+
+
 def run(args) -> int:
     """Build the phantom and write raw data and truth."""
     if args.coils < 1:
@@ -180,6 +186,12 @@ def run(args) -> int:
         raise InputError(f"{args.output}: -o is a base name (OUT.ismrmrd.h5, OUT.truth.h5 are "
                          f"written), not a directory: e.g. -o "
                          f"{Path(args.output) / 'phantom'}")
+    written_suffix = next((suffix for suffix in (".ismrmrd.h5", ".raw.h5", ".truth.h5", ".h5")
+                           if args.output.endswith(suffix)), None)
+    if written_suffix:  # -o p.ismrmrd.h5 wrote p.ismrmrd.h5.ismrmrd.h5 and p.ismrmrd.h5.truth.h5
+        base = args.output[: -len(written_suffix)]
+        raise InputError(f"{args.output}: -o is a base name, the suffixes are added "
+                         f"(OUT.ismrmrd.h5, OUT.truth.h5): e.g. -o {base or 'phantom'}")
     outputs = [f"{args.output}.{suffix}" for suffix, formats in
                (("ismrmrd.h5", ("ismrmrd", "both")), ("raw.h5", ("native", "both")),
                 ("truth.h5", (args.format,))) if args.format in formats]
@@ -188,7 +200,7 @@ def run(args) -> int:
     start = time.perf_counter()
     print(f"phantom: {spec.n_tubes} tubes, {spec.image_size}×{spec.image_size} px, {spec.n_coils} coils, "
           f"{spec.sequence.sequence_type} ({args.signals} signals), {spec.trajectory}, "
-          f"{spec.sequence.repetitions} TRs × {spec.n_spokes} spokes/lines, "
+          f"{spec.sequence.repetitions} TRs × {_spokes(spec)}, "
           f"noise {spec.noise:g} × RMS", file=sys.stderr)
     signal_fn = SIGNAL_PATHS[args.signals](spec.sequence)
     raw, truth = (make_slices(spec, args.slices, signal_fn) if args.slices > 1

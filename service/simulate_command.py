@@ -70,7 +70,8 @@ def value_range(text: str) -> ValueRange:
         if len(parts) == 3:
             low, high, count = float(parts[0]), float(parts[1]), int(parts[2])
             if count < 1:
-                raise ValueError
+                raise argparse.ArgumentTypeError(f"{text!r}: N (the number of values) must be "
+                                                 f"at least 1, got {count}")
             return ValueRange(low, high, count)
     except ValueError:
         pass

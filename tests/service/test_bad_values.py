@@ -414,3 +414,10 @@ def test_estimating_b1_with_a_constant_flip_angle_warns():
     assert "constant flip angle (45°)" in warning and "not measurements" in warning
     assert b1_warnings(varying, ReconConfig(estimate_b1=True)) == []
     assert b1_warnings(constant, ReconConfig()) == []
+
+
+def test_phantom_refuses_a_base_name_that_carries_the_suffix(tmp_path):
+    """-o p.ismrmrd.h5 wrote p.ismrmrd.h5.ismrmrd.h5 and p.ismrmrd.h5.truth.h5 without a word."""
+    refused(blochmap("phantom", "-o", tmp_path / "p.ismrmrd.h5"),
+            "-o is a base name, the suffixes are added", f"e.g. -o {tmp_path / 'p'}")
+    assert not list(tmp_path.iterdir())

@@ -169,7 +169,19 @@ def test_a_bad_value_in_the_file_names_the_field(tmp_path):
     path = _write(tmp_path, '[reconstruct]\nsteps = "many"\n')
     with pytest.raises(InputError) as error:
         load_config(path)
-    assert_readable(error, "config: steps", "whole number")
+    assert_readable(error, f"{path}: steps", "whole number")
+
+
+def test_a_bad_value_from_the_command_line_names_the_option(tmp_path):
+    """'config: steps must be …' for --steps 0 pointed to a config file there was none of."""
+    path = _write(tmp_path, '[reconstruct]\nsmoothing = 0.2\n')
+    for config_file in (None, path):
+        with pytest.raises(InputError) as error:
+            load_config(config_file, {"steps": 0, "cg_tolerance": None})
+        assert str(error.value).startswith("--steps must be a whole number >= 1, got 0")
+    with pytest.raises(InputError) as error:
+        load_config(None, {"cg_tolerance": 2.0})
+    assert str(error.value).startswith("--cg-tolerance must lie in (0, 1)")
 
 
 def test_overrides_win_and_none_overrides_are_ignored(tmp_path):
