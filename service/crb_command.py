@@ -55,17 +55,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``blochmap crb``."""
     parser.add_argument("seq_file", nargs="?", default=None, metavar="SEQ-FILE",
                         help="TOML/JSON sequence file (docs/physics.md); default: the --seq options")
+    parser.add_argument("--seq-file", dest="seq_file_option", metavar="SEQ-FILE",
+                        help="the same, as simulate and reconstruct take it")
     tissue = parser.add_argument_group("tissue (seconds)")
-    tissue.add_argument("--t1", required=True, metavar="T1[,T1...]", help="T1 values [s]")
-    tissue.add_argument("--t2", required=True, metavar="T2[,T2...]", help="T2 values [s]")
+    tissue.add_argument("--t1", required=True, metavar="T1[,T1...]",
+                        help="T1 values [s], comma-separated or min:max:N as in simulate")
+    tissue.add_argument("--t2", required=True, metavar="T2[,T2...]",
+                        help="T2 values [s], comma-separated or min:max:N")
     tissue.add_argument("--grid", action="store_true",
                         help="every T1 with every T2 (default: pairs; one value goes with all)")
     tissue.add_argument("--m0", type=float, default=1.0,
                         help="M0 [a.u., the unit of --noise] [1]")
     tissue.add_argument("--b1-value", type=float, default=1.0, metavar="B1",
                         help="relative B1 of the voxels (flip-angle scale) [1]")
-    tissue.add_argument("--b1", action="store_true",
-                        help="estimate B1 too (default: B1 known, not estimated)")
+    tissue.add_argument("--b1", "--estimate-b1", dest="b1", action="store_true",
+                        help="estimate B1 too (default: B1 known, not estimated; --estimate-b1 "
+                             "as in reconstruct; B1's value is --b1-value)")
     parser.add_argument("--noise", type=float, default=0.01, metavar="SIGMA",
                         help="noise standard deviation per readout in the real and in the "
                              "imaginary part each, in M0's unit [0.01]")
@@ -77,12 +82,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def times_list(text: str, option: str) -> np.ndarray:
-    """'0.8,1.1' → [0.8, 1.1] [s]; InputError unless every value is a positive number."""
+    """'0.8,1.1' → [0.8, 1.1] [s], or 'min:max:N' → N values, endpoints included (as
+    simulate's); InputError unless every value is a positive number."""
     try:
-        values = np.array([float(part) for part in text.split(",")])
+        if text.count(":") == 2:
+            low, high, count = text.split(":")
+            if int(count) < 1:
+                raise InputError(f"{option} {text!r}: N (the number of values) must be at "
+                                 f"least 1, got {int(count)}")
+            values = np.linspace(float(low), float(high), int(count))
+        else:
+            values = np.array([float(part) for part in text.split(",")])
     except ValueError:
-        raise InputError(f"{option} takes comma-separated seconds, e.g. 0.8,1.1, "
-                         f"got {text!r}") from None
+        raise InputError(f"{option} takes comma-separated seconds, e.g. 0.8,1.1, or "
+                         f"min:max:N, got {text!r}") from None
     if not np.all(np.isfinite(values) & (values > 0)):
         raise InputError(f"{option} must be positive seconds, got {text}")
     return values
@@ -154,6 +167,7 @@ def _binning(sequence, frame: int) -> np.ndarray | None:
 def compute(args):
     """(sequence, CramerRao) of the command-line options; InputError for bad input, for sizes
     beyond the available memory (checked before the work) and for running out of it."""
+    _one_sequence_file(args)
     args = sequence_arguments(args, args.seq_file)
     _check(args)
     t1, t2, voxels = voxel_lists(args)
@@ -250,10 +264,22 @@ def csv_text(sequence, bounds: crb.CramerRao, args) -> str:
     return buffer.getvalue()
 
 
+def _one_sequence_file(args) -> None:
+    """The sequence file as SEQ-FILE or ``--seq-file`` (as simulate and reconstruct take it)
+    in ``args.seq_file``; both at once is refused."""
+    option = getattr(args, "seq_file_option", None)
+    if option is None:
+        return
+    if args.seq_file is not None and args.seq_file != option:
+        raise InputError(f"give the sequence file once: {args.seq_file} and --seq-file {option}")
+    args.seq_file, args.seq_file_option = option, None
+
+
 def run(args) -> int:
     """Check the CSV path, compute the bounds, print the table, write the CSV if asked."""
     from blochmap.service.io import files
 
+    _one_sequence_file(args)
     files.check_outputs({"--csv": args.csv}, [args.seq_file])
     sequence, bounds = compute(args)
     print(table(sequence, bounds, args), end="")

@@ -185,3 +185,21 @@ def test_a_sequence_file_is_sized_after_reading_and_memory_errors_are_one_line(
     assert main(["crb", str(sequence_file), *TUBES]) == 2
     lines = capsys.readouterr().err.strip().splitlines()
     assert lines == [lines[0]] and "the bounds of 2 voxels: out of memory" in lines[0]
+
+
+def test_crb_takes_its_options_as_simulate_and_reconstruct_spell_them(sequence_file, tmp_path,
+                                                                      capsys):
+    """A new user's walkthrough: crb --seq-file was unknown, --estimate-b1 (reconstruct's) too,
+    and --t1 refused simulate's min:max:N."""
+    plain, spelled = tmp_path / "plain.csv", tmp_path / "spelled.csv"
+    assert main(["crb", str(sequence_file), "--t1", "0.5,1.0,1.5", "--t2", "0.1", "--b1",
+                 "--csv", str(plain)]) == 0
+    assert main(["crb", "--seq-file", str(sequence_file), "--t1", "0.5:1.5:3", "--t2", "0.1",
+                 "--estimate-b1", "--csv", str(spelled)]) == 0
+    assert _rows(plain) == _rows(spelled)
+    capsys.readouterr()
+    assert main(["crb", str(sequence_file), "--seq-file", str(tmp_path / "other.toml"),
+                 *TUBES]) == 2
+    assert "give the sequence file once" in capsys.readouterr().err
+    assert main(["crb", *BUILT_IN[:4], "20", "--t1", "0.5:1.5:0", "--t2", "0.1"]) == 2
+    assert "N (the number of values) must be at least 1" in capsys.readouterr().err
