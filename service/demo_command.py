@@ -2,7 +2,10 @@
 
 Writes a 32×32 tube phantom (the thesis's 9 T1/T2 tubes, 4 smooth coils, 1 % noise, analytic
 k-space), reconstructs it with the defaults, prints a table of per-tube median errors on the
-tube interiors, and writes the maps (maps.h5) and PNG quick-looks to --out.
+tube interiors, and writes to --out the phantom (phantom.ismrmrd.h5, its truth phantom.truth.h5),
+the maps (maps.h5), PNG quick-looks (maps.png) and the table (errors.txt); the same errors,
+as means: blochmap analyze OUT/maps.h5 --roi OUT/phantom.truth.h5 --interior --reference
+OUT/phantom.truth.h5 -o OUT/report.
 
 With --sequence ir-flash (or bssfp, flash) the phantom is of that sequence with its default
 timing (service/phantom.py SEQUENCE_DEFAULTS; IR-FLASH: TR 3 ms, TE 1.5 ms, 6°, 1000 TRs);
@@ -24,7 +27,7 @@ from blochmap.service import io
 from blochmap.service.config import load_config
 from blochmap.service.errors import InputError
 from blochmap.service.phantom import PhantomSpec, SequenceSpec, make_phantom
-from blochmap.service.phantom_command import SEQUENCES
+from blochmap.service.phantom_command import SEQUENCES, write_truth
 
 KINDS = ("radial-single-shot", "radial-multi-inversion", "cartesian")
 
@@ -105,6 +108,7 @@ def run(args) -> int:
     raw, truth_maps = make_phantom(spec, np.random.default_rng(0))
     raw_path = out / "phantom.ismrmrd.h5"
     io.write_ismrmrd(raw_path, raw)
+    write_truth(str(out / "phantom.truth.h5"), truth_maps, spec)  # for analyze --roi/--reference
     print(f"demo: phantom {args.size}×{args.size}, {raw.n_coils} coils, {sequence_type}, "
           f"{args.trajectory}, {repetitions} TRs → {raw_path}", file=sys.stderr)
     raw = io.read_raw(raw_path)

@@ -63,6 +63,12 @@ def read_any_maps(path: str | os.PathLike, units: str = "auto") -> dict[str, Any
     refuses another tool's T1 map whose median looks like milliseconds, "s" takes the values as
     seconds unchecked, "ms" converts another tool's T1 and T2 from milliseconds."""
     path = Path(path)
+    if path.is_dir():  # e.g. reconstruct's --nifti directory
+        inside = [name for name in ("T1.nii.gz", "T1.nii", "T1.cfl", "maps.h5")
+                  if (path / name).is_file()]
+        raise InputError(f"{path}: is a directory; give the maps file"
+                         + (f" or the T1 map in it ({path / inside[0]})" if inside else
+                            ", or a T1 map (T1.nii.gz, T1.cfl)"))
     if _suffix(path, NIFTI_SUFFIXES):
         images, kind = _companion_maps(path, NIFTI_SUFFIXES, _read_nifti_map), "nifti"
     elif _is_cfl(path):

@@ -646,3 +646,14 @@ def test_a_reference_hdf5_without_a_truth_and_interior_without_a_truth_are_one_l
         assert main(["analyze", str(plain), *arguments, "-o", str(tmp_path / "r")]) == 2
         line = capsys.readouterr().err.strip()
         assert line.startswith("blochmap: error: ") and words in line, line
+
+
+def test_a_directory_given_to_analyze_names_the_t1_map_in_it(tmp_path, capsys):
+    """`analyze maps.nifti` (reconstruct's --nifti directory) said only 'is not a file'."""
+    folder = tmp_path / "maps.nifti"
+    folder.mkdir()
+    (folder / "T1.nii.gz").write_bytes(b"x")
+    assert main(["analyze", str(folder), "-o", str(tmp_path / "r")]) == 2
+    line = capsys.readouterr().err.strip()
+    assert line == (f"blochmap: error: {folder}: is a directory; give the maps file or the T1 "
+                    f"map in it ({folder / 'T1.nii.gz'})")

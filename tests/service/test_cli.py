@@ -4,6 +4,7 @@ import sys
 
 import pytest
 
+from blochmap.service import io
 from blochmap.service.cli import COMMANDS, build_parser, command_module, main
 
 
@@ -77,7 +78,10 @@ def test_demo_runs_end_to_end(tmp_path, capsys):
     table = (tmp_path / "demo" / "errors.txt").read_text()
     t1, t2 = (float(v) for v in table.splitlines()[-1].replace("%", "").split("T1 ")[1].split(", T2 "))
     assert t1 < 1.0 and t2 < 2.0, table
-    assert {"maps.h5", "maps.png", "phantom.ismrmrd.h5"} <= {p.name for p in (tmp_path / "demo").iterdir()}
+    assert {"maps.h5", "maps.png", "phantom.ismrmrd.h5", "phantom.truth.h5"} <= \
+        {p.name for p in (tmp_path / "demo").iterdir()}
+    truth = io.read_truth(tmp_path / "demo" / "phantom.truth.h5")  # what analyze is given
+    assert truth.interior.any() and truth.t1.shape == (32, 32)
 
 
 @pytest.mark.parametrize("options, words", [

@@ -531,7 +531,7 @@ def test_a_sigterm_a_library_swallowed_still_ends_with_143(monkeypatch, capsys):
         return 0
     monkeypatch.setattr(cli, "_TERMINATING", [])
     monkeypatch.setattr(cli, "catch_terminate", lambda: True)
-    monkeypatch.setattr(argparse.ArgumentParser, "parse_args",
-                        lambda self, argv=None: argparse.Namespace(run=run))
+    monkeypatch.setattr(argparse.ArgumentParser, "parse_known_args",
+                        lambda self, argv=None: (argparse.Namespace(run=run), []))
     assert cli.main(["status"]) == 143
     assert capsys.readouterr().err.strip() == "blochmap: terminated"

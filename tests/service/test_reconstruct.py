@@ -92,7 +92,7 @@ def test_cli_writes_the_maps_contract(tmp_path):
     (["/nonexistent/raw.h5"], "no such file"),
     (["{garbage}"], "neither HDF5"),
     (["{example}", "--steps", "0"], "steps"),
-    (["{example}", "--t1-init", "-1"], "t1_init"),
+    (["{example}", "--t1-init", "-1"], "--t1-init must be"),
     (["{example}", "--smoothing", "-0.1"], "smoothing"),
     (["{example}", "--inner-solver", "cg", "--regularization", "wavelet"], "needs regularization"),
 ])
