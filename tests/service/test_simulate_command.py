@@ -214,3 +214,16 @@ def test_the_flip_angle_attribute_is_the_value_given(tmp_path):
     arguments[arguments.index("--fa") + 1] = "6"
     assert main(["simulate", *arguments]) == 0
     assert io.read_simulation(output)["attrs"]["flip_angle_deg"] == 6.0
+
+
+def test_a_balanced_ssfp_tr_of_seconds_warns(capsys):
+    """--tr 4.5 (milliseconds meant) simulated a 37-minute train without a word."""
+    import argparse
+
+    from blochmap.service.simulate_command import SEQUENCE_DEFAULTS, check_sequence_args
+
+    args = argparse.Namespace(**{**SEQUENCE_DEFAULTS, "tr": 4.5, "te": 2.25})
+    check_sequence_args(args)
+    assert "--tr 4.5 s is long for ir-bssfp" in capsys.readouterr().err
+    check_sequence_args(argparse.Namespace(**SEQUENCE_DEFAULTS))
+    assert capsys.readouterr().err == ""
