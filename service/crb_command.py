@@ -29,6 +29,7 @@ import argparse
 import csv
 import io as text_io
 import math
+import sys
 
 import numpy as np
 
@@ -176,8 +177,13 @@ def compute(args):
     if args.seq_file is None:
         check_memory(memory(builtin_workload(args, voxels), len(parameters), args.frame),
                      f"{what} × {args.repetitions} TRs", ADVICE)
+    times = voxel_times(t1, t2, args.grid)
+    longer = int(np.count_nonzero(times[1] > times[0]))
+    if longer:  # computed as asked: a study of the model, not of tissue
+        print(f"blochmap: note: T2 > T1 in {longer} of the {voxels} voxels, which no tissue "
+              "has (T2 ≤ T1); check --t1 and --t2", file=sys.stderr)
     try:
-        return _compute(args, *voxel_times(t1, t2, args.grid), parameters, what)
+        return _compute(args, *times, parameters, what)
     except MemoryError:
         raise out_of_memory(what, ADVICE) from None
 

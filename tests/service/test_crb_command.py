@@ -203,3 +203,10 @@ def test_crb_takes_its_options_as_simulate_and_reconstruct_spell_them(sequence_f
     assert "give the sequence file once" in capsys.readouterr().err
     assert main(["crb", *BUILT_IN[:4], "20", "--t1", "0.5:1.5:0", "--t2", "0.1"]) == 2
     assert "N (the number of values) must be at least 1" in capsys.readouterr().err
+
+
+def test_t2_longer_than_t1_is_computed_with_a_note(sequence_file, capsys):
+    assert main(["crb", str(sequence_file), "--t1", "1.0", "--t2", "0.1,2.0"]) == 0
+    assert "note: T2 > T1 in 1 of the 2 voxels" in capsys.readouterr().err
+    assert main(["crb", str(sequence_file), *TUBES]) == 0
+    assert "T2 > T1" not in capsys.readouterr().err
