@@ -158,8 +158,8 @@ REPEATABLE = (argparse._AppendAction, argparse._AppendConstAction, argparse._Cou
 def check_repeated_options(parser: argparse.ArgumentParser, argv) -> None:
     """A usage error when an option is given twice (``--steps 2 --steps 3``; argparse would
     take the last one silently, and a command pasted together from two runs would change the
-    reconstruction without a word), naming it as typed both times.  ``parser`` is the
-    sub-command's; options after ``--`` do not count."""
+    reconstruction without a word), naming both spellings when they differ (``-o`` and
+    ``--output``).  ``parser`` is the sub-command's; options after ``--`` do not count."""
     actions = parser._option_string_actions
     seen = {}
     for argument in argv:
