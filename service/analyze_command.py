@@ -110,6 +110,9 @@ def read_roi(path: str, shape: tuple[int, ...], interior: bool = False) -> np.nd
         expected = " or ".join(str(item) for item in sorted(shapes, key=len, reverse=True))
         raise InputError(f"{path}: ROIs must be a non-negative integer image of shape {expected}, "
                          f"got {labels.dtype} {labels.shape}")
+    if interior and not labels.any():
+        raise InputError(f"{path}: /interior is empty (no tube pixel lies 1.5 px inside its "
+                         "tube at this image size); use its /label without --interior")
     if labels.min() < 0 or not labels.any():
         raise InputError(f"{path}: the ROI image has no positive labels")
     return np.broadcast_to(labels, tuple(shape)).astype(np.int64)
@@ -161,7 +164,8 @@ def read_reference(path: str) -> list[analysis.Reference]:
     (the header line decides; with semicolons or tabs a decimal comma is accepted); or from a
     phantom's truth HDF5 file (each tube's T1 and T2, ``read_truth_references``)."""
     if Path(path).is_file() and files.is_hdf5(path):
-        return [analysis.Reference(label, t1, t2) for label, t1, t2 in read_truth_references(path)]
+        return _seconds_checked(path, [analysis.Reference(label, t1, t2)
+                                       for label, t1, t2 in read_truth_references(path)])
     lines = [line for line in _reference_text(path).splitlines()
              if line.strip() and not line.lstrip().startswith("#")]
     if not lines:
@@ -188,6 +192,11 @@ def read_reference(path: str) -> list[analysis.Reference]:
     if repeated:
         raise InputError(f"{path}: label {repeated[0]} is given in more than one row; each "
                          "reference tube needs its own label")
+    return _seconds_checked(path, references)
+
+
+def _seconds_checked(path: str, references: list) -> list:
+    """``references``, unless a T1 or T2 looks like milliseconds (InputError)."""
     for name in ("T1", "T2"):
         largest = max(getattr(reference, name.lower()) for reference in references)
         if largest > SECONDS_LIMITS[name]:
@@ -354,7 +363,9 @@ def _summary(args, settings, measurement, matches, kind) -> dict:
         tubes = [entry(tube, name) for name, slice_tubes in zip(measurement.slice_names, measurement.per_slice)
                  for tube in slice_tubes] + [entry(tube, analysis.ALL_SLICES) for tube in measurement.tubes]
     return {
-        "maps": str(args.maps), "maps_kind": kind, "roi": args.roi, "reference": args.reference,
+        "maps": str(args.maps), "maps_kind": kind, "roi": args.roi,
+        "roi_dataset": ("interior" if args.interior else "label") if args.roi else None,
+        "reference": args.reference,
         "match": args.match, "settings": None if args.roi else {
             "t1_limits_s": settings.t1_limits, "t2_limits_s": settings.t2_limits,
             "m0_fraction": settings.m0_fraction, "size_fractions": settings.size_fractions,
@@ -415,12 +426,17 @@ def find_tubes(args, images: dict, settings) -> np.ndarray:
                              f"lie within the {names} window in seconds, but tubes are found when "
                              "it is taken in milliseconds; give seconds or --units ms")
         smallest, largest = analysis.size_range(images["T1"].shape[-2:], settings)
+        has_t2 = not np.isnan(images["T2"]).all()
+        has_m0 = images.get("M0") is not None and settings.m0_fraction > 0
+        windows = [f"T1 {settings.t1_limits[0]:g}-{settings.t1_limits[1]:g} s"] + \
+            ([f"T2 {settings.t2_limits[0]:g}-{settings.t2_limits[1]:g} s"] if has_t2 else []) + \
+            ([f"|M0| >= {settings.m0_fraction:g} x p99"] if has_m0 else [])
+        alone = "" if has_t2 or has_m0 else \
+            "; with T1 alone (no T2, no M0 beside it) the tubes are hard to tell from the background"
         raise InputError(
-            f"{args.maps}: no tubes found ({_passing_pixels(images, settings)} pixels pass T1 "
-            f"{settings.t1_limits[0]:g}-{settings.t1_limits[1]:g} s, T2 {settings.t2_limits[0]:g}-"
-            f"{settings.t2_limits[1]:g} s, |M0| >= {settings.m0_fraction:g} x p99; particles of "
-            f"{smallest:.0f}-{largest:.0f} px); adjust --t1-limits, "
-            "--t2-limits, --m0-fraction or --size-fractions, or give --roi")
+            f"{args.maps}: no tubes found ({_passing_pixels(images, settings)} pixels pass "
+            f"{', '.join(windows)}; particles of {smallest:.0f}-{largest:.0f} px{alone}); adjust "
+            "the limits (--t1-limits, --t2-limits, --m0-fraction, --size-fractions) or give --roi")
     return labels
 
 
@@ -472,6 +488,9 @@ def stale_report_files(report: Path, names: tuple[str, ...]) -> list[Path]:
 
 
 def run(args) -> int:
+    if args.interior and not args.roi:  # it would fall back to the segmentation unseen
+        raise InputError("--interior takes the /interior ROIs of the --roi truth file; give "
+                         "--roi TRUTH.h5 with it")
     settings = settings_from_args(args)
     references = read_reference(args.reference) if args.reference else None
     images = read_any_maps(args.maps, args.units)

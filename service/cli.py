@@ -166,6 +166,8 @@ def check_repeated_options(parser: argparse.ArgumentParser, argv) -> None:
         if argument == "--":
             break
         name = argument.split("=", 1)[0]
+        if name not in actions and not name.startswith("--") and name[:2] in actions:
+            name = name[:2]  # a short option with its value attached: -oout.h5
         action = actions.get(name)
         if action is None or isinstance(action, REPEATABLE) or not argument.startswith("-"):
             continue
@@ -176,18 +178,38 @@ def check_repeated_options(parser: argparse.ArgumentParser, argv) -> None:
         seen[action.dest] = name
 
 
+FOREIGN_HINTS = {
+    **dict.fromkeys(("--tr", "--te", "--ti", "--fa", "--rf-duration", "--bwtp", "--rf-window"),
+                    "protocol values go in a --protocol FILE.toml (tr_s, te_s, flip_angle_deg, "
+                    "rf_duration_s, bwtp, …)"),
+    **dict.fromkeys(("--ranks", "--np", "--mpi"), "several ranks: mpiexec -n N blochmap …"),
+}
+"""Options of other commands or tools a user may try where they do not apply, and where that
+setting lives instead (shown only when the sub-command has no such option)."""
+
+
 def unknown_arguments(parser: argparse.ArgumentParser, unknown) -> str:
-    """The usage error for arguments a sub-command does not know, with the nearest option
-    for a misspelt one (``--step``: did you mean --steps?)."""
+    """The usage error for arguments a sub-command does not know, with a hint per option:
+    the option it abbreviates (--step: --steps; not taken, to be spelt in full), a close
+    spelling, where a setting of another command lives (:data:`FOREIGN_HINTS`), or that an
+    option after ``--`` is an argument."""
     options = [name for name in parser._option_string_actions if name.startswith("--")]
     hints = []
     for argument in unknown:
         name = argument.split("=", 1)[0]
-        if name.startswith("--"):  # what it abbreviates (not taken: say it in full), or close
-            close = [option for option in options if option.startswith(name)] or \
-                difflib.get_close_matches(name, options, n=1, cutoff=0.6)
-            if close:
-                hints.append(f"{name}: did you mean {' or '.join(close[:3])}?")
+        if not name.startswith("--") or name == "--":
+            continue
+        if name in parser._option_string_actions:
+            hints.append(f"{name} comes after '--', which ends the options")
+            continue
+        if name in FOREIGN_HINTS:
+            hints.append(f"{name}: {FOREIGN_HINTS[name]}")
+            continue
+        close = [option for option in options if option.startswith(name)] if len(name) >= 5 \
+            else []
+        close = close or difflib.get_close_matches(name, options, n=1, cutoff=0.75)
+        if close:
+            hints.append(f"{name}: did you mean {' or '.join(close[:3])}?")
     return f"unrecognized arguments: {' '.join(unknown)}" + (f" ({'; '.join(hints)})" if hints else "")
 
 

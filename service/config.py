@@ -187,8 +187,13 @@ def _number(value) -> bool:
 FIELDS = {f.name for f in dataclasses.fields(ReconConfig)}
 
 
-def load_config(path: str | None, overrides: dict | None = None) -> ReconConfig:
-    """Config from a TOML file (table ``[reconstruct]`` or top level) plus overrides."""
+def load_config(path: str | None, overrides: dict | None = None,
+                command_line: bool = False) -> ReconConfig:
+    """Config from a TOML file (table ``[reconstruct]`` or top level) plus overrides;
+    ``command_line``: the overrides are reconstruct's options as typed, so a bad one is named
+    as its option (``--steps must be …``), a bad value of the file by the file (the watch
+    service merges its config, command line and sidecars into the overrides and names them
+    itself)."""
     values = {}
     if path:
         document = read_toml(path, "config file")
@@ -211,12 +216,14 @@ def load_config(path: str | None, overrides: dict | None = None) -> ReconConfig:
     try:
         return ReconConfig(**values)
     except InputError as error:
-        raise InputError(_named_source(str(error), given, path)) from None
+        raise InputError(_named_source(str(error), given if command_line else {},
+                                       path)) from None
 
 
 def _named_source(message: str, given: dict, path: str | None) -> str:
     """A config value's message ("config: steps must be …") naming where the value came from:
-    the command line's option (``--steps must be …``) or the config file (``c.toml: steps …``)."""
+    the command line's option (``--steps must be …``; ``given``: the options typed) or the
+    config file (``c.toml: steps …``); else as it was."""
     if not message.startswith("config: "):
         return message
     text = message[len("config: "):]

@@ -30,6 +30,7 @@ import csv
 import io as text_io
 import math
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -276,8 +277,9 @@ def _one_sequence_file(args) -> None:
     option = getattr(args, "seq_file_option", None)
     if option is None:
         return
-    if args.seq_file is not None and args.seq_file != option:
-        raise InputError(f"give the sequence file once: {args.seq_file} and --seq-file {option}")
+    if args.seq_file is not None and Path(args.seq_file).resolve() != Path(option).resolve():
+        raise InputError(f"two sequence files: {args.seq_file} and --seq-file {option}; give "
+                         "one")
     args.seq_file, args.seq_file_option = option, None
 
 

@@ -187,7 +187,7 @@ def run(args) -> int:
                          f"written), not a directory: e.g. -o "
                          f"{Path(args.output) / 'phantom'}")
     written_suffix = next((suffix for suffix in (".ismrmrd.h5", ".raw.h5", ".truth.h5", ".h5")
-                           if args.output.endswith(suffix)), None)
+                           if args.output.lower().endswith(suffix)), None)
     if written_suffix:  # -o p.ismrmrd.h5 wrote p.ismrmrd.h5.ismrmrd.h5 and p.ismrmrd.h5.truth.h5
         base = args.output[: -len(written_suffix)]
         raise InputError(f"{args.output}: -o is a base name, the suffixes are added "
@@ -198,7 +198,8 @@ def run(args) -> int:
     io.files.check_outputs({f"-o ({Path(path).name})": path for path in outputs})
     spec = spec_from_args(args)
     start = time.perf_counter()
-    print(f"phantom: {spec.n_tubes} tubes, {spec.image_size}×{spec.image_size} px, {spec.n_coils} coils, "
+    coils = f"{spec.n_coils} coil{'' if spec.n_coils == 1 else 's'}"
+    print(f"phantom: {spec.n_tubes} tubes, {spec.image_size}×{spec.image_size} px, {coils}, "
           f"{spec.sequence.sequence_type} ({args.signals} signals), {spec.trajectory}, "
           f"{spec.sequence.repetitions} TRs × {_spokes(spec)}, "
           f"noise {spec.noise:g} × RMS", file=sys.stderr)

@@ -107,7 +107,8 @@ def add_model_arguments(parser: argparse.ArgumentParser,
 
 def config_from_args(args):
     """The validated config: file, then command-line overrides."""
-    return load_config(args.config, {name: getattr(args, name, None) for name in OVERRIDES})
+    return load_config(args.config, {name: getattr(args, name, None) for name in OVERRIDES},
+                       command_line=True)
 
 
 def config_path(config_file: str | None, value: str | None) -> str | None:

@@ -151,7 +151,7 @@ def read_truth_references(path: str | os.PathLike) -> list[tuple[int, float, flo
         if missing:
             raise InputError(f"{path}: an HDF5 reference must be a truth with /T1, /T2 and "
                              f"/label; it has no /{', /'.join(missing)}")
-        t1, t2 = (files.dataset(file, name, "biuf", "real numbers") for name in ("T1", "T2"))
+        t1, t2 = (_seconds(file, name) for name in ("T1", "T2"))  # a units attribute honoured
         label = files.dataset(file, "label", "biu", "integers")
     if not t1.shape == t2.shape == label.shape:
         raise InputError(f"{path}: /T1, /T2 and /label differ in shape "

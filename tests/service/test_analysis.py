@@ -16,8 +16,6 @@ from blochmap.service.phantom import THESIS_T1, THESIS_T2
 
 from helpers.scanner_files import SHARED, needs_shared
 
-SHARED = Path(os.environ.get("BLOCHMAP_SHARED_DATA",
-                             Path(__file__).resolve().parents[3] / "shared" / "data"))
 TRUTH = SHARED / "tubes24-singleshot.truth.h5"
 CONTRACT = ["label", "pixels", "T1_mean", "T1_std", "T2_mean", "T2_std"]
 WITH_REFERENCE = CONTRACT + ["T1_ref", "T2_ref", "T1_rel_error", "T2_rel_error"]
@@ -613,7 +611,7 @@ def test_status_takes_an_inbox_whose_state_folder_was_removed(tmp_path, capsys):
 def test_a_truth_file_serves_as_reference_and_its_interior_as_rois(tmp_path, capsys):
     """The truths hold every tube's T1/T2 and the interior ROIs the documented accuracy figures
     use; --reference took only a hand-made CSV ('not UTF-8 text' for the truth)."""
-    truth = SHARED / "tubes24-singleshot.truth.h5"
+    truth = TRUTH
     t = io.read_truth(truth)
     references = read_reference(str(truth))
     assert [r.label for r in references] == sorted(set(t.label[t.label > 0].tolist()))
@@ -657,3 +655,39 @@ def test_a_directory_given_to_analyze_names_the_t1_map_in_it(tmp_path, capsys):
     line = capsys.readouterr().err.strip()
     assert line == (f"blochmap: error: {folder}: is a directory; give the maps file or the T1 "
                     f"map in it ({folder / 'T1.nii.gz'})")
+
+
+def test_a_truth_reference_honours_units_and_is_checked_for_milliseconds(tmp_path):
+    import h5py
+
+    label = np.zeros((8, 8), int)
+    label[2:5, 2:5] = 1
+    for unit, t1, expected in (("ms", 800.0, 0.8), ("", 800.0, None)):
+        path = tmp_path / f"truth{unit}.h5"
+        with h5py.File(path, "w") as file:
+            file["T1"], file["T2"], file["label"] = np.where(label, t1, 0.0), np.where(label, 80.0, 0.0), label
+            if unit:
+                file["T1"].attrs["units"] = file["T2"].attrs["units"] = unit
+        if expected is None:  # no unit: seconds, and 800 s is refused as milliseconds
+            with pytest.raises(InputError, match="looks like milliseconds"):
+                read_reference(str(path))
+        else:
+            reference, = read_reference(str(path))
+            assert reference.t1 == pytest.approx(expected) and reference.t2 == pytest.approx(0.08)
+
+
+def test_interior_needs_a_truth_roi_and_an_empty_interior_is_named(tmp_path, capsys):
+    """--interior without --roi fell back to the segmentation unseen."""
+    import h5py
+
+    maps, label = synthetic_maps()
+    plain = tmp_path / "maps.h5"
+    _write_plain(plain, T1=(maps["T1"], None), T2=(maps["T2"], None))
+    assert main(["analyze", str(plain), "--interior", "-o", str(tmp_path / "r")]) == 2
+    assert "--interior takes the /interior ROIs of the --roi truth file" in capsys.readouterr().err
+    truth = tmp_path / "truth.h5"
+    with h5py.File(truth, "w") as file:
+        file["label"], file["interior"] = label, np.zeros_like(label)
+    assert main(["analyze", str(plain), "--roi", str(truth), "--interior",
+                 "-o", str(tmp_path / "r")]) == 2
+    assert "/interior is empty" in capsys.readouterr().err

@@ -421,3 +421,18 @@ def test_phantom_refuses_a_base_name_that_carries_the_suffix(tmp_path):
     refused(blochmap("phantom", "-o", tmp_path / "p.ismrmrd.h5"),
             "-o is a base name, the suffixes are added", f"e.g. -o {tmp_path / 'p'}")
     assert not list(tmp_path.iterdir())
+
+
+def test_usage_hints_point_where_the_setting_lives(capsys):
+    """A review of the hints: --tr suggested --traj, an option after '--' 'did you mean' itself,
+    and -oa.h5 -o b.h5 (value attached) escaped the given-once check."""
+    from blochmap.service.cli import main
+
+    for arguments, words in ((["raw.h5", "-o", "a.h5", "--tr", "0.004"], "--tr: protocol values go in a --protocol FILE.toml"),
+                             (["raw.h5", "-o", "a.h5", "--ranks", "2"], "--ranks: several ranks: mpiexec -n N"),
+                             (["-o", "a.h5", "--", "raw.h5", "--steps", "1"], "--steps comes after '--', which ends the options"),
+                             (["raw.h5", "-oa.h5", "-o", "b.h5"], "-o is given twice")):
+        with pytest.raises(SystemExit):
+            main(["reconstruct", *arguments])
+        line = capsys.readouterr().err.strip()
+        assert words in line, line

@@ -177,11 +177,14 @@ def test_a_bad_value_from_the_command_line_names_the_option(tmp_path):
     path = _write(tmp_path, '[reconstruct]\nsmoothing = 0.2\n')
     for config_file in (None, path):
         with pytest.raises(InputError) as error:
-            load_config(config_file, {"steps": 0, "cg_tolerance": None})
+            load_config(config_file, {"steps": 0, "cg_tolerance": None}, command_line=True)
         assert str(error.value).startswith("--steps must be a whole number >= 1, got 0")
     with pytest.raises(InputError) as error:
-        load_config(None, {"cg_tolerance": 2.0})
+        load_config(None, {"cg_tolerance": 2.0}, command_line=True)
     assert str(error.value).startswith("--cg-tolerance must lie in (0, 1)")
+    with pytest.raises(InputError) as error:  # the watch service's merged values: as before
+        load_config(None, {"kspace_taper": 2.0})
+    assert str(error.value).startswith("config: kspace_taper must be in [0, 1]")
 
 
 def test_overrides_win_and_none_overrides_are_ignored(tmp_path):

@@ -200,7 +200,10 @@ def test_crb_takes_its_options_as_simulate_and_reconstruct_spell_them(sequence_f
     capsys.readouterr()
     assert main(["crb", str(sequence_file), "--seq-file", str(tmp_path / "other.toml"),
                  *TUBES]) == 2
-    assert "give the sequence file once" in capsys.readouterr().err
+    assert "two sequence files" in capsys.readouterr().err
+    same = ["--t1", "1.0", "--t2", "0.1"]  # one file, spelt two ways
+    assert main(["crb", str(sequence_file), "--seq-file",
+                 str(sequence_file.parent / "." / sequence_file.name), *same]) == 0
     assert main(["crb", *BUILT_IN[:4], "20", "--t1", "0.5:1.5:0", "--t2", "0.1"]) == 2
     assert "N (the number of values) must be at least 1" in capsys.readouterr().err
 
