@@ -49,7 +49,7 @@ from blochmap.service import analysis, atomic, io
 from blochmap.service.io import files
 from blochmap.service.errors import InputError
 from blochmap.service.io.foreign_maps import (SECONDS_LIMITS, check_seconds, read_any_maps,
-                                              read_hdf5_labels, read_truth_references)
+                                              read_hdf5_labels)
 
 
 
@@ -162,10 +162,9 @@ def read_reference(path: str) -> list[analysis.Reference]:
     """References from a CSV with a header and columns label, T1, T2 [s] (any order/case; a
     unit ``[s]`` or ``[ms]`` after T1/T2 is honoured), separated by commas, semicolons or tabs
     (the header line decides; with semicolons or tabs a decimal comma is accepted); or from a
-    phantom's truth HDF5 file (each tube's T1 and T2, ``read_truth_references``)."""
+    phantom's truth HDF5 file (each tube's T1 and T2, :func:`_truth_references`)."""
     if Path(path).is_file() and files.is_hdf5(path):
-        return _seconds_checked(path, [analysis.Reference(label, t1, t2)
-                                       for label, t1, t2 in read_truth_references(path)])
+        return _seconds_checked(path, _truth_references(path))
     lines = [line for line in _reference_text(path).splitlines()
              if line.strip() and not line.lstrip().startswith("#")]
     if not lines:
@@ -193,6 +192,23 @@ def read_reference(path: str) -> list[analysis.Reference]:
         raise InputError(f"{path}: label {repeated[0]} is given in more than one row; each "
                          "reference tube needs its own label")
     return _seconds_checked(path, references)
+
+
+def _truth_references(path: str) -> list[analysis.Reference]:
+    """Each tube's reference from a truth file, read as analyze reads maps (``read_any_maps``:
+    /T1, /T2 with their ``units``, /label): the median of T1 and T2 over its label's pixels
+    (one value each in a phantom of uniform tubes)."""
+    truth = read_any_maps(path, "s")  # the references' own millisecond check follows
+    label = truth["label"]
+    if label is None:
+        raise InputError(f"{path}: an HDF5 reference must be a truth with /T1, /T2 and /label; "
+                         "it has no /label")
+    tubes = [int(number) for number in np.unique(label) if number > 0]
+    if not tubes:
+        raise InputError(f"{path}: /label has no tube (no positive label)")
+    return [analysis.Reference(number, float(np.median(truth["T1"][label == number])),
+                               float(np.median(truth["T2"][label == number])))
+            for number in tubes]
 
 
 def _seconds_checked(path: str, references: list) -> list:

@@ -142,27 +142,6 @@ def read_hdf5_labels(path: str | os.PathLike, interior: bool = False) -> np.ndar
                      f"{path}: has no /label dataset with ROIs")
 
 
-def read_truth_references(path: str | os.PathLike) -> list[tuple[int, float, float]]:
-    """(label, T1, T2 [s]) of every tube of a truth file (``/T1``, ``/T2``, ``/label``: a
-    phantom's or the shared data's): the median of the truth's T1 and T2 over the tube's
-    pixels (one value each in a phantom of uniform tubes)."""
-    with files.open_hdf5(path) as file:
-        missing = [name for name in ("T1", "T2", "label") if name not in file]
-        if missing:
-            raise InputError(f"{path}: an HDF5 reference must be a truth with /T1, /T2 and "
-                             f"/label; it has no /{', /'.join(missing)}")
-        t1, t2 = (_seconds(file, name) for name in ("T1", "T2"))  # a units attribute honoured
-        label = files.dataset(file, "label", "biu", "integers")
-    if not t1.shape == t2.shape == label.shape:
-        raise InputError(f"{path}: /T1, /T2 and /label differ in shape "
-                         f"({t1.shape}, {t2.shape}, {label.shape})")
-    tubes = [int(number) for number in np.unique(label) if number > 0]
-    if not tubes:
-        raise InputError(f"{path}: /label has no tube (no positive label)")
-    return [(number, float(np.median(t1[label == number])), float(np.median(t2[label == number])))
-            for number in tubes]
-
-
 # --- maps beside each other (NIfTI, BART) --------------------------------------------------------
 
 
