@@ -41,7 +41,8 @@ from blochmap.service.simulate_command import (COMPLEX_BYTES, SENSITIVITY_BYTES,
                                                builtin_workload, check_memory,
                                                check_profile_args, check_sequence_args,
                                                out_of_memory, profile_from_args,
-                                               sequence_arguments, sequence_from_args)
+                                               sequence_arguments, sequence_from_args,
+                                               value_range)
 from blochmap.solver import crb
 from blochmap.solver.bloch_model import binning_matrix
 from blochmap.solver.parameters import Tissue
@@ -87,14 +88,12 @@ def times_list(text: str, option: str) -> np.ndarray:
     """'0.8,1.1' → [0.8, 1.1] [s], or 'min:max:N' → N values, endpoints included (as
     simulate's); InputError unless every value is a positive number."""
     try:
-        if text.count(":") == 2:
-            low, high, count = text.split(":")
-            if int(count) < 1:
-                raise InputError(f"{option} {text!r}: N (the number of values) must be at "
-                                 f"least 1, got {int(count)}")
-            values = np.linspace(float(low), float(high), int(count))
+        if ":" in text:  # simulate's form, read by simulate's parser
+            values = value_range(text).values()
         else:
             values = np.array([float(part) for part in text.split(",")])
+    except argparse.ArgumentTypeError as error:
+        raise InputError(f"{option} {error}") from None
     except ValueError:
         raise InputError(f"{option} takes comma-separated seconds, e.g. 0.8,1.1, or "
                          f"min:max:N, got {text!r}") from None
