@@ -30,7 +30,7 @@ from blochmap.solver.fourier import WeightedNUFFT, convolution_grid
 from blochmap.solver.moba import BOUNDS, DEFAULT_INITIAL, MapLayout, MobaProblem, RegularizationSettings
 from blochmap.solver.optimize import IrgnmSettings, irgnm
 from blochmap.solver.parameters import Param
-from blochmap.solver.protocols import ENCODED_RATES, encoded_rates
+from blochmap.solver.protocols import ENCODED_RATES, LONGEST_BSSFP_TR, encoded_rates
 from blochmap.solver.sequence import RFPulse
 from blochmap.solver.slice_profile import SliceProfile
 from blochmap.solver.subspace import box_shape, support_box
@@ -120,8 +120,6 @@ def fixed_parameters_note(protocol, config: ReconConfig) -> str | None:
             f"does not encode T2); estimating {', '.join(estimated)}")
 
 
-PLAUSIBLE_TR = {"IR-bSSFP": 0.05, "bSSFP": 0.05}
-"""Longest TR [s] taken without a warning, per sequence type (balanced SSFP needs TRs of a few ms)."""
 PLAUSIBLE_FLIP_ANGLE = 1.0
 """Smallest nominal flip angle [deg] taken without a warning (radians given as degrees)."""
 
@@ -133,8 +131,7 @@ def plausibility_warnings(protocol) -> list:
     if protocol.sequence is not None:  # a sequence file: its own times and angles
         return []
     warnings = []
-    longest = PLAUSIBLE_TR.get(protocol.sequence_type)
-    if longest is not None and protocol.tr > longest:
+    if "bSSFP" in protocol.sequence_type and protocol.tr > LONGEST_BSSFP_TR:  # IR-bSSFP, bSSFP
         warnings.append(f"warning: TR {protocol.tr:g} s is long for {protocol.sequence_type} "
                         f"(TRs of a few ms); tr_s and te_s are in seconds, not milliseconds")
     if protocol.sequence_type == "IR-FLASH" and protocol.ti == 0:

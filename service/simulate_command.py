@@ -228,13 +228,9 @@ def check_sequence_args(args) -> None:
             raise InputError(f"{option} must be {what}, got {value}")
     if not (math.isfinite(args.rf_window) and 0 <= args.rf_window < 1):
         raise InputError(f"--rf-window must lie in [0, 1), got {args.rf_window}")
-    if "bssfp" in args.seq and args.tr > LONGEST_BSSFP_TR:  # valid, but likely milliseconds
+    if "bssfp" in args.seq and args.tr > protocols.LONGEST_BSSFP_TR:  # likely milliseconds
         print(f"blochmap: warning: --tr {args.tr:g} s is long for {args.seq} (TRs of a few ms); "
               "--tr and --te are in seconds, not milliseconds", file=sys.stderr)
-
-
-LONGEST_BSSFP_TR = 0.05
-"""Longest balanced-SSFP TR [s] taken without a warning (as reconstruct's protocol check)."""
 
 
 def check_profile_args(args) -> None:

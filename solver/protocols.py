@@ -246,6 +246,10 @@ def multi_echo_spin_echo(echo_spacing, n_echoes, excitation=PulseShape("hard", 0
                                                           echoes=n_echoes))
 
 
+LONGEST_BSSFP_TR = 0.05
+"""Longest balanced-SSFP TR [s] the commands take without a warning (valid, but TRs are a few
+ms: a longer one is likely milliseconds given as seconds; reconstruct, simulate, crb)."""
+
 MAX_COUNT = 10 ** 6
 """Most repetitions (or echoes) of one sequence: 75 min of 4.5-ms TRs; the blocks of a
 sequence are Python objects, so far more would fill the memory before any check of it."""
