@@ -35,7 +35,7 @@ from blochmap.service.io.raw import (HAMMING_WINDOW, MAX_FOV_M, MAX_IMAGE_SIZE, 
                             RECEIVER_PHASES, Protocol, ProtocolTable, RawData, SliceGeometry,
                             read_protocol, read_sequence_file, read_toml)
 from blochmap.service.io.reference import Truth, read_b1_map, read_numpy, read_truth
-from blochmap.service.io.simulation import (SENSITIVITY_UNITS, SIGNAL_UNITS, read_simulation, simulation_writer,
+from blochmap.service.io.simulation import (SENSITIVITY_UNITS, SIGNAL_UNITS, SIMULATION_FORMAT, read_simulation, simulation_writer,
                                           write_simulation)
 
 __all__ = [
@@ -74,13 +74,14 @@ def read_raw(path: str | os.PathLike,
     with files.open_hdf5(path) as file:
         is_ismrmrd = "dataset" in file
         found = files.format_of(file)
+        truth = all(name in file for name in ("T1", "T2", "label"))  # a phantom's truth
     if is_ismrmrd:
         from blochmap.service.io.ismrmrd import read_ismrmrd
 
         return read_ismrmrd(path, given)
     if found == NATIVE_FORMAT:
         return read_native(path, given)
-    what = _TRUTH if _looks_like_truth(path) else _NOT_RAW.get(found)
+    what = _TRUTH if truth else _NOT_RAW.get(found)
     if what:
         raise InputError(f"{path}: is {what}, not raw k-space; give the raw data (ISMRMRD, "
                          f"{NATIVE_FORMAT} or BART)")
@@ -90,14 +91,8 @@ def read_raw(path: str | os.PathLike,
 
 #: blochmap's own output files, which users give as input by mistake
 _NOT_RAW = {MAPS_FORMAT: "a blochmap maps file (the output of reconstruct or fit)",
-            "blochmap-simulation": "a blochmap simulation (the output of simulate)"}
+            SIMULATION_FORMAT: "a blochmap simulation (the output of simulate)"}
 _TRUTH = "a phantom's truth (T1, T2, M0 and the tube labels)"
-
-
-def _looks_like_truth(path) -> bool:
-    """A phantom truth (blochmap phantom's, or the shared data's): /T1, /T2 and /label."""
-    with files.open_hdf5(path) as file:
-        return all(name in file for name in ("T1", "T2", "label"))
 
 
 def __getattr__(name: str):

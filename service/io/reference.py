@@ -32,12 +32,13 @@ def read_numpy(path: str | os.PathLike, expected: str = "a .npy or .npz numpy fi
 #: the first bytes of files a user may give instead of a numpy one, and what they are
 _PICKLED = "it holds pickled Python objects, which are not read"
 _SIGNATURES = ((b"\x93NUMPY", _PICKLED), (b"PK", _PICKLED), (b"\x80", _PICKLED),  # .npy, .npz
-               (b"\x89HDF\r\n\x1a\n", "it is an HDF5 file"),
                (b"\x1f\x8b", "it is gzip-compressed, e.g. NIfTI"))
 
 
 def _what_it_is(path) -> str:
     """Why numpy took ``path`` for a pickle: any file that is neither .npy nor .npz."""
+    if files.is_hdf5(path):
+        return "it is an HDF5 file"
     with open(path, "rb") as file:
         head = file.read(8)
     return next((what for signature, what in _SIGNATURES if head.startswith(signature)),
