@@ -443,7 +443,7 @@ def find_tubes(args, images: dict, settings) -> np.ndarray:
                              "it is taken in milliseconds; give seconds or --units ms")
         smallest, largest = analysis.size_range(images["T1"].shape[-2:], settings)
         has_t2 = not np.isnan(images["T2"]).all()
-        has_m0 = images.get("M0") is not None and settings.m0_fraction > 0
+        has_m0 = images["M0"] is not None and settings.m0_fraction > 0
         windows = [f"T1 {settings.t1_limits[0]:g}-{settings.t1_limits[1]:g} s"] + \
             ([f"T2 {settings.t2_limits[0]:g}-{settings.t2_limits[1]:g} s"] if has_t2 else []) + \
             ([f"|M0| >= {settings.m0_fraction:g} x p99"] if has_m0 else [])
@@ -555,8 +555,7 @@ def _log(rows: list[dict], with_reference: bool) -> None:
     for row in rows:
         where = f"slice {row[analysis.SLICE_COLUMN]}, " if analysis.SLICE_COLUMN in row else ""
         times = [f"{name} {row[name + '_mean']:.4g}({row[name + '_std']:.2g}) s"
-                 if math.isfinite(row[name + "_mean"]) or row["pixels"] == 0 else
-                 f"{name} NaN" for name in ("T1", "T2")]
+                 if math.isfinite(row[name + "_mean"]) else f"{name} NaN" for name in ("T1", "T2")]
         line = f"{where}tube {row['label']}: {row['pixels']} px, {', '.join(times)}"
         if with_reference:
             errors = [f"{100 * row[name + '_rel_error']:+.1f}%"
