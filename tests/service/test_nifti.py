@@ -194,3 +194,15 @@ def test_t1_maps_without_t2_beside_them_are_read_with_t2_nan(tmp_path):
     assert read["T2"].shape == maps["T1"].shape and np.isnan(read["T2"]).all()
     io.write_cfl(tmp_path / "lone_T1", maps["T1"].T)  # BART maps likewise
     assert np.isnan(read_any_maps(tmp_path / "lone_T1.cfl")["T2"]).all()
+
+
+def test_a_t1_map_alone_written_by_nibabel_is_read_in_our_orientation(tmp_path):
+    """Another tool's NIfTI (nibabel, x the first axis, no T2 beside it): T1 on map[iy, ix]."""
+    from blochmap.service.io.foreign_maps import read_any_maps
+
+    t1 = np.arange(NY * NX, dtype=np.float32).reshape(NY, NX) / (NY * NX) + 0.5
+    nibabel.save(nibabel.Nifti1Image(t1.T[:, :, None], np.diag([2.0, 2.0, 5.0, 1.0])),
+                 tmp_path / "T1.nii.gz")
+    read = read_any_maps(tmp_path / "T1.nii.gz")
+    np.testing.assert_array_equal(read["T1"], t1)
+    assert np.isnan(read["T2"]).all() and read["M0"] is None
