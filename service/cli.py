@@ -223,6 +223,25 @@ def _chosen_command(argv) -> str | None:
     return None
 
 
+TOP_LEVEL_OPTIONS = ("-h", "--help", "--version")
+
+
+def stray_options(parser: argparse.ArgumentParser, argv, command: str | None) -> None:
+    """A usage error for options before the sub-command that ``blochmap`` itself does not
+    take (``blochmap --steps 3 reconstruct …`` was reported as reconstruct's, ``blochmap
+    --foo`` as a missing COMMAND), saying that a command's options come after it."""
+    named = command or next((argument for argument in argv if argument in COMMANDS), None)
+    leading = argv[: argv.index(named)] if named else argv
+    if named is None and any(not argument.startswith("-") for argument in leading):
+        return  # an unknown command: argparse names it and the choices
+    stray = [argument for argument in leading
+             if argument.startswith("-") and argument.split("=", 1)[0] not in TOP_LEVEL_OPTIONS]
+    if stray:
+        where = f"blochmap {named} {stray[0]} …" if named else "blochmap COMMAND OPTIONS …"
+        parser.error(f"unrecognized arguments: {' '.join(stray)} (a command's options come "
+                     f"after the command: {where})")
+
+
 def whole_lines(stream) -> None:
     """Make ``stream`` (standard error) write each line in one system call: under
     ``PYTHONUNBUFFERED`` Python writes through, and ``print`` writes a line's text and its
@@ -247,6 +266,7 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     command = _chosen_command(argv)
     parser = build_parser(command or "")
+    stray_options(parser, argv, command)
     args, unknown = parser.parse_known_args(argv)
     if command:
         chosen = parser._subparsers._group_actions[0].choices[command]

@@ -62,7 +62,8 @@ class ValueRange:
 
 
 def value_range(text: str) -> ValueRange:
-    """'1.0' → one value; 'min:max:N' → N values from min to max, endpoints included."""
+    """'1.0' → one value; 'min:max:N' → N values from min to max, endpoints included (a
+    descending grid when min > max, as the help says)."""
     parts = text.split(":")
     try:
         if len(parts) == 1:
@@ -81,7 +82,9 @@ def value_range(text: str) -> ValueRange:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``blochmap simulate``."""
     add_sequence_arguments(parser, seq_file_option=True)
-    tissue = parser.add_argument_group("tissue (one value or min:max:N)")
+    tissue = parser.add_argument_group(
+        "tissue (one value or min:max:N: N values, both ends included; min > max runs the grid "
+        "downwards)")
     tissue.add_argument("--t1", type=value_range, default=ValueRange(1.0, 1.0),
                         help="T1 [s] (default 1.0)")
     tissue.add_argument("--t2", type=value_range, default=ValueRange(0.1, 0.1),

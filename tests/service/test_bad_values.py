@@ -436,3 +436,24 @@ def test_usage_hints_point_where_the_setting_lives(capsys):
             main(["reconstruct", *arguments])
         line = capsys.readouterr().err.strip()
         assert words in line, line
+
+
+def test_an_option_before_the_command_is_named_as_such(capsys):
+    """``blochmap --steps 3 reconstruct …`` was reported as reconstruct's unknown option and
+    ``blochmap --foo`` as a missing COMMAND."""
+    from blochmap.service.cli import main
+
+    for arguments, words in ((["--foo", "reconstruct", "raw.h5", "-o", "a.h5"],
+                              "unrecognized arguments: --foo (a command's options come after "
+                              "the command: blochmap reconstruct --foo …)"),
+                             (["--steps", "3", "reconstruct", "raw.h5"],
+                              "unrecognized arguments: --steps (a command's options come after "
+                              "the command: blochmap reconstruct --steps …)"),
+                             (["--foo"], "unrecognized arguments: --foo"),
+                             (["fit-maps", "--x"], "invalid choice: 'fit-maps'")):
+        with pytest.raises(SystemExit) as stop:
+            main(arguments)
+        assert stop.value.code == 2
+        line = capsys.readouterr().err.strip()
+        assert line.startswith("blochmap: error: ") and words in line, line
+        assert "\n" not in line and "see 'blochmap --help'" in line
