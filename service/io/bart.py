@@ -107,9 +107,62 @@ def _bart_kept(array: np.ndarray, kept: tuple[int, ...]) -> np.ndarray:
     return array[tuple(slice(None) if dim in kept else 0 for dim in range(array.ndim))]
 
 
-def _bart_acquisitions(kspace: np.ndarray, trajectory: np.ndarray, source: str) -> dict[str, Any]:
+SPOKE_DIMENSIONS = ("auto", "trs", "inversions")
+"""What BART's dimension 2 (PHS1) of radial k-space counts: ``trs``, consecutive TRs of one
+inversion (BART's binned single shot, TR = frame·spokes + spoke); ``inversions``, inversion
+experiments sampled in the same TRs (TR = frame); ``auto`` tells them apart from the data
+(:func:`spoke_dimension_evidence`)."""
+CONSECUTIVE_BELOW, INVERSIONS_ABOVE = 2.0, 3.0
+"""Bounds of the evidence ratio (:func:`spoke_dimension_evidence`): consecutive TRs give ≈ 1
+(0.97 on a binned single shot), inversion experiments ≫ 1 (10–12 on BART's aligned
+multi-inversion data of bench/bart_data.py); between them the data do not tell."""
+
+
+def spoke_dimension_evidence(samples: np.ndarray, points: np.ndarray) -> float:
+    """How much more the k-space centre changes from the last spoke of a frame to the first of
+    the next than from spoke to spoke within a frame (mean |steps|, coil-combined magnitude of
+    the two samples nearest k = 0; ``samples`` (time, spokes, coils, samples), ``points``
+    (time, spokes, samples, 2)).  The centre does not depend on a spoke's angle, so spokes of
+    one TR in several inversion experiments agree up to noise and the steps between frames
+    carry the recovery: ≫ 1; consecutive TRs change as much within a frame as across: ≈ 1.
+    NaN when the centre does not change at all."""
+    nearest = np.argsort(np.linalg.norm(points, axis=-1), axis=-1)[..., :2]
+    centre = np.take_along_axis(samples, nearest[:, :, None, :], axis=-1).mean(axis=-1)
+    level = np.linalg.norm(centre, axis=-1)  # (time, spokes)
+    within = float(np.abs(np.diff(level, axis=1)).mean())
+    across = float(np.abs(level[1:, 0] - level[:-1, -1]).mean())
+    return across / within if within > 0 else (np.inf if across > 0 else np.nan)
+
+
+def _spoke_dimension(choice: str, samples: np.ndarray, points: np.ndarray,
+                     where: str) -> tuple[str, tuple[str, ...]]:
+    """(``trs`` or ``inversions``, the notes for the log) for BART data of more than one spoke
+    per frame, by ``choice`` (:data:`SPOKE_DIMENSIONS`)."""
+    n_time, n_spokes = samples.shape[:2]
+    if choice != "auto":
+        return choice, ()
+    if n_time == 1:
+        return "trs", (f"{n_spokes} spokes in BART dimension 2 and one frame: read as "
+                       f"consecutive TRs of one inversion",)
+    ratio = spoke_dimension_evidence(samples, points)
+    said = "the k-space centre does not change" if np.isnan(ratio) else \
+        f"the k-space centre changes {ratio:.3g}× as much between frames as within them"
+    if ratio > INVERSIONS_ABOVE:
+        return "inversions", (f"BART dimension 2 ({n_spokes} spokes) read as inversion "
+                              f"experiments sampled in the same {n_time} TRs ({said}); "
+                              f"spoke_dimension = \"trs\" in {where} if they are consecutive TRs",)
+    doubt = "" if ratio < CONSECUTIVE_BELOW else "the data do not tell clearly: "  # NaN too
+    return "trs", (f"BART dimension 2 ({n_spokes} spokes) read as consecutive TRs of one "
+                   f"inversion, {n_spokes * n_time} TRs ({doubt}{said}); spoke_dimension = "
+                   f"\"inversions\" in {where} if each spoke is an inversion experiment",)
+
+
+def _bart_acquisitions(kspace: np.ndarray, trajectory: np.ndarray, source: str,
+                       spoke_dimension: str = "auto", where: str = "the protocol"
+                       ) -> dict[str, Any]:
     """Acquisition arrays from BART radial k-space (1, samples, spokes, coils, …, time@10) and
-    trajectory (3, samples, spokes, …, time@10 or 1)."""
+    trajectory (3, samples, spokes, …, time@10 or 1); dimension 2 read as ``spoke_dimension``
+    (:data:`SPOKE_DIMENSIONS`)."""
     kspace, trajectory = _bart_padded(kspace, source, "k-space"), _bart_padded(trajectory, source, "trajectory")
     _bart_check_dims(kspace, (_BART_READ, _BART_SPOKE, _BART_COIL, _BART_TIME), source, "k-space")
     _bart_check_dims(trajectory, (0, _BART_READ, _BART_SPOKE, _BART_TIME), source, "trajectory")
@@ -127,11 +180,17 @@ def _bart_acquisitions(kspace: np.ndarray, trajectory: np.ndarray, source: str) 
     points = np.broadcast_to(_bart_kept(trajectory, (0, _BART_READ, _BART_SPOKE, _BART_TIME))[:2].real,
                              (2, n_samples, n_spokes, n_time)).transpose(3, 2, 1, 0)
     n_acquisitions = n_time * n_spokes
-    return {"kspace": samples.reshape(n_acquisitions, kspace.shape[_BART_COIL], n_samples),
-            "trajectory": points.reshape(n_acquisitions, n_samples, 2),
-            "repetition": np.repeat(np.arange(n_time), n_spokes),
+    arrays = {"kspace": samples.reshape(n_acquisitions, kspace.shape[_BART_COIL], n_samples),
+              "trajectory": points.reshape(n_acquisitions, n_samples, 2)}
+    order, notes = ("inversions", ()) if n_spokes == 1 else _spoke_dimension(
+        spoke_dimension, samples, points, where)
+    if order == "trs":  # acquisition a = t·n_spokes + j is TR a of the one inversion
+        zeros = np.zeros(n_acquisitions, int)
+        return {**arrays, "repetition": np.arange(n_acquisitions), "inversion": zeros,
+                "spoke": zeros, "notes": notes}
+    return {**arrays, "repetition": np.repeat(np.arange(n_time), n_spokes),
             "inversion": np.tile(np.arange(n_spokes), n_time),
-            "spoke": np.tile(np.arange(n_spokes), n_time)}
+            "spoke": np.tile(np.arange(n_spokes), n_time), "notes": notes}
 
 
 def read_bart_raw(kspace_base: str | os.PathLike, traj_base: str | os.PathLike,
@@ -140,8 +199,10 @@ def read_bart_raw(kspace_base: str | os.PathLike, traj_base: str | os.PathLike,
     """Read BART radial k-space and trajectory (.cfl/.hdr) with a protocol TOML file or dict
     (`given`, e.g. a ``seq_file``, overrides its protocol values).
 
-    Layout and mapping: docs/formats.md, "BART". Spoke j of time frame t is read as acquired
-    in TR t of inversion experiment j (one spoke per TR and inversion).
+    Layout and mapping: docs/formats.md, "BART". Spoke j of time frame t is read as TR
+    t·n_spokes + j of one inversion (BART's binned single shot) or as TR t of inversion
+    experiment j, as the table's ``spoke_dimension`` says or the data tell
+    (:data:`SPOKE_DIMENSIONS`).
     """
     table, where = _bart_table(protocol)
     return _bart_raw(kspace_base, traj_base, table, where, given)
@@ -156,9 +217,15 @@ def _bart_table(protocol: str | os.PathLike | Mapping[str, Any]) -> tuple[dict[s
 
 def _bart_raw(kspace_base: str | os.PathLike, traj_base: str | os.PathLike,
               table: Mapping[str, Any], where: str, given: ProtocolTable | None = None) -> RawData:
+    table = dict(table)
+    spoke_dimension = str(table.pop("spoke_dimension", "auto"))
+    if spoke_dimension.lower() not in SPOKE_DIMENSIONS:
+        raise InputError(f"{where}: spoke_dimension must be one of "
+                         f"{', '.join(map(repr, SPOKE_DIMENSIONS))}, got {spoke_dimension!r}")
     fields, geometry = _bart_protocol_fields(table, where, given)
     source = os.fspath(kspace_base)
-    arrays = _bart_acquisitions(read_cfl(kspace_base), read_cfl(traj_base), source)
+    arrays = _bart_acquisitions(read_cfl(kspace_base), read_cfl(traj_base), source,
+                                spoke_dimension.lower(), where)
     return assemble_raw(source, fields, **arrays, **geometry)
 
 

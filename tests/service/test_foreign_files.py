@@ -292,6 +292,36 @@ def test_bart_data_with_a_description_beside_it_need_no_options(tubes, tmp_path)
     assert io.read_maps(tmp_path / "m.h5")["T1"].shape == (24, 24)
 
 
+@needs_shared
+def test_bart_binned_single_shot_reads_as_the_single_shot_it_is(tubes, tmp_path):
+    """BART users bin a single shot for moba as spokes of consecutive TRs in dimension 2 and
+    frames in dimension 10; this layout was read as five inversion experiments of 80 TRs
+    (T1 −72…−81 % without a word).  Read now as the 400 TRs of the file it came from."""
+    from helpers.scanner_files import bart_arrays
+
+    kspace, trajectory = bart_arrays(tubes)
+    per_frame = 5
+
+    def binned(array):  # TR a = t·5 + j → spoke j (dim 2) of frame t (dim 10)
+        lead = array[:, :, 0, ..., :]  # (rows, samples, coils or 1 …, TRs)
+        frames = lead.reshape(*lead.shape[:-1], -1, per_frame)
+        return np.moveaxis(frames, -1, 2)
+
+    io.write_cfl(tmp_path / "k", binned(kspace))
+    io.write_cfl(tmp_path / "t", binned(trajectory))
+    assert io.read_cfl(tmp_path / "k").shape[2] == per_frame
+    (tmp_path / "k.toml").write_text(
+        'trajectory = "t"\ntr_s = 4.5e-3\nte_s = 2.25e-3\nflip_angle_deg = 45.0\n'
+        "rf_duration_s = 0.9e-3\nbwtp = 3.5\nimage_size = 24\nfov_m = 0.2\n")
+    raw = io.read_raw(tmp_path / "k")
+    np.testing.assert_array_equal(raw.kspace, tubes.kspace)
+    np.testing.assert_allclose(raw.trajectory, tubes.trajectory, atol=1e-6)
+    np.testing.assert_array_equal(raw.repetition, tubes.repetition)
+    assert not raw.inversion.any()
+    note, = raw.notes
+    assert "BART dimension 2 (5 spokes) read as consecutive TRs of one inversion, 400 TRs" in note
+
+
 def test_a_twice_oversampled_cartesian_readout_gives_the_samples_of_the_fov():
     """A scanner's 2× oversampled readout: L = 2·nx samples at k_x = (s − nx)/(2·FOV) of an
     image inside the FOV, summed directly as s(k) = Σ m(x) exp(−2πi k x) with pixel centres

@@ -303,17 +303,75 @@ def test_bart_raw_matches_ismrmrd(example, tmp_path):
     assert dictionary.protocol == example.protocol
 
 
-def test_bart_multi_spoke_frames_are_inversions(tmp_path):
+BART_TABLE = {"tr_s": 4.5e-3, "te_s": 2.25e-3, "flip_angle_deg": 45, "rf_duration_s": 0.9e-3,
+              "bwtp": 3.5, "image_size": 8, "fov_m": 0.2}
+
+
+def test_bart_multi_spoke_frames_as_the_table_says(tmp_path):
     kspace = np.ones((1, 8, 3, 2) + (1,) * 6 + (5,), np.complex64)
     trajectory = np.zeros((3, 8, 3) + (1,) * 7 + (5,), np.complex64)
     io.write_cfl(tmp_path / "k", kspace)
     io.write_cfl(tmp_path / "t", trajectory)
-    table = {"tr_s": 4.5e-3, "te_s": 2.25e-3, "flip_angle_deg": 45, "rf_duration_s": 0.9e-3,
-             "bwtp": 3.5, "image_size": 8, "fov_m": 0.2}
-    raw = io.read_bart_raw(tmp_path / "k", tmp_path / "t", table)
-    assert raw.kspace.shape == (15, 2, 8)
+    raw = io.read_bart_raw(tmp_path / "k", tmp_path / "t",
+                           {**BART_TABLE, "spoke_dimension": "inversions"})
+    assert raw.kspace.shape == (15, 2, 8) and raw.notes == ()
     np.testing.assert_array_equal(raw.repetition, np.repeat(np.arange(5), 3))
     np.testing.assert_array_equal(raw.inversion, np.tile(np.arange(3), 5))
+    raw = io.read_bart_raw(tmp_path / "k", tmp_path / "t", {**BART_TABLE, "spoke_dimension": "TRs"})
+    np.testing.assert_array_equal(raw.repetition, np.arange(15))
+    np.testing.assert_array_equal(raw.inversion, np.zeros(15))
+    # a centre that never changes does not tell: consecutive TRs (BART's binning), said so
+    raw = io.read_bart_raw(tmp_path / "k", tmp_path / "t", BART_TABLE)
+    np.testing.assert_array_equal(raw.repetition, np.arange(15))
+    note, = raw.notes
+    assert "read as consecutive TRs" in note and "do not tell clearly" in note
+    assert "does not change" in note and 'spoke_dimension = "inversions"' in note
+    with pytest.raises(InputError, match="spoke_dimension must be one of 'auto', 'trs', "
+                                         "'inversions', got 'frames'"):
+        io.read_bart_raw(tmp_path / "k", tmp_path / "t", {**BART_TABLE, "spoke_dimension": "frames"})
+
+
+def _recovery_kspace(tr_of, n_spokes: int, n_time: int, seed: int = 0):
+    """BART radial arrays whose spoke (t, j) holds the inversion recovery 1 − 2·exp(−TR/60) of
+    TR ``tr_of(t, j)`` times a Gaussian blob's k-space (angle 7·(t·n + j) golden-ish steps),
+    1 % noise: the k-space centre follows the recovery whatever the spoke's angle."""
+    rng = np.random.default_rng(seed)
+    radius = (np.arange(16) - 7.75) / 2  # 2× oversampled for the 8-pixel image
+    kspace = np.zeros((1, 16, n_spokes, 2) + (1,) * 6 + (n_time,), np.complex64)
+    trajectory = np.zeros((3, 16, n_spokes) + (1,) * 7 + (n_time,), np.complex64)
+    for t in range(n_time):
+        for j in range(n_spokes):
+            angle = 2.4 * (t * n_spokes + j)
+            kx, ky = radius * np.cos(angle), radius * np.sin(angle)
+            blob = np.exp(-0.08 * ((kx - 0.5) ** 2 + ky ** 2)) * (1 + 0.3j * kx / 4)
+            level = 1 - 2 * np.exp(-tr_of(t, j) / 60)
+            kspace[0, :, j, :, 0, 0, 0, 0, 0, 0, t] = (level * blob)[:, None] * [1, 0.5j]
+            trajectory[0, :, j, 0, 0, 0, 0, 0, 0, 0, t] = kx
+            trajectory[1, :, j, 0, 0, 0, 0, 0, 0, 0, t] = ky
+    noise = rng.standard_normal(kspace.shape) + 1j * rng.standard_normal(kspace.shape)
+    return kspace + 0.01 * np.sqrt(np.mean(np.abs(kspace) ** 2) / 2) * noise, trajectory
+
+
+@pytest.mark.parametrize("n_spokes", [2, 5])
+def test_bart_spokes_of_a_frame_are_told_apart_by_the_data(tmp_path, n_spokes):
+    """BART's binned single shot (spoke j of frame t is TR t·n + j, as moba users reshape
+    their data) against inversion experiments sampled in the same TRs (spoke j of frame t is
+    TR t of inversion j): the k-space centre tells them apart, and the log says which and why."""
+    n_time = 60
+    for tr_of, expected in ((lambda t, j: t * n_spokes + j, "trs"), (lambda t, j: t, "inversions")):
+        kspace, trajectory = _recovery_kspace(tr_of, n_spokes, n_time)
+        io.write_cfl(tmp_path / "k", kspace)
+        io.write_cfl(tmp_path / "t", trajectory)
+        raw = io.read_bart_raw(tmp_path / "k", tmp_path / "t", BART_TABLE)
+        note, = raw.notes
+        if expected == "trs":
+            np.testing.assert_array_equal(raw.repetition, np.arange(n_spokes * n_time))
+            assert not raw.inversion.any() and "read as consecutive TRs" in note
+            assert "do not tell" not in note
+        else:
+            np.testing.assert_array_equal(raw.repetition, np.repeat(np.arange(n_time), n_spokes))
+            np.testing.assert_array_equal(raw.inversion, np.tile(np.arange(n_spokes), n_time))
+            assert "read as inversion experiments" in note and 'spoke_dimension = "trs"' in note
 
 
 def test_bart_protocol_with_per_tr_flip_angles(tmp_path):
