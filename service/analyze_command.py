@@ -6,7 +6,8 @@ with T2 and M0 beside it named by replacing T1) or BART maps (T1.cfl/.hdr or <st
 likewise); one slice (ny, nx) or a stack (n_slices, ny, nx) (docs/formats.md).
 Tubes are found automatically (threshold T1/T2 and |M0|, particle size range, per-tube closing
 2x2 and erosion 3x3, numbered row by row from the top left; docs/analysis.md) or given as manual
-ROIs (--roi: an integer label image, .npy or HDF5 with /label). Times in seconds.
+ROIs (--roi: an integer label image, .npy, NIfTI .nii/.nii.gz or HDF5 with /label). Times in
+seconds.
 
 Multi-slice maps: every slice is segmented alone, tubes are numbered through the stack, and
 tubes.csv starts with a slice column: one row per tube and slice, then per tube the statistics
@@ -46,10 +47,10 @@ from pathlib import Path
 import numpy as np
 
 from blochmap.service import analysis, atomic, io
-from blochmap.service.io import files
+from blochmap.service.io import files, nifti
 from blochmap.service.errors import InputError
-from blochmap.service.io.foreign_maps import (SECONDS_LIMITS, check_seconds, read_any_maps,
-                                              read_hdf5_labels)
+from blochmap.service.io.foreign_maps import (NIFTI_SUFFIXES, SECONDS_LIMITS, check_seconds,
+                                              read_any_maps, read_hdf5_labels)
 
 
 
@@ -63,7 +64,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--match", choices=analysis.MATCHING, default="auto",
                         help="match tubes to references by label, position or value (default "
                              "auto: label when the CSV's labels are the tubes', docs/analysis.md)")
-    parser.add_argument("--roi", help="manual ROIs: integer label image (.npy, or HDF5 with /label)")
+    parser.add_argument("--roi", help="manual ROIs: label image, 0 background, one whole number "
+                                      "per tube (.npy, NIfTI .nii/.nii.gz as ITK-SNAP or "
+                                      "Slicer write it, or HDF5 with /label)")
     parser.add_argument("--interior", action="store_true",
                         help="with --roi a truth file: its /interior tubes (pixels >= 1.5 px "
                              "from the tube's edge, as blochmap's accuracy figures use)")
@@ -94,14 +97,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def read_roi(path: str, shape: tuple[int, ...], interior: bool = False) -> np.ndarray:
-    """Manual ROIs: an integer label image (0 background) of the maps' shape; for a stack of
-    slices also one (ny, nx) image used in every slice.  ``interior``: a truth file's
-    ``/interior`` labels instead of ``/label``."""
-    if Path(path).suffix.lower() == ".npy":
-        if interior:
-            raise InputError(f"{path}: --interior takes a truth file's /interior; a .npy ROI "
-                             "image is used as it is")
+    """Manual ROIs: an integer label image (0 background) of the maps' shape, from a .npy
+    array, a NIfTI label image (whole-number labels, read on map[iy, ix] as NIfTI maps are:
+    x is NIfTI's first axis) or an HDF5 file's ``/label``; for a stack of slices also one
+    (ny, nx) image used in every slice.  ``interior``: a truth file's ``/interior`` labels
+    instead of ``/label``."""
+    name = Path(path).name.lower()
+    kind = ".npy" if name.endswith(".npy") else "NIfTI" if name.endswith(NIFTI_SUFFIXES) else None
+    if kind is not None and interior:
+        raise InputError(f"{path}: --interior takes a truth file's /interior; a {kind} ROI "
+                         "image is used as it is")
+    if kind == ".npy":
         labels = io.read_numpy(path, "a readable .npy array")
+    elif kind == "NIfTI":
+        labels = nifti.read_nifti_labels(path)
     else:
         labels = read_hdf5_labels(path, interior)
     labels = np.asarray(labels)

@@ -234,3 +234,18 @@ def read_nifti_map(path: str | os.PathLike, with_affine: bool = False):
     stack = stack[0] if stack.shape[0] == 1 else stack
     return (stack, affine) if with_affine else stack
 
+
+def read_nifti_labels(path: str | os.PathLike) -> np.ndarray:
+    """A NIfTI label image (as ITK-SNAP or 3D Slicer write it: integer or float voxels, 0 the
+    background, one whole number per tube) as int64 in our layout, by the rule of
+    :func:`read_nifti_map` (``labels[k, iy, ix] = data[ix, iy, k]``; (ny, nx) for one slice,
+    also from a singleton third dimension). InputError if a label is not a whole number."""
+    values = read_nifti_map(path)
+    real = np.real(values)
+    fractional = (np.imag(values) != 0) | ~np.isfinite(real) | (real != np.round(real))
+    if fractional.any():
+        raise InputError(f"{path}: ROI labels must be whole numbers (0 background, one number "
+                         f"per tube); {np.count_nonzero(fractional)} voxels are not, e.g. "
+                         f"{values[fractional].flat[0]:g}")
+    return real.astype(np.int64)
+

@@ -554,6 +554,41 @@ def test_upper_case_roi_suffix(tmp_path):
     assert [int(row["pixels"]) for row in rows] == [int((label == k).sum()) for k in range(1, 10)]
 
 
+def test_a_nifti_label_image_gives_the_tubes_of_the_same_npy_roi(tmp_path, capsys):
+    """ITK-SNAP/Slicer ROIs were refused ('is not an HDF5 file'): a label image written by
+    nibabel, x the first axis, singleton third dimension, integer or float labels, lands on the
+    pixels of the same ROI given as .npy (the tubes are not symmetric under a transpose); a
+    label 1.5, a wrong shape and --interior are one line naming the file."""
+    import nibabel
+
+    maps, label = synthetic_maps()
+    _write_maps(tmp_path / "maps.h5", maps["T1"], maps["T2"], maps["M0"])
+    np.save(tmp_path / "roi.npy", label)
+    assert main(["analyze", str(tmp_path / "maps.h5"), "--roi", str(tmp_path / "roi.npy"),
+                 "-o", str(tmp_path / "npy")]) == 0
+    _, expected = _read_csv(tmp_path / "npy" / "tubes.csv")
+    affine = np.diag([2.0, 2.0, 5.0, 1.0])
+
+    def save(values, name):
+        nibabel.save(nibabel.Nifti1Image(values.T[:, :, None], affine), tmp_path / name)
+        return str(tmp_path / name)
+
+    for roi in (save(label.astype(np.int16), "roi.nii.gz"), save(label.astype(np.float32), "roi.nii")):
+        assert main(["analyze", str(tmp_path / "maps.h5"), "--roi", roi, "-o", str(tmp_path / "r")]) == 0
+        assert _read_csv(tmp_path / "r" / "tubes.csv")[1] == expected
+    capsys.readouterr()
+    for values, name, words in (
+            (label * np.float32(1.5), "half.nii.gz", "ROI labels must be whole numbers"),
+            (label[:, :32].astype(np.int16), "narrow.nii.gz", "of shape (64, 64), got int64 (64, 32)")):
+        assert main(["analyze", str(tmp_path / "maps.h5"), "--roi", save(values, name),
+                     "-o", str(tmp_path / "r")]) == 2
+        line = _one_error(capsys)
+        assert f"{tmp_path / name}: " in line and words in line
+    assert main(["analyze", str(tmp_path / "maps.h5"), "--roi", str(tmp_path / "roi.nii.gz"),
+                 "--interior", "-o", str(tmp_path / "r")]) == 2
+    assert "a NIfTI ROI image is used as it is" in _one_error(capsys)
+
+
 def test_auto_matching_refuses_rows_out_of_label_order_and_label_needs_a_common_label():
     """A CSV written to the earlier rule (row k for tube k) with other numbers was paired by
     label silently (−44 %, −76 %); --match label without a common label gave all-NaN errors."""

@@ -206,3 +206,17 @@ def test_a_t1_map_alone_written_by_nibabel_is_read_in_our_orientation(tmp_path):
     read = read_any_maps(tmp_path / "T1.nii.gz")
     np.testing.assert_array_equal(read["T1"], t1)
     assert np.isnan(read["T2"]).all() and read["M0"] is None
+
+
+def test_a_label_stack_is_read_on_map_iy_ix_and_whole_numbers_only(tmp_path):
+    """A NIfTI ROI (x, y, slice) follows the maps' rule labels[k, iy, ix] = data[ix, iy, k]
+    (non-square, so a transpose cannot pass); float labels 1.0, 2.0 are integers, 2.5 is not."""
+    labels = np.arange(2 * NY * NX).reshape(2, NY, NX) % 5
+    path = tmp_path / "roi.nii.gz"
+    nibabel.save(nibabel.Nifti1Image(np.transpose(labels, (2, 1, 0)).astype(np.float32), np.eye(4)), path)
+    read = nifti.read_nifti_labels(path)
+    assert read.dtype == np.int64
+    np.testing.assert_array_equal(read, labels)
+    nibabel.save(nibabel.Nifti1Image(np.full((NX, NY, 1), 2.5, np.float32), np.eye(4)), path)
+    with pytest.raises(InputError, match=r"roi.nii.gz: ROI labels must be whole numbers.*e.g. 2.5"):
+        nifti.read_nifti_labels(path)
