@@ -12,9 +12,14 @@ correlation
 
     C(x) = Re Σ_n ⟨x_n, x_{n+1}⟩ / Σ_n ‖x_n‖²       (x_n: centre samples of TR n, all coils)
 
-is compared for x = s (``"rf"``) and x = e^{−iφ}·s (``"fixed"``); the larger wins.  With one
-RF phase in every TR (FLASH: phase 0) the two conventions are the same data: ``"rf"``, without
-looking at them.
+is compared for x = s (``"rf"``) and x = e^{−iφ}·s (``"fixed"``); the larger wins.  Only pairs
+of TRs whose centre samples lie at the same k-space point (within
+:data:`MAX_PAIR_DISTANCE`) count: radial spokes all pass through k = 0, but Cartesian lines
+do not, and the centre samples of two different lines are unrelated numbers (a single shot
+with a new line every TR was decided 'fixed' on them, T1 −100 % in some tubes).  When no pair
+is left the data cannot tell, and the scanner convention ``"rf"`` is taken and said so.  With
+one RF phase in every TR (FLASH: phase 0) the two conventions are the same data: ``"rf"``,
+without looking at them.
 
 **Prewhitening.** With the coil noise covariance Ψ = L Lᴴ of the noise scans (Cholesky), the
 data become L⁻¹ s: uncorrelated noise of equal variance in every (virtual) coil, so the SVD
@@ -32,6 +37,9 @@ from blochmap.service.io.raw import naming
 
 AMBIGUOUS_MARGIN = 0.05
 """|C_rf − C_fixed| below this leaves the decision to the scanner convention ``"rf"``."""
+MAX_PAIR_DISTANCE = 1.0
+"""[cycles/FOV] Largest distance between the centre samples of two consecutive TRs for the
+pair to count in C (radial: both within half a sample of k = 0; Cartesian: the same line)."""
 
 
 @dataclass(frozen=True)
@@ -41,8 +49,9 @@ class ReceiverDecision:
     convention: str
     """``"rf"`` or ``"fixed"``."""
     how: str
-    """``"given"`` (protocol), ``"detected"`` (from the data) or ``"constant"`` (one RF phase in
-    every TR, e.g. FLASH: both conventions are the same)."""
+    """``"given"`` (protocol), ``"detected"`` (from the data), ``"constant"`` (one RF phase in
+    every TR, e.g. FLASH: both conventions are the same) or ``"undetectable"`` (no two
+    consecutive TRs sample the same k-space point: the scanner convention is taken)."""
     correlation_rf: float = float("nan")
     """C(s) [1] of the centre samples as they are."""
     correlation_fixed: float = float("nan")
@@ -54,27 +63,53 @@ class ReceiverDecision:
                     "so 'rf' and 'fixed' coincide)")
         if self.how == "given":
             return f"receiver phase '{self.convention}' (from the protocol)"
+        if self.how == "undetectable":
+            return (f"receiver phase '{self.convention}' (the scanner convention, not detected: "
+                    f"no two consecutive TRs sample the same k-space point; set "
+                    f"receiver_phase = \"fixed\" in a protocol file if the data alternate in "
+                    f"sign from TR to TR)")
         return (f"receiver phase '{self.convention}' detected from the data (lag-one correlation "
                 f"of the k-space centre {self.correlation_rf:+.2f} as read, "
                 f"{self.correlation_fixed:+.2f} demodulated)")
 
 
-def centre_samples(raw) -> np.ndarray:
-    """The sample nearest k = 0 of every acquisition, (n_acquisitions, n_coils) complex."""
+def centre_samples(raw) -> tuple[np.ndarray, np.ndarray]:
+    """(The sample nearest k = 0 of every acquisition (n_acquisitions, n_coils) complex, its
+    k-space position (n_acquisitions, 2) [cycles/FOV]: a Cartesian line's centre is (0, line −
+    ny/2))."""
+    rows = np.arange(raw.n_acquisitions)
     if raw.trajectory is None:
         index = np.full(raw.n_acquisitions, raw.n_samples // 2)
+        lines = raw.phase_encode_lines - raw.image_shape[0] // 2
+        positions = np.stack([np.zeros(raw.n_acquisitions), lines], axis=-1)
     else:
         index = np.argmin(np.linalg.norm(raw.trajectory, axis=-1), axis=1)
-    return raw.kspace[np.arange(raw.n_acquisitions), :, index]
+        positions = raw.trajectory[rows, index].astype(float)
+    return raw.kspace[rows, :, index], positions
 
 
-def lag_one_correlation(samples: np.ndarray, repetition: np.ndarray, group: np.ndarray) -> float:
-    """C = Re Σ⟨x_r, x_{r+1}⟩ / Σ‖x_r‖² over consecutive TRs r of each group (inversion)."""
-    n_tr = int(repetition.max()) + 1
-    per_tr = np.zeros((int(group.max()) + 1, n_tr, samples.shape[1]), complex)
+def lag_one_correlation(samples: np.ndarray, repetition: np.ndarray, group: np.ndarray,
+                        positions: np.ndarray | None = None) -> float:
+    """C = Re Σ⟨x_r, x_{r+1}⟩ / Σ‖x_r‖² over consecutive TRs r of each group (inversion) whose
+    centre ``positions`` (n_acquisitions, 2) lie within :data:`MAX_PAIR_DISTANCE` (all pairs
+    when None); the energy sums the TRs of those pairs.  NaN when no pair is left."""
+    n_groups, n_tr = int(group.max()) + 1, int(repetition.max()) + 1
+    per_tr = np.zeros((n_groups, n_tr, samples.shape[1]), complex)
     np.add.at(per_tr, (group, repetition), samples)
-    lagged = np.sum(np.real(per_tr[:, 1:] * per_tr[:, :-1].conj()))
-    energy = np.sum(np.abs(per_tr) ** 2)
+    pairs = np.zeros((n_groups, n_tr), bool)
+    pairs[group, repetition] = True
+    pairs = pairs[:, 1:] & pairs[:, :-1]
+    if positions is not None:
+        where = np.full((n_groups, n_tr, 2), np.nan)
+        where[group, repetition] = positions
+        pairs &= np.linalg.norm(where[:, 1:] - where[:, :-1], axis=-1) <= MAX_PAIR_DISTANCE
+    if not pairs.any():
+        return float("nan")
+    paired = np.zeros((n_groups, n_tr), bool)
+    paired[:, 1:] |= pairs
+    paired[:, :-1] |= pairs
+    lagged = np.sum(np.real(per_tr[:, 1:] * per_tr[:, :-1].conj())[pairs])
+    energy = np.sum(np.abs(per_tr[paired]) ** 2)
     return float(lagged / energy) if energy > 0 else 0.0
 
 
@@ -84,11 +119,13 @@ def decide_receiver_phase(raw, phases: np.ndarray) -> ReceiverDecision:
         return ReceiverDecision(raw.protocol.receiver_phase, "given")
     if np.all(np.exp(1j * np.asarray(phases)) == np.exp(1j * phases[0])):
         return ReceiverDecision("rf", "constant")
-    samples = centre_samples(raw)
+    samples, positions = centre_samples(raw)
     group = raw.inversion * (int(raw.slice.max()) + 1) + raw.slice
-    as_read = lag_one_correlation(samples, raw.repetition, group)
+    as_read = lag_one_correlation(samples, raw.repetition, group, positions)
+    if np.isnan(as_read):
+        return ReceiverDecision("rf", "undetectable")
     demodulated = lag_one_correlation(samples * np.exp(-1j * phases)[raw.repetition, None],
-                                      raw.repetition, group)
+                                      raw.repetition, group, positions)
     if abs(as_read - demodulated) < AMBIGUOUS_MARGIN:
         return ReceiverDecision("rf", "detected", as_read, demodulated)
     return ReceiverDecision("rf" if as_read > demodulated else "fixed", "detected", as_read, demodulated)

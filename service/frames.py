@@ -93,6 +93,24 @@ def _missing_trs(raw) -> str:
     return f"; no readout of TR {text}{more} (idx.repetition, counted from 0)"
 
 
+def cartesian_binning_warning(raw, frames: Frames) -> str:
+    """'' or a warning for a Cartesian single shot binned into frames of several TRs.  The
+    binning averages the TRs of a frame as one signal, which radial spokes tolerate (each
+    passes k = 0, so a frame's contrast is its TRs' mean), but a frame's Cartesian lines each
+    carry their own TR's contrast into different parts of k-space: on a 24² IR-bSSFP single
+    shot (a new line every TR) frames of 20 TRs gave T2 up to +36 %, of 4 TRs 2.5 %, of one
+    TR 0.3 % (docs/reconstruction.md)."""
+    if raw.protocol.trajectory_kind != "cartesian" or np.bincount(raw.repetition).max() > 1:
+        return ""
+    used = frames.frame_of_tr[frames.frame_of_tr >= 0]
+    most = int(np.bincount(used).max()) if used.size else 1
+    if most <= 1:
+        return ""
+    return (f"warning: a Cartesian single shot in frames of up to {most} TRs: each frame's lines "
+            f"carry their own TR's contrast, which the frame's one signal cannot model (T2 up "
+            f"to +36 % in a 24² test); --spokes-per-frame 1 models every TR (exact, slower)")
+
+
 def organise_frames(raw, config: ReconConfig) -> Frames:
     """Group acquisitions into frames; data of receiver phase "fixed" are demodulated with the
     RF phase of their TR ("rf" data arrive demodulated; "auto" is decided from the data,

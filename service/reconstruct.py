@@ -20,9 +20,9 @@ from scipy import ndimage
 from blochmap.service.conditioning import decide_receiver_phase, prewhiten, with_receiver_phase
 from blochmap.service.config import ReconConfig
 from blochmap.service.errors import InputError
-from blochmap.service.frames import (Frames, compress_coils, fourier_normalisation,
-                                     fourier_operator, gridded_magnitude, organise_frames,
-                                     receiver_phases, sequence_of, support_mask)
+from blochmap.service.frames import (Frames, cartesian_binning_warning, compress_coils,
+                                     fourier_normalisation, fourier_operator, gridded_magnitude,
+                                     organise_frames, receiver_phases, sequence_of, support_mask)
 from blochmap.service.initial import pixelwise_initial
 from blochmap.solver.bloch_model import BlochSetup, BlochSignalModel, binning_matrix, simulate_frames
 from blochmap.solver.coils import SobolevWeighting, root_sum_of_squares
@@ -230,7 +230,9 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     note = fixed_parameters_note(raw.protocol, config)
     if note:
         log(f"{raw.source}: {note}")
-    for warning in plausibility_warnings(raw.protocol) + b1_warnings(raw.protocol, config):
+    binning_warning = cartesian_binning_warning(raw, frames)
+    for warning in plausibility_warnings(raw.protocol) + b1_warnings(raw.protocol, config) \
+            + ([binning_warning] if binning_warning else []):
         log(f"{raw.source}: {warning}")
     log(f"{raw.source}: {frames.data.shape[0]} frames × {frames.spokes} spokes, "
         f"{frames.data.shape[1]} coils, {int(support.sum())} voxels in the support")

@@ -310,3 +310,42 @@ def test_a_noise_scan_of_the_wrong_length_is_one_line(tubes, tmp_path):
     with pytest.raises(InputError) as excinfo:
         io.read_raw(path)
     one_line(excinfo, str(path), "noise scan 0")
+
+
+def cartesian_single_shot(raw):
+    """A Cartesian single shot from a Cartesian phantom of one line per inversion experiment
+    (identical ideal inversions): TR t keeps line 7·t mod ny only, as one inversion."""
+    ny = raw.image_shape[0]
+    n_tr = raw.protocol.n_repetitions
+    keep = np.flatnonzero(raw.spoke == (7 * raw.repetition) % ny)
+    assert len(keep) == n_tr
+    return dataclasses.replace(raw, kspace=raw.kspace[keep], repetition=raw.repetition[keep],
+                               inversion=np.zeros(n_tr, int), spoke=raw.spoke[keep],
+                               slice=None)
+
+
+def test_the_receiver_phase_of_cartesian_data_is_judged_on_lines_seen_twice():
+    """The lag-one correlation compared the centre samples of consecutive TRs; on a Cartesian
+    single shot (a new line every TR) those are samples of different lines, unrelated numbers:
+    a file was decided 'fixed' on a margin of 0.10 (T1 −100 % in some tubes).  Only TRs that
+    sample the same k-space point count now; a single shot has none, and the scanner
+    convention is taken and said so.  One line per inversion (each TR of an inversion at the
+    same line) is still decided from the data, either way."""
+    from blochmap.service.frames import cartesian_binning_warning
+
+    raw, _ = small_phantom(trajectory="cartesian")
+    automatic = dataclasses.replace(raw, protocol=dataclasses.replace(raw.protocol, receiver_phase="auto"))
+    phases = receiver_phases(raw)
+    assert decide_receiver_phase(automatic, phases).convention == "rf"
+    decision = decide_receiver_phase(as_fixed(raw), phases)
+    assert (decision.convention, decision.how) == ("fixed", "detected")
+    for shot in (cartesian_single_shot(automatic), cartesian_single_shot(as_fixed(raw))):
+        decision = decide_receiver_phase(shot, receiver_phases(shot))
+        assert (decision.convention, decision.how) == ("rf", "undetectable")
+        assert "no two consecutive TRs sample the same k-space point" in decision.describe()
+        assert 'receiver_phase = "fixed"' in decision.describe()
+    shot = cartesian_single_shot(raw)
+    warning = cartesian_binning_warning(shot, organise_frames(shot, ReconConfig(spokes_per_frame=20)))
+    assert "frames of up to 20 TRs" in warning and "--spokes-per-frame 1" in warning
+    assert cartesian_binning_warning(shot, organise_frames(shot, ReconConfig(spokes_per_frame=1))) == ""
+    assert cartesian_binning_warning(raw, organise_frames(raw, ReconConfig())) == ""
