@@ -126,14 +126,21 @@ PLAUSIBLE_FLIP_ANGLE = 1.0
 
 def plausibility_warnings(protocol) -> list:
     """Log lines for protocol values that are valid but look like a unit mistake (TR in
-    milliseconds under tr_s, a flip angle in radians) or a missing value (an IR-FLASH TI of 0,
-    the default): the reconstruction goes on with them."""
+    milliseconds under tr_s, a flip angle in radians), a missing value (an IR-FLASH TI of 0,
+    the default) or one the model does not use (an IR-bSSFP TI): the reconstruction goes on
+    with them."""
     if protocol.sequence is not None:  # a sequence file: its own times and angles
         return []
     warnings = []
     if "bSSFP" in protocol.sequence_type and protocol.tr > LONGEST_BSSFP_TR:  # IR-bSSFP, bSSFP
         warnings.append(f"warning: TR {protocol.tr:g} s is long for {protocol.sequence_type} "
                         f"(TRs of a few ms); tr_s and te_s are in seconds, not milliseconds")
+    if protocol.sequence_type == "IR-bSSFP" and protocol.ti > 0:
+        warnings.append(f"warning: TI {protocol.ti:g} s is not modelled for IR-bSSFP: its timing "
+                        "is the thesis's and BART's (the α/2 preparation right after an ideal "
+                        "inversion at t = 0, the first TR at TR/2); if the scan waited TI before "
+                        "the preparation, T1 comes out biased: describe that timing in a "
+                        "sequence file (seq_file, docs/physics.md)")
     if protocol.sequence_type == "IR-FLASH" and protocol.ti == 0:
         warnings.append("note: IR-FLASH with TI 0 s (the first TR starts at the inversion); "
                         "if the scan had an inversion time, give ti_s (header TI or --protocol)")

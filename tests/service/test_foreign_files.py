@@ -360,6 +360,18 @@ def test_an_ir_flash_without_inversion_time_is_noted():
     assert plausibility_warnings(io.Protocol(**base, ti=0.1)) == []
 
 
+def test_an_ir_bssfp_inversion_time_is_said_not_to_be_modelled():
+    """A header TI of an IR-bSSFP (IR-TrueFISP) scan was read and dropped without a word: the
+    model keeps the thesis's timing (preparation right after the inversion)."""
+    base = dict(tr=4.5e-3, te=2.25e-3, flip_angle_deg=45.0, rf_duration=0.9e-3, bwtp=3.5,
+                rf_window=0.46, n_repetitions=10, trajectory_kind="radial",
+                sequence_type="IR-bSSFP")
+    warning, = plausibility_warnings(io.Protocol(**base, ti=0.05))
+    assert warning.startswith("warning: TI 0.05 s is not modelled for IR-bSSFP")
+    assert "sequence file" in warning
+    assert plausibility_warnings(io.Protocol(**base)) == []
+
+
 @needs_shared
 def test_a_repeated_repetition_index_is_refused(tubes):
     """One single-shot readout labelled with the TR before it: taken for multi-inversion data
