@@ -129,8 +129,13 @@ def organise_frames(raw, config: ReconConfig) -> Frames:
     tr_per_frame = config.trs_per_frame if multi else config.spokes_per_frame
     n_frames = n_tr // tr_per_frame
     if n_frames < 1:
-        raise InputError(f"{raw.source}: {n_tr} TRs cannot fill one frame of {tr_per_frame} TRs "
-                         "(idx.repetition counts the TRs)")
+        n_sets = len(np.unique(raw.inversion))
+        hint = (f"; idx.repetition is {int(repetition[0])} in every readout while idx.set "
+                f"(the inversion experiment) takes {n_sets} values: if idx.set counts the TRs, "
+                f"write that counter to idx.repetition") if n_tr == 1 and n_sets > 1 else ""
+        raise InputError(f"{raw.source}: {n_tr} TR{'' if n_tr == 1 else 's'} cannot fill one "
+                         f"frame of {tr_per_frame} TRs "
+                         f"(idx.repetition counts the TRs){hint}")
     binning = ""
     if multi:
         frame_of_tr = np.arange(n_tr) // tr_per_frame

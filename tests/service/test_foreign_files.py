@@ -577,3 +577,21 @@ def test_a_sigterm_a_library_swallowed_still_ends_with_143(monkeypatch, capsys):
                         lambda self, argv=None: (argparse.Namespace(run=run), []))
     assert cli.main(["status"]) == 143
     assert capsys.readouterr().err.strip() == "blochmap: terminated"
+
+
+@needs_shared
+def test_a_tr_counted_in_idx_set_is_named(tubes):
+    """A converter that counts the TR in idx.set (idx.repetition 0 throughout) gives 400
+    inversion experiments of one TR; the refusal said only '1 TRs cannot fill one frame'."""
+    import dataclasses
+
+    from blochmap.service.config import ReconConfig
+    from blochmap.service.frames import organise_frames
+
+    n = tubes.n_acquisitions
+    counted = dataclasses.replace(tubes, repetition=np.zeros(n, int), inversion=np.arange(n),
+                                  protocol=dataclasses.replace(tubes.protocol, n_repetitions=1))
+    with pytest.raises(InputError) as error:
+        organise_frames(counted, ReconConfig())
+    one_line(error, "1 TR cannot fill one frame of 5 TRs", f"idx.set (the inversion experiment) "
+             f"takes {n} values", "write that counter to idx.repetition")
