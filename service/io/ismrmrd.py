@@ -122,9 +122,30 @@ def _geometry(header: schema.ismrmrdHeader, source: str) -> dict[str, Any]:
         raise InputError(f"{source}: encoding/reconSpace/matrixSize/z is {matrix.z}; "
                          "blochmap reconstructs 2D slices")
     encoded_fov = encoding.encodedSpace.fieldOfView_mm
+    if _TRAJECTORY_KINDS[kind] == "cartesian":
+        _check_cartesian_encoding(encoding, matrix, source)
     return {"trajectory_kind": _TRAJECTORY_KINDS[kind], "image_shape": (matrix.y, matrix.x),
             "fov": (metres_from_mm(fov.y), metres_from_mm(fov.x)),
             "thickness": metres_from_mm(encoded_fov.z or fov.z or _SLICE_THICKNESS_MM)}
+
+
+def _check_cartesian_encoding(encoding, matrix, source: str) -> None:
+    """Cartesian lines are read one per reconSpace row, line ny/2 at k_y = 0: refuse, naming
+    the header's values, phase oversampling (more encoded lines than image rows) and an
+    encodingLimits centre elsewhere (partial Fourier), which would put lines at the wrong k_y."""
+    encoded = encoding.encodedSpace.matrixSize
+    if encoded is not None and encoded.y is not None and encoded.y > matrix.y:
+        raise InputError(f"{source}: encodedSpace has {encoded.y} phase-encode lines for "
+                         f"reconSpace's {matrix.y} rows (phase oversampling), which blochmap does "
+                         f"not reconstruct: it needs one Cartesian line per image row (to "
+                         f"reconstruct the whole encoded FOV, set reconSpace's matrix and FOV "
+                         f"to encodedSpace's)")
+    limits = getattr(encoding.encodingLimits, "kspace_encoding_step_1", None)
+    centre = getattr(limits, "center", None)
+    if centre is not None and centre != matrix.y // 2 and (limits.maximum or 0) > 0:
+        raise InputError(f"{source}: encodingLimits kspace_encoding_step_1 centre is {centre}, "
+                         f"but blochmap places line {matrix.y // 2} of {matrix.y} at k_y = 0 "
+                         f"(partial Fourier or shifted line numbers are not supported)")
 
 
 def _one(values: list, name: str, source: str) -> float | None:

@@ -595,3 +595,44 @@ def test_a_tr_counted_in_idx_set_is_named(tubes):
         organise_frames(counted, ReconConfig())
     one_line(error, "1 TR cannot fill one frame of 5 TRs", f"idx.set (the inversion experiment) "
              f"takes {n} values", "write that counter to idx.repetition")
+
+
+def test_cartesian_phase_oversampling_and_a_shifted_centre_are_named(tmp_path):
+    """A Cartesian header with more encoded lines than image rows (phase oversampling) was
+    refused as 'phase-encode line 23 lies outside the 16 image rows', and an encodingLimits
+    centre other than ny/2 (partial Fourier) was not read: both are named now."""
+    import re
+
+    import h5py
+
+    from blochmap.service.phantom import PhantomSpec, SequenceSpec, make_phantom
+
+    raw, _ = make_phantom(PhantomSpec(image_size=16, n_coils=1, trajectory="cartesian",
+                                      sequence=SequenceSpec(repetitions=20)),
+                          np.random.default_rng(0))
+    plain = tmp_path / "plain.h5"
+    io.write_ismrmrd(plain, raw)
+    with h5py.File(plain, "r") as file:
+        xml = file["dataset/xml"][0].decode()
+
+    def with_header(name, text):
+        path = tmp_path / name
+        path.write_bytes(plain.read_bytes())
+        with h5py.File(path, "r+") as file:
+            del file["dataset/xml"]
+            file.create_dataset("dataset/xml", data=[text.encode()], dtype=h5py.string_dtype())
+        return path
+
+    assert io.read_raw(with_header("same.h5", xml)).n_acquisitions == raw.n_acquisitions
+    encoded = re.search(r"<encodedSpace>.*?</encodedSpace>", xml, re.S).group(0)
+    oversampled = xml.replace(encoded, encoded.replace("<y>16</y>", "<y>24</y>", 1))
+    with pytest.raises(InputError) as excinfo:
+        io.read_raw(with_header("over.h5", oversampled))
+    one_line(excinfo, "encodedSpace has 24 phase-encode lines for reconSpace's 16 rows",
+             "phase oversampling")
+    limits = re.search(r"<kspace_encoding_step_1>.*?</kspace_encoding_step_1>", xml, re.S).group(0)
+    assert "<center>8</center>" in limits
+    shifted = xml.replace(limits, limits.replace("<center>8</center>", "<center>5</center>"))
+    with pytest.raises(InputError) as excinfo:
+        io.read_raw(with_header("shifted.h5", shifted))
+    one_line(excinfo, "kspace_encoding_step_1 centre is 5", "line 8 of 16 at k_y = 0")
