@@ -50,7 +50,7 @@ from blochmap.service import analysis, atomic, io
 from blochmap.service.io import files, nifti
 from blochmap.service.errors import InputError
 from blochmap.service.io.foreign_maps import (NIFTI_SUFFIXES, SECONDS_LIMITS, check_seconds,
-                                              read_any_maps, read_hdf5_labels)
+                                              read_any_maps, read_hdf5_labels, suffix_of)
 
 
 
@@ -102,8 +102,8 @@ def read_roi(path: str, shape: tuple[int, ...], interior: bool = False) -> np.nd
     x is NIfTI's first axis) or an HDF5 file's ``/label``; for a stack of slices also one
     (ny, nx) image used in every slice.  ``interior``: a truth file's ``/interior`` labels
     instead of ``/label``."""
-    name = Path(path).name.lower()
-    kind = ".npy" if name.endswith(".npy") else "NIfTI" if name.endswith(NIFTI_SUFFIXES) else None
+    kind = ".npy" if Path(path).name.lower().endswith(".npy") else \
+        "NIfTI" if suffix_of(Path(path), NIFTI_SUFFIXES) else None
     if kind is not None and interior:
         raise InputError(f"{path}: --interior takes a truth file's /interior; a {kind} ROI "
                          "image is used as it is")

@@ -232,8 +232,10 @@ def stray_options(parser: argparse.ArgumentParser, argv, command: str | None) ->
     --foo`` as a missing COMMAND), saying that a command's options come after it."""
     named = command or next((argument for argument in argv if argument in COMMANDS), None)
     leading = argv[: argv.index(named)] if named else argv
-    if named is None and any(not argument.startswith("-") for argument in leading):
-        return  # an unknown command: argparse names it and the choices
+    if "--" in leading:
+        leading = leading[: leading.index("--")]
+    if leading and not leading[0].startswith("-"):
+        return  # an unknown command (blochmap foo …): argparse names it and the choices
     stray = [argument for argument in leading
              if argument.startswith("-") and argument.split("=", 1)[0] not in TOP_LEVEL_OPTIONS]
     if stray:

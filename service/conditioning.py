@@ -13,8 +13,8 @@ correlation
     C(x) = Re Σ_n ⟨x_n, x_{n+1}⟩ / Σ_n ‖x_n‖²       (x_n: centre samples of TR n, all coils)
 
 is compared for x = s (``"rf"``) and x = e^{−iφ}·s (``"fixed"``); the larger wins.  Only pairs
-of TRs whose centre samples lie at the same k-space point (within
-:data:`MAX_PAIR_DISTANCE`) count: radial spokes all pass through k = 0, but Cartesian lines
+of TRs whose centre samples lie at the same k-space point (radial: within
+:data:`MAX_PAIR_DISTANCE`; Cartesian: on the same line) count: radial spokes all pass through k = 0, but Cartesian lines
 do not, and the centre samples of two different lines are unrelated numbers (a single shot
 with a new line every TR was decided 'fixed' on them, T1 −100 % in some tubes).  When no pair
 is left the data cannot tell, and the scanner convention ``"rf"`` is taken and said so.  With
@@ -38,8 +38,11 @@ from blochmap.service.io.raw import naming
 AMBIGUOUS_MARGIN = 0.05
 """|C_rf − C_fixed| below this leaves the decision to the scanner convention ``"rf"``."""
 MAX_PAIR_DISTANCE = 1.0
-"""[cycles/FOV] Largest distance between the centre samples of two consecutive TRs for the
-pair to count in C (radial: both within half a sample of k = 0; Cartesian: the same line)."""
+"""[cycles/FOV] Largest distance between the centre samples of two radial TRs for the pair to
+count in C (each within half a sample of k = 0).  Cartesian pairs count only on the same line:
+two adjacent lines are 1 apart, and a receiver that alternates from TR to TR looks, on lines
+acquired in order, like the object shifted by FOV/2 (a shifted phantom was decided the wrong
+way round)."""
 
 
 @dataclass(frozen=True)
@@ -89,20 +92,19 @@ def centre_samples(raw) -> tuple[np.ndarray, np.ndarray]:
 
 
 def lag_one_correlation(samples: np.ndarray, repetition: np.ndarray, group: np.ndarray,
-                        positions: np.ndarray | None = None) -> float:
+                        positions: np.ndarray, max_distance: float = MAX_PAIR_DISTANCE) -> float:
     """C = Re Σ⟨x_r, x_{r+1}⟩ / Σ‖x_r‖² over consecutive TRs r of each group (inversion) whose
-    centre ``positions`` (n_acquisitions, 2) lie within :data:`MAX_PAIR_DISTANCE` (all pairs
-    when None); the energy sums the TRs of those pairs.  NaN when no pair is left."""
+    centre ``positions`` (n_acquisitions, 2) [cycles/FOV] lie within ``max_distance``; the
+    energy sums the TRs of those pairs.  NaN when no pair is left."""
     n_groups, n_tr = int(group.max()) + 1, int(repetition.max()) + 1
     per_tr = np.zeros((n_groups, n_tr, samples.shape[1]), complex)
     np.add.at(per_tr, (group, repetition), samples)
     pairs = np.zeros((n_groups, n_tr), bool)
     pairs[group, repetition] = True
     pairs = pairs[:, 1:] & pairs[:, :-1]
-    if positions is not None:
-        where = np.full((n_groups, n_tr, 2), np.nan)
-        where[group, repetition] = positions
-        pairs &= np.linalg.norm(where[:, 1:] - where[:, :-1], axis=-1) <= MAX_PAIR_DISTANCE
+    where = np.full((n_groups, n_tr, 2), np.nan)
+    where[group, repetition] = positions
+    pairs &= np.linalg.norm(where[:, 1:] - where[:, :-1], axis=-1) <= max_distance
     if not pairs.any():
         return float("nan")
     paired = np.zeros((n_groups, n_tr), bool)
@@ -121,11 +123,12 @@ def decide_receiver_phase(raw, phases: np.ndarray) -> ReceiverDecision:
         return ReceiverDecision("rf", "constant")
     samples, positions = centre_samples(raw)
     group = raw.inversion * (int(raw.slice.max()) + 1) + raw.slice
-    as_read = lag_one_correlation(samples, raw.repetition, group, positions)
+    distance = 0.0 if raw.trajectory is None else MAX_PAIR_DISTANCE  # Cartesian: one line
+    as_read = lag_one_correlation(samples, raw.repetition, group, positions, distance)
     if np.isnan(as_read):
         return ReceiverDecision("rf", "undetectable")
     demodulated = lag_one_correlation(samples * np.exp(-1j * phases)[raw.repetition, None],
-                                      raw.repetition, group, positions)
+                                      raw.repetition, group, positions, distance)
     if abs(as_read - demodulated) < AMBIGUOUS_MARGIN:
         return ReceiverDecision("rf", "detected", as_read, demodulated)
     return ReceiverDecision("rf" if as_read > demodulated else "fixed", "detected", as_read, demodulated)

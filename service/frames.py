@@ -130,9 +130,10 @@ def organise_frames(raw, config: ReconConfig) -> Frames:
     n_frames = n_tr // tr_per_frame
     if n_frames < 1:
         n_sets = len(np.unique(raw.inversion))
-        hint = (f"; idx.repetition is {int(repetition[0])} in every readout while idx.set "
-                f"(the inversion experiment) takes {n_sets} values: if idx.set counts the TRs, "
-                f"write that counter to idx.repetition") if n_tr == 1 and n_sets > 1 else ""
+        hint = (f"; every readout is in TR {int(repetition[0])} of {n_sets} inversion "
+                f"experiments (ISMRMRD idx.set, or BART dimension 2 read as inversions): if that "
+                f"counter counts the TRs, write it to idx.repetition (BART: spoke_dimension = "
+                f"\"trs\")") if n_tr == 1 and n_sets > 1 else ""
         raise InputError(f"{raw.source}: {n_tr} TR{'' if n_tr == 1 else 's'} cannot fill one "
                          f"frame of {tr_per_frame} TRs "
                          f"(idx.repetition counts the TRs){hint}")

@@ -127,10 +127,13 @@ def spoke_dimension_evidence(samples: np.ndarray, points: np.ndarray) -> float:
     carry the recovery: ≫ 1; consecutive TRs change as much within a frame as across: ≈ 1.
     NaN when the centre does not change at all."""
     nearest = np.argsort(np.linalg.norm(points, axis=-1), axis=-1)[..., :2]
-    centre = np.take_along_axis(samples, nearest[:, :, None, :], axis=-1).mean(axis=-1)
-    level = np.linalg.norm(centre, axis=-1)  # (time, spokes)
-    within = float(np.abs(np.diff(level, axis=1)).mean())
-    across = float(np.abs(level[1:, 0] - level[:-1, -1]).mean())
+    centre = np.take_along_axis(samples, nearest[:, :, None, :], axis=-1).astype(complex)
+    with np.errstate(all="ignore"):  # non-finite data are refused after the reading
+        level = np.linalg.norm(centre.mean(axis=-1), axis=-1)  # (time, spokes)
+        within = float(np.abs(np.diff(level, axis=1)).mean())
+        across = float(np.abs(level[1:, 0] - level[:-1, -1]).mean())
+    if not (np.isfinite(within) and np.isfinite(across)):
+        return np.nan
     return across / within if within > 0 else (np.inf if across > 0 else np.nan)
 
 
@@ -146,6 +149,7 @@ def _spoke_dimension(choice: str, samples: np.ndarray, points: np.ndarray,
                        f"consecutive TRs of one inversion",)
     ratio = spoke_dimension_evidence(samples, points)
     said = "the k-space centre does not change" if np.isnan(ratio) else \
+        "the k-space centre changes only between frames" if np.isinf(ratio) else \
         f"the k-space centre changes {ratio:.3g}× as much between frames as within them"
     if ratio > INVERSIONS_ABOVE:
         return "inversions", (f"BART dimension 2 ({n_spokes} spokes) read as inversion "

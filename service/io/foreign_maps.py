@@ -69,7 +69,7 @@ def read_any_maps(path: str | os.PathLike, units: str = "auto") -> dict[str, Any
         raise InputError(f"{path}: is a directory; give the maps file"
                          + (f" or the T1 map in it ({path / inside[0]})" if inside else
                             ", or a T1 map (T1.nii.gz, T1.cfl)"))
-    if _suffix(path, NIFTI_SUFFIXES):
+    if suffix_of(path, NIFTI_SUFFIXES):
         images, kind = _companion_maps(path, NIFTI_SUFFIXES, _read_nifti_map), "nifti"
     elif _is_cfl(path):
         images, kind = _companion_maps(path, CFL_SUFFIXES, _read_bart_map), "cfl"
@@ -145,20 +145,20 @@ def read_hdf5_labels(path: str | os.PathLike, interior: bool = False) -> np.ndar
 # --- maps beside each other (NIfTI, BART) --------------------------------------------------------
 
 
-def _suffix(path: Path, suffixes: tuple[str, ...]) -> str | None:
+def suffix_of(path: Path, suffixes: tuple[str, ...]) -> str | None:
     """The suffix of `suffixes` that `path`'s name ends with (case-insensitive), or None."""
     return next((suffix for suffix in suffixes if path.name.lower().endswith(suffix)), None)
 
 
 def _is_cfl(path: Path) -> bool:
-    return bool(_suffix(path, CFL_SUFFIXES)) or (not path.exists() and path.with_name(path.name + ".hdr").exists())
+    return bool(suffix_of(path, CFL_SUFFIXES)) or (not path.exists() and path.with_name(path.name + ".hdr").exists())
 
 
 def _companion_maps(path: Path, suffixes: tuple[str, ...], reader) -> dict[str, Any]:
     """T1 at `path`, T2 and M0 (optional; no T2: NaN) beside it: ``…T1`` → ``…T2``, ``…M0``
     (suffix as written, then each of `suffixes` in lower and upper case). `reader` gives
     (map, grid): companions whose grid differs from T1's are refused (:func:`_same_grid`)."""
-    suffix = _suffix(path, suffixes) or ""
+    suffix = suffix_of(path, suffixes) or ""
     written = path.name[len(path.name) - len(suffix):]
     stem = path.name[: len(path.name) - len(suffix)]
     prefix, marker = stem[:-2], stem[-2:]

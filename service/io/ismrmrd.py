@@ -132,7 +132,8 @@ def _geometry(header: schema.ismrmrdHeader, source: str) -> dict[str, Any]:
 def _check_cartesian_encoding(encoding, matrix, source: str) -> None:
     """Cartesian lines are read one per reconSpace row, line ny/2 at k_y = 0: refuse, naming
     the header's values, phase oversampling (more encoded lines than image rows) and an
-    encodingLimits centre elsewhere (partial Fourier), which would put lines at the wrong k_y."""
+    encodingLimits centre elsewhere (partial Fourier; 0 is taken as unset), which would put
+    lines at the wrong k_y."""
     encoded = encoding.encodedSpace.matrixSize
     if encoded is not None and encoded.y is not None and encoded.y > matrix.y:
         raise InputError(f"{source}: encodedSpace has {encoded.y} phase-encode lines for "
@@ -142,7 +143,8 @@ def _check_cartesian_encoding(encoding, matrix, source: str) -> None:
                          f"to encodedSpace's)")
     limits = getattr(encoding.encodingLimits, "kspace_encoding_step_1", None)
     centre = getattr(limits, "center", None)
-    if centre is not None and centre != matrix.y // 2 and (limits.maximum or 0) > 0:
+    # a centre of 0 (all of k-space on one side) is a field left unset, as radial writers do
+    if centre not in (None, 0) and centre != matrix.y // 2 and (limits.maximum or 0) > 0:
         raise InputError(f"{source}: encodingLimits kspace_encoding_step_1 centre is {centre}, "
                          f"but blochmap places line {matrix.y // 2} of {matrix.y} at k_y = 0 "
                          f"(partial Fourier or shifted line numbers are not supported)")

@@ -242,10 +242,12 @@ def read_nifti_labels(path: str | os.PathLike) -> np.ndarray:
     also from a singleton third dimension). InputError if a label is not a whole number."""
     values = read_nifti_map(path)
     real = np.real(values)
-    fractional = (np.imag(values) != 0) | ~np.isfinite(real) | (real != np.round(real))
+    with np.errstate(invalid="ignore"):
+        fractional = (np.imag(values) != 0) | ~np.isfinite(real) | (real != np.round(real)) \
+            | (np.abs(real) > np.iinfo(np.int32).max)
     if fractional.any():
         raise InputError(f"{path}: ROI labels must be whole numbers (0 background, one number "
-                         f"per tube); {np.count_nonzero(fractional)} voxels are not, e.g. "
+                         f"per tube, below 2³¹); {np.count_nonzero(fractional)} voxels are not, e.g. "
                          f"{values[fractional].flat[0]:g}")
     return real.astype(np.int64)
 

@@ -593,8 +593,8 @@ def test_a_tr_counted_in_idx_set_is_named(tubes):
                                   protocol=dataclasses.replace(tubes.protocol, n_repetitions=1))
     with pytest.raises(InputError) as error:
         organise_frames(counted, ReconConfig())
-    one_line(error, "1 TR cannot fill one frame of 5 TRs", f"idx.set (the inversion experiment) "
-             f"takes {n} values", "write that counter to idx.repetition")
+    one_line(error, "1 TR cannot fill one frame of 5 TRs", f"in TR 0 of {n} inversion "
+             f"experiments (ISMRMRD idx.set", "write it to idx.repetition")
 
 
 def test_cartesian_phase_oversampling_and_a_shifted_centre_are_named(tmp_path):

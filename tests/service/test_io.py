@@ -348,8 +348,8 @@ def _recovery_kspace(tr_of, n_spokes: int, n_time: int, seed: int = 0):
             kspace[0, :, j, :, 0, 0, 0, 0, 0, 0, t] = (level * blob)[:, None] * [1, 0.5j]
             trajectory[0, :, j, 0, 0, 0, 0, 0, 0, 0, t] = kx
             trajectory[1, :, j, 0, 0, 0, 0, 0, 0, 0, t] = ky
-    noise = rng.standard_normal(kspace.shape) + 1j * rng.standard_normal(kspace.shape)
-    return kspace + 0.01 * np.sqrt(np.mean(np.abs(kspace) ** 2) / 2) * noise, trajectory
+    draws = rng.standard_normal(kspace.shape) + 1j * rng.standard_normal(kspace.shape)
+    return kspace + 0.01 * np.sqrt(np.mean(np.abs(kspace) ** 2) / 2) * draws, trajectory
 
 
 @pytest.mark.parametrize("n_spokes", [2, 5])
@@ -372,6 +372,15 @@ def test_bart_spokes_of_a_frame_are_told_apart_by_the_data(tmp_path, n_spokes):
             np.testing.assert_array_equal(raw.repetition, np.repeat(np.arange(n_time), n_spokes))
             np.testing.assert_array_equal(raw.inversion, np.tile(np.arange(n_spokes), n_time))
             assert "read as inversion experiments" in note and 'spoke_dimension = "trs"' in note
+    # noise-free aligned inversions: the centre changes only between frames (no "inf×")
+    from blochmap.service.io.bart import _spoke_dimension
+
+    samples = np.broadcast_to(np.arange(1.0, n_time + 1)[:, None, None, None],
+                              (n_time, n_spokes, 2, 16)).astype(np.complex64)
+    points = np.broadcast_to(np.stack([np.arange(16) - 7.5, np.zeros(16)], axis=-1),
+                             (n_time, n_spokes, 16, 2))
+    order, (note,) = _spoke_dimension("auto", samples, points, "k.toml")
+    assert order == "inversions" and "changes only between frames" in note
 
 
 def test_bart_protocol_with_per_tr_flip_angles(tmp_path):

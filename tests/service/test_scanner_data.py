@@ -312,12 +312,12 @@ def test_a_noise_scan_of_the_wrong_length_is_one_line(tubes, tmp_path):
     one_line(excinfo, str(path), "noise scan 0")
 
 
-def cartesian_single_shot(raw):
+def cartesian_single_shot(raw, step: int = 7):
     """A Cartesian single shot from a Cartesian phantom of one line per inversion experiment
-    (identical ideal inversions): TR t keeps line 7·t mod ny only, as one inversion."""
+    (identical ideal inversions): TR t keeps line step·t mod ny only, as one inversion."""
     ny = raw.image_shape[0]
     n_tr = raw.protocol.n_repetitions
-    keep = np.flatnonzero(raw.spoke == (7 * raw.repetition) % ny)
+    keep = np.flatnonzero(raw.spoke == (step * raw.repetition) % ny)
     assert len(keep) == n_tr
     return dataclasses.replace(raw, kspace=raw.kspace[keep], repetition=raw.repetition[keep],
                                inversion=np.zeros(n_tr, int), spoke=raw.spoke[keep],
@@ -339,7 +339,12 @@ def test_the_receiver_phase_of_cartesian_data_is_judged_on_lines_seen_twice():
     assert decide_receiver_phase(automatic, phases).convention == "rf"
     decision = decide_receiver_phase(as_fixed(raw), phases)
     assert (decision.convention, decision.how) == ("fixed", "detected")
-    for shot in (cartesian_single_shot(automatic), cartesian_single_shot(as_fixed(raw))):
+    # lines in order (step 1): adjacent lines are 1 cycle/FOV apart, and an alternating
+    # receiver on them looks like the object shifted by FOV/2 ((−1)^line): no pair either
+    shifted = dataclasses.replace(automatic, kspace=automatic.kspace * (-1.0) ** automatic.spoke[
+        :, None, None])
+    for shot in (cartesian_single_shot(automatic), cartesian_single_shot(as_fixed(raw)),
+                 cartesian_single_shot(automatic, 1), cartesian_single_shot(shifted, 1)):
         decision = decide_receiver_phase(shot, receiver_phases(shot))
         assert (decision.convention, decision.how) == ("rf", "undetectable")
         assert "no two consecutive TRs sample the same k-space point" in decision.describe()
