@@ -6,6 +6,7 @@ exit status 2; anything else escaping is a bug and keeps its traceback.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import difflib
 import importlib
 import os
@@ -262,8 +263,25 @@ def _integration_error(error: BaseException) -> bool:
     return cvode is not None and isinstance(error, cvode.IntegrationError)
 
 
+EXIT_BROKEN_PIPE = 141
+"""Exit status when the reader of standard output went away (``blochmap status | head``): a
+shell's 128 + SIGPIPE, without a traceback."""
+
+
 def main(argv=None) -> int:
     """Entry point of the ``blochmap`` console script."""
+    try:
+        status = _main(argv)
+        sys.stdout.flush()  # here, not at exit, where a closed pipe is an 'Exception ignored'
+        return status
+    except BrokenPipeError:
+        # the reader closed the pipe: nothing more to say, and no traceback at exit's flush
+        with contextlib.suppress(OSError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_BROKEN_PIPE
+
+
+def _main(argv=None) -> int:
     whole_lines(sys.stderr)
     argv = sys.argv[1:] if argv is None else list(argv)
     command = _chosen_command(argv)

@@ -168,9 +168,21 @@ def is_candidate(name: str) -> bool:
     return not name.startswith(".")
 
 
+BART_SUFFIXES = (".cfl", ".hdr")
+"""BART arrays: a dataset is several files (k-space, trajectory, description), which the
+watcher does not take as a unit (docs/watch.md); they are left in the inbox with a log line."""
+BART_NOTE = ("is BART .cfl/.hdr data, which the watcher does not take (a dataset is several "
+             "files); left in the inbox: run 'blochmap reconstruct' on its description "
+             "(<base>.toml), or convert it to ISMRMRD")
+
+
+def is_bart(name: str) -> bool:
+    return name.lower().endswith(BART_SUFFIXES)
+
+
 def is_input(name: str) -> bool:
-    """Names that are jobs (everything but dot-files and sidecars)."""
-    return is_candidate(name) and not name.endswith(SIDECAR_SUFFIX)
+    """Names that are jobs (everything but dot-files, sidecars and BART arrays)."""
+    return is_candidate(name) and not name.endswith(SIDECAR_SUFFIX) and not is_bart(name)
 
 
 # --- the inbox -----------------------------------------------------------------------------
@@ -877,6 +889,9 @@ class Watcher:
         files = {}
         for name, info in entries(self.inbox.root).items():
             if not is_candidate(name) or name in self.noted:
+                continue
+            if is_bart(name):
+                self.note(name, BART_NOTE)
                 continue
             if stat.S_ISREG(info.st_mode):
                 files[name] = info

@@ -142,3 +142,20 @@ def test_standard_error_writes_whole_lines():
                                    "a.h5 (slice 1): Gauss-Newton step 2/14: …\n".encode()]
     assert len(writes(lambda stream: None)) == 4  # text and newline apart
     whole_lines(object())  # a replaced stderr without reconfigure is left alone
+
+
+def test_a_reader_that_goes_away_ends_the_output_without_a_traceback(tmp_path):
+    """`blochmap status INBOX --json | head -c 1500` ended in 'BrokenPipeError: [Errno 32]'."""
+    import subprocess
+    import sys
+
+    (tmp_path / ".blochmap").mkdir()  # a watched inbox with a queue
+    for number in range(50):
+        (tmp_path / f"scan{number}.h5").write_bytes(b"")
+    child = subprocess.Popen([sys.executable, "-m", "blochmap.service.cli", "status",
+                              str(tmp_path), "--json"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    child.stdout.close()  # before Python is up: its output finds no reader
+    _, stderr = child.communicate(timeout=60)
+    assert child.returncode == 141, stderr
+    assert b"Traceback" not in stderr and b"BrokenPipeError" not in stderr, stderr

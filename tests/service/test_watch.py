@@ -253,6 +253,24 @@ def test_dot_files_folders_and_stray_sidecars_stay(inbox):
         ".blochmap", ".partial.h5", "done", "failed", "notes.toml", "processing", "sub"]
 
 
+def test_bart_arrays_stay_in_the_inbox_with_one_line_each(inbox):
+    """A BART dataset (k.cfl, k.hdr, t.cfl, t.hdr and its description k.toml) became four
+    failed jobs, the description read as k.cfl's sidecar ('unknown option(s) bwtp, …') and
+    k.hdr renamed k-1.hdr in failed/: the set is left as it was, with one log line per file."""
+    names = ["k.cfl", "k.hdr", "t.CFL", "t.hdr", "k.toml"]
+    contents = {name: drop(inbox, name, name.encode()).read_bytes() for name in names}
+    lines = []
+    runner = FakeRunner()
+    serve(inbox, runner, log=lines.append)
+    assert runner.calls == []
+    for name in names:
+        assert (inbox.root / name).read_bytes() == contents[name]
+    ignored = [line for line in lines if "is BART .cfl/.hdr data" in line]
+    assert len(ignored) == 4 and all("blochmap reconstruct" in line for line in ignored)
+    assert watch.queue_status(str(inbox.root))["pending"] == []
+    assert list((inbox.root / "failed").iterdir()) == []
+
+
 def test_a_sidecar_sets_options_and_travels_with_its_input(inbox):
     drop(inbox, "a.h5")
     drop(inbox, "a.toml", b"[reconstruct]\nsteps = 7\n[job]\ntimeout = 5\n")
