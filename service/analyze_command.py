@@ -570,4 +570,7 @@ def _log(rows: list[dict], with_reference: bool) -> None:
             errors = [f"{100 * row[name + '_rel_error']:+.1f}%"
                       if math.isfinite(row[name + "_rel_error"]) else "—" for name in ("T1", "T2")]
             line += f"; vs ref {' / '.join(errors)}"
+        if row["T1_mean"] == 0:  # every pixel 0: the reconstruction left the tube out
+            line += (" (outside the maps' support, where T1 = T2 = 0: see docs/reconstruction.md, "
+                     "\"Support\")")
         print(line, file=sys.stderr)

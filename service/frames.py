@@ -361,14 +361,17 @@ def fourier_normalisation(frames: Frames, image_shape, rng) -> float:
     return 1.0 / np.sqrt(largest_eigenvalue(normal, one, 30, rng))
 
 
-def gridded_magnitude(frames: Frames, image_shape) -> np.ndarray:
-    """Coil-combined magnitude (ny, nx) of the second half of the frames gridded together.
+def gridded_magnitude(frames: Frames, image_shape, half: str = "second") -> np.ndarray:
+    """Coil-combined magnitude (ny, nx) of the second (or ``half="first"``) half of the frames
+    gridded together.
 
-    All spokes of those frames form one well-sampled k-space (the demodulated signal does not
-    change sign after the inversion's zero crossing), good enough for a mask and data scaling.
+    All spokes of those frames form one well-sampled k-space, good enough for a mask and data
+    scaling (the second half's); a tissue whose signal crosses zero inside a half cancels
+    itself there, hence :func:`support_mask` takes either half.
     """
     ny, nx = image_shape
-    late = slice(frames.data.shape[0] // 2, None)
+    middle = frames.data.shape[0] // 2
+    late = slice(middle, None) if half == "second" else slice(0, max(middle, 1))
     if frames.trajectory is None:
         images = CartesianFFT(frames.data[late].shape, frames.mask[late]).adjoint(
             frames.data[late]) / (ny * nx)
@@ -379,11 +382,77 @@ def gridded_magnitude(frames: Frames, image_shape) -> np.ndarray:
     return grid_frames(data, trajectory, image_shape, combine_coils=True)[0]
 
 
-def support_mask(magnitude: np.ndarray, threshold: float) -> np.ndarray:
-    """Voxels worth simulating: gridded magnitude above threshold × 99th percentile, dilated."""
-    level = np.percentile(magnitude, 99)
-    mask = magnitude > threshold * level
-    return ndimage.binary_dilation(mask, iterations=1)
+def support_mask(*magnitudes: np.ndarray, threshold: float) -> np.ndarray:
+    """Voxels worth simulating: above threshold × its 99th percentile in any of the gridded
+    ``magnitudes`` (the first and the second half of the frames), dilated.  The second half
+    alone lost whole tubes whose signal crosses zero there (T1 2 s / T2 1.6 s, T1 3 s /
+    T2 0.15 s in 400 TRs of 4.5 ms: T1 = T2 = 0 in the maps, without a word)."""
+    return ndimage.binary_dilation(above(threshold, *magnitudes), iterations=1)
+
+
+def above(threshold: float, *magnitudes: np.ndarray) -> np.ndarray:
+    """Voxels above ``threshold`` × its 99th percentile in any of the ``magnitudes``."""
+    mask = np.zeros(magnitudes[0].shape, bool)
+    for magnitude in magnitudes:
+        mask |= magnitude > threshold * np.percentile(magnitude, 99)
+    return mask
+
+
+LEFT_OUT_FRACTION = 0.5
+"""Signal above this fraction of mask_threshold (× the 99th percentile) in a region of its own
+outside the support is reported (:func:`left_out_warning`)."""
+LEFT_OUT_VOXELS = 5
+"""Fewest connected voxels of such a region (smaller ones are noise or ringing)."""
+
+
+def left_out_warning(support: np.ndarray, threshold: float, *magnitudes: np.ndarray) -> str:
+    """'' or a warning for regions of signal that the support leaves out: connected voxels
+    (≥ :data:`LEFT_OUT_VOXELS`) above :data:`LEFT_OUT_FRACTION` × ``threshold`` × the 99th
+    percentile in one of the gridded ``magnitudes``, none of them in the support (a tube of
+    a tenth of the others' M0 came out as T1 = T2 = 0 without a word)."""
+    labels, count = ndimage.label(above(LEFT_OUT_FRACTION * threshold, *magnitudes))
+    if count == 0:
+        return ""
+    sizes = np.bincount(labels.ravel(), minlength=count + 1)
+    kept = np.unique(labels[support & (labels > 0)])
+    left = [region for region in range(1, count + 1)
+            if sizes[region] >= LEFT_OUT_VOXELS and region not in kept]
+    if not left:
+        return ""
+    voxels = int(sizes[left].sum())
+    return (f"warning: {len(left)} region(s) of weaker signal ({voxels} voxels, above "
+            f"{LEFT_OUT_FRACTION * threshold:g} but below mask_threshold {threshold:g} × the "
+            f"99th percentile) lie outside the support, where the maps are 0; a lower "
+            f"mask_threshold (e.g. {threshold / 4:g}) in a --config file includes them")
+
+
+LONG_T2_RATIO = 0.5
+"""T2/T1 above which frames of many TRs bias T2 (:func:`long_t2_warning`)."""
+LONG_T2_TRS = 4
+"""Single-shot frames of at most this many TRs model such tissues (within 5.4 % in a test)."""
+
+
+def long_t2_warning(maps: dict, support: np.ndarray, raw, frames: Frames) -> str:
+    """'' or a warning for tissue with T2 close to T1 in a single shot binned into frames of
+    more than :data:`LONG_T2_TRS` TRs: its bSSFP transient oscillates from TR to TR for long,
+    which one signal per frame averages away (24² test, frames of 20 TRs: T2 −43 % at T2/T1
+    = 0.8, +12.6 % at 0.9; frames of 4 TRs +5.4 / +0.8 %; the thesis's tubes, T2/T1 ≤ 0.16,
+    are unaffected)."""
+    if "T2" not in maps or np.bincount(raw.repetition).max() > 1:
+        return ""
+    used = frames.frame_of_tr[frames.frame_of_tr >= 0]
+    per_frame = int(np.bincount(used).max()) if used.size else 1
+    if per_frame <= LONG_T2_TRS:
+        return ""
+    t1, t2, m0 = np.asarray(maps["T1"]), np.asarray(maps["T2"]), np.abs(maps["M0"])
+    bright = m0 > 0.3 * np.percentile(m0[support], 99) if support.any() else support
+    with np.errstate(invalid="ignore", divide="ignore"):
+        close = support & bright & (t1 > 0) & (t2 > LONG_T2_RATIO * t1)
+    if np.count_nonzero(close) < LEFT_OUT_VOXELS:
+        return ""
+    return (f"warning: {np.count_nonzero(close)} voxels have T2 above {LONG_T2_RATIO:g} × T1, "
+            f"where frames of {per_frame} TRs bias T2 (−43 % at T2/T1 = 0.8 in a test); "
+            f"--spokes-per-frame {LONG_T2_TRS} models them (slower)")
 
 
 def frame_images(raw, spokes_per_frame: int) -> tuple[np.ndarray, np.ndarray]:

@@ -21,8 +21,10 @@ from blochmap.service.conditioning import decide_receiver_phase, prewhiten, with
 from blochmap.service.config import ReconConfig
 from blochmap.service.errors import InputError
 from blochmap.service.frames import (Frames, cartesian_binning_warning, compress_coils,
-                                     fourier_normalisation, fourier_operator, gridded_magnitude,
-                                     organise_frames, receiver_phases, sequence_of, support_mask)
+                                     fourier_normalisation,
+                                     fourier_operator, gridded_magnitude, left_out_warning,
+                                     long_t2_warning, organise_frames, receiver_phases,
+                                     sequence_of, support_mask)
 from blochmap.service.initial import pixelwise_initial
 from blochmap.solver.bloch_model import BlochSetup, BlochSignalModel, binning_matrix, simulate_frames
 from blochmap.solver.coils import SobolevWeighting, root_sum_of_squares
@@ -224,10 +226,15 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
         log(f"{raw.source}: {frames.binning}")
     frames = compress_coils(frames, config, log)
     magnitude = gridded_magnitude(frames, image_shape)
-    support = support_mask(magnitude, config.mask_threshold)
+    halves = (magnitude, gridded_magnitude(frames, image_shape, "first"))
+    support = support_mask(*halves, threshold=config.mask_threshold)
     if not support.any():
-        raise InputError(f"{raw.source}: no voxel of the gridded image lies above mask_threshold "
-                         f"{config.mask_threshold:g} × its 99th percentile: nothing to reconstruct")
+        raise InputError(f"{raw.source}: no voxel of the gridded images lies above mask_threshold "
+                         f"{config.mask_threshold:g} × their 99th percentile: nothing to "
+                         f"reconstruct")
+    left_out = left_out_warning(support, config.mask_threshold, *halves)
+    if left_out:
+        log(f"{raw.source}: {left_out}")
     data_scale = 1.0 / np.percentile(magnitude[support], 99)
     if b1_map is not None:
         b1_map, note = measured_b1(b1_map, support, raw.source)
@@ -256,6 +263,9 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
         progress.flush()
     support = problem.support
     maps = _output_maps(problem, x, support, data_scale)
+    warning = long_t2_warning(maps, support, raw, frames)
+    if warning:
+        log(f"{raw.source}: {warning}")
     problem.bloch.close()
     for part in (problem.fourier, problem.fourier_normal):  # MPI blocks on the workers
         getattr(part, "close", lambda: None)()

@@ -667,6 +667,24 @@ def test_a_truth_file_serves_as_reference_and_its_interior_as_rois(tmp_path, cap
     capsys.readouterr()
 
 
+def test_a_tube_outside_the_maps_support_is_marked(tmp_path, capsys):
+    """A tube the reconstruction left out (T1 = T2 = 0 there) printed 'T1 0(0) s … -100.0%'
+    with nothing to say why."""
+    t = io.read_truth(TRUTH)
+    left_out = int(t.label.max())
+    t1, t2 = t.t1.copy(), t.t2.copy()
+    t1[t.label == left_out] = 0
+    t2[t.label == left_out] = 0
+    maps = tmp_path / "maps.h5"
+    _write_maps(maps, t1, t2, np.abs(t.m0) + 0.1)
+    capsys.readouterr()
+    assert main(["analyze", str(maps), "--roi", str(TRUTH), "--reference", str(TRUTH),
+                 "-o", str(tmp_path / "report")]) == 0
+    lines = capsys.readouterr().err.splitlines()
+    marked = [line for line in lines if "outside the maps' support" in line]
+    assert len(marked) == 1 and marked[0].startswith(f"tube {left_out}:"), lines
+
+
 def test_a_reference_hdf5_without_a_truth_and_interior_without_a_truth_are_one_line(tmp_path, capsys):
     maps, _ = synthetic_maps()
     plain = tmp_path / "plain.h5"

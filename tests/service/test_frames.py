@@ -146,3 +146,63 @@ def test_a_named_protocol_builds_its_sequence_once(monkeypatch):
     setup = bloch_setup(raw, frames, config)
     assert len(built) == 1
     assert setup.sequence is sequence_of(raw) and "split" in frames.binning
+
+
+# --- the support and what it leaves out (a third campaign's tissues, December 24) -----------
+
+
+def _discs(*discs, size=32):
+    """An image of discs (row, column, radius, value) on zeros."""
+    rows, columns = np.mgrid[:size, :size]
+    image = np.zeros((size, size))
+    for row, column, radius, value in discs:
+        image[(rows - row) ** 2 + (columns - column) ** 2 <= radius ** 2] = value
+    return image
+
+
+def test_the_support_takes_a_tube_bright_in_either_half_of_the_frames():
+    """A tube whose signal crosses zero in the second half cancels itself in that half's
+    gridded image; the second half alone had left it out (T1 = T2 = 0)."""
+    from blochmap.service.frames import support_mask
+
+    late = _discs((8, 8, 3, 1.0), (20, 20, 3, 0.02))  # the second tube at its zero crossing
+    early = _discs((8, 8, 3, 0.6), (20, 20, 3, 0.7))
+    assert not support_mask(late, threshold=0.08)[20, 20]
+    both = support_mask(late, early, threshold=0.08)
+    assert both[20, 20] and both[8, 8] and not both[0, 31]
+
+
+def test_weaker_signal_outside_the_support_is_warned_about():
+    from blochmap.service.frames import left_out_warning, support_mask
+
+    image = _discs((8, 8, 3, 1.0), (24, 24, 3, 0.06))  # 6 %: above 4 %, below mask_threshold 8 %
+    support = support_mask(image, threshold=0.08)
+    warning = left_out_warning(support, 0.08, image)
+    assert warning.startswith("warning: 1 region(s) of weaker signal (29 voxels")
+    assert "mask_threshold (e.g. 0.02)" in warning
+    assert left_out_warning(support, 0.08, _discs((8, 8, 3, 1.0), (24, 24, 3, 0.03))) == ""
+    touching = _discs((8, 8, 3, 1.0), (8, 12, 2, 0.06))  # a weak rim of a kept tube: no region
+    assert left_out_warning(support_mask(touching, threshold=0.08), 0.08, touching) == ""
+
+
+def test_tissue_with_t2_close_to_t1_in_long_frames_is_warned_about():
+    """Frames of 20 TRs gave T2 −43 % for T1 2 s / T2 1.6 s (independent 24² data)."""
+    from types import SimpleNamespace
+
+    from blochmap.service.frames import long_t2_warning
+
+    support = _discs((8, 8, 3, 1), (20, 20, 3, 1)) > 0
+    t1 = np.where(support, 1.0, 0.0)
+    t2 = np.where(support, 0.1, 0.0)
+    t2[_discs((20, 20, 3, 1)) > 0] = 0.8
+    maps = {"T1": t1, "T2": t2, "M0": support.astype(complex)}
+    shot = SimpleNamespace(repetition=np.arange(400))
+    frames = lambda per_frame: SimpleNamespace(frame_of_tr=np.arange(400) // per_frame)  # noqa: E731
+    warning = long_t2_warning(maps, support, shot, frames(20))
+    assert "29 voxels have T2 above 0.5 × T1" in warning and "frames of 20 TRs" in warning
+    assert "--spokes-per-frame 4" in warning
+    assert long_t2_warning(maps, support, shot, frames(4)) == ""
+    multi = SimpleNamespace(repetition=np.repeat(np.arange(100), 4))  # every TR sees 4 spokes
+    assert long_t2_warning(maps, support, multi, frames(20)) == ""
+    t2[_discs((20, 20, 3, 1)) > 0] = 0.3
+    assert long_t2_warning(maps, support, shot, frames(20)) == ""
