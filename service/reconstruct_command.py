@@ -47,7 +47,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(docs/physics.md), one readout per repetition of the data; "
                              "replaces the sequence of the header or --protocol (protocol key "
                              "seq_file)")
-    parser.add_argument("--b1-map", help="HDF5 file with /B1 (relative flip angle) to fix B1")
+    parser.add_argument("--b1-map", help="measured relative B1 (flip-angle scale) to fix B1: "
+                                         "an HDF5 file with /B1 (a maps file), a BART .cfl or "
+                                         "a NIfTI .nii/.nii.gz image")
     parser.add_argument("--png", help="also write a PNG quick-look of T1/T2/M0 (a row per slice)")
     parser.add_argument("--nifti", metavar="DIR",
                         help="also write T1/T2/M0(/B1).nii.gz into DIR (float32, x-y-slice, "

@@ -220,3 +220,14 @@ def test_a_label_stack_is_read_on_map_iy_ix_and_whole_numbers_only(tmp_path):
     nibabel.save(nibabel.Nifti1Image(np.full((NX, NY, 1), 2.5, np.float32), np.eye(4)), path)
     with pytest.raises(InputError, match=r"roi.nii.gz: ROI labels must be whole numbers.*e.g. 2.5"):
         nifti.read_nifti_labels(path)
+
+
+def test_a_b1_map_written_by_nibabel_is_read_on_map_iy_ix(tmp_path):
+    """`--b1-map b1.nii.gz` said 'is not an HDF5 file'; a NIfTI B1 map (x the first axis, as
+    blochmap writes and reads maps) is taken now."""
+    b1 = 0.8 + 0.01 * np.arange(6 * 5, dtype=float).reshape(6, 5)  # map[iy, ix], not symmetric
+    nibabel.save(nibabel.Nifti1Image(b1.T[:, :, None].astype(np.float32), np.eye(4)),
+                 tmp_path / "b1.nii.gz")
+    np.testing.assert_allclose(io.read_b1_map(tmp_path / "b1.nii.gz", (6, 5)), b1, rtol=1e-6)
+    with pytest.raises(InputError, match="the B1 map has shape"):
+        io.read_b1_map(tmp_path / "b1.nii.gz", (5, 6))
