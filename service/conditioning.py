@@ -140,6 +140,48 @@ def with_receiver_phase(raw, decision: ReceiverDecision):
     return dataclasses.replace(raw, protocol=protocol)
 
 
+NOISY_COIL_RATIO = 3.0
+"""A coil whose k-space edge, relative to its own k-space centre, exceeds this many times the
+median coil's is reported as noisy (:func:`coil_warnings`): 5.4× for one coil of 4 with 100×
+the others' noise; 0.86–1.12 on the shared files, 32² phantoms and 10 % noise."""
+
+
+def coil_warnings(raw) -> list:
+    """Log lines, without a noise scan, for a coil that records only zeros and for a coil whose
+    noise stands out: its median |sample| at the k-space edge (radial: |k| ≥ 0.9 of the
+    largest; Cartesian: the outer tenth of each line) over that at the centre (|k| ≤ 1), a
+    noise-to-signal ratio that a coil's sensitivity scales away, above
+    :data:`NOISY_COIL_RATIO` × the median coil's.  The coils are then weighted alike, which
+    biased T2 by +20 % with one coil of 4 at 100× the noise (independent 24² data); the
+    run goes on."""
+    if raw.noise_covariance is not None:
+        return []
+    if raw.trajectory is not None:
+        radius = np.linalg.norm(raw.trajectory, axis=-1)
+    else:
+        offsets = np.abs(np.arange(raw.n_samples) - raw.n_samples // 2).astype(float)
+        radius = np.broadcast_to(offsets, (raw.n_acquisitions, raw.n_samples))
+    edge, centre = radius >= 0.9 * radius.max(), radius <= 1.0
+    lines, ratios = [], []
+    for coil in range(raw.n_coils):
+        values = np.abs(raw.kspace[:, coil, :])
+        if not values.any():
+            lines.append(f"note: coil {coil} records only zeros (it adds nothing)")
+            continue
+        middle = float(np.median(values[centre]))
+        ratios.append((coil, float(np.median(values[edge])) / middle if middle > 0 else np.inf))
+    if len(ratios) >= 2:
+        typical = float(np.median([ratio for _, ratio in ratios]))
+        for coil, ratio in ratios:
+            if typical > 0 and ratio > NOISY_COIL_RATIO * typical:
+                lines.append(f"warning: coil {coil} looks noisy: its k-space edge against its "
+                             f"centre is {ratio / typical:.3g}× the median coil's, and without "
+                             f"a noise scan the coils are weighted alike, which biases the maps "
+                             f"(T2 +20 % in a test with one coil of 4 at 100× the noise): give "
+                             f"the noise scan (ISMRMRD noise acquisitions) or leave the coil out")
+    return lines
+
+
 def whitening_matrix(covariance: np.ndarray) -> np.ndarray:
     """W = L⁻¹ with Ψ = L Lᴴ, scaled so that the mean noise variance is kept (W Ψ Wᴴ = σ̄² I)."""
     try:

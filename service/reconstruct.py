@@ -17,7 +17,8 @@ from typing import Protocol
 import numpy as np
 from scipy import ndimage
 
-from blochmap.service.conditioning import decide_receiver_phase, prewhiten, with_receiver_phase
+from blochmap.service.conditioning import (coil_warnings, decide_receiver_phase, prewhiten,
+                                           with_receiver_phase)
 from blochmap.service.config import ReconConfig
 from blochmap.service.errors import InputError
 from blochmap.service.frames import (Frames, cartesian_binning_warning, compress_coils,
@@ -216,6 +217,8 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     decision = decide_receiver_phase(raw, receiver_phases(raw))
     log(f"{raw.source}: {decision.describe()}")
     raw = with_receiver_phase(raw, decision)
+    for line in coil_warnings(raw):  # without a noise scan (prewhitening needs one)
+        log(f"{raw.source}: {line}")
     raw, whitening = prewhiten(raw)
     if whitening:
         log(f"{raw.source}: {whitening}")

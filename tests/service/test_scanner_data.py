@@ -354,3 +354,22 @@ def test_the_receiver_phase_of_cartesian_data_is_judged_on_lines_seen_twice():
     assert "frames of up to 20 TRs" in warning and "--spokes-per-frame 1" in warning
     assert cartesian_binning_warning(shot, organise_frames(shot, ReconConfig(spokes_per_frame=1))) == ""
     assert cartesian_binning_warning(raw, organise_frames(raw, ReconConfig())) == ""
+
+
+def test_a_noisy_or_dead_coil_without_a_noise_scan_is_named():
+    """One coil of 4 at 100× the noise and no noise scan: T2 +20 % without a word (the coils
+    are weighted alike); an all-zero coil passed unremarked."""
+    from blochmap.service.conditioning import coil_warnings
+
+    raw, _ = small_phantom(n_coils=4)
+    assert raw.noise_covariance is None and coil_warnings(raw) == []
+    rng = np.random.default_rng(5)
+    kspace = raw.kspace.copy()
+    scale = np.sqrt(np.mean(np.abs(kspace[:, 1]) ** 2))
+    kspace[:, 1] += scale * (rng.standard_normal(kspace[:, 1].shape)
+                             + 1j * rng.standard_normal(kspace[:, 1].shape))
+    kspace[:, 3] = 0
+    lines = coil_warnings(dataclasses.replace(raw, kspace=kspace))
+    assert lines[0] == "note: coil 3 records only zeros (it adds nothing)"
+    assert lines[1].startswith("warning: coil 1 looks noisy") and "noise scan" in lines[1]
+    assert len(lines) == 2
