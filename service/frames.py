@@ -382,12 +382,37 @@ def gridded_magnitude(frames: Frames, image_shape, half: str = "second") -> np.n
     return grid_frames(data, trajectory, image_shape, combine_coils=True)[0]
 
 
-def support_mask(*magnitudes: np.ndarray, threshold: float) -> np.ndarray:
-    """Voxels worth simulating: above threshold × its 99th percentile in any of the gridded
-    ``magnitudes`` (the first and the second half of the frames), dilated.  The second half
-    alone lost whole tubes whose signal crosses zero there (T1 2 s / T2 1.6 s, T1 3 s /
-    T2 0.15 s in 400 TRs of 4.5 ms: T1 = T2 = 0 in the maps, without a word)."""
-    return ndimage.binary_dilation(above(threshold, *magnitudes), iterations=1)
+LEFT_OUT_FRACTION = 0.5
+"""Signal above this fraction of mask_threshold (× the 99th percentile) in a region of its own
+outside the support is reported (:func:`left_out_warning`)."""
+LEFT_OUT_VOXELS = 5
+"""Fewest connected voxels of such a region (smaller ones are noise or ringing)."""
+
+
+RIM_PIXELS = 2
+"""Voxels of another half's image this close to the second half's mask are its tubes' rims,
+left to that mask (:func:`support_mask`)."""
+
+
+def support_mask(magnitude: np.ndarray, *others: np.ndarray, threshold: float) -> np.ndarray:
+    """Voxels worth simulating: the gridded ``magnitude`` (the second half of the frames) above
+    threshold × its 99th percentile, plus the voxels of an ``others`` image (the first half)
+    above its own threshold farther than :data:`RIM_PIXELS` from that mask, in connected
+    pieces of at least :data:`LEFT_OUT_VOXELS`, dilated.  The second half alone lost whole tubes whose
+    signal crosses zero within it (T1 2 s / T2 1.6 s, T1 3 s / T2 0.15 s in 400 TRs of
+    4.5 ms: T1 = T2 = 0 in the maps, without a word); taking every voxel of either half
+    instead widened the rims of the tubes that both show (scanner24: 269 voxels against 255,
+    worst interior tube T2 2.5 % against 2.1 %)."""
+    mask = above(threshold, magnitude)
+    near = ndimage.binary_dilation(mask, iterations=RIM_PIXELS)
+    for other in others:
+        labels, count = ndimage.label(above(threshold, other) & ~near)
+        if count == 0:
+            continue
+        sizes = np.bincount(labels.ravel(), minlength=count + 1)
+        large = np.flatnonzero(sizes >= LEFT_OUT_VOXELS)
+        mask |= np.isin(labels, large[large > 0])
+    return ndimage.binary_dilation(mask, iterations=1)
 
 
 def above(threshold: float, *magnitudes: np.ndarray) -> np.ndarray:
@@ -396,13 +421,6 @@ def above(threshold: float, *magnitudes: np.ndarray) -> np.ndarray:
     for magnitude in magnitudes:
         mask |= magnitude > threshold * np.percentile(magnitude, 99)
     return mask
-
-
-LEFT_OUT_FRACTION = 0.5
-"""Signal above this fraction of mask_threshold (× the 99th percentile) in a region of its own
-outside the support is reported (:func:`left_out_warning`)."""
-LEFT_OUT_VOXELS = 5
-"""Fewest connected voxels of such a region (smaller ones are noise or ringing)."""
 
 
 def left_out_warning(support: np.ndarray, threshold: float, *magnitudes: np.ndarray) -> str:
