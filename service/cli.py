@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import difflib
+import errno
 import importlib
 import os
 import shlex
@@ -272,13 +273,26 @@ def main(argv=None) -> int:
     """Entry point of the ``blochmap`` console script."""
     try:
         status = _main(argv)
-        sys.stdout.flush()  # here, not at exit, where a closed pipe is an 'Exception ignored'
+        if sys.stdout is not None:  # None when the shell closed it (>&-)
+            sys.stdout.flush()  # here, not at exit, where a closed pipe is 'Exception ignored'
         return status
     except BrokenPipeError:
         # the reader closed the pipe: nothing more to say, and no traceback at exit's flush
-        with contextlib.suppress(OSError):
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        _drop_stdout()
         return EXIT_BROKEN_PIPE
+    except OSError as error:
+        if error.filename is not None or error.errno != errno.ENOSPC:
+            raise
+        _drop_stdout()  # standard output on a full disk (> /dev/full)
+        print(f"blochmap: error: cannot write the standard output ({error.strerror})",
+              file=sys.stderr)
+        return EXIT_FAILURE
+
+
+def _drop_stdout() -> None:
+    """Point standard output at /dev/null, so that the interpreter's flush at exit is quiet."""
+    with contextlib.suppress(OSError, AttributeError, ValueError):
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
 
 
 def _main(argv=None) -> int:

@@ -148,8 +148,9 @@ the others' noise; 0.86–1.12 on the shared files, 32² phantoms and 10 % noise
 
 def coil_warnings(raw) -> list:
     """Log lines, without a noise scan, for a coil that records only zeros and for a coil whose
-    noise stands out: its median |sample| at the k-space edge (radial: |k| ≥ 0.9 of the
-    largest; Cartesian: the outer tenth of each line) over that at the centre (|k| ≤ 1), a
+    noise stands out: its median |sample| at the k-space edge (|k| ≥ 0.9 of the 99th
+    percentile of |k|; Cartesian k from the sample and the line) over that at the centre
+    (|k| ≤ 1), a
     noise-to-signal ratio that a coil's sensitivity scales away, above
     :data:`NOISY_COIL_RATIO` × the median coil's.  The coils are then weighted alike, which
     biased T2 by +20 % with one coil of 4 at 100× the noise (independent 24² data); the
@@ -158,10 +159,12 @@ def coil_warnings(raw) -> list:
         return []
     if raw.trajectory is not None:
         radius = np.linalg.norm(raw.trajectory, axis=-1)
-    else:
-        offsets = np.abs(np.arange(raw.n_samples) - raw.n_samples // 2).astype(float)
-        radius = np.broadcast_to(offsets, (raw.n_acquisitions, raw.n_samples))
-    edge, centre = radius >= 0.9 * radius.max(), radius <= 1.0
+    else:  # (k_x, k_y) of every sample of the Cartesian lines
+        k_x = np.abs(np.arange(raw.n_samples) - raw.n_samples // 2).astype(float)
+        k_y = np.abs(raw.phase_encode_lines - raw.image_shape[0] // 2).astype(float)
+        radius = np.hypot(k_x[None, :], k_y[:, None])
+    # the edge from a high percentile, so that a stray corner sample does not make it one
+    edge, centre = radius >= 0.9 * np.percentile(radius, 99), radius <= 1.0
     lines, ratios = [], []
     for coil in range(raw.n_coils):
         values = np.abs(raw.kspace[:, coil, :])
@@ -178,7 +181,7 @@ def coil_warnings(raw) -> list:
                              f"centre is {ratio / typical:.3g}× the median coil's, and without "
                              f"a noise scan the coils are weighted alike, which biases the maps "
                              f"(T2 +20 % in a test with one coil of 4 at 100× the noise): give "
-                             f"the noise scan (ISMRMRD noise acquisitions) or leave the coil out")
+                             f"the noise scan (ISMRMRD noise acquisitions) with the data")
     return lines
 
 

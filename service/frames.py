@@ -369,6 +369,8 @@ def gridded_magnitude(frames: Frames, image_shape, half: str = "second") -> np.n
     scaling (the second half's); a tissue whose signal crosses zero inside a half cancels
     itself there, hence :func:`support_mask` takes either half.
     """
+    if half not in ("first", "second"):
+        raise ValueError(f"half must be 'first' or 'second', got {half!r}")
     ny, nx = image_shape
     middle = frames.data.shape[0] // 2
     late = slice(middle, None) if half == "second" else slice(0, max(middle, 1))
@@ -387,6 +389,9 @@ LEFT_OUT_FRACTION = 0.5
 outside the support is reported (:func:`left_out_warning`)."""
 LEFT_OUT_VOXELS = 5
 """Fewest connected voxels of such a region (smaller ones are noise or ringing)."""
+LEFT_OUT_PER_VOXELS = 500
+"""...and at least one per this many image voxels: background noise of 2 % of the 99th
+percentile formed 9 regions of 5–6 voxels on a 192² image (3 %: regions up to ~40 voxels)."""
 
 
 RIM_PIXELS = 2
@@ -397,8 +402,8 @@ left to that mask (:func:`support_mask`)."""
 def support_mask(magnitude: np.ndarray, *others: np.ndarray, threshold: float) -> np.ndarray:
     """Voxels worth simulating: the gridded ``magnitude`` (the second half of the frames) above
     threshold × its 99th percentile, plus the voxels of an ``others`` image (the first half)
-    above its own threshold farther than :data:`RIM_PIXELS` from that mask, in connected
-    pieces of at least :data:`LEFT_OUT_VOXELS`, dilated.  The second half alone lost whole tubes whose
+    above threshold × the larger of the two 99th percentiles farther than :data:`RIM_PIXELS`
+    from that mask, in connected pieces of at least :data:`LEFT_OUT_VOXELS`, dilated.  The second half alone lost whole tubes whose
     signal crosses zero within it (T1 2 s / T2 1.6 s, T1 3 s / T2 0.15 s in 400 TRs of
     4.5 ms: T1 = T2 = 0 in the maps, without a word); taking every voxel of either half
     instead widened the rims of the tubes that both show (scanner24: 269 voxels against 255,
@@ -406,7 +411,9 @@ def support_mask(magnitude: np.ndarray, *others: np.ndarray, threshold: float) -
     mask = above(threshold, magnitude)
     near = ndimage.binary_dilation(mask, iterations=RIM_PIXELS)
     for other in others:
-        labels, count = ndimage.label(above(threshold, other) & ~near)
+        # against the brighter half's level: a half of noise alone must not take in the image
+        level = max(np.percentile(magnitude, 99), np.percentile(other, 99))
+        labels, count = ndimage.label((other > threshold * level) & ~near)
         if count == 0:
             continue
         sizes = np.bincount(labels.ravel(), minlength=count + 1)
@@ -433,15 +440,17 @@ def left_out_warning(support: np.ndarray, threshold: float, *magnitudes: np.ndar
         return ""
     sizes = np.bincount(labels.ravel(), minlength=count + 1)
     kept = np.unique(labels[support & (labels > 0)])
+    smallest = max(LEFT_OUT_VOXELS, support.size // LEFT_OUT_PER_VOXELS)  # noise grows with N²
     left = [region for region in range(1, count + 1)
-            if sizes[region] >= LEFT_OUT_VOXELS and region not in kept]
+            if sizes[region] >= smallest and region not in kept]
     if not left:
         return ""
     voxels = int(sizes[left].sum())
     return (f"warning: {len(left)} region(s) of weaker signal ({voxels} voxels, above "
             f"{LEFT_OUT_FRACTION * threshold:g} but below mask_threshold {threshold:g} × the "
             f"99th percentile) lie outside the support, where the maps are 0; a lower "
-            f"mask_threshold (e.g. {threshold / 4:g}) in a --config file includes them")
+            f"mask_threshold (e.g. {threshold / 4:g}) with refine_threshold 0.1 in a --config "
+            f"file includes them (docs/reconstruction.md, \"Support\")")
 
 
 LONG_T2_RATIO = 0.5

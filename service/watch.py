@@ -181,8 +181,9 @@ def is_bart(name: str) -> bool:
 
 
 def is_input(name: str) -> bool:
-    """Names that are jobs (everything but dot-files, sidecars and BART arrays)."""
-    return is_candidate(name) and not name.endswith(SIDECAR_SUFFIX) and not is_bart(name)
+    """Names that are jobs (everything but dot-files and sidecars; BART arrays in the inbox are
+    left alone, :data:`BART_NOTE`, but listed where an older version put them)."""
+    return is_candidate(name) and not name.endswith(SIDECAR_SUFFIX)
 
 
 # --- the inbox -----------------------------------------------------------------------------
@@ -904,7 +905,7 @@ class Watcher:
         settled = self.tracker.look(files)
         ready = [name for name in settled if is_input(name)
                  and (sidecar_name(name) not in files or sidecar_name(name) in settled)]
-        waiting = any(is_input(name) and name not in ready for name in files)
+        waiting = any(is_input(name) and name not in ready for name in files)  # BART: skipped
         return ready, waiting
 
     def note(self, name: str, message: str) -> None:
@@ -1210,7 +1211,7 @@ def queue_status(root: str) -> dict:
         raise InputError(f"{inbox}: INBOX is not an existing directory")
     found = entries(inbox)
     pending = sorted(name for name, info in found.items()
-                     if is_input(name) and not stat.S_ISDIR(info.st_mode))
+                     if is_input(name) and not is_bart(name) and not stat.S_ISDIR(info.st_mode))
     failed = job_names(inbox / FAILED)
     reasons = {}
     for name in failed:
