@@ -412,8 +412,7 @@ def support_mask(magnitude: np.ndarray, *others: np.ndarray, threshold: float) -
     near = ndimage.binary_dilation(mask, iterations=RIM_PIXELS)
     for other in others:
         # against the brighter half's level: a half of noise alone must not take in the image
-        level = max(np.percentile(magnitude, 99), np.percentile(other, 99))
-        labels, count = ndimage.label((other > threshold * level) & ~near)
+        labels, count = ndimage.label(above(threshold, magnitude, other) & ~mask & ~near)
         if count == 0:
             continue
         sizes = np.bincount(labels.ravel(), minlength=count + 1)
@@ -423,17 +422,19 @@ def support_mask(magnitude: np.ndarray, *others: np.ndarray, threshold: float) -
 
 
 def above(threshold: float, *magnitudes: np.ndarray) -> np.ndarray:
-    """Voxels above ``threshold`` × its 99th percentile in any of the ``magnitudes``."""
+    """Voxels above ``threshold`` × the largest of the ``magnitudes``' 99th percentiles in any
+    of them (one level: a dimmer image's streaks do not count as signal)."""
+    level = max(np.percentile(magnitude, 99) for magnitude in magnitudes)
     mask = np.zeros(magnitudes[0].shape, bool)
     for magnitude in magnitudes:
-        mask |= magnitude > threshold * np.percentile(magnitude, 99)
+        mask |= magnitude > threshold * level
     return mask
 
 
 def left_out_warning(support: np.ndarray, threshold: float, *magnitudes: np.ndarray) -> str:
     """'' or a warning for regions of signal that the support leaves out: connected voxels
-    (≥ :data:`LEFT_OUT_VOXELS`) above :data:`LEFT_OUT_FRACTION` × ``threshold`` × the 99th
-    percentile in one of the gridded ``magnitudes``, none of them in the support (a tube of
+    (≥ :data:`LEFT_OUT_VOXELS`) above :data:`LEFT_OUT_FRACTION` × ``threshold`` × the larger
+    99th percentile in one of the gridded ``magnitudes``, none of them in the support (a tube of
     a tenth of the others' M0 came out as T1 = T2 = 0 without a word)."""
     labels, count = ndimage.label(above(LEFT_OUT_FRACTION * threshold, *magnitudes))
     if count == 0:
