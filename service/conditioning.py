@@ -14,9 +14,10 @@ correlation
 
 is compared for x = s (``"rf"``) and x = e^{−iφ}·s (``"fixed"``); the larger wins.  Only pairs
 of TRs whose centre samples lie at the same k-space point (radial: within
-:data:`MAX_PAIR_DISTANCE`; Cartesian: on the same line) count: radial spokes all pass through k = 0, but Cartesian lines
-do not, and the centre samples of two different lines are unrelated numbers (a single shot
-with a new line every TR was decided 'fixed' on them, T1 −100 % in some tubes).  When no pair
+:data:`MAX_PAIR_DISTANCE`; Cartesian: on the same line) count: radial spokes all pass
+through k = 0, but Cartesian lines do not, and the centre samples of two different lines are
+unrelated numbers (a single shot with a new line every TR was decided 'fixed' on them,
+T1 −100 % in some tubes).  When no pair
 is left the data cannot tell, and the scanner convention ``"rf"`` is taken and said so.  With
 one RF phase in every TR (FLASH: phase 0) the two conventions are the same data: ``"rf"``,
 without looking at them.
@@ -150,8 +151,7 @@ def coil_warnings(raw) -> list:
     """Log lines, without a noise scan, for a coil that records only zeros and for a coil whose
     noise stands out: its median |sample| at the k-space edge (|k| ≥ 0.9 of the 99th
     percentile of |k|; Cartesian k from the sample and the line) over that at the centre
-    (|k| ≤ 1), a
-    noise-to-signal ratio that a coil's sensitivity scales away, above
+    (|k| ≤ 1), a noise-to-signal ratio that a coil's sensitivity scales away, above
     :data:`NOISY_COIL_RATIO` × the median coil's.  The coils are then weighted alike, which
     biased T2 by +20 % with one coil of 4 at 100× the noise (independent 24² data); the
     run goes on."""

@@ -93,6 +93,14 @@ def _missing_trs(raw) -> str:
     return f"; no readout of TR {text}{more} (idx.repetition, counted from 0)"
 
 
+def single_shot_trs_per_frame(raw, frames: Frames) -> int:
+    """The most TRs in one frame of a single shot (one readout per TR); 0 for other data."""
+    if np.bincount(raw.repetition).max() > 1:
+        return 0
+    used = frames.frame_of_tr[frames.frame_of_tr >= 0]
+    return int(np.bincount(used).max()) if used.size else 1
+
+
 def cartesian_binning_warning(raw, frames: Frames) -> str:
     """'' or a warning for a Cartesian single shot binned into frames of several TRs.  The
     binning averages the TRs of a frame as one signal, which radial spokes tolerate (each
@@ -100,11 +108,8 @@ def cartesian_binning_warning(raw, frames: Frames) -> str:
     carry their own TR's contrast into different parts of k-space: on a 24² IR-bSSFP single
     shot (a new line every TR) frames of 20 TRs gave T2 up to +36 %, of 4 TRs 2.5 %, of one
     TR 0.3 % (docs/reconstruction.md)."""
-    if raw.protocol.trajectory_kind != "cartesian" or np.bincount(raw.repetition).max() > 1:
-        return ""
-    used = frames.frame_of_tr[frames.frame_of_tr >= 0]
-    most = int(np.bincount(used).max()) if used.size else 1
-    if most <= 1:
+    most = single_shot_trs_per_frame(raw, frames)
+    if raw.protocol.trajectory_kind != "cartesian" or most <= 1:
         return ""
     return (f"warning: a Cartesian single shot in frames of up to {most} TRs: each frame's lines "
             f"carry their own TR's contrast, which the frame's one signal cannot model (T2 up "
@@ -403,16 +408,16 @@ def support_mask(magnitude: np.ndarray, *others: np.ndarray, threshold: float) -
     """Voxels worth simulating: the gridded ``magnitude`` (the second half of the frames) above
     threshold × its 99th percentile, plus the voxels of an ``others`` image (the first half)
     above threshold × the larger of the two 99th percentiles farther than :data:`RIM_PIXELS`
-    from that mask, in connected pieces of at least :data:`LEFT_OUT_VOXELS`, dilated.  The second half alone lost whole tubes whose
-    signal crosses zero within it (T1 2 s / T2 1.6 s, T1 3 s / T2 0.15 s in 400 TRs of
-    4.5 ms: T1 = T2 = 0 in the maps, without a word); taking every voxel of either half
-    instead widened the rims of the tubes that both show (scanner24: 269 voxels against 255,
-    worst interior tube T2 2.5 % against 2.1 %)."""
+    from that mask, in connected pieces of at least :data:`LEFT_OUT_VOXELS`, dilated.  The
+    second half alone lost whole tubes whose signal crosses zero within it (T1 2 s / T2 1.6 s,
+    T1 3 s / T2 0.15 s in 400 TRs of 4.5 ms: T1 = T2 = 0 in the maps, without a word); taking
+    every voxel of either half instead widened the rims of the tubes that both show
+    (scanner24: 269 voxels against 255, worst interior tube T2 2.5 % against 2.1 %)."""
     mask = above(threshold, magnitude)
     near = ndimage.binary_dilation(mask, iterations=RIM_PIXELS)
     for other in others:
         # against the brighter half's level: a half of noise alone must not take in the image
-        labels, count = ndimage.label(above(threshold, magnitude, other) & ~mask & ~near)
+        labels, count = ndimage.label(above(threshold, magnitude, other) & ~near)
         if count == 0:
             continue
         sizes = np.bincount(labels.ravel(), minlength=count + 1)
@@ -466,11 +471,8 @@ def long_t2_warning(maps: dict, support: np.ndarray, raw, frames: Frames) -> str
     which one signal per frame averages away (24² test, frames of 20 TRs: T2 −43 % at T2/T1
     = 0.8, +12.6 % at 0.9; frames of 4 TRs +5.4 / +0.8 %; the thesis's tubes, T2/T1 ≤ 0.16,
     are unaffected)."""
-    if "T2" not in maps or np.bincount(raw.repetition).max() > 1:
-        return ""
-    used = frames.frame_of_tr[frames.frame_of_tr >= 0]
-    per_frame = int(np.bincount(used).max()) if used.size else 1
-    if per_frame <= LONG_T2_TRS:
+    per_frame = single_shot_trs_per_frame(raw, frames)
+    if "T2" not in maps or per_frame <= LONG_T2_TRS:
         return ""
     t1, t2, m0 = np.asarray(maps["T1"]), np.asarray(maps["T2"]), np.abs(maps["M0"])
     bright = m0 > 0.3 * np.percentile(m0[support], 99) if support.any() else support
