@@ -49,8 +49,9 @@ import numpy as np
 from blochmap.service import analysis, atomic, io
 from blochmap.service.io import files, nifti
 from blochmap.service.errors import InputError
-from blochmap.service.io.foreign_maps import (NIFTI_SUFFIXES, SECONDS_LIMITS, check_seconds,
-                                              read_any_maps, read_hdf5_labels, suffix_of)
+from blochmap.service.io.files import NIFTI_SUFFIXES, suffix_of
+from blochmap.service.io.foreign_maps import (SECONDS_LIMITS, check_seconds, read_any_maps,
+                                              read_hdf5_labels)
 
 
 

@@ -22,10 +22,9 @@ from blochmap.service.conditioning import (coil_warnings, decide_receiver_phase,
 from blochmap.service.config import ReconConfig
 from blochmap.service.errors import InputError
 from blochmap.service.frames import (Frames, cartesian_binning_warning, compress_coils,
-                                     fourier_normalisation,
-                                     fourier_operator, gridded_magnitude, left_out_warning,
-                                     long_t2_warning, organise_frames, receiver_phases,
-                                     sequence_of, support_mask)
+                                     fourier_normalisation, fourier_operator, gridded_magnitude,
+                                     left_out_warning, long_t2_warning, organise_frames,
+                                     receiver_phases, sequence_of, support_mask)
 from blochmap.service.initial import pixelwise_initial
 from blochmap.solver.bloch_model import BlochSetup, BlochSignalModel, binning_matrix, simulate_frames
 from blochmap.solver.coils import SobolevWeighting, root_sum_of_squares

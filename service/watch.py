@@ -47,6 +47,7 @@ from typing import Callable
 from blochmap.service import atomic, io, threads
 from blochmap.service.config import FIELDS, load_config
 from blochmap.service.errors import InputError
+from blochmap.service.io import files
 from blochmap.service.io.raw import SEQUENCE_FILE_DEFINES
 
 PROCESSING, DONE, FAILED = "processing", "done", "failed"
@@ -168,16 +169,15 @@ def is_candidate(name: str) -> bool:
     return not name.startswith(".")
 
 
-BART_SUFFIXES = (".cfl", ".hdr")
-"""BART arrays: a dataset is several files (k-space, trajectory, description), which the
-watcher does not take as a unit (docs/watch.md); they are left in the inbox with a log line."""
 BART_NOTE = ("is BART .cfl/.hdr data, which the watcher does not take (a dataset is several "
              "files); left in the inbox: run 'blochmap reconstruct' on its description "
              "(<base>.toml), or convert it to ISMRMRD")
 
 
 def is_bart(name: str) -> bool:
-    return name.lower().endswith(BART_SUFFIXES)
+    """A BART array (.cfl/.hdr): a dataset is several files (k-space, trajectory, description),
+    which the watcher does not take as a unit (docs/watch.md); left in the inbox, logged."""
+    return files.suffix_of(Path(name), files.CFL_SUFFIXES) is not None
 
 
 def is_input(name: str) -> bool:

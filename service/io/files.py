@@ -57,6 +57,15 @@ def existing_file(path: str | os.PathLike) -> Path:
     return path
 
 
+NIFTI_SUFFIXES = (".nii.gz", ".nii")
+CFL_SUFFIXES = (".cfl", ".hdr")
+
+
+def suffix_of(path: Path, suffixes: tuple[str, ...]) -> str | None:
+    """The suffix of `suffixes` that `path`'s name ends with (case-insensitive), or None."""
+    return next((suffix for suffix in suffixes if path.name.lower().endswith(suffix)), None)
+
+
 def is_hdf5(path: str | os.PathLike) -> bool:
     """Whether ``path`` is an HDF5 file (by its signature; False for anything unreadable)."""
     try:

@@ -30,13 +30,12 @@ import numpy as np
 
 from blochmap.service.errors import InputError
 from blochmap.service.io import files, nifti
+from blochmap.service.io.files import CFL_SUFFIXES, NIFTI_SUFFIXES, suffix_of
 from blochmap.service.io.bart import read_cfl
 from blochmap.service.io.maps import MAPS_FORMAT, read_maps
 
 MAP_NAMES = ("T1", "T2", "M0")
 """The maps analyze reads; T1 and T2 are required, M0 optional."""
-NIFTI_SUFFIXES = (".nii.gz", ".nii")
-CFL_SUFFIXES = (".cfl", ".hdr")
 TIME_UNITS = {"s": 1.0, "ms": 1e-3, "": 1.0}
 """Scale to seconds of a foreign HDF5 dataset's ``units`` attribute ("" = none: seconds)."""
 SECONDS_LIMITS = {"T1": 100.0, "T2": 10.0}
@@ -143,11 +142,6 @@ def read_hdf5_labels(path: str | os.PathLike, interior: bool = False) -> np.ndar
 
 
 # --- maps beside each other (NIfTI, BART) --------------------------------------------------------
-
-
-def suffix_of(path: Path, suffixes: tuple[str, ...]) -> str | None:
-    """The suffix of `suffixes` that `path`'s name ends with (case-insensitive), or None."""
-    return next((suffix for suffix in suffixes if path.name.lower().endswith(suffix)), None)
 
 
 def _is_cfl(path: Path) -> bool:

@@ -51,14 +51,16 @@ def read_b1_map(path: str | os.PathLike, image_shape: tuple[int, int], n_slices:
     map serves every slice).
 
     From an HDF5 file with dataset ``/B1`` (a maps file qualifies), a BART .cfl/.hdr image
-    (dims x, y) or a NIfTI image (.nii/.nii.gz, x the first axis, as ``--nifti`` writes it). Raises InputError if the shape differs from `image_shape` or values are not
-    finite, real and non-negative.
+    (dims x, y) or a NIfTI image (.nii/.nii.gz, x the first axis, as ``--nifti`` writes it).
+    Raises InputError if the shape differs from `image_shape` or values are not finite, real
+    and non-negative.
     """
     source = str(path)
     header, _ = cfl_paths(path)
-    if Path(path).suffix in (".cfl", ".hdr") or (not Path(path).exists() and header.exists()):
+    if files.suffix_of(Path(path), files.CFL_SUFFIXES) or (not Path(path).exists()
+                                                           and header.exists()):
         values = bart_image(read_cfl(path), source)
-    elif Path(path).name.lower().endswith((".nii", ".nii.gz")):
+    elif files.suffix_of(Path(path), files.NIFTI_SUFFIXES):
         from blochmap.service.io.nifti import read_nifti_map  # nibabel only when asked for
 
         values = read_nifti_map(path)  # NIfTI's x first, as blochmap writes and reads maps
