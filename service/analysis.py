@@ -129,7 +129,7 @@ class Reference:
 # --- segmentation ------------------------------------------------------------------------------
 
 
-def _available(image: np.ndarray) -> bool:
+def measured(image: np.ndarray) -> bool:
     """A map is used unless it is NaN everywhere (not measured)."""
     return bool(np.isfinite(image).any())
 
@@ -141,7 +141,7 @@ def threshold_mask(t1: np.ndarray, t2: np.ndarray, settings: SegmentationSetting
     pixels cannot set the level); missing (all-NaN) maps are skipped."""
     mask = np.ones(np.shape(t1), bool)
     for image, (low, high) in ((t1, settings.t1_limits), (t2, settings.t2_limits)):
-        if _available(image):
+        if measured(image):
             with np.errstate(invalid="ignore"):
                 mask &= (image >= low) & (image <= high)
     if m0 is not None and settings.m0_fraction > 0 and mask.any():
@@ -245,7 +245,7 @@ def segment_slices(t1: np.ndarray, t2: np.ndarray, m0: np.ndarray | None = None,
 
 def _mean_and_std(image: np.ndarray, labels: np.ndarray, present: np.ndarray):
     """Per-label mean and standard deviation (N − 1; NaN for one pixel) of `image`."""
-    if not _available(image):
+    if not measured(image):
         nan = np.full(present.size, np.nan)
         return nan, nan
     values = np.asarray(image, float)

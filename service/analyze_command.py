@@ -452,7 +452,7 @@ def find_tubes(args, images: dict, settings) -> np.ndarray:
                              f"lie within the {names} window in seconds, but tubes are found when "
                              "it is taken in milliseconds; give seconds or --units ms")
         smallest, largest = analysis.size_range(images["T1"].shape[-2:], settings)
-        has_t2 = not np.isnan(images["T2"]).all()
+        has_t2 = analysis.measured(images["T2"])
         has_m0 = images["M0"] is not None and settings.m0_fraction > 0
         windows = [f"T1 {settings.t1_limits[0]:g}-{settings.t1_limits[1]:g} s"] + \
             ([f"T2 {settings.t2_limits[0]:g}-{settings.t2_limits[1]:g} s"] if has_t2 else []) + \

@@ -100,7 +100,12 @@ def command_module(name: str):
 
 class _Parser(argparse.ArgumentParser):
     """A usage error is one line, ``blochmap: error: <command>: <what>`` (exit 2), like every
-    other bad input, with the pointer to ``--help`` instead of the whole usage text."""
+    other bad input, with the pointer to ``--help`` instead of the whole usage text.  Options
+    are never abbreviated (the sub-commands' parsers are of this class too)."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
 
     def error(self, message):
         command = self.prog.removeprefix("blochmap").strip()
@@ -133,7 +138,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     ``None`` adds all of them.  The other sub-commands appear in ``--help`` with their one line.
     """
     parser = _Parser(
-        prog="blochmap", allow_abbrev=False,
+        prog="blochmap",
         description="Quantitative MRI maps (T1, T2, M0, B1, coils) from raw multi-coil k-space "
                     "with the full Bloch equations as signal model. Units: seconds, rad/s, "
                     "metres; flip angles in degrees.")
@@ -141,12 +146,11 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, (_, help_line) in COMMANDS.items():
         if command is not None and name != command:
-            sub.add_parser(name, help=help_line, add_help=False, allow_abbrev=False)
+            sub.add_parser(name, help=help_line, add_help=False)
             continue
         module = command_module(name)
         parser_of_command = sub.add_parser(name, help=help_line, description=module.__doc__,
-                                           formatter_class=argparse.RawDescriptionHelpFormatter,
-                                           allow_abbrev=False)
+                                           formatter_class=argparse.RawDescriptionHelpFormatter)
         module.add_arguments(parser_of_command)
         parser_of_command.set_defaults(run=module.run)
     return parser
