@@ -61,7 +61,7 @@ def read_raw(path: str | os.PathLike,
     if path.suffix == ".toml":
         return read_bart_description(path, given=given)
     header, _ = cfl_paths(path)
-    if path.suffix in (".cfl", ".hdr") or (not path.exists() and header.exists()):
+    if files.suffix_of(path, files.CFL_SUFFIXES) or (not path.exists() and header.exists()):
         description = header.with_suffix(".toml")
         if not description.exists():
             raise InputError(f"{path}: BART data needs a protocol file {description} with "

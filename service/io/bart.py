@@ -20,12 +20,18 @@ _BART_READ, _BART_SPOKE, _BART_COIL, _BART_TIME = 1, 2, 3, 10
 
 
 def cfl_paths(base: str | os.PathLike) -> tuple[Path, Path]:
-    """(header, data) paths of a BART array; `base` may end in .cfl or .hdr."""
+    """(header, data) paths of a BART array; `base` may end in .cfl or .hdr, in either case
+    (``B1.CFL`` finds ``B1.HDR`` or ``B1.hdr`` beside it; lower case when neither exists)."""
     text = os.fspath(base)
-    for suffix in (".cfl", ".hdr"):
-        if text.endswith(suffix):
-            text = text[: -len(suffix)]
-    return Path(text + ".hdr"), Path(text + ".cfl")
+    suffix = files.suffix_of(Path(text), files.CFL_SUFFIXES)
+    if suffix:
+        text = text[: -len(suffix)]
+
+    def existing(name: str) -> Path:
+        spellings = (name, name.upper())
+        return next((Path(text + s) for s in spellings if Path(text + s).exists()),
+                    Path(text + name))
+    return existing(".hdr"), existing(".cfl")
 
 
 def _cfl_dims(header: Path) -> tuple[int, ...]:

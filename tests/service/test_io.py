@@ -273,6 +273,18 @@ def test_cfl_round_trip(tmp_path):
     assert (tmp_path / "x.cfl").read_bytes() == np.asfortranarray(array).tobytes(order="F")
 
 
+@pytest.mark.parametrize("header_suffix", [".HDR", ".hdr"])
+def test_cfl_names_in_upper_case(tmp_path, header_suffix):
+    """A BART pair copied from a case-insensitive file system (B1.CFL with B1.HDR or B1.hdr)."""
+    array = np.linspace(0.5, 1.5, 30).reshape(5, 6).astype(np.complex64)
+    io.write_cfl(tmp_path / "x", array)
+    (tmp_path / "x.cfl").rename(tmp_path / "B1.CFL")
+    (tmp_path / "x.hdr").rename(tmp_path / ("B1" + header_suffix))
+    for name in ("B1.CFL", "B1" + header_suffix, "B1"):
+        np.testing.assert_array_equal(io.read_cfl(tmp_path / name), array)
+    np.testing.assert_allclose(io.read_b1_map(tmp_path / "B1.CFL", (6, 5)), array.real.T)
+
+
 PROTOCOL_TOML = """tr_s = 4.5e-3
 te_s = 2.25e-3
 flip_angle_deg = 45.0
