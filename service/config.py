@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from dataclasses import dataclass, field
 
 from blochmap.service.errors import InputError
@@ -212,22 +213,39 @@ def load_config(path: str | None, overrides: dict | None = None,
         if unknown:
             raise InputError(f"{path}: unknown option(s) {', '.join(unknown)}")
     given = {k: v for k, v in (overrides or {}).items() if v is not None}
+    in_file = set(values)
     values.update(given)
     try:
         return ReconConfig(**values)
     except InputError as error:
-        raise InputError(_named_source(str(error), given if command_line else {},
-                                       path)) from None
+        if not command_line and given:  # the caller names the sources of its overrides
+            raise
+        raise InputError(_named_source(str(error), given, path, in_file)) from None
 
 
-def _named_source(message: str, given: dict, path: str | None) -> str:
+def _option(field: str) -> str:
+    return f"--{field.replace('_', '-')}"
+
+
+def _named_source(message: str, given: dict, path: str | None, in_file=()) -> str:
     """A config value's message ("config: steps must be …") naming where the value came from:
     the command line's option (``--steps must be …``; ``given``: the options typed) or the
-    config file (``c.toml: steps …``); else as it was."""
+    config file (``c.toml: steps …``; ``in_file``: the names it sets); else as it was.  A
+    message about two settings ("inner_solver 'cg' needs regularization 'l2'") names where
+    each came from."""
     if not message.startswith("config: "):
         return message
     text = message[len("config: "):]
+    named = [word for word in dict.fromkeys(re.findall(r"[a-z][a-z0-9_]*", text))
+             if word in FIELDS]
+    if len(named) > 1 and any(name in given for name in named):
+        def source(name: str) -> str:
+            if name in given:
+                return f"{name} from {_option(name)}"
+            return f"{name} in {path}" if name in in_file else f"{name} by default"
+        lead = f"{path}: " if path and any(n in in_file and n not in given for n in named) else ""
+        return f"{lead}{text} ({', '.join(map(source, named))})"
     field = text.split(" ", 1)[0]
     if field in given:
-        return f"--{field.replace('_', '-')}{text[len(field):]}"
+        return f"{_option(field)}{text[len(field):]}"
     return f"{path}: {text}" if path else message

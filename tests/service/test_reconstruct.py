@@ -111,6 +111,24 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, arguments, message):
     assert "Traceback" not in done.stderr and not output.exists()
 
 
+def test_a_message_about_two_settings_names_where_each_came_from(tmp_path):
+    """One setting in the config file, the other typed: the message names both sources."""
+    from blochmap.service.config import load_config
+    from blochmap.service.errors import InputError
+
+    path = tmp_path / "c.toml"
+    path.write_text('[reconstruct]\ninner_solver = "cg"\n')
+    with pytest.raises(InputError) as excinfo:
+        load_config(str(path), {"regularization": "wavelet"}, command_line=True)
+    assert str(excinfo.value) == (f"{path}: inner_solver 'cg' needs regularization 'l2' "
+                                  f"(inner_solver in {path}, regularization from --regularization)")
+    path.write_text('inner_solver = "cg"\nregularization = "wavelet"\n')
+    with pytest.raises(InputError, match=f"^{path}: inner_solver 'cg' needs regularization 'l2'$"):
+        load_config(str(path), {}, command_line=True)
+    with pytest.raises(InputError, match=r"--steps must be a whole number"):
+        load_config(str(path), {"steps": 0}, command_line=True)
+
+
 def test_inner_solver_auto_picks_cg_for_l2_and_fista_for_wavelets():
     assert ReconConfig().solver == "cg"
     assert ReconConfig(regularization="wavelet").solver == "fista"
