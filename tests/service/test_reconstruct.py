@@ -1,6 +1,7 @@
 """End-to-end reconstructions against known maps, on data made another way than the model:
 analytic k-space of discs with analytic Fourier-series coils (service/phantom.py) and the shared
 dataset (exact matrix-exponential signals, written with the official ismrmrd package)."""
+import dataclasses
 import os
 import subprocess
 import sys
@@ -17,6 +18,7 @@ from blochmap.service.reconstruct import reconstruct
 SHARED = Path(os.environ.get("BLOCHMAP_SHARED_DATA",
                              Path(__file__).resolve().parents[3] / "shared" / "data"))
 EXAMPLE = SHARED / "tubes24-singleshot.ismrmrd.h5"
+TRUTH = SHARED / "tubes24-singleshot.truth.h5"
 
 
 def tube_errors(maps, truth_t1, truth_t2, label, interior):
@@ -109,6 +111,56 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, arguments, message):
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("blochmap: error:") and message in lines[0]
     assert "Traceback" not in done.stderr and not output.exists()
+
+
+def surface_coils(n: int, count: int, reach_px: float) -> np.ndarray:
+    """``count`` coils on a circle 14 px from the image centre, |c| = exp(−d/reach) (d the
+    distance in pixels), each with its own phase: the coil-combined signal falls from the
+    object's edge to its centre like a head array's."""
+    centres = np.arange(n) - n / 2 + 0.5
+    x, y = np.meshgrid(centres, centres)
+    angles = 2 * np.pi * np.arange(count) / count
+    distance = np.hypot(x - 14 * np.cos(angles)[:, None, None], y - 14 * np.sin(angles)[:, None, None])
+    return np.exp(-distance / reach_px + 1j * (angles[:, None, None] + 0.05 * x))
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not TRUTH.exists(), reason=f"shared example data not found in {SHARED}")
+@pytest.mark.parametrize("m0, reach_px", [
+    ((1, 0.5, 1, 0.4, 0.2, 1, 1, 0.6, 0.25), 100.0),  # weak tubes, flat coils
+    ((1,) * 9, 3.0),  # equal tubes, coil-combined signal 8× lower at the centre than the edge
+])
+def test_weak_tissue_and_deep_coil_shadow_keep_their_maps(m0, reach_px):
+    """Tubes of M0 0.2–0.6 beside M0 1, or deep in surface coils' falloff, stay in the support
+    through its refinement (docs/reconstruction.md): the shared truth's signals (exact matrix
+    exponentials) times M0 and the coils, k-space by the direct sum over pixel centres on the
+    shared file's trajectory, 0.5 % noise; defaults only."""
+    truth = io.read_truth(TRUTH)
+    raw = io.read_raw(EXAMPLE)
+    signals = truth.signals  # (tubes, TRs), in the shared file's receiver convention
+    n = truth.label.shape[0]
+    density = np.zeros((signals.shape[1], n * n), complex)
+    for tube, weight in enumerate(m0, start=1):
+        inside = (truth.label == tube).ravel()
+        density[:, inside] = weight * signals[tube - 1][:, None]
+    coils = surface_coils(n, 8, reach_px).reshape(8, -1)
+    centres = np.arange(n) - n / 2
+    x, y = (grid.ravel() for grid in np.meshgrid(centres, centres))
+    kspace = np.empty((raw.kspace.shape[0], 8, raw.kspace.shape[2]), complex)
+    for tr, k in enumerate(raw.trajectory):
+        encoding = np.exp(-2j * np.pi * (np.outer(k[:, 0], x) + np.outer(k[:, 1], y)) / n)
+        kspace[tr] = (encoding @ (density[tr] * coils).T).T
+    rng = np.random.default_rng(3)
+    rms = np.sqrt(np.mean(np.abs(kspace) ** 2))
+    kspace += 0.005 * rms / np.sqrt(2) * (rng.standard_normal(kspace.shape)
+                                         + 1j * rng.standard_normal(kspace.shape))
+    raw = dataclasses.replace(raw, kspace=kspace)
+    result = reconstruct(raw, ReconConfig(), log=quiet)
+    for tube in range(1, 10):
+        assert np.all(result.maps["T1"][truth.label == tube] > 0), f"tube {tube} left out"
+    errors = tube_errors(result.maps, truth.t1, truth.t2, truth.label, truth.interior)
+    assert np.abs(errors[:, 0]).max() <= 0.03, errors  # measured 2.1 / 1.3 %
+    assert np.abs(errors[:, 1]).max() <= 0.04, errors  # measured 2.0 / 2.9 %
 
 
 def test_a_message_about_two_settings_names_where_each_came_from(tmp_path):
