@@ -338,6 +338,11 @@ def _readouts(table: np.ndarray, trajectory_kind: str, source: str,
                              f"{kspace.shape[2]} kept samples; blochmap needs full echoes")
         _check_cartesian_lines(table, n_dims, n_samples, source, rows)
         return {"kspace": kspace, "trajectory": None}
+    if n_dims == 0:
+        raise InputError(f"{source}: the radial readouts carry no trajectory "
+                         "(head.trajectory_dimensions 0); blochmap needs every spoke's k-space "
+                         "positions in the file (traj, in cycles per FOV) or the data as BART "
+                         "k-space with a trajectory such as `bart traj` writes (docs/formats.md)")
     if n_dims not in (2, 3):
         raise InputError(f"{source}: head.trajectory_dimensions is {n_dims}; radial data needs 2")
     points = _stacked(table["traj"], n_dims * n_samples, "trajectory", source, rows).reshape(

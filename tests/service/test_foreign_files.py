@@ -9,6 +9,7 @@ import subprocess
 from pathlib import Path
 
 import h5py
+import ismrmrd
 import numpy as np
 import pytest
 
@@ -261,6 +262,26 @@ def test_a_trajectory_in_other_units_is_refused(tubes, tmp_path, scale, reach):
     with pytest.raises(InputError) as excinfo:
         io.read_raw(path)
     one_line(excinfo, str(path), f"reaches only |k| = {reach}", "cycles per FOV")
+
+
+@needs_shared
+def test_radial_readouts_without_a_trajectory_are_refused_saying_what_is_needed(tubes, tmp_path):
+    """A converter that stores radial readouts without their k-space positions (as
+    siemens_to_ismrmrd does): one line asking for them, not a guessed angle rule."""
+    from blochmap.service.io.ismrmrd import header_xml
+
+    path = tmp_path / "scan.h5"
+    dataset = ismrmrd.Dataset(str(path), "/dataset", create_if_needed=True)
+    dataset.write_xml_header(header_xml(tubes))
+    for row in range(tubes.n_acquisitions):
+        acquisition = ismrmrd.Acquisition.from_array(
+            np.ascontiguousarray(tubes.kspace[row], np.complex64))
+        acquisition.idx.repetition = int(tubes.repetition[row])
+        dataset.append_acquisition(acquisition)
+    dataset.close()
+    with pytest.raises(InputError) as excinfo:
+        io.read_raw(path)
+    one_line(excinfo, str(path), "carry no trajectory", "bart traj")
 
 
 @needs_shared
