@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import os
 import secrets
+import stat
 from pathlib import Path
 from typing import Iterator
 
@@ -33,6 +34,20 @@ def _reserve_temporary(target: Path, suffix: str) -> Path:
         return temporary
 
 
+def special(path: Path) -> str | None:
+    """What ``path`` is when it exists as neither a regular file nor a directory ("a device",
+    "a named pipe", "a socket"), else None: renaming a finished file onto it would replace it."""
+    try:
+        mode = path.stat().st_mode
+    except OSError:
+        return None
+    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
+        return "a device"
+    if stat.S_ISFIFO(mode):
+        return "a named pipe"
+    return "a socket" if stat.S_ISSOCK(mode) else None
+
+
 @contextlib.contextmanager
 def replacing(target: str | os.PathLike, keep_suffix: bool = False) -> Iterator[Path]:
     """Yield a temporary path beside `target`; on success rename it onto `target`, else remove it.
@@ -41,6 +56,9 @@ def replacing(target: str | os.PathLike, keep_suffix: bool = False) -> Iterator[
     `keep_suffix` its name ends with the target's suffix (for matplotlib's ``savefig``).
     """
     final = Path(target)
+    if special(final):
+        raise OSError(f"{final} is {special(final)}, not a regular file; the output would replace "
+                      "it (written to a temporary file, then renamed)")
     temporary = _reserve_temporary(final, final.suffix if keep_suffix else "")
     try:
         yield temporary

@@ -13,7 +13,7 @@ import ismrmrd
 import numpy as np
 import pytest
 
-from blochmap.service import io
+from blochmap.service import atomic, io
 from blochmap.service.errors import InputError
 from blochmap.service.reconstruct import plausibility_warnings
 
@@ -50,6 +50,23 @@ def test_an_output_that_is_an_input_is_refused_and_the_input_kept(tmp_path):
             "--png and -o name the same file")
     assert digest(raw) == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["scan.h5"]
+
+
+def test_an_output_that_is_a_pipe_is_refused_and_left_as_it_is(tmp_path):
+    """A named pipe (or a device such as /dev/null) as an output would be replaced by the
+    finished file's rename: refused before the work, in every command that writes."""
+    import os
+    import stat
+
+    pipe = tmp_path / "pipe"
+    os.mkfifo(pipe)
+    refused(blochmap("simulate", "-o", pipe), "-o names a named pipe", "not a regular file")
+    refused(blochmap("crb", "--t1", "1", "--t2", "0.1", "--csv", pipe), "--csv names a named pipe")
+    with pytest.raises(OSError, match="named pipe"):
+        with atomic.replacing(pipe):
+            pass
+    assert stat.S_ISFIFO(pipe.stat().st_mode)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["pipe"]
 
 
 @needs_shared
