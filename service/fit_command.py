@@ -17,9 +17,10 @@
                 for real (sinc) pulses and slice profiles (docs/analysis.md).
 --model look-locker
                 INPUT: raw IR-FLASH data. Frames gridded and coil-combined as for
-                ir-bssfp-analytic, fitted with S = A - B exp(-t/T1*) (t: start of each TR after
-                the inversion, averaged over each frame's TRs), then T1 = T1* (B/A - 1)
-                (Deichmann & Haase 1992), M0 = (B - A)/sin(a). T2 is NaN (not measured).
+                ir-bssfp-analytic, fitted with S = A - B exp(-t/T1*) (t: start of each TR from
+                the first's, averaged over each frame's TRs), then T1 = T1* (B/A - 1)
+                (Deichmann & Haase 1992), M0 = (B - A)/sin(a); with the file's TI before the
+                train, T1 (2 exp(-TI/T1) - 1) = T1* (B/A - 1). T2 is NaN (not measured).
 
 OUTPUT: a maps file (docs/formats.md) with /T1, /T2 [s], /M0, /coils and the uncertainties
 /T1_std, /T2_std, /M0_std (and the model's other parameters), written atomically; analyse it
@@ -229,11 +230,16 @@ def fit_raw(args) -> tuple[dict, dict]:
     b1 = io.read_b1_map(args.b1_map, raw.image_shape)[mask] if args.b1_map else 1.0
     average = fitting.frame_average(frame_of_tr)
     times = sequence_of(raw).readout_times()
-    if args.model == "look-locker":  # the recursion samples Mz at the pulses: the TR starts
-        times = times - raw.protocol.te
-    result = fitting.fit_ir_bssfp(signal[:, mask].T, times, average)
-    convert = fitting.look_locker_relaxation if args.model == "look-locker" else fitting.ir_bssfp_relaxation
-    relaxation = failed_as_nan(convert(result, flip_angle * b1))
+    if args.model == "look-locker":
+        # the recursion samples Mz at the pulses: the TR starts, counted from the train's start
+        times = times - raw.protocol.te - raw.protocol.ti
+        result = fitting.fit_ir_bssfp(signal[:, mask].T, times, average)
+        relaxation = fitting.look_locker_relaxation(result, flip_angle * b1,
+                                                    inversion_time=raw.protocol.ti)
+    else:
+        result = fitting.fit_ir_bssfp(signal[:, mask].T, times, average)
+        relaxation = fitting.ir_bssfp_relaxation(result, flip_angle * b1)
+    relaxation = failed_as_nan(relaxation)
     fitted = {**relaxation, "T1_star": result.value("T1_star"), "T1_star_std": result.std("T1_star"),
               "S_ss": result.value("S_ss"), "S0": result.value("S0"),
               "residual_rms": result.residual_rms}

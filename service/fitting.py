@@ -17,8 +17,9 @@ constant (for each candidate the linear amplitudes follow by least squares):
   become the fitted series with :func:`blochmap.service.frames.frame_images` (gridded frames) and :func:`combine_coils`
   (one real signal per pixel).
 * IR-FLASH Look–Locker model (Deichmann & Haase, J Magn Reson 1992): the same three-parameter
-  curve S(t) = A − B·exp(−t/T1*) (A = S_ss, B = S_ss + S0 of the IR-bSSFP fit), with the T1*
-  correction T1 = T1*·(B/A − 1) and M0 = (B − A)/sin α (:func:`look_locker_relaxation`).
+  curve S(t) = A − B·exp(−t/T1*) (A = S_ss, B = S_ss + S0 of the IR-bSSFP fit, t from the
+  train's start), with the T1* correction T1 = T1*·(B/A − 1) and M0 = (B − A)/sin α, and its
+  generalisation to a train that starts TI after the inversion (:func:`look_locker_relaxation`).
 
 Uncertainties are the covariance σ²·(JᵀJ)⁻¹ at the solution with σ² = RSS/(n − k), the usual
 least-squares estimate. Times in seconds, angles in radians.
@@ -325,29 +326,67 @@ def fit_ir_bssfp(data, times, average: np.ndarray | None = None) -> FitResult:
     return _result(model, IR_BSSFP_PARAMETERS, params, data)
 
 
-def look_locker_relaxation(fit: FitResult, flip_angle, correlated: bool = True) -> dict[str, np.ndarray]:
+#: x = TI/T1 where g(T1) = T1·(2·exp(−TI/T1) − 1) stops increasing: 2·e^(−x)·(1 + x) = 1
+_LOOK_LOCKER_TURN = 1.6783469900166608
+
+
+def look_locker_relaxation(fit: FitResult, flip_angle, correlated: bool = True,
+                           inversion_time: float = 0.0) -> dict[str, np.ndarray]:
     """T1 [s], M0 and their uncertainties from the three-parameter fit of IR-FLASH frames,
-    S(t) = A − B·exp(−t/T1*) (Look–Locker; Deichmann & Haase 1992):
+    S(t) = A − B·exp(−t/T1*) with t counted from the first TR's start (Look–Locker; Deichmann &
+    Haase 1992), A = S_ss and B = S_ss + S0 of :func:`fit_ir_bssfp` (the same curve).
 
-        T1 = T1*·(B/A − 1),   M0 = A·(T1/T1*)/sin α = (B − A)/sin α,
+    The train starts TI = ``inversion_time`` after an ideal inversion, with Mz recovered to
+    M0·(1 − 2·exp(−TI/T1)) by plain T1 relaxation; during it the curve relaxes with T1* towards
+    A = M0·sin α·T1*/T1.  So −S0/A = (T1/T1*)·(1 − 2·exp(−TI/T1)), i.e.
 
-    with A = S_ss and B = S_ss + S0 of :func:`fit_ir_bssfp` (the same curve), so T1 = T1*·S0/S_ss
-    and M0 = S0/sin α.  For hard pulses and TI = 0, with t the start of each TR after the
-    inversion, the discrete recursion Mz_{n+1} = Mz_n·cos α·E1 + M0(1 − E1) is exactly such a
-    curve with exp(−TR/T1*) = cos α·E1; the correction itself is the continuous (small TR/T1)
-    limit (−0.3 % at TR 3 ms, 6°, T1 1 s).  Gradients and σ as in :func:`ir_bssfp_relaxation`;
-    also returns A, B [signal units]."""
+        T1·(2·exp(−TI/T1) − 1) = T1*·S0/S_ss,   M0 = S_ss·T1/(T1*·sin α),
+
+    which for TI = 0 is the classic T1 = T1*·(B/A − 1), M0 = (B − A)/sin α.  For TI > 0 the left
+    side increases with T1 for TI/T1 < 1.678 (the branch continuous with TI = 0), where it is
+    solved by bisection; below its least value −0.373·TI there is no T1 (NaN).  For hard pulses
+    and TI = 0, with t the start of each TR, the discrete recursion Mz_{n+1} = Mz_n·cos α·E1 +
+    M0(1 − E1) is exactly such a curve with exp(−TR/T1*) = cos α·E1; the correction itself is
+    the continuous (small TR/T1) limit (−0.3 % at TR 3 ms, 6°, T1 1 s).  Gradients (the implicit
+    function's) and σ as in :func:`ir_bssfp_relaxation`; also returns A, B [signal units]."""
     s_ss, s0, t1_star = (fit.value(name) for name in IR_BSSFP_PARAMETERS)
     sin = np.sin(np.asarray(flip_angle, dtype=float))
     zero = np.zeros_like(s0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        quantities = {
-            "T1": (t1_star * s0 / s_ss, [-t1_star * s0 / s_ss**2, t1_star / s_ss, s0 / s_ss]),
-            "M0": (s0 / sin, [zero, 1 / sin + zero, zero]),
-        }
+    ti = float(inversion_time)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        q = t1_star * s0 / s_ss
+        dq = [-t1_star * s0 / s_ss**2, t1_star / s_ss, s0 / s_ss]
+        if ti > 0:
+            t1 = _look_locker_t1(q, ti)
+            x = ti / t1
+            slope = 2 * np.exp(-x) * (1 + x) - 1  # dg/dT1 > 0 on the branch
+        else:
+            t1, slope = q, np.ones_like(q)
+        dt1 = [g / slope for g in dq]
+        m0 = s_ss * t1 / (t1_star * sin)
+        dm0 = [t1 / (t1_star * sin) + s_ss / (t1_star * sin) * dt1[0],
+               s_ss / (t1_star * sin) * dt1[1],
+               -s_ss * t1 / (t1_star**2 * sin) + s_ss / (t1_star * sin) * dt1[2]]
+        quantities = {"T1": (t1, dt1), "M0": (m0 + zero, [g + zero for g in dm0])}
     out = _propagated(quantities, fit, correlated)
     out["A"], out["B"] = s_ss, s_ss + s0
     return out
+
+
+def _look_locker_t1(q: np.ndarray, ti: float, iterations: int = 100) -> np.ndarray:
+    """T1 with T1·(2·exp(−TI/T1) − 1) = q on the branch TI/T1 < 1.678 (bisection, all pixels at
+    once); NaN where q lies below the branch's least value or is not finite."""
+    low = np.full(q.shape, ti / _LOOK_LOCKER_TURN)
+    high = np.maximum(q + 2 * ti, low)  # g(T1) ≥ T1 − 2·TI, so g(high) ≥ q
+    finite = np.isfinite(q)
+    q = np.where(finite, q, 0.0)
+    high = np.where(finite, high, low)
+    for _ in range(iterations):
+        middle = 0.5 * (low + high)
+        above = middle * (2 * np.exp(-ti / middle) - 1) >= q
+        high, low = np.where(above, middle, high), np.where(above, low, middle)
+    reachable = finite & (q >= ti / _LOOK_LOCKER_TURN * (2 * np.exp(-_LOOK_LOCKER_TURN) - 1))
+    return np.where(reachable, 0.5 * (low + high), np.nan)
 
 
 def ir_bssfp_relaxation(fit: FitResult, flip_angle, correlated: bool = True) -> dict[str, np.ndarray]:
