@@ -118,10 +118,10 @@ def check_outputs(outputs: Mapping[str, Any], inputs: Iterable[Any] = ()) -> Non
         if path.exists() and not path.stat().st_mode & 0o222:
             raise InputError(f"{path}: {option} names an existing read-only file; it is not "
                              "replaced (remove it or choose another name)")
-        _check_writable(path.resolve().parent, option)
+        check_writable(path.resolve().parent, option)
 
 
-def _check_writable(directory: Path, option: str) -> None:
+def check_writable(directory: Path, option: str) -> None:
     """InputError unless a file can be created in ``directory`` (tried with a hidden temporary
     file, removed at once), so that an output there fails before the work, not after it."""
     try:

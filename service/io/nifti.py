@@ -192,6 +192,8 @@ def check_output(directory: str | os.PathLike, raw: RawData) -> None:
     if not directory.parent.is_dir():
         raise InputError(f"{directory}: cannot create the NIfTI directory, {directory.parent} "
                          "does not exist")
+    # its maps (or the directory itself) must be creatable there: tried now, not after the work
+    files.check_writable(directory if directory.is_dir() else directory.parent, "--nifti")
     foreign = [f"{name}.nii.gz" for name in NIFTI_MAPS if (directory / f"{name}.nii.gz").exists()
                and not written_by_blochmap(directory / f"{name}.nii.gz", name)]
     if foreign:

@@ -132,6 +132,19 @@ def test_bad_outputs_and_inputs_are_one_line_errors(tmp_path):
         nifti.read_nifti_map(tmp_path / "absent.nii.gz")
 
 
+def test_a_nifti_directory_that_cannot_be_written_is_refused_before_the_work(tmp_path):
+    """Checked by creating a file there (as the maps would be), also as root: /sys refuses it,
+    and /proc has no room for a new directory; a chmod 555 folder does the same for users."""
+    for directory in (Path("/sys/kernel"), Path("/proc/blochmap-nifti")):
+        if not directory.parent.is_dir():
+            pytest.skip(f"{directory.parent} not found")
+        with pytest.raises(InputError, match="cannot write the output of --nifti") as error:
+            nifti.check_output(directory, _raw(1))
+        assert "\n" not in str(error.value)
+    nifti.check_output(tmp_path / "new", _raw(1))  # a directory still to be made: fine
+    assert not (tmp_path / "new").exists() and not list(tmp_path.iterdir())
+
+
 def test_a_map_an_earlier_run_left_is_removed(tmp_path):
     """A reused --nifti folder kept the T2.nii.gz of the scan before an IR-FLASH one, and
     `blochmap analyze` then read that T2 as this scan's."""
