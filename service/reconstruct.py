@@ -19,7 +19,7 @@ from scipy import ndimage
 
 from blochmap.service.conditioning import (coil_warnings, decide_receiver_phase, prewhiten,
                                            with_receiver_phase)
-from blochmap.service.config import ReconConfig
+from blochmap.service.config import B1_STEPS, DEFAULT_STEPS, ReconConfig
 from blochmap.service.errors import InputError
 from blochmap.service.frames import (Frames, cartesian_binning_warning, compress_coils,
                                      fourier_normalisation, fourier_operator, gridded_magnitude,
@@ -181,17 +181,36 @@ class Reconstruction:
     @property
     def converged(self) -> bool:
         """False when the last Gauss-Newton step's residual is above :data:`CONVERGED_FRACTION`
-        of the first's: the model does not explain the data (one step cannot tell: True), and
-        whenever a residual is not finite (NaN maps)."""
+        of the first's (the model does not explain the data; one step cannot tell: True), when
+        the run stopped while the residual still fell (:meth:`still_falling`), and whenever a
+        residual is not finite (NaN maps)."""
         if not all(np.isfinite(report.residual) for report in self.reports):
             return False
         if len(self.reports) < 2:
             return True
-        return self.reports[-1].residual <= CONVERGED_FRACTION * self.reports[0].residual
+        return (self.reports[-1].residual <= CONVERGED_FRACTION * self.reports[0].residual
+                and not self.still_falling())
+
+    def still_falling(self) -> bool:
+        """Whether the last Gauss-Newton step still took more than :data:`STILL_FALLING` off
+        the residual while it stays above :data:`SETTLED_FRACTION` of the first: the iteration
+        was stopped before it levelled off (too few ``steps``), so the maps are not final.
+        Default runs level off (the last step's fall ≤ 10 % on every dataset measured); data
+        without noise may keep falling far below the first residual, which is not flagged."""
+        if len(self.reports) < 2:
+            return False
+        first, before, last = (self.reports[i].residual for i in (0, -2, -1))
+        return last < (1 - STILL_FALLING) * before and last > SETTLED_FRACTION * first
 
 
 CONVERGED_FRACTION = 0.5
 """A reconstruction whose final residual stays above this fraction of the first has failed."""
+STILL_FALLING = 0.2
+"""A last Gauss–Newton step that takes more than this fraction off the residual: not levelled
+off (the default 14 steps end with ≤ 10 % on every dataset measured, 2–8 steps with 21–156 %)."""
+SETTLED_FRACTION = 0.05
+"""Below this fraction of the first residual a still falling one counts as settled (data
+without noise, whose residual keeps falling towards zero)."""
 NOT_CONVERGED_HINT = ("the model does not explain the data; likely causes: the receiver phase "
                       "(--protocol receiver_phase = 'rf' or 'fixed'), the protocol (TR, TE, flip "
                       "angle, RF pulse), or trajectory units (cycles per FOV)")
@@ -273,7 +292,14 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
         getattr(part, "close", lambda: None)()
     result = Reconstruction(maps, reports, support, time.perf_counter() - start,
                             decision.convention, whitening is not None)
-    if not result.converged:
+    if not result.converged and result.still_falling() \
+            and reports[-1].residual <= CONVERGED_FRACTION * reports[0].residual:
+        log(f"{raw.source}: warning: not converged: the residual still fell from "
+            f"{reports[-2].residual:.4g} to {reports[-1].residual:.4g} "
+            f"({1 - reports[-1].residual / reports[-2].residual:.0%} less) in the last of "
+            f"{len(reports)} steps; the maps are not final: give more --steps (the default is "
+            f"{DEFAULT_STEPS}, {B1_STEPS} with B1 estimated)")
+    elif not result.converged:
         log(f"{raw.source}: warning: the residual fell only from {reports[0].residual:.4g} to "
             f"{reports[-1].residual:.4g}: {NOT_CONVERGED_HINT}")
     return result

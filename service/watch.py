@@ -638,8 +638,9 @@ def nifti_complete(folder: Path, maps: Path) -> bool:
 
 def converged(maps: Path) -> bool | None:
     """The ``converged`` attribute of a maps file (False: the final Gauss–Newton residual stayed
-    above half the first step's, the model does not explain the data); None when unknown (no
-    readable file, or one written before blochmap recorded it)."""
+    above half the first step's, the model does not explain the data, or the run stopped while
+    the residual still fell); None when unknown (no readable file, or one written before
+    blochmap recorded it)."""
     attributes = maps_attributes(maps)
     value = None if attributes is None else attributes.get("converged")
     return None if value is None else bool(value)
@@ -649,7 +650,7 @@ def convergence_note(maps: Path) -> str:
     """`` (converged)``, `` NOT CONVERGED (…)`` or "" (unknown), for the watcher's log."""
     return {True: " (converged)", None: "",
             False: " NOT CONVERGED (converged = false in the maps file: the model does not "
-                   "explain the data; see the job's log)"}[converged(maps)]
+                   "explain the data, or too few steps; see the job's log)"}[converged(maps)]
 
 
 # --- running a job -------------------------------------------------------------------------

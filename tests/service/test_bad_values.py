@@ -18,6 +18,7 @@ from blochmap.service.reconstruct import measured_b1
 
 from helpers.commands import blochmap, digest, refused
 from helpers.messages import assert_readable
+from helpers.scanner_files import TUBES
 from helpers.scanner_files import TUBES, needs_shared
 
 @pytest.fixture(scope="module")
@@ -268,9 +269,42 @@ def test_a_non_finite_residual_is_never_converged():
         reports = [StepReport(k, 1.0, r, 10, 0.1, {}) for k, r in enumerate(residuals)]
         return Reconstruction({}, reports, np.ones((2, 2), bool), 1.0, "rf", False)
 
-    assert result(3.0).converged and result(3.0, 1.0).converged
+    assert result(3.0).converged and result(3.0, 1.0, 0.95).converged
     assert not result(float("nan")).converged and not result(3.0, float("inf")).converged
     assert not result(3.0, 2.0).converged
+
+
+def test_a_run_stopped_while_its_residual_still_fell_is_not_converged():
+    """`--steps 2` had been marked converged (the residual halved), its maps still near the
+    initial guess: a last step that takes more than 20 % off is not levelled off — unless the
+    residual is already below 5 % of the first (data without noise keep falling)."""
+    from blochmap.service.reconstruct import Reconstruction
+    from blochmap.solver.optimize import StepReport
+
+    def result(*residuals):
+        reports = [StepReport(k, 1.0, r, 10, 0.1, {}) for k, r in enumerate(residuals)]
+        return Reconstruction({}, reports, np.ones((2, 2), bool), 1.0, "rf", False)
+
+    short = result(18.13, 7.076)  # the tubes24 file at --steps 2
+    assert short.still_falling() and not short.converged
+    default = result(18.13, 7.076, 6.738, 1.407, 1.398, 1.397)  # levelled off
+    assert not default.still_falling() and default.converged
+    assert result(10.0, 1.0, 0.9).converged  # the last step took 10 % off: settled enough
+    noiseless = result(10.0, 0.1, 0.06)  # 40 % off, but at 0.6 % of the first residual
+    assert not noiseless.still_falling() and noiseless.converged
+
+
+def test_the_log_says_why_a_run_is_not_converged(tmp_path):
+    """--steps 2 on the shared file: the warning asks for more steps, not for a protocol check."""
+    if not TUBES.exists():
+        pytest.skip(f"shared data not found in {TUBES.parent}")
+    done = blochmap("reconstruct", TUBES, "-o", tmp_path / "m.h5", "--steps", "2")
+    assert done.returncode == 0, done.stderr
+    warnings = [line for line in done.stderr.splitlines() if "warning:" in line]
+    assert len(warnings) == 2 and "stored as converged = false" in warnings[1]  # the summary
+    assert "not converged" in warnings[0] and "more --steps" in warnings[0]
+    assert "receiver phase" not in warnings[0]
+    assert not io.read_maps_attributes(tmp_path / "m.h5")["converged"]
 
 
 def test_radial_data_under_a_cartesian_header_are_refused(phantom, tmp_path):
