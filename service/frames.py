@@ -459,30 +459,58 @@ def left_out_warning(support: np.ndarray, threshold: float, *magnitudes: np.ndar
             f"file includes them (docs/reconstruction.md, \"Support\")")
 
 
-LONG_T2_RATIO = 0.5
-"""T2/T1 above which frames of many TRs bias T2 (:func:`long_t2_warning`)."""
+LONG_T2_RATIO = 0.75
+"""T2/T1 above which frames of many TRs bias T2 (:func:`long_t2_warning`; T2/T1 = 0.58 and
+0.67 came out within 2.4 % in frames of 20 TRs, 0.8 and 0.9 at −43 and +12.6 %)."""
 LONG_T2_TRS = 4
 """Single-shot frames of at most this many TRs model such tissues (within 5.4 % in a test)."""
+FAST_RELAXATION_FRAMES = 1.5
+"""Apparent relaxation T1* shorter than this many frames: biased by the frames' averages
+(:func:`long_t2_warning`)."""
 
 
 def long_t2_warning(maps: dict, support: np.ndarray, raw, frames: Frames) -> str:
-    """'' or a warning for tissue with T2 close to T1 in a single shot binned into frames of
-    more than :data:`LONG_T2_TRS` TRs: its bSSFP transient oscillates from TR to TR for long,
-    which one signal per frame averages away (24² test, frames of 20 TRs: T2 −43 % at T2/T1
-    = 0.8, +12.6 % at 0.9; frames of 4 TRs +5.4 / +0.8 %; the thesis's tubes, T2/T1 ≤ 0.16,
-    are unaffected)."""
+    """'' or a warning for tissue whose signal a single shot's frames of more than
+    :data:`LONG_T2_TRS` TRs average away:
+
+    * T2 close to T1 (above :data:`LONG_T2_RATIO` × T1): its bSSFP transient oscillates from TR
+      to TR for long (24² test, frames of 20 TRs: T2 −43 % at T2/T1 = 0.8, +12.6 % at 0.9;
+      frames of 4 TRs +5.4 / +0.8 %; the thesis's tubes, T2/T1 ≤ 0.16, are unaffected);
+    * IR-bSSFP tissue whose apparent relaxation T1* (1/T1* = cos²(α/2)/T1 + sin²(α/2)/T2) is
+      shorter than :data:`FAST_RELAXATION_FRAMES` frames: the recovery bends within a frame,
+      which one signal per frame cannot follow (BART's NIST phantom, 96², frames of 20 TRs =
+      90 ms: T1 0.18 s / T2 0.011 s, T1* 55 ms, T2 +33 %, +9.5 % with frames of 4 TRs; the
+      thesis's tubes have T1* ≥ 0.27 s)."""
     per_frame = single_shot_trs_per_frame(raw, frames)
     if "T2" not in maps or per_frame <= LONG_T2_TRS:
         return ""
     t1, t2, m0 = np.asarray(maps["T1"]), np.asarray(maps["T2"]), np.abs(maps["M0"])
     bright = m0 > 0.3 * np.percentile(m0[support], 99) if support.any() else support
+    found = support & bright & (t1 > 0) & (t2 > 0)
     with np.errstate(invalid="ignore", divide="ignore"):
-        close = support & bright & (t1 > 0) & (t2 > LONG_T2_RATIO * t1)
-    if np.count_nonzero(close) < LEFT_OUT_VOXELS:
+        close = found & (t2 > LONG_T2_RATIO * t1)
+    warnings = []
+    if np.count_nonzero(close) >= LEFT_OUT_VOXELS:
+        warnings.append(f"{np.count_nonzero(close)} voxels have T2 above {LONG_T2_RATIO:g} × T1, "
+                        f"where frames of {per_frame} TRs bias T2 (−43 % at T2/T1 = 0.8 in a "
+                        f"test)")
+    protocol = raw.protocol
+    if getattr(protocol, "sequence_type", None) == "IR-bSSFP" and protocol.sequence is None:
+        half = np.radians(protocol.flip_angle_deg) / 2
+        with np.errstate(invalid="ignore", divide="ignore"):
+            t1_star = 1 / (np.cos(half) ** 2 / t1 + np.sin(half) ** 2 / t2)
+        frame = per_frame * protocol.tr
+        fast = found & (t1_star < FAST_RELAXATION_FRAMES * frame)
+        if np.count_nonzero(fast) >= LEFT_OUT_VOXELS:
+            shortest = float(np.percentile(t1_star[fast], 10))
+            warnings.append(f"{np.count_nonzero(fast)} voxels relax with T1* down to "
+                            f"{1e3 * shortest:.0f} ms, within {FAST_RELAXATION_FRAMES:g} frames "
+                            f"of {per_frame} TRs ({1e3 * frame:.0f} ms), where the frame averages "
+                            f"bias T1 and T2 (T2 +33 % at T1* 55 ms, 90-ms frames, in a test)")
+    if not warnings:
         return ""
-    return (f"warning: {np.count_nonzero(close)} voxels have T2 above {LONG_T2_RATIO:g} × T1, "
-            f"where frames of {per_frame} TRs bias T2 (−43 % at T2/T1 = 0.8 in a test); "
-            f"--spokes-per-frame {LONG_T2_TRS} models them (slower)")
+    return (f"warning: {'; '.join(warnings)}; --spokes-per-frame {LONG_T2_TRS} models them "
+            f"(slower)")
 
 
 def frame_images(raw, spokes_per_frame: int) -> tuple[np.ndarray, np.ndarray]:

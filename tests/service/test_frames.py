@@ -196,13 +196,44 @@ def test_tissue_with_t2_close_to_t1_in_long_frames_is_warned_about():
     t2 = np.where(support, 0.1, 0.0)
     t2[_discs((20, 20, 3, 1)) > 0] = 0.8
     maps = {"T1": t1, "T2": t2, "M0": support.astype(complex)}
-    shot = SimpleNamespace(repetition=np.arange(400))
+    protocol = SimpleNamespace(sequence_type="IR-bSSFP", sequence=None, flip_angle_deg=45.0,
+                               tr=4.5e-3)
+    shot = SimpleNamespace(repetition=np.arange(400), protocol=protocol)
     frames = lambda per_frame: SimpleNamespace(frame_of_tr=np.arange(400) // per_frame)  # noqa: E731
     warning = long_t2_warning(maps, support, shot, frames(20))
-    assert "29 voxels have T2 above 0.5 × T1" in warning and "frames of 20 TRs" in warning
+    assert "29 voxels have T2 above 0.75 × T1" in warning and "frames of 20 TRs" in warning
+    assert "--spokes-per-frame 4" in warning and "T1*" not in warning
+    assert long_t2_warning(maps, support, shot, frames(4)) == ""
+    multi = SimpleNamespace(repetition=np.repeat(np.arange(100), 4), protocol=protocol)
+    assert long_t2_warning(maps, support, multi, frames(20)) == ""  # every TR sees 4 spokes
+    t2[_discs((20, 20, 3, 1)) > 0] = 0.6  # T2/T1 0.6: within 2.4 % in frames of 20 TRs
+    assert long_t2_warning(maps, support, shot, frames(20)) == ""
+
+
+def test_tissue_relaxing_within_a_frame_or_two_is_warned_about():
+    """BART's NIST tube of T1 0.18 s / T2 0.011 s (T1* 55 ms) read T2 +33 % in frames of 20 TRs
+    (90 ms); the thesis's shortest tube (T1 0.819 s / T2 0.054 s, T1* 0.27 s) is fine."""
+    from types import SimpleNamespace
+
+    from blochmap.service.frames import long_t2_warning
+
+    support = _discs((8, 8, 3, 1), (20, 20, 3, 1)) > 0
+    fast = _discs((20, 20, 3, 1)) > 0
+    t1 = np.where(support, 0.819, 0.0)
+    t2 = np.where(support, 0.054, 0.0)
+    t1[fast], t2[fast] = 0.18, 0.011
+    maps = {"T1": t1, "T2": t2, "M0": support.astype(complex)}
+    protocol = SimpleNamespace(sequence_type="IR-bSSFP", sequence=None, flip_angle_deg=45.0,
+                               tr=4.5e-3)
+    shot = SimpleNamespace(repetition=np.arange(400), protocol=protocol)
+    frames = lambda per_frame: SimpleNamespace(frame_of_tr=np.arange(400) // per_frame)  # noqa: E731
+    warning = long_t2_warning(maps, support, shot, frames(20))
+    assert "29 voxels relax with T1* down to 55 ms" in warning and "(90 ms)" in warning
     assert "--spokes-per-frame 4" in warning
     assert long_t2_warning(maps, support, shot, frames(4)) == ""
-    multi = SimpleNamespace(repetition=np.repeat(np.arange(100), 4))  # every TR sees 4 spokes
-    assert long_t2_warning(maps, support, multi, frames(20)) == ""
-    t2[_discs((20, 20, 3, 1)) > 0] = 0.3
+    t1[fast], t2[fast] = 0.819, 0.054
     assert long_t2_warning(maps, support, shot, frames(20)) == ""
+    steady = SimpleNamespace(repetition=np.arange(400),
+                            protocol=SimpleNamespace(**{**vars(protocol), "sequence_type": "bSSFP"}))
+    t1[fast], t2[fast] = 0.18, 0.011
+    assert long_t2_warning(maps, support, steady, frames(20)) == ""  # no IR: no T1* curve
