@@ -36,6 +36,7 @@ import numpy as np
 
 from blochmap.service import atomic
 from blochmap.service.errors import InputError
+from blochmap.service.units import refuse_milliseconds
 from blochmap.service.simulate_command import (COMPLEX_BYTES, SENSITIVITY_BYTES, Workload,
                                                add_profile_arguments, add_sequence_arguments,
                                                builtin_workload, check_memory,
@@ -99,6 +100,7 @@ def times_list(text: str, option: str) -> np.ndarray:
                          f"min:max:N, got {text!r}") from None
     if not np.all(np.isfinite(values) & (values > 0)):
         raise InputError(f"{option} must be positive seconds, got {text}")
+    refuse_milliseconds(option, float(values.max()), option[2:].upper())
     return values
 
 

@@ -38,7 +38,7 @@ from pathlib import Path
 from blochmap.service import io
 from blochmap.service.errors import InputError
 from blochmap.service.flip_angles import DEFAULT_HOLD, fa_sine_angles
-from blochmap.service.io.foreign_maps import SECONDS_LIMITS
+from blochmap.service.units import refuse_milliseconds
 from blochmap.service.phantom import (SIGNAL_PATHS, THESIS_T1, THESIS_T2, TRAJECTORIES, LinearB1,
                                       PhantomSpec, SequenceSpec, make_phantom, make_slices)
 
@@ -125,9 +125,8 @@ def check_command_options(args) -> None:
         raise InputError(f"--seed must be a whole number >= 0, got {args.seed}")
     for option, name in (("--t1", "T1"), ("--t2", "T2")):
         values = getattr(args, name.lower())
-        if values and max(values) > SECONDS_LIMITS[name]:
-            raise InputError(f"{option} {max(values):g} looks like milliseconds (a {name} above "
-                             f"{SECONDS_LIMITS[name]:g} s is not physical); give seconds")
+        if values:
+            refuse_milliseconds(option, max(values), name)
 
 
 def spec_from_args(args) -> PhantomSpec:
@@ -197,6 +196,11 @@ def run(args) -> int:
                 ("truth.h5", (args.format,))) if args.format in formats]
     io.files.check_outputs({f"-o ({Path(path).name})": path for path in outputs})
     spec = spec_from_args(args)
+    from blochmap.service.reconstruct import plausibility_warnings  # heavy: only when run
+
+    for line in plausibility_warnings(spec.sequence.protocol("radial")):
+        if line.startswith("warning:"):  # unit mistakes (a TR in ms, a flip angle in rad)
+            print(f"phantom: {line}", file=sys.stderr)
     start = time.perf_counter()
     coils = f"{spec.n_coils} coil{'' if spec.n_coils == 1 else 's'}"
     print(f"phantom: {spec.n_tubes} tubes, {spec.image_size}×{spec.image_size} px, {coils}, "

@@ -20,6 +20,7 @@ from scipy import ndimage
 from blochmap.service.conditioning import (coil_warnings, decide_receiver_phase, prewhiten,
                                            with_receiver_phase)
 from blochmap.service.config import B1_STEPS, DEFAULT_STEPS, ReconConfig
+from blochmap.service.units import PLAUSIBLE_FLIP_ANGLE
 from blochmap.service.errors import InputError
 from blochmap.service.frames import (Frames, cartesian_binning_warning, compress_coils,
                                      fourier_normalisation, fourier_operator, gridded_magnitude,
@@ -121,9 +122,6 @@ def fixed_parameters_note(protocol, config: ReconConfig) -> str | None:
     return (f"{protocol.sequence_type}: T2 fixed at {config.t2_init:g} s (spoiled gradient echo "
             f"does not encode T2); estimating {', '.join(estimated)}")
 
-
-PLAUSIBLE_FLIP_ANGLE = 1.0
-"""Smallest nominal flip angle [deg] taken without a warning (radians given as degrees)."""
 
 
 def plausibility_warnings(protocol) -> list:

@@ -31,6 +31,7 @@ import numpy as np
 
 from blochmap.service.errors import InputError
 from blochmap.service.flip_angles import DEFAULT_HOLD, fa_sine_angles
+from blochmap.service.units import PLAUSIBLE_FLIP_ANGLE, refuse_milliseconds
 from blochmap.solver import protocols
 from blochmap.solver.parameters import Param, Tissue
 from blochmap.solver.pulses import DEFAULT_BWTP, DEFAULT_WINDOW, PulseShape
@@ -206,6 +207,7 @@ def _check(args) -> None:
         for value in (values.low, values.high):
             if not (math.isfinite(value) and value > 0):
                 raise InputError(f"--{name} must be positive seconds, got {value}")
+        refuse_milliseconds(f"--{name}", max(values.low, values.high), name.upper())
     if not (math.isfinite(args.b1) and args.b1 > 0):
         raise InputError(f"--b1 must be positive, got {args.b1}")
     if not math.isfinite(args.off_resonance):
@@ -231,6 +233,9 @@ def check_sequence_args(args) -> None:
             raise InputError(f"{option} must be {what}, got {value}")
     if not (math.isfinite(args.rf_window) and 0 <= args.rf_window < 1):
         raise InputError(f"--rf-window must lie in [0, 1), got {args.rf_window}")
+    if args.fa < PLAUSIBLE_FLIP_ANGLE:  # likely radians
+        print(f"blochmap: warning: --fa {args.fa:g}° is tiny; flip angles are in degrees, not "
+              "radians", file=sys.stderr)
     if "bssfp" in args.seq and args.tr > protocols.LONGEST_BSSFP_TR:  # likely milliseconds
         print(f"blochmap: warning: --tr {args.tr:g} s is long for {args.seq} (TRs of a few ms); "
               "--tr and --te are in seconds, not milliseconds", file=sys.stderr)

@@ -33,16 +33,13 @@ from blochmap.service.io import files, nifti
 from blochmap.service.io.files import CFL_SUFFIXES, NIFTI_SUFFIXES, suffix_of
 from blochmap.service.io.bart import read_cfl
 from blochmap.service.io.maps import MAPS_FORMAT, read_maps
+from blochmap.service.units import SECONDS_LIMITS
 
 MAP_NAMES = ("T1", "T2", "M0")
 """The maps analyze reads; T1 and T2 are required, M0 optional."""
 TIME_UNITS = {"s": 1.0, "ms": 1e-3, "": 1.0}
 """Scale to seconds of a foreign HDF5 dataset's ``units`` attribute ("" = none: seconds)."""
-SECONDS_LIMITS = {"T1": 100.0, "T2": 10.0}
-"""Largest T1 and T2 [s] taken as seconds: no tissue or phantom tube comes near them (free
-water: T1 ≈ 3–4 s, T2 ≈ 2–3 s), while a map in milliseconds exceeds them in every tube. A
-foreign T1 map whose median positive value exceeds its limit is refused as milliseconds, as
-are tubes (analyze: median over their pixels) and references whose values do."""
+
 AFFINE_TOLERANCE = 1e-3
 """NIfTI companions must share T1's affine to this fraction of T1's smallest voxel edge."""
 BART_DIMS, BART_SLICE_DIM = 16, 13

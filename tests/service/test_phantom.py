@@ -402,3 +402,30 @@ def test_command_refuses_bad_counts_seeds_and_milliseconds(tmp_path, capsys, opt
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("blochmap: error:") and words in lines[0]
     assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("command, words", [
+    (["simulate", "--t1", "500:2000:4", "-o", "{out}"], "--t1 2000 looks like milliseconds"),
+    (["simulate", "--t2", "100", "-o", "{out}"], "--t2 100 looks like milliseconds"),
+    (["crb", "--t1", "819,1131", "--t2", "0.054,0.131"], "--t1 1131 looks like milliseconds"),
+    (["crb", "--t1", "0.8", "--t2", "54"], "--t2 54 looks like milliseconds")])
+def test_every_command_refuses_relaxation_times_in_milliseconds(tmp_path, capsys, command, words):
+    """simulate and crb had run T1s of hundreds of seconds that phantom, analyze and fit refuse."""
+    arguments = [part.format(out=tmp_path / "s.h5") for part in command]
+    assert main(arguments) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("blochmap: error:") and words in lines[0]
+    assert not list(tmp_path.iterdir())
+
+
+def test_unit_mistakes_in_sequence_options_are_warned_of(tmp_path, capsys):
+    """A TR in milliseconds or a flip angle in radians: phantom and simulate say so, then run."""
+    assert main(["phantom", "-o", str(tmp_path / "p"), "--size", "16", "--repetitions", "10",
+                 "--tr", "4.5", "--te", "2.25"]) == 0
+    assert "phantom: warning: TR 4.5 s is long" in capsys.readouterr().err
+    assert main(["phantom", "-o", str(tmp_path / "q"), "--size", "16", "--repetitions", "10",
+                 "--fa", "0.785"]) == 0
+    assert "flip angle 0.785° is tiny" in capsys.readouterr().err
+    assert main(["simulate", "--fa", "0.785", "--repetitions", "10", "-o",
+                 str(tmp_path / "s.h5")]) == 0
+    assert "--fa 0.785° is tiny; flip angles are in degrees" in capsys.readouterr().err
