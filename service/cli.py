@@ -273,8 +273,41 @@ EXIT_BROKEN_PIPE = 141
 shell's 128 + SIGPIPE, without a traceback."""
 
 
+class _PipeSafeStdout:
+    """Standard output written in pieces of at most :data:`PIPE_PIECE` characters.  A single
+    large ``print`` (``blochmap crb … | head``) reaches the pipe in one system call; when the
+    reader leaves during it, the kernel writes part of it, and Python drops the rest without a
+    BrokenPipeError (exit 0 on truncated output).  Pieces up to a pipe's atomic size either
+    arrive whole or fail with EPIPE."""
+
+    def __init__(self, stream):
+        self._stream = stream
+
+    def write(self, text: str) -> int:
+        for start in range(0, len(text), PIPE_PIECE):
+            self._stream.write(text[start:start + PIPE_PIECE])
+        return len(text)
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
+PIPE_PIECE = 1024
+"""Characters per write to standard output (≤ 4096 bytes, POSIX's PIPE_BUF, in UTF-8)."""
+
+
 def main(argv=None) -> int:
     """Entry point of the ``blochmap`` console script."""
+    stdout = sys.stdout
+    if stdout is not None:
+        sys.stdout = _PipeSafeStdout(stdout)
+    try:
+        return _run_main(argv)
+    finally:
+        sys.stdout = stdout
+
+
+def _run_main(argv=None) -> int:
     try:
         status = _main(argv)
         if sys.stdout is not None:  # None when the shell closed it (>&-)
