@@ -34,8 +34,9 @@ KINDS = ("radial-single-shot", "radial-multi-inversion", "cartesian")
 
 MIN_REPETITIONS = 100
 """Fewest TRs the demo runs (five frames of 20 spokes)."""
-MIN_SIZE, MAX_SIZE = 16, 512
-"""Image sizes the demo's phantom takes (its tubes need 16 pixels; 512² is minutes)."""
+MIN_SIZE, MAX_SIZE = 22, 512
+"""Image sizes the demo takes (below 22 pixels some tubes have no interior pixels to measure;
+512² is minutes)."""
 
 
 def add_arguments(parser) -> None:
@@ -45,8 +46,8 @@ def add_arguments(parser) -> None:
                              "%(default)s)")
     parser.add_argument("--trajectory", choices=KINDS, default="radial-single-shot",
                         help="phantom acquisition (default: single shot, 20 spokes per frame)")
-    parser.add_argument("--size", type=int, default=32, help="image size N (16–512, default "
-                                                                  "%(default)s)")
+    parser.add_argument("--size", type=int, default=32,
+                        help=f"image size N ({MIN_SIZE}–{MAX_SIZE}, default %(default)s)")
     parser.add_argument("--sequence", choices=SEQUENCES, default="ir-bssfp",
                         help="phantom sequence (default %(default)s)")
     parser.add_argument("--repetitions", type=int, default=None,
@@ -75,7 +76,7 @@ def error_table(maps: dict, truth) -> tuple[str, np.ndarray]:
             line += f"  {t2:11.3f}  {m2:13.3f}  {100 * (m2 / t2 - 1):+5.1f}%"
         lines.append(line)
     errors = np.array(errors).reshape(-1, 2)
-    if not len(errors):  # e.g. --size 16: the tubes are too small to have interior pixels
+    if not len(errors):  # tubes too small to have interior pixels (the demo refuses < 22 px)
         lines.append("no tube has interior pixels (1.5 px inside its edge) at this image size: "
                      "no errors to show (--size 22 or more has them for every tube)")
         return "\n".join(lines), errors
@@ -98,10 +99,10 @@ def run(args) -> int:
         raise InputError(f"--repetitions: the demo needs at least {MIN_REPETITIONS} TRs, "
                          f"got {repetitions}")
     if not MIN_SIZE <= args.size <= MAX_SIZE:
-        raise InputError(f"--size: the demo's images are {MIN_SIZE} to {MAX_SIZE} pixels wide, "
-                         f"got {args.size}")
+        raise InputError(f"--size: the demo's images are {MIN_SIZE} to {MAX_SIZE} pixels wide "
+                         f"(smaller tubes have no interior pixels to measure), got {args.size}")
+    config = load_config(args.config)  # before the folder: a bad config leaves nothing behind
     io.files.make_directory(out, "the output directory (--out)")
-    config = load_config(args.config)
     start = time.perf_counter()
     spec = PhantomSpec(image_size=args.size, trajectory=args.trajectory,
                        sequence=SequenceSpec.for_type(sequence_type, repetitions=repetitions))

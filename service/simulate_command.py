@@ -1,6 +1,6 @@
 """Simulate a sequence for a grid of T1 × T2 and write signals and sensitivities to HDF5.
 
-Output (HDF5): /signal complex (nT1, nT2, repetitions) = Mx + i·My at each readout with M0 = 1;
+Output (HDF5): /signal complex (nT1, nT2, readouts) = Mx + i·My at each readout with M0 = 1;
 /sensitivity/R1, /sensitivity/R2 [s] (derivatives with respect to R1 = 1/T1, R2 = 1/T2 in 1/s),
 /sensitivity/M0, /sensitivity/B1 (relative B1), same shape; the sequence parameters as
 attributes in SI units (tr_s, te_s, rf_duration_s, ..., flip_angle_deg).
@@ -128,7 +128,9 @@ def add_sequence_arguments(parser: argparse.ArgumentParser, seq_file_option: boo
     seq.add_argument("--rf-window", type=float,
                      help=f"Hamming window parameter a (default {default['rf_window']})")
     seq.add_argument("--repetitions", type=int,
-                     help=f"number of TRs (default {default['repetitions']})")
+                     help=f"number of TRs (default {default['repetitions']}); phase-cycled-bssfp: "
+                          "TRs per train, 4 trains with RF phase increments pi, 0, pi/2, 3pi/2, "
+                          "10 s of free recovery between them (4 x repetitions readouts)")
     seq.add_argument("--hard-pulses", action="store_true",
                      help="make every pulse instantaneous (same TR/TE timing; also with a "
                           "sequence file)")

@@ -22,14 +22,14 @@ def write_simulation(path: str | os.PathLike, signal: Any, sensitivities: Mappin
                      attrs: Mapping[str, Any]) -> None:
     """Write a simulation file (layout: docs/formats.md, "Simulation"), atomically.
 
-    signal: complex (n_t1, n_t2, n_repetitions) [1, M0 = 1]; sensitivities: exactly ``R1``,
+    signal: complex (n_t1, n_t2, n_readouts) [1, M0 = 1]; sensitivities: exactly ``R1``,
     ``R2`` [s], ``M0``, ``B1`` [1] (dS/dp, same shape); attrs in SI units, named with their
     unit (``tr_s``, ``t1_s``, …; ``flip_angle_deg`` is the one degree value); None values are
     omitted.
     """
     signal = np.asarray(signal)
     if not np.iscomplexobj(signal) or signal.ndim != 3:
-        raise ValueError(f"signal must be complex (n_t1, n_t2, n_repetitions), got {signal.dtype} {signal.shape}")
+        raise ValueError(f"signal must be complex (n_t1, n_t2, n_readouts), got {signal.dtype} {signal.shape}")
     if set(sensitivities) != set(SENSITIVITY_UNITS):
         raise ValueError(f"sensitivities must be exactly {sorted(SENSITIVITY_UNITS)}, got {sorted(sensitivities)}")
     arrays = {name: np.asarray(values) for name, values in sensitivities.items()}
@@ -78,7 +78,7 @@ class SimulationWriter:
 
 @contextmanager
 def simulation_writer(path: str | os.PathLike, shape: tuple, attrs: Mapping[str, Any]) -> Iterator[SimulationWriter]:
-    """Open a simulation file of ``shape`` (n_t1, n_t2, n_repetitions) for tile-wise writing;
+    """Open a simulation file of ``shape`` (n_t1, n_t2, n_readouts) for tile-wise writing;
     written under a temporary name and renamed when the block ends without error."""
     non_si = [name for name in attrs if name.endswith(("_ms", "_mm", "_us"))]
     if non_si:

@@ -243,11 +243,15 @@ def test_empty_and_pickled_numpy_files_are_one_line(tmp_path):
     assert_readable(error, "its first bytes are neither .npy's nor .npz's")
 
 
-def test_the_demo_at_its_smallest_size_has_no_interior_pixels_and_says_so(tmp_path):
-    """`blochmap demo --size 16` wrote its maps, then an IndexError."""
-    done = blochmap("demo", "--size", 16, "--out", tmp_path / "d", timeout=300)
-    assert done.returncode == 0, done.stderr
-    assert "no tube has interior pixels" in done.stdout + done.stderr
+def test_the_demo_refuses_sizes_without_interior_pixels_and_bad_configs_leave_no_folder(tmp_path):
+    """`blochmap demo --size 16` wrote its maps, then an IndexError, later an empty table; a
+    config with a typo left an empty output folder."""
+    refused(blochmap("demo", "--size", 16, "--out", tmp_path / "d"), "--size",
+            "22 to 512 pixels", "no interior pixels")
+    (tmp_path / "c.toml").write_text("stpes = 3\n")
+    refused(blochmap("demo", "--config", tmp_path / "c.toml", "--out", tmp_path / "d"),
+            "unknown option(s) stpes")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.toml"]
 
 
 def test_phantom_refuses_a_directory_as_its_base_name(tmp_path):
