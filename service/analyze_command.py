@@ -77,9 +77,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(converted) (default auto)")
     group = parser.add_argument_group("automatic segmentation (docs/analysis.md)")
     group.add_argument("--t1-limits", nargs=2, type=float, metavar=("LOW", "HIGH"),
-                       default=analysis.DEFAULT_T1_LIMITS, help="T1 window [s] (default %(default)s)")
+                       default=analysis.DEFAULT_T1_LIMITS,
+                       help="T1 window [s] (default {} to {})".format(*analysis.DEFAULT_T1_LIMITS))
     group.add_argument("--t2-limits", nargs=2, type=float, metavar=("LOW", "HIGH"),
-                       default=analysis.DEFAULT_T2_LIMITS, help="T2 window [s] (default %(default)s)")
+                       default=analysis.DEFAULT_T2_LIMITS,
+                       help="T2 window [s] (default {} to {})".format(*analysis.DEFAULT_T2_LIMITS))
     group.add_argument("--m0-fraction", type=float, default=analysis.DEFAULT_M0_FRACTION,
                        help="least |M0| relative to its 99th percentile within the T1/T2 windows "
                             "(default %(default)s; 0 off)")
@@ -564,8 +566,10 @@ def _log(rows: list[dict], with_reference: bool) -> None:
     'NaN' and its error '—' (tubes.csv keeps NaN)."""
     for row in rows:
         where = f"slice {row[analysis.SLICE_COLUMN]}, " if analysis.SLICE_COLUMN in row else ""
-        times = [f"{name} {row[name + '_mean']:.4g}({row[name + '_std']:.2g}) s"
-                 if math.isfinite(row[name + "_mean"]) else f"{name} NaN" for name in ("T1", "T2")]
+        times = [f"{name} {row[name + '_mean']:.4g}"
+                 + (f"({row[name + '_std']:.2g})" if math.isfinite(row[name + "_std"]) else "")
+                 + " s" if math.isfinite(row[name + "_mean"]) else f"{name} NaN"
+                 for name in ("T1", "T2")]  # one pixel: no spread to show
         line = f"{where}tube {row['label']}: {row['pixels']} px, {', '.join(times)}"
         if with_reference:
             errors = [f"{100 * row[name + '_rel_error']:+.1f}%"

@@ -204,14 +204,19 @@ def load_config(path: str | None, overrides: dict | None = None,
                              f"(e.g. [reconstruct] steps = 12), got {values!r}")
         if "reconstruct" in document and len(document) > 1:
             others = sorted(set(document) - {"reconstruct"})
+            named = ", ".join(f"[{name}]" if isinstance(document[name], dict) else name
+                              for name in others)
             raise InputError(f"{path}: a config file is read for its [reconstruct] table only, "
-                             f"so {', '.join(f'[{name}]' for name in others)} would be ignored "
-                             f"(a [protocol] table goes in --protocol FILE, a [watch] table in "
-                             f"blochmap watch --config)")
+                             f"so {named} would be ignored (options go inside [reconstruct] or, "
+                             f"without that table, at the top; a [protocol] table goes in "
+                             f"--protocol FILE, a [watch] table in blochmap watch --config)")
         values = dict(values)
         unknown = sorted(set(values) - FIELDS)
         if unknown:
-            raise InputError(f"{path}: unknown option(s) {', '.join(unknown)}")
+            tables = [name for name in unknown if isinstance(values[name], dict)]
+            hint = (f" ([{tables[0]}] is a table: options go in [reconstruct] or at the top)"
+                    if tables else "")
+            raise InputError(f"{path}: unknown option(s) {', '.join(unknown)}{hint}")
     given = {k: v for k, v in (overrides or {}).items() if v is not None}
     in_file = set(values)
     values.update(given)

@@ -1056,6 +1056,8 @@ class Watcher:
         final = free_name(folder, record.name, companions)
         if state == FAILED:  # the input's path where it ends up; the log gets the reason too
             reason = reason.replace(str(self.inbox.processing / record.name), str(folder / final))
+            if str(folder / final) not in reason:  # a timeout, a crash: name the input too
+                reason = f"{folder / final}: {reason}"
             with contextlib.suppress(OSError):  # then the reason does not name the log
                 append_log(self._log_path(record), f"=== {now_text()} blochmap watch: "
                            f"{shown(record.name)} failed: {reason}")
@@ -1161,7 +1163,9 @@ class Watcher:
             self.finish(record, FAILED, f"the job was started {record.attempts} times and never "
                                         "finished (it may crash the watcher or the machine)")
         else:
-            self.log(f"resuming {shown(record.name)} (started {record.attempts} time(s) before)")
+            before = {0: "not started before", 1: "started once before"}.get(
+                record.attempts, f"started {record.attempts} times before")
+            self.log(f"resuming {shown(record.name)} ({before})")
             self._run(record, spec, options, should_stop)
 
 
@@ -1209,7 +1213,8 @@ def queue_status(root: str) -> dict:
     (nothing is changed or created)."""
     inbox = Path(root)
     if not inbox.is_dir():
-        raise InputError(f"{inbox}: INBOX is not an existing directory")
+        raise InputError(f"{inbox}: INBOX " + ("is a file, not a directory" if inbox.exists()
+                                                else "does not exist"))
     found = entries(inbox)
     pending = sorted(name for name, info in found.items()
                      if is_input(name) and not is_bart(name) and not stat.S_ISDIR(info.st_mode))

@@ -66,7 +66,11 @@ def settings_and_options(args) -> tuple[WatchSettings, dict, dict]:
     try:
         settings = WatchSettings(**values)
     except InputError as error:
-        raise InputError(f"{where}: {error}") from None
+        text = str(error).removeprefix("watch: ")
+        field = text.split(" ", 1)[0]
+        if given.get(field) is not None:  # typed: named as its option
+            raise InputError(f"--{field}{text[len(field):]}") from None
+        raise InputError(f"{where}: [watch] {text}" if args.config else str(error)) from None
     folder = Path(args.config).absolute().parent if args.config else Path.cwd()
     options = b1_file_option(reconstruct_table(document, where), folder, where)
     options = layered(options, {name: getattr(args, name) for name in OVERRIDES

@@ -94,6 +94,9 @@ def check_outputs(outputs: Mapping[str, Any], inputs: Iterable[Any] = ()) -> Non
     directory itself, it is not an existing read-only file — and none is one of ``inputs``
     (paths, None skipped) or another output: writing it would replace that file (the inputs
     are never modified)."""
+    for option, path in outputs.items():
+        if path is not None and not os.fspath(path).strip():
+            raise InputError(f"{option} is empty: give a file name")
     given = {option: Path(path) for option, path in outputs.items() if path is not None}
     for option, path in given.items():
         if path.is_dir():

@@ -694,6 +694,9 @@ def read_text(path: str | os.PathLike, what: str) -> str:
     if path.is_dir():
         raise InputError(f"{path}: is a directory, not a {what}")
     if not path.is_file():
+        if path.exists():  # a pipe (bash's <(…)) or a device: read once, it could hang a second read
+            raise InputError(f"{path}: is not a regular file (a pipe or device); give the "
+                             f"{what} as a file")
         raise InputError(f"{path}: no such {what}")
     try:
         return path.read_bytes().decode("utf-8-sig")

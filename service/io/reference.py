@@ -16,8 +16,7 @@ from blochmap.service.io.raw import finite_array, naming, readonly
 
 def read_numpy(path: str | os.PathLike, expected: str = "a .npy or .npz numpy file"):
     """np.load of a user's .npy/.npz file (no pickles); failures as one-line InputErrors."""
-    if not Path(path).is_file():
-        raise InputError(f"{path}: no such file")
+    files.existing_file(path)  # no such file, a directory, not a regular file, empty
     try:
         return np.load(path, allow_pickle=False)
     except EOFError:  # an empty file

@@ -86,7 +86,7 @@ def test_demo_runs_end_to_end(tmp_path, capsys):
 
 @pytest.mark.parametrize("options, words", [
     (["--repetitions", "0"], "--repetitions: the demo needs at least 100 TRs, got 0"),
-    (["--size", "4"], "--size: the demo's images are 16 to 512"),
+    (["--size", "4"], "--size: the demo's images are 22 to 512"),
     (["--out", "missing/demo"], "missing does not exist"),
 ])
 def test_demo_options_are_checked_first(tmp_path, monkeypatch, capsys, options, words):

@@ -216,6 +216,8 @@ def test_a_timeout_fails_at_once(inbox):
     runner = FakeRunner(lambda name: "timeout")
     serve(inbox, runner)
     assert len(runner.calls) == 1 and (inbox.failed / "a.h5").exists()
+    # the reason names the input where it ends up, as every failure's does (docs/watch.md)
+    assert (inbox.failed / "a.reason.txt").read_text().startswith(f"{inbox.failed / 'a.h5'}: ")
 
 
 def test_exit_zero_without_valid_maps_is_a_failure(inbox):
@@ -470,8 +472,8 @@ def test_a_job_whose_log_cannot_be_written_goes_to_failed_with_the_reason(inbox)
     serve(inbox, runner)
     reason = (inbox.failed / "a.reason.txt").read_text()
     assert runner.calls == [] and (inbox.failed / "a.h5").read_bytes() == b"raw data"
-    assert reason == (f"cannot write the job's log ('{inbox.outbox / 'a.log'}': "
-                      "Not a directory)\n")  # and names no log that does not exist
+    assert reason == (f"{inbox.failed / 'a.h5'}: cannot write the job's log "
+                      f"('{inbox.outbox / 'a.log'}': Not a directory)\n")  # and no log that does not exist
     assert not list(inbox.processing.iterdir()) and not list(inbox.jobs.iterdir())
     assert queue_status(str(inbox.root))["counts"]["processing"] == 0
 
