@@ -69,17 +69,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     tissue.add_argument("--grid", action="store_true",
                         help="every T1 with every T2 (default: pairs; one value goes with all)")
     tissue.add_argument("--m0", type=float, default=1.0,
-                        help="M0 [a.u., the unit of --noise] [1]")
+                        help="M0 [a.u., the unit of --noise] (default 1)")
     tissue.add_argument("--b1-value", type=float, default=1.0, metavar="B1",
-                        help="relative B1 of the voxels (flip-angle scale) [1]")
+                        help="relative B1 of the voxels (flip-angle scale; default 1)")
     tissue.add_argument("--b1", "--estimate-b1", dest="b1", action="store_true",
                         help="estimate B1 too (default: B1 known, not estimated; --estimate-b1 "
                              "as in reconstruct; B1's value is --b1-value)")
     parser.add_argument("--noise", type=float, default=0.01, metavar="SIGMA",
                         help="noise standard deviation per readout in the real and in the "
-                             "imaginary part each, in M0's unit [0.01]")
+                             "imaginary part each, in M0's unit (default 0.01)")
     parser.add_argument("--frame", type=int, default=1, metavar="N",
-                        help="readouts averaged per frame (RF-phase demodulated) [1]")
+                        help="readouts averaged per frame (RF-phase demodulated; default 1)")
     parser.add_argument("--csv", metavar="FILE", help="also write the results as CSV")
     add_sequence_arguments(parser, seq_file_option=False)
     add_profile_arguments(parser)
