@@ -179,36 +179,42 @@ class Reconstruction:
     @property
     def converged(self) -> bool:
         """False when the last Gauss-Newton step's residual is above :data:`CONVERGED_FRACTION`
-        of the first's (the model does not explain the data; one step cannot tell: True), when
-        the run stopped while the residual still fell (:meth:`still_falling`), and whenever a
+        of the first's (the model does not explain the data), when the run stopped while the
+        regularization still held the maps back (:meth:`stopped_early`), and whenever a
         residual is not finite (NaN maps)."""
         if not all(np.isfinite(report.residual) for report in self.reports):
             return False
+        if self.stopped_early():
+            return False
+        return self.reports[-1].residual <= CONVERGED_FRACTION * self.reports[0].residual
+
+    def stopped_early(self) -> bool:
+        """Whether the run ended while α was still above :data:`SETTLED_ALPHA` × its first value
+        (and still falling: not at ``alpha_min``) and the residual still changed by more than
+        :data:`SETTLED_CHANGE` between the last two steps (each step's residual is the one it
+        starts from).  Then the maps lie between the initial guess and the data's: too few
+        ``steps`` (one step, α = α0, always).  The default 14 steps end at α0·3⁻¹³."""
+        if not self.reports:
+            return False
+        first, last = self.reports[0].alpha, self.reports[-1].alpha
+        at_floor = len(self.reports) > 1 and last >= self.reports[-2].alpha
+        if at_floor or last <= SETTLED_ALPHA * first:
+            return False
         if len(self.reports) < 2:
             return True
-        return (self.reports[-1].residual <= CONVERGED_FRACTION * self.reports[0].residual
-                and not self.still_falling())
-
-    def still_falling(self) -> bool:
-        """Whether the last Gauss-Newton step still took more than :data:`STILL_FALLING` off
-        the residual while it stays above :data:`SETTLED_FRACTION` of the first: the iteration
-        was stopped before it levelled off (too few ``steps``), so the maps are not final.
-        Default runs level off (the last step's fall ≤ 10 % on every dataset measured); data
-        without noise may keep falling far below the first residual, which is not flagged."""
-        if len(self.reports) < 2:
-            return False
-        first, before, last = (self.reports[i].residual for i in (0, -2, -1))
-        return last < (1 - STILL_FALLING) * before and last > SETTLED_FRACTION * first
+        before, now = self.reports[-2].residual, self.reports[-1].residual
+        return abs(before - now) > SETTLED_CHANGE * before
 
 
 CONVERGED_FRACTION = 0.5
 """A reconstruction whose final residual stays above this fraction of the first has failed."""
-STILL_FALLING = 0.2
-"""A last Gauss–Newton step that takes more than this fraction off the residual: not levelled
-off (the default 14 steps end with ≤ 10 % on every dataset measured, 2–8 steps with 21–156 %)."""
-SETTLED_FRACTION = 0.05
-"""Below this fraction of the first residual a still falling one counts as settled (data
-without noise, whose residual keeps falling towards zero)."""
+SETTLED_ALPHA = 1e-5
+"""α / α0 below which the regularization no longer holds the maps back (the default 14 steps
+end at 3⁻¹³ = 6e-7; the shared tubes24 file's residual levels off from step 12, α 3⁻¹¹ = 6e-6,
+while at 2–11 steps its maps are still on the way: T1 +21 %, T2 −52 % in a tube at 3 steps)."""
+SETTLED_CHANGE = 0.01
+"""Relative change of the residual between the last two steps below which a run that ended
+at a larger α still counts as settled (e.g. a faster ``reduction`` or a larger ``alpha_min``)."""
 NOT_CONVERGED_HINT = ("the model does not explain the data; likely causes: the receiver phase "
                       "(--protocol receiver_phase = 'rf' or 'fixed'), the protocol (TR, TE, flip "
                       "angle, RF pulse), or trajectory units (cycles per FOV)")
@@ -290,13 +296,13 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
         getattr(part, "close", lambda: None)()
     result = Reconstruction(maps, reports, support, time.perf_counter() - start,
                             decision.convention, whitening is not None)
-    if not result.converged and result.still_falling() \
-            and reports[-1].residual <= CONVERGED_FRACTION * reports[0].residual:
-        log(f"{raw.source}: warning: not converged: the residual still fell from "
-            f"{reports[-2].residual:.4g} to {reports[-1].residual:.4g} "
-            f"({1 - reports[-1].residual / reports[-2].residual:.0%} less) in the last of "
-            f"{len(reports)} steps; the maps are not final: give more --steps (the default is "
-            f"{DEFAULT_STEPS}, {B1_STEPS} with B1 estimated)")
+    if result.stopped_early():
+        change = (f", the residual still moving ({reports[-2].residual:.4g} → "
+                  f"{reports[-1].residual:.4g})" if len(reports) > 1 else "")
+        log(f"{raw.source}: warning: not converged: stopped after {len(reports)} Gauss-Newton "
+            f"step{'s' if len(reports) > 1 else ''} at α {reports[-1].alpha:.3g}{change}, where "
+            f"the regularization still holds the maps near the initial guess; give more --steps "
+            f"(the default is {DEFAULT_STEPS}, {B1_STEPS} with B1 estimated)")
     elif not result.converged:
         log(f"{raw.source}: warning: the residual fell only from {reports[0].residual:.4g} to "
             f"{reports[-1].residual:.4g}: {NOT_CONVERGED_HINT}")

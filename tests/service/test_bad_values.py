@@ -264,38 +264,44 @@ def test_phantom_refuses_a_directory_as_its_base_name(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+def _reconstruction(*residuals, reduction=3.0, alpha_min=1e-7):
+    """A Reconstruction whose steps had these residuals, α = α0·reduction⁻ᵏ (at least
+    alpha_min), α0 = 1."""
+    from blochmap.service.reconstruct import Reconstruction
+    from blochmap.solver.optimize import StepReport
+
+    reports = [StepReport(k, max(reduction ** -k, alpha_min), r, 10, 0.1, {})
+               for k, r in enumerate(residuals)]
+    return Reconstruction({}, reports, np.ones((2, 2), bool), 1.0, "rf", False)
+
+
+TUBES24_RESIDUALS = (18.13, 7.076, 6.738, 6.476, 5.945, 4.926, 3.754, 2.602, 1.754, 1.634,
+                     1.407, 1.398, 1.398, 1.397)  # the shared file, defaults, per step
+
+
 def test_a_non_finite_residual_is_never_converged():
     """With --steps 1 all-NaN maps had been stored as converged = true."""
-    from blochmap.service.reconstruct import Reconstruction
-    from blochmap.solver.optimize import StepReport
-
-    def result(*residuals):
-        reports = [StepReport(k, 1.0, r, 10, 0.1, {}) for k, r in enumerate(residuals)]
-        return Reconstruction({}, reports, np.ones((2, 2), bool), 1.0, "rf", False)
-
-    assert result(3.0).converged and result(3.0, 1.0, 0.95).converged
-    assert not result(float("nan")).converged and not result(3.0, float("inf")).converged
-    assert not result(3.0, 2.0).converged
+    assert _reconstruction(*TUBES24_RESIDUALS).converged
+    assert not _reconstruction(float("nan")).converged
+    assert not _reconstruction(*TUBES24_RESIDUALS[:-1], float("inf")).converged
+    assert not _reconstruction(*TUBES24_RESIDUALS[:-1], 10.0).converged  # not half the first
 
 
-def test_a_run_stopped_while_its_residual_still_fell_is_not_converged():
-    """`--steps 2` had been marked converged (the residual halved), its maps still near the
-    initial guess: a last step that takes more than 20 % off is not levelled off — unless the
-    residual is already below 5 % of the first (data without noise keep falling)."""
-    from blochmap.service.reconstruct import Reconstruction
-    from blochmap.solver.optimize import StepReport
-
-    def result(*residuals):
-        reports = [StepReport(k, 1.0, r, 10, 0.1, {}) for k, r in enumerate(residuals)]
-        return Reconstruction({}, reports, np.ones((2, 2), bool), 1.0, "rf", False)
-
-    short = result(18.13, 7.076)  # the tubes24 file at --steps 2
-    assert short.still_falling() and not short.converged
-    default = result(18.13, 7.076, 6.738, 1.407, 1.398, 1.397)  # levelled off
-    assert not default.still_falling() and default.converged
-    assert result(10.0, 1.0, 0.9).converged  # the last step took 10 % off: settled enough
-    noiseless = result(10.0, 0.1, 0.06)  # 40 % off, but at 0.6 % of the first residual
-    assert not noiseless.still_falling() and noiseless.converged
+def test_a_run_stopped_while_the_regularization_holds_its_maps_back_is_not_converged():
+    """`--steps 2` (and 3, 6, 11: the residual plateaus while α is large) had been marked
+    converged, their maps near the initial guess (T1 +21 %, T2 −52 % in a tube at 3 steps): a
+    run that ends at α above 1e-5·α0 with its residual still moving by more than 1 % is not."""
+    for steps in (1, 2, 3, 6, 11):
+        early = _reconstruction(*TUBES24_RESIDUALS[:steps])
+        assert early.stopped_early() and not early.converged, steps
+    for steps in (12, 13, 14):  # α0·3⁻¹¹ and below
+        assert not _reconstruction(*TUBES24_RESIDUALS[:steps]).stopped_early(), steps
+    # a faster schedule that ends at a larger α, its residual settled: not flagged
+    settled = _reconstruction(10.0, 2.0, 1.02, 1.015, reduction=2.0)
+    assert not settled.stopped_early() and settled.converged
+    assert _reconstruction(10.0, 2.0, 1.2, 1.1, reduction=2.0).stopped_early()
+    # α at its floor (a larger alpha_min, chosen): settled whatever the residual does
+    assert not _reconstruction(10.0, 2.0, 1.5, 1.2, 1.1, alpha_min=0.1).stopped_early()
 
 
 def test_the_log_says_why_a_run_is_not_converged(tmp_path):
@@ -306,7 +312,8 @@ def test_the_log_says_why_a_run_is_not_converged(tmp_path):
     assert done.returncode == 0, done.stderr
     warnings = [line for line in done.stderr.splitlines() if "warning:" in line]
     assert len(warnings) == 2 and "stored as converged = false" in warnings[1]  # the summary
-    assert "not converged" in warnings[0] and "more --steps" in warnings[0]
+    assert "not converged: stopped after 2 Gauss-Newton steps at α 0.333" in warnings[0]
+    assert "more --steps" in warnings[0]
     assert "receiver phase" not in warnings[0]
     assert not io.read_maps_attributes(tmp_path / "m.h5")["converged"]
 
