@@ -12,6 +12,7 @@ turns them into an :class:`~blochmap.service.errors.InputError` for its users.
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import secrets
 import stat
@@ -56,9 +57,10 @@ def replacing(target: str | os.PathLike, keep_suffix: bool = False) -> Iterator[
     `keep_suffix` its name ends with the target's suffix (for matplotlib's ``savefig``).
     """
     final = Path(target)
-    if special(final):
-        raise OSError(f"{final} is {special(final)}, not a regular file; the output would replace "
-                      "it (written to a temporary file, then renamed)")
+    kind = special(final)
+    if kind:
+        raise OSError(errno.EINVAL, f"{final} is {kind}, not a regular file; the output would "
+                      "replace it (written to a temporary file, then renamed)")
     temporary = _reserve_temporary(final, final.suffix if keep_suffix else "")
     try:
         yield temporary

@@ -274,11 +274,13 @@ shell's 128 + SIGPIPE, without a traceback."""
 
 
 class _PipeSafeStdout:
-    """Standard output written in pieces of at most :data:`PIPE_PIECE` characters.  A single
-    large ``print`` (``blochmap crb … | head``) reaches the pipe in one system call; when the
-    reader leaves during it, the kernel writes part of it, and Python drops the rest without a
-    BrokenPipeError (exit 0 on truncated output).  Pieces up to a pipe's atomic size either
-    arrive whole or fail with EPIPE."""
+    """Standard output written in pieces of at most :data:`PIPE_PIECE` characters.  Unbuffered
+    (``PYTHONUNBUFFERED``, as MPI launchers and many job environments set it) a large ``print``
+    (``blochmap crb … | head``) reaches the pipe in one system call; when the reader leaves
+    during it, the kernel writes part of it and Python's raw file drops the rest without a
+    BrokenPipeError (exit 0 on truncated output).  Pieces within a pipe's atomic size
+    (PIPE_BUF, 4096 bytes) either arrive whole or fail with EPIPE; buffered, Python joins them
+    into its own writes, which retry a short write."""
 
     def __init__(self, stream):
         self._stream = stream
@@ -292,8 +294,9 @@ class _PipeSafeStdout:
         return getattr(self._stream, name)
 
 
-PIPE_PIECE = 1024
-"""Characters per write to standard output (≤ 4096 bytes, POSIX's PIPE_BUF, in UTF-8)."""
+PIPE_PIECE = 256
+"""Characters per write to standard output: ≤ 4096 bytes (POSIX's PIPE_BUF) even when each
+becomes a 10-byte escape (``PYTHONIOENCODING=…:backslashreplace``)."""
 
 
 def main(argv=None) -> int:

@@ -241,7 +241,8 @@ def _named_source(message: str, given: dict, path: str | None, in_file=()) -> st
     if not message.startswith("config: "):
         return message
     text = message[len("config: "):]
-    named = [word for word in dict.fromkeys(re.findall(r"[a-z][a-z0-9_]*", text))
+    settings = text.split(", got ", 1)[0]  # the value given may hold any word
+    named = [word for word in dict.fromkeys(re.findall(r"[a-z][a-z0-9_]*", settings))
              if word in FIELDS]
     if len(named) > 1 and any(name in given for name in named):
         def source(name: str) -> str:

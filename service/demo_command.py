@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from blochmap.service import io
+from blochmap.service import atomic, io
 from blochmap.service.config import load_config
 from blochmap.service.errors import InputError
 from blochmap.service.phantom import PhantomSpec, SequenceSpec, make_phantom
@@ -34,6 +34,8 @@ KINDS = ("radial-single-shot", "radial-multi-inversion", "cartesian")
 
 MIN_REPETITIONS = 100
 """Fewest TRs the demo runs (five frames of 20 spokes)."""
+OUTPUTS = ("phantom.ismrmrd.h5", "phantom.truth.h5", "maps.h5", "maps.png", "errors.txt")
+"""What the demo writes into its --out folder."""
 MIN_SIZE, MAX_SIZE = 22, 512
 """Image sizes the demo takes (below 22 pixels some tubes have no interior pixels to measure;
 512² is minutes)."""
@@ -103,6 +105,7 @@ def run(args) -> int:
                          f"(smaller tubes have no interior pixels to measure), got {args.size}")
     config = load_config(args.config)  # before the folder: a bad config leaves nothing behind
     io.files.make_directory(out, "the output directory (--out)")
+    io.files.check_outputs({f"--out ({name})": out / name for name in OUTPUTS})
     start = time.perf_counter()
     spec = PhantomSpec(image_size=args.size, trajectory=args.trajectory,
                        sequence=SequenceSpec.for_type(sequence_type, repetitions=repetitions))
@@ -117,7 +120,7 @@ def run(args) -> int:
     truth = _truth(truth_maps)
     table, _ = error_table(result.maps, truth)
     print(table)
-    (out / "errors.txt").write_text(table + "\n")
+    atomic.write_text(out / "errors.txt", table + "\n")
     print(f"demo: done in {time.perf_counter() - start:.0f} s; maps, PNG and errors in {out}/",
           file=sys.stderr)
     return 0

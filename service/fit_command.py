@@ -233,11 +233,12 @@ def fit_raw(args) -> tuple[dict, dict]:
     if args.model == "look-locker":
         # the recursion samples Mz at the pulses: the TR starts, counted from the train's start
         times = times - raw.protocol.te - raw.protocol.ti
-        result = fitting.fit_ir_bssfp(signal[:, mask].T, times, average)
+    result = fitting.fit_ir_bssfp(signal[:, mask].T, times, average)
+    if args.model == "look-locker":
         relaxation = fitting.look_locker_relaxation(result, flip_angle * b1,
-                                                    inversion_time=raw.protocol.ti)
+                                                    inversion_time=raw.protocol.ti,
+                                                    repetition_time=raw.protocol.tr)
     else:
-        result = fitting.fit_ir_bssfp(signal[:, mask].T, times, average)
         relaxation = fitting.ir_bssfp_relaxation(result, flip_angle * b1)
     relaxation = failed_as_nan(relaxation)
     fitted = {**relaxation, "T1_star": result.value("T1_star"), "T1_star_std": result.std("T1_star"),

@@ -331,7 +331,8 @@ _LOOK_LOCKER_TURN = 1.6783469900166608
 
 
 def look_locker_relaxation(fit: FitResult, flip_angle, correlated: bool = True,
-                           inversion_time: float = 0.0) -> dict[str, np.ndarray]:
+                           inversion_time: float = 0.0,
+                           repetition_time: float | None = None) -> dict[str, np.ndarray]:
     """T1 [s], M0 and their uncertainties from the three-parameter fit of IR-FLASH frames,
     S(t) = A − B·exp(−t/T1*) with t counted from the first TR's start (Look–Locker; Deichmann &
     Haase 1992), A = S_ss and B = S_ss + S0 of :func:`fit_ir_bssfp` (the same curve).
@@ -343,8 +344,12 @@ def look_locker_relaxation(fit: FitResult, flip_angle, correlated: bool = True,
         T1·(2·exp(−TI/T1) − 1) = T1*·S0/S_ss,   M0 = S_ss·T1/(T1*·sin α),
 
     which for TI = 0 is the classic T1 = T1*·(B/A − 1), M0 = (B − A)/sin α.  For TI > 0 the left
-    side increases with T1 for TI/T1 < 1.678 (the branch continuous with TI = 0), where it is
-    solved by bisection; below its least value −0.373·TI there is no T1 (NaN).  For hard pulses
+    side g(T1) falls from 0 to its least value −0.373·TI as T1 grows to TI/1.678, then rises
+    without bound (the branch continuous with TI = 0); both are solved by bisection.  A right
+    side in (−0.373·TI, 0) — the train starts after the zero crossing — has a root on each
+    branch: with ``repetition_time`` TR the one nearer the T1 that T1* and the flip angle give
+    (1/T1* = 1/T1 − ln(cos α)/TR, the hard-pulse recursion) is taken, without it the upper one
+    (T1 > 0.596·TI); below −0.373·TI there is no T1 (NaN).  For hard pulses
     and TI = 0, with t the start of each TR, the discrete recursion Mz_{n+1} = Mz_n·cos α·E1 +
     M0(1 − E1) is exactly such a curve with exp(−TR/T1*) = cos α·E1; the correction itself is
     the continuous (small TR/T1) limit (−0.3 % at TR 3 ms, 6°, T1 1 s).  Gradients (the implicit
@@ -357,7 +362,13 @@ def look_locker_relaxation(fit: FitResult, flip_angle, correlated: bool = True,
         q = t1_star * s0 / s_ss
         dq = [-t1_star * s0 / s_ss**2, t1_star / s_ss, s0 / s_ss]
         if ti > 0:
-            t1 = _look_locker_t1(q, ti)
+            t1 = _look_locker_t1(q, ti, upper=True)
+            if repetition_time is not None:  # two roots where q < 0: the one T1* agrees with
+                lower = _look_locker_t1(q, ti, upper=False)
+                cos = np.cos(np.asarray(flip_angle, dtype=float))
+                from_t1_star = 1 / (1 / t1_star + np.log(cos) / repetition_time)
+                closer = np.abs(np.log(lower / from_t1_star)) < np.abs(np.log(t1 / from_t1_star))
+                t1 = np.where((q < 0) & np.isfinite(lower) & closer, lower, t1)
             x = ti / t1
             slope = 2 * np.exp(-x) * (1 + x) - 1  # dg/dT1 > 0 on the branch
         else:
@@ -373,19 +384,25 @@ def look_locker_relaxation(fit: FitResult, flip_angle, correlated: bool = True,
     return out
 
 
-def _look_locker_t1(q: np.ndarray, ti: float, iterations: int = 100) -> np.ndarray:
-    """T1 with T1·(2·exp(−TI/T1) − 1) = q on the branch TI/T1 < 1.678 (bisection, all pixels at
-    once); NaN where q lies below the branch's least value or is not finite."""
-    low = np.full(q.shape, ti / _LOOK_LOCKER_TURN)
-    high = np.maximum(q + 2 * ti, low)  # g(T1) ≥ T1 − 2·TI, so g(high) ≥ q
+def _look_locker_t1(q: np.ndarray, ti: float, upper: bool = True,
+                    iterations: int = 100) -> np.ndarray:
+    """T1 with T1·(2·exp(−TI/T1) − 1) = q (bisection, all pixels at once) on the branch
+    TI/T1 < 1.678 (``upper``, where the left side rises) or TI/T1 > 1.678 (where it falls from 0,
+    so only q in [−0.373·TI, 0) has a root); NaN where q has none there or is not finite."""
+    turn = ti / _LOOK_LOCKER_TURN
+    least = turn * (2 * np.exp(-_LOOK_LOCKER_TURN) - 1)
     finite = np.isfinite(q)
     q = np.where(finite, q, 0.0)
-    high = np.where(finite, high, low)
+    if upper:  # g(T1) ≥ T1 − 2·TI, so g(q + 2·TI) ≥ q
+        low, high = np.full(q.shape, turn), np.maximum(q + 2 * ti, turn)
+    else:
+        low, high = np.zeros(q.shape), np.full(q.shape, turn)
     for _ in range(iterations):
         middle = 0.5 * (low + high)
-        above = middle * (2 * np.exp(-ti / middle) - 1) >= q
+        value = middle * (2 * np.exp(-ti / np.maximum(middle, 1e-300)) - 1)
+        above = value >= q if upper else value <= q  # the root lies below middle
         high, low = np.where(above, middle, high), np.where(above, low, middle)
-    reachable = finite & (q >= ti / _LOOK_LOCKER_TURN * (2 * np.exp(-_LOOK_LOCKER_TURN) - 1))
+    reachable = finite & (q >= least) & (upper | (q < 0))
     return np.where(reachable, 0.5 * (low + high), np.nan)
 
 

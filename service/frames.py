@@ -495,7 +495,7 @@ def long_t2_warning(maps: dict, support: np.ndarray, raw, frames: Frames) -> str
                         f"where frames of {per_frame} TRs bias T2 (−43 % at T2/T1 = 0.8 in a "
                         f"test)")
     protocol = raw.protocol
-    if getattr(protocol, "sequence_type", None) == "IR-bSSFP" and protocol.sequence is None:
+    if protocol.sequence_type == "IR-bSSFP":  # a sequence file's type is "file"
         half = np.radians(protocol.flip_angle_deg) / 2
         with np.errstate(invalid="ignore", divide="ignore"):
             t1_star = 1 / (np.cos(half) ** 2 / t1 + np.sin(half) ** 2 / t2)
@@ -509,8 +509,8 @@ def long_t2_warning(maps: dict, support: np.ndarray, raw, frames: Frames) -> str
                             f"bias T1 and T2 (T2 +33 % at T1* 55 ms, 90-ms frames, in a test)")
     if not warnings:
         return ""
-    return (f"warning: {'; '.join(warnings)}; --spokes-per-frame {LONG_T2_TRS} models them "
-            f"(slower)")
+    return (f"warning: {'; '.join(warnings)}; frames of {LONG_T2_TRS} TRs "
+            f"(--spokes-per-frame {LONG_T2_TRS}, slower) reduce the bias")
 
 
 def frame_images(raw, spokes_per_frame: int) -> tuple[np.ndarray, np.ndarray]:

@@ -181,6 +181,9 @@ def run(args) -> int:
     """Build the phantom and write raw data and truth."""
     if args.coils < 1:
         raise InputError(f"--coils must be at least 1, got {args.coils}")
+    if not args.output.strip():
+        raise InputError("-o is empty: give a base name (OUT.ismrmrd.h5, OUT.truth.h5 are "
+                         "written)")
     if args.output.endswith(("/", os.sep)) or Path(args.output).is_dir():
         raise InputError(f"{args.output}: -o is a base name (OUT.ismrmrd.h5, OUT.truth.h5 are "
                          f"written), not a directory: e.g. -o "

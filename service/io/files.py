@@ -101,10 +101,11 @@ def check_outputs(outputs: Mapping[str, Any], inputs: Iterable[Any] = ()) -> Non
     for option, path in given.items():
         if path.is_dir():
             raise InputError(f"{path}: {option} names a directory, not a file")
-        if atomic.special(path):
-            raise InputError(f"{path}: {option} names {atomic.special(path)}, not a regular "
-                             "file; blochmap writes a temporary file and renames it, which "
-                             "would replace it (choose a file name)")
+        kind = atomic.special(path)
+        if kind:
+            raise InputError(f"{path}: {option} names {kind}, not a regular file; blochmap "
+                             "writes a temporary file and renames it, which would replace it "
+                             "(choose a file name)")
         if not path.resolve().parent.is_dir():
             raise InputError(f"{path}: the directory of {option}, {path.resolve().parent}, "
                              "does not exist")

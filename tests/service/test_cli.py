@@ -162,14 +162,18 @@ def test_a_reader_that_goes_away_ends_the_output_without_a_traceback(tmp_path):
 
 
 def test_a_reader_that_leaves_during_a_large_output_ends_it_with_141():
-    """`blochmap crb … --grid | head -c 10` had exited 0 on truncated output: one 328-kB write
-    reached the pipe in one system call, the kernel took 64 kB and Python dropped the rest."""
+    """`blochmap crb … --grid | head -c 10` had exited 0 on truncated output (unbuffered, as
+    mpiexec and this machine's environment run Python): one 328-kB write reached the pipe in one
+    system call, the kernel took 64 kB and Python dropped the rest."""
     import subprocess
     import sys
 
+    import os
+
     child = subprocess.Popen([sys.executable, "-m", "blochmap.service.cli", "crb", "--t1",
                               "0.5:2:200", "--t2", "0.05:0.2:20", "--grid", "--repetitions", "100"],
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             env={**os.environ, "PYTHONUNBUFFERED": "1"})  # where it failed
     assert child.stdout.read(10)
     child.stdout.close()  # the reader leaves after 10 bytes, while the table is being written
     _, stderr = child.communicate(timeout=120)

@@ -71,6 +71,26 @@ def test_synthetic_curves_after_an_inversion_time_give_t1_and_m0_exactly(ti):
     assert np.all(np.isfinite(converted["M0_std"]))
 
 
+def test_short_t1_past_its_zero_crossing_at_the_train_start_takes_the_root_t1_star_gives():
+    """T1 = 20–50 ms at TI = 0.1 s: the train starts far past the zero crossing, where the
+    conversion has two roots (the upper one had come back as 0.113, 0.082, 0.070 s with a small
+    σ); T1* and the flip angle (1/T1* = 1/T1 − ln(cos α)/TR) pick the right one."""
+    t1 = np.array([0.02, 0.04, 0.05, 0.819, 1.463])
+    ti, m0 = 0.1, np.ones(t1.size)
+    t1_star = 1 / (1 / t1 - np.log(np.cos(FLIP)) / TR)
+    times = TR * np.arange(1000)
+    a = m0 * np.sin(FLIP) * t1_star / t1
+    start = m0 * np.sin(FLIP) * (1 - 2 * np.exp(-ti / t1))
+    curves = a[:, None] + (start - a)[:, None] * np.exp(-times[None] / t1_star[:, None])
+    result = fitting.fit_ir_bssfp(curves, times)
+    converted = fitting.look_locker_relaxation(result, FLIP, inversion_time=ti,
+                                               repetition_time=TR)
+    np.testing.assert_allclose(converted["T1"], t1, rtol=1e-6)
+    np.testing.assert_allclose(converted["M0"], m0, rtol=1e-6)
+    upper = fitting.look_locker_relaxation(result, FLIP, inversion_time=ti)["T1"]
+    assert np.all(upper[:3] > 0.0596) and np.allclose(upper[3:], t1[3:], rtol=1e-6)
+
+
 def test_the_inversion_time_correction_has_the_gradients_of_its_implicit_function():
     """σ(T1) and σ(M0) from the implicit function's gradients against finite differences of the
     conversion (fit values perturbed one at a time)."""
