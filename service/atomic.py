@@ -37,7 +37,7 @@ def _reserve_temporary(target: Path, suffix: str) -> Path:
 
 def special(path: Path) -> str | None:
     """What ``path`` is when it exists as neither a regular file nor a directory ("a device",
-    "a named pipe", "a socket"), else None: renaming a finished file onto it would replace it."""
+    "a pipe", "a socket"), else None: renaming a finished file onto it would replace it."""
     try:
         mode = path.stat().st_mode
     except OSError:
@@ -45,7 +45,7 @@ def special(path: Path) -> str | None:
     if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
         return "a device"
     if stat.S_ISFIFO(mode):
-        return "a named pipe"
+        return "a pipe"
     return "a socket" if stat.S_ISSOCK(mode) else None
 
 

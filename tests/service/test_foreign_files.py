@@ -60,9 +60,9 @@ def test_an_output_that_is_a_pipe_is_refused_and_left_as_it_is(tmp_path):
 
     pipe = tmp_path / "pipe"
     os.mkfifo(pipe)
-    refused(blochmap("simulate", "-o", pipe), "-o names a named pipe", "not a regular file")
-    refused(blochmap("crb", "--t1", "1", "--t2", "0.1", "--csv", pipe), "--csv names a named pipe")
-    with pytest.raises(OSError, match="named pipe"):
+    refused(blochmap("simulate", "-o", pipe), "-o names a pipe", "not a regular file")
+    refused(blochmap("crb", "--t1", "1", "--t2", "0.1", "--csv", pipe), "--csv names a pipe")
+    with pytest.raises(OSError, match="is a pipe"):
         with atomic.replacing(pipe):
             pass
     assert stat.S_ISFIFO(pipe.stat().st_mode)
