@@ -248,7 +248,7 @@ def test_two_slice_phantom_gives_stacked_maps(tmp_path):
     messages = []
     run_reconstruction(back, ReconConfig(steps=2, spokes_per_frame=10), tmp_path / "maps.h5",
                        log=messages.append)
-    steps = [line for line in messages if "Gauss-Newton step" in line]
+    steps = [line for line in messages if "Gauss-Newton step " in line]  # not the warnings
     assert len(steps) == 4 and all(line.startswith(f"{back.source} (slice {k}): Gauss-Newton")
                                    for line, k in zip(steps, (0, 0, 1, 1))), steps
     maps = io.read_maps(tmp_path / "maps.h5")
