@@ -105,7 +105,7 @@ def read_roi(path: str, shape: tuple[int, ...], interior: bool = False) -> np.nd
     x is NIfTI's first axis) or an HDF5 file's ``/label``; for a stack of slices also one
     (ny, nx) image used in every slice.  ``interior``: a truth file's ``/interior`` labels
     instead of ``/label``."""
-    kind = ".npy" if Path(path).name.lower().endswith(".npy") else \
+    kind = ".npy" if suffix_of(Path(path), (".npy",)) else \
         "NIfTI" if suffix_of(Path(path), NIFTI_SUFFIXES) else None
     if kind is not None and interior:
         raise InputError(f"{path}: --interior takes a truth file's /interior; a {kind} ROI "

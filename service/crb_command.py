@@ -36,7 +36,6 @@ import numpy as np
 
 from blochmap.service import atomic
 from blochmap.service.errors import InputError
-from blochmap.service.units import refuse_milliseconds
 from blochmap.service.simulate_command import (COMPLEX_BYTES, SENSITIVITY_BYTES, Workload,
                                                add_profile_arguments, add_sequence_arguments,
                                                builtin_workload, check_memory,
@@ -44,6 +43,7 @@ from blochmap.service.simulate_command import (COMPLEX_BYTES, SENSITIVITY_BYTES,
                                                out_of_memory, profile_from_args,
                                                sequence_arguments, sequence_from_args,
                                                value_range)
+from blochmap.service.units import refuse_milliseconds
 from blochmap.solver import crb
 from blochmap.solver.bloch_model import binning_matrix
 from blochmap.solver.parameters import Tissue

@@ -349,11 +349,12 @@ def look_locker_relaxation(fit: FitResult, flip_angle, correlated: bool = True,
     side in (−0.373·TI, 0) — the train starts after the zero crossing — has a root on each
     branch: with ``repetition_time`` TR the one nearer the T1 that T1* and the flip angle give
     (1/T1* = 1/T1 − ln(cos α)/TR, the hard-pulse recursion) is taken, without it the upper one
-    (T1 > 0.596·TI); below −0.373·TI there is no T1 (NaN).  For hard pulses
-    and TI = 0, with t the start of each TR, the discrete recursion Mz_{n+1} = Mz_n·cos α·E1 +
-    M0(1 − E1) is exactly such a curve with exp(−TR/T1*) = cos α·E1; the correction itself is
-    the continuous (small TR/T1) limit (−0.3 % at TR 3 ms, 6°, T1 1 s).  Gradients (the implicit
-    function's) and σ as in :func:`ir_bssfp_relaxation`; also returns A, B [signal units]."""
+    (T1 > 0.596·TI); below −0.373·TI there is no T1 (NaN).  For hard pulses and TI = 0, with t
+    the start of each TR, the discrete recursion Mz_{n+1} = Mz_n·cos α·E1 + M0(1 − E1) is
+    exactly such a curve with exp(−TR/T1*) = cos α·E1; the correction itself is the continuous
+    (small TR/T1) limit (−0.3 % at TR 3 ms, 6°, T1 1 s).  Gradients (the implicit function's:
+    dT1 = dq/g′(T1)) and σ as in :func:`ir_bssfp_relaxation`; also returns A, B [signal
+    units]."""
     s_ss, s0, t1_star = (fit.value(name) for name in IR_BSSFP_PARAMETERS)
     sin = np.sin(np.asarray(flip_angle, dtype=float))
     zero = np.zeros_like(s0)
@@ -370,7 +371,7 @@ def look_locker_relaxation(fit: FitResult, flip_angle, correlated: bool = True,
                 closer = np.abs(np.log(lower / from_t1_star)) < np.abs(np.log(t1 / from_t1_star))
                 t1 = np.where((q < 0) & np.isfinite(lower) & closer, lower, t1)
             x = ti / t1
-            slope = 2 * np.exp(-x) * (1 + x) - 1  # dg/dT1 > 0 on the branch
+            slope = 2 * np.exp(-x) * (1 + x) - 1  # g′(T1): > 0 on the upper branch, < 0 below
         else:
             t1, slope = q, np.ones_like(q)
         dt1 = [g / slope for g in dq]

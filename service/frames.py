@@ -460,16 +460,16 @@ def left_out_warning(support: np.ndarray, threshold: float, *magnitudes: np.ndar
 
 
 LONG_T2_RATIO = 0.75
-"""T2/T1 above which frames of many TRs bias T2 (:func:`long_t2_warning`; T2/T1 = 0.58 and
+"""T2/T1 above which frames of many TRs bias T2 (:func:`frame_length_warning`; T2/T1 = 0.58 and
 0.67 came out within 2.4 % in frames of 20 TRs, 0.8 and 0.9 at −43 and +12.6 %)."""
 LONG_T2_TRS = 4
 """Single-shot frames of at most this many TRs model such tissues (within 5.4 % in a test)."""
 FAST_RELAXATION_FRAMES = 1.5
 """Apparent relaxation T1* shorter than this many frames: biased by the frames' averages
-(:func:`long_t2_warning`)."""
+(:func:`frame_length_warning`)."""
 
 
-def long_t2_warning(maps: dict, support: np.ndarray, raw, frames: Frames) -> str:
+def frame_length_warning(maps: dict, support: np.ndarray, raw, frames: Frames) -> str:
     """'' or a warning for tissue whose signal a single shot's frames of more than
     :data:`LONG_T2_TRS` TRs average away:
 
@@ -502,8 +502,8 @@ def long_t2_warning(maps: dict, support: np.ndarray, raw, frames: Frames) -> str
         frame = per_frame * protocol.tr
         fast = found & (t1_star < FAST_RELAXATION_FRAMES * frame)
         if np.count_nonzero(fast) >= LEFT_OUT_VOXELS:
-            shortest = float(np.percentile(t1_star[fast], 10))
-            warnings.append(f"{np.count_nonzero(fast)} voxels relax with T1* down to "
+            shortest = float(np.percentile(t1_star[fast], 10))  # not one stray voxel's
+            warnings.append(f"{np.count_nonzero(fast)} voxels relax with T1* down to about "
                             f"{1e3 * shortest:.0f} ms, within {FAST_RELAXATION_FRAMES:g} frames "
                             f"of {per_frame} TRs ({1e3 * frame:.0f} ms), where the frame averages "
                             f"bias T1 and T2 (T2 +33 % at T1* 55 ms, 90-ms frames, in a test)")

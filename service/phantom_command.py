@@ -38,9 +38,9 @@ from pathlib import Path
 from blochmap.service import io
 from blochmap.service.errors import InputError
 from blochmap.service.flip_angles import DEFAULT_HOLD, fa_sine_angles
-from blochmap.service.units import refuse_milliseconds
 from blochmap.service.phantom import (SIGNAL_PATHS, THESIS_T1, THESIS_T2, TRAJECTORIES, LinearB1,
                                       PhantomSpec, SequenceSpec, make_phantom, make_slices)
+from blochmap.service.units import refuse_milliseconds
 
 FORMATS = ("ismrmrd", "native", "both")
 SEQUENCES = {"ir-bssfp": "IR-bSSFP", "bssfp": "bSSFP", "ir-flash": "IR-FLASH", "flash": "FLASH"}

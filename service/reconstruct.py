@@ -20,13 +20,13 @@ from scipy import ndimage
 from blochmap.service.conditioning import (coil_warnings, decide_receiver_phase, prewhiten,
                                            with_receiver_phase)
 from blochmap.service.config import B1_STEPS, DEFAULT_STEPS, ReconConfig
-from blochmap.service.units import PLAUSIBLE_FLIP_ANGLE
 from blochmap.service.errors import InputError
 from blochmap.service.frames import (Frames, cartesian_binning_warning, compress_coils,
-                                     fourier_normalisation, fourier_operator, gridded_magnitude,
-                                     left_out_warning, long_t2_warning, organise_frames,
-                                     receiver_phases, sequence_of, support_mask)
+                                     fourier_normalisation, fourier_operator,
+                                     frame_length_warning, gridded_magnitude, left_out_warning,
+                                     organise_frames, receiver_phases, sequence_of, support_mask)
 from blochmap.service.initial import pixelwise_initial
+from blochmap.service.units import PLAUSIBLE_FLIP_ANGLE
 from blochmap.solver.bloch_model import BlochSetup, BlochSignalModel, binning_matrix, simulate_frames
 from blochmap.solver.coils import SobolevWeighting, root_sum_of_squares
 from blochmap.solver.fourier import WeightedNUFFT, convolution_grid
@@ -269,9 +269,9 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     note = fixed_parameters_note(raw.protocol, config)
     if note:
         log(f"{raw.source}: {note}")
-    binning_warning = cartesian_binning_warning(raw, frames)
-    for warning in plausibility_warnings(raw.protocol) + b1_warnings(raw.protocol, config) \
-            + ([binning_warning] if binning_warning else []):
+    warnings = (*plausibility_warnings(raw.protocol), *b1_warnings(raw.protocol, config),
+                cartesian_binning_warning(raw, frames))
+    for warning in filter(None, warnings):  # '' when there is nothing to say
         log(f"{raw.source}: {warning}")
     log(f"{raw.source}: {frames.data.shape[0]} frames × {frames.spokes} spokes, "
         f"{frames.data.shape[1]} coils, {int(support.sum())} voxels in the support")
@@ -288,7 +288,7 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
         progress.flush()
     support = problem.support
     maps = _output_maps(problem, x, support, data_scale)
-    warning = long_t2_warning(maps, support, raw, frames)
+    warning = frame_length_warning(maps, support, raw, frames)
     if warning:
         log(f"{raw.source}: {warning}")
     problem.bloch.close()

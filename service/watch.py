@@ -639,8 +639,8 @@ def nifti_complete(folder: Path, maps: Path) -> bool:
 def converged(maps: Path) -> bool | None:
     """The ``converged`` attribute of a maps file (False: the final Gauss–Newton residual stayed
     above half the first step's, the model does not explain the data, or the run stopped while
-    the regularization still held the maps back); None when unknown (no readable file, or one written before
-    blochmap recorded it)."""
+    the regularization still held the maps back); None when unknown (no readable file, or one
+    written before blochmap recorded it)."""
     attributes = maps_attributes(maps)
     value = None if attributes is None else attributes.get("converged")
     return None if value is None else bool(value)

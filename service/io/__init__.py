@@ -27,7 +27,7 @@ import h5py
 
 from blochmap.service.errors import InputError
 from blochmap.service.io import files
-from blochmap.service.io.bart import cfl_paths, described_files, read_bart_description, read_bart_raw, read_cfl, write_cfl
+from blochmap.service.io.bart import cfl_paths, described_files, is_cfl, read_bart_description, read_bart_raw, read_cfl, write_cfl
 from blochmap.service.io.files import package_version
 from blochmap.service.io.maps import MAP_UNITS, MAPS_FORMAT, MAPS_VERSION, read_maps, read_maps_attributes, write_maps
 from blochmap.service.io.native import NATIVE_FORMAT, read_native, write_native
@@ -60,8 +60,8 @@ def read_raw(path: str | os.PathLike,
     path = Path(path)
     if path.suffix == ".toml":
         return read_bart_description(path, given=given)
-    header, _ = cfl_paths(path)
-    if files.suffix_of(path, files.CFL_SUFFIXES) or (not path.exists() and header.exists()):
+    if is_cfl(path):
+        header, _ = cfl_paths(path)
         description = header.with_suffix(".toml")
         if not description.exists():
             raise InputError(f"{path}: BART data needs a protocol file {description} with "

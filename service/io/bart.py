@@ -34,6 +34,14 @@ def cfl_paths(base: str | os.PathLike) -> tuple[Path, Path]:
     return existing(".hdr"), existing(".cfl")
 
 
+def is_cfl(path: str | os.PathLike) -> bool:
+    """Whether ``path`` names a BART array: it ends in .cfl or .hdr (either case), or it is a
+    base name with the header beside it (``b1`` for ``b1.hdr``)."""
+    path = Path(path)
+    return bool(files.suffix_of(path, files.CFL_SUFFIXES)) or (
+        not path.exists() and cfl_paths(path)[0].exists())
+
+
 def _cfl_dims(header: Path) -> tuple[int, ...]:
     try:
         lines = files.existing_file(header).read_text(encoding="ascii").splitlines()

@@ -51,7 +51,7 @@ def existing_file(path: str | os.PathLike) -> Path:
     if path.is_dir():
         raise InputError(f"{path}: is a directory, not a file")
     if not path.is_file():
-        raise InputError(f"{path}: is not a file")
+        raise InputError(f"{path}: is not a regular file (a pipe or device); give a file")
     if path.stat().st_size == 0:
         raise InputError(f"{path}: the file is empty")
     return path

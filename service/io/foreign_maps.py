@@ -31,7 +31,7 @@ import numpy as np
 from blochmap.service.errors import InputError
 from blochmap.service.io import files, nifti
 from blochmap.service.io.files import CFL_SUFFIXES, NIFTI_SUFFIXES, suffix_of
-from blochmap.service.io.bart import read_cfl
+from blochmap.service.io.bart import is_cfl, read_cfl
 from blochmap.service.io.maps import MAPS_FORMAT, read_maps
 from blochmap.service.units import SECONDS_LIMITS
 
@@ -67,7 +67,7 @@ def read_any_maps(path: str | os.PathLike, units: str = "auto") -> dict[str, Any
                             ", or a T1 map (T1.nii.gz, T1.cfl)"))
     if suffix_of(path, NIFTI_SUFFIXES):
         images, kind = _companion_maps(path, NIFTI_SUFFIXES, _read_nifti_map), "nifti"
-    elif _is_cfl(path):
+    elif is_cfl(path):
         images, kind = _companion_maps(path, CFL_SUFFIXES, _read_bart_map), "cfl"
     else:
         images, kind = _hdf5_maps(path)
@@ -139,10 +139,6 @@ def read_hdf5_labels(path: str | os.PathLike, interior: bool = False) -> np.ndar
 
 
 # --- maps beside each other (NIfTI, BART) --------------------------------------------------------
-
-
-def _is_cfl(path: Path) -> bool:
-    return bool(suffix_of(path, CFL_SUFFIXES)) or (not path.exists() and path.with_name(path.name + ".hdr").exists())
 
 
 def _companion_maps(path: Path, suffixes: tuple[str, ...], reader) -> dict[str, Any]:

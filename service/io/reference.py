@@ -10,7 +10,7 @@ import numpy as np
 
 from blochmap.service.errors import InputError
 from blochmap.service.io import files
-from blochmap.service.io.bart import bart_image, cfl_paths, read_cfl
+from blochmap.service.io.bart import bart_image, is_cfl, read_cfl
 from blochmap.service.io.raw import finite_array, naming, readonly
 
 
@@ -19,8 +19,6 @@ def read_numpy(path: str | os.PathLike, expected: str = "a .npy or .npz numpy fi
     files.existing_file(path)  # no such file, a directory, not a regular file, empty
     try:
         return np.load(path, allow_pickle=False)
-    except EOFError:  # an empty file
-        raise InputError(f"{path}: is empty, not {expected}") from None
     except (ValueError, OSError) as error:
         reason = files.first_line(error)
         if "allow_pickle" in reason:  # numpy's advice to load it unsafely is not ours to give
@@ -55,9 +53,7 @@ def read_b1_map(path: str | os.PathLike, image_shape: tuple[int, int], n_slices:
     and non-negative.
     """
     source = str(path)
-    header, _ = cfl_paths(path)
-    if files.suffix_of(Path(path), files.CFL_SUFFIXES) or (not Path(path).exists()
-                                                           and header.exists()):
+    if is_cfl(path):
         values = bart_image(read_cfl(path), source)
     elif files.suffix_of(Path(path), files.NIFTI_SUFFIXES):
         from blochmap.service.io.nifti import read_nifti_map  # nibabel only when asked for

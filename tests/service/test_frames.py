@@ -185,55 +185,56 @@ def test_weaker_signal_outside_the_support_is_warned_about():
     assert left_out_warning(support_mask(touching, threshold=0.08), 0.08, touching) == ""
 
 
-def test_tissue_with_t2_close_to_t1_in_long_frames_is_warned_about():
-    """Frames of 20 TRs gave T2 −43 % for T1 2 s / T2 1.6 s (independent 24² data)."""
+def _two_tubes(t1, t2, other_t1, other_t2):
+    """(maps, support) of two 29-voxel tubes on a 32² image, the second with other times."""
+    support = _discs((8, 8, 3, 1), (20, 20, 3, 1)) > 0
+    other = _discs((20, 20, 3, 1)) > 0
+    t1_map, t2_map = np.where(support, t1, 0.0), np.where(support, t2, 0.0)
+    t1_map[other], t2_map[other] = other_t1, other_t2
+    return {"T1": t1_map, "T2": t2_map, "M0": support.astype(complex)}, support
+
+
+def _single_shot(sequence_type="IR-bSSFP", spokes_per_tr=1):
+    """What frame_length_warning reads of raw data: 400 TRs of 4.5 ms, 45°."""
     from types import SimpleNamespace
 
-    from blochmap.service.frames import long_t2_warning
+    protocol = SimpleNamespace(sequence_type=sequence_type, flip_angle_deg=45.0, tr=4.5e-3)
+    return SimpleNamespace(repetition=np.repeat(np.arange(400 // spokes_per_tr), spokes_per_tr),
+                           protocol=protocol)
 
-    support = _discs((8, 8, 3, 1), (20, 20, 3, 1)) > 0
-    t1 = np.where(support, 1.0, 0.0)
-    t2 = np.where(support, 0.1, 0.0)
-    t2[_discs((20, 20, 3, 1)) > 0] = 0.8
-    maps = {"T1": t1, "T2": t2, "M0": support.astype(complex)}
-    protocol = SimpleNamespace(sequence_type="IR-bSSFP", sequence=None, flip_angle_deg=45.0,
-                               tr=4.5e-3)
-    shot = SimpleNamespace(repetition=np.arange(400), protocol=protocol)
-    frames = lambda per_frame: SimpleNamespace(frame_of_tr=np.arange(400) // per_frame)  # noqa: E731
-    warning = long_t2_warning(maps, support, shot, frames(20))
+
+def _frames(per_frame):
+    from types import SimpleNamespace
+
+    return SimpleNamespace(frame_of_tr=np.arange(400) // per_frame)
+
+
+def test_tissue_with_t2_close_to_t1_in_long_frames_is_warned_about():
+    """Frames of 20 TRs gave T2 −43 % for T1 2 s / T2 1.6 s (independent 24² data)."""
+    from blochmap.service.frames import frame_length_warning
+
+    maps, support = _two_tubes(1.0, 0.1, 1.0, 0.8)
+    warning = frame_length_warning(maps, support, _single_shot(), _frames(20))
     assert "29 voxels have T2 above 0.75 × T1" in warning and "frames of 20 TRs" in warning
     assert "--spokes-per-frame 4" in warning and "T1*" not in warning
-    assert long_t2_warning(maps, support, shot, frames(4)) == ""
-    multi = SimpleNamespace(repetition=np.repeat(np.arange(100), 4), protocol=protocol)
-    assert long_t2_warning(maps, support, multi, frames(20)) == ""  # every TR sees 4 spokes
-    t2[_discs((20, 20, 3, 1)) > 0] = 0.6  # T2/T1 0.6: within 2.4 % in frames of 20 TRs
-    assert long_t2_warning(maps, support, shot, frames(20)) == ""
+    assert frame_length_warning(maps, support, _single_shot(), _frames(4)) == ""
+    multi = _single_shot(spokes_per_tr=4)  # every TR sees 4 spokes
+    assert frame_length_warning(maps, support, multi, _frames(20)) == ""
+    maps, support = _two_tubes(1.0, 0.1, 1.0, 0.6)  # T2/T1 0.6: within 2.4 % in 20-TR frames
+    assert frame_length_warning(maps, support, _single_shot(), _frames(20)) == ""
 
 
 def test_tissue_relaxing_within_a_frame_or_two_is_warned_about():
     """BART's NIST tube of T1 0.18 s / T2 0.011 s (T1* 55 ms) read T2 +33 % in frames of 20 TRs
     (90 ms); the thesis's shortest tube (T1 0.819 s / T2 0.054 s, T1* 0.27 s) is fine."""
-    from types import SimpleNamespace
+    from blochmap.service.frames import frame_length_warning
 
-    from blochmap.service.frames import long_t2_warning
-
-    support = _discs((8, 8, 3, 1), (20, 20, 3, 1)) > 0
-    fast = _discs((20, 20, 3, 1)) > 0
-    t1 = np.where(support, 0.819, 0.0)
-    t2 = np.where(support, 0.054, 0.0)
-    t1[fast], t2[fast] = 0.18, 0.011
-    maps = {"T1": t1, "T2": t2, "M0": support.astype(complex)}
-    protocol = SimpleNamespace(sequence_type="IR-bSSFP", sequence=None, flip_angle_deg=45.0,
-                               tr=4.5e-3)
-    shot = SimpleNamespace(repetition=np.arange(400), protocol=protocol)
-    frames = lambda per_frame: SimpleNamespace(frame_of_tr=np.arange(400) // per_frame)  # noqa: E731
-    warning = long_t2_warning(maps, support, shot, frames(20))
-    assert "29 voxels relax with T1* down to 55 ms" in warning and "(90 ms)" in warning
+    maps, support = _two_tubes(0.819, 0.054, 0.18, 0.011)
+    warning = frame_length_warning(maps, support, _single_shot(), _frames(20))
+    assert "29 voxels relax with T1* down to about 55 ms" in warning and "(90 ms)" in warning
     assert "--spokes-per-frame 4" in warning
-    assert long_t2_warning(maps, support, shot, frames(4)) == ""
-    t1[fast], t2[fast] = 0.819, 0.054
-    assert long_t2_warning(maps, support, shot, frames(20)) == ""
-    steady = SimpleNamespace(repetition=np.arange(400),
-                            protocol=SimpleNamespace(**{**vars(protocol), "sequence_type": "bSSFP"}))
-    t1[fast], t2[fast] = 0.18, 0.011
-    assert long_t2_warning(maps, support, steady, frames(20)) == ""  # no IR: no T1* curve
+    assert frame_length_warning(maps, support, _single_shot(), _frames(4)) == ""
+    steady = _single_shot("bSSFP")  # no inversion: no T1* recovery to follow
+    assert frame_length_warning(maps, support, steady, _frames(20)) == ""
+    maps, support = _two_tubes(0.819, 0.054, 0.819, 0.054)
+    assert frame_length_warning(maps, support, _single_shot(), _frames(20)) == ""
