@@ -211,7 +211,8 @@ CONVERGED_FRACTION = 0.5
 SETTLED_ALPHA = 1e-5
 """α / α0 below which the regularization no longer holds the maps back (the default 14 steps
 end at 3⁻¹³ = 6e-7; the shared tubes24 file's residual levels off from step 12, α 3⁻¹¹ = 6e-6,
-while at 2–11 steps its maps are still on the way: T1 +21 %, T2 −52 % in a tube at 3 steps)."""
+while at 2–11 steps its maps are still on the way: at 3 steps the worst tube T1 −28.7 %, T2
++85.8 %)."""
 SETTLED_CHANGE = 0.01
 """Relative change of the residual between the last two steps below which a run that ended
 at a larger α still counts as settled (e.g. a faster ``reduction`` or a larger ``alpha_min``)."""

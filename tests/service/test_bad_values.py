@@ -289,8 +289,9 @@ def test_a_non_finite_residual_is_never_converged():
 
 def test_a_run_stopped_while_the_regularization_holds_its_maps_back_is_not_converged():
     """`--steps 2` (and 3, 6, 11: the residual plateaus while α is large) had been marked
-    converged, their maps near the initial guess (T1 +21 %, T2 −52 % in a tube at 3 steps): a
-    run that ends at α above 1e-5·α0 with its residual still moving by more than 1 % is not."""
+    converged, their maps near the initial guess (at 3 steps the worst tube T1 −28.7 %, T2
+    +85.8 %): a run that ends at α above 1e-5·α0 with its residual still moving by more than
+    1 % is not."""
     for steps in (1, 2, 3, 6, 11):
         early = _reconstruction(*TUBES24_RESIDUALS[:steps])
         assert early.stopped_early() and not early.converged, steps
