@@ -6,8 +6,9 @@ unknown, e.g. maps written by an older blochmap), failed ones with their reason.
 {"inbox", "counts": {state: n}, "pending": [names], "processing": [...], "done": [...],
 "failed": [...], "reasons": {name: line}, "jobs": {name: {"attempts", "started", "output"}},
 "results": {done name: {"output": maps file or null, "converged": true, false or null}}}.
-Reads only; changes nothing. A folder without the watcher's state folder INBOX/.blochmap (never
-served by `blochmap watch`) is refused in one line, with --json too.
+Reads only; changes nothing. A folder with none of the watcher's state folders (INBOX/.blochmap,
+processing/, done/, failed/: never served by `blochmap watch`) is refused in one line, with
+--json too.
 
 Example:
   blochmap status /srv/blochmap/inbox --json
