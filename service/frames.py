@@ -439,9 +439,14 @@ def above(threshold: float, *magnitudes: np.ndarray) -> np.ndarray:
 def left_out_warning(support: np.ndarray, threshold: float, *magnitudes: np.ndarray) -> str:
     """'' or a warning for regions of signal that the support leaves out: connected voxels
     (≥ :data:`LEFT_OUT_VOXELS`) above :data:`LEFT_OUT_FRACTION` × ``threshold`` × the larger
-    99th percentile in one of the gridded ``magnitudes``, none of them in the support (a tube of
-    a tenth of the others' M0 came out as T1 = T2 = 0 without a word)."""
-    labels, count = ndimage.label(above(LEFT_OUT_FRACTION * threshold, *magnitudes))
+    99th percentile in every one of the gridded ``magnitudes`` (both halves of the frames),
+    none of them in the support (a tube of a tenth of the others' M0 came out as T1 = T2 = 0
+    without a word).  In every one: the first half's image, gridded from spokes whose contrast
+    changes fast after the inversion, has streaks at 6–10 % of the 99th percentile 3–13 pixels
+    from the object, which the second half's does not (BART's phantoms at 33–50², 10 of 13
+    datasets warned about regions holding no tissue when one half sufficed)."""
+    level = LEFT_OUT_FRACTION * threshold * max(np.percentile(m, 99) for m in magnitudes)
+    labels, count = ndimage.label(np.logical_and.reduce([m > level for m in magnitudes]))
     if count == 0:
         return ""
     sizes = np.bincount(labels.ravel(), minlength=count + 1)
@@ -457,6 +462,49 @@ def left_out_warning(support: np.ndarray, threshold: float, *magnitudes: np.ndar
             f"99th percentile) lie outside the support, where the maps are 0; a lower "
             f"mask_threshold (e.g. {threshold / 4:g}) with refine_threshold 0.1 in a --config "
             f"file includes them (docs/reconstruction.md, \"Support\")")
+
+
+UNSAMPLED_M0_FRACTION = 0.2
+"""Share of M0's energy beyond the sampled k-space disc above which M0 holds a checkerboard
+(:func:`m0_checkerboard_warning`): 0.6–4.2 % on 22 maps of BART-made data at 32–64² and on the
+shared files, 61–94 % where the support refinement had cut into tissue."""
+
+
+def sampled_radius(frames: Frames, image_shape) -> float:
+    """Radius [cycles per pixel] of the k-space disc the frames' trajectory reaches (its farthest
+    sample, each axis in units of its image size: 0.5 for spokes across ±N/2); 0 for Cartesian
+    frames, which sample the corners too."""
+    if frames.trajectory is None:
+        return 0.0
+    ny, nx = image_shape
+    kx, ky = frames.trajectory[..., 0] / nx, frames.trajectory[..., 1] / ny
+    return float(np.sqrt(np.max(kx ** 2 + ky ** 2)))
+
+
+def m0_checkerboard_warning(m0: np.ndarray, frames: Frames) -> str:
+    """'' or a warning when more than :data:`UNSAMPLED_M0_FRACTION` of the energy of the M0
+    map (ny, nx) lies at spatial frequencies beyond the disc the trajectory samples: a pixel
+    checkerboard that no data hold.  T1 and T2 carry the high-frequency penalty there, M0 does
+    not; where the support refinement cut into tissue, whose signal the model then cannot
+    explain, M0 took that misfit (BART's `phantom -G` at 48²: 78 % of M0's energy, median M0
+    error 43 % against 5 % with refine_threshold 0.1, T1 and T2 within 1 % either way).  A
+    penalty on those frequencies of M0 removed the checkerboard but moved T2 of the shared
+    scanner24 file from 2.1 to 3.0 %, so the run warns instead."""
+    radius = sampled_radius(frames, m0.shape)
+    if not 0 < radius < np.sqrt(0.5):
+        return ""
+    spectrum = np.abs(np.fft.fft2(m0)) ** 2
+    ky = np.fft.fftfreq(m0.shape[0])[:, None]
+    kx = np.fft.fftfreq(m0.shape[1])[None, :]
+    total = spectrum.sum()
+    fraction = spectrum[kx ** 2 + ky ** 2 > radius ** 2].sum() / total if total > 0 else 0.0
+    if fraction <= UNSAMPLED_M0_FRACTION:
+        return ""
+    return (f"warning: {100 * fraction:.0f} % of the M0 map's energy lies at spatial frequencies "
+            f"beyond those the trajectory samples: M0 holds a pixel checkerboard (T1 and T2 "
+            f"are penalised there, M0 is not), most likely from tissue that the support "
+            f"refinement left out while its signal stays in the data; refine_threshold 0.1 in "
+            f"a --config file keeps such tissue (docs/reconstruction.md, \"Support\")")
 
 
 LONG_T2_RATIO = 0.75

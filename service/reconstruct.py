@@ -24,7 +24,8 @@ from blochmap.service.errors import InputError
 from blochmap.service.frames import (Frames, cartesian_binning_warning, compress_coils,
                                      fourier_normalisation, fourier_operator,
                                      frame_length_warning, gridded_magnitude, left_out_warning,
-                                     organise_frames, receiver_phases, sequence_of, support_mask)
+                                     m0_checkerboard_warning, organise_frames, receiver_phases,
+                                     sequence_of, support_mask)
 from blochmap.service.initial import pixelwise_initial
 from blochmap.service.units import PLAUSIBLE_FLIP_ANGLE
 from blochmap.solver.bloch_model import BlochSetup, BlochSignalModel, binning_matrix, simulate_frames
@@ -289,9 +290,10 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
         progress.flush()
     support = problem.support
     maps = _output_maps(problem, x, support, data_scale)
-    warning = frame_length_warning(maps, support, raw, frames)
-    if warning:
-        log(f"{raw.source}: {warning}")
+    for warning in (frame_length_warning(maps, support, raw, frames),
+                    m0_checkerboard_warning(maps["M0"], frames)):
+        if warning:
+            log(f"{raw.source}: {warning}")
     problem.bloch.close()
     for part in (problem.fourier, problem.fourier_normal):  # MPI blocks on the workers
         getattr(part, "close", lambda: None)()

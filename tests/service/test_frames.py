@@ -185,6 +185,47 @@ def test_weaker_signal_outside_the_support_is_warned_about():
     assert left_out_warning(support_mask(touching, threshold=0.08), 0.08, touching) == ""
 
 
+def test_weak_signal_in_only_one_half_of_the_frames_is_not_warned_about():
+    """Streaks of the first half's gridded image (fast contrast after the inversion) lay 3–13
+    pixels from the object on BART's phantoms and were reported as weaker signal; tissue shows
+    in both halves."""
+    from blochmap.service.frames import left_out_warning, support_mask
+
+    late = _discs((8, 8, 3, 1.0), (24, 24, 3, 0.06))
+    early = _discs((8, 8, 3, 1.0), (24, 24, 3, 0.06))
+    support = support_mask(late, early, threshold=0.08)
+    assert left_out_warning(support, 0.08, late, early).startswith("warning: 1 region(s)")
+    streaks = _discs((8, 8, 3, 1.0), (24, 24, 3, 0.06))
+    quiet = _discs((8, 8, 3, 1.0), (24, 24, 3, 0.02))
+    support = support_mask(quiet, streaks, threshold=0.08)
+    assert left_out_warning(support, 0.08, quiet, streaks) == ""
+
+
+def _radial_frames(size: int, cartesian: bool = False):
+    """Frames of 8 spokes across ±size/2 (or Cartesian) for the M0 checks."""
+    from blochmap.service.frames import Frames
+
+    angles = np.pi * np.arange(8) / 8
+    radius = np.arange(-size, size) / 2
+    trajectory = np.stack([np.cos(angles)[:, None] * radius, np.sin(angles)[:, None] * radius],
+                          -1)[None]
+    return Frames(np.zeros((1, 1, 2 * size), complex), None if cartesian else trajectory,
+                  None, np.zeros(8, int), 8, 2 * size)
+
+
+def test_a_checkerboard_in_m0_beyond_the_sampled_disc_is_warned_about():
+    from blochmap.service.frames import m0_checkerboard_warning, sampled_radius
+
+    assert sampled_radius(_radial_frames(32), (32, 32)) == pytest.approx(0.5)
+    smooth = _discs((10, 10, 5, 1.0), (22, 20, 6, 0.5)).astype(complex)
+    assert m0_checkerboard_warning(smooth, _radial_frames(32)) == ""
+    rows, columns = np.mgrid[:32, :32]
+    checkered = smooth * (1 + 2 * (-1.0) ** (rows + columns))  # BART's phantom -G: 78 %
+    warning = m0_checkerboard_warning(checkered, _radial_frames(32))
+    assert warning.startswith("warning: ") and "refine_threshold 0.1" in warning
+    assert m0_checkerboard_warning(checkered, _radial_frames(32, cartesian=True)) == ""
+
+
 def _two_tubes(t1, t2, other_t1, other_t2):
     """(maps, support) of two 29-voxel tubes on a 32² image, the second with other times."""
     support = _discs((8, 8, 3, 1), (20, 20, 3, 1)) > 0
