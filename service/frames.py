@@ -1,6 +1,8 @@
 """Raw acquisitions → frames: binning of TRs, receiver-phase demodulation, spoke averaging,
 SVD coil compression, the Fourier operator of the frames, its normalisation, and the quick
-gridding that gives the first support and the data scale.
+gridding that gives the first support and the data scale; and the warnings that judge a
+reconstruction by its frames (signal left outside the support, tissue that the frames average
+away, an M0 checkerboard beyond the sampled k-space).
 
 Used by the reconstruction (service/reconstruct.py), the pixel-wise initialisation
 (service/initial.py) and the pixel-wise fits (service/fitting.py); it imports none of them.
@@ -426,54 +428,72 @@ def support_mask(magnitude: np.ndarray, *others: np.ndarray, threshold: float) -
     return ndimage.binary_dilation(mask, iterations=1)
 
 
+def common_level(threshold: float, *magnitudes: np.ndarray) -> float:
+    """``threshold`` × the largest of the ``magnitudes``' 99th percentiles (one level for all:
+    a dimmer image's streaks do not count as signal)."""
+    return threshold * max(np.percentile(magnitude, 99) for magnitude in magnitudes)
+
+
 def above(threshold: float, *magnitudes: np.ndarray) -> np.ndarray:
-    """Voxels above ``threshold`` × the largest of the ``magnitudes``' 99th percentiles in any
-    of them (one level: a dimmer image's streaks do not count as signal)."""
-    level = max(np.percentile(magnitude, 99) for magnitude in magnitudes)
+    """Voxels above :func:`common_level` in any of the ``magnitudes``."""
+    level = common_level(threshold, *magnitudes)
     mask = np.zeros(magnitudes[0].shape, bool)
     for magnitude in magnitudes:
-        mask |= magnitude > threshold * level
+        mask |= magnitude > level
     return mask
 
 
-def left_out_warning(support: np.ndarray, threshold: float, *magnitudes: np.ndarray) -> str:
-    """'' or a warning for regions of signal that the support leaves out: connected voxels
-    (≥ :data:`LEFT_OUT_VOXELS`) above :data:`LEFT_OUT_FRACTION` × ``threshold`` × the larger
-    99th percentile in every one of the gridded ``magnitudes`` (both halves of the frames),
-    none of them in the support (a tube of a tenth of the others' M0 came out as T1 = T2 = 0
-    without a word).  In every one: the first half's image, gridded from spokes whose contrast
-    changes fast after the inversion, has streaks at 6–10 % of the 99th percentile 3–13 pixels
-    from the object, which the second half's does not (BART's phantoms at 33–50², 10 of 13
-    datasets warned about regions holding no tissue when one half sufficed)."""
-    level = LEFT_OUT_FRACTION * threshold * max(np.percentile(m, 99) for m in magnitudes)
-    labels, count = ndimage.label(np.logical_and.reduce([m > level for m in magnitudes]))
+def left_out_warning(support: np.ndarray, threshold: float, second: np.ndarray,
+                     *others: np.ndarray) -> str:
+    """'' or a warning for regions of signal that the support leaves out: connected voxels above
+    :data:`LEFT_OUT_FRACTION` × ``threshold`` × the larger 99th percentile in one of the gridded
+    images (``second``, the second half of the frames, and ``others``, the first), none of them
+    in the support, with at least :data:`LEFT_OUT_VOXELS` (and one per
+    :data:`LEFT_OUT_PER_VOXELS` image voxels) of them above it in the second half's image (a
+    tube of a tenth of the others' M0 came out as T1 = T2 = 0 without a word).
+
+    The second half, because the first half's image, gridded from spokes whose contrast changes
+    fast after the inversion, has streaks at 6–10 % of the 99th percentile 3–13 pixels from the
+    object: with either half enough, 10 of 13 BART-made datasets warned about regions that held
+    no tissue (1 of 13 with the second half).  Its blind spot: weak tissue whose signal crosses
+    zero within the second half (T1 of several seconds against the train), whose second-half
+    image cancels."""
+    fraction = LEFT_OUT_FRACTION * threshold
+    level = common_level(fraction, second, *others)
+    labels, count = ndimage.label(above(fraction, second, *others))
     if count == 0:
         return ""
     sizes = np.bincount(labels.ravel(), minlength=count + 1)
     kept = np.unique(labels[support & (labels > 0)])
     smallest = max(LEFT_OUT_VOXELS, support.size // LEFT_OUT_PER_VOXELS)  # noise grows with N²
+    late = np.bincount(labels[second > level], minlength=count + 1)  # voxels above in it
     left = [region for region in range(1, count + 1)
-            if sizes[region] >= smallest and region not in kept]
+            if late[region] >= smallest and region not in kept]
     if not left:
         return ""
     voxels = int(sizes[left].sum())
     return (f"warning: {len(left)} region(s) of weaker signal ({voxels} voxels, above "
-            f"{LEFT_OUT_FRACTION * threshold:g} but below mask_threshold {threshold:g} × the "
+            f"{fraction:g} but below mask_threshold {threshold:g} × the "
             f"99th percentile) lie outside the support, where the maps are 0; a lower "
             f"mask_threshold (e.g. {threshold / 4:g}) with refine_threshold 0.1 in a --config "
             f"file includes them (docs/reconstruction.md, \"Support\")")
 
 
-UNSAMPLED_M0_FRACTION = 0.2
-"""Share of M0's energy beyond the sampled k-space disc above which M0 holds a checkerboard
-(:func:`m0_checkerboard_warning`): 0.6–4.2 % on 22 maps of BART-made data at 32–64² and on the
-shared files, 61–94 % where the support refinement had cut into tissue."""
+UNSAMPLED_M0_EXCESS = 1.5
+"""M0 holds a checkerboard (:func:`m0_checkerboard_warning`) when its share of energy beyond the
+sampled k-space disc exceeds this many times a white-noise map's, 1 − πr² (21.5 % for r = 0.5,
+so 32 %): 0.6–4.2 % on 22 maps of BART-made data at 32–64² and on the shared files, 61–94 %
+where the support refinement had cut into tissue; sharp-edged tubes of 5–81 voxels alone
+1.5–15 %."""
+CORNER_RADIUS = np.sqrt(0.5)
+"""|k| of the FFT grid's corners [cycles per pixel]: a disc this wide samples everything."""
 
 
-def sampled_radius(frames: Frames, image_shape) -> float:
+def sampled_radius(frames: Frames, image_shape: tuple[int, int]) -> float:
     """Radius [cycles per pixel] of the k-space disc the frames' trajectory reaches (its farthest
     sample, each axis in units of its image size: 0.5 for spokes across ±N/2); 0 for Cartesian
-    frames, which sample the corners too."""
+    frames, which sample the corners too.  A coverage narrower along one axis (a non-square
+    image) counts as the disc of its farthest sample, which can only under-report."""
     if frames.trajectory is None:
         return 0.0
     ny, nx = image_shape
@@ -481,30 +501,34 @@ def sampled_radius(frames: Frames, image_shape) -> float:
     return float(np.sqrt(np.max(kx ** 2 + ky ** 2)))
 
 
-def m0_checkerboard_warning(m0: np.ndarray, frames: Frames) -> str:
-    """'' or a warning when more than :data:`UNSAMPLED_M0_FRACTION` of the energy of the M0
-    map (ny, nx) lies at spatial frequencies beyond the disc the trajectory samples: a pixel
-    checkerboard that no data hold.  T1 and T2 carry the high-frequency penalty there, M0 does
-    not; where the support refinement cut into tissue, whose signal the model then cannot
-    explain, M0 took that misfit (BART's `phantom -G` at 48²: 78 % of M0's energy, median M0
-    error 43 % against 5 % with refine_threshold 0.1, T1 and T2 within 1 % either way).  A
-    penalty on those frequencies of M0 removed the checkerboard but moved T2 of the shared
-    scanner24 file from 2.1 to 3.0 %, so the run warns instead."""
+def m0_checkerboard_warning(m0: np.ndarray, frames: Frames, config: ReconConfig) -> str:
+    """'' or a warning when the M0 map (ny, nx) holds more of its energy at spatial frequencies
+    beyond the disc the trajectory samples than :data:`UNSAMPLED_M0_EXCESS` × a white-noise
+    map's share: a pixel checkerboard that no data hold.  T1 and T2 carry the high-frequency
+    penalty there, M0 does not; where the support refinement cut into tissue, whose signal the
+    model then cannot explain, M0 took that misfit (BART's `phantom -G` at 48²: 78 % of M0's
+    energy, median M0 error 43 % against 5 % with refine_threshold 0.1, T1 and T2 within 1 %
+    either way).  A penalty on those frequencies of M0 removed the checkerboard but moved the
+    misfit into T2 (the cut region's 1.0 → 6.1 %, scanner24's 2.1 → 3.0 %), so the run warns
+    instead."""
     radius = sampled_radius(frames, m0.shape)
-    if not 0 < radius < np.sqrt(0.5):
+    if not 0 < radius < CORNER_RADIUS:
         return ""
-    spectrum = np.abs(np.fft.fft2(m0)) ** 2
+    spectrum = np.abs(np.fft.fft2(np.nan_to_num(m0))) ** 2
     ky = np.fft.fftfreq(m0.shape[0])[:, None]
     kx = np.fft.fftfreq(m0.shape[1])[None, :]
+    beyond = kx ** 2 + ky ** 2 > radius ** 2
     total = spectrum.sum()
-    fraction = spectrum[kx ** 2 + ky ** 2 > radius ** 2].sum() / total if total > 0 else 0.0
-    if fraction <= UNSAMPLED_M0_FRACTION:
+    fraction = spectrum[beyond].sum() / total if total > 0 else 0.0
+    if fraction <= UNSAMPLED_M0_EXCESS * np.mean(beyond):
         return ""
+    penalised = " (T1 and T2 are penalised there, M0 is not)" if config.smoothing else ""
+    advice = ("; refine_threshold 0.1 in a --config file keeps such tissue"
+              if config.refine_step and config.refine_threshold > 0.1 else "")
     return (f"warning: {100 * fraction:.0f} % of the M0 map's energy lies at spatial frequencies "
-            f"beyond those the trajectory samples: M0 holds a pixel checkerboard (T1 and T2 "
-            f"are penalised there, M0 is not), most likely from tissue that the support "
-            f"refinement left out while its signal stays in the data; refine_threshold 0.1 in "
-            f"a --config file keeps such tissue (docs/reconstruction.md, \"Support\")")
+            f"beyond those the trajectory samples: M0 holds a pixel checkerboard{penalised}, "
+            f"most likely from tissue left out of the support (by its refinement) while its "
+            f"signal stays in the data{advice} (docs/reconstruction.md, \"Support\")")
 
 
 LONG_T2_RATIO = 0.75

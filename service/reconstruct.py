@@ -291,7 +291,7 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     support = problem.support
     maps = _output_maps(problem, x, support, data_scale)
     for warning in (frame_length_warning(maps, support, raw, frames),
-                    m0_checkerboard_warning(maps["M0"], frames)):
+                    m0_checkerboard_warning(maps["M0"], frames, config)):
         if warning:
             log(f"{raw.source}: {warning}")
     problem.bloch.close()

@@ -64,8 +64,9 @@ def check_inbox(inbox: str) -> None:
     folder = Path(inbox)
     served = any((folder / name).is_dir() for name in (STATE_DIR, "processing", "done", "failed"))
     if folder.is_dir() and not served:
-        raise InputError(f"{folder}: is not a watched inbox (no state folder {STATE_DIR}/; "
-                         "`blochmap watch` creates it when it starts serving the folder)")
+        raise InputError(f"{folder}: is not a watched inbox (none of the state folders "
+                         f"{STATE_DIR}/, processing/, done/, failed/; `blochmap watch` creates "
+                         "them when it starts serving the folder)")
 
 
 def run(args) -> int:

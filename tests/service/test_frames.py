@@ -185,45 +185,55 @@ def test_weaker_signal_outside_the_support_is_warned_about():
     assert left_out_warning(support_mask(touching, threshold=0.08), 0.08, touching) == ""
 
 
-def test_weak_signal_in_only_one_half_of_the_frames_is_not_warned_about():
-    """Streaks of the first half's gridded image (fast contrast after the inversion) lay 3–13
-    pixels from the object on BART's phantoms and were reported as weaker signal; tissue shows
-    in both halves."""
+def test_weak_signal_is_warned_about_only_where_the_second_half_shows_it():
+    """The first half's gridded image (fast contrast after the inversion) has streaks 3–13
+    pixels from the object, which BART's phantoms had reported as weaker signal; the second
+    half's image decides."""
     from blochmap.service.frames import left_out_warning, support_mask
 
-    late = _discs((8, 8, 3, 1.0), (24, 24, 3, 0.06))
-    early = _discs((8, 8, 3, 1.0), (24, 24, 3, 0.06))
-    support = support_mask(late, early, threshold=0.08)
-    assert left_out_warning(support, 0.08, late, early).startswith("warning: 1 region(s)")
-    streaks = _discs((8, 8, 3, 1.0), (24, 24, 3, 0.06))
-    quiet = _discs((8, 8, 3, 1.0), (24, 24, 3, 0.02))
-    support = support_mask(quiet, streaks, threshold=0.08)
-    assert left_out_warning(support, 0.08, quiet, streaks) == ""
+    bright = (8, 8, 3, 1.0)
+    weak, faint = _discs(bright, (24, 24, 3, 0.06)), _discs(bright, (24, 24, 3, 0.02))
+    for second, first, warned in ((weak, weak, True), (weak, faint, True), (faint, weak, False)):
+        support = support_mask(second, first, threshold=0.08)
+        warning = left_out_warning(support, 0.08, second, first)
+        assert warning.startswith("warning: 1 region(s)") if warned else warning == ""
 
 
-def _radial_frames(size: int, cartesian: bool = False):
-    """Frames of 8 spokes across ±size/2 (or Cartesian) for the M0 checks."""
+def _radial_frames(shape: tuple, reach: tuple, cartesian: bool = False):
+    """Frames of 8 spokes reaching (kx, ky) = ``reach`` [cycles per FOV] (or Cartesian)."""
     from blochmap.service.frames import Frames
 
     angles = np.pi * np.arange(8) / 8
-    radius = np.arange(-size, size) / 2
-    trajectory = np.stack([np.cos(angles)[:, None] * radius, np.sin(angles)[:, None] * radius],
-                          -1)[None]
-    return Frames(np.zeros((1, 1, 2 * size), complex), None if cartesian else trajectory,
-                  None, np.zeros(8, int), 8, 2 * size)
+    samples = 2 * max(shape)
+    radius = np.linspace(-1, 1, samples)
+    trajectory = np.stack([reach[0] * np.cos(angles)[:, None] * radius,
+                           reach[1] * np.sin(angles)[:, None] * radius], -1).reshape(1, -1, 2)
+    return Frames(np.zeros((1, 1, 8 * samples), complex), None if cartesian else trajectory,
+                  None, np.zeros(8, int), 8, 8 * samples)
 
 
 def test_a_checkerboard_in_m0_beyond_the_sampled_disc_is_warned_about():
     from blochmap.service.frames import m0_checkerboard_warning, sampled_radius
 
-    assert sampled_radius(_radial_frames(32), (32, 32)) == pytest.approx(0.5)
+    config = ReconConfig()
+    assert sampled_radius(_radial_frames((32, 64), (32, 16)), (32, 64)) == pytest.approx(0.5)
+    assert sampled_radius(_radial_frames((32, 64), (8, 16)), (32, 64)) == pytest.approx(0.5)
     smooth = _discs((10, 10, 5, 1.0), (22, 20, 6, 0.5)).astype(complex)
-    assert m0_checkerboard_warning(smooth, _radial_frames(32)) == ""
+    frames = _radial_frames((32, 32), (16, 16))
+    assert m0_checkerboard_warning(smooth, frames, config) == ""
     rows, columns = np.mgrid[:32, :32]
-    checkered = smooth * (1 + 2 * (-1.0) ** (rows + columns))  # BART's phantom -G: 78 %
-    warning = m0_checkerboard_warning(checkered, _radial_frames(32))
-    assert warning.startswith("warning: ") and "refine_threshold 0.1" in warning
-    assert m0_checkerboard_warning(checkered, _radial_frames(32, cartesian=True)) == ""
+    checkered = smooth * (1 + 2 * (-1.0) ** (rows + columns))  # 76 % beyond the disc
+    warning = m0_checkerboard_warning(checkered, frames, config)
+    assert warning.startswith("warning: 76 % ") and "refine_threshold 0.1" in warning
+    kept = ReconConfig(refine_threshold=0.1)
+    assert "refine_threshold" not in m0_checkerboard_warning(checkered, frames, kept)
+    noise = np.random.default_rng(0).standard_normal((32, 32)) * (smooth > 0)
+    assert m0_checkerboard_warning(noise, frames, config) == ""  # white noise: 21.5 %
+    assert m0_checkerboard_warning(checkered, _radial_frames((32, 32), (16, 16), True),
+                                   config) == ""
+    wide = np.zeros((32, 64), complex)
+    wide[:, :32] = checkered
+    assert m0_checkerboard_warning(wide, _radial_frames((32, 64), (32, 16)), config)
 
 
 def _two_tubes(t1, t2, other_t1, other_t2):

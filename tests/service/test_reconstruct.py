@@ -62,10 +62,29 @@ def test_shared_single_shot_data_with_defaults():
     ismrmrd package), defaults only: per-tube median errors ≤ 2.5 % (T1) and ≤ 5 % (T2);
     measured 0.6 % / 2.5 % (1.5 % / 3.4 % with the quadratic penalty, edge_threshold = 0)."""
     truth = io.read_truth(SHARED / "tubes24-singleshot.truth.h5")
-    result = reconstruct(io.read_raw(EXAMPLE), ReconConfig(), log=quiet)
+    lines = []
+    result = reconstruct(io.read_raw(EXAMPLE), ReconConfig(), log=lines.append)
     errors = tube_errors(result.maps, truth.t1, truth.t2, truth.label, truth.interior)
     assert np.abs(errors[:, 0]).max() <= 0.025, errors
     assert np.abs(errors[:, 1]).max() <= 0.05, errors
+    assert not [line for line in lines if "warning:" in line]  # nothing to warn about here
+
+
+@pytest.mark.skipif(not EXAMPLE.exists(), reason=f"shared example data not found in {SHARED}")
+def test_the_m0_checkerboard_warning_is_logged_with_the_input(monkeypatch):
+    import blochmap.service.reconstruct as module
+
+    seen = []
+
+    def warn(m0, frames, config):
+        seen.append((m0.shape, frames.trajectory is not None, config.refine_threshold))
+        return "warning: checkerboard"
+
+    monkeypatch.setattr(module, "m0_checkerboard_warning", warn)
+    lines = []
+    reconstruct(io.read_raw(EXAMPLE), ReconConfig(steps=1), log=lines.append)
+    assert seen == [((24, 24), True, ReconConfig().refine_threshold)]
+    assert f"{EXAMPLE}: warning: checkerboard" in lines
 
 
 @pytest.mark.skipif(not EXAMPLE.exists(), reason=f"shared example data not found in {SHARED}")
