@@ -1,8 +1,8 @@
 """Raw acquisitions → frames: binning of TRs, receiver-phase demodulation, spoke averaging,
 SVD coil compression, the Fourier operator of the frames, its normalisation, and the quick
 gridding that gives the first support and the data scale; and the warnings that judge a
-reconstruction by its frames (signal left outside the support, tissue that the frames average
-away, an M0 checkerboard beyond the sampled k-space).
+reconstruction by its frames and maps (signal left outside the support, tissue that the
+frames average away, an M0 checkerboard beyond the sampled k-space, T1 or T2 at a bound).
 
 Used by the reconstruction (service/reconstruct.py), the pixel-wise initialisation
 (service/initial.py) and the pixel-wise fits (service/fitting.py); it imports none of them.
@@ -21,8 +21,9 @@ from blochmap.service.errors import InputError
 from blochmap.solver import protocols
 from blochmap.solver.coils import root_sum_of_squares, svd_coil_compression
 from blochmap.solver.fourier import NUFFT, CartesianFFT, WeightedNUFFT, edge_weights
+from blochmap.solver.moba import BOUNDS
 from blochmap.solver.optimize import largest_eigenvalue
-from blochmap.solver.parameters import Tissue
+from blochmap.solver.parameters import Param, Tissue
 from blochmap.solver.pulses import PulseShape
 from blochmap.solver.sequence import SequenceError
 from blochmap.solver.simulate import simulate
@@ -531,6 +532,43 @@ def m0_checkerboard_warning(m0: np.ndarray, frames: Frames, config: ReconConfig)
             f"signal stays in the data{advice} (docs/reconstruction.md, \"Support\")")
 
 
+AT_BOUND_SHARE = 0.02
+"""Share of the bright voxels (above 0.3 × the 99th percentile of |M0|) at a bound of T1 or T2,
+beyond at least :data:`LEFT_OUT_VOXELS` of them, that :func:`bound_warning` reports: BART's
+logo at 20° had T2 at 20 s in 33 of 181 bright voxels (T2 not encoded, `blochmap crb`: 119 %);
+on 30 other maps of BART-made and shared data at most 6 bright voxels, 1.7 %, sat at a bound."""
+
+
+def bright_voxels(maps: dict, support: np.ndarray) -> np.ndarray:
+    """The support's voxels of |M0| above 0.3 × its 99th percentile there (tissue, not rims)."""
+    m0 = np.abs(maps["M0"])
+    return support & (m0 > 0.3 * np.percentile(m0[support], 99)) if support.any() else support
+
+
+def bound_warning(maps: dict, support: np.ndarray) -> str:
+    """'' or a warning for tissue whose T1 or T2 came out at the reconstruction's bounds
+    (solver/moba.py ``BOUNDS``: T1 5 ms … 20 s, T2 1 ms … 20 s) in more than
+    :data:`AT_BOUND_SHARE` of the bright voxels: the data do not determine it there."""
+    bright = bright_voxels(maps, support)
+    count = np.count_nonzero(bright)
+    found = []
+    for name, param in (("T1", Param.R1), ("T2", Param.R2)):
+        if name not in maps or not count:
+            continue
+        longest, shortest = (1 / rate for rate in BOUNDS[param])
+        values = np.asarray(maps[name])[bright]
+        for at, limit in ((values >= longest * 0.999, longest), (values <= shortest * 1.001,
+                                                                 shortest)):
+            n = np.count_nonzero(at)
+            if n >= max(LEFT_OUT_VOXELS, AT_BOUND_SHARE * count):
+                found.append(f"{n} voxels have {name} at its bound of {limit:g} s")
+    if not found:
+        return ""
+    return (f"warning: {'; '.join(found)} (of {count} voxels of signal): the data do not "
+            f"determine it there: a protocol that does not encode it (see `blochmap crb` for "
+            f"this protocol) or too little signal")
+
+
 LONG_T2_RATIO = 0.75
 """T2/T1 above which frames of many TRs bias T2 (:func:`frame_length_warning`; T2/T1 = 0.58 and
 0.67 came out within 2.4 % in frames of 20 TRs, 0.8 and 0.9 at −43 and +12.6 %)."""
@@ -556,9 +594,8 @@ def frame_length_warning(maps: dict, support: np.ndarray, raw, frames: Frames) -
     per_frame = single_shot_trs_per_frame(raw, frames)
     if "T2" not in maps or per_frame <= LONG_T2_TRS:
         return ""
-    t1, t2, m0 = np.asarray(maps["T1"]), np.asarray(maps["T2"]), np.abs(maps["M0"])
-    bright = m0 > 0.3 * np.percentile(m0[support], 99) if support.any() else support
-    found = support & bright & (t1 > 0) & (t2 > 0)
+    t1, t2 = np.asarray(maps["T1"]), np.asarray(maps["T2"])
+    found = bright_voxels(maps, support) & (t1 > 0) & (t2 > 0)
     with np.errstate(invalid="ignore", divide="ignore"):
         close = found & (t2 > LONG_T2_RATIO * t1)
     warnings = []

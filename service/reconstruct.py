@@ -21,8 +21,8 @@ from blochmap.service.conditioning import (coil_warnings, decide_receiver_phase,
                                            with_receiver_phase)
 from blochmap.service.config import B1_STEPS, DEFAULT_STEPS, ReconConfig
 from blochmap.service.errors import InputError
-from blochmap.service.frames import (Frames, cartesian_binning_warning, compress_coils,
-                                     fourier_normalisation, fourier_operator,
+from blochmap.service.frames import (Frames, bound_warning, cartesian_binning_warning,
+                                     compress_coils, fourier_normalisation, fourier_operator,
                                      frame_length_warning, gridded_magnitude, left_out_warning,
                                      m0_checkerboard_warning, organise_frames, receiver_phases,
                                      sequence_of, support_mask)
@@ -291,6 +291,7 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     support = problem.support
     maps = _output_maps(problem, x, support, data_scale)
     for warning in (frame_length_warning(maps, support, raw, frames),
+                    bound_warning(maps, support),
                     m0_checkerboard_warning(maps["M0"], frames, config)):
         if warning:
             log(f"{raw.source}: {warning}")

@@ -236,6 +236,27 @@ def test_a_checkerboard_in_m0_beyond_the_sampled_disc_is_warned_about():
     assert m0_checkerboard_warning(wide, _radial_frames((32, 64), (32, 16)), config)
 
 
+def test_t2_at_its_bound_in_tissue_is_warned_about():
+    """BART's logo at 20° (T2 not encoded) came out with T2 = 20 s, the bound, in 33 of its 181
+    voxels of signal, while the only warning blamed the frames."""
+    from blochmap.service.frames import bound_warning
+
+    support = _discs((16, 16, 8, 1.0)) > 0  # 197 voxels
+    maps = {"T1": np.where(support, 1.0, 0.0), "T2": np.where(support, 0.1, 0.0),
+            "M0": support.astype(complex)}
+    assert bound_warning(maps, support) == ""
+    stuck = np.flatnonzero(support)[:10]
+    maps["T2"].flat[stuck] = 20.0
+    assert bound_warning(maps, support).startswith("warning: 10 voxels have T2 at its bound of "
+                                                   "20 s (of 197 voxels of signal)")
+    maps["T2"].flat[stuck[3:]] = 0.1  # 3 voxels: not worth a warning
+    assert bound_warning(maps, support) == ""
+    dark = maps["M0"].copy()
+    dark.flat[stuck] = 0.01  # dim voxels (rims) do not count
+    maps["T2"].flat[stuck] = 20.0
+    assert bound_warning(dict(maps, M0=dark), support) == ""
+
+
 def _two_tubes(t1, t2, other_t1, other_t2):
     """(maps, support) of two 29-voxel tubes on a 32² image, the second with other times."""
     support = _discs((8, 8, 3, 1), (20, 20, 3, 1)) > 0
