@@ -208,6 +208,12 @@ def unknown_arguments(parser: argparse.ArgumentParser, unknown) -> str:
         if name in parser._option_string_actions:
             hints.append(f"{name} comes after '--', which ends the options")
             continue
+        if name == "--ti" and "--seq-file" in parser._option_string_actions \
+                and "--protocol" not in parser._option_string_actions:
+            hints.append(f"{name}: a TI before the train goes in a --seq-file of explicit "
+                         "blocks, a {type = \"free\", time = TI} after the inversion "
+                         "(docs/physics.md)")
+            continue
         if name in FOREIGN_HINTS:
             hints.append(f"{name}: {FOREIGN_HINTS[name]}")
             continue

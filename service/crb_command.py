@@ -46,7 +46,8 @@ from blochmap.service.simulate_command import (COMPLEX_BYTES, SENSITIVITY_BYTES,
 from blochmap.service.units import refuse_milliseconds
 from blochmap.solver import crb
 from blochmap.solver.bloch_model import binning_matrix
-from blochmap.solver.parameters import Tissue
+from blochmap.solver.parameters import Param, Tissue
+from blochmap.solver.protocols import encoded_rates
 from blochmap.solver.simulate import DEFAULT_TILE, simulate
 
 UNITS = {crb.Estimated.T1: " [s]", crb.Estimated.T2: " [s]", crb.Estimated.M0: "",
@@ -196,6 +197,11 @@ def _compute(args, t1, t2, parameters, what):
         profile = profile_from_args(args, sequence)
     except ValueError as error:
         raise InputError(str(error)) from None
+    if Param.R2 not in encoded_rates(sequence):  # spoiled: reconstruct fixes T2, so do the bounds
+        parameters = tuple(p for p in parameters if p != crb.Estimated.T2)
+        print("blochmap: note: this spoiled sequence does not encode T2 (exp(−TE/T2) is one factor "
+              "in every readout, which M0 absorbs); T2 is held fixed, as blochmap reconstruct "
+              "does", file=sys.stderr)
     check_memory(memory(Workload.of(sequence, t1.size, profile), len(parameters), args.frame),
                  f"{what} × {sequence.n_readouts} readouts", ADVICE)
     binning = _binning(sequence, args.frame)
@@ -221,6 +227,12 @@ def _direction_text(direction: np.ndarray, parameters: tuple) -> str:
                      if abs(value) >= 0.005)
 
 
+def tissue_times(args) -> tuple[np.ndarray, np.ndarray]:
+    """(T1, T2) [s] of every voxel of the command line (also where T2 is not estimated)."""
+    t1, t2, _ = voxel_lists(args)
+    return voxel_times(t1, t2, args.grid)
+
+
 def table(sequence, bounds: crb.CramerRao, args) -> str:
     """The readable table (one row per voxel) and the notes on weakly encoded voxels."""
     samples = "readouts" if args.frame == 1 else f"frames of {args.frame} readouts"
@@ -234,7 +246,7 @@ def table(sequence, bounds: crb.CramerRao, args) -> str:
              "s_min = smallest singular value of the normalised Jacobian"]
     header = ["T1 [s]", "T2 [s]"] + [f"CRB {p.name}{UNITS[p]}" for p in bounds.parameters] \
         + ["s_min"]
-    t1, t2 = bounds.values[:, crb.Estimated.T1], bounds.values[:, crb.Estimated.T2]
+    t1, t2 = tissue_times(args)
     rows = [[f"{t1[v]:g}", f"{t2[v]:g}"]
             + [_bound_text(bounds.bounds[v, k], bounds.relative[v, k])
                for k in range(len(bounds.parameters))]
@@ -254,8 +266,8 @@ def csv_text(sequence, bounds: crb.CramerRao, args) -> str:
     """One CSV row per voxel: values, bounds, relative bounds, efficiency, s_min, direction."""
     names = [f"{p.name.lower()}{CSV_UNITS[p]}" for p in bounds.parameters]
     efficiency = bounds.efficiency(args.noise, sequence.duration)
-    columns = {"t1_s": bounds.values[:, crb.Estimated.T1],
-               "t2_s": bounds.values[:, crb.Estimated.T2],
+    t1, t2 = tissue_times(args)
+    columns = {"t1_s": t1, "t2_s": t2,
                "m0": np.full(len(bounds.values), args.m0),
                "b1": np.full(len(bounds.values), args.b1_value)}
     for k, (p, name) in enumerate(zip(bounds.parameters, names)):

@@ -574,9 +574,24 @@ LONG_T2_RATIO = 0.75
 0.67 came out within 2.4 % in frames of 20 TRs, 0.8 and 0.9 at −43 and +12.6 %)."""
 LONG_T2_TRS = 4
 """Single-shot frames of at most this many TRs model such tissues (within 5.4 % in a test)."""
-FAST_RELAXATION_FRAMES = 1.5
-"""Apparent relaxation T1* shorter than this many frames: biased by the frames' averages
-(:func:`frame_length_warning`)."""
+FAST_RELAXATION_FRAMES = {"IR-bSSFP": 1.5, "bSSFP": 2.5, "IR-FLASH": 2.5, "FLASH": 2.5}
+"""Apparent relaxation T1* shorter than this many frames biases the frames' averages
+(:func:`frame_length_warning`), per sequence type.  IR-bSSFP: BART's NIST phantom at T1* 0.6
+frames T2 +33 %, the thesis's tubes at ≥ 3 frames within 2.5 %.  The others (BART-made data,
+frames of 20 TRs): IR-FLASH T1 0.2 s at 2.0 frames (T1* 121 ms) −5.4 % and T1 0.4 s after
+TI 0.1 s at 2.9 frames −2.7 %; bSSFP T1 0.4 s / T2 0.05 s at 2.2 frames −2.9 % / −6.1 %;
+all ≤ 0.7 % with frames of 4 TRs; so 2.5 frames for them (the thesis's shortest tube,
+T1* 0.27 s, is 3.0 frames of 90 ms)."""
+
+
+def apparent_t1(protocol, t1: np.ndarray, t2: np.ndarray | None) -> np.ndarray:
+    """T1* [s] of the recovery a train follows: bSSFP 1/T1* = cos²(α/2)/T1 + sin²(α/2)/T2,
+    FLASH 1/T1* = 1/T1 − ln(cos α)/TR."""
+    alpha = np.radians(protocol.flip_angle_deg)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        if protocol.sequence_type in ("IR-FLASH", "FLASH"):
+            return 1 / (1 / t1 - np.log(np.cos(alpha)) / protocol.tr)
+        return 1 / (np.cos(alpha / 2) ** 2 / t1 + np.sin(alpha / 2) ** 2 / t2)
 
 
 def frame_length_warning(maps: dict, support: np.ndarray, raw, frames: Frames) -> str:
@@ -586,36 +601,40 @@ def frame_length_warning(maps: dict, support: np.ndarray, raw, frames: Frames) -
     * T2 close to T1 (above :data:`LONG_T2_RATIO` × T1): its bSSFP transient oscillates from TR
       to TR for long (24² test, frames of 20 TRs: T2 −43 % at T2/T1 = 0.8, +12.6 % at 0.9;
       frames of 4 TRs +5.4 / +0.8 %; the thesis's tubes, T2/T1 ≤ 0.16, are unaffected);
-    * IR-bSSFP tissue whose apparent relaxation T1* (1/T1* = cos²(α/2)/T1 + sin²(α/2)/T2) is
-      shorter than :data:`FAST_RELAXATION_FRAMES` frames: the recovery bends within a frame,
-      which one signal per frame cannot follow (BART's NIST phantom, 96², frames of 20 TRs =
-      90 ms: T1 0.18 s / T2 0.011 s, T1* 55 ms, T2 +33 %, +9.5 % with frames of 4 TRs; the
-      thesis's tubes have T1* ≥ 0.27 s)."""
+    * tissue whose apparent relaxation T1* (:func:`apparent_t1`) is shorter than
+      :data:`FAST_RELAXATION_FRAMES` frames of its sequence type: the recovery bends within a
+      frame, which one signal per frame cannot follow (BART's NIST phantom, IR-bSSFP, 96²,
+      frames of 20 TRs = 90 ms: T1 0.18 s / T2 0.011 s, T1* 55 ms, T2 +33 %, +9.5 % with frames
+      of 4 TRs; the thesis's tubes have T1* ≥ 0.27 s).  A sequence file's type is "file": not
+      judged."""
     per_frame = single_shot_trs_per_frame(raw, frames)
-    if "T2" not in maps or per_frame <= LONG_T2_TRS:
+    if per_frame <= LONG_T2_TRS:
         return ""
-    t1, t2 = np.asarray(maps["T1"]), np.asarray(maps["T2"])
-    found = bright_voxels(maps, support) & (t1 > 0) & (t2 > 0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        close = found & (t2 > LONG_T2_RATIO * t1)
+    t1 = np.asarray(maps["T1"])
+    t2 = np.asarray(maps["T2"]) if "T2" in maps else None
+    found = bright_voxels(maps, support) & (t1 > 0) & (True if t2 is None else t2 > 0)
     warnings = []
-    if np.count_nonzero(close) >= LEFT_OUT_VOXELS:
-        warnings.append(f"{np.count_nonzero(close)} voxels have T2 above {LONG_T2_RATIO:g} × T1, "
-                        f"where frames of {per_frame} TRs bias T2 (−43 % at T2/T1 = 0.8 in a "
-                        f"test)")
-    protocol = raw.protocol
-    if protocol.sequence_type == "IR-bSSFP":  # a sequence file's type is "file"
-        half = np.radians(protocol.flip_angle_deg) / 2
+    if t2 is not None:
         with np.errstate(invalid="ignore", divide="ignore"):
-            t1_star = 1 / (np.cos(half) ** 2 / t1 + np.sin(half) ** 2 / t2)
+            close = found & (t2 > LONG_T2_RATIO * t1)
+        if np.count_nonzero(close) >= LEFT_OUT_VOXELS:
+            warnings.append(f"{np.count_nonzero(close)} voxels have T2 above {LONG_T2_RATIO:g} × "
+                            f"T1, where frames of {per_frame} TRs bias T2 (−43 % at T2/T1 = 0.8 "
+                            f"in a test)")
+    protocol = raw.protocol
+    frames_limit = FAST_RELAXATION_FRAMES.get(protocol.sequence_type)
+    if frames_limit is not None and (t2 is not None or "FLASH" in protocol.sequence_type):
+        t1_star = apparent_t1(protocol, t1, t2)
         frame = per_frame * protocol.tr
-        fast = found & (t1_star < FAST_RELAXATION_FRAMES * frame)
+        fast = found & (t1_star < frames_limit * frame)
         if np.count_nonzero(fast) >= LEFT_OUT_VOXELS:
             shortest = float(np.percentile(t1_star[fast], 10))  # not one stray voxel's
             warnings.append(f"{np.count_nonzero(fast)} voxels relax with T1* down to about "
-                            f"{1e3 * shortest:.0f} ms, within {FAST_RELAXATION_FRAMES:g} frames "
-                            f"of {per_frame} TRs ({1e3 * frame:.0f} ms), where the frame averages "
-                            f"bias T1 and T2 (T2 +33 % at T1* 55 ms, 90-ms frames, in a test)")
+                            f"{1e3 * shortest:.0f} ms, within {frames_limit:g} frames of "
+                            f"{per_frame} TRs ({1e3 * frame:.0f} ms), where the frame averages "
+                            f"bias T1{'' if t2 is None else ' and T2'} (IR-bSSFP: T2 +33 % at "
+                            f"T1* 55 ms in 90-ms frames; IR-FLASH: T1 −5.4 % at T1* 121 ms in "
+                            f"60-ms frames; in tests)")
     if not warnings:
         return ""
     return (f"warning: {'; '.join(warnings)}; frames of {LONG_T2_TRS} TRs "

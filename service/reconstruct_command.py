@@ -186,7 +186,12 @@ def run(args) -> int:
     spread over the ranks;
     ranks > 0 serve as workers.  A failing or silent rank ends the job with one message.
     """
+    import dataclasses
+
+    import numpy as np
+
     from blochmap.service.pipeline import reconstruct_one_slice, run_reconstruction
+    from blochmap.service.reconstruct import stderr_log
     from blochmap.workers import WorkerFailure, bloch_world
 
     from blochmap.solver.sequence import SequenceError
@@ -207,6 +212,10 @@ def run(args) -> int:
                              "fixes B1, --estimate-b1 estimates it")
         b1_path = args.b1_map or config_path(args.config, config.b1_file)  # the option wins
         b1 = io.read_b1_map(b1_path, raw.image_shape, len(raw.slice_indices)) if b1_path else None
+        if b1_path:  # the maps file's config names the map that fixed B1, and so does the log
+            config = dataclasses.replace(config, b1_file=str(Path(b1_path).resolve()))
+            stderr_log(f"{raw.source}: B1 fixed to the measured map {b1_path} "
+                       f"({float(np.nanmin(b1)):.3g} … {float(np.nanmax(b1)):.3g})")
         factory = world.bloch_factory if world.size > 1 else None  # None: as without MPI
         try:
             run_reconstruction(raw, config, args.output, b1_map=b1, png=args.png,

@@ -93,7 +93,7 @@ class CramerRao:
     def efficiency(self, sigma: float, duration: float) -> np.ndarray:
         """(V, P) θ_k / (CRB_k · (M0/σ) · √duration) [1/√s]: precision per unit single-readout
         SNR and per square-root second of scan time (independent of σ and M0; larger is better)."""
-        snr = np.abs(self.values[:, Estimated.M0]) / sigma
+        snr = np.abs(self.values[:, self.parameters.index(Estimated.M0)]) / sigma
         return 1.0 / (self.relative * snr[:, None] * np.sqrt(duration))
 
 

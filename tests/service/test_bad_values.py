@@ -5,6 +5,7 @@ inputs stay as they were.
 Inputs: a 16² phantom of blochmap's (``blochmap phantom``, 2 coils, 200 TRs) and, for the BART
 description, the shared tubes24 data written as BART files (tests/helpers/scanner_files.py).
 """
+import json
 import os
 from pathlib import Path
 
@@ -83,6 +84,9 @@ def test_a_masked_b1_map_reconstructs_and_says_so(phantom, tmp_path):
     assert done.returncode == 0, done.stderr
     assert "the nearest measured B1 is used there" in done.stderr
     assert "Traceback" not in done.stderr
+    assert f"B1 fixed to the measured map {b1} (0 … 1)" in done.stderr
+    with h5py.File(tmp_path / "m.h5") as maps:  # the maps file names the map that fixed B1
+        assert json.loads(maps.attrs["config"])["b1_file"] == str(Path(b1).resolve())
 
 
 def test_a_b1_map_in_percent_and_a_b1_map_with_estimate_b1_are_refused(phantom, tmp_path):

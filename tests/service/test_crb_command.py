@@ -213,3 +213,18 @@ def test_t2_longer_than_t1_is_computed_with_a_note(sequence_file, capsys):
     assert "note: T2 > T1 in 1 of the 2 voxels" in capsys.readouterr().err
     assert main(["crb", str(sequence_file), *TUBES]) == 0
     assert "T2 > T1" not in capsys.readouterr().err
+
+
+def test_a_spoiled_sequence_holds_t2_fixed_as_reconstruct_does(tmp_path, capsys):
+    """IR-FLASH does not encode T2: with T2 free the M0 bound read 23–78 % (BART-made data's
+    protocol, TR 3 ms, 8°); with T2 fixed, as reconstruct fits it, 0.5–0.8 %."""
+    out = tmp_path / "crb.csv"
+    assert main(["crb", "--seq", "ir-flash", "--tr", "0.003", "--te", "0.0015", "--fa", "8",
+                 "--rf-duration", "0.0006", "--bwtp", "2", "--repetitions", "600", "--frame",
+                 "20", "--t1", "0.2,1.2", "--t2", "0.05,0.1", "--csv", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert "does not encode T2" in captured.err and "CRB T2" not in captured.out
+    rows = _rows(out)
+    assert [float(row["t2_s"]) for row in rows] == [0.05, 0.1]
+    assert all(float(row["relative_crb_m0"]) < 0.02 for row in rows)
+    assert "relative_crb_t2" not in rows[0]

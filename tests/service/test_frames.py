@@ -266,11 +266,11 @@ def _two_tubes(t1, t2, other_t1, other_t2):
     return {"T1": t1_map, "T2": t2_map, "M0": support.astype(complex)}, support
 
 
-def _single_shot(sequence_type="IR-bSSFP", spokes_per_tr=1):
+def _single_shot(sequence_type="IR-bSSFP", spokes_per_tr=1, flip_angle_deg=45.0, tr=4.5e-3):
     """What frame_length_warning reads of raw data: 400 TRs of 4.5 ms, 45°."""
     from types import SimpleNamespace
 
-    protocol = SimpleNamespace(sequence_type=sequence_type, flip_angle_deg=45.0, tr=4.5e-3)
+    protocol = SimpleNamespace(sequence_type=sequence_type, flip_angle_deg=flip_angle_deg, tr=tr)
     return SimpleNamespace(repetition=np.repeat(np.arange(400 // spokes_per_tr), spokes_per_tr),
                            protocol=protocol)
 
@@ -306,7 +306,24 @@ def test_tissue_relaxing_within_a_frame_or_two_is_warned_about():
     assert "29 voxels relax with T1* down to about 55 ms" in warning and "(90 ms)" in warning
     assert "--spokes-per-frame 4" in warning
     assert frame_length_warning(maps, support, _single_shot(), _frames(4)) == ""
-    steady = _single_shot("bSSFP")  # no inversion: no T1* recovery to follow
-    assert frame_length_warning(maps, support, steady, _frames(20)) == ""
+    steady = _single_shot("bSSFP")  # no inversion: the α/2-prepared transient, 2.5 frames
+    assert "29 voxels relax" in frame_length_warning(maps, support, steady, _frames(20))
     maps, support = _two_tubes(0.819, 0.054, 0.819, 0.054)
     assert frame_length_warning(maps, support, _single_shot(), _frames(20)) == ""
+    assert frame_length_warning(maps, support, steady, _frames(20)) == ""
+
+
+def test_flash_tissue_relaxing_within_a_few_frames_is_warned_about():
+    """BART's IR-FLASH (TR 3 ms, 8°, frames of 20 TRs = 60 ms): T1 0.2 s (T1* 121 ms, 2.0
+    frames) read −5.4 %, −0.7 % in frames of 4; FLASH maps have no T2."""
+    from blochmap.service.frames import frame_length_warning
+
+    maps, support = _two_tubes(1.0, 0.05, 0.2, 0.05)
+    del maps["T2"]
+    flash = _single_shot("IR-FLASH", flip_angle_deg=8.0, tr=3e-3)
+    warning = frame_length_warning(maps, support, flash, _frames(20))
+    assert "29 voxels relax with T1* down to about 121 ms" in warning and "bias T1 (" in warning
+    assert frame_length_warning(maps, support, flash, _frames(4)) == ""
+    maps, support = _two_tubes(1.0, 0.05, 1.0, 0.05)  # T1* 235 ms, 3.9 frames
+    del maps["T2"]
+    assert frame_length_warning(maps, support, flash, _frames(20)) == ""
