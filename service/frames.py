@@ -574,14 +574,15 @@ LONG_T2_RATIO = 0.75
 0.67 came out within 2.4 % in frames of 20 TRs, 0.8 and 0.9 at −43 and +12.6 %)."""
 LONG_T2_TRS = 4
 """Single-shot frames of at most this many TRs model such tissues (within 5.4 % in a test)."""
-FAST_RELAXATION_FRAMES = {"IR-bSSFP": 1.5, "bSSFP": 2.5, "IR-FLASH": 2.5, "FLASH": 2.5}
+FAST_RELAXATION_FRAMES = {"IR-bSSFP": 1.5, "bSSFP": 2.5, "IR-FLASH": 2.5, "FLASH": 1.0}
 """Apparent relaxation T1* shorter than this many frames biases the frames' averages
 (:func:`frame_length_warning`), per sequence type.  IR-bSSFP: BART's NIST phantom at T1* 0.6
 frames T2 +33 %, the thesis's tubes at ≥ 3 frames within 2.5 %.  The others (BART-made data,
 frames of 20 TRs): IR-FLASH T1 0.2 s at 2.0 frames (T1* 121 ms) −5.4 % and T1 0.4 s after
 TI 0.1 s at 2.9 frames −2.7 %; bSSFP T1 0.4 s / T2 0.05 s at 2.2 frames −2.9 % / −6.1 %;
 all ≤ 0.7 % with frames of 4 TRs; so 2.5 frames for them (the thesis's shortest tube,
-T1* 0.27 s, is 3.0 frames of 90 ms)."""
+T1* 0.27 s, is 3.0 frames of 90 ms).  FLASH without an inversion starts nearer its steady
+state (the same tubes: T1 0.12 s at 1.4 frames within 0.7 %): 1 frame."""
 
 
 def apparent_t1(protocol, t1: np.ndarray, t2: np.ndarray | None) -> np.ndarray:
