@@ -142,6 +142,10 @@ def plausibility_warnings(protocol) -> list:
                         "inversion at t = 0, the first TR at TR/2); if the scan waited TI before "
                         "the preparation, T1 comes out biased: describe that timing in a "
                         "sequence file (seq_file, docs/physics.md)")
+    if protocol.sequence_type in ("FLASH", "bSSFP") and protocol.ti > 0:
+        warnings.append(f"warning: TI {protocol.ti:g} s is not used: {protocol.sequence_type} has "
+                        f"no inversion; for an inversion-prepared scan set sequence_type "
+                        f"'IR-{protocol.sequence_type}' (--protocol)")
     if protocol.sequence_type == "IR-FLASH" and protocol.ti == 0:
         warnings.append("note: IR-FLASH with TI 0 s (the first TR starts at the inversion); "
                         "if the scan had an inversion time, give ti_s (header TI or --protocol)")

@@ -42,8 +42,9 @@ TIME_UNITS = {"s": 1.0, "ms": 1e-3, "": 1.0}
 
 AFFINE_TOLERANCE = 1e-3
 """NIfTI companions must share T1's affine to this fraction of T1's smallest voxel edge."""
-BART_DIMS, BART_SLICE_DIM = 16, 13
-"""BART's number of dimensions and SLICE_DIM (``misc/mri.h``)."""
+BART_DIMS, BART_SLICE_DIM, BART_COEFF_DIM = 16, 13, 6
+"""BART's number of dimensions, SLICE_DIM and COEFF_DIM (``misc/mri.h``; `bart moba` puts its
+parameters along COEFF_DIM)."""
 LABEL_NAMES = ("label", "roi")
 """HDF5 datasets that hold an integer tube-label image (0 background)."""
 ACCEPTED = ("HDF5 maps (/T1, /T2 [s], optional /M0), NIfTI maps (T1.nii.gz or <stem>_T1.nii.gz "
@@ -200,8 +201,12 @@ def _read_bart_map(path: Path) -> tuple[np.ndarray, None]:
     shape = array.shape + (1,) * (BART_DIMS - array.ndim)
     extra = [dim for dim, size in enumerate(shape) if size != 1 and dim not in (0, 1, BART_SLICE_DIM)]
     if extra:
+        moba = (f" (`bart moba` output: its parameters, as rates, lie along dimension "
+                f"{BART_COEFF_DIM}; split it with `bart slice {BART_COEFF_DIM} 0 …` and convert "
+                f"R1, R2 to T1, T2)" if extra[0] == BART_COEFF_DIM else "")
         raise InputError(f"{path}: a BART map has dimensions (x, y, 1, ...) with slices in "
-                         f"dimension {BART_SLICE_DIM}; size {shape[extra[0]]} in dimension {extra[0]}")
+                         f"dimension {BART_SLICE_DIM}; size {shape[extra[0]]} in dimension "
+                         f"{extra[0]}{moba}")
     volume = array.reshape((shape[0], shape[1], shape[BART_SLICE_DIM]), order="F")
     return np.transpose(volume, (2, 1, 0)), None
 

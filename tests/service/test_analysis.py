@@ -356,10 +356,12 @@ def test_bad_map_files_are_one_line_errors_naming_them(tmp_path, capsys):
         file["T1"], file["T2"] = maps["T1"], maps["T2"][:32]
     io.write_cfl(tmp_path / "coil_T1", np.ones((64, 64, 1, 4)))
     io.write_cfl(tmp_path / "coil_T2", np.ones((64, 64, 1, 4)))
+    io.write_cfl(tmp_path / "moba_T1", np.ones((64, 64, 1, 1, 1, 1, 3)))  # bart moba's layout
+    io.write_cfl(tmp_path / "moba_T2", np.ones((64, 64, 1, 1, 1, 1, 3)))
     (tmp_path / "T2.nii.gz").write_bytes(b"garbage")
     (tmp_path / "T1.nii.gz").write_bytes(b"garbage")
     bad = {"images.h5": "no /T1 and /T2", "ms.h5": "milliseconds", "shapes.h5": "shape",
-           "coil_T1.cfl": "dimension 3",
+           "coil_T1.cfl": "dimension 3", "moba_T1.cfl": "bart slice 6 0",
            "T2.nii.gz": "name the T1 map", "T1.nii.gz": "not a readable NIfTI"}
     for name in bad:
         assert main(["analyze", str(tmp_path / name), "-o", str(tmp_path / "report")]) == 2

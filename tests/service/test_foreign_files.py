@@ -5,6 +5,7 @@ under ``mpiexec -n 2``), before the long work, and the inputs are left as they w
 Files are written with the official ``ismrmrd`` package from the shared tubes24 data
 (tests/service/test_scanner_data.py ``official_file``) and edited with h5py.
 """
+import dataclasses
 import subprocess
 from pathlib import Path
 
@@ -267,6 +268,21 @@ def test_values_that_look_like_unit_mistakes_are_warned_of(tmp_path):
     warnings = plausibility_warnings(raw.protocol)
     assert len(warnings) == 2 and "milliseconds" in warnings[0] and "radians" in warnings[1]
     assert plausibility_warnings(io.read_raw(SCANNER, io.read_protocol(SCANNER_PROTOCOL)).protocol) == []
+
+
+def test_a_ti_that_a_sequence_without_inversion_ignores_is_warned_of():
+    """A TI given with sequence_type FLASH was dropped without a word (a user who meant
+    IR-FLASH got FLASH's maps)."""
+    from blochmap.service.io.raw import Protocol
+
+    flash = Protocol(tr=3e-3, te=1.5e-3, flip_angle_deg=8.0, rf_duration=6e-4, bwtp=2.0,
+                     rf_window=0.46, n_repetitions=100, trajectory_kind="radial",
+                     sequence_type="FLASH", ti=0.1)
+    warnings = plausibility_warnings(flash)
+    assert len(warnings) == 1 and "TI 0.1 s is not used" in warnings[0]
+    assert "'IR-FLASH'" in warnings[0]
+    assert not [w for w in plausibility_warnings(dataclasses.replace(flash, ti=0.0))
+                if "TI" in w]
 
 
 @needs_shared
