@@ -241,7 +241,8 @@ def table(sequence, bounds: crb.CramerRao, args) -> str:
     lines = [f"{sequence.name}: {n_samples} {samples}, {sequence.duration:.3g} s; noise σ = "
              f"{args.noise:g} per real/imaginary part of each readout; M0 = {args.m0:g}; "
              + (f"B1 = {args.b1_value:g} estimated" if args.b1 else
-                f"B1 = {args.b1_value:g} known"),
+                f"B1 = {args.b1_value:g} known")
+             + ("" if crb.Estimated.T2 in bounds.parameters else "; T2 known (not encoded)"),
              "CRB = Cramér–Rao bound (std of an unbiased estimate), absolute and relative; "
              "s_min = smallest singular value of the normalised Jacobian"]
     header = ["T1 [s]", "T2 [s]"] + [f"CRB {p.name}{UNITS[p]}" for p in bounds.parameters] \

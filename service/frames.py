@@ -547,8 +547,10 @@ def bright_voxels(maps: dict, support: np.ndarray) -> np.ndarray:
 
 def bound_warning(maps: dict, support: np.ndarray) -> str:
     """'' or a warning for tissue whose T1 or T2 came out at the reconstruction's bounds
-    (solver/moba.py ``BOUNDS``: T1 5 ms … 20 s, T2 1 ms … 20 s) in more than
-    :data:`AT_BOUND_SHARE` of the bright voxels: the data do not determine it there."""
+    (solver/moba.py ``BOUNDS``: T1 5 ms … 20 s, T2 1 ms … 20 s) in at least
+    :data:`LEFT_OUT_VOXELS` and :data:`AT_BOUND_SHARE` of the voxels of signal: the data do not
+    determine it there.  Not the eroded voxels only: the logo's strokes, 2–3 pixels wide, keep
+    none at the bound then."""
     bright = bright_voxels(maps, support)
     count = np.count_nonzero(bright)
     found = []
@@ -564,9 +566,10 @@ def bound_warning(maps: dict, support: np.ndarray) -> str:
                 found.append(f"{n} voxels have {name} at its bound of {limit:g} s")
     if not found:
         return ""
+    them = "it" if len(found) == 1 else "them"
     return (f"warning: {'; '.join(found)} (of {count} voxels of signal): the data do not "
-            f"determine it there: a protocol that does not encode it (see `blochmap crb` for "
-            f"this protocol) or too little signal")
+            f"determine {them} there: a protocol that does not encode {them} (see `blochmap crb` "
+            f"for this protocol), or too little signal (at edges: partial volume)")
 
 
 LONG_T2_RATIO = 0.75
@@ -582,16 +585,19 @@ frames of 20 TRs): IR-FLASH T1 0.2 s at 2.0 frames (T1* 121 ms) −5.4 % and T1 
 TI 0.1 s at 2.9 frames −2.7 %; bSSFP T1 0.4 s / T2 0.05 s at 2.2 frames −2.9 % / −6.1 %;
 all ≤ 0.7 % with frames of 4 TRs; so 2.5 frames for them (the thesis's shortest tube,
 T1* 0.27 s, is 3.0 frames of 90 ms).  FLASH without an inversion starts nearer its steady
-state (the same tubes: T1 0.12 s at 1.4 frames within 0.7 %): 1 frame."""
+state (the same tubes: T1 0.12 s at 1.4 frames within 0.7 %): 1 frame, a bound below what was
+measured (no FLASH case below 1.4 frames was tried)."""
 
 
-def apparent_t1(protocol, t1: np.ndarray, t2: np.ndarray | None) -> np.ndarray:
+def apparent_t1(protocol, t1: np.ndarray, t2: np.ndarray | None,
+                b1: np.ndarray | float = 1.0) -> np.ndarray:
     """T1* [s] of the recovery a train follows: bSSFP 1/T1* = cos²(α/2)/T1 + sin²(α/2)/T2,
-    FLASH 1/T1* = 1/T1 − ln(cos α)/TR."""
-    alpha = np.radians(protocol.flip_angle_deg)
+    FLASH 1/T1* = 1/T1 − ln|cos α|/TR, for the train's largest flip angle times ``b1`` (T1*
+    falls with α for T2 < T1 below 90°: a variable train is judged where it relaxes fastest)."""
+    alpha = np.radians(max(protocol.flip_angles_deg or (protocol.flip_angle_deg,))) * b1
     with np.errstate(invalid="ignore", divide="ignore"):
-        if protocol.sequence_type in ("IR-FLASH", "FLASH"):
-            return 1 / (1 / t1 - np.log(np.cos(alpha)) / protocol.tr)
+        if Param.R2 not in protocols.ENCODED_RATES.get(protocol.sequence_type, (Param.R2,)):
+            return 1 / (1 / t1 - np.log(np.abs(np.cos(alpha))) / protocol.tr)
         return 1 / (np.cos(alpha / 2) ** 2 / t1 + np.sin(alpha / 2) ** 2 / t2)
 
 
@@ -624,8 +630,10 @@ def frame_length_warning(maps: dict, support: np.ndarray, raw, frames: Frames) -
                             f"in a test)")
     protocol = raw.protocol
     frames_limit = FAST_RELAXATION_FRAMES.get(protocol.sequence_type)
-    if frames_limit is not None and (t2 is not None or "FLASH" in protocol.sequence_type):
-        t1_star = apparent_t1(protocol, t1, t2)
+    spoiled = Param.R2 not in protocols.ENCODED_RATES.get(protocol.sequence_type, (Param.R2,))
+    if frames_limit is not None and (t2 is not None or spoiled):
+        b1 = np.asarray(maps["B1"]) if "B1" in maps else 1.0  # the flip angle the tissue saw
+        t1_star = apparent_t1(protocol, t1, t2, b1)
         frame = per_frame * protocol.tr
         fast = found & (t1_star < frames_limit * frame)
         if np.count_nonzero(fast) >= LEFT_OUT_VOXELS:

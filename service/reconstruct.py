@@ -128,8 +128,8 @@ def fixed_parameters_note(protocol, config: ReconConfig) -> str | None:
 def plausibility_warnings(protocol) -> list:
     """Log lines for protocol values that are valid but look like a unit mistake (TR in
     milliseconds under tr_s, a flip angle in radians), a missing value (an IR-FLASH TI of 0,
-    the default) or one the model does not use (an IR-bSSFP TI): the reconstruction goes on
-    with them."""
+    the default) or one the model does not use (a TI with IR-bSSFP, bSSFP or FLASH): the
+    reconstruction goes on with them."""
     if protocol.sequence is not None:  # a sequence file: its own times and angles
         return []
     warnings = []
@@ -142,10 +142,14 @@ def plausibility_warnings(protocol) -> list:
                         "inversion at t = 0, the first TR at TR/2); if the scan waited TI before "
                         "the preparation, T1 comes out biased: describe that timing in a "
                         "sequence file (seq_file, docs/physics.md)")
-    if protocol.sequence_type in ("FLASH", "bSSFP") and protocol.ti > 0:
-        warnings.append(f"warning: TI {protocol.ti:g} s is not used: {protocol.sequence_type} has "
-                        f"no inversion; for an inversion-prepared scan set sequence_type "
-                        f"'IR-{protocol.sequence_type}' (--protocol)")
+    if protocol.sequence_type == "FLASH" and protocol.ti > 0:
+        warnings.append(f"warning: TI {protocol.ti:g} s is not used: FLASH has no inversion; for "
+                        "an inversion-prepared scan set sequence_type 'IR-FLASH' (--protocol)")
+    if protocol.sequence_type == "bSSFP" and protocol.ti > 0:
+        warnings.append(f"warning: TI {protocol.ti:g} s is not used: bSSFP has no inversion; "
+                        "'IR-bSSFP' models an inversion right before the α/2 preparation, and a "
+                        "scan that waited TI after it needs a sequence file (seq_file, "
+                        "docs/physics.md)")
     if protocol.sequence_type == "IR-FLASH" and protocol.ti == 0:
         warnings.append("note: IR-FLASH with TI 0 s (the first TR starts at the inversion); "
                         "if the scan had an inversion time, give ti_s (header TI or --protocol)")

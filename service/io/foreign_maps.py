@@ -201,9 +201,10 @@ def _read_bart_map(path: Path) -> tuple[np.ndarray, None]:
     shape = array.shape + (1,) * (BART_DIMS - array.ndim)
     extra = [dim for dim, size in enumerate(shape) if size != 1 and dim not in (0, 1, BART_SLICE_DIM)]
     if extra:
-        moba = (f" (`bart moba` output: its parameters, as rates, lie along dimension "
-                f"{BART_COEFF_DIM}; split it with `bart slice {BART_COEFF_DIM} 0 …` and convert "
-                f"R1, R2 to T1, T2)" if extra[0] == BART_COEFF_DIM else "")
+        moba = (f" (`bart moba` output: its parameters lie along dimension {BART_COEFF_DIM}; "
+                f"split it with `bart slice {BART_COEFF_DIM} 0 …` and convert the rates R1, R2 "
+                f"to T1, T2, or Look-Locker output (Mss, M0, R1*) with `bart looklocker`)"
+                if extra[0] == BART_COEFF_DIM else "")
         raise InputError(f"{path}: a BART map has dimensions (x, y, 1, ...) with slices in "
                          f"dimension {BART_SLICE_DIM}; size {shape[extra[0]]} in dimension "
                          f"{extra[0]}{moba}")

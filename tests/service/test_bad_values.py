@@ -84,7 +84,8 @@ def test_a_masked_b1_map_reconstructs_and_says_so(phantom, tmp_path):
     assert done.returncode == 0, done.stderr
     assert "the nearest measured B1 is used there" in done.stderr
     assert "Traceback" not in done.stderr
-    assert f"B1 fixed to the measured map {b1} (0 … 1)" in done.stderr
+    outside = int(np.count_nonzero(label == 0))
+    assert f"B1 fixed to the measured map {b1} (1 … 1; no value in {outside} voxels)" in done.stderr
     with h5py.File(tmp_path / "m.h5") as maps:  # the maps file names the map that fixed B1
         assert json.loads(maps.attrs["config"])["b1_file"] == str(Path(b1).resolve())
 
@@ -486,6 +487,11 @@ def test_usage_hints_point_where_the_setting_lives(capsys):
             main(["reconstruct", *arguments])
         line = capsys.readouterr().err.strip()
         assert words in line, line
+    for command in ("simulate", "crb"):  # no --protocol there: a TI goes in a sequence file
+        with pytest.raises(SystemExit):
+            main([command, "--t1", "1", "--t2", "0.1", "--ti", "0.1", "-o", "x.h5"])
+        line = capsys.readouterr().err.strip()
+        assert "--ti: a TI before the train goes in a --seq-file" in line, line
 
 
 def test_an_option_before_the_command_is_named_as_such(capsys):

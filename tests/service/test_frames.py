@@ -270,7 +270,8 @@ def _single_shot(sequence_type="IR-bSSFP", spokes_per_tr=1, flip_angle_deg=45.0,
     """What frame_length_warning reads of raw data: 400 TRs of 4.5 ms, 45°."""
     from types import SimpleNamespace
 
-    protocol = SimpleNamespace(sequence_type=sequence_type, flip_angle_deg=flip_angle_deg, tr=tr)
+    protocol = SimpleNamespace(sequence_type=sequence_type, flip_angle_deg=flip_angle_deg, tr=tr,
+                               flip_angles_deg=None)
     return SimpleNamespace(repetition=np.repeat(np.arange(400 // spokes_per_tr), spokes_per_tr),
                            protocol=protocol)
 
@@ -327,3 +328,46 @@ def test_flash_tissue_relaxing_within_a_few_frames_is_warned_about():
     maps, support = _two_tubes(1.0, 0.05, 1.0, 0.05)  # T1* 235 ms, 3.9 frames
     del maps["T2"]
     assert frame_length_warning(maps, support, flash, _frames(20)) == ""
+
+
+def test_the_relaxation_thresholds_per_sequence_type():
+    """Pinned by the measured cases (frames of 20 TRs): bSSFP T1 0.4 s / T2 0.05 s at 2.2
+    frames read −2.9 / −6.1 %; IR-FLASH (3 ms, 8°) warns at 2.0 frames, not at 2.7; FLASH
+    without an inversion was fine at 1.4 frames."""
+    from types import SimpleNamespace
+
+    from blochmap.service.frames import frame_length_warning
+
+    def warned(sequence_type, t1, t2, **protocol):
+        maps, support = _two_tubes(1.0, 0.1, t1, t2)
+        if "FLASH" in sequence_type:
+            del maps["T2"]
+        raw = _single_shot(sequence_type, **protocol)
+        return "voxels relax" in frame_length_warning(maps, support, raw, _frames(20))
+
+    flash = {"flip_angle_deg": 8.0, "tr": 3e-3}
+    assert warned("bSSFP", 0.4, 0.05)  # T1* 198 ms = 2.2 frames of 90 ms
+    assert warned("IR-FLASH", 0.2, 0.05, **flash)  # 121 ms = 2.0 frames of 60 ms
+    assert not warned("IR-FLASH", 0.35, 0.05, **flash)  # 163 ms = 2.7 frames
+    assert not warned("FLASH", 0.12, 0.05, **flash)  # 86 ms = 1.4 frames
+    assert warned("FLASH", 0.05, 0.05, **flash)  # 43 ms = 0.7 frames
+    # a variable train is judged at its largest angle: 90° gives the thesis tube T1* 101 ms
+    maps, support = _two_tubes(1.0, 0.1, 0.819, 0.054)
+    raw = _single_shot()
+    assert frame_length_warning(maps, support, raw, _frames(20)) == ""
+    ramp = SimpleNamespace(repetition=raw.repetition, protocol=SimpleNamespace(
+        **{**vars(raw.protocol), "flip_angles_deg": (45.0, 90.0)}))
+    assert "voxels relax" in frame_length_warning(maps, support, ramp, _frames(20))
+
+
+def test_the_bound_warning_needs_both_a_count_and_a_share():
+    from blochmap.service.frames import bound_warning
+
+    support = _discs((20, 20, 11, 1.0), size=48) > 0  # 377 voxels
+    maps = {"T1": np.where(support, 1.0, 0.0), "M0": support.astype(complex)}  # FLASH: no T2
+    stuck = np.flatnonzero(support)
+    maps["T1"].flat[stuck[:6]] = 20.0  # 6 voxels, 1.6 %: below the 2 % share
+    assert bound_warning(maps, support) == ""
+    maps["T1"].flat[stuck[:12]] = 0.005  # the lower bound, 3.2 %
+    assert bound_warning(maps, support).startswith("warning: 12 voxels have T1 at its bound "
+                                                   "of 0.005 s (of 377 voxels of signal)")
