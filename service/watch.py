@@ -1163,9 +1163,10 @@ class Watcher:
             self.finish(record, FAILED, f"the job was started {record.attempts} times and never "
                                         "finished (it may crash the watcher or the machine)")
         else:
-            before = {0: "not started before", 1: "started once before"}.get(
-                record.attempts, f"started {record.attempts} times before")
-            self.log(f"resuming {shown(record.name)} ({before})")
+            counted = {0: "no attempt counted before", 1: "1 unfinished attempt before"}.get(
+                record.attempts, f"{record.attempts} unfinished attempts before")
+            self.log(f"resuming {shown(record.name)} ({counted}; a run the watcher stopped at "
+                     f"its shutdown does not count)")
             self._run(record, spec, options, should_stop)
 
 

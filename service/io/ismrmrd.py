@@ -20,6 +20,7 @@ What is read, per acquisition (docs/formats.md lists the fields with their sourc
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import warnings
 import xml.etree.ElementTree as ElementTree
@@ -34,8 +35,8 @@ from xsdata.exceptions import ConverterWarning
 from blochmap.service.errors import InputError
 from blochmap.service.io import files
 from blochmap.service.io.raw import (PROTOCOL_KEYS, ProtocolTable, RawData, SliceGeometry, assemble_raw,
-                            metres_from_mm, mm_from_metres, ms_from_seconds, naming, protocol_fields,
-                            seconds_from_ms)
+                            metres_from_mm, mm_from_metres, ms_from_seconds, naming, override_notes,
+                            protocol_fields, seconds_from_ms)
 
 ISMRMRD_NAMESPACE = "http://www.ismrm.org/ISMRMRD"
 
@@ -182,6 +183,7 @@ def _found_protocol(header: schema.ismrmrdHeader, source: str) -> dict[str, Any]
         ti = _one(sequence.TI, "TI", source)
         found["ti_s"] = None if ti is None else seconds_from_ms(ti)
     user = header.userParameters
+    overridden = []
     if user is not None:
         angles, named = [], set()
         for entry in user.userParameterDouble + user.userParameterLong:
@@ -193,6 +195,12 @@ def _found_protocol(header: schema.ismrmrdHeader, source: str) -> dict[str, Any]
                                  "here; it must be a userParameterString")
             if entry.name in PROTOCOL_KEYS:
                 _once(entry.name, named, source)
+                before = found.get(entry.name)
+                if before is not None and not math.isclose(before, float(entry.value),
+                                                           rel_tol=1e-6, abs_tol=1e-12):
+                    overridden.append(f"the header's user parameter {entry.name} "
+                                      f"{float(entry.value):g} replaces its sequenceParameters' "
+                                      f"{before:g}")
                 found[entry.name] = float(entry.value)
         if angles:
             found["flip_angles_deg"] = tuple(angles)
@@ -200,7 +208,10 @@ def _found_protocol(header: schema.ismrmrdHeader, source: str) -> dict[str, Any]
             if entry.name in _STRING_KEYS:
                 _once(entry.name, named, source)
                 found[entry.name] = entry.value
-    return {key: value for key, value in found.items() if value is not None}
+    found = {key: value for key, value in found.items() if value is not None}
+    if overridden:
+        found["_notes"] = tuple(overridden)  # RawData.notes (read_ismrmrd)
+    return found
 
 
 def _once(name: str, named: set, source: str) -> None:
@@ -524,9 +535,12 @@ def read_ismrmrd(path: str | os.PathLike, protocol: ProtocolTable | None = None)
         geometry = _geometry(header, source)
         found = _found_protocol(header, source)
         table = _table(file)
+    header_notes = found.pop("_notes", ())
     fields = protocol_fields(found, protocol, source)
     fields["trajectory_kind"] = geometry["trajectory_kind"]
     arrays = _imaging_arrays(table, geometry["trajectory_kind"], geometry["thickness"], source)
+    arrays["notes"] = (*header_notes, *override_notes(found, protocol, "the header's"),
+                       *arrays.get("notes", ()))
     return assemble_raw(source, fields, image_shape=geometry["image_shape"], fov=geometry["fov"], **arrays)
 
 

@@ -9,7 +9,8 @@ import numpy as np
 
 from blochmap.service.errors import InputError
 from blochmap.service.io import files
-from blochmap.service.io.raw import PROTOCOL_KEYS, ProtocolTable, RawData, assemble_raw, protocol_fields
+from blochmap.service.io.raw import (PROTOCOL_KEYS, ProtocolTable, RawData, assemble_raw,
+                                     override_notes, protocol_fields)
 
 NATIVE_FORMAT, NATIVE_VERSION = "blochmap-raw", 1
 
@@ -37,6 +38,7 @@ def read_native(path: str | os.PathLike, protocol: ProtocolTable | None = None) 
                                       if "noise_covariance" in file else None)
     fields = protocol_fields(found, protocol, source)
     fields["trajectory_kind"] = layout["trajectory_kind"]
+    arrays["notes"] = override_notes(found, protocol)
     return assemble_raw(source, fields, image_shape=layout["image_shape"], fov=layout["fov_m"], **arrays)
 
 

@@ -800,6 +800,29 @@ def protocol_fields(found: Mapping[str, Any], given: ProtocolTable | None, sourc
     return fields
 
 
+def override_notes(found: Mapping[str, Any], given: ProtocolTable | None,
+                   what: str = "the file's") -> tuple[str, ...]:
+    """One note per value of the user's table ``given`` that replaces a different value the
+    file holds (``found``): a header TR of 4.5 ms under a protocol's tr_s of 6 ms gave T1 and
+    T2 +33 % with converged = true and nothing in the log."""
+    if given is None:
+        return ()
+    notes = []
+    for key, value in given.values.items():
+        old = found.get(key)
+        if old is None or key == "seq_file":
+            continue
+        if isinstance(value, (int, float)) and isinstance(old, (int, float)):
+            differs = not math.isclose(float(value), float(old), rel_tol=1e-6, abs_tol=1e-12)
+        else:
+            differs = (tuple(value) if isinstance(value, (list, tuple)) else value) != \
+                (tuple(old) if isinstance(old, (list, tuple)) else old)
+        if differs:
+            notes.append(f"{given.where}'s {key} {_brief(key, value)} replaces {what} "
+                         f"{_brief(key, old)}")
+    return tuple(notes)
+
+
 def sequence_file_fields(found: Mapping[str, Any], given: ProtocolTable) -> dict[str, Any]:
     """Protocol keyword values for the sequence file ``seq_file`` of `given`: the sequence and
     its summary (:func:`sequence_summary`) replace what the header says about the sequence;

@@ -169,6 +169,16 @@ def test_a_user_parameter_given_twice_is_refused(tubes, tmp_path):
 
 
 @needs_shared
+def test_a_user_parameter_that_replaces_a_different_header_value_is_noted(tubes, tmp_path):
+    """userParameterDouble tr_s of 6 ms beside sequenceParameters TR 4.5 ms: the user parameter
+    wins, as documented, and now says so."""
+    path = _header_with_user_parameters(tubes, tmp_path, _double("tr_s", 0.006))
+    notes = io.read_raw(path).notes
+    assert "the header's user parameter tr_s 0.006 replaces its sequenceParameters' 0.0045" \
+        in notes
+
+
+@needs_shared
 def test_radial_readouts_of_the_official_writer_under_a_cartesian_header_are_refused(tubes,
                                                                                     tmp_path):
     """The official ismrmrd writer's radial tubes24 with <trajectory>cartesian</trajectory>:
@@ -268,6 +278,16 @@ def test_values_that_look_like_unit_mistakes_are_warned_of(tmp_path):
     warnings = plausibility_warnings(raw.protocol)
     assert len(warnings) == 2 and "milliseconds" in warnings[0] and "radians" in warnings[1]
     assert plausibility_warnings(io.read_raw(SCANNER, io.read_protocol(SCANNER_PROTOCOL)).protocol) == []
+
+
+@needs_shared
+def test_a_protocol_value_that_replaces_a_different_header_value_is_noted():
+    """A protocol tr_s of 6 ms over the header's 4.5 ms gave T1 and T2 +33 % without a word."""
+    table = io.read_protocol({**io.read_protocol(SCANNER_PROTOCOL).values, "tr_s": 0.006,
+                              "te_s": 0.00225})
+    notes = io.read_raw(SCANNER, table).notes
+    assert "protocol's tr_s 0.006 replaces the header's 0.0045" in notes
+    assert not [note for note in notes if "te_s" in note]  # the same value: nothing to say
 
 
 def test_a_ti_that_a_sequence_without_inversion_ignores_is_warned_of():
