@@ -810,8 +810,9 @@ def override_notes(found: Mapping[str, Any], given: ProtocolTable | None,
     notes = []
     for key, value in given.values.items():
         old = found.get(key)
-        if old is None or key == "seq_file":
-            continue
+        if old is None or key == "seq_file" or (key in PROTOCOL_CHOICES
+                                                and old not in PROTOCOL_CHOICES[key]):
+            continue  # a vendor's name (TrueFISP) is no value of ours to replace
         if isinstance(value, (int, float)) and isinstance(old, (int, float)):
             differs = not math.isclose(float(value), float(old), rel_tol=1e-6, abs_tol=1e-12)
         else:
