@@ -273,6 +273,9 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     data_scale = 1.0 / np.percentile(magnitude[support], 99)
     if b1_map is not None:
         b1_map, note = measured_b1(b1_map, support, raw.source)
+        inside = b1_map[support]
+        log(f"{raw.source}: B1 fixed to the measured map {config.b1_file or '(given)'} "
+            f"({inside.min():.3g} … {inside.max():.3g} on the support)")
         if note:
             log(f"{raw.source}: {note}")
     setup = bloch_setup(raw, frames, config)

@@ -189,7 +189,6 @@ def run(args) -> int:
     import dataclasses
 
     from blochmap.service.pipeline import reconstruct_one_slice, run_reconstruction
-    from blochmap.service.reconstruct import stderr_log
     from blochmap.workers import WorkerFailure, bloch_world
 
     from blochmap.solver.sequence import SequenceError
@@ -210,14 +209,8 @@ def run(args) -> int:
                              "fixes B1, --estimate-b1 estimates it")
         b1_path = args.b1_map or config_path(args.config, config.b1_file)  # the option wins
         b1 = io.read_b1_map(b1_path, raw.image_shape, len(raw.slice_indices)) if b1_path else None
-        if b1_path:  # the maps file's config names the map that fixed B1, and so does the log
+        if b1_path:  # the maps file's config (and the log) name the map that fixed B1
             config = dataclasses.replace(config, b1_file=str(Path(b1_path).resolve()))
-            measured = b1[b1 > 0]  # 0: no value there (the nearest measured one is used)
-            missing = b1.size - measured.size
-            stderr_log(f"{raw.source}: B1 fixed to the measured map {b1_path} ("
-                       + (f"{measured.min():.3g} … {measured.max():.3g}" if measured.size else
-                          "no value") + (f"; no value in {missing} voxels" if missing else "")
-                       + ")")
         factory = world.bloch_factory if world.size > 1 else None  # None: as without MPI
         try:
             run_reconstruction(raw, config, args.output, b1_map=b1, png=args.png,

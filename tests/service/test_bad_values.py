@@ -84,8 +84,8 @@ def test_a_masked_b1_map_reconstructs_and_says_so(phantom, tmp_path):
     assert done.returncode == 0, done.stderr
     assert "the nearest measured B1 is used there" in done.stderr
     assert "Traceback" not in done.stderr
-    outside = int(np.count_nonzero(label == 0))
-    assert f"B1 fixed to the measured map {b1} (1 … 1; no value in {outside} voxels)" in done.stderr
+    assert f"B1 fixed to the measured map {Path(b1).resolve()} (1 … 1 on the support)" \
+        in done.stderr
     with h5py.File(tmp_path / "m.h5") as maps:  # the maps file names the map that fixed B1
         assert json.loads(maps.attrs["config"])["b1_file"] == str(Path(b1).resolve())
 
