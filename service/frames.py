@@ -461,7 +461,8 @@ def left_out_warning(support: np.ndarray, threshold: float, second: np.ndarray,
     image cancels."""
     fraction = LEFT_OUT_FRACTION * threshold
     level = common_level(fraction, second, *others)
-    labels, count = ndimage.label(above(fraction, second, *others))
+    labels, count = ndimage.label(np.logical_or.reduce([image > level
+                                                        for image in (second, *others)]))
     if count == 0:
         return ""
     sizes = np.bincount(labels.ravel(), minlength=count + 1)
@@ -592,11 +593,12 @@ measured (no FLASH case below 1.4 frames was tried)."""
 def apparent_t1(protocol, t1: np.ndarray, t2: np.ndarray | None,
                 b1: np.ndarray | float = 1.0) -> np.ndarray:
     """T1* [s] of the recovery a train follows: bSSFP 1/T1* = cos²(α/2)/T1 + sin²(α/2)/T2,
-    FLASH 1/T1* = 1/T1 − ln|cos α|/TR, for the train's largest flip angle times ``b1`` (T1*
-    falls with α for T2 < T1 below 90°: a variable train is judged where it relaxes fastest)."""
+    FLASH (``t2`` None: a spoiled train, whose T2 is not estimated) 1/T1* = 1/T1 − ln|cos α|/TR,
+    for the train's largest flip angle times ``b1`` (T1* falls with α for T2 < T1 below 90°: a
+    variable train is judged where it relaxes fastest)."""
     alpha = np.radians(max(protocol.flip_angles_deg or (protocol.flip_angle_deg,))) * b1
     with np.errstate(invalid="ignore", divide="ignore"):
-        if Param.R2 not in protocols.ENCODED_RATES.get(protocol.sequence_type, (Param.R2,)):
+        if t2 is None:
             return 1 / (1 / t1 - np.log(np.abs(np.cos(alpha))) / protocol.tr)
         return 1 / (np.cos(alpha / 2) ** 2 / t1 + np.sin(alpha / 2) ** 2 / t2)
 
@@ -630,8 +632,7 @@ def frame_length_warning(maps: dict, support: np.ndarray, raw, frames: Frames) -
                             f"in a test)")
     protocol = raw.protocol
     frames_limit = FAST_RELAXATION_FRAMES.get(protocol.sequence_type)
-    spoiled = Param.R2 not in protocols.ENCODED_RATES.get(protocol.sequence_type, (Param.R2,))
-    if frames_limit is not None and (t2 is not None or spoiled):
+    if frames_limit is not None:
         b1 = np.asarray(maps["B1"]) if "B1" in maps else 1.0  # the flip angle the tissue saw
         t1_star = apparent_t1(protocol, t1, t2, b1)
         frame = per_frame * protocol.tr

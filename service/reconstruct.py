@@ -301,11 +301,10 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
         progress.flush()
     support = problem.support
     maps = _output_maps(problem, x, support, data_scale)
-    for warning in (frame_length_warning(maps, support, raw, frames),
-                    bound_warning(maps, support),
-                    m0_checkerboard_warning(maps["M0"], frames, config)):
-        if warning:
-            log(f"{raw.source}: {warning}")
+    warnings = (frame_length_warning(maps, support, raw, frames), bound_warning(maps, support),
+                m0_checkerboard_warning(maps["M0"], frames, config))
+    for warning in filter(None, warnings):  # '' when there is nothing to say
+        log(f"{raw.source}: {warning}")
     problem.bloch.close()
     for part in (problem.fourier, problem.fourier_normal):  # MPI blocks on the workers
         getattr(part, "close", lambda: None)()

@@ -161,8 +161,9 @@ def _one(values: list, name: str, source: str) -> float | None:
     return float(values[0])
 
 
-def _found_protocol(header: schema.ismrmrdHeader, source: str) -> dict[str, Any]:
-    """Protocol-table values (TOML keys and units) that the header holds.
+def _found_protocol(header: schema.ismrmrdHeader, source: str) -> tuple[dict[str, Any], tuple]:
+    """(protocol-table values (TOML keys and units) that the header holds, notes on user
+    parameters that replace a different sequenceParameters value).
 
     sequenceParameters gives TR, TE [ms], the flip angle (repeated once per TR for a variable
     train), TI [ms] and sequence_type; userParameterDouble/String entries named like a protocol key
@@ -208,10 +209,7 @@ def _found_protocol(header: schema.ismrmrdHeader, source: str) -> dict[str, Any]
             if entry.name in _STRING_KEYS:
                 _once(entry.name, named, source)
                 found[entry.name] = entry.value
-    found = {key: value for key, value in found.items() if value is not None}
-    if overridden:
-        found["_notes"] = tuple(overridden)  # RawData.notes (read_ismrmrd)
-    return found
+    return {key: value for key, value in found.items() if value is not None}, tuple(overridden)
 
 
 def _once(name: str, named: set, source: str) -> None:
@@ -533,9 +531,8 @@ def read_ismrmrd(path: str | os.PathLike, protocol: ProtocolTable | None = None)
     with files.open_hdf5(path) as file:
         header = _header(_xml_text(file), source)
         geometry = _geometry(header, source)
-        found = _found_protocol(header, source)
+        found, header_notes = _found_protocol(header, source)
         table = _table(file)
-    header_notes = found.pop("_notes", ())
     fields = protocol_fields(found, protocol, source)
     fields["trajectory_kind"] = geometry["trajectory_kind"]
     arrays = _imaging_arrays(table, geometry["trajectory_kind"], geometry["thickness"], source)
