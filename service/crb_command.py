@@ -181,10 +181,6 @@ def compute(args):
         check_memory(memory(builtin_workload(args, voxels), len(parameters), args.frame),
                      f"{what} × {args.repetitions} TRs", ADVICE)
     times = voxel_times(t1, t2, args.grid)
-    longer = int(np.count_nonzero(times[1] > times[0]))
-    if longer:  # computed as asked: a study of the model, not of tissue
-        print(f"blochmap: note: T2 > T1 in {longer} of the {voxels} voxels, which no tissue "
-              "has (T2 ≤ T1); check --t1 and --t2", file=sys.stderr)
     try:
         return _compute(args, *times, parameters, what)
     except MemoryError:
@@ -202,6 +198,9 @@ def _compute(args, t1, t2, parameters, what):
         print("blochmap: note: this spoiled sequence does not encode T2 (exp(−TE/T2) is one factor "
               "in every readout, which M0 absorbs); T2 is held fixed, as blochmap reconstruct "
               "does", file=sys.stderr)
+    elif longer := int(np.count_nonzero(t2 > t1)):  # computed as asked: a study of the model
+        print(f"blochmap: note: T2 > T1 in {longer} of the {t1.size} voxels, which no tissue "
+              "has (T2 ≤ T1); check --t1 and --t2", file=sys.stderr)
     check_memory(memory(Workload.of(sequence, t1.size, profile), len(parameters), args.frame),
                  f"{what} × {sequence.n_readouts} readouts", ADVICE)
     binning = _binning(sequence, args.frame)

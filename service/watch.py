@@ -32,6 +32,7 @@ import fcntl
 import hashlib
 import json
 import os
+import re
 import shlex
 import shutil
 import signal
@@ -197,12 +198,13 @@ class Inbox:
     outbox: Path
 
     @classmethod
-    def open(cls, inbox: str, outbox: str) -> "Inbox":
+    def open(cls, inbox: str, outbox: str, with_outbox: bool = True) -> "Inbox":
         """Check both are folders (created when missing) and differ, create the state folders,
-        and check that all of them can be written (before anything is claimed)."""
+        and check that all of them can be written (before anything is claimed).  Without
+        `with_outbox` OUTBOX is left to `open_outbox`, for a watcher that must hold the lock
+        first (a refused second watcher creates no OUTBOX)."""
         root, out = Path(inbox).absolute(), Path(outbox).absolute()
-        for path, what in ((root, "INBOX"), (out, "OUTBOX")):
-            io.files.make_directory(path, what, parents=True)
+        io.files.make_directory(root, "INBOX", parents=True)
         if root.resolve() == out.resolve():
             raise InputError(f"{out}: OUTBOX must not be INBOX itself (maps would be taken as input)")
         layout = cls(root, out)
@@ -212,10 +214,16 @@ class Inbox:
                                  "be real folders inside it")
             io.files.make_directory(folder, "a state folder of INBOX", parents=True)
         check_writable(root, "INBOX")
-        check_writable(out, "OUTBOX")
         for folder in layout.state_folders:
             check_writable(folder, "a state folder of INBOX")
+        if with_outbox:
+            layout.open_outbox()
         return layout
+
+    def open_outbox(self) -> None:
+        """Create OUTBOX when missing and check that it can be written."""
+        io.files.make_directory(self.outbox, "OUTBOX", parents=True)
+        check_writable(self.outbox, "OUTBOX")
 
     @property
     def state_folders(self) -> tuple[Path, ...]:
@@ -803,6 +811,18 @@ def last_error(log: Path) -> str:
     return found[:REASON_LENGTH]
 
 
+PROTOCOL_OPTION = re.compile(r"(?:an? )?--protocol(?: TOML)?(?: file)?")
+
+
+def in_watch_terms(reason: str, protocol: Path, sidecar: str) -> str:
+    """A reconstruct refusal as the watch user can act on it: ``blochmap reconstruct``'s
+    ``--protocol`` is the [protocol] table of the input's sidecar or of the watch config, and the
+    job's merged protocol file (the watcher's own, removed with the job) is named as those."""
+    reason = reason.replace(f" (with {protocol})", " (with the [protocol] tables given)")
+    return PROTOCOL_OPTION.sub(f"a [protocol] table (sidecar {shown(sidecar)} or the watch "
+                               "--config)", reason)
+
+
 def kill_leftover(pid: int | None, input_path: Path) -> bool:
     """Kill a job's process group that survived its watcher, if that pid still runs this job."""
     if not pid:
@@ -1056,6 +1076,8 @@ class Watcher:
         final = free_name(folder, record.name, companions)
         if state == FAILED:  # the input's path where it ends up; the log gets the reason too
             reason = reason.replace(str(self.inbox.processing / record.name), str(folder / final))
+            reason = in_watch_terms(reason, self.records.path(record, PROTOCOL_SUFFIX),
+                                    sidecar_name(record.name))
             if str(folder / final) not in reason:  # a timeout, a crash: name the input too
                 reason = f"{folder / final}: {reason}"
             with contextlib.suppress(OSError):  # then the reason does not name the log

@@ -104,11 +104,12 @@ class StopFlag:
 def run(args) -> int:
     """Serve INBOX until a stop signal (or, with --once, until it is empty)."""
     settings, options, protocol = settings_and_options(args)
-    inbox = Inbox.open(args.inbox, args.out)
+    inbox = Inbox.open(args.inbox, args.out, with_outbox=False)
     stop = StopFlag()
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, stop.set)
     with locked(inbox):
+        inbox.open_outbox()
         default_log(f"watching {inbox.root} → {inbox.outbox} (settle {settings.settle:g} s, "
                     f"poll {settings.poll:g} s, timeout {settings.timeout:g} s, ranks "
                     f"{settings.ranks}{', NIfTI maps' if settings.nifti else ''}"

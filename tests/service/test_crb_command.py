@@ -228,3 +228,6 @@ def test_a_spoiled_sequence_holds_t2_fixed_as_reconstruct_does(tmp_path, capsys)
     assert [float(row["t2_s"]) for row in rows] == [0.05, 0.1]
     assert all(float(row["relative_crb_m0"]) < 0.02 for row in rows)
     assert "relative_crb_t2" not in rows[0]
+    assert main(["crb", "--seq", "flash", "--tr", "0.003", "--te", "0.0015", "--fa", "8",
+                 "--repetitions", "50", "--t1", "0.2", "--t2", "2.0"]) == 0
+    assert "T2 > T1" not in capsys.readouterr().err  # T2 held fixed: no study of it to check

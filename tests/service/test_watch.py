@@ -332,6 +332,18 @@ def test_a_second_watcher_on_the_same_inbox_is_refused(inbox):
                 pass
 
 
+def test_a_second_watch_command_is_refused_without_creating_its_outbox(inbox, tmp_path, capsys):
+    """The lock is taken before OUTBOX is made: a refused watcher leaves no empty folder."""
+    drop(inbox, "a.h5")
+    other = tmp_path / "elsewhere" / "out"
+    with locked(inbox):
+        assert main(["watch", str(inbox.root), "--out", str(other), "--once"]) == 2
+    error = capsys.readouterr().err
+    assert error.count("\n") == 1 and "another blochmap watch" in error
+    assert not (tmp_path / "elsewhere").exists()
+    assert_nothing_claimed(inbox, "a.h5", b"raw data")
+
+
 # --- crash safety --------------------------------------------------------------------------
 
 
@@ -585,6 +597,21 @@ def test_a_bad_protocol_in_a_sidecar_fails_its_job_only(inbox, sidecar, message)
     assert (inbox.failed / "a.h5").read_bytes() == b"scan a"
     assert (inbox.failed / "a.toml").read_bytes() == sidecar
     assert [spec.input.name for spec in runner.calls] == ["b.h5"]
+
+
+def test_a_refusal_naming_the_protocol_option_is_told_in_watch_terms(inbox):
+    """reconstruct's "--protocol" and the job's merged protocol file (the watcher's own) become
+    the [protocol] tables the watch user writes."""
+    def refuse(spec, should_stop, on_start):
+        on_start(os.getpid() + 10**7)
+        return RunResult("error", f"{spec.input} (with {spec.protocol}): the protocol lacks "
+                         "bwtp; give it in a --protocol TOML file (keys: docs/formats.md)")
+    drop(inbox, "a.h5")
+    serve(inbox, refuse, protocol=PROTOCOL)
+    reason = (inbox.failed / "a.reason.txt").read_text()
+    assert reason.startswith(f"{inbox.failed / 'a.h5'} (with the [protocol] tables given): ")
+    assert "give it in a [protocol] table (sidecar 'a.toml' or the watch --config) (keys" in reason
+    assert "--protocol" not in reason and str(inbox.jobs) not in reason
 
 
 @pytest.mark.parametrize("config, message", [
