@@ -61,6 +61,7 @@ class ReconConfig:
     trs_per_frame: int = 5  #: TRs averaged per frame for multi-inversion data
     virtual_coils: int = 8  #: SVD coil compression target when there are more coils
     b1_file: str | None = None  #: given relative B1 map (fixed)
+    b0_file: str | None = None  #: given off-resonance (B0) map [Hz] (fixed)
     estimate_b1: bool = False  #: estimate B1 as a map (smooth)
     kss: float = 1.0  #: constant slice-profile flip-angle factor k_ss
     slice_spins: int = 1  #: isochromats across the slice (1 = ideal profile)
@@ -95,8 +96,10 @@ class ReconConfig:
         if not isinstance(self.estimate_b1, bool):
             raise InputError(f"config: estimate_b1 must be true or false, got "
                              f"{self.estimate_b1!r}")
-        if self.b1_file is not None and not isinstance(self.b1_file, str):
-            raise InputError(f"config: b1_file must be a file name, got {self.b1_file!r}")
+        for name in ("b1_file", "b0_file"):
+            if getattr(self, name) is not None and not isinstance(getattr(self, name), str):
+                raise InputError(f"config: {name} must be a file name, got "
+                                 f"{getattr(self, name)!r}")
         if not isinstance(self.scales, dict):
             raise InputError(f"config: scales must be a table such as {{R1 = 1.0}}, got "
                              f"{self.scales!r}")

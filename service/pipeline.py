@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from typing import NamedTuple
 
 import numpy as np
 
@@ -51,11 +52,22 @@ def result_attributes(results: list[Reconstruction], config, raw, seconds: float
             "notes": json.dumps(list(raw.notes))}
 
 
-def slice_b1(b1_map, position: int):
-    """The B1 map of the slice at `position`: a 2D map serves every slice."""
-    if b1_map is None or np.ndim(b1_map) == 2:
-        return b1_map
-    return b1_map[position]
+class FixedMaps(NamedTuple):
+    """Measured maps a slice is reconstructed with (None: not given): relative B1 [1] and the
+    off-resonance Δf [Hz], each (ny, nx), or (n_slices, ny, nx) for multi-slice data."""
+
+    b1: np.ndarray | None = None
+    b0: np.ndarray | None = None
+
+    def of_slice(self, position: int, n_slices: int) -> "FixedMaps":
+        """The maps of the slice at `position` of `n_slices`: a 2D map serves every slice."""
+        def one(values, name):
+            if values is None or np.ndim(values) == 2:
+                return values
+            if len(values) != n_slices:
+                raise InputError(f"the {name} map has {len(values)} slices, the data {n_slices}")
+            return values[position]
+        return FixedMaps(one(self.b1, "B1"), one(self.b0, "B0"))
 
 
 def labelled(log, source: str):
@@ -65,50 +77,50 @@ def labelled(log, source: str):
     return lambda line: log(line if line.startswith(source) else f"{source}: {line}")
 
 
-def reconstruct_one_slice(raw, config, b1_map=None) -> Reconstruction | InputError:
+def reconstruct_one_slice(raw, config, fixed=FixedMaps()) -> Reconstruction | InputError:
     """The serial reconstruction of one slice (the job every MPI rank runs for multi-slice
     data, workers/slices.py), its lines labelled with the slice (:func:`labelled`). A problem
     with the user's input is returned, not raised, so that rank 0 reports it as one line with
     exit status 2, as without MPI."""
     try:
-        return reconstruct(raw, config, log=labelled(stderr_log, raw.source), b1_map=b1_map)
+        return reconstruct(raw, config, log=labelled(stderr_log, raw.source), b1_map=fixed.b1,
+                           b0_map=fixed.b0)
     except InputError as error:
         return error
 
 
-def reconstruct_slices(raw, config, log, b1_map=None, bloch_factory=None, normal_factory=None,
-                       slice_runner=None) -> list[Reconstruction]:
-    """A Reconstruction per slice (ascending idx.slice).
+def reconstruct_slices(raw, config, log, fixed=FixedMaps(), bloch_factory=None,
+                       normal_factory=None, slice_runner=None) -> list[Reconstruction]:
+    """A Reconstruction per slice (ascending idx.slice), with the measured maps `fixed`.
 
-    ``slice_runner(slices, config, b1_maps)``, if given and there are several slices, runs them
-    (e.g. spread over MPI ranks); default: one after the other in this process.
+    ``slice_runner(slices, config, fixed_maps)``, if given and there are several slices, runs
+    them (e.g. spread over MPI ranks); default: one after the other in this process.
     """
     for note in raw.notes:
         log(f"{raw.source}: note: {note}")
     indices = raw.slice_indices
     kwargs = {} if bloch_factory is None else {"bloch_factory": bloch_factory}
     if len(indices) == 1:
-        return [reconstruct(raw, config, log=log, b1_map=slice_b1(b1_map, 0),
+        one = fixed.of_slice(0, 1)
+        return [reconstruct(raw, config, log=log, b1_map=one.b1, b0_map=one.b0,
                             normal_factory=normal_factory, **kwargs)]
-    if b1_map is not None and np.ndim(b1_map) == 3 and len(b1_map) != len(indices):
-        raise InputError(f"the B1 map has {len(b1_map)} slices, the data {len(indices)}")
+    per_slice = [fixed.of_slice(position, len(indices)) for position in range(len(indices))]
     slices = [raw.slice_data(index) for index in indices]
-    b1_maps = [slice_b1(b1_map, position) for position in range(len(indices))]
     log(f"{raw.source}: {len(indices)} slices ({', '.join(map(str, indices))}), each its own 2D problem")
     if slice_runner is not None:
-        results = slice_runner(slices, config, b1_maps)
+        results = slice_runner(slices, config, per_slice)
         for result in results:
             if isinstance(result, InputError):
                 raise result
         return results
-    return [reconstruct(data, config, log=labelled(log, data.source), b1_map=b1,
-                        normal_factory=normal_factory, **kwargs)
-            for data, b1 in zip(slices, b1_maps)]
+    return [reconstruct(data, config, log=labelled(log, data.source), b1_map=maps.b1,
+                        b0_map=maps.b0, normal_factory=normal_factory, **kwargs)
+            for data, maps in zip(slices, per_slice)]
 
 
 def run_reconstruction(raw, config, output, b1_map=None, png=None, log=None, bloch_factory=None,
                        normal_factory=None, slice_runner=None, nifti=None, protocol_file=None,
-                       command=None):
+                       command=None, b0_map=None):
     """Reconstruct ``raw`` and write ``output`` (and a PNG quick-look and NIfTI maps when asked).
 
     ``bloch_factory`` / ``normal_factory``: see :func:`blochmap.service.reconstruct.reconstruct`
@@ -117,7 +129,8 @@ def run_reconstruction(raw, config, output, b1_map=None, png=None, log=None, blo
     """
     log = log or stderr_log
     start = time.perf_counter()
-    results = reconstruct_slices(raw, config, log, b1_map, bloch_factory, normal_factory, slice_runner)
+    results = reconstruct_slices(raw, config, log, FixedMaps(b1_map, b0_map), bloch_factory,
+                                 normal_factory, slice_runner)
     maps = stacked_maps(results)
     attrs = result_attributes(results, config, raw, time.perf_counter() - start, protocol_file,
                               command)

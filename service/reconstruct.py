@@ -96,6 +96,30 @@ def measured_b1(b1_map: np.ndarray, support: np.ndarray, source: str) -> tuple:
     return b1_map, ("the B1 map has " + "; ".join(notes)) if notes else None
 
 
+def measured_b0(b0_map: np.ndarray, support: np.ndarray, protocol, name: str) -> list[str]:
+    """The log lines of a measured off-resonance map Δf [Hz]: its range on the support, and a
+    warning where bSSFP voxels lie near a band (|Δf| within 10 % of 1/(2·TR) of an odd
+    multiple of it), where the signal, and with it T1 and T2, hangs on Δf to a fraction of a
+    hertz.  A map whose values on the support exceed 1/TR (many bands away: in rad/s, or in
+    ppm × 10⁶?) is an InputError."""
+    inside = b0_map[support]
+    lines = [f"off-resonance fixed to the measured B0 map {name} ({inside.min():+.3g} … "
+             f"{inside.max():+.3g} Hz on the support, median {np.median(inside):+.3g} Hz)"]
+    band = 1.0 / (2.0 * protocol.tr)
+    if np.median(np.abs(inside)) > 2 * band:
+        raise InputError(f"{name}: the B0 map's median |Δf| on the support is "
+                         f"{np.median(np.abs(inside)):.4g} Hz, beyond 1/TR = {2 * band:.4g} Hz; "
+                         "it must be the off-resonance in Hz (is it in rad/s?)")
+    if protocol.sequence_type in ("IR-bSSFP", "bSSFP"):
+        offset = np.abs((np.abs(inside) / band - 1.0) % 2.0 - 1.0)  # 0 at a band, 1 between
+        near = int(np.count_nonzero(offset > 0.9))
+        if near:
+            lines.append(f"warning: {near} of the {inside.size} support voxels lie within "
+                         f"{0.1 * band:.3g} Hz of a bSSFP band (Δf = ±{band:.4g} Hz, odd "
+                         "multiples of 1/(2·TR)): their T1 and T2 hang on the B0 map's accuracy")
+    return lines
+
+
 def estimated_rates(protocol) -> tuple:
     """The relaxation rates the sequence of ``protocol`` encodes, estimated as maps: R1, R2 for
     the bSSFP family, R1 alone for FLASH (solver/protocols.py ``ENCODED_RATES``); for a
@@ -237,8 +261,10 @@ def stderr_log(message: str) -> None:
 
 
 def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalModel,
-                b1_map: np.ndarray | None = None, normal_factory=None) -> Reconstruction:
-    """Run the whole reconstruction on validated raw data (no I/O).
+                b1_map: np.ndarray | None = None, normal_factory=None,
+                b0_map: np.ndarray | None = None) -> Reconstruction:
+    """Run the whole reconstruction on validated raw data (no I/O); ``b1_map`` (relative B1)
+    and ``b0_map`` (off-resonance Δf [Hz]) are measured maps the model is fixed to.
 
     ``bloch_factory(setup)`` builds the Bloch model (serial or distributed);
     ``normal_factory(fourier)``, if given, builds the FᴴF used in the inner iterations
@@ -278,6 +304,9 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
             f"({inside.min():.3g} … {inside.max():.3g} on the support)")
         if note:
             log(f"{raw.source}: {note}")
+    if b0_map is not None:
+        for line in measured_b0(b0_map, support, raw.protocol, config.b0_file or "(given)"):
+            log(f"{raw.source}: {line}")
     setup = bloch_setup(raw, frames, config)
     note = fixed_parameters_note(raw.protocol, config)
     if note:
@@ -289,7 +318,7 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     log(f"{raw.source}: {frames.data.shape[0]} frames × {frames.spokes} spokes, "
         f"{frames.data.shape[1]} coils, {int(support.sum())} voxels in the support")
     problem = _problem(setup, frames, image_shape, support, config, data_scale, rng,
-                       bloch_factory, b1_map, raw, normal_factory)
+                       bloch_factory, b1_map, raw, normal_factory, b0_map)
     settings = IrgnmSettings(config.gauss_newton_steps, config.alpha0, config.reduction, config.alpha_min,
                              config.first_inner, config.max_inner, config.power_iterations,
                              config.solver, config.cg_tolerance)
@@ -324,7 +353,7 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
 
 
 def _problem(setup, frames, image_shape, support, config, data_scale, rng, bloch_factory,
-             b1_map, raw=None, normal_factory=None):
+             b1_map, raw=None, normal_factory=None, b0_map=None):
     rates = tuple(p for p in setup.parameters if p != Param.B1)
     layout = MapLayout((*rates, Param.M0) + ((Param.B1,) if config.estimate_b1 else ()))
     initial_signal, _ = simulate_frames(setup, [1 / config.t1_init], [1 / config.t2_init], [1.0])
@@ -351,7 +380,8 @@ def _problem(setup, frames, image_shape, support, config, data_scale, rng, bloch
         RegularizationSettings(config.regularization, config.wavelet_weight,
                                smoothing=config.smoothing,
                                edge_threshold=config.edge_threshold),
-        fixed_b1=b1_map, manual_scales={Param[k]: v for k, v in config.scales.items()},
+        fixed_b1=b1_map, off_resonance=None if b0_map is None else 2 * np.pi * b0_map,
+        manual_scales={Param[k]: v for k, v in config.scales.items()},
         fourier_scale=fourier_normalisation(frames, image_shape, rng),
         support_refinement=(config.refine_step, config.refine_threshold)
         if config.refine_step else None,

@@ -50,6 +50,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--b1-map", help="measured relative B1 (flip-angle scale) to fix B1: "
                                          "an HDF5 file with /B1 (a maps file), a BART .cfl or "
                                          "a NIfTI .nii/.nii.gz image")
+    parser.add_argument("--b0-map", help="measured off-resonance Δf [Hz] to simulate each voxel "
+                                         "with (bSSFP's signal depends on it): an HDF5 file "
+                                         "with /B0, a BART .cfl or a NIfTI .nii/.nii.gz image "
+                                         "(docs/reconstruction.md, \"Off-resonance\")")
     parser.add_argument("--png", help="also write a PNG quick-look of T1/T2/M0 (a row per slice)")
     parser.add_argument("--nifti", metavar="DIR",
                         help="also write T1/T2/M0(/B1).nii.gz into DIR (float32, x-y-slice, "
@@ -159,7 +163,7 @@ def read_input(args):
 def input_paths(args) -> list:
     """Every file the command reads (a BART base as its .cfl and .hdr): no output may be one."""
     paths = [args.input, args.protocol, args.config, getattr(args, "b1_map", None),
-             getattr(args, "seq_file", None)]
+             getattr(args, "b0_map", None), getattr(args, "seq_file", None)]
     for base in (args.input, getattr(args, "traj", None)):
         if base is not None:
             paths += io.cfl_paths(base)
@@ -211,9 +215,13 @@ def run(args) -> int:
         b1 = io.read_b1_map(b1_path, raw.image_shape, len(raw.slice_indices)) if b1_path else None
         if b1_path:  # the maps file's config (and the log) name the map that fixed B1
             config = dataclasses.replace(config, b1_file=str(Path(b1_path).resolve()))
+        b0_path = args.b0_map or config_path(args.config, config.b0_file)
+        b0 = io.read_b0_map(b0_path, raw.image_shape, len(raw.slice_indices)) if b0_path else None
+        if b0_path:
+            config = dataclasses.replace(config, b0_file=str(Path(b0_path).resolve()))
         factory = world.bloch_factory if world.size > 1 else None  # None: as without MPI
         try:
-            run_reconstruction(raw, config, args.output, b1_map=b1, png=args.png,
+            run_reconstruction(raw, config, args.output, b1_map=b1, b0_map=b0, png=args.png,
                                bloch_factory=factory, normal_factory=world.normal_factory,
                                slice_runner=world.slice_runner, nifti=args.nifti,
                                protocol_file=args.protocol,

@@ -73,9 +73,11 @@ class BlochSetup:
         return self.binning.shape[0]
 
 
-def simulate_frames(setup: BlochSetup, r1, r2, b1):
-    """Frame signals (F, V) and sensitivities (n_params, F, V) for voxels with these values."""
-    tissue = Tissue(r1=r1, r2=r2, m0=1.0, b1=b1, off_resonance=0.0)
+def simulate_frames(setup: BlochSetup, r1, r2, b1, off_resonance=None):
+    """Frame signals (F, V) and sensitivities (n_params, F, V) for voxels with these values;
+    ``off_resonance`` [rad/s] per voxel (a measured B0 map, fixed), None: on resonance."""
+    tissue = Tissue(r1=r1, r2=r2, m0=1.0, b1=b1,
+                    off_resonance=0.0 if off_resonance is None else off_resonance)
     result = simulate(setup.sequence, tissue, profile=setup.profile,
                       integrator=BlockIntegrator(setup.rtol, setup.atol), binning=setup.binning)
     signal = np.ascontiguousarray(result.signal.T)
@@ -131,8 +133,9 @@ class BlochModel(Protocol):
     @property
     def n_frames(self) -> int: ...
 
-    def linearize(self, r1, r2, b1) -> tuple[np.ndarray, SensitivityProducts]:
-        """Simulate the voxels: (frame signals (F, V), their sensitivities)."""
+    def linearize(self, r1, r2, b1, off_resonance=None) -> tuple[np.ndarray, SensitivityProducts]:
+        """Simulate the voxels: (frame signals (F, V), their sensitivities); ``off_resonance``
+        [rad/s] per voxel, fixed (None: on resonance)."""
 
     def close(self) -> None:
         """Release what the model holds."""
@@ -149,9 +152,9 @@ class BlochSignalModel:
         """Frames per voxel."""
         return self.setup.n_frames
 
-    def linearize(self, r1, r2, b1) -> tuple[np.ndarray, FrameSensitivities]:
+    def linearize(self, r1, r2, b1, off_resonance=None) -> tuple[np.ndarray, FrameSensitivities]:
         """Simulate: (frame signals (F, V), their sensitivities); nothing is kept here."""
-        signal, sensitivity = simulate_frames(self.setup, r1, r2, b1)
+        signal, sensitivity = simulate_frames(self.setup, r1, r2, b1, off_resonance)
         return signal, FrameSensitivities(sensitivity)
 
     def close(self) -> None:

@@ -227,7 +227,8 @@ class MobaProblem:
                  fixed_b1: np.ndarray | None = None, manual_scales: dict | None = None,
                  fourier_scale: float = 1.0, support_refinement: tuple | None = None,
                  fourier_normal: LinearOperator | None = None, subspace_tolerance: float = 0.0,
-                 fixed_r2: np.ndarray | None = None, preconditioning: str = "none"):
+                 fixed_r2: np.ndarray | None = None, preconditioning: str = "none",
+                 off_resonance: np.ndarray | None = None):
         self.bloch = bloch
         if preconditioning not in PRECONDITIONERS:
             raise ValueError(f"unknown preconditioner {preconditioning!r}; choose one of "
@@ -250,6 +251,10 @@ class MobaProblem:
         self.n_coils = coil_weighting.ishape[0]
         self.image_shape = self.support.shape
         self.fixed_b1 = np.ones(self.image_shape) if fixed_b1 is None else fixed_b1
+        #: off-resonance Δω [rad/s] per pixel (a measured B0 map, fixed); None: on resonance,
+        #: which keeps the Bloch model's faster (y, z)-plane form (docs/physics.md)
+        self.off_resonance = None if off_resonance is None else np.broadcast_to(
+            np.asarray(off_resonance, float), self.image_shape)
         #: R2 [1/s] used when R2 is not an unknown of the layout (FLASH family)
         self.fixed_r2 = np.broadcast_to(DEFAULT_INITIAL[Param.R2] if fixed_r2 is None
                                         else np.asarray(fixed_r2, float), self.image_shape)
@@ -484,9 +489,11 @@ class MobaOperator(NonlinearOperator):
         """(F(x), J(x)) from one Bloch simulation of the support voxels at x."""
         maps = self.physical_maps(x)
         voxels = self.support
-        signal, products = self.bloch.linearize(np.real(maps[Param.R1][voxels]),
-                                                np.real(maps[Param.R2][voxels]),
-                                                np.real(maps[Param.B1][voxels]))
+        off_resonance = self.problem.off_resonance
+        signal, products = self.bloch.linearize(
+            np.real(maps[Param.R1][voxels]), np.real(maps[Param.R2][voxels]),
+            np.real(maps[Param.B1][voxels]),
+            None if off_resonance is None else off_resonance[voxels])
         pointwise = PointwiseDerivative(signal, maps[Param.M0][voxels], voxels,
                                         self.coil_weighting(x[self.layout.size:]), products)
         if _splits_frames(self.fourier, pointwise):  # the ranks form their frames' images

@@ -66,7 +66,7 @@ class World:
 
     @property
     def slice_runner(self):
-        """``runner(slices, config, b1_maps)`` → one result per slice, whole slices spread over
+        """``runner(slices, config, fixed_maps)`` → one result per slice, whole slices spread over
         the ranks (workers/slices.py); None on one rank or without a slice job."""
         from blochmap.workers.slices import slice_runner
 
@@ -103,7 +103,7 @@ def bloch_world(n_tiles: int | None = None, timeout: float | None = None, slice_
     (the coordinator's own status for them) instead of 1, so the launcher reports 2.
 
     ``timeout`` [s]: silence after which a peer counts as dead (default: environment
-    ``BLOCHMAP_MPI_TIMEOUT`` or 30 s).  ``slice_job(raw, config, b1_map)``: the serial
+    ``BLOCHMAP_MPI_TIMEOUT`` or 30 s).  ``slice_job(raw, config, fixed)``: the serial
     reconstruction of one slice, run on every rank for multi-slice data (workers/slices.py).
     """
     if not launched_by_mpi():

@@ -10,7 +10,7 @@ Operator and Its Adjoint": J and Jᴴ are pointwise in the voxels).  ``column_no
 per-tile squared norms in tile order, so the reduction does not depend on the rank count.
 
 Per call the coordinator sends, for a worker holding V_w voxels, F frames and P parameters
-(complex128, 16 bytes): linearize 3·8·V_w and receives 16·F·V_w; jvp 16·P·V_w → 16·F·V_w;
+(complex128, 16 bytes): linearize 3·8·V_w (4·8·V_w with a B0 map) and receives 16·F·V_w; jvp 16·P·V_w → 16·F·V_w;
 vjp 16·F·V_w → 16·P·V_w; column_norms 8·V_w → 8·P·(tiles).
 """
 from __future__ import annotations
@@ -33,11 +33,13 @@ class TileModel:
         self._tiles = []
         self._bounds = np.zeros(1, int)
 
-    def linearize(self, r1, r2, b1, tile_sizes) -> np.ndarray:
-        """Simulate every tile (r1, r2 [1/s], b1 for this rank's voxels); signal (F, V_w)."""
+    def linearize(self, r1, r2, b1, tile_sizes, off_resonance=None) -> np.ndarray:
+        """Simulate every tile (r1, r2 [1/s], b1 and off-resonance [rad/s, or None] for this
+        rank's voxels); signal (F, V_w)."""
         self._bounds = np.concatenate([[0], np.cumsum(tile_sizes, dtype=int)])
         model = BlochSignalModel(self.setup)
-        results = [model.linearize(r1[a:b], r2[a:b], b1[a:b])
+        results = [model.linearize(r1[a:b], r2[a:b], b1[a:b],
+                                   None if off_resonance is None else off_resonance[a:b])
                    for a, b in zip(self._bounds[:-1], self._bounds[1:])]
         self._tiles = [products for _, products in results]
         return self._columns([signal for signal, _ in results], self.setup.n_frames)
@@ -134,17 +136,19 @@ class DistributedBlochModel:
         """Frames per voxel."""
         return self.setup.n_frames
 
-    def linearize(self, r1, r2, b1) -> tuple[np.ndarray, DistributedSensitivities]:
+    def linearize(self, r1, r2, b1, off_resonance=None) -> tuple[np.ndarray, DistributedSensitivities]:
         """Simulate on all ranks, keep the sensitivities there: (signals (F, V), a handle to
-        the sensitivities)."""
-        r1, r2, b1 = (np.asarray(v, float) for v in np.broadcast_arrays(
-            np.atleast_1d(r1), np.atleast_1d(r2), np.atleast_1d(b1)))
+        the sensitivities); ``off_resonance`` [rad/s] per voxel or None (on resonance)."""
+        r1, r2, b1, dw = (np.asarray(v, float) for v in np.broadcast_arrays(
+            np.atleast_1d(r1), np.atleast_1d(r2), np.atleast_1d(b1),
+            np.atleast_1d(0.0 if off_resonance is None else off_resonance)))
         self._partition = partition(r1.size, self.pool.size, self.n_tiles)
         part = self._partition
 
         def payload(rank):
             voxels = part.voxels_of(rank)
-            return r1[voxels], r2[voxels], b1[voxels], part.tile_sizes_of(rank)
+            return (r1[voxels], r2[voxels], b1[voxels], part.tile_sizes_of(rank),
+                    None if off_resonance is None else dw[voxels])
         self.generation += 1  # first: if the exchange fails, older handles are stale too
         signal = self._scatter_gather("linearize", payload, self.n_frames)
         return signal, DistributedSensitivities(self, self.generation)

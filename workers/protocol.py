@@ -7,7 +7,8 @@ order sent, so answers need no sequence numbers beyond the one carried for check
 Task kinds and payloads (arrays cover the worker's voxels, in the order of its tiles):
 
 * ``open``: (BlochSetup) → no answer; creates the model ``model`` on the worker.
-* ``linearize``: (r1 [1/s], r2 [1/s], b1, tile sizes) → signal (F, V_w).
+* ``linearize``: (r1 [1/s], r2 [1/s], b1, tile sizes, off-resonance [rad/s] or None) → signal
+  (F, V_w).
 * ``jvp``: direction (n_params, V_w) → (F, V_w).
 * ``vjp``: residual (F, V_w) → (n_params, V_w).
 * ``column_norms``: weights (V_w,) → squared column norms per tile (n_tiles_w, n_params).
@@ -52,7 +53,7 @@ Task kinds and payloads (arrays cover the worker's voxels, in the order of its t
   None, the step's ``MapRows``, its rank and the rank count) → its coils' rows of the solution
   (C_w, ny, nx); meanwhile every CG iteration exchanges collective sums with the coordinator
   (workers/pool.py ``Pool.sum``, tag SUM; workers/solve.py).
-* ``run_slice``: (slice raw data, config, B1 map or None) → the whole serial reconstruction of
+* ``run_slice``: (slice raw data, config, its measured maps) → the whole serial reconstruction of
   one slice on the worker (the job function the service injects, workers/slices.py).
 * ``close``: () → no answer; drops the model (sensitivities or Toeplitz block).
 * ``shutdown``: (failed: bool) → answered with ``bye``; the worker loop ends.

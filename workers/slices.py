@@ -16,9 +16,10 @@ from typing import Callable, Protocol, Sequence
 
 
 class SliceJob(Protocol):
-    """``job(raw, config, b1_map)`` → the reconstruction of one slice (picklable result)."""
+    """``job(raw, config, fixed)`` → the reconstruction of one slice (picklable result);
+    ``fixed``: the slice's measured maps (B1, B0), passed through as the service made them."""
 
-    def __call__(self, raw, config, b1_map): ...
+    def __call__(self, raw, config, fixed): ...
 
 
 def assignment(n_slices: int, size: int) -> list[int]:
@@ -26,16 +27,16 @@ def assignment(n_slices: int, size: int) -> list[int]:
     return [index % size for index in range(n_slices)]
 
 
-def run_slices(slices: Sequence, config, b1_maps: Sequence, *, pool, job: SliceJob) -> list:
+def run_slices(slices: Sequence, config, fixed_maps: Sequence, *, pool, job: SliceJob) -> list:
     """One result per slice, in order: workers get theirs first, then rank 0 runs its own.
 
     A failing or silent worker raises :class:`blochmap.workers.pool.WorkerFailure` (pool semantics).
     """
     ranks = assignment(len(slices), pool.size)
-    pending = {index: pool.send(rank, "run_slice", 0, (slices[index], config, b1_maps[index]))
+    pending = {index: pool.send(rank, "run_slice", 0, (slices[index], config, fixed_maps[index]))
                for index, rank in enumerate(ranks) if rank != 0}
     pool.deliver()  # every worker has its data before rank 0 starts computing
-    results = {index: job(slices[index], config, b1_maps[index])
+    results = {index: job(slices[index], config, fixed_maps[index])
                for index, rank in enumerate(ranks) if rank == 0}
     for index, sequence in pending.items():
         results[index] = pool.receive(ranks[index], sequence)
@@ -46,4 +47,5 @@ def slice_runner(pool, job: SliceJob | None) -> Callable | None:
     """The runner for :func:`blochmap.service.pipeline.reconstruct_slices`, or None without a job."""
     if job is None or pool is None or pool.size == 1:
         return None
-    return lambda slices, config, b1_maps: run_slices(slices, config, b1_maps, pool=pool, job=job)
+    return lambda slices, config, fixed_maps: run_slices(slices, config, fixed_maps, pool=pool,
+                                                         job=job)

@@ -34,7 +34,7 @@ from blochmap.service.io.native import NATIVE_FORMAT, read_native, write_native
 from blochmap.service.io.raw import (HAMMING_WINDOW, MAX_FOV_M, MAX_IMAGE_SIZE, MIN_IMAGE_SIZE, PROTOCOL_KEYS,
                             RECEIVER_PHASES, Protocol, ProtocolTable, RawData, SliceGeometry,
                             read_protocol, read_sequence_file, read_toml)
-from blochmap.service.io.reference import Truth, read_b1_map, read_numpy, read_truth
+from blochmap.service.io.reference import Truth, read_b0_map, read_b1_map, read_numpy, read_truth
 from blochmap.service.io.simulation import (SENSITIVITY_UNITS, SIGNAL_UNITS, SIMULATION_FORMAT, read_simulation, simulation_writer,
                                           write_simulation)
 
@@ -43,7 +43,7 @@ __all__ = [
     "HAMMING_WINDOW", "MAP_UNITS", "MAPS_FORMAT", "MAPS_VERSION", "MAX_FOV_M", "MAX_IMAGE_SIZE", "MIN_IMAGE_SIZE",
     "NATIVE_FORMAT", "PROTOCOL_KEYS", "RECEIVER_PHASES", "SENSITIVITY_UNITS", "SIGNAL_UNITS",
     "Protocol", "ProtocolTable", "RawData", "SliceGeometry", "Truth", "package_version",
-    "read_b1_map", "read_bart_raw", "read_cfl", "read_ismrmrd", "read_maps", "read_maps_attributes",
+    "read_b0_map", "read_b1_map", "read_bart_raw", "read_cfl", "read_ismrmrd", "read_maps", "read_maps_attributes",
     "read_native", "read_numpy", "read_protocol", "read_raw", "read_sequence_file", "read_simulation", "read_toml",
     "read_truth", "simulation_writer", "write_cfl", "write_ismrmrd", "write_maps", "write_native",
     "write_simulation",

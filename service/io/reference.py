@@ -42,6 +42,15 @@ def _what_it_is(path) -> str:
                 "its first bytes are neither .npy's nor .npz's")
 
 
+def read_b0_map(path: str | os.PathLike, image_shape: tuple[int, int], n_slices: int = 1) -> np.ndarray:
+    """Off-resonance (B0) map Δf [Hz], float64 (ny, nx) indexed [iy, ix], or (n_slices, ny, nx):
+    Δω = 2π·Δf in the Bloch equations of docs/physics.md (Δf = γ·ΔB0/2π, positive where the
+    field is higher).  From an HDF5 file with dataset ``/B0`` [Hz], a BART .cfl/.hdr image or a
+    NIfTI image, read as :func:`read_b1_map` reads B1 maps.  Raises InputError if the shape
+    differs from `image_shape` or values are not finite and real."""
+    return _map_file(path, image_shape, n_slices, "B0", "an off-resonance in Hz")
+
+
 def read_b1_map(path: str | os.PathLike, image_shape: tuple[int, int], n_slices: int = 1) -> np.ndarray:
     """Relative B1 map [1] (1 = nominal flip angle), float64 (ny, nx) indexed [iy, ix], or
     (n_slices, ny, nx) for data of `n_slices` slices (a multi-slice maps file qualifies; a 2D
@@ -52,6 +61,15 @@ def read_b1_map(path: str | os.PathLike, image_shape: tuple[int, int], n_slices:
     Raises InputError if the shape differs from `image_shape` or values are not finite, real
     and non-negative.
     """
+    values = _map_file(path, image_shape, n_slices, "B1", "a relative flip-angle scale")
+    if values.min() < 0:
+        raise InputError(f"{source}: the B1 map has negative values (min {values.min():g})")
+    return values
+
+
+def _map_file(path, image_shape: tuple[int, int], n_slices: int, name: str, meaning: str) -> np.ndarray:
+    """The real map ``name`` (dataset ``/<name>`` of HDF5, or a BART or NIfTI image) of the
+    image's shape or a stack of `n_slices` of it, float64; InputError otherwise."""
     source = str(path)
     if is_cfl(path):
         values = bart_image(read_cfl(path), source)
@@ -61,21 +79,18 @@ def read_b1_map(path: str | os.PathLike, image_shape: tuple[int, int], n_slices:
         values = read_nifti_map(path)  # NIfTI's x first, as blochmap writes and reads maps
     else:
         with files.open_hdf5(path) as file:
-            values = files.dataset(file, "B1", "fc", "float32")
+            values = files.dataset(file, name, "fc", "float32")
     expected = tuple(int(n) for n in image_shape)
     if values.shape != expected and not (n_slices > 1 and values.shape == (n_slices, *expected)):
         stack = f" (or {(n_slices, *expected)} for the {n_slices} slices)" if n_slices > 1 else ""
-        raise InputError(f"{source}: the B1 map has shape {values.shape}, but the image is "
+        raise InputError(f"{source}: the {name} map has shape {values.shape}, but the image is "
                          f"{expected}{stack}")
     if np.iscomplexobj(values):
         if np.abs(values.imag).max() > 1e-6 * max(1.0, float(np.abs(values.real).max())):
-            raise InputError(f"{source}: the B1 map must be real (a relative flip-angle scale)")
+            raise InputError(f"{source}: the {name} map must be real ({meaning})")
         values = values.real
     with naming(source):
-        values = finite_array(values, np.float64, "B1 map")
-    if values.min() < 0:
-        raise InputError(f"{source}: the B1 map has negative values (min {values.min():g})")
-    return values
+        return finite_array(values, np.float64, f"{name} map")
 
 
 @dataclass(frozen=True, kw_only=True)
