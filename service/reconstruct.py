@@ -96,15 +96,28 @@ def measured_b1(b1_map: np.ndarray, support: np.ndarray, source: str) -> tuple:
     return b1_map, ("the B1 map has " + "; ".join(notes)) if notes else None
 
 
-def measured_b0(b0_map: np.ndarray, support: np.ndarray, protocol, name: str) -> list[str]:
-    """The log lines of a measured off-resonance map Δf [Hz]: its range on the support, and a
-    warning where bSSFP voxels lie near a band (|Δf| within 10 % of 1/(2·TR) of an odd
-    multiple of it), where the signal, and with it T1 and T2, hangs on Δf to a fraction of a
-    hertz.  A map whose values on the support exceed 1/TR (many bands away: in rad/s, or in
-    ppm × 10⁶?) is an InputError."""
+def measured_b0(b0_map: np.ndarray, support: np.ndarray, protocol, name: str) -> tuple:
+    """(Δf map [Hz] to simulate with, log lines) of a measured off-resonance map: its voxels
+    without a value (NaN, a masked field map) take the nearest measured value; the lines give
+    its range on the support, and warn where bSSFP voxels lie near a band (|Δf| within 10 % of
+    1/(2·TR) of an odd multiple of it), where the signal, and with it T1 and T2, hangs on Δf to
+    a fraction of a hertz.  A map without a value in the support, or whose median |Δf| there
+    exceeds 1/TR (a map in rad/s?), is an InputError."""
+    measured = ~np.isnan(b0_map)
+    if not (support & measured).any():
+        raise InputError(f"{name}: the B0 map has no value (all NaN) inside the support "
+                         f"({int(support.sum())} voxels)")
+    lines = []
+    missing = support & ~measured
+    if missing.any():
+        lines.append(f"the B0 map has no value (NaN) in {int(missing.sum())} of the "
+                     f"{int(support.sum())} support voxels: the nearest measured Δf is used there")
+    nearest = ndimage.distance_transform_edt(~measured, return_distances=False,
+                                             return_indices=True)
+    b0_map = b0_map[tuple(nearest)]
     inside = b0_map[support]
-    lines = [f"off-resonance fixed to the measured B0 map {name} ({inside.min():+.3g} … "
-             f"{inside.max():+.3g} Hz on the support, median {np.median(inside):+.3g} Hz)"]
+    lines.insert(0, f"off-resonance fixed to the measured B0 map {name} ({inside.min():+.3g} … "
+                 f"{inside.max():+.3g} Hz on the support, median {np.median(inside):+.3g} Hz)")
     band = 1.0 / (2.0 * protocol.tr)
     if np.median(np.abs(inside)) > 2 * band:
         raise InputError(f"{name}: the B0 map's median |Δf| on the support is "
@@ -117,7 +130,7 @@ def measured_b0(b0_map: np.ndarray, support: np.ndarray, protocol, name: str) ->
             lines.append(f"warning: {near} of the {inside.size} support voxels lie within "
                          f"{0.1 * band:.3g} Hz of a bSSFP band (Δf = ±{band:.4g} Hz, odd "
                          "multiples of 1/(2·TR)): their T1 and T2 hang on the B0 map's accuracy")
-    return lines
+    return b0_map, lines
 
 
 def estimated_rates(protocol) -> tuple:
@@ -305,7 +318,8 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
         if note:
             log(f"{raw.source}: {note}")
     if b0_map is not None:
-        for line in measured_b0(b0_map, support, raw.protocol, config.b0_file or "(given)"):
+        b0_map, lines = measured_b0(b0_map, support, raw.protocol, config.b0_file or "(given)")
+        for line in lines:
             log(f"{raw.source}: {line}")
     setup = bloch_setup(raw, frames, config)
     note = fixed_parameters_note(raw.protocol, config)

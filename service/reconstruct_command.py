@@ -6,7 +6,8 @@ supplies what the file's header lacks (a scanner file has no RF pulse descriptio
 overrides what it has; receiver_phase "rf" (scanners,
 BART: data do not alternate from TR to TR), "fixed" (data alternate with the RF phase) or
 "auto" (default: detected and logged).  Noise scans prewhiten the coils; every idx.slice is its
-own 2D problem.  MAPS (HDF5): /T1, /T2 [s] (float32, map[iy, ix]; several slices
+own 2D problem.  --b1-map and --b0-map (off-resonance in Hz) fix B1 and Δf to measured maps.
+MAPS (HDF5): /T1, /T2 [s] (float32, map[iy, ix]; several slices
 (n_slices, ny, nx)), /M0 (complex), /coils, optional /B1; attributes: config and protocol
 (JSON), receiver_phase, prewhitened, converged (false: the model did not explain the data),
 residual and time per Gauss–Newton step.  Written to a temporary name and renamed when
@@ -17,6 +18,7 @@ normal are distributed over the ranks, several slices go to the ranks whole.
 Examples:
   blochmap reconstruct tubes32.ismrmrd.h5 -o maps.h5 --png maps.png
   blochmap reconstruct scan.ismrmrd.h5 --protocol scan.protocol.toml -o maps.h5 --nifti nii/
+  blochmap reconstruct scan.ismrmrd.h5 --protocol scan.protocol.toml --b0-map fieldmap_hz.nii.gz -o maps.h5
 """
 from __future__ import annotations
 

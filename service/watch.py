@@ -518,6 +518,7 @@ def layered(base: dict, top: dict, linked: tuple[str, ...] = ()) -> dict:
 
 
 FILE_OPTIONS = {"b1_file": ("a B1 map", "b1/scan_b1.h5"),
+                "b0_file": ("a B0 (off-resonance) map", "b0/scan_b0.h5"),
                 "seq_file": ("a sequence file", "sequences/scan_seq.toml")}
 """Options naming a file (what it is, an example path inside INBOX): see :func:`file_option`."""
 
@@ -553,9 +554,16 @@ def sequence_layer(base: dict, top: dict) -> dict:
     return base
 
 
-def b1_file_option(options: dict, folder: Path, what: str, inside: Path | None = None) -> dict:
-    """`options` with ``b1_file`` checked and made absolute (:func:`file_option`)."""
-    return file_option(options, "b1_file", folder, what, inside)
+MAP_FILE_KEYS = ("b1_file", "b0_file")
+"""[reconstruct] options naming a measured map."""
+
+
+def map_file_options(options: dict, folder: Path, what: str, inside: Path | None = None) -> dict:
+    """`options` with ``b1_file`` and ``b0_file`` checked and made absolute (:func:`file_option`);
+    the child reads the B0 map through its config, the B1 map through ``--b1-map``."""
+    for key in MAP_FILE_KEYS:
+        options = file_option(options, key, folder, what, inside)
+    return options
 
 
 def toml_text(table: str, values: dict) -> str:
@@ -593,8 +601,8 @@ class JobOptions:
 def job_options(base: dict, settings: WatchSettings, sidecar: Path | None,
                 protocol: dict | None = None, inbox: Path | None = None) -> JobOptions:
     """Watcher options (config file, then command line: `base`; the config's [protocol]:
-    `protocol`) under the sidecar's options, key by key.  A sidecar's ``b1_file`` is relative
-    to `inbox` and must lie inside it.
+    `protocol`) under the sidecar's options, key by key.  A sidecar's ``b1_file`` and
+    ``b0_file`` are relative to `inbox` and must lie inside it.
 
     Raises InputError (one line naming the sidecar) when the merged options are invalid.
     """
@@ -605,7 +613,7 @@ def job_options(base: dict, settings: WatchSettings, sidecar: Path | None,
         document = io.read_toml(sidecar, "sidecar")
         own = reconstruct_table(document, where, SIDECAR_TABLES)
         if inbox is not None:
-            own = b1_file_option(own, inbox, where, inside=inbox)
+            own = map_file_options(own, inbox, where, inside=inbox)
         values = layered(values, own, B1_KEYS)
         job = watch_table(document, where, JOB_SETTING_NAMES, table="job")
         own_protocol = protocol_table(document, where)

@@ -30,7 +30,7 @@ from pathlib import Path
 from blochmap.service import io
 from blochmap.service.errors import InputError
 from blochmap.service.reconstruct_command import OVERRIDES, add_model_arguments
-from blochmap.service.watch import (B1_KEYS, NIFTI_SUFFIX, Inbox, Watcher, WatchSettings, b1_file_option, file_option,
+from blochmap.service.watch import (B1_KEYS, NIFTI_SUFFIX, Inbox, Watcher, WatchSettings, file_option, map_file_options,
                            default_log, job_options, layered, locked, mpiexec_path,
                            protocol_table, reconstruct_table, watch_table)
 
@@ -58,7 +58,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def settings_and_options(args) -> tuple[WatchSettings, dict, dict]:
     """Watcher settings, base reconstruction options and the [protocol] table from --config and
     the command line, validated now so that a bad configuration stops the start, not every job.
-    A ``b1_file`` of the config is relative to the config file's folder."""
+    A ``b1_file`` or ``b0_file`` of the config is relative to the config file's folder."""
     document = io.read_toml(args.config, "watch config") if args.config else {}
     where = args.config or "options"
     given = {name: getattr(args, name) for name in ("settle", "poll", "timeout", "ranks", "nifti")}
@@ -72,7 +72,7 @@ def settings_and_options(args) -> tuple[WatchSettings, dict, dict]:
             raise InputError(f"--{field}{text[len(field):]}") from None
         raise InputError(f"{where}: [watch] {text}" if args.config else str(error)) from None
     folder = Path(args.config).absolute().parent if args.config else Path.cwd()
-    options = b1_file_option(reconstruct_table(document, where), folder, where)
+    options = map_file_options(reconstruct_table(document, where), folder, where)
     options = layered(options, {name: getattr(args, name) for name in OVERRIDES
                                 if getattr(args, name, None) is not None}, B1_KEYS)
     protocol = file_option(protocol_table(document, where), "seq_file", folder, where)

@@ -46,9 +46,14 @@ def read_b0_map(path: str | os.PathLike, image_shape: tuple[int, int], n_slices:
     """Off-resonance (B0) map Δf [Hz], float64 (ny, nx) indexed [iy, ix], or (n_slices, ny, nx):
     Δω = 2π·Δf in the Bloch equations of docs/physics.md (Δf = γ·ΔB0/2π, positive where the
     field is higher).  From an HDF5 file with dataset ``/B0`` [Hz], a BART .cfl/.hdr image or a
-    NIfTI image, read as :func:`read_b1_map` reads B1 maps.  Raises InputError if the shape
-    differs from `image_shape` or values are not finite and real."""
-    return _map_file(path, image_shape, n_slices, "B0", "an off-resonance in Hz")
+    NIfTI image, read as :func:`read_b1_map` reads B1 maps.  NaN marks a voxel without a value
+    (a field map masked outside the object) and is kept.  Raises InputError if the shape
+    differs from `image_shape` or values are infinite or not real."""
+    values = _map_file(path, image_shape, n_slices, "B0", "an off-resonance in Hz",
+                       allow_nan=True)
+    if np.isnan(values).all():
+        raise InputError(f"{path}: the B0 map has no value (NaN everywhere)")
+    return values
 
 
 def read_b1_map(path: str | os.PathLike, image_shape: tuple[int, int], n_slices: int = 1) -> np.ndarray:
@@ -67,9 +72,11 @@ def read_b1_map(path: str | os.PathLike, image_shape: tuple[int, int], n_slices:
     return values
 
 
-def _map_file(path, image_shape: tuple[int, int], n_slices: int, name: str, meaning: str) -> np.ndarray:
+def _map_file(path, image_shape: tuple[int, int], n_slices: int, name: str, meaning: str,
+              allow_nan: bool = False) -> np.ndarray:
     """The real map ``name`` (dataset ``/<name>`` of HDF5, or a BART or NIfTI image) of the
-    image's shape or a stack of `n_slices` of it, float64; InputError otherwise."""
+    image's shape or a stack of `n_slices` of it, float64, finite (NaN kept with `allow_nan`);
+    InputError otherwise."""
     source = str(path)
     if is_cfl(path):
         values = bart_image(read_cfl(path), source)
@@ -90,7 +97,16 @@ def _map_file(path, image_shape: tuple[int, int], n_slices: int, name: str, mean
             raise InputError(f"{source}: the {name} map must be real ({meaning})")
         values = values.real
     with naming(source):
-        return finite_array(values, np.float64, f"{name} map")
+        if not allow_nan:
+            return finite_array(values, np.float64, f"{name} map")
+        values = np.asarray(values)
+        unknown = np.isnan(values) if values.dtype.kind in "fc" else np.zeros(values.shape, bool)
+        if values.dtype.kind in "fc" and np.isinf(values).any():
+            first = tuple(np.argwhere(np.isinf(values))[0].tolist())
+            raise InputError(f"{name} map contains infinite values (first at index {first}); "
+                             "NaN marks a voxel without a value")
+        return np.where(unknown, np.nan, finite_array(np.where(unknown, 0, values), np.float64,
+                                                      f"{name} map"))
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -492,6 +492,41 @@ def test_b1_maps_from_hdf5_and_cfl(tmp_path):
     assert_one_line_error(excinfo, tmp_path / "b1")
 
 
+def test_b0_maps_in_hertz_from_hdf5_and_cfl_negative_values_included(tmp_path):
+    b0 = np.linspace(-80.0, 60.0, 30).reshape(6, 5)
+    with h5py.File(tmp_path / "b0.h5", "w") as file:
+        file["B0"] = b0
+    np.testing.assert_array_equal(io.read_b0_map(tmp_path / "b0.h5", (6, 5)), b0)
+    io.write_cfl(tmp_path / "b0", b0.T.astype(complex))  # BART images are (x, y)
+    np.testing.assert_allclose(io.read_b0_map(tmp_path / "b0", (6, 5)), b0, rtol=1e-6)
+    stack = np.stack([b0, -b0])
+    with h5py.File(tmp_path / "stack.h5", "w") as file:
+        file["B0"] = stack
+    np.testing.assert_array_equal(io.read_b0_map(tmp_path / "stack.h5", (6, 5), 2), stack)
+    for path, shape, words in ((tmp_path / "b0", (5, 6), "the B0 map has shape (6, 5)"),
+                               (tmp_path / "maps.h5", (6, 5), None)):
+        if words is None:  # a maps file has /B1 but no /B0
+            maps, attrs = maps_and_attrs()
+            io.write_maps(path, maps, attrs)
+        with pytest.raises(InputError) as excinfo:
+            io.read_b0_map(path, shape)
+        assert_one_line_error(excinfo, path)
+        assert words is None or words in str(excinfo.value)
+    io.write_cfl(tmp_path / "complex", (b0 + 1j).T)
+    with pytest.raises(InputError, match="the B0 map must be real"):
+        io.read_b0_map(tmp_path / "complex", (6, 5))
+    masked = np.where(b0 > 0, np.nan, b0)  # no value outside the object: kept as NaN
+    for name, values in (("nan", masked), ("inf", np.where(b0 > 0, np.inf, b0)),
+                         ("empty", np.full(b0.shape, np.nan))):
+        with h5py.File(tmp_path / f"{name}.h5", "w") as file:
+            file["B0"] = values
+    np.testing.assert_array_equal(io.read_b0_map(tmp_path / "nan.h5", (6, 5)), masked)
+    with pytest.raises(InputError, match="B0 map contains infinite values"):
+        io.read_b0_map(tmp_path / "inf.h5", (6, 5))
+    with pytest.raises(InputError, match="no value"):
+        io.read_b0_map(tmp_path / "empty.h5", (6, 5))
+
+
 
 def test_maps_attributes_without_the_datasets(tmp_path):
     maps, attrs = maps_and_attrs()

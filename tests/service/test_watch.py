@@ -669,30 +669,33 @@ def test_the_example_config_is_valid_also_with_its_protocol_table_uncommented(tm
     assert set(protocol) == set(io.PROTOCOL_KEYS) - {"flip_angles_deg", "seq_file"}
 
 
-def test_a_sidecar_b1_file_reaches_the_child_as_b1_map(inbox):
+def test_sidecar_b1_and_b0_files_reach_the_child_as_b1_map_and_in_its_config(inbox):
     (inbox.root / "b1").mkdir()
     (inbox.root / "b1" / "a_b1.h5").write_bytes(b"b1")
+    (inbox.root / "b1" / "a_b0.h5").write_bytes(b"b0")
     drop(inbox, "a.h5")
-    drop(inbox, "a.toml", b'[reconstruct]\nb1_file = "b1/a_b1.h5"\n')
+    drop(inbox, "a.toml", b'[reconstruct]\nb1_file = "b1/a_b1.h5"\nb0_file = "b1/a_b0.h5"\n')
     runner = FakeRunner()
     serve(inbox, runner, options={**FAST, "estimate_b1": True})  # the sidecar's B1 wins
     spec, config = runner.calls[0], runner.configs[0]
     assert spec.b1_map == inbox.root / "b1" / "a_b1.h5"
     assert option_value(reconstruct_command(spec), "--b1-map") == str(spec.b1_map)
     assert config["b1_file"] == str(spec.b1_map) and config["estimate_b1"] is False
+    assert config["b0_file"] == str(inbox.root / "b1" / "a_b0.h5")  # read through --config
     assert (inbox.done / "a.h5").exists() and (inbox.root / "b1" / "a_b1.h5").exists()
 
 
+@pytest.mark.parametrize("key", ["b1_file", "b0_file"])
 @pytest.mark.parametrize("b1_file, message", [
     ("../outside.h5", "outside INBOX"), ("b1/link.h5", "outside INBOX"),
     ("b1/missing.h5", "is not an existing file"), ("", "must be a file name"),
 ])
-def test_a_sidecar_b1_file_must_be_a_file_inside_the_inbox(inbox, b1_file, message):
+def test_a_sidecar_map_file_must_be_a_file_inside_the_inbox(inbox, key, b1_file, message):
     (inbox.root.parent / "outside.h5").write_bytes(b"secret")
     (inbox.root / "b1").mkdir()
     (inbox.root / "b1" / "link.h5").symlink_to(inbox.root.parent / "outside.h5")
     drop(inbox, "a.h5")
-    drop(inbox, "a.toml", f'[reconstruct]\nb1_file = "{b1_file}"\n'.encode())
+    drop(inbox, "a.toml", f'[reconstruct]\n{key} = "{b1_file}"\n'.encode())
     runner = FakeRunner()
     serve(inbox, runner)
     reason = (inbox.failed / "a.reason.txt").read_text()
@@ -1001,9 +1004,12 @@ def test_end_to_end_protocol_nifti_b1_map_and_convergence(service_factory, raw_b
                               config="[protocol]\ntr_s = 0.0045\nrf_window = 0.46\n")
     b1_file(service.inbox / "b1" / "ones.h5", (16, 16))
     b1_file(service.inbox / "b1" / "small.h5", (8, 8))
+    with h5py.File(service.inbox / "b1" / "b0.h5", "w") as file:  # on resonance: 0 Hz
+        file["B0"] = np.zeros((16, 16), np.float32)
     for name, b1 in (("good", "ones"), ("small", "small")):
         (service.inbox / f"{name}.toml").write_text(
-            f'[reconstruct]\nb1_file = "b1/{b1}.h5"\n[protocol]\nte_s = 0.00225\n')
+            f'[reconstruct]\nb1_file = "b1/{b1}.h5"\nb0_file = "b1/b0.h5"\n'
+            '[protocol]\nte_s = 0.00225\n')
         (tmp_path / f".{name}.h5").write_bytes(raw_bytes)
         os.rename(tmp_path / f".{name}.h5", service.inbox / f"{name}.h5")
     service.wait_for(lambda: (service.inbox / "done" / "good.h5").exists()
@@ -1013,6 +1019,8 @@ def test_end_to_end_protocol_nifti_b1_map_and_convergence(service_factory, raw_b
     assert (protocol["tr_s"], protocol["te_s"], protocol["rf_window"]) == (0.0045, 0.00225, 0.46)
     assert str(attributes["protocol_file"]).endswith(PROTOCOL_SUFFIX)
     assert attributes["config"]["b1_file"] == str(service.inbox / "b1" / "ones.h5")
+    assert attributes["config"]["b0_file"] == str(service.inbox / "b1" / "b0.h5")
+    assert "off-resonance fixed to the measured B0 map" in (service.outbox / "good.log").read_text()
     assert sorted(p.name for p in (service.outbox / "good.nifti").iterdir()) == [
         "M0.nii.gz", "T1.nii.gz", "T2.nii.gz"]
     command = next(line for line in (service.outbox / "good.log").read_text().splitlines()

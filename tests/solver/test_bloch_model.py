@@ -9,6 +9,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from helpers import exact
 from helpers.messages import assert_readable
 
 from blochmap.solver import protocols
@@ -169,9 +170,11 @@ def test_column_norms_formula():
     assert np.allclose(products.column_norms(4.0 * weights), 2.0 * norms, rtol=1e-14)
 
 
+@pytest.mark.parametrize("off_resonance", [None, 2 * np.pi * np.array([15.0, -40.0, 70.0])],
+                         ids=["on-resonance", "b0-map"])
 @pytest.mark.parametrize("parameters", [(Param.R1, Param.R2), (Param.R1, Param.R2, Param.B1)],
                          ids=["r1-r2", "r1-r2-b1"])
-def test_jvp_matches_finite_differences_of_simulate_frames(parameters):
+def test_jvp_matches_finite_differences_of_simulate_frames(parameters, off_resonance):
     """J·d against (s(p + h·d) − s(p − h·d))/(2h) for a random real direction.
 
     rtol 1e-10 and h = 1e-5 (relative): truncation ~h² = 1e-10, integration noise at most
@@ -181,7 +184,7 @@ def test_jvp_matches_finite_differences_of_simulate_frames(parameters):
     rng = np.random.default_rng(5)
     setup = setup_of(parameters, rtol=1e-10, atol=1e-12)
     point = {Param.R1: R1, Param.R2: R2, Param.B1: B1}
-    signal, sensitivity = simulate_frames(setup, R1, R2, B1)
+    signal, sensitivity = simulate_frames(setup, R1, R2, B1, off_resonance)
     direction = rng.standard_normal((len(parameters), R1.size))
     h = 1e-5
     shifted = []
@@ -190,12 +193,31 @@ def test_jvp_matches_finite_differences_of_simulate_frames(parameters):
         for row, param in enumerate(parameters):
             values[param] = point[param] * (1 + sign * h * direction[row])
         shifted.append(simulate_frames(setup, values[Param.R1], values[Param.R2],
-                                       values[Param.B1])[0])
+                                       values[Param.B1], off_resonance)[0])
     # the direction was relative: in absolute units d_p = p·direction_p
     absolute = direction * np.stack([point[param] for param in parameters])
     analytic = FrameSensitivities(sensitivity).jvp(absolute)
     finite = (shifted[0] - shifted[1]) / (2 * h)
     assert np.linalg.norm(finite - analytic) / np.linalg.norm(analytic) < 1e-6
+
+
+def test_off_resonant_frames_match_exact_matrix_exponentials():
+    """A measured B0 map's Δω per voxel: the frames of simulate_frames against the exact
+    propagation (tests/helpers/exact: expm of every interval, the sinc in 2000 pieces) with
+    Δf = 0, 15, −40 Hz; sensitivities by one-sided differences would be no more exact, the
+    finite-difference test above covers them with Δω."""
+    setup = setup_of(rtol=1e-9, atol=1e-11)
+    off_resonance = 2 * np.pi * np.array([0.0, 15.0, -40.0])
+    signal, _ = simulate_frames(setup, R1, R2, B1, off_resonance)
+    envelope = exact.sinc_envelope(SINC.duration, SINC.bwtp, SINC.window)
+    expected = np.stack([exact.ir_bssfp(exact.Isochromat(r1, r2, w, b1), TR, TE, FLIP, N_TR,
+                                        envelope, SINC.duration)
+                         for r1, r2, w, b1 in zip(R1, R2, off_resonance, B1)], axis=1)
+    expected = setup.binning @ expected
+    assert np.abs(signal - expected).max() < 1e-5 * np.abs(expected).max()
+    on_resonance, _ = simulate_frames(setup, R1, R2, B1)
+    assert np.array_equal(on_resonance[:, 0], simulate_frames(setup, R1, R2, B1, 0 * R1)[0][:, 0])
+    assert np.abs(on_resonance[:, 2] - signal[:, 2]).max() > 1e-3  # −40 Hz shows
 
 
 # --- BlochSignalModel -----------------------------------------------------------------------

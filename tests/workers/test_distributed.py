@@ -230,6 +230,17 @@ def test_scalar_parameters_broadcast_over_the_voxels():
     assert np.array_equal(signal, expected)
 
 
+def test_a_b0_map_reaches_every_rank_s_voxels():
+    """Each rank simulates its tiles with its voxels' off-resonance (a measured B0 map)."""
+    rng = np.random.default_rng(9)
+    r1, r2, b1 = tissue(rng)
+    off_resonance = 2 * np.pi * rng.uniform(-60.0, 60.0, r1.size)
+    spread, _ = DistributedBlochModel(SETUP, InProcessPool(3)).linearize(r1, r2, b1, off_resonance)
+    serial, _ = BlochSignalModel(SETUP).linearize(r1, r2, b1, off_resonance)
+    on_resonance, _ = BlochSignalModel(SETUP).linearize(r1, r2, b1)
+    assert relative(spread, serial) < 1e-5 < relative(on_resonance, serial)
+
+
 def test_sensitivities_of_an_earlier_linearize_raise_instead_of_answering_stale():
     rng = np.random.default_rng(8)
     first, second = tissue(rng), tissue(rng)

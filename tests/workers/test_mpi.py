@@ -15,6 +15,7 @@ import sys
 import time
 from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
 
@@ -97,6 +98,41 @@ def test_two_slices_on_two_ranks_give_the_serial_maps(two_slices, tmp_path):
     assert two["T1"].shape == (2, 16, 16) and two["coils"].shape == (2, 2, 16, 16)
     for name in ("T1", "T2", "M0", "coils"):
         np.testing.assert_array_equal(one[name], two[name])
+
+
+def write_b0(path: Path, maps: np.ndarray) -> Path:
+    with h5py.File(path, "w") as file:
+        file["B0"] = maps
+    return path
+
+
+def test_a_b0_map_reaches_every_rank_for_slices_and_for_tiles(two_slices, tiny_raw, tmp_path):
+    """A measured off-resonance map: a stack of one map per slice goes with its slice to its
+    rank (maps equal the serial ones bit for bit); one slice's map reaches every rank's voxel
+    tiles (maps agree with the serial ones as without a map, 1e-4)."""
+    ramp = np.linspace(-40.0, 40.0, 16)[None, :] * np.ones((16, 1))
+    stack = write_b0(tmp_path / "stack.h5", np.stack([ramp, -2 * ramp]))
+    outputs = {}
+    for ranks in (0, 2):
+        outputs[ranks] = tmp_path / f"slices{ranks}.h5"
+        done, _ = reconstruct(ranks, two_slices, outputs[ranks], *TINY, "--b0-map", stack)
+        assert done.returncode == 0, done.stderr
+        assert done.stderr.count("off-resonance fixed to the measured B0 map") == 2, done.stderr
+    one, two = io.read_maps(outputs[0]), io.read_maps(outputs[2])
+    for name in ("T1", "T2", "M0"):
+        np.testing.assert_array_equal(one[name], two[name])
+    flat = write_b0(tmp_path / "ramp.h5", ramp)
+    for ranks in (0, 2):
+        outputs[ranks] = tmp_path / f"tiles{ranks}.h5"
+        done, _ = reconstruct(ranks, tiny_raw, outputs[ranks], *TINY, "--b0-map", flat)
+        assert done.returncode == 0, done.stderr
+    plain = tmp_path / "plain.h5"
+    assert reconstruct(0, tiny_raw, plain, *TINY)[0].returncode == 0
+    one, two, without = (io.read_maps(path) for path in (outputs[0], outputs[2], plain))
+    for name in ("T1", "T2", "M0"):
+        a, b = np.asarray(one[name]), np.asarray(two[name])
+        assert np.max(np.abs(a - b)) <= 1e-4 * np.max(np.abs(a)), name
+    assert np.max(np.abs(one["M0"] - without["M0"])) > 1e-3 * np.max(np.abs(one["M0"]))
 
 
 def test_worker_error_in_a_slice_ends_the_job(two_slices, tmp_path):
