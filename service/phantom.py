@@ -49,9 +49,10 @@ per inversion experiment (every TR sees all lines)."""
 INTERIOR_MARGIN = 1.5
 """Pixels of `interior` lie at least this far inside their tube's edge [px]."""
 
-SignalFunction = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
-"""signal_fn(t1 [s], t2 [s], b1 [1]), each (n,) → Mx + i·My (n, n_TR), M0 = 1: one point per
-object, or several per object where B1 varies across its disc (:func:`make_phantom`)."""
+SignalFunction = Callable[..., np.ndarray]
+"""signal_fn(t1 [s], t2 [s], b1 [1][, off_resonance [rad/s]]), each (n,) → Mx + i·My
+(n, n_TR), M0 = 1: one point per object, or several per object where B1 varies across its disc
+(:func:`make_phantom`); the off-resonance is passed only when the phantom has one."""
 B1Function = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """b1(x [m], y [m]) → relative B1 [1], elementwise, positions as in docs/operators.md."""
 
@@ -252,6 +253,9 @@ class PhantomSpec:
     """N of the tiny golden angle π/(τ + N − 1) for single-shot [1]."""
     b1: B1Function | None = None
     """Relative B1 as a smooth function of position; None: 1 everywhere."""
+    off_resonance: float | tuple[float, ...] = 0.0
+    """Off-resonance Δf of each tube (or one value for all) [Hz]; the background is on
+    resonance.  The truth's ``B0`` map holds it per pixel (``reconstruct --b0-map``)."""
     seed: int = 0
     """Seed of the noise generator when make_phantom gets no generator."""
 
@@ -266,6 +270,12 @@ class PhantomSpec:
         object.__setattr__(self, "t1", t1)
         object.__setattr__(self, "t2", t2)
         object.__setattr__(self, "m0", tuple(float(value) for value in m0))
+        offsets = np.asarray(self.off_resonance, dtype=float)
+        offsets = np.broadcast_to(offsets, (len(t1),)) if offsets.ndim == 0 else offsets
+        if offsets.shape != (len(t1),) or not np.all(np.isfinite(offsets)):
+            raise InputError(f"give one finite off-resonance [Hz] per tube ({len(t1)}) or a "
+                             f"single value, got {self.off_resonance!r}")
+        object.__setattr__(self, "off_resonance", tuple(float(value) for value in offsets))
         coils = self.coils if self.coils is not None else CoilSeries.surface(self.n_coils)
         if coils.n_coils != self.n_coils:
             raise InputError(f"the coil model has {coils.n_coils} coils, but n_coils is {self.n_coils}")
@@ -311,6 +321,7 @@ class PhantomSpec:
             "spokes": self.n_spokes, "samples": self.n_samples,
             "tiny_golden_index": self.tiny_golden_index, "seed": self.seed,
             "b1": None if self.b1 is None else getattr(self.b1, "__name__", "function"),
+            "off_resonance_hz": list(self.off_resonance),
             **{f"sequence_{name}": value for name, value in vars(self.sequence).items()},
         }
 
@@ -529,8 +540,8 @@ def engine_signals(sequence: SequenceSpec) -> SignalFunction:
     """signal_fn from blochmap's own Bloch engine (solver.simulate) for `sequence`."""
     compiled = sequence.sequence()
 
-    def signals(t1, t2, b1):
-        return simulate(compiled, Tissue.from_times(t1, t2, 1.0, b1)).signal
+    def signals(t1, t2, b1, off_resonance=0.0):
+        return simulate(compiled, Tissue.from_times(t1, t2, 1.0, b1, off_resonance)).signal
 
     return signals
 
@@ -544,25 +555,28 @@ def exact_signals(sequence: SequenceSpec, steps: int = 1000) -> SignalFunction:
     sequence builder.  Cost: one distinct pulse per flip angle and phase, then 4×4 products."""
     compiled = sequence.sequence()
 
-    def signals(t1, t2, b1):
-        return np.stack([_exact_tube(compiled, 1 / a, 1 / b, c, steps)
-                         for a, b, c in zip(np.atleast_1d(t1), np.atleast_1d(t2), np.atleast_1d(b1))])
+    def signals(t1, t2, b1, off_resonance=0.0):
+        values = np.broadcast_arrays(*map(np.atleast_1d, (t1, t2, b1, off_resonance)))
+        return np.stack([_exact_tube(compiled, 1 / a, 1 / b, c, steps, w)
+                         for a, b, c, w in zip(*values)])
 
     return signals
 
 
-def _bloch_generator(r1: float, r2: float, wx=0.0, wy=0.0) -> np.ndarray:
-    """A of dx/dt = A·x on resonance, (..., 4, 4) for RF field components wx, wy [rad/s]."""
+def _bloch_generator(r1: float, r2: float, wx=0.0, wy=0.0, wz=0.0) -> np.ndarray:
+    """A of dx/dt = A·x, (..., 4, 4) for RF field components wx, wy and the off-resonance wz
+    [rad/s] (dM/dt = M × Ω, docs/physics.md)."""
     wx, wy = np.broadcast_arrays(np.atleast_1d(np.asarray(wx, float)), np.atleast_1d(np.asarray(wy, float)))
     a = np.zeros(wx.shape + (4, 4))
     a[..., 0, 0] = a[..., 1, 1] = -r2
+    a[..., 0, 1], a[..., 1, 0] = wz, -wz
     a[..., 0, 2], a[..., 2, 0] = -wy, wy
     a[..., 1, 2], a[..., 2, 1] = wx, -wx
     a[..., 2, 2], a[..., 2, 3] = -r1, r1
     return a
 
 
-def _exact_pulse(block, r1, r2, b1, steps) -> np.ndarray:
+def _exact_pulse(block, r1, r2, b1, steps, wz=0.0) -> np.ndarray:
     from scipy.integrate import quad
     from scipy.linalg import expm
 
@@ -582,13 +596,14 @@ def _exact_pulse(block, r1, r2, b1, steps) -> np.ndarray:
     dt = shape.duration / steps
     omega = b1 * block.flip_angle * envelope((np.arange(steps) + 0.5) * dt) / area
     total = np.eye(4)
-    for factor in expm(_bloch_generator(r1, r2, omega * np.cos(phase), omega * np.sin(phase)) * dt):
+    for factor in expm(_bloch_generator(r1, r2, omega * np.cos(phase), omega * np.sin(phase), wz) * dt):
         total = factor @ total
     return total
 
 
-def _exact_tube(compiled, r1: float, r2: float, b1: float, steps: int) -> np.ndarray:
-    """Mx + i·My at every readout of one tube (M0 = 1) by exact propagation (exact_signals)."""
+def _exact_tube(compiled, r1: float, r2: float, b1: float, steps: int, wz: float = 0.0) -> np.ndarray:
+    """Mx + i·My at every readout of one tube (M0 = 1, off-resonance wz [rad/s]) by exact
+    propagation (exact_signals)."""
     from scipy.linalg import expm
 
     from blochmap.solver.sequence import Inversion, Readout, RFPulse, Spoiler
@@ -603,8 +618,8 @@ def _exact_tube(compiled, r1: float, r2: float, b1: float, steps: int) -> np.nda
             state = fixed[type(block)] @ state
             continue
         if block not in cache:
-            cache[block] = (_exact_pulse(block, r1, r2, b1, steps) if isinstance(block, RFPulse)
-                            else expm(_bloch_generator(r1, r2)[0] * block.time))
+            cache[block] = (_exact_pulse(block, r1, r2, b1, steps, wz) if isinstance(block, RFPulse)
+                            else expm(_bloch_generator(r1, r2, wz=wz)[0] * block.time))
         state = cache[block] @ state
     return np.array(out)
 
@@ -627,12 +642,14 @@ def _objects(spec: PhantomSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return centres, radii, m0
 
 
-def _relaxation(spec: PhantomSpec) -> tuple[np.ndarray, np.ndarray]:
-    """T1, T2 [s] of the tubes, then the background."""
+def _relaxation(spec: PhantomSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """T1, T2 [s] and the off-resonance Δω [rad/s] of the tubes, then the background (Δω 0)."""
     t1, t2 = np.asarray(spec.t1), np.asarray(spec.t2)
+    omega = 2 * np.pi * np.asarray(spec.off_resonance)
     if spec.background is not None:
         t1, t2 = np.append(t1, spec.background.t1), np.append(t2, spec.background.t2)
-    return t1, t2
+        omega = np.append(omega, 0.0)
+    return t1, t2, omega
 
 
 def _b1_values(spec: PhantomSpec, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -661,7 +678,7 @@ def _object_signals(spec: PhantomSpec, signal_fn: SignalFunction) -> _ObjectSign
     """Simulate the objects: one signal per object when B1 is uniform across it, else the signals
     at B1_NODES² Chebyshev nodes of its bounding square (each distinct B1 once), interpolated."""
     centres, radii, _ = _objects(spec)
-    t1, t2 = _relaxation(spec)
+    t1, t2, omega = _relaxation(spec)
     pixel = spec.fov / spec.image_size
     nodes = np.cos((2 * np.arange(B1_NODES) + 1) * np.pi / (2 * B1_NODES))
     nodes[B1_NODES // 2] = 0.0  # the centre (odd B1_NODES)
@@ -669,12 +686,13 @@ def _object_signals(spec: PhantomSpec, signal_fn: SignalFunction) -> _ObjectSign
     y = (centres[:, 1, None, None] + radii[:, None, None] * nodes[None, None, :]) * pixel
     b1 = _b1_values(spec, *np.broadcast_arrays(x, y))  # (objects, node u, node v)
     if spec.b1 is None or np.all(np.ptp(b1.reshape(len(radii), -1), axis=1) == 0):
-        signals = _checked(signal_fn(t1, t2, b1[:, 0, 0]), spec, t1.size)
+        signals = _checked(_signals_of(signal_fn, t1, t2, b1[:, 0, 0], omega), spec, t1.size)
         return _ObjectSignals([(0, 0)], signals[:, None], signals)
     objects = np.broadcast_to(np.arange(len(radii))[:, None, None], b1.shape)
     pairs, inverse = np.unique(np.stack([objects.ravel(), b1.ravel()]), axis=1, return_inverse=True)
     index = pairs[0].astype(int)
-    unique = _checked(signal_fn(t1[index], t2[index], pairs[1]), spec, index.size)
+    unique = _checked(_signals_of(signal_fn, t1[index], t2[index], pairs[1], omega[index]), spec,
+                      index.size)
     at_nodes = unique[inverse.reshape(b1.shape)]  # (objects, P, P, TR)
     solve = np.linalg.inv(nodes[:, None] ** np.arange(B1_NODES)[None, :])  # monomials from values
     coefficients = np.einsum("ai,bj,oijt->oabt", solve, solve, at_nodes)
@@ -683,6 +701,12 @@ def _object_signals(spec: PhantomSpec, signal_fn: SignalFunction) -> _ObjectSign
     return _ObjectSignals([tuple(int(v) for v in pair) for pair in keep],
                           coefficients[:, keep[:, 0], keep[:, 1]],
                           at_nodes[:, B1_NODES // 2, B1_NODES // 2])
+
+
+def _signals_of(signal_fn: SignalFunction, t1, t2, b1, omega) -> np.ndarray:
+    """``signal_fn`` at these points, given the off-resonance only where there is one (a
+    signal function of (t1, t2, b1) serves every phantom on resonance)."""
+    return signal_fn(t1, t2, b1, omega) if np.any(omega) else signal_fn(t1, t2, b1)
 
 
 def _checked(signals, spec: PhantomSpec, count: int) -> np.ndarray:
@@ -794,21 +818,22 @@ def truth_maps(spec: PhantomSpec, signals: np.ndarray) -> dict:
     tubes, 1…n_tubes), interior int16 (label of pixels ≥ INTERIOR_MARGIN px inside their tube,
     else 0), coils complex64 (n_coils, N, N) at the pixel centres, signals complex128
     (n_objects, n_TR) Mx + i·My with M0 = 1 at each disc's centre (tubes, then the background),
-    B1 float32: the B1 function at the pixel centres (1 without one).
+    B1 float32: the B1 function at the pixel centres (1 without one), B0 float32: the
+    off-resonance Δf [Hz] (0 outside the tubes).
     """
     n = spec.image_size
     x, y = pixel_coordinates(n)
     centres, radii, m0 = _objects(spec)
-    t1, t2 = _relaxation(spec)
     pixel = spec.fov / n
     maps = {"T1": np.zeros((n, n)), "T2": np.zeros((n, n)), "M0": np.zeros((n, n)),
-            "B1": _b1_values(spec, x * pixel, y * pixel).copy()}
+            "B0": np.zeros((n, n)), "B1": _b1_values(spec, x * pixel, y * pixel).copy()}
+    t1, t2, omega = _relaxation(spec)
     label, interior = np.zeros((n, n), np.int16), np.zeros((n, n), np.int16)
     background_first = list(range(spec.n_tubes, len(radii))) + list(range(spec.n_tubes))
     for index in background_first:  # the tubes replace the background
         distance = np.hypot(x - centres[index, 0], y - centres[index, 1])
         inside = distance < radii[index]
-        for name, value in (("T1", t1), ("T2", t2), ("M0", m0)):
+        for name, value in (("T1", t1), ("T2", t2), ("M0", m0), ("B0", omega / (2 * np.pi))):
             maps[name][inside] = value[index]
         if index < spec.n_tubes:
             label[inside] = index + 1

@@ -47,8 +47,8 @@ SEQUENCES = {"ir-bssfp": "IR-bSSFP", "bssfp": "bSSFP", "ir-flash": "IR-FLASH", "
 """--sequence choices → the protocol's sequence_type."""
 TRUTH_DESCRIPTION = ("Truth of a blochmap phantom: T1/T2 [s], M0, tube labels, interior (>=1.5 px "
                      "from the edge) labels, coil images, per-tube signal Mx+iMy at each TR (M0=1), "
-                     "relative B1.")
-TRUTH_UNITS = {"label": "1", "interior": "1", "signals": io.SIGNAL_UNITS}
+                     "relative B1, off-resonance B0 [Hz].")
+TRUTH_UNITS = {"label": "1", "interior": "1", "signals": io.SIGNAL_UNITS, "B0": "Hz"}
 """Units of the truth datasets that a maps file does not have."""
 
 
@@ -79,6 +79,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     geometry.add_argument("--coils", type=int, default=4, help="number of receive coils (default %(default)s)")
     geometry.add_argument("--b1-gradient", type=float, default=None, metavar="G",
                           help="relative B1 = 1 + G*x (x [m], G [1/m]); default: B1 = 1")
+    geometry.add_argument("--off-resonance", metavar="HZ", default=None,
+                          help="off-resonance Δf of the tubes [Hz]: one value, one per tube "
+                               "(comma-separated) or LOW:HIGH spread over the tubes (default 0); "
+                               "the truth's /B0 map holds it, for reconstruct --b0-map")
     geometry.add_argument("--noise", type=float, default=0.01,
                           help="noise standard deviation relative to the data RMS (default %(default)s)")
     geometry.add_argument("--seed", type=int, default=0, help="seed of the noise (default %(default)s)")
@@ -154,7 +158,25 @@ def spec_from_args(args) -> PhantomSpec:
         b1 = LinearB1(args.b1_gradient)
     return PhantomSpec(image_size=args.size, fov=args.fov, t1=args.t1, t2=args.t2, n_coils=args.coils,
                        noise=args.noise, trajectory=args.trajectory, sequence=sequence,
-                       spokes=args.spokes, samples=args.samples, seed=args.seed, b1=b1)
+                       spokes=args.spokes, samples=args.samples, seed=args.seed, b1=b1,
+                       off_resonance=_off_resonance(args.off_resonance, len(args.t1)))
+
+
+def _off_resonance(text: str | None, n_tubes: int) -> float | tuple[float, ...]:
+    """``--off-resonance`` [Hz]: one value for every tube, one per tube (comma-separated;
+    PhantomSpec checks the count) or LOW:HIGH, the tubes evenly from LOW to HIGH."""
+    if text is None:
+        return 0.0
+    try:
+        if ":" in text:
+            low, high = (float(part) for part in text.split(":"))
+            step = (high - low) / max(n_tubes - 1, 1)
+            return tuple(low + step * tube for tube in range(n_tubes))
+        values = tuple(float(part) for part in text.split(","))
+    except ValueError:
+        raise InputError(f"--off-resonance {text!r}: give Hz as one number, one per tube "
+                         "(comma-separated) or LOW:HIGH") from None
+    return values[0] if len(values) == 1 else values
 
 
 #: TRs each flip angle of ``--fa-sine`` is held (few distinct pulses keep block reuse cheap).

@@ -13,6 +13,7 @@ from blochmap.service.flip_angles import sine_flip_angles
 from blochmap.service.phantom import (THESIS_T1, THESIS_T2, TRAJECTORIES, Background, CoilSeries, PhantomSpec,
                              SequenceSpec, disc_coil_kspace, disc_kspace, engine_signals, make_phantom,
                              pixel_coordinates)
+from blochmap.service.phantom import exact_signals as phantom_exact_signals
 from blochmap.solver import protocols
 from blochmap.solver.fourier import NUFFT
 from blochmap.solver.parameters import Tissue
@@ -187,6 +188,41 @@ def test_default_signals_agree_with_an_independent_exact_propagator():
     b1 = 1 + spec.tube_centres()[:, 0]
     engine = engine_signals(sequence)(np.array(spec.t1), np.array(spec.t2), b1)
     assert np.abs(truth["signals"] - engine).max() < 1e-5
+
+
+def test_off_resonant_tubes_engine_exact_path_and_helper_agree_and_the_truth_has_b0():
+    """Per-tube Δf: the engine, the phantom's exact path (its expm with Δω) and the test
+    helper's expm agree, and the truth's B0 holds each tube's Δf [Hz] (0 outside)."""
+    sequence = SequenceSpec(repetitions=40)
+    offsets = (-30.0, 0.0, 45.0)
+    spec = small_spec(sequence=sequence, t1=THESIS_T1[::4], t2=THESIS_T2[::4],
+                      off_resonance=offsets)
+    _, truth = make_phantom(spec, signal_fn=phantom_exact_signals(sequence, steps=400))
+    envelope = exact.sinc_envelope(sequence.rf_duration, sequence.bwtp, sequence.rf_window)
+    helper = np.stack([exact.ir_bssfp(exact.Isochromat.from_times(a, b, 2 * np.pi * f),
+                                      sequence.tr, sequence.te, sequence.flip_angle,
+                                      sequence.repetitions, envelope, sequence.rf_duration,
+                                      steps=400)
+                       for a, b, f in zip(spec.t1, spec.t2, offsets)])
+    engine = engine_signals(sequence)(np.array(spec.t1), np.array(spec.t2), np.ones(3),
+                                      2 * np.pi * np.array(offsets))
+    assert np.abs(truth["signals"] - helper).max() < 1e-5
+    assert np.abs(engine - helper).max() < 1e-5
+    assert np.abs(helper[2] - engine_signals(sequence)(spec.t1[2:], spec.t2[2:], [1.0])[0]).max() > 1e-2
+    for tube, offset in enumerate(offsets, start=1):
+        assert np.all(truth["B0"][truth["label"] == tube] == offset)
+    assert np.all(truth["B0"][truth["label"] == 0] == 0)
+
+
+@pytest.mark.parametrize("option, expected", [("12.5", (12.5,) * 9), ("-20:20", tuple(range(-20, 21, 5))),
+                                              ("1,2,3,4,5,6,7,8,9", tuple(range(1, 10)))])
+def test_command_off_resonance_per_tube(tmp_path, option, expected):
+    base = tmp_path / "tubes"
+    assert main(["phantom", "-o", str(base), "--size", "16", "--coils", "2", "--repetitions", "10",
+                 "--trajectory", "radial-single-shot", f"--off-resonance={option}"]) == 0
+    b0 = io.read_b0_map(f"{base}.truth.h5", (16, 16))
+    label = io.read_truth(f"{base}.truth.h5").label
+    assert [float(np.unique(b0[label == tube])[0]) for tube in range(1, 10)] == pytest.approx(expected)
 
 
 def polar_quadrature(centre, radius, rings=120, angles=240):
@@ -395,7 +431,9 @@ def test_command_fa_sine(tmp_path, capsys):
     (["--slices", "0"], "--slices must be at least 1"), (["--slices", "-1"], "--slices must be at least 1"),
     (["--seed", "-1"], "--seed must be a whole number >= 0"),
     (["--t1", "800,1200", "--t2", "0.05,0.1"], "--t1 1200 looks like milliseconds"),
-    (["--t1", "0.8,1.2", "--t2", "50,100"], "--t2 100 looks like milliseconds")])
+    (["--t1", "0.8,1.2", "--t2", "50,100"], "--t2 100 looks like milliseconds"),
+    (["--off-resonance", "1,2"], "give one finite off-resonance [Hz] per tube (9)"),
+    (["--off-resonance", "ten"], "--off-resonance 'ten': give Hz as one number")])
 def test_command_refuses_bad_counts_seeds_and_milliseconds(tmp_path, capsys, options, words):
     base = tmp_path / "tubes"
     assert main(["phantom", "-o", str(base), "--size", "16", "--repetitions", "10", *options]) == 2
