@@ -27,6 +27,7 @@ from blochmap.service.frames import (Frames, bound_warning, cartesian_binning_wa
                                      m0_checkerboard_warning, organise_frames, receiver_phases,
                                      sequence_of, support_mask)
 from blochmap.service.initial import pixelwise_initial
+from blochmap.service.io.raw import BSSFP_TYPES
 from blochmap.service.units import PLAUSIBLE_FLIP_ANGLE
 from blochmap.solver.bloch_model import BlochSetup, BlochSignalModel, binning_matrix, simulate_frames
 from blochmap.solver.coils import SobolevWeighting, root_sum_of_squares
@@ -96,41 +97,43 @@ def measured_b1(b1_map: np.ndarray, support: np.ndarray, source: str) -> tuple:
     return b1_map, ("the B1 map has " + "; ".join(notes)) if notes else None
 
 
-def measured_b0(b0_map: np.ndarray, support: np.ndarray, protocol, name: str) -> tuple:
+def measured_b0(b0_map: np.ndarray, support: np.ndarray, protocol, name: str,
+                source: str = "") -> tuple:
     """(Δf map [Hz] to simulate with, log lines) of a measured off-resonance map: its voxels
-    without a value (NaN, a masked field map) take the nearest measured value; the lines give
-    its range on the support, and warn where bSSFP voxels lie near a band (|Δf| within 10 % of
-    1/(2·TR) of an odd multiple of it), where the signal, and with it T1 and T2, hangs on Δf to
-    a fraction of a hertz.  A map without a value in the support, or whose median |Δf| there
-    exceeds 1/TR (a map in rad/s?), is an InputError."""
+    without a value (NaN, a masked field map) take the nearest measured value.  The lines give
+    its range on the (first, dilated) support and, for bSSFP, warn about voxels near a band
+    (within 5 % of the band spacing 1/TR of an odd multiple of 1/(2·TR)), where the signal,
+    and with it T1 and T2, hangs on Δf to a fraction of a hertz, and about a median |Δf| beyond
+    1/(4·TR) (a map in rad/s?).  A map without a value in the support is an InputError."""
     measured = ~np.isnan(b0_map)
     if not (support & measured).any():
-        raise InputError(f"{name}: the B0 map has no value (all NaN) inside the support "
-                         f"({int(support.sum())} voxels)")
-    lines = []
-    missing = support & ~measured
-    if missing.any():
-        lines.append(f"the B0 map has no value (NaN) in {int(missing.sum())} of the "
-                     f"{int(support.sum())} support voxels: the nearest measured Δf is used there")
+        raise InputError(f"{source or name}: the B0 map {name} has no value (all NaN) inside the "
+                         f"support ({int(support.sum())} voxels)")
     nearest = ndimage.distance_transform_edt(~measured, return_distances=False,
                                              return_indices=True)
-    b0_map = b0_map[tuple(nearest)]
-    inside = b0_map[support]
-    lines.insert(0, f"off-resonance fixed to the measured B0 map {name} ({inside.min():+.3g} … "
-                 f"{inside.max():+.3g} Hz on the support, median {np.median(inside):+.3g} Hz)")
-    band = 1.0 / (2.0 * protocol.tr)
-    if np.median(np.abs(inside)) > 2 * band:
-        raise InputError(f"{name}: the B0 map's median |Δf| on the support is "
-                         f"{np.median(np.abs(inside)):.4g} Hz, beyond 1/TR = {2 * band:.4g} Hz; "
-                         "it must be the off-resonance in Hz (is it in rad/s?)")
-    if protocol.sequence_type in ("IR-bSSFP", "bSSFP"):
-        offset = np.abs((np.abs(inside) / band - 1.0) % 2.0 - 1.0)  # 0 at a band, 1 between
-        near = int(np.count_nonzero(offset > 0.9))
+    filled = b0_map[tuple(nearest)]
+    inside = filled[support]
+    lines = [f"off-resonance fixed to the measured B0 map {name} ({inside.min():+.3g} … "
+             f"{inside.max():+.3g} Hz on the support, median {np.median(inside):+.3g} Hz)"]
+    missing = int(np.count_nonzero(support & ~measured))
+    if missing:
+        lines.append(f"the B0 map has no value (NaN) in {missing} of the first support's "
+                     f"{int(support.sum())} voxels (the dilated mask): the nearest measured Δf "
+                     "is used there")
+    if protocol.sequence_type in BSSFP_TYPES:
+        band = 1.0 / (2.0 * protocol.tr)
+        between = np.abs((np.abs(inside) / band - 1.0) % 2.0 - 1.0)  # 1 at a band, 0 centred
+        near = int(np.count_nonzero(between > 0.9))
         if near:
             lines.append(f"warning: {near} of the {inside.size} support voxels lie within "
                          f"{0.1 * band:.3g} Hz of a bSSFP band (Δf = ±{band:.4g} Hz, odd "
                          "multiples of 1/(2·TR)): their T1 and T2 hang on the B0 map's accuracy")
-    return b0_map, lines
+        median = float(np.median(np.abs(inside)))
+        if median > band / 2:
+            lines.append(f"warning: the B0 map's median |Δf| on the support is {median:.4g} Hz, "
+                         f"beyond 1/(4·TR) = {band / 2:.4g} Hz, where bSSFP's T1 and T2 hang "
+                         "on Δf; the map must be in Hz (is it in rad/s?)")
+    return filled, lines
 
 
 def estimated_rates(protocol) -> tuple:
@@ -318,7 +321,8 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
         if note:
             log(f"{raw.source}: {note}")
     if b0_map is not None:
-        b0_map, lines = measured_b0(b0_map, support, raw.protocol, config.b0_file or "(given)")
+        b0_map, lines = measured_b0(b0_map, support, raw.protocol, config.b0_file or "(given)",
+                                    raw.source)
         for line in lines:
             log(f"{raw.source}: {line}")
     setup = bloch_setup(raw, frames, config)

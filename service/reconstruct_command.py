@@ -162,10 +162,13 @@ def read_input(args):
     return io.read_raw(path, given_protocol(args))
 
 
-def input_paths(args) -> list:
-    """Every file the command reads (a BART base as its .cfl and .hdr): no output may be one."""
+def input_paths(args, config=None) -> list:
+    """Every file the command reads (a BART base as its .cfl and .hdr, the maps a `config`
+    names): no output may be one."""
     paths = [args.input, args.protocol, args.config, getattr(args, "b1_map", None),
              getattr(args, "b0_map", None), getattr(args, "seq_file", None)]
+    if config is not None:
+        paths += [config_path(args.config, config.b1_file), config_path(args.config, config.b0_file)]
     for base in (args.input, getattr(args, "traj", None)):
         if base is not None:
             paths += io.cfl_paths(base)
@@ -174,10 +177,10 @@ def input_paths(args) -> list:
     return paths
 
 
-def check_outputs(args) -> None:
+def check_outputs(args, config=None) -> None:
     """Fail early when the maps file or the PNG cannot be written where asked, or would
-    replace an input or each other."""
-    io.files.check_outputs({"-o": args.output, "--png": args.png}, input_paths(args))
+    replace an input (the maps `config` names included) or each other."""
+    io.files.check_outputs({"-o": args.output, "--png": args.png}, input_paths(args, config))
     nifti = getattr(args, "nifti", None)
     for option, path in (("-o", args.output), ("--png", args.png)):
         if nifti and path and Path(nifti).resolve() == Path(path).resolve():
@@ -204,7 +207,7 @@ def run(args) -> int:
         if world.is_worker:
             return world.serve()
         config = config_from_args(args)
-        check_outputs(args)
+        check_outputs(args, config)
         raw = read_input(args)
         if args.nifti:  # the directory and the slice geometry, before the long work
             from blochmap.service.io import nifti

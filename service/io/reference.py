@@ -51,8 +51,10 @@ def read_b0_map(path: str | os.PathLike, image_shape: tuple[int, int], n_slices:
     differs from `image_shape` or values are infinite or not real."""
     values = _map_file(path, image_shape, n_slices, "B0", "an off-resonance in Hz",
                        allow_nan=True)
-    if np.isnan(values).all():
-        raise InputError(f"{path}: the B0 map has no value (NaN everywhere)")
+    for position, plane in enumerate(values.reshape(-1, *values.shape[-2:])):
+        if np.isnan(plane).all():
+            where = f" in slice {position} of the stack" if values.ndim == 3 else ""
+            raise InputError(f"{path}: the B0 map has no value (NaN everywhere){where}")
     return values
 
 
@@ -68,7 +70,7 @@ def read_b1_map(path: str | os.PathLike, image_shape: tuple[int, int], n_slices:
     """
     values = _map_file(path, image_shape, n_slices, "B1", "a relative flip-angle scale")
     if values.min() < 0:
-        raise InputError(f"{source}: the B1 map has negative values (min {values.min():g})")
+        raise InputError(f"{path}: the B1 map has negative values (min {values.min():g})")
     return values
 
 
@@ -92,21 +94,21 @@ def _map_file(path, image_shape: tuple[int, int], n_slices: int, name: str, mean
         stack = f" (or {(n_slices, *expected)} for the {n_slices} slices)" if n_slices > 1 else ""
         raise InputError(f"{source}: the {name} map has shape {values.shape}, but the image is "
                          f"{expected}{stack}")
+    unknown = np.zeros(values.shape, bool)
+    if allow_nan and values.dtype.kind in "fc":  # no value: NaN in either part
+        unknown = np.isnan(values.real) | np.isnan(values.imag)
+        values = np.where(unknown, 0, values)
     if np.iscomplexobj(values):
         if np.abs(values.imag).max() > 1e-6 * max(1.0, float(np.abs(values.real).max())):
             raise InputError(f"{source}: the {name} map must be real ({meaning})")
         values = values.real
     with naming(source):
-        if not allow_nan:
-            return finite_array(values, np.float64, f"{name} map")
-        values = np.asarray(values)
-        unknown = np.isnan(values) if values.dtype.kind in "fc" else np.zeros(values.shape, bool)
-        if values.dtype.kind in "fc" and np.isinf(values).any():
+        if allow_nan and values.dtype.kind == "f" and np.isinf(values).any():
             first = tuple(np.argwhere(np.isinf(values))[0].tolist())
-            raise InputError(f"{name} map contains infinite values (first at index {first}); "
+            raise InputError(f"the {name} map contains infinite values (first at index {first}); "
                              "NaN marks a voxel without a value")
-        return np.where(unknown, np.nan, finite_array(np.where(unknown, 0, values), np.float64,
-                                                      f"{name} map"))
+        values = finite_array(values, np.float64, f"{name} map")
+    return np.where(unknown, np.nan, values) if unknown.any() else values
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -525,6 +525,27 @@ def test_b0_maps_in_hertz_from_hdf5_and_cfl_negative_values_included(tmp_path):
         io.read_b0_map(tmp_path / "inf.h5", (6, 5))
     with pytest.raises(InputError, match="no value"):
         io.read_b0_map(tmp_path / "empty.h5", (6, 5))
+    with h5py.File(tmp_path / "half.h5", "w") as file:  # slice 1 of the stack has no value
+        file["B0"] = np.stack([b0, np.full(b0.shape, np.nan)])
+    with pytest.raises(InputError, match=r"half.h5: the B0 map has no value \(NaN everywhere\) "
+                                         "in slice 1 of the stack"):
+        io.read_b0_map(tmp_path / "half.h5", (6, 5), 2)
+    phasor = np.exp(1j * b0 / 100).T.copy()  # complex: refused, a NaN in it no way around that
+    phasor[0, 0] = 0.2 + 1j * np.nan
+    io.write_cfl(tmp_path / "phasor", phasor)
+    with pytest.raises(InputError, match="the B0 map must be real"):
+        io.read_b0_map(tmp_path / "phasor", (6, 5))
+    io.write_cfl(tmp_path / "nanpart", np.where(b0 > 0, 0.2 + 1j * np.nan, b0).T)
+    assert np.isnan(io.read_b0_map(tmp_path / "nanpart", (6, 5))[b0 > 0]).all()
+
+
+def test_a_negative_b1_map_is_one_line(tmp_path):
+    with h5py.File(tmp_path / "b1.h5", "w") as file:
+        file["B1"] = -np.ones((6, 5))
+    with pytest.raises(InputError) as excinfo:
+        io.read_b1_map(tmp_path / "b1.h5", (6, 5))
+    assert_one_line_error(excinfo, tmp_path / "b1.h5")
+    assert "the B1 map has negative values (min -1)" in str(excinfo.value)
 
 
 

@@ -6,6 +6,8 @@ k-space from the phantom's analytic disc transforms.  Without the map the bSSFP 
 dependence on Δf biases T2 (−10.5 % at ±25 Hz on 32², docs/reconstruction.md, "Off-resonance");
 with it every tube is back within 1 % T1 and 2 % T2.
 """
+import dataclasses
+
 import h5py
 import numpy as np
 import pytest
@@ -88,14 +90,20 @@ def test_the_map_is_checked_on_the_support():
     assert filled[1, 2] in (10.0, -20.0) and not np.isnan(filled).any()
     assert lines[0].startswith("off-resonance fixed to the measured B0 map b0.h5 (-20 … +10 Hz "
                                "on the support, median ")
-    assert "no value (NaN) in 2 of the 4 support voxels" in lines[1]
+    assert "no value (NaN) in 2 of the first support's 4 voxels" in lines[1]
+    assert len(lines) == 2  # within the passband: no warning
     band = 1 / (2 * protocol.tr)  # 111 Hz: a bSSFP band
     _, lines = measured_b0(np.full((4, 4), band - 2.0), support, protocol, "b0.h5")
-    assert any("4 of the 4 support voxels lie within" in line and "band" in line for line in lines)
-    with pytest.raises(InputError, match=r"beyond 1/TR = 222.2 Hz.*rad/s"):
-        measured_b0(np.full((4, 4), 2 * np.pi * 60.0 * 2), support, protocol, "b0.h5")
-    with pytest.raises(InputError, match="no value .* inside the support"):
-        measured_b0(np.where(support, np.nan, 5.0), support, protocol, "b0.h5")
+    assert any("4 of the 4 support voxels lie within 11.1 Hz of a bSSFP band" in line
+               for line in lines)
+    in_rad_per_s = np.full((4, 4), 2 * np.pi * 15.0)  # a shimmed slice's 15 Hz, in rad/s
+    _, lines = measured_b0(in_rad_per_s, support, protocol, "b0.h5")
+    assert any("beyond 1/(4·TR) = 55.56 Hz" in line and "rad/s" in line for line in lines)
+    spoiled = dataclasses.replace(protocol, sequence_type="FLASH", tr=0.02)
+    assert len(measured_b0(np.full((4, 4), 60.0), support, spoiled, "b0.h5")[1]) == 1
+    with pytest.raises(InputError, match="scan.h5: the B0 map b0.h5 has no value .* inside the "
+                                         "support"):
+        measured_b0(np.where(support, np.nan, 5.0), support, protocol, "b0.h5", "scan.h5")
 
 
 def test_a_b0_map_of_the_wrong_size_is_refused_before_the_work(scan, tmp_path, capsys):
@@ -108,3 +116,17 @@ def test_a_b0_map_of_the_wrong_size_is_refused_before_the_work(scan, tmp_path, c
     assert error.count("\n") == 1 and "the B0 map has shape (8, 8), but the image is (32, 32)" \
         in error
     assert not (tmp_path / "maps.h5").exists()
+
+
+def test_the_maps_file_may_not_replace_the_b0_map_a_config_names(scan, tmp_path, capsys):
+    folder, _ = scan
+    (tmp_path / "maps").mkdir()
+    with h5py.File(tmp_path / "maps" / "b0.h5", "w") as file:
+        file["B0"] = np.zeros((32, 32))
+    before = (tmp_path / "maps" / "b0.h5").read_bytes()
+    (tmp_path / "run.toml").write_text('[reconstruct]\nb0_file = "maps/b0.h5"\n')
+    assert main(["reconstruct", str(folder / "scan.h5"), "--config", str(tmp_path / "run.toml"),
+                 "-o", str(tmp_path / "maps" / "b0.h5")]) == 2
+    error = capsys.readouterr().err
+    assert error.count("\n") == 1 and "b0.h5" in error
+    assert (tmp_path / "maps" / "b0.h5").read_bytes() == before
