@@ -209,6 +209,74 @@ def read_nifti_map(path: str | os.PathLike, with_affine: bool = False):
     order is taken as stored; with ``with_affine`` also the image's affine (voxel → scanner
     [mm], nibabel's choice of sform or qform) as ``(map, affine)``, so that callers can check
     that maps share one grid. Voxels must be numbers (not RGB or other records)."""
+    volume, affine = _volume(path)
+    stack = np.transpose(volume, (2, 1, 0))
+    stack = stack[0] if stack.shape[0] == 1 else stack
+    return (stack, affine) if with_affine else stack
+
+
+GRID_TOLERANCE = 1e-3
+"""A map lies on the data's grid when the affines agree to this fraction of the smallest voxel
+edge (as analyze's companions, service/io/foreign_maps.py)."""
+COVERED = 0.5
+"""A data voxel takes a resampled value when at least this share of its interpolation weight
+falls on the map's voxels with a value (else it has none)."""
+
+
+def map_on_grid(path: str | os.PathLike, raw: RawData, known) -> tuple[np.ndarray, str | None]:
+    """A NIfTI map placed on the voxel grid of `raw` by the two affines: (map (n_slices, ny,
+    nx) or (ny, nx), note or None).  On the same grid the voxels are taken as stored (note
+    None); otherwise every data voxel centre is looked up in the map's voxels by its scanner
+    position (trilinear, over the voxels where ``known(values)`` holds, weights renormalised:
+    a flipped or swapped axis is moved exactly, a finer or coarser map interpolated, a single
+    slice covers ±half a voxel along its normal) and voxels without a covered value are NaN.
+    Without a slice geometry in `raw` the stored order is used."""
+    volume, affine = _volume(path)
+    n_slices = len(raw.slice_indices)
+    if np.iscomplexobj(volume) and not np.any(volume.imag[np.isfinite(volume.imag)]):
+        volume = volume.real
+    if raw.geometry is None or np.iscomplexobj(volume):  # complex: refused by the caller
+        stack = np.transpose(volume, (2, 1, 0))
+        return (stack[0] if stack.shape[0] == 1 else stack), None
+    target = nifti_affine(raw.geometry, raw.image_shape, raw.fov, n_slices, raw.source or "raw data")
+    edge = float(np.min(np.linalg.norm(target[:3, :3], axis=0)))
+    ny, nx = raw.image_shape
+    if volume.shape == (nx, ny, n_slices) and \
+            float(np.abs(affine - target).max()) <= GRID_TOLERANCE * edge:
+        stack = np.transpose(volume, (2, 1, 0))
+        return (stack[0] if stack.shape[0] == 1 else stack), None
+    from scipy import ndimage
+
+    try:
+        to_map = np.linalg.inv(affine) @ target
+    except np.linalg.LinAlgError:
+        raise InputError(f"{path}: its affine is singular; the map cannot be placed") from None
+    grid = np.stack(np.meshgrid(np.arange(nx), np.arange(ny), np.arange(n_slices),
+                                indexing="ij"), axis=0).reshape(3, -1)
+    where = to_map[:3, :3] @ grid + to_map[:3, 3:]
+    nearest = np.round(where)
+    where = np.where(np.abs(where - nearest) < 1e-6, nearest, where)  # a moved grid: exact
+    valid = known(volume)
+    values = np.where(valid, volume, 0.0)
+    # grid-constant: beyond the edge count as no value, with partial weight up to half a voxel
+    weight = ndimage.map_coordinates(valid.astype(float), where, order=1, mode="grid-constant")
+    total = ndimage.map_coordinates(values, where, order=1, mode="grid-constant")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        placed = np.where(weight >= COVERED, total / weight, np.nan)
+    if np.isnan(placed).all():
+        raise InputError(f"{path}: the map does not cover the data's slices (placed by its "
+                         "NIfTI affine and the data's slice geometry)")
+    stack = placed.reshape(nx, ny, n_slices).transpose(2, 1, 0)
+    sizes = np.linalg.norm(affine[:3, :3], axis=0)
+    note = (f"{path}: placed on the data's {nx}×{ny} grid by its NIfTI affine (stored "
+            f"{'×'.join(str(n) for n in volume.shape)} voxels of "
+            f"{' × '.join(f'{size:.3g}' for size in sizes)} mm; "
+            f"{int(np.isnan(placed).sum())} of {placed.size} data voxels outside it)")
+    return (stack[0] if n_slices == 1 else stack), note
+
+
+def _volume(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """The stored volume (x, y, slice), float64 or complex, and its affine."""
     path = files.existing_file(path)
     try:
         image = nibabel.load(path)
@@ -232,9 +300,7 @@ def read_nifti_map(path: str | os.PathLike, with_affine: bool = False):
     if volume.ndim != 3:
         raise InputError(f"{path}: a NIfTI map must be a 2D or 3D volume (x, y, slice), "
                          f"got shape {volume.shape}")
-    stack = np.transpose(volume, (2, 1, 0))
-    stack = stack[0] if stack.shape[0] == 1 else stack
-    return (stack, affine) if with_affine else stack
+    return volume, affine
 
 
 def read_nifti_labels(path: str | os.PathLike) -> np.ndarray:

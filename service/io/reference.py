@@ -42,7 +42,8 @@ def _what_it_is(path) -> str:
                 "its first bytes are neither .npy's nor .npz's")
 
 
-def read_b0_map(path: str | os.PathLike, image_shape: tuple[int, int], n_slices: int = 1) -> np.ndarray:
+def read_b0_map(path: str | os.PathLike, image_shape: tuple[int, int], n_slices: int = 1,
+                raw=None, notes: list | None = None) -> np.ndarray:
     """Off-resonance (B0) map Δf [Hz], float64 (ny, nx) indexed [iy, ix], or (n_slices, ny, nx):
     Δω = 2π·Δf in the Bloch equations of docs/physics.md (Δf = γ·ΔB0/2π, positive where the
     field is higher).  From an HDF5 file with dataset ``/B0`` [Hz], a BART .cfl/.hdr image or a
@@ -50,7 +51,7 @@ def read_b0_map(path: str | os.PathLike, image_shape: tuple[int, int], n_slices:
     (a field map masked outside the object) and is kept.  Raises InputError if the shape
     differs from `image_shape` or values are infinite or not real."""
     values = _map_file(path, image_shape, n_slices, "B0", "an off-resonance in Hz",
-                       allow_nan=True)
+                       allow_nan=True, raw=raw, notes=notes)
     for position, plane in enumerate(values.reshape(-1, *values.shape[-2:])):
         if np.isnan(plane).all():
             where = f" in slice {position} of the stack" if values.ndim == 3 else ""
@@ -58,7 +59,8 @@ def read_b0_map(path: str | os.PathLike, image_shape: tuple[int, int], n_slices:
     return values
 
 
-def read_b1_map(path: str | os.PathLike, image_shape: tuple[int, int], n_slices: int = 1) -> np.ndarray:
+def read_b1_map(path: str | os.PathLike, image_shape: tuple[int, int], n_slices: int = 1,
+                raw=None, notes: list | None = None) -> np.ndarray:
     """Relative B1 map [1] (1 = nominal flip angle), float64 (ny, nx) indexed [iy, ix], or
     (n_slices, ny, nx) for data of `n_slices` slices (a multi-slice maps file qualifies; a 2D
     map serves every slice).
@@ -68,24 +70,35 @@ def read_b1_map(path: str | os.PathLike, image_shape: tuple[int, int], n_slices:
     Raises InputError if the shape differs from `image_shape` or values are not finite, real
     and non-negative.
     """
-    values = _map_file(path, image_shape, n_slices, "B1", "a relative flip-angle scale")
+    values = _map_file(path, image_shape, n_slices, "B1", "a relative flip-angle scale",
+                       raw=raw, notes=notes)
     if values.min() < 0:
         raise InputError(f"{path}: the B1 map has negative values (min {values.min():g})")
     return values
 
 
 def _map_file(path, image_shape: tuple[int, int], n_slices: int, name: str, meaning: str,
-              allow_nan: bool = False) -> np.ndarray:
+              allow_nan: bool = False, raw=None, notes: list | None = None) -> np.ndarray:
     """The real map ``name`` (dataset ``/<name>`` of HDF5, or a BART or NIfTI image) of the
     image's shape or a stack of `n_slices` of it, float64, finite (NaN kept with `allow_nan`);
-    InputError otherwise."""
+    InputError otherwise.  A NIfTI map is placed on the grid of `raw` by its affine when `raw`
+    has a slice geometry (``nifti.map_on_grid``; its voxels without a value: NaN with
+    `allow_nan`, else 0), and a note saying so is appended to `notes`."""
     source = str(path)
     if is_cfl(path):
         values = bart_image(read_cfl(path), source)
     elif files.suffix_of(Path(path), files.NIFTI_SUFFIXES):
-        from blochmap.service.io.nifti import read_nifti_map  # nibabel only when asked for
+        from blochmap.service.io import nifti  # nibabel only when asked for
 
-        values = read_nifti_map(path)  # NIfTI's x first, as blochmap writes and reads maps
+        if raw is None:
+            values = nifti.read_nifti_map(path)  # NIfTI's x first, as blochmap writes maps
+        else:
+            known = (lambda v: ~np.isnan(v)) if allow_nan else (lambda v: np.isfinite(v) & (v > 0))
+            values, note = nifti.map_on_grid(path, raw, known)
+            if note is not None:
+                values = values if allow_nan else np.nan_to_num(values, nan=0.0)
+                if notes is not None:
+                    notes.append(note)
     else:
         with files.open_hdf5(path) as file:
             values = files.dataset(file, name, "fc", "float32")

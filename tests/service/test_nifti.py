@@ -244,3 +244,49 @@ def test_a_b1_map_written_by_nibabel_is_read_on_map_iy_ix(tmp_path):
     np.testing.assert_allclose(io.read_b1_map(tmp_path / "b1.nii.gz", (6, 5)), b1, rtol=1e-6)
     with pytest.raises(InputError, match="the B1 map has shape"):
         io.read_b1_map(tmp_path / "b1.nii.gz", (5, 6))
+
+
+def test_maps_stored_in_another_orientation_or_resolution_are_placed_by_their_affine(tmp_path):
+    """A field or B1 map from another tool (dcm2niix flips rows, some swap axes, a field-map
+    scan has its own resolution) is placed on the data's grid by the two affines: moved axes
+    exactly, a 2× finer map by interpolation (exact for this linear ramp), voxels with no
+    value left out of the interpolation; a map elsewhere is refused; on the data's own grid,
+    or without a slice geometry, the stored voxels are taken as they are."""
+    raw = _raw(2, _oblique_geometry([(10.0, -5.0, 0.0), (10.0, -5.0, 6.0)]))
+    target = nifti.nifti_affine(raw.geometry, raw.image_shape, raw.fov, 2)
+    k, iy, ix = np.mgrid[0:2, 0:NY, 0:NX]
+    ramp = 2.0 * ix - 3.0 * iy + 7.0 * k + 0.5  # map[k, iy, ix] [Hz]
+    volume = ramp.transpose(2, 1, 0)  # (x, y, slice)
+    flip = np.eye(4)
+    flip[1, 1], flip[1, 3] = -1.0, NY - 1
+    swap = np.eye(4)[[1, 0, 2, 3]]
+    finer = np.diag([0.5, 0.5, 1.0, 1.0])
+    finer[:2, 3] = -0.25
+    u, v = np.meshgrid(np.arange(2 * NX), np.arange(2 * NY), indexing="ij")
+    fine = np.stack([2.0 * (u - 0.5) / 2 - 3.0 * (v - 0.5) / 2 + 7.0 * s + 0.5 for s in (0, 1)], -1)
+    masked = volume[:, ::-1].copy()
+    masked[0, 0, 0] = np.nan  # no value at data voxel (k 0, iy NY − 1, ix 0), none elsewhere
+    cases = {"same": (volume, target), "flipped": (volume[:, ::-1], target @ flip),
+             "swapped": (volume.transpose(1, 0, 2), target @ swap),
+             "finer": (fine, target @ finer), "masked": (masked, target @ flip)}
+    for name, (stored, affine) in cases.items():
+        nibabel.save(nibabel.Nifti1Image(stored.astype(np.float32), affine), tmp_path / f"{name}.nii")
+        notes = []
+        placed = io.read_b0_map(tmp_path / f"{name}.nii", raw.image_shape, 2, raw, notes)
+        expected = ramp.copy()
+        if name == "masked":
+            expected[0, NY - 1, 0] = np.nan
+        np.testing.assert_allclose(placed, expected, atol=1e-5, err_msg=name)
+        assert (notes == []) == (name == "same"), (name, notes)
+        assert all("placed on the data's 8×6 grid by its NIfTI affine" in n for n in notes)
+    far = target.copy()
+    far[:3, 3] += 500.0
+    nibabel.save(nibabel.Nifti1Image(volume.astype(np.float32), far), tmp_path / "far.nii")
+    with pytest.raises(InputError, match="far.nii: the map does not cover the data's slices"):
+        io.read_b0_map(tmp_path / "far.nii", raw.image_shape, 2, raw)
+    b1 = nibabel.Nifti1Image((0.9 + 0.01 * volume[:, ::-1]).astype(np.float32), target @ flip)
+    nibabel.save(b1, tmp_path / "b1.nii")
+    np.testing.assert_allclose(io.read_b1_map(tmp_path / "b1.nii", raw.image_shape, 2, raw),
+                               0.9 + 0.01 * ramp, rtol=1e-6)
+    stored = io.read_b0_map(tmp_path / "flipped.nii", raw.image_shape, 2, _raw(2))  # no geometry
+    np.testing.assert_allclose(stored, ramp[:, ::-1], atol=1e-5)
