@@ -227,7 +227,12 @@ def fit_raw(args) -> tuple[dict, dict]:
     images, frame_of_tr = frame_images(raw, args.spokes_per_frame)
     signal, coils, rms = fitting.combine_coils(images)
     mask = signal_mask(rms[None], args.mask_fraction)
-    b1 = io.read_b1_map(args.b1_map, raw.image_shape)[mask] if args.b1_map else 1.0
+    b1 = 1.0
+    if args.b1_map:  # a NIfTI map placed on the data's grid as reconstruct places it
+        notes = []
+        b1 = io.read_b1_map(args.b1_map, raw.image_shape, 1, raw, notes)[mask]
+        for note in notes:
+            print(f"blochmap: note: {note}", file=sys.stderr)
     average = fitting.frame_average(frame_of_tr)
     times = sequence_of(raw).readout_times()
     if args.model == "look-locker":

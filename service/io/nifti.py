@@ -209,42 +209,60 @@ def read_nifti_map(path: str | os.PathLike, with_affine: bool = False):
     order is taken as stored; with ``with_affine`` also the image's affine (voxel → scanner
     [mm], nibabel's choice of sform or qform) as ``(map, affine)``, so that callers can check
     that maps share one grid. Voxels must be numbers (not RGB or other records)."""
-    volume, affine = _volume(path)
-    stack = np.transpose(volume, (2, 1, 0))
-    stack = stack[0] if stack.shape[0] == 1 else stack
+    volume, affine, _ = _volume(path)
+    stack = _stack(volume)
     return (stack, affine) if with_affine else stack
+
+
+def read_nifti_scanner_map(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]:
+    """(map as :func:`read_nifti_map`, its voxel → scanner [mm, RAS] affine, or None when
+    neither the sform nor the qform is coded 1, scanner-based: :func:`map_on_grid` places only
+    maps that say where they are)."""
+    volume, _, scanner = _volume(path)
+    return _stack(volume), scanner
+
+
+def _stack(volume: np.ndarray) -> np.ndarray:
+    """(x, y, slice) → (n_slices, ny, nx), or (ny, nx) for one slice."""
+    stack = np.transpose(volume, (2, 1, 0))
+    return stack[0] if stack.shape[0] == 1 else stack
 
 
 GRID_TOLERANCE = 1e-3
 """A map lies on the data's grid when the affines agree to this fraction of the smallest voxel
 edge (as analyze's companions, service/io/foreign_maps.py)."""
 COVERED = 0.5
-"""A data voxel takes a resampled value when at least this share of its interpolation weight
-falls on the map's voxels with a value (else it has none)."""
+"""A data voxel takes a placed value when at least this share of its interpolation weight falls
+on the map's voxels with a value; a data slice must lie this much inside the map's extent."""
 
 
-def map_on_grid(path: str | os.PathLike, raw: RawData, known) -> tuple[np.ndarray, str | None]:
-    """A NIfTI map placed on the voxel grid of `raw` by the two affines: (map (n_slices, ny,
-    nx) or (ny, nx), note or None).  On the same grid the voxels are taken as stored (note
-    None); otherwise every data voxel centre is looked up in the map's voxels by its scanner
-    position (trilinear, over the voxels where ``known(values)`` holds, weights renormalised:
-    a flipped or swapped axis is moved exactly, a finer or coarser map interpolated, a single
-    slice covers ±half a voxel along its normal) and voxels without a covered value are NaN.
-    Without a slice geometry in `raw` the stored order is used."""
-    volume, affine = _volume(path)
+def map_on_grid(stack: np.ndarray, affine: np.ndarray | None, raw: RawData, known,
+                path) -> tuple[np.ndarray, str | None]:
+    """A validated real NIfTI map `stack` (our layout, as stored) with its scanner `affine`,
+    placed on the voxel grid of `raw`: (map (n_slices, ny, nx) or (ny, nx), note or None).
+
+    Taken as stored (note None) on the data's own grid, or when `raw` has no slice geometry; in
+    stored order with a note when the map has no scanner affine.  Otherwise every data voxel
+    centre is looked up in the map by its scanner position: trilinear over the map voxels where
+    ``known(values)`` holds, weights renormalised (a flipped or swapped axis moves exactly, a
+    finer or coarser map is interpolated, a single slice covers half its slice step on either
+    side); data voxels with less than :data:`COVERED` of their weight on known voxels are NaN.
+    A data slice less than half inside the map's extent is an InputError naming the slice and
+    both centres."""
     n_slices = len(raw.slice_indices)
-    if np.iscomplexobj(volume) and not np.any(volume.imag[np.isfinite(volume.imag)]):
-        volume = volume.real
-    if raw.geometry is None or np.iscomplexobj(volume):  # complex: refused by the caller
-        stack = np.transpose(volume, (2, 1, 0))
-        return (stack[0] if stack.shape[0] == 1 else stack), None
+    if raw.geometry is None:
+        return stack, None
+    volume = np.atleast_3d(stack.T) if stack.ndim == 2 else stack.transpose(2, 1, 0)
+    if affine is None:
+        return stack, (f"{path}: taken in stored voxel order (x first), as the data's grid: its "
+                       "sform and qform are not coded as scanner coordinates (code 1), so it "
+                       "cannot be placed by position")
     target = nifti_affine(raw.geometry, raw.image_shape, raw.fov, n_slices, raw.source or "raw data")
     edge = float(np.min(np.linalg.norm(target[:3, :3], axis=0)))
     ny, nx = raw.image_shape
     if volume.shape == (nx, ny, n_slices) and \
             float(np.abs(affine - target).max()) <= GRID_TOLERANCE * edge:
-        stack = np.transpose(volume, (2, 1, 0))
-        return (stack[0] if stack.shape[0] == 1 else stack), None
+        return stack, None
     from scipy import ndimage
 
     try:
@@ -256,27 +274,39 @@ def map_on_grid(path: str | os.PathLike, raw: RawData, known) -> tuple[np.ndarra
     where = to_map[:3, :3] @ grid + to_map[:3, 3:]
     nearest = np.round(where)
     where = np.where(np.abs(where - nearest) < 1e-6, nearest, where)  # a moved grid: exact
+
+    def interpolate(values):  # grid-constant: partial weight up to half a voxel beyond the edge
+        return ndimage.map_coordinates(values, where, order=1, mode="grid-constant")
+    inside = interpolate(np.ones(volume.shape)).reshape(nx, ny, n_slices)
+    for k in range(n_slices):
+        share = float(np.mean(inside[:, :, k] >= COVERED))
+        if share < COVERED:
+            centre = (target @ [(nx - 1) / 2, (ny - 1) / 2, k, 1])[:3]
+            middle = (affine @ [*((np.array(volume.shape) - 1) / 2), 1])[:3]
+            raise InputError(
+                f"{path}: placed by its NIfTI affine, the map covers {100 * share:.0f} % of data "
+                f"slice {k} (centre {_mm(centre)} mm RAS; the map's centre {_mm(middle)} mm RAS): "
+                "is it a map of this scan, in scanner RAS coordinates?")
     valid = known(volume)
-    values = np.where(valid, volume, 0.0)
-    # grid-constant: beyond the edge count as no value, with partial weight up to half a voxel
-    weight = ndimage.map_coordinates(valid.astype(float), where, order=1, mode="grid-constant")
-    total = ndimage.map_coordinates(values, where, order=1, mode="grid-constant")
+    weight = interpolate(valid.astype(float))
+    total = interpolate(np.where(valid, volume, 0.0))
     with np.errstate(invalid="ignore", divide="ignore"):
         placed = np.where(weight >= COVERED, total / weight, np.nan)
-    if np.isnan(placed).all():
-        raise InputError(f"{path}: the map does not cover the data's slices (placed by its "
-                         "NIfTI affine and the data's slice geometry)")
-    stack = placed.reshape(nx, ny, n_slices).transpose(2, 1, 0)
     sizes = np.linalg.norm(affine[:3, :3], axis=0)
     note = (f"{path}: placed on the data's {nx}×{ny} grid by its NIfTI affine (stored "
             f"{'×'.join(str(n) for n in volume.shape)} voxels of "
-            f"{' × '.join(f'{size:.3g}' for size in sizes)} mm; "
-            f"{int(np.isnan(placed).sum())} of {placed.size} data voxels outside it)")
-    return (stack[0] if n_slices == 1 else stack), note
+            f"{' × '.join(f'{size:.3g}' for size in sizes)} mm); {int(np.isnan(placed).sum())} "
+            f"of {placed.size} data voxels have no value from it")
+    return _stack(placed.reshape(nx, ny, n_slices)), note
 
 
-def _volume(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
-    """The stored volume (x, y, slice), float64 or complex, and its affine."""
+def _mm(point) -> str:
+    return "(" + ", ".join(f"{value:.1f}" for value in point) + ")"
+
+
+def _volume(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """The stored volume (x, y, slice), float64 or complex, its affine (nibabel's choice) and
+    its scanner affine (the sform, else the qform, coded 1; None without one)."""
     path = files.existing_file(path)
     try:
         image = nibabel.load(path)
@@ -290,6 +320,10 @@ def _volume(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
         complex_data = dtype.kind == "c"
         volume = np.asarray(image.dataobj) if complex_data else image.get_fdata(dtype=np.float64)
         affine = np.array(image.affine, dtype=float)
+        scanner = None
+        for form, code in (image.header.get_sform(coded=True), image.header.get_qform(coded=True)):
+            if scanner is None and form is not None and int(code) == SCANNER_CODE:
+                scanner = np.array(form, dtype=float)
     except (nibabel.filebasedimages.ImageFileError, OSError, EOFError, ValueError, TypeError,
             zlib.error) as error:
         raise InputError(f"{path}: is not a readable NIfTI image ({files.first_line(error)})") from None
@@ -300,7 +334,7 @@ def _volume(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     if volume.ndim != 3:
         raise InputError(f"{path}: a NIfTI map must be a 2D or 3D volume (x, y, slice), "
                          f"got shape {volume.shape}")
-    return volume, affine
+    return volume, affine, scanner
 
 
 def read_nifti_labels(path: str | os.PathLike) -> np.ndarray:

@@ -47,9 +47,10 @@ def read_b0_map(path: str | os.PathLike, image_shape: tuple[int, int], n_slices:
     """Off-resonance (B0) map Δf [Hz], float64 (ny, nx) indexed [iy, ix], or (n_slices, ny, nx):
     Δω = 2π·Δf in the Bloch equations of docs/physics.md (Δf = γ·ΔB0/2π, positive where the
     field is higher).  From an HDF5 file with dataset ``/B0`` [Hz], a BART .cfl/.hdr image or a
-    NIfTI image, read as :func:`read_b1_map` reads B1 maps.  NaN marks a voxel without a value
-    (a field map masked outside the object) and is kept.  Raises InputError if the shape
-    differs from `image_shape` or values are infinite or not real."""
+    NIfTI image, read as :func:`read_b1_map` reads B1 maps (a NIfTI map placed on the grid of
+    `raw`).  NaN marks a voxel without a value (a field map masked outside the object) and is
+    kept.  Raises InputError if the shape differs from `image_shape`, values are infinite or
+    not real, or a slice has no value at all."""
     values = _map_file(path, image_shape, n_slices, "B0", "an off-resonance in Hz",
                        allow_nan=True, raw=raw, notes=notes)
     for position, plane in enumerate(values.reshape(-1, *values.shape[-2:])):
@@ -66,53 +67,65 @@ def read_b1_map(path: str | os.PathLike, image_shape: tuple[int, int], n_slices:
     map serves every slice).
 
     From an HDF5 file with dataset ``/B1`` (a maps file qualifies), a BART .cfl/.hdr image
-    (dims x, y) or a NIfTI image (.nii/.nii.gz, x the first axis, as ``--nifti`` writes it).
-    Raises InputError if the shape differs from `image_shape` or values are not finite, real
-    and non-negative.
+    (dims x, y) or a NIfTI image (.nii/.nii.gz, x the first axis, as ``--nifti`` writes it;
+    with `raw` placed on its grid by the affine, ``nifti.map_on_grid``, voxels without a value
+    then 0).  Raises InputError if the shape differs from `image_shape` or values are not
+    finite, real and non-negative (checked on the stored voxels).
     """
-    values = _map_file(path, image_shape, n_slices, "B1", "a relative flip-angle scale",
-                       raw=raw, notes=notes)
-    if values.min() < 0:
-        raise InputError(f"{path}: the B1 map has negative values (min {values.min():g})")
-    return values
+    def non_negative(values):
+        if values.min() < 0:
+            raise InputError(f"{path}: the B1 map has negative values (min {values.min():g})")
+    return _map_file(path, image_shape, n_slices, "B1", "a relative flip-angle scale",
+                     raw=raw, notes=notes, check=non_negative)
 
 
 def _map_file(path, image_shape: tuple[int, int], n_slices: int, name: str, meaning: str,
-              allow_nan: bool = False, raw=None, notes: list | None = None) -> np.ndarray:
+              allow_nan: bool = False, raw=None, notes: list | None = None,
+              check=None) -> np.ndarray:
     """The real map ``name`` (dataset ``/<name>`` of HDF5, or a BART or NIfTI image) of the
-    image's shape or a stack of `n_slices` of it, float64, finite (NaN kept with `allow_nan`);
-    InputError otherwise.  A NIfTI map is placed on the grid of `raw` by its affine when `raw`
-    has a slice geometry (``nifti.map_on_grid``; its voxels without a value: NaN with
-    `allow_nan`, else 0), and a note saying so is appended to `notes`."""
+    image's shape or a stack of `n_slices` of it, float64, finite (NaN kept with `allow_nan`),
+    passing ``check(values)``; InputError otherwise.  The stored voxels are checked; then a
+    NIfTI map is placed on the grid of `raw` by its affine (``nifti.map_on_grid``; voxels
+    without a value: NaN with `allow_nan`, else 0), and its note appended to `notes`."""
     source = str(path)
+    scanner_affine = None
     if is_cfl(path):
         values = bart_image(read_cfl(path), source)
     elif files.suffix_of(Path(path), files.NIFTI_SUFFIXES):
         from blochmap.service.io import nifti  # nibabel only when asked for
 
-        if raw is None:
-            values = nifti.read_nifti_map(path)  # NIfTI's x first, as blochmap writes maps
-        else:
-            known = (lambda v: ~np.isnan(v)) if allow_nan else (lambda v: np.isfinite(v) & (v > 0))
-            values, note = nifti.map_on_grid(path, raw, known)
-            if note is not None:
-                values = values if allow_nan else np.nan_to_num(values, nan=0.0)
-                if notes is not None:
-                    notes.append(note)
+        values, scanner_affine = nifti.read_nifti_scanner_map(path)  # stored order, x first
     else:
         with files.open_hdf5(path) as file:
             values = files.dataset(file, name, "fc", "float32")
+    values = _real_values(values, source, name, meaning, allow_nan)
+    if check is not None:
+        check(values[~np.isnan(values)] if allow_nan else values)
+    if raw is not None and files.suffix_of(Path(path), files.NIFTI_SUFFIXES):
+        known = (lambda v: ~np.isnan(v)) if allow_nan else (lambda v: v > 0)
+        values, note = nifti.map_on_grid(values, scanner_affine, raw, known, source)
+        if note is not None:
+            values = values if allow_nan else np.nan_to_num(values, nan=0.0)
+            if notes is not None:
+                notes.append(note)
     expected = tuple(int(n) for n in image_shape)
     if values.shape != expected and not (n_slices > 1 and values.shape == (n_slices, *expected)):
         stack = f" (or {(n_slices, *expected)} for the {n_slices} slices)" if n_slices > 1 else ""
         raise InputError(f"{source}: the {name} map has shape {values.shape}, but the image is "
                          f"{expected}{stack}")
+    return values
+
+
+def _real_values(values, source: str, name: str, meaning: str, allow_nan: bool) -> np.ndarray:
+    """`values` as real float64: complex ones only with a negligible imaginary part, finite
+    (with `allow_nan` NaN in either part kept as NaN, "no value")."""
+    values = np.asarray(values)
     unknown = np.zeros(values.shape, bool)
     if allow_nan and values.dtype.kind in "fc":  # no value: NaN in either part
         unknown = np.isnan(values.real) | np.isnan(values.imag)
         values = np.where(unknown, 0, values)
     if np.iscomplexobj(values):
-        if np.abs(values.imag).max() > 1e-6 * max(1.0, float(np.abs(values.real).max())):
+        if values.size and np.abs(values.imag).max() > 1e-6 * max(1.0, float(np.abs(values.real).max())):
             raise InputError(f"{source}: the {name} map must be real ({meaning})")
         values = values.real
     with naming(source):

@@ -3,6 +3,7 @@ at its scanner position (metres LPS → millimetres RAS), checked by hand on an 
 import math
 from pathlib import Path
 
+import h5py
 import nibabel
 import numpy as np
 import pytest
@@ -270,7 +271,7 @@ def test_maps_stored_in_another_orientation_or_resolution_are_placed_by_their_af
              "swapped": (volume.transpose(1, 0, 2), target @ swap),
              "finer": (fine, target @ finer), "masked": (masked, target @ flip)}
     for name, (stored, affine) in cases.items():
-        nibabel.save(nibabel.Nifti1Image(stored.astype(np.float32), affine), tmp_path / f"{name}.nii")
+        nibabel.save(scanner_image(stored, affine), tmp_path / f"{name}.nii")
         notes = []
         placed = io.read_b0_map(tmp_path / f"{name}.nii", raw.image_shape, 2, raw, notes)
         expected = ramp.copy()
@@ -281,12 +282,67 @@ def test_maps_stored_in_another_orientation_or_resolution_are_placed_by_their_af
         assert all("placed on the data's 8×6 grid by its NIfTI affine" in n for n in notes)
     far = target.copy()
     far[:3, 3] += 500.0
-    nibabel.save(nibabel.Nifti1Image(volume.astype(np.float32), far), tmp_path / "far.nii")
-    with pytest.raises(InputError, match="far.nii: the map does not cover the data's slices"):
+    nibabel.save(scanner_image(volume, far), tmp_path / "far.nii")
+    with pytest.raises(InputError, match=r"far.nii: placed by its NIfTI affine, the map covers 0 % "
+                                         r"of data slice 0 \(centre .* mm RAS; the map's centre"):
         io.read_b0_map(tmp_path / "far.nii", raw.image_shape, 2, raw)
-    b1 = nibabel.Nifti1Image((0.9 + 0.01 * volume[:, ::-1]).astype(np.float32), target @ flip)
-    nibabel.save(b1, tmp_path / "b1.nii")
+    one_slice = scanner_image(0.9 + 0.01 * volume[:, :, :1], target)  # covers slice 0 only
+    nibabel.save(one_slice, tmp_path / "one.nii")
+    with pytest.raises(InputError, match="covers 0 % of data slice 1"):
+        io.read_b1_map(tmp_path / "one.nii", raw.image_shape, 2, raw)
+    nibabel.save(scanner_image(0.9 + 0.01 * volume[:, ::-1], target @ flip), tmp_path / "b1.nii")
     np.testing.assert_allclose(io.read_b1_map(tmp_path / "b1.nii", raw.image_shape, 2, raw),
                                0.9 + 0.01 * ramp, rtol=1e-6)
+    nibabel.save(scanner_image(-volume[:, ::-1], target @ flip), tmp_path / "negative.nii")
+    with pytest.raises(InputError, match="the B1 map has negative values"):  # as stored: refused
+        io.read_b1_map(tmp_path / "negative.nii", raw.image_shape, 2, raw)
     stored = io.read_b0_map(tmp_path / "flipped.nii", raw.image_shape, 2, _raw(2))  # no geometry
     np.testing.assert_allclose(stored, ramp[:, ::-1], atol=1e-5)
+    aligned = nibabel.Nifti1Image(volume[:, ::-1].astype(np.float32), target @ flip)  # code 2
+    nibabel.save(aligned, tmp_path / "aligned.nii")
+    notes = []
+    stored = io.read_b0_map(tmp_path / "aligned.nii", raw.image_shape, 2, raw, notes)
+    np.testing.assert_allclose(stored, ramp[:, ::-1], atol=1e-5)
+    assert len(notes) == 1 and "taken in stored voxel order" in notes[0]
+
+
+def scanner_image(volume: np.ndarray, affine: np.ndarray) -> nibabel.Nifti1Image:
+    """A NIfTI image in scanner coordinates (sform and qform code 1, as blochmap's --nifti
+    writer and dcm2niix store them)."""
+    image = nibabel.Nifti1Image(volume.astype(np.float32), affine)
+    image.set_sform(affine, code=1)
+    image.set_qform(affine, code=1)
+    return image
+
+
+SCANNER24 = Path(__file__).resolve().parents[3] / "shared" / "data" / "scanner24-singleslice.ismrmrd.h5"
+
+
+@pytest.mark.skipif(not SCANNER24.exists(), reason="shared data absent")
+def test_fit_places_a_nifti_b1_map_as_reconstruct_does(tmp_path, capsys):
+    """`blochmap fit --b1-map`: a B1 ramp stored with flipped rows in scanner coordinates gives
+    the maps of the same ramp as HDF5 on the data's grid."""
+    from blochmap.service.cli import main
+    protocol = SCANNER24.with_name("scanner24-singleslice.protocol.toml")
+    raw = io.read_raw(SCANNER24, io.read_protocol(protocol))
+    target = nifti.nifti_affine(raw.geometry, raw.image_shape, raw.fov, 1)
+    ny, nx = raw.image_shape
+    ramp = 0.9 + 0.01 * np.arange(ny)[:, None] * np.ones((1, nx))  # map[iy, ix]
+    with h5py.File(tmp_path / "b1.h5", "w") as file:
+        file["B1"] = ramp
+    flip = np.eye(4)
+    flip[1, 1], flip[1, 3] = -1.0, ny - 1
+    nibabel.save(scanner_image(ramp.T[:, ::-1, None], target @ flip), tmp_path / "b1.nii.gz")
+    outputs = {}
+    for name in ("b1.h5", "b1.nii.gz"):
+        outputs[name] = tmp_path / f"fit-{name}.h5"
+        assert main(["fit", "--model", "ir-bssfp-analytic", str(SCANNER24), "--protocol",
+                     str(protocol), "--b1-map", str(tmp_path / name), "-o",
+                     str(outputs[name])]) == 0
+    assert "placed on the data's 24×24 grid" in capsys.readouterr().err
+    with h5py.File(outputs["b1.h5"]) as one, h5py.File(outputs["b1.nii.gz"]) as two:
+        a, b = one["T1"][...], two["T1"][...]
+    # the pixel fit's edge pixels move with finufft's thread order from run to run (a run
+    # without any B1 map twice: 74 / 73 failed pixels); the fitted ones agree
+    both = np.isfinite(a) & np.isfinite(b) & (a > 0)
+    assert both.sum() > 200 and np.median(np.abs(b[both] / a[both] - 1)) < 1e-4
