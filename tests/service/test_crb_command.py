@@ -231,3 +231,21 @@ def test_a_spoiled_sequence_holds_t2_fixed_as_reconstruct_does(tmp_path, capsys)
     assert main(["crb", "--seq", "flash", "--tr", "0.003", "--te", "0.0015", "--fa", "8",
                  "--repetitions", "50", "--t1", "0.2", "--t2", "2.0"]) == 0
     assert "T2 > T1" not in capsys.readouterr().err  # T2 held fixed: no study of it to check
+
+
+def test_a_known_off_resonance_changes_the_bounds_near_a_band(tmp_path, capsys):
+    """--off-resonance [Hz] simulates the voxels at Δω = 2π·Δf (known, as reconstruct
+    --b0-map): IR-bSSFP's T1 bound grows near the band at 1/(2·TR) = 111 Hz (3× at 100 Hz)."""
+    sinc = ["--seq", "ir-bssfp", "--tr", "0.0045", "--te", "0.00225", "--fa", "45",
+            "--rf-duration", "0.0009", "--bwtp", "3.5", "--repetitions", "400", "--frame", "20",
+            "--t1", "1.0", "--t2", "0.1", "--noise", "0.01"]
+    rows = {}
+    for hz in ("0", "100"):
+        out = tmp_path / f"crb{hz}.csv"
+        assert main(["crb", *sinc, "--off-resonance", hz, "--csv", str(out)]) == 0
+        rows[hz] = _rows(out)[0]
+    assert float(rows["100"]["off_resonance_hz"]) == 100.0
+    assert float(rows["100"]["relative_crb_t1"]) > 2 * float(rows["0"]["relative_crb_t1"])
+    assert "Δf = 100 Hz known" in capsys.readouterr().out
+    assert main(["crb", *sinc, "--off-resonance", "nan"]) == 2
+    assert "--off-resonance must be a finite frequency in Hz" in capsys.readouterr().err
