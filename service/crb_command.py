@@ -73,7 +73,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="M0 [a.u., the unit of --noise] (default 1)")
     tissue.add_argument("--b1-value", type=float, default=1.0, metavar="B1",
                         help="relative B1 of the voxels (flip-angle scale; default 1)")
-    tissue.add_argument("--off-resonance", type=float, default=0.0, metavar="HZ",
+    tissue.add_argument("--off-resonance-hz", type=float, default=0.0, metavar="HZ",
                         help="off-resonance Δf of the voxels [Hz], known as with reconstruct "
                              "--b0-map (default 0)")
     tissue.add_argument("--b1", "--estimate-b1", dest="b1", action="store_true",
@@ -133,9 +133,9 @@ def _check(args) -> None:
                           ("--b1-value", args.b1_value)):
         if not (math.isfinite(value) and value > 0):
             raise InputError(f"{option} must be a positive number, got {value:g}")
-    if not math.isfinite(args.off_resonance):
-        raise InputError(f"--off-resonance must be a finite frequency in Hz, got "
-                         f"{args.off_resonance:g}")
+    if not math.isfinite(args.off_resonance_hz):
+        raise InputError(f"--off-resonance-hz must be a finite frequency in Hz, got "
+                         f"{args.off_resonance_hz:g}")
     if args.frame < 1:
         raise InputError(f"--frame must be a whole number of readouts >= 1, got {args.frame}")
     if args.seq_file is None:
@@ -210,7 +210,7 @@ def _compute(args, t1, t2, parameters, what):
     check_memory(memory(Workload.of(sequence, t1.size, profile), len(parameters), args.frame),
                  f"{what} × {sequence.n_readouts} readouts", ADVICE)
     binning = _binning(sequence, args.frame)
-    tissue = Tissue.from_times(t1, t2, args.m0, args.b1_value, 2 * math.pi * args.off_resonance)
+    tissue = Tissue.from_times(t1, t2, args.m0, args.b1_value, 2 * math.pi * args.off_resonance_hz)
     result = simulate(sequence, tissue, profile=profile)
     jacobian = crb.time_jacobian(result.sensitivity, tissue, parameters)
     if binning is not None:
@@ -247,7 +247,7 @@ def table(sequence, bounds: crb.CramerRao, args) -> str:
              f"{args.noise:g} per real/imaginary part of each readout; M0 = {args.m0:g}; "
              + (f"B1 = {args.b1_value:g} estimated" if args.b1 else
                 f"B1 = {args.b1_value:g} known")
-             + (f"; Δf = {args.off_resonance:g} Hz known" if args.off_resonance else "")
+             + (f"; Δf = {args.off_resonance_hz:g} Hz known" if args.off_resonance_hz else "")
              + ("" if crb.Estimated.T2 in bounds.parameters else "; T2 known (not encoded)"),
              "CRB = Cramér–Rao bound (std of an unbiased estimate), absolute and relative; "
              "s_min = smallest singular value of the normalised Jacobian"]
@@ -277,7 +277,7 @@ def csv_text(sequence, bounds: crb.CramerRao, args) -> str:
     columns = {"t1_s": t1, "t2_s": t2,
                "m0": np.full(len(bounds.values), args.m0),
                "b1": np.full(len(bounds.values), args.b1_value),
-               "off_resonance_hz": np.full(len(bounds.values), args.off_resonance)}
+               "off_resonance_hz": np.full(len(bounds.values), args.off_resonance_hz)}
     for k, (p, name) in enumerate(zip(bounds.parameters, names)):
         columns[f"crb_{name}"] = bounds.bounds[:, k]
         columns[f"relative_crb_{p.name.lower()}"] = bounds.relative[:, k]

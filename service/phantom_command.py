@@ -79,7 +79,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     geometry.add_argument("--coils", type=int, default=4, help="number of receive coils (default %(default)s)")
     geometry.add_argument("--b1-gradient", type=float, default=None, metavar="G",
                           help="relative B1 = 1 + G*x (x [m], G [1/m]); default: B1 = 1")
-    geometry.add_argument("--off-resonance", metavar="HZ", default=None,
+    geometry.add_argument("--off-resonance-hz", metavar="HZ", default=None,
                           help="off-resonance Δf of the tubes [Hz]: one value, one per tube "
                                "(comma-separated) or LOW:HIGH spread over the tubes (default 0); "
                                "the truth's /B0 map holds it, for reconstruct --b0-map")
@@ -159,11 +159,11 @@ def spec_from_args(args) -> PhantomSpec:
     return PhantomSpec(image_size=args.size, fov=args.fov, t1=args.t1, t2=args.t2, n_coils=args.coils,
                        noise=args.noise, trajectory=args.trajectory, sequence=sequence,
                        spokes=args.spokes, samples=args.samples, seed=args.seed, b1=b1,
-                       off_resonance=_off_resonance(args.off_resonance, len(args.t1)))
+                       off_resonance=_off_resonance(args.off_resonance_hz, len(args.t1)))
 
 
 def _off_resonance(text: str | None, n_tubes: int) -> float | tuple[float, ...]:
-    """``--off-resonance`` [Hz]: one value for every tube, one per tube (comma-separated;
+    """``--off-resonance-hz`` [Hz]: one value for every tube, one per tube (comma-separated;
     PhantomSpec checks the count) or LOW:HIGH, the tubes evenly from LOW to HIGH."""
     if text is None:
         return 0.0
@@ -174,7 +174,7 @@ def _off_resonance(text: str | None, n_tubes: int) -> float | tuple[float, ...]:
             return tuple(low + step * tube for tube in range(n_tubes))
         values = tuple(float(part) for part in text.split(","))
     except ValueError:
-        raise InputError(f"--off-resonance {text!r}: give Hz as one number, one per tube "
+        raise InputError(f"--off-resonance-hz {text!r}: give Hz as one number, one per tube "
                          "(comma-separated) or LOW:HIGH") from None
     return values[0] if len(values) == 1 else values
 

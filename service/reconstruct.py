@@ -348,6 +348,8 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
         progress.flush()
     support = problem.support
     maps = _output_maps(problem, x, support, data_scale)
+    if b0_map is not None:  # the Δf [Hz] the model used (its no-value voxels filled)
+        maps["B0"] = b0_map
     warnings = (frame_length_warning(maps, support, raw, frames), bound_warning(maps, support),
                 m0_checkerboard_warning(maps["M0"], frames, config))
     for warning in filter(None, warnings):  # '' when there is nothing to say

@@ -93,7 +93,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     tissue.add_argument("--b1", type=float, default=1.0,
                         help="relative B1 (flip-angle scale) (default %(default)s)")
     tissue.add_argument("--off-resonance", type=float, default=0.0, metavar="RAD_PER_S",
-                        help="off-resonance Δω [rad/s] (default %(default)s)")
+                        help="off-resonance Δω [rad/s] (default %(default)s); Δω = 2π·Δf, "
+                             "where phantom, crb (--off-resonance-hz) and B0 maps take Δf in Hz")
     add_profile_arguments(parser)
     parser.add_argument("--path", choices=PATHS, default="reuse",
                         help="reuse: block propagators (fast); direct: integrate every block "

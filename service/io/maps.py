@@ -1,4 +1,4 @@
-"""The maps file: /T1, /T2 [s], /M0, /coils (and /B1), one 2D map or a stack of slices.
+"""The maps file: /T1, /T2 [s], /M0, /coils (and /B1, /B0), one 2D map or a stack of slices.
 
 /T2 is absent when the sequence does not encode T2 (IR-FLASH, FLASH: T2 was held fixed, and a
 fixed value is not written as if it were measured); readers that show T2 treat it as NaN.
@@ -20,7 +20,7 @@ from blochmap.service.errors import InputError
 from blochmap.service.io import files
 
 MAPS_FORMAT, MAPS_VERSION = "blochmap-maps", 1
-MAP_UNITS = {"T1": "s", "T2": "s", "M0": "a.u.", "coils": "a.u.", "B1": "1"}
+MAP_UNITS = {"T1": "s", "T2": "s", "M0": "a.u.", "coils": "a.u.", "B1": "1", "B0": "Hz"}
 """Units attribute of each standard dataset of a maps file."""
 REQUIRED_MAPS = ("T1", "M0", "coils")
 """Datasets every maps file has (/T2 only when T2 was estimated)."""
@@ -34,7 +34,8 @@ def _map_arrays(maps: Mapping[str, Any]) -> dict[str, np.ndarray]:
     shape = np.shape(maps["T1"])
     if len(shape) not in (2, 3):
         raise ValueError(f"T1 must be an (ny, nx) image or (n_slices, ny, nx) images, got shape {shape}")
-    dtypes = {"T1": np.float32, "T2": np.float32, "M0": np.complex64, "coils": np.complex64, "B1": np.float32}
+    dtypes = {"T1": np.float32, "T2": np.float32, "M0": np.complex64, "coils": np.complex64,
+              "B1": np.float32, "B0": np.float32}
     arrays = {}
     for name, values in maps.items():
         if not name or "/" in name or name == "attrs":
@@ -60,7 +61,7 @@ def write_maps(path: str | os.PathLike, maps: Mapping[str, Any], attrs: Mapping[
     """Write a maps file (layout: docs/formats.md, "Maps"), atomically.
 
     maps: ``T1``, ``T2`` [s] (ny, nx; T2 may be absent: not estimated), ``M0`` (ny, nx) complex, ``coils`` (n_coils, ny, nx)
-    complex, optionally ``B1`` [1] (ny, nx) and further datasets, whose units come from
+    complex, optionally ``B1`` [1] and ``B0`` [Hz] (ny, nx) and further datasets, whose units come from
     ``attrs["units"]``. attrs: ``config`` (dict, dataclass or JSON string), ``residual`` [1] and
     ``time_per_step`` [s] (one per Gauss-Newton step), ``units`` (dict, for extra datasets) and
     any other scalar, string or array attribute (None values are omitted).

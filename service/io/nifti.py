@@ -29,7 +29,8 @@ from blochmap.service.errors import InputError
 from blochmap.service.io import files
 from blochmap.service.io.raw import RawData, SliceGeometry
 
-NIFTI_MAPS = {"T1": "T1 [s]", "T2": "T2 [s]", "M0": "|M0| [a.u.]", "B1": "B1 [1]"}
+NIFTI_MAPS = {"T1": "T1 [s]", "T2": "T2 [s]", "M0": "|M0| [a.u.]", "B1": "B1 [1]",
+              "B0": "off-resonance [Hz]"}
 """Maps written as NIfTI (file ``<name>.nii.gz``) and their description (header ``descrip``)."""
 DEFAULT_THICKNESS = 5e-3
 """Slice thickness and spacing [m] assumed when the raw data say nothing about the geometry."""
@@ -141,7 +142,7 @@ def nifti_image(volume: np.ndarray, affine: np.ndarray, description: str) -> nib
 def write_maps_nifti(directory: str | os.PathLike, maps: Mapping[str, np.ndarray],
                      raw: RawData, log=None) -> list[Path]:
     """Write ``T1.nii.gz``, ``T2.nii.gz`` [s], ``M0.nii.gz`` (|M0|) and, if present,
-    ``B1.nii.gz`` [1] into `directory` (created; its parent must exist), each atomically;
+    ``B1.nii.gz`` [1] and ``B0.nii.gz`` [Hz] into `directory` (created; its parent must exist), each atomically;
     placed with the geometry of `raw` (default axial geometry without one). A map of
     :data:`NIFTI_MAPS` left in the directory by an earlier run that this one does not write
     (a T2 beside an IR-FLASH T1) is removed, and ``log`` told. Returns the paths written."""

@@ -234,7 +234,7 @@ def test_a_spoiled_sequence_holds_t2_fixed_as_reconstruct_does(tmp_path, capsys)
 
 
 def test_a_known_off_resonance_changes_the_bounds_near_a_band(tmp_path, capsys):
-    """--off-resonance [Hz] simulates the voxels at Δω = 2π·Δf (known, as reconstruct
+    """--off-resonance-hz [Hz] simulates the voxels at Δω = 2π·Δf (known, as reconstruct
     --b0-map): IR-bSSFP's T1 bound grows near the band at 1/(2·TR) = 111 Hz (3× at 100 Hz)."""
     sinc = ["--seq", "ir-bssfp", "--tr", "0.0045", "--te", "0.00225", "--fa", "45",
             "--rf-duration", "0.0009", "--bwtp", "3.5", "--repetitions", "400", "--frame", "20",
@@ -242,10 +242,10 @@ def test_a_known_off_resonance_changes_the_bounds_near_a_band(tmp_path, capsys):
     rows = {}
     for hz in ("0", "100"):
         out = tmp_path / f"crb{hz}.csv"
-        assert main(["crb", *sinc, "--off-resonance", hz, "--csv", str(out)]) == 0
+        assert main(["crb", *sinc, "--off-resonance-hz", hz, "--csv", str(out)]) == 0
         rows[hz] = _rows(out)[0]
     assert float(rows["100"]["off_resonance_hz"]) == 100.0
     assert float(rows["100"]["relative_crb_t1"]) > 2 * float(rows["0"]["relative_crb_t1"])
     assert "Δf = 100 Hz known" in capsys.readouterr().out
-    assert main(["crb", *sinc, "--off-resonance", "nan"]) == 2
-    assert "--off-resonance must be a finite frequency in Hz" in capsys.readouterr().err
+    assert main(["crb", *sinc, "--off-resonance-hz", "nan"]) == 2
+    assert "--off-resonance-hz must be a finite frequency in Hz" in capsys.readouterr().err

@@ -67,7 +67,7 @@ def test_a_measured_b0_map_removes_the_off_resonance_bias(scan, capsys):
     folder, truth = scan
     assert main(["reconstruct", str(folder / "scan.h5"), "-o", str(folder / "plain.h5")]) == 0
     assert main(["reconstruct", str(folder / "scan.h5"), "--b0-map", str(folder / "b0.h5"),
-                 "-o", str(folder / "b0maps.h5")]) == 0
+                 "-o", str(folder / "b0maps.h5"), "--nifti", str(folder / "nii")]) == 0
     log = capsys.readouterr().err
     assert "off-resonance fixed to the measured B0 map" in log and "-25 … +25 Hz" in log
     assert "no value (NaN) in" in log  # the support reaches beyond the tubes' masked map
@@ -77,6 +77,12 @@ def test_a_measured_b0_map_removes_the_off_resonance_bias(scan, capsys):
     assert np.abs(fixed[:, 0]).max() < 0.01 and np.abs(fixed[:, 1]).max() < 0.02
     config = io.read_maps_attributes(folder / "b0maps.h5")["config"]
     assert config["b0_file"] == str((folder / "b0.h5").resolve())
+    used = io.read_maps(folder / "b0maps.h5")  # the Δf the model used, stored beside the maps
+    assert used["attrs"]["units"]["B0"] == "Hz" and "B0" not in io.read_maps(folder / "plain.h5")
+    tubes = truth["label"] > 0
+    np.testing.assert_allclose(used["B0"][tubes], io.read_b0_map(folder / "b0.h5", (32, 32))[tubes],
+                               rtol=1e-6)
+    assert (folder / "nii" / "B0.nii.gz").is_file()
 
 
 def test_the_map_is_checked_on_the_support():

@@ -219,7 +219,7 @@ def test_off_resonant_tubes_engine_exact_path_and_helper_agree_and_the_truth_has
 def test_command_off_resonance_per_tube(tmp_path, option, expected):
     base = tmp_path / "tubes"
     assert main(["phantom", "-o", str(base), "--size", "16", "--coils", "2", "--repetitions", "10",
-                 "--trajectory", "radial-single-shot", f"--off-resonance={option}"]) == 0
+                 "--trajectory", "radial-single-shot", f"--off-resonance-hz={option}"]) == 0
     b0 = io.read_b0_map(f"{base}.truth.h5", (16, 16))
     label = io.read_truth(f"{base}.truth.h5").label
     assert [float(np.unique(b0[label == tube])[0]) for tube in range(1, 10)] == pytest.approx(expected)
@@ -432,8 +432,8 @@ def test_command_fa_sine(tmp_path, capsys):
     (["--seed", "-1"], "--seed must be a whole number >= 0"),
     (["--t1", "800,1200", "--t2", "0.05,0.1"], "--t1 1200 looks like milliseconds"),
     (["--t1", "0.8,1.2", "--t2", "50,100"], "--t2 100 looks like milliseconds"),
-    (["--off-resonance", "1,2"], "give one finite off-resonance [Hz] per tube (9)"),
-    (["--off-resonance", "ten"], "--off-resonance 'ten': give Hz as one number")])
+    (["--off-resonance-hz", "1,2"], "give one finite off-resonance [Hz] per tube (9)"),
+    (["--off-resonance-hz", "ten"], "--off-resonance-hz 'ten': give Hz as one number")])
 def test_command_refuses_bad_counts_seeds_and_milliseconds(tmp_path, capsys, options, words):
     base = tmp_path / "tubes"
     assert main(["phantom", "-o", str(base), "--size", "16", "--repetitions", "10", *options]) == 2
