@@ -141,7 +141,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         prog="blochmap",
         description="Quantitative MRI maps (T1, T2, M0, B1, coils) from raw multi-coil k-space "
                     "with the full Bloch equations as signal model. Units: seconds, rad/s, "
-                    "metres; flip angles in degrees.")
+                    "metres; flip angles in degrees; off-resonance in Hz (B0 maps, phantom and "
+                    "crb --off-resonance-hz) except simulate --off-resonance [rad/s].")
     parser.add_argument("--version", action=_Version)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, (_, help_line) in COMMANDS.items():

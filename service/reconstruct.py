@@ -97,14 +97,20 @@ def measured_b1(b1_map: np.ndarray, support: np.ndarray, source: str) -> tuple:
     return b1_map, ("the B1 map has " + "; ".join(notes)) if notes else None
 
 
+B0_MISSING = 0.4
+"""Share of the first support without a B0 value above which that line is a warning (a map
+of another position, or masked far inside the object)."""
+
+
 def measured_b0(b0_map: np.ndarray, support: np.ndarray, protocol, name: str,
                 source: str = "") -> tuple:
     """(Δf map [Hz] to simulate with, log lines) of a measured off-resonance map: its voxels
     without a value (NaN, a masked field map) take the nearest measured value.  The lines give
-    its range on the (first, dilated) support and, for bSSFP, warn about voxels near a band
-    (within 5 % of the band spacing 1/TR of an odd multiple of 1/(2·TR)), where the signal,
-    and with it T1 and T2, hangs on Δf to a fraction of a hertz, and about a median |Δf| beyond
-    1/(4·TR) (a map in rad/s?).  A map without a value in the support is an InputError."""
+    its range on the (first, dilated) support and the voxels without a value (a warning beyond
+    :data:`B0_MISSING` of it), and, for bSSFP, warn about voxels near a band (within 5 % of the
+    band spacing 1/TR of an odd multiple of 1/(2·TR)), where the signal, and with it T1 and T2,
+    hangs on Δf to a fraction of a hertz, and about a tenth of the support beyond 1/(4·TR)
+    (a map in rad/s?).  A map without a value in the support is an InputError."""
     measured = ~np.isnan(b0_map)
     if not (support & measured).any():
         raise InputError(f"{source or name}: the B0 map {name} has no value (all NaN) inside the "
@@ -117,7 +123,8 @@ def measured_b0(b0_map: np.ndarray, support: np.ndarray, protocol, name: str,
              f"{inside.max():+.3g} Hz on the support, median {np.median(inside):+.3g} Hz)"]
     missing = int(np.count_nonzero(support & ~measured))
     if missing:
-        lines.append(f"the B0 map has no value (NaN) in {missing} of the first support's "
+        lines.append(f"{'warning: ' if missing > B0_MISSING * support.sum() else ''}the B0 map "
+                     f"has no value (NaN) in {missing} of the first support's "
                      f"{int(support.sum())} voxels (the dilated mask): the nearest measured Δf "
                      "is used there")
     if protocol.sequence_type in BSSFP_TYPES:
@@ -128,11 +135,11 @@ def measured_b0(b0_map: np.ndarray, support: np.ndarray, protocol, name: str,
             lines.append(f"warning: {near} of the {inside.size} support voxels lie within "
                          f"{0.1 * band:.3g} Hz of a bSSFP band (Δf = ±{band:.4g} Hz, odd "
                          "multiples of 1/(2·TR)): their T1 and T2 hang on the B0 map's accuracy")
-        median = float(np.median(np.abs(inside)))
-        if median > band / 2:
-            lines.append(f"warning: the B0 map's median |Δf| on the support is {median:.4g} Hz, "
-                         f"beyond 1/(4·TR) = {band / 2:.4g} Hz, where bSSFP's T1 and T2 hang "
-                         "on Δf; the map must be in Hz (is it in rad/s?)")
+        high = float(np.percentile(np.abs(inside), 90))
+        if high > band / 2:
+            lines.append(f"warning: a tenth of the support has |Δf| ≥ {high:.4g} Hz, beyond "
+                         f"1/(4·TR) = {band / 2:.4g} Hz, where bSSFP's T1 and T2 hang on Δf; "
+                         "the map must be in Hz (is it in rad/s?)")
     return filled, lines
 
 

@@ -892,6 +892,7 @@ class Watcher:
         self.records = Records(inbox.jobs)
         self.tracker = SettleTracker(settings.settle)
         self.noted: set[str] = set()
+        self.hinted: set[str] = set()  #: sidecars logged as belonging to no input
 
     def run(self, should_stop: Callable[[], bool], wait: Callable[[float], None],
             once: bool = False) -> None:
@@ -932,10 +933,26 @@ class Watcher:
                 self.reject(name, "is a symbolic link or special file; copy or move the file "
                                   "itself into the inbox")
         settled = self.tracker.look(files)
+        self.hint_sidecars(files)
         ready = [name for name in settled if is_input(name)
                  and (sidecar_name(name) not in files or sidecar_name(name) in settled)]
         waiting = any(is_input(name) and name not in ready for name in files)  # BART: skipped
         return ready, waiting
+
+    def hint_sidecars(self, files: dict) -> None:
+        """Log once about a sidecar that belongs to no input but whose name an input's starts
+        with (``P.toml`` beside ``P.ismrmrd.h5``, whose sidecar is ``P.ismrmrd.toml``): it is
+        left where it is and would be taken if its input came."""
+        sidecars = {sidecar_name(name) for name in files if is_input(name)}
+        for name in files:
+            if not name.endswith(SIDECAR_SUFFIX) or name in sidecars or name in self.hinted:
+                continue
+            owners = [other for other in files if is_input(other)
+                      and other.startswith(stem(name) + ".")]
+            if owners:
+                self.hinted.add(name)
+                self.log(f"{shown(name)} is no input's sidecar: the sidecar of {shown(owners[0])} "
+                         f"is {shown(sidecar_name(owners[0]))} (its name without the last suffix)")
 
     def note(self, name: str, message: str) -> None:
         """Log something about an inbox entry once (and leave the entry alone from then on)."""

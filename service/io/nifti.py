@@ -242,8 +242,9 @@ def map_on_grid(stack: np.ndarray, affine: np.ndarray | None, raw: RawData, know
     """A validated real NIfTI map `stack` (our layout, as stored) with its scanner `affine`,
     placed on the voxel grid of `raw`: (map (n_slices, ny, nx) or (ny, nx), note or None).
 
-    Taken as stored (note None) on the data's own grid, or when `raw` has no slice geometry; in
-    stored order with a note when the map has no scanner affine.  Otherwise every data voxel
+    Taken as stored (note None) on the data's own grid (without a slice geometry in `raw`: the
+    default grid that ``--nifti`` writes); in stored order with a note when the map has no
+    scanner affine, or when `raw` has no geometry and the map does not lie on that grid.  Otherwise every data voxel
     centre is looked up in the map by its scanner position: trilinear over the map voxels where
     ``known(values)`` holds, weights renormalised (a flipped or swapped axis moves exactly, a
     finer or coarser map is interpolated, a single slice covers half its slice step on either
@@ -251,19 +252,48 @@ def map_on_grid(stack: np.ndarray, affine: np.ndarray | None, raw: RawData, know
     A data slice less than half inside the map's extent is an InputError naming the slice and
     both centres."""
     n_slices = len(raw.slice_indices)
-    if raw.geometry is None:
-        return stack, None
     volume = np.atleast_3d(stack.T) if stack.ndim == 2 else stack.transpose(2, 1, 0)
     if affine is None:
         return stack, (f"{path}: taken in stored voxel order (x first), as the data's grid: its "
                        "sform and qform are not coded as scanner coordinates (code 1), so it "
                        "cannot be placed by position")
+    # without a slice geometry: the default grid, the one --nifti writes for such data
     target = nifti_affine(raw.geometry, raw.image_shape, raw.fov, n_slices, raw.source or "raw data")
     edge = float(np.min(np.linalg.norm(target[:3, :3], axis=0)))
     ny, nx = raw.image_shape
     if volume.shape == (nx, ny, n_slices) and \
             float(np.abs(affine - target).max()) <= GRID_TOLERANCE * edge:
         return stack, None
+    if raw.geometry is not None:
+        return _placed(volume, affine, target, raw, known, path)
+    unplaced = (stack, f"{path}: taken in stored voxel order (x first): the data have no slice "
+                       "geometry, and the map's affine is not the default grid that --nifti "
+                       "writes for them with its axes flipped or swapped")
+    if not _moved_grid(affine, target):
+        return unplaced
+    try:
+        return _placed(volume, affine, target, raw, known, path)
+    except InputError:  # e.g. a scanner map of another slice: the data cannot say which
+        return unplaced
+
+
+def _moved_grid(affine: np.ndarray, target: np.ndarray) -> bool:
+    """True when `affine` is `target`'s voxel grid with axes flipped or swapped (target's voxel
+    indices map to the map's by a signed permutation and a whole-voxel shift)."""
+    try:
+        to_map = np.linalg.inv(affine) @ target
+    except np.linalg.LinAlgError:
+        return False
+    rotation, shift = to_map[:3, :3], to_map[:3, 3]
+    return (np.allclose(np.abs(rotation) @ np.ones(3), 1, atol=1e-6)
+            and np.allclose(np.abs(rotation), np.round(np.abs(rotation)), atol=1e-6)
+            and np.allclose(shift, np.round(shift), atol=1e-6))
+
+
+def _placed(volume, affine, target, raw: RawData, known, path) -> tuple[np.ndarray, str]:
+    """:func:`map_on_grid`'s placement of `volume` (x, y, slice) on the grid of `target`."""
+    n_slices = len(raw.slice_indices)
+    ny, nx = raw.image_shape
     from scipy import ndimage
 
     try:
@@ -294,7 +324,10 @@ def map_on_grid(stack: np.ndarray, affine: np.ndarray | None, raw: RawData, know
     with np.errstate(invalid="ignore", divide="ignore"):
         placed = np.where(weight >= COVERED, total / weight, np.nan)
     sizes = np.linalg.norm(affine[:3, :3], axis=0)
-    note = (f"{path}: placed on the data's {nx}×{ny} grid by its NIfTI affine (stored "
+    default = "" if raw.geometry is not None else (" (the data have no slice geometry: the "
+                                                    "default axial grid at the origin, as --nifti "
+                                                    "writes)")
+    note = (f"{path}: placed on the data's {nx}×{ny} grid{default} by its NIfTI affine (stored "
             f"{'×'.join(str(n) for n in volume.shape)} voxels of "
             f"{' × '.join(f'{size:.3g}' for size in sizes)} mm); {int(np.isnan(placed).sum())} "
             f"of {placed.size} data voxels have no value from it")

@@ -296,8 +296,17 @@ def test_maps_stored_in_another_orientation_or_resolution_are_placed_by_their_af
     nibabel.save(scanner_image(-volume[:, ::-1], target @ flip), tmp_path / "negative.nii")
     with pytest.raises(InputError, match="the B1 map has negative values"):  # as stored: refused
         io.read_b1_map(tmp_path / "negative.nii", raw.image_shape, 2, raw)
-    stored = io.read_b0_map(tmp_path / "flipped.nii", raw.image_shape, 2, _raw(2))  # no geometry
+    bare = _raw(2)  # no slice geometry: the default grid --nifti writes for such data
+    default = nifti.nifti_affine(None, bare.image_shape, bare.fov, 2)
+    nibabel.save(scanner_image(volume[:, ::-1], default @ flip), tmp_path / "default.nii")
+    notes = []
+    np.testing.assert_allclose(io.read_b0_map(tmp_path / "default.nii", raw.image_shape, 2, bare,
+                                              notes), ramp, atol=1e-5)
+    assert "the data have no slice geometry: the default axial grid" in notes[0]
+    notes = []  # a scanner map elsewhere: the data cannot say where they are, stored order
+    stored = io.read_b0_map(tmp_path / "flipped.nii", raw.image_shape, 2, bare, notes)
     np.testing.assert_allclose(stored, ramp[:, ::-1], atol=1e-5)
+    assert "taken in stored voxel order (x first): the data have no slice geometry" in notes[0]
     aligned = nibabel.Nifti1Image(volume[:, ::-1].astype(np.float32), target @ flip)  # code 2
     nibabel.save(aligned, tmp_path / "aligned.nii")
     notes = []

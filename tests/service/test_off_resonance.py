@@ -105,6 +105,13 @@ def test_the_map_is_checked_on_the_support():
     in_rad_per_s = np.full((4, 4), 2 * np.pi * 15.0)  # a shimmed slice's 15 Hz, in rad/s
     _, lines = measured_b0(in_rad_per_s, support, protocol, "b0.h5")
     assert any("beyond 1/(4·TR) = 55.56 Hz" in line and "rad/s" in line for line in lines)
+    tubes = np.zeros((4, 4))  # the phantom truth's map in rad/s: tubes off, background 0
+    tubes[1, 1:3] = 2 * np.pi * 25.0
+    _, lines = measured_b0(tubes, support, protocol, "b0.h5")
+    assert any("a tenth of the support has |Δf| ≥" in line for line in lines)
+    half = np.where(np.arange(4)[None, :] < 2, 5.0, np.nan) * np.ones((4, 1))
+    _, lines = measured_b0(half, support, protocol, "b0.h5")
+    assert lines[1].startswith("warning: the B0 map has no value (NaN) in 2 of the first")
     spoiled = dataclasses.replace(protocol, sequence_type="FLASH", tr=0.02)
     assert len(measured_b0(np.full((4, 4), 60.0), support, spoiled, "b0.h5")[1]) == 1
     with pytest.raises(InputError, match="scan.h5: the B0 map b0.h5 has no value .* inside the "

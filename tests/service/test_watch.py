@@ -685,6 +685,19 @@ def test_sidecar_b1_and_b0_files_reach_the_child_as_b1_map_and_in_its_config(inb
     assert (inbox.done / "a.h5").exists() and (inbox.root / "b1" / "a_b1.h5").exists()
 
 
+def test_a_sidecar_named_without_the_inputs_inner_suffix_is_pointed_out_once(inbox):
+    """``P.toml`` beside ``P.ismrmrd.h5`` is no sidecar (that is ``P.ismrmrd.toml``): the log
+    says so, the file stays, and the input runs with the inbox's options."""
+    drop(inbox, "P.ismrmrd.h5")
+    drop(inbox, "P.toml", b"[reconstruct]\nsteps = 3\n")
+    lines = []
+    runner = FakeRunner()
+    serve(inbox, runner, log=lines.append)
+    hints = [line for line in lines if "is no input's sidecar" in line]
+    assert hints == ["'P.toml' is no input's sidecar: the sidecar of 'P.ismrmrd.h5' is "
+                     "'P.ismrmrd.toml' (its name without the last suffix)"]
+    assert (inbox.root / "P.toml").exists() and runner.configs[0]["steps"] == FAST["steps"]
+
 @pytest.mark.parametrize("key", ["b1_file", "b0_file"])
 @pytest.mark.parametrize("b1_file, message", [
     ("../outside.h5", "outside INBOX"), ("b1/link.h5", "outside INBOX"),
@@ -1022,7 +1035,7 @@ def test_end_to_end_protocol_nifti_b1_map_and_convergence(service_factory, raw_b
     assert attributes["config"]["b0_file"] == str(service.inbox / "b1" / "b0.h5")
     assert "off-resonance fixed to the measured B0 map" in (service.outbox / "good.log").read_text()
     assert sorted(p.name for p in (service.outbox / "good.nifti").iterdir()) == [
-        "M0.nii.gz", "T1.nii.gz", "T2.nii.gz"]
+        "B0.nii.gz", "M0.nii.gz", "T1.nii.gz", "T2.nii.gz"]  # B0: the Δf the model used
     command = next(line for line in (service.outbox / "good.log").read_text().splitlines()
                    if line.startswith("$ "))
     assert {"--protocol", "--nifti", "--b1-map"} <= set(command.split())
