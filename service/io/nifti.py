@@ -244,13 +244,14 @@ def map_on_grid(stack: np.ndarray, affine: np.ndarray | None, raw: RawData, know
 
     Taken as stored (note None) on the data's own grid (without a slice geometry in `raw`: the
     default grid that ``--nifti`` writes); in stored order with a note when the map has no
-    scanner affine, or when `raw` has no geometry and the map does not lie on that grid.  Otherwise every data voxel
-    centre is looked up in the map by its scanner position: trilinear over the map voxels where
-    ``known(values)`` holds, weights renormalised (a flipped or swapped axis moves exactly, a
-    finer or coarser map is interpolated, a single slice covers half its slice step on either
-    side); data voxels with less than :data:`COVERED` of their weight on known voxels are NaN.
-    A data slice less than half inside the map's extent is an InputError naming the slice and
-    both centres."""
+    scanner affine, or when `raw` has no geometry and the map is not that grid with its axes
+    flipped or swapped.  Otherwise every data voxel centre is looked up in the map by its
+    scanner position: trilinear over the map voxels where ``known(values)`` holds, weights
+    renormalised (a flipped or swapped axis moves exactly, a finer or coarser map is
+    interpolated, a single slice covers half its slice step on either side); data voxels with
+    less than :data:`COVERED` of their weight on known voxels are NaN.  A data slice less than
+    half inside the map's extent is an InputError naming the slice and both centres (without
+    a geometry in `raw`: the stored order, with a note)."""
     n_slices = len(raw.slice_indices)
     volume = np.atleast_3d(stack.T) if stack.ndim == 2 else stack.transpose(2, 1, 0)
     if affine is None:
