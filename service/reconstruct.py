@@ -63,6 +63,14 @@ def bloch_setup(raw, frames: Frames, config: ReconConfig) -> BlochSetup:
 B1_RANGE = BOUNDS[Param.B1]  #: relative B1 the reconstruction accepts in a given map
 
 
+def nearest_measured(values: np.ndarray, measured: np.ndarray) -> np.ndarray:
+    """`values` with every voxel outside `measured` taken from its nearest measured voxel (a
+    masked B1 or B0 map where the dilated support reaches beyond the mask)."""
+    nearest = ndimage.distance_transform_edt(~measured, return_distances=False,
+                                             return_indices=True)
+    return values[tuple(nearest)]
+
+
 def measured_b1(b1_map: np.ndarray, support: np.ndarray, source: str) -> tuple:
     """(B1 map to simulate with, note or None): a measured relative B1 map checked on the
     support.  Its voxels without a value (0, e.g. outside a masked map, where the dilated
@@ -84,9 +92,7 @@ def measured_b1(b1_map: np.ndarray, support: np.ndarray, source: str) -> tuple:
     notes = []
     missing = support & ~measured
     if missing.any():
-        nearest = ndimage.distance_transform_edt(~measured, return_distances=False,
-                                                 return_indices=True)
-        b1_map = b1_map[tuple(nearest)]
+        b1_map = nearest_measured(b1_map, measured)
         notes.append(f"no value (0) in {int(missing.sum())} of the {int(support.sum())} "
                      f"support voxels: the nearest measured B1 is used there")
     beyond = support & measured & ((b1_map < low) | (b1_map > high))
@@ -115,9 +121,7 @@ def measured_b0(b0_map: np.ndarray, support: np.ndarray, protocol, name: str,
     if not (support & measured).any():
         raise InputError(f"{source or name}: the B0 map {name} has no value (all NaN) inside the "
                          f"support ({int(support.sum())} voxels)")
-    nearest = ndimage.distance_transform_edt(~measured, return_distances=False,
-                                             return_indices=True)
-    filled = b0_map[tuple(nearest)]
+    filled = nearest_measured(b0_map, measured)
     inside = filled[support]
     lines = [f"off-resonance fixed to the measured B0 map {name} ({inside.min():+.3g} … "
              f"{inside.max():+.3g} Hz on the support, median {np.median(inside):+.3g} Hz)"]

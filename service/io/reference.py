@@ -89,9 +89,10 @@ def _map_file(path, image_shape: tuple[int, int], n_slices: int, name: str, mean
     without a value: NaN with `allow_nan`, else 0), and its note appended to `notes`."""
     source = str(path)
     scanner_affine = None
+    is_nifti = files.suffix_of(Path(path), files.NIFTI_SUFFIXES)
     if is_cfl(path):
         values = bart_image(read_cfl(path), source)
-    elif files.suffix_of(Path(path), files.NIFTI_SUFFIXES):
+    elif is_nifti:
         from blochmap.service.io import nifti  # nibabel only when asked for
 
         values, scanner_affine = nifti.read_nifti_scanner_map(path)  # stored order, x first
@@ -101,7 +102,7 @@ def _map_file(path, image_shape: tuple[int, int], n_slices: int, name: str, mean
     values = _real_values(values, source, name, meaning, allow_nan)
     if check is not None:
         check(values[~np.isnan(values)] if allow_nan else values)
-    if raw is not None and files.suffix_of(Path(path), files.NIFTI_SUFFIXES):
+    if raw is not None and is_nifti:
         known = (lambda v: ~np.isnan(v)) if allow_nan else (lambda v: v > 0)
         values, note = nifti.map_on_grid(values, scanner_affine, raw, known, source)
         if note is not None:
