@@ -27,10 +27,11 @@ def stacked_maps(results: list[Reconstruction]) -> dict:
 
 
 def result_attributes(results: list[Reconstruction], config, raw, seconds: float,
-                      protocol_file=None, command: str | None = None) -> dict:
+                      protocol_file=None, command: str | None = None, notes=()) -> dict:
     """The maps file's attributes: config, protocol used, residuals and timings per
     Gauss-Newton step ((n_slices, n_steps) for several slices), receiver phase, prewhitening,
-    convergence and the wall time `seconds` of all slices (under MPI less than their sum)."""
+    convergence, the wall time `seconds` of all slices (under MPI less than their sum) and the
+    notes of the reading (the raw data's, then `notes`, e.g. how a measured map was placed)."""
     def per_step(name):
         values = [[getattr(report, name) for report in result.reports] for result in results]
         return values[0] if len(results) == 1 else values
@@ -49,7 +50,7 @@ def result_attributes(results: list[Reconstruction], config, raw, seconds: float
             "preconditioner": config.inner_preconditioner,
             "n_slices": len(results), "slice_indices": np.asarray(raw.slice_indices, np.int64),
             "command": command, "working_directory": os.getcwd(),
-            "notes": json.dumps(list(raw.notes))}
+            "notes": json.dumps([*raw.notes, *notes])}
 
 
 class FixedMaps(NamedTuple):
@@ -58,6 +59,8 @@ class FixedMaps(NamedTuple):
 
     b1: np.ndarray | None = None
     b0: np.ndarray | None = None
+    notes: tuple[str, ...] = ()
+    """How the maps were read (a NIfTI map placed by its affine), logged and stored as notes."""
 
     def of_slice(self, position: int, n_slices: int) -> "FixedMaps":
         """The maps of the slice at `position` of `n_slices`: a 2D map serves every slice."""
@@ -96,7 +99,7 @@ def reconstruct_slices(raw, config, log, fixed=FixedMaps(), bloch_factory=None,
     ``slice_runner(slices, config, fixed_maps)``, if given and there are several slices, runs
     them (e.g. spread over MPI ranks); default: one after the other in this process.
     """
-    for note in raw.notes:
+    for note in (*raw.notes, *fixed.notes):
         log(f"{raw.source}: note: {note}")
     indices = raw.slice_indices
     kwargs = {} if bloch_factory is None else {"bloch_factory": bloch_factory}
@@ -120,20 +123,21 @@ def reconstruct_slices(raw, config, log, fixed=FixedMaps(), bloch_factory=None,
 
 def run_reconstruction(raw, config, output, b1_map=None, png=None, log=None, bloch_factory=None,
                        normal_factory=None, slice_runner=None, nifti=None, protocol_file=None,
-                       command=None, b0_map=None):
+                       command=None, b0_map=None, map_notes=()):
     """Reconstruct ``raw`` and write ``output`` (and a PNG quick-look and NIfTI maps when asked).
 
     ``bloch_factory`` / ``normal_factory``: see :func:`blochmap.service.reconstruct.reconstruct`
-    (None: the single-process defaults); ``slice_runner``: see :func:`reconstruct_slices`.
+    (None: the single-process defaults); ``slice_runner``: see :func:`reconstruct_slices`;
+    ``map_notes``: how the measured maps were read, logged and stored with the raw data's notes.
     Returns the list of per-slice Reconstructions.
     """
     log = log or stderr_log
     start = time.perf_counter()
-    results = reconstruct_slices(raw, config, log, FixedMaps(b1_map, b0_map), bloch_factory,
-                                 normal_factory, slice_runner)
+    results = reconstruct_slices(raw, config, log, FixedMaps(b1_map, b0_map, tuple(map_notes)),
+                                 bloch_factory, normal_factory, slice_runner)
     maps = stacked_maps(results)
     attrs = result_attributes(results, config, raw, time.perf_counter() - start, protocol_file,
-                              command)
+                              command, map_notes)
     io.write_maps(output, maps, attrs)
     log(f"wrote {output} ({attrs['seconds']:.1f} s)")
     if not attrs["converged"]:  # the cause was logged per slice (service/reconstruct.py)

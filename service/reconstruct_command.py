@@ -216,22 +216,19 @@ def run(args) -> int:
         if args.b1_map and config.estimate_b1:
             raise InputError("--b1-map and --estimate-b1 exclude each other: a measured B1 map "
                              "fixes B1, --estimate-b1 estimates it")
-        b1_path = args.b1_map or config_path(args.config, config.b1_file)  # the option wins
         notes = []  # how NIfTI maps were placed on the data's grid
-        b1 = io.read_b1_map(b1_path, raw.image_shape, len(raw.slice_indices), raw,
-                            notes) if b1_path else None
-        if b1_path:  # the maps file's config (and the log) name the map that fixed B1
-            config = dataclasses.replace(config, b1_file=str(Path(b1_path).resolve()))
-        b0_path = args.b0_map or config_path(args.config, config.b0_file)
-        b0 = io.read_b0_map(b0_path, raw.image_shape, len(raw.slice_indices), raw,
-                            notes) if b0_path else None
-        if b0_path:
-            config = dataclasses.replace(config, b0_file=str(Path(b0_path).resolve()))
-        for note in notes:
-            print(f"blochmap: note: {note}", file=sys.stderr)
+        measured = {}
+        for field, option, reader in (("b1_file", args.b1_map, io.read_b1_map),
+                                      ("b0_file", args.b0_map, io.read_b0_map)):
+            path = option or config_path(args.config, getattr(config, field))  # option wins
+            measured[field] = reader(path, raw.image_shape, len(raw.slice_indices), raw,
+                                     notes) if path else None
+            if path:  # the maps file's config (and the log) name the map used
+                config = dataclasses.replace(config, **{field: str(Path(path).resolve())})
         factory = world.bloch_factory if world.size > 1 else None  # None: as without MPI
         try:
-            run_reconstruction(raw, config, args.output, b1_map=b1, b0_map=b0, png=args.png,
+            run_reconstruction(raw, config, args.output, b1_map=measured["b1_file"],
+                               b0_map=measured["b0_file"], map_notes=notes, png=args.png,
                                bloch_factory=factory, normal_factory=world.normal_factory,
                                slice_runner=world.slice_runner, nifti=args.nifti,
                                protocol_file=args.protocol,

@@ -313,11 +313,11 @@ def _placed(volume, affine, target, raw: RawData, known, path) -> tuple[np.ndarr
     for k in range(n_slices):
         share = float(np.mean(inside[:, :, k] >= COVERED))
         if share < COVERED:
-            centre = (target @ [(nx - 1) / 2, (ny - 1) / 2, k, 1])[:3]
+            centre = (target @ [nx / 2, ny / 2, k, 1])[:3]  # the slice's position
             middle = (affine @ [*((np.array(volume.shape) - 1) / 2), 1])[:3]
             raise InputError(
                 f"{path}: placed by its NIfTI affine, the map covers {100 * share:.0f} % of data "
-                f"slice {k} (centre {_mm(centre)} mm RAS; the map's centre {_mm(middle)} mm RAS): "
+                f"slice {k} (at {_mm(centre)} mm RAS; the map's centre {_mm(middle)} mm RAS): "
                 "is it a map of this scan, in scanner RAS coordinates?")
     valid = known(volume)
     weight = interpolate(valid.astype(float))

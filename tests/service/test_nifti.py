@@ -1,5 +1,6 @@
 """NIfTI maps: layout (x, y, slice), float32, units, and an affine that puts every voxel centre
 at its scanner position (metres LPS → millimetres RAS), checked by hand on an oblique stack."""
+import json
 import math
 from pathlib import Path
 
@@ -284,7 +285,7 @@ def test_maps_stored_in_another_orientation_or_resolution_are_placed_by_their_af
     far[:3, 3] += 500.0
     nibabel.save(scanner_image(volume, far), tmp_path / "far.nii")
     with pytest.raises(InputError, match=r"far.nii: placed by its NIfTI affine, the map covers 0 % "
-                                         r"of data slice 0 \(centre .* mm RAS; the map's centre"):
+                                         r"of data slice 0 \(at .* mm RAS; the map's centre"):
         io.read_b0_map(tmp_path / "far.nii", raw.image_shape, 2, raw)
     one_slice = scanner_image(0.9 + 0.01 * volume[:, :, :1], target)  # covers slice 0 only
     nibabel.save(one_slice, tmp_path / "one.nii")
@@ -355,3 +356,27 @@ def test_fit_places_a_nifti_b1_map_as_reconstruct_does(tmp_path, capsys):
     # without any B1 map twice: 74 / 73 failed pixels); the fitted ones agree
     both = np.isfinite(a) & np.isfinite(b) & (a > 0)
     assert both.sum() > 200 and np.median(np.abs(b[both] / a[both] - 1)) < 1e-4
+
+
+@pytest.mark.skipif(not SCANNER24.exists(), reason="shared data absent")
+def test_reconstruct_logs_and_stores_how_a_nifti_b0_map_was_placed(tmp_path, capsys):
+    """The shared scanner file (an oblique-free but real slice geometry) with a field map stored
+    with flipped rows: the /B0 the model used is the map on the data's grid, and the placement
+    note is in the log and in the maps file's notes."""
+    from blochmap.service.cli import main
+    protocol = SCANNER24.with_name("scanner24-singleslice.protocol.toml")
+    raw = io.read_raw(SCANNER24, io.read_protocol(protocol))
+    target = nifti.nifti_affine(raw.geometry, raw.image_shape, raw.fov, 1)
+    ny, nx = raw.image_shape
+    field = 1.5 * np.arange(ny)[:, None] - 0.5 * np.arange(nx)[None, :]  # map[iy, ix] [Hz]
+    flip = np.eye(4)
+    flip[1, 1], flip[1, 3] = -1.0, ny - 1
+    nibabel.save(scanner_image(field.T[:, ::-1, None], target @ flip), tmp_path / "b0.nii.gz")
+    assert main(["reconstruct", str(SCANNER24), "--protocol", str(protocol), "--b0-map",
+                 str(tmp_path / "b0.nii.gz"), "--steps", "1", "-o", str(tmp_path / "m.h5")]) == 0
+    assert "note: " + str(tmp_path / "b0.nii.gz") + ": placed on the data's 24×24 grid" \
+        in capsys.readouterr().err
+    maps = io.read_maps(tmp_path / "m.h5")
+    np.testing.assert_allclose(maps["B0"], field, atol=1e-4)
+    assert any("placed on the data's 24×24 grid" in note
+               for note in json.loads(maps["attrs"]["notes"]))

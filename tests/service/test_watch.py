@@ -34,6 +34,7 @@ from blochmap.service.watch import (MAX_ATTEMPTS, PROTOCOL_SUFFIX, ChildRunner, 
                            locked, numbered, process_gone, queue_status, reason_name,
                            reconstruct_command, sidecar_name, stem, toml_text)
 from blochmap.service.watch_command import settings_and_options
+from helpers.scanner_files import SCANNER, needs_shared
 
 FAST = {"steps": 1, "max_inner": 5, "spokes_per_frame": 10}
 """A reconstruction that takes about a second on the 16×16 phantom."""
@@ -612,6 +613,20 @@ def test_a_refusal_naming_the_protocol_option_is_told_in_watch_terms(inbox):
     assert reason.startswith(f"{inbox.failed / 'a.h5'} (with the [protocol] tables given): ")
     assert "give it in a [protocol] table (sidecar 'a.toml' or the watch --config) (keys" in reason
     assert "--protocol" not in reason and str(inbox.jobs) not in reason
+
+
+@needs_shared
+def test_the_real_missing_protocol_refusal_reads_in_watch_terms(tmp_path):
+    """The text reconstruct really gives for the shared scanner file with a protocol lacking
+    the RF pulse (the sidecar's [protocol] table, as the watcher passes it to the child)."""
+    merged = tmp_path / "job.protocol.toml"
+    merged.write_text("[protocol]\ntr_s = 0.0045\n")
+    with pytest.raises(InputError) as refusal:
+        io.read_raw(SCANNER, io.read_protocol(merged))
+    reason = watch.in_watch_terms(str(refusal.value), merged, "scan.toml")
+    assert "--protocol" not in reason and str(merged) not in reason, reason
+    assert "(with the [protocol] tables given)" in reason
+    assert "in a [protocol] table (sidecar 'scan.toml' or the watch --config)" in reason
 
 
 @pytest.mark.parametrize("config, message", [
