@@ -30,6 +30,13 @@ IDLE_TIMEOUT = ("OPENBLAS_THREAD_TIMEOUT", "4")
 """OpenBLAS's idle threads spin 2^N clock cycles before they sleep (N clamped to 4…30, 28 by
 default, OpenBLAS's blas_server.c); 4 sends them to sleep at once.  A value the user set is
 kept."""
+WAIT_POLICY = ("OMP_WAIT_POLICY", "PASSIVE")
+"""OpenMP threads (finufft's, its own libgomp) that wait for work sleep instead of spinning.
+libgomp's default spins up to 300 000 times at every barrier before it sleeps; on cores that
+other processes also use, the spinning thread takes the core its partner needs, and a small
+NUFFT (a frame of 4 spokes, 32²) took 31–60 ms instead of 0.9 ms (measured with three other
+reconstructions on 2 cores; docs/scaling.md, "Threads on a busy machine").  A value the user
+set is kept."""
 
 
 def local_ranks(environ) -> int:
@@ -67,9 +74,11 @@ def available_cores() -> int:
 
 def share_cores(environ=os.environ, cores: int | None = None) -> int:
     """Set each library's thread count to cores / local ranks where the user did not, and
-    OpenBLAS's idle threads to sleep at once (:data:`IDLE_TIMEOUT`); returns the threads per
-    rank (the cores when not launched by MPI: no thread count is set then)."""
+    OpenBLAS's and OpenMP's idle threads to sleep at once (:data:`IDLE_TIMEOUT`,
+    :data:`WAIT_POLICY`); returns the threads per rank (the cores when not launched by MPI: no
+    thread count is set then)."""
     environ.setdefault(*IDLE_TIMEOUT)
+    environ.setdefault(*WAIT_POLICY)
     cores = cores or available_cores()
     ranks = local_ranks(environ)
     threads = max(1, cores // ranks)

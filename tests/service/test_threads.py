@@ -1,5 +1,5 @@
 """Threads per MPI rank (service/threads.py)."""
-from blochmap.service.threads import IDLE_TIMEOUT, THREADS, local_ranks, share_cores
+from blochmap.service.threads import IDLE_TIMEOUT, THREADS, WAIT_POLICY, local_ranks, share_cores
 
 
 def test_two_local_ranks_on_two_cores_get_one_thread_each():
@@ -17,13 +17,13 @@ def test_a_thread_count_the_user_chose_is_kept():
 def test_without_a_launcher_only_the_idle_spinning_is_stopped():
     environ = {}
     assert share_cores(environ, cores=8) == 8
-    assert environ == {"OPENBLAS_THREAD_TIMEOUT": "4"}
+    assert environ == {"OPENBLAS_THREAD_TIMEOUT": "4", "OMP_WAIT_POLICY": "PASSIVE"}
 
 
-def test_an_idle_timeout_the_user_chose_is_kept():
-    environ = {IDLE_TIMEOUT[0]: "20"}
+def test_an_idle_timeout_and_wait_policy_the_user_chose_are_kept():
+    environ = {IDLE_TIMEOUT[0]: "20", WAIT_POLICY[0]: "ACTIVE"}
     share_cores(environ, cores=2)
-    assert environ[IDLE_TIMEOUT[0]] == "20"
+    assert environ[IDLE_TIMEOUT[0]] == "20" and environ[WAIT_POLICY[0]] == "ACTIVE"
 
 
 def test_slurm_task_counts_and_garbage():
