@@ -38,6 +38,10 @@ from blochmap.service.io.raw import naming
 
 AMBIGUOUS_MARGIN = 0.05
 """|C_rf − C_fixed| below this leaves the decision to the scanner convention ``"rf"``."""
+CONTRADICTION_MARGIN = 0.5
+"""A protocol's receiver_phase is warned about when the other convention's C exceeds its own by
+more than this (a forced 'fixed' on BART-made data of the 'rf' kind: +0.91 against −0.91, the
+maps garbage)."""
 MAX_PAIR_DISTANCE = 1.0
 """[cycles/FOV] Largest distance between the centre samples of two radial TRs for the pair to
 count in C (each within half a sample of k = 0).  Cartesian pairs count only on the same line:
@@ -60,6 +64,22 @@ class ReceiverDecision:
     """C(s) [1] of the centre samples as they are."""
     correlation_fixed: float = float("nan")
     """C(e^{−iφ}·s) [1] after demodulation with the RF phase."""
+
+    def contradiction(self) -> str | None:
+        """A warning when the protocol gave a convention that the data clearly contradict
+        (:data:`CONTRADICTION_MARGIN`), else None."""
+        if self.how != "given" or np.isnan(self.correlation_rf):
+            return None
+        own, other = ((self.correlation_rf, self.correlation_fixed) if self.convention == "rf"
+                      else (self.correlation_fixed, self.correlation_rf))
+        if other - own <= CONTRADICTION_MARGIN:
+            return None
+        opposite = "fixed" if self.convention == "rf" else "rf"
+        return (f"warning: the protocol's receiver_phase '{self.convention}' contradicts the "
+                f"data, which look like '{opposite}' (lag-one correlation of the k-space centre "
+                f"{self.correlation_rf:+.2f} as read, {self.correlation_fixed:+.2f} demodulated); "
+                f"with the wrong convention the maps are wrong. Leave receiver_phase out (or "
+                f"\"auto\") to let the data decide")
 
     def describe(self) -> str:
         if self.how == "constant":
@@ -118,18 +138,23 @@ def lag_one_correlation(samples: np.ndarray, repetition: np.ndarray, group: np.n
 
 def decide_receiver_phase(raw, phases: np.ndarray) -> ReceiverDecision:
     """The convention of `raw` given the RF phase φ_n [rad] of every TR (module docstring)."""
-    if raw.protocol.receiver_phase != "auto":
-        return ReceiverDecision(raw.protocol.receiver_phase, "given")
-    if np.all(np.exp(1j * np.asarray(phases)) == np.exp(1j * phases[0])):
+    given = raw.protocol.receiver_phase
+    constant = np.all(np.exp(1j * np.asarray(phases)) == np.exp(1j * phases[0]))
+    if given == "auto" and constant:
         return ReceiverDecision("rf", "constant")
+    if given != "auto" and constant:
+        return ReceiverDecision(given, "given")
     samples, positions = centre_samples(raw)
     group = raw.inversion * (int(raw.slice.max()) + 1) + raw.slice
     distance = 0.0 if raw.trajectory is None else MAX_PAIR_DISTANCE  # Cartesian: one line
     as_read = lag_one_correlation(samples, raw.repetition, group, positions, distance)
     if np.isnan(as_read):
-        return ReceiverDecision("rf", "undetectable")
+        return ReceiverDecision("rf" if given == "auto" else given,
+                                "undetectable" if given == "auto" else "given")
     demodulated = lag_one_correlation(samples * np.exp(-1j * phases)[raw.repetition, None],
                                       raw.repetition, group, positions, distance)
+    if given != "auto":  # the data's view is kept to check the protocol against
+        return ReceiverDecision(given, "given", as_read, demodulated)
     if abs(as_read - demodulated) < AMBIGUOUS_MARGIN:
         return ReceiverDecision("rf", "detected", as_read, demodulated)
     return ReceiverDecision("rf" if as_read > demodulated else "fixed", "detected", as_read, demodulated)

@@ -211,11 +211,16 @@ def plausibility_warnings(protocol) -> list:
     return warnings
 
 
-def b1_warnings(protocol, config: ReconConfig) -> list:
+def b1_warnings(protocol, config: ReconConfig, has_b1_map: bool = False) -> list:
     """The log line for estimate_b1 on a constant flip angle (not a sequence file, whose
     angles it does not inspect): B1 only scales that angle, which T2 (and M0) mimic, so the
     run goes on but its B1 and T2 are not measurements (docs/reconstruction.md: B1 18 % off,
-    T2 37 %, on the 32² phantom with a slice profile)."""
+    T2 37 %, on the 32² phantom with a slice profile).  Without a B1 map and without
+    estimate_b1, a sequence that encodes T2 gets a note that B1 = 1 is assumed."""
+    if not config.estimate_b1 and not has_b1_map and Param.R2 in estimated_rates(protocol):
+        return ["note: B1 taken as 1 (no B1 map): the T2 of bSSFP follows the real flip angle "
+                "(B1 0.85 gave T2 +28 … +38 % and T1 −2 … −3 % in a test); where the transmit "
+                "field is not uniform, give a measured map with --b1-map"]
     if not config.estimate_b1 or protocol.sequence is not None or protocol.variable_flip_angles:
         return []
     return [f"warning: estimating B1 with a constant flip angle ({protocol.flip_angle_deg:g}°): "
@@ -301,6 +306,8 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     start = time.perf_counter()
     decision = decide_receiver_phase(raw, receiver_phases(raw))
     log(f"{raw.source}: {decision.describe()}")
+    if decision.contradiction():
+        log(f"{raw.source}: {decision.contradiction()}")
     raw = with_receiver_phase(raw, decision)
     for line in coil_warnings(raw):  # without a noise scan (prewhitening needs one)
         log(f"{raw.source}: {line}")
@@ -340,7 +347,8 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     note = fixed_parameters_note(raw.protocol, config)
     if note:
         log(f"{raw.source}: {note}")
-    warnings = (*plausibility_warnings(raw.protocol), *b1_warnings(raw.protocol, config),
+    warnings = (*plausibility_warnings(raw.protocol),
+                *b1_warnings(raw.protocol, config, b1_map is not None),
                 cartesian_binning_warning(raw, frames))
     for warning in filter(None, warnings):  # '' when there is nothing to say
         log(f"{raw.source}: {warning}")

@@ -98,6 +98,9 @@ def _bart_check_dims(array: np.ndarray, allowed: tuple[int, ...], source: str, w
 
 BART_GEOMETRY_KEYS = ("image_size", "fov_m")
 """Keys a BART protocol table has besides the protocol keys (BART files carry no geometry)."""
+BART_LAYOUT_KEYS = (*BART_GEOMETRY_KEYS, "kspace", "trajectory", "spoke_dimension")
+"""Keys of a BART description (or of the --protocol file read with --traj) that describe the
+files' layout, not the protocol."""
 
 
 def _bart_protocol_fields(table: Mapping[str, Any], where: str,
@@ -188,8 +191,9 @@ def _bart_acquisitions(kspace: np.ndarray, trajectory: np.ndarray, source: str,
     if trajectory.shape[0] != 3 or trajectory.shape[1:3] != (n_samples, n_spokes) \
             or trajectory.shape[_BART_TIME] not in (1, n_time):
         raise InputError(f"{source}: trajectory dimensions {trajectory.shape[:3]} (time "
-                         f"{trajectory.shape[_BART_TIME]}) do not match k-space (3, {n_samples}, "
-                         f"{n_spokes}) (time {n_time})")
+                         f"{trajectory.shape[_BART_TIME]}) do not match the k-space's "
+                         f"{kspace.shape[:3]} (time {n_time}), which need a trajectory of "
+                         f"(3, {n_samples}, {n_spokes}) (time {n_time} or 1)")
     scale = max(1.0, float(np.abs(trajectory.real).max()))
     if np.abs(trajectory.imag).max() > 1e-6 * scale or np.abs(trajectory[2].real).max() > 1e-6 * scale:
         raise InputError(f"{source}: the trajectory must be real with a zero third (kz) row")

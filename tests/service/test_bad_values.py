@@ -5,6 +5,7 @@ inputs stay as they were.
 Inputs: a 16² phantom of blochmap's (``blochmap phantom``, 2 coils, 200 TRs) and, for the BART
 description, the shared tubes24 data written as BART files (tests/helpers/scanner_files.py).
 """
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -150,6 +151,49 @@ def test_no_output_replaces_a_file_that_a_bart_description_names(tmp_path):
     refused(blochmap("fit", "--model", "ir-bssfp-analytic", tmp_path / "k.cfl",
                      "-o", tmp_path / "k.toml"), "is the input")
     assert {path.name: digest(path) for path in tmp_path.iterdir()} == before
+
+
+@needs_shared
+def test_a_bart_description_and_a_protocol_file_are_not_mixed_up_silently(tmp_path):
+    """A BART user's campaign: a --protocol file with the layout keys (image_size, fov_m), given
+    without --traj to data with a description beside them, was refused as "unknown protocol
+    keys"; with --traj the description was ignored without a word; a trajectory of the wrong
+    length compared itself with a k-space "(3, …)" whose first dimension is 1."""
+    from helpers.scanner_files import bart_arrays
+
+    kspace, trajectory = bart_arrays(io.read_raw(TUBES))
+    io.write_cfl(tmp_path / "k", kspace)
+    io.write_cfl(tmp_path / "t", trajectory)
+    io.write_cfl(tmp_path / "short", trajectory[:, :-2])
+    protocol = ("tr_s = 4.5e-3\nte_s = 2.25e-3\nflip_angle_deg = 45.0\nrf_duration_s = 0.9e-3\n"
+                "bwtp = 3.5\nimage_size = 24\nfov_m = 0.2\n")
+    (tmp_path / "k.toml").write_text('trajectory = "t"\n' + protocol)
+    (tmp_path / "p.toml").write_text(protocol)
+    refused(blochmap("reconstruct", tmp_path / "k", "--protocol", tmp_path / "p.toml",
+                     "-o", tmp_path / "m.h5"),
+            "image_size, fov_m describe the BART files' layout", "k.toml beside the data",
+            "--traj")
+    refused(blochmap("reconstruct", tmp_path / "k", "--traj", tmp_path / "short",
+                     "--protocol", tmp_path / "p.toml", "-o", tmp_path / "m.h5"),
+            f"the k-space's (1, {kspace.shape[1]}, {kspace.shape[2]})",
+            f"need a trajectory of (3, {kspace.shape[1]}, {kspace.shape[2]})")
+    done = blochmap("reconstruct", tmp_path / "k", "--traj", tmp_path / "t", "--protocol",
+                    tmp_path / "p.toml", "-o", tmp_path / "m.h5", "--steps", "1")
+    assert done.returncode == 0, done.stderr
+    assert "k.toml beside the data is not read: --traj and --protocol describe them" in done.stderr
+
+
+def test_a_receiver_phase_the_data_contradict_is_warned_about():
+    """receiver_phase = "fixed" forced on data whose receiver followed the RF phase gave garbage
+    maps with only "not converged" at the end; the data's own correlation says so at once."""
+    from blochmap.service.conditioning import ReceiverDecision
+
+    forced = ReceiverDecision("fixed", "given", 0.91, -0.91)
+    assert "look like 'rf'" in forced.contradiction() and "+0.91 as read" in forced.contradiction()
+    assert ReceiverDecision("rf", "given", 0.91, -0.91).contradiction() is None
+    assert ReceiverDecision("fixed", "given", 0.3, 0.1).contradiction() is None  # unclear
+    assert ReceiverDecision("fixed", "given").contradiction() is None  # nothing to compare
+    assert ReceiverDecision("fixed", "detected", -0.9, 0.9).contradiction() is None
 
 
 def test_described_files_name_the_description_and_its_arrays(tmp_path):
@@ -464,7 +508,11 @@ def test_estimating_b1_with_a_constant_flip_angle_warns():
     warning, = b1_warnings(constant, ReconConfig(estimate_b1=True))
     assert "constant flip angle (45°)" in warning and "not measurements" in warning
     assert b1_warnings(varying, ReconConfig(estimate_b1=True)) == []
-    assert b1_warnings(constant, ReconConfig()) == []
+    assert b1_warnings(constant, ReconConfig(), has_b1_map=True) == []
+    note, = b1_warnings(constant, ReconConfig())  # B1 = 1 assumed: bSSFP's T2 depends on it
+    assert note.startswith("note: B1 taken as 1") and "--b1-map" in note
+    flash = dataclasses.replace(constant, sequence_type="FLASH")
+    assert b1_warnings(flash, ReconConfig()) == []  # T2 is not estimated there
 
 
 def test_phantom_refuses_a_base_name_that_carries_the_suffix(tmp_path):
