@@ -173,15 +173,18 @@ the others' noise; 0.86–1.12 on the shared files, 32² phantoms and 10 % noise
 
 
 def coil_warnings(raw) -> list:
-    """Log lines, without a noise scan, for a coil that records only zeros and for a coil whose
+    """Log lines for a coil that records only zeros and, without a noise scan, for a coil whose
     noise stands out: its median |sample| at the k-space edge (|k| ≥ 0.9 of the 99th
     percentile of |k|; Cartesian k from the sample and the line) over that at the centre
     (|k| ≤ 1), a noise-to-signal ratio that a coil's sensitivity scales away, above
     :data:`NOISY_COIL_RATIO` × the median coil's.  The coils are then weighted alike, which
     biased T2 by +20 % with one coil of 4 at 100× the noise (independent 24² data); the
-    run goes on."""
+    run goes on.  With a noise scan only the zeros are looked for (prewhitening weights the
+    coils by their measured noise)."""
+    silent = [coil for coil in range(raw.n_coils) if not np.any(raw.kspace[:, coil, :])]
+    zeros = [f"note: coil {coil} records only zeros (it adds nothing)" for coil in silent]
     if raw.noise_covariance is not None:
-        return []
+        return zeros
     if raw.trajectory is not None:
         radius = np.linalg.norm(raw.trajectory, axis=-1)
     else:  # (k_x, k_y) of every sample of the Cartesian lines
@@ -190,12 +193,9 @@ def coil_warnings(raw) -> list:
         radius = np.hypot(k_x[None, :], k_y[:, None])
     # the edge from a high percentile, so that a stray corner sample does not make it one
     edge, centre = radius >= 0.9 * np.percentile(radius, 99), radius <= 1.0
-    lines, ratios = [], []
-    for coil in range(raw.n_coils):
+    lines, ratios = zeros, []
+    for coil in sorted(set(range(raw.n_coils)) - set(silent)):
         values = np.abs(raw.kspace[:, coil, :])
-        if not values.any():
-            lines.append(f"note: coil {coil} records only zeros (it adds nothing)")
-            continue
         middle = float(np.median(values[centre]))
         ratios.append((coil, float(np.median(values[edge])) / middle if middle > 0 else np.inf))
     if len(ratios) >= 2:

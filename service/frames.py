@@ -49,6 +49,17 @@ class Frames:
     """How single-shot TRs were binned when it is not spokes_per_frame TRs per frame (log)."""
 
 
+def unused_trs_note(frames: Frames) -> str:
+    """'' or a note naming the TRs at the end that fill no whole frame and are left out (a scan
+    stopped after 395 TRs in frames of 20 lost its last 15 without a word)."""
+    unused = np.flatnonzero(frames.frame_of_tr < 0)
+    if not unused.size:
+        return ""
+    return (f"note: the last {unused.size} of {frames.frame_of_tr.size} TRs (from TR "
+            f"{int(unused[0])}, counted from 0) fill no whole frame and are left out; a frame "
+            f"size that divides the TR count uses them all")
+
+
 def sequence_of(raw):
     """The sequence of the protocol of ``raw``: its sequence file's, else the IR-bSSFP, bSSFP,
     IR-FLASH or FLASH that its sequence_type and timing describe (built once per protocol:
@@ -516,7 +527,9 @@ def m0_checkerboard_warning(m0: np.ndarray, frames: Frames, config: ReconConfig)
     radius = sampled_radius(frames, m0.shape)
     if not 0 < radius < CORNER_RADIUS:
         return ""
-    spectrum = np.abs(np.fft.fft2(np.nan_to_num(m0))) ** 2
+    m0 = np.nan_to_num(np.asarray(m0, complex))
+    peak = np.abs(m0).max()  # the share does not depend on the scale, its squares might overflow
+    spectrum = np.abs(np.fft.fft2(m0 / peak if peak > 0 else m0)) ** 2
     ky = np.fft.fftfreq(m0.shape[0])[:, None]
     kx = np.fft.fftfreq(m0.shape[1])[None, :]
     beyond = kx ** 2 + ky ** 2 > radius ** 2

@@ -25,7 +25,7 @@ from blochmap.service.frames import (Frames, bound_warning, cartesian_binning_wa
                                      compress_coils, fourier_normalisation, fourier_operator,
                                      frame_length_warning, gridded_magnitude, left_out_warning,
                                      m0_checkerboard_warning, organise_frames, receiver_phases,
-                                     sequence_of, support_mask)
+                                     sequence_of, support_mask, unused_trs_note)
 from blochmap.service.initial import pixelwise_initial
 from blochmap.service.io.raw import BSSFP_TYPES
 from blochmap.service.units import PLAUSIBLE_FLIP_ANGLE
@@ -218,9 +218,8 @@ def b1_warnings(protocol, config: ReconConfig, has_b1_map: bool = False) -> list
     T2 37 %, on the 32² phantom with a slice profile).  Without a B1 map and without
     estimate_b1, a sequence that encodes T2 gets a note that B1 = 1 is assumed."""
     if not config.estimate_b1 and not has_b1_map and Param.R2 in estimated_rates(protocol):
-        return ["note: B1 taken as 1 (no B1 map): the T2 of bSSFP follows the real flip angle "
-                "(B1 0.85 gave T2 +28 … +38 % and T1 −2 … −3 % in a test); where the transmit "
-                "field is not uniform, give a measured map with --b1-map"]
+        return ["note: B1 taken as 1 (no --b1-map); bSSFP's T2 follows the real flip angle "
+                "(B1 0.85: T2 +28 … +38 % in a test)"]
     if not config.estimate_b1 or protocol.sequence is not None or protocol.variable_flip_angles:
         return []
     return [f"warning: estimating B1 with a constant flip angle ({protocol.flip_angle_deg:g}°): "
@@ -283,7 +282,9 @@ SETTLED_CHANGE = 0.01
 at a larger α still counts as settled (e.g. a faster ``reduction`` or a larger ``alpha_min``)."""
 NOT_CONVERGED_HINT = ("the model does not explain the data; likely causes: the receiver phase "
                       "(--protocol receiver_phase = 'rf' or 'fixed'), the protocol (TR, TE, flip "
-                      "angle, RF pulse), or trajectory units (cycles per FOV)")
+                      "angle, RF pulse), the sequence type (sequence_type: an inversion-"
+                      "prepared scan read as bSSFP, or the other way round), or trajectory units "
+                      "(cycles per FOV)")
 
 
 def stderr_log(message: str) -> None:
@@ -309,7 +310,7 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     if decision.contradiction():
         log(f"{raw.source}: {decision.contradiction()}")
     raw = with_receiver_phase(raw, decision)
-    for line in coil_warnings(raw):  # without a noise scan (prewhitening needs one)
+    for line in coil_warnings(raw):  # zero coils; noisy ones without a noise scan
         log(f"{raw.source}: {line}")
     raw, whitening = prewhiten(raw)
     if whitening:
@@ -317,8 +318,9 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     rng = np.random.default_rng(config.seed)
     image_shape = tuple(raw.image_shape)
     frames = organise_frames(raw, config)
-    if frames.binning:
-        log(f"{raw.source}: {frames.binning}")
+    for line in (frames.binning, unused_trs_note(frames)):
+        if line:
+            log(f"{raw.source}: {line}")
     frames = compress_coils(frames, config, log)
     magnitude = gridded_magnitude(frames, image_shape)
     halves = (magnitude, gridded_magnitude(frames, image_shape, "first"))

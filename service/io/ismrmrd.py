@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import re
 import warnings
 import xml.etree.ElementTree as ElementTree
 from typing import Any
@@ -34,7 +35,7 @@ from xsdata.exceptions import ConverterWarning
 
 from blochmap.service.errors import InputError
 from blochmap.service.io import files
-from blochmap.service.io.raw import (PROTOCOL_KEYS, ProtocolTable, RawData, SliceGeometry, assemble_raw,
+from blochmap.service.io.raw import (MAX_SAMPLE, PROTOCOL_KEYS, ProtocolTable, RawData, SliceGeometry, assemble_raw,
                             metres_from_mm, mm_from_metres, ms_from_seconds, naming, override_notes,
                             protocol_fields, seconds_from_ms)
 
@@ -106,7 +107,20 @@ def _header(text: str, source: str) -> schema.ismrmrdHeader:
             return schema.CreateFromDocument(text)
     except (ValueError, TypeError, ConverterWarning) as error:
         raise InputError(f"{source}: /dataset/xml does not follow the ISMRMRD schema "
-                         f"({' '.join(str(error).split())})") from None
+                         f"({_schema_problem(error)})") from None
+
+
+def _schema_problem(error: Exception) -> str:
+    """The parser's complaint in the schema's words: a missing required element is named as
+    such, not as the Python class whose constructor missed it."""
+    text = " ".join(str(error).split())
+    missing = re.search(r"(\w+)\.__init__\(\) missing \d+ required (?:keyword-only )?"
+                        r"arguments?: (.+)$", text)
+    if missing:
+        element = missing.group(1).removesuffix("Type")
+        names = ", ".join(f"<{name}>" for name in re.findall(r"'(\w+)'", missing.group(2)))
+        return f"<{element}> lacks the required element {names}"
+    return text
 
 
 def _geometry(header: schema.ismrmrdHeader, source: str) -> dict[str, Any]:
@@ -294,8 +308,10 @@ def _stacked(column: np.ndarray, length: int, name: str, source: str,
     return values
 
 
-def noise_covariance(noise: np.ndarray, n_coils: int, source: str) -> np.ndarray | None:
-    """Ψ = X Xᴴ / n over all samples X (n_coils, n) of the noise-scan rows, or None if none."""
+def noise_covariance(noise: np.ndarray, n_coils: int, source: str,
+                     rows: np.ndarray | None = None) -> np.ndarray | None:
+    """Ψ = X Xᴴ / n over all samples X (n_coils, n) of the noise-scan rows, or None if none;
+    ``rows`` (their rows of /dataset/data) name a noise scan that holds NaN or infinities."""
     if noise.size == 0:
         return None
     channels = noise["head"]["active_channels"]
@@ -308,12 +324,36 @@ def noise_covariance(noise: np.ndarray, n_coils: int, source: str) -> np.ndarray
     if wrong.size:
         raise InputError(f"{source}: noise scan {wrong[0]} has {lengths[wrong[0]]} data values, expected "
                          f"{expected[wrong[0]]} ({n_coils} coils x number_of_samples, real and imaginary)")
+    broken = [i for i, row in enumerate(noise["data"]) if not np.isfinite(row).all()]
+    if broken:
+        where = (f"acquisition {rows[broken[0]]} (row of /dataset/data)" if rows is not None
+                 else f"noise scan {broken[0]}")
+        raise InputError(f"{source}: {where}, a noise scan, has NaN or infinite values "
+                         f"({len(broken)} of the {noise.size} noise scans in all)")
     samples = np.concatenate([np.asarray(row, np.float32).view(np.complex64).reshape(n_coils, -1)
                               for row in noise["data"]], axis=1).astype(np.complex128)
     if samples.shape[1] < n_coils:
         raise InputError(f"{source}: the noise scans hold {samples.shape[1]} samples per coil, "
                          f"too few for a {n_coils}-coil noise covariance")
     return samples @ samples.conj().T / samples.shape[1]
+
+
+def _without_dead_coils(arrays: dict) -> dict:
+    """The k-space, noise covariance and notes without the coils that record only zeros in the
+    noise scans and in the data alike (a dead or disconnected channel: its zero noise variance
+    cannot be whitened, and it holds nothing); a coil silent in the noise scans only is left for
+    the covariance check to refuse."""
+    covariance, kspace = arrays["noise_covariance"], arrays["kspace"]
+    if covariance is None:
+        return {}
+    dead = np.flatnonzero(covariance.diagonal().real <= 0)
+    if not dead.size or np.any(kspace[:, dead]) or dead.size == kspace.shape[1]:
+        return {}
+    keep = np.setdiff1d(np.arange(kspace.shape[1]), dead)
+    names = ", ".join(map(str, dead.tolist()))
+    return {"kspace": kspace[:, keep], "noise_covariance": covariance[np.ix_(keep, keep)],
+            "notes": (*arrays["notes"], f"coil {names} (counted from 0) records only zeros, in "
+                      f"the noise scans and the data: left out, {keep.size} coils used")}
 
 
 def _readouts(table: np.ndarray, trajectory_kind: str, source: str,
@@ -330,6 +370,12 @@ def _readouts(table: np.ndarray, trajectory_kind: str, source: str,
         raise InputError(f"{source}: discard_pre {pre} + discard_post {post} leave none of the "
                          f"{n_samples} samples")
     data = _stacked(table["data"], 2 * n_coils * n_samples, "data", source, rows)
+    huge = np.flatnonzero(np.abs(data).max(axis=1) > MAX_SAMPLE) if data.size else []
+    if len(huge):  # named by its row here; RawData's own check knows only the imaging index
+        raise InputError(f"{source}: acquisition {rows[huge[0]]} (row of /dataset/data) has a "
+                         f"sample above {MAX_SAMPLE:g} in magnitude ({len(huge)} of the imaging "
+                         "acquisitions in all): the reconstruction's single-precision sums would "
+                         "overflow")
     kspace = data.view(np.complex64).reshape(table.size, n_coils, n_samples)[:, :, kept]
     reverse = (head["flags"].astype(np.uint64) & _flag_mask(ismrmrd.ACQ_IS_REVERSE)) != 0
     kspace[reverse] = kspace[reverse, :, ::-1]
@@ -497,7 +543,8 @@ def _imaging_arrays(table: np.ndarray, trajectory_kind: str, thickness: float, s
     if not imaging.any():
         raise InputError(f"{source}: /dataset/data holds no imaging acquisitions "
                          "(all are noise, calibration or other non-image scans)")
-    noise = table[(flags & _flag_mask(ismrmrd.ACQ_IS_NOISE_MEASUREMENT)) != 0]
+    is_noise = (flags & _flag_mask(ismrmrd.ACQ_IS_NOISE_MEASUREMENT)) != 0
+    noise, noise_rows = table[is_noise], np.flatnonzero(is_noise)
     rows = np.flatnonzero(imaging)
     table = table[imaging]
     head, idx = table["head"], table["head"]["idx"]
@@ -509,7 +556,9 @@ def _imaging_arrays(table: np.ndarray, trajectory_kind: str, thickness: float, s
         geometry = _slice_geometries(head, arrays["slice"], thickness, rows)
     arrays = _averaged(arrays, idx["average"], source)
     arrays["notes"] = _read_tr_counters(arrays, trajectory_kind)
-    arrays["noise_covariance"] = noise_covariance(noise, arrays["kspace"].shape[1], source)
+    arrays["noise_covariance"] = noise_covariance(noise, arrays["kspace"].shape[1], source,
+                                                  noise_rows)
+    arrays.update(_without_dead_coils(arrays))
     has_geometry = any(np.any(np.asarray(g.read_dir)) for g in geometry)
     placed = any(np.any(np.asarray(g.position)) for g in geometry) and _axial_stack(geometry)
     if not has_geometry and placed:  # a position without directions: keep it, axially

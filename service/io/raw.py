@@ -180,6 +180,23 @@ class Protocol:
         return table
 
 
+SHORTEST_TIME = 1e-4
+"""[s] A TR or TE below this (100 µs) is a unit slip: ISMRMRD headers give TR, TE and TI in
+milliseconds, protocol files (tr_s, te_s) in seconds."""
+
+
+def _seconds_hint(p: Protocol) -> str:
+    """'' or a hint appended to a protocol refusal when TR or TE lie below :data:`SHORTEST_TIME`
+    (a header written in seconds under its millisecond fields gave "TE (2.25e-06 s) falls
+    inside the RF pulse")."""
+    short = [f"{name} {value:g} s" for name, value in (("TR", p.tr), ("TE", p.te))
+             if 0 < value < SHORTEST_TIME]
+    if not short:
+        return ""
+    return (f" ({' and '.join(short)} below 100 µs: an ISMRMRD header gives TR, TE and TI in "
+            "milliseconds, a protocol file's tr_s, te_s in seconds)")
+
+
 def _check_protocol_values(protocol: Protocol) -> None:
     """Raise InputError for the first physically impossible or unsupported protocol value."""
     p = protocol
@@ -222,7 +239,7 @@ def _check_protocol_values(protocol: Protocol) -> None:
     ]
     for failed, message in problems:
         if failed:
-            raise InputError(message)
+            raise InputError(message + _seconds_hint(p))
 
 
 def _check_sequence_file_protocol(p: Protocol) -> None:

@@ -214,8 +214,10 @@ def test_names_that_differ_in_case_are_read_in_their_spelling(tubes, tmp_path):
 
 @needs_shared
 def test_a_dead_or_duplicated_coil_names_the_file_and_the_coil(tmp_path):
-    """A coil without noise in the noise scans is named; two coils with the same noise make
-    the covariance singular, said with the file's name at the prewhitening."""
+    """A coil that records only zeros, in the noise scans and the data alike (a dead channel),
+    is left out with a note (it had refused the whole file); one without noise in the noise
+    scans only is named and refused; two coils with the same noise make the covariance
+    singular, said with the file's name at the prewhitening."""
     from blochmap.service.conditioning import prewhiten
 
     with h5py.File(SCANNER) as file:
@@ -234,14 +236,23 @@ def test_a_dead_or_duplicated_coil_names_the_file_and_the_coil(tmp_path):
             group.create_dataset("data", data=copy)
         return path
 
-    def silence(copy, coil=1):
-        for k in range(len(copy)):
+    noise_rows = (table["head"]["flags"] & (1 << 18)) != 0
+
+    def silence(copy, coil=1, rows=range(len(table))):
+        for k in rows:
             values = copy["data"][k].view(np.complex64).reshape(copy["head"]["active_channels"][k], -1)
             values[coil] = 0
     protocol = io.read_protocol(SCANNER_PROTOCOL)
+    dead = io.read_raw(write("dead.h5", silence), protocol)
+    whole = io.read_raw(SCANNER, protocol)
+    assert dead.n_coils == whole.n_coils - 1
+    assert np.array_equal(dead.kspace, whole.kspace[:, [0, 2]])
+    assert "coil 1 (counted from 0) records only zeros, in the noise scans and the data: left " \
+        "out, 2 coils used" in dead.notes
     with pytest.raises(InputError) as excinfo:
-        io.read_raw(write("dead.h5", silence), protocol)
-    one_line(excinfo, "dead.h5", "coil 1", "no noise")
+        io.read_raw(write("deaf.h5", lambda copy: silence(copy, rows=np.flatnonzero(noise_rows))),
+                    protocol)
+    one_line(excinfo, "deaf.h5", "coil 1", "no noise")
 
     def duplicate(copy):
         for k in range(len(copy)):
@@ -710,3 +721,86 @@ def test_cartesian_phase_oversampling_and_a_shifted_centre_are_named(tmp_path):
     with pytest.raises(InputError) as excinfo:
         io.read_raw(with_header("shifted.h5", shifted))
     one_line(excinfo, "kspace_encoding_step_1 centre is 5", "line 8 of 16 at k_y = 0")
+
+
+# --- a campaign with converter-style ISMRMRD files (December 24, evening) --------------------
+
+
+@needs_shared
+def test_header_times_written_in_seconds_are_refused_with_the_unit_named(tmp_path):
+    """TR and TE written in seconds under the header's millisecond fields were refused as "TE
+    (2.25e-06 s) falls inside the RF pulse" (or the TR/2 rule) with no word about units."""
+    table = tmp_path / "p.toml"
+    table.write_text(SCANNER_PROTOCOL.read_text() + "tr_s = 4.5e-6\nte_s = 2.25e-6\n")
+    with pytest.raises(InputError) as excinfo:
+        io.read_raw(SCANNER, io.read_protocol(table))
+    one_line(excinfo, "below 100 µs", "ISMRMRD header gives TR, TE and TI in milliseconds")
+
+
+@needs_shared
+def test_a_header_without_a_required_element_names_the_element(tubes, tmp_path):
+    """A header without <encodingLimits> was refused with a Python constructor's words."""
+    from blochmap.service.io.ismrmrd import header_xml
+
+    xml = header_xml(tubes)
+    start, end = xml.index("<encodingLimits>"), xml.index("</encodingLimits>")
+    path = official_file(tmp_path / "scan.h5", tubes, extras=False,
+                         xml=xml[:start] + xml[end + len("</encodingLimits>"):])
+    with pytest.raises(InputError) as excinfo:
+        io.read_raw(path)
+    one_line(excinfo, "does not follow the ISMRMRD schema",
+             "<encoding> lacks the required element <encodingLimits>")
+    assert "__init__" not in str(excinfo.value)
+
+
+@needs_shared
+def test_a_broken_noise_scan_and_a_huge_sample_name_their_row(tubes, tmp_path):
+    """Both named an index of the parsed arrays ("noise covariance … (0, 1)", "(33, 0, 3)"),
+    not the acquisition's row of /dataset/data as the other refusals do."""
+    path = official_file(tmp_path / "scan.h5", tubes, extras=True)  # rows 0, 1: noise scans
+    for name, row, value, words in (("noise", 1, np.nan, "a noise scan, has NaN"),
+                                    ("huge", 12, 1e31, "has a sample above 1e+30")):
+        copy = tmp_path / f"{name}.h5"
+        copy.write_bytes(path.read_bytes())
+
+        def poison(table, row=row, value=value):
+            table["data"][row][3] = value
+        with pytest.raises(InputError) as excinfo:
+            io.read_raw(edited(copy, poison))
+        one_line(excinfo, f"acquisition {row} (row of /dataset/data)", words)
+
+
+@needs_shared
+def test_trs_that_fill_no_whole_frame_are_noted(tubes):
+    """A scan stopped after 395 TRs lost its last 15 to the frames of 20 without a word."""
+    from blochmap.service.config import ReconConfig
+    from blochmap.service.frames import organise_frames, unused_trs_note
+
+    kept = tubes.repetition < 395
+    stopped = dataclasses.replace(
+        tubes, protocol=dataclasses.replace(tubes.protocol, n_repetitions=395),
+        **{name: getattr(tubes, name)[kept] for name in (
+            "kspace", "trajectory", "repetition", "inversion", "spoke", "slice")})
+    note = unused_trs_note(organise_frames(stopped, ReconConfig()))
+    assert note.startswith("note: the last 15 of 395 TRs (from TR 380, counted from 0)")
+    assert unused_trs_note(organise_frames(tubes, ReconConfig())) == ""
+
+
+def test_the_m0_checkerboard_share_does_not_depend_on_the_scale():
+    """Data ×1e20 (within the 1e30 limit) overflowed the squares of the single-precision M0
+    spectrum: numpy's overflow warning and 'nan % of the M0 map's energy'."""
+    import warnings as python_warnings
+
+    from blochmap.service.frames import m0_checkerboard_warning
+    from blochmap.service.config import ReconConfig
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(0)
+    checkerboard = (-1.0) ** np.add.outer(np.arange(24), np.arange(24))
+    m0 = (checkerboard + 0.1 * rng.standard_normal((24, 24))).astype(np.complex64)
+    frames = SimpleNamespace(trajectory=np.zeros((1, 4, 2)) + [[[12.0, 0.0]]], mask=None)
+    with python_warnings.catch_warnings():
+        python_warnings.simplefilter("error")
+        small = m0_checkerboard_warning(m0, frames, ReconConfig())
+        huge = m0_checkerboard_warning(m0 * np.float32(1e20), frames, ReconConfig())
+    assert small == huge and small.startswith("warning: ") and "nan" not in huge
