@@ -115,6 +115,8 @@ class Tube:
     t2_std: float
     centroid: tuple[float, float]
     """(row, column) [px]."""
+    outside: int = 0
+    """Pixels where T1 is 0: outside the maps' support (a reconstruction writes 0 there)."""
 
 
 @dataclass(frozen=True)
@@ -269,10 +271,12 @@ def measure_tubes(labels: np.ndarray, t1: np.ndarray, t2: np.ndarray) -> list[Tu
     t2_mean, t2_std = _mean_and_std(np.asarray(t2), labels, present)
     pixels = ndimage.sum_labels(np.ones(labels.shape), labels, present)
     centroids = ndimage.center_of_mass(np.ones(labels.shape), labels, present)
+    outside = (ndimage.sum_labels(np.asarray(t1) == 0, labels, present) if measured(t1)
+               else np.zeros(present.size))
     return [Tube(int(label), int(n), float(a), float(b), float(c), float(d),
-                 (float(centroid[-2]), float(centroid[-1])))
-            for label, n, a, b, c, d, centroid in zip(present, pixels, t1_mean, t1_std, t2_mean,
-                                                      t2_std, centroids)]
+                 (float(centroid[-2]), float(centroid[-1])), int(zeros))
+            for label, n, a, b, c, d, centroid, zeros in zip(present, pixels, t1_mean, t1_std,
+                                                             t2_mean, t2_std, centroids, outside)]
 
 
 # --- references ------------------------------------------------------------------------------

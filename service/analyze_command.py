@@ -555,16 +555,19 @@ def run(args) -> int:
         print(f"removed {path}: a report file of an earlier run, not of this one", file=sys.stderr)
     if method is not None:
         print(f"references matched by {method}", file=sys.stderr)
-    _log(rows, references is not None)
+    in_rows = [*(tube for tubes_of in measurement.per_slice for tube in tubes_of), *tubes] \
+        if by_slice else tubes  # the tubes in the order of the rows
+    _log(rows, references is not None, [tube.outside for tube in in_rows])
     slices = f" in {len(measurement.slice_names)} slices" if by_slice else ""
     print(f"wrote {report / 'tubes.csv'} ({len(tubes)} tubes{slices})", file=sys.stderr)
     return 0
 
 
-def _log(rows: list[dict], with_reference: bool) -> None:
+def _log(rows: list[dict], with_reference: bool, outside: list[int]) -> None:
     """One line per tube; a time without a value (T2 of IR-FLASH maps, which hold none) is
-    'NaN' and its error '—' (tubes.csv keeps NaN)."""
-    for row in rows:
+    'NaN' and its error '—' (tubes.csv keeps NaN); ``outside`` the rows' pixels outside the
+    maps' support (T1 = 0), said when some of a tube's are."""
+    for row, zeros in zip(rows, outside):
         where = f"slice {row[analysis.SLICE_COLUMN]}, " if analysis.SLICE_COLUMN in row else ""
         times = [f"{name} {row[name + '_mean']:.4g}"
                  + (f"({row[name + '_std']:.2g})" if math.isfinite(row[name + "_std"]) else "")
@@ -578,4 +581,8 @@ def _log(rows: list[dict], with_reference: bool) -> None:
         if row["T1_mean"] == 0:  # every pixel 0: the reconstruction left the tube out
             line += (" (outside the maps' support, where T1 = T2 = 0: see docs/reconstruction.md, "
                      "\"Support\")")
+        elif zeros:  # some pixels 0: its mean is pulled down
+            line += (f" ({zeros} of its {row['pixels']} px lie outside the "
+                     "maps' support, where T1 = T2 = 0, so its mean is biased: see "
+                     "docs/reconstruction.md, \"Support\")")
         print(line, file=sys.stderr)

@@ -687,6 +687,29 @@ def test_a_tube_outside_the_maps_support_is_marked(tmp_path, capsys):
     assert len(marked) == 1 and marked[0].startswith(f"tube {left_out}:"), lines
 
 
+def test_a_tube_partly_outside_the_maps_support_is_marked(tmp_path, capsys):
+    """A weak tube the support refinement cut in part (5 of its 13 pixels 0) printed
+    '-38.4% / -35.8%' with nothing to say why (a campaign with independent data)."""
+    t = io.read_truth(TRUTH)
+    cut = int(t.label.max())
+    pixels = np.argwhere(t.label == cut)
+    t1, t2 = t.t1.copy(), t.t2.copy()
+    t1[tuple(pixels[:3].T)] = 0
+    t2[tuple(pixels[:3].T)] = 0
+    maps = tmp_path / "maps.h5"
+    _write_maps(maps, t1, t2, np.abs(t.m0) + 0.1)
+    capsys.readouterr()
+    assert main(["analyze", str(maps), "--roi", str(TRUTH), "--reference", str(TRUTH),
+                 "-o", str(tmp_path / "report")]) == 0
+    lines = capsys.readouterr().err.splitlines()
+    marked = [line for line in lines if "lie outside the maps' support" in line]
+    assert len(marked) == 1 and marked[0].startswith(f"tube {cut}:"), lines
+    assert f"3 of its {len(pixels)} px" in marked[0]
+    with open(tmp_path / "report" / "tubes.csv") as file:  # the contract's columns only
+        assert next(csv.reader(file))[:6] == ["label", "pixels", "T1_mean", "T1_std", "T2_mean",
+                                              "T2_std"]
+
+
 def test_a_reference_hdf5_without_a_truth_and_interior_without_a_truth_are_one_line(tmp_path, capsys):
     maps, _ = synthetic_maps()
     plain = tmp_path / "plain.h5"
