@@ -307,8 +307,9 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     start = time.perf_counter()
     decision = decide_receiver_phase(raw, receiver_phases(raw))
     log(f"{raw.source}: {decision.describe()}")
-    if decision.contradiction():
-        log(f"{raw.source}: {decision.contradiction()}")
+    contradiction = decision.contradiction()
+    if contradiction:
+        log(f"{raw.source}: {contradiction}")
     raw = with_receiver_phase(raw, decision)
     for line in coil_warnings(raw):  # zero coils; noisy ones without a noise scan
         log(f"{raw.source}: {line}")

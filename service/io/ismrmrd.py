@@ -370,12 +370,13 @@ def _readouts(table: np.ndarray, trajectory_kind: str, source: str,
         raise InputError(f"{source}: discard_pre {pre} + discard_post {post} leave none of the "
                          f"{n_samples} samples")
     data = _stacked(table["data"], 2 * n_coils * n_samples, "data", source, rows)
-    huge = np.flatnonzero(np.abs(data).max(axis=1) > MAX_SAMPLE) if data.size else []
-    if len(huge):  # named by its row here; RawData's own check knows only the imaging index
+    largest = np.abs(data).max(axis=1) if data.size else np.zeros(0)
+    huge = np.flatnonzero(largest > MAX_SAMPLE)
+    if huge.size:  # named by its row here; RawData's own check knows only the imaging index
         raise InputError(f"{source}: acquisition {rows[huge[0]]} (row of /dataset/data) has a "
-                         f"sample above {MAX_SAMPLE:g} in magnitude ({len(huge)} of the imaging "
-                         "acquisitions in all): the reconstruction's single-precision sums would "
-                         "overflow")
+                         f"sample of magnitude {largest[huge[0]]:.3g}, above {MAX_SAMPLE:g} "
+                         f"({huge.size} of the imaging acquisitions in all): the "
+                         "reconstruction's single-precision sums would overflow")
     kspace = data.view(np.complex64).reshape(table.size, n_coils, n_samples)[:, :, kept]
     reverse = (head["flags"].astype(np.uint64) & _flag_mask(ismrmrd.ACQ_IS_REVERSE)) != 0
     kspace[reverse] = kspace[reverse, :, ::-1]

@@ -759,7 +759,7 @@ def test_a_broken_noise_scan_and_a_huge_sample_name_their_row(tubes, tmp_path):
     not the acquisition's row of /dataset/data as the other refusals do."""
     path = official_file(tmp_path / "scan.h5", tubes, extras=True)  # rows 0, 1: noise scans
     for name, row, value, words in (("noise", 1, np.nan, "a noise scan, has NaN"),
-                                    ("huge", 12, 1e31, "has a sample above 1e+30")):
+                                    ("huge", 12, 1e31, "has a sample of magnitude 1e+31, above 1e+30")):
         copy = tmp_path / f"{name}.h5"
         copy.write_bytes(path.read_bytes())
 
