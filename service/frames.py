@@ -622,7 +622,10 @@ def frame_length_warning(maps: dict, support: np.ndarray, raw, frames: Frames) -
 
     * T2 close to T1 (above :data:`LONG_T2_RATIO` × T1): its bSSFP transient oscillates from TR
       to TR for long (24² test, frames of 20 TRs: T2 −43 % at T2/T1 = 0.8, +12.6 % at 0.9;
-      frames of 4 TRs +5.4 / +0.8 %; the thesis's tubes, T2/T1 ≤ 0.16, are unaffected);
+      frames of 4 TRs +5.4 / +0.8 %; the thesis's tubes, T2/T1 ≤ 0.16, are unaffected), and the
+      misfit reaches the tissue around it through the undersampling (BART-layout data, FA 30°:
+      a tube of T1 0.3 s / T2 0.1 s beside one of T1 = T2 = 0.3 s T2 +56 %, +10 % in frames of
+      4 TRs; the latter itself only +6.6 %);
     * tissue whose apparent relaxation T1* (:func:`apparent_t1`) is shorter than
       :data:`FAST_RELAXATION_FRAMES` frames of its sequence type: the recovery bends within a
       frame, which one signal per frame cannot follow (BART's NIST phantom, IR-bSSFP, 96²,
@@ -640,9 +643,13 @@ def frame_length_warning(maps: dict, support: np.ndarray, raw, frames: Frames) -
         with np.errstate(invalid="ignore", divide="ignore"):
             close = found & (t2 > LONG_T2_RATIO * t1)
         if np.count_nonzero(close) >= LEFT_OUT_VOXELS:
-            warnings.append(f"{np.count_nonzero(close)} voxels have T2 above {LONG_T2_RATIO:g} × "
-                            f"T1, where frames of {per_frame} TRs bias T2 (−43 % at T2/T1 = 0.8 "
-                            f"in a test)")
+            rows, columns = np.nonzero(close)
+            warnings.append(f"{np.count_nonzero(close)} voxels (around pixel x = "
+                            f"{int(np.median(columns))}, y = {int(np.median(rows))}) have T2 above "
+                            f"{LONG_T2_RATIO:g} × T1, where frames of {per_frame} TRs bias T2 "
+                            f"(−43 % at T2/T1 = 0.8 in a test), and through the undersampling "
+                            f"the tissue around them too (T2 +56 % in a tube beside one of T1 = "
+                            f"T2 = 0.3 s, +10 % in frames of 4 TRs, independent data)")
     protocol = raw.protocol
     frames_limit = FAST_RELAXATION_FRAMES.get(protocol.sequence_type)
     if frames_limit is not None:

@@ -288,7 +288,8 @@ def test_tissue_with_t2_close_to_t1_in_long_frames_is_warned_about():
 
     maps, support = _two_tubes(1.0, 0.1, 1.0, 0.8)
     warning = frame_length_warning(maps, support, _single_shot(), _frames(20))
-    assert "29 voxels have T2 above 0.75 × T1" in warning and "frames of 20 TRs" in warning
+    assert "29 voxels (around pixel x = 20, y = 20) have T2 above 0.75 × T1" in warning
+    assert "frames of 20 TRs" in warning and "the tissue around them too" in warning
     assert "--spokes-per-frame 4" in warning and "T1*" not in warning
     assert frame_length_warning(maps, support, _single_shot(), _frames(4)) == ""
     multi = _single_shot(spokes_per_tr=4)  # every TR sees 4 spokes
