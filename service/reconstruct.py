@@ -357,8 +357,9 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
         log(f"{raw.source}: {warning}")
     log(f"{raw.source}: {frames.data.shape[0]} frames × {frames.spokes} spokes, "
         f"{frames.data.shape[1]} coils, {int(support.sum())} voxels in the support")
+    evidence = np.maximum(*(half / np.percentile(half, 99) for half in halves))
     problem = _problem(setup, frames, image_shape, support, config, data_scale, rng,
-                       bloch_factory, b1_map, raw, normal_factory, b0_map)
+                       bloch_factory, b1_map, raw, normal_factory, b0_map, evidence)
     settings = IrgnmSettings(config.gauss_newton_steps, config.alpha0, config.reduction, config.alpha_min,
                              config.first_inner, config.max_inner, config.power_iterations,
                              config.solver, config.cg_tolerance)
@@ -395,7 +396,7 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
 
 
 def _problem(setup, frames, image_shape, support, config, data_scale, rng, bloch_factory,
-             b1_map, raw=None, normal_factory=None, b0_map=None):
+             b1_map, raw=None, normal_factory=None, b0_map=None, evidence=None):
     rates = tuple(p for p in setup.parameters if p != Param.B1)
     layout = MapLayout((*rates, Param.M0) + ((Param.B1,) if config.estimate_b1 else ()))
     initial_signal, _ = simulate_frames(setup, [1 / config.t1_init], [1 / config.t2_init], [1.0])
@@ -425,7 +426,7 @@ def _problem(setup, frames, image_shape, support, config, data_scale, rng, bloch
         fixed_b1=b1_map, off_resonance=None if b0_map is None else 2 * np.pi * b0_map,
         manual_scales={Param[k]: v for k, v in config.scales.items()},
         fourier_scale=fourier_normalisation(frames, image_shape, rng),
-        support_refinement=(config.refine_step, config.refine_threshold)
+        support_refinement=(config.refine_step, config.refine_threshold, evidence)
         if config.refine_step else None,
         fourier_normal=fourier_normal,
         subspace_tolerance=config.subspace_tolerance,

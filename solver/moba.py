@@ -42,6 +42,15 @@ BOUNDS = {Param.R1: (1 / 20.0, 1 / 0.005), Param.R2: (1 / 20.0, 1 / 0.001),
 #: Initial values used when no better initial guess is given (T1 1 s, T2 0.1 s, B1 1).
 DEFAULT_INITIAL = {Param.R1: 1.0, Param.R2: 10.0, Param.M0: 1.0, Param.B1: 1.0}
 REGULARIZERS = ("l2", "wavelet")
+WEAK_FRACTION = 1 / 3
+"""The support refinement keeps a voxel below its threshold t, down to this fraction of t, where
+the data's own gridded image shows signal there (above :data:`EVIDENCE_LEVEL`): weak tissue
+(docs/reconstruction.md, "Support")."""
+EVIDENCE_LEVEL = 0.15
+"""Gridded magnitude (the larger of the two halves' images, each over its 99th percentile) above
+which a weak voxel counts as signal: weak tubes 0.16–0.38 (10th–90th percentile), the blurred
+edge and background voxels that a lower t keeps 0.02–0.13 (BART's tubes, independent 32² data;
+the 32² multi-inversion phantom's empty background 0.05–0.21)."""
 PRECONDITIONERS = ("none", "pixel")
 
 
@@ -281,9 +290,10 @@ class MobaProblem:
         self._penalty_filter = np.sqrt(high_frequency_weights(self.image_shape))
         #: pixel weights of the edge-preserving penalty per penalised row (1: quadratic)
         self._penalty_pixels = np.ones((len(self._penalty_rows), *self.image_shape))
-        #: (Gauss–Newton step, threshold): at that step the support shrinks to the voxels whose
-        #: coil-combined |M0| exceeds threshold × its 99th percentile (streaks and noise of the
-        #: first gridded mask are dropped once coils and M0 are known).
+        #: (Gauss–Newton step, threshold[, evidence]): at that step the support shrinks to the
+        #: voxels whose coil-combined |M0| exceeds threshold × its 99th percentile (streaks and
+        #: noise of the first gridded mask are dropped once coils and M0 are known), or a third
+        #: of it where the gridded image ``evidence`` (ny, nx) shows signal (:data:`WEAK_FRACTION`).
         self.support_refinement = support_refinement
         self.derivative = None
 
@@ -378,7 +388,11 @@ class MobaProblem:
         images are still sharpening (service/reconstruct.py ``Progress``)."""
         magnitude = np.abs(x[self.layout.row(Param.M0)]) * root_sum_of_squares(self.coils(x), 0)
         level = np.percentile(magnitude[self.support], 99)
-        keep = ndimage.binary_dilation(magnitude > threshold * level) & self.support
+        strong = magnitude > threshold * level
+        evidence = self.support_refinement[2] if len(self.support_refinement or ()) > 2 else None
+        if evidence is not None:  # weak tissue that the data's gridded image shows
+            strong |= (magnitude > WEAK_FRACTION * threshold * level) & (evidence > EVIDENCE_LEVEL)
+        keep = ndimage.binary_dilation(strong) & self.support
         if voxels is not None and 0 < voxels < np.count_nonzero(keep):
             cross = ndimage.generate_binary_structure(2, 1)  # binary_dilation's default
             spread = ndimage.maximum_filter(np.where(np.isnan(magnitude), -np.inf, magnitude),
@@ -409,7 +423,7 @@ class MobaProblem:
         (service/reconstruct.py)."""
         if not self.support_refinement or step >= self.support_refinement[0]:
             return None
-        refine_step, threshold = self.support_refinement
+        refine_step, threshold = self.support_refinement[:2]
         return refine_step, self.refined_support(x, threshold, voxels)
 
     def rescale(self, x: np.ndarray, derivative: "_Derivative") -> tuple:

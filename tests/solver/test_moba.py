@@ -267,6 +267,39 @@ def test_the_support_forecast_is_what_the_refinement_then_keeps():
     assert seen == [(0, x.shape), (1, x.shape)]
 
 
+def test_the_refinement_keeps_weak_voxels_that_the_gridded_image_shows():
+    """Below the refinement's threshold t, down to t/3, a voxel stays where the gridded image
+    (``evidence``) shows signal above EVIDENCE_LEVEL: a weak tube (M0 0.15 beside 1) had been
+    dropped whole, while blurred voxels the gridded image does not show still go."""
+    from blochmap.solver.coils import root_sum_of_squares
+    from blochmap.solver.moba import EVIDENCE_LEVEL, WEAK_FRACTION
+
+    rng = np.random.default_rng(8)
+    problem, x = _problem(rng)
+    x = x.copy()
+    m0 = problem.layout.row(Param.M0)
+    ny, nx = x.shape[1:]
+    x[m0] = 1.0
+    x[m0, :, nx // 2:] = 0.2  # the right half at 0.2 of the left: below t = 0.3, above t/3
+    shown = np.zeros((ny, nx))
+    shown[: ny // 2] = 2 * EVIDENCE_LEVEL  # the gridded image shows the top rows only
+    magnitude = np.abs(x[m0]) * root_sum_of_squares(problem.coils(x), 0)
+    weak = magnitude < 0.3 * np.percentile(magnitude[problem.support], 99)
+    assert weak[:, nx // 2 + 1:].all() and not weak[:, : nx // 2].any()  # the set-up holds
+    problem.support_refinement = (1, 0.3)
+    without = problem.refined_support(x, 0.3)
+    problem.support_refinement = (1, 0.3, shown)
+    with_evidence = problem.refined_support(x, 0.3)
+    assert not (without & weak)[:, nx // 2 + 1:].any()  # dropped by t alone (but the rim)
+    kept = with_evidence & weak & problem.support
+    assert kept[: ny // 2 - 1, nx // 2 + 1:][problem.support[: ny // 2 - 1, nx // 2 + 1:]].all()
+    assert not kept[ny // 2 + 1:, nx // 2 + 1:].any()  # not shown: dropped as before
+    x[m0, :, nx // 2:] = 0.05  # below t/3 (WEAK_FRACTION): dropped even where shown
+    assert 0.05 < WEAK_FRACTION * 0.3 * 0.9
+    faint = problem.refined_support(x, 0.3)
+    assert not faint[: ny // 2 - 1, nx // 2 + 1:].any()
+
+
 def test_the_support_forecast_with_a_voxel_count_is_a_level_set_of_the_same_image():
     """support_forecast(x, step, voxels): the same rule with its threshold raised until at most
     ``voxels`` are kept: nested in the plain forecast, within the count and close to it, the
