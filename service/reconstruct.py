@@ -357,7 +357,7 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
         log(f"{raw.source}: {warning}")
     log(f"{raw.source}: {frames.data.shape[0]} frames × {frames.spokes} spokes, "
         f"{frames.data.shape[1]} coils, {int(support.sum())} voxels in the support")
-    evidence = np.maximum(*(half / np.percentile(half, 99) for half in halves))
+    evidence = np.maximum(*map(_over_99th_percentile, halves))  # the refinement's second look
     problem = _problem(setup, frames, image_shape, support, config, data_scale, rng,
                        bloch_factory, b1_map, raw, normal_factory, b0_map, evidence)
     settings = IrgnmSettings(config.gauss_newton_steps, config.alpha0, config.reduction, config.alpha_min,
@@ -393,6 +393,12 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
         log(f"{raw.source}: warning: the residual fell only from {reports[0].residual:.4g} to "
             f"{reports[-1].residual:.4g}: {NOT_CONVERGED_HINT}")
     return result
+
+
+def _over_99th_percentile(image: np.ndarray) -> np.ndarray:
+    """``image`` over its 99th percentile (zeros for an image without signal)."""
+    level = np.percentile(image, 99)
+    return image / level if level > 0 else np.zeros_like(image)
 
 
 def _problem(setup, frames, image_shape, support, config, data_scale, rng, bloch_factory,
