@@ -71,7 +71,9 @@ class ReconConfig:
     scales: dict = field(default_factory=dict)  #: manual scales {"R1": s, ...}; else automatic
     mask_threshold: float = 0.08  #: support = gridded image above this fraction of its 99th pct
     refine_step: int = 4  #: Gauss–Newton step at which the support is refined from |M0| (0: never)
-    refine_threshold: float = 0.3  #: refined support: coil-combined |M0| above this × 99th pct
+    #: refined support: coil-combined |M0| above this × 99th pct (a third of it where the
+    #: gridded image shows signal, solver/moba.py WEAK_FRACTION)
+    refine_threshold: float = 0.3
     rtol: float = 1e-6  #: CVODE relative tolerance in the reconstruction
     kspace_taper: float = 1.0  #: radial data weight rolls off from this fraction of k_max (1: off)
     seed: int = 0  #: random generator seed (power iterations)
