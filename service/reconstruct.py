@@ -357,7 +357,7 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
         log(f"{raw.source}: {warning}")
     log(f"{raw.source}: {frames.data.shape[0]} frames × {frames.spokes} spokes, "
         f"{frames.data.shape[1]} coils, {int(support.sum())} voxels in the support")
-    evidence = np.maximum(*map(_over_99th_percentile, halves))  # the refinement's second look
+    evidence = np.fmax(*map(_over_99th_percentile, halves))  # the refinement's second look
     problem = _problem(setup, frames, image_shape, support, config, data_scale, rng,
                        bloch_factory, b1_map, raw, normal_factory, b0_map, evidence)
     settings = IrgnmSettings(config.gauss_newton_steps, config.alpha0, config.reduction, config.alpha_min,

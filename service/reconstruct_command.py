@@ -173,7 +173,7 @@ def read_input(args):
                              f"{description.name} beside it (docs/formats.md)")
         raw = io.read_bart_raw(path.removesuffix(".cfl"), args.traj.removesuffix(".cfl"),
                                args.protocol, given_protocol(args))
-        if description.exists():
+        if description.exists() and Path(args.protocol).resolve() != description.resolve():
             raw = dataclasses.replace(raw, notes=raw.notes + (
                 f"{description} beside the data is not read: --traj and --protocol describe "
                 "them",))

@@ -388,11 +388,10 @@ class MobaProblem:
         images are still sharpening (service/reconstruct.py ``Progress``)."""
         magnitude = np.abs(x[self.layout.row(Param.M0)]) * root_sum_of_squares(self.coils(x), 0)
         level = np.percentile(magnitude[self.support], 99)
-        strong = magnitude > threshold * level
         evidence = self.support_refinement[2] if len(self.support_refinement or ()) > 2 else None
-        if evidence is not None:  # weak tissue that the data's gridded image shows
-            strong |= (magnitude > WEAK_FRACTION * threshold * level) & (evidence > EVIDENCE_LEVEL)
-        keep = ndimage.binary_dilation(strong) & self.support
+        if evidence is not None:  # weak tissue that the data's gridded image shows counts 3×
+            magnitude = np.where(evidence > EVIDENCE_LEVEL, magnitude / WEAK_FRACTION, magnitude)
+        keep = ndimage.binary_dilation(magnitude > threshold * level) & self.support
         if voxels is not None and 0 < voxels < np.count_nonzero(keep):
             cross = ndimage.generate_binary_structure(2, 1)  # binary_dilation's default
             spread = ndimage.maximum_filter(np.where(np.isnan(magnitude), -np.inf, magnitude),

@@ -353,7 +353,8 @@ def _without_dead_coils(arrays: dict) -> dict:
     names = ", ".join(map(str, dead.tolist()))
     return {"kspace": kspace[:, keep], "noise_covariance": covariance[np.ix_(keep, keep)],
             "notes": (*arrays["notes"], f"coil {names} (counted from 0) records only zeros, in "
-                      f"the noise scans and the data: left out, {keep.size} coils used")}
+                      f"the noise scans and the data: left out, {keep.size} coils used (later "
+                      f"lines count these from 0)")}
 
 
 def _readouts(table: np.ndarray, trajectory_kind: str, source: str,
@@ -370,14 +371,14 @@ def _readouts(table: np.ndarray, trajectory_kind: str, source: str,
         raise InputError(f"{source}: discard_pre {pre} + discard_post {post} leave none of the "
                          f"{n_samples} samples")
     data = _stacked(table["data"], 2 * n_coils * n_samples, "data", source, rows)
-    largest = np.abs(data).max(axis=1) if data.size else np.zeros(0)
-    huge = np.flatnonzero(largest > MAX_SAMPLE)
+    kspace = data.view(np.complex64).reshape(table.size, n_coils, n_samples)[:, :, kept]
+    largest = np.abs(kspace).max(axis=(1, 2)) if kspace.size else np.zeros(0)
+    huge = np.flatnonzero(largest > MAX_SAMPLE)  # the kept samples: the discarded are not read
     if huge.size:  # named by its row here; RawData's own check knows only the imaging index
         raise InputError(f"{source}: acquisition {rows[huge[0]]} (row of /dataset/data) has a "
                          f"sample of magnitude {largest[huge[0]]:.3g}, above {MAX_SAMPLE:g} "
                          f"({huge.size} of the imaging acquisitions in all): the "
                          "reconstruction's single-precision sums would overflow")
-    kspace = data.view(np.complex64).reshape(table.size, n_coils, n_samples)[:, :, kept]
     reverse = (head["flags"].astype(np.uint64) & _flag_mask(ismrmrd.ACQ_IS_REVERSE)) != 0
     kspace[reverse] = kspace[reverse, :, ::-1]
     centre, given = centre_sample - pre, centre_sample != 0

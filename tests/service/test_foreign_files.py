@@ -247,8 +247,8 @@ def test_a_dead_or_duplicated_coil_names_the_file_and_the_coil(tmp_path):
     whole = io.read_raw(SCANNER, protocol)
     assert dead.n_coils == whole.n_coils - 1
     assert np.array_equal(dead.kspace, whole.kspace[:, [0, 2]])
-    assert "coil 1 (counted from 0) records only zeros, in the noise scans and the data: left " \
-        "out, 2 coils used" in dead.notes
+    assert any(note.startswith("coil 1 (counted from 0) records only zeros, in the noise scans "
+                               "and the data: left out, 2 coils used") for note in dead.notes)
     with pytest.raises(InputError) as excinfo:
         io.read_raw(write("deaf.h5", lambda copy: silence(copy, rows=np.flatnonzero(noise_rows))),
                     protocol)
@@ -768,6 +768,13 @@ def test_a_broken_noise_scan_and_a_huge_sample_name_their_row(tubes, tmp_path):
         with pytest.raises(InputError) as excinfo:
             io.read_raw(edited(copy, poison))
         one_line(excinfo, f"acquisition {row} (row of /dataset/data)", words)
+    # a huge value among the discarded samples (discard_pre) is never read: the file is fine
+    padded = official_file(tmp_path / "padded.h5", tubes, extras=True, pad=(2, 1))
+
+    def in_the_discarded(table):
+        table["data"][12][0] = 1e35  # sample 0 of coil 0, real part: discarded
+    raw = io.read_raw(edited(padded, in_the_discarded))
+    assert np.abs(raw.kspace).max() < 1e30
 
 
 @needs_shared
