@@ -669,45 +669,44 @@ def test_a_truth_file_serves_as_reference_and_its_interior_as_rois(tmp_path, cap
     capsys.readouterr()
 
 
-def test_a_tube_outside_the_maps_support_is_marked(tmp_path, capsys):
-    """A tube the reconstruction left out (T1 = T2 = 0 there) printed 'T1 0(0) s … -100.0%'
-    with nothing to say why."""
+def _analyze_with_zeros(tmp_path, capsys, zeroed) -> list:
+    """The log lines of `analyze` (references and ROIs from the shared truth) on the truth's
+    maps with T1 = T2 = 0 at the boolean image ``zeroed`` (outside the support)."""
     t = io.read_truth(TRUTH)
-    left_out = int(t.label.max())
-    t1, t2 = t.t1.copy(), t.t2.copy()
-    t1[t.label == left_out] = 0
-    t2[t.label == left_out] = 0
+    t1, t2 = np.where(zeroed, 0.0, t.t1), np.where(zeroed, 0.0, t.t2)
     maps = tmp_path / "maps.h5"
     _write_maps(maps, t1, t2, np.abs(t.m0) + 0.1)
     capsys.readouterr()
     assert main(["analyze", str(maps), "--roi", str(TRUTH), "--reference", str(TRUTH),
                  "-o", str(tmp_path / "report")]) == 0
-    lines = capsys.readouterr().err.splitlines()
+    return capsys.readouterr().err.splitlines()
+
+
+def test_a_tube_outside_the_maps_support_is_marked(tmp_path, capsys):
+    """A tube the reconstruction left out (T1 = T2 = 0 there) printed 'T1 0(0) s … -100.0%'
+    with nothing to say why."""
+    label = io.read_truth(TRUTH).label
+    left_out = int(label.max())
+    lines = _analyze_with_zeros(tmp_path, capsys, label == left_out)
     marked = [line for line in lines if "outside the maps' support" in line]
     assert len(marked) == 1 and marked[0].startswith(f"tube {left_out}:"), lines
+    assert "lie outside" not in marked[0]  # the whole tube, not some of its pixels
 
 
 def test_a_tube_partly_outside_the_maps_support_is_marked(tmp_path, capsys):
     """A weak tube the support refinement cut in part (5 of its 13 pixels 0) printed
     '-38.4% / -35.8%' with nothing to say why (a campaign with independent data)."""
-    t = io.read_truth(TRUTH)
-    cut = int(t.label.max())
-    pixels = np.argwhere(t.label == cut)
-    t1, t2 = t.t1.copy(), t.t2.copy()
-    t1[tuple(pixels[:3].T)] = 0
-    t2[tuple(pixels[:3].T)] = 0
-    maps = tmp_path / "maps.h5"
-    _write_maps(maps, t1, t2, np.abs(t.m0) + 0.1)
-    capsys.readouterr()
-    assert main(["analyze", str(maps), "--roi", str(TRUTH), "--reference", str(TRUTH),
-                 "-o", str(tmp_path / "report")]) == 0
-    lines = capsys.readouterr().err.splitlines()
+    label = io.read_truth(TRUTH).label
+    cut = int(label.max())
+    pixels = np.argwhere(label == cut)
+    zeroed = np.zeros(label.shape, bool)
+    zeroed[tuple(pixels[:3].T)] = True
+    lines = _analyze_with_zeros(tmp_path, capsys, zeroed)
     marked = [line for line in lines if "lie outside the maps' support" in line]
     assert len(marked) == 1 and marked[0].startswith(f"tube {cut}:"), lines
     assert f"3 of its {len(pixels)} px" in marked[0]
-    with open(tmp_path / "report" / "tubes.csv") as file:  # the contract's columns only
-        assert next(csv.reader(file))[:6] == ["label", "pixels", "T1_mean", "T1_std", "T2_mean",
-                                              "T2_std"]
+    with open(tmp_path / "report" / "tubes.csv") as file:  # the contract's columns, no more
+        assert tuple(next(csv.reader(file))) == analysis.TABLE_COLUMNS + analysis.REFERENCE_COLUMNS
 
 
 def test_a_reference_hdf5_without_a_truth_and_interior_without_a_truth_are_one_line(tmp_path, capsys):
