@@ -23,7 +23,6 @@ Examples:
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 from pathlib import Path
 
@@ -140,21 +139,6 @@ def given_protocol(args):
                             "--seq-file" if table is None else table.where)
 
 
-def _refuse_layout_keys(protocol, description: Path) -> None:
-    """A --protocol file that describes a BART layout, for data read through the description
-    beside them (no --traj): one line saying which file describes them."""
-    if protocol is None:
-        return
-    document = io.read_toml(protocol, "protocol file")
-    table = document.get("protocol", document)
-    layout = [key for key in io.BART_LAYOUT_KEYS if isinstance(table, dict) and key in table]
-    if layout:
-        raise InputError(f"{protocol}: {', '.join(layout)} describe the BART files' layout, which "
-                         f"{description} beside the data gives (read without --traj); a "
-                         "--protocol file may only override protocol keys there. Give --traj "
-                         "TRAJ to read the data with this protocol file instead")
-
-
 def _bart_input(path: str) -> bool:
     return path.endswith(".cfl") or Path(path + ".cfl").exists()
 
@@ -166,18 +150,12 @@ def read_input(args):
     if _bart_input(path):
         description = Path(path.removesuffix(".cfl") + ".toml")
         if not args.traj and description.exists():  # read_raw takes the description beside it
-            _refuse_layout_keys(args.protocol, description)
             return io.read_raw(path, given_protocol(args))
         if not (args.traj and args.protocol):
             raise InputError(f"{path}: BART input needs --traj and --protocol, or a description "
                              f"{description.name} beside it (docs/formats.md)")
-        raw = io.read_bart_raw(path.removesuffix(".cfl"), args.traj.removesuffix(".cfl"),
-                               args.protocol, given_protocol(args))
-        if description.exists() and Path(args.protocol).resolve() != description.resolve():
-            raw = dataclasses.replace(raw, notes=raw.notes + (
-                f"{description} beside the data is not read: --traj and --protocol describe "
-                "them",))
-        return raw
+        return io.read_bart_raw(path.removesuffix(".cfl"), args.traj.removesuffix(".cfl"),
+                                args.protocol, given_protocol(args))
     if getattr(args, "traj", None):
         raise InputError(f"{path}: --traj is for BART .cfl input; this file carries its own "
                          "trajectory")

@@ -27,7 +27,7 @@ import h5py
 
 from blochmap.service.errors import InputError
 from blochmap.service.io import files
-from blochmap.service.io.bart import BART_LAYOUT_KEYS, cfl_paths, described_files, is_cfl, read_bart_description, read_bart_raw, read_cfl, write_cfl
+from blochmap.service.io.bart import cfl_paths, described_files, is_cfl, read_bart_description, read_bart_raw, read_cfl, write_cfl
 from blochmap.service.io.files import package_version
 from blochmap.service.io.maps import MAP_UNITS, MAPS_FORMAT, MAPS_VERSION, read_maps, read_maps_attributes, write_maps
 from blochmap.service.io.native import NATIVE_FORMAT, read_native, write_native
@@ -39,7 +39,7 @@ from blochmap.service.io.simulation import (SENSITIVITY_UNITS, SIGNAL_UNITS, SIM
                                           write_simulation)
 
 __all__ = [
-    "BART_LAYOUT_KEYS", "described_files",
+    "described_files",
     "HAMMING_WINDOW", "MAP_UNITS", "MAPS_FORMAT", "MAPS_VERSION", "MAX_FOV_M", "MAX_IMAGE_SIZE", "MIN_IMAGE_SIZE",
     "NATIVE_FORMAT", "PROTOCOL_KEYS", "RECEIVER_PHASES", "SENSITIVITY_UNITS", "SIGNAL_UNITS",
     "Protocol", "ProtocolTable", "RawData", "SliceGeometry", "Truth", "package_version",

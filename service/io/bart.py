@@ -98,9 +98,6 @@ def _bart_check_dims(array: np.ndarray, allowed: tuple[int, ...], source: str, w
 
 BART_GEOMETRY_KEYS = ("image_size", "fov_m")
 """Keys a BART protocol table has besides the protocol keys (BART files carry no geometry)."""
-BART_LAYOUT_KEYS = (*BART_GEOMETRY_KEYS, "kspace", "trajectory", "spoke_dimension")
-"""Keys of a BART description (or of the --protocol file read with --traj) that describe the
-files' layout, not the protocol."""
 
 
 def _bart_protocol_fields(table: Mapping[str, Any], where: str,
@@ -227,7 +224,17 @@ def read_bart_raw(kspace_base: str | os.PathLike, traj_base: str | os.PathLike,
     (:data:`SPOKE_DIMENSIONS`).
     """
     table, where = _bart_table(protocol)
-    return _bart_raw(kspace_base, traj_base, table, where, given)
+    named = [key for key in ("kspace", "trajectory") if key in table]
+    if named:
+        verb = "names" if len(named) == 1 else "name"
+        raise InputError(f"{where}: {' and '.join(named)} {verb} the files of a BART description, "
+                         "but the k-space and trajectory are given here (--traj): leave them "
+                         "out of this file, or read the data through the description (without "
+                         "--traj)")
+    description = cfl_paths(kspace_base)[0].with_suffix(".toml")
+    notes = (f"{description} beside the data is not read: the trajectory and protocol given "
+             "with them describe them",) if description.exists() else ()
+    return _bart_raw(kspace_base, traj_base, table, where, given, notes)
 
 
 def _bart_table(protocol: str | os.PathLike | Mapping[str, Any]) -> tuple[dict[str, Any], str]:
@@ -238,7 +245,8 @@ def _bart_table(protocol: str | os.PathLike | Mapping[str, Any]) -> tuple[dict[s
 
 
 def _bart_raw(kspace_base: str | os.PathLike, traj_base: str | os.PathLike,
-              table: Mapping[str, Any], where: str, given: ProtocolTable | None = None) -> RawData:
+              table: Mapping[str, Any], where: str, given: ProtocolTable | None = None,
+              notes: tuple = ()) -> RawData:
     table = dict(table)
     spoke_dimension = str(table.pop("spoke_dimension", "auto"))
     if spoke_dimension.lower() not in SPOKE_DIMENSIONS:
@@ -248,6 +256,7 @@ def _bart_raw(kspace_base: str | os.PathLike, traj_base: str | os.PathLike,
     source = os.fspath(kspace_base)
     arrays = _bart_acquisitions(read_cfl(kspace_base), read_cfl(traj_base), source,
                                 spoke_dimension.lower(), where)
+    arrays["notes"] = (*notes, *arrays["notes"])
     return assemble_raw(source, fields, **arrays, **geometry)
 
 

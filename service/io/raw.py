@@ -622,6 +622,11 @@ def assemble_raw(source: str, protocol_values: Mapping[str, Any], **arrays: Any)
 # --- protocol tables ------------------------------------------------------------------------
 
 
+BART_LAYOUT_KEYS = ("image_size", "fov_m", "kspace", "trajectory", "spoke_dimension")
+"""Keys of a BART description (or of the protocol file read with a BART trajectory) that
+describe the files' layout, not the protocol (service/io/bart.py)."""
+
+
 @dataclass(frozen=True)
 class ProtocolTable:
     """Protocol values given by the user (keys of :data:`PROTOCOL_KEYS`) and where from."""
@@ -633,6 +638,13 @@ class ProtocolTable:
     def __post_init__(self):
         object.__setattr__(self, "values", canonical_choices(self.values))
         unknown = sorted(set(self.values) - set(PROTOCOL_KEYS))
+        layout = [key for key in BART_LAYOUT_KEYS if key in unknown]
+        if layout and len(layout) == len(unknown):
+            raise InputError(f"{self.where}: {', '.join(layout)} describe BART files' layout, "
+                             "not the protocol: read without --traj, BART data take their "
+                             "layout from the description beside them (k.toml beside k.cfl), "
+                             "which a --protocol file only overrides in protocol keys; give "
+                             "--traj TRAJ to read the data with this file instead")
         if unknown:
             raise InputError(f"{self.where}: unknown protocol key(s) {', '.join(unknown)} "
                              f"(known: {', '.join(PROTOCOL_KEYS)})")

@@ -171,7 +171,7 @@ def test_a_bart_description_and_a_protocol_file_are_not_mixed_up_silently(tmp_pa
     (tmp_path / "p.toml").write_text(protocol)
     refused(blochmap("reconstruct", tmp_path / "k", "--protocol", tmp_path / "p.toml",
                      "-o", tmp_path / "m.h5"),
-            "image_size, fov_m describe the BART files' layout", "k.toml beside the data",
+            "image_size, fov_m describe BART files' layout", "the description beside them",
             "--traj")
     refused(blochmap("reconstruct", tmp_path / "k", "--traj", tmp_path / "short",
                      "--protocol", tmp_path / "p.toml", "-o", tmp_path / "m.h5"),
@@ -180,7 +180,11 @@ def test_a_bart_description_and_a_protocol_file_are_not_mixed_up_silently(tmp_pa
     done = blochmap("reconstruct", tmp_path / "k", "--traj", tmp_path / "t", "--protocol",
                     tmp_path / "p.toml", "-o", tmp_path / "m.h5", "--steps", "1")
     assert done.returncode == 0, done.stderr
-    assert "k.toml beside the data is not read: --traj and --protocol describe them" in done.stderr
+    assert "k.toml beside the data is not read: the trajectory and protocol given with them" \
+        in done.stderr
+    refused(blochmap("reconstruct", tmp_path / "k", "--traj", tmp_path / "t", "--protocol",
+                     tmp_path / "k.toml", "-o", tmp_path / "m2.h5"),
+            "trajectory names the files of a BART description", "leave them out")
 
 
 def test_a_receiver_phase_the_data_contradict_is_warned_about():
