@@ -136,14 +136,16 @@ def lag_one_correlation(samples: np.ndarray, repetition: np.ndarray, group: np.n
     return float(lagged / energy) if energy > 0 else 0.0
 
 
-def decide_receiver_phase(raw, phases: np.ndarray) -> ReceiverDecision:
-    """The convention of `raw` given the RF phase φ_n [rad] of every TR (module docstring)."""
+def decide_receiver_phase(raw, phases: np.ndarray, check: bool = False) -> ReceiverDecision:
+    """The convention of `raw` given the RF phase φ_n [rad] of every TR (module docstring); a
+    convention the protocol gives is taken as it is, with the data's correlations kept to check
+    it against (:meth:`ReceiverDecision.contradiction`) when ``check``."""
     given = raw.protocol.receiver_phase
     constant = np.all(np.exp(1j * np.asarray(phases)) == np.exp(1j * phases[0]))
-    if given == "auto" and constant:
-        return ReceiverDecision("rf", "constant")
-    if given != "auto" and constant:
+    if given != "auto" and (constant or not check):  # one RF phase: nothing to contradict
         return ReceiverDecision(given, "given")
+    if constant:
+        return ReceiverDecision("rf", "constant")
     samples, positions = centre_samples(raw)
     group = raw.inversion * (int(raw.slice.max()) + 1) + raw.slice
     distance = 0.0 if raw.trajectory is None else MAX_PAIR_DISTANCE  # Cartesian: one line
@@ -181,10 +183,10 @@ def coil_warnings(raw) -> list:
     biased T2 by +20 % with one coil of 4 at 100× the noise (independent 24² data); the
     run goes on.  With a noise scan only the zeros are looked for (prewhitening weights the
     coils by their measured noise)."""
-    silent = [coil for coil in range(raw.n_coils) if not np.any(raw.kspace[:, coil, :])]
-    zeros = [f"note: coil {coil} records only zeros (it adds nothing)" for coil in silent]
+    silent = [coil for coil in range(raw.n_coils) if not raw.kspace[:, coil, :].any()]
+    lines = [f"note: coil {coil} records only zeros (it adds nothing)" for coil in silent]
     if raw.noise_covariance is not None:
-        return zeros
+        return lines
     if raw.trajectory is not None:
         radius = np.linalg.norm(raw.trajectory, axis=-1)
     else:  # (k_x, k_y) of every sample of the Cartesian lines
@@ -193,8 +195,10 @@ def coil_warnings(raw) -> list:
         radius = np.hypot(k_x[None, :], k_y[:, None])
     # the edge from a high percentile, so that a stray corner sample does not make it one
     edge, centre = radius >= 0.9 * np.percentile(radius, 99), radius <= 1.0
-    lines, ratios = zeros, []
-    for coil in sorted(set(range(raw.n_coils)) - set(silent)):
+    ratios = []
+    for coil in range(raw.n_coils):
+        if coil in silent:
+            continue
         values = np.abs(raw.kspace[:, coil, :])
         middle = float(np.median(values[centre]))
         ratios.append((coil, float(np.median(values[edge])) / middle if middle > 0 else np.inf))

@@ -305,7 +305,7 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     """
     log = log or stderr_log
     start = time.perf_counter()
-    decision = decide_receiver_phase(raw, receiver_phases(raw))
+    decision = decide_receiver_phase(raw, receiver_phases(raw), check=True)
     log(f"{raw.source}: {decision.describe()}")
     contradiction = decision.contradiction()
     if contradiction:
