@@ -446,6 +446,17 @@ def common_level(threshold: float, *magnitudes: np.ndarray) -> float:
     return threshold * max(np.percentile(magnitude, 99) for magnitude in magnitudes)
 
 
+def gridded_evidence(*magnitudes: np.ndarray) -> np.ndarray:
+    """The larger of the gridded ``magnitudes`` (the two halves), each over its own 99th
+    percentile (not :func:`common_level`: the first half of IR-bSSFP data is 0.2–0.6 times as
+    bright as the second, and weak tubes showed 0.16–0.38 so); zeros where an image has no
+    signal.  The support refinement keeps weak voxels where it exceeds
+    :data:`~blochmap.solver.moba.EVIDENCE_LEVEL`."""
+    scaled = [m / level if (level := np.percentile(m, 99)) > 0 else np.zeros_like(m)
+              for m in magnitudes]
+    return np.fmax.reduce(scaled)
+
+
 def above(threshold: float, *magnitudes: np.ndarray) -> np.ndarray:
     """Voxels above :func:`common_level` in any of the ``magnitudes``."""
     level = common_level(threshold, *magnitudes)

@@ -23,9 +23,9 @@ from blochmap.service.config import B1_STEPS, DEFAULT_STEPS, ReconConfig
 from blochmap.service.errors import InputError
 from blochmap.service.frames import (Frames, bound_warning, cartesian_binning_warning,
                                      compress_coils, fourier_normalisation, fourier_operator,
-                                     frame_length_warning, gridded_magnitude, left_out_warning,
-                                     m0_checkerboard_warning, organise_frames, receiver_phases,
-                                     sequence_of, support_mask, unused_trs_note)
+                                     frame_length_warning, gridded_evidence, gridded_magnitude,
+                                     left_out_warning, m0_checkerboard_warning, organise_frames,
+                                     receiver_phases, sequence_of, support_mask, unused_trs_note)
 from blochmap.service.initial import pixelwise_initial
 from blochmap.service.io.raw import BSSFP_TYPES
 from blochmap.service.units import PLAUSIBLE_FLIP_ANGLE
@@ -357,7 +357,7 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
         log(f"{raw.source}: {warning}")
     log(f"{raw.source}: {frames.data.shape[0]} frames × {frames.spokes} spokes, "
         f"{frames.data.shape[1]} coils, {int(support.sum())} voxels in the support")
-    evidence = np.fmax(*map(_over_99th_percentile, halves))  # the refinement's second look
+    evidence = gridded_evidence(*halves)  # the refinement's second look
     problem = _problem(setup, frames, image_shape, support, config, data_scale, rng,
                        bloch_factory, b1_map, raw, normal_factory, b0_map, evidence)
     settings = IrgnmSettings(config.gauss_newton_steps, config.alpha0, config.reduction, config.alpha_min,
@@ -395,12 +395,6 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     return result
 
 
-def _over_99th_percentile(image: np.ndarray) -> np.ndarray:
-    """``image`` over its 99th percentile (zeros for an image without signal)."""
-    level = np.percentile(image, 99)
-    return image / level if level > 0 else np.zeros_like(image)
-
-
 def _problem(setup, frames, image_shape, support, config, data_scale, rng, bloch_factory,
              b1_map, raw=None, normal_factory=None, b0_map=None, evidence=None):
     rates = tuple(p for p in setup.parameters if p != Param.B1)
@@ -432,8 +426,8 @@ def _problem(setup, frames, image_shape, support, config, data_scale, rng, bloch
         fixed_b1=b1_map, off_resonance=None if b0_map is None else 2 * np.pi * b0_map,
         manual_scales={Param[k]: v for k, v in config.scales.items()},
         fourier_scale=fourier_normalisation(frames, image_shape, rng),
-        support_refinement=(config.refine_step, config.refine_threshold, evidence)
-        if config.refine_step else None,
+        support_refinement=(config.refine_step, config.refine_threshold)
+        if config.refine_step else None, support_evidence=evidence,
         fourier_normal=fourier_normal,
         subspace_tolerance=config.subspace_tolerance,
         fixed_r2=None if Param.R2 in layout.maps else 1 / config.t2_init,

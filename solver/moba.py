@@ -237,7 +237,8 @@ class MobaProblem:
                  fourier_scale: float = 1.0, support_refinement: tuple | None = None,
                  fourier_normal: LinearOperator | None = None, subspace_tolerance: float = 0.0,
                  fixed_r2: np.ndarray | None = None, preconditioning: str = "none",
-                 off_resonance: np.ndarray | None = None):
+                 off_resonance: np.ndarray | None = None,
+                 support_evidence: np.ndarray | None = None):
         self.bloch = bloch
         if preconditioning not in PRECONDITIONERS:
             raise ValueError(f"unknown preconditioner {preconditioning!r}; choose one of "
@@ -290,11 +291,13 @@ class MobaProblem:
         self._penalty_filter = np.sqrt(high_frequency_weights(self.image_shape))
         #: pixel weights of the edge-preserving penalty per penalised row (1: quadratic)
         self._penalty_pixels = np.ones((len(self._penalty_rows), *self.image_shape))
-        #: (Gauss–Newton step, threshold[, evidence]): at that step the support shrinks to the
-        #: voxels whose coil-combined |M0| exceeds threshold × its 99th percentile (streaks and
-        #: noise of the first gridded mask are dropped once coils and M0 are known), or a third
-        #: of it where the gridded image ``evidence`` (ny, nx) shows signal (:data:`WEAK_FRACTION`).
+        #: (Gauss–Newton step, threshold): at that step the support shrinks to the voxels whose
+        #: coil-combined |M0| exceeds threshold × its 99th percentile (streaks and noise of the
+        #: first gridded mask are dropped once coils and M0 are known), or a third of it where
+        #: ``support_evidence`` shows signal (:data:`WEAK_FRACTION`)
         self.support_refinement = support_refinement
+        #: the data's gridded image (ny, nx) over its 99th percentile, or None
+        self.support_evidence = support_evidence
         self.derivative = None
 
     # -- unknowns ---------------------------------------------------------------------------
@@ -388,9 +391,9 @@ class MobaProblem:
         images are still sharpening (service/reconstruct.py ``Progress``)."""
         magnitude = np.abs(x[self.layout.row(Param.M0)]) * root_sum_of_squares(self.coils(x), 0)
         level = np.percentile(magnitude[self.support], 99)
-        evidence = self.support_refinement[2] if len(self.support_refinement or ()) > 2 else None
-        if evidence is not None:  # weak tissue that the data's gridded image shows counts 3×
-            magnitude = np.where(evidence > EVIDENCE_LEVEL, magnitude / WEAK_FRACTION, magnitude)
+        if self.support_evidence is not None:  # weak tissue the gridded image shows counts 3×
+            magnitude = np.where(self.support_evidence > EVIDENCE_LEVEL,
+                                 magnitude / WEAK_FRACTION, magnitude)
         keep = ndimage.binary_dilation(magnitude > threshold * level) & self.support
         if voxels is not None and 0 < voxels < np.count_nonzero(keep):
             cross = ndimage.generate_binary_structure(2, 1)  # binary_dilation's default
@@ -422,7 +425,7 @@ class MobaProblem:
         (service/reconstruct.py)."""
         if not self.support_refinement or step >= self.support_refinement[0]:
             return None
-        refine_step, threshold = self.support_refinement[:2]
+        refine_step, threshold = self.support_refinement
         return refine_step, self.refined_support(x, threshold, voxels)
 
     def rescale(self, x: np.ndarray, derivative: "_Derivative") -> tuple:

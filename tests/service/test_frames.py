@@ -372,3 +372,22 @@ def test_the_bound_warning_needs_both_a_count_and_a_share():
     maps["T1"].flat[stuck[:12]] = 0.005  # the lower bound, 3.2 %
     assert bound_warning(maps, support).startswith("warning: 12 voxels have T1 at its bound "
                                                    "of 0.005 s (of 377 voxels of signal)")
+
+
+def test_the_gridded_evidence_scales_each_half_by_its_own_level():
+    """The support refinement's evidence: the larger of the halves, each over its own 99th
+    percentile; a half without signal adds zeros, not the NaN of 0/0."""
+    import warnings
+
+    from blochmap.service.frames import gridded_evidence
+
+    rng = np.random.default_rng(0)
+    second = rng.uniform(0, 2, (16, 16))
+    first = 0.2 * second[::-1]  # a darker first half, as after an inversion
+    evidence = gridded_evidence(second, first)
+    expected = np.fmax(second / np.percentile(second, 99), first / np.percentile(first, 99))
+    np.testing.assert_allclose(evidence, expected)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        alone = gridded_evidence(second, np.zeros_like(second))
+    np.testing.assert_allclose(alone, second / np.percentile(second, 99))

@@ -269,7 +269,7 @@ def test_the_support_forecast_is_what_the_refinement_then_keeps():
 
 def test_the_refinement_keeps_weak_voxels_that_the_gridded_image_shows():
     """Below the refinement's threshold t, down to t/3, a voxel stays where the gridded image
-    (``evidence``) shows signal above EVIDENCE_LEVEL: a weak tube (M0 0.15 beside 1) had been
+    (``support_evidence``) shows signal above EVIDENCE_LEVEL: a weak tube (M0 0.15 beside 1) had been
     dropped whole, while blurred voxels the gridded image does not show still go."""
     from blochmap.solver.coils import root_sum_of_squares
     from blochmap.solver.moba import EVIDENCE_LEVEL, WEAK_FRACTION
@@ -288,7 +288,7 @@ def test_the_refinement_keeps_weak_voxels_that_the_gridded_image_shows():
     assert weak[:, nx // 2 + 1:].all() and not weak[:, : nx // 2].any()  # the set-up holds
     problem.support_refinement = (1, 0.3)
     without = problem.refined_support(x, 0.3)
-    problem.support_refinement = (1, 0.3, shown)
+    problem.support_evidence = shown
     with_evidence = problem.refined_support(x, 0.3)
     assert not (without & weak)[:, nx // 2 + 1:].any()  # dropped by t alone (but the rim)
     kept = with_evidence & weak & problem.support
