@@ -75,7 +75,7 @@ Measured (seed 0, 2 cores, 1 thread each; worst tube T1 / T2, mean over tubes):
   correlate 1.000 with BART's), orientation and trajectory scaling (checks above), time binning
   and convergence (``--steps 20`` 15.7 / 22.7 %).
 
-Run: python bench/bart_data.py [--out DIR] [--seed 0] [--steps N] [--flip-alternate]
+Run: python bench/bart_data.py [--out DIR] [--seed 0] [--more-seeds N] [--steps N] [--flip-alternate]
      [--no-bart-moba] [--blochmap-option=--smoothing=0 …] [--threads 1]
      diagnosis: [--size 64] [--noise 0] [--raster] [--no-background]
 """
@@ -216,7 +216,7 @@ def make_dataset(folder: Path, seed: int, bart: Bart, size: int = IMAGE_SIZE,
     bart("fmac", "-s", 1 << 6, "kbasis", "signals", "ksp_clean")
     clean = read_cfl(folder / "ksp_clean")
     rms = float(np.sqrt(np.mean(np.abs(clean) ** 2)))
-    bart("noise", "-s", seed, "-n", f"{(noise * rms) ** 2:.9g}", "ksp_clean", "ksp")
+    add_noise(bart, seed, noise * rms, "ksp")
     noisy = read_cfl(folder / "ksp")
     noise_rms = float(np.sqrt(np.mean(np.abs(noisy - clean) ** 2)))
     trajectory = read_cfl(folder / "traj")
@@ -229,6 +229,11 @@ def make_dataset(folder: Path, seed: int, bart: Bart, size: int = IMAGE_SIZE,
         phantom = (truth["label"] > 0).astype(float)
     return DataSet(folder, truth, signals, float(np.abs(trajectory).max()), rms, noise_rms,
                    phantom, time.perf_counter() - start, size, noise, raster, background)
+
+
+def add_noise(bart: Bart, seed: int, sigma: float, output: str) -> None:
+    """``output`` = ksp_clean plus BART's complex Gaussian noise of E|n|² = sigma² (seed)."""
+    bart("noise", "-s", seed, "-n", f"{sigma ** 2:.9g}", "ksp_clean", output)
 
 
 def make_truth(basis: np.ndarray, t1, t2, background: bool = True) -> dict:
@@ -262,17 +267,19 @@ def blochmap_command() -> list:
     return [str(beside)] if beside.exists() else [shutil.which("blochmap") or "blochmap"]
 
 
-def write_blochmap_input(data: DataSet, flip_alternate: bool) -> Path:
-    """The protocol TOML naming the k-space (BART's, or its (−1)^TR copy) and trajectory."""
-    kspace = "ksp"
+def write_blochmap_input(data: DataSet, flip_alternate: bool, source: str = "ksp",
+                         name: str = "blochmap.toml") -> Path:
+    """The protocol TOML ``name`` naming the k-space ``source`` (BART's, or its (−1)^TR copy)
+    and the trajectory."""
+    kspace = source
     if flip_alternate:
-        kspace = "ksp_alt"
-        k = read_cfl(data.folder / "ksp")
+        kspace = f"{source}_alt"
+        k = read_cfl(data.folder / source)
         shape = [1] * k.ndim
         shape[10] = REPETITIONS  # BART's TIME dimension
         signs = ((-1.0) ** np.arange(REPETITIONS)).reshape(shape)
         write_cfl(data.folder / kspace, k * signs)
-    protocol = data.folder / "blochmap.toml"
+    protocol = data.folder / name
     protocol.write_text(
         f'# blochmap protocol of the BART test set (bench/bart_data.py)\n'
         f'kspace = "{kspace}"\ntrajectory = "traj"\n'
@@ -446,6 +453,38 @@ def orientation(result: Result, data: DataSet) -> str:
 
 
 # -- report ---------------------------------------------------------------------------------------
+def worst_tube(errors: dict) -> tuple:
+    """(worst T1, worst T2, its tube for T1, for T2, mean T1, mean T2) over tubes 1…10."""
+    labels = [label for label in range(1, BACKGROUND) if not np.isnan(errors[label][0])]
+    worst = [max(labels, key=lambda k: errors[k][i]) for i in (0, 1)]
+    return (errors[worst[0]][0], errors[worst[1]][1], worst[0], worst[1],
+            float(np.mean([errors[k][0] for k in labels])),
+            float(np.mean([errors[k][1] for k in labels])))
+
+
+def print_seed_spread(data: DataSet, results: dict) -> None:
+    """The default reconstruction's worst tube per noise seed, and its spread over the seeds:
+    a tube of 2–4 eroded pixels moves by several percent with the noise alone."""
+    print("\nblochmap defaults over noise seeds (the same BART set, other `bart noise -s`): "
+          "worst tube T1 / T2 [%] (which tube), mean over tubes, wall time")
+    rows = []
+    for seed, result in results.items():
+        if not result.maps:
+            print(f"  seed {seed:3d}: FAILED ({result.failure})")
+            continue
+        row = worst_tube(tube_errors(result.maps, data.truth))
+        rows.append(row)
+        print(f"  seed {seed:3d}: {100 * row[0]:5.1f} / {100 * row[1]:5.1f}  ({row[2]} / {row[3]})"
+              f"   mean {100 * row[4]:4.1f} / {100 * row[5]:4.1f}   {result.seconds:5.1f} s")
+    if not rows:
+        return
+    values = np.array([row[:2] for row in rows]) * 100
+    met = sum(t1 <= 10 and t2 <= 15 for t1, t2 in values)
+    print(f"  worst tube over {len(rows)} seeds: median {np.median(values[:, 0]):.1f} / "
+          f"{np.median(values[:, 1]):.1f} %, largest {values[:, 0].max():.1f} / "
+          f"{values[:, 1].max():.1f} %; target ≤ 10 % / ≤ 15 % met on {met} of {len(rows)}")
+
+
 def tube_errors(maps: dict, truth: dict, pixelwise: bool = False) -> dict:
     """Per label (tubes 1…10 and the background), T1 and T2 on the eroded pixels: |median
     estimate / true − 1| (the per-tube median error of every table in docs/reconstruction.md),
@@ -533,6 +572,9 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, help="output folder (default: a new temporary one, "
                         "kept)")
     parser.add_argument("--seed", type=int, default=0, help="bart noise seed (0)")
+    parser.add_argument("--more-seeds", type=int, default=0, metavar="N",
+                        help="also reconstruct the set with the N next noise seeds (blochmap "
+                        "defaults only) and print the worst tube's spread over the seeds (0)")
     parser.add_argument("--flip-alternate", action="store_true",
                         help="multiply every other TR by -1 for blochmap: data of a fixed "
                         "receiver phase (the emulation from before blochmap detected it)")
@@ -560,8 +602,8 @@ def main(argv=None) -> int:
                            help="k-space by bart nufft of the rasterised images (pixel-exact "
                            "object) instead of the analytic bart phantom -k")
     args = parser.parse_args(argv)
-    if args.size < 8 or args.noise < 0:
-        parser.error("--size must be >= 8 and --noise >= 0")
+    if args.size < 8 or args.noise < 0 or args.more_seeds < 0:
+        parser.error("--size must be >= 8, --noise and --more-seeds >= 0")
     if shutil.which("bart") is None:
         parser.error("bart is not installed (apt-get install bart)")
     folder = args.out or Path(tempfile.mkdtemp(prefix="bart-data-"))
@@ -605,6 +647,14 @@ def main(argv=None) -> int:
     for result in results:
         print(orientation(result, data))
     print_table(data, results)
+    if args.more_seeds:
+        spread = {args.seed: results[0]}
+        for seed in range(args.seed + 1, args.seed + 1 + args.more_seeds):
+            add_noise(bart, seed, data.noise * data.rms, f"ksp_s{seed}")
+            seeded = write_blochmap_input(data, args.flip_alternate, f"ksp_s{seed}",
+                                          f"blochmap_s{seed}.toml")
+            spread[seed] = run_blochmap(seeded, options, args.threads, f"blochmap s{seed}")
+        print_seed_spread(data, spread)
     return 0
 
 
