@@ -18,6 +18,7 @@ INITS = ("default", "pixelwise")
 INNER_SOLVERS = ("auto", "cg", "fista")
 PRECONDITIONERS = ("auto", "none", "pixel")  #: of the inner CG (solver/preconditioner.py)
 FRAME_BINNINGS = ("auto", "mean", "parity")  #: how single-shot TRs form frames
+FRAME_REFINEMENTS = ("auto", "off")  #: whether single-shot frames may shorten during the run
 DEFAULT_STEPS, B1_STEPS = 14, 20  #: Gauss–Newton steps without and with B1 estimated
 #: initial T1/T2 [s] accepted: the reconstruction's bounds (solver/moba.py ``BOUNDS``: T1 5 ms …
 #: 20 s, T2 1 ms … 20 s); outside them the first Bloch simulation starts off the physics
@@ -58,6 +59,9 @@ class ReconConfig:
     #: two frames), or "auto": parity when the signal alternates from TR to TR, and fewer TRs
     #: when it bends within a frame (service/frames.py, docs/reconstruction.md)
     frame_binning: str = "auto"
+    #: "auto": single-shot frames shorten for the last Gauss–Newton steps where the maps show
+    #: tissue that relaxes within them (service/frames.py shorter_frames); "off": they stay
+    frame_refinement: str = "auto"
     trs_per_frame: int = 5  #: TRs averaged per frame for multi-inversion data
     virtual_coils: int = 8  #: SVD coil compression target when there are more coils
     b1_file: str | None = None  #: given relative B1 map (fixed)
@@ -143,6 +147,9 @@ class ReconConfig:
         if self.preconditioner not in PRECONDITIONERS:
             raise InputError(f"config: preconditioner must be one of {PRECONDITIONERS}, "
                              f"got {self.preconditioner!r}")
+        if self.frame_refinement not in FRAME_REFINEMENTS:
+            raise InputError(f"config: frame_refinement must be one of {FRAME_REFINEMENTS}, "
+                             f"got {self.frame_refinement!r}")
         if self.frame_binning not in FRAME_BINNINGS:
             raise InputError(f"config: frame_binning must be one of {FRAME_BINNINGS}, "
                              f"got {self.frame_binning!r}")

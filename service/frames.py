@@ -643,43 +643,125 @@ def frame_length_warning(maps: dict, support: np.ndarray, raw, frames: Frames) -
       frames of 20 TRs = 90 ms: T1 0.18 s / T2 0.011 s, T1* 55 ms, T2 +33 %, +9.5 % with frames
       of 4 TRs; the thesis's tubes have T1* ≥ 0.27 s).  A sequence file's type is "file": not
       judged."""
-    per_frame = single_shot_trs_per_frame(raw, frames)
-    if per_frame <= LONG_T2_TRS:
+    demand = frame_demand(maps, support, raw, frames)
+    if demand is None:
         return ""
-    t1 = np.asarray(maps["T1"])
-    t2 = np.asarray(maps["T2"]) if "T2" in maps else None
-    found = bright_voxels(maps, support) & (t1 > 0) & (True if t2 is None else t2 > 0)
-    warnings = []
-    if t2 is not None:
-        with np.errstate(invalid="ignore", divide="ignore"):
-            close = found & (t2 > LONG_T2_RATIO * t1)
-        if np.count_nonzero(close) >= LEFT_OUT_VOXELS:
-            rows, columns = np.nonzero(close)
-            warnings.append(f"{np.count_nonzero(close)} voxels (around pixel x = "
-                            f"{int(np.median(columns))}, y = {int(np.median(rows))}) have T2 above "
-                            f"{LONG_T2_RATIO:g} × T1, where frames of {per_frame} TRs bias T2 "
-                            f"(−43 % at T2/T1 = 0.8 in a test), and through the undersampling "
-                            f"the tissue around them too (T2 +56 % in a tube beside one of T1 = "
-                            f"T2 = 0.3 s, +10 % in frames of 4 TRs, independent data)")
-    protocol = raw.protocol
-    frames_limit = FAST_RELAXATION_FRAMES.get(protocol.sequence_type)
-    if frames_limit is not None:
-        b1 = np.asarray(maps["B1"]) if "B1" in maps else 1.0  # the flip angle the tissue saw
-        t1_star = apparent_t1(protocol, t1, t2, b1)
-        frame = per_frame * protocol.tr
-        fast = found & (t1_star < frames_limit * frame)
-        if np.count_nonzero(fast) >= LEFT_OUT_VOXELS:
-            shortest = float(np.percentile(t1_star[fast], 10))  # not one stray voxel's
-            warnings.append(f"{np.count_nonzero(fast)} voxels relax with T1* down to about "
-                            f"{1e3 * shortest:.0f} ms, within {frames_limit:g} frames of "
-                            f"{per_frame} TRs ({1e3 * frame:.0f} ms), where the frame averages "
-                            f"bias T1{'' if t2 is None else ' and T2'} (IR-bSSFP: T2 +33 % at "
-                            f"T1* 55 ms in 90-ms frames; IR-FLASH: T1 −5.4 % at T1* 121 ms in "
-                            f"60-ms frames; in tests)")
+    per_frame, warnings = demand.per_frame, []
+    if demand.close is not None:
+        rows, columns = np.nonzero(demand.close)
+        warnings.append(f"{np.count_nonzero(demand.close)} voxels (around pixel x = "
+                        f"{int(np.median(columns))}, y = {int(np.median(rows))}) have T2 above "
+                        f"{LONG_T2_RATIO:g} × T1, where frames of {per_frame} TRs bias T2 "
+                        f"(−43 % at T2/T1 = 0.8 in a test), and through the undersampling "
+                        f"the tissue around them too (T2 +56 % in a tube beside one of T1 = "
+                        f"T2 = 0.3 s, +10 % in frames of 4 TRs, independent data)")
+    if demand.fast is not None:
+        warnings.append(f"{np.count_nonzero(demand.fast)} voxels relax with T1* down to about "
+                        f"{1e3 * demand.shortest:.0f} ms, within {demand.limit:g} frames of "
+                        f"{per_frame} TRs ({1e3 * demand.frame:.0f} ms), where the frame averages "
+                        f"bias T1{'' if demand.spoiled else ' and T2'} (IR-bSSFP: T2 +33 % at "
+                        f"T1* 55 ms in 90-ms frames; IR-FLASH: T1 −5.4 % at T1* 121 ms in "
+                        f"60-ms frames; in tests)")
     if not warnings:
         return ""
     return (f"warning: {'; '.join(warnings)}; frames of {LONG_T2_TRS} TRs "
             f"(--spokes-per-frame {LONG_T2_TRS}, slower) reduce the bias")
+
+
+@dataclass
+class FrameDemand:
+    """What a single shot's tissue asks of its frames (:func:`frame_demand`)."""
+
+    per_frame: int  #: the most TRs in one frame now
+    frame: float  #: their duration [s]
+    close: np.ndarray | None  #: voxels of T2 above LONG_T2_RATIO × T1 (None: fewer than 5)
+    fast: np.ndarray | None  #: voxels of T1* below ``limit`` frames (None: fewer than 5)
+    shortest: float  #: the fast voxels' 10th percentile of T1* [s] (nan without them)
+    limit: float  #: FAST_RELAXATION_FRAMES of the sequence type (nan: not judged)
+    spoiled: bool  #: no T2 map (FLASH family)
+
+
+def frame_demand(maps: dict, support: np.ndarray, raw, frames: Frames,
+                 interior: bool = False) -> FrameDemand | None:
+    """The voxels of signal whose relaxation single-shot frames of more than
+    :data:`LONG_T2_TRS` TRs average away (:func:`frame_length_warning`), or None for data
+    without such frames.  ``interior``: only voxels of signal whose 4 neighbours have signal
+    too (maps still converging put T2 above T1 in rim voxels: 5 of them on a 32² phantom
+    without such tissue, 5 steps before the last)."""
+    per_frame = single_shot_trs_per_frame(raw, frames)
+    if per_frame <= LONG_T2_TRS:
+        return None
+    t1 = np.asarray(maps["T1"])
+    t2 = np.asarray(maps["T2"]) if "T2" in maps else None
+    bright = bright_voxels(maps, support)
+    if interior:
+        bright = ndimage.binary_erosion(bright)
+    found = bright & (t1 > 0) & (True if t2 is None else t2 > 0)
+    close = fast = None
+    if t2 is not None:
+        longest = 1 / BOUNDS[Param.R2][0]  # T2 at its bound is undetermined, not long
+        with np.errstate(invalid="ignore", divide="ignore"):
+            close = found & (t2 > LONG_T2_RATIO * t1) & (t2 < 0.999 * longest)
+        close = close if np.count_nonzero(close) >= LEFT_OUT_VOXELS else None
+    protocol = raw.protocol
+    frame = per_frame * protocol.tr
+    limit = FAST_RELAXATION_FRAMES.get(protocol.sequence_type, float("nan"))
+    shortest = float("nan")
+    if not np.isnan(limit):
+        b1 = np.asarray(maps["B1"]) if "B1" in maps else 1.0  # the flip angle the tissue saw
+        t1_star = apparent_t1(protocol, t1, t2, b1)
+        fast = found & (t1_star < limit * frame)
+        if np.count_nonzero(fast) >= LEFT_OUT_VOXELS:
+            shortest = float(np.percentile(t1_star[fast], 10))  # not one stray voxel's
+        else:
+            fast = None
+    return FrameDemand(per_frame, frame, close, fast, shortest, limit, t2 is None)
+
+
+def shorter_frames(demand: FrameDemand | None, frames: Frames,
+                   most_frames: int | None = None) -> int | None:
+    """Spokes per frame for :func:`split_frames` that the tissue of ``demand`` needs: the
+    smallest divisor of the frames' spokes of at least :data:`LONG_T2_TRS` (4 of 20) that
+    gives at most ``most_frames`` frames, or None (the tissue needs none, Cartesian frames, no
+    such divisor).  Not the longest frames that would hold the shortest T1*: on a 32² phantom
+    of T1 0.12–1.8 s the last five steps in frames of 5 TRs left T2 +8.6 % and +7.8 % in the
+    two shortest tubes, in frames of 4 TRs −3.0 % and −0.3 % (frames of 20: +2.2, +10.7 %)."""
+    if demand is None or frames.trajectory is None or (demand.close is None
+                                                        and demand.fast is None):
+        return None
+    n_frames = frames.data.shape[0]
+    sizes = [d for d in range(LONG_T2_TRS, frames.spokes) if frames.spokes % d == 0
+             and (most_frames is None or n_frames * (frames.spokes // d) <= most_frames)]
+    return sizes[0] if sizes else None
+
+
+def split_frames(frames: Frames, spokes: int) -> Frames:
+    """Radial single-shot ``frames`` with every frame cut into frames of ``spokes`` of its
+    spokes (a divisor of frames.spokes), in TR order: the same samples, coils and binning on a
+    finer time grid, numbered by their first TR as :func:`organise_frames` numbers frames (a
+    frame's spokes are its TRs, sorted)."""
+    n_frames, n_coils, _ = frames.data.shape
+    parts = frames.spokes // spokes
+    size = spokes * frames.samples
+    data = (frames.data.reshape(n_frames, n_coils, parts, size).transpose(0, 2, 1, 3)
+            .reshape(n_frames * parts, n_coils, size))
+    trajectory = frames.trajectory.reshape(n_frames * parts, size, 2)
+    used = np.flatnonzero(frames.frame_of_tr >= 0)  # ascending
+    frame = frames.frame_of_tr[used]
+    order = np.argsort(frame, kind="stable")  # by frame, TRs ascending within one
+    position = np.arange(used.size) - np.searchsorted(frame[order], frame[order])
+    cut = np.empty(used.size, int)
+    cut[order] = frame[order] * parts + position // spokes
+    first = np.full(n_frames * parts, np.iinfo(int).max)
+    np.minimum.at(first, cut, used)
+    chronological = np.argsort(first, kind="stable")  # numbered by first TR, as binned
+    number = np.empty_like(chronological)
+    number[chronological] = np.arange(chronological.size)
+    frame_of_tr = frames.frame_of_tr.copy()
+    frame_of_tr[used] = number[cut]
+    return replace(frames, data=np.ascontiguousarray(data[chronological]),
+                   trajectory=np.ascontiguousarray(trajectory[chronological]),
+                   frame_of_tr=frame_of_tr, spokes=spokes)
 
 
 def frame_images(raw, spokes_per_frame: int) -> tuple[np.ndarray, np.ndarray]:

@@ -23,9 +23,10 @@ from blochmap.service.config import B1_STEPS, DEFAULT_STEPS, ReconConfig
 from blochmap.service.errors import InputError
 from blochmap.service.frames import (Frames, bound_warning, cartesian_binning_warning,
                                      compress_coils, fourier_normalisation, fourier_operator,
-                                     frame_length_warning, gridded_evidence, gridded_magnitude,
-                                     left_out_warning, m0_checkerboard_warning, organise_frames,
-                                     receiver_phases, sequence_of, support_mask, unused_trs_note)
+                                     frame_demand, frame_length_warning, gridded_evidence,
+                                     gridded_magnitude, left_out_warning, m0_checkerboard_warning,
+                                     organise_frames, receiver_phases, sequence_of, shorter_frames,
+                                     split_frames, support_mask, unused_trs_note)
 from blochmap.service.initial import pixelwise_initial
 from blochmap.service.io.raw import BSSFP_TYPES
 from blochmap.service.units import PLAUSIBLE_FLIP_ANGLE
@@ -360,6 +361,43 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     evidence = gridded_evidence(*halves)  # the refinement's second look
     problem = _problem(setup, frames, image_shape, support, config, data_scale, rng,
                        bloch_factory, b1_map, raw, normal_factory, b0_map, evidence)
+
+    def shortened(current: MobaProblem, x: np.ndarray, step: int) -> MobaProblem | None:
+        """The problem in shorter frames where the maps at x show tissue that relaxes
+        within the frames (:func:`shorter_frames`), or None."""
+        nonlocal frames
+        maps = _output_maps(current, x, current.support, data_scale)
+        demand = frame_demand(maps, current.support, raw, frames, interior=True)
+        stack = frames.data.shape[1] * image_shape[0] * image_shape[1] * 16  # bytes per frame
+        spokes = shorter_frames(demand, frames, FRAME_STACK_BYTES // stack)
+        if spokes is None:
+            wanted = shorter_frames(demand, frames)
+            if wanted is not None:
+                count = frames.data.shape[0] * frames.spokes // wanted
+                log(f"{raw.source}: note: frames stay at {frames.spokes} TRs (frame_refinement "
+                    f"auto): {count} frames of {wanted} TRs would hold "
+                    f"{count * stack / 2 ** 30:.1f} GiB in each stack of coil images (more than "
+                    f"{FRAME_STACK_BYTES / 2 ** 30:g} GiB); --spokes-per-frame {wanted} forces them")
+            return None
+        why = (f"T2 close to T1 in {np.count_nonzero(demand.close)} voxels"
+               if demand.close is not None else
+               f"T1* down to about {1e3 * demand.shortest:.0f} ms in "
+               f"{np.count_nonzero(demand.fast)} voxels")
+        before, frames = frames.spokes, split_frames(frames, spokes)
+        log(f"{raw.source}: frames of {before} TRs ({1e3 * demand.frame:.0f} ms) are too long "
+            f"for tissue of {why}: from Gauss-Newton step {step + 1} on, "
+            f"{frames.data.shape[0]} frames of {spokes} TRs (frame_refinement auto)")
+        close_problem(current)  # before the new problem's arrays: a lower peak
+        current.derivative = None
+        new = _problem(bloch_setup(raw, frames, config), frames, image_shape, current.support,
+                       config, data_scale, rng, bloch_factory, b1_map, raw, normal_factory,
+                       b0_map, initial=current.initial, fourier_scale=current.fourier_scale)
+        new.scales = current.scales.copy()  # x stays as it is
+        return new
+
+    if config.frame_refinement == "auto":  # the maps settle late; the last steps in new frames
+        problem = AdaptiveFrames(problem, max(config.refine_step, config.gauss_newton_steps
+                                              - REFINED_FRAME_STEPS), shortened)
     settings = IrgnmSettings(config.gauss_newton_steps, config.alpha0, config.reduction, config.alpha_min,
                              config.first_inner, config.max_inner, config.power_iterations,
                              config.solver, config.cg_tolerance)
@@ -377,9 +415,7 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
                 m0_checkerboard_warning(maps["M0"], frames, config))
     for warning in filter(None, warnings):  # '' when there is nothing to say
         log(f"{raw.source}: {warning}")
-    problem.bloch.close()
-    for part in (problem.fourier, problem.fourier_normal):  # MPI blocks on the workers
-        getattr(part, "close", lambda: None)()
+    close_problem(problem)
     result = Reconstruction(maps, reports, support, time.perf_counter() - start,
                             decision.convention, whitening is not None)
     if result.stopped_early():
@@ -395,18 +431,67 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     return result
 
 
+REFINED_FRAME_STEPS = 5
+"""With ``frame_refinement = "auto"`` the maps are judged at the start of the step this many
+before the last (step 10 of 14): earlier, they still move from the initial guess (a tube of
+T1 0.12 s was at 0.44 s at step 5, T2 passed its bound of 20 s in rim voxels at step 6)."""
+
+
+FRAME_STACK_BYTES = 2 ** 28
+"""``frame_refinement`` shortens frames only while a stack of coil images of all frames
+(complex128, frames × coils × ny × nx) stays within this (256 MiB): the forward model and Jᴴ
+hold a few such stacks at once.  At 192² with 6 coils, 280 frames of 4 TRs (a stack of 0.92
+GiB) took one process from 1.8 to 4.9 GB resident; 64² with 8 coils allows 512 frames."""
+
+
+class AdaptiveFrames:
+    """The problem the Gauss–Newton steps see: a :class:`MobaProblem` that may move once, at
+    the start of step ``step`` (after the support refinement there), to shorter single-shot
+    frames: ``shortened(problem, x)`` gives the problem in the new frames or None.  The same
+    samples, coils, scales and reference, so x carries over unchanged."""
+
+    def __init__(self, problem: MobaProblem, step: int, shortened):
+        self.problem, self.step, self._shortened = problem, step, shortened
+
+    def __getattr__(self, name):
+        return getattr(self.problem, name)
+
+    def refine(self, x: np.ndarray, step: int) -> np.ndarray:
+        x = self.problem.refine(x, step)
+        if step == self.step:
+            new = self._shortened(self.problem, x, step)  # it closes the old one
+            if new is not None:
+                self.problem = new
+        return x
+
+
+def close_problem(problem) -> None:
+    """Release the problem's Bloch model and Fourier parts (their MPI blocks on the workers)."""
+    problem.bloch.close()
+    for part in (problem.fourier, problem.fourier_normal):
+        getattr(part, "close", lambda: None)()
+
+
 def _problem(setup, frames, image_shape, support, config, data_scale, rng, bloch_factory,
-             b1_map, raw=None, normal_factory=None, b0_map=None, evidence=None):
+             b1_map, raw=None, normal_factory=None, b0_map=None, evidence=None, initial=None,
+             fourier_scale=None):
+    """The MobaProblem of ``frames``; ``initial`` (maps) and ``fourier_scale`` given: those
+    of an earlier problem of the same data (:class:`AdaptiveFrames`), without a support
+    refinement to come."""
     rates = tuple(p for p in setup.parameters if p != Param.B1)
     layout = MapLayout((*rates, Param.M0) + ((Param.B1,) if config.estimate_b1 else ()))
-    initial_signal, _ = simulate_frames(setup, [1 / config.t1_init], [1 / config.t2_init], [1.0])
-    initial = dict(DEFAULT_INITIAL)
-    initial[Param.R1] = 1 / config.t1_init
-    initial[Param.R2] = 1 / config.t2_init
-    if config.init == "pixelwise" and Param.R2 in layout.maps and raw.protocol.sequence is None:
-        t1, t2 = pixelwise_initial(raw, config, support)
-        initial[Param.R1], initial[Param.R2] = 1 / t1, 1 / t2
-    initial[Param.M0] = 1.0 / np.mean(np.abs(initial_signal))
+    later = initial is not None
+    if not later:
+        initial_signal, _ = simulate_frames(setup, [1 / config.t1_init], [1 / config.t2_init],
+                                            [1.0])
+        initial = dict(DEFAULT_INITIAL)
+        initial[Param.R1] = 1 / config.t1_init
+        initial[Param.R2] = 1 / config.t2_init
+        if (config.init == "pixelwise" and Param.R2 in layout.maps
+                and raw.protocol.sequence is None):
+            t1, t2 = pixelwise_initial(raw, config, support)
+            initial[Param.R1], initial[Param.R2] = 1 / t1, 1 / t2
+        initial[Param.M0] = 1.0 / np.mean(np.abs(initial_signal))
     n_coils = frames.data.shape[1]
     # under MPI (a normal factory) the ranks share the cores: one finufft thread each
     fourier = fourier_operator(frames, image_shape, config.kspace_taper,
@@ -425,9 +510,10 @@ def _problem(setup, frames, image_shape, support, config, data_scale, rng, bloch
                                edge_threshold=config.edge_threshold),
         fixed_b1=b1_map, off_resonance=None if b0_map is None else 2 * np.pi * b0_map,
         manual_scales={Param[k]: v for k, v in config.scales.items()},
-        fourier_scale=fourier_normalisation(frames, image_shape, rng),
+        fourier_scale=fourier_normalisation(frames, image_shape, rng) if fourier_scale is None
+        else fourier_scale,
         support_refinement=(config.refine_step, config.refine_threshold)
-        if config.refine_step else None, support_evidence=evidence,
+        if config.refine_step and not later else None, support_evidence=evidence,
         fourier_normal=fourier_normal,
         subspace_tolerance=config.subspace_tolerance,
         fixed_r2=None if Param.R2 in layout.maps else 1 / config.t2_init,
@@ -530,6 +616,8 @@ class ProgressProblem(Protocol):
     derivative: object | None
     #: the support (ny, nx) bool of the step being solved
     support: np.ndarray
+    #: the frames' data (F, C, S) of that step (F changes when frames shorten)
+    data: np.ndarray
 
     def support_forecast(self, x: np.ndarray, step: int,
                          voxels: int | None = None) -> tuple | None:
@@ -574,7 +662,7 @@ class Progress:
 
     def __init__(self, log, settings: IrgnmSettings, start: float, problem: ProgressProblem):
         self.log, self.settings, self.start, self.problem = log, settings, start, problem
-        self.done, self.history, self.sizes = [], [], []
+        self.done, self.history, self.sizes, self.frames = [], [], [], []
         self._waiting = None  # the line up to the ETA of the last finished step
         self._forecast = None  # (step, SupportSize) of the support refinement to come
         #: (voxels forecast after steps k − 1 and k, k) when extrapolated from them, else None
@@ -584,6 +672,7 @@ class Progress:
     def finished(self, step) -> None:
         self.done.append(step)
         self.sizes.append(SupportSize.of(self.problem.support))
+        self.frames.append(len(self.problem.data))  # shorter frames cost otherwise
         elapsed = time.perf_counter() - self.start
         settings = self.settings
         inner = f"{step.inner_iterations} FISTA iterations"
@@ -631,11 +720,13 @@ class Progress:
         self._write(head, self._eta(next_rank), eta_caveat(self.history, next_rank))
 
     def _eta(self, next_rank) -> float:
-        """Seconds of the steps to come: the finished steps on the last one's support pooled
-        (:func:`remaining_seconds`), at the next step's subspace (:func:`rank_scale`) and on
+        """Seconds of the steps to come: the finished steps on the last one's support and
+        frames pooled (:func:`remaining_seconds`; frames shortened by ``frame_refinement``
+        cost the steps after them from the first step in them on), at the next step's subspace (:func:`rank_scale`) and on
         each step's support (:class:`SupportSize`)."""
         last = self.sizes[-1]
-        pooled = [k for k, size in enumerate(self.sizes) if size == last]
+        pooled = [k for k, size in enumerate(self.sizes)
+                  if size == last and self.frames[k] == self.frames[-1]]
         done = [self.done[k] for k in pooled]
         scale = rank_scale([self.history[k] for k in pooled], next_rank)
         current, forecast = SupportSize.of(self.problem.support), self._forecast

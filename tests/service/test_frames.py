@@ -1,7 +1,10 @@
 """Tests of service.frames' single-shot binning: parity split of alternating bSSFP, frame size."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
+from scipy import ndimage
 
 from blochmap.service.config import ReconConfig
 from blochmap.service.errors import InputError
@@ -391,3 +394,81 @@ def test_the_gridded_evidence_scales_each_half_by_its_own_level():
         warnings.simplefilter("error")
         alone = gridded_evidence(second, np.zeros_like(second))
     np.testing.assert_allclose(alone, second / np.percentile(second, 99))
+
+
+@pytest.mark.parametrize("binning", ["mean", "parity"])
+def test_split_frames_are_the_frames_of_fewer_spokes(binning):
+    """Cutting frames of 20 spokes into frames of 4 gives exactly what binning 4 TRs per frame
+    gives (the same samples, in the same order, and the same frame of every TR); with parity
+    binning each half of even or odd TRs is cut alike."""
+    from blochmap.service.frames import split_frames
+
+    raw = single_shot(SequenceSpec(repetitions=205))
+    rng = np.random.default_rng(3)
+    raw = replace(raw, kspace=rng.standard_normal(raw.kspace.shape)
+                  + 1j * rng.standard_normal(raw.kspace.shape))  # every readout its own
+    twenty = organise_frames(raw, ReconConfig(spokes_per_frame=20, frame_binning=binning))
+    per_frame = 4 if binning == "mean" else 2  # parity: 2 × 10 spokes → 2 × 2
+    split = split_frames(twenty, per_frame)
+    expected = organise_frames(raw, ReconConfig(spokes_per_frame=2 * per_frame if binning ==
+                                                "parity" else per_frame, frame_binning=binning))
+    expected_trs = expected.frame_of_tr >= 0
+    used = twenty.frame_of_tr >= 0  # 200 TRs in frames of 20: the first 200 of frames of 4 too
+    np.testing.assert_array_equal(split.frame_of_tr[used], expected.frame_of_tr[used])
+    assert np.all(split.frame_of_tr[~used] == -1) and expected_trs[used].all()
+    n = split.data.shape[0]
+    assert split.spokes == per_frame and n == 200 // per_frame
+    np.testing.assert_array_equal(split.data, expected.data[:n])
+    np.testing.assert_array_equal(split.trajectory, expected.trajectory[:n])
+
+
+def test_shorter_frames_follow_the_tissue():
+    """T2 close to T1 or short T1*: frames of 4 TRs (the smallest divisor of 20 from 4 on; 5
+    of 15; none of 7), or the smallest that keeps the frames within ``most_frames``; the
+    thesis's tissue, Cartesian frames or frames of 4 TRs: none."""
+    from types import SimpleNamespace
+
+    from blochmap.service.frames import frame_demand, shorter_frames
+
+    def radial(spokes):
+        return SimpleNamespace(frame_of_tr=np.arange(400) // spokes, spokes=spokes,
+                               trajectory=np.zeros((20, 1, 2)), data=np.zeros((400 // spokes,)))
+
+    cases = ((1.0, 0.8, 4), (0.18, 0.011, 4), (0.3, 0.028, 4), (0.819, 0.054, None))
+    for t1, t2, expected in cases:
+        maps, support = _two_tubes(1.0, 0.1, t1, t2)
+        demand = frame_demand(maps, support, _single_shot(), radial(20))
+        assert shorter_frames(demand, radial(20)) == expected, (t1, t2)
+    maps, support = _two_tubes(1.0, 0.1, 0.18, 0.011)
+    for spokes, expected in ((15, 5), (7, None)):
+        demand = frame_demand(maps, support, _single_shot(), radial(spokes))
+        assert shorter_frames(demand, radial(spokes)) == expected
+    twenty = SimpleNamespace(**{**vars(radial(20)), "data": np.zeros((20, 1, 1))})
+    demand = frame_demand(maps, support, _single_shot(), twenty)
+    assert shorter_frames(demand, twenty, most_frames=100) == 4  # 20 × 5 frames
+    assert shorter_frames(demand, twenty, most_frames=99) == 5  # 20 × 4: the memory's limit
+    assert shorter_frames(demand, twenty, most_frames=39) is None  # 10 TRs would be 40 frames
+    cartesian = SimpleNamespace(**{**vars(radial(20)), "trajectory": None})
+    assert shorter_frames(frame_demand(maps, support, _single_shot(), cartesian),
+                          cartesian) is None
+    assert frame_demand(maps, support, _single_shot(), radial(4)) is None
+    maps, support = _two_tubes(1.0, 0.1, 1.0, 20.0)  # T2 at its bound: not determined, not long
+    assert frame_demand(maps, support, _single_shot(), radial(20)).close is None
+
+
+def test_the_refinement_judges_interior_voxels_only():
+    """Rim voxels of maps still converging read T2 above T1; the refinement's demand
+    (``interior=True``) counts only voxels whose 4 neighbours have signal too."""
+    from types import SimpleNamespace
+
+    from blochmap.service.frames import frame_demand
+
+    radial = SimpleNamespace(frame_of_tr=np.arange(400) // 20, spokes=20,
+                             trajectory=np.zeros((20, 1, 2)))
+    maps, support = _two_tubes(1.0, 0.1, 1.0, 0.1)
+    rim = support & ~ndimage.binary_erosion(support)
+    maps["T2"] = np.where(rim, 2.0, maps["T2"])
+    assert frame_demand(maps, support, _single_shot(), radial).close is not None
+    assert frame_demand(maps, support, _single_shot(), radial, interior=True).close is None
+    maps, support = _two_tubes(1.0, 0.1, 1.0, 0.8)  # a whole tube of T2 close to T1
+    assert frame_demand(maps, support, _single_shot(), radial, interior=True).close is not None

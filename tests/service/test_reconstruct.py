@@ -56,6 +56,41 @@ def test_phantom_meets_the_target(trajectory, repetitions, t1_limit, t2_limit):
     assert result.reports[-1].residual < 0.2 * result.reports[0].residual
 
 
+@pytest.mark.slow
+def test_frames_shorten_for_tissue_that_relaxes_within_them():
+    """Tubes of T1 0.12–1.8 s / T2 0.032–0.6 s (a NIST-like spread; T1* down to 86 ms, 1.0
+    frame of 20 TRs), signals by exact matrix exponentials: in frames of 20 TRs the shortest
+    tubes came out T1 −8.3 %, T2 +10.7 % (measured); ``frame_refinement = "auto"`` (the
+    default) moves the last five Gauss–Newton steps to frames of 4 TRs (measured T1 5.3 %,
+    T2 3.0 % worst), with a log line saying so."""
+    from blochmap.service.phantom import exact_signals
+
+    sequence = SequenceSpec(repetitions=600)
+    spec = PhantomSpec(image_size=32, trajectory="radial-single-shot", sequence=sequence,
+                       t1=(1.8, 1.3, 0.95, 0.68, 0.48, 0.34, 0.24, 0.18, 0.12),
+                       t2=(0.6, 0.42, 0.28, 0.19, 0.13, 0.09, 0.064, 0.046, 0.032))
+    raw, truth = make_phantom(spec, np.random.default_rng(0), signal_fn=exact_signals(sequence))
+    results, logs = {}, {"off": [], "auto": []}
+    for refinement, lines in logs.items():
+        results[refinement] = reconstruct(raw, ReconConfig(frame_refinement=refinement),
+                                          log=lines.append)
+    lines = logs["auto"]
+    shortened = [line for line in lines if "are too long for tissue" in line]
+    assert len(shortened) == 1, lines
+    assert not any("are too long for tissue" in line for line in logs["off"])
+    assert any("relax with T1*" in line for line in logs["off"])  # the warning instead
+    assert "frames of 20 TRs (90 ms)" in shortened[0] and "150 frames of 4 TRs" in shortened[0]
+    assert "from Gauss-Newton step 10 on" in shortened[0]
+    worst = {name: np.abs(tube_errors(result.maps, truth["T1"], truth["T2"], truth["label"],
+                                      truth["interior"])).max(axis=0)
+             for name, result in results.items()}
+    assert worst["off"][1] > 0.08, worst  # the bias this is about
+    assert worst["auto"][0] <= 0.07 and worst["auto"][1] <= 0.05, worst
+    assert worst["auto"][1] < 0.5 * worst["off"][1], worst
+    too_long = [line for line in lines if "relax with T1*" in line]
+    assert not too_long, too_long  # after the refinement the frames suit the tissue
+
+
 @pytest.mark.skipif(not EXAMPLE.exists(), reason=f"shared example data not found in {SHARED}")
 def test_shared_single_shot_data_with_defaults():
     """The shared tubes24 data (signals from exact matrix exponentials, written by the official
@@ -282,6 +317,30 @@ def test_the_eta_follows_the_inner_iterations_and_a_fixed_cost_per_step():
                              settings) == 0.0
 
 
+def test_the_eta_costs_the_steps_in_shorter_frames_from_the_first_of_them():
+    """After ``frame_refinement`` cut the frames (5× as many from step 3 on), the ETA pools
+    only the steps in the new frames: 3 steps to come at step 3's 3 s + 1 s, not at the mean
+    linearization of steps 2 and 3."""
+    from types import SimpleNamespace
+
+    from blochmap.service.reconstruct import Progress
+    from blochmap.solver.optimize import IrgnmSettings, StepReport
+
+    settings = IrgnmSettings(steps=6, first_inner=10, max_inner=10, inner_solver="fista")
+    problem = SimpleNamespace(support=np.ones((4, 4), bool), derivative=None, data=np.zeros(20),
+                              support_forecast=lambda x, step, voxels=None: None)
+    lines = []
+    progress = Progress(lines.append, settings, 0.0, problem)
+    for k in range(3):
+        if k == 2:
+            problem.data = np.zeros(100)  # frames of 4 TRs instead of 20
+        linearize = 1.0 if k < 2 else 3.0
+        progress.finished(StepReport(k, 1.0, 1.0, 10, linearize + 1.0,
+                                     {"linearize": linearize, "iterations": 1.0}))
+    assert lines[1].endswith("ETA 8.0 s")  # 4 steps of 1 s + 1 s
+    assert lines[2].endswith("ETA 12 s"), lines[2]  # 3 steps of 3 s + 1 s
+
+
 def test_the_eta_costs_the_steps_after_the_support_refinement_on_its_support():
     """Progress: before the refinement the steps from its step on are costed on the support
     it would keep at the latest x (the problem's support_forecast), and the line says the ETA
@@ -319,7 +378,7 @@ def test_the_eta_costs_the_steps_after_the_support_refinement_on_its_support():
         seconds in the lines)."""
         settings = IrgnmSettings(steps=6, first_inner=10, max_inner=40, inner_solver=inner_solver)
         problem = SimpleNamespace(
-            support=whole, derivative=None,
+            support=whole, derivative=None, data=np.zeros(20),
             support_forecast=lambda x, step, voxels=None:
             (refine_step, part) if step < refine_step else None)
         lines = []
@@ -381,7 +440,8 @@ def test_the_eta_extrapolates_a_shrinking_support_forecast(inner_solver):
         return 5, first(forecasts[step] if voxels is None else voxels)
 
     settings = IrgnmSettings(steps=8, first_inner=10, max_inner=10, inner_solver=inner_solver)
-    problem = SimpleNamespace(support=whole, derivative=None, support_forecast=support_forecast)
+    problem = SimpleNamespace(support=whole, derivative=None, support_forecast=support_forecast,
+                              data=np.zeros(20))
     lines = []
     progress = Progress(lines.append, settings, 0.0, problem)
     rank = 6 if inner_solver == "cg" else None
@@ -435,7 +495,7 @@ def test_the_eta_is_a_lower_bound_while_the_subspace_grows():
         def normal(self):
             self.subspace_rank = self._rank
 
-    problem = SimpleNamespace(derivative=None, support=np.ones((4, 4), bool),
+    problem = SimpleNamespace(derivative=None, support=np.ones((4, 4), bool), data=np.zeros(20),
                               support_forecast=lambda x, step, voxels=None: None)
     lines = []
     progress = Progress(lines.append, settings, 0.0, problem)
@@ -478,7 +538,7 @@ def test_a_waiting_progress_line_is_written_when_the_run_stops():
     lines = []
     progress = Progress(lines.append, settings, 0.0,
                         SimpleNamespace(derivative=SimpleNamespace(subspace_rank=6),
-                                        support=np.ones((4, 4), bool)))
+                                        support=np.ones((4, 4), bool), data=np.zeros(20)))
     progress.finished(StepReport(0, 1.0, 1.0, 10, 0.5, {"linearize": 0.1, "iterations": 0.3}))
     assert lines == []
     progress.flush()

@@ -215,6 +215,29 @@ def test_validation_error_is_reported_once_and_every_rank_exits(tmp_path):
     _assert_failed_cleanly(done, seconds, output, "missing.h5")
 
 
+def test_frames_shorten_on_two_ranks_as_in_one_process(tmp_path):
+    """frame_refinement auto on tubes of T1* down to 86 ms: both runs move to frames of 4 TRs
+    at step 10 (the distributed Bloch model and frame blocks of the new frames replace the
+    old ones on the worker) and give the same tube medians."""
+    base = tmp_path / "short"
+    done, _ = launch(0, ["-m", "blochmap.service.cli", "phantom", "-o", base, "--size", "32",
+                         "--repetitions", "600", "--trajectory", "radial-single-shot",
+                         "--t1", "1.8,1.3,0.95,0.68,0.48,0.34,0.24,0.18,0.12",
+                         "--t2", "0.6,0.42,0.28,0.19,0.13,0.09,0.064,0.046,0.032"])
+    assert done.returncode == 0, done.stderr
+    raw, truth = Path(f"{base}.ismrmrd.h5"), io.read_truth(Path(f"{base}.truth.h5"))
+    medians = []
+    for ranks in (0, 2):
+        output = tmp_path / f"maps{ranks}.h5"
+        done, _ = reconstruct(ranks, raw, output)
+        assert done.returncode == 0, done.stderr
+        assert "from Gauss-Newton step 10 on, 150 frames of 4 TRs" in done.stderr, done.stderr
+        maps = io.read_maps(output)
+        medians.append([[np.median(maps[name][(truth.label == tube) & (truth.interior > 0)])
+                         for name in ("T1", "T2")] for tube in range(1, 10)])
+    np.testing.assert_allclose(medians[1], medians[0], rtol=5e-3)
+
+
 def test_two_ranks_reconstruct_the_tiny_phantom(tiny_raw, tmp_path):
     output = tmp_path / "maps.h5"
     done, _ = reconstruct(2, tiny_raw, output, *TINY)
