@@ -668,7 +668,7 @@ def frame_length_warning(maps: dict, support: np.ndarray, raw, frames: Frames) -
             f"(--spokes-per-frame {LONG_T2_TRS}, slower) reduce the bias")
 
 
-@dataclass
+@dataclass(frozen=True)
 class FrameDemand:
     """What a single shot's tissue asks of its frames (:func:`frame_demand`)."""
 
@@ -721,18 +721,21 @@ def frame_demand(maps: dict, support: np.ndarray, raw, frames: Frames,
 def shorter_frames(demand: FrameDemand | None, frames: Frames,
                    most_frames: int | None = None) -> int | None:
     """Spokes per frame for :func:`split_frames` that the tissue of ``demand`` needs: the
-    smallest divisor of the frames' spokes of at least :data:`LONG_T2_TRS` (4 of 20) that
-    gives at most ``most_frames`` frames, or None (the tissue needs none, Cartesian frames, no
-    such divisor).  Not the longest frames that would hold the shortest T1*: on a 32² phantom
-    of T1 0.12–1.8 s the last five steps in frames of 5 TRs left T2 +8.6 % and +7.8 % in the
-    two shortest tubes, in frames of 4 TRs −3.0 % and −0.3 % (frames of 20: +2.2, +10.7 %)."""
-    if demand is None or frames.trajectory is None or (demand.close is None
-                                                        and demand.fast is None):
+    smallest divisor of the frames' spokes of at least :data:`LONG_T2_TRS` (4 of 20), or None:
+    the tissue needs none, Cartesian frames, frames not of consecutive TRs (``binning``: the
+    even and odd TRs apart), no such divisor, or more than ``most_frames`` frames with it.
+    Not the longest frames that would hold the shortest T1*, nor a longer divisor where
+    memory forbids the smallest: on a 32² phantom of T1 0.12–1.8 s the last five steps in
+    frames of 5 TRs left T2 +8.6 % and +7.8 % in the two shortest tubes, in frames of 4 TRs
+    −3.0 % and −0.3 % (frames of 20: +2.2, +10.7 %)."""
+    if demand is None or frames.trajectory is None or frames.binning or (
+            demand.close is None and demand.fast is None):
         return None
-    n_frames = frames.data.shape[0]
-    sizes = [d for d in range(LONG_T2_TRS, frames.spokes) if frames.spokes % d == 0
-             and (most_frames is None or n_frames * (frames.spokes // d) <= most_frames)]
-    return sizes[0] if sizes else None
+    sizes = [d for d in range(LONG_T2_TRS, frames.spokes) if frames.spokes % d == 0]
+    if not sizes or (most_frames is not None
+                     and frames.data.shape[0] * (frames.spokes // sizes[0]) > most_frames):
+        return None
+    return sizes[0]
 
 
 def split_frames(frames: Frames, spokes: int) -> Frames:

@@ -377,7 +377,8 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
                 log(f"{raw.source}: note: frames stay at {frames.spokes} TRs (frame_refinement "
                     f"auto): {count} frames of {wanted} TRs would hold "
                     f"{count * stack / 2 ** 30:.1f} GiB in each stack of coil images (more than "
-                    f"{FRAME_STACK_BYTES / 2 ** 30:g} GiB); --spokes-per-frame {wanted} forces them")
+                    f"{FRAME_STACK_BYTES / 2 ** 30:g} GiB); --spokes-per-frame {wanted} "
+                    f"forces them")
             return None
         why = (f"T2 close to T1 in {np.count_nonzero(demand.close)} voxels"
                if demand.close is not None else
@@ -387,17 +388,17 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
         log(f"{raw.source}: frames of {before} TRs ({1e3 * demand.frame:.0f} ms) are too long "
             f"for tissue of {why}: from Gauss-Newton step {step + 1} on, "
             f"{frames.data.shape[0]} frames of {spokes} TRs (frame_refinement auto)")
-        close_problem(current)  # before the new problem's arrays: a lower peak
-        current.derivative = None
+        close_problem(current)  # its MPI blocks on the workers
+        current.derivative = None  # the old step's arrays go with irgnm's last references
         new = _problem(bloch_setup(raw, frames, config), frames, image_shape, current.support,
                        config, data_scale, rng, bloch_factory, b1_map, raw, normal_factory,
                        b0_map, initial=current.initial, fourier_scale=current.fourier_scale)
         new.scales = current.scales.copy()  # x stays as it is
         return new
 
-    if config.frame_refinement == "auto":  # the maps settle late; the last steps in new frames
-        problem = AdaptiveFrames(problem, max(config.refine_step, config.gauss_newton_steps
-                                              - REFINED_FRAME_STEPS), shortened)
+    cut_at = max(config.refine_step, config.gauss_newton_steps - REFINED_FRAME_STEPS)
+    if config.frame_refinement == "auto" and cut_at < config.gauss_newton_steps:
+        problem = AdaptiveFrames(problem, cut_at, shortened)  # the maps settle late
     settings = IrgnmSettings(config.gauss_newton_steps, config.alpha0, config.reduction, config.alpha_min,
                              config.first_inner, config.max_inner, config.power_iterations,
                              config.solver, config.cg_tolerance)
@@ -432,9 +433,10 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
 
 
 REFINED_FRAME_STEPS = 5
-"""With ``frame_refinement = "auto"`` the maps are judged at the start of the step this many
-before the last (step 10 of 14): earlier, they still move from the initial guess (a tube of
-T1 0.12 s was at 0.44 s at step 5, T2 passed its bound of 20 s in rim voxels at step 6)."""
+"""With ``frame_refinement = "auto"`` the maps are judged at the start of the last this many
+Gauss–Newton steps (step 10 of 14), which then run in the shorter frames: earlier, the maps
+still move from the initial guess (a tube of T1 0.12 s was at 0.44 s at step 5, T2 passed its
+bound of 20 s in rim voxels at step 6)."""
 
 
 FRAME_STACK_BYTES = 2 ** 28
@@ -447,13 +449,16 @@ GiB) took one process from 1.8 to 4.9 GB resident; 64² with 8 coils allows 512 
 class AdaptiveFrames:
     """The problem the Gauss–Newton steps see: a :class:`MobaProblem` that may move once, at
     the start of step ``step`` (after the support refinement there), to shorter single-shot
-    frames: ``shortened(problem, x)`` gives the problem in the new frames or None.  The same
-    samples, coils, scales and reference, so x carries over unchanged."""
+    frames: ``shortened(problem, x, step)`` gives the problem in the new frames (having closed
+    the old one) or None.  The same samples, coils, scales and reference, so x carries over
+    unchanged."""
 
     def __init__(self, problem: MobaProblem, step: int, shortened):
         self.problem, self.step, self._shortened = problem, step, shortened
 
     def __getattr__(self, name):
+        if name == "problem":  # not set yet (copy, pickle): no recursion
+            raise AttributeError(name)
         return getattr(self.problem, name)
 
     def refine(self, x: np.ndarray, step: int) -> np.ndarray:
@@ -722,12 +727,13 @@ class Progress:
     def _eta(self, next_rank) -> float:
         """Seconds of the steps to come: the finished steps on the last one's support and
         frames pooled (:func:`remaining_seconds`; frames shortened by ``frame_refinement``
-        cost the steps after them from the first step in them on), at the next step's subspace (:func:`rank_scale`) and on
-        each step's support (:class:`SupportSize`)."""
+        cost the steps after them from the first step in them on), at the next step's
+        subspace (:func:`rank_scale`) and on each step's support (:class:`SupportSize`)."""
         last = self.sizes[-1]
         pooled = [k for k, size in enumerate(self.sizes)
                   if size == last and self.frames[k] == self.frames[-1]]
         done = [self.done[k] for k in pooled]
+        fresh = pooled[0] > 0 and self.frames[pooled[0] - 1] != self.frames[-1]
         scale = rank_scale([self.history[k] for k in pooled], next_rank)
         current, forecast = SupportSize.of(self.problem.support), self._forecast
         factors = {}
@@ -735,7 +741,7 @@ class Progress:
             size = forecast[1] if forecast is not None and k >= forecast[0] else current
             linearize, iteration = size.scales(last)
             factors[k] = (linearize, iteration if next_rank else 1.0)  # exact normal: unscaled
-        return remaining_seconds(done, self.settings, scale, factors)
+        return remaining_seconds(done, self.settings, scale, factors, fresh)
 
     def _write(self, head: str, eta: float, caveat: str) -> None:
         eta_text = f"{eta:.0f}" if eta >= 10 else f"{eta:.1f}"
@@ -764,7 +770,7 @@ class Progress:
 
 
 def remaining_seconds(done: list, settings: IrgnmSettings, scale: float = 1.0,
-                      factors: dict | None = None) -> float:
+                      factors: dict | None = None, fresh: bool = False) -> float:
     """Estimated seconds of the Gauss–Newton steps still to come, from the finished ones
     (``done``, their StepReports).  A step costs its linearization (the Bloch simulation, about
     the same every step: the mean so far) and its inner solve, c + b·n for n inner iterations:
@@ -779,7 +785,8 @@ def remaining_seconds(done: list, settings: IrgnmSettings, scale: float = 1.0,
     (docs/reconstruction.md).  ``scale`` multiplies b for the steps to come: the next step's
     subspace against the finished ones' (:func:`rank_scale`); ``factors`` maps a step to come
     to the (linearization, iteration) factors of its support (:class:`SupportSize`), c going
-    with b."""
+    with b.  ``fresh``: the first of ``done`` began in new frames (``frame_refinement``); its
+    linearization carries the new problem's set-up, so it counts like the first step."""
     factors = factors or {}
     linearizations = np.array([report.timings.get("linearize", 0.0) for report in done])
     counts = np.array([report.inner_iterations for report in done], float)
@@ -787,7 +794,8 @@ def remaining_seconds(done: list, settings: IrgnmSettings, scale: float = 1.0,
     looping = np.array([report.timings.get("iterations", total)  # untimed: all of it
                         for report, total in zip(done, inner)])
     per_iteration = scale * looping.sum() / max(counts.sum(), 1.0)
-    settled = np.array([report.step > 0 for report in done])
+    settled = np.array([report.step > 0 and not (fresh and index == 0)
+                        for index, report in enumerate(done)])
     if not settled.any():
         settled[:] = True
     linearize = float(np.mean(linearizations[settled]))

@@ -27,8 +27,9 @@ import sys
 from pathlib import Path
 
 from blochmap.service import io
-from blochmap.service.config import (FRAME_BINNINGS, FRAME_REFINEMENTS, INITS, INNER_SOLVERS, PRECONDITIONERS,
-                                     REGULARIZATIONS, ReconConfig, load_config)
+from blochmap.service.config import (FRAME_BINNINGS, FRAME_REFINEMENTS, INITS, INNER_SOLVERS,
+                                     PRECONDITIONERS, REGULARIZATIONS, ReconConfig,
+                                     load_config)
 from blochmap.service.errors import InputError
 
 
@@ -87,10 +88,10 @@ MODEL_OPTIONS = (
     ("frame_binning", {"choices": FRAME_BINNINGS}, "single-shot frames: mean of spokes_per_frame "
      "TRs, parity (even and odd TRs apart), or auto (parity when the signal alternates, fewer "
      "TRs when it bends within a frame)"),
-    ("frame_refinement", {"choices": FRAME_REFINEMENTS}, "auto: five Gauss-Newton steps "
-     "before the last, single-shot frames shorten (to a divisor of their TRs, at least 4) "
-     "where the maps show tissue that relaxes within them (short T1*, or T2 close to T1); "
-     "off: they stay"),
+    ("frame_refinement", {"choices": FRAME_REFINEMENTS}, "auto: for the last five "
+     "Gauss-Newton steps, radial single-shot frames are cut to 4 TRs (the smallest divisor "
+     "from 4) where the maps show tissue that relaxes within them (short T1*, or T2 close to "
+     "T1); off: they stay"),
     ("trs_per_frame", {"type": int}, "TRs per frame for multi-inversion data"),
     ("virtual_coils", {"type": int}, "SVD coil compression target"),
     ("estimate_b1", {"action": "store_true", "default": None},

@@ -399,11 +399,13 @@ def test_the_gridded_evidence_scales_each_half_by_its_own_level():
 @pytest.mark.parametrize("binning", ["mean", "parity"])
 def test_split_frames_are_the_frames_of_fewer_spokes(binning):
     """Cutting frames of 20 spokes into frames of 4 gives exactly what binning 4 TRs per frame
-    gives (the same samples, in the same order, and the same frame of every TR); with parity
-    binning each half of even or odd TRs is cut alike."""
+    gives (the same samples of the 3 coils, in the same order, and the same frame of every
+    TR); with parity binning each half of even or odd TRs is cut alike."""
     from blochmap.service.frames import split_frames
 
-    raw = single_shot(SequenceSpec(repetitions=205))
+    spec = PhantomSpec(image_size=16, n_coils=3, trajectory="radial-single-shot",
+                       sequence=SequenceSpec(repetitions=205))
+    raw, _ = make_phantom(spec, signal_fn=lambda t1, t2, b1: np.ones((t1.size, 205), complex))
     rng = np.random.default_rng(3)
     raw = replace(raw, kspace=rng.standard_normal(raw.kspace.shape)
                   + 1j * rng.standard_normal(raw.kspace.shape))  # every readout its own
@@ -424,14 +426,14 @@ def test_split_frames_are_the_frames_of_fewer_spokes(binning):
 
 def test_shorter_frames_follow_the_tissue():
     """T2 close to T1 or short T1*: frames of 4 TRs (the smallest divisor of 20 from 4 on; 5
-    of 15; none of 7), or the smallest that keeps the frames within ``most_frames``; the
-    thesis's tissue, Cartesian frames or frames of 4 TRs: none."""
+    of 15; none of 7), none beyond ``most_frames`` frames (not a longer divisor instead); the
+    thesis's tissue, Cartesian frames, frames of even and odd TRs or of 4 TRs: none."""
     from types import SimpleNamespace
 
     from blochmap.service.frames import frame_demand, shorter_frames
 
     def radial(spokes):
-        return SimpleNamespace(frame_of_tr=np.arange(400) // spokes, spokes=spokes,
+        return SimpleNamespace(frame_of_tr=np.arange(400) // spokes, spokes=spokes, binning="",
                                trajectory=np.zeros((20, 1, 2)), data=np.zeros((400 // spokes,)))
 
     cases = ((1.0, 0.8, 4), (0.18, 0.011, 4), (0.3, 0.028, 4), (0.819, 0.054, None))
@@ -446,8 +448,9 @@ def test_shorter_frames_follow_the_tissue():
     twenty = SimpleNamespace(**{**vars(radial(20)), "data": np.zeros((20, 1, 1))})
     demand = frame_demand(maps, support, _single_shot(), twenty)
     assert shorter_frames(demand, twenty, most_frames=100) == 4  # 20 × 5 frames
-    assert shorter_frames(demand, twenty, most_frames=99) == 5  # 20 × 4: the memory's limit
-    assert shorter_frames(demand, twenty, most_frames=39) is None  # 10 TRs would be 40 frames
+    assert shorter_frames(demand, twenty, most_frames=99) is None  # not 5 TRs instead
+    parity = SimpleNamespace(**{**vars(twenty), "binning": "frames split into even and odd TRs"})
+    assert shorter_frames(demand, parity) is None
     cartesian = SimpleNamespace(**{**vars(radial(20)), "trajectory": None})
     assert shorter_frames(frame_demand(maps, support, _single_shot(), cartesian),
                           cartesian) is None

@@ -56,6 +56,51 @@ def test_phantom_meets_the_target(trajectory, repetitions, t1_limit, t2_limit):
     assert result.reports[-1].residual < 0.2 * result.reports[0].residual
 
 
+def test_a_cut_carries_the_problem_over_and_needs_a_step_after_it(monkeypatch):
+    """With the cut forced (every map judged as needing frames of 4 TRs): the new problem has
+    the old one's samples (cut into 5× the frames), Fourier scale, scales, initial maps,
+    reference and support, and the old one is closed; with as many steps as the cut's step
+    (``--steps 4``, refine_step 4) there is no step after it, and nothing is cut."""
+    import blochmap.service.reconstruct as module
+
+    spec = PhantomSpec(image_size=16, n_coils=2, trajectory="radial-single-shot",
+                       sequence=SequenceSpec(repetitions=80))
+    raw, _ = make_phantom(spec, np.random.default_rng(0))
+    monkeypatch.setattr(module, "shorter_frames", lambda demand, frames, most=None: 4)
+    cuts, closed = [], []
+    refine, close = module.AdaptiveFrames.refine, module.close_problem
+
+    def recorded(self, x, step):
+        before = self.problem
+        state = (before.scales.copy(), before.reference.copy(), before.data.copy())
+        x = refine(self, x, step)
+        if self.problem is not before:  # the new problem as it starts, against the old
+            cuts.append((step, before, self.problem, state,
+                         (self.problem.scales.copy(), self.problem.reference.copy())))
+        return x
+
+    monkeypatch.setattr(module.AdaptiveFrames, "refine", recorded)
+    monkeypatch.setattr(module, "close_problem", lambda problem: (closed.append(problem),
+                                                                  close(problem)))
+    lines = []
+    reconstruct(raw, ReconConfig(steps=6), log=lines.append)
+    assert len(cuts) == 1 and cuts[0][0] == 4  # max(refine_step 4, 6 − 5)
+    step, old, new, (scales, reference, data), (new_scales, new_reference) = cuts[0]
+    assert closed[0] is old and closed[-1].problem is new  # the wrapper at the end
+    assert new.data.shape == (5 * data.shape[0], data.shape[1], data.shape[2] // 5)  # 20 → 4
+    np.testing.assert_array_equal(np.sort(new.data.ravel()), np.sort(data.ravel()))
+    assert new.fourier_scale == old.fourier_scale
+    np.testing.assert_array_equal(new_scales, scales)
+    np.testing.assert_array_equal(new_reference, reference)
+    np.testing.assert_array_equal(new.support, old.support)
+    assert new.support_refinement is None
+    assert any("from Gauss-Newton step 5 on, 20 frames of 4 TRs" in line for line in lines)
+    cuts.clear()
+    lines.clear()
+    reconstruct(raw, ReconConfig(steps=4), log=lines.append)
+    assert not cuts and not any("too long" in line for line in lines)
+
+
 @pytest.mark.slow
 def test_frames_shorten_for_tissue_that_relaxes_within_them():
     """Tubes of T1 0.12–1.8 s / T2 0.032–0.6 s (a NIST-like spread; T1* down to 86 ms, 1.0
@@ -247,6 +292,7 @@ def test_inner_solver_auto_picks_cg_for_l2_and_fista_for_wavelets():
     ({"scales": {"T1": 1.0}}, "scales.T1"),
     ({"smoothing": -1.0}, "smoothing must be >= 0"),
     ({"inner_solver": "newton"}, "inner_solver must be one of"),
+    ({"frame_refinement": "yes"}, "frame_refinement must be one of"),
 ])
 def test_config_rejects_bad_values(values, message):
     from blochmap.service.errors import InputError
@@ -320,7 +366,8 @@ def test_the_eta_follows_the_inner_iterations_and_a_fixed_cost_per_step():
 def test_the_eta_costs_the_steps_in_shorter_frames_from_the_first_of_them():
     """After ``frame_refinement`` cut the frames (5× as many from step 3 on), the ETA pools
     only the steps in the new frames: 3 steps to come at step 3's 3 s + 1 s, not at the mean
-    linearization of steps 2 and 3."""
+    linearization of steps 2 and 3; once a second step in them is done, the first one's
+    set-up of the new problem counts no more."""
     from types import SimpleNamespace
 
     from blochmap.service.reconstruct import Progress
@@ -339,6 +386,10 @@ def test_the_eta_costs_the_steps_in_shorter_frames_from_the_first_of_them():
                                      {"linearize": linearize, "iterations": 1.0}))
     assert lines[1].endswith("ETA 8.0 s")  # 4 steps of 1 s + 1 s
     assert lines[2].endswith("ETA 12 s"), lines[2]  # 3 steps of 3 s + 1 s
+    # the first step in the new frames also built them (5 s): the next one's 3 s count
+    progress.done[-1].timings["linearize"] = 5.0
+    progress.finished(StepReport(3, 1.0, 1.0, 10, 4.0, {"linearize": 3.0, "iterations": 1.0}))
+    assert lines[3].endswith("ETA 8.0 s"), lines[3]  # 2 steps of 3 s + 1 s, not of 4 s + 1 s
 
 
 def test_the_eta_costs_the_steps_after_the_support_refinement_on_its_support():
