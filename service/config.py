@@ -59,8 +59,8 @@ class ReconConfig:
     #: two frames), or "auto": parity when the signal alternates from TR to TR, and fewer TRs
     #: when it bends within a frame (service/frames.py, docs/reconstruction.md)
     frame_binning: str = "auto"
-    #: "auto": single-shot frames shorten for the last Gauss–Newton steps where the maps show
-    #: tissue that relaxes within them (service/frames.py shorter_frames); "off": they stay
+    #: "auto": a radial single shot whose maps show tissue that relaxes within the frames is
+    #: reconstructed again in frames of 4 TRs (service/reconstruct.py); "off": one run
     frame_refinement: str = "auto"
     trs_per_frame: int = 5  #: TRs averaged per frame for multi-inversion data
     virtual_coils: int = 8  #: SVD coil compression target when there are more coils

@@ -686,8 +686,8 @@ def frame_demand(maps: dict, support: np.ndarray, raw, frames: Frames,
     """The voxels of signal whose relaxation single-shot frames of more than
     :data:`LONG_T2_TRS` TRs average away (:func:`frame_length_warning`), or None for data
     without such frames.  ``interior``: only voxels of signal whose 4 neighbours have signal
-    too (maps still converging put T2 above T1 in rim voxels: 5 of them on a 32² phantom
-    without such tissue, 5 steps before the last)."""
+    too (rim voxels, partial volume, may read T2 above T1: 5–57 of them on a 32² phantom
+    without such tissue in maps still converging)."""
     per_frame = single_shot_trs_per_frame(raw, frames)
     if per_frame <= LONG_T2_TRS:
         return None
@@ -720,51 +720,18 @@ def frame_demand(maps: dict, support: np.ndarray, raw, frames: Frames,
 
 def shorter_frames(demand: FrameDemand | None, frames: Frames,
                    most_frames: int | None = None) -> int | None:
-    """Spokes per frame for :func:`split_frames` that the tissue of ``demand`` needs: the
-    smallest divisor of the frames' spokes of at least :data:`LONG_T2_TRS` (4 of 20), or None:
-    the tissue needs none, Cartesian frames, frames not of consecutive TRs (``binning``: the
-    even and odd TRs apart), no such divisor, or more than ``most_frames`` frames with it.
-    Not the longest frames that would hold the shortest T1*, nor a longer divisor where
-    memory forbids the smallest: on a 32² phantom of T1 0.12–1.8 s the last five steps in
-    frames of 5 TRs left T2 +8.6 % and +7.8 % in the two shortest tubes, in frames of 4 TRs
-    −3.0 % and −0.3 % (frames of 20: +2.2, +10.7 %)."""
+    """:data:`LONG_T2_TRS` (4), the TRs per frame of a second reconstruction that the tissue of
+    ``demand`` needs, or None: it needs none, Cartesian frames, frames not of consecutive TRs
+    (``binning``: even and odd TRs apart, or fewer TRs for a variable train), or more than
+    ``most_frames`` frames of 4 TRs.  Not longer frames that would hold the shortest T1*:
+    on a 32² phantom of T1 0.12–1.8 s, frames of 5 TRs (in the last five Gauss–Newton steps)
+    left T2 +8.6 % and +7.8 % in the two shortest tubes, frames of 4 TRs −3.0 % and −0.3 %."""
     if demand is None or frames.trajectory is None or frames.binning or (
             demand.close is None and demand.fast is None):
         return None
-    sizes = [d for d in range(LONG_T2_TRS, frames.spokes) if frames.spokes % d == 0]
-    if not sizes or (most_frames is not None
-                     and frames.data.shape[0] * (frames.spokes // sizes[0]) > most_frames):
+    if most_frames is not None and frames.data.shape[0] * frames.spokes > most_frames * LONG_T2_TRS:
         return None
-    return sizes[0]
-
-
-def split_frames(frames: Frames, spokes: int) -> Frames:
-    """Radial single-shot ``frames`` with every frame cut into frames of ``spokes`` of its
-    spokes (a divisor of frames.spokes), in TR order: the same samples, coils and binning on a
-    finer time grid, numbered by their first TR as :func:`organise_frames` numbers frames (a
-    frame's spokes are its TRs, sorted)."""
-    n_frames, n_coils, _ = frames.data.shape
-    parts = frames.spokes // spokes
-    size = spokes * frames.samples
-    data = (frames.data.reshape(n_frames, n_coils, parts, size).transpose(0, 2, 1, 3)
-            .reshape(n_frames * parts, n_coils, size))
-    trajectory = frames.trajectory.reshape(n_frames * parts, size, 2)
-    used = np.flatnonzero(frames.frame_of_tr >= 0)  # ascending
-    frame = frames.frame_of_tr[used]
-    order = np.argsort(frame, kind="stable")  # by frame, TRs ascending within one
-    position = np.arange(used.size) - np.searchsorted(frame[order], frame[order])
-    cut = np.empty(used.size, int)
-    cut[order] = frame[order] * parts + position // spokes
-    first = np.full(n_frames * parts, np.iinfo(int).max)
-    np.minimum.at(first, cut, used)
-    chronological = np.argsort(first, kind="stable")  # numbered by first TR, as binned
-    number = np.empty_like(chronological)
-    number[chronological] = np.arange(chronological.size)
-    frame_of_tr = frames.frame_of_tr.copy()
-    frame_of_tr[used] = number[cut]
-    return replace(frames, data=np.ascontiguousarray(data[chronological]),
-                   trajectory=np.ascontiguousarray(trajectory[chronological]),
-                   frame_of_tr=frame_of_tr, spokes=spokes)
+    return LONG_T2_TRS
 
 
 def frame_images(raw, spokes_per_frame: int) -> tuple[np.ndarray, np.ndarray]:

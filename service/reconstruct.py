@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Protocol
 
 import numpy as np
@@ -21,12 +21,13 @@ from blochmap.service.conditioning import (coil_warnings, decide_receiver_phase,
                                            with_receiver_phase)
 from blochmap.service.config import B1_STEPS, DEFAULT_STEPS, ReconConfig
 from blochmap.service.errors import InputError
-from blochmap.service.frames import (Frames, bound_warning, cartesian_binning_warning,
-                                     compress_coils, fourier_normalisation, fourier_operator,
-                                     frame_demand, frame_length_warning, gridded_evidence,
-                                     gridded_magnitude, left_out_warning, m0_checkerboard_warning,
-                                     organise_frames, receiver_phases, sequence_of, shorter_frames,
-                                     split_frames, support_mask, unused_trs_note)
+from blochmap.service.frames import (LONG_T2_RATIO, Frames, bound_warning,
+                                     cartesian_binning_warning, compress_coils,
+                                     fourier_normalisation, fourier_operator, frame_demand,
+                                     frame_length_warning, gridded_evidence, gridded_magnitude,
+                                     left_out_warning, m0_checkerboard_warning, organise_frames,
+                                     receiver_phases, sequence_of, shorter_frames, support_mask,
+                                     unused_trs_note)
 from blochmap.service.initial import pixelwise_initial
 from blochmap.service.io.raw import BSSFP_TYPES
 from blochmap.service.units import PLAUSIBLE_FLIP_ANGLE
@@ -306,6 +307,7 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     """
     log = log or stderr_log
     start = time.perf_counter()
+    given = (raw, b1_map, b0_map)  # as given, for a second run in shorter frames
     decision = decide_receiver_phase(raw, receiver_phases(raw), check=True)
     log(f"{raw.source}: {decision.describe()}")
     contradiction = decision.contradiction()
@@ -361,44 +363,6 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     evidence = gridded_evidence(*halves)  # the refinement's second look
     problem = _problem(setup, frames, image_shape, support, config, data_scale, rng,
                        bloch_factory, b1_map, raw, normal_factory, b0_map, evidence)
-
-    def shortened(current: MobaProblem, x: np.ndarray, step: int) -> MobaProblem | None:
-        """The problem in shorter frames where the maps at x show tissue that relaxes
-        within the frames (:func:`shorter_frames`), or None."""
-        nonlocal frames
-        maps = _output_maps(current, x, current.support, data_scale)
-        demand = frame_demand(maps, current.support, raw, frames, interior=True)
-        stack = frames.data.shape[1] * image_shape[0] * image_shape[1] * 16  # bytes per frame
-        spokes = shorter_frames(demand, frames, FRAME_STACK_BYTES // stack)
-        if spokes is None:
-            wanted = shorter_frames(demand, frames)
-            if wanted is not None:
-                count = frames.data.shape[0] * frames.spokes // wanted
-                log(f"{raw.source}: note: frames stay at {frames.spokes} TRs (frame_refinement "
-                    f"auto): {count} frames of {wanted} TRs would hold "
-                    f"{count * stack / 2 ** 30:.1f} GiB in each stack of coil images (more than "
-                    f"{FRAME_STACK_BYTES / 2 ** 30:g} GiB); --spokes-per-frame {wanted} "
-                    f"forces them")
-            return None
-        why = (f"T2 close to T1 in {np.count_nonzero(demand.close)} voxels"
-               if demand.close is not None else
-               f"T1* down to about {1e3 * demand.shortest:.0f} ms in "
-               f"{np.count_nonzero(demand.fast)} voxels")
-        before, frames = frames.spokes, split_frames(frames, spokes)
-        log(f"{raw.source}: frames of {before} TRs ({1e3 * demand.frame:.0f} ms) are too long "
-            f"for tissue of {why}: from Gauss-Newton step {step + 1} on, "
-            f"{frames.data.shape[0]} frames of {spokes} TRs (frame_refinement auto)")
-        close_problem(current)  # its MPI blocks on the workers
-        current.derivative = None  # the old step's arrays go with irgnm's last references
-        new = _problem(bloch_setup(raw, frames, config), frames, image_shape, current.support,
-                       config, data_scale, rng, bloch_factory, b1_map, raw, normal_factory,
-                       b0_map, initial=current.initial, fourier_scale=current.fourier_scale)
-        new.scales = current.scales.copy()  # x stays as it is
-        return new
-
-    cut_at = max(config.refine_step, config.gauss_newton_steps - REFINED_FRAME_STEPS)
-    if config.frame_refinement == "auto" and cut_at < config.gauss_newton_steps:
-        problem = AdaptiveFrames(problem, cut_at, shortened)  # the maps settle late
     settings = IrgnmSettings(config.gauss_newton_steps, config.alpha0, config.reduction, config.alpha_min,
                              config.first_inner, config.max_inner, config.power_iterations,
                              config.solver, config.cg_tolerance)
@@ -412,11 +376,20 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     maps = _output_maps(problem, x, support, data_scale)
     if b0_map is not None:  # the Δf [Hz] the model used (its no-value voxels filled)
         maps["B0"] = b0_map
+    close_problem(problem)
+    spokes, why = shorter_frames_for(maps, support, raw, frames, config, image_shape, log)
+    if spokes is not None:  # the maps show tissue that relaxes within the frames: again
+        log(f"{raw.source}: {why} in frames of {frames.spokes} TRs "
+            f"({1e3 * frames.spokes * raw.protocol.tr:.0f} ms): reconstructing again in frames "
+            f"of {spokes} TRs (frame_refinement auto)")
+        again = reconstruct(given[0], replace(config, spokes_per_frame=spokes,
+                                              frame_refinement="off"), log, bloch_factory,
+                            given[1], normal_factory, given[2])
+        return replace(again, seconds=time.perf_counter() - start)
     warnings = (frame_length_warning(maps, support, raw, frames), bound_warning(maps, support),
                 m0_checkerboard_warning(maps["M0"], frames, config))
     for warning in filter(None, warnings):  # '' when there is nothing to say
         log(f"{raw.source}: {warning}")
-    close_problem(problem)
     result = Reconstruction(maps, reports, support, time.perf_counter() - start,
                             decision.convention, whitening is not None)
     if result.stopped_early():
@@ -432,42 +405,42 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     return result
 
 
-REFINED_FRAME_STEPS = 5
-"""With ``frame_refinement = "auto"`` the maps are judged at the start of the last this many
-Gauss–Newton steps (step 10 of 14), which then run in the shorter frames: earlier, the maps
-still move from the initial guess (a tube of T1 0.12 s was at 0.44 s at step 5, T2 passed its
-bound of 20 s in rim voxels at step 6)."""
-
-
 FRAME_STACK_BYTES = 2 ** 28
-"""``frame_refinement`` shortens frames only while a stack of coil images of all frames
-(complex128, frames × coils × ny × nx) stays within this (256 MiB): the forward model and Jᴴ
-hold a few such stacks at once.  At 192² with 6 coils, 280 frames of 4 TRs (a stack of 0.92
-GiB) took one process from 1.8 to 4.9 GB resident; 64² with 8 coils allows 512 frames."""
+"""``frame_refinement`` reconstructs again in shorter frames only while a stack of coil images
+of all frames (complex128, frames × coils × ny × nx) stays within this (256 MiB): the forward
+model and Jᴴ hold a few such stacks at once.  At 192² with 6 coils, 280 frames of 4 TRs (a
+stack of 0.92 GiB) took one process from 1.8 to 4.9 GB resident; 64² with 8 coils allows 512
+frames (independent NIST-like 64² data, 8 coils: 0.42 GB in 40 frames, 0.85 GB in 200)."""
 
 
-class AdaptiveFrames:
-    """The problem the Gauss–Newton steps see: a :class:`MobaProblem` that may move once, at
-    the start of step ``step`` (after the support refinement there), to shorter single-shot
-    frames: ``shortened(problem, x, step)`` gives the problem in the new frames (having closed
-    the old one) or None.  The same samples, coils, scales and reference, so x carries over
-    unchanged."""
-
-    def __init__(self, problem: MobaProblem, step: int, shortened):
-        self.problem, self.step, self._shortened = problem, step, shortened
-
-    def __getattr__(self, name):
-        if name == "problem":  # not set yet (copy, pickle): no recursion
-            raise AttributeError(name)
-        return getattr(self.problem, name)
-
-    def refine(self, x: np.ndarray, step: int) -> np.ndarray:
-        x = self.problem.refine(x, step)
-        if step == self.step:
-            new = self._shortened(self.problem, x, step)  # it closes the old one
-            if new is not None:
-                self.problem = new
-        return x
+def shorter_frames_for(maps: dict, support: np.ndarray, raw, frames: Frames,
+                       config: ReconConfig, image_shape, log) -> tuple[int | None, str]:
+    """(spokes per frame of a second reconstruction, why) where ``frame_refinement = "auto"``
+    and the maps' interior voxels show tissue that relaxes within the frames
+    (:func:`frame_demand`, :func:`shorter_frames`), else (None, ''); a note when memory
+    forbids it (:data:`FRAME_STACK_BYTES`)."""
+    if config.frame_refinement != "auto":
+        return None, ""
+    demand = frame_demand(maps, support, raw, frames, interior=True)
+    stack = frames.data.shape[1] * image_shape[0] * image_shape[1] * 16  # bytes per frame
+    spokes = shorter_frames(demand, frames, FRAME_STACK_BYTES // stack)
+    wanted = shorter_frames(demand, frames) if spokes is None else None
+    if wanted is not None:
+        count = frames.data.shape[0] * frames.spokes // wanted
+        log(f"{raw.source}: note: no second run in frames of {wanted} TRs (frame_refinement "
+            f"auto): its {count} frames would hold {count * stack / 2 ** 30:.1f} GiB in each "
+            f"stack of coil images (more than {FRAME_STACK_BYTES / 2 ** 30:g} GiB); "
+            f"--spokes-per-frame {wanted} runs them")
+    if spokes is None:
+        return None, ""
+    reasons = []
+    if demand.fast is not None:
+        reasons.append(f"{np.count_nonzero(demand.fast)} voxels relax with T1* down to about "
+                       f"{1e3 * demand.shortest:.0f} ms")
+    if demand.close is not None:
+        reasons.append(f"{np.count_nonzero(demand.close)} voxels have T2 above "
+                       f"{LONG_T2_RATIO:g} × T1")
+    return spokes, " and ".join(reasons)
 
 
 def close_problem(problem) -> None:
@@ -478,25 +451,17 @@ def close_problem(problem) -> None:
 
 
 def _problem(setup, frames, image_shape, support, config, data_scale, rng, bloch_factory,
-             b1_map, raw=None, normal_factory=None, b0_map=None, evidence=None, initial=None,
-             fourier_scale=None):
-    """The MobaProblem of ``frames``; ``initial`` (maps) and ``fourier_scale`` given: those
-    of an earlier problem of the same data (:class:`AdaptiveFrames`), without a support
-    refinement to come."""
+             b1_map, raw=None, normal_factory=None, b0_map=None, evidence=None):
     rates = tuple(p for p in setup.parameters if p != Param.B1)
     layout = MapLayout((*rates, Param.M0) + ((Param.B1,) if config.estimate_b1 else ()))
-    later = initial is not None
-    if not later:
-        initial_signal, _ = simulate_frames(setup, [1 / config.t1_init], [1 / config.t2_init],
-                                            [1.0])
-        initial = dict(DEFAULT_INITIAL)
-        initial[Param.R1] = 1 / config.t1_init
-        initial[Param.R2] = 1 / config.t2_init
-        if (config.init == "pixelwise" and Param.R2 in layout.maps
-                and raw.protocol.sequence is None):
-            t1, t2 = pixelwise_initial(raw, config, support)
-            initial[Param.R1], initial[Param.R2] = 1 / t1, 1 / t2
-        initial[Param.M0] = 1.0 / np.mean(np.abs(initial_signal))
+    initial_signal, _ = simulate_frames(setup, [1 / config.t1_init], [1 / config.t2_init], [1.0])
+    initial = dict(DEFAULT_INITIAL)
+    initial[Param.R1] = 1 / config.t1_init
+    initial[Param.R2] = 1 / config.t2_init
+    if config.init == "pixelwise" and Param.R2 in layout.maps and raw.protocol.sequence is None:
+        t1, t2 = pixelwise_initial(raw, config, support)
+        initial[Param.R1], initial[Param.R2] = 1 / t1, 1 / t2
+    initial[Param.M0] = 1.0 / np.mean(np.abs(initial_signal))
     n_coils = frames.data.shape[1]
     # under MPI (a normal factory) the ranks share the cores: one finufft thread each
     fourier = fourier_operator(frames, image_shape, config.kspace_taper,
@@ -515,10 +480,9 @@ def _problem(setup, frames, image_shape, support, config, data_scale, rng, bloch
                                edge_threshold=config.edge_threshold),
         fixed_b1=b1_map, off_resonance=None if b0_map is None else 2 * np.pi * b0_map,
         manual_scales={Param[k]: v for k, v in config.scales.items()},
-        fourier_scale=fourier_normalisation(frames, image_shape, rng) if fourier_scale is None
-        else fourier_scale,
+        fourier_scale=fourier_normalisation(frames, image_shape, rng),
         support_refinement=(config.refine_step, config.refine_threshold)
-        if config.refine_step and not later else None, support_evidence=evidence,
+        if config.refine_step else None, support_evidence=evidence,
         fourier_normal=fourier_normal,
         subspace_tolerance=config.subspace_tolerance,
         fixed_r2=None if Param.R2 in layout.maps else 1 / config.t2_init,
@@ -621,8 +585,6 @@ class ProgressProblem(Protocol):
     derivative: object | None
     #: the support (ny, nx) bool of the step being solved
     support: np.ndarray
-    #: the frames' data (F, C, S) of that step (F changes when frames shorten)
-    data: np.ndarray
 
     def support_forecast(self, x: np.ndarray, step: int,
                          voxels: int | None = None) -> tuple | None:
@@ -667,7 +629,7 @@ class Progress:
 
     def __init__(self, log, settings: IrgnmSettings, start: float, problem: ProgressProblem):
         self.log, self.settings, self.start, self.problem = log, settings, start, problem
-        self.done, self.history, self.sizes, self.frames = [], [], [], []
+        self.done, self.history, self.sizes = [], [], []
         self._waiting = None  # the line up to the ETA of the last finished step
         self._forecast = None  # (step, SupportSize) of the support refinement to come
         #: (voxels forecast after steps k − 1 and k, k) when extrapolated from them, else None
@@ -677,7 +639,6 @@ class Progress:
     def finished(self, step) -> None:
         self.done.append(step)
         self.sizes.append(SupportSize.of(self.problem.support))
-        self.frames.append(len(self.problem.data))  # shorter frames cost otherwise
         elapsed = time.perf_counter() - self.start
         settings = self.settings
         inner = f"{step.inner_iterations} FISTA iterations"
@@ -725,15 +686,12 @@ class Progress:
         self._write(head, self._eta(next_rank), eta_caveat(self.history, next_rank))
 
     def _eta(self, next_rank) -> float:
-        """Seconds of the steps to come: the finished steps on the last one's support and
-        frames pooled (:func:`remaining_seconds`; frames shortened by ``frame_refinement``
-        cost the steps after them from the first step in them on), at the next step's
-        subspace (:func:`rank_scale`) and on each step's support (:class:`SupportSize`)."""
+        """Seconds of the steps to come: the finished steps on the last one's support pooled
+        (:func:`remaining_seconds`), at the next step's subspace (:func:`rank_scale`) and on
+        each step's support (:class:`SupportSize`)."""
         last = self.sizes[-1]
-        pooled = [k for k, size in enumerate(self.sizes)
-                  if size == last and self.frames[k] == self.frames[-1]]
+        pooled = [k for k, size in enumerate(self.sizes) if size == last]
         done = [self.done[k] for k in pooled]
-        fresh = pooled[0] > 0 and self.frames[pooled[0] - 1] != self.frames[-1]
         scale = rank_scale([self.history[k] for k in pooled], next_rank)
         current, forecast = SupportSize.of(self.problem.support), self._forecast
         factors = {}
@@ -741,7 +699,7 @@ class Progress:
             size = forecast[1] if forecast is not None and k >= forecast[0] else current
             linearize, iteration = size.scales(last)
             factors[k] = (linearize, iteration if next_rank else 1.0)  # exact normal: unscaled
-        return remaining_seconds(done, self.settings, scale, factors, fresh)
+        return remaining_seconds(done, self.settings, scale, factors)
 
     def _write(self, head: str, eta: float, caveat: str) -> None:
         eta_text = f"{eta:.0f}" if eta >= 10 else f"{eta:.1f}"
@@ -770,7 +728,7 @@ class Progress:
 
 
 def remaining_seconds(done: list, settings: IrgnmSettings, scale: float = 1.0,
-                      factors: dict | None = None, fresh: bool = False) -> float:
+                      factors: dict | None = None) -> float:
     """Estimated seconds of the Gauss–Newton steps still to come, from the finished ones
     (``done``, their StepReports).  A step costs its linearization (the Bloch simulation, about
     the same every step: the mean so far) and its inner solve, c + b·n for n inner iterations:
@@ -785,8 +743,7 @@ def remaining_seconds(done: list, settings: IrgnmSettings, scale: float = 1.0,
     (docs/reconstruction.md).  ``scale`` multiplies b for the steps to come: the next step's
     subspace against the finished ones' (:func:`rank_scale`); ``factors`` maps a step to come
     to the (linearization, iteration) factors of its support (:class:`SupportSize`), c going
-    with b.  ``fresh``: the first of ``done`` began in new frames (``frame_refinement``); its
-    linearization carries the new problem's set-up, so it counts like the first step."""
+    with b."""
     factors = factors or {}
     linearizations = np.array([report.timings.get("linearize", 0.0) for report in done])
     counts = np.array([report.inner_iterations for report in done], float)
@@ -794,8 +751,7 @@ def remaining_seconds(done: list, settings: IrgnmSettings, scale: float = 1.0,
     looping = np.array([report.timings.get("iterations", total)  # untimed: all of it
                         for report, total in zip(done, inner)])
     per_iteration = scale * looping.sum() / max(counts.sum(), 1.0)
-    settled = np.array([report.step > 0 and not (fresh and index == 0)
-                        for index, report in enumerate(done)])
+    settled = np.array([report.step > 0 for report in done])
     if not settled.any():
         settled[:] = True
     linearize = float(np.mean(linearizations[settled]))

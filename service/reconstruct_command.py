@@ -88,10 +88,9 @@ MODEL_OPTIONS = (
     ("frame_binning", {"choices": FRAME_BINNINGS}, "single-shot frames: mean of spokes_per_frame "
      "TRs, parity (even and odd TRs apart), or auto (parity when the signal alternates, fewer "
      "TRs when it bends within a frame)"),
-    ("frame_refinement", {"choices": FRAME_REFINEMENTS}, "auto: for the last five "
-     "Gauss-Newton steps, radial single-shot frames are cut to 4 TRs (the smallest divisor "
-     "from 4) where the maps show tissue that relaxes within them (short T1*, or T2 close to "
-     "T1); off: they stay"),
+    ("frame_refinement", {"choices": FRAME_REFINEMENTS}, "auto: reconstruct a radial single "
+     "shot again in frames of 4 TRs when its maps show tissue that relaxes within the frames "
+     "(short T1*, or T2 close to T1); off: one run, and a warning"),
     ("trs_per_frame", {"type": int}, "TRs per frame for multi-inversion data"),
     ("virtual_coils", {"type": int}, "SVD coil compression target"),
     ("estimate_b1", {"action": "store_true", "default": None},

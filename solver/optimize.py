@@ -259,9 +259,6 @@ def irgnm(problem, x0: np.ndarray, settings: IrgnmSettings, rng: np.random.Gener
         reports.append(report)
         if callback is not None:
             callback(report)
-        # this step's Jacobian is not held while the next step linearizes (or, at a change of
-        # the problem's frames, while the new problem is built: service/reconstruct.py)
-        J = value = residual = preconditioner = None
     # the problem's own update of a step that does not come (e.g. a support refinement
     # scheduled for the step after the last), before x is handed out
     return problem.refine(x, settings.steps), reports

@@ -1,7 +1,5 @@
 """Tests of service.frames' single-shot binning: parity split of alternating bSSFP, frame size."""
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 from scipy import ndimage
@@ -396,38 +394,10 @@ def test_the_gridded_evidence_scales_each_half_by_its_own_level():
     np.testing.assert_allclose(alone, second / np.percentile(second, 99))
 
 
-@pytest.mark.parametrize("binning", ["mean", "parity"])
-def test_split_frames_are_the_frames_of_fewer_spokes(binning):
-    """Cutting frames of 20 spokes into frames of 4 gives exactly what binning 4 TRs per frame
-    gives (the same samples of the 3 coils, in the same order, and the same frame of every
-    TR); with parity binning each half of even or odd TRs is cut alike."""
-    from blochmap.service.frames import split_frames
-
-    spec = PhantomSpec(image_size=16, n_coils=3, trajectory="radial-single-shot",
-                       sequence=SequenceSpec(repetitions=205))
-    raw, _ = make_phantom(spec, signal_fn=lambda t1, t2, b1: np.ones((t1.size, 205), complex))
-    rng = np.random.default_rng(3)
-    raw = replace(raw, kspace=rng.standard_normal(raw.kspace.shape)
-                  + 1j * rng.standard_normal(raw.kspace.shape))  # every readout its own
-    twenty = organise_frames(raw, ReconConfig(spokes_per_frame=20, frame_binning=binning))
-    per_frame = 4 if binning == "mean" else 2  # parity: 2 × 10 spokes → 2 × 2
-    split = split_frames(twenty, per_frame)
-    expected = organise_frames(raw, ReconConfig(spokes_per_frame=2 * per_frame if binning ==
-                                                "parity" else per_frame, frame_binning=binning))
-    expected_trs = expected.frame_of_tr >= 0
-    used = twenty.frame_of_tr >= 0  # 200 TRs in frames of 20: the first 200 of frames of 4 too
-    np.testing.assert_array_equal(split.frame_of_tr[used], expected.frame_of_tr[used])
-    assert np.all(split.frame_of_tr[~used] == -1) and expected_trs[used].all()
-    n = split.data.shape[0]
-    assert split.spokes == per_frame and n == 200 // per_frame
-    np.testing.assert_array_equal(split.data, expected.data[:n])
-    np.testing.assert_array_equal(split.trajectory, expected.trajectory[:n])
-
-
 def test_shorter_frames_follow_the_tissue():
-    """T2 close to T1 or short T1*: frames of 4 TRs (the smallest divisor of 20 from 4 on; 5
-    of 15; none of 7), none beyond ``most_frames`` frames (not a longer divisor instead); the
-    thesis's tissue, Cartesian frames, frames of even and odd TRs or of 4 TRs: none."""
+    """T2 close to T1 or short T1*: a second run in frames of 4 TRs (of 20 or 15), none
+    beyond ``most_frames`` frames; the thesis's tissue, Cartesian frames, frames of even and
+    odd TRs or of 4 TRs: none."""
     from types import SimpleNamespace
 
     from blochmap.service.frames import frame_demand, shorter_frames
@@ -442,14 +412,14 @@ def test_shorter_frames_follow_the_tissue():
         demand = frame_demand(maps, support, _single_shot(), radial(20))
         assert shorter_frames(demand, radial(20)) == expected, (t1, t2)
     maps, support = _two_tubes(1.0, 0.1, 0.18, 0.011)
-    for spokes, expected in ((15, 5), (7, None)):
-        demand = frame_demand(maps, support, _single_shot(), radial(spokes))
-        assert shorter_frames(demand, radial(spokes)) == expected
-    twenty = SimpleNamespace(**{**vars(radial(20)), "data": np.zeros((20, 1, 1))})
-    demand = frame_demand(maps, support, _single_shot(), twenty)
-    assert shorter_frames(demand, twenty, most_frames=100) == 4  # 20 × 5 frames
-    assert shorter_frames(demand, twenty, most_frames=99) is None  # not 5 TRs instead
-    parity = SimpleNamespace(**{**vars(twenty), "binning": "frames split into even and odd TRs"})
+    fifteen = radial(15)  # 68 ms: T1* 55 ms is within 1.5 frames (in 7-TR frames it is not)
+    assert shorter_frames(frame_demand(maps, support, _single_shot(), fifteen), fifteen) == 4
+    seven = radial(7)
+    assert frame_demand(maps, support, _single_shot(), seven).fast is None
+    demand = frame_demand(maps, support, _single_shot(), radial(20))
+    assert shorter_frames(demand, radial(20), most_frames=100) == 4  # 400 TRs in 100 frames
+    assert shorter_frames(demand, radial(20), most_frames=99) is None
+    parity = SimpleNamespace(**{**vars(radial(20)), "binning": "even and odd TRs apart"})
     assert shorter_frames(demand, parity) is None
     cartesian = SimpleNamespace(**{**vars(radial(20)), "trajectory": None})
     assert shorter_frames(frame_demand(maps, support, _single_shot(), cartesian),
@@ -459,9 +429,9 @@ def test_shorter_frames_follow_the_tissue():
     assert frame_demand(maps, support, _single_shot(), radial(20)).close is None
 
 
-def test_the_refinement_judges_interior_voxels_only():
-    """Rim voxels of maps still converging read T2 above T1; the refinement's demand
-    (``interior=True``) counts only voxels whose 4 neighbours have signal too."""
+def test_the_second_run_judges_interior_voxels_only():
+    """Rim voxels may read T2 above T1; the demand of frame_refinement (``interior=True``)
+    counts only voxels whose 4 neighbours have signal too."""
     from types import SimpleNamespace
 
     from blochmap.service.frames import frame_demand

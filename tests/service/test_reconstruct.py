@@ -56,58 +56,13 @@ def test_phantom_meets_the_target(trajectory, repetitions, t1_limit, t2_limit):
     assert result.reports[-1].residual < 0.2 * result.reports[0].residual
 
 
-def test_a_cut_carries_the_problem_over_and_needs_a_step_after_it(monkeypatch):
-    """With the cut forced (every map judged as needing frames of 4 TRs): the new problem has
-    the old one's samples (cut into 5× the frames), Fourier scale, scales, initial maps,
-    reference and support, and the old one is closed; with as many steps as the cut's step
-    (``--steps 4``, refine_step 4) there is no step after it, and nothing is cut."""
-    import blochmap.service.reconstruct as module
-
-    spec = PhantomSpec(image_size=16, n_coils=2, trajectory="radial-single-shot",
-                       sequence=SequenceSpec(repetitions=80))
-    raw, _ = make_phantom(spec, np.random.default_rng(0))
-    monkeypatch.setattr(module, "shorter_frames", lambda demand, frames, most=None: 4)
-    cuts, closed = [], []
-    refine, close = module.AdaptiveFrames.refine, module.close_problem
-
-    def recorded(self, x, step):
-        before = self.problem
-        state = (before.scales.copy(), before.reference.copy(), before.data.copy())
-        x = refine(self, x, step)
-        if self.problem is not before:  # the new problem as it starts, against the old
-            cuts.append((step, before, self.problem, state,
-                         (self.problem.scales.copy(), self.problem.reference.copy())))
-        return x
-
-    monkeypatch.setattr(module.AdaptiveFrames, "refine", recorded)
-    monkeypatch.setattr(module, "close_problem", lambda problem: (closed.append(problem),
-                                                                  close(problem)))
-    lines = []
-    reconstruct(raw, ReconConfig(steps=6), log=lines.append)
-    assert len(cuts) == 1 and cuts[0][0] == 4  # max(refine_step 4, 6 − 5)
-    step, old, new, (scales, reference, data), (new_scales, new_reference) = cuts[0]
-    assert closed[0] is old and closed[-1].problem is new  # the wrapper at the end
-    assert new.data.shape == (5 * data.shape[0], data.shape[1], data.shape[2] // 5)  # 20 → 4
-    np.testing.assert_array_equal(np.sort(new.data.ravel()), np.sort(data.ravel()))
-    assert new.fourier_scale == old.fourier_scale
-    np.testing.assert_array_equal(new_scales, scales)
-    np.testing.assert_array_equal(new_reference, reference)
-    np.testing.assert_array_equal(new.support, old.support)
-    assert new.support_refinement is None
-    assert any("from Gauss-Newton step 5 on, 20 frames of 4 TRs" in line for line in lines)
-    cuts.clear()
-    lines.clear()
-    reconstruct(raw, ReconConfig(steps=4), log=lines.append)
-    assert not cuts and not any("too long" in line for line in lines)
-
-
 @pytest.mark.slow
-def test_frames_shorten_for_tissue_that_relaxes_within_them():
+def test_tissue_that_relaxes_within_the_frames_is_reconstructed_again_in_shorter_ones():
     """Tubes of T1 0.12–1.8 s / T2 0.032–0.6 s (a NIST-like spread; T1* down to 86 ms, 1.0
-    frame of 20 TRs), signals by exact matrix exponentials: in frames of 20 TRs the shortest
-    tubes came out T1 −8.3 %, T2 +10.7 % (measured); ``frame_refinement = "auto"`` (the
-    default) moves the last five Gauss–Newton steps to frames of 4 TRs (measured T1 5.3 %,
-    T2 3.0 % worst), with a log line saying so."""
+    frame of 20 TRs), signals by exact matrix exponentials: frames of 20 TRs gave the shortest
+    tube T1 −8.3 %, T2 +10.7 % (measured); ``frame_refinement = "auto"`` (the default) sees it
+    in the maps and reconstructs again in frames of 4 TRs, the maps of a run in frames of 4
+    TRs (worst tube measured 2.6 % / 3.4 %), with a log line instead of the warning."""
     from blochmap.service.phantom import exact_signals
 
     sequence = SequenceSpec(repetitions=600)
@@ -115,25 +70,46 @@ def test_frames_shorten_for_tissue_that_relaxes_within_them():
                        t1=(1.8, 1.3, 0.95, 0.68, 0.48, 0.34, 0.24, 0.18, 0.12),
                        t2=(0.6, 0.42, 0.28, 0.19, 0.13, 0.09, 0.064, 0.046, 0.032))
     raw, truth = make_phantom(spec, np.random.default_rng(0), signal_fn=exact_signals(sequence))
-    results, logs = {}, {"off": [], "auto": []}
-    for refinement, lines in logs.items():
-        results[refinement] = reconstruct(raw, ReconConfig(frame_refinement=refinement),
-                                          log=lines.append)
-    lines = logs["auto"]
-    shortened = [line for line in lines if "are too long for tissue" in line]
-    assert len(shortened) == 1, lines
-    assert not any("are too long for tissue" in line for line in logs["off"])
-    assert any("relax with T1*" in line for line in logs["off"])  # the warning instead
-    assert "frames of 20 TRs (90 ms)" in shortened[0] and "150 frames of 4 TRs" in shortened[0]
-    assert "from Gauss-Newton step 10 on" in shortened[0]
-    worst = {name: np.abs(tube_errors(result.maps, truth["T1"], truth["T2"], truth["label"],
-                                      truth["interior"])).max(axis=0)
-             for name, result in results.items()}
-    assert worst["off"][1] > 0.08, worst  # the bias this is about
-    assert worst["auto"][0] <= 0.07 and worst["auto"][1] <= 0.05, worst
-    assert worst["auto"][1] < 0.5 * worst["off"][1], worst
-    too_long = [line for line in lines if "relax with T1*" in line]
-    assert not too_long, too_long  # after the refinement the frames suit the tissue
+    lines = []
+    auto = reconstruct(raw, ReconConfig(), log=lines.append)
+    again = [line for line in lines if "reconstructing again" in line]
+    assert len(again) == 1, lines
+    assert "voxels relax with T1* down to about" in again[0]
+    assert "in frames of 20 TRs (90 ms): reconstructing again in frames of 4 TRs" in again[0]
+    assert not any("warning" in line and "T1*" in line for line in lines), lines
+    assert any("150 frames × 4 spokes" in line for line in lines)
+    four = reconstruct(raw, ReconConfig(spokes_per_frame=4), log=quiet)
+    for name in ("T1", "T2"):
+        np.testing.assert_allclose(auto.maps[name], four.maps[name], rtol=1e-6, atol=0)
+    errors = np.abs(tube_errors(auto.maps, truth["T1"], truth["T2"], truth["label"],
+                                truth["interior"])).max(axis=0)
+    assert errors[0] <= 0.04 and errors[1] <= 0.05, errors
+    assert auto.seconds > four.seconds  # both runs counted
+
+
+def test_a_second_run_is_the_run_in_shorter_frames_and_off_keeps_the_frames(monkeypatch):
+    """With the second run forced (every map judged as needing frames of 4 TRs): the result
+    is that of a run in frames of 4 TRs, bit for bit, its log says why; with
+    ``frame_refinement = "off"`` there is none."""
+    import blochmap.service.reconstruct as module
+
+    spec = PhantomSpec(image_size=16, n_coils=2, trajectory="radial-single-shot",
+                       sequence=SequenceSpec(repetitions=80))
+    raw, _ = make_phantom(spec, np.random.default_rng(0))
+    four = reconstruct(raw, ReconConfig(steps=3, spokes_per_frame=4), log=quiet)
+    demand = module.frame_demand
+    monkeypatch.setattr(module, "frame_demand", lambda *a, **k: dataclasses.replace(
+        demand(*a, **k), fast=np.ones((16, 16), bool), shortest=0.05))
+    lines = []
+    auto = reconstruct(raw, ReconConfig(steps=3), log=lines.append)
+    assert sum("reconstructing again in frames of 4 TRs" in line for line in lines) == 1, lines
+    assert any("256 voxels relax with T1* down to about 50 ms in frames of 20 TRs (90 ms)"
+               in line for line in lines), lines
+    for name in ("T1", "T2", "M0", "coils"):
+        np.testing.assert_array_equal(auto.maps[name], four.maps[name])
+    lines.clear()
+    reconstruct(raw, ReconConfig(steps=3, frame_refinement="off"), log=lines.append)
+    assert not any("again" in line for line in lines)
 
 
 @pytest.mark.skipif(not EXAMPLE.exists(), reason=f"shared example data not found in {SHARED}")
@@ -363,35 +339,6 @@ def test_the_eta_follows_the_inner_iterations_and_a_fixed_cost_per_step():
                              settings) == 0.0
 
 
-def test_the_eta_costs_the_steps_in_shorter_frames_from_the_first_of_them():
-    """After ``frame_refinement`` cut the frames (5× as many from step 3 on), the ETA pools
-    only the steps in the new frames: 3 steps to come at step 3's 3 s + 1 s, not at the mean
-    linearization of steps 2 and 3; once a second step in them is done, the first one's
-    set-up of the new problem counts no more."""
-    from types import SimpleNamespace
-
-    from blochmap.service.reconstruct import Progress
-    from blochmap.solver.optimize import IrgnmSettings, StepReport
-
-    settings = IrgnmSettings(steps=6, first_inner=10, max_inner=10, inner_solver="fista")
-    problem = SimpleNamespace(support=np.ones((4, 4), bool), derivative=None, data=np.zeros(20),
-                              support_forecast=lambda x, step, voxels=None: None)
-    lines = []
-    progress = Progress(lines.append, settings, 0.0, problem)
-    for k in range(3):
-        if k == 2:
-            problem.data = np.zeros(100)  # frames of 4 TRs instead of 20
-        linearize = 1.0 if k < 2 else 3.0
-        progress.finished(StepReport(k, 1.0, 1.0, 10, linearize + 1.0,
-                                     {"linearize": linearize, "iterations": 1.0}))
-    assert lines[1].endswith("ETA 8.0 s")  # 4 steps of 1 s + 1 s
-    assert lines[2].endswith("ETA 12 s"), lines[2]  # 3 steps of 3 s + 1 s
-    # the first step in the new frames also built them (5 s): the next one's 3 s count
-    progress.done[-1].timings["linearize"] = 5.0
-    progress.finished(StepReport(3, 1.0, 1.0, 10, 4.0, {"linearize": 3.0, "iterations": 1.0}))
-    assert lines[3].endswith("ETA 8.0 s"), lines[3]  # 2 steps of 3 s + 1 s, not of 4 s + 1 s
-
-
 def test_the_eta_costs_the_steps_after_the_support_refinement_on_its_support():
     """Progress: before the refinement the steps from its step on are costed on the support
     it would keep at the latest x (the problem's support_forecast), and the line says the ETA
@@ -429,7 +376,7 @@ def test_the_eta_costs_the_steps_after_the_support_refinement_on_its_support():
         seconds in the lines)."""
         settings = IrgnmSettings(steps=6, first_inner=10, max_inner=40, inner_solver=inner_solver)
         problem = SimpleNamespace(
-            support=whole, derivative=None, data=np.zeros(20),
+            support=whole, derivative=None,
             support_forecast=lambda x, step, voxels=None:
             (refine_step, part) if step < refine_step else None)
         lines = []
@@ -491,8 +438,7 @@ def test_the_eta_extrapolates_a_shrinking_support_forecast(inner_solver):
         return 5, first(forecasts[step] if voxels is None else voxels)
 
     settings = IrgnmSettings(steps=8, first_inner=10, max_inner=10, inner_solver=inner_solver)
-    problem = SimpleNamespace(support=whole, derivative=None, support_forecast=support_forecast,
-                              data=np.zeros(20))
+    problem = SimpleNamespace(support=whole, derivative=None, support_forecast=support_forecast)
     lines = []
     progress = Progress(lines.append, settings, 0.0, problem)
     rank = 6 if inner_solver == "cg" else None
@@ -546,7 +492,7 @@ def test_the_eta_is_a_lower_bound_while_the_subspace_grows():
         def normal(self):
             self.subspace_rank = self._rank
 
-    problem = SimpleNamespace(derivative=None, support=np.ones((4, 4), bool), data=np.zeros(20),
+    problem = SimpleNamespace(derivative=None, support=np.ones((4, 4), bool),
                               support_forecast=lambda x, step, voxels=None: None)
     lines = []
     progress = Progress(lines.append, settings, 0.0, problem)
@@ -589,7 +535,7 @@ def test_a_waiting_progress_line_is_written_when_the_run_stops():
     lines = []
     progress = Progress(lines.append, settings, 0.0,
                         SimpleNamespace(derivative=SimpleNamespace(subspace_rank=6),
-                                        support=np.ones((4, 4), bool), data=np.zeros(20)))
+                                        support=np.ones((4, 4), bool)))
     progress.finished(StepReport(0, 1.0, 1.0, 10, 0.5, {"linearize": 0.1, "iterations": 0.3}))
     assert lines == []
     progress.flush()

@@ -216,9 +216,9 @@ def test_validation_error_is_reported_once_and_every_rank_exits(tmp_path):
 
 
 def test_frames_shorten_on_two_ranks_as_in_one_process(tmp_path):
-    """frame_refinement auto on tubes of T1* down to 86 ms: both runs move to frames of 4 TRs
-    at step 10 (the distributed Bloch model and frame blocks of the new frames replace the
-    old ones on the worker) and give the same tube medians."""
+    """frame_refinement auto on tubes of T1* down to 86 ms: both runs reconstruct again in
+    frames of 4 TRs (the distributed Bloch model and frame blocks of the second run replace
+    the first's on the worker) and give the same tube medians."""
     base = tmp_path / "short"
     done, _ = launch(0, ["-m", "blochmap.service.cli", "phantom", "-o", base, "--size", "32",
                          "--repetitions", "600", "--trajectory", "radial-single-shot",
@@ -231,7 +231,8 @@ def test_frames_shorten_on_two_ranks_as_in_one_process(tmp_path):
         output = tmp_path / f"maps{ranks}.h5"
         done, _ = reconstruct(ranks, raw, output)
         assert done.returncode == 0, done.stderr
-        assert "from Gauss-Newton step 10 on, 150 frames of 4 TRs" in done.stderr, done.stderr
+        assert "reconstructing again in frames of 4 TRs" in done.stderr, done.stderr
+        assert "150 frames × 4 spokes" in done.stderr, done.stderr
         maps = io.read_maps(output)
         medians.append([[np.median(maps[name][(truth.label == tube) & (truth.interior > 0)])
                          for name in ("T1", "T2")] for tube in range(1, 10)])
