@@ -597,6 +597,9 @@ def checked_image_shape(shape: Any) -> tuple[int, int]:
 
 #: the largest field of view accepted [m]: larger ones are lengths in other units (mm)
 MAX_FOV_M = 2.0
+#: the smallest field of view accepted [m]: smaller ones are metres written where millimetres
+#: were expected (an ISMRMRD fieldOfView_mm of 0.2 gave NIfTI voxels of 6 µm without a word)
+MIN_FOV_M = 1e-3
 
 
 def checked_fov(fov: Any) -> tuple[float, float]:
@@ -606,6 +609,11 @@ def checked_fov(fov: Any) -> tuple[float, float]:
     if max(values) > MAX_FOV_M:
         raise InputError(f"field of view ({values[0]:g}, {values[1]:g}) m exceeds {MAX_FOV_M:g} m; "
                          f"is it in millimetres ({values[0] / 1000:g}, {values[1] / 1000:g} m)?")
+    if min(values) < MIN_FOV_M:
+        raise InputError(f"field of view ({values[0]:g}, {values[1]:g}) m is below "
+                         f"{MIN_FOV_M * 1e3:g} mm; were metres written where millimetres were "
+                         f"expected ({values[0] * 1000:g}, {values[1] * 1000:g} m; ISMRMRD's "
+                         f"fieldOfView_mm is in mm)?")
     return values
 
 

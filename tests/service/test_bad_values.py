@@ -430,6 +430,10 @@ def test_a_field_of_view_in_millimetres_is_refused_with_the_metres_it_meant(tmp_
     with pytest.raises(InputError) as error:
         checked_fov((200, 200))
     assert_readable(error, "(200, 200) m exceeds 2 m", "millimetres (0.2, 0.2 m)")
+    with pytest.raises(InputError) as error:  # metres in ISMRMRD's fieldOfView_mm
+        checked_fov((0.0002, 0.0002))
+    assert_readable(error, "(0.0002, 0.0002) m is below 1 mm", "(0.2, 0.2 m;",
+                    "fieldOfView_mm is in mm")
     refused(blochmap("phantom", "-o", tmp_path / "p", "--fov", 220),
             "220 m exceeds 2 m", "(0.22 m)")
     assert not list(tmp_path.iterdir())
