@@ -145,7 +145,8 @@ def run_reconstruction(raw, config, output, b1_map=None, png=None, log=None, blo
     if png:
         from blochmap.service.quicklook import write_quicklook
 
-        write_quicklook(png, maps)
+        (fov_y, fov_x), (ny, nx) = raw.fov, raw.image_shape
+        write_quicklook(png, maps, pixel_aspect=(fov_y / ny) / (fov_x / nx))
         log(f"wrote {png}")
     if nifti:
         from blochmap.service.io import nifti as nifti_io

@@ -47,8 +47,10 @@ def shown_slices(maps: dict) -> list[dict[str, np.ndarray]]:
              "M0": magnitude[k]} for k in range(magnitude.shape[0])]
 
 
-def quicklook_figure(maps: dict, title: str = ""):
-    """The matplotlib figure of :func:`write_quicklook` (close it with ``pyplot.close``)."""
+def quicklook_figure(maps: dict, title: str = "", pixel_aspect: float = 1.0):
+    """The matplotlib figure of :func:`write_quicklook` (close it with ``pyplot.close``);
+    ``pixel_aspect``: a pixel's height over its width (fov_y/ny over fov_x/nx), so that round
+    tubes look round on a grid of non-square pixels."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -64,7 +66,8 @@ def quicklook_figure(maps: dict, title: str = ""):
         panels = [("T1 [s]", row["T1"], LIMITS["T1"]), (t2_label, row["T2"], LIMITS["T2"]),
                   ("|M0| [a.u.]", row["M0"], (0, m0_high))]
         for axis, (label, image, (low, high)) in zip(row_axes, panels):
-            shown = axis.imshow(image, cmap="viridis", vmin=low, vmax=high, origin="upper")
+            shown = axis.imshow(image, cmap="viridis", vmin=low, vmax=high, origin="upper",
+                                aspect=pixel_aspect)
             axis.set_title(label if len(rows) == 1 else f"slice {k}: {label}")
             axis.set_axis_off()
             figure.colorbar(shown, ax=axis, fraction=0.046)
@@ -74,10 +77,10 @@ def quicklook_figure(maps: dict, title: str = ""):
     return figure
 
 
-def write_quicklook(path, maps: dict, title: str = "") -> None:
+def write_quicklook(path, maps: dict, title: str = "", pixel_aspect: float = 1.0) -> None:
     """Write T1 [s], T2 [s] and |M0| side by side, one row per slice, atomically (temporary
-    name, then rename)."""
-    figure = quicklook_figure(maps, title)
+    name, then rename); ``pixel_aspect`` as in :func:`quicklook_figure`."""
+    figure = quicklook_figure(maps, title, pixel_aspect)
     from matplotlib import pyplot
 
     try:

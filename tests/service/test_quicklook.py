@@ -77,3 +77,18 @@ def test_three_slices_give_three_rows(tmp_path):
     assert one.shape[1] == three.shape[1]
     assert three.shape[0] / one.shape[0] == pytest.approx(3, rel=0.02)
     assert sorted(path.name for path in tmp_path.iterdir()) == ["one.png", "three.png"]
+
+
+def test_non_square_pixels_are_drawn_to_scale():
+    """A 32×24 grid of pixels 1.33× as tall as wide (FOV 0.2 × 0.2 m): each panel is drawn
+    as tall as wide, so a disc stays round (it was 1.33:1 before)."""
+    maps = _slice_maps(1)
+    figure = quicklook.quicklook_figure(maps, pixel_aspect=4 / 3)
+    try:
+        figure.canvas.draw()
+        for axis in (axis for axis in figure.axes if axis.images):
+            box = axis.get_window_extent()
+            ny, nx = axis.images[0].get_array().shape
+            assert box.height / box.width == pytest.approx(ny * 4 / 3 / nx, rel=0.03)
+    finally:
+        pyplot.close(figure)
