@@ -729,7 +729,8 @@ def shorter_frames(demand: FrameDemand | None, frames: Frames,
     if demand is None or frames.trajectory is None or frames.binning or (
             demand.close is None and demand.fast is None):
         return None
-    if most_frames is not None and frames.data.shape[0] * frames.spokes > most_frames * LONG_T2_TRS:
+    trs = frames.data.shape[0] * frames.spokes  # in frames now: in frames of 4 TRs then
+    if most_frames is not None and trs > most_frames * LONG_T2_TRS:
         return None
     return LONG_T2_TRS
 
