@@ -523,8 +523,13 @@ def _checked_trajectory(raw: RawData) -> np.ndarray | None:
     for axis, (name, size) in enumerate((("kx", nx), ("ky", ny))):
         reach = reaches[axis]
         if reach > size / 2 * TRAJECTORY_MARGIN:
+            ratio = reach / (size / 2)
+            hint = (f"; it reaches {round(ratio)}× as far: in cycles per the FOV of a "
+                    f"{round(ratio)}× oversampled readout (ISMRMRD encodedSpace)? divide it by "
+                    f"{round(ratio)}" if round(ratio) >= 2 and abs(ratio - round(ratio)) < 0.05
+                    else "")
             raise InputError(f"trajectory {name} reaches {reach:g} cycles/FOV, beyond +/-{size / 2:g} "
-                             f"for an image {size} pixels wide (is it in cycles per FOV?)")
+                             f"for an image {size} pixels wide (is it in cycles per FOV?){hint}")
     return trajectory
 
 

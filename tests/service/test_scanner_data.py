@@ -76,6 +76,8 @@ def test_counters_without_a_meaning_are_refused(tubes, tmp_path, counter):
 @pytest.mark.parametrize("edit, words", [
     (lambda table: table["head"].__setitem__("center_sample", 5), ["center_sample 5", "trajectory"]),
     (lambda table: [row.__imul__(1 / 24) for row in table["traj"]], ["normalised", "cycles per FOV"]),
+    (lambda table: [row.__imul__(2) for row in table["traj"]],  # per the 2× oversampled FOV
+     ["beyond +/-12", "2× oversampled readout (ISMRMRD encodedSpace)? divide it by 2"]),
 ])
 def test_acquisition_header_checks(tubes, tmp_path, edit, words):
     path = official_file(tmp_path / "scan.h5", tubes, extras=False)
