@@ -647,17 +647,14 @@ def frame_length_warning(maps: dict, support: np.ndarray, raw, frames: Frames) -
     if demand is None:
         return ""
     per_frame, warnings = demand.per_frame, []
-    if demand.close is not None:
-        rows, columns = np.nonzero(demand.close)
-        warnings.append(f"{np.count_nonzero(demand.close)} voxels (around pixel x = "
-                        f"{int(np.median(columns))}, y = {int(np.median(rows))}) have T2 above "
-                        f"{LONG_T2_RATIO:g} × T1, where frames of {per_frame} TRs bias T2 "
+    close, fast = demand.reasons()
+    if close:
+        warnings.append(f"{close}, where frames of {per_frame} TRs bias T2 "
                         f"(−43 % at T2/T1 = 0.8 in a test), and through the undersampling "
                         f"the tissue around them too (T2 +56 % in a tube beside one of T1 = "
                         f"T2 = 0.3 s, +10 % in frames of 4 TRs, independent data)")
-    if demand.fast is not None:
-        warnings.append(f"{np.count_nonzero(demand.fast)} voxels relax with T1* down to about "
-                        f"{1e3 * demand.shortest:.0f} ms, within {demand.limit:g} frames of "
+    if fast:
+        warnings.append(f"{fast}, within {demand.limit:g} frames of "
                         f"{per_frame} TRs ({1e3 * demand.frame:.0f} ms), where the frame averages "
                         f"bias T1{'' if demand.spoiled else ' and T2'} (IR-bSSFP: T2 +33 % at "
                         f"T1* 55 ms in 90-ms frames; IR-FLASH: T1 −5.4 % at T1* 121 ms in "
@@ -679,6 +676,19 @@ class FrameDemand:
     shortest: float  #: the fast voxels' 10th percentile of T1* [s] (nan without them)
     limit: float  #: FAST_RELAXATION_FRAMES of the sequence type (nan: not judged)
     spoiled: bool  #: no T2 map (FLASH family)
+
+    def reasons(self) -> tuple[str, str]:
+        """('N voxels have T2 above 0.75 × T1 (around pixel …)' or '', 'N voxels relax with T1*
+        down to about … ms' or ''): what the warning and the second run's log line say."""
+        close = fast = ""
+        if self.close is not None:
+            rows, columns = np.nonzero(self.close)
+            close = (f"{np.count_nonzero(self.close)} voxels have T2 above {LONG_T2_RATIO:g} × T1 "
+                     f"(around pixel x = {int(np.median(columns))}, y = {int(np.median(rows))})")
+        if self.fast is not None:
+            fast = (f"{np.count_nonzero(self.fast)} voxels relax with T1* down to about "
+                    f"{1e3 * self.shortest:.0f} ms")
+        return close, fast
 
 
 def frame_demand(maps: dict, support: np.ndarray, raw, frames: Frames,
@@ -718,19 +728,15 @@ def frame_demand(maps: dict, support: np.ndarray, raw, frames: Frames,
     return FrameDemand(per_frame, frame, close, fast, shortest, limit, t2 is None)
 
 
-def shorter_frames(demand: FrameDemand | None, frames: Frames,
-                   most_frames: int | None = None) -> int | None:
+def shorter_frames(demand: FrameDemand | None, frames: Frames) -> int | None:
     """:data:`LONG_T2_TRS` (4), the TRs per frame of a second reconstruction that the tissue of
     ``demand`` needs, or None: it needs none, Cartesian frames, frames not of consecutive TRs
-    (``binning``: even and odd TRs apart, or fewer TRs for a variable train), or more than
-    ``most_frames`` frames of 4 TRs.  Not longer frames that would hold the shortest T1*:
-    on a 32² phantom of T1 0.12–1.8 s, frames of 5 TRs (in the last five Gauss–Newton steps)
-    left T2 +8.6 % and +7.8 % in the two shortest tubes, frames of 4 TRs −3.0 % and −0.3 %."""
+    (``binning``: even and odd TRs apart, or fewer TRs for a variable train).  Not longer
+    frames that would hold the shortest T1*: on a 32² phantom of T1 0.12–1.8 s, frames of 5
+    TRs (in the last five Gauss–Newton steps) left T2 +8.6 % and +7.8 % in the two shortest
+    tubes, frames of 4 TRs −3.0 % and −0.3 %."""
     if demand is None or frames.trajectory is None or frames.binning or (
             demand.close is None and demand.fast is None):
-        return None
-    trs = frames.data.shape[0] * frames.spokes  # in frames now: in frames of 4 TRs then
-    if most_frames is not None and trs > most_frames * LONG_T2_TRS:
         return None
     return LONG_T2_TRS
 

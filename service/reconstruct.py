@@ -21,7 +21,7 @@ from blochmap.service.conditioning import (coil_warnings, decide_receiver_phase,
                                            with_receiver_phase)
 from blochmap.service.config import B1_STEPS, DEFAULT_STEPS, ReconConfig
 from blochmap.service.errors import InputError
-from blochmap.service.frames import (LONG_T2_RATIO, Frames, bound_warning,
+from blochmap.service.frames import (Frames, bound_warning,
                                      cartesian_binning_warning, compress_coils,
                                      fourier_normalisation, fourier_operator, frame_demand,
                                      frame_length_warning, gridded_evidence, gridded_magnitude,
@@ -305,9 +305,14 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     ``normal_factory(fourier)``, if given, builds the FᴴF used in the inner iterations
     (e.g. split over MPI ranks by frames); default: the Fourier operator's own normal.
     """
-    log = log or stderr_log
     start = time.perf_counter()
     given = (raw, b1_map, b0_map)  # as given, for a second run in shorter frames
+    said, tell = set(), log or stderr_log
+
+    def log(line: str) -> None:  # what this run said: a second run does not say it again
+        said.add(line)
+        tell(line)
+
     decision = decide_receiver_phase(raw, receiver_phases(raw), check=True)
     log(f"{raw.source}: {decision.describe()}")
     contradiction = decision.contradiction()
@@ -383,8 +388,9 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
             f"({1e3 * frames.spokes * raw.protocol.tr:.0f} ms): reconstructing again in frames "
             f"of {spokes} TRs (frame_refinement auto)")
         again = reconstruct(given[0], replace(config, spokes_per_frame=spokes,
-                                              frame_refinement="off"), log, bloch_factory,
-                            given[1], normal_factory, given[2])
+                                              frame_refinement="off"),
+                            lambda line: line in said or tell(line), bloch_factory, given[1],
+                            normal_factory, given[2])
         return replace(again, seconds=time.perf_counter() - start)
     warnings = (frame_length_warning(maps, support, raw, frames), bound_warning(maps, support),
                 m0_checkerboard_warning(maps["M0"], frames, config))
@@ -410,7 +416,7 @@ FRAME_STACK_BYTES = 2 ** 28
 of all frames (complex128, frames × coils × ny × nx) stays within this (256 MiB): the forward
 model and Jᴴ hold a few such stacks at once.  At 192² with 6 coils, 280 frames of 4 TRs (a
 stack of 0.92 GiB) took one process from 1.8 to 4.9 GB resident; 64² with 8 coils allows 512
-frames (independent NIST-like 64² data, 8 coils: 0.42 GB in 40 frames, 0.85 GB in 200)."""
+frames (independent NIST-like 64² data, 8 coils: 0.42 GB in 40 frames, 0.94 GB for both runs)."""
 
 
 def shorter_frames_for(maps: dict, support: np.ndarray, raw, frames: Frames,
@@ -422,25 +428,18 @@ def shorter_frames_for(maps: dict, support: np.ndarray, raw, frames: Frames,
     if config.frame_refinement != "auto":
         return None, ""
     demand = frame_demand(maps, support, raw, frames, interior=True)
-    stack = frames.data.shape[1] * image_shape[0] * image_shape[1] * 16  # bytes per frame
-    spokes = shorter_frames(demand, frames, FRAME_STACK_BYTES // stack)
-    wanted = shorter_frames(demand, frames) if spokes is None else None
-    if wanted is not None:
-        count = frames.data.shape[0] * frames.spokes // wanted
-        log(f"{raw.source}: note: no second run in frames of {wanted} TRs (frame_refinement "
-            f"auto): its {count} frames would hold {count * stack / 2 ** 30:.1f} GiB in each "
-            f"stack of coil images (more than {FRAME_STACK_BYTES / 2 ** 30:g} GiB); "
-            f"--spokes-per-frame {wanted} runs them")
+    spokes = shorter_frames(demand, frames)
     if spokes is None:
         return None, ""
-    reasons = []
-    if demand.fast is not None:
-        reasons.append(f"{np.count_nonzero(demand.fast)} voxels relax with T1* down to about "
-                       f"{1e3 * demand.shortest:.0f} ms")
-    if demand.close is not None:
-        reasons.append(f"{np.count_nonzero(demand.close)} voxels have T2 above "
-                       f"{LONG_T2_RATIO:g} × T1")
-    return spokes, " and ".join(reasons)
+    count = frames.data.shape[0] * frames.spokes // spokes  # the TRs in frames now
+    stack = count * frames.data.shape[1] * image_shape[0] * image_shape[1] * 16  # bytes
+    if stack > FRAME_STACK_BYTES:
+        log(f"{raw.source}: note: no second run in frames of {spokes} TRs (frame_refinement "
+            f"auto): its {count} frames would hold {stack / 2 ** 30:.1f} GiB in each stack of "
+            f"coil images (more than {FRAME_STACK_BYTES / 2 ** 30:g} GiB); --spokes-per-frame "
+            f"{spokes} runs them")
+        return None, ""
+    return spokes, " and ".join(filter(None, demand.reasons()))
 
 
 def close_problem(problem) -> None:

@@ -289,7 +289,7 @@ def test_tissue_with_t2_close_to_t1_in_long_frames_is_warned_about():
 
     maps, support = _two_tubes(1.0, 0.1, 1.0, 0.8)
     warning = frame_length_warning(maps, support, _single_shot(), _frames(20))
-    assert "29 voxels (around pixel x = 20, y = 20) have T2 above 0.75 × T1" in warning
+    assert "29 voxels have T2 above 0.75 × T1 (around pixel x = 20, y = 20), where" in warning
     assert "frames of 20 TRs" in warning and "the tissue around them too" in warning
     assert "--spokes-per-frame 4" in warning and "T1*" not in warning
     assert frame_length_warning(maps, support, _single_shot(), _frames(4)) == ""
@@ -395,9 +395,8 @@ def test_the_gridded_evidence_scales_each_half_by_its_own_level():
 
 
 def test_shorter_frames_follow_the_tissue():
-    """T2 close to T1 or short T1*: a second run in frames of 4 TRs (of 20 or 15), none
-    beyond ``most_frames`` frames; the thesis's tissue, Cartesian frames, frames of even and
-    odd TRs or of 4 TRs: none."""
+    """T2 close to T1 or short T1*: a second run in frames of 4 TRs (of 20 or 15); the
+    thesis's tissue, Cartesian frames, frames of even and odd TRs or of 4 TRs: none."""
     from types import SimpleNamespace
 
     from blochmap.service.frames import frame_demand, shorter_frames
@@ -417,8 +416,6 @@ def test_shorter_frames_follow_the_tissue():
     seven = radial(7)
     assert frame_demand(maps, support, _single_shot(), seven).fast is None
     demand = frame_demand(maps, support, _single_shot(), radial(20))
-    assert shorter_frames(demand, radial(20), most_frames=100) == 4  # 400 TRs in 100 frames
-    assert shorter_frames(demand, radial(20), most_frames=99) is None
     parity = SimpleNamespace(**{**vars(radial(20)), "binning": "even and odd TRs apart"})
     assert shorter_frames(demand, parity) is None
     cartesian = SimpleNamespace(**{**vars(radial(20)), "trajectory": None})

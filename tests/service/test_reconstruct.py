@@ -89,8 +89,9 @@ def test_tissue_that_relaxes_within_the_frames_is_reconstructed_again_in_shorter
 
 def test_a_second_run_is_the_run_in_shorter_frames_and_off_keeps_the_frames(monkeypatch):
     """With the second run forced (every map judged as needing frames of 4 TRs): the result
-    is that of a run in frames of 4 TRs, bit for bit, its log says why; with
-    ``frame_refinement = "off"`` there is none."""
+    is that of a run in frames of 4 TRs, bit for bit, its log says why and does not repeat the
+    first run's notes; with ``frame_refinement = "off"`` there is none, nor when the second
+    run's stack of coil images would exceed FRAME_STACK_BYTES (a note instead)."""
     import blochmap.service.reconstruct as module
 
     spec = PhantomSpec(image_size=16, n_coils=2, trajectory="radial-single-shot",
@@ -107,9 +108,18 @@ def test_a_second_run_is_the_run_in_shorter_frames_and_off_keeps_the_frames(monk
                in line for line in lines), lines
     for name in ("T1", "T2", "M0", "coils"):
         np.testing.assert_array_equal(auto.maps[name], four.maps[name])
+    assert sum("receiver phase" in line for line in lines) == 1  # not said again
+    assert any("20 frames × 4 spokes" in line for line in lines)  # what differs is said
     lines.clear()
     reconstruct(raw, ReconConfig(steps=3, frame_refinement="off"), log=lines.append)
     assert not any("again" in line for line in lines)
+    # 20 frames × 2 coils × 16² complex128 = 160 KiB per stack: above this bound, a note
+    monkeypatch.setattr(module, "FRAME_STACK_BYTES", 160 * 1024 - 1)
+    lines.clear()
+    reconstruct(raw, ReconConfig(steps=3), log=lines.append)
+    assert not any("again" in line for line in lines)
+    assert any("note: no second run in frames of 4 TRs" in line and "its 20 frames would hold"
+               in line and "--spokes-per-frame 4 runs them" in line for line in lines), lines
 
 
 @pytest.mark.skipif(not EXAMPLE.exists(), reason=f"shared example data not found in {SHARED}")
