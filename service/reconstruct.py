@@ -372,9 +372,12 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
                              config.first_inner, config.max_inner, config.power_iterations,
                              config.solver, config.cg_tolerance)
     progress = Progress(log, settings, start, problem)
+    watch = FrameWatch(problem, raw, frames, config, image_shape)
     try:
         x, reports = irgnm(problem, problem.initial_guess(), settings, rng,
-                           callback=progress.finished, on_linearized=progress.linearized)
+                           callback=lambda step: progress.finished(step, watch.stopped,
+                                                                   watch.caveat()),
+                           on_linearized=progress.linearized, stop=watch)
     finally:
         progress.flush()
     support = problem.support
@@ -382,11 +385,14 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     if b0_map is not None:  # the Δf [Hz] the model used (its no-value voxels filled)
         maps["B0"] = b0_map
     close_problem(problem)
-    spokes, why = shorter_frames_for(maps, support, raw, frames, config, image_shape, log)
+    spokes, why = watch.second if watch.stopped else shorter_frames_for(
+        maps, support, raw, frames, config, image_shape, log)
     if spokes is not None:  # the maps show tissue that relaxes within the frames: again
+        seen = (f", seen after Gauss-Newton steps {reports[-2].step + 1} and "
+                f"{reports[-1].step + 1} of {settings.steps}" if watch.stopped else "")
         log(f"{raw.source}: {why} in frames of {frames.spokes} TRs "
             f"({1e3 * frames.spokes * raw.protocol.tr:.0f} ms): reconstructing again in frames "
-            f"of {spokes} TRs (frame_refinement auto)")
+            f"of {spokes} TRs (frame_refinement auto{seen})")
         again = reconstruct(given[0], replace(config, spokes_per_frame=spokes,
                                               frame_refinement="off"),
                             lambda line: line in said or tell(line), bloch_factory, given[1],
@@ -423,23 +429,83 @@ def shorter_frames_for(maps: dict, support: np.ndarray, raw, frames: Frames,
                        config: ReconConfig, image_shape, log) -> tuple[int | None, str]:
     """(spokes per frame of a second reconstruction, why) where ``frame_refinement = "auto"``
     and the maps' interior voxels show tissue that relaxes within the frames
-    (:func:`frame_demand`, :func:`shorter_frames`), else (None, ''); a note when memory
+    (:func:`frame_demand`, :func:`second_run_frames`), else (None, ''); a note when memory
     forbids it (:data:`FRAME_STACK_BYTES`)."""
     if config.frame_refinement != "auto":
         return None, ""
     demand = frame_demand(maps, support, raw, frames, interior=True)
+    spokes, note = second_run_frames(demand, frames, image_shape)
+    if note:
+        log(f"{raw.source}: {note}")
+    if spokes is None:
+        return None, ""
+    return spokes, " and ".join(filter(None, demand.reasons()))
+
+
+def second_run_frames(demand, frames: Frames, image_shape) -> tuple[int | None, str]:
+    """(spokes per frame, '') of the second run that ``demand`` asks for (:func:`shorter_frames`),
+    (None, note) when its frames' stack of coil images would exceed :data:`FRAME_STACK_BYTES`,
+    (None, '') when it asks for none."""
     spokes = shorter_frames(demand, frames)
     if spokes is None:
         return None, ""
     count = frames.data.shape[0] * frames.spokes // spokes  # the TRs in frames now
     stack = count * frames.data.shape[1] * image_shape[0] * image_shape[1] * 16  # bytes
     if stack > FRAME_STACK_BYTES:
-        log(f"{raw.source}: note: no second run in frames of {spokes} TRs (frame_refinement "
-            f"auto): its {count} frames would hold {stack / 2 ** 30:.1f} GiB in each stack of "
-            f"coil images (more than {FRAME_STACK_BYTES / 2 ** 30:g} GiB); --spokes-per-frame "
-            f"{spokes} runs them")
-        return None, ""
-    return spokes, " and ".join(filter(None, demand.reasons()))
+        return None, (f"note: no second run in frames of {spokes} TRs (frame_refinement auto): "
+                      f"its {count} frames would hold {stack / 2 ** 30:.1f} GiB in each stack "
+                      f"of coil images (more than {FRAME_STACK_BYTES / 2 ** 30:g} GiB); "
+                      f"--spokes-per-frame {spokes} runs them")
+    return spokes, ""
+
+
+FRAME_CHECK_ALPHA = 2e-4
+"""The first run of ``frame_refinement = "auto"`` looks at its maps after each Gauss–Newton
+step of α at or below this (the defaults, α 1 reduced 3× per step: from step 9 of 14 on).  On
+data with and without such tissue (blochmap's 32² short tubes, independent NIST-like 64² and
+32² sets, a long-T1 64² set, the shared files, the demo, the thesis's 192² phantom; December
+24), no interior voxel had T1* within the frames before step 9, the tissue that ends with it
+showed it from step 9 on, and T2 above 0.75 × T1 came and went in steps 6–12 on data without
+such tissue (8–186 voxels): only T1* is judged during the run, T2 against T1 after it."""
+
+
+class FrameWatch:
+    """irgnm's ``stop`` for ``frame_refinement = "auto"``: True once the maps of two consecutive
+    Gauss–Newton steps of α ≤ :data:`FRAME_CHECK_ALPHA`, not the last step, show interior tissue
+    whose T1* lies within the frames (:func:`frame_demand`) and the second run it asks for fits
+    in memory (:func:`second_run_frames`).  The rest of the first run would be thrown away: it
+    ends there, and the maps of its last step decide as after a whole run (the same demand)."""
+
+    def __init__(self, problem, raw, frames: Frames, config: ReconConfig, image_shape):
+        self.problem, self.raw, self.frames = problem, raw, frames
+        self.config, self.image_shape = config, image_shape
+        self.seen = 0  # consecutive steps whose maps showed it
+        self.stopped = False
+        self.second: tuple[int | None, str] = (None, "")  # (spokes per frame, why) once stopped
+
+    def __call__(self, report, x: np.ndarray) -> bool:
+        if self.config.frame_refinement != "auto" or report.alpha > FRAME_CHECK_ALPHA \
+                or report.step + 1 >= self.config.gauss_newton_steps:
+            self.seen = 0  # the last step's maps are judged after the run
+            return False
+        support = self.problem.support
+        maps = _output_maps(self.problem, x, support, 1.0)  # M0's scale: only its ratios count
+        demand = frame_demand(maps, support, self.raw, self.frames, interior=True)
+        spokes = None
+        if demand is not None and demand.fast is not None:
+            spokes = second_run_frames(demand, self.frames, self.image_shape)[0]
+        self.seen = self.seen + 1 if spokes is not None else 0
+        self.stopped = self.seen >= 2
+        if self.stopped:
+            self.second = (spokes, " and ".join(filter(None, demand.reasons())))
+        return self.stopped
+
+    def caveat(self) -> str:
+        """'' or why the ETA of the step just judged may be low: its maps showed it once."""
+        if self.seen != 1:
+            return ""
+        return (" (may be low: these maps show tissue whose T1* lies within the frames; if the "
+                "next step's do too, the run starts again in frames of 4 TRs)")
 
 
 def close_problem(problem) -> None:
@@ -634,8 +700,13 @@ class Progress:
         #: (voxels forecast after steps k − 1 and k, k) when extrapolated from them, else None
         self._shrinking = None
         self._previous = None  # (step, voxels the refinement would keep at its x)
+        self._note = ""  # the caveat of the last finished step's line, first of all
 
-    def finished(self, step) -> None:
+    def finished(self, step, last: bool = False, note: str = "") -> None:
+        """``last``: the run ends with this step before its planned steps (frame_refinement's
+        :class:`FrameWatch`): its line has no ETA, the run having no time left of its own;
+        ``note``: why the ETA may be low, before any other caveat (:meth:`FrameWatch.caveat`)."""
+        self._note = note
         self.done.append(step)
         self.sizes.append(SupportSize.of(self.problem.support))
         elapsed = time.perf_counter() - self.start
@@ -650,7 +721,9 @@ class Progress:
         self.history.append((rank, step.inner_iterations))
         head = (f"Gauss-Newton step {step.step + 1}/{settings.steps}: residual "
                 f"{step.residual:.4g}, α {step.alpha:.3g}, {inner}, elapsed {elapsed:.1f} s")
-        if step.step + 1 >= settings.steps:
+        if last:
+            self.log(head)
+        elif step.step + 1 >= settings.steps:
             self._write(head, self._eta(rank), "")
         elif settings.inner_solver == "cg" and rank:
             self._waiting = head  # until the next step's subspace is known
@@ -702,7 +775,7 @@ class Progress:
 
     def _write(self, head: str, eta: float, caveat: str) -> None:
         eta_text = f"{eta:.0f}" if eta >= 10 else f"{eta:.1f}"
-        caveat = caveat or self._refinement_caveat()  # one caveat per line
+        caveat = self._note or caveat or self._refinement_caveat()  # one caveat per line
         self.log(f"{head}, ETA {'> ' if 'lower bound' in caveat else ''}{eta_text} s{caveat}")
 
     def _refinement_caveat(self) -> str:

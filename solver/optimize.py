@@ -225,12 +225,15 @@ def solve_linearized_cg(J, rhs_residual, x, reference, l2_mask, alpha, iteration
 
 
 def irgnm(problem, x0: np.ndarray, settings: IrgnmSettings, rng: np.random.Generator,
-          callback=None, on_linearized=None):
+          callback=None, on_linearized=None, stop=None):
     """Iteratively regularized Gauss–Newton; returns (x, [StepReport]).
 
     ``callback(report)`` after each step; ``on_linearized(step, J, x)`` after each step's
     linearization (x in the scaling of J), before its inner solve (the progress log learns
-    the step's temporal subspace there, and forecasts the support, service/reconstruct.py)."""
+    the step's temporal subspace there, and forecasts the support, service/reconstruct.py);
+    ``stop(report, x)`` after each step, before its callback: True ends the iterations there
+    and hands out that step's x (in the scaling of its J, without the update of the step to
+    come)."""
     x = x0.copy()
     reports = []
     for step in range(settings.steps):
@@ -257,8 +260,11 @@ def irgnm(problem, x0: np.ndarray, settings: IrgnmSettings, rng: np.random.Gener
                             {"linearize": linearized - start, "inner": end - linearized,
                              **timings})
         reports.append(report)
+        ending = stop is not None and stop(report, x)
         if callback is not None:
             callback(report)
+        if ending:
+            return x, reports
     # the problem's own update of a step that does not come (e.g. a support refinement
     # scheduled for the step after the last), before x is handed out
     return problem.refine(x, settings.steps), reports

@@ -76,6 +76,10 @@ def test_tissue_that_relaxes_within_the_frames_is_reconstructed_again_in_shorter
     assert len(again) == 1, lines
     assert "voxels relax with T1* down to about" in again[0]
     assert "in frames of 20 TRs (90 ms): reconstructing again in frames of 4 TRs" in again[0]
+    # the first run ends once two steps' maps show it (measured: steps 9 and 10 of 14)
+    assert "(frame_refinement auto, seen after Gauss-Newton steps" in again[0], again
+    first = lines[:lines.index(again[0])]
+    assert not any("Gauss-Newton step 14/14" in line for line in first), first
     assert not any("warning" in line and "T1*" in line for line in lines), lines
     assert any("150 frames × 4 spokes" in line for line in lines)
     four = reconstruct(raw, ReconConfig(spokes_per_frame=4), log=quiet)
@@ -110,6 +114,22 @@ def test_a_second_run_is_the_run_in_shorter_frames_and_off_keeps_the_frames(monk
         np.testing.assert_array_equal(auto.maps[name], four.maps[name])
     assert sum("receiver phase" in line for line in lines) == 1  # not said again
     assert any("20 frames × 4 spokes" in line for line in lines)  # what differs is said
+    # α ≤ FRAME_CHECK_ALPHA from the first step on: the watch ends the first run after two
+    # steps whose maps show it, and the second run is still the run in frames of 4 TRs
+    early = dict(steps=5, alpha0=1e-4)
+    four = reconstruct(raw, ReconConfig(**early, spokes_per_frame=4, frame_refinement="off"),
+                       log=quiet)
+    lines = []
+    auto = reconstruct(raw, ReconConfig(**early), log=lines.append)
+    again = [line for line in lines if "reconstructing again" in line]
+    assert len(again) == 1 and "seen after Gauss-Newton steps 1 and 2 of 5" in again[0], lines
+    first = lines[:lines.index(again[0])]
+    assert [line.split(":")[0] for line in first if line.startswith("Gauss-Newton")] == [
+        "Gauss-Newton step 1/5", "Gauss-Newton step 2/5"], first
+    assert "ETA" not in first[-1]  # the stopped run's last step has no time left of its own
+    assert "may be low: these maps show tissue whose T1* lies within the frames" in first[-2]
+    for name in ("T1", "T2", "M0", "coils"):
+        np.testing.assert_array_equal(auto.maps[name], four.maps[name])
     lines.clear()
     reconstruct(raw, ReconConfig(steps=3, frame_refinement="off"), log=lines.append)
     assert not any("again" in line for line in lines)
@@ -120,6 +140,10 @@ def test_a_second_run_is_the_run_in_shorter_frames_and_off_keeps_the_frames(monk
     assert not any("again" in line for line in lines)
     assert any("note: no second run in frames of 4 TRs" in line and "its 20 frames would hold"
                in line and "--spokes-per-frame 4 runs them" in line for line in lines), lines
+    lines.clear()  # nor does the watch stop the run: it runs whole, with the note once
+    reconstruct(raw, ReconConfig(**early), log=lines.append)
+    assert any("Gauss-Newton step 5/5" in line for line in lines), lines
+    assert sum("note: no second run" in line for line in lines) == 1, lines
 
 
 @pytest.mark.skipif(not EXAMPLE.exists(), reason=f"shared example data not found in {SHARED}")

@@ -503,3 +503,21 @@ def test_cg_tolerance_reaches_the_inner_solver_through_the_settings():
     assert sum(r.inner_iterations for r in loose) < sum(r.inner_iterations for r in tight)
     with pytest.raises(ValueError):
         IrgnmSettings(cg_tolerance=0.0)
+
+
+def test_irgnm_stop_ends_the_steps_with_that_steps_x():
+    """``stop(report, x)`` True after a step: the iterations end there, its x is handed out
+    (no refine of the step to come) and the reports end with that step."""
+    problem = ExponentialFit(np.linspace(0.0, 2.0, 10), TRUTH)
+    settings = IrgnmSettings(steps=6, inner_solver="cg")
+    seen = []
+
+    def stop(report, x):
+        seen.append(x.copy())
+        return report.step == 2
+
+    x, reports = irgnm(problem, np.zeros(3, complex), settings, np.random.default_rng(12),
+                       stop=stop)
+    assert [r.step for r in reports] == [0, 1, 2] and len(seen) == 3
+    np.testing.assert_array_equal(x, seen[-1])
+    assert ("refine", 3) not in problem.log
