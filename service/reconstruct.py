@@ -464,9 +464,10 @@ FRAME_CHECK_ALPHA = 2e-4
 step of α at or below this (the defaults, α 1 reduced 3× per step: from step 9 of 14 on).  On
 data with and without such tissue (blochmap's 32² short tubes, independent NIST-like 64² and
 32² sets, a long-T1 64² set, the shared files, the demo, the thesis's 192² phantom; December
-24), no interior voxel had T1* within the frames before step 9, the tissue that ends with it
-showed it from step 9 on, and T2 above 0.75 × T1 came and went in steps 6–12 on data without
-such tissue (8–186 voxels): only T1* is judged during the run, T2 against T1 after it."""
+24), no interior voxel had T1* within the frames before step 9, the five files whose final
+maps show it showed it after every step from 9 on, and T2 above 0.75 × T1 came and went after
+steps 7–9 on three sets without such tissue (5–37 voxels): only T1* is judged during the run,
+T2 against T1 after it (docs/reconstruction.md, "Frames that shorten")."""
 
 
 class FrameWatch:
