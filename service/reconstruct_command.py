@@ -90,7 +90,8 @@ MODEL_OPTIONS = (
      "TRs when it bends within a frame)"),
     ("frame_refinement", {"choices": FRAME_REFINEMENTS}, "auto: reconstruct a radial single "
      "shot again in frames of 4 TRs when its maps show tissue that relaxes within the frames "
-     "(short T1*, or T2 close to T1); off: one run, and a warning"),
+     "(short T1*, or T2 close to T1), stopping the first run once two steps' maps show a short "
+     "T1*; off: one run, and a warning"),
     ("trs_per_frame", {"type": int}, "TRs per frame for multi-inversion data"),
     ("virtual_coils", {"type": int}, "SVD coil compression target"),
     ("estimate_b1", {"action": "store_true", "default": None},
