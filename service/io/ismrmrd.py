@@ -35,7 +35,7 @@ from xsdata.exceptions import ConverterWarning
 
 from blochmap.service.errors import InputError
 from blochmap.service.io import files
-from blochmap.service.io.raw import (MAX_SAMPLE, PROTOCOL_KEYS, ProtocolTable, RawData, SliceGeometry, assemble_raw,
+from blochmap.service.io.raw import (MAX_FOV_M, MAX_SAMPLE, PROTOCOL_KEYS, ProtocolTable, RawData, SliceGeometry, assemble_raw,
                             metres_from_mm, mm_from_metres, ms_from_seconds, naming, override_notes,
                             protocol_fields, seconds_from_ms)
 
@@ -137,6 +137,10 @@ def _geometry(header: schema.ismrmrdHeader, source: str) -> dict[str, Any]:
         raise InputError(f"{source}: encoding/reconSpace/matrixSize/z is {matrix.z}; "
                          "blochmap reconstructs 2D slices")
     encoded_fov = encoding.encodedSpace.fieldOfView_mm
+    if max(fov.x or 0, fov.y or 0) > 1e3 * MAX_FOV_M:  # not the generic 'is it in mm?'
+        raise InputError(f"{source}: encoding/reconSpace/fieldOfView_mm is ({fov.x:g}, "
+                         f"{fov.y:g}) mm (x, y), more than {MAX_FOV_M:g} m across: not the field "
+                         f"of view of an image slice (ISMRMRD gives it in millimetres)")
     if _TRAJECTORY_KINDS[kind] == "cartesian":
         _check_cartesian_encoding(encoding, matrix, source)
     return {"trajectory_kind": _TRAJECTORY_KINDS[kind], "image_shape": (matrix.y, matrix.x),

@@ -8,6 +8,7 @@ description, the shared tubes24 data written as BART files (tests/helpers/scanne
 import dataclasses
 import json
 import os
+import re
 from pathlib import Path
 
 import h5py
@@ -411,6 +412,26 @@ def test_a_non_finite_direction_names_the_file_and_the_readout(phantom, tmp_path
         file["dataset/data"][...] = table
     refused(blochmap("reconstruct", path, "--steps", 1, "-o", tmp_path / "m.h5"),
             f"{path}: acquisition 0 (slice 0): read_dir must be finite")
+
+
+def test_an_ismrmrd_field_of_view_above_2_m_is_named_in_its_millimetres(phantom, tmp_path):
+    """ISMRMRD's fieldOfView_mm is in mm already: 2500 mm is not refused with the generic
+    'is it in millimetres (0.0025 m)?' of a length in metres."""
+    raw, _ = phantom
+    path = tmp_path / "wide.h5"
+    path.write_bytes(Path(raw).read_bytes())
+    with h5py.File(path, "a") as file:
+        xml = file["dataset/xml"][()]
+        xml = (xml[0] if isinstance(xml, np.ndarray) else xml)
+        xml = xml.decode() if isinstance(xml, bytes) else xml
+        recon = xml[xml.index("<reconSpace>"):]
+        wide = re.sub(r"<x>[^<]*</x>", "<x>2500</x>", recon[recon.index("<fieldOfView_mm>"):], 1)
+        del file["dataset/xml"]
+        file["dataset/xml"] = xml.replace(recon[recon.index("<fieldOfView_mm>"):], wide)
+    done = blochmap("reconstruct", path, "--steps", 1, "-o", tmp_path / "m.h5")
+    refused(done, "encoding/reconSpace/fieldOfView_mm is (2500, ", "more than 2 m across",
+            "in millimetres")
+    assert "is it in millimetres" not in done.stderr
 
 
 def test_a_cfl_longer_than_its_header_is_not_called_truncated(tmp_path):
