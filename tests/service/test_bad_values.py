@@ -373,20 +373,31 @@ def test_the_log_says_why_a_run_is_not_converged(tmp_path):
     assert not io.read_maps_attributes(tmp_path / "m.h5")["converged"]
 
 
+def header_xml(path) -> str:
+    """The ISMRMRD XML header of ``path`` as text."""
+    with h5py.File(path, "r") as file:
+        xml = file["dataset/xml"][()]
+    xml = xml[0] if isinstance(xml, np.ndarray) else xml
+    return xml.decode() if isinstance(xml, bytes) else xml
+
+
+def edit_xml(path, edit) -> None:
+    """Replace the ISMRMRD XML header of ``path`` by ``edit(header)``."""
+    xml = edit(header_xml(path))
+    with h5py.File(path, "a") as file:
+        del file["dataset/xml"]
+        file["dataset/xml"] = xml
+
+
 def test_radial_data_under_a_cartesian_header_are_refused(phantom, tmp_path):
     """Header trajectory 'cartesian' (ISMRMRD) or trajectory_kind 'cartesian' (native) on radial
     readouts with their trajectory: every readout had gone onto line 0, exit 0."""
     raw, _ = phantom
     path = tmp_path / "cartesian.h5"
     path.write_bytes(Path(raw).read_bytes())
-    with h5py.File(path, "a") as file:
-        xml = file["dataset/xml"][()]
-        xml = (xml[0] if isinstance(xml, np.ndarray) else xml)
-        xml = xml.decode() if isinstance(xml, bytes) else xml
-        assert "<trajectory>radial</trajectory>" in xml
-        del file["dataset/xml"]
-        file["dataset/xml"] = xml.replace("<trajectory>radial</trajectory>",
-                                          "<trajectory>cartesian</trajectory>")
+    assert "<trajectory>radial</trajectory>" in header_xml(path)
+    edit_xml(path, lambda xml: xml.replace("<trajectory>radial</trajectory>",
+                                           "<trajectory>cartesian</trajectory>"))
     refused(blochmap("reconstruct", path, "--steps", 1, "-o", tmp_path / "m.h5"),
             "'cartesian'", "no line along k_x", "radial")
     done = blochmap("phantom", "-o", tmp_path / "n", "--size", 16, "--coils", 1,
@@ -420,14 +431,12 @@ def test_an_ismrmrd_field_of_view_above_2_m_is_named_in_its_millimetres(phantom,
     raw, _ = phantom
     path = tmp_path / "wide.h5"
     path.write_bytes(Path(raw).read_bytes())
-    with h5py.File(path, "a") as file:
-        xml = file["dataset/xml"][()]
-        xml = (xml[0] if isinstance(xml, np.ndarray) else xml)
-        xml = xml.decode() if isinstance(xml, bytes) else xml
-        recon = xml[xml.index("<reconSpace>"):]
-        wide = re.sub(r"<x>[^<]*</x>", "<x>2500</x>", recon[recon.index("<fieldOfView_mm>"):], 1)
-        del file["dataset/xml"]
-        file["dataset/xml"] = xml.replace(recon[recon.index("<fieldOfView_mm>"):], wide)
+
+    def wider(xml: str) -> str:  # reconSpace's fieldOfView_mm x → 2500
+        start = xml.index("<fieldOfView_mm>", xml.index("<reconSpace>"))
+        return xml[:start] + re.sub(r"<x>[^<]*</x>", "<x>2500</x>", xml[start:], count=1)
+
+    edit_xml(path, wider)
     done = blochmap("reconstruct", path, "--steps", 1, "-o", tmp_path / "m.h5")
     refused(done, "encoding/reconSpace/fieldOfView_mm is (2500, ", "more than 2 m across",
             "in millimetres")
