@@ -9,6 +9,7 @@ the maps (T1, T2 [s], M0, coils, B1) written atomically.
 """
 from __future__ import annotations
 
+import gc
 import sys
 import time
 from dataclasses import dataclass, replace
@@ -306,13 +307,30 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     (e.g. split over MPI ranks by frames); default: the Fourier operator's own normal.
     """
     start = time.perf_counter()
-    given = (raw, b1_map, b0_map)  # as given, for a second run in shorter frames
     said, tell = set(), log or stderr_log
 
-    def log(line: str) -> None:  # what this run said: a second run does not say it again
+    def first(line: str) -> None:  # what the first run said: a second run does not say it again
         said.add(line)
         tell(line)
 
+    run = (bloch_factory, b1_map, normal_factory, b0_map)
+    outcome = _reconstruct_once(raw, config, first, *run)
+    if isinstance(outcome, Reconstruction):
+        return outcome
+    # the first run's problem and frames are gone (they lived in its call): the second run
+    # reuses their memory instead of adding to it
+    gc.collect()
+    again = _reconstruct_once(raw, replace(config, spokes_per_frame=outcome,
+                                           frame_refinement="off"),
+                              lambda line: line in said or tell(line), *run)
+    return replace(again, seconds=time.perf_counter() - start)
+
+
+def _reconstruct_once(raw, config: ReconConfig, log, bloch_factory, b1_map, normal_factory,
+                      b0_map) -> Reconstruction | int:
+    """One reconstruction (:func:`reconstruct`): its result, or the spokes per frame of the
+    second run that ``frame_refinement = "auto"`` asks for (logged why)."""
+    start = time.perf_counter()
     decision = decide_receiver_phase(raw, receiver_phases(raw), check=True)
     log(f"{raw.source}: {decision.describe()}")
     contradiction = decision.contradiction()
@@ -393,11 +411,7 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
         log(f"{raw.source}: {why} in frames of {frames.spokes} TRs "
             f"({1e3 * frames.spokes * raw.protocol.tr:.0f} ms): reconstructing again in frames "
             f"of {spokes} TRs (frame_refinement auto{seen})")
-        again = reconstruct(given[0], replace(config, spokes_per_frame=spokes,
-                                              frame_refinement="off"),
-                            lambda line: line in said or tell(line), bloch_factory, given[1],
-                            normal_factory, given[2])
-        return replace(again, seconds=time.perf_counter() - start)
+        return spokes
     warnings = (frame_length_warning(maps, support, raw, frames), bound_warning(maps, support),
                 m0_checkerboard_warning(maps["M0"], frames, config))
     for warning in filter(None, warnings):  # '' when there is nothing to say
