@@ -654,8 +654,7 @@ def frame_length_warning(maps: dict, support: np.ndarray, raw, frames: Frames) -
                         f"the tissue around them too (T2 +56 % in a tube beside one of T1 = "
                         f"T2 = 0.3 s, +10 % in frames of 4 TRs, independent data)")
     if fast:
-        warnings.append(f"{fast}, within {demand.limit:g} frames of "
-                        f"{per_frame} TRs ({1e3 * demand.frame:.0f} ms), where the frame averages "
+        warnings.append(f"{fast} of {per_frame} TRs ({1e3 * demand.frame:.0f} ms), where the frame averages "
                         f"bias T1{'' if demand.spoiled else ' and T2'} (IR-bSSFP: T2 +33 % at "
                         f"T1* 55 ms in 90-ms frames; IR-FLASH: T1 −5.4 % at T1* 121 ms in "
                         f"60-ms frames; in tests)")
@@ -687,7 +686,7 @@ class FrameDemand:
                      f"(around pixel x = {int(np.median(columns))}, y = {int(np.median(rows))})")
         if self.fast is not None:
             fast = (f"{np.count_nonzero(self.fast)} voxels relax with T1* down to about "
-                    f"{1e3 * self.shortest:.0f} ms")
+                    f"{1e3 * self.shortest:.0f} ms, within {self.limit:g} frames")
         return close, fast
 
 
@@ -697,7 +696,12 @@ def frame_demand(maps: dict, support: np.ndarray, raw, frames: Frames,
     :data:`LONG_T2_TRS` TRs average away (:func:`frame_length_warning`), or None for data
     without such frames.  ``interior``: only voxels of signal whose 4 neighbours have signal
     too (rim voxels, partial volume, may read T2 above T1: 5–57 of them on a 32² phantom
-    without such tissue in maps still converging)."""
+    without such tissue in maps still converging).  T2 against T1 is judged by the median
+    T2/T1 of a voxel and its 4 neighbours (0 where a neighbour is not judged: no signal, not
+    interior, T2 at its bound): noise lifted single
+    voxels of CSF-like tubes (T2/T1 0.46–0.50) to 0.96–1.09, 5–6 of them at 48² and 2.5 %
+    noise (three seeds), and the second run they asked for made those tubes' T2 −3 … −6 %
+    instead of ±1 %."""
     per_frame = single_shot_trs_per_frame(raw, frames)
     if per_frame <= LONG_T2_TRS:
         return None
@@ -710,8 +714,12 @@ def frame_demand(maps: dict, support: np.ndarray, raw, frames: Frames,
     close = fast = None
     if t2 is not None:
         longest = 1 / BOUNDS[Param.R2][0]  # T2 at its bound is undetermined, not long
+        known = found & (t2 < 0.999 * longest)  # the judged voxels; the others count as 0
         with np.errstate(invalid="ignore", divide="ignore"):
-            close = found & (t2 > LONG_T2_RATIO * t1) & (t2 < 0.999 * longest)
+            ratio = np.where(known, t2 / np.where(known, t1, 1.0), 0.0)
+        local = ndimage.median_filter(ratio, footprint=ndimage.generate_binary_structure(2, 1),
+                                      mode="constant")  # a voxel and its 4 neighbours
+        close = known & (local > LONG_T2_RATIO)
         close = close if np.count_nonzero(close) >= LEFT_OUT_VOXELS else None
     protocol = raw.protocol
     frame = per_frame * protocol.tr

@@ -408,8 +408,9 @@ def _reconstruct_once(raw, config: ReconConfig, log, bloch_factory, b1_map, norm
     if spokes is not None:  # the maps show tissue that relaxes within the frames: again
         seen = (f", seen after Gauss-Newton steps {reports[-2].step + 1} and "
                 f"{reports[-1].step + 1} of {settings.steps}" if watch.stopped else "")
-        log(f"{raw.source}: {why} in frames of {frames.spokes} TRs "
-            f"({1e3 * frames.spokes * raw.protocol.tr:.0f} ms): reconstructing again in frames "
+        log(f"{raw.source}: {why} {'of' if why.endswith('frames') else 'in frames of'} "
+            f"{frames.spokes} TRs ({1e3 * frames.spokes * raw.protocol.tr:.0f} ms): "
+            f"reconstructing again in frames "
             f"of {spokes} TRs (frame_refinement auto{seen})")
         return spokes
     warnings = (frame_length_warning(maps, support, raw, frames), bound_warning(maps, support),

@@ -289,7 +289,8 @@ def test_tissue_with_t2_close_to_t1_in_long_frames_is_warned_about():
 
     maps, support = _two_tubes(1.0, 0.1, 1.0, 0.8)
     warning = frame_length_warning(maps, support, _single_shot(), _frames(20))
-    assert "29 voxels have T2 above 0.75 × T1 (around pixel x = 20, y = 20), where" in warning
+    # 25 of the tube's 29: its 4 tips have 2 neighbours of signal, whose 5-voxel median is 0
+    assert "25 voxels have T2 above 0.75 × T1 (around pixel x = 20, y = 20), where" in warning
     assert "frames of 20 TRs" in warning and "the tissue around them too" in warning
     assert "--spokes-per-frame 4" in warning and "T1*" not in warning
     assert frame_length_warning(maps, support, _single_shot(), _frames(4)) == ""
@@ -297,6 +298,21 @@ def test_tissue_with_t2_close_to_t1_in_long_frames_is_warned_about():
     assert frame_length_warning(maps, support, multi, _frames(20)) == ""
     maps, support = _two_tubes(1.0, 0.1, 1.0, 0.6)  # T2/T1 0.6: within 2.4 % in 20-TR frames
     assert frame_length_warning(maps, support, _single_shot(), _frames(20)) == ""
+
+
+def test_single_voxels_of_t2_close_to_t1_in_a_tube_are_noise():
+    """Noise lifts single voxels of a CSF-like tube (T2/T1 0.5) above 0.75 × T1 (independent
+    48² data at 2.5 % noise: 5–6 voxels of 0.96–1.09, three seeds); the median of a voxel and
+    its 4 neighbours judges them as the tube they lie in."""
+    from blochmap.service.frames import frame_demand
+
+    maps, support = _two_tubes(1.0, 0.1, 4.0, 2.0)
+    rows, columns = np.nonzero(_discs((20, 20, 3, 1)) > 0)
+    for k in range(0, 29, 5):  # 6 scattered voxels at T2/T1 = 1.05
+        maps["T2"][rows[k], columns[k]] = 4.2
+    assert frame_demand(maps, support, _single_shot(), _frames(20)).close is None
+    maps["T2"][(maps["T1"] == 4.0)] = 3.6  # the whole tube at 0.9
+    assert frame_demand(maps, support, _single_shot(), _frames(20)).close is not None
 
 
 def test_tissue_relaxing_within_a_frame_or_two_is_warned_about():

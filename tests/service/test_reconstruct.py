@@ -75,7 +75,8 @@ def test_tissue_that_relaxes_within_the_frames_is_reconstructed_again_in_shorter
     again = [line for line in lines if "reconstructing again" in line]
     assert len(again) == 1, lines
     assert "voxels relax with T1* down to about" in again[0]
-    assert "in frames of 20 TRs (90 ms): reconstructing again in frames of 4 TRs" in again[0]
+    assert ", within 1.5 frames of 20 TRs (90 ms): reconstructing again in frames of 4 TRs" \
+        in again[0]
     # the first run ends once two steps' maps show it (measured: steps 9 and 10 of 14)
     assert "(frame_refinement auto, seen after Gauss-Newton steps" in again[0], again
     first = lines[:lines.index(again[0])]
@@ -108,7 +109,7 @@ def test_a_second_run_is_the_run_in_shorter_frames_and_off_keeps_the_frames(monk
     lines = []
     auto = reconstruct(raw, ReconConfig(steps=3), log=lines.append)
     assert sum("reconstructing again in frames of 4 TRs" in line for line in lines) == 1, lines
-    assert any("256 voxels relax with T1* down to about 50 ms in frames of 20 TRs (90 ms)"
+    assert any("256 voxels relax with T1* down to about 50 ms, within 1.5 frames of 20 TRs (90 ms)"
                in line for line in lines), lines
     for name in ("T1", "T2", "M0", "coils"):
         np.testing.assert_array_equal(auto.maps[name], four.maps[name])
