@@ -654,8 +654,9 @@ def frame_length_warning(maps: dict, support: np.ndarray, raw, frames: Frames) -
                         f"the tissue around them too (T2 +56 % in a tube beside one of T1 = "
                         f"T2 = 0.3 s, +10 % in frames of 4 TRs, independent data)")
     if fast:
-        warnings.append(f"{fast} of {per_frame} TRs ({1e3 * demand.frame:.0f} ms), where the frame averages "
-                        f"bias T1{'' if demand.spoiled else ' and T2'} (IR-bSSFP: T2 +33 % at "
+        warnings.append(f"{fast} of {per_frame} TRs ({1e3 * demand.frame:.0f} ms), where the "
+                        f"frame averages bias T1{'' if demand.spoiled else ' and T2'} "
+                        f"(IR-bSSFP: T2 +33 % at "
                         f"T1* 55 ms in 90-ms frames; IR-FLASH: T1 −5.4 % at T1* 121 ms in "
                         f"60-ms frames; in tests)")
     if not warnings:
@@ -698,10 +699,9 @@ def frame_demand(maps: dict, support: np.ndarray, raw, frames: Frames,
     too (rim voxels, partial volume, may read T2 above T1: 5–57 of them on a 32² phantom
     without such tissue in maps still converging).  T2 against T1 is judged by the median
     T2/T1 of a voxel and its 4 neighbours (0 where a neighbour is not judged: no signal, not
-    interior, T2 at its bound): noise lifted single
-    voxels of CSF-like tubes (T2/T1 0.46–0.50) to 0.96–1.09, 5–6 of them at 48² and 2.5 %
-    noise (three seeds), and the second run they asked for made those tubes' T2 −3 … −6 %
-    instead of ±1 %."""
+    interior, T2 at its bound): noise lifted single voxels of CSF-like tubes (T2/T1 0.46–0.50)
+    to 0.96–1.09, 5–6 of them at 48² and 2.5 % noise (three seeds), and the second run they
+    asked for made those tubes' T2 −3 … −6 % instead of ±1 %."""
     per_frame = single_shot_trs_per_frame(raw, frames)
     if per_frame <= LONG_T2_TRS:
         return None

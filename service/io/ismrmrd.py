@@ -137,9 +137,10 @@ def _geometry(header: schema.ismrmrdHeader, source: str) -> dict[str, Any]:
         raise InputError(f"{source}: encoding/reconSpace/matrixSize/z is {matrix.z}; "
                          "blochmap reconstructs 2D slices")
     encoded_fov = encoding.encodedSpace.fieldOfView_mm
-    if max(fov.x or 0, fov.y or 0) > 1e3 * MAX_FOV_M:  # not the generic 'is it in mm?'
-        raise InputError(f"{source}: encoding/reconSpace/fieldOfView_mm is ({fov.x:g}, "
-                         f"{fov.y:g}) mm (x, y), more than {MAX_FOV_M:g} m across: not the field "
+    width, height = float(fov.x or 0), float(fov.y or 0)
+    if max(width, height) > 1e3 * MAX_FOV_M:  # not the generic 'is it in mm?' of metres
+        raise InputError(f"{source}: encoding/reconSpace/fieldOfView_mm is ({width:g}, "
+                         f"{height:g}) mm (x, y), more than {MAX_FOV_M:g} m across: not the field "
                          f"of view of an image slice (ISMRMRD gives it in millimetres)")
     if _TRAJECTORY_KINDS[kind] == "cartesian":
         _check_cartesian_encoding(encoding, matrix, source)
