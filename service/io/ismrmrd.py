@@ -23,6 +23,7 @@ import dataclasses
 import math
 import os
 import re
+import typing
 import warnings
 import xml.etree.ElementTree as ElementTree
 from typing import Any
@@ -101,13 +102,63 @@ def _header(text: str, source: str) -> schema.ismrmrdHeader:
         raise InputError(f"{source}: /dataset/xml is not an ISMRMRD header (root element {root.tag!r})")
     if root.tag == "ismrmrdHeader":  # written without the ISMRMRD namespace
         text = text.replace("<ismrmrdHeader", f'<ismrmrdHeader xmlns="{ISMRMRD_NAMESPACE}"', 1)
+    for element in root.iter():  # Python's float() reads "4_5" as 45; xs:double does not
+        value = (element.text or "").strip()
+        if len(element) == 0 and "_" in value and _is_float(value):
+            raise InputError(f"{source}: /dataset/xml element <{_local(element.tag)}> holds "
+                             f"{value!r}, not a number (XML numbers have no '_')")
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("error", ConverterWarning)  # a value of the wrong type
-            return schema.CreateFromDocument(text)
+            header = schema.CreateFromDocument(text)
     except (ValueError, TypeError, ConverterWarning) as error:
         raise InputError(f"{source}: /dataset/xml does not follow the ISMRMRD schema "
                          f"({_schema_problem(error)})") from None
+    empty = _empty_number(header, "ismrmrdHeader")
+    if empty:
+        raise InputError(f"{source}: /dataset/xml element {empty} is empty; the ISMRMRD schema "
+                         "needs a number there (give its value or leave the element out)")
+    return header
+
+
+def _is_float(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _local(tag: str) -> str:
+    """An element's name without its namespace."""
+    return tag.rpartition("}")[2]
+
+
+def _numeric(hint) -> bool:
+    """Whether a schema field's type admits only numbers (int, float, or lists or options of them)."""
+    if hint in (int, float):
+        return True
+    arguments = [argument for argument in typing.get_args(hint) if argument is not type(None)]
+    return bool(arguments) and all(_numeric(argument) for argument in arguments)
+
+
+def _empty_number(node, path: str) -> str | None:
+    """The path (<a>/<b>) of the first element that the schema types as a number but whose text
+    the parser kept as a string (an empty element: ``<TE></TE>``, ``<TR/>``); None if none."""
+    if isinstance(node, list):
+        return next(filter(None, (_empty_number(item, path) for item in node)), None)
+    if not dataclasses.is_dataclass(node):
+        return None
+    hints = typing.get_type_hints(type(node))
+    for field in dataclasses.fields(node):
+        value, where = getattr(node, field.name), f"{path}/{field.name}"
+        items = value if isinstance(value, list) else [value]
+        if _numeric(hints.get(field.name)) and any(isinstance(item, str) for item in items):
+            return "<" + where.removeprefix("ismrmrdHeader/").replace("/", "><") + ">"
+        found = _empty_number(value, where)
+        if found:
+            return found
+    return None
 
 
 def _schema_problem(error: Exception) -> str:

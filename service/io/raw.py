@@ -816,6 +816,12 @@ def protocol_fields(found: Mapping[str, Any], given: ProtocolTable | None, sourc
     found = canonical_choices(found)
     if given is not None and given.values.get("seq_file"):
         return sequence_file_fields(found, given)
+    if found.get("seq_file"):  # named by the file itself: relative to its folder
+        path = Path(source).parent / str(found["seq_file"])
+        where = (f"{source} (its seq_file {path})" if given is None
+                 else f"{given.where} with the seq_file {path} that {source} names")
+        return sequence_file_fields(found, ProtocolTable({**(given.values if given else {}),
+                                                          "seq_file": str(path)}, where))
     values = dict(found)
     if given is not None:
         if "flip_angle_deg" in given.values and "flip_angles_deg" not in given.values:

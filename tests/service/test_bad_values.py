@@ -599,3 +599,41 @@ def test_an_option_before_the_command_is_named_as_such(capsys):
         line = capsys.readouterr().err.strip()
         assert line.startswith("blochmap: error: ") and words in line, line
         assert "\n" not in line and "see 'blochmap --help'" in line
+
+
+@pytest.mark.parametrize("element, edit, words", [
+    ("TE", lambda xml: re.sub(r"<TE>[^<]*</TE>", "<TE></TE>", xml), ["<sequenceParameters><TE>"]),
+    ("TR", lambda xml: re.sub(r"<TR>[^<]*</TR>", "<TR/>", xml), ["<sequenceParameters><TR>"]),
+    ("flipAngle_deg", lambda xml: re.sub(r"<flipAngle_deg>[^<]*</flipAngle_deg>",
+                                         "<flipAngle_deg></flipAngle_deg>", xml),
+     ["<sequenceParameters><flipAngle_deg>"]),
+    ("value", lambda xml: re.sub(r"(<name>bwtp</name>\s*<value>)[^<]*", r"\1", xml),
+     ["<userParameters><userParameterDouble><value>"]),
+    ("fieldOfView_mm", lambda xml: xml[:xml.index("<reconSpace>")] + re.sub(
+        r"(<fieldOfView_mm>\s*<x>)[^<]*", r"\1", xml[xml.index("<reconSpace>"):], count=1),
+     ["<encoding><reconSpace><fieldOfView_mm><x>"]),
+])
+def test_an_empty_number_in_the_ismrmrd_header_is_named_not_a_traceback(phantom, tmp_path,
+                                                                        element, edit, words):
+    """The schema parser keeps an empty numeric element as '' (ValueError: could not convert
+    string to float, or a TypeError in the FOV arithmetic, exit 1)."""
+    raw, _ = phantom
+    path = tmp_path / f"{element}.h5"
+    path.write_bytes(Path(raw).read_bytes())
+    edit_xml(path, edit)
+    assert edit(header_xml(raw)) == header_xml(path) != header_xml(raw)
+    with pytest.raises(InputError) as error:
+        io.read_raw(path)
+    assert_readable(error, str(path), *words, "is empty", "needs a number")
+
+
+def test_a_number_with_an_underscore_in_the_ismrmrd_header_is_not_read_as_digits(phantom,
+                                                                                 tmp_path):
+    """Python's float() reads '4_5' as 45: a TR of 45 ms, silently."""
+    raw, _ = phantom
+    path = tmp_path / "tr.h5"
+    path.write_bytes(Path(raw).read_bytes())
+    edit_xml(path, lambda xml: re.sub(r"<TR>[^<]*</TR>", "<TR>4_5</TR>", xml))
+    with pytest.raises(InputError) as error:
+        io.read_raw(path)
+    assert_readable(error, str(path), "<TR>", "'4_5'", "not a number")

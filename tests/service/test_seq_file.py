@@ -7,6 +7,7 @@ import json
 import subprocess
 import sys
 
+import h5py
 import numpy as np
 import pytest
 from helpers.messages import assert_readable
@@ -111,6 +112,31 @@ def test_a_sequence_file_of_the_builtin_ir_bssfp_gives_the_same_maps(phantom):
         assert np.abs(result.maps[name] - expected.maps[name]).max() <= 1e-6 * scale, name
     assert any(f"sequence file {seq}: T2 estimated (not a spoiled train with one readout "
                "delay); estimating T1, T2, M0" in message for message in messages), messages
+
+
+def test_a_sequence_file_named_in_an_ismrmrd_header_is_read_next_to_the_file(phantom, tmp_path):
+    """userParameterString seq_file was taken into the protocol record but not read: the
+    built-in IR-bSSFP ran, exit 0, and the maps file named a sequence file it had not used."""
+    _, native, seq = phantom
+    path = tmp_path / "ir.ismrmrd.h5"
+    io.write_ismrmrd(path, io.read_raw(native))
+    (tmp_path / "sequences").mkdir()
+    (tmp_path / "sequences" / seq.name).write_bytes(seq.read_bytes())
+    with h5py.File(path, "a") as file:
+        xml = file["dataset/xml"][0]
+        xml = (xml.decode() if isinstance(xml, bytes) else xml).replace(
+            "</userParameters>", "<userParameterString><name>seq_file</name><value>sequences/"
+            f"{seq.name}</value></userParameterString></userParameters>")
+        del file["dataset/xml"]
+        file["dataset/xml"] = xml
+    raw = io.read_raw(path)
+    assert raw.protocol.sequence_type == "file"
+    assert raw.protocol.seq_file == str(tmp_path / "sequences" / seq.name)
+    assert raw.protocol.sequence.n_readouts == REPETITIONS
+    (tmp_path / "sequences" / seq.name).unlink()
+    with pytest.raises(InputError) as error:
+        io.read_raw(path)
+    assert_readable(error, str(tmp_path / "sequences" / seq.name), "no such sequence file")
 
 
 def test_a_spoiled_sequence_file_estimates_t1_and_m0(tmp_path):
