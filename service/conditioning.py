@@ -117,6 +117,7 @@ def lag_one_correlation(samples: np.ndarray, repetition: np.ndarray, group: np.n
     """C = Re Σ⟨x_r, x_{r+1}⟩ / Σ‖x_r‖² over consecutive TRs r of each group (inversion) whose
     centre ``positions`` (n_acquisitions, 2) [cycles/FOV] lie within ``max_distance``; the
     energy sums the TRs of those pairs.  NaN when no pair is left."""
+    group = np.unique(group, return_inverse=True)[1].ravel()  # labels, not a count: 0xFFFF
     n_groups, n_tr = int(group.max()) + 1, int(repetition.max()) + 1
     per_tr = np.zeros((n_groups, n_tr, samples.shape[1]), complex)
     np.add.at(per_tr, (group, repetition), samples)

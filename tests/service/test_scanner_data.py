@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 
 from blochmap.service import io
-from blochmap.service.conditioning import decide_receiver_phase, prewhiten, whitening_matrix
+from blochmap.service.conditioning import (decide_receiver_phase, lag_one_correlation, prewhiten,
+                                           whitening_matrix)
 from blochmap.service.config import ReconConfig
 from blochmap.service.errors import InputError
 from blochmap.service.phantom import PhantomSpec, SequenceSpec, make_phantom, make_slices
@@ -375,3 +376,15 @@ def test_a_noisy_or_dead_coil_without_a_noise_scan_is_named():
     assert lines[0] == "note: coil 3 records only zeros (it adds nothing)"
     assert lines[1].startswith("warning: coil 1 looks noisy") and "noise scan" in lines[1]
     assert len(lines) == 2
+
+
+def test_inversion_and_slice_labels_are_labels_not_counts():
+    """A converter's 'unset' idx.set or idx.slice (0xFFFF on every readout) made the receiver
+    check allocate (max + 1) groups × TRs × coils: 3 GB for a 24² single shot."""
+    rng = np.random.default_rng(1)
+    repetition = np.tile(np.arange(50), 2)
+    samples = rng.standard_normal((100, 3)) + 1j * rng.standard_normal((100, 3))
+    positions = np.zeros((100, 2))
+    dense = lag_one_correlation(samples, repetition, np.repeat([0, 1], 50), positions)
+    sparse = lag_one_correlation(samples, repetition, np.repeat([7, 2 ** 40], 50), positions)
+    assert np.isfinite(dense) and sparse == dense
