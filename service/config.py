@@ -20,6 +20,13 @@ PRECONDITIONERS = ("auto", "none", "pixel")  #: of the inner CG (solver/precondi
 FRAME_BINNINGS = ("auto", "mean", "parity")  #: how single-shot TRs form frames
 FRAME_REFINEMENTS = ("auto", "off")  #: whether single-shot frames may shorten during the run
 DEFAULT_STEPS, B1_STEPS = 14, 20  #: Gauss–Newton steps without and with B1 estimated
+#: Largest values accepted: beyond them a run overflows (α0 1e308, R 1e200: NaN maps or an
+#: OverflowError mid-run), fails CVODE (rtol above 1e-2 lets its sensitivities go astray), or
+#: never reports (a million steps).
+UPPER_BOUNDS = {"steps": 1000, "first_inner": 100_000, "max_inner": 100_000,
+                "power_iterations": 10_000, "alpha0": 1e6, "reduction": 1e3, "rtol": 1e-2}
+MIN_RTOL = 1e-14  #: smallest CVODE relative tolerance accepted
+SCALE_RANGE = (1e-6, 1e6)  #: range of a manual scale (``scales``)
 #: initial T1/T2 [s] accepted: the reconstruction's bounds (solver/moba.py ``BOUNDS``: T1 5 ms …
 #: 20 s, T2 1 ms … 20 s); outside them the first Bloch simulation starts off the physics
 INITIAL_RANGE_S = (0.001, 20.0)
@@ -91,10 +98,17 @@ class ReconConfig:
                 continue
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise InputError(f"config: {name} must be a whole number >= 1, got {value!r}")
+        for name, most in UPPER_BOUNDS.items():
+            value = getattr(self, name)
+            if value is not None and _number(value) and value > most:
+                raise InputError(f"config: {name} must be at most {most:g}, got {value!r}")
         for name in ("alpha0", "kss", "t1_init", "t2_init", "rtol"):
             if not _number(getattr(self, name)) or getattr(self, name) <= 0:
                 raise InputError(f"config: {name} must be a positive number, got "
                                  f"{getattr(self, name)!r}")
+        if self.rtol < MIN_RTOL:
+            raise InputError(f"config: rtol must be at least {MIN_RTOL:g} (CVODE's relative "
+                             f"tolerance; double precision resolves no finer), got {self.rtol!r}")
         for name in ("refine_step", "seed"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
@@ -164,6 +178,9 @@ class ReconConfig:
             if name not in ("R1", "R2", "M0", "B1") or not _number(value) or value <= 0:
                 raise InputError(f"config: scales.{name} must be a positive number for one of "
                                  "R1, R2, M0, B1")
+            if not SCALE_RANGE[0] <= value <= SCALE_RANGE[1]:
+                raise InputError(f"config: scales.{name} must lie in [{SCALE_RANGE[0]:g}, "
+                                 f"{SCALE_RANGE[1]:g}] (a factor of the unknowns), got {value!r}")
 
     @property
     def gauss_newton_steps(self) -> int:

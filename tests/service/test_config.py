@@ -251,6 +251,29 @@ def test_infinite_and_implausible_values_are_one_line_each(values, words):
 def test_the_limits_of_the_new_ranges_are_accepted():
     config = ReconConfig(t1_init=0.001, t2_init=20.0, slice_spins=1001, mask_threshold=0.99)
     assert config.slice_spins == 1001
+    config = ReconConfig(steps=1000, first_inner=100_000, max_inner=100_000, alpha0=1e6,
+                         reduction=1e3, rtol=1e-2, scales={"M0": 1e6, "R1": 1e-6})
+    assert config.gauss_newton_steps == 1000
+    assert ReconConfig(rtol=1e-14).rtol == 1e-14
+
+
+@pytest.mark.parametrize("values, words", [
+    ({"steps": 1_000_000}, ["config: steps", "at most 1000"]),
+    ({"steps": 10 ** 23}, ["config: steps", "at most 1000"]),
+    ({"max_inner": 10 ** 9}, ["config: max_inner", "at most 100000"]),
+    ({"alpha0": 1e308}, ["config: alpha0", "at most 1e+06"]),
+    ({"reduction": 1e200}, ["config: reduction", "at most 1000"]),
+    ({"rtol": 1e5}, ["config: rtol", "at most 0.01"]),
+    ({"rtol": 1e-300}, ["config: rtol", "at least 1e-14"]),
+    ({"scales": {"M0": 1e30}}, ["config: scales.M0", "[1e-06, 1e+06]"]),
+])
+def test_values_that_overflow_or_never_end_mid_run_are_refused_first(values, words):
+    """alpha0 1e308, rtol 1e5 or a scale of 1e30 gave 'tissue parameter r1 contains NaN' mid-run
+    (a traceback), reduction 1e200 an OverflowError, --steps 1e6 no step line in two minutes and
+    --steps 1e23 the kernel's OOM killer (the ETA's sum over every remaining step)."""
+    with pytest.raises(InputError) as error:
+        ReconConfig(**values)
+    assert_readable(error, *words)
 
 
 @pytest.mark.parametrize("text, words", [
