@@ -108,7 +108,12 @@ def _bart_protocol_fields(table: Mapping[str, Any], where: str,
     missing = [key for key in BART_GEOMETRY_KEYS if key not in table]
     if missing:
         raise InputError(f"{where}: is missing {', '.join(missing)} (BART files carry no geometry)")
+    given_fov = table["fov_m"]
     size, fov = (np.atleast_1d(table.pop(key)).tolist() for key in BART_GEOMETRY_KEYS)
+    if not fov or len(fov) > 2 or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                          for v in fov):
+        raise InputError(f"{where}: fov_m must be the field of view in m, one length or two "
+                         f"[fov_y, fov_x], got {given_fov!r}")
     fields = protocol_fields(ProtocolTable(table, where).values, given, where)
     fields["trajectory_kind"] = "radial"
     geometry = {"image_shape": tuple(size * 2 if len(size) == 1 else size),

@@ -600,6 +600,12 @@ def checked_image_shape(shape: Any) -> tuple[int, int]:
     return values
 
 
+def _shown(value: Any, limit: int = 60) -> str:
+    """``repr(value)`` cut to ``limit`` characters for a message."""
+    text = repr(value.tolist() if isinstance(value, np.ndarray) else value)
+    return text if len(text) <= limit else text[:limit - 1] + "…"
+
+
 #: the largest field of view accepted [m]: larger ones are lengths in other units (mm)
 MAX_FOV_M = 2.0
 #: the smallest field of view accepted [m]: smaller ones are metres written where millimetres
@@ -608,7 +614,12 @@ MIN_FOV_M = 1e-3
 
 
 def checked_fov(fov: Any) -> tuple[float, float]:
-    values = tuple(float(v) for v in np.atleast_1d(np.asarray(fov, dtype=float)).tolist())
+    entries = list(fov) if isinstance(fov, (list, tuple, np.ndarray)) else [fov]
+    if not all(isinstance(v, (int, float, np.integer, np.floating))
+               and not isinstance(v, (bool, np.bool_)) for v in entries):  # "0.2", true, [[…]]
+        raise InputError(f"field of view must be two positive lengths (fov_y, fov_x) in m, "
+                         f"got {_shown(fov)}")
+    values = tuple(float(v) for v in entries)
     if len(values) != 2 or not all(math.isfinite(v) and v > 0 for v in values):
         raise InputError(f"field of view must be two positive lengths (fov_y, fov_x) in m, got {fov!r}")
     if max(values) > MAX_FOV_M:

@@ -16,6 +16,7 @@ import pytest
 from blochmap.service import io
 from blochmap.service.errors import InputError
 
+from helpers.messages import assert_readable
 from helpers.scanner_files import bart_arrays
 
 SHARED_DATA = Path(os.environ.get("BLOCHMAP_SHARED_DATA",
@@ -413,6 +414,21 @@ def test_bart_protocol_with_per_tr_flip_angles(tmp_path):
         with pytest.raises(InputError, match=words) as excinfo:
             io.read_raw(tmp_path / "k.toml")
         assert "\n" not in str(excinfo.value)
+
+
+@pytest.mark.parametrize("fov", ['"0.2"', "true", "{x = 1}", "[[0.2, 0.2]]", '"abc"',
+                                 "1979-05-27", "[]", "[0.2, 0.2, 0.2]"])
+def test_a_bart_field_of_view_that_is_no_length_is_one_line(tmp_path, fov):
+    """A table, a string or a date was a TypeError or ValueError traceback; ``true`` was read as
+    1 m and "0.2" as 0.2 m."""
+    io.write_cfl(tmp_path / "k", np.ones((1, 8, 1, 2) + (1,) * 6 + (4,), np.complex64))
+    io.write_cfl(tmp_path / "t", np.zeros((3, 8, 1) + (1,) * 7 + (4,), np.complex64))
+    toml = PROTOCOL_TOML.replace("image_size = 24", "image_size = 8")
+    (tmp_path / "k.toml").write_text('trajectory = "t"\n'
+                                     + toml.replace("fov_m = 0.2", f"fov_m = {fov}"))
+    with pytest.raises(InputError) as error:
+        io.read_raw(tmp_path / "k.cfl")
+    assert_readable(error, "k.toml", "fov_m must be the field of view in m")
 
 
 def maps_and_attrs():
