@@ -298,7 +298,9 @@ def _one_sequence_file(args) -> None:
     option = getattr(args, "seq_file_option", None)
     if option is None:
         return
-    if args.seq_file is not None and Path(args.seq_file).resolve() != Path(option).resolve():
+    from blochmap.service.io import files
+
+    if args.seq_file is not None and files.resolved(args.seq_file) != files.resolved(option):
         raise InputError(f"two sequence files: {args.seq_file} and --seq-file {option}; give "
                          "one")
     args.seq_file, args.seq_file_option = option, None

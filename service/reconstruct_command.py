@@ -188,7 +188,7 @@ def check_outputs(args, config=None) -> None:
     io.files.check_outputs({"-o": args.output, "--png": args.png}, input_paths(args, config))
     nifti = getattr(args, "nifti", None)
     for option, path in (("-o", args.output), ("--png", args.png)):
-        if nifti and path and Path(nifti).resolve() == Path(path).resolve():
+        if nifti and path and io.files.resolved(nifti) == io.files.resolved(path):
             raise InputError(f"{path}: --nifti and {option} name the same path (--nifti is a "
                              "directory of NIfTI maps)")
 
@@ -229,7 +229,7 @@ def run(args) -> int:
             measured[field] = reader(path, raw.image_shape, len(raw.slice_indices), raw,
                                      notes) if path else None
             if path:  # the maps file's config (and the log) name the map used
-                config = dataclasses.replace(config, **{field: str(Path(path).resolve())})
+                config = dataclasses.replace(config, **{field: str(io.files.resolved(path))})
         factory = world.bloch_factory if world.size > 1 else None  # None: as without MPI
         try:
             run_reconstruction(raw, config, args.output, b1_map=measured["b1_file"],

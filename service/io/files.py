@@ -106,8 +106,8 @@ def check_outputs(outputs: Mapping[str, Any], inputs: Iterable[Any] = ()) -> Non
             raise InputError(f"{path}: {option} names {kind}, not a regular file; blochmap "
                              "writes a temporary file and renames it, which would replace it "
                              "(choose a file name)")
-        if not path.resolve().parent.is_dir():
-            raise InputError(f"{path}: the directory of {option}, {path.resolve().parent}, "
+        if not resolved(path).parent.is_dir():
+            raise InputError(f"{path}: the directory of {option}, {resolved(path).parent}, "
                              "does not exist")
     sources = [Path(path) for path in inputs if path is not None]
     for index, (option, path) in enumerate(given.items()):
@@ -122,7 +122,7 @@ def check_outputs(outputs: Mapping[str, Any], inputs: Iterable[Any] = ()) -> Non
         if path.exists() and not path.stat().st_mode & 0o222:
             raise InputError(f"{path}: {option} names an existing read-only file; it is not "
                              "replaced (remove it or choose another name)")
-        check_writable(path.resolve().parent, option)
+        check_writable(resolved(path).parent, option)
 
 
 def check_writable(directory: Path, option: str) -> None:
@@ -139,7 +139,18 @@ def check_writable(directory: Path, option: str) -> None:
 def _same_file(a: Path, b: Path) -> bool:
     if a.exists() and b.exists():
         return os.path.samefile(a, b)
-    return a.resolve() == b.resolve()
+    return resolved(a) == resolved(b)
+
+
+def resolved(path: str | os.PathLike) -> Path:
+    """``Path(path).resolve()``, with a loop of symbolic links an InputError (pathlib raises
+    RuntimeError('Symlink loop …'), which was a traceback)."""
+    try:
+        return Path(path).resolve()
+    except RuntimeError:
+        raise InputError(f"{path}: is a loop of symbolic links (it names no file)") from None
+    except OSError as error:
+        raise InputError(f"{path}: cannot be resolved ({first_line(error)})") from None
 
 
 @contextlib.contextmanager

@@ -637,3 +637,17 @@ def test_a_number_with_an_underscore_in_the_ismrmrd_header_is_not_read_as_digits
     with pytest.raises(InputError) as error:
         io.read_raw(path)
     assert_readable(error, str(path), "<TR>", "'4_5'", "not a number")
+
+
+def test_a_loop_of_symbolic_links_is_one_line_as_input_output_or_option(phantom, tmp_path):
+    """pathlib's resolve() raised RuntimeError('Symlink loop …'): a traceback, exit 1."""
+    raw, _ = phantom
+    (tmp_path / "loop1").symlink_to(tmp_path / "loop2")
+    (tmp_path / "loop2").symlink_to(tmp_path / "loop1")
+    loop = tmp_path / "loop1"
+    for arguments in (("reconstruct", loop, "-o", tmp_path / "m.h5"),
+                      ("reconstruct", raw, "-o", loop, "--steps", 1),
+                      ("reconstruct", raw, "-o", tmp_path / "m.h5", "--nifti", loop),
+                      ("simulate", "-o", loop)):
+        refused(blochmap(*arguments), str(loop), "loop of symbolic links")
+    assert not (tmp_path / "m.h5").exists()
