@@ -767,6 +767,12 @@ def read_toml(path: str | os.PathLike, what: str = "TOML file") -> dict[str, Any
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:
         raise InputError(f"{path}: is not valid TOML ({str(error).splitlines()[0]})") from None
+    except RecursionError:
+        raise InputError(f"{path}: {NESTED_TOO_DEEP}") from None
+
+
+#: why a document of arrays in arrays in … (thousands deep) is refused: Python's parsers recurse
+NESTED_TOO_DEEP = "nests arrays or tables too deeply to be read (a few levels are enough)"
 
 
 def read_sequence_file(path: str | os.PathLike):
@@ -793,10 +799,14 @@ def read_sequence_file(path: str | os.PathLike):
                     else json.loads(text, object_pairs_hook=unique_keys))
     except ValueError as error:  # TOMLDecodeError and JSONDecodeError are ValueErrors
         raise InputError(f"{path}: is not valid {kind} ({str(error).splitlines()[0]})") from None
+    except RecursionError:
+        raise InputError(f"{path}: {NESTED_TOO_DEEP}") from None
     try:
         return protocols.from_document(document)
     except SequenceError as error:
         raise InputError(f"{path}: {error}") from None
+    except RecursionError:
+        raise InputError(f"{path}: {NESTED_TOO_DEEP}") from None
 
 
 def read_protocol(source: str | os.PathLike | Mapping[str, Any] | ProtocolTable | None) -> ProtocolTable | None:

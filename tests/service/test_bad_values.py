@@ -651,3 +651,16 @@ def test_a_loop_of_symbolic_links_is_one_line_as_input_output_or_option(phantom,
                       ("simulate", "-o", loop)):
         refused(blochmap(*arguments), str(loop), "loop of symbolic links")
     assert not (tmp_path / "m.h5").exists()
+
+
+def test_a_toml_or_json_file_nested_thousands_deep_is_one_line(phantom, tmp_path):
+    """tomllib and json recurse: a 10 kB file of nested arrays was a RecursionError traceback
+    (--protocol, --config, --seq-file)."""
+    raw, _ = phantom
+    nested = "[" * 5000 + "]" * 5000
+    (tmp_path / "deep.toml").write_text(f"tr_s = {nested}\n")
+    (tmp_path / "deep.json").write_text(f'{{"sequence": {nested}}}\n')
+    for option, path in (("--protocol", "deep.toml"), ("--config", "deep.toml"),
+                         ("--seq-file", "deep.json"), ("--seq-file", "deep.toml")):
+        done = blochmap("reconstruct", raw, option, tmp_path / path, "-o", tmp_path / "m.h5")
+        refused(done, str(tmp_path / path), "nests arrays or tables too deeply")
