@@ -68,7 +68,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--format", choices=FORMATS, default="ismrmrd", help="raw-data format (default %(default)s)")
     parser.add_argument("--slices", type=int, default=1,
                         help="number of slices (idx.slice 0 … N-1, 5 mm apart, each with its own "
-                             "noise; the truth is the same for every slice) (default %(default)s)")
+                             "noise; the truth is the same for every slice; at most 256) (default %(default)s)")
     geometry = parser.add_argument_group("object and coils")
     geometry.add_argument("--size", type=int, default=32, help="image size N (N × N pixels) (default %(default)s)")
     geometry.add_argument("--fov", type=float, default=0.2,
@@ -120,11 +120,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              help="window parameter of the sinc (default %(default)s: Hamming)")
 
 
+MAX_SLICES = 256
+"""Most slices of one phantom (each is a whole single-slice phantom: 65537 slices of a 4² image
+ran for minutes and 70000 ran out of memory before ISMRMRD's 16-bit idx.slice was checked)."""
+
+
 def check_command_options(args) -> None:
     """InputError for options that PhantomSpec does not see: --slices, --seed, and --t1/--t2
     that look like milliseconds (above :data:`SECONDS_LIMITS`, as analyze refuses them)."""
-    if args.slices < 1:
-        raise InputError(f"--slices must be at least 1, got {args.slices}")
+    if not 1 <= args.slices <= MAX_SLICES:
+        raise InputError(f"--slices must lie in 1 … {MAX_SLICES}, got {args.slices}")
     if args.seed < 0:
         raise InputError(f"--seed must be a whole number >= 0, got {args.seed}")
     for option, name in (("--t1", "T1"), ("--t2", "T2")):

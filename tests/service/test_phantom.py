@@ -428,7 +428,7 @@ def test_command_fa_sine(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("options, words", [
-    (["--slices", "0"], "--slices must be at least 1"), (["--slices", "-1"], "--slices must be at least 1"),
+    (["--slices", "0"], "--slices must lie in 1 … 256"), (["--slices", "70000"], "--slices must lie in 1 … 256"),
     (["--seed", "-1"], "--seed must be a whole number >= 0"),
     (["--t1", "800,1200", "--t2", "0.05,0.1"], "--t1 1200 looks like milliseconds"),
     (["--t1", "0.8,1.2", "--t2", "50,100"], "--t2 100 looks like milliseconds"),
