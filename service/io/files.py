@@ -175,7 +175,12 @@ def dataset(file: h5py.File, name: str, kinds: str, expected: str) -> np.ndarray
         raise InputError(f"{file.filename}: has no dataset /{name.lstrip('/')}")
     if node.dtype.kind not in kinds:
         raise InputError(f"{file.filename}: /{name.lstrip('/')} has data type {node.dtype}, expected {expected}")
-    return node[()]
+    values = node[()]
+    if node.dtype.kind == "u" and node.dtype.itemsize == 8 and np.size(values) \
+            and np.max(values) > np.iinfo(np.int64).max:  # would wrap to negative indices
+        raise InputError(f"{file.filename}: /{name.lstrip('/')} holds {np.max(values)}, beyond "
+                         "any index (uint64 above 2**63 - 1)")
+    return values
 
 
 def attribute(file: h5py.File, name: str) -> Any:
@@ -191,6 +196,10 @@ def attribute(file: h5py.File, name: str) -> Any:
 def format_of(file: h5py.File) -> str | None:
     """The root ``format`` attribute, or None."""
     found = file.attrs.get("format")
+    if isinstance(found, np.ndarray):  # an array attribute: no format name of ours
+        return repr(found.tolist())
+    if isinstance(found, np.generic):
+        found = found.item()
     return found.decode(errors="replace") if isinstance(found, bytes) else found
 
 

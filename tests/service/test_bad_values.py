@@ -664,3 +664,23 @@ def test_a_toml_or_json_file_nested_thousands_deep_is_one_line(phantom, tmp_path
                          ("--seq-file", "deep.json"), ("--seq-file", "deep.toml")):
         done = blochmap("reconstruct", raw, option, tmp_path / path, "-o", tmp_path / "m.h5")
         refused(done, str(tmp_path / path), "nests arrays or tables too deeply")
+
+
+def test_a_native_file_with_an_array_format_or_uint64_indices_is_one_line(tmp_path):
+    """A 1-element array as the format attribute was 'TypeError: unhashable type'; uint64
+    repetition numbers above 2**63 wrapped to a negative 'largest repetition index'."""
+    done = blochmap("phantom", "-o", tmp_path / "p", "--format", "native", "--size", 8,
+                    "--coils", 1, "--repetitions", 20)
+    assert done.returncode == 0, done.stderr
+    path = tmp_path / "p.raw.h5"
+    for name, edit, words in (
+            ("format", lambda file: file.attrs.__setitem__("format", np.array([b"blochmap-raw"])),
+             ["neither ISMRMRD", "format attribute"]),
+            ("repetition", lambda file: file.__setitem__("repetition", np.full(
+                file.pop("repetition").shape, 2 ** 63 + 5, np.uint64)),
+             ["/repetition", "beyond any index"])):
+        broken = tmp_path / f"{name}.h5"
+        broken.write_bytes(path.read_bytes())
+        with h5py.File(broken, "a") as file:
+            edit(file)
+        refused(blochmap("reconstruct", broken, "-o", tmp_path / "m.h5"), str(broken), *words)
