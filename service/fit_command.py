@@ -95,12 +95,16 @@ def read_series(path: str, model: str, times_option: str | None) -> tuple[np.nda
         with loaded:
             if "images" not in loaded.files:
                 raise InputError(f"{path}: the .npz file has no array 'images' (has {', '.join(loaded.files)})")
-            images = loaded["images"]
-            stored = loaded[name] if name in loaded.files else None
+            images = io.npz_member(loaded, "images", path)
+            stored = io.npz_member(loaded, name, path) if name in loaded.files else None
     times = parse_times(times_option) if times_option else stored
     if times is None:
         raise InputError(f"{path}: give the {name.upper()} values [s] with --times or as array '{name}'")
-    return _checked_series(path, images, np.asarray(times, dtype=float), name)
+    times = np.asarray(times)
+    if times.dtype.kind not in "iuf":
+        raise InputError(f"{path}: the {name.upper()} values must be numbers [s], got data type "
+                         f"{times.dtype}")
+    return _checked_series(path, images, times.astype(float), name)
 
 
 def parse_times(option: str) -> np.ndarray:
@@ -122,6 +126,10 @@ def parse_times(option: str) -> np.ndarray:
     return np.array(values)
 
 
+MAX_IMAGE_VALUE = 1e100
+"""Largest image magnitude fitted (values of 1e300 made the SVD of the fit fail)."""
+
+
 def _checked_series(path: str, images, times: np.ndarray, name: str):
     images = np.asarray(images)
     if images.ndim != 3 or images.dtype.kind not in "iufc":
@@ -130,6 +138,9 @@ def _checked_series(path: str, images, times: np.ndarray, name: str):
         raise InputError(f"{path}: {images.shape[0]} images but {times.size} {name.upper()} values")
     if not np.all(np.isfinite(times)) or times.min() < 0 or not np.isfinite(images).all():
         raise InputError(f"{path}: {name.upper()} values must be seconds >= 0 and images finite")
+    if np.abs(images).max() > MAX_IMAGE_VALUE:
+        raise InputError(f"{path}: image values up to {np.abs(images).max():.3g} overflow the "
+                         f"fit's squares; scale the images below {MAX_IMAGE_VALUE:g}")
     if times.max() > 100:
         raise InputError(f"{path}: {name.upper()} values above 100 s look like milliseconds; give seconds")
     if np.unique(times).size < 4:

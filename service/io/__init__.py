@@ -34,7 +34,8 @@ from blochmap.service.io.native import NATIVE_FORMAT, read_native, write_native
 from blochmap.service.io.raw import (HAMMING_WINDOW, MAX_FOV_M, MAX_IMAGE_SIZE, MIN_IMAGE_SIZE, PROTOCOL_KEYS,
                             RECEIVER_PHASES, Protocol, ProtocolTable, RawData, SliceGeometry,
                             read_protocol, read_sequence_file, read_toml)
-from blochmap.service.io.reference import Truth, read_b0_map, read_b1_map, read_numpy, read_truth
+from blochmap.service.io.reference import (Truth, npz_member, read_b0_map, read_b1_map, read_numpy,
+                                           read_truth)
 from blochmap.service.io.simulation import (SENSITIVITY_UNITS, SIGNAL_UNITS, SIMULATION_FORMAT, read_simulation, simulation_writer,
                                           write_simulation)
 
@@ -44,7 +45,7 @@ __all__ = [
     "NATIVE_FORMAT", "PROTOCOL_KEYS", "RECEIVER_PHASES", "SENSITIVITY_UNITS", "SIGNAL_UNITS",
     "Protocol", "ProtocolTable", "RawData", "SliceGeometry", "Truth", "package_version",
     "read_b0_map", "read_b1_map", "read_bart_raw", "read_cfl", "read_ismrmrd", "read_maps", "read_maps_attributes",
-    "read_native", "read_numpy", "read_protocol", "read_raw", "read_sequence_file", "read_simulation", "read_toml",
+    "npz_member", "read_native", "read_numpy", "read_protocol", "read_raw", "read_sequence_file", "read_simulation", "read_toml",
     "read_truth", "simulation_writer", "write_cfl", "write_ismrmrd", "write_maps", "write_native",
     "write_simulation",
 ]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,11 +20,22 @@ def read_numpy(path: str | os.PathLike, expected: str = "a .npy or .npz numpy fi
     files.existing_file(path)  # no such file, a directory, not a regular file, empty
     try:
         return np.load(path, allow_pickle=False)
-    except (ValueError, OSError) as error:
+    except (ValueError, OSError, zipfile.BadZipFile) as error:
         reason = files.first_line(error)
         if "allow_pickle" in reason:  # numpy's advice to load it unsafely is not ours to give
             reason = _what_it_is(path)
         raise InputError(f"{path}: is not {expected} ({reason})") from None
+
+
+def npz_member(archive, name: str, path: str | os.PathLike) -> np.ndarray:
+    """``archive[name]`` of an .npz file that :func:`read_numpy` opened: its members are read
+    only now, so a pickled (object) or damaged member is an InputError line here."""
+    try:
+        return archive[name]
+    except (ValueError, OSError, zipfile.BadZipFile) as error:
+        reason = _PICKLED if "pickle" in str(error) else files.first_line(error)
+        raise InputError(f"{path}: array {name!r} of the .npz file cannot be read "
+                         f"({reason})") from None
 
 
 #: the first bytes of files a user may give instead of a numpy one, and what they are

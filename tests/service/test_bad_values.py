@@ -684,3 +684,24 @@ def test_a_native_file_with_an_array_format_or_uint64_indices_is_one_line(tmp_pa
         with h5py.File(broken, "a") as file:
             edit(file)
         refused(blochmap("reconstruct", broken, "-o", tmp_path / "m.h5"), str(broken), *words)
+
+
+def test_fit_inputs_that_numpy_or_the_fit_cannot_take_are_one_line(tmp_path):
+    """A damaged .npz was BadZipFile, an object array numpy's allow_pickle ValueError, TI as
+    strings a ValueError and images of 1e300 'LinAlgError: SVD did not converge' (tracebacks)."""
+    ti = np.array([0.1, 0.5, 1.0, 2.0, 4.0])
+    images = 1 - 2 * np.exp(-ti[:, None, None] / np.full((6, 6), 1.0))
+    cases = {"damaged": (None, "is not a .npy or .npz numpy file"),
+             "objects": ({"images": np.array([None] * 5, dtype=object), "ti": ti},
+                         "pickled Python objects"),
+             "strings": ({"images": images, "ti": np.array(["a"] * 5)}, "must be numbers"),
+             "huge": ({"images": images * 1e300, "ti": ti}, "overflow")}
+    for name, (arrays, words) in cases.items():
+        path = tmp_path / f"{name}.npz"
+        if arrays is None:
+            path.write_bytes(b"PK\x03\x04garbage")
+        else:
+            np.savez(path, **arrays)
+        refused(blochmap("fit", "--model", "ir-se", path, "-o", tmp_path / "f.h5"), str(path),
+                words)
+    assert not (tmp_path / "f.h5").exists()
