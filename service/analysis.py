@@ -56,6 +56,8 @@ DEFAULT_CLOSING = 2
 """Edge of the square closing kernel [px] (thesis: 2×2); 1 disables."""
 DEFAULT_EROSION = 3
 """Edge of the erosion kernel [px] (thesis: 3×3); 1 disables."""
+MAX_KERNEL = 64
+"""Largest closing or erosion kernel [px] (300 on a 24² map ran out of memory)."""
 EROSION_SHAPES = ("cross", "square")
 """Erosion kernels: ``cross`` (4-neighbours) removes the pixels touching the background across
 an edge; ``square`` (the thesis's full 3×3) also those touching it at a corner, which leaves a
@@ -96,6 +98,9 @@ class SegmentationSettings:
             if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) < 1:
                 raise InputError(f"the {name} kernel must be a whole number of pixels >= 1, "
                                  f"got {getattr(self, name)!r}")
+            if getattr(self, name) > MAX_KERNEL:
+                raise InputError(f"the {name} kernel must be at most {MAX_KERNEL} pixels (a "
+                                 f"tube's edge, not the image's), got {getattr(self, name)!r}")
         if not 0 <= self.m0_fraction < 1:
             raise InputError(f"the M0 fraction must lie in [0, 1), got {self.m0_fraction!r}")
         if self.erosion_shape not in EROSION_SHAPES:

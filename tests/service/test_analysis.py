@@ -95,7 +95,8 @@ def test_missing_t2_map_is_skipped():
 
 
 @pytest.mark.parametrize("options", [{"t1_limits": (1.0, 0.5)}, {"t2_limits": (-0.1, 0.5)},
-                                     {"closing": 0}, {"erosion_shape": "disc"}, {"m0_fraction": 1.5}])
+                                     {"closing": 0}, {"erosion_shape": "disc"}, {"m0_fraction": 1.5},
+                                     {"erosion": 300}, {"closing": 65}])
 def test_settings_are_validated(options):
     with pytest.raises(InputError):
         analysis.SegmentationSettings(**options)
