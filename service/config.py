@@ -120,6 +120,9 @@ class ReconConfig:
             if getattr(self, name) is not None and not isinstance(getattr(self, name), str):
                 raise InputError(f"config: {name} must be a file name, got "
                                  f"{getattr(self, name)!r}")
+            if isinstance(getattr(self, name), str) and not getattr(self, name).strip():
+                raise InputError(f"config: {name} is empty; give a file name or leave it out "
+                                 "(it was taken as no map)")
         if not isinstance(self.scales, dict):
             raise InputError(f"config: scales must be a table such as {{R1 = 1.0}}, got "
                              f"{self.scales!r}")

@@ -266,6 +266,8 @@ def test_the_limits_of_the_new_ranges_are_accepted():
     ({"rtol": 1e5}, ["config: rtol", "at most 0.01"]),
     ({"rtol": 1e-300}, ["config: rtol", "at least 1e-14"]),
     ({"scales": {"M0": 1e30}}, ["config: scales.M0", "[1e-06, 1e+06]"]),
+    ({"b1_file": ""}, ["config: b1_file is empty"]),
+    ({"b0_file": " "}, ["config: b0_file is empty"]),
 ])
 def test_values_that_overflow_or_never_end_mid_run_are_refused_first(values, words):
     """alpha0 1e308, rtol 1e5 or a scale of 1e30 gave 'tissue parameter r1 contains NaN' mid-run
