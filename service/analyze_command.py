@@ -442,6 +442,9 @@ def find_tubes(args, images: dict, settings) -> np.ndarray:
     segmentation."""
     if args.roi:
         return read_roi(args.roi, images["T1"].shape, args.interior)
+    if not analysis.measured(images["T1"]):  # else every pixel 'passes' the skipped T1 window
+        raise InputError(f"{args.maps}: the T1 map has no finite value (NaN or infinite "
+                         "everywhere): no tubes to find")
     try:
         labels = _segment(images, settings)
     except InputError as error:

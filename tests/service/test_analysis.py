@@ -769,3 +769,14 @@ def test_interior_needs_a_truth_roi_and_an_empty_interior_is_named(tmp_path, cap
     assert main(["analyze", str(plain), "--roi", str(truth), "--interior",
                  "-o", str(tmp_path / "r")]) == 2
     assert "/interior is empty" in capsys.readouterr().err
+
+
+def test_a_t1_map_without_values_is_named_not_counted_as_passing(tmp_path, capsys):
+    """An all-NaN T1 map was skipped like a missing T2: 'no tubes found (4096 pixels pass T1
+    0.5-2 s …)'."""
+    maps, _ = synthetic_maps()
+    _write_maps(tmp_path / "maps.h5", np.full_like(maps["T1"], np.nan), maps["T2"], maps["M0"])
+    assert main(["analyze", str(tmp_path / "maps.h5"), "-o", str(tmp_path / "report")]) == 2
+    error = capsys.readouterr().err.strip().splitlines()
+    assert len(error) == 1 and "the T1 map has no finite value" in error[0], error
+    assert not (tmp_path / "report").exists()
