@@ -127,7 +127,14 @@ def read_roi(path: str, shape: tuple[int, ...], interior: bool = False) -> np.nd
                          "tube at this image size); use its /label without --interior")
     if labels.min() < 0 or not labels.any():
         raise InputError(f"{path}: the ROI image has no positive labels")
+    if labels.max() > MAX_LABEL:  # tubes are numbered 1 … n (2**62 wrapped or counted 0 tubes)
+        raise InputError(f"{path}: the ROI image holds label {labels.max()}; tubes are numbered "
+                         f"1 … n with n at most {MAX_LABEL}")
     return np.broadcast_to(labels, tuple(shape)).astype(np.int64)
+
+
+MAX_LABEL = 65535
+"""Largest tube label of a ROI image."""
 
 
 REFERENCE_UNITS = {"s": 1.0, "ms": 1e-3}

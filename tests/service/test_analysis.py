@@ -780,3 +780,14 @@ def test_a_t1_map_without_values_is_named_not_counted_as_passing(tmp_path, capsy
     error = capsys.readouterr().err.strip().splitlines()
     assert len(error) == 1 and "the T1 map has no finite value" in error[0], error
     assert not (tmp_path / "report").exists()
+
+
+def test_a_roi_label_far_beyond_any_tube_count_is_named(tmp_path, capsys):
+    """Labels of 2**62 were reported as 'no positive labels' or as 0 tubes found."""
+    maps, truth_label = synthetic_maps()
+    _write_maps(tmp_path / "maps.h5", maps["T1"], maps["T2"], maps["M0"])
+    np.save(tmp_path / "roi.npy", np.where(truth_label == 5, 2 ** 62, 0).astype(np.uint64))
+    assert main(["analyze", str(tmp_path / "maps.h5"), "--roi", str(tmp_path / "roi.npy"),
+                 "-o", str(tmp_path / "report")]) == 2
+    error = capsys.readouterr().err.strip().splitlines()
+    assert len(error) == 1 and f"holds label {2 ** 62}" in error[0], error
