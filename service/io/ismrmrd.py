@@ -102,9 +102,9 @@ def _header(text: str, source: str) -> schema.ismrmrdHeader:
         raise InputError(f"{source}: /dataset/xml is not an ISMRMRD header (root element {root.tag!r})")
     if root.tag == "ismrmrdHeader":  # written without the ISMRMRD namespace
         text = text.replace("<ismrmrdHeader", f'<ismrmrdHeader xmlns="{ISMRMRD_NAMESPACE}"', 1)
-    for element in root.iter():  # Python's float() reads "4_5" as 45; xs:double does not
+    for element in _read_elements(root):  # float() reads "4_5" as 45; xs:double does not
         value = (element.text or "").strip()
-        if len(element) == 0 and "_" in value and _is_float(value):
+        if "_" in value and _is_float(value):
             raise InputError(f"{source}: /dataset/xml element <{_local(element.tag)}> holds "
                              f"{value!r}, not a number (XML numbers have no '_')")
     try:
@@ -114,11 +114,51 @@ def _header(text: str, source: str) -> schema.ismrmrdHeader:
     except (ValueError, TypeError, ConverterWarning) as error:
         raise InputError(f"{source}: /dataset/xml does not follow the ISMRMRD schema "
                          f"({_schema_problem(error)})") from None
-    empty = _empty_number(header, "ismrmrdHeader")
-    if empty:
-        raise InputError(f"{source}: /dataset/xml element {empty} is empty; the ISMRMRD schema "
-                         "needs a number there (give its value or leave the element out)")
+    sequence, read = header.sequenceParameters, []
+    for name in _READ_SEQUENCE if sequence is not None else ():
+        if any(isinstance(value, str) for value in getattr(sequence, name)):  # lists of floats
+            raise InputError(f"{source}: /dataset/xml element <sequenceParameters><{name}> is "
+                             f"empty; {_EMPTY_ADVICE}")
+    for encoding in header.encoding:
+        read += [(encoding.reconSpace, "encoding/reconSpace"),
+                 (encoding.encodedSpace, "encoding/encodedSpace"),
+                 (getattr(encoding.encodingLimits, "kspace_encoding_step_1", None),
+                  "encoding/encodingLimits/kspace_encoding_step_1")]
+    if header.userParameters is not None:
+        for kind in ("userParameterDouble", "userParameterLong"):
+            read += [(entry, f"userParameters/{kind}")
+                     for entry in getattr(header.userParameters, kind) if _read_name(entry.name)]
+    empty = next(filter(None, (_empty_number(node, path) for node, path in read)), None)
+    if empty:  # only where blochmap reads: a converter's empty vendor field is no concern
+        raise InputError(f"{source}: /dataset/xml element {empty} is empty; {_EMPTY_ADVICE}")
     return header
+
+
+_READ_SEQUENCE = ("TR", "TE", "TI", "flipAngle_deg")  #: the sequenceParameters blochmap reads
+_EMPTY_ADVICE = "the ISMRMRD schema needs a number there (give its value or leave the element out)"
+
+
+def _read_name(name) -> bool:
+    """Whether blochmap reads the user parameter ``name``."""
+    return name in PROTOCOL_KEYS or name == "flip_angles_deg"
+
+
+def _read_elements(root):
+    """The leaf elements of the header that blochmap reads: those of sequenceParameters and
+    encoding, and the values of the user parameters it knows by name."""
+    for element in root:
+        name = _local(element.tag)
+        if name == "sequenceParameters":
+            yield from (leaf for leaf in element if _local(leaf.tag) in _READ_SEQUENCE)
+        elif name == "encoding":
+            for part in element:
+                if _local(part.tag) in ("reconSpace", "encodedSpace", "encodingLimits"):
+                    yield from (leaf for leaf in part.iter() if len(leaf) == 0)
+        elif name == "userParameters":
+            for entry in element:
+                names = [child.text for child in entry if _local(child.tag) == "name"]
+                if names and _read_name((names[0] or "").strip()):
+                    yield from (child for child in entry if _local(child.tag) == "value")
 
 
 def _is_float(text: str) -> bool:
@@ -154,7 +194,7 @@ def _empty_number(node, path: str) -> str | None:
         value, where = getattr(node, field.name), f"{path}/{field.name}"
         items = value if isinstance(value, list) else [value]
         if _numeric(hints.get(field.name)) and any(isinstance(item, str) for item in items):
-            return "<" + where.removeprefix("ismrmrdHeader/").replace("/", "><") + ">"
+            return "<" + where.replace("/", "><") + ">"
         found = _empty_number(value, where)
         if found:
             return found

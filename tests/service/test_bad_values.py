@@ -705,3 +705,22 @@ def test_fit_inputs_that_numpy_or_the_fit_cannot_take_are_one_line(tmp_path):
         refused(blochmap("fit", "--model", "ir-se", path, "-o", tmp_path / "f.h5"), str(path),
                 words)
     assert not (tmp_path / "f.h5").exists()
+
+
+def test_empty_or_odd_fields_that_blochmap_does_not_read_are_left_alone(phantom, tmp_path):
+    """A converter's empty vendor field (an unknown user parameter, echo_spacing, a slice limit)
+    is no reason to refuse the file: only the elements blochmap reads are checked."""
+    raw, _ = phantom
+    path = tmp_path / "vendor.h5"
+    path.write_bytes(Path(raw).read_bytes())
+    extra = ("<userParameterDouble><name>vendor_gain</name><value></value></userParameterDouble>"
+             "<userParameterDouble><name>vendor_delay</name><value>1_5</value>"
+             "</userParameterDouble>")
+
+    def vendor(xml: str) -> str:
+        xml = xml.replace("</userParameters>", extra + "</userParameters>")
+        return re.sub(r"(<TI>[^<]*</TI>)", r"\1<echo_spacing></echo_spacing>", xml, count=1)
+
+    edit_xml(path, vendor)
+    assert "<echo_spacing></echo_spacing>" in header_xml(path)
+    assert io.read_raw(path).protocol == io.read_raw(raw).protocol
