@@ -342,6 +342,19 @@ def _drop_stdout() -> None:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
 
 
+def empty_argument(parser: argparse.ArgumentParser, args) -> str | None:
+    """The first option (or positional) of ``parser`` given as an empty or blank string
+    (``watch ''`` served the current folder as INBOX and moved its files into failed/;
+    ``--nifti ''`` wrote nothing and exited 0), or None."""
+    for action in parser._actions:
+        value = getattr(args, action.dest, None)
+        values = value if isinstance(value, list) else [value]
+        if action.default != value and any(isinstance(item, str) and not item.strip()
+                                           for item in values):
+            return "/".join(action.option_strings) or action.metavar or action.dest
+    return None
+
+
 def _main(argv=None) -> int:
     whole_lines(sys.stderr)
     argv = sys.argv[1:] if argv is None else list(argv)
@@ -354,6 +367,10 @@ def _main(argv=None) -> int:
         if unknown:
             chosen.error(unknown_arguments(chosen, unknown))
         check_repeated_options(chosen, argv[argv.index(command) + 1:])
+        empty = empty_argument(chosen, args)
+        if empty:
+            chosen.error(f"{empty} is empty; give a path or a value (an empty one was taken as "
+                         "the current folder or as not given)")
     elif unknown:
         parser.error(f"unrecognized arguments: {' '.join(unknown)}")
     args.command_line = shlex.join(["blochmap", *argv])  # as typed, for the maps file

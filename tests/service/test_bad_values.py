@@ -9,6 +9,8 @@ import dataclasses
 import json
 import os
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import h5py
@@ -724,3 +726,17 @@ def test_empty_or_odd_fields_that_blochmap_does_not_read_are_left_alone(phantom,
     edit_xml(path, vendor)
     assert "<echo_spacing></echo_spacing>" in header_xml(path)
     assert io.read_raw(path).protocol == io.read_raw(raw).protocol
+
+
+def test_an_empty_path_is_refused_before_anything_moves(tmp_path):
+    """``watch ''`` served the current folder as INBOX and moved every file in it into failed/;
+    ``--nifti ''``, ``--b1-map ''`` and ``--config ''`` were taken as not given."""
+    (tmp_path / "keep.txt").write_text("mine")
+    for arguments in (("watch", "", "--out", "o", "--once"),
+                      ("reconstruct", "raw.h5", "-o", "m.h5", "--nifti", ""),
+                      ("reconstruct", "raw.h5", "-o", "m.h5", "--b1-map", " "),
+                      ("analyze", "m.h5", "-o", "")):
+        done = subprocess.run([sys.executable, "-m", "blochmap.service.cli", *arguments],
+                              capture_output=True, text=True, cwd=tmp_path)
+        refused(done, "is empty; give a path")
+    assert sorted(path.name for path in tmp_path.iterdir()) == ["keep.txt"]
