@@ -38,7 +38,7 @@ from helpers.scanner_files import SCANNER, needs_shared
 
 FAST = {"steps": 1, "max_inner": 5, "spokes_per_frame": 10}
 """A reconstruction that takes about a second on the 16×16 phantom."""
-SLOW = {"steps": 4, "max_inner": 80, "spokes_per_frame": 10}
+SLOW = {"steps": 10, "max_inner": 200, "spokes_per_frame": 10}
 """Several seconds: long enough to kill the watcher in the middle of the job."""
 
 
