@@ -208,6 +208,10 @@ class Inbox:
         if root.resolve() == out.resolve():
             raise InputError(f"{out}: OUTBOX must not be INBOX itself (maps would be taken as input)")
         layout = cls(root, out)
+        for folder in layout.state_folders[:4]:  # processing/, done/, failed/, .blochmap/
+            if out.resolve().is_relative_to(folder.resolve()):
+                raise InputError(f"{out}: OUTBOX must not lie in INBOX's own folder {folder} "
+                                 "(the watcher would take its maps and logs for jobs)")
         for folder in layout.state_folders:
             if folder.is_symlink():
                 raise InputError(f"{folder}: is a symbolic link; the state folders of INBOX must "

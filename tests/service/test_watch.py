@@ -877,6 +877,11 @@ def test_watch_refuses_a_bad_configuration(tmp_path, capsys):
     assert "settle" in capsys.readouterr().err
     assert main(["watch", str(tmp_path / "in"), "--out", str(tmp_path / "in")]) == 2
     assert "must not be INBOX" in capsys.readouterr().err
+    for folder in ("processing", "done/maps", ".blochmap", "failed"):  # its maps became jobs
+        assert main(["watch", str(tmp_path / "in"), "--out", str(tmp_path / "in" / folder),
+                     "--once"]) == 2
+        assert "must not lie in INBOX's own folder" in capsys.readouterr().err
+    assert not (tmp_path / "in" / "processing").exists()
 
 
 def test_missing_inbox_and_outbox_are_created(tmp_path):
