@@ -95,6 +95,9 @@ class WatchSettings:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
                 raise InputError(f"watch: {name} must be a number of seconds >= 0, got {value!r}")
+            if value > MAX_WAIT_S:  # inf: a file was never taken and --once never returned
+                raise InputError(f"watch: {name} must be at most {MAX_WAIT_S:g} s (a week), "
+                                 f"got {value!r}")
         if self.poll <= 0:
             raise InputError(f"watch: poll must be more than 0 seconds, got {self.poll!r}")
         if isinstance(self.ranks, bool) or not isinstance(self.ranks, int) or self.ranks < 1:
@@ -108,6 +111,8 @@ class WatchSettings:
             raise InputError(f"watch: nifti must be true or false, got {self.nifti!r}")
 
 
+MAX_WAIT_S = 7 * 86400.0
+"""Longest settle, poll or timeout accepted [s]."""
 SETTING_NAMES = tuple(f.name for f in dataclasses.fields(WatchSettings))
 JOB_SETTING_NAMES = ("timeout", "ranks", "nifti")
 """Settings a sidecar's [job] table may change for its own job."""

@@ -1125,3 +1125,11 @@ def test_more_ranks_than_cores_are_refused(monkeypatch):
     with pytest.raises(InputError) as error:
         WatchSettings(ranks=3)
     assert "ranks 3 is more than the 2 cores" in str(error.value)
+
+
+@pytest.mark.parametrize("name", ["settle", "poll", "timeout"])
+def test_a_wait_without_end_is_refused(name):
+    """settle = inf: the file was never taken and ``watch --once`` never returned."""
+    with pytest.raises(InputError, match=f"{name} must be at most 604800 s"):
+        WatchSettings(**{name: float("inf")})
+    assert getattr(WatchSettings(**{name: 604800.0}), name) == 604800.0
