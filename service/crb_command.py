@@ -43,7 +43,7 @@ from blochmap.service.simulate_command import (COMPLEX_BYTES, SENSITIVITY_BYTES,
                                                out_of_memory, profile_from_args,
                                                sequence_arguments, sequence_from_args,
                                                value_range)
-from blochmap.service.units import refuse_milliseconds
+from blochmap.service.units import refuse_milliseconds, refuse_off_resonance
 from blochmap.solver import crb
 from blochmap.solver.bloch_model import binning_matrix
 from blochmap.solver.parameters import Param, Tissue
@@ -136,6 +136,7 @@ def _check(args) -> None:
     if not math.isfinite(args.off_resonance_hz):
         raise InputError(f"--off-resonance-hz must be a finite frequency in Hz, got "
                          f"{args.off_resonance_hz:g}")
+    refuse_off_resonance("--off-resonance-hz", args.off_resonance_hz)
     if args.frame < 1:
         raise InputError(f"--frame must be a whole number of readouts >= 1, got {args.frame}")
     if args.seq_file is None:

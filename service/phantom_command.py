@@ -40,7 +40,7 @@ from blochmap.service.errors import InputError
 from blochmap.service.flip_angles import DEFAULT_HOLD, fa_sine_angles
 from blochmap.service.phantom import (SIGNAL_PATHS, THESIS_T1, THESIS_T2, TRAJECTORIES, LinearB1,
                                       PhantomSpec, SequenceSpec, make_phantom, make_slices)
-from blochmap.service.units import refuse_milliseconds
+from blochmap.service.units import refuse_milliseconds, refuse_off_resonance
 
 FORMATS = ("ismrmrd", "native", "both")
 SEQUENCES = {"ir-bssfp": "IR-bSSFP", "bssfp": "bSSFP", "ir-flash": "IR-FLASH", "flash": "FLASH"}
@@ -176,12 +176,14 @@ def _off_resonance(text: str | None, n_tubes: int) -> float | tuple[float, ...]:
         if ":" in text:
             low, high = (float(part) for part in text.split(":"))
             step = (high - low) / max(n_tubes - 1, 1)
-            return tuple(low + step * tube for tube in range(n_tubes))
-        values = tuple(float(part) for part in text.split(","))
+            values = tuple(low + step * tube for tube in range(n_tubes))
+        else:
+            values = tuple(float(part) for part in text.split(","))
     except ValueError:
         raise InputError(f"--off-resonance-hz {text!r}: give Hz as one number, one per tube "
                          "(comma-separated) or LOW:HIGH") from None
-    return values[0] if len(values) == 1 else values
+    refuse_off_resonance("--off-resonance-hz", max(map(abs, values)))
+    return values[0] if len(values) == 1 and ":" not in text else values
 
 
 #: TRs each flip angle of ``--fa-sine`` is held (few distinct pulses keep block reuse cheap).

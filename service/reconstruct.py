@@ -31,7 +31,7 @@ from blochmap.service.frames import (Frames, bound_warning,
                                      unused_trs_note)
 from blochmap.service.initial import pixelwise_initial
 from blochmap.service.io.raw import BSSFP_TYPES
-from blochmap.service.units import PLAUSIBLE_FLIP_ANGLE
+from blochmap.service.units import PLAUSIBLE_FLIP_ANGLE, refuse_off_resonance
 from blochmap.solver.bloch_model import BlochSetup, BlochSignalModel, binning_matrix, simulate_frames
 from blochmap.solver.coils import SobolevWeighting, root_sum_of_squares
 from blochmap.solver.fourier import WeightedNUFFT, convolution_grid
@@ -126,6 +126,8 @@ def measured_b0(b0_map: np.ndarray, support: np.ndarray, protocol, name: str,
                          f"support ({int(support.sum())} voxels)")
     filled = nearest_measured(b0_map, measured)
     inside = filled[support]
+    refuse_off_resonance(f"{source or name}: the B0 map {name} (on the support)",
+                         float(np.abs(inside).max()))
     lines = [f"off-resonance fixed to the measured B0 map {name} ({inside.min():+.3g} … "
              f"{inside.max():+.3g} Hz on the support, median {np.median(inside):+.3g} Hz)"]
     missing = int(np.count_nonzero(support & ~measured))

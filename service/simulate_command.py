@@ -31,7 +31,7 @@ import numpy as np
 
 from blochmap.service.errors import InputError
 from blochmap.service.flip_angles import DEFAULT_HOLD, fa_sine_angles
-from blochmap.service.units import PLAUSIBLE_FLIP_ANGLE, refuse_milliseconds
+from blochmap.service.units import PLAUSIBLE_FLIP_ANGLE, refuse_milliseconds, refuse_off_resonance
 from blochmap.solver import protocols
 from blochmap.solver.parameters import Param, Tissue
 from blochmap.solver.pulses import DEFAULT_BWTP, DEFAULT_WINDOW, PulseShape
@@ -216,6 +216,8 @@ def _check(args) -> None:
     if not math.isfinite(args.off_resonance):
         raise InputError(f"--off-resonance must be a finite number of rad/s, "
                          f"got {args.off_resonance}")
+    refuse_off_resonance(f"--off-resonance {args.off_resonance:g} rad/s",
+                         args.off_resonance / (2 * math.pi))
     if args.seq_file is None:
         check_sequence_args(args)
     check_profile_args(args)

@@ -14,6 +14,18 @@ are tubes (analyze: median over their pixels), references and command-line value
 PLAUSIBLE_FLIP_ANGLE = 1.0
 """Smallest nominal flip angle [deg] taken without a warning (radians given as degrees)."""
 
+MAX_OFF_RESONANCE_HZ = 1e4
+"""Largest |Δf| [Hz] taken: 80 ppm at 3 T, far beyond a shimmed object (fat lies at 440 Hz).
+Beyond it CVODE follows the precession for minutes and then fails (1e8 Hz)."""
+
+
+def refuse_off_resonance(what: str, largest_hz: float) -> None:
+    """InputError when the largest |Δf| [Hz] of ``what`` exceeds :data:`MAX_OFF_RESONANCE_HZ`."""
+    if abs(largest_hz) > MAX_OFF_RESONANCE_HZ:
+        raise InputError(f"{what} reaches |Δf| = {abs(largest_hz):.3g} Hz, beyond "
+                         f"{MAX_OFF_RESONANCE_HZ:g} Hz: no object in a scanner lies that far "
+                         "off resonance (a map in other units, or of another quantity?)")
+
 
 def refuse_milliseconds(option: str, largest: float, name: str) -> None:
     """InputError when ``largest``, the largest value of ``option`` (a ``name`` = "T1" or "T2"

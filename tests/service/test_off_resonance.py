@@ -117,6 +117,22 @@ def test_the_map_is_checked_on_the_support():
     with pytest.raises(InputError, match="scan.h5: the B0 map b0.h5 has no value .* inside the "
                                          "support"):
         measured_b0(np.where(support, np.nan, 5.0), support, protocol, "b0.h5", "scan.h5")
+    far = np.where(support, 1e8, 5e9)  # 1e8 Hz: CVODE ran for minutes, then failed
+    with pytest.raises(InputError, match=r"b0.h5 \(on the support\) reaches \|Δf\| = 1e\+08 Hz"):
+        measured_b0(far, support, protocol, "b0.h5", "scan.h5")
+    assert measured_b0(np.where(support, 5.0, 1e9), support, protocol, "b0.h5")[0][1, 1] == 5.0
+
+
+@pytest.mark.parametrize("arguments", [["simulate", "--off-resonance", "1e15"],
+                                       ["crb", "--t1", "1", "--t2", "0.1",
+                                        "--off-resonance-hz", "1e12"],
+                                       ["phantom", "--off-resonance-hz", "0:2e4"]])
+def test_an_off_resonance_no_scanner_reaches_is_refused_first(arguments, tmp_path, capsys):
+    output = ["-o", str(tmp_path / "out")] if arguments[0] != "crb" else []
+    assert main([*arguments, *output]) == 2
+    error = capsys.readouterr().err.strip().splitlines()
+    assert len(error) == 1 and "beyond 10000 Hz" in error[0], error
+    assert not list(tmp_path.iterdir())
 
 
 def test_a_b0_map_of_the_wrong_size_is_refused_before_the_work(scan, tmp_path, capsys):
