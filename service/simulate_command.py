@@ -34,7 +34,7 @@ from blochmap.service.flip_angles import DEFAULT_HOLD, fa_sine_angles
 from blochmap.service.units import PLAUSIBLE_FLIP_ANGLE, refuse_milliseconds, refuse_off_resonance
 from blochmap.solver import protocols
 from blochmap.solver.parameters import Param, Tissue
-from blochmap.solver.pulses import DEFAULT_BWTP, DEFAULT_WINDOW, PulseShape
+from blochmap.solver.pulses import DEFAULT_BWTP, DEFAULT_WINDOW, MAX_BWTP, PulseShape
 from blochmap.solver.simulate import PATHS, simulate_tiles
 from blochmap.solver.slice_profile import SliceProfile
 
@@ -238,6 +238,8 @@ def check_sequence_args(args) -> None:
             raise InputError(f"{option} must be {what}, got {value}")
     if not (math.isfinite(args.rf_window) and 0 <= args.rf_window < 1):
         raise InputError(f"--rf-window must lie in [0, 1), got {args.rf_window}")
+    if args.bwtp > MAX_BWTP:
+        raise InputError(f"--bwtp must be at most {MAX_BWTP:g}, got {args.bwtp:g}")
     if args.fa < PLAUSIBLE_FLIP_ANGLE:  # likely radians
         print(f"blochmap: warning: --fa {args.fa:g}° is tiny; flip angles are in degrees, not "
               "radians", file=sys.stderr)

@@ -324,8 +324,12 @@ def from_dict(spec: dict) -> Sequence:
         return multi_echo_spin_echo(_number(spec, "echo_spacing"), _count(spec, "echoes"),
                                     _pulse(spec, "sequence field", "rf_duration", "rf_window"))
     _check_fields(spec, NAMED_FIELDS, "sequence")
+    angle = _number(spec, "flip_angle_deg")
+    if not 0 < angle < 360:  # the α/2 preparation of -45 was named as -22.5
+        raise SequenceError(f"sequence field 'flip_angle_deg' must lie in (0, 360) degrees, "
+                            f"got {angle:g}")
     return BUILDERS[kind](_number(spec, "tr"), _number(spec, "te"),
-                          np.radians(_number(spec, "flip_angle_deg")), _count(spec, "repetitions"),
+                          np.radians(angle), _count(spec, "repetitions"),
                           _pulse(spec, "sequence field", "rf_duration", "rf_window"))
 
 
@@ -352,8 +356,9 @@ def _explicit_sequence(spec: dict) -> Sequence:
     if not isinstance(blocks, list) or not blocks:
         raise SequenceError(f"blocks must be a non-empty list of tables such as "
                             f"{{type = \"readout\"}}, got {blocks!r}")
-    if not isinstance(name, str) or not name:
-        raise SequenceError(f"the sequence's name must be a non-empty string, got {name!r}")
+    if not isinstance(name, str) or not name or not name.isprintable():
+        raise SequenceError(f"the sequence's name must be a non-empty line of printable text, "
+                            f"got {name!r}")
     return Sequence(tuple(_block_from_dict(b, i) for i, b in enumerate(blocks)), name)
 
 
@@ -438,7 +443,11 @@ def _make_block(spec: dict):
         raise SequenceError(f"unknown type {kind!r} ({', '.join(BLOCK_FIELDS)})")
     _check_fields(spec, BLOCK_FIELDS[kind], f"{kind} block")
     if kind == "pulse":
-        return RFPulse(np.radians(_number(spec, "flip_angle_deg", "field")),
+        angle = _number(spec, "flip_angle_deg", "field")
+        if abs(angle) > 360:
+            raise SequenceError(f"field 'flip_angle_deg' must lie in [-360, 360] degrees, "
+                                f"got {angle:g}")
+        return RFPulse(np.radians(angle),
                        np.radians(_number(spec, "phase_deg", "field", 0.0)),
                        _pulse(spec, "field", "duration", "window"))
     if kind == "free":

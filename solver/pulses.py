@@ -23,6 +23,10 @@ DEFAULT_WINDOW = 0.46
 _QUADRATURE_POINTS = 4001
 
 
+MAX_BWTP = 100.0
+"""Largest time-bandwidth product of a sinc pulse (scanners use 2–10)."""
+
+
 @dataclass(frozen=True)
 class PulseShape:
     """Normalised RF envelope on [0, duration].
@@ -50,6 +54,8 @@ class PulseShape:
                 raise ValueError("a sinc pulse needs a positive duration")
             if not self.bwtp > 0:
                 raise ValueError(f"bwtp must be positive, got {self.bwtp}")
+            if self.bwtp > MAX_BWTP:  # 1e6 zero crossings: CVODE failed after a while
+                raise ValueError(f"bwtp must be at most {MAX_BWTP:g}, got {self.bwtp:g}")
             if not 0 <= self.window < 1:
                 raise ValueError(f"window parameter must be in [0, 1), got {self.window}")
 

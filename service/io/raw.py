@@ -27,6 +27,7 @@ import numpy as np
 
 from blochmap.service.errors import InputError
 from blochmap.solver import protocols
+from blochmap.solver.pulses import MAX_BWTP
 from blochmap.solver.sequence import Readout, RFPulse, Sequence, SequenceError
 
 # --- vocabulary and limits ----------------------------------------------------------------
@@ -225,6 +226,8 @@ def _check_protocol_values(protocol: Protocol) -> None:
          "the start of the TR"),
         (p.ti < 0, f"the inversion time TI must be >= 0 s, got {p.ti:g} s"),
         (p.bwtp <= 0, f"bandwidth-time product bwtp must be positive, got {p.bwtp:g}"),
+        (p.bwtp > MAX_BWTP, f"bandwidth-time product bwtp must be at most {MAX_BWTP:g}, "
+                            f"got {p.bwtp:g}"),
         (not 0 <= p.rf_window <= 1, f"rf_window must lie in [0, 1], got {p.rf_window:g}"),
         (p.n_repetitions < 1, f"there must be at least one repetition, got {p.n_repetitions}"),
         (p.trajectory_kind not in TRAJECTORY_KINDS,

@@ -347,13 +347,20 @@ PULSE = {"type": "pulse", "flip_angle_deg": 30, "duration": 1e-3, "bwtp": 4}
     ({"blocks": [{**PULSE, "flip_angle_deg": "30"}, {"type": "readout"}]},
      ["block 0", "'flip_angle_deg' must be a number"]),
     ({"blocks": []}, ["non-empty list"]),
-    ({"blocks": [PULSE, {"type": "readout"}], "name": 3}, ["name", "string"]),
+    ({"blocks": [PULSE, {"type": "readout"}], "name": 3}, ["name", "printable text"]),
     ({}, ["no sequence"]),
+    ({"blocks": [PULSE, {"type": "readout"}], "name": "a\x00b"}, ["name", "printable text"]),
+    ({"blocks": [{**PULSE, "flip_angle_deg": 1e10}, {"type": "readout"}]},
+     ["block 0", "'flip_angle_deg' must lie in [-360, 360]"]),
+    ({"blocks": [{**PULSE, "bwtp": 1e6}, {"type": "readout"}]}, ["block 0", "bwtp", "at most 100"]),
+    ({"type": "ir-bssfp", "tr": 4.5e-3, "te": 2.25e-3, "flip_angle_deg": -45, "repetitions": 4,
+      "rf_duration": 9e-4}, ["'flip_angle_deg' must lie in (0, 360)", "-45"]),
 ], ids=["misspelled", "unknown", "block-spelling-of-window", "boolean-angle", "boolean-bwtp",
         "fractional-count", "boolean-count", "nan", "shape-case", "fractional-echoes",
         "blocks-and-named", "other-table", "rf_window-in-block", "rf_duration-in-block",
         "block-without-duration", "field-of-another-block",
-        "negative-time", "text-angle", "no-blocks", "numeric-name", "empty"])
+        "negative-time", "text-angle", "no-blocks", "numeric-name", "empty", "nul-in-name",
+        "huge-block-angle", "huge-bwtp", "negative-named-angle"])
 def test_sequence_documents_with_unknown_missing_or_mistyped_fields_are_refused(document,
                                                                                 words):
     """Every field is checked (docs/physics.md, "Sequence files"): nothing is ignored or
