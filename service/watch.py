@@ -941,6 +941,10 @@ class Watcher:
             elif is_input(name):
                 self.reject(name, "is a symbolic link or special file; copy or move the file "
                                   "itself into the inbox")
+            elif name.endswith(SIDECAR_SUFFIX):  # was skipped without a word
+                self.note(name, "is a symbolic link or special file, and a sidecar is read only "
+                                "as a regular file: its input runs without it (copy the file "
+                                "itself into the inbox)")
         settled = self.tracker.look(files)
         self.hint_sidecars(files)
         ready = [name for name in settled if is_input(name)

@@ -303,12 +303,14 @@ def test_symlinks_are_not_followed_out_of_the_inbox(inbox, tmp_path):
     evil = tmp_path / "evil.toml"
     evil.write_text("[reconstruct]\nsteps = 99\n")
     (inbox.root / "b.toml").symlink_to(evil)
-    runner = FakeRunner()
-    serve(inbox, runner)
+    runner, lines = FakeRunner(), []
+    serve(inbox, runner, log=lines.append)
     assert (inbox.failed / "link.h5").is_symlink() and secret.read_bytes() == b"outside"
     assert "symbolic link" in (inbox.failed / "link.reason.txt").read_text()
     assert [config["steps"] for config in runner.configs] == [FAST["steps"]]
     assert (inbox.root / "b.toml").is_symlink()  # a linked sidecar is never taken
+    assert any("ignoring 'b.toml': is a symbolic link" in line and "runs without it" in line
+               for line in lines), lines  # … and no longer passed over without a word
 
 
 def test_odd_names_are_handled_and_collisions_never_overwrite(inbox):
