@@ -957,6 +957,14 @@ class Watcher:
         with (``P.toml`` beside ``P.ismrmrd.h5``, whose sidecar is ``P.ismrmrd.toml``): it is
         left where it is and would be taken if its input came."""
         sidecars = {sidecar_name(name) for name in files if is_input(name)}
+        for name in sorted(sidecars & set(files) - self.hinted):  # one sidecar, two inputs
+            owners = sorted(other for other in files if is_input(other)
+                            and sidecar_name(other) == name)
+            if len(owners) > 1:
+                self.hinted.add(name)
+                self.log(f"warning: {shown(name)} is the sidecar of {len(owners)} inputs "
+                         f"({', '.join(map(shown, owners))}): it goes with the first taken, the "
+                         "others run without it (give each input its own name stem)")
         for name in files:
             if not name.endswith(SIDECAR_SUFFIX) or name in sidecars or name in self.hinted:
                 continue

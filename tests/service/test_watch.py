@@ -1135,3 +1135,14 @@ def test_a_wait_without_end_is_refused(name):
     with pytest.raises(InputError, match=f"{name} must be at most 604800 s"):
         WatchSettings(**{name: float("inf")})
     assert getattr(WatchSettings(**{name: 604800.0}), name) == 604800.0
+
+
+def test_a_sidecar_that_two_inputs_share_is_pointed_out(inbox):
+    """a.h5 and a.dat both have the sidecar a.toml: it went with the first taken, silently."""
+    drop(inbox, "a.h5")
+    drop(inbox, "a.dat")
+    (inbox.root / "a.toml").write_text("[reconstruct]\nsteps = 2\n")
+    lines = []
+    serve(inbox, FakeRunner(), log=lines.append)
+    shared = [line for line in lines if "is the sidecar of 2 inputs" in line]
+    assert len(shared) == 1 and "'a.dat', 'a.h5'" in shared[0], lines
