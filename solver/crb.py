@@ -94,7 +94,8 @@ class CramerRao:
         """(V, P) θ_k / (CRB_k · (M0/σ) · √duration) [1/√s]: precision per unit single-readout
         SNR and per square-root second of scan time (independent of σ and M0; larger is better)."""
         snr = np.abs(self.values[:, self.parameters.index(Estimated.M0)]) / sigma
-        return 1.0 / (self.relative * snr[:, None] * np.sqrt(duration))
+        with np.errstate(divide="ignore", invalid="ignore"):  # a scan of 0 s, a bound of 0
+            return 1.0 / (self.relative * snr[:, None] * np.sqrt(duration))
 
 
 def parameters_for(estimate_b1: bool) -> tuple:

@@ -212,7 +212,10 @@ def check_format(file: h5py.File, expected: str, version: int) -> None:
     if found != expected:
         raise InputError(f"{file.filename}: is not a {expected} file ({format_note(found)})")
     found_version = attribute(file, "version")
-    if not isinstance(found_version, int) or not 1 <= found_version <= version:
+    if not isinstance(found_version, int) or isinstance(found_version, bool):
+        raise InputError(f"{file.filename}: the {expected} version attribute must be a whole "
+                         f"number, got {found_version!r}")
+    if not 1 <= found_version <= version:
         raise InputError(f"{file.filename}: {expected} version {found_version!r} is not supported "
                          f"(this blochmap reads up to {version})")
 

@@ -680,7 +680,9 @@ def test_a_native_file_with_an_array_format_or_uint64_indices_is_one_line(tmp_pa
              ["neither ISMRMRD", "format attribute"]),
             ("repetition", lambda file: file.__setitem__("repetition", np.full(
                 file.pop("repetition").shape, 2 ** 63 + 5, np.uint64)),
-             ["/repetition", "beyond any index"])):
+             ["/repetition", "beyond any index"]),
+            ("version", lambda file: file.attrs.__setitem__("version", 1.0),
+             ["version attribute must be a whole number, got 1.0"])):
         broken = tmp_path / f"{name}.h5"
         broken.write_bytes(path.read_bytes())
         with h5py.File(broken, "a") as file:
