@@ -114,6 +114,13 @@ def _header(text: str, source: str) -> schema.ismrmrdHeader:
     except (ValueError, TypeError, ConverterWarning) as error:
         raise InputError(f"{source}: /dataset/xml does not follow the ISMRMRD schema "
                          f"({_schema_problem(error)})") from None
+    _check_read_numbers(header, source)
+    return header
+
+
+def _check_read_numbers(header: schema.ismrmrdHeader, source: str) -> None:
+    """InputError naming the first empty number among the elements blochmap reads (the parser
+    keeps ``<TE></TE>`` as the text ''); elsewhere, a converter's empty field is no concern."""
     sequence, read = header.sequenceParameters, []
     for name in _READ_SEQUENCE if sequence is not None else ():
         if any(isinstance(value, str) for value in getattr(sequence, name)):  # lists of floats
@@ -129,9 +136,8 @@ def _header(text: str, source: str) -> schema.ismrmrdHeader:
             read += [(entry, f"userParameters/{kind}")
                      for entry in getattr(header.userParameters, kind) if _read_name(entry.name)]
     empty = next(filter(None, (_empty_number(node, path) for node, path in read)), None)
-    if empty:  # only where blochmap reads: a converter's empty vendor field is no concern
+    if empty:
         raise InputError(f"{source}: /dataset/xml element {empty} is empty; {_EMPTY_ADVICE}")
-    return header
 
 
 _READ_SEQUENCE = ("TR", "TE", "TI", "flipAngle_deg")  #: the sequenceParameters blochmap reads
@@ -144,15 +150,21 @@ def _read_name(name) -> bool:
 
 
 def _read_elements(root):
-    """The leaf elements of the header that blochmap reads: those of sequenceParameters and
-    encoding, and the values of the user parameters it knows by name."""
+    """The leaf elements of the header that blochmap reads (those :func:`_check_read_numbers`
+    checks): TR, TE, TI, the flip angles, reconSpace, encodedSpace, the k-space line limits and
+    the values of the user parameters it knows by name."""
     for element in root:
         name = _local(element.tag)
         if name == "sequenceParameters":
             yield from (leaf for leaf in element if _local(leaf.tag) in _READ_SEQUENCE)
         elif name == "encoding":
             for part in element:
-                if _local(part.tag) in ("reconSpace", "encodedSpace", "encodingLimits"):
+                if _local(part.tag) == "encodingLimits":
+                    part = next((limit for limit in part
+                                 if _local(limit.tag) == "kspace_encoding_step_1"), None)
+                elif _local(part.tag) not in ("reconSpace", "encodedSpace"):
+                    continue
+                if part is not None:
                     yield from (leaf for leaf in part.iter() if len(leaf) == 0)
         elif name == "userParameters":
             for entry in element:
