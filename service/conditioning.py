@@ -220,6 +220,11 @@ def whitening_matrix(covariance: np.ndarray) -> np.ndarray:
     try:
         lower = np.linalg.cholesky(covariance)
     except np.linalg.LinAlgError:
+        smallest = float(np.linalg.eigvalsh(covariance).min())
+        if smallest < -1e-9 * float(np.abs(np.diag(covariance)).max()):  # no noise makes that
+            raise InputError(f"the noise covariance is not positive semi-definite (an "
+                             f"eigenvalue of {smallest:.3g}): it is no covariance of noise "
+                             "scans; cannot prewhiten") from None
         raise InputError("the noise covariance of the noise scans is singular (two coils "
                          "with the same noise, e.g. a duplicated channel?); cannot prewhiten"
                          ) from None

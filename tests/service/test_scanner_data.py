@@ -388,3 +388,12 @@ def test_inversion_and_slice_labels_are_labels_not_counts():
     dense = lag_one_correlation(samples, repetition, np.repeat([0, 1], 50), positions)
     sparse = lag_one_correlation(samples, repetition, np.repeat([7, 2 ** 40], 50), positions)
     assert np.isfinite(dense) and sparse == dense
+
+
+def test_a_covariance_that_no_noise_makes_is_not_called_singular():
+    """An indefinite matrix (an eigenvalue of −1) was reported as 'singular (two coils with the
+    same noise?)'; a duplicated channel still is."""
+    with pytest.raises(InputError, match="not positive semi-definite .* -1"):
+        whitening_matrix(np.array([[1.0, 0.0], [0.0, -1.0]], complex))
+    with pytest.raises(InputError, match="singular .* duplicated channel"):
+        whitening_matrix(np.array([[1.0, 1.0], [1.0, 1.0]], complex))
