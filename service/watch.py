@@ -619,7 +619,10 @@ def job_options(base: dict, settings: WatchSettings, sidecar: Path | None,
     where = "options"
     if sidecar is not None:
         where = f"sidecar {shown(sidecar.name)}"
-        document = io.read_toml(sidecar, "sidecar")
+        try:  # named as the sidecar: its processing/ path is gone once it is failed
+            document = io.read_toml(sidecar, "sidecar")
+        except InputError as error:
+            raise InputError(f"{where}: {str(error).removeprefix(f'{sidecar}: ')}") from None
         own = reconstruct_table(document, where, SIDECAR_TABLES)
         if inbox is not None:
             own = map_file_options(own, inbox, where, inside=inbox)

@@ -293,6 +293,11 @@ def test_an_invalid_sidecar_fails_its_job_only(inbox):
     assert "sidecar 'a.toml'" in (inbox.failed / "a.reason.txt").read_text()
     assert (inbox.failed / "a.toml").exists()
     assert [spec.input.name for spec in runner.calls] == ["b.h5"]
+    drop(inbox, "c.h5")
+    drop(inbox, "c.toml", b"[reconstruct\n")  # not TOML: the reason named processing/c.toml
+    serve(inbox, FakeRunner())
+    reason = (inbox.failed / "c.reason.txt").read_text()
+    assert "sidecar 'c.toml': is not valid TOML" in reason and "processing" not in reason, reason
 
 
 def test_symlinks_are_not_followed_out_of_the_inbox(inbox, tmp_path):
