@@ -210,11 +210,11 @@ class Inbox:
         first (a refused second watcher creates no OUTBOX)."""
         root, out = Path(inbox).absolute(), Path(outbox).absolute()
         io.files.make_directory(root, "INBOX", parents=True)
-        if root.resolve() == out.resolve():
+        if io.files.resolved(root) == io.files.resolved(out):
             raise InputError(f"{out}: OUTBOX must not be INBOX itself (maps would be taken as input)")
         layout = cls(root, out)
         for folder in layout.state_folders[:4]:  # processing/, done/, failed/, .blochmap/
-            if out.resolve().is_relative_to(folder.resolve()):
+            if io.files.resolved(out).is_relative_to(io.files.resolved(folder)):
                 raise InputError(f"{out}: OUTBOX must not lie in INBOX's own folder {folder} "
                                  "(the watcher would take its maps and logs for jobs)")
         for folder in layout.state_folders:
@@ -956,9 +956,10 @@ class Watcher:
         return ready, waiting
 
     def hint_sidecars(self, files: dict) -> None:
-        """Log once about a sidecar that belongs to no input but whose name an input's starts
-        with (``P.toml`` beside ``P.ismrmrd.h5``, whose sidecar is ``P.ismrmrd.toml``): it is
-        left where it is and would be taken if its input came."""
+        """Log once about a sidecar that two inputs share (``a.toml`` of ``a.h5`` and ``a.dat``:
+        it goes with the first taken), and about one that belongs to no input but whose name
+        an input's starts with (``P.toml`` beside ``P.ismrmrd.h5``, whose sidecar is
+        ``P.ismrmrd.toml``): it is left where it is and would be taken if its input came."""
         sidecars = {sidecar_name(name) for name in files if is_input(name)}
         for name in sorted(sidecars & set(files) - self.hinted):  # one sidecar, two inputs
             owners = sorted(other for other in files if is_input(other)
