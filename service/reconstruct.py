@@ -22,7 +22,7 @@ from blochmap.service.conditioning import (coil_warnings, decide_receiver_phase,
                                            with_receiver_phase)
 from blochmap.service.config import B1_STEPS, DEFAULT_STEPS, ReconConfig
 from blochmap.service.errors import InputError
-from blochmap.service.frames import (Frames, bound_warning,
+from blochmap.service.frames import (Frames, band_limited_m0, bound_warning,
                                      cartesian_binning_warning, compress_coils,
                                      fourier_normalisation, fourier_operator, frame_demand,
                                      frame_length_warning, gridded_evidence, gridded_magnitude,
@@ -419,6 +419,7 @@ def _reconstruct_once(raw, config: ReconConfig, log, bloch_factory, b1_map, norm
                 m0_checkerboard_warning(maps["M0"], frames, config))
     for warning in filter(None, warnings):  # '' when there is nothing to say
         log(f"{raw.source}: {warning}")
+    maps["M0"] = band_limited_m0(maps["M0"], frames, support)  # after the warning that needs all
     result = Reconstruction(maps, reports, support, time.perf_counter() - start,
                             decision.convention, whitening is not None)
     if result.stopped_early():

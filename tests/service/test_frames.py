@@ -237,6 +237,27 @@ def test_a_checkerboard_in_m0_beyond_the_sampled_disc_is_warned_about():
     assert m0_checkerboard_warning(wide, _radial_frames((32, 64), (32, 16)), config)
 
 
+def test_m0_is_written_without_the_frequencies_the_trajectory_does_not_sample():
+    from blochmap.service.frames import band_limited_m0
+
+    rows, columns = np.mgrid[:32, :32]
+    smooth = np.exp(-((rows - 16) ** 2 + (columns - 15) ** 2) / 200 + 0.3j * rows / 32)
+    inside = np.hypot(*np.meshgrid(np.fft.fftfreq(32), np.fft.fftfreq(32))) < 0.4
+    band = np.fft.ifft2(np.fft.fft2(smooth) * inside)  # within the sampled disc (0.5)
+    checkered = (band + 0.2 * (-1.0) ** (rows + columns)).astype(np.complex64)  # the corner
+    frames = _radial_frames((32, 32), (16, 16))
+    everywhere = np.ones((32, 32), bool)
+    limited = band_limited_m0(checkered, frames, everywhere)
+    assert limited.dtype == np.complex64 and np.allclose(limited, band, atol=1e-6)
+    support = _discs((10, 10, 5, 1.0), (22, 20, 6, 1.0)) > 0
+    limited = band_limited_m0(checkered, frames, support)
+    assert np.all(limited[~support] == 0) and np.allclose(limited[support], band[support],
+                                                          atol=1e-6)
+    for cartesian in (_radial_frames((32, 32), (16, 16), True),
+                      _radial_frames((32, 32), (32, 32))):  # the corners sampled: unchanged
+        assert np.array_equal(band_limited_m0(checkered, cartesian, support), checkered)
+
+
 def test_t2_at_its_bound_in_tissue_is_warned_about():
     """BART's logo at 20° (T2 not encoded) came out with T2 = 20 s, the bound, in 33 of its 181
     voxels of signal, while the only warning blamed the frames."""

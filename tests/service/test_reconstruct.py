@@ -31,6 +31,17 @@ def tube_errors(maps, truth_t1, truth_t2, label, interior):
     return np.array(errors)
 
 
+def m0_errors(maps, truth):
+    """Per tube on interior pixels: the median and the scatter (std) of |M0| against the truth's
+    coil-combined |M0|·rss(coils), both relative, after one global scale (M0 is in data units)."""
+    rss = np.sqrt((np.abs(truth["coils"]) ** 2).sum(0))
+    inside = truth["interior"] > 0
+    ratio = np.abs(maps["M0"])[inside] / (np.abs(truth["M0"]) * rss)[inside]
+    ratio, tubes = ratio / np.median(ratio), truth["label"][inside]
+    return np.array([(np.median(ratio[tubes == tube]) - 1, np.std(ratio[tubes == tube]))
+                     for tube in range(1, int(truth["label"].max()) + 1)])
+
+
 def quiet(message):
     """Discard progress messages."""
 
@@ -54,6 +65,11 @@ def test_phantom_meets_the_target(trajectory, repetitions, t1_limit, t2_limit):
     assert np.abs(errors[:, 0]).max() <= t1_limit, errors
     assert np.abs(errors[:, 1]).max() <= t2_limit, errors
     assert result.reports[-1].residual < 0.2 * result.reports[0].residual
+    # |M0|: measured worst tube 2.5 / 3.3 % off, pixels scattered by 4.1 / 4.3 % (Gibbs ringing
+    # of the discs: the data end at the sampled disc); 8.1 / 7.2 % and 14 / 15 % before M0's
+    # frequencies beyond that disc were removed from the written map
+    m0 = m0_errors(result.maps, truth)
+    assert np.abs(m0[:, 0]).max() <= 0.05 and m0[:, 1].max() <= 0.06, m0
 
 
 @pytest.mark.slow
