@@ -350,7 +350,6 @@ def _check_acquisition(spec: PhantomSpec) -> None:
          f"single-shot acquires one spoke per TR, so spokes must be 1 or unset, got {spec.spokes}"),
         (spec.spokes is not None and spec.spokes < 1, f"spokes must be at least 1, got {spec.spokes}"),
         (spec.samples is not None and spec.samples < 2, f"samples must be at least 2, got {spec.samples}"),
-        (spec.trajectory == "cartesian" and n % 2 == 1, f"Cartesian phantoms need an even image size, got {n}"),
         (spec.trajectory == "cartesian" and spec.n_spokes > n,
          f"a Cartesian phantom has at most {n} phase-encode lines, got {spec.n_spokes}"),
         (spec.tiny_golden_index < 1, f"the tiny golden angle index must be >= 1, got {spec.tiny_golden_index}"),
@@ -527,9 +526,11 @@ def _schedule(spec: PhantomSpec) -> _Schedule:
     if spec.trajectory == "radial-multi-inversion":
         return _Schedule(radial_trajectory(aligned_angles(spokes), spec.n_samples, n), inversion,
                          repetition, inversion, inversion)
-    lines = np.arange(spokes) + n // 2 - spokes // 2  # centred lines, centre at N/2
-    kx = np.broadcast_to(spoke_positions(spec.n_samples, n), (spokes, spec.n_samples))
-    ky = np.broadcast_to((lines - n / 2)[:, None], (spokes, spec.n_samples))
+    lines = np.arange(spokes) + n // 2 - spokes // 2  # centred lines, line ⌊N/2⌋ at k_y = 0
+    samples = spec.n_samples  # sample ⌊L/2⌋ at k_x = 0, as a scanner's center_sample
+    positions = (np.arange(samples) - samples // 2) * (n / samples)
+    kx = np.broadcast_to(positions, (spokes, samples))
+    ky = np.broadcast_to((lines - n // 2)[:, None], (spokes, samples))
     return _Schedule(np.stack([kx, ky], axis=-1), inversion, repetition, inversion, lines[inversion])
 
 

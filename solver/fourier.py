@@ -34,20 +34,24 @@ is 7.7–8.7e-8 against 7.0–7.4e-8 with σ = 2; at 1e-9 it is 2.2–2.5e-9 (σ
 
 
 def kspace_coordinates(n: int) -> np.ndarray:
-    """Cartesian k-space sample positions j − n/2 [cycles per FOV], j = 0 … n−1."""
-    return np.arange(n) - n / 2
+    """Cartesian k-space sample positions j − ⌊n/2⌋ [cycles per FOV], j = 0 … n−1: whole
+    numbers in [−n/2, n/2), sample ⌊n/2⌋ at k = 0 (a scanner's centre line and centre sample,
+    ISMRMRD ``center_sample``, for odd n too)."""
+    return np.arange(n) - n // 2
 
 
 def _centring_phases(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Phases (p_in, p_out) with s[j] = p_out[j] · FFT(p_in · m)[j] for the centred DFT.
+    """Phases (p_in, p_out) with s[j] = p_out[j] · FFT(p_in · m)[j] for the centred DFT
+    s[j] = Σ_i m[i] exp(−2πi (j − a)(i − c)/n), pixel centres i − c (c = n/2) and frequencies
+    j − a (a = ⌊n/2⌋, :func:`kspace_coordinates`).
 
-    With c = n/2: (j−c)(i−c) = ji − ci − cj + c², hence p_in[i] = exp(2πi c i/n) and
-    p_out[j] = exp(2πi c j/n − 2πi c²/n).
+    (j−a)(i−c) = ji − ai − cj + ac, hence p_in[i] = exp(2πi a i/n) and
+    p_out[j] = exp(2πi (c j − a c)/n); a = c for even n.
     """
     index = np.arange(n)
-    centre = n / 2
-    phase_in = np.exp(2j * np.pi * centre * index / n)
-    phase_out = np.exp(2j * np.pi * (centre * index - centre**2) / n)
+    centre, zero = n / 2, n // 2
+    phase_in = np.exp(2j * np.pi * zero * index / n)
+    phase_out = np.exp(2j * np.pi * (centre * index - zero * centre) / n)
     return phase_in, phase_out
 
 

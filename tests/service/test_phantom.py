@@ -15,7 +15,7 @@ from blochmap.service.phantom import (THESIS_T1, THESIS_T2, TRAJECTORIES, Backgr
                              pixel_coordinates)
 from blochmap.service.phantom import exact_signals as phantom_exact_signals
 from blochmap.solver import protocols
-from blochmap.solver.fourier import NUFFT
+from blochmap.solver.fourier import NUFFT, CartesianFFT
 from blochmap.solver.parameters import Tissue
 from blochmap.solver.pulses import PulseShape
 from blochmap.solver.simulate import simulate
@@ -127,14 +127,35 @@ def test_ismrmrd_file_reads_back_with_the_acquisition_layout(tmp_path, trajector
     np.testing.assert_allclose(back.trajectory, expected, atol=1e-5)
 
 
-def test_cartesian_lines_are_the_disc_transform_on_the_grid():
-    spec = small_spec(trajectory="cartesian", n_coils=1, t1=(1.0,), t2=(0.1,))
+@pytest.mark.parametrize("n", [16, 15])
+def test_cartesian_lines_are_the_disc_transform_on_the_grid(n):
+    """Line j and sample i at k = (i − ⌊n/2⌋, j − ⌊n/2⌋): whole cycles per FOV, the centre line
+    and centre sample ⌊n/2⌋ at k = 0 as a scanner's (odd n too)."""
+    spec = small_spec(image_size=n, trajectory="cartesian", n_coils=1, t1=(1.0,), t2=(0.1,))
     raw, _ = make_phantom(spec, signal_fn=lambda t1, t2, b1: np.ones((1, 12), complex))
     line = 3
     first = np.flatnonzero((raw.spoke == line) & (raw.repetition == 0))[0]
-    k = np.stack([np.arange(16) - 8.0, np.full(16, line - 8.0)], axis=-1)
-    expected = disc_coil_kspace(k, [0.0, 0.0], 0.0174 * 16 / 0.2, spec.coils, 16)
+    k = np.stack([np.arange(n) - n // 2, np.full(n, line - n // 2)], axis=-1).astype(float)
+    expected = disc_coil_kspace(k, [0.0, 0.0], 0.0174 * n / 0.2, spec.coils, n)
     np.testing.assert_allclose(raw.kspace[first], expected, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("n", [16, 15])
+def test_cartesian_image_sits_on_the_pixel_grid_for_odd_sizes_too(n):
+    """The zero-filled Cartesian image of the phantom has the phase of the coil at every disc
+    pixel: no half-pixel shift, which shows as a phase ramp of −π/n per pixel (0.21 rad/px at
+    n = 15, what an odd size gave while the operator put line j at k = j − n/2)."""
+    spec = small_spec(image_size=n, trajectory="cartesian", n_coils=1, t1=(1.0,), t2=(0.1,),
+                      tube_radius=0.06, tube_spacing=0.12)
+    raw, _ = make_phantom(spec, signal_fn=lambda t1, t2, b1: np.ones((1, 12), complex))
+    rows = np.flatnonzero(raw.repetition == 0)
+    grid = np.zeros((n, n), complex)
+    grid[raw.spoke[rows]] = raw.kspace[rows, 0]
+    image = CartesianFFT((n, n)).H(grid) / n**2
+    x, y = pixel_coordinates(n)
+    inside = np.hypot(x, y) < 0.6 * 0.06 * n / 0.2
+    phase = np.angle(image * np.conj(spec.coils.images(n)[0]))[inside]
+    assert inside.sum() >= 9 and np.abs(phase).max() < 0.05, np.abs(phase).max()
 
 
 def test_noise_has_the_requested_level_relative_to_the_data_rms():
