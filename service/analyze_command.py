@@ -444,11 +444,30 @@ def _milliseconds_found(images: dict, settings) -> tuple[str, ...]:
     return ()
 
 
+def _note_tubes_without_interior(path: str, interior: np.ndarray) -> None:
+    """A note naming the tubes of the truth's /label that its /interior lacks (small tubes at a
+    small image size: none of their pixels lies 1.5 px inside the edge), which --interior
+    leaves out of the report."""
+    everything = read_hdf5_labels(path)
+    missing = sorted(set(np.unique(everything[everything > 0]).tolist())
+                     - set(np.unique(interior).tolist()))
+    if missing:
+        names = ", ".join(map(str, missing))
+        print(f"note: {path}: tube{'s' if len(missing) > 1 else ''} {names} "
+              f"{'have' if len(missing) > 1 else 'has'} no /interior pixel (none lies 1.5 px "
+              "inside the tube at this image size) and "
+              f"{'are' if len(missing) > 1 else 'is'} not analysed; without --interior its "
+              "/label counts every tube", file=sys.stderr)
+
+
 def find_tubes(args, images: dict, settings) -> np.ndarray:
     """Label image of the tubes (a stack for multi-slice maps): manual ROIs or the automatic
     segmentation."""
     if args.roi:
-        return read_roi(args.roi, images["T1"].shape, args.interior)
+        labels = read_roi(args.roi, images["T1"].shape, args.interior)
+        if args.interior:
+            _note_tubes_without_interior(args.roi, labels)
+        return labels
     if not analysis.measured(images["T1"]):  # else every pixel 'passes' the skipped T1 window
         raise InputError(f"{args.maps}: the T1 map has no finite value (NaN or infinite "
                          "everywhere): no tubes to find")

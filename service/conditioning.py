@@ -100,7 +100,7 @@ class ReceiverDecision:
 def centre_samples(raw) -> tuple[np.ndarray, np.ndarray]:
     """(The sample nearest k = 0 of every acquisition (n_acquisitions, n_coils) complex, its
     k-space position (n_acquisitions, 2) [cycles/FOV]: a Cartesian line's centre is (0, line −
-    ny/2))."""
+    ⌊ny/2⌋))."""
     rows = np.arange(raw.n_acquisitions)
     if raw.trajectory is None:
         index = np.full(raw.n_acquisitions, raw.n_samples // 2)

@@ -253,7 +253,7 @@ def _geometry(header: schema.ismrmrdHeader, source: str) -> dict[str, Any]:
 
 
 def _check_cartesian_encoding(encoding, matrix, source: str) -> None:
-    """Cartesian lines are read one per reconSpace row, line ny/2 at k_y = 0: refuse, naming
+    """Cartesian lines are read one per reconSpace row, line ⌊ny/2⌋ at k_y = 0: refuse, naming
     the header's values, phase oversampling (more encoded lines than image rows) and an
     encodingLimits centre elsewhere (partial Fourier; 0 is taken as unset), which would put
     lines at the wrong k_y."""

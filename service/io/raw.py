@@ -466,14 +466,20 @@ def without_readout_oversampling(kspace: np.ndarray, nx: int) -> np.ndarray:
     """Cartesian readouts of L = k·nx samples (k even: a scanner's 2× oversampled readout) at
     nx samples: the samples at k_x = (s − L/2)/(k·FOV) are the centred DFT of the image on k
     times the FOV, whose central nx pixels are the image (pixel centres (i − nx/2)·FOV/nx), and
-    their centred DFT gives the samples at k_x = (s − nx/2)/FOV (the image outside the FOV is
-    dropped, as a scanner's reconstruction does)."""
+    their centred DFT gives the samples at k_x = (s − ⌊nx/2⌋)/FOV (the image outside the FOV is
+    dropped, as a scanner's reconstruction does).  For odd nx the pixel centres lie half a pixel
+    off the oversampled image's grid: the image is taken there (a phase of the samples), so that
+    an image on those centres comes back exactly, as for even nx."""
     length = kspace.shape[-1]
-    image = np.fft.fftshift(np.fft.ifft(np.fft.ifftshift(kspace, -1), axis=-1), -1)
+    shift = nx // 2 - nx / 2  # [px] the pixel centres against the FFT grid: 0 or −1/2
+    inputs = (np.arange(length) - length // 2) * (nx / length)  # k_x [cycles per FOV]
+    outputs = np.arange(nx) - nx // 2
+    image = np.fft.fftshift(np.fft.ifft(np.fft.ifftshift(
+        kspace * np.exp(2j * np.pi * shift * inputs / nx), -1), axis=-1), -1)
     start = length // 2 - nx // 2
     cropped = image[..., start:start + nx]
-    return np.fft.fftshift(np.fft.fft(np.fft.ifftshift(cropped, -1), axis=-1),
-                           -1).astype(np.complex64)
+    samples = np.fft.fftshift(np.fft.fft(np.fft.ifftshift(cropped, -1), axis=-1), -1)
+    return (samples * np.exp(-2j * np.pi * shift * outputs / nx)).astype(np.complex64)
 
 
 def _checked_covariance(covariance: Any, n_coils: int) -> np.ndarray | None:

@@ -771,6 +771,28 @@ def test_interior_needs_a_truth_roi_and_an_empty_interior_is_named(tmp_path, cap
     assert "/interior is empty" in capsys.readouterr().err
 
 
+def test_tubes_without_interior_pixels_are_named_not_dropped_silently(tmp_path, capsys):
+    """A small tube at a small image size has no pixel 1.5 px inside its edge (the 25² default
+    phantom's tube 5): --interior reported '8 tubes' without saying which one was missing."""
+    import h5py
+
+    maps, label = synthetic_maps()
+    plain = tmp_path / "maps.h5"
+    _write_plain(plain, T1=(maps["T1"], None), T2=(maps["T2"], None))
+    interior = np.where(label == 2, 0, label)
+    truth = tmp_path / "truth.h5"
+    with h5py.File(truth, "w") as file:
+        file["label"], file["interior"] = label, interior
+    assert main(["analyze", str(plain), "--roi", str(truth), "--interior",
+                 "-o", str(tmp_path / "r")]) == 0
+    notes = [line for line in capsys.readouterr().err.splitlines() if "/interior pixel" in line]
+    assert notes == [f"note: {truth}: tube 2 has no /interior pixel (none lies 1.5 px inside the "
+                     "tube at this image size) and is not analysed; without --interior its "
+                     "/label counts every tube"]
+    _, rows = _read_csv(tmp_path / "r" / "tubes.csv")
+    assert sorted(int(row["label"]) for row in rows) == sorted(set(np.unique(interior)) - {0})
+
+
 def test_a_t1_map_without_values_is_named_not_counted_as_passing(tmp_path, capsys):
     """An all-NaN T1 map was skipped like a missing T2: 'no tubes found (4096 pixels pass T1
     0.5-2 s …)'."""

@@ -407,22 +407,24 @@ def test_bart_binned_single_shot_reads_as_the_single_shot_it_is(tubes, tmp_path)
     assert "BART dimension 2 (5 spokes) read as consecutive TRs of one inversion, 400 TRs" in note
 
 
-def test_a_twice_oversampled_cartesian_readout_gives_the_samples_of_the_fov():
+@pytest.mark.parametrize("nx", [16, 15])
+def test_a_twice_oversampled_cartesian_readout_gives_the_samples_of_the_fov(nx):
     """A scanner's 2× oversampled readout: L = 2·nx samples at k_x = (s − nx)/(2·FOV) of an
     image inside the FOV, summed directly as s(k) = Σ m(x) exp(−2πi k x) with pixel centres
     x = (i − nx/2)·FOV/nx (the brief's convention, no FFT), become the samples at
-    k_x = (s − nx/2)/FOV; a RawData of such Cartesian readouts holds nx samples."""
+    k_x = (s − ⌊nx/2⌋)/FOV, exactly for odd nx too (pixel centres half a pixel off the
+    oversampled image's grid: taken on that grid, 1.6e-2 of the largest sample at nx = 25);
+    a RawData of such Cartesian readouts holds nx samples."""
     from blochmap.service.io.raw import without_readout_oversampling
 
     rng = np.random.default_rng(3)
-    nx = 16
     image = rng.standard_normal((2, nx)) + 1j * rng.standard_normal((2, nx))
     x = (np.arange(nx) - nx / 2) / nx  # [FOV]
 
     def samples(k):
         return image @ np.exp(-2j * np.pi * np.outer(x, k))
     oversampled = samples((np.arange(2 * nx) - nx) / 2)
-    expected = samples(np.arange(nx) - nx / 2)
+    expected = samples(np.arange(nx) - nx // 2)
     got = without_readout_oversampling(oversampled[None], nx)[0]
     np.testing.assert_allclose(got, expected, rtol=0, atol=1e-5 * np.abs(expected).max())
 

@@ -12,6 +12,7 @@ import pytest
 from blochmap.service import io
 from blochmap.service.errors import InputError
 from blochmap.service.io import nifti
+from helpers.scanner_files import SCANNER
 
 NY, NX = 6, 8
 FOV = (0.09, 0.16)  # (fov_y, fov_x) [m]: pixels 15 mm (y) × 20 mm (x)
@@ -325,7 +326,7 @@ def scanner_image(volume: np.ndarray, affine: np.ndarray) -> nibabel.Nifti1Image
     return image
 
 
-SCANNER24 = Path(__file__).resolve().parents[3] / "shared" / "data" / "scanner24-singleslice.ismrmrd.h5"
+SCANNER24 = SCANNER  # the shared data (BLOCHMAP_SHARED_DATA, else ../shared/data)
 
 
 @pytest.mark.skipif(not SCANNER24.exists(), reason="shared data absent")
