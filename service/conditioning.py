@@ -232,6 +232,20 @@ def whitening_matrix(covariance: np.ndarray) -> np.ndarray:
     return np.linalg.inv(lower) * np.sqrt(mean_variance)
 
 
+def coils_as_read(covariance: np.ndarray | None,
+                  compression: np.ndarray | None) -> np.ndarray | None:
+    """(n_coils read, n_model coils) B with c_read = B c_model: the coils the model estimates
+    (prewhitened with :func:`whitening_matrix`, then compressed, virtual = compression @
+    whitened) as the coils of the data read, B = W⁻¹ compressionᴴ; None when they are those
+    already up to a unitary mix, which keeps every pixel's root-sum-of-squares (no noise
+    covariance: the compression's rows are orthonormal).  M0 × the RSS of B c is M0 in the
+    input data's units whether or not the file had noise scans (with W's RSS: 1.6–2.4× that)."""
+    if covariance is None:
+        return None
+    back = np.linalg.inv(whitening_matrix(covariance))
+    return back if compression is None else back @ np.asarray(compression).conj().T
+
+
 def prewhiten(raw):
     """(`raw` with prewhitened k-space and no covariance, log message) — or (`raw`, None)
     when there is no noise covariance."""

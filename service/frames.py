@@ -47,6 +47,8 @@ class Frames:
     samples: int
     binning: str = ""
     """How single-shot TRs were binned when it is not spokes_per_frame TRs per frame (log)."""
+    compression: np.ndarray | None = None
+    """(n_virtual, n_coils) the coil compression, virtual = compression @ coils, or None."""
 
 
 def unused_trs_note(frames: Frames) -> str:
@@ -340,7 +342,7 @@ def compress_coils(frames: Frames, config: ReconConfig, log) -> Frames:
     compression = svd_coil_compression(frames.data, config.virtual_coils, coil_axis=1)
     log(f"coil compression {n_coils} → {config.virtual_coils} virtual coils, "
         f"{100 * compression.energy_retained:.2f}% energy kept")
-    return replace(frames, data=compression.data)
+    return replace(frames, data=compression.data, compression=compression.matrix)
 
 
 NUFFT_TOLERANCE = 1e-7
@@ -549,7 +551,8 @@ def band_limited_m0(m0: np.ndarray, frames: Frames, support: np.ndarray) -> np.n
     return np.where(support, np.fft.ifft2(spectrum), 0).astype(m0.dtype)
 
 
-def m0_checkerboard_warning(m0: np.ndarray, frames: Frames, config: ReconConfig) -> str:
+def m0_checkerboard_warning(m0: np.ndarray, frames: Frames, config: ReconConfig,
+                            refined_out: int | None = None) -> str:
     """'' or a warning when the M0 map (ny, nx) holds more of its energy at spatial frequencies
     beyond the disc the trajectory samples than :data:`UNSAMPLED_M0_EXCESS` × a white-noise
     map's share: a pixel checkerboard that no data hold.  T1 and T2 carry the high-frequency
@@ -558,7 +561,10 @@ def m0_checkerboard_warning(m0: np.ndarray, frames: Frames, config: ReconConfig)
     energy, median M0 error 43 % against 5 % with refine_threshold 0.1, T1 and T2 within 1 %
     either way).  A penalty on those frequencies of M0 removed the checkerboard but moved the
     misfit into T2 (the cut region's 1.0 → 6.1 %, scanner24's 2.1 → 3.0 %), so the run warns
-    instead."""
+    instead.  ``refined_out``: the voxels the support refinement removed; fewer than
+    :data:`LEFT_OUT_VOXELS` cannot be that tissue, and the warning names noise instead (4 coils
+    at 40 % noise without noise scans: 38–43 % of M0's energy, the refinement having kept all
+    574 voxels)."""
     radius = sampled_radius(frames, m0.shape)
     if not 0 < radius < CORNER_RADIUS:
         return ""
@@ -571,13 +577,17 @@ def m0_checkerboard_warning(m0: np.ndarray, frames: Frames, config: ReconConfig)
     if fraction <= UNSAMPLED_M0_EXCESS * np.mean(beyond):
         return ""
     penalised = " (T1 and T2 are penalised there, M0 is not)" if config.smoothing else ""
+    start = (f"warning: {100 * fraction:.0f} % of the M0 map's energy lies at spatial frequencies "
+             f"beyond those the trajectory samples: M0 held a pixel checkerboard{penalised}, "
+             f"removed from the written map, ")
+    if refined_out is not None and refined_out < LEFT_OUT_VOXELS:
+        return (start + f"not from the support (its refinement left out {refined_out} "
+                f"voxel{'' if refined_out == 1 else 's'}): most likely noise in the data (a low "
+                f"signal-to-noise ratio), which M0 takes up where no penalty holds it")
     advice = ("; refine_threshold 0.1 in a --config file keeps such tissue"
               if config.refine_step and config.refine_threshold > 0.1 else "")
-    return (f"warning: {100 * fraction:.0f} % of the M0 map's energy lies at spatial frequencies "
-            f"beyond those the trajectory samples: M0 held a pixel checkerboard{penalised}, "
-            f"removed from the written map, "
-            f"most likely from tissue left out of the support (by its refinement) while its "
-            f"signal stays in the data{advice} (docs/reconstruction.md, \"Support\")")
+    return (start + f"most likely from tissue left out of the support (by its refinement) while "
+            f"its signal stays in the data{advice} (docs/reconstruction.md, \"Support\")")
 
 
 AT_BOUND_SHARE = 0.02

@@ -18,8 +18,8 @@ from typing import Protocol
 import numpy as np
 from scipy import ndimage
 
-from blochmap.service.conditioning import (coil_warnings, decide_receiver_phase, prewhiten,
-                                           with_receiver_phase)
+from blochmap.service.conditioning import (coil_warnings, coils_as_read, decide_receiver_phase,
+                                           prewhiten, with_receiver_phase)
 from blochmap.service.config import B1_STEPS, DEFAULT_STEPS, ReconConfig
 from blochmap.service.errors import InputError
 from blochmap.service.frames import (Frames, band_limited_m0, bound_warning,
@@ -33,7 +33,7 @@ from blochmap.service.initial import pixelwise_initial
 from blochmap.service.io.raw import BSSFP_TYPES
 from blochmap.service.units import PLAUSIBLE_FLIP_ANGLE, refuse_off_resonance
 from blochmap.solver.bloch_model import BlochSetup, BlochSignalModel, binning_matrix, simulate_frames
-from blochmap.solver.coils import SobolevWeighting, root_sum_of_squares
+from blochmap.solver.coils import SobolevWeighting, apply_coil_matrix, root_sum_of_squares
 from blochmap.solver.fourier import WeightedNUFFT, convolution_grid
 from blochmap.solver.moba import BOUNDS, DEFAULT_INITIAL, MapLayout, MobaProblem, RegularizationSettings
 from blochmap.solver.optimize import IrgnmSettings, irgnm
@@ -341,6 +341,7 @@ def _reconstruct_once(raw, config: ReconConfig, log, bloch_factory, b1_map, norm
     raw = with_receiver_phase(raw, decision)
     for line in coil_warnings(raw):  # zero coils; noisy ones without a noise scan
         log(f"{raw.source}: {line}")
+    covariance = raw.noise_covariance
     raw, whitening = prewhiten(raw)
     if whitening:
         log(f"{raw.source}: {whitening}")
@@ -400,8 +401,10 @@ def _reconstruct_once(raw, config: ReconConfig, log, bloch_factory, b1_map, norm
                            on_linearized=progress.linearized, stop=watch)
     finally:
         progress.flush()
+    refined_out = int(np.count_nonzero(support & ~problem.support))  # by the refinement
     support = problem.support
-    maps = _output_maps(problem, x, support, data_scale)
+    maps = _output_maps(problem, x, support, data_scale,
+                        coils_as_read(covariance, frames.compression))
     if b0_map is not None:  # the Δf [Hz] the model used (its no-value voxels filled)
         maps["B0"] = b0_map
     close_problem(problem)
@@ -416,7 +419,7 @@ def _reconstruct_once(raw, config: ReconConfig, log, bloch_factory, b1_map, norm
             f"of {spokes} TRs (frame_refinement auto{seen})")
         return spokes
     warnings = (frame_length_warning(maps, support, raw, frames), bound_warning(maps, support),
-                m0_checkerboard_warning(maps["M0"], frames, config))
+                m0_checkerboard_warning(maps["M0"], frames, config, refined_out))
     for warning in filter(None, warnings):  # '' when there is nothing to say
         log(f"{raw.source}: {warning}")
     maps["M0"] = band_limited_m0(maps["M0"], frames, support)  # after the warning that needs all
@@ -854,13 +857,17 @@ def remaining_seconds(done: list, settings: IrgnmSettings, scale: float = 1.0,
     return float(total)
 
 
-def _output_maps(problem: MobaProblem, x, support, data_scale) -> dict:
+def _output_maps(problem: MobaProblem, x, support, data_scale, as_read=None) -> dict:
+    """The maps to write; M0 × the RSS of the coils as read (``as_read`` @ the model's coils,
+    :func:`coils_as_read`; None: the model's), the coils at RSS 1."""
     maps = problem.physical_maps(x)
     coils = problem.coils(x)
     rss = root_sum_of_squares(coils, coil_axis=0)
     safe = np.where(rss > 0, rss, 1.0)
+    read = rss if as_read is None else root_sum_of_squares(
+        apply_coil_matrix(as_read, coils, coil_axis=0), coil_axis=0)
     t1 = np.where(support, 1 / np.real(maps[Param.R1]), 0.0)
-    m0 = np.where(support, maps[Param.M0] * rss / data_scale, 0.0)
+    m0 = np.where(support, maps[Param.M0] * read / data_scale, 0.0)
     out = {"T1": t1.astype(np.float32)}
     if Param.R2 in problem.layout.maps:  # a fixed T2 (FLASH) is not written as if measured
         out["T2"] = np.where(support, 1 / np.real(maps[Param.R2]), 0.0).astype(np.float32)

@@ -183,14 +183,15 @@ def test_the_m0_checkerboard_warning_is_logged_with_the_input(monkeypatch):
 
     seen = []
 
-    def warn(m0, frames, config):
-        seen.append((m0.shape, frames.trajectory is not None, config.refine_threshold))
+    def warn(m0, frames, config, refined_out):
+        seen.append((m0.shape, frames.trajectory is not None, config.refine_threshold,
+                     refined_out))
         return "warning: checkerboard"
 
     monkeypatch.setattr(module, "m0_checkerboard_warning", warn)
     lines = []
     reconstruct(io.read_raw(EXAMPLE), ReconConfig(steps=1), log=lines.append)
-    assert seen == [((24, 24), True, ReconConfig().refine_threshold)]
+    assert seen == [((24, 24), True, ReconConfig().refine_threshold, 0)]  # no refinement yet
     assert f"{EXAMPLE}: warning: checkerboard" in lines
 
 

@@ -210,6 +210,27 @@ def test_whitening_decorrelates_the_noise():
     np.testing.assert_allclose(empirical, np.eye(3) * np.mean(np.diag(covariance).real), atol=1e-9)
 
 
+def test_the_coils_as_read_undo_the_whitening_and_the_compression():
+    """M0 is written × the RSS of the coils as read: the model's coils (whitened, then mixed into
+    virtual coils) mapped back by coils_as_read are the coils read; without a noise covariance
+    none is needed, the compression's orthonormal rows keeping every pixel's RSS."""
+    from blochmap.service.conditioning import coils_as_read
+    from blochmap.solver.coils import root_sum_of_squares, svd_coil_compression
+
+    rng = np.random.default_rng(5)
+    mixing = np.array([[6.0, 0, 0], [1.5, 1.0, 0], [0.3 + 0.4j, 0.2, 0.8]])
+    covariance = mixing @ mixing.conj().T
+    coils = rng.standard_normal((3, 40)) + 1j * rng.standard_normal((3, 40))
+    whitened = whitening_matrix(covariance) @ coils
+    compression = svd_coil_compression(whitened[None], 3, coil_axis=1).matrix
+    model = compression @ whitened
+    np.testing.assert_allclose(coils_as_read(covariance, compression) @ model, coils, atol=1e-12)
+    np.testing.assert_allclose(coils_as_read(covariance, None) @ whitened, coils, atol=1e-12)
+    assert coils_as_read(None, compression) is None
+    np.testing.assert_allclose(root_sum_of_squares(model, 0), root_sum_of_squares(whitened, 0))
+    assert not np.allclose(root_sum_of_squares(whitened, 0), root_sum_of_squares(coils, 0))
+
+
 @needs_shared
 @pytest.mark.slow
 def test_scanner_file_end_to_end_with_prewhitening():
@@ -221,8 +242,16 @@ def test_scanner_file_end_to_end_with_prewhitening():
     result = reconstruct(raw, ReconConfig(), log=messages.append)
     assert result.receiver_phase == "rf" and result.prewhitened and result.converged
     assert any("prewhitened 3 coils" in message for message in messages)
-    errors = tube_errors(result.maps, _scanner_truth())
+    truth = _scanner_truth()
+    errors = tube_errors(result.maps, truth)
     assert errors[:, 0].max() <= 0.03 and errors[:, 1].max() <= 0.06, errors
+    # M0 in the input data's units: the same file without its noise scans gives the same |M0|
+    # (2.36× smaller when M0 took the whitened coils' RSS)
+    plain = reconstruct(dataclasses.replace(raw, noise_covariance=None), ReconConfig(),
+                        log=lambda _: None)
+    inside = truth.interior > 0
+    ratio = np.median(np.abs(result.maps["M0"][inside]) / np.abs(plain.maps["M0"][inside]))
+    assert ratio == pytest.approx(1.0, abs=0.03)
 
 
 def _scanner_truth():
