@@ -150,6 +150,20 @@ class Sequence:
                 values.append(value)
         return np.array(values)
 
+    def first_readouts(self, count: int) -> "Sequence":
+        """The sequence up to its ``count``-th readout (blocks after it play no part in those
+        readouts): a scan, or one slice of it, that stopped early.  Its metadata count
+        ``count`` repetitions (a per-TR flip-angle train: the first ``count``)."""
+        if not 1 <= count <= self.n_readouts:
+            raise SequenceError(f"the sequence has {self.n_readouts} readouts, not {count}")
+        ends = np.flatnonzero([isinstance(block, Readout) for block in self.blocks])
+        meta = dict(self.metadata)
+        if "repetitions" in meta:
+            meta["repetitions"] = count
+        if isinstance(meta.get("flip_angle_deg"), tuple):
+            meta["flip_angle_deg"] = meta["flip_angle_deg"][:count]
+        return Sequence(self.blocks[:ends[count - 1] + 1], self.name, tuple(sorted(meta.items())))
+
     def with_hard_pulses(self) -> "Sequence":
         """Same timing with every pulse instantaneous at the start of its interval.
 

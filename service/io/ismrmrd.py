@@ -419,24 +419,28 @@ def _stacked(column: np.ndarray, length: int, name: str, source: str,
 def noise_covariance(noise: np.ndarray, n_coils: int, source: str,
                      rows: np.ndarray | None = None) -> np.ndarray | None:
     """Ψ = X Xᴴ / n over all samples X (n_coils, n) of the noise-scan rows, or None if none;
-    ``rows`` (their rows of /dataset/data) name a noise scan that holds NaN or infinities."""
+    ``rows`` (their rows of /dataset/data) name a noise scan that is refused."""
     if noise.size == 0:
         return None
+
+    def where(index: int) -> str:
+        return (f"acquisition {rows[index]} (row of /dataset/data), a noise scan,"
+                if rows is not None else f"noise scan {index}")
     channels = noise["head"]["active_channels"]
-    if np.any(channels != n_coils):
-        raise InputError(f"{source}: noise scans have {int(channels[channels != n_coils][0])} coils, "
-                         f"the imaging data {n_coils}")
+    other = np.flatnonzero(channels != n_coils)
+    if other.size:
+        raise InputError(f"{source}: {where(other[0])} has {int(channels[other[0]])} coils, the "
+                         f"imaging data {n_coils}")
     lengths = np.fromiter((row.size for row in noise["data"]), np.int64, count=noise.size)
     expected = 2 * n_coils * noise["head"]["number_of_samples"].astype(np.int64)
     wrong = np.flatnonzero(lengths != expected)
     if wrong.size:
-        raise InputError(f"{source}: noise scan {wrong[0]} has {lengths[wrong[0]]} data values, expected "
-                         f"{expected[wrong[0]]} ({n_coils} coils x number_of_samples, real and imaginary)")
+        raise InputError(f"{source}: {where(wrong[0])} has {lengths[wrong[0]]} data values, "
+                         f"expected {expected[wrong[0]]} ({n_coils} coils x number_of_samples, "
+                         "real and imaginary)")
     broken = [i for i, row in enumerate(noise["data"]) if not np.isfinite(row).all()]
     if broken:
-        where = (f"acquisition {rows[broken[0]]} (row of /dataset/data)" if rows is not None
-                 else f"noise scan {broken[0]}")
-        raise InputError(f"{source}: {where}, a noise scan, has NaN or infinite values "
+        raise InputError(f"{source}: {where(broken[0])} has NaN or infinite values "
                          f"({len(broken)} of the {noise.size} noise scans in all)")
     samples = np.concatenate([np.asarray(row, np.float32).view(np.complex64).reshape(n_coils, -1)
                               for row in noise["data"]], axis=1).astype(np.complex128)

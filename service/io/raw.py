@@ -382,9 +382,12 @@ class RawData:
         geometry = None if self.geometry is None else (self.geometry[position],)
         source = self.source if len(self.slice_indices) == 1 else f"{self.source} (slice {index})"
         n_repetitions = int(arrays["repetition"].max()) + 1  # a slice may have fewer TRs
-        angles = self.protocol.flip_angles_deg
-        protocol = dataclasses.replace(self.protocol, n_repetitions=n_repetitions,
-                                       flip_angles_deg=None if angles is None else angles[:n_repetitions])
+        angles, sequence = self.protocol.flip_angles_deg, self.protocol.sequence
+        protocol = dataclasses.replace(
+            self.protocol, n_repetitions=n_repetitions,
+            flip_angles_deg=None if angles is None else angles[:n_repetitions],
+            sequence=sequence if sequence is None or sequence.n_readouts == n_repetitions
+            else sequence.first_readouts(n_repetitions))
         return RawData(**arrays, image_shape=self.image_shape, fov=self.fov, protocol=protocol,
                        source=source, noise_covariance=self.noise_covariance, geometry=geometry,
                        notes=self.notes)

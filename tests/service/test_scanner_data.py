@@ -322,6 +322,13 @@ def test_slices_with_fewer_trs_and_a_b1_map_per_slice(tmp_path):
     arrays = {name: getattr(raw, name)[keep] for name in ("kspace", "trajectory", "repetition", "inversion", "spoke", "slice")}
     short = dataclasses.replace(raw, **arrays)
     assert short.slice_data(1).protocol.n_repetitions == 100
+    # with a sequence file (--seq-file) its sequence is cut too: it was refused, 'the sequence
+    # file has 120 readouts but the data have 100 repetitions'
+    from_file = dataclasses.replace(short, protocol=dataclasses.replace(
+        short.protocol, sequence=spec.sequence.sequence(), seq_file="seq.toml"))
+    cut = from_file.slice_data(1).protocol.sequence
+    assert cut.n_readouts == 100 and from_file.slice_data(0).protocol.sequence.n_readouts == 120
+    np.testing.assert_array_equal(cut.readout_times(), from_file.protocol.sequence.readout_times()[:100])
     with h5py.File(tmp_path / "b1.h5", "w") as file:
         file["B1"] = np.stack([np.ones((16, 16)), np.full((16, 16), 1.1)])
     b1 = io.read_b1_map(tmp_path / "b1.h5", (16, 16), n_slices=2)
@@ -333,15 +340,22 @@ def test_slices_with_fewer_trs_and_a_b1_map_per_slice(tmp_path):
 
 
 @needs_shared
-def test_a_noise_scan_of_the_wrong_length_is_one_line(tubes, tmp_path):
+@pytest.mark.parametrize("fault", ["length", "coils"])
+def test_a_noise_scan_of_the_wrong_size_is_one_line_naming_its_row(tubes, tmp_path, fault):
+    """The noise scans moved after the imaging rows: the refused one is named by its row of
+    /dataset/data (its index among the noise scans, 1, was given as 'noise scan 1')."""
     path = official_file(tmp_path / "scan.h5", tubes)
     with h5py.File(path, "a") as file:
-        table = file["dataset/data"][()]
-        table["data"][0] = table["data"][0][:-2]
+        table = np.roll(file["dataset/data"][()], -2)  # the two noise scans last
+        if fault == "length":
+            table["data"][-1] = table["data"][-1][:-2]
+        else:
+            table["head"]["active_channels"][-1] += 1
         file["dataset/data"][...] = table
     with pytest.raises(InputError) as excinfo:
         io.read_raw(path)
-    one_line(excinfo, str(path), "noise scan 0")
+    row = len(table) - 1
+    one_line(excinfo, str(path), f"acquisition {row} (row of /dataset/data), a noise scan, has")
 
 
 def cartesian_single_shot(raw, step: int = 7):

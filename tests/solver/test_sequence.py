@@ -28,6 +28,21 @@ def test_ir_bssfp_timing():
     assert sequence.duration == pytest.approx(TR / 2 + 4 * TR, abs=1e-15)
 
 
+def test_the_first_readouts_of_a_sequence_are_the_shorter_scan():
+    """A slice that stopped after n TRs: its sequence is the first n readouts' blocks, which is
+    the same sequence built for n TRs."""
+    long, short = protocols.ir_bssfp(TR, TE, FLIP, 7, SINC), protocols.ir_bssfp(TR, TE, FLIP, 4, SINC)
+    cut = long.first_readouts(4)
+    assert cut.n_readouts == 4 and cut.blocks == short.blocks[:len(cut.blocks)]
+    np.testing.assert_array_equal(cut.readout_times(), short.readout_times())
+    assert cut.meta() == short.meta()
+    whole = long.first_readouts(7)  # without the last TR's free precession after its readout
+    assert whole.blocks == long.blocks[:len(whole.blocks)] and whole.n_readouts == 7
+    for count in (0, 8):
+        with pytest.raises(SequenceError, match="has 7 readouts"):
+            long.first_readouts(count)
+
+
 @pytest.mark.parametrize("sequence", [
     protocols.ir_bssfp(TR, TE, FLIP, 5, SINC),
     protocols.ir_flash(5e-3, 3e-3, 0.2, 4, PulseShape("sinc", 2e-3), inversion_time=0.01),
