@@ -561,10 +561,10 @@ def m0_checkerboard_warning(m0: np.ndarray, frames: Frames, config: ReconConfig,
     energy, median M0 error 43 % against 5 % with refine_threshold 0.1, T1 and T2 within 1 %
     either way).  A penalty on those frequencies of M0 removed the checkerboard but moved the
     misfit into T2 (the cut region's 1.0 → 6.1 %, scanner24's 2.1 → 3.0 %), so the run warns
-    instead.  ``refined_out``: the voxels the support refinement removed; fewer than
-    :data:`LEFT_OUT_VOXELS` cannot be that tissue, and the warning names noise instead (4 coils
-    at 40 % noise without noise scans: 38–43 % of M0's energy, the refinement having kept all
-    574 voxels)."""
+    instead.  ``refined_out``: the voxels the support refinement removed (0 when it did not
+    run; None: not known); fewer than :data:`LEFT_OUT_VOXELS` cannot be that tissue, and the warning names noise
+    instead (4 coils at 40 % noise without noise scans: 38–43 % of M0's energy, the refinement
+    having kept all 574 voxels)."""
     radius = sampled_radius(frames, m0.shape)
     if not 0 < radius < CORNER_RADIUS:
         return ""
@@ -581,7 +581,7 @@ def m0_checkerboard_warning(m0: np.ndarray, frames: Frames, config: ReconConfig,
              f"beyond those the trajectory samples: M0 held a pixel checkerboard{penalised}, "
              f"removed from the written map, ")
     if refined_out is not None and refined_out < LEFT_OUT_VOXELS:
-        return (start + f"not from the support (its refinement left out {refined_out} "
+        return (start + f"not from the support refinement (it left out {refined_out} "
                 f"voxel{'' if refined_out == 1 else 's'}): most likely noise in the data (a low "
                 f"signal-to-noise ratio), which M0 takes up where no penalty holds it")
     advice = ("; refine_threshold 0.1 in a --config file keeps such tissue"

@@ -393,7 +393,8 @@ def _reconstruct_once(raw, config: ReconConfig, log, bloch_factory, b1_map, norm
                              config.first_inner, config.max_inner, config.power_iterations,
                              config.solver, config.cg_tolerance)
     progress = Progress(log, settings, start, problem)
-    watch = FrameWatch(problem, raw, frames, config, image_shape)
+    as_read = coils_as_read(covariance, frames.compression)  # M0 × the RSS of the coils read
+    watch = FrameWatch(problem, raw, frames, config, image_shape, as_read)
     try:
         x, reports = irgnm(problem, problem.initial_guess(), settings, rng,
                            callback=lambda step: progress.finished(step, watch.stopped,
@@ -401,10 +402,9 @@ def _reconstruct_once(raw, config: ReconConfig, log, bloch_factory, b1_map, norm
                            on_linearized=progress.linearized, stop=watch)
     finally:
         progress.flush()
-    refined_out = int(np.count_nonzero(support & ~problem.support))  # by the refinement
+    refined_out = int(np.count_nonzero(support & ~problem.support))  # 0 if it did not run
     support = problem.support
-    maps = _output_maps(problem, x, support, data_scale,
-                        coils_as_read(covariance, frames.compression))
+    maps = _output_maps(problem, x, support, data_scale, as_read)
     if b0_map is not None:  # the Δf [Hz] the model used (its no-value voxels filled)
         maps["B0"] = b0_map
     close_problem(problem)
@@ -498,9 +498,10 @@ class FrameWatch:
     in memory (:func:`second_run_frames`).  The rest of the first run would be thrown away: it
     ends there, and the maps of its last step decide as after a whole run (the same demand)."""
 
-    def __init__(self, problem, raw, frames: Frames, config: ReconConfig, image_shape):
+    def __init__(self, problem, raw, frames: Frames, config: ReconConfig, image_shape,
+                 as_read=None):
         self.problem, self.raw, self.frames = problem, raw, frames
-        self.config, self.image_shape = config, image_shape
+        self.config, self.image_shape, self.as_read = config, image_shape, as_read
         self.seen = 0  # consecutive steps whose maps showed it
         self.stopped = False
         self.second: tuple[int | None, str] = (None, "")  # (spokes per frame, why) once stopped
@@ -511,7 +512,7 @@ class FrameWatch:
             self.seen = 0  # the last step's maps are judged after the run
             return False
         support = self.problem.support
-        maps = _output_maps(self.problem, x, support, 1.0)  # M0's scale: only its ratios count
+        maps = _output_maps(self.problem, x, support, 1.0, self.as_read)  # M0's ratios count
         demand = frame_demand(maps, support, self.raw, self.frames, interior=True)
         spokes = None
         if demand is not None and demand.fast is not None:

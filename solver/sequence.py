@@ -89,6 +89,11 @@ class Spoiler:
 BLOCK_TYPES = (Inversion, RFPulse, FreePrecession, Readout, Spoiler)
 
 
+SINGLE_TRAINS = ("ir-bssfp", "bssfp", "ir-flash", "flash")
+"""Names of the builders (solver/protocols.py) whose metadata describe one train of
+``repetitions`` TRs, one readout each."""
+
+
 @dataclass(frozen=True)
 class Sequence:
     """An ordered tuple of blocks starting from equilibrium, plus descriptive metadata.
@@ -152,15 +157,16 @@ class Sequence:
 
     def first_readouts(self, count: int) -> "Sequence":
         """The sequence up to its ``count``-th readout (blocks after it play no part in those
-        readouts): a scan, or one slice of it, that stopped early.  Its metadata count
-        ``count`` repetitions (a per-TR flip-angle train: the first ``count``)."""
+        readouts): a scan, or one slice of it, that stopped early.  The metadata of a single
+        train (IR-bSSFP, bSSFP, IR-FLASH, FLASH) count ``count`` repetitions (a per-TR
+        flip-angle train: its first ``count``); other sequences' keep their values."""
         if not 1 <= count <= self.n_readouts:
             raise SequenceError(f"the sequence has {self.n_readouts} readouts, not {count}")
         ends = np.flatnonzero([isinstance(block, Readout) for block in self.blocks])
         meta = dict(self.metadata)
-        if "repetitions" in meta:
+        if self.name in SINGLE_TRAINS and "repetitions" in meta:
             meta["repetitions"] = count
-        if isinstance(meta.get("flip_angle_deg"), tuple):
+        if self.name in SINGLE_TRAINS and isinstance(meta.get("flip_angle_deg"), tuple):
             meta["flip_angle_deg"] = meta["flip_angle_deg"][:count]
         return Sequence(self.blocks[:ends[count - 1] + 1], self.name, tuple(sorted(meta.items())))
 

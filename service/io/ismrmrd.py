@@ -673,6 +673,10 @@ def _imaging_arrays(table: np.ndarray, trajectory_kind: str, thickness: float, s
     arrays["noise_covariance"] = noise_covariance(noise, arrays["kspace"].shape[1], source,
                                                   noise_rows)
     arrays.update(_without_dead_coils(arrays))
+    labelled = np.unique(noise["head"]["idx"]["slice"]) if noise.size else ()
+    if len(labelled) > 1 and len(np.unique(arrays["slice"])) > 1:
+        arrays["notes"] += (f"the noise scans carry {len(labelled)} slice numbers (idx.slice): "
+                            "they are pooled into one noise covariance, used for every slice",)
     has_geometry = any(np.any(np.asarray(g.read_dir)) for g in geometry)
     placed = any(np.any(np.asarray(g.position)) for g in geometry) and _axial_stack(geometry)
     if not has_geometry and placed:  # a position without directions: keep it, axially

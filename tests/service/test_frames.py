@@ -232,7 +232,7 @@ def test_a_checkerboard_in_m0_beyond_the_sampled_disc_is_warned_about():
     assert m0_checkerboard_warning(checkered, frames, config, 5) == warning
     quiet = m0_checkerboard_warning(checkered, frames, config, 4)
     assert quiet.startswith("warning: 76 % ") and "refine_threshold" not in quiet
-    assert "not from the support (its refinement left out 4 voxels): most likely noise" in quiet
+    assert "not from the support refinement (it left out 4 voxels): most likely noise" in quiet
     noise = np.random.default_rng(0).standard_normal((32, 32)) * (smooth > 0)
     assert m0_checkerboard_warning(noise, frames, config) == ""  # white noise: 21.5 %
     assert m0_checkerboard_warning(checkered, _radial_frames((32, 32), (16, 16), True),

@@ -191,7 +191,7 @@ def test_the_m0_checkerboard_warning_is_logged_with_the_input(monkeypatch):
     monkeypatch.setattr(module, "m0_checkerboard_warning", warn)
     lines = []
     reconstruct(io.read_raw(EXAMPLE), ReconConfig(steps=1), log=lines.append)
-    assert seen == [((24, 24), True, ReconConfig().refine_threshold, 0)]  # no refinement yet
+    assert seen == [((24, 24), True, ReconConfig().refine_threshold, 0)]  # none ran
     assert f"{EXAMPLE}: warning: checkerboard" in lines
 
 

@@ -227,8 +227,34 @@ def test_the_coils_as_read_undo_the_whitening_and_the_compression():
     np.testing.assert_allclose(coils_as_read(covariance, compression) @ model, coils, atol=1e-12)
     np.testing.assert_allclose(coils_as_read(covariance, None) @ whitened, coils, atol=1e-12)
     assert coils_as_read(None, compression) is None
+    # 6 coils mixing 3 sources, compressed to 3 virtual coils: back exactly (nothing is lost)
+    six = np.vstack([mixing, mixing[::-1] * 0.5]) @ coils
+    covariance6 = np.diag([1.0, 2, 3, 4, 5, 6]) + 0.3
+    whitened6 = whitening_matrix(covariance6) @ six
+    compression6 = svd_coil_compression(whitened6[None], 3, coil_axis=1).matrix
+    np.testing.assert_allclose(coils_as_read(covariance6, compression6) @ (compression6 @ whitened6),
+                               six, atol=1e-10)
     np.testing.assert_allclose(root_sum_of_squares(model, 0), root_sum_of_squares(whitened, 0))
     assert not np.allclose(root_sum_of_squares(whitened, 0), root_sum_of_squares(coils, 0))
+
+
+def test_m0_with_prewhitening_and_compression_is_in_the_units_read():
+    """10 coils compressed to 8 virtual ones after prewhitening with a covariance of unequal
+    coil noise: |M0| as without the covariance (it took the whitened coils' RSS)."""
+    raw, truth = small_phantom(n_coils=10)
+    rng = np.random.default_rng(7)
+    mixing = np.diag(np.linspace(1.0, 4.0, 10)) + 0.2 * rng.standard_normal((10, 10))
+    covariance = mixing @ mixing.T
+    config = ReconConfig(spokes_per_frame=10)  # the default steps (at 6, M0 has not settled)
+    lines = []
+    whitened = reconstruct(dataclasses.replace(raw, noise_covariance=covariance), config,
+                           log=lines.append)
+    assert any("coil compression 10 → 8" in line for line in lines)
+    plain = reconstruct(raw, config, log=lambda _: None)
+    inside = (truth["label"] > 0) & whitened.support & plain.support  # 16²: no interior
+    assert inside.sum() > 0.9 * np.count_nonzero(truth["label"])
+    ratio = np.abs(whitened.maps["M0"][inside]) / np.abs(plain.maps["M0"][inside])
+    assert np.median(ratio) == pytest.approx(1.0, abs=0.03)
 
 
 @needs_shared
@@ -337,6 +363,20 @@ def test_slices_with_fewer_trs_and_a_b1_map_per_slice(tmp_path):
     one_line(excinfo, "b1.h5", "(2, 16, 16)")
     run_reconstruction(short, ReconConfig(steps=1, spokes_per_frame=10), tmp_path / "maps.h5", b1_map=b1, log=quiet)
     assert io.read_maps(tmp_path / "maps.h5")["T1"].shape == (2, 16, 16)
+
+
+@needs_shared
+def test_noise_scans_labelled_per_slice_are_said_to_be_pooled(tubes, tmp_path):
+    """Noise rows carrying several idx.slice values: one covariance serves every slice, and each
+    slice's prewhitening line quoted the pooled figures without saying so."""
+    path = official_file(tmp_path / "scan.h5", tubes, slices=2)
+    assert not any("pooled" in note for note in io.read_raw(path).notes)
+    with h5py.File(path, "a") as file:
+        table = file["dataset/data"][()]
+        table["head"]["idx"]["slice"][1] = 1  # the second noise scan, slice 1's
+        file["dataset/data"][...] = table
+    assert ("the noise scans carry 2 slice numbers (idx.slice): they are pooled into one noise "
+            "covariance, used for every slice") in io.read_raw(path).notes
 
 
 @needs_shared

@@ -36,6 +36,9 @@ def test_the_first_readouts_of_a_sequence_are_the_shorter_scan():
     assert cut.n_readouts == 4 and cut.blocks == short.blocks[:len(cut.blocks)]
     np.testing.assert_array_equal(cut.readout_times(), short.readout_times())
     assert cut.meta() == short.meta()
+    train = protocols.ir_bssfp(TR, TE, np.radians([30.0, 40, 50, 60, 70]), 5, SINC)
+    assert train.first_readouts(3).meta() == protocols.ir_bssfp(
+        TR, TE, np.radians([30.0, 40, 50]), 3, SINC).meta()
     whole = long.first_readouts(7)  # without the last TR's free precession after its readout
     assert whole.blocks == long.blocks[:len(whole.blocks)] and whole.n_readouts == 7
     for count in (0, 8):
