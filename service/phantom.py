@@ -32,6 +32,7 @@ from scipy.special import j1, jv
 from blochmap.service import io
 from blochmap.service.errors import InputError
 from blochmap.solver import protocols
+from blochmap.solver.fourier import kspace_coordinates
 from blochmap.solver.parameters import Tissue
 from blochmap.solver.pulses import PulseShape
 from blochmap.solver.simulate import simulate
@@ -528,9 +529,8 @@ def _schedule(spec: PhantomSpec) -> _Schedule:
                          repetition, inversion, inversion)
     lines = np.arange(spokes) + n // 2 - spokes // 2  # centred lines, line ⌊N/2⌋ at k_y = 0
     samples = spec.n_samples  # sample ⌊L/2⌋ at k_x = 0, as a scanner's center_sample
-    positions = (np.arange(samples) - samples // 2) * (n / samples)
-    kx = np.broadcast_to(positions, (spokes, samples))
-    ky = np.broadcast_to((lines - n // 2)[:, None], (spokes, samples))
+    kx = np.broadcast_to(kspace_coordinates(samples) * (n / samples), (spokes, samples))
+    ky = np.broadcast_to(kspace_coordinates(n)[lines][:, None], (spokes, samples))
     return _Schedule(np.stack([kx, ky], axis=-1), inversion, repetition, inversion, lines[inversion])
 
 

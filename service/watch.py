@@ -960,10 +960,13 @@ class Watcher:
         it goes with the first taken), and about one that belongs to no input but whose name
         an input's starts with (``P.toml`` beside ``P.ismrmrd.h5``, whose sidecar is
         ``P.ismrmrd.toml``): it is left where it is and would be taken if its input came."""
-        sidecars = {sidecar_name(name) for name in files if is_input(name)}
+        owners_of: dict[str, list[str]] = {}  # sidecar name → the inputs whose sidecar it is
+        for name in sorted(files):
+            if is_input(name):
+                owners_of.setdefault(sidecar_name(name), []).append(name)
+        sidecars = set(owners_of)
         for name in sorted(sidecars & set(files) - self.hinted):  # one sidecar, two inputs
-            owners = sorted(other for other in files if is_input(other)
-                            and sidecar_name(other) == name)
+            owners = owners_of[name]
             if len(owners) > 1:
                 self.hinted.add(name)
                 self.log(f"warning: {shown(name)} is the sidecar of {len(owners)} inputs "

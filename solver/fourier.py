@@ -7,8 +7,9 @@ k in cycles per FOV the forward model is the *unnormalised* sum
     s(k) = Σ_x̃ m(x̃) · exp(−2πi (kx·x̃ / Nx + ky·ỹ / Ny)),
 
 (thesis eq. "discrete_fourier_transformation" / Liang & Lauterbur ch. 6). The Cartesian grid is
-k = j − ⌊N/2⌋, j = 0 … N−1: whole numbers in [−N/2, N/2). Both operators implement this formula exactly
-(also for odd N, where pixel centres are half-integers); adjoints are exact (no 1/N² factor).
+k = j − ⌊N/2⌋, j = 0 … N−1: whole numbers in [−N/2, N/2). Both operators implement this formula
+exactly (also for odd N, where pixel centres are half-integers); adjoints are exact (no 1/N²
+factor).
 """
 
 from __future__ import annotations

@@ -473,10 +473,12 @@ def without_readout_oversampling(kspace: np.ndarray, nx: int) -> np.ndarray:
     dropped, as a scanner's reconstruction does).  For odd nx the pixel centres lie half a pixel
     off the oversampled image's grid: the image is taken there (a phase of the samples), so that
     an image on those centres comes back exactly, as for even nx."""
+    from blochmap.solver.fourier import kspace_coordinates  # finufft only when needed
+
     length = kspace.shape[-1]
     shift = nx // 2 - nx / 2  # [px] the pixel centres against the FFT grid: 0 or −1/2
-    inputs = (np.arange(length) - length // 2) * (nx / length)  # k_x [cycles per FOV]
-    outputs = np.arange(nx) - nx // 2
+    inputs = kspace_coordinates(length) * (nx / length)  # k_x [cycles per FOV]
+    outputs = kspace_coordinates(nx)
     image = np.fft.fftshift(np.fft.ifft(np.fft.ifftshift(
         kspace * np.exp(2j * np.pi * shift * inputs / nx), -1), axis=-1), -1)
     start = length // 2 - nx // 2
