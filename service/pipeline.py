@@ -16,7 +16,7 @@ import numpy as np
 
 from blochmap.service import io
 from blochmap.service.errors import InputError
-from blochmap.service.reconstruct import Reconstruction, reconstruct, stderr_log
+from blochmap.service.reconstruct import Reconstruction, check_input, reconstruct, stderr_log
 
 
 def stacked_maps(results: list[Reconstruction]) -> dict:
@@ -109,6 +109,8 @@ def reconstruct_slices(raw, config, log, fixed=FixedMaps(), bloch_factory=None,
                             normal_factory=normal_factory, **kwargs)]
     per_slice = [fixed.of_slice(position, len(indices)) for position in range(len(indices))]
     slices = [raw.slice_data(index) for index in indices]
+    for data in slices:  # a bad slice is refused before the others are reconstructed
+        check_input(data, config)
     log(f"{raw.source}: {len(indices)} slices ({', '.join(map(str, indices))}), each its own 2D problem")
     if slice_runner is not None:
         results = slice_runner(slices, config, per_slice)

@@ -328,11 +328,19 @@ def reconstruct(raw, config: ReconConfig, log=None, bloch_factory=BlochSignalMod
     return replace(again, seconds=time.perf_counter() - start)
 
 
-def _reconstruct_once(raw, config: ReconConfig, log, bloch_factory, b1_map, normal_factory,
-                      b0_map) -> Reconstruction | int:
-    """One reconstruction (:func:`reconstruct`): its result, or the spokes per frame of the
-    second run that ``frame_refinement = "auto"`` asks for (logged why)."""
-    start = time.perf_counter()
+def check_input(raw, config: ReconConfig) -> None:
+    """InputError for what :func:`reconstruct` would refuse in `raw` before its first
+    Gauss-Newton step (the receiver phase, prewhitening, frames, Bloch set-up), without its
+    log lines: multi-slice data check every slice so that a bad one is refused before the
+    others are reconstructed, not after."""
+    raw, frames, _, _ = _framed(raw, config, lambda line: None)
+    bloch_setup(raw, frames, config)
+
+
+def _framed(raw, config: ReconConfig, log) -> tuple:
+    """`raw` demodulated by its receiver-phase decision and prewhitened, its frames (before
+    coil compression), the receiver phase convention and whether the data were prewhitened,
+    with what was decided logged."""
     decision = decide_receiver_phase(raw, receiver_phases(raw), check=True)
     log(f"{raw.source}: {decision.describe()}")
     contradiction = decision.contradiction()
@@ -341,16 +349,25 @@ def _reconstruct_once(raw, config: ReconConfig, log, bloch_factory, b1_map, norm
     raw = with_receiver_phase(raw, decision)
     for line in coil_warnings(raw):  # zero coils; noisy ones without a noise scan
         log(f"{raw.source}: {line}")
-    covariance = raw.noise_covariance
     raw, whitening = prewhiten(raw)
     if whitening:
         log(f"{raw.source}: {whitening}")
-    rng = np.random.default_rng(config.seed)
-    image_shape = tuple(raw.image_shape)
     frames = organise_frames(raw, config)
     for line in (frames.binning, unused_trs_note(frames)):
         if line:
             log(f"{raw.source}: {line}")
+    return raw, frames, decision.convention, whitening is not None
+
+
+def _reconstruct_once(raw, config: ReconConfig, log, bloch_factory, b1_map, normal_factory,
+                      b0_map) -> Reconstruction | int:
+    """One reconstruction (:func:`reconstruct`): its result, or the spokes per frame of the
+    second run that ``frame_refinement = "auto"`` asks for (logged why)."""
+    start = time.perf_counter()
+    covariance = raw.noise_covariance
+    raw, frames, convention, prewhitened = _framed(raw, config, log)
+    rng = np.random.default_rng(config.seed)
+    image_shape = tuple(raw.image_shape)
     frames = compress_coils(frames, config, log)
     magnitude = gridded_magnitude(frames, image_shape)
     halves = (magnitude, gridded_magnitude(frames, image_shape, "first"))
@@ -424,7 +441,7 @@ def _reconstruct_once(raw, config: ReconConfig, log, bloch_factory, b1_map, norm
         log(f"{raw.source}: {warning}")
     maps["M0"] = band_limited_m0(maps["M0"], frames, support)  # after the warning that needs all
     result = Reconstruction(maps, reports, support, time.perf_counter() - start,
-                            decision.convention, whitening is not None)
+                            convention, prewhitened)
     if result.stopped_early():
         change = (f", the residual still moving ({reports[-2].residual:.4g} → "
                   f"{reports[-1].residual:.4g})" if len(reports) > 1 else "")

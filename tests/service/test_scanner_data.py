@@ -365,6 +365,23 @@ def test_slices_with_fewer_trs_and_a_b1_map_per_slice(tmp_path):
     assert io.read_maps(tmp_path / "maps.h5")["T1"].shape == (2, 16, 16)
 
 
+def test_a_bad_slice_is_refused_before_any_slice_is_reconstructed(tmp_path):
+    """Slice 2 lacks TRs 50-59: refused in one line before slice 0 takes a Gauss-Newton step
+    (it was refused only after slices 0 and 1 were reconstructed, 11.5 s on a helper's file)."""
+    spec = PhantomSpec(image_size=16, n_coils=2, trajectory="radial-single-shot",
+                       sequence=SequenceSpec(repetitions=120), noise=0.01)
+    raw, _ = make_slices(spec, 3)
+    keep = ~((raw.slice == 2) & (raw.repetition >= 50) & (raw.repetition < 60))
+    arrays = {name: getattr(raw, name)[keep] for name in ("kspace", "trajectory", "repetition", "inversion", "spoke", "slice")}
+    messages = []
+    with pytest.raises(InputError) as excinfo:
+        run_reconstruction(dataclasses.replace(raw, **arrays), ReconConfig(steps=2, spokes_per_frame=10),
+                           tmp_path / "maps.h5", log=messages.append)
+    one_line(excinfo, "(slice 2)", "TR 50–59")
+    assert not any("Gauss-Newton" in line for line in messages), messages
+    assert not (tmp_path / "maps.h5").exists()
+
+
 @needs_shared
 def test_noise_scans_labelled_per_slice_are_said_to_be_pooled(tubes, tmp_path):
     """Noise rows carrying several idx.slice values: one covariance serves every slice, and each
