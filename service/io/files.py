@@ -88,6 +88,74 @@ def open_hdf5(path: str | os.PathLike) -> Iterator[h5py.File]:
                          f"({first_line(error)})") from None
 
 
+def check_sequence_lengths(node: h5py.Dataset, fields: Iterable[str]) -> None:
+    """InputError when the variable-length `fields` of the 1-D compound dataset `node` claim
+    more values than its file holds, before h5py reads them: a damaged file's sequence length
+    is read as it stands, and HDF5 allocates (and fills) that much memory before it finds that
+    the values are not there (a scanner file with 30 kB overwritten took 31 s and 16 GB).
+    Every stored sequence occupies its own values in the file's global heap, which no filter
+    compresses, so together they cannot take more bytes than the file has."""
+    claimed = sequence_bytes(node, fields)
+    size = os.path.getsize(node.file.filename)
+    if claimed is not None and claimed[0] > size:
+        total, name, row, length = claimed
+        raise InputError(f"{node.file.filename}: /{node.name.lstrip('/')} is damaged: its rows "
+                         f"claim {total / 1e6:.4g} MB of values (row {row}'s {name}: {length} "
+                         f"values), more than the file's {size / 1e6:.4g} MB")
+
+
+def sequence_bytes(node: h5py.Dataset, fields: Iterable[str]) -> tuple | None:
+    """(bytes, field, row, length): the bytes that the variable-length `fields` of all rows of
+    the 1-D compound dataset `node` claim, and the longest sequence, read off the raw storage
+    without reading the sequences (on disk a sequence is its 4-byte length and the address
+    and index of its heap object); None where this cannot be read so: filtered datasets (a
+    damaged chunk fails its decompression first), compact or unwritten storage, and members
+    that are not stored as just described.  InputError when the rows lie beyond the file."""
+    plist = node.id.get_create_plist()
+    layout = plist.get_layout()
+    if node.ndim != 1 or node.shape[0] == 0 or plist.get_nfilters() or \
+            layout not in (h5py.h5d.CONTIGUOUS, h5py.h5d.CHUNKED):
+        return None
+    path = node.file.filename
+    compound = node.id.get_type()
+    element, address = compound.get_size(), node.file.id.get_create_plist().get_sizes()[1]
+    members = {compound.get_member_name(i).decode(): i for i in range(compound.get_nmembers())}
+    n_rows = node.shape[0]
+    if layout == h5py.h5d.CONTIGUOUS:
+        offset = node.id.get_offset()
+        if offset is None:  # never written: h5py reads fill values
+            return None
+        starts = offset + element * np.arange(n_rows, dtype=np.int64)
+    else:
+        chunks = []
+        node.id.chunk_iter(chunks.append)
+        inside = np.arange(node.chunks[0], dtype=np.int64)
+        rows = (np.array([chunk.chunk_offset[0] for chunk in chunks], np.int64)[:, None]
+                + inside).ravel()
+        starts = (np.array([chunk.byte_offset for chunk in chunks], np.int64)[:, None]
+                  + element * inside).ravel()[rows < n_rows]
+        rows = rows[rows < n_rows]
+        if rows.size != n_rows:  # unwritten chunks read as fill values
+            return None
+        starts = starts[np.argsort(rows)]
+    if starts.max() + element > os.path.getsize(path):
+        raise InputError(f"{path}: /{node.name.lstrip('/')} is damaged: its rows lie beyond the "
+                         f"end of the file")
+    raw = np.memmap(path, np.uint8, "r")
+    total, longest = 0, (-1, "", 0, 0)
+    for name in fields:
+        member = compound.get_member_type(members[name])
+        if member.get_class() != h5py.h5t.VLEN or member.get_size() != 8 + address:
+            return None
+        at = starts[:, None] + compound.get_member_offset(members[name]) + np.arange(4)
+        lengths = raw[at].astype(np.uint64) @ (np.uint64(256) ** np.arange(4, dtype=np.uint64))
+        values = lengths * np.uint64(member.get_super().get_size())
+        total += int(values.sum())
+        row = int(np.argmax(values))
+        longest = max(longest, (int(values[row]), name, row, int(lengths[row])))
+    return (total, *longest[1:])
+
+
 def check_outputs(outputs: Mapping[str, Any], inputs: Iterable[Any] = ()) -> None:
     """Before any work: InputError unless every output (option → path, None for absent) can
     be written where it is asked for — its directory exists and takes a new file, it is no

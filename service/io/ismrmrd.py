@@ -386,6 +386,7 @@ def _table(file: h5py.File) -> np.ndarray:
         raise InputError(f"{file.filename}: /dataset/data head lacks {', '.join(missing)}")
     if node.ndim != 1 or node.shape[0] == 0:
         raise InputError(f"{file.filename}: /dataset/data holds no acquisitions")
+    files.check_sequence_lengths(node, ("traj", "data"))
     return node[()]
 
 

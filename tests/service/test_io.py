@@ -717,6 +717,52 @@ def test_bad_files(tmp_path, case, reader):
     assert_one_line_error(excinfo, path)
 
 
+@pytest.mark.parametrize("layout", [{}, {"chunks": (1,)}, {"chunks": (7,)}, {"chunks": (4,), "maxshape": (None,)}])
+def test_sequence_bytes_read_off_the_raw_storage(tmp_path, layout):
+    """The variable-length fields' byte count, read from the raw storage without reading the
+    sequences, equals what h5py reads (contiguous; chunks of 1, and of 7 and 4 that leave the
+    last chunk part-filled); gzip-filtered data are not read so (None)."""
+    from blochmap.service.io.files import sequence_bytes
+    kind = np.dtype([("n", "<u2"), ("a", h5py.vlen_dtype(np.float32)), ("b", h5py.vlen_dtype(np.float32))])
+    rows = np.zeros(23, kind)
+    rng = np.random.default_rng(0)
+    for row in rows:
+        row["n"], row["a"], row["b"] = 3, rng.random(rng.integers(0, 9)).astype(np.float32), rng.random(rng.integers(1, 40)).astype(np.float32)
+    with h5py.File(tmp_path / "t.h5", "w") as file:
+        file.create_dataset("t", data=rows, **layout)
+        file.create_dataset("z", data=rows, chunks=(5,), compression="gzip")
+    with h5py.File(tmp_path / "t.h5", "r") as file:
+        longest = max(range(23), key=lambda i: (rows[i]["b"].size, -i))
+        expected = 4 * sum(row["a"].size + row["b"].size for row in rows)
+        assert sequence_bytes(file["t"], ("a", "b")) == (expected, "b", longest, rows[longest]["b"].size)
+        assert sequence_bytes(file["z"], ("a", "b")) is None
+
+
+@needs_example
+def test_a_damaged_sequence_length_is_refused_before_it_is_read(tmp_path):
+    """One row's data length overwritten with 4e9: HDF5 would allocate and fill 16 GB before it
+    finds the values missing (31 s on a scanner file with 30 kB overwritten); the lengths are
+    checked against the file's size first."""
+    path = tmp_path / "damaged.h5"
+    path.write_bytes(EXAMPLE.read_bytes())
+    path.chmod(0o644)
+    with h5py.File(path, "r") as file:
+        node = file["dataset/data"]
+        chunks = []
+        node.id.chunk_iter(chunks.append)
+        kind = node.id.get_type()
+        member = [kind.get_member_name(i) for i in range(kind.get_nmembers())].index(b"data")
+        at = chunks[5].byte_offset + kind.get_member_offset(member) if chunks else \
+            node.id.get_offset() + 5 * kind.get_size() + kind.get_member_offset(member)
+    with open(path, "r+b") as file:
+        file.seek(at)
+        file.write((4_000_000_000).to_bytes(4, "little"))
+    with pytest.raises(InputError, match="damaged") as excinfo:
+        io.read_raw(path)
+    assert_one_line_error(excinfo, path)
+    assert "row 5's data: 4000000000 values" in str(excinfo.value)
+
+
 def test_bad_native_values(tmp_path):
     raw = synthetic_raw()
     io.write_native(tmp_path / "raw.h5", raw)
