@@ -11,8 +11,9 @@ What is read, per acquisition (docs/formats.md lists the fields with their sourc
 * other non-imaging scans (calibration, navigator, phase correction, dummy, feedback …) are
   skipped;
 * imaging readouts: ``discard_pre``/``discard_post`` samples are trimmed (data and
-  trajectory), ACQ_IS_REVERSE readouts are reversed, ``center_sample`` is checked against the
-  trajectory, ``idx.slice`` gives the slice (each its own 2D problem), ``idx.average`` is
+  trajectory), ACQ_IS_REVERSE readouts are reversed (their stored trajectory too, unless the
+  flagged readouts' image says it was stored in forward order: :func:`_reversed_pairing`),
+  ``center_sample`` is checked against the trajectory, ``idx.slice`` gives the slice (each its own 2D problem), ``idx.average`` is
   averaged; ``contrast``, ``phase``, ``kspace_encode_step_2`` and ``segment`` must not vary;
   TR counters in two other conventions are read with a note (:func:`_read_tr_counters`).
 """
@@ -507,7 +508,7 @@ def _readouts(table: np.ndarray, trajectory_kind: str, source: str,
                              f"center_sample {centre_sample[wrong[0]]} is not the middle of the "
                              f"{kspace.shape[2]} kept samples; blochmap needs full echoes")
         _check_cartesian_lines(table, n_dims, n_samples, source, rows)
-        return {"kspace": kspace, "trajectory": None}
+        return {"kspace": kspace, "trajectory": None, "reversed": reverse}
     if n_dims == 0:
         raise InputError(f"{source}: the radial readouts carry no trajectory "
                          "(head.trajectory_dimensions 0); blochmap needs every spoke's k-space "
@@ -528,7 +529,80 @@ def _readouts(table: np.ndarray, trajectory_kind: str, source: str,
                              f"center_sample {centre_sample[wrong[0]]} disagrees with the "
                              f"trajectory, whose k = 0 lies at sample {nearest[wrong[0]] + pre}")
     trajectory[reverse] = trajectory[reverse, ::-1]
-    return {"kspace": kspace, "trajectory": trajectory}
+    return {"kspace": kspace, "trajectory": trajectory, "reversed": reverse}
+
+
+PAIRING_MISFIT_RATIO = 0.5
+"""The trajectory of ACQ_IS_REVERSE readouts is taken as stored in forward order (beside
+reversed data) when their image's misfit to the other readouts' image is below this fraction
+of its misfit with the trajectory reversed too (:func:`_reversed_pairing`)."""
+
+
+def _reversed_pairing(arrays: dict, reverse: np.ndarray) -> tuple[str, ...]:
+    """Pair the data of ACQ_IS_REVERSE readouts with their trajectory as their image says;
+    ``arrays`` (k-space and trajectory both reversed where flagged, the ISMRMRD reading) may
+    get the flagged readouts' trajectory back in the order stored, and the note saying so.
+
+    Converters differ: the flag may cover the data only, the trajectory being stored in
+    forward order beside reversed data.  Read the ISMRMRD way, every sample of such a
+    readout sits at the mirrored k position; on a radial file with half its spokes so stored,
+    T1 was 43 % and T2 51 % off and the run said it had converged.  So when some but not all
+    readouts are flagged, a low-resolution image of the flagged readouts (|k| ≤ 6 cycles per
+    FOV, each readout's phase at k = 0 taken out, which removes the RF phase cycling and the
+    inversion's sign) is compared, by its normalised inner product with the other readouts'
+    image, under both pairings; the forward pairing is taken when its misfit (1 − the
+    product) is below :data:`PAIRING_MISFIT_RATIO` of the other's.  On the shared tubes file
+    with every 2nd, 3rd or 5th readout flagged: misfits 0.001–0.035 for the right pairing,
+    0.08–0.18 for the wrong one, both ways round."""
+    trajectory = arrays["trajectory"]
+    if trajectory is None or not reverse.any() or reverse.all():
+        return ()
+    forward = trajectory.copy()
+    forward[reverse] = trajectory[reverse, ::-1]
+    slices = [arrays["slice"] == index for index in np.unique(arrays["slice"])]
+    slices = [chosen for chosen in slices if (chosen & reverse).any() and (chosen & ~reverse).any()]
+    others = [_low_resolution(arrays["kspace"][chosen & ~reverse], trajectory[chosen & ~reverse])
+              for chosen in slices]
+    misfits = []
+    for flagged in (trajectory, forward):
+        products = np.zeros(3, complex)
+        for chosen, other in zip(slices, others):
+            mine = _low_resolution(arrays["kspace"][chosen & reverse], flagged[chosen & reverse])
+            products += (np.vdot(other, mine), np.vdot(other, other).real, np.vdot(mine, mine).real)
+        norms = products[1].real * products[2].real
+        if norms <= 0:
+            return ()
+        misfits.append(1 - abs(products[0]) / np.sqrt(norms))
+    as_read, stored = misfits
+    if not stored < PAIRING_MISFIT_RATIO * as_read:
+        return ()
+    arrays["trajectory"] = forward
+    return (f"the {int(reverse.sum())} ACQ_IS_REVERSE readouts (of {reverse.size}) store reversed "
+            f"data beside a trajectory in forward order (the flag applied to the data only): "
+            f"their data are paired with the trajectory as stored, whose image fits the other "
+            f"readouts' (misfit {stored:.3g}; {as_read:.3g} with the trajectory reversed too, "
+            f"the ISMRMRD reading)",)
+
+
+def _low_resolution(kspace: np.ndarray, trajectory: np.ndarray, radius: float = 6.0,
+                    size: int = 12, most: int = 1000) -> np.ndarray:
+    """(coils, size, size) image of the samples within `radius` cycles per FOV of k = 0, each
+    readout (at most `most` of them, evenly spread) divided by the phase of its coil-summed
+    sample nearest k = 0, the samples weighted by |k| + 1/2 (radial density)."""
+    if kspace.shape[0] > most:
+        keep = np.linspace(0, kspace.shape[0] - 1, most).astype(int)
+        kspace, trajectory = kspace[keep], trajectory[keep]
+    distance = np.linalg.norm(trajectory, axis=-1)
+    centre = kspace[np.arange(kspace.shape[0]), :, np.argmin(distance, axis=1)].sum(axis=1)
+    phase = np.divide(np.conj(centre), np.abs(centre), out=np.zeros_like(centre),
+                      where=np.abs(centre) > 0)
+    near = distance <= radius
+    samples = np.moveaxis(kspace * phase[:, None, None], 1, 2)[near]  # (n, coils)
+    k = trajectory[near]
+    x = (np.arange(size) - size / 2) / size
+    along_x, along_y = (np.exp(2j * np.pi * k[:, axis, None] * x) for axis in (0, 1))
+    weighted = ((distance[near] + 0.5)[:, None] * samples)[:, :, None] * along_y[:, None, :]
+    return (weighted.reshape(len(k), -1).T @ along_x).reshape(samples.shape[1], size, size)
 
 
 def _check_cartesian_lines(table: np.ndarray, n_dims: int, n_samples: int, source: str,
@@ -667,10 +741,11 @@ def _imaging_arrays(table: np.ndarray, trajectory_kind: str, thickness: float, s
     arrays = _readouts(table, trajectory_kind, source, rows)
     arrays.update(repetition=idx["repetition"].astype(np.int64), inversion=idx["set"].astype(np.int64),
                   spoke=idx["kspace_encode_step_1"].astype(np.int64), slice=idx["slice"].astype(np.int64))
+    pairing = _reversed_pairing(arrays, arrays.pop("reversed"))
     with naming(source):
         geometry = _slice_geometries(head, arrays["slice"], thickness, rows)
     arrays = _averaged(arrays, idx["average"], source)
-    arrays["notes"] = _read_tr_counters(arrays, trajectory_kind)
+    arrays["notes"] = (*pairing, *_read_tr_counters(arrays, trajectory_kind))
     arrays["noise_covariance"] = noise_covariance(noise, arrays["kspace"].shape[1], source,
                                                   noise_rows)
     arrays.update(_without_dead_coils(arrays))

@@ -44,12 +44,14 @@ def tube_errors(maps, truth):
 
 
 def official_file(path: Path, raw: io.RawData, *, pad=(0, 0), reverse_every=0, averages=1,
-                  extras=True, slices=1, xml=None) -> Path:
+                  extras=True, slices=1, xml=None, forward_trajectory=False) -> Path:
     """`raw` written by the official ismrmrd package, as a converter would: noise scans first,
     a calibration and a navigator readout between the imaging readouts (junk data that must be
     skipped), readouts padded by `pad` = (discard_pre, discard_post) samples, every
     `reverse_every`-th readout stored reversed, each readout repeated `averages` times
-    (idx.average), and `slices` copies (idx.slice, the k-th scaled by k + 1)."""
+    (idx.average), and `slices` copies (idx.slice, the k-th scaled by k + 1).
+    `forward_trajectory`: a reversed readout's trajectory is stored in forward order beside its
+    reversed data (a converter that applies ACQ_IS_REVERSE to the data only)."""
     from blochmap.service.io.ismrmrd import header_xml  # io imports it lazily
 
     rng = np.random.default_rng(1)
@@ -67,7 +69,8 @@ def official_file(path: Path, raw: io.RawData, *, pad=(0, 0), reverse_every=0, a
             data, trajectory = raw.kspace[row] * (copy + 1), raw.trajectory[row]
             reverse = reverse_every and row % reverse_every == 0
             if reverse:  # stored in the order acquired: last sample first
-                data, trajectory = data[:, ::-1], trajectory[::-1]
+                data = data[:, ::-1]
+                trajectory = trajectory if forward_trajectory else trajectory[::-1]
             data = np.pad(data, ((0, 0), (pre, post)), constant_values=1e3)
             trajectory = np.pad(trajectory, ((pre, post), (0, 0)), constant_values=99.0)
             for average in range(averages):

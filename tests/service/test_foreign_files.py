@@ -494,6 +494,37 @@ def test_reversed_readouts_may_give_their_centre_in_the_order_stored(tubes, tmp_
 
 
 @needs_shared
+@pytest.mark.parametrize("every", [2, 3, 7])
+def test_reversed_data_beside_a_forward_trajectory_are_paired_as_stored(tubes, tmp_path, every):
+    """A converter that applies ACQ_IS_REVERSE to the data only stores the trajectory in
+    forward order beside reversed data; read the ISMRMRD way, each sample sat at the mirrored k
+    (maps: T1 45 %, T2 67 % off, residual 11.7 against 1.40). The flagged readouts' image
+    decides the pairing: both kinds of file read back as the phantom, the data-only one with
+    a note; misfits 0.001-0.05 for the right pairing, 0.08-0.21 for the wrong one."""
+    notes = {}
+    for forward in (False, True):
+        path = official_file(tmp_path / f"rev{forward}.h5", tubes, reverse_every=every,
+                             forward_trajectory=forward, extras=False)
+        raw = io.read_raw(path)
+        np.testing.assert_array_equal(raw.kspace, tubes.kspace)
+        np.testing.assert_array_equal(raw.trajectory, tubes.trajectory)
+        notes[forward] = [note for note in raw.notes if "ACQ_IS_REVERSE" in note]
+    assert notes[False] == [] and len(notes[True]) == 1
+    assert "forward order" in notes[True][0] and "misfit" in notes[True][0]
+
+
+def test_reversed_pairing_keeps_the_ismrmrd_reading_when_the_image_cannot_tell():
+    """All readouts flagged (no other readouts to compare with), or none: nothing changes."""
+    from blochmap.service.io.ismrmrd import _reversed_pairing
+    rng = np.random.default_rng(0)
+    trajectory = rng.standard_normal((6, 8, 2))
+    arrays = {"kspace": rng.standard_normal((6, 2, 8)) + 0j, "trajectory": trajectory,
+              "slice": np.zeros(6, int)}
+    for flagged in (np.ones(6, bool), np.zeros(6, bool)):
+        assert _reversed_pairing(arrays, flagged) == () and arrays["trajectory"] is trajectory
+
+
+@needs_shared
 def test_missing_trs_are_named(tubes):
     import dataclasses
 
