@@ -326,12 +326,20 @@ def _cartesian_frames(raw, order, data, frame_of_tr, n_frames, spokes) -> Frames
         raise InputError(f"{raw.source}: Cartesian readouts have {raw.n_samples} samples, "
                          f"expected {nx} (no oversampling)")
     lines = raw.spoke[order].reshape(n_frames, spokes)
-    grid = np.zeros((n_frames, raw.n_coils, ny, nx), complex)
-    mask = np.zeros((n_frames, 1, ny, nx))
-    frames = np.arange(n_frames)[:, None]
-    grid[frames, :, lines] = np.moveaxis(data, 1, 2)
-    mask[frames, 0, lines] = 1.0
-    return Frames(grid, None, mask, frame_of_tr, spokes, raw.n_samples)
+    # a line acquired several times in a frame (by several inversions, or again later in a
+    # single shot) holds their mean, the frame-averaged signal the model fits; assigning
+    # kept only the last (lines rotating over 24 inversions, 5 per line and frame: T1 up to
+    # +5.2 %, T2 -5.6 %, reported converged)
+    frames = np.broadcast_to(np.arange(n_frames)[:, None], lines.shape)
+    counts = np.zeros((n_frames, ny))
+    np.add.at(counts, (frames, lines), 1.0)
+    grid = np.zeros((n_frames, ny, raw.n_coils, nx), complex)
+    np.add.at(grid, (frames, lines), np.moveaxis(data, 1, 2))
+    sampled = counts > 0
+    grid[sampled] /= counts[sampled][:, None, None]
+    mask = sampled.astype(float)[:, None, :, None] * np.ones(nx)
+    return Frames(np.ascontiguousarray(np.moveaxis(grid, 1, 2)), None, mask, frame_of_tr,
+                  spokes, raw.n_samples)
 
 
 def compress_coils(frames: Frames, config: ReconConfig, log) -> Frames:

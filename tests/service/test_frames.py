@@ -484,3 +484,25 @@ def test_the_second_run_judges_interior_voxels_only():
     assert frame_demand(maps, support, _single_shot(), radial, interior=True).close is None
     maps, support = _two_tubes(1.0, 0.1, 1.0, 0.8)  # a whole tube of T2 close to T1
     assert frame_demand(maps, support, _single_shot(), radial, interior=True).close is not None
+
+
+def test_cartesian_frames_hold_the_mean_of_a_line_acquired_several_times():
+    """Lines that rotate over the inversions (TR r of inversion s on line (s + r) mod 8): each
+    frame of 3 TRs acquires every line 3 times, and holds their mean. Assigning kept only the
+    last (independent 24² data: T1 up to +5.2 %, T2 -5.6 %, reported converged)."""
+    import dataclasses
+
+    from blochmap.service.config import ReconConfig
+    from blochmap.service.frames import organise_frames
+    from blochmap.service.phantom import PhantomSpec, SequenceSpec, make_phantom
+    raw, _ = make_phantom(PhantomSpec(image_size=8, n_coils=2, trajectory="cartesian",
+                                      sequence=SequenceSpec(repetitions=12)))
+    rotated = dataclasses.replace(raw, spoke=(raw.inversion + raw.repetition) % 8)
+    frames = organise_frames(rotated, ReconConfig(trs_per_frame=3))
+    assert frames.data.shape == (4, 2, 8, 8) and np.all(frames.mask == 1.0)
+    for frame in range(4):
+        for line in range(8):
+            chosen = (rotated.repetition // 3 == frame) & (rotated.spoke == line)
+            assert chosen.sum() == 3
+            np.testing.assert_allclose(frames.data[frame, :, line],
+                                       raw.kspace[chosen].mean(axis=0), rtol=1e-6, atol=1e-7)
