@@ -39,7 +39,7 @@ from blochmap.service.errors import InputError
 from blochmap.service.io import files
 from blochmap.service.io.raw import (MAX_FOV_M, MAX_SAMPLE, PROTOCOL_KEYS, ProtocolTable, RawData, SliceGeometry, assemble_raw,
                             metres_from_mm, mm_from_metres, ms_from_seconds, naming, override_notes,
-                            protocol_fields, seconds_from_ms)
+                            SeveralValues, protocol_fields, seconds_from_ms)
 
 ISMRMRD_NAMESPACE = "http://www.ismrm.org/ISMRMRD"
 
@@ -250,7 +250,45 @@ def _geometry(header: schema.ismrmrdHeader, source: str) -> dict[str, Any]:
         _check_cartesian_encoding(encoding, matrix, source)
     return {"trajectory_kind": _TRAJECTORY_KINDS[kind], "image_shape": (matrix.y, matrix.x),
             "fov": (metres_from_mm(fov.y), metres_from_mm(fov.x)),
-            "thickness": metres_from_mm(encoded_fov.z or fov.z or _SLICE_THICKNESS_MM)}
+            "thickness": metres_from_mm(encoded_fov.z or fov.z or _SLICE_THICKNESS_MM),
+            "encoded": (getattr(encoding.encodedSpace.matrixSize, "x", None),
+                        encoded_fov.x, encoded_fov.y, width, height)}
+
+
+SPACING_TOLERANCE = 0.01
+"""Relative difference of the encoded and the reconstructed k-space spacing above which
+Cartesian data are refused or noted (:func:`_check_cartesian_spacing`)."""
+
+
+def _check_cartesian_spacing(encoded: tuple, n_samples: int, nx: int, source: str) -> tuple:
+    """InputError when the header's encodedSpace puts the samples of Cartesian readouts at
+    another k-space spacing than blochmap's grid, 1 / (the reconSpace FOV) (after cropping a
+    readout of m·nx samples, m even, to nx): when the encoded matrix has the readout's sample
+    count, the samples are 1 / (encoded FOV x) apart.  An interpolated reconSpace (24 pixels
+    over 200 mm from 24 samples over an encoded 400 mm) had given T1 -100 %, T2 +3951 %,
+    reported converged.  An encoded matrix that is not the sample count (a header that still
+    describes a readout the converter has decimated) says nothing about these samples and is
+    passed over.  Returns the note for an encoded FOV along y that is not reconSpace's: the
+    lines are read 1 / (reconSpace FOV y) apart, as the header's other numbers may be a
+    writer's loose ends (an encoded FOV of 400 × 400 mm for a square image read 2×
+    oversampled)."""
+    matrix_x, encoded_x, encoded_y, width, height = encoded
+    crop = n_samples // nx if n_samples % nx == 0 and (n_samples // nx) % 2 == 0 else 1
+    if matrix_x == n_samples and encoded_x and width and \
+            abs(encoded_x / (width * crop) - 1) > SPACING_TOLERANCE:
+        raise InputError(f"{source}: encodedSpace gives the readouts' {n_samples} samples a "
+                         f"field of view of {encoded_x:g} mm along x, but reconSpace's "
+                         f"{nx} pixels over {width:g} mm need {width * crop:g} mm"
+                         f"{f' ({crop}× oversampled)' if crop > 1 else ''}: the samples do not "
+                         f"lie on the image's k-space grid (an interpolated or decimated "
+                         f"Cartesian reconSpace is not supported; make reconSpace the encoded "
+                         f"resolution)")
+    if encoded_y and height and abs(encoded_y / height - 1) > SPACING_TOLERANCE:
+        return (f"encodedSpace's field of view along y is {encoded_y:g} mm, reconSpace's "
+                f"{height:g} mm: the phase-encode lines are read 1/{height:g} mm⁻¹ apart "
+                f"(reconSpace); if they were acquired 1/{encoded_y:g} mm⁻¹ apart, the maps are "
+                f"stretched along y",)
+    return ()
 
 
 def _check_cartesian_encoding(encoding, matrix, source: str) -> None:
@@ -271,17 +309,24 @@ def _check_cartesian_encoding(encoding, matrix, source: str) -> None:
     if centre not in (None, 0) and centre != matrix.y // 2 and (limits.maximum or 0) > 0:
         raise InputError(f"{source}: encodingLimits kspace_encoding_step_1 centre is {centre}, "
                          f"but blochmap places line {matrix.y // 2} of {matrix.y} at k_y = 0 "
-                         f"(partial Fourier or shifted line numbers are not supported)")
+                         f"(line numbers shifted from the full matrix's are not supported; "
+                         f"partial Fourier numbered as the full matrix, centre {matrix.y // 2}, is)")
 
 
-def _one(values: list, name: str, source: str) -> float | None:
-    """The value of a repeatable sequence parameter that blochmap needs once (None if absent)."""
+def _one(values: list, name: str) -> float | SeveralValues | None:
+    """The value [ms] of a repeatable sequence parameter that blochmap needs once (None if
+    absent; values equal to 1e-6 are one); several different ones are kept as SeveralValues,
+    refused unless the user's protocol table gives the value (io.raw.protocol_fields)."""
     if not values:
         return None
-    if len(set(values)) > 1:
-        raise InputError(f"{source}: sequenceParameters has {len(values)} different {name} values "
-                         f"({', '.join(f'{v:g}' for v in values[:4])}); blochmap needs one")
-    return float(values[0])
+    first = float(values[0])
+    if all(math.isclose(float(value), first, rel_tol=1e-6, abs_tol=1e-9) for value in values):
+        return first
+    return SeveralValues(name, tuple(float(value) for value in values), "ms")
+
+
+def _seconds(value: float | SeveralValues | None) -> float | SeveralValues | None:
+    return value if value is None or isinstance(value, SeveralValues) else seconds_from_ms(value)
 
 
 def _found_protocol(header: schema.ismrmrdHeader, source: str) -> tuple[dict[str, Any], tuple]:
@@ -295,17 +340,14 @@ def _found_protocol(header: schema.ismrmrdHeader, source: str) -> tuple[dict[str
     found: dict[str, Any] = {}
     sequence = header.sequenceParameters
     if sequence is not None:
-        tr, te = _one(sequence.TR, "TR", source), _one(sequence.TE, "TE", source)
-        found["tr_s"] = None if tr is None else seconds_from_ms(tr)
-        found["te_s"] = None if te is None else seconds_from_ms(te)
+        found["tr_s"], found["te_s"] = _seconds(_one(sequence.TR, "TR")), _seconds(_one(sequence.TE, "TE"))
         angles = [float(angle) for angle in sequence.flipAngle_deg]
         if angles:
             found["flip_angle_deg"] = angles[0]
             found["flip_angles_deg"] = tuple(angles) if len(angles) > 1 else None
         if sequence.sequence_type:
             found["sequence_type"] = sequence.sequence_type
-        ti = _one(sequence.TI, "TI", source)
-        found["ti_s"] = None if ti is None else seconds_from_ms(ti)
+        found["ti_s"] = _seconds(_one(sequence.TI, "TI"))
     user = header.userParameters
     overridden = []
     if user is not None:
@@ -320,11 +362,13 @@ def _found_protocol(header: schema.ismrmrdHeader, source: str) -> tuple[dict[str
             if entry.name in PROTOCOL_KEYS:
                 _once(entry.name, named, source)
                 before = found.get(entry.name)
-                if before is not None and not math.isclose(before, float(entry.value),
-                                                           rel_tol=1e-6, abs_tol=1e-12):
+                several = isinstance(before, SeveralValues)
+                if several or before is not None and not math.isclose(
+                        before, float(entry.value), rel_tol=1e-6, abs_tol=1e-12):
+                    replaced = repr(before) if several else f"{before:g}"
                     overridden.append(f"the header's user parameter {entry.name} "
                                       f"{float(entry.value):g} replaces its sequenceParameters' "
-                                      f"{before:g}")
+                                      f"{replaced}")
                 found[entry.name] = float(entry.value)
         if angles:
             found["flip_angles_deg"] = tuple(angles)
@@ -779,7 +823,9 @@ def read_ismrmrd(path: str | os.PathLike, protocol: ProtocolTable | None = None)
     fields = protocol_fields(found, protocol, source)
     fields["trajectory_kind"] = geometry["trajectory_kind"]
     arrays = _imaging_arrays(table, geometry["trajectory_kind"], geometry["thickness"], source)
-    arrays["notes"] = (*header_notes, *override_notes(found, protocol, "the header's"),
+    spacing = () if geometry["trajectory_kind"] != "cartesian" else _check_cartesian_spacing(
+        geometry["encoded"], arrays["kspace"].shape[2], geometry["image_shape"][1], source)
+    arrays["notes"] = (*header_notes, *spacing, *override_notes(found, protocol, "the header's"),
                        *arrays.get("notes", ()))
     return assemble_raw(source, fields, image_shape=geometry["image_shape"], fov=geometry["fov"], **arrays)
 

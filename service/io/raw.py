@@ -523,28 +523,47 @@ def _checked_trajectory(raw: RawData) -> np.ndarray | None:
         raise InputError(f"trajectory has shape {trajectory.shape}, expected {expected} "
                          "(acquisitions, samples, kx/ky)")
     reach = float(np.abs(trajectory).max())
-    if 0 < reach <= NORMALISED_TRAJECTORY_REACH and min(ny, nx) >= 4:
-        raise InputError(f"the trajectory reaches only |k| = {reach:g}: it looks normalised to "
-                         f"[-0.5, 0.5]; blochmap needs cycles per FOV (multiply by the matrix size, "
-                         f"{nx} x {ny})")
     reaches = [float(np.abs(trajectory[..., axis]).max()) for axis in (0, 1)]
+    hint = _unit_hint(reaches[0], nx, raw.fov[1] if raw.fov else None)
+    if 0 < reach <= NORMALISED_TRAJECTORY_REACH and min(ny, nx) >= 4:
+        raise InputError(f"the trajectory reaches only |k| = {reach:g}; blochmap needs cycles per "
+                         f"FOV{hint or f' (normalised to [-0.5, 0.5]? multiply by the matrix size, {nx} x {ny})'}")
     short = all(r < size * SHORT_TRAJECTORY_FRACTION for r, size in zip(reaches, (nx, ny)))
     if min(ny, nx) >= 8 and max(reaches) > 0 and short:
         raise InputError(f"the trajectory reaches only |k| = {max(reaches):g} cycles/FOV for an "
-                         f"image of {nx} x {ny} pixels (a radial spoke reaches +/-{nx / 2:g}): is it "
-                         "in other units (normalised to [-1, 1], radians)? blochmap needs cycles "
-                         "per FOV")
+                         f"image of {nx} x {ny} pixels (a radial spoke reaches +/-{nx / 2:g}): "
+                         f"blochmap needs cycles per FOV"
+                         f"{hint or ' (is it normalised to [-1, 1], or in radians?)'}")
     for axis, (name, size) in enumerate((("kx", nx), ("ky", ny))):
-        reach = reaches[axis]
-        if reach > size / 2 * TRAJECTORY_MARGIN:
-            ratio = reach / (size / 2)
-            hint = (f"; it reaches {round(ratio)}× as far: in cycles per the FOV of a "
-                    f"{round(ratio)}× oversampled readout (ISMRMRD encodedSpace)? divide it by "
-                    f"{round(ratio)}" if round(ratio) >= 2 and abs(ratio - round(ratio)) < 0.05
-                    else "")
-            raise InputError(f"trajectory {name} reaches {reach:g} cycles/FOV, beyond +/-{size / 2:g} "
-                             f"for an image {size} pixels wide (is it in cycles per FOV?){hint}")
+        if reaches[axis] > size / 2 * TRAJECTORY_MARGIN:
+            raise InputError(f"trajectory {name} reaches {reaches[axis]:g} cycles/FOV, beyond "
+                             f"+/-{size / 2:g} for an image {size} pixels wide (is it in cycles "
+                             f"per FOV?){_unit_hint(reaches[axis], size, raw.fov[1 - axis])}")
     return trajectory
+
+
+def _unit_hint(reach: float, size: int, fov: float | None) -> str:
+    """'; …' naming the units in which a radial trajectory reaching ``reach`` along an axis of
+    ``size`` pixels over ``fov`` [m] would reach ±size/2 cycles per FOV, and the factor that
+    converts it (within 5 %); '' when none fits."""
+    if not reach > 0:
+        return ""
+    factor = (size / 2) / reach  # what the trajectory must be multiplied by
+    units = [(size, "normalised to [-0.5, 0.5]", f"multiply by the matrix size, {size}"),
+             (size / 2, "normalised to [-1, 1]", f"multiply by {size / 2:g}"),
+             (size / (2 * math.pi), "in radians, [-π, π]", f"multiply by {size}/(2π)")]
+    if fov:
+        millimetres = 1e3 * fov
+        units += [(millimetres, "in cycles per mm", f"multiply by the FOV in mm, {millimetres:g}"),
+                  (fov, "in cycles per metre", f"multiply by the FOV in metres, {fov:g}"),
+                  (millimetres / (2 * math.pi), "in rad/mm", f"multiply by {millimetres:g}/(2π)"),
+                  (fov / (2 * math.pi), "in rad/m", f"multiply by {fov:g}/(2π)")]
+    ratio = 1 / factor
+    if 1.5 <= ratio <= 8.5 and abs(ratio - round(ratio)) < 0.05 * ratio:
+        units.append((1 / round(ratio), f"in cycles per the FOV of a {round(ratio)}× oversampled "
+                      f"readout (ISMRMRD encodedSpace)", f"divide it by {round(ratio)}"))
+    fits = [f"{what} ({how})" for scale, what, how in units if abs(factor / scale - 1) < 0.05]
+    return f"; it looks {' or '.join(fits)}" if fits else ""
 
 
 # --- small validation helpers -------------------------------------------------------------
@@ -841,6 +860,24 @@ def read_protocol(source: str | os.PathLike | Mapping[str, Any] | ProtocolTable 
     return table
 
 
+@dataclasses.dataclass(frozen=True)
+class SeveralValues:
+    """A header parameter given with several different values (an ISMRMRD sequenceParameters
+    list of TRs, say) where blochmap needs one: refused by :func:`protocol_fields` unless the
+    user's table gives the value."""
+
+    name: str
+    """The parameter as the file names it (TR)."""
+    values: tuple[float, ...]
+    """Its values, in the file's unit."""
+    unit: str
+    """That unit (ms)."""
+
+    def __repr__(self) -> str:
+        shown = ", ".join(f"{value:.7g}" for value in self.values[:4])
+        return f"{len(self.values)} {self.name} values ({shown}{' …' if len(self.values) > 4 else ''} {self.unit})"
+
+
 def protocol_fields(found: Mapping[str, Any], given: ProtocolTable | None, source: str) -> dict[str, Any]:
     """Protocol keyword values (SI) from what a file holds (`found`, protocol-table keys) with
     the user's table `given` on top; one InputError names every required value still missing.
@@ -866,6 +903,11 @@ def protocol_fields(found: Mapping[str, Any], given: ProtocolTable | None, sourc
         values.update(given.values)
     elif values.get("flip_angles_deg") and "flip_angle_deg" not in values:
         values["flip_angle_deg"] = values["flip_angles_deg"][0]
+    several = [(key, value) for key, value in values.items() if isinstance(value, SeveralValues)]
+    if several:
+        key, value = several[0]
+        raise InputError(f"{source}: the header gives {value!r}; blochmap needs one: give "
+                         f"{key} in a --protocol table")
     missing = [key for key in REQUIRED_PROTOCOL_KEYS if values.get(key) is None]
     kind = values.get("sequence_type")
     if missing and kind is not None and kind not in SEQUENCE_TYPES:  # a vendor's name
@@ -891,12 +933,19 @@ def override_notes(found: Mapping[str, Any], given: ProtocolTable | None,
     if given is None:
         return ()
     notes = []
+    train = found.get("flip_angles_deg")
+    if train and "flip_angle_deg" in given.values and "flip_angles_deg" not in given.values:
+        notes.append(f"{given.where}'s flip_angle_deg {given.values['flip_angle_deg']!r} "
+                     f"replaces {what} train of {len(train)} flip angles "
+                     f"({', '.join(f'{angle:g}' for angle in train[:3])}{' …' if len(train) > 3 else ''} deg)")
     for key, value in given.values.items():
         old = found.get(key)
         if old is None or key == "seq_file" or (key in PROTOCOL_CHOICES
                                                 and old not in PROTOCOL_CHOICES[key]):
             continue  # a vendor's name (TrueFISP) is no value of ours to replace
-        if isinstance(value, (int, float)) and isinstance(old, (int, float)):
+        if isinstance(old, SeveralValues):
+            differs = True
+        elif isinstance(value, (int, float)) and isinstance(old, (int, float)):
             differs = not math.isclose(float(value), float(old), rel_tol=1e-6, abs_tol=1e-12)
         else:
             differs = (tuple(value) if isinstance(value, (list, tuple)) else value) != \

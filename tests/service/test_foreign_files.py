@@ -179,6 +179,38 @@ def test_a_user_parameter_that_replaces_a_different_header_value_is_noted(tubes,
 
 
 @needs_shared
+def test_several_header_values_are_refused_unless_the_protocol_gives_the_value(tubes, tmp_path):
+    """sequenceParameters with TR 4.5 and 9 ms was refused even when --protocol gave tr_s (the
+    docs: the table overrides what the header has); 4.5 and 4.5000001 ms were refused as '2
+    different TR values (4.5, 4.5)'; a protocol's flip_angle_deg replaced a header train of
+    flip angles without the note promised for every replaced value."""
+    from blochmap.service.io.ismrmrd import header_xml
+
+    def written(name, old, new):
+        xml = header_xml(tubes)
+        assert xml.count(old) == 1
+        return official_file(tmp_path / name, tubes, extras=False, xml=xml.replace(old, new))
+
+    two = written("two.h5", "<TR>4.5</TR>", "<TR>4.5</TR><TR>9.0</TR>")
+    with pytest.raises(InputError) as excinfo:
+        io.read_raw(two)
+    one_line(excinfo, "2 TR values (4.5, 9 ms)", "give tr_s in a --protocol table")
+    raw = io.read_raw(two, io.ProtocolTable({"tr_s": 0.0045}, "p.toml"))
+    assert raw.protocol.tr == 0.0045
+    assert "p.toml's tr_s 0.0045 replaces the header's 2 TR values (4.5, 9 ms)" in raw.notes
+    close = written("close.h5", "<TR>4.5</TR>", "<TR>4.5</TR><TR>4.5000001</TR>")
+    assert io.read_raw(close).protocol.tr == 0.0045
+    train = written("train.h5", "<flipAngle_deg>45.0</flipAngle_deg>",
+                    "<flipAngle_deg>45.0</flipAngle_deg><flipAngle_deg>22.5</flipAngle_deg>")
+    with pytest.raises(InputError):  # 2 flip angles for 400 TRs
+        io.read_raw(train)
+    raw = io.read_raw(train, io.ProtocolTable({"flip_angle_deg": 45.0}, "p.toml"))
+    assert raw.protocol.flip_angles_deg is None
+    assert "p.toml's flip_angle_deg 45.0 replaces the header's train of 2 flip angles (45, 22.5 deg)" \
+        in raw.notes
+
+
+@needs_shared
 def test_radial_readouts_of_the_official_writer_under_a_cartesian_header_are_refused(tubes,
                                                                                     tmp_path):
     """The official ismrmrd writer's radial tubes24 with <trajectory>cartesian</trajectory>:
@@ -754,6 +786,20 @@ def test_cartesian_phase_oversampling_and_a_shifted_centre_are_named(tmp_path):
     with pytest.raises(InputError) as excinfo:
         io.read_raw(with_header("shifted.h5", shifted))
     one_line(excinfo, "kspace_encoding_step_1 centre is 5", "line 8 of 16 at k_y = 0")
+    # an interpolated reconSpace: 16 samples over an encoded 400 mm (k spacing 1/400 mm) for 16
+    # pixels over 200 mm was reconstructed (independent data: T1 -100 %, reported converged)
+    fov = re.search(r"<fieldOfView_mm>.*?</fieldOfView_mm>", encoded, re.S).group(0)
+    assert "<x>200.0</x>" in fov and "<y>200.0</y>" in fov, fov
+    wide = xml.replace(encoded, encoded.replace(fov, fov.replace("<x>200.0</x>", "<x>400.0</x>")))
+    with pytest.raises(InputError) as excinfo:
+        io.read_raw(with_header("wide.h5", wide))
+    one_line(excinfo, "16 samples a field of view of 400 mm along x", "16 pixels over 200 mm need 200 mm",
+             "interpolated")
+    # an encoded FOV along y that is not reconSpace's: read as reconSpace says, with a note
+    tall = xml.replace(encoded, encoded.replace(fov, fov.replace("<y>200.0</y>", "<y>250.0</y>")))
+    notes = [note for note in io.read_raw(with_header("tall.h5", tall)).notes if "encodedSpace" in note]
+    assert len(notes) == 1 and "250 mm" in notes[0] and "1/200 mm⁻¹ apart" in notes[0]
+    assert not [note for note in io.read_raw(plain).notes if "encodedSpace" in note]
 
 
 # --- a campaign with converter-style ISMRMRD files (December 24, evening) --------------------

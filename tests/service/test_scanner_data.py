@@ -78,7 +78,13 @@ def test_counters_without_a_meaning_are_refused(tubes, tmp_path, counter):
     (lambda table: table["head"].__setitem__("center_sample", 5), ["center_sample 5", "trajectory"]),
     (lambda table: [row.__imul__(1 / 24) for row in table["traj"]], ["normalised", "cycles per FOV"]),
     (lambda table: [row.__imul__(2) for row in table["traj"]],  # per the 2× oversampled FOV
-     ["beyond +/-12", "2× oversampled readout (ISMRMRD encodedSpace)? divide it by 2"]),
+     ["beyond +/-12", "2× oversampled readout (ISMRMRD encodedSpace) (divide it by 2)"]),
+    # in 1/mm and rad/m (FOV 200 mm): the hint had said 'multiply by the matrix size, 24', and
+    # '5× oversampled readout' for 1/m
+    (lambda table: [row.__imul__(1 / 200) for row in table["traj"]],
+     ["cycles per mm (multiply by the FOV in mm, 200)"]),
+    (lambda table: [row.__imul__(2 * np.pi / 0.2) for row in table["traj"]],
+     ["in rad/m (multiply by 0.2/(2π))"]),
 ])
 def test_acquisition_header_checks(tubes, tmp_path, edit, words):
     path = official_file(tmp_path / "scan.h5", tubes, extras=False)
