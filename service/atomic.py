@@ -13,11 +13,39 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import hashlib
 import os
 import secrets
 import stat
 from pathlib import Path
 from typing import Iterator
+
+
+NAME_MAX = 255
+"""Longest file name [bytes] of common Linux file systems (ext4, xfs, tmpfs)."""
+TEMPORARY_ROOM = 32
+"""Bytes a temporary's name adds to its target's: '.', '.tmp-', the pid, '-', 8 hex digits and
+a kept suffix."""
+
+
+def fitted(name: str, room: int) -> str:
+    """`name`, or, when `room` more bytes would make it longer than :data:`NAME_MAX`, its start
+    followed by '~' and 8 hex digits of its hash (the same for the same name), so that the
+    name plus `room` bytes fits: a 232-character input name had made the temporary of its
+    maps too long to create (ENAMETOOLONG), and the watched-folder service stopped."""
+    if len(os.fsencode(name)) + room <= NAME_MAX:
+        return name
+    mark = "~" + hashlib.sha256(os.fsencode(name)).hexdigest()[:8]
+    cut = name
+    while cut and len(os.fsencode(cut + mark)) + room > NAME_MAX:
+        cut = cut[:-1]
+    return cut + mark
+
+
+def temporary_prefix(name: str) -> str:
+    """The start of every temporary's name for a target called `name`: ``.<name>.tmp-``, with
+    `name` :func:`fitted`."""
+    return f".{fitted(name, TEMPORARY_ROOM)}.tmp-"
 
 
 def _reserve_temporary(target: Path, suffix: str) -> Path:
@@ -27,7 +55,7 @@ def _reserve_temporary(target: Path, suffix: str) -> Path:
     """
     while True:
         temporary = target.with_name(
-            f".{target.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}{suffix}")
+            f"{temporary_prefix(target.name)}{os.getpid()}-{secrets.token_hex(4)}{suffix}")
         try:
             os.close(os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
         except FileExistsError:

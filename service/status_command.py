@@ -5,7 +5,9 @@ ones marked "converged" or "NOT CONVERGED" (the model does not explain the data;
 unknown, e.g. maps written by an older blochmap), failed ones with their reason.  --json prints
 {"inbox", "counts": {state: n}, "pending": [names], "processing": [...], "done": [...],
 "failed": [...], "reasons": {name: line}, "jobs": {name: {"attempts", "started", "output"}},
-"results": {done name: {"output": maps file or null, "converged": true, false or null}}}.
+"results": {done name: {"output": maps file or null, "converged": true, false or null}},
+"watcher": {"running": whether a `blochmap watch` holds the inbox's lock, "pid"}}.  Jobs in
+processing/ while no watcher runs are marked interrupted (they run again when one starts).
 Reads only; changes nothing. A folder with none of the watcher's state folders (INBOX/.blochmap,
 processing/, done/, failed/: never served by `blochmap watch`) is refused in one line, with
 --json too.
@@ -41,6 +43,10 @@ def printable(name: str) -> str:
 def text(status: dict) -> str:
     """The human-readable queue."""
     lines = [f"inbox {printable(status['inbox'])}"]
+    watcher = status["watcher"]
+    running = watcher["running"]
+    lines.append(f"{'watcher':<11} " + (f"running (pid {watcher['pid']})" if running and watcher["pid"]
+                                        else "running" if running else "none running"))
     for state in STATES:
         lines.append(f"{state:<11} {status['counts'][state]}")
         for name in status[state]:
@@ -50,6 +56,8 @@ def text(status: dict) -> str:
             job = status["jobs"].get(name) if state == "processing" else None
             if job:
                 extra = f"  (attempt {job['attempts']}, started {job['started']})"
+            if state == "processing" and not running:  # its watcher died or was stopped
+                extra += "  interrupted: runs again when a watcher starts"
             if state == "done":
                 marker = CONVERGENCE[status["results"].get(name, {}).get("converged")]
                 extra = f"  {marker}" if marker else ""

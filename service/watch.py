@@ -133,8 +133,19 @@ def sidecar_name(name: str) -> str:
 
 
 def reason_name(name: str) -> str:
-    """The one-line reason file next to a failed input `name`."""
-    return stem(name) + REASON_SUFFIX
+    """The one-line reason file next to a failed input `name` (its stem shortened when the
+    name would be too long for the file system, atomic.fitted)."""
+    return atomic.fitted(stem(name), len(REASON_SUFFIX) + atomic.TEMPORARY_ROOM) + REASON_SUFFIX
+
+
+OUTPUT_ROOM = len(MAPS_SUFFIX) + len("-99999") + atomic.TEMPORARY_ROOM
+"""Bytes that output names and their temporaries add to a job's base name in OUTBOX."""
+
+
+def output_base(name: str) -> str:
+    """The OUTBOX base name of input `name` before numbering: its stem, shortened when its
+    outputs' names would be too long for the file system (atomic.fitted)."""
+    return atomic.fitted(stem(name), OUTPUT_ROOM)
 
 
 def output_names(base: str) -> list[str]:
@@ -152,7 +163,7 @@ def numbered(name: str, number: int) -> str:
     if number == 0:
         return name
     suffix = name[len(stem(name)):]
-    return f"{stem(name)}-{number}{suffix}"
+    return f"{atomic.fitted(stem(name), len(f'-{number}{suffix}'))}-{number}{suffix}"
 
 
 def free_name(directory: Path, name: str, companions: Callable[[str], list[str]]) -> str:
@@ -305,6 +316,25 @@ def locked(inbox: Inbox):
         yield
     finally:
         handle.close()
+
+
+def serving_watcher(root: Path) -> int | None:
+    """The pid of the watcher that holds the lock of inbox `root` (0 when it wrote none), or
+    None when no watcher serves it (nothing is created or changed)."""
+    try:
+        handle = open(root / STATE_DIR / "lock", "r")
+    except OSError:
+        return None
+    with handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            text = handle.read().strip()
+            return int(text) if text.isdigit() else 0
+        except OSError:
+            return None
+        fcntl.flock(handle, fcntl.LOCK_UN)
+        return None
 
 
 def entries(directory: Path) -> dict[str, os.stat_result]:
@@ -839,8 +869,8 @@ def in_watch_terms(reason: str, protocol: Path, sidecar: str) -> str:
     ``--protocol`` is the [protocol] table of the input's sidecar or of the watch config, and the
     job's merged protocol file (the watcher's own, removed with the job) is named as those."""
     reason = reason.replace(f" (with {protocol})", " (with the [protocol] tables given)")
-    return PROTOCOL_OPTION.sub(f"a [protocol] table (sidecar {shown(sidecar)} or the watch "
-                               "--config)", reason)
+    table = f"a [protocol] table (sidecar {shown(sidecar)} or the watch --config)"
+    return PROTOCOL_OPTION.sub(lambda _: table, reason)  # a function: a name's '\\' is no escape
 
 
 def kill_leftover(pid: int | None, input_path: Path) -> bool:
@@ -1000,7 +1030,7 @@ class Watcher:
 
     def take(self, name: str, should_stop) -> None:
         """Claim `name` (record first, then the rename) and run it."""
-        base = free_name(self.inbox.outbox, stem(name), output_names)
+        base = free_name(self.inbox.outbox, output_base(name), output_names)
         sidecar = sidecar_name(name) if is_regular(self.inbox.root / sidecar_name(name)) else None
         record = self.records.save(JobRecord(name=name, output=base, sidecar=sidecar,
                                              claimed=now_text()))
@@ -1207,7 +1237,7 @@ class Watcher:
     def _orphan(self, name: str) -> JobRecord:
         """A record for an input found in processing/ without one (claimed a moment before a
         crash, or put there by hand); its maps are the default ones if their source matches."""
-        output = stem(name)
+        output = output_base(name)
         if not maps_of(self.inbox.outbox / (output + MAPS_SUFFIX), name):
             output = free_name(self.inbox.outbox, output, output_names)
         sidecar = sidecar_name(name) if is_regular(self.inbox.processing / sidecar_name(name)) \
@@ -1254,7 +1284,7 @@ def append_log(path: Path, text: str) -> None:
 def remove_temporaries(maps: Path, nifti: Path | None = None) -> None:
     """Remove partial maps a killed job left (``.<maps>.tmp-…``, see service/atomic.py), and
     partial NIfTI files (``.<name>.nii.gz.tmp-…``) in its own folder `nifti`."""
-    pattern = "".join(f"[{c}]" if c in "*?[" else c for c in f".{maps.name}.tmp-") + "*"
+    pattern = "".join(f"[{c}]" if c in "*?[" else c for c in atomic.temporary_prefix(maps.name)) + "*"
     for path in maps.parent.glob(pattern):
         path.unlink(missing_ok=True)
     if nifti is not None and nifti.is_dir() and not nifti.is_symlink():
@@ -1312,5 +1342,7 @@ def queue_status(root: str) -> dict:
     results = {name: {"output": outputs.get(name),
                       "converged": converged(Path(outputs[name])) if name in outputs else None}
                for name in states["done"]}
+    watcher = serving_watcher(inbox)
     return {"inbox": str(inbox.absolute()), "counts": {k: len(v) for k, v in states.items()},
-            **states, "reasons": reasons, "jobs": jobs, "results": results}
+            **states, "reasons": reasons, "jobs": jobs, "results": results,
+            "watcher": {"running": watcher is not None, "pid": watcher or None}}

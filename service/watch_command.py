@@ -1,6 +1,6 @@
 """Watch a folder: reconstruct every raw file dropped into INBOX, maps into OUTBOX.
 
-Runs in the foreground until SIGTERM or SIGINT (then it stops within 30 s; a job that was
+Runs in the foreground until SIGTERM, SIGINT or SIGHUP (then it stops within 30 s; a job that was
 running stays in INBOX/processing/ and runs again on the next start).  A file is taken once it
 is complete: its size and mtime unchanged for --settle seconds.  Names starting with "." are
 ignored, so write to ".name" and rename when done.  Each input is claimed by renaming it into
@@ -106,7 +106,9 @@ def run(args) -> int:
     settings, options, protocol = settings_and_options(args)
     inbox = Inbox.open(args.inbox, args.out, with_outbox=False)
     stop = StopFlag()
-    for signum in (signal.SIGTERM, signal.SIGINT):
+    # SIGHUP too: a closed terminal or ssh session had ended the watcher abruptly, counting
+    # the running job as an attempt (two hang-ups failed a good dataset)
+    for signum in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
         signal.signal(signum, stop.set)
     with locked(inbox):
         inbox.open_outbox()

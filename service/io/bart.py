@@ -27,9 +27,15 @@ def cfl_paths(base: str | os.PathLike) -> tuple[Path, Path]:
     if suffix:
         text = text[: -len(suffix)]
 
+    def exists(path: Path) -> bool:
+        try:
+            return path.exists()
+        except OSError:  # a name too long for the suffix (ENAMETOOLONG): no such file
+            return False
+
     def existing(name: str) -> Path:
         spellings = (name, name.upper())
-        return next((Path(text + s) for s in spellings if Path(text + s).exists()),
+        return next((Path(text + s) for s in spellings if exists(Path(text + s))),
                     Path(text + name))
     return existing(".hdr"), existing(".cfl")
 
@@ -275,7 +281,10 @@ def described_files(path: str | os.PathLike) -> list[Path]:
     for suffix in (".cfl", ".hdr"):
         text = text.removesuffix(suffix)
     description = Path(text if text.endswith(".toml") else text + ".toml")
-    if not description.is_file():
+    try:
+        if not description.is_file():
+            return []
+    except OSError:  # a name too long for one more suffix (ENAMETOOLONG): no description
         return []
     files = [description]
     try:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import io
 import json
 import os
 import tempfile
@@ -236,6 +237,20 @@ def atomic_output(path: str | os.PathLike, keep_suffix: bool = False) -> Iterato
         raise InputError(f"{final}: cannot write the file ({first_line(error)})") from None
 
 
+@contextlib.contextmanager
+def hdf5_output(path: str | os.PathLike) -> Iterator[h5py.File]:
+    """A new HDF5 file, built in memory and written to `path` (atomically, as
+    :func:`atomic_output`) when the block ends without an exception.  The bytes go to disk in
+    plain writes, so a full disk is one InputError line: h5py writing into a temporary on a
+    full disk raised in its close and then crashed the process (SIGSEGV, exit 139)."""
+    image = io.BytesIO()
+    with h5py.File(image, "w") as file:
+        yield file
+    with atomic_output(path) as temporary:
+        with open(temporary, "wb") as handle:
+            handle.write(image.getbuffer())
+
+
 def dataset(file: h5py.File, name: str, kinds: str, expected: str) -> np.ndarray:
     """Read dataset `name`, requiring a numpy dtype kind among `kinds` (e.g. "c", "iu")."""
     node = file.get(name)
@@ -290,7 +305,22 @@ def check_format(file: h5py.File, expected: str, version: int) -> None:
 
 def write_attributes(node: h5py.HLObject, attrs: Mapping[str, Any]) -> None:
     for name, value in attrs.items():
+        if isinstance(value, str):
+            value = storable_text(value)
+        elif isinstance(value, (list, tuple)) and value and all(isinstance(v, str) for v in value):
+            value = [storable_text(v) for v in value]
         node.attrs[name] = value
+
+
+def storable_text(text: str) -> str:
+    """`text` as UTF-8 can store it: a file name that is not UTF-8 (Latin-1 'caf\\xe9.h5', which
+    Python holds with a lone surrogate) keeps its bytes as backslash escapes; writing it as it
+    was made h5py fail after the whole reconstruction (UnicodeEncodeError)."""
+    try:
+        text.encode("utf-8")
+        return text
+    except UnicodeEncodeError:
+        return text.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
 
 
 def json_default(value: Any) -> Any:

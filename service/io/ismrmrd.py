@@ -910,7 +910,7 @@ def write_ismrmrd(path: str | os.PathLike, raw: RawData) -> None:
     scans, not their covariance; the native layout keeps it)."""
     header = header_xml(raw)
     table = acquisition_table(raw)
-    with files.atomic_output(path) as temporary, h5py.File(temporary, "w") as file:
+    with files.hdf5_output(path) as file:
         group = file.create_group("dataset")
         xml = group.create_dataset("xml", shape=(1,), dtype=h5py.string_dtype("ascii"))
         xml[0] = header.encode("ascii")

@@ -76,7 +76,7 @@ def write_maps(path: str | os.PathLike, maps: Mapping[str, Any], attrs: Mapping[
     header["config"] = files.config_json(attrs["config"])
     header["residual"] = np.asarray(attrs["residual"], np.float64)
     header["time_per_step"] = np.asarray(attrs["time_per_step"], np.float64)
-    with files.atomic_output(path) as temporary, h5py.File(temporary, "w") as file:
+    with files.hdf5_output(path) as file:
         files.write_attributes(file, header)
         for name, array in arrays.items():
             file.create_dataset(name, data=array).attrs["units"] = units[name]

@@ -64,7 +64,7 @@ def write_native(path: str | os.PathLike, raw: RawData) -> None:
         "fov_m": np.asarray(raw.fov, np.float64)}
     if p.sequence_type == "IR-FLASH":
         attrs["ti_s"] = p.ti
-    with files.atomic_output(path) as temporary, h5py.File(temporary, "w") as file:
+    with files.hdf5_output(path) as file:
         files.write_attributes(file, attrs)
         file.create_dataset("kspace", data=raw.kspace)
         if raw.trajectory is not None:

@@ -84,7 +84,7 @@ def simulation_writer(path: str | os.PathLike, shape: tuple, attrs: Mapping[str,
     if non_si:
         raise ValueError(f"simulation attributes are SI (e.g. tr_s), not {', '.join(non_si)}")
     header = files.output_header(SIMULATION_FORMAT, SIMULATION_VERSION, attrs)
-    with files.atomic_output(path) as temporary, h5py.File(temporary, "w") as file:
+    with files.hdf5_output(path) as file:
         files.write_attributes(file, header)
         yield SimulationWriter(file, shape)
 

@@ -47,3 +47,16 @@ def test_write_text_has_the_usual_permissions_and_escapes_surrogates(tmp_path):
 def test_a_missing_directory_is_an_os_error(tmp_path):
     with pytest.raises(FileNotFoundError):
         atomic.write_text(tmp_path / "nowhere" / "a.txt", "text")
+
+
+def test_a_target_with_the_longest_name_gets_a_temporary_that_fits(tmp_path):
+    """A 232-byte target name made '.<name>.tmp-<pid>-<hex>' longer than 255 bytes (ENAMETOOLONG)."""
+    target = tmp_path / ("M" * 250 + ".h5")
+    with atomic.replacing(target) as temporary:
+        assert len(os.fsencode(temporary.name)) <= 255
+        assert temporary.name.startswith(atomic.temporary_prefix(target.name))
+        temporary.write_bytes(b"x")
+    assert target.read_bytes() == b"x"
+    assert atomic.fitted("short.h5", 32) == "short.h5"
+    long = atomic.fitted("é" * 200, 32)
+    assert len(os.fsencode(long)) <= 255 - 32 and long == atomic.fitted("é" * 200, 32)

@@ -832,3 +832,41 @@ def test_protocol_and_config_files_may_start_with_a_byte_order_mark(tmp_path):
     with pytest.raises(InputError) as excinfo:
         io.read_protocol(path)
     assert "not UTF-8 text" in str(excinfo.value) and "\n" not in str(excinfo.value)
+
+
+def test_a_name_that_is_not_utf8_is_stored_with_its_bytes_escaped(tmp_path):
+    """A Latin-1 input name (Python holds it with a lone surrogate) made writing the maps fail
+    with UnicodeEncodeError after the whole reconstruction."""
+    from blochmap.service.io.files import storable_text
+    name = os.fsdecode(b"caf\xe9.h5")
+    assert storable_text(name) == "caf\\xe9.h5" and storable_text("café.h5") == "café.h5"
+    zeros = np.zeros((2, 2), np.float32)
+    io.write_maps(tmp_path / "m.h5", {"T1": zeros, "T2": zeros, "M0": zeros.astype(np.complex64),
+                                      "coils": zeros[None].astype(np.complex64)},
+                  {"config": {}, "residual": [1.0], "time_per_step": [0.1], "source": name})
+    assert io.read_maps(tmp_path / "m.h5")["attrs"]["source"] == "caf\\xe9.h5"
+
+
+def test_hdf5_output_writes_nothing_when_the_block_fails(tmp_path):
+    """Files are built in memory and written in plain writes (a full disk had crashed h5py's
+    close with SIGSEGV): an exception inside the block leaves no file and no temporary."""
+    from blochmap.service.io.files import hdf5_output
+    with pytest.raises(RuntimeError):
+        with hdf5_output(tmp_path / "x.h5") as file:
+            file["a"] = np.arange(3)
+            raise RuntimeError("stop")
+    assert list(tmp_path.iterdir()) == []
+    with hdf5_output(tmp_path / "x.h5") as file:
+        file["a"] = np.arange(3)
+    with h5py.File(tmp_path / "x.h5", "r") as file:
+        assert file["a"][()].tolist() == [0, 1, 2]
+    assert [path.name for path in tmp_path.iterdir()] == ["x.h5"]
+
+
+def test_bart_paths_of_a_name_too_long_for_a_suffix_are_absent(tmp_path):
+    """A 255-byte name with '.cfl' or '.toml' appended raised ENAMETOOLONG (a traceback)."""
+    name = tmp_path / ("M" * 252 + ".h5")
+    name.write_bytes(b"x")
+    header, data = io.cfl_paths(name)
+    assert header.name.endswith(".h5.hdr") and data.name.endswith(".h5.cfl")  # no such files
+    assert io.bart.described_files(name) == []

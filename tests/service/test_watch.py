@@ -194,6 +194,44 @@ def test_a_bad_file_fails_with_a_one_line_reason_and_the_next_one_still_runs(inb
     assert (inbox.done / "good.h5").exists()
 
 
+@pytest.mark.parametrize("length", [229, 232, 251, 255])
+def test_names_up_to_the_longest_the_file_system_takes_are_served(inbox, length):
+    """A legal 229-255-byte input name made the temporary of its reason (or maps) file too long
+    to create (ENAMETOOLONG): the watcher stopped at every start and the next input never ran.
+    Outputs, reasons and temporaries now shorten the stem (the same each time); the inputs keep
+    their names, byte-identical, in done/ and failed/, also when numbered for a second drop."""
+    bad, good = "B" * (length - 3) + ".h5", "G" * (length - 3) + ".h5"
+    for name in (bad, good):
+        drop(inbox, name)
+    (inbox.failed / bad).write_bytes(b"earlier")  # so this one is numbered
+    serve(inbox, FakeRunner(lambda name: "error" if name == bad else "ok"))
+    assert (inbox.done / good).read_bytes() == b"raw data"
+    failed = [path for path in inbox.failed.iterdir() if path.read_bytes() == b"raw data"]
+    assert len(failed) == 1 and failed[0].name.endswith("-1.h5")
+    assert len([path for path in inbox.failed.iterdir() if path.name.endswith(".reason.txt")]) == 1
+    assert all(len(os.fsencode(path.name)) <= 255 for path in inbox.outbox.iterdir())
+    assert reason_name(bad) == reason_name(bad) and len(reason_name(bad).encode()) + 32 <= 255
+
+
+def test_a_backslash_or_control_character_in_a_failed_name_is_no_escape():
+    """in_watch_terms put the sidecar's shown name into a regular-expression replacement:
+    'study\\scan.h5' failed with re.error, on every restart of the watcher."""
+    for name in ("study\\scan.toml", "bell\x07.toml", "bad\udcff.toml"):
+        reason = watch.in_watch_terms("no flip angle: give it in --protocol", Path("p.toml"), name)
+        assert watch.shown(name) in reason and "--protocol" not in reason
+
+
+def test_status_says_whether_a_watcher_serves_the_inbox(inbox):
+    from blochmap.service.status_command import text
+    drop(inbox, "a.h5")
+    assert watch.queue_status(str(inbox.root))["watcher"] == {"running": False, "pid": None}
+    with watch.locked(inbox):
+        status = watch.queue_status(str(inbox.root))
+        assert status["watcher"] == {"running": True, "pid": os.getpid()}
+        assert f"watcher     running (pid {os.getpid()})" in text(status)
+    assert "watcher     none running" in text(watch.queue_status(str(inbox.root)))
+
+
 def test_a_failed_job_s_reason_names_the_input_where_it_ends_up(inbox):
     (inbox.failed / "bad.h5").write_bytes(b"earlier")  # so it becomes failed/bad-1.h5
     drop(inbox, "bad.h5")
