@@ -28,6 +28,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import dataclasses
+import errno
 import fcntl
 import hashlib
 import json
@@ -335,6 +336,24 @@ def serving_watcher(root: Path) -> int | None:
             return None
         fcntl.flock(handle, fcntl.LOCK_UN)
         return None
+
+
+def writer_lock(path: Path) -> bool:
+    """Whether another process holds a lock on `path` that excludes readers (flock, as HDF5
+    takes it, or a POSIX write lock); False when it cannot be told."""
+    try:
+        handle = open(path, "rb")
+    except OSError:
+        return False
+    with handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_SH | fcntl.LOCK_NB)
+            fcntl.flock(handle, fcntl.LOCK_UN)
+            fcntl.lockf(handle, fcntl.LOCK_SH | fcntl.LOCK_NB)
+            fcntl.lockf(handle, fcntl.LOCK_UN)
+        except OSError as error:  # EAGAIN/EACCES: held; others: no locks on this file system
+            return error.errno in (errno.EAGAIN, errno.EACCES)
+    return False
 
 
 def entries(directory: Path) -> dict[str, os.stat_result]:
@@ -935,6 +954,7 @@ class Watcher:
         self.tracker = SettleTracker(settings.settle)
         self.noted: set[str] = set()
         self.hinted: set[str] = set()  #: sidecars logged as belonging to no input
+        self.writing: set[str] = set()  #: inputs logged as locked by a writer
 
     def run(self, should_stop: Callable[[], bool], wait: Callable[[float], None],
             once: bool = False) -> None:
@@ -981,9 +1001,25 @@ class Watcher:
         settled = self.tracker.look(files)
         self.hint_sidecars(files)
         ready = [name for name in settled if is_input(name)
-                 and (sidecar_name(name) not in files or sidecar_name(name) in settled)]
+                 and (sidecar_name(name) not in files or sidecar_name(name) in settled)
+                 and not self.being_written(name)]
         waiting = any(is_input(name) and name not in ready for name in files)  # BART: skipped
         return ready, waiting
+
+    def being_written(self, name: str) -> bool:
+        """Whether another process holds a lock on input `name` (logged once): HDF5 writers lock
+        the file while it is open, so a converter that writes in place and pauses longer than
+        --settle had its file taken, and the job failed with 'cannot read the HDF5 file, is it
+        truncated or damaged? (… unable to lock file …)'; it now waits.  A writer without
+        locks (HDF5_USE_FILE_LOCKING=FALSE, some network file systems) cannot be seen so."""
+        if not writer_lock(self.inbox.root / name):
+            self.writing.discard(name)
+            return False
+        if name not in self.writing:
+            self.writing.add(name)
+            self.log(f"{shown(name)} is locked by the process writing it; waiting until it "
+                     "is closed")
+        return True
 
     def hint_sidecars(self, files: dict) -> None:
         """Log once about a sidecar that two inputs share (``a.toml`` of ``a.h5`` and ``a.dat``:

@@ -221,6 +221,22 @@ def test_a_backslash_or_control_character_in_a_failed_name_is_no_escape():
         assert watch.shown(name) in reason and "--protocol" not in reason
 
 
+def test_an_input_locked_by_its_writer_waits_until_it_is_closed(inbox):
+    """A converter writing HDF5 in place holds its lock while the file is open; paused longer
+    than --settle, its file had been taken and failed as 'truncated or damaged? (unable to
+    lock file)' (or, without locks, reconstructed from half its data)."""
+    import fcntl
+    drop(inbox, "conv.h5")
+    lines = []
+    watcher = Watcher(inbox, WatchSettings(settle=0.0, poll=0.01), dict(FAST),
+                      runner=FakeRunner(), log=lines.append)
+    with open(inbox.root / "conv.h5", "rb+") as writer:
+        fcntl.flock(writer, fcntl.LOCK_EX)
+        assert watcher.look() == ([], True) and watcher.look() == ([], True)
+        assert sum("locked by the process writing it" in line for line in lines) == 1
+    assert watcher.look() == (["conv.h5"], False)
+
+
 def test_status_says_whether_a_watcher_serves_the_inbox(inbox):
     from blochmap.service.status_command import text
     drop(inbox, "a.h5")
