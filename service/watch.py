@@ -1216,15 +1216,18 @@ class Watcher:
             move(self.inbox.processing / record.sidecar, folder, sidecar_name(record.final_name))
         if os.path.lexists(self.inbox.processing / record.name):
             move(self.inbox.processing / record.name, folder, record.final_name)
+        filed = os.path.lexists(folder / record.final_name)  # else moved away by hand
         what = record.reason
         if record.final == DONE:
-            atomic.write_text(self.inbox.finished / (name_key(record.final_name) + ".json"),
-                              json.dumps({"name": record.final_name, "input": record.name,
-                                          "output": str(self._maps(record))}))
+            if filed:
+                atomic.write_text(self.inbox.finished / (name_key(record.final_name) + ".json"),
+                                  json.dumps({"name": record.final_name, "input": record.name,
+                                              "output": str(self._maps(record))}))
             what = shown(str(self._maps(record))) + convergence_note(self._maps(record))
         self.records.delete(record)
-        self.log(f"{record.final} {shown(record.name)} → {record.final}/"
-                 f"{shown(record.final_name)}: {what}")
+        where = (f"{record.final}/{shown(record.final_name)}" if filed else
+                 f"nowhere: the input had left processing/ (moved away by hand?)")
+        self.log(f"{record.final} {shown(record.name)} → {where}: {what}")
 
     @contextlib.contextmanager
     def failing_on_os_error(self, name: str, record: JobRecord | None):
