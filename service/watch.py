@@ -133,14 +133,21 @@ def sidecar_name(name: str) -> str:
     return stem(name) + SIDECAR_SUFFIX
 
 
+def filed_sidecar_name(name: str) -> str:
+    """The sidecar's name beside input `name` in done/ or failed/: :func:`sidecar_name`, its
+    stem shortened when a numbered input's sidecar would pass 255 bytes (atomic.fitted; an
+    input of 253 bytes numbered '-1' had made its sidecar's rename fail at every start)."""
+    return atomic.fitted(stem(name), len(SIDECAR_SUFFIX)) + SIDECAR_SUFFIX
+
+
 def reason_name(name: str) -> str:
     """The one-line reason file next to a failed input `name` (its stem shortened when the
-    name would be too long for the file system, atomic.fitted)."""
-    return atomic.fitted(stem(name), len(REASON_SUFFIX) + atomic.TEMPORARY_ROOM) + REASON_SUFFIX
+    name would be too long for the file system, atomic.fitted; temporaries fit themselves)."""
+    return atomic.fitted(stem(name), len(REASON_SUFFIX)) + REASON_SUFFIX
 
 
-OUTPUT_ROOM = len(MAPS_SUFFIX) + len("-99999") + atomic.TEMPORARY_ROOM
-"""Bytes that output names and their temporaries add to a job's base name in OUTBOX."""
+OUTPUT_ROOM = len(MAPS_SUFFIX) + len("-99999")
+"""Bytes that output names add to a job's base name in OUTBOX (numbered and suffixed)."""
 
 
 def output_base(name: str) -> str:
@@ -319,11 +326,44 @@ def locked(inbox: Inbox):
         handle.close()
 
 
-def serving_watcher(root: Path) -> int | None:
-    """The pid of the watcher that holds the lock of inbox `root` (0 when it wrote none), or
-    None when no watcher serves it (nothing is created or changed)."""
+def held_locks() -> dict[tuple[int, int, int], set[int]] | None:
+    """(device major, minor, inode) → pids of the processes that hold an exclusive (WRITE)
+    flock or POSIX lock on that file, from /proc/locks (reading it takes no lock, so it
+    cannot disturb a watcher or a writer that is about to lock); None where it cannot be read
+    (not Linux)."""
     try:
-        handle = open(root / STATE_DIR / "lock", "r")
+        text = Path("/proc/locks").read_text()
+    except OSError:
+        return None
+    held: dict[tuple[int, int, int], set[int]] = {}
+    for line in text.splitlines():
+        fields = line.split()
+        if len(fields) < 6 or fields[1] == "->" or fields[3] != "WRITE":
+            continue  # waiting for a lock, or a shared one
+        with contextlib.suppress(ValueError):
+            major, minor, inode = fields[5].split(":")
+            held.setdefault((int(major, 16), int(minor, 16), int(inode)), set()).add(int(fields[4]))
+    return held
+
+
+def _lock_key(info: os.stat_result) -> tuple[int, int, int]:
+    return os.major(info.st_dev), os.minor(info.st_dev), info.st_ino
+
+
+def serving_watcher(root: Path) -> int | None:
+    """The pid of the watcher that holds the lock of inbox `root` (0 when it cannot be told
+    which), or None when no watcher serves it (nothing is created, changed or locked)."""
+    lock = root / STATE_DIR / "lock"
+    try:
+        info = lock.stat()
+    except OSError:
+        return None
+    held = held_locks()
+    if held is not None:
+        pids = held.get(_lock_key(info), set())
+        return min(pids) if pids else None
+    try:  # no /proc/locks: a shared probe (a watcher starting at that instant may be refused)
+        handle = open(lock, "r")
     except OSError:
         return None
     with handle:
@@ -339,21 +379,14 @@ def serving_watcher(root: Path) -> int | None:
 
 
 def writer_lock(path: Path) -> bool:
-    """Whether another process holds a lock on `path` that excludes readers (flock, as HDF5
-    takes it, or a POSIX write lock); False when it cannot be told."""
+    """Whether another process holds an exclusive lock on `path` (an HDF5 writer's flock, or a
+    POSIX write lock), from /proc/locks; False when it cannot be told."""
+    held = held_locks()
     try:
-        handle = open(path, "rb")
+        info = path.lstat()
     except OSError:
         return False
-    with handle:
-        try:
-            fcntl.flock(handle, fcntl.LOCK_SH | fcntl.LOCK_NB)
-            fcntl.flock(handle, fcntl.LOCK_UN)
-            fcntl.lockf(handle, fcntl.LOCK_SH | fcntl.LOCK_NB)
-            fcntl.lockf(handle, fcntl.LOCK_UN)
-        except OSError as error:  # EAGAIN/EACCES: held; others: no locks on this file system
-            return error.errno in (errno.EAGAIN, errno.EACCES)
-    return False
+    return bool(held) and bool(held.get(_lock_key(info), set()) - {os.getpid()})
 
 
 def entries(directory: Path) -> dict[str, os.stat_result]:
@@ -1190,8 +1223,8 @@ class Watcher:
     def finish(self, record: JobRecord, state: str, reason: str) -> None:
         """Announce the outcome in the record, then move input and sidecar out of processing/."""
         folder = self.inbox.root / state
-        companions = (lambda n: [sidecar_name(n), reason_name(n)]) if state == FAILED \
-            else (lambda n: [sidecar_name(n)])
+        companions = (lambda n: [filed_sidecar_name(n), reason_name(n)]) if state == FAILED \
+            else (lambda n: [filed_sidecar_name(n)])
         final = free_name(folder, record.name, companions)
         if state == FAILED:  # the input's path where it ends up; the log gets the reason too
             reason = reason.replace(str(self.inbox.processing / record.name), str(folder / final))
@@ -1213,7 +1246,8 @@ class Watcher:
         if record.final == FAILED and not os.path.lexists(folder / reason_name(record.final_name)):
             atomic.write_text(folder / reason_name(record.final_name), record.reason + "\n")
         if record.sidecar and os.path.lexists(self.inbox.processing / record.sidecar):
-            move(self.inbox.processing / record.sidecar, folder, sidecar_name(record.final_name))
+            move(self.inbox.processing / record.sidecar, folder,
+                 filed_sidecar_name(record.final_name))
         if os.path.lexists(self.inbox.processing / record.name):
             move(self.inbox.processing / record.name, folder, record.final_name)
         filed = os.path.lexists(folder / record.final_name)  # else moved away by hand
@@ -1337,7 +1371,7 @@ def maps_of(path: Path, name: str) -> bool:
         source = io.read_maps_attributes(path).get("source", "")
     except (InputError, OSError, ValueError, KeyError):
         return False
-    return os.path.basename(str(source)) == name
+    return os.path.basename(str(source)) in (name, files.storable_text(name))
 
 
 # --- status ---------------------------------------------------------------------------------

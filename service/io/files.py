@@ -117,10 +117,22 @@ def sequence_bytes(node: h5py.Dataset, fields: Iterable[str]) -> tuple | None:
     if node.ndim != 1 or node.shape[0] == 0 or plist.get_nfilters() or \
             layout not in (h5py.h5d.CONTIGUOUS, h5py.h5d.CHUNKED):
         return None
+    if layout == h5py.h5d.CHUNKED and (not hasattr(node.id, "chunk_iter") or (
+            node.file.userblock_size and h5py.version.hdf5_version_tuple < (1, 14, 4))):
+        return None  # HDF5 < 1.10.10 has no chunk iteration; 1.14.0-1.14.3 misplace chunks
+        #              after a user block (HDF5 issue 3003)
     path = node.file.filename
     compound = node.id.get_type()
-    element, address = compound.get_size(), node.file.id.get_create_plist().get_sizes()[1]
+    # the sizes and offsets of the compound type are those of memory, where a sequence takes
+    # 16 bytes (hvl_t); on disk it takes 4 + address size + 4: the same only for 8-byte
+    # addresses (the default)
+    if node.file.id.get_create_plist().get_sizes()[0] != 8:
+        return None
+    element = compound.get_size()
     members = {compound.get_member_name(i).decode(): i for i in range(compound.get_nmembers())}
+    if any(compound.get_member_type(members[name]).get_class() != h5py.h5t.VLEN
+           or compound.get_member_type(members[name]).get_size() != 16 for name in fields):
+        return None
     n_rows = node.shape[0]
     if layout == h5py.h5d.CONTIGUOUS:
         offset = node.id.get_offset()
@@ -146,8 +158,6 @@ def sequence_bytes(node: h5py.Dataset, fields: Iterable[str]) -> tuple | None:
     total, longest = 0, (-1, "", 0, 0)
     for name in fields:
         member = compound.get_member_type(members[name])
-        if member.get_class() != h5py.h5t.VLEN or member.get_size() != 8 + address:
-            return None
         at = starts[:, None] + compound.get_member_offset(members[name]) + np.arange(4)
         lengths = raw[at].astype(np.uint64) @ (np.uint64(256) ** np.arange(4, dtype=np.uint64))
         values = lengths * np.uint64(member.get_super().get_size())

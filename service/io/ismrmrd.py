@@ -605,13 +605,14 @@ def _reversed_pairing(arrays: dict, reverse: np.ndarray) -> tuple[str, ...]:
     forward[reverse] = trajectory[reverse, ::-1]
     slices = [arrays["slice"] == index for index in np.unique(arrays["slice"])]
     slices = [chosen for chosen in slices if (chosen & reverse).any() and (chosen & ~reverse).any()]
-    others = [_low_resolution(arrays["kspace"][chosen & ~reverse], trajectory[chosen & ~reverse])
+    kspace = arrays["kspace"]
+    others = [_low_resolution(kspace, trajectory, np.flatnonzero(chosen & ~reverse))
               for chosen in slices]
     misfits = []
     for flagged in (trajectory, forward):
         products = np.zeros(3, complex)
         for chosen, other in zip(slices, others):
-            mine = _low_resolution(arrays["kspace"][chosen & reverse], flagged[chosen & reverse])
+            mine = _low_resolution(kspace, flagged, np.flatnonzero(chosen & reverse))
             products += (np.vdot(other, mine), np.vdot(other, other).real, np.vdot(mine, mine).real)
         norms = products[1].real * products[2].real
         if norms <= 0:
@@ -628,19 +629,22 @@ def _reversed_pairing(arrays: dict, reverse: np.ndarray) -> tuple[str, ...]:
             f"the ISMRMRD reading)",)
 
 
-def _low_resolution(kspace: np.ndarray, trajectory: np.ndarray, radius: float = 6.0,
-                    size: int = 12, most: int = 1000) -> np.ndarray:
-    """(coils, size, size) image of the samples within `radius` cycles per FOV of k = 0, each
-    readout (at most `most` of them, evenly spread) divided by the phase of its coil-summed
-    sample nearest k = 0, the samples weighted by |k| + 1/2 (radial density)."""
-    if kspace.shape[0] > most:
-        keep = np.linspace(0, kspace.shape[0] - 1, most).astype(int)
-        kspace, trajectory = kspace[keep], trajectory[keep]
+def _low_resolution(kspace: np.ndarray, trajectory: np.ndarray, rows: np.ndarray,
+                    radius: float = 6.0, size: int = 12, most: int = 1000) -> np.ndarray:
+    """(coils, size, size) image of the samples within `radius` cycles per FOV of k = 0 of
+    readouts `rows` (at most `most` of them, evenly spread; only those are copied), each
+    divided by the phase of its coil-summed sample nearest k = 0, the samples weighted by
+    |k| + 1/2 (radial density); zero when no sample lies that near."""
+    if rows.size > most:
+        rows = rows[np.linspace(0, rows.size - 1, most).astype(int)]
+    kspace, trajectory = kspace[rows], trajectory[rows]
     distance = np.linalg.norm(trajectory, axis=-1)
     centre = kspace[np.arange(kspace.shape[0]), :, np.argmin(distance, axis=1)].sum(axis=1)
     phase = np.divide(np.conj(centre), np.abs(centre), out=np.zeros_like(centre),
                       where=np.abs(centre) > 0)
     near = distance <= radius
+    if not near.any():  # e.g. a trajectory in other units (refused later, with its hint)
+        return np.zeros((kspace.shape[1], size, size), complex)
     samples = np.moveaxis(kspace * phase[:, None, None], 1, 2)[near]  # (n, coils)
     k = trajectory[near]
     x = (np.arange(size) - size / 2) / size

@@ -934,11 +934,16 @@ def override_notes(found: Mapping[str, Any], given: ProtocolTable | None,
         return ()
     notes = []
     train = found.get("flip_angles_deg")
-    if train and "flip_angle_deg" in given.values and "flip_angles_deg" not in given.values:
+    replaced_train = bool(train) and "flip_angle_deg" in given.values \
+        and "flip_angles_deg" not in given.values
+    if replaced_train and any(not math.isclose(float(angle), float(given.values["flip_angle_deg"]),
+                                               rel_tol=1e-6) for angle in train):
         notes.append(f"{given.where}'s flip_angle_deg {given.values['flip_angle_deg']!r} "
                      f"replaces {what} train of {len(train)} flip angles "
                      f"({', '.join(f'{angle:g}' for angle in train[:3])}{' …' if len(train) > 3 else ''} deg)")
     for key, value in given.values.items():
+        if key == "flip_angle_deg" and replaced_train:
+            continue  # said above, or the train was that angle throughout
         old = found.get(key)
         if old is None or key == "seq_file" or (key in PROTOCOL_CHOICES
                                                 and old not in PROTOCOL_CHOICES[key]):

@@ -84,7 +84,9 @@ def simulation_writer(path: str | os.PathLike, shape: tuple, attrs: Mapping[str,
     if non_si:
         raise ValueError(f"simulation attributes are SI (e.g. tr_s), not {', '.join(non_si)}")
     header = files.output_header(SIMULATION_FORMAT, SIMULATION_VERSION, attrs)
-    with files.hdf5_output(path) as file:
+    # streamed to disk tile by tile (not files.hdf5_output, which holds the file in memory: a
+    # 64² × 1000-readout simulation took 503 MB instead of 183 MB)
+    with files.atomic_output(path) as temporary, h5py.File(temporary, "w") as file:
         files.write_attributes(file, header)
         yield SimulationWriter(file, shape)
 

@@ -738,6 +738,24 @@ def test_sequence_bytes_read_off_the_raw_storage(tmp_path, layout):
         assert sequence_bytes(file["z"], ("a", "b")) is None
 
 
+def test_sequence_bytes_are_not_read_off_a_file_with_other_address_sizes(tmp_path):
+    """On disk a sequence takes 4 + address size + 4 bytes, in memory 16: with 4-byte addresses
+    the raw layout is not the compound's, and a valid file had been refused as damaged."""
+    from blochmap.service.io.files import check_sequence_lengths, sequence_bytes
+    kind = np.dtype([("n", "<u2"), ("a", h5py.vlen_dtype(np.float32))])
+    rows = np.zeros(5, kind)
+    for row in rows:
+        row["a"] = np.ones(3, np.float32)
+    plist = h5py.h5p.create(h5py.h5p.FILE_CREATE)
+    plist.set_sizes(4, 8)
+    with h5py.File(h5py.h5f.create(os.fsencode(tmp_path / "small.h5"), fcpl=plist), "w") as file:
+        file.create_dataset("t", data=rows, chunks=(2,))
+    with h5py.File(tmp_path / "small.h5", "r") as file:
+        assert sequence_bytes(file["t"], ("a",)) is None
+        check_sequence_lengths(file["t"], ("a",))  # no refusal
+        assert file["t"][()]["a"][4].tolist() == [1.0, 1.0, 1.0]
+
+
 @needs_example
 def test_a_damaged_sequence_length_is_refused_before_it_is_read(tmp_path):
     """One row's data length overwritten with 4e9: HDF5 would allocate and fill 16 GB before it

@@ -210,7 +210,21 @@ def test_names_up_to_the_longest_the_file_system_takes_are_served(inbox, length)
     assert len(failed) == 1 and failed[0].name.endswith("-1.h5")
     assert len([path for path in inbox.failed.iterdir() if path.name.endswith(".reason.txt")]) == 1
     assert all(len(os.fsencode(path.name)) <= 255 for path in inbox.outbox.iterdir())
-    assert reason_name(bad) == reason_name(bad) and len(reason_name(bad).encode()) + 32 <= 255
+    assert all(len(os.fsencode(path.name)) <= 255 for path in inbox.failed.iterdir())
+    assert len(reason_name(bad).encode()) <= 255 and reason_name("scan.h5") == "scan.reason.txt"
+
+
+def test_a_numbered_input_s_sidecar_keeps_a_name_the_file_system_takes(inbox):
+    """Input and sidecar of 253 and 255 bytes, done/ already holding the input's name: the
+    sidecar's rename to '<stem>-1.toml' (257 bytes) failed at every start of the watcher."""
+    name = "S" * 250 + ".h5"
+    drop(inbox, name)
+    (inbox.root / ("S" * 250 + ".toml")).write_text("[reconstruct]\nsteps = 2\n")
+    (inbox.done / name).write_bytes(b"earlier")
+    serve(inbox, FakeRunner())
+    filed = sorted(path.name for path in inbox.done.iterdir())
+    assert len(filed) == 3 and all(len(os.fsencode(n)) <= 255 for n in filed)
+    assert sum(n.endswith(".toml") for n in filed) == 1 and not list(inbox.processing.iterdir())
 
 
 def test_a_backslash_or_control_character_in_a_failed_name_is_no_escape():
@@ -225,15 +239,23 @@ def test_an_input_locked_by_its_writer_waits_until_it_is_closed(inbox):
     """A converter writing HDF5 in place holds its lock while the file is open; paused longer
     than --settle, its file had been taken and failed as 'truncated or damaged? (unable to
     lock file)' (or, without locks, reconstructed from half its data)."""
-    import fcntl
     drop(inbox, "conv.h5")
     lines = []
     watcher = Watcher(inbox, WatchSettings(settle=0.0, poll=0.01), dict(FAST),
                       runner=FakeRunner(), log=lines.append)
-    with open(inbox.root / "conv.h5", "rb+") as writer:
-        fcntl.flock(writer, fcntl.LOCK_EX)
+    if watch.held_locks() is None:
+        pytest.skip("no /proc/locks here")
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import fcntl, sys, time; f = open(sys.argv[1], 'rb+'); fcntl.flock(f, fcntl.LOCK_EX); "
+        "print('locked', flush=True); time.sleep(60)"), str(inbox.root / "conv.h5")],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
         assert watcher.look() == ([], True) and watcher.look() == ([], True)
         assert sum("locked by the process writing it" in line for line in lines) == 1
+    finally:
+        holder.kill()
+        holder.wait()
     assert watcher.look() == (["conv.h5"], False)
 
 
