@@ -895,6 +895,10 @@ class ChildRunner:
             return RunResult("error", last or "blochmap reconstruct refused the input")
         how = (f"killed by {signal.Signals(-status).name}" if status < 0
                else f"exit status {status}")
+        if status == -signal.SIGKILL and not last.startswith(("blochmap", "Traceback")):
+            # its last line is progress ('Gauss-Newton step 8/14 …'), no reason: SIGKILL from
+            # outside, most often the kernel's out-of-memory killer
+            last = "by another process or the kernel (out of memory?); the log's last line: " + last
         return RunResult("crash", f"crashed ({how})" + (f": {last}" if last else ""))
 
 
@@ -1387,6 +1391,25 @@ def finished_outputs(folder: Path) -> dict[str, str]:
     return found
 
 
+def _stable_listing(inbox: Path) -> tuple[list[str], ...]:
+    """(pending, processing, done, failed) names, listed until two listings agree (at most 5
+    tries): the four folders are read one after the other, and a file that a watcher moves
+    meanwhile had been counted twice or not at all (25 of 21 118 calls during a busy run)."""
+    def listing():
+        found = entries(inbox)
+        pending = sorted(name for name, info in found.items()
+                         if is_input(name) and not is_bart(name) and not stat.S_ISDIR(info.st_mode))
+        return (pending, *(job_names(inbox / state) for state in (PROCESSING, DONE, FAILED)))
+
+    before = listing()
+    for _ in range(4):
+        now = listing()
+        if now == before:
+            break
+        before = now
+    return before
+
+
 def queue_status(root: str) -> dict:
     """Names per state of an inbox, with each done input's maps file and whether they converged
     (nothing is changed or created)."""
@@ -1394,10 +1417,7 @@ def queue_status(root: str) -> dict:
     if not inbox.is_dir():
         raise InputError(f"{inbox}: INBOX " + ("is a file, not a directory" if inbox.exists()
                                                 else "does not exist"))
-    found = entries(inbox)
-    pending = sorted(name for name, info in found.items()
-                     if is_input(name) and not is_bart(name) and not stat.S_ISDIR(info.st_mode))
-    failed = job_names(inbox / FAILED)
+    pending, processing, done, failed = _stable_listing(inbox)
     reasons = {}
     for name in failed:
         with contextlib.suppress(OSError):
@@ -1405,12 +1425,11 @@ def queue_status(root: str) -> dict:
                 errors="replace").strip()
     jobs = {}
     records = Records(inbox / STATE_DIR / "jobs").load_all()
-    for name in job_names(inbox / PROCESSING):
+    for name in processing:
         record = records.get(name)
         jobs[name] = {"attempts": record.attempts, "started": record.started,
                       "output": record.output + MAPS_SUFFIX} if record else {}
-    states = {"pending": pending, "processing": sorted(jobs), "done": job_names(inbox / DONE),
-              "failed": failed}
+    states = {"pending": pending, "processing": sorted(jobs), "done": done, "failed": failed}
     outputs = finished_outputs(inbox / STATE_DIR / FINISHED)
     results = {name: {"output": outputs.get(name),
                       "converged": converged(Path(outputs[name])) if name in outputs else None}

@@ -1227,3 +1227,16 @@ def test_a_sidecar_that_two_inputs_share_is_pointed_out(inbox):
     serve(inbox, FakeRunner(), log=lines.append)
     shared = [line for line in lines if "is the sidecar of 2 inputs" in line]
     assert len(shared) == 1 and "'a.dat', 'a.h5'" in shared[0], lines
+
+
+def test_a_job_killed_from_outside_is_not_given_a_progress_line_as_its_reason(tmp_path):
+    """SIGKILL (the out-of-memory killer, most often) left 'crashed (killed by SIGKILL):
+    Gauss-Newton step 8/14 …' as the reason, as if the progress line were the cause."""
+    log = tmp_path / "job.log"
+    log.write_text("$ blochmap reconstruct a.h5\nGauss-Newton step 8/14: residual 3.1\n")
+    result = watch.ChildRunner._result(-signal.SIGKILL, log)
+    assert result.detail.startswith("crashed (killed by SIGKILL): by another process or the "
+                                    "kernel (out of memory?)") and "Gauss-Newton step 8" in result.detail
+    log.write_text("blochmap: error: a.h5: out of memory while allocating 3 GB\n")
+    assert watch.ChildRunner._result(1, log).detail == \
+        "crashed (exit status 1): a.h5: out of memory while allocating 3 GB"
