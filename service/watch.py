@@ -1315,7 +1315,7 @@ class Watcher:
         """A record for an input found in processing/ without one (claimed a moment before a
         crash, or put there by hand); its maps are the default ones if their source matches."""
         output = output_base(name)
-        if not maps_of(self.inbox.outbox / (output + MAPS_SUFFIX), name):
+        if not maps_of(self.inbox.outbox / (output + MAPS_SUFFIX), name, self.inbox.processing / name):
             output = free_name(self.inbox.outbox, output, output_names)
         sidecar = sidecar_name(name) if is_regular(self.inbox.processing / sidecar_name(name)) \
             else None
@@ -1369,13 +1369,20 @@ def remove_temporaries(maps: Path, nifti: Path | None = None) -> None:
             path.unlink(missing_ok=True)
 
 
-def maps_of(path: Path, name: str) -> bool:
-    """True when `path` is complete maps reconstructed from an input called `name`."""
+def maps_of(path: Path, name: str, claimed: Path | None = None) -> bool:
+    """True when `path` is complete maps that a watcher's job reconstructed from an input
+    called `name`: their source is ``…/processing/<name>`` and, given the input's path
+    `claimed` in processing/, they were written after it came there (its ctime: the rename
+    into processing/ sets it).  Maps of an earlier scan of that name, with an input put into
+    processing/ by hand, had been filed as this input's without a reconstruction."""
     try:
-        source = io.read_maps_attributes(path).get("source", "")
+        source = str(io.read_maps_attributes(path).get("source", ""))
+        if claimed is not None and path.stat().st_mtime_ns < claimed.lstat().st_ctime_ns:
+            return False
     except (InputError, OSError, ValueError, KeyError):
         return False
-    return os.path.basename(str(source)) in (name, files.storable_text(name))
+    folder, base = os.path.split(source)
+    return base in (name, files.storable_text(name)) and os.path.basename(folder) == PROCESSING
 
 
 # --- status ---------------------------------------------------------------------------------

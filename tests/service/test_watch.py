@@ -1240,3 +1240,15 @@ def test_a_job_killed_from_outside_is_not_given_a_progress_line_as_its_reason(tm
     log.write_text("blochmap: error: a.h5: out of memory while allocating 3 GB\n")
     assert watch.ChildRunner._result(1, log).detail == \
         "crashed (exit status 1): a.h5: out of memory while allocating 3 GB"
+
+
+def test_an_input_put_into_processing_by_hand_is_not_given_an_earlier_scan_s_maps(inbox):
+    """OUTBOX held scan.maps.h5 of an earlier scan.h5; a different scan.h5 put into
+    processing/ by hand was filed as done with those maps, never reconstructed."""
+    drop(inbox, "scan.h5")
+    serve(inbox, FakeRunner())
+    time.sleep(0.01)
+    (inbox.processing / "scan.h5").write_bytes(b"another scan")
+    runner = FakeRunner()
+    serve(inbox, runner)
+    assert len(runner.calls) == 1 and (inbox.outbox / "scan-1.maps.h5").exists()
