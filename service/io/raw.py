@@ -936,8 +936,9 @@ def override_notes(found: Mapping[str, Any], given: ProtocolTable | None,
     train = found.get("flip_angles_deg")
     replaced_train = bool(train) and "flip_angle_deg" in given.values \
         and "flip_angles_deg" not in given.values
-    if replaced_train and any(not math.isclose(float(angle), float(given.values["flip_angle_deg"]),
-                                               rel_tol=1e-6) for angle in train):
+    angle = given.values.get("flip_angle_deg")
+    if replaced_train and not (isinstance(angle, (int, float)) and all(
+            math.isclose(float(old), float(angle), rel_tol=1e-6) for old in train)):
         notes.append(f"{given.where}'s flip_angle_deg {given.values['flip_angle_deg']!r} "
                      f"replaces {what} train of {len(train)} flip angles "
                      f"({', '.join(f'{angle:g}' for angle in train[:3])}{' …' if len(train) > 3 else ''} deg)")
