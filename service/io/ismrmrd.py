@@ -13,8 +13,9 @@ What is read, per acquisition (docs/formats.md lists the fields with their sourc
 * imaging readouts: ``discard_pre``/``discard_post`` samples are trimmed (data and
   trajectory), ACQ_IS_REVERSE readouts are reversed (their stored trajectory too, unless the
   flagged readouts' image says it was stored in forward order: :func:`_reversed_pairing`),
-  ``center_sample`` is checked against the trajectory, ``idx.slice`` gives the slice (each its own 2D problem), ``idx.average`` is
-  averaged; ``contrast``, ``phase``, ``kspace_encode_step_2`` and ``segment`` must not vary;
+  ``center_sample`` is checked against the trajectory, ``idx.slice`` gives the slice (each
+  its own 2D problem), ``idx.average`` is averaged; ``contrast``, ``phase``,
+  ``kspace_encode_step_2`` and ``segment`` must not vary;
   TR counters in two other conventions are read with a note (:func:`_read_tr_counters`).
 """
 
@@ -589,15 +590,15 @@ def _reversed_pairing(arrays: dict, reverse: np.ndarray) -> tuple[str, ...]:
 
     Converters differ: the flag may cover the data only, the trajectory being stored in
     forward order beside reversed data.  Read the ISMRMRD way, every sample of such a
-    readout sits at the mirrored k position; on a radial file with half its spokes so stored,
-    T1 was 43 % and T2 51 % off and the run said it had converged.  So when some but not all
+    readout sits at the mirrored k position, and the run still said it had converged.  So when some but not all
     readouts are flagged, a low-resolution image of the flagged readouts (|k| ≤ 6 cycles per
     FOV, each readout's phase at k = 0 taken out, which removes the RF phase cycling and the
     inversion's sign) is compared, by its normalised inner product with the other readouts'
     image, under both pairings; the forward pairing is taken when its misfit (1 − the
     product) is below :data:`PAIRING_MISFIT_RATIO` of the other's.  On the shared tubes file
-    with every 2nd, 3rd or 5th readout flagged: misfits 0.001–0.035 for the right pairing,
-    0.08–0.18 for the wrong one, both ways round."""
+    and five phantoms with every 2nd, 3rd or 7th readout flagged: misfits 1e-5–0.054 for the
+    right pairing, 0.08–0.21 for the wrong one, both ways round (T1 45 % and T2 67 % off on
+    the tubes file before)."""
     trajectory = arrays["trajectory"]
     if trajectory is None or not reverse.any() or reverse.all():
         return ()
