@@ -596,9 +596,9 @@ def _reversed_pairing(arrays: dict, reverse: np.ndarray) -> tuple[str, ...]:
     inversion's sign) is compared, by its normalised inner product with the other readouts'
     image, under both pairings; the forward pairing is taken when its misfit (1 − the
     product) is below :data:`PAIRING_MISFIT_RATIO` of the other's.  On the shared tubes file
-    and five phantoms with every 2nd, 3rd or 7th readout flagged: misfits 1e-5–0.054 for the
-    right pairing, 0.08–0.21 for the wrong one, both ways round (T1 45 % and T2 67 % off on
-    the tubes file before)."""
+    (every 2nd, 3rd or 5th readout flagged) and five phantoms (every 2nd, 3rd or 7th):
+    misfits 1e-5–0.09 for the right pairing, 0.13–0.32 for the wrong one, both ways round
+    (T1 45 % and T2 67 % off on the tubes file before)."""
     trajectory = arrays["trajectory"]
     if trajectory is None or not reverse.any() or reverse.all():
         return ()
@@ -632,10 +632,12 @@ def _reversed_pairing(arrays: dict, reverse: np.ndarray) -> tuple[str, ...]:
 
 def _low_resolution(kspace: np.ndarray, trajectory: np.ndarray, rows: np.ndarray,
                     radius: float = 6.0, size: int = 12, most: int = 1000) -> np.ndarray:
-    """(coils, size, size) image of the samples within `radius` cycles per FOV of k = 0 of
-    readouts `rows` (at most `most` of them, evenly spread; only those are copied), each
-    divided by the phase of its coil-summed sample nearest k = 0, the samples weighted by
-    |k| + 1/2 (radial density); zero when no sample lies that near."""
+    """(coils, size, size) gridded image (solver.trajectory.grid_frames) of the samples within
+    `radius` cycles per FOV of k = 0 of readouts `rows` (at most `most` of them, evenly
+    spread; only those are copied), each divided by the phase of its coil-summed sample
+    nearest k = 0; zero when no sample lies that near."""
+    from blochmap.solver.trajectory import grid_frames  # finufft, only for flagged files
+
     if rows.size > most:
         rows = rows[np.linspace(0, rows.size - 1, most).astype(int)]
     kspace, trajectory = kspace[rows], trajectory[rows]
@@ -643,15 +645,11 @@ def _low_resolution(kspace: np.ndarray, trajectory: np.ndarray, rows: np.ndarray
     centre = kspace[np.arange(kspace.shape[0]), :, np.argmin(distance, axis=1)].sum(axis=1)
     phase = np.divide(np.conj(centre), np.abs(centre), out=np.zeros_like(centre),
                       where=np.abs(centre) > 0)
-    near = distance <= radius
+    near = distance <= radius  # the others are zeroed: on the small grid they would alias
     if not near.any():  # e.g. a trajectory in other units (refused later, with its hint)
         return np.zeros((kspace.shape[1], size, size), complex)
-    samples = np.moveaxis(kspace * phase[:, None, None], 1, 2)[near]  # (n, coils)
-    k = trajectory[near]
-    x = (np.arange(size) - size / 2) / size
-    along_x, along_y = (np.exp(2j * np.pi * k[:, axis, None] * x) for axis in (0, 1))
-    weighted = ((distance[near] + 0.5)[:, None] * samples)[:, :, None] * along_y[:, None, :]
-    return (weighted.reshape(len(k), -1).T @ along_x).reshape(samples.shape[1], size, size)
+    data = np.moveaxis(kspace * phase[:, None, None] * near[:, None, :], 1, 0)[None]
+    return grid_frames(data, trajectory[None], (size, size))[0]
 
 
 def _check_cartesian_lines(table: np.ndarray, n_dims: int, n_samples: int, source: str,

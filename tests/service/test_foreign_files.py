@@ -532,7 +532,7 @@ def test_reversed_data_beside_a_forward_trajectory_are_paired_as_stored(tubes, t
     forward order beside reversed data; read the ISMRMRD way, each sample sat at the mirrored k
     (maps: T1 45 %, T2 67 % off, residual 11.7 against 1.40). The flagged readouts' image
     decides the pairing: both kinds of file read back as the phantom, the data-only one with
-    a note; misfits 0.001-0.05 for the right pairing, 0.08-0.21 for the wrong one."""
+    a note; misfits 0.003-0.07 for the right pairing, 0.13-0.27 for the wrong one."""
     notes = {}
     for forward in (False, True):
         path = official_file(tmp_path / f"rev{forward}.h5", tubes, reverse_every=every,
