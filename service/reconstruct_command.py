@@ -145,16 +145,7 @@ def given_protocol(args):
 
 
 def _bart_input(path: str) -> bool:
-    return path.endswith(".cfl") or _exists(Path(path + ".cfl"))
-
-
-def _exists(path: Path) -> bool:
-    """Whether `path` exists; False for a name too long for the file system (ENAMETOOLONG: a
-    255-byte input name with '.cfl' appended had ended the run in a traceback)."""
-    try:
-        return path.exists()
-    except OSError:
-        return False
+    return path.endswith(".cfl") or io.files.exists(path + ".cfl")
 
 
 def read_input(args):
@@ -163,7 +154,7 @@ def read_input(args):
     path = args.input
     if _bart_input(path):
         description = Path(path.removesuffix(".cfl") + ".toml")
-        if not args.traj and _exists(description):  # read_raw takes the description beside it
+        if not args.traj and io.files.exists(description):  # read_raw takes the description beside it
             return io.read_raw(path, given_protocol(args))
         if not (args.traj and args.protocol):
             raise InputError(f"{path}: BART input needs --traj and --protocol, or a description "

@@ -378,10 +378,9 @@ def serving_watcher(root: Path) -> int | None:
         return None
 
 
-def writer_lock(path: Path) -> bool:
+def writer_lock(path: Path, held: dict | None) -> bool:
     """Whether another process holds an exclusive lock on `path` (an HDF5 writer's flock, or a
-    POSIX write lock), from /proc/locks; False when it cannot be told."""
-    held = held_locks()
+    POSIX write lock) by ``held`` (:func:`held_locks`); False when it cannot be told."""
     try:
         info = path.lstat()
     except OSError:
@@ -1038,18 +1037,20 @@ class Watcher:
         settled = self.tracker.look(files)
         self.hint_sidecars(files)
         ready = [name for name in settled if is_input(name)
-                 and (sidecar_name(name) not in files or sidecar_name(name) in settled)
-                 and not self.being_written(name)]
+                 and (sidecar_name(name) not in files or sidecar_name(name) in settled)]
+        if ready:  # /proc/locks read once per look
+            held = held_locks()
+            ready = [name for name in ready if not self.being_written(name, held)]
         waiting = any(is_input(name) and name not in ready for name in files)  # BART: skipped
         return ready, waiting
 
-    def being_written(self, name: str) -> bool:
+    def being_written(self, name: str, held) -> bool:
         """Whether another process holds a lock on input `name` (logged once): HDF5 writers lock
         the file while it is open, so a converter that writes in place and pauses longer than
         --settle had its file taken, and the job failed with 'cannot read the HDF5 file, is it
         truncated or damaged? (… unable to lock file …)'; it now waits.  A writer without
         locks (HDF5_USE_FILE_LOCKING=FALSE, some network file systems) cannot be seen so."""
-        if not writer_lock(self.inbox.root / name):
+        if not writer_lock(self.inbox.root / name, held):
             self.writing.discard(name)
             return False
         if name not in self.writing:

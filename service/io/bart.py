@@ -27,15 +27,9 @@ def cfl_paths(base: str | os.PathLike) -> tuple[Path, Path]:
     if suffix:
         text = text[: -len(suffix)]
 
-    def exists(path: Path) -> bool:
-        try:
-            return path.exists()
-        except OSError:  # a name too long for the suffix (ENAMETOOLONG): no such file
-            return False
-
     def existing(name: str) -> Path:
         spellings = (name, name.upper())
-        return next((Path(text + s) for s in spellings if exists(Path(text + s))),
+        return next((Path(text + s) for s in spellings if files.exists(text + s)),
                     Path(text + name))
     return existing(".hdr"), existing(".cfl")
 
@@ -281,20 +275,17 @@ def described_files(path: str | os.PathLike) -> list[Path]:
     for suffix in (".cfl", ".hdr"):
         text = text.removesuffix(suffix)
     description = Path(text if text.endswith(".toml") else text + ".toml")
-    try:
-        if not description.is_file():
-            return []
-    except OSError:  # a name too long for one more suffix (ENAMETOOLONG): no description
+    if not files.exists(description, "file"):
         return []
-    files = [description]
+    found = [description]
     try:
         table = read_toml(description, "BART description")
     except InputError:
-        return files
+        return found
     for base in _described_bases(description, table).values():
         if isinstance(base, str):
-            files += cfl_paths(description.parent / base)
-    return files
+            found += cfl_paths(description.parent / base)
+    return found
 
 
 def _described_bases(description: Path, table: dict, kspace: str | None = None) -> dict:

@@ -62,6 +62,16 @@ NIFTI_SUFFIXES = (".nii.gz", ".nii")
 CFL_SUFFIXES = (".cfl", ".hdr")
 
 
+def exists(path: str | os.PathLike, kind: str = "any") -> bool:
+    """Whether `path` exists (``kind="file"``: as a regular file, through links); False, not
+    an OSError, for a name the file system cannot hold (ENAMETOOLONG: a 255-byte input name
+    with '.cfl' or '.toml' appended had ended `blochmap reconstruct` in a traceback)."""
+    try:
+        return Path(path).is_file() if kind == "file" else Path(path).exists()
+    except OSError:
+        return False
+
+
 def suffix_of(path: Path, suffixes: tuple[str, ...]) -> str | None:
     """The suffix of `suffixes` that `path`'s name ends with (case-insensitive), or None."""
     return next((suffix for suffix in suffixes if path.name.lower().endswith(suffix)), None)
