@@ -570,9 +570,9 @@ def m0_checkerboard_warning(m0: np.ndarray, frames: Frames, config: ReconConfig,
     either way).  A penalty on those frequencies of M0 removed the checkerboard but moved the
     misfit into T2 (the cut region's 1.0 → 6.1 %, scanner24's 2.1 → 3.0 %), so the run warns
     instead.  ``refined_out``: the voxels the support refinement removed (0 when it did not
-    run; None: not known); fewer than :data:`LEFT_OUT_VOXELS` cannot be that tissue, and the warning names noise
-    instead (4 coils at 40 % noise without noise scans: 38–43 % of M0's energy, the refinement
-    having kept all 574 voxels)."""
+    run; None: not known); fewer than :data:`LEFT_OUT_VOXELS` cannot be that tissue, and the
+    warning names noise instead (4 coils at 40 % noise without noise scans: 38–43 % of M0's
+    energy, the refinement having kept all 574 voxels)."""
     radius = sampled_radius(frames, m0.shape)
     if not 0 < radius < CORNER_RADIUS:
         return ""
