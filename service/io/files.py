@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import io
 import json
 import os
 import tempfile
@@ -263,12 +262,16 @@ def hdf5_output(path: str | os.PathLike) -> Iterator[h5py.File]:
     :func:`atomic_output`) when the block ends without an exception.  The bytes go to disk in
     plain writes, so a full disk is one InputError line: h5py writing into a temporary on a
     full disk raised in its close and then crashed the process (SIGSEGV, exit 139)."""
-    image = io.BytesIO()
-    with h5py.File(image, "w") as file:
+    # HDF5's own in-memory driver, not a Python file object: h5py calls a file object's
+    # methods from C, where an exception (the CLI turns SIGTERM into one) may be lost
+    with h5py.File(f"blochmap-{os.getpid()}-{id(path)}", "w", driver="core",
+                   backing_store=False) as file:
         yield file
+        file.flush()
+        image = file.id.get_file_image()
     with atomic_output(path) as temporary:
         with open(temporary, "wb") as handle:
-            handle.write(image.getbuffer())
+            handle.write(image)
 
 
 def dataset(file: h5py.File, name: str, kinds: str, expected: str) -> np.ndarray:
