@@ -40,6 +40,12 @@ def printable(name: str) -> str:
     return name if name.isprintable() else repr(name)
 
 
+def escaped(line: str) -> str:
+    """A reason line with each character that a terminal would act on (a bell, an escape, a
+    newline of a file name quoted in it) written as its Python escape, the rest as is."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in line)
+
+
 def text(status: dict) -> str:
     """The human-readable queue."""
     lines = [f"inbox {printable(status['inbox'])}"]
@@ -52,7 +58,7 @@ def text(status: dict) -> str:
         for name in status[state]:
             extra = ""
             if state == "failed" and status["reasons"].get(name):
-                extra = f"  {status['reasons'][name]}"
+                extra = f"  {escaped(status['reasons'][name])}"
             job = status["jobs"].get(name) if state == "processing" else None
             if job:
                 extra = f"  (attempt {job['attempts']}, started {job['started']})"

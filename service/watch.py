@@ -482,6 +482,9 @@ class JobRecord:
     """Name of the input in done/ or failed/ once `final` is set."""
     reason: str = ""
     """One-line reason of a failure."""
+    outbox: str = ""
+    """OUTBOX (absolute) of the watcher that last started the job; empty in records of older
+    versions (``blochmap status`` then names the maps file by its base name)."""
 
     @property
     def key(self) -> str:
@@ -1107,7 +1110,7 @@ class Watcher:
         base = free_name(self.inbox.outbox, output_base(name), output_names)
         sidecar = sidecar_name(name) if is_regular(self.inbox.root / sidecar_name(name)) else None
         record = self.records.save(JobRecord(name=name, output=base, sidecar=sidecar,
-                                             claimed=now_text()))
+                                             claimed=now_text(), outbox=str(self.inbox.outbox)))
         try:
             os.rename(self.inbox.root / name, self.inbox.processing / name)
         except OSError as error:  # gone (nothing to do) or cannot be moved (stays in INBOX)
@@ -1140,7 +1143,8 @@ class Watcher:
         """Attempts until done, failed, or stopped (then the input stays in processing/)."""
         while True:
             record = self.records.save(dataclasses.replace(
-                record, attempts=record.attempts + 1, started=now_text(), pid=None))
+                record, attempts=record.attempts + 1, started=now_text(), pid=None,
+                outbox=str(self.inbox.outbox)))
             result, seconds = self._attempt(spec, record, options, should_stop)
             if result.status == "stopped":
                 self.records.save(dataclasses.replace(record, attempts=record.attempts - 1,
@@ -1321,7 +1325,7 @@ class Watcher:
         sidecar = sidecar_name(name) if is_regular(self.inbox.processing / sidecar_name(name)) \
             else None
         return self.records.save(JobRecord(name=name, output=output, sidecar=sidecar,
-                                           claimed=now_text()))
+                                           claimed=now_text(), outbox=str(self.inbox.outbox)))
 
     def resume(self, record: JobRecord, should_stop) -> None:
         """One job left in processing/: finish its moves, skip it if its maps are complete,
@@ -1436,7 +1440,8 @@ def queue_status(root: str) -> dict:
     for name in processing:
         record = records.get(name)
         jobs[name] = {"attempts": record.attempts, "started": record.started,
-                      "output": record.output + MAPS_SUFFIX} if record else {}
+                      "output": os.path.join(record.outbox, record.output + MAPS_SUFFIX)}\
+            if record else {}
     states = {"pending": pending, "processing": sorted(jobs), "done": done, "failed": failed}
     outputs = finished_outputs(inbox / STATE_DIR / FINISHED)
     results = {name: {"output": outputs.get(name),

@@ -490,7 +490,9 @@ def test_a_stopped_job_stays_in_processing_and_does_not_count(inbox):
     drop(inbox, "a.h5")
     serve(inbox, FakeRunner(lambda name: "stopped"))
     assert (inbox.processing / "a.h5").exists()
-    assert queue_status(str(inbox.root))["jobs"]["a.h5"]["attempts"] == 0
+    job = queue_status(str(inbox.root))["jobs"]["a.h5"]
+    assert job["attempts"] == 0
+    assert job["output"] == str(inbox.outbox / "a.maps.h5")  # a path, as in "results"
     serve(inbox, FakeRunner())
     assert (inbox.done / "a.h5").exists()
 
@@ -950,6 +952,16 @@ def test_status_prints_text_and_json(inbox, capsys):
     assert main(["status", str(inbox.root)]) == 0
     text = capsys.readouterr().out
     assert "pending     1" in text and "fake error" in text
+
+
+def test_status_escapes_control_characters_of_a_reason(inbox, capsys):
+    drop(inbox, "bad\a.h5")  # a bell in the name, which the reason line quotes
+    serve(inbox, FakeRunner(lambda name: "error"))
+    assert main(["status", str(inbox.root)]) == 0
+    text = capsys.readouterr().out
+    assert "\a" not in text and "bad\\x07.h5" in text
+    assert main(["status", str(inbox.root), "--json"]) == 0  # JSON escapes on its own
+    assert json.loads(capsys.readouterr().out)["failed"] == ["bad\a.h5"]
 
 
 def test_watch_refuses_a_bad_configuration(tmp_path, capsys):
