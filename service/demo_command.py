@@ -116,7 +116,8 @@ def run(args) -> int:
     print(f"demo: phantom {args.size}×{args.size}, {raw.n_coils} coils, {sequence_type}, "
           f"{args.trajectory}, {repetitions} TRs → {raw_path}", file=sys.stderr)
     raw = io.read_raw(raw_path)
-    result, = run_reconstruction(raw, config, out / "maps.h5", png=out / "maps.png")
+    result, = run_reconstruction(raw, config, out / "maps.h5", png=out / "maps.png",
+                                 command=getattr(args, "command_line", None))
     truth = _truth(truth_maps)
     table, _ = error_table(result.maps, truth)
     print(table)

@@ -35,6 +35,7 @@ Examples:
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 import time
 from pathlib import Path
@@ -63,8 +64,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                       "look-locker)")
     parser.add_argument("--model", required=True, choices=MODELS, help="signal model")
     parser.add_argument("-o", "--output", required=True, help="maps file (HDF5)")
-    parser.add_argument("--times", help="TI or TE list [s], comma-separated, or a one-column "
-                                        "text/CSV file (default: 'ti'/'te' of the .npz)")
+    parser.add_argument("--times", help="TI or TE list [s], comma-separated, or a text/CSV file "
+                                        "of values (commas, semicolons or white space; '#' "
+                                        "comments) (default: 'ti'/'te' of the .npz)")
     parser.add_argument("--signal", choices=SIGNALS, default="auto",
                         help="ir-se: magnitude or signed model (default: signed for complex or "
                              "negative data)")
@@ -108,21 +110,24 @@ def read_series(path: str, model: str, times_option: str | None) -> tuple[np.nda
 
 
 def parse_times(option: str) -> np.ndarray:
-    """Times [s] from 'a,b,c' or a text file with one value per line (or comma-separated;
-    lines starting with '#' and anything after a '#' are comments)."""
+    """Times [s] from 'a,b,c' or a text file with one or more values per line (separated by
+    commas, semicolons or white space, as numpy.savetxt writes a row; lines starting with '#'
+    and anything after a '#' are comments)."""
     is_file = Path(option).is_file()
     text = Path(option).read_text(errors="replace") if is_file else option
     values = []
     for number, line in enumerate(text.splitlines(), 1):
-        for field in line.split("#")[0].replace(";", ",").split(","):
+        for field in re.split(r"[,;\s]+", line.split("#")[0]):
             if not field.strip():
                 continue
             try:
                 values.append(float(field))
             except ValueError:
                 where = f"--times {option}, line {number}" if is_file else "--times"
-                raise InputError(f"{where}: {field.strip()!r} is not a number (times in "
-                                 "seconds)") from None
+                shown = line.split("#")[0].strip()
+                quoted = repr(field) if field == shown else f"{field!r} in {shown!r}"
+                raise InputError(f"{where}: {quoted} is not a number (times in seconds)") \
+                    from None
     return np.array(values)
 
 

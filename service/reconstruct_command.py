@@ -59,8 +59,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                          "(docs/reconstruction.md, \"Off-resonance\")")
     parser.add_argument("--png", help="also write a PNG quick-look of T1/T2/M0 (a row per slice)")
     parser.add_argument("--nifti", metavar="DIR",
-                        help="also write T1/T2/M0(/B1).nii.gz into DIR (float32, x-y-slice, "
-                             "affine from the ISMRMRD geometry)")
+                        help="also write T1/T2/M0(/B1/B0).nii.gz into DIR (no T2 for IR-FLASH; "
+                             "float32, x-y-slice, affine from the ISMRMRD geometry)")
     add_model_arguments(parser)
 
 

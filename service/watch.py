@@ -740,7 +740,8 @@ def maps_attributes(path: Path) -> dict | None:
 
 def nifti_complete(folder: Path, maps: Path) -> bool:
     """True when `folder` holds the NIfTI file of every map in the maps file `maps`
-    (T1, T2, M0 and, if there is one, B1; each written atomically by the reconstruction)."""
+    (T1, T2 unless IR-FLASH, M0 and, if there is one, B1 and B0; each written atomically by the
+    reconstruction)."""
     from blochmap.service.io.nifti import NIFTI_MAPS  # nibabel only where NIfTI maps are asked for
 
     attributes = maps_attributes(maps)

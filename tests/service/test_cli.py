@@ -82,6 +82,8 @@ def test_demo_runs_end_to_end(tmp_path, capsys):
         {p.name for p in (tmp_path / "demo").iterdir()}
     truth = io.read_truth(tmp_path / "demo" / "phantom.truth.h5")  # what analyze is given
     assert truth.interior.any() and truth.t1.shape == (32, 32)
+    command = io.read_maps_attributes(tmp_path / "demo" / "maps.h5")["command"]
+    assert command == f"blochmap demo --out {tmp_path / 'demo'}"  # as formats.md promises
 
 
 @pytest.mark.parametrize("options, words", [

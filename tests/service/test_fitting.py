@@ -147,6 +147,8 @@ def test_fit_command_times_files_and_option_checks(tmp_path, capsys):
 
     (tmp_path / "te.txt").write_text("# TE [s]\n0.01\n0.02  # second echo\n\n0.04,0.08\n")
     np.testing.assert_array_equal(parse_times(str(tmp_path / "te.txt")), [0.01, 0.02, 0.04, 0.08])
+    (tmp_path / "row.txt").write_text("0.01 0.02\t0.04; 0.08\n")  # numpy.savetxt's row, tabs
+    np.testing.assert_array_equal(parse_times(str(tmp_path / "row.txt")), [0.01, 0.02, 0.04, 0.08])
     (tmp_path / "bad.txt").write_text("0.01\n20 ms\n")
     np.save(tmp_path / "zero.npy", np.zeros((5, 8, 8)))
     np.save(tmp_path / "series.npy", np.ones((5, 8, 8)))
@@ -157,7 +159,7 @@ def test_fit_command_times_files_and_option_checks(tmp_path, capsys):
                               for a in arguments], "-o", str(tmp_path / "x.h5")]) == 2
     errors = capsys.readouterr().err.strip().splitlines()
     assert len(errors) == 3 and all(line.startswith("blochmap: error:") for line in errors)
-    assert "bad.txt, line 2: '20 ms' is not a number" in errors[0]
+    assert "bad.txt, line 2: 'ms' in '20 ms' is not a number" in errors[0]
     assert "--offset is for --model se" in errors[1] and "zero everywhere" in errors[2]
 
 
