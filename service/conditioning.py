@@ -196,6 +196,8 @@ def coil_warnings(raw) -> list:
         radius = np.hypot(k_x[None, :], k_y[:, None])
     # the edge from a high percentile, so that a stray corner sample does not make it one
     edge, centre = radius >= 0.9 * np.percentile(radius, 99), radius <= 1.0
+    if raw.sampled is not None:  # an asymmetric echo's missing samples are zeros, not noise
+        edge &= raw.sampled
     ratios = []
     for coil in range(raw.n_coils):
         if coil in silent:

@@ -186,7 +186,12 @@ def organise_frames(raw, config: ReconConfig) -> Frames:
     order = np.flatnonzero(used)[np.argsort(group_of, kind="stable")]
     averaged = kspace[order].reshape(groups.shape[1], counts[0], raw.n_coils,
                                      raw.n_samples).sum(axis=1, dtype=complex)
-    averaged /= counts[0]
+    measured = None  # (groups, samples): how many of a group's readouts measured a sample
+    if raw.sampled is None:
+        averaged /= counts[0]
+    else:  # an asymmetric echo: a sample's mean over the readouts that measured it
+        measured = raw.sampled[order].reshape(groups.shape[1], counts[0], raw.n_samples).sum(axis=1)
+        averaged /= np.maximum(measured, 1)[:, None, :]
     first = np.zeros(groups.shape[1], int)
     first[group_of[::-1]] = np.flatnonzero(used)[::-1]
     per_frame = np.bincount(groups[0], minlength=n_frames)
@@ -196,7 +201,8 @@ def organise_frames(raw, config: ReconConfig) -> Frames:
     spokes = int(per_frame[0])
     data = np.moveaxis(averaged.reshape(n_frames, spokes, raw.n_coils, raw.n_samples), 2, 1)
     if raw.trajectory is None:
-        return replace(_cartesian_frames(raw, first, data, frame_of_tr, n_frames, spokes),
+        sampled = None if measured is None else (measured > 0).reshape(n_frames, spokes, -1)
+        return replace(_cartesian_frames(raw, first, data, frame_of_tr, n_frames, spokes, sampled),
                        binning=binning)
     trajectory = raw.trajectory[first].reshape(n_frames, spokes * raw.n_samples, 2)
     return Frames(data.reshape(n_frames, raw.n_coils, -1), trajectory.astype(float), None,
@@ -320,12 +326,16 @@ def _single_shot_binning(raw, config: ReconConfig) -> tuple[np.ndarray, str]:
     return frame_of_tr, "; ".join(parts)
 
 
-def _cartesian_frames(raw, order, data, frame_of_tr, n_frames, spokes) -> Frames:
+def _cartesian_frames(raw, order, data, frame_of_tr, n_frames, spokes, sampled=None) -> Frames:
+    """Frames on the (ny, nx) grid; `sampled` (n_frames, spokes, nx) the samples of each
+    averaged line that were measured (None: all)."""
     ny, nx = raw.image_shape
     if raw.n_samples != nx:
         raise InputError(f"{raw.source}: Cartesian readouts have {raw.n_samples} samples, "
                          f"expected {nx} (no oversampling)")
     lines = raw.spoke[order].reshape(n_frames, spokes)
+    if sampled is not None:
+        return _partial_cartesian_frames(raw, lines, data, frame_of_tr, n_frames, spokes, sampled)
     # a line acquired several times in a frame (by several inversions, or again later in a
     # single shot) holds their mean, the frame-averaged signal the model fits; assigning
     # kept only the last (lines rotating over 24 inversions, 5 per line and frame: T1 up to
@@ -338,6 +348,22 @@ def _cartesian_frames(raw, order, data, frame_of_tr, n_frames, spokes) -> Frames
     sampled = counts > 0
     grid[sampled] /= counts[sampled][:, None, None]
     mask = sampled.astype(float)[:, None, :, None] * np.ones(nx)
+    return Frames(np.ascontiguousarray(np.moveaxis(grid, 1, 2)), None, mask, frame_of_tr,
+                  spokes, raw.n_samples)
+
+
+def _partial_cartesian_frames(raw, lines, data, frame_of_tr, n_frames, spokes, sampled) -> Frames:
+    """:func:`_cartesian_frames` of readouts that measured part of their line (an asymmetric
+    echo): each grid sample holds the mean of the readouts that measured it, and the mask
+    marks only those."""
+    ny, nx = raw.image_shape
+    frames = np.broadcast_to(np.arange(n_frames)[:, None], lines.shape)
+    counts = np.zeros((n_frames, ny, nx))
+    np.add.at(counts, (frames, lines), sampled.astype(float))
+    grid = np.zeros((n_frames, ny, raw.n_coils, nx), complex)
+    np.add.at(grid, (frames, lines), np.moveaxis(data, 1, 2) * sampled[:, :, None, :])
+    grid /= np.maximum(counts, 1)[:, :, None, :]
+    mask = (counts > 0).astype(float)[:, None]
     return Frames(np.ascontiguousarray(np.moveaxis(grid, 1, 2)), None, mask, frame_of_tr,
                   spokes, raw.n_samples)
 

@@ -517,10 +517,11 @@ def _without_dead_coils(arrays: dict) -> dict:
 
 
 def _readouts(table: np.ndarray, trajectory_kind: str, source: str,
-              rows: np.ndarray) -> dict[str, Any]:
+              rows: np.ndarray, encoded_x: int | None = None) -> dict[str, Any]:
     """k-space (n, coils, samples) and trajectory (n, samples, 2) of imaging rows (``rows`` of
     /dataset/data), trimmed by discard_pre/post, reversed where flagged ACQ_IS_REVERSE, centre
-    sample checked."""
+    sample checked; Cartesian asymmetric echoes placed in readouts of `encoded_x` samples (the
+    header's encoded matrix x), with the mask of the samples measured."""
     head = table["head"]
     n_samples, n_coils, n_dims, pre, post = (_constant(head[name], name, source) for name in (
         "number_of_samples", "active_channels", "trajectory_dimensions", "discard_pre", "discard_post"))
@@ -548,12 +549,19 @@ def _readouts(table: np.ndarray, trajectory_kind: str, source: str,
         if n_kept % 2 == 0:
             middle |= reverse & (centre == n_kept // 2 - 1)
         wrong = np.flatnonzero(given & ~middle)
+        echo = {}
         if wrong.size:
-            raise InputError(f"{source}: acquisition {rows[wrong[0]]} (row of /dataset/data): "
-                             f"center_sample {centre_sample[wrong[0]]} is not the middle of the "
-                             f"{kspace.shape[2]} kept samples; blochmap needs full echoes")
+            echo = _asymmetric_echo(kspace, np.where(reverse, n_kept - 1 - centre, centre),
+                                    given, encoded_x)
+            if not echo:
+                raise InputError(
+                    f"{source}: acquisition {rows[wrong[0]]} (row of /dataset/data): "
+                    f"center_sample {centre_sample[wrong[0]]} is not the middle of the "
+                    f"{n_kept} kept samples, and the header's encodedSpace/matrixSize/x "
+                    f"({encoded_x}) is no full readout that holds this echo (an asymmetric echo "
+                    f"needs center_sample in every readout and the full readout's length there)")
         _check_cartesian_lines(table, n_dims, n_samples, source, rows)
-        return {"kspace": kspace, "trajectory": None, "reversed": reverse}
+        return {"kspace": kspace, "trajectory": None, "reversed": reverse, **echo}
     if n_dims == 0:
         raise InputError(f"{source}: the radial readouts carry no trajectory "
                          "(head.trajectory_dimensions 0); blochmap needs every spoke's k-space "
@@ -575,6 +583,56 @@ def _readouts(table: np.ndarray, trajectory_kind: str, source: str,
                              f"trajectory, whose k = 0 lies at sample {nearest[wrong[0]] + pre}")
     trajectory[reverse] = trajectory[reverse, ::-1]
     return {"kspace": kspace, "trajectory": trajectory, "reversed": reverse}
+
+
+def _check_short_readouts(arrays: dict, full: int | None, nx: int, source: str) -> None:
+    """InputError for Cartesian readouts of neither nx nor an even multiple of nx samples,
+    shorter than the header's encoded readout, that no center_sample places: an asymmetric
+    echo whose k = 0 nothing in the file gives (the encodingLimits of kspace_encoding_step_0
+    describe the full readout, not which of its samples were kept).  Readouts of nx samples
+    under a larger encoded matrix (a converter that removed the oversampling) pass."""
+    n_kept = arrays["kspace"].shape[2]
+    if arrays.get("sampled") is not None or not full or n_kept >= int(full) or n_kept == nx \
+            or (n_kept % nx == 0 and (n_kept // nx) % 2 == 0):
+        return
+    raise InputError(f"{source}: the Cartesian readouts have {n_kept} samples, fewer than the "
+                     f"{full} of the encoded readout (encodedSpace/matrixSize/x): an asymmetric "
+                     f"echo? blochmap places one by each readout's center_sample (the sample at "
+                     f"k = 0), which these readouts leave unset (0) or set to their middle")
+
+
+def _echo_note(sampled: np.ndarray | None) -> tuple[str, ...]:
+    """The log's note on an asymmetric Cartesian echo (nothing for full echoes)."""
+    if sampled is None:
+        return ()
+    counts = np.unique(sampled.sum(axis=1))
+    kept = "/".join(str(int(count)) for count in counts[:3])
+    return (f"asymmetric echo: {kept} of the {sampled.shape[1]} samples of a full readout "
+            f"measured (k = 0 at center_sample); the samples not measured are left out of the "
+            f"fit (docs/formats.md)",)
+
+
+def _asymmetric_echo(kspace: np.ndarray, centre: np.ndarray, given: np.ndarray,
+                     full: int | None) -> dict[str, Any]:
+    """Cartesian readouts of an asymmetric echo (k = 0 at sample `centre` of each, in the order
+    read) placed in readouts of `full` samples with k = 0 at the middle, ``full // 2``, the
+    samples not measured 0: ``{"kspace", "sampled"}`` (the mask of the samples measured,
+    RawData.sampled), or {} when that cannot be done (a readout without center_sample, no full
+    length in the header, or an echo that does not fit in it)."""
+    n, n_coils, n_kept = kspace.shape
+    if not given.all() or not full or int(full) <= n_kept:
+        return {}
+    full = int(full)
+    offset = full // 2 - centre
+    if np.any(offset < 0) or np.any(offset + n_kept > full):
+        return {}
+    padded = np.zeros((n, n_coils, full), np.complex64)
+    sampled = np.zeros((n, full), bool)
+    for shift in np.unique(offset):
+        chosen = np.flatnonzero(offset == shift)
+        padded[chosen, :, shift:shift + n_kept] = kspace[chosen]
+        sampled[chosen, shift:shift + n_kept] = True
+    return {"kspace": padded, "sampled": sampled}
 
 
 PAIRING_MISFIT_RATIO = 0.5
@@ -700,6 +758,12 @@ def _averaged(arrays: dict[str, Any], average: np.ndarray, source: str) -> dict[
     if trajectory is not None and not np.allclose(trajectory, trajectory[first][group_of], atol=1e-4):
         raise InputError(f"{source}: averaged readouts (idx.average) have different trajectories")
     result["trajectory"] = None if trajectory is None else trajectory[first]
+    sampled = arrays.get("sampled")
+    if sampled is not None:
+        if np.any(sampled != sampled[first][group_of]):
+            raise InputError(f"{source}: averaged readouts (idx.average) have different "
+                             "asymmetric echoes (center_sample)")
+        result["sampled"] = sampled[first]
     return result
 
 
@@ -772,7 +836,8 @@ def _slice_geometries(head: np.ndarray, slices: np.ndarray, thickness: float,
     return tuple(geometries)
 
 
-def _imaging_arrays(table: np.ndarray, trajectory_kind: str, thickness: float, source: str) -> dict[str, Any]:
+def _imaging_arrays(table: np.ndarray, trajectory_kind: str, thickness: float, source: str,
+                    encoded_x: int | None = None) -> dict[str, Any]:
     """RawData arrays (k-space, trajectory, indices, noise covariance, geometry) of a table."""
     flags = table["head"]["flags"].astype(np.uint64)
     imaging = (flags & _flag_mask(*NON_IMAGING_FLAGS)) == 0
@@ -785,14 +850,15 @@ def _imaging_arrays(table: np.ndarray, trajectory_kind: str, thickness: float, s
     table = table[imaging]
     head, idx = table["head"], table["head"]["idx"]
     _check_counters(idx, source)
-    arrays = _readouts(table, trajectory_kind, source, rows)
+    arrays = _readouts(table, trajectory_kind, source, rows, encoded_x)
     arrays.update(repetition=idx["repetition"].astype(np.int64), inversion=idx["set"].astype(np.int64),
                   spoke=idx["kspace_encode_step_1"].astype(np.int64), slice=idx["slice"].astype(np.int64))
     pairing = _reversed_pairing(arrays, arrays.pop("reversed"))
     with naming(source):
         geometry = _slice_geometries(head, arrays["slice"], thickness, rows)
     arrays = _averaged(arrays, idx["average"], source)
-    arrays["notes"] = (*pairing, *_read_tr_counters(arrays, trajectory_kind))
+    arrays["notes"] = (*pairing, *_echo_note(arrays.get("sampled")),
+                       *_read_tr_counters(arrays, trajectory_kind))
     arrays["noise_covariance"] = noise_covariance(noise, arrays["kspace"].shape[1], source,
                                                   noise_rows)
     arrays.update(_without_dead_coils(arrays))
@@ -825,7 +891,10 @@ def read_ismrmrd(path: str | os.PathLike, protocol: ProtocolTable | None = None)
         table = _table(file)
     fields = protocol_fields(found, protocol, source)
     fields["trajectory_kind"] = geometry["trajectory_kind"]
-    arrays = _imaging_arrays(table, geometry["trajectory_kind"], geometry["thickness"], source)
+    arrays = _imaging_arrays(table, geometry["trajectory_kind"], geometry["thickness"], source,
+                             geometry["encoded"][0])
+    if geometry["trajectory_kind"] == "cartesian":
+        _check_short_readouts(arrays, geometry["encoded"][0], geometry["image_shape"][1], source)
     spacing = () if geometry["trajectory_kind"] != "cartesian" else _check_cartesian_spacing(
         geometry["encoded"], arrays["kspace"].shape[2], geometry["image_shape"][1], source)
     arrays["notes"] = (*header_notes, *spacing, *override_notes(found, protocol, "the header's"),

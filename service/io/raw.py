@@ -348,6 +348,11 @@ class RawData:
     notes: tuple[str, ...] = ()
     """How the reader interpreted something the file says in another convention than
     docs/formats.md's (logged by the reconstruction, e.g. how the TR was counted)."""
+    sampled: np.ndarray | None = None
+    """bool (n_acquisitions, n_samples): the samples of each Cartesian readout that were
+    measured, one run through k = 0 (an asymmetric echo: the samples on one side stop short of
+    the k-space edge; stored as 0 and left out of the fit); None: every sample (full echoes,
+    radial readouts)."""
 
     def __post_init__(self):
         where = self.source or "raw data"
@@ -379,6 +384,7 @@ class RawData:
         position = self.slice_indices.index(index)
         arrays = {name: getattr(self, name)[chosen] for name in ("kspace", "repetition", "inversion", "spoke")}
         arrays["trajectory"] = None if self.trajectory is None else self.trajectory[chosen]
+        arrays["sampled"] = None if self.sampled is None else self.sampled[chosen]
         geometry = None if self.geometry is None else (self.geometry[position],)
         source = self.source if len(self.slice_indices) == 1 else f"{self.source} (slice {index})"
         n_repetitions = int(arrays["repetition"].max()) + 1  # a slice may have fewer TRs
@@ -420,10 +426,16 @@ def _normalise_raw(raw: RawData) -> None:
                          f"reconstruction's single-precision sums would overflow")
     object.__setattr__(raw, "image_shape", checked_image_shape(raw.image_shape))
     nx = raw.image_shape[1]
+    sampled = _checked_sampled(raw, kspace)
     if raw.protocol.trajectory_kind == "cartesian" and kspace.shape[2] != nx \
             and kspace.shape[2] % nx == 0 and (kspace.shape[2] // nx) % 2 == 0:
         kspace = readonly(without_readout_oversampling(kspace, nx))
+        sampled = None if sampled is None else sampled_after_crop(sampled, nx)
+    if sampled is not None:  # what the crop spread into the missing samples is not data
+        kspace = readonly(np.where(sampled[:, None, :], kspace, 0).astype(np.complex64))
+        sampled = None if sampled.all() else readonly(sampled)
     object.__setattr__(raw, "kspace", kspace)
+    object.__setattr__(raw, "sampled", sampled)
     object.__setattr__(raw, "fov", checked_fov(raw.fov))
     for name in ("repetition", "inversion", "spoke"):
         object.__setattr__(raw, name, index_array(getattr(raw, name), name, kspace.shape[0]))
@@ -463,6 +475,56 @@ def _check_readouts(raw: RawData, kspace: np.ndarray) -> None:
                          f"(idx.kspace_encode_step_1) in inversion {inversion} (idx.set)"
                          f"{several.format(slice_)}; each readout needs its own indices "
                          "(repeats belong in idx.average)")
+
+
+def _checked_sampled(raw: RawData, kspace: np.ndarray) -> np.ndarray | None:
+    """`raw.sampled` as a bool array, validated: Cartesian readouts only, one row per
+    readout and one column per sample, each row one run of samples through the readout's
+    k = 0 (sample n_samples // 2)."""
+    if raw.sampled is None:
+        return None
+    if raw.protocol.trajectory_kind != "cartesian":
+        raise InputError("the measured-samples mask is for Cartesian readouts (a radial "
+                         "readout's trajectory lists the samples it has)")
+    sampled = np.asarray(raw.sampled)
+    if sampled.dtype != bool or sampled.shape != (kspace.shape[0], kspace.shape[2]):
+        raise InputError(f"the measured-samples mask must be bool of shape "
+                         f"{(kspace.shape[0], kspace.shape[2])}, got {sampled.dtype} "
+                         f"{sampled.shape}")
+    first = np.argmax(sampled, axis=1)
+    last = sampled.shape[1] - 1 - np.argmax(sampled[:, ::-1], axis=1)
+    centre = sampled.shape[1] // 2
+    runs = sampled.sum(axis=1) == last - first + 1
+    bad = np.flatnonzero(~sampled[:, centre] | ~runs)
+    if bad.size:
+        raise InputError(f"readout {bad[0]}: its measured samples are not one run through "
+                         f"k = 0 (sample {centre})")
+    return sampled
+
+
+EDGE_GUARD = 1.0
+"""[cycles per FOV] Samples this close to the missing side of an asymmetric echo are left out
+after the oversampling crop (:func:`sampled_after_crop`)."""
+
+
+def sampled_after_crop(sampled: np.ndarray, nx: int) -> np.ndarray:
+    """The measured-samples mask (n, L) of oversampled Cartesian readouts as a mask (n, nx)
+    of the samples :func:`without_readout_oversampling` gives: those within each readout's
+    measured k_x range, less :data:`EDGE_GUARD` on a side where the echo stops short of the
+    readout's edge.  The crop interpolates across the gap's zeros there: on an analytic
+    object (boxes along x, 2× oversampled, 25 % or 37.5 % of the readout missing) the sample at
+    the gap's edge came out 11–73 % off, the next ones within 2–7 % of their magnitude
+    (≤ 0.5 % of the readout's largest sample), the rest as for a full echo."""
+    from blochmap.solver.fourier import kspace_coordinates  # finufft only when needed
+
+    length = sampled.shape[1]
+    inputs = kspace_coordinates(length) * (nx / length)  # k_x [cycles per FOV]
+    outputs = kspace_coordinates(nx)
+    first = np.argmax(sampled, axis=1)
+    last = length - 1 - np.argmax(sampled[:, ::-1], axis=1)
+    low = np.where(first > 0, inputs[first] + EDGE_GUARD, -np.inf)
+    high = np.where(last < length - 1, inputs[last] - EDGE_GUARD, np.inf)
+    return (outputs[None, :] >= low[:, None] - 1e-9) & (outputs[None, :] <= high[:, None] + 1e-9)
 
 
 def without_readout_oversampling(kspace: np.ndarray, nx: int) -> np.ndarray:

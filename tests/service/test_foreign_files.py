@@ -6,6 +6,7 @@ Files are written with the official ``ismrmrd`` package from the shared tubes24 
 (tests/service/test_scanner_data.py ``official_file``) and edited with h5py.
 """
 import dataclasses
+import shutil
 import subprocess
 from pathlib import Path
 
@@ -468,6 +469,117 @@ def test_a_twice_oversampled_cartesian_readout_gives_the_samples_of_the_fov(nx):
                      image_shape=(4, nx), fov=(0.2, 0.2), protocol=protocol)
     assert raw.kspace.shape == (2, 1, nx)
     np.testing.assert_allclose(raw.kspace[:, 0], expected, atol=1e-5 * np.abs(expected).max())
+
+
+def test_an_asymmetric_cartesian_echo_keeps_the_samples_it_measured():
+    """An asymmetric echo (the first samples of each readout not acquired): the samples it has,
+    2× oversampled, of an object inside the FOV and of one reaching beyond it (the crop
+    removes what lies outside), come out of the oversampling crop within 0.6 % of the
+    readout's largest sample of a full echo's; the sample at the gap's edge, 11–73 % off, is
+    left out (sampled_after_crop); without oversampling the samples are taken as they are."""
+    from blochmap.service.io.raw import sampled_after_crop, without_readout_oversampling
+    from blochmap.solver.fourier import kspace_coordinates
+
+    nx, length = 64, 128
+    k = kspace_coordinates(length) * (nx / length)  # [cycles per FOV]
+
+    def boxes(k, parts):  # a sum of boxes along x (FOV 1): amplitude, width, centre
+        return sum(a * w * np.sinc(w * k) * np.exp(-2j * np.pi * k * c) for a, w, c in parts)
+    for parts in ([(1, 0.5, 0.0), (0.5, 0.1, 0.2), (0.3, 0.05, -0.3)],
+                  [(1, 0.5, 0.0), (0.5, 0.1, 0.2), (0.8, 0.2, 0.7)]):
+        full = without_readout_oversampling(boxes(k, parts)[None], nx)[0]
+        for missing in (32, 48):
+            sampled = (np.arange(length) >= missing)[None]
+            kept = sampled_after_crop(sampled, nx)[0]
+            outputs = kspace_coordinates(nx)
+            assert outputs[kept].min() == k[missing] + 1 and outputs[kept].max() == outputs.max()
+            asymmetric = without_readout_oversampling(np.where(sampled, boxes(k, parts), 0), nx)[0]
+            error = np.abs(asymmetric - full)[kept].max() / np.abs(full).max()
+            assert error < 6e-3, error
+    sampled = (np.arange(nx) >= 10)[None]
+    protocol = io.Protocol(tr=5e-3, te=2.5e-3, flip_angle_deg=10.0, rf_duration=1e-3, bwtp=4.0,
+                           rf_window=0.46, n_repetitions=1, trajectory_kind="cartesian",
+                           sequence_type="FLASH")
+    data = np.arange(1, nx + 1, dtype=np.complex64)[None, None]
+    raw = io.RawData(kspace=data, trajectory=None, repetition=np.zeros(1, int),
+                     inversion=np.zeros(1, int), spoke=np.zeros(1, int), image_shape=(4, nx),
+                     fov=(0.2, 0.2), protocol=protocol, sampled=sampled)
+    assert np.array_equal(raw.sampled, sampled)  # no oversampling: the samples as they are
+    np.testing.assert_array_equal(raw.kspace[0, 0], np.where(sampled[0], data[0, 0], 0))
+    with pytest.raises(InputError, match="not one run through"):
+        io.RawData(kspace=data, trajectory=None, repetition=np.zeros(1, int),
+                   inversion=np.zeros(1, int), spoke=np.zeros(1, int), image_shape=(4, nx),
+                   fov=(0.2, 0.2), protocol=protocol, sampled=(np.arange(nx) < 10)[None])
+
+
+def asymmetric_cartesian_file(path: Path, missing: int, reverse_every: int = 0, n: int = 24,
+                              repetitions: int = 300) -> tuple[Path, dict]:
+    """A Cartesian multi-inversion tube phantom (blochmap phantom's analytic k-space) with 2×
+    oversampled readouts, written by the official ismrmrd package as a scanner's asymmetric
+    echo: the first `missing` samples of every readout not stored, center_sample at k = 0
+    (every `reverse_every`-th readout stored reversed, ACQ_IS_REVERSE); its truth."""
+    from blochmap.service.io import raw as raw_module
+    from blochmap.service.io.ismrmrd import header_xml
+    from blochmap.service.phantom import PhantomSpec, SequenceSpec, make_phantom
+
+    spec = PhantomSpec(image_size=n, trajectory="cartesian", samples=2 * n, noise=0.005,
+                       sequence=SequenceSpec(repetitions=repetitions))
+    original = raw_module.without_readout_oversampling
+    raw_module.without_readout_oversampling = lambda kspace, nx: kspace  # keep the 2n samples
+    try:
+        raw, truth = make_phantom(spec)
+    finally:
+        raw_module.without_readout_oversampling = original
+    assert raw.n_samples == 2 * n
+    dataset = ismrmrd.Dataset(str(path), "/dataset", create_if_needed=True)
+    dataset.write_xml_header(header_xml(raw))  # encodedSpace: 2n samples over twice the FOV
+    for row in range(raw.n_acquisitions):
+        data, centre = raw.kspace[row][:, missing:], n - missing
+        reverse = reverse_every and row % reverse_every == 0
+        if reverse:
+            data, centre = data[:, ::-1], data.shape[1] - 1 - centre
+        acquisition = ismrmrd.Acquisition.from_array(np.ascontiguousarray(data, np.complex64))
+        acquisition.center_sample = centre
+        acquisition.idx.repetition = int(raw.repetition[row])
+        acquisition.idx.set = int(raw.inversion[row])
+        acquisition.idx.kspace_encode_step_1 = int(raw.spoke[row])
+        if reverse:
+            acquisition.set_flag(ismrmrd.ACQ_IS_REVERSE)
+        dataset.append_acquisition(acquisition)
+    dataset.close()
+    return path, truth
+
+
+def test_a_scanners_asymmetric_cartesian_echo_is_reconstructed(tmp_path):
+    """Cartesian readouts of an asymmetric echo (6 of 48 samples, 2× oversampled, not acquired;
+    every 3rd readout stored reversed) were refused ('blochmap needs full echoes').  They are
+    placed by center_sample in the encoded readout, the samples not measured are left out of
+    the frames' mask, and the maps match the tubes (24², 150 TRs × 24 lines, 4 coils: worst
+    tube T1 0.75 %, T2 2.0 %).  Without center_sample the readouts are refused, naming it."""
+    from blochmap.service.config import ReconConfig
+    from blochmap.service.frames import organise_frames
+    from blochmap.service.reconstruct import reconstruct
+
+    path, truth = asymmetric_cartesian_file(tmp_path / "asym.h5", missing=6, reverse_every=3,
+                                            repetitions=150)
+    raw = io.read_raw(path)
+    assert raw.n_samples == 24 and raw.sampled is not None
+    assert any("asymmetric echo: 42 of the 48 samples" in note for note in raw.notes)
+    # measured from k_x = (6 − 24) / 2 = −9 on; the guard leaves out −9: sample 12 − 8 = 4 on
+    assert np.all(np.argmax(raw.sampled, axis=1) == 4) and raw.sampled[:, 4:].all()
+    frames = organise_frames(raw, ReconConfig())
+    assert not frames.mask[..., :4].any() and frames.mask[..., 4:].all()
+    maps = reconstruct(raw, ReconConfig()).maps
+    inside = [truth["interior"] == tube for tube in np.unique(truth["interior"][truth["interior"] > 0])]
+    errors = {name: max(abs(np.median(maps[name][i]) / np.median(truth[name][i]) - 1) for i in inside)
+              for name in ("T1", "T2")}
+    assert errors["T1"] < 0.02 and errors["T2"] < 0.04, errors
+    path = edited(Path(shutil.copy(path, tmp_path / "nocs.h5")),  # a converter's loose end
+                  lambda table: table["head"]["center_sample"].__imul__(0))
+    with pytest.raises(InputError) as excinfo:
+        io.read_raw(path)
+    one_line(excinfo, str(path), "42 samples, fewer than the 48 of the encoded readout",
+             "center_sample")
 
 
 def test_an_ir_flash_without_inversion_time_is_noted():
