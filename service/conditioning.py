@@ -195,9 +195,10 @@ def coil_warnings(raw) -> list:
         k_y = np.abs(raw.phase_encode_lines - raw.image_shape[0] // 2).astype(float)
         radius = np.hypot(k_x[None, :], k_y[:, None])
     # the edge from a high percentile, so that a stray corner sample does not make it one
-    edge, centre = radius >= 0.9 * np.percentile(radius, 99), radius <= 1.0
-    if raw.sampled is not None:  # an asymmetric echo's missing samples are zeros, not noise
-        edge &= raw.sampled
+    measured = np.ones(radius.shape, bool) if raw.sampled is None else raw.sampled
+    # (an asymmetric echo's missing samples are zeros, not noise)
+    edge = measured & (radius >= 0.9 * np.percentile(radius[measured], 99))
+    centre = radius <= 1.0
     ratios = []
     for coil in range(raw.n_coils):
         if coil in silent:

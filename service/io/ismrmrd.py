@@ -549,17 +549,19 @@ def _readouts(table: np.ndarray, trajectory_kind: str, source: str,
         if n_kept % 2 == 0:
             middle |= reverse & (centre == n_kept // 2 - 1)
         wrong = np.flatnonzero(given & ~middle)
-        echo = {}
-        if wrong.size:
-            echo = _asymmetric_echo(kspace, np.where(reverse, n_kept - 1 - centre, centre),
-                                    given, encoded_x)
-            if not echo:
-                raise InputError(
-                    f"{source}: acquisition {rows[wrong[0]]} (row of /dataset/data): "
-                    f"center_sample {centre_sample[wrong[0]]} is not the middle of the "
-                    f"{n_kept} kept samples, and the header's encodedSpace/matrixSize/x "
-                    f"({encoded_x}) is no full readout that holds this echo (an asymmetric echo "
-                    f"needs center_sample in every readout and the full readout's length there)")
+        # an asymmetric echo: shorter than the encoded readout, cut on one side (its centre may
+        # still be the middle of the kept samples when 1 or 2 are missing)
+        echo = _asymmetric_echo(kspace, np.where(reverse, n_kept - 1 - centre, centre), given,
+                                encoded_x)
+        if wrong.size and not echo:
+            raise InputError(
+                f"{source}: acquisition {rows[wrong[0]]} (row of /dataset/data): "
+                f"center_sample {centre_sample[wrong[0]]} is not the middle of the {n_kept} "
+                f"kept samples, and the header's encodedSpace/matrixSize/x ({encoded_x}) is no "
+                f"full readout that this echo fills up to one end (an asymmetric echo needs "
+                f"center_sample in every readout and the full readout's length there; a "
+                f"converter that removed the readout oversampling of one leaves a header that "
+                f"does not describe it)")
         _check_cartesian_lines(table, n_dims, n_samples, source, rows)
         return {"kspace": kspace, "trajectory": None, "reversed": reverse, **echo}
     if n_dims == 0:
@@ -617,14 +619,18 @@ def _asymmetric_echo(kspace: np.ndarray, centre: np.ndarray, given: np.ndarray,
     """Cartesian readouts of an asymmetric echo (k = 0 at sample `centre` of each, in the order
     read) placed in readouts of `full` samples with k = 0 at the middle, ``full // 2``, the
     samples not measured 0: ``{"kspace", "sampled"}`` (the mask of the samples measured,
-    RawData.sampled), or {} when that cannot be done (a readout without center_sample, no full
-    length in the header, or an echo that does not fit in it)."""
+    RawData.sampled), or {} when that cannot be done: a readout without center_sample, no full
+    length in the header, or an echo that does not fit in it up to one of its ends (an
+    asymmetric echo is cut on one side; 20 samples with k = 0 at 8 in the middle of an encoded
+    48, a converter's decimated readout under the header of the oversampled one, had been
+    read at half the k-space spacing: T1 +228 %, reported converged)."""
     n, n_coils, n_kept = kspace.shape
     if not given.all() or not full or int(full) <= n_kept:
         return {}
     full = int(full)
     offset = full // 2 - centre
-    if np.any(offset < 0) or np.any(offset + n_kept > full):
+    if np.any(offset < 0) or np.any(offset + n_kept > full) or \
+            not np.all((offset == 0) | (offset + n_kept == full)):
         return {}
     padded = np.zeros((n, n_coils, full), np.complex64)
     sampled = np.zeros((n, full), bool)

@@ -431,6 +431,12 @@ def _normalise_raw(raw: RawData) -> None:
             and kspace.shape[2] % nx == 0 and (kspace.shape[2] // nx) % 2 == 0:
         kspace = readonly(without_readout_oversampling(kspace, nx))
         sampled = None if sampled is None else sampled_after_crop(sampled, nx)
+        if sampled is not None and not sampled[:, nx // 2].all():
+            first = int(np.flatnonzero(~sampled[:, nx // 2])[0])
+            raise InputError(f"readout {first}: its asymmetric echo stops within "
+                             f"{EDGE_GUARD:g} cycle per FOV of k = 0 on its short side, which "
+                             "the oversampling crop cannot give from the samples measured (a "
+                             "near-half echo)")
     if sampled is not None:  # what the crop spread into the missing samples is not data
         kspace = readonly(np.where(sampled[:, None, :], kspace, 0).astype(np.complex64))
         sampled = None if sampled.all() else readonly(sampled)
@@ -495,10 +501,10 @@ def _checked_sampled(raw: RawData, kspace: np.ndarray) -> np.ndarray | None:
     last = sampled.shape[1] - 1 - np.argmax(sampled[:, ::-1], axis=1)
     centre = sampled.shape[1] // 2
     runs = sampled.sum(axis=1) == last - first + 1
-    bad = np.flatnonzero(~sampled[:, centre] | ~runs)
+    bad = np.flatnonzero(~sampled[:, centre] | ~runs | ~(sampled[:, 0] | sampled[:, -1]))
     if bad.size:
         raise InputError(f"readout {bad[0]}: its measured samples are not one run through "
-                         f"k = 0 (sample {centre})")
+                         f"k = 0 (sample {centre}) to one end of the readout")
     return sampled
 
 

@@ -512,6 +512,33 @@ def test_an_asymmetric_cartesian_echo_keeps_the_samples_it_measured():
                    fov=(0.2, 0.2), protocol=protocol, sampled=(np.arange(nx) < 10)[None])
 
 
+def test_an_asymmetric_echo_is_cut_on_one_side_only():
+    """A readout placed by center_sample must fill the encoded readout up to one of its ends:
+    20 samples with k = 0 at 8 under an encoded 48 (a converter's decimated readout under the
+    oversampled header) had been read at half the k-space spacing (T1 +228 %, converged), and
+    is refused; 23 of 24 samples with k = 0 at 11, the middle of the kept ones, are an
+    asymmetric echo all the same (had been refused); an echo that stops half a cycle before
+    k = 0, 2× oversampled, is refused in one line (the crop cannot give its k = 0)."""
+    from blochmap.service.io.ismrmrd import _asymmetric_echo
+
+    def placed(n_kept, centre, full):
+        kspace = np.ones((2, 1, n_kept), np.complex64)
+        return _asymmetric_echo(kspace, np.full(2, centre), np.ones(2, bool), full)
+    assert placed(20, 8, 48) == {}
+    assert np.array_equal(placed(23, 11, 24)["sampled"][0], np.arange(24) >= 1)
+    assert np.array_equal(placed(20, 12, 24)["sampled"][1], np.arange(24) < 20)  # cut late
+    protocol = io.Protocol(tr=5e-3, te=2.5e-3, flip_angle_deg=10.0, rf_duration=1e-3, bwtp=4.0,
+                           rf_window=0.46, n_repetitions=1, trajectory_kind="cartesian",
+                           sequence_type="FLASH")
+    for sampled, words in ((np.arange(48) >= 23, "stops within 1 cycle per FOV of k = 0"),
+                           ((np.arange(48) >= 10) & (np.arange(48) < 40), "to one end")):
+        with pytest.raises(InputError, match=words):
+            io.RawData(kspace=np.ones((1, 1, 48), np.complex64), trajectory=None,
+                       repetition=np.zeros(1, int), inversion=np.zeros(1, int),
+                       spoke=np.zeros(1, int), image_shape=(4, 24), fov=(0.2, 0.2),
+                       protocol=protocol, sampled=sampled[None])
+
+
 def asymmetric_cartesian_file(path: Path, missing: int, reverse_every: int = 0, n: int = 24,
                               repetitions: int = 300) -> tuple[Path, dict]:
     """A Cartesian multi-inversion tube phantom (blochmap phantom's analytic k-space) with 2×
