@@ -897,8 +897,11 @@ def read_ismrmrd(path: str | os.PathLike, protocol: ProtocolTable | None = None)
         table = _table(file)
     fields = protocol_fields(found, protocol, source)
     fields["trajectory_kind"] = geometry["trajectory_kind"]
+    nx, full = geometry["image_shape"][1], geometry["encoded"][0]
+    if not full or not (full == nx or (full % nx == 0 and (full // nx) % 2 == 0)):
+        full = None  # no readout that an asymmetric echo could be placed in
     arrays = _imaging_arrays(table, geometry["trajectory_kind"], geometry["thickness"], source,
-                             geometry["encoded"][0])
+                             full)
     if geometry["trajectory_kind"] == "cartesian":
         _check_short_readouts(arrays, geometry["encoded"][0], geometry["image_shape"][1], source)
     spacing = () if geometry["trajectory_kind"] != "cartesian" else _check_cartesian_spacing(
