@@ -194,11 +194,12 @@ def coil_warnings(raw) -> list:
         k_x = np.abs(np.arange(raw.n_samples) - raw.n_samples // 2).astype(float)
         k_y = np.abs(raw.phase_encode_lines - raw.image_shape[0] // 2).astype(float)
         radius = np.hypot(k_x[None, :], k_y[:, None])
-    # the edge from a high percentile, so that a stray corner sample does not make it one
-    measured = np.ones(radius.shape, bool) if raw.sampled is None else raw.sampled
-    # (an asymmetric echo's missing samples are zeros, not noise)
-    edge = measured & (radius >= 0.9 * np.percentile(radius[measured], 99))
-    centre = radius <= 1.0
+    # the edge from a high percentile, so that a stray corner sample does not make it one;
+    # only of the samples measured (an asymmetric echo's missing ones are zeros, not noise)
+    measured = radius if raw.sampled is None else radius[raw.sampled]
+    edge, centre = radius >= 0.9 * np.percentile(measured, 99), radius <= 1.0
+    if raw.sampled is not None:
+        edge &= raw.sampled
     ratios = []
     for coil in range(raw.n_coils):
         if coil in silent:

@@ -328,40 +328,22 @@ def _single_shot_binning(raw, config: ReconConfig) -> tuple[np.ndarray, str]:
 
 def _cartesian_frames(raw, order, data, frame_of_tr, n_frames, spokes, sampled=None) -> Frames:
     """Frames on the (ny, nx) grid; `sampled` (n_frames, spokes, nx) the samples of each
-    averaged line that were measured (None: all)."""
+    averaged line that were measured (an asymmetric echo; `data` holds 0 at the others;
+    None: all)."""
     ny, nx = raw.image_shape
     if raw.n_samples != nx:
         raise InputError(f"{raw.source}: Cartesian readouts have {raw.n_samples} samples, "
                          f"expected {nx} (no oversampling)")
     lines = raw.spoke[order].reshape(n_frames, spokes)
-    if sampled is not None:
-        return _partial_cartesian_frames(raw, lines, data, frame_of_tr, n_frames, spokes, sampled)
     # a line acquired several times in a frame (by several inversions, or again later in a
-    # single shot) holds their mean, the frame-averaged signal the model fits; assigning
-    # kept only the last (lines rotating over 24 inversions, 5 per line and frame: T1 up to
-    # +5.2 %, T2 -5.6 %, reported converged)
-    frames = np.broadcast_to(np.arange(n_frames)[:, None], lines.shape)
-    counts = np.zeros((n_frames, ny))
-    np.add.at(counts, (frames, lines), 1.0)
-    grid = np.zeros((n_frames, ny, raw.n_coils, nx), complex)
-    np.add.at(grid, (frames, lines), np.moveaxis(data, 1, 2))
-    sampled = counts > 0
-    grid[sampled] /= counts[sampled][:, None, None]
-    mask = sampled.astype(float)[:, None, :, None] * np.ones(nx)
-    return Frames(np.ascontiguousarray(np.moveaxis(grid, 1, 2)), None, mask, frame_of_tr,
-                  spokes, raw.n_samples)
-
-
-def _partial_cartesian_frames(raw, lines, data, frame_of_tr, n_frames, spokes, sampled) -> Frames:
-    """:func:`_cartesian_frames` of readouts that measured part of their line (an asymmetric
-    echo): each grid sample holds the mean of the readouts that measured it, and the mask
-    marks only those."""
-    ny, nx = raw.image_shape
+    # single shot) holds their mean, the frame-averaged signal the model fits, per sample
+    # (over the readouts that measured it); assigning kept only the last (lines rotating over
+    # 24 inversions, 5 per line and frame: T1 up to +5.2 %, T2 -5.6 %, reported converged)
     frames = np.broadcast_to(np.arange(n_frames)[:, None], lines.shape)
     counts = np.zeros((n_frames, ny, nx))
-    np.add.at(counts, (frames, lines), sampled.astype(float))
+    np.add.at(counts, (frames, lines), 1.0 if sampled is None else sampled.astype(float))
     grid = np.zeros((n_frames, ny, raw.n_coils, nx), complex)
-    np.add.at(grid, (frames, lines), np.moveaxis(data, 1, 2) * sampled[:, :, None, :])
+    np.add.at(grid, (frames, lines), np.moveaxis(data, 1, 2))
     grid /= np.maximum(counts, 1)[:, :, None, :]
     mask = (counts > 0).astype(float)[:, None]
     return Frames(np.ascontiguousarray(np.moveaxis(grid, 1, 2)), None, mask, frame_of_tr,

@@ -40,7 +40,7 @@ from blochmap.service.errors import InputError
 from blochmap.service.io import files
 from blochmap.service.io.raw import (MAX_FOV_M, MAX_SAMPLE, PROTOCOL_KEYS, ProtocolTable, RawData, SliceGeometry, assemble_raw,
                             metres_from_mm, mm_from_metres, ms_from_seconds, naming, override_notes,
-                            SeveralValues, protocol_fields, seconds_from_ms)
+                            SeveralValues, protocol_fields, readout_oversampling, seconds_from_ms)
 
 ISMRMRD_NAMESPACE = "http://www.ismrm.org/ISMRMRD"
 
@@ -274,7 +274,7 @@ def _check_cartesian_spacing(encoded: tuple, n_samples: int, nx: int, source: st
     writer's loose ends (an encoded FOV of 400 × 400 mm for a square image read 2×
     oversampled)."""
     matrix_x, encoded_x, encoded_y, width, height = encoded
-    crop = n_samples // nx if n_samples % nx == 0 and (n_samples // nx) % 2 == 0 else 1
+    crop = readout_oversampling(n_samples, nx) or 1
     if matrix_x == n_samples and encoded_x and width and \
             abs(encoded_x / (width * crop) - 1) > SPACING_TOLERANCE:
         raise InputError(f"{source}: encodedSpace gives the readouts' {n_samples} samples a "
@@ -594,8 +594,8 @@ def _check_short_readouts(arrays: dict, full: int | None, nx: int, source: str) 
     describe the full readout, not which of its samples were kept).  Readouts of nx samples
     under a larger encoded matrix (a converter that removed the oversampling) pass."""
     n_kept = arrays["kspace"].shape[2]
-    if arrays.get("sampled") is not None or not full or n_kept >= int(full) or n_kept == nx \
-            or (n_kept % nx == 0 and (n_kept // nx) % 2 == 0):
+    if arrays.get("sampled") is not None or not full or n_kept >= int(full) \
+            or readout_oversampling(n_kept, nx):
         return
     raise InputError(f"{source}: the Cartesian readouts have {n_kept} samples, fewer than the "
                      f"{full} of the encoded readout (encodedSpace/matrixSize/x): an asymmetric "
@@ -898,10 +898,10 @@ def read_ismrmrd(path: str | os.PathLike, protocol: ProtocolTable | None = None)
     fields = protocol_fields(found, protocol, source)
     fields["trajectory_kind"] = geometry["trajectory_kind"]
     nx, full = geometry["image_shape"][1], geometry["encoded"][0]
-    if not full or not (full == nx or (full % nx == 0 and (full // nx) % 2 == 0)):
-        full = None  # no readout that an asymmetric echo could be placed in
+    # an asymmetric echo is placed only in a readout of a length that blochmap reads
+    placeable = full if full and readout_oversampling(int(full), nx) else None
     arrays = _imaging_arrays(table, geometry["trajectory_kind"], geometry["thickness"], source,
-                             full)
+                             placeable)
     if geometry["trajectory_kind"] == "cartesian":
         _check_short_readouts(arrays, geometry["encoded"][0], geometry["image_shape"][1], source)
     spacing = () if geometry["trajectory_kind"] != "cartesian" else _check_cartesian_spacing(

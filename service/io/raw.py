@@ -427,8 +427,8 @@ def _normalise_raw(raw: RawData) -> None:
     object.__setattr__(raw, "image_shape", checked_image_shape(raw.image_shape))
     nx = raw.image_shape[1]
     sampled = _checked_sampled(raw, kspace)
-    if raw.protocol.trajectory_kind == "cartesian" and kspace.shape[2] != nx \
-            and kspace.shape[2] % nx == 0 and (kspace.shape[2] // nx) % 2 == 0:
+    if raw.protocol.trajectory_kind == "cartesian" and \
+            (readout_oversampling(kspace.shape[2], nx) or 1) > 1:
         kspace = readonly(without_readout_oversampling(kspace, nx))
         sampled = None if sampled is None else sampled_after_crop(sampled, nx)
         if sampled is not None and not sampled[:, nx // 2].all():
@@ -483,6 +483,21 @@ def _check_readouts(raw: RawData, kspace: np.ndarray) -> None:
                          "(repeats belong in idx.average)")
 
 
+def readout_oversampling(length: int, nx: int) -> int | None:
+    """The factor m of Cartesian readouts of `length` samples for nx pixels that blochmap
+    reads: 1 (length nx) or an even m (length m·nx, cropped by
+    :func:`without_readout_oversampling`); None for any other length."""
+    if length == nx:
+        return 1
+    return length // nx if length % nx == 0 and (length // nx) % 2 == 0 else None
+
+
+def run_ends(sampled: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Index of the first and of the last True of each row of `sampled` (n, length)."""
+    return (np.argmax(sampled, axis=1),
+            sampled.shape[1] - 1 - np.argmax(sampled[:, ::-1], axis=1))
+
+
 def _checked_sampled(raw: RawData, kspace: np.ndarray) -> np.ndarray | None:
     """`raw.sampled` as a bool array, validated: Cartesian readouts only, one row per
     readout and one column per sample, each row one run of samples through the readout's
@@ -497,8 +512,7 @@ def _checked_sampled(raw: RawData, kspace: np.ndarray) -> np.ndarray | None:
         raise InputError(f"the measured-samples mask must be bool of shape "
                          f"{(kspace.shape[0], kspace.shape[2])}, got {sampled.dtype} "
                          f"{sampled.shape}")
-    first = np.argmax(sampled, axis=1)
-    last = sampled.shape[1] - 1 - np.argmax(sampled[:, ::-1], axis=1)
+    first, last = run_ends(sampled)
     centre = sampled.shape[1] // 2
     runs = sampled.sum(axis=1) == last - first + 1
     bad = np.flatnonzero(~sampled[:, centre] | ~runs | ~(sampled[:, 0] | sampled[:, -1]))
@@ -526,8 +540,7 @@ def sampled_after_crop(sampled: np.ndarray, nx: int) -> np.ndarray:
     length = sampled.shape[1]
     inputs = kspace_coordinates(length) * (nx / length)  # k_x [cycles per FOV]
     outputs = kspace_coordinates(nx)
-    first = np.argmax(sampled, axis=1)
-    last = length - 1 - np.argmax(sampled[:, ::-1], axis=1)
+    first, last = run_ends(sampled)
     low = np.where(first > 0, inputs[first] + EDGE_GUARD, -np.inf)
     high = np.where(last < length - 1, inputs[last] - EDGE_GUARD, np.inf)
     return (outputs[None, :] >= low[:, None] - 1e-9) & (outputs[None, :] <= high[:, None] + 1e-9)

@@ -539,8 +539,8 @@ def test_an_asymmetric_echo_is_cut_on_one_side_only():
                        protocol=protocol, sampled=sampled[None])
 
 
-def asymmetric_cartesian_file(path: Path, missing: int, reverse_every: int = 0, n: int = 24,
-                              repetitions: int = 300) -> tuple[Path, dict]:
+def asymmetric_cartesian_file(path: Path, missing: int, monkeypatch, reverse_every: int = 0,
+                              n: int = 24, repetitions: int = 300) -> tuple[Path, dict]:
     """A Cartesian multi-inversion tube phantom (blochmap phantom's analytic k-space) with 2×
     oversampled readouts, written by the official ismrmrd package as a scanner's asymmetric
     echo: the first `missing` samples of every readout not stored, center_sample at k = 0
@@ -551,12 +551,9 @@ def asymmetric_cartesian_file(path: Path, missing: int, reverse_every: int = 0, 
 
     spec = PhantomSpec(image_size=n, trajectory="cartesian", samples=2 * n, noise=0.005,
                        sequence=SequenceSpec(repetitions=repetitions))
-    original = raw_module.without_readout_oversampling
-    raw_module.without_readout_oversampling = lambda kspace, nx: kspace  # keep the 2n samples
-    try:
+    with monkeypatch.context() as patch:  # RawData keeps the 2n samples as generated
+        patch.setattr(raw_module, "without_readout_oversampling", lambda kspace, nx: kspace)
         raw, truth = make_phantom(spec)
-    finally:
-        raw_module.without_readout_oversampling = original
     assert raw.n_samples == 2 * n
     dataset = ismrmrd.Dataset(str(path), "/dataset", create_if_needed=True)
     dataset.write_xml_header(header_xml(raw))  # encodedSpace: 2n samples over twice the FOV
@@ -577,7 +574,7 @@ def asymmetric_cartesian_file(path: Path, missing: int, reverse_every: int = 0, 
     return path, truth
 
 
-def test_a_scanners_asymmetric_cartesian_echo_is_reconstructed(tmp_path):
+def test_a_scanners_asymmetric_cartesian_echo_is_reconstructed(tmp_path, monkeypatch):
     """Cartesian readouts of an asymmetric echo (6 of 48 samples, 2× oversampled, not acquired;
     every 3rd readout stored reversed) were refused ('blochmap needs full echoes').  They are
     placed by center_sample in the encoded readout, the samples not measured are left out of
@@ -587,8 +584,8 @@ def test_a_scanners_asymmetric_cartesian_echo_is_reconstructed(tmp_path):
     from blochmap.service.frames import organise_frames
     from blochmap.service.reconstruct import reconstruct
 
-    path, truth = asymmetric_cartesian_file(tmp_path / "asym.h5", missing=6, reverse_every=3,
-                                            repetitions=150)
+    path, truth = asymmetric_cartesian_file(tmp_path / "asym.h5", 6, monkeypatch,
+                                            reverse_every=3, repetitions=150)
     raw = io.read_raw(path)
     assert raw.n_samples == 24 and raw.sampled is not None
     assert any("asymmetric echo: 42 of the 48 samples" in note for note in raw.notes)
